@@ -1,0 +1,2 @@
+pub mod solar;
+pub mod timescale;

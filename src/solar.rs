@@ -1,0 +1,219 @@
+//! Solar geometry, pure computation: the sun's topocentric position (NREL SPA through the
+//! `solar-positioning` crate) and where it stands relative to a sensor's optical axis.
+//!
+//! Conventions: altitude is the angle of the sun's centre above the horizon (negative below),
+//! azimuth is clockwise from north, both in degrees. "Geometric" altitude has no refraction
+//! (Pit30M's definition, skyfield's `altaz()`); "refracted" (apparent) altitude is SPA's
+//! standard refraction for a given pressure and temperature, applied down to -0.83337 deg as
+//! SPA does. Camera angles use the apparent direction: that is where the camera sees the sun.
+
+use solar_positioning::{Location, RefractionCorrection, SolarPositions, time::JulianDate};
+
+use crate::timescale::Ut1JulianDate;
+
+/// Pressure and temperature for the refraction correction.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Atmosphere {
+    pub pressure_hpa: f64,
+    pub temperature_c: f64,
+}
+
+impl Default for Atmosphere {
+    /// The standard atmosphere SPA and most tools assume: 1013.25 hPa, 10 C.
+    fn default() -> Self {
+        Atmosphere { pressure_hpa: 1013.25, temperature_c: 10.0 }
+    }
+}
+
+/// The sun as seen from one place at one time.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SunPosition {
+    /// Geometric topocentric altitude of the sun's centre, no refraction.
+    pub altitude_deg: f64,
+    /// Clockwise from north, 0..360.
+    pub azimuth_deg: f64,
+    /// Apparent altitude with refraction for the given atmosphere.
+    pub altitude_refracted_deg: f64,
+}
+
+/// Why the sun could not be placed (bad coordinates, a time outside SPA's years -2000..6000).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("solar position: {0}")]
+pub struct SolarError(String);
+
+/// The sun's topocentric position by NREL SPA for a UT1 time with its delta T.
+pub fn sun_position(
+    time: Ut1JulianDate,
+    latitude_deg: f64,
+    longitude_deg: f64,
+    height_m: f64,
+    atmosphere: Atmosphere,
+) -> Result<SunPosition, SolarError> {
+    let error = |e: solar_positioning::Error| SolarError(e.to_string());
+    let refraction = RefractionCorrection::new(atmosphere.pressure_hpa, atmosphere.temperature_c)
+        .map_err(error)?;
+    let julian = JulianDate::new(time.jd_ut1, time.delta_t).map_err(error)?;
+    // The time-dependent part of SPA (heliocentric series, nutation) is most of the cost;
+    // prepare it once and finish both the geometric and the refracted position from it.
+    let prepared = SolarPositions::new().for_time_from_julian(julian).map_err(error)?;
+    let location = Location { latitude: latitude_deg, longitude: longitude_deg };
+    let geometric = prepared.at(location, height_m, None).map_err(error)?;
+    let refracted = prepared.at(location, height_m, Some(refraction)).map_err(error)?;
+    Ok(SunPosition {
+        altitude_deg: geometric.elevation_angle(),
+        azimuth_deg: geometric.azimuth(),
+        altitude_refracted_deg: refracted.elevation_angle(),
+    })
+}
+
+/// Which way a sensor looks: heading clockwise from north, pitch up from the horizon.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Orientation {
+    pub heading_deg: f64,
+    pub pitch_deg: f64,
+}
+
+/// A rectilinear (pinhole) camera's full field of view, each below 180 degrees.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct FieldOfView {
+    pub horizontal_deg: f64,
+    pub vertical_deg: f64,
+}
+
+impl FieldOfView {
+    /// Pit30M's front camera (`hdcam_12_middle_front_roof_wide`): 78.6 x 52.5 degrees.
+    pub const PIT30M_FRONT: FieldOfView = FieldOfView { horizontal_deg: 78.6, vertical_deg: 52.5 };
+
+    pub fn is_valid(&self) -> bool {
+        let valid = |angle: f64| angle.is_finite() && angle > 0.0 && angle < 180.0;
+        valid(self.horizontal_deg) && valid(self.vertical_deg)
+    }
+}
+
+/// Unit vector in east-north-up coordinates for an altitude and azimuth.
+fn enu_direction(altitude_deg: f64, azimuth_deg: f64) -> [f64; 3] {
+    let (sin_alt, cos_alt) = altitude_deg.to_radians().sin_cos();
+    let (sin_az, cos_az) = azimuth_deg.to_radians().sin_cos();
+    [cos_alt * sin_az, cos_alt * cos_az, sin_alt]
+}
+
+fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+/// The camera's forward, right and up axes in east-north-up coordinates (no roll).
+fn camera_axes(orientation: Orientation) -> ([f64; 3], [f64; 3], [f64; 3]) {
+    let (sin_h, cos_h) = orientation.heading_deg.to_radians().sin_cos();
+    let (sin_p, cos_p) = orientation.pitch_deg.to_radians().sin_cos();
+    let forward = [cos_p * sin_h, cos_p * cos_h, sin_p];
+    let right = [cos_h, -sin_h, 0.0];
+    let up = [-sin_p * sin_h, -sin_p * cos_h, cos_p];
+    (forward, right, up)
+}
+
+/// Angle in degrees (0..180) between the sun's direction and the sensor's optical axis.
+pub fn angle_from_axis_deg(altitude_deg: f64, azimuth_deg: f64, orientation: Orientation) -> f64 {
+    let (forward, _, _) = camera_axes(orientation);
+    dot(enu_direction(altitude_deg, azimuth_deg), forward).clamp(-1.0, 1.0).acos().to_degrees()
+}
+
+/// Whether the sun's centre projects inside the image of a rectilinear camera.
+pub fn in_field_of_view(
+    altitude_deg: f64,
+    azimuth_deg: f64,
+    orientation: Orientation,
+    fov: FieldOfView,
+) -> bool {
+    let (forward, right, up) = camera_axes(orientation);
+    let sun = enu_direction(altitude_deg, azimuth_deg);
+    let depth = dot(sun, forward);
+    if depth <= 0.0 {
+        return false;
+    }
+    let x = dot(sun, right) / depth;
+    let y = dot(sun, up) / depth;
+    x.abs() <= (fov.horizontal_deg / 2.0).to_radians().tan()
+        && y.abs() <= (fov.vertical_deg / 2.0).to_radians().tan()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// NREL/TP-560-34302's published example: 2003-10-17 12:30:30 at UTC-7 (19:30:30 UT),
+    /// delta T 67 s, delta UT1 0, 39.742476 N 105.1786 W, 1830.14 m, 820 mbar, 11 C.
+    #[test]
+    fn nrel_spa_test_case_to_a_millionth_of_a_degree() {
+        let jd_ut = 2_452_930.312_847_222_2; // 2003-10-17T19:30:30 UT
+        let time = Ut1JulianDate { jd_ut1: jd_ut, delta_t: 67.0 };
+        let atmosphere = Atmosphere { pressure_hpa: 820.0, temperature_c: 11.0 };
+        let sun = sun_position(time, 39.742476, -105.1786, 1830.14, atmosphere).unwrap();
+        assert!((90.0 - sun.altitude_refracted_deg - 50.111622).abs() < 1e-6, "{sun:?}");
+        assert!((sun.azimuth_deg - 194.340241).abs() < 1e-6, "{sun:?}");
+        assert!((sun.altitude_deg - 39.872046).abs() < 1e-6, "{sun:?}");
+    }
+
+    #[test]
+    fn refraction_lifts_the_sun_and_vanishes_overhead() {
+        let time = Ut1JulianDate { jd_ut1: 2_457_754.5, delta_t: 69.0 };
+        let sun = sun_position(time, 40.44, -79.99, 300.0, Atmosphere::default()).unwrap();
+        // Night in Pittsburgh at 00:00 UTC in January: below the refraction cut-off.
+        assert!(sun.altitude_deg < -0.9);
+        assert_eq!(sun.altitude_deg, sun.altitude_refracted_deg);
+        // Noon-ish: refraction is positive and small.
+        let noon = Ut1JulianDate { jd_ut1: 2_457_755.2, ..time };
+        let sun = sun_position(noon, 40.44, -79.99, 300.0, Atmosphere::default()).unwrap();
+        let lift = sun.altitude_refracted_deg - sun.altitude_deg;
+        assert!(sun.altitude_deg > 20.0 && (0.01..0.05).contains(&lift), "{sun:?}");
+    }
+
+    #[test]
+    fn rejects_bad_coordinates() {
+        let time = Ut1JulianDate { jd_ut1: 2_457_754.5, delta_t: 69.0 };
+        assert!(sun_position(time, 91.0, 0.0, 0.0, Atmosphere::default()).is_err());
+        assert!(sun_position(time, f64::NAN, 0.0, 0.0, Atmosphere::default()).is_err());
+    }
+
+    #[test]
+    fn angle_from_axis_simple_cases() {
+        let level_north = Orientation { heading_deg: 0.0, pitch_deg: 0.0 };
+        assert!((angle_from_axis_deg(0.0, 0.0, level_north)).abs() < 1e-9);
+        assert!((angle_from_axis_deg(0.0, 90.0, level_north) - 90.0).abs() < 1e-9);
+        assert!((angle_from_axis_deg(0.0, 180.0, level_north) - 180.0).abs() < 1e-9);
+        assert!((angle_from_axis_deg(90.0, 123.0, level_north) - 90.0).abs() < 1e-9);
+        assert!((angle_from_axis_deg(30.0, 0.0, level_north) - 30.0).abs() < 1e-9);
+        // Heading wraps: 350 deg looking, sun at 10 deg azimuth is 20 deg off.
+        let nw = Orientation { heading_deg: 350.0, pitch_deg: 0.0 };
+        assert!((angle_from_axis_deg(0.0, 10.0, nw) - 20.0).abs() < 1e-9);
+        // Pitched up 30 deg: the sun at 30 deg altitude straight ahead is on the axis.
+        let up = Orientation { heading_deg: 90.0, pitch_deg: 30.0 };
+        assert!(angle_from_axis_deg(30.0, 90.0, up).abs() < 1e-6);
+    }
+
+    #[test]
+    fn field_of_view_edges() {
+        let fov = FieldOfView::PIT30M_FRONT;
+        let east = Orientation { heading_deg: 90.0, pitch_deg: 0.0 };
+        assert!(in_field_of_view(10.0, 90.0, east, fov));
+        assert!(in_field_of_view(0.0, 90.0 + 39.2, east, fov));
+        assert!(!in_field_of_view(0.0, 90.0 + 39.4, east, fov));
+        assert!(in_field_of_view(26.1, 90.0, east, fov));
+        assert!(!in_field_of_view(26.4, 90.0, east, fov));
+        // Behind the camera never counts, even if the projection would fall inside.
+        assert!(!in_field_of_view(0.0, 270.0, east, fov));
+        // A corner: 30 deg off horizontally at 20 deg altitude. On a rectilinear image the
+        // vertical coordinate is tan(20)/cos(30)-ish, so check against the exact projection.
+        let (alt, az) = (20.0_f64, 120.0_f64);
+        let d = enu_direction(alt, az);
+        let y = d[2] / d[0];
+        let expected = y.abs() <= (52.5_f64 / 2.0).to_radians().tan();
+        assert_eq!(in_field_of_view(alt, az, east, fov), expected);
+    }
+
+    #[test]
+    fn field_of_view_validation() {
+        assert!(FieldOfView::PIT30M_FRONT.is_valid());
+        assert!(!FieldOfView { horizontal_deg: 180.0, vertical_deg: 40.0 }.is_valid());
+        assert!(!FieldOfView { horizontal_deg: 0.0, vertical_deg: 40.0 }.is_valid());
+    }
+}
