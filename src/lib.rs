@@ -1,2 +1,30 @@
+//! drivemeta annotates every sensor reading of a driving dataset with the conditions it was
+//! captured in, and keeps the results in a SQL catalogue.
+//!
+//! How the modules map to the concepts (see DESIGN.md for the data flow):
+//!
+//! | module | concept |
+//! |---|---|
+//! | [`commands`] | the CLI: one file per subcommand, exit codes, signals |
+//! | [`manifest`] | reading and validating manifest rows (CSV, JSON Lines) |
+//! | [`ingest`] | streaming manifests into the catalogue |
+//! | [`catalogue`] | the SQLite file: schema, frames, stage rows, failures, runs, status; all SQL |
+//! | [`runner`] | claiming pending frames, bounded concurrency, retries, progress, cancellation |
+//! | [`stage`] | the stage contract, and one module per stage ([`stage::sun`]) |
+//! | [`solar`] | pure solar geometry: SPA, refraction, camera angles |
+//! | [`timescale`] | UTC nanoseconds, RFC 3339, GPS time, TT/UT1 |
+//! | [`frame`] | what a frame is |
+//! | [`config`] | the TOML configuration file |
+//! | [`progress`] | progress bars or periodic log lines |
+
+pub mod catalogue;
+pub mod commands;
+pub mod config;
+pub mod frame;
+pub mod ingest;
+pub mod manifest;
+pub mod progress;
+pub mod runner;
 pub mod solar;
+pub mod stage;
 pub mod timescale;

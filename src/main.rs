@@ -1,3 +1,5 @@
-fn main() {
-    println!("Hello, world!");
+//! The `drivemeta` binary: everything lives in the library.
+
+fn main() -> std::process::ExitCode {
+    drivemeta::commands::main()
 }

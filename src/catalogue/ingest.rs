@@ -1,0 +1,342 @@
+//! Writing validated manifest rows into `frames`, idempotently.
+//!
+//! A frame is identified by (trip, sensor, time). A batch is inserted with
+//! `ON CONFLICT DO NOTHING`; only when some rows were not inserted is the batch staged in a
+//! temporary table and compared with what the catalogue holds, to tell identical re-ingests
+//! (counted as unchanged) from rows that contradict an existing frame (rejected).
+
+use std::collections::HashMap;
+
+use sqlx::pool::PoolConnection;
+use sqlx::{Row, Sqlite, SqliteConnection};
+
+use super::{Catalogue, CatalogueError, now_text};
+use crate::frame::FrameKind;
+use crate::timescale::UtcNanos;
+
+/// A validated manifest row.
+#[derive(Debug, Clone, PartialEq)]
+pub struct IngestRow {
+    pub line: u64,
+    pub trip_id: String,
+    pub sensor: String,
+    pub time: UtcNanos,
+    pub lat: f64,
+    pub lon: f64,
+    pub alt_m: Option<f64>,
+    pub heading_deg: Option<f64>,
+    pub path: Option<String>,
+    pub kind: FrameKind,
+}
+
+/// A manifest row that was not ingested, and why.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Rejection {
+    pub file: String,
+    pub line: u64,
+    pub reason: String,
+}
+
+/// What one batch did.
+#[derive(Debug, Default, Clone, PartialEq, Eq)]
+pub struct BatchCounts {
+    pub inserted: u64,
+    pub unchanged: u64,
+    /// Rows contradicting a frame already in the catalogue (or earlier in the manifest).
+    pub conflicts: Vec<Rejection>,
+}
+
+/// In `--strict` mode at most this many rejections are kept in memory for the record.
+const STRICT_KEPT_REJECTIONS: usize = 10_000;
+/// Rows per multi-row INSERT (9 or 10 parameters each; SQLite allows 32,766).
+const ROWS_PER_STATEMENT: usize = 1000;
+
+/// Streams batches of rows into the catalogue over one connection. Without `strict`, each
+/// batch commits on its own (an interrupted ingest keeps what it did; running it again adds
+/// the rest). With `strict`, everything is one transaction, committed only if no row at all
+/// was rejected.
+pub struct IngestWriter {
+    connection: PoolConnection<Sqlite>,
+    catalogue: Catalogue,
+    run_id: i64,
+    strict: bool,
+    in_transaction: bool,
+    trips: HashMap<String, i64>,
+    sensors: HashMap<String, i64>,
+    kept_rejections: Vec<Rejection>,
+    rejected: u64,
+    inserted: u64,
+}
+
+impl IngestWriter {
+    pub async fn new(catalogue: &Catalogue, run_id: i64, strict: bool) -> Result<Self, CatalogueError> {
+        let connection = catalogue.pool().acquire().await.map_err(|e| catalogue.sql_error(e))?;
+        Ok(IngestWriter {
+            connection,
+            catalogue: catalogue.clone(),
+            run_id,
+            strict,
+            in_transaction: false,
+            trips: HashMap::new(),
+            sensors: HashMap::new(),
+            kept_rejections: Vec::new(),
+            rejected: 0,
+            inserted: 0,
+        })
+    }
+
+    /// Writes a batch of valid rows of `file` together with the rows of the same stretch of
+    /// the file that failed validation. Returns what happened to the valid rows.
+    pub async fn write_batch(
+        &mut self,
+        file: &str,
+        rows: &[IngestRow],
+        invalid: Vec<Rejection>,
+    ) -> Result<BatchCounts, CatalogueError> {
+        let result = self.write_batch_inner(file, rows, invalid).await;
+        result.map_err(|e| self.catalogue.sql_error(e))
+    }
+
+    async fn write_batch_inner(
+        &mut self,
+        file: &str,
+        rows: &[IngestRow],
+        invalid: Vec<Rejection>,
+    ) -> Result<BatchCounts, sqlx::Error> {
+        if !self.in_transaction {
+            sqlx::query("BEGIN IMMEDIATE").execute(&mut *self.connection).await?;
+            self.in_transaction = true;
+        }
+        let keys = self.resolve_keys(rows).await?;
+        let inserted = insert_frames(&mut self.connection, rows, &keys).await?;
+        let conflicts = if inserted < rows.len() as u64 {
+            find_conflicts(&mut self.connection, file, rows, &keys).await?
+        } else {
+            Vec::new()
+        };
+        let counts = BatchCounts {
+            inserted,
+            unchanged: rows.len() as u64 - inserted - conflicts.len() as u64,
+            conflicts,
+        };
+        let mut rejections = invalid;
+        rejections.extend(counts.conflicts.iter().cloned());
+        let batch_rejected = rejections.len() as i64;
+        self.rejected += batch_rejected as u64;
+        self.inserted += inserted;
+        if self.strict {
+            let room = STRICT_KEPT_REJECTIONS.saturating_sub(self.kept_rejections.len());
+            self.kept_rejections.extend(rejections.into_iter().take(room));
+        } else {
+            record_rejections(&mut self.connection, self.run_id, &rejections).await?;
+            sqlx::query("UPDATE runs SET processed = processed + ?, failed = failed + ? WHERE run_id = ?")
+                .bind(inserted as i64)
+                .bind(batch_rejected)
+                .bind(self.run_id)
+                .execute(&mut *self.connection)
+                .await?;
+            sqlx::query("COMMIT").execute(&mut *self.connection).await?;
+            self.in_transaction = false;
+        }
+        Ok(counts)
+    }
+
+    /// Ends the ingest. Without `strict` everything is committed already. With `strict`,
+    /// commits if no row was rejected, else rolls everything back. Rejections are recorded in
+    /// `rejected_rows` either way. Returns whether the rows were kept.
+    pub async fn finish(self) -> Result<bool, CatalogueError> {
+        let keep = !self.strict || self.rejected == 0;
+        self.end(keep).await
+    }
+
+    /// Ends a strict ingest that was interrupted: nothing is kept.
+    pub async fn abandon(self) -> Result<bool, CatalogueError> {
+        self.end(false).await
+    }
+
+    async fn end(mut self, keep: bool) -> Result<bool, CatalogueError> {
+        let result = async {
+            if self.in_transaction {
+                let end = if keep { "COMMIT" } else { "ROLLBACK" };
+                sqlx::query(end).execute(&mut *self.connection).await?;
+            }
+            if self.strict {
+                sqlx::query("BEGIN IMMEDIATE").execute(&mut *self.connection).await?;
+                record_rejections(&mut self.connection, self.run_id, &self.kept_rejections).await?;
+                let processed = if keep { self.inserted } else { 0 };
+                sqlx::query("UPDATE runs SET processed = ?, failed = ? WHERE run_id = ?")
+                    .bind(processed as i64)
+                    .bind(self.rejected as i64)
+                    .bind(self.run_id)
+                    .execute(&mut *self.connection)
+                    .await?;
+                sqlx::query("COMMIT").execute(&mut *self.connection).await?;
+            }
+            Ok::<bool, sqlx::Error>(keep)
+        }
+        .await;
+        result.map_err(|e| self.catalogue.sql_error(e))
+    }
+
+    /// (trip_pk, sensor_pk) per row, creating trips and sensors on first sight.
+    async fn resolve_keys(&mut self, rows: &[IngestRow]) -> Result<Vec<(i64, i64)>, sqlx::Error> {
+        let mut keys = Vec::with_capacity(rows.len());
+        for row in rows {
+            let trip = match self.trips.get(&row.trip_id) {
+                Some(&key) => key,
+                None => {
+                    let key = upsert_name(&mut self.connection, NameTable::Trips, &row.trip_id).await?;
+                    self.trips.insert(row.trip_id.clone(), key);
+                    key
+                }
+            };
+            let sensor = match self.sensors.get(&row.sensor) {
+                Some(&key) => key,
+                None => {
+                    let key = upsert_name(&mut self.connection, NameTable::Sensors, &row.sensor).await?;
+                    self.sensors.insert(row.sensor.clone(), key);
+                    key
+                }
+            };
+            keys.push((trip, sensor));
+        }
+        Ok(keys)
+    }
+}
+
+enum NameTable {
+    Trips,
+    Sensors,
+}
+
+async fn upsert_name(connection: &mut SqliteConnection, table: NameTable, name: &str) -> Result<i64, sqlx::Error> {
+    let (insert, select) = match table {
+        NameTable::Trips => (
+            "INSERT INTO trips (trip_id, ingested_at) VALUES (?, ?) ON CONFLICT (trip_id) DO NOTHING",
+            "SELECT trip_pk FROM trips WHERE trip_id = ?",
+        ),
+        NameTable::Sensors => (
+            "INSERT INTO sensors (name) VALUES (?) ON CONFLICT (name) DO NOTHING",
+            "SELECT sensor_pk FROM sensors WHERE name = ?",
+        ),
+    };
+    let query = sqlx::query(insert).bind(name);
+    let query = match table {
+        NameTable::Trips => query.bind(now_text()),
+        NameTable::Sensors => query,
+    };
+    query.execute(&mut *connection).await?;
+    sqlx::query_scalar(select).bind(name).fetch_one(&mut *connection).await
+}
+
+/// `(?, ?, ...), (?, ?, ...)` for `rows` rows of `columns` placeholders.
+pub(crate) fn placeholders(rows: usize, columns: usize) -> String {
+    let one = format!("({})", vec!["?"; columns].join(", "));
+    vec![one; rows].join(", ")
+}
+
+type FrameQuery<'q> = sqlx::query::Query<'q, Sqlite, sqlx::sqlite::SqliteArguments>;
+
+fn bind_frame<'q>(query: FrameQuery<'q>, row: &IngestRow, (trip, sensor): (i64, i64)) -> FrameQuery<'q> {
+    query
+        .bind(trip)
+        .bind(sensor)
+        .bind(row.time.0)
+        .bind(row.lat)
+        .bind(row.lon)
+        .bind(row.alt_m)
+        .bind(row.heading_deg)
+        .bind(row.path.clone())
+        .bind(row.kind.as_str())
+}
+
+async fn insert_frames(
+    connection: &mut SqliteConnection,
+    rows: &[IngestRow],
+    keys: &[(i64, i64)],
+) -> Result<u64, sqlx::Error> {
+    let mut inserted = 0;
+    for (chunk, chunk_keys) in rows.chunks(ROWS_PER_STATEMENT).zip(keys.chunks(ROWS_PER_STATEMENT)) {
+        let sql = format!(
+            "INSERT INTO frames (trip_pk, sensor_pk, time_ns, lat, lon, alt_m, heading_deg, path, kind) VALUES {}
+             ON CONFLICT (trip_pk, sensor_pk, time_ns) DO NOTHING",
+            placeholders(chunk.len(), 9)
+        );
+        let mut query = sqlx::query(sqlx::AssertSqlSafe(sql));
+        for (row, &key) in chunk.iter().zip(chunk_keys) {
+            query = bind_frame(query, row, key);
+        }
+        inserted += query.execute(&mut *connection).await?.rows_affected();
+    }
+    Ok(inserted)
+}
+
+/// Rows of the batch whose frame exists with other values.
+async fn find_conflicts(
+    connection: &mut SqliteConnection,
+    file: &str,
+    rows: &[IngestRow],
+    keys: &[(i64, i64)],
+) -> Result<Vec<Rejection>, sqlx::Error> {
+    sqlx::query(
+        "CREATE TEMP TABLE IF NOT EXISTS ingest_staging (
+             line INTEGER NOT NULL, trip_pk INTEGER, sensor_pk INTEGER, time_ns INTEGER,
+             lat REAL, lon REAL, alt_m REAL, heading_deg REAL, path TEXT, kind TEXT)",
+    )
+    .execute(&mut *connection)
+    .await?;
+    sqlx::query("DELETE FROM ingest_staging").execute(&mut *connection).await?;
+    for (chunk, chunk_keys) in rows.chunks(ROWS_PER_STATEMENT).zip(keys.chunks(ROWS_PER_STATEMENT)) {
+        let sql = format!("INSERT INTO ingest_staging VALUES {}", placeholders(chunk.len(), 10));
+        let mut query = sqlx::query(sqlx::AssertSqlSafe(sql));
+        for (row, &key) in chunk.iter().zip(chunk_keys) {
+            query = bind_frame(query.bind(row.line as i64), row, key);
+        }
+        query.execute(&mut *connection).await?;
+    }
+    let differing = sqlx::query(
+        "SELECT s.line, f.frame_id,
+                f.lat IS s.lat, f.lon IS s.lon, f.alt_m IS s.alt_m, f.heading_deg IS s.heading_deg,
+                f.path IS s.path, f.kind IS s.kind
+         FROM ingest_staging s
+         JOIN frames f ON f.trip_pk = s.trip_pk AND f.sensor_pk = s.sensor_pk AND f.time_ns = s.time_ns
+         WHERE NOT (f.lat IS s.lat AND f.lon IS s.lon AND f.alt_m IS s.alt_m
+                    AND f.heading_deg IS s.heading_deg AND f.path IS s.path AND f.kind IS s.kind)
+         ORDER BY s.line",
+    )
+    .fetch_all(&mut *connection)
+    .await?;
+    const FIELDS: [&str; 6] = ["lat", "lon", "alt_m", "heading_deg", "path", "kind"];
+    Ok(differing
+        .iter()
+        .map(|row| {
+            let fields: Vec<&str> =
+                FIELDS.iter().enumerate().filter(|(i, _)| !row.get::<bool, _>(i + 2)).map(|(_, f)| *f).collect();
+            Rejection {
+                file: file.to_string(),
+                line: row.get::<i64, _>(0) as u64,
+                reason: format!(
+                    "duplicate of frame {} (same trip_id, sensor and time) with different {}",
+                    row.get::<i64, _>(1),
+                    fields.join(", ")
+                ),
+            }
+        })
+        .collect())
+}
+
+async fn record_rejections(
+    connection: &mut SqliteConnection,
+    run_id: i64,
+    rejections: &[Rejection],
+) -> Result<(), sqlx::Error> {
+    for chunk in rejections.chunks(ROWS_PER_STATEMENT) {
+        let sql = format!("INSERT INTO rejected_rows (run_id, file, line, reason) VALUES {}", placeholders(chunk.len(), 4));
+        let mut query = sqlx::query(sqlx::AssertSqlSafe(sql));
+        for rejection in chunk {
+            query = query.bind(run_id).bind(rejection.file.clone()).bind(rejection.line as i64).bind(rejection.reason.clone());
+        }
+        query.execute(&mut *connection).await?;
+    }
+    Ok(())
+}

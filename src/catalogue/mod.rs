@@ -1,0 +1,283 @@
+//! The catalogue: the SQLite file that holds frames, stage results, failures and runs. All
+//! SQL lives under this module; the rest of drivemeta talks to [`Catalogue`].
+//!
+//! Opening checks that the file is a drivemeta catalogue this version understands before
+//! touching it, then applies the embedded migrations (`migrations/`). Connections use WAL
+//! and `synchronous=NORMAL`: a commit survives a crash of the process; a power loss may
+//! drop the last commits but never corrupts the file, and every write is an idempotent,
+//! transactional batch, so running again finishes the work.
+
+mod ingest;
+mod lock;
+mod stage_io;
+mod status;
+
+pub use ingest::{IngestRow, IngestWriter, Rejection};
+pub use lock::{LockError, RunLock, lock_path};
+pub use stage_io::{ClaimedFrame, Selection};
+pub use status::{FailureReason, RunRecord, StageStatus, Status};
+
+use std::io::Read;
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+use std::time::Duration;
+
+use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous};
+use sqlx::{Row, SqlitePool as Pool};
+
+/// Marks a SQLite file as a drivemeta catalogue (`PRAGMA application_id`, "DRMT").
+pub const APPLICATION_ID: i32 = 0x4452_4D54;
+
+static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");
+
+#[derive(Debug, thiserror::Error)]
+pub enum CatalogueError {
+    #[error("{path} is not a SQLite file; drivemeta left it untouched. Use --catalogue with a new file name or an existing catalogue")]
+    NotSqlite { path: PathBuf },
+    #[error(
+        "{path} is a SQLite database but not a drivemeta catalogue (tables: {tables}); drivemeta left it untouched. Use --catalogue with a new file name"
+    )]
+    NotCatalogue { path: PathBuf, tables: String },
+    #[error(
+        "{path} was migrated by a newer drivemeta (schema version {found}; this drivemeta {version} knows up to {known}); nothing was changed. Upgrade drivemeta"
+    )]
+    TooNew { path: PathBuf, found: i64, known: i64, version: &'static str },
+    #[error("cannot open the catalogue {path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("catalogue {path}: {source}")]
+    Sql { path: PathBuf, source: sqlx::Error },
+    #[error("catalogue {path}: migration failed: {source}")]
+    Migrate { path: PathBuf, source: sqlx::migrate::MigrateError },
+}
+
+/// An open catalogue.
+#[derive(Debug, Clone)]
+pub struct Catalogue {
+    pool: Pool,
+    path: PathBuf,
+}
+
+/// Now as RFC 3339 text (the bookkeeping columns' format).
+pub(crate) fn now_text() -> String {
+    chrono::Utc::now().to_rfc3339_opts(chrono::SecondsFormat::Millis, true)
+}
+
+impl Catalogue {
+    /// Opens (creating if missing) and migrates the catalogue at `path`.
+    pub async fn open(path: &Path) -> Result<Catalogue, CatalogueError> {
+        let path = path.to_path_buf();
+        check_sqlite_header(&path)?;
+        let options = SqliteConnectOptions::from_str("sqlite:")
+            .map_err(|source| CatalogueError::Sql { path: path.clone(), source })?
+            .filename(&path)
+            .create_if_missing(true)
+            .journal_mode(SqliteJournalMode::Wal)
+            .synchronous(SqliteSynchronous::Normal)
+            .busy_timeout(Duration::from_secs(60))
+            .foreign_keys(true)
+            .pragma("temp_store", "memory")
+            .pragma("cache_size", "-32000");
+        let pool = SqlitePoolOptions::new()
+            .max_connections(4)
+            .connect_with(options)
+            .await
+            .map_err(|source| CatalogueError::Sql { path: path.clone(), source })?;
+        let catalogue = Catalogue { pool, path };
+        catalogue.check_and_migrate().await?;
+        Ok(catalogue)
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    pub(crate) fn pool(&self) -> &SqlitePool {
+        &self.pool
+    }
+
+    fn sql_error(&self, source: sqlx::Error) -> CatalogueError {
+        CatalogueError::Sql { path: self.path.clone(), source }
+    }
+
+    async fn check_and_migrate(&self) -> Result<(), CatalogueError> {
+        let sql = |e| self.sql_error(e);
+        let application_id: i32 =
+            sqlx::query_scalar("PRAGMA application_id").fetch_one(&self.pool).await.map_err(sql)?;
+        let tables: Vec<String> =
+            sqlx::query_scalar("SELECT name FROM sqlite_master WHERE type = 'table' ORDER BY name")
+                .fetch_all(&self.pool)
+                .await
+                .map_err(sql)?;
+        if application_id != APPLICATION_ID && (application_id != 0 || !tables.is_empty()) {
+            return Err(CatalogueError::NotCatalogue { path: self.path.clone(), tables: tables.join(", ") });
+        }
+        if tables.iter().any(|t| t == "_sqlx_migrations") {
+            let found: Option<i64> = sqlx::query_scalar("SELECT max(version) FROM _sqlx_migrations")
+                .fetch_one(&self.pool)
+                .await
+                .map_err(sql)?;
+            let known = MIGRATOR.iter().map(|m| m.version).max().unwrap_or(0);
+            if let Some(found) = found.filter(|&found| found > known) {
+                return Err(CatalogueError::TooNew {
+                    path: self.path.clone(),
+                    found,
+                    known,
+                    version: env!("CARGO_PKG_VERSION"),
+                });
+            }
+        }
+        if application_id == 0 {
+            sqlx::query(sqlx::AssertSqlSafe(format!("PRAGMA application_id = {APPLICATION_ID}")))
+                .execute(&self.pool)
+                .await
+                .map_err(sql)?;
+        }
+        MIGRATOR
+            .run(&self.pool)
+            .await
+            .map_err(|source| CatalogueError::Migrate { path: self.path.clone(), source })
+    }
+
+    /// The schema version (latest applied migration).
+    pub async fn schema_version(&self) -> Result<i64, CatalogueError> {
+        sqlx::query_scalar("SELECT coalesce(max(version), 0) FROM _sqlx_migrations")
+            .fetch_one(&self.pool)
+            .await
+            .map_err(|e| self.sql_error(e))
+    }
+
+    /// Records the start of a command; returns its run id.
+    pub async fn begin_run(&self, command: &str, config: &serde_json::Value) -> Result<i64, CatalogueError> {
+        sqlx::query_scalar(
+            "INSERT INTO runs (command, status, started_at, drivemeta_version, pid, config)
+             VALUES (?, 'running', ?, ?, ?, ?) RETURNING run_id",
+        )
+        .bind(command)
+        .bind(now_text())
+        .bind(env!("CARGO_PKG_VERSION"))
+        .bind(i64::from(std::process::id()))
+        .bind(config.to_string())
+        .fetch_one(&self.pool)
+        .await
+        .map_err(|e| self.sql_error(e))
+    }
+
+    /// Records the end of a command. Counts already added by batches stay; `details` is a
+    /// JSON summary.
+    pub async fn finish_run(
+        &self,
+        run_id: i64,
+        status: &str,
+        details: &serde_json::Value,
+    ) -> Result<(), CatalogueError> {
+        sqlx::query("UPDATE runs SET status = ?, finished_at = ?, details = ? WHERE run_id = ?")
+            .bind(status)
+            .bind(now_text())
+            .bind(details.to_string())
+            .bind(run_id)
+            .execute(&self.pool)
+            .await
+            .map_err(|e| self.sql_error(e))?;
+        Ok(())
+    }
+
+    /// Marks `run` commands still recorded as running as abandoned. Only call while holding
+    /// the run lock: then none of them can be alive.
+    pub async fn mark_abandoned_runs(&self, except_run_id: i64) -> Result<u64, CatalogueError> {
+        let result = sqlx::query(
+            "UPDATE runs SET status = 'abandoned' WHERE status = 'running' AND command = 'run' AND run_id <> ?",
+        )
+        .bind(except_run_id)
+        .execute(&self.pool)
+        .await
+        .map_err(|e| self.sql_error(e))?;
+        Ok(result.rows_affected())
+    }
+
+    /// The id of a stage configuration (version + parameters), registering it if new.
+    pub async fn stage_config_id(
+        &self,
+        stage: &str,
+        version: u32,
+        params: &serde_json::Value,
+    ) -> Result<i64, CatalogueError> {
+        let params = params.to_string();
+        sqlx::query(
+            "INSERT INTO stage_configs (stage, version, params, first_used_at) VALUES (?, ?, ?, ?)
+             ON CONFLICT (stage, version, params) DO NOTHING",
+        )
+        .bind(stage)
+        .bind(i64::from(version))
+        .bind(&params)
+        .bind(now_text())
+        .execute(&self.pool)
+        .await
+        .map_err(|e| self.sql_error(e))?;
+        self.find_stage_config(stage, version, &params).await.map(|id| id.expect("just inserted"))
+    }
+
+    /// The id of a stage configuration if it was ever used.
+    pub async fn find_stage_config(
+        &self,
+        stage: &str,
+        version: u32,
+        params: &str,
+    ) -> Result<Option<i64>, CatalogueError> {
+        sqlx::query("SELECT config_id FROM stage_configs WHERE stage = ? AND version = ? AND params = ?")
+            .bind(stage)
+            .bind(i64::from(version))
+            .bind(params)
+            .fetch_optional(&self.pool)
+            .await
+            .map(|row| row.map(|r| r.get::<i64, _>(0)))
+            .map_err(|e| self.sql_error(e))
+    }
+
+    /// Resolves trip ids to their keys; unknown trips are an error naming them.
+    pub async fn trip_keys(&self, trip_ids: &[String]) -> anyhow::Result<Vec<i64>> {
+        let mut keys = Vec::with_capacity(trip_ids.len());
+        let mut unknown = Vec::new();
+        for trip_id in trip_ids {
+            let key: Option<i64> = sqlx::query_scalar("SELECT trip_pk FROM trips WHERE trip_id = ?")
+                .bind(trip_id)
+                .fetch_optional(&self.pool)
+                .await
+                .map_err(|e| self.sql_error(e))?;
+            match key {
+                Some(key) => keys.push(key),
+                None => unknown.push(trip_id.as_str()),
+            }
+        }
+        anyhow::ensure!(
+            unknown.is_empty(),
+            "trip(s) not in the catalogue: {} (`drivemeta status` lists what is there; ingest the trip first)",
+            unknown.join(", ")
+        );
+        Ok(keys)
+    }
+
+    pub async fn close(&self) {
+        self.pool.close().await;
+    }
+}
+
+/// Refuses a non-empty file that is not SQLite before SQLite can touch it.
+fn check_sqlite_header(path: &Path) -> Result<(), CatalogueError> {
+    let io_error = |source| CatalogueError::Io { path: path.to_path_buf(), source };
+    match std::fs::metadata(path) {
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(io_error(e)),
+        Ok(meta) if meta.is_dir() => {
+            return Err(io_error(std::io::Error::other("it is a directory; give a file path")));
+        }
+        Ok(meta) if meta.len() == 0 => return Ok(()),
+        Ok(_) => {}
+    }
+    let mut header = [0_u8; 16];
+    let mut file = std::fs::File::open(path).map_err(io_error)?;
+    let read = file.read(&mut header).map_err(io_error)?;
+    if read < 16 || &header != b"SQLite format 3\0" {
+        return Err(CatalogueError::NotSqlite { path: path.to_path_buf() });
+    }
+    Ok(())
+}

@@ -1,0 +1,144 @@
+//! What the catalogue holds and how far each stage has got: the numbers behind `status`.
+
+use sqlx::Row;
+
+use super::{Catalogue, CatalogueError, Selection};
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct FailureReason {
+    pub reason: String,
+    pub frames: u64,
+}
+
+/// One stage's progress over the frames it applies to.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct StageStatus {
+    pub stage: String,
+    /// Frames of the kinds the stage annotates.
+    pub applicable: u64,
+    /// Rows of the current version and configuration.
+    pub done: u64,
+    /// Work left for the next run: no row, an outdated row, or a failure that will be retried.
+    pub pending: u64,
+    /// Of `pending`, rows from an older version or configuration.
+    pub outdated: u64,
+    /// Failures the next run will not retry (permanent or out of attempts; see `--retry-failed`).
+    pub failed: u64,
+    pub top_failures: Vec<FailureReason>,
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct RunRecord {
+    pub run_id: i64,
+    pub command: String,
+    pub status: String,
+    pub started_at: String,
+    pub finished_at: Option<String>,
+    pub drivemeta_version: String,
+    pub pid: i64,
+    pub processed: i64,
+    pub failed: i64,
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Status {
+    pub catalogue: String,
+    pub schema_version: i64,
+    pub trips: u64,
+    pub frames: u64,
+    pub frames_by_kind: Vec<(String, u64)>,
+    pub stages: Vec<StageStatus>,
+    pub recent_runs: Vec<RunRecord>,
+}
+
+impl Catalogue {
+    /// Counts for one stage; `selection.config_id` is the configuration a run would use now.
+    pub async fn stage_status(&self, selection: &Selection) -> Result<StageStatus, CatalogueError> {
+        let kinds: Vec<String> = selection.kinds.iter().map(|k| format!("'{}'", k.as_str())).collect();
+        let sql = format!(
+            "SELECT count(*),
+                    coalesce(sum(o.frame_id IS NOT NULL AND o.config_id IS ?1), 0),
+                    coalesce(sum(o.frame_id IS NOT NULL AND o.config_id IS NOT ?1), 0),
+                    coalesce(sum(x.frame_id IS NOT NULL AND x.config_id IS ?1
+                                 AND NOT (x.retryable AND x.attempts < ?3)), 0)
+             FROM frames f
+             LEFT JOIN {table} o ON o.frame_id = f.frame_id
+             LEFT JOIN failures x ON x.frame_id = f.frame_id AND x.stage = ?2
+             WHERE f.kind IN ({kinds})",
+            table = selection.table.name,
+            kinds = kinds.join(", "),
+        );
+        let row = sqlx::query(sqlx::AssertSqlSafe(sql))
+            .bind(selection.config_id)
+            .bind(selection.stage)
+            .bind(i64::from(selection.max_attempts))
+            .fetch_one(self.pool())
+            .await
+            .map_err(|e| self.sql_error(e))?;
+        let count = |i: usize| row.get::<i64, _>(i) as u64;
+        let (applicable, done, outdated, failed) = (count(0), count(1), count(2), count(3));
+        let top_failures = sqlx::query(
+            "SELECT last_error, count(*) FROM failures WHERE stage = ?
+             GROUP BY last_error ORDER BY count(*) DESC, last_error LIMIT 5",
+        )
+        .bind(selection.stage)
+        .fetch_all(self.pool())
+        .await
+        .map_err(|e| self.sql_error(e))?
+        .iter()
+        .map(|row| FailureReason { reason: row.get(0), frames: row.get::<i64, _>(1) as u64 })
+        .collect();
+        Ok(StageStatus {
+            stage: selection.stage.to_string(),
+            applicable,
+            done,
+            pending: applicable - done - failed,
+            outdated,
+            failed,
+            top_failures,
+        })
+    }
+
+    /// Totals and recent runs (stage counts are added by the caller, which knows the stages).
+    pub async fn overview(&self) -> Result<Status, CatalogueError> {
+        let sql = |e| self.sql_error(e);
+        let trips: i64 = sqlx::query_scalar("SELECT count(*) FROM trips").fetch_one(self.pool()).await.map_err(sql)?;
+        let frames_by_kind: Vec<(String, u64)> =
+            sqlx::query("SELECT kind, count(*) FROM frames GROUP BY kind ORDER BY kind")
+                .fetch_all(self.pool())
+                .await
+                .map_err(sql)?
+                .iter()
+                .map(|row| (row.get(0), row.get::<i64, _>(1) as u64))
+                .collect();
+        let recent_runs = sqlx::query(
+            "SELECT run_id, command, status, started_at, finished_at, drivemeta_version, pid, processed, failed
+             FROM runs ORDER BY run_id DESC LIMIT 5",
+        )
+        .fetch_all(self.pool())
+        .await
+        .map_err(sql)?
+        .iter()
+        .map(|row| RunRecord {
+            run_id: row.get(0),
+            command: row.get(1),
+            status: row.get(2),
+            started_at: row.get(3),
+            finished_at: row.get(4),
+            drivemeta_version: row.get(5),
+            pid: row.get(6),
+            processed: row.get(7),
+            failed: row.get(8),
+        })
+        .collect();
+        Ok(Status {
+            catalogue: self.path().display().to_string(),
+            schema_version: self.schema_version().await?,
+            trips: trips as u64,
+            frames: frames_by_kind.iter().map(|(_, n)| n).sum(),
+            frames_by_kind,
+            stages: Vec::new(),
+            recent_runs,
+        })
+    }
+}

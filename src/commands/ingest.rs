@@ -1,0 +1,90 @@
+//! `drivemeta ingest`: manifests into the catalogue.
+
+use std::path::PathBuf;
+
+use super::{Cli, exit, progress, shutdown_on_signals};
+use crate::catalogue::Catalogue;
+use crate::ingest::{IngestOptions, ingest_files};
+use crate::timescale::TimeBase;
+
+#[derive(Debug, clap::Args)]
+pub struct IngestArgs {
+    /// Manifest files: CSV with a header or JSON Lines (columns: trip_id, sensor, time, lat,
+    /// lon; optional alt_m, heading_deg, path, kind).
+    #[arg(required = true)]
+    pub files: Vec<PathBuf>,
+
+    /// How numeric times are read: Unix seconds, or GPS seconds (leap seconds counted).
+    #[arg(long, value_enum, default_value = "unix")]
+    pub time_base: TimeBase,
+
+    /// Ingest nothing if any row is rejected.
+    #[arg(long)]
+    pub strict: bool,
+
+    /// Rows per transaction.
+    #[arg(long, default_value_t = 10_000)]
+    pub batch_size: usize,
+}
+
+pub async fn execute(cli: &Cli, args: &IngestArgs) -> anyhow::Result<u8> {
+    let catalogue = Catalogue::open(&cli.catalogue).await?;
+    let options = IngestOptions { time_base: args.time_base, strict: args.strict, batch_size: args.batch_size };
+    let config = serde_json::json!({
+        "files": args.files, "time_base": args.time_base, "strict": args.strict, "batch_size": args.batch_size,
+    });
+    let run_id = catalogue.begin_run("ingest", &config).await?;
+    let shutdown = shutdown_on_signals();
+    let result = ingest_files(&catalogue, run_id, &args.files, &options, &progress(cli, 10.0), &shutdown).await;
+    let summary = match result {
+        Ok(summary) => summary,
+        Err(error) => {
+            catalogue.finish_run(run_id, "failed", &serde_json::json!({ "error": format!("{error:#}") })).await?;
+            return Err(error);
+        }
+    };
+
+    for file in &summary.files {
+        match &file.error {
+            Some(error) => println!("{}: not ingested: {error}", file.file),
+            None => println!(
+                "{}: {} rows: {} new frames, {} already in the catalogue, {} rejected",
+                file.file, file.rows, file.inserted, file.unchanged, file.rejected
+            ),
+        }
+    }
+    let rejected = summary.rejected();
+    if rejected > 0 {
+        println!("rejected rows (first {} of {rejected}):", summary.first_rejections.len());
+        for rejection in &summary.first_rejections {
+            println!("  {}:{}: {}", rejection.file, rejection.line, rejection.reason);
+        }
+        println!(
+            "all of them: SELECT file, line, reason FROM rejected_rows WHERE run_id = {run_id}; fix the rows and ingest the file again (rows already ingested are left as they are)"
+        );
+    }
+    if args.strict && !summary.kept {
+        println!("--strict: nothing was ingested because rows were rejected or the ingest was interrupted");
+    }
+
+    let status = if summary.interrupted {
+        "interrupted"
+    } else if summary.file_errors() > 0 {
+        "failed"
+    } else if rejected > 0 {
+        "completed_with_failures"
+    } else {
+        "completed"
+    };
+    catalogue.finish_run(run_id, status, &serde_json::to_value(&summary)?).await?;
+    catalogue.close().await;
+    Ok(if summary.interrupted {
+        exit::INTERRUPTED
+    } else if summary.file_errors() > 0 {
+        exit::ERROR
+    } else if rejected > 0 {
+        exit::PARTIAL
+    } else {
+        exit::OK
+    })
+}

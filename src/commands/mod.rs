@@ -1,0 +1,142 @@
+//! The command line: argument parsing, logging set-up, and one module per subcommand.
+//! `main.rs` only calls [`main`].
+
+mod ingest;
+mod run;
+mod status;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+use clap::{Parser, Subcommand};
+use tokio_util::sync::CancellationToken;
+
+use crate::progress::{LogWriter, Progress, ProgressMode};
+
+/// Exit codes (DESIGN.md): 0 all done, 1 error, 2 done but some rows or frames rejected or
+/// failed, 130 interrupted.
+pub mod exit {
+    pub const OK: u8 = 0;
+    pub const ERROR: u8 = 1;
+    pub const PARTIAL: u8 = 2;
+    pub const INTERRUPTED: u8 = 130;
+}
+
+#[derive(Debug, Parser)]
+#[command(name = "drivemeta", version, about = "Annotate driving-dataset frames with the conditions they were captured in: sun, weather, occlusion, construction.", long_about = None)]
+pub struct Cli {
+    /// The catalogue (SQLite file); created if missing.
+    #[arg(long, global = true, env = "DRIVEMETA_CATALOGUE", default_value = "drivemeta.sqlite")]
+    pub catalogue: PathBuf,
+
+    /// How to show progress: bars on a terminal, periodic log lines otherwise (auto).
+    #[arg(long, global = true, value_enum, default_value = "auto")]
+    pub progress: ProgressMode,
+
+    /// More log output (-v: debug, -vv: trace). RUST_LOG overrides.
+    #[arg(short, long, global = true, action = clap::ArgAction::Count)]
+    pub verbose: u8,
+
+    /// Only warnings and errors.
+    #[arg(short, long, global = true, conflicts_with = "verbose")]
+    pub quiet: bool,
+
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Add the frames of manifests (CSV with a header, or JSON Lines) to the catalogue.
+    Ingest(ingest::IngestArgs),
+    /// Annotate pending frames with the chosen stages.
+    Run(run::RunArgs),
+    /// Show what the catalogue holds and how far each stage has got.
+    Status(status::StatusArgs),
+}
+
+/// Parses the command line, runs the command, returns the process exit code.
+pub fn main() -> ExitCode {
+    let cli = Cli::parse();
+    init_logging(&cli);
+    let runtime = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
+        Ok(runtime) => runtime,
+        Err(error) => {
+            eprintln!("drivemeta: cannot start the async runtime: {error}");
+            return ExitCode::from(exit::ERROR);
+        }
+    };
+    let code = runtime.block_on(async {
+        let result = match &cli.command {
+            Command::Ingest(args) => ingest::execute(&cli, args).await,
+            Command::Run(args) => run::execute(&cli, args).await,
+            Command::Status(args) => status::execute(&cli, args).await,
+        };
+        result.unwrap_or_else(|error| {
+            tracing::error!("{error:#}");
+            eprintln!("drivemeta: error: {error:#}");
+            exit::ERROR
+        })
+    });
+    ExitCode::from(code)
+}
+
+fn init_logging(cli: &Cli) {
+    let default = match (cli.quiet, cli.verbose) {
+        (true, _) => "warn",
+        (false, 0) => "drivemeta=info,warn",
+        (false, 1) => "drivemeta=debug,info",
+        (false, _) => "trace",
+    };
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(LogWriter)
+        .with_target(false)
+        .with_ansi(false)
+        .try_init();
+}
+
+fn progress(cli: &Cli, log_interval_s: f64) -> Progress {
+    Progress::new(cli.progress, Duration::from_secs_f64(log_interval_s))
+}
+
+/// A token cancelled by the first Ctrl-C or SIGTERM; a second one exits at once with 130
+/// (every committed batch stays committed, so that is safe too).
+fn shutdown_on_signals() -> CancellationToken {
+    let token = CancellationToken::new();
+    let cancel = token.clone();
+    tokio::spawn(async move {
+        wait_for_signal().await;
+        tracing::warn!("interrupted: finishing and committing the batches in flight (press Ctrl-C again to stop at once)");
+        cancel.cancel();
+        wait_for_signal().await;
+        eprintln!("drivemeta: stopped at once; committed work is kept, run again to finish");
+        std::process::exit(i32::from(exit::INTERRUPTED));
+    });
+    token
+}
+
+async fn wait_for_signal() {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{SignalKind, signal};
+        match signal(SignalKind::terminate()) {
+            Ok(mut terminate) => {
+                tokio::select! {
+                    _ = tokio::signal::ctrl_c() => {}
+                    _ = terminate.recv() => {}
+                }
+            }
+            Err(_) => {
+                let _ = tokio::signal::ctrl_c().await;
+            }
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = tokio::signal::ctrl_c().await;
+    }
+}

@@ -1,0 +1,129 @@
+//! `drivemeta run`: annotate pending frames.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use super::{Cli, exit, progress, shutdown_on_signals};
+use crate::catalogue::{Catalogue, RunLock};
+use crate::config::Config;
+use crate::runner::{RunOptions, run_stages};
+use crate::stage::{STAGE_NAMES, registry};
+
+#[derive(Debug, clap::Args)]
+pub struct RunArgs {
+    /// Stages to run, comma-separated, in any order (they run in pipeline order). Default:
+    /// the config file's `run.stages`, else all.
+    #[arg(long, value_delimiter = ',')]
+    pub stages: Vec<String>,
+
+    /// Only frames of this trip (repeatable).
+    #[arg(long = "trip", value_name = "ID")]
+    pub trips: Vec<String>,
+
+    /// Batches processed at once. Default: the config's `run.workers`, else the CPU count.
+    #[arg(long)]
+    pub workers: Option<usize>,
+
+    /// Configuration file (TOML); see the README.
+    #[arg(long, env = "DRIVEMETA_CONFIG")]
+    pub config: Option<PathBuf>,
+
+    /// Frames per batch (default: the config's `run.batch_size`, 4096).
+    #[arg(long)]
+    pub batch_size: Option<usize>,
+
+    /// Retry every failed frame, including permanent failures and those out of attempts.
+    #[arg(long)]
+    pub retry_failed: bool,
+
+    /// If another run holds the catalogue, wait for it instead of refusing.
+    #[arg(long)]
+    pub wait: bool,
+}
+
+pub async fn execute(cli: &Cli, args: &RunArgs) -> anyhow::Result<u8> {
+    let config = Config::load_or_default(args.config.as_deref())?;
+    let stage_names: Vec<String> = if !args.stages.is_empty() {
+        args.stages.iter().map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect()
+    } else {
+        config.run.stages.clone().unwrap_or_else(|| STAGE_NAMES.iter().map(|s| s.to_string()).collect())
+    };
+    let stages = registry(&stage_names, &config)?;
+    let workers = args
+        .workers
+        .or(config.run.workers)
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(2, usize::from));
+    anyhow::ensure!(workers > 0, "--workers must be at least 1");
+    let batch_size = args.batch_size.unwrap_or(config.run.batch_size);
+    anyhow::ensure!(batch_size > 0, "--batch-size must be at least 1");
+
+    let catalogue = Catalogue::open(&cli.catalogue).await?;
+    let _lock = RunLock::acquire(&cli.catalogue, args.wait)?;
+    let trip_keys = catalogue.trip_keys(&args.trips).await?;
+    let options = RunOptions {
+        stages,
+        trip_keys,
+        workers,
+        batch_size,
+        max_attempts: config.run.max_attempts,
+        retry_failed: args.retry_failed,
+        batch_attempts: 5,
+        backoff: Duration::from_secs(1),
+    };
+    let recorded = serde_json::json!({
+        "stages": options.stages.iter().map(|s| s.name()).collect::<Vec<_>>(),
+        "trips": args.trips,
+        "workers": workers,
+        "batch_size": batch_size,
+        "retry_failed": args.retry_failed,
+        "config": config,
+    });
+    let run_id = catalogue.begin_run("run", &recorded).await?;
+    let abandoned = catalogue.mark_abandoned_runs(run_id).await?;
+    if abandoned > 0 {
+        tracing::info!("{abandoned} earlier run(s) had stopped without finishing; their committed work is kept");
+    }
+    let shutdown = shutdown_on_signals();
+    let result = run_stages(&catalogue, run_id, &options, &progress(cli, config.run.log_interval_s), &shutdown).await;
+    let summary = match result {
+        Ok(summary) => summary,
+        Err(error) => {
+            catalogue.finish_run(run_id, "failed", &serde_json::json!({ "error": format!("{error:#}") })).await?;
+            return Err(error);
+        }
+    };
+
+    for stage in &summary.stages {
+        let left = stage.pending_at_start - stage.written - stage.failed;
+        println!(
+            "{}: {} frames annotated, {} failed, {} left pending{}",
+            stage.stage,
+            stage.written,
+            stage.failed,
+            left,
+            stage.stopped.as_ref().map(|s| format!(" (stopped: {s})")).unwrap_or_default()
+        );
+    }
+    if summary.failed() > 0 {
+        println!("failed frames and reasons: drivemeta status; retry them with drivemeta run --retry-failed");
+    }
+    if summary.interrupted {
+        println!("interrupted: committed work is kept; run the same command again to finish");
+    }
+    let status = if summary.interrupted {
+        "interrupted"
+    } else if summary.failed() > 0 || summary.stopped() {
+        "completed_with_failures"
+    } else {
+        "completed"
+    };
+    catalogue.finish_run(run_id, status, &serde_json::to_value(&summary)?).await?;
+    catalogue.close().await;
+    Ok(if summary.interrupted {
+        exit::INTERRUPTED
+    } else if summary.failed() > 0 || summary.stopped() {
+        exit::PARTIAL
+    } else {
+        exit::OK
+    })
+}

@@ -1,0 +1,93 @@
+//! `drivemeta status`: what the catalogue holds and how far each stage has got.
+
+use std::path::PathBuf;
+
+use super::{Cli, exit};
+use crate::catalogue::{Catalogue, RunLock, Selection};
+use crate::config::Config;
+use crate::stage::{STAGE_NAMES, registry};
+
+#[derive(Debug, clap::Args)]
+pub struct StatusArgs {
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+
+    /// The configuration a run would use (it decides which rows are up to date).
+    #[arg(long, env = "DRIVEMETA_CONFIG")]
+    pub config: Option<PathBuf>,
+}
+
+pub async fn execute(cli: &Cli, args: &StatusArgs) -> anyhow::Result<u8> {
+    let config = Config::load_or_default(args.config.as_deref())?;
+    let names: Vec<String> = STAGE_NAMES.iter().map(|s| s.to_string()).collect();
+    let stages = registry(&names, &config)?;
+    let catalogue = Catalogue::open(&cli.catalogue).await?;
+    let mut status = catalogue.overview().await?;
+    for stage in &stages {
+        let params = stage.params().to_string();
+        let selection = Selection {
+            stage: stage.name(),
+            table: stage.table(),
+            config_id: catalogue.find_stage_config(stage.name(), stage.version(), &params).await?,
+            kinds: stage.kinds(),
+            trip_keys: Vec::new(),
+            retry_failed: false,
+            max_attempts: config.run.max_attempts,
+        };
+        status.stages.push(catalogue.stage_status(&selection).await?);
+    }
+    let active_run = RunLock::holder(&cli.catalogue);
+
+    if args.json {
+        let mut value = serde_json::to_value(&status)?;
+        value["active_run"] = serde_json::json!(active_run);
+        println!("{}", serde_json::to_string_pretty(&value)?);
+        return Ok(exit::OK);
+    }
+    println!("catalogue {} (schema {})", status.catalogue, status.schema_version);
+    let kinds: Vec<String> = status.frames_by_kind.iter().map(|(k, n)| format!("{n} {k}")).collect();
+    println!(
+        "{} frames in {} trips{}",
+        status.frames,
+        status.trips,
+        if kinds.is_empty() { String::new() } else { format!(" ({})", kinds.join(", ")) }
+    );
+    match &active_run {
+        Some(holder) => println!("a run is working now: {holder}"),
+        None => println!("no run is working now"),
+    }
+    println!();
+    println!("{:<10} {:>12} {:>12} {:>12} {:>12} {:>12}", "stage", "frames", "done", "pending", "(outdated)", "failed");
+    for stage in &status.stages {
+        println!(
+            "{:<10} {:>12} {:>12} {:>12} {:>12} {:>12}",
+            stage.stage, stage.applicable, stage.done, stage.pending, stage.outdated, stage.failed
+        );
+    }
+    for stage in &status.stages {
+        if stage.top_failures.is_empty() {
+            continue;
+        }
+        println!("\ncommonest {} failures:", stage.stage);
+        for failure in &stage.top_failures {
+            println!("  {:>10} x {}", failure.frames, failure.reason);
+        }
+    }
+    if !status.recent_runs.is_empty() {
+        println!("\nrecent runs:");
+        for run in &status.recent_runs {
+            println!(
+                "  #{:<5} {:<7} {:<24} started {} {} processed {}, failed {}",
+                run.run_id,
+                run.command,
+                run.status,
+                run.started_at,
+                run.finished_at.as_deref().map(|t| format!("finished {t}")).unwrap_or_default(),
+                run.processed,
+                run.failed
+            );
+        }
+    }
+    Ok(exit::OK)
+}

@@ -1,0 +1,171 @@
+//! The configuration file (TOML): what a nightly job sets once. Command-line flags override it.
+//!
+//! ```toml
+//! [run]
+//! stages = ["sun"]        # default: every stage
+//! workers = 2             # default: the number of CPUs
+//! batch_size = 4096       # frames per claimed batch
+//! max_attempts = 3        # retryable failures are retried by later runs this many times
+//! log_interval_s = 10     # progress line period when stderr is not a terminal
+//!
+//! [sun]
+//! pressure_hpa = 1013.25  # atmosphere for sun_altitude_refracted_deg
+//! temperature_c = 10.0
+//! default_fov = { horizontal_deg = 78.6, vertical_deg = 52.5 }
+//!
+//! [sun.sensors.hdcam_12_middle_front_roof_wide]
+//! horizontal_deg = 78.6
+//! vertical_deg = 52.5
+//! pitch_deg = 0.0          # optical axis above the horizon
+//! ```
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use anyhow::Context;
+use serde::{Deserialize, Serialize};
+
+use crate::solar::{Atmosphere, FieldOfView};
+
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    pub run: RunSection,
+    pub sun: SunConfig,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunSection {
+    pub stages: Option<Vec<String>>,
+    pub workers: Option<usize>,
+    pub batch_size: usize,
+    pub max_attempts: u32,
+    pub log_interval_s: f64,
+}
+
+impl Default for RunSection {
+    fn default() -> Self {
+        RunSection { stages: None, workers: None, batch_size: 4096, max_attempts: 3, log_interval_s: 10.0 }
+    }
+}
+
+/// A sensor's field of view and pitch, for `sun_in_fov` and `sun_camera_angle_deg`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SensorOptics {
+    pub horizontal_deg: f64,
+    pub vertical_deg: f64,
+    #[serde(default)]
+    pub pitch_deg: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SunConfig {
+    pub pressure_hpa: f64,
+    pub temperature_c: f64,
+    pub default_fov: FieldOfView,
+    pub sensors: BTreeMap<String, SensorOptics>,
+}
+
+impl Default for SunConfig {
+    fn default() -> Self {
+        let atmosphere = Atmosphere::default();
+        SunConfig {
+            pressure_hpa: atmosphere.pressure_hpa,
+            temperature_c: atmosphere.temperature_c,
+            default_fov: FieldOfView::PIT30M_FRONT,
+            sensors: BTreeMap::new(),
+        }
+    }
+}
+
+impl Config {
+    /// Reads a configuration file; unknown keys are errors (a typo must not be ignored).
+    pub fn load(path: &Path) -> anyhow::Result<Config> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read the configuration file {}", path.display()))?;
+        let config: Config = toml::from_str(&text)
+            .with_context(|| format!("invalid configuration file {}", path.display()))?;
+        config.validate().with_context(|| format!("invalid configuration file {}", path.display()))?;
+        Ok(config)
+    }
+
+    /// The file if given, else the defaults.
+    pub fn load_or_default(path: Option<&Path>) -> anyhow::Result<Config> {
+        path.map_or_else(|| Ok(Config::default()), Config::load)
+    }
+
+    pub fn validate(&self) -> anyhow::Result<()> {
+        anyhow::ensure!(self.run.batch_size > 0, "run.batch_size must be at least 1");
+        anyhow::ensure!(self.run.max_attempts > 0, "run.max_attempts must be at least 1");
+        anyhow::ensure!(self.run.workers != Some(0), "run.workers must be at least 1");
+        anyhow::ensure!(
+            self.run.log_interval_s.is_finite() && self.run.log_interval_s > 0.0,
+            "run.log_interval_s must be a positive number of seconds"
+        );
+        let sun = &self.sun;
+        anyhow::ensure!(
+            sun.pressure_hpa.is_finite() && (0.0..5000.0).contains(&sun.pressure_hpa) && sun.pressure_hpa > 0.0,
+            "sun.pressure_hpa must be between 0 and 5000 hPa"
+        );
+        anyhow::ensure!(
+            sun.temperature_c.is_finite() && (-273.0..100.0).contains(&sun.temperature_c),
+            "sun.temperature_c must be between -273 and 100 C"
+        );
+        anyhow::ensure!(sun.default_fov.is_valid(), "sun.default_fov angles must be between 0 and 180 degrees");
+        for (name, optics) in &sun.sensors {
+            let fov = FieldOfView { horizontal_deg: optics.horizontal_deg, vertical_deg: optics.vertical_deg };
+            anyhow::ensure!(fov.is_valid(), "sun.sensors.{name}: angles must be between 0 and 180 degrees");
+            anyhow::ensure!(
+                optics.pitch_deg.is_finite() && optics.pitch_deg.abs() <= 90.0,
+                "sun.sensors.{name}.pitch_deg must be between -90 and 90"
+            );
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_pit30m_and_standard_atmosphere() {
+        let config = Config::default();
+        assert_eq!(config.sun.default_fov, FieldOfView::PIT30M_FRONT);
+        assert_eq!(config.sun.pressure_hpa, 1013.25);
+        assert_eq!(config.sun.temperature_c, 10.0);
+        config.validate().unwrap();
+    }
+
+    #[test]
+    fn parses_the_documented_example() {
+        let text = r#"
+            [run]
+            stages = ["sun"]
+            workers = 2
+            [sun]
+            pressure_hpa = 980.0
+            [sun.sensors.cam_left]
+            horizontal_deg = 60.0
+            vertical_deg = 40.0
+            pitch_deg = -5.0
+        "#;
+        let config: Config = toml::from_str(text).unwrap();
+        config.validate().unwrap();
+        assert_eq!(config.run.workers, Some(2));
+        assert_eq!(config.run.batch_size, 4096);
+        assert_eq!(config.sun.pressure_hpa, 980.0);
+        assert_eq!(config.sun.temperature_c, 10.0);
+        assert_eq!(config.sun.sensors["cam_left"].pitch_deg, -5.0);
+    }
+
+    #[test]
+    fn unknown_keys_and_bad_values_are_errors() {
+        assert!(toml::from_str::<Config>("[sun]\npresure_hpa = 1000.0").is_err());
+        let bad: Config = toml::from_str("[sun.sensors.x]\nhorizontal_deg = 200.0\nvertical_deg = 10.0").unwrap();
+        assert!(bad.validate().unwrap_err().to_string().contains("sun.sensors.x"));
+    }
+}

@@ -1,0 +1,189 @@
+//! Progress reporting: indicatif bars when stderr is a terminal, a plain `tracing` line every
+//! few seconds otherwise (cron, CI, log files), nothing when disabled.
+//!
+//! Log lines go through [`LogWriter`], which pauses the bars while it prints so that the two
+//! never garble each other.
+
+use std::io::{IsTerminal, Write};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
+
+fn multi() -> &'static MultiProgress {
+    static MULTI: OnceLock<MultiProgress> = OnceLock::new();
+    MULTI.get_or_init(|| MultiProgress::with_draw_target(ProgressDrawTarget::stderr()))
+}
+
+/// How progress is shown.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ProgressMode {
+    /// Bars on a terminal, log lines otherwise.
+    Auto,
+    Bars,
+    Log,
+    None,
+}
+
+/// Hands out one [`Counter`] per stage or file.
+#[derive(Debug, Clone)]
+pub struct Progress {
+    bars: bool,
+    log: bool,
+    interval: Duration,
+}
+
+impl Progress {
+    pub fn new(mode: ProgressMode, interval: Duration) -> Progress {
+        let terminal = std::io::stderr().is_terminal();
+        let (bars, log) = match mode {
+            ProgressMode::Auto => (terminal, !terminal),
+            ProgressMode::Bars => (true, false),
+            ProgressMode::Log => (false, true),
+            ProgressMode::None => (false, false),
+        };
+        Progress { bars, log, interval }
+    }
+
+    /// Progress over `total` frames.
+    pub fn frames(&self, label: &str, total: u64) -> Counter {
+        self.counter(label, total, Unit::Frames)
+    }
+
+    /// Progress over `total` bytes of input, counting rows.
+    pub fn bytes(&self, label: &str, total: u64) -> Counter {
+        self.counter(label, total, Unit::Bytes)
+    }
+
+    fn counter(&self, label: &str, total: u64, unit: Unit) -> Counter {
+        let bar = self.bars.then(|| {
+            let template = match unit {
+                Unit::Frames => "{prefix:>10} [{bar:32}] {pos}/{len} frames {per_sec} ETA {eta} {msg}",
+                Unit::Bytes => "{prefix:>10} [{bar:32}] {bytes}/{total_bytes} {bytes_per_sec} ETA {eta} {msg}",
+            };
+            let bar = multi().add(ProgressBar::new(total));
+            bar.set_style(ProgressStyle::with_template(template).expect("valid template").progress_chars("=> "));
+            bar.set_prefix(label.to_string());
+            bar
+        });
+        let now = Instant::now();
+        Counter {
+            bar,
+            log: self.log,
+            interval: self.interval,
+            label: label.to_string(),
+            unit,
+            total,
+            position: 0,
+            items: 0,
+            failed: 0,
+            started: now,
+            last_log: now,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Unit {
+    Frames,
+    Bytes,
+}
+
+/// Progress of one piece of work; owned by the task that advances it.
+#[derive(Debug)]
+pub struct Counter {
+    bar: Option<ProgressBar>,
+    log: bool,
+    interval: Duration,
+    label: String,
+    unit: Unit,
+    total: u64,
+    position: u64,
+    items: u64,
+    failed: u64,
+    started: Instant,
+    last_log: Instant,
+}
+
+impl Counter {
+    /// Frames written and failed since the last call.
+    pub fn advance_frames(&mut self, done: u64, failed: u64) {
+        self.items += done;
+        self.failed += failed;
+        self.set_position(self.position + done + failed);
+    }
+
+    /// Bytes consumed so far, rows ingested and rejected since the last call.
+    pub fn advance_bytes(&mut self, position: u64, rows: u64, rejected: u64) {
+        self.items += rows;
+        self.failed += rejected;
+        self.set_position(position);
+    }
+
+    fn set_position(&mut self, position: u64) {
+        self.position = position;
+        if let Some(bar) = &self.bar {
+            bar.set_position(position);
+            if self.failed > 0 {
+                bar.set_message(format!("{} failed", self.failed));
+            }
+        }
+        if self.log && self.last_log.elapsed() >= self.interval {
+            self.last_log = Instant::now();
+            tracing::info!("{}", self.line());
+        }
+    }
+
+    fn line(&self) -> String {
+        let elapsed = self.started.elapsed().as_secs_f64().max(1e-9);
+        let rate = self.items as f64 / elapsed;
+        let share = if self.total == 0 { 100.0 } else { 100.0 * self.position as f64 / self.total as f64 };
+        let eta = if self.position == 0 || self.position >= self.total {
+            String::from("-")
+        } else {
+            let remaining = elapsed * (self.total - self.position) as f64 / self.position as f64;
+            format!("{remaining:.0}s")
+        };
+        let noun = match self.unit {
+            Unit::Frames => "frames",
+            Unit::Bytes => "rows",
+        };
+        let done = match self.unit {
+            Unit::Frames => format!("{}/{} frames", self.position, self.total),
+            Unit::Bytes => format!("{} rows", self.items),
+        };
+        format!("{}: {done} ({share:.1}%), {rate:.0} {noun}/s, ETA {eta}, {} failed", self.label, self.failed)
+    }
+
+    /// Ends the bar (or logs a final line) with a closing note.
+    pub fn finish(&mut self, note: &str) {
+        if let Some(bar) = self.bar.take() {
+            bar.finish_with_message(note.to_string());
+        }
+        if self.log {
+            tracing::info!("{} - {note}", self.line());
+        }
+    }
+}
+
+/// A `tracing` writer for stderr that suspends the progress bars while it writes.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct LogWriter;
+
+impl Write for LogWriter {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        multi().suspend(|| std::io::stderr().write_all(buf))?;
+        Ok(buf.len())
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        std::io::stderr().flush()
+    }
+}
+
+impl<'a> tracing_subscriber::fmt::MakeWriter<'a> for LogWriter {
+    type Writer = LogWriter;
+    fn make_writer(&'a self) -> LogWriter {
+        LogWriter
+    }
+}

@@ -1,0 +1,299 @@
+//! The runner: the one place that knows about claiming, concurrency, retries, progress,
+//! cancellation and writing. Stages only turn frames into rows.
+//!
+//! Per stage, in pipeline order:
+//! ```text
+//! claimer --(semaphore: at most `workers` batches in flight)--> batch tasks --> writer
+//! ```
+//! The claimer walks pending frames in `frame_id` order; each batch task runs the stage
+//! (retrying transient batch errors with backoff and jitter); the single writer commits each
+//! batch in one transaction. On shutdown the claimer stops, batches in flight finish and are
+//! committed, and the run returns `interrupted`.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use tokio::sync::{Semaphore, mpsc};
+use tokio::task::JoinSet;
+use tokio_util::sync::CancellationToken;
+
+use crate::catalogue::{Catalogue, ClaimedFrame, Selection};
+use crate::frame::Frame;
+use crate::progress::Progress;
+use crate::stage::{BatchError, FrameOutcome, Stage};
+
+/// How a run works through the stages.
+#[derive(Clone)]
+pub struct RunOptions {
+    pub stages: Vec<Arc<dyn Stage>>,
+    pub trip_keys: Vec<i64>,
+    pub workers: usize,
+    pub batch_size: usize,
+    /// Retryable frame failures are retried by later runs until they have this many attempts.
+    pub max_attempts: u32,
+    /// Retry every failed frame, permanent ones included.
+    pub retry_failed: bool,
+    /// Transient batch errors: attempts within this run, and the first backoff.
+    pub batch_attempts: u32,
+    pub backoff: Duration,
+}
+
+/// What a run did for one stage.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct StageSummary {
+    pub stage: String,
+    pub pending_at_start: u64,
+    pub written: u64,
+    pub failed: u64,
+    /// Why the stage stopped before its work was done (quota, interrupt), if it did.
+    pub stopped: Option<String>,
+}
+
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct RunSummary {
+    pub stages: Vec<StageSummary>,
+    pub interrupted: bool,
+}
+
+impl RunSummary {
+    pub fn failed(&self) -> u64 {
+        self.stages.iter().map(|s| s.failed).sum()
+    }
+    pub fn written(&self) -> u64 {
+        self.stages.iter().map(|s| s.written).sum()
+    }
+    pub fn stopped(&self) -> bool {
+        self.stages.iter().any(|s| s.stopped.is_some())
+    }
+}
+
+/// A stage's results for one batch, on their way to the writer.
+struct BatchResult {
+    outcomes: Vec<FrameOutcome>,
+    clear_failures: bool,
+}
+
+/// Runs the stages over their pending frames until done or `shutdown` is cancelled.
+pub async fn run_stages(
+    catalogue: &Catalogue,
+    run_id: i64,
+    options: &RunOptions,
+    progress: &Progress,
+    shutdown: &CancellationToken,
+) -> anyhow::Result<RunSummary> {
+    let mut summary = RunSummary::default();
+    for stage in &options.stages {
+        if shutdown.is_cancelled() {
+            summary.interrupted = true;
+            break;
+        }
+        let stage_summary = run_stage(catalogue, run_id, Arc::clone(stage), options, progress, shutdown).await?;
+        summary.stages.push(stage_summary);
+        if shutdown.is_cancelled() {
+            summary.interrupted = true;
+            break;
+        }
+    }
+    Ok(summary)
+}
+
+async fn run_stage(
+    catalogue: &Catalogue,
+    run_id: i64,
+    stage: Arc<dyn Stage>,
+    options: &RunOptions,
+    progress: &Progress,
+    shutdown: &CancellationToken,
+) -> anyhow::Result<StageSummary> {
+    let config_id = catalogue.stage_config_id(stage.name(), stage.version(), &stage.params()).await?;
+    let selection = Arc::new(Selection {
+        stage: stage.name(),
+        table: stage.table(),
+        config_id: Some(config_id),
+        kinds: stage.kinds(),
+        trip_keys: options.trip_keys.clone(),
+        retry_failed: options.retry_failed,
+        max_attempts: options.max_attempts,
+    });
+    let pending = catalogue.count_pending(&selection).await?;
+    tracing::info!(stage = stage.name(), pending, config_id, "stage starting");
+    let mut counter = progress.frames(stage.name(), pending);
+
+    // Cancelled on shutdown, when the stage asks to stop, or when the writer fails.
+    let stop = shutdown.child_token();
+    let stop_reason: Arc<std::sync::Mutex<Option<String>>> = Arc::default();
+    let (results, mut to_write) = mpsc::channel::<BatchResult>(2);
+
+    let writer = {
+        let catalogue = catalogue.clone();
+        let selection = Arc::clone(&selection);
+        let stop = stop.clone();
+        tokio::spawn(async move {
+            let (mut written, mut failed) = (0, 0);
+            while let Some(batch) = to_write.recv().await {
+                match catalogue.write_outcomes(&selection, run_id, &batch.outcomes, batch.clear_failures).await {
+                    Ok((done, fail)) => {
+                        written += done;
+                        failed += fail;
+                        counter.advance_frames(done, fail);
+                    }
+                    Err(error) => {
+                        stop.cancel();
+                        counter.finish("write failed");
+                        return Err(anyhow::Error::new(error).context("writing stage results"));
+                    }
+                }
+            }
+            Ok((written, failed, counter))
+        })
+    };
+
+    let semaphore = Arc::new(Semaphore::new(options.workers.max(1)));
+    let mut tasks = JoinSet::new();
+    let mut cursor = 0_i64;
+    let claim_result: anyhow::Result<()> = async {
+        loop {
+            let permit = tokio::select! {
+                permit = Arc::clone(&semaphore).acquire_owned() => permit?,
+                () = stop.cancelled() => break,
+            };
+            let batch = catalogue.pending_batch(&selection, cursor, options.batch_size).await?;
+            let Some(last) = batch.last() else { break };
+            cursor = last.frame.frame_id;
+            let stage = Arc::clone(&stage);
+            let results = results.clone();
+            let stop = stop.clone();
+            let stop_reason = Arc::clone(&stop_reason);
+            let options = options.clone();
+            tasks.spawn(async move {
+                let _permit = permit;
+                match process_batch(stage.as_ref(), batch, &options, &stop).await {
+                    Ok(Some(result)) => {
+                        // The writer only goes away on error, which has cancelled `stop`.
+                        let _ = results.send(result).await;
+                    }
+                    Ok(None) => {}
+                    Err(reason) => {
+                        tracing::warn!("stage stopping: {reason}");
+                        stop_reason.lock().expect("not poisoned").get_or_insert(reason);
+                        stop.cancel();
+                    }
+                }
+            });
+            // Reap finished tasks as we go so the set stays small.
+            while tasks.try_join_next().is_some() {}
+        }
+        Ok(())
+    }
+    .await;
+    while let Some(joined) = tasks.join_next().await {
+        if let Err(error) = joined {
+            stop.cancel();
+            tracing::error!("a batch task failed: {error}");
+        }
+    }
+    drop(results);
+    let (written, failed, mut counter) = writer.await??;
+    claim_result?;
+
+    let stopped = if shutdown.is_cancelled() {
+        Some("interrupted".to_string())
+    } else {
+        stop_reason.lock().expect("not poisoned").clone()
+    };
+    counter.finish(stopped.as_deref().unwrap_or("done"));
+    Ok(StageSummary { stage: stage.name().to_string(), pending_at_start: pending, written, failed, stopped })
+}
+
+/// Runs the stage on one batch, retrying transient errors. `Ok(None)`: abandoned because of
+/// shutdown (frames stay pending). `Err(reason)`: the stage asked to stop.
+async fn process_batch(
+    stage: &dyn Stage,
+    batch: Vec<ClaimedFrame>,
+    options: &RunOptions,
+    stop: &CancellationToken,
+) -> Result<Option<BatchResult>, String> {
+    let clear_failures = batch.iter().any(|c| c.had_failure);
+    let frames: Vec<Frame> = batch.into_iter().map(|c| c.frame).collect();
+    let ids: Vec<i64> = frames.iter().map(|f| f.frame_id).collect();
+    let all_failed = |error: &str, retryable: bool| -> Vec<FrameOutcome> {
+        ids.iter().map(|&frame_id| FrameOutcome::Failed { frame_id, error: error.to_string(), retryable }).collect()
+    };
+    let mut attempt = 1;
+    let outcomes = loop {
+        match stage.process(frames.clone()).await {
+            Ok(outcomes) => break complete(&ids, outcomes),
+            Err(BatchError::Stop(reason)) => return Err(reason),
+            Err(BatchError::Fail(reason)) => break all_failed(&reason, false),
+            Err(BatchError::Retry(reason)) if attempt >= options.batch_attempts => {
+                break all_failed(&format!("{reason} (after {attempt} attempts)"), true);
+            }
+            Err(BatchError::Retry(reason)) => {
+                let delay = backoff(options.backoff, attempt);
+                tracing::warn!(stage = stage.name(), attempt, "{reason}; retrying in {:.1}s", delay.as_secs_f64());
+                tokio::select! {
+                    () = tokio::time::sleep(delay) => {}
+                    () = stop.cancelled() => return Ok(None),
+                }
+                attempt += 1;
+            }
+        }
+    };
+    Ok(Some(BatchResult { outcomes, clear_failures }))
+}
+
+/// Exponential backoff with full jitter, capped at a minute.
+fn backoff(base: Duration, attempt: u32) -> Duration {
+    let ceiling = base.saturating_mul(1 << attempt.min(16)).min(Duration::from_secs(60));
+    ceiling.mul_f64(0.5 + 0.5 * fastrand::f64())
+}
+
+/// Exactly one outcome per claimed frame: extra or duplicate outcomes are dropped, missing
+/// ones become retryable failures. A stage bug must not write rows for frames it was not given.
+fn complete(ids: &[i64], outcomes: Vec<FrameOutcome>) -> Vec<FrameOutcome> {
+    let mut by_id: std::collections::HashMap<i64, FrameOutcome> = std::collections::HashMap::with_capacity(ids.len());
+    for outcome in outcomes {
+        let id = outcome.frame_id();
+        if ids.binary_search(&id).is_ok() {
+            by_id.entry(id).or_insert(outcome);
+        } else {
+            tracing::warn!(frame_id = id, "stage returned a result for a frame it was not given; ignored");
+        }
+    }
+    ids.iter()
+        .map(|&frame_id| {
+            by_id.remove(&frame_id).unwrap_or_else(|| FrameOutcome::Failed {
+                frame_id,
+                error: "stage returned no result for this frame".into(),
+                retryable: true,
+            })
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::stage::Value;
+
+    #[test]
+    fn complete_fills_gaps_and_drops_strangers() {
+        let ids = [1, 2, 3];
+        let done = |frame_id| FrameOutcome::Done { frame_id, values: vec![Value::Null] };
+        let outcomes = complete(&ids, vec![done(3), done(1), done(9), done(1)]);
+        assert_eq!(outcomes.len(), 3);
+        assert_eq!(outcomes[0], done(1));
+        assert!(matches!(outcomes[1], FrameOutcome::Failed { frame_id: 2, retryable: true, .. }));
+        assert_eq!(outcomes[2], done(3));
+    }
+
+    #[test]
+    fn backoff_grows_and_is_capped() {
+        let base = Duration::from_millis(100);
+        for attempt in 1..30 {
+            let delay = backoff(base, attempt);
+            let ceiling = base.saturating_mul(1 << attempt.min(16)).min(Duration::from_secs(60));
+            assert!(delay <= ceiling && delay >= ceiling / 2, "{attempt}: {delay:?}");
+        }
+    }
+}

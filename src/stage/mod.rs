@@ -1,0 +1,118 @@
+//! The stage contract: a stage turns a batch of frames into one output row per frame.
+//!
+//! A stage knows nothing of claiming, concurrency, retries, progress, cancellation or the
+//! database: the [`runner`](crate::runner) owns those. Adding a stage (weather, image, LiDAR)
+//! is one module implementing [`Stage`], one migration creating its output table, and one line
+//! in [`registry`].
+
+pub mod sun;
+
+use std::sync::Arc;
+
+use crate::config::Config;
+use crate::frame::{Frame, FrameKind};
+
+/// A stage's output table: `frame_id, config_id, run_id` followed by `columns`.
+#[derive(Debug)]
+pub struct StageTable {
+    pub name: &'static str,
+    pub columns: &'static [&'static str],
+}
+
+/// One SQL value of a stage row.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Value {
+    Null,
+    Integer(i64),
+    Real(f64),
+    Text(String),
+}
+
+impl From<Option<f64>> for Value {
+    fn from(value: Option<f64>) -> Self {
+        value.map_or(Value::Null, Value::Real)
+    }
+}
+
+impl From<Option<bool>> for Value {
+    fn from(value: Option<bool>) -> Self {
+        value.map_or(Value::Null, |b| Value::Integer(i64::from(b)))
+    }
+}
+
+/// What became of one frame.
+#[derive(Debug, Clone, PartialEq)]
+pub enum FrameOutcome {
+    /// The row, values in the order of [`StageTable::columns`].
+    Done { frame_id: i64, values: Vec<Value> },
+    /// The frame could not be annotated; `retryable` says whether trying again can help
+    /// (a timeout can; a corrupt file cannot).
+    Failed { frame_id: i64, error: String, retryable: bool },
+}
+
+impl FrameOutcome {
+    pub fn frame_id(&self) -> i64 {
+        match self {
+            FrameOutcome::Done { frame_id, .. } | FrameOutcome::Failed { frame_id, .. } => *frame_id,
+        }
+    }
+}
+
+/// A whole batch went wrong; the runner decides what to do.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum BatchError {
+    /// Transient (network, overload): retried with backoff, then its frames recorded as
+    /// retryable failures.
+    #[error("{0}")]
+    Retry(String),
+    /// The stage cannot go on in this run (a daily API quota): it stops cleanly, its
+    /// frames stay pending for the next run.
+    #[error("{0}")]
+    Stop(String),
+    /// Every frame of the batch fails with this reason.
+    #[error("{0}")]
+    Fail(String),
+}
+
+/// A pipeline stage. Implementations are cheap to share (`Arc`) across workers.
+#[async_trait::async_trait]
+pub trait Stage: Send + Sync + 'static {
+    /// The name in `--stages`, `failures.stage` and `stage_configs.stage`.
+    fn name(&self) -> &'static str;
+    /// The output table.
+    fn table(&self) -> &'static StageTable;
+    /// Algorithm version: bump it whenever the same inputs would give different rows, and
+    /// every existing row becomes outdated and is recomputed by the next run.
+    fn version(&self) -> u32;
+    /// The parameters that change results (as JSON); a change also outdates rows.
+    fn params(&self) -> serde_json::Value;
+    /// The kinds of frame the stage annotates.
+    fn kinds(&self) -> &'static [FrameKind] {
+        FrameKind::ALL
+    }
+    /// Annotates a batch. CPU-heavy stages must do their work off the async threads
+    /// (`spawn_blocking`). Returns one outcome per frame, in any order.
+    async fn process(&self, frames: Vec<Frame>) -> Result<Vec<FrameOutcome>, BatchError>;
+}
+
+/// The names `--stages` accepts, in the order they run (later stages may read earlier ones).
+pub const STAGE_NAMES: &[&str] = &["sun"];
+
+/// Builds the named stages from the configuration, in pipeline order.
+pub fn registry(names: &[String], config: &Config) -> anyhow::Result<Vec<Arc<dyn Stage>>> {
+    for name in names {
+        if !STAGE_NAMES.contains(&name.as_str()) {
+            anyhow::bail!("unknown stage '{name}'; known stages: {}", STAGE_NAMES.join(", "));
+        }
+    }
+    let mut stages: Vec<Arc<dyn Stage>> = Vec::new();
+    for known in STAGE_NAMES {
+        if names.iter().any(|n| n == known) {
+            match *known {
+                "sun" => stages.push(Arc::new(sun::SunStage::new(&config.sun)?)),
+                _ => unreachable!("STAGE_NAMES and registry disagree"),
+            }
+        }
+    }
+    Ok(stages)
+}

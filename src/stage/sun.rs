@@ -1,0 +1,191 @@
+//! The sun stage: altitude, azimuth and refracted altitude of the sun for every frame with a
+//! position, and for frames with a heading the angle to the sensor's axis and whether the
+//! sun is in its field of view.
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+
+use crate::config::{SensorOptics, SunConfig};
+use crate::frame::Frame;
+use crate::solar::{self, Atmosphere, FieldOfView, Orientation};
+use crate::stage::{BatchError, FrameOutcome, Stage, StageTable, Value};
+use crate::timescale::Ut1JulianDate;
+
+/// Version 1: NREL SPA (solar-positioning 0.7.2) with UT1 - UTC and delta T from IERS EOP C04.
+pub const SUN_STAGE_VERSION: u32 = 1;
+
+static SUN_TABLE: StageTable = StageTable {
+    name: "sun",
+    columns: &["altitude_deg", "azimuth_deg", "altitude_refracted_deg", "camera_angle_deg", "in_fov"],
+};
+
+/// What the computation needs, shared by the workers.
+#[derive(Debug)]
+struct SunParams {
+    atmosphere: Atmosphere,
+    default_optics: SensorOptics,
+    sensors: BTreeMap<String, SensorOptics>,
+}
+
+pub struct SunStage {
+    params: Arc<SunParams>,
+}
+
+impl SunStage {
+    pub fn new(config: &SunConfig) -> anyhow::Result<Self> {
+        let default_optics = SensorOptics {
+            horizontal_deg: config.default_fov.horizontal_deg,
+            vertical_deg: config.default_fov.vertical_deg,
+            pitch_deg: 0.0,
+        };
+        Ok(SunStage {
+            params: Arc::new(SunParams {
+                atmosphere: Atmosphere { pressure_hpa: config.pressure_hpa, temperature_c: config.temperature_c },
+                default_optics,
+                sensors: config.sensors.clone(),
+            }),
+        })
+    }
+}
+
+/// The row for one frame, or why there is none.
+fn annotate(frame: &Frame, params: &SunParams) -> FrameOutcome {
+    let (Some(lat), Some(lon)) = (frame.lat, frame.lon) else {
+        return FrameOutcome::Failed {
+            frame_id: frame.frame_id,
+            error: "frame has no position (lat/lon)".into(),
+            retryable: false,
+        };
+    };
+    let time = Ut1JulianDate::from_utc(frame.time);
+    let sun = match solar::sun_position(time, lat, lon, frame.alt_m.unwrap_or(0.0), params.atmosphere) {
+        Ok(sun) => sun,
+        Err(error) => {
+            return FrameOutcome::Failed { frame_id: frame.frame_id, error: error.to_string(), retryable: false };
+        }
+    };
+    let (camera_angle, in_fov) = match frame.heading_deg {
+        Some(heading_deg) => {
+            let optics = params.sensors.get(&frame.sensor).unwrap_or(&params.default_optics);
+            let orientation = Orientation { heading_deg, pitch_deg: optics.pitch_deg };
+            let fov = FieldOfView { horizontal_deg: optics.horizontal_deg, vertical_deg: optics.vertical_deg };
+            let (altitude, azimuth) = (sun.altitude_refracted_deg, sun.azimuth_deg);
+            (
+                Some(solar::angle_from_axis_deg(altitude, azimuth, orientation)),
+                Some(solar::in_field_of_view(altitude, azimuth, orientation, fov)),
+            )
+        }
+        None => (None, None),
+    };
+    FrameOutcome::Done {
+        frame_id: frame.frame_id,
+        values: vec![
+            Value::Real(sun.altitude_deg),
+            Value::Real(sun.azimuth_deg),
+            Value::Real(sun.altitude_refracted_deg),
+            camera_angle.into(),
+            in_fov.into(),
+        ],
+    }
+}
+
+#[async_trait::async_trait]
+impl Stage for SunStage {
+    fn name(&self) -> &'static str {
+        "sun"
+    }
+
+    fn table(&self) -> &'static StageTable {
+        &SUN_TABLE
+    }
+
+    fn version(&self) -> u32 {
+        SUN_STAGE_VERSION
+    }
+
+    fn params(&self) -> serde_json::Value {
+        let p = &self.params;
+        serde_json::json!({
+            "pressure_hpa": p.atmosphere.pressure_hpa,
+            "temperature_c": p.atmosphere.temperature_c,
+            "default_fov": [p.default_optics.horizontal_deg, p.default_optics.vertical_deg],
+            "sensors": p.sensors,
+        })
+    }
+
+    async fn process(&self, frames: Vec<Frame>) -> Result<Vec<FrameOutcome>, BatchError> {
+        let params = Arc::clone(&self.params);
+        tokio::task::spawn_blocking(move || frames.iter().map(|frame| annotate(frame, &params)).collect())
+            .await
+            .map_err(|e| BatchError::Fail(format!("sun worker panicked: {e}")))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::frame::FrameKind;
+    use crate::timescale::UtcNanos;
+
+    fn frame(heading_deg: Option<f64>) -> Frame {
+        Frame {
+            frame_id: 7,
+            trip_id: "trip".into(),
+            sensor: "cam".into(),
+            kind: FrameKind::Image,
+            time: UtcNanos::parse_rfc3339("2017-06-21T16:00:00Z").unwrap(),
+            lat: Some(40.44),
+            lon: Some(-79.99),
+            alt_m: Some(300.0),
+            heading_deg,
+        path: None,
+        }
+    }
+
+    fn stage() -> SunStage {
+        SunStage::new(&SunConfig::default()).unwrap()
+    }
+
+    #[test]
+    fn no_heading_means_null_camera_columns() {
+        let FrameOutcome::Done { values, .. } = annotate(&frame(None), &stage().params) else { panic!() };
+        assert_eq!(values[3], Value::Null);
+        assert_eq!(values[4], Value::Null);
+        let Value::Real(altitude) = values[0] else { panic!() };
+        // Pittsburgh, noon local summer time around the solstice: high sun.
+        assert!((60.0..75.0).contains(&altitude), "{altitude}");
+    }
+
+    #[test]
+    fn camera_facing_the_sun_sees_it() {
+        let FrameOutcome::Done { values, .. } = annotate(&frame(None), &stage().params) else { panic!() };
+        let Value::Real(azimuth) = values[1] else { panic!() };
+        let FrameOutcome::Done { values, .. } = annotate(&frame(Some(azimuth)), &stage().params) else { panic!() };
+        // The sun is high (> 60 deg): outside a 52.5 deg-tall view, at its altitude off-axis.
+        assert_eq!(values[4], Value::Integer(0));
+        let (Value::Real(angle), Value::Real(altitude)) = (&values[3], &values[2]) else { panic!() };
+        assert!((angle - altitude).abs() < 1e-9);
+        // A camera pitched up to the sun does see it.
+        let mut config = SunConfig::default();
+        config.sensors.insert("cam".into(), SensorOptics { horizontal_deg: 60.0, vertical_deg: 40.0, pitch_deg: *altitude });
+        let pitched = SunStage::new(&config).unwrap();
+        let FrameOutcome::Done { values, .. } = annotate(&frame(Some(azimuth)), &pitched.params) else { panic!() };
+        assert_eq!(values[4], Value::Integer(1));
+    }
+
+    #[test]
+    fn missing_position_is_a_permanent_failure() {
+        let mut frame = frame(None);
+        frame.lat = None;
+        let outcome = annotate(&frame, &stage().params);
+        assert!(matches!(outcome, FrameOutcome::Failed { retryable: false, .. }), "{outcome:?}");
+    }
+
+    #[test]
+    fn params_change_with_configuration() {
+        let mut config = SunConfig::default();
+        let before = SunStage::new(&config).unwrap().params();
+        config.pressure_hpa = 900.0;
+        assert_ne!(before, SunStage::new(&config).unwrap().params());
+    }
+}
