@@ -2,6 +2,7 @@
 
 use std::fmt;
 use std::str::FromStr;
+use std::sync::Arc;
 
 use crate::timescale::UtcNanos;
 
@@ -60,18 +61,19 @@ impl FromStr for FrameKind {
     }
 }
 
-/// A frame as stages see it.
+/// A frame as stages see it. Trip and sensor names are shared, not copied per frame.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Frame {
     pub frame_id: i64,
-    pub trip_id: String,
-    pub sensor: String,
+    pub trip_id: Arc<str>,
+    pub sensor: Arc<str>,
     pub kind: FrameKind,
     pub time: UtcNanos,
     pub lat: Option<f64>,
     pub lon: Option<f64>,
     pub alt_m: Option<f64>,
     pub heading_deg: Option<f64>,
+    /// The frame's file; `None` when absent, or when the stage said it does not read files.
     pub path: Option<String>,
 }
 

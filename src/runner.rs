@@ -111,11 +111,13 @@ async fn run_stage(
         table: stage.table(),
         config_id: Some(config_id),
         kinds: stage.kinds(),
+        with_path: stage.reads_files(),
         trip_keys: options.trip_keys.clone(),
         retry_failed: options.retry_failed,
         max_attempts: options.max_attempts,
     });
     let pending = catalogue.count_pending(&selection).await?;
+    let io = catalogue.stage_io(Selection::clone(&selection))?;
     tracing::info!(stage = stage.name(), pending, config_id, "stage starting");
     let mut counter = progress.frames(stage.name(), pending);
 
@@ -125,13 +127,17 @@ async fn run_stage(
     let (results, mut to_write) = mpsc::channel::<BatchResult>(2);
 
     let writer = {
-        let catalogue = catalogue.clone();
+        let io = io.clone();
         let selection = Arc::clone(&selection);
         let stop = stop.clone();
         tokio::spawn(async move {
             let (mut written, mut failed) = (0, 0);
+            let mut writing = Duration::ZERO;
             while let Some(batch) = to_write.recv().await {
-                match catalogue.write_outcomes(&selection, run_id, &batch.outcomes, batch.clear_failures).await {
+                let started = std::time::Instant::now();
+                let result = io.write_outcomes(run_id, batch.outcomes, batch.clear_failures).await;
+                writing += started.elapsed();
+                match result {
                     Ok((done, fail)) => {
                         written += done;
                         failed += fail;
@@ -144,6 +150,7 @@ async fn run_stage(
                     }
                 }
             }
+            tracing::debug!(stage = selection.stage, "writer busy {:.2}s", writing.as_secs_f64());
             Ok((written, failed, counter))
         })
     };
@@ -151,15 +158,20 @@ async fn run_stage(
     let semaphore = Arc::new(Semaphore::new(options.workers.max(1)));
     let mut tasks = JoinSet::new();
     let mut cursor = 0_i64;
+    let mut claiming = Duration::ZERO;
     let claim_result: anyhow::Result<()> = async {
         loop {
+            // Claim first, then wait for a free worker: the claim query overlaps the work
+            // in flight instead of idling a worker while it runs.
+            let started = std::time::Instant::now();
+            let batch = io.pending_batch(cursor, options.batch_size).await?;
+            claiming += started.elapsed();
+            let Some(last) = batch.last() else { break };
+            cursor = last.frame.frame_id;
             let permit = tokio::select! {
                 permit = Arc::clone(&semaphore).acquire_owned() => permit?,
                 () = stop.cancelled() => break,
             };
-            let batch = catalogue.pending_batch(&selection, cursor, options.batch_size).await?;
-            let Some(last) = batch.last() else { break };
-            cursor = last.frame.frame_id;
             let stage = Arc::clone(&stage);
             let results = results.clone();
             let stop = stop.clone();
@@ -193,6 +205,7 @@ async fn run_stage(
         }
     }
     drop(results);
+    tracing::debug!(stage = stage.name(), "claimer busy {:.2}s", claiming.as_secs_f64());
     let (written, failed, mut counter) = writer.await??;
     claim_result?;
 

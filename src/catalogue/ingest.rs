@@ -230,7 +230,7 @@ async fn upsert_name(connection: &mut SqliteConnection, table: NameTable, name: 
 }
 
 /// `(?, ?, ...), (?, ?, ...)` for `rows` rows of `columns` placeholders.
-pub(crate) fn placeholders(rows: usize, columns: usize) -> String {
+fn placeholders(rows: usize, columns: usize) -> String {
     let one = format!("({})", vec!["?"; columns].join(", "));
     vec![one; rows].join(", ")
 }

@@ -14,7 +14,7 @@ mod status;
 
 pub use ingest::{IngestRow, IngestWriter, Rejection};
 pub use lock::{LockError, RunLock, lock_path};
-pub use stage_io::{ClaimedFrame, Selection};
+pub use stage_io::{ClaimedFrame, Selection, StageIo, StageIoError};
 pub use status::{FailureReason, RunRecord, StageStatus, Status};
 
 use std::io::Read;
@@ -50,7 +50,7 @@ pub enum CatalogueError {
     Migrate { path: PathBuf, source: sqlx::migrate::MigrateError },
 }
 
-/// An open catalogue.
+/// An open catalogue. Cheap to clone (the pool is shared).
 #[derive(Debug, Clone)]
 pub struct Catalogue {
     pool: Pool,
@@ -76,7 +76,8 @@ impl Catalogue {
             .busy_timeout(Duration::from_secs(60))
             .foreign_keys(true)
             .pragma("temp_store", "memory")
-            .pragma("cache_size", "-32000");
+            .pragma("cache_size", "-32000")
+            .row_buffer_size(8192);
         let pool = SqlitePoolOptions::new()
             .max_connections(4)
             .connect_with(options)
@@ -230,6 +231,17 @@ impl Catalogue {
             .fetch_optional(&self.pool)
             .await
             .map(|row| row.map(|r| r.get::<i64, _>(0)))
+            .map_err(|e| self.sql_error(e))
+    }
+
+    /// The most recently registered configuration of a stage at `version` (what the last
+    /// run used), for `status` when no configuration file is given.
+    pub async fn latest_stage_config(&self, stage: &str, version: u32) -> Result<Option<i64>, CatalogueError> {
+        sqlx::query_scalar("SELECT max(config_id) FROM stage_configs WHERE stage = ? AND version = ?")
+            .bind(stage)
+            .bind(i64::from(version))
+            .fetch_one(&self.pool)
+            .await
             .map_err(|e| self.sql_error(e))
     }
 

@@ -13,7 +13,8 @@ pub struct StatusArgs {
     #[arg(long)]
     pub json: bool,
 
-    /// The configuration a run would use (it decides which rows are up to date).
+    /// The configuration a run would use: it decides which rows are up to date. Without it,
+    /// rows are judged against the configuration of the latest run at this drivemeta version.
     #[arg(long, env = "DRIVEMETA_CONFIG")]
     pub config: Option<PathBuf>,
 }
@@ -25,12 +26,17 @@ pub async fn execute(cli: &Cli, args: &StatusArgs) -> anyhow::Result<u8> {
     let catalogue = Catalogue::open(&cli.catalogue).await?;
     let mut status = catalogue.overview().await?;
     for stage in &stages {
-        let params = stage.params().to_string();
+        let config_id = if args.config.is_some() {
+            catalogue.find_stage_config(stage.name(), stage.version(), &stage.params().to_string()).await?
+        } else {
+            catalogue.latest_stage_config(stage.name(), stage.version()).await?
+        };
         let selection = Selection {
             stage: stage.name(),
             table: stage.table(),
-            config_id: catalogue.find_stage_config(stage.name(), stage.version(), &params).await?,
+            config_id,
             kinds: stage.kinds(),
+            with_path: stage.reads_files(),
             trip_keys: Vec::new(),
             retry_failed: false,
             max_attempts: config.run.max_attempts,

@@ -90,6 +90,10 @@ pub trait Stage: Send + Sync + 'static {
     fn kinds(&self) -> &'static [FrameKind] {
         FrameKind::ALL
     }
+    /// Whether the stage reads frames' files (if not, claims skip the path column).
+    fn reads_files(&self) -> bool {
+        true
+    }
     /// Annotates a batch. CPU-heavy stages must do their work off the async threads
     /// (`spawn_blocking`). Returns one outcome per frame, in any order.
     async fn process(&self, frames: Vec<Frame>) -> Result<Vec<FrameOutcome>, BatchError>;

@@ -66,7 +66,7 @@ fn annotate(frame: &Frame, params: &SunParams) -> FrameOutcome {
     };
     let (camera_angle, in_fov) = match frame.heading_deg {
         Some(heading_deg) => {
-            let optics = params.sensors.get(&frame.sensor).unwrap_or(&params.default_optics);
+            let optics = params.sensors.get(frame.sensor.as_ref()).unwrap_or(&params.default_optics);
             let orientation = Orientation { heading_deg, pitch_deg: optics.pitch_deg };
             let fov = FieldOfView { horizontal_deg: optics.horizontal_deg, vertical_deg: optics.vertical_deg };
             let (altitude, azimuth) = (sun.altitude_refracted_deg, sun.azimuth_deg);
@@ -101,6 +101,10 @@ impl Stage for SunStage {
 
     fn version(&self) -> u32 {
         SUN_STAGE_VERSION
+    }
+
+    fn reads_files(&self) -> bool {
+        false
     }
 
     fn params(&self) -> serde_json::Value {
