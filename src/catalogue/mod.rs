@@ -67,6 +67,7 @@ impl Catalogue {
     pub async fn open(path: &Path) -> Result<Catalogue, CatalogueError> {
         let path = path.to_path_buf();
         check_sqlite_header(&path)?;
+        check_is_our_catalogue(&path)?;
         let options = SqliteConnectOptions::from_str("sqlite:")
             .map_err(|source| CatalogueError::Sql { path: path.clone(), source })?
             .filename(&path)
@@ -84,7 +85,7 @@ impl Catalogue {
             .await
             .map_err(|source| CatalogueError::Sql { path: path.clone(), source })?;
         let catalogue = Catalogue { pool, path };
-        catalogue.check_and_migrate().await?;
+        catalogue.migrate().await?;
         Ok(catalogue)
     }
 
@@ -100,38 +101,16 @@ impl Catalogue {
         CatalogueError::Sql { path: self.path.clone(), source }
     }
 
-    async fn check_and_migrate(&self) -> Result<(), CatalogueError> {
-        let sql = |e| self.sql_error(e);
-        let application_id: i32 =
-            sqlx::query_scalar("PRAGMA application_id").fetch_one(&self.pool).await.map_err(sql)?;
-        let tables: Vec<String> =
-            sqlx::query_scalar("SELECT name FROM sqlite_master WHERE type = 'table' ORDER BY name")
-                .fetch_all(&self.pool)
-                .await
-                .map_err(sql)?;
-        if application_id != APPLICATION_ID && (application_id != 0 || !tables.is_empty()) {
-            return Err(CatalogueError::NotCatalogue { path: self.path.clone(), tables: tables.join(", ") });
-        }
-        if tables.iter().any(|t| t == "_sqlx_migrations") {
-            let found: Option<i64> = sqlx::query_scalar("SELECT max(version) FROM _sqlx_migrations")
-                .fetch_one(&self.pool)
-                .await
-                .map_err(sql)?;
-            let known = MIGRATOR.iter().map(|m| m.version).max().unwrap_or(0);
-            if let Some(found) = found.filter(|&found| found > known) {
-                return Err(CatalogueError::TooNew {
-                    path: self.path.clone(),
-                    found,
-                    known,
-                    version: env!("CARGO_PKG_VERSION"),
-                });
-            }
-        }
+    async fn migrate(&self) -> Result<(), CatalogueError> {
+        let application_id: i32 = sqlx::query_scalar("PRAGMA application_id")
+            .fetch_one(&self.pool)
+            .await
+            .map_err(|e| self.sql_error(e))?;
         if application_id == 0 {
             sqlx::query(sqlx::AssertSqlSafe(format!("PRAGMA application_id = {APPLICATION_ID}")))
                 .execute(&self.pool)
                 .await
-                .map_err(sql)?;
+                .map_err(|e| self.sql_error(e))?;
         }
         MIGRATOR
             .run(&self.pool)
@@ -271,6 +250,34 @@ impl Catalogue {
     pub async fn close(&self) {
         self.pool.close().await;
     }
+}
+
+/// Refuses an existing SQLite file that is not a drivemeta catalogue, or one migrated by a
+/// newer drivemeta. Reads through a read-only connection, so that a refused file is left
+/// byte-for-byte as it was (a read-write open would already switch it to WAL).
+fn check_is_our_catalogue(path: &Path) -> Result<(), CatalogueError> {
+    if std::fs::metadata(path).map_or(true, |meta| meta.len() == 0) {
+        return Ok(());
+    }
+    let sql_error = |e: rusqlite::Error| CatalogueError::Sql { path: path.to_path_buf(), source: sqlx::Error::Protocol(e.to_string()) };
+    let connection = rusqlite::Connection::open_with_flags(path, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY).map_err(sql_error)?;
+    let application_id: i32 = connection.query_row("PRAGMA application_id", [], |row| row.get(0)).map_err(sql_error)?;
+    let tables: Vec<String> = connection
+        .prepare("SELECT name FROM sqlite_master WHERE type = 'table' ORDER BY name")
+        .and_then(|mut statement| statement.query_map([], |row| row.get(0))?.collect())
+        .map_err(sql_error)?;
+    if application_id != APPLICATION_ID && (application_id != 0 || !tables.is_empty()) {
+        return Err(CatalogueError::NotCatalogue { path: path.to_path_buf(), tables: tables.join(", ") });
+    }
+    if tables.iter().any(|t| t == "_sqlx_migrations") {
+        let found: Option<i64> =
+            connection.query_row("SELECT max(version) FROM _sqlx_migrations", [], |row| row.get(0)).map_err(sql_error)?;
+        let known = MIGRATOR.iter().map(|m| m.version).max().unwrap_or(0);
+        if let Some(found) = found.filter(|&found| found > known) {
+            return Err(CatalogueError::TooNew { path: path.to_path_buf(), found, known, version: env!("CARGO_PKG_VERSION") });
+        }
+    }
+    Ok(())
 }
 
 /// Refuses a non-empty file that is not SQLite before SQLite can touch it.

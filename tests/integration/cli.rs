@@ -1,0 +1,365 @@
+//! The built binary against a real SQLite file: ingest, run, status, `labels`, bad input.
+
+use rusqlite::types::Value;
+
+use crate::util::{TestCatalogue, assert_exit, fixture, stderr, stdout, synthetic_manifest};
+
+const LABELS_COLUMNS: [&str; 29] = [
+    "frame_id", "trip_id", "sensor", "kind", "time_utc", "unix_time", "lat", "lon", "alt_m", "heading_deg",
+    "sun_altitude_deg", "sun_azimuth_deg", "sun_altitude_refracted_deg", "sun_camera_angle_deg", "sun_in_fov",
+    "precipitation_mm_h", "visibility_km", "uv_index", "temperature_c", "humidity_pct", "cloud_cover_pct",
+    "wind_speed_m_s", "weather_source", "image_occlusion_pct", "construction_pct", "image_model",
+    "lidar_occlusion_pct", "lidar_points", "lidar_model",
+];
+
+fn demo(catalogue: &TestCatalogue) {
+    let manifest = fixture("demo/manifest.csv");
+    let output = catalogue.run(&["ingest", manifest.to_str().unwrap()]);
+    assert_exit(&output, 0);
+}
+
+#[test]
+fn ingest_run_and_read_labels() {
+    let catalogue = TestCatalogue::new();
+    demo(&catalogue);
+    let config = fixture("demo/drivemeta.toml");
+    let output = catalogue.run(&["run", "--stages", "sun", "--config", config.to_str().unwrap()]);
+    assert_exit(&output, 0);
+    assert!(stdout(&output).contains("sun: 60 frames annotated, 0 failed, 0 left pending"), "{}", stdout(&output));
+    // Not a terminal: plain progress lines for cron.
+    assert!(stderr(&output).contains("sun: 60/60 frames (100.0%)"), "{}", stderr(&output));
+
+    let connection = catalogue.connection();
+    let statement = connection.prepare("SELECT * FROM labels").unwrap();
+    assert_eq!(statement.column_names().collect::<Vec<_>>(), LABELS_COLUMNS);
+
+    let rows = catalogue.query(
+        "SELECT time_utc, unix_time, kind, sun_altitude_deg, sun_altitude_refracted_deg, sun_camera_angle_deg,
+                sun_in_fov, precipitation_mm_h, image_occlusion_pct, lidar_points, heading_deg
+         FROM labels ORDER BY frame_id",
+    );
+    assert_eq!(rows.len(), 60);
+    assert_eq!(rows[0][0], Value::Text("2017-06-21T10:00:00.000000000Z".into()));
+    assert_eq!(rows[0][1], Value::Real(1_498_039_200.0));
+    assert_eq!(rows[1][0], Value::Text("2017-06-21T10:00:00.050000000Z".into()));
+    for row in &rows {
+        let (Value::Real(altitude), Value::Real(refracted)) = (&row[3], &row[4]) else { panic!("{row:?}") };
+        assert!(refracted >= altitude);
+        // Later stages' columns stay NULL until they run.
+        assert_eq!((&row[7], &row[8], &row[9]), (&Value::Null, &Value::Null, &Value::Null));
+        // Camera columns exactly where there is a heading.
+        let has_heading = row[10] != Value::Null;
+        assert_eq!(row[5] != Value::Null, has_heading, "{row:?}");
+        assert_eq!(row[6] != Value::Null, has_heading, "{row:?}");
+    }
+    // Dawn in Pittsburgh on the solstice: the sun just above the horizon, ahead of a camera
+    // looking east-north-east, so inside its field of view.
+    assert_eq!(rows[0][2], Value::Text("image".into()));
+    assert_eq!(rows[0][6], Value::Integer(1));
+    assert_eq!(rows[1][2], Value::Text("lidar".into()));
+}
+
+#[test]
+fn reingest_adds_nothing_and_backfills_add_only_new_trips() {
+    let catalogue = TestCatalogue::new();
+    demo(&catalogue);
+    let manifest = fixture("demo/manifest.csv");
+    let again = catalogue.run(&["ingest", manifest.to_str().unwrap()]);
+    assert_exit(&again, 0);
+    assert!(stdout(&again).contains("60 rows: 0 new frames, 60 already in the catalogue, 0 rejected"), "{}", stdout(&again));
+    assert_eq!(catalogue.count("SELECT count(*) FROM frames"), 60);
+
+    let backfill = fixture("demo/backfill.jsonl");
+    let output = catalogue.run(&["ingest", manifest.to_str().unwrap(), backfill.to_str().unwrap()]);
+    assert_exit(&output, 0);
+    assert!(stdout(&output).contains("10 rows: 10 new frames"), "{}", stdout(&output));
+    assert_eq!(catalogue.count("SELECT count(*) FROM frames"), 70);
+    assert_eq!(catalogue.count("SELECT count(*) FROM trips"), 3);
+    // RFC 3339 input lands on the same UTC nanoseconds.
+    assert_eq!(
+        catalogue.count("SELECT time_ns FROM frames WHERE path LIKE '%000003.night.webp'"),
+        1_487_112_003_000_000_000
+    );
+}
+
+#[test]
+fn bad_rows_are_rejected_with_line_and_reason() {
+    let catalogue = TestCatalogue::new();
+    let manifest = catalogue.write(
+        "bad.csv",
+        "trip_id,sensor,time,lat,lon,heading_deg,kind\n\
+         t1,cam,2017-01-01T00:00:00Z,40.4,-79.9,10,image\n\
+         ,cam,2017-01-01T00:00:01Z,40.4,-79.9,10,image\n\
+         t1,cam,yesterday,40.4,-79.9,10,image\n\
+         t1,cam,2017-01-01T00:00:03Z,NaN,-79.9,10,image\n\
+         t1,cam,2017-01-01T00:00:04Z,40.4,200,10,image\n\
+         t1,cam,2017-01-01T00:00:05Z,40.4,-79.9,10,radar\n\
+         t1,cam,2017-01-01T00:00:00Z,40.5,-79.9,10,image\n\
+         t1,cam,2017-01-01T00:00:00Z,40.4,-79.9,10,image\n\
+         t1,cam,2017-01-01T00:00:06Z,40.4\n\
+         t1,cam,2017-01-01T00:00:07Z,40.4,-79.9,,\n",
+    );
+    let output = catalogue.run(&["ingest", manifest.to_str().unwrap()]);
+    assert_exit(&output, 2);
+    let out = stdout(&output);
+    let file = manifest.display().to_string();
+    for expected in [
+        format!("{file}:3: missing required column 'trip_id'"),
+        format!("{file}:4: unparsable time 'yesterday'"),
+        format!("{file}:5: lat is NaN"),
+        format!("{file}:6: lon 200 is out of range [-180, 180]"),
+        format!("{file}:7: unknown kind 'radar' (expected image, lidar or other)"),
+        format!("{file}:8: duplicate of frame 1 (same trip_id, sensor and time) with different lat"),
+        format!("{file}:10: row has 4 fields but the header has 7"),
+    ] {
+        assert!(out.contains(&expected), "missing {expected:?} in:\n{out}");
+    }
+    // Line 9 repeats line 2 exactly: not an error, just nothing new.
+    assert!(out.contains("10 rows: 2 new frames, 1 already in the catalogue, 7 rejected"), "{out}");
+    assert_eq!(catalogue.count("SELECT count(*) FROM frames"), 2);
+    assert_eq!(catalogue.count("SELECT count(*) FROM rejected_rows"), 7);
+    assert_eq!(catalogue.count("SELECT failed FROM runs WHERE command = 'ingest'"), 7);
+}
+
+#[test]
+fn a_row_contradicting_the_catalogue_is_rejected() {
+    let catalogue = TestCatalogue::new();
+    demo(&catalogue);
+    let changed = catalogue.write(
+        "changed.jsonl",
+        "{\"trip_id\":\"2017-06-21-dawn-0f3a\",\"sensor\":\"hdl64e_12_middle_front_roof\",\"time\":1498039200.05,\
+          \"lat\":40.4406,\"lon\":-79.9959,\"alt_m\":999,\"path\":\"elsewhere.pcd\"}\n",
+    );
+    let output = catalogue.run(&["ingest", changed.to_str().unwrap()]);
+    assert_exit(&output, 2);
+    assert!(
+        stdout(&output).contains(":1: duplicate of frame 2 (same trip_id, sensor and time) with different alt_m, path"),
+        "{}",
+        stdout(&output)
+    );
+    assert_eq!(catalogue.count("SELECT count(*) FROM frames WHERE alt_m = 999"), 0);
+}
+
+#[test]
+fn strict_ingests_nothing_when_a_row_is_bad() {
+    let catalogue = TestCatalogue::new();
+    let manifest = catalogue.write(
+        "m.csv",
+        "trip_id,sensor,time,lat,lon\nt1,cam,1.5,40,-80\nt1,cam,2.5,95,-80\nt1,cam,3.5,40,-80\n",
+    );
+    let output = catalogue.run(&["ingest", "--strict", manifest.to_str().unwrap()]);
+    assert_exit(&output, 2);
+    assert!(stdout(&output).contains("nothing was ingested"), "{}", stdout(&output));
+    assert!(stdout(&output).contains(":3: lat 95 is out of range [-90, 90]"), "{}", stdout(&output));
+    assert_eq!(catalogue.count("SELECT count(*) FROM frames"), 0);
+    assert_eq!(catalogue.count("SELECT count(*) FROM trips"), 0);
+    assert_eq!(catalogue.count("SELECT count(*) FROM rejected_rows"), 1);
+    // Without --strict the good rows go in.
+    let output = catalogue.run(&["ingest", manifest.to_str().unwrap()]);
+    assert_exit(&output, 2);
+    assert_eq!(catalogue.count("SELECT count(*) FROM frames"), 2);
+}
+
+#[test]
+fn gps_time_base_and_missing_header_columns() {
+    let catalogue = TestCatalogue::new();
+    let manifest = catalogue.write("gps.csv", "trip_id,sensor,time,lat,lon,extra\nt,lidar,1167264018.25,40,-80,x\n");
+    let output = catalogue.run(&["ingest", "--time-base", "gps", manifest.to_str().unwrap()]);
+    assert_exit(&output, 0);
+    assert!(stderr(&output).contains("ignoring column(s) not in the manifest format: extra"), "{}", stderr(&output));
+    let rows = catalogue.query("SELECT time_utc FROM labels");
+    assert_eq!(rows[0][0], Value::Text("2017-01-01T00:00:00.250000000Z".into()));
+
+    let no_lat = catalogue.write("nolat.csv", "trip_id,sensor,time,latitude,lon\nt,cam,1,40,-80\n");
+    let output = catalogue.run(&["ingest", no_lat.to_str().unwrap()]);
+    assert_exit(&output, 1);
+    assert!(stdout(&output).contains("the header has no 'lat' column"), "{}", stdout(&output));
+}
+
+#[test]
+fn refuses_files_that_are_not_catalogues_and_changes_nothing() {
+    let catalogue = TestCatalogue::new();
+    let text = b"trip_id,sensor\nthis is a manifest, not a catalogue\n".repeat(10);
+    std::fs::write(&catalogue.path, &text).unwrap();
+    let output = catalogue.run(&["status"]);
+    assert_exit(&output, 1);
+    assert!(stderr(&output).contains("is not a SQLite file; drivemeta left it untouched"), "{}", stderr(&output));
+    assert_eq!(std::fs::read(&catalogue.path).unwrap(), text);
+
+    let other = TestCatalogue::new();
+    {
+        let connection = other.connection();
+        connection.execute_batch("CREATE TABLE photos (id INTEGER PRIMARY KEY); INSERT INTO photos VALUES (1);").unwrap();
+    }
+    let before = std::fs::read(&other.path).unwrap();
+    let output = other.run(&["ingest", fixture("demo/manifest.csv").to_str().unwrap()]);
+    assert_exit(&output, 1);
+    assert!(stderr(&output).contains("is a SQLite database but not a drivemeta catalogue (tables: photos)"), "{}", stderr(&output));
+    assert_eq!(std::fs::read(&other.path).unwrap(), before);
+}
+
+#[test]
+fn refuses_a_catalogue_from_a_newer_version() {
+    let catalogue = TestCatalogue::new();
+    demo(&catalogue);
+    catalogue
+        .connection()
+        .execute(
+            "INSERT INTO _sqlx_migrations (version, description, success, checksum, execution_time)
+             VALUES (9999, 'from the future', 1, x'00', 0)",
+            [],
+        )
+        .unwrap();
+    let frames_before = catalogue.count("SELECT count(*) FROM frames");
+    let output = catalogue.run(&["run"]);
+    assert_exit(&output, 1);
+    assert!(stderr(&output).contains("was migrated by a newer drivemeta (schema version 9999"), "{}", stderr(&output));
+    assert!(stderr(&output).contains("Upgrade drivemeta"));
+    assert_eq!(catalogue.count("SELECT count(*) FROM sun"), 0);
+    assert_eq!(catalogue.count("SELECT count(*) FROM frames"), frames_before);
+}
+
+#[test]
+fn a_second_run_is_refused_while_one_holds_the_catalogue() {
+    let catalogue = TestCatalogue::new();
+    demo(&catalogue);
+    let lock = drivemeta::catalogue::RunLock::acquire(&catalogue.path, false).unwrap();
+    let output = catalogue.run(&["run"]);
+    assert_exit(&output, 1);
+    assert!(stderr(&output).contains("another `drivemeta run` is working on"), "{}", stderr(&output));
+    assert!(stderr(&output).contains(&format!("pid {}", std::process::id())), "{}", stderr(&output));
+    assert_eq!(catalogue.count("SELECT count(*) FROM sun"), 0);
+    let status = catalogue.run(&["status"]);
+    assert!(stdout(&status).contains("a run is working now"), "{}", stdout(&status));
+
+    // --wait queues behind the holder instead.
+    let mut waiting = catalogue
+        .command(&["run", "--wait"])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(700));
+    assert!(waiting.try_wait().unwrap().is_none(), "the waiting run should still be waiting");
+    drop(lock);
+    assert!(waiting.wait().unwrap().success());
+    assert_eq!(catalogue.count("SELECT count(*) FROM sun"), 60);
+}
+
+#[test]
+fn a_configuration_change_outdates_rows_and_run_recomputes_them() {
+    let catalogue = TestCatalogue::new();
+    demo(&catalogue);
+    assert_exit(&catalogue.run(&["run"]), 0);
+    let before = catalogue.query("SELECT frame_id, altitude_deg, altitude_refracted_deg FROM sun ORDER BY frame_id");
+
+    let thin_air = catalogue.write("thin.toml", "[sun]\npressure_hpa = 700.0\ntemperature_c = -20.0\n");
+    let status = catalogue.run(&["status", "--json", "--config", thin_air.to_str().unwrap()]);
+    assert_exit(&status, 0);
+    let json: serde_json::Value = serde_json::from_str(&stdout(&status)).unwrap();
+    let sun = &json["stages"][0];
+    assert_eq!((sun["stage"].as_str(), sun["outdated"].as_u64(), sun["pending"].as_u64()), (Some("sun"), Some(60), Some(60)));
+
+    let output = catalogue.run(&["run", "--config", thin_air.to_str().unwrap()]);
+    assert_exit(&output, 0);
+    assert!(stdout(&output).contains("sun: 60 frames annotated"), "{}", stdout(&output));
+    let after = catalogue.query("SELECT frame_id, altitude_deg, altitude_refracted_deg FROM sun ORDER BY frame_id");
+    for (old, new) in before.iter().zip(&after) {
+        assert_eq!(old[1], new[1], "geometric altitude does not depend on the atmosphere");
+    }
+    assert!(before.iter().zip(&after).any(|(old, new)| old[2] != new[2]), "refraction changed");
+    assert_eq!(catalogue.count("SELECT count(DISTINCT config_id) FROM sun"), 1);
+    // Nothing left to do.
+    let again = catalogue.run(&["run", "--config", thin_air.to_str().unwrap()]);
+    assert!(stdout(&again).contains("sun: 0 frames annotated"), "{}", stdout(&again));
+}
+
+#[test]
+fn trip_filter_and_unknown_trips() {
+    let catalogue = TestCatalogue::new();
+    demo(&catalogue);
+    let output = catalogue.run(&["run", "--trip", "2017-12-05-noon-7c21"]);
+    assert_exit(&output, 0);
+    assert_eq!(catalogue.count("SELECT count(*) FROM labels WHERE sun_altitude_deg IS NOT NULL"), 30);
+    assert_eq!(
+        catalogue.count("SELECT count(*) FROM labels WHERE sun_altitude_deg IS NOT NULL AND trip_id <> '2017-12-05-noon-7c21'"),
+        0
+    );
+    let output = catalogue.run(&["run", "--trip", "no-such-trip"]);
+    assert_exit(&output, 1);
+    assert!(stderr(&output).contains("trip(s) not in the catalogue: no-such-trip"), "{}", stderr(&output));
+    let output = catalogue.run(&["run", "--stages", "sun,moon"]);
+    assert_exit(&output, 1);
+    assert!(stderr(&output).contains("unknown stage 'moon'; known stages: sun"), "{}", stderr(&output));
+}
+
+#[test]
+fn failed_frames_are_recorded_reported_and_retried_on_request() {
+    let catalogue = TestCatalogue::new();
+    demo(&catalogue);
+    // A frame without a position, as a dataset adapter may register one.
+    catalogue.connection().execute("UPDATE frames SET lat = NULL, lon = NULL WHERE frame_id = 5", []).unwrap();
+    let output = catalogue.run(&["run"]);
+    assert_exit(&output, 2);
+    assert!(stdout(&output).contains("sun: 59 frames annotated, 1 failed, 0 left pending"), "{}", stdout(&output));
+    let failure = catalogue.query("SELECT frame_id, stage, attempts, retryable, last_error FROM failures");
+    assert_eq!(
+        failure,
+        vec![vec![
+            Value::Integer(5),
+            Value::Text("sun".into()),
+            Value::Integer(1),
+            Value::Integer(0),
+            Value::Text("frame has no position (lat/lon)".into())
+        ]]
+    );
+    let status = catalogue.run(&["status"]);
+    assert!(stdout(&status).contains("1 x frame has no position (lat/lon)"), "{}", stdout(&status));
+
+    // A permanent failure is not retried by a plain run...
+    let output = catalogue.run(&["run"]);
+    assert_exit(&output, 0);
+    assert!(stdout(&output).contains("sun: 0 frames annotated, 0 failed"), "{}", stdout(&output));
+    // ...but is with --retry-failed, counting the attempt.
+    let output = catalogue.run(&["run", "--retry-failed"]);
+    assert_exit(&output, 2);
+    assert_eq!(catalogue.count("SELECT attempts FROM failures WHERE frame_id = 5"), 2);
+    // Fixed input: the retry succeeds and the failure row goes away.
+    catalogue.connection().execute("UPDATE frames SET lat = 40.44, lon = -79.99 WHERE frame_id = 5", []).unwrap();
+    let output = catalogue.run(&["run", "--retry-failed"]);
+    assert_exit(&output, 0);
+    assert_eq!(catalogue.count("SELECT count(*) FROM failures"), 0);
+    assert_eq!(catalogue.count("SELECT count(*) FROM sun"), 60);
+}
+
+#[test]
+fn ctrl_c_commits_what_is_in_flight_and_exits_130() {
+    let catalogue = TestCatalogue::new();
+    let manifest = catalogue.write("big.csv", &synthetic_manifest(60_000, 4));
+    assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap()]), 0);
+    let child = catalogue
+        .command(&["run", "--batch-size", "500", "--workers", "1"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Wait for the run to have committed something, then interrupt it.
+    let started = std::time::Instant::now();
+    while catalogue.count("SELECT count(*) FROM sun") == 0 {
+        assert!(started.elapsed().as_secs() < 60, "run never committed");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    let kill = std::process::Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap();
+    assert!(kill.success());
+    let output = child.wait_with_output().unwrap();
+    assert_exit(&output, 130);
+    assert!(stdout(&output).contains("interrupted: committed work is kept"), "{}", stdout(&output));
+    let done = catalogue.count("SELECT count(*) FROM sun");
+    assert!(done > 0 && done < 60_000, "{done}");
+    assert_eq!(done % 500, 0, "whole batches only");
+    let status = catalogue.query("SELECT status, processed FROM runs WHERE command = 'run'");
+    assert_eq!(status, vec![vec![Value::Text("interrupted".into()), Value::Integer(done)]]);
+    // Running again finishes the rest.
+    assert_exit(&catalogue.run(&["run"]), 0);
+    assert_eq!(catalogue.count("SELECT count(*) FROM sun"), 60_000);
+}
