@@ -86,8 +86,8 @@ impl Config {
     pub fn load(path: &Path) -> anyhow::Result<Config> {
         let text = std::fs::read_to_string(path)
             .with_context(|| format!("cannot read the configuration file {}", path.display()))?;
-        let config: Config = toml::from_str(&text)
-            .with_context(|| format!("invalid configuration file {}", path.display()))?;
+        let config: Config =
+            toml::from_str(&text).with_context(|| format!("invalid configuration file {}", path.display()))?;
         config.validate().with_context(|| format!("invalid configuration file {}", path.display()))?;
         Ok(config)
     }

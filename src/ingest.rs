@@ -138,7 +138,9 @@ async fn ingest_file(
         while let Some(next) = reader.next_row() {
             match next {
                 Ok(Ok(row)) => chunk.rows.push(row),
-                Ok(Err((line, reason))) => chunk.invalid.push(Rejection { file: file_for_reader.clone(), line, reason }),
+                Ok(Err((line, reason))) => {
+                    chunk.invalid.push(Rejection { file: file_for_reader.clone(), line, reason })
+                }
                 Err(error) => {
                     let _ = chunks.blocking_send(Err(format!("{file_for_reader}: read error: {error}")));
                     return;
@@ -177,7 +179,11 @@ async fn ingest_file(
         file_summary.unchanged += counts.unchanged;
         file_summary.rejected += counts.conflicts.len() as u64;
         remember(summary, &counts.conflicts);
-        counter.advance_bytes(chunk.position, counts.inserted + counts.unchanged, rows - counts.inserted - counts.unchanged);
+        counter.advance_bytes(
+            chunk.position,
+            counts.inserted + counts.unchanged,
+            rows - counts.inserted - counts.unchanged,
+        );
         if shutdown.is_cancelled() {
             break;
         }

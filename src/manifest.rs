@@ -91,7 +91,8 @@ impl RawRow<'_> {
         }
         let alt_m = self.get(5).map(|v| parse_number(v, "alt_m")).transpose()?;
         // Headings are stored in [0, 360): -10 and 350 are the same direction.
-        let heading_deg = self.get(6).map(|v| parse_number(v, "heading_deg").map(|h| h.rem_euclid(360.0))).transpose()?;
+        let heading_deg =
+            self.get(6).map(|v| parse_number(v, "heading_deg").map(|h| h.rem_euclid(360.0))).transpose()?;
         let path = self.get(7).map(|p| resolve_path(p, &rules.base_dir));
         let kind = match self.get(8) {
             Some(kind) => kind.to_ascii_lowercase().parse::<FrameKind>()?,
@@ -147,8 +148,10 @@ impl ManifestReader {
         let inner = match format {
             Format::Csv => {
                 let mut reader = csv::ReaderBuilder::new().flexible(true).trim(csv::Trim::All).from_reader(file);
-                let header = reader.headers().map_err(|source| ManifestError::Header { path: path.to_path_buf(), source })?;
-                let names: Vec<String> = header.iter().map(|h| h.trim().trim_start_matches('\u{feff}').to_ascii_lowercase()).collect();
+                let header =
+                    reader.headers().map_err(|source| ManifestError::Header { path: path.to_path_buf(), source })?;
+                let names: Vec<String> =
+                    header.iter().map(|h| h.trim().trim_start_matches('\u{feff}').to_ascii_lowercase()).collect();
                 for column in REQUIRED_COLUMNS {
                     if !names.iter().any(|n| n == column) {
                         return Err(ManifestError::MissingColumn { path: path.to_path_buf(), column });

@@ -50,8 +50,7 @@ pub fn sun_position(
     atmosphere: Atmosphere,
 ) -> Result<SunPosition, SolarError> {
     let error = |e: solar_positioning::Error| SolarError(e.to_string());
-    let refraction = RefractionCorrection::new(atmosphere.pressure_hpa, atmosphere.temperature_c)
-        .map_err(error)?;
+    let refraction = RefractionCorrection::new(atmosphere.pressure_hpa, atmosphere.temperature_c).map_err(error)?;
     let julian = JulianDate::new(time.jd_ut1, time.delta_t).map_err(error)?;
     // The time-dependent part of SPA (heliocentric series, nutation) is most of the cost;
     // prepare it once and finish both the geometric and the refracted position from it.
@@ -118,12 +117,7 @@ pub fn angle_from_axis_deg(altitude_deg: f64, azimuth_deg: f64, orientation: Ori
 }
 
 /// Whether the sun's centre projects inside the image of a rectilinear camera.
-pub fn in_field_of_view(
-    altitude_deg: f64,
-    azimuth_deg: f64,
-    orientation: Orientation,
-    fov: FieldOfView,
-) -> bool {
+pub fn in_field_of_view(altitude_deg: f64, azimuth_deg: f64, orientation: Orientation, fov: FieldOfView) -> bool {
     let (forward, right, up) = camera_axes(orientation);
     let sun = enu_direction(altitude_deg, azimuth_deg);
     let depth = dot(sun, forward);
@@ -132,8 +126,7 @@ pub fn in_field_of_view(
     }
     let x = dot(sun, right) / depth;
     let y = dot(sun, up) / depth;
-    x.abs() <= (fov.horizontal_deg / 2.0).to_radians().tan()
-        && y.abs() <= (fov.vertical_deg / 2.0).to_radians().tan()
+    x.abs() <= (fov.horizontal_deg / 2.0).to_radians().tan() && y.abs() <= (fov.vertical_deg / 2.0).to_radians().tan()
 }
 
 #[cfg(test)]
@@ -144,7 +137,7 @@ mod tests {
     /// delta T 67 s, delta UT1 0, 39.742476 N 105.1786 W, 1830.14 m, 820 mbar, 11 C.
     #[test]
     fn nrel_spa_test_case_to_a_millionth_of_a_degree() {
-        let jd_ut = 2_452_930.312_847_222_2; // 2003-10-17T19:30:30 UT
+        let jd_ut = 2_452_929.5 + (19.0 * 3600.0 + 30.0 * 60.0 + 30.0) / 86_400.0; // 2003-10-17T19:30:30 UT
         let time = Ut1JulianDate { jd_ut1: jd_ut, delta_t: 67.0 };
         let atmosphere = Atmosphere { pressure_hpa: 820.0, temperature_c: 11.0 };
         let sun = sun_position(time, 39.742476, -105.1786, 1830.14, atmosphere).unwrap();

@@ -59,7 +59,9 @@ const TAI_MINUS_GPS: i32 = 19;
 /// Why a time could not be read.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum TimeError {
-    #[error("unparsable time '{0}': expected RFC 3339 with an offset or Z (2017-03-04T12:00:00Z) or a number of seconds")]
+    #[error(
+        "unparsable time '{0}': expected RFC 3339 with an offset or Z (2017-03-04T12:00:00Z) or a number of seconds"
+    )]
     Unparsable(String),
     #[error("time '{0}' has no UTC offset: add Z or +hh:mm (local times are ambiguous)")]
     NoOffset(String),
@@ -89,9 +91,7 @@ impl UtcNanos {
     /// in `base`.
     pub fn parse(text: &str, base: TimeBase) -> Result<Self, TimeError> {
         let text = text.trim();
-        let looks_numeric = text
-            .bytes()
-            .all(|b| b.is_ascii_digit() || matches!(b, b'.' | b'-' | b'+' | b'e' | b'E'));
+        let looks_numeric = text.bytes().all(|b| b.is_ascii_digit() || matches!(b, b'.' | b'-' | b'+' | b'e' | b'E'));
         if looks_numeric && !text.is_empty() {
             let nanos = parse_decimal_seconds(text)?;
             match base {
@@ -110,12 +110,11 @@ impl UtcNanos {
                 if time.timestamp_subsec_nanos() >= 1_000_000_000 {
                     return Err(TimeError::LeapSecond(text.into()));
                 }
-                time.timestamp_nanos_opt()
-                    .map(UtcNanos)
-                    .ok_or_else(|| TimeError::OutOfRange(text.into()))
+                time.timestamp_nanos_opt().map(UtcNanos).ok_or_else(|| TimeError::OutOfRange(text.into()))
             }
-            Err(_) if chrono::NaiveDateTime::parse_from_str(text, "%Y-%m-%dT%H:%M:%S%.f").is_ok()
-                || chrono::NaiveDateTime::parse_from_str(text, "%Y-%m-%d %H:%M:%S%.f").is_ok() =>
+            Err(_)
+                if chrono::NaiveDateTime::parse_from_str(text, "%Y-%m-%dT%H:%M:%S%.f").is_ok()
+                    || chrono::NaiveDateTime::parse_from_str(text, "%Y-%m-%d %H:%M:%S%.f").is_ok() =>
             {
                 Err(TimeError::NoOffset(text.into()))
             }
@@ -199,21 +198,15 @@ fn parse_decimal_seconds(text: &str) -> Result<i64, TimeError> {
     for _ in fraction.len()..9 {
         fraction_nanos *= 10;
     }
-    let magnitude = whole
-        .checked_mul(NANOS_PER_SECOND)
-        .and_then(|n| n.checked_add(fraction_nanos))
-        .ok_or_else(out_of_range)?;
+    let magnitude =
+        whole.checked_mul(NANOS_PER_SECOND).and_then(|n| n.checked_add(fraction_nanos)).ok_or_else(out_of_range)?;
     Ok(if negative { -magnitude } else { magnitude })
 }
 
 /// TAI - UTC in seconds at a UTC instant (10 s before 1972, where UTC was not leap-second based).
 pub fn tai_minus_utc(time: UtcNanos) -> i32 {
     let seconds = time.unix_floor_seconds();
-    LEAP_SECONDS
-        .iter()
-        .rev()
-        .find(|(start, _)| seconds >= *start)
-        .map_or(LEAP_SECONDS[0].1, |&(_, offset)| offset)
+    LEAP_SECONDS.iter().rev().find(|(start, _)| seconds >= *start).map_or(LEAP_SECONDS[0].1, |&(_, offset)| offset)
 }
 
 /// Converts GPS nanoseconds (since 1980-01-06, leap seconds counted) to UTC.
@@ -226,21 +219,15 @@ pub fn gps_to_utc(gps_nanos: i64) -> Option<UtcNanos> {
     let offset = LEAP_SECONDS
         .iter()
         .rev()
-        .find(|&&(start, tai_utc)| {
-            gps_seconds >= start - GPS_EPOCH_UNIX + i64::from(tai_utc - TAI_MINUS_GPS)
-        })
+        .find(|&&(start, tai_utc)| gps_seconds >= start - GPS_EPOCH_UNIX + i64::from(tai_utc - TAI_MINUS_GPS))
         .map_or(0, |&(_, tai_utc)| i64::from(tai_utc - TAI_MINUS_GPS));
-    gps_nanos
-        .checked_add((GPS_EPOCH_UNIX - offset).checked_mul(NANOS_PER_SECOND)?)
-        .map(UtcNanos)
+    gps_nanos.checked_add((GPS_EPOCH_UNIX - offset).checked_mul(NANOS_PER_SECOND)?).map(UtcNanos)
 }
 
 /// Converts UTC to GPS nanoseconds (the inverse of [`gps_to_utc`]).
 pub fn utc_to_gps(time: UtcNanos) -> Option<i64> {
     let gps_minus_utc = i64::from(tai_minus_utc(time) - TAI_MINUS_GPS).max(0);
-    time.0
-        .checked_sub(GPS_EPOCH_UNIX * NANOS_PER_SECOND)?
-        .checked_add(gps_minus_utc * NANOS_PER_SECOND)
+    time.0.checked_sub(GPS_EPOCH_UNIX * NANOS_PER_SECOND)?.checked_add(gps_minus_utc * NANOS_PER_SECOND)
 }
 
 /// TT - UT1 (delta T, seconds): interpolated from IERS EOP C04 between 1972 and the table's

@@ -114,11 +114,8 @@ impl IngestWriter {
         } else {
             Vec::new()
         };
-        let counts = BatchCounts {
-            inserted,
-            unchanged: rows.len() as u64 - inserted - conflicts.len() as u64,
-            conflicts,
-        };
+        let counts =
+            BatchCounts { inserted, unchanged: rows.len() as u64 - inserted - conflicts.len() as u64, conflicts };
         let mut rejections = invalid;
         rejections.extend(counts.conflicts.iter().cloned());
         let batch_rejected = rejections.len() as i64;
@@ -331,10 +328,15 @@ async fn record_rejections(
     rejections: &[Rejection],
 ) -> Result<(), sqlx::Error> {
     for chunk in rejections.chunks(ROWS_PER_STATEMENT) {
-        let sql = format!("INSERT INTO rejected_rows (run_id, file, line, reason) VALUES {}", placeholders(chunk.len(), 4));
+        let sql =
+            format!("INSERT INTO rejected_rows (run_id, file, line, reason) VALUES {}", placeholders(chunk.len(), 4));
         let mut query = sqlx::query(sqlx::AssertSqlSafe(sql));
         for rejection in chunk {
-            query = query.bind(run_id).bind(rejection.file.clone()).bind(rejection.line as i64).bind(rejection.reason.clone());
+            query = query
+                .bind(run_id)
+                .bind(rejection.file.clone())
+                .bind(rejection.line as i64)
+                .bind(rejection.reason.clone());
         }
         query.execute(&mut *connection).await?;
     }

@@ -37,11 +37,16 @@ impl RunLock {
     pub fn acquire(catalogue: &Path, wait: bool) -> Result<RunLock, LockError> {
         let path = lock_path(catalogue);
         let io = |source| LockError::Io { path: path.clone(), source };
-        let mut file = OpenOptions::new().read(true).write(true).create(true).truncate(false).open(&path).map_err(io)?;
+        let mut file =
+            OpenOptions::new().read(true).write(true).create(true).truncate(false).open(&path).map_err(io)?;
         match file.try_lock() {
             Ok(()) => {}
             Err(TryLockError::WouldBlock) if wait => {
-                tracing::info!("waiting for the run holding {} to finish ({})", catalogue.display(), read_holder(&mut file));
+                tracing::info!(
+                    "waiting for the run holding {} to finish ({})",
+                    catalogue.display(),
+                    read_holder(&mut file)
+                );
                 file.lock().map_err(io)?;
             }
             Err(TryLockError::WouldBlock) => {

@@ -32,7 +32,9 @@ static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");
 
 #[derive(Debug, thiserror::Error)]
 pub enum CatalogueError {
-    #[error("{path} is not a SQLite file; drivemeta left it untouched. Use --catalogue with a new file name or an existing catalogue")]
+    #[error(
+        "{path} is not a SQLite file; drivemeta left it untouched. Use --catalogue with a new file name or an existing catalogue"
+    )]
     NotSqlite { path: PathBuf },
     #[error(
         "{path} is a SQLite database but not a drivemeta catalogue (tables: {tables}); drivemeta left it untouched. Use --catalogue with a new file name"
@@ -102,20 +104,15 @@ impl Catalogue {
     }
 
     async fn migrate(&self) -> Result<(), CatalogueError> {
-        let application_id: i32 = sqlx::query_scalar("PRAGMA application_id")
-            .fetch_one(&self.pool)
-            .await
-            .map_err(|e| self.sql_error(e))?;
+        let application_id: i32 =
+            sqlx::query_scalar("PRAGMA application_id").fetch_one(&self.pool).await.map_err(|e| self.sql_error(e))?;
         if application_id == 0 {
             sqlx::query(sqlx::AssertSqlSafe(format!("PRAGMA application_id = {APPLICATION_ID}")))
                 .execute(&self.pool)
                 .await
                 .map_err(|e| self.sql_error(e))?;
         }
-        MIGRATOR
-            .run(&self.pool)
-            .await
-            .map_err(|source| CatalogueError::Migrate { path: self.path.clone(), source })
+        MIGRATOR.run(&self.pool).await.map_err(|source| CatalogueError::Migrate { path: self.path.clone(), source })
     }
 
     /// The schema version (latest applied migration).
@@ -259,8 +256,12 @@ fn check_is_our_catalogue(path: &Path) -> Result<(), CatalogueError> {
     if std::fs::metadata(path).map_or(true, |meta| meta.len() == 0) {
         return Ok(());
     }
-    let sql_error = |e: rusqlite::Error| CatalogueError::Sql { path: path.to_path_buf(), source: sqlx::Error::Protocol(e.to_string()) };
-    let connection = rusqlite::Connection::open_with_flags(path, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY).map_err(sql_error)?;
+    let sql_error = |e: rusqlite::Error| CatalogueError::Sql {
+        path: path.to_path_buf(),
+        source: sqlx::Error::Protocol(e.to_string()),
+    };
+    let connection =
+        rusqlite::Connection::open_with_flags(path, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY).map_err(sql_error)?;
     let application_id: i32 = connection.query_row("PRAGMA application_id", [], |row| row.get(0)).map_err(sql_error)?;
     let tables: Vec<String> = connection
         .prepare("SELECT name FROM sqlite_master WHERE type = 'table' ORDER BY name")
@@ -270,11 +271,17 @@ fn check_is_our_catalogue(path: &Path) -> Result<(), CatalogueError> {
         return Err(CatalogueError::NotCatalogue { path: path.to_path_buf(), tables: tables.join(", ") });
     }
     if tables.iter().any(|t| t == "_sqlx_migrations") {
-        let found: Option<i64> =
-            connection.query_row("SELECT max(version) FROM _sqlx_migrations", [], |row| row.get(0)).map_err(sql_error)?;
+        let found: Option<i64> = connection
+            .query_row("SELECT max(version) FROM _sqlx_migrations", [], |row| row.get(0))
+            .map_err(sql_error)?;
         let known = MIGRATOR.iter().map(|m| m.version).max().unwrap_or(0);
         if let Some(found) = found.filter(|&found| found > known) {
-            return Err(CatalogueError::TooNew { path: path.to_path_buf(), found, known, version: env!("CARGO_PKG_VERSION") });
+            return Err(CatalogueError::TooNew {
+                path: path.to_path_buf(),
+                found,
+                known,
+                version: env!("CARGO_PKG_VERSION"),
+            });
         }
     }
     Ok(())

@@ -45,7 +45,7 @@ pub struct Selection {
 impl Selection {
     /// The `FROM ... WHERE` shared by the claim and count queries. Parameters: ?1 config id,
     /// ?2 stage name, ?3 max attempts, ?4 retry all failures.
-    fn from_where(&self) -> String {
+    fn sql_from_where(&self) -> String {
         let kinds: Vec<String> = self.kinds.iter().map(|k| format!("'{}'", k.as_str())).collect();
         // Unary `+` keeps SQLite from choosing the trip index and sorting every batch.
         let trips = if self.trip_keys.is_empty() {
@@ -84,7 +84,7 @@ pub struct StageIoError {
 impl Catalogue {
     /// How many frames are pending for the selection.
     pub async fn count_pending(&self, selection: &Selection) -> Result<u64, CatalogueError> {
-        let sql = format!("SELECT count(*) {}", selection.from_where());
+        let sql = format!("SELECT count(*) {}", selection.sql_from_where());
         let count: i64 = sqlx::query_scalar(sqlx::AssertSqlSafe(sql))
             .bind(selection.config_id)
             .bind(selection.stage)
@@ -115,7 +115,8 @@ impl Catalogue {
 }
 
 fn open_connection(path: &Path) -> rusqlite::Result<Connection> {
-    let connection = Connection::open_with_flags(path, OpenFlags::SQLITE_OPEN_READ_WRITE | OpenFlags::SQLITE_OPEN_NO_MUTEX)?;
+    let connection =
+        Connection::open_with_flags(path, OpenFlags::SQLITE_OPEN_READ_WRITE | OpenFlags::SQLITE_OPEN_NO_MUTEX)?;
     connection.busy_timeout(Duration::from_secs(60))?;
     connection.pragma_update(None, "synchronous", "NORMAL")?;
     connection.pragma_update(None, "foreign_keys", "ON")?;
@@ -153,7 +154,7 @@ fn claim_sql(selection: &Selection) -> String {
          {from_where} AND f.frame_id > ?5
          ORDER BY f.frame_id LIMIT ?6",
         path = if selection.with_path { "f.path" } else { "NULL" },
-        from_where = selection.from_where(),
+        from_where = selection.sql_from_where(),
     )
 }
 
@@ -230,9 +231,9 @@ impl StageIoInner {
         let mut claimed = Vec::with_capacity(limit);
         while let Some(row) = rows.next()? {
             let kind: String = row.get(3)?;
-            let kind = kind.parse::<FrameKind>().map_err(|e| {
-                rusqlite::Error::FromSqlConversionFailure(3, rusqlite::types::Type::Text, e.into())
-            })?;
+            let kind = kind
+                .parse::<FrameKind>()
+                .map_err(|e| rusqlite::Error::FromSqlConversionFailure(3, rusqlite::types::Type::Text, e.into()))?;
             claimed.push(ClaimedFrame {
                 frame: Frame {
                     frame_id: row.get(0)?,
@@ -252,7 +253,12 @@ impl StageIoInner {
         Ok(claimed)
     }
 
-    fn write_outcomes(&self, run_id: i64, outcomes: &[FrameOutcome], clear_failures: bool) -> Result<(u64, u64), StageIoError> {
+    fn write_outcomes(
+        &self,
+        run_id: i64,
+        outcomes: &[FrameOutcome],
+        clear_failures: bool,
+    ) -> Result<(u64, u64), StageIoError> {
         let mut connection = self.writer.lock().expect("not poisoned");
         let transaction =
             connection.transaction_with_behavior(TransactionBehavior::Immediate).map_err(|e| self.error(e))?;
@@ -332,7 +338,12 @@ impl Names {
         Self::lookup(&mut self.sensors, connection, "SELECT name FROM sensors WHERE sensor_pk = ?", key)
     }
 
-    fn lookup(cache: &mut HashMap<i64, Arc<str>>, connection: &Connection, sql: &str, key: i64) -> rusqlite::Result<Arc<str>> {
+    fn lookup(
+        cache: &mut HashMap<i64, Arc<str>>,
+        connection: &Connection,
+        sql: &str,
+        key: i64,
+    ) -> rusqlite::Result<Arc<str>> {
         if let Some(name) = cache.get(&key) {
             return Ok(Arc::clone(name));
         }

@@ -110,7 +110,9 @@ fn shutdown_on_signals() -> CancellationToken {
     let cancel = token.clone();
     tokio::spawn(async move {
         wait_for_signal().await;
-        tracing::warn!("interrupted: finishing and committing the batches in flight (press Ctrl-C again to stop at once)");
+        tracing::warn!(
+            "interrupted: finishing and committing the batches in flight (press Ctrl-C again to stop at once)"
+        );
         cancel.cancel();
         wait_for_signal().await;
         eprintln!("drivemeta: stopped at once; committed work is kept, run again to finish");

@@ -142,7 +142,7 @@ mod tests {
             lon: Some(-79.99),
             alt_m: Some(300.0),
             heading_deg,
-        path: None,
+            path: None,
         }
     }
 
@@ -171,7 +171,9 @@ mod tests {
         assert!((angle - altitude).abs() < 1e-9);
         // A camera pitched up to the sun does see it.
         let mut config = SunConfig::default();
-        config.sensors.insert("cam".into(), SensorOptics { horizontal_deg: 60.0, vertical_deg: 40.0, pitch_deg: *altitude });
+        config
+            .sensors
+            .insert("cam".into(), SensorOptics { horizontal_deg: 60.0, vertical_deg: 40.0, pitch_deg: *altitude });
         let pitched = SunStage::new(&config).unwrap();
         let FrameOutcome::Done { values, .. } = annotate(&frame(Some(azimuth)), &pitched.params) else { panic!() };
         assert_eq!(values[4], Value::Integer(1));

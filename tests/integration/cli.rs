@@ -5,11 +5,35 @@ use rusqlite::types::Value;
 use crate::util::{TestCatalogue, assert_exit, fixture, stderr, stdout, synthetic_manifest};
 
 const LABELS_COLUMNS: [&str; 29] = [
-    "frame_id", "trip_id", "sensor", "kind", "time_utc", "unix_time", "lat", "lon", "alt_m", "heading_deg",
-    "sun_altitude_deg", "sun_azimuth_deg", "sun_altitude_refracted_deg", "sun_camera_angle_deg", "sun_in_fov",
-    "precipitation_mm_h", "visibility_km", "uv_index", "temperature_c", "humidity_pct", "cloud_cover_pct",
-    "wind_speed_m_s", "weather_source", "image_occlusion_pct", "construction_pct", "image_model",
-    "lidar_occlusion_pct", "lidar_points", "lidar_model",
+    "frame_id",
+    "trip_id",
+    "sensor",
+    "kind",
+    "time_utc",
+    "unix_time",
+    "lat",
+    "lon",
+    "alt_m",
+    "heading_deg",
+    "sun_altitude_deg",
+    "sun_azimuth_deg",
+    "sun_altitude_refracted_deg",
+    "sun_camera_angle_deg",
+    "sun_in_fov",
+    "precipitation_mm_h",
+    "visibility_km",
+    "uv_index",
+    "temperature_c",
+    "humidity_pct",
+    "cloud_cover_pct",
+    "wind_speed_m_s",
+    "weather_source",
+    "image_occlusion_pct",
+    "construction_pct",
+    "image_model",
+    "lidar_occlusion_pct",
+    "lidar_points",
+    "lidar_model",
 ];
 
 fn demo(catalogue: &TestCatalogue) {
@@ -66,7 +90,11 @@ fn reingest_adds_nothing_and_backfills_add_only_new_trips() {
     let manifest = fixture("demo/manifest.csv");
     let again = catalogue.run(&["ingest", manifest.to_str().unwrap()]);
     assert_exit(&again, 0);
-    assert!(stdout(&again).contains("60 rows: 0 new frames, 60 already in the catalogue, 0 rejected"), "{}", stdout(&again));
+    assert!(
+        stdout(&again).contains("60 rows: 0 new frames, 60 already in the catalogue, 0 rejected"),
+        "{}",
+        stdout(&again)
+    );
     assert_eq!(catalogue.count("SELECT count(*) FROM frames"), 60);
 
     let backfill = fixture("demo/backfill.jsonl");
@@ -143,10 +171,8 @@ fn a_row_contradicting_the_catalogue_is_rejected() {
 #[test]
 fn strict_ingests_nothing_when_a_row_is_bad() {
     let catalogue = TestCatalogue::new();
-    let manifest = catalogue.write(
-        "m.csv",
-        "trip_id,sensor,time,lat,lon\nt1,cam,1.5,40,-80\nt1,cam,2.5,95,-80\nt1,cam,3.5,40,-80\n",
-    );
+    let manifest = catalogue
+        .write("m.csv", "trip_id,sensor,time,lat,lon\nt1,cam,1.5,40,-80\nt1,cam,2.5,95,-80\nt1,cam,3.5,40,-80\n");
     let output = catalogue.run(&["ingest", "--strict", manifest.to_str().unwrap()]);
     assert_exit(&output, 2);
     assert!(stdout(&output).contains("nothing was ingested"), "{}", stdout(&output));
@@ -189,12 +215,18 @@ fn refuses_files_that_are_not_catalogues_and_changes_nothing() {
     let other = TestCatalogue::new();
     {
         let connection = other.connection();
-        connection.execute_batch("CREATE TABLE photos (id INTEGER PRIMARY KEY); INSERT INTO photos VALUES (1);").unwrap();
+        connection
+            .execute_batch("CREATE TABLE photos (id INTEGER PRIMARY KEY); INSERT INTO photos VALUES (1);")
+            .unwrap();
     }
     let before = std::fs::read(&other.path).unwrap();
     let output = other.run(&["ingest", fixture("demo/manifest.csv").to_str().unwrap()]);
     assert_exit(&output, 1);
-    assert!(stderr(&output).contains("is a SQLite database but not a drivemeta catalogue (tables: photos)"), "{}", stderr(&output));
+    assert!(
+        stderr(&output).contains("is a SQLite database but not a drivemeta catalogue (tables: photos)"),
+        "{}",
+        stderr(&output)
+    );
     assert_eq!(std::fs::read(&other.path).unwrap(), before);
 }
 
@@ -258,7 +290,10 @@ fn a_configuration_change_outdates_rows_and_run_recomputes_them() {
     assert_exit(&status, 0);
     let json: serde_json::Value = serde_json::from_str(&stdout(&status)).unwrap();
     let sun = &json["stages"][0];
-    assert_eq!((sun["stage"].as_str(), sun["outdated"].as_u64(), sun["pending"].as_u64()), (Some("sun"), Some(60), Some(60)));
+    assert_eq!(
+        (sun["stage"].as_str(), sun["outdated"].as_u64(), sun["pending"].as_u64()),
+        (Some("sun"), Some(60), Some(60))
+    );
 
     let output = catalogue.run(&["run", "--config", thin_air.to_str().unwrap()]);
     assert_exit(&output, 0);
@@ -282,7 +317,9 @@ fn trip_filter_and_unknown_trips() {
     assert_exit(&output, 0);
     assert_eq!(catalogue.count("SELECT count(*) FROM labels WHERE sun_altitude_deg IS NOT NULL"), 30);
     assert_eq!(
-        catalogue.count("SELECT count(*) FROM labels WHERE sun_altitude_deg IS NOT NULL AND trip_id <> '2017-12-05-noon-7c21'"),
+        catalogue.count(
+            "SELECT count(*) FROM labels WHERE sun_altitude_deg IS NOT NULL AND trip_id <> '2017-12-05-noon-7c21'"
+        ),
         0
     );
     let output = catalogue.run(&["run", "--trip", "no-such-trip"]);
