@@ -400,3 +400,42 @@ fn ctrl_c_commits_what_is_in_flight_and_exits_130() {
     assert_exit(&catalogue.run(&["run"]), 0);
     assert_eq!(catalogue.count("SELECT count(*) FROM sun"), 60_000);
 }
+
+#[test]
+fn two_runs_started_together_never_do_the_same_work() {
+    let catalogue = TestCatalogue::new();
+    let manifest = catalogue.write("big.csv", &synthetic_manifest(30_000, 3));
+    assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap()]), 0);
+    let spawn = || {
+        catalogue
+            .command(&["run", "--batch-size", "1000"])
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    let (first, second) = (spawn(), spawn());
+    let outputs = [first.wait_with_output().unwrap(), second.wait_with_output().unwrap()];
+    let codes: Vec<Option<i32>> = outputs.iter().map(|o| o.status.code()).collect();
+    // Either the second was refused while the first worked, or one finished before the
+    // other began (which then found nothing to do). Never both working at once.
+    for output in &outputs {
+        match output.status.code() {
+            Some(0) => {}
+            Some(1) => assert!(stderr(output).contains("another `drivemeta run` is working on"), "{}", stderr(output)),
+            other => panic!("unexpected exit {other:?}: {}", stderr(output)),
+        }
+    }
+    assert!(codes.contains(&Some(0)), "{codes:?}");
+    let annotated: i64 = outputs
+        .iter()
+        .filter_map(|o| {
+            let text = stdout(o);
+            let rest = text.split("sun: ").nth(1)?;
+            rest.split(' ').next()?.parse::<i64>().ok()
+        })
+        .sum();
+    assert_eq!(annotated, 30_000, "frames annotated by the two runs together");
+    assert_eq!(catalogue.count("SELECT count(*) FROM sun"), 30_000);
+    assert_eq!(catalogue.count("SELECT sum(processed) FROM runs WHERE command = 'run'"), 30_000);
+}
