@@ -12,6 +12,7 @@
 //! | [`runner`] | claiming pending frames, bounded concurrency, retries, progress, cancellation |
 //! | [`stage`] | the stage contract, and one module per stage ([`stage::sun`]) |
 //! | [`solar`] | pure solar geometry: SPA, refraction, camera angles |
+//! | [`projection`] | pure UTM <-> WGS84 (Krüger series) |
 //! | [`timescale`] | UTC nanoseconds, RFC 3339, GPS time, TT/UT1 |
 //! | [`frame`] | what a frame is |
 //! | [`config`] | the TOML configuration file |
@@ -24,6 +25,7 @@ pub mod frame;
 pub mod ingest;
 pub mod manifest;
 pub mod progress;
+pub mod projection;
 pub mod runner;
 pub mod solar;
 pub mod stage;

@@ -4,3 +4,4 @@ mod cli;
 mod crash;
 mod sun_oracle;
 mod util;
+mod utm_oracle;
