@@ -6,6 +6,7 @@
 //! | module | concept |
 //! |---|---|
 //! | [`commands`] | the CLI: one file per subcommand, exit codes, signals |
+//! | [`npz`] | reading numpy .npy/.npz arrays (dataset indexes) |
 //! | [`manifest`] | reading and validating manifest rows (CSV, JSON Lines) |
 //! | [`ingest`] | streaming manifests into the catalogue |
 //! | [`catalogue`] | the SQLite file: schema, frames, stage rows, failures, runs, status; all SQL |
@@ -24,6 +25,7 @@ pub mod config;
 pub mod frame;
 pub mod ingest;
 pub mod manifest;
+pub mod npz;
 pub mod progress;
 pub mod projection;
 pub mod runner;
