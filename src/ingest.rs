@@ -1,15 +1,17 @@
-//! Ingest: manifests into the catalogue's `frames`. A reader thread parses and validates
-//! (CPU), the async side writes batches (SQLite); a bounded channel between them keeps
-//! memory flat however long the manifest is.
+//! Ingest: manifests and dataset folders into the catalogue's `frames`. A reader thread
+//! parses and validates (CPU), the async side writes batches (SQLite); a bounded channel
+//! between them keeps memory flat however long the manifest is. Dataset adapters produce the
+//! same validated rows (one source per sensor index) and go through the same writer.
 
 use std::path::{Path, PathBuf};
 
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 
+use crate::adapters::{self, AdapterOptions, Source};
 use crate::catalogue::{Catalogue, IngestRow, IngestWriter, Rejection};
-use crate::manifest::ManifestReader;
-use crate::progress::Progress;
+use crate::manifest::{ManifestReader, RowResult};
+use crate::progress::{Counter, Progress};
 use crate::timescale::TimeBase;
 
 #[derive(Debug, Clone)]
@@ -18,11 +20,54 @@ pub struct IngestOptions {
     /// Ingest nothing if any row is rejected.
     pub strict: bool,
     pub batch_size: usize,
+    /// What the paths are: manifests, or dataset folders.
+    pub source: Source,
+    pub adapter: AdapterOptions,
 }
 
 impl Default for IngestOptions {
     fn default() -> Self {
-        IngestOptions { time_base: TimeBase::Unix, strict: false, batch_size: 10_000 }
+        IngestOptions {
+            time_base: TimeBase::Unix,
+            strict: false,
+            batch_size: 10_000,
+            source: Source::Manifest,
+            adapter: AdapterOptions::default(),
+        }
+    }
+}
+
+/// Validated rows, one at a time: a manifest being read, or an adapter's sensor index.
+pub trait RowSource: Send + 'static {
+    /// The next row; `None` at the end; `Some(Err)` for an I/O error that ends the source.
+    fn next_row(&mut self) -> Option<Result<RowResult, std::io::Error>>;
+    /// Progress so far, in the unit of the source's counter (bytes or rows).
+    fn position(&self) -> u64;
+}
+
+impl RowSource for ManifestReader {
+    fn next_row(&mut self) -> Option<Result<RowResult, std::io::Error>> {
+        ManifestReader::next_row(self)
+    }
+    fn position(&self) -> u64 {
+        ManifestReader::position(self)
+    }
+}
+
+/// An adapter's rows, already in memory (one sensor index of one log).
+struct AdapterRows {
+    rows: std::vec::IntoIter<RowResult>,
+    consumed: u64,
+}
+
+impl RowSource for AdapterRows {
+    fn next_row(&mut self) -> Option<Result<RowResult, std::io::Error>> {
+        let row = self.rows.next()?;
+        self.consumed += 1;
+        Some(Ok(row))
+    }
+    fn position(&self) -> u64 {
+        self.consumed
     }
 }
 
@@ -86,11 +131,22 @@ pub async fn ingest_files(
             summary.interrupted = true;
             break;
         }
-        let file_summary = ingest_file(&mut writer, path, options, progress, shutdown, &mut summary).await?;
-        if let Some(error) = &file_summary.error {
-            tracing::error!("{error}");
+        let sources = match options.source {
+            Source::Manifest => vec![open_manifest(path, options, progress)],
+            dataset => open_dataset(dataset, path, options, progress),
+        };
+        for (label, source) in sources {
+            let file_summary = match source {
+                Ok((source, counter)) => {
+                    ingest_source(&mut writer, label, source, counter, options, shutdown, &mut summary).await?
+                }
+                Err(error) => FileSummary { file: label, error: Some(error), ..FileSummary::default() },
+            };
+            if let Some(error) = &file_summary.error {
+                tracing::error!("{error}");
+            }
+            summary.files.push(file_summary);
         }
-        summary.files.push(file_summary);
     }
     summary.interrupted |= shutdown.is_cancelled();
     // An interrupted strict ingest is not a complete check: keep nothing.
@@ -103,22 +159,13 @@ pub async fn ingest_files(
     Ok(summary)
 }
 
-async fn ingest_file(
-    writer: &mut IngestWriter,
-    path: &Path,
-    options: &IngestOptions,
-    progress: &Progress,
-    shutdown: &CancellationToken,
-    summary: &mut IngestSummary,
-) -> anyhow::Result<FileSummary> {
+type OpenedSource = Result<(Box<dyn RowSource>, Counter), String>;
+
+fn open_manifest(path: &Path, options: &IngestOptions, progress: &Progress) -> (String, OpenedSource) {
     let file = path.display().to_string();
-    let mut file_summary = FileSummary { file: file.clone(), ..FileSummary::default() };
-    let mut reader = match ManifestReader::open(path, options.time_base) {
+    let reader = match ManifestReader::open(path, options.time_base) {
         Ok(reader) => reader,
-        Err(error) => {
-            file_summary.error = Some(error.to_string());
-            return Ok(file_summary);
-        }
+        Err(error) => return (file, Err(error.to_string())),
     };
     if !reader.unknown_columns.is_empty() {
         tracing::warn!(
@@ -127,8 +174,41 @@ async fn ingest_file(
         );
     }
     let total_bytes = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
-    let mut counter = progress.bytes(&short_name(path), total_bytes);
+    let counter = progress.bytes(&short_name(path), total_bytes);
+    (file, Ok((Box::new(reader), counter)))
+}
 
+/// One source per sensor index of a dataset folder, and one failed source per problem.
+fn open_dataset(
+    source: Source,
+    folder: &Path,
+    options: &IngestOptions,
+    progress: &Progress,
+) -> Vec<(String, OpenedSource)> {
+    let label = folder.display().to_string();
+    let found = match adapters::read_folder(source, folder, &options.adapter) {
+        Ok(found) => found,
+        Err(error) => return vec![(label, Err(error))],
+    };
+    let mut sources: Vec<(String, OpenedSource)> = found.errors.into_iter().map(|e| (label.clone(), Err(e))).collect();
+    for sensor in found.sensors {
+        let counter = progress.frames(&sensor.sensor, sensor.rows.len() as u64);
+        let rows: Box<dyn RowSource> = Box::new(AdapterRows { rows: sensor.rows.into_iter(), consumed: 0 });
+        sources.push((sensor.origin, Ok((rows, counter))));
+    }
+    sources
+}
+
+async fn ingest_source(
+    writer: &mut IngestWriter,
+    file: String,
+    mut reader: Box<dyn RowSource>,
+    mut counter: Counter,
+    options: &IngestOptions,
+    shutdown: &CancellationToken,
+    summary: &mut IngestSummary,
+) -> anyhow::Result<FileSummary> {
+    let mut file_summary = FileSummary { file: file.clone(), ..FileSummary::default() };
     let (chunks, mut received) = mpsc::channel::<Result<Chunk, String>>(4);
     let batch_size = options.batch_size.max(1);
     let stop_reading = shutdown.clone();
@@ -179,7 +259,7 @@ async fn ingest_file(
         file_summary.unchanged += counts.unchanged;
         file_summary.rejected += counts.conflicts.len() as u64;
         remember(summary, &counts.conflicts);
-        counter.advance_bytes(
+        counter.advance_to(
             chunk.position,
             counts.inserted + counts.unchanged,
             rows - counts.inserted - counts.unchanged,

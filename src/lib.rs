@@ -8,6 +8,7 @@
 //! | [`commands`] | the CLI: one file per subcommand, exit codes, signals |
 //! | [`npz`] | reading numpy .npy/.npz arrays (dataset indexes) |
 //! | [`manifest`] | reading and validating manifest rows (CSV, JSON Lines) |
+//! | [`adapters`] | dataset folders (Pit30M logs, KITTI raw drives) as frames |
 //! | [`ingest`] | streaming manifests into the catalogue |
 //! | [`catalogue`] | the SQLite file: schema, frames, stage rows, failures, runs, status; all SQL |
 //! | [`runner`] | claiming pending frames, bounded concurrency, retries, progress, cancellation |
@@ -19,6 +20,7 @@
 //! | [`config`] | the TOML configuration file |
 //! | [`progress`] | progress bars or periodic log lines |
 
+pub mod adapters;
 pub mod catalogue;
 pub mod commands;
 pub mod config;

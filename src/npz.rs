@@ -17,13 +17,25 @@ pub enum NpzError {
 /// One scalar type of numpy's `descr`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Scalar {
-    Float { bytes: usize, little: bool },
-    Int { bytes: usize, little: bool, signed: bool },
+    Float {
+        bytes: usize,
+        little: bool,
+    },
+    Int {
+        bytes: usize,
+        little: bool,
+        signed: bool,
+    },
     Bool,
     /// `U<n>`: n UTF-32 code units.
-    Unicode { chars: usize, little: bool },
+    Unicode {
+        chars: usize,
+        little: bool,
+    },
     /// `S<n>`: n bytes.
-    Bytes { len: usize },
+    Bytes {
+        len: usize,
+    },
 }
 
 impl Scalar {
@@ -124,9 +136,7 @@ impl NpyArray {
         }
         let (header_len, header_start) = match bytes[6] {
             1 => (usize::from(u16::from_le_bytes([bytes[8], bytes[9]])), 10),
-            2 | 3 if bytes.len() >= 12 => {
-                (u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize, 12)
-            }
+            2 | 3 if bytes.len() >= 12 => (u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize, 12),
             version => return Err(invalid(format!("unsupported .npy version {version}"))),
         };
         let header = bytes
@@ -383,7 +393,9 @@ impl LiteralParser<'_> {
             }
             _ => {
                 let start = self.at;
-                while self.at < self.bytes.len() && (self.bytes[self.at].is_ascii_alphanumeric() || self.bytes[self.at] == b'-') {
+                while self.at < self.bytes.len()
+                    && (self.bytes[self.at].is_ascii_alphanumeric() || self.bytes[self.at] == b'-')
+                {
                     self.at += 1;
                 }
                 match std::str::from_utf8(&self.bytes[start..self.at]).ok()? {
@@ -402,7 +414,7 @@ mod tests {
 
     fn npy(header: &str, data: &[u8]) -> Vec<u8> {
         let mut header = header.to_string();
-        while (10 + header.len() + 1) % 64 != 0 {
+        while !(10 + header.len() + 1).is_multiple_of(64) {
             header.push(' ');
         }
         header.push('\n');
@@ -440,7 +452,8 @@ mod tests {
     #[test]
     fn plain_2d_and_integers() {
         let data: Vec<u8> = [1_i32, -2, 3, -4].iter().flat_map(|v| v.to_be_bytes()).collect();
-        let array = NpyArray::parse(&npy("{'descr': '>i4', 'fortran_order': False, 'shape': (2, 2), }", &data), "t").unwrap();
+        let array =
+            NpyArray::parse(&npy("{'descr': '>i4', 'fortran_order': False, 'shape': (2, 2), }", &data), "t").unwrap();
         assert_eq!(array.rows().unwrap(), vec![vec![1.0, -2.0], vec![3.0, -4.0]]);
     }
 
@@ -448,7 +461,10 @@ mod tests {
     fn clear_errors() {
         let header = "{'descr': '<f8', 'fortran_order': False, 'shape': (4,), }";
         let error = NpyArray::parse(&npy(header, &[0; 20]), "t").unwrap_err().to_string();
-        assert!(error.contains("truncated: the header promises 4 elements of 8 bytes (32 bytes), the file has 20"), "{error}");
+        assert!(
+            error.contains("truncated: the header promises 4 elements of 8 bytes (32 bytes), the file has 20"),
+            "{error}"
+        );
         assert!(NpyArray::parse(b"PK\x03\x04 not npy", "t").unwrap_err().to_string().contains("magic"));
         let fortran = "{'descr': '<f8', 'fortran_order': True, 'shape': (1,), }";
         assert!(NpyArray::parse(&npy(fortran, &[0; 8]), "t").unwrap_err().to_string().contains("Fortran"));

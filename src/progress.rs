@@ -113,8 +113,8 @@ impl Counter {
         self.set_position(self.position + done + failed);
     }
 
-    /// Bytes consumed so far, rows ingested and rejected since the last call.
-    pub fn advance_bytes(&mut self, position: u64, rows: u64, rejected: u64) {
+    /// Position reached (bytes or rows), rows taken and rejected since the last call.
+    pub fn advance_to(&mut self, position: u64, rows: u64, rejected: u64) {
         self.items += rows;
         self.failed += rejected;
         self.set_position(position);

@@ -47,8 +47,7 @@ fn series() -> Series {
         scale: K0 * rectifying,
         eccentricity: (F * (2.0 - F)).sqrt(),
         alpha: [
-            n / 2.0 - 2.0 * n2 / 3.0 + 5.0 * n3 / 16.0 + 41.0 * n4 / 180.0 - 127.0 * n5 / 288.0
-                + 7891.0 * n6 / 37800.0,
+            n / 2.0 - 2.0 * n2 / 3.0 + 5.0 * n3 / 16.0 + 41.0 * n4 / 180.0 - 127.0 * n5 / 288.0 + 7891.0 * n6 / 37800.0,
             13.0 * n2 / 48.0 - 3.0 * n3 / 5.0 + 557.0 * n4 / 1440.0 + 281.0 * n5 / 630.0
                 - 1_983_433.0 * n6 / 1_935_360.0,
             61.0 * n3 / 240.0 - 103.0 * n4 / 140.0 + 15061.0 * n5 / 26880.0 + 167_603.0 * n6 / 181_440.0,
@@ -97,8 +96,8 @@ pub fn utm_to_wgs84(easting: f64, northing: f64, zone: UtmZone) -> Option<(f64, 
     let mut tau = tau_p;
     for _ in 0..6 {
         let tau_i = conformal_tan(tau, e);
-        let step = (tau_p - tau_i) / ((1.0 - e2) * (1.0 + tau_i * tau_i).sqrt() * (1.0 + tau * tau).sqrt()
-            / (1.0 + (1.0 - e2) * tau * tau));
+        let step = (tau_p - tau_i)
+            / ((1.0 - e2) * (1.0 + tau_i * tau_i).sqrt() * (1.0 + tau * tau).sqrt() / (1.0 + (1.0 - e2) * tau * tau));
         tau += step;
         if step.abs() < 1e-14 * tau.abs().max(1.0) {
             break;

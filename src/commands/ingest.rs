@@ -3,6 +3,7 @@
 use std::path::PathBuf;
 
 use super::{Cli, exit, progress, shutdown_on_signals};
+use crate::adapters::{AdapterOptions, Source};
 use crate::catalogue::Catalogue;
 use crate::ingest::{IngestOptions, ingest_files};
 use crate::timescale::TimeBase;
@@ -10,9 +11,19 @@ use crate::timescale::TimeBase;
 #[derive(Debug, clap::Args)]
 pub struct IngestArgs {
     /// Manifest files: CSV with a header or JSON Lines (columns: trip_id, sensor, time, lat,
-    /// lon; optional alt_m, heading_deg, path, kind).
-    #[arg(required = true)]
+    /// lon; optional alt_m, heading_deg, path, kind). With --from pit30m or kitti-raw: log or
+    /// drive folders.
+    #[arg(required = true, value_name = "PATH")]
     pub files: Vec<PathBuf>,
+
+    /// What the paths are.
+    #[arg(long = "from", value_enum, default_value = "manifest")]
+    pub source: Source,
+
+    /// KITTI raw timestamps are local times without a zone: their UTC offset (Karlsruhe
+    /// summer time by default).
+    #[arg(long, default_value = "+02:00", value_parser = parse_offset)]
+    pub utc_offset: chrono::FixedOffset,
 
     /// How numeric times are read: Unix seconds, or GPS seconds (leap seconds counted).
     #[arg(long, value_enum, default_value = "unix")]
@@ -29,9 +40,16 @@ pub struct IngestArgs {
 
 pub async fn execute(cli: &Cli, args: &IngestArgs) -> anyhow::Result<u8> {
     let catalogue = Catalogue::open(&cli.catalogue).await?;
-    let options = IngestOptions { time_base: args.time_base, strict: args.strict, batch_size: args.batch_size };
+    let options = IngestOptions {
+        time_base: args.time_base,
+        strict: args.strict,
+        batch_size: args.batch_size,
+        source: args.source,
+        adapter: AdapterOptions { kitti_utc_offset: args.utc_offset },
+    };
     let config = serde_json::json!({
-        "files": args.files, "time_base": args.time_base, "strict": args.strict, "batch_size": args.batch_size,
+        "files": args.files, "from": args.source, "time_base": args.time_base, "strict": args.strict,
+        "batch_size": args.batch_size, "utc_offset": args.utc_offset.to_string(),
     });
     let run_id = catalogue.begin_run("ingest", &config).await?;
     let shutdown = shutdown_on_signals();
@@ -87,4 +105,8 @@ pub async fn execute(cli: &Cli, args: &IngestArgs) -> anyhow::Result<u8> {
     } else {
         exit::OK
     })
+}
+
+fn parse_offset(text: &str) -> Result<chrono::FixedOffset, String> {
+    text.parse().map_err(|_| format!("'{text}' is not a UTC offset like +02:00"))
 }

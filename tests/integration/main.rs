@@ -1,5 +1,6 @@
 //! drivemeta's integration tests: one binary, shared helpers in `util`.
 
+mod adapters;
 mod cli;
 mod crash;
 mod sun_oracle;
