@@ -143,6 +143,10 @@ def write_broken_logs(root, good_log):
     missing = os.path.join(root, "missing-index")
     shutil.copytree(good_log, missing)
     os.remove(os.path.join(missing, "cameras", cam, "index", "index_v02.npz"))
+    os.rmdir(os.path.join(missing, "cameras", cam, "index"))
+    # The camera's images are there (an empty stand-in; git keeps no empty folders), its index not.
+    os.makedirs(os.path.join(missing, "cameras", cam, "0000"))
+    open(os.path.join(missing, "cameras", cam, "0000", "000000.day.webp"), "wb").close()
     # A truncated index archive.
     truncated = os.path.join(root, "truncated-index")
     shutil.copytree(good_log, truncated)
