@@ -17,6 +17,7 @@
 //! | [`projection`] | pure UTM <-> WGS84 (Krüger series) |
 //! | [`timescale`] | UTC nanoseconds, RFC 3339, GPS time, TT/UT1 |
 //! | [`frame`] | what a frame is |
+//! | [`export`] | labels to Parquet / CSV, streamed and atomic |
 //! | [`config`] | the TOML configuration file |
 //! | [`progress`] | progress bars or periodic log lines |
 
@@ -24,6 +25,7 @@ pub mod adapters;
 pub mod catalogue;
 pub mod commands;
 pub mod config;
+pub mod export;
 pub mod frame;
 pub mod ingest;
 pub mod manifest;

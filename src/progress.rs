@@ -106,6 +106,14 @@ pub struct Counter {
 }
 
 impl Counter {
+    /// Sets the total once it is known.
+    pub fn set_total(&mut self, total: u64) {
+        self.total = total;
+        if let Some(bar) = &self.bar {
+            bar.set_length(total);
+        }
+    }
+
     /// Frames written and failed since the last call.
     pub fn advance_frames(&mut self, done: u64, failed: u64) {
         self.items += done;

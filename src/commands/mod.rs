@@ -1,6 +1,7 @@
 //! The command line: argument parsing, logging set-up, and one module per subcommand.
 //! `main.rs` only calls [`main`].
 
+mod export;
 mod ingest;
 mod run;
 mod status;
@@ -54,6 +55,8 @@ pub enum Command {
     Run(run::RunArgs),
     /// Show what the catalogue holds and how far each stage has got.
     Status(status::StatusArgs),
+    /// Write labels rows to a Parquet or CSV file.
+    Export(export::ExportArgs),
 }
 
 /// Parses the command line, runs the command, returns the process exit code.
@@ -72,9 +75,9 @@ pub fn main() -> ExitCode {
             Command::Ingest(args) => ingest::execute(&cli, args).await,
             Command::Run(args) => run::execute(&cli, args).await,
             Command::Status(args) => status::execute(&cli, args).await,
+            Command::Export(args) => export::execute(&cli, args).await,
         };
         result.unwrap_or_else(|error| {
-            tracing::error!("{error:#}");
             eprintln!("drivemeta: error: {error:#}");
             exit::ERROR
         })

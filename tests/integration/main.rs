@@ -3,6 +3,7 @@
 mod adapters;
 mod cli;
 mod crash;
+mod export;
 mod sun_oracle;
 mod util;
 mod utm_oracle;

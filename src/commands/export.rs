@@ -1,0 +1,85 @@
+//! `drivemeta export`: `labels` rows to Parquet or CSV.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use super::{Cli, exit, progress, shutdown_on_signals};
+use crate::catalogue::Catalogue;
+use crate::export::{ExportError, ExportRequest, Format, export};
+
+#[derive(Debug, clap::Args)]
+pub struct ExportArgs {
+    /// Output format.
+    #[arg(long, value_enum)]
+    pub format: Format,
+
+    /// The file to write (refused if it exists, unless --force).
+    #[arg(long)]
+    pub out: PathBuf,
+
+    /// Only rows matching this SQL expression over labels columns, e.g.
+    /// "sun_altitude_deg < 10 AND kind = 'image'".
+    #[arg(long = "where", value_name = "SQL")]
+    pub filter: Option<String>,
+
+    /// Columns to write, comma-separated (default: all labels columns).
+    #[arg(long, value_delimiter = ',')]
+    pub columns: Vec<String>,
+
+    /// Replace the output file if it exists.
+    #[arg(long)]
+    pub force: bool,
+}
+
+pub async fn execute(cli: &Cli, args: &ExportArgs) -> anyhow::Result<u8> {
+    anyhow::ensure!(
+        cli.catalogue.exists(),
+        "no catalogue at {}; pass --catalogue or ingest something first",
+        cli.catalogue.display()
+    );
+    // Checks (and if older, migrates) the catalogue before reading it.
+    Catalogue::open(&cli.catalogue).await?.close().await;
+    let request = ExportRequest {
+        catalogue: cli.catalogue.clone(),
+        out: args.out.clone(),
+        format: args.format,
+        columns: args.columns.iter().map(|c| c.trim().to_string()).filter(|c| !c.is_empty()).collect(),
+        filter: args.filter.clone(),
+        force: args.force,
+    };
+    let cancel = Arc::new(AtomicBool::new(false));
+    let shutdown = shutdown_on_signals();
+    {
+        let cancel = Arc::clone(&cancel);
+        tokio::spawn(async move {
+            shutdown.cancelled().await;
+            cancel.store(true, Ordering::Relaxed);
+        });
+    }
+    let mut counter = progress(cli, 10.0).frames("export", 0);
+    let result = tokio::task::spawn_blocking(move || {
+        let mut last = None;
+        let outcome = export(&request, &cancel, |done, total| {
+            if last.is_none() {
+                counter.set_total(total);
+            }
+            counter.advance_to(done, done - last.unwrap_or(0), 0);
+            last = Some(done);
+        });
+        counter.finish(if outcome.is_ok() { "done" } else { "stopped" });
+        outcome
+    })
+    .await?;
+    match result {
+        Ok(rows) => {
+            println!("wrote {rows} rows to {}", args.out.display());
+            Ok(exit::OK)
+        }
+        Err(ExportError::Interrupted) => {
+            eprintln!("drivemeta: {}", ExportError::Interrupted);
+            Ok(exit::INTERRUPTED)
+        }
+        Err(error) => Err(error.into()),
+    }
+}

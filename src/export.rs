@@ -1,0 +1,413 @@
+//! Export: `labels` rows to Parquet or CSV, streamed (bounded memory however many rows),
+//! typed (timestamps as timestamps, booleans as booleans, NULLs as nulls), and atomic: the
+//! file is written under a temporary name and renamed only when complete, so an interrupted
+//! or failed export never leaves a half-written file under the final name.
+//!
+//! The catalogue is read through a read-only connection: a `--where` expression cannot change
+//! it, and one that is not valid SQL is refused before anything is written.
+
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use arrow_array::builder::{BooleanBuilder, Float64Builder, Int64Builder, StringBuilder, TimestampNanosecondBuilder};
+use arrow_array::{ArrayRef, RecordBatch};
+use arrow_schema::{DataType, Field, Schema, TimeUnit};
+use rusqlite::types::ValueRef;
+
+use crate::timescale::UtcNanos;
+
+/// Output formats.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Format {
+    Parquet,
+    Csv,
+}
+
+/// A `labels` column's type in exports.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum ColumnType {
+    Integer,
+    Real,
+    Text,
+    Boolean,
+    /// `time_utc`: exported from the frame's UTC nanoseconds.
+    Timestamp,
+}
+
+/// The `labels` columns and their export types, in view order.
+const LABELS: [(&str, ColumnType); 29] = [
+    ("frame_id", ColumnType::Integer),
+    ("trip_id", ColumnType::Text),
+    ("sensor", ColumnType::Text),
+    ("kind", ColumnType::Text),
+    ("time_utc", ColumnType::Timestamp),
+    ("unix_time", ColumnType::Real),
+    ("lat", ColumnType::Real),
+    ("lon", ColumnType::Real),
+    ("alt_m", ColumnType::Real),
+    ("heading_deg", ColumnType::Real),
+    ("sun_altitude_deg", ColumnType::Real),
+    ("sun_azimuth_deg", ColumnType::Real),
+    ("sun_altitude_refracted_deg", ColumnType::Real),
+    ("sun_camera_angle_deg", ColumnType::Real),
+    ("sun_in_fov", ColumnType::Boolean),
+    ("precipitation_mm_h", ColumnType::Real),
+    ("visibility_km", ColumnType::Real),
+    ("uv_index", ColumnType::Real),
+    ("temperature_c", ColumnType::Real),
+    ("humidity_pct", ColumnType::Real),
+    ("cloud_cover_pct", ColumnType::Real),
+    ("wind_speed_m_s", ColumnType::Real),
+    ("weather_source", ColumnType::Text),
+    ("image_occlusion_pct", ColumnType::Real),
+    ("construction_pct", ColumnType::Real),
+    ("image_model", ColumnType::Text),
+    ("lidar_occlusion_pct", ColumnType::Real),
+    ("lidar_points", ColumnType::Integer),
+    ("lidar_model", ColumnType::Text),
+];
+
+/// Rows per Arrow batch and per Parquet row group: what bounds memory.
+const BATCH_ROWS: usize = 65_536;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ExportError {
+    #[error("unknown column(s) {unknown}; labels has: {known}")]
+    UnknownColumns { unknown: String, known: String },
+    #[error("invalid --where expression: {0}")]
+    InvalidWhere(String),
+    #[error("{0} exists; pass --force to replace it")]
+    Exists(PathBuf),
+    #[error("export interrupted; nothing was written under the final name")]
+    Interrupted,
+    #[error("catalogue: {0}")]
+    Sql(#[from] rusqlite::Error),
+    #[error("writing {path}: {message}")]
+    Write { path: PathBuf, message: String },
+}
+
+#[derive(Debug, Clone)]
+pub struct ExportRequest {
+    pub catalogue: PathBuf,
+    pub out: PathBuf,
+    pub format: Format,
+    /// Empty: every column.
+    pub columns: Vec<String>,
+    pub filter: Option<String>,
+    pub force: bool,
+}
+
+/// What was selected, checked before any file is created.
+struct Plan {
+    columns: Vec<(&'static str, ColumnType)>,
+    sql: String,
+    count_sql: String,
+}
+
+fn plan(request: &ExportRequest, connection: &rusqlite::Connection) -> Result<Plan, ExportError> {
+    let columns: Vec<(&'static str, ColumnType)> = if request.columns.is_empty() {
+        LABELS.to_vec()
+    } else {
+        let mut chosen = Vec::new();
+        let mut unknown = Vec::new();
+        for name in &request.columns {
+            match LABELS.iter().find(|(known, _)| known == name) {
+                Some(column) => chosen.push(*column),
+                None => unknown.push(name.as_str()),
+            }
+        }
+        if !unknown.is_empty() {
+            let known: Vec<&str> = LABELS.iter().map(|(n, _)| *n).collect();
+            return Err(ExportError::UnknownColumns { unknown: unknown.join(", "), known: known.join(", ") });
+        }
+        chosen
+    };
+    let select: Vec<String> = columns
+        .iter()
+        .map(|(name, kind)| match kind {
+            // The exact nanoseconds, not the text.
+            ColumnType::Timestamp => "(SELECT time_ns FROM frames WHERE frames.frame_id = labels.frame_id)".to_string(),
+            _ => format!("labels.{name}"),
+        })
+        .collect();
+    let filter = request.filter.as_deref().map(|f| format!("WHERE ({f})")).unwrap_or_default();
+    let sql = format!("SELECT {} FROM labels {filter} ORDER BY labels.frame_id", select.join(", "));
+    let count_sql = format!("SELECT count(*) FROM labels {filter}");
+    // Compiling is enough to reject what is not one valid expression.
+    if let Err(error) = connection.prepare(&sql) {
+        return Err(match (&request.filter, error) {
+            (Some(_), rusqlite::Error::SqlInputError { msg, .. }) => ExportError::InvalidWhere(msg),
+            (Some(_), error) => ExportError::InvalidWhere(error.to_string()),
+            (None, error) => ExportError::Sql(error),
+        });
+    }
+    Ok(Plan { columns, sql, count_sql })
+}
+
+/// The file written while exporting, renamed over the final name at the end.
+fn temporary_path(out: &Path) -> PathBuf {
+    let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    out.with_file_name(format!(".{name}.partial-{}", std::process::id()))
+}
+
+/// Exports; `progress(rows_done, rows_total)` is called per batch; `cancel` stops early.
+pub fn export(
+    request: &ExportRequest,
+    cancel: &AtomicBool,
+    mut progress: impl FnMut(u64, u64),
+) -> Result<u64, ExportError> {
+    let connection =
+        rusqlite::Connection::open_with_flags(&request.catalogue, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY)?;
+    let plan = plan(request, &connection)?;
+    if request.out.exists() && !request.force {
+        return Err(ExportError::Exists(request.out.clone()));
+    }
+    let total: i64 = connection.query_row(&plan.count_sql, [], |row| row.get(0))?;
+    let temporary = temporary_path(&request.out);
+    let written =
+        write_rows(request.format, &connection, &plan, &temporary, cancel, |done| progress(done, total as u64));
+    match written {
+        Ok(rows) => {
+            std::fs::rename(&temporary, &request.out)
+                .map_err(|e| ExportError::Write { path: request.out.clone(), message: e.to_string() })?;
+            Ok(rows)
+        }
+        Err(error) => {
+            let _ = std::fs::remove_file(&temporary);
+            Err(error)
+        }
+    }
+}
+
+fn write_rows(
+    format: Format,
+    connection: &rusqlite::Connection,
+    plan: &Plan,
+    path: &Path,
+    cancel: &AtomicBool,
+    mut progress: impl FnMut(u64),
+) -> Result<u64, ExportError> {
+    let write_error = |message: String| ExportError::Write { path: path.to_path_buf(), message };
+    let file = File::create(path).map_err(|e| write_error(e.to_string()))?;
+    let mut sink: Box<dyn Sink> = match format {
+        Format::Parquet => Box::new(ParquetSink::new(file, &plan.columns).map_err(write_error)?),
+        Format::Csv => Box::new(CsvSink::new(file, &plan.columns).map_err(write_error)?),
+    };
+    let mut statement = connection.prepare(&plan.sql)?;
+    let mut rows = statement.query([])?;
+    let mut done = 0_u64;
+    while let Some(row) = rows.next()? {
+        sink.push(row).map_err(write_error)?;
+        done += 1;
+        if done.is_multiple_of(BATCH_ROWS as u64) {
+            sink.flush_batch().map_err(write_error)?;
+            progress(done);
+            if cancel.load(Ordering::Relaxed) {
+                return Err(ExportError::Interrupted);
+            }
+        }
+    }
+    sink.finish().map_err(write_error)?;
+    progress(done);
+    Ok(done)
+}
+
+trait Sink {
+    fn push(&mut self, row: &rusqlite::Row<'_>) -> Result<(), String>;
+    fn flush_batch(&mut self) -> Result<(), String>;
+    fn finish(self: Box<Self>) -> Result<(), String>;
+}
+
+enum Builder {
+    Integer(Int64Builder),
+    Real(Float64Builder),
+    Text(StringBuilder),
+    Boolean(BooleanBuilder),
+    Timestamp(TimestampNanosecondBuilder),
+}
+
+struct ParquetSink {
+    writer: parquet::arrow::ArrowWriter<BufWriter<File>>,
+    schema: Arc<Schema>,
+    builders: Vec<Builder>,
+    kinds: Vec<ColumnType>,
+}
+
+fn arrow_type(kind: ColumnType) -> DataType {
+    match kind {
+        ColumnType::Integer => DataType::Int64,
+        ColumnType::Real => DataType::Float64,
+        ColumnType::Text => DataType::Utf8,
+        ColumnType::Boolean => DataType::Boolean,
+        ColumnType::Timestamp => DataType::Timestamp(TimeUnit::Nanosecond, Some("UTC".into())),
+    }
+}
+
+fn new_builder(kind: ColumnType) -> Builder {
+    match kind {
+        ColumnType::Integer => Builder::Integer(Int64Builder::with_capacity(BATCH_ROWS)),
+        ColumnType::Real => Builder::Real(Float64Builder::with_capacity(BATCH_ROWS)),
+        ColumnType::Text => Builder::Text(StringBuilder::with_capacity(BATCH_ROWS, BATCH_ROWS * 16)),
+        ColumnType::Boolean => Builder::Boolean(BooleanBuilder::with_capacity(BATCH_ROWS)),
+        ColumnType::Timestamp => {
+            Builder::Timestamp(TimestampNanosecondBuilder::with_capacity(BATCH_ROWS).with_timezone("UTC"))
+        }
+    }
+}
+
+/// An integer, real or NULL cell; anything else is a catalogue inconsistency.
+fn integer(value: ValueRef<'_>) -> Result<Option<i64>, String> {
+    match value {
+        ValueRef::Null => Ok(None),
+        ValueRef::Integer(v) => Ok(Some(v)),
+        other => Err(format!("expected an integer, found {:?}", other.data_type())),
+    }
+}
+
+fn real(value: ValueRef<'_>) -> Result<Option<f64>, String> {
+    match value {
+        ValueRef::Null => Ok(None),
+        ValueRef::Real(v) => Ok(Some(v)),
+        ValueRef::Integer(v) => Ok(Some(v as f64)),
+        other => Err(format!("expected a number, found {:?}", other.data_type())),
+    }
+}
+
+fn text(value: ValueRef<'_>) -> Result<Option<&str>, String> {
+    match value {
+        ValueRef::Null => Ok(None),
+        ValueRef::Text(bytes) => std::str::from_utf8(bytes).map(Some).map_err(|e| e.to_string()),
+        other => Err(format!("expected text, found {:?}", other.data_type())),
+    }
+}
+
+impl ParquetSink {
+    fn new(file: File, columns: &[(&'static str, ColumnType)]) -> Result<ParquetSink, String> {
+        let fields: Vec<Field> =
+            columns.iter().map(|(name, kind)| Field::new(*name, arrow_type(*kind), true)).collect();
+        let schema = Arc::new(Schema::new(fields));
+        let properties = parquet::file::properties::WriterProperties::builder()
+            .set_compression(parquet::basic::Compression::SNAPPY)
+            .set_max_row_group_row_count(Some(BATCH_ROWS * 2))
+            .build();
+        let writer = parquet::arrow::ArrowWriter::try_new(BufWriter::new(file), Arc::clone(&schema), Some(properties))
+            .map_err(|e| e.to_string())?;
+        Ok(ParquetSink {
+            writer,
+            schema,
+            builders: columns.iter().map(|(_, kind)| new_builder(*kind)).collect(),
+            kinds: columns.iter().map(|(_, kind)| *kind).collect(),
+        })
+    }
+}
+
+impl Sink for ParquetSink {
+    fn push(&mut self, row: &rusqlite::Row<'_>) -> Result<(), String> {
+        for (i, builder) in self.builders.iter_mut().enumerate() {
+            let value = row.get_ref(i).map_err(|e| e.to_string())?;
+            match builder {
+                Builder::Integer(b) => b.append_option(integer(value)?),
+                Builder::Real(b) => b.append_option(real(value)?),
+                Builder::Text(b) => b.append_option(text(value)?),
+                Builder::Boolean(b) => b.append_option(integer(value)?.map(|v| v != 0)),
+                Builder::Timestamp(b) => b.append_option(integer(value)?),
+            }
+        }
+        Ok(())
+    }
+
+    fn flush_batch(&mut self) -> Result<(), String> {
+        let arrays: Vec<ArrayRef> = self
+            .builders
+            .iter_mut()
+            .map(|builder| -> ArrayRef {
+                match builder {
+                    Builder::Integer(b) => Arc::new(b.finish()),
+                    Builder::Real(b) => Arc::new(b.finish()),
+                    Builder::Text(b) => Arc::new(b.finish()),
+                    Builder::Boolean(b) => Arc::new(b.finish()),
+                    Builder::Timestamp(b) => Arc::new(b.finish()),
+                }
+            })
+            .collect();
+        if arrays.first().is_none_or(|a| a.is_empty()) {
+            return Ok(());
+        }
+        let batch = RecordBatch::try_new(Arc::clone(&self.schema), arrays).map_err(|e| e.to_string())?;
+        self.writer.write(&batch).map_err(|e| e.to_string())
+    }
+
+    fn finish(mut self: Box<Self>) -> Result<(), String> {
+        self.flush_batch()?;
+        debug_assert_eq!(self.kinds.len(), self.builders.len());
+        let mut file = self.writer.into_inner().map_err(|e| e.to_string())?;
+        file.flush().map_err(|e| e.to_string())?;
+        file.get_ref().sync_all().map_err(|e| e.to_string())
+    }
+}
+
+struct CsvSink {
+    writer: csv::Writer<BufWriter<File>>,
+    kinds: Vec<ColumnType>,
+    record: Vec<String>,
+}
+
+impl CsvSink {
+    fn new(file: File, columns: &[(&'static str, ColumnType)]) -> Result<CsvSink, String> {
+        let mut writer = csv::Writer::from_writer(BufWriter::new(file));
+        writer.write_record(columns.iter().map(|(name, _)| *name)).map_err(|e| e.to_string())?;
+        Ok(CsvSink {
+            writer,
+            kinds: columns.iter().map(|(_, k)| *k).collect(),
+            record: vec![String::new(); columns.len()],
+        })
+    }
+}
+
+impl Sink for CsvSink {
+    fn push(&mut self, row: &rusqlite::Row<'_>) -> Result<(), String> {
+        for (i, kind) in self.kinds.iter().enumerate() {
+            let value = row.get_ref(i).map_err(|e| e.to_string())?;
+            let cell = &mut self.record[i];
+            cell.clear();
+            // NULL is an empty field; reals keep full precision (shortest round-trip form).
+            match kind {
+                ColumnType::Integer => {
+                    if let Some(v) = integer(value)? {
+                        *cell = v.to_string();
+                    }
+                }
+                ColumnType::Real => {
+                    if let Some(v) = real(value)? {
+                        *cell = v.to_string();
+                    }
+                }
+                ColumnType::Text => cell.push_str(text(value)?.unwrap_or("")),
+                ColumnType::Boolean => {
+                    if let Some(v) = integer(value)? {
+                        cell.push_str(if v != 0 { "true" } else { "false" });
+                    }
+                }
+                ColumnType::Timestamp => {
+                    if let Some(v) = integer(value)? {
+                        *cell = UtcNanos(v).to_string();
+                    }
+                }
+            }
+        }
+        self.writer.write_record(&self.record).map_err(|e| e.to_string())
+    }
+
+    fn flush_batch(&mut self) -> Result<(), String> {
+        Ok(())
+    }
+
+    fn finish(self: Box<Self>) -> Result<(), String> {
+        let buffered = self.writer.into_inner().map_err(|e| e.to_string())?;
+        let file = buffered.into_inner().map_err(|e| e.to_string())?;
+        file.sync_all().map_err(|e| e.to_string())
+    }
+}

@@ -1,0 +1,170 @@
+//! `drivemeta export`: typed Parquet and CSV read back by the Rust reader and by DuckDB, bad
+//! requests refused with nothing written, interrupted exports leaving no file.
+
+use std::process::Stdio;
+
+use arrow_array::Array;
+use arrow_array::cast::AsArray;
+use arrow_array::types::{Float64Type, Int64Type, TimestampNanosecondType};
+use arrow_schema::{DataType, TimeUnit};
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use rusqlite::types::Value;
+
+use crate::util::{TestCatalogue, assert_exit, fixture, stderr, stdout, synthetic_manifest};
+
+fn annotated_demo() -> TestCatalogue {
+    let catalogue = TestCatalogue::new();
+    let manifest = fixture("demo/manifest.csv");
+    let backfill = fixture("demo/backfill.jsonl");
+    assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap(), backfill.to_str().unwrap()]), 0);
+    assert_exit(&catalogue.run(&["run"]), 0);
+    catalogue
+}
+
+#[test]
+fn parquet_has_proper_types_and_the_same_values() {
+    let catalogue = annotated_demo();
+    let out = catalogue.dir.path().join("labels.parquet");
+    let output = catalogue.run(&["export", "--format", "parquet", "--out", out.to_str().unwrap()]);
+    assert_exit(&output, 0);
+    assert!(stdout(&output).contains("wrote 70 rows"), "{}", stdout(&output));
+
+    let reader = ParquetRecordBatchReaderBuilder::try_new(std::fs::File::open(&out).unwrap()).unwrap();
+    let schema = reader.schema().clone();
+    let expect_type = |name: &str, data_type: DataType| {
+        assert_eq!(schema.field_with_name(name).unwrap().data_type(), &data_type, "{name}");
+    };
+    expect_type("frame_id", DataType::Int64);
+    expect_type("time_utc", DataType::Timestamp(TimeUnit::Nanosecond, Some("UTC".into())));
+    expect_type("sun_in_fov", DataType::Boolean);
+    expect_type("sun_altitude_deg", DataType::Float64);
+    expect_type("trip_id", DataType::Utf8);
+    expect_type("lidar_points", DataType::Int64);
+    assert_eq!(schema.fields().len(), 29);
+    let batches: Vec<_> = reader.build().unwrap().map(Result::unwrap).collect();
+    let rows: usize = batches.iter().map(|b| b.num_rows()).sum();
+    assert_eq!(rows, 70);
+
+    let expected = catalogue.query(
+        "SELECT l.frame_id, f.time_ns, l.sun_altitude_deg, l.sun_in_fov FROM labels l JOIN frames f USING (frame_id)
+         ORDER BY frame_id",
+    );
+    let batch = &batches[0];
+    let ids = batch.column_by_name("frame_id").unwrap().as_primitive::<Int64Type>();
+    let times = batch.column_by_name("time_utc").unwrap().as_primitive::<TimestampNanosecondType>();
+    let altitude = batch.column_by_name("sun_altitude_deg").unwrap().as_primitive::<Float64Type>();
+    let in_fov = batch.column_by_name("sun_in_fov").unwrap().as_boolean();
+    for (i, row) in expected.iter().enumerate().take(batch.num_rows()) {
+        assert_eq!(Value::Integer(ids.value(i)), row[0]);
+        assert_eq!(Value::Integer(times.value(i)), row[1]);
+        assert_eq!(Value::Real(altitude.value(i)), row[2]);
+        match &row[3] {
+            Value::Null => assert!(in_fov.is_null(i)),
+            Value::Integer(v) => assert_eq!(in_fov.value(i), *v != 0),
+            other => panic!("{other:?}"),
+        }
+    }
+    // Stage columns not computed yet are nulls, not zeros.
+    let weather = batch.column_by_name("temperature_c").unwrap();
+    assert_eq!(weather.null_count(), batch.num_rows());
+
+    // The same file through DuckDB (PyPI), as an analyst would read it.
+    let script = format!(
+        "import duckdb\nprint(duckdb.sql(\"SELECT typeof(time_utc), typeof(sun_in_fov), count(*), count(temperature_c), \
+         CAST(min(time_utc) AS VARCHAR) FROM '{}' GROUP BY ALL\").fetchall())",
+        out.display()
+    );
+    match std::process::Command::new("python3").args(["-c", &script]).output() {
+        Ok(result) if result.status.success() => {
+            let text = String::from_utf8_lossy(&result.stdout);
+            assert!(text.contains("'TIMESTAMP WITH TIME ZONE'") || text.contains("'TIMESTAMPTZ_NS'"), "{text}");
+            assert!(text.contains("'BOOLEAN', 70, 0, '2017-02-14 22:40:00+00'"), "{text}");
+        }
+        other if std::env::var_os("CI").is_some() => panic!("DuckDB check needs `pip install duckdb`: {other:?}"),
+        _ => eprintln!("skipping the DuckDB read-back: `pip install duckdb` to run it (CI does)"),
+    }
+}
+
+#[test]
+fn csv_with_a_filter_and_chosen_columns() {
+    let catalogue = annotated_demo();
+    let out = catalogue.dir.path().join("images.csv");
+    let output = catalogue.run(&[
+        "export",
+        "--format",
+        "csv",
+        "--out",
+        out.to_str().unwrap(),
+        "--where",
+        "kind = 'image' AND trip_id LIKE '2017-06%'",
+        "--columns",
+        "frame_id,time_utc,sun_in_fov,heading_deg,temperature_c",
+    ]);
+    assert_exit(&output, 0);
+    let text = std::fs::read_to_string(&out).unwrap();
+    let lines: Vec<&str> = text.lines().collect();
+    assert_eq!(lines[0], "frame_id,time_utc,sun_in_fov,heading_deg,temperature_c");
+    assert_eq!(lines.len(), 16);
+    assert_eq!(lines[1], "1,2017-06-21T10:00:00.000000000Z,true,60,");
+}
+
+#[test]
+fn bad_requests_write_nothing() {
+    let catalogue = annotated_demo();
+    let out = catalogue.dir.path().join("out.csv");
+    let path = out.to_str().unwrap();
+    let output = catalogue.run(&["export", "--format", "csv", "--out", path, "--columns", "frame_id,sun_angle"]);
+    assert_exit(&output, 1);
+    assert!(
+        stderr(&output).contains("unknown column(s) sun_angle; labels has: frame_id, trip_id"),
+        "{}",
+        stderr(&output)
+    );
+    let output = catalogue.run(&["export", "--format", "csv", "--out", path, "--where", "sun_altitude_deg < < 3"]);
+    assert_exit(&output, 1);
+    assert!(stderr(&output).contains("invalid --where expression: near \"<\": syntax error"), "{}", stderr(&output));
+    // A second statement cannot sneak in, and the catalogue is read-only anyway.
+    let output = catalogue.run(&["export", "--format", "csv", "--out", path, "--where", "1); DROP TABLE frames; --"]);
+    assert_exit(&output, 1);
+    assert_eq!(catalogue.count("SELECT count(*) FROM frames"), 70);
+    assert!(!out.exists());
+
+    std::fs::write(&out, "keep me").unwrap();
+    let output = catalogue.run(&["export", "--format", "csv", "--out", path]);
+    assert_exit(&output, 1);
+    assert!(stderr(&output).contains("exists; pass --force to replace it"), "{}", stderr(&output));
+    assert_eq!(std::fs::read_to_string(&out).unwrap(), "keep me");
+    assert_exit(&catalogue.run(&["export", "--format", "csv", "--out", path, "--force"]), 0);
+    assert!(std::fs::read_to_string(&out).unwrap().starts_with("frame_id,trip_id"));
+}
+
+#[test]
+fn an_interrupted_export_leaves_no_file() {
+    let catalogue = TestCatalogue::new();
+    let manifest = catalogue.write("big.csv", &synthetic_manifest(300_000, 4));
+    assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap()]), 0);
+    let out = catalogue.dir.path().join("big.csv.out");
+    let child = catalogue
+        .command(&["export", "--format", "csv", "--out", out.to_str().unwrap()])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let partial = catalogue.dir.path().join(format!(".big.csv.out.partial-{}", child.id()));
+    let started = std::time::Instant::now();
+    while !partial.exists() {
+        assert!(started.elapsed().as_secs() < 30, "export never started writing");
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    std::process::Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap();
+    let output = child.wait_with_output().unwrap();
+    if output.status.code() == Some(0) {
+        // It finished before the signal arrived: then the file is complete.
+        eprintln!("export finished before the interrupt");
+        assert_eq!(std::fs::read_to_string(&out).unwrap().lines().count(), 300_001);
+        return;
+    }
+    assert_exit(&output, 130);
+    assert!(stderr(&output).contains("export interrupted; nothing was written under the final name"));
+    assert!(!out.exists() && !partial.exists());
+}
