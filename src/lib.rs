@@ -18,6 +18,7 @@
 //! | [`timescale`] | UTC nanoseconds, RFC 3339, GPS time, TT/UT1 |
 //! | [`frame`] | what a frame is |
 //! | [`export`] | labels to Parquet / CSV, streamed and atomic |
+//! | [`report`] | the HTML report of SVG pictures |
 //! | [`config`] | the TOML configuration file |
 //! | [`progress`] | progress bars or periodic log lines |
 
@@ -32,6 +33,7 @@ pub mod manifest;
 pub mod npz;
 pub mod progress;
 pub mod projection;
+pub mod report;
 pub mod runner;
 pub mod solar;
 pub mod stage;

@@ -3,6 +3,7 @@
 
 mod export;
 mod ingest;
+mod report;
 mod run;
 mod status;
 
@@ -57,6 +58,8 @@ pub enum Command {
     Status(status::StatusArgs),
     /// Write labels rows to a Parquet or CSV file.
     Export(export::ExportArgs),
+    /// Write an HTML page of pictures of the labels (distributions, coverage, map).
+    Report(report::ReportArgs),
 }
 
 /// Parses the command line, runs the command, returns the process exit code.
@@ -76,6 +79,7 @@ pub fn main() -> ExitCode {
             Command::Run(args) => run::execute(&cli, args).await,
             Command::Status(args) => status::execute(&cli, args).await,
             Command::Export(args) => export::execute(&cli, args).await,
+            Command::Report(args) => report::execute(&cli, args).await,
         };
         result.unwrap_or_else(|error| {
             eprintln!("drivemeta: error: {error:#}");

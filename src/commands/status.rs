@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use super::{Cli, exit};
-use crate::catalogue::{Catalogue, RunLock, Selection};
+use crate::catalogue::{Catalogue, RunLock, Selection, StageStatus};
 use crate::config::Config;
 use crate::stage::{STAGE_NAMES, registry};
 
@@ -21,28 +21,9 @@ pub struct StatusArgs {
 
 pub async fn execute(cli: &Cli, args: &StatusArgs) -> anyhow::Result<u8> {
     let config = Config::load_or_default(args.config.as_deref())?;
-    let names: Vec<String> = STAGE_NAMES.iter().map(|s| s.to_string()).collect();
-    let stages = registry(&names, &config)?;
     let catalogue = Catalogue::open(&cli.catalogue).await?;
     let mut status = catalogue.overview().await?;
-    for stage in &stages {
-        let config_id = if args.config.is_some() {
-            catalogue.find_stage_config(stage.name(), stage.version(), &stage.params().to_string()).await?
-        } else {
-            catalogue.latest_stage_config(stage.name(), stage.version()).await?
-        };
-        let selection = Selection {
-            stage: stage.name(),
-            table: stage.table(),
-            config_id,
-            kinds: stage.kinds(),
-            with_path: stage.reads_files(),
-            trip_keys: Vec::new(),
-            retry_failed: false,
-            max_attempts: config.run.max_attempts,
-        };
-        status.stages.push(catalogue.stage_status(&selection).await?);
-    }
+    status.stages = stage_statuses(&catalogue, &config, args.config.is_some()).await?;
     let active_run = RunLock::holder(&cli.catalogue);
 
     if args.json {
@@ -96,4 +77,34 @@ pub async fn execute(cli: &Cli, args: &StatusArgs) -> anyhow::Result<u8> {
         }
     }
     Ok(exit::OK)
+}
+
+/// Every stage's counts. With `explicit_config`, rows are judged against `config`; without,
+/// against the configuration of the latest run at this version.
+pub(super) async fn stage_statuses(
+    catalogue: &Catalogue,
+    config: &Config,
+    explicit_config: bool,
+) -> anyhow::Result<Vec<StageStatus>> {
+    let names: Vec<String> = STAGE_NAMES.iter().map(|s| s.to_string()).collect();
+    let mut statuses = Vec::new();
+    for stage in registry(&names, config)? {
+        let config_id = if explicit_config {
+            catalogue.find_stage_config(stage.name(), stage.version(), &stage.params().to_string()).await?
+        } else {
+            catalogue.latest_stage_config(stage.name(), stage.version()).await?
+        };
+        let selection = Selection {
+            stage: stage.name(),
+            table: stage.table(),
+            config_id,
+            kinds: stage.kinds(),
+            with_path: stage.reads_files(),
+            trip_keys: Vec::new(),
+            retry_failed: false,
+            max_attempts: config.run.max_attempts,
+        };
+        statuses.push(catalogue.stage_status(&selection).await?);
+    }
+    Ok(statuses)
 }

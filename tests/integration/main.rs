@@ -4,6 +4,7 @@ mod adapters;
 mod cli;
 mod crash;
 mod export;
+mod report;
 mod sun_oracle;
 mod util;
 mod utm_oracle;

@@ -1,0 +1,44 @@
+//! `drivemeta report`: an HTML page of pictures of the labels.
+
+use std::path::PathBuf;
+
+use super::status::stage_statuses;
+use super::{Cli, exit};
+use crate::catalogue::Catalogue;
+use crate::config::Config;
+use crate::report::{ReportRequest, build};
+use crate::stage::STAGE_NAMES;
+
+#[derive(Debug, clap::Args)]
+pub struct ReportArgs {
+    /// The folder to write index.html and its pictures into (created if missing).
+    #[arg(long)]
+    pub out: PathBuf,
+
+    /// Only these trips (repeatable; default all).
+    #[arg(long = "trip", value_name = "ID")]
+    pub trips: Vec<String>,
+
+    /// The configuration runs use (decides which rows count as done); see `status --config`.
+    #[arg(long, env = "DRIVEMETA_CONFIG")]
+    pub config: Option<PathBuf>,
+}
+
+pub async fn execute(cli: &Cli, args: &ReportArgs) -> anyhow::Result<u8> {
+    anyhow::ensure!(cli.catalogue.exists(), "no catalogue at {}; pass --catalogue", cli.catalogue.display());
+    let config = Config::load_or_default(args.config.as_deref())?;
+    let catalogue = Catalogue::open(&cli.catalogue).await?;
+    catalogue.trip_keys(&args.trips).await?;
+    let stages = stage_statuses(&catalogue, &config, args.config.is_some()).await?;
+    catalogue.close().await;
+    let request = ReportRequest {
+        catalogue: cli.catalogue.clone(),
+        out: args.out.clone(),
+        trips: args.trips.clone(),
+        stages,
+        known_stages: STAGE_NAMES.iter().map(|s| s.to_string()).collect(),
+    };
+    let summary = tokio::task::spawn_blocking(move || build(&request)).await??;
+    println!("wrote {} ({} pictures over {} frames)", summary.index.display(), summary.panels, summary.frames);
+    Ok(exit::OK)
+}
