@@ -327,7 +327,7 @@ fn write(request: &ReportRequest, acc: &Accumulator) -> anyhow::Result<ReportSum
 
     // Where weather values came from.
     let mut sources: Vec<(String, u64)> = acc.weather_sources.iter().map(|(s, n)| (s.clone(), *n)).collect();
-    sources.sort_by(|a, b| b.1.cmp(&a.1));
+    sources.sort_by_key(|source| std::cmp::Reverse(source.1));
     let sources_svg = if sources.is_empty() {
         svg::empty("Weather sources", &why_empty("weather"))
     } else {
