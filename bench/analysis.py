@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
-"""Export benchmark: `drivemeta export` of every labels row of an annotated catalogue to
-Parquet and to CSV, with rows/s and peak RSS.
+"""Analysis benchmark: `drivemeta export` of every labels row of an annotated catalogue to
+Parquet and to CSV, and `drivemeta report` over it, with rows/s and peak RSS.
 
-    cargo build --release && python3 bench/export.py [--frames 1000000]
+    cargo build --release && python3 bench/analysis.py [--frames 1000000]
 Reuses bench/out/catalogue-N.sqlite from bench/foundation.py when present (sun stage done),
 else builds it (gen_manifest.py, ingest, run --stages sun).
 """
@@ -34,15 +34,17 @@ def main():
                             "--out", manifest], check=True, stdout=subprocess.DEVNULL)
         measured(base + ["ingest", manifest])
     measured(base + ["run", "--stages", "sun"])  # no-op when already annotated
-    lines = ["| format | rows | wall | rows/s | peak RSS | file size |", "|---|---:|---:|---:|---:|---:|"]
+    lines = ["| step | rows | wall | rows/s | peak RSS | file size |", "|---|---:|---:|---:|---:|---:|"]
     for fmt in ("parquet", "csv"):
         out = os.path.join(args.out, f"labels-{args.frames}.{fmt}")
         wall, rss = measured(base + ["export", "--format", fmt, "--out", out, "--force"])
         size = os.path.getsize(out) / 2**20
         lines.append(f"| {fmt} | {args.frames:,} | {wall:.2f} s | {args.frames / wall:,.0f} | {rss:.0f} MiB | {size:.0f} MiB |")
+    wall, rss = measured(base + ["report", "--out", os.path.join(args.out, f"report-{args.frames}")])
+    lines.append(f"| report (17 pictures) | {args.frames:,} | {wall:.2f} s | {args.frames / wall:,.0f} | {rss:.0f} MiB | - |")
     report = "\n".join(lines)
     print(report)
-    with open(os.path.join(args.out, "export.md"), "w") as f:
+    with open(os.path.join(args.out, "analysis.md"), "w") as f:
         f.write(report + "\n")
 
 
