@@ -67,43 +67,36 @@ pub fn read_folder(source: Source, folder: &Path, options: &AdapterOptions) -> R
     }
 }
 
-/// Interpolates a heading (degrees, any wrap) at `time` from samples sorted by time, along
-/// the shorter arc. `None` outside the samples' span (with `slack` seconds of tolerance).
-pub(crate) fn heading_at(times: &[f64], headings: &[f64], time: f64, slack: f64) -> Option<f64> {
+/// Where `time` falls among sorted sample `times`: the two samples around it and the weight
+/// of the second. `None` outside the samples' span with `slack` seconds of tolerance; beyond
+/// either end (within the slack) the end sample is used.
+fn bracket(times: &[f64], time: f64, slack: f64) -> Option<(usize, usize, f64)> {
     let (&first, &last) = (times.first()?, times.last()?);
     if time < first - slack || time > last + slack {
         return None;
     }
     let i = times.partition_point(|&t| t <= time);
     if i == 0 {
-        return Some(headings[0].rem_euclid(360.0));
+        return Some((0, 0, 0.0));
     }
     if i == times.len() {
-        return Some(headings[i - 1].rem_euclid(360.0));
+        return Some((i - 1, i - 1, 0.0));
     }
     let (t0, t1) = (times[i - 1], times[i]);
-    let (h0, h1) = (headings[i - 1], headings[i]);
-    let delta = (h1 - h0 + 540.0).rem_euclid(360.0) - 180.0;
-    let weight = if t1 > t0 { (time - t0) / (t1 - t0) } else { 0.0 };
-    Some((h0 + weight * delta).rem_euclid(360.0))
+    Some((i - 1, i, if t1 > t0 { (time - t0) / (t1 - t0) } else { 0.0 }))
 }
 
-/// Linear interpolation of `values` at `time`; `None` outside the span (with `slack`).
+/// Interpolates a heading (degrees, any wrap) at `time` along the shorter arc.
+pub(crate) fn heading_at(times: &[f64], headings: &[f64], time: f64, slack: f64) -> Option<f64> {
+    let (i0, i1, weight) = bracket(times, time, slack)?;
+    let delta = (headings[i1] - headings[i0] + 540.0).rem_euclid(360.0) - 180.0;
+    Some((headings[i0] + weight * delta).rem_euclid(360.0))
+}
+
+/// Linear interpolation of `values` at `time`.
 pub(crate) fn interpolate(times: &[f64], values: &[f64], time: f64, slack: f64) -> Option<f64> {
-    let (&first, &last) = (times.first()?, times.last()?);
-    if time < first - slack || time > last + slack {
-        return None;
-    }
-    let i = times.partition_point(|&t| t <= time);
-    if i == 0 {
-        return Some(values[0]);
-    }
-    if i == times.len() {
-        return Some(values[i - 1]);
-    }
-    let (t0, t1) = (times[i - 1], times[i]);
-    let weight = if t1 > t0 { (time - t0) / (t1 - t0) } else { 0.0 };
-    Some(values[i - 1] + weight * (values[i] - values[i - 1]))
+    let (i0, i1, weight) = bracket(times, time, slack)?;
+    Some(values[i0] + weight * (values[i1] - values[i0]))
 }
 
 #[cfg(test)]

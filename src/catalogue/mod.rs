@@ -158,6 +158,15 @@ impl Catalogue {
         Ok(())
     }
 
+    /// Records that a command ended with an error, and passes the error on.
+    pub async fn fail_run(&self, run_id: i64, error: anyhow::Error) -> anyhow::Error {
+        let details = serde_json::json!({ "error": format!("{error:#}") });
+        match self.finish_run(run_id, "failed", &details).await {
+            Ok(()) => error,
+            Err(recording) => error.context(format!("(and recording the failure failed: {recording})")),
+        }
+    }
+
     /// Marks `run` commands still recorded as running as abandoned. Only call while holding
     /// the run lock: then none of them can be alive.
     pub async fn mark_abandoned_runs(&self, except_run_id: i64) -> Result<u64, CatalogueError> {

@@ -56,10 +56,7 @@ pub async fn execute(cli: &Cli, args: &IngestArgs) -> anyhow::Result<u8> {
     let result = ingest_files(&catalogue, run_id, &args.files, &options, &progress(cli, 10.0), &shutdown).await;
     let summary = match result {
         Ok(summary) => summary,
-        Err(error) => {
-            catalogue.finish_run(run_id, "failed", &serde_json::json!({ "error": format!("{error:#}") })).await?;
-            return Err(error);
-        }
+        Err(error) => return Err(catalogue.fail_run(run_id, error).await),
     };
 
     for file in &summary.files {

@@ -87,10 +87,7 @@ pub async fn execute(cli: &Cli, args: &RunArgs) -> anyhow::Result<u8> {
     let result = run_stages(&catalogue, run_id, &options, &progress(cli, config.run.log_interval_s), &shutdown).await;
     let summary = match result {
         Ok(summary) => summary,
-        Err(error) => {
-            catalogue.finish_run(run_id, "failed", &serde_json::json!({ "error": format!("{error:#}") })).await?;
-            return Err(error);
-        }
+        Err(error) => return Err(catalogue.fail_run(run_id, error).await),
     };
 
     for stage in &summary.stages {

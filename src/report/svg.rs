@@ -72,6 +72,24 @@ fn format_number(value: f64) -> String {
     }
 }
 
+/// The x label under the plot and the y label rotated along its left side.
+fn axis_labels(svg: &mut String, (x0, y0, w, h): (f64, f64, f64, f64), x_label: &str, y_label: &str) {
+    let _ = write!(
+        svg,
+        r#"<text x="{}" y="{}" text-anchor="middle">{}</text>"#,
+        x0 + w / 2.0,
+        HEIGHT - 8.0,
+        escape(x_label)
+    );
+    let _ = write!(
+        svg,
+        r#"<text x="14" y="{}" text-anchor="middle" transform="rotate(-90 14 {})">{}</text>"#,
+        y0 + h / 2.0,
+        y0 + h / 2.0,
+        escape(y_label)
+    );
+}
+
 /// Axes with `ticks` horizontal grid lines up to `y_max`; returns the plot rectangle.
 fn axes(svg: &mut String, y_max: f64, y_label: &str, x_label: &str) -> (f64, f64, f64, f64) {
     let (x0, y0, w, h) = (LEFT, TOP, WIDTH - LEFT - RIGHT, HEIGHT - TOP - BOTTOM);
@@ -87,20 +105,7 @@ fn axes(svg: &mut String, y_max: f64, y_label: &str, x_label: &str) -> (f64, f64
         );
     }
     let _ = write!(svg, r##"<line x1="{x0}" y1="{}" x2="{}" y2="{}" stroke="#333333"/>"##, y0 + h, x0 + w, y0 + h);
-    let _ = write!(
-        svg,
-        r#"<text x="{}" y="{}" text-anchor="middle">{}</text>"#,
-        x0 + w / 2.0,
-        HEIGHT - 8.0,
-        escape(x_label)
-    );
-    let _ = write!(
-        svg,
-        r#"<text x="14" y="{}" text-anchor="middle" transform="rotate(-90 14 {})">{}</text>"#,
-        y0 + h / 2.0,
-        y0 + h / 2.0,
-        escape(y_label)
-    );
+    axis_labels(svg, (x0, y0, w, h), x_label, y_label);
     (x0, y0, w, h)
 }
 
@@ -252,20 +257,7 @@ pub fn lines(
             sy(0.0)
         );
     }
-    let _ = write!(
-        svg,
-        r#"<text x="{}" y="{}" text-anchor="middle">{}</text>"#,
-        x0 + w / 2.0,
-        HEIGHT - 8.0,
-        escape(x_label)
-    );
-    let _ = write!(
-        svg,
-        r#"<text x="14" y="{}" text-anchor="middle" transform="rotate(-90 14 {})">{}</text>"#,
-        y0 + h / 2.0,
-        y0 + h / 2.0,
-        escape(y_label)
-    );
+    axis_labels(&mut svg, (x0, y0, w, h), x_label, y_label);
     for (i, (name, points)) in series.iter().enumerate() {
         let colour = PALETTE[i % PALETTE.len()];
         let path: Vec<String> = points.iter().map(|(x, y)| format!("{:.1},{:.1}", sx(*x), sy(*y))).collect();
