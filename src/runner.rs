@@ -174,11 +174,12 @@ async fn run_stage(
             };
             let stage = Arc::clone(&stage);
             let results = results.clone();
-            let stop = stop.clone();
+            let task_stop = stop.clone();
             let stop_reason = Arc::clone(&stop_reason);
             let options = options.clone();
             tasks.spawn(async move {
                 let _permit = permit;
+                let stop = task_stop;
                 match process_batch(stage.as_ref(), batch, &options, &stop).await {
                     Ok(Some(result)) => {
                         // The writer only goes away on error, which has cancelled `stop`.
@@ -193,7 +194,12 @@ async fn run_stage(
                 }
             });
             // Reap finished tasks as we go so the set stays small.
-            while tasks.try_join_next().is_some() {}
+            while let Some(joined) = tasks.try_join_next() {
+                if let Err(error) = joined {
+                    stop.cancel();
+                    tracing::error!("a batch task failed: {error}");
+                }
+            }
         }
         Ok(())
     }
