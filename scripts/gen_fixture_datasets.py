@@ -135,7 +135,8 @@ def write_log(root, log_id, start_gps, cameras, camera_frames, lidar_frames, inv
 
 
 def write_broken_logs(root, good_log):
-    """Incomplete and corrupt copies of a log, for the error-path tests."""
+    """Incomplete and corrupt copies of a log, for the error-path tests (folders that are not
+    logs at all are tested with fixtures/demo: git keeps no empty folders)."""
     shutil.rmtree(root, ignore_errors=True)
     os.makedirs(root)
     cam = "hdcam_12_middle_front_roof_wide"
@@ -163,8 +164,6 @@ def write_broken_logs(root, good_log):
     for name in index.dtype.names:
         bad[name] = index[name].astype(str) if name == "img_time" else index[name]
     np.savez_compressed(path, index=bad)
-    # Not a log at all.
-    os.makedirs(os.path.join(root, "empty-folder"))
 
 
 def write_kitti(root, shared):

@@ -97,7 +97,7 @@ fn broken_pit30m_logs_give_clear_errors() {
         ("missing-index", "hdcam_12_middle_front_roof_wide: no index/index_v02.npz"),
         ("truncated-index", "not a readable .npz (zip) archive"),
         ("wrong-dtype", "field 'img_time' has dtype <U32, expected a number"),
-        ("empty-folder", "not a Pit30M log (no cameras/hdcam_*/ or lidars/hdl64e_12_middle_front_roof/ folder)"),
+        ("../demo", "not a Pit30M log (no cameras/hdcam_*/ or lidars/hdl64e_12_middle_front_roof/ folder)"),
     ];
     for (folder, message) in cases {
         let catalogue = TestCatalogue::new();
@@ -105,7 +105,7 @@ fn broken_pit30m_logs_give_clear_errors() {
         assert_exit(&output, 1);
         assert!(stdout(&output).contains(message), "{folder}: missing {message:?} in\n{}", stdout(&output));
         // The sensors that could be read are still registered.
-        if folder != "empty-folder" {
+        if folder != "../demo" {
             assert!(catalogue.count("SELECT count(*) FROM frames") >= 38, "{folder}");
         }
     }
