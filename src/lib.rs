@@ -16,6 +16,7 @@
 //! | [`solar`] | pure solar geometry: SPA, refraction, camera angles |
 //! | [`projection`] | pure UTM <-> WGS84 (Krüger series) |
 //! | [`timescale`] | UTC nanoseconds, RFC 3339, GPS time, TT/UT1 |
+//! | [`weather`] | weather parsers (Open-Meteo, ISD, Dark Sky), UV estimate, hourly attachment |
 //! | [`frame`] | what a frame is |
 //! | [`export`] | labels to Parquet / CSV, streamed and atomic |
 //! | [`report`] | the HTML report of SVG pictures |
@@ -38,3 +39,4 @@ pub mod runner;
 pub mod solar;
 pub mod stage;
 pub mod timescale;
+pub mod weather;

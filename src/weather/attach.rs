@@ -1,0 +1,108 @@
+//! Attaching hourly values to a frame's time, in UTC throughout (no time zones, so no DST).
+//!
+//! - Instantaneous fields (temperature, humidity, cloud cover, wind, visibility from
+//!   gridded models) are interpolated linearly between the hours around the reading.
+//! - Accumulations over the preceding hour (Open-Meteo's `precipitation` at hour H covers
+//!   H-1h..H) come from the first hour stamp at or after the reading, not interpolated.
+//! - Step-like observations (an ISD report's visibility) hold from the last report at or
+//!   before the reading, up to a maximum age.
+
+/// Values of one field at whole UTC hours (`hours[i]` Unix seconds, ascending).
+#[derive(Debug, Clone, Copy)]
+pub struct Hourly<'a> {
+    pub hours: &'a [i64],
+    pub values: &'a [Option<f64>],
+}
+
+/// Linear interpolation at `time` (Unix seconds) between the hours around it; `None` when
+/// either neighbour is missing or `time` lies outside the series.
+pub fn instantaneous(series: Hourly<'_>, time: f64) -> Option<f64> {
+    let i = series.hours.partition_point(|&h| (h as f64) <= time);
+    if i == 0 {
+        return None;
+    }
+    let (h0, v0) = (series.hours[i - 1] as f64, series.values[i - 1]?);
+    if h0 == time {
+        return Some(v0);
+    }
+    let (h1, v1) = (*series.hours.get(i)? as f64, series.values[i]?);
+    if h1 - h0 > 3600.0 {
+        return None; // a gap: do not bridge missing hours
+    }
+    Some(v0 + (v1 - v0) * (time - h0) / (h1 - h0))
+}
+
+/// The accumulation over the hour that contains `time`: the value stamped at the end of it.
+pub fn preceding_hour_accumulation(series: Hourly<'_>, time: f64) -> Option<f64> {
+    let end = (time / 3600.0).ceil() as i64 * 3600;
+    let i = series.hours.binary_search(&end).ok()?;
+    series.values[i]
+}
+
+/// The last observation at or before `time` (observation times need not be on the hour),
+/// if it is at most `max_age_s` old.
+pub fn last_observation(times: &[i64], values: &[Option<f64>], time: f64, max_age_s: f64) -> Option<f64> {
+    let i = times.partition_point(|&t| (t as f64) <= time);
+    (0..i).rev().find_map(|j| {
+        let age = time - times[j] as f64;
+        if age > max_age_s {
+            return Some(None);
+        }
+        values[j].map(Some)
+    })?
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MIDNIGHT: i64 = 1_483_228_800; // 2017-01-01T00:00:00Z
+
+    #[test]
+    fn interpolates_across_a_day_boundary_in_utc() {
+        let hours = [MIDNIGHT - 3600, MIDNIGHT, MIDNIGHT + 3600];
+        let values = [Some(-1.0), Some(1.0), Some(3.0)];
+        let series = Hourly { hours: &hours, values: &values };
+        // 23:30 on 31 December is halfway between 23:00 and 00:00.
+        assert_eq!(instantaneous(series, (MIDNIGHT - 1800) as f64), Some(0.0));
+        assert_eq!(instantaneous(series, MIDNIGHT as f64), Some(1.0));
+        assert_eq!(instantaneous(series, (MIDNIGHT + 900) as f64), Some(1.5));
+        assert_eq!(instantaneous(series, (MIDNIGHT + 3600) as f64), Some(3.0));
+        assert_eq!(instantaneous(series, (MIDNIGHT + 3601) as f64), None);
+        assert_eq!(instantaneous(series, (MIDNIGHT - 7200) as f64), None);
+    }
+
+    #[test]
+    fn missing_neighbours_and_gaps_give_none() {
+        let hours = [MIDNIGHT, MIDNIGHT + 3600, MIDNIGHT + 3 * 3600];
+        let values = [Some(1.0), None, Some(5.0)];
+        let series = Hourly { hours: &hours, values: &values };
+        assert_eq!(instantaneous(series, (MIDNIGHT + 60) as f64), None);
+        assert_eq!(instantaneous(series, (MIDNIGHT + 2 * 3600) as f64), None);
+    }
+
+    #[test]
+    fn accumulation_comes_from_the_hour_ending_after_the_reading() {
+        let hours = [MIDNIGHT, MIDNIGHT + 3600, MIDNIGHT + 7200];
+        let values = [Some(0.0), Some(1.2), Some(0.4)];
+        let series = Hourly { hours: &hours, values: &values };
+        // 00:10 falls in 00:00-01:00, reported at 01:00.
+        assert_eq!(preceding_hour_accumulation(series, (MIDNIGHT + 600) as f64), Some(1.2));
+        // Exactly on the hour belongs to the hour that just ended.
+        assert_eq!(preceding_hour_accumulation(series, (MIDNIGHT + 3600) as f64), Some(1.2));
+        assert_eq!(preceding_hour_accumulation(series, (MIDNIGHT + 3601) as f64), Some(0.4));
+        assert_eq!(preceding_hour_accumulation(series, (MIDNIGHT + 7201) as f64), None);
+    }
+
+    #[test]
+    fn observations_hold_until_too_old() {
+        let times = [MIDNIGHT + 51 * 60, MIDNIGHT + 3600 + 51 * 60];
+        let values = [Some(16.1), None];
+        let at = |minutes: i64| last_observation(&times, &values, (MIDNIGHT + minutes * 60) as f64, 5400.0);
+        assert_eq!(at(50), None, "before the first report");
+        assert_eq!(at(52), Some(16.1));
+        // The later report lacks visibility: the earlier one still holds while young enough.
+        assert_eq!(at(120), Some(16.1));
+        assert_eq!(at(51 + 91), None, "older than 90 minutes");
+    }
+}
