@@ -55,3 +55,16 @@ SELECT CAST(strftime('%H', unix_time, 'unixepoch') AS INTEGER) AS hour_utc,
 FROM labels
 GROUP BY hour_utc
 ORDER BY hour_utc;
+
+-- name: custom_occlusion_group
+-- Recompute an occlusion share with your own class group from the per-class pixel fractions
+-- the image stage stores (no model run): here vehicles only, leaving people out. Change the
+-- IN list to any class names of your model's card.
+SELECT l.frame_id, l.trip_id, l.time_utc,
+       round(100 * coalesce((SELECT sum(c.value) FROM json_each(i.class_fractions) c
+                             WHERE c.key IN ('car', 'truck', 'bus', 'train', 'motorcycle', 'bicycle')), 0), 3)
+           AS vehicle_occlusion_pct,
+       l.image_occlusion_pct
+FROM labels l
+JOIN image i ON i.frame_id = l.frame_id
+ORDER BY l.frame_id;

@@ -30,7 +30,7 @@ fn every_recipe_runs_and_gives_the_known_answers() {
     assert_exit(&catalogue.run(&["run"]), 0);
 
     let recipes = recipes();
-    assert_eq!(recipes.len(), 6, "{:?}", recipes.iter().map(|r| &r.0).collect::<Vec<_>>());
+    assert_eq!(recipes.len(), 7, "{:?}", recipes.iter().map(|r| &r.0).collect::<Vec<_>>());
     let run = |name: &str| -> Vec<Vec<Value>> {
         let (_, sql) = recipes.iter().find(|(n, _)| n == name).unwrap_or_else(|| panic!("no recipe {name}"));
         catalogue.query(sql)
@@ -64,8 +64,41 @@ fn every_recipe_runs_and_gives_the_known_answers() {
             (Value::Integer(22), Value::Integer(10))
         ]
     );
-    // Weather and image recipes run; they have no rows until those stages fill their columns.
+    // Weather recipes run; they have no rows until the weather stage fills its columns.
     assert!(run("rainy_night_frames").is_empty());
     assert_eq!(run("rainy_night_share"), vec![vec![Value::Integer(0), Value::Null]]);
     assert!(run("heavy_occlusion_by_hour").is_empty());
+
+    // Image stage rows, in the shape the `image` table documents (migrations/0002), for three
+    // camera frames: two at dawn (10 UTC), one at noon (17 UTC).
+    let connection = catalogue.connection();
+    connection
+        .execute_batch(
+            "INSERT INTO stage_configs (stage, version, params, first_used_at) VALUES ('image', 1, '{}', 'now');
+             INSERT INTO image (frame_id, config_id, run_id, occlusion_pct, construction_pct, construction_note, model, model_sha256, class_fractions)
+             VALUES (1, (SELECT config_id FROM stage_configs WHERE stage = 'image'), 1, 18.0, NULL, 'no construction classes', 'segformer-b0-cityscapes', 'ab12', '{\"car\": 0.10, \"person\": 0.08, \"road\": 0.5}'),
+                    (3, (SELECT config_id FROM stage_configs WHERE stage = 'image'), 1, 21.0, NULL, 'no construction classes', 'segformer-b0-cityscapes', 'ab12', '{\"truck\": 0.2, \"bicycle\": 0.01}'),
+                    (31, (SELECT config_id FROM stage_configs WHERE stage = 'image'), 1, 0.0, NULL, 'no construction classes', 'segformer-b0-cityscapes', 'ab12', '{\"road\": 0.9}');",
+        )
+        .unwrap();
+    let custom = run("custom_occlusion_group");
+    let vehicles: Vec<(Value, Value, Value)> =
+        custom.iter().map(|r| (r[0].clone(), r[3].clone(), r[4].clone())).collect();
+    assert_eq!(
+        vehicles,
+        vec![
+            (Value::Integer(1), Value::Real(10.0), Value::Real(18.0)),
+            (Value::Integer(3), Value::Real(21.0), Value::Real(21.0)),
+            (Value::Integer(31), Value::Real(0.0), Value::Real(0.0)),
+        ],
+        "vehicles only: frame 1 loses its 8% of people"
+    );
+    assert_eq!(
+        run("heavy_occlusion_by_hour"),
+        vec![
+            vec![Value::Integer(10), Value::Integer(2), Value::Real(1.0)],
+            vec![Value::Integer(17), Value::Integer(1), Value::Real(0.0)]
+        ]
+    );
+    assert_eq!(catalogue.count("SELECT count(*) FROM labels WHERE image_model = 'segformer-b0-cityscapes'"), 3);
 }
