@@ -439,3 +439,44 @@ fn two_runs_started_together_never_do_the_same_work() {
     assert_eq!(catalogue.count("SELECT count(*) FROM sun"), 30_000);
     assert_eq!(catalogue.count("SELECT sum(processed) FROM runs WHERE command = 'run'"), 30_000);
 }
+
+#[test]
+fn a_schema_1_catalogue_is_migrated_on_open_and_keeps_its_data() {
+    use sha2::Digest;
+    let catalogue = TestCatalogue::new();
+    // A catalogue as the first release left it: migration 1 applied, recorded as sqlx does.
+    let first = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/migrations/0001_catalogue.sql")).unwrap();
+    {
+        let connection = catalogue.connection();
+        connection.pragma_update(None, "application_id", drivemeta::catalogue::APPLICATION_ID).unwrap();
+        connection.execute_batch(&first).unwrap();
+        connection
+            .execute_batch(
+                "CREATE TABLE _sqlx_migrations (version BIGINT PRIMARY KEY, description TEXT NOT NULL,
+                 installed_on TIMESTAMP NOT NULL DEFAULT CURRENT_TIMESTAMP, success BOOLEAN NOT NULL,
+                 checksum BLOB NOT NULL, execution_time BIGINT NOT NULL);",
+            )
+            .unwrap();
+        connection
+            .execute(
+                "INSERT INTO _sqlx_migrations (version, description, success, checksum, execution_time) VALUES (1, 'catalogue', 1, ?, 0)",
+                [sha2::Sha384::digest(first.as_bytes()).to_vec()],
+            )
+            .unwrap();
+        connection
+            .execute_batch(
+                "INSERT INTO trips (trip_id, ingested_at) VALUES ('old-trip', '2026-01-01T00:00:00Z');
+                 INSERT INTO sensors (name) VALUES ('cam');
+                 INSERT INTO frames (trip_pk, sensor_pk, time_ns, lat, lon, kind) VALUES (1, 1, 1490000000000000000, 40.4, -80.0, 'image');",
+            )
+            .unwrap();
+    }
+    let output = catalogue.run(&["status", "--json"]);
+    assert_exit(&output, 0);
+    let json: serde_json::Value = serde_json::from_str(&stdout(&output)).unwrap();
+    assert_eq!(json["schema_version"], 2);
+    assert_eq!(json["frames"], 1);
+    assert_exit(&catalogue.run(&["run"]), 0);
+    let rows = catalogue.query("SELECT trip_id, sun_altitude_deg IS NOT NULL, image_occlusion_pct FROM labels");
+    assert_eq!(rows, vec![vec![Value::Text("old-trip".into()), Value::Integer(1), Value::Null]]);
+}
