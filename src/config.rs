@@ -17,6 +17,12 @@
 //! horizontal_deg = 78.6
 //! vertical_deg = 52.5
 //! pitch_deg = 0.0          # optical axis above the horizon
+//!
+//! [weather]
+//! providers = ["darksky", "isd"]            # priority order for every field
+//! fields = { visibility_km = ["isd", "darksky"] }   # per-field overrides
+//! darksky = { path = "darksky_api_cache.zip", max_distance_km = 10 }  # relative to this file
+//! isd = { path = "isd/", max_distance_km = 30, max_age_minutes = 90 }
 //! ```
 
 use std::collections::BTreeMap;
@@ -26,12 +32,14 @@ use anyhow::Context;
 use serde::{Deserialize, Serialize};
 
 use crate::solar::{Atmosphere, FieldOfView};
+pub use crate::stage::weather::WeatherConfig;
 
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Config {
     pub run: RunSection,
     pub sun: SunConfig,
+    pub weather: WeatherConfig,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -86,8 +94,9 @@ impl Config {
     pub fn load(path: &Path) -> anyhow::Result<Config> {
         let text = std::fs::read_to_string(path)
             .with_context(|| format!("cannot read the configuration file {}", path.display()))?;
-        let config: Config =
+        let mut config: Config =
             toml::from_str(&text).with_context(|| format!("invalid configuration file {}", path.display()))?;
+        config.weather.resolve_paths(path.parent().unwrap_or(Path::new(".")));
         config.validate().with_context(|| format!("invalid configuration file {}", path.display()))?;
         Ok(config)
     }
@@ -105,6 +114,7 @@ impl Config {
             self.run.log_interval_s.is_finite() && self.run.log_interval_s > 0.0,
             "run.log_interval_s must be a positive number of seconds"
         );
+        self.weather.validate()?;
         let sun = &self.sun;
         anyhow::ensure!(
             sun.pressure_hpa.is_finite() && (0.0..5000.0).contains(&sun.pressure_hpa) && sun.pressure_hpa > 0.0,

@@ -7,12 +7,13 @@ use super::{Cli, exit, progress, shutdown_on_signals};
 use crate::catalogue::{Catalogue, RunLock};
 use crate::config::Config;
 use crate::runner::{RunOptions, run_stages};
-use crate::stage::{STAGE_NAMES, registry};
+use crate::stage::{default_stage_names, registry};
 
 #[derive(Debug, clap::Args)]
 pub struct RunArgs {
     /// Stages to run, comma-separated, in any order (they run in pipeline order). Default:
-    /// the config file's `run.stages`, else all.
+    /// the config file's `run.stages`, else every stage that is configured (sun always,
+    /// weather once [weather] names its providers).
     #[arg(long, value_delimiter = ',')]
     pub stages: Vec<String>,
 
@@ -46,7 +47,7 @@ pub async fn execute(cli: &Cli, args: &RunArgs) -> anyhow::Result<u8> {
     let stage_names: Vec<String> = if !args.stages.is_empty() {
         args.stages.iter().map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect()
     } else {
-        config.run.stages.clone().unwrap_or_else(|| STAGE_NAMES.iter().map(|s| s.to_string()).collect())
+        config.run.stages.clone().unwrap_or_else(|| default_stage_names(&config))
     };
     let stages = registry(&stage_names, &config)?;
     let workers = args

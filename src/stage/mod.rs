@@ -6,6 +6,7 @@
 //! in [`registry`].
 
 pub mod sun;
+pub mod weather;
 
 use std::sync::Arc;
 
@@ -100,7 +101,17 @@ pub trait Stage: Send + Sync + 'static {
 }
 
 /// The names `--stages` accepts, in the order they run (later stages may read earlier ones).
-pub const STAGE_NAMES: &[&str] = &["sun"];
+pub const STAGE_NAMES: &[&str] = &["sun", "weather"];
+
+/// The stages a plain `run` runs: every stage that needs no configuration, and the others
+/// once configured (weather needs its providers).
+pub fn default_stage_names(config: &Config) -> Vec<String> {
+    STAGE_NAMES
+        .iter()
+        .filter(|name| **name != "weather" || config.weather.is_configured())
+        .map(|name| name.to_string())
+        .collect()
+}
 
 /// Builds the named stages from the configuration, in pipeline order.
 pub fn registry(names: &[String], config: &Config) -> anyhow::Result<Vec<Arc<dyn Stage>>> {
@@ -114,6 +125,7 @@ pub fn registry(names: &[String], config: &Config) -> anyhow::Result<Vec<Arc<dyn
         if names.iter().any(|n| n == known) {
             match *known {
                 "sun" => stages.push(Arc::new(sun::SunStage::new(&config.sun)?)),
+                "weather" => stages.push(Arc::new(weather::WeatherStage::new(&config.weather)?)),
                 _ => unreachable!("STAGE_NAMES and registry disagree"),
             }
         }

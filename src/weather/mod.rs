@@ -7,6 +7,7 @@ pub mod attach;
 pub mod darksky;
 pub mod isd;
 pub mod open_meteo;
+pub mod providers;
 pub mod uv;
 
 /// One hour of weather at one place, SI units; `None` where the source has no value.

@@ -327,7 +327,7 @@ fn trip_filter_and_unknown_trips() {
     assert!(stderr(&output).contains("trip(s) not in the catalogue: no-such-trip"), "{}", stderr(&output));
     let output = catalogue.run(&["run", "--stages", "sun,moon"]);
     assert_exit(&output, 1);
-    assert!(stderr(&output).contains("unknown stage 'moon'; known stages: sun"), "{}", stderr(&output));
+    assert!(stderr(&output).contains("unknown stage 'moon'; known stages: sun, weather"), "{}", stderr(&output));
 }
 
 #[test]
@@ -474,7 +474,7 @@ fn a_schema_1_catalogue_is_migrated_on_open_and_keeps_its_data() {
     let output = catalogue.run(&["status", "--json"]);
     assert_exit(&output, 0);
     let json: serde_json::Value = serde_json::from_str(&stdout(&output)).unwrap();
-    assert_eq!(json["schema_version"], 2);
+    assert_eq!(json["schema_version"], 3);
     assert_eq!(json["frames"], 1);
     assert_exit(&catalogue.run(&["run"]), 0);
     let rows = catalogue.query("SELECT trip_id, sun_altitude_deg IS NOT NULL, image_occlusion_pct FROM labels");

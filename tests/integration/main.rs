@@ -9,3 +9,4 @@ mod report;
 mod sun_oracle;
 mod util;
 mod utm_oracle;
+mod weather;

@@ -64,7 +64,7 @@ fn report_renders_every_picture_in_a_browser() {
     let sun = std::fs::read_to_string(out.join("label_sun_altitude_deg.svg")).unwrap();
     assert!(sun.contains("Sun altitude (60 frames)") && sun.matches("<rect").count() > 30, "{sun}");
     let weather = std::fs::read_to_string(out.join("label_temperature_c.svg")).unwrap();
-    assert!(weather.contains("no values: the weather stage is not in this drivemeta yet"));
+    assert!(weather.contains("no values yet: run `drivemeta run --stages weather`"), "{weather}");
 
     let Some(_) = chromium() else {
         assert!(std::env::var_os("CI").is_none(), "CI must install chromium (apt-get install chromium)");

@@ -1,0 +1,308 @@
+//! The weather stage: the seven Pit30M weather labels per frame from the configured providers,
+//! each field from the first provider (in its priority order) that has it, the provider
+//! recorded per field. The UV index, where no provider has it, is computed from the sun's
+//! altitude at the frame and the cloud cover (Madronich 2007 with Kasten-Czeplak clouds),
+//! recorded as `computed`. A frame no provider covers gets a row of NULLs with the reasons,
+//! not a failure.
+//!
+//! Providers so far: `darksky` (Pit30M's cached responses) and `isd` (NOAA ISD files); both
+//! offline. Open-Meteo over HTTP, with its cache and rate limits, is the next step (#3).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, OnceLock};
+
+use serde::{Deserialize, Serialize};
+
+use crate::frame::Frame;
+use crate::solar::{self, Atmosphere};
+use crate::stage::{BatchError, FrameOutcome, Stage, StageTable, Value};
+use crate::timescale::Ut1JulianDate;
+use crate::weather::providers::{DarkSkyCache, FIELDS, IsdFiles, WeatherProvider};
+use crate::weather::uv;
+
+/// Version 1: Dark Sky cache and ISD files, per-field priority, computed UV.
+pub const WEATHER_STAGE_VERSION: u32 = 1;
+
+static WEATHER_TABLE: StageTable = StageTable {
+    name: "weather",
+    columns: &[
+        "precipitation_mm_h",
+        "visibility_km",
+        "uv_index",
+        "temperature_c",
+        "humidity_pct",
+        "cloud_cover_pct",
+        "wind_speed_m_s",
+        "source",
+        "field_sources",
+        "note",
+    ],
+};
+
+/// The provider names the configuration accepts.
+pub const PROVIDERS: [&str; 2] = ["darksky", "isd"];
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DarkSkyConfig {
+    /// A folder of Dark Sky `.json` responses, or a `.zip` of them.
+    pub path: PathBuf,
+    #[serde(default = "default_darksky_km")]
+    pub max_distance_km: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct IsdConfig {
+    /// A folder of ISD global-hourly `.csv` files, or one file.
+    pub path: PathBuf,
+    #[serde(default = "default_isd_km")]
+    pub max_distance_km: f64,
+    #[serde(default = "default_isd_age")]
+    pub max_age_minutes: f64,
+}
+
+fn default_darksky_km() -> f64 {
+    10.0
+}
+fn default_isd_km() -> f64 {
+    30.0
+}
+fn default_isd_age() -> f64 {
+    90.0
+}
+
+/// `[weather]` in the configuration file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct WeatherConfig {
+    /// Providers in priority order; empty means the stage is not configured.
+    pub providers: Vec<String>,
+    /// Per-field priority, overriding `providers` (e.g. `visibility_km = ["isd", "darksky"]`).
+    pub fields: BTreeMap<String, Vec<String>>,
+    pub darksky: Option<DarkSkyConfig>,
+    pub isd: Option<IsdConfig>,
+    /// Compute the UV index where no provider has it.
+    pub compute_uv: bool,
+    pub ozone_du: f64,
+}
+
+impl Default for WeatherConfig {
+    fn default() -> Self {
+        WeatherConfig {
+            providers: Vec::new(),
+            fields: BTreeMap::new(),
+            darksky: None,
+            isd: None,
+            compute_uv: true,
+            ozone_du: uv::DEFAULT_OZONE_DU,
+        }
+    }
+}
+
+impl WeatherConfig {
+    pub fn is_configured(&self) -> bool {
+        !self.providers.is_empty()
+    }
+
+    /// Relative data paths are relative to the configuration file's folder.
+    pub fn resolve_paths(&mut self, base: &Path) {
+        if let Some(darksky) = &mut self.darksky {
+            darksky.path = base.join(&darksky.path);
+        }
+        if let Some(isd) = &mut self.isd {
+            isd.path = base.join(&isd.path);
+        }
+    }
+
+    pub fn validate(&self) -> anyhow::Result<()> {
+        let known = |name: &String| PROVIDERS.contains(&name.as_str());
+        for name in self.providers.iter().chain(self.fields.values().flatten()) {
+            anyhow::ensure!(known(name), "weather: unknown provider '{name}' (known: {})", PROVIDERS.join(", "));
+        }
+        for field in self.fields.keys() {
+            anyhow::ensure!(
+                FIELDS.contains(&field.as_str()),
+                "weather.fields: unknown field '{field}' (fields: {})",
+                FIELDS.join(", ")
+            );
+        }
+        let used = |name: &str| self.providers.iter().chain(self.fields.values().flatten()).any(|p| p == name);
+        anyhow::ensure!(
+            !used("darksky") || self.darksky.is_some(),
+            "weather: provider darksky needs [weather.darksky] path = ..."
+        );
+        anyhow::ensure!(!used("isd") || self.isd.is_some(), "weather: provider isd needs [weather.isd] path = ...");
+        anyhow::ensure!(self.ozone_du > 0.0, "weather.ozone_du must be positive");
+        Ok(())
+    }
+
+    /// The provider order for each field.
+    fn priorities(&self) -> [Vec<String>; 7] {
+        std::array::from_fn(|f| self.fields.get(FIELDS[f]).cloned().unwrap_or_else(|| self.providers.clone()))
+    }
+}
+
+/// Size and count of a data path's files, so that new data outdates rows.
+fn fingerprint(path: &Path) -> serde_json::Value {
+    let mut bytes = 0_u64;
+    let mut files = 0_u64;
+    let mut add = |p: &Path| {
+        if let Ok(meta) = std::fs::metadata(p) {
+            bytes += meta.len();
+            files += 1;
+        }
+    };
+    if path.is_dir() {
+        for entry in std::fs::read_dir(path).into_iter().flatten().flatten() {
+            add(&entry.path());
+        }
+    } else {
+        add(path);
+    }
+    serde_json::json!({ "path": path, "files": files, "bytes": bytes })
+}
+
+struct Loaded {
+    providers: BTreeMap<String, Box<dyn WeatherProvider>>,
+}
+
+pub struct WeatherStage {
+    config: Arc<WeatherConfig>,
+    /// Providers load their files on the first batch (not for `status`).
+    loaded: Arc<OnceLock<Result<Loaded, String>>>,
+}
+
+impl WeatherStage {
+    pub fn new(config: &WeatherConfig) -> anyhow::Result<Self> {
+        config.validate()?;
+        Ok(WeatherStage { config: Arc::new(config.clone()), loaded: Arc::new(OnceLock::new()) })
+    }
+}
+
+fn load(config: &WeatherConfig) -> Result<Loaded, String> {
+    if !config.is_configured() {
+        return Err("no weather providers configured: add [weather] providers = [\"darksky\", \"isd\"] with their paths to the config (see the README)".into());
+    }
+    let mut providers: BTreeMap<String, Box<dyn WeatherProvider>> = BTreeMap::new();
+    if let Some(darksky) = &config.darksky {
+        providers.insert("darksky".into(), Box::new(DarkSkyCache::load(&darksky.path, darksky.max_distance_km)?));
+    }
+    if let Some(isd) = &config.isd {
+        providers.insert("isd".into(), Box::new(IsdFiles::load(&isd.path, isd.max_distance_km, isd.max_age_minutes)?));
+    }
+    Ok(Loaded { providers })
+}
+
+fn annotate(frame: &Frame, config: &WeatherConfig, loaded: &Loaded, priorities: &[Vec<String>; 7]) -> FrameOutcome {
+    let (Some(lat), Some(lon)) = (frame.lat, frame.lon) else {
+        return FrameOutcome::Failed {
+            frame_id: frame.frame_id,
+            error: "frame has no position (lat/lon)".into(),
+            retryable: false,
+        };
+    };
+    let time = frame.time.unix_seconds();
+    let mut answers = BTreeMap::new();
+    let mut notes = Vec::new();
+    for (name, provider) in &loaded.providers {
+        match provider.weather_at(lat, lon, time) {
+            Ok(values) => {
+                answers.insert(name.as_str(), values);
+            }
+            Err(reason) => notes.push(format!("{name}: {reason}")),
+        }
+    }
+    let mut values: [Option<f64>; 7] = [None; 7];
+    let mut sources: BTreeMap<&str, String> = BTreeMap::new();
+    for (f, order) in priorities.iter().enumerate() {
+        if let Some((name, value)) =
+            order.iter().find_map(|p| answers.get(p.as_str()).and_then(|v| v[f]).map(|v| (p, v)))
+        {
+            values[f] = Some(value);
+            sources.insert(FIELDS[f], name.clone());
+        }
+    }
+    const UV: usize = 2;
+    const CLOUD: usize = 5;
+    if values[UV].is_none() && config.compute_uv {
+        let sun = solar::sun_position(
+            Ut1JulianDate::from_utc(frame.time),
+            lat,
+            lon,
+            frame.alt_m.unwrap_or(0.0),
+            Atmosphere::default(),
+        );
+        if let Ok(sun) = sun {
+            values[UV] = Some(uv::uv_index(sun.altitude_deg, values[CLOUD], config.ozone_du));
+            let method = if values[CLOUD].is_some() {
+                "computed:madronich2007+kasten-czeplak1980"
+            } else {
+                "computed:madronich2007-clear-sky"
+            };
+            sources.insert(FIELDS[UV], method.into());
+        }
+    }
+    let mut summary: Vec<&str> = Vec::new();
+    for field in FIELDS {
+        if let Some(source) = sources.get(field) {
+            let short = if source.starts_with("computed") { "computed" } else { source.as_str() };
+            if !summary.contains(&short) {
+                summary.push(short);
+            }
+        }
+    }
+    let missing: Vec<&str> = FIELDS.iter().enumerate().filter(|(f, _)| values[*f].is_none()).map(|(_, n)| *n).collect();
+    if !missing.is_empty() {
+        notes.insert(0, format!("no value for {}", missing.join(", ")));
+    }
+    let mut row: Vec<Value> = values.iter().map(|v| (*v).into()).collect();
+    row.push(if summary.is_empty() { Value::Null } else { Value::Text(summary.join("+")) });
+    row.push(Value::Text(serde_json::to_string(&sources).expect("map of strings")));
+    row.push(if notes.is_empty() { Value::Null } else { Value::Text(notes.join("; ")) });
+    FrameOutcome::Done { frame_id: frame.frame_id, values: row }
+}
+
+#[async_trait::async_trait]
+impl Stage for WeatherStage {
+    fn name(&self) -> &'static str {
+        "weather"
+    }
+
+    fn table(&self) -> &'static StageTable {
+        &WEATHER_TABLE
+    }
+
+    fn version(&self) -> u32 {
+        WEATHER_STAGE_VERSION
+    }
+
+    fn reads_files(&self) -> bool {
+        false
+    }
+
+    fn params(&self) -> serde_json::Value {
+        let config = &self.config;
+        serde_json::json!({
+            "priorities": config.priorities(),
+            "darksky": config.darksky.as_ref().map(|d| (fingerprint(&d.path), d.max_distance_km)),
+            "isd": config.isd.as_ref().map(|i| (fingerprint(&i.path), i.max_distance_km, i.max_age_minutes)),
+            "compute_uv": config.compute_uv,
+            "ozone_du": config.ozone_du,
+        })
+    }
+
+    async fn process(&self, frames: Vec<Frame>) -> Result<Vec<FrameOutcome>, BatchError> {
+        let config = Arc::clone(&self.config);
+        let loaded = Arc::clone(&self.loaded);
+        tokio::task::spawn_blocking(move || {
+            let loaded =
+                loaded.get_or_init(|| load(&config)).as_ref().map_err(|e| BatchError::Stop(format!("weather: {e}")))?;
+            let priorities = config.priorities();
+            Ok(frames.iter().map(|frame| annotate(frame, &config, loaded, &priorities)).collect())
+        })
+        .await
+        .map_err(|e| BatchError::Fail(format!("weather worker panicked: {e}")))?
+    }
+}

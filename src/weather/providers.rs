@@ -1,0 +1,242 @@
+//! Weather providers behind one trait: given a place and a time, the seven weather labels
+//! (those the provider has). The offline ones load their files once and answer from memory:
+//!
+//! - [`DarkSkyCache`]: Dark Sky Time Machine responses (a folder of `.json` or a `.zip`, as
+//!   Pit30M ships `darksky_api_cache.zip`); a frame takes the nearest response location within
+//!   `max_distance_km`, values interpolated between its hours.
+//! - [`IsdFiles`]: NOAA ISD global-hourly CSVs (a folder or files); a frame takes the nearest
+//!   station within `max_distance_km`, each field from the last report at or before it,
+//!   at most `max_age_minutes` old. The source of real visibility observations.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use super::HourlyWeather;
+use super::attach::{Hourly, instantaneous, last_observation};
+use super::darksky::{self, DarkSkyResponse};
+use super::isd::{self, IsdReport};
+
+/// The weather labels, in `labels` order.
+pub const FIELDS: [&str; 7] = [
+    "precipitation_mm_h",
+    "visibility_km",
+    "uv_index",
+    "temperature_c",
+    "humidity_pct",
+    "cloud_cover_pct",
+    "wind_speed_m_s",
+];
+
+/// Values for [`FIELDS`], in order.
+pub type FieldValues = [Option<f64>; 7];
+
+fn field_values(hour: &HourlyWeather) -> FieldValues {
+    [
+        hour.precipitation_mm_h,
+        hour.visibility_km,
+        hour.uv_index,
+        hour.temperature_c,
+        hour.humidity_pct,
+        hour.cloud_cover_pct,
+        hour.wind_speed_m_s,
+    ]
+}
+
+/// A source of weather for places and times.
+pub trait WeatherProvider: Send + Sync {
+    /// The name recorded per field (`darksky`, `isd`).
+    fn name(&self) -> &'static str;
+    /// What the provider knows at this place and time; `Err` says why it knows nothing.
+    fn weather_at(&self, lat: f64, lon: f64, unix_time: f64) -> Result<FieldValues, String>;
+}
+
+/// Great-circle distance in km (haversine).
+pub fn distance_km(a: (f64, f64), b: (f64, f64)) -> f64 {
+    let (lat1, lat2) = (a.0.to_radians(), b.0.to_radians());
+    let dlat = lat2 - lat1;
+    let dlon = (b.1 - a.1).to_radians();
+    let h = (dlat / 2.0).sin().powi(2) + lat1.cos() * lat2.cos() * (dlon / 2.0).sin().powi(2);
+    2.0 * 6371.0 * h.sqrt().asin()
+}
+
+/// The files under `path` (itself if a file) whose names end with `extension`, sorted.
+fn files(path: &Path, extension: &str) -> Result<Vec<PathBuf>, String> {
+    if path.is_file() {
+        return Ok(vec![path.to_path_buf()]);
+    }
+    let entries = std::fs::read_dir(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let mut found: Vec<PathBuf> = entries
+        .filter_map(Result::ok)
+        .map(|e| e.path())
+        .filter(|p| p.is_file() && p.to_string_lossy().to_ascii_lowercase().ends_with(extension))
+        .collect();
+    found.sort();
+    Ok(found)
+}
+
+/// One place's hourly series.
+struct Place {
+    lat: f64,
+    lon: f64,
+    hours: Vec<i64>,
+    columns: [Vec<Option<f64>>; 7],
+}
+
+impl Place {
+    fn from_hours(lat: f64, lon: f64, by_hour: BTreeMap<i64, HourlyWeather>) -> Place {
+        let hours: Vec<i64> = by_hour.keys().copied().collect();
+        let columns = std::array::from_fn(|f| by_hour.values().map(|h| field_values(h)[f]).collect());
+        Place { lat, lon, hours, columns }
+    }
+}
+
+/// A cell's position and its hours, merged from the responses of every day.
+type MergedCell = (f64, f64, BTreeMap<i64, HourlyWeather>);
+
+/// Dark Sky responses, merged per location.
+pub struct DarkSkyCache {
+    places: Vec<Place>,
+    max_distance_km: f64,
+}
+
+impl DarkSkyCache {
+    pub fn load(path: &Path, max_distance_km: f64) -> Result<DarkSkyCache, String> {
+        let responses: Vec<DarkSkyResponse> = if path.is_file() && path.extension().is_some_and(|e| e == "zip") {
+            darksky::read_zip(path).map_err(|e| e.to_string())?
+        } else {
+            files(path, ".json")?
+                .iter()
+                .map(|file| {
+                    let text = std::fs::read_to_string(file).map_err(|e| format!("{}: {e}", file.display()))?;
+                    darksky::parse(&text, &file.display().to_string()).map_err(|e| e.to_string())
+                })
+                .collect::<Result<_, _>>()?
+        };
+        if responses.is_empty() {
+            return Err(format!("{}: no Dark Sky responses (.json) found", path.display()));
+        }
+        // Responses for the same cell (one per day) merge into one series.
+        let mut merged: BTreeMap<(i64, i64), MergedCell> = BTreeMap::new();
+        for response in responses {
+            let key = ((response.latitude * 1e5).round() as i64, (response.longitude * 1e5).round() as i64);
+            let entry = merged.entry(key).or_insert((response.latitude, response.longitude, BTreeMap::new()));
+            for hour in response.hours {
+                entry.2.insert(hour.hour, hour);
+            }
+        }
+        let places = merged.into_values().map(|(lat, lon, hours)| Place::from_hours(lat, lon, hours)).collect();
+        Ok(DarkSkyCache { places, max_distance_km })
+    }
+}
+
+fn nearest<T>(items: &[T], at: (f64, f64), position: impl Fn(&T) -> (f64, f64)) -> Option<(&T, f64)> {
+    items.iter().map(|item| (item, distance_km(at, position(item)))).min_by(|a, b| a.1.total_cmp(&b.1))
+}
+
+impl WeatherProvider for DarkSkyCache {
+    fn name(&self) -> &'static str {
+        "darksky"
+    }
+
+    fn weather_at(&self, lat: f64, lon: f64, unix_time: f64) -> Result<FieldValues, String> {
+        let (place, km) = nearest(&self.places, (lat, lon), |p| (p.lat, p.lon)).ok_or("empty cache")?;
+        if km > self.max_distance_km {
+            return Err(format!("nearest Dark Sky location is {km:.1} km away (max {} km)", self.max_distance_km));
+        }
+        let values: FieldValues = std::array::from_fn(|f| {
+            instantaneous(Hourly { hours: &place.hours, values: &place.columns[f] }, unix_time)
+        });
+        if values.iter().all(Option::is_none) {
+            return Err("no Dark Sky hours around this time".into());
+        }
+        Ok(values)
+    }
+}
+
+/// One station's reports, sorted by time.
+struct Station {
+    id: String,
+    lat: f64,
+    lon: f64,
+    times: Vec<i64>,
+    columns: [Vec<Option<f64>>; 7],
+}
+
+/// NOAA ISD reports, grouped by station.
+pub struct IsdFiles {
+    stations: Vec<Station>,
+    max_distance_km: f64,
+    max_age_s: f64,
+}
+
+impl IsdFiles {
+    pub fn load(path: &Path, max_distance_km: f64, max_age_minutes: f64) -> Result<IsdFiles, String> {
+        let mut by_station: BTreeMap<String, Vec<IsdReport>> = BTreeMap::new();
+        for file in files(path, ".csv")? {
+            let text = std::fs::read_to_string(&file).map_err(|e| format!("{}: {e}", file.display()))?;
+            for report in isd::parse_csv(&text).map_err(|e| format!("{}: {e}", file.display()))? {
+                by_station.entry(report.station.clone()).or_default().push(report);
+            }
+        }
+        let mut stations = Vec::new();
+        for (id, mut reports) in by_station {
+            let Some((lat, lon)) = reports.iter().find_map(|r| r.latitude.zip(r.longitude)) else { continue };
+            reports.sort_by_key(|r| r.time);
+            let columns = std::array::from_fn(|f| {
+                reports
+                    .iter()
+                    .map(|r| {
+                        [
+                            r.precipitation_mm_h,
+                            r.visibility_km,
+                            None,
+                            r.temperature_c,
+                            r.humidity_pct,
+                            r.cloud_cover_pct,
+                            r.wind_speed_m_s,
+                        ][f]
+                    })
+                    .collect()
+            });
+            stations.push(Station { id, lat, lon, times: reports.iter().map(|r| r.time).collect(), columns });
+        }
+        if stations.is_empty() {
+            return Err(format!("{}: no ISD observation reports with a station position", path.display()));
+        }
+        Ok(IsdFiles { stations, max_distance_km, max_age_s: max_age_minutes * 60.0 })
+    }
+}
+
+impl WeatherProvider for IsdFiles {
+    fn name(&self) -> &'static str {
+        "isd"
+    }
+
+    fn weather_at(&self, lat: f64, lon: f64, unix_time: f64) -> Result<FieldValues, String> {
+        let (station, km) = nearest(&self.stations, (lat, lon), |s| (s.lat, s.lon)).ok_or("no stations")?;
+        if km > self.max_distance_km {
+            return Err(format!(
+                "nearest ISD station {} is {km:.1} km away (max {} km)",
+                station.id, self.max_distance_km
+            ));
+        }
+        let values: FieldValues =
+            std::array::from_fn(|f| last_observation(&station.times, &station.columns[f], unix_time, self.max_age_s));
+        if values.iter().all(Option::is_none) {
+            return Err(format!("no report of station {} within {} minutes before", station.id, self.max_age_s / 60.0));
+        }
+        Ok(values)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn haversine() {
+        assert!(distance_km((40.0, -80.0), (40.0, -80.0)) < 1e-12);
+        // One degree of latitude is about 111.2 km.
+        assert!((distance_km((40.0, -80.0), (41.0, -80.0)) - 111.19).abs() < 0.05);
+    }
+}
