@@ -75,6 +75,9 @@ pub struct Frame {
     pub heading_deg: Option<f64>,
     /// The frame's file; `None` when absent, or when the stage said it does not read files.
     pub path: Option<String>,
+    /// The sun stage's geometric altitude, for stages that asked for it (`Stage::reads_sun`);
+    /// `None` otherwise or before the sun stage ran.
+    pub sun_altitude_deg: Option<f64>,
 }
 
 #[cfg(test)]

@@ -112,6 +112,7 @@ async fn run_stage(
         config_id: Some(config_id),
         kinds: stage.kinds(),
         with_path: stage.reads_files(),
+        with_sun: stage.reads_sun(),
         trip_keys: options.trip_keys.clone(),
         retry_failed: options.retry_failed,
         max_attempts: options.max_attempts,

@@ -36,6 +36,8 @@ pub struct Selection {
     pub kinds: &'static [FrameKind],
     /// Claim frames' file paths (stages that read files).
     pub with_path: bool,
+    /// Claim the sun stage's altitude (stages that use it).
+    pub with_sun: bool,
     /// Restrict to these trips (keys); empty means all.
     pub trip_keys: Vec<i64>,
     pub retry_failed: bool,
@@ -150,10 +152,12 @@ struct Names {
 fn claim_sql(selection: &Selection) -> String {
     format!(
         "SELECT f.frame_id, f.trip_pk, f.sensor_pk, f.kind, f.time_ns, f.lat, f.lon, f.alt_m,
-                f.heading_deg, {path}, x.frame_id IS NOT NULL
+                f.heading_deg, {path}, x.frame_id IS NOT NULL, {sun}
          {from_where} AND f.frame_id > ?5
          ORDER BY f.frame_id LIMIT ?6",
         path = if selection.with_path { "f.path" } else { "NULL" },
+        sun =
+            if selection.with_sun { "(SELECT altitude_deg FROM sun WHERE sun.frame_id = f.frame_id)" } else { "NULL" },
         from_where = selection.sql_from_where(),
     )
 }
@@ -246,6 +250,7 @@ impl StageIoInner {
                     alt_m: row.get(7)?,
                     heading_deg: row.get(8)?,
                     path: row.get(9)?,
+                    sun_altitude_deg: row.get(11)?,
                 },
                 had_failure: row.get(10)?,
             });

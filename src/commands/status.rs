@@ -100,6 +100,7 @@ pub(super) async fn stage_statuses(
             config_id,
             kinds: stage.kinds(),
             with_path: stage.reads_files(),
+            with_sun: stage.reads_sun(),
             trip_keys: Vec::new(),
             retry_failed: false,
             max_attempts: config.run.max_attempts,

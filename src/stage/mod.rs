@@ -95,6 +95,10 @@ pub trait Stage: Send + Sync + 'static {
     fn reads_files(&self) -> bool {
         true
     }
+    /// Whether the stage uses the sun stage's altitude (`Frame::sun_altitude_deg`).
+    fn reads_sun(&self) -> bool {
+        false
+    }
     /// Annotates a batch. CPU-heavy stages must do their work off the async threads
     /// (`spawn_blocking`). Returns one outcome per frame, in any order.
     async fn process(&self, frames: Vec<Frame>) -> Result<Vec<FrameOutcome>, BatchError>;

@@ -143,6 +143,7 @@ mod tests {
             alt_m: Some(300.0),
             heading_deg,
             path: None,
+            sun_altitude_deg: None,
         }
     }
 

@@ -8,7 +8,7 @@
 //! Providers so far: `darksky` (Pit30M's cached responses) and `isd` (NOAA ISD files); both
 //! offline. Open-Meteo over HTTP, with its cache and rate limits, is the next step (#3).
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, OnceLock};
 
@@ -18,7 +18,7 @@ use crate::frame::Frame;
 use crate::solar::{self, Atmosphere};
 use crate::stage::{BatchError, FrameOutcome, Stage, StageTable, Value};
 use crate::timescale::Ut1JulianDate;
-use crate::weather::providers::{DarkSkyCache, FIELDS, IsdFiles, WeatherProvider};
+use crate::weather::providers::{DarkSkyCache, FIELDS, FieldValues, IsdFiles, WeatherProvider};
 use crate::weather::uv;
 
 /// Version 1: Dark Sky cache and ISD files, per-field priority, computed UV.
@@ -139,8 +139,11 @@ impl WeatherConfig {
     }
 
     /// The provider order for each field.
-    fn priorities(&self) -> [Vec<String>; 7] {
-        std::array::from_fn(|f| self.fields.get(FIELDS[f]).cloned().unwrap_or_else(|| self.providers.clone()))
+    fn priorities(&self) -> [Vec<&'static str>; 7] {
+        let known = |names: &Vec<String>| -> Vec<&'static str> {
+            names.iter().filter_map(|n| PROVIDERS.iter().copied().find(|p| p == n)).collect()
+        };
+        std::array::from_fn(|f| known(self.fields.get(FIELDS[f]).unwrap_or(&self.providers)))
     }
 }
 
@@ -165,7 +168,7 @@ fn fingerprint(path: &Path) -> serde_json::Value {
 }
 
 struct Loaded {
-    providers: BTreeMap<String, Box<dyn WeatherProvider>>,
+    providers: Vec<(&'static str, Box<dyn WeatherProvider>)>,
 }
 
 pub struct WeatherStage {
@@ -185,17 +188,56 @@ fn load(config: &WeatherConfig) -> Result<Loaded, String> {
     if !config.is_configured() {
         return Err("no weather providers configured: add [weather] providers = [\"darksky\", \"isd\"] with their paths to the config (see the README)".into());
     }
-    let mut providers: BTreeMap<String, Box<dyn WeatherProvider>> = BTreeMap::new();
+    let mut providers: Vec<(&'static str, Box<dyn WeatherProvider>)> = Vec::new();
     if let Some(darksky) = &config.darksky {
-        providers.insert("darksky".into(), Box::new(DarkSkyCache::load(&darksky.path, darksky.max_distance_km)?));
+        providers.push(("darksky", Box::new(DarkSkyCache::load(&darksky.path, darksky.max_distance_km)?)));
     }
     if let Some(isd) = &config.isd {
-        providers.insert("isd".into(), Box::new(IsdFiles::load(&isd.path, isd.max_distance_km, isd.max_age_minutes)?));
+        providers.push(("isd", Box::new(IsdFiles::load(&isd.path, isd.max_distance_km, isd.max_age_minutes)?)));
     }
     Ok(Loaded { providers })
 }
 
-fn annotate(frame: &Frame, config: &WeatherConfig, loaded: &Loaded, priorities: &[Vec<String>; 7]) -> FrameOutcome {
+/// Where each field came from, as text; few distinct combinations occur, so they are built
+/// once per batch and shared.
+#[derive(Default)]
+struct SourceTexts {
+    built: HashMap<[Option<&'static str>; 7], (Value, Value)>,
+}
+
+const COMPUTED_WITH_CLOUDS: &str = "computed:madronich2007+kasten-czeplak1980";
+const COMPUTED_CLEAR_SKY: &str = "computed:madronich2007-clear-sky";
+
+impl SourceTexts {
+    /// (`source` summary, `field_sources` JSON) for per-field sources.
+    fn get(&mut self, sources: [Option<&'static str>; 7]) -> (Value, Value) {
+        self.built
+            .entry(sources)
+            .or_insert_with(|| {
+                let mut summary: Vec<&str> = Vec::new();
+                let mut map = serde_json::Map::new();
+                for (field, source) in FIELDS.iter().zip(sources) {
+                    let Some(source) = source else { continue };
+                    map.insert(field.to_string(), serde_json::Value::String(source.to_string()));
+                    let short = if source.starts_with("computed") { "computed" } else { source };
+                    if !summary.contains(&short) {
+                        summary.push(short);
+                    }
+                }
+                let summary = if summary.is_empty() { Value::Null } else { Value::Text(summary.join("+")) };
+                (summary, Value::Text(serde_json::Value::Object(map).to_string()))
+            })
+            .clone()
+    }
+}
+
+fn annotate(
+    frame: &Frame,
+    config: &WeatherConfig,
+    loaded: &Loaded,
+    priorities: &[Vec<&'static str>; 7],
+    texts: &mut SourceTexts,
+) -> FrameOutcome {
     let (Some(lat), Some(lon)) = (frame.lat, frame.lon) else {
         return FrameOutcome::Failed {
             frame_id: frame.frame_id,
@@ -204,62 +246,47 @@ fn annotate(frame: &Frame, config: &WeatherConfig, loaded: &Loaded, priorities: 
         };
     };
     let time = frame.time.unix_seconds();
-    let mut answers = BTreeMap::new();
+    let mut answers: Vec<(&'static str, FieldValues)> = Vec::with_capacity(loaded.providers.len());
     let mut notes = Vec::new();
     for (name, provider) in &loaded.providers {
         match provider.weather_at(lat, lon, time) {
-            Ok(values) => {
-                answers.insert(name.as_str(), values);
-            }
+            Ok(values) => answers.push((name, values)),
             Err(reason) => notes.push(format!("{name}: {reason}")),
         }
     }
-    let mut values: [Option<f64>; 7] = [None; 7];
-    let mut sources: BTreeMap<&str, String> = BTreeMap::new();
+    let mut values: FieldValues = [None; 7];
+    let mut sources: [Option<&'static str>; 7] = [None; 7];
     for (f, order) in priorities.iter().enumerate() {
-        if let Some((name, value)) =
-            order.iter().find_map(|p| answers.get(p.as_str()).and_then(|v| v[f]).map(|v| (p, v)))
-        {
+        let found = order.iter().find_map(|wanted| {
+            answers.iter().find(|(name, _)| name == wanted).and_then(|(name, v)| v[f].map(|value| (*name, value)))
+        });
+        if let Some((name, value)) = found {
             values[f] = Some(value);
-            sources.insert(FIELDS[f], name.clone());
+            sources[f] = Some(name);
         }
     }
     const UV: usize = 2;
     const CLOUD: usize = 5;
     if values[UV].is_none() && config.compute_uv {
-        let sun = solar::sun_position(
-            Ut1JulianDate::from_utc(frame.time),
-            lat,
-            lon,
-            frame.alt_m.unwrap_or(0.0),
-            Atmosphere::default(),
-        );
-        if let Ok(sun) = sun {
-            values[UV] = Some(uv::uv_index(sun.altitude_deg, values[CLOUD], config.ozone_du));
-            let method = if values[CLOUD].is_some() {
-                "computed:madronich2007+kasten-czeplak1980"
-            } else {
-                "computed:madronich2007-clear-sky"
-            };
-            sources.insert(FIELDS[UV], method.into());
+        // The sun stage's altitude when it ran (it runs first), else computed here.
+        let altitude = frame.sun_altitude_deg.map(Ok).unwrap_or_else(|| {
+            let time = Ut1JulianDate::from_utc(frame.time);
+            solar::sun_position(time, lat, lon, frame.alt_m.unwrap_or(0.0), Atmosphere::default())
+                .map(|sun| sun.altitude_deg)
+        });
+        if let Ok(altitude) = altitude {
+            values[UV] = Some(uv::uv_index(altitude, values[CLOUD], config.ozone_du));
+            sources[UV] = Some(if values[CLOUD].is_some() { COMPUTED_WITH_CLOUDS } else { COMPUTED_CLEAR_SKY });
         }
     }
-    let mut summary: Vec<&str> = Vec::new();
-    for field in FIELDS {
-        if let Some(source) = sources.get(field) {
-            let short = if source.starts_with("computed") { "computed" } else { source.as_str() };
-            if !summary.contains(&short) {
-                summary.push(short);
-            }
-        }
-    }
-    let missing: Vec<&str> = FIELDS.iter().enumerate().filter(|(f, _)| values[*f].is_none()).map(|(_, n)| *n).collect();
-    if !missing.is_empty() {
+    if values.iter().any(Option::is_none) {
+        let missing: Vec<&str> = FIELDS.iter().zip(&values).filter(|(_, v)| v.is_none()).map(|(n, _)| *n).collect();
         notes.insert(0, format!("no value for {}", missing.join(", ")));
     }
+    let (summary, field_sources) = texts.get(sources);
     let mut row: Vec<Value> = values.iter().map(|v| (*v).into()).collect();
-    row.push(if summary.is_empty() { Value::Null } else { Value::Text(summary.join("+")) });
-    row.push(Value::Text(serde_json::to_string(&sources).expect("map of strings")));
+    row.push(summary);
+    row.push(field_sources);
     row.push(if notes.is_empty() { Value::Null } else { Value::Text(notes.join("; ")) });
     FrameOutcome::Done { frame_id: frame.frame_id, values: row }
 }
@@ -282,6 +309,10 @@ impl Stage for WeatherStage {
         false
     }
 
+    fn reads_sun(&self) -> bool {
+        true
+    }
+
     fn params(&self) -> serde_json::Value {
         let config = &self.config;
         serde_json::json!({
@@ -300,7 +331,8 @@ impl Stage for WeatherStage {
             let loaded =
                 loaded.get_or_init(|| load(&config)).as_ref().map_err(|e| BatchError::Stop(format!("weather: {e}")))?;
             let priorities = config.priorities();
-            Ok(frames.iter().map(|frame| annotate(frame, &config, loaded, &priorities)).collect())
+            let mut texts = SourceTexts::default();
+            Ok(frames.iter().map(|frame| annotate(frame, &config, loaded, &priorities, &mut texts)).collect())
         })
         .await
         .map_err(|e| BatchError::Fail(format!("weather worker panicked: {e}")))?

@@ -129,8 +129,17 @@ impl DarkSkyCache {
     }
 }
 
+/// The item nearest `at` and its great-circle distance. The search ranks by a local
+/// equirectangular distance (exact enough to rank points a few hundred km apart), and only the
+/// winner's distance is computed exactly.
 fn nearest<T>(items: &[T], at: (f64, f64), position: impl Fn(&T) -> (f64, f64)) -> Option<(&T, f64)> {
-    items.iter().map(|item| (item, distance_km(at, position(item)))).min_by(|a, b| a.1.total_cmp(&b.1))
+    let scale = at.0.to_radians().cos();
+    let planar = |p: (f64, f64)| {
+        let dlon = (p.1 - at.1 + 540.0).rem_euclid(360.0) - 180.0;
+        (p.0 - at.0).powi(2) + (dlon * scale).powi(2)
+    };
+    let best = items.iter().min_by(|a, b| planar(position(a)).total_cmp(&planar(position(b))))?;
+    Some((best, distance_km(at, position(best))))
 }
 
 impl WeatherProvider for DarkSkyCache {
