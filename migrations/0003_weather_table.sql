@@ -12,7 +12,10 @@ CREATE TABLE weather (
     cloud_cover_pct    REAL,
     wind_speed_m_s     REAL,
     source             TEXT,            -- providers used, e.g. 'darksky+isd+computed'; NULL: none covers the frame
-    field_sources      TEXT NOT NULL CHECK (json_valid(field_sources)),  -- {"temperature_c": "darksky", "uv_index": "computed:...", ...}
+    -- One letter per field, in the order precipitation, visibility, uv, temperature, humidity,
+    -- cloud cover, wind: d = darksky, i = isd, c = computed (clear sky x cloud factor),
+    -- s = computed (clear sky, cloud cover unknown), - = none. Compact: 30M frames x 7 bytes.
+    field_sources      TEXT NOT NULL CHECK (length(field_sources) = 7),
     note               TEXT             -- why fields are NULL (provider coverage)
 );
 

@@ -2,7 +2,8 @@
 //! each field from the first provider (in its priority order) that has it, the provider
 //! recorded per field. The UV index, where no provider has it, is computed from the sun's
 //! altitude at the frame and the cloud cover (Madronich 2007 with Kasten-Czeplak clouds),
-//! recorded as `computed`. A frame no provider covers gets a row of NULLs with the reasons,
+//! recorded as computed. `field_sources` holds one letter per field (d darksky, i isd,
+//! c computed with clouds, s computed clear-sky, - none). A frame no provider covers gets a row of NULLs with the reasons,
 //! not a failure.
 //!
 //! Providers so far: `darksky` (Pit30M's cached responses) and `isd` (NOAA ISD files); both
@@ -198,6 +199,17 @@ fn load(config: &WeatherConfig) -> Result<Loaded, String> {
     Ok(Loaded { providers })
 }
 
+/// One letter per provider or method in `weather.field_sources` (see migrations/0003).
+fn source_letter(source: &str) -> char {
+    match source {
+        "darksky" => 'd',
+        "isd" => 'i',
+        COMPUTED_WITH_CLOUDS => 'c',
+        COMPUTED_CLEAR_SKY => 's',
+        _ => '?',
+    }
+}
+
 /// Where each field came from, as text; few distinct combinations occur, so they are built
 /// once per batch and shared.
 #[derive(Default)]
@@ -209,23 +221,21 @@ const COMPUTED_WITH_CLOUDS: &str = "computed:madronich2007+kasten-czeplak1980";
 const COMPUTED_CLEAR_SKY: &str = "computed:madronich2007-clear-sky";
 
 impl SourceTexts {
-    /// (`source` summary, `field_sources` JSON) for per-field sources.
+    /// (`source` summary, `field_sources` letters) for per-field sources.
     fn get(&mut self, sources: [Option<&'static str>; 7]) -> (Value, Value) {
         self.built
             .entry(sources)
             .or_insert_with(|| {
                 let mut summary: Vec<&str> = Vec::new();
-                let mut map = serde_json::Map::new();
-                for (field, source) in FIELDS.iter().zip(sources) {
-                    let Some(source) = source else { continue };
-                    map.insert(field.to_string(), serde_json::Value::String(source.to_string()));
+                for source in sources.iter().flatten() {
                     let short = if source.starts_with("computed") { "computed" } else { source };
                     if !summary.contains(&short) {
                         summary.push(short);
                     }
                 }
+                let letters: String = sources.iter().map(|s| s.map_or('-', source_letter)).collect();
                 let summary = if summary.is_empty() { Value::Null } else { Value::Text(summary.join("+")) };
-                (summary, Value::Text(serde_json::Value::Object(map).to_string()))
+                (summary, Value::Text(letters))
             })
             .clone()
     }

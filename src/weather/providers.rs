@@ -135,7 +135,10 @@ impl DarkSkyCache {
 fn nearest<T>(items: &[T], at: (f64, f64), position: impl Fn(&T) -> (f64, f64)) -> Option<(&T, f64)> {
     let scale = at.0.to_radians().cos();
     let planar = |p: (f64, f64)| {
-        let dlon = (p.1 - at.1 + 540.0).rem_euclid(360.0) - 180.0;
+        let mut dlon = (p.1 - at.1).abs();
+        if dlon > 180.0 {
+            dlon = 360.0 - dlon; // across the antimeridian
+        }
         (p.0 - at.0).powi(2) + (dlon * scale).powi(2)
     };
     let best = items.iter().min_by(|a, b| planar(position(a)).total_cmp(&planar(position(b))))?;

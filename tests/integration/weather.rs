@@ -45,18 +45,15 @@ fn fields_come_from_their_priority_providers() {
     assert_eq!(dawn[1], Value::Real(12.875));
     assert_eq!(dawn[2], Value::Real(0.0), "Dark Sky's uvIndex at 10:00");
     assert_eq!(dawn[5], Value::Text("darksky+isd".into()));
-    let sources: serde_json::Value = match &dawn[6] {
-        Value::Text(t) => serde_json::from_str(t).unwrap(),
-        other => panic!("{other:?}"),
-    };
-    assert_eq!(sources["visibility_km"], "isd");
-    assert_eq!(sources["temperature_c"], "darksky");
+    // Per field (precipitation, visibility, uv, temperature, humidity, cloud, wind).
+    assert_eq!(dawn[6], Value::Text("diddddd".into()));
     // Between hours: interpolated (frame 2 is 50 ms later).
     assert!(real(&row(&catalogue, 2)[0]) > real(&dawn[0]));
 
     // Noon, 2017-12-05T17:00Z: no uvIndex in that response, no ISD report near: computed UV.
     let noon = row(&catalogue, 31);
     assert_eq!(noon[5], Value::Text("darksky+computed".into()));
+    assert_eq!(noon[6], Value::Text("ddcdddd".into()));
     let expected_uv = drivemeta::weather::uv::uv_index(27.05, Some(61.0), 300.0);
     assert!((real(&noon[2]) - expected_uv).abs() < 0.01, "{noon:?} vs {expected_uv}");
     assert!(matches!(&noon[7], Value::Text(note) if note.contains("isd: no report of station 72520094823")));
@@ -69,6 +66,7 @@ fn fields_come_from_their_priority_providers() {
         (Value::Real(6.1), Value::Real(16.093), Value::Real(37.5), Value::Real(0.3))
     );
     assert_eq!(dusk[5], Value::Text("isd+computed".into()));
+    assert_eq!(dusk[6], Value::Text("iiciiii".into()));
     let humidity = catalogue.count("SELECT CAST(humidity_pct * 10 AS INTEGER) FROM labels WHERE frame_id = 61");
     let expected = (drivemeta::weather::relative_humidity_pct(6.1, -3.9) * 10.0) as i64;
     assert_eq!(humidity, expected);
