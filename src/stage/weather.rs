@@ -348,3 +348,33 @@ impl Stage for WeatherStage {
         .map_err(|e| BatchError::Fail(format!("weather worker panicked: {e}")))?
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn table_columns_start_with_the_fields_in_order() {
+        assert_eq!(&WEATHER_TABLE.columns[..FIELDS.len()], FIELDS.as_slice());
+    }
+
+    #[test]
+    fn source_letters_and_summary() {
+        let mut texts = SourceTexts::default();
+        let sources =
+            [Some("isd"), Some("isd"), Some(COMPUTED_WITH_CLOUDS), Some("darksky"), None, Some("darksky"), Some("isd")];
+        let (summary, letters) = texts.get(sources);
+        assert_eq!(summary, Value::Text("isd+computed+darksky".into()));
+        assert_eq!(letters, Value::Text("iicd-di".into()));
+        assert_eq!(texts.get([None; 7]), (Value::Null, Value::Text("-------".into())));
+    }
+
+    #[test]
+    fn priorities_follow_overrides() {
+        let mut config = WeatherConfig { providers: vec!["darksky".into(), "isd".into()], ..WeatherConfig::default() };
+        config.fields.insert("visibility_km".into(), vec!["isd".into()]);
+        let priorities = config.priorities();
+        assert_eq!(priorities[0], vec!["darksky", "isd"]);
+        assert_eq!(priorities[1], vec!["isd"]);
+    }
+}
