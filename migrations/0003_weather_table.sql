@@ -13,7 +13,7 @@ CREATE TABLE weather (
     wind_speed_m_s     REAL,
     source             TEXT,            -- providers used, e.g. 'darksky+isd+computed'; NULL: none covers the frame
     -- One letter per field, in the order precipitation, visibility, uv, temperature, humidity,
-    -- cloud cover, wind: d = darksky, i = isd, c = computed (clear sky x cloud factor),
+    -- cloud cover, wind: d = darksky, i = isd, o = open-meteo, c = computed (clear sky x cloud factor),
     -- s = computed (clear sky, cloud cover unknown), - = none. Compact: 30M frames x 7 bytes.
     field_sources      TEXT NOT NULL CHECK (length(field_sources) = 7),
     note               TEXT             -- why fields are NULL (provider coverage)

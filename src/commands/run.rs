@@ -49,7 +49,6 @@ pub async fn execute(cli: &Cli, args: &RunArgs) -> anyhow::Result<u8> {
     } else {
         config.run.stages.clone().unwrap_or_else(|| default_stage_names(&config))
     };
-    let stages = registry(&stage_names, &config)?;
     let workers = args
         .workers
         .or(config.run.workers)
@@ -59,6 +58,7 @@ pub async fn execute(cli: &Cli, args: &RunArgs) -> anyhow::Result<u8> {
     anyhow::ensure!(batch_size > 0, "--batch-size must be at least 1");
 
     let catalogue = Catalogue::open(&cli.catalogue).await?;
+    let stages = registry(&stage_names, &config, &catalogue)?;
     let _lock = RunLock::acquire(&cli.catalogue, args.wait)?;
     let trip_keys = catalogue.trip_keys(&args.trips).await?;
     let options = RunOptions {

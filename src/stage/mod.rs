@@ -10,6 +10,7 @@ pub mod weather;
 
 use std::sync::Arc;
 
+use crate::catalogue::Catalogue;
 use crate::config::Config;
 use crate::frame::{Frame, FrameKind};
 
@@ -118,7 +119,7 @@ pub fn default_stage_names(config: &Config) -> Vec<String> {
 }
 
 /// Builds the named stages from the configuration, in pipeline order.
-pub fn registry(names: &[String], config: &Config) -> anyhow::Result<Vec<Arc<dyn Stage>>> {
+pub fn registry(names: &[String], config: &Config, catalogue: &Catalogue) -> anyhow::Result<Vec<Arc<dyn Stage>>> {
     for name in names {
         if !STAGE_NAMES.contains(&name.as_str()) {
             anyhow::bail!("unknown stage '{name}'; known stages: {}", STAGE_NAMES.join(", "));
@@ -129,7 +130,7 @@ pub fn registry(names: &[String], config: &Config) -> anyhow::Result<Vec<Arc<dyn
         if names.iter().any(|n| n == known) {
             match *known {
                 "sun" => stages.push(Arc::new(sun::SunStage::new(&config.sun)?)),
-                "weather" => stages.push(Arc::new(weather::WeatherStage::new(&config.weather)?)),
+                "weather" => stages.push(Arc::new(weather::WeatherStage::new(&config.weather, catalogue)?)),
                 _ => unreachable!("STAGE_NAMES and registry disagree"),
             }
         }

@@ -6,8 +6,8 @@
 //! c computed with clouds, s computed clear-sky, - none). A frame no provider covers gets a row of NULLs with the reasons,
 //! not a failure.
 //!
-//! Providers so far: `darksky` (Pit30M's cached responses) and `isd` (NOAA ISD files); both
-//! offline. Open-Meteo over HTTP, with its cache and rate limits, is the next step (#3).
+//! Providers: `darksky` (Pit30M's cached responses) and `isd` (NOAA ISD files), offline, and
+//! `open-meteo` (the historical archive over HTTP, cached in the catalogue).
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
@@ -15,11 +15,13 @@ use std::sync::{Arc, OnceLock};
 
 use serde::{Deserialize, Serialize};
 
+use crate::catalogue::Catalogue;
 use crate::frame::Frame;
 use crate::solar::{self, Atmosphere};
 use crate::stage::{BatchError, FrameOutcome, Stage, StageTable, Value};
 use crate::timescale::Ut1JulianDate;
 use crate::weather::providers::{DarkSkyCache, FIELDS, FieldValues, IsdFiles, WeatherProvider};
+use crate::weather::open_meteo_provider::{self, FetchError, OpenMeteo, OpenMeteoConfig};
 use crate::weather::uv;
 
 /// Version 1: Dark Sky cache and ISD files, per-field priority, computed UV.
@@ -42,7 +44,7 @@ static WEATHER_TABLE: StageTable = StageTable {
 };
 
 /// The provider names the configuration accepts.
-pub const PROVIDERS: [&str; 2] = ["darksky", "isd"];
+pub const PROVIDERS: [&str; 3] = ["darksky", "isd", "open-meteo"];
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -84,6 +86,8 @@ pub struct WeatherConfig {
     pub fields: BTreeMap<String, Vec<String>>,
     pub darksky: Option<DarkSkyConfig>,
     pub isd: Option<IsdConfig>,
+    /// Open-Meteo's settings (defaults: the public archive, `era5`, the free tier's limits).
+    pub open_meteo: Option<OpenMeteoConfig>,
     /// Compute the UV index where no provider has it.
     pub compute_uv: bool,
     pub ozone_du: f64,
@@ -96,6 +100,7 @@ impl Default for WeatherConfig {
             fields: BTreeMap::new(),
             darksky: None,
             isd: None,
+            open_meteo: None,
             compute_uv: true,
             ozone_du: uv::DEFAULT_OZONE_DU,
         }
@@ -139,6 +144,11 @@ impl WeatherConfig {
         Ok(())
     }
 
+    /// Whether a provider appears in the default order or any field's.
+    pub fn uses(&self, name: &str) -> bool {
+        self.providers.iter().chain(self.fields.values().flatten()).any(|p| p == name)
+    }
+
     /// The provider order for each field.
     fn priorities(&self) -> [Vec<&'static str>; 7] {
         let known = |names: &Vec<String>| -> Vec<&'static str> {
@@ -169,34 +179,43 @@ fn fingerprint(path: &Path) -> serde_json::Value {
 }
 
 struct Loaded {
-    providers: Vec<(&'static str, Box<dyn WeatherProvider>)>,
+    providers: Vec<(&'static str, Arc<dyn WeatherProvider>)>,
+    /// Also in `providers`; fetches what a batch needs before it is annotated.
+    open_meteo: Option<Arc<OpenMeteo>>,
 }
 
 pub struct WeatherStage {
     config: Arc<WeatherConfig>,
+    catalogue: Catalogue,
     /// Providers load their files on the first batch (not for `status`).
-    loaded: Arc<OnceLock<Result<Loaded, String>>>,
+    loaded: Arc<OnceLock<Result<Arc<Loaded>, String>>>,
 }
 
 impl WeatherStage {
-    pub fn new(config: &WeatherConfig) -> anyhow::Result<Self> {
+    pub fn new(config: &WeatherConfig, catalogue: &Catalogue) -> anyhow::Result<Self> {
         config.validate()?;
-        Ok(WeatherStage { config: Arc::new(config.clone()), loaded: Arc::new(OnceLock::new()) })
+        Ok(WeatherStage { config: Arc::new(config.clone()), catalogue: catalogue.clone(), loaded: Arc::new(OnceLock::new()) })
     }
 }
 
-fn load(config: &WeatherConfig) -> Result<Loaded, String> {
+fn load(config: &WeatherConfig, catalogue: &Catalogue) -> Result<Loaded, String> {
     if !config.is_configured() {
         return Err("no weather providers configured: add [weather] providers = [\"darksky\", \"isd\"] with their paths to the config (see the README)".into());
     }
-    let mut providers: Vec<(&'static str, Box<dyn WeatherProvider>)> = Vec::new();
+    let mut providers: Vec<(&'static str, Arc<dyn WeatherProvider>)> = Vec::new();
     if let Some(darksky) = &config.darksky {
-        providers.push(("darksky", Box::new(DarkSkyCache::load(&darksky.path, darksky.max_distance_km)?)));
+        providers.push(("darksky", Arc::new(DarkSkyCache::load(&darksky.path, darksky.max_distance_km)?)));
     }
     if let Some(isd) = &config.isd {
-        providers.push(("isd", Box::new(IsdFiles::load(&isd.path, isd.max_distance_km, isd.max_age_minutes)?)));
+        providers.push(("isd", Arc::new(IsdFiles::load(&isd.path, isd.max_distance_km, isd.max_age_minutes)?)));
     }
-    Ok(Loaded { providers })
+    let mut open_meteo = None;
+    if config.uses("open-meteo") {
+        let provider = Arc::new(OpenMeteo::new(&config.open_meteo.clone().unwrap_or_default(), catalogue)?);
+        providers.push((open_meteo_provider::NAME, Arc::clone(&provider) as Arc<dyn WeatherProvider>));
+        open_meteo = Some(provider);
+    }
+    Ok(Loaded { providers, open_meteo })
 }
 
 /// One letter per provider or method in `weather.field_sources` (see migrations/0003).
@@ -204,6 +223,7 @@ fn source_letter(source: &str) -> char {
     match source {
         "darksky" => 'd',
         "isd" => 'i',
+        open_meteo_provider::NAME => 'o',
         COMPUTED_WITH_CLOUDS => 'c',
         COMPUTED_CLEAR_SKY => 's',
         _ => '?',
@@ -329,6 +349,10 @@ impl Stage for WeatherStage {
             "priorities": config.priorities(),
             "darksky": config.darksky.as_ref().map(|d| (fingerprint(&d.path), d.max_distance_km)),
             "isd": config.isd.as_ref().map(|i| (fingerprint(&i.path), i.max_distance_km, i.max_age_minutes)),
+            "open_meteo": config.uses("open-meteo").then(|| {
+                let om = config.open_meteo.clone().unwrap_or_default();
+                (om.base_url, om.model, om.grid_deg)
+            }),
             "compute_uv": config.compute_uv,
             "ozone_du": config.ozone_du,
         })
@@ -336,16 +360,32 @@ impl Stage for WeatherStage {
 
     async fn process(&self, frames: Vec<Frame>) -> Result<Vec<FrameOutcome>, BatchError> {
         let config = Arc::clone(&self.config);
-        let loaded = Arc::clone(&self.loaded);
+        let loaded = match self.loaded.get() {
+            Some(loaded) => loaded.clone(),
+            None => {
+                let (config, catalogue, cell) = (Arc::clone(&config), self.catalogue.clone(), Arc::clone(&self.loaded));
+                tokio::task::spawn_blocking(move || cell.get_or_init(|| load(&config, &catalogue).map(Arc::new)).clone())
+                    .await
+                    .map_err(|e| BatchError::Fail(format!("weather worker panicked: {e}")))?
+            }
+        };
+        let loaded = loaded.map_err(|e| BatchError::Stop(format!("weather: {e}")))?;
+        if let Some(open_meteo) = &loaded.open_meteo {
+            let points: Vec<(f64, f64, f64)> =
+                frames.iter().filter_map(|f| Some((f.lat?, f.lon?, f.time.unix_seconds()))).collect();
+            open_meteo.prepare(&points).await.map_err(|error| match error {
+                FetchError::Transient(message) => BatchError::Retry(message),
+                FetchError::Stop(message) => BatchError::Stop(message),
+                FetchError::Refused(message) => BatchError::Fail(message),
+            })?;
+        }
         tokio::task::spawn_blocking(move || {
-            let loaded =
-                loaded.get_or_init(|| load(&config)).as_ref().map_err(|e| BatchError::Stop(format!("weather: {e}")))?;
             let priorities = config.priorities();
             let mut texts = SourceTexts::default();
-            Ok(frames.iter().map(|frame| annotate(frame, &config, loaded, &priorities, &mut texts)).collect())
+            frames.iter().map(|frame| annotate(frame, &config, &loaded, &priorities, &mut texts)).collect()
         })
         .await
-        .map_err(|e| BatchError::Fail(format!("weather worker panicked: {e}")))?
+        .map_err(|e| BatchError::Fail(format!("weather worker panicked: {e}")))
     }
 }
 

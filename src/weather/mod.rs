@@ -7,6 +7,7 @@ pub mod attach;
 pub mod darksky;
 pub mod isd;
 pub mod open_meteo;
+pub mod open_meteo_provider;
 pub mod providers;
 pub mod uv;
 

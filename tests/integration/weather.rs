@@ -115,7 +115,7 @@ fn unconfigured_or_misconfigured_weather() {
     let output = catalogue.run(&["run", "--config", bad.to_str().unwrap()]);
     assert_exit(&output, 1);
     assert!(
-        stderr(&output).contains("weather: unknown provider 'openweather' (known: darksky, isd)"),
+        stderr(&output).contains("weather: unknown provider 'openweather' (known: darksky, isd, open-meteo)"),
         "{}",
         stderr(&output)
     );

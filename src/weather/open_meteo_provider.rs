@@ -1,0 +1,428 @@
+//! The Open-Meteo provider: hourly history from the archive API (`/v1/archive`) over HTTP,
+//! fetched for the model grid points and UTC days a batch of frames needs, kept in the
+//! catalogue's weather cache, and answered from there. A re-run or a backfill requests
+//! nothing already cached.
+//!
+//! Requests: `timezone=GMT&timeformat=unixtime&wind_speed_unit=ms`, a pinned `models=`, several
+//! grid points per request (comma-separated), the day range they need. A client-side limiter
+//! keeps the process under the configured calls per minute / hour / day, counted with
+//! Open-Meteo's call weight. Responses: 429 with a minutely or hourly reason waits and goes on;
+//! a daily one stops the stage (frames stay pending) and says when to resume; 5xx, timeouts
+//! and malformed bodies are retried with backoff and jitter, then left for the next run; a 400
+//! is an error naming the request, not retried. An API key (commercial endpoint) is read from
+//! the environment variable the config names, and never logged or stored.
+
+use std::collections::{BTreeMap, BTreeSet, HashMap, VecDeque};
+use std::path::PathBuf;
+use std::sync::{Arc, RwLock};
+use std::time::{Duration, Instant};
+
+use serde::{Deserialize, Serialize};
+
+use super::attach::{Hourly, instantaneous, preceding_hour_accumulation};
+use super::open_meteo::{self, OpenMeteoError, RateLimit};
+use super::providers::{FieldValues, WeatherProvider};
+use crate::catalogue::{Catalogue, WeatherCache};
+
+pub const NAME: &str = "open-meteo";
+const HOURLY: [&str; 5] = ["temperature_2m", "relative_humidity_2m", "precipitation", "cloud_cover", "wind_speed_10m"];
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OpenMeteoConfig {
+    /// `https://archive-api.open-meteo.com`, a self-hosted instance, or the commercial endpoint.
+    pub base_url: String,
+    /// The model, pinned so that results do not change under you (`era5`, `era5_land`, ...).
+    pub model: String,
+    /// Grid spacing frames are snapped to (degrees): one location per grid point.
+    pub grid_deg: f64,
+    /// Name of the environment variable holding an API key (commercial endpoint), if any.
+    pub api_key_env: Option<String>,
+    pub timeout_s: f64,
+    pub max_locations_per_request: usize,
+    pub calls_per_minute: f64,
+    pub calls_per_hour: f64,
+    pub calls_per_day: f64,
+    /// Attempts per request for 5xx, timeouts and malformed bodies.
+    pub attempts: u32,
+    pub backoff_s: f64,
+    /// How long to wait after a 429 naming the minutely or the hourly limit.
+    pub minutely_wait_s: f64,
+    pub hourly_wait_s: f64,
+}
+
+impl Default for OpenMeteoConfig {
+    fn default() -> Self {
+        OpenMeteoConfig {
+            base_url: "https://archive-api.open-meteo.com".into(),
+            model: "era5".into(),
+            grid_deg: 0.25,
+            api_key_env: None,
+            timeout_s: 30.0,
+            max_locations_per_request: 20,
+            calls_per_minute: 600.0,
+            calls_per_hour: 5000.0,
+            calls_per_day: 10_000.0,
+            attempts: 4,
+            backoff_s: 2.0,
+            minutely_wait_s: 60.0,
+            hourly_wait_s: 3600.0,
+        }
+    }
+}
+
+/// Why a batch could not get its weather.
+#[derive(Debug, Clone, PartialEq)]
+pub enum FetchError {
+    /// Worth retrying later (server errors, timeouts, malformed bodies).
+    Transient(String),
+    /// The daily budget is spent: stop the stage, frames stay pending.
+    Stop(String),
+    /// The request itself is wrong (HTTP 400): no retry.
+    Refused(String),
+}
+
+/// Calls made in the last minute, hour and day, with their weights.
+struct RateLimiter {
+    windows: [(Duration, f64); 3],
+    calls: VecDeque<(Instant, f64)>,
+}
+
+impl RateLimiter {
+    fn new(config: &OpenMeteoConfig) -> RateLimiter {
+        RateLimiter {
+            windows: [
+                (Duration::from_secs(60), config.calls_per_minute),
+                (Duration::from_secs(3600), config.calls_per_hour),
+                (Duration::from_secs(86_400), config.calls_per_day),
+            ],
+            calls: VecDeque::new(),
+        }
+    }
+
+    /// How long to wait before a call of `weight`; `Err` when the daily budget is spent.
+    fn wait_for(&mut self, weight: f64, now: Instant) -> Result<Duration, String> {
+        while self.calls.front().is_some_and(|(t, _)| now.duration_since(*t) > Duration::from_secs(86_400)) {
+            self.calls.pop_front();
+        }
+        let mut wait = Duration::ZERO;
+        for (i, (span, limit)) in self.windows.iter().enumerate() {
+            let in_window: Vec<&(Instant, f64)> = self.calls.iter().filter(|(t, _)| now.duration_since(*t) < *span).collect();
+            let used: f64 = in_window.iter().map(|(_, w)| w).sum();
+            if used + weight <= *limit {
+                continue;
+            }
+            if i == 2 {
+                return Err(format!("the daily budget of {limit} Open-Meteo calls is spent; run again in 24 hours"));
+            }
+            // Wait until enough of the oldest calls leave the window.
+            let mut freed = 0.0;
+            for (t, w) in &in_window {
+                freed += w;
+                if used - freed + weight <= *limit {
+                    wait = wait.max((*t + *span).saturating_duration_since(now));
+                    break;
+                }
+            }
+        }
+        Ok(wait)
+    }
+
+    fn record(&mut self, weight: f64, now: Instant) {
+        self.calls.push_back((now, weight));
+    }
+}
+
+/// A grid point to fetch: its key, coordinates and the UTC days it lacks.
+type Wanted = (String, f64, f64, Vec<i64>);
+
+/// One grid point's cached hours, as columns.
+struct Series {
+    hours: Vec<i64>,
+    columns: [Vec<Option<f64>>; 7],
+}
+
+pub struct OpenMeteo {
+    config: OpenMeteoConfig,
+    client: reqwest::Client,
+    cache: Arc<WeatherCache>,
+    limiter: std::sync::Mutex<RateLimiter>,
+    /// One fetch at a time, so that two workers needing the same hours make one request.
+    fetching: tokio::sync::Mutex<()>,
+    loaded: RwLock<HashMap<String, Series>>,
+    catalogue: PathBuf,
+}
+
+fn day_text(day: i64) -> String {
+    chrono::DateTime::from_timestamp(day * 86_400, 0).map(|t| t.format("%Y-%m-%d").to_string()).unwrap_or_default()
+}
+
+impl OpenMeteo {
+    pub fn new(config: &OpenMeteoConfig, catalogue: &Catalogue) -> Result<OpenMeteo, String> {
+        let client = reqwest::Client::builder()
+            .timeout(Duration::from_secs_f64(config.timeout_s))
+            .user_agent(concat!("drivemeta/", env!("CARGO_PKG_VERSION")))
+            .build()
+            .map_err(|e| format!("cannot build the HTTP client: {e}"))?;
+        let cache = catalogue.weather_cache().map_err(|e| e.to_string())?;
+        Ok(OpenMeteo {
+            config: config.clone(),
+            client,
+            cache: Arc::new(cache),
+            limiter: std::sync::Mutex::new(RateLimiter::new(config)),
+            fetching: tokio::sync::Mutex::new(()),
+            loaded: RwLock::new(HashMap::new()),
+            catalogue: catalogue.path().to_path_buf(),
+        })
+    }
+
+    /// The grid point a place belongs to: its key and coordinates.
+    pub fn grid_point(&self, lat: f64, lon: f64) -> (String, f64, f64) {
+        let step = self.config.grid_deg;
+        let (glat, glon) = ((lat / step).round() * step, (lon / step).round() * step);
+        (format!("{glat:.4},{glon:.4}"), glat, glon)
+    }
+
+    /// Makes sure every (grid point, UTC day) the frames need is cached, then loads those
+    /// hours for [`WeatherProvider::weather_at`]. `points`: (lat, lon, unix time).
+    pub async fn prepare(&self, points: &[(f64, f64, f64)]) -> Result<(), FetchError> {
+        let _one_at_a_time = self.fetching.lock().await;
+        // Days around each reading (an hour either side, for interpolation).
+        let mut needed: BTreeMap<String, (f64, f64, BTreeSet<i64>)> = BTreeMap::new();
+        for &(lat, lon, time) in points {
+            let (key, glat, glon) = self.grid_point(lat, lon);
+            let entry = needed.entry(key).or_insert((glat, glon, BTreeSet::new()));
+            for t in [time - 3600.0, time + 3600.0] {
+                entry.2.insert((t / 86_400.0).floor() as i64);
+            }
+        }
+        let mut missing: BTreeMap<(i64, i64), Vec<Wanted>> = BTreeMap::new();
+        for (key, (lat, lon, days)) in &needed {
+            let days: Vec<i64> = days.iter().copied().collect();
+            let cache = Arc::clone(&self.cache);
+            let (k, d) = (key.clone(), days.clone());
+            let fetched = tokio::task::spawn_blocking(move || cache.fetched_days(NAME, &k, &d))
+                .await
+                .map_err(|e| FetchError::Transient(e.to_string()))?
+                .map_err(|e| FetchError::Transient(e.to_string()))?;
+            let todo: Vec<i64> = days.into_iter().filter(|d| !fetched.contains(d)).collect();
+            if let (Some(&first), Some(&last)) = (todo.first(), todo.last()) {
+                missing.entry((first, last)).or_default().push((key.clone(), *lat, *lon, todo));
+            }
+        }
+        for ((first, last), locations) in missing {
+            for group in locations.chunks(self.config.max_locations_per_request.max(1)) {
+                self.fetch(first, last, group).await?;
+            }
+        }
+        self.load(&needed).await
+    }
+
+    async fn load(&self, needed: &BTreeMap<String, (f64, f64, BTreeSet<i64>)>) -> Result<(), FetchError> {
+        let mut loaded = HashMap::new();
+        for (key, (_, _, days)) in needed {
+            let (Some(first), Some(last)) = (days.first(), days.last()) else { continue };
+            let cache = Arc::clone(&self.cache);
+            let (k, from, to) = (key.clone(), first * 86_400, (last + 1) * 86_400);
+            let hours = tokio::task::spawn_blocking(move || cache.hours(NAME, &k, from, to))
+                .await
+                .map_err(|e| FetchError::Transient(e.to_string()))?
+                .map_err(|e| FetchError::Transient(e.to_string()))?;
+            let columns = std::array::from_fn(|f| {
+                hours
+                    .iter()
+                    .map(|h| {
+                        let w = &h.weather;
+                        [w.precipitation_mm_h, w.visibility_km, w.uv_index, w.temperature_c, w.humidity_pct, w.cloud_cover_pct, w.wind_speed_m_s][f]
+                    })
+                    .collect()
+            });
+            loaded.insert(key.clone(), Series { hours: hours.iter().map(|h| h.weather.hour).collect(), columns });
+        }
+        *self.loaded.write().expect("not poisoned") = loaded;
+        Ok(())
+    }
+
+    /// One request for `group` over days `first..=last`, retried as the status says, stored whole.
+    async fn fetch(&self, first: i64, last: i64, group: &[Wanted]) -> Result<(), FetchError> {
+        let latitudes: Vec<String> = group.iter().map(|(_, lat, _, _)| format!("{lat:.4}")).collect();
+        let longitudes: Vec<String> = group.iter().map(|(_, _, lon, _)| format!("{lon:.4}")).collect();
+        let url = format!("{}/v1/archive", self.config.base_url.trim_end_matches('/'));
+        let mut query: Vec<(&str, String)> = vec![
+            ("latitude", latitudes.join(",")),
+            ("longitude", longitudes.join(",")),
+            ("start_date", day_text(first)),
+            ("end_date", day_text(last)),
+            ("hourly", HOURLY.join(",")),
+            ("timezone", "GMT".into()),
+            ("timeformat", "unixtime".into()),
+            ("wind_speed_unit", "ms".into()),
+            ("models", self.config.model.clone()),
+        ];
+        // What logs and errors show: never the key.
+        let shown = format!("{url}?latitude={}&longitude={}&start_date={}&end_date={}", query[0].1, query[1].1, query[2].1, query[3].1);
+        if let Some(key) = self.config.api_key_env.as_ref().and_then(|name| std::env::var(name).ok()) {
+            query.push(("apikey", key));
+        }
+        let days = (last - first + 1) as f64;
+        let weight = open_meteo::call_weight(group.len(), HOURLY.len(), days);
+        let mut attempt = 0;
+        loop {
+            let wait = self.limiter.lock().expect("not poisoned").wait_for(weight, Instant::now()).map_err(FetchError::Stop)?;
+            if !wait.is_zero() {
+                tracing::info!("Open-Meteo rate limit: waiting {:.0}s before {shown}", wait.as_secs_f64());
+                tokio::time::sleep(wait).await;
+            }
+            self.limiter.lock().expect("not poisoned").record(weight, Instant::now());
+            attempt += 1;
+            let outcome = self.client.get(&url).query(&query).send().await;
+            let transient = |message: String| -> Result<(), FetchError> {
+                if attempt >= self.config.attempts {
+                    Err(FetchError::Transient(format!("{message} (after {attempt} attempts: {shown})")))
+                } else {
+                    tracing::warn!("Open-Meteo: {message}; retrying ({shown})");
+                    Ok(())
+                }
+            };
+            let response = match outcome {
+                Ok(response) => response,
+                Err(error) => {
+                    transient(if error.is_timeout() { "timed out".into() } else { format!("request failed: {error}") })?;
+                    self.backoff(attempt).await;
+                    continue;
+                }
+            };
+            let status = response.status();
+            let body = match response.text().await {
+                Ok(body) => body,
+                Err(error) => {
+                    transient(format!("reading the response failed: {error}"))?;
+                    self.backoff(attempt).await;
+                    continue;
+                }
+            };
+            if status.as_u16() == 429 {
+                let reason = serde_json::from_str::<serde_json::Value>(&body)
+                    .ok()
+                    .and_then(|v| v.get("reason").and_then(|r| r.as_str()).map(str::to_string))
+                    .unwrap_or_else(|| body.chars().take(200).collect());
+                match open_meteo::classify_rate_limit(&reason) {
+                    RateLimit::Daily => {
+                        return Err(FetchError::Stop(format!(
+                            "Open-Meteo's daily limit is reached ({reason}); the frames stay pending: run again after 00:00 UTC"
+                        )));
+                    }
+                    RateLimit::Hourly => self.wait_limit("hourly", self.config.hourly_wait_s, &reason).await,
+                    RateLimit::Minutely | RateLimit::Unknown => self.wait_limit("minutely", self.config.minutely_wait_s, &reason).await,
+                }
+                attempt -= 1; // waiting out a limit is not a failed attempt
+                continue;
+            }
+            if status.is_server_error() {
+                transient(format!("HTTP {status}"))?;
+                self.backoff(attempt).await;
+                continue;
+            }
+            if status.as_u16() == 400 || status.is_client_error() {
+                let reason = match open_meteo::parse(&body) {
+                    Err(OpenMeteoError::Refused(reason)) => reason,
+                    _ => body.chars().take(200).collect(),
+                };
+                return Err(FetchError::Refused(format!("Open-Meteo refused {shown}: HTTP {status}: {reason}")));
+            }
+            let series = match open_meteo::parse(&body) {
+                Ok(series) if series.len() == group.len() => series,
+                Ok(series) => {
+                    transient(format!("{} locations in the response for {} asked", series.len(), group.len()))?;
+                    self.backoff(attempt).await;
+                    continue;
+                }
+                Err(error) => {
+                    transient(error.to_string())?;
+                    self.backoff(attempt).await;
+                    continue;
+                }
+            };
+            for ((key, lat, lon, days), location) in group.iter().zip(series) {
+                let cache = Arc::clone(&self.cache);
+                let (key, days, hours, at) = (key.clone(), days.clone(), location.hours, (*lat, *lon));
+                tokio::task::spawn_blocking(move || cache.store(NAME, &key, at, &days, &hours))
+                    .await
+                    .map_err(|e| FetchError::Transient(e.to_string()))?
+                    .map_err(|e| FetchError::Transient(e.to_string()))?;
+            }
+            return Ok(());
+        }
+    }
+
+    async fn backoff(&self, attempt: u32) {
+        let ceiling = self.config.backoff_s * f64::from(1_u32 << attempt.min(10));
+        tokio::time::sleep(Duration::from_secs_f64(ceiling.min(120.0) * (0.5 + 0.5 * fastrand::f64()))).await;
+    }
+
+    async fn wait_limit(&self, which: &str, seconds: f64, reason: &str) {
+        tracing::warn!("Open-Meteo {which} limit ({reason}): waiting {seconds:.0}s, then going on");
+        tokio::time::sleep(Duration::from_secs_f64(seconds)).await;
+    }
+
+    /// The catalogue the cache lives in (for messages).
+    pub fn catalogue(&self) -> &std::path::Path {
+        &self.catalogue
+    }
+}
+
+impl WeatherProvider for OpenMeteo {
+    fn name(&self) -> &'static str {
+        NAME
+    }
+
+    fn weather_at(&self, lat: f64, lon: f64, unix_time: f64) -> Result<FieldValues, String> {
+        let (key, _, _) = self.grid_point(lat, lon);
+        let loaded = self.loaded.read().expect("not poisoned");
+        let series = loaded.get(&key).ok_or_else(|| format!("grid point {key} not fetched"))?;
+        const PRECIPITATION: usize = 0;
+        let values: FieldValues = std::array::from_fn(|f| {
+            let hourly = Hourly { hours: &series.hours, values: &series.columns[f] };
+            if f == PRECIPITATION { preceding_hour_accumulation(hourly, unix_time) } else { instantaneous(hourly, unix_time) }
+        });
+        if values.iter().all(Option::is_none) {
+            return Err(format!("Open-Meteo has no values at grid point {key} for this hour"));
+        }
+        Ok(values)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn limiter(per_minute: f64, per_day: f64) -> RateLimiter {
+        RateLimiter::new(&OpenMeteoConfig { calls_per_minute: per_minute, calls_per_hour: 1e9, calls_per_day: per_day, ..OpenMeteoConfig::default() })
+    }
+
+    #[test]
+    fn limiter_waits_for_the_minute_window() {
+        let mut limiter = limiter(3.0, 100.0);
+        let start = Instant::now();
+        for _ in 0..3 {
+            assert_eq!(limiter.wait_for(1.0, start), Ok(Duration::ZERO));
+            limiter.record(1.0, start);
+        }
+        let wait = limiter.wait_for(1.0, start + Duration::from_secs(10)).unwrap();
+        assert!((wait.as_secs_f64() - 50.0).abs() < 0.01, "{wait:?}");
+        assert_eq!(limiter.wait_for(1.0, start + Duration::from_secs(61)), Ok(Duration::ZERO));
+    }
+
+    #[test]
+    fn limiter_stops_when_the_day_is_spent() {
+        let mut limiter = limiter(100.0, 2.0);
+        let now = Instant::now();
+        limiter.record(1.5, now);
+        assert!(limiter.wait_for(1.0, now).unwrap_err().contains("daily budget of 2 Open-Meteo calls is spent"));
+    }
+
+    #[test]
+    fn days_as_dates() {
+        assert_eq!(day_text(17_167), "2017-01-01");
+    }
+}
