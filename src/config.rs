@@ -50,11 +50,22 @@ pub struct RunSection {
     pub batch_size: usize,
     pub max_attempts: u32,
     pub log_interval_s: f64,
+    /// Transient batch errors (a provider's 5xx): attempts within one run, and the first backoff.
+    pub batch_attempts: u32,
+    pub retry_backoff_s: f64,
 }
 
 impl Default for RunSection {
     fn default() -> Self {
-        RunSection { stages: None, workers: None, batch_size: 4096, max_attempts: 3, log_interval_s: 10.0 }
+        RunSection {
+            stages: None,
+            workers: None,
+            batch_size: 4096,
+            max_attempts: 3,
+            log_interval_s: 10.0,
+            batch_attempts: 5,
+            retry_backoff_s: 1.0,
+        }
     }
 }
 
@@ -109,6 +120,11 @@ impl Config {
     pub fn validate(&self) -> anyhow::Result<()> {
         anyhow::ensure!(self.run.batch_size > 0, "run.batch_size must be at least 1");
         anyhow::ensure!(self.run.max_attempts > 0, "run.max_attempts must be at least 1");
+        anyhow::ensure!(self.run.batch_attempts > 0, "run.batch_attempts must be at least 1");
+        anyhow::ensure!(
+            self.run.retry_backoff_s.is_finite() && self.run.retry_backoff_s >= 0.0,
+            "run.retry_backoff_s must be a number of seconds"
+        );
         anyhow::ensure!(self.run.workers != Some(0), "run.workers must be at least 1");
         anyhow::ensure!(
             self.run.log_interval_s.is_finite() && self.run.log_interval_s > 0.0,

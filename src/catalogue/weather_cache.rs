@@ -115,7 +115,13 @@ impl WeatherCache {
     }
 
     /// The cached hours of a location in `[from_hour, to_hour]`, in time order.
-    pub fn hours(&self, provider: &str, location: &str, from_hour: i64, to_hour: i64) -> Result<Vec<CachedHour>, WeatherCacheError> {
+    pub fn hours(
+        &self,
+        provider: &str,
+        location: &str,
+        from_hour: i64,
+        to_hour: i64,
+    ) -> Result<Vec<CachedHour>, WeatherCacheError> {
         let connection = self.connection.lock().expect("not poisoned");
         let mut statement = connection
             .prepare_cached(

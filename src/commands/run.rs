@@ -68,8 +68,8 @@ pub async fn execute(cli: &Cli, args: &RunArgs) -> anyhow::Result<u8> {
         batch_size,
         max_attempts: config.run.max_attempts,
         retry_failed: args.retry_failed,
-        batch_attempts: 5,
-        backoff: Duration::from_secs(1),
+        batch_attempts: config.run.batch_attempts,
+        backoff: Duration::from_secs_f64(config.run.retry_backoff_s),
     };
     let recorded = serde_json::json!({
         "stages": options.stages.iter().map(|s| s.name()).collect::<Vec<_>>(),

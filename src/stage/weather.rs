@@ -20,8 +20,8 @@ use crate::frame::Frame;
 use crate::solar::{self, Atmosphere};
 use crate::stage::{BatchError, FrameOutcome, Stage, StageTable, Value};
 use crate::timescale::Ut1JulianDate;
-use crate::weather::providers::{DarkSkyCache, FIELDS, FieldValues, IsdFiles, WeatherProvider};
 use crate::weather::open_meteo_provider::{self, FetchError, OpenMeteo, OpenMeteoConfig};
+use crate::weather::providers::{DarkSkyCache, FIELDS, FieldValues, IsdFiles, WeatherProvider};
 use crate::weather::uv;
 
 /// Version 1: Dark Sky cache and ISD files, per-field priority, computed UV.
@@ -194,7 +194,11 @@ pub struct WeatherStage {
 impl WeatherStage {
     pub fn new(config: &WeatherConfig, catalogue: &Catalogue) -> anyhow::Result<Self> {
         config.validate()?;
-        Ok(WeatherStage { config: Arc::new(config.clone()), catalogue: catalogue.clone(), loaded: Arc::new(OnceLock::new()) })
+        Ok(WeatherStage {
+            config: Arc::new(config.clone()),
+            catalogue: catalogue.clone(),
+            loaded: Arc::new(OnceLock::new()),
+        })
     }
 }
 
@@ -364,9 +368,11 @@ impl Stage for WeatherStage {
             Some(loaded) => loaded.clone(),
             None => {
                 let (config, catalogue, cell) = (Arc::clone(&config), self.catalogue.clone(), Arc::clone(&self.loaded));
-                tokio::task::spawn_blocking(move || cell.get_or_init(|| load(&config, &catalogue).map(Arc::new)).clone())
-                    .await
-                    .map_err(|e| BatchError::Fail(format!("weather worker panicked: {e}")))?
+                tokio::task::spawn_blocking(move || {
+                    cell.get_or_init(|| load(&config, &catalogue).map(Arc::new)).clone()
+                })
+                .await
+                .map_err(|e| BatchError::Fail(format!("weather worker panicked: {e}")))?
             }
         };
         let loaded = loaded.map_err(|e| BatchError::Stop(format!("weather: {e}")))?;

@@ -107,7 +107,8 @@ impl RateLimiter {
         }
         let mut wait = Duration::ZERO;
         for (i, (span, limit)) in self.windows.iter().enumerate() {
-            let in_window: Vec<&(Instant, f64)> = self.calls.iter().filter(|(t, _)| now.duration_since(*t) < *span).collect();
+            let in_window: Vec<&(Instant, f64)> =
+                self.calls.iter().filter(|(t, _)| now.duration_since(*t) < *span).collect();
             let used: f64 = in_window.iter().map(|(_, w)| w).sum();
             if used + weight <= *limit {
                 continue;
@@ -206,8 +207,10 @@ impl OpenMeteo {
                 .map_err(|e| FetchError::Transient(e.to_string()))?
                 .map_err(|e| FetchError::Transient(e.to_string()))?;
             let todo: Vec<i64> = days.into_iter().filter(|d| !fetched.contains(d)).collect();
-            if let (Some(&first), Some(&last)) = (todo.first(), todo.last()) {
-                missing.entry((first, last)).or_default().push((key.clone(), *lat, *lon, todo));
+            // One request per run of consecutive days: trips months apart fetch their own days.
+            for run in todo.chunk_by(|a, b| b - a == 1) {
+                let (first, last) = (run[0], run[run.len() - 1]);
+                missing.entry((first, last)).or_default().push((key.clone(), *lat, *lon, run.to_vec()));
             }
         }
         for ((first, last), locations) in missing {
@@ -233,7 +236,15 @@ impl OpenMeteo {
                     .iter()
                     .map(|h| {
                         let w = &h.weather;
-                        [w.precipitation_mm_h, w.visibility_km, w.uv_index, w.temperature_c, w.humidity_pct, w.cloud_cover_pct, w.wind_speed_m_s][f]
+                        [
+                            w.precipitation_mm_h,
+                            w.visibility_km,
+                            w.uv_index,
+                            w.temperature_c,
+                            w.humidity_pct,
+                            w.cloud_cover_pct,
+                            w.wind_speed_m_s,
+                        ][f]
                     })
                     .collect()
             });
@@ -260,7 +271,10 @@ impl OpenMeteo {
             ("models", self.config.model.clone()),
         ];
         // What logs and errors show: never the key.
-        let shown = format!("{url}?latitude={}&longitude={}&start_date={}&end_date={}", query[0].1, query[1].1, query[2].1, query[3].1);
+        let shown = format!(
+            "{url}?latitude={}&longitude={}&start_date={}&end_date={}",
+            query[0].1, query[1].1, query[2].1, query[3].1
+        );
         if let Some(key) = self.config.api_key_env.as_ref().and_then(|name| std::env::var(name).ok()) {
             query.push(("apikey", key));
         }
@@ -268,7 +282,12 @@ impl OpenMeteo {
         let weight = open_meteo::call_weight(group.len(), HOURLY.len(), days);
         let mut attempt = 0;
         loop {
-            let wait = self.limiter.lock().expect("not poisoned").wait_for(weight, Instant::now()).map_err(FetchError::Stop)?;
+            let wait = self
+                .limiter
+                .lock()
+                .expect("not poisoned")
+                .wait_for(weight, Instant::now())
+                .map_err(FetchError::Stop)?;
             if !wait.is_zero() {
                 tracing::info!("Open-Meteo rate limit: waiting {:.0}s before {shown}", wait.as_secs_f64());
                 tokio::time::sleep(wait).await;
@@ -287,7 +306,11 @@ impl OpenMeteo {
             let response = match outcome {
                 Ok(response) => response,
                 Err(error) => {
-                    transient(if error.is_timeout() { "timed out".into() } else { format!("request failed: {error}") })?;
+                    transient(if error.is_timeout() {
+                        "timed out".into()
+                    } else {
+                        format!("request failed: {error}")
+                    })?;
                     self.backoff(attempt).await;
                     continue;
                 }
@@ -313,7 +336,9 @@ impl OpenMeteo {
                         )));
                     }
                     RateLimit::Hourly => self.wait_limit("hourly", self.config.hourly_wait_s, &reason).await,
-                    RateLimit::Minutely | RateLimit::Unknown => self.wait_limit("minutely", self.config.minutely_wait_s, &reason).await,
+                    RateLimit::Minutely | RateLimit::Unknown => {
+                        self.wait_limit("minutely", self.config.minutely_wait_s, &reason).await
+                    }
                 }
                 attempt -= 1; // waiting out a limit is not a failed attempt
                 continue;
@@ -383,7 +408,11 @@ impl WeatherProvider for OpenMeteo {
         const PRECIPITATION: usize = 0;
         let values: FieldValues = std::array::from_fn(|f| {
             let hourly = Hourly { hours: &series.hours, values: &series.columns[f] };
-            if f == PRECIPITATION { preceding_hour_accumulation(hourly, unix_time) } else { instantaneous(hourly, unix_time) }
+            if f == PRECIPITATION {
+                preceding_hour_accumulation(hourly, unix_time)
+            } else {
+                instantaneous(hourly, unix_time)
+            }
         });
         if values.iter().all(Option::is_none) {
             return Err(format!("Open-Meteo has no values at grid point {key} for this hour"));
@@ -397,7 +426,12 @@ mod tests {
     use super::*;
 
     fn limiter(per_minute: f64, per_day: f64) -> RateLimiter {
-        RateLimiter::new(&OpenMeteoConfig { calls_per_minute: per_minute, calls_per_hour: 1e9, calls_per_day: per_day, ..OpenMeteoConfig::default() })
+        RateLimiter::new(&OpenMeteoConfig {
+            calls_per_minute: per_minute,
+            calls_per_hour: 1e9,
+            calls_per_day: per_day,
+            ..OpenMeteoConfig::default()
+        })
     }
 
     #[test]

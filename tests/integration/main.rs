@@ -4,6 +4,7 @@ mod adapters;
 mod cli;
 mod crash;
 mod export;
+mod open_meteo;
 mod queries;
 mod report;
 mod sun_oracle;

@@ -1,0 +1,222 @@
+//! The Open-Meteo provider against a real HTTP server on 127.0.0.1 (wiremock) serving
+//! responses in the archive API's documented shape, and its faults: each has an asserted
+//! outcome, no wrong value is stored, and after the fault clears a rerun completes the frames.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use wiremock::matchers::{method, path};
+use wiremock::{Mock, MockServer, Request, ResponseTemplate};
+
+use crate::util::{TestCatalogue, assert_exit, fixture, stdout};
+
+/// What the fake archive answers.
+#[derive(Clone, Copy, PartialEq, Eq, Debug)]
+enum Mode {
+    Ok,
+    ServerError,
+    Refuse,
+    DailyLimit,
+    MinutelyLimit,
+    Truncated,
+    WrongLength,
+}
+
+/// An archive response for the request's locations and days: temperature = 10 + hour of day,
+/// precipitation 0.5 in the 23:00-24:00 hour, humidity 80, cloud 50, wind 3.
+fn archive(request: &Request) -> serde_json::Value {
+    let query: std::collections::HashMap<String, String> = request.url.query_pairs().into_owned().collect();
+    let day = |key: &str| {
+        chrono::NaiveDate::parse_from_str(&query[key], "%Y-%m-%d")
+            .unwrap()
+            .and_hms_opt(0, 0, 0)
+            .unwrap()
+            .and_utc()
+            .timestamp()
+    };
+    let (start, end) = (day("start_date"), day("end_date") + 86_400);
+    let times: Vec<i64> = (start..end).step_by(3600).collect();
+    let latitudes: Vec<f64> = query["latitude"].split(',').map(|v| v.parse().unwrap()).collect();
+    let longitudes: Vec<f64> = query["longitude"].split(',').map(|v| v.parse().unwrap()).collect();
+    let locations: Vec<serde_json::Value> = latitudes
+        .iter()
+        .zip(&longitudes)
+        .map(|(lat, lon)| {
+            serde_json::json!({
+                "latitude": lat, "longitude": lon, "utc_offset_seconds": 0, "timezone": "GMT",
+                "hourly": {
+                    "time": times,
+                    "temperature_2m": times.iter().map(|t| 10.0 + ((t % 86_400) / 3600) as f64).collect::<Vec<_>>(),
+                    "relative_humidity_2m": times.iter().map(|_| 80.0).collect::<Vec<_>>(),
+                    "precipitation": times.iter().map(|t| if (t % 86_400) / 3600 == 0 { 0.5 } else { 0.0 }).collect::<Vec<_>>(),
+                    "cloud_cover": times.iter().map(|_| serde_json::Value::from(50.0)).collect::<Vec<_>>(),
+                    "wind_speed_10m": times.iter().map(|t| if t % 7200 == 0 { serde_json::Value::Null } else { 3.0.into() }).collect::<Vec<_>>(),
+                }
+            })
+        })
+        .collect();
+    if locations.len() == 1 { locations.into_iter().next().unwrap() } else { serde_json::Value::Array(locations) }
+}
+
+struct Archive {
+    server: MockServer,
+    mode: Arc<std::sync::Mutex<Mode>>,
+    requests: Arc<AtomicUsize>,
+}
+
+async fn archive_server() -> Archive {
+    let server = MockServer::start().await;
+    let mode = Arc::new(std::sync::Mutex::new(Mode::Ok));
+    let requests = Arc::new(AtomicUsize::new(0));
+    let (m, r) = (Arc::clone(&mode), Arc::clone(&requests));
+    Mock::given(method("GET"))
+        .and(path("/v1/archive"))
+        .respond_with(move |request: &Request| {
+            r.fetch_add(1, Ordering::SeqCst);
+            let query = request.url.query().unwrap_or_default().to_string();
+            assert!(query.contains("timezone=GMT") && query.contains("timeformat=unixtime"), "{query}");
+            assert!(query.contains("wind_speed_unit=ms") && query.contains("models=era5"), "{query}");
+            let current = *m.lock().unwrap();
+            match current {
+                Mode::Ok => ResponseTemplate::new(200).set_body_json(archive(request)),
+                Mode::ServerError => ResponseTemplate::new(503).set_body_string("overloaded"),
+                Mode::Refuse => ResponseTemplate::new(400)
+                    .set_body_json(serde_json::json!({"error": true, "reason": "Parameter 'models' is invalid"})),
+                Mode::DailyLimit => ResponseTemplate::new(429).set_body_json(
+                    serde_json::json!({"error": true, "reason": "Daily API request limit exceeded. Please try again tomorrow."}),
+                ),
+                Mode::MinutelyLimit => {
+                    // Once: then the limit has passed.
+                    *m.lock().unwrap() = Mode::Ok;
+                    ResponseTemplate::new(429).set_body_json(serde_json::json!({"error": true, "reason": "Minutely API request limit exceeded. Please try again in one minute."}))
+                }
+                Mode::Truncated => ResponseTemplate::new(200).set_body_string(r#"{"latitude": 40.5, "longitude": -80.0, "hourly": {"time": [1498"#),
+                Mode::WrongLength => {
+                    let mut body = archive(request);
+                    body["hourly"]["temperature_2m"].as_array_mut().unwrap().pop();
+                    ResponseTemplate::new(200).set_body_json(body)
+                }
+            }
+        })
+        .mount(&server)
+        .await;
+    Archive { server, mode, requests }
+}
+
+fn setup(archive: &Archive) -> (TestCatalogue, String) {
+    let catalogue = TestCatalogue::new();
+    let manifest = fixture("demo/manifest.csv");
+    assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap()]), 0);
+    let config = catalogue.write(
+        "om.toml",
+        &format!(
+            "[weather]\nproviders = [\"open-meteo\"]\n[weather.open_meteo]\nbase_url = \"{}\"\nmodel = \"era5\"\n\
+             grid_deg = 0.25\ntimeout_s = 0.5\nattempts = 2\nbackoff_s = 0.01\nminutely_wait_s = 0.2\n\
+             [run]\nbatch_attempts = 2\nretry_backoff_s = 0.01\n",
+            archive.server.uri()
+        ),
+    );
+    (catalogue, config.to_str().unwrap().to_string())
+}
+
+async fn run(catalogue: &TestCatalogue, config: &str) -> std::process::Output {
+    let mut command = catalogue.command(&["run", "--stages", "sun,weather", "--config", config]);
+    tokio::task::spawn_blocking(move || command.output().unwrap()).await.unwrap()
+}
+
+fn set(archive: &Archive, mode: Mode) {
+    *archive.mode.lock().unwrap() = mode;
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn fetches_once_caches_and_attaches() {
+    let archive = archive_server().await;
+    let (catalogue, config) = setup(&archive);
+    let output = run(&catalogue, &config).await;
+    assert_exit(&output, 0);
+    assert!(stdout(&output).contains("weather: 60 frames annotated, 0 failed"), "{}", stdout(&output));
+    // Two trips months apart: one request each (one grid point, one day each).
+    assert_eq!(archive.requests.load(Ordering::SeqCst), 2);
+    let rows = catalogue.query("SELECT temperature_c, precipitation_mm_h, humidity_pct, uv_index, weather_source, frame_id FROM labels WHERE frame_id IN (1, 31) ORDER BY frame_id");
+    // 2017-06-21T10:00Z: 10 + 10 h; precipitation of the hour ending at 10:00 (0.0).
+    assert_eq!(rows[0][0], rusqlite::types::Value::Real(20.0));
+    assert_eq!(rows[0][1], rusqlite::types::Value::Real(0.0));
+    assert_eq!(rows[0][2], rusqlite::types::Value::Real(80.0));
+    assert_eq!(rows[0][4], rusqlite::types::Value::Text("open-meteo+computed".into()));
+    assert_eq!(rows[1][0], rusqlite::types::Value::Real(27.0));
+    let cached: i64 = catalogue.count("SELECT count(*) FROM weather_hours WHERE provider = 'open-meteo'");
+    assert!(cached >= 48, "{cached}");
+
+    // A re-run (here: after dropping the stage's rows) asks for nothing already cached.
+    catalogue.connection().execute("DELETE FROM weather", []).unwrap();
+    assert_exit(&run(&catalogue, &config).await, 0);
+    assert_eq!(archive.requests.load(Ordering::SeqCst), 2);
+    assert_eq!(catalogue.count("SELECT count(*) FROM weather"), 60);
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn transient_faults_store_nothing_and_a_rerun_completes() {
+    for fault in [Mode::ServerError, Mode::Truncated, Mode::WrongLength] {
+        let archive = archive_server().await;
+        let (catalogue, config) = setup(&archive);
+        set(&archive, fault);
+        let output = run(&catalogue, &config).await;
+        assert_exit(&output, 2);
+        assert_eq!(catalogue.count("SELECT count(*) FROM weather"), 0, "{fault:?}: no value stored");
+        assert_eq!(catalogue.count("SELECT count(*) FROM weather_hours"), 0, "{fault:?}: nothing cached");
+        assert_eq!(
+            catalogue.count("SELECT count(*) FROM failures WHERE stage = 'weather' AND retryable = 1"),
+            60,
+            "{fault:?}"
+        );
+        set(&archive, Mode::Ok);
+        let output = run(&catalogue, &config).await;
+        assert_exit(&output, 0);
+        assert_eq!(catalogue.count("SELECT count(*) FROM weather"), 60, "{fault:?}");
+        assert_eq!(catalogue.count("SELECT count(*) FROM failures"), 0, "{fault:?}");
+    }
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_refused_request_names_the_reason_and_is_not_retried() {
+    let archive = archive_server().await;
+    let (catalogue, config) = setup(&archive);
+    set(&archive, Mode::Refuse);
+    let output = run(&catalogue, &config).await;
+    assert_exit(&output, 2);
+    assert_eq!(archive.requests.load(Ordering::SeqCst), 1, "a 400 is not retried");
+    let reason: String =
+        catalogue.connection().query_row("SELECT last_error FROM failures LIMIT 1", [], |r| r.get(0)).unwrap();
+    assert!(reason.contains("Open-Meteo refused") && reason.contains("Parameter 'models' is invalid"), "{reason}");
+    assert!(!reason.contains("apikey"));
+    assert_eq!(catalogue.count("SELECT count(*) FROM failures WHERE retryable = 0"), 60);
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn rate_limits_wait_or_stop() {
+    // Minutely: wait, then go on.
+    let archive = archive_server().await;
+    let (catalogue, config) = setup(&archive);
+    set(&archive, Mode::MinutelyLimit);
+    let output = run(&catalogue, &config).await;
+    assert_exit(&output, 0);
+    assert_eq!(catalogue.count("SELECT count(*) FROM weather"), 60);
+
+    // Daily: stop cleanly, frames pending, say when to resume.
+    let archive = archive_server().await;
+    let (catalogue, config) = setup(&archive);
+    set(&archive, Mode::DailyLimit);
+    let output = run(&catalogue, &config).await;
+    assert_exit(&output, 2);
+    assert!(
+        stdout(&output).contains("left pending (stopped: Open-Meteo's daily limit is reached"),
+        "{}",
+        stdout(&output)
+    );
+    assert!(stdout(&output).contains("run again after 00:00 UTC"), "{}", stdout(&output));
+    assert_eq!(catalogue.count("SELECT count(*) FROM weather"), 0);
+    assert_eq!(catalogue.count("SELECT count(*) FROM failures"), 0, "stopped frames are pending, not failed");
+    set(&archive, Mode::Ok);
+    assert_exit(&run(&catalogue, &config).await, 0);
+    assert_eq!(catalogue.count("SELECT count(*) FROM weather"), 60);
+}
