@@ -4,10 +4,11 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use super::{Cli, exit, progress, shutdown_on_signals};
-use crate::catalogue::{Catalogue, RunLock};
+use crate::catalogue::{Catalogue, RunLock, Selection};
 use crate::config::Config;
 use crate::runner::{RunOptions, run_stages};
 use crate::stage::{default_stage_names, registry};
+use crate::weather::open_meteo_provider::{Needed, OpenMeteo};
 
 #[derive(Debug, clap::Args)]
 pub struct RunArgs {
@@ -40,6 +41,11 @@ pub struct RunArgs {
     /// If another run holds the catalogue, wait for it instead of refusing.
     #[arg(long)]
     pub wait: bool,
+
+    /// Print the requests the weather stage's Open-Meteo provider would send for the pending
+    /// frames, and their call weight, without sending any (nothing is written).
+    #[arg(long)]
+    pub plan: bool,
 }
 
 pub async fn execute(cli: &Cli, args: &RunArgs) -> anyhow::Result<u8> {
@@ -59,6 +65,9 @@ pub async fn execute(cli: &Cli, args: &RunArgs) -> anyhow::Result<u8> {
 
     let catalogue = Catalogue::open(&cli.catalogue).await?;
     let stages = registry(&stage_names, &config, &catalogue)?;
+    if args.plan {
+        return plan(&catalogue, &config, &stages, &args.trips, batch_size).await;
+    }
     let _lock = RunLock::acquire(&cli.catalogue, args.wait)?;
     let trip_keys = catalogue.trip_keys(&args.trips).await?;
     let options = RunOptions {
@@ -124,4 +133,61 @@ pub async fn execute(cli: &Cli, args: &RunArgs) -> anyhow::Result<u8> {
     } else {
         exit::OK
     })
+}
+
+/// `run --plan`: what the Open-Meteo provider would request for the pending weather frames.
+async fn plan(
+    catalogue: &Catalogue,
+    config: &Config,
+    stages: &[std::sync::Arc<dyn crate::stage::Stage>],
+    trips: &[String],
+    batch_size: usize,
+) -> anyhow::Result<u8> {
+    let Some(stage) = stages.iter().find(|s| s.name() == "weather") else {
+        println!("nothing to plan: only the weather stage sends requests (add it with --stages)");
+        return Ok(exit::OK);
+    };
+    if !config.weather.uses("open-meteo") {
+        println!("nothing to plan: the weather providers ({}) send no requests", config.weather.providers.join(", "));
+        return Ok(exit::OK);
+    }
+    let open_meteo = OpenMeteo::new(&config.weather.open_meteo.clone().unwrap_or_default(), catalogue)
+        .map_err(|e| anyhow::anyhow!(e))?;
+    let selection = Selection {
+        stage: stage.name(),
+        table: stage.table(),
+        config_id: catalogue.find_stage_config(stage.name(), stage.version(), &stage.params().to_string()).await?,
+        kinds: stage.kinds(),
+        with_path: false,
+        with_sun: false,
+        trip_keys: catalogue.trip_keys(trips).await?,
+        retry_failed: false,
+        max_attempts: config.run.max_attempts,
+    };
+    let io = catalogue.stage_io(selection)?;
+    let (mut needed, mut cursor, mut frames) = (Needed::new(), 0_i64, 0_u64);
+    loop {
+        let batch = io.pending_batch(cursor, batch_size).await?;
+        let Some(last) = batch.last() else { break };
+        cursor = last.frame.frame_id;
+        frames += batch.len() as u64;
+        let points: Vec<(f64, f64, f64)> =
+            batch.iter().filter_map(|c| Some((c.frame.lat?, c.frame.lon?, c.frame.time.unix_seconds()))).collect();
+        open_meteo.add_needed(&mut needed, &points);
+    }
+    let requests = open_meteo.requests_for(&needed).await.map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let weight: f64 = requests.iter().map(|r| r.weight).sum();
+    let days: usize = needed.values().map(|(_, _, d)| d.len()).sum();
+    println!(
+        "{frames} pending weather frames over {} grid points and {days} grid-point days need {} Open-Meteo requests, call weight {weight:.1} (nothing sent)",
+        needed.len(),
+        requests.len()
+    );
+    for request in requests.iter().take(20) {
+        println!("  {}", request.describe());
+    }
+    if requests.len() > 20 {
+        println!("  ... and {} more", requests.len() - 20);
+    }
+    Ok(exit::OK)
 }

@@ -135,7 +135,34 @@ impl RateLimiter {
 }
 
 /// A grid point to fetch: its key, coordinates and the UTC days it lacks.
-type Wanted = (String, f64, f64, Vec<i64>);
+pub type Wanted = (String, f64, f64, Vec<i64>);
+
+/// Grid points (key -> coordinates and UTC days) that readings need.
+pub type Needed = BTreeMap<String, (f64, f64, BTreeSet<i64>)>;
+
+/// One archive request drivemeta would send.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlannedRequest {
+    pub first_day: i64,
+    pub last_day: i64,
+    pub locations: Vec<Wanted>,
+    /// Open-Meteo's call weight.
+    pub weight: f64,
+}
+
+impl PlannedRequest {
+    pub fn describe(&self) -> String {
+        let keys: Vec<&str> = self.locations.iter().map(|(k, _, _, _)| k.as_str()).collect();
+        format!(
+            "{} to {}: {} ({} locations, weight {:.2})",
+            day_text(self.first_day),
+            day_text(self.last_day),
+            keys.join(" "),
+            keys.len(),
+            self.weight
+        )
+    }
+}
 
 /// One grid point's cached hours, as columns.
 struct Series {
@@ -184,12 +211,9 @@ impl OpenMeteo {
         (format!("{glat:.4},{glon:.4}"), glat, glon)
     }
 
-    /// Makes sure every (grid point, UTC day) the frames need is cached, then loads those
-    /// hours for [`WeatherProvider::weather_at`]. `points`: (lat, lon, unix time).
-    pub async fn prepare(&self, points: &[(f64, f64, f64)]) -> Result<(), FetchError> {
-        let _one_at_a_time = self.fetching.lock().await;
-        // Days around each reading (an hour either side, for interpolation).
-        let mut needed: BTreeMap<String, (f64, f64, BTreeSet<i64>)> = BTreeMap::new();
+    /// The grid points and UTC days readings need (an hour either side, for interpolation),
+    /// added to `needed`. `points`: (lat, lon, unix time).
+    pub fn add_needed(&self, needed: &mut Needed, points: &[(f64, f64, f64)]) {
         for &(lat, lon, time) in points {
             let (key, glat, glon) = self.grid_point(lat, lon);
             let entry = needed.entry(key).or_insert((glat, glon, BTreeSet::new()));
@@ -197,8 +221,13 @@ impl OpenMeteo {
                 entry.2.insert((t / 86_400.0).floor() as i64);
             }
         }
+    }
+
+    /// The requests that would fetch what `needed` lacks in the cache: one per run of
+    /// consecutive days, several grid points per request.
+    pub async fn requests_for(&self, needed: &Needed) -> Result<Vec<PlannedRequest>, FetchError> {
         let mut missing: BTreeMap<(i64, i64), Vec<Wanted>> = BTreeMap::new();
-        for (key, (lat, lon, days)) in &needed {
+        for (key, (lat, lon, days)) in needed {
             let days: Vec<i64> = days.iter().copied().collect();
             let cache = Arc::clone(&self.cache);
             let (k, d) = (key.clone(), days.clone());
@@ -213,15 +242,29 @@ impl OpenMeteo {
                 missing.entry((first, last)).or_default().push((key.clone(), *lat, *lon, run.to_vec()));
             }
         }
+        let mut requests = Vec::new();
         for ((first, last), locations) in missing {
             for group in locations.chunks(self.config.max_locations_per_request.max(1)) {
-                self.fetch(first, last, group).await?;
+                let weight = open_meteo::call_weight(group.len(), HOURLY.len(), (last - first + 1) as f64);
+                requests.push(PlannedRequest { first_day: first, last_day: last, locations: group.to_vec(), weight });
             }
+        }
+        Ok(requests)
+    }
+
+    /// Makes sure every (grid point, UTC day) the readings need is cached, then loads those
+    /// hours for [`WeatherProvider::weather_at`]. `points`: (lat, lon, unix time).
+    pub async fn prepare(&self, points: &[(f64, f64, f64)]) -> Result<(), FetchError> {
+        let _one_at_a_time = self.fetching.lock().await;
+        let mut needed = Needed::new();
+        self.add_needed(&mut needed, points);
+        for request in self.requests_for(&needed).await? {
+            self.fetch(request.first_day, request.last_day, &request.locations).await?;
         }
         self.load(&needed).await
     }
 
-    async fn load(&self, needed: &BTreeMap<String, (f64, f64, BTreeSet<i64>)>) -> Result<(), FetchError> {
+    async fn load(&self, needed: &Needed) -> Result<(), FetchError> {
         let mut loaded = HashMap::new();
         for (key, (_, _, days)) in needed {
             let (Some(first), Some(last)) = (days.first(), days.last()) else { continue };

@@ -132,9 +132,31 @@ fn set(archive: &Archive, mode: Mode) {
 async fn fetches_once_caches_and_attaches() {
     let archive = archive_server().await;
     let (catalogue, config) = setup(&archive);
+    // --plan says what it would request, sends nothing, writes nothing.
+    let plan = |catalogue: &TestCatalogue| {
+        let mut command = catalogue.command(&["run", "--stages", "weather", "--config", &config, "--plan"]);
+        tokio::task::spawn_blocking(move || command.output().unwrap())
+    };
+    let planned = plan(&catalogue).await.unwrap();
+    assert_exit(&planned, 0);
+    assert!(
+        stdout(&planned).contains("60 pending weather frames over 1 grid points and 2 grid-point days need 2 Open-Meteo requests, call weight 2.0 (nothing sent)"),
+        "{}",
+        stdout(&planned)
+    );
+    assert!(
+        stdout(&planned).contains("2017-06-21 to 2017-06-21: 40.5000,-80.0000 (1 locations, weight 1.00)"),
+        "{}",
+        stdout(&planned)
+    );
+    assert_eq!(archive.requests.load(Ordering::SeqCst), 0);
+    assert_eq!(catalogue.count("SELECT count(*) FROM runs WHERE command = 'run'"), 0);
+
     let output = run(&catalogue, &config).await;
     assert_exit(&output, 0);
     assert!(stdout(&output).contains("weather: 60 frames annotated, 0 failed"), "{}", stdout(&output));
+    let planned = plan(&catalogue).await.unwrap();
+    assert!(stdout(&planned).contains("need 0 Open-Meteo requests"), "{}", stdout(&planned));
     // Two trips months apart: one request each (one grid point, one day each).
     assert_eq!(archive.requests.load(Ordering::SeqCst), 2);
     let rows = catalogue.query("SELECT temperature_c, precipitation_mm_h, humidity_pct, uv_index, weather_source, frame_id FROM labels WHERE frame_id IN (1, 31) ORDER BY frame_id");
