@@ -18,6 +18,11 @@ enum Mode {
     Refuse,
     DailyLimit,
     MinutelyLimit,
+    HourlyLimit,
+    InternalError,
+    Slow,
+    /// The real archive response in ../shared (Brasília, 2022-12-29, local ISO times).
+    RealBrasilia,
     Truncated,
     WrongLength,
 }
@@ -90,6 +95,19 @@ async fn archive_server() -> Archive {
                     *m.lock().unwrap() = Mode::Ok;
                     ResponseTemplate::new(429).set_body_json(serde_json::json!({"error": true, "reason": "Minutely API request limit exceeded. Please try again in one minute."}))
                 }
+                Mode::HourlyLimit => {
+                    *m.lock().unwrap() = Mode::Ok;
+                    ResponseTemplate::new(429).set_body_json(serde_json::json!({"error": true, "reason": "Hourly API request limit exceeded. Please try again in the next hour."}))
+                }
+                Mode::InternalError => ResponseTemplate::new(500).set_body_string("internal error"),
+                Mode::Slow => ResponseTemplate::new(200).set_body_json(archive(request)).set_delay(std::time::Duration::from_secs(2)),
+                Mode::RealBrasilia => ResponseTemplate::new(200).set_body_string(
+                    std::fs::read_to_string(format!(
+                        "{}/../shared/datasets/weather/open_meteo/archive-f5378f.json",
+                        env!("CARGO_MANIFEST_DIR")
+                    ))
+                    .unwrap(),
+                ),
                 Mode::Truncated => ResponseTemplate::new(200).set_body_string(r#"{"latitude": 40.5, "longitude": -80.0, "hourly": {"time": [1498"#),
                 Mode::WrongLength => {
                     let mut body = archive(request);
@@ -111,7 +129,7 @@ fn setup(archive: &Archive) -> (TestCatalogue, String) {
         "om.toml",
         &format!(
             "[weather]\nproviders = [\"open-meteo\"]\n[weather.open_meteo]\nbase_url = \"{}\"\nmodel = \"era5\"\n\
-             grid_deg = 0.25\ntimeout_s = 0.5\nattempts = 2\nbackoff_s = 0.01\nminutely_wait_s = 0.2\n\
+             grid_deg = 0.25\ntimeout_s = 0.5\nattempts = 2\nbackoff_s = 0.01\nminutely_wait_s = 0.2\nhourly_wait_s = 0.2\n\
              [run]\nbatch_attempts = 2\nretry_backoff_s = 0.01\n",
             archive.server.uri()
         ),
@@ -178,7 +196,7 @@ async fn fetches_once_caches_and_attaches() {
 
 #[tokio::test(flavor = "multi_thread")]
 async fn transient_faults_store_nothing_and_a_rerun_completes() {
-    for fault in [Mode::ServerError, Mode::Truncated, Mode::WrongLength] {
+    for fault in [Mode::ServerError, Mode::InternalError, Mode::Slow, Mode::Truncated, Mode::WrongLength] {
         let archive = archive_server().await;
         let (catalogue, config) = setup(&archive);
         set(&archive, fault);
@@ -216,13 +234,19 @@ async fn a_refused_request_names_the_reason_and_is_not_retried() {
 
 #[tokio::test(flavor = "multi_thread")]
 async fn rate_limits_wait_or_stop() {
-    // Minutely: wait, then go on.
-    let archive = archive_server().await;
-    let (catalogue, config) = setup(&archive);
-    set(&archive, Mode::MinutelyLimit);
-    let output = run(&catalogue, &config).await;
-    assert_exit(&output, 0);
-    assert_eq!(catalogue.count("SELECT count(*) FROM weather"), 60);
+    // Minutely or hourly: wait, then go on.
+    for limit in [Mode::MinutelyLimit, Mode::HourlyLimit] {
+        let archive = archive_server().await;
+        let (catalogue, config) = setup(&archive);
+        set(&archive, limit);
+        let output = run(&catalogue, &config).await;
+        assert_exit(&output, 0);
+        assert_eq!(catalogue.count("SELECT count(*) FROM weather"), 60, "{limit:?}");
+        assert!(
+            crate::util::stderr(&output).contains("limit (") && crate::util::stderr(&output).contains("waiting"),
+            "{limit:?}"
+        );
+    }
 
     // Daily: stop cleanly, frames pending, say when to resume.
     let archive = archive_server().await;
@@ -241,4 +265,38 @@ async fn rate_limits_wait_or_stop() {
     set(&archive, Mode::Ok);
     assert_exit(&run(&catalogue, &config).await, 0);
     assert_eq!(catalogue.count("SELECT count(*) FROM weather"), 60);
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_real_archive_response_attaches_in_utc() {
+    let sample = format!("{}/../shared/datasets/weather/open_meteo/archive-f5378f.json", env!("CARGO_MANIFEST_DIR"));
+    if !std::path::Path::new(&sample).exists() {
+        assert!(std::env::var_os("DRIVEMETA_REQUIRE_SHARED").is_none(), "{sample} is missing");
+        eprintln!("skipping: {sample} is absent (../shared/datasets)");
+        return;
+    }
+    let archive = archive_server().await;
+    set(&archive, Mode::RealBrasilia);
+    let catalogue = TestCatalogue::new();
+    // Brasília at 12:00 UTC on 2022-12-29 is 09:00 local (UTC-3), the response's 10th hour.
+    let frame = catalogue.write("bsb.csv", "trip_id,sensor,time,lat,lon\nbsb,cam,2022-12-29T12:00:00Z,-15.8,-47.9\n");
+    assert_exit(&catalogue.run(&["ingest", frame.to_str().unwrap()]), 0);
+    let config = catalogue.write(
+        "om.toml",
+        &format!(
+            "[weather]\nproviders = [\"open-meteo\"]\n[weather.open_meteo]\nbase_url = \"{}\"\ngrid_deg = 0.25\n",
+            archive.server.uri()
+        ),
+    );
+    let output = run(&catalogue, config.to_str().unwrap()).await;
+    assert_exit(&output, 0);
+    let text = std::fs::read_to_string(&sample).unwrap();
+    let real: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let expected = real["hourly"]["temperature_2m"][9].as_f64().unwrap();
+    let temperature: f64 =
+        catalogue.connection().query_row("SELECT temperature_c FROM labels", [], |r| r.get(0)).unwrap();
+    assert_eq!(temperature, expected);
+    // Only temperature is in that response: the other fields are NULL, with the reason.
+    let note: String = catalogue.connection().query_row("SELECT note FROM weather", [], |r| r.get(0)).unwrap();
+    assert!(note.contains("no value for precipitation_mm_h, visibility_km"), "{note}");
 }
