@@ -82,11 +82,27 @@ pub fn main() -> ExitCode {
             Command::Report(args) => report::execute(&cli, args).await,
         };
         result.unwrap_or_else(|error| {
-            eprintln!("drivemeta: error: {error:#}");
+            eprintln!("drivemeta: error: {}", error_text(&error));
             exit::ERROR
         })
     });
     ExitCode::from(code)
+}
+
+/// The error and its causes, each cause only if the text so far does not already say it
+/// (many errors embed their source in their own message).
+fn error_text(error: &anyhow::Error) -> String {
+    let mut text = String::new();
+    for cause in error.chain() {
+        let part = cause.to_string();
+        if !text.contains(&part) {
+            if !text.is_empty() {
+                text.push_str(": ");
+            }
+            text.push_str(&part);
+        }
+    }
+    text
 }
 
 fn init_logging(cli: &Cli) {
