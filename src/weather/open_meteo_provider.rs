@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 
 use super::attach::{Hourly, instantaneous, preceding_hour_accumulation};
 use super::open_meteo::{self, OpenMeteoError, RateLimit};
-use super::providers::{FieldValues, WeatherProvider};
+use super::providers::{FieldValues, WeatherProvider, field_values};
 use crate::catalogue::{Catalogue, WeatherCache};
 
 pub const NAME: &str = "open-meteo";
@@ -274,23 +274,7 @@ impl OpenMeteo {
                 .await
                 .map_err(|e| FetchError::Transient(e.to_string()))?
                 .map_err(|e| FetchError::Transient(e.to_string()))?;
-            let columns = std::array::from_fn(|f| {
-                hours
-                    .iter()
-                    .map(|h| {
-                        let w = &h.weather;
-                        [
-                            w.precipitation_mm_h,
-                            w.visibility_km,
-                            w.uv_index,
-                            w.temperature_c,
-                            w.humidity_pct,
-                            w.cloud_cover_pct,
-                            w.wind_speed_m_s,
-                        ][f]
-                    })
-                    .collect()
-            });
+            let columns = std::array::from_fn(|f| hours.iter().map(|h| field_values(&h.weather)[f]).collect());
             loaded.insert(key.clone(), Series { hours: hours.iter().map(|h| h.weather.hour).collect(), columns });
         }
         *self.loaded.write().expect("not poisoned") = loaded;

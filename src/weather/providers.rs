@@ -30,7 +30,8 @@ pub const FIELDS: [&str; 7] = [
 /// Values for [`FIELDS`], in order.
 pub type FieldValues = [Option<f64>; 7];
 
-fn field_values(hour: &HourlyWeather) -> FieldValues {
+/// An hour's values in [`FIELDS`] order.
+pub(crate) fn field_values(hour: &HourlyWeather) -> FieldValues {
     [
         hour.precipitation_mm_h,
         hour.visibility_km,
