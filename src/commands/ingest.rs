@@ -2,7 +2,8 @@
 
 use std::path::PathBuf;
 
-use super::{Cli, exit, progress, shutdown_on_signals};
+use super::exit::Outcome;
+use super::{Cli, progress, shutdown_on_signals};
 use crate::adapters::{AdapterOptions, Source};
 use crate::catalogue::Catalogue;
 use crate::ingest::{IngestOptions, ingest_files};
@@ -82,26 +83,18 @@ pub async fn execute(cli: &Cli, args: &IngestArgs) -> anyhow::Result<u8> {
         println!("--strict: nothing was ingested because rows were rejected or the ingest was interrupted");
     }
 
-    let status = if summary.interrupted {
-        "interrupted"
+    let outcome = if summary.interrupted {
+        Outcome::Interrupted
     } else if summary.file_errors() > 0 {
-        "failed"
+        Outcome::Failed
     } else if rejected > 0 {
-        "completed_with_failures"
+        Outcome::CompletedWithFailures
     } else {
-        "completed"
+        Outcome::Completed
     };
-    catalogue.finish_run(run_id, status, &serde_json::to_value(&summary)?).await?;
+    catalogue.finish_run(run_id, outcome.status(), &serde_json::to_value(&summary)?).await?;
     catalogue.close().await;
-    Ok(if summary.interrupted {
-        exit::INTERRUPTED
-    } else if summary.file_errors() > 0 {
-        exit::ERROR
-    } else if rejected > 0 {
-        exit::PARTIAL
-    } else {
-        exit::OK
-    })
+    Ok(outcome.code())
 }
 
 fn parse_offset(text: &str) -> Result<chrono::FixedOffset, String> {

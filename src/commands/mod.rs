@@ -23,6 +23,36 @@ pub mod exit {
     pub const ERROR: u8 = 1;
     pub const PARTIAL: u8 = 2;
     pub const INTERRUPTED: u8 = 130;
+
+    /// How a command that records a run ended: its `runs.status` and its exit code, from
+    /// one decision.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+    pub enum Outcome {
+        Completed,
+        CompletedWithFailures,
+        Failed,
+        Interrupted,
+    }
+
+    impl Outcome {
+        pub fn status(self) -> &'static str {
+            match self {
+                Outcome::Completed => "completed",
+                Outcome::CompletedWithFailures => "completed_with_failures",
+                Outcome::Failed => "failed",
+                Outcome::Interrupted => "interrupted",
+            }
+        }
+
+        pub fn code(self) -> u8 {
+            match self {
+                Outcome::Completed => OK,
+                Outcome::CompletedWithFailures => PARTIAL,
+                Outcome::Failed => ERROR,
+                Outcome::Interrupted => INTERRUPTED,
+            }
+        }
+    }
 }
 
 #[derive(Debug, Parser)]

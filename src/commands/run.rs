@@ -3,6 +3,7 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
+use super::exit::Outcome;
 use super::{Cli, exit, progress, shutdown_on_signals};
 use crate::catalogue::{Catalogue, RunLock, Selection};
 use crate::config::Config;
@@ -117,22 +118,16 @@ pub async fn execute(cli: &Cli, args: &RunArgs) -> anyhow::Result<u8> {
     if summary.interrupted {
         println!("interrupted: committed work is kept; run the same command again to finish");
     }
-    let status = if summary.interrupted {
-        "interrupted"
+    let outcome = if summary.interrupted {
+        Outcome::Interrupted
     } else if summary.failed() > 0 || summary.stopped() {
-        "completed_with_failures"
+        Outcome::CompletedWithFailures
     } else {
-        "completed"
+        Outcome::Completed
     };
-    catalogue.finish_run(run_id, status, &serde_json::to_value(&summary)?).await?;
+    catalogue.finish_run(run_id, outcome.status(), &serde_json::to_value(&summary)?).await?;
     catalogue.close().await;
-    Ok(if summary.interrupted {
-        exit::INTERRUPTED
-    } else if summary.failed() > 0 || summary.stopped() {
-        exit::PARTIAL
-    } else {
-        exit::OK
-    })
+    Ok(outcome.code())
 }
 
 /// `run --plan`: what the Open-Meteo provider would request for the pending weather frames.
