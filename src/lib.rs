@@ -17,6 +17,8 @@
 //! | [`projection`] | pure UTM <-> WGS84 (Krüger series) |
 //! | [`timescale`] | UTC nanoseconds, RFC 3339, GPS time, TT/UT1 |
 //! | [`weather`] | weather parsers (Open-Meteo, ISD, Dark Sky), UV estimate, hourly attachment |
+//! | [`model`] | model cards, the ONNX Runtime, checked models with session pools |
+//! | [`vision`] | pure image work: decoding, model inputs, per-class pixel shares |
 //! | [`frame`] | what a frame is |
 //! | [`export`] | labels to Parquet / CSV, streamed and atomic |
 //! | [`report`] | the HTML report of SVG pictures |
@@ -31,6 +33,7 @@ pub mod export;
 pub mod frame;
 pub mod ingest;
 pub mod manifest;
+pub mod model;
 pub mod npz;
 pub mod progress;
 pub mod projection;
@@ -39,4 +42,5 @@ pub mod runner;
 pub mod solar;
 pub mod stage;
 pub mod timescale;
+pub mod vision;
 pub mod weather;

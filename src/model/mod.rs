@@ -1,0 +1,358 @@
+//! Models are data: an ONNX file plus a [card](card) saying how to feed it and read it.
+//!
+//! [`LoadedModel`] is a checked model ready for frames: its card, its file's sha256 (recorded
+//! with every result), and a pool of ONNX Runtime sessions, one per worker thread, so that
+//! several frames are decoded and inferred at once without sharing a session (`ort` runs
+//! take `&mut Session`). [`LoadedModel::class_shares`] turns one decoded frame into per-class
+//! pixel shares; everything after the model's raw outputs is the pure code in
+//! [`vision`](crate::vision).
+
+pub mod card;
+pub mod runtime;
+
+use std::io::Read;
+use std::path::{Path, PathBuf};
+use std::sync::{Condvar, Mutex};
+
+use fast_image_resize as fir;
+use ort::session::{Session, SessionOutputs};
+use ort::value::{DynValue, TensorElementType, TensorRef};
+use sha2::{Digest, Sha256};
+
+pub use card::{Card, CardError, ModelCard};
+pub use runtime::{ExecutionProvider, ModelError, SessionOptions};
+
+use crate::model::card::{BoxFormat, OutputSpec};
+use crate::vision::coverage::{self, Coverage, InputBox, NO_CLASS};
+use crate::vision::preprocess::{self, InputTensor, Tile};
+use crate::vision::{ClassShares, RgbFrame};
+
+/// The sha256 of a file, as lowercase hex.
+pub fn file_sha256(path: &Path) -> std::io::Result<String> {
+    let mut file = std::fs::File::open(path)?;
+    let mut hasher = Sha256::new();
+    let mut buffer = vec![0_u8; 1 << 20];
+    loop {
+        let read = file.read(&mut buffer)?;
+        if read == 0 {
+            break;
+        }
+        hasher.update(&buffer[..read]);
+    }
+    Ok(hasher.finalize().iter().map(|b| format!("{b:02x}")).collect())
+}
+
+/// A model checked against its card, with sessions for the workers.
+pub struct LoadedModel {
+    pub card: Card,
+    pub path: PathBuf,
+    pub sha256: String,
+    pool: SessionPool,
+}
+
+impl std::fmt::Debug for LoadedModel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("LoadedModel").field("card", &self.card.name()).field("path", &self.path).finish()
+    }
+}
+
+impl LoadedModel {
+    /// Opens `path`, checks it against `card` (declared inputs and outputs, then one run on
+    /// a grey frame whose outputs must have the shapes the card implies), and keeps the
+    /// session. `expected_sha256`: the file must still be the one registered.
+    pub fn open(
+        path: &Path,
+        card: Card,
+        expected_sha256: Option<&str>,
+        options: SessionOptions,
+        max_sessions: usize,
+    ) -> Result<LoadedModel, ModelError> {
+        let sha256 = file_sha256(path)
+            .map_err(|e| ModelError::Load { path: path.display().to_string(), reason: e.to_string() })?;
+        if let Some(expected) = expected_sha256
+            && expected != sha256
+        {
+            return Err(ModelError::Other(format!(
+                "{}: the file changed since it was registered (sha256 {sha256}, registered {expected}); \
+                 register it again with `drivemeta model add {} --card CARD`",
+                path.display(),
+                path.display()
+            )));
+        }
+        let mut session = runtime::open_session(path, options)?;
+        let label = format!("{} ({})", card.name(), path.display());
+        runtime::check_signature(&session, &card, &label)?;
+        let model = LoadedModel {
+            card,
+            path: path.to_path_buf(),
+            sha256,
+            pool: SessionPool {
+                path: path.to_path_buf(),
+                state: Mutex::new(PoolState { idle: vec![], created: 1 }),
+                freed: Condvar::new(),
+                options,
+                max: max_sessions.max(1),
+            },
+        };
+        // A dry run catches what declared shapes leave open (dynamic class counts, ranks).
+        let probe = RgbFrame::filled(model.card.card.input.width, model.card.card.input.height, [128, 128, 128]);
+        let tile = preprocess::plan_tiles(probe.width, probe.height, &model.card.card.input)[0];
+        let tensor = preprocess::fill_input(&probe, &tile, &model.card.card.input, &mut fir::Resizer::new());
+        let mut coverage = Coverage::new(probe.width, probe.height);
+        model
+            .run_tile(&mut session, &tensor, &tile, &mut coverage)
+            .map_err(|problem| ModelError::Mismatch { model: label, problems: vec![format!("on a test frame: {problem}")] })?;
+        model.pool.state.lock().expect("pool lock").idle.push(session);
+        Ok(model)
+    }
+
+    /// The frame's pixel shares by class (blocking: call from a worker thread).
+    pub fn class_shares(&self, frame: &RgbFrame, resizer: &mut fir::Resizer) -> Result<ClassShares, String> {
+        let input = &self.card.card.input;
+        let tiles = preprocess::plan_tiles(frame.width, frame.height, input);
+        let mut coverage = Coverage::new(frame.width, frame.height);
+        let mut session = self.pool.take().map_err(|e| e.to_string())?;
+        let result = tiles.iter().try_for_each(|tile| {
+            let tensor = preprocess::fill_input(frame, tile, input, resizer);
+            self.run_tile(session.session(), &tensor, tile, &mut coverage)
+        });
+        drop(session);
+        result.map(|()| coverage.finish())
+    }
+
+    /// Runs one tile and adds what the outputs cover.
+    fn run_tile(&self, session: &mut Session, tensor: &InputTensor, tile: &Tile, coverage: &mut Coverage) -> Result<(), String> {
+        let name = self.card.card.input.name.as_str();
+        let outputs = match tensor {
+            InputTensor::Uint8 { shape, data } => {
+                let value = TensorRef::from_array_view((*shape, data.as_slice())).map_err(|e| e.to_string())?;
+                session.run(ort::inputs![name => value])
+            }
+            InputTensor::Float32 { shape, data } => {
+                let value = TensorRef::from_array_view((*shape, data.as_slice())).map_err(|e| e.to_string())?;
+                session.run(ort::inputs![name => value])
+            }
+        }
+        .map_err(|e| format!("inference failed: {e}"))?;
+        interpret(&self.card, &outputs, tile, coverage)
+    }
+}
+
+/// Reads the outputs of one run into the frame's coverage.
+fn interpret(card: &Card, outputs: &SessionOutputs<'_>, tile: &Tile, coverage: &mut Coverage) -> Result<(), String> {
+    let input = (card.card.input.width, card.card.input.height);
+    let get = |name: &str| outputs.get(name).ok_or_else(|| format!("the model gave no output '{name}'"));
+    match &card.card.output {
+        OutputSpec::Logits { name } => {
+            let (shape, logits) = get(name)?.try_extract_tensor::<f32>().map_err(|e| format!("output '{name}': {e}"))?;
+            let dims = batch_of_one(name, shape, 4)?;
+            let (classes, h, w) = (dims[1], dims[2], dims[3]);
+            if classes != card.class_count() {
+                return Err(format!("output '{name}' has {classes} classes, the card lists {}", card.class_count()));
+            }
+            let labels = coverage::argmax_logits(logits, classes, h, w)?;
+            coverage.add_label_map(tile, &labels, w, h, input);
+        }
+        OutputSpec::Labels { name } => {
+            let (shape, ids) = integers(get(name)?, name)?;
+            let dims = batch_of_one(name, &shape, shape.len())?;
+            let (h, w) = match dims.as_slice() {
+                [1, h, w] | [1, 1, h, w] => (*h, *w),
+                _ => return Err(format!("output '{name}' has shape {shape:?}, expected [1, h, w]")),
+            };
+            let labels: Vec<u32> = ids.iter().map(|&id| u32::try_from(id).unwrap_or(NO_CLASS)).collect();
+            coverage.add_label_map(tile, &labels, w, h, input);
+        }
+        OutputSpec::Boxes { boxes, scores, classes, count, format, min_score } => {
+            let (box_shape, box_values) = get(boxes)?.try_extract_tensor::<f32>().map_err(|e| format!("output '{boxes}': {e}"))?;
+            let dims = batch_of_one(boxes, box_shape, 3)?;
+            let k = dims[1];
+            if dims[2] != 4 {
+                return Err(format!("output '{boxes}' has shape {dims:?}, expected [1, K, 4]"));
+            }
+            let (_, score_values) = numbers(get(scores)?, scores)?;
+            let (_, class_values) = numbers(get(classes)?, classes)?;
+            if score_values.len() != k || class_values.len() != k {
+                return Err(format!(
+                    "{k} boxes but {} scores and {} classes",
+                    score_values.len(),
+                    class_values.len()
+                ));
+            }
+            let valid = match count {
+                Some(count) => {
+                    let (_, n) = numbers(get(count)?, count)?;
+                    let n = n.first().copied().unwrap_or(0.0);
+                    if !(n.is_finite() && n >= 0.0) {
+                        return Err(format!("output '{count}' is {n}"));
+                    }
+                    (n as usize).min(k)
+                }
+                None => k,
+            };
+            let (in_w, in_h) = (f64::from(input.0), f64::from(input.1));
+            let mut found = Vec::new();
+            for i in 0..valid {
+                let score = score_values[i] as f32;
+                if score.is_nan() {
+                    return Err("the model produced a NaN score".into());
+                }
+                if score < *min_score {
+                    continue;
+                }
+                let v: Vec<f64> = box_values[i * 4..i * 4 + 4].iter().map(|&x| f64::from(x)).collect();
+                if v.iter().any(|x| !x.is_finite()) {
+                    return Err("the model produced a non-finite box".into());
+                }
+                let (x0, y0, x1, y1) = match format {
+                    BoxFormat::YxyxNormalized => (v[1] * in_w, v[0] * in_h, v[3] * in_w, v[2] * in_h),
+                    BoxFormat::XyxyNormalized => (v[0] * in_w, v[1] * in_h, v[2] * in_w, v[3] * in_h),
+                    BoxFormat::XyxyPixels => (v[0], v[1], v[2], v[3]),
+                };
+                found.push(InputBox { x0, y0, x1, y1, score, class: class_id(class_values[i])? });
+            }
+            coverage.add_boxes(tile, found);
+        }
+        OutputSpec::Masks { masks, scores, classes, min_score, threshold } => {
+            let (mask_shape, mask_values) = get(masks)?.try_extract_tensor::<f32>().map_err(|e| format!("output '{masks}': {e}"))?;
+            let dims: Vec<usize> = mask_shape.iter().map(|&d| d.max(0) as usize).collect();
+            let (k, h, w) = match dims.as_slice() {
+                [k, 1, h, w] | [1, k, h, w] | [k, h, w] => (*k, *h, *w),
+                _ => return Err(format!("output '{masks}' has shape {dims:?}, expected [K, 1, h, w]")),
+            };
+            let (_, score_values) = numbers(get(scores)?, scores)?;
+            let (_, class_values) = numbers(get(classes)?, classes)?;
+            if score_values.len() != k || class_values.len() != k {
+                return Err(format!("{k} masks but {} scores and {} classes", score_values.len(), class_values.len()));
+            }
+            let mut kept_masks = Vec::new();
+            let mut instances = Vec::new();
+            for i in 0..k {
+                let score = score_values[i] as f32;
+                if score.is_nan() {
+                    return Err("the model produced a NaN score".into());
+                }
+                if score >= *min_score {
+                    instances.push((class_id(class_values[i])?, score));
+                    kept_masks.extend_from_slice(&mask_values[i * h * w..(i + 1) * h * w]);
+                }
+            }
+            let labels = coverage::label_masks(&kept_masks, &instances, h, w, *threshold)?;
+            coverage.add_label_map(tile, &labels, w, h, input);
+        }
+    }
+    Ok(())
+}
+
+fn class_id(value: f64) -> Result<u32, String> {
+    if value.is_finite() && value >= 0.0 && value < f64::from(u32::MAX) {
+        Ok(value.round() as u32)
+    } else {
+        Err(format!("the model produced the class id {value}"))
+    }
+}
+
+/// The dimensions of an output that must have `rank` dimensions and a batch of one.
+fn batch_of_one(name: &str, shape: &[i64], rank: usize) -> Result<Vec<usize>, String> {
+    if shape.len() != rank || shape.first() != Some(&1) {
+        return Err(format!("output '{name}' has shape {shape:?}, expected rank {rank} with a batch of 1"));
+    }
+    Ok(shape.iter().map(|&d| d.max(0) as usize).collect())
+}
+
+/// Any integer tensor as i64 values.
+fn integers(value: &DynValue, name: &str) -> Result<(Vec<i64>, Vec<i64>), String> {
+    let ty = value.dtype().tensor_type();
+    let err = |e: ort::Error| format!("output '{name}': {e}");
+    macro_rules! read {
+        ($t:ty) => {{
+            let (shape, data) = value.try_extract_tensor::<$t>().map_err(err)?;
+            (shape.to_vec(), data.iter().map(|&v| v as i64).collect())
+        }};
+    }
+    Ok(match ty {
+        Some(TensorElementType::Int64) => read!(i64),
+        Some(TensorElementType::Int32) => read!(i32),
+        Some(TensorElementType::Int16) => read!(i16),
+        Some(TensorElementType::Int8) => read!(i8),
+        Some(TensorElementType::Uint8) => read!(u8),
+        Some(TensorElementType::Uint16) => read!(u16),
+        Some(TensorElementType::Uint32) => read!(u32),
+        other => return Err(format!("output '{name}' is {other:?}, expected integer class ids")),
+    })
+}
+
+/// Any numeric tensor as f64 values (small outputs: scores, classes, counts).
+fn numbers(value: &DynValue, name: &str) -> Result<(Vec<i64>, Vec<f64>), String> {
+    match value.dtype().tensor_type() {
+        Some(TensorElementType::Float32) => {
+            let (shape, data) = value.try_extract_tensor::<f32>().map_err(|e| format!("output '{name}': {e}"))?;
+            Ok((shape.to_vec(), data.iter().map(|&v| f64::from(v)).collect()))
+        }
+        Some(TensorElementType::Float64) => {
+            let (shape, data) = value.try_extract_tensor::<f64>().map_err(|e| format!("output '{name}': {e}"))?;
+            Ok((shape.to_vec(), data.to_vec()))
+        }
+        _ => integers(value, name).map(|(shape, data)| (shape, data.into_iter().map(|v| v as f64).collect())),
+    }
+}
+
+/// Sessions for worker threads: taken one at a time, created on demand up to `max`.
+struct SessionPool {
+    path: PathBuf,
+    state: Mutex<PoolState>,
+    freed: Condvar,
+    options: SessionOptions,
+    max: usize,
+}
+
+struct PoolState {
+    idle: Vec<Session>,
+    created: usize,
+}
+
+/// A session on loan; it goes back to the pool when dropped.
+struct PooledSession<'a> {
+    pool: &'a SessionPool,
+    session: Option<Session>,
+}
+
+impl PooledSession<'_> {
+    fn session(&mut self) -> &mut Session {
+        self.session.as_mut().expect("present until dropped")
+    }
+}
+
+impl Drop for PooledSession<'_> {
+    fn drop(&mut self) {
+        if let Some(session) = self.session.take() {
+            self.pool.state.lock().expect("pool lock").idle.push(session);
+            self.pool.freed.notify_one();
+        }
+    }
+}
+
+impl SessionPool {
+    fn take(&self) -> Result<PooledSession<'_>, ModelError> {
+        let mut state = self.state.lock().expect("pool lock");
+        loop {
+            if let Some(session) = state.idle.pop() {
+                return Ok(PooledSession { pool: self, session: Some(session) });
+            }
+            if state.created < self.max {
+                break;
+            }
+            state = self.freed.wait(state).expect("pool lock");
+        }
+        state.created += 1;
+        drop(state);
+        match runtime::open_session(&self.path, self.options) {
+            Ok(session) => Ok(PooledSession { pool: self, session: Some(session) }),
+            Err(error) => {
+                self.state.lock().expect("pool lock").created -= 1;
+                self.freed.notify_one();
+                Err(error)
+            }
+        }
+    }
+}
