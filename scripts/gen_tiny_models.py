@@ -25,6 +25,8 @@ Files written (opset 13, IR version 8, so older runtimes load them):
                                    (conv, then AveragePool 2x2 stride 2)
     palette_labels_nhwc.onnx       pixels u8 [1,32,32,3] (0..255)   -> labels i64 [1,32,32]
                                    (Cast, Mul 1/255, Transpose to NCHW, conv, ArgMax axis 1)
+    palette_labels_any_size.onnx   the same with dynamic height and width [1,H,W,3] -> [1,H,W]
+                                   (the demo's model, fixtures/demo)
     palette_boxes.onnx             image_tensor u8 [1,height,width,3] -> TF-SSD-style constant
                                    detection_boxes f32 [1,3,4] (ymin,xmin,ymax,xmax, 0..1),
                                    detection_scores f32 [1,3], detection_classes f32 [1,3],
@@ -157,6 +159,20 @@ def labels_nhwc():
         inits)
 
 
+def labels_nhwc_any_size():
+    """The labels model with dynamic height and width: the demo's model (fixtures/demo)."""
+    model = labels_nhwc()
+    graph = model.graph
+    for value, dims in ((graph.input[0], [1, "height", "width", 3]), (graph.output[0], [1, "height", "width"])):
+        for dim, size in zip(value.type.tensor_type.shape.dim, dims):
+            if isinstance(size, str):
+                dim.ClearField("dim_value")
+                dim.dim_param = size
+    graph.name = "palette_labels_any_size"
+    onnx.checker.check_model(model, full_check=True)
+    return model
+
+
 def boxes():
     n = len(BOXES)
     nodes = [
@@ -221,6 +237,7 @@ MODELS = {
     "palette_logits_nchw.onnx": logits_nchw,
     "palette_logits_half_nchw.onnx": logits_half_nchw,
     "palette_labels_nhwc.onnx": labels_nhwc,
+    "palette_labels_any_size.onnx": labels_nhwc_any_size,
     "palette_boxes.onnx": boxes,
     "palette_masks.onnx": masks,
     "bad_rank3.onnx": bad_rank3,

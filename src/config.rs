@@ -32,6 +32,7 @@ use anyhow::Context;
 use serde::{Deserialize, Serialize};
 
 use crate::solar::{Atmosphere, FieldOfView};
+pub use crate::stage::image::ImageConfig;
 pub use crate::stage::weather::WeatherConfig;
 
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -40,6 +41,7 @@ pub struct Config {
     pub run: RunSection,
     pub sun: SunConfig,
     pub weather: WeatherConfig,
+    pub image: ImageConfig,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -108,6 +110,7 @@ impl Config {
         let mut config: Config =
             toml::from_str(&text).with_context(|| format!("invalid configuration file {}", path.display()))?;
         config.weather.resolve_paths(path.parent().unwrap_or(Path::new(".")));
+        config.image.resolve_paths(path.parent().unwrap_or(Path::new(".")));
         config.validate().with_context(|| format!("invalid configuration file {}", path.display()))?;
         Ok(config)
     }
@@ -131,6 +134,7 @@ impl Config {
             "run.log_interval_s must be a positive number of seconds"
         );
         self.weather.validate()?;
+        self.image.validate()?;
         let sun = &self.sun;
         anyhow::ensure!(
             sun.pressure_hpa.is_finite() && (0.0..5000.0).contains(&sun.pressure_hpa) && sun.pressure_hpa > 0.0,

@@ -156,6 +156,7 @@ async fn run_stage(
         })
     };
 
+    let batch_size = stage.batch_size().map_or(options.batch_size, |preferred| preferred.clamp(1, options.batch_size));
     let semaphore = Arc::new(Semaphore::new(options.workers.max(1)));
     let mut tasks = JoinSet::new();
     let mut cursor = 0_i64;
@@ -165,7 +166,7 @@ async fn run_stage(
             // Claim first, then wait for a free worker: the claim query overlaps the work
             // in flight instead of idling a worker while it runs.
             let started = std::time::Instant::now();
-            let batch = io.pending_batch(cursor, options.batch_size).await?;
+            let batch = io.pending_batch(cursor, batch_size).await?;
             claiming += started.elapsed();
             let Some(last) = batch.last() else { break };
             cursor = last.frame.frame_id;

@@ -9,12 +9,14 @@
 
 mod ingest;
 mod lock;
+mod models;
 mod stage_io;
 mod status;
 mod weather_cache;
 
 pub use ingest::{IngestRow, IngestWriter, Rejection};
 pub use lock::{LockError, RunLock, lock_path};
+pub use models::{RegisteredModel, Registration};
 pub use stage_io::{ClaimedFrame, Selection, StageIo, StageIoError};
 pub use status::{FailureReason, RunRecord, StageStatus, Status};
 pub use weather_cache::{CachedHour, WeatherCache, WeatherCacheError};

@@ -3,6 +3,7 @@
 
 mod export;
 mod ingest;
+mod model;
 mod report;
 mod run;
 mod status;
@@ -90,6 +91,8 @@ pub enum Command {
     Export(export::ExportArgs),
     /// Write an HTML page of pictures of the labels (distributions, coverage, map).
     Report(report::ReportArgs),
+    /// Register, list and check the ONNX models of the image stage.
+    Model(model::ModelArgs),
 }
 
 /// Parses the command line, runs the command, returns the process exit code.
@@ -110,6 +113,7 @@ pub fn main() -> ExitCode {
             Command::Status(args) => status::execute(&cli, args).await,
             Command::Export(args) => export::execute(&cli, args).await,
             Command::Report(args) => report::execute(&cli, args).await,
+            Command::Model(args) => model::execute(&cli, args).await,
         };
         result.unwrap_or_else(|error| {
             eprintln!("drivemeta: error: {}", error_text(&error));

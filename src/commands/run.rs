@@ -5,6 +5,8 @@ use std::time::Duration;
 
 use super::exit::Outcome;
 use super::{Cli, exit, progress, shutdown_on_signals};
+use anyhow::Context;
+
 use crate::catalogue::{Catalogue, RunLock, Selection};
 use crate::config::Config;
 use crate::runner::{RunOptions, run_stages};
@@ -65,9 +67,13 @@ pub async fn execute(cli: &Cli, args: &RunArgs) -> anyhow::Result<u8> {
     anyhow::ensure!(batch_size > 0, "--batch-size must be at least 1");
 
     let catalogue = Catalogue::open(&cli.catalogue).await?;
-    let stages = registry(&stage_names, &config, &catalogue)?;
+    let stages = registry(&stage_names, &config, &catalogue).await?;
     if args.plan {
         return plan(&catalogue, &config, &stages, &args.trips, batch_size).await;
+    }
+    // Models are loaded and checked before the lock is taken and any frame is touched.
+    for stage in &stages {
+        stage.prepare().await.with_context(|| format!("the {} stage cannot start", stage.name()))?;
     }
     let _lock = RunLock::acquire(&cli.catalogue, args.wait)?;
     let trip_keys = catalogue.trip_keys(&args.trips).await?;

@@ -88,7 +88,7 @@ pub(super) async fn stage_statuses(
 ) -> anyhow::Result<Vec<StageStatus>> {
     let names: Vec<String> = STAGE_NAMES.iter().map(|s| s.to_string()).collect();
     let mut statuses = Vec::new();
-    for stage in registry(&names, config, catalogue)? {
+    for stage in registry(&names, config, catalogue).await? {
         let config_id = if explicit_config {
             catalogue.find_stage_config(stage.name(), stage.version(), &stage.params().to_string()).await?
         } else {

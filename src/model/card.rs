@@ -142,8 +142,10 @@ pub enum BoxFormat {
     XyxyPixels,
 }
 
+// Read through a flat struct, not `#[serde(tag = "kind")]`: internally tagged enums buffer
+// numbers in a way serde_json's `arbitrary_precision` (which this crate enables) cannot read.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+#[serde(try_from = "RawOutput", into = "RawOutput")]
 pub enum OutputSpec {
     /// Semantic logits `[N, C, h, w]` (C = number of classes); each pixel takes the argmax.
     Logits { name: String },
@@ -155,10 +157,8 @@ pub enum OutputSpec {
         boxes: String,
         scores: String,
         classes: String,
-        #[serde(default, skip_serializing_if = "Option::is_none")]
         count: Option<String>,
         format: BoxFormat,
-        #[serde(default = "half")]
         min_score: f32,
     },
     /// Instance masks `[K, 1, h, w]` (or `[N, K, h, w]`) over the model input, with scores
@@ -167,16 +167,118 @@ pub enum OutputSpec {
         masks: String,
         scores: String,
         classes: String,
-        #[serde(default = "half")]
         min_score: f32,
         /// Mask probability above which a pixel is inside the instance.
-        #[serde(default = "half")]
         threshold: f32,
     },
 }
 
 fn half() -> f32 {
     0.5
+}
+
+/// `[output]` as written: `kind` and the fields of every kind.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawOutput {
+    kind: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    name: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    boxes: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    masks: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    scores: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    classes: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    count: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    format: Option<BoxFormat>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    min_score: Option<f32>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    threshold: Option<f32>,
+}
+
+impl TryFrom<RawOutput> for OutputSpec {
+    type Error = String;
+
+    fn try_from(raw: RawOutput) -> Result<OutputSpec, String> {
+        let kind = raw.kind.clone();
+        let given: Vec<&str> = [
+            ("name", raw.name.is_some()),
+            ("boxes", raw.boxes.is_some()),
+            ("masks", raw.masks.is_some()),
+            ("scores", raw.scores.is_some()),
+            ("classes", raw.classes.is_some()),
+            ("count", raw.count.is_some()),
+            ("format", raw.format.is_some()),
+            ("min_score", raw.min_score.is_some()),
+            ("threshold", raw.threshold.is_some()),
+        ]
+        .into_iter()
+        .filter_map(|(field, present)| present.then_some(field))
+        .collect();
+        let allowed: &[&str] = match kind.as_str() {
+            "logits" | "labels" => &["name"],
+            "boxes" => &["boxes", "scores", "classes", "count", "format", "min_score"],
+            "masks" => &["masks", "scores", "classes", "min_score", "threshold"],
+            other => return Err(format!("output.kind '{other}' is not one of logits, labels, boxes, masks")),
+        };
+        if let Some(extra) = given.iter().find(|f| !allowed.contains(f)) {
+            return Err(format!("output.{extra} does not apply to kind = \"{kind}\" (it takes {})", allowed.join(", ")));
+        }
+        let need = |field: Option<String>, what: &str| field.ok_or_else(|| format!("output kind = \"{kind}\" needs `{what}`"));
+        Ok(match kind.as_str() {
+            "logits" => OutputSpec::Logits { name: need(raw.name, "name")? },
+            "labels" => OutputSpec::Labels { name: need(raw.name, "name")? },
+            "boxes" => OutputSpec::Boxes {
+                boxes: need(raw.boxes, "boxes")?,
+                scores: need(raw.scores, "scores")?,
+                classes: need(raw.classes, "classes")?,
+                count: raw.count,
+                format: raw.format.ok_or_else(|| "output kind = \"boxes\" needs `format`".to_string())?,
+                min_score: raw.min_score.unwrap_or_else(half),
+            },
+            _ => OutputSpec::Masks {
+                masks: need(raw.masks, "masks")?,
+                scores: need(raw.scores, "scores")?,
+                classes: need(raw.classes, "classes")?,
+                min_score: raw.min_score.unwrap_or_else(half),
+                threshold: raw.threshold.unwrap_or_else(half),
+            },
+        })
+    }
+}
+
+impl From<OutputSpec> for RawOutput {
+    fn from(spec: OutputSpec) -> RawOutput {
+        let kind = spec.kind().to_string();
+        match spec {
+            OutputSpec::Logits { name } | OutputSpec::Labels { name } => RawOutput { kind, name: Some(name), ..RawOutput::default() },
+            OutputSpec::Boxes { boxes, scores, classes, count, format, min_score } => RawOutput {
+                kind,
+                boxes: Some(boxes),
+                scores: Some(scores),
+                classes: Some(classes),
+                count,
+                format: Some(format),
+                min_score: Some(min_score),
+                ..RawOutput::default()
+            },
+            OutputSpec::Masks { masks, scores, classes, min_score, threshold } => RawOutput {
+                kind,
+                masks: Some(masks),
+                scores: Some(scores),
+                classes: Some(classes),
+                min_score: Some(min_score),
+                threshold: Some(threshold),
+                ..RawOutput::default()
+            },
+        }
+    }
 }
 
 impl OutputSpec {
@@ -423,14 +525,14 @@ mod tests {
     #[test]
     fn parses_a_sparse_table_and_json() {
         let json = r#"{"name":"det","input":{"name":"x","layout":"nhwc","dtype":"uint8","width":300,"height":300},
-            "output":{"kind":"boxes","boxes":"b","scores":"s","classes":"c","format":"yxyx_normalized"},
+            "output":{"kind":"boxes","boxes":"b","scores":"s","classes":"c","format":"yxyx_normalized","min_score":0.25},
             "classes":{"1":"person","3":"car"},"groups":{"dynamic":["person","car"]}}"#;
         let card = Card::parse(json, true, "t").unwrap();
         assert_eq!(card.names, vec![None, Some("person".into()), None, Some("car".into())]);
         assert!(!card.has_construction());
         assert_eq!(card.class_key(2), "class_2");
         let OutputSpec::Boxes { min_score, count, .. } = &card.card.output else { panic!() };
-        assert_eq!((*min_score, count.clone()), (0.5, None));
+        assert_eq!((*min_score, count.clone()), (0.25, None));
         // The stored JSON reads back to the same card.
         let back = Card::validate(serde_json::from_value(card.to_json()).unwrap()).unwrap();
         assert_eq!(back, card);
@@ -457,6 +559,8 @@ mod tests {
             (base.replace("\"dynamic\":[\"a\"]", "\"dynamic\":[]"), "groups.dynamic is empty"),
             (base.replace("\"dynamic\":[\"a\"]", "\"dynamic\":[\"a\"],\"construction\":[\"a\"]"), "both"),
             (base.replace("\"name\":\"l\"", "\"name\":\"l\",\"extra\":1"), "unknown field"),
+            (base.replace("\"name\":\"l\"", "\"name\":\"l\",\"min_score\":0.3"), "does not apply"),
+            (base.replace("\"labels\"", "\"segments\""), "not one of"),
         ];
         for (text, expected) in cases {
             let error = Card::parse(&text, true, "t").unwrap_err().to_string();

@@ -5,6 +5,7 @@
 //! is one module implementing [`Stage`], one migration creating its output table, and one line
 //! in [`registry`].
 
+pub mod image;
 pub mod sun;
 pub mod weather;
 
@@ -100,26 +101,40 @@ pub trait Stage: Send + Sync + 'static {
     fn reads_sun(&self) -> bool {
         false
     }
+    /// Frames per batch this stage prefers (slow stages want small batches, so progress,
+    /// shutdown and crash recovery stay fine-grained); the run's batch size caps it.
+    fn batch_size(&self) -> Option<usize> {
+        None
+    }
+    /// Loads and checks what the stage needs (a model) before any frame is touched. A
+    /// stage that can report status without it defers the work to here.
+    async fn prepare(&self) -> anyhow::Result<()> {
+        Ok(())
+    }
     /// Annotates a batch. CPU-heavy stages must do their work off the async threads
     /// (`spawn_blocking`). Returns one outcome per frame, in any order.
     async fn process(&self, frames: Vec<Frame>) -> Result<Vec<FrameOutcome>, BatchError>;
 }
 
 /// The names `--stages` accepts, in the order they run (later stages may read earlier ones).
-pub const STAGE_NAMES: &[&str] = &["sun", "weather"];
+pub const STAGE_NAMES: &[&str] = &["sun", "weather", "image"];
 
 /// The stages a plain `run` runs: every stage that needs no configuration, and the others
-/// once configured (weather needs its providers).
+/// once configured (weather needs its providers, image a model).
 pub fn default_stage_names(config: &Config) -> Vec<String> {
     STAGE_NAMES
         .iter()
-        .filter(|name| **name != "weather" || config.weather.is_configured())
+        .filter(|name| match **name {
+            "weather" => config.weather.is_configured(),
+            "image" => config.image.is_configured(),
+            _ => true,
+        })
         .map(|name| name.to_string())
         .collect()
 }
 
 /// Builds the named stages from the configuration, in pipeline order.
-pub fn registry(names: &[String], config: &Config, catalogue: &Catalogue) -> anyhow::Result<Vec<Arc<dyn Stage>>> {
+pub async fn registry(names: &[String], config: &Config, catalogue: &Catalogue) -> anyhow::Result<Vec<Arc<dyn Stage>>> {
     for name in names {
         if !STAGE_NAMES.contains(&name.as_str()) {
             anyhow::bail!("unknown stage '{name}'; known stages: {}", STAGE_NAMES.join(", "));
@@ -131,6 +146,7 @@ pub fn registry(names: &[String], config: &Config, catalogue: &Catalogue) -> any
             match *known {
                 "sun" => stages.push(Arc::new(sun::SunStage::new(&config.sun)?)),
                 "weather" => stages.push(Arc::new(weather::WeatherStage::new(&config.weather, catalogue)?)),
+                "image" => stages.push(Arc::new(image::ImageStage::new(&config.image, catalogue).await?)),
                 _ => unreachable!("STAGE_NAMES and registry disagree"),
             }
         }

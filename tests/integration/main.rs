@@ -4,6 +4,7 @@ mod adapters;
 mod cli;
 mod crash;
 mod export;
+mod image;
 mod open_meteo;
 mod queries;
 mod report;

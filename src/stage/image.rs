@@ -1,0 +1,317 @@
+//! The image stage: a registered ONNX model on every camera frame, giving the share of
+//! pixels on dynamic objects (`occlusion_pct`), on construction elements (`construction_pct`)
+//! and every class's share (`class_fractions`, for regrouping in SQL later).
+//!
+//! Work happens off the async threads: each batch is one blocking task that reads, decodes
+//! and runs frames one after another on a session of its own (the model's pool holds one
+//! per worker), so with `workers` batches in flight decoding and inference of different
+//! frames overlap on all cores. Blank frames (white, mean above `blank_threshold`) are
+//! flagged and not run; unreadable, corrupt or wrongly-sized files become failures with the
+//! reason.
+
+use std::cell::RefCell;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, OnceLock};
+
+use anyhow::Context;
+
+use fast_image_resize as fir;
+use serde::{Deserialize, Serialize};
+
+use crate::catalogue::{Catalogue, RegisteredModel};
+use crate::frame::{Frame, FrameKind};
+use crate::model::{Card, ExecutionProvider, LoadedModel, SessionOptions, file_sha256};
+use crate::stage::{BatchError, FrameOutcome, Stage, StageTable, Value};
+use crate::vision::{ClassShares, RgbFrame, decode};
+
+/// Version 1: decode (libwebp / image), resize (bilinear, antialiased), model, pixel shares.
+pub const IMAGE_STAGE_VERSION: u32 = 1;
+
+static IMAGE_TABLE: StageTable = StageTable {
+    name: "image",
+    columns: &[
+        "occlusion_pct",
+        "construction_pct",
+        "construction_note",
+        "blank",
+        "mean_value",
+        "width",
+        "height",
+        "model",
+        "model_sha256",
+        "class_fractions",
+        "note",
+    ],
+};
+
+/// `[image]` in the configuration file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ImageConfig {
+    /// A registered model's name (`drivemeta model list`). Unset: the only registered model.
+    pub model: Option<String>,
+    /// Or a model file and its card, used without registering (paths relative to the
+    /// configuration file); checked at every run start.
+    pub file: Option<PathBuf>,
+    pub card: Option<PathBuf>,
+    /// `cpu` or `cuda` (needs an onnxruntime build with CUDA).
+    pub execution_provider: ExecutionProvider,
+    /// Threads per inference. The default 1 with one session per worker uses every core
+    /// and overlaps decoding with inference; raise it for GPU-less runs with few workers.
+    pub intra_op_threads: usize,
+    /// Frames per batch (a batch is one task on one worker).
+    pub batch_size: usize,
+    /// A frame whose mean pixel value is above this is blank (Pit30M's white frames).
+    pub blank_threshold: f64,
+    /// Every camera frame must be this size (`[width, height]`); others fail.
+    pub expected_size: Option<[u32; 2]>,
+    /// Per-sensor sizes, overriding `expected_size`.
+    pub sensors: BTreeMap<String, SensorImage>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SensorImage {
+    pub expected_size: Option<[u32; 2]>,
+}
+
+impl Default for ImageConfig {
+    fn default() -> Self {
+        ImageConfig {
+            model: None,
+            file: None,
+            card: None,
+            execution_provider: ExecutionProvider::Cpu,
+            intra_op_threads: 1,
+            batch_size: 16,
+            blank_threshold: 250.0,
+            expected_size: None,
+            sensors: BTreeMap::new(),
+        }
+    }
+}
+
+impl ImageConfig {
+    pub fn is_configured(&self) -> bool {
+        self.model.is_some() || self.file.is_some()
+    }
+
+    /// Relative model paths are relative to the configuration file's folder.
+    pub fn resolve_paths(&mut self, base: &Path) {
+        for path in [&mut self.file, &mut self.card].into_iter().flatten() {
+            if path.is_relative() {
+                *path = base.join(&*path);
+            }
+        }
+    }
+
+    pub fn validate(&self) -> anyhow::Result<()> {
+        anyhow::ensure!(
+            self.file.is_some() == self.card.is_some(),
+            "image.file and image.card go together (a model file and its card)"
+        );
+        anyhow::ensure!(
+            self.model.is_none() || self.file.is_none(),
+            "set image.model (a registered model) or image.file + image.card, not both"
+        );
+        anyhow::ensure!(self.intra_op_threads > 0, "image.intra_op_threads must be at least 1");
+        anyhow::ensure!(self.batch_size > 0, "image.batch_size must be at least 1");
+        anyhow::ensure!(
+            self.blank_threshold.is_finite() && (0.0..=255.0).contains(&self.blank_threshold),
+            "image.blank_threshold must be within 0..255"
+        );
+        Ok(())
+    }
+
+    fn expected_size(&self, sensor: &str) -> Option<[u32; 2]> {
+        self.sensors.get(sensor).and_then(|s| s.expected_size).or(self.expected_size)
+    }
+}
+
+pub struct ImageStage {
+    config: ImageConfig,
+    /// `None`: no model registered or configured; the stage can report status, not run.
+    registered: Option<RegisteredModel>,
+    loaded: OnceLock<Arc<LoadedModel>>,
+    max_sessions: usize,
+}
+
+impl ImageStage {
+    /// Looks up the model (`image.model`, else the only registered one). The model file is
+    /// opened and checked by [`Stage::prepare`], before any frame is touched.
+    pub async fn new(config: &ImageConfig, catalogue: &Catalogue) -> anyhow::Result<ImageStage> {
+        config.validate()?;
+        let registered = match (&config.model, &config.file, &config.card) {
+            (_, Some(file), Some(card)) => {
+                let card = Card::from_file(card)?;
+                let sha256 = file_sha256(file).with_context(|| format!("image.file {}", file.display()))?;
+                Some(RegisteredModel { name: card.name().to_string(), path: file.clone(), sha256, card, added_at: String::new() })
+            }
+            (Some(name), ..) => Some(catalogue.model(name).await?.ok_or_else(|| {
+                anyhow::anyhow!(
+                    "image.model = \"{name}\" is not registered in {} (`drivemeta model list` shows what is; \
+                     `drivemeta model add FILE --card CARD` registers one)",
+                    catalogue.path().display()
+                )
+            })?),
+            _ => {
+                let mut models = catalogue.models().await?;
+                if models.len() == 1 { models.pop() } else { None }
+            }
+        };
+        Ok(ImageStage {
+            config: config.clone(),
+            registered,
+            loaded: OnceLock::new(),
+            max_sessions: std::thread::available_parallelism().map_or(2, usize::from),
+        })
+    }
+
+    fn model(&self) -> Result<&Arc<LoadedModel>, BatchError> {
+        self.loaded.get().ok_or_else(|| BatchError::Stop("the image stage's model was not loaded (prepare not called)".into()))
+    }
+}
+
+thread_local! {
+    /// The resizer keeps scratch buffers between frames of one worker thread.
+    static RESIZER: RefCell<fir::Resizer> = RefCell::new(fir::Resizer::new());
+}
+
+/// What one frame gives.
+fn annotate(frame: &Frame, model: &LoadedModel, config: &ImageConfig) -> FrameOutcome {
+    let frame_id = frame.frame_id;
+    let failed = |error: String, retryable: bool| FrameOutcome::Failed { frame_id, error, retryable };
+    let Some(path) = frame.path.as_deref() else {
+        return failed("the frame has no file (manifest `path` is empty)".into(), false);
+    };
+    let bytes = match std::fs::read(path) {
+        Ok(bytes) => bytes,
+        // A missing file may be a sync still in progress: later runs try again.
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return failed(format!("{path}: file not found"), true),
+        Err(e) => return failed(format!("{path}: cannot read: {e}"), true),
+    };
+    let image = match decode::decode(&bytes) {
+        Ok(image) => image,
+        Err(e) => return failed(format!("{path}: {e}"), false),
+    };
+    if let Some([width, height]) = config.expected_size(&frame.sensor)
+        && (image.width, image.height) != (width, height)
+    {
+        return failed(
+            format!(
+                "{path}: the image is {}x{}, sensor {} frames must be {width}x{height} (image.expected_size)",
+                image.width, image.height, frame.sensor
+            ),
+            false,
+        );
+    }
+    let mean = image.mean_value();
+    if mean > config.blank_threshold {
+        return FrameOutcome::Done {
+            frame_id,
+            values: row(model, &image, mean, None, Some(format!("blank frame: mean pixel value {mean:.1} > {}", config.blank_threshold))),
+        };
+    }
+    match RESIZER.with(|resizer| model.class_shares(&image, &mut resizer.borrow_mut())) {
+        Ok(shares) => FrameOutcome::Done { frame_id, values: row(model, &image, mean, Some(&shares), None) },
+        Err(e) => failed(format!("{path}: model {}: {e}", model.card.name()), false),
+    }
+}
+
+/// The table row: measured (`shares`) or blank (`note`).
+fn row(model: &LoadedModel, image: &RgbFrame, mean: f64, shares: Option<&ClassShares>, note: Option<String>) -> Vec<Value> {
+    let card = &model.card;
+    let pct = |share: f64| Value::Real((share * 100.0).clamp(0.0, 100.0));
+    let (occlusion, construction, construction_note, fractions) = match shares {
+        Some(shares) => {
+            let occlusion = pct(shares.group_share(|c| card.dynamic.get(c as usize).copied().unwrap_or(false)));
+            let (construction, construction_note) = if card.has_construction() {
+                (pct(shares.group_share(|c| card.construction.get(c as usize).copied().unwrap_or(false))), Value::Null)
+            } else {
+                (Value::Null, Value::Text(format!("model {} has no construction classes", card.name())))
+            };
+            let fractions: serde_json::Map<String, serde_json::Value> =
+                shares.0.iter().map(|(class, share)| (card.class_key(*class as usize), serde_json::json!(share))).collect();
+            (occlusion, construction, construction_note, Value::Text(serde_json::Value::Object(fractions).to_string()))
+        }
+        None => (Value::Null, Value::Null, Value::Text("blank frame".into()), Value::Null),
+    };
+    vec![
+        occlusion,
+        construction,
+        construction_note,
+        Value::Integer(i64::from(shares.is_none())),
+        Value::Real((mean * 1000.0).round() / 1000.0),
+        Value::Integer(i64::from(image.width)),
+        Value::Integer(i64::from(image.height)),
+        Value::Text(card.name().to_string()),
+        Value::Text(model.sha256.clone()),
+        fractions,
+        note.map_or(Value::Null, Value::Text),
+    ]
+}
+
+#[async_trait::async_trait]
+impl Stage for ImageStage {
+    fn name(&self) -> &'static str {
+        "image"
+    }
+
+    fn table(&self) -> &'static StageTable {
+        &IMAGE_TABLE
+    }
+
+    fn version(&self) -> u32 {
+        IMAGE_STAGE_VERSION
+    }
+
+    fn kinds(&self) -> &'static [FrameKind] {
+        &[FrameKind::Image]
+    }
+
+    fn batch_size(&self) -> Option<usize> {
+        Some(self.config.batch_size)
+    }
+
+    fn params(&self) -> serde_json::Value {
+        let model = self.registered.as_ref().map(|m| {
+            serde_json::json!({ "name": m.name, "sha256": m.sha256, "card": m.card.to_json() })
+        });
+        let sizes: BTreeMap<&String, [u32; 2]> =
+            self.config.sensors.iter().filter_map(|(name, s)| s.expected_size.map(|size| (name, size))).collect();
+        serde_json::json!({
+            "model": model,
+            "blank_threshold": self.config.blank_threshold,
+            "expected_size": self.config.expected_size,
+            "sensor_sizes": sizes,
+        })
+    }
+
+    async fn prepare(&self) -> anyhow::Result<()> {
+        let Some(registered) = self.registered.clone() else {
+            anyhow::bail!(
+                "the image stage has no model: register one with `drivemeta model add FILE --card CARD` \
+                 (and name it in the config's [image] model = \"NAME\" when several are registered)"
+            );
+        };
+        let options = SessionOptions { provider: self.config.execution_provider, intra_op_threads: self.config.intra_op_threads };
+        let max_sessions = self.max_sessions;
+        let loaded = tokio::task::spawn_blocking(move || {
+            LoadedModel::open(&registered.path, registered.card, Some(&registered.sha256), options, max_sessions)
+        })
+        .await??;
+        tracing::info!(model = loaded.card.name(), path = %loaded.path.display(), "image model ready");
+        let _ = self.loaded.set(Arc::new(loaded));
+        Ok(())
+    }
+
+    async fn process(&self, frames: Vec<Frame>) -> Result<Vec<FrameOutcome>, BatchError> {
+        let model = Arc::clone(self.model()?);
+        let config = self.config.clone();
+        tokio::task::spawn_blocking(move || frames.iter().map(|frame| annotate(frame, &model, &config)).collect())
+            .await
+            .map_err(|e| BatchError::Fail(format!("the image worker failed: {e}")))
+    }
+}
+

@@ -1,0 +1,366 @@
+//! The image stage end to end: tiny generated models with known answers for every output
+//! kind and layout and resize policy, bad models refused before any frame is touched, bad
+//! files recorded as failures, blank frames flagged, and the real SSD detector on KITTI.
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use rusqlite::types::Value;
+
+use crate::util::{TestCatalogue, assert_exit, fixture, stderr, stdout};
+
+const RED: [u8; 3] = [255, 0, 0]; // car
+const ORANGE: [u8; 3] = [255, 128, 0]; // traffic_cone
+const GREY: [u8; 3] = [128, 128, 128]; // road
+
+/// Whether the ONNX Runtime library can be found; CI requires it (`.ci/run` installs it).
+fn runtime_available() -> bool {
+    static AVAILABLE: OnceLock<bool> = OnceLock::new();
+    *AVAILABLE.get_or_init(|| {
+        let catalogue = TestCatalogue::new();
+        let model = fixture("models/palette_labels_nhwc.onnx");
+        let card = fixture("models/palette_labels_nhwc.toml");
+        let output = catalogue.run(&["model", "check", "--file", path(&model), "--card", path(&card)]);
+        if output.status.success() {
+            return true;
+        }
+        let error = stderr(&output);
+        assert!(error.contains("ONNX Runtime not available"), "model check failed for another reason:\n{error}");
+        assert!(std::env::var_os("CI").is_none(), "CI needs the ONNX Runtime (pip install onnxruntime==1.31.1):\n{error}");
+        eprintln!("skipping: {error}");
+        false
+    })
+}
+
+fn path(p: &Path) -> &str {
+    p.to_str().expect("UTF-8 test paths")
+}
+
+/// An image painted column by column: car red on the left half, traffic-cone orange on the
+/// next quarter, road grey on the last quarter.
+fn split_frame(width: u32, height: u32) -> image::RgbImage {
+    image::RgbImage::from_fn(width, height, |x, _| {
+        image::Rgb(if x < width / 2 {
+            RED
+        } else if x < width * 3 / 4 {
+            ORANGE
+        } else {
+            GREY
+        })
+    })
+}
+
+fn save(image: &image::RgbImage, file: &Path) {
+    image.save(file).unwrap_or_else(|e| panic!("{}: {e}", file.display()));
+}
+
+/// A catalogue with one camera frame per file, in order.
+fn catalogue_with_images(files: &[PathBuf]) -> TestCatalogue {
+    let catalogue = TestCatalogue::new();
+    let mut manifest = String::from("trip_id,sensor,time,lat,lon,path,kind\n");
+    for (i, file) in files.iter().enumerate() {
+        manifest.push_str(&format!("trip,cam,{},40.44,-79.99,{},image\n", 1_500_000_000 + i, file.display()));
+    }
+    let manifest = catalogue.write("manifest.csv", &manifest);
+    assert_exit(&catalogue.run(&["ingest", path(&manifest)]), 0);
+    catalogue
+}
+
+/// Registers a fixture model (optionally with an edited card) and returns the config path.
+fn register(catalogue: &TestCatalogue, model: &str, edit_card: impl Fn(String) -> String) -> PathBuf {
+    let card_text = edit_card(std::fs::read_to_string(fixture(&format!("models/{model}.toml"))).unwrap());
+    let card = catalogue.write(&format!("{model}.toml"), &card_text);
+    let output = catalogue.run(&["model", "add", path(&fixture(&format!("models/{model}.onnx"))), "--card", path(&card), "--replace"]);
+    assert_exit(&output, 0);
+    let name = card_text.lines().find_map(|l| l.strip_prefix("name = ")).unwrap().trim_matches('"').to_string();
+    catalogue.write("drivemeta.toml", &format!("[image]\nmodel = \"{name}\"\n"))
+}
+
+fn run_image(catalogue: &TestCatalogue, config: &Path) -> std::process::Output {
+    catalogue.run(&["run", "--stages", "image", "--config", path(config)])
+}
+
+/// (occlusion_pct, construction_pct, class_fractions) per frame, in frame order.
+fn results(catalogue: &TestCatalogue) -> Vec<(Option<f64>, Option<f64>, serde_json::Value)> {
+    catalogue
+        .query("SELECT occlusion_pct, construction_pct, class_fractions FROM image ORDER BY frame_id")
+        .into_iter()
+        .map(|row| {
+            let real = |v: &Value| match v {
+                Value::Real(r) => Some(*r),
+                Value::Null => None,
+                other => panic!("not a real: {other:?}"),
+            };
+            let fractions = match &row[2] {
+                Value::Text(text) => serde_json::from_str(text).unwrap(),
+                _ => serde_json::Value::Null,
+            };
+            (real(&row[0]), real(&row[1]), fractions)
+        })
+        .collect()
+}
+
+fn assert_close(actual: f64, expected: f64, what: &str) {
+    assert!((actual - expected).abs() < 1e-9, "{what}: {actual} != {expected}");
+}
+
+#[test]
+fn every_output_kind_layout_and_policy_gives_the_known_shares() {
+    if !runtime_available() {
+        return;
+    }
+    // (model, card edit, expected occlusion %, construction %, fractions)
+    let stretch = |card: String| card;
+    let cases: Vec<(&str, Box<dyn Fn(String) -> String>, f64, Option<f64>, Vec<(&str, f64)>)> = vec![
+        ("palette_logits_nchw", Box::new(stretch), 50.0, Some(25.0), vec![("car", 0.5), ("traffic_cone", 0.25), ("road", 0.25)]),
+        ("palette_logits_half_nchw", Box::new(stretch), 50.0, Some(25.0), vec![("car", 0.5), ("traffic_cone", 0.25), ("road", 0.25)]),
+        ("palette_labels_nhwc", Box::new(stretch), 50.0, Some(25.0), vec![("car", 0.5), ("traffic_cone", 0.25), ("road", 0.25)]),
+        // Two 32x32 tiles, no resampling at all.
+        (
+            "palette_labels_nhwc",
+            Box::new(|c: String| c.replace("resize = \"stretch\"", "resize = \"tiles\"")),
+            50.0,
+            Some(25.0),
+            vec![("car", 0.5), ("traffic_cone", 0.25), ("road", 0.25)],
+        ),
+        // Letterboxed into rows 8..24; the black padding would read as "building" if counted.
+        (
+            "palette_logits_nchw",
+            Box::new(|c: String| c.replace("resize = \"stretch\"", "resize = \"letterbox\"")),
+            50.0,
+            Some(25.0),
+            vec![("car", 0.5), ("traffic_cone", 0.25), ("road", 0.25)],
+        ),
+        // Instance masks: car and cone instances only (road is no instance).
+        ("palette_masks", Box::new(stretch), 50.0, Some(25.0), vec![("car", 0.5), ("traffic_cone", 0.25)]),
+        // Constant boxes: car (0,0)-(32,16) px over person (16,8)-(48,24): union 896 of 2048 px.
+        ("palette_boxes", Box::new(stretch), 43.75, None, vec![("car", 0.25), ("person", 0.1875)]),
+        ("palette_boxes", Box::new(|c: String| c.replace("resize = \"stretch\"", "resize = \"tiles\"")), 43.75, None, vec![("car", 0.25), ("person", 0.1875)]),
+    ];
+    let dir = tempfile::tempdir().unwrap();
+    // PNG and lossless WebP hold the colours exactly.
+    let png = dir.path().join("split.png");
+    let webp = dir.path().join("split.webp");
+    save(&split_frame(64, 32), &png);
+    save(&split_frame(64, 32), &webp);
+    for (model, edit, occlusion, construction, fractions) in cases {
+        let catalogue = catalogue_with_images(&[png.clone(), webp.clone()]);
+        let config = register(&catalogue, model, edit);
+        let output = run_image(&catalogue, &config);
+        assert_exit(&output, 0);
+        let rows = results(&catalogue);
+        assert_eq!(rows.len(), 2, "{model}");
+        for (got_occlusion, got_construction, got_fractions) in rows {
+            assert_close(got_occlusion.unwrap(), occlusion, &format!("{model} occlusion"));
+            match (got_construction, construction) {
+                (Some(got), Some(want)) => assert_close(got, want, &format!("{model} construction")),
+                (None, None) => {}
+                other => panic!("{model} construction: {other:?}"),
+            }
+            let object = got_fractions.as_object().unwrap();
+            assert_eq!(object.len(), fractions.len(), "{model}: {got_fractions}");
+            for (class, share) in &fractions {
+                assert_close(object[*class].as_f64().unwrap(), *share, &format!("{model} {class}"));
+            }
+        }
+        if construction.is_none() {
+            let note: String = catalogue.connection().query_row("SELECT construction_note FROM image LIMIT 1", [], |r| r.get(0)).unwrap();
+            assert!(note.contains("has no construction classes"), "{note}");
+        }
+        // The labels view carries the stage's columns, and the model's identity.
+        let labelled = catalogue.count("SELECT count(*) FROM labels WHERE image_occlusion_pct IS NOT NULL AND image_model IS NOT NULL");
+        assert_eq!(labelled, 2, "{model}");
+    }
+}
+
+#[test]
+fn jpeg_frames_come_close() {
+    if !runtime_available() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let jpeg = dir.path().join("split.jpg");
+    save(&split_frame(256, 128), &jpeg);
+    let catalogue = catalogue_with_images(&[jpeg]);
+    let config = register(&catalogue, "palette_logits_nchw", |c| c);
+    assert_exit(&run_image(&catalogue, &config), 0);
+    let (occlusion, construction, _) = results(&catalogue).remove(0);
+    // JPEG blurs colour edges a little: within one output column (1/32 = 3.1 %).
+    assert!((occlusion.unwrap() - 50.0).abs() <= 3.2, "{occlusion:?}");
+    assert!((construction.unwrap() - 25.0).abs() <= 3.2, "{construction:?}");
+}
+
+#[test]
+fn bad_files_fail_with_reasons_blank_frames_are_flagged_and_a_rerun_retries() {
+    if !runtime_available() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let good = dir.path().join("good.png");
+    save(&split_frame(64, 32), &good);
+    let blank = dir.path().join("blank.webp");
+    save(&image::RgbImage::from_pixel(64, 32, image::Rgb([253, 253, 253])), &blank);
+    let truncated = dir.path().join("truncated.webp");
+    let bytes = std::fs::read(&webp_of(dir.path())).unwrap();
+    std::fs::write(&truncated, &bytes[..bytes.len() / 2]).unwrap();
+    let corrupt = dir.path().join("corrupt.jpg");
+    std::fs::write(&corrupt, b"this is not a picture at all").unwrap();
+    let wrong_size = dir.path().join("wrong_size.png");
+    save(&split_frame(32, 32), &wrong_size);
+    let missing = dir.path().join("arrives_later.png");
+    let catalogue = catalogue_with_images(&[good, blank, truncated, corrupt, wrong_size, missing.clone()]);
+    register(&catalogue, "palette_labels_nhwc", |c| c);
+    let config = catalogue.write("drivemeta.toml", "[image]\nmodel = \"palette_labels\"\nexpected_size = [64, 32]\n");
+
+    let output = run_image(&catalogue, &config);
+    assert_exit(&output, 2);
+    let failures = catalogue.query("SELECT frame_id, retryable, last_error FROM failures WHERE stage = 'image' ORDER BY frame_id");
+    let reasons: Vec<String> = failures.iter().map(|r| if let Value::Text(t) = &r[2] { t.clone() } else { panic!() }).collect();
+    assert_eq!(reasons.len(), 4, "{reasons:#?}");
+    assert!(reasons[0].contains("truncated WebP"), "{}", reasons[0]);
+    assert!(reasons[1].contains("not a JPEG, PNG or WebP"), "{}", reasons[1]);
+    assert!(reasons[2].contains("is 32x32") && reasons[2].contains("64x32"), "{}", reasons[2]);
+    assert!(reasons[3].contains("file not found"), "{}", reasons[3]);
+    assert_eq!(failures[3][1], Value::Integer(1), "a missing file is retryable");
+    assert_eq!(failures[0][1], Value::Integer(0), "a truncated file is not");
+    // The blank frame has a row, flagged, with no occlusion; no wrong value was written.
+    let blank_row = catalogue.query("SELECT blank, occlusion_pct, class_fractions, note, mean_value FROM image WHERE frame_id = 2");
+    assert_eq!(blank_row[0][0], Value::Integer(1));
+    assert_eq!(blank_row[0][1], Value::Null);
+    assert_eq!(blank_row[0][2], Value::Null);
+    assert!(matches!(&blank_row[0][3], Value::Text(t) if t.contains("blank frame")), "{blank_row:?}");
+    assert_eq!(catalogue.count("SELECT count(*) FROM image"), 2);
+    assert!(stderr(&output).contains("failed"), "{}", stderr(&output));
+
+    // The missing file arrives: the next run picks it up (and only it).
+    save(&split_frame(64, 32), &missing);
+    let output = run_image(&catalogue, &config);
+    assert_exit(&output, 0);
+    assert_eq!(catalogue.count("SELECT count(*) FROM image"), 3);
+    assert_eq!(catalogue.count("SELECT count(*) FROM image WHERE frame_id = 6 AND occlusion_pct = 50.0"), 1);
+}
+
+fn webp_of(dir: &Path) -> PathBuf {
+    let file = dir.join("source.webp");
+    // Noise does not compress: a large file whose half is clearly truncated.
+    let noise = image::RgbImage::from_fn(64, 32, |x, y| image::Rgb([(x * 37 + y * 11) as u8, (x * y) as u8, ((x ^ y) * 8) as u8]));
+    save(&noise, &file);
+    file
+}
+
+#[test]
+fn bad_models_are_refused_at_check_and_at_run_start() {
+    if !runtime_available() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let frame = dir.path().join("f.png");
+    save(&split_frame(64, 32), &frame);
+    let catalogue = catalogue_with_images(&[frame]);
+    let card_text = std::fs::read_to_string(fixture("models/palette_labels_nhwc.toml")).unwrap();
+    let model = fixture("models/palette_labels_nhwc.onnx");
+
+    // Wrong input name.
+    let wrong_name = catalogue.write("wrong_name.toml", &card_text.replace("name = \"pixels\"", "name = \"image\""));
+    let output = catalogue.run(&["model", "check", "--file", path(&model), "--card", path(&wrong_name)]);
+    assert_exit(&output, 1);
+    assert!(stderr(&output).contains("the card's input 'image' is not an input of the model (it has: pixels Uint8[1, 32, 32, 3])"), "{}", stderr(&output));
+    // Wrong rank.
+    let rank_card = catalogue.write("rank.toml", &card_text.replace("name = \"pixels\"", "name = \"image\""));
+    let output = catalogue.run(&["model", "add", path(&fixture("models/bad_rank3.onnx")), "--card", path(&rank_card)]);
+    assert_exit(&output, 1);
+    assert!(stderr(&output).contains("has rank 3 [32, 32, 3]"), "{}", stderr(&output));
+    // A group naming a class the card does not have.
+    let missing_class = catalogue.write("missing.toml", &card_text.replace("construction = [\"traffic_cone\"]", "construction = [\"cone\"]"));
+    let output = catalogue.run(&["model", "check", "--file", path(&model), "--card", path(&missing_class)]);
+    assert_exit(&output, 1);
+    assert!(stderr(&output).contains("group 'construction' names class 'cone'"), "{}", stderr(&output));
+    assert_eq!(catalogue.count("SELECT count(*) FROM models"), 0, "nothing registered");
+
+    // At run start: each bad model given by the config is refused before any frame is touched.
+    for (card, expected) in [
+        (&wrong_name, "is not an input of the model"),
+        (&missing_class, "names class 'cone'"),
+        (&rank_card, "has rank 3"),
+    ] {
+        let file = if card == &rank_card { fixture("models/bad_rank3.onnx") } else { model.clone() };
+        let config = catalogue.write("bad.toml", &format!("[image]\nfile = \"{}\"\ncard = \"{}\"\n", file.display(), card.display()));
+        let output = run_image(&catalogue, &config);
+        assert_exit(&output, 1);
+        assert!(stderr(&output).contains(expected), "{expected}: {}", stderr(&output));
+    }
+    // A registered model whose file changed since is refused too.
+    let copy = dir.path().join("model.onnx");
+    std::fs::copy(&model, &copy).unwrap();
+    let good_card = catalogue.write("good.toml", &card_text);
+    assert_exit(&catalogue.run(&["model", "add", path(&copy), "--card", path(&good_card)]), 0);
+    std::fs::copy(fixture("models/palette_logits_nchw.onnx"), &copy).unwrap();
+    let output = catalogue.run(&["run", "--stages", "image"]);
+    assert_exit(&output, 1);
+    assert!(stderr(&output).contains("the file changed since it was registered"), "{}", stderr(&output));
+    let output = catalogue.run(&["model", "check"]);
+    assert_exit(&output, 1);
+    assert_eq!(catalogue.count("SELECT count(*) FROM image") + catalogue.count("SELECT count(*) FROM failures"), 0);
+}
+
+#[test]
+fn model_registration_is_idempotent_and_refuses_silent_replacement() {
+    if !runtime_available() {
+        return;
+    }
+    let catalogue = TestCatalogue::new();
+    let model = fixture("models/palette_logits_nchw.onnx");
+    let card = fixture("models/palette_logits_nchw.toml");
+    let add = |model: &Path, extra: &[&str]| {
+        let mut args = vec!["model", "add", path(model), "--card", path(&card)];
+        args.extend_from_slice(extra);
+        catalogue.run(&args)
+    };
+    assert!(stdout(&add(&model, &[])).contains("registered: model 'palette_logits'"));
+    assert!(stdout(&add(&model, &[])).contains("already registered, unchanged"));
+    // Another file under the same card name: refused, then replaced on request.
+    let other = fixture("models/palette_logits_half_nchw.onnx");
+    let output = add(&other, &[]);
+    assert_exit(&output, 1);
+    assert!(stderr(&output).contains("--replace"), "{}", stderr(&output));
+    assert_exit(&add(&other, &["--replace"]), 0);
+    let listed = stdout(&catalogue.run(&["model", "list", "--json"]));
+    let listed: serde_json::Value = serde_json::from_str(&listed).unwrap();
+    assert_eq!(listed.as_array().unwrap().len(), 1);
+    assert!(listed[0]["path"].as_str().unwrap().ends_with("palette_logits_half_nchw.onnx"));
+    assert_eq!(listed[0]["sha256"].as_str().unwrap().len(), 64);
+}
+
+#[test]
+fn shipped_cards_parse_with_the_documented_classes() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let cards: Vec<PathBuf> = std::fs::read_dir(root.join("cards"))
+        .unwrap()
+        .chain(std::fs::read_dir(root.join("fixtures/models")).unwrap())
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "toml"))
+        .collect();
+    assert!(cards.len() >= 8, "{cards:?}");
+    for card in &cards {
+        drivemeta::model::Card::from_file(card).unwrap_or_else(|e| panic!("{e}"));
+    }
+    let vistas = drivemeta::model::Card::from_file(&root.join("cards/mapillary_vistas_v2.toml")).unwrap();
+    assert_eq!(vistas.class_count(), 124);
+    let construction: Vec<String> = (0..124).filter(|&i| vistas.construction[i]).map(|i| vistas.class_key(i)).collect();
+    assert_eq!(
+        construction,
+        [
+            "construction--barrier--temporary",
+            "object--traffic-cone",
+            "object--traffic-sign--temporary-back",
+            "object--traffic-sign--temporary-front"
+        ]
+    );
+    let cityscapes = drivemeta::model::Card::from_file(&root.join("cards/cityscapes_segformer.toml")).unwrap();
+    assert_eq!(cityscapes.class_count(), 19);
+    assert!(!cityscapes.has_construction());
+    let ssd = drivemeta::model::Card::from_file(&root.join("cards/ssd_mobilenet_v2_coco.toml")).unwrap();
+    assert_eq!(ssd.names.iter().flatten().count(), 80);
+    assert_eq!(ssd.class_key(3), "car");
+    assert_eq!(ssd.class_key(90), "toothbrush");
+}
