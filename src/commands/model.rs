@@ -45,6 +45,28 @@ pub enum ModelCommand {
         #[arg(long, requires = "file")]
         card: Option<PathBuf>,
     },
+    /// Time the parts of the image stage on this machine, single-threaded: reading and
+    /// decoding, resizing, inference; and a bare session on all cores. Prints the stage's
+    /// bound, cores / (decode + resize + inference) frames/s.
+    Bench {
+        /// A registered model's name.
+        #[arg(long, conflicts_with = "file")]
+        model: Option<String>,
+        /// Or a model file and card.
+        #[arg(long, requires = "card")]
+        file: Option<PathBuf>,
+        #[arg(long, requires = "file")]
+        card: Option<PathBuf>,
+        /// Camera frames to time (JPEG, PNG, WebP).
+        #[arg(required = true)]
+        frames: Vec<PathBuf>,
+        /// Inference passes over the frames.
+        #[arg(long, default_value_t = 2)]
+        repeat: usize,
+        /// Print the figures as JSON.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 pub async fn execute(cli: &Cli, args: &ModelArgs) -> anyhow::Result<u8> {
@@ -59,6 +81,128 @@ pub async fn execute(cli: &Cli, args: &ModelArgs) -> anyhow::Result<u8> {
             }
             _ => check_registered(cli, names).await,
         },
+        ModelCommand::Bench { model, file, card, frames, repeat, json } => {
+            let (file, card) = match (model, file, card) {
+                (_, Some(file), Some(card)) => (file.clone(), Card::from_file(card)?),
+                (Some(name), ..) => {
+                    let catalogue = Catalogue::open(&cli.catalogue).await?;
+                    let registered = catalogue.model(name).await?.with_context(|| format!("model '{name}' is not registered"))?;
+                    catalogue.close().await;
+                    (registered.path, registered.card)
+                }
+                _ => anyhow::bail!("name a model: --model NAME, or --file FILE --card CARD"),
+            };
+            let (frames, repeat) = (frames.clone(), (*repeat).max(1));
+            let figures = tokio::task::spawn_blocking(move || bench::run(&file, card, &frames, repeat)).await??;
+            if *json {
+                println!("{}", serde_json::to_string_pretty(&figures)?);
+            } else {
+                println!("{}", figures.summary());
+            }
+            Ok(exit::OK)
+        }
+    }
+}
+
+/// `model bench`: each part of the stage timed alone.
+mod bench {
+    use std::path::{Path, PathBuf};
+    use std::time::Instant;
+
+    use fast_image_resize as fir;
+
+    use crate::model::{Card, LoadedModel, SessionOptions, run_raw, runtime};
+    use crate::vision::decode;
+
+    #[derive(Debug, serde::Serialize)]
+    pub struct Figures {
+        pub model: String,
+        pub frames: usize,
+        pub cores: usize,
+        pub frame_size: [u32; 2],
+        /// Single thread, per frame: read + decode, resize + tensor, inference (all tiles).
+        pub decode_s: f64,
+        pub resize_s: f64,
+        pub inference_s: f64,
+        /// cores / (decode + resize + inference): what the overlapped stage can reach.
+        pub bound_frames_per_s: f64,
+        /// One session with `cores` intra-op threads on already-built tensors.
+        pub bare_session_frames_per_s: f64,
+    }
+
+    impl Figures {
+        pub fn summary(&self) -> String {
+            format!(
+                "{} on {} frames of {}x{}, {} cores\n  single thread per frame: decode {:.2} ms, resize {:.2} ms, inference {:.2} ms\n  \
+                 stage bound cores/(decode+resize+inference): {:.1} frames/s\n  bare session, all cores, decoded tensors: {:.1} frames/s",
+                self.model,
+                self.frames,
+                self.frame_size[0],
+                self.frame_size[1],
+                self.cores,
+                self.decode_s * 1e3,
+                self.resize_s * 1e3,
+                self.inference_s * 1e3,
+                self.bound_frames_per_s,
+                self.bare_session_frames_per_s
+            )
+        }
+    }
+
+    pub fn run(file: &Path, card: Card, frames: &[PathBuf], repeat: usize) -> anyhow::Result<Figures> {
+        let cores = std::thread::available_parallelism().map_or(2, usize::from);
+        let single = SessionOptions { intra_op_threads: 1, ..SessionOptions::default() };
+        let model = LoadedModel::open(file, card.clone(), None, single, 1)?;
+        let mut resizer = fir::Resizer::new();
+        let (mut decoding, mut resizing) = (0.0, 0.0);
+        let mut inputs = Vec::with_capacity(frames.len());
+        let mut frame_size = [0, 0];
+        for path in frames {
+            let started = Instant::now();
+            let bytes = std::fs::read(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+            let image = decode::decode(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+            let _ = image.mean_value();
+            decoding += started.elapsed().as_secs_f64();
+            frame_size = [image.width, image.height];
+            let started = Instant::now();
+            inputs.push(((image.width, image.height), model.inputs(&image, &mut resizer)));
+            resizing += started.elapsed().as_secs_f64();
+        }
+        let n = frames.len() as f64;
+        // Warm up, then time single-threaded inference with the result counting included.
+        model.infer(inputs[0].0.0, inputs[0].0.1, &inputs[0].1).map_err(anyhow::Error::msg)?;
+        let started = Instant::now();
+        for _ in 0..repeat {
+            for ((width, height), tiles) in &inputs {
+                model.infer(*width, *height, tiles).map_err(anyhow::Error::msg)?;
+            }
+        }
+        let inference_s = started.elapsed().as_secs_f64() / (n * repeat as f64);
+        drop(model);
+        // A bare session on all cores: inference only.
+        let mut session = runtime::open_session(file, SessionOptions { intra_op_threads: cores, ..SessionOptions::default() })?;
+        run_raw(&card, &mut session, &inputs[0].1[0].1).map_err(anyhow::Error::msg)?;
+        let started = Instant::now();
+        for _ in 0..repeat {
+            for (_, tiles) in &inputs {
+                for (_, tensor) in tiles {
+                    run_raw(&card, &mut session, tensor).map_err(anyhow::Error::msg)?;
+                }
+            }
+        }
+        let bare = n * repeat as f64 / started.elapsed().as_secs_f64();
+        let (decode_s, resize_s) = (decoding / n, resizing / n);
+        Ok(Figures {
+            model: card.name().to_string(),
+            frames: frames.len(),
+            cores,
+            frame_size,
+            decode_s,
+            resize_s,
+            inference_s,
+            bound_frames_per_s: cores as f64 / (decode_s + resize_s + inference_s),
+            bare_session_frames_per_s: bare,
+        })
     }
 }
 

@@ -65,7 +65,7 @@ impl LoadedModel {
         card: Card,
         expected_sha256: Option<&str>,
         options: SessionOptions,
-        max_sessions: usize,
+        sessions: usize,
     ) -> Result<LoadedModel, ModelError> {
         let sha256 = file_sha256(path)
             .map_err(|e| ModelError::Load { path: path.display().to_string(), reason: e.to_string() })?;
@@ -79,63 +79,89 @@ impl LoadedModel {
                 path.display()
             )));
         }
-        let mut session = runtime::open_session(path, options)?;
+        let mut first = runtime::open_session(path, options)?;
         let label = format!("{} ({})", card.name(), path.display());
-        runtime::check_signature(&session, &card, &label)?;
-        let model = LoadedModel {
+        runtime::check_signature(&first, &card, &label)?;
+        // A dry run catches what declared shapes leave open (dynamic class counts, ranks).
+        let input = &card.card.input;
+        let probe = RgbFrame::filled(input.width, input.height, [128, 128, 128]);
+        let tile = preprocess::plan_tiles(probe.width, probe.height, input)[0];
+        let tensor = preprocess::fill_input(&probe, &tile, input, &mut fir::Resizer::new());
+        run_tile(&card, &mut first, &tensor, &tile, &mut Coverage::new(probe.width, probe.height))
+            .map_err(|problem| ModelError::Mismatch { model: label, problems: vec![format!("on a test frame: {problem}")] })?;
+        // Opening a session can take seconds (graph partitioning): open the others at once,
+        // in parallel, so that no worker waits for one mid-run.
+        let mut idle = vec![first];
+        let others: Vec<Result<Session, ModelError>> = std::thread::scope(|scope| {
+            let handles: Vec<_> =
+                (1..sessions.max(1)).map(|_| scope.spawn(|| runtime::open_session(path, options))).collect();
+            handles.into_iter().map(|h| h.join().expect("session thread")).collect()
+        });
+        for session in others {
+            idle.push(session?);
+        }
+        Ok(LoadedModel {
             card,
             path: path.to_path_buf(),
             sha256,
-            pool: SessionPool {
-                path: path.to_path_buf(),
-                state: Mutex::new(PoolState { idle: vec![], created: 1 }),
-                freed: Condvar::new(),
-                options,
-                max: max_sessions.max(1),
-            },
-        };
-        // A dry run catches what declared shapes leave open (dynamic class counts, ranks).
-        let probe = RgbFrame::filled(model.card.card.input.width, model.card.card.input.height, [128, 128, 128]);
-        let tile = preprocess::plan_tiles(probe.width, probe.height, &model.card.card.input)[0];
-        let tensor = preprocess::fill_input(&probe, &tile, &model.card.card.input, &mut fir::Resizer::new());
-        let mut coverage = Coverage::new(probe.width, probe.height);
-        model
-            .run_tile(&mut session, &tensor, &tile, &mut coverage)
-            .map_err(|problem| ModelError::Mismatch { model: label, problems: vec![format!("on a test frame: {problem}")] })?;
-        model.pool.state.lock().expect("pool lock").idle.push(session);
-        Ok(model)
+            pool: SessionPool { state: Mutex::new(idle), freed: Condvar::new() },
+        })
+    }
+
+    /// How many sessions the pool holds (frames in inference at once).
+    pub fn sessions(&self) -> usize {
+        self.pool.state.lock().expect("pool lock").len()
+    }
+
+    /// The model inputs of a frame: one tensor per tile.
+    pub fn inputs(&self, frame: &RgbFrame, resizer: &mut fir::Resizer) -> Vec<(Tile, InputTensor)> {
+        let input = &self.card.card.input;
+        preprocess::plan_tiles(frame.width, frame.height, input)
+            .into_iter()
+            .map(|tile| {
+                let tensor = preprocess::fill_input(frame, &tile, input, resizer);
+                (tile, tensor)
+            })
+            .collect()
+    }
+
+    /// Runs prepared inputs of a frame of `width` x `height` on a pooled session (blocking).
+    pub fn infer(&self, width: u32, height: u32, inputs: &[(Tile, InputTensor)]) -> Result<ClassShares, String> {
+        let mut coverage = Coverage::new(width, height);
+        let mut session = self.pool.take();
+        for (tile, tensor) in inputs {
+            run_tile(&self.card, session.session(), tensor, tile, &mut coverage)?;
+        }
+        Ok(coverage.finish())
     }
 
     /// The frame's pixel shares by class (blocking: call from a worker thread).
     pub fn class_shares(&self, frame: &RgbFrame, resizer: &mut fir::Resizer) -> Result<ClassShares, String> {
-        let input = &self.card.card.input;
-        let tiles = preprocess::plan_tiles(frame.width, frame.height, input);
-        let mut coverage = Coverage::new(frame.width, frame.height);
-        let mut session = self.pool.take().map_err(|e| e.to_string())?;
-        let result = tiles.iter().try_for_each(|tile| {
-            let tensor = preprocess::fill_input(frame, tile, input, resizer);
-            self.run_tile(session.session(), &tensor, tile, &mut coverage)
-        });
-        drop(session);
-        result.map(|()| coverage.finish())
+        let inputs = self.inputs(frame, resizer);
+        self.infer(frame.width, frame.height, &inputs)
     }
+}
 
-    /// Runs one tile and adds what the outputs cover.
-    fn run_tile(&self, session: &mut Session, tensor: &InputTensor, tile: &Tile, coverage: &mut Coverage) -> Result<(), String> {
-        let name = self.card.card.input.name.as_str();
-        let outputs = match tensor {
-            InputTensor::Uint8 { shape, data } => {
-                let value = TensorRef::from_array_view((*shape, data.as_slice())).map_err(|e| e.to_string())?;
-                session.run(ort::inputs![name => value])
-            }
-            InputTensor::Float32 { shape, data } => {
-                let value = TensorRef::from_array_view((*shape, data.as_slice())).map_err(|e| e.to_string())?;
-                session.run(ort::inputs![name => value])
-            }
+/// Runs one tile and adds what the outputs cover.
+pub fn run_tile(card: &Card, session: &mut Session, tensor: &InputTensor, tile: &Tile, coverage: &mut Coverage) -> Result<(), String> {
+    let outputs = run_raw(card, session, tensor)?;
+    interpret(card, &outputs, tile, coverage)
+}
+
+/// One bare inference (what `drivemeta model bench` times without the counting).
+pub fn run_raw<'s>(card: &Card, session: &'s mut Session, tensor: &InputTensor) -> Result<SessionOutputs<'s>, String> {
+    let name = card.card.input.name.as_str();
+    match tensor {
+        InputTensor::Uint8 { shape, data } => {
+            let value = TensorRef::from_array_view((*shape, data.as_slice())).map_err(|e| e.to_string())?;
+            session.run(ort::inputs![name => value])
         }
-        .map_err(|e| format!("inference failed: {e}"))?;
-        interpret(&self.card, &outputs, tile, coverage)
+        InputTensor::Float32 { shape, data } => {
+            let value = TensorRef::from_array_view((*shape, data.as_slice())).map_err(|e| e.to_string())?;
+            session.run(ort::inputs![name => value])
+        }
     }
+    .map_err(|e| format!("inference failed: {e}"))
 }
 
 /// Reads the outputs of one run into the frame's coverage.
@@ -297,18 +323,10 @@ fn numbers(value: &DynValue, name: &str) -> Result<(Vec<i64>, Vec<f64>), String>
     }
 }
 
-/// Sessions for worker threads: taken one at a time, created on demand up to `max`.
+/// Sessions for worker threads, taken one at a time.
 struct SessionPool {
-    path: PathBuf,
-    state: Mutex<PoolState>,
+    state: Mutex<Vec<Session>>,
     freed: Condvar,
-    options: SessionOptions,
-    max: usize,
-}
-
-struct PoolState {
-    idle: Vec<Session>,
-    created: usize,
 }
 
 /// A session on loan; it goes back to the pool when dropped.
@@ -326,33 +344,20 @@ impl PooledSession<'_> {
 impl Drop for PooledSession<'_> {
     fn drop(&mut self) {
         if let Some(session) = self.session.take() {
-            self.pool.state.lock().expect("pool lock").idle.push(session);
+            self.pool.state.lock().expect("pool lock").push(session);
             self.pool.freed.notify_one();
         }
     }
 }
 
 impl SessionPool {
-    fn take(&self) -> Result<PooledSession<'_>, ModelError> {
-        let mut state = self.state.lock().expect("pool lock");
+    fn take(&self) -> PooledSession<'_> {
+        let mut idle = self.state.lock().expect("pool lock");
         loop {
-            if let Some(session) = state.idle.pop() {
-                return Ok(PooledSession { pool: self, session: Some(session) });
+            if let Some(session) = idle.pop() {
+                return PooledSession { pool: self, session: Some(session) };
             }
-            if state.created < self.max {
-                break;
-            }
-            state = self.freed.wait(state).expect("pool lock");
-        }
-        state.created += 1;
-        drop(state);
-        match runtime::open_session(&self.path, self.options) {
-            Ok(session) => Ok(PooledSession { pool: self, session: Some(session) }),
-            Err(error) => {
-                self.state.lock().expect("pool lock").created -= 1;
-                self.freed.notify_one();
-                Err(error)
-            }
+            idle = self.freed.wait(idle).expect("pool lock");
         }
     }
 }

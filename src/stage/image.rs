@@ -60,6 +60,9 @@ pub struct ImageConfig {
     /// Threads per inference. The default 1 with one session per worker uses every core
     /// and overlaps decoding with inference; raise it for GPU-less runs with few workers.
     pub intra_op_threads: usize,
+    /// ONNX Runtime sessions, i.e. frames in inference at once (default: the CPU count;
+    /// the run's `--workers` bounds how many are busy).
+    pub sessions: Option<usize>,
     /// Frames per batch (a batch is one task on one worker).
     pub batch_size: usize,
     /// A frame whose mean pixel value is above this is blank (Pit30M's white frames).
@@ -84,6 +87,7 @@ impl Default for ImageConfig {
             card: None,
             execution_provider: ExecutionProvider::Cpu,
             intra_op_threads: 1,
+            sessions: None,
             batch_size: 16,
             blank_threshold: 250.0,
             expected_size: None,
@@ -117,6 +121,7 @@ impl ImageConfig {
         );
         anyhow::ensure!(self.intra_op_threads > 0, "image.intra_op_threads must be at least 1");
         anyhow::ensure!(self.batch_size > 0, "image.batch_size must be at least 1");
+        anyhow::ensure!(self.sessions != Some(0), "image.sessions must be at least 1");
         anyhow::ensure!(
             self.blank_threshold.is_finite() && (0.0..=255.0).contains(&self.blank_threshold),
             "image.blank_threshold must be within 0..255"
@@ -134,7 +139,6 @@ pub struct ImageStage {
     /// `None`: no model registered or configured; the stage can report status, not run.
     registered: Option<RegisteredModel>,
     loaded: OnceLock<Arc<LoadedModel>>,
-    max_sessions: usize,
 }
 
 impl ImageStage {
@@ -164,7 +168,6 @@ impl ImageStage {
             config: config.clone(),
             registered,
             loaded: OnceLock::new(),
-            max_sessions: std::thread::available_parallelism().map_or(2, usize::from),
         })
     }
 
@@ -296,12 +299,12 @@ impl Stage for ImageStage {
             );
         };
         let options = SessionOptions { provider: self.config.execution_provider, intra_op_threads: self.config.intra_op_threads };
-        let max_sessions = self.max_sessions;
+        let sessions = self.config.sessions.unwrap_or_else(|| std::thread::available_parallelism().map_or(2, usize::from));
         let loaded = tokio::task::spawn_blocking(move || {
-            LoadedModel::open(&registered.path, registered.card, Some(&registered.sha256), options, max_sessions)
+            LoadedModel::open(&registered.path, registered.card, Some(&registered.sha256), options, sessions)
         })
         .await??;
-        tracing::info!(model = loaded.card.name(), path = %loaded.path.display(), "image model ready");
+        tracing::info!(model = loaded.card.name(), path = %loaded.path.display(), sessions = loaded.sessions(), "image model ready");
         let _ = self.loaded.set(Arc::new(loaded));
         Ok(())
     }
