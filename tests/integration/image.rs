@@ -7,7 +7,7 @@ use std::sync::OnceLock;
 
 use rusqlite::types::Value;
 
-use crate::util::{TestCatalogue, assert_exit, fixture, stderr, stdout};
+use crate::util::{TestCatalogue, assert_exit, fixture, shared, stderr, stdout};
 
 const RED: [u8; 3] = [255, 0, 0]; // car
 const ORANGE: [u8; 3] = [255, 128, 0]; // traffic_cone
@@ -363,4 +363,76 @@ fn shipped_cards_parse_with_the_documented_classes() {
     assert_eq!(ssd.names.iter().flatten().count(), 80);
     assert_eq!(ssd.class_key(3), "car");
     assert_eq!(ssd.class_key(90), "toothbrush");
+}
+
+/// The ground truth's dynamic-object share of a KITTI frame: the union of its `label_2` boxes
+/// of moving classes, rasterised like detections (pixel centres inside a box).
+fn kitti_truth_pct(label_file: &Path, width: u32, height: u32) -> f64 {
+    const DYNAMIC: &[&str] = &["Car", "Van", "Truck", "Pedestrian", "Person_sitting", "Cyclist", "Tram"];
+    let boxes: Vec<drivemeta::vision::coverage::FrameBox> = std::fs::read_to_string(label_file)
+        .unwrap()
+        .lines()
+        .filter_map(|line| {
+            let fields: Vec<&str> = line.split_whitespace().collect();
+            DYNAMIC.contains(&fields[0]).then(|| {
+                let v: Vec<f64> = fields[4..8].iter().map(|f| f.parse().unwrap()).collect();
+                drivemeta::vision::coverage::FrameBox { x0: v[0], y0: v[1], x1: v[2], y1: v[3], score: 1.0, class: 0 }
+            })
+        })
+        .collect();
+    let covered: u64 = drivemeta::vision::coverage::rasterise_boxes(&boxes).values().sum();
+    100.0 * covered as f64 / (f64::from(width) * f64::from(height))
+}
+
+#[test]
+fn kitti_ground_truth_shares_are_what_the_boxes_say() {
+    // Checked by hand from label_2: 000000 has one Pedestrian (712.40, 143.00)-(810.73, 307.92)
+    // in a 1224x370 frame: pixel columns 712..=810 (99) by rows 143..=307 (165) = 16,335 px
+    // = 3.6070 %. 000002's Car (657.39, 190.13)-(700.07, 223.39) is columns 657..=699 (43) by
+    // rows 190..=222 (33) = 1,419 px of 1242x375 = 0.3047 %; its Misc box does not count.
+    let Some(labels) = shared("datasets/kitti/object/training/label_2") else { return };
+    assert_close(kitti_truth_pct(&labels.join("000000.txt"), 1224, 370), 100.0 * 16_335.0 / (1224.0 * 370.0), "000000");
+    assert_close(kitti_truth_pct(&labels.join("000002.txt"), 1242, 375), 100.0 * 1_419.0 / (1242.0 * 375.0), "000002");
+}
+
+#[test]
+fn ssd_detector_on_kitti_agrees_with_the_ground_truth_boxes() {
+    let (Some(model), Some(kitti)) = (shared("models/ssd_mobilenet_v2_coco.onnx"), shared("datasets/kitti/object/training"))
+    else {
+        return;
+    };
+    if !runtime_available() {
+        return;
+    }
+    let ids = ["000000", "000001", "000002"];
+    let images: Vec<PathBuf> = ids.iter().map(|id| kitti.join(format!("image_2/{id}.png"))).collect();
+    let catalogue = catalogue_with_images(&images);
+    let card = Path::new(env!("CARGO_MANIFEST_DIR")).join("cards/ssd_mobilenet_v2_coco.toml");
+    assert_exit(&catalogue.run(&["model", "add", path(&model), "--card", path(&card)]), 0);
+    let output = catalogue.run(&["run", "--stages", "image"]);
+    assert_exit(&output, 0);
+    let rows = catalogue.query("SELECT occlusion_pct, width, height, class_fractions, model_sha256 FROM image ORDER BY frame_id");
+    assert_eq!(rows.len(), 3);
+    eprintln!("frame   detected %  ground truth %  error (pp)");
+    for (id, row) in ids.iter().zip(&rows) {
+        let (Value::Real(detected), Value::Integer(width), Value::Integer(height)) = (&row[0], &row[1], &row[2]) else {
+            panic!("{row:?}")
+        };
+        let truth = kitti_truth_pct(&kitti.join(format!("label_2/{id}.txt")), *width as u32, *height as u32);
+        eprintln!("{id}  {detected:>10.3}  {truth:>14.3}  {:>+10.3}", detected - truth);
+        // The bound: SSD sees the frame at 300x300, where KITTI's distant cars, trucks and
+        // cyclists (20-35 px tall, under 0.5 % of the frame each) are mostly missed, so the
+        // error of a frame is at most the share of such objects: 1 percentage point covers
+        // them with margin, while a detector that saw nothing, or boxes the whole road,
+        // fails it on 000000 (truth 3.6 %).
+        assert!((detected - truth).abs() <= 1.0, "{id}: detected {detected:.3} % vs truth {truth:.3} %");
+    }
+    // The large pedestrian of 000000 (165 px tall) is found as a person, its box within 20 %
+    // of the labelled box's area.
+    let Value::Text(fractions) = &rows[0][3] else { panic!() };
+    let fractions: serde_json::Value = serde_json::from_str(fractions).unwrap();
+    let person = 100.0 * fractions["person"].as_f64().expect("a person in 000000");
+    let truth = kitti_truth_pct(&kitti.join("label_2/000000.txt"), 1224, 370);
+    assert!((person / truth - 1.0).abs() <= 0.2, "person {person:.3} % vs truth {truth:.3} %");
+    assert_eq!(rows[0][4], Value::Text("9bf34d7351a5eee2ba1ea97dc7cf2b9e31487d2908d379075a43d78bd57222a0".into()));
 }

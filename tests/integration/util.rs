@@ -108,3 +108,15 @@ pub fn synthetic_manifest(frames: usize, trips: usize) -> String {
     }
     text
 }
+
+/// A file under `../shared` (real datasets and model weights), or `None` with a message
+/// where it is absent; `.ci/run` sets DRIVEMETA_REQUIRE_SHARED, making its absence a failure.
+pub fn shared(relative: &str) -> Option<PathBuf> {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join("shared").join(relative);
+    if path.exists() {
+        return Some(path);
+    }
+    assert!(std::env::var_os("DRIVEMETA_REQUIRE_SHARED").is_none(), "{} is missing", path.display());
+    eprintln!("skipping: {} is absent (../shared)", path.display());
+    None
+}
