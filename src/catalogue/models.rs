@@ -42,7 +42,9 @@ impl Catalogue {
         let path_text = path.display().to_string();
         let existing = self.model(card.name()).await?;
         let registration = match &existing {
-            Some(old) if old.sha256 == sha256 && old.path == path && old.card == *card => return Ok(Registration::Unchanged),
+            Some(old) if old.sha256 == sha256 && old.path == path && old.card == *card => {
+                return Ok(Registration::Unchanged);
+            }
             Some(old) if !replace => anyhow::bail!(
                 "a model named '{}' is already registered ({}, sha256 {}); pass --replace to register this one instead, \
                  or give the card another name",
@@ -96,5 +98,11 @@ fn registered(row: &sqlx::sqlite::SqliteRow) -> anyhow::Result<RegisteredModel> 
         .map_err(|e| e.to_string())
         .and_then(Card::validate)
         .map_err(|e| anyhow::anyhow!("the stored card of model '{name}' is unreadable ({e}); register it again"))?;
-    Ok(RegisteredModel { name, path: PathBuf::from(row.get::<String, _>(1)), sha256: row.get(2), card, added_at: row.get(4) })
+    Ok(RegisteredModel {
+        name,
+        path: PathBuf::from(row.get::<String, _>(1)),
+        sha256: row.get(2),
+        card,
+        added_at: row.get(4),
+    })
 }

@@ -86,7 +86,8 @@ pub async fn execute(cli: &Cli, args: &ModelArgs) -> anyhow::Result<u8> {
                 (_, Some(file), Some(card)) => (file.clone(), Card::from_file(card)?),
                 (Some(name), ..) => {
                     let catalogue = Catalogue::open(&cli.catalogue).await?;
-                    let registered = catalogue.model(name).await?.with_context(|| format!("model '{name}' is not registered"))?;
+                    let registered =
+                        catalogue.model(name).await?.with_context(|| format!("model '{name}' is not registered"))?;
                     catalogue.close().await;
                     (registered.path, registered.card)
                 }
@@ -180,7 +181,8 @@ mod bench {
         let inference_s = started.elapsed().as_secs_f64() / (n * repeat as f64);
         drop(model);
         // A bare session on all cores: inference only.
-        let mut session = runtime::open_session(file, SessionOptions { intra_op_threads: cores, ..SessionOptions::default() })?;
+        let mut session =
+            runtime::open_session(file, SessionOptions { intra_op_threads: cores, ..SessionOptions::default() })?;
         run_raw(&card, &mut session, &inputs[0].1[0].1).map_err(anyhow::Error::msg)?;
         let started = Instant::now();
         for _ in 0..repeat {
@@ -209,8 +211,10 @@ mod bench {
 /// Loads and checks a model on a blocking thread; prints what it found.
 async fn check_file(file: &std::path::Path, card: Card, sha256: Option<String>) -> anyhow::Result<LoadedModel> {
     let path = file.to_path_buf();
-    let model = tokio::task::spawn_blocking(move || LoadedModel::open(&path, card, sha256.as_deref(), SessionOptions::default(), 1))
-        .await??;
+    let model = tokio::task::spawn_blocking(move || {
+        LoadedModel::open(&path, card, sha256.as_deref(), SessionOptions::default(), 1)
+    })
+    .await??;
     println!(
         "ok: {} ({}) matches its card: {} input '{}' {}x{} {:?}/{:?}, {} classes, dynamic {:?}, construction {}",
         model.card.name(),
@@ -223,7 +227,11 @@ async fn check_file(file: &std::path::Path, card: Card, sha256: Option<String>) 
         model.card.card.input.dtype,
         model.card.names.iter().flatten().count(),
         model.card.card.groups.dynamic,
-        if model.card.has_construction() { format!("{:?}", model.card.card.groups.construction) } else { "none (construction_pct will be NULL)".into() },
+        if model.card.has_construction() {
+            format!("{:?}", model.card.card.groups.construction)
+        } else {
+            "none (construction_pct will be NULL)".into()
+        },
     );
     Ok(model)
 }
@@ -264,7 +272,14 @@ async fn list(cli: &Cli, json: bool) -> anyhow::Result<u8> {
     } else {
         println!("{:<28} {:<7} {:<14} {:<24} path", "name", "output", "sha256", "added");
         for m in &models {
-            println!("{:<28} {:<7} {:<14} {:<24} {}", m.name, m.card.card.output.kind(), &m.sha256[..12], m.added_at, m.path.display());
+            println!(
+                "{:<28} {:<7} {:<14} {:<24} {}",
+                m.name,
+                m.card.card.output.kind(),
+                &m.sha256[..12],
+                m.added_at,
+                m.path.display()
+            );
         }
     }
     catalogue.close().await;
@@ -281,7 +296,10 @@ async fn check_registered(cli: &Cli, names: &[String]) -> anyhow::Result<u8> {
         models.retain(|m| names.contains(&m.name));
     }
     anyhow::ensure!(!models.is_empty(), "no models registered (drivemeta model add FILE --card CARD)");
-    println!("ONNX Runtime: {}", runtime::library_path().map(|p| p.display().to_string()).unwrap_or_else(|e| e.to_string()));
+    println!(
+        "ONNX Runtime: {}",
+        runtime::library_path().map(|p| p.display().to_string()).unwrap_or_else(|e| e.to_string())
+    );
     let mut failed = 0;
     for model in models {
         let name = model.name.clone();
@@ -292,4 +310,3 @@ async fn check_registered(cli: &Cli, names: &[String]) -> anyhow::Result<u8> {
     }
     Ok(if failed == 0 { exit::OK } else { exit::ERROR })
 }
-

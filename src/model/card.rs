@@ -153,14 +153,7 @@ pub enum OutputSpec {
     Labels { name: String },
     /// Detection boxes `[N, K, 4]`, scores `[N, K]`, classes `[N, K]` (float or integer ids),
     /// optionally a detection count `[N]`; boxes are rasterised to pixels, higher scores on top.
-    Boxes {
-        boxes: String,
-        scores: String,
-        classes: String,
-        count: Option<String>,
-        format: BoxFormat,
-        min_score: f32,
-    },
+    Boxes { boxes: String, scores: String, classes: String, count: Option<String>, format: BoxFormat, min_score: f32 },
     /// Instance masks `[K, 1, h, w]` (or `[N, K, h, w]`) over the model input, with scores
     /// `[K]` and classes `[K]`; a pixel belongs to the highest-scoring instance covering it.
     Masks {
@@ -228,9 +221,13 @@ impl TryFrom<RawOutput> for OutputSpec {
             other => return Err(format!("output.kind '{other}' is not one of logits, labels, boxes, masks")),
         };
         if let Some(extra) = given.iter().find(|f| !allowed.contains(f)) {
-            return Err(format!("output.{extra} does not apply to kind = \"{kind}\" (it takes {})", allowed.join(", ")));
+            return Err(format!(
+                "output.{extra} does not apply to kind = \"{kind}\" (it takes {})",
+                allowed.join(", ")
+            ));
         }
-        let need = |field: Option<String>, what: &str| field.ok_or_else(|| format!("output kind = \"{kind}\" needs `{what}`"));
+        let need =
+            |field: Option<String>, what: &str| field.ok_or_else(|| format!("output kind = \"{kind}\" needs `{what}`"));
         Ok(match kind.as_str() {
             "logits" => OutputSpec::Logits { name: need(raw.name, "name")? },
             "labels" => OutputSpec::Labels { name: need(raw.name, "name")? },
@@ -257,7 +254,9 @@ impl From<OutputSpec> for RawOutput {
     fn from(spec: OutputSpec) -> RawOutput {
         let kind = spec.kind().to_string();
         match spec {
-            OutputSpec::Logits { name } | OutputSpec::Labels { name } => RawOutput { kind, name: Some(name), ..RawOutput::default() },
+            OutputSpec::Logits { name } | OutputSpec::Labels { name } => {
+                RawOutput { kind, name: Some(name), ..RawOutput::default() }
+            }
             OutputSpec::Boxes { boxes, scores, classes, count, format, min_score } => RawOutput {
                 kind,
                 boxes: Some(boxes),
@@ -351,7 +350,7 @@ impl Card {
         } else {
             toml::from_str(text).map_err(|e| err(e.to_string().trim_end().to_string()))?
         };
-        Card::validate(card).map_err(|problem| err(problem))
+        Card::validate(card).map_err(err)
     }
 
     /// Checks what can be checked without the model file.
@@ -373,7 +372,9 @@ impl Card {
             return Err("input.mean must be finite and input.std finite and non-zero".into());
         }
         match &card.output {
-            OutputSpec::Boxes { min_score, .. } | OutputSpec::Masks { min_score, .. } if !(0.0..=1.0).contains(min_score) => {
+            OutputSpec::Boxes { min_score, .. } | OutputSpec::Masks { min_score, .. }
+                if !(0.0..=1.0).contains(min_score) =>
+            {
                 return Err(format!("output.min_score must be within 0..1, not {min_score}"));
             }
             OutputSpec::Masks { threshold, .. } if !(0.0..1.0).contains(threshold) => {

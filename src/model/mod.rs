@@ -87,8 +87,9 @@ impl LoadedModel {
         let probe = RgbFrame::filled(input.width, input.height, [128, 128, 128]);
         let tile = preprocess::plan_tiles(probe.width, probe.height, input)[0];
         let tensor = preprocess::fill_input(&probe, &tile, input, &mut fir::Resizer::new());
-        run_tile(&card, &mut first, &tensor, &tile, &mut Coverage::new(probe.width, probe.height))
-            .map_err(|problem| ModelError::Mismatch { model: label, problems: vec![format!("on a test frame: {problem}")] })?;
+        run_tile(&card, &mut first, &tensor, &tile, &mut Coverage::new(probe.width, probe.height)).map_err(
+            |problem| ModelError::Mismatch { model: label, problems: vec![format!("on a test frame: {problem}")] },
+        )?;
         // Opening a session can take seconds (graph partitioning): open the others at once,
         // in parallel, so that no worker waits for one mid-run.
         let mut idle = vec![first];
@@ -143,7 +144,13 @@ impl LoadedModel {
 }
 
 /// Runs one tile and adds what the outputs cover.
-pub fn run_tile(card: &Card, session: &mut Session, tensor: &InputTensor, tile: &Tile, coverage: &mut Coverage) -> Result<(), String> {
+pub fn run_tile(
+    card: &Card,
+    session: &mut Session,
+    tensor: &InputTensor,
+    tile: &Tile,
+    coverage: &mut Coverage,
+) -> Result<(), String> {
     let outputs = run_raw(card, session, tensor)?;
     interpret(card, &outputs, tile, coverage)
 }
@@ -170,7 +177,8 @@ fn interpret(card: &Card, outputs: &SessionOutputs<'_>, tile: &Tile, coverage: &
     let get = |name: &str| outputs.get(name).ok_or_else(|| format!("the model gave no output '{name}'"));
     match &card.card.output {
         OutputSpec::Logits { name } => {
-            let (shape, logits) = get(name)?.try_extract_tensor::<f32>().map_err(|e| format!("output '{name}': {e}"))?;
+            let (shape, logits) =
+                get(name)?.try_extract_tensor::<f32>().map_err(|e| format!("output '{name}': {e}"))?;
             let dims = batch_of_one(name, shape, 4)?;
             let (classes, h, w) = (dims[1], dims[2], dims[3]);
             if classes != card.class_count() {
@@ -190,7 +198,8 @@ fn interpret(card: &Card, outputs: &SessionOutputs<'_>, tile: &Tile, coverage: &
             coverage.add_label_map(tile, &labels, w, h, input);
         }
         OutputSpec::Boxes { boxes, scores, classes, count, format, min_score } => {
-            let (box_shape, box_values) = get(boxes)?.try_extract_tensor::<f32>().map_err(|e| format!("output '{boxes}': {e}"))?;
+            let (box_shape, box_values) =
+                get(boxes)?.try_extract_tensor::<f32>().map_err(|e| format!("output '{boxes}': {e}"))?;
             let dims = batch_of_one(boxes, box_shape, 3)?;
             let k = dims[1];
             if dims[2] != 4 {
@@ -199,11 +208,7 @@ fn interpret(card: &Card, outputs: &SessionOutputs<'_>, tile: &Tile, coverage: &
             let (_, score_values) = numbers(get(scores)?, scores)?;
             let (_, class_values) = numbers(get(classes)?, classes)?;
             if score_values.len() != k || class_values.len() != k {
-                return Err(format!(
-                    "{k} boxes but {} scores and {} classes",
-                    score_values.len(),
-                    class_values.len()
-                ));
+                return Err(format!("{k} boxes but {} scores and {} classes", score_values.len(), class_values.len()));
             }
             let valid = match count {
                 Some(count) => {
@@ -240,7 +245,8 @@ fn interpret(card: &Card, outputs: &SessionOutputs<'_>, tile: &Tile, coverage: &
             coverage.add_boxes(tile, found);
         }
         OutputSpec::Masks { masks, scores, classes, min_score, threshold } => {
-            let (mask_shape, mask_values) = get(masks)?.try_extract_tensor::<f32>().map_err(|e| format!("output '{masks}': {e}"))?;
+            let (mask_shape, mask_values) =
+                get(masks)?.try_extract_tensor::<f32>().map_err(|e| format!("output '{masks}': {e}"))?;
             let dims: Vec<usize> = mask_shape.iter().map(|&d| d.max(0) as usize).collect();
             let (k, h, w) = match dims.as_slice() {
                 [k, 1, h, w] | [1, k, h, w] | [k, h, w] => (*k, *h, *w),

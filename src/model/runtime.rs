@@ -103,7 +103,13 @@ pub fn locate_library() -> Result<PathBuf, String> {
             searched.push(capi);
         }
     }
-    for dir in ["/usr/local/lib", "/usr/lib", "/usr/lib/x86_64-linux-gnu", "/usr/lib/aarch64-linux-gnu", "/opt/onnxruntime/lib"] {
+    for dir in [
+        "/usr/local/lib",
+        "/usr/lib",
+        "/usr/lib/x86_64-linux-gnu",
+        "/usr/lib/aarch64-linux-gnu",
+        "/opt/onnxruntime/lib",
+    ] {
         let dir = PathBuf::from(dir);
         if let Some(found) = library_in(&dir) {
             return Ok(found);
@@ -146,11 +152,9 @@ pub fn open_session(path: &Path, options: SessionOptions) -> Result<Session, Mod
     let environment = environment()?;
     let load = |reason: String| ModelError::Load { path: path.display().to_string(), reason };
     let mut builder = Session::builder(environment).map_err(|e| load(e.to_string()))?;
-    builder = builder
-        .with_optimization_level(GraphOptimizationLevel::All)
-        .and_then(|b| b.with_intra_threads(options.intra_op_threads.max(1)))
-        .and_then(|b| b.with_inter_threads(1))
-        .map_err(|e| load(e.to_string()))?;
+    builder = builder.with_optimization_level(GraphOptimizationLevel::All).map_err(|e| load(e.to_string()))?;
+    builder = builder.with_intra_threads(options.intra_op_threads.max(1)).map_err(|e| load(e.to_string()))?;
+    builder = builder.with_inter_threads(1).map_err(|e| load(e.to_string()))?;
     if options.provider == ExecutionProvider::Cuda {
         let cuda = ort::ep::CUDA::default().build().error_on_failure();
         builder = builder.with_execution_providers([cuda]).map_err(|e| {
@@ -186,7 +190,11 @@ pub fn check_signature(session: &Session, card: &Card, model: &str) -> Result<()
     let inputs: Vec<String> =
         session.inputs().iter().map(|i| format!("{} {}", i.name(), describe(i.dtype()))).collect();
     match session.inputs().iter().find(|i| i.name() == spec.name) {
-        None => problems.push(format!("the card's input '{}' is not an input of the model (it has: {})", spec.name, inputs.join(", "))),
+        None => problems.push(format!(
+            "the card's input '{}' is not an input of the model (it has: {})",
+            spec.name,
+            inputs.join(", ")
+        )),
         Some(input) => match tensor_info(input.dtype()) {
             None => problems.push(format!("input '{}' is not a tensor", spec.name)),
             Some((ty, shape)) => {
@@ -233,7 +241,10 @@ pub fn check_signature(session: &Session, card: &Card, model: &str) -> Result<()
         session.outputs().iter().map(|o| format!("{} {}", o.name(), describe(o.dtype()))).collect();
     for name in card.card.output.tensor_names() {
         let Some(output) = session.outputs().iter().find(|o| o.name() == name) else {
-            problems.push(format!("the card's output '{name}' is not an output of the model (it has: {})", outputs.join(", ")));
+            problems.push(format!(
+                "the card's output '{name}' is not an output of the model (it has: {})",
+                outputs.join(", ")
+            ));
             continue;
         };
         let Some((ty, shape)) = tensor_info(output.dtype()) else {

@@ -150,7 +150,13 @@ impl ImageStage {
             (_, Some(file), Some(card)) => {
                 let card = Card::from_file(card)?;
                 let sha256 = file_sha256(file).with_context(|| format!("image.file {}", file.display()))?;
-                Some(RegisteredModel { name: card.name().to_string(), path: file.clone(), sha256, card, added_at: String::new() })
+                Some(RegisteredModel {
+                    name: card.name().to_string(),
+                    path: file.clone(),
+                    sha256,
+                    card,
+                    added_at: String::new(),
+                })
             }
             (Some(name), ..) => Some(catalogue.model(name).await?.ok_or_else(|| {
                 anyhow::anyhow!(
@@ -164,15 +170,13 @@ impl ImageStage {
                 if models.len() == 1 { models.pop() } else { None }
             }
         };
-        Ok(ImageStage {
-            config: config.clone(),
-            registered,
-            loaded: OnceLock::new(),
-        })
+        Ok(ImageStage { config: config.clone(), registered, loaded: OnceLock::new() })
     }
 
     fn model(&self) -> Result<&Arc<LoadedModel>, BatchError> {
-        self.loaded.get().ok_or_else(|| BatchError::Stop("the image stage's model was not loaded (prepare not called)".into()))
+        self.loaded
+            .get()
+            .ok_or_else(|| BatchError::Stop("the image stage's model was not loaded (prepare not called)".into()))
     }
 }
 
@@ -213,7 +217,13 @@ fn annotate(frame: &Frame, model: &LoadedModel, config: &ImageConfig) -> FrameOu
     if mean > config.blank_threshold {
         return FrameOutcome::Done {
             frame_id,
-            values: row(model, &image, mean, None, Some(format!("blank frame: mean pixel value {mean:.1} > {}", config.blank_threshold))),
+            values: row(
+                model,
+                &image,
+                mean,
+                None,
+                Some(format!("blank frame: mean pixel value {mean:.1} > {}", config.blank_threshold)),
+            ),
         };
     }
     match RESIZER.with(|resizer| model.class_shares(&image, &mut resizer.borrow_mut())) {
@@ -223,7 +233,13 @@ fn annotate(frame: &Frame, model: &LoadedModel, config: &ImageConfig) -> FrameOu
 }
 
 /// The table row: measured (`shares`) or blank (`note`).
-fn row(model: &LoadedModel, image: &RgbFrame, mean: f64, shares: Option<&ClassShares>, note: Option<String>) -> Vec<Value> {
+fn row(
+    model: &LoadedModel,
+    image: &RgbFrame,
+    mean: f64,
+    shares: Option<&ClassShares>,
+    note: Option<String>,
+) -> Vec<Value> {
     let card = &model.card;
     let pct = |share: f64| Value::Real((share * 100.0).clamp(0.0, 100.0));
     let (occlusion, construction, construction_note, fractions) = match shares {
@@ -234,8 +250,11 @@ fn row(model: &LoadedModel, image: &RgbFrame, mean: f64, shares: Option<&ClassSh
             } else {
                 (Value::Null, Value::Text(format!("model {} has no construction classes", card.name())))
             };
-            let fractions: serde_json::Map<String, serde_json::Value> =
-                shares.0.iter().map(|(class, share)| (card.class_key(*class as usize), serde_json::json!(share))).collect();
+            let fractions: serde_json::Map<String, serde_json::Value> = shares
+                .0
+                .iter()
+                .map(|(class, share)| (card.class_key(*class as usize), serde_json::json!(share)))
+                .collect();
             (occlusion, construction, construction_note, Value::Text(serde_json::Value::Object(fractions).to_string()))
         }
         None => (Value::Null, Value::Null, Value::Text("blank frame".into()), Value::Null),
@@ -278,9 +297,10 @@ impl Stage for ImageStage {
     }
 
     fn params(&self) -> serde_json::Value {
-        let model = self.registered.as_ref().map(|m| {
-            serde_json::json!({ "name": m.name, "sha256": m.sha256, "card": m.card.to_json() })
-        });
+        let model = self
+            .registered
+            .as_ref()
+            .map(|m| serde_json::json!({ "name": m.name, "sha256": m.sha256, "card": m.card.to_json() }));
         let sizes: BTreeMap<&String, [u32; 2]> =
             self.config.sensors.iter().filter_map(|(name, s)| s.expected_size.map(|size| (name, size))).collect();
         serde_json::json!({
@@ -298,8 +318,10 @@ impl Stage for ImageStage {
                  (and name it in the config's [image] model = \"NAME\" when several are registered)"
             );
         };
-        let options = SessionOptions { provider: self.config.execution_provider, intra_op_threads: self.config.intra_op_threads };
-        let sessions = self.config.sessions.unwrap_or_else(|| std::thread::available_parallelism().map_or(2, usize::from));
+        let options =
+            SessionOptions { provider: self.config.execution_provider, intra_op_threads: self.config.intra_op_threads };
+        let sessions =
+            self.config.sessions.unwrap_or_else(|| std::thread::available_parallelism().map_or(2, usize::from));
         let loaded = tokio::task::spawn_blocking(move || {
             LoadedModel::open(&registered.path, registered.card, Some(&registered.sha256), options, sessions)
         })
@@ -317,4 +339,3 @@ impl Stage for ImageStage {
             .map_err(|e| BatchError::Fail(format!("the image worker failed: {e}")))
     }
 }
-

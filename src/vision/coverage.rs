@@ -69,7 +69,10 @@ impl Coverage {
     /// `input_w` x `input_h`).
     pub fn add_label_map(&mut self, tile: &Tile, labels: &[u32], out_w: usize, out_h: usize, input: (u32, u32)) {
         assert_eq!(labels.len(), out_w * out_h, "label map size");
-        let (cols, rows) = (content_range(tile.content.x, tile.content.width, input.0, out_w), content_range(tile.content.y, tile.content.height, input.1, out_h));
+        let (cols, rows) = (
+            content_range(tile.content.x, tile.content.width, input.0, out_w),
+            content_range(tile.content.y, tile.content.height, input.1, out_h),
+        );
         let counted = (cols.len() * rows.len()) as f64;
         if counted == 0.0 {
             return;
@@ -108,10 +111,19 @@ impl Coverage {
         let (s, c) = (tile.source, tile.content);
         let sx = f64::from(s.width) / f64::from(c.width);
         let sy = f64::from(s.height) / f64::from(c.height);
-        let map_x = |x: f64| (f64::from(s.x) + (x - f64::from(c.x)) * sx).clamp(f64::from(s.x), f64::from(s.x + s.width));
-        let map_y = |y: f64| (f64::from(s.y) + (y - f64::from(c.y)) * sy).clamp(f64::from(s.y), f64::from(s.y + s.height));
+        let map_x =
+            |x: f64| (f64::from(s.x) + (x - f64::from(c.x)) * sx).clamp(f64::from(s.x), f64::from(s.x + s.width));
+        let map_y =
+            |y: f64| (f64::from(s.y) + (y - f64::from(c.y)) * sy).clamp(f64::from(s.y), f64::from(s.y + s.height));
         for b in boxes {
-            self.boxes.push(FrameBox { x0: map_x(b.x0), y0: map_y(b.y0), x1: map_x(b.x1), y1: map_y(b.y1), score: b.score, class: b.class });
+            self.boxes.push(FrameBox {
+                x0: map_x(b.x0),
+                y0: map_y(b.y0),
+                x1: map_x(b.x1),
+                y1: map_y(b.y1),
+                score: b.score,
+                class: b.class,
+            });
         }
     }
 
@@ -121,7 +133,9 @@ impl Coverage {
             *self.pixels.entry(class).or_default() += pixels as f64;
         }
         let area = self.frame_area;
-        ClassShares(self.pixels.into_iter().filter(|(_, p)| *p > 0.0).map(|(class, p)| (class, (p / area).min(1.0))).collect())
+        ClassShares(
+            self.pixels.into_iter().filter(|(_, p)| *p > 0.0).map(|(class, p)| (class, (p / area).min(1.0))).collect(),
+        )
     }
 }
 
@@ -198,7 +212,13 @@ pub fn argmax_logits(logits: &[f32], classes: usize, height: usize, width: usize
 
 /// A label map from instance masks `[K, h, w]`: each pixel takes the class of the
 /// highest-scoring instance whose mask exceeds `threshold` there.
-pub fn label_masks(masks: &[f32], instances: &[(u32, f32)], height: usize, width: usize, threshold: f32) -> Result<Vec<u32>, String> {
+pub fn label_masks(
+    masks: &[f32],
+    instances: &[(u32, f32)],
+    height: usize,
+    width: usize,
+    threshold: f32,
+) -> Result<Vec<u32>, String> {
     let plane = height * width;
     if masks.len() != instances.len() * plane {
         return Err(format!("masks hold {} values, expected {} x {height} x {width}", masks.len(), instances.len()));
@@ -229,10 +249,6 @@ pub fn full_rect(width: u32, height: u32) -> PixelRect {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn whole(width: u32, height: u32) -> Tile {
-        Tile { source: full_rect(width, height), content: full_rect(width, height) }
-    }
 
     fn b(x0: f64, y0: f64, x1: f64, y1: f64, score: f32, class: u32) -> FrameBox {
         FrameBox { x0, y0, x1, y1, score, class }

@@ -41,7 +41,8 @@ impl RgbFrame {
             return 0.0;
         }
         // Sum in chunks of u32 so the compiler vectorises; 4096 * 255 fits easily.
-        let total: u64 = self.pixels.chunks(4096).map(|chunk| u64::from(chunk.iter().map(|&b| u32::from(b)).sum::<u32>())).sum();
+        let total: u64 =
+            self.pixels.chunks(4096).map(|chunk| u64::from(chunk.iter().map(|&b| u32::from(b)).sum::<u32>())).sum();
         total as f64 / self.pixels.len() as f64
     }
 }
@@ -125,11 +126,7 @@ fn decode_with_image_crate(bytes: &[u8], format: Format) -> Result<RgbFrame, Dec
     let image = image::load_from_memory_with_format(bytes, image_format).map_err(|error| {
         let detail = error.to_string();
         let truncated = detail.contains("EOF") || detail.contains("end of") || detail.contains("eof");
-        if truncated {
-            DecodeError::Truncated { format, detail }
-        } else {
-            DecodeError::Corrupt { format, detail }
-        }
+        if truncated { DecodeError::Truncated { format, detail } } else { DecodeError::Corrupt { format, detail } }
     })?;
     let rgb = image.into_rgb8();
     let (width, height) = rgb.dimensions();
@@ -141,10 +138,7 @@ fn decode_webp(bytes: &[u8]) -> Result<RgbFrame, DecodeError> {
     // The RIFF header says how long the file is: a shorter file lost its end.
     let riff_len = u32::from_le_bytes(bytes[4..8].try_into().expect("4 bytes")) as usize + 8;
     if bytes.len() < riff_len {
-        return Err(DecodeError::Truncated {
-            format,
-            detail: format!("{} of {riff_len} bytes", bytes.len()),
-        });
+        return Err(DecodeError::Truncated { format, detail: format!("{} of {riff_len} bytes", bytes.len()) });
     }
     let (mut width, mut height) = (0, 0);
     // SAFETY: libwebp reads at most `bytes.len()` bytes from the pointer and writes the two
@@ -211,7 +205,10 @@ mod tests {
             let bytes = encode(&frame, format);
             let cut = &bytes[..bytes.len() * 2 / 3];
             let error = decode(cut).unwrap_err();
-            assert!(matches!(error, DecodeError::Truncated { .. } | DecodeError::Corrupt { .. }), "{format:?}: {error}");
+            assert!(
+                matches!(error, DecodeError::Truncated { .. } | DecodeError::Corrupt { .. }),
+                "{format:?}: {error}"
+            );
         }
         assert_eq!(decode(b""), Err(DecodeError::Empty));
         assert!(matches!(decode(b"hello world"), Err(DecodeError::UnknownFormat(_))));

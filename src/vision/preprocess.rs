@@ -146,9 +146,12 @@ fn resample(frame: &RgbFrame, tile: &Tile, resizer: &mut fir::Resizer) -> Vec<u8
     let src = fir::images::ImageRef::new(frame.width, frame.height, &frame.pixels, fir::PixelType::U8x3)
         .expect("an RgbFrame's buffer matches its size");
     let mut dst = fir::images::Image::new(content.width, content.height, fir::PixelType::U8x3);
-    let options = fir::ResizeOptions::new()
-        .resize_alg(fir::ResizeAlg::Convolution(fir::FilterType::Bilinear))
-        .crop(f64::from(source.x), f64::from(source.y), f64::from(source.width), f64::from(source.height));
+    let options = fir::ResizeOptions::new().resize_alg(fir::ResizeAlg::Convolution(fir::FilterType::Bilinear)).crop(
+        f64::from(source.x),
+        f64::from(source.y),
+        f64::from(source.width),
+        f64::from(source.height),
+    );
     resizer.resize(&src, &mut dst, &options).expect("U8x3 to U8x3 with a valid crop");
     dst.into_vec()
 }
@@ -189,7 +192,8 @@ mod tests {
         let letterbox = spec(Layout::Nchw, InputDtype::Float32, 32, 32, ResizePolicy::Letterbox);
         let tile = plan_tiles(64, 32, &letterbox)[0];
         assert_eq!(tile.content, PixelRect { x: 0, y: 8, width: 32, height: 16 });
-        let tile = plan_tiles(1920, 1200, &spec(Layout::Nchw, InputDtype::Float32, 640, 640, ResizePolicy::Letterbox))[0];
+        let tile =
+            plan_tiles(1920, 1200, &spec(Layout::Nchw, InputDtype::Float32, 640, 640, ResizePolicy::Letterbox))[0];
         assert_eq!(tile.content, PixelRect { x: 0, y: 120, width: 640, height: 400 });
     }
 
@@ -214,7 +218,10 @@ mod tests {
         assert_eq!(data, vec![-1.0, -1.0, 1.0, 1.0, -1.0, -1.0]);
 
         let raw = spec(Layout::Nhwc, InputDtype::Uint8, 2, 1, ResizePolicy::Stretch);
-        assert_eq!(fill_input(&frame, &tile, &raw, &mut resizer), InputTensor::Uint8 { shape: [1, 1, 2, 3], data: frame.pixels.clone() });
+        assert_eq!(
+            fill_input(&frame, &tile, &raw, &mut resizer),
+            InputTensor::Uint8 { shape: [1, 1, 2, 3], data: frame.pixels.clone() }
+        );
     }
 
     #[test]
@@ -225,7 +232,9 @@ mod tests {
         input.pad_value = 7;
         let tile = plan_tiles(4, 2, &input)[0];
         assert_eq!(tile.content, PixelRect { x: 0, y: 0, width: 2, height: 1 });
-        let InputTensor::Uint8 { data, .. } = fill_input(&frame, &tile, &input, &mut fir::Resizer::new()) else { panic!() };
+        let InputTensor::Uint8 { data, .. } = fill_input(&frame, &tile, &input, &mut fir::Resizer::new()) else {
+            panic!()
+        };
         assert_eq!(data, vec![100, 100, 100, 100, 100, 100, 7, 7, 7, 7, 7, 7]);
     }
 }

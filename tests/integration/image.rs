@@ -26,7 +26,10 @@ fn runtime_available() -> bool {
         }
         let error = stderr(&output);
         assert!(error.contains("ONNX Runtime not available"), "model check failed for another reason:\n{error}");
-        assert!(std::env::var_os("CI").is_none(), "CI needs the ONNX Runtime (pip install onnxruntime==1.31.1):\n{error}");
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "CI needs the ONNX Runtime (pip install onnxruntime==1.31.1):\n{error}"
+        );
         eprintln!("skipping: {error}");
         false
     })
@@ -70,7 +73,14 @@ fn catalogue_with_images(files: &[PathBuf]) -> TestCatalogue {
 fn register(catalogue: &TestCatalogue, model: &str, edit_card: impl Fn(String) -> String) -> PathBuf {
     let card_text = edit_card(std::fs::read_to_string(fixture(&format!("models/{model}.toml"))).unwrap());
     let card = catalogue.write(&format!("{model}.toml"), &card_text);
-    let output = catalogue.run(&["model", "add", path(&fixture(&format!("models/{model}.onnx"))), "--card", path(&card), "--replace"]);
+    let output = catalogue.run(&[
+        "model",
+        "add",
+        path(&fixture(&format!("models/{model}.onnx"))),
+        "--card",
+        path(&card),
+        "--replace",
+    ]);
     assert_exit(&output, 0);
     let name = card_text.lines().find_map(|l| l.strip_prefix("name = ")).unwrap().trim_matches('"').to_string();
     catalogue.write("drivemeta.toml", &format!("[image]\nmodel = \"{name}\"\n"))
@@ -104,38 +114,84 @@ fn assert_close(actual: f64, expected: f64, what: &str) {
     assert!((actual - expected).abs() < 1e-9, "{what}: {actual} != {expected}");
 }
 
+/// One tiny model run on the split frame, and what it must give.
+struct Case {
+    model: &'static str,
+    edit: Edit,
+    occlusion: f64,
+    construction: Option<f64>,
+    fractions: &'static [(&'static str, f64)],
+}
+
+/// How the test changes the model's card.
+#[derive(Clone, Copy)]
+enum Edit {
+    None,
+    Resize(&'static str),
+}
+
 #[test]
 fn every_output_kind_layout_and_policy_gives_the_known_shares() {
     if !runtime_available() {
         return;
     }
-    // (model, card edit, expected occlusion %, construction %, fractions)
-    let stretch = |card: String| card;
-    let cases: Vec<(&str, Box<dyn Fn(String) -> String>, f64, Option<f64>, Vec<(&str, f64)>)> = vec![
-        ("palette_logits_nchw", Box::new(stretch), 50.0, Some(25.0), vec![("car", 0.5), ("traffic_cone", 0.25), ("road", 0.25)]),
-        ("palette_logits_half_nchw", Box::new(stretch), 50.0, Some(25.0), vec![("car", 0.5), ("traffic_cone", 0.25), ("road", 0.25)]),
-        ("palette_labels_nhwc", Box::new(stretch), 50.0, Some(25.0), vec![("car", 0.5), ("traffic_cone", 0.25), ("road", 0.25)]),
+    const SPLIT: &[(&str, f64)] = &[("car", 0.5), ("traffic_cone", 0.25), ("road", 0.25)];
+    const BOXES: &[(&str, f64)] = &[("car", 0.25), ("person", 0.1875)];
+    let cases = [
+        Case {
+            model: "palette_logits_nchw",
+            edit: Edit::None,
+            occlusion: 50.0,
+            construction: Some(25.0),
+            fractions: SPLIT,
+        },
+        Case {
+            model: "palette_logits_half_nchw",
+            edit: Edit::None,
+            occlusion: 50.0,
+            construction: Some(25.0),
+            fractions: SPLIT,
+        },
+        Case {
+            model: "palette_labels_nhwc",
+            edit: Edit::None,
+            occlusion: 50.0,
+            construction: Some(25.0),
+            fractions: SPLIT,
+        },
         // Two 32x32 tiles, no resampling at all.
-        (
-            "palette_labels_nhwc",
-            Box::new(|c: String| c.replace("resize = \"stretch\"", "resize = \"tiles\"")),
-            50.0,
-            Some(25.0),
-            vec![("car", 0.5), ("traffic_cone", 0.25), ("road", 0.25)],
-        ),
+        Case {
+            model: "palette_labels_nhwc",
+            edit: Edit::Resize("tiles"),
+            occlusion: 50.0,
+            construction: Some(25.0),
+            fractions: SPLIT,
+        },
         // Letterboxed into rows 8..24; the black padding would read as "building" if counted.
-        (
-            "palette_logits_nchw",
-            Box::new(|c: String| c.replace("resize = \"stretch\"", "resize = \"letterbox\"")),
-            50.0,
-            Some(25.0),
-            vec![("car", 0.5), ("traffic_cone", 0.25), ("road", 0.25)],
-        ),
+        Case {
+            model: "palette_logits_nchw",
+            edit: Edit::Resize("letterbox"),
+            occlusion: 50.0,
+            construction: Some(25.0),
+            fractions: SPLIT,
+        },
         // Instance masks: car and cone instances only (road is no instance).
-        ("palette_masks", Box::new(stretch), 50.0, Some(25.0), vec![("car", 0.5), ("traffic_cone", 0.25)]),
+        Case {
+            model: "palette_masks",
+            edit: Edit::None,
+            occlusion: 50.0,
+            construction: Some(25.0),
+            fractions: &[("car", 0.5), ("traffic_cone", 0.25)],
+        },
         // Constant boxes: car (0,0)-(32,16) px over person (16,8)-(48,24): union 896 of 2048 px.
-        ("palette_boxes", Box::new(stretch), 43.75, None, vec![("car", 0.25), ("person", 0.1875)]),
-        ("palette_boxes", Box::new(|c: String| c.replace("resize = \"stretch\"", "resize = \"tiles\"")), 43.75, None, vec![("car", 0.25), ("person", 0.1875)]),
+        Case { model: "palette_boxes", edit: Edit::None, occlusion: 43.75, construction: None, fractions: BOXES },
+        Case {
+            model: "palette_boxes",
+            edit: Edit::Resize("tiles"),
+            occlusion: 43.75,
+            construction: None,
+            fractions: BOXES,
+        },
     ];
     let dir = tempfile::tempdir().unwrap();
     // PNG and lossless WebP hold the colours exactly.
@@ -143,9 +199,12 @@ fn every_output_kind_layout_and_policy_gives_the_known_shares() {
     let webp = dir.path().join("split.webp");
     save(&split_frame(64, 32), &png);
     save(&split_frame(64, 32), &webp);
-    for (model, edit, occlusion, construction, fractions) in cases {
+    for Case { model, edit, occlusion, construction, fractions } in cases {
         let catalogue = catalogue_with_images(&[png.clone(), webp.clone()]);
-        let config = register(&catalogue, model, edit);
+        let config = register(&catalogue, model, |card| match edit {
+            Edit::None => card,
+            Edit::Resize(policy) => card.replace("resize = \"stretch\"", &format!("resize = \"{policy}\"")),
+        });
         let output = run_image(&catalogue, &config);
         assert_exit(&output, 0);
         let rows = results(&catalogue);
@@ -159,16 +218,20 @@ fn every_output_kind_layout_and_policy_gives_the_known_shares() {
             }
             let object = got_fractions.as_object().unwrap();
             assert_eq!(object.len(), fractions.len(), "{model}: {got_fractions}");
-            for (class, share) in &fractions {
+            for (class, share) in fractions {
                 assert_close(object[*class].as_f64().unwrap(), *share, &format!("{model} {class}"));
             }
         }
         if construction.is_none() {
-            let note: String = catalogue.connection().query_row("SELECT construction_note FROM image LIMIT 1", [], |r| r.get(0)).unwrap();
+            let note: String = catalogue
+                .connection()
+                .query_row("SELECT construction_note FROM image LIMIT 1", [], |r| r.get(0))
+                .unwrap();
             assert!(note.contains("has no construction classes"), "{note}");
         }
         // The labels view carries the stage's columns, and the model's identity.
-        let labelled = catalogue.count("SELECT count(*) FROM labels WHERE image_occlusion_pct IS NOT NULL AND image_model IS NOT NULL");
+        let labelled = catalogue
+            .count("SELECT count(*) FROM labels WHERE image_occlusion_pct IS NOT NULL AND image_model IS NOT NULL");
         assert_eq!(labelled, 2, "{model}");
     }
 }
@@ -201,7 +264,7 @@ fn bad_files_fail_with_reasons_blank_frames_are_flagged_and_a_rerun_retries() {
     let blank = dir.path().join("blank.webp");
     save(&image::RgbImage::from_pixel(64, 32, image::Rgb([253, 253, 253])), &blank);
     let truncated = dir.path().join("truncated.webp");
-    let bytes = std::fs::read(&webp_of(dir.path())).unwrap();
+    let bytes = std::fs::read(webp_of(dir.path())).unwrap();
     std::fs::write(&truncated, &bytes[..bytes.len() / 2]).unwrap();
     let corrupt = dir.path().join("corrupt.jpg");
     std::fs::write(&corrupt, b"this is not a picture at all").unwrap();
@@ -214,8 +277,10 @@ fn bad_files_fail_with_reasons_blank_frames_are_flagged_and_a_rerun_retries() {
 
     let output = run_image(&catalogue, &config);
     assert_exit(&output, 2);
-    let failures = catalogue.query("SELECT frame_id, retryable, last_error FROM failures WHERE stage = 'image' ORDER BY frame_id");
-    let reasons: Vec<String> = failures.iter().map(|r| if let Value::Text(t) = &r[2] { t.clone() } else { panic!() }).collect();
+    let failures =
+        catalogue.query("SELECT frame_id, retryable, last_error FROM failures WHERE stage = 'image' ORDER BY frame_id");
+    let reasons: Vec<String> =
+        failures.iter().map(|r| if let Value::Text(t) = &r[2] { t.clone() } else { panic!() }).collect();
     assert_eq!(reasons.len(), 4, "{reasons:#?}");
     assert!(reasons[0].contains("truncated WebP"), "{}", reasons[0]);
     assert!(reasons[1].contains("not a JPEG, PNG or WebP"), "{}", reasons[1]);
@@ -224,7 +289,8 @@ fn bad_files_fail_with_reasons_blank_frames_are_flagged_and_a_rerun_retries() {
     assert_eq!(failures[3][1], Value::Integer(1), "a missing file is retryable");
     assert_eq!(failures[0][1], Value::Integer(0), "a truncated file is not");
     // The blank frame has a row, flagged, with no occlusion; no wrong value was written.
-    let blank_row = catalogue.query("SELECT blank, occlusion_pct, class_fractions, note, mean_value FROM image WHERE frame_id = 2");
+    let blank_row =
+        catalogue.query("SELECT blank, occlusion_pct, class_fractions, note, mean_value FROM image WHERE frame_id = 2");
     assert_eq!(blank_row[0][0], Value::Integer(1));
     assert_eq!(blank_row[0][1], Value::Null);
     assert_eq!(blank_row[0][2], Value::Null);
@@ -243,7 +309,9 @@ fn bad_files_fail_with_reasons_blank_frames_are_flagged_and_a_rerun_retries() {
 fn webp_of(dir: &Path) -> PathBuf {
     let file = dir.join("source.webp");
     // Noise does not compress: a large file whose half is clearly truncated.
-    let noise = image::RgbImage::from_fn(64, 32, |x, y| image::Rgb([(x * 37 + y * 11) as u8, (x * y) as u8, ((x ^ y) * 8) as u8]));
+    let noise = image::RgbImage::from_fn(64, 32, |x, y| {
+        image::Rgb([(x * 37 + y * 11) as u8, (x * y) as u8, ((x ^ y) * 8) as u8])
+    });
     save(&noise, &file);
     file
 }
@@ -264,14 +332,20 @@ fn bad_models_are_refused_at_check_and_at_run_start() {
     let wrong_name = catalogue.write("wrong_name.toml", &card_text.replace("name = \"pixels\"", "name = \"image\""));
     let output = catalogue.run(&["model", "check", "--file", path(&model), "--card", path(&wrong_name)]);
     assert_exit(&output, 1);
-    assert!(stderr(&output).contains("the card's input 'image' is not an input of the model (it has: pixels Uint8[1, 32, 32, 3])"), "{}", stderr(&output));
+    assert!(
+        stderr(&output)
+            .contains("the card's input 'image' is not an input of the model (it has: pixels Uint8[1, 32, 32, 3])"),
+        "{}",
+        stderr(&output)
+    );
     // Wrong rank.
     let rank_card = catalogue.write("rank.toml", &card_text.replace("name = \"pixels\"", "name = \"image\""));
     let output = catalogue.run(&["model", "add", path(&fixture("models/bad_rank3.onnx")), "--card", path(&rank_card)]);
     assert_exit(&output, 1);
     assert!(stderr(&output).contains("has rank 3 [32, 32, 3]"), "{}", stderr(&output));
     // A group naming a class the card does not have.
-    let missing_class = catalogue.write("missing.toml", &card_text.replace("construction = [\"traffic_cone\"]", "construction = [\"cone\"]"));
+    let missing_class = catalogue
+        .write("missing.toml", &card_text.replace("construction = [\"traffic_cone\"]", "construction = [\"cone\"]"));
     let output = catalogue.run(&["model", "check", "--file", path(&model), "--card", path(&missing_class)]);
     assert_exit(&output, 1);
     assert!(stderr(&output).contains("group 'construction' names class 'cone'"), "{}", stderr(&output));
@@ -284,7 +358,8 @@ fn bad_models_are_refused_at_check_and_at_run_start() {
         (&rank_card, "has rank 3"),
     ] {
         let file = if card == &rank_card { fixture("models/bad_rank3.onnx") } else { model.clone() };
-        let config = catalogue.write("bad.toml", &format!("[image]\nfile = \"{}\"\ncard = \"{}\"\n", file.display(), card.display()));
+        let config = catalogue
+            .write("bad.toml", &format!("[image]\nfile = \"{}\"\ncard = \"{}\"\n", file.display(), card.display()));
         let output = run_image(&catalogue, &config);
         assert_exit(&output, 1);
         assert!(stderr(&output).contains(expected), "{expected}: {}", stderr(&output));
@@ -397,7 +472,8 @@ fn kitti_ground_truth_shares_are_what_the_boxes_say() {
 
 #[test]
 fn ssd_detector_on_kitti_agrees_with_the_ground_truth_boxes() {
-    let (Some(model), Some(kitti)) = (shared("models/ssd_mobilenet_v2_coco.onnx"), shared("datasets/kitti/object/training"))
+    let (Some(model), Some(kitti)) =
+        (shared("models/ssd_mobilenet_v2_coco.onnx"), shared("datasets/kitti/object/training"))
     else {
         return;
     };
@@ -411,7 +487,8 @@ fn ssd_detector_on_kitti_agrees_with_the_ground_truth_boxes() {
     assert_exit(&catalogue.run(&["model", "add", path(&model), "--card", path(&card)]), 0);
     let output = catalogue.run(&["run", "--stages", "image"]);
     assert_exit(&output, 0);
-    let rows = catalogue.query("SELECT occlusion_pct, width, height, class_fractions, model_sha256 FROM image ORDER BY frame_id");
+    let rows = catalogue
+        .query("SELECT occlusion_pct, width, height, class_fractions, model_sha256 FROM image ORDER BY frame_id");
     assert_eq!(rows.len(), 3);
     eprintln!("frame   detected %  ground truth %  error (pp)");
     for (id, row) in ids.iter().zip(&rows) {
