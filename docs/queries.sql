@@ -59,7 +59,7 @@ ORDER BY hour_utc;
 -- name: custom_occlusion_group
 -- Recompute an occlusion share with your own class group from the per-class pixel fractions
 -- the image stage stores (no model run): here vehicles only, leaving people out. Change the
--- IN list to any class names of your model's card.
+-- IN list to any class names of your model's card. Blank frames have no fractions: left out.
 SELECT l.frame_id, l.trip_id, l.time_utc,
        round(100 * coalesce((SELECT sum(c.value) FROM json_each(i.class_fractions) c
                              WHERE c.key IN ('car', 'truck', 'bus', 'train', 'motorcycle', 'bicycle')), 0), 3)
@@ -67,4 +67,5 @@ SELECT l.frame_id, l.trip_id, l.time_utc,
        l.image_occlusion_pct
 FROM labels l
 JOIN image i ON i.frame_id = l.frame_id
+WHERE NOT i.blank
 ORDER BY l.frame_id;

@@ -88,7 +88,7 @@ impl Default for ImageConfig {
             execution_provider: ExecutionProvider::Cpu,
             intra_op_threads: 1,
             sessions: None,
-            batch_size: 16,
+            batch_size: 4,
             blank_threshold: 250.0,
             expected_size: None,
             sensors: BTreeMap::new(),

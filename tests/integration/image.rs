@@ -513,3 +513,76 @@ fn ssd_detector_on_kitti_agrees_with_the_ground_truth_boxes() {
     assert!((person / truth - 1.0).abs() <= 0.2, "person {person:.3} % vs truth {truth:.3} %");
     assert_eq!(rows[0][4], Value::Text("9bf34d7351a5eee2ba1ea97dc7cf2b9e31487d2908d379075a43d78bd57222a0".into()));
 }
+
+#[test]
+fn sigkilled_image_runs_resume_to_the_uninterrupted_result() {
+    if !runtime_available() {
+        return;
+    }
+    use std::time::{Duration, Instant};
+    const FRAMES: u32 = 600;
+    let dir = tempfile::tempdir().unwrap();
+    // Frames with different shares: car columns grow with the frame number.
+    let files: Vec<PathBuf> = (0..FRAMES)
+        .map(|i| {
+            let file = dir.path().join(format!("{i:04}.png"));
+            let cars = 16 * (i % 16);
+            let image = image::RgbImage::from_fn(512, 256, |x, _| {
+                image::Rgb(if x < cars {
+                    RED
+                } else if x < 384 {
+                    GREY
+                } else {
+                    ORANGE
+                })
+            });
+            save(&image, &file);
+            file
+        })
+        .collect();
+    let config_text = "[image]\nmodel = \"palette_labels\"\nsessions = 1\nbatch_size = 8\n";
+    let rows = |catalogue: &TestCatalogue| {
+        catalogue.query("SELECT frame_id, config_id, occlusion_pct, construction_pct, class_fractions, model_sha256 FROM image ORDER BY frame_id")
+    };
+    let reference = catalogue_with_images(&files);
+    register(&reference, "palette_labels_nhwc", |c| c);
+    let config = reference.write("drivemeta.toml", config_text);
+    let started = Instant::now();
+    assert_exit(&run_image(&reference, &config), 0);
+    let full_run = started.elapsed();
+    let expected = rows(&reference);
+    assert_eq!(expected.len(), FRAMES as usize);
+
+    let crashed = catalogue_with_images(&files);
+    register(&crashed, "palette_labels_nhwc", |c| c);
+    let config = crashed.write("drivemeta.toml", config_text);
+    let mut rng = fastrand::Rng::with_seed(4);
+    let mut killed_mid_run = 0;
+    for _ in 0..5 {
+        let before = crashed.count("SELECT count(*) FROM image");
+        let mut child = crashed
+            .command(&["run", "--stages", "image", "--config", path(&config)])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(full_run.mul_f64(0.2 + 0.5 * rng.f64()).min(Duration::from_secs(20)));
+        let finished = child.try_wait().unwrap().is_some();
+        child.kill().ok(); // SIGKILL
+        child.wait().unwrap();
+        let after = crashed.count("SELECT count(*) FROM image");
+        if !finished && after < FRAMES as i64 {
+            killed_mid_run += 1;
+        }
+        assert!(after >= before);
+        assert_eq!(crashed.count("SELECT count(*) FROM failures"), 0);
+        // Forget some committed work so the next trial is mid-run again.
+        crashed
+            .connection()
+            .execute("DELETE FROM image WHERE frame_id > ?", [rng.i64(0..i64::from(FRAMES) / 2)])
+            .unwrap();
+    }
+    assert!(killed_mid_run >= 3, "only {killed_mid_run} kills landed mid-run");
+    assert_exit(&run_image(&crashed, &config), 0);
+    assert_eq!(rows(&crashed), expected);
+}
