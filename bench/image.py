@@ -72,6 +72,9 @@ def run_seconds(catalogue):
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=200)
+    parser.add_argument("--rounds", type=int, default=3,
+                        help="alternate the parts and the whole stage this many times (the machine is shared: "
+                             "each round's ratio compares measurements taken minutes apart at most)")
     parser.add_argument("--out", default=os.path.join(HERE, "out"))
     parser.add_argument("--drivemeta", default=os.path.join(ROOT, "target", "release", "drivemeta"))
     args = parser.parse_args()
@@ -82,27 +85,32 @@ def main():
     card = os.path.join(ROOT, "cards", "ssd_mobilenet_v2_coco.toml")
     cores = os.cpu_count()
 
-    # 1. Each part alone.
-    parts = json.loads(subprocess.run(
-        [args.drivemeta, "--quiet", "model", "bench", "--file", MODEL, "--card", card, "--repeat", "1", "--json", *frames],
-        check=True, capture_output=True, text=True).stdout)
-
-    # 2. The whole stage.
-    catalogue = os.path.join(args.out, "image-bench.sqlite")
-    for suffix in ("", "-wal", "-shm"):
-        if os.path.exists(catalogue + suffix):
-            os.remove(catalogue + suffix)
     manifest = os.path.join(args.out, "image-manifest.csv")
     with open(manifest, "w") as f:
         f.write("trip_id,sensor,time,lat,lon,path,kind\n")
         for i, path in enumerate(frames):
             f.write(f"bench,hdcam_12_middle_front_roof_wide,{1500000000 + i * 0.1:.1f},40.44,-79.99,{path},image\n")
-    base = [args.drivemeta, "--catalogue", catalogue, "--progress", "none", "--quiet"]
-    subprocess.run(base + ["ingest", manifest], check=True)
-    subprocess.run(base + ["model", "add", MODEL, "--card", card], check=True, stdout=subprocess.DEVNULL)
-    wall, rss = measured(base + ["run", "--stages", "image"])
-    stage_s = run_seconds(catalogue)
-    stage_fps = len(frames) / stage_s
+    catalogue = os.path.join(args.out, "image-bench.sqlite")
+    rounds = []
+    for _ in range(args.rounds):
+        # 1. Each part alone.
+        parts = json.loads(subprocess.run(
+            [args.drivemeta, "--quiet", "model", "bench", "--file", MODEL, "--card", card, "--repeat", "1", "--json", *frames],
+            check=True, capture_output=True, text=True).stdout)
+        # 2. The whole stage, on a fresh catalogue.
+        for suffix in ("", "-wal", "-shm"):
+            if os.path.exists(catalogue + suffix):
+                os.remove(catalogue + suffix)
+        base = [args.drivemeta, "--catalogue", catalogue, "--progress", "none", "--quiet"]
+        subprocess.run(base + ["ingest", manifest], check=True, stdout=subprocess.DEVNULL)
+        subprocess.run(base + ["model", "add", MODEL, "--card", card], check=True, stdout=subprocess.DEVNULL)
+        wall, rss = measured(base + ["run", "--stages", "image"])
+        stage_fps = len(frames) / run_seconds(catalogue)
+        rounds.append({**parts, "stage_fps": stage_fps, "ratio": stage_fps / parts["bound_frames_per_s"],
+                       "wall": wall, "rss": rss})
+    rounds.sort(key=lambda r: r["ratio"])
+    median = rounds[len(rounds) // 2]
+    parts, stage_fps, wall, rss = median, median["stage_fps"], median["wall"], median["rss"]
 
     # 3. The scripted baseline.
     baseline_db = os.path.join(args.out, "image-baseline.sqlite")
@@ -112,15 +120,17 @@ def main():
                                          check=True, capture_output=True, text=True).stdout)
 
     bound = parts["bound_frames_per_s"]
+    ratios = ", ".join(f"{r['ratio']:.2f}" for r in rounds)
     ms = lambda s: f"{s * 1000:.1f} ms"  # noqa: E731
     report = "\n".join([
-        f"SSD-MobileNet-V2 (COCO) on {len(frames)} frames of 1920x1200 WebP q85, {cores} cores:",
+        f"SSD-MobileNet-V2 (COCO) on {len(frames)} frames of 1920x1200 WebP q85, {cores} cores; "
+        f"the median of {len(rounds)} rounds (stage / bound per round: {ratios}):",
         "",
         "| measure | value |",
         "|---|---:|",
-        f"| decode one frame (read + libwebp), single thread | {ms(parts['decode_s'])} |",
-        f"| resize to 300x300 + tensor, single thread | {ms(parts['resize_s'])} |",
-        f"| inference (+ box rasterising), single thread | {ms(parts['inference_s'])} |",
+        f"| decode one frame (read + libwebp), single-thread CPU | {ms(parts['decode_s'])} |",
+        f"| resize to 300x300 + tensor, single-thread CPU | {ms(parts['resize_s'])} |",
+        f"| inference (+ box rasterising), single-thread CPU | {ms(parts['inference_s'])} |",
         f"| bound: cores / (decode + resize + inference) | {bound:.1f} frames/s |",
         f"| **whole stage** (`run --stages image`, overlapped, SQLite writes) | **{stage_fps:.1f} frames/s = {stage_fps / bound:.2f} of the bound** |",
         f"| whole command incl. loading {cores} sessions | {wall:.1f} s, peak RSS {rss:.0f} MiB |",

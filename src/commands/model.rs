@@ -115,16 +115,27 @@ mod bench {
     use crate::model::{Card, LoadedModel, SessionOptions, run_raw, runtime};
     use crate::vision::decode;
 
+    /// CPU time of the calling thread, in seconds (the issue's "single-thread CPU seconds":
+    /// wall-clock time would also count waiting for the machine's other work).
+    fn thread_cpu_s() -> f64 {
+        let mut now = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+        // SAFETY: clock_gettime writes the timespec it is given.
+        unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut now) };
+        now.tv_sec as f64 + now.tv_nsec as f64 * 1e-9
+    }
+
     #[derive(Debug, serde::Serialize)]
     pub struct Figures {
         pub model: String,
         pub frames: usize,
         pub cores: usize,
         pub frame_size: [u32; 2],
-        /// Single thread, per frame: read + decode, resize + tensor, inference (all tiles).
+        /// Single-thread CPU seconds per frame: read + decode, resize + tensor, inference (all
+        /// tiles, with the counting); and inference's wall seconds, for comparison.
         pub decode_s: f64,
         pub resize_s: f64,
         pub inference_s: f64,
+        pub inference_wall_s: f64,
         /// cores / (decode + resize + inference): what the overlapped stage can reach.
         pub bound_frames_per_s: f64,
         /// One session with `cores` intra-op threads on already-built tensors.
@@ -134,7 +145,7 @@ mod bench {
     impl Figures {
         pub fn summary(&self) -> String {
             format!(
-                "{} on {} frames of {}x{}, {} cores\n  single thread per frame: decode {:.2} ms, resize {:.2} ms, inference {:.2} ms\n  \
+                "{} on {} frames of {}x{}, {} cores\n  single-thread CPU time per frame: decode {:.2} ms, resize {:.2} ms, inference {:.2} ms\n  \
                  stage bound cores/(decode+resize+inference): {:.1} frames/s\n  bare session, all cores, decoded tensors: {:.1} frames/s",
                 self.model,
                 self.frames,
@@ -159,26 +170,27 @@ mod bench {
         let mut inputs = Vec::with_capacity(frames.len());
         let mut frame_size = [0, 0];
         for path in frames {
-            let started = Instant::now();
+            let started = thread_cpu_s();
             let bytes = std::fs::read(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
             let image = decode::decode(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
             let _ = image.mean_value();
-            decoding += started.elapsed().as_secs_f64();
+            decoding += thread_cpu_s() - started;
             frame_size = [image.width, image.height];
-            let started = Instant::now();
+            let started = thread_cpu_s();
             inputs.push(((image.width, image.height), model.inputs(&image, &mut resizer)));
-            resizing += started.elapsed().as_secs_f64();
+            resizing += thread_cpu_s() - started;
         }
         let n = frames.len() as f64;
         // Warm up, then time single-threaded inference with the result counting included.
         model.infer(inputs[0].0.0, inputs[0].0.1, &inputs[0].1).map_err(anyhow::Error::msg)?;
-        let started = Instant::now();
+        let (started, started_cpu) = (Instant::now(), thread_cpu_s());
         for _ in 0..repeat {
             for ((width, height), tiles) in &inputs {
                 model.infer(*width, *height, tiles).map_err(anyhow::Error::msg)?;
             }
         }
-        let inference_s = started.elapsed().as_secs_f64() / (n * repeat as f64);
+        let inference_s = (thread_cpu_s() - started_cpu) / (n * repeat as f64);
+        let inference_wall_s = started.elapsed().as_secs_f64() / (n * repeat as f64);
         drop(model);
         // A bare session on all cores: inference only.
         let mut session =
@@ -202,6 +214,7 @@ mod bench {
             decode_s,
             resize_s,
             inference_s,
+            inference_wall_s,
             bound_frames_per_s: cores as f64 / (decode_s + resize_s + inference_s),
             bare_session_frames_per_s: bare,
         })
