@@ -20,6 +20,7 @@ use crate::frame::Frame;
 use crate::solar::{self, Atmosphere};
 use crate::stage::{BatchError, FrameOutcome, Stage, StageTable, Value};
 use crate::timescale::Ut1JulianDate;
+use crate::weather::isd_archive::{IsdArchive, IsdArchiveConfig};
 use crate::weather::open_meteo_provider::{self, FetchError, OpenMeteo, OpenMeteoConfig};
 use crate::weather::providers::{DarkSkyCache, FIELDS, FieldValues, IsdFiles, WeatherProvider};
 use crate::weather::uv;
@@ -59,11 +60,51 @@ pub struct DarkSkyConfig {
 #[serde(deny_unknown_fields)]
 pub struct IsdConfig {
     /// A folder of ISD global-hourly `.csv` files, or one file.
-    pub path: PathBuf,
+    #[serde(default)]
+    pub path: Option<PathBuf>,
+    /// Or a server with NOAA's layout (`https://www.ncei.noaa.gov`): the station list and the
+    /// station-year files are downloaded into `cache` as frames need them.
+    #[serde(default)]
+    pub base_url: Option<String>,
+    /// Where downloads are kept (default `isd-cache/` beside the configuration file).
+    #[serde(default)]
+    pub cache: Option<PathBuf>,
     #[serde(default = "default_isd_km")]
     pub max_distance_km: f64,
     #[serde(default = "default_isd_age")]
     pub max_age_minutes: f64,
+    /// Downloads: per-request timeout, attempts, first backoff.
+    #[serde(default = "default_isd_timeout")]
+    pub timeout_s: f64,
+    #[serde(default = "default_isd_attempts")]
+    pub attempts: u32,
+    #[serde(default = "default_isd_backoff")]
+    pub backoff_s: f64,
+}
+
+impl IsdConfig {
+    /// The HTTP source's settings, when `base_url` is set.
+    fn archive(&self) -> Option<IsdArchiveConfig> {
+        Some(IsdArchiveConfig {
+            base_url: self.base_url.clone()?,
+            cache: self.cache.clone().unwrap_or_else(|| PathBuf::from("isd-cache")),
+            max_distance_km: self.max_distance_km,
+            max_age_minutes: self.max_age_minutes,
+            timeout_s: self.timeout_s,
+            attempts: self.attempts,
+            backoff_s: self.backoff_s,
+        })
+    }
+}
+
+fn default_isd_timeout() -> f64 {
+    60.0
+}
+fn default_isd_attempts() -> u32 {
+    4
+}
+fn default_isd_backoff() -> f64 {
+    2.0
 }
 
 fn default_darksky_km() -> f64 {
@@ -118,7 +159,10 @@ impl WeatherConfig {
             darksky.path = base.join(&darksky.path);
         }
         if let Some(isd) = &mut self.isd {
-            isd.path = base.join(&isd.path);
+            isd.path = isd.path.as_ref().map(|p| base.join(p));
+            if isd.base_url.is_some() {
+                isd.cache = Some(base.join(isd.cache.as_deref().unwrap_or(Path::new("isd-cache"))));
+            }
         }
     }
 
@@ -139,7 +183,21 @@ impl WeatherConfig {
             !used("darksky") || self.darksky.is_some(),
             "weather: provider darksky needs [weather.darksky] path = ..."
         );
-        anyhow::ensure!(!used("isd") || self.isd.is_some(), "weather: provider isd needs [weather.isd] path = ...");
+        anyhow::ensure!(
+            !used("isd") || self.isd.is_some(),
+            "weather: provider isd needs [weather.isd] path = ... (files) or base_url = ... (a server)"
+        );
+        if let Some(isd) = &self.isd {
+            anyhow::ensure!(
+                isd.path.is_some() != isd.base_url.is_some(),
+                "weather.isd: set path (ISD files) or base_url (a server with NOAA's layout), one of them"
+            );
+            anyhow::ensure!(isd.attempts > 0, "weather.isd.attempts must be at least 1");
+            anyhow::ensure!(
+                isd.timeout_s > 0.0 && isd.backoff_s >= 0.0,
+                "weather.isd: timeout_s and backoff_s must be positive"
+            );
+        }
         anyhow::ensure!(self.ozone_du > 0.0, "weather.ozone_du must be positive");
         Ok(())
     }
@@ -180,8 +238,9 @@ fn fingerprint(path: &Path) -> serde_json::Value {
 
 struct Loaded {
     providers: Vec<(&'static str, Arc<dyn WeatherProvider>)>,
-    /// Also in `providers`; fetches what a batch needs before it is annotated.
+    /// Also in `providers`; fetch what a batch needs before it is annotated.
     open_meteo: Option<Arc<OpenMeteo>>,
+    isd_archive: Option<Arc<IsdArchive>>,
 }
 
 pub struct WeatherStage {
@@ -210,8 +269,15 @@ fn load(config: &WeatherConfig, catalogue: &Catalogue) -> Result<Loaded, String>
     if let Some(darksky) = &config.darksky {
         providers.push(("darksky", Arc::new(DarkSkyCache::load(&darksky.path, darksky.max_distance_km)?)));
     }
+    let mut isd_archive = None;
     if let Some(isd) = &config.isd {
-        providers.push(("isd", Arc::new(IsdFiles::load(&isd.path, isd.max_distance_km, isd.max_age_minutes)?)));
+        if let Some(archive) = isd.archive() {
+            let provider = Arc::new(IsdArchive::new(&archive)?);
+            providers.push(("isd", Arc::clone(&provider) as Arc<dyn WeatherProvider>));
+            isd_archive = Some(provider);
+        } else if let Some(path) = &isd.path {
+            providers.push(("isd", Arc::new(IsdFiles::load(path, isd.max_distance_km, isd.max_age_minutes)?)));
+        }
     }
     let mut open_meteo = None;
     if config.uses("open-meteo") {
@@ -219,7 +285,7 @@ fn load(config: &WeatherConfig, catalogue: &Catalogue) -> Result<Loaded, String>
         providers.push((open_meteo_provider::NAME, Arc::clone(&provider) as Arc<dyn WeatherProvider>));
         open_meteo = Some(provider);
     }
-    Ok(Loaded { providers, open_meteo })
+    Ok(Loaded { providers, open_meteo, isd_archive })
 }
 
 /// One letter per provider or method in `weather.field_sources` (see migrations/0003).
@@ -352,7 +418,10 @@ impl Stage for WeatherStage {
         serde_json::json!({
             "priorities": config.priorities(),
             "darksky": config.darksky.as_ref().map(|d| (fingerprint(&d.path), d.max_distance_km)),
-            "isd": config.isd.as_ref().map(|i| (fingerprint(&i.path), i.max_distance_km, i.max_age_minutes)),
+            "isd": config.isd.as_ref().map(|i| match (&i.path, &i.base_url) {
+                (Some(path), _) => serde_json::json!((fingerprint(path), i.max_distance_km, i.max_age_minutes)),
+                (None, base_url) => serde_json::json!((base_url, i.max_distance_km, i.max_age_minutes)),
+            }),
             "open_meteo": config.uses("open-meteo").then(|| {
                 let om = config.open_meteo.clone().unwrap_or_default();
                 (om.base_url, om.model, om.grid_deg)
@@ -376,14 +445,18 @@ impl Stage for WeatherStage {
             }
         };
         let loaded = loaded.map_err(|e| BatchError::Stop(format!("weather: {e}")))?;
+        let points: Vec<(f64, f64, f64)> =
+            frames.iter().filter_map(|f| Some((f.lat?, f.lon?, f.time.unix_seconds()))).collect();
+        let batch_error = |error| match error {
+            FetchError::Transient(message) => BatchError::Retry(message),
+            FetchError::Stop(message) => BatchError::Stop(message),
+            FetchError::Refused(message) => BatchError::Fail(message),
+        };
         if let Some(open_meteo) = &loaded.open_meteo {
-            let points: Vec<(f64, f64, f64)> =
-                frames.iter().filter_map(|f| Some((f.lat?, f.lon?, f.time.unix_seconds()))).collect();
-            open_meteo.prepare(&points).await.map_err(|error| match error {
-                FetchError::Transient(message) => BatchError::Retry(message),
-                FetchError::Stop(message) => BatchError::Stop(message),
-                FetchError::Refused(message) => BatchError::Fail(message),
-            })?;
+            open_meteo.prepare(&points).await.map_err(batch_error)?;
+        }
+        if let Some(isd) = &loaded.isd_archive {
+            isd.prepare(&points).await.map_err(batch_error)?;
         }
         tokio::task::spawn_blocking(move || {
             let priorities = config.priorities();

@@ -6,6 +6,7 @@
 pub mod attach;
 pub mod darksky;
 pub mod isd;
+pub mod isd_archive;
 pub mod open_meteo;
 pub mod open_meteo_provider;
 pub mod providers;

@@ -133,7 +133,7 @@ impl DarkSkyCache {
 /// The item nearest `at` and its great-circle distance. The search ranks by a local
 /// equirectangular distance (exact enough to rank points a few hundred km apart), and only the
 /// winner's distance is computed exactly.
-fn nearest<T>(items: &[T], at: (f64, f64), position: impl Fn(&T) -> (f64, f64)) -> Option<(&T, f64)> {
+pub(crate) fn nearest<T>(items: &[T], at: (f64, f64), position: impl Fn(&T) -> (f64, f64)) -> Option<(&T, f64)> {
     let scale = at.0.to_radians().cos();
     let planar = |p: (f64, f64)| {
         let mut dlon = (p.1 - at.1).abs();
@@ -191,6 +191,20 @@ impl IsdFiles {
                 by_station.entry(report.station.clone()).or_default().push(report);
             }
         }
+        let files = IsdFiles::from_reports(by_station, max_distance_km, max_age_minutes);
+        if files.stations.is_empty() {
+            return Err(format!("{}: no ISD observation reports with a station position", path.display()));
+        }
+        Ok(files)
+    }
+
+    /// Stations from their reports (any order; duplicates of a station's report time are kept
+    /// once).
+    pub fn from_reports(
+        by_station: BTreeMap<String, Vec<IsdReport>>,
+        max_distance_km: f64,
+        max_age_minutes: f64,
+    ) -> IsdFiles {
         let mut stations = Vec::new();
         for (id, mut reports) in by_station {
             let Some((lat, lon)) = reports.iter().find_map(|r| r.latitude.zip(r.longitude)) else { continue };
@@ -213,10 +227,7 @@ impl IsdFiles {
             });
             stations.push(Station { id, lat, lon, times: reports.iter().map(|r| r.time).collect(), columns });
         }
-        if stations.is_empty() {
-            return Err(format!("{}: no ISD observation reports with a station position", path.display()));
-        }
-        Ok(IsdFiles { stations, max_distance_km, max_age_s: max_age_minutes * 60.0 })
+        IsdFiles { stations, max_distance_km, max_age_s: max_age_minutes * 60.0 }
     }
 }
 
@@ -226,7 +237,8 @@ impl WeatherProvider for IsdFiles {
     }
 
     fn weather_at(&self, lat: f64, lon: f64, unix_time: f64) -> Result<FieldValues, String> {
-        let (station, km) = nearest(&self.stations, (lat, lon), |s| (s.lat, s.lon)).ok_or("no stations")?;
+        let (station, km) = nearest(&self.stations, (lat, lon), |s| (s.lat, s.lon))
+            .ok_or("no ISD station with reports near the frame")?;
         if km > self.max_distance_km {
             return Err(format!(
                 "nearest ISD station {} is {km:.1} km away (max {} km)",

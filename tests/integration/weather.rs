@@ -11,7 +11,7 @@ fn demo_with_weather() -> TestCatalogue {
     let backfill = fixture("demo/backfill.jsonl");
     assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap(), backfill.to_str().unwrap()]), 0);
     let config = fixture("demo/drivemeta.toml");
-    let output = catalogue.run(&["run", "--config", config.to_str().unwrap()]);
+    let output = catalogue.run(&["run", "--stages", "sun,weather", "--config", config.to_str().unwrap()]);
     assert_exit(&output, 0);
     assert!(stdout(&output).contains("weather: 70 frames annotated, 0 failed, 0 left pending"), "{}", stdout(&output));
     catalogue
@@ -78,7 +78,7 @@ fn frames_outside_coverage_get_nulls_with_reasons_not_failures() {
     let far = catalogue.write("far.csv", "trip_id,sensor,time,lat,lon\nla,cam,2017-06-21T10:00:00Z,34.05,-118.25\n");
     assert_exit(&catalogue.run(&["ingest", far.to_str().unwrap()]), 0);
     let config = fixture("demo/drivemeta.toml");
-    let output = catalogue.run(&["run", "--config", config.to_str().unwrap()]);
+    let output = catalogue.run(&["run", "--stages", "sun,weather", "--config", config.to_str().unwrap()]);
     assert_exit(&output, 0);
     let row = catalogue.query("SELECT temperature_c, visibility_km, weather_source FROM labels");
     // UV is still computed from the sun; nothing else is known there.
@@ -123,4 +123,151 @@ fn unconfigured_or_misconfigured_weather() {
     let output = catalogue.run(&["run", "--config", missing.to_str().unwrap()]);
     assert_exit(&output, 1);
     assert!(stderr(&output).contains("provider isd needs [weather.isd] path"), "{}", stderr(&output));
+}
+
+mod isd_over_http {
+    //! The ISD source over HTTP against a real server on 127.0.0.1 (wiremock) with NOAA's
+    //! layout, serving the demo's ISD file: the same values as reading the file from disk.
+
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicUsize, Ordering};
+
+    use rusqlite::types::Value;
+    use wiremock::matchers::{method, path};
+    use wiremock::{Mock, MockServer, Request, ResponseTemplate};
+
+    use crate::util::{TestCatalogue, assert_exit, fixture};
+
+    /// The station list: Pittsburgh airport (its file is served), and Allegheny County airport,
+    /// nearer downtown, whose 2017 file the archive lacks (404): the provider must fall back.
+    const HISTORY: &str = "\"USAF\",\"WBAN\",\"STATION NAME\",\"CTRY\",\"STATE\",\"ICAO\",\"LAT\",\"LON\",\"ELEV(M)\",\"BEGIN\",\"END\"\n\
+        \"725200\",\"94823\",\"PITTSBURGH INTERNATIONAL AIRPORT\",\"US\",\"PA\",\"KPIT\",\"+40.485\",\"-080.214\",\"+0366.7\",\"19420101\",\"20250831\"\n\
+        \"725205\",\"14762\",\"ALLEGHENY COUNTY AIRPORT\",\"US\",\"PA\",\"KAGC\",\"+40.355\",\"-079.922\",\"+0379.2\",\"19730101\",\"20250831\"\n";
+
+    struct Archive {
+        server: MockServer,
+        requests: Arc<AtomicUsize>,
+        /// Requests answered 503 before the archive recovers.
+        failures_left: Arc<AtomicUsize>,
+    }
+
+    async fn archive(failing: usize) -> Archive {
+        let server = MockServer::start().await;
+        let requests = Arc::new(AtomicUsize::new(0));
+        let failures_left = Arc::new(AtomicUsize::new(failing));
+        let station_file = std::fs::read_to_string(fixture("demo/weather/isd/72520094823.csv")).unwrap();
+        let (counter, failing) = (Arc::clone(&requests), Arc::clone(&failures_left));
+        Mock::given(method("GET"))
+            .and(path("/pub/data/noaa/isd-history.csv"))
+            .respond_with(ResponseTemplate::new(200).set_body_string(HISTORY))
+            .mount(&server)
+            .await;
+        Mock::given(method("GET"))
+            .respond_with(move |request: &Request| {
+                counter.fetch_add(1, Ordering::SeqCst);
+                if failing.fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| n.checked_sub(1)).is_ok() {
+                    return ResponseTemplate::new(503).set_body_string("unavailable");
+                }
+                match request.url.path() {
+                    "/data/global-hourly/access/2017/72520094823.csv" => {
+                        ResponseTemplate::new(200).set_body_string(station_file.clone())
+                    }
+                    _ => ResponseTemplate::new(404),
+                }
+            })
+            .mount(&server)
+            .await;
+        Archive { server, requests, failures_left }
+    }
+
+    fn weather_rows(catalogue: &TestCatalogue) -> Vec<Vec<Value>> {
+        catalogue.query(
+            "SELECT frame_id, precipitation_mm_h, visibility_km, temperature_c, humidity_pct, cloud_cover_pct, wind_speed_m_s,
+                    source, field_sources FROM weather ORDER BY frame_id",
+        )
+    }
+
+    async fn run(catalogue: &TestCatalogue, config: &std::path::Path) -> std::process::Output {
+        let mut command = catalogue.command(&["run", "--stages", "sun,weather", "--config", config.to_str().unwrap()]);
+        tokio::task::spawn_blocking(move || command.output().unwrap()).await.unwrap()
+    }
+
+    fn demo(catalogue: &TestCatalogue) {
+        let manifest = fixture("demo/manifest.csv");
+        let backfill = fixture("demo/backfill.jsonl");
+        assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap(), backfill.to_str().unwrap()]), 0);
+    }
+
+    #[tokio::test(flavor = "multi_thread")]
+    async fn downloads_once_and_matches_the_files_on_disk() {
+        // The reference: the same station file read from disk.
+        let from_disk = TestCatalogue::new();
+        demo(&from_disk);
+        let isd_dir = fixture("demo/weather/isd");
+        let config = from_disk.write(
+            "disk.toml",
+            &format!(
+                "[weather]\nproviders = [\"isd\"]\nisd = {{ path = \"{}\", max_distance_km = 30 }}\n",
+                isd_dir.display()
+            ),
+        );
+        assert_exit(&run(&from_disk, &config).await, 0);
+        let expected = weather_rows(&from_disk);
+        assert_eq!(expected.len(), 70);
+
+        // Two 503s first: retried with backoff within the batch.
+        let archive = archive(2).await;
+        let over_http = TestCatalogue::new();
+        demo(&over_http);
+        let config = over_http.write(
+            "http.toml",
+            &format!(
+                "[weather]\nproviders = [\"isd\"]\n[weather.isd]\nbase_url = \"{}\"\ncache = \"isd-cache\"\nmax_distance_km = 30\n\
+                 attempts = 4\nbackoff_s = 0.01\ntimeout_s = 5\n",
+                archive.server.uri()
+            ),
+        );
+        assert_exit(&run(&over_http, &config).await, 0);
+        assert_eq!(weather_rows(&over_http), expected);
+        assert_eq!(archive.failures_left.load(Ordering::SeqCst), 0);
+        // Cached beside the config: the file, and the 404 remembered.
+        let cache = over_http.dir.path().join("isd-cache");
+        assert!(cache.join("isd-history.csv").is_file());
+        assert!(cache.join("2017/72520094823.csv").is_file());
+        assert!(cache.join("2017/72520514762.missing").is_file());
+        // A rerun over the same frames with a recomputation asks the server nothing.
+        let requests = archive.requests.load(Ordering::SeqCst);
+        over_http.connection().execute("DELETE FROM weather", []).unwrap();
+        assert_exit(&run(&over_http, &config).await, 0);
+        assert_eq!(archive.requests.load(Ordering::SeqCst), requests);
+        assert_eq!(weather_rows(&over_http), expected);
+    }
+
+    #[tokio::test(flavor = "multi_thread")]
+    async fn an_unavailable_archive_fails_the_frames_as_retryable_and_stores_nothing() {
+        let archive = archive(usize::MAX / 2).await;
+        let catalogue = TestCatalogue::new();
+        demo(&catalogue);
+        let config = catalogue.write(
+            "http.toml",
+            &format!(
+                "[weather]\nproviders = [\"isd\"]\n[weather.isd]\nbase_url = \"{}\"\nattempts = 2\nbackoff_s = 0.01\n\
+                 [run]\nbatch_attempts = 2\nretry_backoff_s = 0.01\n",
+                archive.server.uri()
+            ),
+        );
+        let output = run(&catalogue, &config).await;
+        assert_exit(&output, 2);
+        assert_eq!(catalogue.count("SELECT count(*) FROM weather"), 0);
+        assert_eq!(catalogue.count("SELECT count(*) FROM failures WHERE stage = 'weather' AND retryable = 1"), 70);
+        let error: String =
+            catalogue.connection().query_row("SELECT last_error FROM failures LIMIT 1", [], |r| r.get(0)).unwrap();
+        assert!(error.contains("HTTP 503") && error.contains("72520514762.csv"), "{error}");
+        assert!(!catalogue.dir.path().join("isd-cache/2017/72520094823.csv").exists());
+        // The archive recovers: the next run completes every frame.
+        archive.failures_left.store(0, Ordering::SeqCst);
+        assert_exit(&run(&catalogue, &config).await, 0);
+        assert_eq!(catalogue.count("SELECT count(*) FROM weather"), 70);
+        assert_eq!(catalogue.count("SELECT count(*) FROM failures"), 0);
+    }
 }
