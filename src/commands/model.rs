@@ -169,16 +169,20 @@ mod bench {
         let (mut decoding, mut resizing) = (0.0, 0.0);
         let mut inputs = Vec::with_capacity(frames.len());
         let mut frame_size = [0, 0];
+        let mut buffer = Vec::new();
         for path in frames {
             let started = thread_cpu_s();
             let bytes = std::fs::read(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-            let image = decode::decode(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+            // As the stage does: one pixel buffer reused from frame to frame.
+            let image = decode::decode_into(&bytes, std::mem::take(&mut buffer))
+                .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
             let _ = image.mean_value();
             decoding += thread_cpu_s() - started;
             frame_size = [image.width, image.height];
             let started = thread_cpu_s();
             inputs.push(((image.width, image.height), model.inputs(&image, &mut resizer)));
             resizing += thread_cpu_s() - started;
+            buffer = image.into_pixels();
         }
         let n = frames.len() as f64;
         // Warm up, then time single-threaded inference with the result counting included.

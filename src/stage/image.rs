@@ -183,25 +183,44 @@ impl ImageStage {
 thread_local! {
     /// The resizer keeps scratch buffers between frames of one worker thread.
     static RESIZER: RefCell<fir::Resizer> = RefCell::new(fir::Resizer::new());
+    /// So does the decoder's pixel buffer (see `decode::decode_into`).
+    static PIXELS: RefCell<Vec<u8>> = const { RefCell::new(Vec::new()) };
 }
 
-/// What one frame gives.
+/// What one frame gives; its decoded pixels' buffer goes back to the worker for the next.
 fn annotate(frame: &Frame, model: &LoadedModel, config: &ImageConfig) -> FrameOutcome {
+    let buffer = PIXELS.with(|b| std::mem::take(&mut *b.borrow_mut()));
+    let (outcome, buffer) = annotate_with(frame, model, config, buffer);
+    PIXELS.with(|b| *b.borrow_mut() = buffer);
+    outcome
+}
+
+fn annotate_with(frame: &Frame, model: &LoadedModel, config: &ImageConfig, buffer: Vec<u8>) -> (FrameOutcome, Vec<u8>) {
     let frame_id = frame.frame_id;
     let failed = |error: String, retryable: bool| FrameOutcome::Failed { frame_id, error, retryable };
     let Some(path) = frame.path.as_deref() else {
-        return failed("the frame has no file (manifest `path` is empty)".into(), false);
+        return (failed("the frame has no file (manifest `path` is empty)".into(), false), buffer);
     };
     let bytes = match std::fs::read(path) {
         Ok(bytes) => bytes,
         // A missing file may be a sync still in progress: later runs try again.
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return failed(format!("{path}: file not found"), true),
-        Err(e) => return failed(format!("{path}: cannot read: {e}"), true),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            return (failed(format!("{path}: file not found"), true), buffer);
+        }
+        Err(e) => return (failed(format!("{path}: cannot read: {e}"), true), buffer),
     };
-    let image = match decode::decode(&bytes) {
+    let image = match decode::decode_into(&bytes, buffer) {
         Ok(image) => image,
-        Err(e) => return failed(format!("{path}: {e}"), false),
+        Err(e) => return (failed(format!("{path}: {e}"), false), Vec::new()),
     };
+    let outcome = measure(frame, model, config, path, &image);
+    (outcome, image.into_pixels())
+}
+
+/// The row of a decoded frame, or why there is none.
+fn measure(frame: &Frame, model: &LoadedModel, config: &ImageConfig, path: &str, image: &RgbFrame) -> FrameOutcome {
+    let frame_id = frame.frame_id;
+    let failed = |error: String, retryable: bool| FrameOutcome::Failed { frame_id, error, retryable };
     if let Some([width, height]) = config.expected_size(&frame.sensor)
         && (image.width, image.height) != (width, height)
     {
@@ -219,15 +238,15 @@ fn annotate(frame: &Frame, model: &LoadedModel, config: &ImageConfig) -> FrameOu
             frame_id,
             values: row(
                 model,
-                &image,
+                image,
                 mean,
                 None,
                 Some(format!("blank frame: mean pixel value {mean:.1} > {}", config.blank_threshold)),
             ),
         };
     }
-    match RESIZER.with(|resizer| model.class_shares(&image, &mut resizer.borrow_mut())) {
-        Ok(shares) => FrameOutcome::Done { frame_id, values: row(model, &image, mean, Some(&shares), None) },
+    match RESIZER.with(|resizer| model.class_shares(image, &mut resizer.borrow_mut())) {
+        Ok(shares) => FrameOutcome::Done { frame_id, values: row(model, image, mean, Some(&shares), None) },
         Err(e) => failed(format!("{path}: model {}: {e}", model.card.name()), false),
     }
 }

@@ -36,6 +36,11 @@ impl RgbFrame {
 
     /// The mean of every channel of every pixel, 0..255. Pit30M's blank frames are white
     /// (mean above 250).
+    /// The pixel buffer, for reuse by the next frame.
+    pub fn into_pixels(self) -> Vec<u8> {
+        self.pixels
+    }
+
     pub fn mean_value(&self) -> f64 {
         if self.pixels.is_empty() {
             return 0.0;
@@ -95,11 +100,18 @@ pub enum DecodeError {
 
 /// Decodes a camera file to RGB (alpha dropped, grey and palette images expanded).
 pub fn decode(bytes: &[u8]) -> Result<RgbFrame, DecodeError> {
+    decode_into(bytes, Vec::new())
+}
+
+/// [`decode`], reusing `buffer` for the pixels where the decoder allows it (WebP). Workers
+/// keep one buffer each: a fresh 7 MB allocation per Pit30M frame means page faults, which
+/// serialise on the process's memory map when several workers decode at once.
+pub fn decode_into(bytes: &[u8], buffer: Vec<u8>) -> Result<RgbFrame, DecodeError> {
     if bytes.is_empty() {
         return Err(DecodeError::Empty);
     }
     match Format::sniff(bytes) {
-        Some(Format::Webp) => decode_webp(bytes),
+        Some(Format::Webp) => decode_webp(bytes, buffer),
         Some(format) => decode_with_image_crate(bytes, format),
         None => {
             let head: String = bytes.iter().take(8).map(|b| format!("{b:02x}")).collect::<Vec<_>>().join(" ");
@@ -133,7 +145,7 @@ fn decode_with_image_crate(bytes: &[u8], format: Format) -> Result<RgbFrame, Dec
     Ok(RgbFrame { width, height, pixels: rgb.into_raw() })
 }
 
-fn decode_webp(bytes: &[u8]) -> Result<RgbFrame, DecodeError> {
+fn decode_webp(bytes: &[u8], mut pixels: Vec<u8>) -> Result<RgbFrame, DecodeError> {
     let format = Format::Webp;
     // The RIFF header says how long the file is: a shorter file lost its end.
     let riff_len = u32::from_le_bytes(bytes[4..8].try_into().expect("4 bytes")) as usize + 8;
@@ -148,7 +160,8 @@ fn decode_webp(bytes: &[u8]) -> Result<RgbFrame, DecodeError> {
         return Err(DecodeError::Corrupt { format, detail: "unreadable header".into() });
     }
     let (w, h) = (width as usize, height as usize);
-    let mut pixels = vec![0_u8; w * h * 3];
+    // Same-sized frames reuse the buffer as it is: libwebp overwrites every byte.
+    pixels.resize(w * h * 3, 0);
     // SAFETY: the output buffer holds `height` rows of `3 * width` bytes, as the stride and
     // size passed say; libwebp writes within them and returns NULL on any error.
     let written = unsafe {
