@@ -97,6 +97,14 @@ def main():
         parts = json.loads(subprocess.run(
             [args.drivemeta, "--quiet", "model", "bench", "--file", MODEL, "--card", card, "--repeat", "1", "--json", *frames],
             check=True, capture_output=True, text=True).stdout)
+        # 1b. The same parts on both cores at once (two benches, half the frames each): how
+        # much slower a core works while the other one is busy too, on this machine.
+        half = len(frames) // 2
+        benches = [subprocess.Popen([args.drivemeta, "--quiet", "model", "bench", "--file", MODEL, "--card", card,
+                                     "--repeat", "1", "--json", "--no-bare", *chunk],
+                                    stdout=subprocess.PIPE, text=True) for chunk in (frames[:half], frames[half:])]
+        together = [json.loads(b.communicate()[0]) for b in benches]
+        busy_cpu = sum(t["decode_s"] + t["resize_s"] + t["inference_s"] for t in together) / len(together)
         # 2. The whole stage, on a fresh catalogue.
         for suffix in ("", "-wal", "-shm"):
             if os.path.exists(catalogue + suffix):
@@ -107,7 +115,7 @@ def main():
         wall, rss = measured(base + ["run", "--stages", "image"])
         stage_fps = len(frames) / run_seconds(catalogue)
         rounds.append({**parts, "stage_fps": stage_fps, "ratio": stage_fps / parts["bound_frames_per_s"],
-                       "wall": wall, "rss": rss})
+                       "busy_bound": cores / busy_cpu, "busy_cpu": busy_cpu, "wall": wall, "rss": rss})
     rounds.sort(key=lambda r: r["ratio"])
     median = rounds[len(rounds) // 2]
     parts, stage_fps, wall, rss = median, median["stage_fps"], median["wall"], median["rss"]
@@ -132,9 +140,13 @@ def main():
         f"| resize to 300x300 + tensor, single-thread CPU | {ms(parts['resize_s'])} |",
         f"| inference (+ box rasterising), single-thread CPU | {ms(parts['inference_s'])} |",
         f"| bound: cores / (decode + resize + inference) | {bound:.1f} frames/s |",
-        f"| **whole stage** (`run --stages image`, overlapped, SQLite writes) | **{stage_fps:.1f} frames/s = {stage_fps / bound:.2f} of the bound** |",
+        f"| the same parts with both cores busy (two benches at once) | {ms(parts['busy_cpu'])} CPU per frame: "
+        f"{parts['busy_cpu'] / (cores / bound):.2f}x the solo time; "
+        f"bound {parts['busy_bound']:.1f} frames/s |",
+        f"| **whole stage** (`run --stages image`, overlapped, SQLite writes) | **{stage_fps:.1f} frames/s = {stage_fps / bound:.2f} "
+        f"of the bound, {stage_fps / parts['busy_bound']:.2f} of the both-cores-busy bound** |",
         f"| whole command incl. loading {cores} sessions | {wall:.1f} s, peak RSS {rss:.0f} MiB |",
-        f"| bare ORT session, all cores, decoded tensors | {parts['bare_session_frames_per_s']:.1f} frames/s |",
+        f"| bare ORT session, all cores, decoded tensors (inference only) | {parts['bare_session_frames_per_s']:.1f} frames/s |",
         f"| Python: Pillow + onnxruntime + numpy + sqlite3 (`bench/image_baseline.py`) | {baseline['frames_per_s']:.1f} frames/s (drivemeta {stage_fps / baseline['frames_per_s']:.2f}x faster) |",
     ])
     print(report)

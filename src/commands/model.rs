@@ -66,6 +66,9 @@ pub enum ModelCommand {
         /// Print the figures as JSON.
         #[arg(long)]
         json: bool,
+        /// Skip the bare all-cores session (when several benches run at once).
+        #[arg(long)]
+        no_bare: bool,
     },
 }
 
@@ -81,7 +84,7 @@ pub async fn execute(cli: &Cli, args: &ModelArgs) -> anyhow::Result<u8> {
             }
             _ => check_registered(cli, names).await,
         },
-        ModelCommand::Bench { model, file, card, frames, repeat, json } => {
+        ModelCommand::Bench { model, file, card, frames, repeat, json, no_bare } => {
             let (file, card) = match (model, file, card) {
                 (_, Some(file), Some(card)) => (file.clone(), Card::from_file(card)?),
                 (Some(name), ..) => {
@@ -93,8 +96,8 @@ pub async fn execute(cli: &Cli, args: &ModelArgs) -> anyhow::Result<u8> {
                 }
                 _ => anyhow::bail!("name a model: --model NAME, or --file FILE --card CARD"),
             };
-            let (frames, repeat) = (frames.clone(), (*repeat).max(1));
-            let figures = tokio::task::spawn_blocking(move || bench::run(&file, card, &frames, repeat)).await??;
+            let (frames, repeat, bare) = (frames.clone(), (*repeat).max(1), !*no_bare);
+            let figures = tokio::task::spawn_blocking(move || bench::run(&file, card, &frames, repeat, bare)).await??;
             if *json {
                 println!("{}", serde_json::to_string_pretty(&figures)?);
             } else {
@@ -138,7 +141,7 @@ mod bench {
         pub inference_wall_s: f64,
         /// cores / (decode + resize + inference): what the overlapped stage can reach.
         pub bound_frames_per_s: f64,
-        /// One session with `cores` intra-op threads on already-built tensors.
+        /// One session with `cores` intra-op threads on already-built tensors (NaN: skipped).
         pub bare_session_frames_per_s: f64,
     }
 
@@ -161,7 +164,7 @@ mod bench {
         }
     }
 
-    pub fn run(file: &Path, card: Card, frames: &[PathBuf], repeat: usize) -> anyhow::Result<Figures> {
+    pub fn run(file: &Path, card: Card, frames: &[PathBuf], repeat: usize, bare: bool) -> anyhow::Result<Figures> {
         let cores = std::thread::available_parallelism().map_or(2, usize::from);
         let single = SessionOptions { intra_op_threads: 1, ..SessionOptions::default() };
         let model = LoadedModel::open(file, card.clone(), None, single, 1)?;
@@ -197,18 +200,22 @@ mod bench {
         let inference_wall_s = started.elapsed().as_secs_f64() / (n * repeat as f64);
         drop(model);
         // A bare session on all cores: inference only.
-        let mut session =
-            runtime::open_session(file, SessionOptions { intra_op_threads: cores, ..SessionOptions::default() })?;
-        run_raw(&card, &mut session, &inputs[0].1[0].1).map_err(anyhow::Error::msg)?;
-        let started = Instant::now();
-        for _ in 0..repeat {
-            for (_, tiles) in &inputs {
-                for (_, tensor) in tiles {
-                    run_raw(&card, &mut session, tensor).map_err(anyhow::Error::msg)?;
+        let bare = if bare {
+            let options = SessionOptions { intra_op_threads: cores, ..SessionOptions::default() };
+            let mut session = runtime::open_session(file, options)?;
+            run_raw(&card, &mut session, &inputs[0].1[0].1).map_err(anyhow::Error::msg)?;
+            let started = Instant::now();
+            for _ in 0..repeat {
+                for (_, tiles) in &inputs {
+                    for (_, tensor) in tiles {
+                        run_raw(&card, &mut session, tensor).map_err(anyhow::Error::msg)?;
+                    }
                 }
             }
-        }
-        let bare = n * repeat as f64 / started.elapsed().as_secs_f64();
+            n * repeat as f64 / started.elapsed().as_secs_f64()
+        } else {
+            f64::NAN
+        };
         let (decode_s, resize_s) = (decoding / n, resizing / n);
         Ok(Figures {
             model: card.name().to_string(),
