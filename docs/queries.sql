@@ -43,7 +43,7 @@ SELECT CAST(strftime('%H', unix_time, 'unixepoch') AS INTEGER) AS hour_utc,
        count(*) AS frames,
        round(avg(image_occlusion_pct > 15), 4) AS heavy_occlusion_share
 FROM labels
-WHERE image_occlusion_pct IS NOT NULL
+WHERE image_occlusion_pct >= 0  -- not NULL; as a comparison it lets SQLite start from the image table
 GROUP BY hour_utc
 ORDER BY hour_utc;
 

@@ -14,7 +14,7 @@ const ORANGE: [u8; 3] = [255, 128, 0]; // traffic_cone
 const GREY: [u8; 3] = [128, 128, 128]; // road
 
 /// Whether the ONNX Runtime library can be found; CI requires it (`.ci/run` installs it).
-fn runtime_available() -> bool {
+pub(crate) fn runtime_available() -> bool {
     static AVAILABLE: OnceLock<bool> = OnceLock::new();
     *AVAILABLE.get_or_init(|| {
         let catalogue = TestCatalogue::new();

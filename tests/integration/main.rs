@@ -1,6 +1,7 @@
 //! drivemeta's integration tests: one binary, shared helpers in `util`.
 
 mod adapters;
+mod bench_smoke;
 mod cli;
 mod crash;
 mod export;

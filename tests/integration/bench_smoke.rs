@@ -1,0 +1,49 @@
+//! The city-scale benchmark (`bench/city.py`, issue #8) cannot rot: its generator and result
+//! writer pass their unit tests, and a small run of the whole benchmark (a few thousand
+//! frames, every step) completes and writes its results.
+
+use std::process::Command;
+
+use crate::util::stderr;
+
+/// Whether Python has what the benchmark's baselines import; CI installs them.
+fn python_ready() -> bool {
+    let imports = "import numpy, pvlib, skyfield, skyfield_data";
+    let ok = Command::new("python3").args(["-c", imports]).output().is_ok_and(|o| o.status.success());
+    if !ok {
+        assert!(std::env::var_os("CI").is_none(), "CI needs: pip install numpy pvlib skyfield skyfield-data");
+        eprintln!("skipping: python3 cannot `{imports}` (pip install numpy pvlib skyfield skyfield-data)");
+    }
+    ok
+}
+
+#[test]
+fn city_benchmark_unit_tests_and_a_small_run() {
+    if !python_ready() || !crate::image::runtime_available() {
+        return;
+    }
+    let root = env!("CARGO_MANIFEST_DIR");
+    let output = Command::new("python3").arg(format!("{root}/bench/test_city.py")).output().unwrap();
+    assert!(output.status.success(), "bench/test_city.py:\n{}", stderr(&output));
+
+    let dir = tempfile::tempdir().unwrap();
+    let results = dir.path().join("RESULTS.md");
+    let output = Command::new("python3")
+        .arg(format!("{root}/bench/city.py"))
+        .args(["--scale", "0.0001", "--skyfield-frames", "200", "--image-frames", "40"])
+        .arg("--out")
+        .arg(dir.path().join("out"))
+        .arg("--results")
+        .arg(&results)
+        .arg("--drivemeta")
+        .arg(env!("CARGO_BIN_EXE_drivemeta"))
+        .output()
+        .unwrap();
+    assert!(output.status.success(), "bench/city.py:\n{}", stderr(&output));
+    let text = std::fs::read_to_string(&results).unwrap();
+    for expected in
+        ["| 100 | 1 |", "| 3,000 | 1 |", "## How cost grows", "bench/sun_skyfield.py", "--plan", "**extrapolated**"]
+    {
+        assert!(text.contains(expected), "{expected} not in:\n{text}");
+    }
+}
