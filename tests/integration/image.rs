@@ -586,3 +586,20 @@ fn sigkilled_image_runs_resume_to_the_uninterrupted_result() {
     assert_exit(&run_image(&crashed, &config), 0);
     assert_eq!(rows(&crashed), expected);
 }
+
+#[test]
+fn a_missing_runtime_says_how_to_install_it() {
+    let catalogue = TestCatalogue::new();
+    let model = fixture("models/palette_labels_nhwc.onnx");
+    let card = fixture("models/palette_labels_nhwc.toml");
+    let output = catalogue
+        .command(&["model", "check", "--file", path(&model), "--card", path(&card)])
+        .env("ORT_DYLIB_PATH", catalogue.dir.path().join("no-such-libonnxruntime.so"))
+        .output()
+        .unwrap();
+    assert_exit(&output, 1);
+    let error = stderr(&output);
+    assert!(error.contains("ONNX Runtime not available"), "{error}");
+    assert!(error.contains("is not a file") && error.contains("pip install onnxruntime==1.31.1"), "{error}");
+    assert!(!error.contains("panicked"), "{error}");
+}
