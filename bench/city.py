@@ -132,9 +132,35 @@ def time_queries(catalogue):
     times = {}
     for name, sql in queries():
         started = time.perf_counter()
-        db.execute(sql).fetchall()
+        for _ in db.execute(sql):
+            pass
         times[name] = time.perf_counter() - started
     db.close()
+    return times
+
+
+def duckdb_queries(parquet):
+    """The same recipes with DuckDB over the Parquet export (columnar, all cores): what a
+    whole-catalogue aggregate costs outside SQLite. Recipes that use SQLite-only functions or
+    the stage tables (not in the export) are None."""
+    try:
+        import duckdb
+    except ImportError:
+        return {}
+    con = duckdb.connect()
+    con.execute(f"CREATE VIEW labels AS SELECT * FROM read_parquet('{parquet}')")
+    times = {}
+    for name, sql in queries():
+        # SQLite dialect to DuckDB's: booleans are not numbers there, strftime differs.
+        sql = re.sub(r"avg\(([^()]*[<>][^()]*)\)", r"avg((\1)::INTEGER)", sql)
+        sql = sql.replace("strftime('%H', unix_time, 'unixepoch')", "strftime(to_timestamp(unix_time), '%H')")
+        started = time.perf_counter()
+        try:
+            con.execute(sql).fetchall()
+            times[name] = time.perf_counter() - started
+        except duckdb.Error:
+            times[name] = None
+    con.close()
     return times
 
 
@@ -185,7 +211,7 @@ def plan_requests(drivemeta, catalogue, out):
     return summary[-1].strip() if summary else text.strip().splitlines()[-1]
 
 
-def bench_size(frames, args, out):
+def bench_size(frames, args, out, keep_export=False):
     """Every per-size step; returns a dict of measurements."""
     trips = trips_for(frames)
     manifest = os.path.join(out, f"city-{frames}.csv")
@@ -218,6 +244,8 @@ def bench_size(frames, args, out):
     parquet = os.path.join(out, f"city-{frames}.parquet")
     wall, rss = measured(base + ["export", "--format", "parquet", "--out", parquet, "--force"])
     result["export"] = {"wall": wall, "rss": rss, "bytes": os.path.getsize(parquet)}
+    if keep_export:
+        result["duckdb_queries"] = duckdb_queries(parquet)
     os.remove(parquet)
     return result, catalogue
 
@@ -253,6 +281,14 @@ def results_markdown(meta, sizes, extras):
     lines.append("|---:|" + "---:|" * len(names))
     for r in sizes:
         lines.append(f"| {r['frames']:,} | " + " | ".join(f"{r['queries'][n]:.2f}" for n in names) + " |")
+    duck = sizes[-1].get("duckdb_queries")
+    if duck:
+        cells = " | ".join("n/a" if duck.get(n) is None else f"{duck[n]:.2f}" for n in names)
+        lines += ["", f"The same recipes with DuckDB over the {sizes[-1]['frames']:,}-frame Parquet export "
+                  "(`drivemeta export`; columnar, both cores; SQLite's `avg(boolean)` and `strftime` translated; n/a: "
+                  "the recipe joins a stage table, which the export does not carry):", "",
+                  "| frames | " + " | ".join(names) + " |", "|---:|" + "---:|" * len(names),
+                  f"| {sizes[-1]['frames']:,} | {cells} |"]
     lines += ["", "## How cost grows", "", "Seconds per million frames (flat = linear) and peak RSS per step:", "",
               "| frames | ingest s/M | sun s/M | weather s/M | export s/M | ingest RSS | sun RSS | weather RSS | export RSS |",
               "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
@@ -316,7 +352,7 @@ def main():
     extras = {"notes": args.note}
     for i, frames in enumerate(sizes):
         print(f"city: {frames:,} frames ...", flush=True)
-        result, catalogue = bench_size(frames, args, args.out)
+        result, catalogue = bench_size(frames, args, args.out, keep_export=i == len(sizes) - 1)
         results.append(result)
         if i == 0:
             started = time.perf_counter()

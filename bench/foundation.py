@@ -13,6 +13,7 @@ import os
 import shutil
 import subprocess
 import sys
+import tempfile
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -20,15 +21,24 @@ ROOT = os.path.dirname(HERE)
 
 
 def measured(command, env=None):
-    """Runs a command; returns (wall seconds, peak RSS in MiB) of that process alone."""
-    started = time.perf_counter()
-    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
-    _, status, usage = os.wait4(process.pid, 0)
-    wall = time.perf_counter() - started
-    stderr = process.stderr.read().decode(errors="replace")
-    code = os.waitstatus_to_exitcode(status)
-    if code != 0:
-        sys.exit(f"{' '.join(command)} failed with exit code {code}:\n{stderr}")
+    """Runs a command; returns (wall seconds, peak RSS in MiB) of that process alone.
+
+    The peak comes from GNU time (`/usr/bin/time -f %M`) where it is installed: a child forked
+    straight from this Python process would report the parent's RSS at the fork when that is
+    larger (Linux carries the high-water mark across exec), and a benchmark's Python grows."""
+    gnu_time = shutil.which("time") if os.path.exists("/usr/bin/time") else None
+    with tempfile.NamedTemporaryFile(mode="r", suffix=".rss") as rss_file:
+        wrapped = (["/usr/bin/time", "-f", "%M", "-o", rss_file.name] + command) if gnu_time else command
+        started = time.perf_counter()
+        process = subprocess.Popen(wrapped, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+        _, status, usage = os.wait4(process.pid, 0)
+        wall = time.perf_counter() - started
+        stderr = process.stderr.read().decode(errors="replace")
+        code = os.waitstatus_to_exitcode(status)
+        if code != 0:
+            sys.exit(f"{' '.join(command)} failed with exit code {code}:\n{stderr}")
+        if gnu_time:
+            return wall, int(rss_file.read().strip().splitlines()[-1]) / 1024
     return wall, usage.ru_maxrss / 1024
 
 
