@@ -12,6 +12,7 @@
 //! | [`ingest`] | streaming manifests into the catalogue |
 //! | [`catalogue`] | the SQLite file: schema, frames, stage rows, failures, runs, status; all SQL |
 //! | [`runner`] | claiming pending frames, bounded concurrency, retries, progress, cancellation |
+//! | [`retry`] | exponential backoff with jitter (runner and HTTP providers) |
 //! | [`stage`] | the stage contract, and one module per stage ([`stage::sun`]) |
 //! | [`solar`] | pure solar geometry: SPA, refraction, camera angles |
 //! | [`projection`] | pure UTM <-> WGS84 (Krüger series) |
@@ -38,6 +39,7 @@ pub mod npz;
 pub mod progress;
 pub mod projection;
 pub mod report;
+pub mod retry;
 pub mod runner;
 pub mod solar;
 pub mod stage;

@@ -20,6 +20,7 @@ use tokio_util::sync::CancellationToken;
 use crate::catalogue::{Catalogue, ClaimedFrame, Selection};
 use crate::frame::Frame;
 use crate::progress::Progress;
+use crate::retry::jittered_backoff;
 use crate::stage::{BatchError, FrameOutcome, Stage};
 
 /// How a run works through the stages.
@@ -265,8 +266,7 @@ async fn process_batch(
 
 /// Exponential backoff with full jitter, capped at a minute.
 fn backoff(base: Duration, attempt: u32) -> Duration {
-    let ceiling = base.saturating_mul(1 << attempt.min(16)).min(Duration::from_secs(60));
-    ceiling.mul_f64(0.5 + 0.5 * fastrand::f64())
+    jittered_backoff(base, attempt, Duration::from_secs(60))
 }
 
 /// Exactly one outcome per claimed frame: extra or duplicate outcomes are dropped, missing

@@ -20,6 +20,7 @@ use serde::{Deserialize, Serialize};
 use super::isd::{self, IsdReport};
 use super::open_meteo_provider::FetchError;
 use super::providers::{FieldValues, IsdFiles, WeatherProvider, distance_km};
+use crate::retry::jittered_backoff;
 
 /// The station list, relative to the base URL.
 pub const HISTORY_PATH: &str = "pub/data/noaa/isd-history.csv";
@@ -292,8 +293,9 @@ impl IsdArchive {
                     }
                 }
             }
-            let ceiling = self.config.backoff_s * f64::from(1_u32 << attempt.min(10));
-            tokio::time::sleep(Duration::from_secs_f64(ceiling * (0.5 + 0.5 * fastrand::f64()))).await;
+            let base = Duration::from_secs_f64(self.config.backoff_s);
+            // At most ten doublings.
+            tokio::time::sleep(jittered_backoff(base, attempt, base.saturating_mul(1024))).await;
         }
     }
 }

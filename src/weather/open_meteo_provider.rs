@@ -23,6 +23,7 @@ use super::attach::{Hourly, instantaneous, preceding_hour_accumulation};
 use super::open_meteo::{self, OpenMeteoError, RateLimit};
 use super::providers::{FieldValues, WeatherProvider, field_values};
 use crate::catalogue::{Catalogue, WeatherCache};
+use crate::retry::jittered_backoff;
 
 pub const NAME: &str = "open-meteo";
 const HOURLY: [&str; 5] = ["temperature_2m", "relative_humidity_2m", "precipitation", "cloud_cover", "wind_speed_10m"];
@@ -408,8 +409,10 @@ impl OpenMeteo {
     }
 
     async fn backoff(&self, attempt: u32) {
-        let ceiling = self.config.backoff_s * f64::from(1_u32 << attempt.min(10));
-        tokio::time::sleep(Duration::from_secs_f64(ceiling.min(120.0) * (0.5 + 0.5 * fastrand::f64()))).await;
+        let base = Duration::from_secs_f64(self.config.backoff_s);
+        // At most 1024 x base (ten doublings), and two minutes.
+        let cap = base.saturating_mul(1024).min(Duration::from_secs(120));
+        tokio::time::sleep(jittered_backoff(base, attempt, cap)).await;
     }
 
     async fn wait_limit(&self, which: &str, seconds: f64, reason: &str) {
