@@ -23,7 +23,7 @@ pub use card::{Card, CardError, ModelCard};
 pub use runtime::{ExecutionProvider, ModelError, SessionOptions};
 
 use crate::model::card::{BoxFormat, OutputSpec};
-use crate::vision::coverage::{self, Coverage, InputBox, NO_CLASS};
+use crate::vision::coverage::{self, Coverage, NO_CLASS, PixelBox};
 use crate::vision::preprocess::{self, InputTensor, Tile};
 use crate::vision::{ClassShares, RgbFrame};
 
@@ -240,7 +240,7 @@ fn interpret(card: &Card, outputs: &SessionOutputs<'_>, tile: &Tile, coverage: &
                     BoxFormat::XyxyNormalized => (v[0] * in_w, v[1] * in_h, v[2] * in_w, v[3] * in_h),
                     BoxFormat::XyxyPixels => (v[0], v[1], v[2], v[3]),
                 };
-                found.push(InputBox { x0, y0, x1, y1, score, class: class_id(class_values[i])? });
+                found.push(PixelBox { x0, y0, x1, y1, score, class: class_id(class_values[i])? });
             }
             coverage.add_boxes(tile, found);
         }

@@ -8,7 +8,7 @@
 
 use std::collections::BTreeMap;
 
-use crate::vision::preprocess::{PixelRect, Tile};
+use crate::vision::preprocess::Tile;
 
 /// "No class" in a label map (background of boxes and masks).
 pub const NO_CLASS: u32 = u32::MAX;
@@ -31,23 +31,13 @@ pub struct Coverage {
     /// Frame pixels per class (dense outputs).
     pixels: BTreeMap<u32, f64>,
     /// Boxes in frame pixel coordinates, rasterised at the end.
-    boxes: Vec<FrameBox>,
+    boxes: Vec<PixelBox>,
 }
 
-/// A detection in frame pixel coordinates.
+/// A detection box with its score and class, in pixels: of the model input as the model
+/// gives it ([`Coverage::add_boxes`]), of the frame once mapped back ([`rasterise_boxes`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct FrameBox {
-    pub x0: f64,
-    pub y0: f64,
-    pub x1: f64,
-    pub y1: f64,
-    pub score: f32,
-    pub class: u32,
-}
-
-/// A detection as the model gives it, in model input pixels.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct InputBox {
+pub struct PixelBox {
     pub x0: f64,
     pub y0: f64,
     pub x1: f64,
@@ -107,7 +97,7 @@ impl Coverage {
 
     /// Adds a tile's detections (model input pixels), mapped back to the frame and clipped
     /// to the tile's source.
-    pub fn add_boxes(&mut self, tile: &Tile, boxes: impl IntoIterator<Item = InputBox>) {
+    pub fn add_boxes(&mut self, tile: &Tile, boxes: impl IntoIterator<Item = PixelBox>) {
         let (s, c) = (tile.source, tile.content);
         let sx = f64::from(s.width) / f64::from(c.width);
         let sy = f64::from(s.height) / f64::from(c.height);
@@ -116,7 +106,7 @@ impl Coverage {
         let map_y =
             |y: f64| (f64::from(s.y) + (y - f64::from(c.y)) * sy).clamp(f64::from(s.y), f64::from(s.y + s.height));
         for b in boxes {
-            self.boxes.push(FrameBox {
+            self.boxes.push(PixelBox {
                 x0: map_x(b.x0),
                 y0: map_y(b.y0),
                 x1: map_x(b.x1),
@@ -154,7 +144,7 @@ fn content_range(start: u32, len: u32, input_len: u32, out_len: usize) -> std::o
 /// its centre is inside the box; overlaps go to the higher score (then the earlier box).
 /// Exact and independent of the frame size: the plane is cut at the box edges and each cell
 /// takes the best box covering it.
-pub fn rasterise_boxes(boxes: &[FrameBox]) -> BTreeMap<u32, u64> {
+pub fn rasterise_boxes(boxes: &[PixelBox]) -> BTreeMap<u32, u64> {
     // Pixel index ranges [first, end) with centres inside [x0, x1).
     let span = |lo: f64, hi: f64| -> (i64, i64) { ((lo - 0.5).ceil() as i64, (hi - 0.5).ceil() as i64) };
     let mut ranked: Vec<(i64, i64, i64, i64, f32, u32)> = boxes
@@ -241,17 +231,17 @@ pub fn label_masks(
     Ok(labels)
 }
 
-/// The content rectangle of a tile (for callers that need it in output pixels).
-pub fn full_rect(width: u32, height: u32) -> PixelRect {
-    PixelRect { x: 0, y: 0, width, height }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::vision::preprocess::PixelRect;
 
-    fn b(x0: f64, y0: f64, x1: f64, y1: f64, score: f32, class: u32) -> FrameBox {
-        FrameBox { x0, y0, x1, y1, score, class }
+    fn full_rect(width: u32, height: u32) -> PixelRect {
+        PixelRect { x: 0, y: 0, width, height }
+    }
+
+    fn b(x0: f64, y0: f64, x1: f64, y1: f64, score: f32, class: u32) -> PixelBox {
+        PixelBox { x0, y0, x1, y1, score, class }
     }
 
     #[test]
@@ -296,9 +286,9 @@ mod tests {
         // Right half of a 200x100 frame stretched into a 50x50 input.
         let tile = Tile { source: PixelRect { x: 100, y: 0, width: 100, height: 100 }, content: full_rect(50, 50) };
         let mut coverage = Coverage::new(200, 100);
-        coverage.add_boxes(&tile, [InputBox { x0: 0.0, y0: 0.0, x1: 25.0, y1: 50.0, score: 1.0, class: 7 }]);
+        coverage.add_boxes(&tile, [PixelBox { x0: 0.0, y0: 0.0, x1: 25.0, y1: 50.0, score: 1.0, class: 7 }]);
         // Boxes leaving the tile are clipped to it.
-        coverage.add_boxes(&tile, [InputBox { x0: -10.0, y0: 0.0, x1: 0.0, y1: 50.0, score: 1.0, class: 8 }]);
+        coverage.add_boxes(&tile, [PixelBox { x0: -10.0, y0: 0.0, x1: 0.0, y1: 50.0, score: 1.0, class: 8 }]);
         assert_eq!(coverage.finish().0, BTreeMap::from([(7, 0.25)]));
     }
 

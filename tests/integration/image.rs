@@ -444,14 +444,14 @@ fn shipped_cards_parse_with_the_documented_classes() {
 /// of moving classes, rasterised like detections (pixel centres inside a box).
 fn kitti_truth_pct(label_file: &Path, width: u32, height: u32) -> f64 {
     const DYNAMIC: &[&str] = &["Car", "Van", "Truck", "Pedestrian", "Person_sitting", "Cyclist", "Tram"];
-    let boxes: Vec<drivemeta::vision::coverage::FrameBox> = std::fs::read_to_string(label_file)
+    let boxes: Vec<drivemeta::vision::coverage::PixelBox> = std::fs::read_to_string(label_file)
         .unwrap()
         .lines()
         .filter_map(|line| {
             let fields: Vec<&str> = line.split_whitespace().collect();
             DYNAMIC.contains(&fields[0]).then(|| {
                 let v: Vec<f64> = fields[4..8].iter().map(|f| f.parse().unwrap()).collect();
-                drivemeta::vision::coverage::FrameBox { x0: v[0], y0: v[1], x1: v[2], y1: v[3], score: 1.0, class: 0 }
+                drivemeta::vision::coverage::PixelBox { x0: v[0], y0: v[1], x1: v[2], y1: v[3], score: 1.0, class: 0 }
             })
         })
         .collect();
