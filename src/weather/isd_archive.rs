@@ -177,7 +177,7 @@ impl IsdArchive {
     /// Reads newly needed files into memory.
     fn read_files(&self, files: Vec<(String, i32, PathBuf)>) -> Result<(), FetchError> {
         let mut read = self.read.lock().expect("not poisoned");
-        let mut changed = false;
+        let mut changed = BTreeSet::new();
         for (station, year, path) in files {
             if read.contains(&(station.clone(), year)) {
                 continue;
@@ -187,15 +187,16 @@ impl IsdArchive {
             let parsed = isd::parse_csv(&text).map_err(|e| FetchError::Refused(format!("{}: {e}", path.display())))?;
             let mut reports = self.reports.lock().expect("not poisoned");
             for report in parsed {
+                changed.insert(report.station.clone());
                 reports.entry(report.station.clone()).or_default().push(report);
             }
             read.insert((station, year));
-            changed = true;
         }
-        if changed {
-            let reports = self.reports.lock().expect("not poisoned").clone();
-            let rebuilt = IsdFiles::from_reports(reports, self.config.max_distance_km, self.config.max_age_minutes);
-            *self.loaded.write().expect("not poisoned") = rebuilt;
+        // Only the stations that got reports are rebuilt.
+        let mut reports = self.reports.lock().expect("not poisoned");
+        let mut loaded = self.loaded.write().expect("not poisoned");
+        for id in changed {
+            loaded.set_station(&id, reports.get_mut(&id).expect("just added"));
         }
         Ok(())
     }

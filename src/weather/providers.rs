@@ -205,29 +205,44 @@ impl IsdFiles {
         max_distance_km: f64,
         max_age_minutes: f64,
     ) -> IsdFiles {
-        let mut stations = Vec::new();
-        for (id, mut reports) in by_station {
-            let Some((lat, lon)) = reports.iter().find_map(|r| r.latitude.zip(r.longitude)) else { continue };
-            reports.sort_by_key(|r| r.time);
-            let columns = std::array::from_fn(|f| {
-                reports
-                    .iter()
-                    .map(|r| {
-                        [
-                            r.precipitation_mm_h,
-                            r.visibility_km,
-                            None,
-                            r.temperature_c,
-                            r.humidity_pct,
-                            r.cloud_cover_pct,
-                            r.wind_speed_m_s,
-                        ][f]
-                    })
-                    .collect()
-            });
-            stations.push(Station { id, lat, lon, times: reports.iter().map(|r| r.time).collect(), columns });
-        }
+        let stations =
+            by_station.into_iter().filter_map(|(id, mut reports)| Station::from_reports(id, &mut reports)).collect();
         IsdFiles { stations, max_distance_km, max_age_s: max_age_minutes * 60.0 }
+    }
+
+    /// Adds or replaces one station's series, keeping the stations in id order (the HTTP
+    /// source, as its station-year files arrive).
+    pub fn set_station(&mut self, id: &str, reports: &mut [IsdReport]) {
+        let Some(station) = Station::from_reports(id.to_string(), reports) else { return };
+        match self.stations.binary_search_by(|s| s.id.as_str().cmp(id)) {
+            Ok(i) => self.stations[i] = station,
+            Err(i) => self.stations.insert(i, station),
+        }
+    }
+}
+
+impl Station {
+    /// A station's series from its reports (sorted here by time); `None` without a position.
+    fn from_reports(id: String, reports: &mut [IsdReport]) -> Option<Station> {
+        let (lat, lon) = reports.iter().find_map(|r| r.latitude.zip(r.longitude))?;
+        reports.sort_by_key(|r| r.time);
+        let columns = std::array::from_fn(|f| {
+            reports
+                .iter()
+                .map(|r| {
+                    [
+                        r.precipitation_mm_h,
+                        r.visibility_km,
+                        None,
+                        r.temperature_c,
+                        r.humidity_pct,
+                        r.cloud_cover_pct,
+                        r.wind_speed_m_s,
+                    ][f]
+                })
+                .collect()
+        });
+        Some(Station { id, lat, lon, times: reports.iter().map(|r| r.time).collect(), columns })
     }
 }
 
