@@ -1,5 +1,11 @@
 //! The `drivemeta` binary: everything lives in the library.
 
+/// mimalloc instead of glibc's allocator: the stages allocate a row per frame on one thread
+/// and free it on the writer's, which glibc served with lock traffic and consolidation that
+/// took a sixth of a weather run's CPU.
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 fn main() -> std::process::ExitCode {
     // .cargo/config.toml builds with FMA instructions; refuse clearly rather than crash on a
     // CPU without them.

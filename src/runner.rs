@@ -236,14 +236,15 @@ async fn process_batch(
     stop: &CancellationToken,
 ) -> Result<Option<BatchResult>, String> {
     let clear_failures = batch.iter().any(|c| c.had_failure);
-    let frames: Vec<Frame> = batch.into_iter().map(|c| c.frame).collect();
+    // Shared, so that a retry hands the stage the same frames without copying them.
+    let frames: Arc<[Frame]> = batch.into_iter().map(|c| c.frame).collect();
     let ids: Vec<i64> = frames.iter().map(|f| f.frame_id).collect();
     let all_failed = |error: &str, retryable: bool| -> Vec<FrameOutcome> {
         ids.iter().map(|&frame_id| FrameOutcome::Failed { frame_id, error: error.to_string(), retryable }).collect()
     };
     let mut attempt = 1;
     let outcomes = loop {
-        match stage.process(frames.clone()).await {
+        match stage.process(Arc::clone(&frames)).await {
             Ok(outcomes) => break complete(&ids, outcomes),
             Err(BatchError::Stop(reason)) => return Err(reason),
             Err(BatchError::Fail(reason)) => break all_failed(&reason, false),
@@ -272,6 +273,10 @@ fn backoff(base: Duration, attempt: u32) -> Duration {
 /// Exactly one outcome per claimed frame: extra or duplicate outcomes are dropped, missing
 /// ones become retryable failures. A stage bug must not write rows for frames it was not given.
 fn complete(ids: &[i64], outcomes: Vec<FrameOutcome>) -> Vec<FrameOutcome> {
+    // The usual case, one outcome per frame in claim order, needs no map.
+    if outcomes.len() == ids.len() && outcomes.iter().zip(ids).all(|(outcome, &id)| outcome.frame_id() == id) {
+        return outcomes;
+    }
     let mut by_id: std::collections::HashMap<i64, FrameOutcome> = std::collections::HashMap::with_capacity(ids.len());
     for outcome in outcomes {
         let id = outcome.frame_id();

@@ -47,24 +47,60 @@ pub struct Selection {
 impl Selection {
     /// The `FROM ... WHERE` shared by the claim and count queries. Parameters: ?1 config id,
     /// ?2 stage name, ?3 max attempts, ?4 retry all failures.
-    fn sql_from_where(&self) -> String {
+    /// The highest `frame_id` that has a row or a failure row of the stage (any
+    /// configuration), 0 when none does. Parameter: ?2 stage name.
+    ///
+    /// Past it no frame can be excluded, so pending frames there are claimed without joining
+    /// the stage's table and the failures: a fresh stage, or a nightly run over newly ingested
+    /// frames (which get higher ids), costs one scan of `frames`. Rows that the run itself
+    /// writes lie behind its cursor, so the horizon taken at the start stays valid.
+    fn horizon_sql(&self) -> String {
+        format!(
+            "SELECT max(coalesce((SELECT max(frame_id) FROM {table}), 0),
+                        coalesce((SELECT max(frame_id) FROM failures WHERE stage = ?2), 0))",
+            table = self.table.name
+        )
+    }
+
+    /// The `FROM ... WHERE` for frames past the horizon (see [`Self::horizon_sql`]).
+    fn lean_from_where(&self, with_sun: bool) -> String {
+        format!(
+            "FROM frames f {sun} WHERE f.kind IN ({kinds}) {trips}",
+            sun = if with_sun { "LEFT JOIN sun s ON s.frame_id = f.frame_id" } else { "" },
+            kinds = self.kinds_sql(),
+            trips = self.trips_sql(),
+        )
+    }
+
+    fn kinds_sql(&self) -> String {
         let kinds: Vec<String> = self.kinds.iter().map(|k| format!("'{}'", k.as_str())).collect();
+        kinds.join(", ")
+    }
+
+    fn trips_sql(&self) -> String {
         // Unary `+` keeps SQLite from choosing the trip index and sorting every batch.
-        let trips = if self.trip_keys.is_empty() {
+        if self.trip_keys.is_empty() {
             String::new()
         } else {
             let keys: Vec<String> = self.trip_keys.iter().map(i64::to_string).collect();
             format!("AND +f.trip_pk IN ({})", keys.join(", "))
-        };
+        }
+    }
+
+    /// `with_sun`: also join the sun stage's rows as `s` (a join costs half what a scalar
+    /// subquery per frame does).
+    fn sql_from_where(&self, with_sun: bool) -> String {
         format!(
             "FROM frames f
              LEFT JOIN {table} o ON o.frame_id = f.frame_id
-             LEFT JOIN failures x ON x.frame_id = f.frame_id AND x.stage = ?2
+             LEFT JOIN failures x ON x.frame_id = f.frame_id AND x.stage = ?2 {sun}
              WHERE f.kind IN ({kinds}) {trips}
                AND (o.frame_id IS NULL OR o.config_id IS NOT ?1)
                AND (x.frame_id IS NULL OR x.config_id IS NOT ?1 OR ?4 OR (x.retryable AND x.attempts < ?3))",
             table = self.table.name,
-            kinds = kinds.join(", "),
+            kinds = self.kinds_sql(),
+            trips = self.trips_sql(),
+            sun = if with_sun { "LEFT JOIN sun s ON s.frame_id = f.frame_id" } else { "" },
         )
     }
 }
@@ -86,7 +122,15 @@ pub struct StageIoError {
 impl Catalogue {
     /// How many frames are pending for the selection.
     pub async fn count_pending(&self, selection: &Selection) -> Result<u64, CatalogueError> {
-        let sql = format!("SELECT count(*) {}", selection.sql_from_where());
+        // Frames past the horizon cannot be excluded, so they are counted without the joins.
+        let sql = format!(
+            "WITH h (horizon) AS ({horizon})
+             SELECT (SELECT count(*) {full} AND f.frame_id <= (SELECT horizon FROM h))
+                  + (SELECT count(*) {lean} AND f.frame_id > (SELECT horizon FROM h))",
+            horizon = selection.horizon_sql(),
+            full = selection.sql_from_where(false),
+            lean = selection.lean_from_where(false),
+        );
         let count: i64 = sqlx::query_scalar(sqlx::AssertSqlSafe(sql))
             .bind(selection.config_id)
             .bind(selection.stage)
@@ -102,13 +146,44 @@ impl Catalogue {
     pub fn stage_io(&self, selection: Selection) -> Result<StageIo, StageIoError> {
         let path = self.path().to_path_buf();
         let open = || open_connection(&path).map_err(|source| StageIoError { path: path.clone(), source });
+        // Every writer commit empties the reader's page cache (SQLite resets it when the WAL
+        // changed), so the claim query re-reads its pages once per batch; mapped, pages of the
+        // main file cost no copy.
+        let open_reader = || {
+            let connection = open()?;
+            connection
+                .pragma_update(None, "mmap_size", 1_i64 << 34)
+                .map_err(|source| StageIoError { path: path.clone(), source })?;
+            Ok(connection)
+        };
+        // See `deleted_frames` for why the writer does not enforce foreign keys itself.
+        let open_writer = || {
+            let connection = open()?;
+            connection
+                .pragma_update(None, "foreign_keys", "OFF")
+                .map_err(|source| StageIoError { path: path.clone(), source })?;
+            Ok(connection)
+        };
+        let writer = open_writer()?;
+        let writer_data_version = writer
+            .query_row("PRAGMA data_version", [], |row| row.get(0))
+            .map_err(|source| StageIoError { path: path.clone(), source })?;
+        let reader = open_reader()?;
+        let horizon = reader
+            .query_row(&selection.horizon_sql().replace("?2", "?1"), [selection.stage], |row| row.get(0))
+            .map_err(|source| StageIoError { path: path.clone(), source })?;
         Ok(StageIo {
             inner: Arc::new(StageIoInner {
-                claim_sql: claim_sql(&selection),
-                upsert_sql: upsert_sql(selection.table),
+                claim_sql: claim_sql(&selection, false),
+                lean_claim_sql: claim_sql(&selection, true),
+                horizon,
+                upsert_one_sql: upsert_sql(selection.table, 1),
+                upsert_many_sql: upsert_sql(selection.table, ROWS_PER_INSERT),
                 selection,
-                reader: Mutex::new(open()?),
-                writer: Mutex::new(open()?),
+                reader: Mutex::new(reader),
+                writer: Mutex::new(writer),
+                writer_data_version,
+                others_wrote: Mutex::new(false),
                 names: Mutex::default(),
                 path: path.clone(),
             }),
@@ -135,9 +210,16 @@ pub struct StageIo {
 struct StageIoInner {
     selection: Selection,
     claim_sql: String,
-    upsert_sql: String,
+    lean_claim_sql: String,
+    /// See [`Selection::horizon_sql`]; taken when the run's claiming starts.
+    horizon: i64,
+    upsert_one_sql: String,
+    upsert_many_sql: String,
     reader: Mutex<Connection>,
     writer: Mutex<Connection>,
+    /// `PRAGMA data_version` of the writer when the stage began; see [`deleted_frames`].
+    writer_data_version: i64,
+    others_wrote: Mutex<bool>,
     /// Trip and sensor names by key (they never change once a key exists).
     names: Mutex<Names>,
     path: PathBuf,
@@ -145,32 +227,46 @@ struct StageIoInner {
 
 #[derive(Default)]
 struct Names {
-    trips: HashMap<i64, Arc<str>>,
-    sensors: HashMap<i64, Arc<str>>,
+    trips: NameCache,
+    sensors: NameCache,
 }
 
-fn claim_sql(selection: &Selection) -> String {
+#[derive(Default)]
+struct NameCache {
+    by_key: HashMap<i64, Arc<str>>,
+    last: Option<(i64, Arc<str>)>,
+}
+
+/// The claim query: frames before the horizon with the joins that can exclude them, past it
+/// without (`lean`). Parameters as in [`Selection::sql_from_where`], then ?5 the cursor and ?6
+/// the batch size; the lean query uses only those two.
+fn claim_sql(selection: &Selection, lean: bool) -> String {
+    let (had_failure, from_where) = if lean {
+        ("0", selection.lean_from_where(selection.with_sun))
+    } else {
+        ("x.frame_id IS NOT NULL", selection.sql_from_where(selection.with_sun))
+    };
     format!(
         "SELECT f.frame_id, f.trip_pk, f.sensor_pk, f.kind, f.time_ns, f.lat, f.lon, f.alt_m,
-                f.heading_deg, {path}, x.frame_id IS NOT NULL, {sun}
+                f.heading_deg, {path}, {had_failure}, {sun}
          {from_where} AND f.frame_id > ?5
          ORDER BY f.frame_id LIMIT ?6",
         path = if selection.with_path { "f.path" } else { "NULL" },
-        sun =
-            if selection.with_sun { "(SELECT altitude_deg FROM sun WHERE sun.frame_id = f.frame_id)" } else { "NULL" },
-        from_where = selection.sql_from_where(),
+        sun = if selection.with_sun { "s.altitude_deg" } else { "NULL" },
     )
 }
 
-fn upsert_sql(table: &StageTable) -> String {
+/// An upsert of `rows` rows into the stage's table.
+fn upsert_sql(table: &StageTable, rows: usize) -> String {
     let updates: Vec<String> =
         ["config_id", "run_id"].iter().chain(table.columns).map(|c| format!("{c} = excluded.{c}")).collect();
+    let row = format!("({})", vec!["?"; 3 + table.columns.len()].join(", "));
     format!(
-        "INSERT INTO {name} (frame_id, config_id, run_id, {columns}) VALUES ({marks})
+        "INSERT INTO {name} (frame_id, config_id, run_id, {columns}) VALUES {values}
          ON CONFLICT (frame_id) DO UPDATE SET {updates}",
         name = table.name,
         columns = table.columns.join(", "),
-        marks = vec!["?"; 3 + table.columns.len()].join(", "),
+        values = vec![row; rows].join(", "),
         updates = updates.join(", "),
     )
 }
@@ -181,7 +277,7 @@ impl rusqlite::ToSql for Value {
             Value::Null => ToSqlOutput::from(rusqlite::types::Null),
             Value::Integer(v) => ToSqlOutput::from(*v),
             Value::Real(v) => ToSqlOutput::from(*v),
-            Value::Text(v) => ToSqlOutput::from(v.as_str()),
+            Value::Text(v) => ToSqlOutput::from(&**v),
         })
     }
 }
@@ -222,7 +318,8 @@ impl StageIoInner {
 
     fn claim(&self, connection: &Connection, after: i64, limit: usize) -> rusqlite::Result<Vec<ClaimedFrame>> {
         let selection = &self.selection;
-        let mut statement = connection.prepare_cached(&self.claim_sql)?;
+        let sql = if after >= self.horizon { &self.lean_claim_sql } else { &self.claim_sql };
+        let mut statement = connection.prepare_cached(sql)?;
         let mut rows = statement.query(params![
             selection.config_id,
             selection.stage,
@@ -234,8 +331,9 @@ impl StageIoInner {
         let mut names = self.names.lock().expect("not poisoned");
         let mut claimed = Vec::with_capacity(limit);
         while let Some(row) = rows.next()? {
-            let kind: String = row.get(3)?;
-            let kind = kind
+            let kind = row
+                .get_ref(3)?
+                .as_str()?
                 .parse::<FrameKind>()
                 .map_err(|e| rusqlite::Error::FromSqlConversionFailure(3, rusqlite::types::Type::Text, e.into()))?;
             claimed.push(ClaimedFrame {
@@ -282,20 +380,32 @@ impl StageIoInner {
         let selection = &self.selection;
         let table = selection.table;
         let config_id = selection.config_id.expect("a run has a stage configuration");
+        let gone = if self.others_wrote(transaction)? { deleted_frames(transaction, outcomes)? } else { Vec::new() };
+        if !gone.is_empty() {
+            tracing::warn!(
+                stage = selection.stage,
+                frames = gone.len(),
+                "frames deleted during the run; their results are dropped"
+            );
+        }
         let (mut done, mut failed) = (0_u64, 0_u64);
-        let mut upsert = transaction.prepare_cached(&self.upsert_sql)?;
+        let mut rows: Vec<(i64, &[Value])> = Vec::with_capacity(ROWS_PER_INSERT);
         let mut clear = transaction.prepare_cached("DELETE FROM failures WHERE frame_id = ? AND stage = ?")?;
         let now = now_text();
         for outcome in outcomes {
+            if gone.contains(&outcome.frame_id()) {
+                continue;
+            }
             match outcome {
                 FrameOutcome::Done { frame_id, values } => {
                     if values.len() != table.columns.len() {
                         return Err(rusqlite::Error::InvalidParameterCount(values.len() + 3, table.columns.len() + 3));
                     }
-                    let head: [&dyn rusqlite::ToSql; 3] = [frame_id, &config_id, &run_id];
-                    upsert.execute(rusqlite::params_from_iter(
-                        head.into_iter().chain(values.iter().map(|v| v as &dyn rusqlite::ToSql)),
-                    ))?;
+                    rows.push((*frame_id, values));
+                    if rows.len() == ROWS_PER_INSERT {
+                        self.upsert(transaction, &self.upsert_many_sql, &rows, config_id, run_id)?;
+                        rows.clear();
+                    }
                     if clear_failures {
                         clear.execute(params![frame_id, selection.stage])?;
                     }
@@ -327,11 +437,81 @@ impl StageIoInner {
                 }
             }
         }
+        for row in rows.chunks(1) {
+            self.upsert(transaction, &self.upsert_one_sql, row, config_id, run_id)?;
+        }
         transaction
             .prepare_cached("UPDATE runs SET processed = processed + ?, failed = failed + ? WHERE run_id = ?")?
             .execute(params![done as i64, failed as i64, run_id])?;
         Ok((done, failed))
     }
+
+    /// Whether another connection has committed since the stage began (then a frame may have
+    /// been deleted after its claim; see [`deleted_frames`]). Once true, it stays true.
+    fn others_wrote(&self, transaction: &rusqlite::Transaction<'_>) -> rusqlite::Result<bool> {
+        let mut others_wrote = self.others_wrote.lock().expect("not poisoned");
+        if !*others_wrote {
+            let version: i64 = transaction.query_row("PRAGMA data_version", [], |row| row.get(0))?;
+            *others_wrote = version != self.writer_data_version;
+        }
+        Ok(*others_wrote)
+    }
+
+    /// Upserts `rows` with one statement written for exactly that many rows.
+    fn upsert(
+        &self,
+        transaction: &rusqlite::Transaction<'_>,
+        sql: &str,
+        rows: &[(i64, &[Value])],
+        config_id: i64,
+        run_id: i64,
+    ) -> rusqlite::Result<()> {
+        let mut statement = transaction.prepare_cached(sql)?;
+        let mut index = 1;
+        for (frame_id, values) in rows {
+            statement.raw_bind_parameter(index, frame_id)?;
+            statement.raw_bind_parameter(index + 1, config_id)?;
+            statement.raw_bind_parameter(index + 2, run_id)?;
+            index += 3;
+            for value in *values {
+                statement.raw_bind_parameter(index, value)?;
+                index += 1;
+            }
+        }
+        statement.raw_execute()?;
+        Ok(())
+    }
+}
+
+/// Rows per multi-row upsert. SQLite's per-statement work (step, reset, halt) is paid once
+/// per this many rows instead of once per row; 32 rows of the widest table stay far below
+/// the bound-parameter limit.
+const ROWS_PER_INSERT: usize = 32;
+
+/// The frames of a batch that no longer exist (deleted by someone else's SQL after they were
+/// claimed; drivemeta itself never deletes frames). Usually none.
+///
+/// The write connection runs with foreign-key enforcement off, because SQLite's per-row
+/// checks of three parent keys were a third of the writer's time. The same guarantee for
+/// `frame_id` costs nothing while no other connection commits (`PRAGMA data_version` is
+/// unchanged since the stage began: no frame can have gone) and this one query per batch
+/// once one has. `config_id` and `run_id` are this run's own rows, which nothing deletes.
+/// Deletes elsewhere still cascade: enforcement is a property of the deleting connection.
+fn deleted_frames(transaction: &rusqlite::Transaction<'_>, outcomes: &[FrameOutcome]) -> rusqlite::Result<Vec<i64>> {
+    let mut ids = String::with_capacity(outcomes.len() * 8 + 2);
+    ids.push('[');
+    for (i, outcome) in outcomes.iter().enumerate() {
+        if i > 0 {
+            ids.push(',');
+        }
+        ids.push_str(&outcome.frame_id().to_string());
+    }
+    ids.push(']');
+    let mut statement = transaction.prepare_cached(
+        "SELECT j.value FROM json_each(?1) j WHERE NOT EXISTS (SELECT 1 FROM frames f WHERE f.frame_id = j.value)",
+    )?;
+    let gone = statement.query_map([ids], |row| row.get(0))?.collect();
+    gone
 }
 
 impl Names {
@@ -343,18 +523,168 @@ impl Names {
         Self::lookup(&mut self.sensors, connection, "SELECT name FROM sensors WHERE sensor_pk = ?", key)
     }
 
-    fn lookup(
-        cache: &mut HashMap<i64, Arc<str>>,
-        connection: &Connection,
-        sql: &str,
-        key: i64,
-    ) -> rusqlite::Result<Arc<str>> {
-        if let Some(name) = cache.get(&key) {
+    fn lookup(cache: &mut NameCache, connection: &Connection, sql: &str, key: i64) -> rusqlite::Result<Arc<str>> {
+        // Consecutive frames nearly always share their trip and sensor.
+        if let Some((last, name)) = &cache.last
+            && *last == key
+        {
             return Ok(Arc::clone(name));
         }
-        let name: String = connection.prepare_cached(sql)?.query_row([key], |row| row.get(0))?;
-        let name: Arc<str> = Arc::from(name);
-        cache.insert(key, Arc::clone(&name));
+        let name = match cache.by_key.get(&key) {
+            Some(name) => Arc::clone(name),
+            None => {
+                let name: String = connection.prepare_cached(sql)?.query_row([key], |row| row.get(0))?;
+                let name: Arc<str> = Arc::from(name);
+                cache.by_key.insert(key, Arc::clone(&name));
+                name
+            }
+        };
+        cache.last = Some((key, Arc::clone(&name)));
         Ok(name)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::stage::sun::SUN_TABLE;
+
+    /// A fresh catalogue holding `frames` image frames (ids 1..=frames) of one trip, a run
+    /// and a sun configuration.
+    async fn catalogue(frames: i64) -> (tempfile::TempDir, Catalogue, i64, i64) {
+        let dir = tempfile::tempdir().unwrap();
+        let catalogue = Catalogue::open(&dir.path().join("c.sqlite")).await.unwrap();
+        let connection = Connection::open(catalogue.path()).unwrap();
+        connection
+            .execute_batch(
+                "INSERT INTO trips (trip_pk, trip_id, ingested_at) VALUES (1, 'trip-a', 'now');
+                 INSERT INTO sensors (sensor_pk, name) VALUES (1, 'cam');",
+            )
+            .unwrap();
+        let mut insert = connection
+            .prepare("INSERT INTO frames (frame_id, trip_pk, sensor_pk, time_ns, lat, lon, kind) VALUES (?, 1, 1, ?, 40.4, -80.0, 'image')")
+            .unwrap();
+        for id in 1..=frames {
+            insert.execute(params![id, id * 1_000_000_000]).unwrap();
+        }
+        let run_id = catalogue.begin_run("run", &serde_json::json!({})).await.unwrap();
+        let config_id = catalogue.stage_config_id("sun", 1, &serde_json::json!({})).await.unwrap();
+        (dir, catalogue, run_id, config_id)
+    }
+
+    fn selection(config_id: i64) -> Selection {
+        Selection {
+            stage: "sun",
+            table: &SUN_TABLE,
+            config_id: Some(config_id),
+            kinds: &[FrameKind::Image],
+            with_path: false,
+            with_sun: false,
+            trip_keys: Vec::new(),
+            retry_failed: false,
+            max_attempts: 3,
+        }
+    }
+
+    fn done(frame_id: i64) -> FrameOutcome {
+        let values =
+            vec![Value::Real(frame_id as f64), Value::Real(1.0), Value::Real(2.0), Value::Null, Value::Integer(0)];
+        FrameOutcome::Done { frame_id, values }
+    }
+
+    fn failed(frame_id: i64, retryable: bool) -> FrameOutcome {
+        FrameOutcome::Failed { frame_id, error: "bad".into(), retryable }
+    }
+
+    async fn claim_all(io: &StageIo, limit: usize) -> Vec<i64> {
+        let (mut ids, mut cursor) = (Vec::new(), 0);
+        loop {
+            let batch = io.pending_batch(cursor, limit).await.unwrap();
+            let Some(last) = batch.last() else { return ids };
+            cursor = last.frame.frame_id;
+            ids.extend(batch.iter().map(|c| c.frame.frame_id));
+        }
+    }
+
+    #[tokio::test]
+    async fn claims_before_and_past_the_horizon_agree_with_the_rows() {
+        let (_dir, catalogue, run_id, config_id) = catalogue(100).await;
+        let io = catalogue.stage_io(selection(config_id)).unwrap();
+        assert_eq!(io.inner.horizon, 0, "a fresh stage has no horizon");
+        // Done 1..=40 except 7; 7 failed for good, 8 failed retryably; 50 done with an old
+        // configuration (pending again); 60 failed for good under an old configuration.
+        let mut outcomes: Vec<FrameOutcome> = (1..=40).filter(|id| *id != 7 && *id != 8).map(done).collect();
+        outcomes.extend([failed(7, false), failed(8, true), done(50), failed(60, false)]);
+        io.write_outcomes(run_id, outcomes, false).await.unwrap();
+        let old = catalogue.stage_config_id("sun", 1, &serde_json::json!({"old": true})).await.unwrap();
+        let connection = Connection::open(catalogue.path()).unwrap();
+        connection.execute("UPDATE sun SET config_id = ? WHERE frame_id = 50", [old]).unwrap();
+        connection.execute("UPDATE failures SET config_id = ? WHERE frame_id = 60", [old]).unwrap();
+        drop(io);
+
+        let expected: Vec<i64> = std::iter::once(8).chain(41..=100).collect();
+        let selection = selection(config_id);
+        assert_eq!(catalogue.count_pending(&selection).await.unwrap(), expected.len() as u64);
+        let io = catalogue.stage_io(selection).unwrap();
+        assert_eq!(io.inner.horizon, 60);
+        // Batches that straddle the horizon and batches wholly past it.
+        for limit in [1, 7, 1000] {
+            assert_eq!(claim_all(&io, limit).await, expected, "batches of {limit}");
+        }
+        // The frame with a failure row says so (its failure is cleared on success).
+        let first = io.pending_batch(0, 1).await.unwrap();
+        assert!(first[0].had_failure);
+        let past = io.pending_batch(60, 1).await.unwrap();
+        assert_eq!((past[0].frame.frame_id, past[0].had_failure), (61, false));
+    }
+
+    #[tokio::test]
+    async fn multi_row_upserts_replace_outdated_rows_and_count() {
+        let (_dir, catalogue, run_id, config_id) = catalogue(100).await;
+        let io = catalogue.stage_io(selection(config_id)).unwrap();
+        // 70 rows: two full multi-row statements and a remainder of 6, one failure between.
+        let mut outcomes: Vec<FrameOutcome> = (1..=70).map(done).collect();
+        outcomes[40] = failed(41, true);
+        assert_eq!(io.write_outcomes(run_id, outcomes, false).await.unwrap(), (69, 1));
+        // Rewritten: the same frames' rows are replaced, the failure cleared.
+        let outcomes: Vec<FrameOutcome> = (1..=70).map(done).collect();
+        assert_eq!(io.write_outcomes(run_id, outcomes, true).await.unwrap(), (70, 0));
+        let connection = Connection::open(catalogue.path()).unwrap();
+        let (rows, sum): (i64, f64) = connection
+            .query_row("SELECT count(*), sum(altitude_deg) FROM sun", [], |r| Ok((r.get(0)?, r.get(1)?)))
+            .unwrap();
+        assert_eq!((rows, sum), (70, (1..=70).sum::<i64>() as f64));
+        let failures: i64 = connection.query_row("SELECT count(*) FROM failures", [], |r| r.get(0)).unwrap();
+        assert_eq!(failures, 0);
+        let processed: i64 =
+            connection.query_row("SELECT processed FROM runs WHERE run_id = ?", [run_id], |r| r.get(0)).unwrap();
+        assert_eq!(processed, 139);
+    }
+
+    #[tokio::test]
+    async fn results_for_frames_deleted_after_their_claim_are_dropped() {
+        let (_dir, catalogue, run_id, config_id) = catalogue(10).await;
+        let io = catalogue.stage_io(selection(config_id)).unwrap();
+        let claimed = io.pending_batch(0, 10).await.unwrap();
+        assert_eq!(claimed.len(), 10);
+        // Someone else's SQL deletes two claimed frames (cascading to nothing yet).
+        let connection = Connection::open(catalogue.path()).unwrap();
+        connection.execute("DELETE FROM frames WHERE frame_id IN (3, 9)", []).unwrap();
+        let outcomes: Vec<FrameOutcome> = claimed
+            .iter()
+            .map(|c| if c.frame.frame_id == 9 { failed(9, true) } else { done(c.frame.frame_id) })
+            .collect();
+        assert_eq!(io.write_outcomes(run_id, outcomes, false).await.unwrap(), (8, 0));
+        let orphans: i64 = connection
+            .query_row(
+                "SELECT (SELECT count(*) FROM sun WHERE frame_id NOT IN (SELECT frame_id FROM frames))
+                      + (SELECT count(*) FROM failures WHERE frame_id NOT IN (SELECT frame_id FROM frames))",
+                [],
+                |r| r.get(0),
+            )
+            .unwrap();
+        assert_eq!(orphans, 0);
+        let rows: i64 = connection.query_row("SELECT count(*) FROM sun", [], |r| r.get(0)).unwrap();
+        assert_eq!(rows, 8);
     }
 }

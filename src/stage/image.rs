@@ -267,14 +267,19 @@ fn row(
             let (construction, construction_note) = if card.has_construction() {
                 (pct(shares.group_share(|c| card.construction.get(c as usize).copied().unwrap_or(false))), Value::Null)
             } else {
-                (Value::Null, Value::Text(format!("model {} has no construction classes", card.name())))
+                (Value::Null, Value::Text(format!("model {} has no construction classes", card.name()).into()))
             };
             let fractions: serde_json::Map<String, serde_json::Value> = shares
                 .0
                 .iter()
                 .map(|(class, share)| (card.class_key(*class as usize), serde_json::json!(share)))
                 .collect();
-            (occlusion, construction, construction_note, Value::Text(serde_json::Value::Object(fractions).to_string()))
+            (
+                occlusion,
+                construction,
+                construction_note,
+                Value::Text(serde_json::Value::Object(fractions).to_string().into()),
+            )
         }
         None => (Value::Null, Value::Null, Value::Text("blank frame".into()), Value::Null),
     };
@@ -286,10 +291,10 @@ fn row(
         Value::Real((mean * 1000.0).round() / 1000.0),
         Value::Integer(i64::from(image.width)),
         Value::Integer(i64::from(image.height)),
-        Value::Text(card.name().to_string()),
-        Value::Text(model.sha256.clone()),
+        Value::Text(card.name().into()),
+        Value::Text(model.sha256.as_str().into()),
         fractions,
-        note.map_or(Value::Null, Value::Text),
+        note.map_or(Value::Null, |note| Value::Text(note.into())),
     ]
 }
 
@@ -350,7 +355,7 @@ impl Stage for ImageStage {
         Ok(())
     }
 
-    async fn process(&self, frames: Vec<Frame>) -> Result<Vec<FrameOutcome>, BatchError> {
+    async fn process(&self, frames: Arc<[Frame]>) -> Result<Vec<FrameOutcome>, BatchError> {
         let model = Arc::clone(self.model()?);
         let config = self.config.clone();
         tokio::task::spawn_blocking(move || frames.iter().map(|frame| annotate(frame, &model, &config)).collect())

@@ -28,7 +28,8 @@ pub enum Value {
     Null,
     Integer(i64),
     Real(f64),
-    Text(String),
+    /// Shared: many rows of a batch often carry the same text (a source summary).
+    Text(Arc<str>),
 }
 
 impl From<Option<f64>> for Value {
@@ -113,7 +114,7 @@ pub trait Stage: Send + Sync + 'static {
     }
     /// Annotates a batch. CPU-heavy stages must do their work off the async threads
     /// (`spawn_blocking`). Returns one outcome per frame, in any order.
-    async fn process(&self, frames: Vec<Frame>) -> Result<Vec<FrameOutcome>, BatchError>;
+    async fn process(&self, frames: Arc<[Frame]>) -> Result<Vec<FrameOutcome>, BatchError>;
 }
 
 /// The names `--stages` accepts, in the order they run (later stages may read earlier ones).

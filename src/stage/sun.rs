@@ -14,7 +14,7 @@ use crate::timescale::Ut1JulianDate;
 /// Version 1: NREL SPA (solar-positioning 0.7.2) with UT1 - UTC and delta T from IERS EOP C04.
 pub const SUN_STAGE_VERSION: u32 = 1;
 
-static SUN_TABLE: StageTable = StageTable {
+pub(crate) static SUN_TABLE: StageTable = StageTable {
     name: "sun",
     columns: &["altitude_deg", "azimuth_deg", "altitude_refracted_deg", "camera_angle_deg", "in_fov"],
 };
@@ -117,7 +117,7 @@ impl Stage for SunStage {
         })
     }
 
-    async fn process(&self, frames: Vec<Frame>) -> Result<Vec<FrameOutcome>, BatchError> {
+    async fn process(&self, frames: Arc<[Frame]>) -> Result<Vec<FrameOutcome>, BatchError> {
         let params = Arc::clone(&self.params);
         tokio::task::spawn_blocking(move || frames.iter().map(|frame| annotate(frame, &params)).collect())
             .await

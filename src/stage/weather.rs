@@ -305,6 +305,8 @@ fn source_letter(source: &str) -> char {
 #[derive(Default)]
 struct SourceTexts {
     built: HashMap<[Option<&'static str>; 7], (Value, Value)>,
+    /// The last combination asked for: neighbouring frames nearly always repeat it.
+    last: Option<([Option<&'static str>; 7], (Value, Value))>,
 }
 
 const COMPUTED_WITH_CLOUDS: &str = "computed:madronich2007+kasten-czeplak1980";
@@ -313,7 +315,13 @@ const COMPUTED_CLEAR_SKY: &str = "computed:madronich2007-clear-sky";
 impl SourceTexts {
     /// (`source` summary, `field_sources` letters) for per-field sources.
     fn get(&mut self, sources: [Option<&'static str>; 7]) -> (Value, Value) {
-        self.built
+        if let Some((last, texts)) = &self.last
+            && *last == sources
+        {
+            return texts.clone();
+        }
+        let texts = self
+            .built
             .entry(sources)
             .or_insert_with(|| {
                 let mut summary: Vec<&str> = Vec::new();
@@ -324,10 +332,12 @@ impl SourceTexts {
                     }
                 }
                 let letters: String = sources.iter().map(|s| s.map_or('-', source_letter)).collect();
-                let summary = if summary.is_empty() { Value::Null } else { Value::Text(summary.join("+")) };
-                (summary, Value::Text(letters))
+                let summary = if summary.is_empty() { Value::Null } else { Value::Text(summary.join("+").into()) };
+                (summary, Value::Text(letters.into()))
             })
-            .clone()
+            .clone();
+        self.last = Some((sources, texts.clone()));
+        texts
     }
 }
 
@@ -387,7 +397,7 @@ fn annotate(
     let mut row: Vec<Value> = values.iter().map(|v| (*v).into()).collect();
     row.push(summary);
     row.push(field_sources);
-    row.push(if notes.is_empty() { Value::Null } else { Value::Text(notes.join("; ")) });
+    row.push(if notes.is_empty() { Value::Null } else { Value::Text(notes.join("; ").into()) });
     FrameOutcome::Done { frame_id: frame.frame_id, values: row }
 }
 
@@ -431,7 +441,7 @@ impl Stage for WeatherStage {
         })
     }
 
-    async fn process(&self, frames: Vec<Frame>) -> Result<Vec<FrameOutcome>, BatchError> {
+    async fn process(&self, frames: Arc<[Frame]>) -> Result<Vec<FrameOutcome>, BatchError> {
         let config = Arc::clone(&self.config);
         let loaded = match self.loaded.get() {
             Some(loaded) => loaded.clone(),

@@ -17,19 +17,45 @@ pub struct Hourly<'a> {
 /// Linear interpolation at `time` (Unix seconds) between the hours around it; `None` when
 /// either neighbour is missing or `time` lies outside the series.
 pub fn instantaneous(series: Hourly<'_>, time: f64) -> Option<f64> {
-    let i = series.hours.partition_point(|&h| (h as f64) <= time);
-    if i == 0 {
-        return None;
+    Bracket::find(series.hours, time)?.interpolate(series.values)
+}
+
+/// Where `time` falls in an hourly series: its hour, or the two hours around it and how far
+/// along it is. Found once, it serves every field that shares the hours.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Bracket {
+    At(usize),
+    Between { before: usize, weight: f64 },
+}
+
+impl Bracket {
+    /// `None` outside the series or across a gap of more than an hour (missing hours are
+    /// not bridged).
+    pub fn find(hours: &[i64], time: f64) -> Option<Bracket> {
+        let i = hours.partition_point(|&h| (h as f64) <= time);
+        if i == 0 {
+            return None;
+        }
+        let h0 = hours[i - 1] as f64;
+        if h0 == time {
+            return Some(Bracket::At(i - 1));
+        }
+        let h1 = *hours.get(i)? as f64;
+        if h1 - h0 > 3600.0 {
+            return None;
+        }
+        Some(Bracket::Between { before: i - 1, weight: (time - h0) / (h1 - h0) })
     }
-    let (h0, v0) = (series.hours[i - 1] as f64, series.values[i - 1]?);
-    if h0 == time {
-        return Some(v0);
+
+    pub fn interpolate(self, values: &[Option<f64>]) -> Option<f64> {
+        match self {
+            Bracket::At(i) => values[i],
+            Bracket::Between { before, weight } => {
+                let (v0, v1) = (values[before]?, values[before + 1]?);
+                Some(v0 + (v1 - v0) * weight)
+            }
+        }
     }
-    let (h1, v1) = (*series.hours.get(i)? as f64, series.values[i]?);
-    if h1 - h0 > 3600.0 {
-        return None; // a gap: do not bridge missing hours
-    }
-    Some(v0 + (v1 - v0) * (time - h0) / (h1 - h0))
 }
 
 /// The accumulation over the hour that contains `time`: the value stamped at the end of it.

@@ -12,7 +12,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use super::HourlyWeather;
-use super::attach::{Hourly, instantaneous, last_observation};
+use super::attach::{Bracket, last_observation};
 use super::darksky::{self, DarkSkyResponse};
 use super::isd::{self, IsdReport};
 
@@ -156,9 +156,8 @@ impl WeatherProvider for DarkSkyCache {
         if km > self.max_distance_km {
             return Err(format!("nearest Dark Sky location is {km:.1} km away (max {} km)", self.max_distance_km));
         }
-        let values: FieldValues = std::array::from_fn(|f| {
-            instantaneous(Hourly { hours: &place.hours, values: &place.columns[f] }, unix_time)
-        });
+        let bracket = Bracket::find(&place.hours, unix_time);
+        let values: FieldValues = std::array::from_fn(|f| bracket.and_then(|b| b.interpolate(&place.columns[f])));
         if values.iter().all(Option::is_none) {
             return Err("no Dark Sky hours around this time".into());
         }
