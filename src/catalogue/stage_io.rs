@@ -510,8 +510,7 @@ fn deleted_frames(transaction: &rusqlite::Transaction<'_>, outcomes: &[FrameOutc
     let mut statement = transaction.prepare_cached(
         "SELECT j.value FROM json_each(?1) j WHERE NOT EXISTS (SELECT 1 FROM frames f WHERE f.frame_id = j.value)",
     )?;
-    let gone = statement.query_map([ids], |row| row.get(0))?.collect();
-    gone
+    statement.query_map([ids], |row| row.get(0))?.collect()
 }
 
 impl Names {

@@ -304,17 +304,20 @@ fn source_letter(source: &str) -> char {
 /// once per batch and shared.
 #[derive(Default)]
 struct SourceTexts {
-    built: HashMap<[Option<&'static str>; 7], (Value, Value)>,
+    built: HashMap<FieldSources, (Value, Value)>,
     /// The last combination asked for: neighbouring frames nearly always repeat it.
-    last: Option<([Option<&'static str>; 7], (Value, Value))>,
+    last: Option<(FieldSources, (Value, Value))>,
 }
+
+/// The provider or method of each field, `None` where none had a value.
+type FieldSources = [Option<&'static str>; 7];
 
 const COMPUTED_WITH_CLOUDS: &str = "computed:madronich2007+kasten-czeplak1980";
 const COMPUTED_CLEAR_SKY: &str = "computed:madronich2007-clear-sky";
 
 impl SourceTexts {
     /// (`source` summary, `field_sources` letters) for per-field sources.
-    fn get(&mut self, sources: [Option<&'static str>; 7]) -> (Value, Value) {
+    fn get(&mut self, sources: FieldSources) -> (Value, Value) {
         if let Some((last, texts)) = &self.last
             && *last == sources
         {
