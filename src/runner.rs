@@ -13,6 +13,8 @@
 use std::sync::Arc;
 use std::time::Duration;
 
+use anyhow::Context;
+
 use tokio::sync::{Semaphore, mpsc};
 use tokio::task::JoinSet;
 use tokio_util::sync::CancellationToken;
@@ -68,6 +70,9 @@ impl RunSummary {
     }
 }
 
+/// The writer merges batches waiting for it into one transaction up to about this many rows.
+const MAX_ROWS_PER_COMMIT: usize = 16_384;
+
 /// A stage's results for one batch, on their way to the writer.
 struct BatchResult {
     outcomes: Vec<FrameOutcome>,
@@ -118,10 +123,17 @@ async fn run_stage(
         retry_failed: options.retry_failed,
         max_attempts: options.max_attempts,
     });
-    let pending = catalogue.count_pending(&selection).await?;
     let io = catalogue.stage_io(Selection::clone(&selection))?;
-    tracing::info!(stage = stage.name(), pending, config_id, "stage starting");
-    let mut counter = progress.frames(stage.name(), pending);
+    // Frames up to the stage's horizon are counted before any write; those past it (a whole
+    // fresh stage, or a night's new frames) while the work goes on, since writes cannot change
+    // that count. The progress total grows when it arrives.
+    let pending_to_horizon = io.count_pending_to_horizon().await?;
+    let mut pending_past_horizon = {
+        let io = io.clone();
+        tokio::spawn(async move { io.count_pending_past_horizon().await })
+    };
+    tracing::info!(stage = stage.name(), pending_to_horizon, horizon = io.horizon(), config_id, "stage starting");
+    let mut counter = progress.frames(stage.name(), pending_to_horizon);
 
     // Cancelled on shutdown, when the stage asks to stop, or when the writer fails.
     let stop = shutdown.child_token();
@@ -135,7 +147,27 @@ async fn run_stage(
         tokio::spawn(async move {
             let (mut written, mut failed) = (0, 0);
             let mut writing = Duration::ZERO;
-            while let Some(batch) = to_write.recv().await {
+            let mut pending = None;
+            loop {
+                let batch = tokio::select! {
+                    counted = &mut pending_past_horizon, if pending.is_none() => {
+                        let total = pending_to_horizon + counted.context("counting pending frames")??;
+                        tracing::info!(stage = selection.stage, pending = total, config_id, "stage pending frames counted");
+                        counter.set_total(total);
+                        pending = Some(total);
+                        continue;
+                    }
+                    batch = to_write.recv() => batch,
+                };
+                let Some(mut batch) = batch else { break };
+                // Batches that finished while the last commit ran share one transaction:
+                // fewer commits, and fewer page-cache resets for the claimer.
+                while batch.outcomes.len() < MAX_ROWS_PER_COMMIT
+                    && let Ok(more) = to_write.try_recv()
+                {
+                    batch.outcomes.extend(more.outcomes);
+                    batch.clear_failures |= more.clear_failures;
+                }
                 let started = std::time::Instant::now();
                 let result = io.write_outcomes(run_id, batch.outcomes, batch.clear_failures).await;
                 writing += started.elapsed();
@@ -153,7 +185,11 @@ async fn run_stage(
                 }
             }
             tracing::debug!(stage = selection.stage, "writer busy {:.2}s", writing.as_secs_f64());
-            Ok((written, failed, counter))
+            let pending = match pending {
+                Some(pending) => pending,
+                None => pending_to_horizon + pending_past_horizon.await.context("counting pending frames")??,
+            };
+            Ok((written, failed, counter, pending))
         })
     };
 
@@ -215,7 +251,7 @@ async fn run_stage(
     }
     drop(results);
     tracing::debug!(stage = stage.name(), "claimer busy {:.2}s", claiming.as_secs_f64());
-    let (written, failed, mut counter) = writer.await??;
+    let (written, failed, mut counter, pending) = writer.await??;
     claim_result?;
 
     let stopped = if shutdown.is_cancelled() {

@@ -63,6 +63,74 @@ pub struct Catalogue {
     path: PathBuf,
 }
 
+/// Process-wide SQLite settings, applied once before SQLite's first use:
+/// - no memory-usage statistics, which SQLite otherwise keeps under one global mutex taken by
+///   every allocation (the claimer and the writer contended for it on every page);
+/// - its allocations served by mimalloc (the binary's allocator too): the claimer's page
+///   cache is emptied by every commit of the writer and refilled, and glibc's malloc
+///   returned that memory to the kernel and faulted it back in each time.
+fn configure_sqlite() {
+    static CONFIGURED: std::sync::Once = std::sync::Once::new();
+    CONFIGURED.call_once(|| {
+        use rusqlite::ffi;
+        // SQLite copies the methods before sqlite3_config returns.
+        let mimalloc = ffi::sqlite3_mem_methods {
+            xMalloc: Some(sqlite_memory::malloc),
+            xFree: Some(sqlite_memory::free),
+            xRealloc: Some(sqlite_memory::realloc),
+            xSize: Some(sqlite_memory::size),
+            xRoundup: Some(sqlite_memory::roundup),
+            xInit: Some(sqlite_memory::init),
+            xShutdown: Some(sqlite_memory::shutdown),
+            pAppData: std::ptr::null_mut(),
+        };
+        // SAFETY: sqlite3_config before any connection exists (Once, from the first open);
+        // MEMSTATUS takes an int, MALLOC a pointer to the methods. Were SQLite
+        // initialised already, both return SQLITE_MISUSE and change nothing.
+        let codes = unsafe {
+            [
+                ffi::sqlite3_config(ffi::SQLITE_CONFIG_MEMSTATUS, 0 as std::ffi::c_int),
+                ffi::sqlite3_config(ffi::SQLITE_CONFIG_MALLOC, &raw const mimalloc),
+            ]
+        };
+        if codes.iter().any(|&code| code != ffi::SQLITE_OK) {
+            tracing::debug!(?codes, "SQLite was initialised before its memory could be configured");
+        }
+    });
+}
+
+/// SQLite's `sqlite3_mem_methods` over mimalloc.
+mod sqlite_memory {
+    use std::ffi::{c_int, c_void};
+
+    use libmimalloc_sys as mi;
+
+    pub unsafe extern "C" fn malloc(size: c_int) -> *mut c_void {
+        // SAFETY: mimalloc's malloc accepts any size; SQLite never asks for a negative one.
+        unsafe { mi::mi_malloc(size.max(0) as usize) }
+    }
+    pub unsafe extern "C" fn free(pointer: *mut c_void) {
+        // SAFETY: SQLite frees only what `malloc`/`realloc` above returned.
+        unsafe { mi::mi_free(pointer) }
+    }
+    pub unsafe extern "C" fn realloc(pointer: *mut c_void, size: c_int) -> *mut c_void {
+        // SAFETY: as for `free`; SQLite's sizes are non-negative.
+        unsafe { mi::mi_realloc(pointer, size.max(0) as usize) }
+    }
+    pub unsafe extern "C" fn size(pointer: *mut c_void) -> c_int {
+        // SAFETY: as for `free`; SQLite's allocations stay below 2 GiB.
+        unsafe { mi::mi_usable_size(pointer) as c_int }
+    }
+    pub unsafe extern "C" fn roundup(size: c_int) -> c_int {
+        // SAFETY: a pure size computation.
+        unsafe { mi::mi_good_size(size.max(0) as usize) as c_int }
+    }
+    pub unsafe extern "C" fn init(_: *mut c_void) -> c_int {
+        rusqlite::ffi::SQLITE_OK
+    }
+    pub unsafe extern "C" fn shutdown(_: *mut c_void) {}
+}
+
 /// Now as RFC 3339 text (the bookkeeping columns' format).
 pub(crate) fn now_text() -> String {
     chrono::Utc::now().to_rfc3339_opts(chrono::SecondsFormat::Millis, true)
@@ -71,6 +139,7 @@ pub(crate) fn now_text() -> String {
 impl Catalogue {
     /// Opens (creating if missing) and migrates the catalogue at `path`.
     pub async fn open(path: &Path) -> Result<Catalogue, CatalogueError> {
+        configure_sqlite();
         let path = path.to_path_buf();
         check_sqlite_header(&path)?;
         check_is_our_catalogue(&path)?;

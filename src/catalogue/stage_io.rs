@@ -21,7 +21,7 @@ use std::time::Duration;
 use rusqlite::types::ToSqlOutput;
 use rusqlite::{Connection, OpenFlags, TransactionBehavior, params};
 
-use super::{Catalogue, CatalogueError, now_text};
+use super::{Catalogue, now_text};
 use crate::frame::{Frame, FrameKind};
 use crate::stage::{FrameOutcome, StageTable, Value};
 use crate::timescale::UtcNanos;
@@ -120,58 +120,24 @@ pub struct StageIoError {
 }
 
 impl Catalogue {
-    /// How many frames are pending for the selection.
-    pub async fn count_pending(&self, selection: &Selection) -> Result<u64, CatalogueError> {
-        // Frames past the horizon cannot be excluded, so they are counted without the joins.
-        let sql = format!(
-            "WITH h (horizon) AS ({horizon})
-             SELECT (SELECT count(*) {full} AND f.frame_id <= (SELECT horizon FROM h))
-                  + (SELECT count(*) {lean} AND f.frame_id > (SELECT horizon FROM h))",
-            horizon = selection.horizon_sql(),
-            full = selection.sql_from_where(false),
-            lean = selection.lean_from_where(false),
-        );
-        let count: i64 = sqlx::query_scalar(sqlx::AssertSqlSafe(sql))
-            .bind(selection.config_id)
-            .bind(selection.stage)
-            .bind(i64::from(selection.max_attempts))
-            .bind(selection.retry_failed)
-            .fetch_one(self.pool())
-            .await
-            .map_err(|e| self.sql_error(e))?;
-        Ok(count as u64)
-    }
-
     /// Opens the claim and write connections for one stage run.
     pub fn stage_io(&self, selection: Selection) -> Result<StageIo, StageIoError> {
         let path = self.path().to_path_buf();
-        let open = || open_connection(&path).map_err(|source| StageIoError { path: path.clone(), source });
-        // Every writer commit empties the reader's page cache (SQLite resets it when the WAL
-        // changed), so the claim query re-reads its pages once per batch; mapped, pages of the
-        // main file cost no copy.
-        let open_reader = || {
-            let connection = open()?;
-            connection
-                .pragma_update(None, "mmap_size", 1_i64 << 34)
-                .map_err(|source| StageIoError { path: path.clone(), source })?;
-            Ok(connection)
+        let open = || -> rusqlite::Result<_> {
+            let reader = open_connection(&path)?;
+            let writer = open_connection(&path)?;
+            // See `deleted_frames` for why the writer does not enforce foreign keys itself.
+            writer.pragma_update(None, "foreign_keys", "OFF")?;
+            // The claimer checkpoints instead (see `StageIoInner::pending_batch`): the
+            // writer is the one thread that every frame waits for.
+            writer.pragma_update(None, "wal_autocheckpoint", 0)?;
+            let writer_data_version: i64 = writer.query_row("PRAGMA data_version", [], |row| row.get(0))?;
+            let horizon: i64 =
+                reader.query_row(&selection.horizon_sql().replace("?2", "?1"), [selection.stage], |row| row.get(0))?;
+            Ok((reader, writer, writer_data_version, horizon))
         };
-        // See `deleted_frames` for why the writer does not enforce foreign keys itself.
-        let open_writer = || {
-            let connection = open()?;
-            connection
-                .pragma_update(None, "foreign_keys", "OFF")
-                .map_err(|source| StageIoError { path: path.clone(), source })?;
-            Ok(connection)
-        };
-        let writer = open_writer()?;
-        let writer_data_version = writer
-            .query_row("PRAGMA data_version", [], |row| row.get(0))
-            .map_err(|source| StageIoError { path: path.clone(), source })?;
-        let reader = open_reader()?;
-        let horizon = reader
-            .query_row(&selection.horizon_sql().replace("?2", "?1"), [selection.stage], |row| row.get(0))
-            .map_err(|source| StageIoError { path: path.clone(), source })?;
+        let (reader, writer, writer_data_version, horizon) =
+            open().map_err(|source| StageIoError { path: path.clone(), source })?;
         Ok(StageIo {
             inner: Arc::new(StageIoInner {
                 claim_sql: claim_sql(&selection, false),
@@ -290,6 +256,49 @@ impl StageIo {
         result.unwrap_or_else(|e| std::panic::resume_unwind(e.into_panic()))
     }
 
+    /// See [`Selection::horizon_sql`].
+    pub fn horizon(&self) -> i64 {
+        self.inner.horizon
+    }
+
+    /// Pending frames up to the horizon, counted now, before the run writes anything.
+    pub async fn count_pending_to_horizon(&self) -> Result<u64, StageIoError> {
+        let inner = Arc::clone(&self.inner);
+        let sql = format!("SELECT count(*) {} AND f.frame_id <= ?5", inner.selection.sql_from_where(false));
+        self.count(sql).await
+    }
+
+    /// Pending frames past the horizon: every applicable frame there, which the run's own
+    /// writes cannot change, so this count may overlap the work (it is a scan of `frames`).
+    pub async fn count_pending_past_horizon(&self) -> Result<u64, StageIoError> {
+        let sql = format!("SELECT count(*) {} AND f.frame_id > ?5", self.inner.selection.lean_from_where(false));
+        self.count(sql).await
+    }
+
+    /// Runs a count on a connection of its own, so that claims do not wait for it.
+    async fn count(&self, sql: String) -> Result<u64, StageIoError> {
+        let inner = Arc::clone(&self.inner);
+        let result = tokio::task::spawn_blocking(move || {
+            let selection = &inner.selection;
+            let count = |connection: Connection| -> rusqlite::Result<i64> {
+                connection.query_row(
+                    &sql,
+                    params![
+                        selection.config_id,
+                        selection.stage,
+                        selection.max_attempts,
+                        selection.retry_failed,
+                        inner.horizon,
+                    ],
+                    |row| row.get(0),
+                )
+            };
+            open_connection(&inner.path).and_then(count).map(|n| n as u64).map_err(|e| inner.error(e))
+        })
+        .await;
+        result.unwrap_or_else(|e| std::panic::resume_unwind(e.into_panic()))
+    }
+
     /// Writes one batch of outcomes in one transaction: result rows upserted, failure rows
     /// upserted (attempts counted per configuration), the run's counts advanced.
     /// `clear_failures`: some frames of the batch had failure rows (deleted on success).
@@ -313,6 +322,9 @@ impl StageIoInner {
     fn pending_batch(&self, after: i64, limit: usize) -> Result<Vec<ClaimedFrame>, StageIoError> {
         let connection = self.reader.lock().expect("not poisoned");
         let claimed = self.claim(&connection, after, limit).map_err(|e| self.error(e))?;
+        // Copies what the writer committed since the last claim from the WAL into the
+        // database, off the writer's thread; passive, so it never waits for the writer.
+        connection.query_row("PRAGMA wal_checkpoint(PASSIVE)", [], |_| Ok(())).map_err(|e| self.error(e))?;
         Ok(claimed)
     }
 
@@ -622,10 +634,11 @@ mod tests {
         drop(io);
 
         let expected: Vec<i64> = std::iter::once(8).chain(41..=100).collect();
-        let selection = selection(config_id);
-        assert_eq!(catalogue.count_pending(&selection).await.unwrap(), expected.len() as u64);
-        let io = catalogue.stage_io(selection).unwrap();
-        assert_eq!(io.inner.horizon, 60);
+        let io = catalogue.stage_io(selection(config_id)).unwrap();
+        assert_eq!(io.horizon(), 60);
+        // 8 and 41..=60 up to the horizon; 61..=100 past it.
+        assert_eq!(io.count_pending_to_horizon().await.unwrap(), 21);
+        assert_eq!(io.count_pending_past_horizon().await.unwrap(), 40);
         // Batches that straddle the horizon and batches wholly past it.
         for limit in [1, 7, 1000] {
             assert_eq!(claim_all(&io, limit).await, expected, "batches of {limit}");

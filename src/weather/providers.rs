@@ -75,6 +75,28 @@ fn files(path: &Path, extension: &str) -> Result<Vec<PathBuf>, String> {
     Ok(found)
 }
 
+/// `parse` over `files` on every core (a city's cache is thousands of small JSON files, read
+/// before the first frame), results in the order of `files`; the first error wins.
+fn parse_files_in_parallel<T: Send>(
+    files: &[PathBuf],
+    parse: impl Fn(&Path) -> Result<T, String> + Sync,
+) -> Result<Vec<T>, String> {
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(files.len().max(1));
+    let chunk = files.len().div_ceil(threads).max(1);
+    std::thread::scope(|scope| {
+        let parse = &parse;
+        let workers: Vec<_> = files
+            .chunks(chunk)
+            .map(|chunk| scope.spawn(move || chunk.iter().map(|file| parse(file)).collect::<Result<Vec<T>, String>>()))
+            .collect();
+        let mut parsed = Vec::with_capacity(files.len());
+        for worker in workers {
+            parsed.extend(worker.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic))?);
+        }
+        Ok(parsed)
+    })
+}
+
 /// One place's hourly series.
 struct Place {
     lat: f64,
@@ -105,13 +127,10 @@ impl DarkSkyCache {
         let responses: Vec<DarkSkyResponse> = if path.is_file() && path.extension().is_some_and(|e| e == "zip") {
             darksky::read_zip(path).map_err(|e| e.to_string())?
         } else {
-            files(path, ".json")?
-                .iter()
-                .map(|file| {
-                    let text = std::fs::read_to_string(file).map_err(|e| format!("{}: {e}", file.display()))?;
-                    darksky::parse(&text, &file.display().to_string()).map_err(|e| e.to_string())
-                })
-                .collect::<Result<_, _>>()?
+            parse_files_in_parallel(&files(path, ".json")?, |file| {
+                let text = std::fs::read_to_string(file).map_err(|e| format!("{}: {e}", file.display()))?;
+                darksky::parse(&text, &file.display().to_string()).map_err(|e| e.to_string())
+            })?
         };
         if responses.is_empty() {
             return Err(format!("{}: no Dark Sky responses (.json) found", path.display()));
