@@ -25,13 +25,13 @@ def main():
     parser.add_argument("--frames", type=int, default=1_000_000)
     parser.add_argument("--out", default=os.path.join(HERE, "out"))
     parser.add_argument("--drivemeta", default=os.path.join(ROOT, "target", "release", "drivemeta"))
+    parser.add_argument("--rounds", type=int, default=3, help="runs on fresh copies; the median is reported")
     args = parser.parse_args()
     source = os.path.join(args.out, f"catalogue-{args.frames}.sqlite")
     if not os.path.exists(source):
         sys.exit(f"{source} missing: run bench/foundation.py --frames {args.frames} first")
     catalogue = os.path.join(args.out, f"weather-{args.frames}.sqlite")
-    shutil.copy(source, catalogue)
-    db = sqlite3.connect(catalogue)
+    db = sqlite3.connect(source)
     days = [row[0] for row in db.execute("SELECT DISTINCT time_ns / 86400000000000 FROM frames")]
     db.close()
     cache = os.path.join(args.out, "darksky-city")
@@ -49,12 +49,22 @@ def main():
     with open(config, "w") as f:
         f.write(f'[weather]\nproviders = ["darksky"]\ndarksky = {{ path = "{cache}", max_distance_km = 10 }}\n')
     base = [args.drivemeta, "--catalogue", catalogue, "--progress", "none", "--quiet"]
-    wall, rss = measured(base + ["run", "--stages", "weather", "--config", config])
+    rounds = []
+    for _ in range(args.rounds):
+        for suffix in ("", "-wal", "-shm"):
+            if os.path.exists(catalogue + suffix):
+                os.remove(catalogue + suffix)
+        shutil.copy(source, catalogue)
+        os.sync()  # the copy's write-back would otherwise overlap the run
+        rounds.append(measured(base + ["run", "--stages", "weather", "--config", config]))
+    rounds.sort()
+    wall, rss = rounds[len(rounds) // 2]
+    print("rounds (wall s): " + ", ".join(f"{w:.2f}" for w, _ in rounds))
     files = len(os.listdir(cache))
     report = "\n".join([
         "| step | frames | wall | frames/s | peak RSS | source |",
         "|---|---:|---:|---:|---:|---|",
-        f"| run --stages weather (Dark Sky cache, UV computed) | {args.frames:,} | {wall:.2f} s | {args.frames / wall:,.0f} | {rss:.0f} MiB | {files} responses |",
+        f"| run --stages weather (Dark Sky cache, UV computed), median of {args.rounds} | {args.frames:,} | {wall:.2f} s | {args.frames / wall:,.0f} | {rss:.0f} MiB | {files} responses |",
     ])
     print(report)
     with open(os.path.join(args.out, "weather.md"), "w") as f:

@@ -15,6 +15,7 @@
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -150,6 +151,8 @@ impl Catalogue {
                 writer: Mutex::new(writer),
                 writer_data_version,
                 others_wrote: Mutex::new(false),
+                committed_rows: AtomicU64::new(0),
+                checkpointed_rows: AtomicU64::new(0),
                 names: Mutex::default(),
                 path: path.clone(),
             }),
@@ -186,6 +189,10 @@ struct StageIoInner {
     /// `PRAGMA data_version` of the writer when the stage began; see [`deleted_frames`].
     writer_data_version: i64,
     others_wrote: Mutex<bool>,
+    /// Rows the writer has committed, and how many of them the claimer had when it last
+    /// checkpointed the WAL.
+    committed_rows: AtomicU64,
+    checkpointed_rows: AtomicU64,
     /// Trip and sensor names by key (they never change once a key exists).
     names: Mutex<Names>,
     path: PathBuf,
@@ -322,9 +329,14 @@ impl StageIoInner {
     fn pending_batch(&self, after: i64, limit: usize) -> Result<Vec<ClaimedFrame>, StageIoError> {
         let connection = self.reader.lock().expect("not poisoned");
         let claimed = self.claim(&connection, after, limit).map_err(|e| self.error(e))?;
-        // Copies what the writer committed since the last claim from the WAL into the
-        // database, off the writer's thread; passive, so it never waits for the writer.
-        connection.query_row("PRAGMA wal_checkpoint(PASSIVE)", [], |_| Ok(())).map_err(|e| self.error(e))?;
+        // Copies what the writer committed from the WAL into the database, off the writer's
+        // thread; passive, so it never waits for the writer. About as often as SQLite's own
+        // automatic checkpoint (every 1,000 pages): each one syncs the file.
+        let committed = self.committed_rows.load(Ordering::Relaxed);
+        if committed - self.checkpointed_rows.load(Ordering::Relaxed) >= ROWS_PER_CHECKPOINT {
+            connection.query_row("PRAGMA wal_checkpoint(PASSIVE)", [], |_| Ok(())).map_err(|e| self.error(e))?;
+            self.checkpointed_rows.store(committed, Ordering::Relaxed);
+        }
         Ok(claimed)
     }
 
@@ -379,6 +391,7 @@ impl StageIoInner {
             connection.transaction_with_behavior(TransactionBehavior::Immediate).map_err(|e| self.error(e))?;
         let counts = self.write_in(&transaction, run_id, outcomes, clear_failures).map_err(|e| self.error(e))?;
         transaction.commit().map_err(|e| self.error(e))?;
+        self.committed_rows.fetch_add(outcomes.len() as u64, Ordering::Relaxed);
         Ok(counts)
     }
 
@@ -494,6 +507,10 @@ impl StageIoInner {
         Ok(())
     }
 }
+
+/// Committed rows between WAL checkpoints: stage rows are about 100 bytes, so this is roughly
+/// SQLite's default of 1,000 pages.
+const ROWS_PER_CHECKPOINT: u64 = 32_768;
 
 /// Rows per multi-row upsert. SQLite's per-statement work (step, reset, halt) is paid once
 /// per this many rows instead of once per row; 32 rows of the widest table stay far below
