@@ -4,7 +4,9 @@
 //! the same SQLite library as sqlx, each on its own connection in a blocking thread: sqlx's
 //! SQLite driver copies every value and hands each row across threads, which cost 5 µs per
 //! claimed frame (more than computing the sun's position); rusqlite reads and writes a
-//! frame in under 1 µs. Both connections use the catalogue's pragmas.
+//! frame in under 1 µs. Both connections use the catalogue's pragmas; the writer's differ
+//! where it leaves work to others (foreign keys: [`deleted_frames`]; WAL checkpoints: the
+//! claimer).
 //!
 //! Pending for a stage = applicable frames without a row of the current configuration in the
 //! stage's table, minus frames whose failure under the current configuration is permanent or
@@ -12,6 +14,10 @@
 //! order with a cursor, so one run never hands out a frame twice. Every batch of results is
 //! one transaction that keeps this invariant: a frame has a result row or a failure row for a
 //! stage, never both.
+//!
+//! Past the stage's horizon (the highest frame id with a row or a failure of the stage when
+//! the stage starts) every applicable frame is pending, so claims and counts there read
+//! `frames` alone ([`Selection::horizon_sql`]).
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
