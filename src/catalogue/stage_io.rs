@@ -186,7 +186,7 @@ struct StageIoInner {
     selection: Selection,
     claim_sql: String,
     lean_claim_sql: String,
-    /// See [`Selection::horizon_sql`]; taken when the run's claiming starts.
+    /// The highest frame id with a row or a failure of the stage when it started (0: none). taken when the run's claiming starts.
     horizon: i64,
     upsert_one_sql: String,
     upsert_many_sql: String,
@@ -269,7 +269,7 @@ impl StageIo {
         result.unwrap_or_else(|e| std::panic::resume_unwind(e.into_panic()))
     }
 
-    /// See [`Selection::horizon_sql`].
+    /// The highest frame id with a row or a failure of the stage when it started (0: none).
     pub fn horizon(&self) -> i64 {
         self.inner.horizon
     }
