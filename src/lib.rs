@@ -20,6 +20,7 @@
 //! | [`weather`] | weather parsers (Open-Meteo, ISD, Dark Sky), UV estimate, hourly attachment |
 //! | [`model`] | model cards, the ONNX Runtime, checked models with session pools |
 //! | [`vision`] | pure image work: decoding, model inputs, per-class pixel shares |
+//! | [`lidar`] | LiDAR sweeps: readers, range images, calibration and 3D boxes |
 //! | [`frame`] | what a frame is |
 //! | [`export`] | labels to Parquet / CSV, streamed and atomic |
 //! | [`report`] | the HTML report of SVG pictures |
@@ -33,6 +34,7 @@ pub mod config;
 pub mod export;
 pub mod frame;
 pub mod ingest;
+pub mod lidar;
 pub mod manifest;
 pub mod model;
 pub mod npz;

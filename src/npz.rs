@@ -271,6 +271,18 @@ impl NpyArray {
             .collect())
     }
 
+    /// A plain numeric array (1-D or 2-D) as one flat `f32` vector and its column count.
+    pub fn flat_f32(&self) -> Result<(Vec<f32>, usize), String> {
+        let scalar = self.scalar.filter(|s| s.is_numeric()).ok_or("expected a plain numeric array")?;
+        let columns = match self.shape.as_slice() {
+            [_, columns] => *columns,
+            [_] => 1,
+            shape => return Err(format!("expected a 1-D or 2-D array, shape is {shape:?}")),
+        };
+        let size = scalar.size();
+        Ok((self.data.chunks_exact(size).map(|v| scalar.read_f64(v) as f32).collect(), columns))
+    }
+
     fn records(&self) -> impl Iterator<Item = &[u8]> {
         self.data.chunks_exact(self.record_size.max(1))
     }
@@ -279,10 +291,21 @@ impl NpyArray {
 /// Reads one array (`key`, without `.npy`) from an `.npz` archive.
 pub fn read_npz_array(path: &Path, key: &str) -> Result<NpyArray, NpzError> {
     let name = path.display().to_string();
-    let invalid = |message: String| NpzError::Invalid { path: name.clone(), message };
     let file = std::fs::File::open(path).map_err(|source| NpzError::Io { path: name.clone(), source })?;
+    read_npz_array_from(file, &name, key)
+}
+
+/// Reads one array from an `.npz` archive held by `reader` (a file, or bytes in memory);
+/// `name` is used in messages.
+pub fn read_npz_array_from(
+    reader: impl std::io::Read + std::io::Seek,
+    name: &str,
+    key: &str,
+) -> Result<NpyArray, NpzError> {
+    let name = name.to_string();
+    let invalid = |message: String| NpzError::Invalid { path: name.clone(), message };
     let mut archive =
-        zip::ZipArchive::new(file).map_err(|e| invalid(format!("not a readable .npz (zip) archive: {e}")))?;
+        zip::ZipArchive::new(reader).map_err(|e| invalid(format!("not a readable .npz (zip) archive: {e}")))?;
     let entry_name = format!("{key}.npy");
     let keys: Vec<String> =
         archive.file_names().filter_map(Result::ok).map(|n| n.trim_end_matches(".npy").to_string()).collect();

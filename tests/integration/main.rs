@@ -6,6 +6,7 @@ mod cli;
 mod crash;
 mod export;
 mod image;
+mod lidar;
 mod open_meteo;
 mod queries;
 mod report;

@@ -1,0 +1,205 @@
+//! LiDAR-to-camera geometry: KITTI calibration files, projecting points into an image, and
+//! KITTI `label_2` 3D boxes (to count the points inside them).
+//!
+//! Conventions are KITTI's: the velodyne frame (x forward, y left, z up) goes to the
+//! reference camera by `Tr_velo_to_cam`, is rectified by `R0_rect`, and projected by the
+//! camera's `P` matrix (3 x 4, pixels). Boxes are in rectified camera coordinates: location
+//! is the bottom centre, `rotation_y` turns about the camera's y axis (down).
+
+/// A 3 x 4 matrix, rows first.
+pub type Matrix34 = [[f64; 4]; 3];
+
+/// The calibration that takes velodyne points into one camera's image.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct KittiCalibration {
+    /// The camera's projection (rectified camera to pixels).
+    pub p: Matrix34,
+    /// Rectifying rotation of the reference camera.
+    pub r0_rect: [[f64; 3]; 3],
+    /// Velodyne to reference camera.
+    pub tr_velo_to_cam: Matrix34,
+}
+
+/// Where a point falls in an image.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ImagePoint {
+    pub u: f64,
+    pub v: f64,
+    /// Distance along the optical axis (metres, > 0: in front of the camera).
+    pub depth: f64,
+}
+
+impl KittiCalibration {
+    /// Parses a KITTI object calibration file (`P0:`..`P3:`, `R0_rect:`, `Tr_velo_to_cam:`)
+    /// for camera `camera` (2 = left colour).
+    pub fn parse_object(text: &str, camera: usize) -> Result<KittiCalibration, String> {
+        let entry = |key: &str, n: usize| -> Result<Vec<f64>, String> {
+            let line = text
+                .lines()
+                .find_map(|l| l.trim().strip_prefix(key).and_then(|rest| rest.strip_prefix(':')))
+                .ok_or_else(|| format!("no '{key}:' line"))?;
+            let values: Vec<f64> = line
+                .split_whitespace()
+                .map(|v| v.parse::<f64>().map_err(|_| format!("'{key}': '{v}' is not a number")))
+                .collect::<Result<_, _>>()?;
+            if values.len() != n {
+                return Err(format!("'{key}' has {} values, expected {n}", values.len()));
+            }
+            if values.iter().any(|v| !v.is_finite()) {
+                return Err(format!("'{key}' has a value that is not finite"));
+            }
+            Ok(values)
+        };
+        let p = matrix34(&entry(&format!("P{camera}"), 12)?);
+        let r = entry("R0_rect", 9)?;
+        let r0_rect = [[r[0], r[1], r[2]], [r[3], r[4], r[5]], [r[6], r[7], r[8]]];
+        let tr_velo_to_cam = matrix34(&entry("Tr_velo_to_cam", 12)?);
+        Ok(KittiCalibration { p, r0_rect, tr_velo_to_cam })
+    }
+
+    /// A velodyne point in rectified camera coordinates.
+    pub fn velo_to_rect(&self, point: [f64; 3]) -> [f64; 3] {
+        let reference = apply34(&self.tr_velo_to_cam, point);
+        let r = &self.r0_rect;
+        std::array::from_fn(|i| r[i][0] * reference[0] + r[i][1] * reference[1] + r[i][2] * reference[2])
+    }
+
+    /// Where a velodyne point falls in the image; `None` behind the camera or outside a
+    /// `width` x `height` image.
+    pub fn project(&self, point: [f64; 3], width: u32, height: u32) -> Option<ImagePoint> {
+        let rect = self.velo_to_rect(point);
+        let [u, v, w] = apply34(&self.p, rect);
+        if rect[2] <= 0.0 || w <= 0.0 {
+            return None;
+        }
+        let (u, v) = (u / w, v / w);
+        (u >= 0.0 && v >= 0.0 && u < f64::from(width) && v < f64::from(height)).then_some(ImagePoint {
+            u,
+            v,
+            depth: rect[2],
+        })
+    }
+}
+
+fn matrix34(v: &[f64]) -> Matrix34 {
+    [[v[0], v[1], v[2], v[3]], [v[4], v[5], v[6], v[7]], [v[8], v[9], v[10], v[11]]]
+}
+
+fn apply34(m: &Matrix34, p: [f64; 3]) -> [f64; 3] {
+    std::array::from_fn(|i| m[i][0] * p[0] + m[i][1] * p[1] + m[i][2] * p[2] + m[i][3])
+}
+
+/// One KITTI `label_2` object with a 3D box.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Box3d {
+    pub kind: String,
+    /// Height, width, length (metres).
+    pub dimensions: [f64; 3],
+    /// Bottom centre in rectified camera coordinates.
+    pub location: [f64; 3],
+    pub rotation_y: f64,
+}
+
+/// The `label_2` types whose points are dynamic objects (vehicles, people, riders).
+pub const DYNAMIC_KITTI_TYPES: &[&str] = &["Car", "Van", "Truck", "Pedestrian", "Person_sitting", "Cyclist", "Tram"];
+
+impl Box3d {
+    /// Parses a `label_2` file: one object per line (DontCare and Misc included).
+    pub fn parse_labels(text: &str) -> Result<Vec<Box3d>, String> {
+        text.lines()
+            .enumerate()
+            .filter(|(_, l)| !l.trim().is_empty())
+            .map(|(i, line)| {
+                let fields: Vec<&str> = line.split_whitespace().collect();
+                if fields.len() < 15 {
+                    return Err(format!("label line {}: {} fields, expected 15", i + 1, fields.len()));
+                }
+                let number = |k: usize| {
+                    fields[k]
+                        .parse::<f64>()
+                        .map_err(|_| format!("label line {}: '{}' is not a number", i + 1, fields[k]))
+                };
+                Ok(Box3d {
+                    kind: fields[0].to_string(),
+                    dimensions: [number(8)?, number(9)?, number(10)?],
+                    location: [number(11)?, number(12)?, number(13)?],
+                    rotation_y: number(14)?,
+                })
+            })
+            .collect()
+    }
+
+    /// Whether a point in rectified camera coordinates is inside the box (faces included).
+    pub fn contains_rect(&self, point: [f64; 3]) -> bool {
+        let [h, w, l] = self.dimensions;
+        let (dx, dy, dz) = (point[0] - self.location[0], point[1] - self.location[1], point[2] - self.location[2]);
+        let (sin, cos) = self.rotation_y.sin_cos();
+        // Into the box's frame: undo the rotation about y (x' = cos dx - sin dz, z' = sin dx + cos dz).
+        let (x, z) = (cos * dx - sin * dz, sin * dx + cos * dz);
+        x.abs() <= l / 2.0 && z.abs() <= w / 2.0 && dy <= 0.0 && dy >= -h
+    }
+}
+
+/// The share of points (percent) inside the dynamic objects' boxes, and how many are inside:
+/// the ground truth of a sweep's LiDAR occlusion.
+pub fn dynamic_share(points: &[[f32; 3]], boxes: &[Box3d], calibration: &KittiCalibration) -> (f64, usize) {
+    let dynamic: Vec<&Box3d> = boxes.iter().filter(|b| DYNAMIC_KITTI_TYPES.contains(&b.kind.as_str())).collect();
+    let inside = points
+        .iter()
+        .filter(|p| {
+            let rect = calibration.velo_to_rect(p.map(f64::from));
+            dynamic.iter().any(|b| b.contains_rect(rect))
+        })
+        .count();
+    (100.0 * inside as f64 / points.len().max(1) as f64, inside)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_box_contains_its_centre_and_not_past_its_faces() {
+        // A car 4 m long along the camera's x after a quarter turn: its length lies along z.
+        let car = Box3d {
+            kind: "Car".into(),
+            dimensions: [1.5, 2.0, 4.0],
+            location: [1.0, 1.6, 20.0],
+            rotation_y: std::f64::consts::FRAC_PI_2,
+        };
+        assert!(car.contains_rect([1.0, 1.0, 20.0]), "middle, 0.6 m above the bottom");
+        assert!(car.contains_rect([1.0, 1.0, 21.9]), "1.9 m along its length");
+        assert!(!car.contains_rect([1.0, 1.0, 22.1]));
+        assert!(car.contains_rect([1.9, 1.0, 20.0]), "0.9 m across its width");
+        assert!(!car.contains_rect([2.1, 1.0, 20.0]));
+        assert!(!car.contains_rect([1.0, 1.7, 20.0]), "below the bottom (y points down)");
+        assert!(!car.contains_rect([1.0, 0.0, 20.0]), "above the roof");
+    }
+
+    #[test]
+    fn identity_calibration_projects_through_the_pinhole() {
+        // Velodyne x forward, y left, z up -> camera x right, y down, z forward.
+        let calibration = KittiCalibration {
+            p: [[100.0, 0.0, 50.0, 0.0], [0.0, 100.0, 40.0, 0.0], [0.0, 0.0, 1.0, 0.0]],
+            r0_rect: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+            tr_velo_to_cam: [[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0]],
+        };
+        let ahead = calibration.project([10.0, 0.0, 0.0], 100, 80).unwrap();
+        assert_eq!((ahead.u, ahead.v, ahead.depth), (50.0, 40.0, 10.0));
+        // 1 m to the left at 10 m: 10 pixels left of centre; 1 m up: 10 pixels up.
+        let left_up = calibration.project([10.0, 1.0, 1.0], 100, 80).unwrap();
+        assert_eq!((left_up.u, left_up.v), (40.0, 30.0));
+        assert_eq!(calibration.project([-10.0, 0.0, 0.0], 100, 80), None, "behind");
+        assert_eq!(calibration.project([10.0, 6.0, 0.0], 100, 80), None, "outside the image");
+    }
+
+    #[test]
+    fn object_calibration_files_parse() {
+        let text = "P0: 1 0 0 0 0 1 0 0 0 0 1 0\nP2: 700 0 600 45 0 700 170 0.2 0 0 1 0.003\nR0_rect: 1 0 0 0 1 0 0 0 1\nTr_velo_to_cam: 0 -1 0 0 0 0 -1 -0.08 1 0 0 -0.27\n\n";
+        let calibration = KittiCalibration::parse_object(text, 2).unwrap();
+        assert_eq!(calibration.p[0], [700.0, 0.0, 600.0, 45.0]);
+        assert_eq!(calibration.tr_velo_to_cam[2], [1.0, 0.0, 0.0, -0.27]);
+        assert!(KittiCalibration::parse_object(text, 3).unwrap_err().contains("no 'P3:' line"));
+        assert!(KittiCalibration::parse_object("P2: 1 2\n", 2).unwrap_err().contains("12"));
+    }
+}

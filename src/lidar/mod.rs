@@ -1,0 +1,12 @@
+//! LiDAR sweeps: reading them ([`sweep`]), the range image a segmentation model sees
+//! ([`range_image`]), and the geometry that ties a sweep to cameras and labelled boxes
+//! ([`calibration`]). Pure computation and file parsing; the stage that runs them lives in
+//! `stage::lidar`.
+
+pub mod calibration;
+pub mod range_image;
+pub mod sweep;
+
+pub use calibration::{Box3d, KittiCalibration};
+pub use range_image::{RangeImage, RangeImageSpec};
+pub use sweep::{Sweep, SweepError, read_sweep};

@@ -1,0 +1,141 @@
+//! LiDAR: readers on real sweeps and on damaged copies, and the KITTI ground truth (points
+//! inside dynamic objects' 3D boxes) against the numpy oracle in tests/data/oracle.
+
+use std::path::Path;
+
+use drivemeta::lidar::calibration::{Box3d, KittiCalibration, dynamic_share};
+use drivemeta::lidar::{SweepError, read_sweep};
+
+use crate::util::{fixture, shared};
+
+const KITTI: &str = "datasets/kitti/object/training";
+
+#[test]
+fn real_pit30m_and_kitti_sweeps_read_whole() {
+    let Some(pit30m) = shared("datasets/pit30m") else { return };
+    for (file, points) in [("00.pcd", 53_353), ("04.pcd", 79_661), ("09.pcd", 79_165)] {
+        let sweep = read_sweep(&pit30m.join(file)).unwrap();
+        assert_eq!(sweep.points.len(), points, "{file}");
+        assert_eq!(sweep.intensity, None, "{file}: x y z only");
+    }
+    let far = read_sweep(&pit30m.join("04.pcd"))
+        .unwrap()
+        .points
+        .iter()
+        .map(|p| (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt())
+        .fold(0.0, f32::max);
+    assert!(far > 100.0 && far <= 109.6, "04.pcd range ≤ 109.5 m: {far}");
+    let Some(kitti) = shared(KITTI) else { return };
+    for (frame, points) in [("000000", 115_384), ("000001", 120_268), ("000002", 126_891)] {
+        let sweep = read_sweep(&kitti.join(format!("velodyne/{frame}.bin"))).unwrap();
+        assert_eq!(sweep.points.len(), points);
+        let reflectance = sweep.intensity.unwrap();
+        assert!(reflectance.iter().all(|r| (0.0..=1.0).contains(r)));
+    }
+}
+
+#[test]
+fn pit30m_npz_lz4_and_pcd_fixtures_hold_the_same_points() {
+    let lz4 = read_sweep(&fixture("lidar/pit30m_04_every20.npz.lz4")).unwrap();
+    let ascii = read_sweep(&fixture("lidar/pit30m_04_every20.pcd")).unwrap();
+    assert_eq!(lz4.points.len(), 3_984);
+    assert_eq!(lz4.points, ascii.points, "%.9g keeps float32 exactly");
+    assert_eq!(lz4.points[0], [-1.199_024, 13.744_985, -0.363_447_82]);
+    let Some(pit30m) = shared("datasets/pit30m/04.pcd") else { return };
+    let original = read_sweep(&pit30m).unwrap();
+    let every20: Vec<[f32; 3]> = original.points.iter().step_by(20).copied().collect();
+    assert_eq!(lz4.points, every20);
+}
+
+fn damaged(dir: &Path, name: &str, bytes: &[u8]) -> SweepError {
+    let path = dir.join(name);
+    std::fs::write(&path, bytes).unwrap();
+    let error = read_sweep(&path).unwrap_err();
+    assert!(!error.retryable(), "{error}");
+    error
+}
+
+#[test]
+fn damaged_sweeps_are_clear_permanent_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let lz4 = std::fs::read(fixture("lidar/pit30m_04_every20.npz.lz4")).unwrap();
+    let pcd = std::fs::read(fixture("lidar/pit30m_04_every20.pcd")).unwrap();
+    let bin: Vec<u8> = (0..400).flat_map(|i| (i as f32 * 0.25).to_le_bytes()).collect();
+
+    let error = damaged(dir.path(), "cut.npz.lz4", &lz4[..lz4.len() / 2]).to_string();
+    assert!(error.contains("LZ4"), "{error}");
+    let error = damaged(dir.path(), "cut.pcd", &pcd[..pcd.len() - 100]).to_string();
+    assert!(error.contains("cut short"), "{error}");
+    let error = damaged(dir.path(), "cut.bin", &bin[..bin.len() - 6]).to_string();
+    assert!(error.contains("cut short"), "{error}");
+    let mut nan = bin.clone();
+    nan[16 * 7..16 * 7 + 4].copy_from_slice(&f32::NAN.to_le_bytes());
+    let error = damaged(dir.path(), "nan.bin", &nan).to_string();
+    assert!(error.contains("NaN or infinite coordinate (the first is point 7"), "{error}");
+    let error = damaged(dir.path(), "empty.bin", &[]).to_string();
+    assert!(error.contains("no points"), "{error}");
+    let error = damaged(dir.path(), "garbage.pcd", b"hello\n").to_string();
+    assert!(error.contains("unknown PCD header line"), "{error}");
+
+    let missing = read_sweep(&dir.path().join("gone.bin")).unwrap_err();
+    assert!(missing.retryable(), "a missing file may appear: {missing}");
+}
+
+/// The oracle row of a KITTI frame: (points, dynamic points, in-view points, dynamic in view).
+fn oracle(frame: &str) -> (usize, usize, usize, usize) {
+    let text = std::fs::read_to_string(fixture("../tests/data/oracle/kitti_lidar.csv")).unwrap();
+    let line = text.lines().find(|l| l.starts_with(frame)).unwrap();
+    let f: Vec<&str> = line.split(',').collect();
+    (f[1].parse().unwrap(), f[2].parse().unwrap(), f[4].parse().unwrap(), f[5].parse().unwrap())
+}
+
+#[test]
+fn kitti_ground_truth_matches_the_numpy_oracle() {
+    let Some(kitti) = shared(KITTI) else { return };
+    for frame in ["000000", "000001", "000002"] {
+        let sweep = read_sweep(&kitti.join(format!("velodyne/{frame}.bin"))).unwrap();
+        let calibration = KittiCalibration::parse_object(
+            &std::fs::read_to_string(kitti.join(format!("calib/{frame}.txt"))).unwrap(),
+            2,
+        )
+        .unwrap();
+        let boxes =
+            Box3d::parse_labels(&std::fs::read_to_string(kitti.join(format!("label_2/{frame}.txt"))).unwrap()).unwrap();
+        let (share, inside) = dynamic_share(&sweep.points, &boxes, &calibration);
+        let (points, dynamic, in_view, dynamic_in_view) = oracle(frame);
+        assert_eq!((sweep.points.len(), inside), (points, dynamic), "{frame}");
+        assert!((share - 100.0 * dynamic as f64 / points as f64).abs() < 1e-9);
+        let (width, height) = if frame == "000000" { (1224, 370) } else { (1242, 375) };
+        let viewed: Vec<bool> =
+            sweep.points.iter().map(|p| calibration.project(p.map(f64::from), width, height).is_some()).collect();
+        assert_eq!(viewed.iter().filter(|&&v| v).count(), in_view, "{frame}");
+        let dynamic_viewed = sweep
+            .points
+            .iter()
+            .zip(&viewed)
+            .filter(|(p, v)| {
+                **v && boxes.iter().any(|b| {
+                    drivemeta::lidar::calibration::DYNAMIC_KITTI_TYPES.contains(&b.kind.as_str())
+                        && b.contains_rect(calibration.velo_to_rect(p.map(f64::from)))
+                })
+            })
+            .count();
+        assert_eq!(dynamic_viewed, dynamic_in_view, "{frame}");
+    }
+}
+
+#[test]
+fn the_pedestrian_of_kitti_000000_by_hand() {
+    // label_2/000000.txt: Pedestrian h 1.89 w 0.48 l 1.20 at (1.84, 1.47, 8.41), ry 0.01.
+    let pedestrian = &Box3d::parse_labels(
+        "Pedestrian 0.00 0 -0.20 712.40 143.00 810.73 307.92 1.89 0.48 1.20 1.84 1.47 8.41 0.01\n",
+    )
+    .unwrap()[0];
+    // Its centre (half its height above the bottom), and just inside each face.
+    assert!(pedestrian.contains_rect([1.84, 1.47 - 0.945, 8.41]));
+    assert!(pedestrian.contains_rect([1.84 + 0.59, 1.0, 8.41]), "0.59 m along its 1.20 m length");
+    assert!(!pedestrian.contains_rect([1.84 + 0.62, 1.0, 8.41]));
+    assert!(pedestrian.contains_rect([1.84, 1.0, 8.41 + 0.23]), "0.23 m across its 0.48 m width");
+    assert!(!pedestrian.contains_rect([1.84, 1.0, 8.41 + 0.26]));
+    assert!(!pedestrian.contains_rect([1.84, 1.47 - 1.90, 8.41]), "above its head");
+}
