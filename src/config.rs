@@ -33,6 +33,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::solar::{Atmosphere, FieldOfView};
 pub use crate::stage::image::ImageConfig;
+pub use crate::stage::lidar::LidarConfig;
 pub use crate::stage::weather::WeatherConfig;
 
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -42,6 +43,7 @@ pub struct Config {
     pub sun: SunConfig,
     pub weather: WeatherConfig,
     pub image: ImageConfig,
+    pub lidar: LidarConfig,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -111,6 +113,7 @@ impl Config {
             toml::from_str(&text).with_context(|| format!("invalid configuration file {}", path.display()))?;
         config.weather.resolve_paths(path.parent().unwrap_or(Path::new(".")));
         config.image.resolve_paths(path.parent().unwrap_or(Path::new(".")));
+        config.lidar.resolve_paths(path.parent().unwrap_or(Path::new(".")));
         config.validate().with_context(|| format!("invalid configuration file {}", path.display()))?;
         Ok(config)
     }
@@ -135,6 +138,7 @@ impl Config {
         );
         self.weather.validate()?;
         self.image.validate()?;
+        self.lidar.validate()?;
         let sun = &self.sun;
         anyhow::ensure!(
             sun.pressure_hpa.is_finite() && (0.0..5000.0).contains(&sun.pressure_hpa) && sun.pressure_hpa > 0.0,

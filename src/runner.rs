@@ -187,7 +187,13 @@ async fn run_stage(
             tracing::debug!(stage = selection.stage, "writer busy {:.2}s", writing.as_secs_f64());
             let pending = match pending {
                 Some(pending) => pending,
-                None => pending_to_horizon + pending_past_horizon.await.context("counting pending frames")??,
+                None => {
+                    // The work finished before the count did (a small run).
+                    let total =
+                        pending_to_horizon + pending_past_horizon.await.context("counting pending frames")??;
+                    counter.set_total(total);
+                    total
+                }
             };
             Ok((written, failed, counter, pending))
         })

@@ -285,7 +285,7 @@ fn class_id(value: f64) -> Result<u32, String> {
 }
 
 /// The dimensions of an output that must have `rank` dimensions and a batch of one.
-fn batch_of_one(name: &str, shape: &[i64], rank: usize) -> Result<Vec<usize>, String> {
+pub(crate) fn batch_of_one(name: &str, shape: &[i64], rank: usize) -> Result<Vec<usize>, String> {
     if shape.len() != rank || shape.first() != Some(&1) {
         return Err(format!("output '{name}' has shape {shape:?}, expected rank {rank} with a batch of 1"));
     }
@@ -293,7 +293,7 @@ fn batch_of_one(name: &str, shape: &[i64], rank: usize) -> Result<Vec<usize>, St
 }
 
 /// Any integer tensor as i64 values.
-fn integers(value: &DynValue, name: &str) -> Result<(Vec<i64>, Vec<i64>), String> {
+pub(crate) fn integers(value: &DynValue, name: &str) -> Result<(Vec<i64>, Vec<i64>), String> {
     let ty = value.dtype().tensor_type();
     let err = |e: ort::Error| format!("output '{name}': {e}");
     macro_rules! read {
@@ -330,19 +330,19 @@ fn numbers(value: &DynValue, name: &str) -> Result<(Vec<i64>, Vec<f64>), String>
 }
 
 /// Sessions for worker threads, taken one at a time.
-struct SessionPool {
+pub(crate) struct SessionPool {
     state: Mutex<Vec<Session>>,
     freed: Condvar,
 }
 
 /// A session on loan; it goes back to the pool when dropped.
-struct PooledSession<'a> {
+pub(crate) struct PooledSession<'a> {
     pool: &'a SessionPool,
     session: Option<Session>,
 }
 
 impl PooledSession<'_> {
-    fn session(&mut self) -> &mut Session {
+    pub(crate) fn session(&mut self) -> &mut Session {
         self.session.as_mut().expect("present until dropped")
     }
 }
@@ -357,7 +357,11 @@ impl Drop for PooledSession<'_> {
 }
 
 impl SessionPool {
-    fn take(&self) -> PooledSession<'_> {
+    pub(crate) fn new(sessions: Vec<Session>) -> SessionPool {
+        SessionPool { state: Mutex::new(sessions), freed: Condvar::new() }
+    }
+
+    pub(crate) fn take(&self) -> PooledSession<'_> {
         let mut idle = self.state.lock().expect("pool lock");
         loop {
             if let Some(session) = idle.pop() {

@@ -165,14 +165,14 @@ pub fn open_session(path: &Path, options: SessionOptions) -> Result<Session, Mod
 }
 
 /// A tensor's element type and shape (`-1` for dynamic dimensions).
-fn tensor_info(value: &ValueType) -> Option<(TensorElementType, Vec<i64>)> {
+pub(crate) fn tensor_info(value: &ValueType) -> Option<(TensorElementType, Vec<i64>)> {
     match value {
         ValueType::Tensor { ty, shape, .. } => Some((*ty, shape.to_vec())),
         _ => None,
     }
 }
 
-fn shape_text(shape: &[i64]) -> String {
+pub(crate) fn shape_text(shape: &[i64]) -> String {
     let dims: Vec<String> = shape.iter().map(|d| if *d < 0 { "?".to_string() } else { d.to_string() }).collect();
     format!("[{}]", dims.join(", "))
 }

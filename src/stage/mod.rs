@@ -6,6 +6,7 @@
 //! in [`registry`].
 
 pub mod image;
+pub mod lidar;
 pub mod sun;
 pub mod weather;
 
@@ -118,16 +119,17 @@ pub trait Stage: Send + Sync + 'static {
 }
 
 /// The names `--stages` accepts, in the order they run (later stages may read earlier ones).
-pub const STAGE_NAMES: &[&str] = &["sun", "weather", "image"];
+pub const STAGE_NAMES: &[&str] = &["sun", "weather", "image", "lidar"];
 
 /// The stages a plain `run` runs: every stage that needs no configuration, and the others
-/// once configured (weather needs its providers, image a model).
+/// once configured (weather needs its providers, image and LiDAR a model).
 pub fn default_stage_names(config: &Config) -> Vec<String> {
     STAGE_NAMES
         .iter()
         .filter(|name| match **name {
             "weather" => config.weather.is_configured(),
             "image" => config.image.is_configured(),
+            "lidar" => config.lidar.is_configured(),
             _ => true,
         })
         .map(|name| name.to_string())
@@ -148,6 +150,7 @@ pub async fn registry(names: &[String], config: &Config, catalogue: &Catalogue) 
                 "sun" => stages.push(Arc::new(sun::SunStage::new(&config.sun)?)),
                 "weather" => stages.push(Arc::new(weather::WeatherStage::new(&config.weather, catalogue)?)),
                 "image" => stages.push(Arc::new(image::ImageStage::new(&config.image, catalogue).await?)),
+                "lidar" => stages.push(Arc::new(lidar::LidarStage::new(&config.lidar)?)),
                 _ => unreachable!("STAGE_NAMES and registry disagree"),
             }
         }

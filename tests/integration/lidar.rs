@@ -139,3 +139,140 @@ fn the_pedestrian_of_kitti_000000_by_hand() {
     assert!(!pedestrian.contains_rect([1.84, 1.0, 8.41 + 0.26]));
     assert!(!pedestrian.contains_rect([1.84, 1.47 - 1.90, 8.41]), "above its head");
 }
+
+/// A catalogue with one LiDAR frame per file, and a configuration using a tiny range model.
+fn catalogue_with_sweeps(
+    files: &[std::path::PathBuf],
+    model: &str,
+) -> (crate::util::TestCatalogue, std::path::PathBuf) {
+    let catalogue = crate::util::TestCatalogue::new();
+    let mut manifest = String::from("trip_id,sensor,time,lat,lon,path,kind\n");
+    for (i, file) in files.iter().enumerate() {
+        manifest.push_str(&format!("trip,velo,{},40.44,-79.99,{},lidar\n", 1_500_000_000 + i, file.display()));
+    }
+    let manifest = catalogue.write("manifest.csv", &manifest);
+    crate::util::assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap()]), 0);
+    let config = catalogue.write(
+        "drivemeta.toml",
+        &format!(
+            "[lidar]\nfile = \"{}\"\ncard = \"{}\"\n",
+            fixture(&format!("models/{model}.onnx")).display(),
+            fixture(&format!("models/{model}.toml")).display()
+        ),
+    );
+    (catalogue, config)
+}
+
+fn kitti_bin(points: &[[f32; 4]]) -> Vec<u8> {
+    points.iter().flatten().flat_map(|v| v.to_le_bytes()).collect()
+}
+
+/// Eleven points in distinct pixels of the tiny card's 8 x 32 grid but one (20 m straight
+/// ahead, hidden behind the point at 10 m), and one at the origin: 7 ahead (x > 0: cars).
+const HAND_SWEEP: [[f32; 4]; 12] = [
+    [10.0, 0.0, 0.0, 0.3],
+    [20.0, 0.0, 0.0, 0.3],
+    [10.0, 3.0, 0.0, 0.3],
+    [10.0, -3.0, 0.0, 0.3],
+    [0.5, 10.0, 0.0, 0.3],
+    [0.5, -10.0, 0.0, 0.3],
+    [5.0, 5.0, 0.0, 0.3],
+    [-10.0, 0.1, 0.0, 0.3],
+    [-10.0, -0.1, 0.0, 0.3],
+    [-5.0, 5.0, 0.0, 0.3],
+    [-5.0, -5.0, 0.0, 0.3],
+    [0.0, 0.0, 0.0, 0.3],
+];
+
+#[test]
+fn range_model_counts_exactly_and_bad_sweeps_fail_with_reasons() {
+    if !crate::image::runtime_available() {
+        return;
+    }
+    for model in ["tiny_range_logits", "tiny_range_labels"] {
+        let dir = tempfile::tempdir().unwrap();
+        let hand = dir.path().join("hand.bin");
+        std::fs::write(&hand, kitti_bin(&HAND_SWEEP)).unwrap();
+        let cut = dir.path().join("cut.bin");
+        std::fs::write(&cut, &kitti_bin(&HAND_SWEEP)[..100]).unwrap();
+        let mut with_nan = HAND_SWEEP;
+        with_nan[3][1] = f32::NAN;
+        let nan = dir.path().join("nan.bin");
+        std::fs::write(&nan, kitti_bin(&with_nan)).unwrap();
+        let files = [hand, fixture("lidar/pit30m_04_every20.pcd"), cut, nan, dir.path().join("missing.bin")];
+        let (catalogue, config) = catalogue_with_sweeps(&files, model);
+        let output = catalogue.run(&["run", "--stages", "lidar", "--config", config.to_str().unwrap()]);
+        crate::util::assert_exit(&output, 2);
+        assert!(
+            crate::util::stdout(&output).contains("lidar: 2 frames annotated, 3 failed"),
+            "{}",
+            crate::util::stdout(&output)
+        );
+
+        let rows = catalogue.query(
+            "SELECT method, occlusion_pct, points, dynamic_points, sweep_points, class_counts, intensity, model, note
+             FROM lidar ORDER BY frame_id",
+        );
+        use rusqlite::types::Value::{Integer, Null, Real, Text};
+        assert_eq!(rows[0][0], Text("range-model".into()));
+        assert_eq!(rows[0][1], Real(700.0 / 11.0), "{model}");
+        assert_eq!(rows[0][2..5], [Integer(11), Integer(7), Integer(12)]);
+        assert_eq!(rows[0][5], Text(r#"{"car":7,"road":4}"#.into()));
+        assert_eq!(rows[0][6], Text("file".into()));
+        assert_eq!(rows[0][7], Text(model.into()));
+        assert_eq!(rows[0][8], Null);
+        // The PCD has no intensity: filled as the card says, and recorded.
+        assert_eq!(rows[1][6], Text("filled:0.5".into()));
+        assert_eq!(rows[1][4], Integer(3_984));
+        let labels = catalogue.query(
+            "SELECT lidar_occlusion_pct, lidar_points, lidar_model FROM labels WHERE kind = 'lidar' ORDER BY frame_id",
+        );
+        assert_eq!(labels[0], vec![Real(700.0 / 11.0), Integer(11), Text(model.into())]);
+        assert_eq!(labels[2], vec![Null, Null, Null], "a failed sweep has no values");
+
+        let failures =
+            catalogue.query("SELECT retryable, last_error FROM failures WHERE stage = 'lidar' ORDER BY frame_id");
+        let reason = |i: usize| match &failures[i][1] {
+            Text(t) => t.clone(),
+            other => panic!("{other:?}"),
+        };
+        assert!(reason(0).contains("cut short") && failures[0][0] == Integer(0), "{}", reason(0));
+        assert!(reason(1).contains("NaN or infinite coordinate (the first is point 3"), "{}", reason(1));
+        assert!(failures[2][0] == Integer(1), "a missing file is retryable: {}", reason(2));
+    }
+}
+
+#[test]
+fn a_range_model_that_does_not_match_its_card_is_refused_before_any_sweep() {
+    if !crate::image::runtime_available() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let hand = dir.path().join("hand.bin");
+    std::fs::write(&hand, kitti_bin(&HAND_SWEEP)).unwrap();
+    let (catalogue, _) = catalogue_with_sweeps(&[hand], "tiny_range_logits");
+    let card = std::fs::read_to_string(fixture("models/tiny_range_logits.toml")).unwrap();
+    for (edit, expected) in [
+        (card.replace("height = 8", "height = 64"), "the card implies Float32[1, 5, 64, 32]"),
+        (card.replace("name = \"range_image\"", "name = \"input\""), "the card's input 'input' is not an input"),
+        (
+            card.replace("classes = [\"unlabeled\", \"car\", \"road\"]", "classes = [\"unlabeled\", \"car\"]"),
+            "has 3 classes, the card lists 2",
+        ),
+        (card.replace("dynamic = [\"car\"]", "dynamic = [\"truck\"]"), "groups.dynamic names 'truck'"),
+    ] {
+        let card = catalogue.write("card.toml", &edit);
+        let config = catalogue.write(
+            "bad.toml",
+            &format!(
+                "[lidar]\nfile = \"{}\"\ncard = \"{}\"\n",
+                fixture("models/tiny_range_logits.onnx").display(),
+                card.display()
+            ),
+        );
+        let output = catalogue.run(&["run", "--stages", "lidar", "--config", config.to_str().unwrap()]);
+        assert!(!output.status.success());
+        assert!(crate::util::stderr(&output).contains(expected), "{expected}:\n{}", crate::util::stderr(&output));
+        assert_eq!(catalogue.count("SELECT count(*) FROM lidar") + catalogue.count("SELECT count(*) FROM failures"), 0);
+    }
+}
