@@ -185,16 +185,19 @@ pub fn argmax_logits(logits: &[f32], classes: usize, height: usize, width: usize
     }
     let mut best = logits[..plane].to_vec();
     let mut labels = vec![0_u32; plane];
+    // NaN is looked for in the same pass (the logits can be tens of megabytes).
+    let mut nan = best.iter().any(|v| v.is_nan());
     for class in 1..classes {
         let channel = &logits[class * plane..(class + 1) * plane];
         for ((value, best), label) in channel.iter().zip(best.iter_mut()).zip(labels.iter_mut()) {
+            nan |= value.is_nan();
             if *value > *best {
                 *best = *value;
                 *label = class as u32;
             }
         }
     }
-    if best.iter().any(|v| v.is_nan()) || logits.iter().any(|v| v.is_nan()) {
+    if nan {
         return Err("the model produced NaN logits".into());
     }
     Ok(labels)

@@ -417,8 +417,20 @@ fn shipped_cards_parse_with_the_documented_classes() {
         .collect();
     assert!(cards.len() >= 8, "{cards:?}");
     for card in &cards {
-        drivemeta::model::Card::from_file(card).unwrap_or_else(|e| panic!("{e}"));
+        // LiDAR cards describe a range image (the LiDAR stage's own format).
+        if std::fs::read_to_string(card).unwrap().contains("fov_up_deg") {
+            drivemeta::lidar::card::CheckedLidarCard::from_file(card).unwrap_or_else(|e| panic!("{e}"));
+        } else {
+            drivemeta::model::Card::from_file(card).unwrap_or_else(|e| panic!("{e}"));
+        }
     }
+    let kitti =
+        drivemeta::lidar::card::CheckedLidarCard::from_file(&root.join("cards/semantickitti_rangenet.toml")).unwrap();
+    assert_eq!(kitti.card.classes.len(), 20);
+    assert_eq!(
+        kitti.dynamic.iter().enumerate().filter(|(_, d)| **d).map(|(i, _)| i).collect::<Vec<_>>(),
+        (1..=8).collect::<Vec<_>>()
+    );
     let vistas = drivemeta::model::Card::from_file(&root.join("cards/mapillary_vistas_v2.toml")).unwrap();
     assert_eq!(vistas.class_count(), 124);
     let construction: Vec<String> = (0..124).filter(|&i| vistas.construction[i]).map(|i| vistas.class_key(i)).collect();

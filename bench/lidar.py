@@ -1,0 +1,88 @@
+#!/usr/bin/env python3
+"""LiDAR benchmark: reading, projecting and counting 120,000-point sweeps with the model's
+time excluded (target: 100 sweeps/s on 2 cores), then the range-model method's sweeps/s next
+to a bare ONNX Runtime session on the same range images.
+
+The sweeps are the three real KITTI velodyne sweeps of ../shared (115k-127k points each),
+copied to --sweeps files. The model is generated here at the SemanticKITTI card's full size
+(cards/semantickitti_rangenet.toml: [1, 5, 64, 2048] -> 20-class logits): two 3x3 convolutions
+(5 -> 16 -> 20 channels), a stand-in with RangeNet's input and output, not its weights or
+cost (no trained weights are reachable here).
+
+    cargo build --release --example lidar_bench && python3 bench/lidar.py [--sweeps 60]
+"""
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import onnx
+from onnx import TensorProto, helper, numpy_helper
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+KITTI = os.path.join(ROOT, "..", "shared", "datasets", "kitti", "object", "training", "velodyne")
+
+
+def stand_in_model(path):
+    rng = np.random.default_rng(0)
+    w1 = numpy_helper.from_array(rng.normal(size=(16, 5, 3, 3)).astype(np.float32), "w1")
+    w2 = numpy_helper.from_array(rng.normal(size=(20, 16, 3, 3)).astype(np.float32), "w2")
+    nodes = [
+        helper.make_node("Conv", ["input", "w1"], ["h"], pads=[1, 1, 1, 1], kernel_shape=[3, 3]),
+        helper.make_node("Relu", ["h"], ["r"]),
+        helper.make_node("Conv", ["r", "w2"], ["output"], pads=[1, 1, 1, 1], kernel_shape=[3, 3]),
+    ]
+    graph = helper.make_graph(nodes, "rangenet_stand_in",
+                              [helper.make_tensor_value_info("input", TensorProto.FLOAT, [1, 5, 64, 2048])],
+                              [helper.make_tensor_value_info("output", TensorProto.FLOAT, [1, 20, 64, 2048])],
+                              initializer=[w1, w2])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)])
+    model.ir_version = 8
+    onnx.save(model, path)
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sweeps", type=int, default=60)
+    parser.add_argument("--threads", type=int, default=os.cpu_count())
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--out", default=os.path.join(HERE, "out"))
+    parser.add_argument("--bench", default=os.path.join(ROOT, "target", "release", "examples", "lidar_bench"))
+    args = parser.parse_args()
+    if not os.path.isdir(KITTI):
+        sys.exit(f"{KITTI} missing (../shared)")
+    folder = os.path.join(args.out, "lidar-sweeps")
+    shutil.rmtree(folder, ignore_errors=True)
+    os.makedirs(folder)
+    sources = sorted(os.listdir(KITTI))
+    files = []
+    for i in range(args.sweeps):
+        target = os.path.join(folder, f"{i:06d}.bin")
+        shutil.copy(os.path.join(KITTI, sources[i % len(sources)]), target)
+        files.append(target)
+    model = os.path.join(args.out, "rangenet_stand_in.onnx")
+    stand_in_model(model)
+    card = os.path.join(ROOT, "cards", "semantickitti_rangenet.toml")
+    result = json.loads(subprocess.run(
+        [args.bench, "--card", card, "--model", model, "--threads", str(args.threads), "--rounds", str(args.rounds)] + files,
+        check=True, capture_output=True, text=True).stdout)
+    report = "\n".join([
+        f"{result['sweeps']} sweeps of {result['points_per_sweep']:,.0f} points on average, {result['threads']} threads, median of {args.rounds} rounds:",
+        "",
+        "| measure | sweeps/s |",
+        "|---|---:|",
+        f"| read + project (64 x 2048) + count, model excluded | {result['read_project_count_sweeps_per_s']:.1f} |",
+        f"| the same with the stand-in model (the stage's work per sweep) | {result['with_model_sweeps_per_s']:.1f} |",
+        f"| bare ONNX Runtime sessions on the same range images | {result['bare_session_frames_per_s']:.1f} |",
+    ])
+    print(report)
+    with open(os.path.join(args.out, "lidar.md"), "w") as f:
+        f.write(report + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,152 @@
+//! Timing of the LiDAR stage's parts on whole sweeps (bench/lidar.py runs it):
+//!
+//! 1. read + project + count: each sweep read and checked, projected onto the card's range
+//!    image, and every point given its pixel's class from a label map (the model's work
+//!    replaced by a fixed map), on `--threads` threads;
+//! 2. the same with the model (one single-threaded session per thread);
+//! 3. the bare ONNX Runtime session on the same range images, precomputed (inference only).
+//!
+//! Prints one JSON object. Usage:
+//!     lidar_bench --card CARD --model MODEL [--threads N] [--rounds R] SWEEP...
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use drivemeta::lidar::card::CheckedLidarCard;
+use drivemeta::lidar::model::LidarModel;
+use drivemeta::lidar::read_sweep;
+use drivemeta::model::SessionOptions;
+
+fn main() -> anyhow::Result<()> {
+    let mut args = std::env::args().skip(1);
+    let (mut card, mut model, mut threads, mut rounds, mut sweeps) = (None, None, 2, 3, Vec::new());
+    while let Some(arg) = args.next() {
+        match arg.as_str() {
+            "--card" => card = args.next().map(PathBuf::from),
+            "--model" => model = args.next().map(PathBuf::from),
+            "--threads" => threads = args.next().unwrap_or_default().parse()?,
+            "--rounds" => rounds = args.next().unwrap_or_default().parse()?,
+            _ => sweeps.push(PathBuf::from(arg)),
+        }
+    }
+    let card = CheckedLidarCard::from_file(&card.ok_or_else(|| anyhow::anyhow!("--card CARD"))?)
+        .map_err(anyhow::Error::msg)?;
+    let model_path = model.ok_or_else(|| anyhow::anyhow!("--model MODEL"))?;
+    anyhow::ensure!(!sweeps.is_empty(), "no sweeps given");
+    let input = card.card.input.clone();
+    let classes = card.card.classes.len() as u32;
+    let fixed_labels: Vec<u32> = (0..input.grid.height * input.grid.width).map(|p| p as u32 % classes).collect();
+    let chunks: Vec<&[PathBuf]> = sweeps.chunks(sweeps.len().div_ceil(threads)).collect();
+    let points_per_sweep = sweeps.iter().map(|s| read_sweep(s).map(|s| s.points.len())).sum::<Result<usize, _>>()?
+        as f64
+        / sweeps.len() as f64;
+
+    // 1. read + project + count, model excluded.
+    let mut parts = Vec::new();
+    for _ in 0..rounds {
+        let started = Instant::now();
+        let counted: u64 = std::thread::scope(|scope| {
+            let handles: Vec<_> = chunks
+                .iter()
+                .map(|chunk| {
+                    let (input, labels) = (&input, &fixed_labels);
+                    scope.spawn(move || {
+                        let mut counted = 0_u64;
+                        for path in *chunk {
+                            let sweep = read_sweep(path).expect("sweep");
+                            let image =
+                                input.grid.project(&sweep.points, sweep.intensity.as_deref(), input.missing_intensity);
+                            let mut per_class = vec![0_u64; classes as usize];
+                            for label in image.point_labels(labels).flatten() {
+                                per_class[label as usize] += 1;
+                            }
+                            counted += per_class.iter().sum::<u64>();
+                        }
+                        counted
+                    })
+                })
+                .collect();
+            handles.into_iter().map(|h| h.join().expect("thread")).sum()
+        });
+        assert!(counted > 0);
+        parts.push(sweeps.len() as f64 / started.elapsed().as_secs_f64());
+    }
+
+    // 2. with the model.
+    let options = SessionOptions { intra_op_threads: 1, ..SessionOptions::default() };
+    let lidar_model = LidarModel::open(&model_path, card.clone(), options, threads)?;
+    let mut with_model = Vec::new();
+    for _ in 0..rounds {
+        let started = Instant::now();
+        std::thread::scope(|scope| {
+            for chunk in &chunks {
+                let (input, lidar_model) = (&input, &lidar_model);
+                scope.spawn(move || {
+                    for path in *chunk {
+                        let sweep = read_sweep(path).expect("sweep");
+                        let image =
+                            input.grid.project(&sweep.points, sweep.intensity.as_deref(), input.missing_intensity);
+                        let labels = lidar_model.segment(&image).expect("inference");
+                        let dynamic = image
+                            .point_labels(&labels)
+                            .flatten()
+                            .filter(|&l| lidar_model.card.dynamic[l as usize])
+                            .count();
+                        std::hint::black_box(dynamic);
+                    }
+                });
+            }
+        });
+        with_model.push(sweeps.len() as f64 / started.elapsed().as_secs_f64());
+    }
+
+    // 3. bare sessions on precomputed, normalised range images.
+    let images: Vec<Vec<f32>> = sweeps
+        .iter()
+        .map(|path| {
+            let sweep = read_sweep(path).expect("sweep");
+            input
+                .grid
+                .project(&sweep.points, sweep.intensity.as_deref(), input.missing_intensity)
+                .normalised(&input.means, &input.stds)
+        })
+        .collect();
+    let image_chunks: Vec<&[Vec<f32>]> = images.chunks(images.len().div_ceil(threads)).collect();
+    let mut bare = Vec::new();
+    let shape = [1_usize, 5, input.grid.height, input.grid.width];
+    let mut sessions = (0..image_chunks.len())
+        .map(|_| drivemeta::model::runtime::open_session(&model_path, options))
+        .collect::<Result<Vec<_>, _>>()?;
+    for _ in 0..rounds {
+        let started = Instant::now();
+        std::thread::scope(|scope| {
+            for (chunk, session) in image_chunks.iter().zip(sessions.iter_mut()) {
+                let input = &input;
+                scope.spawn(move || {
+                    for data in *chunk {
+                        let value = ort::value::TensorRef::from_array_view((shape, data.as_slice())).expect("tensor");
+                        let outputs = session.run(ort::inputs![input.name.as_str() => value]).expect("inference");
+                        std::hint::black_box(outputs.len());
+                    }
+                });
+            }
+        });
+        bare.push(images.len() as f64 / started.elapsed().as_secs_f64());
+    }
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    println!(
+        "{}",
+        serde_json::json!({
+            "sweeps": sweeps.len(),
+            "points_per_sweep": points_per_sweep,
+            "threads": threads,
+            "read_project_count_sweeps_per_s": median(parts),
+            "with_model_sweeps_per_s": median(with_model),
+            "bare_session_frames_per_s": median(bare),
+        })
+    );
+    Ok(())
+}
