@@ -21,7 +21,7 @@
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -52,8 +52,6 @@ pub struct Selection {
 }
 
 impl Selection {
-    /// The `FROM ... WHERE` shared by the claim and count queries. Parameters: ?1 config id,
-    /// ?2 stage name, ?3 max attempts, ?4 retry all failures.
     /// The highest `frame_id` that has a row or a failure row of the stage (any
     /// configuration), 0 when none does. Parameter: ?2 stage name.
     ///
@@ -94,6 +92,8 @@ impl Selection {
         }
     }
 
+    /// The `FROM ... WHERE` shared by the claim and count queries before the horizon.
+    /// Parameters: ?1 config id, ?2 stage name, ?3 max attempts, ?4 retry all failures.
     /// `with_sun`: also join the sun stage's rows as `s` (a join costs half what a scalar
     /// subquery per frame does).
     fn sql_from_where(&self, with_sun: bool) -> String {
@@ -139,8 +139,11 @@ impl Catalogue {
             // writer is the one thread that every frame waits for.
             writer.pragma_update(None, "wal_autocheckpoint", 0)?;
             let writer_data_version: i64 = writer.query_row("PRAGMA data_version", [], |row| row.get(0))?;
+            // ?1 (the configuration) is not used by the horizon query.
             let horizon: i64 =
-                reader.query_row(&selection.horizon_sql().replace("?2", "?1"), [selection.stage], |row| row.get(0))?;
+                reader.query_row(&selection.horizon_sql(), params![rusqlite::types::Null, selection.stage], |row| {
+                    row.get(0)
+                })?;
             Ok((reader, writer, writer_data_version, horizon))
         };
         let (reader, writer, writer_data_version, horizon) =
@@ -156,7 +159,7 @@ impl Catalogue {
                 reader: Mutex::new(reader),
                 writer: Mutex::new(writer),
                 writer_data_version,
-                others_wrote: Mutex::new(false),
+                others_wrote: AtomicBool::new(false),
                 committed_rows: AtomicU64::new(0),
                 checkpointed_rows: AtomicU64::new(0),
                 names: Mutex::default(),
@@ -186,7 +189,7 @@ struct StageIoInner {
     selection: Selection,
     claim_sql: String,
     lean_claim_sql: String,
-    /// The highest frame id with a row or a failure of the stage when it started (0: none). taken when the run's claiming starts.
+    /// See [`Selection::horizon_sql`]; taken when the stage's claiming starts.
     horizon: i64,
     upsert_one_sql: String,
     upsert_many_sql: String,
@@ -194,7 +197,7 @@ struct StageIoInner {
     writer: Mutex<Connection>,
     /// `PRAGMA data_version` of the writer when the stage began; see [`deleted_frames`].
     writer_data_version: i64,
-    others_wrote: Mutex<bool>,
+    others_wrote: AtomicBool,
     /// Rows the writer has committed, and how many of them the claimer had when it last
     /// checkpointed the WAL.
     committed_rows: AtomicU64,
@@ -480,12 +483,12 @@ impl StageIoInner {
     /// Whether another connection has committed since the stage began (then a frame may have
     /// been deleted after its claim; see [`deleted_frames`]). Once true, it stays true.
     fn others_wrote(&self, transaction: &rusqlite::Transaction<'_>) -> rusqlite::Result<bool> {
-        let mut others_wrote = self.others_wrote.lock().expect("not poisoned");
-        if !*others_wrote {
+        // Only the writer (one thread, under its connection's lock) reads and sets it.
+        if !self.others_wrote.load(Ordering::Relaxed) {
             let version: i64 = transaction.query_row("PRAGMA data_version", [], |row| row.get(0))?;
-            *others_wrote = version != self.writer_data_version;
+            self.others_wrote.store(version != self.writer_data_version, Ordering::Relaxed);
         }
-        Ok(*others_wrote)
+        Ok(self.others_wrote.load(Ordering::Relaxed))
     }
 
     /// Upserts `rows` with one statement written for exactly that many rows.

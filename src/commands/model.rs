@@ -77,6 +77,10 @@ pub async fn execute(cli: &Cli, args: &ModelArgs) -> anyhow::Result<u8> {
         ModelCommand::Add { file, card, replace } => add(cli, file, card, *replace).await,
         ModelCommand::List { json } => list(cli, *json).await,
         ModelCommand::Check { names, file, card } => match (file, card) {
+            (Some(file), Some(card)) if crate::lidar::card::is_lidar_card(card) => {
+                check_lidar_file(file, card).await?;
+                Ok(exit::OK)
+            }
             (Some(file), Some(card)) => {
                 let card = Card::from_file(card)?;
                 check_file(file, card, None).await?;
@@ -260,7 +264,38 @@ async fn check_file(file: &std::path::Path, card: Card, sha256: Option<String>) 
     Ok(model)
 }
 
+/// Loads and checks a LiDAR model against its LiDAR card; prints what it found.
+async fn check_lidar_file(file: &std::path::Path, card: &std::path::Path) -> anyhow::Result<()> {
+    let card = crate::lidar::card::CheckedLidarCard::from_file(card).map_err(anyhow::Error::msg)?;
+    let path = file.to_path_buf();
+    let model = tokio::task::spawn_blocking(move || {
+        crate::lidar::model::LidarModel::open(&path, card, SessionOptions::default(), 1)
+    })
+    .await??;
+    let card = &model.card.card;
+    let dynamic: Vec<&String> =
+        card.classes.iter().zip(&model.card.dynamic).filter(|(_, d)| **d).map(|(c, _)| c).collect();
+    println!(
+        "ok: {} ({}) matches its LiDAR card: input '{}' [1, 5, {}, {}] (field of view {} to {} degrees), {} classes, dynamic {:?}",
+        model.card.name(),
+        model.path.display(),
+        card.input.name,
+        card.input.grid.height,
+        card.input.grid.width,
+        card.input.grid.fov_up_deg,
+        card.input.grid.fov_down_deg,
+        card.classes.len(),
+        dynamic,
+    );
+    Ok(())
+}
+
 async fn add(cli: &Cli, file: &std::path::Path, card_path: &std::path::Path, replace: bool) -> anyhow::Result<u8> {
+    anyhow::ensure!(
+        !crate::lidar::card::is_lidar_card(card_path),
+        "{} is a LiDAR card: LiDAR models are set in the configuration file ([lidar] file and card), not registered; `drivemeta model check --file MODEL --card CARD` checks one",
+        card_path.display()
+    );
     let file = std::path::absolute(file).with_context(|| format!("{}: cannot resolve the path", file.display()))?;
     anyhow::ensure!(file.is_file(), "{}: no such model file", file.display());
     let card = Card::from_file(card_path)?;

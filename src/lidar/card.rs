@@ -98,3 +98,10 @@ impl CheckedLidarCard {
         &self.card.name
     }
 }
+
+/// Whether a card file describes a range image (a LiDAR card) rather than an image input.
+pub fn is_lidar_card(path: &Path) -> bool {
+    let Ok(text) = std::fs::read_to_string(path) else { return false };
+    let Ok(value) = text.parse::<toml::Table>() else { return false };
+    value.get("input").and_then(|input| input.get("fov_up_deg")).is_some()
+}

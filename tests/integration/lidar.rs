@@ -273,6 +273,26 @@ fn a_range_model_that_does_not_match_its_card_is_refused_before_any_sweep() {
         let output = catalogue.run(&["run", "--stages", "lidar", "--config", config.to_str().unwrap()]);
         assert!(!output.status.success());
         assert!(crate::util::stderr(&output).contains(expected), "{expected}:\n{}", crate::util::stderr(&output));
+        // `model check` says the same before any run.
+        let model = fixture("models/tiny_range_logits.onnx");
+        let check =
+            catalogue.run(&["model", "check", "--file", model.to_str().unwrap(), "--card", card.to_str().unwrap()]);
+        assert!(
+            !check.status.success() && crate::util::stderr(&check).contains(expected),
+            "{}",
+            crate::util::stderr(&check)
+        );
         assert_eq!(catalogue.count("SELECT count(*) FROM lidar") + catalogue.count("SELECT count(*) FROM failures"), 0);
     }
+    let (model, card) = (fixture("models/tiny_range_logits.onnx"), fixture("models/tiny_range_logits.toml"));
+    let (model, card) = (model.to_str().unwrap(), card.to_str().unwrap());
+    let check = catalogue.run(&["model", "check", "--file", model, "--card", card]);
+    crate::util::assert_exit(&check, 0);
+    assert!(crate::util::stdout(&check).contains("matches its LiDAR card: input 'range_image' [1, 5, 8, 32]"));
+    let add = catalogue.run(&["model", "add", model, "--card", card]);
+    assert!(
+        !add.status.success() && crate::util::stderr(&add).contains("is a LiDAR card"),
+        "{}",
+        crate::util::stderr(&add)
+    );
 }
