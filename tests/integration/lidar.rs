@@ -83,7 +83,8 @@ fn damaged_sweeps_are_clear_permanent_errors() {
 
 /// The oracle row of a KITTI frame: (points, dynamic points, in-view points, dynamic in view).
 fn oracle(frame: &str) -> (usize, usize, usize, usize) {
-    let text = std::fs::read_to_string(fixture("../tests/data/oracle/kitti_lidar.csv")).unwrap();
+    let text =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/oracle/kitti_lidar.csv")).unwrap();
     let line = text.lines().find(|l| l.starts_with(frame)).unwrap();
     let f: Vec<&str> = line.split(',').collect();
     (f[1].parse().unwrap(), f[2].parse().unwrap(), f[4].parse().unwrap(), f[5].parse().unwrap())
