@@ -81,6 +81,50 @@ impl KittiCalibration {
     }
 }
 
+impl KittiCalibration {
+    /// The velodyne point seen at pixel `(u, v)` at `depth` along the optical axis (the
+    /// inverse of [`Self::project`]: rectified camera, then reference camera, then velodyne).
+    pub fn back_project(&self, u: f64, v: f64, depth: f64) -> Option<[f64; 3]> {
+        let p = &self.p;
+        if p[2][0] != 0.0 || p[2][1] != 0.0 {
+            return None; // not a camera matrix of the rectified frame (KITTI's third row is [0 0 1 t])
+        }
+        // P [x y z 1]' = w [u v 1]' with z = depth: w from the third row, then x and y from
+        // the first two (a 2 x 2 system).
+        let w = p[2][2] * depth + p[2][3];
+        let (a, b, c) = (p[0][0], p[0][1], u * w - p[0][2] * depth - p[0][3]);
+        let (d, e, f) = (p[1][0], p[1][1], v * w - p[1][2] * depth - p[1][3]);
+        let det = a * e - b * d;
+        if det.abs() < 1e-12 {
+            return None;
+        }
+        let rect = [(c * e - b * f) / det, (a * f - c * d) / det, depth];
+        let reference = solve3(&self.r0_rect, rect)?;
+        let t = &self.tr_velo_to_cam;
+        let rotation = [[t[0][0], t[0][1], t[0][2]], [t[1][0], t[1][1], t[1][2]], [t[2][0], t[2][1], t[2][2]]];
+        solve3(&rotation, [reference[0] - t[0][3], reference[1] - t[1][3], reference[2] - t[2][3]])
+    }
+}
+
+/// `m x = b` by Cramer's rule; `None` for a singular matrix.
+fn solve3(m: &[[f64; 3]; 3], b: [f64; 3]) -> Option<[f64; 3]> {
+    let det = |m: &[[f64; 3]; 3]| {
+        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1]) - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
+    };
+    let whole = det(m);
+    if whole.abs() < 1e-12 {
+        return None;
+    }
+    Some(std::array::from_fn(|column| {
+        let mut replaced = *m;
+        for row in 0..3 {
+            replaced[row][column] = b[row];
+        }
+        det(&replaced) / whole
+    }))
+}
+
 fn matrix34(v: &[f64]) -> Matrix34 {
     [[v[0], v[1], v[2], v[3]], [v[4], v[5], v[6], v[7]], [v[8], v[9], v[10], v[11]]]
 }
@@ -191,6 +235,26 @@ mod tests {
         assert_eq!((left_up.u, left_up.v), (40.0, 30.0));
         assert_eq!(calibration.project([-10.0, 0.0, 0.0], 100, 80), None, "behind");
         assert_eq!(calibration.project([10.0, 6.0, 0.0], 100, 80), None, "outside the image");
+    }
+
+    #[test]
+    fn back_projection_inverts_projection() {
+        let calibration = KittiCalibration {
+            p: [[700.0, 0.0, 600.0, 45.0], [0.0, 700.0, 170.0, 0.2], [0.0, 0.0, 1.0, 0.003]],
+            r0_rect: [[0.9999, 0.0101, -0.0085], [-0.0101, 0.9999, -0.0015], [0.0085, 0.0016, 0.9999]],
+            tr_velo_to_cam: [
+                [0.0069, -0.9999, -0.0028, -0.0249],
+                [-0.0012, 0.0028, -0.9999, -0.0617],
+                [0.9999, 0.0069, -0.0012, -0.2656],
+            ],
+        };
+        for point in [[10.0, 0.0, 0.0], [25.0, -4.0, 1.5], [6.0, 2.5, -1.7]] {
+            let seen = calibration.project(point, 1242, 375).unwrap();
+            let back = calibration.back_project(seen.u, seen.v, seen.depth).unwrap();
+            for (a, b) in point.iter().zip(back) {
+                assert!((a - b).abs() < 1e-9, "{point:?} -> {seen:?} -> {back:?}");
+            }
+        }
     }
 
     #[test]

@@ -110,6 +110,14 @@ fn kitti_ground_truth_matches_the_numpy_oracle() {
         let viewed: Vec<bool> =
             sweep.points.iter().map(|p| calibration.project(p.map(f64::from), width, height).is_some()).collect();
         assert_eq!(viewed.iter().filter(|&&v| v).count(), in_view, "{frame}");
+        // Every point in view back-projects from its pixel and depth to where it was.
+        for point in sweep.points.iter().map(|p| p.map(f64::from)) {
+            if let Some(seen) = calibration.project(point, width, height) {
+                let back = calibration.back_project(seen.u, seen.v, seen.depth).unwrap();
+                let error = point.iter().zip(back).map(|(a, b)| (a - b).powi(2)).sum::<f64>().sqrt();
+                assert!(error < 1e-6, "{frame}: {point:?} came back as {back:?}");
+            }
+        }
         let dynamic_viewed = sweep
             .points
             .iter()
