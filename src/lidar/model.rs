@@ -38,24 +38,19 @@ impl LidarModel {
         let label = format!("{} ({})", card.name(), path.display());
         let mut first = runtime::open_session(path, options)?;
         check_signature(&first, &card, &label)?;
-        let grid = card.card.input.grid;
-        let probe = grid.project(&[], None, card.card.input.missing_intensity);
-        let mut sessions_open = vec![];
-        {
-            let outputs = run(&card, &mut first, &probe).map_err(|problem| ModelError::Mismatch {
+        // A dry run catches what declared shapes leave open (class count, output grid).
+        let probe = card.card.input.grid.project(&[], None, card.card.input.missing_intensity);
+        run(&card, &mut first, &probe).and_then(|outputs| pixel_labels(&card, &outputs).map(|_| ())).map_err(
+            |problem| ModelError::Mismatch {
                 model: label.clone(),
                 problems: vec![format!("on an empty range image: {problem}")],
-            })?;
-            pixel_labels(&card, &outputs).map_err(|problem| ModelError::Mismatch {
-                model: label.clone(),
-                problems: vec![format!("on an empty range image: {problem}")],
-            })?;
-        }
-        sessions_open.push(first);
+            },
+        )?;
+        let mut pool = vec![first];
         for _ in 1..sessions.max(1) {
-            sessions_open.push(runtime::open_session(path, options)?);
+            pool.push(runtime::open_session(path, options)?);
         }
-        Ok(LidarModel { card, path: path.to_path_buf(), sha256, pool: SessionPool::new(sessions_open) })
+        Ok(LidarModel { card, path: path.to_path_buf(), sha256, pool: SessionPool::new(pool) })
     }
 
     /// The class of every pixel of a range image (blocking: call from a worker thread).
