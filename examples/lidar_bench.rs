@@ -56,11 +56,7 @@ fn main() -> anyhow::Result<()> {
                             let sweep = read_sweep(path).expect("sweep");
                             let image =
                                 input.grid.project(&sweep.points, sweep.intensity.as_deref(), input.missing_intensity);
-                            let mut per_class = vec![0_u64; classes as usize];
-                            for label in image.point_labels(labels).flatten() {
-                                per_class[label as usize] += 1;
-                            }
-                            counted += per_class.iter().sum::<u64>();
+                            counted += image.class_counts(labels, classes as usize).iter().sum::<u64>();
                         }
                         counted
                     })
@@ -74,7 +70,7 @@ fn main() -> anyhow::Result<()> {
 
     // 2. with the model.
     let options = SessionOptions { intra_op_threads: 1, ..SessionOptions::default() };
-    let lidar_model = LidarModel::open(&model_path, card.clone(), options, threads)?;
+    let lidar_model = LidarModel::open(&model_path, card.clone(), None, options, threads)?;
     let mut with_model = Vec::new();
     for _ in 0..rounds {
         let started = Instant::now();
@@ -87,11 +83,9 @@ fn main() -> anyhow::Result<()> {
                         let image =
                             input.grid.project(&sweep.points, sweep.intensity.as_deref(), input.missing_intensity);
                         let labels = lidar_model.segment(&image).expect("inference");
-                        let dynamic = image
-                            .point_labels(&labels)
-                            .flatten()
-                            .filter(|&l| lidar_model.card.dynamic[l as usize])
-                            .count();
+                        let counts = image.class_counts(&labels, lidar_model.card.dynamic.len());
+                        let dynamic: u64 =
+                            counts.iter().zip(&lidar_model.card.dynamic).filter(|(_, d)| **d).map(|(n, _)| n).sum();
                         std::hint::black_box(dynamic);
                     }
                 });

@@ -26,7 +26,7 @@
 //! ```
 
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use serde::{Deserialize, Serialize};
@@ -100,6 +100,15 @@ impl Default for SunConfig {
             temperature_c: atmosphere.temperature_c,
             default_fov: FieldOfView::PIT30M_FRONT,
             sensors: BTreeMap::new(),
+        }
+    }
+}
+
+/// Makes relative paths relative to `base` (the configuration file's folder).
+pub(crate) fn resolve_relative<const N: usize>(base: &Path, paths: [&mut Option<PathBuf>; N]) {
+    for path in paths.into_iter().flatten() {
+        if path.is_relative() {
+            *path = base.join(&*path);
         }
     }
 }

@@ -269,7 +269,7 @@ async fn check_lidar_file(file: &std::path::Path, card: &std::path::Path) -> any
     let card = crate::lidar::card::CheckedLidarCard::from_file(card).map_err(anyhow::Error::msg)?;
     let path = file.to_path_buf();
     let model = tokio::task::spawn_blocking(move || {
-        crate::lidar::model::LidarModel::open(&path, card, SessionOptions::default(), 1)
+        crate::lidar::model::LidarModel::open(&path, card, None, SessionOptions::default(), 1)
     })
     .await??;
     let card = &model.card.card;

@@ -10,7 +10,7 @@ use ort::value::{TensorElementType, TensorRef};
 use super::card::{CheckedLidarCard, LidarOutput};
 use super::range_image::RangeImage;
 use crate::model::runtime::{self, ModelError, SessionOptions, shape_text, tensor_info};
-use crate::model::{SessionPool, batch_of_one, file_sha256, integers};
+use crate::model::{SessionPool, batch_of_one, integers, verified_sha256};
 use crate::vision::coverage::argmax_logits;
 
 pub struct LidarModel {
@@ -27,14 +27,20 @@ impl std::fmt::Debug for LidarModel {
 }
 
 impl LidarModel {
+    /// `expected_sha256`: the file must still be the one the run's configuration hashed.
     pub fn open(
         path: &Path,
         card: CheckedLidarCard,
+        expected_sha256: Option<&str>,
         options: SessionOptions,
         sessions: usize,
     ) -> Result<LidarModel, ModelError> {
-        let sha256 = file_sha256(path)
-            .map_err(|e| ModelError::Load { path: path.display().to_string(), reason: e.to_string() })?;
+        let sha256 = verified_sha256(path, expected_sha256, |sha256, expected| {
+            format!(
+                "{}: the file changed while the run started (sha256 {sha256}, hashed {expected}); run again",
+                path.display()
+            )
+        })?;
         let label = format!("{} ({})", card.name(), path.display());
         let mut first = runtime::open_session(path, options)?;
         check_signature(&first, &card, &label)?;
@@ -46,11 +52,12 @@ impl LidarModel {
                 problems: vec![format!("on an empty range image: {problem}")],
             },
         )?;
-        let mut pool = vec![first];
-        for _ in 1..sessions.max(1) {
-            pool.push(runtime::open_session(path, options)?);
-        }
-        Ok(LidarModel { card, path: path.to_path_buf(), sha256, pool: SessionPool::new(pool) })
+        Ok(LidarModel {
+            card,
+            path: path.to_path_buf(),
+            sha256,
+            pool: SessionPool::filled(first, path, options, sessions)?,
+        })
     }
 
     /// The class of every pixel of a range image (blocking: call from a worker thread).

@@ -100,6 +100,16 @@ impl RangeImage {
         out
     }
 
+    /// How many points take each class (`classes` of them) from the pixels' labels; points
+    /// that project nowhere are not counted.
+    pub fn class_counts(&self, pixel_labels: &[u32], classes: usize) -> Vec<u64> {
+        let mut counts = vec![0_u64; classes];
+        for label in self.point_labels(pixel_labels).flatten() {
+            counts[label as usize] += 1;
+        }
+        counts
+    }
+
     /// Each point's label from its pixel's label; `None` for a point that projects nowhere
     /// (at the origin).
     pub fn point_labels<'a>(&'a self, pixel_labels: &'a [u32]) -> impl Iterator<Item = Option<u32>> + 'a {

@@ -28,6 +28,27 @@ use crate::vision::preprocess::{self, InputTensor, Tile};
 use crate::vision::{ClassShares, RgbFrame};
 
 /// The sha256 of a file, as lowercase hex.
+/// The file's sha256; when `expected` is given and differs, the error `changed(sha256,
+/// expected)` describes.
+pub(crate) fn verified_sha256(
+    path: &Path,
+    expected: Option<&str>,
+    changed: impl FnOnce(&str, &str) -> String,
+) -> Result<String, ModelError> {
+    let sha256 =
+        file_sha256(path).map_err(|e| ModelError::Load { path: path.display().to_string(), reason: e.to_string() })?;
+    match expected {
+        Some(expected) if expected != sha256 => Err(ModelError::Other(changed(&sha256, expected))),
+        _ => Ok(sha256),
+    }
+}
+
+/// The number of sessions a model stage opens when its configuration does not say: one per
+/// CPU.
+pub fn default_sessions(configured: Option<usize>) -> usize {
+    configured.unwrap_or_else(|| std::thread::available_parallelism().map_or(2, usize::from))
+}
+
 pub fn file_sha256(path: &Path) -> std::io::Result<String> {
     let mut file = std::fs::File::open(path)?;
     let mut hasher = Sha256::new();
@@ -67,18 +88,14 @@ impl LoadedModel {
         options: SessionOptions,
         sessions: usize,
     ) -> Result<LoadedModel, ModelError> {
-        let sha256 = file_sha256(path)
-            .map_err(|e| ModelError::Load { path: path.display().to_string(), reason: e.to_string() })?;
-        if let Some(expected) = expected_sha256
-            && expected != sha256
-        {
-            return Err(ModelError::Other(format!(
+        let sha256 = verified_sha256(path, expected_sha256, |sha256, expected| {
+            format!(
                 "{}: the file changed since it was registered (sha256 {sha256}, registered {expected}); \
                  register it again with `drivemeta model add {} --card CARD`",
                 path.display(),
                 path.display()
-            )));
-        }
+            )
+        })?;
         let mut first = runtime::open_session(path, options)?;
         let label = format!("{} ({})", card.name(), path.display());
         runtime::check_signature(&first, &card, &label)?;
@@ -90,22 +107,11 @@ impl LoadedModel {
         run_tile(&card, &mut first, &tensor, &tile, &mut Coverage::new(probe.width, probe.height)).map_err(
             |problem| ModelError::Mismatch { model: label, problems: vec![format!("on a test frame: {problem}")] },
         )?;
-        // Opening a session can take seconds (graph partitioning): open the others at once,
-        // in parallel, so that no worker waits for one mid-run.
-        let mut idle = vec![first];
-        let others: Vec<Result<Session, ModelError>> = std::thread::scope(|scope| {
-            let handles: Vec<_> =
-                (1..sessions.max(1)).map(|_| scope.spawn(|| runtime::open_session(path, options))).collect();
-            handles.into_iter().map(|h| h.join().expect("session thread")).collect()
-        });
-        for session in others {
-            idle.push(session?);
-        }
         Ok(LoadedModel {
             card,
             path: path.to_path_buf(),
             sha256,
-            pool: SessionPool { state: Mutex::new(idle), freed: Condvar::new() },
+            pool: SessionPool::filled(first, path, options, sessions)?,
         })
     }
 
@@ -357,8 +363,25 @@ impl Drop for PooledSession<'_> {
 }
 
 impl SessionPool {
-    pub(crate) fn new(sessions: Vec<Session>) -> SessionPool {
-        SessionPool { state: Mutex::new(sessions), freed: Condvar::new() }
+    /// `first` (the checked session) and `sessions - 1` more of the same file. Opening a
+    /// session can take seconds (graph partitioning): the others open at once, in parallel,
+    /// so that no worker waits for one mid-run.
+    pub(crate) fn filled(
+        first: Session,
+        path: &Path,
+        options: SessionOptions,
+        sessions: usize,
+    ) -> Result<SessionPool, ModelError> {
+        let mut idle = vec![first];
+        let others: Vec<Result<Session, ModelError>> = std::thread::scope(|scope| {
+            let handles: Vec<_> =
+                (1..sessions.max(1)).map(|_| scope.spawn(|| runtime::open_session(path, options))).collect();
+            handles.into_iter().map(|h| h.join().expect("session thread")).collect()
+        });
+        for session in others {
+            idle.push(session?);
+        }
+        Ok(SessionPool { state: Mutex::new(idle), freed: Condvar::new() })
     }
 
     pub(crate) fn take(&self) -> PooledSession<'_> {

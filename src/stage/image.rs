@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::catalogue::{Catalogue, RegisteredModel};
 use crate::frame::{Frame, FrameKind};
-use crate::model::{Card, ExecutionProvider, LoadedModel, SessionOptions, file_sha256};
+use crate::model::{Card, ExecutionProvider, LoadedModel, SessionOptions, default_sessions, file_sha256};
 use crate::stage::{BatchError, FrameOutcome, Stage, StageTable, Value};
 use crate::vision::{ClassShares, RgbFrame, decode};
 
@@ -103,11 +103,7 @@ impl ImageConfig {
 
     /// Relative model paths are relative to the configuration file's folder.
     pub fn resolve_paths(&mut self, base: &Path) {
-        for path in [&mut self.file, &mut self.card].into_iter().flatten() {
-            if path.is_relative() {
-                *path = base.join(&*path);
-            }
-        }
+        crate::config::resolve_relative(base, [&mut self.file, &mut self.card]);
     }
 
     pub fn validate(&self) -> anyhow::Result<()> {
@@ -344,8 +340,7 @@ impl Stage for ImageStage {
         };
         let options =
             SessionOptions { provider: self.config.execution_provider, intra_op_threads: self.config.intra_op_threads };
-        let sessions =
-            self.config.sessions.unwrap_or_else(|| std::thread::available_parallelism().map_or(2, usize::from));
+        let sessions = default_sessions(self.config.sessions);
         let loaded = tokio::task::spawn_blocking(move || {
             LoadedModel::open(&registered.path, registered.card, Some(&registered.sha256), options, sessions)
         })

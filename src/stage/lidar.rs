@@ -18,7 +18,7 @@ use crate::frame::{Frame, FrameKind};
 use crate::lidar::card::CheckedLidarCard;
 use crate::lidar::model::LidarModel;
 use crate::lidar::read_sweep;
-use crate::model::{ExecutionProvider, SessionOptions, file_sha256};
+use crate::model::{ExecutionProvider, SessionOptions, default_sessions, file_sha256};
 use crate::stage::{BatchError, FrameOutcome, Stage, StageTable, Value};
 
 /// Version 1: range image (nearest point wins), model, every point its pixel's class.
@@ -74,11 +74,7 @@ impl LidarConfig {
     }
 
     pub fn resolve_paths(&mut self, base: &Path) {
-        for path in [&mut self.file, &mut self.card].into_iter().flatten() {
-            if path.is_relative() {
-                *path = base.join(&*path);
-            }
-        }
+        crate::config::resolve_relative(base, [&mut self.file, &mut self.card]);
     }
 
     pub fn validate(&self) -> anyhow::Result<()> {
@@ -146,10 +142,7 @@ fn annotate(frame: &Frame, model: &LidarModel) -> FrameOutcome {
         Err(e) => return failed(format!("{path}: {e}"), false),
     };
     let classes = &model.card.card.classes;
-    let mut per_class = vec![0_u64; classes.len()];
-    for label in image.point_labels(&pixel_labels).flatten() {
-        per_class[label as usize] += 1;
-    }
+    let per_class = image.class_counts(&pixel_labels, classes.len());
     let points: u64 = per_class.iter().sum();
     let dynamic: u64 = per_class.iter().zip(&model.card.dynamic).filter(|(_, d)| **d).map(|(n, _)| n).sum();
     let counts: BTreeMap<&str, u64> =
@@ -221,14 +214,10 @@ impl Stage for LidarStage {
         let (file, card, expected) = (configured.file.clone(), configured.card.clone(), configured.sha256.clone());
         let options =
             SessionOptions { provider: self.config.execution_provider, intra_op_threads: self.config.intra_op_threads };
-        let sessions =
-            self.config.sessions.unwrap_or_else(|| std::thread::available_parallelism().map_or(2, usize::from));
-        let loaded = tokio::task::spawn_blocking(move || LidarModel::open(&file, card, options, sessions)).await??;
-        anyhow::ensure!(
-            loaded.sha256 == expected,
-            "lidar.file {} changed while the run started; run again",
-            loaded.path.display()
-        );
+        let sessions = default_sessions(self.config.sessions);
+        let loaded =
+            tokio::task::spawn_blocking(move || LidarModel::open(&file, card, Some(&expected), options, sessions))
+                .await??;
         tracing::info!(model = loaded.card.name(), path = %loaded.path.display(), "LiDAR model ready");
         let _ = self.loaded.set(Arc::new(loaded));
         Ok(())
