@@ -7,7 +7,11 @@ Computed with numpy the textbook way (corners of each box, velodyne -> rectified
 homogeneous 4x4 matrices, a point is inside when its coordinates in the box frame lie within
 the half-sizes), independently of drivemeta's code.
 
-Writes tests/data/oracle/kitti_lidar.csv.
+Also, for the camera method: the in-view points that fall in the label_2 2D boxes of the
+dynamic objects (a point's pixel is floor(u), floor(v); it is in a box when the pixel's
+centre is, box edges rounded to float32 as a model would give them).
+
+Writes tests/data/oracle/kitti_lidar.csv and tests/data/oracle/kitti_camera.csv.
     pip install numpy && python3 scripts/oracle_kitti_lidar.py [--kitti ../shared/datasets/kitti/object/training]
 """
 import argparse
@@ -36,8 +40,10 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--kitti", default="../shared/datasets/kitti/object/training")
     parser.add_argument("--out", default="tests/data/oracle/kitti_lidar.csv")
+    parser.add_argument("--camera-out", default="tests/data/oracle/kitti_camera.csv")
     args = parser.parse_args()
     rows = []
+    camera_rows = []
     for name in sorted(os.listdir(os.path.join(args.kitti, "velodyne"))):
         frame = name.split(".")[0]
         points = np.fromfile(os.path.join(args.kitti, "velodyne", name), dtype="<f4").reshape(-1, 4)[:, :3]
@@ -61,6 +67,19 @@ def main():
         with np.errstate(divide="ignore", invalid="ignore"):
             u, v = projected[:, 0] / projected[:, 2], projected[:, 1] / projected[:, 2]
         in_view = (rect[:, 2] > 0) & (projected[:, 2] > 0) & (u >= 0) & (v >= 0) & (u < image[0]) & (v < image[1])
+        centre_u, centre_v = np.floor(np.where(in_view, u, 0)) + 0.5, np.floor(np.where(in_view, v, 0)) + 0.5
+        in_2d_box = np.zeros(len(points), dtype=bool)
+        for line in open(os.path.join(args.kitti, "label_2", frame + ".txt")):
+            f = line.split()
+            if f and f[0] in DYNAMIC:
+                left, top, right, bottom = (float(np.float32(x)) for x in f[4:8])
+                in_2d_box |= (left <= centre_u) & (centre_u < right) & (top <= centre_v) & (centre_v < bottom)
+        in_2d_box &= in_view
+        camera_rows.append({
+            "frame": frame, "in_view_points": int(in_view.sum()), "in_2d_boxes": int(in_2d_box.sum()),
+            "in_2d_boxes_pct": f"{100 * in_2d_box.sum() / in_view.sum():.6f}",
+            "truth_in_view_pct": f"{100 * (inside & in_view).sum() / in_view.sum():.6f}",
+        })
         rows.append({
             "frame": frame, "points": len(points), "dynamic_points": int(inside.sum()),
             "dynamic_pct": f"{100 * inside.mean():.6f}", "in_view_points": int(in_view.sum()),
@@ -71,7 +90,11 @@ def main():
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
-    for row in rows:
+    with open(args.camera_out, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(camera_rows[0]))
+        writer.writeheader()
+        writer.writerows(camera_rows)
+    for row in rows + camera_rows:
         print(row)
 
 

@@ -7,6 +7,7 @@
 //! drop the last commits but never corrupts the file, and every write is an idempotent,
 //! transactional batch, so running again finishes the work.
 
+mod calibrations;
 mod ingest;
 mod lock;
 mod models;
@@ -14,6 +15,7 @@ mod stage_io;
 mod status;
 mod weather_cache;
 
+pub use calibrations::{CalibrationChange, CameraFrame, CameraView, ImageResult, StoredCalibration};
 pub use ingest::{IngestRow, IngestWriter, Rejection};
 pub use lock::{LockError, RunLock, lock_path};
 pub use models::{RegisteredModel, Registration};

@@ -260,6 +260,7 @@ impl rusqlite::ToSql for Value {
             Value::Integer(v) => ToSqlOutput::from(*v),
             Value::Real(v) => ToSqlOutput::from(*v),
             Value::Text(v) => ToSqlOutput::from(&**v),
+            Value::Blob(v) => ToSqlOutput::from(&**v),
         })
     }
 }

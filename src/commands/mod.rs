@@ -1,6 +1,7 @@
 //! The command line: argument parsing, logging set-up, and one module per subcommand.
 //! `main.rs` only calls [`main`].
 
+mod calibration;
 mod export;
 mod ingest;
 mod model;
@@ -93,6 +94,8 @@ pub enum Command {
     Report(report::ReportArgs),
     /// Register, list and check the ONNX models of the image stage.
     Model(model::ModelArgs),
+    /// Store and list the LiDAR-to-camera calibrations of the LiDAR stage's camera method.
+    Calibration(calibration::CalibrationArgs),
 }
 
 /// Parses the command line, runs the command, returns the process exit code.
@@ -114,6 +117,7 @@ pub fn main() -> ExitCode {
             Command::Export(args) => export::execute(&cli, args).await,
             Command::Report(args) => report::execute(&cli, args).await,
             Command::Model(args) => model::execute(&cli, args).await,
+            Command::Calibration(args) => calibration::execute(&cli, args).await,
         };
         result.unwrap_or_else(|error| {
             eprintln!("drivemeta: error: {}", error_text(&error));

@@ -33,28 +33,70 @@ impl KittiCalibration {
     /// Parses a KITTI object calibration file (`P0:`..`P3:`, `R0_rect:`, `Tr_velo_to_cam:`)
     /// for camera `camera` (2 = left colour).
     pub fn parse_object(text: &str, camera: usize) -> Result<KittiCalibration, String> {
-        let entry = |key: &str, n: usize| -> Result<Vec<f64>, String> {
-            let line = text
-                .lines()
-                .find_map(|l| l.trim().strip_prefix(key).and_then(|rest| rest.strip_prefix(':')))
-                .ok_or_else(|| format!("no '{key}:' line"))?;
-            let values: Vec<f64> = line
-                .split_whitespace()
-                .map(|v| v.parse::<f64>().map_err(|_| format!("'{key}': '{v}' is not a number")))
-                .collect::<Result<_, _>>()?;
-            if values.len() != n {
-                return Err(format!("'{key}' has {} values, expected {n}", values.len()));
+        let p = matrix34(&entry(text, &format!("P{camera}"), 12)?);
+        let r0_rect = matrix33(&entry(text, "R0_rect", 9)?);
+        let tr_velo_to_cam = matrix34(&entry(text, "Tr_velo_to_cam", 12)?);
+        KittiCalibration { p, r0_rect, tr_velo_to_cam }.validated()
+    }
+
+    /// Parses a KITTI raw recording's `calib_cam_to_cam.txt` (`P_rect_0N:`, `R_rect_00:`)
+    /// and `calib_velo_to_cam.txt` (`R:`, `T:`) for camera `camera`.
+    pub fn parse_raw(cam_to_cam: &str, velo_to_cam: &str, camera: usize) -> Result<KittiCalibration, String> {
+        let p = matrix34(&entry(cam_to_cam, &format!("P_rect_{camera:02}"), 12)?);
+        let r0_rect = matrix33(&entry(cam_to_cam, "R_rect_00", 9)?);
+        let r = entry(velo_to_cam, "R", 9)?;
+        let t = entry(velo_to_cam, "T", 3)?;
+        let tr_velo_to_cam = [[r[0], r[1], r[2], t[0]], [r[3], r[4], r[5], t[1]], [r[6], r[7], r[8], t[2]]];
+        KittiCalibration { p, r0_rect, tr_velo_to_cam }.validated()
+    }
+
+    /// A calibration from explicit matrices: `projection` (3 x 4, rectified camera to
+    /// pixels), `lidar_to_camera` (3 x 4 rotation and translation, metres) and an optional
+    /// rectifying rotation (identity when absent).
+    pub fn from_matrices(
+        projection: Matrix34,
+        lidar_to_camera: Matrix34,
+        rectification: Option<[[f64; 3]; 3]>,
+    ) -> Result<KittiCalibration, String> {
+        let identity = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+        KittiCalibration { p: projection, r0_rect: rectification.unwrap_or(identity), tr_velo_to_cam: lidar_to_camera }
+            .validated()
+    }
+
+    /// Refuses what cannot be a camera calibration: values that are not finite, rotations
+    /// that are not rotations (a transposed or mistyped matrix), a projection whose third
+    /// row does not measure depth along the optical axis.
+    fn validated(self) -> Result<KittiCalibration, String> {
+        let values =
+            self.p.iter().flatten().chain(self.r0_rect.iter().flatten()).chain(self.tr_velo_to_cam.iter().flatten());
+        if values.into_iter().any(|v| !v.is_finite()) {
+            return Err("a calibration value is not finite".into());
+        }
+        let rotation_of =
+            |m: &Matrix34| [[m[0][0], m[0][1], m[0][2]], [m[1][0], m[1][1], m[1][2]], [m[2][0], m[2][1], m[2][2]]];
+        for (name, r) in [
+            ("the rectifying rotation", self.r0_rect),
+            ("the LiDAR-to-camera rotation", rotation_of(&self.tr_velo_to_cam)),
+        ] {
+            let worst = (0..3)
+                .flat_map(|i| (0..3).map(move |j| (i, j)))
+                .map(|(i, j)| {
+                    let dot: f64 = (0..3).map(|k| r[i][k] * r[j][k]).sum();
+                    (dot - if i == j { 1.0 } else { 0.0 }).abs()
+                })
+                .fold(0.0, f64::max);
+            if worst > 1e-3 || det3(&r) <= 0.0 {
+                return Err(format!(
+                    "{name} is not a rotation (rows must be orthonormal with determinant +1; off by {worst:.2e})"
+                ));
             }
-            if values.iter().any(|v| !v.is_finite()) {
-                return Err(format!("'{key}' has a value that is not finite"));
-            }
-            Ok(values)
-        };
-        let p = matrix34(&entry(&format!("P{camera}"), 12)?);
-        let r = entry("R0_rect", 9)?;
-        let r0_rect = [[r[0], r[1], r[2]], [r[3], r[4], r[5]], [r[6], r[7], r[8]]];
-        let tr_velo_to_cam = matrix34(&entry("Tr_velo_to_cam", 12)?);
-        Ok(KittiCalibration { p, r0_rect, tr_velo_to_cam })
+        }
+        if self.p[2][0] != 0.0 || self.p[2][1] != 0.0 || self.p[2][2] <= 0.0 {
+            return Err(
+                "the projection's third row must be [0, 0, s, t] with s > 0 (a rectified pinhole camera)".into()
+            );
+        }
+        Ok(self)
     }
 
     /// A velodyne point in rectified camera coordinates.
@@ -108,11 +150,7 @@ impl KittiCalibration {
 
 /// `m x = b` by Cramer's rule; `None` for a singular matrix.
 fn solve3(m: &[[f64; 3]; 3], b: [f64; 3]) -> Option<[f64; 3]> {
-    let det = |m: &[[f64; 3]; 3]| {
-        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1]) - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
-            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
-    };
-    let whole = det(m);
+    let whole = det3(m);
     if whole.abs() < 1e-12 {
         return None;
     }
@@ -121,8 +159,36 @@ fn solve3(m: &[[f64; 3]; 3], b: [f64; 3]) -> Option<[f64; 3]> {
         for row in 0..3 {
             replaced[row][column] = b[row];
         }
-        det(&replaced) / whole
+        det3(&replaced) / whole
     }))
+}
+
+/// The values after `key:` on the file's line for it; exactly `n` finite numbers.
+fn entry(text: &str, key: &str, n: usize) -> Result<Vec<f64>, String> {
+    let line = text
+        .lines()
+        .find_map(|l| l.trim().strip_prefix(key).and_then(|rest| rest.strip_prefix(':')))
+        .ok_or_else(|| format!("no '{key}:' line"))?;
+    let values: Vec<f64> = line
+        .split_whitespace()
+        .map(|v| v.parse::<f64>().map_err(|_| format!("'{key}': '{v}' is not a number")))
+        .collect::<Result<_, _>>()?;
+    if values.len() != n {
+        return Err(format!("'{key}' has {} values, expected {n}", values.len()));
+    }
+    if values.iter().any(|v| !v.is_finite()) {
+        return Err(format!("'{key}' has a value that is not finite"));
+    }
+    Ok(values)
+}
+
+fn det3(m: &[[f64; 3]; 3]) -> f64 {
+    m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1]) - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+        + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
+}
+
+fn matrix33(v: &[f64]) -> [[f64; 3]; 3] {
+    [[v[0], v[1], v[2]], [v[3], v[4], v[5]], [v[6], v[7], v[8]]]
 }
 
 fn matrix34(v: &[f64]) -> Matrix34 {
@@ -265,5 +331,39 @@ mod tests {
         assert_eq!(calibration.tr_velo_to_cam[2], [1.0, 0.0, 0.0, -0.27]);
         assert!(KittiCalibration::parse_object(text, 3).unwrap_err().contains("no 'P3:' line"));
         assert!(KittiCalibration::parse_object("P2: 1 2\n", 2).unwrap_err().contains("12"));
+        // A translation typed into the rotation is refused.
+        let bad = text.replace("Tr_velo_to_cam: 0 -1 0 0", "Tr_velo_to_cam: 0 -1 0.5 0");
+        assert!(KittiCalibration::parse_object(&bad, 2).unwrap_err().contains("not a rotation"));
+    }
+
+    #[test]
+    fn raw_recording_calibration_equals_the_object_file_of_the_same_day() {
+        // KITTI object frame 000001 comes from a 2011-09-26 drive: its calibration file holds
+        // the raw recording's matrices, merged.
+        let shared = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/datasets/kitti");
+        let read = |p: &str| std::fs::read_to_string(shared.join(p));
+        let (Ok(cam), Ok(velo), Ok(object)) = (
+            read("raw/2011_09_26/calib_cam_to_cam.txt"),
+            read("raw/2011_09_26/calib_velo_to_cam.txt"),
+            read("object/training/calib/000001.txt"),
+        ) else {
+            eprintln!("SKIP: ../shared/datasets/kitti is not here");
+            return;
+        };
+        let raw = KittiCalibration::parse_raw(&cam, &velo, 2).unwrap();
+        assert_eq!(raw, KittiCalibration::parse_object(&object, 2).unwrap());
+        assert!(KittiCalibration::parse_raw(&cam, &velo, 7).unwrap_err().contains("P_rect_07"));
+    }
+
+    #[test]
+    fn explicit_matrices_default_to_no_rectification() {
+        let p = [[100.0, 0.0, 50.0, 0.0], [0.0, 100.0, 40.0, 0.0], [0.0, 0.0, 1.0, 0.0]];
+        let tr = [[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0]];
+        let calibration = KittiCalibration::from_matrices(p, tr, None).unwrap();
+        assert_eq!(calibration.r0_rect, [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]);
+        let mirrored = [[0.0, 1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0]];
+        assert!(KittiCalibration::from_matrices(p, mirrored, None).unwrap_err().contains("determinant"));
+        let flat = [[100.0, 0.0, 50.0, 0.0], [0.0, 100.0, 40.0, 0.0], [0.0, 0.0, 0.0, 1.0]];
+        assert!(KittiCalibration::from_matrices(flat, tr, None).unwrap_err().contains("third row"));
     }
 }

@@ -4,6 +4,8 @@
 //! `stage::lidar`.
 
 pub mod calibration;
+pub mod calibration_file;
+pub mod camera;
 pub mod card;
 pub mod model;
 pub mod range_image;

@@ -25,7 +25,7 @@ pub use runtime::{ExecutionProvider, ModelError, SessionOptions};
 use crate::model::card::{BoxFormat, OutputSpec};
 use crate::vision::coverage::{self, Coverage, NO_CLASS, PixelBox};
 use crate::vision::preprocess::{self, InputTensor, Tile};
-use crate::vision::{ClassShares, RgbFrame};
+use crate::vision::{ClassMap, ClassShares, RgbFrame};
 
 /// The sha256 of a file, as lowercase hex.
 /// The file's sha256; when `expected` is given and differs, the error `changed(sha256,
@@ -134,18 +134,40 @@ impl LoadedModel {
 
     /// Runs prepared inputs of a frame of `width` x `height` on a pooled session (blocking).
     pub fn infer(&self, width: u32, height: u32, inputs: &[(Tile, InputTensor)]) -> Result<ClassShares, String> {
-        let mut coverage = Coverage::new(width, height);
+        Ok(self.infer_into(Coverage::new(width, height), inputs)?.0)
+    }
+
+    fn infer_into(
+        &self,
+        mut coverage: Coverage,
+        inputs: &[(Tile, InputTensor)],
+    ) -> Result<(ClassShares, Option<ClassMap>), String> {
         let mut session = self.pool.take();
         for (tile, tensor) in inputs {
             run_tile(&self.card, session.session(), tensor, tile, &mut coverage)?;
         }
-        Ok(coverage.finish())
+        Ok(coverage.finish_with_map())
     }
 
     /// The frame's pixel shares by class (blocking: call from a worker thread).
     pub fn class_shares(&self, frame: &RgbFrame, resizer: &mut fir::Resizer) -> Result<ClassShares, String> {
+        Ok(self.segment(frame, resizer, false)?.0)
+    }
+
+    /// The frame's pixel shares by class, and with `keep_map` where each class is (blocking).
+    pub fn segment(
+        &self,
+        frame: &RgbFrame,
+        resizer: &mut fir::Resizer,
+        keep_map: bool,
+    ) -> Result<(ClassShares, Option<ClassMap>), String> {
         let inputs = self.inputs(frame, resizer);
-        self.infer(frame.width, frame.height, &inputs)
+        let coverage = if keep_map {
+            Coverage::keeping_class_map(frame.width, frame.height)
+        } else {
+            Coverage::new(frame.width, frame.height)
+        };
+        self.infer_into(coverage, &inputs)
     }
 }
 

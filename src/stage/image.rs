@@ -42,6 +42,7 @@ static IMAGE_TABLE: StageTable = StageTable {
         "model_sha256",
         "class_fractions",
         "note",
+        "class_map",
     ],
 };
 
@@ -71,6 +72,31 @@ pub struct ImageConfig {
     pub expected_size: Option<[u32; 2]>,
     /// Per-sensor sizes, overriding `expected_size`.
     pub sensors: BTreeMap<String, SensorImage>,
+    /// Keep each frame's class map (where every class is) for the LiDAR stage's camera
+    /// method: `true` for every camera, or a list of camera sensors. About 1 KB a frame
+    /// for a detector, tens of KB for a segmentation model.
+    pub class_maps: ClassMaps,
+}
+
+/// Which frames keep their class map: `class_maps = true | false | ["cam", ...]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum ClassMaps {
+    All(bool),
+    Sensors(Vec<String>),
+}
+
+impl ClassMaps {
+    pub fn keeps(&self, sensor: &str) -> bool {
+        match self {
+            ClassMaps::All(all) => *all,
+            ClassMaps::Sensors(sensors) => sensors.iter().any(|s| s == sensor),
+        }
+    }
+
+    fn is_off(&self) -> bool {
+        matches!(self, ClassMaps::All(false)) || matches!(self, ClassMaps::Sensors(s) if s.is_empty())
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -92,6 +118,7 @@ impl Default for ImageConfig {
             blank_threshold: 250.0,
             expected_size: None,
             sensors: BTreeMap::new(),
+            class_maps: ClassMaps::All(false),
         }
     }
 }
@@ -130,6 +157,38 @@ impl ImageConfig {
     }
 }
 
+/// The image model `[image]` names: `file` + `card`, a registered `model`, else the only
+/// registered one; `None` when there is none to choose. The file is not opened here.
+pub(crate) async fn configured_model(
+    config: &ImageConfig,
+    catalogue: &Catalogue,
+) -> anyhow::Result<Option<RegisteredModel>> {
+    Ok(match (&config.model, &config.file, &config.card) {
+        (_, Some(file), Some(card)) => {
+            let card = Card::from_file(card)?;
+            let sha256 = file_sha256(file).with_context(|| format!("image.file {}", file.display()))?;
+            Some(RegisteredModel {
+                name: card.name().to_string(),
+                path: file.clone(),
+                sha256,
+                card,
+                added_at: String::new(),
+            })
+        }
+        (Some(name), ..) => Some(catalogue.model(name).await?.ok_or_else(|| {
+            anyhow::anyhow!(
+                "image.model = \"{name}\" is not registered in {} (`drivemeta model list` shows what is; \
+                 `drivemeta model add FILE --card CARD` registers one)",
+                catalogue.path().display()
+            )
+        })?),
+        _ => {
+            let mut models = catalogue.models().await?;
+            if models.len() == 1 { models.pop() } else { None }
+        }
+    })
+}
+
 pub struct ImageStage {
     config: ImageConfig,
     /// `None`: no model registered or configured; the stage can report status, not run.
@@ -142,30 +201,7 @@ impl ImageStage {
     /// opened and checked by [`Stage::prepare`], before any frame is touched.
     pub async fn new(config: &ImageConfig, catalogue: &Catalogue) -> anyhow::Result<ImageStage> {
         config.validate()?;
-        let registered = match (&config.model, &config.file, &config.card) {
-            (_, Some(file), Some(card)) => {
-                let card = Card::from_file(card)?;
-                let sha256 = file_sha256(file).with_context(|| format!("image.file {}", file.display()))?;
-                Some(RegisteredModel {
-                    name: card.name().to_string(),
-                    path: file.clone(),
-                    sha256,
-                    card,
-                    added_at: String::new(),
-                })
-            }
-            (Some(name), ..) => Some(catalogue.model(name).await?.ok_or_else(|| {
-                anyhow::anyhow!(
-                    "image.model = \"{name}\" is not registered in {} (`drivemeta model list` shows what is; \
-                     `drivemeta model add FILE --card CARD` registers one)",
-                    catalogue.path().display()
-                )
-            })?),
-            _ => {
-                let mut models = catalogue.models().await?;
-                if models.len() == 1 { models.pop() } else { None }
-            }
-        };
+        let registered = configured_model(config, catalogue).await?;
         Ok(ImageStage { config: config.clone(), registered, loaded: OnceLock::new() })
     }
 
@@ -241,8 +277,15 @@ fn measure(frame: &Frame, model: &LoadedModel, config: &ImageConfig, path: &str,
             ),
         };
     }
-    match RESIZER.with(|resizer| model.class_shares(image, &mut resizer.borrow_mut())) {
-        Ok(shares) => FrameOutcome::Done { frame_id, values: row(model, image, mean, Some(&shares), None) },
+    let keep_map = config.class_maps.keeps(&frame.sensor);
+    match RESIZER.with(|resizer| model.segment(image, &mut resizer.borrow_mut(), keep_map)) {
+        Ok((shares, map)) => {
+            let mut values = row(model, image, mean, Some(&shares), None);
+            if let Some(map) = map {
+                *values.last_mut().expect("the class_map column") = Value::Blob(map.to_bytes().into());
+            }
+            FrameOutcome::Done { frame_id, values }
+        }
         Err(e) => failed(format!("{path}: model {}: {e}", model.card.name()), false),
     }
 }
@@ -291,6 +334,7 @@ fn row(
         Value::Text(model.sha256.as_str().into()),
         fractions,
         note.map_or(Value::Null, |note| Value::Text(note.into())),
+        Value::Null, // class_map: set by the caller when kept
     ]
 }
 
@@ -323,12 +367,17 @@ impl Stage for ImageStage {
             .map(|m| serde_json::json!({ "name": m.name, "sha256": m.sha256, "card": m.card.to_json() }));
         let sizes: BTreeMap<&String, [u32; 2]> =
             self.config.sensors.iter().filter_map(|(name, s)| s.expected_size.map(|size| (name, size))).collect();
-        serde_json::json!({
+        let mut params = serde_json::json!({
             "model": model,
             "blank_threshold": self.config.blank_threshold,
             "expected_size": self.config.expected_size,
             "sensor_sizes": sizes,
-        })
+        });
+        // Only when on, so that catalogues annotated before class maps existed stay up to date.
+        if !self.config.class_maps.is_off() {
+            params["class_maps"] = serde_json::to_value(&self.config.class_maps).expect("class_maps serialise");
+        }
+        params
     }
 
     async fn prepare(&self) -> anyhow::Result<()> {

@@ -1,11 +1,17 @@
-//! The LiDAR stage: the share of a sweep's points on dynamic objects, from a LiDAR
-//! segmentation model on the sweep's range image (RangeNet++/SalsaNext contract; see
-//! `lidar::range_image`). Every point takes its pixel's class; the share is over the points
-//! that project (all but points at the origin).
+//! The LiDAR stage: the share of a sweep's points on dynamic objects, by one of two methods.
 //!
-//! Like the image stage, each batch is one blocking task on a session of the model's pool;
-//! unreadable, truncated or non-finite sweeps and non-finite model outputs become failures
-//! with the reason.
+//! - `range-model`: a LiDAR segmentation model on the sweep's range image
+//!   (RangeNet++/SalsaNext contract; see `lidar::range_image`). Every point takes its pixel's
+//!   class; the share is over the points that project (all but points at the origin).
+//! - `camera`: each point is projected into the cameras calibrated with the LiDAR
+//!   (`drivemeta calibration add`) and takes the class the image stage's class map has
+//!   there, in the camera frame nearest in time (within `max_time_offset_s`). The share is
+//!   over the points in view; the camera frames used are recorded. A sweep waits (retryable
+//!   failure) until every matched camera frame has an image result with a class map from
+//!   the configured image model, so the result never depends on the order of runs.
+//!
+//! Like the image stage, each batch is one blocking task; unreadable, truncated or
+//! non-finite sweeps and non-finite model outputs become failures with the reason.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -14,12 +20,16 @@ use std::sync::{Arc, OnceLock};
 use anyhow::Context;
 use serde::{Deserialize, Serialize};
 
+use crate::catalogue::{CameraView, Catalogue, ImageResult, RegisteredModel};
 use crate::frame::{Frame, FrameKind};
+use crate::lidar::camera::{CameraLabeller, count_through_cameras};
 use crate::lidar::card::CheckedLidarCard;
 use crate::lidar::model::LidarModel;
 use crate::lidar::read_sweep;
 use crate::model::{ExecutionProvider, SessionOptions, default_sessions, file_sha256};
+use crate::stage::image::{ImageConfig, configured_model};
 use crate::stage::{BatchError, FrameOutcome, Stage, StageTable, Value};
+use crate::vision::ClassMap;
 
 /// Version 1: range image (nearest point wins), model, every point its pixel's class.
 pub const LIDAR_STAGE_VERSION: u32 = 1;
@@ -37,14 +47,27 @@ pub(crate) static LIDAR_TABLE: StageTable = StageTable {
         "model",
         "model_sha256",
         "note",
+        "cameras",
     ],
 };
+
+/// How the stage labels points.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LidarMethod {
+    /// A LiDAR segmentation model on the range image (`file` + `card`).
+    RangeModel,
+    /// The image stage's class maps through the calibrated cameras.
+    Camera,
+}
 
 /// `[lidar]` in the configuration file.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LidarConfig {
-    /// The ONNX model and its LiDAR card (paths relative to the configuration file).
+    /// `range-model` or `camera`; default `range-model` (which needs `file` and `card`).
+    pub method: LidarMethod,
+    /// Range model: the ONNX model and its LiDAR card (paths relative to the configuration file).
     pub file: Option<PathBuf>,
     pub card: Option<PathBuf>,
     pub execution_provider: ExecutionProvider,
@@ -53,24 +76,32 @@ pub struct LidarConfig {
     pub sessions: Option<usize>,
     /// Sweeps per batch.
     pub batch_size: usize,
+    /// Camera method: the most a camera frame's time may differ from the sweep's (seconds).
+    /// The default, 0.05 s, is half a 10 Hz sweep.
+    pub max_time_offset_s: f64,
 }
 
 impl Default for LidarConfig {
     fn default() -> Self {
         LidarConfig {
+            method: LidarMethod::RangeModel,
             file: None,
             card: None,
             execution_provider: ExecutionProvider::Cpu,
             intra_op_threads: 1,
             sessions: None,
             batch_size: 4,
+            max_time_offset_s: 0.05,
         }
     }
 }
 
 impl LidarConfig {
     pub fn is_configured(&self) -> bool {
-        self.file.is_some()
+        match self.method {
+            LidarMethod::RangeModel => self.file.is_some(),
+            LidarMethod::Camera => true,
+        }
     }
 
     pub fn resolve_paths(&mut self, base: &Path) {
@@ -85,6 +116,15 @@ impl LidarConfig {
         anyhow::ensure!(self.intra_op_threads > 0, "lidar.intra_op_threads must be at least 1");
         anyhow::ensure!(self.batch_size > 0, "lidar.batch_size must be at least 1");
         anyhow::ensure!(self.sessions != Some(0), "lidar.sessions must be at least 1");
+        anyhow::ensure!(
+            self.method == LidarMethod::RangeModel || self.file.is_none(),
+            "lidar.file and lidar.card are the range-model method's; the camera method uses the image stage's model \
+             ([image]); remove them or set lidar.method = \"range-model\""
+        );
+        anyhow::ensure!(
+            self.max_time_offset_s.is_finite() && (0.0..=60.0).contains(&self.max_time_offset_s),
+            "lidar.max_time_offset_s must be within 0..60 seconds"
+        );
         Ok(())
     }
 }
@@ -97,14 +137,22 @@ struct ConfiguredModel {
     sha256: String,
 }
 
+/// The camera method's inputs: the image model whose class maps it reads.
+struct CameraMethod {
+    image_model: RegisteredModel,
+    max_offset_ns: i64,
+    catalogue: Catalogue,
+}
+
 pub struct LidarStage {
     config: LidarConfig,
     configured: Option<ConfiguredModel>,
+    camera: Option<Arc<CameraMethod>>,
     loaded: OnceLock<Arc<LidarModel>>,
 }
 
 impl LidarStage {
-    pub fn new(config: &LidarConfig) -> anyhow::Result<LidarStage> {
+    pub async fn new(config: &LidarConfig, image: &ImageConfig, catalogue: &Catalogue) -> anyhow::Result<LidarStage> {
         config.validate()?;
         let configured = match (&config.file, &config.card) {
             (Some(file), Some(card)) => Some(ConfiguredModel {
@@ -114,7 +162,23 @@ impl LidarStage {
             }),
             _ => None,
         };
-        Ok(LidarStage { config: config.clone(), configured, loaded: OnceLock::new() })
+        let camera = match config.method {
+            LidarMethod::RangeModel => None,
+            LidarMethod::Camera => {
+                let image_model = configured_model(image, catalogue).await?.ok_or_else(|| {
+                    anyhow::anyhow!(
+                        "the LiDAR camera method labels points with the image stage's model, and there is none: \
+                         register one with `drivemeta model add FILE --card CARD` (or set [image] file and card)"
+                    )
+                })?;
+                Some(Arc::new(CameraMethod {
+                    image_model,
+                    max_offset_ns: (config.max_time_offset_s * 1e9).round() as i64,
+                    catalogue: catalogue.clone(),
+                }))
+            }
+        };
+        Ok(LidarStage { config: config.clone(), configured, camera, loaded: OnceLock::new() })
     }
 
     fn model(&self) -> Result<&Arc<LidarModel>, BatchError> {
@@ -167,6 +231,143 @@ fn annotate(frame: &Frame, model: &LidarModel) -> FrameOutcome {
             Value::Text(model.card.name().into()),
             Value::Text(model.sha256.as_str().into()),
             note,
+            Value::Null,
+        ],
+    }
+}
+
+/// One sweep's row by the camera method, from the views the catalogue gave (or why the
+/// sweep has none, or must wait).
+fn annotate_by_camera(frame: &Frame, views: &[CameraView], method: &CameraMethod) -> FrameOutcome {
+    let frame_id = frame.frame_id;
+    let failed = |error: String, retryable: bool| FrameOutcome::Failed { frame_id, error, retryable };
+    if views.is_empty() {
+        return failed(
+            format!(
+                "no camera is calibrated with LiDAR sensor {} for trip {}; add one with `drivemeta calibration add`, \
+                 then run again with --retry-failed",
+                frame.sensor, frame.trip_id
+            ),
+            true,
+        );
+    }
+    // Every matched camera frame must be ready, so the result does not depend on run order.
+    let model = &method.image_model;
+    let mut waiting = Vec::new();
+    for view in views {
+        let Some(camera) = &view.frame else { continue };
+        let sensor = &view.camera_sensor;
+        match &camera.image {
+            ImageResult::Missing => waiting.push(format!("{sensor} frame {} has no image result yet", camera.frame_id)),
+            ImageResult::OtherModel { sha256 } => waiting.push(format!(
+                "{sensor} frame {} was segmented by another model (sha256 {})",
+                camera.frame_id,
+                &sha256[..12.min(sha256.len())]
+            )),
+            ImageResult::NoClassMap => waiting.push(format!(
+                "{sensor} frame {} has no class map (set [image] class_maps = true, or list {sensor}, and run the image stage)",
+                camera.frame_id
+            )),
+            ImageResult::Blank | ImageResult::ClassMap(_) => {}
+        }
+    }
+    if !waiting.is_empty() {
+        return failed(
+            format!(
+                "waiting for the image stage ({} model {}): {}; run `drivemeta run --stages image,lidar --retry-failed`",
+                model.name,
+                &model.sha256[..12],
+                waiting.join("; ")
+            ),
+            true,
+        );
+    }
+    let mut matched: Vec<&CameraView> = views.iter().filter(|v| v.frame.is_some()).collect();
+    if matched.is_empty() {
+        let cameras: Vec<&str> = views.iter().map(|v| v.camera_sensor.as_str()).collect();
+        return failed(
+            format!(
+                "no frame of camera {} within {} s of the sweep (lidar.max_time_offset_s)",
+                cameras.join(", "),
+                method.max_offset_ns as f64 / 1e9
+            ),
+            true,
+        );
+    }
+    // Nearest in time first: where cameras overlap, the nearest labels the point.
+    matched.sort_by_key(|v| (v.frame.as_ref().map(|f| f.offset_ns.unsigned_abs()), v.camera_sensor.clone()));
+    let mut maps: Vec<(&CameraView, ClassMap)> = Vec::new();
+    for view in &matched {
+        let camera = view.frame.as_ref().expect("matched views have a frame");
+        if let ImageResult::ClassMap(bytes) = &camera.image {
+            match ClassMap::from_bytes(bytes) {
+                Ok(map) => maps.push((view, map)),
+                Err(e) => {
+                    return failed(
+                        format!(
+                            "{} frame {}: the stored class map is unreadable ({e}); run the image stage again for it",
+                            view.camera_sensor, camera.frame_id
+                        ),
+                        false,
+                    );
+                }
+            }
+        }
+    }
+    let Some(path) = frame.path.as_deref() else {
+        return failed("the frame has no file (manifest `path` is empty)".into(), false);
+    };
+    let sweep = match read_sweep(Path::new(path)) {
+        Ok(sweep) => sweep,
+        Err(e) => return failed(e.to_string(), e.retryable()),
+    };
+    let labellers: Vec<CameraLabeller<'_>> =
+        maps.iter().map(|(view, map)| CameraLabeller { calibration: &view.calibration, map }).collect();
+    let card = &model.card;
+    let count = count_through_cameras(&sweep.points, &labellers, |class| {
+        card.dynamic.get(class as usize).copied().unwrap_or(false)
+    });
+    let cameras: Vec<serde_json::Value> = matched
+        .iter()
+        .map(|view| {
+            let camera = view.frame.as_ref().expect("matched views have a frame");
+            let in_view = maps.iter().position(|(v, _)| std::ptr::eq(*v, *view)).map(|i| count.per_camera[i]);
+            serde_json::json!({
+                "frame_id": camera.frame_id,
+                "sensor": view.camera_sensor,
+                "offset_s": camera.offset_ns as f64 / 1e9,
+                "in_view": in_view,
+                "blank": camera.image == ImageResult::Blank,
+                "calibration_pk": view.calibration_pk,
+            })
+        })
+        .collect();
+    let mut counts: BTreeMap<String, u64> =
+        count.per_class.iter().map(|(class, n)| (card.class_key(*class as usize), *n)).collect();
+    if count.unlabelled > 0 {
+        counts.insert("unlabelled".into(), count.unlabelled);
+    }
+    let (occlusion, note) = if maps.is_empty() {
+        (Value::Null, Value::Text("every matched camera frame is blank".into()))
+    } else if count.in_view == 0 {
+        (Value::Null, Value::Text("no point of the sweep falls in a camera's view".into()))
+    } else {
+        (Value::Real(100.0 * count.dynamic as f64 / count.in_view as f64), Value::Null)
+    };
+    FrameOutcome::Done {
+        frame_id,
+        values: vec![
+            Value::Text("camera".into()),
+            occlusion,
+            Value::Integer(count.in_view as i64),
+            Value::Integer(count.dynamic as i64),
+            Value::Integer(sweep.points.len() as i64),
+            Value::Text(serde_json::to_string(&counts).expect("counts serialise").into()),
+            Value::Text("unused".into()),
+            Value::Text(model.name.as_str().into()),
+            Value::Text(model.sha256.as_str().into()),
+            note,
+            Value::Text(serde_json::Value::Array(cameras).to_string().into()),
         ],
     }
 }
@@ -198,6 +399,13 @@ impl Stage for LidarStage {
     }
 
     fn params(&self) -> serde_json::Value {
+        if let Some(camera) = &self.camera {
+            return serde_json::json!({
+                "method": "camera",
+                "image_model": { "name": camera.image_model.name, "sha256": camera.image_model.sha256 },
+                "max_time_offset_ns": camera.max_offset_ns,
+            });
+        }
         let model = self.configured.as_ref().map(|m| {
             serde_json::json!({ "method": "range-model", "sha256": m.sha256, "card": serde_json::to_value(&m.card.card).expect("card serialises") })
         });
@@ -205,10 +413,21 @@ impl Stage for LidarStage {
     }
 
     async fn prepare(&self) -> anyhow::Result<()> {
+        if let Some(camera) = &self.camera {
+            let calibrations = camera.catalogue.calibrations().await?;
+            if calibrations.is_empty() {
+                tracing::warn!(
+                    "the LiDAR camera method has no calibration in the catalogue: every sweep will wait; \
+                     add them with `drivemeta calibration add`"
+                );
+            }
+            return Ok(());
+        }
         let Some(configured) = &self.configured else {
             anyhow::bail!(
                 "the LiDAR stage has no model: set [lidar] file = \"MODEL.onnx\" and card = \"CARD.toml\" in the \
-                 configuration file (cards/semantickitti_rangenet.toml describes a RangeNet++/SalsaNext export)"
+                 configuration file (cards/semantickitti_rangenet.toml describes a RangeNet++/SalsaNext export), \
+                 or method = \"camera\" to label points through calibrated cameras"
             );
         };
         let (file, card, expected) = (configured.file.clone(), configured.card.clone(), configured.sha256.clone());
@@ -224,6 +443,23 @@ impl Stage for LidarStage {
     }
 
     async fn process(&self, frames: Arc<[Frame]>) -> Result<Vec<FrameOutcome>, BatchError> {
+        if let Some(camera) = &self.camera {
+            let mut views = Vec::with_capacity(frames.len());
+            for frame in frames.iter() {
+                let found = camera
+                    .catalogue
+                    .camera_views(frame.frame_id, camera.max_offset_ns, &camera.image_model.sha256)
+                    .await
+                    .map_err(|e| BatchError::Retry(format!("reading the camera frames of a sweep: {e:#}")))?;
+                views.push(found);
+            }
+            let method = Arc::clone(camera);
+            return tokio::task::spawn_blocking(move || {
+                frames.iter().zip(&views).map(|(frame, views)| annotate_by_camera(frame, views, &method)).collect()
+            })
+            .await
+            .map_err(|e| BatchError::Fail(format!("the LiDAR worker failed: {e}")));
+        }
         let model = Arc::clone(self.model()?);
         tokio::task::spawn_blocking(move || frames.iter().map(|frame| annotate(frame, &model)).collect())
             .await

@@ -31,6 +31,7 @@ pub enum Value {
     Real(f64),
     /// Shared: many rows of a batch often carry the same text (a source summary).
     Text(Arc<str>),
+    Blob(Arc<[u8]>),
 }
 
 impl From<Option<f64>> for Value {
@@ -150,7 +151,9 @@ pub async fn registry(names: &[String], config: &Config, catalogue: &Catalogue) 
                 "sun" => stages.push(Arc::new(sun::SunStage::new(&config.sun)?)),
                 "weather" => stages.push(Arc::new(weather::WeatherStage::new(&config.weather, catalogue)?)),
                 "image" => stages.push(Arc::new(image::ImageStage::new(&config.image, catalogue).await?)),
-                "lidar" => stages.push(Arc::new(lidar::LidarStage::new(&config.lidar)?)),
+                "lidar" => {
+                    stages.push(Arc::new(lidar::LidarStage::new(&config.lidar, &config.image, catalogue).await?))
+                }
                 _ => unreachable!("STAGE_NAMES and registry disagree"),
             }
         }

@@ -8,6 +8,7 @@
 
 use std::collections::BTreeMap;
 
+use crate::vision::class_map::ClassMap;
 use crate::vision::preprocess::Tile;
 
 /// "No class" in a label map (background of boxes and masks).
@@ -32,6 +33,8 @@ pub struct Coverage {
     pixels: BTreeMap<u32, f64>,
     /// Boxes in frame pixel coordinates, rasterised at the end.
     boxes: Vec<PixelBox>,
+    /// The per-pixel classes, when asked for ([`Coverage::keeping_class_map`]).
+    class_map: Option<ClassMap>,
 }
 
 /// A detection box with its score and class, in pixels: of the model input as the model
@@ -52,6 +55,15 @@ impl Coverage {
             frame_area: f64::from(frame_width) * f64::from(frame_height),
             pixels: BTreeMap::new(),
             boxes: Vec::new(),
+            class_map: None,
+        }
+    }
+
+    /// A coverage that also keeps where each class is ([`Coverage::finish_with_map`]).
+    pub fn keeping_class_map(frame_width: u32, frame_height: u32) -> Coverage {
+        Coverage {
+            class_map: Some(ClassMap::new(frame_width, frame_height)),
+            ..Coverage::new(frame_width, frame_height)
         }
     }
 
@@ -59,6 +71,9 @@ impl Coverage {
     /// `input_w` x `input_h`).
     pub fn add_label_map(&mut self, tile: &Tile, labels: &[u32], out_w: usize, out_h: usize, input: (u32, u32)) {
         assert_eq!(labels.len(), out_w * out_h, "label map size");
+        if let Some(map) = &mut self.class_map {
+            map.add_label_map(tile, labels, out_w, out_h, input);
+        }
         let (cols, rows) = (
             content_range(tile.content.x, tile.content.width, input.0, out_w),
             content_range(tile.content.y, tile.content.height, input.1, out_h),
@@ -118,14 +133,24 @@ impl Coverage {
     }
 
     /// The frame's shares by class.
-    pub fn finish(mut self) -> ClassShares {
+    pub fn finish(self) -> ClassShares {
+        self.finish_with_map().0
+    }
+
+    /// The frame's shares by class, and its class map if this coverage keeps one.
+    pub fn finish_with_map(mut self) -> (ClassShares, Option<ClassMap>) {
+        let mut class_map = self.class_map.take();
+        if let Some(map) = &mut class_map {
+            map.set_boxes(&self.boxes);
+        }
         for (class, pixels) in rasterise_boxes(&self.boxes) {
             *self.pixels.entry(class).or_default() += pixels as f64;
         }
         let area = self.frame_area;
-        ClassShares(
+        let shares = ClassShares(
             self.pixels.into_iter().filter(|(_, p)| *p > 0.0).map(|(class, p)| (class, (p / area).min(1.0))).collect(),
-        )
+        );
+        (shares, class_map)
     }
 }
 

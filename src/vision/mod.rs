@@ -6,10 +6,12 @@
 //! ([`stage::image`](crate::stage::image)) and the model runtime
 //! ([`model::runtime`](crate::model::runtime)) do the I/O.
 
+pub mod class_map;
 pub mod coverage;
 pub mod decode;
 pub mod preprocess;
 
+pub use class_map::ClassMap;
 pub use coverage::{ClassShares, Coverage};
 pub use decode::{DecodeError, RgbFrame};
 pub use preprocess::{InputTensor, PixelRect, Tile};

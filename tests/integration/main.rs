@@ -7,6 +7,7 @@ mod crash;
 mod export;
 mod image;
 mod lidar;
+mod lidar_camera;
 mod open_meteo;
 mod queries;
 mod report;

@@ -1,0 +1,206 @@
+//! The LiDAR stage's camera method end to end on the KITTI object frames: calibrations from
+//! KITTI files, the image stage's class maps, the nearest camera frame in time, and the
+//! counts against the numpy oracle (tests/data/oracle/kitti_camera.csv).
+
+use std::path::{Path, PathBuf};
+
+use rusqlite::types::Value::{Integer, Null, Real, Text};
+
+use crate::util::{TestCatalogue, assert_exit, fixture, shared, stdout};
+
+const KITTI: &str = "datasets/kitti/object/training";
+/// KITTI object frames carry no time: every trip's frames are placed at this Unix time.
+const TIME: f64 = 1_317_042_145.0;
+
+/// The oracle's row for a frame: (in-view points, in-view points in the dynamic 2D boxes,
+/// truth: in-view points in the dynamic 3D boxes, percent).
+fn oracle(frame: &str) -> (i64, i64, f64) {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/oracle/kitti_camera.csv");
+    let mut reader = csv::Reader::from_path(path).unwrap();
+    let row = reader.records().map(|r| r.unwrap()).find(|r| &r[0] == frame).unwrap();
+    (row[1].parse().unwrap(), row[2].parse().unwrap(), row[4].parse().unwrap())
+}
+
+/// One trip per KITTI frame (`kitti-000001`, ...): the camera-2 image and the sweep at
+/// `TIME`, plus `extra` rows.
+fn ingest_kitti(catalogue: &TestCatalogue, kitti: &Path, frames: &[&str], extra: &str) {
+    let mut manifest = String::from("trip_id,sensor,time,lat,lon,path,kind\n");
+    for frame in frames {
+        for (sensor, file) in
+            [("image_2", format!("image_2/{frame}.png")), ("velodyne", format!("velodyne/{frame}.bin"))]
+        {
+            manifest.push_str(&format!("kitti-{frame},{sensor},{TIME},49.01,8.43,{},\n", kitti.join(file).display()));
+        }
+    }
+    manifest.push_str(extra);
+    let manifest = catalogue.write("manifest.csv", &manifest);
+    assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap()]), 0);
+    for frame in frames {
+        let calib = kitti.join(format!("calib/{frame}.txt"));
+        let trip = format!("kitti-{frame}");
+        let output = catalogue.run(&[
+            "calibration",
+            "add",
+            "--kitti",
+            calib.to_str().unwrap(),
+            "--lidar",
+            "velodyne",
+            "--camera",
+            "image_2",
+            "--trip",
+            &trip,
+        ]);
+        assert_exit(&output, 0);
+        assert!(stdout(&output).contains(&format!("added velodyne -> image_2 (trip {trip})")), "{}", stdout(&output));
+    }
+}
+
+fn config(catalogue: &TestCatalogue, model: &Path, card: &Path, class_maps: &str) -> PathBuf {
+    catalogue.write(
+        "drivemeta.toml",
+        &format!(
+            "[image]\nfile = \"{}\"\ncard = \"{}\"\nclass_maps = {class_maps}\n\n[lidar]\nmethod = \"camera\"\n",
+            model.display(),
+            card.display()
+        ),
+    )
+}
+
+fn text(value: &rusqlite::types::Value) -> String {
+    match value {
+        Text(t) => t.clone(),
+        other => panic!("expected text, got {other:?}"),
+    }
+}
+
+#[test]
+fn camera_method_counts_kitti_points_in_the_ground_truth_boxes_exactly() {
+    if !crate::image::runtime_available() {
+        return;
+    }
+    let Some(kitti) = shared(KITTI) else { return };
+    let catalogue = TestCatalogue::new();
+    // A second camera-2 frame 40 ms later (another picture) must lose to the one at the
+    // sweep's own time; a sweep of an uncalibrated trip must wait with a reason.
+    let extra = format!(
+        "kitti-000001,image_2,{},49.01,8.43,{},\nuncalibrated,velodyne,{TIME},49.01,8.43,{},\n",
+        TIME + 0.04,
+        kitti.join("image_2/000002.png").display(),
+        kitti.join("velodyne/000001.bin").display()
+    );
+    ingest_kitti(&catalogue, &kitti, &["000001"], &extra);
+    let config = config(
+        &catalogue,
+        &fixture("models/kitti_000001_gt_boxes.onnx"),
+        &fixture("models/kitti_000001_gt_boxes.toml"),
+        "[\"image_2\"]",
+    );
+    let config = config.to_str().unwrap();
+
+    // Before the image stage: the sweep waits for it (retryable), nothing is written.
+    let output = catalogue.run(&["run", "--stages", "lidar", "--config", config]);
+    assert_exit(&output, 2);
+    let waiting = catalogue.query("SELECT retryable, last_error FROM failures WHERE stage = 'lidar' ORDER BY frame_id");
+    assert_eq!(waiting[0][0], Integer(1));
+    assert!(text(&waiting[0][1]).contains("waiting for the image stage"), "{}", text(&waiting[0][1]));
+    assert!(text(&waiting[1][1]).contains("no camera is calibrated with LiDAR sensor velodyne for trip uncalibrated"));
+    assert_eq!(catalogue.count("SELECT count(*) FROM lidar"), 0);
+
+    // Image then LiDAR: the waiting sweep is retried and labelled.
+    let output = catalogue.run(&["run", "--stages", "image,lidar", "--config", config]);
+    assert_exit(&output, 2); // the uncalibrated sweep still waits
+    let (in_view, in_boxes, _) = oracle("000001");
+    let rows = catalogue.query(
+        "SELECT method, occlusion_pct, points, dynamic_points, sweep_points, class_counts, intensity, model, note, cameras
+         FROM lidar",
+    );
+    assert_eq!(rows.len(), 1);
+    let row = &rows[0];
+    assert_eq!(row[0], Text("camera".into()));
+    assert_eq!(row[1], Real(100.0 * in_boxes as f64 / in_view as f64));
+    assert_eq!(row[2..5], [Integer(in_view), Integer(in_boxes), Integer(120_268)]);
+    let counts: serde_json::Value = serde_json::from_str(&text(&row[5])).unwrap();
+    let labelled: i64 = ["Car", "Truck", "Cyclist"].iter().map(|k| counts[*k].as_i64().unwrap_or(0)).sum();
+    assert_eq!(labelled, in_boxes, "{counts}");
+    assert_eq!(counts["unlabelled"].as_i64(), Some(in_view - in_boxes));
+    assert_eq!(
+        (row[6].clone(), row[7].clone(), row[8].clone()),
+        (Text("unused".into()), Text("kitti_000001_gt_boxes".into()), Null)
+    );
+    let cameras: serde_json::Value = serde_json::from_str(&text(&row[9])).unwrap();
+    assert_eq!(cameras.as_array().unwrap().len(), 1);
+    assert_eq!(cameras[0]["sensor"], "image_2");
+    assert_eq!(cameras[0]["offset_s"].as_f64(), Some(0.0), "the frame at the sweep's time, not 40 ms later");
+    assert_eq!(cameras[0]["in_view"].as_i64(), Some(in_view));
+    let labels = catalogue.query("SELECT lidar_occlusion_pct, lidar_points, lidar_model FROM labels WHERE kind = 'lidar' AND trip_id = 'kitti-000001'");
+    assert_eq!(labels[0], vec![row[1].clone(), Integer(in_view), Text("kitti_000001_gt_boxes".into())]);
+
+    // Another calibration for the pair clears the result it gave; the original one back
+    // gives the same row again.
+    let calib = kitti.join("calib/000001.txt");
+    let add = |index: &str| {
+        catalogue.run(&[
+            "calibration",
+            "add",
+            "--kitti",
+            calib.to_str().unwrap(),
+            "--lidar",
+            "velodyne",
+            "--camera",
+            "image_2",
+            "--trip",
+            "kitti-000001",
+            "--camera-index",
+            index,
+        ])
+    };
+    let output = add("3");
+    assert_exit(&output, 0);
+    assert!(stdout(&output).contains("1 camera-method LiDAR result(s)"), "{}", stdout(&output));
+    assert_eq!(catalogue.count("SELECT count(*) FROM lidar"), 0);
+    assert!(stdout(&add("3")).contains("unchanged"));
+    assert_exit(&add("2"), 0);
+    assert_exit(&catalogue.run(&["run", "--stages", "image,lidar", "--config", config]), 2);
+    let again = catalogue.query(
+        "SELECT method, occlusion_pct, points, dynamic_points, sweep_points, class_counts, intensity, model, note, cameras
+         FROM lidar",
+    );
+    assert_eq!(again, rows);
+    let listed = stdout(&catalogue.run(&["calibration", "list"]));
+    assert!(listed.contains("velodyne -> image_2  trip kitti-000001  kitti:"), "{listed}");
+}
+
+/// The camera method with the real SSD detector on the three KITTI frames, against the
+/// ground truth (in-view points inside the dynamic objects' 3D boxes). Prints the table the
+/// README's "LiDAR accuracy" section quotes.
+#[test]
+fn camera_method_with_the_real_detector_on_kitti() {
+    if !crate::image::runtime_available() {
+        return;
+    }
+    let (Some(kitti), Some(ssd)) = (shared(KITTI), shared("models/ssd_mobilenet_v2_coco.onnx")) else { return };
+    let catalogue = TestCatalogue::new();
+    let frames = ["000000", "000001", "000002"];
+    ingest_kitti(&catalogue, &kitti, &frames, "");
+    let card = Path::new(env!("CARGO_MANIFEST_DIR")).join("cards/ssd_mobilenet_v2_coco.toml");
+    let config = config(&catalogue, &ssd, &card, "true");
+    assert_exit(&catalogue.run(&["run", "--stages", "image,lidar", "--config", config.to_str().unwrap()]), 0);
+    println!("frame   truth %  2D-truth-boxes %  SSD %   SSD error (pp)");
+    for frame in frames {
+        let (in_view, in_boxes, truth) = oracle(frame);
+        let row = catalogue.query(&format!(
+            "SELECT l.occlusion_pct, l.points FROM lidar l JOIN labels USING (frame_id) WHERE labels.trip_id = 'kitti-{frame}'"
+        ));
+        let Real(ssd_pct) = row[0][0] else { panic!("{frame}: no occlusion: {:?}", row[0]) };
+        assert_eq!(row[0][1], Integer(in_view), "{frame}: the same points are in view whatever the model");
+        let boxes_pct = 100.0 * in_boxes as f64 / in_view as f64;
+        println!("{frame}  {truth:7.3}  {boxes_pct:16.3}  {ssd_pct:6.3}  {:+.3}", ssd_pct - truth);
+        // Boxes hold the background around an object too: a detector's boxes can only
+        // overstate, within what the ground truth's own 2D boxes hold plus misplacement.
+        assert!(ssd_pct >= 0.0 && ssd_pct <= boxes_pct * 2.0 + 1.0, "{frame}: SSD {ssd_pct} vs boxes {boxes_pct}");
+    }
+    let pedestrian = catalogue.query(
+        "SELECT l.dynamic_points FROM lidar l JOIN labels USING (frame_id) WHERE labels.trip_id = 'kitti-000000'",
+    );
+    assert!(matches!(pedestrian[0][0], Integer(n) if n > 300), "the pedestrian 8 m ahead is found: {pedestrian:?}");
+}
