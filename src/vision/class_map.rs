@@ -196,15 +196,16 @@ mod tests {
             map.add_label_map(&tile, labels, 2, 2, (2, 2));
             coverage.add_label_map(&tile, labels, 2, 2, (2, 2));
         }
-        let mut looked_up: BTreeMap<u32, f64> = BTreeMap::new();
+        let mut looked_up: BTreeMap<u32, u32> = BTreeMap::new();
         for y in 0..2 {
             for x in 0..6 {
                 if let Some(class) = map.class_at(f64::from(x) + 0.5, f64::from(y) + 0.5) {
-                    *looked_up.entry(class).or_default() += 1.0 / 12.0;
+                    *looked_up.entry(class).or_default() += 1;
                 }
             }
         }
-        assert_eq!(looked_up, coverage.finish().0);
+        let shares: BTreeMap<u32, f64> = looked_up.into_iter().map(|(c, n)| (c, f64::from(n) / 12.0)).collect();
+        assert_eq!(shares, coverage.finish().0);
     }
 
     #[test]
