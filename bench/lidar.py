@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """LiDAR benchmark: reading, projecting and counting 120,000-point sweeps with the model's
 time excluded (target: 100 sweeps/s on 2 cores), then the range-model method's sweeps/s next
-to a bare ONNX Runtime session on the same range images.
+to a bare ONNX Runtime session on the same range images, and the camera method's counting
+(projection into KITTI's camera 2 and class-map lookups; catalogue reads excluded).
 
 The sweeps are the three real KITTI velodyne sweeps of ../shared (115k-127k points each),
 copied to --sweeps files. The model is generated here at the SemanticKITTI card's full size
@@ -68,7 +69,7 @@ def main():
     stand_in_model(model)
     card = os.path.join(ROOT, "cards", "semantickitti_rangenet.toml")
     result = json.loads(subprocess.run(
-        [args.bench, "--card", card, "--model", model, "--threads", str(args.threads), "--rounds", str(args.rounds)] + files,
+        [args.bench, "--card", card, "--model", model, "--calib", os.path.join(KITTI, "..", "calib", "000001.txt"), "--threads", str(args.threads), "--rounds", str(args.rounds)] + files,
         check=True, capture_output=True, text=True).stdout)
     report = "\n".join([
         f"{result['sweeps']} sweeps of {result['points_per_sweep']:,.0f} points on average, {result['threads']} threads, median of {args.rounds} rounds:",
@@ -78,6 +79,7 @@ def main():
         f"| read + project (64 x 2048) + count, model excluded | {result['read_project_count_sweeps_per_s']:.1f} |",
         f"| the same with the stand-in model (the stage's work per sweep) | {result['with_model_sweeps_per_s']:.1f} |",
         f"| bare ONNX Runtime sessions on the same range images | {result['bare_session_frames_per_s']:.1f} |",
+        f"| camera method: read + project into camera 2 + class-map lookups | {result['camera_read_project_count_sweeps_per_s']:.1f} |",
     ])
     print(report)
     with open(os.path.join(args.out, "lidar.md"), "w") as f:

@@ -4,26 +4,34 @@
 //!    image, and every point given its pixel's class from a label map (the model's work
 //!    replaced by a fixed map), on `--threads` threads;
 //! 2. the same with the model (one single-threaded session per thread);
-//! 3. the bare ONNX Runtime session on the same range images, precomputed (inference only).
+//! 3. the bare ONNX Runtime session on the same range images, precomputed (inference only);
+//! 4. with `--calib KITTI_CALIB`, the camera method's counting: each sweep read, projected
+//!    into a 1242 x 375 camera and every in-view point looked up in a class map of four
+//!    detector boxes (the catalogue's reads excluded).
 //!
 //! Prints one JSON object. Usage:
-//!     lidar_bench --card CARD --model MODEL [--threads N] [--rounds R] SWEEP...
+//!     lidar_bench --card CARD --model MODEL [--calib FILE] [--threads N] [--rounds R] SWEEP...
 
 use std::path::PathBuf;
 use std::time::Instant;
 
+use drivemeta::lidar::calibration_file::read_kitti_object;
+use drivemeta::lidar::camera::{CameraLabeller, count_through_cameras};
 use drivemeta::lidar::card::CheckedLidarCard;
 use drivemeta::lidar::model::LidarModel;
 use drivemeta::lidar::read_sweep;
 use drivemeta::model::SessionOptions;
+use drivemeta::vision::ClassMap;
+use drivemeta::vision::coverage::PixelBox;
 
 fn main() -> anyhow::Result<()> {
     let mut args = std::env::args().skip(1);
-    let (mut card, mut model, mut threads, mut rounds, mut sweeps) = (None, None, 2, 3, Vec::new());
+    let (mut card, mut model, mut calib, mut threads, mut rounds, mut sweeps) = (None, None, None, 2, 3, Vec::new());
     while let Some(arg) = args.next() {
         match arg.as_str() {
             "--card" => card = args.next().map(PathBuf::from),
             "--model" => model = args.next().map(PathBuf::from),
+            "--calib" => calib = args.next().map(PathBuf::from),
             "--threads" => threads = args.next().unwrap_or_default().parse()?,
             "--rounds" => rounds = args.next().unwrap_or_default().parse()?,
             _ => sweeps.push(PathBuf::from(arg)),
@@ -66,6 +74,42 @@ fn main() -> anyhow::Result<()> {
         });
         assert!(counted > 0);
         parts.push(sweeps.len() as f64 / started.elapsed().as_secs_f64());
+    }
+
+    // 4. the camera method's counting.
+    let mut camera = Vec::new();
+    if let Some(calib) = &calib {
+        let calibration = read_kitti_object(calib, 2).map_err(anyhow::Error::msg)?;
+        let mut map = ClassMap::new(1242, 375);
+        let b = |x0, y0, x1, y1, class| PixelBox { x0, y0, x1, y1, score: 0.9, class };
+        map.set_boxes(&[
+            b(599.4, 156.4, 629.8, 189.3, 8),
+            b(387.6, 181.5, 423.8, 203.1, 3),
+            b(676.6, 164.0, 689.0, 193.9, 2),
+            b(712.4, 143.0, 810.7, 307.9, 1),
+        ]);
+        for _ in 0..rounds {
+            let started = Instant::now();
+            let in_view: u64 = std::thread::scope(|scope| {
+                let handles: Vec<_> = chunks
+                    .iter()
+                    .map(|chunk| {
+                        let labeller = CameraLabeller { calibration: &calibration, map: &map };
+                        scope.spawn(move || {
+                            let mut in_view = 0;
+                            for path in *chunk {
+                                let sweep = read_sweep(path).expect("sweep");
+                                in_view += count_through_cameras(&sweep.points, &[labeller], |c| c < 9).in_view;
+                            }
+                            in_view
+                        })
+                    })
+                    .collect();
+                handles.into_iter().map(|h| h.join().expect("thread")).sum()
+            });
+            assert!(in_view > 0);
+            camera.push(sweeps.len() as f64 / started.elapsed().as_secs_f64());
+        }
     }
 
     // 2. with the model.
@@ -140,6 +184,7 @@ fn main() -> anyhow::Result<()> {
             "read_project_count_sweeps_per_s": median(parts),
             "with_model_sweeps_per_s": median(with_model),
             "bare_session_frames_per_s": median(bare),
+            "camera_read_project_count_sweeps_per_s": (!camera.is_empty()).then(|| median(camera)),
         })
     );
     Ok(())
