@@ -283,3 +283,135 @@ fn stored(json: String, calibration_pk: i64) -> anyhow::Result<KittiCalibration>
         )
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rusqlite::Connection;
+
+    fn calibration(offset: f64) -> KittiCalibration {
+        KittiCalibration::from_matrices(
+            [[100.0, 0.0, 50.0, offset], [0.0, 100.0, 40.0, 0.0], [0.0, 0.0, 1.0, 0.0]],
+            [[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0]],
+            None,
+        )
+        .unwrap()
+    }
+
+    /// Two trips; in each a sweep at t = 10 s (frames 1 and 2) and camera frames of `front`
+    /// at 9.96, 10.04 and 10.2 s (trip a: 11, 12, 13) and 10.03 s (trip b: 21). Frame 12 has
+    /// an image row with a class map, frame 21 a blank one.
+    async fn catalogue() -> (tempfile::TempDir, Catalogue) {
+        let dir = tempfile::tempdir().unwrap();
+        let catalogue = Catalogue::open(&dir.path().join("c.sqlite")).await.unwrap();
+        let connection = Connection::open(catalogue.path()).unwrap();
+        connection
+            .execute_batch(
+                "INSERT INTO trips (trip_pk, trip_id, ingested_at) VALUES (1, 'a', 'now'), (2, 'b', 'now');
+                 INSERT INTO sensors (sensor_pk, name) VALUES (1, 'velo'), (2, 'front');
+                 INSERT INTO frames (frame_id, trip_pk, sensor_pk, time_ns, kind) VALUES
+                     (1, 1, 1, 10000000000, 'lidar'), (2, 2, 1, 10000000000, 'lidar'),
+                     (11, 1, 2, 9960000000, 'image'), (12, 1, 2, 10040000000, 'image'),
+                     (13, 1, 2, 10200000000, 'image'), (21, 2, 2, 10030000000, 'image');",
+            )
+            .unwrap();
+        let run_id = catalogue.begin_run("run", &serde_json::json!({})).await.unwrap();
+        let config_id = catalogue.stage_config_id("image", 1, &serde_json::json!({})).await.unwrap();
+        assert_eq!((run_id, config_id), (1, 1), "the rows below name them");
+        connection
+            .execute_batch(
+                "INSERT INTO image (frame_id, config_id, run_id, model, model_sha256, blank, class_map)
+                 VALUES (12, 1, 1, 'm', 'sha', 0, x'01'), (21, 1, 1, 'm', 'sha', 1, NULL);",
+            )
+            .unwrap();
+        (dir, catalogue)
+    }
+
+    #[tokio::test]
+    async fn trips_use_their_own_calibration_else_the_shared_one() {
+        let (_dir, catalogue) = catalogue().await;
+        assert!(catalogue.camera_views(1, 50_000_000, "sha").await.unwrap().is_empty());
+        catalogue.add_calibration(None, "velo", "front", &calibration(0.0), "shared").await.unwrap();
+        catalogue.add_calibration(Some("b"), "velo", "front", &calibration(5.0), "own").await.unwrap();
+        let a = catalogue.camera_views(1, 50_000_000, "sha").await.unwrap();
+        let b = catalogue.camera_views(2, 50_000_000, "sha").await.unwrap();
+        assert_eq!((a.len(), b.len()), (1, 1));
+        assert_eq!(a[0].calibration, calibration(0.0));
+        assert_eq!(b[0].calibration, calibration(5.0));
+        // A camera no frame was ingested for is listed without a frame.
+        catalogue.add_calibration(None, "velo", "rear", &calibration(0.0), "shared").await.unwrap();
+        let a = catalogue.camera_views(1, 50_000_000, "sha").await.unwrap();
+        assert_eq!(
+            a.iter().map(|v| (v.camera_sensor.as_str(), v.frame.is_some())).collect::<Vec<_>>(),
+            [("front", true), ("rear", false)]
+        );
+    }
+
+    #[tokio::test]
+    async fn the_nearest_camera_frame_within_the_offset_and_its_image_state() {
+        let (_dir, catalogue) = catalogue().await;
+        catalogue.add_calibration(None, "velo", "front", &calibration(0.0), "shared").await.unwrap();
+        let nearest = |views: Vec<CameraView>| views[0].frame.clone();
+        // 40 ms either side: a tie, the earlier frame wins; it has no image row yet.
+        let tie = nearest(catalogue.camera_views(1, 50_000_000, "sha").await.unwrap()).unwrap();
+        assert_eq!((tie.frame_id, tie.offset_ns, tie.image), (11, -40_000_000, ImageResult::Missing));
+        // Too strict an offset: no frame.
+        assert_eq!(nearest(catalogue.camera_views(1, 30_000_000, "sha").await.unwrap()), None);
+        // Without frame 11, frame 12 is nearest: its class map, or another model's result.
+        Connection::open(catalogue.path()).unwrap().execute("DELETE FROM frames WHERE frame_id = 11", []).unwrap();
+        let later = nearest(catalogue.camera_views(1, 50_000_000, "sha").await.unwrap()).unwrap();
+        assert_eq!((later.frame_id, later.image), (12, ImageResult::ClassMap(vec![1])));
+        let other = nearest(catalogue.camera_views(1, 50_000_000, "new").await.unwrap()).unwrap();
+        assert_eq!(other.image, ImageResult::OtherModel { sha256: "sha".into() });
+        let blank = nearest(catalogue.camera_views(2, 50_000_000, "sha").await.unwrap()).unwrap();
+        assert_eq!((blank.frame_id, blank.image), (21, ImageResult::Blank));
+    }
+
+    #[tokio::test]
+    async fn replacing_or_removing_a_calibration_clears_the_results_it_gave() {
+        let (_dir, catalogue) = catalogue().await;
+        let shared = calibration(0.0);
+        assert_eq!(
+            catalogue.add_calibration(None, "velo", "front", &shared, "f").await.unwrap(),
+            CalibrationChange::Added
+        );
+        assert_eq!(
+            catalogue.add_calibration(None, "velo", "front", &shared, "f").await.unwrap(),
+            CalibrationChange::Unchanged
+        );
+        let connection = Connection::open(catalogue.path()).unwrap();
+        let insert_results = || {
+            connection
+                .execute_batch(
+                    "INSERT OR REPLACE INTO lidar (frame_id, config_id, run_id, method, points, dynamic_points, sweep_points,
+                         class_counts, intensity, model, model_sha256)
+                     VALUES (1, 1, 1, 'camera', 1, 0, 1, '{}', 'unused', 'm', 'sha'),
+                            (2, 1, 1, 'range-model', 1, 0, 1, '{}', 'file', 'm', 'sha');",
+                )
+                .unwrap()
+        };
+        insert_results();
+        // Trip b's own calibration touches only trip b's camera results: none.
+        catalogue.add_calibration(Some("b"), "velo", "front", &shared, "f").await.unwrap();
+        assert_eq!(
+            catalogue.add_calibration(Some("b"), "velo", "front", &calibration(1.0), "f").await.unwrap(),
+            CalibrationChange::Replaced { cleared: 0 }
+        );
+        assert_eq!(
+            catalogue.add_calibration(None, "velo", "front", &calibration(2.0), "f").await.unwrap(),
+            CalibrationChange::Replaced { cleared: 1 }
+        );
+        let methods: Vec<String> = connection
+            .prepare("SELECT method FROM lidar")
+            .unwrap()
+            .query_map([], |r| r.get(0))
+            .unwrap()
+            .map(Result::unwrap)
+            .collect();
+        assert_eq!(methods, ["range-model"], "range-model results do not use calibrations");
+        insert_results();
+        assert_eq!(catalogue.remove_calibration(None, "velo", "front").await.unwrap(), Some(1));
+        assert_eq!(catalogue.remove_calibration(None, "velo", "front").await.unwrap(), None);
+        assert_eq!(catalogue.calibrations().await.unwrap().len(), 1, "trip b's own is left");
+    }
+}
