@@ -6,6 +6,7 @@
 //! workers = 2             # default: the number of CPUs
 //! batch_size = 4096       # frames per claimed batch
 //! max_attempts = 3        # retryable failures are retried by later runs this many times
+//! lease_s = 120           # PostgreSQL: a killed worker's frames go to others after this
 //! log_interval_s = 10     # progress line period when stderr is not a terminal
 //!
 //! [sun]
@@ -54,6 +55,9 @@ pub struct RunSection {
     pub batch_size: usize,
     pub max_attempts: u32,
     pub log_interval_s: f64,
+    /// PostgreSQL catalogues: how long claimed frames stay with a worker that stopped
+    /// sending heartbeats (killed) before other workers take them over.
+    pub lease_s: f64,
     /// Transient batch errors (a provider's 5xx): attempts within one run, and the first backoff.
     pub batch_attempts: u32,
     pub retry_backoff_s: f64,
@@ -67,6 +71,7 @@ impl Default for RunSection {
             batch_size: 4096,
             max_attempts: 3,
             log_interval_s: 10.0,
+            lease_s: 120.0,
             batch_attempts: 5,
             retry_backoff_s: 1.0,
         }
@@ -135,6 +140,10 @@ impl Config {
     pub fn validate(&self) -> anyhow::Result<()> {
         anyhow::ensure!(self.run.batch_size > 0, "run.batch_size must be at least 1");
         anyhow::ensure!(self.run.max_attempts > 0, "run.max_attempts must be at least 1");
+        anyhow::ensure!(
+            self.run.lease_s.is_finite() && self.run.lease_s >= 0.3,
+            "run.lease_s must be at least 0.3 seconds"
+        );
         anyhow::ensure!(self.run.batch_attempts > 0, "run.batch_attempts must be at least 1");
         anyhow::ensure!(
             self.run.retry_backoff_s.is_finite() && self.run.retry_backoff_s >= 0.0,

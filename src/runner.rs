@@ -39,6 +39,8 @@ pub struct RunOptions {
     /// Transient batch errors: attempts within this run, and the first backoff.
     pub batch_attempts: u32,
     pub backoff: Duration,
+    /// PostgreSQL: how long a claim holds its frames without the worker's heartbeat.
+    pub lease: Duration,
 }
 
 /// What a run did for one stage.
@@ -123,7 +125,7 @@ async fn run_stage(
         retry_failed: options.retry_failed,
         max_attempts: options.max_attempts,
     });
-    let io = catalogue.stage_io(Selection::clone(&selection))?;
+    let io = catalogue.stage_io(Selection::clone(&selection), run_id, options.lease).await?;
     // Frames up to the stage's horizon are counted before any write; those past it (a whole
     // fresh stage, or a night's new frames) while the work goes on, since writes cannot change
     // that count. The progress total grows when it arrives.
@@ -259,6 +261,7 @@ async fn run_stage(
     tracing::debug!(stage = stage.name(), "claimer busy {:.2}s", claiming.as_secs_f64());
     let (written, failed, mut counter, pending) = writer.await??;
     claim_result?;
+    io.release().await?;
 
     let stopped = if shutdown.is_cancelled() {
         Some("interrupted".to_string())

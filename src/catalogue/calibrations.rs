@@ -88,7 +88,7 @@ impl Catalogue {
     ) -> anyhow::Result<CalibrationChange> {
         let trip = trip.unwrap_or("");
         let json = serde_json::to_string(calibration).expect("a calibration serialises");
-        let mut transaction = self.pool().begin().await.map_err(|e| self.sql_error(e))?;
+        let mut transaction = self.pool()?.begin().await.map_err(|e| self.sql_error(e))?;
         let existing: Option<String> = sqlx::query_scalar(
             "SELECT calibration FROM calibrations WHERE trip_id = ? AND lidar_sensor = ? AND camera_sensor = ?",
         )
@@ -142,7 +142,7 @@ impl Catalogue {
         camera_sensor: &str,
     ) -> anyhow::Result<Option<u64>> {
         let trip = trip.unwrap_or("");
-        let mut transaction = self.pool().begin().await.map_err(|e| self.sql_error(e))?;
+        let mut transaction = self.pool()?.begin().await.map_err(|e| self.sql_error(e))?;
         let removed =
             sqlx::query("DELETE FROM calibrations WHERE trip_id = ? AND lidar_sensor = ? AND camera_sensor = ?")
                 .bind(trip)
@@ -172,7 +172,7 @@ impl Catalogue {
             "SELECT calibration_pk, trip_id, lidar_sensor, camera_sensor, calibration, source, added_at
              FROM calibrations ORDER BY lidar_sensor, camera_sensor, trip_id",
         )
-        .fetch_all(self.pool())
+        .fetch_all(self.pool()?)
         .await
         .map_err(|e| self.sql_error(e))?;
         rows.iter()
@@ -201,7 +201,7 @@ impl Catalogue {
         max_offset_ns: i64,
         model_sha256: &str,
     ) -> anyhow::Result<Vec<CameraView>> {
-        let mut connection = self.pool().acquire().await.map_err(|e| self.sql_error(e))?;
+        let mut connection = self.pool()?.acquire().await.map_err(|e| self.sql_error(e))?;
         let cameras = sqlx::query(
             "SELECT c.calibration_pk, c.camera_sensor, c.calibration, f.trip_pk, f.time_ns, cs.sensor_pk
              FROM frames f

@@ -8,9 +8,9 @@
 use std::collections::HashMap;
 
 use sqlx::pool::PoolConnection;
-use sqlx::{Row, Sqlite, SqliteConnection};
+use sqlx::{Postgres, Row, Sqlite, SqliteConnection};
 
-use super::{Catalogue, CatalogueError, now_text};
+use super::{Backend, Catalogue, CatalogueError, now_text, postgres};
 use crate::frame::FrameKind;
 use crate::timescale::UtcNanos;
 
@@ -56,7 +56,7 @@ const ROWS_PER_STATEMENT: usize = 1000;
 /// the rest). With `strict`, everything is one transaction, committed only if no row at all
 /// was rejected.
 pub struct IngestWriter {
-    connection: PoolConnection<Sqlite>,
+    connection: IngestConnection,
     catalogue: Catalogue,
     run_id: i64,
     strict: bool,
@@ -70,7 +70,11 @@ pub struct IngestWriter {
 
 impl IngestWriter {
     pub async fn new(catalogue: &Catalogue, run_id: i64, strict: bool) -> Result<Self, CatalogueError> {
-        let connection = catalogue.pool().acquire().await.map_err(|e| catalogue.sql_error(e))?;
+        let error = |e| catalogue.sql_error(e);
+        let connection = match &catalogue.backend {
+            Backend::Sqlite(pool) => IngestConnection::Sqlite(pool.acquire().await.map_err(error)?),
+            Backend::Postgres(pg) => IngestConnection::Postgres(pg.pool.acquire().await.map_err(error)?),
+        };
         Ok(IngestWriter {
             connection,
             catalogue: catalogue.clone(),
@@ -104,13 +108,19 @@ impl IngestWriter {
         invalid: Vec<Rejection>,
     ) -> Result<BatchCounts, sqlx::Error> {
         if !self.in_transaction {
-            sqlx::query("BEGIN IMMEDIATE").execute(&mut *self.connection).await?;
+            self.connection.begin().await?;
             self.in_transaction = true;
         }
         let keys = self.resolve_keys(rows).await?;
-        let inserted = insert_frames(&mut self.connection, rows, &keys).await?;
+        let inserted = match &mut self.connection {
+            IngestConnection::Sqlite(c) => insert_frames(c, rows, &keys).await?,
+            IngestConnection::Postgres(c) => postgres::insert_frames(c, rows, &keys).await?,
+        };
         let conflicts = if inserted < rows.len() as u64 {
-            find_conflicts(&mut self.connection, file, rows, &keys).await?
+            match &mut self.connection {
+                IngestConnection::Sqlite(c) => find_conflicts(c, file, rows, &keys).await?,
+                IngestConnection::Postgres(c) => postgres::find_conflicts(c, file, rows, &keys).await?,
+            }
         } else {
             Vec::new()
         };
@@ -125,14 +135,8 @@ impl IngestWriter {
             let room = STRICT_KEPT_REJECTIONS.saturating_sub(self.kept_rejections.len());
             self.kept_rejections.extend(rejections.into_iter().take(room));
         } else {
-            record_rejections(&mut self.connection, self.run_id, &rejections).await?;
-            sqlx::query("UPDATE runs SET processed = processed + ?, failed = failed + ? WHERE run_id = ?")
-                .bind(inserted as i64)
-                .bind(batch_rejected)
-                .bind(self.run_id)
-                .execute(&mut *self.connection)
-                .await?;
-            sqlx::query("COMMIT").execute(&mut *self.connection).await?;
+            self.connection.record(self.run_id, &rejections, inserted as i64, batch_rejected, false).await?;
+            self.connection.commit().await?;
             self.in_transaction = false;
         }
         Ok(counts)
@@ -154,20 +158,14 @@ impl IngestWriter {
     async fn end(mut self, keep: bool) -> Result<bool, CatalogueError> {
         let result = async {
             if self.in_transaction {
-                let end = if keep { "COMMIT" } else { "ROLLBACK" };
-                sqlx::query(end).execute(&mut *self.connection).await?;
+                if keep { self.connection.commit().await? } else { self.connection.rollback().await? }
             }
             if self.strict {
-                sqlx::query("BEGIN IMMEDIATE").execute(&mut *self.connection).await?;
-                record_rejections(&mut self.connection, self.run_id, &self.kept_rejections).await?;
+                self.connection.begin().await?;
                 let processed = if keep { self.inserted } else { 0 };
-                sqlx::query("UPDATE runs SET processed = ?, failed = ? WHERE run_id = ?")
-                    .bind(processed as i64)
-                    .bind(self.rejected as i64)
-                    .bind(self.run_id)
-                    .execute(&mut *self.connection)
-                    .await?;
-                sqlx::query("COMMIT").execute(&mut *self.connection).await?;
+                let kept = std::mem::take(&mut self.kept_rejections);
+                self.connection.record(self.run_id, &kept, processed as i64, self.rejected as i64, true).await?;
+                self.connection.commit().await?;
             }
             Ok::<bool, sqlx::Error>(keep)
         }
@@ -182,7 +180,7 @@ impl IngestWriter {
             let trip = match self.trips.get(&row.trip_id) {
                 Some(&key) => key,
                 None => {
-                    let key = upsert_name(&mut self.connection, NameTable::Trips, &row.trip_id).await?;
+                    let key = self.connection.upsert_name(NameTable::Trips, &row.trip_id).await?;
                     self.trips.insert(row.trip_id.clone(), key);
                     key
                 }
@@ -190,7 +188,7 @@ impl IngestWriter {
             let sensor = match self.sensors.get(&row.sensor) {
                 Some(&key) => key,
                 None => {
-                    let key = upsert_name(&mut self.connection, NameTable::Sensors, &row.sensor).await?;
+                    let key = self.connection.upsert_name(NameTable::Sensors, &row.sensor).await?;
                     self.sensors.insert(row.sensor.clone(), key);
                     key
                 }
@@ -204,6 +202,69 @@ impl IngestWriter {
 enum NameTable {
     Trips,
     Sensors,
+}
+
+/// The ingest's one connection, to whichever database holds the catalogue.
+enum IngestConnection {
+    Sqlite(PoolConnection<Sqlite>),
+    Postgres(PoolConnection<Postgres>),
+}
+
+impl IngestConnection {
+    async fn execute(&mut self, sql: &'static str) -> Result<(), sqlx::Error> {
+        match self {
+            IngestConnection::Sqlite(c) => sqlx::query(sql).execute(&mut **c).await.map(drop),
+            IngestConnection::Postgres(c) => sqlx::query(sql).execute(&mut **c).await.map(drop),
+        }
+    }
+
+    async fn begin(&mut self) -> Result<(), sqlx::Error> {
+        match self {
+            IngestConnection::Sqlite(_) => self.execute("BEGIN IMMEDIATE").await,
+            IngestConnection::Postgres(_) => self.execute("BEGIN").await,
+        }
+    }
+
+    async fn commit(&mut self) -> Result<(), sqlx::Error> {
+        self.execute("COMMIT").await
+    }
+
+    async fn rollback(&mut self) -> Result<(), sqlx::Error> {
+        self.execute("ROLLBACK").await
+    }
+
+    async fn upsert_name(&mut self, table: NameTable, name: &str) -> Result<i64, sqlx::Error> {
+        match self {
+            IngestConnection::Sqlite(c) => upsert_name(c, table, name).await,
+            IngestConnection::Postgres(c) => postgres::upsert_name(c, matches!(table, NameTable::Trips), name).await,
+        }
+    }
+
+    /// Records rejections and the run's counts (`absolute`: set them, else add to them).
+    async fn record(
+        &mut self,
+        run_id: i64,
+        rejections: &[Rejection],
+        processed: i64,
+        failed: i64,
+        absolute: bool,
+    ) -> Result<(), sqlx::Error> {
+        match self {
+            IngestConnection::Sqlite(c) => {
+                record_rejections(c, run_id, rejections).await?;
+                let sql = if absolute {
+                    "UPDATE runs SET processed = ?, failed = ? WHERE run_id = ?"
+                } else {
+                    "UPDATE runs SET processed = processed + ?, failed = failed + ? WHERE run_id = ?"
+                };
+                sqlx::query(sql).bind(processed).bind(failed).bind(run_id).execute(&mut **c).await.map(drop)
+            }
+            IngestConnection::Postgres(c) => {
+                postgres::record_rejections(c, run_id, rejections).await?;
+                postgres::add_run_counts(c, run_id, processed, failed, absolute).await
+            }
+        }
+    }
 }
 
 async fn upsert_name(connection: &mut SqliteConnection, table: NameTable, name: &str) -> Result<i64, sqlx::Error> {

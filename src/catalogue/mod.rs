@@ -11,6 +11,8 @@ mod calibrations;
 mod ingest;
 mod lock;
 mod models;
+mod pg_stage_io;
+mod postgres;
 mod stage_io;
 mod status;
 mod weather_cache;
@@ -19,6 +21,7 @@ pub use calibrations::{CalibrationChange, CameraFrame, CameraView, ImageResult, 
 pub use ingest::{IngestRow, IngestWriter, Rejection};
 pub use lock::{LockError, RunLock, lock_path};
 pub use models::{RegisteredModel, Registration};
+pub use postgres::{WorkerRecord, is_postgres_url};
 pub use stage_io::{ClaimedFrame, Selection, StageIo, StageIoError};
 pub use status::{FailureReason, RunRecord, StageStatus, Status};
 pub use weather_cache::{CachedHour, WeatherCache, WeatherCacheError};
@@ -56,13 +59,23 @@ pub enum CatalogueError {
     Sql { path: PathBuf, source: sqlx::Error },
     #[error("catalogue {path}: migration failed: {source}")]
     Migrate { path: PathBuf, source: sqlx::migrate::MigrateError },
+    #[error("{what} works on SQLite catalogues only so far; {hint}")]
+    SqliteOnly { what: &'static str, hint: &'static str },
 }
 
 /// An open catalogue. Cheap to clone (the pool is shared).
 #[derive(Debug, Clone)]
 pub struct Catalogue {
-    pool: Pool,
+    backend: Backend,
+    /// The SQLite file, or the PostgreSQL URL (password removed).
     path: PathBuf,
+}
+
+/// Which database holds the catalogue. Only this module knows.
+#[derive(Debug, Clone)]
+enum Backend {
+    Sqlite(Pool),
+    Postgres(postgres::PgCatalogue),
 }
 
 /// Process-wide SQLite settings, applied once before SQLite's first use:
@@ -139,8 +152,12 @@ pub(crate) fn now_text() -> String {
 }
 
 impl Catalogue {
-    /// Opens (creating if missing) and migrates the catalogue at `path`.
+    /// Opens (creating if missing) and migrates the catalogue at `path`: a SQLite file, or a
+    /// `postgres://` URL.
     pub async fn open(path: &Path) -> Result<Catalogue, CatalogueError> {
+        if let Some(url) = path.to_str().filter(|p| is_postgres_url(p)) {
+            return postgres::open(url).await;
+        }
         configure_sqlite();
         let path = path.to_path_buf();
         check_sqlite_header(&path)?;
@@ -161,17 +178,34 @@ impl Catalogue {
             .connect_with(options)
             .await
             .map_err(|source| CatalogueError::Sql { path: path.clone(), source })?;
-        let catalogue = Catalogue { pool, path };
+        let catalogue = Catalogue { backend: Backend::Sqlite(pool), path };
         catalogue.migrate().await?;
         Ok(catalogue)
     }
 
+    /// The SQLite file, or the PostgreSQL URL without its password.
     pub fn path(&self) -> &Path {
         &self.path
     }
 
-    pub(crate) fn pool(&self) -> &SqlitePool {
-        &self.pool
+    /// Whether the catalogue is a PostgreSQL database (many workers; no run lock).
+    pub fn is_postgres(&self) -> bool {
+        matches!(self.backend, Backend::Postgres(_))
+    }
+
+    /// The SQLite pool, or an error naming what is not available on PostgreSQL yet.
+    pub(crate) fn sqlite_pool(&self, what: &'static str) -> Result<&SqlitePool, CatalogueError> {
+        match &self.backend {
+            Backend::Sqlite(pool) => Ok(pool),
+            Backend::Postgres(_) => Err(CatalogueError::SqliteOnly {
+                what,
+                hint: "run it on a SQLite catalogue (`drivemeta catalogue copy` moves one between the two)",
+            }),
+        }
+    }
+
+    pub(crate) fn pool(&self) -> Result<&SqlitePool, CatalogueError> {
+        self.sqlite_pool("this command")
     }
 
     fn sql_error(&self, source: sqlx::Error) -> CatalogueError {
@@ -179,27 +213,35 @@ impl Catalogue {
     }
 
     async fn migrate(&self) -> Result<(), CatalogueError> {
+        let pool = self.pool()?;
         let application_id: i32 =
-            sqlx::query_scalar("PRAGMA application_id").fetch_one(&self.pool).await.map_err(|e| self.sql_error(e))?;
+            sqlx::query_scalar("PRAGMA application_id").fetch_one(pool).await.map_err(|e| self.sql_error(e))?;
         if application_id == 0 {
             sqlx::query(sqlx::AssertSqlSafe(format!("PRAGMA application_id = {APPLICATION_ID}")))
-                .execute(&self.pool)
+                .execute(pool)
                 .await
                 .map_err(|e| self.sql_error(e))?;
         }
-        MIGRATOR.run(&self.pool).await.map_err(|source| CatalogueError::Migrate { path: self.path.clone(), source })
+        MIGRATOR.run(pool).await.map_err(|source| CatalogueError::Migrate { path: self.path.clone(), source })
     }
 
-    /// The schema version (latest applied migration).
+    /// The schema version: the SQLite migrations' number the catalogue is at (a PostgreSQL
+    /// catalogue's single migration holds schema version 8).
     pub async fn schema_version(&self) -> Result<i64, CatalogueError> {
-        sqlx::query_scalar("SELECT coalesce(max(version), 0) FROM _sqlx_migrations")
-            .fetch_one(&self.pool)
-            .await
-            .map_err(|e| self.sql_error(e))
+        match &self.backend {
+            Backend::Sqlite(pool) => sqlx::query_scalar("SELECT coalesce(max(version), 0) FROM _sqlx_migrations")
+                .fetch_one(pool)
+                .await
+                .map_err(|e| self.sql_error(e)),
+            Backend::Postgres(pg) => pg.schema_version().await.map_err(|e| self.sql_error(e)),
+        }
     }
 
     /// Records the start of a command; returns its run id.
     pub async fn begin_run(&self, command: &str, config: &serde_json::Value) -> Result<i64, CatalogueError> {
+        if let Backend::Postgres(pg) = &self.backend {
+            return pg.begin_run(command, config).await.map_err(|e| self.sql_error(e));
+        }
         sqlx::query_scalar(
             "INSERT INTO runs (command, status, started_at, drivemeta_version, pid, config)
              VALUES (?, 'running', ?, ?, ?, ?) RETURNING run_id",
@@ -209,7 +251,7 @@ impl Catalogue {
         .bind(env!("CARGO_PKG_VERSION"))
         .bind(i64::from(std::process::id()))
         .bind(config.to_string())
-        .fetch_one(&self.pool)
+        .fetch_one(self.pool()?)
         .await
         .map_err(|e| self.sql_error(e))
     }
@@ -222,12 +264,15 @@ impl Catalogue {
         status: &str,
         details: &serde_json::Value,
     ) -> Result<(), CatalogueError> {
+        if let Backend::Postgres(pg) = &self.backend {
+            return pg.finish_run(run_id, status, details).await.map_err(|e| self.sql_error(e));
+        }
         sqlx::query("UPDATE runs SET status = ?, finished_at = ?, details = ? WHERE run_id = ?")
             .bind(status)
             .bind(now_text())
             .bind(details.to_string())
             .bind(run_id)
-            .execute(&self.pool)
+            .execute(self.pool()?)
             .await
             .map_err(|e| self.sql_error(e))?;
         Ok(())
@@ -242,14 +287,18 @@ impl Catalogue {
         }
     }
 
-    /// Marks `run` commands still recorded as running as abandoned. Only call while holding
-    /// the run lock: then none of them can be alive.
-    pub async fn mark_abandoned_runs(&self, except_run_id: i64) -> Result<u64, CatalogueError> {
+    /// Marks `run` commands still recorded as running as abandoned. SQLite: only call while
+    /// holding the run lock, so that none of them can be alive. PostgreSQL: the runs whose
+    /// heartbeat is older than `lease` (other workers may be alive).
+    pub async fn mark_abandoned_runs(&self, except_run_id: i64, lease: Duration) -> Result<u64, CatalogueError> {
+        if let Backend::Postgres(pg) = &self.backend {
+            return pg.mark_abandoned_runs(except_run_id, lease).await.map_err(|e| self.sql_error(e));
+        }
         let result = sqlx::query(
             "UPDATE runs SET status = 'abandoned' WHERE status = 'running' AND command = 'run' AND run_id <> ?",
         )
         .bind(except_run_id)
-        .execute(&self.pool)
+        .execute(self.pool()?)
         .await
         .map_err(|e| self.sql_error(e))?;
         Ok(result.rows_affected())
@@ -263,6 +312,9 @@ impl Catalogue {
         params: &serde_json::Value,
     ) -> Result<i64, CatalogueError> {
         let params = params.to_string();
+        if let Backend::Postgres(pg) = &self.backend {
+            return pg.stage_config_id(stage, version, &params).await.map_err(|e| self.sql_error(e));
+        }
         sqlx::query(
             "INSERT INTO stage_configs (stage, version, params, first_used_at) VALUES (?, ?, ?, ?)
              ON CONFLICT (stage, version, params) DO NOTHING",
@@ -271,7 +323,7 @@ impl Catalogue {
         .bind(i64::from(version))
         .bind(&params)
         .bind(now_text())
-        .execute(&self.pool)
+        .execute(self.pool()?)
         .await
         .map_err(|e| self.sql_error(e))?;
         self.find_stage_config(stage, version, &params).await.map(|id| id.expect("just inserted"))
@@ -284,11 +336,14 @@ impl Catalogue {
         version: u32,
         params: &str,
     ) -> Result<Option<i64>, CatalogueError> {
+        if let Backend::Postgres(pg) = &self.backend {
+            return pg.find_stage_config(stage, version, params).await.map_err(|e| self.sql_error(e));
+        }
         sqlx::query("SELECT config_id FROM stage_configs WHERE stage = ? AND version = ? AND params = ?")
             .bind(stage)
             .bind(i64::from(version))
             .bind(params)
-            .fetch_optional(&self.pool)
+            .fetch_optional(self.pool()?)
             .await
             .map(|row| row.map(|r| r.get::<i64, _>(0)))
             .map_err(|e| self.sql_error(e))
@@ -297,10 +352,13 @@ impl Catalogue {
     /// The most recently registered configuration of a stage at `version` (what the last
     /// run used), for `status` when no configuration file is given.
     pub async fn latest_stage_config(&self, stage: &str, version: u32) -> Result<Option<i64>, CatalogueError> {
+        if let Backend::Postgres(pg) = &self.backend {
+            return pg.latest_stage_config(stage, version).await.map_err(|e| self.sql_error(e));
+        }
         sqlx::query_scalar("SELECT max(config_id) FROM stage_configs WHERE stage = ? AND version = ?")
             .bind(stage)
             .bind(i64::from(version))
-            .fetch_one(&self.pool)
+            .fetch_one(self.pool()?)
             .await
             .map_err(|e| self.sql_error(e))
     }
@@ -310,11 +368,14 @@ impl Catalogue {
         let mut keys = Vec::with_capacity(trip_ids.len());
         let mut unknown = Vec::new();
         for trip_id in trip_ids {
-            let key: Option<i64> = sqlx::query_scalar("SELECT trip_pk FROM trips WHERE trip_id = ?")
-                .bind(trip_id)
-                .fetch_optional(&self.pool)
-                .await
-                .map_err(|e| self.sql_error(e))?;
+            let key: Option<i64> = match &self.backend {
+                Backend::Sqlite(pool) => sqlx::query_scalar("SELECT trip_pk FROM trips WHERE trip_id = ?")
+                    .bind(trip_id)
+                    .fetch_optional(pool)
+                    .await
+                    .map_err(|e| self.sql_error(e))?,
+                Backend::Postgres(pg) => pg.trip_key(trip_id).await.map_err(|e| self.sql_error(e))?,
+            };
             match key {
                 Some(key) => keys.push(key),
                 None => unknown.push(trip_id.as_str()),
@@ -329,7 +390,10 @@ impl Catalogue {
     }
 
     pub async fn close(&self) {
-        self.pool.close().await;
+        match &self.backend {
+            Backend::Sqlite(pool) => pool.close().await,
+            Backend::Postgres(pg) => pg.pool.close().await,
+        }
     }
 }
 

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 
 use sqlx::Row;
 
-use super::{Catalogue, now_text};
+use super::{Backend, Catalogue, now_text};
 use crate::model::Card;
 
 /// A model as registered.
@@ -55,54 +55,64 @@ impl Catalogue {
             Some(_) => Registration::Replaced,
             None => Registration::Added,
         };
-        sqlx::query(
-            "INSERT INTO models (name, path, sha256, card, added_at) VALUES (?, ?, ?, ?, ?)
-             ON CONFLICT (name) DO UPDATE SET path = excluded.path, sha256 = excluded.sha256,
-                 card = excluded.card, added_at = excluded.added_at",
-        )
-        .bind(card.name())
-        .bind(&path_text)
-        .bind(sha256)
-        .bind(&card_json)
-        .bind(now_text())
-        .execute(self.pool())
-        .await
-        .map_err(|e| self.sql_error(e))?;
+        const UPSERT: &str = "ON CONFLICT (name) DO UPDATE SET path = excluded.path, sha256 = excluded.sha256,
+                 card = excluded.card, added_at = excluded.added_at";
+        let done = match &self.backend {
+            Backend::Sqlite(pool) => sqlx::query(sqlx::AssertSqlSafe(format!(
+                "INSERT INTO models (name, path, sha256, card, added_at) VALUES (?, ?, ?, ?, ?) {UPSERT}"
+            )))
+            .bind(card.name())
+            .bind(&path_text)
+            .bind(sha256)
+            .bind(&card_json)
+            .bind(now_text())
+            .execute(pool)
+            .await
+            .map(drop),
+            Backend::Postgres(pg) => sqlx::query(sqlx::AssertSqlSafe(format!(
+                "INSERT INTO models (name, path, sha256, card, added_at) VALUES ($1, $2, $3, $4, $5) {UPSERT}"
+            )))
+            .bind(card.name())
+            .bind(&path_text)
+            .bind(sha256)
+            .bind(&card_json)
+            .bind(now_text())
+            .execute(&pg.pool)
+            .await
+            .map(drop),
+        };
+        done.map_err(|e| self.sql_error(e))?;
         Ok(registration)
     }
 
     /// The model registered under `name`.
     pub async fn model(&self, name: &str) -> anyhow::Result<Option<RegisteredModel>> {
-        let row = sqlx::query("SELECT name, path, sha256, card, added_at FROM models WHERE name = ?")
-            .bind(name)
-            .fetch_optional(self.pool())
-            .await
-            .map_err(|e| self.sql_error(e))?;
-        row.map(|row| registered(&row)).transpose()
+        Ok(self.models().await?.into_iter().find(|m| m.name == name))
     }
 
     /// Every registered model, by name.
     pub async fn models(&self) -> anyhow::Result<Vec<RegisteredModel>> {
-        let rows = sqlx::query("SELECT name, path, sha256, card, added_at FROM models ORDER BY name")
-            .fetch_all(self.pool())
-            .await
-            .map_err(|e| self.sql_error(e))?;
-        rows.iter().map(registered).collect()
+        const SELECT: &str = "SELECT name, path, sha256, card, added_at FROM models ORDER BY name";
+        let rows: Vec<[String; 5]> = match &self.backend {
+            Backend::Sqlite(pool) => sqlx::query(SELECT)
+                .fetch_all(pool)
+                .await
+                .map(|rows| rows.iter().map(|r| std::array::from_fn(|i| r.get(i))).collect()),
+            Backend::Postgres(pg) => sqlx::query(SELECT)
+                .fetch_all(&pg.pool)
+                .await
+                .map(|rows| rows.iter().map(|r| std::array::from_fn(|i| r.get(i))).collect()),
+        }
+        .map_err(|e| self.sql_error(e))?;
+        rows.into_iter().map(registered).collect()
     }
 }
 
-fn registered(row: &sqlx::sqlite::SqliteRow) -> anyhow::Result<RegisteredModel> {
-    let name: String = row.get(0);
-    let card_json: String = row.get(3);
+fn registered(row: [String; 5]) -> anyhow::Result<RegisteredModel> {
+    let [name, path, sha256, card_json, added_at] = row;
     let card = serde_json::from_str(&card_json)
         .map_err(|e| e.to_string())
         .and_then(Card::validate)
         .map_err(|e| anyhow::anyhow!("the stored card of model '{name}' is unreadable ({e}); register it again"))?;
-    Ok(RegisteredModel {
-        name,
-        path: PathBuf::from(row.get::<String, _>(1)),
-        sha256: row.get(2),
-        card,
-        added_at: row.get(4),
-    })
+    Ok(RegisteredModel { name, path: PathBuf::from(path), sha256, card, added_at })
 }

@@ -28,7 +28,8 @@ use std::time::Duration;
 use rusqlite::types::ToSqlOutput;
 use rusqlite::{Connection, OpenFlags, TransactionBehavior, params};
 
-use super::{Catalogue, now_text};
+use super::pg_stage_io::PgStageIo;
+use super::{Backend, Catalogue, now_text};
 use crate::frame::{Frame, FrameKind};
 use crate::stage::{FrameOutcome, StageTable, Value};
 use crate::timescale::UtcNanos;
@@ -77,12 +78,12 @@ impl Selection {
         )
     }
 
-    fn kinds_sql(&self) -> String {
+    pub(super) fn kinds_sql(&self) -> String {
         let kinds: Vec<String> = self.kinds.iter().map(|k| format!("'{}'", k.as_str())).collect();
         kinds.join(", ")
     }
 
-    fn trips_sql(&self) -> String {
+    pub(super) fn trips_sql(&self) -> String {
         // Unary `+` keeps SQLite from choosing the trip index and sorting every batch.
         if self.trip_keys.is_empty() {
             String::new()
@@ -120,15 +121,94 @@ pub struct ClaimedFrame {
 }
 
 #[derive(Debug, thiserror::Error)]
-#[error("catalogue {path}: {source}")]
-pub struct StageIoError {
-    path: PathBuf,
-    source: rusqlite::Error,
+pub enum StageIoError {
+    #[error("catalogue {path}: {source}")]
+    Sqlite { path: PathBuf, source: rusqlite::Error },
+    #[error("catalogue {path}: {source}")]
+    Postgres { path: PathBuf, source: sqlx::Error },
+}
+
+/// Claims and writes for one stage run, on whichever database holds the catalogue; cheap to
+/// clone into tasks.
+#[derive(Clone)]
+pub enum StageIo {
+    Sqlite(SqliteStageIo),
+    Postgres(PgStageIo),
+}
+
+impl StageIo {
+    /// Up to `limit` pending frames, in `frame_id` order, past `after` (PostgreSQL: or, once
+    /// nothing is left past it, frames whose lease ran out anywhere).
+    pub async fn pending_batch(&self, after: i64, limit: usize) -> Result<Vec<ClaimedFrame>, StageIoError> {
+        match self {
+            StageIo::Sqlite(io) => io.pending_batch(after, limit).await,
+            StageIo::Postgres(io) => io.pending_batch(after, limit).await,
+        }
+    }
+
+    /// See [`Selection::horizon_sql`] (0 on PostgreSQL, which claims by leases).
+    pub fn horizon(&self) -> i64 {
+        match self {
+            StageIo::Sqlite(io) => io.horizon(),
+            StageIo::Postgres(_) => 0,
+        }
+    }
+
+    pub async fn count_pending_to_horizon(&self) -> Result<u64, StageIoError> {
+        match self {
+            StageIo::Sqlite(io) => io.count_pending_to_horizon().await,
+            StageIo::Postgres(io) => io.count_pending().await,
+        }
+    }
+
+    pub async fn count_pending_past_horizon(&self) -> Result<u64, StageIoError> {
+        match self {
+            StageIo::Sqlite(io) => io.count_pending_past_horizon().await,
+            StageIo::Postgres(_) => Ok(0),
+        }
+    }
+
+    /// Writes one batch of outcomes in one transaction (see [`SqliteStageIo::write_outcomes`]);
+    /// on PostgreSQL only the frames this run still holds leases on.
+    pub async fn write_outcomes(
+        &self,
+        run_id: i64,
+        outcomes: Vec<FrameOutcome>,
+        clear_failures: bool,
+    ) -> Result<(u64, u64), StageIoError> {
+        match self {
+            StageIo::Sqlite(io) => io.write_outcomes(run_id, outcomes, clear_failures).await,
+            StageIo::Postgres(io) => io.write_outcomes(outcomes, clear_failures).await,
+        }
+    }
+
+    /// Gives back what the run still holds (PostgreSQL leases of abandoned batches).
+    pub async fn release(&self) -> Result<(), StageIoError> {
+        match self {
+            StageIo::Sqlite(_) => Ok(()),
+            StageIo::Postgres(io) => io.release().await,
+        }
+    }
+}
+
+impl Catalogue {
+    /// Opens the claim and write connections for one stage run by `run_id`. `lease`: how
+    /// long a PostgreSQL claim holds its frames without a heartbeat.
+    pub async fn stage_io(&self, selection: Selection, run_id: i64, lease: Duration) -> Result<StageIo, StageIoError> {
+        match &self.backend {
+            Backend::Sqlite(_) => self.sqlite_stage_io(selection).map(StageIo::Sqlite),
+            Backend::Postgres(pg) => {
+                PgStageIo::new(pg.pool.clone(), self.path().to_path_buf(), selection, run_id, lease)
+                    .await
+                    .map(StageIo::Postgres)
+            }
+        }
+    }
 }
 
 impl Catalogue {
     /// Opens the claim and write connections for one stage run.
-    pub fn stage_io(&self, selection: Selection) -> Result<StageIo, StageIoError> {
+    fn sqlite_stage_io(&self, selection: Selection) -> Result<SqliteStageIo, StageIoError> {
         let path = self.path().to_path_buf();
         let open = || -> rusqlite::Result<_> {
             let reader = open_connection(&path)?;
@@ -147,8 +227,8 @@ impl Catalogue {
             Ok((reader, writer, writer_data_version, horizon))
         };
         let (reader, writer, writer_data_version, horizon) =
-            open().map_err(|source| StageIoError { path: path.clone(), source })?;
-        Ok(StageIo {
+            open().map_err(|source| StageIoError::Sqlite { path: path.clone(), source })?;
+        Ok(SqliteStageIo {
             inner: Arc::new(StageIoInner {
                 claim_sql: claim_sql(&selection, false),
                 lean_claim_sql: claim_sql(&selection, true),
@@ -179,9 +259,9 @@ pub(super) fn open_connection(path: &Path) -> rusqlite::Result<Connection> {
     Ok(connection)
 }
 
-/// Claims and writes for one stage; cheap to clone into tasks.
+/// Claims and writes for one stage on SQLite; cheap to clone into tasks.
 #[derive(Clone)]
-pub struct StageIo {
+pub struct SqliteStageIo {
     inner: Arc<StageIoInner>,
 }
 
@@ -265,7 +345,7 @@ impl rusqlite::ToSql for Value {
     }
 }
 
-impl StageIo {
+impl SqliteStageIo {
     /// Up to `limit` pending frames with `frame_id > after`, in `frame_id` order.
     pub async fn pending_batch(&self, after: i64, limit: usize) -> Result<Vec<ClaimedFrame>, StageIoError> {
         let inner = Arc::clone(&self.inner);
@@ -333,7 +413,7 @@ impl StageIo {
 
 impl StageIoInner {
     fn error(&self, source: rusqlite::Error) -> StageIoError {
-        StageIoError { path: self.path.clone(), source }
+        StageIoError::Sqlite { path: self.path.clone(), source }
     }
 
     fn pending_batch(&self, after: i64, limit: usize) -> Result<Vec<ClaimedFrame>, StageIoError> {
@@ -634,7 +714,7 @@ mod tests {
         FrameOutcome::Failed { frame_id, error: "bad".into(), retryable }
     }
 
-    async fn claim_all(io: &StageIo, limit: usize) -> Vec<i64> {
+    async fn claim_all(io: &SqliteStageIo, limit: usize) -> Vec<i64> {
         let (mut ids, mut cursor) = (Vec::new(), 0);
         loop {
             let batch = io.pending_batch(cursor, limit).await.unwrap();
@@ -647,7 +727,7 @@ mod tests {
     #[tokio::test]
     async fn claims_before_and_past_the_horizon_agree_with_the_rows() {
         let (_dir, catalogue, run_id, config_id) = catalogue(100).await;
-        let io = catalogue.stage_io(selection(config_id)).unwrap();
+        let io = catalogue.sqlite_stage_io(selection(config_id)).unwrap();
         assert_eq!(io.inner.horizon, 0, "a fresh stage has no horizon");
         // Done 1..=40 except 7; 7 failed for good, 8 failed retryably; 50 done with an old
         // configuration (pending again); 60 failed for good under an old configuration.
@@ -661,7 +741,7 @@ mod tests {
         drop(io);
 
         let expected: Vec<i64> = std::iter::once(8).chain(41..=100).collect();
-        let io = catalogue.stage_io(selection(config_id)).unwrap();
+        let io = catalogue.sqlite_stage_io(selection(config_id)).unwrap();
         assert_eq!(io.horizon(), 60);
         // 8 and 41..=60 up to the horizon; 61..=100 past it.
         assert_eq!(io.count_pending_to_horizon().await.unwrap(), 21);
@@ -680,7 +760,7 @@ mod tests {
     #[tokio::test]
     async fn multi_row_upserts_replace_outdated_rows_and_count() {
         let (_dir, catalogue, run_id, config_id) = catalogue(100).await;
-        let io = catalogue.stage_io(selection(config_id)).unwrap();
+        let io = catalogue.sqlite_stage_io(selection(config_id)).unwrap();
         // 70 rows: two full multi-row statements and a remainder of 6, one failure between.
         let mut outcomes: Vec<FrameOutcome> = (1..=70).map(done).collect();
         outcomes[40] = failed(41, true);
@@ -703,7 +783,7 @@ mod tests {
     #[tokio::test]
     async fn results_for_frames_deleted_after_their_claim_are_dropped() {
         let (_dir, catalogue, run_id, config_id) = catalogue(10).await;
-        let io = catalogue.stage_io(selection(config_id)).unwrap();
+        let io = catalogue.sqlite_stage_io(selection(config_id)).unwrap();
         let claimed = io.pending_batch(0, 10).await.unwrap();
         assert_eq!(claimed.len(), 10);
         // Someone else's SQL deletes two claimed frames (cascading to nothing yet).

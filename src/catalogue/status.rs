@@ -2,7 +2,7 @@
 
 use sqlx::Row;
 
-use super::{Catalogue, CatalogueError, Selection};
+use super::{Backend, Catalogue, CatalogueError, Selection, WorkerRecord};
 
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct FailureReason {
@@ -49,11 +49,16 @@ pub struct Status {
     pub frames_by_kind: Vec<(String, u64)>,
     pub stages: Vec<StageStatus>,
     pub recent_runs: Vec<RunRecord>,
+    /// PostgreSQL: the runs working now (SQLite has at most one, see the run lock).
+    pub workers: Vec<WorkerRecord>,
 }
 
 impl Catalogue {
     /// Counts for one stage; `selection.config_id` is the configuration a run would use now.
     pub async fn stage_status(&self, selection: &Selection) -> Result<StageStatus, CatalogueError> {
+        if let Backend::Postgres(pg) = &self.backend {
+            return pg.stage_status(selection).await.map_err(|e| self.sql_error(e));
+        }
         let kinds: Vec<String> = selection.kinds.iter().map(|k| format!("'{}'", k.as_str())).collect();
         let sql = format!(
             "SELECT count(*),
@@ -72,7 +77,7 @@ impl Catalogue {
             .bind(selection.config_id)
             .bind(selection.stage)
             .bind(i64::from(selection.max_attempts))
-            .fetch_one(self.pool())
+            .fetch_one(self.pool()?)
             .await
             .map_err(|e| self.sql_error(e))?;
         let count = |i: usize| row.get::<i64, _>(i) as u64;
@@ -82,7 +87,7 @@ impl Catalogue {
              GROUP BY last_error ORDER BY count(*) DESC, last_error LIMIT 5",
         )
         .bind(selection.stage)
-        .fetch_all(self.pool())
+        .fetch_all(self.pool()?)
         .await
         .map_err(|e| self.sql_error(e))?
         .iter()
@@ -101,11 +106,17 @@ impl Catalogue {
 
     /// Totals and recent runs (stage counts are added by the caller, which knows the stages).
     pub async fn overview(&self) -> Result<Status, CatalogueError> {
+        if let Backend::Postgres(pg) = &self.backend {
+            let mut status = pg.overview().await.map_err(|e| self.sql_error(e))?;
+            status.catalogue = self.path().display().to_string();
+            status.schema_version = self.schema_version().await?;
+            return Ok(status);
+        }
         let sql = |e| self.sql_error(e);
-        let trips: i64 = sqlx::query_scalar("SELECT count(*) FROM trips").fetch_one(self.pool()).await.map_err(sql)?;
+        let trips: i64 = sqlx::query_scalar("SELECT count(*) FROM trips").fetch_one(self.pool()?).await.map_err(sql)?;
         let frames_by_kind: Vec<(String, u64)> =
             sqlx::query("SELECT kind, count(*) FROM frames GROUP BY kind ORDER BY kind")
-                .fetch_all(self.pool())
+                .fetch_all(self.pool()?)
                 .await
                 .map_err(sql)?
                 .iter()
@@ -115,7 +126,7 @@ impl Catalogue {
             "SELECT run_id, command, status, started_at, finished_at, drivemeta_version, pid, processed, failed
              FROM runs ORDER BY run_id DESC LIMIT 5",
         )
-        .fetch_all(self.pool())
+        .fetch_all(self.pool()?)
         .await
         .map_err(sql)?
         .iter()
@@ -139,6 +150,93 @@ impl Catalogue {
             frames_by_kind,
             stages: Vec::new(),
             recent_runs,
+            workers: Vec::new(),
+        })
+    }
+}
+
+impl super::postgres::PgCatalogue {
+    async fn stage_status(&self, selection: &Selection) -> Result<StageStatus, sqlx::Error> {
+        let kinds: Vec<String> = selection.kinds.iter().map(|k| format!("'{}'", k.as_str())).collect();
+        let sql = format!(
+            "SELECT count(*),
+                    count(*) FILTER (WHERE o.frame_id IS NOT NULL AND o.config_id IS NOT DISTINCT FROM $1),
+                    count(*) FILTER (WHERE o.frame_id IS NOT NULL AND o.config_id IS DISTINCT FROM $1),
+                    count(*) FILTER (WHERE x.frame_id IS NOT NULL AND x.config_id IS NOT DISTINCT FROM $1
+                                     AND NOT (x.retryable = 1 AND x.attempts < $3))
+             FROM frames f
+             LEFT JOIN {table} o ON o.frame_id = f.frame_id
+             LEFT JOIN failures x ON x.frame_id = f.frame_id AND x.stage = $2
+             WHERE f.kind IN ({kinds})",
+            table = selection.table.name,
+            kinds = kinds.join(", "),
+        );
+        let row = sqlx::query(sqlx::AssertSqlSafe(sql))
+            .bind(selection.config_id)
+            .bind(selection.stage)
+            .bind(i64::from(selection.max_attempts))
+            .fetch_one(&self.pool)
+            .await?;
+        let count = |i: usize| row.get::<i64, _>(i) as u64;
+        let (applicable, done, outdated, failed) = (count(0), count(1), count(2), count(3));
+        let top_failures = sqlx::query(
+            "SELECT last_error, count(*) FROM failures WHERE stage = $1
+             GROUP BY last_error ORDER BY count(*) DESC, last_error LIMIT 5",
+        )
+        .bind(selection.stage)
+        .fetch_all(&self.pool)
+        .await?
+        .iter()
+        .map(|row| FailureReason { reason: row.get(0), frames: row.get::<i64, _>(1) as u64 })
+        .collect();
+        Ok(StageStatus {
+            stage: selection.stage.to_string(),
+            applicable,
+            done,
+            pending: applicable - done - failed,
+            outdated,
+            failed,
+            top_failures,
+        })
+    }
+
+    async fn overview(&self) -> Result<Status, sqlx::Error> {
+        let trips: i64 = sqlx::query_scalar("SELECT count(*) FROM trips").fetch_one(&self.pool).await?;
+        let frames_by_kind: Vec<(String, u64)> =
+            sqlx::query("SELECT kind, count(*) FROM frames GROUP BY kind ORDER BY kind")
+                .fetch_all(&self.pool)
+                .await?
+                .iter()
+                .map(|row| (row.get(0), row.get::<i64, _>(1) as u64))
+                .collect();
+        let recent_runs = sqlx::query(
+            "SELECT run_id, command, status, started_at, finished_at, drivemeta_version, pid, processed, failed
+             FROM runs ORDER BY run_id DESC LIMIT 5",
+        )
+        .fetch_all(&self.pool)
+        .await?
+        .iter()
+        .map(|row| RunRecord {
+            run_id: row.get(0),
+            command: row.get(1),
+            status: row.get(2),
+            started_at: row.get(3),
+            finished_at: row.get(4),
+            drivemeta_version: row.get(5),
+            pid: row.get(6),
+            processed: row.get(7),
+            failed: row.get(8),
+        })
+        .collect();
+        Ok(Status {
+            catalogue: String::new(),
+            schema_version: 0,
+            trips: trips as u64,
+            frames: frames_by_kind.iter().map(|(_, n)| n).sum(),
+            frames_by_kind,
+            stages: Vec::new(),
+            recent_runs,
+            workers: self.workers().await?,
         })
     }
 }

@@ -35,6 +35,16 @@ pub struct CachedHour {
 impl Catalogue {
     pub fn weather_cache(&self) -> Result<WeatherCache, WeatherCacheError> {
         let path = self.path().to_path_buf();
+        if self.is_postgres() {
+            return Err(WeatherCacheError {
+                path,
+                source: rusqlite::Error::InvalidParameterName(
+                    "the Open-Meteo cache is kept in SQLite catalogues only so far; on PostgreSQL use the \
+                     darksky and isd providers (files), or annotate weather on a SQLite catalogue and copy it"
+                        .into(),
+                ),
+            });
+        }
         let connection = open_connection(&path).map_err(|source| WeatherCacheError { path: path.clone(), source })?;
         Ok(WeatherCache { connection: Mutex::new(connection), path })
     }

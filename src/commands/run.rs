@@ -75,7 +75,8 @@ pub async fn execute(cli: &Cli, args: &RunArgs) -> anyhow::Result<u8> {
     for stage in &stages {
         stage.prepare().await.with_context(|| format!("the {} stage cannot start", stage.name()))?;
     }
-    let _lock = RunLock::acquire(&cli.catalogue, args.wait)?;
+    // One run per SQLite catalogue; on PostgreSQL any number share the work by leases.
+    let _lock = if catalogue.is_postgres() { None } else { Some(RunLock::acquire(&cli.catalogue, args.wait)?) };
     let trip_keys = catalogue.trip_keys(&args.trips).await?;
     let options = RunOptions {
         stages,
@@ -86,6 +87,7 @@ pub async fn execute(cli: &Cli, args: &RunArgs) -> anyhow::Result<u8> {
         retry_failed: args.retry_failed,
         batch_attempts: config.run.batch_attempts,
         backoff: Duration::from_secs_f64(config.run.retry_backoff_s),
+        lease: Duration::from_secs_f64(config.run.lease_s),
     };
     let recorded = serde_json::json!({
         "stages": options.stages.iter().map(|s| s.name()).collect::<Vec<_>>(),
@@ -96,7 +98,7 @@ pub async fn execute(cli: &Cli, args: &RunArgs) -> anyhow::Result<u8> {
         "config": config,
     });
     let run_id = catalogue.begin_run("run", &recorded).await?;
-    let abandoned = catalogue.mark_abandoned_runs(run_id).await?;
+    let abandoned = catalogue.mark_abandoned_runs(run_id, options.lease).await?;
     if abandoned > 0 {
         tracing::info!("{abandoned} earlier run(s) had stopped without finishing; their committed work is kept");
     }
@@ -165,7 +167,12 @@ async fn plan(
         retry_failed: false,
         max_attempts: config.run.max_attempts,
     };
-    let io = catalogue.stage_io(selection)?;
+    anyhow::ensure!(
+        !catalogue.is_postgres(),
+        "--plan reads a SQLite catalogue (on PostgreSQL its claims would lease frames); plan on a copy \
+         (`drivemeta catalogue copy`)"
+    );
+    let io = catalogue.stage_io(selection, 0, Duration::ZERO).await?;
     let (mut needed, mut cursor, mut frames) = (Needed::new(), 0_i64, 0_u64);
     loop {
         let batch = io.pending_batch(cursor, batch_size).await?;

@@ -24,7 +24,7 @@ pub async fn execute(cli: &Cli, args: &StatusArgs) -> anyhow::Result<u8> {
     let catalogue = Catalogue::open(&cli.catalogue).await?;
     let mut status = catalogue.overview().await?;
     status.stages = stage_statuses(&catalogue, &config, args.config.is_some()).await?;
-    let active_run = RunLock::holder(&cli.catalogue);
+    let active_run = if catalogue.is_postgres() { None } else { RunLock::holder(&cli.catalogue) };
 
     if args.json {
         let mut value = serde_json::to_value(&status)?;
@@ -40,9 +40,30 @@ pub async fn execute(cli: &Cli, args: &StatusArgs) -> anyhow::Result<u8> {
         status.trips,
         if kinds.is_empty() { String::new() } else { format!(" ({})", kinds.join(", ")) }
     );
-    match &active_run {
-        Some(holder) => println!("a run is working now: {holder}"),
-        None => println!("no run is working now"),
+    if catalogue.is_postgres() {
+        if status.workers.is_empty() {
+            println!("no worker is running now");
+        } else {
+            println!("{} worker(s) running:", status.workers.len());
+            for w in &status.workers {
+                println!(
+                    "  run #{:<5} {}:{} stage {}  processed {}, failed {}, holding {} frames, heartbeat {}",
+                    w.run_id,
+                    w.host.as_deref().unwrap_or("?"),
+                    w.pid,
+                    w.stage.as_deref().unwrap_or("-"),
+                    w.processed,
+                    w.failed,
+                    w.leased,
+                    w.heartbeat_age_s.map_or("never".to_string(), |s| format!("{s:.1}s ago"))
+                );
+            }
+        }
+    } else {
+        match &active_run {
+            Some(holder) => println!("a run is working now: {holder}"),
+            None => println!("no run is working now"),
+        }
     }
     println!();
     println!("{:<10} {:>12} {:>12} {:>12} {:>12} {:>12}", "stage", "frames", "done", "pending", "(outdated)", "failed");

@@ -1,0 +1,510 @@
+//! A stage's claims and writes on PostgreSQL, shared by any number of workers.
+//!
+//! A claim takes pending frames with `FOR UPDATE SKIP LOCKED` (claimers running at the same
+//! moment skip each other's candidates instead of waiting) and records a lease per frame in
+//! `leases`; the lease table's primary key is what decides, so a frame is never held by two
+//! workers at once. A worker's heartbeat (every third of the lease) extends its leases; a
+//! worker that dies stops extending them, and once they run out its frames are claimable
+//! again. A write keeps only the frames the worker still holds (deleting their leases in the
+//! same transaction), so each frame's result is written once.
+//!
+//! A worker first walks the pending frames past its cursor, as on SQLite; when none is left
+//! there it looks again from the start (frames whose lease ran out), and while other workers
+//! hold live leases it waits for them, so that a killed worker's frames are finished by the
+//! survivors. Frames that failed in this run are not claimed again by it (later runs retry
+//! them, as on SQLite). Lost connections (a server restart) are retried with backoff.
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use sqlx::postgres::PgPool;
+use sqlx::{PgConnection, Row};
+
+use super::now_text;
+use super::stage_io::{ClaimedFrame, Selection, StageIoError};
+use crate::frame::{Frame, FrameKind};
+use crate::stage::{FrameOutcome, Value};
+use crate::timescale::UtcNanos;
+
+/// Result rows per INSERT (PostgreSQL allows 65,535 parameters).
+const MAX_PARAMETERS: usize = 60_000;
+/// How long a lost connection is retried before the run gives up.
+const RECONNECT_FOR: Duration = Duration::from_secs(120);
+
+#[derive(Clone)]
+pub struct PgStageIo {
+    inner: Arc<Inner>,
+}
+
+struct Inner {
+    pool: PgPool,
+    path: PathBuf,
+    selection: Selection,
+    run_id: i64,
+    lease: Duration,
+    claim_sql: String,
+    count_sql: String,
+    /// `::type` per stage column, for typed parameters (NULLs included).
+    casts: Vec<&'static str>,
+    names: Mutex<HashMap<(bool, i64), Arc<str>>>,
+    heartbeat: tokio::task::JoinHandle<()>,
+}
+
+impl Drop for Inner {
+    fn drop(&mut self) {
+        self.heartbeat.abort();
+    }
+}
+
+/// Whether an error means the connection went away (worth retrying), not a bad query.
+fn is_connection_loss(error: &sqlx::Error) -> bool {
+    match error {
+        sqlx::Error::Io(_) | sqlx::Error::PoolTimedOut | sqlx::Error::PoolClosed | sqlx::Error::Protocol(_) => true,
+        sqlx::Error::Database(e) => {
+            // Class 08: connection exceptions; 57P01-57P03: the server shutting down or starting.
+            e.code().is_some_and(|code| code.starts_with("08") || matches!(&*code, "57P01" | "57P02" | "57P03"))
+        }
+        _ => false,
+    }
+}
+
+impl PgStageIo {
+    pub(super) async fn new(
+        pool: PgPool,
+        path: PathBuf,
+        selection: Selection,
+        run_id: i64,
+        lease: Duration,
+    ) -> Result<PgStageIo, StageIoError> {
+        let error = |source| StageIoError::Postgres { path: path.clone(), source };
+        let types: Vec<(String, String)> = sqlx::query(
+            "SELECT column_name::text, data_type::text FROM information_schema.columns
+             WHERE table_schema = current_schema() AND table_name = $1",
+        )
+        .bind(selection.table.name)
+        .fetch_all(&pool)
+        .await
+        .map_err(error)?
+        .iter()
+        .map(|row| (row.get(0), row.get(1)))
+        .collect();
+        let casts = selection
+            .table
+            .columns
+            .iter()
+            .map(|column| match types.iter().find(|(name, _)| name == column).map(|(_, t)| t.as_str()) {
+                Some("bigint") => Ok("::bigint"),
+                Some("double precision") => Ok("::double precision"),
+                Some("text") => Ok("::text"),
+                Some("bytea") => Ok("::bytea"),
+                other => Err(error(sqlx::Error::Protocol(format!(
+                    "column {}.{column} has type {other:?}, which the PostgreSQL writer does not know",
+                    selection.table.name
+                )))),
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let heartbeat = tokio::spawn(heartbeat(pool.clone(), run_id, selection.stage, lease));
+        Ok(PgStageIo {
+            inner: Arc::new(Inner {
+                claim_sql: claim_sql(&selection),
+                count_sql: format!("SELECT count(*) {}", where_with_run(&selection, "$5")),
+                casts,
+                pool,
+                path,
+                selection,
+                run_id,
+                lease,
+                names: Mutex::default(),
+                heartbeat,
+            }),
+        })
+    }
+
+    fn error(&self, source: sqlx::Error) -> StageIoError {
+        StageIoError::Postgres { path: self.inner.path.clone(), source }
+    }
+
+    /// Runs `attempt` until it succeeds, fails for another reason than a lost connection,
+    /// or connections have been failing for [`RECONNECT_FOR`].
+    async fn retrying<T, F, Fut>(&self, what: &str, mut attempt: F) -> Result<T, StageIoError>
+    where
+        F: FnMut() -> Fut,
+        Fut: std::future::Future<Output = Result<T, sqlx::Error>>,
+    {
+        let started = std::time::Instant::now();
+        let mut delay = Duration::from_millis(200);
+        loop {
+            match attempt().await {
+                Ok(value) => return Ok(value),
+                Err(e) if is_connection_loss(&e) && started.elapsed() < RECONNECT_FOR => {
+                    tracing::warn!("{what}: the connection to PostgreSQL was lost ({e}); retrying in {delay:?}");
+                    tokio::time::sleep(delay).await;
+                    delay = (delay * 2).min(Duration::from_secs(5));
+                }
+                Err(e) => return Err(self.error(e)),
+            }
+        }
+    }
+
+    pub(super) async fn pending_batch(&self, after: i64, limit: usize) -> Result<Vec<ClaimedFrame>, StageIoError> {
+        let mut after = after;
+        loop {
+            let claimed = self.retrying("claiming frames", || self.claim(after, limit)).await?;
+            if !claimed.is_empty() {
+                return Ok(claimed);
+            }
+            if after > 0 {
+                after = 0; // frames behind the cursor whose lease ran out
+                continue;
+            }
+            let held_by_others: i64 = self
+                .retrying("waiting for other workers", || async {
+                    sqlx::query_scalar(
+                        "SELECT count(*) FROM leases WHERE stage = $1 AND run_id <> $2 AND expires_at >= now()",
+                    )
+                    .bind(self.inner.selection.stage)
+                    .bind(self.inner.run_id)
+                    .fetch_one(&self.inner.pool)
+                    .await
+                })
+                .await?;
+            if held_by_others == 0 {
+                return Ok(Vec::new());
+            }
+            // Their frames are done when they write them, or ours once their leases run out.
+            tracing::debug!(stage = self.inner.selection.stage, held_by_others, "waiting for other workers' leases");
+            tokio::time::sleep((self.inner.lease / 4).clamp(Duration::from_millis(100), Duration::from_secs(2))).await;
+        }
+    }
+
+    async fn claim(&self, after: i64, limit: usize) -> Result<Vec<ClaimedFrame>, sqlx::Error> {
+        let inner = &self.inner;
+        let selection = &inner.selection;
+        let rows = sqlx::query(sqlx::AssertSqlSafe(inner.claim_sql.as_str()))
+            .bind(selection.config_id)
+            .bind(selection.stage)
+            .bind(i64::from(selection.max_attempts))
+            .bind(selection.retry_failed)
+            .bind(after)
+            .bind(limit as i64)
+            .bind(inner.run_id)
+            .bind(inner.lease.as_secs_f64())
+            .fetch_all(&inner.pool)
+            .await?;
+        let mut claimed = Vec::with_capacity(rows.len());
+        for row in &rows {
+            let kind: String = row.get(3);
+            let kind = kind.parse::<FrameKind>().map_err(sqlx::Error::Protocol)?;
+            claimed.push(ClaimedFrame {
+                frame: Frame {
+                    frame_id: row.get(0),
+                    trip_id: self.name(true, row.get(1)).await?,
+                    sensor: self.name(false, row.get(2)).await?,
+                    kind,
+                    time: UtcNanos(row.get(4)),
+                    lat: row.get(5),
+                    lon: row.get(6),
+                    alt_m: row.get(7),
+                    heading_deg: row.get(8),
+                    path: if selection.with_path { row.get(9) } else { None },
+                    sun_altitude_deg: if selection.with_sun { row.get(11) } else { None },
+                },
+                had_failure: row.get(10),
+            });
+        }
+        Ok(claimed)
+    }
+
+    /// A trip's or sensor's name by key (they never change once a key exists).
+    async fn name(&self, trip: bool, key: i64) -> Result<Arc<str>, sqlx::Error> {
+        if let Some(name) = self.inner.names.lock().expect("not poisoned").get(&(trip, key)) {
+            return Ok(Arc::clone(name));
+        }
+        let sql = if trip {
+            "SELECT trip_id FROM trips WHERE trip_pk = $1"
+        } else {
+            "SELECT name FROM sensors WHERE sensor_pk = $1"
+        };
+        let name: String = sqlx::query_scalar(sql).bind(key).fetch_one(&self.inner.pool).await?;
+        let name: Arc<str> = name.into();
+        self.inner.names.lock().expect("not poisoned").insert((trip, key), Arc::clone(&name));
+        Ok(name)
+    }
+
+    /// Pending frames now, less those other workers hold.
+    pub(super) async fn count_pending(&self) -> Result<u64, StageIoError> {
+        let inner = &self.inner;
+        let selection = &inner.selection;
+        let count: i64 = self
+            .retrying("counting pending frames", || {
+                sqlx::query_scalar(sqlx::AssertSqlSafe(inner.count_sql.as_str()))
+                    .bind(selection.config_id)
+                    .bind(selection.stage)
+                    .bind(i64::from(selection.max_attempts))
+                    .bind(selection.retry_failed)
+                    .bind(inner.run_id)
+                    .fetch_one(&inner.pool)
+            })
+            .await?;
+        Ok(count as u64)
+    }
+
+    pub(super) async fn write_outcomes(
+        &self,
+        outcomes: Vec<FrameOutcome>,
+        clear_failures: bool,
+    ) -> Result<(u64, u64), StageIoError> {
+        self.retrying("writing results", || async {
+            let mut transaction = self.inner.pool.begin().await?;
+            let counts = self.write_in(&mut transaction, &outcomes, clear_failures).await?;
+            transaction.commit().await?;
+            Ok(counts)
+        })
+        .await
+    }
+
+    async fn write_in(
+        &self,
+        connection: &mut PgConnection,
+        outcomes: &[FrameOutcome],
+        clear_failures: bool,
+    ) -> Result<(u64, u64), sqlx::Error> {
+        let inner = &self.inner;
+        let selection = &inner.selection;
+        let table = selection.table;
+        let config_id = selection.config_id.expect("a run has a stage configuration");
+        // Only frames this run still holds: a frame whose lease ran out and was claimed by
+        // another worker is that worker's to write (and a deleted frame has no lease).
+        let ids: Vec<i64> = outcomes.iter().map(FrameOutcome::frame_id).collect();
+        let held: std::collections::HashSet<i64> = sqlx::query_scalar(
+            "DELETE FROM leases WHERE stage = $1 AND run_id = $2 AND frame_id = ANY($3) RETURNING frame_id",
+        )
+        .bind(selection.stage)
+        .bind(inner.run_id)
+        .bind(&ids)
+        .fetch_all(&mut *connection)
+        .await?
+        .into_iter()
+        .collect();
+        if held.len() < ids.len() {
+            tracing::warn!(
+                stage = selection.stage,
+                frames = ids.len() - held.len(),
+                "results for frames no longer leased to this worker (lease ran out, or frame deleted) are dropped"
+            );
+        }
+        let mut rows: Vec<(i64, &[Value])> = Vec::new();
+        let mut done_ids = Vec::new();
+        let mut failed: Vec<(i64, &str, bool)> = Vec::new();
+        for outcome in outcomes.iter().filter(|o| held.contains(&o.frame_id())) {
+            match outcome {
+                FrameOutcome::Done { frame_id, values } => {
+                    if values.len() != table.columns.len() {
+                        return Err(sqlx::Error::Protocol(format!(
+                            "{} values for the {} columns of {}",
+                            values.len(),
+                            table.columns.len(),
+                            table.name
+                        )));
+                    }
+                    rows.push((*frame_id, values));
+                    done_ids.push(*frame_id);
+                }
+                FrameOutcome::Failed { frame_id, error, retryable } => failed.push((*frame_id, error, *retryable)),
+            }
+        }
+        let per_row = 3 + table.columns.len();
+        for chunk in rows.chunks((MAX_PARAMETERS / per_row).max(1)) {
+            self.upsert(connection, chunk, config_id).await?;
+        }
+        if clear_failures && !done_ids.is_empty() {
+            sqlx::query("DELETE FROM failures WHERE stage = $1 AND frame_id = ANY($2)")
+                .bind(selection.stage)
+                .bind(&done_ids)
+                .execute(&mut *connection)
+                .await?;
+        }
+        if !failed.is_empty() {
+            // As on SQLite: a frame this configuration cannot annotate loses its outdated row.
+            let failed_ids: Vec<i64> = failed.iter().map(|f| f.0).collect();
+            sqlx::query(sqlx::AssertSqlSafe(format!("DELETE FROM {} WHERE frame_id = ANY($1)", table.name)))
+                .bind(&failed_ids)
+                .execute(&mut *connection)
+                .await?;
+            let now = now_text();
+            for (frame_id, error, retryable) in &failed {
+                sqlx::query(
+                    "INSERT INTO failures (frame_id, stage, config_id, attempts, retryable, last_error,
+                                           first_failed_at, last_failed_at, last_run_id)
+                     VALUES ($1, $2, $3, 1, $4, $5, $6, $6, $7)
+                     ON CONFLICT (frame_id, stage) DO UPDATE SET
+                         attempts = CASE WHEN failures.config_id = excluded.config_id
+                                         THEN failures.attempts + 1 ELSE 1 END,
+                         config_id = excluded.config_id,
+                         retryable = excluded.retryable,
+                         last_error = excluded.last_error,
+                         last_failed_at = excluded.last_failed_at,
+                         last_run_id = excluded.last_run_id",
+                )
+                .bind(frame_id)
+                .bind(selection.stage)
+                .bind(config_id)
+                .bind(i64::from(*retryable))
+                .bind(*error)
+                .bind(&now)
+                .bind(inner.run_id)
+                .execute(&mut *connection)
+                .await?;
+            }
+        }
+        let (done, failed) = (done_ids.len() as u64, failed.len() as u64);
+        sqlx::query(
+            "UPDATE runs SET processed = processed + $1, failed = failed + $2, heartbeat_at = now() WHERE run_id = $3",
+        )
+        .bind(done as i64)
+        .bind(failed as i64)
+        .bind(inner.run_id)
+        .execute(&mut *connection)
+        .await?;
+        Ok((done, failed))
+    }
+
+    async fn upsert(
+        &self,
+        connection: &mut PgConnection,
+        rows: &[(i64, &[Value])],
+        config_id: i64,
+    ) -> Result<(), sqlx::Error> {
+        let table = self.inner.selection.table;
+        let per_row = 3 + table.columns.len();
+        let values: Vec<String> = (0..rows.len())
+            .map(|r| {
+                let base = r * per_row;
+                let mut row = vec![
+                    format!("${}::bigint", base + 1),
+                    format!("${}::bigint", base + 2),
+                    format!("${}::bigint", base + 3),
+                ];
+                row.extend(self.inner.casts.iter().enumerate().map(|(c, cast)| format!("${}{cast}", base + 4 + c)));
+                format!("({})", row.join(", "))
+            })
+            .collect();
+        let updates: Vec<String> =
+            ["config_id", "run_id"].iter().chain(table.columns).map(|c| format!("{c} = excluded.{c}")).collect();
+        let sql = format!(
+            "INSERT INTO {name} (frame_id, config_id, run_id, {columns}) VALUES {values}
+             ON CONFLICT (frame_id) DO UPDATE SET {updates}",
+            name = table.name,
+            columns = table.columns.join(", "),
+            values = values.join(", "),
+            updates = updates.join(", "),
+        );
+        let mut query = sqlx::query(sqlx::AssertSqlSafe(sql));
+        for (frame_id, row) in rows {
+            query = query.bind(*frame_id).bind(config_id).bind(self.inner.run_id);
+            for value in row.iter() {
+                query = match value {
+                    Value::Null => query.bind(None::<String>),
+                    Value::Integer(v) => query.bind(*v),
+                    Value::Real(v) => query.bind(*v),
+                    Value::Text(v) => query.bind(v.to_string()),
+                    Value::Blob(v) => query.bind(v.to_vec()),
+                };
+            }
+        }
+        query.execute(&mut *connection).await?;
+        Ok(())
+    }
+
+    /// Frees the leases this run still holds for the stage (batches abandoned by shutdown).
+    pub(super) async fn release(&self) -> Result<(), StageIoError> {
+        self.retrying("releasing leases", || async {
+            sqlx::query("DELETE FROM leases WHERE stage = $1 AND run_id = $2")
+                .bind(self.inner.selection.stage)
+                .bind(self.inner.run_id)
+                .execute(&self.inner.pool)
+                .await
+                .map(drop)
+        })
+        .await
+    }
+}
+
+/// Keeps the run's leases and heartbeat fresh until the stage's I/O is dropped.
+async fn heartbeat(pool: PgPool, run_id: i64, stage: &'static str, lease: Duration) {
+    let period = (lease / 3).max(Duration::from_millis(100));
+    loop {
+        let beat = async {
+            sqlx::query("UPDATE runs SET heartbeat_at = now(), stage = $2 WHERE run_id = $1")
+                .bind(run_id)
+                .bind(stage)
+                .execute(&pool)
+                .await?;
+            sqlx::query("UPDATE leases SET expires_at = now() + make_interval(secs => $2) WHERE run_id = $1")
+                .bind(run_id)
+                .bind(lease.as_secs_f64())
+                .execute(&pool)
+                .await
+        };
+        if let Err(e) = beat.await {
+            tracing::warn!("heartbeat to PostgreSQL failed ({e}); retrying");
+        }
+        tokio::time::sleep(period).await;
+    }
+}
+
+/// The pending frames' `FROM ... WHERE`: as on SQLite, and not leased by a live worker,
+/// and not failed in this very run. Parameters: $1 config id, $2 stage, $3 max attempts,
+/// $4 retry all failures, and `run` the run id's (the count's $5, the claim's $7).
+fn where_with_run(selection: &Selection, run: &str) -> String {
+    let trips = if selection.trip_keys.is_empty() {
+        String::new()
+    } else {
+        let keys: Vec<String> = selection.trip_keys.iter().map(i64::to_string).collect();
+        format!("AND f.trip_pk IN ({})", keys.join(", "))
+    };
+    format!(
+        "FROM frames f
+         LEFT JOIN {table} o ON o.frame_id = f.frame_id
+         LEFT JOIN failures x ON x.frame_id = f.frame_id AND x.stage = $2
+         LEFT JOIN leases l ON l.stage = $2 AND l.frame_id = f.frame_id
+         WHERE f.kind IN ({kinds}) {trips}
+           AND (o.frame_id IS NULL OR o.config_id IS DISTINCT FROM $1)
+           AND (x.frame_id IS NULL OR (x.last_run_id <> {run} AND (x.config_id IS DISTINCT FROM $1 OR $4
+                OR (x.retryable = 1 AND x.attempts < $3))))
+           AND (l.frame_id IS NULL OR l.expires_at < now())",
+        table = selection.table.name,
+        kinds = selection.kinds_sql(),
+    )
+}
+
+/// The claim: candidates locked with SKIP LOCKED, leased (the lease's key decides between
+/// racing workers), returned with what the stage reads. $5 cursor, $6 limit, $7 run id,
+/// $8 lease seconds.
+fn claim_sql(selection: &Selection) -> String {
+    format!(
+        "WITH candidates AS (
+             SELECT f.frame_id, x.frame_id IS NOT NULL AS had_failure
+             {from_where} AND f.frame_id > $5
+             ORDER BY f.frame_id LIMIT $6
+             FOR UPDATE OF f SKIP LOCKED
+         ), leased AS (
+             INSERT INTO leases (stage, frame_id, run_id, expires_at)
+             SELECT $2, frame_id, $7, now() + make_interval(secs => $8) FROM candidates
+             ON CONFLICT (stage, frame_id) DO UPDATE SET run_id = excluded.run_id, expires_at = excluded.expires_at
+                 WHERE leases.expires_at < now()
+             RETURNING frame_id
+         )
+         SELECT f.frame_id, f.trip_pk, f.sensor_pk, f.kind, f.time_ns, f.lat, f.lon, f.alt_m, f.heading_deg,
+                f.path, c.had_failure, {sun}
+         FROM leased JOIN frames f ON f.frame_id = leased.frame_id
+         JOIN candidates c ON c.frame_id = leased.frame_id
+         {sun_join}
+         ORDER BY f.frame_id",
+        from_where = where_with_run(selection, "$7"),
+        sun = if selection.with_sun { "s.altitude_deg" } else { "NULL::double precision" },
+        sun_join = if selection.with_sun { "LEFT JOIN sun s ON s.frame_id = f.frame_id" } else { "" },
+    )
+}

@@ -1,0 +1,396 @@
+//! The catalogue in PostgreSQL: opening and migrating it (`migrations_pg/`), runs with their
+//! host and heartbeat, stage configurations, ingest, and the workers `status` shows.
+//!
+//! Many `drivemeta run` processes on many hosts share one PostgreSQL catalogue; there is no
+//! run lock. Each run is a worker: it claims frames with leases (`pg_stage_io`) and keeps
+//! its heartbeat (and its leases) fresh while it works, so that a worker killed mid-batch
+//! is recognised (heartbeat older than its lease) and its frames picked up by the others.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use sqlx::postgres::{PgConnectOptions, PgPool, PgPoolOptions};
+use sqlx::{PgConnection, Row};
+
+use super::ingest::{IngestRow, Rejection};
+use super::{Backend, Catalogue, CatalogueError, now_text};
+
+static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations_pg");
+
+/// The SQLite schema version the PostgreSQL schema matches (its `migrations_pg/0001` is the
+/// SQLite catalogue at this version); later SQLite migrations get PostgreSQL ones beside them.
+const SQLITE_SCHEMA_VERSION: i64 = 8;
+
+/// Whether `--catalogue` names a PostgreSQL database rather than a SQLite file.
+pub fn is_postgres_url(text: &str) -> bool {
+    text.starts_with("postgres://") || text.starts_with("postgresql://")
+}
+
+/// The URL without its password, for messages and `status`.
+fn redacted(url: &str) -> String {
+    match (url.find("://"), url.rfind('@')) {
+        (Some(scheme), Some(at)) if at > scheme => {
+            let credentials = &url[scheme + 3..at];
+            match credentials.find(':') {
+                Some(colon) => format!("{}{}:***{}", &url[..scheme + 3], &credentials[..colon], &url[at..]),
+                None => url.to_string(),
+            }
+        }
+        _ => url.to_string(),
+    }
+}
+
+#[derive(Debug, Clone)]
+pub(super) struct PgCatalogue {
+    pub(super) pool: PgPool,
+}
+
+/// A worker as `status` shows it: a `run` that is running, where, and how far it got.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct WorkerRecord {
+    pub run_id: i64,
+    pub host: Option<String>,
+    pub pid: i64,
+    pub stage: Option<String>,
+    pub started_at: String,
+    /// Seconds since its last heartbeat.
+    pub heartbeat_age_s: Option<f64>,
+    pub processed: i64,
+    pub failed: i64,
+    /// Frames it holds leases on now.
+    pub leased: i64,
+}
+
+pub(super) async fn open(url: &str) -> Result<Catalogue, CatalogueError> {
+    let path = PathBuf::from(redacted(url));
+    let sql_error = |source| CatalogueError::Sql { path: path.clone(), source };
+    let options: PgConnectOptions = url.parse().map_err(sql_error)?;
+    // A worker needs few connections: the claimer, the writer, a heartbeat and the counts.
+    let pool = PgPoolOptions::new()
+        .max_connections(6)
+        .acquire_timeout(Duration::from_secs(30))
+        .connect_with(options)
+        .await
+        .map_err(sql_error)?;
+    let tables: Vec<String> = sqlx::query_scalar(
+        "SELECT table_name::text FROM information_schema.tables WHERE table_schema = current_schema() ORDER BY 1",
+    )
+    .fetch_all(&pool)
+    .await
+    .map_err(sql_error)?;
+    if !tables.is_empty() && !tables.iter().any(|t| t == "_sqlx_migrations") {
+        return Err(CatalogueError::NotCatalogue { path, tables: tables.join(", ") });
+    }
+    if tables.iter().any(|t| t == "_sqlx_migrations") {
+        let found: Option<i64> = sqlx::query_scalar("SELECT max(version) FROM _sqlx_migrations")
+            .fetch_one(&pool)
+            .await
+            .map_err(sql_error)?;
+        let known = MIGRATOR.iter().map(|m| m.version).max().unwrap_or(0);
+        if let Some(found) = found.filter(|&found| found > known) {
+            return Err(CatalogueError::TooNew { path, found, known, version: env!("CARGO_PKG_VERSION") });
+        }
+    }
+    // Workers starting together all migrate: sqlx takes an advisory lock, so one does it.
+    MIGRATOR.run(&pool).await.map_err(|source| CatalogueError::Migrate { path: path.clone(), source })?;
+    Ok(Catalogue { backend: Backend::Postgres(PgCatalogue { pool }), path })
+}
+
+impl PgCatalogue {
+    pub(super) async fn schema_version(&self) -> Result<i64, sqlx::Error> {
+        let applied: i64 =
+            sqlx::query_scalar("SELECT count(*) FROM _sqlx_migrations WHERE success").fetch_one(&self.pool).await?;
+        Ok(SQLITE_SCHEMA_VERSION + applied - 1)
+    }
+
+    pub(super) async fn begin_run(&self, command: &str, config: &serde_json::Value) -> Result<i64, sqlx::Error> {
+        sqlx::query_scalar(
+            "INSERT INTO runs (command, status, started_at, drivemeta_version, pid, config, host, heartbeat_at)
+             VALUES ($1, 'running', $2, $3, $4, $5, $6, now()) RETURNING run_id",
+        )
+        .bind(command)
+        .bind(now_text())
+        .bind(env!("CARGO_PKG_VERSION"))
+        .bind(i64::from(std::process::id()))
+        .bind(config.to_string())
+        .bind(host_name())
+        .fetch_one(&self.pool)
+        .await
+    }
+
+    pub(super) async fn finish_run(
+        &self,
+        run_id: i64,
+        status: &str,
+        details: &serde_json::Value,
+    ) -> Result<(), sqlx::Error> {
+        sqlx::query(
+            "UPDATE runs SET status = $1, finished_at = $2, details = $3, heartbeat_at = now() WHERE run_id = $4",
+        )
+        .bind(status)
+        .bind(now_text())
+        .bind(details.to_string())
+        .bind(run_id)
+        .execute(&self.pool)
+        .await?;
+        // Whatever it still held is free at once (an interrupted run's batches in flight).
+        sqlx::query("DELETE FROM leases WHERE run_id = $1").bind(run_id).execute(&self.pool).await?;
+        Ok(())
+    }
+
+    pub(super) async fn mark_abandoned_runs(&self, except_run_id: i64, lease: Duration) -> Result<u64, sqlx::Error> {
+        let result = sqlx::query(
+            "UPDATE runs SET status = 'abandoned' WHERE status = 'running' AND command = 'run' AND run_id <> $1
+               AND (heartbeat_at IS NULL OR heartbeat_at < now() - make_interval(secs => $2))",
+        )
+        .bind(except_run_id)
+        .bind(lease.as_secs_f64())
+        .execute(&self.pool)
+        .await?;
+        Ok(result.rows_affected())
+    }
+
+    pub(super) async fn stage_config_id(&self, stage: &str, version: u32, params: &str) -> Result<i64, sqlx::Error> {
+        sqlx::query(
+            "INSERT INTO stage_configs (stage, version, params, first_used_at) VALUES ($1, $2, $3, $4)
+             ON CONFLICT (stage, version, params) DO NOTHING",
+        )
+        .bind(stage)
+        .bind(i64::from(version))
+        .bind(params)
+        .bind(now_text())
+        .execute(&self.pool)
+        .await?;
+        Ok(self.find_stage_config(stage, version, params).await?.expect("just inserted"))
+    }
+
+    pub(super) async fn find_stage_config(
+        &self,
+        stage: &str,
+        version: u32,
+        params: &str,
+    ) -> Result<Option<i64>, sqlx::Error> {
+        sqlx::query_scalar("SELECT config_id FROM stage_configs WHERE stage = $1 AND version = $2 AND params = $3")
+            .bind(stage)
+            .bind(i64::from(version))
+            .bind(params)
+            .fetch_optional(&self.pool)
+            .await
+    }
+
+    pub(super) async fn latest_stage_config(&self, stage: &str, version: u32) -> Result<Option<i64>, sqlx::Error> {
+        sqlx::query_scalar("SELECT max(config_id) FROM stage_configs WHERE stage = $1 AND version = $2")
+            .bind(stage)
+            .bind(i64::from(version))
+            .fetch_one(&self.pool)
+            .await
+    }
+
+    pub(super) async fn trip_key(&self, trip_id: &str) -> Result<Option<i64>, sqlx::Error> {
+        sqlx::query_scalar("SELECT trip_pk FROM trips WHERE trip_id = $1")
+            .bind(trip_id)
+            .fetch_optional(&self.pool)
+            .await
+    }
+
+    /// The runs still marked running, with their leases.
+    pub(super) async fn workers(&self) -> Result<Vec<WorkerRecord>, sqlx::Error> {
+        let rows = sqlx::query(
+            "SELECT r.run_id, r.host, r.pid, r.stage, r.started_at,
+                    extract(epoch FROM now() - r.heartbeat_at)::double precision, r.processed, r.failed,
+                    (SELECT count(*) FROM leases l WHERE l.run_id = r.run_id)
+             FROM runs r WHERE r.status = 'running' AND r.command = 'run' ORDER BY r.run_id",
+        )
+        .fetch_all(&self.pool)
+        .await?;
+        Ok(rows
+            .iter()
+            .map(|row| WorkerRecord {
+                run_id: row.get(0),
+                host: row.get(1),
+                pid: row.get(2),
+                stage: row.get(3),
+                started_at: row.get(4),
+                heartbeat_age_s: row.get(5),
+                processed: row.get(6),
+                failed: row.get(7),
+                leased: row.get(8),
+            })
+            .collect())
+    }
+}
+
+/// This machine's name (for `status`), from the kernel.
+fn host_name() -> String {
+    std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .map(|name| name.trim().to_string())
+        .ok()
+        .filter(|name| !name.is_empty())
+        .or_else(|| std::env::var("HOSTNAME").ok())
+        .unwrap_or_else(|| "unknown".into())
+}
+
+// ---- ingest ---------------------------------------------------------------------------
+
+/// Rows per multi-row INSERT (PostgreSQL allows 65,535 parameters).
+const ROWS_PER_STATEMENT: usize = 1000;
+
+/// `($1, $2, ...), (...)` for `rows` rows of `columns` parameters, numbered from `first`.
+fn numbered(rows: usize, columns: usize, first: usize) -> String {
+    (0..rows)
+        .map(|r| {
+            let row: Vec<String> = (0..columns).map(|c| format!("${}", first + r * columns + c)).collect();
+            format!("({})", row.join(", "))
+        })
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+pub(super) async fn upsert_name(connection: &mut PgConnection, trips: bool, name: &str) -> Result<i64, sqlx::Error> {
+    if trips {
+        sqlx::query("INSERT INTO trips (trip_id, ingested_at) VALUES ($1, $2) ON CONFLICT (trip_id) DO NOTHING")
+            .bind(name)
+            .bind(now_text())
+            .execute(&mut *connection)
+            .await?;
+        sqlx::query_scalar("SELECT trip_pk FROM trips WHERE trip_id = $1").bind(name).fetch_one(&mut *connection).await
+    } else {
+        sqlx::query("INSERT INTO sensors (name) VALUES ($1) ON CONFLICT (name) DO NOTHING")
+            .bind(name)
+            .execute(&mut *connection)
+            .await?;
+        sqlx::query_scalar("SELECT sensor_pk FROM sensors WHERE name = $1").bind(name).fetch_one(&mut *connection).await
+    }
+}
+
+type PgQuery<'q> = sqlx::query::Query<'q, sqlx::Postgres, sqlx::postgres::PgArguments>;
+
+fn bind_frame<'q>(query: PgQuery<'q>, row: &IngestRow, (trip, sensor): (i64, i64)) -> PgQuery<'q> {
+    query
+        .bind(trip)
+        .bind(sensor)
+        .bind(row.time.0)
+        .bind(row.lat)
+        .bind(row.lon)
+        .bind(row.alt_m)
+        .bind(row.heading_deg)
+        .bind(row.path.clone())
+        .bind(row.kind.as_str())
+}
+
+pub(super) async fn insert_frames(
+    connection: &mut PgConnection,
+    rows: &[IngestRow],
+    keys: &[(i64, i64)],
+) -> Result<u64, sqlx::Error> {
+    let mut inserted = 0;
+    for (chunk, chunk_keys) in rows.chunks(ROWS_PER_STATEMENT).zip(keys.chunks(ROWS_PER_STATEMENT)) {
+        let sql = format!(
+            "INSERT INTO frames (trip_pk, sensor_pk, time_ns, lat, lon, alt_m, heading_deg, path, kind) VALUES {}
+             ON CONFLICT (trip_pk, sensor_pk, time_ns) DO NOTHING",
+            numbered(chunk.len(), 9, 1)
+        );
+        let mut query = sqlx::query(sqlx::AssertSqlSafe(sql));
+        for (row, &key) in chunk.iter().zip(chunk_keys) {
+            query = bind_frame(query, row, key);
+        }
+        inserted += query.execute(&mut *connection).await?.rows_affected();
+    }
+    Ok(inserted)
+}
+
+/// Rows of the batch whose frame exists with other values.
+pub(super) async fn find_conflicts(
+    connection: &mut PgConnection,
+    file: &str,
+    rows: &[IngestRow],
+    keys: &[(i64, i64)],
+) -> Result<Vec<Rejection>, sqlx::Error> {
+    const FIELDS: [&str; 6] = ["lat", "lon", "alt_m", "heading_deg", "path", "kind"];
+    let mut conflicts = Vec::new();
+    for (chunk, chunk_keys) in rows.chunks(ROWS_PER_STATEMENT).zip(keys.chunks(ROWS_PER_STATEMENT)) {
+        let sql = format!(
+            "SELECT s.line, f.frame_id,
+                    f.lat IS NOT DISTINCT FROM s.lat, f.lon IS NOT DISTINCT FROM s.lon,
+                    f.alt_m IS NOT DISTINCT FROM s.alt_m, f.heading_deg IS NOT DISTINCT FROM s.heading_deg,
+                    f.path IS NOT DISTINCT FROM s.path, f.kind IS NOT DISTINCT FROM s.kind
+             FROM (VALUES {}) AS s (line, trip_pk, sensor_pk, time_ns, lat, lon, alt_m, heading_deg, path, kind)
+             JOIN frames f ON f.trip_pk = s.trip_pk AND f.sensor_pk = s.sensor_pk AND f.time_ns = s.time_ns
+             WHERE NOT (f.lat IS NOT DISTINCT FROM s.lat AND f.lon IS NOT DISTINCT FROM s.lon
+                        AND f.alt_m IS NOT DISTINCT FROM s.alt_m AND f.heading_deg IS NOT DISTINCT FROM s.heading_deg
+                        AND f.path IS NOT DISTINCT FROM s.path AND f.kind IS NOT DISTINCT FROM s.kind)
+             ORDER BY s.line",
+            numbered(chunk.len(), 10, 1)
+        );
+        let mut query = sqlx::query(sqlx::AssertSqlSafe(sql));
+        for (row, &key) in chunk.iter().zip(chunk_keys) {
+            query = bind_frame(query.bind(row.line as i64), row, key);
+        }
+        for row in query.fetch_all(&mut *connection).await? {
+            let fields: Vec<&str> =
+                FIELDS.iter().enumerate().filter(|(i, _)| !row.get::<bool, _>(i + 2)).map(|(_, f)| *f).collect();
+            conflicts.push(Rejection {
+                file: file.to_string(),
+                line: row.get::<i64, _>(0) as u64,
+                reason: format!(
+                    "duplicate of frame {} (same trip_id, sensor and time) with different {}",
+                    row.get::<i64, _>(1),
+                    fields.join(", ")
+                ),
+            });
+        }
+    }
+    Ok(conflicts)
+}
+
+pub(super) async fn record_rejections(
+    connection: &mut PgConnection,
+    run_id: i64,
+    rejections: &[Rejection],
+) -> Result<(), sqlx::Error> {
+    for chunk in rejections.chunks(ROWS_PER_STATEMENT) {
+        let sql =
+            format!("INSERT INTO rejected_rows (run_id, file, line, reason) VALUES {}", numbered(chunk.len(), 4, 1));
+        let mut query = sqlx::query(sqlx::AssertSqlSafe(sql));
+        for rejection in chunk {
+            query = query
+                .bind(run_id)
+                .bind(rejection.file.clone())
+                .bind(rejection.line as i64)
+                .bind(rejection.reason.clone());
+        }
+        query.execute(&mut *connection).await?;
+    }
+    Ok(())
+}
+
+pub(super) async fn add_run_counts(
+    connection: &mut PgConnection,
+    run_id: i64,
+    processed: i64,
+    failed: i64,
+    absolute: bool,
+) -> Result<(), sqlx::Error> {
+    let sql = if absolute {
+        "UPDATE runs SET processed = $1, failed = $2, heartbeat_at = now() WHERE run_id = $3"
+    } else {
+        "UPDATE runs SET processed = processed + $1, failed = failed + $2, heartbeat_at = now() WHERE run_id = $3"
+    };
+    sqlx::query(sql).bind(processed).bind(failed).bind(run_id).execute(&mut *connection).await?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn urls_are_recognised_and_passwords_kept_out_of_messages() {
+        assert!(is_postgres_url("postgres://u@h/db") && is_postgres_url("postgresql://h/db"));
+        assert!(!is_postgres_url("drivemeta.sqlite") && !is_postgres_url("/data/postgres.sqlite"));
+        assert_eq!(redacted("postgres://me:secret@db:5432/cat"), "postgres://me:***@db:5432/cat");
+        assert_eq!(redacted("postgres://me@db/cat"), "postgres://me@db/cat");
+        assert_eq!(redacted("postgresql://db/cat"), "postgresql://db/cat");
+        assert_eq!(numbered(2, 2, 1), "($1, $2), ($3, $4)");
+    }
+}
