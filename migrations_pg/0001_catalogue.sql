@@ -46,6 +46,7 @@ CREATE TABLE runs (
     -- whose heartbeat is older than their lease are abandoned).
     host              TEXT,
     heartbeat_at      TIMESTAMPTZ,
+    lease_s           DOUBLE PRECISION,
     stage             TEXT
 );
 
@@ -80,13 +81,14 @@ CREATE TABLE failures (
 );
 CREATE INDEX failures_by_stage ON failures (stage, last_error);
 
--- The frames a worker (run) has claimed for a stage and not yet written. A lease past
--- `expires_at` is free for any worker: that is how a killed worker's frames are picked up.
+-- The frames a worker (run) has claimed for a stage and not yet written. A lease is live
+-- while its run is running and its heartbeat is younger than the run's `lease_s`; otherwise
+-- any worker may take the frame over: that is how a killed worker's frames are picked up.
+-- (Expiry lives on the run, so a heartbeat updates one row, not one per frame.)
 CREATE TABLE leases (
-    stage      TEXT NOT NULL,
-    frame_id   BIGINT NOT NULL REFERENCES frames (frame_id) ON DELETE CASCADE,
-    run_id     BIGINT NOT NULL REFERENCES runs (run_id),
-    expires_at TIMESTAMPTZ NOT NULL,
+    stage    TEXT NOT NULL,
+    frame_id BIGINT NOT NULL REFERENCES frames (frame_id) ON DELETE CASCADE,
+    run_id   BIGINT NOT NULL REFERENCES runs (run_id),
     PRIMARY KEY (stage, frame_id)
 );
 CREATE INDEX leases_by_run ON leases (run_id);

@@ -1,12 +1,14 @@
 //! A stage's claims and writes on PostgreSQL, shared by any number of workers.
 //!
-//! A claim takes pending frames with `FOR UPDATE SKIP LOCKED` (claimers running at the same
-//! moment skip each other's candidates instead of waiting) and records a lease per frame in
-//! `leases`; the lease table's primary key is what decides, so a frame is never held by two
-//! workers at once. A worker's heartbeat (every third of the lease) extends its leases; a
-//! worker that dies stops extending them, and once they run out its frames are claimable
-//! again. A write keeps only the frames the worker still holds (deleting their leases in the
-//! same transaction), so each frame's result is written once.
+//! A claim takes pending frames with `FOR NO KEY UPDATE SKIP LOCKED` (claimers running at the
+//! same moment skip each other's candidates instead of waiting) and records a lease per frame
+//! in `leases`; the lease table's primary key is what decides, so a frame is never held by two
+//! workers at once. A lease is live while its run's heartbeat (sent every third of the run's
+//! lease) is fresh: a worker that dies stops beating, and once its lease time has passed its
+//! frames are claimable again. The heartbeat updates the run's one row, never the leases, so
+//! it cannot deadlock with claims and writes. A write keeps only the frames the worker still
+//! holds (deleting their leases in the same transaction), so each frame's result is written
+//! once.
 //!
 //! A worker first walks the pending frames past its cursor, as on SQLite; when none is left
 //! there it looks again from the start (frames whose lease ran out), and while other workers
@@ -45,10 +47,15 @@ struct Inner {
     run_id: i64,
     lease: Duration,
     claim_sql: String,
+    /// Which of the claimed frames ($5) are no longer pending, seen afresh.
+    done_sql: String,
     count_sql: String,
     /// `::type` per stage column, for typed parameters (NULLs included).
     casts: Vec<&'static str>,
     names: Mutex<HashMap<(bool, i64), Arc<str>>>,
+    /// Frames claimed and not yet written: this run's leases on other frames are orphans
+    /// (a claim whose reply a lost connection swallowed).
+    in_flight: Mutex<std::collections::HashSet<i64>>,
     heartbeat: tokio::task::JoinHandle<()>,
 }
 
@@ -105,10 +112,13 @@ impl PgStageIo {
                 )))),
             })
             .collect::<Result<Vec<_>, _>>()?;
+        // The first beat before the first claim: the run's lease time is what others judge by.
+        beat(&pool, run_id, selection.stage, lease).await.map_err(error)?;
         let heartbeat = tokio::spawn(heartbeat(pool.clone(), run_id, selection.stage, lease));
         Ok(PgStageIo {
             inner: Arc::new(Inner {
                 claim_sql: claim_sql(&selection),
+                done_sql: done_sql(&selection),
                 count_sql: format!("SELECT count(*) {}", where_with_run(&selection, "$5")),
                 casts,
                 pool,
@@ -117,6 +127,7 @@ impl PgStageIo {
                 run_id,
                 lease,
                 names: Mutex::default(),
+                in_flight: Mutex::default(),
                 heartbeat,
             }),
         })
@@ -153,17 +164,22 @@ impl PgStageIo {
         loop {
             let claimed = self.retrying("claiming frames", || self.claim(after, limit)).await?;
             if !claimed.is_empty() {
+                self.inner.in_flight.lock().expect("not poisoned").extend(claimed.iter().map(|c| c.frame.frame_id));
                 return Ok(claimed);
             }
             if after > 0 {
                 after = 0; // frames behind the cursor whose lease ran out
                 continue;
             }
+            if self.release_orphans().await? > 0 {
+                continue;
+            }
             let held_by_others: i64 = self
                 .retrying("waiting for other workers", || async {
-                    sqlx::query_scalar(
-                        "SELECT count(*) FROM leases WHERE stage = $1 AND run_id <> $2 AND expires_at >= now()",
-                    )
+                    sqlx::query_scalar(sqlx::AssertSqlSafe(format!(
+                        "SELECT count(*) FROM leases l JOIN runs h ON h.run_id = l.run_id
+                         WHERE l.stage = $1 AND l.run_id <> $2 AND {LIVE}"
+                    )))
                     .bind(self.inner.selection.stage)
                     .bind(self.inner.run_id)
                     .fetch_one(&self.inner.pool)
@@ -182,7 +198,8 @@ impl PgStageIo {
     async fn claim(&self, after: i64, limit: usize) -> Result<Vec<ClaimedFrame>, sqlx::Error> {
         let inner = &self.inner;
         let selection = &inner.selection;
-        let rows = sqlx::query(sqlx::AssertSqlSafe(inner.claim_sql.as_str()))
+        let mut transaction = inner.pool.begin().await?;
+        let mut rows = sqlx::query(sqlx::AssertSqlSafe(inner.claim_sql.as_str()))
             .bind(selection.config_id)
             .bind(selection.stage)
             .bind(i64::from(selection.max_attempts))
@@ -190,9 +207,38 @@ impl PgStageIo {
             .bind(after)
             .bind(limit as i64)
             .bind(inner.run_id)
-            .bind(inner.lease.as_secs_f64())
-            .fetch_all(&inner.pool)
+            .fetch_all(&mut *transaction)
             .await?;
+        // The claim's snapshot is as old as the statement: another worker may have claimed,
+        // annotated and released a frame after it was taken, so the frame looked free. A second
+        // statement sees everything committed before it (READ COMMITTED), and a frame whose
+        // lease this claim could insert had been released before: its result, if any, is
+        // visible now. Those frames are given back.
+        if !rows.is_empty() {
+            let ids: Vec<i64> = rows.iter().map(|row| row.get::<i64, _>(0)).collect();
+            let done: std::collections::HashSet<i64> = sqlx::query_scalar(sqlx::AssertSqlSafe(inner.done_sql.as_str()))
+                .bind(selection.config_id)
+                .bind(selection.stage)
+                .bind(i64::from(selection.max_attempts))
+                .bind(selection.retry_failed)
+                .bind(&ids)
+                .bind(inner.run_id)
+                .fetch_all(&mut *transaction)
+                .await?
+                .into_iter()
+                .collect();
+            if !done.is_empty() {
+                let done_ids: Vec<i64> = done.iter().copied().collect();
+                sqlx::query("DELETE FROM leases WHERE stage = $1 AND run_id = $2 AND frame_id = ANY($3)")
+                    .bind(selection.stage)
+                    .bind(inner.run_id)
+                    .bind(&done_ids)
+                    .execute(&mut *transaction)
+                    .await?;
+                rows.retain(|row| !done.contains(&row.get::<i64, _>(0)));
+            }
+        }
+        transaction.commit().await?;
         let mut claimed = Vec::with_capacity(rows.len());
         for row in &rows {
             let kind: String = row.get(3);
@@ -256,13 +302,19 @@ impl PgStageIo {
         outcomes: Vec<FrameOutcome>,
         clear_failures: bool,
     ) -> Result<(u64, u64), StageIoError> {
-        self.retrying("writing results", || async {
-            let mut transaction = self.inner.pool.begin().await?;
-            let counts = self.write_in(&mut transaction, &outcomes, clear_failures).await?;
-            transaction.commit().await?;
-            Ok(counts)
-        })
-        .await
+        let counts = self
+            .retrying("writing results", || async {
+                let mut transaction = self.inner.pool.begin().await?;
+                let counts = self.write_in(&mut transaction, &outcomes, clear_failures).await?;
+                transaction.commit().await?;
+                Ok(counts)
+            })
+            .await?;
+        let mut in_flight = self.inner.in_flight.lock().expect("not poisoned");
+        for outcome in &outcomes {
+            in_flight.remove(&outcome.frame_id());
+        }
+        Ok(counts)
     }
 
     async fn write_in(
@@ -402,20 +454,58 @@ impl PgStageIo {
             updates = updates.join(", "),
         );
         let mut query = sqlx::query(sqlx::AssertSqlSafe(sql));
+        // Each parameter is bound as its column's type, NULLs included: a prepared statement is
+        // reused for every batch of the same size, so its parameter types must not change.
         for (frame_id, row) in rows {
             query = query.bind(*frame_id).bind(config_id).bind(self.inner.run_id);
-            for value in row.iter() {
-                query = match value {
-                    Value::Null => query.bind(None::<String>),
-                    Value::Integer(v) => query.bind(*v),
-                    Value::Real(v) => query.bind(*v),
-                    Value::Text(v) => query.bind(v.to_string()),
-                    Value::Blob(v) => query.bind(v.to_vec()),
+            for ((value, cast), column) in row.iter().zip(&self.inner.casts).zip(table.columns) {
+                let mismatch =
+                    || sqlx::Error::Protocol(format!("{}.{column} ({cast}) cannot hold {value:?}", table.name));
+                query = match (*cast, value) {
+                    ("::bigint", Value::Null) => query.bind(None::<i64>),
+                    ("::bigint", Value::Integer(v)) => query.bind(Some(*v)),
+                    ("::double precision", Value::Null) => query.bind(None::<f64>),
+                    ("::double precision", Value::Real(v)) => query.bind(Some(*v)),
+                    ("::double precision", Value::Integer(v)) => query.bind(Some(*v as f64)),
+                    ("::text", Value::Null) => query.bind(None::<String>),
+                    ("::text", Value::Text(v)) => query.bind(Some(v.to_string())),
+                    ("::bytea", Value::Null) => query.bind(None::<Vec<u8>>),
+                    ("::bytea", Value::Blob(v)) => query.bind(Some(v.to_vec())),
+                    _ => return Err(mismatch()),
                 };
             }
         }
         query.execute(&mut *connection).await?;
         Ok(())
+    }
+
+    /// Gives back this run's leases on frames it is not working on; how many.
+    async fn release_orphans(&self) -> Result<usize, StageIoError> {
+        let inner = &self.inner;
+        let mine: Vec<i64> = self
+            .retrying("looking for orphaned leases", || {
+                sqlx::query_scalar("SELECT frame_id FROM leases WHERE stage = $1 AND run_id = $2")
+                    .bind(inner.selection.stage)
+                    .bind(inner.run_id)
+                    .fetch_all(&inner.pool)
+            })
+            .await?;
+        let orphans: Vec<i64> = {
+            let in_flight = inner.in_flight.lock().expect("not poisoned");
+            mine.into_iter().filter(|id| !in_flight.contains(id)).collect()
+        };
+        if !orphans.is_empty() {
+            tracing::info!(stage = inner.selection.stage, frames = orphans.len(), "giving back leases of lost claims");
+            self.retrying("giving back orphaned leases", || {
+                sqlx::query("DELETE FROM leases WHERE stage = $1 AND run_id = $2 AND frame_id = ANY($3)")
+                    .bind(inner.selection.stage)
+                    .bind(inner.run_id)
+                    .bind(&orphans)
+                    .execute(&inner.pool)
+            })
+            .await?;
+        }
+        Ok(orphans.len())
     }
 
     /// Frees the leases this run still holds for the stage (batches abandoned by shutdown).
@@ -432,26 +522,27 @@ impl PgStageIo {
     }
 }
 
-/// Keeps the run's leases and heartbeat fresh until the stage's I/O is dropped.
+/// A lease is live (SQL, over the holder's run `h`): running, and its heartbeat fresh.
+const LIVE: &str = "(h.status = 'running' AND h.heartbeat_at >= now() - make_interval(secs => h.lease_s))";
+
+async fn beat(pool: &PgPool, run_id: i64, stage: &str, lease: Duration) -> Result<(), sqlx::Error> {
+    sqlx::query("UPDATE runs SET heartbeat_at = now(), stage = $2, lease_s = $3 WHERE run_id = $1")
+        .bind(run_id)
+        .bind(stage)
+        .bind(lease.as_secs_f64())
+        .execute(pool)
+        .await
+        .map(drop)
+}
+
+/// Keeps the run's heartbeat fresh until the stage's I/O is dropped.
 async fn heartbeat(pool: PgPool, run_id: i64, stage: &'static str, lease: Duration) {
     let period = (lease / 3).max(Duration::from_millis(100));
     loop {
-        let beat = async {
-            sqlx::query("UPDATE runs SET heartbeat_at = now(), stage = $2 WHERE run_id = $1")
-                .bind(run_id)
-                .bind(stage)
-                .execute(&pool)
-                .await?;
-            sqlx::query("UPDATE leases SET expires_at = now() + make_interval(secs => $2) WHERE run_id = $1")
-                .bind(run_id)
-                .bind(lease.as_secs_f64())
-                .execute(&pool)
-                .await
-        };
-        if let Err(e) = beat.await {
+        tokio::time::sleep(period).await;
+        if let Err(e) = beat(&pool, run_id, stage, lease).await {
             tracing::warn!("heartbeat to PostgreSQL failed ({e}); retrying");
         }
-        tokio::time::sleep(period).await;
     }
 }
 
@@ -470,31 +561,47 @@ fn where_with_run(selection: &Selection, run: &str) -> String {
          LEFT JOIN {table} o ON o.frame_id = f.frame_id
          LEFT JOIN failures x ON x.frame_id = f.frame_id AND x.stage = $2
          LEFT JOIN leases l ON l.stage = $2 AND l.frame_id = f.frame_id
+         LEFT JOIN runs h ON h.run_id = l.run_id
          WHERE f.kind IN ({kinds}) {trips}
            AND (o.frame_id IS NULL OR o.config_id IS DISTINCT FROM $1)
            AND (x.frame_id IS NULL OR (x.last_run_id <> {run} AND (x.config_id IS DISTINCT FROM $1 OR $4
                 OR (x.retryable = 1 AND x.attempts < $3))))
-           AND (l.frame_id IS NULL OR l.expires_at < now())",
+           AND (l.frame_id IS NULL OR NOT {LIVE})",
         table = selection.table.name,
         kinds = selection.kinds_sql(),
     )
 }
 
+/// Of the frames $5, those no longer pending (a result of this configuration, or a failure
+/// that excludes them). $1-$4 as in [`where_with_run`], $6 the run id.
+fn done_sql(selection: &Selection) -> String {
+    format!(
+        "SELECT f.frame_id FROM frames f
+         LEFT JOIN {table} o ON o.frame_id = f.frame_id
+         LEFT JOIN failures x ON x.frame_id = f.frame_id AND x.stage = $2
+         WHERE f.frame_id = ANY($5) AND NOT (
+             (o.frame_id IS NULL OR o.config_id IS DISTINCT FROM $1)
+             AND (x.frame_id IS NULL OR (x.last_run_id <> $6 AND (x.config_id IS DISTINCT FROM $1 OR $4
+                  OR (x.retryable = 1 AND x.attempts < $3)))))",
+        table = selection.table.name,
+    )
+}
+
 /// The claim: candidates locked with SKIP LOCKED, leased (the lease's key decides between
-/// racing workers), returned with what the stage reads. $5 cursor, $6 limit, $7 run id,
-/// $8 lease seconds.
+/// racing workers: a lease row another worker has just taken over is live, and stays its),
+/// returned with what the stage reads. $5 cursor, $6 limit, $7 run id.
 fn claim_sql(selection: &Selection) -> String {
     format!(
         "WITH candidates AS (
              SELECT f.frame_id, x.frame_id IS NOT NULL AS had_failure
              {from_where} AND f.frame_id > $5
              ORDER BY f.frame_id LIMIT $6
-             FOR UPDATE OF f SKIP LOCKED
+             FOR NO KEY UPDATE OF f SKIP LOCKED
          ), leased AS (
-             INSERT INTO leases (stage, frame_id, run_id, expires_at)
-             SELECT $2, frame_id, $7, now() + make_interval(secs => $8) FROM candidates
-             ON CONFLICT (stage, frame_id) DO UPDATE SET run_id = excluded.run_id, expires_at = excluded.expires_at
-                 WHERE leases.expires_at < now()
+             INSERT INTO leases (stage, frame_id, run_id)
+             SELECT $2, frame_id, $7 FROM candidates
+             ON CONFLICT (stage, frame_id) DO UPDATE SET run_id = excluded.run_id
+                 WHERE NOT EXISTS (SELECT 1 FROM runs h WHERE h.run_id = leases.run_id AND {LIVE})
              RETURNING frame_id
          )
          SELECT f.frame_id, f.trip_pk, f.sensor_pk, f.kind, f.time_ns, f.lat, f.lon, f.alt_m, f.heading_deg,

@@ -10,7 +10,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use sqlx::postgres::{PgConnectOptions, PgPool, PgPoolOptions};
-use sqlx::{PgConnection, Row};
+use sqlx::{ConnectOptions, PgConnection, Row};
 
 use super::ingest::{IngestRow, Rejection};
 use super::{Backend, Catalogue, CatalogueError, now_text};
@@ -64,7 +64,8 @@ pub struct WorkerRecord {
 pub(super) async fn open(url: &str) -> Result<Catalogue, CatalogueError> {
     let path = PathBuf::from(redacted(url));
     let sql_error = |source| CatalogueError::Sql { path: path.clone(), source };
-    let options: PgConnectOptions = url.parse().map_err(sql_error)?;
+    // Statements are not logged: a batch's upsert is tens of kilobytes of SQL.
+    let options: PgConnectOptions = url.parse::<PgConnectOptions>().map_err(sql_error)?.disable_statement_logging();
     // A worker needs few connections: the claimer, the writer, a heartbeat and the counts.
     let pool = PgPoolOptions::new()
         .max_connections(6)

@@ -1,0 +1,411 @@
+//! The catalogue on PostgreSQL: the same results as SQLite, many workers sharing the work by
+//! leases (two of four SIGKILLed mid-run), and a server restart in the middle of a run.
+//!
+//! Each test starts its own PostgreSQL server in a temporary folder (initdb + pg_ctl on a free
+//! loopback port, as the `postgres` user when run as root), so tests can restart theirs.
+//! Without PostgreSQL's programs the tests skip, unless DRIVEMETA_REQUIRE_POSTGRES is set
+//! (`.ci/run` installs Debian's postgresql and sets it).
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use crate::util::{TestCatalogue, assert_exit, fixture, stdout, synthetic_manifest};
+
+/// A private PostgreSQL server, stopped when dropped.
+pub struct PgServer {
+    _dir: tempfile::TempDir,
+    data: PathBuf,
+    bin: PathBuf,
+    port: u16,
+    as_postgres_user: bool,
+}
+
+fn postgres_bin() -> Option<PathBuf> {
+    let from_path = std::env::var_os("PATH")
+        .into_iter()
+        .flat_map(|paths| std::env::split_paths(&paths).collect::<Vec<_>>())
+        .find(|dir| dir.join("initdb").is_file() && dir.join("pg_ctl").is_file())
+        // /usr/local/bin may hold links to them: their own folder has psql too.
+        .and_then(|dir| std::fs::canonicalize(dir.join("initdb")).ok())
+        .and_then(|initdb| initdb.parent().map(PathBuf::from));
+    from_path.or_else(|| {
+        let mut versions: Vec<PathBuf> = std::fs::read_dir("/usr/lib/postgresql")
+            .ok()?
+            .filter_map(|e| e.ok().map(|e| e.path().join("bin")))
+            .filter(|bin| bin.join("initdb").is_file())
+            .collect();
+        versions.sort();
+        versions.pop()
+    })
+}
+
+impl PgServer {
+    /// Starts a fresh server, or `None` (with a message) where PostgreSQL is not installed.
+    pub fn start() -> Option<PgServer> {
+        let Some(bin) = postgres_bin() else {
+            assert!(
+                std::env::var_os("DRIVEMETA_REQUIRE_POSTGRES").is_none(),
+                "PostgreSQL's initdb and pg_ctl are not installed (apt-get install postgresql)"
+            );
+            eprintln!("skipping: PostgreSQL is not installed (apt-get install postgresql)");
+            return None;
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let as_postgres_user = unsafe { libc::geteuid() } == 0;
+        let data = dir.path().join("data");
+        if as_postgres_user {
+            // initdb refuses to run as root: the server runs as `postgres`, in a folder it owns.
+            let status = Command::new("chown").arg("-R").arg("postgres").arg(dir.path()).status().unwrap();
+            assert!(status.success(), "chown the server folder to postgres");
+        }
+        let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+        let server = PgServer { _dir: dir, data, bin, port, as_postgres_user };
+        let output = server
+            .tool("initdb")
+            .args(["-A", "trust", "-U", "postgres", "--no-sync", "-D"])
+            .arg(&server.data)
+            .output()
+            .unwrap();
+        assert!(output.status.success(), "initdb: {}", String::from_utf8_lossy(&output.stderr));
+        server.pg_ctl(&["start", "-w"]);
+        Some(server)
+    }
+
+    fn tool(&self, name: &str) -> Command {
+        let program = self.bin.join(name);
+        if self.as_postgres_user {
+            let mut command = Command::new("runuser");
+            command.args(["-u", "postgres", "--"]).arg(program);
+            command
+        } else {
+            Command::new(program)
+        }
+    }
+
+    fn pg_ctl(&self, action: &[&str]) {
+        let options = format!(
+            "-p {} -k {} -c listen_addresses=127.0.0.1 -c fsync=off -c max_connections=100",
+            self.port,
+            self.data.parent().unwrap().display()
+        );
+        let output = self
+            .tool("pg_ctl")
+            .arg("-D")
+            .arg(&self.data)
+            .args(["-o", &options, "-l"])
+            .arg(self.data.parent().unwrap().join("log"))
+            .args(action)
+            .stdout(Stdio::null())
+            .output()
+            .unwrap();
+        assert!(output.status.success(), "pg_ctl {action:?}: {}", String::from_utf8_lossy(&output.stderr));
+    }
+
+    /// Restarts the server (every connection is cut).
+    pub fn restart(&self) {
+        self.pg_ctl(&["restart", "-w", "-m", "fast"]);
+    }
+
+    /// A new empty database's URL.
+    pub fn database(&self, name: &str) -> String {
+        self.psql("postgres", &format!("CREATE DATABASE {name}"));
+        format!("postgres://postgres@127.0.0.1:{}/{name}", self.port)
+    }
+
+    /// Runs SQL with psql; the rows as `|`-separated lines.
+    pub fn psql(&self, database: &str, sql: &str) -> Vec<String> {
+        let output = Command::new(self.bin.join("psql"))
+            .args(["-h", "127.0.0.1", "-p", &self.port.to_string(), "-U", "postgres", "-d", database])
+            .args(["-X", "-A", "-t", "-q", "-v", "ON_ERROR_STOP=1", "-c", sql])
+            .output()
+            .unwrap();
+        assert!(output.status.success(), "psql {sql}: {}", String::from_utf8_lossy(&output.stderr));
+        String::from_utf8(output.stdout).unwrap().lines().map(str::to_string).collect()
+    }
+
+    pub fn count(&self, database: &str, sql: &str) -> i64 {
+        self.psql(database, sql)[0].parse().unwrap()
+    }
+}
+
+impl Drop for PgServer {
+    fn drop(&mut self) {
+        let _ = self.tool("pg_ctl").arg("-D").arg(&self.data).args(["stop", "-m", "immediate"]).output();
+    }
+}
+
+/// `drivemeta` on a PostgreSQL catalogue, from a test catalogue's folder (for its files).
+fn on(url: &str, folder: &TestCatalogue, args: &[&str]) -> Command {
+    let mut command = Command::new(env!("CARGO_BIN_EXE_drivemeta"));
+    command
+        .current_dir(folder.dir.path())
+        .arg("--catalogue")
+        .arg(url)
+        .args(["--progress", "log"])
+        .args(args)
+        .env_remove("DRIVEMETA_CATALOGUE")
+        .env_remove("DRIVEMETA_CONFIG")
+        .env_remove("RUST_LOG");
+    command
+}
+
+/// Every `labels` row, keyed by (trip, sensor, time), values as text that round-trips: from
+/// SQLite through rusqlite, from PostgreSQL through psql's shortest exact float output.
+fn labels_sqlite(catalogue: &TestCatalogue) -> HashMap<String, Vec<Option<String>>> {
+    use rusqlite::types::Value;
+    let rows = catalogue.query("SELECT * FROM labels");
+    rows.into_iter()
+        .map(|row| {
+            let text: Vec<Option<String>> = row
+                .iter()
+                .map(|v| match v {
+                    Value::Null => None,
+                    Value::Integer(i) => Some(i.to_string()),
+                    Value::Real(r) => Some(format!("{r:?}")),
+                    Value::Text(t) => Some(t.clone()),
+                    Value::Blob(_) => Some("blob".into()),
+                })
+                .collect();
+            (format!("{:?}|{:?}|{:?}", text[1], text[2], text[4]), text[1..].to_vec())
+        })
+        .collect()
+}
+
+fn labels_postgres(server: &PgServer, database: &str, columns: usize) -> HashMap<String, Vec<Option<String>>> {
+    // One row per line, fields separated by a unit separator, NULL spelled out.
+    let fields: Vec<String> = (1..=columns).map(|i| format!("coalesce(c{i}::text, '<NULL>')")).collect();
+    let names: Vec<String> = (1..=columns).map(|i| format!("c{i}")).collect();
+    let sql = format!(
+        "SELECT concat_ws(chr(31), {}) FROM (SELECT * FROM labels) AS l ({})",
+        fields.join(", "),
+        names.join(", ")
+    );
+    server
+        .psql(database, &sql)
+        .into_iter()
+        .map(|line| {
+            let text: Vec<Option<String>> =
+                line.split('\u{1f}').map(|f| (f != "<NULL>").then(|| f.to_string())).collect();
+            (format!("{:?}|{:?}|{:?}", text[1], text[2], text[4]), text[1..].to_vec())
+        })
+        .collect()
+}
+
+/// Equal values: the same text, or numbers that parse to the same double (PostgreSQL prints
+/// the double 260.0 as `260`; both print the shortest text that reads back exactly).
+fn same(a: &[Option<String>], b: &[Option<String>]) -> bool {
+    a.len() == b.len()
+        && a.iter().zip(b).all(|(a, b)| match (a, b) {
+            (None, None) => true,
+            (Some(a), Some(b)) => a == b || matches!((a.parse::<f64>(), b.parse::<f64>()), (Ok(x), Ok(y)) if x == y),
+            _ => false,
+        })
+}
+
+#[test]
+fn the_demo_on_postgresql_gives_the_same_labels_as_on_sqlite() {
+    if !crate::image::runtime_available() {
+        return;
+    }
+    let Some(server) = PgServer::start() else { return };
+    let url = server.database("demo");
+    let config = fixture("demo/drivemeta.toml");
+    let config = config.to_str().unwrap();
+    let manifests = [fixture("demo/manifest.csv"), fixture("demo/backfill.jsonl")];
+    let manifests: Vec<&str> = manifests.iter().map(|p| p.to_str().unwrap()).collect();
+
+    let sqlite = TestCatalogue::new();
+    let mut ingest = vec!["ingest"];
+    ingest.extend(&manifests);
+    assert_exit(&sqlite.run(&ingest), 0);
+    assert_exit(&sqlite.run(&["run", "--config", config]), 0);
+
+    let pg = TestCatalogue::new();
+    assert_exit(&on(&url, &pg, &ingest).output().unwrap(), 0);
+    // Ingesting again changes nothing, as on SQLite.
+    let again = on(&url, &pg, &ingest).output().unwrap();
+    assert_exit(&again, 0);
+    assert!(stdout(&again).contains("0 new frames"), "{}", stdout(&again));
+    assert_exit(&on(&url, &pg, &["run", "--config", config]).output().unwrap(), 0);
+
+    let expected = labels_sqlite(&sqlite);
+    let columns = 1 + expected.values().next().unwrap().len();
+    let found = labels_postgres(&server, "demo", columns);
+    assert_eq!(found.len(), expected.len());
+    for (key, row) in &expected {
+        let other = found.get(key).unwrap_or_else(|| panic!("{key} missing on PostgreSQL"));
+        assert!(same(row, other), "{key}:\n  SQLite     {row:?}\n  PostgreSQL {other:?}");
+    }
+    // A second run finds nothing to do; status agrees with SQLite's.
+    let rerun = on(&url, &pg, &["run", "--config", config]).output().unwrap();
+    assert_exit(&rerun, 0);
+    assert!(stdout(&rerun).contains("sun: 0 frames annotated"), "{}", stdout(&rerun));
+    let status =
+        |output: std::process::Output| -> serde_json::Value { serde_json::from_str(&stdout(&output)).unwrap() };
+    let pg_status = status(on(&url, &pg, &["status", "--json", "--config", config]).output().unwrap());
+    let sqlite_status = status(sqlite.run(&["status", "--json", "--config", config]));
+    assert_eq!(pg_status["stages"], sqlite_status["stages"]);
+    assert_eq!(pg_status["frames"], sqlite_status["frames"]);
+    assert_eq!(pg_status["schema_version"], sqlite_status["schema_version"]);
+    assert!(pg_status["catalogue"].as_str().unwrap().starts_with("postgres://"));
+}
+
+const WORKER_FRAMES: usize = 200_000;
+
+/// The sun rows by (trip, sensor, time), as exact text.
+fn sun_by_frame_sqlite(catalogue: &TestCatalogue) -> Vec<String> {
+    let mut rows: Vec<String> = catalogue
+        .query(
+            "SELECT t.trip_id, s.name, f.time_ns, sun.altitude_deg, sun.azimuth_deg, sun.altitude_refracted_deg,
+                    sun.camera_angle_deg, sun.in_fov
+             FROM sun JOIN frames f USING (frame_id) JOIN trips t USING (trip_pk) JOIN sensors s USING (sensor_pk)",
+        )
+        .into_iter()
+        .map(|row| {
+            use rusqlite::types::Value;
+            row.iter()
+                .map(|v| match v {
+                    Value::Null => "-".to_string(),
+                    Value::Integer(i) => i.to_string(),
+                    Value::Real(r) => format!("{r:?}"),
+                    Value::Text(t) => t.clone(),
+                    Value::Blob(_) => unreachable!(),
+                })
+                .collect::<Vec<_>>()
+                .join("|")
+        })
+        .collect();
+    rows.sort();
+    rows
+}
+
+fn sun_by_frame_postgres(server: &PgServer, database: &str) -> Vec<String> {
+    let mut rows: Vec<String> = server
+        .psql(
+            database,
+            "SELECT t.trip_id, s.name, f.time_ns, sun.altitude_deg, sun.azimuth_deg, sun.altitude_refracted_deg,
+                    coalesce(sun.camera_angle_deg::text, '-'), coalesce(sun.in_fov::text, '-')
+             FROM sun JOIN frames f USING (frame_id) JOIN trips t USING (trip_pk) JOIN sensors s USING (sensor_pk)",
+        )
+        .into_iter()
+        .map(|line| {
+            let fields: Vec<String> = line
+                .split('|')
+                .enumerate()
+                .map(|(i, f)| {
+                    if (3..=6).contains(&i) && f != "-" {
+                        format!("{:?}", f.parse::<f64>().unwrap())
+                    } else {
+                        f.to_string()
+                    }
+                })
+                .collect();
+            fields.join("|")
+        })
+        .collect();
+    rows.sort();
+    rows
+}
+
+/// Waits until `condition` holds, or panics after `limit`.
+fn wait_until(limit: Duration, what: &str, mut condition: impl FnMut() -> bool) {
+    let started = Instant::now();
+    while !condition() {
+        assert!(started.elapsed() < limit, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+#[test]
+fn four_workers_share_the_work_and_two_killed_ones_are_finished_by_the_others() {
+    let Some(server) = PgServer::start() else { return };
+    let url = server.database("fleet");
+    let folder = TestCatalogue::new();
+    let manifest = folder.write("m.csv", &synthetic_manifest(WORKER_FRAMES, 8));
+    let manifest = manifest.to_str().unwrap();
+    // A short lease, so that the killed workers' frames are taken over within seconds.
+    let config = folder.write("drivemeta.toml", "[run]\nlease_s = 2.0\n");
+    let config = config.to_str().unwrap();
+    assert_exit(&on(&url, &folder, &["ingest", manifest]).output().unwrap(), 0);
+
+    let run = ["run", "--stages", "sun", "--batch-size", "2000", "--workers", "1", "--config", config];
+    let mut workers: Vec<std::process::Child> = (0..4)
+        .map(|_| on(&url, &folder, &run).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap())
+        .collect();
+    // Kill two once the work is well under way (their leases are held, some batches written).
+    wait_until(Duration::from_secs(120), "a fifth of the frames", || {
+        server.count("fleet", "SELECT count(*) FROM sun") >= (WORKER_FRAMES / 5) as i64
+    });
+    assert!(server.count("fleet", "SELECT count(DISTINCT run_id) FROM leases") >= 2, "several workers hold leases");
+    for worker in &mut workers[..2] {
+        worker.kill().unwrap(); // SIGKILL
+        worker.wait().unwrap();
+    }
+    for worker in workers.drain(2..) {
+        let output = worker.wait_with_output().unwrap();
+        assert_eq!(
+            output.status.code(),
+            Some(0),
+            "stdout:\n{}\nstderr:\n{}",
+            String::from_utf8_lossy(&output.stdout),
+            String::from_utf8_lossy(&output.stderr)
+        );
+    }
+    assert_eq!(server.count("fleet", "SELECT count(*) FROM sun"), WORKER_FRAMES as i64);
+    assert_eq!(server.count("fleet", "SELECT count(*) FROM leases"), 0, "every lease given back");
+    assert_eq!(server.count("fleet", "SELECT count(*) FROM failures"), 0);
+    // Each frame's result was written once: the runs' written counts add up to the frames.
+    assert_eq!(
+        server.count("fleet", "SELECT sum(processed) FROM runs WHERE command = 'run'"),
+        WORKER_FRAMES as i64,
+        "no frame written twice"
+    );
+    let status = on(&url, &folder, &["status"]).output().unwrap();
+    assert!(
+        stdout(&status).contains("worker(s) running") || stdout(&status).contains("no worker"),
+        "{}",
+        stdout(&status)
+    );
+
+    // The same frames through one SQLite run give the same rows.
+    let sqlite = TestCatalogue::new();
+    assert_exit(&sqlite.run(&["ingest", manifest]), 0);
+    assert_exit(&sqlite.run(&["run", "--stages", "sun"]), 0);
+    let expected = sun_by_frame_sqlite(&sqlite);
+    let found = sun_by_frame_postgres(&server, "fleet");
+    assert_eq!(found.len(), expected.len());
+    assert!(found == expected, "PostgreSQL rows differ from SQLite's");
+}
+
+#[test]
+fn workers_ride_out_a_server_restart() {
+    let Some(server) = PgServer::start() else { return };
+    let url = server.database("restart");
+    let folder = TestCatalogue::new();
+    let frames = 60_000;
+    let manifest = folder.write("m.csv", &synthetic_manifest(frames, 4));
+    assert_exit(&on(&url, &folder, &["ingest", manifest.to_str().unwrap()]).output().unwrap(), 0);
+    let run = ["run", "--stages", "sun", "--batch-size", "500", "--workers", "1"];
+    let workers: Vec<std::process::Child> = (0..2)
+        .map(|_| on(&url, &folder, &run).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap())
+        .collect();
+    wait_until(Duration::from_secs(120), "the first batches", || {
+        server.count("restart", "SELECT count(*) FROM sun") >= 2_000
+    });
+    server.restart();
+    for worker in workers {
+        let output = worker.wait_with_output().unwrap();
+        assert_eq!(
+            output.status.code(),
+            Some(0),
+            "stdout:\n{}\nstderr:\n{}",
+            String::from_utf8_lossy(&output.stdout),
+            String::from_utf8_lossy(&output.stderr)
+        );
+    }
+    assert_eq!(server.count("restart", "SELECT count(*) FROM sun"), frames as i64);
+    assert_eq!(server.count("restart", "SELECT count(*) FROM leases"), 0);
+    assert_eq!(server.count("restart", "SELECT sum(processed) FROM runs WHERE command = 'run'"), frames as i64);
+}
