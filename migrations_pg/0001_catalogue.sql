@@ -91,7 +91,9 @@ CREATE TABLE leases (
     run_id   BIGINT NOT NULL REFERENCES runs (run_id),
     PRIMARY KEY (stage, frame_id)
 );
-CREATE INDEX leases_by_run ON leases (run_id);
+-- No index on run_id: the claim's per-frame probe must use the primary key, and a planner
+-- that believed `leases` empty chose a run_id index and scanned every lease per frame. The
+-- table holds only the batches in flight (a few per worker), so by-run deletes scan it.
 
 CREATE TABLE sun (
     frame_id               BIGINT PRIMARY KEY REFERENCES frames (frame_id) ON DELETE CASCADE,

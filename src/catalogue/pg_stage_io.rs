@@ -49,6 +49,8 @@ struct Inner {
     claim_sql: String,
     /// Which of the claimed frames ($5) are no longer pending, seen afresh.
     done_sql: String,
+    /// Whether any frame is pending, leased or not.
+    remaining_sql: String,
     count_sql: String,
     /// `::type` per stage column, for typed parameters (NULLs included).
     casts: Vec<&'static str>,
@@ -119,7 +121,8 @@ impl PgStageIo {
             inner: Arc::new(Inner {
                 claim_sql: claim_sql(&selection),
                 done_sql: done_sql(&selection),
-                count_sql: format!("SELECT count(*) {}", where_with_run(&selection, "$5")),
+                remaining_sql: remaining_sql(&selection),
+                count_sql: format!("SELECT count(*) {}", where_with_run(&selection, "$5", None)),
                 casts,
                 pool,
                 path,
@@ -161,41 +164,57 @@ impl PgStageIo {
 
     pub(super) async fn pending_batch(&self, after: i64, limit: usize) -> Result<Vec<ClaimedFrame>, StageIoError> {
         let mut after = after;
+        // Whether this pass started from the first frame (then reaching the end means no frame
+        // is claimable now).
+        let mut from_start = after == 0;
         loop {
-            let claimed = self.retrying("claiming frames", || self.claim(after, limit)).await?;
+            let (claimed, scanned_to) = self.retrying("claiming frames", || self.claim(after, limit)).await?;
             if !claimed.is_empty() {
                 self.inner.in_flight.lock().expect("not poisoned").extend(claimed.iter().map(|c| c.frame.frame_id));
                 return Ok(claimed);
             }
-            if after > 0 {
-                after = 0; // frames behind the cursor whose lease ran out
+            if let Some(last) = scanned_to {
+                after = last; // every candidate went to another worker: look further
+                continue;
+            }
+            if !from_start {
+                // Frames behind the cursor whose lease ran out, or that others gave back.
+                (after, from_start) = (0, true);
                 continue;
             }
             if self.release_orphans().await? > 0 {
+                (after, from_start) = (0, true);
                 continue;
             }
-            let held_by_others: i64 = self
-                .retrying("waiting for other workers", || async {
-                    sqlx::query_scalar(sqlx::AssertSqlSafe(format!(
-                        "SELECT count(*) FROM leases l JOIN runs h ON h.run_id = l.run_id
-                         WHERE l.stage = $1 AND l.run_id <> $2 AND {LIVE}"
-                    )))
-                    .bind(self.inner.selection.stage)
-                    .bind(self.inner.run_id)
-                    .fetch_one(&self.inner.pool)
-                    .await
+            // Nothing claimable now. Done when nothing is pending at all; otherwise the rest
+            // is held by other workers (done when they write it, ours once their heartbeat
+            // stops) or was being claimed at this very moment (skipped as locked).
+            let inner = &self.inner;
+            let selection = &inner.selection;
+            let remaining: bool = self
+                .retrying("looking for pending frames", || {
+                    sqlx::query_scalar(sqlx::AssertSqlSafe(inner.remaining_sql.as_str()))
+                        .bind(selection.config_id)
+                        .bind(selection.stage)
+                        .bind(i64::from(selection.max_attempts))
+                        .bind(selection.retry_failed)
+                        .bind(inner.run_id)
+                        .fetch_one(&inner.pool)
                 })
                 .await?;
-            if held_by_others == 0 {
+            if !remaining {
                 return Ok(Vec::new());
             }
-            // Their frames are done when they write them, or ours once their leases run out.
-            tracing::debug!(stage = self.inner.selection.stage, held_by_others, "waiting for other workers' leases");
-            tokio::time::sleep((self.inner.lease / 4).clamp(Duration::from_millis(100), Duration::from_secs(2))).await;
+            tracing::debug!(stage = selection.stage, "pending frames are held by other workers; waiting");
+            tokio::time::sleep((inner.lease / 4).clamp(Duration::from_millis(200), Duration::from_secs(2))).await;
+            (after, from_start) = (0, true);
         }
     }
 
-    async fn claim(&self, after: i64, limit: usize) -> Result<Vec<ClaimedFrame>, sqlx::Error> {
+    /// Claims up to `limit` frames past `after`; also returns the last candidate's id, `None`
+    /// when there was no candidate (the frames a claim lost to other workers' concurrent
+    /// claims, or found done, are behind it).
+    async fn claim(&self, after: i64, limit: usize) -> Result<(Vec<ClaimedFrame>, Option<i64>), sqlx::Error> {
         let inner = &self.inner;
         let selection = &inner.selection;
         let mut transaction = inner.pool.begin().await?;
@@ -209,6 +228,8 @@ impl PgStageIo {
             .bind(inner.run_id)
             .fetch_all(&mut *transaction)
             .await?;
+        let scanned_to = rows.last().map(|row| row.get::<i64, _>(0));
+        rows.retain(|row| row.get::<bool, _>(12));
         // The claim's snapshot is as old as the statement: another worker may have claimed,
         // annotated and released a frame after it was taken, so the frame looked free. A second
         // statement sees everything committed before it (READ COMMITTED), and a frame whose
@@ -260,7 +281,7 @@ impl PgStageIo {
                 had_failure: row.get(10),
             });
         }
-        Ok(claimed)
+        Ok((claimed, scanned_to))
     }
 
     /// A trip's or sensor's name by key (they never change once a key exists).
@@ -549,27 +570,57 @@ async fn heartbeat(pool: PgPool, run_id: i64, stage: &'static str, lease: Durati
 /// The pending frames' `FROM ... WHERE`: as on SQLite, and not leased by a live worker,
 /// and not failed in this very run. Parameters: $1 config id, $2 stage, $3 max attempts,
 /// $4 retry all failures, and `run` the run id's (the count's $5, the claim's $7).
-fn where_with_run(selection: &Selection, run: &str) -> String {
-    let trips = if selection.trip_keys.is_empty() {
+///
+/// With a `cursor` (claims), each `NOT EXISTS` is kept a per-frame primary-key probe
+/// (`OFFSET 0` stops the planner from turning it into a join), so a claim walks `frames` in
+/// key order from the cursor and stops at its limit, whatever the statistics say. Left to
+/// itself the planner hashed whole tables (300 ms a claim at 200,000 frames), or, planning
+/// while `leases` looked empty, scanned every lease for every frame.
+fn where_with_run(selection: &Selection, run: &str, cursor: Option<&str>) -> String {
+    let probe = if cursor.is_some() { "OFFSET 0" } else { "" };
+    let trips = trips_sql(selection);
+    format!(
+        "FROM frames f
+         WHERE f.kind IN ({kinds}) {trips}
+           AND NOT EXISTS (SELECT 1 FROM {table} o WHERE o.frame_id = f.frame_id AND o.config_id = $1 {probe})
+           AND NOT EXISTS ({excluding_failure} {probe})
+           AND NOT EXISTS (SELECT 1 FROM leases l JOIN runs h ON h.run_id = l.run_id
+                           WHERE l.stage = $2 AND l.frame_id = f.frame_id AND {LIVE} {probe})",
+        table = selection.table.name,
+        kinds = selection.kinds_sql(),
+        excluding_failure = excluding_failure(run),
+    )
+}
+
+/// A failure of frame `f` that keeps it from being claimed: failed in this run, or under
+/// this configuration permanently or out of attempts (unless all failures are retried).
+fn excluding_failure(run: &str) -> String {
+    format!(
+        "SELECT 1 FROM failures x WHERE x.frame_id = f.frame_id AND x.stage = $2
+             AND (x.last_run_id = {run} OR (x.config_id = $1 AND NOT $4 AND NOT (x.retryable = 1 AND x.attempts < $3)))"
+    )
+}
+
+/// Whether a frame is pending, leases aside. $1-$4 as in [`where_with_run`], $5 the run id.
+fn remaining_sql(selection: &Selection) -> String {
+    format!(
+        "SELECT EXISTS (SELECT 1 FROM frames f WHERE f.kind IN ({kinds}) {trips}
+             AND NOT EXISTS (SELECT 1 FROM {table} o WHERE o.frame_id = f.frame_id AND o.config_id = $1)
+             AND NOT EXISTS ({excluding_failure}))",
+        kinds = selection.kinds_sql(),
+        trips = trips_sql(selection),
+        table = selection.table.name,
+        excluding_failure = excluding_failure("$5"),
+    )
+}
+
+fn trips_sql(selection: &Selection) -> String {
+    if selection.trip_keys.is_empty() {
         String::new()
     } else {
         let keys: Vec<String> = selection.trip_keys.iter().map(i64::to_string).collect();
         format!("AND f.trip_pk IN ({})", keys.join(", "))
-    };
-    format!(
-        "FROM frames f
-         LEFT JOIN {table} o ON o.frame_id = f.frame_id
-         LEFT JOIN failures x ON x.frame_id = f.frame_id AND x.stage = $2
-         LEFT JOIN leases l ON l.stage = $2 AND l.frame_id = f.frame_id
-         LEFT JOIN runs h ON h.run_id = l.run_id
-         WHERE f.kind IN ({kinds}) {trips}
-           AND (o.frame_id IS NULL OR o.config_id IS DISTINCT FROM $1)
-           AND (x.frame_id IS NULL OR (x.last_run_id <> {run} AND (x.config_id IS DISTINCT FROM $1 OR $4
-                OR (x.retryable = 1 AND x.attempts < $3))))
-           AND (l.frame_id IS NULL OR NOT {LIVE})",
-        table = selection.table.name,
-        kinds = selection.kinds_sql(),
-    )
+    }
 }
 
 /// Of the frames $5, those no longer pending (a result of this configuration, or a failure
@@ -577,13 +628,11 @@ fn where_with_run(selection: &Selection, run: &str) -> String {
 fn done_sql(selection: &Selection) -> String {
     format!(
         "SELECT f.frame_id FROM frames f
-         LEFT JOIN {table} o ON o.frame_id = f.frame_id
-         LEFT JOIN failures x ON x.frame_id = f.frame_id AND x.stage = $2
-         WHERE f.frame_id = ANY($5) AND NOT (
-             (o.frame_id IS NULL OR o.config_id IS DISTINCT FROM $1)
-             AND (x.frame_id IS NULL OR (x.last_run_id <> $6 AND (x.config_id IS DISTINCT FROM $1 OR $4
-                  OR (x.retryable = 1 AND x.attempts < $3)))))",
+         WHERE f.frame_id = ANY($5)
+           AND (EXISTS (SELECT 1 FROM {table} o WHERE o.frame_id = f.frame_id AND o.config_id = $1)
+                OR EXISTS ({excluding_failure}))",
         table = selection.table.name,
+        excluding_failure = excluding_failure("$6"),
     )
 }
 
@@ -593,7 +642,8 @@ fn done_sql(selection: &Selection) -> String {
 fn claim_sql(selection: &Selection) -> String {
     format!(
         "WITH candidates AS (
-             SELECT f.frame_id, x.frame_id IS NOT NULL AS had_failure
+             SELECT f.frame_id,
+                    EXISTS (SELECT 1 FROM failures x WHERE x.frame_id = f.frame_id AND x.stage = $2) AS had_failure
              {from_where} AND f.frame_id > $5
              ORDER BY f.frame_id LIMIT $6
              FOR NO KEY UPDATE OF f SKIP LOCKED
@@ -605,12 +655,12 @@ fn claim_sql(selection: &Selection) -> String {
              RETURNING frame_id
          )
          SELECT f.frame_id, f.trip_pk, f.sensor_pk, f.kind, f.time_ns, f.lat, f.lon, f.alt_m, f.heading_deg,
-                f.path, c.had_failure, {sun}
-         FROM leased JOIN frames f ON f.frame_id = leased.frame_id
-         JOIN candidates c ON c.frame_id = leased.frame_id
+                f.path, c.had_failure, {sun}, leased.frame_id IS NOT NULL
+         FROM candidates c JOIN frames f ON f.frame_id = c.frame_id
+         LEFT JOIN leased ON leased.frame_id = c.frame_id
          {sun_join}
          ORDER BY f.frame_id",
-        from_where = where_with_run(selection, "$7"),
+        from_where = where_with_run(selection, "$7", Some("$5")),
         sun = if selection.with_sun { "s.altitude_deg" } else { "NULL::double precision" },
         sun_join = if selection.with_sun { "LEFT JOIN sun s ON s.frame_id = f.frame_id" } else { "" },
     )

@@ -334,11 +334,18 @@ fn four_workers_share_the_work_and_two_killed_ones_are_finished_by_the_others() 
     let mut workers: Vec<std::process::Child> = (0..4)
         .map(|_| on(&url, &folder, &run).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap())
         .collect();
-    // Kill two once the work is well under way (their leases are held, some batches written).
-    wait_until(Duration::from_secs(120), "a fifth of the frames", || {
+    // Kill two once the work is well under way, at a moment when both hold claimed frames.
+    let (first, second) = (workers[0].id(), workers[1].id());
+    wait_until(Duration::from_secs(120), "a fifth of the frames, and both victims holding leases", || {
         server.count("fleet", "SELECT count(*) FROM sun") >= (WORKER_FRAMES / 5) as i64
+            && server.count(
+                "fleet",
+                &format!(
+                    "SELECT count(DISTINCT l.run_id) FROM leases l JOIN runs r USING (run_id)
+                     WHERE r.pid IN ({first}, {second})"
+                ),
+            ) == 2
     });
-    assert!(server.count("fleet", "SELECT count(DISTINCT run_id) FROM leases") >= 2, "several workers hold leases");
     for worker in &mut workers[..2] {
         worker.kill().unwrap(); // SIGKILL
         worker.wait().unwrap();
