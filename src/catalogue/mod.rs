@@ -8,6 +8,7 @@
 //! transactional batch, so running again finishes the work.
 
 mod calibrations;
+mod copy;
 mod ingest;
 mod lock;
 mod models;
@@ -18,6 +19,7 @@ mod status;
 mod weather_cache;
 
 pub use calibrations::{CalibrationChange, CameraFrame, CameraView, ImageResult, StoredCalibration};
+pub use copy::CopyCounts;
 pub use ingest::{IngestRow, IngestWriter, Rejection};
 pub use lock::{LockError, RunLock, lock_path};
 pub use models::{RegisteredModel, Registration};

@@ -2,6 +2,7 @@
 //! `main.rs` only calls [`main`].
 
 mod calibration;
+mod catalogue;
 mod export;
 mod ingest;
 mod model;
@@ -96,6 +97,8 @@ pub enum Command {
     Model(model::ModelArgs),
     /// Store and list the LiDAR-to-camera calibrations of the LiDAR stage's camera method.
     Calibration(calibration::CalibrationArgs),
+    /// Move a catalogue between SQLite and PostgreSQL.
+    Catalogue(catalogue::CatalogueArgs),
 }
 
 /// Parses the command line, runs the command, returns the process exit code.
@@ -118,6 +121,7 @@ pub fn main() -> ExitCode {
             Command::Report(args) => report::execute(&cli, args).await,
             Command::Model(args) => model::execute(&cli, args).await,
             Command::Calibration(args) => calibration::execute(&cli, args).await,
+            Command::Catalogue(args) => catalogue::execute(&cli, args).await,
         };
         result.unwrap_or_else(|error| {
             eprintln!("drivemeta: error: {}", error_text(&error));

@@ -250,6 +250,30 @@ fn the_demo_on_postgresql_gives_the_same_labels_as_on_sqlite() {
     assert_eq!(pg_status["frames"], sqlite_status["frames"]);
     assert_eq!(pg_status["schema_version"], sqlite_status["schema_version"]);
     assert!(pg_status["catalogue"].as_str().unwrap().starts_with("postgres://"));
+
+    // `catalogue copy`: PostgreSQL back into SQLite gives the SQLite run's labels exactly, and
+    // SQLite into a new PostgreSQL database leaves nothing to do there.
+    let back = TestCatalogue::new();
+    let copy = on(&url, &pg, &["catalogue", "copy", &url, back.path.to_str().unwrap()]).output().unwrap();
+    assert_exit(&copy, 0);
+    assert!(stdout(&copy).contains("frames: 70 rows"), "{}", stdout(&copy));
+    let mut copied = back.query("SELECT * FROM labels ORDER BY trip_id, sensor, time_utc");
+    let mut original = sqlite.query("SELECT * FROM labels ORDER BY trip_id, sensor, time_utc");
+    for row in copied.iter_mut().chain(original.iter_mut()) {
+        row.remove(0); // frame ids follow each catalogue's ingest order
+    }
+    assert_eq!(copied, original);
+    let second = server.database("second");
+    let copy = on(&second, &pg, &["catalogue", "copy", sqlite.path.to_str().unwrap(), &second]).output().unwrap();
+    assert_exit(&copy, 0);
+    let rerun = on(&second, &pg, &["run", "--config", config]).output().unwrap();
+    assert_exit(&rerun, 0);
+    for stage in ["sun", "weather", "image", "lidar"] {
+        assert!(stdout(&rerun).contains(&format!("{stage}: 0 frames annotated")), "{}", stdout(&rerun));
+    }
+    let refused = on(&second, &pg, &["catalogue", "copy", sqlite.path.to_str().unwrap(), &second]).output().unwrap();
+    assert_exit(&refused, 1);
+    assert!(crate::util::stderr(&refused).contains("copy into a new, empty catalogue"));
 }
 
 const WORKER_FRAMES: usize = 200_000;

@@ -1,0 +1,59 @@
+//! `drivemeta catalogue copy SRC DST`: move a catalogue between SQLite and PostgreSQL.
+
+use std::path::PathBuf;
+
+use super::{Cli, exit};
+use crate::catalogue::Catalogue;
+
+#[derive(Debug, clap::Args)]
+pub struct CatalogueArgs {
+    #[command(subcommand)]
+    pub command: CatalogueCommand,
+}
+
+#[derive(Debug, clap::Subcommand)]
+pub enum CatalogueCommand {
+    /// Copy every table of a catalogue into a new, empty one: a SQLite file into PostgreSQL
+    /// (postgres://user@host/db) to share it among workers, or back into a SQLite file to
+    /// export or report from it. Keys and results are kept as they are.
+    Copy {
+        /// The catalogue to copy: a SQLite file or a postgres:// URL.
+        source: PathBuf,
+        /// The new catalogue: a SQLite file that does not exist yet, or an empty PostgreSQL database.
+        destination: PathBuf,
+    },
+}
+
+pub async fn execute(cli: &Cli, args: &CatalogueArgs) -> anyhow::Result<u8> {
+    let _ = cli;
+    match &args.command {
+        CatalogueCommand::Copy { source, destination } => {
+            let is_url = |p: &PathBuf| p.to_str().is_some_and(crate::catalogue::is_postgres_url);
+            anyhow::ensure!(is_url(source) || source.exists(), "no catalogue at {}", source.display());
+            anyhow::ensure!(
+                is_url(destination) || !destination.exists(),
+                "{} exists; copy into a new file (or an empty PostgreSQL database)",
+                destination.display()
+            );
+            let from = Catalogue::open(source).await?;
+            let to = Catalogue::open(destination).await?;
+            let mut last_table = String::new();
+            let counts = from
+                .copy_into(&to, |table, rows| {
+                    if table != last_table || rows % 200_000 == 0 {
+                        tracing::info!(table, rows, "copying");
+                        last_table = table.to_string();
+                    }
+                })
+                .await?;
+            let total: u64 = counts.iter().map(|(_, n)| n).sum();
+            for (table, rows) in counts.iter().filter(|(_, n)| *n > 0) {
+                println!("{table}: {rows} rows");
+            }
+            println!("copied {total} rows from {} to {}", from.path().display(), to.path().display());
+            from.close().await;
+            to.close().await;
+            Ok(exit::OK)
+        }
+    }
+}
