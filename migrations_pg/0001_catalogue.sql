@@ -88,7 +88,7 @@ CREATE INDEX failures_by_stage ON failures (stage, last_error);
 CREATE TABLE leases (
     stage    TEXT NOT NULL,
     frame_id BIGINT NOT NULL REFERENCES frames (frame_id) ON DELETE CASCADE,
-    run_id   BIGINT NOT NULL REFERENCES runs (run_id),
+    run_id   BIGINT NOT NULL,   -- runs (run_id); not a foreign key: its check cost 6 µs a claimed frame
     PRIMARY KEY (stage, frame_id)
 );
 -- No index on run_id: the claim's per-frame probe must use the primary key, and a planner

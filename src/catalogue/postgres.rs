@@ -65,7 +65,14 @@ pub(super) async fn open(url: &str) -> Result<Catalogue, CatalogueError> {
     let path = PathBuf::from(redacted(url));
     let sql_error = |source| CatalogueError::Sql { path: path.clone(), source };
     // Statements are not logged: a batch's upsert is tens of kilobytes of SQL.
-    let options: PgConnectOptions = url.parse::<PgConnectOptions>().map_err(sql_error)?.disable_statement_logging();
+    // JIT off: the claim's per-frame probes make the planner's cost estimate large enough to
+    // JIT-compile it, which took 700 ms of a 20 ms claim. Custom plans: a generic plan of the
+    // claim (chosen after five runs of the prepared statement) cannot see the cursor.
+    let options: PgConnectOptions = url
+        .parse::<PgConnectOptions>()
+        .map_err(sql_error)?
+        .disable_statement_logging()
+        .options([("jit", "off"), ("plan_cache_mode", "force_custom_plan")]);
     // A worker needs few connections: the claimer, the writer, a heartbeat and the counts.
     let pool = PgPoolOptions::new()
         .max_connections(6)

@@ -33,6 +33,7 @@ pub struct ExportArgs {
 }
 
 pub async fn execute(cli: &Cli, args: &ExportArgs) -> anyhow::Result<u8> {
+    super::refuse_postgres(&cli.catalogue, "export")?;
     anyhow::ensure!(
         cli.catalogue.exists(),
         "no catalogue at {}; pass --catalogue or ingest something first",

@@ -25,6 +25,7 @@ pub struct ReportArgs {
 }
 
 pub async fn execute(cli: &Cli, args: &ReportArgs) -> anyhow::Result<u8> {
+    super::refuse_postgres(&cli.catalogue, "report")?;
     anyhow::ensure!(cli.catalogue.exists(), "no catalogue at {}; pass --catalogue", cli.catalogue.display());
     let config = Config::load_or_default(args.config.as_deref())?;
     let catalogue = Catalogue::open(&cli.catalogue).await?;

@@ -1,0 +1,160 @@
+#!/usr/bin/env python3
+"""PostgreSQL benchmark: the sun stage with 1, 2 and 4 worker processes sharing one
+PostgreSQL catalogue, next to the same frames in SQLite, and the claim overhead per batch.
+
+Starts a private PostgreSQL server (initdb + pg_ctl in --out, on a free loopback port; as the
+`postgres` user when run as root), ingests --frames synthetic frames (bench/gen_manifest.py)
+once, then for each worker count clears the sun stage's rows and runs that many
+`drivemeta run --stages sun` processes at once. The wall time is from the first start to the
+last exit. Each worker logs how long its claims took (debug log `claimer busy`); divided by
+its batches, that is the claim overhead per batch. The SQLite figure is one process on a
+fresh copy of the same frames.
+
+    cargo build --release && python3 bench/postgres.py [--frames 500000] [--batch-size 4096]
+"""
+import argparse
+import glob
+import os
+import re
+import shutil
+import socket
+import subprocess
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+
+
+def postgres_bin():
+    initdb = shutil.which("initdb")
+    if initdb:
+        return os.path.dirname(os.path.realpath(initdb))
+    found = sorted(glob.glob("/usr/lib/postgresql/*/bin/initdb"))
+    if not found:
+        sys.exit("PostgreSQL is not installed (apt-get install postgresql)")
+    return os.path.dirname(found[-1])
+
+
+class Server:
+    def __init__(self, folder):
+        self.bin = postgres_bin()
+        self.folder = folder
+        self.data = os.path.join(folder, "data")
+        self.root = os.geteuid() == 0
+        shutil.rmtree(folder, ignore_errors=True)
+        os.makedirs(folder)
+        if self.root:
+            subprocess.run(["chown", "-R", "postgres", folder], check=True)
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            self.port = s.getsockname()[1]
+        self.tool("initdb", "-A", "trust", "-U", "postgres", "--no-sync", "-D", self.data)
+        options = f"-p {self.port} -k {folder} -c listen_addresses=127.0.0.1 -c max_connections=100"
+        self.tool("pg_ctl", "-D", self.data, "-o", options, "-l", os.path.join(folder, "log"), "start", "-w")
+
+    def tool(self, name, *args):
+        command = [os.path.join(self.bin, name), *args]
+        if self.root:
+            command = ["runuser", "-u", "postgres", "--"] + command
+        subprocess.run(command, check=True, stdout=subprocess.DEVNULL)
+
+    def psql(self, database, sql):
+        out = subprocess.run([os.path.join(self.bin, "psql"), "-h", "127.0.0.1", "-p", str(self.port), "-U", "postgres",
+                              "-d", database, "-X", "-A", "-t", "-q", "-v", "ON_ERROR_STOP=1", "-c", sql],
+                             check=True, capture_output=True, text=True)
+        return out.stdout.strip()
+
+    def url(self, database):
+        return f"postgres://postgres@127.0.0.1:{self.port}/{database}"
+
+    def stop(self):
+        self.tool("pg_ctl", "-D", self.data, "stop", "-m", "fast")
+
+
+def run_workers(drivemeta, catalogue, count, batch_size):
+    """`count` sun-stage workers at once: wall seconds, and the claim seconds and batches of each."""
+    env = dict(os.environ, RUST_LOG="drivemeta=debug")
+    command = [drivemeta, "--catalogue", catalogue, "--progress", "none", "run", "--stages", "sun",
+               "--batch-size", str(batch_size)]
+    started = time.perf_counter()
+    workers = [subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+               for _ in range(count)]
+    outputs = [w.communicate() for w in workers]
+    wall = time.perf_counter() - started
+    claims = []
+    for worker, (out, err) in zip(workers, outputs):
+        if worker.returncode != 0:
+            sys.exit(f"a worker failed ({worker.returncode}):\n{out}\n{err[-3000:]}")
+        busy = re.search(r"claimer busy ([0-9.]+)s", err)
+        written = re.search(r"sun: (\d+) frames annotated", out)
+        frames = int(written.group(1)) if written else 0
+        claims.append((float(busy.group(1)) if busy else 0.0, frames))
+    return wall, claims
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=500_000)
+    parser.add_argument("--batch-size", type=int, default=4096)
+    parser.add_argument("--workers", default="1,2,4")
+    parser.add_argument("--out", default=os.path.join(HERE, "out"))
+    parser.add_argument("--drivemeta", default=os.path.join(ROOT, "target", "release", "drivemeta"))
+    args = parser.parse_args()
+    os.makedirs(args.out, exist_ok=True)
+    manifest = os.path.join(args.out, f"manifest-{args.frames}.csv")
+    if not os.path.exists(manifest):
+        subprocess.run([sys.executable, os.path.join(HERE, "gen_manifest.py"), "--frames", str(args.frames),
+                        "--out", manifest], check=True, stdout=subprocess.DEVNULL)
+    quiet = ["--progress", "none", "--quiet"]
+
+    # SQLite: one process, as the foundation benchmark runs it.
+    sqlite = os.path.join(args.out, f"pg-bench-{args.frames}.sqlite")
+    for suffix in ("", "-wal", "-shm", ".lock"):
+        if os.path.exists(sqlite + suffix):
+            os.remove(sqlite + suffix)
+    subprocess.run([args.drivemeta, "--catalogue", sqlite, *quiet, "ingest", manifest], check=True,
+                   stdout=subprocess.DEVNULL)
+    os.sync()
+    sqlite_wall, _ = run_workers(args.drivemeta, sqlite, 1, args.batch_size)
+
+    server = Server(os.path.join(args.out, "postgres"))
+    try:
+        server.psql("postgres", "CREATE DATABASE bench")
+        url = server.url("bench")
+        started = time.perf_counter()
+        subprocess.run([args.drivemeta, "--catalogue", url, *quiet, "ingest", manifest], check=True,
+                       stdout=subprocess.DEVNULL)
+        ingest = time.perf_counter() - started
+        server.psql("bench", "ANALYZE")
+        rows = [("SQLite, 1 process", 1, sqlite_wall, None)]
+        for count in [int(c) for c in args.workers.split(",")]:
+            server.psql("bench", "TRUNCATE sun; DELETE FROM leases")
+            server.psql("bench", "VACUUM ANALYZE sun")
+            wall, claims = run_workers(args.drivemeta, url, count, args.batch_size)
+            done = int(server.psql("bench", "SELECT count(*) FROM sun"))
+            if done != args.frames:
+                sys.exit(f"{count} workers wrote {done} sun rows, expected {args.frames}")
+            batches = sum(max(1, -(-frames // args.batch_size)) for _, frames in claims)
+            per_batch = sum(busy for busy, _ in claims) / batches
+            rows.append((f"PostgreSQL, {count} worker process{'es' if count > 1 else ''}", count, wall, per_batch))
+    finally:
+        server.stop()
+    report = [
+        f"{args.frames:,} frames, sun stage, batches of {args.batch_size}, on {os.cpu_count()} cores "
+        f"(PostgreSQL server on the same machine); PostgreSQL ingest took {ingest:.1f} s:",
+        "",
+        "| catalogue | wall | frames/s | claim per batch |",
+        "|---|---:|---:|---:|",
+    ]
+    for name, _, wall, per_batch in rows:
+        claim = "-" if per_batch is None else f"{per_batch * 1000:.1f} ms"
+        report.append(f"| {name} | {wall:.2f} s | {args.frames / wall:,.0f} | {claim} |")
+    text = "\n".join(report)
+    print(text)
+    with open(os.path.join(args.out, "postgres.md"), "w") as f:
+        f.write(text + "\n")
+
+
+if __name__ == "__main__":
+    main()
