@@ -81,19 +81,29 @@ CREATE TABLE failures (
 );
 CREATE INDEX failures_by_stage ON failures (stage, last_error);
 
--- The frames a worker (run) has claimed for a stage and not yet written. A lease is live
--- while its run is running and its heartbeat is younger than the run's `lease_s`; otherwise
--- any worker may take the frame over: that is how a killed worker's frames are picked up.
--- (Expiry lives on the run, so a heartbeat updates one row, not one per frame.)
+-- Ranges of frame ids a worker (run) has claimed for a stage and not yet written: the pending
+-- frames from first_id to last_id when it claimed them. A lease is live while its run is
+-- running and its heartbeat is younger than the run's `lease_s`; otherwise the next claim
+-- takes it over: that is how a killed worker's frames are picked up. (Expiry lives on the run,
+-- so a heartbeat updates one row.)
 CREATE TABLE leases (
     stage    TEXT NOT NULL,
-    frame_id BIGINT NOT NULL REFERENCES frames (frame_id) ON DELETE CASCADE,
-    run_id   BIGINT NOT NULL,   -- runs (run_id); not a foreign key: its check cost 6 µs a claimed frame
-    PRIMARY KEY (stage, frame_id)
+    first_id BIGINT NOT NULL,
+    last_id  BIGINT NOT NULL,
+    run_id   BIGINT NOT NULL,   -- runs (run_id)
+    PRIMARY KEY (stage, first_id)
 );
--- No index on run_id: the claim's per-frame probe must use the primary key, and a planner
--- that believed `leases` empty chose a run_id index and scanned every lease per frame. The
--- table holds only the batches in flight (a few per worker), so by-run deletes scan it.
+
+-- Where the workers of a stage have got: claims take the pending frames after next_id.
+-- `selection` tells apart runs with other configurations, trips or retry policies; `swept`
+-- false: frames behind the cursor were given back, so the next claim looks from the first.
+CREATE TABLE claim_cursors (
+    stage     TEXT NOT NULL,
+    selection TEXT NOT NULL,
+    next_id   BIGINT NOT NULL,
+    swept     BOOLEAN NOT NULL DEFAULT true,
+    PRIMARY KEY (stage, selection)
+);
 
 CREATE TABLE sun (
     frame_id               BIGINT PRIMARY KEY REFERENCES frames (frame_id) ON DELETE CASCADE,

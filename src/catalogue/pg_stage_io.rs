@@ -1,22 +1,28 @@
 //! A stage's claims and writes on PostgreSQL, shared by any number of workers.
 //!
-//! A claim takes pending frames with `FOR NO KEY UPDATE SKIP LOCKED` (claimers running at the
-//! same moment skip each other's candidates instead of waiting) and records a lease per frame
-//! in `leases`; the lease table's primary key is what decides, so a frame is never held by two
-//! workers at once. A lease is live while its run's heartbeat (sent every third of the run's
-//! lease) is fresh: a worker that dies stops beating, and once its lease time has passed its
-//! frames are claimable again. The heartbeat updates the run's one row, never the leases, so
-//! it cannot deadlock with claims and writes. A write keeps only the frames the worker still
-//! holds (deleting their leases in the same transaction), so each frame's result is written
-//! once.
+//! Workers lease *ranges* of frame ids, not frames: a claim takes the next pending frames
+//! after a cursor all workers share (`claim_cursors`), records one lease for the range from
+//! the first to the last of them (`leases`), and moves the cursor past it. Claims of one
+//! stage are serialised by a transaction-scoped advisory lock, so two claims never see the
+//! same frames; each claim's statements start after the previous claim committed, and a
+//! frame is pending only when it has no result, no excluding failure, and lies in no lease.
+//! A claim thus costs one walk of `frames` in key order with primary-key probes, and a
+//! write deletes one lease row per batch (a lease per frame, with row locks, cost 31 µs a
+//! frame and made four workers slower than one).
 //!
-//! A worker first walks the pending frames past its cursor, as on SQLite; when none is left
-//! there it looks again from the start (frames whose lease ran out), and while other workers
-//! hold live leases it waits for them, so that a killed worker's frames are finished by the
-//! survivors. Frames that failed in this run are not claimed again by it (later runs retry
-//! them, as on SQLite). Lost connections (a server restart) are retried with backoff.
+//! A lease is live while its run's heartbeat (sent every third of the run's lease time) is
+//! fresh. A worker that dies stops beating; the first claim after its lease time takes its
+//! ranges over and does their frames that are still pending. A write keeps only the batches
+//! whose lease the worker still holds (deleting it in the same transaction), so each frame's
+//! result is written once. At the end of the frames a worker waits while others hold live
+//! leases (a killed worker's are taken over once it is seen to be dead); leases given back
+//! behind the cursor (a claim whose reply was lost) make the next claim look once from the
+//! first frame. A run that starts while no other worker is on the stage starts a new sweep
+//! from the first frame. Frames that
+//! failed in a run are not claimed again by it (later runs retry them, as on SQLite). Lost
+//! connections (a server restart) are retried with backoff.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap, HashSet};
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -30,10 +36,18 @@ use crate::frame::{Frame, FrameKind};
 use crate::stage::{FrameOutcome, Value};
 use crate::timescale::UtcNanos;
 
-/// Result rows per INSERT (PostgreSQL allows 65,535 parameters).
-const MAX_PARAMETERS: usize = 60_000;
 /// How long a lost connection is retried before the run gives up.
 const RECONNECT_FOR: Duration = Duration::from_secs(120);
+
+/// What a claim found.
+enum Claim {
+    /// A lease on `first..=last` and its pending frames.
+    Frames(i64, i64, Vec<ClaimedFrame>),
+    /// Nothing claimable now; other workers hold the rest.
+    Wait,
+    /// Nothing pending outside this worker's own leases.
+    Done,
+}
 
 #[derive(Clone)]
 pub struct PgStageIo {
@@ -46,18 +60,19 @@ struct Inner {
     selection: Selection,
     run_id: i64,
     lease: Duration,
-    claim_sql: String,
-    /// Which of the claimed frames ($5) are no longer pending, seen afresh.
-    done_sql: String,
-    /// Whether any frame is pending, leased or not.
-    remaining_sql: String,
+    /// Pending frames in `($5, $8]`, in key order, `$7` at most; outside leases unless `$9`.
+    scan_sql: String,
     count_sql: String,
+    /// The advisory lock's key: one claimer at a time per stage and selection.
+    lock_key: String,
+    /// Which claims share a cursor: the configuration, trips and retry policy.
+    selection_key: String,
     /// `::type` per stage column, for typed parameters (NULLs included).
     casts: Vec<&'static str>,
     names: Mutex<HashMap<(bool, i64), Arc<str>>>,
-    /// Frames claimed and not yet written: this run's leases on other frames are orphans
-    /// (a claim whose reply a lost connection swallowed).
-    in_flight: Mutex<std::collections::HashSet<i64>>,
+    /// Leases claimed and not yet written (first id -> last id): this run's other leases
+    /// are orphans (a claim whose reply a lost connection swallowed).
+    in_flight: Mutex<BTreeMap<i64, i64>>,
     heartbeat: tokio::task::JoinHandle<()>,
 }
 
@@ -116,13 +131,37 @@ impl PgStageIo {
             .collect::<Result<Vec<_>, _>>()?;
         // The first beat before the first claim: the run's lease time is what others judge by.
         beat(&pool, run_id, selection.stage, lease).await.map_err(error)?;
+        let selection_key = format!(
+            "config {:?} trips {:?} retry_failed {}",
+            selection.config_id, selection.trip_keys, selection.retry_failed
+        );
+        let lock_key = format!("drivemeta claims {} {selection_key}", selection.stage);
+        // Nobody else on this stage: a new sweep from the first frame (so that failures of
+        // earlier runs behind the cursor are retried, as on SQLite).
+        let mut transaction = pool.begin().await.map_err(error)?;
+        sqlx::query("SELECT pg_advisory_xact_lock(hashtext($1))")
+            .bind(&lock_key)
+            .execute(&mut *transaction)
+            .await
+            .map_err(error)?;
+        sqlx::query(sqlx::AssertSqlSafe(format!(
+            "DELETE FROM claim_cursors WHERE stage = $1 AND selection = $2
+               AND NOT EXISTS (SELECT 1 FROM runs h WHERE h.run_id <> $3 AND h.stage = $1 AND {LIVE})"
+        )))
+        .bind(selection.stage)
+        .bind(&selection_key)
+        .bind(run_id)
+        .execute(&mut *transaction)
+        .await
+        .map_err(error)?;
+        transaction.commit().await.map_err(error)?;
         let heartbeat = tokio::spawn(heartbeat(pool.clone(), run_id, selection.stage, lease));
         Ok(PgStageIo {
             inner: Arc::new(Inner {
-                claim_sql: claim_sql(&selection),
-                done_sql: done_sql(&selection),
-                remaining_sql: remaining_sql(&selection),
-                count_sql: format!("SELECT count(*) {}", where_with_run(&selection, "$5", None)),
+                scan_sql: scan_sql(&selection),
+                count_sql: count_sql(&selection),
+                lock_key,
+                selection_key,
                 casts,
                 pool,
                 path,
@@ -162,104 +201,153 @@ impl PgStageIo {
         }
     }
 
-    pub(super) async fn pending_batch(&self, after: i64, limit: usize) -> Result<Vec<ClaimedFrame>, StageIoError> {
-        let mut after = after;
-        // Whether this pass started from the first frame (then reaching the end means no frame
-        // is claimable now).
-        let mut from_start = after == 0;
+    /// The next batch for this worker (`after` is not needed: the cursor is shared); empty
+    /// when every frame is done, or held by this worker.
+    pub(super) async fn pending_batch(&self, _after: i64, limit: usize) -> Result<Vec<ClaimedFrame>, StageIoError> {
         loop {
-            let (claimed, scanned_to) = self.retrying("claiming frames", || self.claim(after, limit)).await?;
-            if !claimed.is_empty() {
-                self.inner.in_flight.lock().expect("not poisoned").extend(claimed.iter().map(|c| c.frame.frame_id));
-                return Ok(claimed);
+            match self.retrying("claiming frames", || self.claim(limit)).await? {
+                Claim::Frames(first, last, claimed) => {
+                    self.inner.in_flight.lock().expect("not poisoned").insert(first, last);
+                    return Ok(claimed);
+                }
+                Claim::Done => {
+                    if self.release_orphans().await? == 0 {
+                        return Ok(Vec::new());
+                    }
+                }
+                Claim::Wait => {
+                    tracing::debug!(stage = self.inner.selection.stage, "the rest is held by other workers; waiting");
+                    let pause = (self.inner.lease / 4).clamp(Duration::from_millis(200), Duration::from_secs(2));
+                    tokio::time::sleep(pause).await;
+                }
             }
-            if let Some(last) = scanned_to {
-                after = last; // every candidate went to another worker: look further
-                continue;
-            }
-            if !from_start {
-                // Frames behind the cursor whose lease ran out, or that others gave back.
-                (after, from_start) = (0, true);
-                continue;
-            }
-            if self.release_orphans().await? > 0 {
-                (after, from_start) = (0, true);
-                continue;
-            }
-            // Nothing claimable now. Done when nothing is pending at all; otherwise the rest
-            // is held by other workers (done when they write it, ours once their heartbeat
-            // stops) or was being claimed at this very moment (skipped as locked).
-            let inner = &self.inner;
-            let selection = &inner.selection;
-            let remaining: bool = self
-                .retrying("looking for pending frames", || {
-                    sqlx::query_scalar(sqlx::AssertSqlSafe(inner.remaining_sql.as_str()))
-                        .bind(selection.config_id)
-                        .bind(selection.stage)
-                        .bind(i64::from(selection.max_attempts))
-                        .bind(selection.retry_failed)
-                        .bind(inner.run_id)
-                        .fetch_one(&inner.pool)
-                })
-                .await?;
-            if !remaining {
-                return Ok(Vec::new());
-            }
-            tracing::debug!(stage = selection.stage, "pending frames are held by other workers; waiting");
-            tokio::time::sleep((inner.lease / 4).clamp(Duration::from_millis(200), Duration::from_secs(2))).await;
-            (after, from_start) = (0, true);
         }
     }
 
-    /// Claims up to `limit` frames past `after`; also returns the last candidate's id, `None`
-    /// when there was no candidate (the frames a claim lost to other workers' concurrent
-    /// claims, or found done, are behind it).
-    async fn claim(&self, after: i64, limit: usize) -> Result<(Vec<ClaimedFrame>, Option<i64>), sqlx::Error> {
+    /// One claim, in one transaction under the stage's advisory lock: a dead worker's lease
+    /// first, else the frames after the shared cursor, else (nothing left there) wait for the
+    /// others or sweep once from the start.
+    async fn claim(&self, limit: usize) -> Result<Claim, sqlx::Error> {
+        let inner = &self.inner;
+        let stage = inner.selection.stage;
+        let mut transaction = inner.pool.begin().await?;
+        sqlx::query("SELECT pg_advisory_xact_lock(hashtext($1))")
+            .bind(&inner.lock_key)
+            .execute(&mut *transaction)
+            .await?;
+        // A dead worker's leases: its frames still pending there are ours now.
+        loop {
+            let dead: Option<(i64, i64)> = sqlx::query_as(sqlx::AssertSqlSafe(format!(
+                "SELECT l.first_id, l.last_id FROM leases l LEFT JOIN runs h ON h.run_id = l.run_id
+                 WHERE l.stage = $1 AND NOT coalesce({LIVE}, false) ORDER BY l.first_id LIMIT 1"
+            )))
+            .bind(stage)
+            .fetch_optional(&mut *transaction)
+            .await?;
+            let Some((first, last)) = dead else { break };
+            let frames = self.scan(&mut transaction, first - 1, last, i64::MAX, true).await?;
+            if frames.is_empty() {
+                sqlx::query("DELETE FROM leases WHERE stage = $1 AND first_id = $2")
+                    .bind(stage)
+                    .bind(first)
+                    .execute(&mut *transaction)
+                    .await?;
+                continue;
+            }
+            sqlx::query("UPDATE leases SET run_id = $3 WHERE stage = $1 AND first_id = $2")
+                .bind(stage)
+                .bind(first)
+                .bind(inner.run_id)
+                .execute(&mut *transaction)
+                .await?;
+            transaction.commit().await?;
+            tracing::info!(stage, first, last, frames = frames.len(), "took over a stopped worker's lease");
+            return Ok(Claim::Frames(first, last, frames));
+        }
+        let cursor: Option<(i64, bool)> =
+            sqlx::query_as("SELECT next_id, swept FROM claim_cursors WHERE stage = $1 AND selection = $2")
+                .bind(stage)
+                .bind(&inner.selection_key)
+                .fetch_optional(&mut *transaction)
+                .await?;
+        // A new sweep starts at the first frame, so nothing is behind it yet.
+        let (next_id, mut swept) = cursor.unwrap_or((0, true));
+        let mut frames = self.scan(&mut transaction, next_id, i64::MAX, limit as i64, false).await?;
+        if frames.is_empty() {
+            let others_live: bool = sqlx::query_scalar(sqlx::AssertSqlSafe(format!(
+                "SELECT EXISTS (SELECT 1 FROM leases l JOIN runs h ON h.run_id = l.run_id
+                                WHERE l.stage = $1 AND l.run_id <> $2 AND {LIVE})"
+            )))
+            .bind(stage)
+            .bind(inner.run_id)
+            .fetch_one(&mut *transaction)
+            .await?;
+            if others_live {
+                transaction.commit().await?;
+                return Ok(Claim::Wait);
+            }
+            if !swept {
+                // Leases given back behind the cursor: look from the first frame once.
+                frames = self.scan(&mut transaction, 0, i64::MAX, limit as i64, false).await?;
+                swept = true;
+            }
+            if frames.is_empty() {
+                self.move_cursor(&mut transaction, next_id, true).await?;
+                transaction.commit().await?;
+                return Ok(Claim::Done);
+            }
+        }
+        let (first, last) = (frames[0].frame.frame_id, frames[frames.len() - 1].frame.frame_id);
+        sqlx::query("INSERT INTO leases (stage, first_id, last_id, run_id) VALUES ($1, $2, $3, $4)")
+            .bind(stage)
+            .bind(first)
+            .bind(last)
+            .bind(inner.run_id)
+            .execute(&mut *transaction)
+            .await?;
+        self.move_cursor(&mut transaction, last, swept).await?;
+        transaction.commit().await?;
+        Ok(Claim::Frames(first, last, frames))
+    }
+
+    async fn move_cursor(&self, connection: &mut PgConnection, next_id: i64, swept: bool) -> Result<(), sqlx::Error> {
+        sqlx::query(
+            "INSERT INTO claim_cursors (stage, selection, next_id, swept) VALUES ($1, $2, $3, $4)
+             ON CONFLICT (stage, selection) DO UPDATE SET next_id = excluded.next_id, swept = excluded.swept",
+        )
+        .bind(self.inner.selection.stage)
+        .bind(&self.inner.selection_key)
+        .bind(next_id)
+        .bind(swept)
+        .execute(&mut *connection)
+        .await
+        .map(drop)
+    }
+
+    /// Pending frames with `after < frame_id <= until`, at most `limit`, in key order; outside
+    /// every lease unless `in_lease` (a dead worker's range, taken over).
+    async fn scan(
+        &self,
+        connection: &mut PgConnection,
+        after: i64,
+        until: i64,
+        limit: i64,
+        in_lease: bool,
+    ) -> Result<Vec<ClaimedFrame>, sqlx::Error> {
         let inner = &self.inner;
         let selection = &inner.selection;
-        let mut transaction = inner.pool.begin().await?;
-        let mut rows = sqlx::query(sqlx::AssertSqlSafe(inner.claim_sql.as_str()))
+        let rows = sqlx::query(sqlx::AssertSqlSafe(inner.scan_sql.as_str()))
             .bind(selection.config_id)
             .bind(selection.stage)
             .bind(i64::from(selection.max_attempts))
             .bind(selection.retry_failed)
             .bind(after)
-            .bind(limit as i64)
             .bind(inner.run_id)
-            .fetch_all(&mut *transaction)
+            .bind(limit)
+            .bind(until)
+            .bind(in_lease)
+            .fetch_all(&mut *connection)
             .await?;
-        let scanned_to = rows.last().map(|row| row.get::<i64, _>(0));
-        rows.retain(|row| row.get::<bool, _>(12));
-        // The claim's snapshot is as old as the statement: another worker may have claimed,
-        // annotated and released a frame after it was taken, so the frame looked free. A second
-        // statement sees everything committed before it (READ COMMITTED), and a frame whose
-        // lease this claim could insert had been released before: its result, if any, is
-        // visible now. Those frames are given back.
-        if !rows.is_empty() {
-            let ids: Vec<i64> = rows.iter().map(|row| row.get::<i64, _>(0)).collect();
-            let done: std::collections::HashSet<i64> = sqlx::query_scalar(sqlx::AssertSqlSafe(inner.done_sql.as_str()))
-                .bind(selection.config_id)
-                .bind(selection.stage)
-                .bind(i64::from(selection.max_attempts))
-                .bind(selection.retry_failed)
-                .bind(&ids)
-                .bind(inner.run_id)
-                .fetch_all(&mut *transaction)
-                .await?
-                .into_iter()
-                .collect();
-            if !done.is_empty() {
-                let done_ids: Vec<i64> = done.iter().copied().collect();
-                sqlx::query("DELETE FROM leases WHERE stage = $1 AND run_id = $2 AND frame_id = ANY($3)")
-                    .bind(selection.stage)
-                    .bind(inner.run_id)
-                    .bind(&done_ids)
-                    .execute(&mut *transaction)
-                    .await?;
-                rows.retain(|row| !done.contains(&row.get::<i64, _>(0)));
-            }
-        }
-        transaction.commit().await?;
         let mut claimed = Vec::with_capacity(rows.len());
         for row in &rows {
             let kind: String = row.get(3);
@@ -281,7 +369,7 @@ impl PgStageIo {
                 had_failure: row.get(10),
             });
         }
-        Ok((claimed, scanned_to))
+        Ok(claimed)
     }
 
     /// A trip's or sensor's name by key (they never change once a key exists).
@@ -331,9 +419,10 @@ impl PgStageIo {
                 Ok(counts)
             })
             .await?;
+        let written = self.leases_of(&outcomes);
         let mut in_flight = self.inner.in_flight.lock().expect("not poisoned");
-        for outcome in &outcomes {
-            in_flight.remove(&outcome.frame_id());
+        for first in written {
+            in_flight.remove(&first);
         }
         Ok(counts)
     }
@@ -348,30 +437,42 @@ impl PgStageIo {
         let selection = &inner.selection;
         let table = selection.table;
         let config_id = selection.config_id.expect("a run has a stage configuration");
-        // Only frames this run still holds: a frame whose lease ran out and was claimed by
-        // another worker is that worker's to write (and a deleted frame has no lease).
-        let ids: Vec<i64> = outcomes.iter().map(FrameOutcome::frame_id).collect();
-        let held: std::collections::HashSet<i64> = sqlx::query_scalar(
-            "DELETE FROM leases WHERE stage = $1 AND run_id = $2 AND frame_id = ANY($3) RETURNING frame_id",
+        // Only batches whose lease this run still holds: a lease taken over by another worker
+        // (this one was taken for dead) is that worker's to write.
+        let firsts: Vec<i64> = self.leases_of(outcomes).into_iter().collect();
+        let held: HashSet<i64> = sqlx::query_scalar(
+            "DELETE FROM leases WHERE stage = $1 AND run_id = $2 AND first_id = ANY($3) RETURNING first_id",
         )
         .bind(selection.stage)
         .bind(inner.run_id)
-        .bind(&ids)
+        .bind(&firsts)
         .fetch_all(&mut *connection)
         .await?
         .into_iter()
         .collect();
-        if held.len() < ids.len() {
+        if held.len() < firsts.len() {
             tracing::warn!(
                 stage = selection.stage,
-                frames = ids.len() - held.len(),
-                "results for frames no longer leased to this worker (lease ran out, or frame deleted) are dropped"
+                batches = firsts.len() - held.len(),
+                "results of batches no longer leased to this worker (taken over by another) are dropped"
             );
         }
+        // Frames deleted since the claim have no row to attach a result to.
+        let ids: Vec<i64> = outcomes.iter().map(FrameOutcome::frame_id).collect();
+        let existing: HashSet<i64> = sqlx::query_scalar("SELECT frame_id FROM frames WHERE frame_id = ANY($1)")
+            .bind(&ids)
+            .fetch_all(&mut *connection)
+            .await?
+            .into_iter()
+            .collect();
         let mut rows: Vec<(i64, &[Value])> = Vec::new();
         let mut done_ids = Vec::new();
         let mut failed: Vec<(i64, &str, bool)> = Vec::new();
-        for outcome in outcomes.iter().filter(|o| held.contains(&o.frame_id())) {
+        let in_flight = inner.in_flight.lock().expect("not poisoned").clone();
+        let held_frame = |id: i64| {
+            existing.contains(&id) && in_flight.range(..=id).next_back().is_some_and(|(first, _)| held.contains(first))
+        };
+        for outcome in outcomes.iter().filter(|o| held_frame(o.frame_id())) {
             match outcome {
                 FrameOutcome::Done { frame_id, values } => {
                     if values.len() != table.columns.len() {
@@ -388,9 +489,8 @@ impl PgStageIo {
                 FrameOutcome::Failed { frame_id, error, retryable } => failed.push((*frame_id, error, *retryable)),
             }
         }
-        let per_row = 3 + table.columns.len();
-        for chunk in rows.chunks((MAX_PARAMETERS / per_row).max(1)) {
-            self.upsert(connection, chunk, config_id).await?;
+        if !rows.is_empty() {
+            self.upsert(connection, &rows, config_id).await?;
         }
         if clear_failures && !done_ids.is_empty() {
             sqlx::query("DELETE FROM failures WHERE stage = $1 AND frame_id = ANY($2)")
@@ -444,6 +544,8 @@ impl PgStageIo {
         Ok((done, failed))
     }
 
+    /// Upserts rows with one statement of one array parameter per column (`unnest`): a
+    /// statement of one parameter per value cost 39 µs a row, mostly in binding and parsing.
     async fn upsert(
         &self,
         connection: &mut PgConnection,
@@ -451,61 +553,95 @@ impl PgStageIo {
         config_id: i64,
     ) -> Result<(), sqlx::Error> {
         let table = self.inner.selection.table;
-        let per_row = 3 + table.columns.len();
-        let values: Vec<String> = (0..rows.len())
-            .map(|r| {
-                let base = r * per_row;
-                let mut row = vec![
-                    format!("${}::bigint", base + 1),
-                    format!("${}::bigint", base + 2),
-                    format!("${}::bigint", base + 3),
-                ];
-                row.extend(self.inner.casts.iter().enumerate().map(|(c, cast)| format!("${}{cast}", base + 4 + c)));
-                format!("({})", row.join(", "))
-            })
+        let casts = &self.inner.casts;
+        let arrays: Vec<String> = (0..3)
+            .map(|i| format!("${}::bigint[]", i + 1))
+            .chain(casts.iter().enumerate().map(|(c, cast)| format!("${}{cast}[]", c + 4)))
             .collect();
         let updates: Vec<String> =
             ["config_id", "run_id"].iter().chain(table.columns).map(|c| format!("{c} = excluded.{c}")).collect();
         let sql = format!(
-            "INSERT INTO {name} (frame_id, config_id, run_id, {columns}) VALUES {values}
+            "INSERT INTO {name} (frame_id, config_id, run_id, {columns})
+             SELECT * FROM unnest({arrays})
              ON CONFLICT (frame_id) DO UPDATE SET {updates}",
             name = table.name,
             columns = table.columns.join(", "),
-            values = values.join(", "),
+            arrays = arrays.join(", "),
             updates = updates.join(", "),
         );
-        let mut query = sqlx::query(sqlx::AssertSqlSafe(sql));
-        // Each parameter is bound as its column's type, NULLs included: a prepared statement is
-        // reused for every batch of the same size, so its parameter types must not change.
-        for (frame_id, row) in rows {
-            query = query.bind(*frame_id).bind(config_id).bind(self.inner.run_id);
-            for ((value, cast), column) in row.iter().zip(&self.inner.casts).zip(table.columns) {
-                let mismatch =
-                    || sqlx::Error::Protocol(format!("{}.{column} ({cast}) cannot hold {value:?}", table.name));
-                query = match (*cast, value) {
-                    ("::bigint", Value::Null) => query.bind(None::<i64>),
-                    ("::bigint", Value::Integer(v)) => query.bind(Some(*v)),
-                    ("::double precision", Value::Null) => query.bind(None::<f64>),
-                    ("::double precision", Value::Real(v)) => query.bind(Some(*v)),
-                    ("::double precision", Value::Integer(v)) => query.bind(Some(*v as f64)),
-                    ("::text", Value::Null) => query.bind(None::<String>),
-                    ("::text", Value::Text(v)) => query.bind(Some(v.to_string())),
-                    ("::bytea", Value::Null) => query.bind(None::<Vec<u8>>),
-                    ("::bytea", Value::Blob(v)) => query.bind(Some(v.to_vec())),
-                    _ => return Err(mismatch()),
-                };
-            }
+        let frame_ids: Vec<i64> = rows.iter().map(|(id, _)| *id).collect();
+        let mut query = sqlx::query(sqlx::AssertSqlSafe(sql))
+            .bind(frame_ids)
+            .bind(vec![config_id; rows.len()])
+            .bind(vec![self.inner.run_id; rows.len()]);
+        // One array per column, of the column's type (NULLs included).
+        for (c, (cast, column)) in casts.iter().zip(table.columns).enumerate() {
+            let mismatch = |value: &Value| {
+                sqlx::Error::Protocol(format!("{}.{column} ({cast}) cannot hold {value:?}", table.name))
+            };
+            let values = rows.iter().map(|(_, row)| &row[c]);
+            query = match *cast {
+                "::bigint" => query.bind(
+                    values
+                        .map(|v| match v {
+                            Value::Null => Ok(None),
+                            Value::Integer(i) => Ok(Some(*i)),
+                            other => Err(mismatch(other)),
+                        })
+                        .collect::<Result<Vec<Option<i64>>, _>>()?,
+                ),
+                "::double precision" => query.bind(
+                    values
+                        .map(|v| match v {
+                            Value::Null => Ok(None),
+                            Value::Real(r) => Ok(Some(*r)),
+                            Value::Integer(i) => Ok(Some(*i as f64)),
+                            other => Err(mismatch(other)),
+                        })
+                        .collect::<Result<Vec<Option<f64>>, _>>()?,
+                ),
+                "::text" => query.bind(
+                    values
+                        .map(|v| match v {
+                            Value::Null => Ok(None),
+                            Value::Text(t) => Ok(Some(t.to_string())),
+                            other => Err(mismatch(other)),
+                        })
+                        .collect::<Result<Vec<Option<String>>, _>>()?,
+                ),
+                _ => query.bind(
+                    values
+                        .map(|v| match v {
+                            Value::Null => Ok(None),
+                            Value::Blob(b) => Ok(Some(b.to_vec())),
+                            other => Err(mismatch(other)),
+                        })
+                        .collect::<Result<Vec<Option<Vec<u8>>>, _>>()?,
+                ),
+            };
         }
         query.execute(&mut *connection).await?;
         Ok(())
     }
 
-    /// Gives back this run's leases on frames it is not working on; how many.
+    /// The first ids of the in-flight leases the outcomes' frames lie in.
+    fn leases_of(&self, outcomes: &[FrameOutcome]) -> HashSet<i64> {
+        let in_flight = self.inner.in_flight.lock().expect("not poisoned");
+        outcomes
+            .iter()
+            .filter_map(|o| {
+                let id = o.frame_id();
+                in_flight.range(..=id).next_back().filter(|(_, last)| id <= **last).map(|(first, _)| *first)
+            })
+            .collect()
+    }
+
+    /// Gives back this run's leases that no batch in flight holds; how many.
     async fn release_orphans(&self) -> Result<usize, StageIoError> {
         let inner = &self.inner;
         let mine: Vec<i64> = self
             .retrying("looking for orphaned leases", || {
-                sqlx::query_scalar("SELECT frame_id FROM leases WHERE stage = $1 AND run_id = $2")
+                sqlx::query_scalar("SELECT first_id FROM leases WHERE stage = $1 AND run_id = $2")
                     .bind(inner.selection.stage)
                     .bind(inner.run_id)
                     .fetch_all(&inner.pool)
@@ -513,16 +649,25 @@ impl PgStageIo {
             .await?;
         let orphans: Vec<i64> = {
             let in_flight = inner.in_flight.lock().expect("not poisoned");
-            mine.into_iter().filter(|id| !in_flight.contains(id)).collect()
+            mine.into_iter().filter(|first| !in_flight.contains_key(first)).collect()
         };
         if !orphans.is_empty() {
-            tracing::info!(stage = inner.selection.stage, frames = orphans.len(), "giving back leases of lost claims");
+            tracing::info!(stage = inner.selection.stage, leases = orphans.len(), "giving back leases of lost claims");
             self.retrying("giving back orphaned leases", || {
-                sqlx::query("DELETE FROM leases WHERE stage = $1 AND run_id = $2 AND frame_id = ANY($3)")
+                sqlx::query("DELETE FROM leases WHERE stage = $1 AND run_id = $2 AND first_id = ANY($3)")
                     .bind(inner.selection.stage)
                     .bind(inner.run_id)
                     .bind(&orphans)
                     .execute(&inner.pool)
+            })
+            .await?;
+            // The frames they covered are behind the cursor: the next claim must sweep.
+            self.retrying("rewinding the cursor", || async {
+                sqlx::query("UPDATE claim_cursors SET swept = false WHERE stage = $1 AND selection = $2")
+                    .bind(inner.selection.stage)
+                    .bind(&inner.selection_key)
+                    .execute(&inner.pool)
+                    .await
             })
             .await?;
         }
@@ -567,50 +712,12 @@ async fn heartbeat(pool: PgPool, run_id: i64, stage: &'static str, lease: Durati
     }
 }
 
-/// The pending frames' `FROM ... WHERE`: as on SQLite, and not leased by a live worker,
-/// and not failed in this very run. Parameters: $1 config id, $2 stage, $3 max attempts,
-/// $4 retry all failures, and `run` the run id's (the count's $5, the claim's $7).
-///
-/// With a `cursor` (claims), each `NOT EXISTS` is kept a per-frame primary-key probe
-/// (`OFFSET 0` stops the planner from turning it into a join), so a claim walks `frames` in
-/// key order from the cursor and stops at its limit, whatever the statistics say. Left to
-/// itself the planner hashed whole tables (300 ms a claim at 200,000 frames), or, planning
-/// while `leases` looked empty, scanned every lease for every frame.
-fn where_with_run(selection: &Selection, run: &str, cursor: Option<&str>) -> String {
-    let probe = if cursor.is_some() { "OFFSET 0" } else { "" };
-    let trips = trips_sql(selection);
-    format!(
-        "FROM frames f
-         WHERE f.kind IN ({kinds}) {trips}
-           AND NOT EXISTS (SELECT 1 FROM {table} o WHERE o.frame_id = f.frame_id AND o.config_id = $1 {probe})
-           AND NOT EXISTS ({excluding_failure} {probe})
-           AND NOT EXISTS (SELECT 1 FROM leases l JOIN runs h ON h.run_id = l.run_id
-                           WHERE l.stage = $2 AND l.frame_id = f.frame_id AND {LIVE} {probe})",
-        table = selection.table.name,
-        kinds = selection.kinds_sql(),
-        excluding_failure = excluding_failure(run),
-    )
-}
-
 /// A failure of frame `f` that keeps it from being claimed: failed in this run, or under
 /// this configuration permanently or out of attempts (unless all failures are retried).
 fn excluding_failure(run: &str) -> String {
     format!(
         "SELECT 1 FROM failures x WHERE x.frame_id = f.frame_id AND x.stage = $2
              AND (x.last_run_id = {run} OR (x.config_id = $1 AND NOT $4 AND NOT (x.retryable = 1 AND x.attempts < $3)))"
-    )
-}
-
-/// Whether a frame is pending, leases aside. $1-$4 as in [`where_with_run`], $5 the run id.
-fn remaining_sql(selection: &Selection) -> String {
-    format!(
-        "SELECT EXISTS (SELECT 1 FROM frames f WHERE f.kind IN ({kinds}) {trips}
-             AND NOT EXISTS (SELECT 1 FROM {table} o WHERE o.frame_id = f.frame_id AND o.config_id = $1)
-             AND NOT EXISTS ({excluding_failure}))",
-        kinds = selection.kinds_sql(),
-        trips = trips_sql(selection),
-        table = selection.table.name,
-        excluding_failure = excluding_failure("$5"),
     )
 }
 
@@ -623,45 +730,41 @@ fn trips_sql(selection: &Selection) -> String {
     }
 }
 
-/// Of the frames $5, those no longer pending (a result of this configuration, or a failure
-/// that excludes them). $1-$4 as in [`where_with_run`], $6 the run id.
-fn done_sql(selection: &Selection) -> String {
+/// The claim's scan. $1 config id, $2 stage, $3 max attempts, $4 retry all failures, $5 after,
+/// $6 run id, $7 limit, $8 until, $9 inside leases too.
+///
+/// Each `NOT EXISTS` stays a per-frame primary-key probe (`OFFSET 0` keeps the planner from
+/// turning it into a join), so a claim walks `frames` in key order from the cursor and stops
+/// at its limit, whatever the statistics say; a join plan hashed whole tables.
+fn scan_sql(selection: &Selection) -> String {
     format!(
-        "SELECT f.frame_id FROM frames f
-         WHERE f.frame_id = ANY($5)
-           AND (EXISTS (SELECT 1 FROM {table} o WHERE o.frame_id = f.frame_id AND o.config_id = $1)
-                OR EXISTS ({excluding_failure}))",
+        "SELECT f.frame_id, f.trip_pk, f.sensor_pk, f.kind, f.time_ns, f.lat, f.lon, f.alt_m, f.heading_deg,
+                f.path, EXISTS (SELECT 1 FROM failures x WHERE x.frame_id = f.frame_id AND x.stage = $2), {sun}
+         FROM frames f {sun_join}
+         WHERE f.frame_id > $5 AND f.frame_id <= $8 AND f.kind IN ({kinds}) {trips}
+           AND NOT EXISTS (SELECT 1 FROM {table} o WHERE o.frame_id = f.frame_id AND o.config_id = $1 OFFSET 0)
+           AND NOT EXISTS ({excluding_failure} OFFSET 0)
+           AND ($9 OR NOT EXISTS (SELECT 1 FROM leases l WHERE l.stage = $2 AND l.first_id <= f.frame_id
+                                  AND l.last_id >= f.frame_id OFFSET 0))
+         ORDER BY f.frame_id LIMIT $7",
+        sun = if selection.with_sun { "s.altitude_deg" } else { "NULL::double precision" },
+        sun_join = if selection.with_sun { "LEFT JOIN sun s ON s.frame_id = f.frame_id" } else { "" },
+        kinds = selection.kinds_sql(),
+        trips = trips_sql(selection),
         table = selection.table.name,
         excluding_failure = excluding_failure("$6"),
     )
 }
 
-/// The claim: candidates locked with SKIP LOCKED, leased (the lease's key decides between
-/// racing workers: a lease row another worker has just taken over is live, and stays its),
-/// returned with what the stage reads. $5 cursor, $6 limit, $7 run id.
-fn claim_sql(selection: &Selection) -> String {
+/// Pending frames, leases aside. $1-$4 as in [`scan_sql`], $5 the run id.
+fn count_sql(selection: &Selection) -> String {
     format!(
-        "WITH candidates AS (
-             SELECT f.frame_id,
-                    EXISTS (SELECT 1 FROM failures x WHERE x.frame_id = f.frame_id AND x.stage = $2) AS had_failure
-             {from_where} AND f.frame_id > $5
-             ORDER BY f.frame_id LIMIT $6
-             FOR NO KEY UPDATE OF f SKIP LOCKED
-         ), leased AS (
-             INSERT INTO leases (stage, frame_id, run_id)
-             SELECT $2, frame_id, $7 FROM candidates
-             ON CONFLICT (stage, frame_id) DO UPDATE SET run_id = excluded.run_id
-                 WHERE NOT EXISTS (SELECT 1 FROM runs h WHERE h.run_id = leases.run_id AND {LIVE})
-             RETURNING frame_id
-         )
-         SELECT f.frame_id, f.trip_pk, f.sensor_pk, f.kind, f.time_ns, f.lat, f.lon, f.alt_m, f.heading_deg,
-                f.path, c.had_failure, {sun}, leased.frame_id IS NOT NULL
-         FROM candidates c JOIN frames f ON f.frame_id = c.frame_id
-         LEFT JOIN leased ON leased.frame_id = c.frame_id
-         {sun_join}
-         ORDER BY f.frame_id",
-        from_where = where_with_run(selection, "$7", Some("$5")),
-        sun = if selection.with_sun { "s.altitude_deg" } else { "NULL::double precision" },
-        sun_join = if selection.with_sun { "LEFT JOIN sun s ON s.frame_id = f.frame_id" } else { "" },
+        "SELECT count(*) FROM frames f WHERE f.kind IN ({kinds}) {trips}
+             AND NOT EXISTS (SELECT 1 FROM {table} o WHERE o.frame_id = f.frame_id AND o.config_id = $1)
+             AND NOT EXISTS ({excluding_failure})",
+        kinds = selection.kinds_sql(),
+        trips = trips_sql(selection),
+        table = selection.table.name,
+        excluding_failure = excluding_failure("$5"),
     )
 }

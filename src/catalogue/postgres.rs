@@ -57,7 +57,7 @@ pub struct WorkerRecord {
     pub heartbeat_age_s: Option<f64>,
     pub processed: i64,
     pub failed: i64,
-    /// Frames it holds leases on now.
+    /// Batches (leases) it holds now.
     pub leased: i64,
 }
 

@@ -47,7 +47,7 @@ pub async fn execute(cli: &Cli, args: &StatusArgs) -> anyhow::Result<u8> {
             println!("{} worker(s) running:", status.workers.len());
             for w in &status.workers {
                 println!(
-                    "  run #{:<5} {}:{} stage {}  processed {}, failed {}, holding {} frames, heartbeat {}",
+                    "  run #{:<5} {}:{} stage {}  processed {}, failed {}, holding {} batches, heartbeat {}",
                     w.run_id,
                     w.host.as_deref().unwrap_or("?"),
                     w.pid,
