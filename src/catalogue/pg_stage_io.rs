@@ -60,8 +60,10 @@ struct Inner {
     selection: Selection,
     run_id: i64,
     lease: Duration,
-    /// Pending frames in `($5, $8]`, in key order, `$7` at most; outside leases unless `$9`.
+    /// Pending frames after `$5`, in key order, `$7` at most, outside every lease.
     scan_sql: String,
+    /// Pending frames in `($5, $8]` (a dead worker's lease taken over).
+    range_sql: String,
     count_sql: String,
     /// The advisory lock's key: one claimer at a time per stage and selection.
     lock_key: String,
@@ -158,7 +160,8 @@ impl PgStageIo {
         let heartbeat = tokio::spawn(heartbeat(pool.clone(), run_id, selection.stage, lease));
         Ok(PgStageIo {
             inner: Arc::new(Inner {
-                scan_sql: scan_sql(&selection),
+                scan_sql: scan_sql(&selection, false),
+                range_sql: scan_sql(&selection, true),
                 count_sql: count_sql(&selection),
                 lock_key,
                 selection_key,
@@ -336,18 +339,16 @@ impl PgStageIo {
     ) -> Result<Vec<ClaimedFrame>, sqlx::Error> {
         let inner = &self.inner;
         let selection = &inner.selection;
-        let rows = sqlx::query(sqlx::AssertSqlSafe(inner.scan_sql.as_str()))
+        let sql = if in_lease { &inner.range_sql } else { &inner.scan_sql };
+        let query = sqlx::query(sqlx::AssertSqlSafe(sql.as_str()))
             .bind(selection.config_id)
             .bind(selection.stage)
             .bind(i64::from(selection.max_attempts))
             .bind(selection.retry_failed)
             .bind(after)
             .bind(inner.run_id)
-            .bind(limit)
-            .bind(until)
-            .bind(in_lease)
-            .fetch_all(&mut *connection)
-            .await?;
+            .bind(limit);
+        let rows = if in_lease { query.bind(until) } else { query }.fetch_all(&mut *connection).await?;
         let mut claimed = Vec::with_capacity(rows.len());
         for row in &rows {
             let kind: String = row.get(3);
@@ -731,21 +732,33 @@ fn trips_sql(selection: &Selection) -> String {
 }
 
 /// The claim's scan. $1 config id, $2 stage, $3 max attempts, $4 retry all failures, $5 after,
-/// $6 run id, $7 limit, $8 until, $9 inside leases too.
+/// $6 run id, $7 limit; `in_range`: also $8 until, and leases are not looked at (the range is
+/// a dead worker's lease being taken over).
 ///
 /// Each `NOT EXISTS` stays a per-frame primary-key probe (`OFFSET 0` keeps the planner from
 /// turning it into a join), so a claim walks `frames` in key order from the cursor and stops
-/// at its limit, whatever the statistics say; a join plan hashed whole tables.
-fn scan_sql(selection: &Selection) -> String {
+/// at its limit, whatever the statistics say; a join plan hashed whole tables. The scan from
+/// the cursor has no upper bound: with one, the planner estimated the range at 800 rows,
+/// collected and probed all 100,000 frames past the cursor, and sorted them (460 ms).
+fn scan_sql(selection: &Selection, in_range: bool) -> String {
+    let (until, leases) = if in_range {
+        ("AND f.frame_id <= $8", String::new())
+    } else {
+        (
+            "",
+            "AND NOT EXISTS (SELECT 1 FROM leases l WHERE l.stage = $2 AND l.first_id <= f.frame_id
+                             AND l.last_id >= f.frame_id OFFSET 0)"
+                .to_string(),
+        )
+    };
     format!(
         "SELECT f.frame_id, f.trip_pk, f.sensor_pk, f.kind, f.time_ns, f.lat, f.lon, f.alt_m, f.heading_deg,
                 f.path, EXISTS (SELECT 1 FROM failures x WHERE x.frame_id = f.frame_id AND x.stage = $2), {sun}
          FROM frames f {sun_join}
-         WHERE f.frame_id > $5 AND f.frame_id <= $8 AND f.kind IN ({kinds}) {trips}
+         WHERE f.frame_id > $5 {until} AND f.kind IN ({kinds}) {trips}
            AND NOT EXISTS (SELECT 1 FROM {table} o WHERE o.frame_id = f.frame_id AND o.config_id = $1 OFFSET 0)
            AND NOT EXISTS ({excluding_failure} OFFSET 0)
-           AND ($9 OR NOT EXISTS (SELECT 1 FROM leases l WHERE l.stage = $2 AND l.first_id <= f.frame_id
-                                  AND l.last_id >= f.frame_id OFFSET 0))
+           {leases}
          ORDER BY f.frame_id LIMIT $7",
         sun = if selection.with_sun { "s.altitude_deg" } else { "NULL::double precision" },
         sun_join = if selection.with_sun { "LEFT JOIN sun s ON s.frame_id = f.frame_id" } else { "" },
