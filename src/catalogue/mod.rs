@@ -1,5 +1,6 @@
-//! The catalogue: the SQLite file that holds frames, stage results, failures and runs. All
-//! SQL lives under this module; the rest of drivemeta talks to [`Catalogue`].
+//! The catalogue: the SQLite file (or PostgreSQL database, `postgres`) that holds frames,
+//! stage results, failures and runs. All SQL lives under this module; the rest of drivemeta
+//! talks to [`Catalogue`] and [`StageIo`] and does not know which database it is.
 //!
 //! Opening checks that the file is a drivemeta catalogue this version understands before
 //! touching it, then applies the embedded migrations (`migrations/`). Connections use WAL

@@ -137,8 +137,8 @@ pub enum StageIo {
 }
 
 impl StageIo {
-    /// Up to `limit` pending frames, in `frame_id` order, past `after` (PostgreSQL: or, once
-    /// nothing is left past it, frames whose lease ran out anywhere).
+    /// Up to `limit` pending frames in `frame_id` order: on SQLite past `after`; on
+    /// PostgreSQL the next batch of the stage's shared cursor (or a stopped worker's).
     pub async fn pending_batch(&self, after: i64, limit: usize) -> Result<Vec<ClaimedFrame>, StageIoError> {
         match self {
             StageIo::Sqlite(io) => io.pending_batch(after, limit).await,
