@@ -300,7 +300,20 @@ impl PgStageIo {
                 return Ok(Claim::Done);
             }
         }
-        let (first, last) = (frames[0].frame.frame_id, frames[frames.len() - 1].frame.frame_id);
+        // Leases never nest: the batch stops before the next lease (a sweep from the first frame
+        // can find pending frames on both sides of another worker's), so that taking a range
+        // over never reaches into another.
+        let first = frames[0].frame.frame_id;
+        let next_lease: Option<i64> =
+            sqlx::query_scalar("SELECT min(first_id) FROM leases WHERE stage = $1 AND first_id > $2")
+                .bind(stage)
+                .bind(first)
+                .fetch_one(&mut *transaction)
+                .await?;
+        if let Some(next) = next_lease {
+            frames.retain(|c| c.frame.frame_id < next);
+        }
+        let last = frames[frames.len() - 1].frame.frame_id;
         sqlx::query("INSERT INTO leases (stage, first_id, last_id, run_id) VALUES ($1, $2, $3, $4)")
             .bind(stage)
             .bind(first)

@@ -110,7 +110,9 @@ pub async fn execute(cli: &Cli, args: &RunArgs) -> anyhow::Result<u8> {
     };
 
     for stage in &summary.stages {
-        let left = stage.pending_at_start - stage.written - stage.failed;
+        // Saturating: on PostgreSQL other workers take frames counted here, and a stopped
+        // worker's frames taken over may not have been counted.
+        let left = stage.pending_at_start.saturating_sub(stage.written + stage.failed);
         println!(
             "{}: {} frames annotated, {} failed, {} left pending{}",
             stage.stage,

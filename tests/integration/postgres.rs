@@ -440,3 +440,75 @@ fn workers_ride_out_a_server_restart() {
     assert_eq!(server.count("restart", "SELECT count(*) FROM leases"), 0);
     assert_eq!(server.count("restart", "SELECT sum(processed) FROM runs WHERE command = 'run'"), frames as i64);
 }
+
+/// Starts `args` and SIGKILLs it after `delay`; whether it was still running then.
+fn kill_after(mut command: Command, delay: Duration) -> bool {
+    let mut child = command.stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
+    let started = Instant::now();
+    while started.elapsed() < delay {
+        if child.try_wait().unwrap().is_some() {
+            return false;
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+    true
+}
+
+#[test]
+fn sigkilled_ingests_and_runs_on_postgresql_resume_to_the_uninterrupted_result() {
+    let Some(server) = PgServer::start() else { return };
+    let url = server.database("crash");
+    let folder = TestCatalogue::new();
+    let frames = 40_000;
+    let manifest = folder.write("m.csv", &synthetic_manifest(frames, 8));
+    let manifest = manifest.to_str().unwrap();
+    // A killed run's leases are taken over once its heartbeat is this old.
+    let config = folder.write("drivemeta.toml", "[run]\nlease_s = 0.5\n");
+    let config = config.to_str().unwrap();
+    let ingest = ["ingest", "--batch-size", "2000", manifest];
+    let run = ["run", "--stages", "sun", "--batch-size", "1000", "--config", config];
+
+    let started = Instant::now();
+    let reference_url = server.database("reference");
+    assert_exit(&on(&reference_url, &folder, &ingest).output().unwrap(), 0);
+    let full_ingest = started.elapsed();
+    let started = Instant::now();
+    assert_exit(&on(&reference_url, &folder, &run).output().unwrap(), 0);
+    let full_run = started.elapsed();
+
+    let mut rng = fastrand::Rng::with_seed(20_261_215);
+    for _ in 0..4 {
+        kill_after(on(&url, &folder, &ingest), full_ingest.mul_f64(rng.f64()));
+    }
+    assert_exit(&on(&url, &folder, &ingest).output().unwrap(), 0);
+    assert_eq!(server.count("crash", "SELECT count(*) FROM frames"), frames as i64);
+    let mut killed = 0;
+    for trial in 0..8 {
+        // Keep at least half of the work for each trial (committed batches stay; the test
+        // forgets some), and let the killed run's heartbeat go stale, so that the next run
+        // both takes over its leases and starts a new sweep.
+        if trial > 0 {
+            let cut = rng.i64(0..frames as i64 / 2);
+            server.psql("crash", &format!("DELETE FROM sun WHERE frame_id > {cut}"));
+            std::thread::sleep(Duration::from_millis(600));
+        }
+        if kill_after(on(&url, &folder, &run), full_run.mul_f64(0.1 + rng.f64() * 0.4)) {
+            killed += 1;
+        }
+        assert_eq!(server.count("crash", "SELECT count(*) FROM failures"), 0);
+    }
+    std::thread::sleep(Duration::from_millis(600));
+    assert!(killed >= 6, "only {killed} of 8 runs were killed mid-way");
+    assert_exit(&on(&url, &folder, &run).output().unwrap(), 0);
+    assert_eq!(server.count("crash", "SELECT count(*) FROM leases"), 0);
+    let rows = |database: &str| {
+        let mut rows = sun_by_frame_postgres(&server, database);
+        rows.sort();
+        rows
+    };
+    assert!(rows("crash") == rows("reference"), "the resumed catalogue differs from the uninterrupted one");
+    assert_eq!(server.count("crash", "SELECT count(*) FROM runs WHERE command = 'run' AND status = 'running'"), 0);
+    assert!(server.count("crash", "SELECT count(*) FROM runs WHERE status = 'abandoned'") >= 6);
+}
