@@ -216,11 +216,8 @@ impl Catalogue {
 
     async fn count_rows(&self, table: &str) -> Result<i64, CatalogueError> {
         let sql = format!("SELECT count(*) FROM {table}");
-        match &self.backend {
-            Backend::Sqlite(pool) => sqlx::query_scalar(sqlx::AssertSqlSafe(sql)).fetch_one(pool).await,
-            Backend::Postgres(pg) => sqlx::query_scalar(sqlx::AssertSqlSafe(sql)).fetch_one(&pg.pool).await,
-        }
-        .map_err(|e| self.sql_error(e))
+        on_either_pool!(self, |pool| sqlx::query_scalar(sqlx::AssertSqlSafe(sql)).fetch_one(pool).await)
+            .map_err(|e| self.sql_error(e))
     }
 
     /// Streams a table's rows in chunks to `sender`.

@@ -8,6 +8,21 @@
 //! drop the last commits but never corrupts the file, and every write is an idempotent,
 //! transactional batch, so running again finishes the work.
 
+/// Runs the same sqlx code on whichever pool holds the catalogue (`$pool` is bound to it):
+/// for SQL that reads the same in both dialects (no parameters, no dialect functions), so
+/// that such queries and their row mapping are written once.
+macro_rules! on_either_pool {
+    ($catalogue:expr, |$pool:ident| $body:expr) => {
+        match &$catalogue.backend {
+            Backend::Sqlite($pool) => $body,
+            Backend::Postgres(pg) => {
+                let $pool = &pg.pool;
+                $body
+            }
+        }
+    };
+}
+
 mod calibrations;
 mod copy;
 mod ingest;

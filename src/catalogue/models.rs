@@ -93,16 +93,10 @@ impl Catalogue {
     /// Every registered model, by name.
     pub async fn models(&self) -> anyhow::Result<Vec<RegisteredModel>> {
         const SELECT: &str = "SELECT name, path, sha256, card, added_at FROM models ORDER BY name";
-        let rows: Vec<[String; 5]> = match &self.backend {
-            Backend::Sqlite(pool) => sqlx::query(SELECT)
-                .fetch_all(pool)
-                .await
-                .map(|rows| rows.iter().map(|r| std::array::from_fn(|i| r.get(i))).collect()),
-            Backend::Postgres(pg) => sqlx::query(SELECT)
-                .fetch_all(&pg.pool)
-                .await
-                .map(|rows| rows.iter().map(|r| std::array::from_fn(|i| r.get(i))).collect()),
-        }
+        let rows: Vec<[String; 5]> = on_either_pool!(self, |pool| sqlx::query(SELECT)
+            .fetch_all(pool)
+            .await
+            .map(|rows| rows.iter().map(|r| std::array::from_fn(|i| r.get(i))).collect()))
         .map_err(|e| self.sql_error(e))?;
         rows.into_iter().map(registered).collect()
     }

@@ -104,44 +104,44 @@ impl Catalogue {
         })
     }
 
-    /// Totals and recent runs (stage counts are added by the caller, which knows the stages).
+    /// Totals and recent runs (stage counts are added by the caller, which knows the stages),
+    /// and on PostgreSQL the workers running now. The queries read the same in both dialects.
     pub async fn overview(&self) -> Result<Status, CatalogueError> {
-        if let Backend::Postgres(pg) = &self.backend {
-            let mut status = pg.overview().await.map_err(|e| self.sql_error(e))?;
-            status.catalogue = self.path().display().to_string();
-            status.schema_version = self.schema_version().await?;
-            return Ok(status);
-        }
         let sql = |e| self.sql_error(e);
-        let trips: i64 = sqlx::query_scalar("SELECT count(*) FROM trips").fetch_one(self.pool()?).await.map_err(sql)?;
+        let trips: i64 =
+            on_either_pool!(self, |pool| sqlx::query_scalar("SELECT count(*) FROM trips").fetch_one(pool).await)
+                .map_err(sql)?;
         let frames_by_kind: Vec<(String, u64)> =
-            sqlx::query("SELECT kind, count(*) FROM frames GROUP BY kind ORDER BY kind")
-                .fetch_all(self.pool()?)
+            on_either_pool!(self, |pool| sqlx::query("SELECT kind, count(*) FROM frames GROUP BY kind ORDER BY kind")
+                .fetch_all(pool)
                 .await
-                .map_err(sql)?
-                .iter()
-                .map(|row| (row.get(0), row.get::<i64, _>(1) as u64))
-                .collect();
-        let recent_runs = sqlx::query(
+                .map(|rows| rows.iter().map(|row| (row.get(0), row.get::<i64, _>(1) as u64)).collect()))
+            .map_err(sql)?;
+        let recent_runs = on_either_pool!(self, |pool| sqlx::query(
             "SELECT run_id, command, status, started_at, finished_at, drivemeta_version, pid, processed, failed
              FROM runs ORDER BY run_id DESC LIMIT 5",
         )
-        .fetch_all(self.pool()?)
+        .fetch_all(pool)
         .await
-        .map_err(sql)?
-        .iter()
-        .map(|row| RunRecord {
-            run_id: row.get(0),
-            command: row.get(1),
-            status: row.get(2),
-            started_at: row.get(3),
-            finished_at: row.get(4),
-            drivemeta_version: row.get(5),
-            pid: row.get(6),
-            processed: row.get(7),
-            failed: row.get(8),
-        })
-        .collect();
+        .map(|rows| rows
+            .iter()
+            .map(|row| RunRecord {
+                run_id: row.get(0),
+                command: row.get(1),
+                status: row.get(2),
+                started_at: row.get(3),
+                finished_at: row.get(4),
+                drivemeta_version: row.get(5),
+                pid: row.get(6),
+                processed: row.get(7),
+                failed: row.get(8),
+            })
+            .collect()))
+        .map_err(sql)?;
+        let workers = match &self.backend {
+            Backend::Sqlite(_) => Vec::new(),
+            Backend::Postgres(pg) => pg.workers().await.map_err(sql)?,
+        };
         Ok(Status {
             catalogue: self.path().display().to_string(),
             schema_version: self.schema_version().await?,
@@ -150,7 +150,7 @@ impl Catalogue {
             frames_by_kind,
             stages: Vec::new(),
             recent_runs,
-            workers: Vec::new(),
+            workers,
         })
     }
 }
@@ -197,46 +197,6 @@ impl super::postgres::PgCatalogue {
             outdated,
             failed,
             top_failures,
-        })
-    }
-
-    async fn overview(&self) -> Result<Status, sqlx::Error> {
-        let trips: i64 = sqlx::query_scalar("SELECT count(*) FROM trips").fetch_one(&self.pool).await?;
-        let frames_by_kind: Vec<(String, u64)> =
-            sqlx::query("SELECT kind, count(*) FROM frames GROUP BY kind ORDER BY kind")
-                .fetch_all(&self.pool)
-                .await?
-                .iter()
-                .map(|row| (row.get(0), row.get::<i64, _>(1) as u64))
-                .collect();
-        let recent_runs = sqlx::query(
-            "SELECT run_id, command, status, started_at, finished_at, drivemeta_version, pid, processed, failed
-             FROM runs ORDER BY run_id DESC LIMIT 5",
-        )
-        .fetch_all(&self.pool)
-        .await?
-        .iter()
-        .map(|row| RunRecord {
-            run_id: row.get(0),
-            command: row.get(1),
-            status: row.get(2),
-            started_at: row.get(3),
-            finished_at: row.get(4),
-            drivemeta_version: row.get(5),
-            pid: row.get(6),
-            processed: row.get(7),
-            failed: row.get(8),
-        })
-        .collect();
-        Ok(Status {
-            catalogue: String::new(),
-            schema_version: 0,
-            trips: trips as u64,
-            frames: frames_by_kind.iter().map(|(_, n)| n).sum(),
-            frames_by_kind,
-            stages: Vec::new(),
-            recent_runs,
-            workers: self.workers().await?,
         })
     }
 }
