@@ -1,7 +1,6 @@
 //! Crash safety: `run` and `ingest` SIGKILLed at random moments, then run again, must leave a
 //! catalogue equal to an uninterrupted run's: every frame exactly once, the same values.
 
-use std::process::Stdio;
 use std::time::{Duration, Instant};
 
 use rusqlite::types::Value;
@@ -27,19 +26,9 @@ fn frames(catalogue: &TestCatalogue) -> Vec<Vec<Value>> {
     )
 }
 
-/// Starts `args` and SIGKILLs it after `delay` (if it has not finished by then).
+/// Starts `args` on the catalogue and SIGKILLs it after `delay` (if it has not finished by then).
 fn kill_after(catalogue: &TestCatalogue, args: &[&str], delay: Duration) -> bool {
-    let mut child = catalogue.command(args).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
-    let started = Instant::now();
-    while started.elapsed() < delay {
-        if child.try_wait().unwrap().is_some() {
-            return false;
-        }
-        std::thread::sleep(Duration::from_millis(2));
-    }
-    child.kill().unwrap(); // SIGKILL
-    child.wait().unwrap();
-    true
+    crate::util::kill_after(catalogue.command(args), delay)
 }
 
 #[test]

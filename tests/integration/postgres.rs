@@ -11,7 +11,7 @@ use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use crate::util::{TestCatalogue, assert_exit, fixture, stdout, synthetic_manifest};
+use crate::util::{TestCatalogue, assert_exit, fixture, kill_after, stdout, synthetic_manifest};
 
 /// A private PostgreSQL server, stopped when dropped.
 pub struct PgServer {
@@ -439,21 +439,6 @@ fn workers_ride_out_a_server_restart() {
     assert_eq!(server.count("restart", "SELECT count(*) FROM sun"), frames as i64);
     assert_eq!(server.count("restart", "SELECT count(*) FROM leases"), 0);
     assert_eq!(server.count("restart", "SELECT sum(processed) FROM runs WHERE command = 'run'"), frames as i64);
-}
-
-/// Starts `args` and SIGKILLs it after `delay`; whether it was still running then.
-fn kill_after(mut command: Command, delay: Duration) -> bool {
-    let mut child = command.stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
-    let started = Instant::now();
-    while started.elapsed() < delay {
-        if child.try_wait().unwrap().is_some() {
-            return false;
-        }
-        std::thread::sleep(Duration::from_millis(2));
-    }
-    child.kill().unwrap(); // SIGKILL
-    child.wait().unwrap();
-    true
 }
 
 #[test]

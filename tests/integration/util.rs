@@ -2,7 +2,8 @@
 //! and direct SQL on the catalogue file.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
 
 use rusqlite::types::Value;
 
@@ -119,4 +120,19 @@ pub fn shared(relative: &str) -> Option<PathBuf> {
     assert!(std::env::var_os("DRIVEMETA_REQUIRE_SHARED").is_none(), "{} is missing", path.display());
     eprintln!("skipping: {} is absent (../shared)", path.display());
     None
+}
+
+/// Starts `command` and SIGKILLs it after `delay`; whether it was still running then.
+pub fn kill_after(mut command: Command, delay: Duration) -> bool {
+    let mut child = command.stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
+    let started = Instant::now();
+    while started.elapsed() < delay {
+        if child.try_wait().unwrap().is_some() {
+            return false;
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+    true
 }
