@@ -42,7 +42,7 @@ pub use models::{RegisteredModel, Registration};
 pub use postgres::{WorkerRecord, is_postgres_url};
 pub use stage_io::{ClaimedFrame, Selection, StageIo, StageIoError};
 pub use status::{FailureReason, RunRecord, StageStatus, Status};
-pub use weather_cache::{CachedHour, WeatherCache, WeatherCacheError};
+pub use weather_cache::{CachedHour, Claim, ClaimKeeper, WeatherCache, WeatherCacheError};
 
 use std::io::Read;
 use std::path::{Path, PathBuf};

@@ -17,8 +17,9 @@ use super::{Backend, Catalogue, CatalogueError, now_text};
 
 static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations_pg");
 
-/// The SQLite schema version the PostgreSQL schema matches (its `migrations_pg/0001` is the
-/// SQLite catalogue at this version); later SQLite migrations get PostgreSQL ones beside them.
+/// The SQLite schema version `migrations_pg/0001` matches (it is the SQLite catalogue at this
+/// version); each later PostgreSQL migration matches the next SQLite one (`migrations_pg/0002`
+/// is SQLite's 0009), so both report the same schema version.
 const SQLITE_SCHEMA_VERSION: i64 = 8;
 
 /// Whether `--catalogue` names a PostgreSQL database rather than a SQLite file.
@@ -229,7 +230,7 @@ impl PgCatalogue {
 }
 
 /// This machine's name (for `status`), from the kernel.
-fn host_name() -> String {
+pub(super) fn host_name() -> String {
     std::fs::read_to_string("/proc/sys/kernel/hostname")
         .map(|name| name.trim().to_string())
         .ok()

@@ -58,6 +58,49 @@ pub fn call_weight(locations: usize, variables: usize, days: f64) -> f64 {
     locations as f64 * (variables as f64 / 10.0 * days / 14.0).max(1.0)
 }
 
+/// The calls a client may make: (window in seconds, total weight allowed in it), per
+/// minute, hour and day. Counted over every call recorded in the catalogue, so the limits hold
+/// for all of a catalogue's runs and workers together.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CallLimits {
+    pub windows: [(f64, f64); 3],
+}
+
+impl CallLimits {
+    pub const DAY_S: f64 = 86_400.0;
+
+    pub fn new(per_minute: f64, per_hour: f64, per_day: f64) -> CallLimits {
+        CallLimits { windows: [(60.0, per_minute), (3600.0, per_hour), (Self::DAY_S, per_day)] }
+    }
+
+    /// How many seconds to wait before a call of `weight` at `now`, given the calls made
+    /// (`(unix seconds, weight)`, in time order, older ones ignored); `Err` when the daily
+    /// budget cannot take it.
+    pub fn wait_before(&self, calls: &[(f64, f64)], weight: f64, now: f64) -> Result<f64, String> {
+        let mut wait: f64 = 0.0;
+        for (i, &(span, limit)) in self.windows.iter().enumerate() {
+            let in_window: Vec<(f64, f64)> = calls.iter().copied().filter(|(t, _)| now - t < span).collect();
+            let used: f64 = in_window.iter().map(|(_, w)| w).sum();
+            if used + weight <= limit {
+                continue;
+            }
+            if i == 2 {
+                return Err(format!("the daily budget of {limit} Open-Meteo calls is spent; run again in 24 hours"));
+            }
+            // Wait until enough of the oldest calls leave the window.
+            let mut freed = 0.0;
+            for (t, w) in &in_window {
+                freed += w;
+                if used - freed + weight <= limit {
+                    wait = wait.max(t + span - now);
+                    break;
+                }
+            }
+        }
+        Ok(wait.max(0.0))
+    }
+}
+
 /// Parses a response body (one object, or an array of them for several locations).
 pub fn parse(text: &str) -> Result<Vec<LocationSeries>, OpenMeteoError> {
     let malformed = |message: String| OpenMeteoError::Malformed(message);
@@ -137,6 +180,30 @@ fn location(object: &serde_json::Value) -> Result<LocationSeries, String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn limits_wait_for_the_minute_window() {
+        let limits = CallLimits::new(3.0, 1e9, 100.0);
+        let start = 1_000_000.0;
+        let mut calls = Vec::new();
+        for _ in 0..3 {
+            assert_eq!(limits.wait_before(&calls, 1.0, start), Ok(0.0));
+            calls.push((start, 1.0));
+        }
+        let wait = limits.wait_before(&calls, 1.0, start + 10.0).unwrap();
+        assert!((wait - 50.0).abs() < 0.01, "{wait}");
+        assert_eq!(limits.wait_before(&calls, 1.0, start + 61.0), Ok(0.0));
+    }
+
+    #[test]
+    fn limits_stop_when_the_day_is_spent() {
+        let limits = CallLimits::new(100.0, 1e9, 2.0);
+        let calls = [(1_000_000.0, 1.5)];
+        let refused = limits.wait_before(&calls, 1.0, 1_000_001.0).unwrap_err();
+        assert!(refused.contains("daily budget of 2 Open-Meteo calls is spent"), "{refused}");
+        // A day later the budget is back.
+        assert_eq!(limits.wait_before(&calls, 1.0, 1_000_000.0 + CallLimits::DAY_S), Ok(0.0));
+    }
 
     fn shared(name: &str) -> Option<String> {
         super::super::shared_sample(&format!("open_meteo/{name}"))

@@ -5,22 +5,24 @@
 //!
 //! Requests: `timezone=GMT&timeformat=unixtime&wind_speed_unit=ms`, a pinned `models=`, several
 //! grid points per request (comma-separated), the day range they need. A client-side limiter
-//! keeps the process under the configured calls per minute / hour / day, counted with
-//! Open-Meteo's call weight. Responses: 429 with a minutely or hourly reason waits and goes on;
+//! keeps under the configured calls per minute / hour / day, counted with Open-Meteo's call
+//! weight over every call in the catalogue's ledger: on PostgreSQL, every worker's. Workers
+//! claim the (grid point, day) pairs they fetch, and one needing pairs another is fetching
+//! waits for that response, so the fleet asks for each hour once. Responses: 429 with a minutely or hourly reason waits and goes on;
 //! a daily one stops the stage (frames stay pending) and says when to resume; 5xx, timeouts
 //! and malformed bodies are retried with backoff and jitter, then left for the next run; a 400
 //! is an error naming the request, not retried. An API key (commercial endpoint) is read from
 //! the environment variable the config names, and never logged or stored.
 
-use std::collections::{BTreeMap, BTreeSet, HashMap, VecDeque};
+use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::PathBuf;
 use std::sync::{Arc, RwLock};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 
 use super::attach::{Hourly, instantaneous, preceding_hour_accumulation};
-use super::open_meteo::{self, OpenMeteoError, RateLimit};
+use super::open_meteo::{self, CallLimits, OpenMeteoError, RateLimit};
 use super::providers::{FieldValues, WeatherProvider, field_values};
 use crate::catalogue::{Catalogue, WeatherCache};
 use crate::retry::jittered_backoff;
@@ -83,58 +85,6 @@ pub enum FetchError {
     Refused(String),
 }
 
-/// Calls made in the last minute, hour and day, with their weights.
-struct RateLimiter {
-    windows: [(Duration, f64); 3],
-    calls: VecDeque<(Instant, f64)>,
-}
-
-impl RateLimiter {
-    fn new(config: &OpenMeteoConfig) -> RateLimiter {
-        RateLimiter {
-            windows: [
-                (Duration::from_secs(60), config.calls_per_minute),
-                (Duration::from_secs(3600), config.calls_per_hour),
-                (Duration::from_secs(86_400), config.calls_per_day),
-            ],
-            calls: VecDeque::new(),
-        }
-    }
-
-    /// How long to wait before a call of `weight`; `Err` when the daily budget is spent.
-    fn wait_for(&mut self, weight: f64, now: Instant) -> Result<Duration, String> {
-        while self.calls.front().is_some_and(|(t, _)| now.duration_since(*t) > Duration::from_secs(86_400)) {
-            self.calls.pop_front();
-        }
-        let mut wait = Duration::ZERO;
-        for (i, (span, limit)) in self.windows.iter().enumerate() {
-            let in_window: Vec<&(Instant, f64)> =
-                self.calls.iter().filter(|(t, _)| now.duration_since(*t) < *span).collect();
-            let used: f64 = in_window.iter().map(|(_, w)| w).sum();
-            if used + weight <= *limit {
-                continue;
-            }
-            if i == 2 {
-                return Err(format!("the daily budget of {limit} Open-Meteo calls is spent; run again in 24 hours"));
-            }
-            // Wait until enough of the oldest calls leave the window.
-            let mut freed = 0.0;
-            for (t, w) in &in_window {
-                freed += w;
-                if used - freed + weight <= *limit {
-                    wait = wait.max((*t + *span).saturating_duration_since(now));
-                    break;
-                }
-            }
-        }
-        Ok(wait)
-    }
-
-    fn record(&mut self, weight: f64, now: Instant) {
-        self.calls.push_back((now, weight));
-    }
-}
-
 /// A grid point to fetch: its key, coordinates and the UTC days it lacks.
 pub type Wanted = (String, f64, f64, Vec<i64>);
 
@@ -175,11 +125,20 @@ pub struct OpenMeteo {
     config: OpenMeteoConfig,
     client: reqwest::Client,
     cache: Arc<WeatherCache>,
-    limiter: std::sync::Mutex<RateLimiter>,
-    /// One fetch at a time, so that two workers needing the same hours make one request.
+    limits: CallLimits,
+    /// One fetch at a time in this process, so that two batches needing the same hours make
+    /// one request (other processes are kept out by the cache's claims).
     fetching: tokio::sync::Mutex<()>,
     loaded: RwLock<HashMap<String, Series>>,
     catalogue: PathBuf,
+}
+
+/// The first wait for another worker's fetch; it doubles up to [`CLAIM_POLL_MAX`].
+const CLAIM_POLL_FIRST: Duration = Duration::from_millis(100);
+const CLAIM_POLL_MAX: Duration = Duration::from_secs(2);
+
+fn transient(error: impl std::fmt::Display) -> FetchError {
+    FetchError::Transient(error.to_string())
 }
 
 fn day_text(day: i64) -> String {
@@ -198,7 +157,7 @@ impl OpenMeteo {
             config: config.clone(),
             client,
             cache: Arc::new(cache),
-            limiter: std::sync::Mutex::new(RateLimiter::new(config)),
+            limits: CallLimits::new(config.calls_per_minute, config.calls_per_hour, config.calls_per_day),
             fetching: tokio::sync::Mutex::new(()),
             loaded: RwLock::new(HashMap::new()),
             catalogue: catalogue.path().to_path_buf(),
@@ -227,40 +186,86 @@ impl OpenMeteo {
     /// The requests that would fetch what `needed` lacks in the cache: one per run of
     /// consecutive days, several grid points per request.
     pub async fn requests_for(&self, needed: &Needed) -> Result<Vec<PlannedRequest>, FetchError> {
-        let mut missing: BTreeMap<(i64, i64), Vec<Wanted>> = BTreeMap::new();
+        Ok(self.plan(&self.missing(needed).await?))
+    }
+
+    /// The grid points and days of `needed` not in the cache.
+    async fn missing(&self, needed: &Needed) -> Result<Needed, FetchError> {
+        let mut missing = Needed::new();
         for (key, (lat, lon, days)) in needed {
             let days: Vec<i64> = days.iter().copied().collect();
-            let cache = Arc::clone(&self.cache);
-            let (k, d) = (key.clone(), days.clone());
-            let fetched = tokio::task::spawn_blocking(move || cache.fetched_days(NAME, &k, &d))
-                .await
-                .map_err(|e| FetchError::Transient(e.to_string()))?
-                .map_err(|e| FetchError::Transient(e.to_string()))?;
-            let todo: Vec<i64> = days.into_iter().filter(|d| !fetched.contains(d)).collect();
+            let fetched = self.cache.fetched_days(NAME, key, &days).await.map_err(transient)?;
+            let todo: BTreeSet<i64> = days.into_iter().filter(|d| !fetched.contains(d)).collect();
+            if !todo.is_empty() {
+                missing.insert(key.clone(), (*lat, *lon, todo));
+            }
+        }
+        Ok(missing)
+    }
+
+    /// The requests for `missing`.
+    fn plan(&self, missing: &Needed) -> Vec<PlannedRequest> {
+        let mut by_days: BTreeMap<(i64, i64), Vec<Wanted>> = BTreeMap::new();
+        for (key, (lat, lon, days)) in missing {
+            let days: Vec<i64> = days.iter().copied().collect();
             // One request per run of consecutive days: trips months apart fetch their own days.
-            for run in todo.chunk_by(|a, b| b - a == 1) {
+            for run in days.chunk_by(|a, b| b - a == 1) {
                 let (first, last) = (run[0], run[run.len() - 1]);
-                missing.entry((first, last)).or_default().push((key.clone(), *lat, *lon, run.to_vec()));
+                by_days.entry((first, last)).or_default().push((key.clone(), *lat, *lon, run.to_vec()));
             }
         }
         let mut requests = Vec::new();
-        for ((first, last), locations) in missing {
+        for ((first, last), locations) in by_days {
             for group in locations.chunks(self.config.max_locations_per_request.max(1)) {
                 let weight = open_meteo::call_weight(group.len(), HOURLY.len(), (last - first + 1) as f64);
                 requests.push(PlannedRequest { first_day: first, last_day: last, locations: group.to_vec(), weight });
             }
         }
-        Ok(requests)
+        requests
     }
 
     /// Makes sure every (grid point, UTC day) the readings need is cached, then loads those
     /// hours for [`WeatherProvider::weather_at`]. `points`: (lat, lon, unix time).
+    ///
+    /// What is missing is claimed first: the pairs this process got it fetches (keeping the
+    /// claims alive meanwhile); pairs another worker is fetching it waits for, polling the
+    /// cache, and takes over if that worker's claim expires.
     pub async fn prepare(&self, points: &[(f64, f64, f64)]) -> Result<(), FetchError> {
         let _one_at_a_time = self.fetching.lock().await;
         let mut needed = Needed::new();
         self.add_needed(&mut needed, points);
-        for request in self.requests_for(&needed).await? {
-            self.fetch(request.first_day, request.last_day, &request.locations).await?;
+        let mut poll = CLAIM_POLL_FIRST;
+        loop {
+            let missing = self.missing(&needed).await?;
+            if missing.is_empty() {
+                break;
+            }
+            let pairs: Vec<(String, i64)> =
+                missing.iter().flat_map(|(key, (_, _, days))| days.iter().map(|d| (key.clone(), *d))).collect();
+            let claim = self.cache.claim(NAME, &pairs).await.map_err(transient)?;
+            if claim.mine.is_empty() {
+                if claim.held_elsewhere > 0 {
+                    tracing::debug!("{} grid-point days are being fetched by another worker; waiting", claim.held_elsewhere);
+                    tokio::time::sleep(poll).await;
+                    poll = (poll * 2).min(CLAIM_POLL_MAX);
+                }
+                continue;
+            }
+            let mut mine = Needed::new();
+            for (key, day) in &claim.mine {
+                let (lat, lon, _) = missing[key];
+                mine.entry(key.clone()).or_insert((lat, lon, BTreeSet::new())).2.insert(*day);
+            }
+            let _keeper = self.cache.keep_claims();
+            for request in self.plan(&mine) {
+                if let Err(error) = self.fetch(request.first_day, request.last_day, &request.locations).await {
+                    if let Err(release) = self.cache.release_claims(NAME).await {
+                        // They expire on their own.
+                        tracing::warn!("giving back weather claims failed: {release}");
+                    }
+                    return Err(error);
+                }
+            }
         }
         self.load(&needed).await
     }
@@ -269,12 +274,7 @@ impl OpenMeteo {
         let mut loaded = HashMap::new();
         for (key, (_, _, days)) in needed {
             let (Some(first), Some(last)) = (days.first(), days.last()) else { continue };
-            let cache = Arc::clone(&self.cache);
-            let (k, from, to) = (key.clone(), first * 86_400, (last + 1) * 86_400);
-            let hours = tokio::task::spawn_blocking(move || cache.hours(NAME, &k, from, to))
-                .await
-                .map_err(|e| FetchError::Transient(e.to_string()))?
-                .map_err(|e| FetchError::Transient(e.to_string()))?;
+            let hours = self.cache.hours(NAME, key, first * 86_400, (last + 1) * 86_400).await.map_err(transient)?;
             let columns = std::array::from_fn(|f| hours.iter().map(|h| field_values(&h.weather)[f]).collect());
             loaded.insert(key.clone(), Series { hours: hours.iter().map(|h| h.weather.hour).collect(), columns });
         }
@@ -310,17 +310,20 @@ impl OpenMeteo {
         let weight = open_meteo::call_weight(group.len(), HOURLY.len(), days);
         let mut attempt = 0;
         loop {
-            let wait = self
-                .limiter
-                .lock()
-                .expect("not poisoned")
-                .wait_for(weight, Instant::now())
-                .map_err(FetchError::Stop)?;
-            if !wait.is_zero() {
+            // Reserved in the catalogue's ledger: the limits count every worker's calls.
+            loop {
+                let wait = self
+                    .cache
+                    .reserve_call(NAME, weight, self.limits)
+                    .await
+                    .map_err(transient)?
+                    .map_err(FetchError::Stop)?;
+                if wait.is_zero() {
+                    break;
+                }
                 tracing::info!("Open-Meteo rate limit: waiting {:.0}s before {shown}", wait.as_secs_f64());
                 tokio::time::sleep(wait).await;
             }
-            self.limiter.lock().expect("not poisoned").record(weight, Instant::now());
             attempt += 1;
             let outcome = self.client.get(&url).query(&query).send().await;
             let transient = |message: String| -> Result<(), FetchError> {
@@ -397,12 +400,7 @@ impl OpenMeteo {
                 }
             };
             for ((key, lat, lon, days), location) in group.iter().zip(series) {
-                let cache = Arc::clone(&self.cache);
-                let (key, days, hours, at) = (key.clone(), days.clone(), location.hours, (*lat, *lon));
-                tokio::task::spawn_blocking(move || cache.store(NAME, &key, at, &days, &hours))
-                    .await
-                    .map_err(|e| FetchError::Transient(e.to_string()))?
-                    .map_err(|e| FetchError::Transient(e.to_string()))?;
+                self.cache.store(NAME, key, (*lat, *lon), days, &location.hours).await.map_err(self::transient)?;
             }
             return Ok(());
         }
@@ -454,36 +452,6 @@ impl WeatherProvider for OpenMeteo {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn limiter(per_minute: f64, per_day: f64) -> RateLimiter {
-        RateLimiter::new(&OpenMeteoConfig {
-            calls_per_minute: per_minute,
-            calls_per_hour: 1e9,
-            calls_per_day: per_day,
-            ..OpenMeteoConfig::default()
-        })
-    }
-
-    #[test]
-    fn limiter_waits_for_the_minute_window() {
-        let mut limiter = limiter(3.0, 100.0);
-        let start = Instant::now();
-        for _ in 0..3 {
-            assert_eq!(limiter.wait_for(1.0, start), Ok(Duration::ZERO));
-            limiter.record(1.0, start);
-        }
-        let wait = limiter.wait_for(1.0, start + Duration::from_secs(10)).unwrap();
-        assert!((wait.as_secs_f64() - 50.0).abs() < 0.01, "{wait:?}");
-        assert_eq!(limiter.wait_for(1.0, start + Duration::from_secs(61)), Ok(Duration::ZERO));
-    }
-
-    #[test]
-    fn limiter_stops_when_the_day_is_spent() {
-        let mut limiter = limiter(100.0, 2.0);
-        let now = Instant::now();
-        limiter.record(1.5, now);
-        assert!(limiter.wait_for(1.0, now).unwrap_err().contains("daily budget of 2 Open-Meteo calls is spent"));
-    }
 
     #[test]
     fn days_as_dates() {
