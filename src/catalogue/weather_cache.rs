@@ -114,7 +114,12 @@ impl WeatherCache {
     }
 
     /// Which of `days` (Unix day numbers) were fetched for this provider and location.
-    pub async fn fetched_days(&self, provider: &str, location: &str, days: &[i64]) -> Result<Vec<i64>, WeatherCacheError> {
+    pub async fn fetched_days(
+        &self,
+        provider: &str,
+        location: &str,
+        days: &[i64],
+    ) -> Result<Vec<i64>, WeatherCacheError> {
         match &self.store {
             Store::Sqlite(connection) => {
                 let (provider, location, days) = (provider.to_string(), location.to_string(), days.to_vec());
@@ -433,7 +438,8 @@ impl WeatherCache {
         from_hour: i64,
         to_hour: i64,
     ) -> Result<Vec<CachedHour>, WeatherCacheError> {
-        const SELECT: &str = "SELECT hour, latitude, longitude, precipitation_mm_h, visibility_km, uv_index, temperature_c,
+        const SELECT: &str =
+            "SELECT hour, latitude, longitude, precipitation_mm_h, visibility_km, uv_index, temperature_c,
                                      humidity_pct, cloud_cover_pct, wind_speed_m_s
                               FROM weather_hours";
         match &self.store {

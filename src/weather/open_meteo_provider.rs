@@ -245,7 +245,10 @@ impl OpenMeteo {
             let claim = self.cache.claim(NAME, &pairs).await.map_err(transient)?;
             if claim.mine.is_empty() {
                 if claim.held_elsewhere > 0 {
-                    tracing::debug!("{} grid-point days are being fetched by another worker; waiting", claim.held_elsewhere);
+                    tracing::debug!(
+                        "{} grid-point days are being fetched by another worker; waiting",
+                        claim.held_elsewhere
+                    );
                     tokio::time::sleep(poll).await;
                     poll = (poll * 2).min(CLAIM_POLL_MAX);
                 }

@@ -1,8 +1,11 @@
-//! The built binary against a real SQLite file: ingest, run, status, `labels`, bad input.
+//! The built binary against a real catalogue: ingest, run, status, `labels`, bad input. The
+//! tests in `on_both_catalogues!` run on SQLite and on PostgreSQL; the others are about
+//! SQLite files (refusing other files, the run lock, old schemas).
 
 use rusqlite::types::Value;
 
-use crate::util::{TestCatalogue, assert_exit, fixture, stderr, stdout, synthetic_manifest};
+use crate::on_both_catalogues;
+use crate::util::{Db, TestCatalogue, assert_exit, fixture, stderr, stdout, synthetic_manifest};
 
 const LABELS_COLUMNS: [&str; 29] = [
     "frame_id",
@@ -42,9 +45,8 @@ fn demo(catalogue: &TestCatalogue) {
     assert_exit(&output, 0);
 }
 
-#[test]
-fn ingest_run_and_read_labels() {
-    let catalogue = TestCatalogue::new();
+fn ingest_run_and_read_labels(db: Db) {
+    let Some(catalogue) = TestCatalogue::on(db) else { return };
     demo(&catalogue);
     let config = fixture("demo/drivemeta.toml");
     let output = catalogue.run(&["run", "--stages", "sun", "--config", config.to_str().unwrap()]);
@@ -53,9 +55,7 @@ fn ingest_run_and_read_labels() {
     // Not a terminal: plain progress lines for cron.
     assert!(stderr(&output).contains("sun: 60/60 frames (100.0%)"), "{}", stderr(&output));
 
-    let connection = catalogue.connection();
-    let statement = connection.prepare("SELECT * FROM labels").unwrap();
-    assert_eq!(statement.column_names().collect::<Vec<_>>(), LABELS_COLUMNS);
+    assert_eq!(catalogue.columns("labels"), LABELS_COLUMNS);
 
     let rows = catalogue.query(
         "SELECT time_utc, unix_time, kind, sun_altitude_deg, sun_altitude_refracted_deg, sun_camera_angle_deg,
@@ -83,9 +83,8 @@ fn ingest_run_and_read_labels() {
     assert_eq!(rows[1][2], Value::Text("lidar".into()));
 }
 
-#[test]
-fn reingest_adds_nothing_and_backfills_add_only_new_trips() {
-    let catalogue = TestCatalogue::new();
+fn reingest_adds_nothing_and_backfills_add_only_new_trips(db: Db) {
+    let Some(catalogue) = TestCatalogue::on(db) else { return };
     demo(&catalogue);
     let manifest = fixture("demo/manifest.csv");
     let again = catalogue.run(&["ingest", manifest.to_str().unwrap()]);
@@ -110,9 +109,8 @@ fn reingest_adds_nothing_and_backfills_add_only_new_trips() {
     );
 }
 
-#[test]
-fn bad_rows_are_rejected_with_line_and_reason() {
-    let catalogue = TestCatalogue::new();
+fn bad_rows_are_rejected_with_line_and_reason(db: Db) {
+    let Some(catalogue) = TestCatalogue::on(db) else { return };
     let manifest = catalogue.write(
         "bad.csv",
         "trip_id,sensor,time,lat,lon,heading_deg,kind\n\
@@ -149,9 +147,8 @@ fn bad_rows_are_rejected_with_line_and_reason() {
     assert_eq!(catalogue.count("SELECT failed FROM runs WHERE command = 'ingest'"), 7);
 }
 
-#[test]
-fn a_row_contradicting_the_catalogue_is_rejected() {
-    let catalogue = TestCatalogue::new();
+fn a_row_contradicting_the_catalogue_is_rejected(db: Db) {
+    let Some(catalogue) = TestCatalogue::on(db) else { return };
     demo(&catalogue);
     let changed = catalogue.write(
         "changed.jsonl",
@@ -168,9 +165,8 @@ fn a_row_contradicting_the_catalogue_is_rejected() {
     assert_eq!(catalogue.count("SELECT count(*) FROM frames WHERE alt_m = 999"), 0);
 }
 
-#[test]
-fn strict_ingests_nothing_when_a_row_is_bad() {
-    let catalogue = TestCatalogue::new();
+fn strict_ingests_nothing_when_a_row_is_bad(db: Db) {
+    let Some(catalogue) = TestCatalogue::on(db) else { return };
     let manifest = catalogue
         .write("m.csv", "trip_id,sensor,time,lat,lon\nt1,cam,1.5,40,-80\nt1,cam,2.5,95,-80\nt1,cam,3.5,40,-80\n");
     let output = catalogue.run(&["ingest", "--strict", manifest.to_str().unwrap()]);
@@ -186,9 +182,8 @@ fn strict_ingests_nothing_when_a_row_is_bad() {
     assert_eq!(catalogue.count("SELECT count(*) FROM frames"), 2);
 }
 
-#[test]
-fn gps_time_base_and_missing_header_columns() {
-    let catalogue = TestCatalogue::new();
+fn gps_time_base_and_missing_header_columns(db: Db) {
+    let Some(catalogue) = TestCatalogue::on(db) else { return };
     let manifest = catalogue.write("gps.csv", "trip_id,sensor,time,lat,lon,extra\nt,lidar,1167264018.25,40,-80,x\n");
     let output = catalogue.run(&["ingest", "--time-base", "gps", manifest.to_str().unwrap()]);
     assert_exit(&output, 0);
@@ -230,18 +225,16 @@ fn refuses_files_that_are_not_catalogues_and_changes_nothing() {
     assert_eq!(std::fs::read(&other.path).unwrap(), before);
 }
 
-#[test]
-fn refuses_a_catalogue_from_a_newer_version() {
-    let catalogue = TestCatalogue::new();
+fn refuses_a_catalogue_from_a_newer_version(db: Db) {
+    let Some(catalogue) = TestCatalogue::on(db) else { return };
     demo(&catalogue);
-    catalogue
-        .connection()
-        .execute(
-            "INSERT INTO _sqlx_migrations (version, description, success, checksum, execution_time)
-             VALUES (9999, 'from the future', 1, x'00', 0)",
-            [],
-        )
-        .unwrap();
+    catalogue.execute(if catalogue.is_postgres() {
+        "INSERT INTO _sqlx_migrations (version, description, success, checksum, execution_time)
+         VALUES (9999, 'from the future', true, '\\x00', 0)"
+    } else {
+        "INSERT INTO _sqlx_migrations (version, description, success, checksum, execution_time)
+         VALUES (9999, 'from the future', 1, x'00', 0)"
+    });
     let frames_before = catalogue.count("SELECT count(*) FROM frames");
     let output = catalogue.run(&["run"]);
     assert_exit(&output, 1);
@@ -278,9 +271,8 @@ fn a_second_run_is_refused_while_one_holds_the_catalogue() {
     assert_eq!(catalogue.count("SELECT count(*) FROM sun"), 60);
 }
 
-#[test]
-fn a_configuration_change_outdates_rows_and_run_recomputes_them() {
-    let catalogue = TestCatalogue::new();
+fn a_configuration_change_outdates_rows_and_run_recomputes_them(db: Db) {
+    let Some(catalogue) = TestCatalogue::on(db) else { return };
     demo(&catalogue);
     assert_exit(&catalogue.run(&["run"]), 0);
     let before = catalogue.query("SELECT frame_id, altitude_deg, altitude_refracted_deg FROM sun ORDER BY frame_id");
@@ -309,9 +301,8 @@ fn a_configuration_change_outdates_rows_and_run_recomputes_them() {
     assert!(stdout(&again).contains("sun: 0 frames annotated"), "{}", stdout(&again));
 }
 
-#[test]
-fn trip_filter_and_unknown_trips() {
-    let catalogue = TestCatalogue::new();
+fn trip_filter_and_unknown_trips(db: Db) {
+    let Some(catalogue) = TestCatalogue::on(db) else { return };
     demo(&catalogue);
     let output = catalogue.run(&["run", "--trip", "2017-12-05-noon-7c21"]);
     assert_exit(&output, 0);
@@ -330,12 +321,11 @@ fn trip_filter_and_unknown_trips() {
     assert!(stderr(&output).contains("unknown stage 'moon'; known stages: sun, weather"), "{}", stderr(&output));
 }
 
-#[test]
-fn failed_frames_are_recorded_reported_and_retried_on_request() {
-    let catalogue = TestCatalogue::new();
+fn failed_frames_are_recorded_reported_and_retried_on_request(db: Db) {
+    let Some(catalogue) = TestCatalogue::on(db) else { return };
     demo(&catalogue);
     // A frame without a position, as a dataset adapter may register one.
-    catalogue.connection().execute("UPDATE frames SET lat = NULL, lon = NULL WHERE frame_id = 5", []).unwrap();
+    catalogue.execute("UPDATE frames SET lat = NULL, lon = NULL WHERE frame_id = 5");
     let output = catalogue.run(&["run"]);
     assert_exit(&output, 2);
     assert!(stdout(&output).contains("sun: 59 frames annotated, 1 failed, 0 left pending"), "{}", stdout(&output));
@@ -362,16 +352,15 @@ fn failed_frames_are_recorded_reported_and_retried_on_request() {
     assert_exit(&output, 2);
     assert_eq!(catalogue.count("SELECT attempts FROM failures WHERE frame_id = 5"), 2);
     // Fixed input: the retry succeeds and the failure row goes away.
-    catalogue.connection().execute("UPDATE frames SET lat = 40.44, lon = -79.99 WHERE frame_id = 5", []).unwrap();
+    catalogue.execute("UPDATE frames SET lat = 40.44, lon = -79.99 WHERE frame_id = 5");
     let output = catalogue.run(&["run", "--retry-failed"]);
     assert_exit(&output, 0);
     assert_eq!(catalogue.count("SELECT count(*) FROM failures"), 0);
     assert_eq!(catalogue.count("SELECT count(*) FROM sun"), 60);
 }
 
-#[test]
-fn ctrl_c_commits_what_is_in_flight_and_exits_130() {
-    let catalogue = TestCatalogue::new();
+fn ctrl_c_commits_what_is_in_flight_and_exits_130(db: Db) {
+    let Some(catalogue) = TestCatalogue::on(db) else { return };
     let manifest = catalogue.write("big.csv", &synthetic_manifest(60_000, 4));
     assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap()]), 0);
     let child = catalogue
@@ -401,9 +390,8 @@ fn ctrl_c_commits_what_is_in_flight_and_exits_130() {
     assert_eq!(catalogue.count("SELECT count(*) FROM sun"), 60_000);
 }
 
-#[test]
-fn two_runs_started_together_never_do_the_same_work() {
-    let catalogue = TestCatalogue::new();
+fn two_runs_started_together_never_do_the_same_work(db: Db) {
+    let Some(catalogue) = TestCatalogue::on(db) else { return };
     let manifest = catalogue.write("big.csv", &synthetic_manifest(30_000, 3));
     assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap()]), 0);
     let spawn = || {
@@ -417,14 +405,20 @@ fn two_runs_started_together_never_do_the_same_work() {
     let (first, second) = (spawn(), spawn());
     let outputs = [first.wait_with_output().unwrap(), second.wait_with_output().unwrap()];
     let codes: Vec<Option<i32>> = outputs.iter().map(|o| o.status.code()).collect();
-    // Either the second was refused while the first worked, or one finished before the
-    // other began (which then found nothing to do). Never both working at once.
+    // SQLite: either the second was refused while the first worked, or one finished before
+    // the other began (which then found nothing to do). PostgreSQL: both work, sharing the
+    // frames. Never the same frame twice.
     for output in &outputs {
         match output.status.code() {
             Some(0) => {}
-            Some(1) => assert!(stderr(output).contains("another `drivemeta run` is working on"), "{}", stderr(output)),
+            Some(1) if !catalogue.is_postgres() => {
+                assert!(stderr(output).contains("another `drivemeta run` is working on"), "{}", stderr(output))
+            }
             other => panic!("unexpected exit {other:?}: {}", stderr(output)),
         }
+    }
+    if catalogue.is_postgres() {
+        assert_eq!(codes, [Some(0), Some(0)]);
     }
     assert!(codes.contains(&Some(0)), "{codes:?}");
     let annotated: i64 = outputs
@@ -480,3 +474,18 @@ fn a_schema_1_catalogue_is_migrated_on_open_and_keeps_its_data() {
     let rows = catalogue.query("SELECT trip_id, sun_altitude_deg IS NOT NULL, image_occlusion_pct FROM labels");
     assert_eq!(rows, vec![vec![Value::Text("old-trip".into()), Value::Integer(1), Value::Null]]);
 }
+
+on_both_catalogues!(
+    ingest_run_and_read_labels,
+    reingest_adds_nothing_and_backfills_add_only_new_trips,
+    bad_rows_are_rejected_with_line_and_reason,
+    a_row_contradicting_the_catalogue_is_rejected,
+    strict_ingests_nothing_when_a_row_is_bad,
+    gps_time_base_and_missing_header_columns,
+    refuses_a_catalogue_from_a_newer_version,
+    a_configuration_change_outdates_rows_and_run_recomputes_them,
+    trip_filter_and_unknown_trips,
+    failed_frames_are_recorded_reported_and_retried_on_request,
+    ctrl_c_commits_what_is_in_flight_and_exits_130,
+    two_runs_started_together_never_do_the_same_work,
+);

@@ -1,11 +1,14 @@
 //! Crash safety: `run` and `ingest` SIGKILLed at random moments, then run again, must leave a
-//! catalogue equal to an uninterrupted run's: every frame exactly once, the same values.
+//! catalogue equal to an uninterrupted run's: every frame exactly once, the same values. On
+//! SQLite and on PostgreSQL (where a killed run's leases are taken over once its heartbeat is
+//! older than its lease: the test's lease is half a second).
 
 use std::time::{Duration, Instant};
 
 use rusqlite::types::Value;
 
-use crate::util::{TestCatalogue, assert_exit, synthetic_manifest};
+use crate::on_both_catalogues;
+use crate::util::{Db, TestCatalogue, assert_exit, synthetic_manifest};
 
 const FRAMES: usize = 40_000;
 const TRIALS: usize = 12;
@@ -31,19 +34,25 @@ fn kill_after(catalogue: &TestCatalogue, args: &[&str], delay: Duration) -> bool
     crate::util::kill_after(catalogue.command(args), delay)
 }
 
-#[test]
-fn sigkilled_runs_resume_to_the_uninterrupted_result() {
-    let reference = TestCatalogue::new();
+/// A killed run's leases (PostgreSQL) are taken over once its heartbeat is this old.
+const LEASE: &str = "[run]\nlease_s = 0.5\n";
+/// Longer than the lease.
+const STALE: Duration = Duration::from_millis(600);
+
+fn sigkilled_runs_resume_to_the_uninterrupted_result(db: Db) {
+    let Some(reference) = TestCatalogue::on(db) else { return };
     let manifest = reference.write("m.csv", &synthetic_manifest(FRAMES, 8));
     let manifest = manifest.to_str().unwrap();
+    let config = reference.write("drivemeta.toml", LEASE);
+    let run = ["run", "--stages", "sun", "--batch-size", "1000", "--config", config.to_str().unwrap()];
     assert_exit(&reference.run(&["ingest", manifest]), 0);
     let started = Instant::now();
-    assert_exit(&reference.run(&["run", "--batch-size", "1000"]), 0);
+    assert_exit(&reference.run(&run), 0);
     let full_run = started.elapsed();
     let expected = sun_rows(&reference);
     assert_eq!(expected.len(), FRAMES);
 
-    let crashed = TestCatalogue::new();
+    let Some(crashed) = TestCatalogue::on(db) else { return };
     assert_exit(&crashed.run(&["ingest", manifest]), 0);
     let mut rng = fastrand::Rng::with_seed(20_261_214);
     let mut killed = 0;
@@ -53,11 +62,15 @@ fn sigkilled_runs_resume_to_the_uninterrupted_result() {
         // (committed batches stay; the test only forgets some, to keep every trial mid-run).
         if trial > 0 {
             let cut = rng.i64(0..FRAMES as i64 / 2);
-            crashed.connection().execute("DELETE FROM sun WHERE frame_id > ?", [cut]).unwrap();
+            crashed.execute(&format!("DELETE FROM sun WHERE frame_id > {cut}"));
+            if crashed.is_postgres() {
+                // The next run then both takes over the killed one's leases and starts a new sweep.
+                std::thread::sleep(STALE);
+            }
         }
         // Anywhere from start-up to well before the remaining work could finish.
         let delay = full_run.mul_f64(rng.f64() * 0.45);
-        if kill_after(&crashed, &["run", "--batch-size", "1000"], delay) {
+        if kill_after(&crashed, &run, delay) {
             killed += 1;
         }
         progress.push(crashed.count("SELECT count(*) FROM sun"));
@@ -75,16 +88,19 @@ fn sigkilled_runs_resume_to_the_uninterrupted_result() {
     }
     assert!(killed >= 10, "only {killed} of {TRIALS} runs were killed mid-way (progress {progress:?})");
     assert!(progress.iter().any(|&n| n > 0 && n < FRAMES as i64), "no kill landed mid-run: {progress:?}");
-    assert_exit(&crashed.run(&["run", "--batch-size", "1000"]), 0);
+    std::thread::sleep(if crashed.is_postgres() { STALE } else { Duration::ZERO });
+    assert_exit(&crashed.run(&run), 0);
     assert_eq!(sun_rows(&crashed), expected);
+    if crashed.is_postgres() {
+        assert_eq!(crashed.count("SELECT count(*) FROM leases"), 0, "every lease was given back or taken over");
+    }
     // Every killed run is recorded, and marked abandoned by the run that followed.
     assert_eq!(crashed.count("SELECT count(*) FROM runs WHERE command = 'run' AND status = 'running'"), 0);
     assert!(crashed.count("SELECT count(*) FROM runs WHERE status = 'abandoned'") >= 10);
 }
 
-#[test]
-fn sigkilled_ingest_resumes_to_the_uninterrupted_result() {
-    let reference = TestCatalogue::new();
+fn sigkilled_ingest_resumes_to_the_uninterrupted_result(db: Db) {
+    let Some(reference) = TestCatalogue::on(db) else { return };
     let manifest = reference.write("m.csv", &synthetic_manifest(FRAMES, 8));
     let manifest = manifest.to_str().unwrap();
     let started = Instant::now();
@@ -92,7 +108,7 @@ fn sigkilled_ingest_resumes_to_the_uninterrupted_result() {
     let full_ingest = started.elapsed();
     let expected = frames(&reference);
 
-    let crashed = TestCatalogue::new();
+    let Some(crashed) = TestCatalogue::on(db) else { return };
     let mut rng = fastrand::Rng::with_seed(7);
     for _ in 0..5 {
         kill_after(&crashed, &["ingest", "--batch-size", "2000", manifest], full_ingest.mul_f64(rng.f64()));
@@ -101,3 +117,8 @@ fn sigkilled_ingest_resumes_to_the_uninterrupted_result() {
     assert_exit(&output, 0);
     assert_eq!(frames(&crashed), expected);
 }
+
+on_both_catalogues!(
+    sigkilled_runs_resume_to_the_uninterrupted_result,
+    sigkilled_ingest_resumes_to_the_uninterrupted_result
+);

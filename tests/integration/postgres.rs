@@ -1,7 +1,10 @@
 //! The catalogue on PostgreSQL: the same results as SQLite, many workers sharing the work by
 //! leases (two of four SIGKILLed mid-run), and a server restart in the middle of a run.
 //!
-//! Each test starts its own PostgreSQL server in a temporary folder (initdb + pg_ctl on a free
+//! The foundation's tests run on PostgreSQL too (`on_both_catalogues!`, on the test process's
+//! shared server); the tests here are PostgreSQL's own.
+//!
+//! Each test here starts its own PostgreSQL server in a temporary folder (initdb + pg_ctl on a free
 //! loopback port, as the `postgres` user when run as root), so tests can restart theirs.
 //! Without PostgreSQL's programs the tests skip, unless DRIVEMETA_REQUIRE_POSTGRES is set
 //! (`.ci/run` installs Debian's postgresql and sets it).
@@ -11,7 +14,7 @@ use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use crate::util::{TestCatalogue, assert_exit, fixture, kill_after, stdout, synthetic_manifest};
+use crate::util::{TestCatalogue, assert_exit, fixture, stdout, synthetic_manifest};
 
 /// A private PostgreSQL server, stopped when dropped.
 pub struct PgServer {
@@ -71,6 +74,29 @@ impl PgServer {
         assert!(output.status.success(), "initdb: {}", String::from_utf8_lossy(&output.stderr));
         server.pg_ctl(&["start", "-w"]);
         Some(server)
+    }
+
+    /// Leaves the server running for the rest of the test process, with a watchdog that
+    /// stops it and removes its folder once the process has exited (however it ends).
+    pub fn stop_when_the_tests_exit(self) -> PgServer {
+        let script = format!(
+            "while [ -d /proc/{pid} ]; do sleep 0.5; done; {pg_ctl} -D {data} stop -m immediate; rm -rf {dir}",
+            pid = std::process::id(),
+            pg_ctl = self.bin.join("pg_ctl").display(),
+            data = self.data.display(),
+            dir = self._dir.path().display(),
+        );
+        let mut watchdog = if self.as_postgres_user {
+            let mut command = Command::new("runuser");
+            command.args(["-u", "postgres", "--", "sh", "-c", &script]);
+            command
+        } else {
+            let mut command = Command::new("sh");
+            command.args(["-c", &script]);
+            command
+        };
+        watchdog.stdin(Stdio::null()).stdout(Stdio::null()).stderr(Stdio::null()).spawn().expect("start the watchdog");
+        self
     }
 
     fn tool(&self, name: &str) -> Command {
@@ -439,61 +465,4 @@ fn workers_ride_out_a_server_restart() {
     assert_eq!(server.count("restart", "SELECT count(*) FROM sun"), frames as i64);
     assert_eq!(server.count("restart", "SELECT count(*) FROM leases"), 0);
     assert_eq!(server.count("restart", "SELECT sum(processed) FROM runs WHERE command = 'run'"), frames as i64);
-}
-
-#[test]
-fn sigkilled_ingests_and_runs_on_postgresql_resume_to_the_uninterrupted_result() {
-    let Some(server) = PgServer::start() else { return };
-    let url = server.database("crash");
-    let folder = TestCatalogue::new();
-    let frames = 40_000;
-    let manifest = folder.write("m.csv", &synthetic_manifest(frames, 8));
-    let manifest = manifest.to_str().unwrap();
-    // A killed run's leases are taken over once its heartbeat is this old.
-    let config = folder.write("drivemeta.toml", "[run]\nlease_s = 0.5\n");
-    let config = config.to_str().unwrap();
-    let ingest = ["ingest", "--batch-size", "2000", manifest];
-    let run = ["run", "--stages", "sun", "--batch-size", "1000", "--config", config];
-
-    let started = Instant::now();
-    let reference_url = server.database("reference");
-    assert_exit(&on(&reference_url, &folder, &ingest).output().unwrap(), 0);
-    let full_ingest = started.elapsed();
-    let started = Instant::now();
-    assert_exit(&on(&reference_url, &folder, &run).output().unwrap(), 0);
-    let full_run = started.elapsed();
-
-    let mut rng = fastrand::Rng::with_seed(20_261_215);
-    for _ in 0..4 {
-        kill_after(on(&url, &folder, &ingest), full_ingest.mul_f64(rng.f64()));
-    }
-    assert_exit(&on(&url, &folder, &ingest).output().unwrap(), 0);
-    assert_eq!(server.count("crash", "SELECT count(*) FROM frames"), frames as i64);
-    let mut killed = 0;
-    for trial in 0..8 {
-        // Keep at least half of the work for each trial (committed batches stay; the test
-        // forgets some), and let the killed run's heartbeat go stale, so that the next run
-        // both takes over its leases and starts a new sweep.
-        if trial > 0 {
-            let cut = rng.i64(0..frames as i64 / 2);
-            server.psql("crash", &format!("DELETE FROM sun WHERE frame_id > {cut}"));
-            std::thread::sleep(Duration::from_millis(600));
-        }
-        if kill_after(on(&url, &folder, &run), full_run.mul_f64(0.1 + rng.f64() * 0.4)) {
-            killed += 1;
-        }
-        assert_eq!(server.count("crash", "SELECT count(*) FROM failures"), 0);
-    }
-    std::thread::sleep(Duration::from_millis(600));
-    assert!(killed >= 6, "only {killed} of 8 runs were killed mid-way");
-    assert_exit(&on(&url, &folder, &run).output().unwrap(), 0);
-    assert_eq!(server.count("crash", "SELECT count(*) FROM leases"), 0);
-    let rows = |database: &str| {
-        let mut rows = sun_by_frame_postgres(&server, database);
-        rows.sort();
-        rows
-    };
-    assert!(rows("crash") == rows("reference"), "the resumed catalogue differs from the uninterrupted one");
-    assert_eq!(server.count("crash", "SELECT count(*) FROM runs WHERE command = 'run' AND status = 'running'"), 0);
-    assert!(server.count("crash", "SELECT count(*) FROM runs WHERE status = 'abandoned'") >= 6);
 }

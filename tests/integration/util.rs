@@ -1,29 +1,94 @@
-//! Shared test helpers: a fresh catalogue in a temporary folder per test, the built binary,
-//! and direct SQL on the catalogue file.
+//! Shared test helpers: a fresh catalogue per test, on SQLite (a file in a temporary folder)
+//! or on PostgreSQL (a new database on the test process's server), the built binary, and
+//! direct SQL on the catalogue.
+//!
+//! Foundation tests are written once over a [`Db`] and run on both catalogues by
+//! [`on_both_catalogues!`]: a test function `fn name(db: Db)` gets `sqlite::name` and
+//! `postgres::name` test cases.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
+use std::sync::OnceLock;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
 use rusqlite::types::Value;
 
-/// A test's own catalogue (`spawn_app`-style): a temp dir holding `catalogue.sqlite`.
+use crate::postgres::PgServer;
+
+/// Which database a test's catalogue is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Db {
+    Sqlite,
+    Postgres,
+}
+
+/// Generates `sqlite::NAME` and `postgres::NAME` test cases for each `fn NAME(db: Db)`;
+/// `async` ones are `async fn NAME(db: Db)` run by `#[tokio::test]`.
+#[macro_export]
+macro_rules! on_both_catalogues {
+    (async: $($name:ident),* $(,)?) => {
+        mod sqlite {
+            $( #[tokio::test] async fn $name() { super::$name($crate::util::Db::Sqlite).await } )*
+        }
+        mod postgres {
+            $( #[tokio::test] async fn $name() { super::$name($crate::util::Db::Postgres).await } )*
+        }
+    };
+    ($($name:ident),* $(,)?) => {
+        mod sqlite {
+            $( #[test] fn $name() { super::$name($crate::util::Db::Sqlite) } )*
+        }
+        mod postgres {
+            $( #[test] fn $name() { super::$name($crate::util::Db::Postgres) } )*
+        }
+    };
+}
+
+/// A test's own catalogue (`spawn_app`-style): a temp dir for its files, and
+/// `catalogue.sqlite` in it or a fresh PostgreSQL database.
 pub struct TestCatalogue {
     pub dir: tempfile::TempDir,
+    /// The SQLite file, or the PostgreSQL URL: what `--catalogue` gets.
     pub path: PathBuf,
+    /// The PostgreSQL database's name.
+    database: Option<String>,
 }
 
 impl TestCatalogue {
+    /// A fresh SQLite catalogue.
     pub fn new() -> TestCatalogue {
         let dir = tempfile::tempdir().expect("temp dir");
         let path = dir.path().join("catalogue.sqlite");
-        TestCatalogue { dir, path }
+        TestCatalogue { dir, path, database: None }
     }
 
-    /// A `drivemeta` command on this catalogue, progress as plain log lines.
+    /// A fresh catalogue on `db`; `None` (the test skips, with a message) where PostgreSQL
+    /// is not installed and not required.
+    pub fn on(db: Db) -> Option<TestCatalogue> {
+        match db {
+            Db::Sqlite => Some(TestCatalogue::new()),
+            Db::Postgres => {
+                let server = shared_server()?;
+                static NEXT: AtomicUsize = AtomicUsize::new(0);
+                let name = format!("test_{}", NEXT.fetch_add(1, Ordering::SeqCst));
+                let url = server.database(&name);
+                let dir = tempfile::tempdir().expect("temp dir");
+                Some(TestCatalogue { dir, path: PathBuf::from(url), database: Some(name) })
+            }
+        }
+    }
+
+    pub fn is_postgres(&self) -> bool {
+        self.database.is_some()
+    }
+
+    /// A `drivemeta` command on this catalogue, progress as plain log lines, run in the
+    /// test's folder.
     pub fn command(&self, args: &[&str]) -> Command {
         let mut command = Command::new(env!("CARGO_BIN_EXE_drivemeta"));
         command
+            .current_dir(self.dir.path())
             .arg("--catalogue")
             .arg(&self.path)
             .arg("--progress")
@@ -47,12 +112,18 @@ impl TestCatalogue {
         path
     }
 
+    /// A direct connection to a SQLite catalogue (SQLite-only tests).
     pub fn connection(&self) -> rusqlite::Connection {
+        assert!(!self.is_postgres(), "connection() is for SQLite catalogues; use query/execute");
         rusqlite::Connection::open(&self.path).expect("open catalogue")
     }
 
-    /// All rows of a query, as SQL values.
+    /// All rows of a query, as SQLite values on either database (PostgreSQL's booleans as
+    /// 0/1, its numerics as integers where whole).
     pub fn query(&self, sql: &str) -> Vec<Vec<Value>> {
+        if self.is_postgres() {
+            return postgres_query(&self.path, sql);
+        }
         let connection = self.connection();
         let mut statement = connection.prepare(sql).expect("valid SQL");
         let columns = statement.column_count();
@@ -63,10 +134,102 @@ impl TestCatalogue {
             .collect()
     }
 
+    /// The column names of a table or view, in order.
+    pub fn columns(&self, table: &str) -> Vec<String> {
+        let sql = if self.is_postgres() {
+            format!(
+                "SELECT column_name::text FROM information_schema.columns
+                 WHERE table_schema = current_schema() AND table_name = '{table}' ORDER BY ordinal_position"
+            )
+        } else {
+            format!("SELECT name FROM pragma_table_info('{table}') ORDER BY cid")
+        };
+        self.query(&sql)
+            .into_iter()
+            .map(|row| match &row[0] {
+                Value::Text(name) => name.clone(),
+                other => panic!("column name {other:?}"),
+            })
+            .collect()
+    }
+
     /// A single integer.
     pub fn count(&self, sql: &str) -> i64 {
-        self.connection().query_row(sql, [], |row| row.get(0)).expect("scalar")
+        match self.query(sql).first().and_then(|row| row.first()) {
+            Some(Value::Integer(i)) => *i,
+            other => panic!("{sql}: expected an integer, got {other:?}"),
+        }
     }
+
+    /// Runs SQL that changes the catalogue.
+    pub fn execute(&self, sql: &str) {
+        if self.is_postgres() {
+            postgres_query(&self.path, sql);
+        } else {
+            self.connection().execute_batch(sql).expect("valid SQL");
+        }
+    }
+}
+
+impl Drop for TestCatalogue {
+    fn drop(&mut self) {
+        if let (Some(name), Some(server)) = (&self.database, SHARED_SERVER.get().and_then(Option::as_ref)) {
+            server.psql("postgres", &format!("DROP DATABASE IF EXISTS {name} WITH (FORCE)"));
+        }
+    }
+}
+
+static SHARED_SERVER: OnceLock<Option<PgServer>> = OnceLock::new();
+
+/// The test process's PostgreSQL server, started on first use and stopped (its folder
+/// removed) by a watchdog once the test process has exited.
+fn shared_server() -> Option<&'static PgServer> {
+    SHARED_SERVER.get_or_init(|| PgServer::start().map(PgServer::stop_when_the_tests_exit)).as_ref()
+}
+
+/// Runs SQL on a PostgreSQL catalogue in the simple query protocol (text results, so every
+/// type reads), on a thread of its own (tests may be inside a runtime already).
+fn postgres_query(url: &Path, sql: &str) -> Vec<Vec<Value>> {
+    use sqlx::{Column, Connection, Row, TypeInfo, ValueRef};
+    let (url, sql) = (url.to_str().unwrap().to_string(), sql.to_string());
+    std::thread::spawn(move || {
+        let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+        runtime.block_on(async {
+            let mut connection = sqlx::PgConnection::connect(&url).await.expect("connect to the test database");
+            let rows = sqlx::raw_sql(sqlx::AssertSqlSafe(sql.clone()))
+                .fetch_all(&mut connection)
+                .await
+                .unwrap_or_else(|e| panic!("{sql}: {e}"));
+            rows.iter()
+                .map(|row| {
+                    (0..row.len())
+                        .map(|i| {
+                            let raw = row.try_get_raw(i).unwrap();
+                            if raw.is_null() {
+                                return Value::Null;
+                            }
+                            let text = raw.as_str().expect("text results").to_string();
+                            match row.column(i).type_info().name() {
+                                "INT2" | "INT4" | "INT8" => Value::Integer(text.parse().unwrap()),
+                                "NUMERIC" if !text.contains('.') => Value::Integer(text.parse().unwrap()),
+                                "FLOAT4" | "FLOAT8" | "NUMERIC" => Value::Real(text.parse().unwrap()),
+                                "BOOL" => Value::Integer(i64::from(text == "t")),
+                                "BYTEA" => Value::Blob(
+                                    (2..text.len())
+                                        .step_by(2)
+                                        .map(|at| u8::from_str_radix(&text[at..at + 2], 16).unwrap())
+                                        .collect(),
+                                ),
+                                _ => Value::Text(text),
+                            }
+                        })
+                        .collect()
+                })
+                .collect()
+        })
+    })
+    .join()
+    .expect("query thread")
 }
 
 pub fn fixture(relative: &str) -> PathBuf {
