@@ -782,6 +782,36 @@ fn scan_sql(selection: &Selection, in_range: bool) -> String {
     )
 }
 
+/// Pending frames after `after`, leases aside, read-only (`run --plan`).
+pub(super) async fn pending_positions(
+    pool: &PgPool,
+    selection: &Selection,
+    after: i64,
+    limit: usize,
+) -> Result<Vec<super::stage_io::PendingPosition>, sqlx::Error> {
+    // The range form without an upper bound: no lease is excluded; run id 0 is nobody's.
+    let rows = sqlx::query(sqlx::AssertSqlSafe(scan_sql(selection, true)))
+        .bind(selection.config_id)
+        .bind(selection.stage)
+        .bind(i64::from(selection.max_attempts))
+        .bind(selection.retry_failed)
+        .bind(after)
+        .bind(0_i64)
+        .bind(limit as i64)
+        .bind(i64::MAX)
+        .fetch_all(pool)
+        .await?;
+    Ok(rows
+        .iter()
+        .map(|row| super::stage_io::PendingPosition {
+            frame_id: row.get(0),
+            lat: row.get(5),
+            lon: row.get(6),
+            unix_seconds: UtcNanos(row.get(4)).unix_seconds(),
+        })
+        .collect())
+}
+
 /// Pending frames, leases aside. $1-$4 as in [`scan_sql`], $5 the run id.
 fn count_sql(selection: &Selection) -> String {
     format!(

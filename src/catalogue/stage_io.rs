@@ -206,6 +206,42 @@ impl Catalogue {
     }
 }
 
+/// Where and when a pending frame was taken (what `run --plan` needs).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PendingPosition {
+    pub frame_id: i64,
+    pub lat: Option<f64>,
+    pub lon: Option<f64>,
+    pub unix_seconds: f64,
+}
+
+impl Catalogue {
+    /// Up to `limit` pending frames of `selection` after `after`, in key order, read-only:
+    /// nothing is claimed or leased (on PostgreSQL frames other workers hold are included).
+    pub async fn pending_positions(
+        &self,
+        selection: &Selection,
+        after: i64,
+        limit: usize,
+    ) -> Result<Vec<PendingPosition>, StageIoError> {
+        let position = |frame: &crate::frame::Frame| PendingPosition {
+            frame_id: frame.frame_id,
+            lat: frame.lat,
+            lon: frame.lon,
+            unix_seconds: frame.time.unix_seconds(),
+        };
+        match &self.backend {
+            Backend::Sqlite(_) => {
+                let io = self.sqlite_stage_io(selection.clone())?;
+                Ok(io.pending_batch(after, limit).await?.iter().map(|c| position(&c.frame)).collect())
+            }
+            Backend::Postgres(pg) => super::pg_stage_io::pending_positions(&pg.pool, selection, after, limit)
+                .await
+                .map_err(|source| StageIoError::Postgres { path: self.path().to_path_buf(), source }),
+        }
+    }
+}
+
 impl Catalogue {
     /// Opens the claim and write connections for one stage run.
     fn sqlite_stage_io(&self, selection: Selection) -> Result<SqliteStageIo, StageIoError> {

@@ -169,20 +169,14 @@ async fn plan(
         retry_failed: false,
         max_attempts: config.run.max_attempts,
     };
-    anyhow::ensure!(
-        !catalogue.is_postgres(),
-        "--plan reads a SQLite catalogue (on PostgreSQL its claims would lease frames); plan on a copy \
-         (`drivemeta catalogue copy`)"
-    );
-    let io = catalogue.stage_io(selection, 0, Duration::ZERO).await?;
     let (mut needed, mut cursor, mut frames) = (Needed::new(), 0_i64, 0_u64);
     loop {
-        let batch = io.pending_batch(cursor, batch_size).await?;
+        let batch = catalogue.pending_positions(&selection, cursor, batch_size).await?;
         let Some(last) = batch.last() else { break };
-        cursor = last.frame.frame_id;
+        cursor = last.frame_id;
         frames += batch.len() as u64;
         let points: Vec<(f64, f64, f64)> =
-            batch.iter().filter_map(|c| Some((c.frame.lat?, c.frame.lon?, c.frame.time.unix_seconds()))).collect();
+            batch.iter().filter_map(|p| Some((p.lat?, p.lon?, p.unix_seconds))).collect();
         open_meteo.add_needed(&mut needed, &points);
     }
     let requests = open_meteo.requests_for(&needed).await.map_err(|e| anyhow::anyhow!("{e:?}"))?;

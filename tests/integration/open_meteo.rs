@@ -1,6 +1,8 @@
 //! The Open-Meteo provider against a real HTTP server on 127.0.0.1 (wiremock) serving
 //! responses in the archive API's documented shape, and its faults: each has an asserted
 //! outcome, no wrong value is stored, and after the fault clears a rerun completes the frames.
+//! On SQLite and on PostgreSQL; there, also several workers sharing one cache: each grid-point
+//! day is requested once, and the call budget holds for all of them together.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -8,7 +10,8 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use wiremock::matchers::{method, path};
 use wiremock::{Mock, MockServer, Request, ResponseTemplate};
 
-use crate::util::{TestCatalogue, assert_exit, fixture, stdout};
+use crate::on_both_catalogues;
+use crate::util::{Db, TestCatalogue, assert_exit, fixture, stdout};
 
 /// What the fake archive answers.
 #[derive(Clone, Copy, PartialEq, Eq, Debug)]
@@ -121,8 +124,8 @@ async fn archive_server() -> Archive {
     Archive { server, mode, requests }
 }
 
-fn setup(archive: &Archive) -> (TestCatalogue, String) {
-    let catalogue = TestCatalogue::new();
+fn setup(archive: &Archive, db: Db) -> Option<(TestCatalogue, String)> {
+    let catalogue = TestCatalogue::on(db)?;
     let manifest = fixture("demo/manifest.csv");
     assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap()]), 0);
     let config = catalogue.write(
@@ -134,7 +137,7 @@ fn setup(archive: &Archive) -> (TestCatalogue, String) {
             archive.server.uri()
         ),
     );
-    (catalogue, config.to_str().unwrap().to_string())
+    Some((catalogue, config.to_str().unwrap().to_string()))
 }
 
 async fn run(catalogue: &TestCatalogue, config: &str) -> std::process::Output {
@@ -146,10 +149,9 @@ fn set(archive: &Archive, mode: Mode) {
     *archive.mode.lock().unwrap() = mode;
 }
 
-#[tokio::test(flavor = "multi_thread")]
-async fn fetches_once_caches_and_attaches() {
+async fn fetches_once_caches_and_attaches(db: Db) {
     let archive = archive_server().await;
-    let (catalogue, config) = setup(&archive);
+    let Some((catalogue, config)) = setup(&archive, db) else { return };
     // --plan says what it would request, sends nothing, writes nothing.
     let plan = |catalogue: &TestCatalogue| {
         let mut command = catalogue.command(&["run", "--stages", "weather", "--config", &config, "--plan"]);
@@ -188,17 +190,16 @@ async fn fetches_once_caches_and_attaches() {
     assert!(cached >= 48, "{cached}");
 
     // A re-run (here: after dropping the stage's rows) asks for nothing already cached.
-    catalogue.connection().execute("DELETE FROM weather", []).unwrap();
+    catalogue.execute("DELETE FROM weather");
     assert_exit(&run(&catalogue, &config).await, 0);
     assert_eq!(archive.requests.load(Ordering::SeqCst), 2);
     assert_eq!(catalogue.count("SELECT count(*) FROM weather"), 60);
 }
 
-#[tokio::test(flavor = "multi_thread")]
-async fn transient_faults_store_nothing_and_a_rerun_completes() {
+async fn transient_faults_store_nothing_and_a_rerun_completes(db: Db) {
     for fault in [Mode::ServerError, Mode::InternalError, Mode::Slow, Mode::Truncated, Mode::WrongLength] {
         let archive = archive_server().await;
-        let (catalogue, config) = setup(&archive);
+        let Some((catalogue, config)) = setup(&archive, db) else { return };
         set(&archive, fault);
         let output = run(&catalogue, &config).await;
         assert_exit(&output, 2);
@@ -217,27 +218,24 @@ async fn transient_faults_store_nothing_and_a_rerun_completes() {
     }
 }
 
-#[tokio::test(flavor = "multi_thread")]
-async fn a_refused_request_names_the_reason_and_is_not_retried() {
+async fn a_refused_request_names_the_reason_and_is_not_retried(db: Db) {
     let archive = archive_server().await;
-    let (catalogue, config) = setup(&archive);
+    let Some((catalogue, config)) = setup(&archive, db) else { return };
     set(&archive, Mode::Refuse);
     let output = run(&catalogue, &config).await;
     assert_exit(&output, 2);
     assert_eq!(archive.requests.load(Ordering::SeqCst), 1, "a 400 is not retried");
-    let reason: String =
-        catalogue.connection().query_row("SELECT last_error FROM failures LIMIT 1", [], |r| r.get(0)).unwrap();
+    let reason = catalogue.text("SELECT last_error FROM failures LIMIT 1");
     assert!(reason.contains("Open-Meteo refused") && reason.contains("Parameter 'models' is invalid"), "{reason}");
     assert!(!reason.contains("apikey"));
     assert_eq!(catalogue.count("SELECT count(*) FROM failures WHERE retryable = 0"), 60);
 }
 
-#[tokio::test(flavor = "multi_thread")]
-async fn rate_limits_wait_or_stop() {
+async fn rate_limits_wait_or_stop(db: Db) {
     // Minutely or hourly: wait, then go on.
     for limit in [Mode::MinutelyLimit, Mode::HourlyLimit] {
         let archive = archive_server().await;
-        let (catalogue, config) = setup(&archive);
+        let Some((catalogue, config)) = setup(&archive, db) else { return };
         set(&archive, limit);
         let output = run(&catalogue, &config).await;
         assert_exit(&output, 0);
@@ -250,7 +248,7 @@ async fn rate_limits_wait_or_stop() {
 
     // Daily: stop cleanly, frames pending, say when to resume.
     let archive = archive_server().await;
-    let (catalogue, config) = setup(&archive);
+    let Some((catalogue, config)) = setup(&archive, db) else { return };
     set(&archive, Mode::DailyLimit);
     let output = run(&catalogue, &config).await;
     assert_exit(&output, 2);
@@ -267,8 +265,7 @@ async fn rate_limits_wait_or_stop() {
     assert_eq!(catalogue.count("SELECT count(*) FROM weather"), 60);
 }
 
-#[tokio::test(flavor = "multi_thread")]
-async fn a_real_archive_response_attaches_in_utc() {
+async fn a_real_archive_response_attaches_in_utc(db: Db) {
     let sample = format!("{}/../shared/datasets/weather/open_meteo/archive-f5378f.json", env!("CARGO_MANIFEST_DIR"));
     if !std::path::Path::new(&sample).exists() {
         assert!(std::env::var_os("DRIVEMETA_REQUIRE_SHARED").is_none(), "{sample} is missing");
@@ -277,7 +274,7 @@ async fn a_real_archive_response_attaches_in_utc() {
     }
     let archive = archive_server().await;
     set(&archive, Mode::RealBrasilia);
-    let catalogue = TestCatalogue::new();
+    let Some(catalogue) = TestCatalogue::on(db) else { return };
     // Brasília at 12:00 UTC on 2022-12-29 is 09:00 local (UTC-3), the response's 10th hour.
     let frame = catalogue.write("bsb.csv", "trip_id,sensor,time,lat,lon\nbsb,cam,2022-12-29T12:00:00Z,-15.8,-47.9\n");
     assert_exit(&catalogue.run(&["ingest", frame.to_str().unwrap()]), 0);
@@ -293,10 +290,16 @@ async fn a_real_archive_response_attaches_in_utc() {
     let text = std::fs::read_to_string(&sample).unwrap();
     let real: serde_json::Value = serde_json::from_str(&text).unwrap();
     let expected = real["hourly"]["temperature_2m"][9].as_f64().unwrap();
-    let temperature: f64 =
-        catalogue.connection().query_row("SELECT temperature_c FROM labels", [], |r| r.get(0)).unwrap();
-    assert_eq!(temperature, expected);
+    assert_eq!(catalogue.query("SELECT temperature_c FROM labels"), [[rusqlite::types::Value::Real(expected)]]);
     // Only temperature is in that response: the other fields are NULL, with the reason.
-    let note: String = catalogue.connection().query_row("SELECT note FROM weather", [], |r| r.get(0)).unwrap();
+    let note = catalogue.text("SELECT note FROM weather");
     assert!(note.contains("no value for precipitation_mm_h, visibility_km"), "{note}");
 }
+
+on_both_catalogues!(async:
+    fetches_once_caches_and_attaches,
+    transient_faults_store_nothing_and_a_rerun_completes,
+    a_refused_request_names_the_reason_and_is_not_retried,
+    rate_limits_wait_or_stop,
+    a_real_archive_response_attaches_in_utc,
+);

@@ -29,10 +29,10 @@ pub enum Db {
 macro_rules! on_both_catalogues {
     (async: $($name:ident),* $(,)?) => {
         mod sqlite {
-            $( #[tokio::test] async fn $name() { super::$name($crate::util::Db::Sqlite).await } )*
+            $( #[tokio::test(flavor = "multi_thread")] async fn $name() { super::$name($crate::util::Db::Sqlite).await } )*
         }
         mod postgres {
-            $( #[tokio::test] async fn $name() { super::$name($crate::util::Db::Postgres).await } )*
+            $( #[tokio::test(flavor = "multi_thread")] async fn $name() { super::$name($crate::util::Db::Postgres).await } )*
         }
     };
     ($($name:ident),* $(,)?) => {
@@ -158,6 +158,14 @@ impl TestCatalogue {
         match self.query(sql).first().and_then(|row| row.first()) {
             Some(Value::Integer(i)) => *i,
             other => panic!("{sql}: expected an integer, got {other:?}"),
+        }
+    }
+
+    /// A single text.
+    pub fn text(&self, sql: &str) -> String {
+        match self.query(sql).first().and_then(|row| row.first()) {
+            Some(Value::Text(text)) => text.clone(),
+            other => panic!("{sql}: expected a text, got {other:?}"),
         }
     }
 
