@@ -6,7 +6,7 @@
 //! (location, day) pairs it is about to fetch (`weather_claims`); another worker needing the
 //! same days waits for that response instead of asking again, so two workers needing the same
 //! hours make one request between them. A claim expires unless its holder keeps it alive
-//! ([`ClaimKeeper`]), so a worker killed mid-fetch leaves nothing stuck. The rate limits count
+//! ([`ClaimKeeper`] renews it every quarter of its time to live), so a worker killed mid-fetch leaves nothing stuck. The rate limits count
 //! every worker's calls (`weather_calls`, timed by the server's clock), so they hold
 //! fleet-wide. On SQLite one run works at a time (the run lock), so every claim is granted;
 //! the ledger still holds the limits across the runs of a day.
@@ -26,9 +26,6 @@ use super::stage_io::open_connection;
 use super::{Backend, Catalogue, now_text};
 use crate::weather::HourlyWeather;
 use crate::weather::open_meteo::CallLimits;
-
-/// How long a claim lives unless renewed; its keeper renews it every quarter of that.
-const CLAIM_TTL: Duration = Duration::from_secs(60);
 
 #[derive(Debug, thiserror::Error)]
 #[error("weather cache in {path}: {message}")]
@@ -152,7 +149,13 @@ impl WeatherCache {
     /// Claims the (location, day) pairs not fetched yet, for this process to fetch. Pairs
     /// another live worker claimed are counted in `held_elsewhere`: wait for its response.
     /// Pairs fetched meanwhile are in neither.
-    pub async fn claim(&self, provider: &str, pairs: &[(String, i64)]) -> Result<Claim, WeatherCacheError> {
+    /// A claim lasts `ttl` unless renewed.
+    pub async fn claim(
+        &self,
+        provider: &str,
+        pairs: &[(String, i64)],
+        ttl: Duration,
+    ) -> Result<Claim, WeatherCacheError> {
         let Store::Postgres(pool) = &self.store else {
             // One run at a time (the run lock), whose fetches are one at a time.
             return Ok(Claim { mine: pairs.to_vec(), held_elsewhere: 0 });
@@ -186,7 +189,7 @@ impl WeatherCache {
             .bind(&locations)
             .bind(&days)
             .bind(&self.holder)
-            .bind(CLAIM_TTL.as_secs_f64())
+            .bind(ttl.as_secs_f64())
             .fetch_all(&mut *transaction)
             .await?;
             transaction.commit().await?;
@@ -205,19 +208,20 @@ impl WeatherCache {
         Ok(claim)
     }
 
-    /// Keeps this process's claims alive until the returned keeper is dropped.
-    pub fn keep_claims(self: &Arc<Self>) -> ClaimKeeper {
+    /// Keeps this process's claims alive (for `ttl` from each renewal) until the returned
+    /// keeper is dropped.
+    pub fn keep_claims(&self, ttl: Duration) -> ClaimKeeper {
         let Store::Postgres(pool) = &self.store else { return ClaimKeeper { task: None } };
         let (pool, holder) = (pool.clone(), self.holder.clone());
         let task = tokio::spawn(async move {
             loop {
-                tokio::time::sleep(CLAIM_TTL / 4).await;
+                tokio::time::sleep(ttl / 4).await;
                 let renewed = sqlx::query(
                     "UPDATE weather_claims SET expires_at = clock_timestamp() + make_interval(secs => $2)
                      WHERE holder = $1",
                 )
                 .bind(&holder)
-                .bind(CLAIM_TTL.as_secs_f64())
+                .bind(ttl.as_secs_f64())
                 .execute(&pool)
                 .await;
                 if let Err(error) = renewed {

@@ -52,6 +52,10 @@ pub struct OpenMeteoConfig {
     /// How long to wait after a 429 naming the minutely or the hourly limit.
     pub minutely_wait_s: f64,
     pub hourly_wait_s: f64,
+    /// PostgreSQL: how long a worker's claim on the hours it is fetching lasts without
+    /// renewal (it renews every quarter of this while its fetch runs). Another worker takes
+    /// over the claim of one killed mid-fetch once it has expired.
+    pub claim_ttl_s: f64,
 }
 
 impl Default for OpenMeteoConfig {
@@ -70,6 +74,7 @@ impl Default for OpenMeteoConfig {
             backoff_s: 2.0,
             minutely_wait_s: 60.0,
             hourly_wait_s: 3600.0,
+            claim_ttl_s: 60.0,
         }
     }
 }
@@ -242,7 +247,7 @@ impl OpenMeteo {
             }
             let pairs: Vec<(String, i64)> =
                 missing.iter().flat_map(|(key, (_, _, days))| days.iter().map(|d| (key.clone(), *d))).collect();
-            let claim = self.cache.claim(NAME, &pairs).await.map_err(transient)?;
+            let claim = self.cache.claim(NAME, &pairs, self.claim_ttl()).await.map_err(transient)?;
             if claim.mine.is_empty() {
                 if claim.held_elsewhere > 0 {
                     tracing::debug!(
@@ -259,7 +264,7 @@ impl OpenMeteo {
                 let (lat, lon, _) = missing[key];
                 mine.entry(key.clone()).or_insert((lat, lon, BTreeSet::new())).2.insert(*day);
             }
-            let _keeper = self.cache.keep_claims();
+            let _keeper = self.cache.keep_claims(self.claim_ttl());
             for request in self.plan(&mine) {
                 if let Err(error) = self.fetch(request.first_day, request.last_day, &request.locations).await {
                     if let Err(release) = self.cache.release_claims(NAME).await {
@@ -419,6 +424,10 @@ impl OpenMeteo {
     async fn wait_limit(&self, which: &str, seconds: f64, reason: &str) {
         tracing::warn!("Open-Meteo {which} limit ({reason}): waiting {seconds:.0}s, then going on");
         tokio::time::sleep(Duration::from_secs_f64(seconds)).await;
+    }
+
+    fn claim_ttl(&self) -> Duration {
+        Duration::from_secs_f64(self.config.claim_ttl_s.max(0.1))
     }
 
     /// The catalogue the cache lives in (for messages).

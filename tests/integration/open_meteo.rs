@@ -11,7 +11,7 @@ use wiremock::matchers::{method, path};
 use wiremock::{Mock, MockServer, Request, ResponseTemplate};
 
 use crate::on_both_catalogues;
-use crate::util::{Db, TestCatalogue, assert_exit, fixture, stdout};
+use crate::util::{Db, TestCatalogue, assert_exit, fixture, stdout, synthetic_manifest};
 
 /// What the fake archive answers.
 #[derive(Clone, Copy, PartialEq, Eq, Debug)]
@@ -24,6 +24,8 @@ enum Mode {
     HourlyLimit,
     InternalError,
     Slow,
+    /// Answers as `Ok` after 400 ms (workers overlap while waiting for it).
+    Lagging,
     /// The real archive response in ../shared (Brasília, 2022-12-29, local ISO times).
     RealBrasilia,
     Truncated,
@@ -70,17 +72,36 @@ struct Archive {
     server: MockServer,
     mode: Arc<std::sync::Mutex<Mode>>,
     requests: Arc<AtomicUsize>,
+    /// Each request's (latitude, longitude, day) triples, as asked.
+    asked: Arc<std::sync::Mutex<Vec<(String, String, String)>>>,
+}
+
+/// The (latitude, longitude, day) triples a request asks for.
+fn asked_for(request: &Request) -> Vec<(String, String, String)> {
+    let query: std::collections::HashMap<String, String> = request.url.query_pairs().into_owned().collect();
+    let day = |key: &str| chrono::NaiveDate::parse_from_str(&query[key], "%Y-%m-%d").unwrap();
+    let days: Vec<String> =
+        day("start_date").iter_days().take_while(|d| *d <= day("end_date")).map(|d| d.to_string()).collect();
+    let mut triples = Vec::new();
+    for (lat, lon) in query["latitude"].split(',').zip(query["longitude"].split(',')) {
+        for day in &days {
+            triples.push((lat.to_string(), lon.to_string(), day.clone()));
+        }
+    }
+    triples
 }
 
 async fn archive_server() -> Archive {
     let server = MockServer::start().await;
     let mode = Arc::new(std::sync::Mutex::new(Mode::Ok));
     let requests = Arc::new(AtomicUsize::new(0));
-    let (m, r) = (Arc::clone(&mode), Arc::clone(&requests));
+    let asked = Arc::new(std::sync::Mutex::new(Vec::new()));
+    let (m, r, a) = (Arc::clone(&mode), Arc::clone(&requests), Arc::clone(&asked));
     Mock::given(method("GET"))
         .and(path("/v1/archive"))
         .respond_with(move |request: &Request| {
             r.fetch_add(1, Ordering::SeqCst);
+            a.lock().unwrap().extend(asked_for(request));
             let query = request.url.query().unwrap_or_default().to_string();
             assert!(query.contains("timezone=GMT") && query.contains("timeformat=unixtime"), "{query}");
             assert!(query.contains("wind_speed_unit=ms") && query.contains("models=era5"), "{query}");
@@ -104,6 +125,9 @@ async fn archive_server() -> Archive {
                 }
                 Mode::InternalError => ResponseTemplate::new(500).set_body_string("internal error"),
                 Mode::Slow => ResponseTemplate::new(200).set_body_json(archive(request)).set_delay(std::time::Duration::from_secs(2)),
+                Mode::Lagging => ResponseTemplate::new(200)
+                    .set_body_json(archive(request))
+                    .set_delay(std::time::Duration::from_millis(400)),
                 Mode::RealBrasilia => ResponseTemplate::new(200).set_body_string(
                     std::fs::read_to_string(format!(
                         "{}/../shared/datasets/weather/open_meteo/archive-f5378f.json",
@@ -121,7 +145,7 @@ async fn archive_server() -> Archive {
         })
         .mount(&server)
         .await;
-    Archive { server, mode, requests }
+    Archive { server, mode, requests, asked }
 }
 
 fn setup(archive: &Archive, db: Db) -> Option<(TestCatalogue, String)> {
@@ -294,6 +318,124 @@ async fn a_real_archive_response_attaches_in_utc(db: Db) {
     // Only temperature is in that response: the other fields are NULL, with the reason.
     let note = catalogue.text("SELECT note FROM weather");
     assert!(note.contains("no value for precipitation_mm_h, visibility_km"), "{note}");
+}
+
+// ---- several workers on one PostgreSQL catalogue ------------------------------------------
+
+/// A PostgreSQL catalogue of `frames` synthetic frames over `trips` trips (on different days,
+/// each trip's frames interleaved with the others', so every batch needs every trip's
+/// hours), and an Open-Meteo config with `extra` lines for `[weather.open_meteo]`.
+fn shared_setup(archive: &Archive, frames: usize, trips: usize, extra: &str) -> Option<(TestCatalogue, String)> {
+    let catalogue = TestCatalogue::on(Db::Postgres)?;
+    let manifest = catalogue.write("m.csv", &synthetic_manifest(frames, trips));
+    assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap()]), 0);
+    let config = catalogue.write(
+        "om.toml",
+        &format!(
+            "[weather]\nproviders = [\"open-meteo\"]\n[weather.open_meteo]\nbase_url = \"{}\"\ngrid_deg = 0.25\n\
+             timeout_s = 10\nattempts = 2\nbackoff_s = 0.01\n{extra}[run]\nlease_s = 5.0\n",
+            archive.server.uri()
+        ),
+    );
+    Some((catalogue, config.to_str().unwrap().to_string()))
+}
+
+const WEATHER_RUN: [&str; 5] = ["run", "--stages", "weather", "--batch-size", "50"];
+
+/// `workers` weather runs started together; their outputs.
+async fn workers(catalogue: &TestCatalogue, config: &str, workers: usize) -> Vec<std::process::Output> {
+    let mut args = WEATHER_RUN.to_vec();
+    args.extend(["--config", config]);
+    let runs: Vec<_> = (0..workers)
+        .map(|_| {
+            let mut command = catalogue.command(&args);
+            tokio::task::spawn_blocking(move || command.output().unwrap())
+        })
+        .collect();
+    let mut outputs = Vec::new();
+    for run in runs {
+        outputs.push(run.await.unwrap());
+    }
+    outputs
+}
+
+const WEATHER_ROWS: &str = "SELECT frame_id, temperature_c, precipitation_mm_h, humidity_pct, cloud_cover_pct,
+                                   wind_speed_m_s, uv_index, source FROM weather ORDER BY frame_id";
+
+#[tokio::test(flavor = "multi_thread")]
+async fn workers_sharing_a_cache_request_each_grid_point_day_once() {
+    let archive = archive_server().await;
+    set(&archive, Mode::Lagging);
+    let Some((catalogue, config)) = shared_setup(&archive, 4000, 4, "") else { return };
+    for output in workers(&catalogue, &config, 4).await {
+        assert_exit(&output, 0);
+    }
+    assert_eq!(catalogue.count("SELECT count(*) FROM weather"), 4000);
+    let asked = archive.asked.lock().unwrap().clone();
+    let distinct: std::collections::BTreeSet<_> = asked.iter().cloned().collect();
+    assert_eq!(asked.len(), distinct.len(), "a grid-point day was requested twice: {asked:?}");
+    assert_eq!(distinct.len() as i64, catalogue.count("SELECT count(*) FROM weather_fetches"));
+    assert!(distinct.len() >= 4, "{distinct:?}");
+    assert_eq!(catalogue.count("SELECT count(*) FROM weather_claims"), 0, "claims go with their fetches");
+    // The same values as one run on SQLite.
+    let sqlite = TestCatalogue::new();
+    let manifest = sqlite.write("m.csv", &synthetic_manifest(4000, 4));
+    assert_exit(&sqlite.run(&["ingest", manifest.to_str().unwrap()]), 0);
+    let mut args = WEATHER_RUN.to_vec();
+    args.extend(["--config", &config]);
+    let mut command = sqlite.command(&args);
+    assert_exit(&tokio::task::spawn_blocking(move || command.output().unwrap()).await.unwrap(), 0);
+    assert_eq!(catalogue.query(WEATHER_ROWS), sqlite.query(WEATHER_ROWS));
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn the_call_budget_holds_for_all_workers_together() {
+    let archive = archive_server().await;
+    set(&archive, Mode::Lagging);
+    // Four trips on four days need at least four calls; the fleet may make two a day.
+    let Some((catalogue, config)) = shared_setup(&archive, 400, 4, "calls_per_day = 2\n") else { return };
+    for output in workers(&catalogue, &config, 2).await {
+        assert_exit(&output, 2);
+        assert!(stdout(&output).contains("the daily budget of 2 Open-Meteo calls is spent"), "{}", stdout(&output));
+    }
+    assert_eq!(archive.requests.load(Ordering::SeqCst), 2, "two calls between the two workers");
+    assert_eq!(catalogue.count("SELECT count(*) FROM weather_calls"), 2);
+    assert_eq!(catalogue.count("SELECT count(*) FROM failures"), 0, "stopped frames stay pending");
+    // A third worker the same day is refused before it calls.
+    let output = workers(&catalogue, &config, 1).await.remove(0);
+    assert_exit(&output, 2);
+    assert_eq!(archive.requests.load(Ordering::SeqCst), 2);
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_worker_killed_mid_fetch_leaves_its_claim_to_the_others() {
+    let archive = archive_server().await;
+    set(&archive, Mode::Slow);
+    let Some((catalogue, config)) = shared_setup(&archive, 400, 2, "claim_ttl_s = 1.0\n") else { return };
+    let mut args = WEATHER_RUN.to_vec();
+    args.extend(["--config", &config]);
+    let mut killed = catalogue
+        .command(&args)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    // Killed while its first request is in flight (the archive answers after 2 s).
+    let started = std::time::Instant::now();
+    while archive.requests.load(Ordering::SeqCst) == 0 {
+        assert!(started.elapsed().as_secs() < 20, "the worker never sent a request");
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    }
+    killed.kill().unwrap();
+    killed.wait().unwrap();
+    assert!(catalogue.count("SELECT count(*) FROM weather_claims") > 0, "the killed worker held claims");
+    assert_eq!(catalogue.count("SELECT count(*) FROM weather_fetches"), 0);
+    // The next worker waits for the claim to expire, takes it and finishes.
+    set(&archive, Mode::Ok);
+    let output = workers(&catalogue, &config, 1).await.remove(0);
+    assert_exit(&output, 0);
+    assert_eq!(catalogue.count("SELECT count(*) FROM weather"), 400);
+    assert_eq!(catalogue.count("SELECT count(*) FROM weather_claims"), 0);
 }
 
 on_both_catalogues!(async:
