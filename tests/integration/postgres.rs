@@ -23,6 +23,9 @@ pub struct PgServer {
     bin: PathBuf,
     port: u16,
     as_postgres_user: bool,
+    /// For the shared server: the process that stops it after the tests (never waited for:
+    /// it outlives them).
+    watchdog: Option<std::process::Child>,
 }
 
 fn postgres_bin() -> Option<PathBuf> {
@@ -64,7 +67,7 @@ impl PgServer {
             assert!(status.success(), "chown the server folder to postgres");
         }
         let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-        let server = PgServer { _dir: dir, data, bin, port, as_postgres_user };
+        let server = PgServer { _dir: dir, data, bin, port, as_postgres_user, watchdog: None };
         let output = server
             .tool("initdb")
             .args(["-A", "trust", "-U", "postgres", "--no-sync", "-D"])
@@ -78,7 +81,7 @@ impl PgServer {
 
     /// Leaves the server running for the rest of the test process, with a watchdog that
     /// stops it and removes its folder once the process has exited (however it ends).
-    pub fn stop_when_the_tests_exit(self) -> PgServer {
+    pub fn stop_when_the_tests_exit(mut self) -> PgServer {
         let script = format!(
             "while [ -d /proc/{pid} ]; do sleep 0.5; done; {pg_ctl} -D {data} stop -m immediate; rm -rf {dir}",
             pid = std::process::id(),
@@ -95,7 +98,14 @@ impl PgServer {
             command.args(["-c", &script]);
             command
         };
-        watchdog.stdin(Stdio::null()).stdout(Stdio::null()).stderr(Stdio::null()).spawn().expect("start the watchdog");
+        self.watchdog = Some(
+            watchdog
+                .stdin(Stdio::null())
+                .stdout(Stdio::null())
+                .stderr(Stdio::null())
+                .spawn()
+                .expect("start the watchdog"),
+        );
         self
     }
 
