@@ -1,10 +1,11 @@
 //! LiDAR/camera calibrations (`drivemeta calibration add|list|remove`) and what the LiDAR
 //! stage's camera method reads for a sweep: the calibrated cameras, the camera frame nearest
-//! in time for each, and that frame's image-stage result with its class map.
+//! in time for each, and that frame's image-stage result with its class map. The SQL reads
+//! the same on SQLite and PostgreSQL (placeholders aside), so it is written once.
 
 use sqlx::Row;
 
-use super::{Catalogue, now_text};
+use super::{Backend, Catalogue, now_text};
 use crate::lidar::calibration::KittiCalibration;
 
 /// A stored calibration.
@@ -88,49 +89,51 @@ impl Catalogue {
     ) -> anyhow::Result<CalibrationChange> {
         let trip = trip.unwrap_or("");
         let json = serde_json::to_string(calibration).expect("a calibration serialises");
-        let mut transaction = self.pool()?.begin().await.map_err(|e| self.sql_error(e))?;
-        let existing: Option<String> = sqlx::query_scalar(
-            "SELECT calibration FROM calibrations WHERE trip_id = ? AND lidar_sensor = ? AND camera_sensor = ?",
-        )
-        .bind(trip)
-        .bind(lidar_sensor)
-        .bind(camera_sensor)
-        .fetch_optional(&mut *transaction)
-        .await
-        .map_err(|e| self.sql_error(e))?;
-        let change = match existing {
-            Some(old) if serde_json::from_str::<KittiCalibration>(&old).ok().as_ref() == Some(calibration) => {
-                return Ok(CalibrationChange::Unchanged);
-            }
-            Some(_) => {
-                let cleared = sqlx::query(CLEAR_CAMERA_RESULTS)
-                    .bind(lidar_sensor)
-                    .bind(trip)
-                    .execute(&mut *transaction)
-                    .await
-                    .map_err(|e| self.sql_error(e))?
-                    .rows_affected();
-                CalibrationChange::Replaced { cleared }
-            }
-            None => CalibrationChange::Added,
-        };
-        sqlx::query(
-            "INSERT INTO calibrations (trip_id, lidar_sensor, camera_sensor, calibration, source, added_at)
-             VALUES (?, ?, ?, ?, ?, ?)
-             ON CONFLICT (trip_id, lidar_sensor, camera_sensor) DO UPDATE SET
-                 calibration = excluded.calibration, source = excluded.source, added_at = excluded.added_at",
-        )
-        .bind(trip)
-        .bind(lidar_sensor)
-        .bind(camera_sensor)
-        .bind(&json)
-        .bind(source)
-        .bind(now_text())
-        .execute(&mut *transaction)
-        .await
-        .map_err(|e| self.sql_error(e))?;
-        transaction.commit().await.map_err(|e| self.sql_error(e))?;
-        Ok(change)
+        on_either_pool!(self, |pool, dialect| {
+            let mut transaction = pool.begin().await.map_err(|e| self.sql_error(e))?;
+            let existing: Option<String> = sqlx::query_scalar(dialect.sql(
+                "SELECT calibration FROM calibrations WHERE trip_id = ? AND lidar_sensor = ? AND camera_sensor = ?",
+            ))
+            .bind(trip)
+            .bind(lidar_sensor)
+            .bind(camera_sensor)
+            .fetch_optional(&mut *transaction)
+            .await
+            .map_err(|e| self.sql_error(e))?;
+            let change = match existing {
+                Some(old) if serde_json::from_str::<KittiCalibration>(&old).ok().as_ref() == Some(calibration) => {
+                    return Ok(CalibrationChange::Unchanged);
+                }
+                Some(_) => {
+                    let cleared = sqlx::query(dialect.sql(CLEAR_CAMERA_RESULTS))
+                        .bind(lidar_sensor)
+                        .bind(trip)
+                        .execute(&mut *transaction)
+                        .await
+                        .map_err(|e| self.sql_error(e))?
+                        .rows_affected();
+                    CalibrationChange::Replaced { cleared }
+                }
+                None => CalibrationChange::Added,
+            };
+            sqlx::query(dialect.sql(
+                "INSERT INTO calibrations (trip_id, lidar_sensor, camera_sensor, calibration, source, added_at)
+                 VALUES (?, ?, ?, ?, ?, ?)
+                 ON CONFLICT (trip_id, lidar_sensor, camera_sensor) DO UPDATE SET
+                     calibration = excluded.calibration, source = excluded.source, added_at = excluded.added_at",
+            ))
+            .bind(trip)
+            .bind(lidar_sensor)
+            .bind(camera_sensor)
+            .bind(&json)
+            .bind(source)
+            .bind(now_text())
+            .execute(&mut *transaction)
+            .await
+            .map_err(|e| self.sql_error(e))?;
+            transaction.commit().await.map_err(|e| self.sql_error(e))?;
+            Ok(change)
+        })
     }
 
     /// Removes a calibration and the camera-method results that may have used it; `None`
@@ -142,53 +145,58 @@ impl Catalogue {
         camera_sensor: &str,
     ) -> anyhow::Result<Option<u64>> {
         let trip = trip.unwrap_or("");
-        let mut transaction = self.pool()?.begin().await.map_err(|e| self.sql_error(e))?;
-        let removed =
-            sqlx::query("DELETE FROM calibrations WHERE trip_id = ? AND lidar_sensor = ? AND camera_sensor = ?")
-                .bind(trip)
-                .bind(lidar_sensor)
-                .bind(camera_sensor)
-                .execute(&mut *transaction)
-                .await
-                .map_err(|e| self.sql_error(e))?
-                .rows_affected();
-        if removed == 0 {
-            return Ok(None);
-        }
-        let cleared = sqlx::query(CLEAR_CAMERA_RESULTS)
-            .bind(lidar_sensor)
+        on_either_pool!(self, |pool, dialect| {
+            let mut transaction = pool.begin().await.map_err(|e| self.sql_error(e))?;
+            let removed = sqlx::query(
+                dialect.sql("DELETE FROM calibrations WHERE trip_id = ? AND lidar_sensor = ? AND camera_sensor = ?"),
+            )
             .bind(trip)
+            .bind(lidar_sensor)
+            .bind(camera_sensor)
             .execute(&mut *transaction)
             .await
             .map_err(|e| self.sql_error(e))?
             .rows_affected();
-        transaction.commit().await.map_err(|e| self.sql_error(e))?;
-        Ok(Some(cleared))
+            if removed == 0 {
+                return Ok(None);
+            }
+            let cleared = sqlx::query(dialect.sql(CLEAR_CAMERA_RESULTS))
+                .bind(lidar_sensor)
+                .bind(trip)
+                .execute(&mut *transaction)
+                .await
+                .map_err(|e| self.sql_error(e))?
+                .rows_affected();
+            transaction.commit().await.map_err(|e| self.sql_error(e))?;
+            Ok(Some(cleared))
+        })
     }
 
     /// Every calibration, by LiDAR, camera and trip.
     pub async fn calibrations(&self) -> anyhow::Result<Vec<StoredCalibration>> {
-        let rows = sqlx::query(
-            "SELECT calibration_pk, trip_id, lidar_sensor, camera_sensor, calibration, source, added_at
-             FROM calibrations ORDER BY lidar_sensor, camera_sensor, trip_id",
-        )
-        .fetch_all(self.pool()?)
-        .await
-        .map_err(|e| self.sql_error(e))?;
-        rows.iter()
-            .map(|row| {
-                let trip: String = row.get(1);
-                Ok(StoredCalibration {
-                    calibration_pk: row.get(0),
-                    trip_id: (!trip.is_empty()).then_some(trip),
-                    lidar_sensor: row.get(2),
-                    camera_sensor: row.get(3),
-                    calibration: stored(row.get(4), row.get(0))?,
-                    source: row.get(5),
-                    added_at: row.get(6),
+        on_either_pool!(self, |pool| {
+            let rows = sqlx::query(
+                "SELECT calibration_pk, trip_id, lidar_sensor, camera_sensor, calibration, source, added_at
+                 FROM calibrations ORDER BY lidar_sensor, camera_sensor, trip_id",
+            )
+            .fetch_all(pool)
+            .await
+            .map_err(|e| self.sql_error(e))?;
+            rows.iter()
+                .map(|row| {
+                    let trip: String = row.get(1);
+                    Ok(StoredCalibration {
+                        calibration_pk: row.get(0),
+                        trip_id: (!trip.is_empty()).then_some(trip),
+                        lidar_sensor: row.get(2),
+                        camera_sensor: row.get(3),
+                        calibration: stored(row.get(4), row.get(0))?,
+                        source: row.get(5),
+                        added_at: row.get(6),
+                    })
                 })
-            })
-            .collect()
+                .collect()
+        })
     }
 
     /// For one sweep: each camera calibrated with its LiDAR sensor (the trip's own
@@ -201,78 +209,82 @@ impl Catalogue {
         max_offset_ns: i64,
         model_sha256: &str,
     ) -> anyhow::Result<Vec<CameraView>> {
-        let mut connection = self.pool()?.acquire().await.map_err(|e| self.sql_error(e))?;
-        let cameras = sqlx::query(
-            "SELECT c.calibration_pk, c.camera_sensor, c.calibration, f.trip_pk, f.time_ns, cs.sensor_pk
-             FROM frames f
-             JOIN trips t ON t.trip_pk = f.trip_pk
-             JOIN sensors s ON s.sensor_pk = f.sensor_pk
-             JOIN calibrations c ON c.lidar_sensor = s.name
-                 AND (c.trip_id = t.trip_id OR (c.trip_id = '' AND NOT EXISTS (
-                     SELECT 1 FROM calibrations own WHERE own.trip_id = t.trip_id
-                        AND own.lidar_sensor = c.lidar_sensor AND own.camera_sensor = c.camera_sensor)))
-             LEFT JOIN sensors cs ON cs.name = c.camera_sensor
-             WHERE f.frame_id = ?
-             ORDER BY c.camera_sensor",
-        )
-        .bind(lidar_frame_id)
-        .fetch_all(&mut *connection)
-        .await
-        .map_err(|e| self.sql_error(e))?;
-        let mut views = Vec::with_capacity(cameras.len());
-        for camera in &cameras {
-            let calibration_pk: i64 = camera.get(0);
-            let (trip_pk, time_ns): (i64, i64) = (camera.get(3), camera.get(4));
-            let camera_sensor_pk: Option<i64> = camera.get(5);
-            let nearest = match camera_sensor_pk {
-                None => None, // no frame of that camera was ever ingested
-                Some(sensor_pk) => sqlx::query(
-                    "SELECT frame_id, time_ns - ?3 FROM frames
-                     WHERE trip_pk = ?1 AND sensor_pk = ?2 AND time_ns BETWEEN ?3 - ?4 AND ?3 + ?4
-                     ORDER BY abs(time_ns - ?3), time_ns LIMIT 1",
-                )
-                .bind(trip_pk)
-                .bind(sensor_pk)
-                .bind(time_ns)
-                .bind(max_offset_ns)
-                .fetch_optional(&mut *connection)
-                .await
-                .map_err(|e| self.sql_error(e))?,
-            };
-            let frame = match nearest {
-                None => None,
-                Some(row) => {
-                    let frame_id: i64 = row.get(0);
-                    let image = sqlx::query("SELECT model_sha256, blank, class_map FROM image WHERE frame_id = ?")
+        on_either_pool!(self, |pool, dialect| {
+            let mut connection = pool.acquire().await.map_err(|e| self.sql_error(e))?;
+            let cameras = sqlx::query(dialect.sql(
+                "SELECT c.calibration_pk, c.camera_sensor, c.calibration, f.trip_pk, f.time_ns, cs.sensor_pk
+                 FROM frames f
+                 JOIN trips t ON t.trip_pk = f.trip_pk
+                 JOIN sensors s ON s.sensor_pk = f.sensor_pk
+                 JOIN calibrations c ON c.lidar_sensor = s.name
+                     AND (c.trip_id = t.trip_id OR (c.trip_id = '' AND NOT EXISTS (
+                         SELECT 1 FROM calibrations own WHERE own.trip_id = t.trip_id
+                            AND own.lidar_sensor = c.lidar_sensor AND own.camera_sensor = c.camera_sensor)))
+                 LEFT JOIN sensors cs ON cs.name = c.camera_sensor
+                 WHERE f.frame_id = ?
+                 ORDER BY c.camera_sensor",
+            ))
+            .bind(lidar_frame_id)
+            .fetch_all(&mut *connection)
+            .await
+            .map_err(|e| self.sql_error(e))?;
+            let mut views = Vec::with_capacity(cameras.len());
+            for camera in &cameras {
+                let calibration_pk: i64 = camera.get(0);
+                let (trip_pk, time_ns): (i64, i64) = (camera.get(3), camera.get(4));
+                let camera_sensor_pk: Option<i64> = camera.get(5);
+                let nearest = match camera_sensor_pk {
+                    None => None, // no frame of that camera was ever ingested
+                    Some(sensor_pk) => sqlx::query(dialect.sql(
+                        "SELECT frame_id, time_ns - ?3 FROM frames
+                         WHERE trip_pk = ?1 AND sensor_pk = ?2 AND time_ns BETWEEN ?3 - ?4 AND ?3 + ?4
+                         ORDER BY abs(time_ns - ?3), time_ns LIMIT 1",
+                    ))
+                    .bind(trip_pk)
+                    .bind(sensor_pk)
+                    .bind(time_ns)
+                    .bind(max_offset_ns)
+                    .fetch_optional(&mut *connection)
+                    .await
+                    .map_err(|e| self.sql_error(e))?,
+                };
+                let frame = match nearest {
+                    None => None,
+                    Some(row) => {
+                        let frame_id: i64 = row.get(0);
+                        let image = sqlx::query(
+                            dialect.sql("SELECT model_sha256, blank, class_map FROM image WHERE frame_id = ?"),
+                        )
                         .bind(frame_id)
                         .fetch_optional(&mut *connection)
                         .await
                         .map_err(|e| self.sql_error(e))?;
-                    let image = match image {
-                        None => ImageResult::Missing,
-                        Some(image) => {
-                            let sha256: String = image.get(0);
-                            let map: Option<Vec<u8>> = image.get(2);
-                            if sha256 != model_sha256 {
-                                ImageResult::OtherModel { sha256 }
-                            } else if image.get::<i64, _>(1) != 0 {
-                                ImageResult::Blank
-                            } else {
-                                map.map_or(ImageResult::NoClassMap, ImageResult::ClassMap)
+                        let image = match image {
+                            None => ImageResult::Missing,
+                            Some(image) => {
+                                let sha256: String = image.get(0);
+                                let map: Option<Vec<u8>> = image.get(2);
+                                if sha256 != model_sha256 {
+                                    ImageResult::OtherModel { sha256 }
+                                } else if image.get::<i64, _>(1) != 0 {
+                                    ImageResult::Blank
+                                } else {
+                                    map.map_or(ImageResult::NoClassMap, ImageResult::ClassMap)
+                                }
                             }
-                        }
-                    };
-                    Some(CameraFrame { frame_id, offset_ns: row.get(1), image })
-                }
-            };
-            views.push(CameraView {
-                camera_sensor: camera.get(1),
-                calibration_pk,
-                calibration: stored(camera.get(2), calibration_pk)?,
-                frame,
-            });
-        }
-        Ok(views)
+                        };
+                        Some(CameraFrame { frame_id, offset_ns: row.get(1), image })
+                    }
+                };
+                views.push(CameraView {
+                    camera_sensor: camera.get(1),
+                    calibration_pk,
+                    calibration: stored(camera.get(2), calibration_pk)?,
+                    frame,
+                });
+            }
+            Ok(views)
+        })
     }
 }
 

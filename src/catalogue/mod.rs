@@ -9,18 +9,67 @@
 //! transactional batch, so running again finishes the work.
 
 /// Runs the same sqlx code on whichever pool holds the catalogue (`$pool` is bound to it):
-/// for SQL that reads the same in both dialects (no parameters, no dialect functions), so
-/// that such queries and their row mapping are written once.
+/// for SQL that reads the same in both dialects (no dialect functions), so that such queries
+/// and their row mapping are written once. With `|pool, dialect|`, `dialect` is the
+/// [`Dialect`] whose `sql` turns SQLite's placeholders into PostgreSQL's.
 macro_rules! on_either_pool {
     ($catalogue:expr, |$pool:ident| $body:expr) => {
+        on_either_pool!($catalogue, |$pool, _dialect| $body)
+    };
+    ($catalogue:expr, |$pool:ident, $dialect:ident| $body:expr) => {
         match &$catalogue.backend {
-            Backend::Sqlite($pool) => $body,
+            Backend::Sqlite($pool) => {
+                let $dialect = $crate::catalogue::Dialect::Sqlite;
+                $body
+            }
             Backend::Postgres(pg) => {
                 let $pool = &pg.pool;
+                let $dialect = $crate::catalogue::Dialect::Postgres;
                 $body
             }
         }
     };
+}
+
+/// The SQL dialect of the catalogue's database, for SQL written once in SQLite's.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Dialect {
+    Sqlite,
+    Postgres,
+}
+
+impl Dialect {
+    /// `sql` with SQLite's placeholders (`?` in order, or `?N`) as this dialect's: unchanged
+    /// for SQLite, `$N` for PostgreSQL. Quoted text is left alone.
+    pub(crate) fn sql(self, sql: &str) -> sqlx::AssertSqlSafe<String> {
+        if self == Dialect::Sqlite {
+            return sqlx::AssertSqlSafe(sql.to_string());
+        }
+        let mut out = String::with_capacity(sql.len() + 8);
+        let (mut next, mut quoted) = (1, false);
+        let mut chars = sql.chars().peekable();
+        while let Some(c) = chars.next() {
+            match c {
+                '\'' => {
+                    quoted = !quoted;
+                    out.push(c);
+                }
+                '?' if !quoted => {
+                    out.push('$');
+                    if chars.peek().is_some_and(char::is_ascii_digit) {
+                        while let Some(digit) = chars.next_if(char::is_ascii_digit) {
+                            out.push(digit);
+                        }
+                    } else {
+                        out.push_str(&next.to_string());
+                        next += 1;
+                    }
+                }
+                _ => out.push(c),
+            }
+        }
+        sqlx::AssertSqlSafe(out)
+    }
 }
 
 mod calibrations;
@@ -472,4 +521,17 @@ fn check_sqlite_header(path: &Path) -> Result<(), CatalogueError> {
         return Err(CatalogueError::NotSqlite { path: path.to_path_buf() });
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Dialect;
+
+    #[test]
+    fn placeholders_in_either_dialect() {
+        let sql = "SELECT '?' FROM t WHERE a = ? AND b = ? AND c IN (?)";
+        assert_eq!(Dialect::Sqlite.sql(sql).0, sql);
+        assert_eq!(Dialect::Postgres.sql(sql).0, "SELECT '?' FROM t WHERE a = $1 AND b = $2 AND c IN ($3)");
+        assert_eq!(Dialect::Postgres.sql("x BETWEEN ?3 - ?4 AND ?3 + ?12").0, "x BETWEEN $3 - $4 AND $3 + $12");
+    }
 }

@@ -1,12 +1,14 @@
 //! The LiDAR stage's camera method end to end on the KITTI object frames: calibrations from
 //! KITTI files, the image stage's class maps, the nearest camera frame in time, and the
-//! counts against the numpy oracle (tests/data/oracle/kitti_camera.csv).
+//! counts against the numpy oracle (tests/data/oracle/kitti_camera.csv). The exact test runs on
+//! SQLite and PostgreSQL.
 
 use std::path::{Path, PathBuf};
 
 use rusqlite::types::Value::{Integer, Null, Real, Text};
 
-use crate::util::{TestCatalogue, assert_exit, fixture, shared, stdout};
+use crate::on_both_catalogues;
+use crate::util::{Db, TestCatalogue, assert_exit, fixture, shared, stdout};
 
 const KITTI: &str = "datasets/kitti/object/training";
 /// KITTI object frames carry no time: every trip's frames are placed at this Unix time.
@@ -73,13 +75,12 @@ fn text(value: &rusqlite::types::Value) -> String {
     }
 }
 
-#[test]
-fn camera_method_counts_kitti_points_in_the_ground_truth_boxes_exactly() {
+fn camera_method_counts_kitti_points_in_the_ground_truth_boxes_exactly(db: Db) {
     if !crate::image::runtime_available() {
         return;
     }
     let Some(kitti) = shared(KITTI) else { return };
-    let catalogue = TestCatalogue::new();
+    let Some(catalogue) = TestCatalogue::on(db) else { return };
     // A second camera-2 frame 40 ms later (another picture) must lose to the one at the
     // sweep's own time; a sweep of an uncalibrated trip must wait with a reason.
     let extra = format!(
@@ -204,3 +205,5 @@ fn camera_method_with_the_real_detector_on_kitti() {
     );
     assert!(matches!(pedestrian[0][0], Integer(n) if n > 300), "the pedestrian 8 m ahead is found: {pedestrian:?}");
 }
+
+on_both_catalogues!(camera_method_counts_kitti_points_in_the_ground_truth_boxes_exactly);
