@@ -3,8 +3,9 @@
 //! file is written under a temporary name and renamed only when complete, so an interrupted
 //! or failed export never leaves a half-written file under the final name.
 //!
-//! The catalogue is read through a read-only connection: a `--where` expression cannot change
-//! it, and one that is not valid SQL is refused before anything is written.
+//! The catalogue (SQLite or PostgreSQL) is read through a read-only connection: a `--where`
+//! expression, in the catalogue's SQL dialect, cannot change it, and one that is not valid
+//! SQL is refused before anything is written.
 
 use std::fs::File;
 use std::io::{BufWriter, Write};
@@ -17,6 +18,7 @@ use arrow_array::{ArrayRef, RecordBatch};
 use arrow_schema::{DataType, Field, Schema, TimeUnit};
 use rusqlite::types::ValueRef;
 
+use crate::catalogue::{CatalogueReader, ReadError};
 use crate::timescale::UtcNanos;
 
 /// Output formats.
@@ -83,8 +85,8 @@ pub enum ExportError {
     Exists(PathBuf),
     #[error("export interrupted; nothing was written under the final name")]
     Interrupted,
-    #[error("catalogue: {0}")]
-    Sql(#[from] rusqlite::Error),
+    #[error(transparent)]
+    Read(#[from] ReadError),
     #[error("writing {path}: {message}")]
     Write { path: PathBuf, message: String },
 }
@@ -107,7 +109,7 @@ struct Plan {
     count_sql: String,
 }
 
-fn plan(request: &ExportRequest, connection: &rusqlite::Connection) -> Result<Plan, ExportError> {
+fn plan(request: &ExportRequest, reader: &mut CatalogueReader) -> Result<Plan, ExportError> {
     let columns: Vec<(&'static str, ColumnType)> = if request.columns.is_empty() {
         LABELS.to_vec()
     } else {
@@ -137,11 +139,10 @@ fn plan(request: &ExportRequest, connection: &rusqlite::Connection) -> Result<Pl
     let sql = format!("SELECT {} FROM labels {filter} ORDER BY labels.frame_id", select.join(", "));
     let count_sql = format!("SELECT count(*) FROM labels {filter}");
     // Compiling is enough to reject what is not one valid expression.
-    if let Err(error) = connection.prepare(&sql) {
-        return Err(match (&request.filter, error) {
-            (Some(_), rusqlite::Error::SqlInputError { msg, .. }) => ExportError::InvalidWhere(msg),
-            (Some(_), error) => ExportError::InvalidWhere(error.to_string()),
-            (None, error) => ExportError::Sql(error),
+    if let Err(error) = reader.check(&sql) {
+        return Err(match &request.filter {
+            Some(_) => ExportError::InvalidWhere(error.database_message()),
+            None => ExportError::Read(error),
         });
     }
     Ok(Plan { columns, sql, count_sql })
@@ -154,21 +155,21 @@ fn temporary_path(out: &Path) -> PathBuf {
 }
 
 /// Exports; `progress(rows_done, rows_total)` is called per batch; `cancel` stops early.
+/// Blocking (see [`CatalogueReader`]).
 pub fn export(
     request: &ExportRequest,
     cancel: &AtomicBool,
     mut progress: impl FnMut(u64, u64),
 ) -> Result<u64, ExportError> {
-    let connection =
-        rusqlite::Connection::open_with_flags(&request.catalogue, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY)?;
-    let plan = plan(request, &connection)?;
+    let mut reader = CatalogueReader::open(&request.catalogue)?;
+    let plan = plan(request, &mut reader)?;
     if request.out.exists() && !request.force {
         return Err(ExportError::Exists(request.out.clone()));
     }
-    let total: i64 = connection.query_row(&plan.count_sql, [], |row| row.get(0))?;
+    let total = reader.integer(&plan.count_sql)?;
     let temporary = temporary_path(&request.out);
     let written =
-        write_rows(request.format, &connection, &plan, &temporary, cancel, |done| progress(done, total as u64));
+        write_rows(request.format, &mut reader, &plan, &temporary, cancel, |done| progress(done, total as u64));
     match written {
         Ok(rows) => {
             std::fs::rename(&temporary, &request.out)
@@ -184,7 +185,7 @@ pub fn export(
 
 fn write_rows(
     format: Format,
-    connection: &rusqlite::Connection,
+    reader: &mut CatalogueReader,
     plan: &Plan,
     path: &Path,
     cancel: &AtomicBool,
@@ -196,10 +197,8 @@ fn write_rows(
         Format::Parquet => Box::new(ParquetSink::new(file, &plan.columns).map_err(write_error)?),
         Format::Csv => Box::new(CsvSink::new(file, &plan.columns).map_err(write_error)?),
     };
-    let mut statement = connection.prepare(&plan.sql)?;
-    let mut rows = statement.query([])?;
     let mut done = 0_u64;
-    while let Some(row) = rows.next()? {
+    reader.for_each_row(&plan.sql, |row| {
         sink.push(row).map_err(write_error)?;
         done += 1;
         if done.is_multiple_of(BATCH_ROWS as u64) {
@@ -209,14 +208,15 @@ fn write_rows(
                 return Err(ExportError::Interrupted);
             }
         }
-    }
+        Ok(())
+    })?;
     sink.finish().map_err(write_error)?;
     progress(done);
     Ok(done)
 }
 
 trait Sink {
-    fn push(&mut self, row: &rusqlite::Row<'_>) -> Result<(), String>;
+    fn push(&mut self, row: &[ValueRef<'_>]) -> Result<(), String>;
     fn flush_batch(&mut self) -> Result<(), String>;
     fn finish(self: Box<Self>) -> Result<(), String>;
 }
@@ -305,9 +305,8 @@ impl ParquetSink {
 }
 
 impl Sink for ParquetSink {
-    fn push(&mut self, row: &rusqlite::Row<'_>) -> Result<(), String> {
-        for (i, builder) in self.builders.iter_mut().enumerate() {
-            let value = row.get_ref(i).map_err(|e| e.to_string())?;
+    fn push(&mut self, row: &[ValueRef<'_>]) -> Result<(), String> {
+        for (&value, builder) in row.iter().zip(self.builders.iter_mut()) {
             match builder {
                 Builder::Integer(b) => b.append_option(integer(value)?),
                 Builder::Real(b) => b.append_option(real(value)?),
@@ -368,9 +367,9 @@ impl CsvSink {
 }
 
 impl Sink for CsvSink {
-    fn push(&mut self, row: &rusqlite::Row<'_>) -> Result<(), String> {
+    fn push(&mut self, row: &[ValueRef<'_>]) -> Result<(), String> {
         for (i, kind) in self.kinds.iter().enumerate() {
-            let value = row.get_ref(i).map_err(|e| e.to_string())?;
+            let value = row[i];
             let cell = &mut self.record[i];
             cell.clear();
             // NULL is an empty field; reals keep full precision (shortest round-trip form).

@@ -33,9 +33,8 @@ pub struct ExportArgs {
 }
 
 pub async fn execute(cli: &Cli, args: &ExportArgs) -> anyhow::Result<u8> {
-    super::refuse_postgres(&cli.catalogue, "export")?;
     anyhow::ensure!(
-        cli.catalogue.exists(),
+        super::is_url(&cli.catalogue) || cli.catalogue.exists(),
         "no catalogue at {}; pass --catalogue or ingest something first",
         cli.catalogue.display()
     );

@@ -164,16 +164,9 @@ fn init_logging(cli: &Cli) {
         .try_init();
 }
 
-/// `export` and `report` read a SQLite file directly (streaming, read-only): on PostgreSQL,
-/// say how to get one.
-fn refuse_postgres(catalogue: &std::path::Path, command: &str) -> anyhow::Result<()> {
-    anyhow::ensure!(
-        !catalogue.to_str().is_some_and(crate::catalogue::is_postgres_url),
-        "`drivemeta {command}` reads a SQLite catalogue; copy the PostgreSQL one first \
-         (`drivemeta catalogue copy postgres://... snapshot.sqlite`), then `drivemeta --catalogue snapshot.sqlite {command} ...` \
-         (or query its `labels` view with psql)"
-    );
-    Ok(())
+/// Whether `--catalogue` is a PostgreSQL URL (not a file that must exist).
+fn is_url(catalogue: &std::path::Path) -> bool {
+    catalogue.to_str().is_some_and(crate::catalogue::is_postgres_url)
 }
 
 fn progress(cli: &Cli, log_interval_s: f64) -> Progress {

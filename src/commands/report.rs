@@ -25,8 +25,11 @@ pub struct ReportArgs {
 }
 
 pub async fn execute(cli: &Cli, args: &ReportArgs) -> anyhow::Result<u8> {
-    super::refuse_postgres(&cli.catalogue, "report")?;
-    anyhow::ensure!(cli.catalogue.exists(), "no catalogue at {}; pass --catalogue", cli.catalogue.display());
+    anyhow::ensure!(
+        super::is_url(&cli.catalogue) || cli.catalogue.exists(),
+        "no catalogue at {}; pass --catalogue",
+        cli.catalogue.display()
+    );
     let config = Config::load_or_default(args.config.as_deref())?;
     let catalogue = Catalogue::open(&cli.catalogue).await?;
     catalogue.trip_keys(&args.trips).await?;

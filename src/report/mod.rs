@@ -14,7 +14,7 @@ use std::path::PathBuf;
 
 use rusqlite::types::ValueRef;
 
-use crate::catalogue::StageStatus;
+use crate::catalogue::{CatalogueReader, StageStatus};
 
 /// A label's distribution panel.
 struct LabelPanel {
@@ -166,17 +166,17 @@ struct Accumulator {
     frames: u64,
 }
 
-/// Builds the report. Reads through a read-only connection.
+/// Builds the report. Reads through a read-only connection; blocking (see
+/// [`CatalogueReader`]).
 pub fn build(request: &ReportRequest) -> anyhow::Result<ReportSummary> {
-    let connection =
-        rusqlite::Connection::open_with_flags(&request.catalogue, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY)?;
+    let mut reader = CatalogueReader::open(&request.catalogue)?;
     let filter = if request.trips.is_empty() {
         String::new()
     } else {
         let quoted: Vec<String> = request.trips.iter().map(|t| format!("'{}'", t.replace('\'', "''"))).collect();
         format!("WHERE trip_id IN ({})", quoted.join(", "))
     };
-    let total: i64 = connection.query_row(&format!("SELECT count(*) FROM labels {filter}"), [], |r| r.get(0))?;
+    let total = reader.integer(&format!("SELECT count(*) FROM labels {filter}"))?;
     let stride = (total as u64).div_ceil(MAP_POINTS).max(1);
     let columns: Vec<&str> = LABEL_PANELS.iter().map(|p| p.column).collect();
     let sql = format!(
@@ -195,10 +195,8 @@ pub fn build(request: &ReportRequest) -> anyhow::Result<ReportSummary> {
         sun_last: Vec::new(),
         frames: 0,
     };
-    let mut statement = connection.prepare(&sql)?;
-    let mut rows = statement.query([])?;
-    while let Some(row) = rows.next()? {
-        let trip = match row.get_ref(0)? {
+    reader.for_each_row(&sql, |row| -> anyhow::Result<()> {
+        let trip = match row[0] {
             ValueRef::Text(bytes) => std::str::from_utf8(bytes)?,
             _ => "",
         };
@@ -214,7 +212,7 @@ pub fn build(request: &ReportRequest) -> anyhow::Result<ReportSummary> {
             }
         };
         let number = |i: usize| -> Option<f64> {
-            match row.get_ref(i).ok()? {
+            match row[i] {
                 ValueRef::Real(v) => Some(v),
                 ValueRef::Integer(v) => Some(v as f64),
                 _ => None,
@@ -228,7 +226,7 @@ pub fn build(request: &ReportRequest) -> anyhow::Result<ReportSummary> {
         {
             acc.map.push((lat, lon, trip_index));
         }
-        if let ValueRef::Text(source) = row.get_ref(4)? {
+        if let ValueRef::Text(source) = row[4] {
             let source = std::str::from_utf8(source)?;
             *acc.weather_sources.entry(source.to_string()).or_default() += 1;
         }
@@ -251,7 +249,8 @@ pub fn build(request: &ReportRequest) -> anyhow::Result<ReportSummary> {
             }
         }
         acc.frames += 1;
-    }
+        Ok(())
+    })?;
     write(request, &acc)
 }
 

@@ -1,5 +1,6 @@
 //! `drivemeta export`: typed Parquet and CSV read back by the Rust reader and by DuckDB, bad
-//! requests refused with nothing written, interrupted exports leaving no file.
+//! requests refused with nothing written, interrupted exports leaving no file. On SQLite and
+//! PostgreSQL catalogues.
 
 use std::process::Stdio;
 
@@ -10,20 +11,20 @@ use arrow_schema::{DataType, TimeUnit};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use rusqlite::types::Value;
 
-use crate::util::{TestCatalogue, assert_exit, fixture, stderr, stdout, synthetic_manifest};
+use crate::on_both_catalogues;
+use crate::util::{Db, TestCatalogue, assert_exit, fixture, stderr, stdout, synthetic_manifest};
 
-fn annotated_demo() -> TestCatalogue {
-    let catalogue = TestCatalogue::new();
+fn annotated_demo(db: Db) -> Option<TestCatalogue> {
+    let catalogue = TestCatalogue::on(db)?;
     let manifest = fixture("demo/manifest.csv");
     let backfill = fixture("demo/backfill.jsonl");
     assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap(), backfill.to_str().unwrap()]), 0);
     assert_exit(&catalogue.run(&["run"]), 0);
-    catalogue
+    Some(catalogue)
 }
 
-#[test]
-fn parquet_has_proper_types_and_the_same_values() {
-    let catalogue = annotated_demo();
+fn parquet_has_proper_types_and_the_same_values(db: Db) {
+    let Some(catalogue) = annotated_demo(db) else { return };
     let out = catalogue.dir.path().join("labels.parquet");
     let output = catalogue.run(&["export", "--format", "parquet", "--out", out.to_str().unwrap()]);
     assert_exit(&output, 0);
@@ -85,9 +86,8 @@ fn parquet_has_proper_types_and_the_same_values() {
     }
 }
 
-#[test]
-fn csv_with_a_filter_and_chosen_columns() {
-    let catalogue = annotated_demo();
+fn csv_with_a_filter_and_chosen_columns(db: Db) {
+    let Some(catalogue) = annotated_demo(db) else { return };
     let out = catalogue.dir.path().join("images.csv");
     let output = catalogue.run(&[
         "export",
@@ -108,9 +108,8 @@ fn csv_with_a_filter_and_chosen_columns() {
     assert_eq!(lines[1], "1,2017-06-21T10:00:00.000000000Z,true,60,");
 }
 
-#[test]
-fn bad_requests_write_nothing() {
-    let catalogue = annotated_demo();
+fn bad_requests_write_nothing(db: Db) {
+    let Some(catalogue) = annotated_demo(db) else { return };
     let out = catalogue.dir.path().join("out.csv");
     let path = out.to_str().unwrap();
     let output = catalogue.run(&["export", "--format", "csv", "--out", path, "--columns", "frame_id,sun_angle"]);
@@ -122,7 +121,12 @@ fn bad_requests_write_nothing() {
     );
     let output = catalogue.run(&["export", "--format", "csv", "--out", path, "--where", "sun_altitude_deg < < 3"]);
     assert_exit(&output, 1);
-    assert!(stderr(&output).contains("invalid --where expression: near \"<\": syntax error"), "{}", stderr(&output));
+    let refused = if catalogue.is_postgres() {
+        "invalid --where expression: syntax error at or near \"<\""
+    } else {
+        "invalid --where expression: near \"<\": syntax error"
+    };
+    assert!(stderr(&output).contains(refused), "{}", stderr(&output));
     // A second statement cannot sneak in, and the catalogue is read-only anyway.
     let output = catalogue.run(&["export", "--format", "csv", "--out", path, "--where", "1); DROP TABLE frames; --"]);
     assert_exit(&output, 1);
@@ -138,9 +142,8 @@ fn bad_requests_write_nothing() {
     assert!(std::fs::read_to_string(&out).unwrap().starts_with("frame_id,trip_id"));
 }
 
-#[test]
-fn an_interrupted_export_leaves_no_file() {
-    let catalogue = TestCatalogue::new();
+fn an_interrupted_export_leaves_no_file(db: Db) {
+    let Some(catalogue) = TestCatalogue::on(db) else { return };
     let manifest = catalogue.write("big.csv", &synthetic_manifest(300_000, 4));
     assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap()]), 0);
     let out = catalogue.dir.path().join("big.csv.out");
@@ -168,3 +171,10 @@ fn an_interrupted_export_leaves_no_file() {
     assert!(stderr(&output).contains("export interrupted; nothing was written under the final name"));
     assert!(!out.exists() && !partial.exists());
 }
+
+on_both_catalogues!(
+    parquet_has_proper_types_and_the_same_values,
+    csv_with_a_filter_and_chosen_columns,
+    bad_requests_write_nothing,
+    an_interrupted_export_leaves_no_file,
+);

@@ -1,10 +1,12 @@
 //! `drivemeta report`: the page and its pictures, on a partly and a fully annotated catalogue,
-//! opened in a real headless browser (Debian's chromium) that must render every picture.
+//! opened in a real headless browser (Debian's chromium) that must render every picture. On
+//! SQLite and PostgreSQL catalogues.
 
 use std::path::Path;
 use std::process::Command;
 
-use crate::util::{TestCatalogue, assert_exit, fixture, stderr, stdout};
+use crate::on_both_catalogues;
+use crate::util::{Db, TestCatalogue, assert_exit, fixture, stderr, stdout};
 
 fn chromium() -> Option<&'static str> {
     ["/usr/bin/chromium", "/usr/bin/chromium-browser"].into_iter().find(|p| Path::new(p).exists())
@@ -31,9 +33,8 @@ fn browser(args: &[&str], profile: &Path) -> std::process::Output {
         .expect("chromium runs")
 }
 
-#[test]
-fn report_renders_every_picture_in_a_browser() {
-    let catalogue = TestCatalogue::new();
+fn report_renders_every_picture_in_a_browser(db: Db) {
+    let Some(catalogue) = TestCatalogue::on(db) else { return };
     let manifest = fixture("demo/manifest.csv");
     assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap()]), 0);
     let out = catalogue.dir.path().join("report");
@@ -66,6 +67,9 @@ fn report_renders_every_picture_in_a_browser() {
     let weather = std::fs::read_to_string(out.join("label_temperature_c.svg")).unwrap();
     assert!(weather.contains("no values yet: run `drivemeta run --stages weather`"), "{weather}");
 
+    if catalogue.is_postgres() {
+        return; // the same pages: the browser check runs once, on SQLite
+    }
     let Some(_) = chromium() else {
         assert!(std::env::var_os("CI").is_none(), "CI must install chromium (apt-get install chromium)");
         eprintln!("skipping the browser check: install Debian's chromium to run it (CI does)");
@@ -87,9 +91,8 @@ fn report_renders_every_picture_in_a_browser() {
     assert!(png.len() > 50_000, "a page of charts compresses to more than {} bytes", png.len());
 }
 
-#[test]
-fn report_for_chosen_trips_and_unknown_trips() {
-    let catalogue = TestCatalogue::new();
+fn report_for_chosen_trips_and_unknown_trips(db: Db) {
+    let Some(catalogue) = TestCatalogue::on(db) else { return };
     let manifest = fixture("demo/manifest.csv");
     assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap()]), 0);
     let out = catalogue.dir.path().join("one");
@@ -100,3 +103,5 @@ fn report_for_chosen_trips_and_unknown_trips() {
     assert_exit(&output, 1);
     assert!(stderr(&output).contains("trip(s) not in the catalogue: nope"), "{}", stderr(&output));
 }
+
+on_both_catalogues!(report_renders_every_picture_in_a_browser, report_for_chosen_trips_and_unknown_trips);

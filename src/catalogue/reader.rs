@@ -1,0 +1,166 @@
+//! A read-only, streamed reader of a catalogue on either database, for `export` and `report`:
+//! rows arrive one at a time as SQLite value references, so their consumers are written once
+//! and memory stays flat however many rows a query returns.
+//!
+//! Nothing can be written through it: SQLite is opened read-only, and a PostgreSQL session
+//! runs every statement in a read-only transaction (`default_transaction_read_only`), so a
+//! user's `--where` expression cannot change the catalogue. Blocking: call it off the async
+//! threads (`spawn_blocking`); PostgreSQL's rows are awaited on the caller's runtime.
+
+use std::path::{Path, PathBuf};
+
+use futures_util::TryStreamExt;
+use rusqlite::types::{Value, ValueRef};
+use sqlx::{Column, ConnectOptions, Connection, Executor, Row, TypeInfo};
+
+use super::is_postgres_url;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ReadError {
+    #[error("catalogue {path}: {source}")]
+    Sqlite { path: PathBuf, source: rusqlite::Error },
+    #[error("catalogue {path}: {source}")]
+    Postgres { path: PathBuf, source: sqlx::Error },
+    #[error("catalogue {path}: column {column} has type {type_name}, which drivemeta does not read")]
+    UnknownType { path: PathBuf, column: String, type_name: String },
+}
+
+impl ReadError {
+    /// The database's own message (for a query it refused).
+    pub fn database_message(&self) -> String {
+        match self {
+            ReadError::Sqlite { source: rusqlite::Error::SqlInputError { msg, .. }, .. } => msg.clone(),
+            ReadError::Sqlite { source, .. } => source.to_string(),
+            ReadError::Postgres { source: sqlx::Error::Database(error), .. } => error.message().to_string(),
+            ReadError::Postgres { source, .. } => source.to_string(),
+            other => other.to_string(),
+        }
+    }
+}
+
+pub struct CatalogueReader {
+    connection: ReaderConnection,
+    path: PathBuf,
+}
+
+enum ReaderConnection {
+    Sqlite(rusqlite::Connection),
+    Postgres { runtime: tokio::runtime::Handle, connection: Box<sqlx::PgConnection> },
+}
+
+impl CatalogueReader {
+    /// Opens the catalogue at `path` (a SQLite file or a `postgres://` URL) for reading.
+    /// PostgreSQL needs a Tokio runtime: the current one.
+    pub fn open(path: &Path) -> Result<CatalogueReader, ReadError> {
+        let shown = PathBuf::from(super::postgres::redacted(&path.to_string_lossy()));
+        let connection = match path.to_str().filter(|p| is_postgres_url(p)) {
+            Some(url) => {
+                let runtime = tokio::runtime::Handle::current();
+                let error = |source| ReadError::Postgres { path: shown.clone(), source };
+                let options = url
+                    .parse::<sqlx::postgres::PgConnectOptions>()
+                    .map_err(error)?
+                    .disable_statement_logging()
+                    .options([("default_transaction_read_only", "on"), ("jit", "off")]);
+                let connection = runtime.block_on(sqlx::PgConnection::connect_with(&options)).map_err(error)?;
+                ReaderConnection::Postgres { runtime, connection: Box::new(connection) }
+            }
+            None => ReaderConnection::Sqlite(
+                rusqlite::Connection::open_with_flags(path, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY)
+                    .map_err(|source| ReadError::Sqlite { path: shown.clone(), source })?,
+            ),
+        };
+        Ok(CatalogueReader { connection, path: shown })
+    }
+
+    pub fn is_postgres(&self) -> bool {
+        matches!(self.connection, ReaderConnection::Postgres { .. })
+    }
+
+    /// Compiles `sql` without running it: an error says why the database refuses it.
+    pub fn check(&mut self, sql: &str) -> Result<(), ReadError> {
+        let path = self.path.clone();
+        match &mut self.connection {
+            ReaderConnection::Sqlite(connection) => {
+                connection.prepare(sql).map(drop).map_err(|source| ReadError::Sqlite { path, source })
+            }
+            ReaderConnection::Postgres { runtime, connection } => runtime
+                .block_on(connection.prepare(sqlx::SqlSafeStr::into_sql_str(sqlx::AssertSqlSafe(sql.to_string()))))
+                .map(drop)
+                .map_err(|source| ReadError::Postgres { path, source }),
+        }
+    }
+
+    /// A query's single integer (a count).
+    pub fn integer(&mut self, sql: &str) -> Result<i64, ReadError> {
+        let mut found = None;
+        self.for_each_row(sql, |row| {
+            if let Some(ValueRef::Integer(value)) = row.first() {
+                found = Some(*value);
+            }
+            Ok::<_, ReadError>(())
+        })?;
+        Ok(found.unwrap_or(0))
+    }
+
+    /// Calls `each` with every row of `sql`, in order, until it returns an error (which is
+    /// passed on).
+    pub fn for_each_row<E: From<ReadError>>(
+        &mut self,
+        sql: &str,
+        mut each: impl FnMut(&[ValueRef<'_>]) -> Result<(), E>,
+    ) -> Result<(), E> {
+        let path = self.path.clone();
+        match &mut self.connection {
+            ReaderConnection::Sqlite(connection) => {
+                let sqlite = |source| ReadError::Sqlite { path: path.clone(), source };
+                let mut statement = connection.prepare(sql).map_err(sqlite)?;
+                let columns = statement.column_count();
+                let mut rows = statement.query([]).map_err(sqlite)?;
+                while let Some(row) = rows.next().map_err(sqlite)? {
+                    let cells = (0..columns).map(|i| row.get_ref(i)).collect::<Result<Vec<_>, _>>().map_err(sqlite)?;
+                    each(&cells)?;
+                }
+                Ok(())
+            }
+            ReaderConnection::Postgres { runtime, connection } => {
+                let postgres = |source| ReadError::Postgres { path: path.clone(), source };
+                let mut rows = sqlx::query(sqlx::AssertSqlSafe(sql)).fetch(connection.as_mut());
+                let mut values: Vec<Value> = Vec::new();
+                while let Some(row) = runtime.block_on(rows.try_next()).map_err(postgres)? {
+                    values.clear();
+                    for (i, column) in row.columns().iter().enumerate() {
+                        values.push(postgres_value(&row, i, column.type_info().name()).map_err(|e| match e {
+                            Some(source) => postgres(source),
+                            None => ReadError::UnknownType {
+                                path: path.clone(),
+                                column: column.name().to_string(),
+                                type_name: column.type_info().name().to_string(),
+                            },
+                        })?);
+                    }
+                    let cells: Vec<ValueRef<'_>> = values.iter().map(ValueRef::from).collect();
+                    each(&cells)?;
+                }
+                Ok(())
+            }
+        }
+    }
+}
+
+/// A PostgreSQL cell as SQLite's value (booleans as 0/1); `Err(None)`: a type drivemeta
+/// does not read.
+fn postgres_value(row: &sqlx::postgres::PgRow, i: usize, type_name: &str) -> Result<Value, Option<sqlx::Error>> {
+    let value = match type_name {
+        "INT8" => row.try_get::<Option<i64>, _>(i).map_err(Some)?.map(Value::Integer),
+        "INT4" => row.try_get::<Option<i32>, _>(i).map_err(Some)?.map(|v| Value::Integer(v.into())),
+        "INT2" => row.try_get::<Option<i16>, _>(i).map_err(Some)?.map(|v| Value::Integer(v.into())),
+        "BOOL" => row.try_get::<Option<bool>, _>(i).map_err(Some)?.map(|v| Value::Integer(v.into())),
+        "FLOAT8" => row.try_get::<Option<f64>, _>(i).map_err(Some)?.map(Value::Real),
+        "FLOAT4" => row.try_get::<Option<f32>, _>(i).map_err(Some)?.map(|v| Value::Real(v.into())),
+        "TEXT" | "VARCHAR" | "NAME" | "BPCHAR" => row.try_get::<Option<String>, _>(i).map_err(Some)?.map(Value::Text),
+        "BYTEA" => row.try_get::<Option<Vec<u8>>, _>(i)?.map(Value::Blob),
+        _ => return Err(None),
+    };
+    Ok(value.unwrap_or(Value::Null))
+}
