@@ -1,12 +1,18 @@
-//! The recipes in `docs/queries.sql`, run against the demo catalogue with known answers.
+//! The recipes in `docs/queries.sql` (SQLite) and `docs/queries_postgres.sql` (PostgreSQL),
+//! run against the demo catalogue on each database with the same known answers.
 
 use rusqlite::types::Value;
 
-use crate::util::{TestCatalogue, assert_exit, fixture};
+use crate::on_both_catalogues;
+use crate::util::{Db, TestCatalogue, assert_exit, fixture};
 
-/// (name, SQL) for each recipe of docs/queries.sql.
-fn recipes() -> Vec<(String, String)> {
-    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/docs/queries.sql")).unwrap();
+/// (name, SQL) for each recipe of the database's recipe file.
+fn recipes(db: Db) -> Vec<(String, String)> {
+    let file = match db {
+        Db::Sqlite => "docs/queries.sql",
+        Db::Postgres => "docs/queries_postgres.sql",
+    };
+    let text = std::fs::read_to_string(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(file)).unwrap();
     let mut recipes: Vec<(String, String)> = Vec::new();
     for line in text.lines() {
         if let Some(name) = line.strip_prefix("-- name: ") {
@@ -21,15 +27,14 @@ fn recipes() -> Vec<(String, String)> {
     recipes
 }
 
-#[test]
-fn every_recipe_runs_and_gives_the_known_answers() {
-    let catalogue = TestCatalogue::new();
+fn every_recipe_runs_and_gives_the_known_answers(db: Db) {
+    let Some(catalogue) = TestCatalogue::on(db) else { return };
     let manifest = fixture("demo/manifest.csv");
     let backfill = fixture("demo/backfill.jsonl");
     assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap(), backfill.to_str().unwrap()]), 0);
     assert_exit(&catalogue.run(&["run"]), 0);
 
-    let recipes = recipes();
+    let recipes = recipes(db);
     assert_eq!(recipes.len(), 7, "{:?}", recipes.iter().map(|r| &r.0).collect::<Vec<_>>());
     let run = |name: &str| -> Vec<Vec<Value>> {
         let (_, sql) = recipes.iter().find(|(n, _)| n == name).unwrap_or_else(|| panic!("no recipe {name}"));
@@ -71,16 +76,13 @@ fn every_recipe_runs_and_gives_the_known_answers() {
 
     // Image stage rows, in the shape the `image` table documents (migrations/0002), for three
     // camera frames: two at dawn (10 UTC), one at noon (17 UTC).
-    let connection = catalogue.connection();
-    connection
-        .execute_batch(
+    catalogue.execute(
             "INSERT INTO stage_configs (stage, version, params, first_used_at) VALUES ('image', 1, '{}', 'now');
              INSERT INTO image (frame_id, config_id, run_id, occlusion_pct, construction_pct, construction_note, model, model_sha256, class_fractions)
              VALUES (1, (SELECT config_id FROM stage_configs WHERE stage = 'image'), 1, 18.0, NULL, 'no construction classes', 'segformer-b0-cityscapes', 'ab12', '{\"car\": 0.10, \"person\": 0.08, \"road\": 0.5}'),
                     (3, (SELECT config_id FROM stage_configs WHERE stage = 'image'), 1, 21.0, NULL, 'no construction classes', 'segformer-b0-cityscapes', 'ab12', '{\"truck\": 0.2, \"bicycle\": 0.01}'),
                     (31, (SELECT config_id FROM stage_configs WHERE stage = 'image'), 1, 0.0, NULL, 'no construction classes', 'segformer-b0-cityscapes', 'ab12', '{\"road\": 0.9}');",
-        )
-        .unwrap();
+    );
     let custom = run("custom_occlusion_group");
     let vehicles: Vec<(Value, Value, Value)> =
         custom.iter().map(|r| (r[0].clone(), r[3].clone(), r[4].clone())).collect();
@@ -102,3 +104,5 @@ fn every_recipe_runs_and_gives_the_known_answers() {
     );
     assert_eq!(catalogue.count("SELECT count(*) FROM labels WHERE image_model = 'segformer-b0-cityscapes'"), 3);
 }
+
+on_both_catalogues!(every_recipe_runs_and_gives_the_known_answers);

@@ -1,0 +1,71 @@
+-- The SQL recipes of docs/queries.sql for a PostgreSQL catalogue: the same `labels` view,
+-- the same answers, in PostgreSQL's dialect. tests/integration/queries.rs runs both files.
+--   psql postgres://user@host/drivemeta -f docs/queries_postgres.sql
+
+-- name: low_sun_share_per_trip
+-- Share of frames with the sun below 10 degrees (low sun, glare-prone), per trip.
+SELECT trip_id,
+       count(*) AS frames,
+       round(avg((sun_altitude_deg < 10)::int), 4) AS low_sun_share
+FROM labels
+WHERE sun_altitude_deg IS NOT NULL
+GROUP BY trip_id
+ORDER BY low_sun_share DESC, trip_id;
+
+-- name: sun_in_camera_view
+-- Camera frames with the sun inside the field of view, closest to the optical axis first.
+SELECT trip_id, sensor, time_utc,
+       round(sun_camera_angle_deg::numeric, 2) AS sun_camera_angle_deg,
+       round(sun_altitude_refracted_deg::numeric, 2) AS sun_altitude_refracted_deg
+FROM labels
+WHERE kind = 'image' AND sun_in_fov = 1
+ORDER BY sun_camera_angle_deg, frame_id;
+
+-- name: rainy_night_frames
+-- Rainy night frames: precipitation above 0.1 mm/h with the sun more than 6 degrees below
+-- the horizon (after civil dusk). Needs the weather stage.
+SELECT trip_id, sensor, time_utc, precipitation_mm_h, round(sun_altitude_deg::numeric, 1) AS sun_altitude_deg
+FROM labels
+WHERE precipitation_mm_h > 0.1 AND sun_altitude_deg < -6
+ORDER BY time_utc;
+
+-- name: rainy_night_share
+-- The same as a share of all annotated frames.
+SELECT count(*) AS annotated,
+       round(avg((precipitation_mm_h > 0.1 AND sun_altitude_deg < -6)::int), 4) AS rainy_night_share
+FROM labels
+WHERE precipitation_mm_h IS NOT NULL AND sun_altitude_deg IS NOT NULL;
+
+-- name: heavy_occlusion_by_hour
+-- Camera frames with more than 15 percent of the image on dynamic objects, by UTC hour of day.
+-- Needs the image stage.
+SELECT extract(hour FROM to_timestamp(unix_time) AT TIME ZONE 'UTC')::int AS hour_utc,
+       count(*) AS frames,
+       round(avg((image_occlusion_pct > 15)::int), 4) AS heavy_occlusion_share
+FROM labels
+WHERE image_occlusion_pct IS NOT NULL
+GROUP BY hour_utc
+ORDER BY hour_utc;
+
+-- name: frames_per_hour_and_sun
+-- Frames per UTC hour of day with their mean sun altitude.
+SELECT extract(hour FROM to_timestamp(unix_time) AT TIME ZONE 'UTC')::int AS hour_utc,
+       count(*) AS frames,
+       round(avg(sun_altitude_deg)::numeric, 2) AS mean_sun_altitude_deg
+FROM labels
+GROUP BY hour_utc
+ORDER BY hour_utc;
+
+-- name: custom_occlusion_group
+-- Recompute an occlusion share with your own class group from the per-class pixel fractions
+-- the image stage stores (no model run): here vehicles only, leaving people out. Change the
+-- IN list to any class names of your model's card. Blank frames have no fractions: left out.
+SELECT l.frame_id, l.trip_id, l.time_utc,
+       round(100 * coalesce((SELECT sum(c.value::float8) FROM jsonb_each_text(i.class_fractions::jsonb) c
+                             WHERE c.key IN ('car', 'truck', 'bus', 'train', 'motorcycle', 'bicycle')), 0)::numeric, 3)
+           AS vehicle_occlusion_pct,
+       l.image_occlusion_pct
+FROM labels l
+JOIN image i ON i.frame_id = l.frame_id
+WHERE i.blank = 0
+ORDER BY l.frame_id;
