@@ -1,12 +1,14 @@
 //! The weather stage on the demo trips, from the offline Dark Sky and ISD data in
-//! `fixtures/demo/weather` (made by `scripts/gen_fixture_weather.py`).
+//! `fixtures/demo/weather` (made by `scripts/gen_fixture_weather.py`), on SQLite and
+//! PostgreSQL catalogues.
 
 use rusqlite::types::Value;
 
-use crate::util::{TestCatalogue, assert_exit, fixture, stderr, stdout};
+use crate::on_both_catalogues;
+use crate::util::{Db, TestCatalogue, assert_exit, fixture, stderr, stdout};
 
-fn demo_with_weather() -> TestCatalogue {
-    let catalogue = TestCatalogue::new();
+fn demo_with_weather(db: Db) -> Option<TestCatalogue> {
+    let catalogue = TestCatalogue::on(db)?;
     let manifest = fixture("demo/manifest.csv");
     let backfill = fixture("demo/backfill.jsonl");
     assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap(), backfill.to_str().unwrap()]), 0);
@@ -14,7 +16,7 @@ fn demo_with_weather() -> TestCatalogue {
     let output = catalogue.run(&["run", "--stages", "sun,weather", "--config", config.to_str().unwrap()]);
     assert_exit(&output, 0);
     assert!(stdout(&output).contains("weather: 70 frames annotated, 0 failed, 0 left pending"), "{}", stdout(&output));
-    catalogue
+    Some(catalogue)
 }
 
 fn row(catalogue: &TestCatalogue, frame_id: i64) -> Vec<Value> {
@@ -34,9 +36,8 @@ fn real(value: &Value) -> f64 {
     }
 }
 
-#[test]
-fn fields_come_from_their_priority_providers() {
-    let catalogue = demo_with_weather();
+fn fields_come_from_their_priority_providers(db: Db) {
+    let Some(catalogue) = demo_with_weather(db) else { return };
     // Dawn, 2017-06-21T10:00Z: Dark Sky for most fields, visibility from ISD (priority
     // override) from the last valid report at or before 10:00, the 09:51 one (12,875 m): the
     // 10:13 special report is later, the 10:00 daily summary is not an observation.
@@ -67,14 +68,13 @@ fn fields_come_from_their_priority_providers() {
     );
     assert_eq!(dusk[5], Value::Text("isd+computed".into()));
     assert_eq!(dusk[6], Value::Text("iiciiii".into()));
-    let humidity = catalogue.count("SELECT CAST(humidity_pct * 10 AS INTEGER) FROM labels WHERE frame_id = 61");
-    let expected = (drivemeta::weather::relative_humidity_pct(6.1, -3.9) * 10.0) as i64;
-    assert_eq!(humidity, expected);
+    let humidity = real(&catalogue.query("SELECT humidity_pct FROM labels WHERE frame_id = 61")[0][0]);
+    let expected = drivemeta::weather::relative_humidity_pct(6.1, -3.9);
+    assert_eq!((humidity * 10.0) as i64, (expected * 10.0) as i64);
 }
 
-#[test]
-fn frames_outside_coverage_get_nulls_with_reasons_not_failures() {
-    let catalogue = TestCatalogue::new();
+fn frames_outside_coverage_get_nulls_with_reasons_not_failures(db: Db) {
+    let Some(catalogue) = TestCatalogue::on(db) else { return };
     let far = catalogue.write("far.csv", "trip_id,sensor,time,lat,lon\nla,cam,2017-06-21T10:00:00Z,34.05,-118.25\n");
     assert_exit(&catalogue.run(&["ingest", far.to_str().unwrap()]), 0);
     let config = fixture("demo/drivemeta.toml");
@@ -84,7 +84,7 @@ fn frames_outside_coverage_get_nulls_with_reasons_not_failures() {
     // UV is still computed from the sun; nothing else is known there.
     assert_eq!((row[0][0].clone(), row[0][1].clone()), (Value::Null, Value::Null));
     assert_eq!(row[0][2], Value::Text("computed".into()));
-    let note: String = catalogue.connection().query_row("SELECT note FROM weather", [], |r| r.get(0)).unwrap();
+    let note = catalogue.text("SELECT note FROM weather");
     assert!(
         note.contains("nearest Dark Sky location is") && note.contains("nearest ISD station 72520094823 is"),
         "{note}"
@@ -92,9 +92,8 @@ fn frames_outside_coverage_get_nulls_with_reasons_not_failures() {
     assert_eq!(catalogue.count("SELECT count(*) FROM failures"), 0);
 }
 
-#[test]
-fn unconfigured_or_misconfigured_weather() {
-    let catalogue = TestCatalogue::new();
+fn unconfigured_or_misconfigured_weather(db: Db) {
+    let Some(catalogue) = TestCatalogue::on(db) else { return };
     let manifest = fixture("demo/manifest.csv");
     assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap()]), 0);
     // A plain run without [weather] runs the sun stage only.
@@ -125,6 +124,12 @@ fn unconfigured_or_misconfigured_weather() {
     assert!(stderr(&output).contains("provider isd needs [weather.isd] path"), "{}", stderr(&output));
 }
 
+on_both_catalogues!(
+    fields_come_from_their_priority_providers,
+    frames_outside_coverage_get_nulls_with_reasons_not_failures,
+    unconfigured_or_misconfigured_weather,
+);
+
 mod isd_over_http {
     //! The ISD source over HTTP against a real server on 127.0.0.1 (wiremock) with NOAA's
     //! layout, serving the demo's ISD file: the same values as reading the file from disk.
@@ -136,7 +141,8 @@ mod isd_over_http {
     use wiremock::matchers::{method, path};
     use wiremock::{Mock, MockServer, Request, ResponseTemplate};
 
-    use crate::util::{TestCatalogue, assert_exit, fixture};
+    use crate::on_both_catalogues;
+    use crate::util::{Db, TestCatalogue, assert_exit, fixture};
 
     /// The station list: Pittsburgh airport (its file is served), and Allegheny County airport,
     /// nearer downtown, whose 2017 file the archive lacks (404): the provider must fall back.
@@ -198,10 +204,9 @@ mod isd_over_http {
         assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap(), backfill.to_str().unwrap()]), 0);
     }
 
-    #[tokio::test(flavor = "multi_thread")]
-    async fn downloads_once_and_matches_the_files_on_disk() {
+    async fn downloads_once_and_matches_the_files_on_disk(db: Db) {
         // The reference: the same station file read from disk.
-        let from_disk = TestCatalogue::new();
+        let Some(from_disk) = TestCatalogue::on(db) else { return };
         demo(&from_disk);
         let isd_dir = fixture("demo/weather/isd");
         let config = from_disk.write(
@@ -217,7 +222,7 @@ mod isd_over_http {
 
         // Two 503s first: retried with backoff within the batch.
         let archive = archive(2).await;
-        let over_http = TestCatalogue::new();
+        let Some(over_http) = TestCatalogue::on(db) else { return };
         demo(&over_http);
         let config = over_http.write(
             "http.toml",
@@ -237,16 +242,15 @@ mod isd_over_http {
         assert!(cache.join("2017/72520514762.missing").is_file());
         // A rerun over the same frames with a recomputation asks the server nothing.
         let requests = archive.requests.load(Ordering::SeqCst);
-        over_http.connection().execute("DELETE FROM weather", []).unwrap();
+        over_http.execute("DELETE FROM weather");
         assert_exit(&run(&over_http, &config).await, 0);
         assert_eq!(archive.requests.load(Ordering::SeqCst), requests);
         assert_eq!(weather_rows(&over_http), expected);
     }
 
-    #[tokio::test(flavor = "multi_thread")]
-    async fn an_unavailable_archive_fails_the_frames_as_retryable_and_stores_nothing() {
+    async fn an_unavailable_archive_fails_the_frames_as_retryable_and_stores_nothing(db: Db) {
         let archive = archive(usize::MAX / 2).await;
-        let catalogue = TestCatalogue::new();
+        let Some(catalogue) = TestCatalogue::on(db) else { return };
         demo(&catalogue);
         let config = catalogue.write(
             "http.toml",
@@ -260,8 +264,7 @@ mod isd_over_http {
         assert_exit(&output, 2);
         assert_eq!(catalogue.count("SELECT count(*) FROM weather"), 0);
         assert_eq!(catalogue.count("SELECT count(*) FROM failures WHERE stage = 'weather' AND retryable = 1"), 70);
-        let error: String =
-            catalogue.connection().query_row("SELECT last_error FROM failures LIMIT 1", [], |r| r.get(0)).unwrap();
+        let error = catalogue.text("SELECT last_error FROM failures LIMIT 1");
         assert!(error.contains("HTTP 503") && error.contains("72520514762.csv"), "{error}");
         assert!(!catalogue.dir.path().join("isd-cache/2017/72520094823.csv").exists());
         // The archive recovers: the next run completes every frame.
@@ -270,4 +273,9 @@ mod isd_over_http {
         assert_eq!(catalogue.count("SELECT count(*) FROM weather"), 70);
         assert_eq!(catalogue.count("SELECT count(*) FROM failures"), 0);
     }
+
+    on_both_catalogues!(async:
+        downloads_once_and_matches_the_files_on_disk,
+        an_unavailable_archive_fails_the_frames_as_retryable_and_stores_nothing,
+    );
 }
