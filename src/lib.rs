@@ -10,7 +10,7 @@
 //! | [`manifest`] | reading and validating manifest rows (CSV, JSON Lines) |
 //! | [`adapters`] | dataset folders (Pit30M logs, KITTI raw drives) as frames |
 //! | [`ingest`] | streaming manifests into the catalogue |
-//! | [`catalogue`] | the SQLite file or PostgreSQL database: schema, frames, stage rows, failures, runs, leases, status, copy; all SQL |
+//! | [`catalogue`] | the SQLite file or PostgreSQL database: schema, frames, stage rows, failures, runs, leases, the shared weather cache, status, copy, read-only streaming for export and report; all SQL |
 //! | [`runner`] | claiming pending frames, bounded concurrency, retries, progress, cancellation |
 //! | [`retry`] | exponential backoff with jitter (runner and HTTP providers) |
 //! | [`stage`] | the stage contract, and one module per stage ([`stage::sun`]) |
