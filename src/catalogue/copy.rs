@@ -9,6 +9,8 @@ use sqlx::{Column, Row, TypeInfo};
 use super::{Backend, Catalogue, CatalogueError, stage_io::open_connection};
 
 /// Tables in an order that satisfies their references, with the columns both schemas share.
+/// Not copied: the weather call ledger and PostgreSQL's leases and claims, which are about the
+/// source's recent calls and running workers, not its contents.
 const TABLES: &[(&str, &[&str])] = &[
     ("trips", &["trip_pk", "trip_id", "ingested_at"]),
     ("sensors", &["sensor_pk", "name"]),

@@ -91,7 +91,7 @@ pub use lock::{LockError, RunLock, lock_path};
 pub use models::{RegisteredModel, Registration};
 pub use postgres::{WorkerRecord, is_postgres_url};
 pub use reader::{CatalogueReader, ReadError};
-pub use stage_io::{ClaimedFrame, Selection, StageIo, StageIoError};
+pub use stage_io::{ClaimedFrame, PendingPosition, PendingScan, Selection, StageIo, StageIoError};
 pub use status::{FailureReason, RunRecord, StageStatus, Status};
 pub use weather_cache::{CachedHour, Claim, ClaimKeeper, WeatherCache, WeatherCacheError};
 

@@ -215,29 +215,44 @@ pub struct PendingPosition {
     pub unix_seconds: f64,
 }
 
-impl Catalogue {
-    /// Up to `limit` pending frames of `selection` after `after`, in key order, read-only:
-    /// nothing is claimed or leased (on PostgreSQL frames other workers hold are included).
-    pub async fn pending_positions(
-        &self,
-        selection: &Selection,
-        after: i64,
-        limit: usize,
-    ) -> Result<Vec<PendingPosition>, StageIoError> {
-        let position = |frame: &crate::frame::Frame| PendingPosition {
-            frame_id: frame.frame_id,
-            lat: frame.lat,
-            lon: frame.lon,
-            unix_seconds: frame.time.unix_seconds(),
-        };
-        match &self.backend {
-            Backend::Sqlite(_) => {
-                let io = self.sqlite_stage_io(selection.clone())?;
-                Ok(io.pending_batch(after, limit).await?.iter().map(|c| position(&c.frame)).collect())
+/// A read-only walk over a stage's pending frames (`run --plan`): nothing is claimed or
+/// leased, and on PostgreSQL the frames other workers hold are included.
+pub enum PendingScan {
+    Sqlite(SqliteStageIo),
+    Postgres { pool: sqlx::PgPool, selection: Selection, path: PathBuf },
+}
+
+impl PendingScan {
+    /// Up to `limit` pending frames after `after`, in key order.
+    pub async fn positions(&self, after: i64, limit: usize) -> Result<Vec<PendingPosition>, StageIoError> {
+        match self {
+            PendingScan::Sqlite(io) => Ok(io
+                .pending_batch(after, limit)
+                .await?
+                .iter()
+                .map(|claimed| PendingPosition {
+                    frame_id: claimed.frame.frame_id,
+                    lat: claimed.frame.lat,
+                    lon: claimed.frame.lon,
+                    unix_seconds: claimed.frame.time.unix_seconds(),
+                })
+                .collect()),
+            PendingScan::Postgres { pool, selection, path } => {
+                super::pg_stage_io::pending_positions(pool, selection, after, limit)
+                    .await
+                    .map_err(|source| StageIoError::Postgres { path: path.clone(), source })
             }
-            Backend::Postgres(pg) => super::pg_stage_io::pending_positions(&pg.pool, selection, after, limit)
-                .await
-                .map_err(|source| StageIoError::Postgres { path: self.path().to_path_buf(), source }),
+        }
+    }
+}
+
+impl Catalogue {
+    pub fn pending_scan(&self, selection: Selection) -> Result<PendingScan, StageIoError> {
+        match &self.backend {
+            Backend::Sqlite(_) => self.sqlite_stage_io(selection).map(PendingScan::Sqlite),
+            Backend::Postgres(pg) => {
+                Ok(PendingScan::Postgres { pool: pg.pool.clone(), selection, path: self.path().to_path_buf() })
+            }
         }
     }
 }

@@ -169,9 +169,10 @@ async fn plan(
         retry_failed: false,
         max_attempts: config.run.max_attempts,
     };
+    let scan = catalogue.pending_scan(selection)?;
     let (mut needed, mut cursor, mut frames) = (Needed::new(), 0_i64, 0_u64);
     loop {
-        let batch = catalogue.pending_positions(&selection, cursor, batch_size).await?;
+        let batch = scan.positions(cursor, batch_size).await?;
         let Some(last) = batch.last() else { break };
         cursor = last.frame_id;
         frames += batch.len() as u64;

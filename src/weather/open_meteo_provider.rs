@@ -8,10 +8,12 @@
 //! keeps under the configured calls per minute / hour / day, counted with Open-Meteo's call
 //! weight over every call in the catalogue's ledger: on PostgreSQL, every worker's. Workers
 //! claim the (grid point, day) pairs they fetch, and one needing pairs another is fetching
-//! waits for that response, so the fleet asks for each hour once. Responses: 429 with a minutely or hourly reason waits and goes on;
-//! a daily one stops the stage (frames stay pending) and says when to resume; 5xx, timeouts
-//! and malformed bodies are retried with backoff and jitter, then left for the next run; a 400
-//! is an error naming the request, not retried. An API key (commercial endpoint) is read from
+//! waits for that response, so the fleet asks for each hour once.
+//!
+//! Responses: 429 with a minutely or hourly reason waits and goes on; a daily one stops the
+//! stage (frames stay pending) and says when to resume; 5xx, timeouts and malformed bodies are
+//! retried with backoff and jitter, then left for the next run; a 400 is an error naming the
+//! request, not retried. An API key (commercial endpoint) is read from
 //! the environment variable the config names, and never logged or stored.
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};

@@ -152,13 +152,17 @@ impl PgServer {
 
     /// Runs SQL with psql; the rows as `|`-separated lines.
     pub fn psql(&self, database: &str, sql: &str) -> Vec<String> {
-        let output = Command::new(self.bin.join("psql"))
+        let output = self.try_psql(database, sql).unwrap();
+        assert!(output.status.success(), "psql {sql}: {}", String::from_utf8_lossy(&output.stderr));
+        String::from_utf8(output.stdout).unwrap().lines().map(str::to_string).collect()
+    }
+
+    /// Runs SQL with psql, whatever comes of it (for clean-ups, which must not panic).
+    pub fn try_psql(&self, database: &str, sql: &str) -> std::io::Result<std::process::Output> {
+        Command::new(self.bin.join("psql"))
             .args(["-h", "127.0.0.1", "-p", &self.port.to_string(), "-U", "postgres", "-d", database])
             .args(["-X", "-A", "-t", "-q", "-v", "ON_ERROR_STOP=1", "-c", sql])
             .output()
-            .unwrap();
-        assert!(output.status.success(), "psql {sql}: {}", String::from_utf8_lossy(&output.stderr));
-        String::from_utf8(output.stdout).unwrap().lines().map(str::to_string).collect()
     }
 
     pub fn count(&self, database: &str, sql: &str) -> i64 {

@@ -182,7 +182,9 @@ impl TestCatalogue {
 impl Drop for TestCatalogue {
     fn drop(&mut self) {
         if let (Some(name), Some(server)) = (&self.database, SHARED_SERVER.get().and_then(Option::as_ref)) {
-            server.psql("postgres", &format!("DROP DATABASE IF EXISTS {name} WITH (FORCE)"));
+            // Never panics (it may run while a failed test unwinds); a database left behind
+            // goes with the server at the end.
+            let _ = server.try_psql("postgres", &format!("DROP DATABASE IF EXISTS {name} WITH (FORCE)"));
         }
     }
 }
