@@ -389,6 +389,21 @@ async fn workers_sharing_a_cache_request_each_grid_point_day_once() {
 }
 
 #[tokio::test(flavor = "multi_thread")]
+async fn a_fetch_slower_than_its_claim_keeps_the_claim_alive() {
+    let archive = archive_server().await;
+    // Each response takes 2 s; a claim lasts 0.5 s unless renewed (every 0.125 s).
+    set(&archive, Mode::Slow);
+    let Some((catalogue, config)) = shared_setup(&archive, 400, 2, "claim_ttl_s = 0.5\n") else { return };
+    for output in workers(&catalogue, &config, 2).await {
+        assert_exit(&output, 0);
+    }
+    let asked = archive.asked.lock().unwrap().clone();
+    let distinct: std::collections::BTreeSet<_> = asked.iter().cloned().collect();
+    assert_eq!(asked.len(), distinct.len(), "the waiting worker took over a live claim: {asked:?}");
+    assert_eq!(catalogue.count("SELECT count(*) FROM weather"), 400);
+}
+
+#[tokio::test(flavor = "multi_thread")]
 async fn the_call_budget_holds_for_all_workers_together() {
     let archive = archive_server().await;
     set(&archive, Mode::Lagging);
