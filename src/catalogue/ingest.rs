@@ -288,7 +288,7 @@ async fn upsert_name(connection: &mut SqliteConnection, table: NameTable, name: 
 }
 
 /// `(?, ?, ...), (?, ?, ...)` for `rows` rows of `columns` placeholders.
-fn placeholders(rows: usize, columns: usize) -> String {
+pub(super) fn placeholders(rows: usize, columns: usize) -> String {
     let one = format!("({})", vec!["?"; columns].join(", "));
     vec![one; rows].join(", ")
 }

@@ -141,11 +141,7 @@ impl PgStageIo {
         // Nobody else on this stage: a new sweep from the first frame (so that failures of
         // earlier runs behind the cursor are retried, as on SQLite).
         let mut transaction = pool.begin().await.map_err(error)?;
-        sqlx::query("SELECT pg_advisory_xact_lock(hashtext($1))")
-            .bind(&lock_key)
-            .execute(&mut *transaction)
-            .await
-            .map_err(error)?;
+        super::postgres::advisory_xact_lock(&mut transaction, &lock_key).await.map_err(error)?;
         sqlx::query(sqlx::AssertSqlSafe(format!(
             "DELETE FROM claim_cursors WHERE stage = $1 AND selection = $2
                AND NOT EXISTS (SELECT 1 FROM runs h WHERE h.run_id <> $3 AND h.stage = $1 AND {LIVE})"
@@ -234,10 +230,7 @@ impl PgStageIo {
         let inner = &self.inner;
         let stage = inner.selection.stage;
         let mut transaction = inner.pool.begin().await?;
-        sqlx::query("SELECT pg_advisory_xact_lock(hashtext($1))")
-            .bind(&inner.lock_key)
-            .execute(&mut *transaction)
-            .await?;
+        super::postgres::advisory_xact_lock(&mut transaction, &inner.lock_key).await?;
         // A dead worker's leases: its frames still pending there are ours now.
         loop {
             let dead: Option<(i64, i64)> = sqlx::query_as(sqlx::AssertSqlSafe(format!(

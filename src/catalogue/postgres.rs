@@ -229,6 +229,12 @@ impl PgCatalogue {
     }
 }
 
+/// Holds the advisory lock of `key` for the rest of the transaction on `connection`: how
+/// PostgreSQL workers serialise their claims.
+pub(super) async fn advisory_xact_lock(connection: &mut PgConnection, key: &str) -> Result<(), sqlx::Error> {
+    sqlx::query("SELECT pg_advisory_xact_lock(hashtext($1))").bind(key).execute(connection).await.map(drop)
+}
+
 /// This machine's name (for `status`), from the kernel.
 pub(super) fn host_name() -> String {
     std::fs::read_to_string("/proc/sys/kernel/hostname")

@@ -6,24 +6,20 @@
 //! (location, day) pairs it is about to fetch (`weather_claims`); another worker needing the
 //! same days waits for that response instead of asking again, so two workers needing the same
 //! hours make one request between them. A claim expires unless its holder keeps it alive
-//! ([`ClaimKeeper`] renews it every quarter of its time to live), so a worker killed mid-fetch leaves nothing stuck. The rate limits count
-//! every worker's calls (`weather_calls`, timed by the server's clock), so they hold
-//! fleet-wide. On SQLite one run works at a time (the run lock), so every claim is granted;
+//! ([`ClaimKeeper`] renews it every quarter of its time to live), so a worker killed
+//! mid-fetch leaves nothing stuck. The rate limits count every worker's calls
+//! (`weather_calls`, timed by the server's clock), so they hold fleet-wide. On SQLite one run works at a time (the run lock), so every claim is granted;
 //! the ledger still holds the limits across the runs of a day.
 //!
-//! SQLite is reached through a blocking connection on the blocking thread pool; PostgreSQL
-//! through the catalogue's pool.
+//! Both databases are reached through the catalogue's pool, with the SQL written once where
+//! the dialects agree (placeholders aside, see [`super::Dialect`]).
 
 use std::path::PathBuf;
-use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use rusqlite::{Connection, TransactionBehavior, params};
-use sqlx::postgres::PgPool;
-use sqlx::{Postgres, Row};
+use sqlx::Row;
 
-use super::stage_io::open_connection;
-use super::{Backend, Catalogue, now_text};
+use super::{Backend, Catalogue, Dialect, now_text};
 use crate::weather::HourlyWeather;
 use crate::weather::open_meteo::CallLimits;
 
@@ -36,15 +32,9 @@ pub struct WeatherCacheError {
 
 /// The catalogue's weather cache. Share it with `Arc`.
 pub struct WeatherCache {
-    store: Store,
-    path: PathBuf,
+    catalogue: Catalogue,
     /// Who this process is in `weather_claims`: host, pid and start time.
     holder: String,
-}
-
-enum Store {
-    Sqlite(Arc<Mutex<Connection>>),
-    Postgres(PgPool),
 }
 
 /// A cached hour with the position it was fetched for.
@@ -63,19 +53,10 @@ pub struct Claim {
 }
 
 impl Catalogue {
-    pub fn weather_cache(&self) -> Result<WeatherCache, WeatherCacheError> {
-        let path = self.path().to_path_buf();
-        let store = match &self.backend {
-            Backend::Sqlite(_) => {
-                let connection = open_connection(&path)
-                    .map_err(|e| WeatherCacheError { path: path.clone(), message: e.to_string() })?;
-                Store::Sqlite(Arc::new(Mutex::new(connection)))
-            }
-            Backend::Postgres(pg) => Store::Postgres(pg.pool.clone()),
-        };
+    pub fn weather_cache(&self) -> WeatherCache {
         let started = chrono::Utc::now().timestamp_micros();
         let holder = format!("{}/{}/{started}", super::postgres::host_name(), std::process::id());
-        Ok(WeatherCache { store, path, holder })
+        WeatherCache { catalogue: self.clone(), holder }
     }
 }
 
@@ -92,22 +73,25 @@ impl Drop for ClaimKeeper {
     }
 }
 
+/// `weather_hours`' columns after the key, in [`hour_values`]' order.
+const HOUR_COLUMNS: [&str; 9] = [
+    "latitude",
+    "longitude",
+    "precipitation_mm_h",
+    "visibility_km",
+    "uv_index",
+    "temperature_c",
+    "humidity_pct",
+    "cloud_cover_pct",
+    "wind_speed_m_s",
+];
+
+/// Rows per insert statement (at most 12 parameters each).
+const ROWS_PER_INSERT: usize = 32;
+
 impl WeatherCache {
     fn error(&self, error: impl std::fmt::Display) -> WeatherCacheError {
-        WeatherCacheError { path: self.path.clone(), message: error.to_string() }
-    }
-
-    /// Runs `work` on the SQLite connection, off the async threads.
-    async fn on_sqlite<T: Send + 'static>(
-        &self,
-        connection: &Arc<Mutex<Connection>>,
-        work: impl FnOnce(&mut Connection) -> rusqlite::Result<T> + Send + 'static,
-    ) -> Result<T, WeatherCacheError> {
-        let connection = Arc::clone(connection);
-        tokio::task::spawn_blocking(move || work(&mut connection.lock().expect("not poisoned")))
-            .await
-            .map_err(|e| self.error(e))?
-            .map_err(|e| self.error(e))
+        WeatherCacheError { path: self.catalogue.path().to_path_buf(), message: error.to_string() }
     }
 
     /// Which of `days` (Unix day numbers) were fetched for this provider and location.
@@ -117,33 +101,19 @@ impl WeatherCache {
         location: &str,
         days: &[i64],
     ) -> Result<Vec<i64>, WeatherCacheError> {
-        match &self.store {
-            Store::Sqlite(connection) => {
-                let (provider, location, days) = (provider.to_string(), location.to_string(), days.to_vec());
-                self.on_sqlite(connection, move |connection| {
-                    let mut statement = connection.prepare_cached(
-                        "SELECT 1 FROM weather_fetches WHERE provider = ? AND location_key = ? AND day = ?",
-                    )?;
-                    let mut fetched = Vec::new();
-                    for day in days {
-                        if statement.exists(params![provider, location, day])? {
-                            fetched.push(day);
-                        }
-                    }
-                    Ok(fetched)
-                })
-                .await
-            }
-            Store::Postgres(pool) => sqlx::query_scalar(
-                "SELECT day FROM weather_fetches WHERE provider = $1 AND location_key = $2 AND day = ANY($3) ORDER BY day",
-            )
-            .bind(provider)
-            .bind(location)
-            .bind(days)
-            .fetch_all(pool)
-            .await
-            .map_err(|e| self.error(e)),
-        }
+        let (Some(&first), Some(&last)) = (days.iter().min(), days.iter().max()) else { return Ok(Vec::new()) };
+        let fetched: Vec<i64> = on_either_pool!(self.catalogue, |pool, dialect| sqlx::query_scalar(
+            dialect
+                .sql("SELECT day FROM weather_fetches WHERE provider = ? AND location_key = ? AND day BETWEEN ? AND ?")
+        )
+        .bind(provider)
+        .bind(location)
+        .bind(first)
+        .bind(last)
+        .fetch_all(pool)
+        .await)
+        .map_err(|e| self.error(e))?;
+        Ok(days.iter().copied().filter(|day| fetched.contains(day)).collect())
     }
 
     /// Claims the (location, day) pairs not fetched yet, for this process to fetch. Pairs
@@ -156,17 +126,17 @@ impl WeatherCache {
         pairs: &[(String, i64)],
         ttl: Duration,
     ) -> Result<Claim, WeatherCacheError> {
-        let Store::Postgres(pool) = &self.store else {
+        let Backend::Postgres(pg) = &self.catalogue.backend else {
             // One run at a time (the run lock), whose fetches are one at a time.
             return Ok(Claim { mine: pairs.to_vec(), held_elsewhere: 0 });
         };
         let (locations, days): (Vec<&str>, Vec<i64>) = pairs.iter().map(|(l, d)| (l.as_str(), *d)).unzip();
         let result: Result<Vec<(String, i64, bool)>, sqlx::Error> = async {
-            let mut transaction = pool.begin().await?;
+            let mut transaction = pg.pool.begin().await?;
             // Claims and stores of a provider are serialised, so that this claim's statement
             // sees every fetch stored before it: a pair whose claim was just released with
             // its results is seen fetched, never claimed again.
-            lock_claims(&mut transaction, provider).await?;
+            super::postgres::advisory_xact_lock(&mut transaction, &claims_lock(provider)).await?;
             let rows = sqlx::query(
                 "WITH wanted AS (
                      SELECT w.location_key, w.day FROM unnest($2::text[], $3::bigint[]) AS w(location_key, day)
@@ -211,8 +181,8 @@ impl WeatherCache {
     /// Keeps this process's claims alive (for `ttl` from each renewal) until the returned
     /// keeper is dropped.
     pub fn keep_claims(&self, ttl: Duration) -> ClaimKeeper {
-        let Store::Postgres(pool) = &self.store else { return ClaimKeeper { task: None } };
-        let (pool, holder) = (pool.clone(), self.holder.clone());
+        let Backend::Postgres(pg) = &self.catalogue.backend else { return ClaimKeeper { task: None } };
+        let (pool, holder) = (pg.pool.clone(), self.holder.clone());
         let task = tokio::spawn(async move {
             loop {
                 tokio::time::sleep(ttl / 4).await;
@@ -235,11 +205,11 @@ impl WeatherCache {
 
     /// Gives back this process's claims of `provider` (its fetch failed): others may take them.
     pub async fn release_claims(&self, provider: &str) -> Result<(), WeatherCacheError> {
-        let Store::Postgres(pool) = &self.store else { return Ok(()) };
+        let Backend::Postgres(pg) = &self.catalogue.backend else { return Ok(()) };
         sqlx::query("DELETE FROM weather_claims WHERE provider = $1 AND holder = $2")
             .bind(provider)
             .bind(&self.holder)
-            .execute(pool)
+            .execute(&pg.pool)
             .await
             .map_err(|e| self.error(e))?;
         Ok(())
@@ -254,68 +224,51 @@ impl WeatherCache {
         weight: f64,
         limits: CallLimits,
     ) -> Result<Result<Duration, String>, WeatherCacheError> {
-        let wait = match &self.store {
-            Store::Sqlite(connection) => {
-                let provider = provider.to_string();
-                self.on_sqlite(connection, move |connection| {
-                    let transaction = connection.transaction_with_behavior(TransactionBehavior::Immediate)?;
-                    let now = chrono::Utc::now().timestamp_micros() as f64 / 1e6;
-                    transaction.execute(
-                        "DELETE FROM weather_calls WHERE provider = ? AND at_s < ?",
-                        params![provider, now - CallLimits::DAY_S],
-                    )?;
-                    let calls: Vec<(f64, f64)> = transaction
-                        .prepare("SELECT at_s, weight FROM weather_calls WHERE provider = ? ORDER BY at_s")?
-                        .query_map(params![provider], |row| Ok((row.get(0)?, row.get(1)?)))?
-                        .collect::<Result<_, _>>()?;
-                    let wait = limits.wait_before(&calls, weight, now);
-                    if wait == Ok(0.0) {
-                        transaction.execute(
-                            "INSERT INTO weather_calls (provider, at_s, weight) VALUES (?, ?, ?)",
-                            params![provider, now, weight],
-                        )?;
-                    }
-                    transaction.commit()?;
-                    Ok(wait)
-                })
-                .await?
-            }
-            Store::Postgres(pool) => {
-                let result: Result<Result<f64, String>, sqlx::Error> = async {
+        let wait: Result<f64, String> = on_either_pool!(self.catalogue, |pool, dialect| {
+            let result: Result<_, sqlx::Error> = async {
+                // One reservation at a time: on SQLite the write lock from the start (a read
+                // turned write could fail on another connection's commit); on PostgreSQL
+                // the provider's advisory lock, and the server's clock, the same for all hosts.
+                let (mut transaction, now) = if dialect == Dialect::Postgres {
                     let mut transaction = pool.begin().await?;
-                    sqlx::query("SELECT pg_advisory_xact_lock(hashtext('drivemeta weather calls ' || $1))")
-                        .bind(provider)
+                    sqlx::query(dialect.sql(ADVISORY_XACT_LOCK))
+                        .bind(format!("drivemeta weather calls {provider}"))
                         .execute(&mut *transaction)
                         .await?;
                     let now: f64 = sqlx::query_scalar("SELECT extract(epoch FROM clock_timestamp())::float8")
                         .fetch_one(&mut *transaction)
                         .await?;
-                    sqlx::query("DELETE FROM weather_calls WHERE provider = $1 AND at_s < $2")
+                    (transaction, now)
+                } else {
+                    let transaction = pool.begin_with("BEGIN IMMEDIATE").await?;
+                    (transaction, chrono::Utc::now().timestamp_micros() as f64 / 1e6)
+                };
+                sqlx::query(dialect.sql("DELETE FROM weather_calls WHERE provider = ? AND at_s < ?"))
+                    .bind(provider)
+                    .bind(now - CallLimits::DAY_S)
+                    .execute(&mut *transaction)
+                    .await?;
+                let calls: Vec<(f64, f64)> = sqlx::query_as(
+                    dialect.sql("SELECT at_s, weight FROM weather_calls WHERE provider = ? ORDER BY at_s"),
+                )
+                .bind(provider)
+                .fetch_all(&mut *transaction)
+                .await?;
+                let wait = limits.wait_before(&calls, weight, now);
+                if wait == Ok(0.0) {
+                    sqlx::query(dialect.sql("INSERT INTO weather_calls (provider, at_s, weight) VALUES (?, ?, ?)"))
                         .bind(provider)
-                        .bind(now - CallLimits::DAY_S)
+                        .bind(now)
+                        .bind(weight)
                         .execute(&mut *transaction)
                         .await?;
-                    let calls: Vec<(f64, f64)> =
-                        sqlx::query_as("SELECT at_s, weight FROM weather_calls WHERE provider = $1 ORDER BY at_s")
-                            .bind(provider)
-                            .fetch_all(&mut *transaction)
-                            .await?;
-                    let wait = limits.wait_before(&calls, weight, now);
-                    if wait == Ok(0.0) {
-                        sqlx::query("INSERT INTO weather_calls (provider, at_s, weight) VALUES ($1, $2, $3)")
-                            .bind(provider)
-                            .bind(now)
-                            .bind(weight)
-                            .execute(&mut *transaction)
-                            .await?;
-                    }
-                    transaction.commit().await?;
-                    Ok(wait)
                 }
-                .await;
-                result.map_err(|e| self.error(e))?
+                transaction.commit().await?;
+                Ok(wait)
             }
-        };
+            .await;
+            result.map_err(|e| self.error(e))?
+        });
         Ok(wait.map(Duration::from_secs_f64))
     }
 
@@ -329,109 +282,72 @@ impl WeatherCache {
         days: &[i64],
         hours: &[HourlyWeather],
     ) -> Result<(), WeatherCacheError> {
-        match &self.store {
-            Store::Sqlite(connection) => {
-                let (provider, location, days, hours) =
-                    (provider.to_string(), location.to_string(), days.to_vec(), hours.to_vec());
-                self.on_sqlite(connection, move |connection| {
-                    let transaction = connection.transaction_with_behavior(TransactionBehavior::Immediate)?;
-                    {
-                        let mut insert = transaction.prepare_cached(
-                            "INSERT INTO weather_hours (provider, location_key, hour, latitude, longitude, precipitation_mm_h,
-                                 visibility_km, uv_index, temperature_c, humidity_pct, cloud_cover_pct, wind_speed_m_s)
-                             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
-                             ON CONFLICT (provider, location_key, hour) DO UPDATE SET
-                                 precipitation_mm_h = excluded.precipitation_mm_h, visibility_km = excluded.visibility_km,
-                                 uv_index = excluded.uv_index, temperature_c = excluded.temperature_c,
-                                 humidity_pct = excluded.humidity_pct, cloud_cover_pct = excluded.cloud_cover_pct,
-                                 wind_speed_m_s = excluded.wind_speed_m_s",
-                        )?;
-                        for hour in &hours {
-                            insert.execute(params![
-                                provider,
-                                location,
-                                hour.hour,
-                                latitude,
-                                longitude,
-                                hour.precipitation_mm_h,
-                                hour.visibility_km,
-                                hour.uv_index,
-                                hour.temperature_c,
-                                hour.humidity_pct,
-                                hour.cloud_cover_pct,
-                                hour.wind_speed_m_s
-                            ])?;
-                        }
-                        let mut fetched = transaction.prepare_cached(
-                            "INSERT INTO weather_fetches (provider, location_key, day, fetched_at) VALUES (?, ?, ?, ?)
-                             ON CONFLICT DO NOTHING",
-                        )?;
-                        let now = now_text();
-                        for day in &days {
-                            fetched.execute(params![provider, location, day, now])?;
+        let updates: Vec<String> = HOUR_COLUMNS[2..].iter().map(|c| format!("{c} = excluded.{c}")).collect();
+        let insert_hours = |rows: usize| {
+            format!(
+                "INSERT INTO weather_hours (provider, location_key, hour, {columns}) VALUES {values}
+                 ON CONFLICT (provider, location_key, hour) DO UPDATE SET {updates}",
+                columns = HOUR_COLUMNS.join(", "),
+                values = super::ingest::placeholders(rows, 3 + HOUR_COLUMNS.len()),
+                updates = updates.join(", "),
+            )
+        };
+        let insert_fetches = |rows: usize| {
+            format!(
+                "INSERT INTO weather_fetches (provider, location_key, day, fetched_at) VALUES {}
+                 ON CONFLICT DO NOTHING",
+                super::ingest::placeholders(rows, 4)
+            )
+        };
+        let fetched_at = now_text();
+        on_either_pool!(self.catalogue, |pool, dialect| {
+            let result: Result<(), sqlx::Error> = async {
+                let mut transaction = if dialect == Dialect::Postgres {
+                    let mut transaction = pool.begin().await?;
+                    // Serialised with the claims: see `claim`.
+                    sqlx::query(dialect.sql(ADVISORY_XACT_LOCK))
+                        .bind(claims_lock(provider))
+                        .execute(&mut *transaction)
+                        .await?;
+                    transaction
+                } else {
+                    pool.begin_with("BEGIN IMMEDIATE").await?
+                };
+                for chunk in hours.chunks(ROWS_PER_INSERT) {
+                    let sql = insert_hours(chunk.len());
+                    let mut insert = sqlx::query(dialect.sql(&sql));
+                    for hour in chunk {
+                        insert = insert.bind(provider).bind(location).bind(hour.hour).bind(latitude).bind(longitude);
+                        for value in hour_values(hour) {
+                            insert = insert.bind(value);
                         }
                     }
-                    transaction.commit()
-                })
-                .await
-            }
-            Store::Postgres(pool) => {
-                let result: Result<(), sqlx::Error> = async {
-                    let mut transaction = pool.begin().await?;
-                    lock_claims(&mut transaction, provider).await?;
-                    let column = |f: fn(&HourlyWeather) -> Option<f64>| hours.iter().map(f).collect::<Vec<_>>();
-                    sqlx::query(
-                        "INSERT INTO weather_hours (provider, location_key, hour, latitude, longitude, precipitation_mm_h,
-                             visibility_km, uv_index, temperature_c, humidity_pct, cloud_cover_pct, wind_speed_m_s)
-                         SELECT $1, $2, h.hour, $3, $4, h.p, h.v, h.u, h.t, h.rh, h.c, h.w
-                         FROM unnest($5::bigint[], $6::float8[], $7::float8[], $8::float8[], $9::float8[],
-                                     $10::float8[], $11::float8[], $12::float8[]) AS h(hour, p, v, u, t, rh, c, w)
-                         ON CONFLICT (provider, location_key, hour) DO UPDATE SET
-                             precipitation_mm_h = excluded.precipitation_mm_h, visibility_km = excluded.visibility_km,
-                             uv_index = excluded.uv_index, temperature_c = excluded.temperature_c,
-                             humidity_pct = excluded.humidity_pct, cloud_cover_pct = excluded.cloud_cover_pct,
-                             wind_speed_m_s = excluded.wind_speed_m_s",
-                    )
-                    .bind(provider)
-                    .bind(location)
-                    .bind(latitude)
-                    .bind(longitude)
-                    .bind(hours.iter().map(|h| h.hour).collect::<Vec<i64>>())
-                    .bind(column(|h| h.precipitation_mm_h))
-                    .bind(column(|h| h.visibility_km))
-                    .bind(column(|h| h.uv_index))
-                    .bind(column(|h| h.temperature_c))
-                    .bind(column(|h| h.humidity_pct))
-                    .bind(column(|h| h.cloud_cover_pct))
-                    .bind(column(|h| h.wind_speed_m_s))
-                    .execute(&mut *transaction)
-                    .await?;
-                    sqlx::query(
-                        "INSERT INTO weather_fetches (provider, location_key, day, fetched_at)
-                         SELECT $1, $2, d, $4 FROM unnest($3::bigint[]) AS d ON CONFLICT DO NOTHING",
-                    )
-                    .bind(provider)
-                    .bind(location)
-                    .bind(days)
-                    .bind(now_text())
-                    .execute(&mut *transaction)
-                    .await?;
-                    sqlx::query(
-                        "DELETE FROM weather_claims
-                         WHERE provider = $1 AND location_key = $2 AND day = ANY($3) AND holder = $4",
-                    )
-                    .bind(provider)
-                    .bind(location)
-                    .bind(days)
-                    .bind(&self.holder)
-                    .execute(&mut *transaction)
-                    .await?;
-                    transaction.commit().await
+                    insert.execute(&mut *transaction).await?;
                 }
-                .await;
-                result.map_err(|e| self.error(e))
+                for chunk in days.chunks(ROWS_PER_INSERT) {
+                    let sql = insert_fetches(chunk.len());
+                    let mut insert = sqlx::query(dialect.sql(&sql));
+                    for day in chunk {
+                        insert = insert.bind(provider).bind(location).bind(*day).bind(&fetched_at);
+                    }
+                    insert.execute(&mut *transaction).await?;
+                }
+                if dialect == Dialect::Postgres && !days.is_empty() {
+                    let sql = format!(
+                        "DELETE FROM weather_claims WHERE provider = ? AND location_key = ? AND holder = ? AND day IN ({})",
+                        vec!["?"; days.len()].join(", ")
+                    );
+                    let mut delete = sqlx::query(dialect.sql(&sql)).bind(provider).bind(location).bind(&self.holder);
+                    for day in days {
+                        delete = delete.bind(*day);
+                    }
+                    delete.execute(&mut *transaction).await?;
+                }
+                transaction.commit().await
             }
-        }
+            .await;
+            result.map_err(|e| self.error(e))
+        })
     }
 
     /// The cached hours of a location in `[from_hour, to_hour]`, in time order.
@@ -442,41 +358,13 @@ impl WeatherCache {
         from_hour: i64,
         to_hour: i64,
     ) -> Result<Vec<CachedHour>, WeatherCacheError> {
-        const SELECT: &str =
-            "SELECT hour, latitude, longitude, precipitation_mm_h, visibility_km, uv_index, temperature_c,
-                                     humidity_pct, cloud_cover_pct, wind_speed_m_s
-                              FROM weather_hours";
-        match &self.store {
-            Store::Sqlite(connection) => {
-                let (provider, location) = (provider.to_string(), location.to_string());
-                self.on_sqlite(connection, move |connection| {
-                    let mut statement = connection.prepare_cached(&format!(
-                        "{SELECT} WHERE provider = ? AND location_key = ? AND hour BETWEEN ? AND ? ORDER BY hour"
-                    ))?;
-                    let rows = statement.query_map(params![provider, location, from_hour, to_hour], |row| {
-                        Ok(CachedHour {
-                            latitude: row.get(1)?,
-                            longitude: row.get(2)?,
-                            weather: HourlyWeather {
-                                hour: row.get(0)?,
-                                precipitation_mm_h: row.get(3)?,
-                                visibility_km: row.get(4)?,
-                                uv_index: row.get(5)?,
-                                temperature_c: row.get(6)?,
-                                humidity_pct: row.get(7)?,
-                                cloud_cover_pct: row.get(8)?,
-                                wind_speed_m_s: row.get(9)?,
-                            },
-                        })
-                    })?;
-                    rows.collect()
-                })
-                .await
-            }
-            Store::Postgres(pool) => {
-                let rows = sqlx::query(sqlx::AssertSqlSafe(format!(
-                    "{SELECT} WHERE provider = $1 AND location_key = $2 AND hour BETWEEN $3 AND $4 ORDER BY hour"
-                )))
+        let sql = format!(
+            "SELECT hour, {} FROM weather_hours
+             WHERE provider = ? AND location_key = ? AND hour BETWEEN ? AND ? ORDER BY hour",
+            HOUR_COLUMNS.join(", ")
+        );
+        on_either_pool!(self.catalogue, |pool, dialect| {
+            let rows = sqlx::query(dialect.sql(&sql))
                 .bind(provider)
                 .bind(location)
                 .bind(from_hour)
@@ -484,7 +372,8 @@ impl WeatherCache {
                 .fetch_all(pool)
                 .await
                 .map_err(|e| self.error(e))?;
-                let hour = |row: &sqlx::postgres::PgRow| -> Result<CachedHour, sqlx::Error> {
+            rows.iter()
+                .map(|row| -> Result<CachedHour, sqlx::Error> {
                     Ok(CachedHour {
                         latitude: row.try_get(1)?,
                         longitude: row.try_get(2)?,
@@ -499,18 +388,31 @@ impl WeatherCache {
                             wind_speed_m_s: row.try_get(9)?,
                         },
                     })
-                };
-                rows.iter().map(hour).collect::<Result<_, _>>().map_err(|e| self.error(e))
-            }
-        }
+                })
+                .collect::<Result<_, _>>()
+                .map_err(|e| self.error(e))
+        })
     }
 }
 
-/// Serialises claims and stores of `provider` on PostgreSQL, for the rest of the transaction.
-async fn lock_claims(transaction: &mut sqlx::Transaction<'_, Postgres>, provider: &str) -> Result<(), sqlx::Error> {
-    sqlx::query("SELECT pg_advisory_xact_lock(hashtext('drivemeta weather claims ' || $1))")
-        .bind(provider)
-        .execute(&mut **transaction)
-        .await?;
-    Ok(())
+/// An hour's values after its position, in [`HOUR_COLUMNS`]' order.
+fn hour_values(hour: &HourlyWeather) -> [Option<f64>; 7] {
+    [
+        hour.precipitation_mm_h,
+        hour.visibility_km,
+        hour.uv_index,
+        hour.temperature_c,
+        hour.humidity_pct,
+        hour.cloud_cover_pct,
+        hour.wind_speed_m_s,
+    ]
+}
+
+/// PostgreSQL: [`super::postgres::advisory_xact_lock`] as a plain statement, for code
+/// written once for both databases (which runs it on PostgreSQL only).
+const ADVISORY_XACT_LOCK: &str = "SELECT pg_advisory_xact_lock(hashtext(?))";
+
+/// The lock that serialises the claims and stores of `provider`.
+fn claims_lock(provider: &str) -> String {
+    format!("drivemeta weather claims {provider}")
 }

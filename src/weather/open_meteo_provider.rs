@@ -159,7 +159,7 @@ impl OpenMeteo {
             .user_agent(concat!("drivemeta/", env!("CARGO_PKG_VERSION")))
             .build()
             .map_err(|e| format!("cannot build the HTTP client: {e}"))?;
-        let cache = catalogue.weather_cache().map_err(|e| e.to_string())?;
+        let cache = catalogue.weather_cache();
         Ok(OpenMeteo {
             config: config.clone(),
             client,
