@@ -56,16 +56,14 @@ pub struct Status {
 impl Catalogue {
     /// Counts for one stage; `selection.config_id` is the configuration a run would use now.
     pub async fn stage_status(&self, selection: &Selection) -> Result<StageStatus, CatalogueError> {
-        if let Backend::Postgres(pg) = &self.backend {
-            return pg.stage_status(selection).await.map_err(|e| self.sql_error(e));
-        }
         let kinds: Vec<String> = selection.kinds.iter().map(|k| format!("'{}'", k.as_str())).collect();
-        let sql = format!(
+        // `IS NOT DISTINCT FROM` and `FILTER` read the same in both dialects.
+        let counts = format!(
             "SELECT count(*),
-                    coalesce(sum(o.frame_id IS NOT NULL AND o.config_id IS ?1), 0),
-                    coalesce(sum(o.frame_id IS NOT NULL AND o.config_id IS NOT ?1), 0),
-                    coalesce(sum(x.frame_id IS NOT NULL AND x.config_id IS ?1
-                                 AND NOT (x.retryable AND x.attempts < ?3)), 0)
+                    count(*) FILTER (WHERE o.frame_id IS NOT NULL AND o.config_id IS NOT DISTINCT FROM ?1),
+                    count(*) FILTER (WHERE o.frame_id IS NOT NULL AND o.config_id IS DISTINCT FROM ?1),
+                    count(*) FILTER (WHERE x.frame_id IS NOT NULL AND x.config_id IS NOT DISTINCT FROM ?1
+                                     AND NOT (x.retryable = 1 AND x.attempts < ?3))
              FROM frames f
              LEFT JOIN {table} o ON o.frame_id = f.frame_id
              LEFT JOIN failures x ON x.frame_id = f.frame_id AND x.stage = ?2
@@ -73,26 +71,30 @@ impl Catalogue {
             table = selection.table.name,
             kinds = kinds.join(", "),
         );
-        let row = sqlx::query(sqlx::AssertSqlSafe(sql))
-            .bind(selection.config_id)
+        let sql = |e| self.sql_error(e);
+        let (counts, top_failures) = on_either_pool!(self, |pool, dialect| {
+            let counts = sqlx::query(dialect.sql(&counts))
+                .bind(selection.config_id)
+                .bind(selection.stage)
+                .bind(i64::from(selection.max_attempts))
+                .fetch_one(pool)
+                .await
+                .map_err(sql)?;
+            let counts: [u64; 4] = std::array::from_fn(|i| counts.get::<i64, _>(i) as u64);
+            let top_failures: Vec<FailureReason> = sqlx::query(dialect.sql(
+                "SELECT last_error, count(*) FROM failures WHERE stage = ?
+                 GROUP BY last_error ORDER BY count(*) DESC, last_error LIMIT 5",
+            ))
             .bind(selection.stage)
-            .bind(i64::from(selection.max_attempts))
-            .fetch_one(self.pool()?)
+            .fetch_all(pool)
             .await
-            .map_err(|e| self.sql_error(e))?;
-        let count = |i: usize| row.get::<i64, _>(i) as u64;
-        let (applicable, done, outdated, failed) = (count(0), count(1), count(2), count(3));
-        let top_failures = sqlx::query(
-            "SELECT last_error, count(*) FROM failures WHERE stage = ?
-             GROUP BY last_error ORDER BY count(*) DESC, last_error LIMIT 5",
-        )
-        .bind(selection.stage)
-        .fetch_all(self.pool()?)
-        .await
-        .map_err(|e| self.sql_error(e))?
-        .iter()
-        .map(|row| FailureReason { reason: row.get(0), frames: row.get::<i64, _>(1) as u64 })
-        .collect();
+            .map_err(sql)?
+            .iter()
+            .map(|row| FailureReason { reason: row.get(0), frames: row.get::<i64, _>(1) as u64 })
+            .collect();
+            (counts, top_failures)
+        });
+        let [applicable, done, outdated, failed] = counts;
         Ok(StageStatus {
             stage: selection.stage.to_string(),
             applicable,
@@ -151,52 +153,6 @@ impl Catalogue {
             stages: Vec::new(),
             recent_runs,
             workers,
-        })
-    }
-}
-
-impl super::postgres::PgCatalogue {
-    async fn stage_status(&self, selection: &Selection) -> Result<StageStatus, sqlx::Error> {
-        let kinds: Vec<String> = selection.kinds.iter().map(|k| format!("'{}'", k.as_str())).collect();
-        let sql = format!(
-            "SELECT count(*),
-                    count(*) FILTER (WHERE o.frame_id IS NOT NULL AND o.config_id IS NOT DISTINCT FROM $1),
-                    count(*) FILTER (WHERE o.frame_id IS NOT NULL AND o.config_id IS DISTINCT FROM $1),
-                    count(*) FILTER (WHERE x.frame_id IS NOT NULL AND x.config_id IS NOT DISTINCT FROM $1
-                                     AND NOT (x.retryable = 1 AND x.attempts < $3))
-             FROM frames f
-             LEFT JOIN {table} o ON o.frame_id = f.frame_id
-             LEFT JOIN failures x ON x.frame_id = f.frame_id AND x.stage = $2
-             WHERE f.kind IN ({kinds})",
-            table = selection.table.name,
-            kinds = kinds.join(", "),
-        );
-        let row = sqlx::query(sqlx::AssertSqlSafe(sql))
-            .bind(selection.config_id)
-            .bind(selection.stage)
-            .bind(i64::from(selection.max_attempts))
-            .fetch_one(&self.pool)
-            .await?;
-        let count = |i: usize| row.get::<i64, _>(i) as u64;
-        let (applicable, done, outdated, failed) = (count(0), count(1), count(2), count(3));
-        let top_failures = sqlx::query(
-            "SELECT last_error, count(*) FROM failures WHERE stage = $1
-             GROUP BY last_error ORDER BY count(*) DESC, last_error LIMIT 5",
-        )
-        .bind(selection.stage)
-        .fetch_all(&self.pool)
-        .await?
-        .iter()
-        .map(|row| FailureReason { reason: row.get(0), frames: row.get::<i64, _>(1) as u64 })
-        .collect();
-        Ok(StageStatus {
-            stage: selection.stage.to_string(),
-            applicable,
-            done,
-            pending: applicable - done - failed,
-            outdated,
-            failed,
-            top_failures,
         })
     }
 }
