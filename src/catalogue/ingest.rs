@@ -293,9 +293,19 @@ pub(super) fn placeholders(rows: usize, columns: usize) -> String {
     vec![one; rows].join(", ")
 }
 
-type FrameQuery<'q> = sqlx::query::Query<'q, Sqlite, sqlx::sqlite::SqliteArguments>;
-
-fn bind_frame<'q>(query: FrameQuery<'q>, row: &IngestRow, (trip, sensor): (i64, i64)) -> FrameQuery<'q> {
+/// Binds a frame's columns (its trip and sensor keys first), on either database.
+pub(super) fn bind_frame<'q, DB: sqlx::Database>(
+    query: sqlx::query::Query<'q, DB, DB::Arguments>,
+    row: &IngestRow,
+    (trip, sensor): (i64, i64),
+) -> sqlx::query::Query<'q, DB, DB::Arguments>
+where
+    i64: sqlx::Encode<'q, DB> + sqlx::Type<DB>,
+    f64: sqlx::Encode<'q, DB> + sqlx::Type<DB>,
+    Option<f64>: sqlx::Encode<'q, DB> + sqlx::Type<DB>,
+    Option<String>: sqlx::Encode<'q, DB> + sqlx::Type<DB>,
+    &'static str: sqlx::Encode<'q, DB> + sqlx::Type<DB>,
+{
     query
         .bind(trip)
         .bind(sensor)

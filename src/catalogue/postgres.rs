@@ -12,7 +12,7 @@ use std::time::Duration;
 use sqlx::postgres::{PgConnectOptions, PgPool, PgPoolOptions};
 use sqlx::{ConnectOptions, PgConnection, Row};
 
-use super::ingest::{IngestRow, Rejection};
+use super::ingest::{IngestRow, Rejection, bind_frame};
 use super::{Backend, Catalogue, CatalogueError, now_text};
 
 static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations_pg");
@@ -276,21 +276,6 @@ pub(super) async fn upsert_name(connection: &mut PgConnection, trips: bool, name
             .await?;
         sqlx::query_scalar("SELECT sensor_pk FROM sensors WHERE name = $1").bind(name).fetch_one(&mut *connection).await
     }
-}
-
-type PgQuery<'q> = sqlx::query::Query<'q, sqlx::Postgres, sqlx::postgres::PgArguments>;
-
-fn bind_frame<'q>(query: PgQuery<'q>, row: &IngestRow, (trip, sensor): (i64, i64)) -> PgQuery<'q> {
-    query
-        .bind(trip)
-        .bind(sensor)
-        .bind(row.time.0)
-        .bind(row.lat)
-        .bind(row.lon)
-        .bind(row.alt_m)
-        .bind(row.heading_deg)
-        .bind(row.path.clone())
-        .bind(row.kind.as_str())
 }
 
 pub(super) async fn insert_frames(
