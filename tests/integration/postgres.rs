@@ -89,17 +89,9 @@ impl PgServer {
             data = self.data.display(),
             dir = self._dir.path().display(),
         );
-        let mut watchdog = if self.as_postgres_user {
-            let mut command = Command::new("runuser");
-            command.args(["-u", "postgres", "--", "sh", "-c", &script]);
-            command
-        } else {
-            let mut command = Command::new("sh");
-            command.args(["-c", &script]);
-            command
-        };
         self.watchdog = Some(
-            watchdog
+            self.as_server_user("sh")
+                .args(["-c", &script])
                 .stdin(Stdio::null())
                 .stdout(Stdio::null())
                 .stderr(Stdio::null())
@@ -109,8 +101,13 @@ impl PgServer {
         self
     }
 
+    /// One of PostgreSQL's programs, run as the server's user.
     fn tool(&self, name: &str) -> Command {
-        let program = self.bin.join(name);
+        self.as_server_user(self.bin.join(name))
+    }
+
+    /// `program` as the user the server runs as (`postgres` when the tests run as root).
+    fn as_server_user(&self, program: impl AsRef<std::ffi::OsStr>) -> Command {
         if self.as_postgres_user {
             let mut command = Command::new("runuser");
             command.args(["-u", "postgres", "--"]).arg(program);
