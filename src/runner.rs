@@ -50,6 +50,9 @@ pub struct StageSummary {
     pub pending_at_start: u64,
     pub written: u64,
     pub failed: u64,
+    /// Frames whose inputs are not final yet (see [`FrameOutcome::Waiting`]): later runs
+    /// try them again.
+    pub waiting: u64,
     /// Why the stage stopped before its work was done (quota, interrupt), if it did.
     pub stopped: Option<String>,
 }
@@ -147,7 +150,7 @@ async fn run_stage(
         let selection = Arc::clone(&selection);
         let stop = stop.clone();
         tokio::spawn(async move {
-            let (mut written, mut failed) = (0, 0);
+            let (mut written, mut failed, mut waiting) = (0, 0, 0);
             let mut writing = Duration::ZERO;
             let mut pending = None;
             loop {
@@ -174,10 +177,11 @@ async fn run_stage(
                 let result = io.write_outcomes(run_id, batch.outcomes, batch.clear_failures).await;
                 writing += started.elapsed();
                 match result {
-                    Ok((done, fail)) => {
-                        written += done;
-                        failed += fail;
-                        counter.advance_frames(done, fail);
+                    Ok(counts) => {
+                        written += counts.done;
+                        failed += counts.failed;
+                        waiting += counts.waiting;
+                        counter.advance_frames(counts.done, counts.failed + counts.waiting);
                     }
                     Err(error) => {
                         stop.cancel();
@@ -197,7 +201,7 @@ async fn run_stage(
                     total
                 }
             };
-            Ok((written, failed, counter, pending))
+            Ok((written, failed, waiting, counter, pending))
         })
     };
 
@@ -206,8 +210,15 @@ async fn run_stage(
     let mut tasks = JoinSet::new();
     let mut cursor = 0_i64;
     let mut claiming = Duration::ZERO;
+    // What the stage decides for the whole selection (its remote requests) before any batch.
+    let scan = Selection { with_path: false, with_sun: false, ..Selection::clone(&selection) };
+    if let Err(reason) = stage.before_batches(&scan).await {
+        tracing::warn!("stage stopping: {reason}");
+        stop_reason.lock().expect("not poisoned").get_or_insert(reason);
+        stop.cancel();
+    }
     let claim_result: anyhow::Result<()> = async {
-        loop {
+        while !stop.is_cancelled() {
             // Claim first, then wait for a free worker: the claim query overlaps the work
             // in flight instead of idling a worker while it runs.
             let started = std::time::Instant::now();
@@ -259,7 +270,7 @@ async fn run_stage(
     }
     drop(results);
     tracing::debug!(stage = stage.name(), "claimer busy {:.2}s", claiming.as_secs_f64());
-    let (written, failed, mut counter, pending) = writer.await??;
+    let (written, failed, waiting, mut counter, pending) = writer.await??;
     claim_result?;
     io.release().await?;
 
@@ -269,7 +280,7 @@ async fn run_stage(
         stop_reason.lock().expect("not poisoned").clone()
     };
     counter.finish(stopped.as_deref().unwrap_or("done"));
-    Ok(StageSummary { stage: stage.name().to_string(), pending_at_start: pending, written, failed, stopped })
+    Ok(StageSummary { stage: stage.name().to_string(), pending_at_start: pending, written, failed, waiting, stopped })
 }
 
 /// Runs the stage on one batch, retrying transient errors. `Ok(None)`: abandoned because of

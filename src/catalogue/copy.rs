@@ -78,7 +78,7 @@ const TABLES: &[(&str, &[&str])] = &[
             "note",
         ],
     ),
-    ("weather_fetches", &["provider", "location_key", "day", "fetched_at"]),
+    ("weather_fetches", &["provider", "location_key", "day", "fetched_at", "missing_hours", "fetched_at_s"]),
     (
         "weather_hours",
         &[

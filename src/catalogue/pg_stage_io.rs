@@ -33,7 +33,7 @@ use sqlx::{PgConnection, Row};
 use super::now_text;
 use super::stage_io::{ClaimedFrame, Selection, StageIoError};
 use crate::frame::{Frame, FrameKind};
-use crate::stage::{FrameOutcome, Value};
+use crate::stage::{FrameOutcome, Value, Written};
 use crate::timescale::UtcNanos;
 
 /// How long a lost connection is retried before the run gives up.
@@ -417,7 +417,7 @@ impl PgStageIo {
         &self,
         outcomes: Vec<FrameOutcome>,
         clear_failures: bool,
-    ) -> Result<(u64, u64), StageIoError> {
+    ) -> Result<Written, StageIoError> {
         let counts = self
             .retrying("writing results", || async {
                 let mut transaction = self.inner.pool.begin().await?;
@@ -439,7 +439,7 @@ impl PgStageIo {
         connection: &mut PgConnection,
         outcomes: &[FrameOutcome],
         clear_failures: bool,
-    ) -> Result<(u64, u64), sqlx::Error> {
+    ) -> Result<Written, sqlx::Error> {
         let inner = &self.inner;
         let selection = &inner.selection;
         let table = selection.table;
@@ -474,7 +474,8 @@ impl PgStageIo {
             .collect();
         let mut rows: Vec<(i64, &[Value])> = Vec::new();
         let mut done_ids = Vec::new();
-        let mut failed: Vec<(i64, &str, bool)> = Vec::new();
+        // (frame, reason, retryable, attempts it counts: 0 for a waiting frame)
+        let mut failed: Vec<(i64, &str, bool, i64)> = Vec::new();
         let in_flight = inner.in_flight.lock().expect("not poisoned").clone();
         let held_frame = |id: i64| {
             existing.contains(&id) && in_flight.range(..=id).next_back().is_some_and(|(first, _)| held.contains(first))
@@ -493,7 +494,8 @@ impl PgStageIo {
                     rows.push((*frame_id, values));
                     done_ids.push(*frame_id);
                 }
-                FrameOutcome::Failed { frame_id, error, retryable } => failed.push((*frame_id, error, *retryable)),
+                FrameOutcome::Failed { frame_id, error, retryable } => failed.push((*frame_id, error, *retryable, 1)),
+                FrameOutcome::Waiting { frame_id, reason } => failed.push((*frame_id, reason, true, 0)),
             }
         }
         if !rows.is_empty() {
@@ -514,14 +516,14 @@ impl PgStageIo {
                 .execute(&mut *connection)
                 .await?;
             let now = now_text();
-            for (frame_id, error, retryable) in &failed {
+            for (frame_id, error, retryable, attempt) in &failed {
                 sqlx::query(
                     "INSERT INTO failures (frame_id, stage, config_id, attempts, retryable, last_error,
                                            first_failed_at, last_failed_at, last_run_id)
-                     VALUES ($1, $2, $3, 1, $4, $5, $6, $6, $7)
+                     VALUES ($1, $2, $3, $8, $4, $5, $6, $6, $7)
                      ON CONFLICT (frame_id, stage) DO UPDATE SET
                          attempts = CASE WHEN failures.config_id = excluded.config_id
-                                         THEN failures.attempts + 1 ELSE 1 END,
+                                         THEN failures.attempts + excluded.attempts ELSE excluded.attempts END,
                          config_id = excluded.config_id,
                          retryable = excluded.retryable,
                          last_error = excluded.last_error,
@@ -535,11 +537,13 @@ impl PgStageIo {
                 .bind(*error)
                 .bind(&now)
                 .bind(inner.run_id)
+                .bind(*attempt)
                 .execute(&mut *connection)
                 .await?;
             }
         }
-        let (done, failed) = (done_ids.len() as u64, failed.len() as u64);
+        let waiting = failed.iter().filter(|f| f.3 == 0).count() as u64;
+        let (done, failed) = (done_ids.len() as u64, failed.len() as u64 - waiting);
         sqlx::query(
             "UPDATE runs SET processed = processed + $1, failed = failed + $2, heartbeat_at = now() WHERE run_id = $3",
         )
@@ -548,7 +552,7 @@ impl PgStageIo {
         .bind(inner.run_id)
         .execute(&mut *connection)
         .await?;
-        Ok((done, failed))
+        Ok(Written { done, failed, waiting })
     }
 
     /// Upserts rows with one statement of one array parameter per column (`unnest`): a

@@ -31,7 +31,7 @@ use rusqlite::{Connection, OpenFlags, TransactionBehavior, params};
 use super::pg_stage_io::PgStageIo;
 use super::{Backend, Catalogue, now_text};
 use crate::frame::{Frame, FrameKind};
-use crate::stage::{FrameOutcome, StageTable, Value};
+use crate::stage::{FrameOutcome, StageTable, Value, Written};
 use crate::timescale::UtcNanos;
 
 /// Which frames a stage run works on.
@@ -175,7 +175,7 @@ impl StageIo {
         run_id: i64,
         outcomes: Vec<FrameOutcome>,
         clear_failures: bool,
-    ) -> Result<(u64, u64), StageIoError> {
+    ) -> Result<Written, StageIoError> {
         match self {
             StageIo::Sqlite(io) => io.write_outcomes(run_id, outcomes, clear_failures).await,
             StageIo::Postgres(io) => io.write_outcomes(outcomes, clear_failures).await,
@@ -455,7 +455,7 @@ impl SqliteStageIo {
         run_id: i64,
         outcomes: Vec<FrameOutcome>,
         clear_failures: bool,
-    ) -> Result<(u64, u64), StageIoError> {
+    ) -> Result<Written, StageIoError> {
         let inner = Arc::clone(&self.inner);
         let result = tokio::task::spawn_blocking(move || inner.write_outcomes(run_id, &outcomes, clear_failures)).await;
         result.unwrap_or_else(|e| std::panic::resume_unwind(e.into_panic()))
@@ -526,7 +526,7 @@ impl StageIoInner {
         run_id: i64,
         outcomes: &[FrameOutcome],
         clear_failures: bool,
-    ) -> Result<(u64, u64), StageIoError> {
+    ) -> Result<Written, StageIoError> {
         let mut connection = self.writer.lock().expect("not poisoned");
         let transaction =
             connection.transaction_with_behavior(TransactionBehavior::Immediate).map_err(|e| self.error(e))?;
@@ -542,7 +542,7 @@ impl StageIoInner {
         run_id: i64,
         outcomes: &[FrameOutcome],
         clear_failures: bool,
-    ) -> rusqlite::Result<(u64, u64)> {
+    ) -> rusqlite::Result<Written> {
         let selection = &self.selection;
         let table = selection.table;
         let config_id = selection.config_id.expect("a run has a stage configuration");
@@ -554,7 +554,7 @@ impl StageIoInner {
                 "frames deleted during the run; their results are dropped"
             );
         }
-        let (mut done, mut failed) = (0_u64, 0_u64);
+        let (mut done, mut failed, mut waiting) = (0_u64, 0_u64, 0_u64);
         let mut rows: Vec<(i64, &[Value])> = Vec::with_capacity(ROWS_PER_INSERT);
         let mut clear = transaction.prepare_cached("DELETE FROM failures WHERE frame_id = ? AND stage = ?")?;
         let now = now_text();
@@ -577,29 +577,39 @@ impl StageIoInner {
                     }
                     done += 1;
                 }
-                FrameOutcome::Failed { frame_id, error, retryable } => {
+                FrameOutcome::Failed { .. } | FrameOutcome::Waiting { .. } => {
+                    let (frame_id, error, retryable, attempt) = match outcome {
+                        FrameOutcome::Failed { frame_id, error, retryable } => (frame_id, error, *retryable, 1),
+                        FrameOutcome::Waiting { frame_id, reason } => (frame_id, reason, true, 0),
+                        FrameOutcome::Done { .. } => unreachable!("matched above"),
+                    };
                     // A frame the current configuration cannot annotate loses its outdated
                     // row, so that `labels` never shows a value this configuration would
                     // not produce.
                     transaction
                         .prepare_cached(&format!("DELETE FROM {} WHERE frame_id = ?", table.name))?
                         .execute([frame_id])?;
+                    // A waiting frame's row counts no attempt (`attempt` 0).
                     transaction
                         .prepare_cached(
                             "INSERT INTO failures (frame_id, stage, config_id, attempts, retryable, last_error,
                                                    first_failed_at, last_failed_at, last_run_id)
-                             VALUES (?1, ?2, ?3, 1, ?4, ?5, ?6, ?6, ?7)
+                             VALUES (?1, ?2, ?3, ?8, ?4, ?5, ?6, ?6, ?7)
                              ON CONFLICT (frame_id, stage) DO UPDATE SET
                                  attempts = CASE WHEN failures.config_id = excluded.config_id
-                                                 THEN failures.attempts + 1 ELSE 1 END,
+                                                 THEN failures.attempts + excluded.attempts ELSE excluded.attempts END,
                                  config_id = excluded.config_id,
                                  retryable = excluded.retryable,
                                  last_error = excluded.last_error,
                                  last_failed_at = excluded.last_failed_at,
                                  last_run_id = excluded.last_run_id",
                         )?
-                        .execute(params![frame_id, selection.stage, config_id, retryable, error, now, run_id])?;
-                    failed += 1;
+                        .execute(params![frame_id, selection.stage, config_id, retryable, error, now, run_id, attempt])?;
+                    if attempt == 0 {
+                        waiting += 1;
+                    } else {
+                        failed += 1;
+                    }
                 }
             }
         }
@@ -609,7 +619,7 @@ impl StageIoInner {
         transaction
             .prepare_cached("UPDATE runs SET processed = processed + ?, failed = failed + ? WHERE run_id = ?")?
             .execute(params![done as i64, failed as i64, run_id])?;
-        Ok((done, failed))
+        Ok(Written { done, failed, waiting })
     }
 
     /// Whether another connection has committed since the stage began (then a frame may have
@@ -815,10 +825,10 @@ mod tests {
         // 70 rows: two full multi-row statements and a remainder of 6, one failure between.
         let mut outcomes: Vec<FrameOutcome> = (1..=70).map(done).collect();
         outcomes[40] = failed(41, true);
-        assert_eq!(io.write_outcomes(run_id, outcomes, false).await.unwrap(), (69, 1));
+        assert_eq!(io.write_outcomes(run_id, outcomes, false).await.unwrap(), Written { done: 69, failed: 1, waiting: 0 });
         // Rewritten: the same frames' rows are replaced, the failure cleared.
         let outcomes: Vec<FrameOutcome> = (1..=70).map(done).collect();
-        assert_eq!(io.write_outcomes(run_id, outcomes, true).await.unwrap(), (70, 0));
+        assert_eq!(io.write_outcomes(run_id, outcomes, true).await.unwrap(), Written { done: 70, failed: 0, waiting: 0 });
         let connection = Connection::open(catalogue.path()).unwrap();
         let (rows, sum): (i64, f64) = connection
             .query_row("SELECT count(*), sum(altitude_deg) FROM sun", [], |r| Ok((r.get(0)?, r.get(1)?)))
@@ -829,6 +839,35 @@ mod tests {
         let processed: i64 =
             connection.query_row("SELECT processed FROM runs WHERE run_id = ?", [run_id], |r| r.get(0)).unwrap();
         assert_eq!(processed, 139);
+    }
+
+    #[tokio::test]
+    async fn waiting_frames_stay_pending_whatever_the_number_of_runs() {
+        let (_dir, catalogue, run_id, config_id) = catalogue(3).await;
+        let io = catalogue.sqlite_stage_io(selection(config_id)).unwrap();
+        let waiting = |frame_id| FrameOutcome::Waiting { frame_id, reason: "no data yet".into() };
+        // More runs than max_attempts (3): a waiting frame is still pending, a failing one not.
+        for _ in 0..5 {
+            let written = io.write_outcomes(run_id, vec![waiting(1), failed(2, true), done(3)], true).await.unwrap();
+            assert_eq!(written, Written { done: 1, failed: 1, waiting: 1 });
+        }
+        drop(io);
+        let io = catalogue.sqlite_stage_io(selection(config_id)).unwrap();
+        assert_eq!(claim_all(&io, 10).await, vec![1]);
+        let connection = Connection::open(catalogue.path()).unwrap();
+        let (attempts, retryable, error): (i64, bool, String) = connection
+            .query_row("SELECT attempts, retryable, last_error FROM failures WHERE frame_id = 1", [], |r| {
+                Ok((r.get(0)?, r.get(1)?, r.get(2)?))
+            })
+            .unwrap();
+        assert_eq!((attempts, retryable, error.as_str()), (0, true, "no data yet"));
+        let failed_counted: i64 =
+            connection.query_row("SELECT failed FROM runs WHERE run_id = ?", [run_id], |r| r.get(0)).unwrap();
+        assert_eq!(failed_counted, 5, "waiting is not failing");
+        // Once its data is there, it is done and its failure row goes.
+        io.write_outcomes(run_id, vec![done(1)], true).await.unwrap();
+        let left: i64 = connection.query_row("SELECT count(*) FROM failures WHERE frame_id = 1", [], |r| r.get(0)).unwrap();
+        assert_eq!(left, 0);
     }
 
     #[tokio::test]
@@ -844,7 +883,7 @@ mod tests {
             .iter()
             .map(|c| if c.frame.frame_id == 9 { failed(9, true) } else { done(c.frame.frame_id) })
             .collect();
-        assert_eq!(io.write_outcomes(run_id, outcomes, false).await.unwrap(), (8, 0));
+        assert_eq!(io.write_outcomes(run_id, outcomes, false).await.unwrap(), Written { done: 8, failed: 0, waiting: 0 });
         let orphans: i64 = connection
             .query_row(
                 "SELECT (SELECT count(*) FROM sun WHERE frame_id NOT IN (SELECT frame_id FROM frames))

@@ -25,6 +25,25 @@ pub struct StageStatus {
     /// Failures the next run will not retry (permanent or out of attempts; see `--retry-failed`).
     pub failed: u64,
     pub top_failures: Vec<FailureReason>,
+    /// The weather stage: how many of its rows have values.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub coverage: Option<WeatherCoverage>,
+}
+
+/// Which rows of a stage: those of a configuration (`None`: never run with it), or a run's.
+#[derive(Debug, Clone, Copy)]
+pub enum RowsOf {
+    Config(Option<i64>),
+    Run(i64),
+}
+
+/// Of a set of weather rows, how many have no provider's value (NULL but for a computed UV
+/// index; the note says why) and how many lack each field.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct WeatherCoverage {
+    pub rows: u64,
+    pub without_provider_value: u64,
+    pub null_per_field: Vec<(String, u64)>,
 }
 
 #[derive(Debug, Clone, serde::Serialize)]
@@ -103,6 +122,41 @@ impl Catalogue {
             outdated,
             failed,
             top_failures,
+            coverage: None,
+        })
+    }
+
+    /// How well the weather rows are covered: those of a configuration (`status`), or
+    /// those a run wrote. `fields`: the weather columns.
+    pub async fn weather_coverage(&self, rows: RowsOf, fields: &[&str]) -> Result<WeatherCoverage, CatalogueError> {
+        let nulls: Vec<String> = fields.iter().map(|f| format!("count(*) FILTER (WHERE {f} IS NULL)")).collect();
+        // `source` names the providers and methods that gave values, '+'-joined: rows whose
+        // only source is the computed UV index have nothing from a provider.
+        let sql = format!(
+            "SELECT count(*), count(*) FILTER (WHERE source IS NULL OR source = 'computed'), {}
+             FROM weather WHERE {} IS NOT DISTINCT FROM ?",
+            nulls.join(", "),
+            match rows {
+                RowsOf::Config(_) => "config_id",
+                RowsOf::Run(_) => "run_id",
+            }
+        );
+        let key = match rows {
+            RowsOf::Config(config_id) => config_id,
+            RowsOf::Run(run_id) => Some(run_id),
+        };
+        let counts: Vec<u64> = on_either_pool!(self, |pool, dialect| {
+            let row = sqlx::query(dialect.sql(&sql))
+                .bind(key)
+                .fetch_one(pool)
+                .await
+                .map_err(|e| self.sql_error(e))?;
+            (0..fields.len() + 2).map(|i| row.get::<i64, _>(i) as u64).collect()
+        });
+        Ok(WeatherCoverage {
+            rows: counts[0],
+            without_provider_value: counts[1],
+            null_per_field: fields.iter().zip(&counts[2..]).map(|(f, n)| (f.to_string(), *n)).collect(),
         })
     }
 

@@ -45,6 +45,31 @@ pub struct CachedHour {
     pub weather: HourlyWeather,
 }
 
+/// One fetched (location, UTC day) of the cache.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FetchedDay {
+    pub day: i64,
+    /// Of the day's 24 hours, how many came back absent or with a null.
+    pub missing_hours: u32,
+    /// When it was (last) fetched, Unix seconds.
+    pub fetched_at_s: Option<f64>,
+}
+
+impl FetchedDay {
+    /// Whether its missing hours are final: it was fetched when the day had ended at least
+    /// `recheck_s` before (the archive fills its latest days over about five days; what is
+    /// still missing after that stays missing).
+    pub fn gaps_final(&self, recheck_s: f64) -> bool {
+        self.missing_hours == 0 || self.fetched_at_s.is_some_and(|at| at - ((self.day + 1) * 86_400) as f64 >= recheck_s)
+    }
+
+    /// Whether a run that started at `since_s` needs no request for it: complete, fetched
+    /// in this run already, or with final gaps.
+    pub fn settled(&self, since_s: f64, recheck_s: f64) -> bool {
+        self.gaps_final(recheck_s) || self.fetched_at_s.is_some_and(|at| at >= since_s)
+    }
+}
+
 /// What a claim got: the pairs this worker is to fetch, and how many another one is fetching.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct Claim {
@@ -94,17 +119,20 @@ impl WeatherCache {
         WeatherCacheError { path: self.catalogue.path().to_path_buf(), message: error.to_string() }
     }
 
-    /// Which of `days` (Unix day numbers) were fetched for this provider and location.
+    /// What the cache holds of `days` (Unix day numbers) for this provider and location:
+    /// the days fetched, in day order, with how many hours each lacks.
     pub async fn fetched_days(
         &self,
         provider: &str,
         location: &str,
         days: &[i64],
-    ) -> Result<Vec<i64>, WeatherCacheError> {
+    ) -> Result<Vec<FetchedDay>, WeatherCacheError> {
         let (Some(&first), Some(&last)) = (days.iter().min(), days.iter().max()) else { return Ok(Vec::new()) };
-        let fetched: Vec<i64> = on_either_pool!(self.catalogue, |pool, dialect| sqlx::query_scalar(
-            dialect
-                .sql("SELECT day FROM weather_fetches WHERE provider = ? AND location_key = ? AND day BETWEEN ? AND ?")
+        let fetched: Vec<(i64, i64, Option<f64>)> = on_either_pool!(self.catalogue, |pool, dialect| sqlx::query_as(
+            dialect.sql(
+                "SELECT day, missing_hours, fetched_at_s FROM weather_fetches
+                 WHERE provider = ? AND location_key = ? AND day BETWEEN ? AND ? ORDER BY day"
+            )
         )
         .bind(provider)
         .bind(location)
@@ -113,18 +141,27 @@ impl WeatherCache {
         .fetch_all(pool)
         .await)
         .map_err(|e| self.error(e))?;
-        Ok(days.iter().copied().filter(|day| fetched.contains(day)).collect())
+        Ok(fetched
+            .into_iter()
+            .filter(|(day, _, _)| days.contains(day))
+            .map(|(day, missing_hours, fetched_at_s)| FetchedDay {
+                day,
+                missing_hours: missing_hours.clamp(0, 24) as u32,
+                fetched_at_s,
+            })
+            .collect())
     }
 
-    /// Claims the (location, day) pairs not fetched yet, for this process to fetch. Pairs
-    /// another live worker claimed are counted in `held_elsewhere`: wait for its response.
-    /// Pairs fetched meanwhile are in neither.
+    /// Claims the (location, day) pairs to fetch, for this process. Pairs another live
+    /// worker claimed are counted in `held_elsewhere`: wait for its response. Pairs fetched
+    /// meanwhile (complete, or at all since `since_s`, this run's start) are in neither.
     /// A claim lasts `ttl` unless renewed.
     pub async fn claim(
         &self,
         provider: &str,
         pairs: &[(String, i64)],
         ttl: Duration,
+        since_s: f64,
     ) -> Result<Claim, WeatherCacheError> {
         let Backend::Postgres(pg) = &self.catalogue.backend else {
             // One run at a time (the run lock), whose fetches are one at a time.
@@ -141,7 +178,8 @@ impl WeatherCache {
                 "WITH wanted AS (
                      SELECT w.location_key, w.day FROM unnest($2::text[], $3::bigint[]) AS w(location_key, day)
                      WHERE NOT EXISTS (SELECT 1 FROM weather_fetches f
-                                       WHERE f.provider = $1 AND f.location_key = w.location_key AND f.day = w.day)
+                                       WHERE f.provider = $1 AND f.location_key = w.location_key AND f.day = w.day
+                                         AND (f.missing_hours = 0 OR f.fetched_at_s >= $6))
                  ), taken AS (
                      INSERT INTO weather_claims AS c (provider, location_key, day, holder, expires_at)
                      SELECT $1, location_key, day, $4, clock_timestamp() + make_interval(secs => $5) FROM wanted
@@ -160,6 +198,7 @@ impl WeatherCache {
             .bind(&days)
             .bind(&self.holder)
             .bind(ttl.as_secs_f64())
+            .bind(since_s)
             .fetch_all(&mut *transaction)
             .await?;
             transaction.commit().await?;
@@ -272,17 +311,22 @@ impl WeatherCache {
         Ok(wait.map(Duration::from_secs_f64))
     }
 
-    /// Stores fetched hours and marks `days` fetched, in one transaction (a response is kept
-    /// whole or not at all); this process's claims of those days go with it.
+    /// Stores fetched hours and marks `days` fetched with the hours each lacks, in one
+    /// transaction (a response is kept whole or not at all); this process's claims of those
+    /// days go with it. A value the cache has is not replaced by a null (a later response
+    /// that lacks an hour does not erase it).
     pub async fn store(
         &self,
         provider: &str,
         location: &str,
         (latitude, longitude): (f64, f64),
-        days: &[i64],
+        days: &[(i64, u32)],
         hours: &[HourlyWeather],
     ) -> Result<(), WeatherCacheError> {
-        let updates: Vec<String> = HOUR_COLUMNS[2..].iter().map(|c| format!("{c} = excluded.{c}")).collect();
+        let updates: Vec<String> = HOUR_COLUMNS[2..]
+            .iter()
+            .map(|c| format!("{c} = coalesce(excluded.{c}, weather_hours.{c})"))
+            .collect();
         let insert_hours = |rows: usize| {
             format!(
                 "INSERT INTO weather_hours (provider, location_key, hour, {columns}) VALUES {values}
@@ -294,12 +338,15 @@ impl WeatherCache {
         };
         let insert_fetches = |rows: usize| {
             format!(
-                "INSERT INTO weather_fetches (provider, location_key, day, fetched_at) VALUES {}
-                 ON CONFLICT DO NOTHING",
-                super::ingest::placeholders(rows, 4)
+                "INSERT INTO weather_fetches (provider, location_key, day, fetched_at, missing_hours, fetched_at_s)
+                 VALUES {}
+                 ON CONFLICT (provider, location_key, day) DO UPDATE SET fetched_at = excluded.fetched_at,
+                     missing_hours = excluded.missing_hours, fetched_at_s = excluded.fetched_at_s",
+                super::ingest::placeholders(rows, 6)
             )
         };
         let fetched_at = now_text();
+        let fetched_at_s = chrono::Utc::now().timestamp_micros() as f64 / 1e6;
         on_either_pool!(self.catalogue, |pool, dialect| {
             let result: Result<(), sqlx::Error> = async {
                 let mut transaction = if dialect == Dialect::Postgres {
@@ -327,8 +374,14 @@ impl WeatherCache {
                 for chunk in days.chunks(ROWS_PER_INSERT) {
                     let sql = insert_fetches(chunk.len());
                     let mut insert = sqlx::query(dialect.sql(&sql));
-                    for day in chunk {
-                        insert = insert.bind(provider).bind(location).bind(*day).bind(&fetched_at);
+                    for (day, missing) in chunk {
+                        insert = insert
+                            .bind(provider)
+                            .bind(location)
+                            .bind(*day)
+                            .bind(&fetched_at)
+                            .bind(i64::from(*missing))
+                            .bind(fetched_at_s);
                     }
                     insert.execute(&mut *transaction).await?;
                 }
@@ -338,7 +391,7 @@ impl WeatherCache {
                         vec!["?"; days.len()].join(", ")
                     );
                     let mut delete = sqlx::query(dialect.sql(&sql)).bind(provider).bind(location).bind(&self.holder);
-                    for day in days {
+                    for (day, _) in days {
                         delete = delete.bind(*day);
                     }
                     delete.execute(&mut *transaction).await?;
@@ -415,4 +468,30 @@ const ADVISORY_XACT_LOCK: &str = "SELECT pg_advisory_xact_lock(hashtext(?))";
 /// The lock that serialises the claims and stores of `provider`.
 fn claims_lock(provider: &str) -> String {
     format!("drivemeta weather claims {provider}")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn which_fetched_days_are_requested_again() {
+        let day = 20_000; // 2024-10-04; it ends at 20_001 x 86,400 s
+        let end = (day + 1) as f64 * 86_400.0;
+        let week = 7.0 * 86_400.0;
+        let fetched = |missing_hours, at: f64| FetchedDay { day, missing_hours, fetched_at_s: Some(at) };
+        // Complete: never again.
+        assert!(fetched(0, end + 3600.0).settled(f64::INFINITY, week));
+        // Gaps fetched two days after the day: provisional, asked again by a later run,
+        // but not by the run that fetched them.
+        let young = fetched(5, end + 2.0 * 86_400.0);
+        assert!(!young.gaps_final(week));
+        assert!(!young.settled(end + 3.0 * 86_400.0, week));
+        assert!(young.settled(end + 2.0 * 86_400.0 - 60.0, week));
+        // Gaps fetched eight days after: final.
+        let old = fetched(5, end + 8.0 * 86_400.0);
+        assert!(old.gaps_final(week) && old.settled(f64::INFINITY, week));
+        // Unknown fetch time (a row from before fetch times were kept): asked again.
+        assert!(!FetchedDay { day, missing_hours: 3, fetched_at_s: None }.settled(f64::INFINITY, week));
+    }
 }

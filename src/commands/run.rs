@@ -13,6 +13,7 @@ use crate::runner::{RunOptions, run_stages};
 use crate::stage::{default_stage_names, registry};
 use crate::weather::open_meteo_provider::{Needed, OpenMeteo};
 
+
 #[derive(Debug, clap::Args)]
 pub struct RunArgs {
     /// Stages to run, comma-separated, in any order (they run in pipeline order). Default:
@@ -112,14 +113,28 @@ pub async fn execute(cli: &Cli, args: &RunArgs) -> anyhow::Result<u8> {
     for stage in &summary.stages {
         // Saturating: on PostgreSQL other workers take frames counted here, and a stopped
         // worker's frames taken over may not have been counted.
-        let left = stage.pending_at_start.saturating_sub(stage.written + stage.failed);
+        let left = stage.pending_at_start.saturating_sub(stage.written + stage.failed + stage.waiting);
+        let note = options
+            .stages
+            .iter()
+            .find(|s| s.name() == stage.stage)
+            .and_then(|s| s.summary_note())
+            .map(|note| format!(" ({note})"))
+            .unwrap_or_default();
+        let waiting = if stage.waiting > 0 { format!(", {} waiting for data", stage.waiting) } else { String::new() };
         println!(
-            "{}: {} frames annotated, {} failed, {} left pending{}",
+            "{}: {} frames annotated{note}, {} failed{waiting}, {} left pending{}",
             stage.stage,
             stage.written,
             stage.failed,
             left,
             stage.stopped.as_ref().map(|s| format!(" (stopped: {s})")).unwrap_or_default()
+        );
+    }
+    if summary.stages.iter().any(|s| s.waiting > 0) {
+        println!(
+            "frames waiting for data: their source has not got it yet (Open-Meteo's latest days); \
+             each later run tries them again (drivemeta status shows why)"
         );
     }
     if summary.failed() > 0 {
@@ -152,6 +167,12 @@ async fn plan(
         println!("nothing to plan: only the weather stage sends requests (add it with --stages)");
         return Ok(exit::OK);
     };
+    if !config.weather.is_configured() {
+        println!(
+            "nothing to plan: the weather stage has no providers configured (add [weather] providers = [\"open-meteo\"] to the config; see the README)"
+        );
+        return Ok(exit::OK);
+    }
     if !config.weather.uses("open-meteo") {
         println!("nothing to plan: the weather providers ({}) send no requests", config.weather.providers.join(", "));
         return Ok(exit::OK);
@@ -181,7 +202,8 @@ async fn plan(
         open_meteo.add_needed(&mut needed, &points);
     }
     let requests = open_meteo.requests_for(&needed).await.map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    let weight: f64 = requests.iter().map(|r| r.weight).sum();
+    // Summed from +0.0 (an empty f64 sum is -0.0, printed "-0.0").
+    let weight: f64 = requests.iter().fold(0.0, |sum, r| sum + r.weight);
     let days: usize = needed.values().map(|(_, _, d)| d.len()).sum();
     println!(
         "{frames} pending weather frames over {} grid points and {days} grid-point days need {} Open-Meteo requests, call weight {weight:.1} (nothing sent)",

@@ -6,6 +6,7 @@ use super::{Cli, exit};
 use crate::catalogue::{Catalogue, RunLock, Selection, StageStatus};
 use crate::config::Config;
 use crate::stage::{STAGE_NAMES, registry};
+use crate::weather::providers::FIELDS;
 
 #[derive(Debug, clap::Args)]
 pub struct StatusArgs {
@@ -74,6 +75,11 @@ pub async fn execute(cli: &Cli, args: &StatusArgs) -> anyhow::Result<u8> {
         );
     }
     for stage in &status.stages {
+        if let Some(coverage) = &stage.coverage {
+            println!("\n{}", coverage_text(&stage.stage, coverage));
+        }
+    }
+    for stage in &status.stages {
         if stage.top_failures.is_empty() {
             continue;
         }
@@ -98,6 +104,18 @@ pub async fn execute(cli: &Cli, args: &StatusArgs) -> anyhow::Result<u8> {
         }
     }
     Ok(exit::OK)
+}
+
+/// How many weather rows have no provider's value, and the NULLs per field.
+pub(super) fn coverage_text(stage: &str, coverage: &crate::catalogue::WeatherCoverage) -> String {
+    let nulls: Vec<String> =
+        coverage.null_per_field.iter().filter(|(_, n)| *n > 0).map(|(f, n)| format!("{f} {n}")).collect();
+    format!(
+        "{stage} coverage: {} of {} done frames have no provider's value (NULL, the note says why); NULL per field: {}",
+        coverage.without_provider_value,
+        coverage.rows,
+        if nulls.is_empty() { "none".to_string() } else { nulls.join(", ") }
+    )
 }
 
 /// Every stage's counts. With `explicit_config`, rows are judged against `config`; without,
@@ -126,7 +144,11 @@ pub(super) async fn stage_statuses(
             retry_failed: false,
             max_attempts: config.run.max_attempts,
         };
-        statuses.push(catalogue.stage_status(&selection).await?);
+        let mut status = catalogue.stage_status(&selection).await?;
+        if stage.name() == "weather" && status.done > 0 {
+            status.coverage = Some(catalogue.weather_coverage(crate::catalogue::RowsOf::Config(config_id), &FIELDS).await?);
+        }
+        statuses.push(status);
     }
     Ok(statuses)
 }

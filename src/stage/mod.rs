@@ -12,7 +12,7 @@ pub mod weather;
 
 use std::sync::Arc;
 
-use crate::catalogue::Catalogue;
+use crate::catalogue::{Catalogue, Selection};
 use crate::config::Config;
 use crate::frame::{Frame, FrameKind};
 
@@ -54,14 +54,28 @@ pub enum FrameOutcome {
     /// The frame could not be annotated; `retryable` says whether trying again can help
     /// (a timeout can; a corrupt file cannot).
     Failed { frame_id: i64, error: String, retryable: bool },
+    /// Its inputs are not final yet (a weather archive's latest days): no row, and a
+    /// retryable failure row with the reason that does not count as an attempt, so every
+    /// later run tries again until they are.
+    Waiting { frame_id: i64, reason: String },
 }
 
 impl FrameOutcome {
     pub fn frame_id(&self) -> i64 {
         match self {
-            FrameOutcome::Done { frame_id, .. } | FrameOutcome::Failed { frame_id, .. } => *frame_id,
+            FrameOutcome::Done { frame_id, .. }
+            | FrameOutcome::Failed { frame_id, .. }
+            | FrameOutcome::Waiting { frame_id, .. } => *frame_id,
         }
     }
+}
+
+/// What one write of outcomes recorded.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Written {
+    pub done: u64,
+    pub failed: u64,
+    pub waiting: u64,
 }
 
 /// A whole batch went wrong; the runner decides what to do.
@@ -113,6 +127,18 @@ pub trait Stage: Send + Sync + 'static {
     /// stage that can report status without it defers the work to here.
     async fn prepare(&self) -> anyhow::Result<()> {
         Ok(())
+    }
+    /// Called once per run before the first batch with the run's selection of pending
+    /// frames: a stage that fetches remote data decides its requests for all of them here,
+    /// so that they do not depend on how frames fall into batches. `Err`: the stage stops
+    /// (its frames stay pending) with this reason.
+    async fn before_batches(&self, _pending: &Selection) -> Result<(), String> {
+        Ok(())
+    }
+    /// What the run summary adds to the stage's line, if anything (how many rows carry no
+    /// value, say), counted over this process's batches.
+    fn summary_note(&self) -> Option<String> {
+        None
     }
     /// Annotates a batch. CPU-heavy stages must do their work off the async threads
     /// (`spawn_blocking`). Returns one outcome per frame, in any order.

@@ -3,26 +3,33 @@
 //! recorded per field. The UV index, where no provider has it, is computed from the sun's
 //! altitude at the frame and the cloud cover (Madronich 2007 with Kasten-Czeplak clouds),
 //! recorded as computed. `field_sources` holds one letter per field (d darksky, i isd,
-//! c computed with clouds, s computed clear-sky, - none). A frame no provider covers gets a row of NULLs with the reasons,
-//! not a failure.
+//! c computed with clouds, s computed clear-sky, - none). A frame no provider covers gets a
+//! row of NULLs with the reasons, not a failure; the run summary and `status` count them.
+//!
+//! A field's value comes from the first provider in its order that has one; a provider whose
+//! answer there is not final (its request failed in this run, or its archive has not got the
+//! hour yet) settles the frame instead: it fails (retryable or not, as the request did) or
+//! waits for a later run. A lower provider's value is never stored in its place, so a run
+//! after a fault gives the rows an undisturbed run would.
 //!
 //! Providers: `darksky` (Pit30M's cached responses) and `isd` (NOAA ISD files), offline, and
 //! `open-meteo` (the historical archive over HTTP, cached in the catalogue).
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, OnceLock};
 
 use serde::{Deserialize, Serialize};
 
-use crate::catalogue::Catalogue;
+use crate::catalogue::{Catalogue, Selection};
 use crate::frame::Frame;
 use crate::solar::{self, Atmosphere};
 use crate::stage::{BatchError, FrameOutcome, Stage, StageTable, Value};
 use crate::timescale::Ut1JulianDate;
 use crate::weather::isd_archive::{IsdArchive, IsdArchiveConfig};
 use crate::weather::open_meteo_provider::{self, FetchError, OpenMeteo, OpenMeteoConfig};
-use crate::weather::providers::{DarkSkyCache, FIELDS, FieldValues, IsdFiles, WeatherProvider};
+use crate::weather::providers::{DarkSkyCache, FIELDS, FieldValues, IsdFiles, Unsettled, WeatherProvider};
 use crate::weather::uv;
 
 /// Version 1: Dark Sky cache and ISD files, per-field priority, computed UV.
@@ -199,6 +206,9 @@ impl WeatherConfig {
             );
         }
         anyhow::ensure!(self.ozone_du > 0.0, "weather.ozone_du must be positive");
+        if let Some(open_meteo) = &self.open_meteo {
+            open_meteo.validate().map_err(anyhow::Error::msg)?;
+        }
         Ok(())
     }
 
@@ -248,6 +258,8 @@ pub struct WeatherStage {
     catalogue: Catalogue,
     /// Providers load their files on the first batch (not for `status`).
     loaded: Arc<OnceLock<Result<Arc<Loaded>, String>>>,
+    /// Rows written by this process with no provider's value (for the run summary).
+    uncovered: Arc<AtomicU64>,
 }
 
 impl WeatherStage {
@@ -257,6 +269,7 @@ impl WeatherStage {
             config: Arc::new(config.clone()),
             catalogue: catalogue.clone(),
             loaded: Arc::new(OnceLock::new()),
+            uncovered: Arc::default(),
         })
     }
 }
@@ -350,6 +363,7 @@ fn annotate(
     loaded: &Loaded,
     priorities: &[Vec<&'static str>; 7],
     texts: &mut SourceTexts,
+    uncovered: &AtomicU64,
 ) -> FrameOutcome {
     let (Some(lat), Some(lon)) = (frame.lat, frame.lon) else {
         return FrameOutcome::Failed {
@@ -369,13 +383,43 @@ fn annotate(
     }
     let mut values: FieldValues = [None; 7];
     let mut sources: [Option<&'static str>; 7] = [None; 7];
+    // Asked once per provider and frame, only where it has no value.
+    let mut unsettled: Vec<(&'static str, Option<Unsettled>)> = Vec::new();
     for (f, order) in priorities.iter().enumerate() {
-        let found = order.iter().find_map(|wanted| {
-            answers.iter().find(|(name, _)| name == wanted).and_then(|(name, v)| v[f].map(|value| (*name, value)))
-        });
-        if let Some((name, value)) = found {
-            values[f] = Some(value);
-            sources[f] = Some(name);
+        for wanted in order {
+            let value = answers.iter().find(|(name, _)| name == wanted).and_then(|(_, v)| v[f]);
+            if let Some(value) = value {
+                values[f] = Some(value);
+                sources[f] = Some(wanted);
+                break;
+            }
+            let Some((_, provider)) = loaded.providers.iter().find(|(name, _)| name == wanted) else { continue };
+            if !provider.supplies(f) {
+                continue;
+            }
+            let state = match unsettled.iter().find(|(name, _)| name == wanted) {
+                Some((_, state)) => state.clone(),
+                None => {
+                    let state = provider.unsettled_at(lat, lon, time);
+                    unsettled.push((wanted, state.clone()));
+                    state
+                }
+            };
+            match state {
+                None => continue, // final: the next provider may have it
+                Some(Unsettled::Failed { reason, retryable }) => {
+                    return FrameOutcome::Failed { frame_id: frame.frame_id, error: reason, retryable };
+                }
+                Some(Unsettled::Waiting(reason)) => {
+                    // A failure elsewhere in the frame outranks waiting.
+                    if let Some(Unsettled::Failed { reason, retryable }) = loaded.providers.iter().find_map(|(_, p)| {
+                        p.unsettled_at(lat, lon, time).filter(|u| matches!(u, Unsettled::Failed { .. }))
+                    }) {
+                        return FrameOutcome::Failed { frame_id: frame.frame_id, error: reason, retryable };
+                    }
+                    return FrameOutcome::Waiting { frame_id: frame.frame_id, reason };
+                }
+            }
         }
     }
     const UV: usize = 2;
@@ -396,12 +440,35 @@ fn annotate(
         let missing: Vec<&str> = FIELDS.iter().zip(&values).filter(|(_, v)| v.is_none()).map(|(n, _)| *n).collect();
         notes.insert(0, format!("no value for {}", missing.join(", ")));
     }
+    let covered = sources.iter().flatten().any(|s| !s.starts_with("computed"));
+    if !covered {
+        uncovered.fetch_add(1, Ordering::Relaxed);
+    }
     let (summary, field_sources) = texts.get(sources);
     let mut row: Vec<Value> = values.iter().map(|v| (*v).into()).collect();
     row.push(summary);
     row.push(field_sources);
     row.push(if notes.is_empty() { Value::Null } else { Value::Text(notes.join("; ").into()) });
     FrameOutcome::Done { frame_id: frame.frame_id, values: row }
+}
+
+impl WeatherStage {
+    /// The providers, loaded on first use (off the async threads: files are read).
+    async fn providers(&self) -> Result<Arc<Loaded>, BatchError> {
+        let loaded = match self.loaded.get() {
+            Some(loaded) => loaded.clone(),
+            None => {
+                let (config, catalogue, cell) =
+                    (Arc::clone(&self.config), self.catalogue.clone(), Arc::clone(&self.loaded));
+                tokio::task::spawn_blocking(move || {
+                    cell.get_or_init(|| load(&config, &catalogue).map(Arc::new)).clone()
+                })
+                .await
+                .map_err(|e| BatchError::Fail(format!("weather worker panicked: {e}")))?
+            }
+        };
+        loaded.map_err(|e| BatchError::Stop(format!("weather: {e}")))
+    }
 }
 
 #[async_trait::async_trait]
@@ -444,20 +511,35 @@ impl Stage for WeatherStage {
         })
     }
 
+    /// Open-Meteo's requests for every pending frame, decided and sent before the first
+    /// batch (the same whatever the batch size, and what `run --plan` prints).
+    async fn before_batches(&self, pending: &Selection) -> Result<(), String> {
+        if !self.config.uses(open_meteo_provider::NAME) {
+            return Ok(());
+        }
+        let loaded = self.providers().await.map_err(|e| e.to_string())?;
+        let Some(open_meteo) = &loaded.open_meteo else { return Ok(()) };
+        let scan = self.catalogue.pending_scan(pending.clone()).map_err(|e| e.to_string())?;
+        match open_meteo.prepare_selection(&scan).await {
+            Ok(()) => Ok(()),
+            Err(FetchError::Stop(reason)) => Err(reason),
+            // Failed requests are recorded per grid-point day and fail their frames; this is
+            // the catalogue failing to answer: the batches try again.
+            Err(FetchError::Transient(reason) | FetchError::Refused(reason)) => {
+                tracing::warn!("weather: preparing the run's Open-Meteo requests failed: {reason}");
+                Ok(())
+            }
+        }
+    }
+
+    fn summary_note(&self) -> Option<String> {
+        let uncovered = self.uncovered.load(Ordering::Relaxed);
+        (uncovered > 0).then(|| format!("{uncovered} without any provider's value: NULL, the note says why"))
+    }
+
     async fn process(&self, frames: Arc<[Frame]>) -> Result<Vec<FrameOutcome>, BatchError> {
         let config = Arc::clone(&self.config);
-        let loaded = match self.loaded.get() {
-            Some(loaded) => loaded.clone(),
-            None => {
-                let (config, catalogue, cell) = (Arc::clone(&config), self.catalogue.clone(), Arc::clone(&self.loaded));
-                tokio::task::spawn_blocking(move || {
-                    cell.get_or_init(|| load(&config, &catalogue).map(Arc::new)).clone()
-                })
-                .await
-                .map_err(|e| BatchError::Fail(format!("weather worker panicked: {e}")))?
-            }
-        };
-        let loaded = loaded.map_err(|e| BatchError::Stop(format!("weather: {e}")))?;
+        let loaded = self.providers().await?;
         let points: Vec<(f64, f64, f64)> =
             frames.iter().filter_map(|f| Some((f.lat?, f.lon?, f.time.unix_seconds()))).collect();
         let batch_error = |error| match error {
@@ -471,10 +553,11 @@ impl Stage for WeatherStage {
         if let Some(isd) = &loaded.isd_archive {
             isd.prepare(&points).await.map_err(batch_error)?;
         }
+        let uncovered = Arc::clone(&self.uncovered);
         tokio::task::spawn_blocking(move || {
             let priorities = config.priorities();
             let mut texts = SourceTexts::default();
-            frames.iter().map(|frame| annotate(frame, &config, &loaded, &priorities, &mut texts)).collect()
+            frames.iter().map(|frame| annotate(frame, &config, &loaded, &priorities, &mut texts, &uncovered)).collect()
         })
         .await
         .map_err(|e| BatchError::Fail(format!("weather worker panicked: {e}")))

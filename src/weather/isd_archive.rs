@@ -51,7 +51,9 @@ pub struct ListedStation {
 }
 
 /// Parses `isd-history.csv` ("USAF","WBAN","STATION NAME","CTRY","STATE","ICAO","LAT","LON",
-/// "ELEV(M)","BEGIN","END"); stations without a position are skipped.
+/// "ELEV(M)","BEGIN","END"); stations without a position are skipped. A station listed at
+/// (0, 0) is kept: moored buoys report from there (PIRATA's 0N 0E), and a file's own reports
+/// give each station's position once it is read.
 pub fn parse_history(text: &str) -> Result<Vec<ListedStation>, String> {
     let mut reader = csv::ReaderBuilder::new().flexible(true).from_reader(text.as_bytes());
     let header: Vec<String> = reader.headers().map_err(|e| e.to_string())?.iter().map(str::to_string).collect();
@@ -64,7 +66,7 @@ pub fn parse_history(text: &str) -> Result<Vec<ListedStation>, String> {
         let record = record.map_err(|e| format!("isd-history.csv: {e}"))?;
         let field = |i: usize| record.get(i).map(str::trim).unwrap_or("");
         let (Ok(lat), Ok(lon)) = (field(lat).parse::<f64>(), field(lon).parse::<f64>()) else { continue };
-        if !(lat.is_finite() && lon.is_finite()) || (lat == 0.0 && lon == 0.0) {
+        if !(lat.is_finite() && lon.is_finite()) {
             continue;
         }
         stations.push(ListedStation {

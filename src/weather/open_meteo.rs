@@ -6,6 +6,13 @@
 //! `null` where missing). Responses in the default format (local ISO times with
 //! `utc_offset_seconds`) are read too. Every array must have the length of `time`: a
 //! response that does not is refused whole, never stored in part.
+//!
+//! Units: every variable's unit is read from the response's `hourly_units` and converted
+//! exactly to the unit its label documents (km/h, mph and knots to m/s, °F to °C, inches to
+//! mm); a variable without a stated unit, or in a unit drivemeta does not know, refuses the
+//! response ([`OpenMeteoError::Unusable`]), so a value in the wrong unit is never stored.
+//! Times must fall on whole UTC hours (a local-time response with a half-hour offset, such as
+//! +09:30, does not): the cache holds hours by their start.
 
 use super::HourlyWeather;
 
@@ -19,6 +26,48 @@ pub enum OpenMeteoError {
     Refused(String),
     #[error("Open-Meteo response is malformed: {0}")]
     Malformed(String),
+    /// Well formed, but drivemeta cannot use it as it is (a unit it cannot convert, hours
+    /// off the UTC hour): asking again gets the same answer.
+    #[error("Open-Meteo response cannot be used: {0}")]
+    Unusable(String),
+}
+
+/// How a variable's values become the label's unit: `value * scale + offset`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Conversion {
+    scale: f64,
+    offset: f64,
+}
+
+const SAME: Conversion = Conversion { scale: 1.0, offset: 0.0 };
+
+/// The unit each requested variable is stored in, and the units Open-Meteo may send it in
+/// (its `*_unit` request parameters), with their exact conversion.
+fn conversion(variable: &str, unit: &str) -> Result<Conversion, String> {
+    let (stored, known): (&str, &[(&str, Conversion)]) = match variable {
+        "temperature_2m" => (
+            "°C",
+            &[("°C", SAME), ("°F", Conversion { scale: 5.0 / 9.0, offset: -32.0 * 5.0 / 9.0 })],
+        ),
+        "relative_humidity_2m" | "cloud_cover" => ("%", &[("%", SAME)]),
+        "precipitation" => ("mm", &[("mm", SAME), ("inch", Conversion { scale: 25.4, offset: 0.0 })]),
+        "wind_speed_10m" => (
+            "m/s",
+            &[
+                ("m/s", SAME),
+                ("km/h", Conversion { scale: 1.0 / 3.6, offset: 0.0 }),
+                // International mile (1609.344 m) and nautical mile (1852 m) per hour.
+                ("mp/h", Conversion { scale: 0.447_04, offset: 0.0 }),
+                ("mph", Conversion { scale: 0.447_04, offset: 0.0 }),
+                ("kn", Conversion { scale: 1852.0 / 3600.0, offset: 0.0 }),
+            ],
+        ),
+        "shortwave_radiation" => ("W/m²", &[("W/m²", SAME), ("W/m2", SAME)]),
+        _ => return Ok(SAME),
+    };
+    known.iter().find(|(name, _)| *name == unit).map(|(_, c)| *c).ok_or_else(|| {
+        format!("hourly.{variable} is in '{unit}', which drivemeta cannot convert to {stored} (it asks for {stored})")
+    })
 }
 
 /// One location's hours.
@@ -51,6 +100,18 @@ pub fn classify_rate_limit(reason: &str) -> RateLimit {
     } else {
         RateLimit::Unknown
     }
+}
+
+/// A `Retry-After` header's wait in seconds: a number of seconds, or an HTTP date (then the
+/// time from `now_unix` until it, never negative). `None` when it is neither.
+pub fn retry_after_s(header: &str, now_unix: f64) -> Option<f64> {
+    let header = header.trim();
+    if let Ok(seconds) = header.parse::<f64>() {
+        return (seconds.is_finite() && seconds >= 0.0).then_some(seconds);
+    }
+    // IMF-fixdate ("Sun, 06 Nov 1994 08:49:37 GMT") is RFC 2822's form.
+    let at = chrono::DateTime::parse_from_rfc2822(header).ok()?;
+    Some((at.timestamp_micros() as f64 / 1e6 - now_unix).max(0.0))
 }
 
 /// The free tier's weight of one call: each location counts max(1, variables/10 x days/14).
@@ -117,38 +178,77 @@ pub fn parse(text: &str) -> Result<Vec<LocationSeries>, OpenMeteoError> {
     objects
         .into_iter()
         .enumerate()
-        .map(|(i, object)| location(object).map_err(|e| malformed(format!("location {i}: {e}"))))
+        .map(|(i, object)| {
+            location(object).map_err(|e| match e {
+                LocationError::Malformed(message) => malformed(format!("location {i}: {message}")),
+                LocationError::Unusable(message) => OpenMeteoError::Unusable(format!("location {i}: {message}")),
+            })
+        })
         .collect()
 }
 
-fn location(object: &serde_json::Value) -> Result<LocationSeries, String> {
+/// Why one location of a response was refused.
+enum LocationError {
+    Malformed(String),
+    Unusable(String),
+}
+
+impl From<String> for LocationError {
+    fn from(message: String) -> Self {
+        LocationError::Malformed(message)
+    }
+}
+
+impl From<&str> for LocationError {
+    fn from(message: &str) -> Self {
+        LocationError::Malformed(message.to_string())
+    }
+}
+
+fn location(object: &serde_json::Value) -> Result<LocationSeries, LocationError> {
     let number = |key: &str| object.get(key).and_then(serde_json::Value::as_f64);
     let latitude = number("latitude").ok_or("no latitude")?;
     let longitude = number("longitude").ok_or("no longitude")?;
     let offset = number("utc_offset_seconds").unwrap_or(0.0) as i64;
     let hourly = object.get("hourly").and_then(serde_json::Value::as_object).ok_or("no hourly block")?;
+    let units = object.get("hourly_units").and_then(serde_json::Value::as_object);
     let times = hourly.get("time").and_then(serde_json::Value::as_array).ok_or("no hourly.time")?;
     let hours: Vec<i64> = times
         .iter()
         .map(|t| match t {
-            serde_json::Value::Number(n) => n.as_i64().ok_or_else(|| format!("time {n} is not whole seconds")),
+            serde_json::Value::Number(n) => {
+                n.as_i64().ok_or_else(|| LocationError::from(format!("time {n} is not whole seconds")))
+            }
             serde_json::Value::String(s) => chrono::NaiveDateTime::parse_from_str(s, "%Y-%m-%dT%H:%M")
                 .map(|local| local.and_utc().timestamp() - offset)
-                .map_err(|_| format!("time '{s}' is not YYYY-MM-DDTHH:MM")),
-            other => Err(format!("time {other} is neither a number nor text")),
+                .map_err(|_| format!("time '{s}' is not YYYY-MM-DDTHH:MM").into()),
+            other => Err(format!("time {other} is neither a number nor text").into()),
         })
         .collect::<Result<_, _>>()?;
-    let column = |name: &str| -> Result<Vec<Option<f64>>, String> {
+    if let Some(hour) = hours.iter().find(|h| h.rem_euclid(3600) != 0) {
+        return Err(LocationError::Unusable(format!(
+            "its hour {hour} is not on a whole UTC hour (UTC offset {offset} s); drivemeta asks for timezone=GMT"
+        )));
+    }
+    let column = |name: &str| -> Result<Vec<Option<f64>>, LocationError> {
         let Some(values) = hourly.get(name) else { return Ok(vec![None; hours.len()]) };
         let values = values.as_array().ok_or_else(|| format!("hourly.{name} is not an array"))?;
         if values.len() != hours.len() {
-            return Err(format!("hourly.{name} has {} values for {} times", values.len(), hours.len()));
+            return Err(format!("hourly.{name} has {} values for {} times", values.len(), hours.len()).into());
         }
+        let unit = units.and_then(|u| u.get(name)).and_then(serde_json::Value::as_str).ok_or_else(|| {
+            LocationError::Unusable(format!("hourly_units states no unit for hourly.{name}"))
+        })?;
+        let Conversion { scale, offset } = conversion(name, unit).map_err(LocationError::Unusable)?;
         values
             .iter()
             .map(|v| match v {
                 serde_json::Value::Null => Ok(None),
-                v => v.as_f64().filter(|x| x.is_finite()).map(Some).ok_or_else(|| format!("hourly.{name} holds {v}")),
+                v => v
+                    .as_f64()
+                    .filter(|x| x.is_finite())
+                    .map(|x| Some(if scale == 1.0 && offset == 0.0 { x } else { x * scale + offset }))
+                    .ok_or_else(|| format!("hourly.{name} holds {v}").into()),
             })
             .collect()
     };
@@ -175,6 +275,29 @@ fn location(object: &serde_json::Value) -> Result<LocationSeries, String> {
         })
         .collect();
     Ok(LocationSeries { latitude, longitude, hours: series, shortwave_w_m2: shortwave })
+}
+
+/// The variables whose values make an hour complete (those drivemeta requests).
+const COMPLETE_WITH: [fn(&HourlyWeather) -> Option<f64>; 5] = [
+    |h| h.temperature_c,
+    |h| h.humidity_pct,
+    |h| h.precipitation_mm_h,
+    |h| h.cloud_cover_pct,
+    |h| h.wind_speed_m_s,
+];
+
+/// How many of the 24 hours of UTC `day` (a Unix day number) `hours` lacks: absent, or
+/// with any requested variable null. The archive's latest days come back partly null (ERA5
+/// lags about five days), so a day is complete only when this is 0.
+pub fn missing_hours(hours: &[HourlyWeather], day: i64) -> u32 {
+    let (start, end) = (day * 86_400, (day + 1) * 86_400);
+    let complete = hours
+        .iter()
+        .filter(|h| (start..end).contains(&h.hour) && COMPLETE_WITH.iter().all(|value| value(h).is_some()))
+        .map(|h| h.hour)
+        .collect::<std::collections::BTreeSet<i64>>()
+        .len();
+    24 - complete.min(24) as u32
 }
 
 #[cfg(test)]
@@ -229,8 +352,11 @@ mod tests {
     fn multi_location_unixtime_with_nulls() {
         let text = r#"[
           {"latitude":40.44,"longitude":-80.0,"utc_offset_seconds":0,"hourly":{"time":[1483228800,1483232400],
-            "temperature_2m":[-2.5,null],"precipitation":[0.0,0.3],"wind_speed_10m":[3.1,2.9]}},
-          {"latitude":40.5,"longitude":-79.9,"utc_offset_seconds":0,"hourly":{"time":[1483228800,1483232400],
+            "temperature_2m":[-2.5,null],"precipitation":[0.0,0.3],"wind_speed_10m":[3.1,2.9]},
+           "hourly_units":{"time":"unixtime","temperature_2m":"°C","precipitation":"mm","wind_speed_10m":"m/s"}},
+          {"latitude":40.5,"longitude":-79.9,"utc_offset_seconds":0,
+           "hourly_units":{"time":"unixtime","temperature_2m":"°C","precipitation":"mm","wind_speed_10m":"m/s"},
+           "hourly":{"time":[1483228800,1483232400],
             "temperature_2m":[-2.0,-2.2],"precipitation":[null,null],"wind_speed_10m":[1.0,1.5]}}]"#;
         let series = parse(text).unwrap();
         assert_eq!(series.len(), 2);
@@ -242,7 +368,8 @@ mod tests {
 
     #[test]
     fn faults_are_refused_whole() {
-        let short = r#"{"latitude":1,"longitude":2,"hourly":{"time":[0,3600],"temperature_2m":[1.0]}}"#;
+        let short = r#"{"latitude":1,"longitude":2,"hourly_units":{"temperature_2m":"°C"},
+                       "hourly":{"time":[0,3600],"temperature_2m":[1.0]}}"#;
         assert_eq!(
             parse(short).unwrap_err(),
             OpenMeteoError::Malformed("location 0: hourly.temperature_2m has 1 values for 2 times".into())
@@ -251,6 +378,92 @@ mod tests {
         assert!(matches!(parse(truncated), Err(OpenMeteoError::Malformed(m)) if m.starts_with("invalid JSON")));
         let refused = r#"{"error":true,"reason":"Parameter 'models' is invalid"}"#;
         assert_eq!(parse(refused).unwrap_err(), OpenMeteoError::Refused("Parameter 'models' is invalid".into()));
+    }
+
+    /// One location with `wind` in `wind_unit` and `temperature` in `temperature_unit`.
+    fn with_units(wind_unit: &str, temperature_unit: &str, extra: &str) -> String {
+        format!(
+            r#"{{"latitude":40.5,"longitude":-80.0,"utc_offset_seconds":0,
+                "hourly_units":{{"time":"unixtime","temperature_2m":"{temperature_unit}","wind_speed_10m":"{wind_unit}",
+                                 "precipitation":"{extra}"}},
+                "hourly":{{"time":[1483228800],"temperature_2m":[50.0],"wind_speed_10m":[36.0],"precipitation":[0.1]}}}}"#
+        )
+    }
+
+    #[test]
+    fn units_are_converted_exactly_or_refused() {
+        let hour = |text: &str| parse(text).map(|series| series[0].hours[0]);
+        let kept = hour(&with_units("m/s", "°C", "mm")).unwrap();
+        assert_eq!((kept.wind_speed_m_s, kept.temperature_c, kept.precipitation_mm_h), (Some(36.0), Some(50.0), Some(0.1)));
+        // The API's defaults unless asked otherwise: km/h.
+        let kmh = hour(&with_units("km/h", "°C", "mm")).unwrap();
+        assert!((kmh.wind_speed_m_s.unwrap() - 10.0).abs() < 1e-12, "{kmh:?}");
+        let us = hour(&with_units("mp/h", "°F", "inch")).unwrap();
+        assert!((us.wind_speed_m_s.unwrap() - 16.093_44).abs() < 1e-9, "{us:?}");
+        assert!((us.temperature_c.unwrap() - 10.0).abs() < 1e-12, "{us:?}");
+        assert!((us.precipitation_mm_h.unwrap() - 2.54).abs() < 1e-12, "{us:?}");
+        let knots = hour(&with_units("kn", "°C", "mm")).unwrap();
+        assert!((knots.wind_speed_m_s.unwrap() - 18.52).abs() < 1e-12, "{knots:?}");
+        // An unknown unit, or none stated: refused, naming the variable and the unit.
+        assert_eq!(
+            parse(&with_units("furlong/fortnight", "°C", "mm")).unwrap_err(),
+            OpenMeteoError::Unusable(
+                "location 0: hourly.wind_speed_10m is in 'furlong/fortnight', which drivemeta cannot convert to m/s (it asks for m/s)".into()
+            )
+        );
+        let unstated = r#"{"latitude":1,"longitude":2,"hourly":{"time":[0],"temperature_2m":[1.0]}}"#;
+        assert_eq!(
+            parse(unstated).unwrap_err(),
+            OpenMeteoError::Unusable("location 0: hourly_units states no unit for hourly.temperature_2m".into())
+        );
+    }
+
+    #[test]
+    fn hours_off_the_utc_hour_are_refused() {
+        // Local time at +09:30 (Adelaide): the local hours fall at :30 UTC.
+        let adelaide = r#"{"latitude":-34.9,"longitude":138.6,"utc_offset_seconds":34200,
+            "hourly_units":{"time":"iso8601","temperature_2m":"°C"},
+            "hourly":{"time":["2023-01-01T00:00","2023-01-01T01:00"],"temperature_2m":[20.0,21.0]}}"#;
+        let refused = parse(adelaide).unwrap_err();
+        assert!(matches!(&refused, OpenMeteoError::Unusable(m) if m.contains("not on a whole UTC hour")), "{refused:?}");
+        // A whole-hour offset converts exactly.
+        let brasilia = adelaide.replace("34200", "-10800");
+        assert_eq!(parse(&brasilia).unwrap()[0].hours[0].hour, 1_672_542_000);
+    }
+
+    #[test]
+    fn missing_hours_count_absent_and_null_hours_of_the_day() {
+        let day = 17_167; // 2017-01-01
+        let full = |hour: i64| HourlyWeather {
+            hour,
+            temperature_c: Some(1.0),
+            humidity_pct: Some(80.0),
+            precipitation_mm_h: Some(0.0),
+            cloud_cover_pct: Some(50.0),
+            wind_speed_m_s: Some(3.0),
+            ..HourlyWeather::default()
+        };
+        let mut hours: Vec<HourlyWeather> = (0..24).map(|h| full(day * 86_400 + h * 3600)).collect();
+        assert_eq!(missing_hours(&hours, day), 0);
+        // The next day's hours do not count for this one.
+        assert_eq!(missing_hours(&hours, day + 1), 24);
+        hours[5].wind_speed_m_s = None;
+        hours.remove(20);
+        assert_eq!(missing_hours(&hours, day), 2);
+        // Duplicate hours are counted once.
+        hours.push(full(day * 86_400));
+        assert_eq!(missing_hours(&hours, day), 2);
+    }
+
+    #[test]
+    fn retry_after_in_seconds_or_as_a_date() {
+        let now = 784_111_777.0; // Sun, 06 Nov 1994 08:49:37 GMT
+        assert_eq!(retry_after_s("1", now), Some(1.0));
+        assert_eq!(retry_after_s(" 120 ", now), Some(120.0));
+        assert_eq!(retry_after_s("Sun, 06 Nov 1994 08:50:07 GMT", now), Some(30.0));
+        assert_eq!(retry_after_s("Sun, 06 Nov 1994 08:00:00 GMT", now), Some(0.0), "a date past is no wait");
+        assert_eq!(retry_after_s("-5", now), None);
+        assert_eq!(retry_after_s("soon", now), None);
     }
 
     #[test]

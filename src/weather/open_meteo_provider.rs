@@ -10,23 +10,37 @@
 //! claim the (grid point, day) pairs they fetch, and one needing pairs another is fetching
 //! waits for that response, so the fleet asks for each hour once.
 //!
-//! Responses: 429 with a minutely or hourly reason waits and goes on; a daily one stops the
-//! stage (frames stay pending) and says when to resume; 5xx, timeouts and malformed bodies are
-//! retried with backoff and jitter, then left for the next run; a 400 is an error naming the
-//! request, not retried. An API key (commercial endpoint) is read from
-//! the environment variable the config names, and never logged or stored.
+//! The requests of a run are decided once, for every pending frame of the selection
+//! ([`OpenMeteo::prepare_selection`]), so they do not depend on how frames fall into batches
+//! or workers, and `run --plan` prints exactly what the run then sends.
+//!
+//! Responses are checked before anything is cached: units (converted exactly, or refused),
+//! hours on the UTC hour, arrays as long as `time`, and each location's coordinates within
+//! `location_tolerance_deg` of the grid point asked for. Each (grid point, day) is cached
+//! with the number of its hours that came back absent or null: a day with gaps fetched while
+//! younger than `recheck_days` (ERA5 lags about five days) is asked for again by later runs,
+//! and its frames wait for it (no row, no attempt counted); once fetched when older, its gaps
+//! are final and the frames say so in their note.
+//!
+//! Faults: 429 with a minutely or hourly reason waits (`Retry-After` when the server sends
+//! it) and goes on, up to `max_rate_limit_wait_s` per run, then stops the stage with its
+//! frames pending and says when to resume; a daily one stops at once. 5xx, timeouts,
+//! malformed bodies and answers for another place are retried with backoff and jitter, then
+//! their frames fail as retryable; a 400 or a unit drivemeta cannot convert fails the frames
+//! of that request only, not retried. An API key (commercial endpoint) is read from the
+//! environment variable the config names, and never logged or stored.
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::PathBuf;
-use std::sync::{Arc, RwLock};
+use std::sync::{Arc, Mutex, RwLock};
 use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 
 use super::attach::{Hourly, instantaneous, preceding_hour_accumulation};
 use super::open_meteo::{self, CallLimits, OpenMeteoError, RateLimit};
-use super::providers::{FieldValues, WeatherProvider, field_values};
-use crate::catalogue::{Catalogue, WeatherCache};
+use super::providers::{FieldValues, Unsettled, WeatherProvider, field_values};
+use crate::catalogue::{Catalogue, FetchedDay, PendingScan, WeatherCache};
 use crate::retry::jittered_backoff;
 
 pub const NAME: &str = "open-meteo";
@@ -58,6 +72,17 @@ pub struct OpenMeteoConfig {
     /// renewal (it renews every quarter of this while its fetch runs). Another worker takes
     /// over the claim of one killed mid-fetch once it has expired.
     pub claim_ttl_s: f64,
+    /// How far (degrees of latitude or longitude) a response's location may lie from the grid
+    /// point asked for: Open-Meteo answers with its model cell, within a cell or two (ERA5:
+    /// 0.25 degrees). A response farther away is for another place and is refused.
+    pub location_tolerance_deg: f64,
+    /// A day with missing hours fetched while younger than this (days since it ended) is
+    /// asked for again by later runs, its frames waiting; fetched when older, its gaps are
+    /// final. ERA5 lags about five days, its preliminary ERA5T a few.
+    pub recheck_days: f64,
+    /// The most a run waits on 429 answers (minutely or hourly limits) in all; then the
+    /// stage stops with its frames pending and says when to resume.
+    pub max_rate_limit_wait_s: f64,
 }
 
 impl Default for OpenMeteoConfig {
@@ -77,7 +102,42 @@ impl Default for OpenMeteoConfig {
             minutely_wait_s: 60.0,
             hourly_wait_s: 3600.0,
             claim_ttl_s: 60.0,
+            location_tolerance_deg: 0.5,
+            recheck_days: 7.0,
+            max_rate_limit_wait_s: 7200.0,
         }
+    }
+}
+
+impl OpenMeteoConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        let positive = [
+            ("grid_deg", self.grid_deg),
+            ("timeout_s", self.timeout_s),
+            ("location_tolerance_deg", self.location_tolerance_deg),
+            ("claim_ttl_s", self.claim_ttl_s),
+        ];
+        for (name, value) in positive {
+            if !(value.is_finite() && value > 0.0) {
+                return Err(format!("weather.open_meteo.{name} must be a positive number, not {value}"));
+            }
+        }
+        let not_negative = [
+            ("recheck_days", self.recheck_days),
+            ("max_rate_limit_wait_s", self.max_rate_limit_wait_s),
+            ("backoff_s", self.backoff_s),
+            ("minutely_wait_s", self.minutely_wait_s),
+            ("hourly_wait_s", self.hourly_wait_s),
+        ];
+        for (name, value) in not_negative {
+            if !(value.is_finite() && value >= 0.0) {
+                return Err(format!("weather.open_meteo.{name} must be 0 or more, not {value}"));
+            }
+        }
+        if self.attempts == 0 || self.max_locations_per_request == 0 {
+            return Err("weather.open_meteo: attempts and max_locations_per_request must be at least 1".into());
+        }
+        Ok(())
     }
 }
 
@@ -122,11 +182,17 @@ impl PlannedRequest {
     }
 }
 
-/// One grid point's cached hours, as columns.
+/// One grid point's cached hours, as columns, and what the cache says of its days.
+#[derive(Default)]
 struct Series {
     hours: Vec<i64>,
     columns: [Vec<Option<f64>>; 7],
+    /// The days loaded, with their fetch record.
+    days: BTreeMap<i64, FetchedDay>,
 }
+
+/// Why this run could not fetch a (grid point, day): the reason, and whether a later run can.
+type FetchFailure = (Arc<str>, bool);
 
 pub struct OpenMeteo {
     config: OpenMeteoConfig,
@@ -138,6 +204,14 @@ pub struct OpenMeteo {
     fetching: tokio::sync::Mutex<()>,
     loaded: RwLock<HashMap<String, Series>>,
     catalogue: PathBuf,
+    /// When this provider (this run) started, Unix seconds: a day fetched since then needs
+    /// no second request in this run, whatever it lacks.
+    started_s: f64,
+    /// The (grid point, day) pairs whose request failed in this run: their frames fail with
+    /// the reason, and nothing asks for them again in this run.
+    failed: RwLock<HashMap<(String, i64), FetchFailure>>,
+    /// Seconds this run waited on 429 answers.
+    rate_limit_waited_s: Mutex<f64>,
 }
 
 /// The first wait for another worker's fetch; it doubles up to [`CLAIM_POLL_MAX`].
@@ -168,7 +242,14 @@ impl OpenMeteo {
             fetching: tokio::sync::Mutex::new(()),
             loaded: RwLock::new(HashMap::new()),
             catalogue: catalogue.path().to_path_buf(),
+            started_s: unix_now(),
+            failed: RwLock::new(HashMap::new()),
+            rate_limit_waited_s: Mutex::new(0.0),
         })
+    }
+
+    fn recheck_s(&self) -> f64 {
+        self.config.recheck_days * 86_400.0
     }
 
     /// The grid point a place belongs to: its key and coordinates.
@@ -196,13 +277,24 @@ impl OpenMeteo {
         Ok(self.plan(&self.missing(needed).await?))
     }
 
-    /// The grid points and days of `needed` not in the cache.
+    /// The grid points and days of `needed` to request: not in the cache, or cached with
+    /// gaps that may since have been filled (see [`FetchedDay::settled`]), and not failed
+    /// already in this run.
     async fn missing(&self, needed: &Needed) -> Result<Needed, FetchError> {
         let mut missing = Needed::new();
         for (key, (lat, lon, days)) in needed {
             let days: Vec<i64> = days.iter().copied().collect();
             let fetched = self.cache.fetched_days(NAME, key, &days).await.map_err(transient)?;
-            let todo: BTreeSet<i64> = days.into_iter().filter(|d| !fetched.contains(d)).collect();
+            let settled: BTreeSet<i64> = fetched
+                .iter()
+                .filter(|f| f.settled(self.started_s, self.recheck_s()))
+                .map(|f| f.day)
+                .collect();
+            let failed = self.failed.read().expect("not poisoned");
+            let todo: BTreeSet<i64> = days
+                .into_iter()
+                .filter(|d| !settled.contains(d) && !failed.contains_key(&(key.clone(), *d)))
+                .collect();
             if !todo.is_empty() {
                 missing.insert(key.clone(), (*lat, *lon, todo));
             }
@@ -231,25 +323,44 @@ impl OpenMeteo {
         requests
     }
 
-    /// Makes sure every (grid point, UTC day) the readings need is cached, then loads those
-    /// hours for [`WeatherProvider::weather_at`]. `points`: (lat, lon, unix time).
-    ///
-    /// What is missing is claimed first: the pairs this process got it fetches (keeping the
-    /// claims alive meanwhile); pairs another worker is fetching it waits for, polling the
-    /// cache, and takes over if that worker's claim expires.
+    /// Decides and sends the requests for every pending frame of a run's selection, before
+    /// its first batch, so that they are the same whatever the batch size and the number of
+    /// workers (and what `run --plan` printed). A request that fails marks its grid-point days
+    /// failed for this run; `Err` only to stop the stage (a daily quota, a rate limit that
+    /// outlasted its cap) or when the catalogue cannot be read.
+    pub async fn prepare_selection(&self, pending: &PendingScan) -> Result<(), FetchError> {
+        let needed = needed_by_pending(self, pending).await.map_err(transient)?;
+        let _one_at_a_time = self.fetching.lock().await;
+        self.fetch_missing(&needed).await
+    }
+
+    /// Makes sure every (grid point, UTC day) the readings need is cached or failed, then
+    /// loads those hours for [`WeatherProvider::weather_at`]. `points`: (lat, lon, unix
+    /// time). After [`Self::prepare_selection`] nothing is left to fetch but the days of
+    /// frames added since.
     pub async fn prepare(&self, points: &[(f64, f64, f64)]) -> Result<(), FetchError> {
         let _one_at_a_time = self.fetching.lock().await;
         let mut needed = Needed::new();
         self.add_needed(&mut needed, points);
+        self.fetch_missing(&needed).await?;
+        self.load(&needed).await
+    }
+
+    /// Fetches what `needed` lacks, in the requests [`Self::plan`] makes of it.
+    ///
+    /// What is missing is claimed first: the pairs this process got it fetches (keeping the
+    /// claims alive meanwhile); pairs another worker is fetching it waits for, polling the
+    /// cache, and takes over if that worker's claim expires.
+    async fn fetch_missing(&self, needed: &Needed) -> Result<(), FetchError> {
         let mut poll = CLAIM_POLL_FIRST;
         loop {
-            let missing = self.missing(&needed).await?;
+            let missing = self.missing(needed).await?;
             if missing.is_empty() {
-                break;
+                return Ok(());
             }
             let pairs: Vec<(String, i64)> =
                 missing.iter().flat_map(|(key, (_, _, days))| days.iter().map(|d| (key.clone(), *d))).collect();
-            let claim = self.cache.claim(NAME, &pairs, self.claim_ttl()).await.map_err(transient)?;
+            let claim = self.cache.claim(NAME, &pairs, self.claim_ttl(), self.started_s).await.map_err(transient)?;
             if claim.mine.is_empty() {
                 if claim.held_elsewhere > 0 {
                     tracing::debug!(
@@ -267,28 +378,70 @@ impl OpenMeteo {
                 mine.entry(key.clone()).or_insert((lat, lon, BTreeSet::new())).2.insert(*day);
             }
             let _keeper = self.cache.keep_claims(self.claim_ttl());
+            let mut any_failed = false;
             for request in self.plan(&mine) {
-                if let Err(error) = self.fetch(request.first_day, request.last_day, &request.locations).await {
-                    if let Err(release) = self.cache.release_claims(NAME).await {
-                        // They expire on their own.
-                        tracing::warn!("giving back weather claims failed: {release}");
+                let failure = match self.fetch(request.first_day, request.last_day, &request.locations).await {
+                    Ok(()) => continue,
+                    Err(FetchError::Stop(reason)) => {
+                        self.give_back_claims().await;
+                        return Err(FetchError::Stop(reason));
                     }
-                    return Err(error);
+                    Err(FetchError::Transient(reason)) => (reason, true),
+                    Err(FetchError::Refused(reason)) => (reason, false),
+                };
+                // This request's frames fail; the others' requests still go out.
+                tracing::warn!("Open-Meteo: {}", failure.0);
+                any_failed = true;
+                let (reason, retryable): FetchFailure = (failure.0.into(), failure.1);
+                let mut failed = self.failed.write().expect("not poisoned");
+                for (key, _, _, days) in &request.locations {
+                    for day in days {
+                        failed.insert((key.clone(), *day), (Arc::clone(&reason), retryable));
+                    }
                 }
             }
+            if any_failed {
+                self.give_back_claims().await;
+            }
         }
-        self.load(&needed).await
     }
 
-    async fn load(&self, needed: &Needed) -> Result<(), FetchError> {
-        let mut loaded = HashMap::new();
-        for (key, (_, _, days)) in needed {
-            let (Some(first), Some(last)) = (days.first(), days.last()) else { continue };
-            let hours = self.cache.hours(NAME, key, first * 86_400, (last + 1) * 86_400).await.map_err(transient)?;
-            let columns = std::array::from_fn(|f| hours.iter().map(|h| field_values(&h.weather)[f]).collect());
-            loaded.insert(key.clone(), Series { hours: hours.iter().map(|h| h.weather.hour).collect(), columns });
+    async fn give_back_claims(&self) {
+        if let Err(release) = self.cache.release_claims(NAME).await {
+            // They expire on their own.
+            tracing::warn!("giving back weather claims failed: {release}");
         }
-        *self.loaded.write().expect("not poisoned") = loaded;
+    }
+
+    /// Adds the cached hours of `needed` to those loaded (batches in flight read theirs
+    /// while another loads), with the fetch record of each day.
+    async fn load(&self, needed: &Needed) -> Result<(), FetchError> {
+        for (key, (_, _, days)) in needed {
+            let new_days: Vec<i64> = {
+                let loaded = self.loaded.read().expect("not poisoned");
+                let known = loaded.get(key).map(|s| &s.days);
+                days.iter().copied().filter(|d| known.is_none_or(|k| !k.contains_key(d))).collect()
+            };
+            let (Some(first), Some(last)) = (new_days.first(), new_days.last()) else { continue };
+            let fetched = self.cache.fetched_days(NAME, key, &new_days).await.map_err(transient)?;
+            let hours = self.cache.hours(NAME, key, first * 86_400, (last + 1) * 86_400).await.map_err(transient)?;
+            let mut loaded = self.loaded.write().expect("not poisoned");
+            let series = loaded.entry(key.clone()).or_default();
+            let mut by_hour: BTreeMap<i64, FieldValues> = series
+                .hours
+                .iter()
+                .enumerate()
+                .map(|(i, &hour)| (hour, std::array::from_fn(|f| series.columns[f][i])))
+                .collect();
+            for hour in &hours {
+                by_hour.insert(hour.weather.hour, field_values(&hour.weather));
+            }
+            series.hours = by_hour.keys().copied().collect();
+            series.columns = std::array::from_fn(|f| by_hour.values().map(|v| v[f]).collect());
+            for day in fetched {
+                series.days.insert(day.day, day);
+            }
+        }
         Ok(())
     }
 
@@ -357,6 +510,11 @@ impl OpenMeteo {
                 }
             };
             let status = response.status();
+            let retry_after = response
+                .headers()
+                .get(reqwest::header::RETRY_AFTER)
+                .and_then(|v| v.to_str().ok())
+                .and_then(|v| open_meteo::retry_after_s(v, unix_now()));
             let body = match response.text().await {
                 Ok(body) => body,
                 Err(error) => {
@@ -370,17 +528,16 @@ impl OpenMeteo {
                     .ok()
                     .and_then(|v| v.get("reason").and_then(|r| r.as_str()).map(str::to_string))
                     .unwrap_or_else(|| body.chars().take(200).collect());
-                match open_meteo::classify_rate_limit(&reason) {
+                let (which, configured) = match open_meteo::classify_rate_limit(&reason) {
                     RateLimit::Daily => {
                         return Err(FetchError::Stop(format!(
                             "Open-Meteo's daily limit is reached ({reason}); the frames stay pending: run again after 00:00 UTC"
                         )));
                     }
-                    RateLimit::Hourly => self.wait_limit("hourly", self.config.hourly_wait_s, &reason).await,
-                    RateLimit::Minutely | RateLimit::Unknown => {
-                        self.wait_limit("minutely", self.config.minutely_wait_s, &reason).await
-                    }
-                }
+                    RateLimit::Hourly => ("hourly", self.config.hourly_wait_s),
+                    RateLimit::Minutely | RateLimit::Unknown => ("minutely", self.config.minutely_wait_s),
+                };
+                self.wait_limit(which, retry_after.unwrap_or(configured), &reason).await?;
                 attempt -= 1; // waiting out a limit is not a failed attempt
                 continue;
             }
@@ -403,14 +560,40 @@ impl OpenMeteo {
                     self.backoff(attempt).await;
                     continue;
                 }
+                Err(OpenMeteoError::Unusable(reason)) => {
+                    return Err(FetchError::Refused(format!("{reason} ({shown})")));
+                }
                 Err(error) => {
                     transient(error.to_string())?;
                     self.backoff(attempt).await;
                     continue;
                 }
             };
+            if let Some(wrong) = group.iter().zip(&series).find_map(|((key, lat, lon, _), location)| {
+                let tolerance = self.config.location_tolerance_deg;
+                (!within(location.latitude, location.longitude, *lat, *lon, tolerance)).then(|| {
+                    format!(
+                        "the response for grid point {key} is for ({}, {}), more than {tolerance} degrees away",
+                        location.latitude, location.longitude
+                    )
+                })
+            }) {
+                transient(wrong)?;
+                self.backoff(attempt).await;
+                continue;
+            }
+            // Checked whole before anything is cached.
             for ((key, lat, lon, days), location) in group.iter().zip(series) {
-                self.cache.store(NAME, key, (*lat, *lon), days, &location.hours).await.map_err(self::transient)?;
+                let coverage: Vec<(i64, u32)> =
+                    days.iter().map(|&day| (day, open_meteo::missing_hours(&location.hours, day))).collect();
+                let gaps: u32 = coverage.iter().map(|(_, missing)| missing).sum();
+                if gaps > 0 {
+                    tracing::info!("Open-Meteo: grid point {key} lacks {gaps} of {} hours asked for", days.len() * 24);
+                }
+                self.cache
+                    .store(NAME, key, (*lat, *lon), &coverage, &location.hours)
+                    .await
+                    .map_err(self::transient)?;
             }
             return Ok(());
         }
@@ -423,9 +606,30 @@ impl OpenMeteo {
         tokio::time::sleep(jittered_backoff(base, attempt, cap)).await;
     }
 
-    async fn wait_limit(&self, which: &str, seconds: f64, reason: &str) {
-        tracing::warn!("Open-Meteo {which} limit ({reason}): waiting {seconds:.0}s, then going on");
+    /// Waits out a 429, unless that would take this run's waits past
+    /// `max_rate_limit_wait_s`: then the stage stops, saying when to resume.
+    async fn wait_limit(&self, which: &str, seconds: f64, reason: &str) -> Result<(), FetchError> {
+        let cap = self.config.max_rate_limit_wait_s;
+        let waited = {
+            let mut waited = self.rate_limit_waited_s.lock().expect("not poisoned");
+            if *waited + seconds > cap {
+                let resume = chrono::Utc::now() + chrono::Duration::milliseconds((seconds * 1000.0) as i64);
+                return Err(FetchError::Stop(format!(
+                    "Open-Meteo keeps answering 429 ({reason}); this run has waited {:.0}s for it, and the next wait \
+                     ({seconds:.0}s) would pass max_rate_limit_wait_s = {cap:.0}; the frames stay pending: run again \
+                     after {} UTC",
+                    *waited,
+                    resume.format("%Y-%m-%d %H:%M")
+                )));
+            }
+            *waited += seconds;
+            *waited
+        };
+        tracing::warn!(
+            "Open-Meteo {which} limit ({reason}): waiting {seconds:.1}s, then going on ({waited:.0}s waited in this run)"
+        );
         tokio::time::sleep(Duration::from_secs_f64(seconds)).await;
+        Ok(())
     }
 
     fn claim_ttl(&self) -> Duration {
@@ -457,10 +661,74 @@ impl WeatherProvider for OpenMeteo {
             }
         });
         if values.iter().all(Option::is_none) {
-            return Err(format!("Open-Meteo has no values at grid point {key} for this hour"));
+            let final_gaps = frame_days(unix_time).iter().any(|d| series.days.get(d).is_some_and(|f| f.missing_hours > 0));
+            return Err(if final_gaps {
+                format!("Open-Meteo's archive has no values at grid point {key} for this hour (final)")
+            } else {
+                format!("Open-Meteo has no values at grid point {key} for this hour")
+            });
         }
         Ok(values)
     }
+
+    fn supplies(&self, field: usize) -> bool {
+        // precipitation_mm_h, temperature_c, humidity_pct, cloud_cover_pct, wind_speed_m_s
+        matches!(field, 0 | 3..=6)
+    }
+
+    fn unsettled_at(&self, lat: f64, lon: f64, unix_time: f64) -> Option<Unsettled> {
+        let (key, _, _) = self.grid_point(lat, lon);
+        let days = frame_days(unix_time);
+        {
+            let failed = self.failed.read().expect("not poisoned");
+            if let Some((reason, retryable)) = days.iter().find_map(|d| failed.get(&(key.clone(), *d))) {
+                return Some(Unsettled::Failed { reason: reason.to_string(), retryable: *retryable });
+            }
+        }
+        let loaded = self.loaded.read().expect("not poisoned");
+        let series = loaded.get(&key)?;
+        let recheck_s = self.recheck_s();
+        let young = days.iter().filter_map(|d| series.days.get(d)).find(|f| !f.gaps_final(recheck_s))?;
+        Some(Unsettled::Waiting(format!(
+            "Open-Meteo's archive lacks {} of the 24 hours of {} at grid point {key} (its latest days come in over \
+             about five days); later runs ask again until the day is {} days old",
+            young.missing_hours,
+            day_text(young.day),
+            self.config.recheck_days
+        )))
+    }
+}
+
+/// The UTC days whose hours a reading at `unix_time` may use (an hour either side).
+fn frame_days(unix_time: f64) -> [i64; 2] {
+    [((unix_time - 3600.0) / 86_400.0).floor() as i64, ((unix_time + 3600.0) / 86_400.0).floor() as i64]
+}
+
+/// Whether (lat, lon) lies within `tolerance` degrees of (want_lat, want_lon), in each
+/// coordinate (longitudes across the antimeridian too).
+fn within(lat: f64, lon: f64, want_lat: f64, want_lon: f64, tolerance: f64) -> bool {
+    let dlon = (lon - want_lon).rem_euclid(360.0);
+    (lat - want_lat).abs() <= tolerance && dlon.min(360.0 - dlon) <= tolerance
+}
+
+fn unix_now() -> f64 {
+    chrono::Utc::now().timestamp_micros() as f64 / 1e6
+}
+
+/// Rows of the pending scan read at a time.
+const SCAN_PAGE: usize = 65_536;
+
+/// The grid points and days every pending frame of a selection needs.
+async fn needed_by_pending(open_meteo: &OpenMeteo, pending: &PendingScan) -> Result<Needed, String> {
+    let (mut needed, mut cursor) = (Needed::new(), 0_i64);
+    loop {
+        let page = pending.positions(cursor, SCAN_PAGE).await.map_err(|e| e.to_string())?;
+        let Some(last) = page.last() else { break };
+        cursor = last.frame_id;
+        let points: Vec<(f64, f64, f64)> = page.iter().filter_map(|p| Some((p.lat?, p.lon?, p.unix_seconds))).collect();
+        open_meteo.add_needed(&mut needed, &points);
+    }
+    Ok(needed)
 }
 
 #[cfg(test)]
@@ -470,5 +738,22 @@ mod tests {
     #[test]
     fn days_as_dates() {
         assert_eq!(day_text(17_167), "2017-01-01");
+    }
+
+    #[test]
+    fn response_locations_within_tolerance() {
+        assert!(within(40.499_995, -80.0, 40.5, -80.0, 0.5));
+        assert!(within(40.25, -80.25, 40.5, -80.0, 0.25));
+        // The same grid point's latitude with another city's longitude, 1,100 km away.
+        assert!(!within(40.5, -67.0, 40.5, -80.0, 0.5));
+        assert!(!within(41.1, -80.0, 40.5, -80.0, 0.5));
+        // Across the antimeridian.
+        assert!(within(-16.0, 179.9, -16.0, -179.9, 0.5));
+    }
+
+    #[test]
+    fn a_reading_uses_the_days_an_hour_either_side() {
+        assert_eq!(frame_days(17_167.0 * 86_400.0 + 1800.0), [17_166, 17_167]);
+        assert_eq!(frame_days(17_167.0 * 86_400.0 + 43_200.0), [17_167, 17_167]);
     }
 }

@@ -43,12 +43,31 @@ pub(crate) fn field_values(hour: &HourlyWeather) -> FieldValues {
     ]
 }
 
+/// Why a provider has no final answer yet at a place and time.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Unsettled {
+    /// Its data could not be had in this run (a request failed).
+    Failed { reason: String, retryable: bool },
+    /// Its source has not got the data yet (the archive's latest days): later runs ask again.
+    Waiting(String),
+}
+
 /// A source of weather for places and times.
 pub trait WeatherProvider: Send + Sync {
     /// The name recorded per field (`darksky`, `isd`).
     fn name(&self) -> &'static str;
     /// What the provider knows at this place and time; `Err` says why it knows nothing.
     fn weather_at(&self, lat: f64, lon: f64, unix_time: f64) -> Result<FieldValues, String>;
+    /// Whether it ever has a value for field `f` (an index of [`FIELDS`]): Open-Meteo has no
+    /// visibility or UV index.
+    fn supplies(&self, _field: usize) -> bool {
+        true
+    }
+    /// Where it lacks a value at this place and time: whether that is not final (asked
+    /// only for fields it supplies and had no value for). Offline files are always final.
+    fn unsettled_at(&self, _lat: f64, _lon: f64, _unix_time: f64) -> Option<Unsettled> {
+        None
+    }
 }
 
 /// Great-circle distance in km (haversine).

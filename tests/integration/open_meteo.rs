@@ -54,6 +54,8 @@ fn archive(request: &Request) -> serde_json::Value {
         .map(|(lat, lon)| {
             serde_json::json!({
                 "latitude": lat, "longitude": lon, "utc_offset_seconds": 0, "timezone": "GMT",
+                "hourly_units": {"time": "unixtime", "temperature_2m": "°C", "relative_humidity_2m": "%",
+                                 "precipitation": "mm", "cloud_cover": "%", "wind_speed_10m": "m/s"},
                 "hourly": {
                     "time": times,
                     "temperature_2m": times.iter().map(|t| 10.0 + ((t % 86_400) / 3600) as f64).collect::<Vec<_>>(),
@@ -248,7 +250,9 @@ async fn a_refused_request_names_the_reason_and_is_not_retried(db: Db) {
     set(&archive, Mode::Refuse);
     let output = run(&catalogue, &config).await;
     assert_exit(&output, 2);
-    assert_eq!(archive.requests.load(Ordering::SeqCst), 1, "a 400 is not retried");
+    // The demo's two trips, months apart, make two requests: each sent once (a 400 is not
+    // retried), the second although the first was refused.
+    assert_eq!(archive.requests.load(Ordering::SeqCst), 2, "a 400 is not retried");
     let reason = catalogue.text("SELECT last_error FROM failures LIMIT 1");
     assert!(reason.contains("Open-Meteo refused") && reason.contains("Parameter 'models' is invalid"), "{reason}");
     assert!(!reason.contains("apikey"));
