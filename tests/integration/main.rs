@@ -9,6 +9,7 @@ mod image;
 mod lidar;
 mod lidar_camera;
 mod open_meteo;
+mod open_meteo_trust;
 mod postgres;
 mod queries;
 mod report;

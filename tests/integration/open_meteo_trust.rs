@@ -1,0 +1,484 @@
+//! Issue #16: the Open-Meteo provider never stores a wrong value and never caches a gap as
+//! fetched. A real HTTP server on 127.0.0.1 (wiremock) answers in the archive API's shape,
+//! with each fault a real server or proxy produces: values in another unit, hours missing or
+//! null in the archive's latest days, a response for another place, 429s with `Retry-After`
+//! or without end, a 400 for one request of several, local times off the UTC hour. And
+//! `run --plan` announces exactly the requests the run then sends.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::{Duration, Instant};
+
+use rusqlite::types::Value;
+use wiremock::matchers::{method, path};
+use wiremock::{Mock, MockServer, Request, ResponseTemplate};
+
+use crate::on_both_catalogues;
+use crate::util::{Db, TestCatalogue, assert_exit, stderr, stdout};
+
+/// Units as drivemeta asks for them.
+fn asked_units() -> serde_json::Value {
+    serde_json::json!({"time": "unixtime", "temperature_2m": "°C", "relative_humidity_2m": "%",
+                       "precipitation": "mm", "cloud_cover": "%", "wind_speed_10m": "m/s"})
+}
+
+/// The request's query parameters.
+fn query(request: &Request) -> std::collections::HashMap<String, String> {
+    request.url.query_pairs().into_owned().collect()
+}
+
+/// The hours of the request's days (UTC), and its locations as asked.
+fn asked(request: &Request) -> (Vec<i64>, Vec<(f64, f64)>) {
+    let query = query(request);
+    let day = |key: &str| {
+        chrono::NaiveDate::parse_from_str(&query[key], "%Y-%m-%d").unwrap().and_hms_opt(0, 0, 0).unwrap().and_utc().timestamp()
+    };
+    let hours = (day("start_date")..day("end_date") + 86_400).step_by(3600).collect();
+    let latitudes = query["latitude"].split(',').map(|v| v.parse().unwrap());
+    let longitudes = query["longitude"].split(',').map(|v| v.parse().unwrap());
+    (hours, latitudes.zip(longitudes).collect())
+}
+
+/// A response to `request`: every location at `place(asked)`, every hour with temperature
+/// 10 + hour of day, humidity 80, precipitation 0, cloud 50 and wind `wind`, except the hours
+/// for which `keep` is false (nulls). `units` as the response states them.
+fn body(
+    request: &Request,
+    units: serde_json::Value,
+    wind: f64,
+    keep: impl Fn(i64) -> bool,
+    place: impl Fn((f64, f64)) -> (f64, f64),
+) -> serde_json::Value {
+    let (hours, locations) = asked(request);
+    let series = |value: &dyn Fn(i64) -> f64| -> Vec<serde_json::Value> {
+        hours.iter().map(|&t| if keep(t) { value(t).into() } else { serde_json::Value::Null }).collect()
+    };
+    let objects: Vec<serde_json::Value> = locations
+        .into_iter()
+        .map(|location| {
+            let (lat, lon) = place(location);
+            serde_json::json!({
+                "latitude": lat, "longitude": lon, "utc_offset_seconds": 0, "timezone": "GMT",
+                "hourly_units": units,
+                "hourly": {
+                    "time": hours,
+                    "temperature_2m": series(&|t| 10.0 + ((t % 86_400) / 3600) as f64),
+                    "relative_humidity_2m": series(&|_| 80.0),
+                    "precipitation": series(&|_| 0.0),
+                    "cloud_cover": series(&|_| 50.0),
+                    "wind_speed_10m": series(&|_| wind),
+                }
+            })
+        })
+        .collect();
+    if objects.len() == 1 { objects.into_iter().next().unwrap() } else { serde_json::Value::Array(objects) }
+}
+
+/// A good answer: the units asked for, every hour, the places asked for.
+fn good(request: &Request) -> ResponseTemplate {
+    ResponseTemplate::new(200).set_body_json(body(request, asked_units(), 3.0, |_| true, |p| p))
+}
+
+/// An archive on 127.0.0.1 answering each request with `respond(request, its index)`.
+struct Replay {
+    server: MockServer,
+    requests: Arc<AtomicUsize>,
+}
+
+async fn replay(respond: impl Fn(&Request, usize) -> ResponseTemplate + Send + Sync + 'static) -> Replay {
+    let server = MockServer::start().await;
+    let requests = Arc::new(AtomicUsize::new(0));
+    let counter = Arc::clone(&requests);
+    Mock::given(method("GET"))
+        .and(path("/v1/archive"))
+        .respond_with(move |request: &Request| respond(request, counter.fetch_add(1, Ordering::SeqCst)))
+        .mount(&server)
+        .await;
+    Replay { server, requests }
+}
+
+impl Replay {
+    fn requests(&self) -> usize {
+        self.requests.load(Ordering::SeqCst)
+    }
+
+    /// An Open-Meteo configuration for this server, with `extra` lines in its section (short
+    /// 429 waits unless `extra` sets them).
+    fn config(&self, catalogue: &TestCatalogue, extra: &str) -> String {
+        let waits = if extra.contains("minutely_wait_s") { "" } else { "minutely_wait_s = 0.2\nhourly_wait_s = 0.2\n" };
+        let text = format!(
+            "[weather]\nproviders = [\"open-meteo\"]\n[weather.open_meteo]\nbase_url = \"{}\"\ngrid_deg = 0.25\n\
+             timeout_s = 2\nattempts = 2\nbackoff_s = 0.01\n{waits}{extra}\n\
+             [run]\nbatch_attempts = 2\nretry_backoff_s = 0.01\n",
+            self.server.uri()
+        );
+        catalogue.write("om.toml", &text).to_str().unwrap().to_string()
+    }
+}
+
+/// A catalogue with one trip of `frames` frames a minute apart from `start` (Unix seconds)
+/// at Pittsburgh (grid point 40.5, -80.0).
+fn catalogue_with_frames(db: Db, start: i64, frames: usize) -> Option<TestCatalogue> {
+    let catalogue = TestCatalogue::on(db)?;
+    let mut manifest = String::from("trip_id,sensor,time,lat,lon\n");
+    for i in 0..frames {
+        manifest.push_str(&format!("pgh,cam,{},40.44,-79.99\n", start + 60 * i as i64));
+    }
+    let path = catalogue.write("frames.csv", &manifest);
+    assert_exit(&catalogue.run(&["ingest", path.to_str().unwrap()]), 0);
+    Some(catalogue)
+}
+
+/// 2017-06-21T10:00:00Z.
+const MIDSUMMER_2017: i64 = 1_498_039_200;
+
+/// `drivemeta run --stages weather` off the async threads (the server answers on them).
+async fn run_weather(catalogue: &TestCatalogue, config: &str, extra: &[&str]) -> std::process::Output {
+    let mut args = vec!["run", "--stages", "weather", "--config", config];
+    args.extend_from_slice(extra);
+    let mut command = catalogue.command(&args);
+    tokio::task::spawn_blocking(move || command.output().unwrap()).await.unwrap()
+}
+
+/// As [`run_weather`], killed (and the test failed) if it runs past `limit`.
+async fn run_weather_within(catalogue: &TestCatalogue, config: &str, limit: Duration) -> std::process::Output {
+    let mut command = catalogue.command(&["run", "--stages", "weather", "--config", config]);
+    command.stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::piped());
+    tokio::task::spawn_blocking(move || {
+        let mut child = command.spawn().unwrap();
+        let started = Instant::now();
+        while child.try_wait().unwrap().is_none() {
+            if started.elapsed() > limit {
+                child.kill().unwrap();
+                let output = child.wait_with_output().unwrap();
+                panic!("the run did not finish within {limit:?}:\n{}", String::from_utf8_lossy(&output.stderr));
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        child.wait_with_output().unwrap()
+    })
+    .await
+    .unwrap()
+}
+
+// ---- 1. units ----------------------------------------------------------------------------
+
+async fn values_in_another_unit_are_converted_or_refused(db: Db) {
+    // The API's default wind unit is km/h: 10.8 km/h is 3 m/s.
+    let archive = replay(|request, _| {
+        let mut units = asked_units();
+        units["wind_speed_10m"] = "km/h".into();
+        units["temperature_2m"] = "°F".into();
+        let mut response = body(request, units, 10.8, |_| true, |p| p);
+        // 50 °F is 10 °C at every hour.
+        for t in response["hourly"]["temperature_2m"].as_array_mut().unwrap() {
+            *t = 50.0.into();
+        }
+        ResponseTemplate::new(200).set_body_json(response)
+    })
+    .await;
+    let Some(catalogue) = catalogue_with_frames(db, MIDSUMMER_2017, 5) else { return };
+    let config = archive.config(&catalogue, "");
+    assert_exit(&run_weather(&catalogue, &config, &[]).await, 0);
+    let rows = catalogue.query("SELECT wind_speed_m_s, temperature_c FROM weather ORDER BY frame_id");
+    assert_eq!(rows.len(), 5);
+    for row in &rows {
+        let (Value::Real(wind), Value::Real(temperature)) = (&row[0], &row[1]) else { panic!("{row:?}") };
+        assert!((wind - 3.0).abs() < 1e-9 && (temperature - 10.0).abs() < 1e-9, "{row:?}");
+    }
+    let cached = catalogue.query("SELECT DISTINCT wind_speed_m_s FROM weather_hours");
+    assert!(matches!(cached.as_slice(), [row] if matches!(row[..], [Value::Real(w)] if (w - 3.0).abs() < 1e-9)), "{cached:?}");
+
+    // A unit drivemeta cannot convert: nothing cached, the frames fail for good, naming it.
+    let archive = replay(|request, _| {
+        let mut units = asked_units();
+        units["wind_speed_10m"] = "furlong/fortnight".into();
+        ResponseTemplate::new(200).set_body_json(body(request, units, 3.0, |_| true, |p| p))
+    })
+    .await;
+    let Some(catalogue) = catalogue_with_frames(db, MIDSUMMER_2017, 5) else { return };
+    let config = archive.config(&catalogue, "");
+    let output = run_weather(&catalogue, &config, &[]).await;
+    assert_exit(&output, 2);
+    assert_eq!(archive.requests(), 1, "not retried");
+    assert_eq!(catalogue.count("SELECT count(*) FROM weather_hours"), 0);
+    assert_eq!(catalogue.count("SELECT count(*) FROM weather_fetches"), 0);
+    assert_eq!(catalogue.count("SELECT count(*) FROM failures WHERE retryable = 0"), 5);
+    let reason = catalogue.text("SELECT DISTINCT last_error FROM failures");
+    assert!(reason.contains("hourly.wind_speed_10m is in 'furlong/fortnight'") && reason.contains("m/s"), "{reason}");
+}
+
+// ---- 2. gaps -----------------------------------------------------------------------------
+
+async fn gaps_of_recent_days_are_asked_for_again_and_their_frames_wait(db: Db) {
+    // Two days ago at 10:00 UTC, 30 frames a minute apart: 10:00 to 10:29.
+    let now = chrono::Utc::now().timestamp();
+    let day = now.div_euclid(86_400) - 2;
+    let start = day * 86_400 + 10 * 3600;
+    // The first answer lacks 10:00 and 11:00 of that day (the archive has not got them yet);
+    // later ones have every hour.
+    let archive = replay(move |request, index| {
+        let gap = move |t: i64| !(index == 0 && (start..start + 7200).contains(&t));
+        ResponseTemplate::new(200).set_body_json(body(request, asked_units(), 3.0, gap, |p| p))
+    })
+    .await;
+    let Some(catalogue) = catalogue_with_frames(db, start, 30) else { return };
+    let config = archive.config(&catalogue, "");
+    let output = run_weather(&catalogue, &config, &[]).await;
+    assert_exit(&output, 0);
+    assert!(
+        stdout(&output).contains("weather: 0 frames annotated, 0 failed, 30 waiting for data, 0 left pending"),
+        "{}",
+        stdout(&output)
+    );
+    assert_eq!(archive.requests(), 1);
+    assert_eq!(catalogue.count("SELECT count(*) FROM weather"), 0, "no row of NULLs for a gap that may fill");
+    assert_eq!(catalogue.count(&format!("SELECT missing_hours FROM weather_fetches WHERE day = {day}")), 2);
+    let waiting = catalogue.text("SELECT DISTINCT last_error FROM failures");
+    assert!(waiting.contains("lacks 2 of the 24 hours") && waiting.contains("later runs ask again"), "{waiting}");
+    assert_eq!(catalogue.count("SELECT count(*) FROM failures WHERE attempts = 0 AND retryable = 1"), 30);
+    let status = catalogue.run(&["status", "--config", &config]);
+    assert!(stdout(&status).contains("lacks 2 of the 24 hours"), "{}", stdout(&status));
+
+    // More runs than run.max_attempts (3): the day is asked for again each time until it is
+    // complete; then the frames get their values and no request follows.
+    let output = run_weather(&catalogue, &config, &[]).await;
+    assert_exit(&output, 0);
+    assert!(stdout(&output).contains("weather: 30 frames annotated, 0 failed, 0 left pending"), "{}", stdout(&output));
+    assert!(archive.requests() >= 2);
+    let requests = archive.requests();
+    // 10:00 to 10:29 between the 10:00 (20 °C) and 11:00 (21 °C) hours.
+    assert_eq!(
+        catalogue.count("SELECT count(*) FROM weather WHERE temperature_c BETWEEN 20.0 AND 21.0 AND wind_speed_m_s = 3.0"),
+        30
+    );
+    assert_eq!(catalogue.count("SELECT count(*) FROM failures"), 0);
+    assert_eq!(catalogue.count("SELECT sum(missing_hours) FROM weather_fetches"), 0);
+    catalogue.execute("DELETE FROM weather");
+    assert_exit(&run_weather(&catalogue, &config, &[]).await, 0);
+    assert_eq!(archive.requests(), requests, "a complete day is never asked for again");
+}
+
+async fn gaps_of_old_days_are_final_and_said_so(db: Db) {
+    // 2017: the archive's gaps there will not fill. 10:00 and 11:00 come back null.
+    let gap = |t: i64| !(MIDSUMMER_2017..MIDSUMMER_2017 + 7200).contains(&t);
+    let archive = replay(move |request, _| {
+        ResponseTemplate::new(200).set_body_json(body(request, asked_units(), 3.0, gap, |p| p))
+    })
+    .await;
+    // 10:00 to 10:29: inside the gap.
+    let Some(catalogue) = catalogue_with_frames(db, MIDSUMMER_2017, 30) else { return };
+    let config = archive.config(&catalogue, "");
+    let output = run_weather(&catalogue, &config, &[]).await;
+    assert_exit(&output, 0);
+    assert!(
+        stdout(&output).contains("weather: 30 frames annotated (30 without any provider's value: NULL, the note says why)"),
+        "{}",
+        stdout(&output)
+    );
+    let note = catalogue.text("SELECT DISTINCT note FROM weather");
+    assert!(note.contains("no values at grid point 40.5000,-80.0000 for this hour (final)"), "{note}");
+    let status = stdout(&catalogue.run(&["status", "--config", &config]));
+    assert!(status.contains("weather coverage: 30 of 30 done frames have no provider's value"), "{status}");
+    assert!(status.contains("temperature_c 30"), "{status}");
+    // Final: a rerun asks for nothing.
+    catalogue.execute("DELETE FROM weather");
+    assert_exit(&run_weather(&catalogue, &config, &[]).await, 0);
+    assert_eq!(archive.requests(), 1);
+}
+
+// ---- 3. another place --------------------------------------------------------------------
+
+async fn a_response_for_another_place_is_refused(db: Db) {
+    // The right latitude, a longitude 13 degrees west (1,100 km): another city.
+    let archive = replay(|request, index| {
+        if index < 2 {
+            ResponseTemplate::new(200).set_body_json(body(request, asked_units(), 3.0, |_| true, |(lat, lon)| (lat, lon - 13.0)))
+        } else {
+            good(request)
+        }
+    })
+    .await;
+    let Some(catalogue) = catalogue_with_frames(db, MIDSUMMER_2017, 5) else { return };
+    let config = archive.config(&catalogue, "");
+    let output = run_weather(&catalogue, &config, &[]).await;
+    assert_exit(&output, 2);
+    assert_eq!(archive.requests(), 2, "retried once (attempts = 2)");
+    assert_eq!(catalogue.count("SELECT count(*) FROM weather_hours"), 0, "nothing cached");
+    assert_eq!(catalogue.count("SELECT count(*) FROM weather"), 0);
+    assert_eq!(catalogue.count("SELECT count(*) FROM failures WHERE retryable = 1"), 5);
+    let reason = catalogue.text("SELECT DISTINCT last_error FROM failures");
+    assert!(reason.contains("the response for grid point 40.5000,-80.0000 is for (40.5, -93)"), "{reason}");
+    // The next run, the archive answering right, completes them.
+    assert_exit(&run_weather(&catalogue, &config, &[]).await, 0);
+    assert_eq!(catalogue.count("SELECT count(*) FROM weather WHERE temperature_c BETWEEN 20.0 AND 21.0"), 5);
+}
+
+// ---- 4. the plan -------------------------------------------------------------------------
+
+/// "... need N Open-Meteo requests ..." from `run --plan`.
+fn planned_requests(output: &std::process::Output) -> usize {
+    let text = stdout(output);
+    let after = text.split(" need ").nth(1).unwrap_or_else(|| panic!("{text}"));
+    after.split(' ').next().unwrap().parse().unwrap()
+}
+
+async fn the_plan_is_what_the_run_sends_whatever_the_batches(db: Db) {
+    // 5,400 frames over 3 grid points, 6 trips on days weeks apart, frames of all trips
+    // interleaved in frame order, so that batches mix grid points and days.
+    let mut manifest = String::from("trip_id,sensor,time,lat,lon\n");
+    for i in 0..5_400_i64 {
+        let trip = i % 6;
+        let place = [(40.44, -79.99), (40.44, -79.24), (41.5, -81.7)][(trip % 3) as usize];
+        let time = MIDSUMMER_2017 + trip * 86_400 * 9 + (i / 6) * 60;
+        manifest.push_str(&format!("t{trip},cam,{time},{},{}\n", place.0, place.1));
+    }
+    for (batch_size, workers) in [(None, "1"), (Some("200"), "1"), (Some("7"), "4"), (Some("200"), "3")] {
+        let archive = replay(|request, _| good(request)).await;
+        let Some(catalogue) = TestCatalogue::on(db) else { return };
+        let path = catalogue.write("m.csv", &manifest);
+        assert_exit(&catalogue.run(&["ingest", path.to_str().unwrap()]), 0);
+        let config = archive.config(&catalogue, "max_locations_per_request = 2");
+        let mut extra = vec!["--workers", workers];
+        if let Some(size) = batch_size {
+            extra.extend(["--batch-size", size]);
+        }
+        let mut with_plan = extra.clone();
+        with_plan.push("--plan");
+        let plan = run_weather(&catalogue, &config, &with_plan).await;
+        assert_exit(&plan, 0);
+        let planned = planned_requests(&plan);
+        assert!(planned >= 6, "{}", stdout(&plan));
+        assert_eq!(archive.requests(), 0, "the plan sends nothing");
+        let output = run_weather(&catalogue, &config, &extra).await;
+        assert_exit(&output, 0);
+        assert_eq!(archive.requests(), planned, "batch size {batch_size:?}, {workers} workers:\n{}", stdout(&plan));
+        assert_eq!(catalogue.count("SELECT count(*) FROM weather WHERE temperature_c IS NOT NULL"), 5_400);
+        // Nothing is left: the plan says so, with a weight of 0.0 (never "-0.0").
+        let plan = run_weather(&catalogue, &config, &with_plan).await;
+        assert!(stdout(&plan).contains("need 0 Open-Meteo requests, call weight 0.0 (nothing sent)"), "{}", stdout(&plan));
+    }
+}
+
+// ---- 5. 429 ------------------------------------------------------------------------------
+
+async fn retry_after_is_honoured_and_endless_429s_stop_the_stage(db: Db) {
+    // A 429 that says "Retry-After: 1", with the configured minutely wait at 30 s: the run
+    // waits about a second, not 30.
+    let archive = replay(|request, index| {
+        if index == 0 {
+            ResponseTemplate::new(429)
+                .insert_header("Retry-After", "1")
+                .set_body_json(serde_json::json!({"error": true, "reason": "Minutely API request limit exceeded. Please try again in one minute."}))
+        } else {
+            good(request)
+        }
+    })
+    .await;
+    let Some(catalogue) = catalogue_with_frames(db, MIDSUMMER_2017, 5) else { return };
+    let config = archive.config(&catalogue, "minutely_wait_s = 30");
+    let started = Instant::now();
+    let output = run_weather_within(&catalogue, &config, Duration::from_secs(120)).await;
+    assert_exit(&output, 0);
+    let took = started.elapsed();
+    assert!(took < Duration::from_secs(15) && took >= Duration::from_secs(1), "took {took:?}");
+    assert!(stderr(&output).contains("waiting 1.0s"), "{}", stderr(&output));
+    assert_eq!(catalogue.count("SELECT count(*) FROM weather"), 5);
+
+    // A server that answers 429 for ever: the run waits up to its cap, then stops the stage
+    // with the frames pending (not failed) and says when to resume.
+    let archive = replay(|_, _| {
+        ResponseTemplate::new(429)
+            .insert_header("Retry-After", "1")
+            .set_body_json(serde_json::json!({"error": true, "reason": "Too many requests"}))
+    })
+    .await;
+    let Some(catalogue) = catalogue_with_frames(db, MIDSUMMER_2017, 5) else { return };
+    let config = archive.config(&catalogue, "max_rate_limit_wait_s = 3");
+    let output = run_weather_within(&catalogue, &config, Duration::from_secs(60)).await;
+    assert_exit(&output, 2);
+    assert!(stdout(&output).contains("5 left pending (stopped: Open-Meteo keeps answering 429"), "{}", stdout(&output));
+    assert!(stdout(&output).contains("max_rate_limit_wait_s = 3") && stdout(&output).contains("run again after"), "{}", stdout(&output));
+    assert_eq!(archive.requests(), 4, "three 1 s waits fit the cap of 3 s, the fourth 429 stops");
+    assert_eq!(catalogue.count("SELECT count(*) FROM failures"), 0);
+    assert_eq!(catalogue.count("SELECT count(*) FROM weather_fetches"), 0);
+}
+
+// ---- 6. smaller --------------------------------------------------------------------------
+
+async fn a_refused_request_fails_only_its_own_frames(db: Db) {
+    // Two trips a year apart: one request each; the archive refuses the 2016 one.
+    let archive = replay(|request, _| {
+        if query(request)["start_date"].starts_with("2016") {
+            ResponseTemplate::new(400)
+                .set_body_json(serde_json::json!({"error": true, "reason": "Parameter 'start_date' is out of range"}))
+        } else {
+            good(request)
+        }
+    })
+    .await;
+    let Some(catalogue) = TestCatalogue::on(db) else { return };
+    let year_before = MIDSUMMER_2017 - 365 * 86_400;
+    let manifest = catalogue.write(
+        "m.csv",
+        &format!(
+            "trip_id,sensor,time,lat,lon\nold,cam,{year_before},40.44,-79.99\nnew,cam,{MIDSUMMER_2017},40.44,-79.99\n"
+        ),
+    );
+    assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap()]), 0);
+    let config = archive.config(&catalogue, "");
+    let output = run_weather(&catalogue, &config, &[]).await;
+    assert_exit(&output, 2);
+    assert!(stdout(&output).contains("weather: 1 frames annotated, 1 failed"), "{}", stdout(&output));
+    assert_eq!(archive.requests(), 2);
+    assert_eq!(catalogue.count("SELECT count(*) FROM weather WHERE temperature_c = 20.0"), 1);
+    let reason = catalogue.text("SELECT last_error FROM failures WHERE retryable = 0");
+    assert!(reason.contains("Parameter 'start_date' is out of range"), "{reason}");
+}
+
+async fn local_times_off_the_utc_hour_are_refused(db: Db) {
+    // A response in local time at +09:30: its whole local hours fall at :30 UTC.
+    let archive = replay(|request, _| {
+        let (hours, locations) = asked(request);
+        let local: Vec<String> = hours
+            .iter()
+            .map(|t| chrono::DateTime::from_timestamp(*t, 0).unwrap().format("%Y-%m-%dT%H:%M").to_string())
+            .collect();
+        let mut units = asked_units();
+        units["time"] = "iso8601".into();
+        ResponseTemplate::new(200).set_body_json(serde_json::json!({
+            "latitude": locations[0].0, "longitude": locations[0].1, "utc_offset_seconds": 34_200,
+            "timezone": "Australia/Adelaide", "hourly_units": units,
+            "hourly": {"time": local, "temperature_2m": hours.iter().map(|_| 20.0).collect::<Vec<_>>()}
+        }))
+    })
+    .await;
+    let Some(catalogue) = catalogue_with_frames(db, MIDSUMMER_2017, 3) else { return };
+    let config = archive.config(&catalogue, "");
+    let output = run_weather(&catalogue, &config, &[]).await;
+    assert_exit(&output, 2);
+    assert_eq!(catalogue.count("SELECT count(*) FROM weather_hours"), 0);
+    let reason = catalogue.text("SELECT DISTINCT last_error FROM failures WHERE retryable = 0");
+    assert!(reason.contains("is not on a whole UTC hour (UTC offset 34200 s)"), "{reason}");
+}
+
+on_both_catalogues!(async:
+    values_in_another_unit_are_converted_or_refused,
+    gaps_of_recent_days_are_asked_for_again_and_their_frames_wait,
+    gaps_of_old_days_are_final_and_said_so,
+    a_response_for_another_place_is_refused,
+    the_plan_is_what_the_run_sends_whatever_the_batches,
+    retry_after_is_honoured_and_endless_429s_stop_the_stage,
+    a_refused_request_fails_only_its_own_frames,
+    local_times_off_the_utc_hour_are_refused,
+);
+
+#[tokio::test(flavor = "multi_thread")]
+async fn the_plan_says_when_no_provider_is_configured() {
+    let Some(catalogue) = catalogue_with_frames(Db::Sqlite, MIDSUMMER_2017, 1) else { return };
+    let config = catalogue.write("none.toml", "[run]\nmax_attempts = 3\n");
+    let output = run_weather(&catalogue, config.to_str().unwrap(), &["--plan"]).await;
+    assert_exit(&output, 0);
+    assert!(stdout(&output).contains("the weather stage has no providers configured"), "{}", stdout(&output));
+    assert!(!stdout(&output).contains("()"), "{}", stdout(&output));
+}
