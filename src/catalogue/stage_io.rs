@@ -604,7 +604,16 @@ impl StageIoInner {
                                  last_failed_at = excluded.last_failed_at,
                                  last_run_id = excluded.last_run_id",
                         )?
-                        .execute(params![frame_id, selection.stage, config_id, retryable, error, now, run_id, attempt])?;
+                        .execute(params![
+                            frame_id,
+                            selection.stage,
+                            config_id,
+                            retryable,
+                            error,
+                            now,
+                            run_id,
+                            attempt
+                        ])?;
                     if attempt == 0 {
                         waiting += 1;
                     } else {
@@ -825,10 +834,16 @@ mod tests {
         // 70 rows: two full multi-row statements and a remainder of 6, one failure between.
         let mut outcomes: Vec<FrameOutcome> = (1..=70).map(done).collect();
         outcomes[40] = failed(41, true);
-        assert_eq!(io.write_outcomes(run_id, outcomes, false).await.unwrap(), Written { done: 69, failed: 1, waiting: 0 });
+        assert_eq!(
+            io.write_outcomes(run_id, outcomes, false).await.unwrap(),
+            Written { done: 69, failed: 1, waiting: 0 }
+        );
         // Rewritten: the same frames' rows are replaced, the failure cleared.
         let outcomes: Vec<FrameOutcome> = (1..=70).map(done).collect();
-        assert_eq!(io.write_outcomes(run_id, outcomes, true).await.unwrap(), Written { done: 70, failed: 0, waiting: 0 });
+        assert_eq!(
+            io.write_outcomes(run_id, outcomes, true).await.unwrap(),
+            Written { done: 70, failed: 0, waiting: 0 }
+        );
         let connection = Connection::open(catalogue.path()).unwrap();
         let (rows, sum): (i64, f64) = connection
             .query_row("SELECT count(*), sum(altitude_deg) FROM sun", [], |r| Ok((r.get(0)?, r.get(1)?)))
@@ -866,7 +881,8 @@ mod tests {
         assert_eq!(failed_counted, 5, "waiting is not failing");
         // Once its data is there, it is done and its failure row goes.
         io.write_outcomes(run_id, vec![done(1)], true).await.unwrap();
-        let left: i64 = connection.query_row("SELECT count(*) FROM failures WHERE frame_id = 1", [], |r| r.get(0)).unwrap();
+        let left: i64 =
+            connection.query_row("SELECT count(*) FROM failures WHERE frame_id = 1", [], |r| r.get(0)).unwrap();
         assert_eq!(left, 0);
     }
 
@@ -883,7 +899,10 @@ mod tests {
             .iter()
             .map(|c| if c.frame.frame_id == 9 { failed(9, true) } else { done(c.frame.frame_id) })
             .collect();
-        assert_eq!(io.write_outcomes(run_id, outcomes, false).await.unwrap(), Written { done: 8, failed: 0, waiting: 0 });
+        assert_eq!(
+            io.write_outcomes(run_id, outcomes, false).await.unwrap(),
+            Written { done: 8, failed: 0, waiting: 0 }
+        );
         let orphans: i64 = connection
             .query_row(
                 "SELECT (SELECT count(*) FROM sun WHERE frame_id NOT IN (SELECT frame_id FROM frames))

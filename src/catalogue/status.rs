@@ -146,11 +146,7 @@ impl Catalogue {
             RowsOf::Run(run_id) => Some(run_id),
         };
         let counts: Vec<u64> = on_either_pool!(self, |pool, dialect| {
-            let row = sqlx::query(dialect.sql(&sql))
-                .bind(key)
-                .fetch_one(pool)
-                .await
-                .map_err(|e| self.sql_error(e))?;
+            let row = sqlx::query(dialect.sql(&sql)).bind(key).fetch_one(pool).await.map_err(|e| self.sql_error(e))?;
             (0..fields.len() + 2).map(|i| row.get::<i64, _>(i) as u64).collect()
         });
         Ok(WeatherCoverage {

@@ -60,7 +60,8 @@ impl FetchedDay {
     /// `recheck_s` before (the archive fills its latest days over about five days; what is
     /// still missing after that stays missing).
     pub fn gaps_final(&self, recheck_s: f64) -> bool {
-        self.missing_hours == 0 || self.fetched_at_s.is_some_and(|at| at - ((self.day + 1) * 86_400) as f64 >= recheck_s)
+        self.missing_hours == 0
+            || self.fetched_at_s.is_some_and(|at| at - ((self.day + 1) * 86_400) as f64 >= recheck_s)
     }
 
     /// Whether a run that started at `since_s` needs no request for it: complete, fetched
@@ -128,19 +129,18 @@ impl WeatherCache {
         days: &[i64],
     ) -> Result<Vec<FetchedDay>, WeatherCacheError> {
         let (Some(&first), Some(&last)) = (days.iter().min(), days.iter().max()) else { return Ok(Vec::new()) };
-        let fetched: Vec<(i64, i64, Option<f64>)> = on_either_pool!(self.catalogue, |pool, dialect| sqlx::query_as(
-            dialect.sql(
+        let fetched: Vec<(i64, i64, Option<f64>)> =
+            on_either_pool!(self.catalogue, |pool, dialect| sqlx::query_as(dialect.sql(
                 "SELECT day, missing_hours, fetched_at_s FROM weather_fetches
                  WHERE provider = ? AND location_key = ? AND day BETWEEN ? AND ? ORDER BY day"
-            )
-        )
-        .bind(provider)
-        .bind(location)
-        .bind(first)
-        .bind(last)
-        .fetch_all(pool)
-        .await)
-        .map_err(|e| self.error(e))?;
+            ))
+            .bind(provider)
+            .bind(location)
+            .bind(first)
+            .bind(last)
+            .fetch_all(pool)
+            .await)
+            .map_err(|e| self.error(e))?;
         Ok(fetched
             .into_iter()
             .filter(|(day, _, _)| days.contains(day))
@@ -323,10 +323,8 @@ impl WeatherCache {
         days: &[(i64, u32)],
         hours: &[HourlyWeather],
     ) -> Result<(), WeatherCacheError> {
-        let updates: Vec<String> = HOUR_COLUMNS[2..]
-            .iter()
-            .map(|c| format!("{c} = coalesce(excluded.{c}, weather_hours.{c})"))
-            .collect();
+        let updates: Vec<String> =
+            HOUR_COLUMNS[2..].iter().map(|c| format!("{c} = coalesce(excluded.{c}, weather_hours.{c})")).collect();
         let insert_hours = |rows: usize| {
             format!(
                 "INSERT INTO weather_hours (provider, location_key, hour, {columns}) VALUES {values}

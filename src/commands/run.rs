@@ -13,7 +13,6 @@ use crate::runner::{RunOptions, run_stages};
 use crate::stage::{default_stage_names, registry};
 use crate::weather::open_meteo_provider::{Needed, OpenMeteo};
 
-
 #[derive(Debug, clap::Args)]
 pub struct RunArgs {
     /// Stages to run, comma-separated, in any order (they run in pipeline order). Default:

@@ -45,10 +45,7 @@ const SAME: Conversion = Conversion { scale: 1.0, offset: 0.0 };
 /// (its `*_unit` request parameters), with their exact conversion.
 fn conversion(variable: &str, unit: &str) -> Result<Conversion, String> {
     let (stored, known): (&str, &[(&str, Conversion)]) = match variable {
-        "temperature_2m" => (
-            "°C",
-            &[("°C", SAME), ("°F", Conversion { scale: 5.0 / 9.0, offset: -32.0 * 5.0 / 9.0 })],
-        ),
+        "temperature_2m" => ("°C", &[("°C", SAME), ("°F", Conversion { scale: 5.0 / 9.0, offset: -32.0 * 5.0 / 9.0 })]),
         "relative_humidity_2m" | "cloud_cover" => ("%", &[("%", SAME)]),
         "precipitation" => ("mm", &[("mm", SAME), ("inch", Conversion { scale: 25.4, offset: 0.0 })]),
         "wind_speed_10m" => (
@@ -236,9 +233,10 @@ fn location(object: &serde_json::Value) -> Result<LocationSeries, LocationError>
         if values.len() != hours.len() {
             return Err(format!("hourly.{name} has {} values for {} times", values.len(), hours.len()).into());
         }
-        let unit = units.and_then(|u| u.get(name)).and_then(serde_json::Value::as_str).ok_or_else(|| {
-            LocationError::Unusable(format!("hourly_units states no unit for hourly.{name}"))
-        })?;
+        let unit = units
+            .and_then(|u| u.get(name))
+            .and_then(serde_json::Value::as_str)
+            .ok_or_else(|| LocationError::Unusable(format!("hourly_units states no unit for hourly.{name}")))?;
         let Conversion { scale, offset } = conversion(name, unit).map_err(LocationError::Unusable)?;
         values
             .iter()
@@ -278,13 +276,8 @@ fn location(object: &serde_json::Value) -> Result<LocationSeries, LocationError>
 }
 
 /// The variables whose values make an hour complete (those drivemeta requests).
-const COMPLETE_WITH: [fn(&HourlyWeather) -> Option<f64>; 5] = [
-    |h| h.temperature_c,
-    |h| h.humidity_pct,
-    |h| h.precipitation_mm_h,
-    |h| h.cloud_cover_pct,
-    |h| h.wind_speed_m_s,
-];
+const COMPLETE_WITH: [fn(&HourlyWeather) -> Option<f64>; 5] =
+    [|h| h.temperature_c, |h| h.humidity_pct, |h| h.precipitation_mm_h, |h| h.cloud_cover_pct, |h| h.wind_speed_m_s];
 
 /// How many of the 24 hours of UTC `day` (a Unix day number) `hours` lacks: absent, or
 /// with any requested variable null. The archive's latest days come back partly null (ERA5
@@ -394,7 +387,10 @@ mod tests {
     fn units_are_converted_exactly_or_refused() {
         let hour = |text: &str| parse(text).map(|series| series[0].hours[0]);
         let kept = hour(&with_units("m/s", "°C", "mm")).unwrap();
-        assert_eq!((kept.wind_speed_m_s, kept.temperature_c, kept.precipitation_mm_h), (Some(36.0), Some(50.0), Some(0.1)));
+        assert_eq!(
+            (kept.wind_speed_m_s, kept.temperature_c, kept.precipitation_mm_h),
+            (Some(36.0), Some(50.0), Some(0.1))
+        );
         // The API's defaults unless asked otherwise: km/h.
         let kmh = hour(&with_units("km/h", "°C", "mm")).unwrap();
         assert!((kmh.wind_speed_m_s.unwrap() - 10.0).abs() < 1e-12, "{kmh:?}");
@@ -425,7 +421,10 @@ mod tests {
             "hourly_units":{"time":"iso8601","temperature_2m":"°C"},
             "hourly":{"time":["2023-01-01T00:00","2023-01-01T01:00"],"temperature_2m":[20.0,21.0]}}"#;
         let refused = parse(adelaide).unwrap_err();
-        assert!(matches!(&refused, OpenMeteoError::Unusable(m) if m.contains("not on a whole UTC hour")), "{refused:?}");
+        assert!(
+            matches!(&refused, OpenMeteoError::Unusable(m) if m.contains("not on a whole UTC hour")),
+            "{refused:?}"
+        );
         // A whole-hour offset converts exactly.
         let brasilia = adelaide.replace("34200", "-10800");
         assert_eq!(parse(&brasilia).unwrap()[0].hours[0].hour, 1_672_542_000);

@@ -285,16 +285,11 @@ impl OpenMeteo {
         for (key, (lat, lon, days)) in needed {
             let days: Vec<i64> = days.iter().copied().collect();
             let fetched = self.cache.fetched_days(NAME, key, &days).await.map_err(transient)?;
-            let settled: BTreeSet<i64> = fetched
-                .iter()
-                .filter(|f| f.settled(self.started_s, self.recheck_s()))
-                .map(|f| f.day)
-                .collect();
+            let settled: BTreeSet<i64> =
+                fetched.iter().filter(|f| f.settled(self.started_s, self.recheck_s())).map(|f| f.day).collect();
             let failed = self.failed.read().expect("not poisoned");
-            let todo: BTreeSet<i64> = days
-                .into_iter()
-                .filter(|d| !settled.contains(d) && !failed.contains_key(&(key.clone(), *d)))
-                .collect();
+            let todo: BTreeSet<i64> =
+                days.into_iter().filter(|d| !settled.contains(d) && !failed.contains_key(&(key.clone(), *d))).collect();
             if !todo.is_empty() {
                 missing.insert(key.clone(), (*lat, *lon, todo));
             }
@@ -590,10 +585,7 @@ impl OpenMeteo {
                 if gaps > 0 {
                     tracing::info!("Open-Meteo: grid point {key} lacks {gaps} of {} hours asked for", days.len() * 24);
                 }
-                self.cache
-                    .store(NAME, key, (*lat, *lon), &coverage, &location.hours)
-                    .await
-                    .map_err(self::transient)?;
+                self.cache.store(NAME, key, (*lat, *lon), &coverage, &location.hours).await.map_err(self::transient)?;
             }
             return Ok(());
         }
@@ -661,7 +653,8 @@ impl WeatherProvider for OpenMeteo {
             }
         });
         if values.iter().all(Option::is_none) {
-            let final_gaps = frame_days(unix_time).iter().any(|d| series.days.get(d).is_some_and(|f| f.missing_hours > 0));
+            let final_gaps =
+                frame_days(unix_time).iter().any(|d| series.days.get(d).is_some_and(|f| f.missing_hours > 0));
             return Err(if final_gaps {
                 format!("Open-Meteo's archive has no values at grid point {key} for this hour (final)")
             } else {

@@ -31,7 +31,12 @@ fn query(request: &Request) -> std::collections::HashMap<String, String> {
 fn asked(request: &Request) -> (Vec<i64>, Vec<(f64, f64)>) {
     let query = query(request);
     let day = |key: &str| {
-        chrono::NaiveDate::parse_from_str(&query[key], "%Y-%m-%d").unwrap().and_hms_opt(0, 0, 0).unwrap().and_utc().timestamp()
+        chrono::NaiveDate::parse_from_str(&query[key], "%Y-%m-%d")
+            .unwrap()
+            .and_hms_opt(0, 0, 0)
+            .unwrap()
+            .and_utc()
+            .timestamp()
     };
     let hours = (day("start_date")..day("end_date") + 86_400).step_by(3600).collect();
     let latitudes = query["latitude"].split(',').map(|v| v.parse().unwrap());
@@ -151,7 +156,11 @@ async fn run_weather_within(catalogue: &TestCatalogue, config: &str, limit: Dura
             if started.elapsed() > limit {
                 child.kill().unwrap();
                 let output = child.wait_with_output().unwrap();
-                panic!("the run did not finish within {limit:?}:\n{}", String::from_utf8_lossy(&output.stderr));
+                let log = String::from_utf8_lossy(&output.stderr);
+                panic!(
+                    "the run did not finish within {limit:?}; its log ends:\n{}",
+                    &log[log.len().saturating_sub(1500)..]
+                );
             }
             std::thread::sleep(Duration::from_millis(50));
         }
@@ -187,7 +196,10 @@ async fn values_in_another_unit_are_converted_or_refused(db: Db) {
         assert!((wind - 3.0).abs() < 1e-9 && (temperature - 10.0).abs() < 1e-9, "{row:?}");
     }
     let cached = catalogue.query("SELECT DISTINCT wind_speed_m_s FROM weather_hours");
-    assert!(matches!(cached.as_slice(), [row] if matches!(row[..], [Value::Real(w)] if (w - 3.0).abs() < 1e-9)), "{cached:?}");
+    assert!(
+        matches!(cached.as_slice(), [row] if matches!(row[..], [Value::Real(w)] if (w - 3.0).abs() < 1e-9)),
+        "{cached:?}"
+    );
 
     // A unit drivemeta cannot convert: nothing cached, the frames fail for good, naming it.
     let archive = replay(|request, _| {
@@ -249,7 +261,8 @@ async fn gaps_of_recent_days_are_asked_for_again_and_their_frames_wait(db: Db) {
     let requests = archive.requests();
     // 10:00 to 10:29 between the 10:00 (20 °C) and 11:00 (21 °C) hours.
     assert_eq!(
-        catalogue.count("SELECT count(*) FROM weather WHERE temperature_c BETWEEN 20.0 AND 21.0 AND wind_speed_m_s = 3.0"),
+        catalogue
+            .count("SELECT count(*) FROM weather WHERE temperature_c BETWEEN 20.0 AND 21.0 AND wind_speed_m_s = 3.0"),
         30
     );
     assert_eq!(catalogue.count("SELECT count(*) FROM failures"), 0);
@@ -272,7 +285,8 @@ async fn gaps_of_old_days_are_final_and_said_so(db: Db) {
     let output = run_weather(&catalogue, &config, &[]).await;
     assert_exit(&output, 0);
     assert!(
-        stdout(&output).contains("weather: 30 frames annotated (30 without any provider's value: NULL, the note says why)"),
+        stdout(&output)
+            .contains("weather: 30 frames annotated (30 without any provider's value: NULL, the note says why)"),
         "{}",
         stdout(&output)
     );
@@ -287,13 +301,59 @@ async fn gaps_of_old_days_are_final_and_said_so(db: Db) {
     assert_eq!(archive.requests(), 1);
 }
 
+async fn gaps_cached_before_this_release_are_counted_and_asked_for_again(db: Db) {
+    // A cache written by drivemeta before schema 10: yesterday's day marked fetched although
+    // its 10:00 and 11:00 came back null (the archive had not got them yet).
+    let now = chrono::Utc::now().timestamp();
+    let day = now.div_euclid(86_400) - 1;
+    let start = day * 86_400 + 10 * 3600;
+    let archive = replay(|request, _| good(request)).await;
+    let Some(catalogue) = catalogue_with_frames(db, start, 30) else { return };
+    catalogue.execute("ALTER TABLE weather_fetches DROP COLUMN missing_hours");
+    catalogue.execute("ALTER TABLE weather_fetches DROP COLUMN fetched_at_s");
+    catalogue.execute("DELETE FROM _sqlx_migrations WHERE version = (SELECT max(version) FROM _sqlx_migrations)");
+    let fetched_at =
+        chrono::DateTime::from_timestamp(now - 3600, 0).unwrap().to_rfc3339_opts(chrono::SecondsFormat::Millis, true);
+    catalogue.execute(&format!(
+        "INSERT INTO weather_fetches (provider, location_key, day, fetched_at) VALUES ('open-meteo', '40.5000,-80.0000', {day}, '{fetched_at}')"
+    ));
+    for hour in 0..24_i64 {
+        let value = |v: f64| if hour == 10 || hour == 11 { "NULL".to_string() } else { v.to_string() };
+        catalogue.execute(&format!(
+            "INSERT INTO weather_hours (provider, location_key, hour, latitude, longitude, precipitation_mm_h, temperature_c,
+                                        humidity_pct, cloud_cover_pct, wind_speed_m_s)
+             VALUES ('open-meteo', '40.5000,-80.0000', {}, 40.5, -80.0, {}, {}, {}, {}, {})",
+            day * 86_400 + hour * 3600,
+            value(0.0),
+            value(10.0 + hour as f64),
+            value(80.0),
+            value(50.0),
+            value(3.0)
+        ));
+    }
+    // Opening migrates: the day is counted as lacking 2 hours, young, so asked for again.
+    let config = archive.config(&catalogue, "");
+    let output = run_weather(&catalogue, &config, &[]).await;
+    assert_exit(&output, 0);
+    assert_eq!(archive.requests(), 1, "{}", stdout(&output));
+    assert!(stdout(&output).contains("weather: 30 frames annotated, 0 failed"), "{}", stdout(&output));
+    assert_eq!(catalogue.count("SELECT count(*) FROM weather WHERE temperature_c BETWEEN 20.0 AND 21.0"), 30);
+    assert_eq!(catalogue.count("SELECT sum(missing_hours) FROM weather_fetches"), 0);
+}
+
 // ---- 3. another place --------------------------------------------------------------------
 
 async fn a_response_for_another_place_is_refused(db: Db) {
     // The right latitude, a longitude 13 degrees west (1,100 km): another city.
     let archive = replay(|request, index| {
         if index < 2 {
-            ResponseTemplate::new(200).set_body_json(body(request, asked_units(), 3.0, |_| true, |(lat, lon)| (lat, lon - 13.0)))
+            ResponseTemplate::new(200).set_body_json(body(
+                request,
+                asked_units(),
+                3.0,
+                |_| true,
+                |(lat, lon)| (lat, lon - 13.0),
+            ))
         } else {
             good(request)
         }
@@ -356,7 +416,11 @@ async fn the_plan_is_what_the_run_sends_whatever_the_batches(db: Db) {
         assert_eq!(catalogue.count("SELECT count(*) FROM weather WHERE temperature_c IS NOT NULL"), 5_400);
         // Nothing is left: the plan says so, with a weight of 0.0 (never "-0.0").
         let plan = run_weather(&catalogue, &config, &with_plan).await;
-        assert!(stdout(&plan).contains("need 0 Open-Meteo requests, call weight 0.0 (nothing sent)"), "{}", stdout(&plan));
+        assert!(
+            stdout(&plan).contains("need 0 Open-Meteo requests, call weight 0.0 (nothing sent)"),
+            "{}",
+            stdout(&plan)
+        );
     }
 }
 
@@ -398,7 +462,11 @@ async fn retry_after_is_honoured_and_endless_429s_stop_the_stage(db: Db) {
     let output = run_weather_within(&catalogue, &config, Duration::from_secs(60)).await;
     assert_exit(&output, 2);
     assert!(stdout(&output).contains("5 left pending (stopped: Open-Meteo keeps answering 429"), "{}", stdout(&output));
-    assert!(stdout(&output).contains("max_rate_limit_wait_s = 3") && stdout(&output).contains("run again after"), "{}", stdout(&output));
+    assert!(
+        stdout(&output).contains("max_rate_limit_wait_s = 3") && stdout(&output).contains("run again after"),
+        "{}",
+        stdout(&output)
+    );
     assert_eq!(archive.requests(), 4, "three 1 s waits fit the cap of 3 s, the fourth 429 stops");
     assert_eq!(catalogue.count("SELECT count(*) FROM failures"), 0);
     assert_eq!(catalogue.count("SELECT count(*) FROM weather_fetches"), 0);
@@ -466,6 +534,7 @@ on_both_catalogues!(async:
     values_in_another_unit_are_converted_or_refused,
     gaps_of_recent_days_are_asked_for_again_and_their_frames_wait,
     gaps_of_old_days_are_final_and_said_so,
+    gaps_cached_before_this_release_are_counted_and_asked_for_again,
     a_response_for_another_place_is_refused,
     the_plan_is_what_the_run_sends_whatever_the_batches,
     retry_after_is_honoured_and_endless_429s_stop_the_stage,

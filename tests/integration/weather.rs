@@ -76,15 +76,26 @@ fn fields_come_from_their_priority_providers(db: Db) {
 fn frames_outside_coverage_get_nulls_with_reasons_not_failures(db: Db) {
     let Some(catalogue) = TestCatalogue::on(db) else { return };
     let far = catalogue.write("far.csv", "trip_id,sensor,time,lat,lon\nla,cam,2017-06-21T10:00:00Z,34.05,-118.25\n");
-    assert_exit(&catalogue.run(&["ingest", far.to_str().unwrap()]), 0);
+    assert_exit(&catalogue.run(&["ingest", far.to_str().unwrap(), fixture("demo/manifest.csv").to_str().unwrap()]), 0);
     let config = fixture("demo/drivemeta.toml");
     let output = catalogue.run(&["run", "--stages", "sun,weather", "--config", config.to_str().unwrap()]);
     assert_exit(&output, 0);
-    let row = catalogue.query("SELECT temperature_c, visibility_km, weather_source FROM labels");
+    // Done, but not covered: the summary and status say how many, without SQL.
+    assert!(
+        stdout(&output).contains(
+            "weather: 61 frames annotated (1 without any provider's value: NULL, the note says why), 0 failed"
+        ),
+        "{}",
+        stdout(&output)
+    );
+    let status = stdout(&catalogue.run(&["status", "--config", config.to_str().unwrap()]));
+    assert!(status.contains("weather coverage: 1 of 61 done frames have no provider's value"), "{status}");
+    assert!(status.contains("NULL per field: precipitation_mm_h 1, visibility_km 1, temperature_c 1"), "{status}");
+    let row = catalogue.query("SELECT temperature_c, visibility_km, weather_source FROM labels WHERE trip_id = 'la'");
     // UV is still computed from the sun; nothing else is known there.
     assert_eq!((row[0][0].clone(), row[0][1].clone()), (Value::Null, Value::Null));
     assert_eq!(row[0][2], Value::Text("computed".into()));
-    let note = catalogue.text("SELECT note FROM weather");
+    let note = catalogue.text("SELECT note FROM weather WHERE frame_id = 1");
     assert!(
         note.contains("nearest Dark Sky location is") && note.contains("nearest ISD station 72520094823 is"),
         "{note}"
@@ -274,8 +285,48 @@ mod isd_over_http {
         assert_eq!(catalogue.count("SELECT count(*) FROM failures"), 0);
     }
 
+    async fn a_station_listed_at_zero_zero_is_used(db: Db) {
+        // A moored buoy at 0N 0E (PIRATA's), listed there and reporting from there: its file
+        // is the demo station's reports, moved. Over HTTP it serves as the file on disk does.
+        let server = MockServer::start().await;
+        let history = "\"USAF\",\"WBAN\",\"STATION NAME\",\"CTRY\",\"STATE\",\"ICAO\",\"LAT\",\"LON\",\"ELEV(M)\",\"BEGIN\",\"END\"\n\
+            \"131030\",\"99999\",\"PIRATA BUOY 0N0E\",\"\",\"\",\"\",\"+00.000\",\"+000.000\",\"\",\"19970101\",\"20251231\"\n";
+        let file = std::fs::read_to_string(fixture("demo/weather/isd/72520094823.csv"))
+            .unwrap()
+            .replace("\"72520094823\"", "\"13103099999\"")
+            .replace("\"40.4846\",\"-80.2144\"", "\"0.0\",\"0.0\"");
+        Mock::given(method("GET"))
+            .and(path("/pub/data/noaa/isd-history.csv"))
+            .respond_with(ResponseTemplate::new(200).set_body_string(history))
+            .mount(&server)
+            .await;
+        Mock::given(method("GET"))
+            .and(path("/data/global-hourly/access/2017/13103099999.csv"))
+            .respond_with(ResponseTemplate::new(200).set_body_string(file))
+            .mount(&server)
+            .await;
+        let Some(catalogue) = TestCatalogue::on(db) else { return };
+        let manifest =
+            catalogue.write("buoy.csv", "trip_id,sensor,time,lat,lon\nsea,cam,2017-06-21T10:00:00Z,0.05,0.05\n");
+        assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap()]), 0);
+        let config = catalogue.write(
+            "http.toml",
+            &format!(
+                "[weather]\nproviders = [\"isd\"]\n[weather.isd]\nbase_url = \"{}\"\ncache = \"isd-cache\"\nmax_distance_km = 30\n",
+                server.uri()
+            ),
+        );
+        assert_exit(&run(&catalogue, &config).await, 0);
+        // The 09:51 report: +18.3 C.
+        assert_eq!(
+            catalogue.query("SELECT temperature_c, source FROM weather"),
+            [[Value::Real(18.3), Value::Text("isd+computed".into())]]
+        );
+    }
+
     on_both_catalogues!(async:
         downloads_once_and_matches_the_files_on_disk,
         an_unavailable_archive_fails_the_frames_as_retryable_and_stores_nothing,
+        a_station_listed_at_zero_zero_is_used,
     );
 }
