@@ -45,8 +45,10 @@ fn main() -> anyhow::Result<()> {
     let classes = card.card.classes.len() as u32;
     let fixed_labels: Vec<u32> = (0..input.grid.height * input.grid.width).map(|p| p as u32 % classes).collect();
     let chunks: Vec<&[PathBuf]> = sweeps.chunks(sweeps.len().div_ceil(threads)).collect();
-    let points_per_sweep = sweeps.iter().map(|s| read_sweep(s).map(|s| s.points.len())).sum::<Result<usize, _>>()?
-        as f64
+    let points_per_sweep = sweeps
+        .iter()
+        .map(|s| read_sweep(s, &drivemeta::limits::InputLimits::default()).map(|s| s.points.len()))
+        .sum::<Result<usize, _>>()? as f64
         / sweeps.len() as f64;
 
     // 1. read + project + count, model excluded.
@@ -61,7 +63,7 @@ fn main() -> anyhow::Result<()> {
                     scope.spawn(move || {
                         let mut counted = 0_u64;
                         for path in *chunk {
-                            let sweep = read_sweep(path).expect("sweep");
+                            let sweep = read_sweep(path, &drivemeta::limits::InputLimits::default()).expect("sweep");
                             let image =
                                 input.grid.project(&sweep.points, sweep.intensity.as_deref(), input.missing_intensity);
                             counted += image.class_counts(labels, classes as usize).iter().sum::<u64>();
@@ -98,7 +100,8 @@ fn main() -> anyhow::Result<()> {
                         scope.spawn(move || {
                             let mut in_view = 0;
                             for path in *chunk {
-                                let sweep = read_sweep(path).expect("sweep");
+                                let sweep =
+                                    read_sweep(path, &drivemeta::limits::InputLimits::default()).expect("sweep");
                                 in_view += count_through_cameras(&sweep.points, &[labeller], |c| c < 9).in_view;
                             }
                             in_view
@@ -123,7 +126,7 @@ fn main() -> anyhow::Result<()> {
                 let (input, lidar_model) = (&input, &lidar_model);
                 scope.spawn(move || {
                     for path in *chunk {
-                        let sweep = read_sweep(path).expect("sweep");
+                        let sweep = read_sweep(path, &drivemeta::limits::InputLimits::default()).expect("sweep");
                         let image =
                             input.grid.project(&sweep.points, sweep.intensity.as_deref(), input.missing_intensity);
                         let labels = lidar_model.segment(&image).expect("inference");
@@ -142,7 +145,7 @@ fn main() -> anyhow::Result<()> {
     let images: Vec<Vec<f32>> = sweeps
         .iter()
         .map(|path| {
-            let sweep = read_sweep(path).expect("sweep");
+            let sweep = read_sweep(path, &drivemeta::limits::InputLimits::default()).expect("sweep");
             input
                 .grid
                 .project(&sweep.points, sweep.intensity.as_deref(), input.missing_intensity)

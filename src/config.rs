@@ -24,6 +24,12 @@
 //! fields = { visibility_km = ["isd", "darksky"] }   # per-field overrides
 //! darksky = { path = "darksky_api_cache.zip", max_distance_km = 10 }  # relative to this file
 //! isd = { path = "isd/", max_distance_km = 30, max_age_minutes = 90 }
+//!
+//! [limits]                 # what one frame file may make drivemeta read or allocate
+//! max_file_bytes = 536870912
+//! max_decompressed_bytes = 536870912
+//! max_points = 10000000
+//! max_pixels = 100000000
 //! ```
 
 use std::collections::BTreeMap;
@@ -32,6 +38,7 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use serde::{Deserialize, Serialize};
 
+pub use crate::limits::InputLimits;
 use crate::solar::{Atmosphere, FieldOfView};
 pub use crate::stage::image::ImageConfig;
 pub use crate::stage::lidar::LidarConfig;
@@ -45,6 +52,7 @@ pub struct Config {
     pub weather: WeatherConfig,
     pub image: ImageConfig,
     pub lidar: LidarConfig,
+    pub limits: InputLimits,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -150,6 +158,7 @@ impl Config {
             "run.retry_backoff_s must be a number of seconds"
         );
         anyhow::ensure!(self.run.workers != Some(0), "run.workers must be at least 1");
+        self.limits.validate()?;
         anyhow::ensure!(
             self.run.log_interval_s.is_finite() && self.run.log_interval_s > 0.0,
             "run.log_interval_s must be a positive number of seconds"

@@ -22,6 +22,7 @@
 //! | [`vision`] | pure image work: decoding, model inputs, per-class pixel shares |
 //! | [`lidar`] | LiDAR sweeps: readers, range images, calibration and 3D boxes |
 //! | [`frame`] | what a frame is |
+//! | [`limits`] | what an untrusted file may make drivemeta read or allocate; reading frame files |
 //! | [`export`] | labels to Parquet / CSV, streamed and atomic |
 //! | [`report`] | the HTML report of SVG pictures |
 //! | [`config`] | the TOML configuration file |
@@ -35,6 +36,7 @@ pub mod export;
 pub mod frame;
 pub mod ingest;
 pub mod lidar;
+pub mod limits;
 pub mod manifest;
 pub mod model;
 pub mod npz;

@@ -3,7 +3,6 @@
 //! endian, C order. Enough for dataset indexes; pure parsing, no Python needed.
 
 use std::collections::BTreeMap;
-use std::io::Read;
 use std::path::Path;
 
 #[derive(Debug, thiserror::Error)]
@@ -288,19 +287,25 @@ impl NpyArray {
     }
 }
 
+/// The most an index array of a dataset folder may expand to (a Pit30M log's camera index
+/// is tens of MB).
+pub const MAX_INDEX_BYTES: u64 = 4 << 30;
+
 /// Reads one array (`key`, without `.npy`) from an `.npz` archive.
 pub fn read_npz_array(path: &Path, key: &str) -> Result<NpyArray, NpzError> {
     let name = path.display().to_string();
     let file = std::fs::File::open(path).map_err(|source| NpzError::Io { path: name.clone(), source })?;
-    read_npz_array_from(file, &name, key)
+    read_npz_array_from(file, &name, key, MAX_INDEX_BYTES)
 }
 
-/// Reads one array from an `.npz` archive held by `reader` (a file, or bytes in memory);
+/// Reads one array from an `.npz` archive held by `reader` (a file, or bytes in memory),
+/// refusing one that expands past `max_bytes` (the zip's own sizes are not trusted);
 /// `name` is used in messages.
 pub fn read_npz_array_from(
     reader: impl std::io::Read + std::io::Seek,
     name: &str,
     key: &str,
+    max_bytes: u64,
 ) -> Result<NpyArray, NpzError> {
     let name = name.to_string();
     let invalid = |message: String| NpzError::Invalid { path: name.clone(), message };
@@ -313,8 +318,8 @@ pub fn read_npz_array_from(
         return Err(invalid(format!("no array '{key}' in the archive (it has: {})", keys.join(", "))));
     }
     let mut entry = archive.by_name(&entry_name).map_err(|e| invalid(format!("cannot open '{entry_name}': {e}")))?;
-    let mut bytes = Vec::with_capacity(usize::try_from(entry.size()).unwrap_or(0).min(1 << 30));
-    entry.read_to_end(&mut bytes).map_err(|e| invalid(format!("cannot read '{entry_name}': {e}")))?;
+    let bytes = crate::limits::read_to_end_capped(&mut entry, max_bytes, &format!("'{entry_name}'"))
+        .map_err(|e| invalid(format!("cannot read {e}")))?;
     NpyArray::parse(&bytes, &format!("{name}:{key}"))
 }
 

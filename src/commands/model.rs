@@ -181,8 +181,12 @@ mod bench {
             let started = thread_cpu_s();
             let bytes = std::fs::read(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
             // As the stage does: one pixel buffer reused from frame to frame.
-            let image = decode::decode_into(&bytes, std::mem::take(&mut buffer))
-                .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+            let image = decode::decode_into(
+                &bytes,
+                std::mem::take(&mut buffer),
+                crate::limits::InputLimits::default().max_pixels,
+            )
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
             let _ = image.mean_value();
             decoding += thread_cpu_s() - started;
             frame_size = [image.width, image.height];

@@ -5,10 +5,15 @@
 //! Every sweep is checked whole before it is used: a file cut short, a point that is NaN or
 //! infinite, or a sweep without points is an error naming the file and what is wrong, so
 //! that the frame is recorded as failed rather than measured on part of its points.
+//!
+//! Memory stays bounded whatever a file claims ([`InputLimits`]): the file's size, the
+//! point count a header or a size implies and what a compressed sweep expands to are checked
+//! before anything is allocated for them, and a header's count never sizes a buffer larger
+//! than the bytes that follow it could fill.
 
-use std::io::Read;
 use std::path::Path;
 
+use crate::limits::{InputLimits, read_regular_file, read_to_end_capped};
 use crate::npz::NpyArray;
 
 /// The points of one sweep, in the sensor's frame (metres).
@@ -36,28 +41,44 @@ impl SweepError {
     }
 }
 
-/// Reads and checks a sweep; the format comes from the file name.
-pub fn read_sweep(path: &Path) -> Result<Sweep, SweepError> {
+/// Reads and checks a sweep within `limits`; the format comes from the file name.
+pub fn read_sweep(path: &Path, limits: &InputLimits) -> Result<Sweep, SweepError> {
     let name = path.display().to_string();
-    let bytes =
-        std::fs::read(path).map_err(|e| SweepError::Unreadable { path: name.clone(), message: e.to_string() })?;
+    let bytes = read_regular_file(path, limits.max_file_bytes).map_err(|e| {
+        // The message names the path already.
+        let message = e.message.strip_prefix(&format!("{name}: ")).unwrap_or(&e.message).to_string();
+        if e.retryable {
+            SweepError::Unreadable { path: name.clone(), message }
+        } else {
+            SweepError::Invalid { path: name.clone(), message }
+        }
+    })?;
     let lower = name.to_ascii_lowercase();
     let parsed = if lower.ends_with(".bin") {
-        parse_kitti_bin(&bytes)
+        parse_kitti_bin(&bytes, limits)
     } else if lower.ends_with(".pcd") {
-        parse_pcd(&bytes)
+        parse_pcd(&bytes, limits)
     } else if lower.ends_with(".npz.lz4") {
-        decompress_lz4(&bytes).and_then(|npz| parse_pit30m_npz(&npz))
+        decompress_lz4(&bytes, limits).and_then(|npz| parse_pit30m_npz(&npz, limits))
     } else if lower.ends_with(".npz") {
-        parse_pit30m_npz(&bytes)
+        parse_pit30m_npz(&bytes, limits)
     } else {
         Err("unknown LiDAR format (expected .bin, .pcd, .npz or .npz.lz4)".to_string())
     };
     parsed.and_then(check).map_err(|message| SweepError::Invalid { path: name, message })
 }
 
+/// The refusal of a sweep of `points` points past `limits.max_points`.
+fn within_points(points: u64, limits: &InputLimits) -> Result<(), String> {
+    if points > limits.max_points {
+        return Err(format!("{points} points is over the limit of {} (limits.max_points)", limits.max_points));
+    }
+    Ok(())
+}
+
 /// KITTI velodyne: little-endian float32 quadruples, nothing else.
-pub fn parse_kitti_bin(bytes: &[u8]) -> Result<Sweep, String> {
+pub fn parse_kitti_bin(bytes: &[u8], limits: &InputLimits) -> Result<Sweep, String> {
+    within_points(bytes.len() as u64 / 16, limits)?;
     if !bytes.len().is_multiple_of(16) {
         return Err(format!(
             "{} bytes is not a whole number of points (16 bytes each: x, y, z, reflectance); the file is cut short",
@@ -76,7 +97,7 @@ pub fn parse_kitti_bin(bytes: &[u8]) -> Result<Sweep, String> {
 
 /// PCD v0.7: a text header (`FIELDS`, `SIZE`, `TYPE`, `COUNT`, `POINTS`, `DATA`), then the
 /// points in ascii or binary. `binary_compressed` is refused with a clear message.
-pub fn parse_pcd(bytes: &[u8]) -> Result<Sweep, String> {
+pub fn parse_pcd(bytes: &[u8], limits: &InputLimits) -> Result<Sweep, String> {
     let mut header = PcdHeader::default();
     let mut at = 0;
     loop {
@@ -106,6 +127,7 @@ pub fn parse_pcd(bytes: &[u8]) -> Result<Sweep, String> {
         }
     }
     let layout = header.layout()?;
+    within_points(layout.points as u64, limits)?;
     let body = &bytes[at..];
     match header.data.as_str() {
         "ascii" => layout.read_ascii(body),
@@ -158,13 +180,25 @@ impl PcdHeader {
         if counts.len() != n {
             return Err("PCD COUNT has a different number of entries than FIELDS".into());
         }
-        let points = self.points.unwrap_or(self.width * self.height.max(1));
+        if let Some(i) = (0..n).find(|&i| counts[i] == 0 || self.sizes[i] == 0 || self.sizes[i] > 8) {
+            return Err(format!(
+                "PCD field '{}' has COUNT {} and SIZE {}: a field holds at least one value of 1 to 8 bytes",
+                self.fields[i], counts[i], self.sizes[i]
+            ));
+        }
+        let points = match self.points {
+            Some(points) => points,
+            None => self.width.checked_mul(self.height.max(1)).ok_or("PCD WIDTH x HEIGHT overflows")?,
+        };
         let (mut offset, mut column) = (0, 0);
         let mut found: Vec<(String, FieldAt)> = Vec::new();
         for (((field, &kind), &size), &count) in self.fields.iter().zip(&self.types).zip(&self.sizes).zip(&counts) {
             found.push((field.to_ascii_lowercase(), FieldAt { offset, column, kind, size }));
-            offset += size * count;
-            column += count;
+            offset = size
+                .checked_mul(count)
+                .and_then(|bytes| offset.checked_add(bytes))
+                .ok_or("PCD point size overflows")?;
+            column = column.checked_add(count).ok_or("PCD COUNT overflows")?;
         }
         let get = |name: &str| found.iter().find(|(n, _)| n == name).map(|(_, f)| *f);
         let axis = |name: &str| {
@@ -183,7 +217,7 @@ impl PcdHeader {
 
 impl PcdLayout {
     fn read_binary(&self, body: &[u8]) -> Result<Sweep, String> {
-        let needed = self.points * self.point_size;
+        let needed = self.points.saturating_mul(self.point_size);
         if body.len() < needed {
             return Err(format!(
                 "PCD says {} points of {} bytes ({needed} bytes) but {} bytes follow the header; the file is cut short",
@@ -208,8 +242,11 @@ impl PcdLayout {
 
     fn read_ascii(&self, body: &[u8]) -> Result<Sweep, String> {
         let text = std::str::from_utf8(body).map_err(|_| "PCD ascii data is not text")?;
-        let mut points = Vec::with_capacity(self.points);
-        let mut intensity = self.intensity.map(|_| Vec::with_capacity(self.points));
+        // A point takes at least two bytes a value ("0 "): the header's count never sizes the
+        // buffers past what the data could hold.
+        let capacity = self.points.min(body.len() / (2 * self.columns.max(1)) + 1);
+        let mut points = Vec::with_capacity(capacity);
+        let mut intensity = self.intensity.map(|_| Vec::with_capacity(capacity));
         let lines: Vec<&str> = text.lines().filter(|l| !l.trim().is_empty()).collect();
         for (line_number, line) in lines.iter().enumerate() {
             let values: Vec<&str> = line.split_whitespace().collect();
@@ -266,21 +303,23 @@ fn parse_one(values: &[&str], key: &str) -> Result<usize, String> {
     all.first().copied().ok_or_else(|| format!("PCD {key} has no value"))
 }
 
-fn decompress_lz4(bytes: &[u8]) -> Result<Vec<u8>, String> {
-    let mut decoder = lz4_flex::frame::FrameDecoder::new(bytes);
-    let mut out = Vec::with_capacity(bytes.len() * 3);
-    decoder.read_to_end(&mut out).map_err(|e| format!("not a complete LZ4 frame: {e}"))?;
-    Ok(out)
+fn decompress_lz4(bytes: &[u8], limits: &InputLimits) -> Result<Vec<u8>, String> {
+    let decoder = lz4_flex::frame::FrameDecoder::new(bytes);
+    read_to_end_capped(decoder, limits.max_decompressed_bytes, "the LZ4 frame")
+        .map_err(|e| if e.contains("limit") { e } else { format!("not a complete LZ4 frame: {e}") })
 }
 
 /// A Pit30M sweep's npz: `points` (N x 3 float) and, when present, `intensity` (N).
-pub fn parse_pit30m_npz(bytes: &[u8]) -> Result<Sweep, String> {
+pub fn parse_pit30m_npz(bytes: &[u8], limits: &InputLimits) -> Result<Sweep, String> {
     let array = |key: &str| -> Result<Option<NpyArray>, String> {
-        crate::npz::read_npz_array_from(std::io::Cursor::new(bytes), "sweep", key).map(Some).or_else(|e| {
-            if key == "intensity" && e.to_string().contains("no array") { Ok(None) } else { Err(e.to_string()) }
-        })
+        crate::npz::read_npz_array_from(std::io::Cursor::new(bytes), "sweep", key, limits.max_decompressed_bytes)
+            .map(Some)
+            .or_else(|e| {
+                if key == "intensity" && e.to_string().contains("no array") { Ok(None) } else { Err(e.to_string()) }
+            })
     };
     let points = array("points")?.expect("required");
+    within_points(points.shape.first().copied().unwrap_or(0) as u64, limits)?;
     let (flat, columns) = points.flat_f32()?;
     if columns != 3 {
         return Err(format!("'points' has shape {:?}, expected N x 3", points.shape));
@@ -323,13 +362,78 @@ fn check(sweep: Sweep) -> Result<Sweep, String> {
 mod tests {
     use super::*;
 
+    const LIMITS: InputLimits = InputLimits {
+        max_file_bytes: 512 << 20,
+        max_decompressed_bytes: 256 << 20,
+        max_points: 10_000_000,
+        max_pixels: 100_000_000,
+    };
+
+    /// A PCD file with `header` lines before `DATA kind` and `body` after.
+    fn pcd(header: &str, kind: &str, body: &[u8]) -> Vec<u8> {
+        let mut bytes = format!("VERSION 0.7\n{header}\nDATA {kind}\n").into_bytes();
+        bytes.extend_from_slice(body);
+        bytes
+    }
+
+    #[test]
+    fn headers_that_claim_too_much_are_refused_before_allocating() {
+        let xyz = "FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1";
+        // 10^14 points of ascii: refused by the limit, not an allocation abort.
+        let huge = pcd(&format!("{xyz}\nPOINTS 100000000000000"), "ascii", b"1 2 3\n");
+        let refused = parse_pcd(&huge, &LIMITS).unwrap_err();
+        assert!(refused.contains("100000000000000 points is over the limit of 10000000"), "{refused}");
+        // Within the limit but far more than the data holds: the buffers follow the data.
+        let claims = pcd(&format!("{xyz}\nPOINTS 9000000"), "ascii", b"1 2 3\n");
+        assert!(parse_pcd(&claims, &LIMITS).unwrap_err().contains("says 9000000 points but holds 1"));
+        // Binary 2^60 points: no overflow, no panic.
+        let binary = pcd(&format!("{xyz}\nPOINTS 1152921504606846976"), "binary", &[0; 12]);
+        assert!(parse_pcd(&binary, &LIMITS).unwrap_err().contains("over the limit"));
+        let wide =
+            pcd("FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1152921504606846976\nPOINTS 1", "binary", &[0; 12]);
+        assert!(parse_pcd(&wide, &LIMITS).is_err());
+        // COUNT 0 (a chunk size of zero) and SIZE 0: refused with the field named.
+        let zero = pcd("FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 0 0 0\nPOINTS 1", "binary", &[0; 12]);
+        let refused = parse_pcd(&zero, &LIMITS).unwrap_err();
+        assert!(refused.contains("field 'x' has COUNT 0"), "{refused}");
+        let zero = pcd("FIELDS x y z\nSIZE 0 4 4\nTYPE F F F\nPOINTS 1", "binary", &[0; 12]);
+        assert!(parse_pcd(&zero, &LIMITS).unwrap_err().contains("SIZE 0"));
+        // KITTI: the file's size says the point count.
+        let small = InputLimits { max_points: 1, ..LIMITS };
+        assert!(parse_kitti_bin(&[0; 32], &small).unwrap_err().contains("2 points is over the limit of 1"));
+    }
+
+    #[test]
+    fn compressed_sweeps_stop_at_the_decompression_limit() {
+        // 64 MiB of zeros compress to a few hundred KB.
+        let mut encoder = lz4_flex::frame::FrameEncoder::new(Vec::new());
+        std::io::Write::write_all(&mut encoder, &vec![0_u8; 64 << 20]).unwrap();
+        let bomb = encoder.finish().unwrap();
+        assert!(bomb.len() < 1 << 20);
+        let small = InputLimits { max_decompressed_bytes: 1 << 20, ..LIMITS };
+        let refused = decompress_lz4(&bomb, &small).unwrap_err();
+        assert!(refused.contains("expands past the limit of 1048576 bytes"), "{refused}");
+        assert_eq!(decompress_lz4(&bomb, &LIMITS).unwrap().len(), 64 << 20);
+    }
+
+    #[test]
+    fn paths_that_are_no_regular_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let refused = read_sweep(dir.path(), &LIMITS).unwrap_err();
+        assert!(!refused.retryable() && refused.to_string().contains("is a directory"), "{refused}");
+        let zero = read_sweep(Path::new("/dev/zero"), &LIMITS).unwrap_err();
+        assert!(!zero.retryable() && zero.to_string().contains("not a regular file"), "{zero}");
+        let missing = read_sweep(&dir.path().join("gone.bin"), &LIMITS).unwrap_err();
+        assert!(missing.retryable(), "{missing}");
+    }
+
     fn kitti_bytes(points: &[[f32; 4]]) -> Vec<u8> {
         points.iter().flatten().flat_map(|v| v.to_le_bytes()).collect()
     }
 
     #[test]
     fn kitti_bin_points_and_reflectance() {
-        let sweep = parse_kitti_bin(&kitti_bytes(&[[1.0, 2.0, 3.0, 0.5], [-4.0, 5.5, -0.25, 0.0]])).unwrap();
+        let sweep = parse_kitti_bin(&kitti_bytes(&[[1.0, 2.0, 3.0, 0.5], [-4.0, 5.5, -0.25, 0.0]]), &LIMITS).unwrap();
         assert_eq!(sweep.points, vec![[1.0, 2.0, 3.0], [-4.0, 5.5, -0.25]]);
         assert_eq!(sweep.intensity, Some(vec![0.5, 0.0]));
     }
@@ -338,14 +442,14 @@ mod tests {
     fn kitti_bin_cut_short_is_an_error() {
         let mut bytes = kitti_bytes(&[[1.0, 2.0, 3.0, 0.5]; 3]);
         bytes.truncate(40);
-        assert!(parse_kitti_bin(&bytes).unwrap_err().contains("cut short"));
+        assert!(parse_kitti_bin(&bytes, &LIMITS).unwrap_err().contains("cut short"));
     }
 
     const ASCII: &str = "# .PCD v0.7\nVERSION 0.7\nFIELDS x y z intensity\nSIZE 4 4 4 4\nTYPE F F F F\nCOUNT 1 1 1 1\nWIDTH 2\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 2\nDATA ascii\n1 2 3 10\n-1.5 0 2.25 20\n";
 
     #[test]
     fn pcd_ascii_with_intensity() {
-        let sweep = parse_pcd(ASCII.as_bytes()).unwrap();
+        let sweep = parse_pcd(ASCII.as_bytes(), &LIMITS).unwrap();
         assert_eq!(sweep.points, vec![[1.0, 2.0, 3.0], [-1.5, 0.0, 2.25]]);
         assert_eq!(sweep.intensity, Some(vec![10.0, 20.0]));
     }
@@ -353,7 +457,11 @@ mod tests {
     #[test]
     fn pcd_ascii_cut_short_is_an_error() {
         let cut = &ASCII[..ASCII.len() - 15];
-        assert!(parse_pcd(cut.as_bytes()).unwrap_err().contains("cut short"), "{:?}", parse_pcd(cut.as_bytes()));
+        assert!(
+            parse_pcd(cut.as_bytes(), &LIMITS).unwrap_err().contains("cut short"),
+            "{:?}",
+            parse_pcd(cut.as_bytes(), &LIMITS)
+        );
     }
 
     fn binary_pcd(points: &[[f32; 3]], declared: usize) -> Vec<u8> {
@@ -367,10 +475,10 @@ mod tests {
 
     #[test]
     fn pcd_binary_xyz_only_has_no_intensity() {
-        let sweep = parse_pcd(&binary_pcd(&[[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]], 2)).unwrap();
+        let sweep = parse_pcd(&binary_pcd(&[[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]], 2), &LIMITS).unwrap();
         assert_eq!(sweep.points, vec![[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]]);
         assert_eq!(sweep.intensity, None);
-        assert!(parse_pcd(&binary_pcd(&[[1.0, 2.0, 3.0]], 2)).unwrap_err().contains("cut short"));
+        assert!(parse_pcd(&binary_pcd(&[[1.0, 2.0, 3.0]], 2), &LIMITS).unwrap_err().contains("cut short"));
     }
 
     #[test]

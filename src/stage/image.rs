@@ -21,8 +21,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::catalogue::{Catalogue, RegisteredModel};
 use crate::frame::{Frame, FrameKind};
+use crate::limits::{InputLimits, read_regular_file};
 use crate::model::{Card, ExecutionProvider, LoadedModel, SessionOptions, default_sessions, file_sha256};
-use crate::stage::{BatchError, FrameOutcome, Stage, StageTable, Value};
+use crate::stage::{BatchError, FrameOutcome, Stage, StageTable, Value, guarded};
 use crate::vision::{ClassShares, RgbFrame, decode};
 
 /// Version 1: decode (libwebp / image), resize (bilinear, antialiased), model, pixel shares.
@@ -191,6 +192,7 @@ pub(crate) async fn configured_model(
 
 pub struct ImageStage {
     config: ImageConfig,
+    limits: InputLimits,
     /// `None`: no model registered or configured; the stage can report status, not run.
     registered: Option<RegisteredModel>,
     loaded: OnceLock<Arc<LoadedModel>>,
@@ -199,10 +201,10 @@ pub struct ImageStage {
 impl ImageStage {
     /// Looks up the model (`image.model`, else the only registered one). The model file is
     /// opened and checked by [`Stage::prepare`], before any frame is touched.
-    pub async fn new(config: &ImageConfig, catalogue: &Catalogue) -> anyhow::Result<ImageStage> {
+    pub async fn new(config: &ImageConfig, limits: &InputLimits, catalogue: &Catalogue) -> anyhow::Result<ImageStage> {
         config.validate()?;
         let registered = configured_model(config, catalogue).await?;
-        Ok(ImageStage { config: config.clone(), registered, loaded: OnceLock::new() })
+        Ok(ImageStage { config: config.clone(), limits: *limits, registered, loaded: OnceLock::new() })
     }
 
     fn model(&self) -> Result<&Arc<LoadedModel>, BatchError> {
@@ -220,28 +222,34 @@ thread_local! {
 }
 
 /// What one frame gives; its decoded pixels' buffer goes back to the worker for the next.
-fn annotate(frame: &Frame, model: &LoadedModel, config: &ImageConfig) -> FrameOutcome {
-    let buffer = PIXELS.with(|b| std::mem::take(&mut *b.borrow_mut()));
-    let (outcome, buffer) = annotate_with(frame, model, config, buffer);
-    PIXELS.with(|b| *b.borrow_mut() = buffer);
-    outcome
+fn annotate(frame: &Frame, model: &LoadedModel, config: &ImageConfig, limits: &InputLimits) -> FrameOutcome {
+    guarded(frame, || {
+        let buffer = PIXELS.with(|b| std::mem::take(&mut *b.borrow_mut()));
+        let (outcome, buffer) = annotate_with(frame, model, config, limits, buffer);
+        PIXELS.with(|b| *b.borrow_mut() = buffer);
+        outcome
+    })
 }
 
-fn annotate_with(frame: &Frame, model: &LoadedModel, config: &ImageConfig, buffer: Vec<u8>) -> (FrameOutcome, Vec<u8>) {
+fn annotate_with(
+    frame: &Frame,
+    model: &LoadedModel,
+    config: &ImageConfig,
+    limits: &InputLimits,
+    buffer: Vec<u8>,
+) -> (FrameOutcome, Vec<u8>) {
     let frame_id = frame.frame_id;
     let failed = |error: String, retryable: bool| FrameOutcome::Failed { frame_id, error, retryable };
     let Some(path) = frame.path.as_deref() else {
         return (failed("the frame has no file (manifest `path` is empty)".into(), false), buffer);
     };
-    let bytes = match std::fs::read(path) {
+    // A missing file may be a sync still in progress: later runs try again. A directory, a
+    // FIFO or a file over the limit: for good.
+    let bytes = match read_regular_file(Path::new(path), limits.max_file_bytes) {
         Ok(bytes) => bytes,
-        // A missing file may be a sync still in progress: later runs try again.
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-            return (failed(format!("{path}: file not found"), true), buffer);
-        }
-        Err(e) => return (failed(format!("{path}: cannot read: {e}"), true), buffer),
+        Err(e) => return (failed(e.message, e.retryable), buffer),
     };
-    let image = match decode::decode_into(&bytes, buffer) {
+    let image = match decode::decode_into(&bytes, buffer, limits.max_pixels) {
         Ok(image) => image,
         Err(e) => return (failed(format!("{path}: {e}"), false), Vec::new()),
     };
@@ -401,9 +409,11 @@ impl Stage for ImageStage {
 
     async fn process(&self, frames: Arc<[Frame]>) -> Result<Vec<FrameOutcome>, BatchError> {
         let model = Arc::clone(self.model()?);
-        let config = self.config.clone();
-        tokio::task::spawn_blocking(move || frames.iter().map(|frame| annotate(frame, &model, &config)).collect())
-            .await
-            .map_err(|e| BatchError::Fail(format!("the image worker failed: {e}")))
+        let (config, limits) = (self.config.clone(), self.limits);
+        tokio::task::spawn_blocking(move || {
+            frames.iter().map(|frame| annotate(frame, &model, &config, &limits)).collect()
+        })
+        .await
+        .map_err(|e| BatchError::Fail(format!("the image worker failed: {e}")))
     }
 }

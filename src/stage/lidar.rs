@@ -26,9 +26,10 @@ use crate::lidar::camera::{CameraLabeller, count_through_cameras};
 use crate::lidar::card::CheckedLidarCard;
 use crate::lidar::model::LidarModel;
 use crate::lidar::read_sweep;
+use crate::limits::InputLimits;
 use crate::model::{ExecutionProvider, SessionOptions, default_sessions, file_sha256};
 use crate::stage::image::{ImageConfig, configured_model};
-use crate::stage::{BatchError, FrameOutcome, Stage, StageTable, Value};
+use crate::stage::{BatchError, FrameOutcome, Stage, StageTable, Value, guarded};
 use crate::vision::ClassMap;
 
 /// Version 1: range image (nearest point wins), model, every point its pixel's class.
@@ -146,13 +147,19 @@ struct CameraMethod {
 
 pub struct LidarStage {
     config: LidarConfig,
+    limits: InputLimits,
     configured: Option<ConfiguredModel>,
     camera: Option<Arc<CameraMethod>>,
     loaded: OnceLock<Arc<LidarModel>>,
 }
 
 impl LidarStage {
-    pub async fn new(config: &LidarConfig, image: &ImageConfig, catalogue: &Catalogue) -> anyhow::Result<LidarStage> {
+    pub async fn new(
+        config: &LidarConfig,
+        image: &ImageConfig,
+        limits: &InputLimits,
+        catalogue: &Catalogue,
+    ) -> anyhow::Result<LidarStage> {
         config.validate()?;
         let configured = match (&config.file, &config.card) {
             (Some(file), Some(card)) => Some(ConfiguredModel {
@@ -178,7 +185,7 @@ impl LidarStage {
                 }))
             }
         };
-        Ok(LidarStage { config: config.clone(), configured, camera, loaded: OnceLock::new() })
+        Ok(LidarStage { config: config.clone(), limits: *limits, configured, camera, loaded: OnceLock::new() })
     }
 
     fn model(&self) -> Result<&Arc<LidarModel>, BatchError> {
@@ -189,13 +196,13 @@ impl LidarStage {
 }
 
 /// One sweep's row, or why it has none.
-fn annotate(frame: &Frame, model: &LidarModel) -> FrameOutcome {
+fn annotate(frame: &Frame, model: &LidarModel, limits: &InputLimits) -> FrameOutcome {
     let frame_id = frame.frame_id;
     let failed = |error: String, retryable: bool| FrameOutcome::Failed { frame_id, error, retryable };
     let Some(path) = frame.path.as_deref() else {
         return failed("the frame has no file (manifest `path` is empty)".into(), false);
     };
-    let sweep = match read_sweep(Path::new(path)) {
+    let sweep = match read_sweep(Path::new(path), limits) {
         Ok(sweep) => sweep,
         Err(e) => return failed(e.to_string(), e.retryable()),
     };
@@ -238,7 +245,12 @@ fn annotate(frame: &Frame, model: &LidarModel) -> FrameOutcome {
 
 /// One sweep's row by the camera method, from the views the catalogue gave (or why the
 /// sweep has none, or must wait).
-fn annotate_by_camera(frame: &Frame, views: &[CameraView], method: &CameraMethod) -> FrameOutcome {
+fn annotate_by_camera(
+    frame: &Frame,
+    views: &[CameraView],
+    method: &CameraMethod,
+    limits: &InputLimits,
+) -> FrameOutcome {
     let frame_id = frame.frame_id;
     let failed = |error: String, retryable: bool| FrameOutcome::Failed { frame_id, error, retryable };
     if views.is_empty() {
@@ -317,7 +329,7 @@ fn annotate_by_camera(frame: &Frame, views: &[CameraView], method: &CameraMethod
     let Some(path) = frame.path.as_deref() else {
         return failed("the frame has no file (manifest `path` is empty)".into(), false);
     };
-    let sweep = match read_sweep(Path::new(path)) {
+    let sweep = match read_sweep(Path::new(path), limits) {
         Ok(sweep) => sweep,
         Err(e) => return failed(e.to_string(), e.retryable()),
     };
@@ -453,16 +465,22 @@ impl Stage for LidarStage {
                     .map_err(|e| BatchError::Retry(format!("reading the camera frames of a sweep: {e:#}")))?;
                 views.push(found);
             }
-            let method = Arc::clone(camera);
+            let (method, limits) = (Arc::clone(camera), self.limits);
             return tokio::task::spawn_blocking(move || {
-                frames.iter().zip(&views).map(|(frame, views)| annotate_by_camera(frame, views, &method)).collect()
+                frames
+                    .iter()
+                    .zip(&views)
+                    .map(|(frame, views)| guarded(frame, || annotate_by_camera(frame, views, &method, &limits)))
+                    .collect()
             })
             .await
             .map_err(|e| BatchError::Fail(format!("the LiDAR worker failed: {e}")));
         }
-        let model = Arc::clone(self.model()?);
-        tokio::task::spawn_blocking(move || frames.iter().map(|frame| annotate(frame, &model)).collect())
-            .await
-            .map_err(|e| BatchError::Fail(format!("the LiDAR worker failed: {e}")))
+        let (model, limits) = (Arc::clone(self.model()?), self.limits);
+        tokio::task::spawn_blocking(move || {
+            frames.iter().map(|frame| guarded(frame, || annotate(frame, &model, &limits))).collect()
+        })
+        .await
+        .map_err(|e| BatchError::Fail(format!("the LiDAR worker failed: {e}")))
     }
 }

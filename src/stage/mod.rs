@@ -70,6 +70,29 @@ impl FrameOutcome {
     }
 }
 
+/// Runs one frame's work, turning a panic (a reader's bug on a hostile file) into that
+/// frame's permanent failure naming its file, so that the batch's other frames keep theirs.
+pub fn guarded(frame: &Frame, work: impl FnOnce() -> FrameOutcome) -> FrameOutcome {
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(work)) {
+        Ok(outcome) => outcome,
+        Err(panic) => {
+            let message = panic
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| panic.downcast_ref::<String>().cloned())
+                .unwrap_or_else(|| "no message".into());
+            FrameOutcome::Failed {
+                frame_id: frame.frame_id,
+                error: format!(
+                    "{}: drivemeta failed on this file ({message}); please report it with the file",
+                    frame.path.as_deref().unwrap_or("(no file)")
+                ),
+                retryable: false,
+            }
+        }
+    }
+}
+
 /// What one write of outcomes recorded.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct Written {
@@ -176,13 +199,50 @@ pub async fn registry(names: &[String], config: &Config, catalogue: &Catalogue) 
             match *known {
                 "sun" => stages.push(Arc::new(sun::SunStage::new(&config.sun)?)),
                 "weather" => stages.push(Arc::new(weather::WeatherStage::new(&config.weather, catalogue)?)),
-                "image" => stages.push(Arc::new(image::ImageStage::new(&config.image, catalogue).await?)),
-                "lidar" => {
-                    stages.push(Arc::new(lidar::LidarStage::new(&config.lidar, &config.image, catalogue).await?))
+                "image" => {
+                    stages.push(Arc::new(image::ImageStage::new(&config.image, &config.limits, catalogue).await?))
                 }
+                "lidar" => stages.push(Arc::new(
+                    lidar::LidarStage::new(&config.lidar, &config.image, &config.limits, catalogue).await?,
+                )),
                 _ => unreachable!("STAGE_NAMES and registry disagree"),
             }
         }
     }
     Ok(stages)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::timescale::UtcNanos;
+
+    #[test]
+    fn a_panic_fails_its_own_frame_naming_the_file() {
+        let frame = Frame {
+            frame_id: 7,
+            trip_id: "t".into(),
+            sensor: "velo".into(),
+            kind: FrameKind::Lidar,
+            time: UtcNanos(0),
+            lat: None,
+            lon: None,
+            alt_m: None,
+            heading_deg: None,
+            path: Some("/data/x.pcd".into()),
+            sun_altitude_deg: None,
+        };
+        let outcome = guarded(&frame, || panic!("chunk size must be non-zero"));
+        assert_eq!(
+            outcome,
+            FrameOutcome::Failed {
+                frame_id: 7,
+                error: "/data/x.pcd: drivemeta failed on this file (chunk size must be non-zero); please report it with the file"
+                    .into(),
+                retryable: false
+            }
+        );
+        let done = FrameOutcome::Done { frame_id: 7, values: vec![] };
+        assert_eq!(guarded(&frame, || done.clone()), done);
+    }
 }

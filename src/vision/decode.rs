@@ -96,23 +96,29 @@ pub enum DecodeError {
     Truncated { format: Format, detail: String },
     #[error("corrupt {format} file: {detail}")]
     Corrupt { format: Format, detail: String },
+    /// Its header claims more pixels than `limits.max_pixels` (a decompression bomb, or a
+    /// file that is no camera frame): refused before any pixel memory is taken.
+    #[error("{format} file of {width}x{height} pixels is over the limit of {limit} pixels (limits.max_pixels)")]
+    TooLarge { format: Format, width: u64, height: u64, limit: u64 },
 }
 
-/// Decodes a camera file to RGB (alpha dropped, grey and palette images expanded).
+/// Decodes a camera file to RGB (alpha dropped, grey and palette images expanded), within
+/// the default pixel limit.
 pub fn decode(bytes: &[u8]) -> Result<RgbFrame, DecodeError> {
-    decode_into(bytes, Vec::new())
+    decode_into(bytes, Vec::new(), crate::limits::InputLimits::default().max_pixels)
 }
 
-/// [`decode`], reusing `buffer` for the pixels where the decoder allows it (WebP). Workers
-/// keep one buffer each: a fresh 7 MB allocation per Pit30M frame means page faults, which
-/// serialise on the process's memory map when several workers decode at once.
-pub fn decode_into(bytes: &[u8], buffer: Vec<u8>) -> Result<RgbFrame, DecodeError> {
+/// [`decode`], reusing `buffer` for the pixels where the decoder allows it (WebP), refusing
+/// an image whose header claims more than `max_pixels`. Workers keep one buffer each: a
+/// fresh 7 MB allocation per Pit30M frame means page faults, which serialise on the
+/// process's memory map when several workers decode at once.
+pub fn decode_into(bytes: &[u8], buffer: Vec<u8>, max_pixels: u64) -> Result<RgbFrame, DecodeError> {
     if bytes.is_empty() {
         return Err(DecodeError::Empty);
     }
     match Format::sniff(bytes) {
-        Some(Format::Webp) => decode_webp(bytes, buffer),
-        Some(format) => decode_with_image_crate(bytes, format),
+        Some(Format::Webp) => decode_webp(bytes, buffer, max_pixels),
+        Some(format) => decode_with_image_crate(bytes, format, max_pixels),
         None => {
             let head: String = bytes.iter().take(8).map(|b| format!("{b:02x}")).collect::<Vec<_>>().join(" ");
             Err(DecodeError::UnknownFormat(head))
@@ -120,7 +126,15 @@ pub fn decode_into(bytes: &[u8], buffer: Vec<u8>) -> Result<RgbFrame, DecodeErro
     }
 }
 
-fn decode_with_image_crate(bytes: &[u8], format: Format) -> Result<RgbFrame, DecodeError> {
+/// Refuses `width` x `height` past `max_pixels`.
+fn within_pixels(format: Format, width: u64, height: u64, max_pixels: u64) -> Result<(), DecodeError> {
+    if width.saturating_mul(height) > max_pixels {
+        return Err(DecodeError::TooLarge { format, width, height, limit: max_pixels });
+    }
+    Ok(())
+}
+
+fn decode_with_image_crate(bytes: &[u8], format: Format, max_pixels: u64) -> Result<RgbFrame, DecodeError> {
     if format == Format::Jpeg {
         // Decoders fill a truncated JPEG's missing rows with grey instead of failing; a
         // frame that lost its bottom must not be measured. Entropy-coded data stuffs every
@@ -135,17 +149,28 @@ fn decode_with_image_crate(bytes: &[u8], format: Format) -> Result<RgbFrame, Dec
         Format::Png => image::ImageFormat::Png,
         Format::Webp => image::ImageFormat::WebP,
     };
-    let image = image::load_from_memory_with_format(bytes, image_format).map_err(|error| {
+    let classify = |error: image::ImageError| {
         let detail = error.to_string();
         let truncated = detail.contains("EOF") || detail.contains("end of") || detail.contains("eof");
         if truncated { DecodeError::Truncated { format, detail } } else { DecodeError::Corrupt { format, detail } }
-    })?;
+    };
+    // The header's dimensions first: nothing is decoded past the limit.
+    let (width, height) = image::ImageReader::with_format(std::io::Cursor::new(bytes), image_format)
+        .into_dimensions()
+        .map_err(classify)?;
+    within_pixels(format, u64::from(width), u64::from(height), max_pixels)?;
+    let mut reader = image::ImageReader::with_format(std::io::Cursor::new(bytes), image_format);
+    // 16-bit RGBA is the widest a decoder holds: 8 bytes a pixel.
+    let mut limits = image::Limits::default();
+    limits.max_alloc = Some(max_pixels.saturating_mul(8));
+    reader.limits(limits);
+    let image = reader.decode().map_err(classify)?;
     let rgb = image.into_rgb8();
     let (width, height) = rgb.dimensions();
     Ok(RgbFrame { width, height, pixels: rgb.into_raw() })
 }
 
-fn decode_webp(bytes: &[u8], mut pixels: Vec<u8>) -> Result<RgbFrame, DecodeError> {
+fn decode_webp(bytes: &[u8], mut pixels: Vec<u8>, max_pixels: u64) -> Result<RgbFrame, DecodeError> {
     let format = Format::Webp;
     // The RIFF header says how long the file is: a shorter file lost its end.
     let riff_len = u32::from_le_bytes(bytes[4..8].try_into().expect("4 bytes")) as usize + 8;
@@ -159,6 +184,7 @@ fn decode_webp(bytes: &[u8], mut pixels: Vec<u8>) -> Result<RgbFrame, DecodeErro
     if ok == 0 || width <= 0 || height <= 0 {
         return Err(DecodeError::Corrupt { format, detail: "unreadable header".into() });
     }
+    within_pixels(format, width as u64, height as u64, max_pixels)?;
     let (w, h) = (width as usize, height as usize);
     // Same-sized frames reuse the buffer as it is: libwebp overwrites every byte.
     pixels.resize(w * h * 3, 0);
@@ -192,6 +218,41 @@ mod tests {
             }
         }
         RgbFrame::new(width, height, pixels)
+    }
+
+    #[test]
+    fn images_over_the_pixel_limit_are_refused_from_their_header() {
+        let frame = gradient(300, 200);
+        for (format, name) in [
+            (image::ImageFormat::Png, Format::Png),
+            (image::ImageFormat::WebP, Format::Webp),
+            (image::ImageFormat::Jpeg, Format::Jpeg),
+        ] {
+            let bytes = encode(&frame, format);
+            assert_eq!(decode_into(&bytes, Vec::new(), 60_000).map(|f| f.width), Ok(300), "{name}");
+            assert_eq!(
+                decode_into(&bytes, Vec::new(), 59_999).unwrap_err(),
+                DecodeError::TooLarge { format: name, width: 300, height: 200, limit: 59_999 },
+                "{name}"
+            );
+        }
+    }
+
+    #[test]
+    fn a_38_byte_webp_claiming_16383_squared_is_refused() {
+        // RIFF, WEBP, a VP8L chunk: signature 0x2f, then 14 bits width - 1, 14 bits height - 1.
+        let size: u32 = 16_382 | (16_382 << 14);
+        let mut bytes = b"RIFF".to_vec();
+        bytes.extend_from_slice(&30_u32.to_le_bytes());
+        bytes.extend_from_slice(b"WEBPVP8L");
+        bytes.extend_from_slice(&18_u32.to_le_bytes());
+        bytes.push(0x2f);
+        bytes.extend_from_slice(&size.to_le_bytes());
+        bytes.resize(38, 0);
+        assert_eq!(
+            decode(&bytes).unwrap_err(),
+            DecodeError::TooLarge { format: Format::Webp, width: 16_383, height: 16_383, limit: 100_000_000 }
+        );
     }
 
     #[test]

@@ -5,6 +5,7 @@ use std::path::Path;
 
 use drivemeta::lidar::calibration::{Box3d, KittiCalibration, dynamic_share};
 use drivemeta::lidar::{SweepError, read_sweep};
+use drivemeta::limits::InputLimits;
 
 use crate::util::{fixture, shared};
 
@@ -14,11 +15,11 @@ const KITTI: &str = "datasets/kitti/object/training";
 fn real_pit30m_and_kitti_sweeps_read_whole() {
     let Some(pit30m) = shared("datasets/pit30m") else { return };
     for (file, points) in [("00.pcd", 53_353), ("04.pcd", 79_661), ("09.pcd", 79_165)] {
-        let sweep = read_sweep(&pit30m.join(file)).unwrap();
+        let sweep = read_sweep(&pit30m.join(file), &InputLimits::default()).unwrap();
         assert_eq!(sweep.points.len(), points, "{file}");
         assert_eq!(sweep.intensity, None, "{file}: x y z only");
     }
-    let far = read_sweep(&pit30m.join("04.pcd"))
+    let far = read_sweep(&pit30m.join("04.pcd"), &InputLimits::default())
         .unwrap()
         .points
         .iter()
@@ -27,7 +28,7 @@ fn real_pit30m_and_kitti_sweeps_read_whole() {
     assert!(far > 100.0 && far <= 109.6, "04.pcd range ≤ 109.5 m: {far}");
     let Some(kitti) = shared(KITTI) else { return };
     for (frame, points) in [("000000", 115_384), ("000001", 120_268), ("000002", 126_891)] {
-        let sweep = read_sweep(&kitti.join(format!("velodyne/{frame}.bin"))).unwrap();
+        let sweep = read_sweep(&kitti.join(format!("velodyne/{frame}.bin")), &InputLimits::default()).unwrap();
         assert_eq!(sweep.points.len(), points);
         let reflectance = sweep.intensity.unwrap();
         assert!(reflectance.iter().all(|r| (0.0..=1.0).contains(r)));
@@ -36,13 +37,13 @@ fn real_pit30m_and_kitti_sweeps_read_whole() {
 
 #[test]
 fn pit30m_npz_lz4_and_pcd_fixtures_hold_the_same_points() {
-    let lz4 = read_sweep(&fixture("lidar/pit30m_04_every20.npz.lz4")).unwrap();
-    let ascii = read_sweep(&fixture("lidar/pit30m_04_every20.pcd")).unwrap();
+    let lz4 = read_sweep(&fixture("lidar/pit30m_04_every20.npz.lz4"), &InputLimits::default()).unwrap();
+    let ascii = read_sweep(&fixture("lidar/pit30m_04_every20.pcd"), &InputLimits::default()).unwrap();
     assert_eq!(lz4.points.len(), 3_984);
     assert_eq!(lz4.points, ascii.points, "%.9g keeps float32 exactly");
     assert_eq!(lz4.points[0], [-1.199_024, 13.744_985, -0.363_447_82]);
     let Some(pit30m) = shared("datasets/pit30m/04.pcd") else { return };
-    let original = read_sweep(&pit30m).unwrap();
+    let original = read_sweep(&pit30m, &InputLimits::default()).unwrap();
     let every20: Vec<[f32; 3]> = original.points.iter().step_by(20).copied().collect();
     assert_eq!(lz4.points, every20);
 }
@@ -50,7 +51,7 @@ fn pit30m_npz_lz4_and_pcd_fixtures_hold_the_same_points() {
 fn damaged(dir: &Path, name: &str, bytes: &[u8]) -> SweepError {
     let path = dir.join(name);
     std::fs::write(&path, bytes).unwrap();
-    let error = read_sweep(&path).unwrap_err();
+    let error = read_sweep(&path, &InputLimits::default()).unwrap_err();
     assert!(!error.retryable(), "{error}");
     error
 }
@@ -77,7 +78,7 @@ fn damaged_sweeps_are_clear_permanent_errors() {
     let error = damaged(dir.path(), "garbage.pcd", b"hello\n").to_string();
     assert!(error.contains("unknown PCD header line"), "{error}");
 
-    let missing = read_sweep(&dir.path().join("gone.bin")).unwrap_err();
+    let missing = read_sweep(&dir.path().join("gone.bin"), &InputLimits::default()).unwrap_err();
     assert!(missing.retryable(), "a missing file may appear: {missing}");
 }
 
@@ -94,7 +95,7 @@ fn oracle(frame: &str) -> (usize, usize, usize, usize) {
 fn kitti_ground_truth_matches_the_numpy_oracle() {
     let Some(kitti) = shared(KITTI) else { return };
     for frame in ["000000", "000001", "000002"] {
-        let sweep = read_sweep(&kitti.join(format!("velodyne/{frame}.bin"))).unwrap();
+        let sweep = read_sweep(&kitti.join(format!("velodyne/{frame}.bin")), &InputLimits::default()).unwrap();
         let calibration = KittiCalibration::parse_object(
             &std::fs::read_to_string(kitti.join(format!("calib/{frame}.txt"))).unwrap(),
             2,
@@ -304,4 +305,120 @@ fn a_range_model_that_does_not_match_its_card_is_refused_before_any_sweep() {
         "{}",
         crate::util::stderr(&add)
     );
+}
+
+/// Runs `command` to its end; its stdout, exit code and peak RSS (MiB), that process's own
+/// (`wait4`), not the test process's other children.
+fn run_measured(mut command: std::process::Command) -> (String, i32, f64) {
+    use std::io::Read;
+    command.stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::piped());
+    // Reaped by `wait4` below, which gives its own peak RSS.
+    #[allow(clippy::zombie_processes)]
+    let mut child = command.spawn().unwrap();
+    let (mut out, mut err) = (child.stdout.take().unwrap(), child.stderr.take().unwrap());
+    let stderr = std::thread::spawn(move || {
+        let mut text = String::new();
+        err.read_to_string(&mut text).unwrap();
+        text
+    });
+    let mut stdout = String::new();
+    out.read_to_string(&mut stdout).unwrap();
+    let (mut status, mut usage) = (0, unsafe { std::mem::zeroed::<libc::rusage>() });
+    // SAFETY: the child's pid, valid pointers; the child is reaped here, not by `Child`.
+    let reaped = unsafe { libc::wait4(child.id() as libc::pid_t, &mut status, 0, &mut usage) };
+    assert_eq!(reaped, child.id() as libc::pid_t);
+    let stderr = stderr.join().unwrap();
+    assert!(libc::WIFEXITED(status), "{stderr}");
+    (stdout + &stderr, libc::WEXITSTATUS(status), usage.ru_maxrss as f64 / 1024.0)
+}
+
+#[test]
+fn hostile_sweeps_fail_alone_and_memory_stays_bounded() {
+    if !crate::image::runtime_available() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let write = |name: &str, bytes: &[u8]| {
+        let path = dir.path().join(name);
+        std::fs::write(&path, bytes).unwrap();
+        path
+    };
+    let good = vec![
+        write("hand.bin", &kitti_bin(&HAND_SWEEP)),
+        fixture("lidar/pit30m_04_every20.pcd"),
+        fixture("lidar/pit30m_04_every20.npz.lz4"),
+    ];
+    let xyz = "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\n";
+    // 600 MiB of zeros in a 2.4 MB LZ4 frame: past the 256 MiB decompression limit.
+    let mut encoder = lz4_flex::frame::FrameEncoder::new(Vec::new());
+    let zeros = vec![0_u8; 1 << 20];
+    for _ in 0..600 {
+        std::io::Write::write_all(&mut encoder, &zeros).unwrap();
+    }
+    let bomb = encoder.finish().unwrap();
+    let fifo = dir.path().join("fifo.pcd");
+    let c_path = std::ffi::CString::new(fifo.to_str().unwrap()).unwrap();
+    // SAFETY: a valid NUL-terminated path.
+    assert_eq!(unsafe { libc::mkfifo(c_path.as_ptr(), 0o600) }, 0);
+    std::fs::create_dir(dir.path().join("folder.bin")).unwrap();
+    let hostile = vec![
+        (
+            write(
+                "huge_ascii.pcd",
+                format!("{xyz}COUNT 1 1 1\nPOINTS 100000000000000\nDATA ascii\n1 2 3\n").as_bytes(),
+            ),
+            "over the limit of 10000000 (limits.max_points)",
+        ),
+        (
+            write("count0.pcd", format!("{xyz}COUNT 0 0 0\nPOINTS 1\nDATA binary\n0123456789ab").as_bytes()),
+            "has COUNT 0",
+        ),
+        (
+            write(
+                "huge_binary.pcd",
+                format!("{xyz}COUNT 1 1 1\nPOINTS 1152921504606846976\nDATA binary\n0123456789ab").as_bytes(),
+            ),
+            "over the limit",
+        ),
+        (write("bomb.npz.lz4", &bomb), "expands past the limit of 268435456 bytes"),
+        (std::path::PathBuf::from("/dev/zero"), "not a regular file"),
+        (fifo, "not a regular file"),
+        (dir.path().join("folder.bin"), "is a directory"),
+    ];
+    // Good and hostile frames interleaved, all in one batch.
+    let mut files = Vec::new();
+    for (i, (path, _)) in hostile.iter().enumerate() {
+        files.push(path.clone());
+        if let Some(g) = good.get(i) {
+            files.push(g.clone());
+        }
+    }
+    let (mixed, config) = catalogue_with_sweeps(&files, "tiny_range_logits");
+    let (output, code, peak_mib) =
+        run_measured(mixed.command(&["run", "--stages", "lidar", "--config", config.to_str().unwrap()]));
+    assert_eq!(code, 2, "{output}");
+    assert!(output.contains("lidar: 3 frames annotated, 7 failed"), "{output}");
+    eprintln!("mixed run: peak RSS {peak_mib:.0} MiB");
+    assert!(peak_mib < 1024.0, "peak RSS {peak_mib:.0} MiB");
+    // One permanent failure per hostile file, naming it and why.
+    for (path, why) in &hostile {
+        let rows = mixed.query(&format!(
+            "SELECT x.retryable, x.last_error FROM failures x JOIN frames f USING (frame_id) WHERE f.path = '{}'",
+            path.display()
+        ));
+        assert_eq!(rows.len(), 1, "{}", path.display());
+        let rusqlite::types::Value::Text(reason) = &rows[0][1] else { panic!("{rows:?}") };
+        assert!(reason.contains(&path.display().to_string()) && reason.contains(why), "{reason}");
+        assert_eq!(rows[0][0], rusqlite::types::Value::Integer(0), "{reason}");
+    }
+    // The good sweeps' rows are those of a run without the hostile ones.
+    let (alone, config) = catalogue_with_sweeps(&good, "tiny_range_logits");
+    crate::util::assert_exit(&alone.run(&["run", "--stages", "lidar", "--config", config.to_str().unwrap()]), 0);
+    let rows = |catalogue: &crate::util::TestCatalogue| {
+        catalogue.query(
+            "SELECT f.path, l.occlusion_pct, l.points, l.dynamic_points, l.sweep_points, l.class_counts, l.note
+             FROM lidar l JOIN frames f USING (frame_id) ORDER BY f.path",
+        )
+    };
+    assert_eq!(rows(&mixed), rows(&alone));
 }

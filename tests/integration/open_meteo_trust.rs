@@ -303,42 +303,59 @@ async fn gaps_of_old_days_are_final_and_said_so(db: Db) {
 
 async fn gaps_cached_before_this_release_are_counted_and_asked_for_again(db: Db) {
     // A cache written by drivemeta before schema 10: yesterday's day marked fetched although
-    // its 10:00 and 11:00 came back null (the archive had not got them yet).
+    // its 10:00 and 11:00 came back null (the archive had not got them yet), and a 2017 day
+    // with the same gaps, fetched ten days after it.
     let now = chrono::Utc::now().timestamp();
     let day = now.div_euclid(86_400) - 1;
+    let old_day = MIDSUMMER_2017.div_euclid(86_400);
     let start = day * 86_400 + 10 * 3600;
     let archive = replay(|request, _| good(request)).await;
     let Some(catalogue) = catalogue_with_frames(db, start, 30) else { return };
+    let old_frame =
+        catalogue.write("old.csv", &format!("trip_id,sensor,time,lat,lon\nold,cam,{MIDSUMMER_2017},40.44,-79.99\n"));
+    assert_exit(&catalogue.run(&["ingest", old_frame.to_str().unwrap()]), 0);
     catalogue.execute("ALTER TABLE weather_fetches DROP COLUMN missing_hours");
     catalogue.execute("ALTER TABLE weather_fetches DROP COLUMN fetched_at_s");
     catalogue.execute("DELETE FROM _sqlx_migrations WHERE version = (SELECT max(version) FROM _sqlx_migrations)");
-    let fetched_at =
-        chrono::DateTime::from_timestamp(now - 3600, 0).unwrap().to_rfc3339_opts(chrono::SecondsFormat::Millis, true);
-    catalogue.execute(&format!(
-        "INSERT INTO weather_fetches (provider, location_key, day, fetched_at) VALUES ('open-meteo', '40.5000,-80.0000', {day}, '{fetched_at}')"
-    ));
-    for hour in 0..24_i64 {
-        let value = |v: f64| if hour == 10 || hour == 11 { "NULL".to_string() } else { v.to_string() };
+    let text =
+        |t: i64| chrono::DateTime::from_timestamp(t, 0).unwrap().to_rfc3339_opts(chrono::SecondsFormat::Millis, true);
+    for (day, fetched_at) in [(day, now - 3600), (old_day, (old_day + 10) * 86_400)] {
         catalogue.execute(&format!(
-            "INSERT INTO weather_hours (provider, location_key, hour, latitude, longitude, precipitation_mm_h, temperature_c,
-                                        humidity_pct, cloud_cover_pct, wind_speed_m_s)
-             VALUES ('open-meteo', '40.5000,-80.0000', {}, 40.5, -80.0, {}, {}, {}, {}, {})",
-            day * 86_400 + hour * 3600,
-            value(0.0),
-            value(10.0 + hour as f64),
-            value(80.0),
-            value(50.0),
-            value(3.0)
+            "INSERT INTO weather_fetches (provider, location_key, day, fetched_at)
+             VALUES ('open-meteo', '40.5000,-80.0000', {day}, '{}')",
+            text(fetched_at)
         ));
+        for hour in 0..24_i64 {
+            let value = |v: f64| if hour == 10 || hour == 11 { "NULL".to_string() } else { v.to_string() };
+            catalogue.execute(&format!(
+                "INSERT INTO weather_hours (provider, location_key, hour, latitude, longitude, precipitation_mm_h,
+                                            temperature_c, humidity_pct, cloud_cover_pct, wind_speed_m_s)
+                 VALUES ('open-meteo', '40.5000,-80.0000', {}, 40.5, -80.0, {}, {}, {}, {}, {})",
+                day * 86_400 + hour * 3600,
+                value(0.0),
+                value(10.0 + hour as f64),
+                value(80.0),
+                value(50.0),
+                value(3.0)
+            ));
+        }
     }
-    // Opening migrates: the day is counted as lacking 2 hours, young, so asked for again.
+    // Opening migrates: both days are counted as lacking 2 hours; yesterday's is young, so
+    // asked for again; 2017's was old when fetched, so its gaps are final: one request.
     let config = archive.config(&catalogue, "");
     let output = run_weather(&catalogue, &config, &[]).await;
     assert_exit(&output, 0);
     assert_eq!(archive.requests(), 1, "{}", stdout(&output));
-    assert!(stdout(&output).contains("weather: 30 frames annotated, 0 failed"), "{}", stdout(&output));
+    assert!(
+        stdout(&output).contains("weather: 31 frames annotated (1 without any provider's value"),
+        "{}",
+        stdout(&output)
+    );
     assert_eq!(catalogue.count("SELECT count(*) FROM weather WHERE temperature_c BETWEEN 20.0 AND 21.0"), 30);
-    assert_eq!(catalogue.count("SELECT sum(missing_hours) FROM weather_fetches"), 0);
+    assert_eq!(catalogue.count(&format!("SELECT missing_hours FROM weather_fetches WHERE day = {day}")), 0);
+    assert_eq!(catalogue.count(&format!("SELECT missing_hours FROM weather_fetches WHERE day = {old_day}")), 2);
+    let note = catalogue.text("SELECT note FROM weather WHERE temperature_c IS NULL");
+    assert!(note.contains("(final)"), "{note}");
 }
 
 // ---- 3. another place --------------------------------------------------------------------
