@@ -115,7 +115,10 @@ def open_meteo_source(source, args, base, config):
         for h in range(24):
             hours.append(("open-meteo", key, day * 86400 + 3600 * h, lat, lon, 0.0, None, None,
                           10 + 5 * math.sin(h / 24 * 6.28), 70.0, 40.0, 3.0))
-    db.executemany("INSERT OR REPLACE INTO weather_fetches VALUES (?, ?, ?, ?, ?, ?)", fetches)
+    columns = [row[1] for row in db.execute("PRAGMA table_info(weather_fetches)")]
+    if "missing_hours" not in columns:  # a drivemeta before schema 10 (--drivemeta of an older build)
+        fetches = [f[:4] for f in fetches]
+    db.executemany(f"INSERT OR REPLACE INTO weather_fetches VALUES ({', '.join('?' * len(fetches[0]))})", fetches)
     db.executemany("INSERT OR REPLACE INTO weather_hours (provider, location_key, hour, latitude, longitude, "
                    "precipitation_mm_h, visibility_km, uv_index, temperature_c, humidity_pct, cloud_cover_pct, "
                    "wind_speed_m_s) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", hours)

@@ -226,17 +226,11 @@ impl PendingScan {
     /// Up to `limit` pending frames after `after`, in key order.
     pub async fn positions(&self, after: i64, limit: usize) -> Result<Vec<PendingPosition>, StageIoError> {
         match self {
-            PendingScan::Sqlite(io) => Ok(io
-                .pending_batch(after, limit)
-                .await?
-                .iter()
-                .map(|claimed| PendingPosition {
-                    frame_id: claimed.frame.frame_id,
-                    lat: claimed.frame.lat,
-                    lon: claimed.frame.lon,
-                    unix_seconds: claimed.frame.time.unix_seconds(),
-                })
-                .collect()),
+            PendingScan::Sqlite(io) => {
+                let inner = Arc::clone(&io.inner);
+                let result = tokio::task::spawn_blocking(move || inner.positions(after, limit)).await;
+                result.unwrap_or_else(|e| std::panic::resume_unwind(e.into_panic()))
+            }
             PendingScan::Postgres { pool, selection, path } => {
                 super::pg_stage_io::pending_positions(pool, selection, after, limit)
                     .await
@@ -283,6 +277,8 @@ impl Catalogue {
             inner: Arc::new(StageIoInner {
                 claim_sql: claim_sql(&selection, false),
                 lean_claim_sql: claim_sql(&selection, true),
+                positions_sql: positions_sql(&selection, false),
+                lean_positions_sql: positions_sql(&selection, true),
                 horizon,
                 upsert_one_sql: upsert_sql(selection.table, 1),
                 upsert_many_sql: upsert_sql(selection.table, ROWS_PER_INSERT),
@@ -320,6 +316,10 @@ struct StageIoInner {
     selection: Selection,
     claim_sql: String,
     lean_claim_sql: String,
+    /// The claim's selection, reading only where and when (`run --plan`, a stage's
+    /// [`crate::stage::Stage::before_batches`]).
+    positions_sql: String,
+    lean_positions_sql: String,
     /// See [`Selection::horizon_sql`]; taken when the stage's claiming starts.
     horizon: i64,
     upsert_one_sql: String,
@@ -367,6 +367,12 @@ fn claim_sql(selection: &Selection, lean: bool) -> String {
         path = if selection.with_path { "f.path" } else { "NULL" },
         sun = if selection.with_sun { "s.altitude_deg" } else { "NULL" },
     )
+}
+
+/// [`claim_sql`]'s selection, reading only the frame's id, position and time.
+fn positions_sql(selection: &Selection, lean: bool) -> String {
+    let from_where = if lean { selection.lean_from_where(false) } else { selection.sql_from_where(false) };
+    format!("SELECT f.frame_id, f.lat, f.lon, f.time_ns {from_where} AND f.frame_id > ?5 ORDER BY f.frame_id LIMIT ?6")
 }
 
 /// An upsert of `rows` rows into the stage's table.
@@ -479,6 +485,35 @@ impl StageIoInner {
             self.checkpointed_rows.store(committed, Ordering::Relaxed);
         }
         Ok(claimed)
+    }
+
+    fn positions(&self, after: i64, limit: usize) -> Result<Vec<PendingPosition>, StageIoError> {
+        let selection = &self.selection;
+        let connection = self.reader.lock().expect("not poisoned");
+        let sql = if after >= self.horizon { &self.lean_positions_sql } else { &self.positions_sql };
+        let read = || -> rusqlite::Result<Vec<PendingPosition>> {
+            let mut statement = connection.prepare_cached(sql)?;
+            let rows = statement.query_map(
+                params![
+                    selection.config_id,
+                    selection.stage,
+                    selection.max_attempts,
+                    selection.retry_failed,
+                    after,
+                    limit as i64
+                ],
+                |row| {
+                    Ok(PendingPosition {
+                        frame_id: row.get(0)?,
+                        lat: row.get(1)?,
+                        lon: row.get(2)?,
+                        unix_seconds: UtcNanos(row.get(3)?).unix_seconds(),
+                    })
+                },
+            )?;
+            rows.collect()
+        };
+        read().map_err(|e| self.error(e))
     }
 
     fn claim(&self, connection: &Connection, after: i64, limit: usize) -> rusqlite::Result<Vec<ClaimedFrame>> {

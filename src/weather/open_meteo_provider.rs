@@ -254,21 +254,13 @@ impl OpenMeteo {
 
     /// The grid point a place belongs to: its key and coordinates.
     pub fn grid_point(&self, lat: f64, lon: f64) -> (String, f64, f64) {
-        let step = self.config.grid_deg;
-        let (glat, glon) = ((lat / step).round() * step, (lon / step).round() * step);
-        (format!("{glat:.4},{glon:.4}"), glat, glon)
+        grid_point(self.config.grid_deg, lat, lon)
     }
 
     /// The grid points and UTC days readings need (an hour either side, for interpolation),
     /// added to `needed`. `points`: (lat, lon, unix time).
     pub fn add_needed(&self, needed: &mut Needed, points: &[(f64, f64, f64)]) {
-        for &(lat, lon, time) in points {
-            let (key, glat, glon) = self.grid_point(lat, lon);
-            let entry = needed.entry(key).or_insert((glat, glon, BTreeSet::new()));
-            for t in [time - 3600.0, time + 3600.0] {
-                entry.2.insert((t / 86_400.0).floor() as i64);
-            }
-        }
+        add_needed(self.config.grid_deg, needed, points);
     }
 
     /// The requests that would fetch what `needed` lacks in the cache: one per run of
@@ -691,6 +683,37 @@ impl WeatherProvider for OpenMeteo {
         )))
     }
 }
+/// The grid point of `step` degrees a place belongs to: its key and coordinates.
+fn grid_point(step: f64, lat: f64, lon: f64) -> (String, f64, f64) {
+    let (glat, glon) = ((lat / step).round() * step, (lon / step).round() * step);
+    (format!("{glat:.4},{glon:.4}"), glat, glon)
+}
+
+/// Adds to `needed` the grid points of `step` degrees and the UTC days `points` (lat, lon,
+/// unix time) need.
+fn add_needed(step: f64, needed: &mut Needed, points: &[(f64, f64, f64)]) {
+    // Neighbouring readings nearly always share their grid cell and days: the key is
+    // made (a string) only when the cell changes, and a repeated day is not inserted.
+    let mut last: Option<((i64, i64), String, [i64; 2])> = None;
+    for &(lat, lon, time) in points {
+        let cell = ((lat / step).round() as i64, (lon / step).round() as i64);
+        let days = frame_days(time);
+        if let Some((last_cell, _, last_days)) = &last
+            && *last_cell == cell
+            && *last_days == days
+        {
+            continue;
+        }
+        let (glat, glon) = (cell.0 as f64 * step, cell.1 as f64 * step);
+        let key = match &last {
+            Some((last_cell, key, _)) if *last_cell == cell => key.clone(),
+            _ => grid_point(step, lat, lon).0,
+        };
+        let entry = needed.entry(key.clone()).or_insert((glat, glon, BTreeSet::new()));
+        entry.2.extend(days);
+        last = Some((cell, key, days));
+    }
+}
 
 /// The UTC days whose hours a reading at `unix_time` may use (an hour either side).
 fn frame_days(unix_time: f64) -> [i64; 2] {
@@ -742,6 +765,26 @@ mod tests {
         assert!(!within(41.1, -80.0, 40.5, -80.0, 0.5));
         // Across the antimeridian.
         assert!(within(-16.0, 179.9, -16.0, -179.9, 0.5));
+    }
+
+    #[test]
+    fn needed_grid_days_as_a_plain_loop_finds_them() {
+        // Readings that cross cells and midnights, back and forth.
+        let points: Vec<(f64, f64, f64)> = (0..5_000)
+            .map(|i| {
+                let i = f64::from(i);
+                (40.3 + (i * 0.37).sin() * 0.4, -80.0 + (i * 0.11).cos() * 0.5, 1_498_000_000.0 + i * 97.0)
+            })
+            .collect();
+        let mut fast = Needed::new();
+        add_needed(0.25, &mut fast, &points);
+        let mut plain = Needed::new();
+        for &(lat, lon, time) in &points {
+            let (key, glat, glon) = grid_point(0.25, lat, lon);
+            plain.entry(key).or_insert((glat, glon, BTreeSet::new())).2.extend(frame_days(time));
+        }
+        assert_eq!(fast, plain);
+        assert!(fast.len() > 5 && fast.values().any(|(_, _, days)| days.len() > 3), "{fast:?}");
     }
 
     #[test]
