@@ -25,6 +25,8 @@ pub enum ManifestError {
     MissingColumn { path: PathBuf, column: &'static str },
     #[error("{path}: cannot read the CSV header: {source}")]
     Header { path: PathBuf, source: csv::Error },
+    #[error("{path}: the header names column '{column}' twice; which one holds the values? Remove one")]
+    DuplicateColumn { path: PathBuf, column: String },
 }
 
 /// Manifest formats.
@@ -78,8 +80,17 @@ impl RawRow<'_> {
 
     fn validate(&self, line: u64, rules: &RowRules) -> Result<IngestRow, String> {
         let required = |i: usize| self.get(i).ok_or_else(|| format!("missing required column '{}'", COLUMNS[i]));
-        let trip_id = required(0)?.to_string();
-        let sensor = required(1)?.to_string();
+        // A NUL or other control character in a name breaks every tool downstream (C
+        // strings, logs, CSV exports) and is never meant.
+        let name = |i: usize| -> Result<String, String> {
+            let value = required(i)?;
+            match value.chars().find(|c| c.is_control()) {
+                Some(c) => Err(format!("{} contains the control character U+{:04X}", COLUMNS[i], u32::from(c))),
+                None => Ok(value.to_string()),
+            }
+        };
+        let trip_id = name(0)?;
+        let sensor = name(1)?;
         let time = UtcNanos::parse(required(2)?, rules.time_base).map_err(|e| e.to_string())?;
         let lat = parse_number(required(3)?, "lat")?;
         let lon = parse_number(required(4)?, "lon")?;
@@ -129,11 +140,28 @@ pub struct ManifestReader {
     rules: RowRules,
     /// Header columns that are not part of the format (ignored, reported once).
     pub unknown_columns: Vec<String>,
+    /// JSON Lines: keys outside the format met so far (each reported once, as it is met).
+    unknown_keys: std::collections::BTreeSet<String>,
+    path: PathBuf,
 }
 
 enum Inner {
-    Csv { reader: csv::Reader<BufReader<File>>, columns: Vec<Option<usize>>, width: usize, record: csv::StringRecord },
-    Json { reader: BufReader<File>, line: u64, buffer: String, position: u64 },
+    Csv {
+        reader: csv::Reader<BufReader<File>>,
+        columns: Vec<Option<usize>>,
+        width: usize,
+        record: csv::StringRecord,
+        /// Lines before the reader's first (it restarts after an unterminated quote).
+        line_offset: u64,
+        /// Bytes before the reader's first.
+        byte_offset: u64,
+    },
+    Json {
+        reader: BufReader<File>,
+        line: u64,
+        buffer: Vec<u8>,
+        position: u64,
+    },
 }
 
 impl ManifestReader {
@@ -152,6 +180,9 @@ impl ManifestReader {
                     reader.headers().map_err(|source| ManifestError::Header { path: path.to_path_buf(), source })?;
                 let names: Vec<String> =
                     header.iter().map(|h| h.trim().trim_start_matches('\u{feff}').to_ascii_lowercase()).collect();
+                if let Some((_, name)) = names.iter().enumerate().find(|(i, n)| names[..*i].contains(n)) {
+                    return Err(ManifestError::DuplicateColumn { path: path.to_path_buf(), column: name.clone() });
+                }
                 for column in REQUIRED_COLUMNS {
                     if !names.iter().any(|n| n == column) {
                         return Err(ManifestError::MissingColumn { path: path.to_path_buf(), column });
@@ -160,17 +191,24 @@ impl ManifestReader {
                 let columns: Vec<Option<usize>> = names.iter().map(|n| column_index(n)).collect();
                 unknown_columns =
                     names.iter().zip(&columns).filter(|(_, c)| c.is_none()).map(|(n, _)| n.clone()).collect();
-                Inner::Csv { reader, width: names.len(), columns, record: csv::StringRecord::new() }
+                Inner::Csv {
+                    reader,
+                    width: names.len(),
+                    columns,
+                    record: csv::StringRecord::new(),
+                    line_offset: 0,
+                    byte_offset: 0,
+                }
             }
-            Format::JsonLines => Inner::Json { reader: file, line: 0, buffer: String::new(), position: 0 },
+            Format::JsonLines => Inner::Json { reader: file, line: 0, buffer: Vec::new(), position: 0 },
         };
-        Ok(ManifestReader { inner, rules, unknown_columns })
+        Ok(ManifestReader { inner, rules, unknown_columns, unknown_keys: Default::default(), path: path.to_path_buf() })
     }
 
     /// Bytes consumed so far (for progress).
     pub fn position(&self) -> u64 {
         match &self.inner {
-            Inner::Csv { reader, .. } => reader.position().byte(),
+            Inner::Csv { reader, byte_offset, .. } => byte_offset + reader.position().byte(),
             Inner::Json { position, .. } => *position,
         }
     }
@@ -178,10 +216,35 @@ impl ManifestReader {
     /// The next row, `None` at the end, `Some(Err)` for an I/O error that ends the file.
     pub fn next_row(&mut self) -> Option<Result<RowResult, std::io::Error>> {
         match &mut self.inner {
-            Inner::Csv { reader, columns, width, record } => match reader.read_record(record) {
+            Inner::Csv { reader, columns, width, record, line_offset, byte_offset } => match reader.read_record(record)
+            {
                 Ok(false) => None,
                 Ok(true) => {
-                    let line = record.position().map_or(0, |p| p.line());
+                    let line = *line_offset + record.position().map_or(0, |p| p.line());
+                    let spans_lines = reader.position().line() > record.position().map_or(0, |p| p.line()) + 1;
+                    if spans_lines && record.iter().any(|f| f.contains('\n')) {
+                        // A quote opened on this line and never closed where it should: the
+                        // reader took the lines after it into one field (no manifest value
+                        // holds a line break). Reject this line and read on from the next,
+                        // as if the quote had closed at its end.
+                        let start = *byte_offset + record.position().map_or(0, |p| p.byte());
+                        let last = *line_offset + reader.position().line() - 1;
+                        let reason = format!(
+                            "a quote opened on line {line} is not closed on it (the reader ran on to line {last}); \
+                             the line is rejected and reading goes on at line {}",
+                            line + 1
+                        );
+                        match restart_after_line(&self.path, start) {
+                            Ok(Some((restarted, next_byte))) => {
+                                *reader = restarted;
+                                *line_offset = line;
+                                *byte_offset = next_byte;
+                            }
+                            Ok(None) => {}
+                            Err(error) => return Some(Err(error)),
+                        }
+                        return Some(Ok(Err((line, reason))));
+                    }
                     if record.len() != *width {
                         return Some(Ok(Err((
                             line,
@@ -199,46 +262,104 @@ impl ManifestReader {
                 Err(error) => match error.kind() {
                     csv::ErrorKind::Io(_) => Some(Err(std::io::Error::other(error.to_string()))),
                     _ => {
-                        let line = error.position().map_or(0, |p| p.line());
+                        let line = *line_offset + error.position().map_or(0, |p| p.line());
                         Some(Ok(Err((line, format!("unreadable CSV row: {error}")))))
                     }
                 },
             },
             Inner::Json { reader, line, buffer, position } => loop {
+                // One physical line at a time, as bytes: a line that is not UTF-8 is rejected
+                // alone, and the line numbers stay those of the file.
                 buffer.clear();
-                match reader.read_line(buffer) {
+                match reader.read_until(b'\n', buffer) {
                     Ok(0) => return None,
                     Ok(n) => {
                         *line += 1;
                         *position += n as u64;
-                        if buffer.trim().is_empty() {
+                        let Ok(mut text) = std::str::from_utf8(buffer) else {
+                            return Some(Ok(Err((*line, "line is not valid UTF-8".into()))));
+                        };
+                        if *line == 1 {
+                            // A UTF-8 byte-order mark, as some editors write (CSV strips it too).
+                            text = text.strip_prefix('\u{feff}').unwrap_or(text);
+                        }
+                        if text.trim().is_empty() {
                             continue;
                         }
-                        return Some(Ok(json_row(buffer, *line, &self.rules)));
-                    }
-                    Err(error) if error.kind() == std::io::ErrorKind::InvalidData => {
-                        *line += 1;
-                        // Skip the rest of the undecodable line.
-                        let mut bytes = Vec::new();
-                        if let Err(e) = reader.read_until(b'\n', &mut bytes) {
-                            return Some(Err(e));
-                        }
-                        *position += bytes.len() as u64;
-                        return Some(Ok(Err((*line, "line is not valid UTF-8".into()))));
+                        let row = json_row(text, *line, &self.rules, &mut |key| {
+                            if self.unknown_keys.len() < 100 && self.unknown_keys.insert(key.to_string()) {
+                                tracing::warn!(
+                                    "{}: line {line}: ignoring key '{key}', not in the manifest format (known: {})",
+                                    self.path.display(),
+                                    COLUMNS.join(", ")
+                                );
+                            }
+                        });
+                        return Some(Ok(row));
                     }
                     Err(error) => return Some(Err(error)),
                 }
             },
         }
     }
+
+    /// JSON Lines keys outside the format met so far.
+    pub fn unknown_keys(&self) -> impl Iterator<Item = &str> {
+        self.unknown_keys.iter().map(String::as_str)
+    }
 }
 
-fn json_row(text: &str, line: u64, rules: &RowRules) -> RowResult {
-    let object: serde_json::Map<String, serde_json::Value> =
-        serde_json::from_str(text).map_err(|e| (line, format!("not a JSON object: {e}")))?;
+/// A CSV reader (no header) over `path` from the line after the one starting at byte
+/// `start`, and that line's end offset; `None` at the end of the file.
+fn restart_after_line(path: &Path, start: u64) -> std::io::Result<Option<(csv::Reader<BufReader<File>>, u64)>> {
+    use std::io::{Seek, SeekFrom};
+    let mut file = BufReader::with_capacity(1 << 20, File::open(path)?);
+    file.seek(SeekFrom::Start(start))?;
+    let mut line = Vec::new();
+    let read = file.read_until(b'\n', &mut line)?;
+    if read == 0 || !line.ends_with(b"\n") {
+        return Ok(None);
+    }
+    let next = start + read as u64;
+    let reader = csv::ReaderBuilder::new().flexible(true).trim(csv::Trim::All).has_headers(false).from_reader(file);
+    Ok(Some((reader, next)))
+}
+
+/// A JSON object's members in order, duplicates kept (serde_json's map keeps the last).
+struct Members(Vec<(String, serde_json::Value)>);
+
+impl<'de> serde::Deserialize<'de> for Members {
+    fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+        struct Visitor;
+        impl<'de> serde::de::Visitor<'de> for Visitor {
+            type Value = Members;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("a JSON object")
+            }
+            fn visit_map<A: serde::de::MapAccess<'de>>(self, mut map: A) -> Result<Members, A::Error> {
+                let mut members = Vec::new();
+                while let Some(member) = map.next_entry::<String, serde_json::Value>()? {
+                    members.push(member);
+                }
+                Ok(Members(members))
+            }
+        }
+        deserializer.deserialize_map(Visitor)
+    }
+}
+
+/// One JSON Lines row; `unknown` hears each key outside the format.
+fn json_row(text: &str, line: u64, rules: &RowRules, unknown: &mut dyn FnMut(&str)) -> RowResult {
+    let Members(object) = serde_json::from_str(text).map_err(|e| (line, format!("not a JSON object: {e}")))?;
     let mut raw = RawRow::default();
-    for (key, value) in &object {
-        let Some(column) = column_index(key) else { continue };
+    for (i, (key, value)) in object.iter().enumerate() {
+        if object[..i].iter().any(|(k, _)| k == key) {
+            return Err((line, format!("key '{key}' appears twice; which value is meant?")));
+        }
+        let Some(column) = column_index(key) else {
+            unknown(key);
+            continue;
+        };
         raw.fields[column] = match value {
             serde_json::Value::Null => None,
             serde_json::Value::String(s) => Some(Cow::Borrowed(s.as_str())),
@@ -313,11 +434,107 @@ mod tests {
     #[test]
     fn json_rows_keep_exact_numbers() {
         let text = r#"{"trip_id":"t","sensor":"s","time":1487000000.123456789,"lat":40.1,"lon":-79.9,"extra":[1]}"#;
-        let row = json_row(text, 3, &rules()).unwrap();
+        let row = json_row(text, 3, &rules(), &mut |_| {}).unwrap();
         assert_eq!(row.time, UtcNanos(1_487_000_000_123_456_789));
         assert_eq!(row.kind, FrameKind::Other);
-        let bad = json_row(r#"{"trip_id":"t","sensor":"s","time":true,"lat":1,"lon":1}"#, 4, &rules());
+        let bad = json_row(r#"{"trip_id":"t","sensor":"s","time":true,"lat":1,"lon":1}"#, 4, &rules(), &mut |_| {});
         assert_eq!(bad.unwrap_err(), (4, "'time' must be a string or a number".to_string()));
-        assert!(json_row("[1,2]", 5, &rules()).unwrap_err().1.starts_with("not a JSON object"));
+        assert!(json_row("[1,2]", 5, &rules(), &mut |_| {}).unwrap_err().1.starts_with("not a JSON object"));
+    }
+
+    /// Each row's line and trip (or rejection), and the unknown JSON keys.
+    type ReadRows = (Vec<(u64, Result<String, String>)>, Vec<String>);
+
+    /// Every row of a manifest file with these bytes: (line, Ok(trip) or Err(reason)).
+    fn read_all(name: &str, bytes: &[u8]) -> Result<ReadRows, String> {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join(name);
+        std::fs::write(&path, bytes).unwrap();
+        let mut reader = ManifestReader::open(&path, TimeBase::Unix).map_err(|e| e.to_string())?;
+        let mut rows = Vec::new();
+        while let Some(row) = reader.next_row() {
+            rows.push(match row.unwrap() {
+                Ok(row) => (row.line, Ok(row.trip_id)),
+                Err((line, reason)) => (line, Err(reason)),
+            });
+        }
+        Ok((rows, reader.unknown_keys().map(str::to_string).collect()))
+    }
+
+    const JSON_ROW: &str = r#"{"trip_id":"TRIP","sensor":"s","time":1487000000,"lat":40.1,"lon":-79.9}"#;
+
+    #[test]
+    fn a_json_line_that_is_not_utf8_is_rejected_alone() {
+        let mut bytes = format!("{}\n", JSON_ROW.replace("TRIP", "a")).into_bytes();
+        bytes.extend_from_slice(b"{\"trip_id\":\"\xff\xfe\"}\n");
+        bytes.extend_from_slice(
+            format!("{}\n\n{}\n", JSON_ROW.replace("TRIP", "c"), JSON_ROW.replace("TRIP", "e")).as_bytes(),
+        );
+        let (rows, _) = read_all("m.jsonl", &bytes).unwrap();
+        assert_eq!(
+            rows,
+            vec![
+                (1, Ok("a".to_string())),
+                (2, Err("line is not valid UTF-8".to_string())),
+                (3, Ok("c".to_string())),
+                (5, Ok("e".to_string())),
+            ]
+        );
+    }
+
+    #[test]
+    fn a_byte_order_mark_on_json_lines_is_skipped() {
+        let bytes = format!("\u{feff}{}\n{}\n", JSON_ROW.replace("TRIP", "a"), JSON_ROW.replace("TRIP", "b"));
+        let (rows, _) = read_all("m.jsonl", bytes.as_bytes()).unwrap();
+        assert_eq!(rows, vec![(1, Ok("a".to_string())), (2, Ok("b".to_string()))]);
+    }
+
+    #[test]
+    fn duplicate_and_unknown_json_keys() {
+        let twice = JSON_ROW.replace(r#""lat":40.1"#, r#""lat":40.1,"lat":41.0"#);
+        let misspelt = JSON_ROW.replace(r#""lat":40.1"#, r#""lat":40.1,"heading":90"#);
+        let (rows, unknown) = read_all("m.jsonl", format!("{twice}\n{misspelt}\n").as_bytes()).unwrap();
+        assert_eq!(rows[0], (1, Err("key 'lat' appears twice; which value is meant?".to_string())));
+        assert_eq!(rows[1], (2, Ok("TRIP".to_string())));
+        assert_eq!(unknown, vec!["heading".to_string()]);
+    }
+
+    #[test]
+    fn a_duplicate_csv_column_refuses_the_file() {
+        let refused = read_all("m.csv", b"trip_id,sensor,time,lat,lon,lat\nt,s,1,1,1,2\n").unwrap_err();
+        assert!(refused.contains("the header names column 'lat' twice"), "{refused}");
+    }
+
+    #[test]
+    fn an_unterminated_quote_rejects_its_line_and_keeps_the_rest() {
+        let text = "trip_id,sensor,time,lat,lon\na,s,1,1,1\nb,\"s,2,1,1\nc,s,3,1,1\nd,s,4,1,1\n";
+        let (rows, _) = read_all("m.csv", text.as_bytes()).unwrap();
+        assert_eq!(rows.len(), 4, "{rows:?}");
+        assert_eq!(rows[0], (2, Ok("a".to_string())));
+        let (line, reason) = (rows[1].0, rows[1].1.clone().unwrap_err());
+        assert_eq!(line, 3);
+        assert!(
+            reason.contains("a quote opened on line 3 is not closed on it (the reader ran on to line 5)"),
+            "{reason}"
+        );
+        assert_eq!(rows[2], (4, Ok("c".to_string())));
+        assert_eq!(rows[3], (5, Ok("d".to_string())));
+        // Twice in one file, and one on the last line.
+        let text = "trip_id,sensor,time,lat,lon\n\"a,s,1,1,1\nb,s,2,1,1\nc,\"s,3,1,1\nd,s,4,1,1\ne,\"s,5,1,1\n";
+        let (rows, _) = read_all("m.csv", text.as_bytes()).unwrap();
+        let kept: Vec<(u64, bool)> = rows.iter().map(|(line, row)| (*line, row.is_ok())).collect();
+        assert_eq!(kept, vec![(2, false), (3, true), (4, false), (5, true), (6, false)], "{rows:?}");
+    }
+
+    #[test]
+    fn control_characters_in_names_are_rejected() {
+        let (rows, _) =
+            read_all("m.csv", b"trip_id,sensor,time,lat,lon\nt\0x,s,1,1,1\nt,s\x07,1,1,1\nt,s,1,1,1\n").unwrap();
+        assert_eq!(rows[0], (2, Err("trip_id contains the control character U+0000".to_string())));
+        assert_eq!(rows[1], (3, Err("sensor contains the control character U+0007".to_string())));
+        assert_eq!(rows[2], (4, Ok("t".to_string())));
+        let json = JSON_ROW.replace("TRIP", "a\\u0000b");
+        let (rows, _) = read_all("m.jsonl", json.as_bytes()).unwrap();
+        assert_eq!(rows[0], (1, Err("trip_id contains the control character U+0000".to_string())));
     }
 }
