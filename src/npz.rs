@@ -49,7 +49,7 @@ impl Scalar {
             _ => (true, text),
         };
         let kind = rest.chars().next()?;
-        let size: usize = rest[1..].parse().ok()?;
+        let size: usize = rest[kind.len_utf8()..].parse().ok()?;
         Some(match kind {
             'f' if matches!(size, 4 | 8) => Scalar::Float { bytes: size, little },
             'i' if matches!(size, 1 | 2 | 4 | 8) => Scalar::Int { bytes: size, little, signed: true },
@@ -168,21 +168,33 @@ impl NpyArray {
                     let scalar = Scalar::parse(descr)
                         .ok_or_else(|| invalid(format!("field '{name}' has an unsupported dtype '{descr}'")))?;
                     let count = match parts.get(2) {
-                        Some(Literal::Seq(dims)) => {
-                            dims.iter().map(Literal::as_usize).product::<Option<usize>>().unwrap_or(1)
-                        }
+                        Some(Literal::Seq(dims)) => dims
+                            .iter()
+                            .try_fold(1_usize, |n, d| n.checked_mul(d.as_usize()?))
+                            .ok_or_else(|| invalid(format!("field '{name}' has an impossible shape")))?,
                         _ => 1,
                     };
                     fields.push(Field { name: name.clone(), scalar, count, offset, descr: descr.clone() });
-                    offset += scalar.size() * count;
+                    offset = scalar
+                        .size()
+                        .checked_mul(count)
+                        .and_then(|bytes| offset.checked_add(bytes))
+                        .ok_or_else(|| invalid("the record size overflows".into()))?;
                 }
                 (Some(fields), None, offset)
             }
             _ => return Err(invalid("bad 'descr' in the .npy header".into())),
         };
-        let elements: usize = shape.iter().product();
-        let data_start = header_start + header_len;
-        let expected = elements * record_size;
+        // A header's shape is not trusted: a product past the address space is refused, not
+        // wrapped (in a release build it would wrap to a small, wrong size).
+        let elements = shape
+            .iter()
+            .try_fold(1_usize, |n, &d| n.checked_mul(d))
+            .ok_or_else(|| invalid(format!("the shape {shape:?} holds more elements than can exist")))?;
+        let data_start = header_start.saturating_add(header_len);
+        let expected = elements
+            .checked_mul(record_size)
+            .ok_or_else(|| invalid(format!("the shape {shape:?} of {record_size}-byte records overflows")))?;
         let data = &bytes[data_start.min(bytes.len())..];
         if data.len() < expected {
             return Err(invalid(format!(

@@ -53,19 +53,24 @@ pub fn read_sweep(path: &Path, limits: &InputLimits) -> Result<Sweep, SweepError
             SweepError::Invalid { path: name.clone(), message }
         }
     })?;
+    parse_sweep(&name, &bytes, limits).map_err(|message| SweepError::Invalid { path: name, message })
+}
+
+/// A sweep from its bytes, checked whole; the format comes from `name`'s extension.
+pub fn parse_sweep(name: &str, bytes: &[u8], limits: &InputLimits) -> Result<Sweep, String> {
     let lower = name.to_ascii_lowercase();
     let parsed = if lower.ends_with(".bin") {
-        parse_kitti_bin(&bytes, limits)
+        parse_kitti_bin(bytes, limits)
     } else if lower.ends_with(".pcd") {
-        parse_pcd(&bytes, limits)
+        parse_pcd(bytes, limits)
     } else if lower.ends_with(".npz.lz4") {
-        decompress_lz4(&bytes, limits).and_then(|npz| parse_pit30m_npz(&npz, limits))
+        decompress_lz4(bytes, limits).and_then(|npz| parse_pit30m_npz(&npz, limits))
     } else if lower.ends_with(".npz") {
-        parse_pit30m_npz(&bytes, limits)
+        parse_pit30m_npz(bytes, limits)
     } else {
         Err("unknown LiDAR format (expected .bin, .pcd, .npz or .npz.lz4)".to_string())
     };
-    parsed.and_then(check).map_err(|message| SweepError::Invalid { path: name, message })
+    parsed.and_then(check)
 }
 
 /// The refusal of a sweep of `points` points past `limits.max_points`.

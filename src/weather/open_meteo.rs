@@ -206,7 +206,12 @@ fn location(object: &serde_json::Value) -> Result<LocationSeries, LocationError>
     let number = |key: &str| object.get(key).and_then(serde_json::Value::as_f64);
     let latitude = number("latitude").ok_or("no latitude")?;
     let longitude = number("longitude").ok_or("no longitude")?;
-    let offset = number("utc_offset_seconds").unwrap_or(0.0) as i64;
+    let offset = number("utc_offset_seconds").unwrap_or(0.0);
+    // UTC offsets run from -12 to +14 hours.
+    if !(-64_800.0..=64_800.0).contains(&offset) || offset.fract() != 0.0 {
+        return Err(format!("utc_offset_seconds {offset} is not a UTC offset").into());
+    }
+    let offset = offset as i64;
     let hourly = object.get("hourly").and_then(serde_json::Value::as_object).ok_or("no hourly block")?;
     let units = object.get("hourly_units").and_then(serde_json::Value::as_object);
     let times = hourly.get("time").and_then(serde_json::Value::as_array).ok_or("no hourly.time")?;

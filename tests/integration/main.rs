@@ -5,6 +5,7 @@ mod bench_smoke;
 mod cli;
 mod crash;
 mod export;
+mod fuzz;
 mod image;
 mod lidar;
 mod lidar_camera;
