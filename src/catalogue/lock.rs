@@ -5,6 +5,10 @@
 //! `<catalogue>.lock`, released by the kernel when the process ends however it ends
 //! (kill -9 included), so it can never go stale. The file records the holder for messages.
 //! Ingest and status do not take it.
+//!
+//! The lock file is named after the catalogue's canonical path (symbolic links and `..`
+//! resolved), so that two runs reaching one file through different names (a symlink, a
+//! relative and an absolute path) take the same lock.
 
 use std::fs::{File, OpenOptions, TryLockError};
 use std::io::{Read, Seek, Write};
@@ -27,7 +31,15 @@ pub struct RunLock {
 }
 
 pub fn lock_path(catalogue: &Path) -> PathBuf {
-    let mut name = catalogue.as_os_str().to_owned();
+    // What the file is, not what it is called: a catalogue not created yet has its folder
+    // resolved instead.
+    let canonical = std::fs::canonicalize(catalogue).unwrap_or_else(|_| {
+        match (catalogue.parent().and_then(|p| std::fs::canonicalize(p).ok()), catalogue.file_name()) {
+            (Some(folder), Some(name)) => folder.join(name),
+            _ => catalogue.to_path_buf(),
+        }
+    });
+    let mut name = canonical.into_os_string();
     name.push(".lock");
     PathBuf::from(name)
 }

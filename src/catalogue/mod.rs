@@ -124,6 +124,10 @@ pub enum CatalogueError {
     TooNew { path: PathBuf, found: i64, known: i64, version: &'static str },
     #[error("cannot open the catalogue {path}: {source}")]
     Io { path: PathBuf, source: std::io::Error },
+    #[error(
+        "cannot create the catalogue {path}: the folder {folder} does not exist; create it (mkdir -p {folder}) or give --catalogue a path in an existing folder"
+    )]
+    NoFolder { path: PathBuf, folder: PathBuf },
     #[error("catalogue {path}: {source}")]
     Sql { path: PathBuf, source: sqlx::Error },
     #[error("catalogue {path}: migration failed: {source}")]
@@ -220,6 +224,15 @@ pub(crate) fn now_text() -> String {
     chrono::Utc::now().to_rfc3339_opts(chrono::SecondsFormat::Millis, true)
 }
 
+/// How often a migration that lost a race with another process is tried (about 8 s in all).
+const MIGRATION_ATTEMPTS: u32 = 18;
+
+/// Whether a migration failed because another process was applying the same one.
+fn lost_a_migration_race(error: &sqlx::migrate::MigrateError) -> bool {
+    let text = error.to_string();
+    text.contains("already exists") || text.contains("locked") || text.contains("busy") || text.contains("UNIQUE")
+}
+
 impl Catalogue {
     /// Opens (creating if missing) and migrates the catalogue at `path`: a SQLite file, or a
     /// `postgres://` URL.
@@ -229,6 +242,11 @@ impl Catalogue {
         }
         configure_sqlite();
         let path = path.to_path_buf();
+        if let Some(folder) = path.parent().filter(|f| !f.as_os_str().is_empty())
+            && !folder.is_dir()
+        {
+            return Err(CatalogueError::NoFolder { path: path.clone(), folder: folder.to_path_buf() });
+        }
         check_sqlite_header(&path)?;
         check_is_our_catalogue(&path)?;
         let options = SqliteConnectOptions::from_str("sqlite:")
@@ -291,7 +309,21 @@ impl Catalogue {
                 .await
                 .map_err(|e| self.sql_error(e))?;
         }
-        MIGRATOR.run(pool).await.map_err(|source| CatalogueError::Migrate { path: self.path.clone(), source })
+        // Processes opening a new catalogue at once all migrate it, and SQLite's migrator takes
+        // no lock across processes: one that lost the race (a table another just created, the
+        // database busy) tries again, and then finds the migrations applied.
+        let mut attempt = 0;
+        loop {
+            attempt += 1;
+            match MIGRATOR.run(pool).await {
+                Ok(()) => return Ok(()),
+                Err(error) if attempt < MIGRATION_ATTEMPTS && lost_a_migration_race(&error) => {
+                    tracing::debug!("another process is migrating {}; trying again: {error}", self.path.display());
+                    tokio::time::sleep(Duration::from_millis(50 * attempt as u64)).await;
+                }
+                Err(source) => return Err(CatalogueError::Migrate { path: self.path.clone(), source }),
+            }
+        }
     }
 
     /// The schema version: the SQLite migrations' number the catalogue is at (a PostgreSQL
@@ -479,6 +511,8 @@ fn check_is_our_catalogue(path: &Path) -> Result<(), CatalogueError> {
     };
     let connection =
         rusqlite::Connection::open_with_flags(path, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY).map_err(sql_error)?;
+    // Another process may be creating it this moment.
+    connection.busy_timeout(Duration::from_secs(10)).map_err(sql_error)?;
     let application_id: i32 = connection.query_row("PRAGMA application_id", [], |row| row.get(0)).map_err(sql_error)?;
     let tables: Vec<String> = connection
         .prepare("SELECT name FROM sqlite_master WHERE type = 'table' ORDER BY name")

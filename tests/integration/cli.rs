@@ -271,6 +271,81 @@ fn a_second_run_is_refused_while_one_holds_the_catalogue() {
     assert_eq!(catalogue.count("SELECT count(*) FROM sun"), 60);
 }
 
+#[test]
+fn processes_creating_one_catalogue_at_once_all_succeed() {
+    let dir = tempfile::tempdir().unwrap();
+    let manifest = fixture("demo/manifest.csv");
+    for round in 0..6 {
+        let path = dir.path().join(format!("new-{round}.sqlite"));
+        let children: Vec<std::process::Child> = (0..3)
+            .map(|i| {
+                let mut command = std::process::Command::new(env!("CARGO_BIN_EXE_drivemeta"));
+                command.arg("--catalogue").arg(&path).args(["--progress", "none"]);
+                if i == 0 {
+                    command.arg("ingest").arg(&manifest);
+                } else {
+                    command.arg("status");
+                }
+                command.stdout(std::process::Stdio::null()).stderr(std::process::Stdio::piped()).spawn().unwrap()
+            })
+            .collect();
+        for child in children {
+            let output = child.wait_with_output().unwrap();
+            assert!(output.status.success(), "round {round}: {}", String::from_utf8_lossy(&output.stderr));
+        }
+        let catalogue = rusqlite::Connection::open(&path).unwrap();
+        let frames: i64 = catalogue.query_row("SELECT count(*) FROM frames", [], |r| r.get(0)).unwrap();
+        assert_eq!(frames, 60);
+    }
+}
+
+#[test]
+fn a_catalogue_in_a_missing_folder_names_the_folder() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("no/such/folder/catalogue.sqlite");
+    let output = std::process::Command::new(env!("CARGO_BIN_EXE_drivemeta"))
+        .arg("--catalogue")
+        .arg(&path)
+        .arg("status")
+        .output()
+        .unwrap();
+    assert_exit(&output, 1);
+    assert!(
+        stderr(&output).contains(&format!("the folder {} does not exist", path.parent().unwrap().display())),
+        "{}",
+        stderr(&output)
+    );
+    assert!(stderr(&output).contains("mkdir -p"), "{}", stderr(&output));
+}
+
+#[test]
+fn the_run_lock_holds_through_a_symlink_and_another_spelling() {
+    let catalogue = TestCatalogue::new();
+    demo(&catalogue);
+    let link = catalogue.dir.path().join("link.sqlite");
+    std::os::unix::fs::symlink(&catalogue.path, &link).unwrap();
+    let _lock = drivemeta::catalogue::RunLock::acquire(&catalogue.path, false).unwrap();
+    let dotted = catalogue.dir.path().join(".").join(catalogue.path.file_name().unwrap());
+    for other in [link, dotted] {
+        let output = std::process::Command::new(env!("CARGO_BIN_EXE_drivemeta"))
+            .arg("--catalogue")
+            .arg(&other)
+            .args(["--progress", "none", "run"])
+            .output()
+            .unwrap();
+        assert_exit(&output, 1);
+        assert!(stderr(&output).contains("another `drivemeta run` is working on"), "{}", stderr(&output));
+        let status = std::process::Command::new(env!("CARGO_BIN_EXE_drivemeta"))
+            .arg("--catalogue")
+            .arg(&other)
+            .arg("status")
+            .output()
+            .unwrap();
+        assert!(stdout(&status).contains("a run is working now"), "{}", stdout(&status));
+    }
+    assert_eq!(catalogue.count("SELECT count(*) FROM sun"), 0);
+}
+
 fn a_configuration_change_outdates_rows_and_run_recomputes_them(db: Db) {
     let Some(catalogue) = TestCatalogue::on(db) else { return };
     demo(&catalogue);
