@@ -224,6 +224,18 @@ pub(crate) fn now_text() -> String {
     chrono::Utc::now().to_rfc3339_opts(chrono::SecondsFormat::Millis, true)
 }
 
+/// Whether a process with this pid exists on this machine (`kill(pid, 0)`; EPERM means it
+/// exists under another user).
+fn process_alive(pid: i64) -> bool {
+    let Ok(pid) = libc::pid_t::try_from(pid) else { return false };
+    if pid <= 0 {
+        return false;
+    }
+    // SAFETY: signal 0 sends nothing; it only checks that the process exists.
+    let result = unsafe { libc::kill(pid, 0) };
+    result == 0 || std::io::Error::last_os_error().raw_os_error() == Some(libc::EPERM)
+}
+
 /// How often a migration that lost a race with another process is tried (about 8 s in all).
 const MIGRATION_ATTEMPTS: u32 = 18;
 
@@ -403,6 +415,32 @@ impl Catalogue {
         .await
         .map_err(|e| self.sql_error(e))?;
         Ok(result.rows_affected())
+    }
+
+    /// Marks ingests recorded as running whose process is gone (killed, or out of disk) as
+    /// abandoned; an ingest takes no lock, so its liveness is its process. SQLite only (a
+    /// local file; a recorded pid on this machine): a process that is alive, or a pid reused
+    /// since, keeps its row `running`, so a live ingest is never marked.
+    pub async fn mark_dead_ingests_abandoned(&self) -> Result<u64, CatalogueError> {
+        let Backend::Sqlite(pool) = &self.backend else { return Ok(0) };
+        let running: Vec<(i64, i64)> =
+            sqlx::query_as("SELECT run_id, pid FROM runs WHERE status = 'running' AND command = 'ingest'")
+                .fetch_all(pool)
+                .await
+                .map_err(|e| self.sql_error(e))?;
+        let mut marked = 0;
+        for (run_id, pid) in running {
+            if pid == i64::from(std::process::id()) || process_alive(pid) {
+                continue;
+            }
+            marked += sqlx::query("UPDATE runs SET status = 'abandoned' WHERE run_id = ? AND status = 'running'")
+                .bind(run_id)
+                .execute(pool)
+                .await
+                .map_err(|e| self.sql_error(e))?
+                .rows_affected();
+        }
+        Ok(marked)
     }
 
     /// The id of a stage configuration (version + parameters), registering it if new.

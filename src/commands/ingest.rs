@@ -40,7 +40,16 @@ pub struct IngestArgs {
 }
 
 pub async fn execute(cli: &Cli, args: &IngestArgs) -> anyhow::Result<u8> {
+    // From the start: a signal while the catalogue opens ends the command cleanly (130), not
+    // with the default 143 and a run row left `running`.
+    let shutdown = shutdown_on_signals();
     let catalogue = Catalogue::open(&cli.catalogue).await?;
+    let gone = catalogue.mark_dead_ingests_abandoned().await?;
+    if gone > 0 {
+        tracing::info!(
+            "{gone} earlier ingest(s) had died without finishing; marked abandoned (their committed rows are kept)"
+        );
+    }
     let options = IngestOptions {
         time_base: args.time_base,
         strict: args.strict,
@@ -52,8 +61,11 @@ pub async fn execute(cli: &Cli, args: &IngestArgs) -> anyhow::Result<u8> {
         "files": args.files, "from": args.source, "time_base": args.time_base, "strict": args.strict,
         "batch_size": args.batch_size, "utc_offset": args.utc_offset.to_string(),
     });
+    if shutdown.is_cancelled() {
+        println!("interrupted before any row was read; nothing was written");
+        return Ok(super::exit::INTERRUPTED);
+    }
     let run_id = catalogue.begin_run("ingest", &config).await?;
-    let shutdown = shutdown_on_signals();
     let result = ingest_files(&catalogue, run_id, &args.files, &options, &progress(cli, 10.0), &shutdown).await;
     let summary = match result {
         Ok(summary) => summary,

@@ -66,6 +66,9 @@ pub async fn execute(cli: &Cli, args: &RunArgs) -> anyhow::Result<u8> {
     let batch_size = args.batch_size.unwrap_or(config.run.batch_size);
     anyhow::ensure!(batch_size > 0, "--batch-size must be at least 1");
 
+    // From the start: a signal while models load (seconds) ends the command cleanly (130),
+    // not with the default 143.
+    let shutdown = shutdown_on_signals();
     let catalogue = Catalogue::open(&cli.catalogue).await?;
     let stages = registry(&stage_names, &config, &catalogue).await?;
     if args.plan {
@@ -73,7 +76,15 @@ pub async fn execute(cli: &Cli, args: &RunArgs) -> anyhow::Result<u8> {
     }
     // Models are loaded and checked before the lock is taken and any frame is touched.
     for stage in &stages {
-        stage.prepare().await.with_context(|| format!("the {} stage cannot start", stage.name()))?;
+        tokio::select! {
+            prepared = stage.prepare() => {
+                prepared.with_context(|| format!("the {} stage cannot start", stage.name()))?;
+            }
+            () = shutdown.cancelled() => {
+                println!("interrupted while the {} stage was starting; no frame was touched", stage.name());
+                return Ok(exit::INTERRUPTED);
+            }
+        }
     }
     // One run per SQLite catalogue; on PostgreSQL any number share the work by leases.
     let _lock = if catalogue.is_postgres() { None } else { Some(RunLock::acquire(&cli.catalogue, args.wait)?) };
@@ -98,11 +109,13 @@ pub async fn execute(cli: &Cli, args: &RunArgs) -> anyhow::Result<u8> {
         "config": config,
     });
     let run_id = catalogue.begin_run("run", &recorded).await?;
-    let abandoned = catalogue.mark_abandoned_runs(run_id, options.lease).await?;
+    let abandoned =
+        catalogue.mark_abandoned_runs(run_id, options.lease).await? + catalogue.mark_dead_ingests_abandoned().await?;
     if abandoned > 0 {
-        tracing::info!("{abandoned} earlier run(s) had stopped without finishing; their committed work is kept");
+        tracing::info!(
+            "{abandoned} earlier run(s) or ingest(s) had stopped without finishing; their committed work is kept"
+        );
     }
-    let shutdown = shutdown_on_signals();
     let result = run_stages(&catalogue, run_id, &options, &progress(cli, config.run.log_interval_s), &shutdown).await;
     let summary = match result {
         Ok(summary) => summary,

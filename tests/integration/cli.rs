@@ -564,3 +564,59 @@ on_both_catalogues!(
     ctrl_c_commits_what_is_in_flight_and_exits_130,
     two_runs_started_together_never_do_the_same_work,
 );
+
+#[test]
+fn an_ingest_killed_midway_is_marked_abandoned_by_the_next_command() {
+    let catalogue = TestCatalogue::new();
+    let manifest = catalogue.write("big.csv", &crate::util::synthetic_manifest(400_000, 4));
+    let mut killed = false;
+    for delay_ms in [400, 800, 1600] {
+        let ingest = catalogue.command(&["ingest", manifest.to_str().unwrap(), "--batch-size", "1000"]);
+        if crate::util::kill_after(ingest, std::time::Duration::from_millis(delay_ms))
+            && catalogue.count("SELECT count(*) FROM runs WHERE command = 'ingest' AND status = 'running'") == 1
+        {
+            killed = true;
+            break;
+        }
+    }
+    assert!(killed, "no ingest was caught running");
+    // `status` only reads; the next ingest (or run) marks the dead one.
+    assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap()]), 0);
+    assert_eq!(catalogue.count("SELECT count(*) FROM runs WHERE command = 'ingest' AND status = 'running'"), 0);
+    assert!(catalogue.count("SELECT count(*) FROM runs WHERE command = 'ingest' AND status = 'abandoned'") >= 1);
+    assert_eq!(catalogue.count("SELECT count(*) FROM frames"), 400_000);
+}
+
+#[test]
+fn sigterm_while_a_model_loads_exits_130_and_touches_nothing() {
+    let (Some(model), Some(image)) = (
+        crate::util::shared("models/ssd_mobilenet_v2_coco.onnx"),
+        crate::util::shared("datasets/kitti/object/training/image_2/000000.png"),
+    ) else {
+        return;
+    };
+    if !crate::image::runtime_available() {
+        return;
+    }
+    let catalogue = TestCatalogue::new();
+    let manifest = catalogue
+        .write("m.csv", &format!("trip_id,sensor,time,lat,lon,path\nk,cam,1500000000,40,-80,{}\n", image.display()));
+    assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap()]), 0);
+    let card = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("cards/ssd_mobilenet_v2_coco.toml");
+    assert_exit(&catalogue.run(&["model", "add", model.to_str().unwrap(), "--card", card.to_str().unwrap()]), 0);
+    let child = catalogue
+        .command(&["run", "--stages", "image"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // The SSD's 70 MB are hashed and two sessions built: seconds in a test build.
+    std::thread::sleep(std::time::Duration::from_millis(1500));
+    // SAFETY: our child's pid.
+    assert_eq!(unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGTERM) }, 0);
+    let output = child.wait_with_output().unwrap();
+    assert_exit(&output, 130);
+    assert!(stdout(&output).contains("interrupted while the image stage was starting"), "{}", stdout(&output));
+    assert_eq!(catalogue.count("SELECT count(*) FROM runs WHERE status = 'running'"), 0);
+    assert_eq!(catalogue.count("SELECT count(*) FROM image"), 0);
+}
