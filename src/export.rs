@@ -79,6 +79,9 @@ const BATCH_ROWS: usize = 65_536;
 pub enum ExportError {
     #[error("unknown column(s) {unknown}; labels has: {known}")]
     UnknownColumns { unknown: String, known: String },
+    /// A Parquet file with two columns of one name cannot be read by pyarrow or pandas.
+    #[error("--columns names {0} twice; name each column once")]
+    DuplicateColumn(String),
     #[error("invalid --where expression: {0}")]
     InvalidWhere(String),
     #[error("{0} exists; pass --force to replace it")]
@@ -115,7 +118,10 @@ fn plan(request: &ExportRequest, reader: &mut CatalogueReader) -> Result<Plan, E
     } else {
         let mut chosen = Vec::new();
         let mut unknown = Vec::new();
-        for name in &request.columns {
+        for (i, name) in request.columns.iter().enumerate() {
+            if request.columns[..i].contains(name) {
+                return Err(ExportError::DuplicateColumn(name.clone()));
+            }
             match LABELS.iter().find(|(known, _)| known == name) {
                 Some(column) => chosen.push(*column),
                 None => unknown.push(name.as_str()),

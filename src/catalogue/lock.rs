@@ -87,6 +87,38 @@ impl RunLock {
     }
 }
 
+/// Held while a process opens (checks, creates, migrates) a SQLite catalogue, so that
+/// processes opening one catalogue at once take turns. A POSIX record lock (`fcntl`) on the
+/// first byte of the lock file: on Linux independent of the run lock's `flock` on the same
+/// file, so a run in progress does not hold up another command's opening. Released when
+/// dropped (the descriptor closes) or when the process ends.
+pub(crate) struct OpeningLock {
+    _file: File,
+}
+
+impl OpeningLock {
+    pub(crate) fn acquire(catalogue: &Path) -> std::io::Result<OpeningLock> {
+        use std::os::fd::AsRawFd;
+        let file = OpenOptions::new().read(true).write(true).create(true).truncate(false).open(lock_path(catalogue))?;
+        // SAFETY: a zeroed `flock` is a valid value; the fields set describe byte 0.
+        let mut region: libc::flock = unsafe { std::mem::zeroed() };
+        region.l_type = libc::F_WRLCK as libc::c_short;
+        region.l_whence = libc::SEEK_SET as libc::c_short;
+        region.l_start = 0;
+        region.l_len = 1;
+        loop {
+            // SAFETY: a valid descriptor and a valid `flock`; F_SETLKW waits for the lock.
+            if unsafe { libc::fcntl(file.as_raw_fd(), libc::F_SETLKW, &region) } == 0 {
+                return Ok(OpeningLock { _file: file });
+            }
+            let error = std::io::Error::last_os_error();
+            if error.kind() != std::io::ErrorKind::Interrupted {
+                return Err(error);
+            }
+        }
+    }
+}
+
 fn read_holder(file: &mut File) -> String {
     let mut text = String::new();
     let _ = file.rewind();

@@ -128,6 +128,10 @@ pub enum CatalogueError {
         "cannot create the catalogue {path}: the folder {folder} does not exist; create it (mkdir -p {folder}) or give --catalogue a path in an existing folder"
     )]
     NoFolder { path: PathBuf, folder: PathBuf },
+    #[error(
+        "there is no catalogue at {path}; check --catalogue (or DRIVEMETA_CATALOGUE). A new catalogue is made by `drivemeta ingest`"
+    )]
+    Missing { path: PathBuf },
     #[error("catalogue {path}: {source}")]
     Sql { path: PathBuf, source: sqlx::Error },
     #[error("catalogue {path}: migration failed: {source}")]
@@ -239,10 +243,16 @@ fn process_alive(pid: i64) -> bool {
 /// How often a migration that lost a race with another process is tried (about 8 s in all).
 const MIGRATION_ATTEMPTS: u32 = 18;
 
+/// How many migrations the catalogue records as applied (0 before the first).
+async fn applied_migrations(pool: &SqlitePool) -> i64 {
+    sqlx::query_scalar("SELECT count(*) FROM _sqlx_migrations WHERE success").fetch_one(pool).await.unwrap_or(0)
+}
+
 /// Whether a migration failed because another process was applying the same one.
 fn lost_a_migration_race(error: &sqlx::migrate::MigrateError) -> bool {
     let text = error.to_string();
-    text.contains("already exists") || text.contains("locked") || text.contains("busy") || text.contains("UNIQUE")
+    // A table, index or column another process has just added; a lock it holds.
+    ["already exists", "duplicate column", "locked", "busy", "UNIQUE"].iter().any(|sign| text.contains(sign))
 }
 
 impl Catalogue {
@@ -259,6 +269,19 @@ impl Catalogue {
         {
             return Err(CatalogueError::NoFolder { path: path.clone(), folder: folder.to_path_buf() });
         }
+        // Processes opening one catalogue take turns from the checks to the end of the
+        // migrations: one creating it is never seen half made, nor migrated twice at once.
+        // Best effort: where the lock file cannot be made or locked (a read-only folder, a
+        // filesystem without record locks), opening goes on, and migrations that lose a race
+        // try again (see `migrate`).
+        let _opening = {
+            let path = path.clone();
+            tokio::task::spawn_blocking(move || lock::OpeningLock::acquire(&path))
+                .await
+                .unwrap_or_else(|e| std::panic::resume_unwind(e.into_panic()))
+        }
+        .inspect_err(|e| tracing::debug!("opening {} without the opening lock: {e}", path.display()))
+        .ok();
         check_sqlite_header(&path)?;
         check_is_our_catalogue(&path)?;
         let options = SqliteConnectOptions::from_str("sqlite:")
@@ -280,6 +303,17 @@ impl Catalogue {
         let catalogue = Catalogue { backend: Backend::Sqlite(pool), path };
         catalogue.migrate().await?;
         Ok(catalogue)
+    }
+
+    /// [`Catalogue::open`] for commands that need frames already there (`status`, `run`,
+    /// `export`, `report`, listings): a SQLite path where no file is is refused, never
+    /// created empty (a mistyped path would otherwise show 0 frames and leave files behind).
+    pub async fn open_existing(path: &Path) -> Result<Catalogue, CatalogueError> {
+        let is_url = path.to_str().is_some_and(is_postgres_url);
+        if !is_url && !path.exists() {
+            return Err(CatalogueError::Missing { path: path.to_path_buf() });
+        }
+        Catalogue::open(path).await
     }
 
     /// The SQLite file, or the PostgreSQL URL without its password.
@@ -321,17 +355,23 @@ impl Catalogue {
                 .await
                 .map_err(|e| self.sql_error(e))?;
         }
-        // Processes opening a new catalogue at once all migrate it, and SQLite's migrator takes
-        // no lock across processes: one that lost the race (a table another just created, the
-        // database busy) tries again, and then finds the migrations applied.
+        // SQLite's migrator takes no lock across processes. The opening lock makes openers take
+        // turns; where it could not be had, one that lost the race (a table another just
+        // created, the database busy) tries again, and then finds the migrations applied.
         let mut attempt = 0;
         loop {
             attempt += 1;
+            let applied_before = applied_migrations(pool).await;
             match MIGRATOR.run(pool).await {
                 Ok(()) => return Ok(()),
-                Err(error) if attempt < MIGRATION_ATTEMPTS && lost_a_migration_race(&error) => {
-                    tracing::debug!("another process is migrating {}; trying again: {error}", self.path.display());
+                Err(error) if attempt < MIGRATION_ATTEMPTS => {
                     tokio::time::sleep(Duration::from_millis(50 * attempt as u64)).await;
+                    // Someone else's work shows as a known race error, or as migrations
+                    // applied meanwhile; anything else is a real failure.
+                    if !lost_a_migration_race(&error) && applied_migrations(pool).await == applied_before {
+                        return Err(CatalogueError::Migrate { path: self.path.clone(), source: error });
+                    }
+                    tracing::debug!("another process is migrating {}; trying again: {error}", self.path.display());
                 }
                 Err(source) => return Err(CatalogueError::Migrate { path: self.path.clone(), source }),
             }

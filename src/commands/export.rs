@@ -33,13 +33,8 @@ pub struct ExportArgs {
 }
 
 pub async fn execute(cli: &Cli, args: &ExportArgs) -> anyhow::Result<u8> {
-    anyhow::ensure!(
-        super::is_url(&cli.catalogue) || cli.catalogue.exists(),
-        "no catalogue at {}; pass --catalogue or ingest something first",
-        cli.catalogue.display()
-    );
     // Checks (and if older, migrates) the catalogue before reading it.
-    Catalogue::open(&cli.catalogue).await?.close().await;
+    Catalogue::open_existing(&cli.catalogue).await?.close().await;
     let request = ExportRequest {
         catalogue: cli.catalogue.clone(),
         out: args.out.clone(),

@@ -20,11 +20,14 @@ use tokio_util::sync::CancellationToken;
 use crate::progress::{LogWriter, Progress, ProgressMode};
 
 /// Exit codes (DESIGN.md): 0 all done, 1 error, 2 done but some rows or frames rejected or
-/// failed, 130 interrupted.
+/// failed, 64 a usage error (the command line; nothing was done), 130 interrupted.
 pub mod exit {
     pub const OK: u8 = 0;
     pub const ERROR: u8 = 1;
     pub const PARTIAL: u8 = 2;
+    /// sysexits' EX_USAGE: not clap's default 2, which a cron script could not tell from
+    /// "done, but some frames failed".
+    pub const USAGE: u8 = 64;
     pub const INTERRUPTED: u8 = 130;
 
     /// How a command that records a run ended: its `runs.status` and its exit code, from
@@ -103,7 +106,15 @@ pub enum Command {
 
 /// Parses the command line, runs the command, returns the process exit code.
 pub fn main() -> ExitCode {
-    let cli = Cli::parse();
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        Err(error) => {
+            // --help and --version print to stdout and succeed; a usage error is 64.
+            let code = if error.use_stderr() { exit::USAGE } else { exit::OK };
+            let _ = error.print();
+            return ExitCode::from(code);
+        }
+    };
     init_logging(&cli);
     let runtime = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
         Ok(runtime) => runtime,
@@ -162,11 +173,6 @@ fn init_logging(cli: &Cli) {
         .with_target(false)
         .with_ansi(false)
         .try_init();
-}
-
-/// Whether `--catalogue` is a PostgreSQL URL (not a file that must exist).
-fn is_url(catalogue: &std::path::Path) -> bool {
-    catalogue.to_str().is_some_and(crate::catalogue::is_postgres_url)
 }
 
 fn progress(cli: &Cli, log_interval_s: f64) -> Progress {

@@ -317,7 +317,7 @@ async fn add(cli: &Cli, file: &std::path::Path, card_path: &std::path::Path, rep
 }
 
 async fn list(cli: &Cli, json: bool) -> anyhow::Result<u8> {
-    let catalogue = Catalogue::open(&cli.catalogue).await?;
+    let catalogue = Catalogue::open_existing(&cli.catalogue).await?;
     let models = catalogue.models().await?;
     if json {
         let rows: Vec<serde_json::Value> = models

@@ -25,13 +25,8 @@ pub struct ReportArgs {
 }
 
 pub async fn execute(cli: &Cli, args: &ReportArgs) -> anyhow::Result<u8> {
-    anyhow::ensure!(
-        super::is_url(&cli.catalogue) || cli.catalogue.exists(),
-        "no catalogue at {}; pass --catalogue",
-        cli.catalogue.display()
-    );
     let config = Config::load_or_default(args.config.as_deref())?;
-    let catalogue = Catalogue::open(&cli.catalogue).await?;
+    let catalogue = Catalogue::open_existing(&cli.catalogue).await?;
     catalogue.trip_keys(&args.trips).await?;
     let stages = stage_statuses(&catalogue, &config, args.config.is_some()).await?;
     catalogue.close().await;

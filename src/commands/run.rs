@@ -69,7 +69,7 @@ pub async fn execute(cli: &Cli, args: &RunArgs) -> anyhow::Result<u8> {
     // From the start: a signal while models load (seconds) ends the command cleanly (130),
     // not with the default 143.
     let shutdown = shutdown_on_signals();
-    let catalogue = Catalogue::open(&cli.catalogue).await?;
+    let catalogue = Catalogue::open_existing(&cli.catalogue).await?;
     let stages = registry(&stage_names, &config, &catalogue).await?;
     if args.plan {
         return plan(&catalogue, &config, &stages, &args.trips, batch_size).await;

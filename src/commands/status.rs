@@ -22,7 +22,7 @@ pub struct StatusArgs {
 
 pub async fn execute(cli: &Cli, args: &StatusArgs) -> anyhow::Result<u8> {
     let config = Config::load_or_default(args.config.as_deref())?;
-    let catalogue = Catalogue::open(&cli.catalogue).await?;
+    let catalogue = Catalogue::open_existing(&cli.catalogue).await?;
     let mut status = catalogue.overview().await?;
     status.stages = stage_statuses(&catalogue, &config, args.config.is_some()).await?;
     let active_run = if catalogue.is_postgres() { None } else { RunLock::holder(&cli.catalogue) };

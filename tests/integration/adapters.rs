@@ -151,7 +151,7 @@ fn kitti_raw_drive_to_labels() {
     let shifted = utc.query("SELECT time_utc FROM labels WHERE sensor = 'kitti_image_02' ORDER BY unix_time LIMIT 1");
     assert_eq!(shifted[0][0], Value::Text("2011-09-26T13:02:25.961661696Z".into()));
     let bad = utc.run(&["ingest", "--from", "kitti-raw", "--utc-offset", "CEST", drive.to_str().unwrap()]);
-    assert_exit(&bad, 2);
+    assert_exit(&bad, 64); // a usage error
     assert!(stderr(&bad).contains("'CEST' is not a UTC offset like +02:00"), "{}", stderr(&bad));
     // A folder that is not a drive.
     let output = utc.run(&["ingest", "--from", "kitti-raw", fixture("demo").to_str().unwrap()]);

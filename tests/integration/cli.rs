@@ -281,10 +281,11 @@ fn processes_creating_one_catalogue_at_once_all_succeed() {
             .map(|i| {
                 let mut command = std::process::Command::new(env!("CARGO_BIN_EXE_drivemeta"));
                 command.arg("--catalogue").arg(&path).args(["--progress", "none"]);
+                // One ingest and two commands that create the catalogue on first use.
                 if i == 0 {
                     command.arg("ingest").arg(&manifest);
                 } else {
-                    command.arg("status");
+                    command.args(["calibration", "list"]);
                 }
                 command.stdout(std::process::Stdio::null()).stderr(std::process::Stdio::piped()).spawn().unwrap()
             })
@@ -306,7 +307,8 @@ fn a_catalogue_in_a_missing_folder_names_the_folder() {
     let output = std::process::Command::new(env!("CARGO_BIN_EXE_drivemeta"))
         .arg("--catalogue")
         .arg(&path)
-        .arg("status")
+        .arg("ingest")
+        .arg(fixture("demo/manifest.csv"))
         .output()
         .unwrap();
     assert_exit(&output, 1);
@@ -619,4 +621,41 @@ fn sigterm_while_a_model_loads_exits_130_and_touches_nothing() {
     assert!(stdout(&output).contains("interrupted while the image stage was starting"), "{}", stdout(&output));
     assert_eq!(catalogue.count("SELECT count(*) FROM runs WHERE status = 'running'"), 0);
     assert_eq!(catalogue.count("SELECT count(*) FROM image"), 0);
+}
+
+#[test]
+fn usage_errors_exit_64_help_exits_0() {
+    let catalogue = TestCatalogue::new();
+    for args in [&["run", "--no-such-flag"][..], &["run", "--batch-size", "many"], &["frobnicate"]] {
+        let output = catalogue.run(args);
+        assert_exit(&output, 64);
+        assert!(stderr(&output).starts_with("error:"), "{}", stderr(&output));
+    }
+    let help = catalogue.run(&["run", "--help"]);
+    assert_exit(&help, 0);
+    assert!(stdout(&help).contains("--batch-size"), "{}", stdout(&help));
+    assert_exit(&catalogue.run(&["--version"]), 0);
+    assert!(!catalogue.path.exists(), "a usage error touches nothing");
+}
+
+#[test]
+fn commands_that_read_refuse_a_missing_catalogue_and_create_nothing() {
+    let catalogue = TestCatalogue::new();
+    let out = catalogue.dir.path().join("out.csv");
+    let report = catalogue.dir.path().join("report");
+    for args in [
+        vec!["status"],
+        vec!["run"],
+        vec!["run", "--plan"],
+        vec!["export", "--format", "csv", "--out", out.to_str().unwrap()],
+        vec!["report", "--out", report.to_str().unwrap()],
+        vec!["model", "list"],
+    ] {
+        let output = catalogue.run(&args);
+        assert_exit(&output, 1);
+        assert!(stderr(&output).contains("no catalogue at"), "{args:?}: {}", stderr(&output));
+        assert!(stderr(&output).contains("ingest"), "{}", stderr(&output));
+    }
+    let left: Vec<_> = std::fs::read_dir(catalogue.dir.path()).unwrap().flatten().map(|e| e.file_name()).collect();
+    assert!(left.is_empty(), "{left:?}");
 }

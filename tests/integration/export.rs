@@ -119,6 +119,20 @@ fn bad_requests_write_nothing(db: Db) {
         "{}",
         stderr(&output)
     );
+    // A column twice would make a Parquet file pyarrow and pandas cannot read.
+    let parquet = catalogue.dir.path().join("out.parquet");
+    let output = catalogue.run(&[
+        "export",
+        "--format",
+        "parquet",
+        "--out",
+        parquet.to_str().unwrap(),
+        "--columns",
+        "frame_id,temperature_c,frame_id",
+    ]);
+    assert_exit(&output, 1);
+    assert!(stderr(&output).contains("--columns names frame_id twice"), "{}", stderr(&output));
+    assert!(!parquet.exists());
     let output = catalogue.run(&["export", "--format", "csv", "--out", path, "--where", "sun_altitude_deg < < 3"]);
     assert_exit(&output, 1);
     let refused = if catalogue.is_postgres() {
