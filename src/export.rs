@@ -169,13 +169,23 @@ pub fn export(
 ) -> Result<u64, ExportError> {
     let mut reader = CatalogueReader::open(&request.catalogue)?;
     let plan = plan(request, &mut reader)?;
+    if is_stdout(&request.out) {
+        let total = reader.integer(&plan.count_sql)?;
+        let stdout = Output::Stdout(std::io::stdout());
+        return write_rows(request.format, &mut reader, &plan, stdout, &request.out, cancel, |done| {
+            progress(done, total as u64)
+        });
+    }
     if request.out.exists() && !request.force {
         return Err(ExportError::Exists(request.out.clone()));
     }
     let total = reader.integer(&plan.count_sql)?;
     let temporary = temporary_path(&request.out);
-    let written =
-        write_rows(request.format, &mut reader, &plan, &temporary, cancel, |done| progress(done, total as u64));
+    let file =
+        File::create(&temporary).map_err(|e| ExportError::Write { path: temporary.clone(), message: e.to_string() })?;
+    let written = write_rows(request.format, &mut reader, &plan, Output::File(file), &temporary, cancel, |done| {
+        progress(done, total as u64)
+    });
     match written {
         Ok(rows) => {
             std::fs::rename(&temporary, &request.out)
@@ -189,16 +199,17 @@ pub fn export(
     }
 }
 
+/// Writes the plan's rows to `file` (`path` names it in messages).
 fn write_rows(
     format: Format,
     reader: &mut CatalogueReader,
     plan: &Plan,
+    file: Output,
     path: &Path,
     cancel: &AtomicBool,
     mut progress: impl FnMut(u64),
 ) -> Result<u64, ExportError> {
     let write_error = |message: String| ExportError::Write { path: path.to_path_buf(), message };
-    let file = File::create(path).map_err(|e| write_error(e.to_string()))?;
     let mut sink: Box<dyn Sink> = match format {
         Format::Parquet => Box::new(ParquetSink::new(file, &plan.columns).map_err(write_error)?),
         Format::Csv => Box::new(CsvSink::new(file, &plan.columns).map_err(write_error)?),
@@ -221,6 +232,43 @@ fn write_rows(
     Ok(done)
 }
 
+/// Where the rows go: a file (renamed into place at the end), or standard output (`--out -`).
+enum Output {
+    File(File),
+    Stdout(std::io::Stdout),
+}
+
+impl Write for Output {
+    fn write(&mut self, bytes: &[u8]) -> std::io::Result<usize> {
+        match self {
+            Output::File(file) => file.write(bytes),
+            Output::Stdout(stdout) => stdout.write(bytes),
+        }
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        match self {
+            Output::File(file) => file.flush(),
+            Output::Stdout(stdout) => stdout.flush(),
+        }
+    }
+}
+
+impl Output {
+    /// Everything written is durable (a file) or handed on (standard output).
+    fn sync(&mut self) -> std::io::Result<()> {
+        match self {
+            Output::File(file) => file.sync_all(),
+            Output::Stdout(stdout) => stdout.flush(),
+        }
+    }
+}
+
+/// Whether `--out` names standard output.
+pub fn is_stdout(out: &Path) -> bool {
+    out.as_os_str() == "-"
+}
+
 trait Sink {
     fn push(&mut self, row: &[ValueRef<'_>]) -> Result<(), String>;
     fn flush_batch(&mut self) -> Result<(), String>;
@@ -236,7 +284,7 @@ enum Builder {
 }
 
 struct ParquetSink {
-    writer: parquet::arrow::ArrowWriter<BufWriter<File>>,
+    writer: parquet::arrow::ArrowWriter<BufWriter<Output>>,
     schema: Arc<Schema>,
     builders: Vec<Builder>,
     kinds: Vec<ColumnType>,
@@ -291,7 +339,7 @@ fn text(value: ValueRef<'_>) -> Result<Option<&str>, String> {
 }
 
 impl ParquetSink {
-    fn new(file: File, columns: &[(&'static str, ColumnType)]) -> Result<ParquetSink, String> {
+    fn new(file: Output, columns: &[(&'static str, ColumnType)]) -> Result<ParquetSink, String> {
         let fields: Vec<Field> =
             columns.iter().map(|(name, kind)| Field::new(*name, arrow_type(*kind), true)).collect();
         let schema = Arc::new(Schema::new(fields));
@@ -348,20 +396,20 @@ impl Sink for ParquetSink {
     fn finish(mut self: Box<Self>) -> Result<(), String> {
         self.flush_batch()?;
         debug_assert_eq!(self.kinds.len(), self.builders.len());
-        let mut file = self.writer.into_inner().map_err(|e| e.to_string())?;
-        file.flush().map_err(|e| e.to_string())?;
-        file.get_ref().sync_all().map_err(|e| e.to_string())
+        let file = self.writer.into_inner().map_err(|e| e.to_string())?;
+        let mut output = file.into_inner().map_err(|e| e.to_string())?;
+        output.sync().map_err(|e| e.to_string())
     }
 }
 
 struct CsvSink {
-    writer: csv::Writer<BufWriter<File>>,
+    writer: csv::Writer<BufWriter<Output>>,
     kinds: Vec<ColumnType>,
     record: Vec<String>,
 }
 
 impl CsvSink {
-    fn new(file: File, columns: &[(&'static str, ColumnType)]) -> Result<CsvSink, String> {
+    fn new(file: Output, columns: &[(&'static str, ColumnType)]) -> Result<CsvSink, String> {
         let mut writer = csv::Writer::from_writer(BufWriter::new(file));
         writer.write_record(columns.iter().map(|(name, _)| *name)).map_err(|e| e.to_string())?;
         Ok(CsvSink {
@@ -412,7 +460,7 @@ impl Sink for CsvSink {
 
     fn finish(self: Box<Self>) -> Result<(), String> {
         let buffered = self.writer.into_inner().map_err(|e| e.to_string())?;
-        let file = buffered.into_inner().map_err(|e| e.to_string())?;
-        file.sync_all().map_err(|e| e.to_string())
+        let mut output = buffered.into_inner().map_err(|e| e.to_string())?;
+        output.sync().map_err(|e| e.to_string())
     }
 }

@@ -14,7 +14,7 @@ pub struct ExportArgs {
     #[arg(long, value_enum)]
     pub format: Format,
 
-    /// The file to write (refused if it exists, unless --force).
+    /// The file to write (refused if it exists, unless --force); `-` writes to standard output.
     #[arg(long)]
     pub out: PathBuf,
 
@@ -67,6 +67,11 @@ pub async fn execute(cli: &Cli, args: &ExportArgs) -> anyhow::Result<u8> {
     })
     .await?;
     match result {
+        // With `--out -` the rows are standard output: the summary goes to standard error.
+        Ok(rows) if crate::export::is_stdout(&args.out) => {
+            eprintln!("wrote {rows} rows to standard output");
+            Ok(exit::OK)
+        }
         Ok(rows) => {
             println!("wrote {rows} rows to {}", args.out.display());
             Ok(exit::OK)

@@ -186,7 +186,31 @@ fn an_interrupted_export_leaves_no_file(db: Db) {
     assert!(!out.exists() && !partial.exists());
 }
 
+fn dash_writes_to_standard_output(db: Db) {
+    let Some(catalogue) = annotated_demo(db) else { return };
+    let args = |format| {
+        vec!["export", "--format", format, "--out", "-", "--where", "kind = 'image' AND trip_id LIKE '2017-06%'"]
+    };
+    let csv = catalogue.run(&args("csv"));
+    assert_exit(&csv, 0);
+    let text = stdout(&csv);
+    assert!(text.starts_with("frame_id,trip_id,"), "{text}");
+    assert_eq!(text.lines().count(), 16, "the header and the 15 rows, nothing else: {text}");
+    assert!(stderr(&csv).contains("wrote 15 rows to standard output"), "{}", stderr(&csv));
+    let parquet = catalogue.run(&args("parquet"));
+    assert_exit(&parquet, 0);
+    assert!(parquet.stdout.starts_with(b"PAR1") && parquet.stdout.ends_with(b"PAR1"), "{} bytes", parquet.stdout.len());
+    // The same rows as a file export gives.
+    let file = catalogue.dir.path().join("same.parquet");
+    let mut to_file = args("parquet");
+    to_file[4] = file.to_str().unwrap();
+    assert_exit(&catalogue.run(&to_file), 0);
+    assert_eq!(std::fs::read(&file).unwrap().len(), parquet.stdout.len());
+    assert!(!catalogue.dir.path().join("-").exists(), "no file named '-'");
+}
+
 on_both_catalogues!(
+    dash_writes_to_standard_output,
     parquet_has_proper_types_and_the_same_values,
     csv_with_a_filter_and_chosen_columns,
     bad_requests_write_nothing,
