@@ -92,7 +92,7 @@ pub use models::{RegisteredModel, Registration};
 pub use postgres::{WorkerRecord, is_postgres_url};
 pub use reader::{CatalogueReader, ReadError};
 pub use stage_io::{ClaimedFrame, PendingPosition, PendingScan, Selection, StageIo, StageIoError};
-pub use status::{FailureReason, RowsOf, RunRecord, StageStatus, Status, WeatherCoverage};
+pub use status::{FailureReason, RunRecord, StageStatus, Status, WeatherCoverage};
 pub use weather_cache::{CachedHour, Claim, ClaimKeeper, FetchedDay, WeatherCache, WeatherCacheError};
 
 use std::io::Read;

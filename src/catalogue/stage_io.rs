@@ -369,6 +369,12 @@ fn claim_sql(selection: &Selection, lean: bool) -> String {
     )
 }
 
+/// The parameters of [`claim_sql`] and [`positions_sql`]: ?1 to ?4 as in
+/// [`Selection::sql_from_where`], ?5 the cursor, ?6 the batch size.
+fn claim_params<'a>(selection: &'a Selection, after: &'a i64, limit: &'a i64) -> [&'a dyn rusqlite::ToSql; 6] {
+    [&selection.config_id, &selection.stage, &selection.max_attempts, &selection.retry_failed, after, limit]
+}
+
 /// [`claim_sql`]'s selection, reading only the frame's id, position and time.
 fn positions_sql(selection: &Selection, lean: bool) -> String {
     let from_where = if lean { selection.lean_from_where(false) } else { selection.sql_from_where(false) };
@@ -493,24 +499,14 @@ impl StageIoInner {
         let sql = if after >= self.horizon { &self.lean_positions_sql } else { &self.positions_sql };
         let read = || -> rusqlite::Result<Vec<PendingPosition>> {
             let mut statement = connection.prepare_cached(sql)?;
-            let rows = statement.query_map(
-                params![
-                    selection.config_id,
-                    selection.stage,
-                    selection.max_attempts,
-                    selection.retry_failed,
-                    after,
-                    limit as i64
-                ],
-                |row| {
-                    Ok(PendingPosition {
-                        frame_id: row.get(0)?,
-                        lat: row.get(1)?,
-                        lon: row.get(2)?,
-                        unix_seconds: UtcNanos(row.get(3)?).unix_seconds(),
-                    })
-                },
-            )?;
+            let rows = statement.query_map(claim_params(selection, &after, &(limit as i64)), |row| {
+                Ok(PendingPosition {
+                    frame_id: row.get(0)?,
+                    lat: row.get(1)?,
+                    lon: row.get(2)?,
+                    unix_seconds: UtcNanos(row.get(3)?).unix_seconds(),
+                })
+            })?;
             rows.collect()
         };
         read().map_err(|e| self.error(e))
@@ -520,14 +516,7 @@ impl StageIoInner {
         let selection = &self.selection;
         let sql = if after >= self.horizon { &self.lean_claim_sql } else { &self.claim_sql };
         let mut statement = connection.prepare_cached(sql)?;
-        let mut rows = statement.query(params![
-            selection.config_id,
-            selection.stage,
-            selection.max_attempts,
-            selection.retry_failed,
-            after,
-            limit as i64
-        ])?;
+        let mut rows = statement.query(claim_params(selection, &after, &(limit as i64)))?;
         let mut names = self.names.lock().expect("not poisoned");
         let mut claimed = Vec::with_capacity(limit);
         while let Some(row) = rows.next()? {

@@ -30,13 +30,6 @@ pub struct StageStatus {
     pub coverage: Option<WeatherCoverage>,
 }
 
-/// Which rows of a stage: those of a configuration (`None`: never run with it), or a run's.
-#[derive(Debug, Clone, Copy)]
-pub enum RowsOf {
-    Config(Option<i64>),
-    Run(i64),
-}
-
 /// Of a set of weather rows, how many have no provider's value (NULL but for a computed UV
 /// index; the note says why) and how many lack each field.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
@@ -126,27 +119,24 @@ impl Catalogue {
         })
     }
 
-    /// How well the weather rows are covered: those of a configuration (`status`), or
-    /// those a run wrote. `fields`: the weather columns.
-    pub async fn weather_coverage(&self, rows: RowsOf, fields: &[&str]) -> Result<WeatherCoverage, CatalogueError> {
+    /// How well the weather rows of configuration `config_id` are covered (`None`: a
+    /// configuration never run, no rows). `fields`: the weather columns.
+    pub async fn weather_coverage(
+        &self,
+        config_id: Option<i64>,
+        fields: &[&str],
+    ) -> Result<WeatherCoverage, CatalogueError> {
         let nulls: Vec<String> = fields.iter().map(|f| format!("count(*) FILTER (WHERE {f} IS NULL)")).collect();
         // `source` names the providers and methods that gave values, '+'-joined: rows whose
         // only source is the computed UV index have nothing from a provider.
         let sql = format!(
             "SELECT count(*), count(*) FILTER (WHERE source IS NULL OR source = 'computed'), {}
-             FROM weather WHERE {} IS NOT DISTINCT FROM ?",
-            nulls.join(", "),
-            match rows {
-                RowsOf::Config(_) => "config_id",
-                RowsOf::Run(_) => "run_id",
-            }
+             FROM weather WHERE config_id IS NOT DISTINCT FROM ?",
+            nulls.join(", ")
         );
-        let key = match rows {
-            RowsOf::Config(config_id) => config_id,
-            RowsOf::Run(run_id) => Some(run_id),
-        };
         let counts: Vec<u64> = on_either_pool!(self, |pool, dialect| {
-            let row = sqlx::query(dialect.sql(&sql)).bind(key).fetch_one(pool).await.map_err(|e| self.sql_error(e))?;
+            let row =
+                sqlx::query(dialect.sql(&sql)).bind(config_id).fetch_one(pool).await.map_err(|e| self.sql_error(e))?;
             (0..fields.len() + 2).map(|i| row.get::<i64, _>(i) as u64).collect()
         });
         Ok(WeatherCoverage {

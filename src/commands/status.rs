@@ -146,8 +146,7 @@ pub(super) async fn stage_statuses(
         };
         let mut status = catalogue.stage_status(&selection).await?;
         if stage.name() == "weather" && status.done > 0 {
-            status.coverage =
-                Some(catalogue.weather_coverage(crate::catalogue::RowsOf::Config(config_id), &FIELDS).await?);
+            status.coverage = Some(catalogue.weather_coverage(config_id, &FIELDS).await?);
         }
         statuses.push(status);
     }

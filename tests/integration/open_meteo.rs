@@ -32,10 +32,20 @@ enum Mode {
     WrongLength,
 }
 
-/// An archive response for the request's locations and days: temperature = 10 + hour of day,
-/// precipitation 0.5 in the 23:00-24:00 hour, humidity 80, cloud 50, wind 3.
-fn archive(request: &Request) -> serde_json::Value {
-    let query: std::collections::HashMap<String, String> = request.url.query_pairs().into_owned().collect();
+/// Units as drivemeta asks for them.
+pub(crate) fn asked_units() -> serde_json::Value {
+    serde_json::json!({"time": "unixtime", "temperature_2m": "°C", "relative_humidity_2m": "%",
+                       "precipitation": "mm", "cloud_cover": "%", "wind_speed_10m": "m/s"})
+}
+
+/// The request's query parameters.
+pub(crate) fn query(request: &Request) -> std::collections::HashMap<String, String> {
+    request.url.query_pairs().into_owned().collect()
+}
+
+/// The hours of the request's days (UTC), and its locations as asked.
+pub(crate) fn asked(request: &Request) -> (Vec<i64>, Vec<(f64, f64)>) {
+    let query = query(request);
     let day = |key: &str| {
         chrono::NaiveDate::parse_from_str(&query[key], "%Y-%m-%d")
             .unwrap()
@@ -44,18 +54,22 @@ fn archive(request: &Request) -> serde_json::Value {
             .and_utc()
             .timestamp()
     };
-    let (start, end) = (day("start_date"), day("end_date") + 86_400);
-    let times: Vec<i64> = (start..end).step_by(3600).collect();
-    let latitudes: Vec<f64> = query["latitude"].split(',').map(|v| v.parse().unwrap()).collect();
-    let longitudes: Vec<f64> = query["longitude"].split(',').map(|v| v.parse().unwrap()).collect();
-    let locations: Vec<serde_json::Value> = latitudes
+    let hours = (day("start_date")..day("end_date") + 86_400).step_by(3600).collect();
+    let latitudes = query["latitude"].split(',').map(|v| v.parse().unwrap());
+    let longitudes = query["longitude"].split(',').map(|v| v.parse().unwrap());
+    (hours, latitudes.zip(longitudes).collect())
+}
+
+/// An archive response for the request's locations and days: temperature = 10 + hour of day,
+/// precipitation 0.5 in the 23:00-24:00 hour, humidity 80, cloud 50, wind 3.
+fn archive(request: &Request) -> serde_json::Value {
+    let (times, places) = asked(request);
+    let locations: Vec<serde_json::Value> = places
         .iter()
-        .zip(&longitudes)
         .map(|(lat, lon)| {
             serde_json::json!({
                 "latitude": lat, "longitude": lon, "utc_offset_seconds": 0, "timezone": "GMT",
-                "hourly_units": {"time": "unixtime", "temperature_2m": "°C", "relative_humidity_2m": "%",
-                                 "precipitation": "mm", "cloud_cover": "%", "wind_speed_10m": "m/s"},
+                "hourly_units": asked_units(),
                 "hourly": {
                     "time": times,
                     "temperature_2m": times.iter().map(|t| 10.0 + ((t % 86_400) / 3600) as f64).collect::<Vec<_>>(),
@@ -80,7 +94,7 @@ struct Archive {
 
 /// The (latitude, longitude, day) triples a request asks for.
 fn asked_for(request: &Request) -> Vec<(String, String, String)> {
-    let query: std::collections::HashMap<String, String> = request.url.query_pairs().into_owned().collect();
+    let query = query(request);
     let day = |key: &str| chrono::NaiveDate::parse_from_str(&query[key], "%Y-%m-%d").unwrap();
     let days: Vec<String> =
         day("start_date").iter_days().take_while(|d| *d <= day("end_date")).map(|d| d.to_string()).collect();

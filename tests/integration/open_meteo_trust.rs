@@ -14,35 +14,8 @@ use wiremock::matchers::{method, path};
 use wiremock::{Mock, MockServer, Request, ResponseTemplate};
 
 use crate::on_both_catalogues;
+use crate::open_meteo::{asked, asked_units, query};
 use crate::util::{Db, TestCatalogue, assert_exit, stderr, stdout};
-
-/// Units as drivemeta asks for them.
-fn asked_units() -> serde_json::Value {
-    serde_json::json!({"time": "unixtime", "temperature_2m": "°C", "relative_humidity_2m": "%",
-                       "precipitation": "mm", "cloud_cover": "%", "wind_speed_10m": "m/s"})
-}
-
-/// The request's query parameters.
-fn query(request: &Request) -> std::collections::HashMap<String, String> {
-    request.url.query_pairs().into_owned().collect()
-}
-
-/// The hours of the request's days (UTC), and its locations as asked.
-fn asked(request: &Request) -> (Vec<i64>, Vec<(f64, f64)>) {
-    let query = query(request);
-    let day = |key: &str| {
-        chrono::NaiveDate::parse_from_str(&query[key], "%Y-%m-%d")
-            .unwrap()
-            .and_hms_opt(0, 0, 0)
-            .unwrap()
-            .and_utc()
-            .timestamp()
-    };
-    let hours = (day("start_date")..day("end_date") + 86_400).step_by(3600).collect();
-    let latitudes = query["latitude"].split(',').map(|v| v.parse().unwrap());
-    let longitudes = query["longitude"].split(',').map(|v| v.parse().unwrap());
-    (hours, latitudes.zip(longitudes).collect())
-}
 
 /// A response to `request`: every location at `place(asked)`, every hour with temperature
 /// 10 + hour of day, humidity 80, precipitation 0, cloud 50 and wind `wind`, except the hours
