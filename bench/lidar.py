@@ -1,16 +1,18 @@
 #!/usr/bin/env python3
 """LiDAR benchmark: reading, projecting and counting 120,000-point sweeps with the model's
 time excluded (target: 100 sweeps/s on 2 cores), then the range-model method's sweeps/s next
-to a bare ONNX Runtime session on the same range images, and the camera method's counting
-(projection into KITTI's camera 2 and class-map lookups; catalogue reads excluded).
+to a bare ONNX Runtime session on the same range images and the bound the two set
+(1 / (1/read+project + 1/inference) per thread), and the camera method's counting
+(projection into KITTI's camera 2, class-map lookups and the depth gate, and without the gate;
+catalogue reads excluded).
 
 The sweeps are the three real KITTI velodyne sweeps of ../shared (115k-127k points each),
-copied to --sweeps files. The model is generated here at the SemanticKITTI card's full size
-(cards/semantickitti_rangenet.toml: [1, 5, 64, 2048] -> 20-class logits): two 3x3 convolutions
-(5 -> 16 -> 20 channels), a stand-in with RangeNet's input and output, not its weights or
-cost (no trained weights are reachable here).
+copied to --sweeps files. The model is the SalsaNext stand-in of ../shared/models/standins
+(the real architecture at full size, [1, 5, 64, 2048] -> 20 classes, random weights: its
+speed is real, its labels are not), run with cards/semantickitti_rangenet.toml. Without it,
+--model tiny generates two 3x3 convolutions with the same input and output.
 
-    cargo build --release --example lidar_bench && python3 bench/lidar.py [--sweeps 60]
+    cargo build --release --example lidar_bench && python3 bench/lidar.py [--sweeps 20]
 """
 import argparse
 import json
@@ -48,7 +50,10 @@ def stand_in_model(path):
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--sweeps", type=int, default=60)
+    parser.add_argument("--sweeps", type=int, default=20)
+    parser.add_argument("--model", default=os.path.join(ROOT, "..", "shared", "models", "standins",
+                                                        "salsanext_semantickitti_standin.onnx"),
+                        help="the range model (default: the SalsaNext stand-in); 'tiny' generates a small one")
     parser.add_argument("--threads", type=int, default=os.cpu_count())
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--out", default=os.path.join(HERE, "out"))
@@ -65,21 +70,31 @@ def main():
         target = os.path.join(folder, f"{i:06d}.bin")
         shutil.copy(os.path.join(KITTI, sources[i % len(sources)]), target)
         files.append(target)
-    model = os.path.join(args.out, "rangenet_stand_in.onnx")
-    stand_in_model(model)
+    model = args.model
+    if model == "tiny":
+        model = os.path.join(args.out, "rangenet_stand_in.onnx")
+        stand_in_model(model)
+    elif not os.path.exists(model):
+        sys.exit(f"{model} missing (../shared/models/standins); --model tiny generates a small model")
     card = os.path.join(ROOT, "cards", "semantickitti_rangenet.toml")
     result = json.loads(subprocess.run(
         [args.bench, "--card", card, "--model", model, "--calib", os.path.join(KITTI, "..", "calib", "000001.txt"), "--threads", str(args.threads), "--rounds", str(args.rounds)] + files,
         check=True, capture_output=True, text=True).stdout)
+    parts, bare = result["read_project_count_sweeps_per_s"], result["bare_session_frames_per_s"]
+    bound = 1 / (1 / parts + 1 / bare)
     report = "\n".join([
-        f"{result['sweeps']} sweeps of {result['points_per_sweep']:,.0f} points on average, {result['threads']} threads, median of {args.rounds} rounds:",
+        f"{result['sweeps']} sweeps of {result['points_per_sweep']:,.0f} points on average, {result['threads']} threads, "
+        f"median of {args.rounds} rounds, model {os.path.basename(model)}:",
         "",
         "| measure | sweeps/s |",
         "|---|---:|",
-        f"| read + project (64 x 2048) + count, model excluded | {result['read_project_count_sweeps_per_s']:.1f} |",
-        f"| the same with the stand-in model (the stage's work per sweep) | {result['with_model_sweeps_per_s']:.1f} |",
-        f"| bare ONNX Runtime sessions on the same range images | {result['bare_session_frames_per_s']:.1f} |",
-        f"| camera method: read + project into camera 2 + class-map lookups | {result['camera_read_project_count_sweeps_per_s']:.1f} |",
+        f"| read + project (64 x 2048) + label points (hidden ones by vote), model excluded | {parts:.1f} |",
+        f"| bare ONNX Runtime sessions on the same range images | {bare:.2f} |",
+        f"| bound of the two in sequence, 1 / (1/read + 1/inference) | {bound:.2f} |",
+        f"| range method: the stage's work per sweep, with the model | {result['with_model_sweeps_per_s']:.2f} "
+        f"({result['with_model_sweeps_per_s'] / bound:.2f} of the bound) |",
+        f"| camera method: read + project into camera 2 + class map + depth gate | {result['camera_read_project_count_sweeps_per_s']:.1f} |",
+        f"| camera method without the depth gate | {result['camera_ungated_sweeps_per_s']:.1f} |",
     ])
     print(report)
     with open(os.path.join(args.out, "lidar.md"), "w") as f:

@@ -1,13 +1,15 @@
 //! Timing of the LiDAR stage's parts on whole sweeps (bench/lidar.py runs it):
 //!
 //! 1. read + project + count: each sweep read and checked, projected onto the card's range
-//!    image, and every point given its pixel's class from a label map (the model's work
-//!    replaced by a fixed map), on `--threads` threads;
+//!    image, and every point given its class from a label map (the model's work replaced by a
+//!    fixed map; hidden points by their neighbours' vote, as the stage does), on `--threads`
+//!    threads;
 //! 2. the same with the model (one single-threaded session per thread);
 //! 3. the bare ONNX Runtime session on the same range images, precomputed (inference only);
 //! 4. with `--calib KITTI_CALIB`, the camera method's counting: each sweep read, projected
 //!    into a 1242 x 375 camera and every in-view point looked up in a class map of four
-//!    detector boxes (the catalogue's reads excluded).
+//!    detector boxes (KITTI 000001's dynamic objects), through the depth gate and without it
+//!    (the catalogue's reads excluded).
 //!
 //! Prints one JSON object. Usage:
 //!     lidar_bench --card CARD --model MODEL [--calib FILE] [--threads N] [--rounds R] SWEEP...
@@ -18,7 +20,9 @@ use std::time::Instant;
 use drivemeta::lidar::calibration_file::read_kitti_object;
 use drivemeta::lidar::camera::{CameraLabeller, count_through_cameras};
 use drivemeta::lidar::card::CheckedLidarCard;
+use drivemeta::lidar::depth_gate::{DepthGate, prior_for_class};
 use drivemeta::lidar::model::LidarModel;
+use drivemeta::lidar::range_image::HiddenPoints;
 use drivemeta::lidar::read_sweep;
 use drivemeta::model::SessionOptions;
 use drivemeta::vision::ClassMap;
@@ -66,7 +70,8 @@ fn main() -> anyhow::Result<()> {
                             let sweep = read_sweep(path, &drivemeta::limits::InputLimits::default()).expect("sweep");
                             let image =
                                 input.grid.project(&sweep.points, sweep.intensity.as_deref(), input.missing_intensity);
-                            counted += image.class_counts(labels, classes as usize).iter().sum::<u64>();
+                            let labelled = image.resolve_hidden(&sweep.points, labels, &HiddenPoints::default());
+                            counted += labelled.iter().flatten().count() as u64;
                         }
                         counted
                     })
@@ -79,18 +84,25 @@ fn main() -> anyhow::Result<()> {
     }
 
     // 4. the camera method's counting.
-    let mut camera = Vec::new();
+    let (mut camera, mut camera_ungated) = (Vec::new(), Vec::new());
     if let Some(calib) = &calib {
         let calibration = read_kitti_object(calib, 2).map_err(anyhow::Error::msg)?;
         let mut map = ClassMap::new(1242, 375);
         let b = |x0, y0, x1, y1, class| PixelBox { x0, y0, x1, y1, score: 0.9, class };
+        // Classes 0 truck, 1 car, 2 cyclist, 3 pedestrian.
         map.set_boxes(&[
-            b(599.4, 156.4, 629.8, 189.3, 8),
-            b(387.6, 181.5, 423.8, 203.1, 3),
+            b(599.4, 156.4, 629.8, 189.3, 0),
+            b(387.6, 181.5, 423.8, 203.1, 1),
             b(676.6, 164.0, 689.0, 193.9, 2),
-            b(712.4, 143.0, 810.7, 307.9, 1),
+            b(712.4, 143.0, 810.7, 307.9, 3),
         ]);
-        for _ in 0..rounds {
+        let names = ["truck", "car", "cyclist", "person"];
+        let prior = |class: u32| names.get(class as usize).map(|name| prior_for_class(name));
+        let ungated = DepthGate { enabled: false, ..DepthGate::default() };
+        // Rounds alternate between the two, so that both see the same machine state.
+        for round in 0..2 * rounds {
+            let (gate, rates) =
+                if round % 2 == 0 { (DepthGate::default(), &mut camera) } else { (ungated, &mut camera_ungated) };
             let started = Instant::now();
             let in_view: u64 = std::thread::scope(|scope| {
                 let handles: Vec<_> = chunks
@@ -102,7 +114,7 @@ fn main() -> anyhow::Result<()> {
                             for path in *chunk {
                                 let sweep =
                                     read_sweep(path, &drivemeta::limits::InputLimits::default()).expect("sweep");
-                                in_view += count_through_cameras(&sweep.points, &[labeller], |c| c < 9).in_view;
+                                in_view += count_through_cameras(&sweep.points, &[labeller], prior, &gate).in_view;
                             }
                             in_view
                         })
@@ -111,7 +123,7 @@ fn main() -> anyhow::Result<()> {
                 handles.into_iter().map(|h| h.join().expect("thread")).sum()
             });
             assert!(in_view > 0);
-            camera.push(sweeps.len() as f64 / started.elapsed().as_secs_f64());
+            rates.push(sweeps.len() as f64 / started.elapsed().as_secs_f64());
         }
     }
 
@@ -130,9 +142,9 @@ fn main() -> anyhow::Result<()> {
                         let image =
                             input.grid.project(&sweep.points, sweep.intensity.as_deref(), input.missing_intensity);
                         let labels = lidar_model.segment(&image).expect("inference");
-                        let counts = image.class_counts(&labels, lidar_model.card.dynamic.len());
-                        let dynamic: u64 =
-                            counts.iter().zip(&lidar_model.card.dynamic).filter(|(_, d)| **d).map(|(n, _)| n).sum();
+                        let labelled = image.resolve_hidden(&sweep.points, &labels, &HiddenPoints::default());
+                        let dynamic =
+                            labelled.iter().flatten().filter(|&&l| lidar_model.card.dynamic[l as usize]).count();
                         std::hint::black_box(dynamic);
                     }
                 });
@@ -188,6 +200,7 @@ fn main() -> anyhow::Result<()> {
             "with_model_sweeps_per_s": median(with_model),
             "bare_session_frames_per_s": median(bare),
             "camera_read_project_count_sweeps_per_s": (!camera.is_empty()).then(|| median(camera)),
+            "camera_ungated_sweeps_per_s": (!camera_ungated.is_empty()).then(|| median(camera_ungated)),
         })
     );
     Ok(())

@@ -124,6 +124,12 @@ impl KittiCalibration {
 }
 
 impl KittiCalibration {
+    /// Pixels per unit of height over depth along the optical axis: an object `h` tall at depth
+    /// `z` spans `focal_y() * h / z` rows (the projection's third row is `[0, 0, s, t]`).
+    pub fn focal_y(&self) -> f64 {
+        self.p[1][1] / self.p[2][2]
+    }
+
     /// The velodyne point seen at pixel `(u, v)` at `depth` along the optical axis (the
     /// inverse of [`Self::project`]: rectified camera, then reference camera, then velodyne).
     pub fn back_project(&self, u: f64, v: f64, depth: f64) -> Option<[f64; 3]> {

@@ -7,6 +7,7 @@ pub mod calibration;
 pub mod calibration_file;
 pub mod camera;
 pub mod card;
+pub mod depth_gate;
 pub mod model;
 pub mod range_image;
 pub mod sweep;

@@ -4,8 +4,13 @@
 //! Column from the azimuth (`-atan2(y, x)`, the image's centre straight ahead), row from the
 //! elevation within the vertical field of view; points above or below the field of view are
 //! clamped to the top or bottom row, as those models were trained. Where several points fall
-//! in one pixel the nearest wins, and every point takes its pixel's label, so a hidden point
-//! is labelled as whatever hides it. Empty pixels are 0 after normalisation.
+//! in one pixel the nearest wins; empty pixels are 0 after normalisation.
+//!
+//! The model labels pixels, so a point that lost its pixel to a nearer one (a fifth of a
+//! KITTI sweep) has no label of its own: taking its pixel's would label the wall behind a car
+//! as the car. [`RangeImage::resolve_hidden`] gives it instead the vote of the pixels around
+//! it whose range is close to its own, as RangeNet++'s k-NN post-processing does; a hidden
+//! point with no such pixel is left unresolved rather than guessed.
 
 /// The grid and field of view (the HDL-64E's by default).
 #[derive(Debug, Clone, Copy, PartialEq, serde::Deserialize, serde::Serialize)]
@@ -117,6 +122,101 @@ impl RangeImage {
     }
 }
 
+/// How hidden points find their label (`[lidar.hidden_points]`): among the winners of the
+/// `window` x `window` pixels around the point's own, the `k` nearest in range vote, if within
+/// `cutoff_m` of the point's range. RangeNet++'s defaults (search 5, k 5, cutoff 1 m).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Deserialize, serde::Serialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HiddenPoints {
+    /// Off: a hidden point takes its pixel's label (the method before version 2).
+    pub vote: bool,
+    pub window: usize,
+    pub k: usize,
+    pub cutoff_m: f32,
+}
+
+impl Default for HiddenPoints {
+    fn default() -> Self {
+        HiddenPoints { vote: true, window: 5, k: 5, cutoff_m: 1.0 }
+    }
+}
+
+impl HiddenPoints {
+    pub fn validate(&self) -> Result<(), String> {
+        if self.window.is_multiple_of(2) || !(1..=15).contains(&self.window) {
+            return Err("lidar.hidden_points.window must be odd, 1 to 15".into());
+        }
+        if !(1..=64).contains(&self.k) {
+            return Err("lidar.hidden_points.k must be 1 to 64".into());
+        }
+        if !(self.cutoff_m.is_finite() && self.cutoff_m > 0.0) {
+            return Err("lidar.hidden_points.cutoff_m must be a positive number of metres".into());
+        }
+        Ok(())
+    }
+}
+
+impl RangeImage {
+    /// Each point's label: its pixel's where it won the pixel, the vote of its neighbours (see
+    /// [`HiddenPoints`]) where it is hidden; `None` for a point that projects nowhere or that no
+    /// neighbour within the cutoff labels.
+    pub fn resolve_hidden(&self, points: &[[f32; 3]], pixel_labels: &[u32], how: &HiddenPoints) -> Vec<Option<u32>> {
+        let (height, width) = (self.spec.height, self.spec.width);
+        let range_of = |p: &[f32; 3]| (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
+        let half = (how.window / 2) as isize;
+        let mut near: Vec<(f32, u32)> = Vec::with_capacity(how.window * how.window);
+        self.pixel_of_point
+            .iter()
+            .enumerate()
+            .map(|(i, &pixel)| {
+                if pixel == u32::MAX {
+                    return None;
+                }
+                let pixel = pixel as usize;
+                if !how.vote || self.winner[pixel] == i as u32 {
+                    return Some(pixel_labels[pixel]);
+                }
+                let range = range_of(&points[i]);
+                let (row, column) = ((pixel / width) as isize, (pixel % width) as isize);
+                near.clear();
+                for dr in -half..=half {
+                    let r = row + dr;
+                    if r < 0 || r >= height as isize {
+                        continue;
+                    }
+                    for dc in -half..=half {
+                        // Columns wrap around: the image is a full turn.
+                        let c = (column + dc).rem_euclid(width as isize);
+                        let at = r as usize * width + c as usize;
+                        let w = self.winner[at];
+                        if w == u32::MAX {
+                            continue;
+                        }
+                        let distance = (range_of(&points[w as usize]) - range).abs();
+                        if distance <= how.cutoff_m {
+                            near.push((distance, pixel_labels[at]));
+                        }
+                    }
+                }
+                if near.is_empty() {
+                    return None;
+                }
+                near.sort_by(|a, b| a.0.total_cmp(&b.0));
+                near.truncate(how.k);
+                // The most votes; among equals, the class of the nearest voter.
+                let mut best: Option<(usize, u32)> = None;
+                for &(_, label) in near.iter() {
+                    let votes = near.iter().filter(|(_, l)| *l == label).count();
+                    if best.is_none_or(|(most, _)| votes > most) {
+                        best = Some((votes, label));
+                    }
+                }
+                best.map(|(_, label)| label)
+            })
+            .collect()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -157,5 +257,44 @@ mod tests {
         let input = image.normalised(&[1.0; 5], &[2.0; 5]);
         assert_eq!(input[ahead], 2.0);
         assert_eq!(input[(ahead + 1) % pixels], 0.0, "empty pixels are 0");
+        // Voting: the hidden point (10 m, behind the winner at 5 m) has no neighbour within 1 m.
+        let off = HiddenPoints { vote: false, ..HiddenPoints::default() };
+        assert_eq!(image.resolve_hidden(&points, &labels, &off), vec![Some(7), Some(7), Some(0)]);
+        assert_eq!(image.resolve_hidden(&points, &labels, &HiddenPoints::default()), vec![None, Some(7), Some(0)]);
+    }
+
+    #[test]
+    fn a_hidden_point_takes_the_vote_of_neighbours_at_its_range() {
+        // A car at 10 m in front of a wall at 20 m; one wall point shares a car pixel.
+        let spec = RangeImageSpec { height: 8, width: 64, fov_up_deg: 10.0, fov_down_deg: -10.0 };
+        let mut points = Vec::new();
+        let yaw = |column: f64| -(column + 0.5 - 32.0) / 32.0 * std::f64::consts::PI;
+        let at = |range: f64, column: f64| {
+            let a = yaw(column);
+            [(range * a.cos()) as f32, (range * a.sin()) as f32, 0.0_f32]
+        };
+        for column in 28..36 {
+            points.push(at(20.0, f64::from(column))); // the wall
+        }
+        for column in 31..33 {
+            points.push(at(10.0, f64::from(column))); // the car, winning columns 31 and 32
+        }
+        points.push(at(20.3, 31.2)); // a wall point in column 31, hidden by the car
+        let image = spec.project(&points, None, 0.0);
+        let hidden = points.len() - 1;
+        let car_pixel = image.pixel_of_point[hidden] as usize;
+        assert_ne!(image.winner[car_pixel], hidden as u32, "the car wins the pixel");
+        let mut labels = vec![0_u32; 8 * 64];
+        labels[car_pixel] = 1;
+        labels[car_pixel + 1] = 1;
+        let voted = image.resolve_hidden(&points, &labels, &HiddenPoints::default());
+        assert_eq!(voted[hidden], Some(0), "the wall's own class, from the wall pixels beside it");
+        let pixel = image.resolve_hidden(&points, &labels, &HiddenPoints { vote: false, ..HiddenPoints::default() });
+        assert_eq!(pixel[hidden], Some(1), "without the vote it is the car");
+        // A window of 1 sees only its own pixel, whose winner is 10 m nearer: unresolved.
+        let alone = HiddenPoints { window: 1, ..HiddenPoints::default() };
+        assert_eq!(image.resolve_hidden(&points, &labels, &alone)[hidden], None);
+        assert!(HiddenPoints { window: 4, ..HiddenPoints::default() }.validate().is_err());
+        assert!(HiddenPoints { cutoff_m: 0.0, ..HiddenPoints::default() }.validate().is_err());
     }
 }

@@ -1,14 +1,17 @@
 //! The LiDAR stage: the share of a sweep's points on dynamic objects, by one of two methods.
 //!
 //! - `range-model`: a LiDAR segmentation model on the sweep's range image
-//!   (RangeNet++/SalsaNext contract; see `lidar::range_image`). Every point takes its pixel's
-//!   class; the share is over the points that project (all but points at the origin).
+//!   (RangeNet++/SalsaNext contract; see `lidar::range_image`). A point takes its pixel's
+//!   class where it won the pixel, and its neighbours' vote where a nearer point hid it
+//!   (`[lidar.hidden_points]`); the share is over the points so labelled.
 //! - `camera`: each point is projected into the cameras calibrated with the LiDAR
 //!   (`drivemeta calibration add`) and takes the class the image stage's class map has
 //!   there, in the camera frame nearest in time (within `max_time_offset_s`). The share is
 //!   over the points in view; the camera frames used are recorded. A sweep waits (retryable
 //!   failure) until every matched camera frame has an image result with a class map from
-//!   the configured image model, so the result never depends on the order of runs.
+//!   the configured image model, so the result never depends on the order of runs. Points
+//!   inside a dynamic box or mask count only where the depth gate (`lidar::depth_gate`) puts
+//!   them on the object.
 //!
 //! Like the image stage, each batch is one blocking task; unreadable, truncated or
 //! non-finite sweeps and non-finite model outputs become failures with the reason.
@@ -24,7 +27,9 @@ use crate::catalogue::{CameraView, Catalogue, ImageResult, RegisteredModel};
 use crate::frame::{Frame, FrameKind};
 use crate::lidar::camera::{CameraLabeller, count_through_cameras};
 use crate::lidar::card::CheckedLidarCard;
+use crate::lidar::depth_gate::{DepthGate, ObjectPrior, prior_for_class};
 use crate::lidar::model::LidarModel;
+use crate::lidar::range_image::HiddenPoints;
 use crate::lidar::read_sweep;
 use crate::limits::InputLimits;
 use crate::model::{ExecutionProvider, SessionOptions, default_sessions, file_sha256};
@@ -32,8 +37,18 @@ use crate::stage::image::{ImageConfig, configured_model};
 use crate::stage::{BatchError, FrameOutcome, Stage, StageTable, Value, guarded};
 use crate::vision::ClassMap;
 
-/// Version 1: range image (nearest point wins), model, every point its pixel's class.
-pub const LIDAR_STAGE_VERSION: u32 = 1;
+/// Version 1: range image (nearest point wins), model, every point its pixel's class; camera
+/// method: every in-view point inside a dynamic box or mask counts.
+/// Version 2: camera method through the depth gate (`lidar::depth_gate`); range method with
+/// hidden points labelled by their neighbours (`lidar::range_image::RangeImage::resolve_hidden`).
+pub const LIDAR_STAGE_VERSION: u32 = 2;
+
+/// The `class_counts` key of hidden points no neighbour labels (range method).
+pub const UNRESOLVED: &str = "unresolved";
+
+/// `class_counts` keys of the points the depth gate set aside.
+pub const GATED_GROUND: &str = "gated:ground";
+pub const GATED_DEPTH: &str = "gated:depth";
 
 pub(crate) static LIDAR_TABLE: StageTable = StageTable {
     name: "lidar",
@@ -80,6 +95,10 @@ pub struct LidarConfig {
     /// Camera method: the most a camera frame's time may differ from the sweep's (seconds).
     /// The default, 0.05 s, is half a 10 Hz sweep.
     pub max_time_offset_s: f64,
+    /// Camera method: which points inside a dynamic box or mask lie on the object.
+    pub depth_gate: DepthGate,
+    /// Range method: how points hidden behind a nearer one in their pixel are labelled.
+    pub hidden_points: HiddenPoints,
 }
 
 impl Default for LidarConfig {
@@ -93,6 +112,8 @@ impl Default for LidarConfig {
             sessions: None,
             batch_size: 4,
             max_time_offset_s: 0.05,
+            depth_gate: DepthGate::default(),
+            hidden_points: HiddenPoints::default(),
         }
     }
 }
@@ -126,6 +147,8 @@ impl LidarConfig {
             self.max_time_offset_s.is_finite() && (0.0..=60.0).contains(&self.max_time_offset_s),
             "lidar.max_time_offset_s must be within 0..60 seconds"
         );
+        self.depth_gate.validate().map_err(anyhow::Error::msg)?;
+        self.hidden_points.validate().map_err(anyhow::Error::msg)?;
         Ok(())
     }
 }
@@ -141,6 +164,9 @@ struct ConfiguredModel {
 /// The camera method's inputs: the image model whose class maps it reads.
 struct CameraMethod {
     image_model: RegisteredModel,
+    /// Per class id of the image model, the size prior of a dynamic class (`None`: static).
+    dynamic_priors: Vec<Option<ObjectPrior>>,
+    gate: DepthGate,
     max_offset_ns: i64,
     catalogue: Catalogue,
 }
@@ -178,8 +204,14 @@ impl LidarStage {
                          register one with `drivemeta model add FILE --card CARD` (or set [image] file and card)"
                     )
                 })?;
+                let card = &image_model.card;
+                let dynamic_priors = (0..card.dynamic.len())
+                    .map(|class| card.dynamic[class].then(|| prior_for_class(&card.class_key(class))))
+                    .collect();
                 Some(Arc::new(CameraMethod {
                     image_model,
+                    dynamic_priors,
+                    gate: config.depth_gate,
                     max_offset_ns: (config.max_time_offset_s * 1e9).round() as i64,
                     catalogue: catalogue.clone(),
                 }))
@@ -196,7 +228,7 @@ impl LidarStage {
 }
 
 /// One sweep's row, or why it has none.
-fn annotate(frame: &Frame, model: &LidarModel, limits: &InputLimits) -> FrameOutcome {
+fn annotate(frame: &Frame, model: &LidarModel, hidden: &HiddenPoints, limits: &InputLimits) -> FrameOutcome {
     let frame_id = frame.frame_id;
     let failed = |error: String, retryable: bool| FrameOutcome::Failed { frame_id, error, retryable };
     let Some(path) = frame.path.as_deref() else {
@@ -213,15 +245,37 @@ fn annotate(frame: &Frame, model: &LidarModel, limits: &InputLimits) -> FrameOut
         Err(e) => return failed(format!("{path}: {e}"), false),
     };
     let classes = &model.card.card.classes;
-    let per_class = image.class_counts(&pixel_labels, classes.len());
+    let mut per_class = vec![0_u64; classes.len()];
+    let mut unresolved = 0_u64;
+    for label in image.resolve_hidden(&sweep.points, &pixel_labels, hidden) {
+        match label {
+            Some(label) => per_class[label as usize] += 1,
+            None => unresolved += 1,
+        }
+    }
+    // Points at the origin project nowhere and are neither.
+    let unresolved = unresolved - image.pixel_of_point.iter().filter(|&&p| p == u32::MAX).count() as u64;
     let points: u64 = per_class.iter().sum();
     let dynamic: u64 = per_class.iter().zip(&model.card.dynamic).filter(|(_, d)| **d).map(|(n, _)| n).sum();
-    let counts: BTreeMap<&str, u64> =
+    let mut counts: BTreeMap<&str, u64> =
         classes.iter().zip(&per_class).filter(|(_, n)| **n > 0).map(|(c, n)| (c.as_str(), *n)).collect();
-    let (occlusion, note) = if points == 0 {
+    if unresolved > 0 {
+        counts.insert(UNRESOLVED, unresolved);
+    }
+    let (occlusion, note) = if points == 0 && unresolved == 0 {
         (Value::Null, Value::Text("no point of the sweep projects (all at the origin)".into()))
+    } else if points == 0 {
+        (Value::Null, Value::Text(format!("none of the {unresolved} points could be labelled").into()))
     } else {
-        (Value::Real(100.0 * dynamic as f64 / points as f64), Value::Null)
+        let note = (unresolved > 0).then(|| {
+            Value::Text(
+                format!(
+                    "{unresolved} hidden points with no pixel near their range around them are left out of the share"
+                )
+                .into(),
+            )
+        });
+        (Value::Real(100.0 * dynamic as f64 / points as f64), note.unwrap_or(Value::Null))
     };
     let intensity =
         if sweep.intensity.is_some() { "file".to_string() } else { format!("filled:{}", input.missing_intensity) };
@@ -336,9 +390,8 @@ fn annotate_by_camera(
     let labellers: Vec<CameraLabeller<'_>> =
         maps.iter().map(|(view, map)| CameraLabeller { calibration: &view.calibration, map }).collect();
     let card = &model.card;
-    let count = count_through_cameras(&sweep.points, &labellers, |class| {
-        card.dynamic.get(class as usize).copied().unwrap_or(false)
-    });
+    let prior = |class: u32| method.dynamic_priors.get(class as usize).copied().flatten();
+    let count = count_through_cameras(&sweep.points, &labellers, prior, &method.gate);
     let cameras: Vec<serde_json::Value> = matched
         .iter()
         .map(|view| {
@@ -356,15 +409,32 @@ fn annotate_by_camera(
         .collect();
     let mut counts: BTreeMap<String, u64> =
         count.per_class.iter().map(|(class, n)| (card.class_key(*class as usize), *n)).collect();
-    if count.unlabelled > 0 {
-        counts.insert("unlabelled".into(), count.unlabelled);
+    for (key, n) in
+        [("unlabelled", count.unlabelled), (GATED_GROUND, count.gated_ground), (GATED_DEPTH, count.gated_depth)]
+    {
+        if n > 0 {
+            counts.insert(key.into(), n);
+        }
     }
     let (occlusion, note) = if maps.is_empty() {
         (Value::Null, Value::Text("every matched camera frame is blank".into()))
     } else if count.in_view == 0 {
         (Value::Null, Value::Text("no point of the sweep falls in a camera's view".into()))
     } else {
-        (Value::Real(100.0 * count.dynamic as f64 / count.in_view as f64), Value::Null)
+        let gated = count.gated_ground + count.gated_depth;
+        let note = (gated > 0).then(|| {
+            Value::Text(
+                format!(
+                    "depth gate: {gated} of {} points in dynamic boxes or masks set aside ({} on the ground, {} off \
+                     the object's depth)",
+                    gated + count.dynamic,
+                    count.gated_ground,
+                    count.gated_depth
+                )
+                .into(),
+            )
+        });
+        (Value::Real(100.0 * count.dynamic as f64 / count.in_view as f64), note.unwrap_or(Value::Null))
     };
     FrameOutcome::Done {
         frame_id,
@@ -416,10 +486,16 @@ impl Stage for LidarStage {
                 "method": "camera",
                 "image_model": { "name": camera.image_model.name, "sha256": camera.image_model.sha256 },
                 "max_time_offset_ns": camera.max_offset_ns,
+                "depth_gate": camera.gate,
             });
         }
         let model = self.configured.as_ref().map(|m| {
-            serde_json::json!({ "method": "range-model", "sha256": m.sha256, "card": serde_json::to_value(&m.card.card).expect("card serialises") })
+            serde_json::json!({
+                "method": "range-model",
+                "sha256": m.sha256,
+                "card": serde_json::to_value(&m.card.card).expect("card serialises"),
+                "hidden_points": self.config.hidden_points,
+            })
         });
         serde_json::json!({ "model": model })
     }
@@ -476,9 +552,9 @@ impl Stage for LidarStage {
             .await
             .map_err(|e| BatchError::Fail(format!("the LiDAR worker failed: {e}")));
         }
-        let (model, limits) = (Arc::clone(self.model()?), self.limits);
+        let (model, limits, hidden) = (Arc::clone(self.model()?), self.limits, self.config.hidden_points);
         tokio::task::spawn_blocking(move || {
-            frames.iter().map(|frame| guarded(frame, || annotate(frame, &model, &limits))).collect()
+            frames.iter().map(|frame| guarded(frame, || annotate(frame, &model, &hidden, &limits))).collect()
         })
         .await
         .map_err(|e| BatchError::Fail(format!("the LiDAR worker failed: {e}")))

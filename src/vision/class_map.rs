@@ -33,6 +33,51 @@ pub struct DenseTile {
     pub labels: Vec<u32>,
 }
 
+/// Where a frame position falls in a dense output: tile, output pixel (`row * width + column`)
+/// and its class.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DenseHit {
+    pub tile: usize,
+    pub cell: usize,
+    pub label: u32,
+}
+
+impl DenseTile {
+    /// Connected regions of one class (4-neighbours, at the output's resolution): per output
+    /// pixel, its region's number, or `u32::MAX` where `keep` rejects the class.
+    pub fn regions(&self, keep: impl Fn(u32) -> bool) -> Vec<u32> {
+        let (w, h) = (self.out_width as usize, self.out_height as usize);
+        let mut region = vec![u32::MAX; self.labels.len()];
+        let mut next = 0_u32;
+        let mut stack = Vec::new();
+        for start in 0..self.labels.len() {
+            let label = self.labels[start];
+            if region[start] != u32::MAX || label == NO_CLASS || !keep(label) {
+                continue;
+            }
+            region[start] = next;
+            stack.push(start);
+            while let Some(at) = stack.pop() {
+                let (x, y) = (at % w, at / w);
+                let neighbours = [
+                    (x > 0).then(|| at - 1),
+                    (x + 1 < w).then(|| at + 1),
+                    (y > 0).then(|| at - w),
+                    (y + 1 < h).then(|| at + w),
+                ];
+                for n in neighbours.into_iter().flatten() {
+                    if region[n] == u32::MAX && self.labels[n] == label {
+                        region[n] = next;
+                        stack.push(n);
+                    }
+                }
+            }
+            next += 1;
+        }
+        region
+    }
+}
+
 /// Where each class is in one frame.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ClassMap {
@@ -78,15 +123,33 @@ impl ClassMap {
     /// The class at frame position `(u, v)` (pixels, continuous: pixel `(i, j)` spans
     /// `i..i+1`, `j..j+1`); `None` outside the frame, in padding, or where nothing was found.
     pub fn class_at(&self, u: f64, v: f64) -> Option<u32> {
-        if !(u >= 0.0 && v >= 0.0 && u < f64::from(self.width) && v < f64::from(self.height)) {
-            return None;
+        if let Some(first) = self.boxes_at(u, v).next() {
+            return Some(self.box_classes[first]);
         }
-        let (px, py) = (u.floor() as u32, v.floor() as u32);
-        let (cx, cy) = (f64::from(px) + 0.5, f64::from(py) + 0.5);
-        if let Some(found) = self.boxes.iter().position(|b| b[0] <= cx && cx < b[2] && b[1] <= cy && cy < b[3]) {
-            return Some(self.box_classes[found]);
-        }
-        let tile = self.dense.iter().find(|t| {
+        self.dense_at(u, v).map(|hit| hit.label)
+    }
+
+    /// The boxes whose area holds the pixel at `(u, v)` (its centre inside), best first.
+    pub fn boxes_at(&self, u: f64, v: f64) -> impl Iterator<Item = usize> + '_ {
+        let centre = self.pixel_centre(u, v);
+        self.boxes.iter().enumerate().filter_map(move |(i, b)| {
+            let (cx, cy) = centre?;
+            (b[0] <= cx && cx < b[2] && b[1] <= cy && cy < b[3]).then_some(i)
+        })
+    }
+
+    /// The centre of the frame pixel holding `(u, v)`; `None` outside the frame.
+    fn pixel_centre(&self, u: f64, v: f64) -> Option<(f64, f64)> {
+        (u >= 0.0 && v >= 0.0 && u < f64::from(self.width) && v < f64::from(self.height))
+            .then(|| (u.floor() + 0.5, v.floor() + 0.5))
+    }
+
+    /// The dense output pixel that frame position `(u, v)` falls in, and its class; `None`
+    /// outside the frame, in padding, or where the output has no class.
+    pub fn dense_at(&self, u: f64, v: f64) -> Option<DenseHit> {
+        let (cx, cy) = self.pixel_centre(u, v)?;
+        let (px, py) = (cx as u32, cy as u32);
+        let (index, tile) = self.dense.iter().enumerate().find(|(_, t)| {
             let [x, y, w, h] = t.source;
             px >= x && px < x + w && py >= y && py < y + h
         })?;
@@ -99,8 +162,9 @@ impl ClassMap {
         if out_x < 0.0 || out_y < 0.0 || out_x >= f64::from(tile.out_width) || out_y >= f64::from(tile.out_height) {
             return None;
         }
-        let label = tile.labels[out_y as usize * tile.out_width as usize + out_x as usize];
-        (label != NO_CLASS).then_some(label)
+        let cell = out_y as usize * tile.out_width as usize + out_x as usize;
+        let label = tile.labels[cell];
+        (label != NO_CLASS).then_some(DenseHit { tile: index, cell, label })
     }
 
     /// The stored form: magic, header length (u32 LE), JSON header, then per dense tile its
@@ -227,6 +291,32 @@ mod tests {
         map.set_boxes(&[b(0.6, 0.0, 1.4, 1.0, 1.0, 3)]);
         assert_eq!(map.class_at(0.9, 0.5), None);
         assert_eq!(map.class_at(1.1, 0.5), None);
+        // Every box holding a pixel, best first.
+        map.set_boxes(&[b(0.0, 0.0, 10.0, 10.0, 0.5, 1), b(5.0, 5.0, 15.0, 15.0, 0.9, 2)]);
+        assert_eq!(map.boxes_at(7.0, 7.0).collect::<Vec<_>>(), vec![0, 1]);
+        assert_eq!(map.boxes_at(1.0, 1.0).collect::<Vec<_>>(), vec![1]);
+        assert_eq!(map.boxes_at(-1.0, 1.0).count(), 0);
+    }
+
+    #[test]
+    fn regions_join_touching_pixels_of_one_class() {
+        // 4 x 3: class 1 in two blobs (touching only diagonally), class 2 beside one of them.
+        let labels = vec![1, 1, NO_CLASS, 1, /* */ NO_CLASS, NO_CLASS, 1, NO_CLASS, /* */ 2, 2, NO_CLASS, 1];
+        let tile = DenseTile {
+            source: [0, 0, 4, 3],
+            content: [0, 0, 4, 3],
+            input_width: 4,
+            input_height: 3,
+            out_width: 4,
+            out_height: 3,
+            labels,
+        };
+        let r = tile.regions(|class| class == 1);
+        let none = u32::MAX;
+        assert_eq!(r, vec![0, 0, none, 1, none, none, 2, none, none, none, none, 3]);
+        let r = tile.regions(|_| true);
+        assert_eq!(r[8..10], [3, 3], "class 2 is its own region");
+        assert_ne!(r[0], r[6], "diagonal pixels do not touch");
     }
 
     #[test]

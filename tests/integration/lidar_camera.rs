@@ -57,11 +57,11 @@ fn ingest_kitti(catalogue: &TestCatalogue, kitti: &Path, frames: &[&str], extra:
     }
 }
 
-fn config(catalogue: &TestCatalogue, model: &Path, card: &Path, class_maps: &str) -> PathBuf {
+fn config(catalogue: &TestCatalogue, model: &Path, card: &Path, class_maps: &str, lidar: &str) -> PathBuf {
     catalogue.write(
         "drivemeta.toml",
         &format!(
-            "[image]\nfile = \"{}\"\ncard = \"{}\"\nclass_maps = {class_maps}\n\n[lidar]\nmethod = \"camera\"\n",
+            "[image]\nfile = \"{}\"\ncard = \"{}\"\nclass_maps = {class_maps}\n\n[lidar]\nmethod = \"camera\"\n{lidar}",
             model.display(),
             card.display()
         ),
@@ -90,16 +90,18 @@ fn camera_method_counts_kitti_points_in_the_ground_truth_boxes_exactly(db: Db) {
         kitti.join("velodyne/000001.bin").display()
     );
     ingest_kitti(&catalogue, &kitti, &["000001"], &extra);
-    let config = config(
+    // Without the depth gate, every in-view point inside a box counts: exactly the oracle's.
+    let ungated = config(
         &catalogue,
         &fixture("models/kitti_000001_gt_boxes.onnx"),
         &fixture("models/kitti_000001_gt_boxes.toml"),
         "[\"image_2\"]",
+        "[lidar.depth_gate]\nenabled = false\n",
     );
-    let config = config.to_str().unwrap();
+    let ungated = ungated.to_str().unwrap();
 
     // Before the image stage: the sweep waits for it (retryable), nothing is written.
-    let output = catalogue.run(&["run", "--stages", "lidar", "--config", config]);
+    let output = catalogue.run(&["run", "--stages", "lidar", "--config", ungated]);
     assert_exit(&output, 2);
     let waiting = catalogue.query("SELECT retryable, last_error FROM failures WHERE stage = 'lidar' ORDER BY frame_id");
     assert_eq!(waiting[0][0], Integer(1));
@@ -108,7 +110,7 @@ fn camera_method_counts_kitti_points_in_the_ground_truth_boxes_exactly(db: Db) {
     assert_eq!(catalogue.count("SELECT count(*) FROM lidar"), 0);
 
     // Image then LiDAR: the waiting sweep is retried and labelled.
-    let output = catalogue.run(&["run", "--stages", "image,lidar", "--config", config]);
+    let output = catalogue.run(&["run", "--stages", "image,lidar", "--config", ungated]);
     assert_exit(&output, 2); // the uncalibrated sweep still waits
     let (in_view, in_boxes, _) = oracle("000001");
     let rows = catalogue.query(
@@ -161,7 +163,7 @@ fn camera_method_counts_kitti_points_in_the_ground_truth_boxes_exactly(db: Db) {
     assert_eq!(catalogue.count("SELECT count(*) FROM lidar"), 0);
     assert!(stdout(&add("3")).contains("unchanged"));
     assert_exit(&add("2"), 0);
-    assert_exit(&catalogue.run(&["run", "--stages", "image,lidar", "--config", config]), 2);
+    assert_exit(&catalogue.run(&["run", "--stages", "image,lidar", "--config", ungated]), 2);
     let again = catalogue.query(
         "SELECT method, occlusion_pct, points, dynamic_points, sweep_points, class_counts, intensity, model, note, cameras
          FROM lidar",
@@ -169,6 +171,34 @@ fn camera_method_counts_kitti_points_in_the_ground_truth_boxes_exactly(db: Db) {
     assert_eq!(again, rows);
     let listed = stdout(&catalogue.run(&["calibration", "list"]));
     assert!(listed.contains("velodyne -> image_2  trip kitti-000001  kitti:"), "{listed}");
+
+    // With the gate (the default), the sweep is annotated again: the points set aside are
+    // counted and said, and the share is the one the library's counting gives for label_2's
+    // boxes (tests/integration/lidar_accuracy.rs), near the truth.
+    let gated = config(
+        &catalogue,
+        &fixture("models/kitti_000001_gt_boxes.onnx"),
+        &fixture("models/kitti_000001_gt_boxes.toml"),
+        "[\"image_2\"]",
+        "",
+    );
+    assert_exit(&catalogue.run(&["run", "--stages", "image,lidar", "--config", gated.to_str().unwrap()]), 2);
+    let row = &catalogue.query("SELECT occlusion_pct, points, dynamic_points, class_counts, note FROM lidar")[0];
+    let (_, _, truth) = oracle("000001");
+    let expected = crate::lidar_accuracy::label_2_share(&kitti, "000001");
+    let Real(share) = row[0] else { panic!("{row:?}") };
+    assert_eq!(share, expected.0, "{row:?}");
+    assert_eq!(row[1..3], [Integer(in_view), Integer(expected.1 as i64)]);
+    assert!((share - truth).abs() < 0.3, "{share} vs truth {truth}");
+    let counts: serde_json::Value = serde_json::from_str(&text(&row[3])).unwrap();
+    let set_aside = counts["gated:ground"].as_i64().unwrap_or(0) + counts["gated:depth"].as_i64().unwrap_or(0);
+    assert_eq!(set_aside, in_boxes - expected.1 as i64, "{counts}");
+    assert!(
+        text(&row[4])
+            .contains(&format!("depth gate: {set_aside} of {in_boxes} points in dynamic boxes or masks set aside")),
+        "{}",
+        text(&row[4])
+    );
 }
 
 /// The camera method with the real SSD detector on the three KITTI frames, against the
@@ -184,9 +214,10 @@ fn camera_method_with_the_real_detector_on_kitti() {
     let frames = ["000000", "000001", "000002"];
     ingest_kitti(&catalogue, &kitti, &frames, "");
     let card = Path::new(env!("CARGO_MANIFEST_DIR")).join("cards/ssd_mobilenet_v2_coco.toml");
-    let config = config(&catalogue, &ssd, &card, "true");
+    let config = config(&catalogue, &ssd, &card, "true", "");
     assert_exit(&catalogue.run(&["run", "--stages", "image,lidar", "--config", config.to_str().unwrap()]), 0);
     println!("frame   truth %  2D-truth-boxes %  SSD %   SSD error (pp)");
+    let mut errors = Vec::new();
     for frame in frames {
         let (in_view, in_boxes, truth) = oracle(frame);
         let row = catalogue.query(&format!(
@@ -196,14 +227,18 @@ fn camera_method_with_the_real_detector_on_kitti() {
         assert_eq!(row[0][1], Integer(in_view), "{frame}: the same points are in view whatever the model");
         let boxes_pct = 100.0 * in_boxes as f64 / in_view as f64;
         println!("{frame}  {truth:7.3}  {boxes_pct:16.3}  {ssd_pct:6.3}  {:+.3}", ssd_pct - truth);
-        // Boxes hold the background around an object too: a detector's boxes can only
-        // overstate, within what the ground truth's own 2D boxes hold plus misplacement.
-        assert!(ssd_pct >= 0.0 && ssd_pct <= boxes_pct * 2.0 + 1.0, "{frame}: SSD {ssd_pct} vs boxes {boxes_pct}");
+        errors.push((ssd_pct - truth).abs());
     }
+    // The issue's target for a real detector through the depth gate: mean error within 2 pp.
+    let mean = errors.iter().sum::<f64>() / errors.len() as f64;
+    assert!(mean <= 2.0, "SSD mean error {mean:.3} pp");
     let pedestrian = catalogue.query(
         "SELECT l.dynamic_points FROM lidar l JOIN labels USING (frame_id) WHERE labels.trip_id = 'kitti-000000'",
     );
-    assert!(matches!(pedestrian[0][0], Integer(n) if n > 300), "the pedestrian 8 m ahead is found: {pedestrian:?}");
+    assert!(
+        matches!(pedestrian[0][0], Integer(n) if (300..500).contains(&n)),
+        "the pedestrian 8 m ahead is found, without the street behind (376 points in its 3D box): {pedestrian:?}"
+    );
 }
 
 on_both_catalogues!(camera_method_counts_kitti_points_in_the_ground_truth_boxes_exactly);

@@ -8,6 +8,7 @@ mod export;
 mod fuzz;
 mod image;
 mod lidar;
+mod lidar_accuracy;
 mod lidar_camera;
 mod open_meteo;
 mod open_meteo_trust;

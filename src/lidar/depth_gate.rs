@@ -1,0 +1,552 @@
+//! The camera method's depth gate: of the points that project into a dynamic object's box or
+//! mask, which lie on the object, and which on the ground under it or the background behind
+//! (or the thing in front of) it.
+//!
+//! A 2D box covers far more than its object: on KITTI object frame 000000 a pedestrian's box
+//! holds 1,490 points, 375 of them on the pedestrian, the rest on the street behind. A mask
+//! covers less, but its edges (a quarter-resolution output, upsampled) still bleed onto what
+//! lies behind. Counting every point that projects inside makes LiDAR occlusion several times
+//! too high, so each region's points are gated by depth before they count:
+//!
+//! - **Ground.** The sweep's ground height is the lowest point of each `ground_cell_m` cell of
+//!   the LiDAR's horizontal plane and its eight neighbours (a cell's third-lowest, so that a
+//!   stray return below the road does not count) (the LiDAR frame is z-up, x forward:
+//!   ROS REP 103, which KITTI and Pit30M follow). A point less than `ground_clearance_m` above it
+//!   is ground, whatever the image model says: a box's bottom edge always holds road.
+//! - **Boxes** hold one object each. Their other points, sorted by depth along the optical
+//!   axis, are split into clusters wherever consecutive depths differ by more than
+//!   `max(min_gap_m, gap_fraction * depth)` (LiDAR points on one surface are never that far
+//!   apart in depth; the gap grows with depth because the beams do). The object is the cluster
+//!   whose depth agrees with the box's size: an object of the class's height range spanning the
+//!   box's pixel height lies between `focal * h_min / box_h` and `focal * h_max / box_h` (with
+//!   30 % margin; no near limit for a box cut by the image's top or bottom). Of the clusters
+//!   there, the one with most points; where none is there (a box of a partly hidden object), the
+//!   nearest cluster holding at least `dense_share` of the box's points. The object's points are
+//!   those of its cluster no deeper than the class's depth extent from its front.
+//! - **Masks** (dense maps: semantic, or instance masks merged; a region is a connected set of
+//!   output pixels of one class) may join several objects of a class, so no single cluster is
+//!   chosen. The region's points are joined into surfaces: points near each other in the image
+//!   (a little more than the LiDAR's row spacing) and in depth (the gap above). The largest
+//!   surface is an object. Another surface is one too unless it is bleed or seen through:
+//!   bleed when `mask_rim_share` of its points or more lie on the region's rim (output pixels
+//!   with a neighbour outside the region), since a mask overflows by a pixel or two of its
+//!   output onto what lies behind; seen through (a car's windows) when it lies behind the
+//!   largest and never reaches the rim. Another object of the class beside the first (a second
+//!   parked car, farther away) has points inside the region and on its rim.
+//!
+//! Everything here is pure computation on points already projected; `lidar::camera` gathers the
+//! regions and counts what passes.
+
+use std::collections::HashMap;
+
+use serde::{Deserialize, Serialize};
+
+/// The gate's settings (`[lidar.depth_gate]`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DepthGate {
+    /// Off: every point inside a dynamic box or mask counts (the method before version 2).
+    pub enabled: bool,
+    /// Points less than this above the local ground are ground (metres).
+    pub ground_clearance_m: f32,
+    /// The ground grid's cell (metres).
+    pub ground_cell_m: f32,
+    /// Depth gaps that split a box's points into clusters: the larger of this (metres)...
+    pub min_gap_m: f32,
+    /// ... and this fraction of the depth.
+    pub gap_fraction: f32,
+    /// The share of a box's points a cluster needs to be taken as the object when none agrees
+    /// with the box's size.
+    pub dense_share: f32,
+    /// Masks: a surface other than the region's largest with at least this share of its points
+    /// on the region's rim is the mask bleeding onto what lies behind (or in front).
+    pub mask_rim_share: f32,
+    /// Masks: points of one surface lie within this angle of each other (milliradians; the
+    /// HDL-64E's rows are 7 mrad apart).
+    pub mask_link_mrad: f32,
+}
+
+impl Default for DepthGate {
+    fn default() -> Self {
+        DepthGate {
+            enabled: true,
+            ground_clearance_m: 0.2,
+            ground_cell_m: 1.0,
+            min_gap_m: 0.5,
+            gap_fraction: 0.03,
+            dense_share: 0.2,
+            mask_rim_share: 0.5,
+            mask_link_mrad: 12.0,
+        }
+    }
+}
+
+impl DepthGate {
+    pub fn validate(&self) -> Result<(), String> {
+        let positive = [
+            ("ground_cell_m", self.ground_cell_m),
+            ("min_gap_m", self.min_gap_m),
+            ("mask_link_mrad", self.mask_link_mrad),
+        ];
+        for (name, value) in positive {
+            if !(value.is_finite() && value > 0.0) {
+                return Err(format!("lidar.depth_gate.{name} must be a positive number"));
+            }
+        }
+        let fractions = [
+            ("gap_fraction", self.gap_fraction),
+            ("dense_share", self.dense_share),
+            ("mask_rim_share", self.mask_rim_share),
+        ];
+        for (name, value) in fractions {
+            if !(value.is_finite() && (0.0..=1.0).contains(&value)) {
+                return Err(format!("lidar.depth_gate.{name} must be within 0..1"));
+            }
+        }
+        if !(self.ground_clearance_m.is_finite() && (0.0..=2.0).contains(&self.ground_clearance_m)) {
+            return Err("lidar.depth_gate.ground_clearance_m must be within 0..2 metres".into());
+        }
+        Ok(())
+    }
+}
+
+/// What a class's objects measure: the height range of one standing in the world (metres),
+/// and the most its visible surface can extend in depth (its diagonal, roughly).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ObjectPrior {
+    pub height_m: [f32; 2],
+    pub depth_extent_m: f32,
+}
+
+/// Anything dynamic the table below does not name: wide enough to never reject by size.
+pub const GENERIC_PRIOR: ObjectPrior = ObjectPrior { height_m: [0.5, 5.0], depth_extent_m: 20.0 };
+
+/// The prior of a class by its name, as detectors and segmentation datasets spell them (COCO,
+/// Cityscapes, Mapillary Vistas, KITTI, SemanticKITTI): matched on whole words, case-blind.
+pub fn prior_for_class(name: &str) -> ObjectPrior {
+    let words: Vec<String> =
+        name.split(|c: char| !c.is_alphanumeric()).filter(|w| !w.is_empty()).map(str::to_lowercase).collect();
+    let has = |names: &[&str]| words.iter().any(|w| names.contains(&w.as_str()));
+    // Riders before their vehicles ("bicyclist" is a person on a bicycle), vans before cars.
+    if has(&["person", "pedestrian", "people", "human", "child", "person_sitting"]) {
+        ObjectPrior { height_m: [0.9, 2.1], depth_extent_m: 1.5 }
+    } else if has(&["rider", "cyclist", "bicyclist", "motorcyclist"]) {
+        ObjectPrior { height_m: [1.0, 2.2], depth_extent_m: 2.5 }
+    } else if has(&["bicycle", "bike", "motorcycle", "motorbike", "scooter", "moped"]) {
+        ObjectPrior { height_m: [0.7, 2.2], depth_extent_m: 2.5 }
+    } else if has(&["van", "caravan", "minivan"]) {
+        ObjectPrior { height_m: [1.6, 3.2], depth_extent_m: 8.0 }
+    } else if has(&["car", "cars", "vehicle", "vehicles"]) {
+        ObjectPrior { height_m: [1.2, 2.3], depth_extent_m: 6.5 }
+    } else if has(&["truck", "trailer", "lorry"]) {
+        ObjectPrior { height_m: [1.8, 4.6], depth_extent_m: 20.0 }
+    } else if has(&["bus", "coach"]) {
+        ObjectPrior { height_m: [2.4, 4.6], depth_extent_m: 20.0 }
+    } else if has(&["train", "tram", "rail", "rails", "railway"]) {
+        ObjectPrior { height_m: [2.4, 4.8], depth_extent_m: 40.0 }
+    } else {
+        GENERIC_PRIOR
+    }
+}
+
+/// A point that projects into a region: its index in the sweep, where it lands (frame pixels)
+/// and its depth along the camera's optical axis (metres).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RegionPoint {
+    pub point: u32,
+    pub u: f32,
+    pub v: f32,
+    pub depth: f32,
+}
+
+/// A detection box in frame pixels, with what the gate needs of its camera and class.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BoxRegion {
+    /// `x0, y0, x1, y1`.
+    pub bounds: [f64; 4],
+    pub frame_height: u32,
+    /// The camera's vertical focal length, pixels per unit of height over depth.
+    pub focal_y: f64,
+    pub prior: ObjectPrior,
+}
+
+/// The lowest point near each spot of the LiDAR's horizontal plane, over a bounded window of
+/// cells (only where regions need it: memory stays bounded whatever the sweep's extent).
+#[derive(Debug, Clone)]
+pub struct GroundGrid {
+    cell: f32,
+    origin: (i64, i64),
+    size: (usize, usize),
+    /// Per cell, its three lowest heights (ascending; infinity where it has fewer points).
+    lowest: Vec<[f32; 3]>,
+    /// Per cell (after [`GroundGrid::finish`]), the ground: the minimum over it and its
+    /// neighbours of each cell's third-lowest height (its only or second where it has fewer).
+    ground: Vec<f32>,
+}
+
+/// Cells at most this far from the sensor (metres) get a ground height; a point beyond has none
+/// (LiDAR returns past 250 m are noise for any automotive sensor).
+const GROUND_REACH_M: f32 = 256.0;
+
+impl GroundGrid {
+    /// A grid covering the cells of `near` (and their neighbours), filled from `points`.
+    pub fn around(near: impl Iterator<Item = [f32; 3]>, points: &[[f32; 3]], cell: f32) -> Option<GroundGrid> {
+        let reach = (GROUND_REACH_M / cell).ceil() as i64;
+        let mut bounds: Option<(i64, i64, i64, i64)> = None;
+        for p in near {
+            let Some((i, j)) = cell_of(p, cell, reach) else { continue };
+            let b = bounds.get_or_insert((i, j, i, j));
+            *b = (b.0.min(i), b.1.min(j), b.2.max(i), b.3.max(j));
+        }
+        let (i0, j0, i1, j1) = bounds?;
+        let (i0, j0) = (i0 - 1, j0 - 1);
+        let size = ((i1 + 2 - i0) as usize, (j1 + 2 - j0) as usize);
+        let cells = size.0 * size.1;
+        let mut grid =
+            GroundGrid { cell, origin: (i0, j0), size, lowest: vec![[f32::INFINITY; 3]; cells], ground: Vec::new() };
+        for &p in points {
+            if let Some(at) = grid.index(p, reach) {
+                let lowest = &mut grid.lowest[at];
+                if p[2] < lowest[2] {
+                    lowest[2] = p[2];
+                    lowest.sort_by(f32::total_cmp);
+                }
+            }
+        }
+        grid.finish();
+        Some(grid)
+    }
+
+    fn index(&self, p: [f32; 3], reach: i64) -> Option<usize> {
+        let (i, j) = cell_of(p, self.cell, reach)?;
+        let (di, dj) = (i - self.origin.0, j - self.origin.1);
+        (di >= 0 && dj >= 0 && (di as usize) < self.size.0 && (dj as usize) < self.size.1)
+            .then(|| di as usize * self.size.1 + dj as usize)
+    }
+
+    /// Each cell takes the minimum over itself and its eight neighbours: the ground under a car
+    /// is hidden, but the road beside it is not. A cell's own height ignores its two lowest
+    /// points where it has three or more: a stray return below the road (a reflection off wet
+    /// asphalt) does not lower the ground.
+    fn finish(&mut self) {
+        let (rows, cols) = self.size;
+        let own: Vec<f32> = self
+            .lowest
+            .iter()
+            .map(|l| l.iter().rev().copied().find(|h| h.is_finite()).unwrap_or(f32::INFINITY))
+            .collect();
+        let cell = |i: usize, j: usize| own[i * cols + j];
+        let mut out = vec![f32::INFINITY; rows * cols];
+        for i in 0..rows {
+            for j in 0..cols {
+                let mut m = f32::INFINITY;
+                for ni in i.saturating_sub(1)..(i + 2).min(rows) {
+                    for nj in j.saturating_sub(1)..(j + 2).min(cols) {
+                        m = m.min(cell(ni, nj));
+                    }
+                }
+                out[i * cols + j] = m;
+            }
+        }
+        self.ground = out;
+    }
+
+    /// The ground height near a point; `None` outside the grid.
+    pub fn height_near(&self, p: [f32; 3]) -> Option<f32> {
+        let reach = (GROUND_REACH_M / self.cell).ceil() as i64;
+        self.index(p, reach).map(|at| self.ground[at]).filter(|h| h.is_finite())
+    }
+
+    /// Whether a point lies less than `clearance` above the ground near it.
+    pub fn is_ground(&self, p: [f32; 3], clearance: f32) -> bool {
+        self.height_near(p).is_some_and(|ground| p[2] - ground < clearance)
+    }
+}
+
+fn cell_of(p: [f32; 3], cell: f32, reach: i64) -> Option<(i64, i64)> {
+    let (i, j) = ((p[0] / cell).floor(), (p[1] / cell).floor());
+    (i.is_finite() && j.is_finite() && (i as i64).abs() <= reach && (j as i64).abs() <= reach)
+        .then_some((i as i64, j as i64))
+}
+
+/// Splits points sorted by depth into clusters (index ranges) at gaps.
+fn depth_clusters(sorted: &[RegionPoint], gate: &DepthGate) -> Vec<std::ops::Range<usize>> {
+    let mut clusters = Vec::new();
+    let mut start = 0;
+    for i in 1..sorted.len() {
+        let (before, here) = (sorted[i - 1].depth, sorted[i].depth);
+        if here - before > gate.min_gap_m.max(gate.gap_fraction * before) {
+            clusters.push(start..i);
+            start = i;
+        }
+    }
+    if !sorted.is_empty() {
+        clusters.push(start..sorted.len());
+    }
+    clusters
+}
+
+/// The object's points among a box's non-ground points (see the module's doc); returns the
+/// sweep indices of the points kept.
+pub fn object_in_box(points: &[RegionPoint], region: &BoxRegion, gate: &DepthGate) -> Vec<u32> {
+    let mut sorted = points.to_vec();
+    sorted.sort_by(|a, b| a.depth.total_cmp(&b.depth));
+    let clusters = depth_clusters(&sorted, gate);
+    let median = |c: &std::ops::Range<usize>| sorted[c.start + (c.len() - 1) / 2].depth;
+    let [_, y0, _, y1] = region.bounds;
+    let box_height = (y1 - y0).max(1.0);
+    let [h_min, h_max] = region.prior.height_m.map(f64::from);
+    // A box cut by the image's top or bottom is shorter than its object: no near limit.
+    let cut = y0 <= 1.0 || y1 >= f64::from(region.frame_height) - 1.0;
+    let near = if cut { 0.0 } else { 0.7 * region.focal_y * h_min / box_height };
+    let far = 1.3 * region.focal_y * h_max / box_height;
+    let agrees = clusters.iter().filter(|c| (near..=far).contains(&f64::from(median(c))));
+    // Most points first, then the nearer.
+    let chosen = agrees.max_by(|a, b| a.len().cmp(&b.len()).then(b.start.cmp(&a.start))).or_else(|| {
+        let need = (gate.dense_share * sorted.len() as f32).max(1.0);
+        clusters.iter().find(|c| c.len() as f32 >= need)
+    });
+    let Some(chosen) = chosen else { return Vec::new() };
+    let front = sorted[chosen.start].depth;
+    sorted[chosen.clone()]
+        .iter()
+        .take_while(|p| p.depth - front <= region.prior.depth_extent_m)
+        .map(|p| p.point)
+        .collect()
+}
+
+/// A point of a mask region, and whether its output pixel is on the region's rim (a 4-neighbour
+/// outside the region or the output).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MaskPoint {
+    pub at: RegionPoint,
+    pub on_rim: bool,
+}
+
+/// The points of a mask region (non-ground) that lie on its objects (see the module's doc).
+/// `link_px`: how far apart in the image two points of one surface may be (a little more than
+/// the LiDAR's row spacing seen by this camera).
+pub fn objects_in_mask(points: &[MaskPoint], link_px: f32, gate: &DepthGate) -> Vec<u32> {
+    if points.is_empty() {
+        return Vec::new();
+    }
+    let surfaces = surfaces(points, link_px, gate);
+    // Per surface: its points, how many on the rim, and its median depth.
+    let mut members: HashMap<usize, Vec<usize>> = HashMap::new();
+    for (i, &surface) in surfaces.iter().enumerate() {
+        members.entry(surface).or_default().push(i);
+    }
+    let median_depth = |indices: &[usize]| {
+        let mut depths: Vec<f32> = indices.iter().map(|&i| points[i].at.depth).collect();
+        let middle = depths.len() / 2;
+        *depths.select_nth_unstable_by(middle, f32::total_cmp).1
+    };
+    let body = members.values().max_by(|a, b| a.len().cmp(&b.len()).then(b[0].cmp(&a[0]))).expect("points");
+    let (body_first, body_depth) = (body[0], median_depth(body));
+    let mut kept = Vec::new();
+    for indices in members.values() {
+        let on_rim = indices.iter().filter(|&&i| points[i].on_rim).count();
+        let is_body = indices[0] == body_first;
+        // Bleed: a surface found mostly along the rim. Seen through the object (its windows):
+        // a surface behind the body that never reaches the region's rim.
+        let bleed = (on_rim as f32) >= gate.mask_rim_share * indices.len() as f32;
+        let through =
+            on_rim == 0 && median_depth(indices) > body_depth + gate.min_gap_m.max(gate.gap_fraction * body_depth);
+        if is_body || !(bleed || through) {
+            kept.extend(indices.iter().map(|&i| points[i].at.point));
+        }
+    }
+    kept
+}
+
+/// Joins a region's points into surfaces: two points are of one surface where they lie within
+/// `link_px` of each other in the image and within the depth gap of each other (union-find over
+/// a grid of `link_px` buckets). Returns each point's surface (the index of its root).
+fn surfaces(points: &[MaskPoint], link_px: f32, gate: &DepthGate) -> Vec<usize> {
+    let link = link_px.max(1.0);
+    let (u0, v0) = points.iter().fold((f32::INFINITY, f32::INFINITY), |(u, v), p| (u.min(p.at.u), v.min(p.at.v)));
+    let key = |p: &MaskPoint| (((p.at.u - u0) / link) as usize, ((p.at.v - v0) / link) as usize);
+    let mut buckets: HashMap<(usize, usize), Vec<usize>> = HashMap::new();
+    for (i, p) in points.iter().enumerate() {
+        buckets.entry(key(p)).or_default().push(i);
+    }
+    let mut parent: Vec<usize> = (0..points.len()).collect();
+    fn root(parent: &mut [usize], mut i: usize) -> usize {
+        while parent[i] != i {
+            parent[i] = parent[parent[i]];
+            i = parent[i];
+        }
+        i
+    }
+    for (i, p) in points.iter().enumerate() {
+        let (bu, bv) = key(p);
+        for nu in bu.saturating_sub(1)..=bu + 1 {
+            for nv in bv.saturating_sub(1)..=bv + 1 {
+                let Some(bucket) = buckets.get(&(nu, nv)) else { continue };
+                for &j in bucket.iter().filter(|&&j| j > i) {
+                    let q = &points[j];
+                    let (du, dv) = (q.at.u - p.at.u, q.at.v - p.at.v);
+                    let near = p.at.depth.min(q.at.depth);
+                    if du * du + dv * dv <= link * link
+                        && (q.at.depth - p.at.depth).abs() <= gate.min_gap_m.max(gate.gap_fraction * near)
+                    {
+                        let (a, b) = (root(&mut parent, i), root(&mut parent, j));
+                        parent[a.max(b)] = a.min(b);
+                    }
+                }
+            }
+        }
+    }
+    (0..points.len()).map(|i| root(&mut parent, i)).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const PEDESTRIAN: ObjectPrior = ObjectPrior { height_m: [0.9, 2.1], depth_extent_m: 1.5 };
+
+    fn at(point: u32, u: f32, v: f32, depth: f32) -> RegionPoint {
+        RegionPoint { point, u, v, depth }
+    }
+
+    /// A 100-pixel-tall box seen with f = 700: a 1.75 m pedestrian is 12.25 m away.
+    fn pedestrian_box() -> BoxRegion {
+        BoxRegion { bounds: [100.0, 100.0, 150.0, 200.0], frame_height: 400, focal_y: 700.0, prior: PEDESTRIAN }
+    }
+
+    #[test]
+    fn a_box_keeps_its_object_not_the_wall_behind_nor_a_post_in_front() {
+        let mut points = Vec::new();
+        // 40 points on the pedestrian at 12.0-12.6 m, 120 on a wall at 20-21 m, 5 on a post at 8 m.
+        for i in 0..40 {
+            points.push(at(i, 120.0, 150.0, 12.0 + 0.015 * i as f32));
+        }
+        for i in 0..120 {
+            points.push(at(100 + i, 110.0, 110.0, 20.0 + i as f32 / 120.0));
+        }
+        for i in 0..5 {
+            points.push(at(300 + i, 101.0, 150.0, 8.0 + 0.01 * i as f32));
+        }
+        let mut kept = object_in_box(&points, &pedestrian_box(), &DepthGate::default());
+        kept.sort();
+        assert_eq!(kept, (0..40).collect::<Vec<u32>>());
+    }
+
+    #[test]
+    fn where_no_cluster_agrees_with_the_box_the_nearest_dense_one_is_the_object() {
+        // The box says 7-18 m; the points are at 30 m (50) and 40 m (200): too far for the prior.
+        // The nearest holding a fifth of the points is taken, not the larger one behind.
+        let mut points: Vec<RegionPoint> = (0..50).map(|i| at(i, 120.0, 150.0, 30.0 + 0.01 * i as f32)).collect();
+        points.extend((0..200).map(|i| at(100 + i, 120.0, 150.0, 40.0 + 0.005 * i as f32)));
+        let kept = object_in_box(&points, &pedestrian_box(), &DepthGate::default());
+        assert_eq!(kept.len(), 50);
+        assert!(kept.iter().all(|&p| p < 50));
+        // Five points at 30 m are under a fifth of 205: the first dense cluster is the one behind.
+        let sparse: Vec<RegionPoint> = points.iter().copied().skip(45).collect();
+        let kept = object_in_box(&sparse, &pedestrian_box(), &DepthGate::default());
+        assert_eq!(kept.len(), 200);
+        assert!(kept.iter().all(|&p| p >= 100));
+    }
+
+    #[test]
+    fn a_box_cut_by_the_frame_edge_has_no_near_limit_and_the_extent_trims_a_long_cluster() {
+        // A box from the image's top to 60 px: the pedestrian is nearer than its height implies.
+        let region = BoxRegion { bounds: [0.0, 0.0, 50.0, 60.0], ..pedestrian_box() };
+        let near: Vec<RegionPoint> = (0..30).map(|i| at(i, 10.0, 10.0, 3.0 + 0.01 * i as f32)).collect();
+        let mut points = near.clone();
+        points.extend((0..30).map(|i| at(100 + i, 10.0, 10.0, 25.0 + 0.01 * i as f32)));
+        let kept = object_in_box(&points, &region, &DepthGate::default());
+        assert_eq!(kept, (0..30).collect::<Vec<u32>>());
+        let uncut = BoxRegion { bounds: [0.0, 5.0, 50.0, 65.0], ..region };
+        let kept = object_in_box(&points, &uncut, &DepthGate::default());
+        assert!(kept.iter().all(|&p| p >= 100), "without the cut, 3 m is too near for a 60 px pedestrian");
+        // A continuous ramp of depth (a wall seen edge-on) is one cluster: trimmed to 1.5 m.
+        let ramp: Vec<RegionPoint> = (0..100).map(|i| at(i, 120.0, 150.0, 11.0 + 0.04 * i as f32)).collect();
+        let kept = object_in_box(&ramp, &pedestrian_box(), &DepthGate::default());
+        assert_eq!(kept.len(), 38, "11.00 to 12.48 m");
+    }
+
+    #[test]
+    fn a_mask_keeps_its_objects_and_drops_its_bleeding_rim_and_what_shows_through_it() {
+        // Car A (10 m) with a window showing a wall at 40 m, car B beside it at 14 m, and a
+        // column of rim pixels on a wall at 30 m. Rows 2 px apart, columns 4 px.
+        let mut points = Vec::new();
+        let mut expected = Vec::new();
+        let window = |u: f32, v: f32| (114.0..128.0).contains(&u) && (106.0..114.0).contains(&v);
+        for column in 0..20 {
+            for row in 0..10 {
+                let (u, v) = (100.0 + 4.0 * column as f32, 100.0 + 2.0 * row as f32);
+                let depth = if window(u, v) {
+                    40.0
+                } else if column < 10 {
+                    10.0 + 0.01 * row as f32
+                } else {
+                    14.0 + 0.01 * row as f32
+                };
+                let on_rim = row == 0 || row == 9 || column == 19;
+                let id = column * 10 + row;
+                if !window(u, v) {
+                    expected.push(id);
+                }
+                points.push(MaskPoint { at: at(id, u, v, depth), on_rim });
+            }
+        }
+        for row in 0..10 {
+            points.push(MaskPoint { at: at(500 + row, 96.0, 100.0 + 2.0 * row as f32, 30.0), on_rim: true });
+        }
+        let mut kept = objects_in_mask(&points, 5.0, &DepthGate::default());
+        kept.sort();
+        assert_eq!(kept, expected, "both cars stay; the rim on the wall and the window go");
+        // The largest surface stands even on the rim (a small object is all rim).
+        let rim: Vec<MaskPoint> =
+            (0..5).map(|i| MaskPoint { at: at(i, 4.0 * i as f32, 0.0, 50.0), on_rim: true }).collect();
+        assert_eq!(objects_in_mask(&rim, 5.0, &DepthGate::default()).len(), 5);
+        assert!(objects_in_mask(&[], 5.0, &DepthGate::default()).is_empty());
+    }
+
+    #[test]
+    fn ground_is_the_lowest_point_around_and_only_near_it() {
+        // Road at z = -1.7 around a car whose underside hides the cell it stands on.
+        let mut points = Vec::new();
+        for x in 8..14 {
+            for y in -3..3 {
+                if (10..12).contains(&x) && (-1..1).contains(&y) {
+                    points.push([x as f32 + 0.5, y as f32 + 0.5, -1.0]); // the car's body
+                } else {
+                    points.push([x as f32 + 0.5, y as f32 + 0.5, -1.7]);
+                }
+            }
+        }
+        let grid = GroundGrid::around([[10.5_f32, 0.5, -1.0]].into_iter(), &points, 1.0).unwrap();
+        assert_eq!(grid.height_near([10.5, 0.5, -1.0]), Some(-1.7), "the road beside the car");
+        assert!(grid.is_ground([10.5, 0.5, -1.6], 0.2));
+        assert!(!grid.is_ground([10.5, 0.5, -1.0], 0.2));
+        assert_eq!(grid.height_near([40.0, 0.0, 0.0]), None, "outside the window");
+        // Points far past any sensor's reach get no cell: the grid stays small.
+        assert!(GroundGrid::around([[1e9_f32, 0.0, 0.0]].into_iter(), &points, 1.0).is_none());
+    }
+
+    #[test]
+    fn class_names_find_their_priors() {
+        assert_eq!(prior_for_class("person"), PEDESTRIAN);
+        assert_eq!(prior_for_class("Person_sitting"), PEDESTRIAN);
+        assert_eq!(prior_for_class("bicyclist").depth_extent_m, 2.5);
+        assert_eq!(prior_for_class("Van").height_m, [1.6, 3.2]);
+        assert_eq!(prior_for_class("car").height_m, [1.2, 2.3]);
+        assert_eq!(prior_for_class("other-vehicle").height_m, [1.2, 2.3]);
+        assert_eq!(prior_for_class("truck").depth_extent_m, 20.0);
+        assert_eq!(prior_for_class("On Rails").depth_extent_m, 40.0);
+        assert_eq!(prior_for_class("class_7"), GENERIC_PRIOR);
+        assert_eq!(prior_for_class("carpet"), GENERIC_PRIOR, "whole words only");
+    }
+
+    #[test]
+    fn settings_are_checked() {
+        assert!(DepthGate::default().validate().is_ok());
+        assert!(DepthGate { min_gap_m: 0.0, ..DepthGate::default() }.validate().unwrap_err().contains("min_gap_m"));
+        assert!(DepthGate { dense_share: 1.5, ..DepthGate::default() }.validate().unwrap_err().contains("dense_share"));
+        let clearance = DepthGate { ground_clearance_m: f32::NAN, ..DepthGate::default() };
+        assert!(clearance.validate().unwrap_err().contains("ground_clearance_m"));
+    }
+}
