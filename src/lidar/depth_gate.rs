@@ -523,6 +523,15 @@ mod tests {
         assert!(grid.is_ground([10.5, 0.5, -1.6], 0.2));
         assert!(!grid.is_ground([10.5, 0.5, -1.0], 0.2));
         assert_eq!(grid.height_near([40.0, 0.0, 0.0]), None, "outside the window");
+        // A stray return below the road (a reflection) does not lower the ground; three do.
+        let mut stray = points.clone();
+        stray.push([11.5, 0.5, -4.4]);
+        stray.push([11.6, 0.5, -4.3]);
+        let grid = GroundGrid::around([[10.5_f32, 0.5, -1.0]].into_iter(), &stray, 1.0).unwrap();
+        assert_eq!(grid.height_near([11.5, 0.5, -1.0]), Some(-1.7));
+        stray.push([11.7, 0.5, -4.2]);
+        let grid = GroundGrid::around([[10.5_f32, 0.5, -1.0]].into_iter(), &stray, 1.0).unwrap();
+        assert_eq!(grid.height_near([11.5, 0.5, -1.0]), Some(-4.2));
         // Points far past any sensor's reach get no cell: the grid stays small.
         assert!(GroundGrid::around([[1e9_f32, 0.0, 0.0]].into_iter(), &points, 1.0).is_none());
     }
