@@ -89,6 +89,7 @@ def main():
         "| measure | sweeps/s |",
         "|---|---:|",
         f"| read + project (64 x 2048) + label points (hidden ones by vote), model excluded | {parts:.1f} |",
+        f"| the same, hidden points taking their pixel's label (no vote) | {result['read_project_count_no_vote_sweeps_per_s']:.1f} |",
         f"| bare ONNX Runtime sessions on the same range images | {bare:.2f} |",
         f"| bound of the two in sequence, 1 / (1/read + 1/inference) | {bound:.2f} |",
         f"| range method: the stage's work per sweep, with the model | {result['with_model_sweeps_per_s']:.2f} "

@@ -56,8 +56,10 @@ fn main() -> anyhow::Result<()> {
         / sweeps.len() as f64;
 
     // 1. read + project + count, model excluded.
-    let mut parts = Vec::new();
-    for _ in 0..rounds {
+    let (mut parts, mut parts_no_vote) = (Vec::new(), Vec::new());
+    // Rounds alternate between the vote for hidden points and their pixel's label.
+    for round in 0..2 * rounds {
+        let hidden = HiddenPoints { vote: round % 2 == 0, ..HiddenPoints::default() };
         let started = Instant::now();
         let counted: u64 = std::thread::scope(|scope| {
             let handles: Vec<_> = chunks
@@ -70,7 +72,7 @@ fn main() -> anyhow::Result<()> {
                             let sweep = read_sweep(path, &drivemeta::limits::InputLimits::default()).expect("sweep");
                             let image =
                                 input.grid.project(&sweep.points, sweep.intensity.as_deref(), input.missing_intensity);
-                            let labelled = image.resolve_hidden(&sweep.points, labels, &HiddenPoints::default());
+                            let labelled = image.resolve_hidden(&sweep.points, labels, &hidden);
                             counted += labelled.iter().flatten().count() as u64;
                         }
                         counted
@@ -80,7 +82,8 @@ fn main() -> anyhow::Result<()> {
             handles.into_iter().map(|h| h.join().expect("thread")).sum()
         });
         assert!(counted > 0);
-        parts.push(sweeps.len() as f64 / started.elapsed().as_secs_f64());
+        let rate = sweeps.len() as f64 / started.elapsed().as_secs_f64();
+        if hidden.vote { parts.push(rate) } else { parts_no_vote.push(rate) }
     }
 
     // 4. the camera method's counting.
@@ -197,6 +200,7 @@ fn main() -> anyhow::Result<()> {
             "points_per_sweep": points_per_sweep,
             "threads": threads,
             "read_project_count_sweeps_per_s": median(parts),
+            "read_project_count_no_vote_sweeps_per_s": median(parts_no_vote),
             "with_model_sweeps_per_s": median(with_model),
             "bare_session_frames_per_s": median(bare),
             "camera_read_project_count_sweeps_per_s": (!camera.is_empty()).then(|| median(camera)),

@@ -163,6 +163,8 @@ impl RangeImage {
     pub fn resolve_hidden(&self, points: &[[f32; 3]], pixel_labels: &[u32], how: &HiddenPoints) -> Vec<Option<u32>> {
         let (height, width) = (self.spec.height, self.spec.width);
         let range_of = |p: &[f32; 3]| (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
+        // Channel 0 holds each pixel's winning range.
+        let pixel_range = &self.channels[..height * width];
         let half = (how.window / 2) as isize;
         let mut near: Vec<(f32, u32)> = Vec::with_capacity(how.window * how.window);
         self.pixel_of_point
@@ -188,11 +190,10 @@ impl RangeImage {
                         // Columns wrap around: the image is a full turn.
                         let c = (column + dc).rem_euclid(width as isize);
                         let at = r as usize * width + c as usize;
-                        let w = self.winner[at];
-                        if w == u32::MAX {
+                        if self.winner[at] == u32::MAX {
                             continue;
                         }
-                        let distance = (range_of(&points[w as usize]) - range).abs();
+                        let distance = (pixel_range[at] - range).abs();
                         if distance <= how.cutoff_m {
                             near.push((distance, pixel_labels[at]));
                         }
@@ -201,8 +202,11 @@ impl RangeImage {
                 if near.is_empty() {
                     return None;
                 }
-                near.sort_by(|a, b| a.0.total_cmp(&b.0));
-                near.truncate(how.k);
+                if near.len() > how.k {
+                    near.select_nth_unstable_by(how.k - 1, |a, b| a.0.total_cmp(&b.0));
+                    near.truncate(how.k);
+                }
+                near.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
                 // The most votes; among equals, the class of the nearest voter.
                 let mut best: Option<(usize, u32)> = None;
                 for &(_, label) in near.iter() {

@@ -270,7 +270,10 @@ fn annotate(frame: &Frame, model: &LidarModel, hidden: &HiddenPoints, limits: &I
         let note = (unresolved > 0).then(|| {
             Value::Text(
                 format!(
-                    "{unresolved} hidden points with no pixel near their range around them are left out of the share"
+                    "{unresolved} hidden {} with no pixel near {} range around {} left out of the share",
+                    if unresolved == 1 { "point" } else { "points" },
+                    if unresolved == 1 { "its" } else { "their" },
+                    if unresolved == 1 { "it is" } else { "them are" },
                 )
                 .into(),
             )

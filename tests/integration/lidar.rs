@@ -178,7 +178,8 @@ fn kitti_bin(points: &[[f32; 4]]) -> Vec<u8> {
 }
 
 /// Eleven points in distinct pixels of the tiny card's 8 x 32 grid but one (20 m straight
-/// ahead, hidden behind the point at 10 m), and one at the origin: 7 ahead (x > 0: cars).
+/// ahead, hidden behind the point at 10 m, with no pixel near its range around it: left
+/// unresolved), and one at the origin: 6 of the 10 labelled are ahead (x > 0: cars).
 const HAND_SWEEP: [[f32; 4]; 12] = [
     [10.0, 0.0, 0.0, 0.3],
     [20.0, 0.0, 0.0, 0.3],
@@ -225,19 +226,22 @@ fn range_model_counts_exactly_and_bad_sweeps_fail_with_reasons() {
         );
         use rusqlite::types::Value::{Integer, Null, Real, Text};
         assert_eq!(rows[0][0], Text("range-model".into()));
-        assert_eq!(rows[0][1], Real(700.0 / 11.0), "{model}");
-        assert_eq!(rows[0][2..5], [Integer(11), Integer(7), Integer(12)]);
-        assert_eq!(rows[0][5], Text(r#"{"car":7,"road":4}"#.into()));
+        assert_eq!(rows[0][1], Real(60.0), "{model}");
+        assert_eq!(rows[0][2..5], [Integer(10), Integer(6), Integer(12)]);
+        assert_eq!(rows[0][5], Text(r#"{"car":6,"road":4,"unresolved":1}"#.into()));
         assert_eq!(rows[0][6], Text("file".into()));
         assert_eq!(rows[0][7], Text(model.into()));
-        assert_eq!(rows[0][8], Null);
+        assert_eq!(
+            rows[0][8],
+            Text("1 hidden point with no pixel near its range around it is left out of the share".into())
+        );
         // The PCD has no intensity: filled as the card says, and recorded.
         assert_eq!(rows[1][6], Text("filled:0.5".into()));
         assert_eq!(rows[1][4], Integer(3_984));
         let labels = catalogue.query(
             "SELECT lidar_occlusion_pct, lidar_points, lidar_model FROM labels WHERE kind = 'lidar' ORDER BY frame_id",
         );
-        assert_eq!(labels[0], vec![Real(700.0 / 11.0), Integer(11), Text(model.into())]);
+        assert_eq!(labels[0], vec![Real(60.0), Integer(10), Text(model.into())]);
         assert_eq!(labels[2], vec![Null, Null, Null], "a failed sweep has no values");
 
         let failures =
