@@ -98,6 +98,15 @@ impl IngestWriter {
         invalid: Vec<Rejection>,
     ) -> Result<BatchCounts, CatalogueError> {
         let result = self.write_batch_inner(file, rows, invalid).await;
+        if result.is_err() && self.in_transaction {
+            // Give the write lock back at once: the command records its failure on another
+            // connection, which would otherwise wait out the busy timeout behind this one.
+            // (A strict ingest keeps nothing either way.)
+            if let Err(e) = self.connection.rollback().await {
+                tracing::debug!("rolling back the failed ingest batch: {e}");
+            }
+            self.in_transaction = false;
+        }
         result.map_err(|e| self.catalogue.sql_error(e))
     }
 

@@ -75,6 +75,7 @@ impl Dialect {
 mod calibrations;
 mod copy;
 mod ingest;
+mod integrity;
 mod lock;
 mod models;
 mod pg_stage_io;
@@ -132,8 +133,24 @@ pub enum CatalogueError {
         "there is no catalogue at {path}; check --catalogue (or DRIVEMETA_CATALOGUE). A new catalogue is made by `drivemeta ingest`"
     )]
     Missing { path: PathBuf },
-    #[error("catalogue {path}: {source}")]
+    #[error("catalogue {path}: {source}{hint}", hint = integrity::damage_hint(source, path))]
     Sql { path: PathBuf, source: sqlx::Error },
+    #[error(
+        "catalogue {path} is damaged ({problems}); nothing was written. Restore it from a backup, or salvage what SQLite can still read: `sqlite3 {path} .recover | sqlite3 NEW.sqlite`"
+    )]
+    Damaged { path: PathBuf, problems: String },
+    #[error(
+        "catalogue {path} has {links} names (hard links); SQLite keeps its journal beside the name it is given, so two names can corrupt it. Keep one: remove the other links, or copy the file"
+    )]
+    HardLinked { path: PathBuf, links: u64 },
+    #[error(
+        "catalogue {path} cannot be written here (a read-only filesystem, or no write permission on the file or its folder). {command} writes to it; status, export, report and the list commands work read-only"
+    )]
+    ReadOnly { path: PathBuf, command: String },
+    #[error(
+        "catalogue {path} is read-only here and at schema version {found}; this drivemeta needs {known}. Open it once where it can be written (any command migrates it), then read it here"
+    )]
+    ReadOnlyOutdated { path: PathBuf, found: i64, known: i64 },
     #[error("catalogue {path}: migration failed: {source}")]
     Migrate { path: PathBuf, source: sqlx::migrate::MigrateError },
     #[error("{what} works on SQLite catalogues only so far; {hint}")]
@@ -240,6 +257,9 @@ fn process_alive(pid: i64) -> bool {
     result == 0 || std::io::Error::last_os_error().raw_os_error() == Some(libc::EPERM)
 }
 
+/// A PostgreSQL ingest on another host that recorded no batch for this long is taken as dead.
+const INGEST_SILENCE: Duration = Duration::from_secs(30 * 60);
+
 /// How often a migration that lost a race with another process is tried (about 8 s in all).
 const MIGRATION_ATTEMPTS: u32 = 18;
 
@@ -283,6 +303,7 @@ impl Catalogue {
         .inspect_err(|e| tracing::debug!("opening {} without the opening lock: {e}", path.display()))
         .ok();
         check_sqlite_header(&path)?;
+        check_fit_for_writing(&path)?;
         check_is_our_catalogue(&path)?;
         let options = SqliteConnectOptions::from_str("sqlite:")
             .map_err(|source| CatalogueError::Sql { path: path.clone(), source })?
@@ -314,6 +335,87 @@ impl Catalogue {
             return Err(CatalogueError::Missing { path: path.to_path_buf() });
         }
         Catalogue::open(path).await
+    }
+
+    /// [`Catalogue::open_existing`] for commands that only read (`status`, `export`, `report`,
+    /// listings): where the SQLite file cannot be written (a read-only mount, no permission),
+    /// it is opened read-only instead, without migrating (an outdated one is refused).
+    pub async fn open_for_reading(path: &Path) -> Result<Catalogue, CatalogueError> {
+        let is_url = path.to_str().is_some_and(is_postgres_url);
+        if is_url || !path.exists() || integrity::writable(path) {
+            return Catalogue::open_existing(path).await;
+        }
+        let catalogue = Catalogue::open_read_only(path).await?;
+        let (found, known) = (catalogue.schema_version().await?, MIGRATOR.iter().map(|m| m.version).max().unwrap_or(0));
+        if found < known {
+            return Err(CatalogueError::ReadOnlyOutdated { path: path.to_path_buf(), found, known });
+        }
+        tracing::info!("{} cannot be written here: opened read-only", path.display());
+        Ok(catalogue)
+    }
+
+    /// For `catalogue check`: a SQLite catalogue opened read-only as it is (no migrations,
+    /// which would read the pages being checked); a PostgreSQL one as always.
+    pub async fn open_for_checking(path: &Path) -> Result<Catalogue, CatalogueError> {
+        let is_url = path.to_str().is_some_and(is_postgres_url);
+        if is_url {
+            return Catalogue::open(path).await;
+        }
+        if !path.exists() {
+            return Err(CatalogueError::Missing { path: path.to_path_buf() });
+        }
+        Catalogue::open_read_only(path).await
+    }
+
+    async fn open_read_only(path: &Path) -> Result<Catalogue, CatalogueError> {
+        check_sqlite_header(path)?;
+        check_is_our_catalogue(path)?;
+        let error = |source| CatalogueError::Sql { path: path.to_path_buf(), source };
+        // No `-shm` can be made here: immutable, unless a WAL's commits must be read.
+        let options = SqliteConnectOptions::from_str("sqlite:")
+            .map_err(error)?
+            .filename(path)
+            .read_only(true)
+            .immutable(!integrity::writable(path) && !integrity::wal_waiting(path))
+            .busy_timeout(Duration::from_secs(60))
+            .pragma("temp_store", "memory")
+            .pragma("cache_size", "-32000")
+            .row_buffer_size(8192);
+        let pool = SqlitePoolOptions::new().max_connections(2).connect_with(options).await.map_err(error)?;
+        Ok(Catalogue { backend: Backend::Sqlite(pool), path: path.to_path_buf() })
+    }
+
+    /// Whether the catalogue was opened read-only ([`Catalogue::open_for_reading`]).
+    pub fn is_read_only(&self) -> bool {
+        self.path.to_str().is_none_or(|p| !is_postgres_url(p)) && !integrity::writable(&self.path)
+    }
+
+    /// Before a command writes: a SQLite catalogue small enough to check quickly (up to
+    /// 256 MiB, or `DRIVEMETA_CHECK_UP_TO_MIB`) must pass `PRAGMA quick_check`; a larger one is
+    /// checked on demand (`drivemeta catalogue check`), since its check reads every page.
+    pub async fn check_before_writing(&self) -> Result<(), CatalogueError> {
+        let Backend::Sqlite(pool) = &self.backend else { return Ok(()) };
+        let size = std::fs::metadata(&self.path).map(|m| m.len()).unwrap_or(0);
+        if size > integrity::quick_check_up_to() {
+            tracing::debug!(
+                "{} is {} MiB: its integrity is checked by `drivemeta catalogue check`, not at every start",
+                self.path.display(),
+                size >> 20
+            );
+            return Ok(());
+        }
+        let problems = integrity::check(pool, true, 5).await.map_err(|e| self.sql_error(e))?;
+        if problems != ["ok"] {
+            return Err(CatalogueError::Damaged { path: self.path.clone(), problems: problems.join("; ") });
+        }
+        Ok(())
+    }
+
+    /// SQLite's full check of every page and index (`quick`: without matching indexes to
+    /// tables): `["ok"]`, or the problems found (at most `limit`).
+    pub async fn check(&self, quick: bool, limit: u32) -> Result<Vec<String>, CatalogueError> {
+        let pool = self.sqlite_pool("`catalogue check`")?;
+        integrity::check(pool, quick, limit).await.map_err(|e| self.sql_error(e))
     }
 
     /// The SQLite file, or the PostgreSQL URL without its password.
@@ -458,11 +560,17 @@ impl Catalogue {
     }
 
     /// Marks ingests recorded as running whose process is gone (killed, or out of disk) as
-    /// abandoned; an ingest takes no lock, so its liveness is its process. SQLite only (a
-    /// local file; a recorded pid on this machine): a process that is alive, or a pid reused
-    /// since, keeps its row `running`, so a live ingest is never marked.
+    /// abandoned; an ingest takes no lock, so its liveness is its process. On SQLite (a local
+    /// file) and for a PostgreSQL ingest of this host, the recorded pid: a process that is
+    /// alive, or a pid reused since, keeps its row `running`, so a live ingest is never marked.
+    /// A PostgreSQL ingest of another host is gone when it recorded no batch for 30 minutes.
     pub async fn mark_dead_ingests_abandoned(&self) -> Result<u64, CatalogueError> {
-        let Backend::Sqlite(pool) = &self.backend else { return Ok(0) };
+        let pool = match &self.backend {
+            Backend::Sqlite(pool) => pool,
+            Backend::Postgres(pg) => {
+                return pg.mark_dead_ingests_abandoned(INGEST_SILENCE).await.map_err(|e| self.sql_error(e));
+            }
+        };
         let running: Vec<(i64, i64)> =
             sqlx::query_as("SELECT run_id, pid FROM runs WHERE status = 'running' AND command = 'ingest'")
                 .fetch_all(pool)
@@ -587,8 +695,7 @@ fn check_is_our_catalogue(path: &Path) -> Result<(), CatalogueError> {
         path: path.to_path_buf(),
         source: sqlx::Error::Protocol(e.to_string()),
     };
-    let connection =
-        rusqlite::Connection::open_with_flags(path, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY).map_err(sql_error)?;
+    let connection = reader::open_sqlite_read_only(path).map_err(sql_error)?;
     // Another process may be creating it this moment.
     connection.busy_timeout(Duration::from_secs(10)).map_err(sql_error)?;
     let application_id: i32 = connection.query_row("PRAGMA application_id", [], |row| row.get(0)).map_err(sql_error)?;
@@ -612,6 +719,19 @@ fn check_is_our_catalogue(path: &Path) -> Result<(), CatalogueError> {
                 version: env!("CARGO_PKG_VERSION"),
             });
         }
+    }
+    Ok(())
+}
+
+/// Refuses, before anything is written, a catalogue with several names or one that cannot be
+/// written where it lies (see [`integrity`]).
+fn check_fit_for_writing(path: &Path) -> Result<(), CatalogueError> {
+    let links = integrity::links(path);
+    if links > 1 {
+        return Err(CatalogueError::HardLinked { path: path.to_path_buf(), links });
+    }
+    if !integrity::writable(path) {
+        return Err(CatalogueError::ReadOnly { path: path.to_path_buf(), command: "This command".into() });
     }
     Ok(())
 }

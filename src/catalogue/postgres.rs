@@ -159,6 +159,34 @@ impl PgCatalogue {
         Ok(result.rows_affected())
     }
 
+    /// Ingests recorded `running` whose process is gone: on this host, a pid no longer alive;
+    /// on another, no batch recorded for `silence` (an ingest records one every few seconds).
+    pub(super) async fn mark_dead_ingests_abandoned(&self, silence: Duration) -> Result<u64, sqlx::Error> {
+        let running: Vec<(i64, i64, Option<String>, Option<f64>)> = sqlx::query_as(
+            "SELECT run_id, pid, host, extract(epoch FROM now() - heartbeat_at)::double precision
+               FROM runs WHERE status = 'running' AND command = 'ingest'",
+        )
+        .fetch_all(&self.pool)
+        .await?;
+        let here = host_name();
+        let mut marked = 0;
+        for (run_id, pid, host, silent_s) in running {
+            let dead = if host.as_deref() == Some(here.as_str()) {
+                pid != i64::from(std::process::id()) && !super::process_alive(pid)
+            } else {
+                silent_s.is_none_or(|s| s > silence.as_secs_f64())
+            };
+            if dead {
+                marked += sqlx::query("UPDATE runs SET status = 'abandoned' WHERE run_id = $1 AND status = 'running'")
+                    .bind(run_id)
+                    .execute(&self.pool)
+                    .await?
+                    .rows_affected();
+            }
+        }
+        Ok(marked)
+    }
+
     pub(super) async fn stage_config_id(&self, stage: &str, version: u32, params: &str) -> Result<i64, sqlx::Error> {
         sqlx::query(
             "INSERT INTO stage_configs (stage, version, params, first_used_at) VALUES ($1, $2, $3, $4)

@@ -38,6 +38,28 @@ impl ReadError {
     }
 }
 
+/// A read-only connection to a SQLite catalogue; where the file cannot be written (a
+/// read-only mount) and no WAL waits, immutable, since SQLite could not make its `-shm` there.
+pub(crate) fn open_sqlite_read_only(path: &Path) -> rusqlite::Result<rusqlite::Connection> {
+    use rusqlite::OpenFlags;
+    let flags = OpenFlags::SQLITE_OPEN_READ_ONLY | OpenFlags::SQLITE_OPEN_NO_MUTEX;
+    if super::integrity::writable(path) || super::integrity::wal_waiting(path) {
+        return rusqlite::Connection::open_with_flags(path, flags);
+    }
+    let absolute = std::path::absolute(path).unwrap_or_else(|_| path.to_path_buf());
+    // A URI: the path's reserved characters escaped.
+    let mut uri = String::from("file:");
+    for byte in absolute.as_os_str().as_encoded_bytes() {
+        match byte {
+            b'%' | b'?' | b'#' => uri.push_str(&format!("%{byte:02X}")),
+            b if b.is_ascii() => uri.push(*b as char),
+            _ => uri.push_str(&format!("%{byte:02X}")),
+        }
+    }
+    uri.push_str("?immutable=1");
+    rusqlite::Connection::open_with_flags(uri, flags | OpenFlags::SQLITE_OPEN_URI)
+}
+
 pub struct CatalogueReader {
     connection: ReaderConnection,
     path: PathBuf,
@@ -66,8 +88,7 @@ impl CatalogueReader {
                 ReaderConnection::Postgres { runtime, connection: Box::new(connection) }
             }
             None => ReaderConnection::Sqlite(
-                rusqlite::Connection::open_with_flags(path, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY)
-                    .map_err(|source| ReadError::Sqlite { path: shown.clone(), source })?,
+                open_sqlite_read_only(path).map_err(|source| ReadError::Sqlite { path: shown.clone(), source })?,
             ),
         };
         Ok(CatalogueReader { connection, path: shown })

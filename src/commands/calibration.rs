@@ -59,7 +59,10 @@ pub enum CalibrationCommand {
 }
 
 pub async fn execute(cli: &Cli, args: &CalibrationArgs) -> anyhow::Result<u8> {
-    let catalogue = Catalogue::open(&cli.catalogue).await?;
+    let catalogue = match &args.command {
+        CalibrationCommand::List { .. } => Catalogue::open_for_reading(&cli.catalogue).await?,
+        _ => Catalogue::open(&cli.catalogue).await?,
+    };
     let code = match &args.command {
         CalibrationCommand::Add { kitti, kitti_raw, toml, lidar, camera, trip, camera_index } => {
             let specs = match (kitti, kitti_raw, toml) {

@@ -1,4 +1,5 @@
-//! `drivemeta catalogue copy SRC DST`: move a catalogue between SQLite and PostgreSQL.
+//! `drivemeta catalogue copy SRC DST`: move a catalogue between SQLite and PostgreSQL;
+//! `drivemeta catalogue check`: whether a SQLite catalogue's pages and indexes are whole.
 
 use std::path::PathBuf;
 
@@ -22,11 +23,41 @@ pub enum CatalogueCommand {
         /// The new catalogue: a SQLite file that does not exist yet, or an empty PostgreSQL database.
         destination: PathBuf,
     },
+    /// Check that every page and index of the (SQLite) catalogue is whole: SQLite's
+    /// integrity_check, which reads the whole file (about 1.5 s per million frames when it is
+    /// cached, more from disk). Exits 0 when whole, 1 with the problems found. Writing commands
+    /// check a catalogue of up to 256 MiB themselves before they start.
+    Check {
+        /// SQLite's quick_check: pages and records, without matching indexes to tables.
+        #[arg(long)]
+        quick: bool,
+    },
 }
 
 pub async fn execute(cli: &Cli, args: &CatalogueArgs) -> anyhow::Result<u8> {
-    let _ = cli;
     match &args.command {
+        CatalogueCommand::Check { quick } => {
+            let catalogue = Catalogue::open_for_checking(&cli.catalogue).await?;
+            let problems = catalogue.check(*quick, 100).await?;
+            catalogue.close().await;
+            if problems == ["ok"] {
+                println!(
+                    "{}: whole ({})",
+                    cli.catalogue.display(),
+                    if *quick { "quick_check" } else { "integrity_check" }
+                );
+                return Ok(exit::OK);
+            }
+            println!("{}: damaged; SQLite found:", cli.catalogue.display());
+            for problem in &problems {
+                println!("  {problem}");
+            }
+            println!(
+                "Restore it from a backup, or salvage what SQLite can still read: sqlite3 {} .recover | sqlite3 NEW.sqlite",
+                cli.catalogue.display()
+            );
+            Ok(exit::ERROR)
+        }
         CatalogueCommand::Copy { source, destination } => {
             let is_url = |p: &PathBuf| p.to_str().is_some_and(crate::catalogue::is_postgres_url);
             anyhow::ensure!(is_url(source) || source.exists(), "no catalogue at {}", source.display());

@@ -33,8 +33,8 @@ pub struct ExportArgs {
 }
 
 pub async fn execute(cli: &Cli, args: &ExportArgs) -> anyhow::Result<u8> {
-    // Checks (and if older, migrates) the catalogue before reading it.
-    Catalogue::open_existing(&cli.catalogue).await?.close().await;
+    // Checks (and if older and writable, migrates) the catalogue before reading it.
+    Catalogue::open_for_reading(&cli.catalogue).await?.close().await;
     let request = ExportRequest {
         catalogue: cli.catalogue.clone(),
         out: args.out.clone(),

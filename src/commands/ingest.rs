@@ -44,6 +44,7 @@ pub async fn execute(cli: &Cli, args: &IngestArgs) -> anyhow::Result<u8> {
     // with the default 143 and a run row left `running`.
     let shutdown = shutdown_on_signals();
     let catalogue = Catalogue::open(&cli.catalogue).await?;
+    catalogue.check_before_writing().await?;
     let gone = catalogue.mark_dead_ingests_abandoned().await?;
     if gone > 0 {
         tracing::info!(

@@ -92,7 +92,7 @@ pub async fn execute(cli: &Cli, args: &ModelArgs) -> anyhow::Result<u8> {
             let (file, card) = match (model, file, card) {
                 (_, Some(file), Some(card)) => (file.clone(), Card::from_file(card)?),
                 (Some(name), ..) => {
-                    let catalogue = Catalogue::open(&cli.catalogue).await?;
+                    let catalogue = Catalogue::open_for_reading(&cli.catalogue).await?;
                     let registered =
                         catalogue.model(name).await?.with_context(|| format!("model '{name}' is not registered"))?;
                     catalogue.close().await;
@@ -317,7 +317,7 @@ async fn add(cli: &Cli, file: &std::path::Path, card_path: &std::path::Path, rep
 }
 
 async fn list(cli: &Cli, json: bool) -> anyhow::Result<u8> {
-    let catalogue = Catalogue::open_existing(&cli.catalogue).await?;
+    let catalogue = Catalogue::open_for_reading(&cli.catalogue).await?;
     let models = catalogue.models().await?;
     if json {
         let rows: Vec<serde_json::Value> = models

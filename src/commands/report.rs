@@ -26,7 +26,7 @@ pub struct ReportArgs {
 
 pub async fn execute(cli: &Cli, args: &ReportArgs) -> anyhow::Result<u8> {
     let config = Config::load_or_default(args.config.as_deref())?;
-    let catalogue = Catalogue::open_existing(&cli.catalogue).await?;
+    let catalogue = Catalogue::open_for_reading(&cli.catalogue).await?;
     catalogue.trip_keys(&args.trips).await?;
     let stages = stage_statuses(&catalogue, &config, args.config.is_some()).await?;
     catalogue.close().await;

@@ -70,6 +70,7 @@ pub async fn execute(cli: &Cli, args: &RunArgs) -> anyhow::Result<u8> {
     // not with the default 143.
     let shutdown = shutdown_on_signals();
     let catalogue = Catalogue::open_existing(&cli.catalogue).await?;
+    catalogue.check_before_writing().await?;
     let stages = registry(&stage_names, &config, &catalogue).await?;
     if args.plan {
         return plan(&catalogue, &config, &stages, &args.trips, batch_size).await;

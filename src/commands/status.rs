@@ -22,7 +22,11 @@ pub struct StatusArgs {
 
 pub async fn execute(cli: &Cli, args: &StatusArgs) -> anyhow::Result<u8> {
     let config = Config::load_or_default(args.config.as_deref())?;
-    let catalogue = Catalogue::open_existing(&cli.catalogue).await?;
+    let catalogue = Catalogue::open_for_reading(&cli.catalogue).await?;
+    // An ingest killed with -9 would show as running until the next ingest or run.
+    if !catalogue.is_read_only() {
+        catalogue.mark_dead_ingests_abandoned().await?;
+    }
     let mut status = catalogue.overview().await?;
     status.stages = stage_statuses(&catalogue, &config, args.config.is_some()).await?;
     let active_run = if catalogue.is_postgres() { None } else { RunLock::holder(&cli.catalogue) };

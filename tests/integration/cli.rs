@@ -278,15 +278,11 @@ fn processes_creating_one_catalogue_at_once_all_succeed() {
     for round in 0..6 {
         let path = dir.path().join(format!("new-{round}.sqlite"));
         let children: Vec<std::process::Child> = (0..3)
-            .map(|i| {
+            .map(|_| {
                 let mut command = std::process::Command::new(env!("CARGO_BIN_EXE_drivemeta"));
                 command.arg("--catalogue").arg(&path).args(["--progress", "none"]);
-                // One ingest and two commands that create the catalogue on first use.
-                if i == 0 {
-                    command.arg("ingest").arg(&manifest);
-                } else {
-                    command.args(["calibration", "list"]);
-                }
+                // Three ingests of one manifest: each may be the one that creates it.
+                command.arg("ingest").arg(&manifest);
                 command.stdout(std::process::Stdio::null()).stderr(std::process::Stdio::piped()).spawn().unwrap()
             })
             .collect();
@@ -565,7 +561,52 @@ on_both_catalogues!(
     failed_frames_are_recorded_reported_and_retried_on_request,
     ctrl_c_commits_what_is_in_flight_and_exits_130,
     two_runs_started_together_never_do_the_same_work,
+    status_marks_dead_ingests_abandoned,
 );
+
+/// Ingests recorded `running` whose process is gone are marked by `status`: on this host by
+/// their pid; on PostgreSQL, one of another host by 30 minutes without a batch recorded.
+fn status_marks_dead_ingests_abandoned(db: crate::util::Db) {
+    let Some(catalogue) = TestCatalogue::on(db) else { return };
+    let manifest = catalogue.write("m.csv", &crate::util::synthetic_manifest(10, 1));
+    assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap()]), 0);
+    let mut gone = std::process::Command::new("true").spawn().unwrap();
+    gone.wait().unwrap();
+    let (dead, alive) = (gone.id(), std::process::id());
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname").unwrap().trim().to_string();
+    if catalogue.is_postgres() {
+        for (pid, host, age_s) in
+            [(dead, host.as_str(), 0), (alive, "elsewhere", 7200), (alive, "elsewhere", 5), (alive, host.as_str(), 0)]
+        {
+            catalogue.execute(&format!(
+                "INSERT INTO runs (command, status, started_at, drivemeta_version, pid, config, host, heartbeat_at)
+                 VALUES ('ingest', 'running', '2026-12-15T00:00:00Z', 'test', {pid}, '{{}}', '{host}', now() - make_interval(secs => {age_s}))"
+            ));
+        }
+    } else {
+        for pid in [dead, alive] {
+            catalogue.execute(&format!(
+                "INSERT INTO runs (command, status, started_at, drivemeta_version, pid, config)
+                 VALUES ('ingest', 'running', '2026-12-15T00:00:00Z', 'test', {pid}, '{{}}')"
+            ));
+        }
+    }
+    assert_exit(&catalogue.run(&["status"]), 0);
+    let statuses: Vec<String> = catalogue
+        .query("SELECT status FROM runs WHERE drivemeta_version = 'test' ORDER BY run_id")
+        .into_iter()
+        .map(|row| match &row[0] {
+            rusqlite::types::Value::Text(t) => t.clone(),
+            other => panic!("{other:?}"),
+        })
+        .collect();
+    let expected: &[&str] = if catalogue.is_postgres() {
+        &["abandoned", "abandoned", "running", "running"]
+    } else {
+        &["abandoned", "running"]
+    };
+    assert_eq!(statuses, expected);
+}
 
 #[test]
 fn an_ingest_killed_midway_is_marked_abandoned_by_the_next_command() {
@@ -582,7 +623,7 @@ fn an_ingest_killed_midway_is_marked_abandoned_by_the_next_command() {
         }
     }
     assert!(killed, "no ingest was caught running");
-    // `status` only reads; the next ingest (or run) marks the dead one.
+    // The next ingest (or run, or status) marks the dead one.
     assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap()]), 0);
     assert_eq!(catalogue.count("SELECT count(*) FROM runs WHERE command = 'ingest' AND status = 'running'"), 0);
     assert!(catalogue.count("SELECT count(*) FROM runs WHERE command = 'ingest' AND status = 'abandoned'") >= 1);

@@ -2,6 +2,7 @@
 
 mod adapters;
 mod bench_smoke;
+mod catalogue_file;
 mod cli;
 mod crash;
 mod export;

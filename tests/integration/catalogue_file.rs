@@ -1,0 +1,151 @@
+//! What the SQLite catalogue file may be before drivemeta writes to it: damaged, reached
+//! through hard links, on a read-only mount.
+
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use crate::util::{TestCatalogue, assert_exit, stderr, stdout, synthetic_manifest};
+
+/// A catalogue of 20,000 frames, and a manifest of 2,000 more (other trips).
+fn ingested() -> (TestCatalogue, std::path::PathBuf) {
+    let catalogue = TestCatalogue::new();
+    let manifest = catalogue.write("m.csv", &synthetic_manifest(20_000, 7));
+    assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap()]), 0);
+    let more = synthetic_manifest(2_000, 3).replace("trip-", "later-");
+    (catalogue, {
+        let path = std::env::temp_dir().join(format!("drivemeta-more-{}.csv", std::process::id()));
+        std::fs::write(&path, more).unwrap();
+        path
+    })
+}
+
+/// Overwrites the cells of the root page of the frames' unique index (after a checkpoint, so
+/// that the page is in the file itself, not the WAL): every new frame's insert reads it.
+fn damage(catalogue: &TestCatalogue) {
+    let connection = catalogue.connection();
+    connection.query_row("PRAGMA wal_checkpoint(TRUNCATE)", [], |_| Ok(())).unwrap();
+    let root: i64 = connection
+        .query_row(
+            "SELECT rootpage FROM sqlite_master WHERE type = 'index' AND tbl_name = 'frames' LIMIT 1",
+            [],
+            |row| row.get(0),
+        )
+        .unwrap();
+    let page_size: i64 = connection.query_row("PRAGMA page_size", [], |row| row.get(0)).unwrap();
+    drop(connection);
+    let mut bytes = std::fs::read(&catalogue.path).unwrap();
+    let at = ((root - 1) * page_size + 100) as usize;
+    bytes[at..at + 2000].fill(0xff);
+    std::fs::write(&catalogue.path, bytes).unwrap();
+}
+
+#[test]
+fn a_damaged_catalogue_is_refused_before_writing_and_failures_do_not_hang() {
+    let (catalogue, more) = ingested();
+    let whole = catalogue.run(&["catalogue", "check"]);
+    assert_exit(&whole, 0);
+    assert!(stdout(&whole).contains("whole (integrity_check)"), "{}", stdout(&whole));
+    damage(&catalogue);
+
+    // Checked first: refused, nothing written.
+    let output = catalogue.run(&["ingest", more.to_str().unwrap()]);
+    assert_exit(&output, 1);
+    assert!(stderr(&output).contains("is damaged"), "{}", stderr(&output));
+    assert!(stderr(&output).contains(".recover"), "{}", stderr(&output));
+    let output = catalogue.run(&["run", "--stages", "sun"]);
+    assert_exit(&output, 1);
+    assert!(stderr(&output).contains("is damaged"), "{}", stderr(&output));
+
+    // Unchecked (as a catalogue over the size limit would be): SQLite finds the damage when it
+    // reads the page; the command fails at once with what to do, instead of waiting 60 s on
+    // its own write lock to record the failure.
+    let started = Instant::now();
+    let output =
+        catalogue.command(&["ingest", more.to_str().unwrap()]).env("DRIVEMETA_CHECK_UP_TO_MIB", "0").output().unwrap();
+    assert_exit(&output, 1);
+    assert!(started.elapsed() < Duration::from_secs(20), "took {:?}", started.elapsed());
+    assert!(stderr(&output).contains("damaged"), "{}", stderr(&output));
+    assert!(!stderr(&output).contains("locked"), "{}", stderr(&output));
+
+    let check = catalogue.run(&["catalogue", "check"]);
+    assert_exit(&check, 1);
+    assert!(stdout(&check).contains("damaged; SQLite found:"), "{}", stdout(&check));
+    assert!(stdout(&check).lines().count() >= 3, "{}", stdout(&check));
+    std::fs::remove_file(more).ok();
+}
+
+#[test]
+fn a_catalogue_with_two_names_is_refused() {
+    let (catalogue, more) = ingested();
+    let other = catalogue.dir.path().join("other.sqlite");
+    std::fs::hard_link(&catalogue.path, &other).unwrap();
+    for args in [vec!["ingest", more.to_str().unwrap()], vec!["run", "--stages", "sun"]] {
+        let output = catalogue.run(&args);
+        assert_exit(&output, 1);
+        assert!(stderr(&output).contains("has 2 names (hard links)"), "{args:?}: {}", stderr(&output));
+    }
+    std::fs::remove_file(&other).unwrap();
+    assert_exit(&catalogue.run(&["run", "--stages", "sun"]), 0);
+    std::fs::remove_file(more).ok();
+}
+
+/// A read-only bind mount of the catalogue's folder, unmounted when dropped; `None` where
+/// this process may not mount (not root, or no CAP_SYS_ADMIN).
+struct ReadOnlyMount(std::path::PathBuf);
+
+impl ReadOnlyMount {
+    fn of(folder: &std::path::Path) -> Option<ReadOnlyMount> {
+        let target = tempfile::tempdir().unwrap().keep();
+        let mount = |args: &[&str]| Command::new("mount").args(args).output().is_ok_and(|o| o.status.success());
+        let (from, to) = (folder.to_str().unwrap().to_string(), target.to_str().unwrap().to_string());
+        if !mount(&["--bind", &from, &to]) {
+            eprintln!("skipping the read-only mount test: this process cannot mount");
+            return None;
+        }
+        let mounted = ReadOnlyMount(target);
+        assert!(mount(&["-o", "remount,bind,ro", &to]), "remounting {to} read-only");
+        Some(mounted)
+    }
+}
+
+impl Drop for ReadOnlyMount {
+    fn drop(&mut self) {
+        let _ = Command::new("umount").arg(&self.0).output();
+    }
+}
+
+#[test]
+fn on_a_read_only_mount_status_and_export_read_and_writers_say_why_not() {
+    let (catalogue, more) = ingested();
+    // Cleanly closed: no WAL waits, so the catalogue is opened immutable.
+    catalogue.connection().query_row("PRAGMA wal_checkpoint(TRUNCATE)", [], |_| Ok(())).unwrap();
+    let Some(mount) = ReadOnlyMount::of(catalogue.dir.path()) else { return };
+    let path = mount.0.join("catalogue.sqlite");
+    let on_mount = |args: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_drivemeta"))
+            .arg("--catalogue")
+            .arg(&path)
+            .args(["--progress", "log"])
+            .args(args)
+            .env_remove("DRIVEMETA_CATALOGUE")
+            .env_remove("DRIVEMETA_CONFIG")
+            .output()
+            .unwrap()
+    };
+    let status = on_mount(&["status"]);
+    assert_exit(&status, 0);
+    assert!(stdout(&status).contains("20000 frames in 7 trips"), "{}", stdout(&status));
+    let out = tempfile::tempdir().unwrap();
+    let csv = out.path().join("labels.csv");
+    let export = on_mount(&["export", "--format", "csv", "--out", csv.to_str().unwrap()]);
+    assert_exit(&export, 0);
+    assert_eq!(std::fs::read_to_string(&csv).unwrap().lines().count(), 20_001);
+    assert_exit(&on_mount(&["catalogue", "check", "--quick"]), 0);
+    for args in [vec!["ingest", more.to_str().unwrap()], vec!["run", "--stages", "sun"]] {
+        let output = on_mount(&args);
+        assert_exit(&output, 1);
+        assert!(stderr(&output).contains("cannot be written here"), "{args:?}: {}", stderr(&output));
+    }
+    drop(mount);
+    std::fs::remove_file(more).ok();
+}
