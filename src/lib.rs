@@ -50,3 +50,6 @@ pub mod stage;
 pub mod timescale;
 pub mod vision;
 pub mod weather;
+
+#[cfg(test)]
+pub(crate) mod test_skips;

@@ -353,7 +353,7 @@ mod tests {
             read("raw/2011_09_26/calib_velo_to_cam.txt"),
             read("object/training/calib/000001.txt"),
         ) else {
-            eprintln!("SKIP: ../shared/datasets/kitti is not here");
+            crate::test_skips::skip("../shared/datasets/kitti is absent");
             return;
         };
         let raw = KittiCalibration::parse_raw(&cam, &velo, 2).unwrap();

@@ -59,6 +59,16 @@ enum Region {
     Mask { camera: usize, tile: usize, region: u32 },
 }
 
+/// Where one in-view point is counted.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Verdict {
+    Class(u32),
+    Unlabelled,
+    /// Set aside by the gate: on the ground, or at another depth than the object's.
+    OnTheGround,
+    OffTheObject,
+}
+
 /// Per point, what the gate knows of it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum GateState {
@@ -85,6 +95,7 @@ pub fn count_through_cameras(
             let point_f64 = point.map(f64::from);
             cameras.iter().enumerate().find_map(|(camera, labeller)| {
                 let at = labeller.calibration.project(point_f64, labeller.map.width, labeller.map.height)?;
+                // Sweeps hold at most `limits.max_points` (far below u32::MAX) points.
                 Some(Seen { point: i as u32, camera, u: at.u, v: at.v, depth: at.depth })
             })
         })
@@ -94,20 +105,20 @@ pub fn count_through_cameras(
         count.in_view += 1;
         count.per_camera[s.camera] += 1;
         let map = cameras[s.camera].map;
-        let class = match &gated {
-            None => Ok(map.class_at(s.u, s.v)),
-            Some(gated) => gated.class_of(s, map, &dynamic_prior),
+        let verdict = match &gated {
+            None => map.class_at(s.u, s.v).map_or(Verdict::Unlabelled, Verdict::Class),
+            Some(gated) => gated.verdict(s, map, &dynamic_prior),
         };
-        match class {
-            Ok(Some(class)) => {
+        match verdict {
+            Verdict::Class(class) => {
                 *count.per_class.entry(class).or_default() += 1;
                 if dynamic_prior(class).is_some() {
                     count.dynamic += 1;
                 }
             }
-            Ok(None) => count.unlabelled += 1,
-            Err(GateState::Ground) => count.gated_ground += 1,
-            Err(_) => count.gated_depth += 1,
+            Verdict::Unlabelled => count.unlabelled += 1,
+            Verdict::OnTheGround => count.gated_ground += 1,
+            Verdict::OffTheObject => count.gated_depth += 1,
         }
     }
     count
@@ -204,7 +215,7 @@ impl Gated {
                     let region = BoxRegion {
                         bounds,
                         frame_height: labeller.map.height,
-                        focal_y: labeller.calibration.focal_y(),
+                        focal_y: labeller.calibration.focal_y().abs(),
                         prior: dynamic_prior(class).expect("regions are of dynamic classes"),
                     };
                     let inside: Vec<RegionPoint> = inside.iter().map(|p| p.at).collect();
@@ -213,8 +224,8 @@ impl Gated {
                     gated.kept_by_box.insert((camera, index), kept);
                 }
                 Region::Mask { camera, .. } => {
-                    let link_px =
-                        (cameras[camera].calibration.focal_y() * f64::from(gate.mask_link_mrad) / 1000.0) as f32;
+                    let focal = cameras[camera].calibration.focal_y().abs();
+                    let link_px = (focal * f64::from(gate.mask_link_mrad) / 1000.0) as f32;
                     for point in objects_in_mask(&inside, link_px, gate) {
                         gated.kept_by_mask[point as usize] = true;
                     }
@@ -224,36 +235,35 @@ impl Gated {
         gated
     }
 
-    /// A seen point's class, `Ok(None)` for none, or `Err` with why the gate set it aside.
-    fn class_of(
-        &self,
-        s: &Seen,
-        map: &ClassMap,
-        dynamic_prior: &impl Fn(u32) -> Option<ObjectPrior>,
-    ) -> Result<Option<u32>, GateState> {
-        let state = self.state[s.point as usize];
+    /// Where a seen point is counted.
+    fn verdict(&self, s: &Seen, map: &ClassMap, dynamic_prior: &impl Fn(u32) -> Option<ObjectPrior>) -> Verdict {
+        let set_aside = if self.state[s.point as usize] == GateState::Ground {
+            Verdict::OnTheGround
+        } else {
+            Verdict::OffTheObject
+        };
         let mut in_a_box = false;
         for index in map.boxes_at(s.u, s.v) {
             in_a_box = true;
             let class = map.box_classes[index];
             if dynamic_prior(class).is_none() {
-                return Ok(Some(class));
+                return Verdict::Class(class);
             }
             let kept =
                 self.kept_by_box.get(&(s.camera, index)).is_some_and(|kept| kept.binary_search(&s.point).is_ok());
             if kept {
-                return Ok(Some(class));
+                return Verdict::Class(class);
             }
         }
         if in_a_box {
-            return Err(state);
+            return set_aside;
         }
         match map.dense_at(s.u, s.v) {
-            None => Ok(None),
+            None => Verdict::Unlabelled,
             Some(hit) if dynamic_prior(hit.label).is_none() || self.kept_by_mask[s.point as usize] => {
-                Ok(Some(hit.label))
+                Verdict::Class(hit.label)
             }
-            Some(_) => Err(state),
+            Some(_) => set_aside,
         }
     }
 }
@@ -261,19 +271,10 @@ impl Gated {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::lidar::depth_gate::prior_for_class;
+    use crate::lidar::depth_gate::{DEFAULT_GATE, prior_for_class};
     use crate::vision::coverage::PixelBox;
 
-    const UNGATED: DepthGate = DepthGate {
-        enabled: false,
-        ground_clearance_m: 0.2,
-        ground_cell_m: 1.0,
-        min_gap_m: 0.5,
-        gap_fraction: 0.03,
-        dense_share: 0.2,
-        mask_rim_share: 0.5,
-        mask_link_mrad: 12.0,
-    };
+    const UNGATED: &DepthGate = &DepthGate { enabled: false, ..DEFAULT_GATE };
 
     fn dynamic_if(test: impl Fn(u32) -> bool) -> impl Fn(u32) -> Option<ObjectPrior> {
         move |class| test(class).then(|| prior_for_class("person"))
@@ -304,7 +305,7 @@ mod tests {
             [10.0, 0.05, 0.0], // u = 49.5: pixel 49, centre 49.5 < 50: in the box
         ];
         let labeller = CameraLabeller { calibration: &calibration, map: &map };
-        let count = count_through_cameras(&points, &[labeller], dynamic_if(|c| c == 3), &UNGATED);
+        let count = count_through_cameras(&points, &[labeller], dynamic_if(|c| c == 3), UNGATED);
         assert_eq!(count.in_view, 3);
         assert_eq!(count.dynamic, 2);
         assert_eq!(count.unlabelled, 1);
@@ -321,9 +322,9 @@ mod tests {
         let points = [[10.0, 0.0, 0.0], [20.0, 0.5, 0.5]];
         let first = CameraLabeller { calibration: &calibration, map: &empty };
         let second = CameraLabeller { calibration: &calibration, map: &dynamic };
-        let count = count_through_cameras(&points, &[first, second], dynamic_if(|_| true), &UNGATED);
+        let count = count_through_cameras(&points, &[first, second], dynamic_if(|_| true), UNGATED);
         assert_eq!((count.in_view, count.dynamic, count.per_camera.clone()), (2, 0, vec![2, 0]));
-        let count = count_through_cameras(&points, &[second, first], dynamic_if(|_| true), &UNGATED);
+        let count = count_through_cameras(&points, &[second, first], dynamic_if(|_| true), UNGATED);
         assert_eq!((count.in_view, count.dynamic, count.per_camera), (2, 2, vec![2, 0]));
     }
 
@@ -371,7 +372,7 @@ mod tests {
         // The pedestrian spans u 480..520, v 410..570; its detection box a little more.
         map.set_boxes(&[PixelBox { x0: 470.0, y0: 400.0, x1: 530.0, y1: 580.0, score: 0.9, class: 3 }]);
         let labeller = CameraLabeller { calibration: &calibration, map: &map };
-        let ungated = count_through_cameras(&points, &[labeller], dynamic_if(|c| c == 3), &UNGATED);
+        let ungated = count_through_cameras(&points, &[labeller], dynamic_if(|c| c == 3), UNGATED);
         let count = count_through_cameras(&points, &[labeller], dynamic_if(|c| c == 3), &DepthGate::default());
         assert_eq!(count.in_view, ungated.in_view);
         assert_eq!(count.dynamic, on_pedestrian, "{count:?}");
@@ -408,7 +409,7 @@ mod tests {
         let mut map = ClassMap::new(1000, 800);
         map.add_label_map(&tile, &labels, 250, 200, (1000, 800));
         let labeller = CameraLabeller { calibration: &calibration, map: &map };
-        let ungated = count_through_cameras(&points, &[labeller], dynamic_if(|c| c == 3), &UNGATED);
+        let ungated = count_through_cameras(&points, &[labeller], dynamic_if(|c| c == 3), UNGATED);
         let count = count_through_cameras(&points, &[labeller], dynamic_if(|c| c == 3), &DepthGate::default());
         assert!(ungated.dynamic > on_pedestrian + 20, "the rim holds wall points: {ungated:?}");
         assert_eq!(count.dynamic, on_pedestrian, "{on_pedestrian} {count:?} {ungated:?}");

@@ -3,7 +3,7 @@
 //! (or the thing in front of) it.
 //!
 //! A 2D box covers far more than its object: on KITTI object frame 000000 a pedestrian's box
-//! holds 1,490 points, 375 of them on the pedestrian, the rest on the street behind. A mask
+//! holds 1,490 points, 375 of the 376 in the pedestrian's 3D box, the rest on the street behind. A mask
 //! covers less, but its edges (a quarter-resolution output, upsampled) still bleed onto what
 //! lies behind. Counting every point that projects inside makes LiDAR occlusion several times
 //! too high, so each region's points are gated by depth before they count:
@@ -12,7 +12,8 @@
 //!   the LiDAR's horizontal plane and its eight neighbours (a cell's third-lowest, so that a
 //!   stray return below the road does not count) (the LiDAR frame is z-up, x forward:
 //!   ROS REP 103, which KITTI and Pit30M follow). A point less than `ground_clearance_m` above it
-//!   is ground, whatever the image model says: a box's bottom edge always holds road.
+//!   is ground, whatever the image model says: a box's bottom edge always holds road. (A cell
+//!   with fewer than three points counts with its highest.)
 //! - **Boxes** hold one object each. Their other points, sorted by depth along the optical
 //!   axis, are split into clusters wherever consecutive depths differ by more than
 //!   `max(min_gap_m, gap_fraction * depth)` (LiDAR points on one surface are never that far
@@ -21,7 +22,7 @@
 //!   box's pixel height lies between `focal * h_min / box_h` and `focal * h_max / box_h` (with
 //!   30 % margin; no near limit for a box cut by the image's top or bottom). Of the clusters
 //!   there, the one with most points; where none is there (a box of a partly hidden object), the
-//!   nearest cluster holding at least `dense_share` of the box's points. The object's points are
+//!   nearest cluster holding at least `dense_share` of the box's points above the ground. The object's points are
 //!   those of its cluster no deeper than the class's depth extent from its front.
 //! - **Masks** (dense maps: semantic, or instance masks merged; a region is a connected set of
 //!   output pixels of one class) may join several objects of a class, so no single cluster is
@@ -55,8 +56,8 @@ pub struct DepthGate {
     pub min_gap_m: f32,
     /// ... and this fraction of the depth.
     pub gap_fraction: f32,
-    /// The share of a box's points a cluster needs to be taken as the object when none agrees
-    /// with the box's size.
+    /// The share of a box's points (above the ground) a cluster needs to be taken as the object
+    /// when none agrees with the box's size.
     pub dense_share: f32,
     /// Masks: a surface other than the region's largest with at least this share of its points
     /// on the region's rim is the mask bleeding onto what lies behind (or in front).
@@ -66,28 +67,31 @@ pub struct DepthGate {
     pub mask_link_mrad: f32,
 }
 
+/// The defaults (`DepthGate::default()`), as a constant.
+pub const DEFAULT_GATE: DepthGate = DepthGate {
+    enabled: true,
+    ground_clearance_m: 0.2,
+    ground_cell_m: 1.0,
+    min_gap_m: 0.5,
+    gap_fraction: 0.03,
+    dense_share: 0.2,
+    mask_rim_share: 0.5,
+    mask_link_mrad: 12.0,
+};
+
 impl Default for DepthGate {
     fn default() -> Self {
-        DepthGate {
-            enabled: true,
-            ground_clearance_m: 0.2,
-            ground_cell_m: 1.0,
-            min_gap_m: 0.5,
-            gap_fraction: 0.03,
-            dense_share: 0.2,
-            mask_rim_share: 0.5,
-            mask_link_mrad: 12.0,
-        }
+        DEFAULT_GATE
     }
 }
 
 impl DepthGate {
     pub fn validate(&self) -> Result<(), String> {
-        let positive = [
-            ("ground_cell_m", self.ground_cell_m),
-            ("min_gap_m", self.min_gap_m),
-            ("mask_link_mrad", self.mask_link_mrad),
-        ];
+        // The ground grid holds up to (2 * 256 m / cell)^2 cells: 0.1 m keeps it under 30 M.
+        if !(self.ground_cell_m.is_finite() && (0.1..=20.0).contains(&self.ground_cell_m)) {
+            return Err("lidar.depth_gate.ground_cell_m must be within 0.1..20 metres".into());
+        }
+        let positive = [("min_gap_m", self.min_gap_m), ("mask_link_mrad", self.mask_link_mrad)];
         for (name, value) in positive {
             if !(value.is_finite() && value > 0.0) {
                 return Err(format!("lidar.depth_gate.{name} must be a positive number"));
@@ -265,8 +269,9 @@ impl GroundGrid {
 
 fn cell_of(p: [f32; 3], cell: f32, reach: i64) -> Option<(i64, i64)> {
     let (i, j) = ((p[0] / cell).floor(), (p[1] / cell).floor());
-    (i.is_finite() && j.is_finite() && (i as i64).abs() <= reach && (j as i64).abs() <= reach)
-        .then_some((i as i64, j as i64))
+    // Compared as floats first: a huge coordinate must not saturate the cast.
+    let within = |c: f32| c.is_finite() && c.abs() <= reach as f32;
+    (within(i) && within(j)).then_some((i as i64, j as i64))
 }
 
 /// Splits points sorted by depth into clusters (index ranges) at gaps.
@@ -359,6 +364,9 @@ pub fn objects_in_mask(points: &[MaskPoint], link_px: f32, gate: &DepthGate) -> 
     kept
 }
 
+/// Of each bucket around a point, how many nearest in depth on either side it is compared with.
+const SURFACE_CANDIDATES: usize = 32;
+
 /// Joins a region's points into surfaces: two points are of one surface where they lie within
 /// `link_px` of each other in the image and within the depth gap of each other (union-find over
 /// a grid of `link_px` buckets). Returns each point's surface (the index of its root).
@@ -370,6 +378,11 @@ fn surfaces(points: &[MaskPoint], link_px: f32, gate: &DepthGate) -> Vec<usize> 
     for (i, p) in points.iter().enumerate() {
         buckets.entry(key(p)).or_default().push(i);
     }
+    // Each bucket by depth: a point is compared with the few nearest in depth of each bucket
+    // around it, so that a bucket of many points (a dense or duplicated sweep) stays linear.
+    for bucket in buckets.values_mut() {
+        bucket.sort_by(|&a, &b| points[a].at.depth.total_cmp(&points[b].at.depth));
+    }
     let mut parent: Vec<usize> = (0..points.len()).collect();
     fn root(parent: &mut [usize], mut i: usize) -> usize {
         while parent[i] != i {
@@ -378,17 +391,24 @@ fn surfaces(points: &[MaskPoint], link_px: f32, gate: &DepthGate) -> Vec<usize> 
         }
         i
     }
+    let gap = |depth: f32| gate.min_gap_m.max(gate.gap_fraction * depth);
     for (i, p) in points.iter().enumerate() {
         let (bu, bv) = key(p);
         for nu in bu.saturating_sub(1)..=bu + 1 {
             for nv in bv.saturating_sub(1)..=bv + 1 {
                 let Some(bucket) = buckets.get(&(nu, nv)) else { continue };
-                for &j in bucket.iter().filter(|&&j| j > i) {
+                let at = bucket.partition_point(|&j| points[j].at.depth < p.at.depth);
+                let deeper = bucket[at..].iter().take(SURFACE_CANDIDATES);
+                let shallower = bucket[..at].iter().rev().take(SURFACE_CANDIDATES);
+                for &j in deeper.chain(shallower) {
                     let q = &points[j];
+                    if (q.at.depth - p.at.depth).abs() > gap(p.at.depth) {
+                        continue;
+                    }
                     let (du, dv) = (q.at.u - p.at.u, q.at.v - p.at.v);
-                    let near = p.at.depth.min(q.at.depth);
-                    if du * du + dv * dv <= link * link
-                        && (q.at.depth - p.at.depth).abs() <= gate.min_gap_m.max(gate.gap_fraction * near)
+                    if j != i
+                        && du * du + dv * dv <= link * link
+                        && (q.at.depth - p.at.depth).abs() <= gap(p.at.depth.min(q.at.depth))
                     {
                         let (a, b) = (root(&mut parent, i), root(&mut parent, j));
                         parent[a.max(b)] = a.min(b);
@@ -534,6 +554,7 @@ mod tests {
         assert_eq!(grid.height_near([11.5, 0.5, -1.0]), Some(-4.2));
         // Points far past any sensor's reach get no cell: the grid stays small.
         assert!(GroundGrid::around([[1e9_f32, 0.0, 0.0]].into_iter(), &points, 1.0).is_none());
+        assert!(GroundGrid::around([[10.0_f32, -1e20, 0.0]].into_iter(), &points, 1.0).is_none());
     }
 
     #[test]
@@ -554,6 +575,8 @@ mod tests {
     fn settings_are_checked() {
         assert!(DepthGate::default().validate().is_ok());
         assert!(DepthGate { min_gap_m: 0.0, ..DepthGate::default() }.validate().unwrap_err().contains("min_gap_m"));
+        let fine = DepthGate { ground_cell_m: 0.001, ..DepthGate::default() };
+        assert!(fine.validate().unwrap_err().contains("ground_cell_m"), "a grid too fine to hold");
         assert!(DepthGate { dense_share: 1.5, ..DepthGate::default() }.validate().unwrap_err().contains("dense_share"));
         let clearance = DepthGate { ground_clearance_m: f32::NAN, ..DepthGate::default() };
         assert!(clearance.validate().unwrap_err().contains("ground_clearance_m"));

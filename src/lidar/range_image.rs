@@ -243,7 +243,7 @@ mod tests {
     }
 
     #[test]
-    fn nearest_point_wins_and_hidden_points_share_its_label() {
+    fn nearest_point_wins_and_a_hidden_point_without_neighbours_is_unresolved() {
         let spec = RangeImageSpec { height: 4, width: 8, fov_up_deg: 10.0, fov_down_deg: -10.0 };
         let points = [[10.0, 0.0, 0.0], [5.0, 0.0, 0.0], [0.0, 7.0, 0.0]];
         let image = spec.project(&points, None, 0.5);

@@ -260,7 +260,7 @@ fn annotate(frame: &Frame, model: &LidarModel, hidden: &HiddenPoints, limits: &I
     let mut counts: BTreeMap<&str, u64> =
         classes.iter().zip(&per_class).filter(|(_, n)| **n > 0).map(|(c, n)| (c.as_str(), *n)).collect();
     if unresolved > 0 {
-        counts.insert(UNRESOLVED, unresolved);
+        *counts.entry(UNRESOLVED).or_default() += unresolved;
     }
     let (occlusion, note) = if points == 0 && unresolved == 0 {
         (Value::Null, Value::Text("no point of the sweep projects (all at the origin)".into()))
@@ -412,11 +412,12 @@ fn annotate_by_camera(
         .collect();
     let mut counts: BTreeMap<String, u64> =
         count.per_class.iter().map(|(class, n)| (card.class_key(*class as usize), *n)).collect();
+    // Added to (not replacing) a class that happens to bear one of these names.
     for (key, n) in
         [("unlabelled", count.unlabelled), (GATED_GROUND, count.gated_ground), (GATED_DEPTH, count.gated_depth)]
     {
         if n > 0 {
-            counts.insert(key.into(), n);
+            *counts.entry(key.into()).or_default() += n;
         }
     }
     let (occlusion, note) = if maps.is_empty() {
@@ -428,11 +429,9 @@ fn annotate_by_camera(
         let note = (gated > 0).then(|| {
             Value::Text(
                 format!(
-                    "depth gate: {gated} of {} points in dynamic boxes or masks set aside ({} on the ground, {} off \
-                     the object's depth)",
-                    gated + count.dynamic,
-                    count.gated_ground,
-                    count.gated_depth
+                    "depth gate: {gated} points in dynamic boxes or masks set aside ({} on the ground, {} off the \
+                     object's depth)",
+                    count.gated_ground, count.gated_depth
                 )
                 .into(),
             )

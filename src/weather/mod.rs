@@ -46,7 +46,7 @@ pub(crate) fn shared_sample(relative: &str) -> Option<String> {
         Ok(text) => Some(text),
         Err(_) if std::env::var_os("DRIVEMETA_REQUIRE_SHARED").is_some() => panic!("{path} is missing"),
         Err(_) => {
-            eprintln!("skipping: {path} is absent (../shared/datasets)");
+            crate::test_skips::skip(format!("{path} is absent (../shared/datasets)"));
             None
         }
     }

@@ -99,7 +99,7 @@ impl ReadOnlyMount {
         let mount = |args: &[&str]| Command::new("mount").args(args).output().is_ok_and(|o| o.status.success());
         let (from, to) = (folder.to_str().unwrap().to_string(), target.to_str().unwrap().to_string());
         if !mount(&["--bind", &from, &to]) {
-            eprintln!("skipping the read-only mount test: this process cannot mount");
+            crate::skips::skip("this process cannot mount a read-only folder (it needs root with CAP_SYS_ADMIN)");
             return None;
         }
         let mounted = ReadOnlyMount(target);

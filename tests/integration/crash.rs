@@ -94,9 +94,13 @@ fn sigkilled_runs_resume_to_the_uninterrupted_result(db: Db) {
     if crashed.is_postgres() {
         assert_eq!(crashed.count("SELECT count(*) FROM leases"), 0, "every lease was given back or taken over");
     }
-    // Every killed run is recorded, and marked abandoned by the run that followed.
+    // Every killed run that had recorded itself is marked abandoned by the run that followed
+    // (one killed while starting, before its row, leaves none), and most had.
     assert_eq!(crashed.count("SELECT count(*) FROM runs WHERE command = 'run' AND status = 'running'"), 0);
-    assert!(crashed.count("SELECT count(*) FROM runs WHERE status = 'abandoned'") >= 10);
+    let abandoned = crashed.count("SELECT count(*) FROM runs WHERE command = 'run' AND status = 'abandoned'");
+    let unfinished = crashed.count("SELECT count(*) FROM runs WHERE command = 'run' AND status <> 'completed'");
+    assert_eq!(abandoned, unfinished);
+    assert!(abandoned * 2 >= killed as i64, "{abandoned} abandoned of {killed} killed");
 }
 
 fn sigkilled_ingest_resumes_to_the_uninterrupted_result(db: Db) {

@@ -82,7 +82,7 @@ fn parquet_has_proper_types_and_the_same_values(db: Db) {
             assert!(text.contains("'BOOLEAN', 70, 0, '2017-02-14 22:40:00+00'"), "{text}");
         }
         other if std::env::var_os("CI").is_some() => panic!("DuckDB check needs `pip install duckdb`: {other:?}"),
-        _ => eprintln!("skipping the DuckDB read-back: `pip install duckdb` to run it (CI does)"),
+        _ => crate::skips::skip("the DuckDB read-back of the Parquet file: `pip install duckdb` to run it (CI does)"),
     }
 }
 

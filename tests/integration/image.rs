@@ -16,7 +16,7 @@ const GREY: [u8; 3] = [128, 128, 128]; // road
 /// Whether the ONNX Runtime library can be found; CI requires it (`.ci/run` installs it).
 pub(crate) fn runtime_available() -> bool {
     static AVAILABLE: OnceLock<bool> = OnceLock::new();
-    *AVAILABLE.get_or_init(|| {
+    let available = *AVAILABLE.get_or_init(|| {
         let catalogue = TestCatalogue::new();
         let model = fixture("models/palette_labels_nhwc.onnx");
         let card = fixture("models/palette_labels_nhwc.toml");
@@ -30,9 +30,13 @@ pub(crate) fn runtime_available() -> bool {
             std::env::var_os("CI").is_none(),
             "CI needs the ONNX Runtime (pip install onnxruntime==1.31.1):\n{error}"
         );
-        eprintln!("skipping: {error}");
+        eprintln!("{error}");
         false
-    })
+    });
+    if !available {
+        crate::skips::skip("the ONNX Runtime is not installed (pip install onnxruntime==1.31.1)");
+    }
+    available
 }
 
 fn path(p: &Path) -> &str {

@@ -194,8 +194,7 @@ fn camera_method_counts_kitti_points_in_the_ground_truth_boxes_exactly(db: Db) {
     let set_aside = counts["gated:ground"].as_i64().unwrap_or(0) + counts["gated:depth"].as_i64().unwrap_or(0);
     assert_eq!(set_aside, in_boxes - expected.1 as i64, "{counts}");
     assert!(
-        text(&row[4])
-            .contains(&format!("depth gate: {set_aside} of {in_boxes} points in dynamic boxes or masks set aside")),
+        text(&row[4]).contains(&format!("depth gate: {set_aside} points in dynamic boxes or masks set aside")),
         "{}",
         text(&row[4])
     );

@@ -16,6 +16,8 @@ mod open_meteo_trust;
 mod postgres;
 mod queries;
 mod report;
+#[path = "../../src/test_skips.rs"]
+mod skips;
 mod sun_oracle;
 mod util;
 mod utm_oracle;

@@ -311,7 +311,7 @@ async fn a_real_archive_response_attaches_in_utc(db: Db) {
     let sample = format!("{}/../shared/datasets/weather/open_meteo/archive-f5378f.json", env!("CARGO_MANIFEST_DIR"));
     if !std::path::Path::new(&sample).exists() {
         assert!(std::env::var_os("DRIVEMETA_REQUIRE_SHARED").is_none(), "{sample} is missing");
-        eprintln!("skipping: {sample} is absent (../shared/datasets)");
+        crate::skips::skip(format!("{sample} is absent (../shared/datasets)"));
         return;
     }
     let archive = archive_server().await;

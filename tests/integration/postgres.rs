@@ -55,7 +55,7 @@ impl PgServer {
                 std::env::var_os("DRIVEMETA_REQUIRE_POSTGRES").is_none(),
                 "PostgreSQL's initdb and pg_ctl are not installed (apt-get install postgresql)"
             );
-            eprintln!("skipping: PostgreSQL is not installed (apt-get install postgresql)");
+            crate::skips::skip("PostgreSQL is not installed (apt-get install postgresql)");
             return None;
         };
         let dir = tempfile::tempdir().unwrap();

@@ -72,7 +72,7 @@ fn report_renders_every_picture_in_a_browser(db: Db) {
     }
     let Some(_) = chromium() else {
         assert!(std::env::var_os("CI").is_none(), "CI must install chromium (apt-get install chromium)");
-        eprintln!("skipping the browser check: install Debian's chromium to run it (CI does)");
+        crate::skips::skip("the report's browser check: install Debian's chromium to run it (CI does)");
         return;
     };
     let page = format!("file://{}", out.join("index.html").display());

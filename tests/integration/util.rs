@@ -69,7 +69,10 @@ impl TestCatalogue {
         match db {
             Db::Sqlite => Some(TestCatalogue::new()),
             Db::Postgres => {
-                let server = shared_server()?;
+                let Some(server) = shared_server() else {
+                    crate::skips::skip("PostgreSQL is not installed (apt-get install postgresql)");
+                    return None;
+                };
                 static NEXT: AtomicUsize = AtomicUsize::new(0);
                 let name = format!("test_{}", NEXT.fetch_add(1, Ordering::SeqCst));
                 let url = server.database(&name);
@@ -291,7 +294,7 @@ pub fn shared(relative: &str) -> Option<PathBuf> {
         return Some(path);
     }
     assert!(std::env::var_os("DRIVEMETA_REQUIRE_SHARED").is_none(), "{} is missing", path.display());
-    eprintln!("skipping: {} is absent (../shared)", path.display());
+    crate::skips::skip(format!("{} is absent (../shared)", path.display()));
     None
 }
 
