@@ -64,7 +64,8 @@ pub mod exit {
 #[derive(Debug, Parser)]
 #[command(name = "drivemeta", version, about = "Annotate driving-dataset frames with the conditions they were captured in: sun, weather, occlusion, construction.", long_about = None)]
 pub struct Cli {
-    /// The catalogue (SQLite file); created if missing.
+    /// The catalogue: a SQLite file, or a postgres://USER@HOST/DB URL that many workers share.
+    /// `ingest` creates a missing one; the commands that read refuse it.
     #[arg(long, global = true, env = "DRIVEMETA_CATALOGUE", default_value = "drivemeta.sqlite")]
     pub catalogue: PathBuf,
 
@@ -87,21 +88,60 @@ pub struct Cli {
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Add the frames of manifests (CSV with a header, or JSON Lines) to the catalogue.
+    #[command(after_help = "Examples:
+  drivemeta ingest frames.csv                      add (or re-add: idempotent) a manifest's frames
+  drivemeta ingest --strict nightly/*.jsonl        all or nothing: any rejected row keeps none
+  drivemeta ingest --from pit30m /data/pit30m/LOG_UUID   register a Pit30M log directly
+  drivemeta ingest --from kitti-raw 2011_09_26/2011_09_26_drive_0001_sync")]
     Ingest(ingest::IngestArgs),
-    /// Annotate pending frames with the chosen stages.
+    /// Annotate pending frames with the chosen stages (sun, weather, image, lidar).
+    #[command(after_help = "Examples:
+  drivemeta run --config drivemeta.toml            every configured stage, pending frames only
+  drivemeta run --stages sun,weather --trip T1     two stages, one trip
+  drivemeta run --plan                             the weather requests a run would send, none sent
+  drivemeta run --retry-failed                     retry frames that failed before
+Exit codes: 0 done, 1 error, 2 done but frames failed, 64 usage error, 130 interrupted.")]
     Run(run::RunArgs),
     /// Show what the catalogue holds and how far each stage has got.
+    #[command(after_help = "Examples:
+  drivemeta status                                 frames, stages, failures, weather coverage
+  drivemeta status --json | jq .stages             the same as JSON
+  drivemeta --catalogue postgres://etl@db/fleet status   the workers of a shared catalogue")]
     Status(status::StatusArgs),
     /// Write labels rows to a Parquet or CSV file.
+    #[command(after_help = "Examples:
+  drivemeta export --out labels.parquet
+  drivemeta export --format csv --out - --where \"sun_altitude_deg < 0\" | head
+  drivemeta export --out night.parquet --columns frame_id,trip_id,time_utc,lidar_occlusion_pct")]
     Export(export::ExportArgs),
     /// Write an HTML page of pictures of the labels (distributions, coverage, map).
+    #[command(after_help = "Example:\n  drivemeta report --out report/ && xdg-open report/index.html")]
     Report(report::ReportArgs),
     /// Register, list and check the ONNX models of the image stage.
+    #[command(after_help = "Examples:
+  drivemeta model check --file model.onnx --card cards/cityscapes_segformer.toml
+  drivemeta model add model.onnx --card cards/cityscapes_segformer.toml
+  drivemeta model list")]
     Model(model::ModelArgs),
     /// Store and list the LiDAR-to-camera calibrations of the LiDAR stage's camera method.
+    #[command(after_help = "Examples:
+  drivemeta calibration add --kitti calib/000001.txt --lidar velodyne --camera image_2
+  drivemeta calibration add --toml calibrations.toml
+  drivemeta calibration list")]
     Calibration(calibration::CalibrationArgs),
-    /// Move a catalogue between SQLite and PostgreSQL.
+    /// Move a catalogue between SQLite and PostgreSQL; check a SQLite catalogue's pages.
+    #[command(after_help = "Examples:
+  drivemeta catalogue copy drivemeta.sqlite postgres://etl@db/fleet
+  drivemeta catalogue check                        exit 1 when SQLite finds damage")]
     Catalogue(catalogue::CatalogueArgs),
+    /// Print a shell completion script (bash, zsh, fish, elvish, powershell) to standard output.
+    #[command(
+        after_help = "Example:\n  drivemeta completions bash > ~/.local/share/bash-completion/completions/drivemeta"
+    )]
+    Completions { shell: clap_complete::Shell },
+    /// Print the manual page (roff) to standard output.
+    #[command(after_help = "Example:\n  drivemeta man > ~/.local/share/man/man1/drivemeta.1 && man drivemeta")]
+    Man,
 }
 
 /// Parses the command line, runs the command, returns the process exit code.
@@ -115,6 +155,32 @@ pub fn main() -> ExitCode {
             return ExitCode::from(code);
         }
     };
+    // These two need no catalogue and no runtime.
+    let page = match &cli.command {
+        Command::Completions { shell } => {
+            let mut script = Vec::new();
+            clap_complete::generate(*shell, &mut <Cli as clap::CommandFactory>::command(), "drivemeta", &mut script);
+            Some(Ok(script))
+        }
+        Command::Man => {
+            let mut page = Vec::new();
+            Some(clap_mangen::Man::new(<Cli as clap::CommandFactory>::command()).render(&mut page).map(|()| page))
+        }
+        _ => None,
+    };
+    if let Some(page) = page {
+        use std::io::Write;
+        let written = page.and_then(|bytes| std::io::stdout().lock().write_all(&bytes));
+        return match written {
+            // `drivemeta man | head` closes the pipe early: not an error.
+            Ok(()) => ExitCode::from(exit::OK),
+            Err(error) if error.kind() == std::io::ErrorKind::BrokenPipe => ExitCode::from(exit::OK),
+            Err(error) => {
+                eprintln!("drivemeta: error: writing to standard output: {error}");
+                ExitCode::from(exit::ERROR)
+            }
+        };
+    }
     init_logging(&cli);
     let runtime = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
         Ok(runtime) => runtime,
@@ -133,6 +199,7 @@ pub fn main() -> ExitCode {
             Command::Model(args) => model::execute(&cli, args).await,
             Command::Calibration(args) => calibration::execute(&cli, args).await,
             Command::Catalogue(args) => catalogue::execute(&cli, args).await,
+            Command::Completions { .. } | Command::Man => Ok(exit::OK),
         };
         result.unwrap_or_else(|error| {
             eprintln!("drivemeta: error: {}", error_text(&error));

@@ -15,9 +15,9 @@ use crate::weather::open_meteo_provider::{Needed, OpenMeteo};
 
 #[derive(Debug, clap::Args)]
 pub struct RunArgs {
-    /// Stages to run, comma-separated, in any order (they run in pipeline order). Default:
-    /// the config file's `run.stages`, else every stage that is configured (sun always,
-    /// weather once [weather] names its providers).
+    /// Stages to run, comma-separated, in any order (they run in pipeline order): sun,
+    /// weather, image, lidar. Default: the config file's `run.stages`, else every stage that
+    /// is configured (sun always, weather once [weather] names its providers).
     #[arg(long, value_delimiter = ',')]
     pub stages: Vec<String>,
 

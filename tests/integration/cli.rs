@@ -700,3 +700,31 @@ fn commands_that_read_refuse_a_missing_catalogue_and_create_nothing() {
     let left: Vec<_> = std::fs::read_dir(catalogue.dir.path()).unwrap().flatten().map(|e| e.file_name()).collect();
     assert!(left.is_empty(), "{left:?}");
 }
+
+#[test]
+fn completions_man_page_and_help_with_examples() {
+    let catalogue = TestCatalogue::new();
+    let bash = catalogue.run(&["completions", "bash"]);
+    assert_exit(&bash, 0);
+    let script = crate::util::stdout(&bash);
+    assert!(script.contains("_drivemeta()") && script.contains("catalogue") && script.contains("--retry-failed"));
+    // The script is valid bash.
+    let file = catalogue.write("drivemeta.bash", &script);
+    let checked = std::process::Command::new("bash").arg("-n").arg(&file).output().unwrap();
+    assert!(checked.status.success(), "{}", String::from_utf8_lossy(&checked.stderr));
+    for shell in ["zsh", "fish"] {
+        assert_exit(&catalogue.run(&["completions", shell]), 0);
+    }
+    assert_exit(&catalogue.run(&["completions", "tcsh"]), 64);
+    let man = catalogue.run(&["man"]);
+    assert_exit(&man, 0);
+    let page = crate::util::stdout(&man);
+    assert!(page.contains(".TH drivemeta 1") && page.contains("postgres://"), "{}", &page[..page.len().min(400)]);
+    let help = crate::util::stdout(&catalogue.run(&["run", "--help"]));
+    assert!(
+        help.contains("sun, weather, image, lidar") && help.contains("Examples:") && help.contains("64 usage error")
+    );
+    let help = crate::util::stdout(&catalogue.run(&["--help"]));
+    assert!(help.contains("postgres://USER@HOST/DB"), "{help}");
+    assert!(!catalogue.path.exists(), "none of these touch the catalogue");
+}
