@@ -270,10 +270,8 @@ async fn ingest_source(
     }
     drop(received);
     reading.await?;
-    counter.finish(&format!(
-        "{} new, {} already there, {} rejected",
-        file_summary.inserted, file_summary.unchanged, file_summary.rejected
-    ));
+    // The counter's own line says how many were rejected.
+    counter.finish(&format!("{} new, {} already there", file_summary.inserted, file_summary.unchanged));
     Ok(file_summary)
 }
 

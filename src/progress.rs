@@ -8,7 +8,7 @@ use std::io::{IsTerminal, Write};
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
-use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
+use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressState, ProgressStyle};
 
 fn multi() -> &'static MultiProgress {
     static MULTI: OnceLock<MultiProgress> = OnceLock::new();
@@ -58,11 +58,28 @@ impl Progress {
     fn counter(&self, label: &str, total: u64, unit: Unit) -> Counter {
         let bar = self.bars.then(|| {
             let template = match unit {
-                Unit::Frames => "{prefix:>10} [{bar:32}] {pos}/{len} frames {per_sec} ETA {eta} {msg}",
-                Unit::Bytes => "{prefix:>10} [{bar:32}] {bytes}/{total_bytes} {bytes_per_sec} ETA {eta} {msg}",
+                Unit::Frames => "{prefix:>10} [{bar:32}] {pos}{of} frames {rate} ETA {left} {msg}",
+                Unit::Bytes => "{prefix:>10} [{bar:32}] {bytes}/{total_bytes} {bytes_per_sec} ETA {left} {msg}",
             };
             let bar = multi().add(ProgressBar::new(total));
-            bar.set_style(ProgressStyle::with_template(template).expect("valid template").progress_chars("=> "));
+            let style = ProgressStyle::with_template(template)
+                .expect("valid template")
+                .progress_chars("=> ")
+                // Whole frames a second (indicatif's own shows four decimals), and no total
+                // or ETA before the total is known (a stage counts its pending frames first).
+                .with_key("rate", |state: &ProgressState, w: &mut dyn std::fmt::Write| {
+                    let _ = write!(w, "{:.0}/s", state.per_sec());
+                })
+                .with_key("of", |state: &ProgressState, w: &mut dyn std::fmt::Write| {
+                    if let Some(total) = state.len().filter(|&t| t > 0) {
+                        let _ = write!(w, "/{total}");
+                    }
+                })
+                .with_key("left", |state: &ProgressState, w: &mut dyn std::fmt::Write| {
+                    let known = state.len().is_some_and(|t| t > 0) && state.pos() > 0;
+                    let _ = if known { write!(w, "{}s", state.eta().as_secs()) } else { write!(w, "-") };
+                });
+            bar.set_style(style);
             bar.set_prefix(label.to_string());
             bar
         });
@@ -87,6 +104,16 @@ impl Progress {
 enum Unit {
     Frames,
     Bytes,
+}
+
+impl Unit {
+    /// What the count of what did not go through is called: frames fail, rows are rejected.
+    fn failed(self) -> &'static str {
+        match self {
+            Unit::Frames => "failed",
+            Unit::Bytes => "rejected",
+        }
+    }
 }
 
 /// Progress of one piece of work; owned by the task that advances it.
@@ -133,7 +160,7 @@ impl Counter {
         if let Some(bar) = &self.bar {
             bar.set_position(position);
             if self.failed > 0 {
-                bar.set_message(format!("{} failed", self.failed));
+                bar.set_message(format!("{} {}", self.failed, self.unit.failed()));
             }
         }
         if self.log && self.last_log.elapsed() >= self.interval {
@@ -160,7 +187,19 @@ impl Counter {
             Unit::Frames => format!("{}/{} frames", self.position, self.total),
             Unit::Bytes => format!("{} rows", self.items),
         };
-        format!("{}: {done} ({share:.1}%), {rate:.0} {noun}/s, ETA {eta}, {} failed", self.label, self.failed)
+        format!(
+            "{}: {done} ({share:.1}%), {rate:.0} {noun}/s, ETA {eta}, {} {}",
+            self.label,
+            self.failed,
+            self.unit.failed()
+        )
+    }
+
+    /// Removes the bar without a closing line (work refused before it began).
+    pub fn clear(&mut self) {
+        if let Some(bar) = self.bar.take() {
+            bar.finish_and_clear();
+        }
     }
 
     /// Ends the bar (or logs a final line) with a closing note.

@@ -137,7 +137,7 @@ async fn run_stage(
         let io = io.clone();
         tokio::spawn(async move { io.count_pending_past_horizon().await })
     };
-    tracing::info!(stage = stage.name(), pending_to_horizon, horizon = io.horizon(), config_id, "stage starting");
+    tracing::debug!(stage = stage.name(), pending_to_horizon, horizon = io.horizon(), config_id, "stage starting");
     let mut counter = progress.frames(stage.name(), pending_to_horizon);
 
     // Cancelled on shutdown, when the stage asks to stop, or when the writer fails.
@@ -157,7 +157,7 @@ async fn run_stage(
                 let batch = tokio::select! {
                     counted = &mut pending_past_horizon, if pending.is_none() => {
                         let total = pending_to_horizon + counted.context("counting pending frames")??;
-                        tracing::info!(stage = selection.stage, pending = total, config_id, "stage pending frames counted");
+                        tracing::debug!(stage = selection.stage, pending = total, config_id, "stage pending frames counted");
                         counter.set_total(total);
                         pending = Some(total);
                         continue;

@@ -62,7 +62,13 @@ pub async fn execute(cli: &Cli, args: &ExportArgs) -> anyhow::Result<u8> {
             counter.advance_to(done, done - last.unwrap_or(0), 0);
             last = Some(done);
         });
-        counter.finish(if outcome.is_ok() { "done" } else { "stopped" });
+        // An export refused before its first row (a bad column, an output that exists) has no
+        // progress to close: the error says it all.
+        if last.is_some() {
+            counter.finish(if outcome.is_ok() { "done" } else { "stopped" });
+        } else {
+            counter.clear();
+        }
         outcome
     })
     .await?;

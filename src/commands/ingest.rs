@@ -77,8 +77,12 @@ pub async fn execute(cli: &Cli, args: &IngestArgs) -> anyhow::Result<u8> {
         match &file.error {
             Some(error) => println!("{}: not ingested: {error}", file.file),
             None => println!(
-                "{}: {} rows: {} new frames, {} already in the catalogue, {} rejected",
-                file.file, file.rows, file.inserted, file.unchanged, file.rejected
+                "{}: {}: {}, {} already in the catalogue, {} rejected",
+                file.file,
+                counted(file.rows, "row", "rows"),
+                counted(file.inserted, "new frame", "new frames"),
+                file.unchanged,
+                file.rejected
             ),
         }
     }
@@ -112,4 +116,9 @@ pub async fn execute(cli: &Cli, args: &IngestArgs) -> anyhow::Result<u8> {
 
 fn parse_offset(text: &str) -> Result<chrono::FixedOffset, String> {
     text.parse().map_err(|_| format!("'{text}' is not a UTC offset like +02:00"))
+}
+
+/// `1 row`, `2 rows`.
+fn counted(n: u64, one: &str, many: &str) -> String {
+    format!("{n} {}", if n == 1 { one } else { many })
 }

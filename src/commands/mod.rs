@@ -226,9 +226,11 @@ fn error_text(error: &anyhow::Error) -> String {
 }
 
 fn init_logging(cli: &Cli) {
+    // sqlx warns of every statement slower than 1 s with its whole SQL (a status on a large
+    // catalogue prints pages of it): shown from -v on, as the internals they are.
     let default = match (cli.quiet, cli.verbose) {
-        (true, _) => "warn",
-        (false, 0) => "drivemeta=info,warn",
+        (true, _) => "sqlx::query=error,warn",
+        (false, 0) => "drivemeta=info,sqlx::query=error,warn",
         (false, 1) => "drivemeta=debug,info",
         (false, _) => "trace",
     };

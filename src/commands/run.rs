@@ -136,9 +136,9 @@ pub async fn execute(cli: &Cli, args: &RunArgs) -> anyhow::Result<u8> {
             .unwrap_or_default();
         let waiting = if stage.waiting > 0 { format!(", {} waiting for data", stage.waiting) } else { String::new() };
         println!(
-            "{}: {} frames annotated{note}, {} failed{waiting}, {} left pending{}",
+            "{}: {} annotated{note}, {} failed{waiting}, {} left pending{}",
             stage.stage,
-            stage.written,
+            if stage.written == 1 { "1 frame".to_string() } else { format!("{} frames", stage.written) },
             stage.failed,
             left,
             stage.stopped.as_ref().map(|s| format!(" (stopped: {s})")).unwrap_or_default()

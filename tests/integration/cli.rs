@@ -728,3 +728,29 @@ fn completions_man_page_and_help_with_examples() {
     assert!(help.contains("postgres://USER@HOST/DB"), "{help}");
     assert!(!catalogue.path.exists(), "none of these touch the catalogue");
 }
+
+#[test]
+fn one_row_and_one_frame_read_in_the_singular() {
+    let catalogue = TestCatalogue::new();
+    let manifest = catalogue.write("one.csv", "trip_id,sensor,time,lat,lon\nq,cam,2020-01-01T12:00:00Z,40.4,-79.9\n");
+    let output = catalogue.run(&["ingest", manifest.to_str().unwrap()]);
+    assert_exit(&output, 0);
+    assert!(
+        crate::util::stdout(&output).contains("one.csv: 1 row: 1 new frame, 0 already"),
+        "{}",
+        crate::util::stdout(&output)
+    );
+    // The log line counts rejected rows once, as rejected.
+    assert!(
+        crate::util::stderr(&output).contains("0 rejected - 1 new, 0 already there"),
+        "{}",
+        crate::util::stderr(&output)
+    );
+    let output = catalogue.run(&["run", "--stages", "sun"]);
+    assert!(
+        crate::util::stdout(&output).contains("sun: 1 frame annotated, 0 failed"),
+        "{}",
+        crate::util::stdout(&output)
+    );
+    assert!(!crate::util::stderr(&output).contains("pending_to_horizon"), "internals stay at debug level");
+}

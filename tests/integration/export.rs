@@ -119,6 +119,8 @@ fn bad_requests_write_nothing(db: Db) {
         "{}",
         stderr(&output)
     );
+    // Refused before the first row: no progress line ("export: 0/0 frames ... stopped").
+    assert!(!stderr(&output).contains("export:"), "{}", stderr(&output));
     // A column twice would make a Parquet file pyarrow and pandas cannot read.
     let parquet = catalogue.dir.path().join("out.parquet");
     let output = catalogue.run(&[

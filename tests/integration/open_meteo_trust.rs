@@ -487,7 +487,7 @@ async fn a_refused_request_fails_only_its_own_frames(db: Db) {
     let config = archive.config(&catalogue, "");
     let output = run_weather(&catalogue, &config, &[]).await;
     assert_exit(&output, 2);
-    assert!(stdout(&output).contains("weather: 1 frames annotated, 1 failed"), "{}", stdout(&output));
+    assert!(stdout(&output).contains("weather: 1 frame annotated, 1 failed"), "{}", stdout(&output));
     assert_eq!(archive.requests(), 2);
     assert_eq!(catalogue.count("SELECT count(*) FROM weather WHERE temperature_c = 20.0"), 1);
     let reason = catalogue.text("SELECT last_error FROM failures WHERE retryable = 0");
