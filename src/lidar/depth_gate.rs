@@ -131,16 +131,17 @@ pub fn prior_for_class(name: &str) -> ObjectPrior {
     let words: Vec<String> =
         name.split(|c: char| !c.is_alphanumeric()).filter(|w| !w.is_empty()).map(str::to_lowercase).collect();
     let has = |names: &[&str]| words.iter().any(|w| names.contains(&w.as_str()));
-    // Riders before their vehicles ("bicyclist" is a person on a bicycle), vans before cars.
-    if has(&["person", "pedestrian", "people", "human", "child", "person_sitting"]) {
-        ObjectPrior { height_m: [0.9, 2.1], depth_extent_m: 1.5 }
-    } else if has(&["rider", "cyclist", "bicyclist", "motorcyclist"]) {
+    // Riders before people and their vehicles (Vistas' "human--rider--bicyclist" is a person on
+    // a bicycle), vans before cars.
+    if has(&["rider", "cyclist", "bicyclist", "motorcyclist"]) {
         ObjectPrior { height_m: [1.0, 2.2], depth_extent_m: 2.5 }
+    } else if has(&["person", "pedestrian", "people", "human", "child", "person_sitting"]) {
+        ObjectPrior { height_m: [0.9, 2.1], depth_extent_m: 1.5 }
     } else if has(&["bicycle", "bike", "motorcycle", "motorbike", "scooter", "moped"]) {
         ObjectPrior { height_m: [0.7, 2.2], depth_extent_m: 2.5 }
     } else if has(&["van", "caravan", "minivan"]) {
         ObjectPrior { height_m: [1.6, 3.2], depth_extent_m: 8.0 }
-    } else if has(&["car", "cars", "vehicle", "vehicles"]) {
+    } else if has(&["car", "cars"]) {
         ObjectPrior { height_m: [1.2, 2.3], depth_extent_m: 6.5 }
     } else if has(&["truck", "trailer", "lorry"]) {
         ObjectPrior { height_m: [1.8, 4.6], depth_extent_m: 20.0 }
@@ -148,6 +149,9 @@ pub fn prior_for_class(name: &str) -> ObjectPrior {
         ObjectPrior { height_m: [2.4, 4.6], depth_extent_m: 20.0 }
     } else if has(&["train", "tram", "rail", "rails", "railway"]) {
         ObjectPrior { height_m: [2.4, 4.8], depth_extent_m: 40.0 }
+    } else if has(&["vehicle", "vehicles"]) {
+        // "other-vehicle", "vehicle-group": most are cars.
+        ObjectPrior { height_m: [1.2, 2.3], depth_extent_m: 6.5 }
     } else {
         GENERIC_PRIOR
     }
@@ -562,6 +566,11 @@ mod tests {
         assert_eq!(prior_for_class("person"), PEDESTRIAN);
         assert_eq!(prior_for_class("Person_sitting"), PEDESTRIAN);
         assert_eq!(prior_for_class("bicyclist").depth_extent_m, 2.5);
+        // Mapillary Vistas v2.0's names.
+        assert_eq!(prior_for_class("human--person--individual"), PEDESTRIAN);
+        assert_eq!(prior_for_class("human--rider--bicyclist").depth_extent_m, 2.5);
+        assert_eq!(prior_for_class("object--vehicle--caravan").height_m, [1.6, 3.2]);
+        assert_eq!(prior_for_class("object--vehicle--trailer").depth_extent_m, 20.0);
         assert_eq!(prior_for_class("Van").height_m, [1.6, 3.2]);
         assert_eq!(prior_for_class("car").height_m, [1.2, 2.3]);
         assert_eq!(prior_for_class("other-vehicle").height_m, [1.2, 2.3]);
