@@ -241,3 +241,35 @@ fn camera_method_with_the_real_detector_on_kitti() {
 }
 
 on_both_catalogues!(camera_method_counts_kitti_points_in_the_ground_truth_boxes_exactly);
+
+/// The camera method end to end with a segmentation model's dense label maps (generated, one
+/// model per frame: `scripts/gen_kitti_mask_models.py`) run by ONNX Runtime in the image stage:
+/// through the depth gate, each frame within 0.5 pp of the 3D-box truth, where counting every
+/// point of the masks overstates.
+#[test]
+fn camera_method_with_mask_models_on_kitti_through_the_depth_gate() {
+    if !crate::image::runtime_available() {
+        return;
+    }
+    let Some(kitti) = shared(KITTI) else { return };
+    let card = fixture("models/kitti_masks.toml");
+    for frame in ["000000", "000001", "000002"] {
+        let model = fixture(&format!("models/kitti_{frame}_masks.onnx"));
+        let mut shares = Vec::new();
+        for lidar in ["[lidar.depth_gate]\nenabled = false\n", ""] {
+            let catalogue = TestCatalogue::new();
+            ingest_kitti(&catalogue, &kitti, &[frame], "");
+            let config = config(&catalogue, &model, &card, "true", lidar);
+            assert_exit(&catalogue.run(&["run", "--stages", "image,lidar", "--config", config.to_str().unwrap()]), 0);
+            let row = &catalogue.query("SELECT occlusion_pct, note FROM lidar")[0];
+            let Real(share) = row[0] else { panic!("{frame}: {row:?}") };
+            shares.push((share, row[1].clone()));
+        }
+        let (_, _, truth) = oracle(frame);
+        let ((ungated, _), (gated, note)) = (&shares[0], &shares[1]);
+        println!("{frame}: truth {truth:.3} %, masks {ungated:.3} %, through the gate {gated:.3} %");
+        assert!((gated - truth).abs() < 0.5, "{frame}: gated {gated:.3} vs truth {truth:.3}");
+        assert!((gated - truth).abs() < (ungated - truth).abs(), "{frame}: the gate must help");
+        assert!(text(note).starts_with("depth gate: "), "{frame}: {note:?}");
+    }
+}
