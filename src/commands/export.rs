@@ -10,9 +10,9 @@ use crate::export::{ExportError, ExportRequest, Format, export};
 
 #[derive(Debug, clap::Args)]
 pub struct ExportArgs {
-    /// Output format.
+    /// Output format (default: from --out's extension, .parquet or .csv).
     #[arg(long, value_enum)]
-    pub format: Format,
+    pub format: Option<Format>,
 
     /// The file to write (refused if it exists, unless --force); `-` writes to standard output.
     #[arg(long)]
@@ -33,12 +33,20 @@ pub struct ExportArgs {
 }
 
 pub async fn execute(cli: &Cli, args: &ExportArgs) -> anyhow::Result<u8> {
+    // A usage error, like clap's own: exit 64 before the catalogue is touched.
+    let format = match format_of(args) {
+        Ok(format) => format,
+        Err(problem) => {
+            eprintln!("error: {problem}");
+            return Ok(exit::USAGE);
+        }
+    };
     // Checks (and if older and writable, migrates) the catalogue before reading it.
     Catalogue::open_for_reading(&cli.catalogue).await?.close().await;
     let request = ExportRequest {
         catalogue: cli.catalogue.clone(),
         out: args.out.clone(),
-        format: args.format,
+        format,
         columns: args.columns.iter().map(|c| c.trim().to_string()).filter(|c| !c.is_empty()).collect(),
         filter: args.filter.clone(),
         force: args.force,
@@ -87,5 +95,21 @@ pub async fn execute(cli: &Cli, args: &ExportArgs) -> anyhow::Result<u8> {
             Ok(exit::INTERRUPTED)
         }
         Err(error) => Err(error.into()),
+    }
+}
+
+/// `--format`, or the one `--out`'s extension names.
+fn format_of(args: &ExportArgs) -> Result<Format, String> {
+    if let Some(format) = args.format {
+        return Ok(format);
+    }
+    let extension = args.out.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
+    match extension.as_deref() {
+        Some("parquet" | "pq") => Ok(Format::Parquet),
+        Some("csv") => Ok(Format::Csv),
+        _ => Err(format!(
+            "say which format to write: --format parquet or --format csv (--out {} has no .parquet or .csv extension)",
+            args.out.display()
+        )),
     }
 }

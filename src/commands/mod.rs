@@ -110,7 +110,7 @@ Exit codes: 0 done, 1 error, 2 done but frames failed, 64 usage error, 130 inter
     Status(status::StatusArgs),
     /// Write labels rows to a Parquet or CSV file.
     #[command(after_help = "Examples:
-  drivemeta export --out labels.parquet
+  drivemeta export --out labels.parquet            the format from the extension (.parquet, .csv)
   drivemeta export --format csv --out - --where \"sun_altitude_deg < 0\" | head
   drivemeta export --out night.parquet --columns frame_id,trip_id,time_utc,lidar_occlusion_pct")]
     Export(export::ExportArgs),

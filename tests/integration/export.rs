@@ -218,3 +218,24 @@ on_both_catalogues!(
     bad_requests_write_nothing,
     an_interrupted_export_leaves_no_file,
 );
+
+#[test]
+fn the_format_comes_from_the_extension_unless_given() {
+    let catalogue = TestCatalogue::new();
+    let manifest = catalogue.write("one.csv", "trip_id,sensor,time,lat,lon\nq,cam,2020-01-01T12:00:00Z,40.4,-79.9\n");
+    assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap()]), 0);
+    let dir = catalogue.dir.path();
+    let csv = dir.join("labels.CSV");
+    assert_exit(&catalogue.run(&["export", "--out", csv.to_str().unwrap()]), 0);
+    assert!(std::fs::read_to_string(&csv).unwrap().starts_with("frame_id,"));
+    let parquet = dir.join("labels.parquet");
+    assert_exit(&catalogue.run(&["export", "--out", parquet.to_str().unwrap()]), 0);
+    assert_eq!(&std::fs::read(&parquet).unwrap()[..4], b"PAR1");
+    let unknown = dir.join("labels.out");
+    let output = catalogue.run(&["export", "--out", unknown.to_str().unwrap()]);
+    assert_exit(&output, 64);
+    assert!(stderr(&output).contains("--format parquet or --format csv"), "{}", stderr(&output));
+    assert!(!unknown.exists());
+    assert_exit(&catalogue.run(&["export", "--out", "-"]), 64);
+    assert_exit(&catalogue.run(&["export", "--format", "csv", "--out", unknown.to_str().unwrap()]), 0);
+}
