@@ -174,6 +174,24 @@ impl WeatherConfig {
     }
 
     pub fn validate(&self) -> anyhow::Result<()> {
+        // A provider's section without any order to use it in is a half-made configuration:
+        // said now, once, rather than a stage that quietly does nothing.
+        // (section, provider name)
+        let sections: Vec<(&str, &str)> = [
+            (("darksky", "darksky"), self.darksky.is_some()),
+            (("isd", "isd"), self.isd.is_some()),
+            (("open_meteo", open_meteo_provider::NAME), self.open_meteo.is_some()),
+        ]
+        .into_iter()
+        .filter_map(|(names, set)| set.then_some(names))
+        .collect();
+        anyhow::ensure!(
+            sections.is_empty() || !self.providers.is_empty() || !self.fields.is_empty(),
+            "weather: [weather.{}] is set, but [weather] lists no providers: add providers = [{}] (their priority \
+             order) to [weather], or remove the section",
+            sections[0].0,
+            sections.iter().map(|(_, name)| format!("\"{name}\"")).collect::<Vec<_>>().join(", ")
+        );
         let known = |name: &String| PROVIDERS.contains(&name.as_str());
         for name in self.providers.iter().chain(self.fields.values().flatten()) {
             anyhow::ensure!(known(name), "weather: unknown provider '{name}' (known: {})", PROVIDERS.join(", "));

@@ -754,3 +754,17 @@ fn one_row_and_one_frame_read_in_the_singular() {
     );
     assert!(!crate::util::stderr(&output).contains("pending_to_horizon"), "internals stay at debug level");
 }
+
+#[test]
+fn a_provider_section_without_a_providers_list_is_refused_up_front_once() {
+    let catalogue = TestCatalogue::new();
+    let manifest = catalogue.write("one.csv", "trip_id,sensor,time,lat,lon\nq,cam,2020-01-01T12:00:00Z,40.4,-79.9\n");
+    assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap()]), 0);
+    let config = catalogue.write("w.toml", "[weather.open_meteo]\nbase_url = \"http://127.0.0.1:9\"\n");
+    let output = catalogue.run(&["run", "--config", config.to_str().unwrap()]);
+    assert_exit(&output, 1);
+    let error = crate::util::stderr(&output);
+    assert_eq!(error.matches("lists no providers").count(), 1, "{error}");
+    assert!(error.contains("[weather.open_meteo] is set") && error.contains("providers = [\"open-meteo\"]"), "{error}");
+    assert_eq!(catalogue.count("SELECT count(*) FROM sun"), 0, "nothing ran");
+}
