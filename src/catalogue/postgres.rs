@@ -60,6 +60,11 @@ pub struct WorkerRecord {
     pub failed: i64,
     /// Batches (leases) it holds now.
     pub leased: i64,
+    /// Its lease (`run.lease_s` of its configuration): a live worker beats every third of it.
+    pub lease_s: Option<f64>,
+    /// Whether its heartbeat is within its lease: otherwise it is gone (killed, or cut off),
+    /// and the others take its batches when its leases run out.
+    pub alive: bool,
 }
 
 pub(super) async fn open(url: &str) -> Result<Catalogue, CatalogueError> {
@@ -235,23 +240,34 @@ impl PgCatalogue {
         let rows = sqlx::query(
             "SELECT r.run_id, r.host, r.pid, r.stage, r.started_at,
                     extract(epoch FROM now() - r.heartbeat_at)::double precision, r.processed, r.failed,
-                    (SELECT count(*) FROM leases l WHERE l.run_id = r.run_id)
+                    (SELECT count(*) FROM leases l WHERE l.run_id = r.run_id), r.config
              FROM runs r WHERE r.status = 'running' AND r.command = 'run' ORDER BY r.run_id",
         )
         .fetch_all(&self.pool)
         .await?;
         Ok(rows
             .iter()
-            .map(|row| WorkerRecord {
-                run_id: row.get(0),
-                host: row.get(1),
-                pid: row.get(2),
-                stage: row.get(3),
-                started_at: row.get(4),
-                heartbeat_age_s: row.get(5),
-                processed: row.get(6),
-                failed: row.get(7),
-                leased: row.get(8),
+            .map(|row| {
+                let heartbeat_age_s: Option<f64> = row.get(5);
+                let config: Option<String> = row.get(9);
+                let lease_s = config
+                    .and_then(|c| serde_json::from_str::<serde_json::Value>(&c).ok())
+                    .and_then(|c| c["config"]["run"]["lease_s"].as_f64());
+                // Without a recorded lease, the default's.
+                let lease = lease_s.unwrap_or(crate::config::RunSection::default().lease_s);
+                WorkerRecord {
+                    run_id: row.get(0),
+                    host: row.get(1),
+                    pid: row.get(2),
+                    stage: row.get(3),
+                    started_at: row.get(4),
+                    heartbeat_age_s,
+                    processed: row.get(6),
+                    failed: row.get(7),
+                    leased: row.get(8),
+                    lease_s,
+                    alive: heartbeat_age_s.is_some_and(|age| age <= lease),
+                }
             })
             .collect())
     }

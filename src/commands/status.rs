@@ -46,13 +46,28 @@ pub async fn execute(cli: &Cli, args: &StatusArgs) -> anyhow::Result<u8> {
         if kinds.is_empty() { String::new() } else { format!(" ({})", kinds.join(", ")) }
     );
     if catalogue.is_postgres() {
+        let alive = status.workers.iter().filter(|w| w.alive).count();
         if status.workers.is_empty() {
             println!("no worker is running now");
         } else {
-            println!("{} worker(s) running:", status.workers.len());
+            println!(
+                "{alive} worker(s) running{}:",
+                match status.workers.len() - alive {
+                    0 => String::new(),
+                    gone => format!(", {gone} gone (no heartbeat within its lease)"),
+                }
+            );
             for w in &status.workers {
+                let state = if w.alive {
+                    String::new()
+                } else {
+                    format!(
+                        "  GONE: no heartbeat for longer than its lease ({}); the others take its batches as its leases run out",
+                        w.lease_s.map_or("the default".to_string(), |l| format!("{l} s"))
+                    )
+                };
                 println!(
-                    "  run #{:<5} {}:{} stage {}  processed {}, failed {}, holding {} batches, heartbeat {}",
+                    "  run #{:<5} {}:{} stage {}  processed {}, failed {}, holding {} batches, heartbeat {}{state}",
                     w.run_id,
                     w.host.as_deref().unwrap_or("?"),
                     w.pid,

@@ -477,3 +477,33 @@ fn workers_ride_out_a_server_restart() {
     assert_eq!(server.count("restart", "SELECT count(*) FROM leases"), 0);
     assert_eq!(server.count("restart", "SELECT sum(processed) FROM runs WHERE command = 'run'"), frames as i64);
 }
+
+/// `status` judges a worker by its heartbeat against its own lease: one killed with -9 (its
+/// row still `running`) shows as gone, not as running.
+#[test]
+fn status_shows_a_worker_without_heartbeat_as_gone() {
+    let Some(server) = PgServer::start() else { return };
+    let url = server.database("liveness");
+    let folder = TestCatalogue::new();
+    let manifest = folder.write("m.csv", &synthetic_manifest(10, 1));
+    assert_exit(&on(&url, &folder, &["ingest", manifest.to_str().unwrap()]).output().unwrap(), 0);
+    for (pid, age_s) in [(4_000_001, 60), (4_000_002, 1)] {
+        server.psql(
+            "liveness",
+            &format!(
+                "INSERT INTO runs (command, status, started_at, drivemeta_version, pid, config, host, heartbeat_at, stage)
+                 VALUES ('run', 'running', '2026-12-15T00:00:00Z', 'test', {pid},
+                         '{{\"config\": {{\"run\": {{\"lease_s\": 15.0}}}}}}', 'elsewhere',
+                         now() - make_interval(secs => {age_s}), 'sun')"
+            ),
+        );
+    }
+    let status = on(&url, &folder, &["status"]).output().unwrap();
+    assert_exit(&status, 0);
+    let text = stdout(&status);
+    assert!(text.contains("1 worker(s) running, 1 gone (no heartbeat within its lease)"), "{text}");
+    let gone = text.lines().find(|l| l.contains(":4000001")).unwrap();
+    assert!(gone.contains("GONE: no heartbeat for longer than its lease (15 s)"), "{gone}");
+    let alive = text.lines().find(|l| l.contains(":4000002")).unwrap();
+    assert!(!alive.contains("GONE"), "{alive}");
+}
