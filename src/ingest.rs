@@ -142,8 +142,9 @@ pub async fn ingest_files(
                 }
                 Err(error) => FileSummary { file: label, error: Some(error), ..FileSummary::default() },
             };
+            // The summary says it (`FILE: not ingested: why`); a log line too would say it twice.
             if let Some(error) = &file_summary.error {
-                tracing::error!("{error}");
+                tracing::debug!("{error}");
             }
             summary.files.push(file_summary);
         }

@@ -195,6 +195,8 @@ fn gps_time_base_and_missing_header_columns(db: Db) {
     let output = catalogue.run(&["ingest", no_lat.to_str().unwrap()]);
     assert_exit(&output, 1);
     assert!(stdout(&output).contains("the header has no 'lat' column"), "{}", stdout(&output));
+    // Said once: in the summary, not again as a log line.
+    assert!(!stderr(&output).contains("the header has no 'lat' column"), "{}", stderr(&output));
 }
 
 #[test]
