@@ -6,7 +6,7 @@
 //! workers = 2             # default: the number of CPUs
 //! batch_size = 4096       # frames per claimed batch
 //! max_attempts = 3        # retryable failures are retried by later runs this many times
-//! lease_s = 120           # PostgreSQL: a killed worker's frames go to others after this
+//! lease_s = 15            # PostgreSQL: a killed worker's frames go to others after this
 //! log_interval_s = 10     # progress line period when stderr is not a terminal
 //!
 //! [sun]
@@ -79,7 +79,10 @@ impl Default for RunSection {
             batch_size: 4096,
             max_attempts: 3,
             log_interval_s: 10.0,
-            lease_s: 120.0,
+            // A heartbeat every 5 s: a killed worker's batches are taken over within 15 s. A
+            // worker whose heartbeats stall longer has its batches done twice (idempotent
+            // writes: the same rows), never lost.
+            lease_s: 15.0,
             batch_attempts: 5,
             retry_backoff_s: 1.0,
         }

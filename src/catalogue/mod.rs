@@ -151,6 +151,8 @@ pub enum CatalogueError {
         "catalogue {path} is read-only here and at schema version {found}; this drivemeta needs {known}. Open it once where it can be written (any command migrates it), then read it here"
     )]
     ReadOnlyOutdated { path: PathBuf, found: i64, known: i64 },
+    #[error("catalogue {path}: {why}")]
+    Unreachable { path: PathBuf, why: String },
     #[error("catalogue {path}: migration failed: {source}")]
     Migrate { path: PathBuf, source: sqlx::migrate::MigrateError },
     #[error("{what} works on SQLite catalogues only so far; {hint}")]

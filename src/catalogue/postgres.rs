@@ -60,11 +60,42 @@ pub struct WorkerRecord {
     pub failed: i64,
     /// Batches (leases) it holds now.
     pub leased: i64,
-    /// Its lease (`run.lease_s` of its configuration): a live worker beats every third of it.
+    /// Its lease (`run.lease_s` of its configuration, recorded by its heartbeats): a live
+    /// worker beats every third of it.
     pub lease_s: Option<f64>,
     /// Whether its heartbeat is within its lease: otherwise it is gone (killed, or cut off),
     /// and the others take its batches when its leases run out.
     pub alive: bool,
+}
+
+/// How long the first connection to the server may take.
+const CONNECT_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// Why a first connection failed, in the words an operator acts on.
+fn connect_failure(error: &sqlx::Error, where_to: &str, options: &PgConnectOptions) -> String {
+    let user = options.get_username();
+    let database = options.get_database().unwrap_or(user);
+    match error {
+        sqlx::Error::Io(io) if io.kind() == std::io::ErrorKind::ConnectionRefused => format!(
+            "{where_to} refused the connection: is PostgreSQL running there, and listening on that address \
+             (listen_addresses, port)?"
+        ),
+        sqlx::Error::Io(io) => format!("cannot reach {where_to}: {io}"),
+        sqlx::Error::Database(db) => match db.code().as_deref() {
+            Some("28P01" | "28000") => format!(
+                "the server at {where_to} rejected the credentials of user '{user}': {} (check the password in the URL, \
+                 PGPASSWORD or ~/.pgpass, and pg_hba.conf)",
+                db.message()
+            ),
+            Some("3D000") => {
+                format!(
+                    "the server at {where_to} has no database '{database}': create it (createdb {database}) or fix the URL"
+                )
+            }
+            _ => format!("the server at {where_to} refused the connection: {}", db.message()),
+        },
+        other => format!("connecting to {where_to}: {other}"),
+    }
 }
 
 pub(super) async fn open(url: &str) -> Result<Catalogue, CatalogueError> {
@@ -79,6 +110,23 @@ pub(super) async fn open(url: &str) -> Result<Catalogue, CatalogueError> {
         .map_err(sql_error)?
         .disable_statement_logging()
         .options([("jit", "off"), ("plan_cache_mode", "force_custom_plan")]);
+    // One connection first: where it fails, say where to and why. The pool's own error would
+    // be "pool timed out while waiting for an open connection" after 30 s, with no cause.
+    let where_to = format!("{}:{}", options.get_host(), options.get_port());
+    let unreachable = |why: String| CatalogueError::Unreachable { path: path.clone(), why };
+    let first = <sqlx::PgConnection as sqlx::Connection>::connect_with(&options);
+    match tokio::time::timeout(CONNECT_TIMEOUT, first).await {
+        Err(_) => {
+            return Err(unreachable(format!(
+                "no answer from {where_to} within {} s (the wrong host or port, or a firewall dropping the packets)",
+                CONNECT_TIMEOUT.as_secs()
+            )));
+        }
+        Ok(Err(error)) => return Err(unreachable(connect_failure(&error, &where_to, &options))),
+        Ok(Ok(connection)) => {
+            let _ = sqlx::Connection::close(connection).await;
+        }
+    }
     // A worker needs few connections: the claimer, the writer, a heartbeat and the counts.
     let pool = PgPoolOptions::new()
         .max_connections(6)
@@ -240,7 +288,7 @@ impl PgCatalogue {
         let rows = sqlx::query(
             "SELECT r.run_id, r.host, r.pid, r.stage, r.started_at,
                     extract(epoch FROM now() - r.heartbeat_at)::double precision, r.processed, r.failed,
-                    (SELECT count(*) FROM leases l WHERE l.run_id = r.run_id), r.config
+                    (SELECT count(*) FROM leases l WHERE l.run_id = r.run_id), r.lease_s
              FROM runs r WHERE r.status = 'running' AND r.command = 'run' ORDER BY r.run_id",
         )
         .fetch_all(&self.pool)
@@ -249,11 +297,8 @@ impl PgCatalogue {
             .iter()
             .map(|row| {
                 let heartbeat_age_s: Option<f64> = row.get(5);
-                let config: Option<String> = row.get(9);
-                let lease_s = config
-                    .and_then(|c| serde_json::from_str::<serde_json::Value>(&c).ok())
-                    .and_then(|c| c["config"]["run"]["lease_s"].as_f64());
-                // Without a recorded lease, the default's.
+                // Each heartbeat records the worker's lease; before its first, the default's.
+                let lease_s: Option<f64> = row.get(9);
                 let lease = lease_s.unwrap_or(crate::config::RunSection::default().lease_s);
                 WorkerRecord {
                     run_id: row.get(0),

@@ -491,10 +491,9 @@ fn status_shows_a_worker_without_heartbeat_as_gone() {
         server.psql(
             "liveness",
             &format!(
-                "INSERT INTO runs (command, status, started_at, drivemeta_version, pid, config, host, heartbeat_at, stage)
-                 VALUES ('run', 'running', '2026-12-15T00:00:00Z', 'test', {pid},
-                         '{{\"config\": {{\"run\": {{\"lease_s\": 15.0}}}}}}', 'elsewhere',
-                         now() - make_interval(secs => {age_s}), 'sun')"
+                "INSERT INTO runs (command, status, started_at, drivemeta_version, pid, config, host, heartbeat_at, stage, lease_s)
+                 VALUES ('run', 'running', '2026-12-15T00:00:00Z', 'test', {pid}, '{{}}', 'elsewhere',
+                         now() - make_interval(secs => {age_s}), 'sun', 30.0)"
             ),
         );
     }
@@ -503,7 +502,34 @@ fn status_shows_a_worker_without_heartbeat_as_gone() {
     let text = stdout(&status);
     assert!(text.contains("1 worker(s) running, 1 gone (no heartbeat within its lease)"), "{text}");
     let gone = text.lines().find(|l| l.contains(":4000001")).unwrap();
-    assert!(gone.contains("GONE: no heartbeat for longer than its lease (15 s)"), "{gone}");
+    assert!(gone.contains("GONE: no heartbeat for longer than its lease (30 s)"), "{gone}");
     let alive = text.lines().find(|l| l.contains(":4000002")).unwrap();
     assert!(!alive.contains("GONE"), "{alive}");
+}
+
+/// A server that cannot be used says where and why at once: refused, no such database, no
+/// such role; not "pool timed out" after 30 s.
+#[test]
+fn connection_failures_say_where_and_why() {
+    let Some(server) = PgServer::start() else { return };
+    let folder = TestCatalogue::new();
+    let free_port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let cases = [
+        (
+            format!("postgres://postgres@127.0.0.1:{free_port}/x"),
+            format!("127.0.0.1:{free_port} refused the connection"),
+        ),
+        (server.database("exists").replace("/exists", "/nosuch"), "has no database 'nosuch': create it".to_string()),
+        (
+            server.database("exists2").replace("postgres@", "nobody@"),
+            "rejected the credentials of user 'nobody': role \"nobody\" does not exist".to_string(),
+        ),
+    ];
+    for (url, expected) in cases {
+        let started = std::time::Instant::now();
+        let output = on(&url, &folder, &["status"]).output().unwrap();
+        assert_exit(&output, 1);
+        assert!(crate::util::stderr(&output).contains(&expected), "{url}: {}", crate::util::stderr(&output));
+        assert!(started.elapsed() < Duration::from_secs(8), "{url}: took {:?}", started.elapsed());
+    }
 }
