@@ -123,10 +123,33 @@ pub async fn execute(cli: &Cli, args: &RunArgs) -> anyhow::Result<u8> {
         Err(error) => return Err(catalogue.fail_run(run_id, error).await),
     };
 
+    // On PostgreSQL other workers share the stage: what is left is counted, not inferred
+    // from this worker's share.
+    let mut left_now = std::collections::HashMap::new();
+    if catalogue.is_postgres() {
+        for stage in &options.stages {
+            let config_id =
+                catalogue.find_stage_config(stage.name(), stage.version(), &stage.params().to_string()).await?;
+            let selection = Selection {
+                stage: stage.name(),
+                table: stage.table(),
+                config_id,
+                kinds: stage.kinds(),
+                with_path: stage.reads_files(),
+                with_sun: stage.reads_sun(),
+                trip_keys: options.trip_keys.clone(),
+                retry_failed: false,
+                max_attempts: options.max_attempts,
+            };
+            left_now.insert(stage.name(), catalogue.stage_status(&selection).await?.pending);
+        }
+    }
     for stage in &summary.stages {
-        // Saturating: on PostgreSQL other workers take frames counted here, and a stopped
-        // worker's frames taken over may not have been counted.
-        let left = stage.pending_at_start.saturating_sub(stage.written + stage.failed + stage.waiting);
+        // On SQLite this run was alone: what it did not do is left.
+        let left = left_now
+            .get(stage.stage.as_str())
+            .copied()
+            .unwrap_or_else(|| stage.pending_at_start.saturating_sub(stage.written + stage.failed + stage.waiting));
         let note = options
             .stages
             .iter()

@@ -420,6 +420,8 @@ fn four_workers_share_the_work_and_two_killed_ones_are_finished_by_the_others() 
             String::from_utf8_lossy(&output.stdout),
             String::from_utf8_lossy(&output.stderr)
         );
+        // What is left is counted in the catalogue, not inferred from this worker's share.
+        assert!(stdout(&output).contains(", 0 left pending"), "{}", stdout(&output));
     }
     assert_eq!(server.count("fleet", "SELECT count(*) FROM sun"), WORKER_FRAMES as i64);
     assert_eq!(server.count("fleet", "SELECT count(*) FROM leases"), 0, "every lease given back");
