@@ -145,11 +145,13 @@ pub async fn execute(cli: &Cli, args: &RunArgs) -> anyhow::Result<u8> {
         }
     }
     for stage in &summary.stages {
-        // On SQLite this run was alone: what it did not do is left.
-        let left = left_now
-            .get(stage.stage.as_str())
-            .copied()
-            .unwrap_or_else(|| stage.pending_at_start.saturating_sub(stage.written + stage.failed + stage.waiting));
+        // On SQLite this run was alone: what it did not do is left. The catalogue's pending
+        // count holds the frames this run failed or left waiting (they are tried again), which
+        // the line says apart.
+        let left = match left_now.get(stage.stage.as_str()) {
+            Some(pending) => pending.saturating_sub(stage.failed + stage.waiting),
+            None => stage.pending_at_start.saturating_sub(stage.written + stage.failed + stage.waiting),
+        };
         let note = options
             .stages
             .iter()
