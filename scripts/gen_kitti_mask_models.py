@@ -25,6 +25,10 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 spec = importlib.util.spec_from_file_location("gen_tiny_models", os.path.join(HERE, "gen_tiny_models.py"))
 tiny = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(tiny)
+# The numpy oracle's calibration and box test (the same geometry as the truth it is checked against).
+spec = importlib.util.spec_from_file_location("oracle_kitti_lidar", os.path.join(HERE, "oracle_kitti_lidar.py"))
+oracle = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(oracle)
 
 CLASSES = ["Car", "Van", "Truck", "Pedestrian", "Person_sitting", "Cyclist", "Tram"]
 BACKGROUND = len(CLASSES)
@@ -32,22 +36,9 @@ INPUT_W, INPUT_H = 1242, 375
 OUT_W, OUT_H = (INPUT_W + 3) // 4, (INPUT_H + 3) // 4
 
 
-def calibration(path):
-    values = {}
-    for line in open(path):
-        if ":" in line:
-            key, rest = line.split(":", 1)
-            values[key.strip()] = np.array([float(v) for v in rest.split()])
-    velo_to_cam = np.eye(4)
-    velo_to_cam[:3, :4] = values["Tr_velo_to_cam"].reshape(3, 4)
-    r0 = np.eye(4)
-    r0[:3, :3] = values["R0_rect"].reshape(3, 3)
-    return values["P2"].reshape(3, 4), r0 @ velo_to_cam
-
-
 def label_map(kitti, frame):
     points = np.fromfile(os.path.join(kitti, "velodyne", frame + ".bin"), dtype="<f4").reshape(-1, 4)[:, :3]
-    p2, velo_to_rect = calibration(os.path.join(kitti, "calib", frame + ".txt"))
+    p2, velo_to_rect = oracle.calibration(os.path.join(kitti, "calib", frame + ".txt"))
     width, height = struct.unpack(">II", open(os.path.join(kitti, "image_2", frame + ".png"), "rb").read()[16:24])
     rect = (velo_to_rect @ np.hstack([points.astype(np.float64), np.ones((len(points), 1))]).T).T[:, :3]
     projected = (p2 @ np.hstack([rect, np.ones((len(rect), 1))]).T).T
@@ -59,13 +50,7 @@ def label_map(kitti, frame):
         f = line.split()
         if not f or f[0] not in CLASSES:
             continue
-        h, w, l = map(float, f[8:11])
-        location = np.array(list(map(float, f[11:14])))
-        ry = float(f[14])
-        rotation = np.array([[np.cos(ry), 0, np.sin(ry)], [0, 1, 0], [-np.sin(ry), 0, np.cos(ry)]])
-        local = (rect - location) @ rotation
-        inside = (np.abs(local[:, 0]) <= l / 2) & (np.abs(local[:, 2]) <= w / 2) & (local[:, 1] <= 0) & (local[:, 1] >= -h)
-        inside &= in_view
+        inside = oracle.in_box(rect, f) & in_view
         # Frame pixels to the model's input (the card stretches the frame to 1242 x 375), then
         # to the output at a quarter of it.
         columns = np.floor(u[inside] * INPUT_W / width * OUT_W / INPUT_W).astype(int)

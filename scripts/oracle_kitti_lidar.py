@@ -36,6 +36,18 @@ def calibration(path):
     return values["P2"].reshape(3, 4), r0 @ velo_to_cam
 
 
+def in_box(rect, fields):
+    """Which points (rectified camera coordinates, N x 3) lie in the 3D box of a label_2 line's
+    fields: in the box frame, within the half-sizes, between the bottom and the top."""
+    h, w, l = map(float, fields[8:11])
+    location = np.array(list(map(float, fields[11:14])))
+    ry = float(fields[14])
+    # Box frame axes in camera coordinates: length along R_y(ry) x, height along -y.
+    rotation = np.array([[np.cos(ry), 0, np.sin(ry)], [0, 1, 0], [-np.sin(ry), 0, np.cos(ry)]])
+    local = (rect - location) @ rotation  # = R^T (p - c) per row
+    return (np.abs(local[:, 0]) <= l / 2) & (np.abs(local[:, 2]) <= w / 2) & (local[:, 1] <= 0) & (local[:, 1] >= -h)
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--kitti", default="../shared/datasets/kitti/object/training")
@@ -55,13 +67,7 @@ def main():
             f = line.split()
             if not f or f[0] not in DYNAMIC:
                 continue
-            h, w, l = map(float, f[8:11])
-            location = np.array(list(map(float, f[11:14])))
-            ry = float(f[14])
-            # Box frame axes in camera coordinates: length along R_y(ry) x, height along -y.
-            rotation = np.array([[np.cos(ry), 0, np.sin(ry)], [0, 1, 0], [-np.sin(ry), 0, np.cos(ry)]])
-            local = (rect - location) @ rotation  # = R^T (p - c) per row
-            inside |= (np.abs(local[:, 0]) <= l / 2) & (np.abs(local[:, 2]) <= w / 2) & (local[:, 1] <= 0) & (local[:, 1] >= -h)
+            inside |= in_box(rect, f)
         image = np.array(__import__("struct").unpack(">II", open(os.path.join(args.kitti, "image_2", frame + ".png"), "rb").read()[16:24]))
         projected = (p2 @ np.hstack([rect, np.ones((len(rect), 1))]).T).T
         with np.errstate(divide="ignore", invalid="ignore"):

@@ -117,17 +117,12 @@ async fn run_stage(
     shutdown: &CancellationToken,
 ) -> anyhow::Result<StageSummary> {
     let config_id = catalogue.stage_config_id(stage.name(), stage.version(), &stage.params()).await?;
-    let selection = Arc::new(Selection {
-        stage: stage.name(),
-        table: stage.table(),
-        config_id: Some(config_id),
-        kinds: stage.kinds(),
-        with_path: stage.reads_files(),
-        with_sun: stage.reads_sun(),
-        trip_keys: options.trip_keys.clone(),
-        retry_failed: options.retry_failed,
-        max_attempts: options.max_attempts,
-    });
+    let selection = Arc::new(stage.selection(
+        Some(config_id),
+        options.trip_keys.clone(),
+        options.retry_failed,
+        options.max_attempts,
+    ));
     let io = catalogue.stage_io(Selection::clone(&selection), run_id, options.lease).await?;
     // Frames up to the stage's horizon are counted before any write; those past it (a whole
     // fresh stage, or a night's new frames) while the work goes on, since writes cannot change

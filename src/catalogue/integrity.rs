@@ -33,10 +33,7 @@ pub(crate) fn quick_check_up_to() -> u64 {
 /// What to do about a damaged catalogue, for an error whose SQLite code says damage; empty
 /// for any other error.
 pub(crate) fn damage_hint(error: &sqlx::Error, path: &Path) -> String {
-    let code = error.as_database_error().and_then(|e| e.code()).unwrap_or_default();
-    // 11: SQLITE_CORRUPT, 26: SQLITE_NOTADB (extended codes keep the primary one's low byte).
-    let primary = code.parse::<i64>().map(|c| c & 0xff).unwrap_or(0);
-    if primary == 11 || primary == 26 {
+    if is_damage(error) {
         format!(
             " (the catalogue file is damaged; this command's changes were not kept. Restore it from a backup, or \
              salvage what SQLite can still read: `sqlite3 {} .recover | sqlite3 NEW.sqlite`; `drivemeta catalogue \
@@ -46,6 +43,14 @@ pub(crate) fn damage_hint(error: &sqlx::Error, path: &Path) -> String {
     } else {
         String::new()
     }
+}
+
+/// Whether SQLite's error says the file is damaged.
+fn is_damage(error: &sqlx::Error) -> bool {
+    let code = error.as_database_error().and_then(|e| e.code()).unwrap_or_default();
+    // 11: SQLITE_CORRUPT, 26: SQLITE_NOTADB (extended codes keep the primary one's low byte).
+    let primary = code.parse::<i64>().map(|c| c & 0xff).unwrap_or(0);
+    primary == 11 || primary == 26
 }
 
 /// How many names (hard links) the file has; 1 where it does not exist yet.
@@ -89,7 +94,7 @@ pub(crate) async fn check(pool: &sqlx::SqlitePool, quick: bool, limit: u32) -> R
             // SQLite puts several findings in one row at times.
             Ok(Some(line)) => lines.extend(line.lines().map(str::to_string)),
             Ok(None) => return Ok(lines),
-            Err(error) if !damage_hint(&error, Path::new("")).is_empty() => {
+            Err(error) if is_damage(&error) => {
                 lines.push(format!(
                     "the check stopped: {}",
                     error.as_database_error().map_or(error.to_string(), |e| e.message().to_string())

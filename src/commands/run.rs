@@ -130,17 +130,7 @@ pub async fn execute(cli: &Cli, args: &RunArgs) -> anyhow::Result<u8> {
         for stage in &options.stages {
             let config_id =
                 catalogue.find_stage_config(stage.name(), stage.version(), &stage.params().to_string()).await?;
-            let selection = Selection {
-                stage: stage.name(),
-                table: stage.table(),
-                config_id,
-                kinds: stage.kinds(),
-                with_path: stage.reads_files(),
-                with_sun: stage.reads_sun(),
-                trip_keys: options.trip_keys.clone(),
-                retry_failed: false,
-                max_attempts: options.max_attempts,
-            };
+            let selection = stage.selection(config_id, options.trip_keys.clone(), false, options.max_attempts);
             left_now.insert(stage.name(), catalogue.stage_status(&selection).await?.pending);
         }
     }
@@ -217,16 +207,12 @@ async fn plan(
     }
     let open_meteo = OpenMeteo::new(&config.weather.open_meteo.clone().unwrap_or_default(), catalogue)
         .map_err(|e| anyhow::anyhow!(e))?;
+    let config_id = catalogue.find_stage_config(stage.name(), stage.version(), &stage.params().to_string()).await?;
+    // The plan reads only positions: no paths, no sun.
     let selection = Selection {
-        stage: stage.name(),
-        table: stage.table(),
-        config_id: catalogue.find_stage_config(stage.name(), stage.version(), &stage.params().to_string()).await?,
-        kinds: stage.kinds(),
         with_path: false,
         with_sun: false,
-        trip_keys: catalogue.trip_keys(trips).await?,
-        retry_failed: false,
-        max_attempts: config.run.max_attempts,
+        ..stage.selection(config_id, catalogue.trip_keys(trips).await?, false, config.run.max_attempts)
     };
     let scan = catalogue.pending_scan(selection)?;
     let (mut needed, mut cursor, mut frames) = (Needed::new(), 0_i64, 0_u64);

@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use super::{Cli, exit};
-use crate::catalogue::{Catalogue, RunLock, Selection, StageStatus};
+use crate::catalogue::{Catalogue, RunLock, StageStatus};
 use crate::config::Config;
 use crate::stage::{STAGE_NAMES, registry};
 use crate::weather::providers::FIELDS;
@@ -152,17 +152,7 @@ pub(super) async fn stage_statuses(
         } else {
             catalogue.latest_stage_config(stage.name(), stage.version()).await?
         };
-        let selection = Selection {
-            stage: stage.name(),
-            table: stage.table(),
-            config_id,
-            kinds: stage.kinds(),
-            with_path: stage.reads_files(),
-            with_sun: stage.reads_sun(),
-            trip_keys: Vec::new(),
-            retry_failed: false,
-            max_attempts: config.run.max_attempts,
-        };
+        let selection = stage.selection(config_id, Vec::new(), false, config.run.max_attempts);
         let mut status = catalogue.stage_status(&selection).await?;
         if stage.name() == "weather" && status.done > 0 {
             status.coverage = Some(catalogue.weather_coverage(config_id, &FIELDS).await?);

@@ -141,6 +141,27 @@ pub trait Stage: Send + Sync + 'static {
     fn reads_sun(&self) -> bool {
         false
     }
+    /// The frames of this stage under configuration `config_id`, as the catalogue selects
+    /// them (for claims, counts and status), with what the stage reads.
+    fn selection(
+        &self,
+        config_id: Option<i64>,
+        trip_keys: Vec<i64>,
+        retry_failed: bool,
+        max_attempts: u32,
+    ) -> Selection {
+        Selection {
+            stage: self.name(),
+            table: self.table(),
+            config_id,
+            kinds: self.kinds(),
+            with_path: self.reads_files(),
+            with_sun: self.reads_sun(),
+            trip_keys,
+            retry_failed,
+            max_attempts,
+        }
+    }
     /// Frames per batch this stage prefers (slow stages want small batches, so progress,
     /// shutdown and crash recovery stay fine-grained); the run's batch size caps it.
     fn batch_size(&self) -> Option<usize> {
