@@ -69,3 +69,13 @@ FROM labels l
 JOIN image i ON i.frame_id = l.frame_id
 WHERE i.blank = 0
 ORDER BY l.frame_id;
+
+-- name: sun_glare_frames
+-- Camera frames with glare (saturated blobs of at least 0.05 % of the frame: the quality
+-- stage) while the sun is in the camera's field of view (the sun stage): sun glare, worst
+-- first. Glare with the sun out of view is a reflection, headlights or a blown-out sky.
+-- Needs the quality stage: `drivemeta run --stages sun,quality`.
+SELECT frame_id, trip_id, time_utc, glare_pct, glare_blobs, round(sun_camera_angle_deg::numeric, 1) AS sun_camera_angle_deg
+FROM labels
+WHERE kind = 'image' AND glare_pct > 0 AND sun_in_fov = 1
+ORDER BY glare_pct DESC, frame_id;

@@ -18,7 +18,7 @@ use arrow_array::{ArrayRef, RecordBatch};
 use arrow_schema::{DataType, Field, Schema, TimeUnit};
 use rusqlite::types::ValueRef;
 
-use crate::catalogue::{CatalogueReader, ReadError};
+use crate::catalogue::{CatalogueReader, ReadError, labels_columns};
 use crate::timescale::UtcNanos;
 
 /// Output formats.
@@ -28,49 +28,9 @@ pub enum Format {
     Csv,
 }
 
-/// A `labels` column's type in exports.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum ColumnType {
-    Integer,
-    Real,
-    Text,
-    Boolean,
-    /// `time_utc`: exported from the frame's UTC nanoseconds.
-    Timestamp,
-}
-
-/// The `labels` columns and their export types, in view order.
-const LABELS: [(&str, ColumnType); 29] = [
-    ("frame_id", ColumnType::Integer),
-    ("trip_id", ColumnType::Text),
-    ("sensor", ColumnType::Text),
-    ("kind", ColumnType::Text),
-    ("time_utc", ColumnType::Timestamp),
-    ("unix_time", ColumnType::Real),
-    ("lat", ColumnType::Real),
-    ("lon", ColumnType::Real),
-    ("alt_m", ColumnType::Real),
-    ("heading_deg", ColumnType::Real),
-    ("sun_altitude_deg", ColumnType::Real),
-    ("sun_azimuth_deg", ColumnType::Real),
-    ("sun_altitude_refracted_deg", ColumnType::Real),
-    ("sun_camera_angle_deg", ColumnType::Real),
-    ("sun_in_fov", ColumnType::Boolean),
-    ("precipitation_mm_h", ColumnType::Real),
-    ("visibility_km", ColumnType::Real),
-    ("uv_index", ColumnType::Real),
-    ("temperature_c", ColumnType::Real),
-    ("humidity_pct", ColumnType::Real),
-    ("cloud_cover_pct", ColumnType::Real),
-    ("wind_speed_m_s", ColumnType::Real),
-    ("weather_source", ColumnType::Text),
-    ("image_occlusion_pct", ColumnType::Real),
-    ("construction_pct", ColumnType::Real),
-    ("image_model", ColumnType::Text),
-    ("lidar_occlusion_pct", ColumnType::Real),
-    ("lidar_points", ColumnType::Integer),
-    ("lidar_model", ColumnType::Text),
-];
+/// A `labels` column's type in exports: declared by its stage (frames' columns by the
+/// catalogue).
+use crate::stage::LabelType as ColumnType;
 
 /// Rows per Arrow batch and per Parquet row group: what bounds memory.
 const BATCH_ROWS: usize = 65_536;
@@ -113,8 +73,9 @@ struct Plan {
 }
 
 fn plan(request: &ExportRequest, reader: &mut CatalogueReader) -> Result<Plan, ExportError> {
+    let labels = labels_columns();
     let columns: Vec<(&'static str, ColumnType)> = if request.columns.is_empty() {
-        LABELS.to_vec()
+        labels
     } else {
         let mut chosen = Vec::new();
         let mut unknown = Vec::new();
@@ -122,13 +83,13 @@ fn plan(request: &ExportRequest, reader: &mut CatalogueReader) -> Result<Plan, E
             if request.columns[..i].contains(name) {
                 return Err(ExportError::DuplicateColumn(name.clone()));
             }
-            match LABELS.iter().find(|(known, _)| known == name) {
+            match labels.iter().find(|(known, _)| known == name) {
                 Some(column) => chosen.push(*column),
                 None => unknown.push(name.as_str()),
             }
         }
         if !unknown.is_empty() {
-            let known: Vec<&str> = LABELS.iter().map(|(n, _)| *n).collect();
+            let known: Vec<&str> = labels.iter().map(|(n, _)| *n).collect();
             return Err(ExportError::UnknownColumns { unknown: unknown.join(", "), known: known.join(", ") });
         }
         chosen

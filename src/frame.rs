@@ -4,6 +4,7 @@ use std::fmt;
 use std::str::FromStr;
 use std::sync::Arc;
 
+use crate::stage::Value;
 use crate::timescale::UtcNanos;
 
 /// What a frame's file holds. Stored as its lowercase name.
@@ -75,9 +76,21 @@ pub struct Frame {
     pub heading_deg: Option<f64>,
     /// The frame's file; `None` when absent, or when the stage said it does not read files.
     pub path: Option<String>,
-    /// The sun stage's geometric altitude, for stages that asked for it (`Stage::reads_sun`);
-    /// `None` otherwise or before the sun stage ran.
-    pub sun_altitude_deg: Option<f64>,
+    /// The earlier stages' columns the stage declared it needs
+    /// ([`StageTable::needs`](crate::stage::StageTable::needs)), in that order; NULL where the
+    /// earlier stage has no row for the frame.
+    pub upstream: Vec<Value>,
+}
+
+impl Frame {
+    /// The `index`th needed column as a number (NULL, or not a number: `None`).
+    pub fn upstream_real(&self, index: usize) -> Option<f64> {
+        match self.upstream.get(index)? {
+            Value::Real(v) => Some(*v),
+            Value::Integer(v) => Some(*v as f64),
+            _ => None,
+        }
+    }
 }
 
 #[cfg(test)]

@@ -206,7 +206,7 @@ async fn run_stage(
     let mut cursor = 0_i64;
     let mut claiming = Duration::ZERO;
     // What the stage decides for the whole selection (its remote requests) before any batch.
-    let scan = Selection { with_path: false, with_sun: false, ..Selection::clone(&selection) };
+    let scan = Selection { with_path: false, with_upstream: false, ..Selection::clone(&selection) };
     if let Err(reason) = stage.before_batches(&scan).await {
         tracing::warn!("stage stopping: {reason}");
         stop_reason.lock().expect("not poisoned").get_or_insert(reason);

@@ -8,9 +8,9 @@ use sqlx::{Column, Row, TypeInfo};
 
 use super::{Backend, Catalogue, CatalogueError, stage_io::open_connection};
 
-/// Tables in an order that satisfies their references, with the columns both schemas share.
-/// Not copied: the weather call ledger and PostgreSQL's leases and claims, which are about the
-/// source's recent calls and running workers, not its contents.
+/// Tables other than the stages' in an order that satisfies their references, with the
+/// columns both schemas share. Not copied: the weather call ledger and PostgreSQL's leases and
+/// claims, which are about the source's recent calls and running workers, not its contents.
 const TABLES: &[(&str, &[&str])] = &[
     ("trips", &["trip_pk", "trip_id", "ingested_at"]),
     ("sensors", &["sensor_pk", "name"]),
@@ -47,37 +47,6 @@ const TABLES: &[(&str, &[&str])] = &[
             "last_run_id",
         ],
     ),
-    (
-        "sun",
-        &[
-            "frame_id",
-            "config_id",
-            "run_id",
-            "altitude_deg",
-            "azimuth_deg",
-            "altitude_refracted_deg",
-            "camera_angle_deg",
-            "in_fov",
-        ],
-    ),
-    (
-        "weather",
-        &[
-            "frame_id",
-            "config_id",
-            "run_id",
-            "precipitation_mm_h",
-            "visibility_km",
-            "uv_index",
-            "temperature_c",
-            "humidity_pct",
-            "cloud_cover_pct",
-            "wind_speed_m_s",
-            "source",
-            "field_sources",
-            "note",
-        ],
-    ),
     ("weather_fetches", &["provider", "location_key", "day", "fetched_at", "missing_hours", "fetched_at_s"]),
     (
         "weather_hours",
@@ -98,49 +67,20 @@ const TABLES: &[(&str, &[&str])] = &[
     ),
     ("models", &["model_pk", "name", "path", "sha256", "card", "added_at"]),
     (
-        "image",
-        &[
-            "frame_id",
-            "config_id",
-            "run_id",
-            "occlusion_pct",
-            "construction_pct",
-            "construction_note",
-            "blank",
-            "mean_value",
-            "width",
-            "height",
-            "model",
-            "model_sha256",
-            "class_fractions",
-            "note",
-            "class_map",
-        ],
-    ),
-    (
-        "lidar",
-        &[
-            "frame_id",
-            "config_id",
-            "run_id",
-            "method",
-            "occlusion_pct",
-            "points",
-            "dynamic_points",
-            "sweep_points",
-            "class_counts",
-            "intensity",
-            "model",
-            "model_sha256",
-            "note",
-            "cameras",
-        ],
-    ),
-    (
         "calibrations",
         &["calibration_pk", "trip_id", "lidar_sensor", "camera_sensor", "calibration", "source", "added_at"],
     ),
 ];
+
+/// Every table to copy with its columns: [`TABLES`], then the stages' (which reference
+/// frames, configurations and runs) as they declare them.
+fn tables_to_copy() -> Vec<(&'static str, Vec<&'static str>)> {
+    let stages = crate::stage::tables().map(|table| {
+        let columns = ["frame_id", "config_id", "run_id"].into_iter().chain(table.column_names()).collect();
+        (table.name, columns)
+    });
+    TABLES.iter().map(|(table, columns)| (*table, columns.to_vec())).chain(stages).collect()
+}
 
 /// PostgreSQL identity columns whose sequences must continue after the copied keys.
 const IDENTITIES: &[(&str, &str)] = &[
@@ -185,7 +125,8 @@ impl Catalogue {
             );
         }
         let mut counts = Vec::new();
-        for (table, columns) in TABLES {
+        for (table, columns) in tables_to_copy() {
+            let columns = columns.as_slice();
             let (sender, mut receiver) = tokio::sync::mpsc::channel::<Vec<Vec<Cell>>>(2);
             let reader = self.read_table(table, columns, sender);
             let writer = async {
@@ -201,7 +142,7 @@ impl Catalogue {
             };
             let (read, copied) = tokio::join!(reader, writer);
             read?;
-            counts.push((*table, copied?));
+            counts.push((table, copied?));
         }
         if let Backend::Postgres(pg) = &destination.backend {
             for (table, column) in IDENTITIES {

@@ -81,6 +81,7 @@ mod models;
 mod pg_stage_io;
 mod postgres;
 mod reader;
+mod schema;
 mod stage_io;
 mod status;
 mod weather_cache;
@@ -92,6 +93,7 @@ pub use lock::{LockError, RunLock, lock_path};
 pub use models::{RegisteredModel, Registration};
 pub use postgres::{WorkerRecord, is_postgres_url};
 pub use reader::{CatalogueReader, ReadError};
+pub use schema::labels_columns;
 pub use stage_io::{ClaimedFrame, PendingPosition, PendingScan, Selection, StageIo, StageIoError};
 pub use status::{FailureReason, RunRecord, StageStatus, Status, WeatherCoverage};
 pub use weather_cache::{CachedHour, Claim, ClaimKeeper, FetchedDay, WeatherCache, WeatherCacheError};
@@ -467,7 +469,7 @@ impl Catalogue {
             attempt += 1;
             let applied_before = applied_migrations(pool).await;
             match MIGRATOR.run(pool).await {
-                Ok(()) => return Ok(()),
+                Ok(()) => break,
                 Err(error) if attempt < MIGRATION_ATTEMPTS => {
                     tokio::time::sleep(Duration::from_millis(50 * attempt as u64)).await;
                     // Someone else's work shows as a known race error, or as migrations
@@ -480,6 +482,24 @@ impl Catalogue {
                 Err(source) => return Err(CatalogueError::Migrate { path: self.path.clone(), source }),
             }
         }
+        // The stages' tables and the labels view, from their declarations.
+        let mut connection = pool.acquire().await.map_err(|e| self.sql_error(e))?;
+        schema::ensure_sqlite(&mut connection).await.map_err(|e| self.sql_error(e))
+    }
+
+    /// How the stage tables differ from the stages' declarations (empty: they match).
+    pub async fn schema_differences(&self) -> Result<Vec<String>, CatalogueError> {
+        match &self.backend {
+            Backend::Sqlite(pool) => {
+                let mut connection = pool.acquire().await.map_err(|e| self.sql_error(e))?;
+                schema::sqlite_differences(&mut connection).await
+            }
+            Backend::Postgres(pg) => {
+                let mut connection = pg.pool.acquire().await.map_err(|e| self.sql_error(e))?;
+                schema::postgres_differences(&mut connection).await
+            }
+        }
+        .map_err(|e| self.sql_error(e))
     }
 
     /// The schema version: the SQLite migrations' number the catalogue is at (a PostgreSQL

@@ -33,7 +33,7 @@ use sqlx::{PgConnection, Row};
 use super::now_text;
 use super::stage_io::{ClaimedFrame, Selection, StageIoError};
 use crate::frame::{Frame, FrameKind};
-use crate::stage::{FrameOutcome, Value, Written};
+use crate::stage::{FrameOutcome, SqlType, Value, Written};
 use crate::timescale::UtcNanos;
 
 /// How long a lost connection is retried before the run gives up.
@@ -105,32 +105,8 @@ impl PgStageIo {
         lease: Duration,
     ) -> Result<PgStageIo, StageIoError> {
         let error = |source| StageIoError::Postgres { path: path.clone(), source };
-        let types: Vec<(String, String)> = sqlx::query(
-            "SELECT column_name::text, data_type::text FROM information_schema.columns
-             WHERE table_schema = current_schema() AND table_name = $1",
-        )
-        .bind(selection.table.name)
-        .fetch_all(&pool)
-        .await
-        .map_err(error)?
-        .iter()
-        .map(|row| (row.get(0), row.get(1)))
-        .collect();
-        let casts = selection
-            .table
-            .columns
-            .iter()
-            .map(|column| match types.iter().find(|(name, _)| name == column).map(|(_, t)| t.as_str()) {
-                Some("bigint") => Ok("::bigint"),
-                Some("double precision") => Ok("::double precision"),
-                Some("text") => Ok("::text"),
-                Some("bytea") => Ok("::bytea"),
-                other => Err(error(sqlx::Error::Protocol(format!(
-                    "column {}.{column} has type {other:?}, which the PostgreSQL writer does not know",
-                    selection.table.name
-                )))),
-            })
-            .collect::<Result<Vec<_>, _>>()?;
+        // The declared types (the catalogue made or checked the table from the declaration).
+        let casts = selection.table.columns.iter().map(|column| super::schema::pg_cast(column.ty)).collect();
         // The first beat before the first claim: the run's lease time is what others judge by.
         beat(&pool, run_id, selection.stage, lease).await.map_err(error)?;
         let selection_key = format!(
@@ -371,7 +347,7 @@ impl PgStageIo {
                     alt_m: row.get(7),
                     heading_deg: row.get(8),
                     path: if selection.with_path { row.get(9) } else { None },
-                    sun_altitude_deg: if selection.with_sun { row.get(11) } else { None },
+                    upstream: upstream_values(selection, row)?,
                 },
                 had_failure: row.get(10),
             });
@@ -569,14 +545,17 @@ impl PgStageIo {
             .map(|i| format!("${}::bigint[]", i + 1))
             .chain(casts.iter().enumerate().map(|(c, cast)| format!("${}{cast}[]", c + 4)))
             .collect();
-        let updates: Vec<String> =
-            ["config_id", "run_id"].iter().chain(table.columns).map(|c| format!("{c} = excluded.{c}")).collect();
+        let updates: Vec<String> = ["config_id", "run_id"]
+            .into_iter()
+            .chain(table.column_names())
+            .map(|c| format!("{c} = excluded.{c}"))
+            .collect();
         let sql = format!(
             "INSERT INTO {name} (frame_id, config_id, run_id, {columns})
              SELECT * FROM unnest({arrays})
              ON CONFLICT (frame_id) DO UPDATE SET {updates}",
             name = table.name,
-            columns = table.columns.join(", "),
+            columns = table.column_names().collect::<Vec<_>>().join(", "),
             arrays = arrays.join(", "),
             updates = updates.join(", "),
         );
@@ -586,7 +565,7 @@ impl PgStageIo {
             .bind(vec![config_id; rows.len()])
             .bind(vec![self.inner.run_id; rows.len()]);
         // One array per column, of the column's type (NULLs included).
-        for (c, (cast, column)) in casts.iter().zip(table.columns).enumerate() {
+        for (c, (cast, column)) in casts.iter().zip(table.column_names()).enumerate() {
             let mismatch = |value: &Value| {
                 sqlx::Error::Protocol(format!("{}.{column} ({cast}) cannot hold {value:?}", table.name))
             };
@@ -732,6 +711,32 @@ fn excluding_failure(run: &str) -> String {
     )
 }
 
+/// A claimed row's upstream columns (after the frame's eleven), read as their declared types.
+fn upstream_values(selection: &Selection, row: &sqlx::postgres::PgRow) -> Result<Vec<Value>, sqlx::Error> {
+    let needs = &selection.table.needs[..selection.upstream_count()];
+    (needs.iter().enumerate())
+        .map(|(i, need)| {
+            let index = 11 + i;
+            Ok(match super::schema::need_type(need) {
+                Some(SqlType::Integer) => row.try_get::<Option<i64>, _>(index)?.map_or(Value::Null, Value::Integer),
+                Some(SqlType::Real) => row.try_get::<Option<f64>, _>(index)?.map_or(Value::Null, Value::Real),
+                Some(SqlType::Text | SqlType::Json) => {
+                    row.try_get::<Option<String>, _>(index)?.map_or(Value::Null, |v| Value::Text(v.into()))
+                }
+                Some(SqlType::Blob) => {
+                    row.try_get::<Option<Vec<u8>>, _>(index)?.map_or(Value::Null, |v| Value::Blob(v.into()))
+                }
+                None => {
+                    return Err(sqlx::Error::Protocol(format!(
+                        "stage {} needs {}.{}, which no stage declares",
+                        selection.stage, need.table, need.column
+                    )));
+                }
+            })
+        })
+        .collect()
+}
+
 fn trips_sql(selection: &Selection) -> String {
     if selection.trip_keys.is_empty() {
         String::new()
@@ -763,15 +768,15 @@ fn scan_sql(selection: &Selection, in_range: bool) -> String {
     };
     format!(
         "SELECT f.frame_id, f.trip_pk, f.sensor_pk, f.kind, f.time_ns, f.lat, f.lon, f.alt_m, f.heading_deg,
-                f.path, EXISTS (SELECT 1 FROM failures x WHERE x.frame_id = f.frame_id AND x.stage = $2), {sun}
-         FROM frames f {sun_join}
+                f.path, EXISTS (SELECT 1 FROM failures x WHERE x.frame_id = f.frame_id AND x.stage = $2) {upstream}
+         FROM frames f {upstream_joins}
          WHERE f.frame_id > $5 {until} AND f.kind IN ({kinds}) {trips}
            AND NOT EXISTS (SELECT 1 FROM {table} o WHERE o.frame_id = f.frame_id AND o.config_id = $1 OFFSET 0)
            AND NOT EXISTS ({excluding_failure} OFFSET 0)
            {leases}
          ORDER BY f.frame_id LIMIT $7",
-        sun = if selection.with_sun { "s.altitude_deg" } else { "NULL::double precision" },
-        sun_join = if selection.with_sun { "LEFT JOIN sun s ON s.frame_id = f.frame_id" } else { "" },
+        upstream = selection.upstream_columns(),
+        upstream_joins = selection.upstream_joins(selection.with_upstream),
         kinds = selection.kinds_sql(),
         trips = trips_sql(selection),
         table = selection.table.name,

@@ -155,6 +155,10 @@ pub(super) async fn open(url: &str) -> Result<Catalogue, CatalogueError> {
     }
     // Workers starting together all migrate: sqlx takes an advisory lock, so one does it.
     MIGRATOR.run(&pool).await.map_err(|source| CatalogueError::Migrate { path: path.clone(), source })?;
+    // The stages' tables and the labels view, from their declarations.
+    let mut connection = pool.acquire().await.map_err(sql_error)?;
+    super::schema::ensure_postgres(&mut connection).await.map_err(sql_error)?;
+    drop(connection);
     Ok(Catalogue { backend: Backend::Postgres(PgCatalogue { pool }), path })
 }
 

@@ -44,8 +44,8 @@ pub struct Selection {
     pub kinds: &'static [FrameKind],
     /// Claim frames' file paths (stages that read files).
     pub with_path: bool,
-    /// Claim the sun stage's altitude (stages that use it).
-    pub with_sun: bool,
+    /// Claim the earlier stages' columns the stage needs ([`StageTable::needs`]).
+    pub with_upstream: bool,
     /// Restrict to these trips (keys); empty means all.
     pub trip_keys: Vec<i64>,
     pub retry_failed: bool,
@@ -69,13 +69,38 @@ impl Selection {
     }
 
     /// The `FROM ... WHERE` for frames past the horizon (see [`Self::horizon_sql`]).
-    fn lean_from_where(&self, with_sun: bool) -> String {
+    fn lean_from_where(&self, with_upstream: bool) -> String {
         format!(
-            "FROM frames f {sun} WHERE f.kind IN ({kinds}) {trips}",
-            sun = if with_sun { "LEFT JOIN sun s ON s.frame_id = f.frame_id" } else { "" },
+            "FROM frames f {upstream} WHERE f.kind IN ({kinds}) {trips}",
+            upstream = self.upstream_joins(with_upstream),
             kinds = self.kinds_sql(),
             trips = self.trips_sql(),
         )
+    }
+
+    /// The joins of the needed upstream tables (`n0`, `n1`, ...; a join costs half what a
+    /// scalar subquery per frame does), if `with_upstream`.
+    pub(super) fn upstream_joins(&self, with_upstream: bool) -> String {
+        if !with_upstream {
+            return String::new();
+        }
+        let joins: Vec<String> = (self.table.needs.iter().enumerate())
+            .map(|(i, need)| format!("LEFT JOIN {table} n{i} ON n{i}.frame_id = f.frame_id", table = need.table))
+            .collect();
+        joins.join(" ")
+    }
+
+    /// The claimed upstream columns, after the frame's (`, n0.col, ...`; empty without).
+    pub(super) fn upstream_columns(&self) -> String {
+        if !self.with_upstream {
+            return String::new();
+        }
+        (self.table.needs.iter().enumerate()).map(|(i, need)| format!(", n{i}.{}", need.column)).collect()
+    }
+
+    /// How many upstream columns a claimed row carries.
+    pub(super) fn upstream_count(&self) -> usize {
+        if self.with_upstream { self.table.needs.len() } else { 0 }
     }
 
     pub(super) fn kinds_sql(&self) -> String {
@@ -95,20 +120,19 @@ impl Selection {
 
     /// The `FROM ... WHERE` shared by the claim and count queries before the horizon.
     /// Parameters: ?1 config id, ?2 stage name, ?3 max attempts, ?4 retry all failures.
-    /// `with_sun`: also join the sun stage's rows as `s` (a join costs half what a scalar
-    /// subquery per frame does).
-    fn sql_from_where(&self, with_sun: bool) -> String {
+    /// `with_upstream`: also join the needed upstream tables ([`Self::upstream_joins`]).
+    fn sql_from_where(&self, with_upstream: bool) -> String {
         format!(
             "FROM frames f
              LEFT JOIN {table} o ON o.frame_id = f.frame_id
-             LEFT JOIN failures x ON x.frame_id = f.frame_id AND x.stage = ?2 {sun}
+             LEFT JOIN failures x ON x.frame_id = f.frame_id AND x.stage = ?2 {upstream}
              WHERE f.kind IN ({kinds}) {trips}
                AND (o.frame_id IS NULL OR o.config_id IS NOT ?1)
                AND (x.frame_id IS NULL OR x.config_id IS NOT ?1 OR ?4 OR (x.retryable AND x.attempts < ?3))",
             table = self.table.name,
             kinds = self.kinds_sql(),
             trips = self.trips_sql(),
-            sun = if with_sun { "LEFT JOIN sun s ON s.frame_id = f.frame_id" } else { "" },
+            upstream = self.upstream_joins(with_upstream),
         )
     }
 }
@@ -355,17 +379,17 @@ struct NameCache {
 /// the batch size; the lean query uses only those two.
 fn claim_sql(selection: &Selection, lean: bool) -> String {
     let (had_failure, from_where) = if lean {
-        ("0", selection.lean_from_where(selection.with_sun))
+        ("0", selection.lean_from_where(selection.with_upstream))
     } else {
-        ("x.frame_id IS NOT NULL", selection.sql_from_where(selection.with_sun))
+        ("x.frame_id IS NOT NULL", selection.sql_from_where(selection.with_upstream))
     };
     format!(
         "SELECT f.frame_id, f.trip_pk, f.sensor_pk, f.kind, f.time_ns, f.lat, f.lon, f.alt_m,
-                f.heading_deg, {path}, {had_failure}, {sun}
+                f.heading_deg, {path}, {had_failure} {upstream}
          {from_where} AND f.frame_id > ?5
          ORDER BY f.frame_id LIMIT ?6",
         path = if selection.with_path { "f.path" } else { "NULL" },
-        sun = if selection.with_sun { "s.altitude_deg" } else { "NULL" },
+        upstream = selection.upstream_columns(),
     )
 }
 
@@ -383,17 +407,32 @@ fn positions_sql(selection: &Selection, lean: bool) -> String {
 
 /// An upsert of `rows` rows into the stage's table.
 fn upsert_sql(table: &StageTable, rows: usize) -> String {
-    let updates: Vec<String> =
-        ["config_id", "run_id"].iter().chain(table.columns).map(|c| format!("{c} = excluded.{c}")).collect();
+    let updates: Vec<String> = ["config_id", "run_id"]
+        .into_iter()
+        .chain(table.column_names())
+        .map(|c| format!("{c} = excluded.{c}"))
+        .collect();
     let row = format!("({})", vec!["?"; 3 + table.columns.len()].join(", "));
     format!(
         "INSERT INTO {name} (frame_id, config_id, run_id, {columns}) VALUES {values}
          ON CONFLICT (frame_id) DO UPDATE SET {updates}",
         name = table.name,
-        columns = table.columns.join(", "),
+        columns = table.column_names().collect::<Vec<_>>().join(", "),
         values = vec![row; rows].join(", "),
         updates = updates.join(", "),
     )
+}
+
+/// A claimed SQLite value as a stage value.
+fn value_of(value: rusqlite::types::ValueRef<'_>) -> Value {
+    use rusqlite::types::ValueRef;
+    match value {
+        ValueRef::Null => Value::Null,
+        ValueRef::Integer(v) => Value::Integer(v),
+        ValueRef::Real(v) => Value::Real(v),
+        ValueRef::Text(v) => Value::Text(String::from_utf8_lossy(v).into()),
+        ValueRef::Blob(v) => Value::Blob(v.into()),
+    }
 }
 
 impl rusqlite::ToSql for Value {
@@ -519,6 +558,7 @@ impl StageIoInner {
         let mut rows = statement.query(claim_params(selection, &after, &(limit as i64)))?;
         let mut names = self.names.lock().expect("not poisoned");
         let mut claimed = Vec::with_capacity(limit);
+        let upstream = selection.upstream_count();
         while let Some(row) = rows.next()? {
             let kind = row
                 .get_ref(3)?
@@ -537,7 +577,9 @@ impl StageIoInner {
                     alt_m: row.get(7)?,
                     heading_deg: row.get(8)?,
                     path: row.get(9)?,
-                    sun_altitude_deg: row.get(11)?,
+                    upstream: (0..upstream)
+                        .map(|i| Ok(value_of(row.get_ref(11 + i)?)))
+                        .collect::<rusqlite::Result<_>>()?,
                 },
                 had_failure: row.get(10)?,
             });
@@ -791,7 +833,7 @@ mod tests {
             config_id: Some(config_id),
             kinds: &[FrameKind::Image],
             with_path: false,
-            with_sun: false,
+            with_upstream: false,
             trip_keys: Vec::new(),
             retry_failed: false,
             max_attempts: 3,

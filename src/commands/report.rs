@@ -7,7 +7,7 @@ use super::{Cli, exit};
 use crate::catalogue::Catalogue;
 use crate::config::Config;
 use crate::report::{ReportRequest, build};
-use crate::stage::STAGE_NAMES;
+use crate::stage::stage_names;
 
 #[derive(Debug, clap::Args)]
 pub struct ReportArgs {
@@ -35,7 +35,7 @@ pub async fn execute(cli: &Cli, args: &ReportArgs) -> anyhow::Result<u8> {
         out: args.out.clone(),
         trips: args.trips.clone(),
         stages,
-        known_stages: STAGE_NAMES.iter().map(|s| s.to_string()).collect(),
+        known_stages: stage_names().iter().map(|s| s.to_string()).collect(),
     };
     let summary = tokio::task::spawn_blocking(move || build(&request)).await??;
     println!("wrote {} ({} pictures over {} frames)", summary.index.display(), summary.panels, summary.frames);

@@ -211,7 +211,7 @@ async fn plan(
     // The plan reads only positions: no paths, no sun.
     let selection = Selection {
         with_path: false,
-        with_sun: false,
+        with_upstream: false,
         ..stage.selection(config_id, catalogue.trip_keys(trips).await?, false, config.run.max_attempts)
     };
     let scan = catalogue.pending_scan(selection)?;

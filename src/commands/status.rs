@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use super::{Cli, exit};
 use crate::catalogue::{Catalogue, RunLock, StageStatus};
 use crate::config::Config;
-use crate::stage::{STAGE_NAMES, registry};
+use crate::stage::{registry, stage_names};
 use crate::weather::providers::FIELDS;
 
 #[derive(Debug, clap::Args)]
@@ -144,7 +144,7 @@ pub(super) async fn stage_statuses(
     config: &Config,
     explicit_config: bool,
 ) -> anyhow::Result<Vec<StageStatus>> {
-    let names: Vec<String> = STAGE_NAMES.iter().map(|s| s.to_string()).collect();
+    let names: Vec<String> = stage_names().iter().map(|s| s.to_string()).collect();
     let mut statuses = Vec::new();
     for stage in registry(&names, config, catalogue).await? {
         let config_id = if explicit_config {

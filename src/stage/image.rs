@@ -23,28 +23,40 @@ use crate::catalogue::{Catalogue, RegisteredModel};
 use crate::frame::{Frame, FrameKind};
 use crate::limits::{InputLimits, read_regular_file};
 use crate::model::{Card, ExecutionProvider, LoadedModel, SessionOptions, default_sessions, file_sha256};
-use crate::stage::{BatchError, FrameOutcome, Stage, StageTable, Value, guarded};
+use crate::stage::{BatchError, Column, FrameOutcome, Stage, StageTable, Value, guarded};
 use crate::vision::{ClassShares, RgbFrame, decode};
 
 /// Version 1: decode (libwebp / image), resize (bilinear, antialiased), model, pixel shares.
 pub const IMAGE_STAGE_VERSION: u32 = 1;
 
-static IMAGE_TABLE: StageTable = StageTable {
+/// Occlusion and construction shares per camera frame, and every class's share of the
+/// pixels, so that analysts can regroup classes in SQL without running the model again.
+pub(crate) static IMAGE_TABLE: StageTable = StageTable {
     name: "image",
     columns: &[
-        "occlusion_pct",
-        "construction_pct",
-        "construction_note",
-        "blank",
-        "mean_value",
-        "width",
-        "height",
-        "model",
-        "model_sha256",
-        "class_fractions",
-        "note",
-        "class_map",
+        // Pixels on dynamic classes; NULL: see note.
+        Column::real("occlusion_pct").check("occlusion_pct BETWEEN 0 AND 100").label("image_occlusion_pct"),
+        // NULL: see construction_note (a model without construction classes).
+        Column::real("construction_pct").check("construction_pct BETWEEN 0 AND 100").label("construction_pct"),
+        Column::text("construction_note"),
+        // A blank (white) frame: not measured.
+        Column::integer("blank").required().check("blank IN (0, 1)"),
+        // Mean of all channels, 0..255.
+        Column::real("mean_value"),
+        Column::integer("width"),
+        Column::integer("height"),
+        // The model card's name.
+        Column::text("model").required().label("image_model"),
+        Column::text("model_sha256").required(),
+        // {"car": 0.12, ...}: shares 0..1, absent = 0.
+        Column::json("class_fractions"),
+        // Why occlusion_pct is NULL.
+        Column::text("note"),
+        // Where each class is (src/vision/class_map.rs), kept for the sensors [image]
+        // class_maps names: the LiDAR camera method looks points up in it.
+        Column::blob("class_map"),
     ],
+    needs: &[],
 };
 
 /// `[image]` in the configuration file.

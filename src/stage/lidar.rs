@@ -34,7 +34,7 @@ use crate::lidar::read_sweep;
 use crate::limits::InputLimits;
 use crate::model::{ExecutionProvider, SessionOptions, default_sessions, file_sha256};
 use crate::stage::image::{ImageConfig, configured_model};
-use crate::stage::{BatchError, FrameOutcome, Stage, StageTable, Value, guarded};
+use crate::stage::{BatchError, Column, FrameOutcome, Stage, StageTable, Value, guarded};
 use crate::vision::ClassMap;
 
 /// Version 1: range image (nearest point wins), model, every point its pixel's class; camera
@@ -50,21 +50,33 @@ pub const UNRESOLVED: &str = "unresolved";
 pub const GATED_GROUND: &str = "gated:ground";
 pub const GATED_DEPTH: &str = "gated:depth";
 
+/// The share of a sweep's points on dynamic objects, how it was measured, and the counts
+/// behind it.
 pub(crate) static LIDAR_TABLE: StageTable = StageTable {
     name: "lidar",
     columns: &[
-        "method",
-        "occlusion_pct",
-        "points",
-        "dynamic_points",
-        "sweep_points",
-        "class_counts",
-        "intensity",
-        "model",
-        "model_sha256",
-        "note",
-        "cameras",
+        Column::text("method").required().check("method IN ('range-model', 'camera')"),
+        // Dynamic / counted points; NULL: see note.
+        Column::real("occlusion_pct").check("occlusion_pct BETWEEN 0 AND 100").label("lidar_occlusion_pct"),
+        // Points counted: range-model, every point that projects; camera, those in view.
+        Column::integer("points").required().label("lidar_points"),
+        Column::integer("dynamic_points").required(),
+        // Points in the file.
+        Column::integer("sweep_points").required(),
+        // {"car": 120, ...}: counted points per class, and those set aside.
+        Column::json("class_counts").required(),
+        // 'file', or 'filled:<raw value>' for sweeps without intensity (the card's).
+        Column::text("intensity").required(),
+        // The model card's name.
+        Column::text("model").required().label("lidar_model"),
+        Column::text("model_sha256").required(),
+        // Why occlusion_pct is NULL.
+        Column::text("note"),
+        // Camera method: the camera frames used, [{"frame_id", "sensor", "offset_s",
+        // "in_view", "calibration_pk"}]; NULL for the range-model method.
+        Column::json("cameras"),
     ],
+    needs: &[],
 };
 
 /// How the stage labels points.

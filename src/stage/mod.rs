@@ -1,26 +1,95 @@
 //! The stage contract: a stage turns a batch of frames into one output row per frame.
 //!
 //! A stage knows nothing of claiming, concurrency, retries, progress, cancellation or the
-//! database: the [`runner`](crate::runner) owns those. Adding a stage (weather, image, LiDAR)
-//! is one module implementing [`Stage`], one migration creating its output table, and one line
-//! in [`registry`].
+//! database: the [`runner`](crate::runner) owns those. It declares its output table
+//! ([`StageTable`]: typed columns, which of them `labels` shows, the earlier stages' columns it
+//! reads), and the catalogue makes the table, the `labels` view, the copy and export columns
+//! from the declarations. Adding a stage is one module implementing [`Stage`] with its table,
+//! and one entry in [`STAGES`] (docs/architecture.md walks through it).
 
 pub mod image;
 pub mod lidar;
+pub mod quality;
 pub mod sun;
+pub mod table;
 pub mod weather;
 
 use std::sync::Arc;
 
+use futures_util::future::BoxFuture;
+
 use crate::catalogue::{Catalogue, Selection};
 use crate::config::Config;
 use crate::frame::{Frame, FrameKind};
+pub use table::{Column, Label, LabelType, Need, SqlType, StageTable};
 
-/// A stage's output table: `frame_id, config_id, run_id` followed by `columns`.
-#[derive(Debug)]
-pub struct StageTable {
-    pub name: &'static str,
-    pub columns: &'static [&'static str],
+/// Builds a stage from the configuration (it may read registered models from the catalogue).
+pub type BuildStage = for<'a> fn(&'a Config, &'a Catalogue) -> BoxFuture<'a, anyhow::Result<Arc<dyn Stage>>>;
+
+/// A stage as the pipeline knows it before any configuration is read.
+pub struct StageEntry {
+    /// The stage's table; its name is the stage's name (`--stages`, `failures.stage`).
+    pub table: &'static StageTable,
+    /// Whether a plain `run` (no `--stages`, no `[run] stages`) runs it.
+    pub runs_by_default: fn(&Config) -> bool,
+    pub build: BuildStage,
+}
+
+/// Every stage, in the order they run (later stages may read earlier ones' columns) and
+/// their columns appear in `labels`. The one list of stages.
+pub static STAGES: &[StageEntry] = &[
+    StageEntry {
+        table: &sun::SUN_TABLE,
+        runs_by_default: |_| true,
+        build: |config, _| Box::pin(async { Ok(Arc::new(sun::SunStage::new(&config.sun)?) as Arc<dyn Stage>) }),
+    },
+    StageEntry {
+        table: &weather::WEATHER_TABLE,
+        // It needs its providers.
+        runs_by_default: |config| config.weather.is_configured(),
+        build: |config, catalogue| {
+            Box::pin(async { Ok(Arc::new(weather::WeatherStage::new(&config.weather, catalogue)?) as Arc<dyn Stage>) })
+        },
+    },
+    StageEntry {
+        table: &image::IMAGE_TABLE,
+        // It needs a model.
+        runs_by_default: |config| config.image.is_configured(),
+        build: |config, catalogue| {
+            Box::pin(async {
+                Ok(Arc::new(image::ImageStage::new(&config.image, &config.limits, catalogue).await?) as Arc<dyn Stage>)
+            })
+        },
+    },
+    StageEntry {
+        table: &lidar::LIDAR_TABLE,
+        // It needs a model, or calibrations and the image stage's class maps.
+        runs_by_default: |config| config.lidar.is_configured(),
+        build: |config, catalogue| {
+            Box::pin(async {
+                Ok(Arc::new(lidar::LidarStage::new(&config.lidar, &config.image, &config.limits, catalogue).await?)
+                    as Arc<dyn Stage>)
+            })
+        },
+    },
+    StageEntry {
+        table: &quality::QUALITY_TABLE,
+        // It decodes every camera frame: asked for by name.
+        runs_by_default: |_| false,
+        build: |config, _| {
+            Box::pin(async { Ok(Arc::new(quality::QualityStage::new(&config.limits)) as Arc<dyn Stage>) })
+        },
+    },
+];
+
+/// The declared tables of every stage, in pipeline order.
+pub fn tables() -> impl Iterator<Item = &'static StageTable> {
+    STAGES.iter().map(|entry| entry.table)
+}
+
+/// The names `--stages` accepts, in the order they run.
+pub fn stage_names() -> Vec<&'static str> {
+    tables().map(|table| table.name).collect()
 }
 
 /// One SQL value of a stage row.
@@ -137,10 +206,6 @@ pub trait Stage: Send + Sync + 'static {
     fn reads_files(&self) -> bool {
         true
     }
-    /// Whether the stage uses the sun stage's altitude (`Frame::sun_altitude_deg`).
-    fn reads_sun(&self) -> bool {
-        false
-    }
     /// The frames of this stage under configuration `config_id`, as the catalogue selects
     /// them (for claims, counts and status), with what the stage reads.
     fn selection(
@@ -156,7 +221,7 @@ pub trait Stage: Send + Sync + 'static {
             config_id,
             kinds: self.kinds(),
             with_path: self.reads_files(),
-            with_sun: self.reads_sun(),
+            with_upstream: true,
             trip_keys,
             retry_failed,
             max_attempts,
@@ -189,45 +254,26 @@ pub trait Stage: Send + Sync + 'static {
     async fn process(&self, frames: Arc<[Frame]>) -> Result<Vec<FrameOutcome>, BatchError>;
 }
 
-/// The names `--stages` accepts, in the order they run (later stages may read earlier ones).
-pub const STAGE_NAMES: &[&str] = &["sun", "weather", "image", "lidar"];
-
 /// The stages a plain `run` runs: every stage that needs no configuration, and the others
 /// once configured (weather needs its providers, image and LiDAR a model).
 pub fn default_stage_names(config: &Config) -> Vec<String> {
-    STAGE_NAMES
-        .iter()
-        .filter(|name| match **name {
-            "weather" => config.weather.is_configured(),
-            "image" => config.image.is_configured(),
-            "lidar" => config.lidar.is_configured(),
-            _ => true,
-        })
-        .map(|name| name.to_string())
-        .collect()
+    STAGES.iter().filter(|entry| (entry.runs_by_default)(config)).map(|entry| entry.table.name.to_string()).collect()
 }
 
 /// Builds the named stages from the configuration, in pipeline order.
 pub async fn registry(names: &[String], config: &Config, catalogue: &Catalogue) -> anyhow::Result<Vec<Arc<dyn Stage>>> {
+    let known = stage_names();
     for name in names {
-        if !STAGE_NAMES.contains(&name.as_str()) {
-            anyhow::bail!("unknown stage '{name}'; known stages: {}", STAGE_NAMES.join(", "));
+        if !known.contains(&name.as_str()) {
+            anyhow::bail!("unknown stage '{name}'; known stages: {}", known.join(", "));
         }
     }
     let mut stages: Vec<Arc<dyn Stage>> = Vec::new();
-    for known in STAGE_NAMES {
-        if names.iter().any(|n| n == known) {
-            match *known {
-                "sun" => stages.push(Arc::new(sun::SunStage::new(&config.sun)?)),
-                "weather" => stages.push(Arc::new(weather::WeatherStage::new(&config.weather, catalogue)?)),
-                "image" => {
-                    stages.push(Arc::new(image::ImageStage::new(&config.image, &config.limits, catalogue).await?))
-                }
-                "lidar" => stages.push(Arc::new(
-                    lidar::LidarStage::new(&config.lidar, &config.image, &config.limits, catalogue).await?,
-                )),
-                _ => unreachable!("STAGE_NAMES and registry disagree"),
-            }
+    for entry in STAGES {
+        if names.iter().any(|n| n == entry.table.name) {
+            let stage = (entry.build)(config, catalogue).await?;
+            debug_assert_eq!(stage.name(), entry.table.name, "a stage is named after its table");
+            stages.push(stage);
         }
     }
     Ok(stages)
@@ -251,7 +297,7 @@ mod tests {
             alt_m: None,
             heading_deg: None,
             path: Some("/data/x.pcd".into()),
-            sun_altitude_deg: None,
+            upstream: Vec::new(),
         };
         let outcome = guarded(&frame, || panic!("chunk size must be non-zero"));
         assert_eq!(

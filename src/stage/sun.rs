@@ -8,15 +8,28 @@ use std::sync::Arc;
 use crate::config::{SensorOptics, SunConfig};
 use crate::frame::Frame;
 use crate::solar::{self, Atmosphere, FieldOfView, Orientation};
-use crate::stage::{BatchError, FrameOutcome, Stage, StageTable, Value};
+use crate::stage::{BatchError, Column, FrameOutcome, Stage, StageTable, Value};
 use crate::timescale::Ut1JulianDate;
 
 /// Version 1: NREL SPA (solar-positioning 0.7.2) with UT1 - UTC and delta T from IERS EOP C04.
 pub const SUN_STAGE_VERSION: u32 = 1;
 
+/// NREL SPA, topocentric, for the frame's time and place.
 pub(crate) static SUN_TABLE: StageTable = StageTable {
     name: "sun",
-    columns: &["altitude_deg", "azimuth_deg", "altitude_refracted_deg", "camera_angle_deg", "in_fov"],
+    columns: &[
+        // Geometric (no refraction): Pit30M's sun altitude.
+        Column::real("altitude_deg").required().label("sun_altitude_deg"),
+        // Clockwise from north.
+        Column::real("azimuth_deg").required().label("sun_azimuth_deg"),
+        // Apparent, for the configured atmosphere.
+        Column::real("altitude_refracted_deg").required().label("sun_altitude_refracted_deg"),
+        // Sun vs optical axis; NULL without heading.
+        Column::real("camera_angle_deg").label("sun_camera_angle_deg"),
+        // 0/1; NULL without heading.
+        Column::integer("in_fov").check("in_fov IN (0, 1)").flag_label("sun_in_fov"),
+    ],
+    needs: &[],
 };
 
 /// What the computation needs, shared by the workers.
@@ -143,7 +156,7 @@ mod tests {
             alt_m: Some(300.0),
             heading_deg,
             path: None,
-            sun_altitude_deg: None,
+            upstream: Vec::new(),
         }
     }
 

@@ -25,7 +25,7 @@ use serde::{Deserialize, Serialize};
 use crate::catalogue::{Catalogue, Selection};
 use crate::frame::Frame;
 use crate::solar::{self, Atmosphere};
-use crate::stage::{BatchError, FrameOutcome, Stage, StageTable, Value};
+use crate::stage::{BatchError, Column, FrameOutcome, Need, Stage, StageTable, Value};
 use crate::timescale::Ut1JulianDate;
 use crate::weather::isd_archive::{IsdArchive, IsdArchiveConfig};
 use crate::weather::open_meteo_provider::{self, FetchError, OpenMeteo, OpenMeteoConfig};
@@ -35,20 +35,28 @@ use crate::weather::uv;
 /// Version 1: Dark Sky cache and ISD files, per-field priority, computed UV.
 pub const WEATHER_STAGE_VERSION: u32 = 1;
 
-static WEATHER_TABLE: StageTable = StageTable {
+/// The seven Pit30M weather labels per frame, and where each came from.
+pub(crate) static WEATHER_TABLE: StageTable = StageTable {
     name: "weather",
     columns: &[
-        "precipitation_mm_h",
-        "visibility_km",
-        "uv_index",
-        "temperature_c",
-        "humidity_pct",
-        "cloud_cover_pct",
-        "wind_speed_m_s",
-        "source",
-        "field_sources",
-        "note",
+        Column::real("precipitation_mm_h").label("precipitation_mm_h"),
+        Column::real("visibility_km").label("visibility_km"),
+        Column::real("uv_index").label("uv_index"),
+        Column::real("temperature_c").label("temperature_c"),
+        Column::real("humidity_pct").label("humidity_pct"),
+        Column::real("cloud_cover_pct").label("cloud_cover_pct"),
+        Column::real("wind_speed_m_s").label("wind_speed_m_s"),
+        // Providers used, e.g. 'darksky+isd+computed'; NULL: none covers the frame.
+        Column::text("source").label("weather_source"),
+        // One letter per field, in the order above: d = darksky, i = isd, o = open-meteo,
+        // c = computed (clear sky x cloud factor), s = computed (clear sky, cloud cover
+        // unknown), - = none. Compact: 30M frames x 7 bytes.
+        Column::text("field_sources").required().check("length(field_sources) = 7"),
+        // Why fields are NULL (provider coverage).
+        Column::text("note"),
     ],
+    // The computed UV index needs the sun's geometric altitude.
+    needs: &[Need { table: "sun", column: "altitude_deg" }],
 };
 
 /// The provider names the configuration accepts.
@@ -444,7 +452,8 @@ fn annotate(
     const CLOUD: usize = 5;
     if values[UV].is_none() && config.compute_uv {
         // The sun stage's altitude when it ran (it runs first), else computed here.
-        let altitude = frame.sun_altitude_deg.map(Ok).unwrap_or_else(|| {
+        // Needed column 0: the sun's altitude (WEATHER_TABLE.needs).
+        let altitude = frame.upstream_real(0).map(Ok).unwrap_or_else(|| {
             let time = Ut1JulianDate::from_utc(frame.time);
             solar::sun_position(time, lat, lon, frame.alt_m.unwrap_or(0.0), Atmosphere::default())
                 .map(|sun| sun.altitude_deg)
@@ -505,10 +514,6 @@ impl Stage for WeatherStage {
 
     fn reads_files(&self) -> bool {
         false
-    }
-
-    fn reads_sun(&self) -> bool {
-        true
     }
 
     fn params(&self) -> serde_json::Value {
@@ -588,7 +593,8 @@ mod tests {
 
     #[test]
     fn table_columns_start_with_the_fields_in_order() {
-        assert_eq!(&WEATHER_TABLE.columns[..FIELDS.len()], FIELDS.as_slice());
+        let names: Vec<&str> = WEATHER_TABLE.column_names().take(FIELDS.len()).collect();
+        assert_eq!(names, FIELDS.as_slice());
     }
 
     #[test]

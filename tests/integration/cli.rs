@@ -7,7 +7,7 @@ use rusqlite::types::Value;
 use crate::on_both_catalogues;
 use crate::util::{Db, TestCatalogue, assert_exit, fixture, stderr, stdout, synthetic_manifest};
 
-const LABELS_COLUMNS: [&str; 29] = [
+const LABELS_COLUMNS: [&str; 36] = [
     "frame_id",
     "trip_id",
     "sensor",
@@ -37,6 +37,13 @@ const LABELS_COLUMNS: [&str; 29] = [
     "lidar_occlusion_pct",
     "lidar_points",
     "lidar_model",
+    "luma_mean",
+    "underexposed_pct",
+    "overexposed_pct",
+    "sharpness",
+    "motion_blur",
+    "glare_pct",
+    "glare_blobs",
 ];
 
 fn demo(catalogue: &TestCatalogue) {

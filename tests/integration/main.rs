@@ -14,6 +14,7 @@ mod lidar_camera;
 mod open_meteo;
 mod open_meteo_trust;
 mod postgres;
+mod quality;
 mod queries;
 mod report;
 #[path = "../../src/test_skips.rs"]

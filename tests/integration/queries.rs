@@ -35,7 +35,7 @@ fn every_recipe_runs_and_gives_the_known_answers(db: Db) {
     assert_exit(&catalogue.run(&["run"]), 0);
 
     let recipes = recipes(db);
-    assert_eq!(recipes.len(), 7, "{:?}", recipes.iter().map(|r| &r.0).collect::<Vec<_>>());
+    assert_eq!(recipes.len(), 8, "{:?}", recipes.iter().map(|r| &r.0).collect::<Vec<_>>());
     let run = |name: &str| -> Vec<Vec<Value>> {
         let (_, sql) = recipes.iter().find(|(n, _)| n == name).unwrap_or_else(|| panic!("no recipe {name}"));
         catalogue.query(sql)

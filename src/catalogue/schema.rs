@@ -1,0 +1,309 @@
+//! The schema parts made from the stages' declarations ([`crate::stage::STAGES`]): each
+//! stage's table on a catalogue that lacks it (and columns its declaration added since),
+//! and the `labels` view, replaced when the declarations change. Both are brought up to date
+//! when a catalogue is opened for writing, after the migrations, in one transaction.
+//!
+//! The tables of the first four stages were made by landed migrations, which stay as they
+//! are; their declarations describe the same columns (tested on both databases).
+
+use sqlx::{PgConnection, Row, SqliteConnection};
+
+use super::Dialect;
+use crate::stage::{Column, LabelType, Need, SqlType, StageTable, tables};
+
+/// The `labels` columns taken from `frames` (and its trip and sensor), before the stages'.
+const FRAME_LABELS: &[(&str, LabelType)] = &[
+    ("frame_id", LabelType::Integer),
+    ("trip_id", LabelType::Text),
+    ("sensor", LabelType::Text),
+    ("kind", LabelType::Text),
+    ("time_utc", LabelType::Timestamp),
+    ("unix_time", LabelType::Real),
+    ("lat", LabelType::Real),
+    ("lon", LabelType::Real),
+    ("alt_m", LabelType::Real),
+    ("heading_deg", LabelType::Real),
+];
+
+/// Every `labels` column and its export type, in view order.
+pub fn labels_columns() -> Vec<(&'static str, LabelType)> {
+    let stages = tables().flat_map(|table| table.labels().map(|(_, label)| (label.name, label.ty)));
+    FRAME_LABELS.iter().copied().chain(stages).collect()
+}
+
+/// The cast of a column's values in PostgreSQL statements.
+pub(super) fn pg_cast(ty: SqlType) -> &'static str {
+    match ty {
+        SqlType::Integer => "::bigint",
+        SqlType::Real => "::double precision",
+        SqlType::Text | SqlType::Json => "::text",
+        SqlType::Blob => "::bytea",
+    }
+}
+
+/// The declared type of a needed upstream column (`None`: no stage declares it).
+pub(super) fn need_type(need: &Need) -> Option<SqlType> {
+    let table = tables().find(|table| table.name == need.table)?;
+    table.columns.iter().find(|column| column.name == need.column).map(|column| column.ty)
+}
+
+fn type_name(ty: SqlType, dialect: Dialect) -> &'static str {
+    match (dialect, ty) {
+        (Dialect::Sqlite, SqlType::Integer) => "INTEGER",
+        (Dialect::Sqlite, SqlType::Real) => "REAL",
+        (Dialect::Sqlite, SqlType::Text | SqlType::Json) => "TEXT",
+        (Dialect::Sqlite, SqlType::Blob) => "BLOB",
+        (Dialect::Postgres, SqlType::Integer) => "BIGINT",
+        (Dialect::Postgres, SqlType::Real) => "DOUBLE PRECISION",
+        (Dialect::Postgres, SqlType::Text | SqlType::Json) => "TEXT",
+        (Dialect::Postgres, SqlType::Blob) => "BYTEA",
+    }
+}
+
+/// A column's definition in `CREATE TABLE` or `ALTER TABLE ... ADD COLUMN`. `adding`: to a
+/// table that may hold rows already, where a required column cannot be (its old rows have
+/// no value): it is added nullable.
+fn column_sql(column: &Column, dialect: Dialect, adding: bool) -> String {
+    let mut sql = format!("{} {}", column.name, type_name(column.ty, dialect));
+    if column.required && !adding {
+        sql.push_str(" NOT NULL");
+    }
+    if column.ty == SqlType::Json {
+        let name = column.name;
+        match dialect {
+            Dialect::Sqlite => sql.push_str(&format!(" CHECK ({name} IS NULL OR json_valid({name}))")),
+            Dialect::Postgres => sql.push_str(&format!(" CHECK ({name} IS NULL OR {name}::jsonb IS NOT NULL)")),
+        }
+    }
+    if let Some(check) = column.check {
+        sql.push_str(&format!(" CHECK ({check})"));
+    }
+    sql
+}
+
+/// `CREATE TABLE` for a stage's table.
+pub(super) fn create_table_sql(table: &StageTable, dialect: Dialect) -> String {
+    let keys = match dialect {
+        Dialect::Sqlite => [
+            "frame_id INTEGER PRIMARY KEY REFERENCES frames (frame_id) ON DELETE CASCADE",
+            "config_id INTEGER NOT NULL REFERENCES stage_configs (config_id)",
+            "run_id INTEGER NOT NULL REFERENCES runs (run_id)",
+        ],
+        // As migrations_pg/0001: the writer's unnest upserts check only the frame's key.
+        Dialect::Postgres => [
+            "frame_id BIGINT PRIMARY KEY REFERENCES frames (frame_id) ON DELETE CASCADE",
+            "config_id BIGINT NOT NULL",
+            "run_id BIGINT NOT NULL",
+        ],
+    };
+    let columns = keys.map(String::from).into_iter().chain(table.columns.iter().map(|c| column_sql(c, dialect, false)));
+    format!("CREATE TABLE {} (\n    {}\n)", table.name, columns.collect::<Vec<_>>().join(",\n    "))
+}
+
+/// `CREATE VIEW labels`: one row per frame, its trip and sensor by name, its time as RFC 3339
+/// text with nanoseconds and as Unix seconds (the same IEEE division in both dialects), and
+/// every stage's labelled columns (NULL where the stage has no row for the frame).
+pub(super) fn labels_view_sql(dialect: Dialect) -> String {
+    let time_utc = match dialect {
+        Dialect::Sqlite => {
+            "strftime('%Y-%m-%dT%H:%M:%S', f.time_ns / 1000000000 - (f.time_ns % 1000000000 < 0), 'unixepoch')
+        || printf('.%09dZ', (f.time_ns % 1000000000 + 1000000000) % 1000000000) AS time_utc,
+    f.time_ns / 1e9 AS unix_time"
+        }
+        Dialect::Postgres => {
+            "to_char(to_timestamp(((f.time_ns - ((f.time_ns % 1000000000 + 1000000000) % 1000000000)) / 1000000000)::double precision)
+                AT TIME ZONE 'UTC', 'YYYY-MM-DD\"T\"HH24:MI:SS')
+        || '.' || lpad(((f.time_ns % 1000000000 + 1000000000) % 1000000000)::text, 9, '0') || 'Z' AS time_utc,
+    f.time_ns::double precision / 1e9::double precision AS unix_time"
+        }
+    };
+    let mut columns = vec![
+        "f.frame_id".to_string(),
+        "t.trip_id".into(),
+        "s.name AS sensor".into(),
+        "f.kind".into(),
+        time_utc.into(),
+        "f.lat".into(),
+        "f.lon".into(),
+        "f.alt_m".into(),
+        "f.heading_deg".into(),
+    ];
+    let mut joins =
+        vec!["JOIN trips t ON t.trip_pk = f.trip_pk".to_string(), "JOIN sensors s ON s.sensor_pk = f.sensor_pk".into()];
+    for table in tables() {
+        let name = table.name;
+        columns.extend(table.labels().map(|(column, label)| format!("{name}.{} AS {}", column.name, label.name)));
+        if table.labels().next().is_some() {
+            joins.push(format!("LEFT JOIN {name} ON {name}.frame_id = f.frame_id"));
+        }
+    }
+    format!("CREATE VIEW labels AS\nSELECT\n    {}\nFROM frames f\n{}", columns.join(",\n    "), joins.join("\n"))
+}
+
+/// Brings a SQLite catalogue's stage tables and `labels` view up to the declarations. Looks
+/// first without writing; only a catalogue that needs a change is locked (`BEGIN IMMEDIATE`)
+/// and looked at again, so that processes opening it together change it once.
+pub(super) async fn ensure_sqlite(connection: &mut SqliteConnection) -> Result<(), sqlx::Error> {
+    if sqlite_changes(connection).await?.is_empty() {
+        return Ok(());
+    }
+    sqlx::query("BEGIN IMMEDIATE").execute(&mut *connection).await?;
+    let result = async {
+        for statement in sqlite_changes(connection).await? {
+            sqlx::query(sqlx::AssertSqlSafe(statement)).execute(&mut *connection).await?;
+        }
+        Ok(())
+    }
+    .await;
+    let end = if result.is_ok() { "COMMIT" } else { "ROLLBACK" };
+    sqlx::query(end).execute(&mut *connection).await?;
+    result
+}
+
+/// The statements that would bring a SQLite catalogue up to the declarations.
+async fn sqlite_changes(connection: &mut SqliteConnection) -> Result<Vec<String>, sqlx::Error> {
+    let mut changes = Vec::new();
+    for table in tables() {
+        let existing: Vec<String> = sqlx::query_scalar("SELECT name FROM pragma_table_info(?)")
+            .bind(table.name)
+            .fetch_all(&mut *connection)
+            .await?;
+        if existing.is_empty() {
+            changes.push(create_table_sql(table, Dialect::Sqlite));
+            continue;
+        }
+        for column in table.columns.iter().filter(|c| !existing.iter().any(|e| e == c.name)) {
+            changes.push(format!(
+                "ALTER TABLE {} ADD COLUMN {}",
+                table.name,
+                column_sql(column, Dialect::Sqlite, true)
+            ));
+        }
+    }
+    let view: Option<String> =
+        sqlx::query_scalar("SELECT sql FROM sqlite_master WHERE type = 'view' AND name = 'labels'")
+            .fetch_optional(&mut *connection)
+            .await?;
+    let wanted = labels_view_sql(Dialect::Sqlite);
+    if view.as_deref() != Some(wanted.as_str()) {
+        changes.push("DROP VIEW IF EXISTS labels".into());
+        changes.push(wanted);
+    }
+    Ok(changes)
+}
+
+/// [`ensure_sqlite`] on PostgreSQL: in one transaction under an advisory lock (workers start
+/// together). The view's SQL is kept as its comment, to see whether it is the declarations'.
+/// `CREATE OR REPLACE VIEW` keeps views that analysts built on `labels` (it can only append
+/// columns); where a stage's labels changed otherwise, the view is dropped and made again.
+pub(super) async fn ensure_postgres(connection: &mut PgConnection) -> Result<(), sqlx::Error> {
+    let mut transaction = sqlx::Connection::begin(&mut *connection).await?;
+    super::postgres::advisory_xact_lock(&mut transaction, "drivemeta schema").await?;
+    for table in tables() {
+        let existing: Vec<String> = sqlx::query_scalar(
+            "SELECT column_name::text FROM information_schema.columns
+             WHERE table_schema = current_schema() AND table_name = $1",
+        )
+        .bind(table.name)
+        .fetch_all(&mut *transaction)
+        .await?;
+        let mut statements = Vec::new();
+        if existing.is_empty() {
+            statements.push(create_table_sql(table, Dialect::Postgres));
+        }
+        for column in table.columns.iter().filter(|c| !existing.is_empty() && !existing.iter().any(|e| e == c.name)) {
+            statements.push(format!(
+                "ALTER TABLE {} ADD COLUMN {}",
+                table.name,
+                column_sql(column, Dialect::Postgres, true)
+            ));
+        }
+        for statement in statements {
+            sqlx::query(sqlx::AssertSqlSafe(statement)).execute(&mut *transaction).await?;
+        }
+    }
+    let comment: Option<String> = sqlx::query("SELECT obj_description(to_regclass('labels'), 'pg_class')")
+        .fetch_one(&mut *transaction)
+        .await?
+        .get(0);
+    let wanted = labels_view_sql(Dialect::Postgres);
+    if comment.as_deref() != Some(wanted.as_str()) {
+        sqlx::query("SAVEPOINT labels_view").execute(&mut *transaction).await?;
+        let replace = wanted.replacen("CREATE VIEW", "CREATE OR REPLACE VIEW", 1);
+        if sqlx::query(sqlx::AssertSqlSafe(replace)).execute(&mut *transaction).await.is_err() {
+            sqlx::query("ROLLBACK TO SAVEPOINT labels_view").execute(&mut *transaction).await?;
+            sqlx::query("DROP VIEW IF EXISTS labels").execute(&mut *transaction).await?;
+            sqlx::query(sqlx::AssertSqlSafe(wanted.clone())).execute(&mut *transaction).await?;
+        }
+        let quoted = wanted.replace('\'', "''");
+        sqlx::query(sqlx::AssertSqlSafe(format!("COMMENT ON VIEW labels IS '{quoted}'")))
+            .execute(&mut *transaction)
+            .await?;
+    }
+    transaction.commit().await
+}
+
+/// How each stage table differs from its declaration (columns missing, extra, of another
+/// type or nullability), empty when it matches: what tests check on both databases.
+pub(super) async fn sqlite_differences(connection: &mut SqliteConnection) -> Result<Vec<String>, sqlx::Error> {
+    let mut differences = Vec::new();
+    for table in tables() {
+        let found: Vec<(String, String, bool)> =
+            sqlx::query_as("SELECT name, upper(type), \"notnull\" FROM pragma_table_info(?) ORDER BY cid")
+                .bind(table.name)
+                .fetch_all(&mut *connection)
+                .await?;
+        differences.extend(compare(table, &found, Dialect::Sqlite));
+    }
+    Ok(differences)
+}
+
+/// [`sqlite_differences`] on PostgreSQL.
+pub(super) async fn postgres_differences(connection: &mut PgConnection) -> Result<Vec<String>, sqlx::Error> {
+    let mut differences = Vec::new();
+    for table in tables() {
+        let found: Vec<(String, String, bool)> = sqlx::query_as(
+            "SELECT column_name::text, upper(data_type::text), is_nullable = 'NO' FROM information_schema.columns
+             WHERE table_schema = current_schema() AND table_name = $1 ORDER BY ordinal_position",
+        )
+        .bind(table.name)
+        .fetch_all(&mut *connection)
+        .await?;
+        differences.extend(compare(table, &found, Dialect::Postgres));
+    }
+    Ok(differences)
+}
+
+fn compare(table: &StageTable, found: &[(String, String, bool)], dialect: Dialect) -> Vec<String> {
+    let keys = [
+        ("frame_id", SqlType::Integer, false),
+        ("config_id", SqlType::Integer, true),
+        ("run_id", SqlType::Integer, true),
+    ];
+    let declared: Vec<(&str, SqlType, bool)> =
+        keys.into_iter().chain(table.columns.iter().map(|c| (c.name, c.ty, c.required))).collect();
+    let mut differences = Vec::new();
+    for (name, ty, required) in &declared {
+        match found.iter().find(|(found, ..)| found == name) {
+            None => differences.push(format!("{}.{name}: declared, not in the table", table.name)),
+            Some((_, found_type, found_required)) => {
+                if found_type != type_name(*ty, dialect) {
+                    differences.push(format!("{}.{name}: declared {ty:?}, the table has {found_type}", table.name));
+                }
+                // The primary key's nullability is the database's business.
+                if *name != "frame_id" && found_required != required {
+                    differences.push(format!(
+                        "{}.{name}: declared required={required}, the table has {found_required}",
+                        table.name
+                    ));
+                }
+            }
+        }
+    }
+    for (name, ..) in found {
+        if !declared.iter().any(|(declared, ..)| declared == name) {
+            differences.push(format!("{}.{name}: in the table, not declared", table.name));
+        }
+    }
+    differences
+}

@@ -1,0 +1,356 @@
+//! Pure image-quality statistics of one frame's luma: exposure, sharpness, motion blur and
+//! glare. No I/O; every statistic has a closed form on simple images (the tests) and a numpy
+//! oracle on real ones (`scripts/oracle_quality.py`).
+//!
+//! - **Luma**: BT.601 weights in 8-bit fixed point, `(77 R + 150 G + 29 B + 128) >> 8`.
+//! - **Exposure**: the mean luma, and the shares of pixels below [`Thresholds::dark_below`]
+//!   (crushed shadows) and above [`Thresholds::bright_above`] (blown highlights).
+//! - **Sharpness**: the variance of the 4-neighbour Laplacian over interior pixels
+//!   (Pech-Pacheco et al., 2000): high for crisp edges, near 0 for a defocused or flat image.
+//! - **Motion blur**: a blur along one direction removes the gradients along it. With `E(d)`
+//!   the summed squared difference between neighbours in direction `d`, compared within
+//!   each pair of perpendicular directions at the same distance (0 and 90 degrees; 45 and
+//!   135): the larger of `1 - min E / max E` of the two pairs. Near 0 for isotropic detail,
+//!   towards 1 for a frame streaked in any direction; NULL for a flat one. Scenes with
+//!   strongly oriented structure (a fence) also score high, so it is a filter to look at
+//!   frames with, not a verdict.
+//! - **Glare**: blobs of saturated pixels (luma >= [`Thresholds::saturated_from`], joined
+//!   4-connected) of at least [`Thresholds::glare_min_share`] of the frame: the sun, its
+//!   reflections, headlights. Specular points below that size are not glare.
+
+/// What counts as under- and over-exposed and as glare. Part of the stage's parameters.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Thresholds {
+    /// Luma below this is under-exposed: below the nominal black (16) of video-range coding.
+    pub dark_below: u8,
+    /// Luma above this is over-exposed: above the nominal white (235) plus a margin.
+    pub bright_above: u8,
+    /// Luma at or above this is saturated (a glare blob's pixels).
+    pub saturated_from: u8,
+    /// A saturated blob is glare when it covers at least this share of the frame's pixels
+    /// (0.0005: 1,152 pixels, about 34 x 34, of a 1920 x 1200 frame).
+    pub glare_min_share: f64,
+}
+
+pub const DEFAULT_THRESHOLDS: Thresholds =
+    Thresholds { dark_below: 16, bright_above: 239, saturated_from: 250, glare_min_share: 0.0005 };
+
+/// One frame's statistics.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Quality {
+    pub luma_mean: f64,
+    pub underexposed_pct: f64,
+    pub overexposed_pct: f64,
+    pub sharpness: f64,
+    pub motion_blur: Option<f64>,
+    pub glare_pct: f64,
+    pub glare_blobs: u32,
+}
+
+/// BT.601 luma of RGB pixels (3 bytes each) into `luma` (resized to the pixel count).
+pub fn luma_of_rgb(rgb: &[u8], luma: &mut Vec<u8>) {
+    luma.clear();
+    luma.extend(
+        rgb.chunks_exact(3)
+            .map(|p| ((77 * u32::from(p[0]) + 150 * u32::from(p[1]) + 29 * u32::from(p[2]) + 128) >> 8) as u8),
+    );
+}
+
+/// The statistics of a `width` x `height` luma image (rows top to bottom, no padding).
+pub fn measure(luma: &[u8], width: usize, height: usize, thresholds: &Thresholds) -> Quality {
+    assert_eq!(luma.len(), width * height, "luma buffer size");
+    let pixels = (width * height).max(1) as f64;
+    let (mut sum, mut dark, mut bright) = (0_u64, 0_u64, 0_u64);
+    for row in luma.chunks_exact(width.max(1)) {
+        let (mut row_sum, mut row_dark, mut row_bright) = (0_u32, 0_u32, 0_u32);
+        for &y in row {
+            row_sum += u32::from(y);
+            row_dark += u32::from(y < thresholds.dark_below);
+            row_bright += u32::from(y > thresholds.bright_above);
+        }
+        sum += u64::from(row_sum);
+        dark += u64::from(row_dark);
+        bright += u64::from(row_bright);
+    }
+    let (sharpness, motion_blur) = gradients(luma, width, height);
+    let (glare_pixels, glare_blobs) = glare(luma, width, height, thresholds);
+    Quality {
+        luma_mean: sum as f64 / pixels,
+        underexposed_pct: 100.0 * dark as f64 / pixels,
+        overexposed_pct: 100.0 * bright as f64 / pixels,
+        sharpness,
+        motion_blur,
+        glare_pct: 100.0 * glare_pixels as f64 / pixels,
+        glare_blobs,
+    }
+}
+
+/// The Laplacian's variance over interior pixels, and the directional anisotropy of the
+/// neighbour differences (see the module doc). One pass over three rows at a time.
+fn gradients(luma: &[u8], width: usize, height: usize) -> (f64, Option<f64>) {
+    if width < 3 || height < 3 {
+        return (0.0, None);
+    }
+    let (mut lap_sum, mut lap_squares) = (0_i64, 0_u64);
+    // Squared differences along 0 (x), 90 (y), 45 and 135 degrees.
+    let mut energy = [0_u64; 4];
+    for y in 1..height - 1 {
+        let above = &luma[(y - 1) * width..y * width];
+        let row = &luma[y * width..(y + 1) * width];
+        let below = &luma[(y + 1) * width..(y + 2) * width];
+        let (mut row_lap, mut row_lap2) = (0_i64, 0_u64);
+        let mut row_energy = [0_u64; 4];
+        for x in 1..width - 1 {
+            let c = i32::from(row[x]);
+            let lap = i32::from(above[x]) + i32::from(below[x]) + i32::from(row[x - 1]) + i32::from(row[x + 1]) - 4 * c;
+            row_lap += i64::from(lap);
+            row_lap2 += (lap * lap) as u64;
+            let dx = i32::from(row[x + 1]) - c;
+            let dy = i32::from(below[x]) - c;
+            let d45 = i32::from(below[x + 1]) - c;
+            let d135 = i32::from(below[x - 1]) - c;
+            row_energy[0] += (dx * dx) as u64;
+            row_energy[1] += (dy * dy) as u64;
+            row_energy[2] += (d45 * d45) as u64;
+            row_energy[3] += (d135 * d135) as u64;
+        }
+        lap_sum += row_lap;
+        lap_squares += row_lap2;
+        for (total, row) in energy.iter_mut().zip(row_energy) {
+            *total += row;
+        }
+    }
+    let n = ((width - 2) * (height - 2)) as f64;
+    let mean = lap_sum as f64 / n;
+    let variance = (lap_squares as f64 / n - mean * mean).max(0.0);
+    // Directions are compared only with the perpendicular one at the same distance: how a
+    // difference grows with distance depends on the texture (white noise: not at all).
+    let anisotropy = |a: u64, b: u64| if a.max(b) == 0 { 0.0 } else { 1.0 - a.min(b) as f64 / a.max(b) as f64 };
+    let blur =
+        (energy.iter().any(|&e| e > 0)).then(|| anisotropy(energy[0], energy[1]).max(anisotropy(energy[2], energy[3])));
+    (variance, blur)
+}
+
+/// Saturated pixels in blobs of at least the glare size, and how many such blobs: runs of
+/// saturated pixels per row, joined with the runs they touch in the row above (union-find).
+fn glare(luma: &[u8], width: usize, height: usize, thresholds: &Thresholds) -> (u64, u32) {
+    struct Run {
+        start: usize,
+        end: usize, // exclusive
+        set: usize,
+    }
+    let mut parent: Vec<usize> = Vec::new();
+    let mut size: Vec<u64> = Vec::new();
+    fn root(parent: &mut [usize], mut i: usize) -> usize {
+        while parent[i] != i {
+            parent[i] = parent[parent[i]];
+            i = parent[i];
+        }
+        i
+    }
+    let (mut previous, mut current): (Vec<Run>, Vec<Run>) = (Vec::new(), Vec::new());
+    for y in 0..height {
+        let row = &luma[y * width..(y + 1) * width];
+        current.clear();
+        let mut x = 0;
+        while x < width {
+            if row[x] < thresholds.saturated_from {
+                x += 1;
+                continue;
+            }
+            let start = x;
+            while x < width && row[x] >= thresholds.saturated_from {
+                x += 1;
+            }
+            let set = parent.len();
+            parent.push(set);
+            size.push((x - start) as u64);
+            current.push(Run { start, end: x, set });
+        }
+        // 4-connected: runs overlap in at least one column. Both lists are sorted by start.
+        let mut j = 0;
+        for run in &current {
+            while j < previous.len() && previous[j].end <= run.start {
+                j += 1;
+            }
+            let mut k = j;
+            while k < previous.len() && previous[k].start < run.end {
+                let (a, b) = (root(&mut parent, run.set), root(&mut parent, previous[k].set));
+                if a != b {
+                    let (big, small) = if size[a] >= size[b] { (a, b) } else { (b, a) };
+                    parent[small] = big;
+                    size[big] += size[small];
+                }
+                k += 1;
+            }
+        }
+        std::mem::swap(&mut previous, &mut current);
+    }
+    let min_pixels = (thresholds.glare_min_share * (width * height) as f64).ceil().max(1.0) as u64;
+    let (mut pixels, mut blobs) = (0_u64, 0_u32);
+    for i in 0..parent.len() {
+        if parent[i] == i && size[i] >= min_pixels {
+            pixels += size[i];
+            blobs += 1;
+        }
+    }
+    (pixels, blobs)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn quality(luma: &[u8], width: usize, height: usize) -> Quality {
+        measure(luma, width, height, &DEFAULT_THRESHOLDS)
+    }
+
+    #[test]
+    fn luma_weights_are_bt601() {
+        let mut luma = Vec::new();
+        luma_of_rgb(&[255, 0, 0, 0, 255, 0, 0, 0, 255, 255, 255, 255, 0, 0, 0, 10, 20, 30], &mut luma);
+        // (77*255+128)>>8 = 77, (150*255+128)>>8 = 149, (29*255+128)>>8 = 29.
+        assert_eq!(luma, [77, 149, 29, 255, 0, 18]); // (770 + 3000 + 870 + 128) >> 8 = 18
+    }
+
+    #[test]
+    fn a_flat_frame_is_exposed_evenly_and_has_no_detail() {
+        let q = quality(&[128; 64 * 48], 64, 48);
+        assert_eq!(
+            q,
+            Quality {
+                luma_mean: 128.0,
+                underexposed_pct: 0.0,
+                overexposed_pct: 0.0,
+                sharpness: 0.0,
+                motion_blur: None,
+                glare_pct: 0.0,
+                glare_blobs: 0,
+            }
+        );
+    }
+
+    #[test]
+    fn exposure_shares_count_the_pixels_past_each_threshold() {
+        // Rows of 0 (dark), 15 (dark), 16 (not), 239 (not), 240 (bright), 255 (bright).
+        let values = [0_u8, 15, 16, 239, 240, 255];
+        let luma: Vec<u8> = values.iter().flat_map(|&v| [v; 10]).collect();
+        let q = quality(&luma, 10, 6);
+        assert!((q.underexposed_pct - 100.0 * 2.0 / 6.0).abs() < 1e-9, "{q:?}");
+        assert!((q.overexposed_pct - 100.0 * 2.0 / 6.0).abs() < 1e-9, "{q:?}");
+        assert!((q.luma_mean - values.iter().map(|&v| f64::from(v)).sum::<f64>() / 6.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_checkerboard_has_the_laplacian_variance_of_its_closed_form() {
+        // Every interior pixel's Laplacian is +-4 * 255, half each way: variance 1020^2.
+        let (w, h) = (40, 30);
+        let luma: Vec<u8> = (0..w * h).map(|i| if (i % w + i / w) % 2 == 0 { 255 } else { 0 }).collect();
+        let q = quality(&luma, w, h);
+        // 38 x 28 interior pixels, as many of each sign: mean 0.
+        assert!((q.sharpness - 1020.0_f64.powi(2)).abs() < 1e-6, "{}", q.sharpness);
+        // Horizontal and vertical neighbours differ alike, diagonal ones not at all: isotropic.
+        assert_eq!(q.motion_blur, Some(0.0));
+    }
+
+    /// Seeded white noise, `w` x `h`.
+    fn noise(w: usize, h: usize) -> Vec<u8> {
+        let mut state = 0x2545_f491_4f6c_dd1d_u64;
+        (0..w * h)
+            .map(|_| {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                64 + (state % 128) as u8
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_streak_along_one_direction_is_motion_blur_and_blurring_lowers_sharpness() {
+        let (w, h) = (200, 150);
+        let sharp = noise(w, h);
+        // Each pixel the mean of 9 along its row: a horizontal camera motion.
+        let streaked: Vec<u8> = (0..w * h)
+            .map(|i| {
+                let (x, y) = (i % w, i / w);
+                let window: Vec<u32> =
+                    (x.saturating_sub(4)..(x + 5).min(w)).map(|x| u32::from(sharp[y * w + x])).collect();
+                (window.iter().sum::<u32>() / window.len() as u32) as u8
+            })
+            .collect();
+        let (sharp_q, streaked_q) = (quality(&sharp, w, h), quality(&streaked, w, h));
+        assert!(sharp_q.motion_blur.unwrap() < 0.1, "isotropic noise: {sharp_q:?}");
+        assert!(streaked_q.motion_blur.unwrap() > 0.8, "streaked: {streaked_q:?}");
+        assert!(streaked_q.sharpness < sharp_q.sharpness / 4.0, "{} vs {}", streaked_q.sharpness, sharp_q.sharpness);
+        // The same streak along a diagonal (the transposed-and-sheared case): each pixel the
+        // mean of 9 along x = y.
+        let diagonal: Vec<u8> = (0..w * h)
+            .map(|i| {
+                let (x, y) = (i % w, i / w);
+                let along: Vec<u32> = (-4_i64..=4)
+                    .filter_map(|k| {
+                        let (x, y) = (x as i64 + k, y as i64 + k);
+                        ((0..w as i64).contains(&x) && (0..h as i64).contains(&y))
+                            .then(|| u32::from(sharp[y as usize * w + x as usize]))
+                    })
+                    .collect();
+                (along.iter().sum::<u32>() / along.len() as u32) as u8
+            })
+            .collect();
+        assert!(quality(&diagonal, w, h).motion_blur.unwrap() > 0.8, "{:?}", quality(&diagonal, w, h));
+    }
+
+    /// A frame of 100 grey with saturated discs (centre x, centre y, radius).
+    fn discs(w: usize, h: usize, discs: &[(f64, f64, f64)]) -> (Vec<u8>, u64) {
+        let mut inside = 0;
+        let luma = (0..w * h)
+            .map(|i| {
+                let (x, y) = ((i % w) as f64, (i / w) as f64);
+                if discs.iter().any(|(cx, cy, r)| (x - cx).powi(2) + (y - cy).powi(2) <= r * r) {
+                    inside += 1;
+                    255
+                } else {
+                    100
+                }
+            })
+            .collect();
+        (luma, inside)
+    }
+
+    #[test]
+    fn glare_counts_saturated_blobs_of_the_glare_size_only() {
+        let (w, h) = (400, 300); // glare from 60 pixels
+        // A sun (r 20: ~1257 px), a reflection (r 6: ~113 px) and a specular point (r 2: 13 px).
+        let (luma, _) = discs(w, h, &[(100.0, 80.0, 20.0), (300.0, 200.0, 6.0), (50.0, 250.0, 2.0)]);
+        let (sun, sun_pixels) = discs(w, h, &[(100.0, 80.0, 20.0)]);
+        let (reflection, reflection_pixels) = discs(w, h, &[(300.0, 200.0, 6.0)]);
+        let q = quality(&luma, w, h);
+        assert_eq!(q.glare_blobs, 2, "{q:?}");
+        let expected = 100.0 * (sun_pixels + reflection_pixels) as f64 / (w * h) as f64;
+        assert!((q.glare_pct - expected).abs() < 1e-9, "{} vs {expected}", q.glare_pct);
+        assert_eq!(quality(&sun, w, h).glare_blobs, 1);
+        assert_eq!(quality(&reflection, w, h).glare_blobs, 1);
+        // Two discs touching only diagonally are two blobs (4-connectivity); a U shape is one.
+        let mut u = vec![100_u8; w * h];
+        for y in 100..200 {
+            for x in (100..110).chain(190..200) {
+                u[y * w + x] = 255;
+            }
+        }
+        for x in 100..200 {
+            u[199 * w + x] = 255;
+        }
+        assert_eq!(quality(&u, w, h).glare_blobs, 1, "the arms join at the bottom");
+        let mut diagonal = vec![100_u8; w * h];
+        for (x0, y0) in [(0, 0), (10, 10)] {
+            for y in y0..y0 + 10 {
+                for x in x0..x0 + 10 {
+                    diagonal[y * w + x] = 255;
+                }
+            }
+        }
+        let thresholds = Thresholds { glare_min_share: 50.0 / (w * h) as f64, ..DEFAULT_THRESHOLDS };
+        assert_eq!(measure(&diagonal, w, h, &thresholds).glare_blobs, 2);
+    }
+}

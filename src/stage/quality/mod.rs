@@ -1,0 +1,153 @@
+//! The quality stage: what an analyst filtering for usable camera frames asks of each one
+//! (exposure, sharpness, motion blur, glare), measured on the decoded frame's luma
+//! ([`measure`]). No model: the frame is decoded and measured in one pass per statistic.
+//!
+//! It is the first stage built on the declared tables: this module and its entry in
+//! [`crate::stage::STAGES`] are all it adds; the catalogue makes its table and its `labels`
+//! columns from [`QUALITY_TABLE`]. Glare against the sun's position is a join in SQL
+//! (`glare_pct > 0 AND sun_in_fov`, docs/queries.sql: `sun_glare_frames`).
+
+pub mod measure;
+
+use std::cell::RefCell;
+use std::path::Path;
+use std::sync::Arc;
+
+use crate::frame::{Frame, FrameKind};
+use crate::limits::{InputLimits, read_regular_file};
+use crate::stage::{BatchError, Column, FrameOutcome, Stage, StageTable, Value, guarded};
+use crate::vision::decode;
+use measure::{DEFAULT_THRESHOLDS, Quality, Thresholds, luma_of_rgb};
+
+/// Version 1: BT.601 luma; exposure bands 16..239; Laplacian variance; 4-direction gradient
+/// anisotropy; 4-connected saturated blobs from 0.05 % of the frame.
+pub const QUALITY_STAGE_VERSION: u32 = 1;
+
+/// One row per camera frame.
+pub(crate) static QUALITY_TABLE: StageTable = StageTable {
+    name: "quality",
+    columns: &[
+        // Mean BT.601 luma, 0..255.
+        Column::real("luma_mean").required().check("luma_mean BETWEEN 0 AND 255").label("luma_mean"),
+        // Pixels with luma below 16 / above 239.
+        Column::real("underexposed_pct")
+            .required()
+            .check("underexposed_pct BETWEEN 0 AND 100")
+            .label("underexposed_pct"),
+        Column::real("overexposed_pct").required().check("overexposed_pct BETWEEN 0 AND 100").label("overexposed_pct"),
+        // Variance of the 4-neighbour Laplacian of the luma (0: no detail).
+        Column::real("sharpness").required().check("sharpness >= 0").label("sharpness"),
+        // 1 - min/max directional gradient energy, 0..1; NULL: a flat frame.
+        Column::real("motion_blur").check("motion_blur BETWEEN 0 AND 1").label("motion_blur"),
+        // Pixels in saturated blobs of the glare size, and how many such blobs.
+        Column::real("glare_pct").required().check("glare_pct BETWEEN 0 AND 100").label("glare_pct"),
+        Column::integer("glare_blobs").required().check("glare_blobs >= 0").label("glare_blobs"),
+        Column::integer("width").required(),
+        Column::integer("height").required(),
+    ],
+    needs: &[],
+};
+
+pub struct QualityStage {
+    limits: InputLimits,
+    thresholds: Thresholds,
+}
+
+impl QualityStage {
+    pub fn new(limits: &InputLimits) -> QualityStage {
+        QualityStage { limits: *limits, thresholds: DEFAULT_THRESHOLDS }
+    }
+}
+
+thread_local! {
+    /// A worker thread's decode and luma buffers, kept between frames.
+    static BUFFERS: RefCell<(Vec<u8>, Vec<u8>)> = const { RefCell::new((Vec::new(), Vec::new())) };
+}
+
+/// One frame's row, or why there is none.
+fn annotate(frame: &Frame, limits: &InputLimits, thresholds: &Thresholds) -> FrameOutcome {
+    let frame_id = frame.frame_id;
+    guarded(frame, || {
+        let failed = |error: String, retryable: bool| FrameOutcome::Failed { frame_id, error, retryable };
+        let Some(path) = frame.path.as_deref() else {
+            return failed("the frame has no file (manifest `path` is empty)".into(), false);
+        };
+        // A missing file may be a sync in progress (retryable); too big, not a file: for good.
+        let bytes = match read_regular_file(Path::new(path), limits.max_file_bytes) {
+            Ok(bytes) => bytes,
+            Err(e) => return failed(e.message, e.retryable),
+        };
+        BUFFERS.with(|buffers| {
+            let (pixels, luma) = &mut *buffers.borrow_mut();
+            let image = match decode::decode_into(&bytes, std::mem::take(pixels), limits.max_pixels) {
+                Ok(image) => image,
+                Err(e) => return failed(format!("{path}: {e}"), false),
+            };
+            luma_of_rgb(&image.pixels, luma);
+            let (width, height) = (image.width, image.height);
+            let quality = measure::measure(luma, width as usize, height as usize, thresholds);
+            *pixels = image.into_pixels();
+            FrameOutcome::Done { frame_id, values: row(&quality, width, height) }
+        })
+    })
+}
+
+fn row(q: &Quality, width: u32, height: u32) -> Vec<Value> {
+    vec![
+        Value::Real(q.luma_mean),
+        Value::Real(q.underexposed_pct),
+        Value::Real(q.overexposed_pct),
+        Value::Real(q.sharpness),
+        q.motion_blur.into(),
+        Value::Real(q.glare_pct),
+        Value::Integer(i64::from(q.glare_blobs)),
+        Value::Integer(i64::from(width)),
+        Value::Integer(i64::from(height)),
+    ]
+}
+
+#[async_trait::async_trait]
+impl Stage for QualityStage {
+    fn name(&self) -> &'static str {
+        "quality"
+    }
+
+    fn table(&self) -> &'static StageTable {
+        &QUALITY_TABLE
+    }
+
+    fn version(&self) -> u32 {
+        QUALITY_STAGE_VERSION
+    }
+
+    fn params(&self) -> serde_json::Value {
+        serde_json::json!({ "thresholds": self.thresholds })
+    }
+
+    fn kinds(&self) -> &'static [FrameKind] {
+        &[FrameKind::Image]
+    }
+
+    /// Decoding is 30 ms a Pit30M frame: small batches keep progress and shutdown prompt.
+    fn batch_size(&self) -> Option<usize> {
+        Some(32)
+    }
+
+    async fn process(&self, frames: Arc<[Frame]>) -> Result<Vec<FrameOutcome>, BatchError> {
+        let (limits, thresholds) = (self.limits, self.thresholds);
+        tokio::task::spawn_blocking(move || frames.iter().map(|frame| annotate(frame, &limits, &thresholds)).collect())
+            .await
+            .map_err(|e| BatchError::Fail(format!("the quality worker failed: {e}")))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_row_holds_a_value_per_declared_column() {
+        let q = measure::measure(&[128; 16], 4, 4, &DEFAULT_THRESHOLDS);
+        assert_eq!(row(&q, 4, 4).len(), QUALITY_TABLE.columns.len());
+    }
+}

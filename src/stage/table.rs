@@ -1,0 +1,149 @@
+//! A stage's output table, declared once in the stage's module: its typed columns, which of
+//! them the `labels` view shows (and under what name), and the upstream columns the stage
+//! reads. Everything else comes from the declaration ([`crate::catalogue`] builds each of
+//! these from [`TABLES`](crate::stage::TABLES)): the table itself on a new catalogue (both
+//! SQL dialects), the `labels` view, `catalogue copy`'s column list, the export schema and the
+//! claim's joins for [`StageTable::needs`].
+//!
+//! Every stage table starts with `frame_id` (the frame, primary key), `config_id` (the stage
+//! configuration the row was computed with) and `run_id` (the run that wrote it); a declaration
+//! lists only the columns after them.
+
+/// A column's SQL type, written as each dialect spells it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SqlType {
+    Integer,
+    Real,
+    Text,
+    /// Text holding a JSON document (checked as such by the database).
+    Json,
+    Blob,
+}
+
+/// A `labels` column's type in exports (Parquet, CSV).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LabelType {
+    Integer,
+    Real,
+    Text,
+    /// A 0/1 integer column exported as a boolean.
+    Boolean,
+    /// The frame's time (`time_utc`, exported from its nanoseconds).
+    Timestamp,
+}
+
+/// How a column appears in the `labels` view.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Label {
+    pub name: &'static str,
+    pub ty: LabelType,
+}
+
+/// One column of a stage table.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Column {
+    pub name: &'static str,
+    pub ty: SqlType,
+    /// `NOT NULL`.
+    pub required: bool,
+    /// A condition in SQL both dialects read (`share BETWEEN 0 AND 100`,
+    /// `length(code) = 7`), checked by the database: `CHECK (<condition>)`.
+    pub check: Option<&'static str>,
+    /// Shown in `labels` under this name; `None`: only in the stage table.
+    pub label: Option<Label>,
+}
+
+impl Column {
+    const fn new(name: &'static str, ty: SqlType) -> Column {
+        Column { name, ty, required: false, check: None, label: None }
+    }
+    pub const fn integer(name: &'static str) -> Column {
+        Column::new(name, SqlType::Integer)
+    }
+    pub const fn real(name: &'static str) -> Column {
+        Column::new(name, SqlType::Real)
+    }
+    pub const fn text(name: &'static str) -> Column {
+        Column::new(name, SqlType::Text)
+    }
+    pub const fn json(name: &'static str) -> Column {
+        Column::new(name, SqlType::Json)
+    }
+    pub const fn blob(name: &'static str) -> Column {
+        Column::new(name, SqlType::Blob)
+    }
+    /// `NOT NULL`.
+    pub const fn required(self) -> Column {
+        Column { required: true, ..self }
+    }
+    /// `CHECK (<condition>)`.
+    pub const fn check(self, condition: &'static str) -> Column {
+        Column { check: Some(condition), ..self }
+    }
+    /// Shown in `labels` as `name`, exported with the column's own type.
+    pub const fn label(self, name: &'static str) -> Column {
+        let ty = match self.ty {
+            SqlType::Integer => LabelType::Integer,
+            SqlType::Real => LabelType::Real,
+            SqlType::Text | SqlType::Json | SqlType::Blob => LabelType::Text,
+        };
+        Column { label: Some(Label { name, ty }), ..self }
+    }
+    /// Shown in `labels` as `name`, a 0/1 column exported as a boolean.
+    pub const fn flag_label(self, name: &'static str) -> Column {
+        Column { label: Some(Label { name, ty: LabelType::Boolean }), ..self }
+    }
+}
+
+/// A column of an earlier stage's table that a stage reads for each frame (the weather
+/// stage's computed UV index needs the sun's altitude): the claim joins it, and the frame
+/// carries its value in [`Frame::upstream`](crate::frame::Frame::upstream), in the order
+/// of [`StageTable::needs`]. NULL where the earlier stage has no row for the frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Need {
+    pub table: &'static str,
+    pub column: &'static str,
+}
+
+/// A stage's output table: `frame_id, config_id, run_id`, then `columns`.
+#[derive(Debug, PartialEq, Eq)]
+pub struct StageTable {
+    pub name: &'static str,
+    pub columns: &'static [Column],
+    pub needs: &'static [Need],
+}
+
+impl StageTable {
+    /// The columns' names, in order (the order of a stage row's values).
+    pub fn column_names(&self) -> impl Iterator<Item = &'static str> + '_ {
+        self.columns.iter().map(|c| c.name)
+    }
+
+    /// The labelled columns, in order.
+    pub fn labels(&self) -> impl Iterator<Item = (&'static Column, Label)> + '_ {
+        self.columns.iter().filter_map(|c| c.label.map(|label| (c, label)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn builders_set_what_they_say() {
+        const C: Column = Column::real("share").required().check("share BETWEEN 0 AND 1").label("x_share");
+        assert_eq!(
+            C,
+            Column {
+                name: "share",
+                ty: SqlType::Real,
+                required: true,
+                check: Some("share BETWEEN 0 AND 1"),
+                label: Some(Label { name: "x_share", ty: LabelType::Real }),
+            }
+        );
+        assert_eq!(Column::integer("f").flag_label("g").label.unwrap().ty, LabelType::Boolean);
+        assert_eq!(Column::json("j").label("j").label.unwrap().ty, LabelType::Text);
+        assert!(!Column::text("t").required && Column::text("t").label.is_none());
+    }
+}
