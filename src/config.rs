@@ -2,7 +2,7 @@
 //!
 //! ```toml
 //! [run]
-//! stages = ["sun"]        # default: every stage
+//! stages = ["sun"]        # default: the sun and every configured stage
 //! workers = 2             # default: the number of CPUs
 //! batch_size = 4096       # frames per claimed batch
 //! max_attempts = 3        # retryable failures are retried by later runs this many times

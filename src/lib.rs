@@ -1,19 +1,16 @@
 //! drivemeta annotates every sensor reading of a driving dataset with the conditions it was
 //! captured in, and keeps the results in a SQL catalogue.
 //!
-//! How the modules map to the concepts (see DESIGN.md for the data flow):
+//! How the modules map to the concepts (docs/architecture.md has the data flow and the contracts):
 //!
 //! | module | concept |
 //! |---|---|
 //! | [`commands`] | the CLI: one file per subcommand, exit codes, signals |
-//! | [`npz`] | reading numpy .npy/.npz arrays (dataset indexes) |
-//! | [`manifest`] | reading and validating manifest rows (CSV, JSON Lines) |
-//! | [`adapters`] | dataset folders (Pit30M logs, KITTI raw drives) as frames |
-//! | [`ingest`] | streaming manifests into the catalogue |
-//! | [`catalogue`] | the SQLite file or PostgreSQL database: schema, frames, stage rows, failures, runs, leases, the shared weather cache, status, copy, read-only streaming for export and report; all SQL |
+//! | [`ingest`] | manifests ([`ingest::manifest`]) and dataset folders ([`ingest::adapters`], [`ingest::npz`]) streamed into the catalogue |
+//! | [`catalogue`] | the SQLite file or PostgreSQL database: schema (migrations, then the stages' declared tables and the `labels` view), frames, stage rows, failures, runs, leases, the shared weather cache, status, copy, read-only streaming for export and report; all SQL |
 //! | [`runner`] | claiming pending frames, bounded concurrency, retries, progress, cancellation |
 //! | [`retry`] | exponential backoff with jitter (runner and HTTP providers) |
-//! | [`stage`] | the stage contract, and one module per stage ([`stage::sun`]) |
+//! | [`stage`] | the stage contract, the declared stage tables ([`stage::table`]), [`stage::STAGES`] (the one list of stages), one module per stage |
 //! | [`solar`] | pure solar geometry: SPA, refraction, camera angles |
 //! | [`projection`] | pure UTM <-> WGS84 (Krüger series) |
 //! | [`timescale`] | UTC nanoseconds, RFC 3339, GPS time, TT/UT1 |
@@ -28,7 +25,6 @@
 //! | [`config`] | the TOML configuration file |
 //! | [`progress`] | progress bars or periodic log lines |
 
-pub mod adapters;
 pub mod catalogue;
 pub mod commands;
 pub mod config;
@@ -37,9 +33,7 @@ pub mod frame;
 pub mod ingest;
 pub mod lidar;
 pub mod limits;
-pub mod manifest;
 pub mod model;
-pub mod npz;
 pub mod progress;
 pub mod projection;
 pub mod report;

@@ -91,7 +91,9 @@ pub fn read_regular_file(path: &Path, max_bytes: u64) -> Result<Vec<u8>, FileErr
     }
     .map_err(|e| retryable(format!("{name}: cannot read: {e}")))?;
     let mut bytes = Vec::with_capacity(metadata.len() as usize);
-    file.take(max_bytes + 1).read_to_end(&mut bytes).map_err(|e| retryable(format!("{name}: cannot read: {e}")))?;
+    file.take(max_bytes.saturating_add(1))
+        .read_to_end(&mut bytes)
+        .map_err(|e| retryable(format!("{name}: cannot read: {e}")))?;
     if bytes.len() as u64 > max_bytes {
         return Err(refused(format!("{name}: longer than the limit of {max_bytes} bytes (limits.max_file_bytes)")));
     }

@@ -17,7 +17,7 @@ pub struct CalibrationArgs {
 #[derive(Debug, clap::Subcommand)]
 pub enum CalibrationCommand {
     /// Store calibrations: a KITTI object calibration file, a KITTI raw calibration folder,
-    /// or a calibration TOML (README: "Calibration TOML") holding any number of pairs.
+    /// or a calibration TOML (docs/lidar.md: "Calibration TOML") holding any number of pairs.
     Add {
         /// A KITTI object calibration file (P0..P3, R0_rect, Tr_velo_to_cam).
         #[arg(long, group = "source", requires_all = ["lidar", "camera"])]

@@ -4,8 +4,8 @@ use std::path::PathBuf;
 
 use super::exit::Outcome;
 use super::{Cli, progress, shutdown_on_signals};
-use crate::adapters::{AdapterOptions, Source};
 use crate::catalogue::Catalogue;
+use crate::ingest::adapters::{AdapterOptions, Source};
 use crate::ingest::{IngestOptions, ingest_files};
 use crate::timescale::TimeBase;
 

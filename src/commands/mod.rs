@@ -19,7 +19,7 @@ use tokio_util::sync::CancellationToken;
 
 use crate::progress::{LogWriter, Progress, ProgressMode};
 
-/// Exit codes (DESIGN.md): 0 all done, 1 error, 2 done but some rows or frames rejected or
+/// Exit codes (README, docs/cli.md): 0 all done, 1 error, 2 done but some rows or frames rejected or
 /// failed, 64 a usage error (the command line; nothing was done), 130 interrupted.
 pub mod exit {
     pub const OK: u8 = 0;
@@ -94,7 +94,7 @@ pub enum Command {
   drivemeta ingest --from pit30m /data/pit30m/LOG_UUID   register a Pit30M log directly
   drivemeta ingest --from kitti-raw 2011_09_26/2011_09_26_drive_0001_sync")]
     Ingest(ingest::IngestArgs),
-    /// Annotate pending frames with the chosen stages (sun, weather, image, lidar).
+    /// Annotate pending frames with the chosen stages (sun, weather, image, lidar, quality).
     #[command(after_help = "Examples:
   drivemeta run --config drivemeta.toml            every configured stage, pending frames only
   drivemeta run --stages sun,weather --trip T1     two stages, one trip

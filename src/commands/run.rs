@@ -16,8 +16,9 @@ use crate::weather::open_meteo_provider::{Needed, OpenMeteo};
 #[derive(Debug, clap::Args)]
 pub struct RunArgs {
     /// Stages to run, comma-separated, in any order (they run in pipeline order): sun,
-    /// weather, image, lidar. Default: the config file's `run.stages`, else every stage that
-    /// is configured (sun always, weather once [weather] names its providers).
+    /// weather, image, lidar, quality. Default: the config file's `run.stages`, else every
+    /// stage that is configured (sun always, weather once [weather] names its providers,
+    /// image and lidar once they have a model; quality only when named).
     #[arg(long, value_delimiter = ',')]
     pub stages: Vec<String>,
 
@@ -29,7 +30,7 @@ pub struct RunArgs {
     #[arg(long)]
     pub workers: Option<usize>,
 
-    /// Configuration file (TOML); see the README.
+    /// Configuration file (TOML); every key: docs/configuration.md.
     #[arg(long, env = "DRIVEMETA_CONFIG")]
     pub config: Option<PathBuf>,
 
@@ -197,7 +198,7 @@ async fn plan(
     };
     if !config.weather.is_configured() {
         println!(
-            "nothing to plan: the weather stage has no providers configured (add [weather] providers = [\"open-meteo\"] to the config; see the README)"
+            "nothing to plan: the weather stage has no providers configured (add [weather] providers = [\"open-meteo\"] to the config; see docs/weather.md)"
         );
         return Ok(exit::OK);
     }

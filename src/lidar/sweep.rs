@@ -13,8 +13,8 @@
 
 use std::path::Path;
 
+use crate::ingest::npz::NpyArray;
 use crate::limits::{InputLimits, read_regular_file, read_to_end_capped};
-use crate::npz::NpyArray;
 
 /// The points of one sweep, in the sensor's frame (metres).
 #[derive(Debug, Clone, PartialEq)]
@@ -317,11 +317,16 @@ fn decompress_lz4(bytes: &[u8], limits: &InputLimits) -> Result<Vec<u8>, String>
 /// A Pit30M sweep's npz: `points` (N x 3 float) and, when present, `intensity` (N).
 pub fn parse_pit30m_npz(bytes: &[u8], limits: &InputLimits) -> Result<Sweep, String> {
     let array = |key: &str| -> Result<Option<NpyArray>, String> {
-        crate::npz::read_npz_array_from(std::io::Cursor::new(bytes), "sweep", key, limits.max_decompressed_bytes)
-            .map(Some)
-            .or_else(|e| {
-                if key == "intensity" && e.to_string().contains("no array") { Ok(None) } else { Err(e.to_string()) }
-            })
+        crate::ingest::npz::read_npz_array_from(
+            std::io::Cursor::new(bytes),
+            "sweep",
+            key,
+            limits.max_decompressed_bytes,
+        )
+        .map(Some)
+        .or_else(|e| {
+            if key == "intensity" && e.to_string().contains("no array") { Ok(None) } else { Err(e.to_string()) }
+        })
     };
     let points = array("points")?.expect("required");
     within_points(points.shape.first().copied().unwrap_or(0) as u64, limits)?;

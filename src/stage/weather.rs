@@ -302,7 +302,7 @@ impl WeatherStage {
 
 fn load(config: &WeatherConfig, catalogue: &Catalogue) -> Result<Loaded, String> {
     if !config.is_configured() {
-        return Err("no weather providers configured: add [weather] providers = [\"darksky\", \"isd\"] with their paths to the config (see the README)".into());
+        return Err("no weather providers configured: add [weather] providers = [\"darksky\", \"isd\"] with their paths to the config (see docs/weather.md)".into());
     }
     let mut providers: Vec<(&'static str, Arc<dyn WeatherProvider>)> = Vec::new();
     if let Some(darksky) = &config.darksky {

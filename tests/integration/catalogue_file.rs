@@ -11,12 +11,10 @@ fn ingested() -> (TestCatalogue, std::path::PathBuf) {
     let catalogue = TestCatalogue::new();
     let manifest = catalogue.write("m.csv", &synthetic_manifest(20_000, 7));
     assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap()]), 0);
-    let more = synthetic_manifest(2_000, 3).replace("trip-", "later-");
-    (catalogue, {
-        let path = std::env::temp_dir().join(format!("drivemeta-more-{}.csv", std::process::id()));
-        std::fs::write(&path, more).unwrap();
-        path
-    })
+    // In the test's own folder: the tests of this file run at once in one process, and a
+    // shared name let one remove the manifest another was ingesting.
+    let more = catalogue.write("more.csv", &synthetic_manifest(2_000, 3).replace("trip-", "later-"));
+    (catalogue, more)
 }
 
 /// Overwrites the cells of the root page of the frames' unique index (after a checkpoint, so
@@ -71,7 +69,6 @@ fn a_damaged_catalogue_is_refused_before_writing_and_failures_do_not_hang() {
     assert_exit(&check, 1);
     assert!(stdout(&check).contains("damaged; SQLite found:"), "{}", stdout(&check));
     assert!(stdout(&check).lines().count() >= 3, "{}", stdout(&check));
-    std::fs::remove_file(more).ok();
 }
 
 #[test]
@@ -86,7 +83,6 @@ fn a_catalogue_with_two_names_is_refused() {
     }
     std::fs::remove_file(&other).unwrap();
     assert_exit(&catalogue.run(&["run", "--stages", "sun"]), 0);
-    std::fs::remove_file(more).ok();
 }
 
 /// A read-only bind mount of the catalogue's folder, unmounted when dropped; `None` where
@@ -147,5 +143,4 @@ fn on_a_read_only_mount_status_and_export_read_and_writers_say_why_not() {
         assert!(stderr(&output).contains("cannot be written here"), "{args:?}: {}", stderr(&output));
     }
     drop(mount);
-    std::fs::remove_file(more).ok();
 }

@@ -731,7 +731,9 @@ fn completions_man_page_and_help_with_examples() {
     assert!(page.contains(".TH drivemeta 1") && page.contains("postgres://"), "{}", &page[..page.len().min(400)]);
     let help = crate::util::stdout(&catalogue.run(&["run", "--help"]));
     assert!(
-        help.contains("sun, weather, image, lidar") && help.contains("Examples:") && help.contains("64 usage error")
+        help.contains("sun, weather, image, lidar, quality")
+            && help.contains("Examples:")
+            && help.contains("64 usage error")
     );
     let help = crate::util::stdout(&catalogue.run(&["--help"]));
     assert!(help.contains("postgres://USER@HOST/DB"), "{help}");

@@ -148,7 +148,7 @@ fn manifests() {
         let path = dir.path().join(name);
         fuzz(target, &seeds, *CASES / 3, *BUDGET, |bytes| {
             std::fs::write(&path, bytes).unwrap();
-            if let Ok(mut reader) = drivemeta::manifest::ManifestReader::open(&path, TimeBase::Unix) {
+            if let Ok(mut reader) = drivemeta::ingest::manifest::ManifestReader::open(&path, TimeBase::Unix) {
                 while let Some(row) = reader.next_row() {
                     if row.is_err() {
                         break;
@@ -200,7 +200,7 @@ fn sweeps() {
         out
     };
     fuzz("npy", &[npy], *CASES, *BUDGET, |b| {
-        if let Ok(array) = drivemeta::npz::NpyArray::parse(b, "fuzz") {
+        if let Ok(array) = drivemeta::ingest::npz::NpyArray::parse(b, "fuzz") {
             let _ = array.flat_f32();
         }
     });

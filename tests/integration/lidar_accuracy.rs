@@ -9,7 +9,7 @@
 //!   coarse at its edges and bleeds onto what lies behind, as real masks do.
 //!
 //! Each is counted with the depth gate and without it (the method before it). Run with
-//! `cargo test --test integration lidar_accuracy -- --nocapture` to print the table the README
+//! `cargo test --test integration lidar_accuracy -- --nocapture` to print the table docs/lidar.md
 //! quotes; set `DRIVEMETA_KITTI_OBJECT` to another KITTI `object/training` folder to measure on
 //! its frames.
 

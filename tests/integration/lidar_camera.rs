@@ -202,7 +202,7 @@ fn camera_method_counts_kitti_points_in_the_ground_truth_boxes_exactly(db: Db) {
 
 /// The camera method with the real SSD detector on the three KITTI frames, against the
 /// ground truth (in-view points inside the dynamic objects' 3D boxes). Prints the table the
-/// README's "LiDAR accuracy" section quotes.
+/// docs/lidar.md's "Accuracy on the KITTI frames" quotes.
 #[test]
 fn camera_method_with_the_real_detector_on_kitti() {
     if !crate::image::runtime_available() {

@@ -128,9 +128,10 @@ impl Stage for QualityStage {
         &[FrameKind::Image]
     }
 
-    /// Decoding is 30 ms a Pit30M frame: small batches keep progress and shutdown prompt.
+    /// Decoding is 30 ms a Pit30M frame: small batches keep progress and shutdown prompt,
+    /// and keep the cores evenly busy to the last batch.
     fn batch_size(&self) -> Option<usize> {
-        Some(32)
+        Some(4)
     }
 
     async fn process(&self, frames: Arc<[Frame]>) -> Result<Vec<FrameOutcome>, BatchError> {

@@ -1,18 +1,28 @@
 //! Ingest: manifests and dataset folders into the catalogue's `frames`. A reader thread
-//! parses and validates (CPU), the async side writes batches (SQLite); a bounded channel
-//! between them keeps memory flat however long the manifest is. Dataset adapters produce the
-//! same validated rows (one source per sensor index) and go through the same writer.
+//! parses and validates (CPU), the async side writes batches; a bounded channel between them
+//! keeps memory flat however long the manifest is. Dataset adapters produce the same
+//! validated rows (one source per sensor index) and go through the same writer.
+//!
+//! | module | concept |
+//! |---|---|
+//! | [`manifest`] | reading and validating manifest rows (CSV, JSON Lines) |
+//! | [`adapters`] | dataset folders (Pit30M logs, KITTI raw drives) as rows |
+//! | [`npz`] | numpy .npy/.npz arrays (Pit30M's indexes; its LiDAR sweeps, read by [`crate::lidar`]) |
+
+pub mod adapters;
+pub mod manifest;
+pub mod npz;
 
 use std::path::{Path, PathBuf};
 
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 
-use crate::adapters::{self, AdapterOptions, Source};
 use crate::catalogue::{Catalogue, IngestRow, IngestWriter, Rejection};
-use crate::manifest::{ManifestReader, RowResult};
 use crate::progress::{Counter, Progress};
 use crate::timescale::TimeBase;
+use adapters::{AdapterOptions, Source};
+use manifest::{ManifestReader, RowResult};
 
 #[derive(Debug, Clone)]
 pub struct IngestOptions {

@@ -28,8 +28,8 @@ use std::path::{Path, PathBuf};
 use super::{DatasetRows, SensorRows, heading_at};
 use crate::catalogue::IngestRow;
 use crate::frame::FrameKind;
-use crate::manifest::RowResult;
-use crate::npz::{NpyArray, read_npz_array};
+use crate::ingest::manifest::RowResult;
+use crate::ingest::npz::{NpyArray, read_npz_array};
 use crate::projection::{UtmZone, utm_to_wgs84};
 use crate::timescale::gps_to_utc;
 

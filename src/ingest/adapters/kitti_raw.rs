@@ -22,7 +22,7 @@ use chrono::{FixedOffset, NaiveDateTime, TimeZone};
 use super::{AdapterOptions, DatasetRows, SensorRows, heading_at, interpolate};
 use crate::catalogue::IngestRow;
 use crate::frame::FrameKind;
-use crate::manifest::RowResult;
+use crate::ingest::manifest::RowResult;
 use crate::timescale::UtcNanos;
 
 const OXTS_SLACK_S: f64 = 0.2;

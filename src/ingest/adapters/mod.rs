@@ -8,7 +8,7 @@ pub mod pit30m;
 
 use std::path::Path;
 
-use crate::manifest::RowResult;
+use crate::ingest::manifest::RowResult;
 
 /// Which layout a folder has.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, clap::ValueEnum)]

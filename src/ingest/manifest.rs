@@ -1,7 +1,7 @@
 //! Manifest reading: CSV with a header, or JSON Lines, streamed row by row and validated into
 //! [`IngestRow`]s or rejection reasons with their line numbers. Pure parsing, no database.
 //!
-//! Columns (DESIGN.md): `trip_id, sensor, time, lat, lon` required; `alt_m, heading_deg, path,
+//! Columns (docs/cli.md, "ingest"): `trip_id, sensor, time, lat, lon` required; `alt_m, heading_deg, path,
 //! kind` optional. Empty values (CSV) and `null` (JSON) mean absent.
 
 use std::borrow::Cow;
