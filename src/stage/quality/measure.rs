@@ -39,8 +39,8 @@ pub const DEFAULT_THRESHOLDS: Thresholds =
 /// extension this CPU has: AVX2, else SSE4.1, else the build's baseline. The loops are
 /// written for the compiler to vectorise, and SSE2 lacks the 32-bit multiplies and widening
 /// loads they need (measured on a 1920 x 1200 frame: the luma and gradient loops 4.1 ms
-/// with SSE2, 2.0 ms with AVX2). Integer
-/// arithmetic only, so every variant gives the same bits.
+/// with SSE2, 2.0 ms with AVX2). Integer arithmetic only, so every variant gives the same
+/// bits.
 macro_rules! best_simd {
     ($body:ident ( $($arg:ident : $ty:ty),* ) -> $ret:ty) => {{
         #[cfg(target_arch = "x86_64")]
