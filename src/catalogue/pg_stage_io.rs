@@ -332,6 +332,7 @@ impl PgStageIo {
             .bind(limit);
         let rows = if in_lease { query.bind(until) } else { query }.fetch_all(&mut *connection).await?;
         let mut claimed = Vec::with_capacity(rows.len());
+        let upstream_types = upstream_types(selection)?;
         for row in &rows {
             let kind: String = row.get(3);
             let kind = kind.parse::<FrameKind>().map_err(sqlx::Error::Protocol)?;
@@ -347,7 +348,7 @@ impl PgStageIo {
                     alt_m: row.get(7),
                     heading_deg: row.get(8),
                     path: if selection.with_path { row.get(9) } else { None },
-                    upstream: upstream_values(selection, row)?,
+                    upstream: upstream_values(&upstream_types, row)?,
                 },
                 had_failure: row.get(10),
             });
@@ -711,26 +712,33 @@ fn excluding_failure(run: &str) -> String {
     )
 }
 
+/// The declared types of the upstream columns a claim reads, looked up once per claim.
+fn upstream_types(selection: &Selection) -> Result<Vec<SqlType>, sqlx::Error> {
+    (selection.table.needs[..selection.upstream_count()].iter())
+        .map(|need| {
+            super::schema::need_type(need).ok_or_else(|| {
+                sqlx::Error::Protocol(format!(
+                    "stage {} needs {}.{}, which no stage declares",
+                    selection.stage, need.table, need.column
+                ))
+            })
+        })
+        .collect()
+}
+
 /// A claimed row's upstream columns (after the frame's eleven), read as their declared types.
-fn upstream_values(selection: &Selection, row: &sqlx::postgres::PgRow) -> Result<Vec<Value>, sqlx::Error> {
-    let needs = &selection.table.needs[..selection.upstream_count()];
-    (needs.iter().enumerate())
-        .map(|(i, need)| {
+fn upstream_values(types: &[SqlType], row: &sqlx::postgres::PgRow) -> Result<Vec<Value>, sqlx::Error> {
+    (types.iter().enumerate())
+        .map(|(i, ty)| {
             let index = 11 + i;
-            Ok(match super::schema::need_type(need) {
-                Some(SqlType::Integer) => row.try_get::<Option<i64>, _>(index)?.map_or(Value::Null, Value::Integer),
-                Some(SqlType::Real) => row.try_get::<Option<f64>, _>(index)?.map_or(Value::Null, Value::Real),
-                Some(SqlType::Text | SqlType::Json) => {
+            Ok(match ty {
+                SqlType::Integer => row.try_get::<Option<i64>, _>(index)?.map_or(Value::Null, Value::Integer),
+                SqlType::Real => row.try_get::<Option<f64>, _>(index)?.map_or(Value::Null, Value::Real),
+                SqlType::Text | SqlType::Json => {
                     row.try_get::<Option<String>, _>(index)?.map_or(Value::Null, |v| Value::Text(v.into()))
                 }
-                Some(SqlType::Blob) => {
+                SqlType::Blob => {
                     row.try_get::<Option<Vec<u8>>, _>(index)?.map_or(Value::Null, |v| Value::Blob(v.into()))
-                }
-                None => {
-                    return Err(sqlx::Error::Protocol(format!(
-                        "stage {} needs {}.{}, which no stage declares",
-                        selection.stage, need.table, need.column
-                    )));
                 }
             })
         })

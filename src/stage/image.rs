@@ -360,10 +360,6 @@ fn row(
 
 #[async_trait::async_trait]
 impl Stage for ImageStage {
-    fn name(&self) -> &'static str {
-        "image"
-    }
-
     fn table(&self) -> &'static StageTable {
         &IMAGE_TABLE
     }

@@ -470,10 +470,6 @@ fn annotate_by_camera(
 
 #[async_trait::async_trait]
 impl Stage for LidarStage {
-    fn name(&self) -> &'static str {
-        "lidar"
-    }
-
     fn table(&self) -> &'static StageTable {
         &LIDAR_TABLE
     }

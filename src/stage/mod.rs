@@ -189,10 +189,12 @@ pub enum BatchError {
 /// A pipeline stage. Implementations are cheap to share (`Arc`) across workers.
 #[async_trait::async_trait]
 pub trait Stage: Send + Sync + 'static {
-    /// The name in `--stages`, `failures.stage` and `stage_configs.stage`.
-    fn name(&self) -> &'static str;
     /// The output table.
     fn table(&self) -> &'static StageTable;
+    /// The name in `--stages`, `failures.stage` and `stage_configs.stage`: its table's.
+    fn name(&self) -> &'static str {
+        self.table().name
+    }
     /// Algorithm version: bump it whenever the same inputs would give different rows, and
     /// every existing row becomes outdated and is recomputed by the next run.
     fn version(&self) -> u32;
@@ -271,9 +273,7 @@ pub async fn registry(names: &[String], config: &Config, catalogue: &Catalogue) 
     let mut stages: Vec<Arc<dyn Stage>> = Vec::new();
     for entry in STAGES {
         if names.iter().any(|n| n == entry.table.name) {
-            let stage = (entry.build)(config, catalogue).await?;
-            debug_assert_eq!(stage.name(), entry.table.name, "a stage is named after its table");
-            stages.push(stage);
+            stages.push((entry.build)(config, catalogue).await?);
         }
     }
     Ok(stages)

@@ -104,10 +104,6 @@ fn annotate(frame: &Frame, params: &SunParams) -> FrameOutcome {
 
 #[async_trait::async_trait]
 impl Stage for SunStage {
-    fn name(&self) -> &'static str {
-        "sun"
-    }
-
     fn table(&self) -> &'static StageTable {
         &SUN_TABLE
     }

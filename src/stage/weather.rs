@@ -500,10 +500,6 @@ impl WeatherStage {
 
 #[async_trait::async_trait]
 impl Stage for WeatherStage {
-    fn name(&self) -> &'static str {
-        "weather"
-    }
-
     fn table(&self) -> &'static StageTable {
         &WEATHER_TABLE
     }

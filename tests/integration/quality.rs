@@ -64,16 +64,18 @@ fn oracle_images() -> Vec<(OracleRow, PathBuf)> {
 /// the same pixels in both, so to rounding; JPEG decoders differ by a count here and there
 /// (IDCT and chroma upsampling), which moved the Pit30M site's photos by a twentieth of
 /// these bounds (luma 0.004, exposure 0.01 pp, sharpness 0.05 %, motion blur 2e-5).
-fn tolerance(image: &str, column: usize) -> f64 {
+/// The allowed difference is the larger of the absolute and the relative (times the
+/// oracle's value) bound.
+fn tolerance(image: &str, column: usize) -> (f64, f64) {
     let jpeg = image.ends_with(".jpg") || image.ends_with(".jpeg");
     match (jpeg, column) {
-        (false, _) => 1e-9,
-        (true, 0) => 0.05,     // luma mean, 0..255
-        (true, 1 | 2) => 0.1,  // exposure shares, percentage points
-        (true, 3) => f64::NAN, // sharpness: 0.5 % relative, below
-        (true, 4) => 0.002,    // motion blur, 0..1
-        (true, 5) => 0.02,     // glare share, percentage points
-        (true, _) => 0.0,      // blob count, width, height: exact
+        (false, _) => (1e-9, 1e-9),
+        (true, 0) => (0.05, 1e-9),    // luma mean, 0..255
+        (true, 1 | 2) => (0.1, 1e-9), // exposure shares, percentage points
+        (true, 3) => (0.0, 0.005),    // sharpness: 0.5 % relative
+        (true, 4) => (0.002, 1e-9),   // motion blur, 0..1
+        (true, 5) => (0.02, 1e-9),    // glare share, percentage points
+        (true, _) => (0.0, 1e-9),     // blob count, width, height: exact
     }
 }
 
@@ -126,11 +128,9 @@ fn quality_stage_matches_the_oracle_on_real_and_synthetic_frames(db: Db) {
             let name = names[column];
             let ok = match (want, got) {
                 (None, None) => true,
-                (Some(want), Some(got)) if column == 3 && tolerance(&expected.image, 3).is_nan() => {
-                    (got - want).abs() <= 0.005 * want.abs()
-                }
                 (Some(want), Some(got)) => {
-                    (got - want).abs() <= tolerance(&expected.image, column).max(1e-9 * want.abs())
+                    let (absolute, relative) = tolerance(&expected.image, column);
+                    (got - want).abs() <= absolute.max(relative * want.abs())
                 }
                 _ => false,
             };

@@ -108,10 +108,6 @@ fn row(q: &Quality, width: u32, height: u32) -> Vec<Value> {
 
 #[async_trait::async_trait]
 impl Stage for QualityStage {
-    fn name(&self) -> &'static str {
-        "quality"
-    }
-
     fn table(&self) -> &'static StageTable {
         &QUALITY_TABLE
     }
