@@ -9,7 +9,7 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
-use sqlx::postgres::{PgConnectOptions, PgPool, PgPoolOptions};
+use sqlx::postgres::{PgConnectOptions, PgPool, PgPoolOptions, PgSslMode};
 use sqlx::{ConnectOptions, PgConnection, Row};
 
 use super::ingest::{IngestRow, Rejection, bind_frame};
@@ -71,6 +71,46 @@ pub struct WorkerRecord {
 /// How long the first connection to the server may take.
 const CONNECT_TIMEOUT: Duration = Duration::from_secs(10);
 
+fn tls_failure(why: &dyn std::fmt::Display, where_to: &str) -> String {
+    format!(
+        "the TLS handshake with {where_to} failed: {why} (sslmode=verify-ca and verify-full check the server's \
+         certificate against the CA that sslrootcert names, or against the system's CAs without it; sslmode=require \
+         encrypts without checking it)"
+    )
+}
+
+/// The certificate files the URL (or libpq's environment variables) names, checked before
+/// connecting: sqlx reports a missing one as "No such file or directory" from the connection,
+/// which reads as an unreachable server.
+fn check_certificate_files(url: &str) -> Result<(), String> {
+    let parsed = url::Url::parse(url).map_err(|e| format!("not a PostgreSQL URL: {e}"))?;
+    let from_url = |names: &[&str]| {
+        parsed.query_pairs().find(|(key, _)| names.contains(&key.as_ref())).map(|(_, value)| value.into_owned())
+    };
+    let files = [
+        (
+            from_url(&["sslrootcert", "ssl-root-cert", "ssl-ca"]),
+            "PGSSLROOTCERT",
+            "sslrootcert",
+            "the CA certificate (PEM)",
+        ),
+        (from_url(&["sslcert", "ssl-cert"]), "PGSSLCERT", "sslcert", "the client certificate (PEM)"),
+        (from_url(&["sslkey", "ssl-key"]), "PGSSLKEY", "sslkey", "the client certificate's key (PEM)"),
+    ];
+    for (in_url, variable, name, what) in files {
+        let Some(file) = in_url.or_else(|| std::env::var(variable).ok()) else { continue };
+        if name == "sslrootcert" && file == "system" {
+            return Err("sslrootcert=system (libpq's name for the system's CAs) is not understood here: leave \
+                        sslrootcert out, and the system's CAs are used"
+                .to_string());
+        }
+        if let Err(error) = std::fs::metadata(&file) {
+            return Err(format!("{name} {file} ({what}): {error}"));
+        }
+    }
+    Ok(())
+}
+
 /// Why a first connection failed, in the words an operator acts on.
 fn connect_failure(error: &sqlx::Error, where_to: &str, options: &PgConnectOptions) -> String {
     let user = options.get_username();
@@ -80,7 +120,24 @@ fn connect_failure(error: &sqlx::Error, where_to: &str, options: &PgConnectOptio
             "{where_to} refused the connection: is PostgreSQL running there, and listening on that address \
              (listen_addresses, port)?"
         ),
+        // sqlx hands rustls's verdict on the server's certificate back as an I/O error.
+        sqlx::Error::Io(io) if io.get_ref().is_some_and(|inner| inner.is::<rustls::Error>()) => {
+            tls_failure(io, where_to)
+        }
         sqlx::Error::Io(io) => format!("cannot reach {where_to}: {io}"),
+        sqlx::Error::Tls(why) => tls_failure(why, where_to),
+        // pg_hba.conf rejects a plain connection where the server takes only TLS ("hostssl"),
+        // with the same code as an unknown role: say both.
+        sqlx::Error::Database(db)
+            if db.code().as_deref() == Some("28000")
+                && matches!(options.get_ssl_mode(), PgSslMode::Disable | PgSslMode::Allow) =>
+        {
+            format!(
+                "the server at {where_to} refused user '{user}' on an unencrypted connection: {} (where pg_hba.conf \
+                 takes only TLS, hostssl, set sslmode=require, or verify-full with sslrootcert, in the URL or PGSSLMODE)",
+                db.message()
+            )
+        }
         sqlx::Error::Database(db) => match db.code().as_deref() {
             Some("28P01" | "28000") => format!(
                 "the server at {where_to} rejected the credentials of user '{user}': {} (check the password in the URL, \
@@ -98,6 +155,23 @@ fn connect_failure(error: &sqlx::Error, where_to: &str, options: &PgConnectOptio
     }
 }
 
+/// One connection to the server at `url` (parsed into `options`), or why not in the words an
+/// operator acts on: where to, and whether it was refused, timed out, failed TLS or rejected
+/// the credentials, within `CONNECT_TIMEOUT`.
+pub(super) async fn connect_once(url: &str, options: &PgConnectOptions) -> Result<PgConnection, String> {
+    check_certificate_files(url)?;
+    let where_to = format!("{}:{}", options.get_host(), options.get_port());
+    let first = <PgConnection as sqlx::Connection>::connect_with(options);
+    match tokio::time::timeout(CONNECT_TIMEOUT, first).await {
+        Err(_) => Err(format!(
+            "no answer from {where_to} within {} s (the wrong host or port, or a firewall dropping the packets)",
+            CONNECT_TIMEOUT.as_secs()
+        )),
+        Ok(Err(error)) => Err(connect_failure(&error, &where_to, options)),
+        Ok(Ok(connection)) => Ok(connection),
+    }
+}
+
 pub(super) async fn open(url: &str) -> Result<Catalogue, CatalogueError> {
     let path = PathBuf::from(redacted(url));
     let sql_error = |source| CatalogueError::Sql { path: path.clone(), source };
@@ -112,21 +186,9 @@ pub(super) async fn open(url: &str) -> Result<Catalogue, CatalogueError> {
         .options([("jit", "off"), ("plan_cache_mode", "force_custom_plan")]);
     // One connection first: where it fails, say where to and why. The pool's own error would
     // be "pool timed out while waiting for an open connection" after 30 s, with no cause.
-    let where_to = format!("{}:{}", options.get_host(), options.get_port());
-    let unreachable = |why: String| CatalogueError::Unreachable { path: path.clone(), why };
-    let first = <sqlx::PgConnection as sqlx::Connection>::connect_with(&options);
-    match tokio::time::timeout(CONNECT_TIMEOUT, first).await {
-        Err(_) => {
-            return Err(unreachable(format!(
-                "no answer from {where_to} within {} s (the wrong host or port, or a firewall dropping the packets)",
-                CONNECT_TIMEOUT.as_secs()
-            )));
-        }
-        Ok(Err(error)) => return Err(unreachable(connect_failure(&error, &where_to, &options))),
-        Ok(Ok(connection)) => {
-            let _ = sqlx::Connection::close(connection).await;
-        }
-    }
+    let first =
+        connect_once(url, &options).await.map_err(|why| CatalogueError::Unreachable { path: path.clone(), why })?;
+    let _ = sqlx::Connection::close(first).await;
     // A worker needs few connections: the claimer, the writer, a heartbeat and the counts.
     let pool = PgPoolOptions::new()
         .max_connections(6)

@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 
 use futures_util::TryStreamExt;
 use rusqlite::types::{Value, ValueRef};
-use sqlx::{Column, ConnectOptions, Connection, Executor, Row, TypeInfo};
+use sqlx::{Column, ConnectOptions, Executor, Row, TypeInfo};
 
 use super::is_postgres_url;
 
@@ -21,6 +21,8 @@ pub enum ReadError {
     Sqlite { path: PathBuf, source: rusqlite::Error },
     #[error("catalogue {path}: {source}")]
     Postgres { path: PathBuf, source: sqlx::Error },
+    #[error("catalogue {path}: {why}")]
+    Unreachable { path: PathBuf, why: String },
     #[error("catalogue {path}: column {column} has type {type_name}, which drivemeta does not read")]
     UnknownType { path: PathBuf, column: String, type_name: String },
 }
@@ -84,7 +86,9 @@ impl CatalogueReader {
                     .map_err(error)?
                     .disable_statement_logging()
                     .options([("default_transaction_read_only", "on"), ("jit", "off")]);
-                let connection = runtime.block_on(sqlx::PgConnection::connect_with(&options)).map_err(error)?;
+                let connection = runtime
+                    .block_on(super::postgres::connect_once(url, &options))
+                    .map_err(|why| ReadError::Unreachable { path: shown.clone(), why })?;
                 ReaderConnection::Postgres { runtime, connection: Box::new(connection) }
             }
             None => ReaderConnection::Sqlite(

@@ -136,6 +136,75 @@ impl PgServer {
         assert!(output.status.success(), "pg_ctl {action:?}: {}", String::from_utf8_lossy(&output.stderr));
     }
 
+    /// Turns TLS on, with a certificate for 127.0.0.1 signed by a fresh test CA, and accepts
+    /// TCP connections only over TLS (`hostssl`), so a client that connects at all encrypts.
+    /// Restarts the server; returns the CA's certificate (what a client's `sslrootcert` names).
+    pub fn require_tls(&self) -> PathBuf {
+        let pki = self._dir.path().join("pki");
+        std::fs::create_dir_all(&pki).unwrap();
+        let ca = make_test_ca(&pki, "ca");
+        openssl(
+            &pki,
+            &[
+                "req",
+                "-new",
+                "-newkey",
+                "ec",
+                "-pkeyopt",
+                "ec_paramgen_curve:prime256v1",
+                "-nodes",
+                "-subj",
+                "/CN=127.0.0.1",
+                "-keyout",
+                "server.key",
+                "-out",
+                "server.csr",
+            ],
+        );
+        std::fs::write(pki.join("san.ext"), "subjectAltName=IP:127.0.0.1,DNS:localhost\n").unwrap();
+        openssl(
+            &pki,
+            &[
+                "x509",
+                "-req",
+                "-in",
+                "server.csr",
+                "-CA",
+                "ca.pem",
+                "-CAkey",
+                "ca.key",
+                "-CAcreateserial",
+                "-days",
+                "2",
+                "-extfile",
+                "san.ext",
+                "-out",
+                "server.crt",
+            ],
+        );
+        for file in ["server.crt", "server.key"] {
+            let to = self.data.join(file);
+            std::fs::copy(pki.join(file), &to).unwrap();
+            // The server refuses a key others can read.
+            use std::os::unix::fs::PermissionsExt;
+            std::fs::set_permissions(&to, std::fs::Permissions::from_mode(0o600)).unwrap();
+            if self.as_postgres_user {
+                assert!(Command::new("chown").arg("postgres").arg(&to).status().unwrap().success());
+            }
+        }
+        let conf = self.data.join("postgresql.conf");
+        let mut text = std::fs::read_to_string(&conf).unwrap();
+        text.push_str("\nssl = on\nssl_cert_file = 'server.crt'\nssl_key_file = 'server.key'\n");
+        std::fs::write(&conf, text).unwrap();
+        std::fs::write(
+            self.data.join("pg_hba.conf"),
+            "local all all trust\nhostssl all all 127.0.0.1/32 trust\nhostssl all all ::1/128 trust\n",
+        )
+        .unwrap();
+        self.restart();
+        ca
+    }
+
     /// Restarts the server (every connection is cut).
     pub fn restart(&self) {
         self.pg_ctl(&["restart", "-w", "-m", "fast"]);
@@ -171,6 +240,39 @@ impl Drop for PgServer {
     fn drop(&mut self) {
         let _ = self.tool("pg_ctl").arg("-D").arg(&self.data).args(["stop", "-m", "immediate"]).output();
     }
+}
+
+/// Runs openssl in `folder`.
+fn openssl(folder: &std::path::Path, args: &[&str]) {
+    let output = Command::new("openssl").current_dir(folder).args(args).output().expect("openssl is installed");
+    assert!(output.status.success(), "openssl {args:?}: {}", String::from_utf8_lossy(&output.stderr));
+}
+
+/// A self-signed test CA in `folder` (`NAME.key`, `NAME.pem`); its certificate's path.
+fn make_test_ca(folder: &std::path::Path, name: &str) -> PathBuf {
+    let subject = format!("/CN=drivemeta test {name}");
+    let (key, pem) = (format!("{name}.key"), format!("{name}.pem"));
+    openssl(
+        folder,
+        &[
+            "req",
+            "-x509",
+            "-newkey",
+            "ec",
+            "-pkeyopt",
+            "ec_paramgen_curve:prime256v1",
+            "-nodes",
+            "-days",
+            "2",
+            "-subj",
+            &subject,
+            "-keyout",
+            &key,
+            "-out",
+            &pem,
+        ],
+    );
+    folder.join(pem)
 }
 
 /// `drivemeta` on a PostgreSQL catalogue, from a test catalogue's folder (for its files).
@@ -532,6 +634,52 @@ fn connection_failures_say_where_and_why() {
         let output = on(&url, &folder, &["status"]).output().unwrap();
         assert_exit(&output, 1);
         assert!(crate::util::stderr(&output).contains(&expected), "{url}: {}", crate::util::stderr(&output));
+        assert!(started.elapsed() < Duration::from_secs(8), "{url}: took {:?}", started.elapsed());
+    }
+}
+
+/// TLS as libpq users write it: `sslmode=require` encrypts, `verify-full` with `sslrootcert`
+/// checks the server's certificate against the CA, and a wrong CA or a plain connection to a
+/// server that takes only TLS fails at once with what to change.
+#[test]
+fn tls_with_sslmode_and_sslrootcert() {
+    let Some(server) = PgServer::start() else { return };
+    let ca = server.require_tls();
+    let other_ca = make_test_ca(ca.parent().unwrap(), "other");
+    let url = server.database("tls");
+    let folder = TestCatalogue::new();
+    let manifest = folder.write("m.csv", &synthetic_manifest(50, 2));
+    let with = |query: &str| format!("{url}?{query}");
+    let require = with("sslmode=require");
+    assert_exit(&on(&require, &folder, &["ingest", manifest.to_str().unwrap()]).output().unwrap(), 0);
+    let verified = with(&format!("sslmode=verify-full&sslrootcert={}", ca.display()));
+    assert_exit(&on(&verified, &folder, &["run", "--stages", "sun"]).output().unwrap(), 0);
+    assert_eq!(server.count("tls", "SELECT count(*) FROM sun"), 50);
+    // Every session the runs opened was encrypted (the server took no other), and this one is.
+    let encrypted = server.psql("tls", "SELECT ssl FROM pg_stat_ssl WHERE pid = pg_backend_pid()");
+    assert_eq!(encrypted, ["t"]);
+    let status = on(&verified, &folder, &["status"]).output().unwrap();
+    assert_exit(&status, 0);
+    assert!(stdout(&status).contains("50 frames"), "{}", stdout(&status));
+    // The reader (export) connects the same way.
+    let out = folder.dir.path().join("labels.csv");
+    let export = on(&verified, &folder, &["export", "--out", out.to_str().unwrap()]).output().unwrap();
+    assert_exit(&export, 0);
+    assert_eq!(std::fs::read_to_string(&out).unwrap().lines().count(), 51);
+
+    let cases = [
+        (with(&format!("sslmode=verify-full&sslrootcert={}", other_ca.display())), "TLS handshake with 127.0.0.1:"),
+        (with(&format!("sslmode=verify-full&sslrootcert={}", other_ca.display())), "sslrootcert"),
+        (with("sslmode=disable"), "no encryption"),
+        (with("sslmode=disable"), "sslmode"),
+        (with("sslmode=verify-full&sslrootcert=/nonexistent/ca.pem"), "sslrootcert /nonexistent/ca.pem (the CA"),
+    ];
+    for (url, expected) in cases {
+        let started = Instant::now();
+        let output = on(&url, &folder, &["status"]).output().unwrap();
+        assert_exit(&output, 1);
+        let text = crate::util::stderr(&output);
+        assert!(text.contains(expected), "{url}: expected {expected:?} in\n{text}");
         assert!(started.elapsed() < Duration::from_secs(8), "{url}: took {:?}", started.elapsed());
     }
 }
