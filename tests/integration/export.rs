@@ -86,6 +86,52 @@ fn parquet_has_proper_types_and_the_same_values(db: Db) {
     }
 }
 
+/// pyarrow (as pandas and Dask read Parquet) sees every column's min and max, the real-valued
+/// ones included, so filters prune row groups; and they are the catalogue's.
+fn pyarrow_sees_min_and_max_of_every_column(db: Db) {
+    let Some(catalogue) = annotated_demo(db) else { return };
+    let out = catalogue.dir.path().join("labels.parquet");
+    assert_exit(&catalogue.run(&["export", "--out", out.to_str().unwrap()]), 0);
+    let script = format!(
+        "import json, pyarrow.parquet as pq\n\
+         f = pq.ParquetFile('{}')\n\
+         out = {{}}\n\
+         for g in range(f.metadata.num_row_groups):\n\
+         \x20   for i in range(f.metadata.num_columns):\n\
+         \x20       c = f.metadata.row_group(g).column(i)\n\
+         \x20       s = c.statistics\n\
+         \x20       if s.null_count < c.num_values:\n\
+         \x20           out[c.path_in_schema] = [c.physical_type, s.has_min_max, str(s.min) if s.has_min_max else None, \
+                                             str(s.max) if s.has_min_max else None]\n\
+         print(json.dumps(out))",
+        out.display()
+    );
+    let result = match std::process::Command::new("python3").args(["-c", &script]).output() {
+        Ok(result) if result.status.success() => result,
+        other if std::env::var_os("CI").is_some() => panic!("the pyarrow check needs `pip install pyarrow`: {other:?}"),
+        _ => return crate::skips::skip("the pyarrow statistics check: `pip install pyarrow` to run it (CI does)"),
+    };
+    let columns: serde_json::Value = serde_json::from_slice(&result.stdout).unwrap();
+    let columns = columns.as_object().unwrap();
+    let doubles: Vec<&String> = columns.iter().filter(|(_, c)| c[0] == "DOUBLE").map(|(name, _)| name).collect();
+    assert!(doubles.len() >= 9, "{doubles:?}");
+    for (name, column) in columns {
+        assert_eq!(column[1], true, "{name}: {column}");
+    }
+    for name in ["lat", "unix_time", "sun_altitude_deg", "sun_camera_angle_deg"] {
+        let row = &catalogue.query(&format!("SELECT min({name}), max({name}) FROM labels"))[0];
+        let expected: Vec<f64> = row
+            .iter()
+            .map(|v| match v {
+                Value::Real(x) => *x,
+                other => panic!("{name}: {other:?}"),
+            })
+            .collect();
+        let seen: Vec<f64> = (2..4).map(|i| columns[name][i].as_str().unwrap().parse().unwrap()).collect();
+        assert_eq!(seen, expected, "{name}");
+    }
+}
+
 fn csv_with_a_filter_and_chosen_columns(db: Db) {
     let Some(catalogue) = annotated_demo(db) else { return };
     let out = catalogue.dir.path().join("images.csv");
@@ -214,6 +260,7 @@ fn dash_writes_to_standard_output(db: Db) {
 on_both_catalogues!(
     dash_writes_to_standard_output,
     parquet_has_proper_types_and_the_same_values,
+    pyarrow_sees_min_and_max_of_every_column,
     csv_with_a_filter_and_chosen_columns,
     bad_requests_write_nothing,
     an_interrupted_export_leaves_no_file,

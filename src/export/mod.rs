@@ -18,6 +18,8 @@ use arrow_array::{ArrayRef, RecordBatch};
 use arrow_schema::{DataType, Field, Schema, TimeUnit};
 use rusqlite::types::ValueRef;
 
+mod column_order;
+
 use crate::catalogue::{CatalogueReader, ReadError, labels_columns};
 use crate::timescale::UtcNanos;
 
@@ -245,7 +247,7 @@ enum Builder {
 }
 
 struct ParquetSink {
-    writer: parquet::arrow::ArrowWriter<BufWriter<Output>>,
+    writer: parquet::arrow::ArrowWriter<FooterHold<BufWriter<Output>>>,
     schema: Arc<Schema>,
     builders: Vec<Builder>,
     kinds: Vec<ColumnType>,
@@ -308,7 +310,8 @@ impl ParquetSink {
             .set_compression(parquet::basic::Compression::SNAPPY)
             .set_max_row_group_row_count(Some(BATCH_ROWS * 2))
             .build();
-        let writer = parquet::arrow::ArrowWriter::try_new(BufWriter::new(file), Arc::clone(&schema), Some(properties))
+        let output = FooterHold { inner: BufWriter::new(file), held: None };
+        let writer = parquet::arrow::ArrowWriter::try_new(output, Arc::clone(&schema), Some(properties))
             .map_err(|e| e.to_string())?;
         Ok(ParquetSink {
             writer,
@@ -357,9 +360,56 @@ impl Sink for ParquetSink {
     fn finish(mut self: Box<Self>) -> Result<(), String> {
         self.flush_batch()?;
         debug_assert_eq!(self.kinds.len(), self.builders.len());
-        let file = self.writer.into_inner().map_err(|e| e.to_string())?;
-        let mut output = file.into_inner().map_err(|e| e.to_string())?;
+        // Everything from here on (the rest of the last row group, the page indexes and the
+        // footer) is held, so that the footer can be amended before it is written.
+        self.writer.flush().map_err(|e| e.to_string())?;
+        self.writer.inner_mut().held = Some(Vec::new());
+        let held = self.writer.into_inner().map_err(|e| e.to_string())?;
+        let mut output = held.finish()?.into_inner().map_err(|e| e.to_string())?;
         output.sync().map_err(|e| e.to_string())
+    }
+}
+
+/// A writer that passes bytes on until asked to hold them, for a Parquet file's end: the
+/// footer is known only once the writer has written it, and standard output cannot seek back.
+struct FooterHold<W: Write> {
+    inner: W,
+    held: Option<Vec<u8>>,
+}
+
+impl<W: Write> Write for FooterHold<W> {
+    fn write(&mut self, bytes: &[u8]) -> std::io::Result<usize> {
+        match &mut self.held {
+            Some(held) => {
+                held.extend_from_slice(bytes);
+                Ok(bytes.len())
+            }
+            None => self.inner.write(bytes),
+        }
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        match self.held {
+            Some(_) => Ok(()),
+            None => self.inner.flush(),
+        }
+    }
+}
+
+impl<W: Write> FooterHold<W> {
+    /// Writes what was held, its footer's float column orders amended
+    /// (`column_order::relabel_float_columns`), and returns the writer.
+    fn finish(mut self) -> Result<W, String> {
+        let mut held = self.held.take().unwrap_or_default();
+        // The file ends with the footer, its length (4 bytes, little-endian) and "PAR1".
+        let end = held.len().checked_sub(8).filter(|&end| &held[end + 4..] == b"PAR1");
+        let Some(end) = end else { return Err("the Parquet writer left no footer".to_string()) };
+        let length = u32::from_le_bytes([held[end], held[end + 1], held[end + 2], held[end + 3]]) as usize;
+        let start = end.checked_sub(length).ok_or("the Parquet footer is longer than what was held")?;
+        column_order::relabel_float_columns(&mut held[start..end])?;
+        self.inner.write_all(&held).map_err(|e| e.to_string())?;
+        self.inner.flush().map_err(|e| e.to_string())?;
+        Ok(self.inner)
     }
 }
 
