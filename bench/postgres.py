@@ -6,7 +6,12 @@ Starts a private PostgreSQL server (initdb + pg_ctl in --out, on a free loopback
 `postgres` user when run as root), ingests --frames synthetic frames (bench/gen_manifest.py)
 once, then for each worker count clears the sun stage's rows and runs that many
 `drivemeta run --stages sun` processes at once. The wall time is from the first start to the
-last exit. Each worker logs how long its claims took (debug log `claimer busy`); divided by
+last exit. The server's CPU time over the run (its processes' user and system time, from
+/proc), divided by the frames, is what a server needs per claimed and written frame: the
+figure to size a server for N workers by. The same workers are run once more with nothing
+left to do: what a worker costs the server whatever it does (counting the catalogue's
+pending frames at start and end, and one sweep over them), per worker and catalogue frame.
+Each worker logs how long its claims took (debug log `claimer busy`); divided by
 its batches, that is the claim overhead per batch. The SQLite figure is one process on a
 fresh copy of the same frames.
 
@@ -68,6 +73,30 @@ class Server:
     def url(self, database):
         return f"postgres://postgres@127.0.0.1:{self.port}/{database}"
 
+    def cpu_seconds(self):
+        """The server's CPU time so far (user + system): the postmaster's own, its exited
+        children's (the backends of closed connections, reaped by it) and its live ones'."""
+        tick = os.sysconf("SC_CLK_TCK")
+        with open(os.path.join(self.data, "postmaster.pid")) as f:
+            postmaster = int(f.readline())
+
+        def stat(pid):
+            with open(f"/proc/{pid}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+            # After the name: state ppid ... utime(12) stime(13) cutime(14) cstime(15), 0-based from state.
+            return int(fields[1]), [int(v) for v in fields[11:15]]
+
+        total = sum(stat(postmaster)[1])
+        for entry in os.listdir("/proc"):
+            if entry.isdigit() and int(entry) != postmaster:
+                try:
+                    parent, times = stat(entry)
+                except (FileNotFoundError, ProcessLookupError):
+                    continue
+                if parent == postmaster:
+                    total += times[0] + times[1]
+        return total / tick
+
     def stop(self):
         self.tool("pg_ctl", "-D", self.data, "stop", "-m", "fast")
 
@@ -127,29 +156,43 @@ def main():
                        stdout=subprocess.DEVNULL)
         ingest = time.perf_counter() - started
         server.psql("bench", "ANALYZE")
-        rows = [("SQLite, 1 process", 1, sqlite_wall, None)]
+        rows = [("SQLite, 1 process", 1, sqlite_wall, None, None, None)]
         for count in [int(c) for c in args.workers.split(",")]:
             server.psql("bench", "TRUNCATE sun; DELETE FROM leases")
             server.psql("bench", "VACUUM ANALYZE sun")
+            time.sleep(1.0)
+            cpu_before = server.cpu_seconds()
             wall, claims = run_workers(args.drivemeta, url, count, args.batch_size)
+            # The workers' backends exit as their connections close; let the postmaster reap them.
+            time.sleep(1.0)
+            server_cpu = server.cpu_seconds() - cpu_before
+            # The same workers again with nothing left: what a run costs the server whatever it
+            # does (its counts over the catalogue at start and end), to tell apart from the
+            # cost per frame.
+            cpu_before = server.cpu_seconds()
+            run_workers(args.drivemeta, url, count, args.batch_size)
+            time.sleep(1.0)
+            fixed_cpu = server.cpu_seconds() - cpu_before
             done = int(server.psql("bench", "SELECT count(*) FROM sun"))
             if done != args.frames:
                 sys.exit(f"{count} workers wrote {done} sun rows, expected {args.frames}")
             batches = sum(max(1, -(-frames // args.batch_size)) for _, frames in claims)
             per_batch = sum(busy for busy, _ in claims) / batches
-            rows.append((f"PostgreSQL, {count} worker process{'es' if count > 1 else ''}", count, wall, per_batch))
+            rows.append((f"PostgreSQL, {count} worker process{'es' if count > 1 else ''}", count, wall, per_batch,
+                         server_cpu / args.frames, fixed_cpu / (args.frames * count)))
     finally:
         server.stop()
     report = [
         f"{args.frames:,} frames, sun stage, batches of {args.batch_size}, on {os.cpu_count()} cores "
         f"(PostgreSQL server on the same machine); PostgreSQL ingest took {ingest:.1f} s:",
         "",
-        "| catalogue | wall | frames/s | claim per batch |",
-        "|---|---:|---:|---:|",
+        "| catalogue | wall | frames/s | claim per batch | server CPU per frame | a run with nothing left: server CPU per worker and frame |",
+        "|---|---:|---:|---:|---:|---:|",
     ]
-    for name, _, wall, per_batch in rows:
+    micro = lambda v: "-" if v is None else f"{v * 1e6:.1f} µs"
+    for name, _, wall, per_batch, cpu, idle in rows:
         claim = "-" if per_batch is None else f"{per_batch * 1000:.1f} ms"
-        report.append(f"| {name} | {wall:.2f} s | {args.frames / wall:,.0f} | {claim} |")
+        report.append(f"| {name} | {wall:.2f} s | {args.frames / wall:,.0f} | {claim} | {micro(cpu)} | {micro(idle)} |")
     text = "\n".join(report)
     print(text)
     with open(os.path.join(args.out, "postgres.md"), "w") as f:

@@ -122,6 +122,10 @@ pub enum CatalogueError {
     )]
     NotCatalogue { path: PathBuf, tables: String },
     #[error(
+        "{path}: schema {schema} holds tables that are not a drivemeta catalogue's ({tables}); drivemeta left them untouched. Use a new database (createdb) or another schema (add ?options=-csearch_path%3DNAME to the URL)"
+    )]
+    NotPgCatalogue { path: PathBuf, schema: String, tables: String },
+    #[error(
         "{path} was migrated by a newer drivemeta (schema version {found}; this drivemeta {version} knows up to {known}); nothing was changed. Upgrade drivemeta"
     )]
     TooNew { path: PathBuf, found: i64, known: i64, version: &'static str },

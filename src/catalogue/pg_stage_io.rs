@@ -75,6 +75,9 @@ struct Inner {
     /// Leases claimed and not yet written (first id -> last id): this run's other leases
     /// are orphans (a claim whose reply a lost connection swallowed).
     in_flight: Mutex<BTreeMap<i64, i64>>,
+    /// Frames claimed that have a row (of another configuration) to replace: only their
+    /// write needs an upsert, which costs half as much again as a plain insert.
+    with_rows: Mutex<HashSet<i64>>,
     heartbeat: tokio::task::JoinHandle<()>,
 }
 
@@ -145,6 +148,7 @@ impl PgStageIo {
                 lease,
                 names: Mutex::default(),
                 in_flight: Mutex::default(),
+                with_rows: Mutex::default(),
                 heartbeat,
             }),
         })
@@ -332,6 +336,7 @@ impl PgStageIo {
             .bind(limit);
         let rows = if in_lease { query.bind(until) } else { query }.fetch_all(&mut *connection).await?;
         let mut claimed = Vec::with_capacity(rows.len());
+        let mut with_rows = Vec::new();
         let upstream_types = upstream_types(selection)?;
         for row in &rows {
             let kind: String = row.get(3);
@@ -352,6 +357,12 @@ impl PgStageIo {
                 },
                 had_failure: row.get(10),
             });
+            if row.get::<bool, _>(11) {
+                with_rows.push(row.get::<i64, _>(0));
+            }
+        }
+        if !with_rows.is_empty() {
+            inner.with_rows.lock().expect("not poisoned").extend(with_rows);
         }
         Ok(claimed)
     }
@@ -403,6 +414,14 @@ impl PgStageIo {
                 Ok(counts)
             })
             .await?;
+        {
+            let mut with_rows = self.inner.with_rows.lock().expect("not poisoned");
+            if !with_rows.is_empty() {
+                for outcome in &outcomes {
+                    with_rows.remove(&outcome.frame_id());
+                }
+            }
+        }
         let written = self.leases_of(&outcomes);
         let mut in_flight = self.inner.in_flight.lock().expect("not poisoned");
         for first in written {
@@ -441,14 +460,13 @@ impl PgStageIo {
                 "results of batches no longer leased to this worker (taken over by another) are dropped"
             );
         }
-        // Frames deleted since the claim have no row to attach a result to.
+        // Frames deleted since the claim have no row to attach a result to. The stage tables
+        // have no foreign key to `frames` (its per-row lock was most of a write's cost): a
+        // deletion of frames waits for the writers sharing this lock and removes their rows,
+        // and a writer after it waits for it to end, then finds those frames gone.
+        super::postgres::share_stage_writes_lock(connection).await?;
         let ids: Vec<i64> = outcomes.iter().map(FrameOutcome::frame_id).collect();
-        let existing: HashSet<i64> = sqlx::query_scalar("SELECT frame_id FROM frames WHERE frame_id = ANY($1)")
-            .bind(&ids)
-            .fetch_all(&mut *connection)
-            .await?
-            .into_iter()
-            .collect();
+        let existing = existing_frames(connection, &ids).await?;
         let mut rows: Vec<(i64, &[Value])> = Vec::new();
         let mut done_ids = Vec::new();
         // (frame, reason, retryable, attempts it counts: 0 for a waiting frame)
@@ -475,8 +493,30 @@ impl PgStageIo {
                 FrameOutcome::Waiting { frame_id, reason } => failed.push((*frame_id, reason, true, 0)),
             }
         }
-        if !rows.is_empty() {
-            self.upsert(connection, &rows, config_id).await?;
+        // Frames without a row get a plain insert; those with one (of an outdated
+        // configuration) an upsert. Should a row have appeared all the same, the batch's
+        // inserts are undone to the savepoint and upserted.
+        let (outdated, fresh): (Vec<_>, Vec<_>) = {
+            let with_rows = inner.with_rows.lock().expect("not poisoned");
+            rows.iter().partition(|(id, _)| with_rows.contains(id))
+        };
+        if !fresh.is_empty() {
+            sqlx::query("SAVEPOINT fresh_rows").execute(&mut *connection).await?;
+            match self.write_rows(connection, &fresh, config_id, false).await {
+                Ok(()) => {}
+                Err(sqlx::Error::Database(e)) if e.code().as_deref() == Some("23505") => {
+                    tracing::warn!(
+                        stage = selection.stage,
+                        "a frame claimed without a row had one: upserting its batch"
+                    );
+                    sqlx::query("ROLLBACK TO SAVEPOINT fresh_rows").execute(&mut *connection).await?;
+                    self.write_rows(connection, &fresh, config_id, true).await?;
+                }
+                Err(e) => return Err(e),
+            }
+        }
+        if !outdated.is_empty() {
+            self.write_rows(connection, &outdated, config_id, true).await?;
         }
         if clear_failures && !done_ids.is_empty() {
             sqlx::query("DELETE FROM failures WHERE stage = $1 AND frame_id = ANY($2)")
@@ -532,13 +572,15 @@ impl PgStageIo {
         Ok(Written { done, failed, waiting })
     }
 
-    /// Upserts rows with one statement of one array parameter per column (`unnest`): a
-    /// statement of one parameter per value cost 39 µs a row, mostly in binding and parsing.
-    async fn upsert(
+    /// Inserts rows (`replace`: upserts them) with one statement of one array parameter per
+    /// column (`unnest`): a statement of one parameter per value cost 39 µs a row, mostly in
+    /// binding and parsing; an upsert's speculative insertion 2.5 µs a row more than an insert.
+    async fn write_rows(
         &self,
         connection: &mut PgConnection,
-        rows: &[(i64, &[Value])],
+        rows: &[&(i64, &[Value])],
         config_id: i64,
+        replace: bool,
     ) -> Result<(), sqlx::Error> {
         let table = self.inner.selection.table;
         let casts = &self.inner.casts;
@@ -553,12 +595,15 @@ impl PgStageIo {
             .collect();
         let sql = format!(
             "INSERT INTO {name} (frame_id, config_id, run_id, {columns})
-             SELECT * FROM unnest({arrays})
-             ON CONFLICT (frame_id) DO UPDATE SET {updates}",
+             SELECT * FROM unnest({arrays}) {conflict}",
             name = table.name,
             columns = table.column_names().collect::<Vec<_>>().join(", "),
             arrays = arrays.join(", "),
-            updates = updates.join(", "),
+            conflict = if replace {
+                format!("ON CONFLICT (frame_id) DO UPDATE SET {}", updates.join(", "))
+            } else {
+                String::new()
+            },
         );
         let frame_ids: Vec<i64> = rows.iter().map(|(id, _)| *id).collect();
         let mut query = sqlx::query(sqlx::AssertSqlSafe(sql))
@@ -706,10 +751,12 @@ async fn heartbeat(pool: PgPool, run_id: i64, stage: &'static str, lease: Durati
 /// A failure of frame `f` that keeps it from being claimed: failed in this run, or under
 /// this configuration permanently or out of attempts (unless all failures are retried).
 fn excluding_failure(run: &str) -> String {
-    format!(
-        "SELECT 1 FROM failures x WHERE x.frame_id = f.frame_id AND x.stage = $2
-             AND (x.last_run_id = {run} OR (x.config_id = $1 AND NOT $4 AND NOT (x.retryable = 1 AND x.attempts < $3)))"
-    )
+    format!("SELECT 1 FROM failures x WHERE x.frame_id = f.frame_id AND x.stage = $2 AND {}", failure_excludes(run))
+}
+
+/// Whether the failure row `x` keeps its frame from being claimed (see [`excluding_failure`]).
+fn failure_excludes(run: &str) -> String {
+    format!("(x.last_run_id = {run} OR (x.config_id = $1 AND NOT $4 AND NOT (x.retryable = 1 AND x.attempts < $3)))")
 }
 
 /// The declared types of the upstream columns a claim reads, looked up once per claim.
@@ -726,11 +773,12 @@ fn upstream_types(selection: &Selection) -> Result<Vec<SqlType>, sqlx::Error> {
         .collect()
 }
 
-/// A claimed row's upstream columns (after the frame's eleven), read as their declared types.
+/// A claimed row's upstream columns (after the frame's eleven and whether it has a row),
+/// read as their declared types.
 fn upstream_values(types: &[SqlType], row: &sqlx::postgres::PgRow) -> Result<Vec<Value>, sqlx::Error> {
     (types.iter().enumerate())
         .map(|(i, ty)| {
-            let index = 11 + i;
+            let index = 12 + i;
             Ok(match ty {
                 SqlType::Integer => row.try_get::<Option<i64>, _>(index)?.map_or(Value::Null, Value::Integer),
                 SqlType::Real => row.try_get::<Option<f64>, _>(index)?.map_or(Value::Null, Value::Real),
@@ -774,21 +822,28 @@ fn scan_sql(selection: &Selection, in_range: bool) -> String {
                 .to_string(),
         )
     };
+    // One probe of the stage's table and one of `failures` per frame, each kept a per-frame
+    // lookup by LATERAL ... OFFSET 0 (a join the planner may turn into a scan of the whole
+    // table): whether the frame has a row, of which configuration, and its failure if any.
     format!(
         "SELECT f.frame_id, f.trip_pk, f.sensor_pk, f.kind, f.time_ns, f.lat, f.lon, f.alt_m, f.heading_deg,
-                f.path, EXISTS (SELECT 1 FROM failures x WHERE x.frame_id = f.frame_id AND x.stage = $2) {upstream}
+                {path}, x.stage IS NOT NULL, o.config_id IS NOT NULL {upstream}
          FROM frames f {upstream_joins}
+         LEFT JOIN LATERAL (SELECT o.config_id FROM {table} o WHERE o.frame_id = f.frame_id OFFSET 0) o ON true
+         LEFT JOIN LATERAL (SELECT x.stage, x.last_run_id, x.config_id, x.retryable, x.attempts FROM failures x
+                            WHERE x.frame_id = f.frame_id AND x.stage = $2 OFFSET 0) x ON true
          WHERE f.frame_id > $5 {until} AND f.kind IN ({kinds}) {trips}
-           AND NOT EXISTS (SELECT 1 FROM {table} o WHERE o.frame_id = f.frame_id AND o.config_id = $1 OFFSET 0)
-           AND NOT EXISTS ({excluding_failure} OFFSET 0)
+           AND NOT coalesce(o.config_id = $1, false)
+           AND NOT coalesce({excluded}, false)
            {leases}
          ORDER BY f.frame_id LIMIT $7",
+        path = if selection.with_path { "f.path" } else { "NULL::text" },
         upstream = selection.upstream_columns(),
         upstream_joins = selection.upstream_joins(selection.with_upstream),
         kinds = selection.kinds_sql(),
         trips = trips_sql(selection),
         table = selection.table.name,
-        excluding_failure = excluding_failure("$6"),
+        excluded = failure_excludes("$6"),
     )
 }
 
@@ -833,4 +888,24 @@ fn count_sql(selection: &Selection) -> String {
         table = selection.table.name,
         excluding_failure = excluding_failure("$5"),
     )
+}
+
+/// Which of `ids` are in `frames`. A batch's frames lie in a range of ids: where that range is
+/// dense (the usual batch), one range scan of the key reads them, instead of a probe per id.
+async fn existing_frames(connection: &mut PgConnection, ids: &[i64]) -> Result<HashSet<i64>, sqlx::Error> {
+    let (Some(&low), Some(&high)) = (ids.iter().min(), ids.iter().max()) else { return Ok(HashSet::new()) };
+    let wanted: HashSet<i64> = ids.iter().copied().collect();
+    let found: Vec<i64> = if high.abs_diff(low) < 4 * ids.len() as u64 {
+        sqlx::query_scalar("SELECT frame_id FROM frames WHERE frame_id BETWEEN $1 AND $2")
+            .bind(low)
+            .bind(high)
+            .fetch_all(&mut *connection)
+            .await?
+    } else {
+        sqlx::query_scalar("SELECT frame_id FROM frames WHERE frame_id = ANY($1)")
+            .bind(ids)
+            .fetch_all(&mut *connection)
+            .await?
+    };
+    Ok(found.into_iter().filter(|id| wanted.contains(id)).collect())
 }

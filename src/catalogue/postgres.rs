@@ -179,11 +179,15 @@ pub(super) async fn open(url: &str) -> Result<Catalogue, CatalogueError> {
     // JIT off: the claim's per-frame probes make the planner's cost estimate large enough to
     // JIT-compile it, which took 700 ms of a 20 ms claim. Custom plans: a generic plan of the
     // claim (chosen after five runs of the prepared statement) cannot see the cursor.
+    // Sequential scans off: a query planned while a stage's table was nearly empty probed it
+    // per frame with a sequential scan, and as other workers filled it the plan went
+    // quadratic (a worker's count of pending frames took 96 s instead of 0.1 s with four
+    // workers on 200,000 frames); every query a worker runs has an index to go by.
     let options: PgConnectOptions = url
         .parse::<PgConnectOptions>()
         .map_err(sql_error)?
         .disable_statement_logging()
-        .options([("jit", "off"), ("plan_cache_mode", "force_custom_plan")]);
+        .options([("jit", "off"), ("plan_cache_mode", "force_custom_plan"), ("enable_seqscan", "off")]);
     // One connection first: where it fails, say where to and why. The pool's own error would
     // be "pool timed out while waiting for an open connection" after 30 s, with no cause.
     let first =
@@ -196,14 +200,22 @@ pub(super) async fn open(url: &str) -> Result<Catalogue, CatalogueError> {
         .connect_with(options)
         .await
         .map_err(sql_error)?;
+    // Tables and views in the schema, but not an extension's (pg_stat_statements' views,
+    // PostGIS's spatial_ref_sys): those belong to the database, not to a foreign application.
     let tables: Vec<String> = sqlx::query_scalar(
-        "SELECT table_name::text FROM information_schema.tables WHERE table_schema = current_schema() ORDER BY 1",
+        "SELECT c.relname::text FROM pg_class c JOIN pg_namespace n ON n.oid = c.relnamespace
+         WHERE n.nspname = current_schema() AND c.relkind IN ('r', 'p', 'v', 'm', 'f')
+           AND NOT EXISTS (SELECT 1 FROM pg_depend d
+                           WHERE d.classid = 'pg_class'::regclass AND d.objid = c.oid AND d.deptype = 'e')
+         ORDER BY 1",
     )
     .fetch_all(&pool)
     .await
     .map_err(sql_error)?;
     if !tables.is_empty() && !tables.iter().any(|t| t == "_sqlx_migrations") {
-        return Err(CatalogueError::NotCatalogue { path, tables: tables.join(", ") });
+        let schema: String =
+            sqlx::query_scalar("SELECT current_schema()::text").fetch_one(&pool).await.map_err(sql_error)?;
+        return Err(CatalogueError::NotPgCatalogue { path, schema, tables: tables.join(", ") });
     }
     if tables.iter().any(|t| t == "_sqlx_migrations") {
         let found: Option<i64> = sqlx::query_scalar("SELECT max(version) FROM _sqlx_migrations")
@@ -388,6 +400,21 @@ impl PgCatalogue {
 /// PostgreSQL workers serialise their claims.
 pub(super) async fn advisory_xact_lock(connection: &mut PgConnection, key: &str) -> Result<(), sqlx::Error> {
     sqlx::query("SELECT pg_advisory_xact_lock(hashtext($1))").bind(key).execute(connection).await.map(drop)
+}
+
+/// The transaction-scoped advisory lock that stage writers share and that a deletion of frames
+/// takes alone (`schema::FORGET_DELETED_FRAMES`): the stage tables' rows follow their frames
+/// without a foreign key, whose per-row lock on `frames` cost 12 µs of server CPU a frame.
+pub(super) const STAGE_WRITES_LOCK: &str = "drivemeta stage writes";
+
+/// Shares [`STAGE_WRITES_LOCK`] until the transaction ends: taken by a stage writer before
+/// it checks which of its frames still exist.
+pub(super) async fn share_stage_writes_lock(connection: &mut PgConnection) -> Result<(), sqlx::Error> {
+    sqlx::query("SELECT pg_advisory_xact_lock_shared(hashtext($1))")
+        .bind(STAGE_WRITES_LOCK)
+        .execute(connection)
+        .await
+        .map(drop)
 }
 
 /// This machine's name (for `status`), from the kernel.

@@ -89,12 +89,8 @@ pub(super) fn create_table_sql(table: &StageTable, dialect: Dialect) -> String {
             "config_id INTEGER NOT NULL REFERENCES stage_configs (config_id)",
             "run_id INTEGER NOT NULL REFERENCES runs (run_id)",
         ],
-        // As migrations_pg/0001: the writer's unnest upserts check only the frame's key.
-        Dialect::Postgres => [
-            "frame_id BIGINT PRIMARY KEY REFERENCES frames (frame_id) ON DELETE CASCADE",
-            "config_id BIGINT NOT NULL",
-            "run_id BIGINT NOT NULL",
-        ],
+        // No foreign keys: a row follows its frame by the trigger of `forget_deleted_frames_sql`.
+        Dialect::Postgres => ["frame_id BIGINT PRIMARY KEY", "config_id BIGINT NOT NULL", "run_id BIGINT NOT NULL"],
     };
     let columns = keys.map(String::from).into_iter().chain(table.columns.iter().map(|c| column_sql(c, dialect, false)));
     format!("CREATE TABLE {} (\n    {}\n)", table.name, columns.collect::<Vec<_>>().join(",\n    "))
@@ -222,6 +218,7 @@ pub(super) async fn ensure_postgres(connection: &mut PgConnection) -> Result<(),
             sqlx::query(sqlx::AssertSqlSafe(statement)).execute(&mut *transaction).await?;
         }
     }
+    forget_deleted_frames(&mut transaction).await?;
     let comment: Option<String> = sqlx::query("SELECT obj_description(to_regclass('labels'), 'pg_class')")
         .fetch_one(&mut *transaction)
         .await?
@@ -241,6 +238,65 @@ pub(super) async fn ensure_postgres(connection: &mut PgConnection) -> Result<(),
             .await?;
     }
     transaction.commit().await
+}
+
+/// The trigger function that removes deleted frames' rows from every stage table (PostgreSQL).
+///
+/// On PostgreSQL the stage tables have no foreign key to `frames`: the key's check locks the
+/// frame's row for every row written (`FOR KEY SHARE`), which dirtied the frames' pages and
+/// cost 12 of the 33 µs of server CPU a sun-stage frame took. Instead, a deletion of frames
+/// takes `STAGE_WRITES_LOCK` alone, waiting for the writers that share it, and then deletes
+/// the stage rows of the frames it removed (those of writers that had just committed
+/// included); writers after it wait for it to end, and then no longer find those frames.
+pub(super) fn forget_deleted_frames_sql() -> String {
+    let deletes: String = tables()
+        .map(|t| format!("    DELETE FROM {0} WHERE frame_id IN (SELECT frame_id FROM deleted_frames);\n", t.name))
+        .collect();
+    format!(
+        "\nBEGIN\n    PERFORM pg_advisory_xact_lock(hashtext('{lock}'));\n{deletes}    RETURN NULL;\nEND\n",
+        lock = super::postgres::STAGE_WRITES_LOCK
+    )
+}
+
+/// Makes the stage tables follow deletions of frames on PostgreSQL: drops their foreign keys
+/// to `frames` (those of migrations_pg/0001 and of tables made before this), and (re)creates
+/// `forget_deleted_frames_sql`'s function and its statement trigger where they differ.
+async fn forget_deleted_frames(connection: &mut PgConnection) -> Result<(), sqlx::Error> {
+    for table in tables() {
+        let keys: Vec<String> = sqlx::query_scalar(
+            "SELECT conname::text FROM pg_constraint
+             WHERE contype = 'f' AND conrelid = to_regclass($1) AND confrelid = 'frames'::regclass",
+        )
+        .bind(table.name)
+        .fetch_all(&mut *connection)
+        .await?;
+        for key in keys {
+            let drop = format!("ALTER TABLE {} DROP CONSTRAINT \"{}\"", table.name, key.replace('"', "\"\""));
+            sqlx::query(sqlx::AssertSqlSafe(drop)).execute(&mut *connection).await?;
+        }
+    }
+    let body = forget_deleted_frames_sql();
+    let installed: Option<String> = sqlx::query_scalar(
+        "SELECT p.prosrc FROM pg_proc p JOIN pg_trigger t ON t.tgfoid = p.oid
+         WHERE t.tgrelid = 'frames'::regclass AND t.tgname = 'forget_deleted_frames'",
+    )
+    .fetch_optional(&mut *connection)
+    .await?;
+    if installed.as_deref() != Some(body.as_str()) {
+        let quoted = body.replace('\'', "''");
+        for statement in [
+            format!(
+                "CREATE OR REPLACE FUNCTION drivemeta_forget_deleted_frames() RETURNS trigger LANGUAGE plpgsql AS '{quoted}'"
+            ),
+            "DROP TRIGGER IF EXISTS forget_deleted_frames ON frames".to_string(),
+            "CREATE TRIGGER forget_deleted_frames AFTER DELETE ON frames REFERENCING OLD TABLE AS deleted_frames
+             FOR EACH STATEMENT EXECUTE FUNCTION drivemeta_forget_deleted_frames()"
+                .to_string(),
+        ] {
+            sqlx::query(sqlx::AssertSqlSafe(statement)).execute(&mut *connection).await?;
+        }
+    }
+    Ok(())
 }
 
 /// How each stage table differs from its declaration (columns missing, extra, of another

@@ -683,3 +683,73 @@ fn tls_with_sslmode_and_sslrootcert() {
         assert!(started.elapsed() < Duration::from_secs(8), "{url}: took {:?}", started.elapsed());
     }
 }
+
+/// A database whose schema holds an extension's views (pg_stat_statements) is a catalogue's
+/// home; one with another application's table is left untouched, and the message says so in
+/// PostgreSQL's words (database, schema), not a SQLite file's.
+#[test]
+fn extensions_are_welcome_and_foreign_tables_refused() {
+    let Some(server) = PgServer::start() else { return };
+    let folder = TestCatalogue::new();
+    let manifest = folder.write("m.csv", &synthetic_manifest(20, 1));
+    let with_extension = server.database("with_extension");
+    server.psql("with_extension", "CREATE EXTENSION pg_stat_statements");
+    assert_exit(&on(&with_extension, &folder, &["ingest", manifest.to_str().unwrap()]).output().unwrap(), 0);
+    assert_exit(&on(&with_extension, &folder, &["run", "--stages", "sun"]).output().unwrap(), 0);
+    assert_eq!(server.count("with_extension", "SELECT count(*) FROM sun"), 20);
+
+    let foreign = server.database("foreign_app");
+    server.psql("foreign_app", "CREATE TABLE invoices (id int)");
+    let output = on(&foreign, &folder, &["ingest", manifest.to_str().unwrap()]).output().unwrap();
+    assert_exit(&output, 1);
+    let text = crate::util::stderr(&output);
+    assert!(
+        text.contains(
+            "schema public holds tables that are not a drivemeta catalogue's (invoices); drivemeta left them untouched"
+        ),
+        "{text}"
+    );
+    assert!(!text.contains("SQLite"), "{text}");
+    assert_eq!(server.psql("foreign_app", "SELECT count(*) FROM pg_tables WHERE schemaname = 'public'"), ["1"]);
+}
+
+/// The stage tables have no foreign key to `frames` (its per-row lock was a third of the
+/// server's CPU per frame); a deletion of frames still removes their rows, also when it
+/// happens while a worker is writing results for them: the writer waits for it and then
+/// leaves the deleted frames out, so no row outlives its frame.
+#[test]
+fn deleted_frames_take_their_rows_along_even_mid_run() {
+    let Some(server) = PgServer::start() else { return };
+    let url = server.database("deletes");
+    let folder = TestCatalogue::new();
+    let manifest = folder.write("m.csv", &synthetic_manifest(400, 2));
+    assert_exit(&on(&url, &folder, &["ingest", manifest.to_str().unwrap()]).output().unwrap(), 0);
+    let foreign_keys = "SELECT count(*) FROM pg_constraint WHERE contype = 'f' AND confrelid = 'frames'::regclass
+                        AND conrelid::regclass::text IN ('sun', 'weather', 'image', 'lidar', 'quality')";
+    assert_eq!(server.count("deletes", foreign_keys), 0);
+    assert_exit(&on(&url, &folder, &["run", "--stages", "sun"]).output().unwrap(), 0);
+    server.psql("deletes", "DELETE FROM frames WHERE frame_id <= 10");
+    assert_eq!(server.count("deletes", "SELECT count(*) FROM sun"), 390);
+
+    // A deletion that holds its transaction open while a run claims, computes and writes.
+    server.psql("deletes", "TRUNCATE sun; DELETE FROM claim_cursors");
+    let mut deleter = Command::new(server.bin.join("psql"))
+        .args(["-h", "127.0.0.1", "-p", &server.port.to_string(), "-U", "postgres", "-d", "deletes", "-X", "-q"])
+        .args(["-c", "BEGIN; DELETE FROM frames WHERE frame_id BETWEEN 100 AND 149; SELECT pg_sleep(4); COMMIT;"])
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    wait_until(Duration::from_secs(10), "the deletion's lock", || {
+        server.count("deletes", "SELECT count(*) FROM pg_locks WHERE locktype = 'advisory' AND mode = 'ExclusiveLock'")
+            == 1
+    });
+    let started = Instant::now();
+    let run = on(&url, &folder, &["run", "--stages", "sun", "--batch-size", "64"]).output().unwrap();
+    assert!(deleter.wait().unwrap().success());
+    assert_exit(&run, 0);
+    assert!(started.elapsed() > Duration::from_secs(2), "the writer waited for the deletion");
+    let orphans = "SELECT count(*) FROM sun s WHERE NOT EXISTS (SELECT 1 FROM frames f WHERE f.frame_id = s.frame_id)";
+    assert_eq!(server.count("deletes", orphans), 0);
+    assert_eq!(server.count("deletes", "SELECT count(*) FROM sun"), 340);
+    assert_eq!(server.count("deletes", "SELECT count(*) FROM frames"), 340);
+}
