@@ -92,6 +92,7 @@ impl Progress {
             unit,
             total,
             position: 0,
+            others: 0,
             items: 0,
             failed: 0,
             started: now,
@@ -126,6 +127,9 @@ pub struct Counter {
     unit: Unit,
     total: u64,
     position: u64,
+    /// Frames other workers sharing the stage wrote or failed since this counter started (a
+    /// PostgreSQL catalogue): the position and rate are the stage's, not this worker's.
+    others: u64,
     items: u64,
     failed: u64,
     started: Instant,
@@ -148,6 +152,33 @@ impl Counter {
         self.set_position(self.position + done + failed);
     }
 
+    /// Frames the other workers on the stage have written or failed since this counter began
+    /// (their total so far, not an increment). The total grows where they did frames that
+    /// were in their leases when it was counted.
+    pub fn set_others(&mut self, others: u64) {
+        let own = self.position - self.others;
+        self.others = others;
+        if own + others > self.total {
+            self.set_total(own + others);
+        }
+        if let Some(bar) = &self.bar {
+            bar.set_message(self.message());
+        }
+        self.set_position(own + others);
+    }
+
+    /// The bar's note: failures, and this worker's share where others work on the stage.
+    fn message(&self) -> String {
+        let mut parts = Vec::new();
+        if self.others > 0 {
+            parts.push(format!("this worker {}", self.position - self.others));
+        }
+        if self.failed > 0 {
+            parts.push(format!("{} {}", self.failed, self.unit.failed()));
+        }
+        parts.join(", ")
+    }
+
     /// Position reached (bytes or rows), rows taken and rejected since the last call.
     pub fn advance_to(&mut self, position: u64, rows: u64, rejected: u64) {
         self.items += rows;
@@ -159,8 +190,8 @@ impl Counter {
         self.position = position;
         if let Some(bar) = &self.bar {
             bar.set_position(position);
-            if self.failed > 0 {
-                bar.set_message(format!("{} {}", self.failed, self.unit.failed()));
+            if self.failed > 0 || self.others > 0 {
+                bar.set_message(self.message());
             }
         }
         if self.log && self.last_log.elapsed() >= self.interval {
@@ -171,7 +202,8 @@ impl Counter {
 
     fn line(&self) -> String {
         let elapsed = self.started.elapsed().as_secs_f64().max(1e-9);
-        let rate = self.items as f64 / elapsed;
+        // With other workers on the stage, the stage's rate (its ETA is the stage's).
+        let rate = if self.others > 0 { self.position } else { self.items } as f64 / elapsed;
         let share = if self.total == 0 { 100.0 } else { 100.0 * self.position as f64 / self.total as f64 };
         let eta = if self.position == 0 || self.position >= self.total {
             String::from("-")
@@ -187,8 +219,13 @@ impl Counter {
             Unit::Frames => format!("{}/{} frames", self.position, self.total),
             Unit::Bytes => format!("{} rows", self.items),
         };
+        let mine = if self.others > 0 {
+            format!(" (this worker {}, the others {})", self.position - self.others, self.others)
+        } else {
+            String::new()
+        };
         format!(
-            "{}: {done} ({share:.1}%), {rate:.0} {noun}/s, ETA {eta}, {} {}",
+            "{}: {done}{mine} ({share:.1}%), {rate:.0} {noun}/s, ETA {eta}, {} {}",
             self.label,
             self.failed,
             self.unit.failed()

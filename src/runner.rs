@@ -10,6 +10,7 @@
 //! batch in one transaction. On shutdown the claimer stops, batches in flight finish and are
 //! committed, and the run returns `interrupted`.
 
+use std::collections::HashMap;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -19,7 +20,7 @@ use tokio::sync::{Semaphore, mpsc};
 use tokio::task::JoinSet;
 use tokio_util::sync::CancellationToken;
 
-use crate::catalogue::{Catalogue, ClaimedFrame, Selection};
+use crate::catalogue::{Catalogue, ClaimedFrame, Selection, StageIo};
 use crate::frame::Frame;
 use crate::progress::Progress;
 use crate::retry::jittered_backoff;
@@ -78,6 +79,10 @@ impl RunSummary {
 /// The writer merges batches waiting for it into one transaction up to about this many rows.
 const MAX_ROWS_PER_COMMIT: usize = 16_384;
 
+/// How often a worker on a shared (PostgreSQL) catalogue reads the other workers' counts for
+/// the stage-wide progress.
+const OTHERS_POLL: Duration = Duration::from_secs(2);
+
 /// A stage's results for one batch, on their way to the writer.
 struct BatchResult {
     outcomes: Vec<FrameOutcome>,
@@ -106,6 +111,18 @@ pub async fn run_stages(
         }
     }
     Ok(summary)
+}
+
+/// Reads the other workers' counts on the stage into `counter`: `seen` holds each worker's
+/// count when first seen (the baseline: it may have done other stages before) and now.
+/// Workers that have ended keep what they did while this one watched.
+async fn follow_others(io: &StageIo, seen: &mut HashMap<i64, (u64, u64)>, counter: &mut crate::progress::Counter) {
+    if let Some(Ok(others)) = io.others_on_stage().await {
+        for (run, frames) in others {
+            seen.entry(run).or_insert((frames, frames)).1 = frames;
+        }
+        counter.set_others(seen.values().map(|(first, last)| last.saturating_sub(*first)).sum());
+    }
 }
 
 async fn run_stage(
@@ -148,8 +165,16 @@ async fn run_stage(
             let (mut written, mut failed, mut waiting) = (0, 0, 0);
             let mut writing = Duration::ZERO;
             let mut pending = None;
+            // On a shared catalogue the others' progress counts too: polled, each worker's
+            // count when first seen the baseline (it may have done other stages before).
+            let mut others_polled = tokio::time::interval(OTHERS_POLL);
+            let mut others_seen = HashMap::new();
             loop {
                 let batch = tokio::select! {
+                    _ = others_polled.tick(), if io.is_postgres() => {
+                        follow_others(&io, &mut others_seen, &mut counter).await;
+                        continue;
+                    }
                     counted = &mut pending_past_horizon, if pending.is_none() => {
                         let total = pending_to_horizon + counted.context("counting pending frames")??;
                         tracing::debug!(stage = selection.stage, pending = total, config_id, "stage pending frames counted");
@@ -184,6 +209,10 @@ async fn run_stage(
                         return Err(anyhow::Error::new(error).context("writing stage results"));
                     }
                 }
+            }
+            if io.is_postgres() {
+                // The closing line with what the others did up to now.
+                follow_others(&io, &mut others_seen, &mut counter).await;
             }
             tracing::debug!(stage = selection.stage, "writer busy {:.2}s", writing.as_secs_f64());
             let pending = match pending {

@@ -383,6 +383,24 @@ impl PgStageIo {
         Ok(name)
     }
 
+    /// Each other running worker on this stage and the frames it has written or failed in
+    /// its run (all its stages: a worker's count since it came to this stage is the growth).
+    pub(super) async fn others_on_stage(&self) -> Result<Vec<(i64, u64)>, StageIoError> {
+        let inner = &self.inner;
+        let rows: Vec<(i64, i64)> = self
+            .retrying("reading the other workers' progress", || {
+                sqlx::query_as(
+                    "SELECT run_id, processed + failed FROM runs
+                     WHERE stage = $1 AND status = 'running' AND run_id <> $2 AND command = 'run'",
+                )
+                .bind(inner.selection.stage)
+                .bind(inner.run_id)
+                .fetch_all(&inner.pool)
+            })
+            .await?;
+        Ok(rows.into_iter().map(|(run, frames)| (run, frames.max(0) as u64)).collect())
+    }
+
     /// Pending frames now, less those other workers hold.
     pub(super) async fn count_pending(&self) -> Result<u64, StageIoError> {
         let inner = &self.inner;

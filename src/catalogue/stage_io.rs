@@ -192,6 +192,20 @@ impl StageIo {
         }
     }
 
+    /// Whether other workers may share the stage (a PostgreSQL catalogue).
+    pub fn is_postgres(&self) -> bool {
+        matches!(self, StageIo::Postgres(_))
+    }
+
+    /// The frames (written or failed) of each other worker on this stage now, by run id, for
+    /// the stage-wide progress of a shared catalogue; `None` where a run is alone (SQLite).
+    pub async fn others_on_stage(&self) -> Option<Result<Vec<(i64, u64)>, StageIoError>> {
+        match self {
+            StageIo::Sqlite(_) => None,
+            StageIo::Postgres(io) => Some(io.others_on_stage().await),
+        }
+    }
+
     /// Writes one batch of outcomes in one transaction (see [`SqliteStageIo::write_outcomes`]);
     /// on PostgreSQL only the frames this run still holds leases on.
     pub async fn write_outcomes(

@@ -497,19 +497,23 @@ fn four_workers_share_the_work_and_two_killed_ones_are_finished_by_the_others() 
     let mut workers: Vec<std::process::Child> = (0..4)
         .map(|_| on(&url, &folder, &run).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap())
         .collect();
-    // Kill two once the work is well under way, at a moment when both hold claimed frames.
-    let (first, second) = (workers[0].id(), workers[1].id());
-    wait_until(Duration::from_secs(120), "a fifth of the frames, and both victims holding leases", || {
+    // Kill two once the work is well under way, each at a moment when it holds claimed frames
+    // (leases live briefly: waiting for both at once made the test depend on timing).
+    wait_until(Duration::from_secs(120), "a fifth of the frames", || {
         server.count("fleet", "SELECT count(*) FROM sun") >= (WORKER_FRAMES / 5) as i64
-            && server.count(
-                "fleet",
-                &format!(
-                    "SELECT count(DISTINCT l.run_id) FROM leases l JOIN runs r USING (run_id)
-                     WHERE r.pid IN ({first}, {second})"
-                ),
-            ) == 2
     });
     for worker in &mut workers[..2] {
+        let pid = worker.id();
+        let holds_lease = format!("SELECT count(*) FROM leases l JOIN runs r USING (run_id) WHERE r.pid = {pid}");
+        // Frozen (SIGSTOP) where it holds one, then SIGKILLed; else let go on and tried again.
+        wait_until(Duration::from_secs(120), "the victim frozen holding a lease", || {
+            unsafe { libc::kill(pid as i32, libc::SIGSTOP) };
+            let holds = server.count("fleet", &holds_lease) > 0;
+            if !holds {
+                unsafe { libc::kill(pid as i32, libc::SIGCONT) };
+            }
+            holds
+        });
         worker.kill().unwrap(); // SIGKILL
         worker.wait().unwrap();
     }
@@ -752,4 +756,47 @@ fn deleted_frames_take_their_rows_along_even_mid_run() {
     assert_eq!(server.count("deletes", orphans), 0);
     assert_eq!(server.count("deletes", "SELECT count(*) FROM sun"), 340);
     assert_eq!(server.count("deletes", "SELECT count(*) FROM frames"), 340);
+}
+
+/// Workers sharing a stage each show the stage's progress (their own share beside it), not
+/// their share against the whole stage's count: the last line of each says how much the
+/// other did, and the two together reach the stage's frames.
+#[test]
+fn each_worker_shows_the_stage_progress_and_its_share() {
+    let Some(server) = PgServer::start() else { return };
+    let url = server.database("shares");
+    let folder = TestCatalogue::new();
+    let frames = 40_000;
+    let manifest = folder.write("m.csv", &synthetic_manifest(frames, 4));
+    assert_exit(&on(&url, &folder, &["ingest", manifest.to_str().unwrap()]).output().unwrap(), 0);
+    let run = ["run", "--stages", "sun", "--batch-size", "200", "--workers", "1"];
+    let workers: Vec<std::process::Child> = (0..2)
+        .map(|_| on(&url, &folder, &run).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap())
+        .collect();
+    let mut shares = Vec::new();
+    for worker in workers {
+        let output = worker.wait_with_output().unwrap();
+        assert_exit(&output, 0);
+        let text = crate::util::stderr(&output);
+        let last = text.lines().rfind(|l| l.contains("INFO sun: ")).unwrap_or_else(|| panic!("{text}")).to_string();
+        shares.push(last);
+    }
+    assert_eq!(server.count("shares", "SELECT count(*) FROM sun"), frames as i64);
+    // "sun: P/T frames (this worker A, the others B) (S%) ..."
+    let number = |line: &str, after: &str| -> u64 {
+        let rest = &line[line.find(after).unwrap_or_else(|| panic!("{after:?} in {line}")) + after.len()..];
+        rest.split(|c: char| !c.is_ascii_digit()).next().unwrap().parse().unwrap()
+    };
+    let mine: Vec<u64> = shares.iter().map(|l| number(l, "(this worker ")).collect();
+    assert_eq!(mine.iter().sum::<u64>(), frames as u64, "{shares:?}");
+    for (line, own) in shares.iter().zip(&mine) {
+        assert!(*own < frames as u64 && *own > 0, "both workers shared the work: {line}");
+        let position = number(line, "INFO sun: ");
+        assert_eq!(position, own + number(line, "the others "), "{line}");
+        assert!(position > *own, "the others' frames count: {line}");
+    }
+    // The worker that finished last saw the whole stage done.
+    let positions: Vec<u64> = shares.iter().map(|l| number(l, "INFO sun: ")).collect();
+    assert_eq!(positions.iter().max(), Some(&(frames as u64)), "{shares:?}");
+    assert!(shares.iter().any(|l| l.contains("(100.0%)")), "{shares:?}");
 }
