@@ -800,5 +800,4 @@ fn each_worker_shows_the_stage_progress_and_its_share() {
     for line in &shares {
         assert!(number(line, "INFO sun: ") <= frames as u64, "{line}");
     }
-}");
 }
