@@ -41,6 +41,15 @@ const TYPE_ORDER_HEADER: u8 = (1 << 4) | STRUCT;
 /// How deep structures may nest; parquet's own footer nests a handful of levels.
 const MAX_DEPTH: usize = 32;
 
+/// Where the footer lies in the end of a Parquet file, `tail`: the file ends with the footer,
+/// its length (4 bytes, little-endian) and "PAR1". `None` where `tail` does not end so or
+/// does not hold the whole footer.
+pub fn footer_range(tail: &[u8]) -> Option<std::ops::Range<usize>> {
+    let end = tail.len().checked_sub(8).filter(|&end| &tail[end + 4..] == b"PAR1")?;
+    let length = u32::from_le_bytes([tail[end], tail[end + 1], tail[end + 2], tail[end + 3]]) as usize;
+    Some(end.checked_sub(length)?..end)
+}
+
 /// Relabels, in the encoded `footer` (the Thrift `FileMetaData`, without the length and magic
 /// that follow it in a file), the floating-point columns that hold no NaN in any row group
 /// from the IEEE 754 total order to the type-defined order. Returns how many were relabelled.
@@ -254,14 +263,8 @@ mod tests {
         bytes
     }
 
-    /// The footer's range in a Parquet file.
-    fn footer_range(file: &[u8]) -> std::ops::Range<usize> {
-        let length = u32::from_le_bytes(file[file.len() - 8..file.len() - 4].try_into().unwrap()) as usize;
-        file.len() - 8 - length..file.len() - 8
-    }
-
     fn column_orders(file: &[u8]) -> Vec<ColumnOrder> {
-        let metadata = ParquetMetaDataReader::decode_metadata(&file[footer_range(file)]).unwrap();
+        let metadata = ParquetMetaDataReader::decode_metadata(&file[footer_range(file).unwrap()]).unwrap();
         metadata.file_metadata().column_orders().unwrap().clone()
     }
 
@@ -274,7 +277,7 @@ mod tests {
             [ieee, ieee, ColumnOrder::TYPE_DEFINED_ORDER(SortOrder::UNSIGNED), ieee]
         );
         let mut patched = original.clone();
-        let range = footer_range(&patched);
+        let range = footer_range(&patched).unwrap();
         assert_eq!(relabel_float_columns(&mut patched[range]).unwrap(), 2);
         let orders = column_orders(&patched);
         assert_eq!(orders[0], ColumnOrder::TYPE_DEFINED_ORDER(SortOrder::SIGNED));
@@ -287,7 +290,7 @@ mod tests {
         assert_eq!(changed.len(), 2);
         assert!(changed.iter().all(|&i| original[i] == IEEE_754_HEADER && patched[i] == TYPE_ORDER_HEADER));
         // The statistics a reader now trusts are the values' min and max.
-        let metadata = ParquetMetaDataReader::decode_metadata(&patched[footer_range(&patched)]).unwrap();
+        let metadata = ParquetMetaDataReader::decode_metadata(&patched[footer_range(&patched).unwrap()]).unwrap();
         let first = metadata.row_group(0).column(1).statistics().unwrap();
         assert_eq!(first.min_bytes_opt(), Some(&40.1f64.to_le_bytes()[..]));
         assert_eq!(first.max_bytes_opt(), Some(&40.1f64.to_le_bytes()[..]));
@@ -304,7 +307,7 @@ mod tests {
         assert_eq!(ieee_754_order_headers(&[0x15, 0x04, 0x00]).unwrap(), Vec::<Option<usize>>::new());
         // Truncated anywhere, the footer is refused, never read past its end.
         let file = parquet_file();
-        let footer = &file[footer_range(&file)];
+        let footer = &file[footer_range(&file).unwrap()];
         for cut in [0, 1, footer.len() / 3, footer.len() / 2, footer.len() - 1] {
             assert!(relabel_float_columns(&mut footer[..cut].to_vec()).is_err(), "cut at {cut}");
             let _ = ieee_754_order_headers(&footer[..cut]);

@@ -401,12 +401,8 @@ impl<W: Write> FooterHold<W> {
     /// (`column_order::relabel_float_columns`), and returns the writer.
     fn finish(mut self) -> Result<W, String> {
         let mut held = self.held.take().unwrap_or_default();
-        // The file ends with the footer, its length (4 bytes, little-endian) and "PAR1".
-        let end = held.len().checked_sub(8).filter(|&end| &held[end + 4..] == b"PAR1");
-        let Some(end) = end else { return Err("the Parquet writer left no footer".to_string()) };
-        let length = u32::from_le_bytes([held[end], held[end + 1], held[end + 2], held[end + 3]]) as usize;
-        let start = end.checked_sub(length).ok_or("the Parquet footer is longer than what was held")?;
-        column_order::relabel_float_columns(&mut held[start..end])?;
+        let footer = column_order::footer_range(&held).ok_or("the Parquet writer left no whole footer")?;
+        column_order::relabel_float_columns(&mut held[footer])?;
         self.inner.write_all(&held).map_err(|e| e.to_string())?;
         self.inner.flush().map_err(|e| e.to_string())?;
         Ok(self.inner)
