@@ -91,7 +91,7 @@ pub use copy::CopyCounts;
 pub use ingest::{IngestRow, IngestWriter, Rejection};
 pub use lock::{LockError, RunLock, lock_path};
 pub use models::{RegisteredModel, Registration};
-pub use postgres::{WorkerRecord, is_postgres_url};
+pub use postgres::{WorkerRecord, is_postgres_url, redacted};
 pub use reader::{CatalogueReader, ReadError};
 pub use schema::labels_columns;
 pub use stage_io::{ClaimedFrame, PendingPosition, PendingScan, Selection, StageIo, StageIoError};

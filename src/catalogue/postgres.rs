@@ -28,7 +28,7 @@ pub fn is_postgres_url(text: &str) -> bool {
 }
 
 /// The URL without its password, for messages and `status`.
-pub(super) fn redacted(url: &str) -> String {
+pub fn redacted(url: &str) -> String {
     match (url.find("://"), url.rfind('@')) {
         (Some(scheme), Some(at)) if at > scheme => {
             let credentials = &url[scheme + 3..at];

@@ -114,8 +114,11 @@ Exit codes: 0 done, 1 error, 2 done but frames failed, 64 usage error, 130 inter
   drivemeta export --format csv --out - --where \"sun_altitude_deg < 0\" | head
   drivemeta export --out night.parquet --columns frame_id,trip_id,time_utc,lidar_occlusion_pct")]
     Export(export::ExportArgs),
-    /// Write an HTML page of pictures of the labels (distributions, coverage, map).
-    #[command(after_help = "Example:\n  drivemeta report --out report/ && xdg-open report/index.html")]
+    /// Write one self-contained HTML file: label summary, distributions, coverage, map, trips,
+    /// thumbnails of the frames at the extremes.
+    #[command(
+        after_help = "Examples:\n  drivemeta report && xdg-open report.html\n  drivemeta report --out nightly/report.html --force\n  drivemeta report --out trip.html --trip 2017-12-05-noon-7c21"
+    )]
     Report(report::ReportArgs),
     /// Register, list and check the ONNX models of the image stage.
     #[command(after_help = "Examples:

@@ -1,174 +1,161 @@
-//! The visual report: `index.html` with one SVG picture per panel: the distribution of every
-//! label (like the Pit30M paper's label density plots), stage coverage, frames per trip and
-//! per hour of day, the sun's altitude over each trip's day, where weather values came from,
-//! and a map of frame positions.
+//! The visual report: one self-contained HTML file (inline SVG charts, inline styles,
+//! thumbnails as `data:` URLs; it loads nothing, so it opens offline and can be mailed). It
+//! holds what an analyst looks at first: stage coverage, frames per trip and hour, a map,
+//! the sun over each trip's day, a summary table of every label (count, missing, mean,
+//! quantiles), each label's distribution (like the Pit30M paper's density plots), a table
+//! per trip, and thumbnails of the camera frames at the labels' extremes.
 //!
-//! One streaming pass over `labels` fills every panel (fixed bins, a bounded sample for the
-//! map and the sun curves), so the cost grows linearly and memory stays flat with the
-//! catalogue. Panels without data say why (which stage to run).
+//! Labels come from the stages' declarations ([`crate::stage::tables`]): a new stage's
+//! labels appear without touching the report. One streaming pass over `labels` fills
+//! everything in bounded memory (a [`Distribution`](distribution::Distribution) per label,
+//! a bounded map sample, a few extreme frames per kind), so the cost grows linearly and
+//! memory stays flat with the catalogue.
 
+pub mod distribution;
+mod extremes;
+mod page;
 pub mod svg;
+pub mod ticks;
 
 use std::collections::HashMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use rusqlite::types::ValueRef;
 
 use crate::catalogue::{CatalogueReader, StageStatus};
+use crate::limits::InputLimits;
+use crate::stage::{Label, LabelType, tables};
+use distribution::{Distribution, Histogram};
+use extremes::{Candidate, EXTREMES, Leaders};
+use ticks::{Ticks, nice_step};
 
-/// A label's distribution panel.
-struct LabelPanel {
-    column: &'static str,
-    title: &'static str,
-    axis: &'static str,
-    low: f64,
-    high: f64,
-    bins: usize,
-    /// The stage that fills the column (for the empty-panel message).
-    stage: &'static str,
-}
-
-const LABEL_PANELS: [LabelPanel; 11] = [
-    LabelPanel {
-        column: "sun_altitude_deg",
-        title: "Sun altitude",
-        axis: "degrees above the horizon",
-        low: -90.0,
-        high: 90.0,
-        bins: 36,
-        stage: "sun",
-    },
-    LabelPanel {
-        column: "precipitation_mm_h",
-        title: "Precipitation",
-        axis: "mm per hour",
-        low: 0.0,
-        high: 10.0,
-        bins: 40,
-        stage: "weather",
-    },
-    LabelPanel {
-        column: "visibility_km",
-        title: "Visibility",
-        axis: "km",
-        low: 0.0,
-        high: 20.0,
-        bins: 40,
-        stage: "weather",
-    },
-    LabelPanel {
-        column: "uv_index",
-        title: "UV index",
-        axis: "UV index",
-        low: 0.0,
-        high: 12.0,
-        bins: 24,
-        stage: "weather",
-    },
-    LabelPanel {
-        column: "temperature_c",
-        title: "Temperature",
-        axis: "deg C",
-        low: -30.0,
-        high: 40.0,
-        bins: 35,
-        stage: "weather",
-    },
-    LabelPanel {
-        column: "humidity_pct",
-        title: "Humidity",
-        axis: "percent",
-        low: 0.0,
-        high: 100.0,
-        bins: 25,
-        stage: "weather",
-    },
-    LabelPanel {
-        column: "cloud_cover_pct",
-        title: "Cloud cover",
-        axis: "percent",
-        low: 0.0,
-        high: 100.0,
-        bins: 25,
-        stage: "weather",
-    },
-    LabelPanel {
-        column: "wind_speed_m_s",
-        title: "Wind speed",
-        axis: "m/s",
-        low: 0.0,
-        high: 25.0,
-        bins: 25,
-        stage: "weather",
-    },
-    LabelPanel {
-        column: "image_occlusion_pct",
-        title: "Image occlusion",
-        axis: "percent of pixels on dynamic objects",
-        low: 0.0,
-        high: 100.0,
-        bins: 25,
-        stage: "image",
-    },
-    LabelPanel {
-        column: "lidar_occlusion_pct",
-        title: "LiDAR occlusion",
-        axis: "percent of points on dynamic objects",
-        low: 0.0,
-        high: 100.0,
-        bins: 25,
-        stage: "lidar",
-    },
-    LabelPanel {
-        column: "construction_pct",
-        title: "Construction",
-        axis: "percent of pixels on construction elements",
-        low: 0.0,
-        high: 100.0,
-        bins: 25,
-        stage: "image",
-    },
-];
-
+/// Frames drawn on the map at most (every n-th frame id).
 const MAP_POINTS: u64 = 20_000;
-const SUN_TRIPS: usize = 8;
-/// Seconds between kept points of a trip's sun curve.
-const SUN_STEP_S: f64 = 60.0;
+/// Distinct values of a text label counted one by one; the rest count as "others".
+const MAX_CATEGORIES: usize = 1000;
+/// Text label values shown as bars.
+const SHOWN_CATEGORIES: usize = 12;
+/// Trips shown as bars in "Frames per trip" (all are in the per-trip table).
+const SHOWN_TRIPS: usize = 40;
+/// Bins a histogram aims for.
+const BINS: f64 = 40.0;
+/// The sun more than 6 degrees below the horizon: night, as `docs/queries.sql` counts it.
+const NIGHT_BELOW_DEG: f64 = -6.0;
+/// Rain, as `docs/queries.sql` counts it.
+const RAIN_ABOVE_MM_H: f64 = 0.1;
 
 #[derive(Debug, Clone)]
 pub struct ReportRequest {
     pub catalogue: PathBuf,
+    /// The HTML file to write.
     pub out: PathBuf,
+    /// Replace `out` if it exists.
+    pub force: bool,
     pub trips: Vec<String>,
     /// Stage coverage, computed by the caller (it knows the stages and their configuration).
     pub stages: Vec<StageStatus>,
     /// Stages this drivemeta has (an empty panel says whether to run one or wait for it).
     pub known_stages: Vec<String>,
+    /// What reading a frame file for a thumbnail may take.
+    pub limits: InputLimits,
 }
 
 #[derive(Debug, Clone)]
 pub struct ReportSummary {
     pub frames: u64,
-    pub panels: usize,
-    pub index: PathBuf,
+    pub charts: usize,
+    pub thumbnails: usize,
+    pub out: PathBuf,
 }
 
-struct Accumulator {
-    histograms: Vec<Vec<u64>>,
-    seen: Vec<u64>,
-    trips: HashMap<String, u64>,
-    trip_order: Vec<String>,
-    hours: [u64; 24],
-    weather_sources: HashMap<String, u64>,
-    map: Vec<(f64, f64, usize)>,
-    sun: Vec<Vec<(f64, f64)>>,
-    sun_last: Vec<f64>,
+/// Refuses an `out` the report must not write: a folder, or a file that exists without
+/// `force`. Checked before any work, and again before the file is replaced.
+pub fn check_out(out: &Path, force: bool) -> anyhow::Result<()> {
+    if out.is_dir() {
+        anyhow::bail!(
+            "{} is a folder; the report is one HTML file now: give its name, e.g. --out {}",
+            out.display(),
+            out.join("report.html").display()
+        );
+    }
+    if out.exists() && !force {
+        anyhow::bail!("{} exists; pass --force to replace it", out.display());
+    }
+    Ok(())
+}
+
+/// What the pass keeps of one label.
+enum Tally {
+    Numbers(Distribution),
+    Flags { yes: u64, no: u64 },
+    Texts { counts: HashMap<String, u64>, others: u64 },
+}
+
+impl Tally {
+    fn values(&self) -> u64 {
+        match self {
+            Tally::Numbers(d) => d.count() + d.not_finite(),
+            Tally::Flags { yes, no } => yes + no,
+            Tally::Texts { counts, others } => counts.values().sum::<u64>() + others,
+        }
+    }
+}
+
+/// A stage's label, where the pass finds it and what it has seen.
+struct LabelTally {
+    label: Label,
+    stage: &'static str,
+    tally: Tally,
+}
+
+/// A per-trip table column: the share of frames past a threshold, or a mean.
+#[derive(Clone, Copy)]
+enum TripMeasure {
+    ShareBelow(f64),
+    ShareAbove(f64),
+    Mean,
+}
+
+const TRIP_COLUMNS: &[(&str, &str, TripMeasure)] = &[
+    ("night %", "sun_altitude_deg", TripMeasure::ShareBelow(NIGHT_BELOW_DEG)),
+    ("sun in view %", "sun_in_fov", TripMeasure::ShareAbove(0.5)),
+    ("rain %", "precipitation_mm_h", TripMeasure::ShareAbove(RAIN_ABOVE_MM_H)),
+    ("mean temperature (deg C)", "temperature_c", TripMeasure::Mean),
+    ("mean image occlusion %", "image_occlusion_pct", TripMeasure::Mean),
+    ("mean LiDAR occlusion %", "lidar_occlusion_pct", TripMeasure::Mean),
+    ("mean construction %", "construction_pct", TripMeasure::Mean),
+];
+
+#[derive(Clone, Default)]
+struct TripStats {
     frames: u64,
+    images: u64,
+    sweeps: u64,
+    first: f64,
+    last: f64,
+    /// Per [`TRIP_COLUMNS`] entry: (sum or count past the threshold, values seen).
+    measures: Vec<(f64, u64)>,
+}
+
+/// Everything the page shows, computed from the pass.
+struct Findings {
+    frames: u64,
+    /// Trips by frames, largest first.
+    trips: Vec<(String, TripStats)>,
+    hours: [u64; 24],
+    labels: Vec<LabelTally>,
+    /// Per coloured trip: (sum of altitudes, frames) per minute of the UTC day.
+    sun_minutes: Vec<Vec<(f64, u32)>>,
+    /// Per trip: sampled (lat, lon).
+    map: Vec<Vec<(f64, f64)>>,
+    map_points: usize,
+    extremes: Vec<Leaders>,
 }
 
 /// Builds the report. Reads through a read-only connection; blocking (see
 /// [`CatalogueReader`]).
 pub fn build(request: &ReportRequest) -> anyhow::Result<ReportSummary> {
+    check_out(&request.out, request.force)?;
     let mut reader = CatalogueReader::open(&request.catalogue)?;
     let filter = if request.trips.is_empty() {
         String::new()
@@ -176,248 +163,280 @@ pub fn build(request: &ReportRequest) -> anyhow::Result<ReportSummary> {
         let quoted: Vec<String> = request.trips.iter().map(|t| format!("'{}'", t.replace('\'', "''"))).collect();
         format!("WHERE trip_id IN ({})", quoted.join(", "))
     };
-    let total = reader.integer(&format!("SELECT count(*) FROM labels {filter}"))?;
-    let stride = (total as u64).div_ceil(MAP_POINTS).max(1);
-    let columns: Vec<&str> = LABEL_PANELS.iter().map(|p| p.column).collect();
-    let sql = format!(
-        "SELECT trip_id, unix_time, lat, lon, weather_source, {} FROM labels {filter} ORDER BY frame_id",
-        columns.join(", ")
-    );
-    let mut acc = Accumulator {
-        histograms: LABEL_PANELS.iter().map(|p| vec![0; p.bins]).collect(),
-        seen: vec![0; LABEL_PANELS.len()],
-        trips: HashMap::new(),
-        trip_order: Vec::new(),
-        hours: [0; 24],
-        weather_sources: HashMap::new(),
-        map: Vec::new(),
-        sun: Vec::new(),
-        sun_last: Vec::new(),
+    let findings = read(&mut reader, &filter)?;
+    let thumbnails = page::thumbnails(&mut reader, &findings, &request.limits)?;
+    let (html, charts) = page::render(request, &findings, &thumbnails);
+    let shown = thumbnails.iter().flatten().filter(|t| t.picture.is_ok()).count();
+    write_atomically(&request.out, request.force, html.as_bytes())?;
+    Ok(ReportSummary { frames: findings.frames, charts, thumbnails: shown, out: request.out.clone() })
+}
+
+/// Writes under a temporary name beside `out` and renames it over `out`, so that a report
+/// that fails half-way leaves no half file (and an old report stays whole).
+fn write_atomically(out: &Path, force: bool, bytes: &[u8]) -> anyhow::Result<()> {
+    check_out(out, force)?;
+    let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let temporary = out.with_file_name(format!(".{name}.partial-{}", std::process::id()));
+    let written = std::fs::write(&temporary, bytes).and_then(|()| std::fs::rename(&temporary, out));
+    if let Err(error) = written {
+        let _ = std::fs::remove_file(&temporary);
+        anyhow::bail!("cannot write {}: {error}", out.display());
+    }
+    Ok(())
+}
+
+fn number(value: ValueRef<'_>) -> Option<f64> {
+    match value {
+        ValueRef::Real(v) => Some(v),
+        ValueRef::Integer(v) => Some(v as f64),
+        _ => None,
+    }
+}
+
+fn text(value: ValueRef<'_>) -> anyhow::Result<Option<&str>> {
+    Ok(match value {
+        ValueRef::Text(bytes) => Some(std::str::from_utf8(bytes)?),
+        _ => None,
+    })
+}
+
+/// The one pass over `labels`.
+fn read(reader: &mut CatalogueReader, filter: &str) -> anyhow::Result<Findings> {
+    // Trips by size first: the largest get the colours, and the map's stride needs the total.
+    let mut trips: Vec<(String, TripStats)> = Vec::new();
+    reader.for_each_row(&format!("SELECT trip_id, count(*) FROM labels {filter} GROUP BY trip_id"), |row| {
+        let trip = text(row[0])?.unwrap_or_default().to_string();
+        let stats = TripStats { frames: number(row[1]).unwrap_or(0.0) as u64, ..TripStats::default() };
+        trips.push((trip, stats));
+        Ok::<_, anyhow::Error>(())
+    })?;
+    trips.sort_by(|a, b| b.1.frames.cmp(&a.1.frames).then(a.0.cmp(&b.0)));
+    let total: u64 = trips.iter().map(|(_, s)| s.frames).sum();
+    let mut trip_index: HashMap<String, usize> = trips.iter().enumerate().map(|(i, (t, _))| (t.clone(), i)).collect();
+    let coloured = trips.len().min(svg::PALETTE.len());
+    for (_, stats) in &mut trips {
+        *stats = TripStats {
+            first: f64::INFINITY,
+            last: f64::NEG_INFINITY,
+            measures: vec![(0.0, 0); TRIP_COLUMNS.len()],
+            ..TripStats::default()
+        };
+    }
+
+    let mut labels: Vec<LabelTally> = tables()
+        .flat_map(|table| table.labels().map(move |(_, label)| (table.name, label)))
+        .filter(|(_, label)| label.ty != LabelType::Timestamp)
+        .map(|(stage, label)| {
+            let tally = match label.ty {
+                LabelType::Boolean => Tally::Flags { yes: 0, no: 0 },
+                LabelType::Text => Tally::Texts { counts: HashMap::new(), others: 0 },
+                _ => Tally::Numbers(Distribution::default()),
+            };
+            LabelTally { label, stage, tally }
+        })
+        .collect();
+    let position = |name: &str| labels.iter().position(|l| l.label.name == name);
+    let trip_columns: Vec<Option<usize>> = TRIP_COLUMNS.iter().map(|(_, name, _)| position(name)).collect();
+    let sun_altitude = position("sun_altitude_deg");
+    let image_kind = |kind: Option<&str>| kind == Some("image");
+    let extreme_columns: Vec<(Option<usize>, Option<usize>)> =
+        EXTREMES.iter().map(|e| (position(e.label), e.when.and_then(|(name, _)| position(name)))).collect();
+
+    const FIRST_LABEL: usize = 6;
+    let columns: Vec<&str> = labels.iter().map(|l| l.label.name).collect();
+    let sql =
+        format!("SELECT frame_id, trip_id, kind, unix_time, lat, lon, {} FROM labels {filter}", columns.join(", "));
+    let stride = total.div_ceil(MAP_POINTS).max(1) as i64;
+    let mut findings = Findings {
         frames: 0,
+        trips: Vec::new(),
+        hours: [0; 24],
+        labels: Vec::new(),
+        sun_minutes: vec![vec![(0.0, 0); 1440]; coloured],
+        map: vec![Vec::new(); trips.len()],
+        map_points: 0,
+        extremes: vec![Leaders::default(); EXTREMES.len()],
     };
     reader.for_each_row(&sql, |row| -> anyhow::Result<()> {
-        let trip = match row[0] {
-            ValueRef::Text(bytes) => std::str::from_utf8(bytes)?,
-            _ => "",
-        };
-        let trip_index = match acc.trips.get_mut(trip) {
-            Some(count) => {
-                *count += 1;
-                acc.trip_order.iter().position(|t| t == trip).unwrap_or(0)
-            }
+        let frame_id = number(row[0]).unwrap_or(0.0) as i64;
+        let trip_name = text(row[1])?.unwrap_or_default();
+        let trip = match trip_index.get(trip_name) {
+            Some(&i) => i,
             None => {
-                acc.trips.insert(trip.to_string(), 1);
-                acc.trip_order.push(trip.to_string());
-                acc.trip_order.len() - 1
+                // A trip ingested since the count (PostgreSQL, another worker): one more row.
+                trip_index.insert(trip_name.to_string(), trips.len());
+                let stats = TripStats {
+                    first: f64::INFINITY,
+                    last: f64::NEG_INFINITY,
+                    measures: vec![(0.0, 0); TRIP_COLUMNS.len()],
+                    ..TripStats::default()
+                };
+                trips.push((trip_name.to_string(), stats));
+                findings.map.push(Vec::new());
+                trips.len() - 1
             }
         };
-        let number = |i: usize| -> Option<f64> {
-            match row[i] {
-                ValueRef::Real(v) => Some(v),
-                ValueRef::Integer(v) => Some(v as f64),
-                _ => None,
-            }
-        };
-        let unix = number(1).unwrap_or(0.0);
-        let hour_of_day = unix.rem_euclid(86_400.0) / 3600.0;
-        acc.hours[(hour_of_day as usize).min(23)] += 1;
-        if acc.frames.is_multiple_of(stride)
-            && let (Some(lat), Some(lon)) = (number(2), number(3))
+        let kind = text(row[2])?;
+        let unix = number(row[3]);
+        findings.frames += 1;
+        let stats = &mut trips[trip].1;
+        stats.frames += 1;
+        match kind {
+            Some("image") => stats.images += 1,
+            Some("lidar") => stats.sweeps += 1,
+            _ => {}
+        }
+        if let Some(unix) = unix {
+            stats.first = stats.first.min(unix);
+            stats.last = stats.last.max(unix);
+            findings.hours[(unix.rem_euclid(86_400.0) / 3600.0) as usize % 24] += 1;
+        }
+        if frame_id.rem_euclid(stride) == 0
+            && let (Some(lat), Some(lon)) = (number(row[4]), number(row[5]))
         {
-            acc.map.push((lat, lon, trip_index));
+            findings.map[trip].push((lat, lon));
+            findings.map_points += 1;
         }
-        if let ValueRef::Text(source) = row[4] {
-            let source = std::str::from_utf8(source)?;
-            *acc.weather_sources.entry(source.to_string()).or_default() += 1;
-        }
-        for (p, panel) in LABEL_PANELS.iter().enumerate() {
-            if let Some(value) = number(5 + p) {
-                let position = (value - panel.low) / (panel.high - panel.low) * panel.bins as f64;
-                let bin = (position.floor().max(0.0) as usize).min(panel.bins - 1);
-                acc.histograms[p][bin] += 1;
-                acc.seen[p] += 1;
-                if p == 0 && trip_index < SUN_TRIPS {
-                    while acc.sun.len() <= trip_index {
-                        acc.sun.push(Vec::new());
-                        acc.sun_last.push(f64::MIN);
+        for (l, tally) in labels.iter_mut().enumerate() {
+            let cell = row[FIRST_LABEL + l];
+            match &mut tally.tally {
+                Tally::Numbers(d) => {
+                    if let Some(v) = number(cell) {
+                        d.add(v);
                     }
-                    if unix - acc.sun_last[trip_index] >= SUN_STEP_S {
-                        acc.sun_last[trip_index] = unix;
-                        acc.sun[trip_index].push((hour_of_day, value));
+                }
+                Tally::Flags { yes, no } => match number(cell) {
+                    Some(v) if v != 0.0 => *yes += 1,
+                    Some(_) => *no += 1,
+                    None => {}
+                },
+                Tally::Texts { counts, others } => {
+                    if let Some(value) = text(cell)? {
+                        let full = counts.len() >= MAX_CATEGORIES;
+                        match counts.get_mut(value) {
+                            Some(count) => *count += 1,
+                            None if full => *others += 1,
+                            None => {
+                                counts.insert(value.to_string(), 1);
+                            }
+                        }
                     }
                 }
             }
         }
-        acc.frames += 1;
+        for ((column, measure), slot) in
+            trip_columns.iter().zip(TRIP_COLUMNS.iter().map(|c| c.2)).zip(&mut stats.measures)
+        {
+            if let Some(v) = column.and_then(|c| number(row[FIRST_LABEL + c])) {
+                slot.1 += 1;
+                slot.0 += match measure {
+                    TripMeasure::ShareBelow(limit) => f64::from(u8::from(v < limit)),
+                    TripMeasure::ShareAbove(limit) => f64::from(u8::from(v > limit)),
+                    TripMeasure::Mean => v,
+                };
+            }
+        }
+        if trip < coloured
+            && let (Some(unix), Some(altitude)) = (unix, sun_altitude.and_then(|c| number(row[FIRST_LABEL + c])))
+        {
+            let minute = (unix.rem_euclid(86_400.0) / 60.0) as usize % 1440;
+            let slot = &mut findings.sun_minutes[trip][minute];
+            slot.0 += altitude;
+            slot.1 += 1;
+        }
+        if image_kind(kind) {
+            for ((extreme, leaders), (column, when)) in
+                EXTREMES.iter().zip(&mut findings.extremes).zip(&extreme_columns)
+            {
+                let Some(value) = column.and_then(|c| number(row[FIRST_LABEL + c])) else { continue };
+                if extreme.above.is_some_and(|above| value <= above) {
+                    continue;
+                }
+                if let Some((_, wanted)) = extreme.when
+                    && when.and_then(|c| number(row[FIRST_LABEL + c])) != Some(wanted)
+                {
+                    continue;
+                }
+                leaders.offer(extreme.highest, Candidate { value, frame_id, trip, unix_time: unix.unwrap_or(0.0) });
+            }
+        }
         Ok(())
     })?;
-    write(request, &acc)
+    for tally in &mut labels {
+        if let Tally::Numbers(d) = &mut tally.tally {
+            d.finish();
+        }
+    }
+    findings.trips = trips;
+    findings.labels = labels;
+    Ok(findings)
 }
 
-fn write(request: &ReportRequest, acc: &Accumulator) -> anyhow::Result<ReportSummary> {
-    std::fs::create_dir_all(&request.out)?;
-    let mut panels: Vec<(String, String, String)> = Vec::new(); // (file, caption, svg)
-    let why_empty = |stage: &str| -> String {
-        if request.known_stages.iter().any(|s| s == stage) {
-            format!("no values yet: run `drivemeta run --stages {stage}`")
-        } else {
-            format!("no values: the {stage} stage is not in this drivemeta yet")
+/// The histogram a label's distribution is drawn with: over the declared domain, else over
+/// the values (their central 99 % where a few outliers would squash the rest into one bar);
+/// bins of a 1/2/5 width, whole for integer labels.
+fn histogram_of(label: &Label, d: &Distribution) -> Option<Histogram> {
+    let (min, max) = (d.min()?, d.max()?);
+    let whole = label.ty == LabelType::Integer;
+    let (low, high) = match label.shown.domain {
+        Some((low, high)) => (low.min(min), high.max(max)),
+        None => {
+            let (p_low, p_high) = (d.quantile(0.005)?.value, d.quantile(0.995)?.value);
+            let (low, high) =
+                if (max - min) > 4.0 * (p_high - p_low) && p_high > p_low { (p_low, p_high) } else { (min, max) };
+            let ticks = Ticks::covering(low, high, 5, whole);
+            (ticks.first, ticks.last())
         }
     };
-
-    // Coverage per stage.
-    let coverage = if request.stages.is_empty() {
-        svg::empty("Coverage per stage", "no stages")
-    } else {
-        let rows: Vec<(String, Vec<u64>)> =
-            request.stages.iter().map(|s| (s.stage.clone(), vec![s.done, s.pending, s.failed])).collect();
-        svg::stacked_bars(
-            "Coverage per stage",
-            &rows,
-            &[("done", "#009E73"), ("pending", "#E69F00"), ("failed", "#D55E00")],
-        )
-    };
-    let coverage_caption: Vec<String> = request
-        .stages
-        .iter()
-        .map(|s| format!("{}: {} done, {} pending, {} failed", s.stage, s.done, s.pending, s.failed))
-        .collect();
-    panels.push(("coverage.svg".into(), coverage_caption.join("; "), coverage));
-
-    // Frames per trip (largest first, at most 40) and per hour of day.
-    let mut trips: Vec<(String, u64)> = acc.trips.iter().map(|(t, n)| (t.clone(), *n)).collect();
-    trips.sort_by(|a, b| b.1.cmp(&a.1).then(a.0.cmp(&b.0)));
-    let shown = trips.len().min(40);
-    let trips_svg = if trips.is_empty() {
-        svg::empty("Frames per trip", "no frames: ingest a manifest or a dataset folder")
-    } else {
-        svg::bars("Frames per trip", "trip (largest first)", &trips[..shown])
-    };
-    panels.push(("frames_per_trip.svg".into(), format!("{} trips; the {shown} largest shown", trips.len()), trips_svg));
-    let hours: Vec<(String, u64)> = acc.hours.iter().enumerate().map(|(h, n)| (format!("{h:02}"), *n)).collect();
-    let hours_svg = if acc.frames == 0 {
-        svg::empty("Frames per hour of day", "no frames")
-    } else {
-        svg::bars("Frames per hour of day (UTC)", "hour of day, UTC", &hours)
-    };
-    panels.push(("frames_per_hour.svg".into(), "frames by the UTC hour they were captured in".into(), hours_svg));
-
-    // The sun over each trip's day.
-    let series: Vec<(String, Vec<(f64, f64)>)> = acc
-        .sun
-        .iter()
-        .enumerate()
-        .filter(|(_, points)| !points.is_empty())
-        .map(|(i, points)| (acc.trip_order[i].clone(), points.clone()))
-        .collect();
-    let sun_svg = if series.is_empty() {
-        svg::empty("Sun altitude over the day", &why_empty("sun"))
-    } else {
-        svg::lines(
-            "Sun altitude over the day of each trip",
-            "time of day, UTC (hours)",
-            "sun altitude (deg)",
-            (0.0, 24.0),
-            (-90.0, 90.0),
-            &series,
-        )
-    };
-    panels.push(("sun_over_day.svg".into(), format!("first {} trips, one point a minute", series.len()), sun_svg));
-
-    // Where weather values came from.
-    let mut sources: Vec<(String, u64)> = acc.weather_sources.iter().map(|(s, n)| (s.clone(), *n)).collect();
-    sources.sort_by_key(|source| std::cmp::Reverse(source.1));
-    let sources_svg = if sources.is_empty() {
-        svg::empty("Weather sources", &why_empty("weather"))
-    } else {
-        svg::bars("Where weather values came from", "source", &sources)
-    };
-    panels.push(("weather_sources.svg".into(), "frames per weather source".into(), sources_svg));
-
-    // Map.
-    let legend: Vec<String> = acc.trip_order.iter().take(svg::PALETTE.len()).cloned().collect();
-    let map_svg = if acc.map.is_empty() {
-        svg::empty("Frame positions", "no positioned frames")
-    } else {
-        svg::map("Frame positions", &acc.map, &legend)
-    };
-    panels.push((
-        "map.svg".into(),
-        format!("{} of {} frames drawn, coloured by trip", acc.map.len(), acc.frames),
-        map_svg,
-    ));
-
-    // Label distributions.
-    for (p, panel) in LABEL_PANELS.iter().enumerate() {
-        let file = format!("label_{}.svg", panel.column);
-        let picture = if acc.seen[p] == 0 {
-            svg::empty(panel.title, &why_empty(panel.stage))
-        } else {
-            svg::histogram(
-                &format!("{} ({} frames)", panel.title, acc.seen[p]),
-                panel.axis,
-                panel.low,
-                panel.high,
-                &acc.histograms[p],
-            )
-        };
-        let caption = format!("{}: {} of {} frames have a value", panel.column, acc.seen[p], acc.frames);
-        panels.push((file, caption, picture));
+    let mut width = nice_step((high - low) / BINS);
+    if whole {
+        width = width.max(1.0).round();
     }
-
-    for (file, _, picture) in &panels {
-        std::fs::write(request.out.join(file), picture)?;
-    }
-    let index = request.out.join("index.html");
-    std::fs::write(&index, html(request, acc, &panels))?;
-    Ok(ReportSummary { frames: acc.frames, panels: panels.len(), index })
+    let first = (low / width + 1e-9).floor() * width;
+    // Whole bins hold one value each from `first`: the largest needs a bin of its own.
+    let bins = if whole {
+        ((high - first) / width).floor() as usize + 1
+    } else {
+        (((high - first) / width - 1e-9).ceil() as usize).max(1)
+    };
+    Some(d.histogram(first, width, bins))
 }
 
-fn html(request: &ReportRequest, acc: &Accumulator, panels: &[(String, String, String)]) -> String {
-    let figures: Vec<String> = panels
-        .iter()
-        .map(|(file, caption, _)| {
-            format!(
-                "<figure><img src=\"{file}\" alt=\"{alt}\" width=\"{w}\" height=\"{h}\"><figcaption>{caption}</figcaption></figure>",
-                alt = svg::escape(file),
-                w = svg::WIDTH,
-                h = svg::HEIGHT,
-                caption = svg::escape(caption)
-            )
-        })
-        .collect();
-    let scope =
-        if request.trips.is_empty() { "all trips".to_string() } else { format!("trips {}", request.trips.join(", ")) };
-    format!(
-        r#"<!doctype html>
-<html lang="en"><head><meta charset="utf-8"><title>drivemeta report</title>
-<style>
-body {{ font-family: sans-serif; margin: 24px; color: #222; }}
-main {{ display: grid; grid-template-columns: repeat(auto-fill, minmax(580px, 1fr)); gap: 16px; }}
-figure {{ margin: 0; border: 1px solid #ddd; padding: 8px; background: #fff; }}
-figcaption {{ font-size: 12px; color: #555; margin-top: 4px; }}
-</style></head>
-<body>
-<h1>drivemeta report</h1>
-<p>Catalogue <code>{catalogue}</code>, {scope}: {frames} frames in {trips} trips. Generated {now} by drivemeta {version}.</p>
-<main>
-{figures}
-</main>
-<script>
-// For automated checks: how many pictures the browser actually rendered.
-window.addEventListener('load', () => {{
-  const images = [...document.images];
-  const rendered = images.filter(i => i.complete && i.naturalWidth > 0).length;
-  document.title = `drivemeta report: rendered ${{rendered}} of ${{images.length}} pictures`;
-}});
-</script>
-</body></html>
-"#,
-        catalogue = svg::escape(&request.catalogue.display().to_string()),
-        frames = acc.frames,
-        trips = acc.trips.len(),
-        now = chrono::Utc::now().to_rfc3339_opts(chrono::SecondsFormat::Secs, true),
-        version = env!("CARGO_PKG_VERSION"),
-        figures = figures.join("\n"),
-    )
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::stage::Shown;
+
+    fn label(ty: LabelType, domain: Option<(f64, f64)>) -> Label {
+        Label { name: "x", ty, shown: Shown { title: None, unit: None, domain } }
+    }
+
+    #[test]
+    fn histograms_span_the_domain_or_the_values() {
+        let mut d = Distribution::default();
+        for v in 0..=80 {
+            d.add(f64::from(v) - 30.0);
+        }
+        let h = histogram_of(&label(LabelType::Real, Some((-90.0, 90.0))), &d).unwrap();
+        assert_eq!((h.low, h.width, h.counts.len()), (-90.0, 5.0, 36));
+        let h = histogram_of(&label(LabelType::Real, None), &d).unwrap();
+        assert!(h.low <= -30.0 && h.high() >= 50.0 && h.high() <= 60.0, "{h:?}");
+        assert_eq!(h.counts.iter().sum::<u64>(), 81);
+        // Outliers: the central values get the bins, the outliers are counted outside.
+        let mut skewed = Distribution::default();
+        for i in 0..10_000 {
+            skewed.add(f64::from(i % 100) / 10.0);
+        }
+        skewed.add(1e6);
+        let h = histogram_of(&label(LabelType::Real, None), &skewed).unwrap();
+        assert!(h.high() <= 20.0 && h.above == 1, "{h:?}");
+        // Integer labels get whole bins.
+        let mut counts = Distribution::default();
+        for v in [0.0, 1.0, 2.0, 3.0] {
+            counts.add(v);
+        }
+        let h = histogram_of(&label(LabelType::Integer, None), &counts).unwrap();
+        assert_eq!((h.low, h.width, h.counts.as_slice()), (0.0, 1.0, [1, 1, 1, 1].as_slice()));
+        assert_eq!(h.counts.iter().sum::<u64>(), 4);
+    }
 }

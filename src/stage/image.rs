@@ -35,9 +35,17 @@ pub(crate) static IMAGE_TABLE: StageTable = StageTable {
     name: "image",
     columns: &[
         // Pixels on dynamic classes; NULL: see note.
-        Column::real("occlusion_pct").check("occlusion_pct BETWEEN 0 AND 100").label("image_occlusion_pct"),
+        Column::real("occlusion_pct")
+            .check("occlusion_pct BETWEEN 0 AND 100")
+            .label("image_occlusion_pct")
+            .titled("Image occlusion", "percent of pixels on dynamic objects")
+            .domain(0.0, 100.0),
         // NULL: see construction_note (a model without construction classes).
-        Column::real("construction_pct").check("construction_pct BETWEEN 0 AND 100").label("construction_pct"),
+        Column::real("construction_pct")
+            .check("construction_pct BETWEEN 0 AND 100")
+            .label("construction_pct")
+            .titled("Construction", "percent of pixels on construction elements")
+            .domain(0.0, 100.0),
         Column::text("construction_note"),
         // A blank (white) frame: not measured.
         Column::integer("blank").required().check("blank IN (0, 1)"),
@@ -46,7 +54,7 @@ pub(crate) static IMAGE_TABLE: StageTable = StageTable {
         Column::integer("width"),
         Column::integer("height"),
         // The model card's name.
-        Column::text("model").required().label("image_model"),
+        Column::text("model").required().label("image_model").titled("Image model", "model card"),
         Column::text("model_sha256").required(),
         // {"car": 0.12, ...}: shares 0..1, absent = 0.
         Column::json("class_fractions"),

@@ -57,9 +57,13 @@ pub(crate) static LIDAR_TABLE: StageTable = StageTable {
     columns: &[
         Column::text("method").required().check("method IN ('range-model', 'camera')"),
         // Dynamic / counted points; NULL: see note.
-        Column::real("occlusion_pct").check("occlusion_pct BETWEEN 0 AND 100").label("lidar_occlusion_pct"),
+        Column::real("occlusion_pct")
+            .check("occlusion_pct BETWEEN 0 AND 100")
+            .label("lidar_occlusion_pct")
+            .titled("LiDAR occlusion", "percent of points on dynamic objects")
+            .domain(0.0, 100.0),
         // Points counted: range-model, every point that projects; camera, those in view.
-        Column::integer("points").required().label("lidar_points"),
+        Column::integer("points").required().label("lidar_points").titled("LiDAR points counted", "points"),
         Column::integer("dynamic_points").required(),
         // Points in the file.
         Column::integer("sweep_points").required(),
@@ -68,7 +72,7 @@ pub(crate) static LIDAR_TABLE: StageTable = StageTable {
         // 'file', or 'filled:<raw value>' for sweeps without intensity (the card's).
         Column::text("intensity").required(),
         // The model card's name.
-        Column::text("model").required().label("lidar_model"),
+        Column::text("model").required().label("lidar_model").titled("LiDAR model", "model card"),
         Column::text("model_sha256").required(),
         // Why occlusion_pct is NULL.
         Column::text("note"),

@@ -19,15 +19,33 @@ pub(crate) static SUN_TABLE: StageTable = StageTable {
     name: "sun",
     columns: &[
         // Geometric (no refraction): Pit30M's sun altitude.
-        Column::real("altitude_deg").required().label("sun_altitude_deg"),
+        Column::real("altitude_deg")
+            .required()
+            .label("sun_altitude_deg")
+            .titled("Sun altitude", "degrees above the horizon")
+            .domain(-90.0, 90.0),
         // Clockwise from north.
-        Column::real("azimuth_deg").required().label("sun_azimuth_deg"),
+        Column::real("azimuth_deg")
+            .required()
+            .label("sun_azimuth_deg")
+            .titled("Sun azimuth", "degrees clockwise from north")
+            .domain(0.0, 360.0),
         // Apparent, for the configured atmosphere.
-        Column::real("altitude_refracted_deg").required().label("sun_altitude_refracted_deg"),
+        Column::real("altitude_refracted_deg")
+            .required()
+            .label("sun_altitude_refracted_deg")
+            .titled("Apparent sun altitude", "degrees, with refraction")
+            .domain(-90.0, 90.0),
         // Sun vs optical axis; NULL without heading.
-        Column::real("camera_angle_deg").label("sun_camera_angle_deg"),
+        Column::real("camera_angle_deg")
+            .label("sun_camera_angle_deg")
+            .titled("Sun to camera axis", "degrees")
+            .domain(0.0, 180.0),
         // 0/1; NULL without heading.
-        Column::integer("in_fov").check("in_fov IN (0, 1)").flag_label("sun_in_fov"),
+        Column::integer("in_fov")
+            .check("in_fov IN (0, 1)")
+            .flag_label("sun_in_fov")
+            .titled("Sun in the field of view", "share of frames"),
     ],
     needs: &[],
 };

@@ -33,14 +33,30 @@ pub enum LabelType {
 }
 
 /// How a column appears in the `labels` view.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Label {
     pub name: &'static str,
     pub ty: LabelType,
+    /// How `drivemeta report` shows it.
+    pub shown: Shown,
+}
+
+/// A label's title and unit in the report, and its axis where the values have a fixed
+/// domain (a percentage, the sun's altitude), so that reports of different catalogues
+/// compare at a glance. Without a domain the axis follows the values.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Shown {
+    pub title: Option<&'static str>,
+    pub unit: Option<&'static str>,
+    pub domain: Option<(f64, f64)>,
+}
+
+impl Shown {
+    const NONE: Shown = Shown { title: None, unit: None, domain: None };
 }
 
 /// One column of a stage table.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Column {
     pub name: &'static str,
     pub ty: SqlType,
@@ -87,11 +103,31 @@ impl Column {
             SqlType::Real => LabelType::Real,
             SqlType::Text | SqlType::Json | SqlType::Blob => LabelType::Text,
         };
-        Column { label: Some(Label { name, ty }), ..self }
+        Column { label: Some(Label { name, ty, shown: Shown::NONE }), ..self }
     }
     /// Shown in `labels` as `name`, a 0/1 column exported as a boolean.
     pub const fn flag_label(self, name: &'static str) -> Column {
-        Column { label: Some(Label { name, ty: LabelType::Boolean }), ..self }
+        Column { label: Some(Label { name, ty: LabelType::Boolean, shown: Shown::NONE }), ..self }
+    }
+    /// The label's title and unit in the report (after [`Column::label`]).
+    pub const fn titled(self, title: &'static str, unit: &'static str) -> Column {
+        match self.label {
+            Some(label) => {
+                let shown = Shown { title: Some(title), unit: Some(unit), ..label.shown };
+                Column { label: Some(Label { shown, ..label }), ..self }
+            }
+            None => panic!("titled() describes a label: call label() first"),
+        }
+    }
+    /// The values' fixed domain, the report's axis (after [`Column::label`]).
+    pub const fn domain(self, low: f64, high: f64) -> Column {
+        match self.label {
+            Some(label) => {
+                let shown = Shown { domain: Some((low, high)), ..label.shown };
+                Column { label: Some(Label { shown, ..label }), ..self }
+            }
+            None => panic!("domain() describes a label: call label() first"),
+        }
     }
 }
 
@@ -106,7 +142,7 @@ pub struct Need {
 }
 
 /// A stage's output table: `frame_id, config_id, run_id`, then `columns`.
-#[derive(Debug, PartialEq, Eq)]
+#[derive(Debug, PartialEq)]
 pub struct StageTable {
     pub name: &'static str,
     pub columns: &'static [Column],
@@ -131,7 +167,12 @@ mod tests {
 
     #[test]
     fn builders_set_what_they_say() {
-        const C: Column = Column::real("share").required().check("share BETWEEN 0 AND 1").label("x_share");
+        const C: Column = Column::real("share")
+            .required()
+            .check("share BETWEEN 0 AND 1")
+            .label("x_share")
+            .titled("Share", "0 to 1")
+            .domain(0.0, 1.0);
         assert_eq!(
             C,
             Column {
@@ -139,9 +180,14 @@ mod tests {
                 ty: SqlType::Real,
                 required: true,
                 check: Some("share BETWEEN 0 AND 1"),
-                label: Some(Label { name: "x_share", ty: LabelType::Real }),
+                label: Some(Label {
+                    name: "x_share",
+                    ty: LabelType::Real,
+                    shown: Shown { title: Some("Share"), unit: Some("0 to 1"), domain: Some((0.0, 1.0)) },
+                }),
             }
         );
+        assert_eq!(Column::real("r").label("r").label.unwrap().shown, Shown::NONE);
         assert_eq!(Column::integer("f").flag_label("g").label.unwrap().ty, LabelType::Boolean);
         assert_eq!(Column::json("j").label("j").label.unwrap().ty, LabelType::Text);
         assert!(!Column::text("t").required && Column::text("t").label.is_none());

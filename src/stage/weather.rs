@@ -39,15 +39,15 @@ pub const WEATHER_STAGE_VERSION: u32 = 1;
 pub(crate) static WEATHER_TABLE: StageTable = StageTable {
     name: "weather",
     columns: &[
-        Column::real("precipitation_mm_h").label("precipitation_mm_h"),
-        Column::real("visibility_km").label("visibility_km"),
-        Column::real("uv_index").label("uv_index"),
-        Column::real("temperature_c").label("temperature_c"),
-        Column::real("humidity_pct").label("humidity_pct"),
-        Column::real("cloud_cover_pct").label("cloud_cover_pct"),
-        Column::real("wind_speed_m_s").label("wind_speed_m_s"),
+        Column::real("precipitation_mm_h").label("precipitation_mm_h").titled("Precipitation", "mm per hour"),
+        Column::real("visibility_km").label("visibility_km").titled("Visibility", "km"),
+        Column::real("uv_index").label("uv_index").titled("UV index", "UV index"),
+        Column::real("temperature_c").label("temperature_c").titled("Temperature", "deg C"),
+        Column::real("humidity_pct").label("humidity_pct").titled("Humidity", "percent").domain(0.0, 100.0),
+        Column::real("cloud_cover_pct").label("cloud_cover_pct").titled("Cloud cover", "percent").domain(0.0, 100.0),
+        Column::real("wind_speed_m_s").label("wind_speed_m_s").titled("Wind speed", "m/s"),
         // Providers used, e.g. 'darksky+isd+computed'; NULL: none covers the frame.
-        Column::text("source").label("weather_source"),
+        Column::text("source").label("weather_source").titled("Weather source", "providers"),
         // One letter per field, in the order above: d = darksky, i = isd, o = open-meteo,
         // c = computed (clear sky x cloud factor), s = computed (clear sky, cloud cover
         // unknown), - = none. Compact: 30M frames x 7 bytes.

@@ -28,20 +28,49 @@ pub(crate) static QUALITY_TABLE: StageTable = StageTable {
     name: "quality",
     columns: &[
         // Mean BT.601 luma, 0..255.
-        Column::real("luma_mean").required().check("luma_mean BETWEEN 0 AND 255").label("luma_mean"),
+        Column::real("luma_mean")
+            .required()
+            .check("luma_mean BETWEEN 0 AND 255")
+            .label("luma_mean")
+            .titled("Mean luma", "BT.601 luma, 0 to 255")
+            .domain(0.0, 255.0),
         // Pixels with luma below 16 / above 239.
         Column::real("underexposed_pct")
             .required()
             .check("underexposed_pct BETWEEN 0 AND 100")
-            .label("underexposed_pct"),
-        Column::real("overexposed_pct").required().check("overexposed_pct BETWEEN 0 AND 100").label("overexposed_pct"),
+            .label("underexposed_pct")
+            .titled("Underexposed pixels", "percent with luma below 16")
+            .domain(0.0, 100.0),
+        Column::real("overexposed_pct")
+            .required()
+            .check("overexposed_pct BETWEEN 0 AND 100")
+            .label("overexposed_pct")
+            .titled("Overexposed pixels", "percent with luma above 239")
+            .domain(0.0, 100.0),
         // Variance of the 4-neighbour Laplacian of the luma (0: no detail).
-        Column::real("sharpness").required().check("sharpness >= 0").label("sharpness"),
+        Column::real("sharpness")
+            .required()
+            .check("sharpness >= 0")
+            .label("sharpness")
+            .titled("Sharpness", "variance of the Laplacian"),
         // 1 - min/max directional gradient energy, 0..1; NULL: a flat frame.
-        Column::real("motion_blur").check("motion_blur BETWEEN 0 AND 1").label("motion_blur"),
+        Column::real("motion_blur")
+            .check("motion_blur BETWEEN 0 AND 1")
+            .label("motion_blur")
+            .titled("Motion blur", "0 none to 1 along one direction")
+            .domain(0.0, 1.0),
         // Pixels in saturated blobs of the glare size, and how many such blobs.
-        Column::real("glare_pct").required().check("glare_pct BETWEEN 0 AND 100").label("glare_pct"),
-        Column::integer("glare_blobs").required().check("glare_blobs >= 0").label("glare_blobs"),
+        Column::real("glare_pct")
+            .required()
+            .check("glare_pct BETWEEN 0 AND 100")
+            .label("glare_pct")
+            .titled("Glare", "percent of pixels in saturated blobs")
+            .domain(0.0, 100.0),
+        Column::integer("glare_blobs")
+            .required()
+            .check("glare_blobs >= 0")
+            .label("glare_blobs")
+            .titled("Glare blobs", "blobs per frame"),
         Column::integer("width").required(),
         Column::integer("height").required(),
     ],
