@@ -40,8 +40,10 @@ def main():
         wall, rss = measured(base + ["export", "--format", fmt, "--out", out, "--force"])
         size = os.path.getsize(out) / 2**20
         lines.append(f"| {fmt} | {args.frames:,} | {wall:.2f} s | {args.frames / wall:,.0f} | {rss:.0f} MiB | {size:.0f} MiB |")
-    wall, rss = measured(base + ["report", "--out", os.path.join(args.out, f"report-{args.frames}")])
-    lines.append(f"| report (17 pictures) | {args.frames:,} | {wall:.2f} s | {args.frames / wall:,.0f} | {rss:.0f} MiB | - |")
+    out = os.path.join(args.out, f"report-{args.frames}.html")
+    wall, rss = measured(base + ["report", "--out", out, "--force"])
+    size = os.path.getsize(out) / 2**20
+    lines.append(f"| report (one HTML file) | {args.frames:,} | {wall:.2f} s | {args.frames / wall:,.0f} | {rss:.0f} MiB | {size:.1f} MiB |")
     report = "\n".join(lines)
     print(report)
     with open(os.path.join(args.out, "analysis.md"), "w") as f:

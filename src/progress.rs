@@ -138,10 +138,12 @@ pub struct Counter {
 
 impl Counter {
     /// Sets the total once it is known.
+    /// Never below the position: on PostgreSQL the others' frames can arrive before this
+    /// worker's count of what was pending, and a share over 100 % reads as a bug.
     pub fn set_total(&mut self, total: u64) {
-        self.total = total;
+        self.total = total.max(self.position);
         if let Some(bar) = &self.bar {
-            bar.set_length(total);
+            bar.set_length(self.total);
         }
     }
 
@@ -269,5 +271,27 @@ impl<'a> tracing_subscriber::fmt::MakeWriter<'a> for LogWriter {
     type Writer = LogWriter;
     fn make_writer(&'a self) -> LogWriter {
         LogWriter
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_share_never_passes_100_percent() {
+        let mut counter = Progress::new(ProgressMode::None, Duration::from_secs(60)).frames("sun", 0);
+        counter.advance_frames(10, 0);
+        // The others wrote 500 frames before this worker's pending count (300) came in.
+        counter.set_others(500);
+        counter.set_total(300);
+        assert_eq!(counter.total, 510);
+        assert!(
+            counter.line().contains("510/510 frames (this worker 10, the others 500) (100.0%)"),
+            "{}",
+            counter.line()
+        );
+        counter.set_total(2000);
+        assert!(counter.line().contains("510/2000 frames"), "{}", counter.line());
     }
 }

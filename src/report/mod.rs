@@ -204,7 +204,13 @@ fn text(value: ValueRef<'_>) -> anyhow::Result<Option<&str>> {
 fn read(reader: &mut CatalogueReader, filter: &str) -> anyhow::Result<Findings> {
     // Trips by size first: the largest get the colours, and the map's stride needs the total.
     let mut trips: Vec<(String, TripStats)> = Vec::new();
-    reader.for_each_row(&format!("SELECT trip_id, count(*) FROM labels {filter} GROUP BY trip_id"), |row| {
+    // From `frames` and `trips`, not `labels`: the view's joins would make this a second
+    // full pass (1.7 s of 4.9 at 1M frames); the frames' (trip, sensor, time) index counts.
+    let count_filter = filter.replacen("WHERE trip_id", "WHERE t.trip_id", 1);
+    let count_sql = format!(
+        "SELECT t.trip_id, count(*) FROM frames f JOIN trips t ON t.trip_pk = f.trip_pk {count_filter} GROUP BY t.trip_id"
+    );
+    reader.for_each_row(&count_sql, |row| {
         let trip = text(row[0])?.unwrap_or_default().to_string();
         let stats = TripStats { frames: number(row[1]).unwrap_or(0.0) as u64, ..TripStats::default() };
         trips.push((trip, stats));

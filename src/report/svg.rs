@@ -331,6 +331,14 @@ pub fn stacked_bars(title: &str, rows: &[(String, Vec<u64>)], parts: &[(&str, &s
             y + ROW / 2.0 + 1.0,
             escape(&fit(name, NAME_CHARS))
         );
+        if total == 0 {
+            let _ = write!(
+                svg,
+                r##"<text x="{:.1}" y="{:.1}" fill="#777777" font-size="10">no frames of the kinds it annotates</text>"##,
+                plot.x + 4.0,
+                y + ROW / 2.0 + 1.0
+            );
+        }
         let mut x = plot.x;
         for (value, (part, colour)) in values.iter().zip(parts) {
             let width = if total == 0 { 0.0 } else { plot.w * *value as f64 / total as f64 };
