@@ -582,7 +582,7 @@ th {{ background: #f4f4f4; cursor: pointer; position: sticky; top: 0; }}
 td:first-child, th:first-child {{ text-align: left; }}
 td.none {{ color: #999; }}
 .thumbs {{ display: flex; flex-wrap: wrap; gap: 12px; }}
-figure.thumb {{ width: 320px; }}
+figure.thumb {{ max-width: 336px; }}
 figure.thumb img {{ display: block; max-width: 100%; }}
 .missing {{ width: 300px; min-height: 120px; padding: 10px; background: #f4f4f4; color: #555; font-size: 12px; overflow-wrap: anywhere; }}
 .anchor {{ display: none; }}
