@@ -6,7 +6,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use super::{Cli, exit, progress, shutdown_on_signals};
 use crate::catalogue::Catalogue;
-use crate::export::{ExportError, ExportRequest, Format, export};
+use crate::export::{ExportError, ExportRequest, Format, PartitionBy, export, export_partitioned};
 
 #[derive(Debug, clap::Args)]
 pub struct ExportArgs {
@@ -14,7 +14,8 @@ pub struct ExportArgs {
     #[arg(long, value_enum)]
     pub format: Option<Format>,
 
-    /// The file to write (refused if it exists, unless --force); `-` writes to standard output.
+    /// The file to write (with --partition-by, the folder); refused if it exists, unless
+    /// --force; `-` writes to standard output.
     #[arg(long)]
     pub out: PathBuf,
 
@@ -30,6 +31,12 @@ pub struct ExportArgs {
     /// Replace the output file if it exists.
     #[arg(long)]
     pub force: bool,
+
+    /// Write a hive-partitioned folder of Parquet files instead of one file: `trip`
+    /// (trip_id=<id>/) or `month` (year=<yyyy>/month=<m>/), read as one dataset by DuckDB,
+    /// Polars, pyarrow and pandas, which then open only the partitions a filter names.
+    #[arg(long, value_enum, value_name = "KEY")]
+    pub partition_by: Option<PartitionBy>,
 }
 
 pub async fn execute(cli: &Cli, args: &ExportArgs) -> anyhow::Result<u8> {
@@ -61,15 +68,20 @@ pub async fn execute(cli: &Cli, args: &ExportArgs) -> anyhow::Result<u8> {
         });
     }
     let mut counter = progress(cli, 10.0).frames("export", 0);
+    let partition_by = args.partition_by;
     let result = tokio::task::spawn_blocking(move || {
         let mut last = None;
-        let outcome = export(&request, &cancel, |done, total| {
+        let progress = |done: u64, total: u64| {
             if last.is_none() {
                 counter.set_total(total);
             }
             counter.advance_to(done, done - last.unwrap_or(0), 0);
             last = Some(done);
-        });
+        };
+        let outcome = match partition_by {
+            Some(by) => export_partitioned(&request, by, &cancel, progress),
+            None => export(&request, &cancel, progress).map(|rows| (rows, 1)),
+        };
         // An export refused before its first row (a bad column, an output that exists) has no
         // progress to close: the error says it all.
         if last.is_some() {
@@ -82,11 +94,15 @@ pub async fn execute(cli: &Cli, args: &ExportArgs) -> anyhow::Result<u8> {
     .await?;
     match result {
         // With `--out -` the rows are standard output: the summary goes to standard error.
-        Ok(rows) if crate::export::is_stdout(&args.out) => {
+        Ok((rows, _)) if crate::export::is_stdout(&args.out) => {
             eprintln!("wrote {rows} rows to standard output");
             Ok(exit::OK)
         }
-        Ok(rows) => {
+        Ok((rows, files)) if args.partition_by.is_some() => {
+            println!("wrote {rows} rows in {files} files under {}", args.out.display());
+            Ok(exit::OK)
+        }
+        Ok((rows, _)) => {
             println!("wrote {rows} rows to {}", args.out.display());
             Ok(exit::OK)
         }
@@ -102,6 +118,10 @@ pub async fn execute(cli: &Cli, args: &ExportArgs) -> anyhow::Result<u8> {
 fn format_of(args: &ExportArgs) -> Result<Format, String> {
     if let Some(format) = args.format {
         return Ok(format);
+    }
+    if args.partition_by.is_some() {
+        // A folder of Parquet files; --format csv is refused by the export itself.
+        return Ok(Format::Parquet);
     }
     let extension = args.out.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
     match extension.as_deref() {

@@ -19,6 +19,9 @@ use arrow_schema::{DataType, Field, Schema, TimeUnit};
 use rusqlite::types::ValueRef;
 
 mod column_order;
+mod partition;
+
+pub use partition::{PartitionBy, export_partitioned};
 
 use crate::catalogue::{CatalogueReader, ReadError, labels_columns};
 use crate::timescale::UtcNanos;
@@ -54,6 +57,8 @@ pub enum ExportError {
     Read(#[from] ReadError),
     #[error("writing {path}: {message}")]
     Write { path: PathBuf, message: String },
+    #[error("{0}")]
+    Partitioned(&'static str),
 }
 
 #[derive(Debug, Clone)]
@@ -70,6 +75,10 @@ pub struct ExportRequest {
 /// What was selected, checked before any file is created.
 struct Plan {
     columns: Vec<(&'static str, ColumnType)>,
+    /// The select list of `columns`, and the `--where` expression: a partitioned export
+    /// queries one trip at a time with them.
+    select: Vec<String>,
+    filter: Option<String>,
     sql: String,
     count_sql: String,
 }
@@ -114,7 +123,7 @@ fn plan(request: &ExportRequest, reader: &mut CatalogueReader) -> Result<Plan, E
             None => ExportError::Read(error),
         });
     }
-    Ok(Plan { columns, sql, count_sql })
+    Ok(Plan { columns, select, filter: request.filter.clone(), sql, count_sql })
 }
 
 /// The file written while exporting, renamed over the final name at the end.

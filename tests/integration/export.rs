@@ -257,7 +257,156 @@ fn dash_writes_to_standard_output(db: Db) {
     assert!(!catalogue.dir.path().join("-").exists(), "no file named '-'");
 }
 
+/// Runs a Python script with DuckDB, Polars and pandas (PyPI); `None` (a visible skip) where
+/// Python or a package is missing outside CI. A script that fails otherwise fails the test:
+/// a reader refusing the files is what the test is there to catch.
+fn dataframe_tools(script: &str) -> Option<serde_json::Value> {
+    let result = std::process::Command::new("python3").args(["-c", script]).output();
+    let missing = match &result {
+        Ok(output) if output.status.success() => {
+            return Some(
+                serde_json::from_slice(&output.stdout)
+                    .unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&output.stdout))),
+            );
+        }
+        Ok(output) => {
+            let error = String::from_utf8_lossy(&output.stderr);
+            assert!(error.contains("ModuleNotFoundError"), "a reader refused the export:\n{error}");
+            error.into_owned()
+        }
+        Err(error) => error.to_string(),
+    };
+    assert!(
+        std::env::var_os("CI").is_none(),
+        "the DataFrame checks need `pip install duckdb polars pandas pyarrow`: {missing}"
+    );
+    crate::skips::skip("the DataFrame read-back: `pip install duckdb polars pandas pyarrow` to run it (CI does)");
+    None
+}
+
+/// `--partition-by trip` and `--partition-by month`: hive folders that DuckDB, Polars and
+/// pandas read as one typed dataset, pruned by the partition keys; a trip id that needs
+/// escaping in a folder name comes back whole.
+fn partitioned_exports_read_back_in_duckdb_polars_and_pandas(db: Db) {
+    let Some(catalogue) = annotated_demo(db) else { return };
+    let odd = catalogue.write(
+        "odd.csv",
+        "trip_id,sensor,time,lat,lon,alt_m,heading_deg,path,kind\n\
+         night run/2 = a%b,cam,1501545600.5,40.44,-79.99,260,60,x.webp,\n",
+    );
+    assert_exit(&catalogue.run(&["ingest", odd.to_str().unwrap()]), 0);
+    assert_exit(&catalogue.run(&["run", "--stages", "sun"]), 0);
+    let expected_trips: Vec<(String, i64)> = catalogue
+        .query("SELECT trip_id, count(*) FROM labels GROUP BY trip_id ORDER BY trip_id")
+        .into_iter()
+        .map(|row| match (&row[0], &row[1]) {
+            (Value::Text(trip), Value::Integer(n)) => (trip.clone(), *n),
+            other => panic!("{other:?}"),
+        })
+        .collect();
+    assert_eq!(expected_trips.len(), 4);
+    let by_trip = catalogue.dir.path().join("by-trip");
+    let by_month = catalogue.dir.path().join("by-month");
+    let output = catalogue.run(&["export", "--out", by_trip.to_str().unwrap(), "--partition-by", "trip"]);
+    assert_exit(&output, 0);
+    assert!(stdout(&output).contains("wrote 71 rows in 4 files under"), "{}", stdout(&output));
+    assert!(by_trip.join("trip_id=night%20run%2F2%20%3D%20a%25b").join("part-0.parquet").is_file());
+    let output = catalogue.run(&["export", "--out", by_month.to_str().unwrap(), "--partition-by", "month"]);
+    assert_exit(&output, 0);
+    // February, June, August and December 2017.
+    for month in [2, 6, 8, 12] {
+        assert!(by_month.join("year=2017").join(format!("month={month}")).is_dir(), "month {month}");
+    }
+
+    let script = format!(
+        r#"
+import json, duckdb, polars as pl, pandas as pd, pyarrow.parquet as pq
+trip, month = {trip:?}, {month:?}
+out = {{}}
+out["file_columns"] = pq.read_schema(f"{{trip}}/trip_id=2017-06-21-dawn-0f3a/part-0.parquet").names[:3]
+out["duckdb_trips"] = duckdb.sql(f"SELECT trip_id, count(*) FROM read_parquet('{{trip}}/**/*.parquet', hive_partitioning = true) GROUP BY ALL ORDER BY 1").fetchall()
+out["duckdb_types"] = duckdb.sql(f"SELECT DISTINCT typeof(time_utc), typeof(sun_in_fov), typeof(trip_id) FROM read_parquet('{{trip}}/**/*.parquet', hive_partitioning = true)").fetchall()
+plan = duckdb.sql(f"EXPLAIN ANALYZE SELECT count(*) FROM read_parquet('{{month}}/**/*.parquet', hive_partitioning = true) WHERE year = 2017 AND month = 6").fetchall()[0][1]
+out["duckdb_pruned"] = [line.strip(" │") for line in plan.splitlines() if "Scanning Files" in line]
+out["duckdb_june"] = duckdb.sql(f"SELECT count(*) FROM read_parquet('{{month}}/**/*.parquet', hive_partitioning = true) WHERE year = 2017 AND month = 6").fetchall()[0][0]
+frame = pl.scan_parquet(f"{{trip}}/**/*.parquet", hive_partitioning=True).filter(pl.col("trip_id") == "night run/2 = a%b").collect()
+out["polars_odd"] = [frame.height, str(frame.schema["time_utc"]), str(frame.schema["sun_in_fov"])]
+months = pl.scan_parquet(f"{{month}}/**/*.parquet", hive_partitioning=True).group_by("year", "month").len().sort("month").collect()
+out["polars_months"] = months.rows()
+df = pd.read_parquet(trip, dtype_backend="pyarrow")
+out["pandas"] = [len(df), str(df["time_utc"].dtype), str(df["sun_in_fov"].dtype), sorted(df["trip_id"].astype(str).unique().tolist())]
+print(json.dumps(out))
+"#,
+        trip = by_trip.to_str().unwrap(),
+        month = by_month.to_str().unwrap()
+    );
+    let Some(read) = dataframe_tools(&script) else { return };
+    let trips: Vec<(String, i64)> = read["duckdb_trips"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|row| (row[0].as_str().unwrap().to_string(), row[1].as_i64().unwrap()))
+        .collect();
+    assert_eq!(trips, expected_trips);
+    // The key is in the path, not repeated in the files.
+    assert_eq!(read["file_columns"], serde_json::json!(["frame_id", "sensor", "kind"]), "{read}");
+    // One type per column in every file; DuckDB 2 names nanosecond timestamps TIMESTAMPTZ_NS.
+    let types = &read["duckdb_types"];
+    assert_eq!(types.as_array().unwrap().len(), 1, "{read}");
+    assert!(["TIMESTAMP WITH TIME ZONE", "TIMESTAMPTZ_NS"].contains(&types[0][0].as_str().unwrap()), "{read}");
+    assert_eq!((&types[0][1], &types[0][2]), (&serde_json::json!("BOOLEAN"), &serde_json::json!("VARCHAR")), "{read}");
+    // The June filter opens one file of four.
+    assert_eq!(read["duckdb_pruned"], serde_json::json!(["Scanning Files: 1/4"]), "{read}");
+    assert_eq!(read["duckdb_june"], 30);
+    assert_eq!(
+        read["polars_odd"],
+        serde_json::json!([1, "Datetime(time_unit='ns', time_zone='UTC')", "Boolean"]),
+        "{read}"
+    );
+    assert_eq!(
+        read["polars_months"],
+        serde_json::json!([[2017, 2, 10], [2017, 6, 30], [2017, 8, 1], [2017, 12, 30]]),
+        "{read}"
+    );
+    let names: Vec<&str> = expected_trips.iter().map(|(t, _)| t.as_str()).collect();
+    assert_eq!(read["pandas"][0], 71);
+    assert_eq!(read["pandas"][1], "timestamp[ns, tz=UTC][pyarrow]", "{read}");
+    assert_eq!(read["pandas"][2], "bool[pyarrow]", "{read}");
+    assert_eq!(read["pandas"][3], serde_json::json!(names));
+
+    // Kept unless --force; CSV and standard output are refused.
+    let again = catalogue.run(&["export", "--out", by_trip.to_str().unwrap(), "--partition-by", "trip"]);
+    assert_exit(&again, 1);
+    assert!(stderr(&again).contains("exists; pass --force"), "{}", stderr(&again));
+    let forced = catalogue.run(&[
+        "export",
+        "--out",
+        by_trip.to_str().unwrap(),
+        "--partition-by",
+        "trip",
+        "--force",
+        "--where",
+        "kind = 'image'",
+    ]);
+    assert_exit(&forced, 0);
+    let images = catalogue.count("SELECT count(*) FROM labels WHERE kind = 'image'");
+    assert!(stdout(&forced).contains(&format!("wrote {images} rows in")), "{}", stdout(&forced));
+    let csv = catalogue.run(&["export", "--out", "x", "--partition-by", "trip", "--format", "csv"]);
+    assert_exit(&csv, 1);
+    assert!(stderr(&csv).contains("--partition-by writes Parquet files"), "{}", stderr(&csv));
+    let dash = catalogue.run(&["export", "--out", "-", "--partition-by", "month"]);
+    assert_exit(&dash, 1);
+    assert!(stderr(&dash).contains("writes a folder"), "{}", stderr(&dash));
+    let leftovers: Vec<_> = std::fs::read_dir(catalogue.dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|name| name.contains("partial") || name.ends_with(".old"))
+        .collect();
+    assert!(leftovers.is_empty(), "{leftovers:?}");
+}
+
 on_both_catalogues!(
+    partitioned_exports_read_back_in_duckdb_polars_and_pandas,
     dash_writes_to_standard_output,
     parquet_has_proper_types_and_the_same_values,
     pyarrow_sees_min_and_max_of_every_column,
