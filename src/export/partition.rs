@@ -12,6 +12,7 @@
 //! `trip_id` that is both: "Unable to merge: Field trip_id has incompatible types").
 
 use std::collections::BTreeMap;
+use std::collections::btree_map::Entry;
 use std::fs::File;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -167,17 +168,19 @@ fn write_partitions(
                     _ => (0, 0),
                 },
             };
-            if !open.contains_key(&key) {
-                let path = match by {
-                    PartitionBy::Trip => folder.join(format!("trip_id={encoded}")).join("part-0.parquet"),
-                    PartitionBy::Month => folder
-                        .join(format!("year={}", key.0))
-                        .join(format!("month={}", key.1))
-                        .join(format!("part-{encoded}.parquet")),
-                };
-                open.insert(key, open_file(path, &plan.columns)?);
-            }
-            let file = open.get_mut(&key).expect("just opened");
+            let file = match open.entry(key) {
+                Entry::Occupied(open) => open.into_mut(),
+                Entry::Vacant(slot) => {
+                    let path = match by {
+                        PartitionBy::Trip => folder.join(format!("trip_id={encoded}")).join("part-0.parquet"),
+                        PartitionBy::Month => folder
+                            .join(format!("year={}", key.0))
+                            .join(format!("month={}", key.1))
+                            .join(format!("part-{encoded}.parquet")),
+                    };
+                    slot.insert(open_file(path, &plan.columns)?)
+                }
+            };
             file.sink.push(&row[1..]).map_err(|message| ExportError::Write { path: file.path.clone(), message })?;
             file.rows += 1;
             rows += 1;
