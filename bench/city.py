@@ -153,7 +153,8 @@ def duckdb_queries(parquet):
     for name, sql in queries():
         # SQLite dialect to DuckDB's: booleans are not numbers there, strftime differs.
         sql = re.sub(r"avg\(([^()]*[<>][^()]*)\)", r"avg((\1)::INTEGER)", sql)
-        sql = sql.replace("strftime('%H', unix_time, 'unixepoch')", "strftime(to_timestamp(unix_time), '%H')")
+        sql = re.sub(r"sum\(([^()]*=[^()]*)\)", r"sum((\1)::INTEGER)", sql)
+        sql = re.sub(r"strftime\('([^']*)', unix_time, 'unixepoch'\)", r"strftime(to_timestamp(unix_time), '\1')", sql)
         started = time.perf_counter()
         try:
             con.execute(sql).fetchall()

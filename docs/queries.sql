@@ -79,3 +79,50 @@ SELECT frame_id, trip_id, time_utc, glare_pct, glare_blobs, round(sun_camera_ang
 FROM labels
 WHERE kind = 'image' AND glare_pct > 0 AND sun_in_fov = 1
 ORDER BY glare_pct DESC, frame_id;
+
+-- name: label_distribution_per_month
+-- The conditions per UTC month (the Pit30M paper's per-month figures): frames, the share at
+-- night (sun below -6 degrees) and at low sun (below 10), the share with rain (above 0.1
+-- mm/h), the mean temperature and occlusions. Shares and means are over the frames with a
+-- value (NULL where no frame of the month has one yet).
+SELECT strftime('%Y-%m', unix_time, 'unixepoch') AS month,
+       count(*) AS frames,
+       round(avg(sun_altitude_deg < -6), 4) AS night_share,
+       round(avg(sun_altitude_deg < 10), 4) AS low_sun_share,
+       round(avg(precipitation_mm_h > 0.1), 4) AS rain_share,
+       round(avg(temperature_c), 2) AS mean_temperature_c,
+       round(avg(image_occlusion_pct), 2) AS mean_image_occlusion_pct,
+       round(avg(lidar_occlusion_pct), 2) AS mean_lidar_occlusion_pct
+FROM labels
+GROUP BY month
+ORDER BY month;
+
+-- name: rainy_night_occluded_frames
+-- Several conditions at once: camera frames at night (sun below -6 degrees), in rain (above
+-- 0.1 mm/h) with more than 10 percent of the image on dynamic objects. Needs the sun, weather
+-- and image stages.
+SELECT frame_id, trip_id, sensor, time_utc, precipitation_mm_h,
+       round(sun_altitude_deg, 1) AS sun_altitude_deg,
+       round(image_occlusion_pct, 1) AS image_occlusion_pct
+FROM labels
+WHERE kind = 'image' AND sun_altitude_deg < -6 AND precipitation_mm_h > 0.1 AND image_occlusion_pct > 10
+ORDER BY time_utc, frame_id;
+
+-- name: trip_summary
+-- One row per trip: frames by kind, first and last frame, duration, night and rain shares,
+-- mean sun altitude and occlusions.
+SELECT trip_id,
+       count(*) AS frames,
+       sum(kind = 'image') AS camera_frames,
+       sum(kind = 'lidar') AS lidar_frames,
+       min(time_utc) AS first_frame_utc,
+       max(time_utc) AS last_frame_utc,
+       round(max(unix_time) - min(unix_time), 1) AS duration_s,
+       round(avg(sun_altitude_deg < -6), 4) AS night_share,
+       round(avg(precipitation_mm_h > 0.1), 4) AS rain_share,
+       round(avg(sun_altitude_deg), 2) AS mean_sun_altitude_deg,
+       round(avg(image_occlusion_pct), 2) AS mean_image_occlusion_pct,
+       round(avg(lidar_occlusion_pct), 2) AS mean_lidar_occlusion_pct
+FROM labels
+GROUP BY trip_id
+ORDER BY trip_id;

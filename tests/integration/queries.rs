@@ -35,7 +35,7 @@ fn every_recipe_runs_and_gives_the_known_answers(db: Db) {
     assert_exit(&catalogue.run(&["run"]), 0);
 
     let recipes = recipes(db);
-    assert_eq!(recipes.len(), 8, "{:?}", recipes.iter().map(|r| &r.0).collect::<Vec<_>>());
+    assert_eq!(recipes.len(), 11, "{:?}", recipes.iter().map(|r| &r.0).collect::<Vec<_>>());
     let run = |name: &str| -> Vec<Vec<Value>> {
         let (_, sql) = recipes.iter().find(|(n, _)| n == name).unwrap_or_else(|| panic!("no recipe {name}"));
         catalogue.query(sql)
@@ -103,6 +103,90 @@ fn every_recipe_runs_and_gives_the_known_answers(db: Db) {
         ]
     );
     assert_eq!(catalogue.count("SELECT count(*) FROM labels WHERE image_model = 'segformer-b0-cityscapes'"), 3);
+
+    // Several conditions at once, per month and per trip: three camera frames moved to night
+    // (sun at -12 degrees) with weather rows. Frame 1 is at night, in rain (0.5 mm/h) and 18 %
+    // occluded; frame 3 is at night and occluded but dry (0.05 mm/h); frame 31 is at night in
+    // rain but not occluded (0 %).
+    catalogue.execute(
+        "UPDATE sun SET altitude_deg = -12.0 WHERE frame_id IN (1, 3, 31);
+         INSERT INTO stage_configs (stage, version, params, first_used_at) VALUES ('weather', 1, '{}', 'now');
+         INSERT INTO weather (frame_id, config_id, run_id, precipitation_mm_h, temperature_c, field_sources)
+         VALUES (1, (SELECT config_id FROM stage_configs WHERE stage = 'weather'), 1, 0.5, 12.0, 'd--d---'),
+                (3, (SELECT config_id FROM stage_configs WHERE stage = 'weather'), 1, 0.05, 14.0, 'd--d---'),
+                (31, (SELECT config_id FROM stage_configs WHERE stage = 'weather'), 1, 0.5, 3.0, 'd--d---');",
+    );
+    assert_eq!(
+        run("rainy_night_occluded_frames"),
+        vec![vec![
+            Value::Integer(1),
+            text("2017-06-21-dawn-0f3a"),
+            text("hdcam_12_middle_front_roof_wide"),
+            text("2017-06-21T10:00:00.000000000Z"),
+            Value::Real(0.5),
+            Value::Real(-12.0),
+            Value::Real(18.0),
+        ]]
+    );
+    let (null, real) = (Value::Null, Value::Real);
+    assert_eq!(
+        run("label_distribution_per_month"),
+        vec![
+            vec![
+                text("2017-02"),
+                Value::Integer(10),
+                real(0.0),
+                real(1.0),
+                null.clone(),
+                null.clone(),
+                null.clone(),
+                null.clone()
+            ],
+            vec![
+                text("2017-06"),
+                Value::Integer(30),
+                real(0.0667),
+                real(1.0),
+                real(0.5),
+                real(13.0),
+                real(19.5),
+                null.clone()
+            ],
+            vec![
+                text("2017-12"),
+                Value::Integer(30),
+                real(0.0333),
+                real(0.0333),
+                real(1.0),
+                real(3.0),
+                real(0.0),
+                null.clone()
+            ],
+        ]
+    );
+    let trips = run("trip_summary");
+    assert_eq!(
+        trips[1],
+        vec![
+            text("2017-06-21-dawn-0f3a"),
+            Value::Integer(30),
+            Value::Integer(15),
+            Value::Integer(15),
+            text("2017-06-21T10:00:00.000000000Z"),
+            text("2017-06-21T10:00:01.450000000Z"),
+            real(1.4),
+            real(0.0667),
+            real(0.5),
+            real(-0.05),
+            real(19.5),
+            null.clone(),
+        ]
+    );
+    let dusk: Vec<Value> = trips[0][..4].to_vec();
+    assert_eq!(dusk, vec![text("2017-02-14-dusk-aa90"), Value::Integer(10), Value::Integer(10), Value::Integer(0)]);
+    assert_eq!((&trips[0][6], &trips[0][9]), (&real(9.0), &real(1.75)));
+    assert_eq!((&trips[2][7], &trips[2][9]), (&real(0.0333), &real(25.75)));
+    assert_eq!(trips.len(), 3);
 }
 
 on_both_catalogues!(every_recipe_runs_and_gives_the_known_answers);
