@@ -100,10 +100,22 @@ pub fn read_regular_file(path: &Path, max_bytes: u64) -> Result<Vec<u8>, FileErr
     Ok(bytes)
 }
 
+/// Why [`read_to_end_capped`] stopped: callers tell a hostile size (permanent, named as
+/// such) from a damaged stream by the variant, not by the message.
+#[derive(Debug, thiserror::Error)]
+pub enum CappedReadError {
+    #[error(
+        "{what} expands past the limit of {max_bytes} bytes (limits.max_decompressed_bytes); a damaged or hostile file"
+    )]
+    OverLimit { what: String, max_bytes: u64 },
+    #[error("{what}: {source}")]
+    Read { what: String, source: std::io::Error },
+}
+
 /// Reads `reader` to its end, refusing to go past `max_bytes` (a decompression bomb). The
 /// buffer grows by a quarter at a time, not by doubling, so that memory stays near what was
 /// read (a doubling `Vec` would hold up to twice `max_bytes` just before refusing).
-pub fn read_to_end_capped(mut reader: impl Read, max_bytes: u64, what: &str) -> Result<Vec<u8>, String> {
+pub fn read_to_end_capped(mut reader: impl Read, max_bytes: u64, what: &str) -> Result<Vec<u8>, CappedReadError> {
     let max = usize::try_from(max_bytes).unwrap_or(usize::MAX);
     let mut out: Vec<u8> = Vec::new();
     let mut chunk = vec![0_u8; 64 << 10];
@@ -112,12 +124,10 @@ pub fn read_to_end_capped(mut reader: impl Read, max_bytes: u64, what: &str) -> 
             Ok(0) => return Ok(out),
             Ok(n) => n,
             Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
-            Err(e) => return Err(format!("{what}: {e}")),
+            Err(source) => return Err(CappedReadError::Read { what: what.to_string(), source }),
         };
         if out.len().saturating_add(n) > max {
-            return Err(format!(
-                "{what} expands past the limit of {max_bytes} bytes (limits.max_decompressed_bytes); a damaged or hostile file"
-            ));
+            return Err(CappedReadError::OverLimit { what: what.to_string(), max_bytes });
         }
         if out.capacity() - out.len() < n {
             out.reserve_exact((out.len() / 4).max(1 << 20).min(max - out.len()).max(n));
@@ -157,6 +167,7 @@ mod tests {
     fn decompression_stops_at_the_limit() {
         assert_eq!(read_to_end_capped(&[1_u8; 10][..], 10, "x").unwrap().len(), 10);
         let refused = read_to_end_capped(std::io::repeat(0).take(1 << 30), 1000, "the LZ4 frame").unwrap_err();
-        assert!(refused.contains("the LZ4 frame expands past the limit of 1000 bytes"), "{refused}");
+        assert!(matches!(refused, CappedReadError::OverLimit { max_bytes: 1000, .. }), "{refused:?}");
+        assert!(refused.to_string().contains("the LZ4 frame expands past the limit of 1000 bytes"), "{refused}");
     }
 }

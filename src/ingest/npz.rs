@@ -9,6 +9,10 @@ use std::path::Path;
 pub enum NpzError {
     #[error("{path}: {message}")]
     Invalid { path: String, message: String },
+    /// The archive has no array of that name (an optional array, such as a sweep's
+    /// intensity, may be missing).
+    #[error("{path}: no array '{key}' in the archive (it has: {})", present.join(", "))]
+    Missing { path: String, key: String, present: Vec<String> },
     #[error("{path}: {source}")]
     Io { path: String, source: std::io::Error },
 }
@@ -327,7 +331,7 @@ pub fn read_npz_array_from(
     let keys: Vec<String> =
         archive.file_names().filter_map(Result::ok).map(|n| n.trim_end_matches(".npy").to_string()).collect();
     if !keys.iter().any(|k| k == key) {
-        return Err(invalid(format!("no array '{key}' in the archive (it has: {})", keys.join(", "))));
+        return Err(NpzError::Missing { path: name, key: key.to_string(), present: keys });
     }
     let mut entry = archive.by_name(&entry_name).map_err(|e| invalid(format!("cannot open '{entry_name}': {e}")))?;
     let bytes = crate::limits::read_to_end_capped(&mut entry, max_bytes, &format!("'{entry_name}'"))

@@ -14,7 +14,8 @@
 use std::path::Path;
 
 use crate::ingest::npz::NpyArray;
-use crate::limits::{InputLimits, read_regular_file, read_to_end_capped};
+use crate::ingest::npz::NpzError;
+use crate::limits::{CappedReadError, InputLimits, read_regular_file, read_to_end_capped};
 
 /// The points of one sweep, in the sensor's frame (metres).
 #[derive(Debug, Clone, PartialEq)]
@@ -310,8 +311,10 @@ fn parse_one(values: &[&str], key: &str) -> Result<usize, String> {
 
 fn decompress_lz4(bytes: &[u8], limits: &InputLimits) -> Result<Vec<u8>, String> {
     let decoder = lz4_flex::frame::FrameDecoder::new(bytes);
-    read_to_end_capped(decoder, limits.max_decompressed_bytes, "the LZ4 frame")
-        .map_err(|e| if e.contains("limit") { e } else { format!("not a complete LZ4 frame: {e}") })
+    read_to_end_capped(decoder, limits.max_decompressed_bytes, "the LZ4 frame").map_err(|e| match e {
+        CappedReadError::OverLimit { .. } => e.to_string(),
+        CappedReadError::Read { .. } => format!("not a complete LZ4 frame: {e}"),
+    })
 }
 
 /// A Pit30M sweep's npz: `points` (N x 3 float) and, when present, `intensity` (N).
@@ -324,8 +327,10 @@ pub fn parse_pit30m_npz(bytes: &[u8], limits: &InputLimits) -> Result<Sweep, Str
             limits.max_decompressed_bytes,
         )
         .map(Some)
-        .or_else(|e| {
-            if key == "intensity" && e.to_string().contains("no array") { Ok(None) } else { Err(e.to_string()) }
+        .or_else(|e| match e {
+            // Sweeps without intensity are valid: the card says what to fill in.
+            NpzError::Missing { .. } if key == "intensity" => Ok(None),
+            e => Err(e.to_string()),
         })
     };
     let points = array("points")?.expect("required");

@@ -149,9 +149,22 @@ fn decode_with_image_crate(bytes: &[u8], format: Format, max_pixels: u64) -> Res
         Format::Png => image::ImageFormat::Png,
         Format::Webp => image::ImageFormat::WebP,
     };
+    // A failed decode is a truncation when the file lacks its end (a PNG's IEND chunk), or
+    // an `UnexpectedEof` is somewhere in the error's chain: by structure and kind, not by the
+    // message's wording, which differs between decoders.
+    let lacks_its_end =
+        format == Format::Png && !bytes[bytes.len().saturating_sub(1024)..].windows(4).any(|w| w == b"IEND");
     let classify = |error: image::ImageError| {
+        let mut cause: Option<&(dyn std::error::Error + 'static)> = Some(&error);
+        let mut truncated = lacks_its_end;
+        while let Some(current) = cause.filter(|_| !truncated) {
+            if current.downcast_ref::<std::io::Error>().is_some_and(|e| e.kind() == std::io::ErrorKind::UnexpectedEof) {
+                truncated = true;
+                break;
+            }
+            cause = current.source();
+        }
         let detail = error.to_string();
-        let truncated = detail.contains("EOF") || detail.contains("end of") || detail.contains("eof");
         if truncated { DecodeError::Truncated { format, detail } } else { DecodeError::Corrupt { format, detail } }
     };
     // The header's dimensions first: nothing is decoded past the limit.
@@ -279,10 +292,8 @@ mod tests {
             let bytes = encode(&frame, format);
             let cut = &bytes[..bytes.len() * 2 / 3];
             let error = decode(cut).unwrap_err();
-            assert!(
-                matches!(error, DecodeError::Truncated { .. } | DecodeError::Corrupt { .. }),
-                "{format:?}: {error}"
-            );
+            // Told apart from corruption by the error's kind, whatever the decoder's wording.
+            assert!(matches!(error, DecodeError::Truncated { .. }), "{format:?}: {error:?}");
         }
         assert_eq!(decode(b""), Err(DecodeError::Empty));
         assert!(matches!(decode(b"hello world"), Err(DecodeError::UnknownFormat(_))));
