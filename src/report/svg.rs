@@ -125,8 +125,8 @@ fn y_axis(svg: &mut String, plot: Plot, ticks: &Ticks) {
     }
 }
 
-/// Tick labels under the plot for x values mapped by `x_of`.
-fn x_axis(svg: &mut String, plot: Plot, ticks: &Ticks, x_of: impl Fn(f64) -> f64) {
+/// The line along the plot's bottom.
+fn baseline(svg: &mut String, plot: Plot) {
     let _ = write!(
         svg,
         r##"<line x1="{:.1}" y1="{:.1}" x2="{:.1}" y2="{:.1}" stroke="#333333"/>"##,
@@ -135,6 +135,11 @@ fn x_axis(svg: &mut String, plot: Plot, ticks: &Ticks, x_of: impl Fn(f64) -> f64
         plot.right(),
         plot.bottom()
     );
+}
+
+/// Tick labels under the plot for x values mapped by `x_of`.
+fn x_axis(svg: &mut String, plot: Plot, ticks: &Ticks, x_of: impl Fn(f64) -> f64) {
+    baseline(svg, plot);
     for value in ticks.values() {
         let x = x_of(value);
         let _ = write!(
@@ -295,14 +300,7 @@ pub fn bars(title: &str, x_label: &str, categories: &[(String, u64)]) -> String 
             );
         }
     }
-    let _ = write!(
-        svg,
-        r##"<line x1="{:.1}" y1="{:.1}" x2="{:.1}" y2="{:.1}" stroke="#333333"/>"##,
-        plot.x,
-        plot.bottom(),
-        plot.right(),
-        plot.bottom()
-    );
+    baseline(&mut svg, plot);
     axis_labels(&mut svg, plot, HEIGHT, x_label, "frames");
     svg.push_str("</svg>");
     svg
