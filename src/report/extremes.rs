@@ -83,8 +83,22 @@ impl Leaders {
     }
 }
 
-/// A thumbnail as a `data:` URL, or why there is none.
+/// A thumbnail as a `data:` URL, or why there is none. A decoder that panics on a hostile
+/// file costs that thumbnail, not the report (as [`crate::stage::guarded`] does for a frame).
 pub fn thumbnail(path: &Path, limits: &InputLimits) -> Result<String, String> {
+    match std::panic::catch_unwind(|| make_thumbnail(path, limits)) {
+        Ok(made) => made,
+        Err(panic) => {
+            let message = crate::stage::panic_message(panic.as_ref());
+            Err(format!(
+                "{}: drivemeta failed on this file ({message}); please report it with the file",
+                path.display()
+            ))
+        }
+    }
+}
+
+fn make_thumbnail(path: &Path, limits: &InputLimits) -> Result<String, String> {
     let bytes = read_regular_file(path, limits.max_file_bytes).map_err(|e| e.to_string())?;
     let frame = decode_into(&bytes, Vec::new(), limits.max_pixels).map_err(|e| format!("{}: {e}", path.display()))?;
     let (width, height) = (frame.width, frame.height);

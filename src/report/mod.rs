@@ -137,6 +137,17 @@ struct TripStats {
     measures: Vec<(f64, u64)>,
 }
 
+impl TripStats {
+    fn empty() -> TripStats {
+        TripStats {
+            first: f64::INFINITY,
+            last: f64::NEG_INFINITY,
+            measures: vec![(0.0, 0); TRIP_COLUMNS.len()],
+            ..TripStats::default()
+        }
+    }
+}
+
 /// Everything the page shows, computed from the pass.
 struct Findings {
     frames: u64,
@@ -220,13 +231,9 @@ fn read(reader: &mut CatalogueReader, filter: &str) -> anyhow::Result<Findings> 
     let total: u64 = trips.iter().map(|(_, s)| s.frames).sum();
     let mut trip_index: HashMap<String, usize> = trips.iter().enumerate().map(|(i, (t, _))| (t.clone(), i)).collect();
     let coloured = trips.len().min(svg::PALETTE.len());
+    // The pass counts again from nothing (a trip may gain frames meanwhile on PostgreSQL).
     for (_, stats) in &mut trips {
-        *stats = TripStats {
-            first: f64::INFINITY,
-            last: f64::NEG_INFINITY,
-            measures: vec![(0.0, 0); TRIP_COLUMNS.len()],
-            ..TripStats::default()
-        };
+        *stats = TripStats::empty();
     }
 
     let mut labels: Vec<LabelTally> = tables()
@@ -271,12 +278,7 @@ fn read(reader: &mut CatalogueReader, filter: &str) -> anyhow::Result<Findings> 
             None => {
                 // A trip ingested since the count (PostgreSQL, another worker): one more row.
                 trip_index.insert(trip_name.to_string(), trips.len());
-                let stats = TripStats {
-                    first: f64::INFINITY,
-                    last: f64::NEG_INFINITY,
-                    measures: vec![(0.0, 0); TRIP_COLUMNS.len()],
-                    ..TripStats::default()
-                };
+                let stats = TripStats::empty();
                 trips.push((trip_name.to_string(), stats));
                 findings.map.push(Vec::new());
                 trips.len() - 1

@@ -139,17 +139,22 @@ impl FrameOutcome {
     }
 }
 
+/// What a caught panic said (`panic!`'s text), for the failure it becomes.
+pub fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
+    panic
+        .downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| panic.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "no message".into())
+}
+
 /// Runs one frame's work, turning a panic (a reader's bug on a hostile file) into that
 /// frame's permanent failure naming its file, so that the batch's other frames keep theirs.
 pub fn guarded(frame: &Frame, work: impl FnOnce() -> FrameOutcome) -> FrameOutcome {
     match std::panic::catch_unwind(std::panic::AssertUnwindSafe(work)) {
         Ok(outcome) => outcome,
         Err(panic) => {
-            let message = panic
-                .downcast_ref::<&str>()
-                .map(|s| s.to_string())
-                .or_else(|| panic.downcast_ref::<String>().cloned())
-                .unwrap_or_else(|| "no message".into());
+            let message = panic_message(panic.as_ref());
             FrameOutcome::Failed {
                 frame_id: frame.frame_id,
                 error: format!(
