@@ -14,7 +14,9 @@
 //! dtype = "uint8"          # or "float32"
 //! width = 300
 //! height = 300
-//! resize = "stretch"       # "letterbox" (keep aspect, pad) or "tiles" (square-ish crops of wide frames)
+//! resize = "stretch"       # "letterbox" (keep aspect, pad), "tiles" (square-ish crops of wide
+//!                          # frames) or "sliding" (overlapping windows at the frame's scale,
+//!                          # logits summed; with `overlap` and `max_logits_mib`)
 //! channels = "rgb"         # or "bgr"
 //! scale = 1.0              # value = (pixel * scale - mean[c]) / std[c]
 //! mean = [0.0, 0.0, 0.0]
@@ -82,6 +84,28 @@ pub struct InputSpec {
     /// The pixel value (before normalisation) of letterbox padding.
     #[serde(default)]
     pub pad_value: u8,
+    /// `resize = "sliding"`: the share of a window its neighbour overlaps, 0 to 0.9
+    /// (default 0.25). Absent from cards that do not slide, so that their parameters (and the
+    /// rows made with them) stay as they were.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub overlap: Option<f64>,
+    /// `resize = "sliding"`: the most memory one frame's summed logits may take, MiB
+    /// (default 512); a larger frame fails with the reason instead of taking more.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_logits_mib: Option<u64>,
+}
+
+impl InputSpec {
+    pub const DEFAULT_OVERLAP: f64 = 0.25;
+    pub const DEFAULT_MAX_LOGITS_MIB: u64 = 512;
+
+    pub fn overlap(&self) -> f64 {
+        self.overlap.unwrap_or(Self::DEFAULT_OVERLAP)
+    }
+
+    pub fn max_logits_bytes(&self) -> u64 {
+        self.max_logits_mib.unwrap_or(Self::DEFAULT_MAX_LOGITS_MIB).saturating_mul(1 << 20)
+    }
 }
 
 fn one() -> f32 {
@@ -120,6 +144,11 @@ pub enum ResizePolicy {
     /// Cut wide frames into side-by-side tiles of about the input's aspect ratio, each
     /// stretched to the input size; small objects in wide frames stay visible.
     Tiles,
+    /// Windows of the input's size over the frame at its own scale, overlapping by
+    /// `overlap`, their logits summed where they overlap before the argmax (how SegFormer
+    /// and most segmentation models are evaluated on frames larger than their crops).
+    /// Logits outputs only.
+    Sliding,
 }
 
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -370,6 +399,23 @@ impl Card {
         }
         if input.std.iter().any(|s| !s.is_finite() || *s == 0.0) || input.mean.iter().any(|m| !m.is_finite()) {
             return Err("input.mean must be finite and input.std finite and non-zero".into());
+        }
+        if input.resize == ResizePolicy::Sliding {
+            if !matches!(card.output, OutputSpec::Logits { .. }) {
+                return Err("resize = \"sliding\" averages logits where windows overlap: it needs output.kind = \"logits\" (use \"tiles\" for other outputs)".into());
+            }
+            let align = crate::vision::logit_grid::ALIGN;
+            if input.width < align || input.height < align {
+                return Err(format!("resize = \"sliding\" needs an input of at least {align}x{align} pixels"));
+            }
+            if !(0.0..=0.9).contains(&input.overlap()) {
+                return Err(format!("input.overlap must be within 0..0.9, not {}", input.overlap()));
+            }
+            if input.max_logits_mib == Some(0) {
+                return Err("input.max_logits_mib must be at least 1".into());
+            }
+        } else if input.overlap.is_some() || input.max_logits_mib.is_some() {
+            return Err("input.overlap and input.max_logits_mib apply to resize = \"sliding\" only".into());
         }
         match &card.output {
             OutputSpec::Boxes { min_score, .. } | OutputSpec::Masks { min_score, .. }

@@ -22,8 +22,9 @@ use sha2::{Digest, Sha256};
 pub use card::{Card, CardError, ModelCard};
 pub use runtime::{ExecutionProvider, ModelError, SessionOptions};
 
-use crate::model::card::{BoxFormat, OutputSpec};
+use crate::model::card::{BoxFormat, OutputSpec, ResizePolicy};
 use crate::vision::coverage::{self, Coverage, NO_CLASS, PixelBox};
+use crate::vision::logit_grid::LogitGrid;
 use crate::vision::preprocess::{self, InputTensor, Tile};
 use crate::vision::{ClassMap, ClassShares, RgbFrame};
 
@@ -143,8 +144,21 @@ impl LoadedModel {
         inputs: &[(Tile, InputTensor)],
     ) -> Result<(ClassShares, Option<ClassMap>), String> {
         let mut session = self.pool.take();
-        for (tile, tensor) in inputs {
-            run_tile(&self.card, session.session(), tensor, tile, &mut coverage)?;
+        if self.card.card.input.resize == ResizePolicy::Sliding {
+            let (width, height) = coverage.frame_size();
+            let mut grid: Option<LogitGrid> = None;
+            for (tile, tensor) in inputs {
+                let outputs = run_raw(&self.card, session.session(), tensor)?;
+                add_window_logits(&self.card, &outputs, tile, (width, height), &mut grid)?;
+            }
+            if let Some(grid) = grid {
+                let (labels, w, h, tile, extent) = grid.finish(width, height);
+                coverage.add_label_map(&tile, &labels, w, h, extent);
+            }
+        } else {
+            for (tile, tensor) in inputs {
+                run_tile(&self.card, session.session(), tensor, tile, &mut coverage)?;
+            }
         }
         Ok(coverage.finish_with_map())
     }
@@ -197,6 +211,39 @@ pub fn run_raw<'s>(card: &Card, session: &'s mut Session, tensor: &InputTensor) 
         }
     }
     .map_err(|e| format!("inference failed: {e}"))
+}
+
+/// Adds one sliding window's logits to the frame's grid, made at the first window once the
+/// model's output stride is known (the input's width over the logits' width).
+fn add_window_logits(
+    card: &Card,
+    outputs: &SessionOutputs<'_>,
+    tile: &Tile,
+    (frame_w, frame_h): (u32, u32),
+    grid: &mut Option<LogitGrid>,
+) -> Result<(), String> {
+    let OutputSpec::Logits { name } = &card.card.output else {
+        return Err("resize = \"sliding\" needs logits outputs".into());
+    };
+    let output = outputs.get(name.as_str()).ok_or_else(|| format!("the model gave no output '{name}'"))?;
+    let (shape, logits) = output.try_extract_tensor::<f32>().map_err(|e| format!("output '{name}': {e}"))?;
+    let dims = batch_of_one(name, shape, 4)?;
+    let (classes, h, w) = (dims[1], dims[2], dims[3]);
+    if classes != card.class_count() {
+        return Err(format!("output '{name}' has {classes} classes, the card lists {}", card.class_count()));
+    }
+    let input = &card.card.input;
+    let stride = input.width as usize / w.max(1);
+    if w == 0 || h == 0 || stride * w != input.width as usize || stride * h != input.height as usize {
+        return Err(format!(
+            "output '{name}' is {w}x{h} for a {}x{} input: sliding windows need a whole output stride",
+            input.width, input.height
+        ));
+    }
+    if grid.is_none() {
+        *grid = Some(LogitGrid::new(frame_w, frame_h, stride as u32, classes, input.max_logits_bytes())?);
+    }
+    grid.as_mut().expect("just made").add_window(tile, logits, h, w)
 }
 
 /// Reads the outputs of one run into the frame's coverage.

@@ -28,6 +28,7 @@ impl ClassShares {
 /// Accumulates one frame's coverage over its tiles.
 #[derive(Debug, Clone)]
 pub struct Coverage {
+    frame: (u32, u32),
     frame_area: f64,
     /// Frame pixels per class (dense outputs).
     pixels: BTreeMap<u32, f64>,
@@ -52,11 +53,17 @@ pub struct PixelBox {
 impl Coverage {
     pub fn new(frame_width: u32, frame_height: u32) -> Coverage {
         Coverage {
+            frame: (frame_width, frame_height),
             frame_area: f64::from(frame_width) * f64::from(frame_height),
             pixels: BTreeMap::new(),
             boxes: Vec::new(),
             class_map: None,
         }
+    }
+
+    /// The frame's width and height in pixels.
+    pub fn frame_size(&self) -> (u32, u32) {
+        self.frame
     }
 
     /// A coverage that also keeps where each class is ([`Coverage::finish_with_map`]).

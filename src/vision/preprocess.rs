@@ -44,6 +44,7 @@ pub fn plan_tiles(width: u32, height: u32, input: &InputSpec) -> Vec<Tile> {
                 PixelRect { x: (in_w - content_w) / 2, y: (in_h - content_h) / 2, width: content_w, height: content_h };
             vec![Tile { source: whole, content }]
         }
+        ResizePolicy::Sliding => crate::vision::logit_grid::plan_windows(width, height, in_w, in_h, input.overlap()),
         ResizePolicy::Tiles => {
             // As many side-by-side tiles as make each about the input's aspect ratio.
             let frame_aspect = f64::from(width) / f64::from(height);
@@ -173,6 +174,8 @@ mod tests {
             mean: [0.0; 3],
             std: [1.0; 3],
             pad_value: 0,
+            overlap: None,
+            max_logits_mib: None,
         }
     }
 

@@ -179,6 +179,24 @@ fn every_output_kind_layout_and_policy_gives_the_known_shares() {
             construction: Some(25.0),
             fractions: SPLIT,
         },
+        // Sliding windows at the frame's own scale, logits summed where they overlap: two
+        // 32x32 windows (full-resolution logits), then half-resolution logits (stride 2)
+        // with half-window overlap: the same shares, exactly.
+        Case {
+            model: "palette_logits_nchw",
+            edit: Edit::Resize("sliding"),
+            occlusion: 50.0,
+            construction: Some(25.0),
+            fractions: SPLIT,
+        },
+        Case {
+            model: "palette_logits_half_nchw",
+            // The policy's line, then the overlap on the next (the closing quote is a comment).
+            edit: Edit::Resize("sliding\"\noverlap = 0.5\nmax_logits_mib = 1 #"),
+            occlusion: 50.0,
+            construction: Some(25.0),
+            fractions: SPLIT,
+        },
         // Instance masks: car and cone instances only (road is no instance).
         Case {
             model: "palette_masks",
@@ -618,4 +636,58 @@ fn a_missing_runtime_says_how_to_install_it() {
     assert!(error.contains("ONNX Runtime not available"), "{error}");
     assert!(error.contains("is not a file") && error.contains("pip install onnxruntime==1.31.1"), "{error}");
     assert!(!error.contains("panicked"), "{error}");
+}
+
+/// The Mapillary Vistas SegFormer-B0 stand-in (the real architecture and export signature,
+/// random weights) with the shipped card in sliding windows over a Pit30M-size frame (a
+/// photo from the Pit30M site at 1920x1200): nine 1024x640 windows, 124-class logits at a
+/// quarter of the resolution summed where they overlap. Its labels are meaningless, but every
+/// pixel must be counted exactly once (the class shares add up to 1), and a logits budget
+/// too small for the frame fails that frame with the reason.
+#[test]
+fn sliding_windows_of_the_segformer_stand_in_over_a_pit30m_frame() {
+    if !runtime_available() {
+        return;
+    }
+    let (Some(model), Some(photo)) =
+        (shared("models/standins/segformer_b0_vistas_standin.onnx"), shared("datasets/pit30m/hero_bg.jpg"))
+    else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let frame = dir.path().join("pit30m.png");
+    let photo = image::open(&photo).unwrap().to_rgb8();
+    save(&image::imageops::resize(&photo, 1920, 1200, image::imageops::FilterType::Triangle), &frame);
+    let card_text =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("cards/mapillary_vistas_v2.toml"))
+            .unwrap()
+            .replace("resize = \"stretch\"", "resize = \"sliding\"");
+    assert!(card_text.contains("resize = \"sliding\""));
+    for (budget, expect_done) in [(None, true), (Some(16), false)] {
+        let catalogue = catalogue_with_images(std::slice::from_ref(&frame));
+        let card_text = match budget {
+            Some(mib) => {
+                card_text.replace("resize = \"sliding\"", &format!("resize = \"sliding\"\nmax_logits_mib = {mib}"))
+            }
+            None => card_text.clone(),
+        };
+        let card = catalogue.write("vistas.toml", &card_text);
+        let config = catalogue
+            .write("drivemeta.toml", &format!("[image]\nfile = {:?}\ncard = {:?}\n", path(&model), path(&card)));
+        let output = run_image(&catalogue, &config);
+        if expect_done {
+            assert_exit(&output, 0);
+            let rows = results(&catalogue);
+            let (occlusion, construction, fractions) = &rows[0];
+            assert!((0.0..=100.0).contains(&occlusion.unwrap()) && (0.0..=100.0).contains(&construction.unwrap()));
+            let total: f64 = fractions.as_object().unwrap().values().map(|v| v.as_f64().unwrap()).sum();
+            assert!((total - 1.0).abs() < 1e-9, "the shares add up to {total}: a pixel counted twice or not at all");
+            let size = catalogue.query("SELECT width, height FROM image");
+            assert_eq!(size, vec![vec![Value::Integer(1920), Value::Integer(1200)]]);
+        } else {
+            assert_exit(&output, 2);
+            let reason = catalogue.text("SELECT last_error FROM failures");
+            assert!(reason.contains("need 69 MiB of logits") && reason.contains("max_logits_mib = 16"), "{reason}");
+        }
+    }
 }
