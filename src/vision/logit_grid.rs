@@ -74,7 +74,7 @@ impl LogitGrid {
     /// A grid over a `frame_w` x `frame_h` frame for a model whose `classes` logits come at
     /// one output pixel per `stride` input pixels; refused past `max_bytes` of sums.
     pub fn new(frame_w: u32, frame_h: u32, stride: u32, classes: usize, max_bytes: u64) -> Result<LogitGrid, String> {
-        if stride == 0 || ALIGN % stride != 0 {
+        if stride == 0 || !ALIGN.is_multiple_of(stride) {
             return Err(format!("sliding windows need an output stride that divides {ALIGN} pixels, not {stride}"));
         }
         let (width, height) = (frame_w.div_ceil(stride) as usize, frame_h.div_ceil(stride) as usize);
