@@ -691,3 +691,37 @@ fn sliding_windows_of_the_segformer_stand_in_over_a_pit30m_frame() {
         }
     }
 }
+
+/// Every shipped segmentation card matches the architecture-true stand-in of the model it
+/// is for (the real export signatures: SegFormer through Optimum, SalsaNext through
+/// torch.onnx), as `drivemeta model check` tells a user before a run; a card paired with
+/// the wrong model is refused with the mismatch.
+#[test]
+fn shipped_cards_match_the_stand_ins_of_their_models() {
+    if !runtime_available() {
+        return;
+    }
+    let cards = Path::new(env!("CARGO_MANIFEST_DIR")).join("cards");
+    let catalogue = TestCatalogue::new();
+    for (model, card) in [
+        ("segformer_b0_cityscapes_standin.onnx", "cityscapes_segformer.toml"),
+        ("segformer_b0_vistas_standin.onnx", "mapillary_vistas_v2.toml"),
+        ("salsanext_semantickitti_standin.onnx", "semantickitti_rangenet.toml"),
+    ] {
+        let Some(model) = shared(&format!("models/standins/{model}")) else { return };
+        let output = catalogue.run(&["model", "check", "--file", path(&model), "--card", path(&cards.join(card))]);
+        assert_exit(&output, 0);
+        assert!(stdout(&output).starts_with("ok: "), "{card}: {}", stdout(&output));
+    }
+    let Some(cityscapes) = shared("models/standins/segformer_b0_cityscapes_standin.onnx") else { return };
+    let wrong = catalogue.run(&[
+        "model",
+        "check",
+        "--file",
+        path(&cityscapes),
+        "--card",
+        path(&cards.join("mapillary_vistas_v2.toml")),
+    ]);
+    assert_exit(&wrong, 1);
+    assert!(stderr(&wrong).contains("19 logit channels, but the card lists 124 classes"), "{}", stderr(&wrong));
+}
