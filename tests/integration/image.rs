@@ -661,13 +661,15 @@ fn sliding_windows_of_the_segformer_stand_in_over_a_pit30m_frame() {
     let card_text =
         std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("cards/mapillary_vistas_v2.toml"))
             .unwrap()
-            .replace("resize = \"stretch\"", "resize = \"sliding\"");
-    assert!(card_text.contains("resize = \"sliding\""));
+            .replace("\nresize = \"stretch\"\n", "\nresize = \"sliding\"\n");
+    assert!(card_text.contains("\nresize = \"sliding\"\n"));
     for (budget, expect_done) in [(None, true), (Some(16), false)] {
         let catalogue = catalogue_with_images(std::slice::from_ref(&frame));
         let card_text = match budget {
             Some(mib) => {
-                card_text.replace("resize = \"sliding\"", &format!("resize = \"sliding\"\nmax_logits_mib = {mib}"))
+                // The policy's own line (the card's comments mention "sliding" too).
+                card_text
+                    .replace("\nresize = \"sliding\"\n", &format!("\nresize = \"sliding\"\nmax_logits_mib = {mib}\n"))
             }
             None => card_text.clone(),
         };

@@ -232,7 +232,9 @@ fn the_sun_glare_recipe_joins_glare_with_the_sun_in_view(db: Db) {
     };
     let text = std::fs::read_to_string(repo(file)).unwrap();
     let start = text.find("-- name: sun_glare_frames").unwrap();
-    let sql: String = text[start..].lines().skip(1).filter(|l| !l.starts_with("--")).collect::<Vec<_>>().join("\n");
+    // The recipe's lines, up to the next recipe.
+    let lines = text[start..].lines().skip(1).take_while(|l| !l.starts_with("-- name: "));
+    let sql: String = lines.filter(|l| !l.starts_with("--")).collect::<Vec<_>>().join("\n");
     let rows = catalogue.query(&sql);
     let glare_in_view = catalogue.count(
         "SELECT count(*) FROM quality q JOIN sun s ON s.frame_id = q.frame_id WHERE q.glare_pct > 0 AND s.in_fov = 1",
