@@ -56,6 +56,7 @@ fn sigkilled_runs_resume_to_the_uninterrupted_result(db: Db) {
     assert_exit(&crashed.run(&["ingest", manifest]), 0);
     let mut rng = fastrand::Rng::with_seed(20_261_214);
     let mut killed = 0;
+    let mut recorded = 0_i64;
     let mut progress = Vec::new();
     for trial in 0..TRIALS {
         // Leave at least half of the work, as a resumed run after a crash would find it
@@ -70,8 +71,14 @@ fn sigkilled_runs_resume_to_the_uninterrupted_result(db: Db) {
         }
         // Anywhere from start-up to well before the remaining work could finish.
         let delay = full_run.mul_f64(rng.f64() * 0.45);
+        let runs_before = crashed.count("SELECT count(*) FROM runs WHERE command = 'run'");
         if kill_after(&crashed, &run, delay) {
             killed += 1;
+            // Killed after it recorded itself (not while starting up): the next run must mark
+            // it abandoned.
+            if crashed.count("SELECT count(*) FROM runs WHERE command = 'run'") > runs_before {
+                recorded += 1;
+            }
         }
         progress.push(crashed.count("SELECT count(*) FROM sun"));
         // Invariants hold after every kill: whole batches, no failures, no strays.
@@ -95,12 +102,18 @@ fn sigkilled_runs_resume_to_the_uninterrupted_result(db: Db) {
         assert_eq!(crashed.count("SELECT count(*) FROM leases"), 0, "every lease was given back or taken over");
     }
     // Every killed run that had recorded itself is marked abandoned by the run that followed
-    // (one killed while starting, before its row, leaves none), and most had.
+    // (one killed while starting, before its row, leaves none), and enough had for that to
+    // be tested. How many did depends on how long start-up takes on the machine (a loaded
+    // one kills more runs while they start), so the count is compared, not guessed.
     assert_eq!(crashed.count("SELECT count(*) FROM runs WHERE command = 'run' AND status = 'running'"), 0);
     let abandoned = crashed.count("SELECT count(*) FROM runs WHERE command = 'run' AND status = 'abandoned'");
     let unfinished = crashed.count("SELECT count(*) FROM runs WHERE command = 'run' AND status <> 'completed'");
     assert_eq!(abandoned, unfinished);
-    assert!(abandoned * 2 >= killed as i64, "{abandoned} abandoned of {killed} killed");
+    assert_eq!(
+        abandoned, recorded,
+        "{abandoned} abandoned, {recorded} of {killed} killed runs had recorded themselves"
+    );
+    assert!(recorded >= 3, "only {recorded} of {killed} killed runs had recorded themselves");
 }
 
 fn sigkilled_ingest_resumes_to_the_uninterrupted_result(db: Db) {
