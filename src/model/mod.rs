@@ -225,13 +225,7 @@ fn add_window_logits(
     let OutputSpec::Logits { name } = &card.card.output else {
         return Err("resize = \"sliding\" needs logits outputs".into());
     };
-    let output = outputs.get(name.as_str()).ok_or_else(|| format!("the model gave no output '{name}'"))?;
-    let (shape, logits) = output.try_extract_tensor::<f32>().map_err(|e| format!("output '{name}': {e}"))?;
-    let dims = batch_of_one(name, shape, 4)?;
-    let (classes, h, w) = (dims[1], dims[2], dims[3]);
-    if classes != card.class_count() {
-        return Err(format!("output '{name}' has {classes} classes, the card lists {}", card.class_count()));
-    }
+    let (logits, classes, h, w) = logits_of(card, outputs, name)?;
     let input = &card.card.input;
     let stride = input.width as usize / w.max(1);
     if w == 0 || h == 0 || stride * w != input.width as usize || stride * h != input.height as usize {
@@ -246,19 +240,29 @@ fn add_window_logits(
     grid.as_mut().expect("just made").add_window(tile, logits, h, w)
 }
 
+/// A logits output `[1, C, h, w]` whose class count is the card's: (values, C, h, w).
+fn logits_of<'o>(
+    card: &Card,
+    outputs: &'o SessionOutputs<'_>,
+    name: &str,
+) -> Result<(&'o [f32], usize, usize, usize), String> {
+    let output = outputs.get(name).ok_or_else(|| format!("the model gave no output '{name}'"))?;
+    let (shape, logits) = output.try_extract_tensor::<f32>().map_err(|e| format!("output '{name}': {e}"))?;
+    let dims = batch_of_one(name, shape, 4)?;
+    let (classes, h, w) = (dims[1], dims[2], dims[3]);
+    if classes != card.class_count() {
+        return Err(format!("output '{name}' has {classes} classes, the card lists {}", card.class_count()));
+    }
+    Ok((logits, classes, h, w))
+}
+
 /// Reads the outputs of one run into the frame's coverage.
 fn interpret(card: &Card, outputs: &SessionOutputs<'_>, tile: &Tile, coverage: &mut Coverage) -> Result<(), String> {
     let input = (card.card.input.width, card.card.input.height);
     let get = |name: &str| outputs.get(name).ok_or_else(|| format!("the model gave no output '{name}'"));
     match &card.card.output {
         OutputSpec::Logits { name } => {
-            let (shape, logits) =
-                get(name)?.try_extract_tensor::<f32>().map_err(|e| format!("output '{name}': {e}"))?;
-            let dims = batch_of_one(name, shape, 4)?;
-            let (classes, h, w) = (dims[1], dims[2], dims[3]);
-            if classes != card.class_count() {
-                return Err(format!("output '{name}' has {classes} classes, the card lists {}", card.class_count()));
-            }
+            let (logits, classes, h, w) = logits_of(card, outputs, name)?;
             let labels = coverage::argmax_logits(logits, classes, h, w)?;
             coverage.add_label_map(tile, &labels, w, h, input);
         }
