@@ -126,8 +126,8 @@ fn plan(request: &ExportRequest, reader: &mut CatalogueReader) -> Result<Plan, E
     Ok(Plan { columns, select, filter: request.filter.clone(), sql, count_sql })
 }
 
-/// The file written while exporting, renamed over the final name at the end.
-fn temporary_path(out: &Path) -> PathBuf {
+/// The file written while exporting (or reporting), renamed over the final name at the end.
+pub(crate) fn temporary_path(out: &Path) -> PathBuf {
     let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     out.with_file_name(format!(".{name}.partial-{}", std::process::id()))
 }

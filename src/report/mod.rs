@@ -160,6 +160,10 @@ struct Findings {
     /// Per trip: sampled (lat, lon).
     map: Vec<Vec<(f64, f64)>>,
     map_points: usize,
+    /// The map keeps frames whose id is a multiple of this.
+    map_stride: u64,
+    /// Trips with a colour of their own: the first this many (the largest).
+    coloured: usize,
     extremes: Vec<Leaders>,
 }
 
@@ -186,8 +190,7 @@ pub fn build(request: &ReportRequest) -> anyhow::Result<ReportSummary> {
 /// that fails half-way leaves no half file (and an old report stays whole).
 fn write_atomically(out: &Path, force: bool, bytes: &[u8]) -> anyhow::Result<()> {
     check_out(out, force)?;
-    let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    let temporary = out.with_file_name(format!(".{name}.partial-{}", std::process::id()));
+    let temporary = crate::export::temporary_path(out);
     let written = std::fs::write(&temporary, bytes).and_then(|()| std::fs::rename(&temporary, out));
     if let Err(error) = written {
         let _ = std::fs::remove_file(&temporary);
@@ -214,27 +217,23 @@ fn text(value: ValueRef<'_>) -> anyhow::Result<Option<&str>> {
 /// The one pass over `labels`.
 fn read(reader: &mut CatalogueReader, filter: &str) -> anyhow::Result<Findings> {
     // Trips by size first: the largest get the colours, and the map's stride needs the total.
-    let mut trips: Vec<(String, TripStats)> = Vec::new();
     // From `frames` and `trips`, not `labels`: the view's joins would make this a second
     // full pass (1.7 s of 4.9 at 1M frames); the frames' (trip, sensor, time) index counts.
+    let mut sizes: Vec<(String, u64)> = Vec::new();
     let count_filter = filter.replacen("WHERE trip_id", "WHERE t.trip_id", 1);
     let count_sql = format!(
         "SELECT t.trip_id, count(*) FROM frames f JOIN trips t ON t.trip_pk = f.trip_pk {count_filter} GROUP BY t.trip_id"
     );
     reader.for_each_row(&count_sql, |row| {
-        let trip = text(row[0])?.unwrap_or_default().to_string();
-        let stats = TripStats { frames: number(row[1]).unwrap_or(0.0) as u64, ..TripStats::default() };
-        trips.push((trip, stats));
+        sizes.push((text(row[0])?.unwrap_or_default().to_string(), number(row[1]).unwrap_or(0.0) as u64));
         Ok::<_, anyhow::Error>(())
     })?;
-    trips.sort_by(|a, b| b.1.frames.cmp(&a.1.frames).then(a.0.cmp(&b.0)));
-    let total: u64 = trips.iter().map(|(_, s)| s.frames).sum();
-    let mut trip_index: HashMap<String, usize> = trips.iter().enumerate().map(|(i, (t, _))| (t.clone(), i)).collect();
-    let coloured = trips.len().min(svg::PALETTE.len());
+    sizes.sort_by(|a, b| b.1.cmp(&a.1).then(a.0.cmp(&b.0)));
+    let total: u64 = sizes.iter().map(|(_, n)| n).sum();
+    let mut trip_index: HashMap<String, usize> = sizes.iter().enumerate().map(|(i, (t, _))| (t.clone(), i)).collect();
+    let coloured = sizes.len().min(svg::PALETTE.len());
     // The pass counts again from nothing (a trip may gain frames meanwhile on PostgreSQL).
-    for (_, stats) in &mut trips {
-        *stats = TripStats::empty();
-    }
+    let mut trips: Vec<(String, TripStats)> = sizes.into_iter().map(|(trip, _)| (trip, TripStats::empty())).collect();
 
     let mut labels: Vec<LabelTally> = tables()
         .flat_map(|table| table.labels().map(move |(_, label)| (table.name, label)))
@@ -251,7 +250,6 @@ fn read(reader: &mut CatalogueReader, filter: &str) -> anyhow::Result<Findings> 
     let position = |name: &str| labels.iter().position(|l| l.label.name == name);
     let trip_columns: Vec<Option<usize>> = TRIP_COLUMNS.iter().map(|(_, name, _)| position(name)).collect();
     let sun_altitude = position("sun_altitude_deg");
-    let image_kind = |kind: Option<&str>| kind == Some("image");
     let extreme_columns: Vec<(Option<usize>, Option<usize>)> =
         EXTREMES.iter().map(|e| (position(e.label), e.when.and_then(|(name, _)| position(name)))).collect();
 
@@ -259,7 +257,7 @@ fn read(reader: &mut CatalogueReader, filter: &str) -> anyhow::Result<Findings> 
     let columns: Vec<&str> = labels.iter().map(|l| l.label.name).collect();
     let sql =
         format!("SELECT frame_id, trip_id, kind, unix_time, lat, lon, {} FROM labels {filter}", columns.join(", "));
-    let stride = total.div_ceil(MAP_POINTS).max(1) as i64;
+    let stride = total.div_ceil(MAP_POINTS).max(1);
     let mut findings = Findings {
         frames: 0,
         trips: Vec::new(),
@@ -268,6 +266,8 @@ fn read(reader: &mut CatalogueReader, filter: &str) -> anyhow::Result<Findings> 
         sun_minutes: vec![vec![(0.0, 0); 1440]; coloured],
         map: vec![Vec::new(); trips.len()],
         map_points: 0,
+        map_stride: stride,
+        coloured,
         extremes: vec![Leaders::default(); EXTREMES.len()],
     };
     reader.for_each_row(&sql, |row| -> anyhow::Result<()> {
@@ -299,7 +299,7 @@ fn read(reader: &mut CatalogueReader, filter: &str) -> anyhow::Result<Findings> 
             stats.last = stats.last.max(unix);
             findings.hours[(unix.rem_euclid(86_400.0) / 3600.0) as usize % 24] += 1;
         }
-        if frame_id.rem_euclid(stride) == 0
+        if frame_id.rem_euclid(stride as i64) == 0
             && let (Some(lat), Some(lon)) = (number(row[4]), number(row[5]))
         {
             findings.map[trip].push((lat, lon));
@@ -352,7 +352,7 @@ fn read(reader: &mut CatalogueReader, filter: &str) -> anyhow::Result<Findings> 
             slot.0 += altitude;
             slot.1 += 1;
         }
-        if image_kind(kind) {
+        if kind == Some("image") {
             for ((extreme, leaders), (column, when)) in
                 EXTREMES.iter().zip(&mut findings.extremes).zip(&extreme_columns)
             {

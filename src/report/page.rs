@@ -111,7 +111,7 @@ impl Page<'_> {
     /// The trips that get a colour, and the legend entries (the others grouped in grey).
     fn trip_legend(&self) -> Vec<Entry> {
         let trips = &self.findings.trips;
-        let coloured = trips.len().min(svg::PALETTE.len());
+        let coloured = self.findings.coloured;
         let mut entries: Vec<Entry> = trips
             .iter()
             .take(coloured)
@@ -181,7 +181,7 @@ impl Page<'_> {
         self.figure(out, picture, "frames by the UTC hour they were captured in");
 
         let legend = self.trip_legend();
-        let coloured = findings.trips.len().min(svg::PALETTE.len());
+        let coloured = findings.coloured;
         // Grey first, so that the coloured trips are drawn over the others.
         let mut groups = vec![PointGroup { name: "other trips".into(), colour: svg::OTHERS, points: Vec::new() }];
         for (i, points) in findings.map.iter().enumerate() {
@@ -200,7 +200,7 @@ impl Page<'_> {
         } else {
             svg::map("Frame positions", &groups, &legend)
         };
-        let stride = findings.frames.div_ceil(super::MAP_POINTS).max(1);
+        let stride = findings.map_stride;
         let sampled = if stride > 1 { format!(" (one frame id in {stride})") } else { String::new() };
         let caption = format!(
             "{} of {} frames drawn{sampled}, the {} largest trips in colour",
@@ -250,9 +250,8 @@ impl Page<'_> {
 
     fn summary_table(&self, out: &mut String) {
         out.push_str("<section id=\"labels\"><h2>Labels</h2>\n<table class=\"sortable summary\"><thead><tr>");
-        for header in ["label", "stage", "frames with a value", "missing %", "mean", "std"]
+        for header in ["label", "stage", "frames with a value", "missing %", "mean", "std", "min"]
             .into_iter()
-            .chain(["min"])
             .chain(QUANTILES.iter().map(|q| q.1))
             .chain(["max"])
         {
@@ -321,13 +320,11 @@ impl Page<'_> {
                     );
                 }
                 Tally::Texts { counts, others } => {
-                    let mut top: Vec<(&String, &u64)> = counts.iter().collect();
-                    top.sort_by(|a, b| b.1.cmp(a.1).then(a.0.cmp(b.0)));
                     let distinct =
                         if *others > 0 { format!("over {}", counts.len()) } else { counts.len().to_string() };
-                    let common = top
+                    let common = ranked(counts)
                         .first()
-                        .map(|(v, n)| format!("; most common {} ({})", escape(v), thousands(**n as i64)))
+                        .map(|(v, n)| format!("; most common {} ({})", escape(v), thousands(*n as i64)))
                         .unwrap_or_default();
                     let _ = write!(out, "<td colspan=\"9\">{distinct} distinct values{common}</td>");
                 }
@@ -402,8 +399,7 @@ impl Page<'_> {
                 (svg::named_bars(&heading, "frames", &rows, "#0072B2"), caption)
             }
             Tally::Texts { counts, others } => {
-                let mut rows: Vec<(String, u64)> = counts.iter().map(|(v, n)| (v.clone(), *n)).collect();
-                rows.sort_by(|a, b| b.1.cmp(&a.1).then(a.0.cmp(&b.0)));
+                let mut rows: Vec<(String, u64)> = ranked(counts).into_iter().map(|(v, n)| (v.clone(), n)).collect();
                 let rest: u64 = rows.iter().skip(SHOWN_CATEGORIES).map(|r| r.1).sum::<u64>() + others;
                 rows.truncate(SHOWN_CATEGORIES);
                 if rest > 0 {
@@ -494,6 +490,13 @@ impl Page<'_> {
     }
 }
 
+/// A text label's values, the most frequent first (then by value).
+fn ranked(counts: &std::collections::HashMap<String, u64>) -> Vec<(&String, u64)> {
+    let mut values: Vec<(&String, u64)> = counts.iter().map(|(v, n)| (v, *n)).collect();
+    values.sort_by(|a, b| b.1.cmp(&a.1).then(a.0.cmp(b.0)));
+    values
+}
+
 /// A numeric table cell: sorted by its exact value, shown rounded; empty where `None`.
 fn cell(value: Option<f64>) -> String {
     match value {
@@ -541,8 +544,9 @@ fn numbers_json(entry: &mut serde_json::Value, d: &Distribution) {
     entry["min"] = number(d.min());
     entry["max"] = number(d.max());
     for (q, name) in QUANTILES {
-        entry[name] = number(d.quantile(q).map(|found| found.value));
-        entry[format!("{name}_exact")] = d.quantile(q).map(|found| found.exact).into();
+        let found = d.quantile(q);
+        entry[name] = number(found.map(|found| found.value));
+        entry[format!("{name}_exact")] = found.map(|found| found.exact).into();
     }
     entry["not_finite"] = d.not_finite().into();
 }

@@ -153,15 +153,20 @@ fn x_axis(svg: &mut String, plot: Plot, ticks: &Ticks, x_of: impl Fn(f64) -> f64
     }
 }
 
-/// The x label under the plot and the y label rotated along its left side.
-fn axis_labels(svg: &mut String, plot: Plot, height: f64, x_label: &str, y_label: &str) {
+/// The x label under the plot, at the chart's bottom.
+fn x_label(svg: &mut String, plot: Plot, height: f64, label: &str) {
     let _ = write!(
         svg,
         r#"<text x="{:.1}" y="{:.1}" text-anchor="middle">{}</text>"#,
         plot.x + plot.w / 2.0,
         height - 9.0,
-        escape(x_label)
+        escape(label)
     );
+}
+
+/// The x label under the plot and the y label rotated along its left side.
+fn axis_labels(svg: &mut String, plot: Plot, height: f64, x_text: &str, y_label: &str) {
+    x_label(svg, plot, height, x_text);
     let middle = plot.y + plot.h / 2.0;
     let _ = write!(
         svg,
@@ -256,13 +261,7 @@ pub fn named_bars(title: &str, value_label: &str, rows: &[(String, u64)], colour
         );
     }
     x_axis(&mut svg, plot, &ticks, x_of);
-    let _ = write!(
-        svg,
-        r#"<text x="{:.1}" y="{:.1}" text-anchor="middle">{}</text>"#,
-        plot.x + plot.w / 2.0,
-        height - 9.0,
-        escape(value_label)
-    );
+    x_label(&mut svg, plot, height, value_label);
     svg.push_str("</svg>");
     svg
 }
