@@ -290,6 +290,17 @@ fn on(url: &str, folder: &TestCatalogue, args: &[&str]) -> Command {
     command
 }
 
+/// Ingests a synthetic manifest of `frames` over `trips` into the catalogue at `url`.
+fn ingest_synthetic(url: &str, folder: &TestCatalogue, frames: usize, trips: usize) {
+    let manifest = folder.write("m.csv", &synthetic_manifest(frames, trips));
+    assert_exit(&on(url, folder, &["ingest", manifest.to_str().unwrap()]).output().unwrap(), 0);
+}
+
+/// `count` workers running `args` at once, their output captured.
+fn spawn_workers(url: &str, folder: &TestCatalogue, args: &[&str], count: usize) -> Vec<std::process::Child> {
+    (0..count).map(|_| on(url, folder, args).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap()).collect()
+}
+
 /// Every `labels` row, keyed by (trip, sensor, time), values as text that round-trips: from
 /// SQLite through rusqlite, from PostgreSQL through psql's shortest exact float output.
 fn labels_sqlite(catalogue: &TestCatalogue) -> HashMap<String, Vec<Option<String>>> {
@@ -494,9 +505,7 @@ fn four_workers_share_the_work_and_two_killed_ones_are_finished_by_the_others() 
     assert_exit(&on(&url, &folder, &["ingest", manifest]).output().unwrap(), 0);
 
     let run = ["run", "--stages", "sun", "--batch-size", "2000", "--workers", "1", "--config", config];
-    let mut workers: Vec<std::process::Child> = (0..4)
-        .map(|_| on(&url, &folder, &run).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap())
-        .collect();
+    let mut workers = spawn_workers(&url, &folder, &run, 4);
     // Kill two once the work is well under way, each at a moment when it holds claimed frames
     // (leases live briefly: waiting for both at once made the test depend on timing).
     wait_until(Duration::from_secs(120), "a fifth of the frames", || {
@@ -561,12 +570,9 @@ fn workers_ride_out_a_server_restart() {
     let url = server.database("restart");
     let folder = TestCatalogue::new();
     let frames = 60_000;
-    let manifest = folder.write("m.csv", &synthetic_manifest(frames, 4));
-    assert_exit(&on(&url, &folder, &["ingest", manifest.to_str().unwrap()]).output().unwrap(), 0);
+    ingest_synthetic(&url, &folder, frames, 4);
     let run = ["run", "--stages", "sun", "--batch-size", "500", "--workers", "1"];
-    let workers: Vec<std::process::Child> = (0..2)
-        .map(|_| on(&url, &folder, &run).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap())
-        .collect();
+    let workers = spawn_workers(&url, &folder, &run, 2);
     wait_until(Duration::from_secs(120), "the first batches", || {
         server.count("restart", "SELECT count(*) FROM sun") >= 2_000
     });
@@ -593,8 +599,7 @@ fn status_shows_a_worker_without_heartbeat_as_gone() {
     let Some(server) = PgServer::start() else { return };
     let url = server.database("liveness");
     let folder = TestCatalogue::new();
-    let manifest = folder.write("m.csv", &synthetic_manifest(10, 1));
-    assert_exit(&on(&url, &folder, &["ingest", manifest.to_str().unwrap()]).output().unwrap(), 0);
+    ingest_synthetic(&url, &folder, 10, 1);
     for (pid, age_s) in [(4_000_001, 60), (4_000_002, 1)] {
         server.psql(
             "liveness",
@@ -726,8 +731,7 @@ fn deleted_frames_take_their_rows_along_even_mid_run() {
     let Some(server) = PgServer::start() else { return };
     let url = server.database("deletes");
     let folder = TestCatalogue::new();
-    let manifest = folder.write("m.csv", &synthetic_manifest(400, 2));
-    assert_exit(&on(&url, &folder, &["ingest", manifest.to_str().unwrap()]).output().unwrap(), 0);
+    ingest_synthetic(&url, &folder, 400, 2);
     let foreign_keys = "SELECT count(*) FROM pg_constraint WHERE contype = 'f' AND confrelid = 'frames'::regclass
                         AND conrelid::regclass::text IN ('sun', 'weather', 'image', 'lidar', 'quality')";
     assert_eq!(server.count("deletes", foreign_keys), 0);
@@ -767,12 +771,9 @@ fn each_worker_shows_the_stage_progress_and_its_share() {
     let url = server.database("shares");
     let folder = TestCatalogue::new();
     let frames = 40_000;
-    let manifest = folder.write("m.csv", &synthetic_manifest(frames, 4));
-    assert_exit(&on(&url, &folder, &["ingest", manifest.to_str().unwrap()]).output().unwrap(), 0);
+    ingest_synthetic(&url, &folder, frames, 4);
     let run = ["run", "--stages", "sun", "--batch-size", "200", "--workers", "1"];
-    let workers: Vec<std::process::Child> = (0..2)
-        .map(|_| on(&url, &folder, &run).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap())
-        .collect();
+    let workers = spawn_workers(&url, &folder, &run, 2);
     let mut shares = Vec::new();
     for worker in workers {
         let output = worker.wait_with_output().unwrap();
