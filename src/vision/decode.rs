@@ -155,15 +155,11 @@ fn decode_with_image_crate(bytes: &[u8], format: Format, max_pixels: u64) -> Res
     let lacks_its_end =
         format == Format::Png && !bytes[bytes.len().saturating_sub(1024)..].windows(4).any(|w| w == b"IEND");
     let classify = |error: image::ImageError| {
-        let mut cause: Option<&(dyn std::error::Error + 'static)> = Some(&error);
-        let mut truncated = lacks_its_end;
-        while let Some(current) = cause.filter(|_| !truncated) {
-            if current.downcast_ref::<std::io::Error>().is_some_and(|e| e.kind() == std::io::ErrorKind::UnexpectedEof) {
-                truncated = true;
-                break;
-            }
-            cause = current.source();
-        }
+        let mut chain = std::iter::successors(Some(&error as &(dyn std::error::Error + 'static)), |e| e.source());
+        let truncated = lacks_its_end
+            || chain.any(|e| {
+                e.downcast_ref::<std::io::Error>().is_some_and(|e| e.kind() == std::io::ErrorKind::UnexpectedEof)
+            });
         let detail = error.to_string();
         if truncated { DecodeError::Truncated { format, detail } } else { DecodeError::Corrupt { format, detail } }
     };
