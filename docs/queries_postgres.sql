@@ -3,13 +3,15 @@
 --   psql postgres://user@host/drivemeta -f docs/queries_postgres.sql
 
 -- name: low_sun_share_per_trip
--- Share of frames with the sun below 10 degrees (low sun, glare-prone), per trip.
+-- Share of frames with the sun below 10 degrees (low sun, glare-prone), per trip. From
+-- label_cells: the catalogue's counts per trip, UTC hour and kind, kept up to date by every
+-- command that writes; it reads a few thousand cells, not every frame.
 SELECT trip_id,
-       count(*) AS frames,
-       round(avg((sun_altitude_deg < 10)::int), 4) AS low_sun_share
-FROM labels
-WHERE sun_altitude_deg IS NOT NULL
+       sum(sun_frames)::bigint AS frames,
+       round(sum(sun_low_frames)::numeric / sum(sun_frames), 4) AS low_sun_share
+FROM label_cells
 GROUP BY trip_id
+HAVING sum(sun_frames) > 0
 ORDER BY low_sun_share DESC, trip_id;
 
 -- name: sun_in_camera_view
@@ -30,29 +32,28 @@ WHERE precipitation_mm_h > 0.1 AND sun_altitude_deg < -6
 ORDER BY time_utc;
 
 -- name: rainy_night_share
--- The same as a share of all annotated frames.
-SELECT count(*) AS annotated,
-       round(avg((precipitation_mm_h > 0.1 AND sun_altitude_deg < -6)::int), 4) AS rainy_night_share
-FROM labels
-WHERE precipitation_mm_h IS NOT NULL AND sun_altitude_deg IS NOT NULL;
+-- The same as a share of all frames with both a sun and a precipitation value.
+SELECT coalesce(sum(precipitation_sun_frames), 0)::bigint AS annotated,
+       round(sum(rainy_night_frames)::numeric / nullif(sum(precipitation_sun_frames), 0), 4) AS rainy_night_share
+FROM label_cells;
 
 -- name: heavy_occlusion_by_hour
 -- Camera frames with more than 15 percent of the image on dynamic objects, by UTC hour of day.
 -- Needs the image stage.
-SELECT extract(hour FROM to_timestamp(unix_time) AT TIME ZONE 'UTC')::int AS hour_utc,
-       count(*) AS frames,
-       round(avg((image_occlusion_pct > 15)::int), 4) AS heavy_occlusion_share
-FROM labels
-WHERE image_occlusion_pct IS NOT NULL
+SELECT extract(hour FROM to_timestamp(hour_start) AT TIME ZONE 'UTC')::int AS hour_utc,
+       sum(image_occlusion_frames)::bigint AS frames,
+       round(sum(image_heavy_occlusion_frames)::numeric / sum(image_occlusion_frames), 4) AS heavy_occlusion_share
+FROM label_cells
 GROUP BY hour_utc
+HAVING sum(image_occlusion_frames) > 0
 ORDER BY hour_utc;
 
 -- name: frames_per_hour_and_sun
 -- Frames per UTC hour of day with their mean sun altitude.
-SELECT extract(hour FROM to_timestamp(unix_time) AT TIME ZONE 'UTC')::int AS hour_utc,
-       count(*) AS frames,
-       round(avg(sun_altitude_deg)::numeric, 2) AS mean_sun_altitude_deg
-FROM labels
+SELECT extract(hour FROM to_timestamp(hour_start) AT TIME ZONE 'UTC')::int AS hour_utc,
+       sum(frames)::bigint AS frames,
+       round((sum(sun_altitude_sum) / nullif(sum(sun_frames), 0))::numeric, 2) AS mean_sun_altitude_deg
+FROM label_cells
 GROUP BY hour_utc
 ORDER BY hour_utc;
 
@@ -85,15 +86,15 @@ ORDER BY glare_pct DESC, frame_id;
 -- night (sun below -6 degrees) and at low sun (below 10), the share with rain (above 0.1
 -- mm/h), the mean temperature and occlusions. Shares and means are over the frames with a
 -- value (NULL where no frame of the month has one yet).
-SELECT to_char(to_timestamp(unix_time) AT TIME ZONE 'UTC', 'YYYY-MM') AS month,
-       count(*) AS frames,
-       round(avg((sun_altitude_deg < -6)::int), 4) AS night_share,
-       round(avg((sun_altitude_deg < 10)::int), 4) AS low_sun_share,
-       round(avg((precipitation_mm_h > 0.1)::int), 4) AS rain_share,
-       round(avg(temperature_c)::numeric, 2) AS mean_temperature_c,
-       round(avg(image_occlusion_pct)::numeric, 2) AS mean_image_occlusion_pct,
-       round(avg(lidar_occlusion_pct)::numeric, 2) AS mean_lidar_occlusion_pct
-FROM labels
+SELECT to_char(to_timestamp(hour_start) AT TIME ZONE 'UTC', 'YYYY-MM') AS month,
+       sum(frames)::bigint AS frames,
+       round(sum(sun_night_frames)::numeric / nullif(sum(sun_frames), 0), 4) AS night_share,
+       round(sum(sun_low_frames)::numeric / nullif(sum(sun_frames), 0), 4) AS low_sun_share,
+       round(sum(rain_frames)::numeric / nullif(sum(precipitation_frames), 0), 4) AS rain_share,
+       round((sum(temperature_sum) / nullif(sum(temperature_frames), 0))::numeric, 2) AS mean_temperature_c,
+       round((sum(image_occlusion_sum) / nullif(sum(image_occlusion_frames), 0))::numeric, 2) AS mean_image_occlusion_pct,
+       round((sum(lidar_occlusion_sum) / nullif(sum(lidar_occlusion_frames), 0))::numeric, 2) AS mean_lidar_occlusion_pct
+FROM label_cells
 GROUP BY month
 ORDER BY month;
 
@@ -112,17 +113,17 @@ ORDER BY time_utc, frame_id;
 -- One row per trip: frames by kind, first and last frame, duration, night and rain shares,
 -- mean sun altitude and occlusions.
 SELECT trip_id,
-       count(*) AS frames,
-       sum((kind = 'image')::int) AS camera_frames,
-       sum((kind = 'lidar')::int) AS lidar_frames,
-       min(time_utc) AS first_frame_utc,
-       max(time_utc) AS last_frame_utc,
-       round((max(unix_time) - min(unix_time))::numeric, 1) AS duration_s,
-       round(avg((sun_altitude_deg < -6)::int), 4) AS night_share,
-       round(avg((precipitation_mm_h > 0.1)::int), 4) AS rain_share,
-       round(avg(sun_altitude_deg)::numeric, 2) AS mean_sun_altitude_deg,
-       round(avg(image_occlusion_pct)::numeric, 2) AS mean_image_occlusion_pct,
-       round(avg(lidar_occlusion_pct)::numeric, 2) AS mean_lidar_occlusion_pct
-FROM labels
+       sum(frames)::bigint AS frames,
+       sum(CASE WHEN kind = 'image' THEN frames ELSE 0 END)::bigint AS camera_frames,
+       sum(CASE WHEN kind = 'lidar' THEN frames ELSE 0 END)::bigint AS lidar_frames,
+       min(first_time_utc) AS first_frame_utc,
+       max(last_time_utc) AS last_frame_utc,
+       round((max(last_unix_time) - min(first_unix_time))::numeric, 1) AS duration_s,
+       round(sum(sun_night_frames)::numeric / nullif(sum(sun_frames), 0), 4) AS night_share,
+       round(sum(rain_frames)::numeric / nullif(sum(precipitation_frames), 0), 4) AS rain_share,
+       round((sum(sun_altitude_sum) / nullif(sum(sun_frames), 0))::numeric, 2) AS mean_sun_altitude_deg,
+       round((sum(image_occlusion_sum) / nullif(sum(image_occlusion_frames), 0))::numeric, 2) AS mean_image_occlusion_pct,
+       round((sum(lidar_occlusion_sum) / nullif(sum(lidar_occlusion_frames), 0))::numeric, 2) AS mean_lidar_occlusion_pct
+FROM label_cells
 GROUP BY trip_id
 ORDER BY trip_id;

@@ -154,6 +154,10 @@ impl Catalogue {
                 .map_err(|e| destination.sql_error(e))?;
             }
         }
+        // The copy's inserts went past the writers that keep the rollup (on SQLite no
+        // trigger sees an insert): every trip is recomputed.
+        destination.mark_all_cells_stale().await?;
+        destination.refresh_cells().await?;
         Ok(counts)
     }
 

@@ -10,6 +10,7 @@ use std::collections::HashMap;
 use sqlx::pool::PoolConnection;
 use sqlx::{Postgres, Row, Sqlite, SqliteConnection};
 
+use super::rollup::{self, CellKey, FrameDeltas};
 use super::{Backend, Catalogue, CatalogueError, now_text, postgres};
 use crate::frame::FrameKind;
 use crate::timescale::UtcNanos;
@@ -343,9 +344,50 @@ async fn insert_frames(
         for (row, &key) in chunk.iter().zip(chunk_keys) {
             query = bind_frame(query, row, key);
         }
-        inserted += query.execute(&mut *connection).await?.rows_affected();
+        let chunk_inserted = query.execute(&mut *connection).await?.rows_affected();
+        inserted += chunk_inserted;
+        add_to_rollup(connection, chunk, chunk_keys, chunk_inserted == chunk.len() as u64).await?;
     }
     Ok(inserted)
+}
+
+/// Adds a chunk's frames to the rollup's cells when all of them were inserted; otherwise
+/// (some existed) lists their trips as stale, to be recomputed.
+async fn add_to_rollup(
+    connection: &mut SqliteConnection,
+    rows: &[IngestRow],
+    keys: &[(i64, i64)],
+    all_inserted: bool,
+) -> Result<(), sqlx::Error> {
+    if !all_inserted {
+        let mut trips: Vec<i64> = keys.iter().map(|&(trip_pk, _)| trip_pk).collect();
+        trips.sort_unstable();
+        trips.dedup();
+        for trip_pk in trips {
+            sqlx::query(sqlx::AssertSqlSafe(format!("INSERT OR IGNORE INTO {} (trip_pk) VALUES (?)", rollup::STALE)))
+                .bind(trip_pk)
+                .execute(&mut *connection)
+                .await?;
+        }
+        return Ok(());
+    }
+    let mut deltas = FrameDeltas::default();
+    for (row, &(trip_pk, _)) in rows.iter().zip(keys) {
+        deltas.add_frame(CellKey::of(trip_pk, row.time.0, row.kind), row.time.0);
+    }
+    let sql = rollup::add_frames_sql();
+    for (key, &(frames, first_ns, last_ns)) in &deltas.cells {
+        sqlx::query(sqlx::AssertSqlSafe(sql.clone()))
+            .bind(key.trip_pk)
+            .bind(key.hour_start)
+            .bind(key.kind.as_str())
+            .bind(frames)
+            .bind(first_ns)
+            .bind(last_ns)
+            .execute(&mut *connection)
+            .await?;
+    }
+    Ok(())
 }
 
 /// Rows of the batch whose frame exists with other values.

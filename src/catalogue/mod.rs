@@ -81,6 +81,7 @@ mod models;
 mod pg_stage_io;
 mod postgres;
 mod reader;
+mod rollup;
 mod schema;
 mod stage_io;
 mod status;
@@ -535,6 +536,43 @@ impl Catalogue {
         .fetch_one(self.pool()?)
         .await
         .map_err(|e| self.sql_error(e))
+    }
+
+    /// Recomputes the `label_cells` cells of the trips that writes left stale (see
+    /// [`rollup`]); returns how many trips it recomputed. Commands that write call it before
+    /// they end; until then (or after a kill) `label_cells` computes those trips' cells at
+    /// query time, so its answers never depend on it.
+    pub async fn refresh_cells(&self) -> Result<u64, CatalogueError> {
+        let started = std::time::Instant::now();
+        let trips = rollup::refresh(self).await.map_err(|e| self.sql_error(e))?;
+        if trips > 0 {
+            tracing::info!(
+                trips,
+                seconds = started.elapsed().as_secs_f64(),
+                "label_cells: recomputed the cells of changed trips"
+            );
+        }
+        Ok(trips)
+    }
+
+    /// Lists every trip as stale, for the next [`Catalogue::refresh_cells`]: after writes
+    /// that no trigger sees (rows inserted by hand into a SQLite catalogue, a copy).
+    pub async fn mark_all_cells_stale(&self) -> Result<(), CatalogueError> {
+        on_either_pool!(self, |pool, dialect| {
+            let stale = rollup::mark_all_stale_sql(dialect);
+            sqlx::query(sqlx::AssertSqlSafe(stale)).execute(pool).await.map(drop)
+        })
+        .map_err(|e| self.sql_error(e))
+    }
+
+    /// [`Catalogue::refresh_cells`] where a failure should not fail the command (its writes
+    /// are committed; the cells stay stale and exact, and the next command recomputes them).
+    pub async fn refresh_cells_or_warn(&self) {
+        if let Err(e) = self.refresh_cells().await {
+            tracing::warn!(
+                "label_cells: the changed trips' cells were not recomputed ({e}); queries compute them until the next command does"
+            );
+        }
     }
 
     /// Records the end of a command. Counts already added by batches stay; `details` is a

@@ -8,7 +8,7 @@
 
 use sqlx::{PgConnection, Row, SqliteConnection};
 
-use super::Dialect;
+use super::{Dialect, rollup};
 use crate::stage::{Column, LabelType, Need, SqlType, StageTable, tables};
 
 /// The `labels` columns taken from `frames` (and its trip and sensor), before the stages'.
@@ -96,29 +96,45 @@ pub(super) fn create_table_sql(table: &StageTable, dialect: Dialect) -> String {
     format!("CREATE TABLE {} (\n    {}\n)", table.name, columns.collect::<Vec<_>>().join(",\n    "))
 }
 
+/// An instant in UTC nanoseconds (the SQL expression `ns`, evaluated more than once) as
+/// RFC 3339 text with nanoseconds, as both dialects write it.
+pub(super) fn utc_text_sql(dialect: Dialect, ns: &str) -> String {
+    match dialect {
+        Dialect::Sqlite => format!(
+            "strftime('%Y-%m-%dT%H:%M:%S', {ns} / 1000000000 - ({ns} % 1000000000 < 0), 'unixepoch')
+        || printf('.%09dZ', ({ns} % 1000000000 + 1000000000) % 1000000000)"
+        ),
+        Dialect::Postgres => format!(
+            "to_char(to_timestamp((({ns} - (({ns} % 1000000000 + 1000000000) % 1000000000)) / 1000000000)::double precision)
+                AT TIME ZONE 'UTC', 'YYYY-MM-DD\"T\"HH24:MI:SS')
+        || '.' || lpad((({ns} % 1000000000 + 1000000000) % 1000000000)::text, 9, '0') || 'Z'"
+        ),
+    }
+}
+
+/// UTC nanoseconds as Unix seconds (the same IEEE division in both dialects).
+pub(super) fn unix_seconds_sql(dialect: Dialect, ns: &str) -> String {
+    match dialect {
+        Dialect::Sqlite => format!("{ns} / 1e9"),
+        Dialect::Postgres => format!("{ns}::double precision / 1e9::double precision"),
+    }
+}
+
 /// `CREATE VIEW labels`: one row per frame, its trip and sensor by name, its time as RFC 3339
 /// text with nanoseconds and as Unix seconds (the same IEEE division in both dialects), and
 /// every stage's labelled columns (NULL where the stage has no row for the frame).
 pub(super) fn labels_view_sql(dialect: Dialect) -> String {
-    let time_utc = match dialect {
-        Dialect::Sqlite => {
-            "strftime('%Y-%m-%dT%H:%M:%S', f.time_ns / 1000000000 - (f.time_ns % 1000000000 < 0), 'unixepoch')
-        || printf('.%09dZ', (f.time_ns % 1000000000 + 1000000000) % 1000000000) AS time_utc,
-    f.time_ns / 1e9 AS unix_time"
-        }
-        Dialect::Postgres => {
-            "to_char(to_timestamp(((f.time_ns - ((f.time_ns % 1000000000 + 1000000000) % 1000000000)) / 1000000000)::double precision)
-                AT TIME ZONE 'UTC', 'YYYY-MM-DD\"T\"HH24:MI:SS')
-        || '.' || lpad(((f.time_ns % 1000000000 + 1000000000) % 1000000000)::text, 9, '0') || 'Z' AS time_utc,
-    f.time_ns::double precision / 1e9::double precision AS unix_time"
-        }
-    };
+    let time_utc = format!(
+        "{} AS time_utc,\n    {} AS unix_time",
+        utc_text_sql(dialect, "f.time_ns"),
+        unix_seconds_sql(dialect, "f.time_ns")
+    );
     let mut columns = vec![
         "f.frame_id".to_string(),
         "t.trip_id".into(),
         "s.name AS sensor".into(),
         "f.kind".into(),
-        time_utc.into(),
+        time_utc,
         "f.lat".into(),
         "f.lon".into(),
         "f.alt_m".into(),
@@ -185,6 +201,26 @@ async fn sqlite_changes(connection: &mut SqliteConnection) -> Result<Vec<String>
         changes.push("DROP VIEW IF EXISTS labels".into());
         changes.push(wanted);
     }
+    let has_definition: bool =
+        sqlx::query_scalar("SELECT count(*) > 0 FROM sqlite_master WHERE type = 'table' AND name = ?")
+            .bind(rollup::DEFINITION)
+            .fetch_one(&mut *connection)
+            .await?;
+    let definition: Option<String> = if has_definition {
+        sqlx::query_scalar(sqlx::AssertSqlSafe(format!("SELECT definition FROM {}", rollup::DEFINITION)))
+            .fetch_optional(&mut *connection)
+            .await?
+    } else {
+        None
+    };
+    if definition != Some(rollup::definition(Dialect::Sqlite)) {
+        let triggers: Vec<String> =
+            sqlx::query_scalar("SELECT name FROM sqlite_master WHERE type = 'trigger' AND name LIKE ? ESCAPE '\\'")
+                .bind(format!("{}\\_%", rollup::ROLLUP.replace('_', "\\_")))
+                .fetch_all(&mut *connection)
+                .await?;
+        changes.extend(rollup::replace_sql(Dialect::Sqlite, &triggers));
+    }
     Ok(changes)
 }
 
@@ -236,6 +272,22 @@ pub(super) async fn ensure_postgres(connection: &mut PgConnection) -> Result<(),
         sqlx::query(sqlx::AssertSqlSafe(format!("COMMENT ON VIEW labels IS '{quoted}'")))
             .execute(&mut *transaction)
             .await?;
+    }
+    let has_definition: bool = sqlx::query_scalar("SELECT to_regclass($1) IS NOT NULL")
+        .bind(rollup::DEFINITION)
+        .fetch_one(&mut *transaction)
+        .await?;
+    let definition: Option<String> = if has_definition {
+        sqlx::query_scalar(sqlx::AssertSqlSafe(format!("SELECT definition FROM {}", rollup::DEFINITION)))
+            .fetch_optional(&mut *transaction)
+            .await?
+    } else {
+        None
+    };
+    if definition != Some(rollup::definition(Dialect::Postgres)) {
+        for statement in rollup::replace_sql(Dialect::Postgres, &[]) {
+            sqlx::query(sqlx::AssertSqlSafe(statement)).execute(&mut *transaction).await?;
+        }
     }
     transaction.commit().await
 }

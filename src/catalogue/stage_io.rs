@@ -29,9 +29,10 @@ use rusqlite::types::ToSqlOutput;
 use rusqlite::{Connection, OpenFlags, TransactionBehavior, params};
 
 use super::pg_stage_io::PgStageIo;
+use super::rollup::{self, CellDeltas, CellKey, STALE};
 use super::{Backend, Catalogue, now_text};
 use crate::frame::{Frame, FrameKind};
-use crate::stage::{FrameOutcome, StageTable, Value, Written};
+use crate::stage::{Aggregate, FrameOutcome, StageTable, Value, Written};
 use crate::timescale::UtcNanos;
 
 /// Which frames a stage run works on.
@@ -320,6 +321,8 @@ impl Catalogue {
                 horizon,
                 upsert_one_sql: upsert_sql(selection.table, 1),
                 upsert_many_sql: upsert_sql(selection.table, ROWS_PER_INSERT),
+                add_cells_sql: rollup::add_stage_sql(selection.table),
+                mark_dependents_sql: rollup::mark_dependents_sql(selection.table),
                 selection,
                 reader: Mutex::new(reader),
                 writer: Mutex::new(writer),
@@ -328,6 +331,7 @@ impl Catalogue {
                 committed_rows: AtomicU64::new(0),
                 checkpointed_rows: AtomicU64::new(0),
                 names: Mutex::default(),
+                cell_inputs: Mutex::default(),
                 path: path.clone(),
             }),
         })
@@ -373,6 +377,12 @@ struct StageIoInner {
     checkpointed_rows: AtomicU64,
     /// Trip and sensor names by key (they never change once a key exists).
     names: Mutex<Names>,
+    /// What the writer needs to add a claimed frame's row to the rollup: its cell and the
+    /// upstream values it was claimed with (the run lock keeps them from changing before
+    /// the write). Only for tables with measures; an entry lives from claim to write.
+    cell_inputs: Mutex<HashMap<i64, (CellKey, Vec<Value>)>>,
+    add_cells_sql: String,
+    mark_dependents_sql: Option<String>,
     path: PathBuf,
 }
 
@@ -573,6 +583,8 @@ impl StageIoInner {
         let mut names = self.names.lock().expect("not poisoned");
         let mut claimed = Vec::with_capacity(limit);
         let upstream = selection.upstream_count();
+        let rolled_up = !selection.table.measures.is_empty();
+        let mut cell_inputs = self.cell_inputs.lock().expect("not poisoned");
         while let Some(row) = rows.next()? {
             let kind = row
                 .get_ref(3)?
@@ -597,6 +609,11 @@ impl StageIoInner {
                 },
                 had_failure: row.get(10)?,
             });
+            if rolled_up {
+                let frame = &claimed.last().expect("pushed").frame;
+                let key = CellKey::of(row.get(1)?, frame.time.0, frame.kind);
+                cell_inputs.insert(frame.frame_id, (key, frame.upstream.clone()));
+            }
         }
         Ok(claimed)
     }
@@ -638,7 +655,10 @@ impl StageIoInner {
         let mut rows: Vec<(i64, &[Value])> = Vec::with_capacity(ROWS_PER_INSERT);
         let mut clear = transaction.prepare_cached("DELETE FROM failures WHERE frame_id = ? AND stage = ?")?;
         let now = now_text();
+        let mut cells = CellDeltas::default();
+        let mut cell_inputs = self.cell_inputs.lock().expect("not poisoned");
         for outcome in outcomes {
+            let cell_input = cell_inputs.remove(&outcome.frame_id());
             if gone.contains(&outcome.frame_id()) {
                 continue;
             }
@@ -646,6 +666,18 @@ impl StageIoInner {
                 FrameOutcome::Done { frame_id, values } => {
                     if values.len() != table.columns.len() {
                         return Err(rusqlite::Error::InvalidParameterCount(values.len() + 3, table.columns.len() + 3));
+                    }
+                    match cell_input {
+                        Some((key, upstream)) => cells.add_row(table, key, values, &upstream),
+                        // Not claimed through this writer: its trip is recomputed instead.
+                        None if !table.measures.is_empty() => {
+                            transaction
+                                .prepare_cached(&format!(
+                                    "INSERT OR IGNORE INTO {STALE} (trip_pk) SELECT trip_pk FROM frames WHERE frame_id = ?"
+                                ))?
+                                .execute([frame_id])?;
+                        }
+                        None => {}
                     }
                     rows.push((*frame_id, values));
                     if rows.len() == ROWS_PER_INSERT {
@@ -705,10 +737,39 @@ impl StageIoInner {
         for row in rows.chunks(1) {
             self.upsert(transaction, &self.upsert_one_sql, row, config_id, run_id)?;
         }
+        drop(cell_inputs);
+        self.add_cells(transaction, &cells)?;
         transaction
             .prepare_cached("UPDATE runs SET processed = processed + ?, failed = failed + ? WHERE run_id = ?")?
             .execute(params![done as i64, failed as i64, run_id])?;
         Ok(Written { done, failed, waiting })
+    }
+
+    /// Adds a batch's rows to the rollup's cells (their overwrites and deletions list the
+    /// trip as stale by trigger), and lists as stale the trips where another stage's
+    /// measures read the values just written.
+    fn add_cells(&self, transaction: &rusqlite::Transaction<'_>, cells: &CellDeltas) -> rusqlite::Result<()> {
+        if cells.is_empty() {
+            return Ok(());
+        }
+        let mut add = transaction.prepare_cached(&self.add_cells_sql)?;
+        for (key, values) in cells.cells() {
+            let mut params: Vec<rusqlite::types::Value> =
+                vec![key.trip_pk.into(), key.hour_start.into(), key.kind.as_str().to_string().into()];
+            let measures = self.selection.table.measures;
+            params.push((values[0] as i64).into());
+            for (measure, value) in measures.iter().zip(&values[1..]) {
+                params.push(match measure.aggregate {
+                    Aggregate::Count => (*value as i64).into(),
+                    Aggregate::Sum => (*value).into(),
+                });
+            }
+            add.execute(rusqlite::params_from_iter(params))?;
+            if let Some(sql) = &self.mark_dependents_sql {
+                transaction.prepare_cached(sql)?.execute(params![key.trip_pk, key.hour_start, key.kind.as_str()])?;
+            }
+        }
+        Ok(())
     }
 
     /// Whether another connection has committed since the stage began (then a frame may have

@@ -1,5 +1,6 @@
 //! `drivemeta catalogue copy SRC DST`: move a catalogue between SQLite and PostgreSQL;
-//! `drivemeta catalogue check`: whether a SQLite catalogue's pages and indexes are whole.
+//! `drivemeta catalogue check`: whether a SQLite catalogue's pages and indexes are whole;
+//! `drivemeta catalogue cells`: recompute `label_cells`.
 
 use std::path::PathBuf;
 
@@ -32,10 +33,30 @@ pub enum CatalogueCommand {
         #[arg(long)]
         quick: bool,
     },
+    /// Recompute the label_cells rollup (counts and sums per trip, UTC hour and kind that the
+    /// aggregate recipes read) for the trips whose frames changed: what every command that
+    /// writes does before it ends, here for a catalogue whose last writer was killed. Queries
+    /// are exact either way; this makes them fast again.
+    Cells {
+        /// Recompute every trip: after rows were inserted into a SQLite catalogue's tables by
+        /// hand, which no trigger sees (updates and deletions are seen).
+        #[arg(long)]
+        all: bool,
+    },
 }
 
 pub async fn execute(cli: &Cli, args: &CatalogueArgs) -> anyhow::Result<u8> {
     match &args.command {
+        CatalogueCommand::Cells { all } => {
+            let catalogue = Catalogue::open(&cli.catalogue).await?;
+            if *all {
+                catalogue.mark_all_cells_stale().await?;
+            }
+            let trips = catalogue.refresh_cells().await?;
+            catalogue.close().await;
+            println!("label_cells: recomputed the cells of {trips} trips");
+            Ok(exit::OK)
+        }
         CatalogueCommand::Check { quick } => {
             let catalogue = Catalogue::open_for_checking(&cli.catalogue).await?;
             let problems = catalogue.check(*quick, 100).await?;

@@ -179,6 +179,7 @@ pub async fn execute(cli: &Cli, args: &RunArgs) -> anyhow::Result<u8> {
     } else {
         Outcome::Completed
     };
+    catalogue.refresh_cells_or_warn().await;
     catalogue.finish_run(run_id, outcome.status(), &serde_json::to_value(&summary)?).await?;
     catalogue.close().await;
     Ok(outcome.code())

@@ -23,7 +23,7 @@ use crate::catalogue::{Catalogue, RegisteredModel};
 use crate::frame::{Frame, FrameKind};
 use crate::limits::{InputLimits, read_regular_file};
 use crate::model::{Card, ExecutionProvider, LoadedModel, SessionOptions, default_sessions, file_sha256};
-use crate::stage::{BatchError, Column, FrameOutcome, Stage, StageTable, Value, guarded};
+use crate::stage::{BatchError, Column, FrameOutcome, Measure, Stage, StageTable, Value, guarded};
 use crate::vision::{ClassShares, RgbFrame, decode};
 
 /// Version 1: decode (libwebp / image), resize (bilinear, antialiased), model, pixel shares.
@@ -65,6 +65,11 @@ pub(crate) static IMAGE_TABLE: StageTable = StageTable {
         Column::blob("class_map"),
     ],
     needs: &[],
+    measures: &[
+        Measure::count("image_occlusion_frames", "occlusion_pct"),
+        Measure::sum("image_occlusion_sum", "occlusion_pct"),
+        Measure::count("image_heavy_occlusion_frames", "occlusion_pct").above(15.0),
+    ],
 };
 
 /// `[image]` in the configuration file.

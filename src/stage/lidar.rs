@@ -34,7 +34,7 @@ use crate::lidar::read_sweep;
 use crate::limits::InputLimits;
 use crate::model::{ExecutionProvider, SessionOptions, default_sessions, file_sha256};
 use crate::stage::image::{ImageConfig, configured_model};
-use crate::stage::{BatchError, Column, FrameOutcome, Stage, StageTable, Value, guarded};
+use crate::stage::{BatchError, Column, FrameOutcome, Measure, Stage, StageTable, Value, guarded};
 use crate::vision::ClassMap;
 
 /// Version 1: range image (nearest point wins), model, every point its pixel's class; camera
@@ -81,6 +81,10 @@ pub(crate) static LIDAR_TABLE: StageTable = StageTable {
         Column::json("cameras"),
     ],
     needs: &[],
+    measures: &[
+        Measure::count("lidar_occlusion_frames", "occlusion_pct"),
+        Measure::sum("lidar_occlusion_sum", "occlusion_pct"),
+    ],
 };
 
 /// How the stage labels points.

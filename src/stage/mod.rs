@@ -21,7 +21,7 @@ use futures_util::future::BoxFuture;
 use crate::catalogue::{Catalogue, Selection};
 use crate::config::Config;
 use crate::frame::{Frame, FrameKind};
-pub use table::{Column, Label, LabelType, Need, Shown, SqlType, StageTable};
+pub use table::{Aggregate, Column, Label, LabelType, Measure, Need, Shown, SqlType, StageTable, Test};
 
 /// Builds a stage from the configuration (it may read registered models from the catalogue).
 pub type BuildStage = for<'a> fn(&'a Config, &'a Catalogue) -> BoxFuture<'a, anyhow::Result<Arc<dyn Stage>>>;

@@ -8,7 +8,7 @@ use std::sync::Arc;
 use crate::config::{SensorOptics, SunConfig};
 use crate::frame::Frame;
 use crate::solar::{self, Atmosphere, FieldOfView, Orientation};
-use crate::stage::{BatchError, Column, FrameOutcome, Stage, StageTable, Value};
+use crate::stage::{BatchError, Column, FrameOutcome, Measure, Stage, StageTable, Value};
 use crate::timescale::Ut1JulianDate;
 
 /// Version 1: NREL SPA (solar-positioning 0.7.2) with UT1 - UTC and delta T from IERS EOP C04.
@@ -48,6 +48,13 @@ pub(crate) static SUN_TABLE: StageTable = StageTable {
             .titled("Sun in the field of view", "share of frames"),
     ],
     needs: &[],
+    // Night: after civil dusk. Low sun: glare-prone.
+    measures: &[
+        Measure::count("sun_frames", "altitude_deg"),
+        Measure::sum("sun_altitude_sum", "altitude_deg"),
+        Measure::count("sun_night_frames", "altitude_deg").below(-6.0),
+        Measure::count("sun_low_frames", "altitude_deg").below(10.0),
+    ],
 };
 
 /// What the computation needs, shared by the workers.

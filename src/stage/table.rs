@@ -141,18 +141,95 @@ pub struct Need {
     pub column: &'static str,
 }
 
+/// A condition on a value, for [`Measure`]s.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Test {
+    /// The value is not NULL (every measure's value must be; this adds nothing else).
+    NotNull,
+    /// `value < x`.
+    Below(f64),
+    /// `value > x`.
+    Above(f64),
+}
+
+impl Test {
+    /// Whether `value` passes (NULL never does).
+    pub fn passes(self, value: Option<f64>) -> bool {
+        match (self, value) {
+            (_, None) => false,
+            (Test::NotNull, Some(_)) => true,
+            (Test::Below(x), Some(v)) => v < x,
+            (Test::Above(x), Some(v)) => v > x,
+        }
+    }
+}
+
+/// Count or sum.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Aggregate {
+    /// Rows whose value is not NULL and pass the tests.
+    Count,
+    /// The values of those rows (0 when none).
+    Sum,
+}
+
+/// A number the catalogue keeps per cell of `label_cells` (trip, UTC hour, kind), so that
+/// analyses over the whole fleet read thousands of cells instead of millions of frames
+/// ([`crate::catalogue`]'s rollup). Over a column of the stage's table, optionally only the
+/// rows whose value passes a test, and whose needed upstream value (an index into
+/// [`StageTable::needs`]) passes another: `rainy_night_frames` is the weather rows above
+/// 0.1 mm/h whose frame's sun is below -6 degrees.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Measure {
+    pub name: &'static str,
+    pub aggregate: Aggregate,
+    pub column: &'static str,
+    pub test: Test,
+    pub upstream: Option<(usize, Test)>,
+}
+
+impl Measure {
+    /// The rows with a value in `column`.
+    pub const fn count(name: &'static str, column: &'static str) -> Measure {
+        Measure { name, aggregate: Aggregate::Count, column, test: Test::NotNull, upstream: None }
+    }
+    /// The sum of `column`'s values.
+    pub const fn sum(name: &'static str, column: &'static str) -> Measure {
+        Measure { name, aggregate: Aggregate::Sum, column, test: Test::NotNull, upstream: None }
+    }
+    /// Only values below `x`.
+    pub const fn below(self, x: f64) -> Measure {
+        Measure { test: Test::Below(x), ..self }
+    }
+    /// Only values above `x`.
+    pub const fn above(self, x: f64) -> Measure {
+        Measure { test: Test::Above(x), ..self }
+    }
+    /// Only rows whose needed upstream value `need` passes `test`.
+    pub const fn with_upstream(self, need: usize, test: Test) -> Measure {
+        Measure { upstream: Some((need, test)), ..self }
+    }
+}
+
 /// A stage's output table: `frame_id, config_id, run_id`, then `columns`.
 #[derive(Debug, PartialEq)]
 pub struct StageTable {
     pub name: &'static str,
     pub columns: &'static [Column],
     pub needs: &'static [Need],
+    /// What the rollup keeps per cell for this stage, besides its row count.
+    pub measures: &'static [Measure],
 }
 
 impl StageTable {
     /// The columns' names, in order (the order of a stage row's values).
     pub fn column_names(&self) -> impl Iterator<Item = &'static str> + '_ {
         self.columns.iter().map(|c| c.name)
+    }
+
+    /// The position of a column among [`StageTable::columns`].
+    pub fn column_index(&self, name: &str) -> Option<usize> {
+        self.columns.iter().position(|c| c.name == name)
     }
 
     /// The labelled columns, in order.

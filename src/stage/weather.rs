@@ -25,7 +25,7 @@ use serde::{Deserialize, Serialize};
 use crate::catalogue::{Catalogue, Selection};
 use crate::frame::Frame;
 use crate::solar::{self, Atmosphere};
-use crate::stage::{BatchError, Column, FrameOutcome, Need, Stage, StageTable, Value};
+use crate::stage::{BatchError, Column, FrameOutcome, Measure, Need, Stage, StageTable, Test, Value};
 use crate::timescale::Ut1JulianDate;
 use crate::weather::isd_archive::{IsdArchive, IsdArchiveConfig};
 use crate::weather::open_meteo_provider::{self, FetchError, OpenMeteo, OpenMeteoConfig};
@@ -57,6 +57,15 @@ pub(crate) static WEATHER_TABLE: StageTable = StageTable {
     ],
     // The computed UV index needs the sun's geometric altitude.
     needs: &[Need { table: "sun", column: "altitude_deg" }],
+    // Rain: above 0.1 mm/h. Night (need 0, the sun's altitude): below -6 degrees.
+    measures: &[
+        Measure::count("precipitation_frames", "precipitation_mm_h"),
+        Measure::count("rain_frames", "precipitation_mm_h").above(0.1),
+        Measure::count("temperature_frames", "temperature_c"),
+        Measure::sum("temperature_sum", "temperature_c"),
+        Measure::count("precipitation_sun_frames", "precipitation_mm_h").with_upstream(0, Test::NotNull),
+        Measure::count("rainy_night_frames", "precipitation_mm_h").above(0.1).with_upstream(0, Test::Below(-6.0)),
+    ],
 };
 
 /// The provider names the configuration accepts.

@@ -83,6 +83,9 @@ fn every_recipe_runs_and_gives_the_known_answers(db: Db) {
                     (3, (SELECT config_id FROM stage_configs WHERE stage = 'image'), 1, 21.0, NULL, 'no construction classes', 'segformer-b0-cityscapes', 'ab12', '{\"truck\": 0.2, \"bicycle\": 0.01}'),
                     (31, (SELECT config_id FROM stage_configs WHERE stage = 'image'), 1, 0.0, NULL, 'no construction classes', 'segformer-b0-cityscapes', 'ab12', '{\"road\": 0.9}');",
     );
+    // Rows inserted by hand: no SQLite trigger sees them (PostgreSQL's do); label_cells is
+    // told, as its documentation says.
+    assert_exit(&catalogue.run(&["catalogue", "cells", "--all"]), 0);
     let custom = run("custom_occlusion_group");
     let vehicles: Vec<(Value, Value, Value)> =
         custom.iter().map(|r| (r[0].clone(), r[3].clone(), r[4].clone())).collect();
@@ -116,6 +119,7 @@ fn every_recipe_runs_and_gives_the_known_answers(db: Db) {
                 (3, (SELECT config_id FROM stage_configs WHERE stage = 'weather'), 1, 0.05, 14.0, 'd--d---'),
                 (31, (SELECT config_id FROM stage_configs WHERE stage = 'weather'), 1, 0.5, 3.0, 'd--d---');",
     );
+    assert_exit(&catalogue.run(&["catalogue", "cells", "--all"]), 0);
     assert_eq!(
         run("rainy_night_occluded_frames"),
         vec![vec![

@@ -75,6 +75,7 @@ pub(crate) static QUALITY_TABLE: StageTable = StageTable {
         Column::integer("height").required(),
     ],
     needs: &[],
+    measures: &[],
 };
 
 pub struct QualityStage {

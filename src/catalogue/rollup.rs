@@ -1,0 +1,571 @@
+//! The rollup behind `label_cells`: per cell (trip, UTC hour, frame kind), the frame count,
+//! the first and last frame's time, each stage's row count and the stage's declared
+//! [`Measure`]s (counts and sums). Analyses over the whole catalogue (shares per trip, hour
+//! or month) read these few thousand cells instead of millions of `labels` rows.
+//!
+//! **Always exact.** `label_cells` is a view: the stored cells of trips that are up to date,
+//! and, for the trips listed in `label_rollup_stale`, cells computed from the frames at
+//! query time. So a query never sees a stale number, whatever ran or was killed before it;
+//! a stale trip only costs its own frames' time.
+//!
+//! **Kept by the writers, in their transactions.** On SQLite the stage writer and ingest add
+//! what they inserted ([`CellDeltas`]: computed from the values they hold, no query per
+//! frame). Everything else that changes a cell (a row overwritten or deleted, a frame
+//! deleted or moved, by drivemeta or by hand) fires a trigger that lists the trip as stale.
+//! On PostgreSQL, statement triggers list every written trip as stale (workers write in
+//! parallel, and a stored cell that adds up concurrent deltas would need a lock per cell).
+//! [`refresh`] recomputes the stale trips' cells at the end of each writing command: its
+//! cost follows the frames that changed, never the catalogue's size.
+
+use std::collections::HashMap;
+
+use crate::frame::FrameKind;
+use crate::stage::{Aggregate, Measure, StageTable, Test, Value, tables};
+
+use super::Dialect;
+use super::schema::{unix_seconds_sql, utc_text_sql};
+
+pub(super) const ROLLUP: &str = "label_rollup";
+pub(super) const STALE: &str = "label_rollup_stale";
+pub(super) const VIEW: &str = "label_cells";
+/// One row: the rollup's definition (the text of [`create_sql`]) the catalogue has.
+pub(super) const DEFINITION: &str = "label_rollup_definition";
+const HOUR_NS: i64 = 3_600_000_000_000;
+/// Stale trips recomputed per transaction.
+const TRIPS_PER_REFRESH: usize = 64;
+
+/// A cell: a trip's frames of one kind within one UTC hour.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub(crate) struct CellKey {
+    pub trip_pk: i64,
+    /// The hour's start, Unix seconds.
+    pub hour_start: i64,
+    pub kind: FrameKind,
+}
+
+impl CellKey {
+    pub fn of(trip_pk: i64, time_ns: i64, kind: FrameKind) -> CellKey {
+        CellKey { trip_pk, hour_start: time_ns.div_euclid(HOUR_NS) * 3600, kind }
+    }
+}
+
+/// The hour's start of `time_ns` (an SQL expression), Unix seconds: [`CellKey::of`] in SQL.
+fn hour_start_sql(time_ns: &str) -> String {
+    format!("(({time_ns} - (({time_ns} % {HOUR_NS}) + {HOUR_NS}) % {HOUR_NS}) / 1000000000)")
+}
+
+/// The stage tables the rollup keeps (those with measures).
+fn rolled_up() -> impl Iterator<Item = &'static StageTable> {
+    tables().filter(|table| !table.measures.is_empty())
+}
+
+/// A stage's rollup columns: its row count, then its measures.
+fn stage_columns(table: &StageTable) -> Vec<(String, Aggregate)> {
+    std::iter::once((format!("{}_rows", table.name), Aggregate::Count))
+        .chain(table.measures.iter().map(|m| (m.name.to_string(), m.aggregate)))
+        .collect()
+}
+
+/// Every stored column after the key, in table order.
+fn value_columns() -> Vec<(String, Aggregate)> {
+    rolled_up().flat_map(stage_columns).collect()
+}
+
+fn number(x: f64) -> String {
+    // Rust's shortest round-trip form, which both dialects read back to the same double.
+    let text = format!("{x:?}");
+    if text.contains(['.', 'e']) { text } else { format!("{text}.0") }
+}
+
+fn test_sql(value: &str, test: Test) -> String {
+    match test {
+        Test::NotNull => format!("{value} IS NOT NULL"),
+        Test::Below(x) => format!("{value} < {}", number(x)),
+        Test::Above(x) => format!("{value} > {}", number(x)),
+    }
+}
+
+/// A measure as an aggregate over `frames f` joined with the stage tables (by name).
+fn measure_sql(table: &StageTable, measure: &Measure) -> String {
+    let value = format!("{}.{}", table.name, measure.column);
+    let mut condition = test_sql(&value, Test::NotNull);
+    if measure.test != Test::NotNull {
+        condition = format!("{condition} AND {}", test_sql(&value, measure.test));
+    }
+    if let Some((need, test)) = measure.upstream {
+        let need = &table.needs[need];
+        condition = format!("{condition} AND {}", test_sql(&format!("{}.{}", need.table, need.column), test));
+    }
+    match measure.aggregate {
+        Aggregate::Count => format!("count(CASE WHEN {condition} THEN 1 END)"),
+        Aggregate::Sum => format!("coalesce(sum(CASE WHEN {condition} THEN {value} END), 0)"),
+    }
+}
+
+/// The cells of the frames of the trips that `trips` (a condition on `f.trip_pk`) admits,
+/// computed from the frames: `trip_pk, hour_start, kind, frames, first_ns, last_ns`, then
+/// [`value_columns`].
+fn computed_cells_sql(trips: &str) -> String {
+    let mut columns = vec![
+        "f.trip_pk".to_string(),
+        format!("{} AS hour_start", hour_start_sql("f.time_ns")),
+        "f.kind".into(),
+        "count(*) AS frames".into(),
+        "min(f.time_ns) AS first_ns".into(),
+        "max(f.time_ns) AS last_ns".into(),
+    ];
+    let mut joins = Vec::new();
+    let mut joined: Vec<&str> = Vec::new();
+    for table in rolled_up() {
+        columns.push(format!("count({}.frame_id) AS {}_rows", table.name, table.name));
+        columns.extend(table.measures.iter().map(|m| format!("{} AS {}", measure_sql(table, m), m.name)));
+        let needed = table.measures.iter().filter_map(|m| m.upstream.map(|(need, _)| table.needs[need].table));
+        for name in std::iter::once(table.name).chain(needed) {
+            if !joined.contains(&name) {
+                joined.push(name);
+                joins.push(format!("LEFT JOIN {name} ON {name}.frame_id = f.frame_id"));
+            }
+        }
+    }
+    format!(
+        "SELECT {}\nFROM frames f\n{}\nWHERE {trips}\nGROUP BY f.trip_pk, hour_start, f.kind",
+        columns.join(",\n    "),
+        joins.join("\n")
+    )
+}
+
+/// `CREATE TABLE label_rollup`.
+fn create_rollup_sql(dialect: Dialect) -> String {
+    let (integer, real, tail) = match dialect {
+        Dialect::Sqlite => ("INTEGER", "REAL", " WITHOUT ROWID"),
+        Dialect::Postgres => ("BIGINT", "DOUBLE PRECISION", ""),
+    };
+    let mut columns = vec![
+        format!("trip_pk {integer} NOT NULL"),
+        format!("hour_start {integer} NOT NULL"),
+        "kind TEXT NOT NULL".to_string(),
+        format!("frames {integer} NOT NULL DEFAULT 0"),
+        format!("first_ns {integer}"),
+        format!("last_ns {integer}"),
+    ];
+    columns.extend(value_columns().into_iter().map(|(name, aggregate)| {
+        let ty = if aggregate == Aggregate::Count { integer } else { real };
+        format!("{name} {ty} NOT NULL DEFAULT 0")
+    }));
+    columns.push("PRIMARY KEY (trip_pk, hour_start, kind)".into());
+    format!("CREATE TABLE {ROLLUP} (\n    {}\n){tail}", columns.join(",\n    "))
+}
+
+/// `CREATE TABLE label_rollup_stale`: on SQLite a set of trips; on PostgreSQL a log that
+/// writers only append to (no row to lock), read and emptied by [`refresh`].
+fn create_stale_sql(dialect: Dialect) -> Vec<String> {
+    match dialect {
+        Dialect::Sqlite => vec![format!("CREATE TABLE {STALE} (trip_pk INTEGER PRIMARY KEY)")],
+        Dialect::Postgres => vec![
+            format!("CREATE TABLE {STALE} (entry BIGSERIAL PRIMARY KEY, trip_pk BIGINT NOT NULL)"),
+            format!("CREATE INDEX {STALE}_by_trip ON {STALE} (trip_pk)"),
+        ],
+    }
+}
+
+/// `CREATE VIEW label_cells`: the stored cells of up-to-date trips and the computed cells of
+/// stale ones, with the trip by name, the first and last frame's time as `labels` writes
+/// them, and every stored column.
+fn create_view_sql(dialect: Dialect) -> String {
+    let stored: Vec<String> = ["trip_pk", "hour_start", "kind", "frames", "first_ns", "last_ns"]
+        .into_iter()
+        .map(String::from)
+        .chain(value_columns().into_iter().map(|(name, _)| name))
+        .collect();
+    let outer: Vec<String> = [
+        "t.trip_id".to_string(),
+        "c.kind".into(),
+        "c.hour_start".into(),
+        "c.frames".into(),
+        format!("{} AS first_time_utc", utc_text_sql(dialect, "c.first_ns")),
+        format!("{} AS last_time_utc", utc_text_sql(dialect, "c.last_ns")),
+        format!("{} AS first_unix_time", unix_seconds_sql(dialect, "c.first_ns")),
+        format!("{} AS last_unix_time", unix_seconds_sql(dialect, "c.last_ns")),
+    ]
+    .into_iter()
+    .chain(value_columns().into_iter().map(|(name, _)| format!("c.{name}")))
+    .collect();
+    format!(
+        "CREATE VIEW {VIEW} AS\nSELECT\n    {outer}\nFROM (\n    SELECT {stored} FROM {ROLLUP}\n    WHERE trip_pk NOT IN (SELECT trip_pk FROM {STALE})\n    UNION ALL\n    {computed}\n) c\nJOIN trips t ON t.trip_pk = c.trip_pk",
+        outer = outer.join(",\n    "),
+        stored = stored.join(", "),
+        computed = computed_cells_sql(&format!("f.trip_pk IN (SELECT trip_pk FROM {STALE})")),
+    )
+}
+
+/// The triggers that list trips as stale (see the module doc).
+fn create_triggers_sql(dialect: Dialect) -> Vec<String> {
+    let mut statements = Vec::new();
+    match dialect {
+        Dialect::Sqlite => {
+            let mark = |trip: &str| format!("INSERT OR IGNORE INTO {STALE} (trip_pk) VALUES ({trip});");
+            let mark_frame = |frame: &str| {
+                format!("INSERT OR IGNORE INTO {STALE} (trip_pk) SELECT trip_pk FROM frames WHERE frame_id = {frame};")
+            };
+            statements.push(format!(
+                "CREATE TRIGGER {ROLLUP}_frames_delete AFTER DELETE ON frames BEGIN {} END",
+                mark("OLD.trip_pk")
+            ));
+            statements.push(format!(
+                "CREATE TRIGGER {ROLLUP}_frames_update AFTER UPDATE OF trip_pk, time_ns, kind ON frames BEGIN {} {} END",
+                mark("OLD.trip_pk"),
+                mark("NEW.trip_pk")
+            ));
+            for table in rolled_up() {
+                let name = table.name;
+                statements.push(format!(
+                    "CREATE TRIGGER {ROLLUP}_{name}_delete AFTER DELETE ON {name} BEGIN {} END",
+                    mark_frame("OLD.frame_id")
+                ));
+                statements.push(format!(
+                    "CREATE TRIGGER {ROLLUP}_{name}_update AFTER UPDATE ON {name} BEGIN {} {} END",
+                    mark_frame("OLD.frame_id"),
+                    mark_frame("NEW.frame_id")
+                ));
+            }
+        }
+        Dialect::Postgres => {
+            let function = |name: &str, body: &str| {
+                format!(
+                    "CREATE OR REPLACE FUNCTION drivemeta_{ROLLUP}_{name}() RETURNS trigger LANGUAGE plpgsql AS $$\nBEGIN\n    {body}\n    RETURN NULL;\nEND\n$$"
+                )
+            };
+            statements.push(function(
+                "frames",
+                &format!("INSERT INTO {STALE} (trip_pk) SELECT DISTINCT trip_pk FROM changed;"),
+            ));
+            statements.push(function(
+                "rows",
+                &format!(
+                    "INSERT INTO {STALE} (trip_pk) SELECT DISTINCT f.trip_pk FROM changed c JOIN frames f ON f.frame_id = c.frame_id;"
+                ),
+            ));
+            let names = std::iter::once("frames").chain(rolled_up().map(|t| t.name));
+            for name in names {
+                let function = if name == "frames" { "frames" } else { "rows" };
+                for (event, transition) in [("INSERT", "NEW"), ("UPDATE", "NEW"), ("UPDATE", "OLD"), ("DELETE", "OLD")]
+                {
+                    let trigger = format!("{ROLLUP}_{name}_{}_{}", event.to_lowercase(), transition.to_lowercase());
+                    statements.push(format!(
+                        "CREATE TRIGGER {trigger} AFTER {event} ON {name} REFERENCING {transition} TABLE AS changed
+                         FOR EACH STATEMENT EXECUTE FUNCTION drivemeta_{ROLLUP}_{function}()"
+                    ));
+                }
+            }
+        }
+    }
+    statements
+}
+
+/// Everything the rollup consists of, in creation order: what a catalogue has when its
+/// rollup is the declarations' (compared as text on opening, see
+/// [`super::schema`]). Creating it lists every trip as stale, so that the first
+/// [`refresh`] computes all cells.
+pub(super) fn create_sql(dialect: Dialect) -> Vec<String> {
+    let mut statements = vec![create_rollup_sql(dialect)];
+    statements.extend(create_stale_sql(dialect));
+    statements.push(create_view_sql(dialect));
+    statements.extend(create_triggers_sql(dialect));
+    statements
+}
+
+/// The statements that replace a catalogue's rollup by the declarations' (`triggers`: the
+/// names of the SQLite triggers it has now): what [`create_sql`] makes, every trip listed as
+/// stale, the definition recorded. Dropping loses nothing: the rollup is derived data.
+pub(super) fn replace_sql(dialect: Dialect, triggers: &[String]) -> Vec<String> {
+    let mut statements = vec![format!("DROP VIEW IF EXISTS {VIEW}")];
+    statements.extend(triggers.iter().map(|name| format!("DROP TRIGGER IF EXISTS {name}")));
+    if dialect == Dialect::Postgres {
+        statements.push(format!("DROP FUNCTION IF EXISTS drivemeta_{ROLLUP}_frames() CASCADE"));
+        statements.push(format!("DROP FUNCTION IF EXISTS drivemeta_{ROLLUP}_rows() CASCADE"));
+    }
+    for table in [DEFINITION, STALE, ROLLUP] {
+        statements.push(format!("DROP TABLE IF EXISTS {table}"));
+    }
+    statements.extend(create_sql(dialect));
+    statements.push(mark_all_stale_sql(dialect));
+    statements.push(format!("CREATE TABLE {DEFINITION} (definition TEXT NOT NULL)"));
+    let quoted = definition(dialect).replace('\'', "''");
+    statements.push(format!("INSERT INTO {DEFINITION} (definition) VALUES ('{quoted}')"));
+    statements
+}
+
+/// The rollup's definition as recorded in [`DEFINITION`].
+pub(super) fn definition(dialect: Dialect) -> String {
+    create_sql(dialect).join(";\n")
+}
+
+/// Lists every trip as stale: after a change no trigger sees (a copy into the catalogue).
+pub(super) fn mark_all_stale_sql(dialect: Dialect) -> String {
+    match dialect {
+        Dialect::Sqlite => format!("INSERT OR IGNORE INTO {STALE} (trip_pk) SELECT trip_pk FROM trips"),
+        Dialect::Postgres => format!("INSERT INTO {STALE} (trip_pk) SELECT trip_pk FROM trips"),
+    }
+}
+
+/// What a batch of inserted stage rows adds to the cells, summed in memory and written as
+/// one upsert per cell (SQLite): the row count, then each measure.
+#[derive(Debug, Default)]
+pub(crate) struct CellDeltas {
+    cells: HashMap<CellKey, Vec<f64>>,
+}
+
+impl CellDeltas {
+    pub fn is_empty(&self) -> bool {
+        self.cells.is_empty()
+    }
+
+    pub fn cells(&self) -> impl Iterator<Item = (&CellKey, &[f64])> {
+        self.cells.iter().map(|(key, values)| (key, values.as_slice()))
+    }
+
+    /// One inserted row of `table` (a table with measures): its values in column order, and
+    /// the frame's needed upstream values in the order of [`StageTable::needs`].
+    pub fn add_row(&mut self, table: &StageTable, key: CellKey, values: &[Value], upstream: &[Value]) {
+        let real = |value: Option<&Value>| match value {
+            Some(Value::Real(x)) => Some(*x),
+            Some(Value::Integer(i)) => Some(*i as f64),
+            _ => None,
+        };
+        let cell = self.cells.entry(key).or_insert_with(|| vec![0.0; 1 + table.measures.len()]);
+        cell[0] += 1.0;
+        for (slot, measure) in cell[1..].iter_mut().zip(table.measures) {
+            let value = table.column_index(measure.column).and_then(|i| real(values.get(i)));
+            let upstream_passes = measure.upstream.is_none_or(|(need, test)| test.passes(real(upstream.get(need))));
+            if measure.test.passes(value) && upstream_passes {
+                *slot += match measure.aggregate {
+                    Aggregate::Count => 1.0,
+                    Aggregate::Sum => value.unwrap_or(0.0),
+                };
+            }
+        }
+    }
+}
+
+/// What a batch of inserted frames adds to the cells: count, first and last time.
+#[derive(Debug, Default)]
+pub(crate) struct FrameDeltas {
+    pub cells: HashMap<CellKey, (i64, i64, i64)>,
+}
+
+impl FrameDeltas {
+    pub fn add_frame(&mut self, key: CellKey, time_ns: i64) {
+        let cell = self.cells.entry(key).or_insert((0, i64::MAX, i64::MIN));
+        cell.0 += 1;
+        cell.1 = cell.1.min(time_ns);
+        cell.2 = cell.2.max(time_ns);
+    }
+}
+
+/// The upsert that adds a stage's [`CellDeltas`] to a cell (SQLite; parameters: the key,
+/// then the row count and the measures).
+pub(super) fn add_stage_sql(table: &StageTable) -> String {
+    let columns = stage_columns(table);
+    let names: Vec<&str> = columns.iter().map(|(name, _)| name.as_str()).collect();
+    let sets: Vec<String> = names.iter().map(|n| format!("{n} = {ROLLUP}.{n} + excluded.{n}")).collect();
+    format!(
+        "INSERT INTO {ROLLUP} (trip_pk, hour_start, kind, {}) VALUES (?, ?, ?, {})
+         ON CONFLICT (trip_pk, hour_start, kind) DO UPDATE SET {}",
+        names.join(", "),
+        vec!["?"; names.len()].join(", "),
+        sets.join(", ")
+    )
+}
+
+/// Whether a cell of another stage's rows that read `table`'s values (through `needs`)
+/// exists: then rows of `table` inserted there change that stage's measures, which its
+/// deltas could not know, and the trip is listed as stale. `None` when no stage reads it.
+pub(super) fn mark_dependents_sql(table: &StageTable) -> Option<String> {
+    let dependents: Vec<String> = rolled_up()
+        .filter(|other| {
+            other.measures.iter().any(|m| m.upstream.is_some_and(|(need, _)| other.needs[need].table == table.name))
+        })
+        .map(|other| format!("{}_rows > 0", other.name))
+        .collect();
+    (!dependents.is_empty()).then(|| {
+        format!(
+            "INSERT OR IGNORE INTO {STALE} (trip_pk) SELECT trip_pk FROM {ROLLUP}
+             WHERE trip_pk = ? AND hour_start = ? AND kind = ? AND ({})",
+            dependents.join(" OR ")
+        )
+    })
+}
+
+/// The upsert that adds ingest's [`FrameDeltas`] (SQLite).
+pub(super) fn add_frames_sql() -> String {
+    format!(
+        "INSERT INTO {ROLLUP} (trip_pk, hour_start, kind, frames, first_ns, last_ns) VALUES (?, ?, ?, ?, ?, ?)
+         ON CONFLICT (trip_pk, hour_start, kind) DO UPDATE SET
+             frames = {ROLLUP}.frames + excluded.frames,
+             first_ns = min(coalesce({ROLLUP}.first_ns, excluded.first_ns), excluded.first_ns),
+             last_ns = max(coalesce({ROLLUP}.last_ns, excluded.last_ns), excluded.last_ns)"
+    )
+}
+
+/// The refresh's statements for one group of stale trips (parameter 1: the trips, a JSON
+/// array on SQLite, an array on PostgreSQL): the stored cells of those trips replaced by
+/// computed ones.
+pub(super) fn refresh_sql(dialect: Dialect) -> [String; 2] {
+    let trips = match dialect {
+        Dialect::Sqlite => "f.trip_pk IN (SELECT value FROM json_each(?1))",
+        Dialect::Postgres => "f.trip_pk = ANY($1)",
+    };
+    let delete = match dialect {
+        Dialect::Sqlite => format!("DELETE FROM {ROLLUP} WHERE trip_pk IN (SELECT value FROM json_each(?1))"),
+        Dialect::Postgres => format!("DELETE FROM {ROLLUP} WHERE trip_pk = ANY($1)"),
+    };
+    let columns: Vec<String> = ["trip_pk", "hour_start", "kind", "frames", "first_ns", "last_ns"]
+        .into_iter()
+        .map(String::from)
+        .chain(value_columns().into_iter().map(|(name, _)| name))
+        .collect();
+    let insert = format!("INSERT INTO {ROLLUP} ({})\n{}", columns.join(", "), computed_cells_sql(trips));
+    [delete, insert]
+}
+
+/// Recomputes the stale trips' cells, [`TRIPS_PER_REFRESH`] trips per transaction; returns
+/// how many trips it refreshed. Safe to run at any time and from any number of processes.
+pub(super) async fn refresh(catalogue: &super::Catalogue) -> Result<u64, sqlx::Error> {
+    match &catalogue.backend {
+        super::Backend::Sqlite(pool) => {
+            let [delete, insert] = refresh_sql(Dialect::Sqlite);
+            let mut refreshed = 0;
+            loop {
+                let mut connection = pool.acquire().await?;
+                sqlx::query("BEGIN IMMEDIATE").execute(&mut *connection).await?;
+                let result = async {
+                    let trips: Vec<i64> = sqlx::query_scalar(sqlx::AssertSqlSafe(format!(
+                        "SELECT trip_pk FROM {STALE} ORDER BY trip_pk LIMIT {TRIPS_PER_REFRESH}"
+                    )))
+                    .fetch_all(&mut *connection)
+                    .await?;
+                    if !trips.is_empty() {
+                        let list = serde_json::to_string(&trips).expect("integers serialise");
+                        for sql in [&delete, &insert] {
+                            sqlx::query(sqlx::AssertSqlSafe(sql.clone())).bind(&list).execute(&mut *connection).await?;
+                        }
+                        sqlx::query(sqlx::AssertSqlSafe(format!(
+                            "DELETE FROM {STALE} WHERE trip_pk IN (SELECT value FROM json_each(?1))"
+                        )))
+                        .bind(&list)
+                        .execute(&mut *connection)
+                        .await?;
+                    }
+                    Ok::<_, sqlx::Error>(trips.len())
+                }
+                .await;
+                let end = if result.is_ok() { "COMMIT" } else { "ROLLBACK" };
+                sqlx::query(end).execute(&mut *connection).await?;
+                let trips = result?;
+                refreshed += trips as u64;
+                if trips < TRIPS_PER_REFRESH {
+                    return Ok(refreshed);
+                }
+            }
+        }
+        super::Backend::Postgres(pg) => {
+            let [delete, insert] = refresh_sql(Dialect::Postgres);
+            let mut refreshed = 0;
+            loop {
+                let mut transaction = pg.pool.begin().await?;
+                // One refresh at a time: a second one would compute from an older snapshot
+                // and could store it over the first's.
+                super::postgres::advisory_xact_lock(&mut transaction, "drivemeta rollup refresh").await?;
+                // Only entries committed before this statement go; a writer committing later
+                // keeps its trip stale, and the next refresh sees its rows.
+                let trips: Vec<i64> = sqlx::query_scalar(sqlx::AssertSqlSafe(format!(
+                    "WITH taken AS (
+                         DELETE FROM {STALE} WHERE trip_pk IN (
+                             SELECT DISTINCT trip_pk FROM {STALE} ORDER BY trip_pk LIMIT {TRIPS_PER_REFRESH})
+                         RETURNING trip_pk)
+                     SELECT DISTINCT trip_pk FROM taken ORDER BY trip_pk"
+                )))
+                .fetch_all(&mut *transaction)
+                .await?;
+                if !trips.is_empty() {
+                    for sql in [&delete, &insert] {
+                        sqlx::query(sqlx::AssertSqlSafe(sql.clone())).bind(&trips).execute(&mut *transaction).await?;
+                    }
+                }
+                transaction.commit().await?;
+                refreshed += trips.len() as u64;
+                if trips.len() < TRIPS_PER_REFRESH {
+                    return Ok(refreshed);
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cells_start_on_the_utc_hour_before_and_after_1970() {
+        let key = CellKey::of(1, 3_599_999_999_999, FrameKind::Image);
+        assert_eq!(key.hour_start, 0);
+        assert_eq!(CellKey::of(1, 3_600_000_000_000, FrameKind::Image).hour_start, 3600);
+        assert_eq!(CellKey::of(1, -1, FrameKind::Image).hour_start, -3600);
+        assert_eq!(CellKey::of(1, -HOUR_NS, FrameKind::Image).hour_start, -3600);
+    }
+
+    #[test]
+    fn numbers_are_written_as_sql_reals() {
+        assert_eq!(number(-6.0), "-6.0");
+        assert_eq!(number(0.1), "0.1");
+        assert_eq!(number(10.0), "10.0");
+        assert_eq!(number(1e300), "1e300");
+    }
+
+    #[test]
+    fn measure_names_are_unique_and_name_their_columns() {
+        let mut names: Vec<String> = ["trip_pk", "hour_start", "kind", "frames", "first_ns", "last_ns"]
+            .into_iter()
+            .map(String::from)
+            .chain(value_columns().into_iter().map(|(name, _)| name))
+            .collect();
+        let count = names.len();
+        names.sort();
+        names.dedup();
+        assert_eq!(names.len(), count, "a rollup column is declared twice");
+        for table in rolled_up() {
+            for measure in table.measures {
+                assert!(table.column_index(measure.column).is_some(), "{}: no column {}", measure.name, measure.column);
+                if let Some((need, _)) = measure.upstream {
+                    assert!(need < table.needs.len(), "{}: no need {need}", measure.name);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn deltas_count_and_sum_what_passes() {
+        let table = crate::stage::tables().find(|t| t.name == "weather").unwrap();
+        let mut deltas = CellDeltas::default();
+        let key = CellKey::of(7, 0, FrameKind::Image);
+        let mut values = vec![Value::Null; table.columns.len()];
+        let precipitation = table.column_index("precipitation_mm_h").unwrap();
+        let temperature = table.column_index("temperature_c").unwrap();
+        values[precipitation] = Value::Real(0.5);
+        values[temperature] = Value::Real(-2.5);
+        deltas.add_row(table, key, &values, &[Value::Real(-10.0)]);
+        values[precipitation] = Value::Real(0.1);
+        values[temperature] = Value::Null;
+        deltas.add_row(table, key, &values, &[Value::Null]);
+        let cell: Vec<f64> = deltas.cells().next().unwrap().1.to_vec();
+        let column = |name: &str| cell[1 + table.measures.iter().position(|m| m.name == name).unwrap()];
+        assert_eq!(cell[0], 2.0, "rows");
+        assert_eq!(column("precipitation_frames"), 2.0);
+        assert_eq!(column("rain_frames"), 1.0, "0.1 is not above 0.1");
+        assert_eq!(column("temperature_frames"), 1.0);
+        assert_eq!(column("temperature_sum"), -2.5);
+        assert_eq!(column("precipitation_sun_frames"), 1.0, "the second frame has no sun");
+        assert_eq!(column("rainy_night_frames"), 1.0);
+    }
+}
