@@ -203,9 +203,13 @@ fn create_triggers_sql(dialect: Dialect) -> Vec<String> {
     let mut statements = Vec::new();
     match dialect {
         Dialect::Sqlite => {
-            let mark = |trip: &str| format!("INSERT OR IGNORE INTO {STALE} (trip_pk) VALUES ({trip});");
+            // Upsert clauses, not OR IGNORE: an outer statement's conflict policy overrides a
+            // trigger's OR clause (the stage writer's upsert would make it ABORT).
+            let mark = |trip: &str| format!("INSERT INTO {STALE} (trip_pk) VALUES ({trip}) ON CONFLICT DO NOTHING;");
             let mark_frame = |frame: &str| {
-                format!("INSERT OR IGNORE INTO {STALE} (trip_pk) SELECT trip_pk FROM frames WHERE frame_id = {frame};")
+                format!(
+                    "INSERT INTO {STALE} (trip_pk) SELECT trip_pk FROM frames WHERE frame_id = {frame} ON CONFLICT DO NOTHING;"
+                )
             };
             statements.push(format!(
                 "CREATE TRIGGER {ROLLUP}_frames_delete AFTER DELETE ON frames BEGIN {} END",

@@ -3,6 +3,7 @@
 mod adapters;
 mod bench_smoke;
 mod catalogue_file;
+mod cells;
 mod cli;
 mod crash;
 mod export;

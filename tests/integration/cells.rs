@@ -1,0 +1,159 @@
+//! `label_cells`, the rollup the aggregate recipes read: after every kind of write (ingest,
+//! stages in either order, rows overwritten by a new configuration, edits and deletions by
+//! hand, a run killed with SIGKILL) it equals the same counts and sums computed from `labels`
+//! itself, on SQLite and PostgreSQL; commands that write leave no trip stale.
+
+use std::time::Duration;
+
+use rusqlite::types::Value;
+
+use crate::on_both_catalogues;
+use crate::util::{Db, TestCatalogue, assert_exit, fixture, kill_after, stdout, synthetic_manifest};
+
+/// Per cell (trip, kind, hour start): counts, then sums, in a fixed order.
+const CELL_COLUMNS: &str = "frames, sun_rows, sun_frames, sun_night_frames, sun_low_frames, weather_rows,
+    precipitation_frames, rain_frames, temperature_frames, precipitation_sun_frames, rainy_night_frames,
+    image_rows, image_occlusion_frames, image_heavy_occlusion_frames, lidar_rows, lidar_occlusion_frames,
+    first_time_utc, last_time_utc, sun_altitude_sum, temperature_sum, image_occlusion_sum, lidar_occlusion_sum";
+
+/// The same numbers straight from `labels` (and the stage tables for row counts).
+const FROM_LABELS: &str = "
+    SELECT l.trip_id, l.kind,
+           (f.time_ns - ((f.time_ns % 3600000000000) + 3600000000000) % 3600000000000) / 1000000000 AS hour_start,
+           count(*), count(sun.frame_id), count(l.sun_altitude_deg),
+           count(CASE WHEN l.sun_altitude_deg < -6 THEN 1 END), count(CASE WHEN l.sun_altitude_deg < 10 THEN 1 END),
+           count(weather.frame_id), count(l.precipitation_mm_h), count(CASE WHEN l.precipitation_mm_h > 0.1 THEN 1 END),
+           count(l.temperature_c),
+           count(CASE WHEN l.precipitation_mm_h IS NOT NULL AND l.sun_altitude_deg IS NOT NULL THEN 1 END),
+           count(CASE WHEN l.precipitation_mm_h > 0.1 AND l.sun_altitude_deg < -6 THEN 1 END),
+           count(image.frame_id), count(l.image_occlusion_pct), count(CASE WHEN l.image_occlusion_pct > 15 THEN 1 END),
+           count(lidar.frame_id), count(l.lidar_occlusion_pct),
+           min(l.time_utc), max(l.time_utc),
+           coalesce(sum(l.sun_altitude_deg), 0), coalesce(sum(l.temperature_c), 0),
+           coalesce(sum(l.image_occlusion_pct), 0), coalesce(sum(l.lidar_occlusion_pct), 0)
+    FROM labels l JOIN frames f ON f.frame_id = l.frame_id
+    LEFT JOIN sun ON sun.frame_id = l.frame_id LEFT JOIN weather ON weather.frame_id = l.frame_id
+    LEFT JOIN image ON image.frame_id = l.frame_id LEFT JOIN lidar ON lidar.frame_id = l.frame_id
+    GROUP BY l.trip_id, l.kind, hour_start
+    ORDER BY 1, 2, 3";
+
+fn as_f64(value: &Value) -> f64 {
+    match value {
+        Value::Integer(i) => *i as f64,
+        Value::Real(x) => *x,
+        other => panic!("not a number: {other:?}"),
+    }
+}
+
+/// `label_cells` equals the numbers from `labels`: counts and times exactly, sums to 1e-9
+/// relative (they are added up in another order). Returns the trips listed as stale.
+fn assert_cells_exact(catalogue: &TestCatalogue, after: &str) -> i64 {
+    let cells =
+        catalogue.query(&format!("SELECT trip_id, kind, hour_start, {CELL_COLUMNS} FROM label_cells ORDER BY 1, 2, 3"));
+    let expected = catalogue.query(FROM_LABELS);
+    assert!(!expected.is_empty(), "{after}: no frames");
+    assert_eq!(cells.len(), expected.len(), "{after}: cells");
+    for (cell, want) in cells.iter().zip(&expected) {
+        assert_eq!(cell[..cell.len() - 4], want[..want.len() - 4], "{after}: counts of {:?}", &want[..3]);
+        for (got, want) in cell[cell.len() - 4..].iter().zip(&want[want.len() - 4..]) {
+            let (got, want) = (as_f64(got), as_f64(want));
+            assert!((got - want).abs() <= 1e-9 * want.abs().max(1.0), "{after}: sum {got} vs {want} in {cell:?}");
+        }
+    }
+    catalogue.count("SELECT count(DISTINCT trip_pk) FROM label_rollup_stale")
+}
+
+/// [`assert_cells_exact`] after a command that wrote: nothing left stale, so the stored
+/// cells themselves are the ones compared.
+fn assert_stored_cells_exact(catalogue: &TestCatalogue, after: &str) {
+    assert_eq!(assert_cells_exact(catalogue, after), 0, "{after}: trips left stale");
+}
+
+fn demo(db: Db) -> Option<TestCatalogue> {
+    let catalogue = TestCatalogue::on(db)?;
+    let manifest = fixture("demo/manifest.csv");
+    let backfill = fixture("demo/backfill.jsonl");
+    assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap(), backfill.to_str().unwrap()]), 0);
+    assert_stored_cells_exact(&catalogue, "ingest");
+    Some(catalogue)
+}
+
+fn run_ok(catalogue: &TestCatalogue, args: &[&str]) {
+    let config = fixture("demo/drivemeta.toml");
+    let mut all = vec!["run", "--config", config.to_str().unwrap()];
+    all.extend_from_slice(args);
+    assert_exit(&catalogue.run(&all), 0);
+}
+
+fn every_write_keeps_the_cells_exact(db: Db) {
+    let Some(catalogue) = demo(db) else { return };
+    run_ok(&catalogue, &["--stages", "sun,weather"]);
+    assert_stored_cells_exact(&catalogue, "sun, weather");
+
+    // A new sun configuration: every sun row is overwritten.
+    let config = catalogue.write("sun.toml", "[sun]\npressure_hpa = 900.0\n");
+    assert_exit(&catalogue.run(&["run", "--stages", "sun", "--config", config.to_str().unwrap()]), 0);
+    assert_stored_cells_exact(&catalogue, "sun rows overwritten");
+
+    // Edits by hand: the cells are exact at once (the trips are computed at query time) and
+    // stored again by the next command.
+    catalogue.execute("UPDATE sun SET altitude_deg = altitude_deg - 40 WHERE frame_id % 3 = 0");
+    assert!(assert_cells_exact(&catalogue, "sun edited by hand") > 0);
+    catalogue.execute("DELETE FROM weather WHERE frame_id % 4 = 0");
+    catalogue.execute("DELETE FROM frames WHERE frame_id % 7 = 0");
+    assert!(assert_cells_exact(&catalogue, "rows and frames deleted by hand") > 0);
+    assert_exit(&catalogue.run(&["catalogue", "cells"]), 0);
+    assert_stored_cells_exact(&catalogue, "catalogue cells");
+
+    // Rows inserted by hand: seen by PostgreSQL's triggers; on SQLite after `cells --all`.
+    catalogue.execute(
+        "INSERT INTO weather (frame_id, config_id, run_id, precipitation_mm_h, temperature_c, field_sources)
+         SELECT frame_id, (SELECT max(config_id) FROM stage_configs WHERE stage = 'weather'), 1, 0.5, 1.0, 'd--d---'
+         FROM frames WHERE frame_id % 4 = 0",
+    );
+    if catalogue.is_postgres() {
+        assert!(assert_cells_exact(&catalogue, "rows inserted by hand") > 0);
+    }
+    assert_exit(&catalogue.run(&["catalogue", "cells", "--all"]), 0);
+    assert_stored_cells_exact(&catalogue, "catalogue cells --all");
+
+    // The frames come back: the re-ingest finds most of its rows there.
+    let manifest = fixture("demo/manifest.csv");
+    assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap()]), 0);
+    assert_stored_cells_exact(&catalogue, "re-ingest");
+}
+
+/// The weather stage's rainy-night counts read the sun's altitude: when the sun comes after
+/// the weather, the weather's cells are recomputed.
+fn stages_in_either_order(db: Db) {
+    let Some(catalogue) = demo(db) else { return };
+    run_ok(&catalogue, &["--stages", "weather"]);
+    assert_stored_cells_exact(&catalogue, "weather alone");
+    assert_eq!(catalogue.count("SELECT sum(precipitation_sun_frames) FROM label_cells"), 0);
+    run_ok(&catalogue, &["--stages", "sun"]);
+    assert_stored_cells_exact(&catalogue, "sun after weather");
+    assert!(catalogue.count("SELECT sum(precipitation_sun_frames) FROM label_cells") > 0);
+}
+
+/// SIGKILL during a run: the cells are exact right after (stale trips computed at query
+/// time), and the rerun stores them.
+fn killed_runs_leave_exact_cells(db: Db) {
+    let Some(catalogue) = TestCatalogue::on(db) else { return };
+    let manifest = catalogue.write("m.csv", &synthetic_manifest(40_000, 4));
+    assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap()]), 0);
+    let mut killed = 0;
+    for delay_ms in [150, 300, 450, 600] {
+        let command = catalogue.command(&["run", "--stages", "sun", "--batch-size", "500"]);
+        if kill_after(command, Duration::from_millis(delay_ms)) {
+            killed += 1;
+            assert_cells_exact(&catalogue, &format!("killed after {delay_ms} ms"));
+        }
+    }
+    let output = catalogue.run(&["run", "--stages", "sun"]);
+    assert_exit(&output, 0);
+    assert!(stdout(&output).contains("0 left pending"), "{}", stdout(&output));
+    assert_stored_cells_exact(&catalogue, "rerun");
+    assert!(killed > 0, "no run was killed: the kills came too late");
+}
+
+on_both_catalogues!(every_write_keeps_the_cells_exact, stages_in_either_order, killed_runs_leave_exact_cells);
