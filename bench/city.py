@@ -114,9 +114,9 @@ def darksky_cache(folder, days):
     return len(os.listdir(folder))
 
 
-def queries():
-    """The named recipes of docs/queries.sql: (name, sql)."""
-    with open(os.path.join(ROOT, "docs", "queries.sql")) as f:
+def queries(path=os.path.join(ROOT, "docs", "queries.sql")):
+    """The named recipes of a recipe file (docs/queries.sql by default): (name, sql)."""
+    with open(path) as f:
         text = f.read()
     found = []
     for block in re.split(r"^-- name: ", text, flags=re.M)[1:]:
@@ -126,17 +126,30 @@ def queries():
     return found
 
 
+# The recipes as they were before label_cells, over `labels`: the baseline, and the answers
+# today's recipes must give.
+REFERENCE = os.path.join(HERE, "recipes_over_labels.sql")
+
+
 def time_queries(catalogue):
-    """Wall seconds of each recipe, all rows fetched."""
+    """Wall seconds of each recipe, all rows fetched, and of each reference recipe (over
+    labels, in the same run); exits if a recipe's answer differs from its reference's."""
     db = sqlite3.connect(f"file:{catalogue}?mode=ro", uri=True)
-    times = {}
+    times, answers, reference = {}, {}, {}
     for name, sql in queries():
         started = time.perf_counter()
-        for _ in db.execute(sql):
-            pass
+        answers[name] = db.execute(sql).fetchall()
         times[name] = time.perf_counter() - started
+    for name, sql in queries(REFERENCE):
+        started = time.perf_counter()
+        rows = db.execute(sql).fetchall()
+        reference[name] = time.perf_counter() - started
+        if rows != answers[name]:
+            different = [(a, b) for a, b in zip(rows, answers[name]) if a != b][:3]
+            sys.exit(f"{name}: the label_cells recipe's answer differs from labels' ({len(rows)} vs "
+                     f"{len(answers[name])} rows; first differences, labels vs label_cells: {different})")
     db.close()
-    return times
+    return times, reference
 
 
 def duckdb_queries(parquet):
@@ -150,7 +163,8 @@ def duckdb_queries(parquet):
     con = duckdb.connect()
     con.execute(f"CREATE VIEW labels AS SELECT * FROM read_parquet('{parquet}')")
     times = {}
-    for name, sql in queries():
+    # The recipes over labels (label_cells is the catalogue's, not in the export).
+    for name, sql in queries(REFERENCE):
         # SQLite dialect to DuckDB's: booleans are not numbers there, strftime differs.
         sql = re.sub(r"avg\(([^()]*[<>][^()]*)\)", r"avg((\1)::INTEGER)", sql)
         sql = re.sub(r"sum\(([^()]*=[^()]*)\)", r"sum((\1)::INTEGER)", sql)
@@ -241,7 +255,7 @@ def bench_size(frames, args, out, keep_export=False):
     os.remove(manifest)
     shutil.rmtree(cache, ignore_errors=True)
     result["bytes_per_frame"] = catalogue_bytes(catalogue) / frames
-    result["queries"] = time_queries(catalogue)
+    result["queries"], result["reference_queries"] = time_queries(catalogue)
     parquet = os.path.join(out, f"city-{frames}.parquet")
     wall, rss = measured(base + ["export", "--format", "parquet", "--out", parquet, "--force"])
     result["export"] = {"wall": wall, "rss": rss, "bytes": os.path.getsize(parquet)}
@@ -276,12 +290,21 @@ def results_markdown(meta, sizes, extras):
         cell = lambda s: f"{r[s]['wall']:.1f} s ({fmt_rate(r['frames'], r[s]['wall'])}/s)"  # noqa: E731
         lines.append(f"| {r['frames']:,} | {r['trips']:,} | {cell('ingest')} | {cell('sun')} | {cell('weather')} | "
                      f"{pipeline:.1f} s | {cell('export')} | {rss:.0f} MiB | {r['bytes_per_frame']:.0f} |")
-    lines += ["", "## Queries (docs/queries.sql on the labels view), seconds", ""]
+    lines += ["", "## Queries (docs/queries.sql), seconds, all rows fetched", ""]
     names = list(sizes[0]["queries"])
     lines.append("| frames | " + " | ".join(names) + " |")
     lines.append("|---:|" + "---:|" * len(names))
     for r in sizes:
         lines.append(f"| {r['frames']:,} | " + " | ".join(f"{r['queries'][n]:.2f}" for n in names) + " |")
+    reference = list(sizes[0].get("reference_queries", {}))
+    if reference:
+        lines += ["", "The aggregate recipes read `label_cells`. The recipes as they were before it, all over "
+                  "`labels` (bench/recipes_over_labels.sql), in the same run, with the same answers (checked); "
+                  "seconds, today's in brackets:", "",
+                  "| frames | " + " | ".join(reference) + " |", "|---:|" + "---:|" * len(reference)]
+        for r in sizes:
+            lines.append(f"| {r['frames']:,} | " + " | ".join(
+                f"{r['reference_queries'][n]:.2f} ({r['queries'][n]:.3f})" for n in reference) + " |")
     duck = sizes[-1].get("duckdb_queries")
     if duck:
         cells = " | ".join("n/a" if duck.get(n) is None else f"{duck[n]:.2f}" for n in names)

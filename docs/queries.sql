@@ -1,5 +1,7 @@
--- SQL recipes over the `labels` view (SQLite). Each query has a name line that
--- tests/integration/queries.rs uses to run it against a fixture catalogue.
+-- SQL recipes over the `labels` view (one row per frame) and `label_cells` (counts and sums
+-- per trip, UTC hour and kind: the aggregates read it, see docs/catalogue.md) (SQLite).
+-- Each query has a name line that tests/integration/queries.rs uses to run it against a
+-- fixture catalogue.
 --   sqlite3 drivemeta.sqlite < docs/queries.sql      (or paste one into any SQLite client)
 
 -- name: low_sun_share_per_trip
@@ -76,9 +78,11 @@ ORDER BY l.frame_id;
 -- stage) while the sun is in the camera's field of view (the sun stage): sun glare, worst
 -- first. Glare with the sun out of view is a reflection, headlights or a blown-out sky.
 -- Needs the quality stage: `drivemeta run --stages sun,quality`.
+-- (It starts from the frames with glare: the IN list tells SQLite where to begin.)
 SELECT frame_id, trip_id, time_utc, glare_pct, glare_blobs, round(sun_camera_angle_deg, 1) AS sun_camera_angle_deg
 FROM labels
-WHERE kind = 'image' AND glare_pct > 0 AND sun_in_fov = 1
+WHERE frame_id IN (SELECT frame_id FROM quality WHERE glare_pct > 0)
+  AND kind = 'image' AND glare_pct > 0 AND sun_in_fov = 1
 ORDER BY glare_pct DESC, frame_id;
 
 -- name: label_distribution_per_month
@@ -102,11 +106,13 @@ ORDER BY month;
 -- Several conditions at once: camera frames at night (sun below -6 degrees), in rain (above
 -- 0.1 mm/h) with more than 10 percent of the image on dynamic objects. Needs the sun, weather
 -- and image stages.
+-- (It starts from the rainy frames, an index: the IN list tells SQLite where to begin.)
 SELECT frame_id, trip_id, sensor, time_utc, precipitation_mm_h,
        round(sun_altitude_deg, 1) AS sun_altitude_deg,
        round(image_occlusion_pct, 1) AS image_occlusion_pct
 FROM labels
-WHERE kind = 'image' AND sun_altitude_deg < -6 AND precipitation_mm_h > 0.1 AND image_occlusion_pct > 10
+WHERE frame_id IN (SELECT frame_id FROM weather WHERE precipitation_mm_h > 0.1)
+  AND kind = 'image' AND sun_altitude_deg < -6 AND precipitation_mm_h > 0.1 AND image_occlusion_pct > 10
 ORDER BY time_utc, frame_id;
 
 -- name: trip_summary

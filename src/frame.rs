@@ -66,6 +66,8 @@ impl FromStr for FrameKind {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Frame {
     pub frame_id: i64,
+    /// The trip's key in the catalogue (what the rollup's cells are keyed by).
+    pub trip_pk: i64,
     pub trip_id: Arc<str>,
     pub sensor: Arc<str>,
     pub kind: FrameKind,

@@ -86,6 +86,8 @@ const OTHERS_POLL: Duration = Duration::from_secs(2);
 /// A stage's results for one batch, on their way to the writer.
 struct BatchResult {
     outcomes: Vec<FrameOutcome>,
+    /// The claimed frames, in the outcomes' order (batches merged for one commit append).
+    frames: Vec<Arc<[Frame]>>,
     clear_failures: bool,
 }
 
@@ -191,10 +193,11 @@ async fn run_stage(
                     && let Ok(more) = to_write.try_recv()
                 {
                     batch.outcomes.extend(more.outcomes);
+                    batch.frames.extend(more.frames);
                     batch.clear_failures |= more.clear_failures;
                 }
                 let started = std::time::Instant::now();
-                let result = io.write_outcomes(run_id, batch.outcomes, batch.clear_failures).await;
+                let result = io.write_outcomes(run_id, batch.outcomes, batch.frames, batch.clear_failures).await;
                 writing += started.elapsed();
                 match result {
                     Ok(counts) => {
@@ -342,7 +345,7 @@ async fn process_batch(
             }
         }
     };
-    Ok(Some(BatchResult { outcomes, clear_failures }))
+    Ok(Some(BatchResult { outcomes, frames: vec![frames], clear_failures }))
 }
 
 /// Exponential backoff with full jitter, capped at a minute.

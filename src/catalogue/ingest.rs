@@ -334,6 +334,8 @@ async fn insert_frames(
     keys: &[(i64, i64)],
 ) -> Result<u64, sqlx::Error> {
     let mut inserted = 0;
+    let mut cells = FrameDeltas::default();
+    let mut stale_trips = Vec::new();
     for (chunk, chunk_keys) in rows.chunks(ROWS_PER_STATEMENT).zip(keys.chunks(ROWS_PER_STATEMENT)) {
         let sql = format!(
             "INSERT INTO frames (trip_pk, sensor_pk, time_ns, lat, lon, alt_m, heading_deg, path, kind) VALUES {}
@@ -346,37 +348,36 @@ async fn insert_frames(
         }
         let chunk_inserted = query.execute(&mut *connection).await?.rows_affected();
         inserted += chunk_inserted;
-        add_to_rollup(connection, chunk, chunk_keys, chunk_inserted == chunk.len() as u64).await?;
+        // A chunk inserted whole adds its frames to the rollup's cells; one whose frames
+        // partly existed (a re-ingest) has its trips recomputed instead.
+        if chunk_inserted == chunk.len() as u64 {
+            for (row, &(trip_pk, _)) in chunk.iter().zip(chunk_keys) {
+                cells.add_frame(CellKey::of(trip_pk, row.time.0, row.kind), row.time.0);
+            }
+        } else {
+            stale_trips.extend(chunk_keys.iter().map(|&(trip_pk, _)| trip_pk));
+        }
     }
+    add_to_rollup(connection, &cells, stale_trips).await?;
     Ok(inserted)
 }
 
-/// Adds a chunk's frames to the rollup's cells when all of them were inserted; otherwise
-/// (some existed) lists their trips as stale, to be recomputed.
+/// Writes a batch's [`FrameDeltas`] and lists its `stale_trips` (see [`insert_frames`]).
 async fn add_to_rollup(
     connection: &mut SqliteConnection,
-    rows: &[IngestRow],
-    keys: &[(i64, i64)],
-    all_inserted: bool,
+    cells: &FrameDeltas,
+    mut stale_trips: Vec<i64>,
 ) -> Result<(), sqlx::Error> {
-    if !all_inserted {
-        let mut trips: Vec<i64> = keys.iter().map(|&(trip_pk, _)| trip_pk).collect();
-        trips.sort_unstable();
-        trips.dedup();
-        for trip_pk in trips {
-            sqlx::query(sqlx::AssertSqlSafe(format!("INSERT OR IGNORE INTO {} (trip_pk) VALUES (?)", rollup::STALE)))
-                .bind(trip_pk)
-                .execute(&mut *connection)
-                .await?;
-        }
-        return Ok(());
-    }
-    let mut deltas = FrameDeltas::default();
-    for (row, &(trip_pk, _)) in rows.iter().zip(keys) {
-        deltas.add_frame(CellKey::of(trip_pk, row.time.0, row.kind), row.time.0);
+    stale_trips.sort_unstable();
+    stale_trips.dedup();
+    for trip_pk in stale_trips {
+        sqlx::query(sqlx::AssertSqlSafe(format!("INSERT OR IGNORE INTO {} (trip_pk) VALUES (?)", rollup::STALE)))
+            .bind(trip_pk)
+            .execute(&mut *connection)
+            .await?;
     }
     let sql = rollup::add_frames_sql();
-    for (key, &(frames, first_ns, last_ns)) in &deltas.cells {
+    for (key, &(frames, first_ns, last_ns)) in &cells.cells {
         sqlx::query(sqlx::AssertSqlSafe(sql.clone()))
             .bind(key.trip_pk)
             .bind(key.hour_start)

@@ -344,6 +344,7 @@ impl PgStageIo {
             claimed.push(ClaimedFrame {
                 frame: Frame {
                     frame_id: row.get(0),
+                    trip_pk: row.get(1),
                     trip_id: self.name(true, row.get(1)).await?,
                     sensor: self.name(false, row.get(2)).await?,
                     kind,

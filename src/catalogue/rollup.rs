@@ -312,6 +312,23 @@ pub(super) fn mark_all_stale_sql(dialect: Dialect) -> String {
     }
 }
 
+/// A stage's measures with their columns found once (the writer applies them to every row).
+#[derive(Debug)]
+pub(crate) struct StageMeasures {
+    measures: Vec<(Option<usize>, Measure)>,
+}
+
+impl StageMeasures {
+    pub fn new(table: &StageTable) -> StageMeasures {
+        StageMeasures { measures: table.measures.iter().map(|m| (table.column_index(m.column), *m)).collect() }
+    }
+
+    /// Whether the stage has any (else its rows are not rolled up).
+    pub fn any(&self) -> bool {
+        !self.measures.is_empty()
+    }
+}
+
 /// What a batch of inserted stage rows adds to the cells, summed in memory and written as
 /// one upsert per cell (SQLite): the row count, then each measure.
 #[derive(Debug, Default)]
@@ -328,18 +345,18 @@ impl CellDeltas {
         self.cells.iter().map(|(key, values)| (key, values.as_slice()))
     }
 
-    /// One inserted row of `table` (a table with measures): its values in column order, and
-    /// the frame's needed upstream values in the order of [`StageTable::needs`].
-    pub fn add_row(&mut self, table: &StageTable, key: CellKey, values: &[Value], upstream: &[Value]) {
+    /// One inserted row: its values in column order, and the frame's needed upstream values
+    /// in the order of [`StageTable::needs`].
+    pub fn add_row(&mut self, measures: &StageMeasures, key: CellKey, values: &[Value], upstream: &[Value]) {
         let real = |value: Option<&Value>| match value {
             Some(Value::Real(x)) => Some(*x),
             Some(Value::Integer(i)) => Some(*i as f64),
             _ => None,
         };
-        let cell = self.cells.entry(key).or_insert_with(|| vec![0.0; 1 + table.measures.len()]);
+        let cell = self.cells.entry(key).or_insert_with(|| vec![0.0; 1 + measures.measures.len()]);
         cell[0] += 1.0;
-        for (slot, measure) in cell[1..].iter_mut().zip(table.measures) {
-            let value = table.column_index(measure.column).and_then(|i| real(values.get(i)));
+        for (slot, (column, measure)) in cell[1..].iter_mut().zip(&measures.measures) {
+            let value = column.and_then(|i| real(values.get(i)));
             let upstream_passes = measure.upstream.is_none_or(|(need, test)| test.passes(real(upstream.get(need))));
             if measure.test.passes(value) && upstream_passes {
                 *slot += match measure.aggregate {
@@ -552,16 +569,17 @@ mod tests {
     fn deltas_count_and_sum_what_passes() {
         let table = crate::stage::tables().find(|t| t.name == "weather").unwrap();
         let mut deltas = CellDeltas::default();
+        let measures = StageMeasures::new(table);
         let key = CellKey::of(7, 0, FrameKind::Image);
         let mut values = vec![Value::Null; table.columns.len()];
         let precipitation = table.column_index("precipitation_mm_h").unwrap();
         let temperature = table.column_index("temperature_c").unwrap();
         values[precipitation] = Value::Real(0.5);
         values[temperature] = Value::Real(-2.5);
-        deltas.add_row(table, key, &values, &[Value::Real(-10.0)]);
+        deltas.add_row(&measures, key, &values, &[Value::Real(-10.0)]);
         values[precipitation] = Value::Real(0.1);
         values[temperature] = Value::Null;
-        deltas.add_row(table, key, &values, &[Value::Null]);
+        deltas.add_row(&measures, key, &values, &[Value::Null]);
         let cell: Vec<f64> = deltas.cells().next().unwrap().1.to_vec();
         let column = |name: &str| cell[1 + table.measures.iter().position(|m| m.name == name).unwrap()];
         assert_eq!(cell[0], 2.0, "rows");

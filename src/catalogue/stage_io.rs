@@ -29,7 +29,7 @@ use rusqlite::types::ToSqlOutput;
 use rusqlite::{Connection, OpenFlags, TransactionBehavior, params};
 
 use super::pg_stage_io::PgStageIo;
-use super::rollup::{self, CellDeltas, CellKey, STALE};
+use super::rollup::{self, CellDeltas, CellKey, STALE, StageMeasures};
 use super::{Backend, Catalogue, now_text};
 use crate::frame::{Frame, FrameKind};
 use crate::stage::{Aggregate, FrameOutcome, StageTable, Value, Written};
@@ -208,15 +208,17 @@ impl StageIo {
     }
 
     /// Writes one batch of outcomes in one transaction (see [`SqliteStageIo::write_outcomes`]);
-    /// on PostgreSQL only the frames this run still holds leases on.
+    /// on PostgreSQL only the frames this run still holds leases on. `frames`: the claimed
+    /// frames the outcomes are for, in their order.
     pub async fn write_outcomes(
         &self,
         run_id: i64,
         outcomes: Vec<FrameOutcome>,
+        frames: Vec<Arc<[Frame]>>,
         clear_failures: bool,
     ) -> Result<Written, StageIoError> {
         match self {
-            StageIo::Sqlite(io) => io.write_outcomes(run_id, outcomes, clear_failures).await,
+            StageIo::Sqlite(io) => io.write_outcomes(run_id, outcomes, frames, clear_failures).await,
             StageIo::Postgres(io) => io.write_outcomes(outcomes, clear_failures).await,
         }
     }
@@ -321,6 +323,7 @@ impl Catalogue {
                 horizon,
                 upsert_one_sql: upsert_sql(selection.table, 1),
                 upsert_many_sql: upsert_sql(selection.table, ROWS_PER_INSERT),
+                measures: StageMeasures::new(selection.table),
                 add_cells_sql: rollup::add_stage_sql(selection.table),
                 mark_dependents_sql: rollup::mark_dependents_sql(selection.table),
                 selection,
@@ -331,7 +334,6 @@ impl Catalogue {
                 committed_rows: AtomicU64::new(0),
                 checkpointed_rows: AtomicU64::new(0),
                 names: Mutex::default(),
-                cell_inputs: Mutex::default(),
                 path: path.clone(),
             }),
         })
@@ -377,10 +379,8 @@ struct StageIoInner {
     checkpointed_rows: AtomicU64,
     /// Trip and sensor names by key (they never change once a key exists).
     names: Mutex<Names>,
-    /// What the writer needs to add a claimed frame's row to the rollup: its cell and the
-    /// upstream values it was claimed with (the run lock keeps them from changing before
-    /// the write). Only for tables with measures; an entry lives from claim to write.
-    cell_inputs: Mutex<HashMap<i64, (CellKey, Vec<Value>)>>,
+    /// The stage's measures, for the rollup's deltas.
+    measures: StageMeasures,
     add_cells_sql: String,
     mark_dependents_sql: Option<String>,
     path: PathBuf,
@@ -525,14 +525,18 @@ impl SqliteStageIo {
     /// Writes one batch of outcomes in one transaction: result rows upserted, failure rows
     /// upserted (attempts counted per configuration), the run's counts advanced.
     /// `clear_failures`: some frames of the batch had failure rows (deleted on success).
+    /// `frames`: the claimed frames, in the outcomes' order; each Done row's cell in the
+    /// rollup comes from its frame (a row without one has its trip recomputed).
     pub async fn write_outcomes(
         &self,
         run_id: i64,
         outcomes: Vec<FrameOutcome>,
+        frames: Vec<Arc<[Frame]>>,
         clear_failures: bool,
     ) -> Result<Written, StageIoError> {
         let inner = Arc::clone(&self.inner);
-        let result = tokio::task::spawn_blocking(move || inner.write_outcomes(run_id, &outcomes, clear_failures)).await;
+        let result =
+            tokio::task::spawn_blocking(move || inner.write_outcomes(run_id, &outcomes, &frames, clear_failures)).await;
         result.unwrap_or_else(|e| std::panic::resume_unwind(e.into_panic()))
     }
 }
@@ -583,8 +587,6 @@ impl StageIoInner {
         let mut names = self.names.lock().expect("not poisoned");
         let mut claimed = Vec::with_capacity(limit);
         let upstream = selection.upstream_count();
-        let rolled_up = !selection.table.measures.is_empty();
-        let mut cell_inputs = self.cell_inputs.lock().expect("not poisoned");
         while let Some(row) = rows.next()? {
             let kind = row
                 .get_ref(3)?
@@ -594,6 +596,7 @@ impl StageIoInner {
             claimed.push(ClaimedFrame {
                 frame: Frame {
                     frame_id: row.get(0)?,
+                    trip_pk: row.get(1)?,
                     trip_id: names.trip(connection, row.get(1)?)?,
                     sensor: names.sensor(connection, row.get(2)?)?,
                     kind,
@@ -609,11 +612,6 @@ impl StageIoInner {
                 },
                 had_failure: row.get(10)?,
             });
-            if rolled_up {
-                let frame = &claimed.last().expect("pushed").frame;
-                let key = CellKey::of(row.get(1)?, frame.time.0, frame.kind);
-                cell_inputs.insert(frame.frame_id, (key, frame.upstream.clone()));
-            }
         }
         Ok(claimed)
     }
@@ -622,12 +620,14 @@ impl StageIoInner {
         &self,
         run_id: i64,
         outcomes: &[FrameOutcome],
+        frames: &[Arc<[Frame]>],
         clear_failures: bool,
     ) -> Result<Written, StageIoError> {
         let mut connection = self.writer.lock().expect("not poisoned");
         let transaction =
             connection.transaction_with_behavior(TransactionBehavior::Immediate).map_err(|e| self.error(e))?;
-        let counts = self.write_in(&transaction, run_id, outcomes, clear_failures).map_err(|e| self.error(e))?;
+        let counts =
+            self.write_in(&transaction, run_id, outcomes, frames, clear_failures).map_err(|e| self.error(e))?;
         transaction.commit().map_err(|e| self.error(e))?;
         self.committed_rows.fetch_add(outcomes.len() as u64, Ordering::Relaxed);
         Ok(counts)
@@ -638,6 +638,7 @@ impl StageIoInner {
         transaction: &rusqlite::Transaction<'_>,
         run_id: i64,
         outcomes: &[FrameOutcome],
+        frames: &[Arc<[Frame]>],
         clear_failures: bool,
     ) -> rusqlite::Result<Written> {
         let selection = &self.selection;
@@ -656,9 +657,10 @@ impl StageIoInner {
         let mut clear = transaction.prepare_cached("DELETE FROM failures WHERE frame_id = ? AND stage = ?")?;
         let now = now_text();
         let mut cells = CellDeltas::default();
-        let mut cell_inputs = self.cell_inputs.lock().expect("not poisoned");
+        // The claimed frames, in the outcomes' order (one outcome per frame, see the runner).
+        let mut claimed = frames.iter().flat_map(|batch| batch.iter()).peekable();
         for outcome in outcomes {
-            let cell_input = cell_inputs.remove(&outcome.frame_id());
+            let frame = claimed.next_if(|frame| frame.frame_id == outcome.frame_id());
             if gone.contains(&outcome.frame_id()) {
                 continue;
             }
@@ -667,17 +669,20 @@ impl StageIoInner {
                     if values.len() != table.columns.len() {
                         return Err(rusqlite::Error::InvalidParameterCount(values.len() + 3, table.columns.len() + 3));
                     }
-                    match cell_input {
-                        Some((key, upstream)) => cells.add_row(table, key, values, &upstream),
-                        // Not claimed through this writer: its trip is recomputed instead.
-                        None if !table.measures.is_empty() => {
+                    match frame {
+                        Some(frame) if self.measures.any() => {
+                            let key = CellKey::of(frame.trip_pk, frame.time.0, frame.kind);
+                            cells.add_row(&self.measures, key, values, &frame.upstream);
+                        }
+                        // Written without its frame: its trip is recomputed instead.
+                        None if self.measures.any() => {
                             transaction
                                 .prepare_cached(&format!(
                                     "INSERT OR IGNORE INTO {STALE} (trip_pk) SELECT trip_pk FROM frames WHERE frame_id = ?"
                                 ))?
                                 .execute([frame_id])?;
                         }
-                        None => {}
+                        _ => {}
                     }
                     rows.push((*frame_id, values));
                     if rows.len() == ROWS_PER_INSERT {
@@ -737,7 +742,6 @@ impl StageIoInner {
         for row in rows.chunks(1) {
             self.upsert(transaction, &self.upsert_one_sql, row, config_id, run_id)?;
         }
-        drop(cell_inputs);
         self.add_cells(transaction, &cells)?;
         transaction
             .prepare_cached("UPDATE runs SET processed = processed + ?, failed = failed + ? WHERE run_id = ?")?
@@ -944,7 +948,7 @@ mod tests {
         // configuration (pending again); 60 failed for good under an old configuration.
         let mut outcomes: Vec<FrameOutcome> = (1..=40).filter(|id| *id != 7 && *id != 8).map(done).collect();
         outcomes.extend([failed(7, false), failed(8, true), done(50), failed(60, false)]);
-        io.write_outcomes(run_id, outcomes, false).await.unwrap();
+        io.write_outcomes(run_id, outcomes, Vec::new(), false).await.unwrap();
         let old = catalogue.stage_config_id("sun", 1, &serde_json::json!({"old": true})).await.unwrap();
         let connection = Connection::open(catalogue.path()).unwrap();
         connection.execute("UPDATE sun SET config_id = ? WHERE frame_id = 50", [old]).unwrap();
@@ -976,13 +980,13 @@ mod tests {
         let mut outcomes: Vec<FrameOutcome> = (1..=70).map(done).collect();
         outcomes[40] = failed(41, true);
         assert_eq!(
-            io.write_outcomes(run_id, outcomes, false).await.unwrap(),
+            io.write_outcomes(run_id, outcomes, Vec::new(), false).await.unwrap(),
             Written { done: 69, failed: 1, waiting: 0 }
         );
         // Rewritten: the same frames' rows are replaced, the failure cleared.
         let outcomes: Vec<FrameOutcome> = (1..=70).map(done).collect();
         assert_eq!(
-            io.write_outcomes(run_id, outcomes, true).await.unwrap(),
+            io.write_outcomes(run_id, outcomes, Vec::new(), true).await.unwrap(),
             Written { done: 70, failed: 0, waiting: 0 }
         );
         let connection = Connection::open(catalogue.path()).unwrap();
@@ -1004,7 +1008,8 @@ mod tests {
         let waiting = |frame_id| FrameOutcome::Waiting { frame_id, reason: "no data yet".into() };
         // More runs than max_attempts (3): a waiting frame is still pending, a failing one not.
         for _ in 0..5 {
-            let written = io.write_outcomes(run_id, vec![waiting(1), failed(2, true), done(3)], true).await.unwrap();
+            let written =
+                io.write_outcomes(run_id, vec![waiting(1), failed(2, true), done(3)], Vec::new(), true).await.unwrap();
             assert_eq!(written, Written { done: 1, failed: 1, waiting: 1 });
         }
         drop(io);
@@ -1021,7 +1026,7 @@ mod tests {
             connection.query_row("SELECT failed FROM runs WHERE run_id = ?", [run_id], |r| r.get(0)).unwrap();
         assert_eq!(failed_counted, 5, "waiting is not failing");
         // Once its data is there, it is done and its failure row goes.
-        io.write_outcomes(run_id, vec![done(1)], true).await.unwrap();
+        io.write_outcomes(run_id, vec![done(1)], Vec::new(), true).await.unwrap();
         let left: i64 =
             connection.query_row("SELECT count(*) FROM failures WHERE frame_id = 1", [], |r| r.get(0)).unwrap();
         assert_eq!(left, 0);
@@ -1041,7 +1046,7 @@ mod tests {
             .map(|c| if c.frame.frame_id == 9 { failed(9, true) } else { done(c.frame.frame_id) })
             .collect();
         assert_eq!(
-            io.write_outcomes(run_id, outcomes, false).await.unwrap(),
+            io.write_outcomes(run_id, outcomes, Vec::new(), false).await.unwrap(),
             Written { done: 8, failed: 0, waiting: 0 }
         );
         let orphans: i64 = connection

@@ -293,6 +293,7 @@ mod tests {
     fn a_panic_fails_its_own_frame_naming_the_file() {
         let frame = Frame {
             frame_id: 7,
+            trip_pk: 1,
             trip_id: "t".into(),
             sensor: "velo".into(),
             kind: FrameKind::Lidar,

@@ -168,6 +168,7 @@ mod tests {
     fn frame(heading_deg: Option<f64>) -> Frame {
         Frame {
             frame_id: 7,
+            trip_pk: 1,
             trip_id: "trip".into(),
             sensor: "cam".into(),
             kind: FrameKind::Image,
