@@ -1,5 +1,6 @@
 -- The SQL recipes of docs/queries.sql for a PostgreSQL catalogue: the same `labels` and
--- `label_cells` views, the same answers, in PostgreSQL's dialect. tests/integration/queries.rs runs both files.
+-- `label_cells` views, the same answers, in PostgreSQL's dialect.
+-- tests/integration/queries.rs runs both files.
 --   psql postgres://user@host/drivemeta -f docs/queries_postgres.sql
 
 -- name: low_sun_share_per_trip

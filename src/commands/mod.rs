@@ -132,10 +132,12 @@ Exit codes: 0 done, 1 error, 2 done but frames failed, 64 usage error, 130 inter
   drivemeta calibration add --toml calibrations.toml
   drivemeta calibration list")]
     Calibration(calibration::CalibrationArgs),
-    /// Move a catalogue between SQLite and PostgreSQL; check a SQLite catalogue's pages.
+    /// Move a catalogue between SQLite and PostgreSQL; check a SQLite catalogue's pages;
+    /// recompute the label_cells rollup.
     #[command(after_help = "Examples:
   drivemeta catalogue copy drivemeta.sqlite postgres://etl@db/fleet
-  drivemeta catalogue check                        exit 1 when SQLite finds damage")]
+  drivemeta catalogue check                        exit 1 when SQLite finds damage
+  drivemeta catalogue cells --all                  after inserting rows by hand")]
     Catalogue(catalogue::CatalogueArgs),
     /// Print a shell completion script (bash, zsh, fish, elvish, powershell) to standard output.
     #[command(

@@ -289,7 +289,8 @@ async fn gaps_cached_before_this_release_are_counted_and_asked_for_again(db: Db)
     assert_exit(&catalogue.run(&["ingest", old_frame.to_str().unwrap()]), 0);
     catalogue.execute("ALTER TABLE weather_fetches DROP COLUMN missing_hours");
     catalogue.execute("ALTER TABLE weather_fetches DROP COLUMN fetched_at_s");
-    catalogue.execute("DELETE FROM _sqlx_migrations WHERE version = (SELECT max(version) FROM _sqlx_migrations)");
+    // Schema 10 (the coverage columns) and the one after it (an index) as not yet applied.
+    catalogue.execute("DELETE FROM _sqlx_migrations WHERE version >= (SELECT max(version) - 1 FROM _sqlx_migrations)");
     let text =
         |t: i64| chrono::DateTime::from_timestamp(t, 0).unwrap().to_rfc3339_opts(chrono::SecondsFormat::Millis, true);
     for (day, fetched_at) in [(day, now - 3600), (old_day, (old_day + 10) * 86_400)] {
