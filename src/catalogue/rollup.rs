@@ -11,7 +11,9 @@
 //! **Kept by the writers, in their transactions.** On SQLite the stage writer and ingest add
 //! what they inserted ([`CellDeltas`]: computed from the values they hold, no query per
 //! frame). Everything else that changes a cell (a row overwritten or deleted, a frame
-//! deleted or moved, by drivemeta or by hand) fires a trigger that lists the trip as stale.
+//! deleted or moved, by drivemeta or by hand) fires a trigger that lists the trip as stale;
+//! rows inserted by hand are the one change no trigger sees (one on every insert would cost
+//! the stages a third of their speed): `catalogue cells --all` recomputes every trip.
 //! On PostgreSQL, statement triggers list every written trip as stale (workers write in
 //! parallel, and a stored cell that adds up concurrent deltas would need a lock per cell).
 //! [`refresh`] recomputes the stale trips' cells at the end of each writing command: its
@@ -534,6 +536,16 @@ mod tests {
         assert_eq!(CellKey::of(1, 3_600_000_000_000, FrameKind::Image).hour_start, 3600);
         assert_eq!(CellKey::of(1, -1, FrameKind::Image).hour_start, -3600);
         assert_eq!(CellKey::of(1, -HOUR_NS, FrameKind::Image).hour_start, -3600);
+    }
+
+    #[test]
+    fn the_sql_hour_is_the_rust_hour() {
+        let db = rusqlite::Connection::open_in_memory().unwrap();
+        for ns in [0, 1, -1, HOUR_NS - 1, HOUR_NS, -HOUR_NS, -HOUR_NS - 1, 1_483_228_799_999_999_999] {
+            let sql: i64 =
+                db.query_row(&format!("SELECT {}", hour_start_sql(&format!("({ns})"))), [], |row| row.get(0)).unwrap();
+            assert_eq!(sql, CellKey::of(1, ns, FrameKind::Image).hour_start, "{ns}");
+        }
     }
 
     #[test]

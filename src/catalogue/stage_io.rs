@@ -670,6 +670,8 @@ impl StageIoInner {
                         return Err(rusqlite::Error::InvalidParameterCount(values.len() + 3, table.columns.len() + 3));
                     }
                     match frame {
+                        // The upstream values are those the frame was claimed with: the run
+                        // lock keeps other runs from changing them before this write.
                         Some(frame) if self.measures.any() => {
                             let key = CellKey::of(frame.trip_pk, frame.time.0, frame.kind);
                             cells.add_row(&self.measures, key, values, &frame.upstream);
