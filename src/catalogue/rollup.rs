@@ -12,8 +12,8 @@
 //! what they inserted ([`CellDeltas`]: computed from the values they hold, no query per
 //! frame). Everything else that changes a cell (a row overwritten or deleted, a frame
 //! deleted or moved, by drivemeta or by hand) fires a trigger that lists the trip as stale;
-//! rows inserted by hand are the one change no trigger sees (one on every insert would cost
-//! the stages a third of their speed): `catalogue cells --all` recomputes every trip.
+//! rows inserted by hand are the one change no trigger sees (one on every insert costs about
+//! 1 µs a row, 15-30 % of a stage's write path): `catalogue cells --all` recomputes them.
 //! On PostgreSQL, statement triggers list every written trip as stale (workers write in
 //! parallel, and a stored cell that adds up concurrent deltas would need a lock per cell).
 //! [`refresh`] recomputes the stale trips' cells at the end of each writing command: its
