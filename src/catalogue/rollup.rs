@@ -459,34 +459,23 @@ pub(super) async fn refresh(catalogue: &super::Catalogue) -> Result<u64, sqlx::E
             let [delete, insert] = refresh_sql(Dialect::Sqlite);
             let mut refreshed = 0;
             loop {
-                let mut connection = pool.acquire().await?;
-                sqlx::query("BEGIN IMMEDIATE").execute(&mut *connection).await?;
-                let result = async {
-                    let trips: Vec<i64> = sqlx::query_scalar(sqlx::AssertSqlSafe(format!(
-                        "SELECT trip_pk FROM {STALE} ORDER BY trip_pk LIMIT {TRIPS_PER_REFRESH}"
-                    )))
-                    .fetch_all(&mut *connection)
-                    .await?;
-                    if !trips.is_empty() {
-                        let list = serde_json::to_string(&trips).expect("integers serialise");
-                        for sql in [&delete, &insert] {
-                            sqlx::query(sqlx::AssertSqlSafe(sql.clone())).bind(&list).execute(&mut *connection).await?;
-                        }
-                        sqlx::query(sqlx::AssertSqlSafe(format!(
-                            "DELETE FROM {STALE} WHERE trip_pk IN (SELECT value FROM json_each(?1))"
-                        )))
-                        .bind(&list)
-                        .execute(&mut *connection)
-                        .await?;
+                // Immediate: the writers' deltas wait until the trips are recomputed.
+                let mut transaction = pool.begin_with("BEGIN IMMEDIATE").await?;
+                let trips: Vec<i64> = sqlx::query_scalar(sqlx::AssertSqlSafe(format!(
+                    "SELECT trip_pk FROM {STALE} ORDER BY trip_pk LIMIT {TRIPS_PER_REFRESH}"
+                )))
+                .fetch_all(&mut *transaction)
+                .await?;
+                if !trips.is_empty() {
+                    let list = serde_json::to_string(&trips).expect("integers serialise");
+                    let forget = format!("DELETE FROM {STALE} WHERE trip_pk IN (SELECT value FROM json_each(?1))");
+                    for sql in [&delete, &insert, &forget] {
+                        sqlx::query(sqlx::AssertSqlSafe(sql.clone())).bind(&list).execute(&mut *transaction).await?;
                     }
-                    Ok::<_, sqlx::Error>(trips.len())
                 }
-                .await;
-                let end = if result.is_ok() { "COMMIT" } else { "ROLLBACK" };
-                sqlx::query(end).execute(&mut *connection).await?;
-                let trips = result?;
-                refreshed += trips as u64;
-                if trips < TRIPS_PER_REFRESH {
+                transaction.commit().await?;
+                refreshed += trips.len() as u64;
+                if trips.len() < TRIPS_PER_REFRESH {
                     return Ok(refreshed);
                 }
             }
