@@ -135,21 +135,23 @@ impl LoadedModel {
 
     /// Runs prepared inputs of a frame of `width` x `height` on a pooled session (blocking).
     pub fn infer(&self, width: u32, height: u32, inputs: &[(Tile, InputTensor)]) -> Result<ClassShares, String> {
-        Ok(self.infer_into(Coverage::new(width, height), inputs)?.0)
+        Ok(self.infer_into(Coverage::new(width, height), inputs.iter().map(|(tile, tensor)| (*tile, tensor)))?.0)
     }
 
-    fn infer_into(
+    /// Runs the inputs one after the other as the iterator yields them, so a lazy iterator
+    /// keeps one tile's tensor in memory at a time.
+    fn infer_into<T: std::borrow::Borrow<InputTensor>>(
         &self,
         mut coverage: Coverage,
-        inputs: &[(Tile, InputTensor)],
+        inputs: impl IntoIterator<Item = (Tile, T)>,
     ) -> Result<(ClassShares, Option<ClassMap>), String> {
         let mut session = self.pool.take();
         if self.card.card.input.resize == ResizePolicy::Sliding {
             let (width, height) = coverage.frame_size();
             let mut grid: Option<LogitGrid> = None;
             for (tile, tensor) in inputs {
-                let outputs = run_raw(&self.card, session.session(), tensor)?;
-                add_window_logits(&self.card, &outputs, tile, (width, height), &mut grid)?;
+                let outputs = run_raw(&self.card, session.session(), tensor.borrow())?;
+                add_window_logits(&self.card, &outputs, &tile, (width, height), &mut grid)?;
             }
             if let Some(grid) = grid {
                 let (labels, w, h, tile, extent) = grid.finish(width, height);
@@ -157,7 +159,7 @@ impl LoadedModel {
             }
         } else {
             for (tile, tensor) in inputs {
-                run_tile(&self.card, session.session(), tensor, tile, &mut coverage)?;
+                run_tile(&self.card, session.session(), tensor.borrow(), &tile, &mut coverage)?;
             }
         }
         Ok(coverage.finish_with_map())
@@ -175,13 +177,18 @@ impl LoadedModel {
         resizer: &mut fir::Resizer,
         keep_map: bool,
     ) -> Result<(ClassShares, Option<ClassMap>), String> {
-        let inputs = self.inputs(frame, resizer);
+        // Each tile's tensor is made just before its run, not all up front: a 1920x1200 frame
+        // under sliding 1024x640 windows has nine, 7.9 MB each as float32.
+        let input = &self.card.card.input;
+        let inputs = preprocess::plan_tiles(frame.width, frame.height, input)
+            .into_iter()
+            .map(|tile| (tile, preprocess::fill_input(frame, &tile, input, resizer)));
         let coverage = if keep_map {
             Coverage::keeping_class_map(frame.width, frame.height)
         } else {
             Coverage::new(frame.width, frame.height)
         };
-        self.infer_into(coverage, &inputs)
+        self.infer_into(coverage, inputs)
     }
 }
 
