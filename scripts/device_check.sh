@@ -2,7 +2,10 @@
 # The GPU path, measured in one short call (issue #19): the image stage with the SSD detector
 # and the SegFormer-B0 stand-ins, and the LiDAR stage with the SalsaNext stand-in, each run on
 # CUDA (`execution_provider = "cuda"`) and on the CPU, frames/s from the stage's own run (CPU
-# decoding feeding the GPU), so that the two read side by side on one machine.
+# decoding feeding the GPU), so that the two read side by side on one machine. Before the
+# runs, `drivemeta model bench` per image model and provider: what the CPU's decoding can feed
+# (all cores) against what one session infers; and bare ONNX Runtime at batch sizes 1, 2, 4
+# and 8 (whether batching frames per call would pay on this device).
 #
 #   scripts/device_check.sh [--cpu] [FRAMES]       (default 40 frames; --cpu: CPU rows only)
 #
@@ -78,9 +81,69 @@ run_stage() { # label stage provider ort model card files...
 }
 
 mapfile -t images < <(ls "$frames_dir"/*.webp | head -"$frames")
+image_models=(
+    "ssd $models/ssd_mobilenet_v2_coco.onnx cards/ssd_mobilenet_v2_coco.toml"
+    "segformer-cityscapes $models/standins/segformer_b0_cityscapes_standin.onnx cards/cityscapes_segformer.toml"
+    "segformer-vistas $models/standins/segformer_b0_vistas_standin.onnx cards/mapillary_vistas_v2.toml"
+)
+providers=(cpu); [ "$cpu_only" = 0 ] && providers+=(cuda)
+
+echo "| model | provider | CPU decode + resize, all cores | one session infers | bare session, all cores |"
+echo "|---|---|---:|---:|---:|"
+for provider in "${providers[@]}"; do
+    ort=$cpu_ort; [ "$provider" = cuda ] && ort=$gpu_ort
+    for entry in "${image_models[@]}"; do
+        read -r label model card <<<"$entry"
+        if ! ORT_DYLIB_PATH=$ort "$drivemeta" --quiet model bench --file "$model" --card "$card" --repeat 2 --json \
+            --execution-provider "$provider" "${images[@]:0:8}" >"$work/bench.json" 2>"$work/bench.err"; then
+            echo "| $label | $provider | failed: $(tail -1 "$work/bench.err") | | |"
+            continue
+        fi
+        python3 -c "import json, sys; f = json.load(open(sys.argv[1])); print(f'| {sys.argv[2]} | {sys.argv[3]} | {f[\"decode_frames_per_s\"]:.1f} frames/s | {f[\"session_frames_per_s\"]:.1f} frames/s | {f[\"bare_session_frames_per_s\"]:.1f} frames/s |')" \
+            "$work/bench.json" "$label" "$provider"
+    done
+done
+
+# Bare ONNX Runtime at several batch sizes: milliseconds per image (the Python wheel of the
+# same version; for CUDA the onnxruntime-gpu package installed above). On the CPU up to 4:
+# each SegFormer image takes a second of a core.
+batch_probe='
+import sys, time, numpy as np, onnxruntime as ort
+provider, label, path = sys.argv[1:4]
+providers = ["CUDAExecutionProvider", "CPUExecutionProvider"] if provider == "cuda" else ["CPUExecutionProvider"]
+session = ort.InferenceSession(path, providers=providers)
+if provider == "cuda" and "CUDAExecutionProvider" not in session.get_providers():
+    sys.exit(f"| {label} | {provider} | no CUDA provider in this onnxruntime |")
+spec = session.get_inputs()[0]
+uint8 = "uint8" in spec.type
+cells = []
+for batch in (1, 2, 4, 8) if provider == "cuda" else (1, 2, 4):
+    shape = (batch, 300, 300, 3) if uint8 else (batch, 3, 640, 1024)
+    x = np.random.default_rng(0).integers(0, 255, shape).astype(np.uint8 if uint8 else np.float32)
+    try:
+        session.run(None, {spec.name: x})
+        times = []
+        for _ in range(3):
+            started = time.perf_counter(); session.run(None, {spec.name: x}); times.append(time.perf_counter() - started)
+        cells.append(f"{sorted(times)[1] / batch * 1000:.1f} ms")
+    except Exception as error:
+        cells.append("fails: " + str(error).splitlines()[0][:60])
+print(f"| {label} | {provider} | " + " | ".join(cells + ["(cpu: not run)"] * (4 - len(cells))) + " |")
+'
+echo
+echo "| model | provider | batch 1 | batch 2 | batch 4 | batch 8 (per image) |"
+echo "|---|---|---:|---:|---:|---:|"
+for provider in "${providers[@]}"; do
+    path=; [ "$provider" = cuda ] && path=target/device-ort
+    for entry in "${image_models[@]}"; do
+        read -r label model card <<<"$entry"
+        PYTHONPATH=$path python3 -c "$batch_probe" "$provider" "$label" "$model" || true
+    done
+done
+
+echo
 echo "| model | provider | stage run |"
 echo "|---|---|---|"
-providers=(cpu); [ "$cpu_only" = 0 ] && providers+=(cuda)
 for provider in "${providers[@]}"; do
     ort=$cpu_ort; [ "$provider" = cuda ] && ort=$gpu_ort
     run_stage ssd image "$provider" "$ort" "$models/ssd_mobilenet_v2_coco.onnx" cards/ssd_mobilenet_v2_coco.toml "${images[@]}"

@@ -7,7 +7,7 @@ use anyhow::Context;
 
 use super::{Cli, exit};
 use crate::catalogue::{Catalogue, Registration};
-use crate::model::{Card, LoadedModel, SessionOptions, runtime};
+use crate::model::{Card, ExecutionProvider, LoadedModel, SessionOptions, runtime};
 
 #[derive(Debug, clap::Args)]
 pub struct ModelArgs {
@@ -69,6 +69,10 @@ pub enum ModelCommand {
         /// Skip the bare all-cores session (when several benches run at once).
         #[arg(long)]
         no_bare: bool,
+        /// Where the sessions run (cuda needs an onnxruntime build with it, e.g. the
+        /// onnxruntime-gpu wheel's library through ORT_DYLIB_PATH).
+        #[arg(long, value_enum, default_value_t = ExecutionProvider::Cpu)]
+        execution_provider: ExecutionProvider,
     },
 }
 
@@ -88,7 +92,7 @@ pub async fn execute(cli: &Cli, args: &ModelArgs) -> anyhow::Result<u8> {
             }
             _ => check_registered(cli, names).await,
         },
-        ModelCommand::Bench { model, file, card, frames, repeat, json, no_bare } => {
+        ModelCommand::Bench { model, file, card, frames, repeat, json, no_bare, execution_provider } => {
             let (file, card) = match (model, file, card) {
                 (_, Some(file), Some(card)) => (file.clone(), Card::from_file(card)?),
                 (Some(name), ..) => {
@@ -100,8 +104,9 @@ pub async fn execute(cli: &Cli, args: &ModelArgs) -> anyhow::Result<u8> {
                 }
                 _ => anyhow::bail!("name a model: --model NAME, or --file FILE --card CARD"),
             };
-            let (frames, repeat, bare) = (frames.clone(), (*repeat).max(1), !*no_bare);
-            let figures = tokio::task::spawn_blocking(move || bench::run(&file, card, &frames, repeat, bare)).await??;
+            let (frames, repeat, bare, provider) = (frames.clone(), (*repeat).max(1), !*no_bare, *execution_provider);
+            let figures =
+                tokio::task::spawn_blocking(move || bench::run(&file, card, &frames, repeat, bare, provider)).await??;
             if *json {
                 println!("{}", serde_json::to_string_pretty(&figures)?);
             } else {
@@ -119,7 +124,7 @@ mod bench {
 
     use fast_image_resize as fir;
 
-    use crate::model::{Card, LoadedModel, SessionOptions, run_raw, runtime};
+    use crate::model::{Card, ExecutionProvider, LoadedModel, SessionOptions, run_raw, runtime};
     use crate::vision::decode;
 
     /// CPU time of the calling thread, in seconds (the issue's "single-thread CPU seconds":
@@ -134,6 +139,7 @@ mod bench {
     #[derive(Debug, serde::Serialize)]
     pub struct Figures {
         pub model: String,
+        pub execution_provider: ExecutionProvider,
         pub frames: usize,
         pub cores: usize,
         pub frame_size: [u32; 2],
@@ -145,6 +151,11 @@ mod bench {
         pub inference_wall_s: f64,
         /// cores / (decode + resize + inference): what the overlapped stage can reach.
         pub bound_frames_per_s: f64,
+        /// cores / (decode + resize): the frames the CPU can prepare, and 1 / inference wall
+        /// seconds: what one session infers. On a GPU the stage gets the lower of the two
+        /// (times the sessions, while the GPU has room).
+        pub decode_frames_per_s: f64,
+        pub session_frames_per_s: f64,
         /// One session with `cores` intra-op threads on already-built tensors (NaN: skipped).
         pub bare_session_frames_per_s: f64,
     }
@@ -152,25 +163,37 @@ mod bench {
     impl Figures {
         pub fn summary(&self) -> String {
             format!(
-                "{} on {} frames of {}x{}, {} cores\n  single-thread CPU time per frame: decode {:.2} ms, resize {:.2} ms, inference {:.2} ms\n  \
-                 stage bound cores/(decode+resize+inference): {:.1} frames/s\n  bare session, all cores, decoded tensors: {:.1} frames/s",
+                "{} on {} frames of {}x{}, {} cores, {:?}\n  single-thread CPU time per frame: decode {:.2} ms, resize {:.2} ms, inference {:.2} ms\n  \
+                 stage bound cores/(decode+resize+inference): {:.1} frames/s\n  \
+                 CPU decode + resize on all cores: {:.1} frames/s; one session infers {:.1} frames/s\n  \
+                 bare session, all cores, decoded tensors: {:.1} frames/s",
                 self.model,
                 self.frames,
                 self.frame_size[0],
                 self.frame_size[1],
                 self.cores,
+                self.execution_provider,
                 self.decode_s * 1e3,
                 self.resize_s * 1e3,
                 self.inference_s * 1e3,
                 self.bound_frames_per_s,
+                self.decode_frames_per_s,
+                self.session_frames_per_s,
                 self.bare_session_frames_per_s
             )
         }
     }
 
-    pub fn run(file: &Path, card: Card, frames: &[PathBuf], repeat: usize, bare: bool) -> anyhow::Result<Figures> {
+    pub fn run(
+        file: &Path,
+        card: Card,
+        frames: &[PathBuf],
+        repeat: usize,
+        bare: bool,
+        provider: ExecutionProvider,
+    ) -> anyhow::Result<Figures> {
         let cores = std::thread::available_parallelism().map_or(2, usize::from);
-        let single = SessionOptions { intra_op_threads: 1, ..SessionOptions::default() };
+        let single = SessionOptions { provider, intra_op_threads: 1 };
         let model = LoadedModel::open(file, card.clone(), None, single, 1)?;
         let mut resizer = fir::Resizer::new();
         let (mut decoding, mut resizing) = (0.0, 0.0);
@@ -209,7 +232,7 @@ mod bench {
         drop(model);
         // A bare session on all cores: inference only.
         let bare = if bare {
-            let options = SessionOptions { intra_op_threads: cores, ..SessionOptions::default() };
+            let options = SessionOptions { provider, intra_op_threads: cores };
             let mut session = runtime::open_session(file, options)?;
             run_raw(&card, &mut session, &inputs[0].1[0].1).map_err(anyhow::Error::msg)?;
             let started = Instant::now();
@@ -227,6 +250,7 @@ mod bench {
         let (decode_s, resize_s) = (decoding / n, resizing / n);
         Ok(Figures {
             model: card.name().to_string(),
+            execution_provider: provider,
             frames: frames.len(),
             cores,
             frame_size,
@@ -235,6 +259,8 @@ mod bench {
             inference_s,
             inference_wall_s,
             bound_frames_per_s: cores as f64 / (decode_s + resize_s + inference_s),
+            decode_frames_per_s: cores as f64 / (decode_s + resize_s),
+            session_frames_per_s: 1.0 / inference_wall_s,
             bare_session_frames_per_s: bare,
         })
     }

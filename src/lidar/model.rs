@@ -4,7 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
-use ort::session::SessionOutputs;
+use ort::session::{Session, SessionOutputs};
 use ort::value::{TensorElementType, TensorRef};
 
 use super::card::{CheckedLidarCard, LidarOutput};
@@ -46,18 +46,15 @@ impl LidarModel {
         check_signature(&first, &card, &label)?;
         // A dry run catches what declared shapes leave open (class count, output grid).
         let probe = card.card.input.grid.project(&[], None, card.card.input.missing_intensity);
-        run(&card, &mut first, &probe).and_then(|outputs| pixel_labels(&card, &outputs).map(|_| ())).map_err(
-            |problem| ModelError::Mismatch {
-                model: label.clone(),
-                problems: vec![format!("on an empty range image: {problem}")],
-            },
-        )?;
-        Ok(LidarModel {
-            card,
-            path: path.to_path_buf(),
-            sha256,
-            pool: SessionPool::filled(first, path, options, sessions)?,
-        })
+        let dry_run = |session: &mut Session| {
+            run(&card, session, &probe).and_then(|outputs| pixel_labels(&card, &outputs).map(|_| ()))
+        };
+        dry_run(&mut first).map_err(|problem| ModelError::Mismatch {
+            model: label.clone(),
+            problems: vec![format!("on an empty range image: {problem}")],
+        })?;
+        let pool = SessionPool::filled(first, path, options, sessions, dry_run)?;
+        Ok(LidarModel { card, path: path.to_path_buf(), sha256, pool })
     }
 
     /// The class of every pixel of a range image (blocking: call from a worker thread).
@@ -70,7 +67,7 @@ impl LidarModel {
 
 fn run<'s>(
     card: &CheckedLidarCard,
-    session: &'s mut ort::session::Session,
+    session: &'s mut Session,
     image: &RangeImage,
 ) -> Result<SessionOutputs<'s>, String> {
     let input = &card.card.input;
@@ -124,7 +121,7 @@ fn pixel_labels(card: &CheckedLidarCard, outputs: &SessionOutputs<'_>) -> Result
     Ok(labels)
 }
 
-fn check_signature(session: &ort::session::Session, card: &CheckedLidarCard, model: &str) -> Result<(), ModelError> {
+fn check_signature(session: &Session, card: &CheckedLidarCard, model: &str) -> Result<(), ModelError> {
     let mut problems = Vec::new();
     let input = &card.card.input;
     let expected = [1, 5, input.grid.height as i64, input.grid.width as i64];

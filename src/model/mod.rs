@@ -105,15 +105,15 @@ impl LoadedModel {
         let probe = RgbFrame::filled(input.width, input.height, [128, 128, 128]);
         let tile = preprocess::plan_tiles(probe.width, probe.height, input)[0];
         let tensor = preprocess::fill_input(&probe, &tile, input, &mut fir::Resizer::new());
-        run_tile(&card, &mut first, &tensor, &tile, &mut Coverage::new(probe.width, probe.height)).map_err(
-            |problem| ModelError::Mismatch { model: label, problems: vec![format!("on a test frame: {problem}")] },
-        )?;
-        Ok(LoadedModel {
-            card,
-            path: path.to_path_buf(),
-            sha256,
-            pool: SessionPool::filled(first, path, options, sessions)?,
-        })
+        let dry_run = |session: &mut Session| {
+            run_tile(&card, session, &tensor, &tile, &mut Coverage::new(probe.width, probe.height))
+        };
+        dry_run(&mut first).map_err(|problem| ModelError::Mismatch {
+            model: label,
+            problems: vec![format!("on a test frame: {problem}")],
+        })?;
+        let pool = SessionPool::filled(first, path, options, sessions, dry_run)?;
+        Ok(LoadedModel { card, path: path.to_path_buf(), sha256, pool })
     }
 
     /// How many sessions the pool holds (frames in inference at once).
@@ -444,18 +444,27 @@ impl Drop for PooledSession<'_> {
 
 impl SessionPool {
     /// `first` (the checked session) and `sessions - 1` more of the same file. Opening a
-    /// session can take seconds (graph partitioning): the others open at once, in parallel,
-    /// so that no worker waits for one mid-run.
+    /// session can take seconds (graph partitioning), and so can its first run (ONNX Runtime
+    /// sizes its buffers then; CUDA picks its kernels): the others open and make their first
+    /// run (`warm_up`, the dry run `first` made) at once, in parallel, so that no worker
+    /// waits for either mid-run, and a session that cannot run fails before any frame.
     pub(crate) fn filled(
         first: Session,
         path: &Path,
         options: SessionOptions,
         sessions: usize,
+        warm_up: impl Fn(&mut Session) -> Result<(), String> + Sync,
     ) -> Result<SessionPool, ModelError> {
         let mut idle = vec![first];
+        let open = || {
+            let mut session = runtime::open_session(path, options)?;
+            warm_up(&mut session).map_err(|problem| {
+                ModelError::Other(format!("{}: another session's first run failed: {problem}", path.display()))
+            })?;
+            Ok(session)
+        };
         let others: Vec<Result<Session, ModelError>> = std::thread::scope(|scope| {
-            let handles: Vec<_> =
-                (1..sessions.max(1)).map(|_| scope.spawn(|| runtime::open_session(path, options))).collect();
+            let handles: Vec<_> = (1..sessions.max(1)).map(|_| scope.spawn(open)).collect();
             handles.into_iter().map(|h| h.join().expect("session thread")).collect()
         });
         for session in others {
@@ -472,5 +481,39 @@ impl SessionPool {
             }
             idle = self.freed.wait(idle).expect("pool lock");
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+
+    use super::*;
+
+    fn fixture(name: &str) -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/models").join(name)
+    }
+
+    #[test]
+    fn every_pooled_session_makes_its_first_run_before_the_pool_is_ready() {
+        let path = fixture("palette_labels_any_size.onnx");
+        let options = SessionOptions::default();
+        let runs = AtomicUsize::new(0);
+        let first = runtime::open_session(&path, options).unwrap();
+        let pool = SessionPool::filled(first, &path, options, 3, |_| {
+            runs.fetch_add(1, Ordering::SeqCst);
+            Ok(())
+        })
+        .unwrap();
+        // The first session made its dry run before; the two others make theirs here.
+        assert_eq!(runs.load(Ordering::SeqCst), 2);
+        assert_eq!(pool.state.lock().unwrap().len(), 3);
+        // A session whose first run fails fails the pool, with the reason.
+        let first = runtime::open_session(&path, options).unwrap();
+        let error = SessionPool::filled(first, &path, options, 2, |_| Err("out of device memory".into()))
+            .err()
+            .expect("refused")
+            .to_string();
+        assert!(error.contains("another session's first run failed: out of device memory"), "{error}");
     }
 }

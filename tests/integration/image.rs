@@ -727,3 +727,41 @@ fn shipped_cards_match_the_stand_ins_of_their_models() {
     assert_exit(&wrong, 1);
     assert!(stderr(&wrong).contains("19 logit channels, but the card lists 124 classes"), "{}", stderr(&wrong));
 }
+
+#[test]
+fn model_bench_reports_what_the_cpu_feeds_and_what_a_session_infers() {
+    if !runtime_available() {
+        return;
+    }
+    let catalogue = TestCatalogue::new();
+    let frame = catalogue.dir.path().join("frame.png");
+    save(&split_frame(64, 48), &frame);
+    let bench = |provider: &str| {
+        catalogue.run(&[
+            "model",
+            "bench",
+            "--file",
+            path(&fixture("models/palette_labels_nhwc.onnx")),
+            "--card",
+            path(&fixture("models/palette_labels_nhwc.toml")),
+            "--repeat",
+            "1",
+            "--json",
+            "--no-bare",
+            "--execution-provider",
+            provider,
+            path(&frame),
+        ])
+    };
+    let output = bench("cpu");
+    assert_exit(&output, 0);
+    let figures: serde_json::Value = serde_json::from_str(&stdout(&output)).unwrap();
+    assert_eq!(figures["execution_provider"], "cpu");
+    let number = |key: &str| figures[key].as_f64().unwrap_or_else(|| panic!("{key} in {figures}"));
+    // Decoding alone feeds more frames than decoding plus inference; one session's rate is
+    // one over its wall seconds per frame.
+    assert!(number("decode_frames_per_s") > number("bound_frames_per_s"), "{figures}");
+    assert!((number("session_frames_per_s") * number("inference_wall_s") - 1.0).abs() < 1e-9, "{figures}");
+    // An unknown provider is a usage error.
+    assert_exit(&bench("tpu"), 64);
+}
