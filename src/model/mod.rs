@@ -123,14 +123,19 @@ impl LoadedModel {
 
     /// The model inputs of a frame: one tensor per tile.
     pub fn inputs(&self, frame: &RgbFrame, resizer: &mut fir::Resizer) -> Vec<(Tile, InputTensor)> {
+        self.tile_inputs(frame, resizer).collect()
+    }
+
+    /// The same, each tile's tensor made when the iterator reaches it.
+    fn tile_inputs<'a>(
+        &'a self,
+        frame: &'a RgbFrame,
+        resizer: &'a mut fir::Resizer,
+    ) -> impl Iterator<Item = (Tile, InputTensor)> + 'a {
         let input = &self.card.card.input;
         preprocess::plan_tiles(frame.width, frame.height, input)
             .into_iter()
-            .map(|tile| {
-                let tensor = preprocess::fill_input(frame, &tile, input, resizer);
-                (tile, tensor)
-            })
-            .collect()
+            .map(move |tile| (tile, preprocess::fill_input(frame, &tile, input, resizer)))
     }
 
     /// Runs prepared inputs of a frame of `width` x `height` on a pooled session (blocking).
@@ -179,10 +184,7 @@ impl LoadedModel {
     ) -> Result<(ClassShares, Option<ClassMap>), String> {
         // Each tile's tensor is made just before its run, not all up front: a 1920x1200 frame
         // under sliding 1024x640 windows has nine, 7.9 MB each as float32.
-        let input = &self.card.card.input;
-        let inputs = preprocess::plan_tiles(frame.width, frame.height, input)
-            .into_iter()
-            .map(|tile| (tile, preprocess::fill_input(frame, &tile, input, resizer)));
+        let inputs = self.tile_inputs(frame, resizer);
         let coverage = if keep_map {
             Coverage::keeping_class_map(frame.width, frame.height)
         } else {
