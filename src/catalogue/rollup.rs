@@ -236,19 +236,31 @@ fn create_triggers_sql(dialect: Dialect) -> Vec<String> {
             }
         }
         Dialect::Postgres => {
-            let function = |name: &str, body: &str| {
+            let function = |name: &str, declare: &str, body: &str| {
                 format!(
-                    "CREATE OR REPLACE FUNCTION drivemeta_{ROLLUP}_{name}() RETURNS trigger LANGUAGE plpgsql AS $$\nBEGIN\n    {body}\n    RETURN NULL;\nEND\n$$"
+                    "CREATE OR REPLACE FUNCTION drivemeta_{ROLLUP}_{name}() RETURNS trigger LANGUAGE plpgsql AS $$\n{declare}BEGIN\n    {body}\n    RETURN NULL;\nEND\n$$"
                 )
             };
             statements.push(function(
                 "frames",
+                "",
                 &format!("INSERT INTO {STALE} (trip_pk) SELECT DISTINCT trip_pk FROM changed;"),
             ));
+            // A stage's batch is mostly one run of frame ids (a worker's lease): reading that
+            // range of `frames` in index order costs less than a probe per written row. A
+            // scattered batch (retried failures) probes; the range would read too much.
             statements.push(function(
                 "rows",
+                "DECLARE low BIGINT; high BIGINT; written BIGINT;\n",
                 &format!(
-                    "INSERT INTO {STALE} (trip_pk) SELECT DISTINCT f.trip_pk FROM changed c JOIN frames f ON f.frame_id = c.frame_id;"
+                    "SELECT min(frame_id), max(frame_id), count(*) INTO low, high, written FROM changed;
+    IF written = 0 THEN
+        RETURN NULL;
+    ELSIF high - low < 2 * written THEN
+        INSERT INTO {STALE} (trip_pk) SELECT DISTINCT trip_pk FROM frames WHERE frame_id BETWEEN low AND high;
+    ELSE
+        INSERT INTO {STALE} (trip_pk) SELECT DISTINCT f.trip_pk FROM changed c JOIN frames f ON f.frame_id = c.frame_id;
+    END IF;"
                 ),
             ));
             let names = std::iter::once("frames").chain(rolled_up().map(|t| t.name));
