@@ -354,7 +354,9 @@ def results_markdown(meta, sizes, extras):
                      f"{extras['image_frames']:,} frames: {extras['image_fps']:,.0f} frames/s, peak RSS {extras['image_rss']:.0f} MiB; "
                      f"extrapolated to 30 million frames: {hours:.1f} h (**extrapolated**; a real model's cost is its own, "
                      "see `drivemeta model bench`).")
-    lines.append("- LiDAR stage: not in this drivemeta yet (issue #5); it joins this table when it lands.")
+    lines.append("- Image stage with a real segmentation architecture, and the LiDAR stage (the city has no sweeps): "
+                 "`bench/image.py --model segformer-vistas` and `bench/lidar.py`, figures and the 30-million-frame bill "
+                 "in docs/performance.md.")
     for note in extras.get("notes", []):
         lines.append(f"- {note}")
     return "\n".join(lines) + "\n"
