@@ -9,8 +9,10 @@ Prints a Markdown table (also written to OUT/foundation.md). Needs numpy and pvl
 baseline (pip install numpy pvlib).
 """
 import argparse
+import datetime
 import os
 import shutil
+import sqlite3
 import subprocess
 import sys
 import tempfile
@@ -42,6 +44,22 @@ def measured(command, env=None):
     return wall, usage.ru_maxrss / 1024
 
 
+def remove_catalogue(path):
+    """Removes a SQLite catalogue and its companion files, so that a run starts fresh."""
+    for suffix in ("", "-wal", "-shm", ".lock"):
+        if os.path.exists(path + suffix):
+            os.remove(path + suffix)
+
+
+def run_seconds(catalogue):
+    """The last run's duration from the catalogue (the stage's work, model loading excluded)."""
+    db = sqlite3.connect(catalogue)
+    started, finished = db.execute("SELECT started_at, finished_at FROM runs ORDER BY run_id DESC LIMIT 1").fetchone()
+    db.close()
+    parse = lambda t: datetime.datetime.fromisoformat(t.replace("Z", "+00:00"))  # noqa: E731
+    return (parse(finished) - parse(started)).total_seconds()
+
+
 def bench(frames, out, drivemeta):
     manifest = os.path.join(out, f"manifest-{frames}.csv")
     catalogue = os.path.join(out, f"catalogue-{frames}.sqlite")
@@ -50,9 +68,7 @@ def bench(frames, out, drivemeta):
         subprocess.run([sys.executable, os.path.join(HERE, "gen_manifest.py"), "--frames", str(frames),
                         "--out", manifest], check=True, stdout=subprocess.DEVNULL)
     for path in (catalogue, baseline_db):
-        for suffix in ("", "-wal", "-shm", ".lock"):
-            if os.path.exists(path + suffix):
-                os.remove(path + suffix)
+        remove_catalogue(path)
     quiet = [drivemeta, "--catalogue", catalogue, "--progress", "none", "--quiet"]
     ingest = measured(quiet + ["ingest", manifest])
     shutil.copy(catalogue, baseline_db)  # the same frames for the baseline, checkpointed on close

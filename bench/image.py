@@ -26,7 +26,6 @@ maps, noise rather than regions, are an upper bound on a trained model's).
 Needs Pillow and onnxruntime==1.31.1.
 """
 import argparse
-import datetime
 import json
 import os
 import random
@@ -39,7 +38,7 @@ import sys
 from PIL import Image, ImageEnhance
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from foundation import measured  # noqa: E402
+from foundation import measured, remove_catalogue, run_seconds  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
@@ -88,15 +87,6 @@ def make_frames(out, count):
     return paths
 
 
-def run_seconds(catalogue):
-    """The last run's duration from the catalogue (the stage's work, model loading excluded)."""
-    db = sqlite3.connect(catalogue)
-    started, finished = db.execute("SELECT started_at, finished_at FROM runs ORDER BY run_id DESC LIMIT 1").fetchone()
-    db.close()
-    parse = lambda t: datetime.datetime.fromisoformat(t.replace("Z", "+00:00"))  # noqa: E731
-    return (parse(finished) - parse(started)).total_seconds()
-
-
 def card_for(name, out):
     """The card file for a model: the shipped one, or a copy with its resize policy changed."""
     _, card, resize, _ = MODELS[name]
@@ -127,9 +117,7 @@ def table_bytes(catalogue, table):
 def stage_run(args, catalogue, manifest, model, card, class_maps):
     """A fresh catalogue, the frames ingested, the stage run: (wall s, peak RSS MiB, frames/s
     over the run, image-table bytes per frame)."""
-    for suffix in ("", "-wal", "-shm", ".lock"):
-        if os.path.exists(catalogue + suffix):
-            os.remove(catalogue + suffix)
+    remove_catalogue(catalogue)
     config = catalogue + ".toml"
     with open(config, "w") as f:
         f.write(f"[image]\nclass_maps = {'true' if class_maps else 'false'}\nbatch_size = {args.batch_size}\n")

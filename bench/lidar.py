@@ -17,7 +17,6 @@ speed is real, its labels are not), run with cards/semantickitti_rangenet.toml. 
     cargo build --release --example lidar_bench && python3 bench/lidar.py [--sweeps 20]
 """
 import argparse
-import datetime
 import json
 import os
 import shutil
@@ -29,7 +28,7 @@ import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
-from foundation import measured  # noqa: E402
+from foundation import measured, remove_catalogue, run_seconds  # noqa: E402
 
 ROOT = os.path.dirname(HERE)
 KITTI = os.path.join(ROOT, "..", "shared", "datasets", "kitti", "object", "training", "velodyne")
@@ -60,9 +59,7 @@ def whole_stage(drivemeta, files, model, card, out):
     """`drivemeta run --stages lidar` with the range model over the files, on a fresh
     catalogue: (sweeps/s over the run, peak RSS MiB, lidar-table row bytes per sweep)."""
     catalogue = os.path.join(out, "lidar-bench.sqlite")
-    for suffix in ("", "-wal", "-shm", ".lock"):
-        if os.path.exists(catalogue + suffix):
-            os.remove(catalogue + suffix)
+    remove_catalogue(catalogue)
     manifest, config = os.path.join(out, "lidar-manifest.csv"), os.path.join(out, "lidar-bench.toml")
     with open(manifest, "w") as f:
         f.write("trip_id,sensor,time,lat,lon,path,kind\n")
@@ -78,11 +75,9 @@ def whole_stage(drivemeta, files, model, card, out):
     rows = db.execute("SELECT count(*) FROM lidar").fetchone()[0]
     if rows != len(files):
         sys.exit(f"the LiDAR stage wrote {rows} rows for {len(files)} sweeps")
-    started, finished = db.execute("SELECT started_at, finished_at FROM runs ORDER BY run_id DESC LIMIT 1").fetchone()
     payload = db.execute("SELECT sum(payload) FROM dbstat WHERE name = 'lidar'").fetchone()[0]
     db.close()
-    parse = lambda t: datetime.datetime.fromisoformat(t.replace("Z", "+00:00"))  # noqa: E731
-    return rows / (parse(finished) - parse(started)).total_seconds(), rss, payload / rows
+    return rows / run_seconds(catalogue), rss, payload / rows
 
 
 def main():

@@ -21,8 +21,8 @@ import subprocess
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from foundation import measured  # noqa: E402
-from image import make_frames, run_seconds  # noqa: E402
+from foundation import measured, remove_catalogue, run_seconds  # noqa: E402
+from image import make_frames  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
@@ -54,9 +54,7 @@ def main():
                    for chunk in (frames[:half], frames[half:])]
         together = [json.loads(b.communicate()[0]) for b in benches]
         busy_decode = sum(t["decode_s"] for t in together) / len(together)
-        for suffix in ("", "-wal", "-shm"):
-            if os.path.exists(catalogue + suffix):
-                os.remove(catalogue + suffix)
+        remove_catalogue(catalogue)
         base = [args.drivemeta, "--catalogue", catalogue, "--progress", "none", "--quiet"]
         subprocess.run(base + ["ingest", manifest], check=True, stdout=subprocess.DEVNULL)
         wall, rss = measured(base + ["run", "--stages", "quality"])

@@ -31,7 +31,6 @@ single objects of a given size placed at every offset against the stride grid.
 """
 
 import csv
-import math
 import os
 
 import numpy as np
