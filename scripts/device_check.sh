@@ -146,9 +146,10 @@ echo "| model | provider | stage run |"
 echo "|---|---|---|"
 for provider in "${providers[@]}"; do
     ort=$cpu_ort; [ "$provider" = cuda ] && ort=$gpu_ort
-    run_stage ssd image "$provider" "$ort" "$models/ssd_mobilenet_v2_coco.onnx" cards/ssd_mobilenet_v2_coco.toml "${images[@]}"
-    run_stage segformer-cityscapes image "$provider" "$ort" "$models/standins/segformer_b0_cityscapes_standin.onnx" cards/cityscapes_segformer.toml "${images[@]}"
-    run_stage segformer-vistas image "$provider" "$ort" "$models/standins/segformer_b0_vistas_standin.onnx" cards/mapillary_vistas_v2.toml "${images[@]}"
+    for entry in "${image_models[@]}"; do
+        read -r label model card <<<"$entry"
+        run_stage "$label" image "$provider" "$ort" "$model" "$card" "${images[@]}"
+    done
     if [ -d "$sweeps_dir" ]; then
         mapfile -t sweeps < <(ls "$sweeps_dir"/*.bin | head -"$frames")
         run_stage salsanext lidar "$provider" "$ort" "$models/standins/salsanext_semantickitti_standin.onnx" cards/semantickitti_rangenet.toml "${sweeps[@]}"
