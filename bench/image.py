@@ -95,10 +95,10 @@ def card_for(name, out):
         return shipped
     with open(shipped) as f:
         text = f.read()
-    changed = re.sub(r'^resize = "[a-z]+"', f'resize = "{resize}"', text, count=1, flags=re.M)
-    changed = re.sub(r'^name = "([^"]+)"', rf'name = "\1_{resize}"', changed, count=1, flags=re.M)
-    if changed.count(f'resize = "{resize}"') < 1 or changed == text:
+    changed, found = re.subn(r'^resize = "[a-z]+"', f'resize = "{resize}"', text, count=1, flags=re.M)
+    if found != 1:
         sys.exit(f"{shipped}: could not set resize = {resize!r}")
+    changed = re.sub(r'^name = "([^"]+)"', rf'name = "\1_{resize}"', changed, count=1, flags=re.M)
     path = os.path.join(out, f"bench-{name}.toml")
     with open(path, "w") as f:
         f.write(changed)
@@ -126,8 +126,7 @@ def stage_run(args, catalogue, manifest, model, card, class_maps):
     base = [args.drivemeta, "--catalogue", catalogue, "--progress", "none", "--quiet"]
     subprocess.run(base + ["ingest", manifest], check=True, stdout=subprocess.DEVNULL)
     subprocess.run(base + ["model", "add", model, "--card", card], check=True, stdout=subprocess.DEVNULL)
-    wall, rss = measured(base[:1] + ["--catalogue", catalogue, "--quiet", "run", "--config", config, "--progress",
-                                     "none", "--stages", "image"])
+    wall, rss = measured(base + ["run", "--config", config, "--stages", "image"])
     frames = sqlite3.connect(catalogue).execute("SELECT count(*) FROM image").fetchone()[0]
     if frames != args.frames:
         sys.exit(f"the stage wrote {frames} rows for {args.frames} frames")

@@ -43,6 +43,9 @@ if [ "$cpu_only" = 0 ] && [ -z "$gpu_ort" ]; then
 fi
 command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 
+# The ONNX Runtime library a provider's sessions load.
+ort_for() { if [ "$1" = cuda ]; then echo "$gpu_ort"; else echo "$cpu_ort"; fi; }
+
 # A catalogue of the first N frames (camera files or sweeps), as one trip.
 catalogue_of() { # name kind files...
     local name=$1 kind=$2; shift 2
@@ -91,7 +94,7 @@ providers=(cpu); [ "$cpu_only" = 0 ] && providers+=(cuda)
 echo "| model | provider | CPU decode + resize, all cores | one session infers | bare session, all cores |"
 echo "|---|---|---:|---:|---:|"
 for provider in "${providers[@]}"; do
-    ort=$cpu_ort; [ "$provider" = cuda ] && ort=$gpu_ort
+    ort=$(ort_for "$provider")
     for entry in "${image_models[@]}"; do
         read -r label model card <<<"$entry"
         if ! ORT_DYLIB_PATH=$ort "$drivemeta" --quiet model bench --file "$model" --card "$card" --repeat 2 --json \
@@ -145,7 +148,7 @@ echo
 echo "| model | provider | stage run |"
 echo "|---|---|---|"
 for provider in "${providers[@]}"; do
-    ort=$cpu_ort; [ "$provider" = cuda ] && ort=$gpu_ort
+    ort=$(ort_for "$provider")
     for entry in "${image_models[@]}"; do
         read -r label model card <<<"$entry"
         run_stage "$label" image "$provider" "$ort" "$model" "$card" "${images[@]}"
