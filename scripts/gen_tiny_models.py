@@ -36,6 +36,15 @@ Files written (opset 13, IR version 8, so older runtimes load them):
     palette_masks.onnx             image f32 [1,3,32,32]            -> masks f32 [2,1,32,32]
                                    (1.0 where argmax == car, resp. traffic_cone),
                                    mask_classes i64 [2] = [3, 5], mask_scores f32 [2] = [0.9, 0.7]
+    palette_logits_half_batched.onnx  palette_logits_half_nchw.onnx with a dynamic batch axis:
+                                   image f32 [N,3,32,32] -> logits f32 [N,7,16,16]
+    palette_boxes_batched.onnx     the boxes model with a dynamic batch axis whose scores
+                                   depend on each input: image_tensor u8 [N,h,w,3] ->
+                                   detection_boxes [N,3,4] (the constant boxes),
+                                   detection_scores [N,3] = constant score * mean(input n) / 255,
+                                   detection_classes [N,3], num_detections [N]; so a bright
+                                   frame keeps boxes a dark one does not, and a runner that
+                                   reads another input's slice of a stacked call is caught
     bad_rank3.onnx                 image u8 [32,32,3] (no batch axis: the runner must refuse
                                    it) -> labels i64 [32,32] = ArgMax over the last axis
 
@@ -222,6 +231,60 @@ def masks():
         inits)
 
 
+def with_dynamic_batch(model, name):
+    """`model` with the first axis of its input and outputs a dynamic `batch`."""
+    graph = model.graph
+    for value in list(graph.input) + list(graph.output):
+        dim = value.type.tensor_type.shape.dim[0]
+        dim.ClearField("dim_value")
+        dim.dim_param = "batch"
+    graph.name = name
+    onnx.checker.check_model(model, full_check=True)
+    return model
+
+
+def logits_half_batched():
+    return with_dynamic_batch(logits_half_nchw(), "palette_logits_half_batched")
+
+
+def boxes_batched():
+    n = len(BOXES)
+    nodes = [
+        helper.make_node("Cast", ["image_tensor"], ["image_f"], name="to_float", to=TensorProto.FLOAT),
+        # brightness [N, 1] = mean of input n / 255; one [N, 1] = 1 per input.
+        helper.make_node("ReduceMean", ["image_f"], ["image_mean"], name="mean", axes=[1, 2, 3], keepdims=1),
+        const("per_input", np.array([-1, 1], dtype=np.int64)),
+        helper.make_node("Reshape", ["image_mean", "per_input"], ["mean_n"], name="mean_per_input"),
+        const("inv255", np.array(1.0 / 255.0, dtype=np.float32)),
+        helper.make_node("Mul", ["mean_n", "inv255"], ["brightness"], name="brightness"),
+        const("zero", np.array(0.0, dtype=np.float32)),
+        const("unit", np.array(1.0, dtype=np.float32)),
+        helper.make_node("Mul", ["brightness", "zero"], ["nothing"], name="times_zero"),
+        helper.make_node("Add", ["nothing", "unit"], ["one"], name="plus_one"),
+        const("per_input_box", np.array([-1, 1, 1], dtype=np.int64)),
+        helper.make_node("Reshape", ["one", "per_input_box"], ["one_box"], name="one_per_box"),
+        const("flat", np.array([-1], dtype=np.int64)),
+        helper.make_node("Reshape", ["one", "flat"], ["one_flat"], name="one_per_count"),
+        const("boxes_const", np.array([[b for b, _, _ in BOXES]], dtype=np.float32)),
+        const("scores_const", np.array([[s for _, _, s in BOXES]], dtype=np.float32)),
+        const("classes_const", np.array([[c for _, c, _ in BOXES]], dtype=np.float32)),
+        const("num_const", np.array([n], dtype=np.float32)),
+        helper.make_node("Mul", ["boxes_const", "one_box"], ["detection_boxes"], name="boxes_mul"),
+        helper.make_node("Mul", ["scores_const", "brightness"], ["detection_scores"], name="scores_mul"),
+        helper.make_node("Mul", ["classes_const", "one"], ["detection_classes"], name="classes_mul"),
+        helper.make_node("Mul", ["num_const", "one_flat"], ["num_detections"], name="num_mul"),
+    ]
+    return make_model(
+        "palette_boxes_batched",
+        "Detector-shaped model, dynamic batch: three constant boxes scored by each input's brightness.",
+        nodes,
+        [helper.make_tensor_value_info("image_tensor", TensorProto.UINT8, ["batch", "height", "width", 3])],
+        [helper.make_tensor_value_info("detection_boxes", TensorProto.FLOAT, ["batch", n, 4]),
+         helper.make_tensor_value_info("detection_scores", TensorProto.FLOAT, ["batch", n]),
+         helper.make_tensor_value_info("detection_classes", TensorProto.FLOAT, ["batch", n]),
+         helper.make_tensor_value_info("num_detections", TensorProto.FLOAT, ["batch"])])
+
+
 def bad_rank3():
     nodes = [
         helper.make_node("Cast", ["image"], ["image_f"], name="to_float", to=TensorProto.FLOAT),
@@ -240,6 +303,8 @@ MODELS = {
     "palette_labels_any_size.onnx": labels_nhwc_any_size,
     "palette_boxes.onnx": boxes,
     "palette_masks.onnx": masks,
+    "palette_logits_half_batched.onnx": logits_half_batched,
+    "palette_boxes_batched.onnx": boxes_batched,
     "bad_rank3.onnx": bad_rank3,
 }
 
@@ -336,6 +401,24 @@ def verify(out_dir):
     lines.append(f"palette_masks             masks {m['masks'].shape}: car px={int(m['masks'][0].sum())} "
                  f"cone px={int(m['masks'][1].sum())} (stripes: {int(ms[0].sum())}/{int(ms[1].sum())}); "
                  f"classes {m['mask_classes'].tolist()} scores {m['mask_scores'].tolist()}")
+
+    stacked = np.concatenate([split, stripes, split[:, :, :, ::-1]])
+    logits = run("palette_logits_half_batched.onnx", {"image": stacked})["logits"]
+    expect(logits.shape == (3, NUM_CLASSES, half, half), "batched half logits shape")
+    for i in range(3):
+        alone = run("palette_logits_half_nchw.onnx", {"image": stacked[i:i + 1]})["logits"]
+        expect(np.allclose(logits[i:i + 1], alone, atol=1e-6), f"batched half logits, input {i}")
+    lines.append(f"palette_logits_half_batched logits {logits.shape}: each input as palette_logits_half_nchw alone")
+
+    yellow = np.full((1, 24, 40, 3), PALETTE[PERSON][1], dtype=np.uint8)
+    dark = np.full((1, 24, 40, 3), 40, dtype=np.uint8)
+    det = run("palette_boxes_batched.onnx", {"image_tensor": np.concatenate([yellow, dark, yellow])})
+    expect(det["detection_boxes"].shape == (3, len(BOXES), 4), "batched boxes shape")
+    expect(det["num_detections"].tolist() == [len(BOXES)] * 3, "batched num_detections")
+    base = np.array([s for _, _, s in BOXES], dtype=np.float32)
+    for i, mean in enumerate((170.0, 40.0, 170.0)):
+        expect(np.allclose(det["detection_scores"][i], base * mean / 255.0, atol=1e-6), f"batched scores, input {i}")
+    lines.append(f"palette_boxes_batched     yellow, dark, yellow -> scores {np.round(det['detection_scores'], 3).tolist()}")
 
     labels = run("bad_rank3.onnx", {"image": stripes_u8[0]})["labels"]
     expect(labels.shape == (SIZE, SIZE) and labels.dtype == np.int64, "bad_rank3 shape")

@@ -194,7 +194,7 @@ mod bench {
     ) -> anyhow::Result<Figures> {
         let cores = std::thread::available_parallelism().map_or(2, usize::from);
         let single = SessionOptions { provider, intra_op_threads: 1 };
-        let model = LoadedModel::open(file, card.clone(), None, single, 1)?;
+        let model = LoadedModel::open(file, card.clone(), None, single, 1, 1)?;
         let mut resizer = fir::Resizer::new();
         let (mut decoding, mut resizing) = (0.0, 0.0);
         let mut inputs = Vec::with_capacity(frames.len());
@@ -270,7 +270,7 @@ mod bench {
 async fn check_file(file: &std::path::Path, card: Card, sha256: Option<String>) -> anyhow::Result<LoadedModel> {
     let path = file.to_path_buf();
     let model = tokio::task::spawn_blocking(move || {
-        LoadedModel::open(&path, card, sha256.as_deref(), SessionOptions::default(), 1)
+        LoadedModel::open(&path, card, sha256.as_deref(), SessionOptions::default(), 1, 1)
     })
     .await??;
     println!(

@@ -3,32 +3,42 @@
 //! [`LoadedModel`] is a checked model ready for frames: its card, its file's sha256 (recorded
 //! with every result), and a pool of ONNX Runtime sessions, one per worker thread, so that
 //! several frames are decoded and inferred at once without sharing a session (`ort` runs
-//! take `&mut Session`). [`LoadedModel::class_shares`] turns one decoded frame into per-class
-//! pixel shares; everything after the model's raw outputs is the pure code in
+//! take `&mut Session`). [`LoadedModel::segment_frames`] turns decoded frames into per-class
+//! pixel shares, stacking up to `inputs_per_call` model inputs (frames, or a frame's
+//! windows) on the batch axis of one session call; reading each input's part of the outputs
+//! is [`outputs`], and everything after the model's raw outputs is the pure code in
 //! [`vision`](crate::vision).
 
 pub mod card;
+mod outputs;
 pub mod runtime;
 
+use std::borrow::Borrow;
+use std::collections::VecDeque;
 use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::sync::{Condvar, Mutex};
 
 use fast_image_resize as fir;
 use ort::session::{Session, SessionOutputs};
-use ort::value::{DynValue, TensorElementType, TensorRef};
+use ort::value::TensorRef;
 use sha2::{Digest, Sha256};
 
 pub use card::{Card, CardError, ModelCard};
+pub(crate) use outputs::{batch_of_one, integers};
 pub use runtime::{ExecutionProvider, ModelError, SessionOptions};
 
-use crate::model::card::{BoxFormat, OutputSpec, ResizePolicy};
-use crate::vision::coverage::{self, Coverage, NO_CLASS, PixelBox};
+use crate::model::card::ResizePolicy;
+use crate::model::outputs::{OutputItem, add_window_logits, interpret};
+use crate::vision::coverage::Coverage;
 use crate::vision::logit_grid::LogitGrid;
 use crate::vision::preprocess::{self, InputTensor, Tile};
 use crate::vision::{ClassMap, ClassShares, RgbFrame};
 
-/// The sha256 of a file, as lowercase hex.
+/// The most model inputs one session call may stack: a bound on the memory of a call
+/// (64 inputs of a 1024x1024 float32 model are 800 MB before any activation).
+pub const MAX_INPUTS_PER_CALL: usize = 64;
+
 /// The file's sha256; when `expected` is given and differs, the error `changed(sha256,
 /// expected)` describes.
 pub(crate) fn verified_sha256(
@@ -50,6 +60,7 @@ pub fn default_sessions(configured: Option<usize>) -> usize {
     configured.unwrap_or_else(|| std::thread::available_parallelism().map_or(2, usize::from))
 }
 
+/// The sha256 of a file, as lowercase hex.
 pub fn file_sha256(path: &Path) -> std::io::Result<String> {
     let mut file = std::fs::File::open(path)?;
     let mut hasher = Sha256::new();
@@ -70,6 +81,7 @@ pub struct LoadedModel {
     pub path: PathBuf,
     pub sha256: String,
     pool: SessionPool,
+    inputs_per_call: usize,
 }
 
 impl std::fmt::Debug for LoadedModel {
@@ -78,16 +90,30 @@ impl std::fmt::Debug for LoadedModel {
     }
 }
 
+/// A frame for [`LoadedModel::segment_frames`]: its pixels (owned or borrowed), whether to
+/// keep its class map, and what the caller wants back with its result.
+pub struct FrameJob<F, T> {
+    pub frame: F,
+    pub keep_map: bool,
+    pub tag: T,
+}
+
+/// What the model says of one frame: its pixel shares by class, and where each class is
+/// when the class map was asked for.
+pub type Segmentation = (ClassShares, Option<ClassMap>);
+
 impl LoadedModel {
     /// Opens `path`, checks it against `card` (declared inputs and outputs, then one run on
-    /// a grey frame whose outputs must have the shapes the card implies), and keeps the
-    /// session. `expected_sha256`: the file must still be the one registered.
+    /// a grey frame whose outputs must have the shapes the card implies, and with
+    /// `inputs_per_call` above 1 a run on that many stacked inputs), and keeps `sessions`
+    /// sessions. `expected_sha256`: the file must still be the one registered.
     pub fn open(
         path: &Path,
         card: Card,
         expected_sha256: Option<&str>,
         options: SessionOptions,
         sessions: usize,
+        inputs_per_call: usize,
     ) -> Result<LoadedModel, ModelError> {
         let sha256 = verified_sha256(path, expected_sha256, |sha256, expected| {
             format!(
@@ -100,20 +126,31 @@ impl LoadedModel {
         let mut first = runtime::open_session(path, options)?;
         let label = format!("{} ({})", card.name(), path.display());
         runtime::check_signature(&first, &card, &label)?;
+        let mismatch = |problem: String| ModelError::Mismatch { model: label.clone(), problems: vec![problem] };
         // A dry run catches what declared shapes leave open (dynamic class counts, ranks).
         let input = &card.card.input;
         let probe = RgbFrame::filled(input.width, input.height, [128, 128, 128]);
         let tile = preprocess::plan_tiles(probe.width, probe.height, input)[0];
-        let tensor = preprocess::fill_input(&probe, &tile, input, &mut fir::Resizer::new());
-        let dry_run = |session: &mut Session| {
-            run_tile(&card, session, &tensor, &tile, &mut Coverage::new(probe.width, probe.height))
+        let single = preprocess::fill_input(&probe, &tile, input, &mut fir::Resizer::new());
+        let dry_run = |session: &mut Session, tensor: &InputTensor| {
+            let outputs = run_raw(&card, session, tensor)?;
+            (0..tensor.batch()).try_for_each(|i| {
+                let item = OutputItem::of(&outputs, i, tensor.batch());
+                interpret(&card, item, &tile, &mut Coverage::new(probe.width, probe.height))
+            })
         };
-        dry_run(&mut first).map_err(|problem| ModelError::Mismatch {
-            model: label,
-            problems: vec![format!("on a test frame: {problem}")],
-        })?;
-        let pool = SessionPool::filled(first, path, options, sessions, dry_run)?;
-        Ok(LoadedModel { card, path: path.to_path_buf(), sha256, pool })
+        dry_run(&mut first, &single).map_err(|problem| mismatch(format!("on a test frame: {problem}")))?;
+        // What the sessions will run from now on: `inputs_per_call` inputs stacked.
+        let mut stacked = single.clone();
+        if inputs_per_call > 1 {
+            runtime::check_batching(&first, &card).map_err(|problem| mismatch(one_per_call(problem)))?;
+            (1..inputs_per_call).for_each(|_| stacked.stack(&single));
+            dry_run(&mut first, &stacked).map_err(|problem| {
+                mismatch(one_per_call(format!("on {inputs_per_call} stacked test frames: {problem}")))
+            })?;
+        }
+        let pool = SessionPool::filled(first, path, options, sessions, |session| dry_run(session, &stacked))?;
+        Ok(LoadedModel { card, path: path.to_path_buf(), sha256, pool, inputs_per_call })
     }
 
     /// How many sessions the pool holds (frames in inference at once).
@@ -123,56 +160,25 @@ impl LoadedModel {
 
     /// The model inputs of a frame: one tensor per tile.
     pub fn inputs(&self, frame: &RgbFrame, resizer: &mut fir::Resizer) -> Vec<(Tile, InputTensor)> {
-        self.tile_inputs(frame, resizer).collect()
-    }
-
-    /// The same, each tile's tensor made when the iterator reaches it.
-    fn tile_inputs<'a>(
-        &'a self,
-        frame: &'a RgbFrame,
-        resizer: &'a mut fir::Resizer,
-    ) -> impl Iterator<Item = (Tile, InputTensor)> + 'a {
         let input = &self.card.card.input;
         preprocess::plan_tiles(frame.width, frame.height, input)
             .into_iter()
-            .map(move |tile| (tile, preprocess::fill_input(frame, &tile, input, resizer)))
+            .map(|tile| (tile, preprocess::fill_input(frame, &tile, input, resizer)))
+            .collect()
     }
 
-    /// Runs prepared inputs of a frame of `width` x `height` on a pooled session (blocking).
+    /// Runs prepared inputs of a frame of `width` x `height` on a pooled session, one call
+    /// per input (blocking): what `drivemeta model bench` times.
     pub fn infer(&self, width: u32, height: u32, inputs: &[(Tile, InputTensor)]) -> Result<ClassShares, String> {
-        Ok(self.infer_into(Coverage::new(width, height), inputs.iter().map(|(tile, tensor)| (*tile, tensor)))?.0)
-    }
-
-    /// Runs the inputs one after the other as the iterator yields them, so a lazy iterator
-    /// keeps one tile's tensor in memory at a time.
-    fn infer_into<T: std::borrow::Borrow<InputTensor>>(
-        &self,
-        mut coverage: Coverage,
-        inputs: impl IntoIterator<Item = (Tile, T)>,
-    ) -> Result<(ClassShares, Option<ClassMap>), String> {
         let mut session = self.pool.take();
-        if self.card.card.input.resize == ResizePolicy::Sliding {
-            let (width, height) = coverage.frame_size();
-            let mut grid: Option<LogitGrid> = None;
-            for (tile, tensor) in inputs {
-                let outputs = run_raw(&self.card, session.session(), tensor.borrow())?;
-                add_window_logits(&self.card, &outputs, &tile, (width, height), &mut grid)?;
-            }
-            if let Some(grid) = grid {
-                let (labels, w, h, tile, extent) = grid.finish(width, height);
-                coverage.add_label_map(&tile, &labels, w, h, extent);
-            }
-        } else {
-            for (tile, tensor) in inputs {
-                run_tile(&self.card, session.session(), tensor.borrow(), &tile, &mut coverage)?;
+        let mut frame = FrameInFlight::new((), Coverage::new(width, height), inputs.len());
+        for (tile, tensor) in inputs {
+            match run_raw(&self.card, session.session(), tensor) {
+                Ok(outputs) => frame.add(&self.card, OutputItem::only(&outputs), tile),
+                Err(error) => frame.fail(error),
             }
         }
-        Ok(coverage.finish_with_map())
-    }
-
-    /// The frame's pixel shares by class (blocking: call from a worker thread).
-    pub fn class_shares(&self, frame: &RgbFrame, resizer: &mut fir::Resizer) -> Result<ClassShares, String> {
-        Ok(self.segment(frame, resizer, false)?.0)
+        frame.finish().1.map(|(shares, _)| shares)
     }
 
     /// The frame's pixel shares by class, and with `keep_map` where each class is (blocking).
@@ -181,29 +187,162 @@ impl LoadedModel {
         frame: &RgbFrame,
         resizer: &mut fir::Resizer,
         keep_map: bool,
-    ) -> Result<(ClassShares, Option<ClassMap>), String> {
-        // Each tile's tensor is made just before its run, not all up front: a 1920x1200 frame
-        // under sliding 1024x640 windows has nine, 7.9 MB each as float32.
-        let inputs = self.tile_inputs(frame, resizer);
-        let coverage = if keep_map {
-            Coverage::keeping_class_map(frame.width, frame.height)
-        } else {
-            Coverage::new(frame.width, frame.height)
-        };
-        self.infer_into(coverage, inputs)
+    ) -> Result<Segmentation, String> {
+        let mut result = None;
+        self.segment_frames([FrameJob { frame, keep_map, tag: () }], resizer, |_| {}, |(), r| result = Some(r));
+        result.expect("every frame is done")
+    }
+
+    /// Segments the frames `jobs` yields, in order, on one pooled session (blocking: call
+    /// from a worker thread). Each call stacks up to `inputs_per_call` model inputs, which
+    /// may come from several frames (or be several windows of one); each tile's tensor is
+    /// made just before its call, and a frame goes back through `recycle` once its last
+    /// tensor is made, so memory holds one call's inputs and the frames still in a call,
+    /// whatever the number of jobs. `done` gets every frame's result with its tag, in order.
+    /// A failed call fails the frames in it, with the reason; the others go on. Returns
+    /// the session calls made and the inputs they ran.
+    pub fn segment_frames<F: Borrow<RgbFrame>, T>(
+        &self,
+        jobs: impl IntoIterator<Item = FrameJob<F, T>>,
+        resizer: &mut fir::Resizer,
+        mut recycle: impl FnMut(F),
+        mut done: impl FnMut(T, Result<Segmentation, String>),
+    ) -> Calls {
+        let mut calls = Calls::default();
+        let input = &self.card.card.input;
+        let mut jobs = jobs.into_iter();
+        let mut session = self.pool.take();
+        // Frames with tiles in a call or still to make, oldest first; `first` is the number
+        // of the oldest, so frame `n` is `in_flight[n - first]`.
+        let mut in_flight: VecDeque<FrameInFlight<T>> = VecDeque::new();
+        let (mut first, mut next) = (0_usize, 0_usize);
+        // The frame whose tiles are being made: its number, pixels and tiles to go.
+        let mut current: Option<(usize, F, std::vec::IntoIter<Tile>)> = None;
+        loop {
+            let mut stacked: Option<InputTensor> = None;
+            let mut call: Vec<(usize, Tile)> = Vec::with_capacity(self.inputs_per_call);
+            while call.len() < self.inputs_per_call {
+                if current.is_none() {
+                    let Some(FrameJob { frame, keep_map, tag }) = jobs.next() else { break };
+                    let (width, height) = (frame.borrow().width, frame.borrow().height);
+                    let tiles = preprocess::plan_tiles(width, height, input);
+                    let coverage = if keep_map {
+                        Coverage::keeping_class_map(width, height)
+                    } else {
+                        Coverage::new(width, height)
+                    };
+                    in_flight.push_back(FrameInFlight::new(tag, coverage, tiles.len()));
+                    current = Some((next, frame, tiles.into_iter()));
+                    next += 1;
+                }
+                let (number, frame, tiles) = current.as_mut().expect("just set");
+                if let Some(tile) = tiles.next() {
+                    let tensor = preprocess::fill_input((*frame).borrow(), &tile, input, resizer);
+                    match &mut stacked {
+                        Some(stacked) => stacked.stack(&tensor),
+                        None => stacked = Some(tensor),
+                    }
+                    call.push((*number, tile));
+                }
+                if tiles.len() == 0 {
+                    let (_, frame, _) = current.take().expect("present");
+                    recycle(frame);
+                }
+            }
+            if let Some(stacked) = stacked {
+                let count = call.len();
+                calls.calls += 1;
+                calls.inputs += count;
+                match run_raw(&self.card, session.session(), &stacked) {
+                    Ok(outputs) => {
+                        for (index, (number, tile)) in call.iter().enumerate() {
+                            in_flight[number - first].add(&self.card, OutputItem::of(&outputs, index, count), tile);
+                        }
+                    }
+                    Err(error) => {
+                        let error =
+                            if count > 1 { format!("{error} (a call of {count} stacked inputs)") } else { error };
+                        for (number, _) in &call {
+                            in_flight[number - first].fail(error.clone());
+                        }
+                    }
+                }
+            }
+            while in_flight.front().is_some_and(|frame| frame.tiles_left == 0) {
+                let (tag, result) = in_flight.pop_front().expect("present").finish();
+                first += 1;
+                done(tag, result);
+            }
+            if call.is_empty() {
+                debug_assert!(in_flight.is_empty() && current.is_none(), "every frame finished");
+                return calls;
+            }
+        }
     }
 }
 
-/// Runs one tile and adds what the outputs cover.
-pub fn run_tile(
-    card: &Card,
-    session: &mut Session,
-    tensor: &InputTensor,
-    tile: &Tile,
-    coverage: &mut Coverage,
-) -> Result<(), String> {
-    let outputs = run_raw(card, session, tensor)?;
-    interpret(card, &outputs, tile, coverage)
+/// What [`LoadedModel::segment_frames`] ran: session calls, and model inputs in them.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Calls {
+    pub calls: usize,
+    pub inputs: usize,
+}
+
+/// One frame between its first tile's call and its last: what its outputs covered so far.
+struct FrameInFlight<T> {
+    tag: T,
+    coverage: Coverage,
+    /// Sliding windows' logits, summed where windows overlap; made at the first window.
+    grid: Option<LogitGrid>,
+    tiles_left: usize,
+    /// The first thing that went wrong; later outputs of the frame are not read.
+    error: Option<String>,
+}
+
+impl<T> FrameInFlight<T> {
+    fn new(tag: T, coverage: Coverage, tiles: usize) -> FrameInFlight<T> {
+        FrameInFlight { tag, coverage, grid: None, tiles_left: tiles, error: None }
+    }
+
+    /// Adds one tile's part of a call's outputs.
+    fn add(&mut self, card: &Card, item: OutputItem<'_, '_>, tile: &Tile) {
+        self.tiles_left -= 1;
+        if self.error.is_some() {
+            return;
+        }
+        let added = if card.card.input.resize == ResizePolicy::Sliding {
+            add_window_logits(card, item, tile, self.coverage.frame_size(), &mut self.grid)
+        } else {
+            interpret(card, item, tile, &mut self.coverage)
+        };
+        if let Err(error) = added {
+            self.error = Some(error);
+        }
+    }
+
+    /// One tile's call failed.
+    fn fail(&mut self, error: String) {
+        self.tiles_left -= 1;
+        self.error.get_or_insert(error);
+    }
+
+    fn finish(self) -> (T, Result<Segmentation, String>) {
+        let FrameInFlight { tag, mut coverage, grid, error, .. } = self;
+        if let Some(error) = error {
+            return (tag, Err(error));
+        }
+        if let Some(grid) = grid {
+            let (width, height) = coverage.frame_size();
+            let (labels, w, h, tile, extent) = grid.finish(width, height);
+            coverage.add_label_map(&tile, &labels, w, h, extent);
+        }
+        (tag, Ok(coverage.finish_with_map()))
+    }
+}
+
+/// Says how to go on when a model cannot take several inputs per call.
+fn one_per_call(problem: String) -> String {
+    format!("{problem}; set image.inputs_per_call = 1 (one input per session call) for this model")
 }
 
 /// One bare inference (what `drivemeta model bench` times without the counting).
@@ -220,201 +359,6 @@ pub fn run_raw<'s>(card: &Card, session: &'s mut Session, tensor: &InputTensor) 
         }
     }
     .map_err(|e| format!("inference failed: {e}"))
-}
-
-/// Adds one sliding window's logits to the frame's grid, made at the first window once the
-/// model's output stride is known (the input's width over the logits' width).
-fn add_window_logits(
-    card: &Card,
-    outputs: &SessionOutputs<'_>,
-    tile: &Tile,
-    (frame_w, frame_h): (u32, u32),
-    grid: &mut Option<LogitGrid>,
-) -> Result<(), String> {
-    let OutputSpec::Logits { name } = &card.card.output else {
-        return Err("resize = \"sliding\" needs logits outputs".into());
-    };
-    let (logits, classes, h, w) = logits_of(card, outputs, name)?;
-    let input = &card.card.input;
-    let stride = input.width as usize / w.max(1);
-    if w == 0 || h == 0 || stride * w != input.width as usize || stride * h != input.height as usize {
-        return Err(format!(
-            "output '{name}' is {w}x{h} for a {}x{} input: sliding windows need a whole output stride",
-            input.width, input.height
-        ));
-    }
-    if grid.is_none() {
-        *grid = Some(LogitGrid::new(frame_w, frame_h, stride as u32, classes, input.max_logits_bytes())?);
-    }
-    grid.as_mut().expect("just made").add_window(tile, logits, h, w)
-}
-
-/// A logits output `[1, C, h, w]` whose class count is the card's: (values, C, h, w).
-fn logits_of<'o>(
-    card: &Card,
-    outputs: &'o SessionOutputs<'_>,
-    name: &str,
-) -> Result<(&'o [f32], usize, usize, usize), String> {
-    let output = outputs.get(name).ok_or_else(|| format!("the model gave no output '{name}'"))?;
-    let (shape, logits) = output.try_extract_tensor::<f32>().map_err(|e| format!("output '{name}': {e}"))?;
-    let dims = batch_of_one(name, shape, 4)?;
-    let (classes, h, w) = (dims[1], dims[2], dims[3]);
-    if classes != card.class_count() {
-        return Err(format!("output '{name}' has {classes} classes, the card lists {}", card.class_count()));
-    }
-    Ok((logits, classes, h, w))
-}
-
-/// Reads the outputs of one run into the frame's coverage.
-fn interpret(card: &Card, outputs: &SessionOutputs<'_>, tile: &Tile, coverage: &mut Coverage) -> Result<(), String> {
-    let input = (card.card.input.width, card.card.input.height);
-    let get = |name: &str| outputs.get(name).ok_or_else(|| format!("the model gave no output '{name}'"));
-    match &card.card.output {
-        OutputSpec::Logits { name } => {
-            let (logits, classes, h, w) = logits_of(card, outputs, name)?;
-            let labels = coverage::argmax_logits(logits, classes, h, w)?;
-            coverage.add_label_map(tile, &labels, w, h, input);
-        }
-        OutputSpec::Labels { name } => {
-            let (shape, ids) = integers(get(name)?, name)?;
-            let dims = batch_of_one(name, &shape, shape.len())?;
-            let (h, w) = match dims.as_slice() {
-                [1, h, w] | [1, 1, h, w] => (*h, *w),
-                _ => return Err(format!("output '{name}' has shape {shape:?}, expected [1, h, w]")),
-            };
-            let labels: Vec<u32> = ids.iter().map(|&id| u32::try_from(id).unwrap_or(NO_CLASS)).collect();
-            coverage.add_label_map(tile, &labels, w, h, input);
-        }
-        OutputSpec::Boxes { boxes, scores, classes, count, format, min_score } => {
-            let (box_shape, box_values) =
-                get(boxes)?.try_extract_tensor::<f32>().map_err(|e| format!("output '{boxes}': {e}"))?;
-            let dims = batch_of_one(boxes, box_shape, 3)?;
-            let k = dims[1];
-            if dims[2] != 4 {
-                return Err(format!("output '{boxes}' has shape {dims:?}, expected [1, K, 4]"));
-            }
-            let (_, score_values) = numbers(get(scores)?, scores)?;
-            let (_, class_values) = numbers(get(classes)?, classes)?;
-            if score_values.len() != k || class_values.len() != k {
-                return Err(format!("{k} boxes but {} scores and {} classes", score_values.len(), class_values.len()));
-            }
-            let valid = match count {
-                Some(count) => {
-                    let (_, n) = numbers(get(count)?, count)?;
-                    let n = n.first().copied().unwrap_or(0.0);
-                    if !(n.is_finite() && n >= 0.0) {
-                        return Err(format!("output '{count}' is {n}"));
-                    }
-                    (n as usize).min(k)
-                }
-                None => k,
-            };
-            let (in_w, in_h) = (f64::from(input.0), f64::from(input.1));
-            let mut found = Vec::new();
-            for i in 0..valid {
-                let score = score_values[i] as f32;
-                if score.is_nan() {
-                    return Err("the model produced a NaN score".into());
-                }
-                if score < *min_score {
-                    continue;
-                }
-                let v: Vec<f64> = box_values[i * 4..i * 4 + 4].iter().map(|&x| f64::from(x)).collect();
-                if v.iter().any(|x| !x.is_finite()) {
-                    return Err("the model produced a non-finite box".into());
-                }
-                let (x0, y0, x1, y1) = match format {
-                    BoxFormat::YxyxNormalized => (v[1] * in_w, v[0] * in_h, v[3] * in_w, v[2] * in_h),
-                    BoxFormat::XyxyNormalized => (v[0] * in_w, v[1] * in_h, v[2] * in_w, v[3] * in_h),
-                    BoxFormat::XyxyPixels => (v[0], v[1], v[2], v[3]),
-                };
-                found.push(PixelBox { x0, y0, x1, y1, score, class: class_id(class_values[i])? });
-            }
-            coverage.add_boxes(tile, found);
-        }
-        OutputSpec::Masks { masks, scores, classes, min_score, threshold } => {
-            let (mask_shape, mask_values) =
-                get(masks)?.try_extract_tensor::<f32>().map_err(|e| format!("output '{masks}': {e}"))?;
-            let dims: Vec<usize> = mask_shape.iter().map(|&d| d.max(0) as usize).collect();
-            let (k, h, w) = match dims.as_slice() {
-                [k, 1, h, w] | [1, k, h, w] | [k, h, w] => (*k, *h, *w),
-                _ => return Err(format!("output '{masks}' has shape {dims:?}, expected [K, 1, h, w]")),
-            };
-            let (_, score_values) = numbers(get(scores)?, scores)?;
-            let (_, class_values) = numbers(get(classes)?, classes)?;
-            if score_values.len() != k || class_values.len() != k {
-                return Err(format!("{k} masks but {} scores and {} classes", score_values.len(), class_values.len()));
-            }
-            let mut kept_masks = Vec::new();
-            let mut instances = Vec::new();
-            for i in 0..k {
-                let score = score_values[i] as f32;
-                if score.is_nan() {
-                    return Err("the model produced a NaN score".into());
-                }
-                if score >= *min_score {
-                    instances.push((class_id(class_values[i])?, score));
-                    kept_masks.extend_from_slice(&mask_values[i * h * w..(i + 1) * h * w]);
-                }
-            }
-            let labels = coverage::label_masks(&kept_masks, &instances, h, w, *threshold)?;
-            coverage.add_label_map(tile, &labels, w, h, input);
-        }
-    }
-    Ok(())
-}
-
-fn class_id(value: f64) -> Result<u32, String> {
-    if value.is_finite() && value >= 0.0 && value < f64::from(u32::MAX) {
-        Ok(value.round() as u32)
-    } else {
-        Err(format!("the model produced the class id {value}"))
-    }
-}
-
-/// The dimensions of an output that must have `rank` dimensions and a batch of one.
-pub(crate) fn batch_of_one(name: &str, shape: &[i64], rank: usize) -> Result<Vec<usize>, String> {
-    if shape.len() != rank || shape.first() != Some(&1) {
-        return Err(format!("output '{name}' has shape {shape:?}, expected rank {rank} with a batch of 1"));
-    }
-    Ok(shape.iter().map(|&d| d.max(0) as usize).collect())
-}
-
-/// Any integer tensor as i64 values.
-pub(crate) fn integers(value: &DynValue, name: &str) -> Result<(Vec<i64>, Vec<i64>), String> {
-    let ty = value.dtype().tensor_type();
-    let err = |e: ort::Error| format!("output '{name}': {e}");
-    macro_rules! read {
-        ($t:ty) => {{
-            let (shape, data) = value.try_extract_tensor::<$t>().map_err(err)?;
-            (shape.to_vec(), data.iter().map(|&v| v as i64).collect())
-        }};
-    }
-    Ok(match ty {
-        Some(TensorElementType::Int64) => read!(i64),
-        Some(TensorElementType::Int32) => read!(i32),
-        Some(TensorElementType::Int16) => read!(i16),
-        Some(TensorElementType::Int8) => read!(i8),
-        Some(TensorElementType::Uint8) => read!(u8),
-        Some(TensorElementType::Uint16) => read!(u16),
-        Some(TensorElementType::Uint32) => read!(u32),
-        other => return Err(format!("output '{name}' is {other:?}, expected integer class ids")),
-    })
-}
-
-/// Any numeric tensor as f64 values (small outputs: scores, classes, counts).
-fn numbers(value: &DynValue, name: &str) -> Result<(Vec<i64>, Vec<f64>), String> {
-    match value.dtype().tensor_type() {
-        Some(TensorElementType::Float32) => {
-            let (shape, data) = value.try_extract_tensor::<f32>().map_err(|e| format!("output '{name}': {e}"))?;
-            Ok((shape.to_vec(), data.iter().map(|&v| f64::from(v)).collect()))
-        }
-        Some(TensorElementType::Float64) => {
-            let (shape, data) = value.try_extract_tensor::<f64>().map_err(|e| format!("output '{name}': {e}"))?;
-            Ok((shape.to_vec(), data.to_vec()))
-        }
-        _ => integers(value, name).map(|(shape, data)| (shape, data.into_iter().map(|v| v as f64).collect())),
-    }
 }
 
 /// Sessions for worker threads, taken one at a time.
@@ -494,6 +438,43 @@ mod tests {
 
     fn fixture(name: &str) -> PathBuf {
         Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/models").join(name)
+    }
+
+    #[test]
+    fn frames_share_calls_of_up_to_inputs_per_call_inputs_and_keep_their_own_results() {
+        let path = fixture("palette_logits_half_batched.onnx");
+        let mut card = Card::from_file(&fixture("palette_logits_half_nchw.toml")).unwrap();
+        let colours: [[u8; 3]; 5] = [[255, 0, 0], [0, 160, 0], [255, 255, 0], [128, 128, 128], [255, 128, 0]];
+        let frames: Vec<RgbFrame> = colours.iter().map(|&rgb| RgbFrame::filled(64, 32, rgb)).collect();
+        let segment = |model: &LoadedModel| {
+            let jobs = frames.iter().enumerate().map(|(tag, frame)| FrameJob { frame, keep_map: false, tag });
+            let mut results = Vec::new();
+            let calls = model.segment_frames(jobs, &mut fir::Resizer::new(), |_| {}, |tag, r| results.push((tag, r)));
+            (calls, results)
+        };
+        let options = SessionOptions::default();
+        for (resize, tiles_per_frame) in [(ResizePolicy::Stretch, 1), (ResizePolicy::Sliding, 2)] {
+            card.card.input.resize = resize;
+            let inputs = frames.len() * tiles_per_frame;
+            let one = LoadedModel::open(&path, card.clone(), None, options, 1, 1).unwrap();
+            let (calls, expected) = segment(&one);
+            assert_eq!(calls, Calls { calls: inputs, inputs });
+            // Each frame is one colour: all of it the colour's class (red car, green
+            // vegetation, yellow person, grey road, orange cone), in frame order.
+            let classes: Vec<u32> =
+                expected.iter().map(|(_, r)| *r.as_ref().unwrap().0.0.keys().next().unwrap()).collect();
+            assert_eq!(classes, [3, 1, 4, 0, 5], "{resize:?}");
+            for per_call in [2, 3, 4] {
+                let stacked = LoadedModel::open(&path, card.clone(), None, options, 1, per_call).unwrap();
+                let (calls, results) = segment(&stacked);
+                assert_eq!(
+                    calls,
+                    Calls { calls: inputs.div_ceil(per_call), inputs },
+                    "{resize:?}, {per_call} per call"
+                );
+                assert_eq!(results, expected, "{resize:?}, {per_call} per call");
+            }
+        }
     }
 
     #[test]

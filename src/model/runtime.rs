@@ -256,6 +256,30 @@ pub fn check_signature(session: &Session, card: &Card, model: &str) -> Result<()
     if problems.is_empty() { Ok(()) } else { Err(ModelError::Mismatch { model: model.to_string(), problems }) }
 }
 
+/// Whether the model takes several inputs stacked on the batch axis of one call: its input's
+/// first dimension must be dynamic, and its outputs must have a batch axis (instance masks
+/// have none: their first axis counts instances).
+pub fn check_batching(session: &Session, card: &Card) -> Result<(), String> {
+    if let OutputSpec::Masks { masks, .. } = &card.card.output {
+        return Err(format!(
+            "the instance-mask output '{masks}' has no batch axis, so the model reads one input per call"
+        ));
+    }
+    let spec = &card.card.input;
+    let declared = session.inputs().iter().find(|i| i.name() == spec.name).and_then(|i| tensor_info(i.dtype()));
+    if let Some((_, shape)) = declared
+        && let Some(&batch) = shape.first()
+        && batch >= 0
+    {
+        return Err(format!(
+            "input '{}' has a fixed batch of {batch} {}; stacking inputs needs a model exported with a dynamic batch axis",
+            spec.name,
+            shape_text(&shape)
+        ));
+    }
+    Ok(())
+}
+
 fn describe(value: &ValueType) -> String {
     match tensor_info(value) {
         Some((ty, shape)) => format!("{ty:?}{}", shape_text(&shape)),

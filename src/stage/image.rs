@@ -22,8 +22,13 @@ use serde::{Deserialize, Serialize};
 use crate::catalogue::{Catalogue, RegisteredModel};
 use crate::frame::{Frame, FrameKind};
 use crate::limits::{InputLimits, read_regular_file};
-use crate::model::{Card, ExecutionProvider, LoadedModel, SessionOptions, default_sessions, file_sha256};
-use crate::stage::{BatchError, Column, FrameOutcome, Measure, Stage, StageTable, Value, guarded};
+use crate::model::{
+    Card, ExecutionProvider, FrameJob, LoadedModel, MAX_INPUTS_PER_CALL, Segmentation, SessionOptions,
+    default_sessions, file_sha256,
+};
+use crate::stage::{
+    BatchError, Column, FrameOutcome, Measure, Stage, StageTable, Value, catch_frame_panic, frame_panicked,
+};
 use crate::vision::{ClassShares, RgbFrame, decode};
 
 /// Version 1: decode (libwebp / image), resize (bilinear, antialiased), model, pixel shares.
@@ -92,6 +97,11 @@ pub struct ImageConfig {
     pub sessions: Option<usize>,
     /// Frames per batch (a batch is one task on one worker).
     pub batch_size: usize,
+    /// Model inputs stacked on the batch axis of one session call: whole frames (stretch,
+    /// letterbox), or windows and tiles of frames (sliding, tiles). Above 1 the model needs
+    /// a dynamic batch axis; on CPUs 4 cuts inference time per frame by 8-19 %, at the
+    /// cost of that many inputs' activations in memory (docs/image.md).
+    pub inputs_per_call: usize,
     /// A frame whose mean pixel value is above this is blank (Pit30M's white frames).
     pub blank_threshold: f64,
     /// Every camera frame must be this size (`[width, height]`); others fail.
@@ -141,6 +151,7 @@ impl Default for ImageConfig {
             intra_op_threads: 1,
             sessions: None,
             batch_size: 4,
+            inputs_per_call: 1,
             blank_threshold: 250.0,
             expected_size: None,
             sensors: BTreeMap::new(),
@@ -170,6 +181,10 @@ impl ImageConfig {
         );
         anyhow::ensure!(self.intra_op_threads > 0, "image.intra_op_threads must be at least 1");
         anyhow::ensure!(self.batch_size > 0, "image.batch_size must be at least 1");
+        anyhow::ensure!(
+            (1..=MAX_INPUTS_PER_CALL).contains(&self.inputs_per_call),
+            "image.inputs_per_call must be within 1..={MAX_INPUTS_PER_CALL}"
+        );
         anyhow::ensure!(self.sessions != Some(0), "image.sessions must be at least 1");
         anyhow::ensure!(
             self.blank_threshold.is_finite() && (0.0..=255.0).contains(&self.blank_threshold),
@@ -246,87 +261,157 @@ thread_local! {
     static PIXELS: RefCell<Vec<u8>> = const { RefCell::new(Vec::new()) };
 }
 
-/// What one frame gives; its decoded pixels' buffer goes back to the worker for the next.
-fn annotate(frame: &Frame, model: &LoadedModel, config: &ImageConfig, limits: &InputLimits) -> FrameOutcome {
-    guarded(frame, || {
-        let buffer = PIXELS.with(|b| std::mem::take(&mut *b.borrow_mut()));
-        let (outcome, buffer) = annotate_with(frame, model, config, limits, buffer);
-        PIXELS.with(|b| *b.borrow_mut() = buffer);
-        outcome
-    })
-}
-
-fn annotate_with(
-    frame: &Frame,
+/// A batch's outcomes. Frames are read and decoded one at a time, as the model asks for
+/// its next input; those it need not see (unreadable, wrongly sized, blank) are done at
+/// once, and decoded pixel buffers go back to the worker for the next frame.
+fn annotate_batch(
+    frames: &[Frame],
     model: &LoadedModel,
     config: &ImageConfig,
     limits: &InputLimits,
-    buffer: Vec<u8>,
-) -> (FrameOutcome, Vec<u8>) {
-    let frame_id = frame.frame_id;
-    let failed = |error: String, retryable: bool| FrameOutcome::Failed { frame_id, error, retryable };
+) -> Vec<FrameOutcome> {
+    let outcomes: RefCell<Vec<Option<FrameOutcome>>> = RefCell::new(frames.iter().map(|_| None).collect());
+    let jobs = frames.iter().enumerate().filter_map(|(index, frame)| {
+        let buffer = PIXELS.with(|b| std::mem::take(&mut *b.borrow_mut()));
+        match catch_frame_panic(frame, || prepare(frame, config, limits, buffer)) {
+            Ok(Prepared::Segment { image, mean }) => {
+                let keep_map = config.class_maps.keeps(&frame.sensor);
+                let tag = SegmentTag { index, mean, size: (image.width, image.height) };
+                Some(FrameJob { frame: image, keep_map, tag })
+            }
+            Ok(Prepared::Done { outcome, buffer }) => {
+                PIXELS.with(|b| *b.borrow_mut() = buffer);
+                outcomes.borrow_mut()[index] = Some(outcome.into_outcome(frame.frame_id, model));
+                None
+            }
+            Err(panicked) => {
+                outcomes.borrow_mut()[index] = Some(panicked);
+                None
+            }
+        }
+    });
+    let recycle = |image: RgbFrame| PIXELS.with(|b| *b.borrow_mut() = image.into_pixels());
+    let done = |tag: SegmentTag, result: Result<Segmentation, String>| {
+        let index = tag.index;
+        outcomes.borrow_mut()[index] = Some(measured(&frames[index], model, tag, result));
+    };
+    // The model's code runs for several frames at once: a panic there fails those whose
+    // outcome is not known yet, each with the message.
+    let batch = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        RESIZER.with(|resizer| model.segment_frames(jobs, &mut resizer.borrow_mut(), recycle, done))
+    }));
+    if let Ok(calls) = &batch {
+        tracing::debug!(
+            frames = frames.len(),
+            session_calls = calls.calls,
+            inputs = calls.inputs,
+            "image batch inferred"
+        );
+    }
+    let panic = batch.err();
+    let outcomes = outcomes.into_inner();
+    outcomes
+        .into_iter()
+        .zip(frames)
+        .map(|(outcome, frame)| {
+            outcome.unwrap_or_else(|| {
+                let message = panic.as_deref().map_or_else(|| "no result".to_string(), crate::stage::panic_message);
+                frame_panicked(frame, &message)
+            })
+        })
+        .collect()
+}
+
+/// A decoded frame's place in its batch and what its row needs besides the model's answer.
+struct SegmentTag {
+    index: usize,
+    mean: f64,
+    size: (u32, u32),
+}
+
+/// A frame read and checked: for the model, or done without it.
+enum Prepared {
+    Segment { image: RgbFrame, mean: f64 },
+    Done { outcome: Unmeasured, buffer: Vec<u8> },
+}
+
+/// Why a frame is done without the model.
+enum Unmeasured {
+    Failed { error: String, retryable: bool },
+    Blank { mean: f64, size: (u32, u32), note: String },
+}
+
+impl Unmeasured {
+    fn into_outcome(self, frame_id: i64, model: &LoadedModel) -> FrameOutcome {
+        match self {
+            Unmeasured::Failed { error, retryable } => FrameOutcome::Failed { frame_id, error, retryable },
+            Unmeasured::Blank { mean, size, note } => {
+                FrameOutcome::Done { frame_id, values: row(model, size, mean, None, Some(note)) }
+            }
+        }
+    }
+}
+
+/// Reads, decodes and checks one frame (`buffer`: the worker's pixel buffer to decode into).
+fn prepare(frame: &Frame, config: &ImageConfig, limits: &InputLimits, buffer: Vec<u8>) -> Prepared {
+    let failed = |error: String, retryable: bool, buffer: Vec<u8>| Prepared::Done {
+        outcome: Unmeasured::Failed { error, retryable },
+        buffer,
+    };
     let Some(path) = frame.path.as_deref() else {
-        return (failed("the frame has no file (manifest `path` is empty)".into(), false), buffer);
+        return failed("the frame has no file (manifest `path` is empty)".into(), false, buffer);
     };
     // A missing file may be a sync still in progress: later runs try again. A directory, a
     // FIFO or a file over the limit: for good.
     let bytes = match read_regular_file(Path::new(path), limits.max_file_bytes) {
         Ok(bytes) => bytes,
-        Err(e) => return (failed(e.message, e.retryable), buffer),
+        Err(e) => return failed(e.message, e.retryable, buffer),
     };
     let image = match decode::decode_into(&bytes, buffer, limits.max_pixels) {
         Ok(image) => image,
-        Err(e) => return (failed(format!("{path}: {e}"), false), Vec::new()),
+        Err(e) => return failed(format!("{path}: {e}"), false, Vec::new()),
     };
-    let outcome = measure(frame, model, config, path, &image);
-    (outcome, image.into_pixels())
-}
-
-/// The row of a decoded frame, or why there is none.
-fn measure(frame: &Frame, model: &LoadedModel, config: &ImageConfig, path: &str, image: &RgbFrame) -> FrameOutcome {
-    let frame_id = frame.frame_id;
-    let failed = |error: String, retryable: bool| FrameOutcome::Failed { frame_id, error, retryable };
     if let Some([width, height]) = config.expected_size(&frame.sensor)
         && (image.width, image.height) != (width, height)
     {
-        return failed(
-            format!(
-                "{path}: the image is {}x{}, sensor {} frames must be {width}x{height} (image.expected_size)",
-                image.width, image.height, frame.sensor
-            ),
-            false,
+        let error = format!(
+            "{path}: the image is {}x{}, sensor {} frames must be {width}x{height} (image.expected_size)",
+            image.width, image.height, frame.sensor
         );
+        return failed(error, false, image.into_pixels());
     }
     let mean = image.mean_value();
     if mean > config.blank_threshold {
-        return FrameOutcome::Done {
-            frame_id,
-            values: row(
-                model,
-                image,
-                mean,
-                None,
-                Some(format!("blank frame: mean pixel value {mean:.1} > {}", config.blank_threshold)),
-            ),
-        };
+        let note = format!("blank frame: mean pixel value {mean:.1} > {}", config.blank_threshold);
+        let outcome = Unmeasured::Blank { mean, size: (image.width, image.height), note };
+        return Prepared::Done { outcome, buffer: image.into_pixels() };
     }
-    let keep_map = config.class_maps.keeps(&frame.sensor);
-    match RESIZER.with(|resizer| model.segment(image, &mut resizer.borrow_mut(), keep_map)) {
+    Prepared::Segment { image, mean }
+}
+
+/// The row of a frame the model ran on, or why there is none.
+fn measured(frame: &Frame, model: &LoadedModel, tag: SegmentTag, result: Result<Segmentation, String>) -> FrameOutcome {
+    let frame_id = frame.frame_id;
+    match result {
         Ok((shares, map)) => {
-            let mut values = row(model, image, mean, Some(&shares), None);
+            let mut values = row(model, tag.size, tag.mean, Some(&shares), None);
             if let Some(map) = map {
                 *values.last_mut().expect("the class_map column") = Value::Blob(map.to_bytes().into());
             }
             FrameOutcome::Done { frame_id, values }
         }
-        Err(e) => failed(format!("{path}: model {}: {e}", model.card.name()), false),
+        Err(e) => FrameOutcome::Failed {
+            frame_id,
+            error: format!("{}: model {}: {e}", frame.path.as_deref().unwrap_or("(no file)"), model.card.name()),
+            retryable: false,
+        },
     }
 }
 
 /// The table row: measured (`shares`) or blank (`note`).
 fn row(
     model: &LoadedModel,
-    image: &RgbFrame,
+    (width, height): (u32, u32),
     mean: f64,
     shares: Option<&ClassShares>,
     note: Option<String>,
@@ -361,8 +446,8 @@ fn row(
         construction_note,
         Value::Integer(i64::from(shares.is_none())),
         Value::Real((mean * 1000.0).round() / 1000.0),
-        Value::Integer(i64::from(image.width)),
-        Value::Integer(i64::from(image.height)),
+        Value::Integer(i64::from(width)),
+        Value::Integer(i64::from(height)),
         Value::Text(card.name().into()),
         Value::Text(model.sha256.as_str().into()),
         fractions,
@@ -419,11 +504,18 @@ impl Stage for ImageStage {
         let options =
             SessionOptions { provider: self.config.execution_provider, intra_op_threads: self.config.intra_op_threads };
         let sessions = default_sessions(self.config.sessions);
+        let per_call = self.config.inputs_per_call;
         let loaded = tokio::task::spawn_blocking(move || {
-            LoadedModel::open(&registered.path, registered.card, Some(&registered.sha256), options, sessions)
+            LoadedModel::open(&registered.path, registered.card, Some(&registered.sha256), options, sessions, per_call)
         })
         .await??;
-        tracing::info!(model = loaded.card.name(), path = %loaded.path.display(), sessions = loaded.sessions(), "image model ready");
+        tracing::info!(
+            model = loaded.card.name(),
+            path = %loaded.path.display(),
+            sessions = loaded.sessions(),
+            inputs_per_call = per_call,
+            "image model ready"
+        );
         let _ = self.loaded.set(Arc::new(loaded));
         Ok(())
     }
@@ -431,10 +523,8 @@ impl Stage for ImageStage {
     async fn process(&self, frames: Arc<[Frame]>) -> Result<Vec<FrameOutcome>, BatchError> {
         let model = Arc::clone(self.model()?);
         let (config, limits) = (self.config.clone(), self.limits);
-        tokio::task::spawn_blocking(move || {
-            frames.iter().map(|frame| annotate(frame, &model, &config, &limits)).collect()
-        })
-        .await
-        .map_err(|e| BatchError::Fail(format!("the image worker failed: {e}")))
+        tokio::task::spawn_blocking(move || annotate_batch(&frames, &model, &config, &limits))
+            .await
+            .map_err(|e| BatchError::Fail(format!("the image worker failed: {e}")))
     }
 }

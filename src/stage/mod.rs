@@ -151,19 +151,24 @@ pub fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
 /// Runs one frame's work, turning a panic (a reader's bug on a hostile file) into that
 /// frame's permanent failure naming its file, so that the batch's other frames keep theirs.
 pub fn guarded(frame: &Frame, work: impl FnOnce() -> FrameOutcome) -> FrameOutcome {
-    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(work)) {
-        Ok(outcome) => outcome,
-        Err(panic) => {
-            let message = panic_message(panic.as_ref());
-            FrameOutcome::Failed {
-                frame_id: frame.frame_id,
-                error: format!(
-                    "{}: drivemeta failed on this file ({message}); please report it with the file",
-                    frame.path.as_deref().unwrap_or("(no file)")
-                ),
-                retryable: false,
-            }
-        }
+    catch_frame_panic(frame, work).unwrap_or_else(|failed| failed)
+}
+
+/// `work`'s result, or the failure of `frame` when it panics.
+pub fn catch_frame_panic<R>(frame: &Frame, work: impl FnOnce() -> R) -> Result<R, FrameOutcome> {
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(work))
+        .map_err(|panic| frame_panicked(frame, &panic_message(panic.as_ref())))
+}
+
+/// The failure of a frame whose work panicked with `message`.
+pub fn frame_panicked(frame: &Frame, message: &str) -> FrameOutcome {
+    FrameOutcome::Failed {
+        frame_id: frame.frame_id,
+        error: format!(
+            "{}: drivemeta failed on this file ({message}); please report it with the file",
+            frame.path.as_deref().unwrap_or("(no file)")
+        ),
+        retryable: false,
     }
 }
 

@@ -74,6 +74,29 @@ impl InputTensor {
             InputTensor::Uint8 { shape, .. } | InputTensor::Float32 { shape, .. } => *shape,
         }
     }
+
+    /// How many inputs the tensor stacks on its batch axis.
+    pub fn batch(&self) -> usize {
+        self.shape()[0]
+    }
+
+    /// Stacks `next` (an input of the same model) after this one on the batch axis: one
+    /// session call then runs both.
+    pub fn stack(&mut self, next: &InputTensor) {
+        let (ours, theirs) = (self.shape(), next.shape());
+        assert_eq!(ours[1..], theirs[1..], "stacked inputs of one model have one shape");
+        match (self, next) {
+            (InputTensor::Uint8 { shape, data }, InputTensor::Uint8 { data: more, .. }) => {
+                data.extend_from_slice(more);
+                shape[0] += theirs[0];
+            }
+            (InputTensor::Float32 { shape, data }, InputTensor::Float32 { data: more, .. }) => {
+                data.extend_from_slice(more);
+                shape[0] += theirs[0];
+            }
+            _ => panic!("stacked inputs of one model have one dtype"),
+        }
+    }
 }
 
 /// Resamples one tile of a frame into a model input. `resizer` keeps its scratch buffers
@@ -225,6 +248,17 @@ mod tests {
             fill_input(&frame, &tile, &raw, &mut resizer),
             InputTensor::Uint8 { shape: [1, 1, 2, 3], data: frame.pixels.clone() }
         );
+    }
+
+    #[test]
+    fn stacked_inputs_follow_each_other_on_the_batch_axis() {
+        let mut batch = InputTensor::Float32 { shape: [1, 3, 1, 2], data: vec![0.0; 6] };
+        batch.stack(&InputTensor::Float32 { shape: [1, 3, 1, 2], data: vec![1.0; 6] });
+        batch.stack(&InputTensor::Float32 { shape: [1, 3, 1, 2], data: vec![2.0; 6] });
+        assert_eq!(batch.batch(), 3);
+        let InputTensor::Float32 { shape, data } = batch else { panic!() };
+        assert_eq!(shape, [3, 3, 1, 2]);
+        assert_eq!(data, [[0.0; 6], [1.0; 6], [2.0; 6]].concat());
     }
 
     #[test]

@@ -75,8 +75,18 @@ fn catalogue_with_images(files: &[PathBuf]) -> TestCatalogue {
 
 /// Registers a fixture model (optionally with an edited card) and returns the config path.
 fn register(catalogue: &TestCatalogue, model: &str, edit_card: impl Fn(String) -> String) -> PathBuf {
-    let card_text = edit_card(std::fs::read_to_string(fixture(&format!("models/{model}.toml"))).unwrap());
-    let card = catalogue.write(&format!("{model}.toml"), &card_text);
+    register_with_card(catalogue, model, model, edit_card)
+}
+
+/// The same, with the card of another fixture model (`card`).
+fn register_with_card(
+    catalogue: &TestCatalogue,
+    model: &str,
+    card: &str,
+    edit_card: impl Fn(String) -> String,
+) -> PathBuf {
+    let card_text = edit_card(std::fs::read_to_string(fixture(&format!("models/{card}.toml"))).unwrap());
+    let card = catalogue.write(&format!("{card}.toml"), &card_text);
     let output = catalogue.run(&[
         "model",
         "add",
@@ -328,6 +338,122 @@ fn bad_files_fail_with_reasons_blank_frames_are_flagged_and_a_rerun_retries() {
     assert_eq!(catalogue.count("SELECT count(*) FROM image WHERE frame_id = 6 AND occlusion_pct = 50.0"), 1);
 }
 
+/// Frames of every kind in one batch: measured ones of different content, an unreadable one
+/// and a blank one between them, so that stacked calls straddle frames and skip the two.
+fn mixed_frames(dir: &Path) -> Vec<PathBuf> {
+    let plain = |rgb: [u8; 3]| Some(image::RgbImage::from_pixel(64, 32, image::Rgb(rgb)));
+    let files = [
+        ("split.png", Some(split_frame(64, 32))),
+        ("yellow.png", plain([255, 255, 0])),
+        ("corrupt.png", None),
+        ("dark.png", plain([40, 40, 40])),
+        ("white.png", plain([255, 255, 255])),
+        ("split.webp", Some(split_frame(64, 32))),
+        ("yellow.webp", plain([255, 255, 0])),
+    ];
+    files
+        .into_iter()
+        .map(|(name, image)| {
+            let file = dir.join(name);
+            match image {
+                Some(image) => save(&image, &file),
+                None => std::fs::write(&file, b"not a picture").unwrap(),
+            }
+            file
+        })
+        .collect()
+}
+
+/// Every column of the image table, and the failures, by frame.
+fn image_rows(catalogue: &TestCatalogue) -> (Vec<Vec<Value>>, Vec<Vec<Value>>) {
+    let rows = catalogue.query("SELECT * FROM image ORDER BY frame_id");
+    let failures = catalogue.query("SELECT frame_id, last_error FROM failures WHERE stage = 'image' ORDER BY frame_id");
+    (rows, failures)
+}
+
+#[test]
+fn stacked_session_calls_give_every_frame_its_own_result() {
+    if !runtime_available() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let files = mixed_frames(dir.path());
+    let run = |model: &str, card: &str, edit: &dyn Fn(String) -> String, settings: &str| {
+        let catalogue = catalogue_with_images(&files);
+        let config = register_with_card(&catalogue, model, card, edit);
+        let text = std::fs::read_to_string(&config).unwrap();
+        let config = catalogue.write("drivemeta.toml", &format!("{text}batch_size = 7\n{settings}"));
+        assert_exit(&run_image(&catalogue, &config), 2);
+        (image_rows(&catalogue), results(&catalogue))
+    };
+    let same = |card: String| card;
+
+    // Boxes scored by each input's own brightness: the yellow frames keep the car and the
+    // person (43.75 % of the frame), the split and dark ones nothing; the corrupt frame
+    // fails and the white one is blank. Reading another input's slice of a call of three
+    // would move a yellow frame's answer to a neighbour.
+    for per_call in [1, 3, 7] {
+        let settings = format!("inputs_per_call = {per_call}\n");
+        let ((rows, failures), results) = run("palette_boxes_batched", "palette_boxes_batched", &same, &settings);
+        let occlusion: Vec<Option<f64>> = results.into_iter().map(|(occlusion, ..)| occlusion).collect();
+        assert_eq!(occlusion, [Some(0.0), Some(43.75), Some(0.0), None, Some(0.0), Some(43.75)], "{per_call} per call");
+        assert_eq!(rows.len(), 6);
+        assert_eq!(failures.len(), 1);
+        assert_eq!(failures[0][0], Value::Integer(3), "the corrupt frame");
+    }
+
+    // Sliding windows (three per frame, half-window overlap) stacked three to a call, four
+    // or one: windows of two frames share a call, and a frame's windows span two. Every
+    // column, class maps included, is what one window per call gives.
+    let sliding = |card: String| card.replace("resize = \"stretch\"", "resize = \"sliding\"\noverlap = 0.5");
+    let one_per_call = run("palette_logits_half_batched", "palette_logits_half_nchw", &sliding, "class_maps = true\n");
+    let split_shares = &one_per_call.1[0].2;
+    assert_eq!(split_shares, &serde_json::json!({"car": 0.5, "traffic_cone": 0.25, "road": 0.25}));
+    for per_call in [3, 4] {
+        let settings = format!("class_maps = true\ninputs_per_call = {per_call}\n");
+        let stacked = run("palette_logits_half_batched", "palette_logits_half_nchw", &sliding, &settings);
+        assert_eq!(stacked.0, one_per_call.0, "{per_call} windows per call");
+    }
+}
+
+#[test]
+fn a_model_that_cannot_stack_inputs_is_refused_at_run_start() {
+    if !runtime_available() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let frame = dir.path().join("split.png");
+    save(&split_frame(64, 32), &frame);
+    let cases = [
+        ("palette_logits_half_nchw", "has a fixed batch of 1 [1, 3, 32, 32]"),
+        ("palette_masks", "the instance-mask output 'masks' has no batch axis"),
+    ];
+    for (model, expected) in cases {
+        let catalogue = catalogue_with_images(std::slice::from_ref(&frame));
+        let config = register(&catalogue, model, |card| card);
+        let text = std::fs::read_to_string(&config).unwrap();
+        let config = catalogue.write("drivemeta.toml", &format!("{text}inputs_per_call = 2\n"));
+        let output = run_image(&catalogue, &config);
+        assert_exit(&output, 1);
+        let error = stderr(&output);
+        assert!(error.contains(expected), "{model}: {error}");
+        assert!(error.contains("set image.inputs_per_call = 1"), "{model}: {error}");
+        assert_eq!(catalogue.count("SELECT count(*) FROM image"), 0, "{model}: no frame touched");
+        // With one input per call the same model runs.
+        let config = catalogue.write("drivemeta.toml", &text);
+        assert_exit(&run_image(&catalogue, &config), 0);
+    }
+    let catalogue = catalogue_with_images(std::slice::from_ref(&frame));
+    let config = register(&catalogue, "palette_logits_half_nchw", |card| card);
+    let text = std::fs::read_to_string(&config).unwrap();
+    for bad in [0, 65] {
+        let config = catalogue.write("drivemeta.toml", &format!("{text}inputs_per_call = {bad}\n"));
+        let output = run_image(&catalogue, &config);
+        assert!(!output.status.success());
+        assert!(stderr(&output).contains("image.inputs_per_call must be within 1..=64"), "{}", stderr(&output));
+    }
+}
+
 fn webp_of(dir: &Path) -> PathBuf {
     let file = dir.join("source.webp");
     // Noise does not compress: a large file whose half is clearly truncated.
@@ -546,6 +672,23 @@ fn ssd_detector_on_kitti_agrees_with_the_ground_truth_boxes() {
     let truth = kitti_truth_pct(&kitti.join("label_2/000000.txt"), 1224, 370);
     assert!((person / truth - 1.0).abs() <= 0.2, "person {person:.3} % vs truth {truth:.3} %");
     assert_eq!(rows[0][4], Value::Text("9bf34d7351a5eee2ba1ea97dc7cf2b9e31487d2908d379075a43d78bd57222a0".into()));
+
+    // The detector has a dynamic batch axis: the three frames in one session call give the
+    // same rows, to float rounding (a batched convolution may sum in another order).
+    let one_per_call = results(&catalogue);
+    catalogue.connection().execute("DELETE FROM image", []).unwrap();
+    let config = catalogue.write("drivemeta.toml", "[image]\ninputs_per_call = 3\n");
+    assert_exit(&run_image(&catalogue, &config), 0);
+    let stacked = results(&catalogue);
+    assert_eq!(stacked.len(), 3);
+    for ((occlusion, _, fractions), (want, _, want_fractions)) in stacked.iter().zip(&one_per_call) {
+        assert!((occlusion.unwrap() - want.unwrap()).abs() < 1e-4, "{occlusion:?} vs {want:?}");
+        let (got, want) = (fractions.as_object().unwrap(), want_fractions.as_object().unwrap());
+        assert_eq!(got.keys().collect::<Vec<_>>(), want.keys().collect::<Vec<_>>());
+        for (class, share) in got {
+            assert!((share.as_f64().unwrap() - want[class].as_f64().unwrap()).abs() < 1e-6, "{class}");
+        }
+    }
 }
 
 #[test]

@@ -216,7 +216,7 @@ fn lidar_accuracy_of_the_camera_method_on_kitti_against_3d_box_truth() {
         let model = shared("models/ssd_mobilenet_v2_coco.onnx").expect("the SSD is in ../shared with KITTI");
         let card =
             Card::from_file(&Path::new(env!("CARGO_MANIFEST_DIR")).join("cards/ssd_mobilenet_v2_coco.toml")).unwrap();
-        Some(LoadedModel::open(&model, card, None, SessionOptions::default(), 1).unwrap())
+        Some(LoadedModel::open(&model, card, None, SessionOptions::default(), 1, 1).unwrap())
     } else {
         None
     };
