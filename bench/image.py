@@ -9,13 +9,15 @@ In one run, on the same frames:
      overlapped), frames/s over the run (session start excluded), its ratio to the bound, its
      peak RSS, what 30 million frames would take on this machine at that speed, and the
      catalogue bytes per frame of its rows (with `class_maps` on: the LiDAR camera method's
-     maps as well);
+     maps as well); with --inputs-per-call K, again with K model inputs stacked per session
+     call (image.inputs_per_call), in the same round;
   3. for the SSD detector, bench/image_baseline.py: Pillow + onnxruntime + numpy + sqlite3,
      the same work.
 
     cargo build --release && python3 bench/image.py [--model ssd] [--frames 200]
     python3 bench/image.py --model segformer-vistas --frames 12 --rounds 3
     python3 bench/image.py --model segformer-vistas-sliding --frames 4 --rounds 3
+    python3 bench/image.py --model segformer-cityscapes --frames 12 --inputs-per-call 4
 
 The models: `ssd` (../shared/models/ssd_mobilenet_v2_coco.onnx, cards/ssd_mobilenet_v2_coco.toml)
 and the SegFormer-B0 stand-ins of ../shared/models/standins with the shipped cards
@@ -114,13 +116,14 @@ def table_bytes(catalogue, table):
     return size
 
 
-def stage_run(args, catalogue, manifest, model, card, class_maps):
+def stage_run(args, catalogue, manifest, model, card, class_maps, inputs_per_call=1):
     """A fresh catalogue, the frames ingested, the stage run: (wall s, peak RSS MiB, frames/s
     over the run, image-table bytes per frame)."""
     remove_catalogue(catalogue)
     config = catalogue + ".toml"
     with open(config, "w") as f:
-        f.write(f"[image]\nclass_maps = {'true' if class_maps else 'false'}\nbatch_size = {args.batch_size}\n")
+        f.write(f"[image]\nclass_maps = {'true' if class_maps else 'false'}\nbatch_size = {args.batch_size}\n"
+                f"inputs_per_call = {inputs_per_call}\n")
         if args.sessions:
             f.write(f"sessions = {args.sessions}\nintra_op_threads = {os.cpu_count() // args.sessions}\n")
     base = [args.drivemeta, "--catalogue", catalogue, "--progress", "none", "--quiet"]
@@ -146,6 +149,9 @@ def main():
     parser.add_argument("--sessions", type=int,
                         help="image.sessions, each with cores / sessions intra-op threads (default: one "
                              "single-threaded session per core)")
+    parser.add_argument("--inputs-per-call", type=int, default=1,
+                        help="above 1: also run the stage with this many model inputs stacked per session call "
+                             "(image.inputs_per_call) in every round, against one per call")
     parser.add_argument("--out", default=os.path.join(HERE, "out"))
     parser.add_argument("--drivemeta", default=os.path.join(ROOT, "target", "release", "drivemeta"))
     args = parser.parse_args()
@@ -180,9 +186,15 @@ def main():
         # 2b. Again with class maps kept (what the LiDAR camera method reads), in the same
         # round: the machine's speed drifts by more than what the maps cost.
         _, map_rss, map_fps, map_bytes = stage_run(args, catalogue, manifest, model, card, class_maps=True)
+        # 2c. Stacked calls, against this round's one input per call.
+        stacked_fps = stacked_rss = None
+        if args.inputs_per_call > 1:
+            _, stacked_rss, stacked_fps, _ = stage_run(args, catalogue, manifest, model, card, class_maps=False,
+                                                       inputs_per_call=args.inputs_per_call)
         rounds.append({**parts, "stage_fps": stage_fps, "ratio": stage_fps / parts["bound_frames_per_s"],
                        "busy_bound": cores / busy_cpu, "busy_cpu": busy_cpu, "wall": wall, "rss": rss,
-                       "row_bytes": row_bytes, "map_fps": map_fps, "map_rss": map_rss, "map_bytes": map_bytes})
+                       "row_bytes": row_bytes, "map_fps": map_fps, "map_rss": map_rss, "map_bytes": map_bytes,
+                       "stacked_fps": stacked_fps, "stacked_rss": stacked_rss})
     rounds.sort(key=lambda r: r["ratio"])
     median = rounds[len(rounds) // 2]
     parts, stage_fps, wall, rss = median, median["stage_fps"], median["wall"], median["rss"]
@@ -228,6 +240,14 @@ def main():
         f"frame, {maps['map_fps']:.2f} frames/s against {maps['stage_fps']:.2f} without in the same round, "
         f"peak RSS {maps['map_rss']:.0f} MiB |",
     ]
+    if args.inputs_per_call > 1:
+        gains = sorted(r["stacked_fps"] / r["stage_fps"] for r in rounds)
+        stacked = sorted(rounds, key=lambda r: r["stacked_fps"] / r["stage_fps"])[len(rounds) // 2]
+        lines.append(f"| `inputs_per_call = {args.inputs_per_call}` (stacked session calls; median round) | "
+                     f"{stacked['stacked_fps']:.2f} frames/s against {stacked['stage_fps']:.2f} with one input per "
+                     f"call in the same round: {gains[len(gains) // 2]:.2f}x (rounds: "
+                     f"{', '.join(f'{g:.2f}' for g in gains)}), peak RSS {stacked['stacked_rss']:.0f} MiB against "
+                     f"{stacked['rss']:.0f} |")
     if baseline:
         lines.append(f"| Python: Pillow + onnxruntime + numpy + sqlite3 (`bench/image_baseline.py`) | "
                      f"{baseline['frames_per_s']:.1f} frames/s (drivemeta {stage_fps / baseline['frames_per_s']:.2f}x faster) |")

@@ -5,7 +5,9 @@
 # decoding feeding the GPU), so that the two read side by side on one machine. Before the
 # runs, `drivemeta model bench` per image model and provider: what the CPU's decoding can feed
 # (all cores) against what one session infers; and bare ONNX Runtime at batch sizes 1, 2, 4
-# and 8 (whether batching frames per call would pay on this device).
+# and 8 (whether batching frames per call would pay on this device). The image stage runs with
+# one input per session call and with several stacked (`image.inputs_per_call`: 8 on CUDA,
+# 4 on the CPU).
 #
 #   scripts/device_check.sh [--cpu] [FRAMES]       (default 40 frames; --cpu: CPU rows only)
 #
@@ -60,27 +62,29 @@ catalogue_of() { # name kind files...
 }
 
 # One stage run; prints frames/s over the run (the session's start included: say so).
-run_stage() { # label stage provider ort model card files...
-    local label=$1 stage=$2 provider=$3 ort=$4; shift 4
+run_stage() { # label stage provider ort inputs-per-call model card files...
+    local label=$1 stage=$2 provider=$3 ort=$4 per_call=$5; shift 5
     # Absolute: a configuration's paths are relative to its own folder.
     local model card; model=$(realpath "$1") card=$(realpath "$2"); shift 2
     local kind=image; [ "$stage" = lidar ] && kind=lidar
-    local catalogue; catalogue=$(catalogue_of "$label-$provider" "$kind" "$@")
+    local catalogue; catalogue=$(catalogue_of "$label-$provider-$per_call" "$kind" "$@")
     local config=$work/$label-$provider.toml
     if [ "$stage" = image ]; then
-        printf '[image]\nfile = "%s"\ncard = "%s"\nexecution_provider = "%s"\n' "$model" "$card" "$provider" >"$config"
+        # A call stacks frames of one batch: a batch holds at least as many.
+        printf '[image]\nfile = "%s"\ncard = "%s"\nexecution_provider = "%s"\ninputs_per_call = %s\nbatch_size = %s\n' \
+            "$model" "$card" "$provider" "$per_call" "$((per_call > 4 ? per_call : 4))" >"$config"
     else
         printf '[lidar]\nmethod = "range-model"\nfile = "%s"\ncard = "%s"\nexecution_provider = "%s"\n' "$model" "$card" "$provider" >"$config"
     fi
     local start end
     start=$(date +%s.%N)
     if ! ORT_DYLIB_PATH=$ort "$drivemeta" --catalogue "$catalogue" --progress none --quiet run --stages "$stage" --config "$config" >"$work/out" 2>&1; then
-        echo "| $label | $provider | failed: $(tail -1 "$work/out") |"
+        echo "| $label | $provider | $per_call | failed: $(tail -1 "$work/out") |"
         return
     fi
     end=$(date +%s.%N)
-    python3 -c "import sys; n, s = int(sys.argv[1]), float(sys.argv[3]) - float(sys.argv[2]); print(f'| {sys.argv[4]} | {sys.argv[5]} | {n} frames in {s:.1f} s: {n / s:.2f} frames/s (session start included) |')" \
-        "$#" "$start" "$end" "$label" "$provider"
+    python3 -c "import sys; n, s = int(sys.argv[1]), float(sys.argv[3]) - float(sys.argv[2]); print(f'| {sys.argv[4]} | {sys.argv[5]} | {sys.argv[6]} | {n} frames in {s:.1f} s: {n / s:.2f} frames/s (session start included) |')" \
+        "$#" "$start" "$end" "$label" "$provider" "$per_call"
 }
 
 mapfile -t images < <(ls "$frames_dir"/*.webp | head -"$frames")
@@ -145,18 +149,22 @@ for provider in "${providers[@]}"; do
 done
 
 echo
-echo "| model | provider | stage run |"
-echo "|---|---|---|"
+echo "| model | provider | inputs per call | stage run |"
+echo "|---|---|---:|---|"
 for provider in "${providers[@]}"; do
     ort=$(ort_for "$provider")
+    stacked=4; [ "$provider" = cuda ] && stacked=8
     for entry in "${image_models[@]}"; do
         read -r label model card <<<"$entry"
-        run_stage "$label" image "$provider" "$ort" "$model" "$card" "${images[@]}"
+        for per_call in 1 "$stacked"; do
+            run_stage "$label" image "$provider" "$ort" "$per_call" "$model" "$card" "${images[@]}"
+        done
     done
     if [ -d "$sweeps_dir" ]; then
         mapfile -t sweeps < <(ls "$sweeps_dir"/*.bin | head -"$frames")
-        run_stage salsanext lidar "$provider" "$ort" "$models/standins/salsanext_semantickitti_standin.onnx" cards/semantickitti_rangenet.toml "${sweeps[@]}"
+        # The SalsaNext stand-in has a fixed batch of 1: one sweep per call.
+        run_stage salsanext lidar "$provider" "$ort" 1 "$models/standins/salsanext_semantickitti_standin.onnx" cards/semantickitti_rangenet.toml "${sweeps[@]}"
     else
-        echo "| salsanext | $provider | skipped: no KITTI sweeps (set SWEEPS_DIR) |"
+        echo "| salsanext | $provider | 1 | skipped: no KITTI sweeps (set SWEEPS_DIR) |"
     fi
 done

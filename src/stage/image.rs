@@ -22,6 +22,7 @@ use serde::{Deserialize, Serialize};
 use crate::catalogue::{Catalogue, RegisteredModel};
 use crate::frame::{Frame, FrameKind};
 use crate::limits::{InputLimits, read_regular_file};
+use crate::model::card::ResizePolicy;
 use crate::model::{
     Card, ExecutionProvider, FrameJob, LoadedModel, MAX_INPUTS_PER_CALL, Segmentation, SessionOptions,
     default_sessions, file_sha256,
@@ -505,6 +506,17 @@ impl Stage for ImageStage {
             SessionOptions { provider: self.config.execution_provider, intra_op_threads: self.config.intra_op_threads };
         let sessions = default_sessions(self.config.sessions);
         let per_call = self.config.inputs_per_call;
+        // A call stacks inputs of one batch's frames only: with one input per frame, more
+        // per call than frames per batch is never reached.
+        let one_input_per_frame =
+            matches!(registered.card.card.input.resize, ResizePolicy::Stretch | ResizePolicy::Letterbox);
+        if one_input_per_frame && per_call > self.config.batch_size {
+            tracing::warn!(
+                "image.inputs_per_call = {per_call} stacks at most image.batch_size = {} frames of this model per call; \
+                 raise image.batch_size to stack more",
+                self.config.batch_size
+            );
+        }
         let loaded = tokio::task::spawn_blocking(move || {
             LoadedModel::open(&registered.path, registered.card, Some(&registered.sha256), options, sessions, per_call)
         })
