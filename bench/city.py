@@ -131,15 +131,44 @@ def queries(path=os.path.join(ROOT, "docs", "queries.sql")):
 REFERENCE = os.path.join(HERE, "recipes_over_labels.sql")
 
 
+# The paged listings of docs/queries.sql: the first page's key as the recipe has it, and the
+# next page's key from a page's last row (repr: full precision, as a rounded key would skip
+# or repeat rows).
+PAGED = {
+    "sun_in_camera_view": ("(-1, 0)", lambda row: f"({row[3]!r}, {row[5]})"),
+    "rainy_night_frames": ("rainy.frame_id > 0", lambda row: f"rainy.frame_id > {row[5]}"),
+}
+
+
+def walk(db, name, sql):
+    """Every page of a paged recipe, in order: the whole listing."""
+    first, after = PAGED[name]
+    if sql.count(first) != 1:
+        sys.exit(f"{name}: the recipe's first key {first!r} is not in it once")
+    rows, key = [], first
+    while True:
+        page = db.execute(sql.replace(first, key)).fetchall()
+        if not page:
+            return rows
+        rows += page
+        key = after(page[-1])
+
+
 def time_queries(catalogue):
-    """Wall seconds of each recipe, all rows fetched, and of each reference recipe (over
-    labels, in the same run); exits if a recipe's answer differs from its reference's."""
+    """Wall seconds of each recipe, all rows fetched (a paged listing: its first page, and
+    separately every page), and of each reference recipe (over labels, in the same run);
+    exits if a recipe's answer (a paged listing's: all its pages) differs from its
+    reference's."""
     db = sqlite3.connect(f"file:{catalogue}?mode=ro", uri=True)
-    times, answers, reference = {}, {}, {}
+    times, answers, reference, walks = {}, {}, {}, {}
     for name, sql in queries():
         started = time.perf_counter()
         answers[name] = db.execute(sql).fetchall()
         times[name] = time.perf_counter() - started
+        if name in PAGED:
+            started = time.perf_counter()
+            answers[name] = walk(db, name, sql)
+            walks[name] = {"seconds": time.perf_counter() - started, "rows": len(answers[name])}
     for name, sql in queries(REFERENCE):
         started = time.perf_counter()
         rows = db.execute(sql).fetchall()
@@ -149,7 +178,7 @@ def time_queries(catalogue):
             sys.exit(f"{name}: the label_cells recipe's answer differs from labels' ({len(rows)} vs "
                      f"{len(answers[name])} rows; first differences, labels vs label_cells: {different})")
     db.close()
-    return times, reference
+    return times, reference, walks
 
 
 def duckdb_queries(parquet):
@@ -255,7 +284,7 @@ def bench_size(frames, args, out, keep_export=False):
     os.remove(manifest)
     shutil.rmtree(cache, ignore_errors=True)
     result["bytes_per_frame"] = catalogue_bytes(catalogue) / frames
-    result["queries"], result["reference_queries"] = time_queries(catalogue)
+    result["queries"], result["reference_queries"], result["walks"] = time_queries(catalogue)
     parquet = os.path.join(out, f"city-{frames}.parquet")
     wall, rss = measured(base + ["export", "--format", "parquet", "--out", parquet, "--force"])
     result["export"] = {"wall": wall, "rss": rss, "bytes": os.path.getsize(parquet)}
@@ -290,12 +319,21 @@ def results_markdown(meta, sizes, extras):
         cell = lambda s: f"{r[s]['wall']:.1f} s ({fmt_rate(r['frames'], r[s]['wall'])}/s)"  # noqa: E731
         lines.append(f"| {r['frames']:,} | {r['trips']:,} | {cell('ingest')} | {cell('sun')} | {cell('weather')} | "
                      f"{pipeline:.1f} s | {cell('export')} | {rss:.0f} MiB | {r['bytes_per_frame']:.0f} |")
-    lines += ["", "## Queries (docs/queries.sql), seconds, all rows fetched", ""]
+    lines += ["", "## Queries (docs/queries.sql), seconds, all rows fetched", "",
+              f"The paged listings ({', '.join(PAGED)}) return a page of 10,000 rows: their first page here, "
+              "every page in the next table.", ""]
     names = list(sizes[0]["queries"])
     lines.append("| frames | " + " | ".join(names) + " |")
     lines.append("|---:|" + "---:|" * len(names))
     for r in sizes:
         lines.append(f"| {r['frames']:,} | " + " | ".join(f"{r['queries'][n]:.2f}" for n in names) + " |")
+    if sizes[0].get("walks"):
+        lines += ["", "Every page of the paged listings, walked as the recipe says (each after the last row's key): "
+                  "rows and seconds for the whole listing, the same rows as the reference's single listing (checked):",
+                  "", "| frames | " + " | ".join(PAGED) + " |", "|---:|" + "---:|" * len(PAGED)]
+        for r in sizes:
+            lines.append(f"| {r['frames']:,} | " + " | ".join(
+                f"{r['walks'][n]['rows']:,} rows, {r['walks'][n]['seconds']:.2f} s" for n in PAGED) + " |")
     reference = list(sizes[0].get("reference_queries", {}))
     if reference:
         lines += ["", "The aggregate recipes read `label_cells`. The recipes as they were before it, all over "

@@ -13,21 +13,22 @@ GROUP BY trip_id
 ORDER BY low_sun_share DESC, trip_id;
 
 -- name: sun_in_camera_view
--- Camera frames with the sun inside the field of view, closest to the optical axis first.
-SELECT trip_id, sensor, time_utc,
-       round(sun_camera_angle_deg, 2) AS sun_camera_angle_deg,
-       round(sun_altitude_refracted_deg, 2) AS sun_altitude_refracted_deg
+-- Camera frames with the sun inside the field of view, closest to the optical axis first:
+-- the whole listing at once (docs/queries.sql reads it a page at a time; city.py walks
+-- every page and requires these rows).
+SELECT trip_id, sensor, time_utc, sun_camera_angle_deg,
+       round(sun_altitude_refracted_deg, 2) AS sun_altitude_refracted_deg, frame_id
 FROM labels
 WHERE kind = 'image' AND sun_in_fov = 1
 ORDER BY sun_camera_angle_deg, frame_id;
 
 -- name: rainy_night_frames
 -- Rainy night frames: precipitation above 0.1 mm/h with the sun more than 6 degrees below
--- the horizon (after civil dusk). Needs the weather stage.
-SELECT trip_id, sensor, time_utc, precipitation_mm_h, round(sun_altitude_deg, 1) AS sun_altitude_deg
+-- the horizon (after civil dusk), in frame order; the whole listing at once.
+SELECT trip_id, sensor, time_utc, precipitation_mm_h, round(sun_altitude_deg, 1) AS sun_altitude_deg, frame_id
 FROM labels
 WHERE precipitation_mm_h > 0.1 AND sun_altitude_deg < -6
-ORDER BY time_utc;
+ORDER BY frame_id;
 
 -- name: rainy_night_share
 -- The same as a share of all annotated frames.

@@ -17,20 +17,32 @@ ORDER BY low_sun_share DESC, trip_id;
 
 -- name: sun_in_camera_view
 -- Camera frames with the sun inside the field of view, closest to the optical axis first.
-SELECT trip_id, sensor, time_utc,
-       round(sun_camera_angle_deg::numeric, 2) AS sun_camera_angle_deg,
-       round(sun_altitude_refracted_deg::numeric, 2) AS sun_altitude_refracted_deg
+-- A page of 10,000 rows: at fleet scale they are millions, and fetching them all takes the
+-- client some 5 us a row. For the next page, replace (-1, 0) with the last row's
+-- (sun_camera_angle_deg, frame_id); an index walks this order (migration 0005), so every
+-- page takes the same time whatever the catalogue's size.
+SELECT trip_id, sensor, time_utc, sun_camera_angle_deg,
+       round(sun_altitude_refracted_deg::numeric, 2) AS sun_altitude_refracted_deg, frame_id
 FROM labels
 WHERE kind = 'image' AND sun_in_fov = 1
-ORDER BY sun_camera_angle_deg, frame_id;
+  AND (sun_camera_angle_deg, frame_id) > (-1, 0)
+ORDER BY sun_camera_angle_deg, frame_id
+LIMIT 10000;
 
 -- name: rainy_night_frames
 -- Rainy night frames: precipitation above 0.1 mm/h with the sun more than 6 degrees below
--- the horizon (after civil dusk). Needs the weather stage.
-SELECT trip_id, sensor, time_utc, precipitation_mm_h, round(sun_altitude_deg::numeric, 1) AS sun_altitude_deg
-FROM labels
-WHERE precipitation_mm_h > 0.1 AND sun_altitude_deg < -6
-ORDER BY time_utc;
+-- the horizon (after civil dusk), in frame order (trip by trip as ingested; new frames come
+-- last, so a nightly job can list only what is new). Needs the weather stage. A page of
+-- 10,000 rows: for the next, replace 0 with the last row's frame_id. It walks the rainy
+-- frames' index, not every frame.
+SELECT l.trip_id, l.sensor, l.time_utc, l.precipitation_mm_h,
+       round(l.sun_altitude_deg::numeric, 1) AS sun_altitude_deg, l.frame_id
+FROM weather AS rainy
+CROSS JOIN labels AS l
+WHERE l.frame_id = rainy.frame_id AND rainy.precipitation_mm_h > 0.1 AND rainy.frame_id > 0
+  AND l.sun_altitude_deg < -6
+ORDER BY rainy.frame_id
+LIMIT 10000;
 
 -- name: rainy_night_share
 -- The same as a share of all frames with both a sun and a precipitation value.

@@ -58,6 +58,12 @@ fn every_recipe_runs_and_gives_the_known_answers(db: Db) {
     assert_eq!(in_view.len(), 25);
     assert!(in_view.iter().all(|row| row[1] == text("hdcam_12_middle_front_roof_wide")));
     assert_eq!(in_view[0][0], text("2017-06-21-dawn-0f3a"));
+    // Page by page, as the recipe says: pages of 4 rows, each after the last row's key,
+    // give the same rows in the same order.
+    let sun_pages = walk(&catalogue, &recipes, "sun_in_camera_view", "(-1, 0)", |row| {
+        format!("({}, {})", number(&row[3]), number(&row[5]))
+    });
+    assert_eq!(sun_pages, in_view);
     // Per hour: 10 UTC (dawn, 30 frames), 17 UTC (noon, 30), 22 UTC (dusk, 10).
     let hours = run("frames_per_hour_and_sun");
     let summary: Vec<(Value, Value)> = hours.iter().map(|r| (r[0].clone(), r[1].clone())).collect();
@@ -120,6 +126,15 @@ fn every_recipe_runs_and_gives_the_known_answers(db: Db) {
                 (31, (SELECT config_id FROM stage_configs WHERE stage = 'weather'), 1, 0.5, 3.0, 'd--d---');",
     );
     assert_exit(&catalogue.run(&["catalogue", "cells", "--all"]), 0);
+    // Rainy night frames: 1 and 31 (3 is dry), in frame order; page by page the same.
+    let rainy = run("rainy_night_frames");
+    let ids: Vec<&Value> = rainy.iter().map(|row| &row[5]).collect();
+    assert_eq!(ids, [&Value::Integer(1), &Value::Integer(31)]);
+    assert_eq!((&rainy[0][3], &rainy[0][4]), (&Value::Real(0.5), &Value::Real(-12.0)));
+    let rainy_pages = walk(&catalogue, &recipes, "rainy_night_frames", "rainy.frame_id > 0", |row| {
+        format!("rainy.frame_id > {}", number(&row[5]))
+    });
+    assert_eq!(rainy_pages, rainy);
     assert_eq!(
         run("rainy_night_occluded_frames"),
         vec![vec![
@@ -191,6 +206,41 @@ fn every_recipe_runs_and_gives_the_known_answers(db: Db) {
     assert_eq!((&trips[0][6], &trips[0][9]), (&real(9.0), &real(1.75)));
     assert_eq!((&trips[2][7], &trips[2][9]), (&real(0.0333), &real(25.75)));
     assert_eq!(trips.len(), 3);
+}
+
+/// Every page of a paged listing recipe, 4 rows a page: its first page's key (`first`, as
+/// the recipe text has it) replaced by `after(last row)` until a page comes back empty.
+fn walk(
+    catalogue: &TestCatalogue,
+    recipes: &[(String, String)],
+    name: &str,
+    first: &str,
+    after: impl Fn(&[Value]) -> String,
+) -> Vec<Vec<Value>> {
+    let (_, sql) = recipes.iter().find(|(n, _)| n == name).unwrap();
+    assert_eq!(sql.matches(first).count(), 1, "{name}: its key {first}");
+    assert_eq!(sql.matches("LIMIT 10000").count(), 1, "{name}: its page size");
+    let page_sql = sql.replace("LIMIT 10000", "LIMIT 4");
+    let (mut rows, mut key, mut pages) = (Vec::new(), first.to_string(), 0);
+    loop {
+        let page = catalogue.query(&page_sql.replace(first, &key));
+        let Some(last) = page.last() else { break };
+        assert!(page.len() <= 4);
+        key = after(last);
+        rows.extend(page);
+        pages += 1;
+    }
+    assert_eq!(pages, rows.len().div_ceil(4), "{name}: full pages until the last");
+    rows
+}
+
+/// A key value as SQL text (full precision: a rounded key would skip or repeat rows).
+fn number(value: &Value) -> String {
+    match value {
+        Value::Integer(i) => i.to_string(),
+        Value::Real(r) => format!("{r:?}"),
+        other => panic!("not a number: {other:?}"),
+    }
 }
 
 on_both_catalogues!(every_recipe_runs_and_gives_the_known_answers);
