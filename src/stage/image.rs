@@ -5,7 +5,8 @@
 //! Work happens off the async threads: each batch is one blocking task that reads, decodes
 //! and runs frames one after another on a session of its own (the model's pool holds one
 //! per worker), so with `workers` batches in flight decoding and inference of different
-//! frames overlap on all cores. Blank frames (white, mean above `blank_threshold`) are
+//! frames overlap on all cores. A session call stacks up to `inputs_per_call` model inputs
+//! of the batch's frames ([`LoadedModel::segment_frames`]). Blank frames (white, mean above `blank_threshold`) are
 //! flagged and not run; unreadable, corrupt or wrongly-sized files become failures with the
 //! reason.
 
@@ -100,8 +101,9 @@ pub struct ImageConfig {
     pub batch_size: usize,
     /// Model inputs stacked on the batch axis of one session call: whole frames (stretch,
     /// letterbox), or windows and tiles of frames (sliding, tiles). Above 1 the model needs
-    /// a dynamic batch axis; on CPUs 4 cuts inference time per frame by 8-19 %, at the
-    /// cost of that many inputs' activations in memory (docs/image.md).
+    /// a dynamic batch axis, and memory holds that many inputs' activations per session; it
+    /// pays for some models and costs others (docs/image.md: measure with
+    /// `bench/image.py --inputs-per-call N`).
     pub inputs_per_call: usize,
     /// A frame whose mean pixel value is above this is blank (Pit30M's white frames).
     pub blank_threshold: f64,
