@@ -132,10 +132,9 @@ REFERENCE = os.path.join(HERE, "recipes_over_labels.sql")
 
 
 # The paged listings of docs/queries.sql: the first page's key as the recipe has it, and the
-# next page's key from a page's last row (repr: full precision, as a rounded key would skip
-# or repeat rows).
+# next page's key from a page's last row.
 PAGED = {
-    "sun_in_camera_view": ("(-1, 0)", lambda row: f"({row[3]!r}, {row[5]})"),
+    "sun_in_camera_view": ("in_view.frame_id > 0", lambda row: f"in_view.frame_id > {row[5]}"),
     "rainy_night_frames": ("rainy.frame_id > 0", lambda row: f"rainy.frame_id > {row[5]}"),
 }
 

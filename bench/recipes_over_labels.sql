@@ -13,14 +13,14 @@ GROUP BY trip_id
 ORDER BY low_sun_share DESC, trip_id;
 
 -- name: sun_in_camera_view
--- Camera frames with the sun inside the field of view, closest to the optical axis first:
--- the whole listing at once (docs/queries.sql reads it a page at a time; city.py walks
--- every page and requires these rows).
+-- Camera frames with the sun inside the field of view, in frame order: the whole listing
+-- at once (docs/queries.sql reads it a page at a time; city.py walks every page and
+-- requires these rows).
 SELECT trip_id, sensor, time_utc, sun_camera_angle_deg,
        round(sun_altitude_refracted_deg, 2) AS sun_altitude_refracted_deg, frame_id
 FROM labels
 WHERE kind = 'image' AND sun_in_fov = 1
-ORDER BY sun_camera_angle_deg, frame_id;
+ORDER BY frame_id;
 
 -- name: rainy_night_frames
 -- Rainy night frames: precipitation above 0.1 mm/h with the sun more than 6 degrees below

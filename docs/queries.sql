@@ -17,17 +17,20 @@ HAVING sum(sun_frames) > 0
 ORDER BY low_sun_share DESC, trip_id;
 
 -- name: sun_in_camera_view
--- Camera frames with the sun inside the field of view, closest to the optical axis first.
--- A page of 10,000 rows: at fleet scale they are millions, and fetching them all takes the
--- client some 5 us a row. For the next page, replace (-1, 0) with the last row's
--- (sun_camera_angle_deg, frame_id); an index walks this order (migration 0012), so every
--- page takes the same time whatever the catalogue's size.
-SELECT trip_id, sensor, time_utc, sun_camera_angle_deg,
-       round(sun_altitude_refracted_deg, 2) AS sun_altitude_refracted_deg, frame_id
-FROM labels
-WHERE kind = 'image' AND sun_in_fov = 1
-  AND (sun_camera_angle_deg, frame_id) > (-1, 0)
-ORDER BY sun_camera_angle_deg, frame_id
+-- Camera frames with the sun inside the field of view, with its angle from the optical
+-- axis, in frame order (trip by trip as ingested; new frames come last, so a nightly job
+-- can list only what is new). A page of 10,000 rows: at fleet scale they are millions, and
+-- fetching them all takes the client some 5 us a row. For the next page, replace 0 with
+-- the last row's frame_id. It walks the index of the in-view sun rows (CROSS JOIN keeps
+-- that order for SQLite), so every page takes the same time whatever the catalogue's size.
+-- To rank frames by the angle, narrow them first (AND l.sun_camera_angle_deg < 2) and
+-- order by it.
+SELECT l.trip_id, l.sensor, l.time_utc, l.sun_camera_angle_deg,
+       round(l.sun_altitude_refracted_deg, 2) AS sun_altitude_refracted_deg, l.frame_id
+FROM sun AS in_view
+CROSS JOIN labels AS l ON l.frame_id = in_view.frame_id
+WHERE in_view.in_fov = 1 AND in_view.frame_id > 0 AND l.kind = 'image'
+ORDER BY in_view.frame_id
 LIMIT 10000;
 
 -- name: rainy_night_frames

@@ -60,8 +60,8 @@ fn every_recipe_runs_and_gives_the_known_answers(db: Db) {
     assert_eq!(in_view[0][0], text("2017-06-21-dawn-0f3a"));
     // Page by page, as the recipe says: pages of 4 rows, each after the last row's key,
     // give the same rows in the same order.
-    let sun_pages = walk(&catalogue, &recipes, "sun_in_camera_view", "(-1, 0)", |row| {
-        format!("({}, {})", number(&row[3]), number(&row[5]))
+    let sun_pages = walk(&catalogue, &recipes, "sun_in_camera_view", "in_view.frame_id > 0", |row| {
+        format!("in_view.frame_id > {}", number(&row[5]))
     });
     assert_eq!(sun_pages, in_view);
     // Per hour: 10 UTC (dawn, 30 frames), 17 UTC (noon, 30), 22 UTC (dusk, 10).
