@@ -61,7 +61,7 @@ fn every_recipe_runs_and_gives_the_known_answers(db: Db) {
     // Page by page, as the recipe says: pages of 4 rows, each after the last row's key,
     // give the same rows in the same order.
     let sun_pages = walk(&catalogue, &recipes, "sun_in_camera_view", "in_view.frame_id > 0", |row| {
-        format!("in_view.frame_id > {}", number(&row[5]))
+        format!("in_view.frame_id > {}", frame_id(&row[5]))
     });
     assert_eq!(sun_pages, in_view);
     // Per hour: 10 UTC (dawn, 30 frames), 17 UTC (noon, 30), 22 UTC (dusk, 10).
@@ -132,7 +132,7 @@ fn every_recipe_runs_and_gives_the_known_answers(db: Db) {
     assert_eq!(ids, [&Value::Integer(1), &Value::Integer(31)]);
     assert_eq!((&rainy[0][3], &rainy[0][4]), (&Value::Real(0.5), &Value::Real(-12.0)));
     let rainy_pages = walk(&catalogue, &recipes, "rainy_night_frames", "rainy.frame_id > 0", |row| {
-        format!("rainy.frame_id > {}", number(&row[5]))
+        format!("rainy.frame_id > {}", frame_id(&row[5]))
     });
     assert_eq!(rainy_pages, rainy);
     assert_eq!(
@@ -234,12 +234,11 @@ fn walk(
     rows
 }
 
-/// A key value as SQL text (full precision: a rounded key would skip or repeat rows).
-fn number(value: &Value) -> String {
+/// A row's frame_id, the listings' page key.
+fn frame_id(value: &Value) -> i64 {
     match value {
-        Value::Integer(i) => i.to_string(),
-        Value::Real(r) => format!("{r:?}"),
-        other => panic!("not a number: {other:?}"),
+        Value::Integer(id) => *id,
+        other => panic!("not a frame_id: {other:?}"),
     }
 }
 
