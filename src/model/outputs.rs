@@ -62,21 +62,23 @@ impl<'o, 's> OutputItem<'o, 's> {
         Ok(part_of_batch(name, &shape, &data, self.index, self.count)?.1.to_vec())
     }
 
-    /// The whole of output `name`, as f32: for outputs with no batch axis (instance masks,
-    /// whose first axis counts instances), which only a call on one input may read.
-    fn unbatched_floats(&self, name: &str) -> Result<(Vec<usize>, &'o [f32]), String> {
+    /// The whole of output `name`, for outputs with no batch axis (instance masks, whose
+    /// first axis counts instances), which only a call on one input may read.
+    fn unbatched(&self, name: &str) -> Result<&'o DynValue, String> {
         if self.count != 1 {
             return Err(format!("output '{name}' has no batch axis: the model takes one input per call"));
         }
-        let (shape, data) = self.get(name)?.try_extract_tensor::<f32>().map_err(|e| format!("output '{name}': {e}"))?;
+        self.get(name)
+    }
+
+    fn unbatched_floats(&self, name: &str) -> Result<(Vec<usize>, &'o [f32]), String> {
+        let (shape, data) =
+            self.unbatched(name)?.try_extract_tensor::<f32>().map_err(|e| format!("output '{name}': {e}"))?;
         Ok((shape.iter().map(|&d| d.max(0) as usize).collect(), data))
     }
 
     fn unbatched_numbers(&self, name: &str) -> Result<Vec<f64>, String> {
-        if self.count != 1 {
-            return Err(format!("output '{name}' has no batch axis: the model takes one input per call"));
-        }
-        Ok(numbers(self.get(name)?, name)?.1)
+        Ok(numbers(self.unbatched(name)?, name)?.1)
     }
 }
 
