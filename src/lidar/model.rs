@@ -10,7 +10,7 @@ use ort::value::{TensorElementType, TensorRef};
 use super::card::{CheckedLidarCard, LidarOutput};
 use super::range_image::RangeImage;
 use crate::model::runtime::{self, ModelError, SessionOptions, shape_text, tensor_info};
-use crate::model::{SessionPool, batch_of_one, integers, verified_sha256};
+use crate::model::{OutputItem, SessionPool, verified_sha256};
 use crate::vision::coverage::argmax_logits;
 
 pub struct LidarModel {
@@ -80,12 +80,11 @@ fn run<'s>(
 fn pixel_labels(card: &CheckedLidarCard, outputs: &SessionOutputs<'_>) -> Result<Vec<u32>, String> {
     let grid = card.card.input.grid;
     let name = card.card.output.name();
-    let output = outputs.get(name).ok_or_else(|| format!("the model gave no output '{name}'"))?;
+    let item = OutputItem::only(outputs);
     let classes = card.card.classes.len();
     let labels = match &card.card.output {
         LidarOutput::Logits { .. } => {
-            let (shape, logits) = output.try_extract_tensor::<f32>().map_err(|e| format!("output '{name}': {e}"))?;
-            let dims = batch_of_one(name, shape, 4)?;
+            let (dims, logits) = item.floats(name, 4)?;
             if dims[1] != classes {
                 return Err(format!("output '{name}' has {} classes, the card lists {classes}", dims[1]));
             }
@@ -99,11 +98,10 @@ fn pixel_labels(card: &CheckedLidarCard, outputs: &SessionOutputs<'_>) -> Result
             argmax_logits(logits, classes, dims[2], dims[3])?
         }
         LidarOutput::Labels { .. } => {
-            let (shape, ids) = integers(output, name)?;
-            let dims = batch_of_one(name, &shape, shape.len())?;
+            let (dims, ids) = item.integers(name)?;
             let (h, w) = match dims.as_slice() {
                 [1, h, w] | [1, 1, h, w] => (*h, *w),
-                _ => return Err(format!("output '{name}' has shape {shape:?}, expected [1, H, W]")),
+                _ => return Err(format!("output '{name}' has shape {dims:?}, expected [1, H, W]")),
             };
             if (h, w) != (grid.height, grid.width) {
                 return Err(format!("output '{name}' is {h}x{w}, the range image {}x{}", grid.height, grid.width));

@@ -25,11 +25,11 @@ use ort::value::TensorRef;
 use sha2::{Digest, Sha256};
 
 pub use card::{Card, CardError, ModelCard};
-pub(crate) use outputs::{batch_of_one, integers};
+pub(crate) use outputs::OutputItem;
 pub use runtime::{ExecutionProvider, ModelError, SessionOptions};
 
 use crate::model::card::ResizePolicy;
-use crate::model::outputs::{OutputItem, add_window_logits, interpret};
+use crate::model::outputs::{add_window_logits, interpret};
 use crate::vision::coverage::Coverage;
 use crate::vision::logit_grid::LogitGrid;
 use crate::vision::preprocess::{self, InputTensor, Tile};

@@ -5,7 +5,8 @@
 //! `count` as its first dimension (instance masks excepted: they have no batch axis, and a
 //! masks model takes one input per call). [`OutputItem`] is input `index`'s slice of each
 //! output, shaped as a batch of one, so that the interpretation below is written once for
-//! a single input and a stacked call alike.
+//! a single input and a stacked call alike (the LiDAR model reads its output through it
+//! too).
 
 use ort::session::SessionOutputs;
 use ort::value::{DynValue, TensorElementType};
@@ -41,7 +42,7 @@ impl<'o, 's> OutputItem<'o, 's> {
 
     /// This input's float32 values of output `name` of rank `rank`, with its dimensions
     /// (the batch as 1).
-    fn floats(&self, name: &str, rank: usize) -> Result<(Vec<usize>, &'o [f32]), String> {
+    pub(crate) fn floats(&self, name: &str, rank: usize) -> Result<(Vec<usize>, &'o [f32]), String> {
         let (shape, data) = self.get(name)?.try_extract_tensor::<f32>().map_err(|e| format!("output '{name}': {e}"))?;
         if shape.len() != rank {
             return Err(format!("output '{name}' has shape {shape:?}, expected rank {rank}"));
@@ -50,7 +51,7 @@ impl<'o, 's> OutputItem<'o, 's> {
     }
 
     /// This input's integer values of output `name` (any integer type), with its dimensions.
-    fn integers(&self, name: &str) -> Result<(Vec<usize>, Vec<i64>), String> {
+    pub(crate) fn integers(&self, name: &str) -> Result<(Vec<usize>, Vec<i64>), String> {
         let (shape, data) = integers(self.get(name)?, name)?;
         let (dims, part) = part_of_batch(name, &shape, &data, self.index, self.count)?;
         Ok((dims, part.to_vec()))
@@ -252,16 +253,8 @@ fn class_id(value: f64) -> Result<u32, String> {
     }
 }
 
-/// The dimensions of an output that must have `rank` dimensions and a batch of one.
-pub(crate) fn batch_of_one(name: &str, shape: &[i64], rank: usize) -> Result<Vec<usize>, String> {
-    if shape.len() != rank || shape.first() != Some(&1) {
-        return Err(format!("output '{name}' has shape {shape:?}, expected rank {rank} with a batch of 1"));
-    }
-    Ok(shape.iter().map(|&d| d.max(0) as usize).collect())
-}
-
 /// Any integer tensor as i64 values.
-pub(crate) fn integers(value: &DynValue, name: &str) -> Result<(Vec<i64>, Vec<i64>), String> {
+fn integers(value: &DynValue, name: &str) -> Result<(Vec<i64>, Vec<i64>), String> {
     let ty = value.dtype().tensor_type();
     let err = |e: ort::Error| format!("output '{name}': {e}");
     macro_rules! read {
