@@ -7,7 +7,7 @@
 //! |---|---|
 //! | [`commands`] | the CLI: one file per subcommand, exit codes, signals |
 //! | [`ingest`] | manifests ([`ingest::manifest`]) and dataset folders ([`ingest::adapters`], [`ingest::npz`]) streamed into the catalogue |
-//! | [`catalogue`] | the SQLite file or PostgreSQL database: schema (migrations, then the stages' declared tables and the `labels` view), frames, stage rows, failures, runs, leases, the shared weather cache, status, copy, read-only streaming for export and report; all SQL |
+//! | [`catalogue`] | the SQLite file or PostgreSQL database behind one interface per stage run ([`catalogue::StageStore`], a module per backend): schema (migrations, then the stages' declared tables and the `labels` view), frames, stage rows, failures, runs, leases, the shared weather cache, status, copy, read-only streaming for export and report; all SQL |
 //! | [`runner`] | claiming pending frames, bounded concurrency, retries, progress, cancellation |
 //! | [`retry`] | exponential backoff with jitter (runner and HTTP providers) |
 //! | [`stage`] | the stage contract, the declared stage tables ([`stage::table`]), [`stage::STAGES`] (the one list of stages), one module per stage |

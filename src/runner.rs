@@ -20,7 +20,7 @@ use tokio::sync::{Semaphore, mpsc};
 use tokio::task::JoinSet;
 use tokio_util::sync::CancellationToken;
 
-use crate::catalogue::{Catalogue, ClaimedFrame, Selection, StageIo};
+use crate::catalogue::{Catalogue, ClaimedFrame, Selection, StageStore};
 use crate::frame::Frame;
 use crate::progress::Progress;
 use crate::retry::jittered_backoff;
@@ -118,8 +118,12 @@ pub async fn run_stages(
 /// Reads the other workers' counts on the stage into `counter`: `seen` holds each worker's
 /// count when first seen (the baseline: it may have done other stages before) and now.
 /// Workers that have ended keep what they did while this one watched.
-async fn follow_others(io: &StageIo, seen: &mut HashMap<i64, (u64, u64)>, counter: &mut crate::progress::Counter) {
-    if let Some(Ok(others)) = io.others_on_stage().await {
+async fn follow_others(
+    io: &dyn StageStore,
+    seen: &mut HashMap<i64, (u64, u64)>,
+    counter: &mut crate::progress::Counter,
+) {
+    if let Ok(others) = io.others_on_stage().await {
         for (run, frames) in others {
             seen.entry(run).or_insert((frames, frames)).1 = frames;
         }
@@ -142,17 +146,17 @@ async fn run_stage(
         options.retry_failed,
         options.max_attempts,
     ));
-    let io = catalogue.stage_io(Selection::clone(&selection), run_id, options.lease).await?;
-    // Frames up to the stage's horizon are counted before any write; those past it (a whole
-    // fresh stage, or a night's new frames) while the work goes on, since writes cannot change
-    // that count. The progress total grows when it arrives.
-    let pending_to_horizon = io.count_pending_to_horizon().await?;
-    let mut pending_past_horizon = {
-        let io = io.clone();
-        tokio::spawn(async move { io.count_pending_past_horizon().await })
+    let io = catalogue.stage_store(Selection::clone(&selection), run_id, options.lease).await?;
+    // The frames the run's writes could change the count of are counted before any write;
+    // the rest (on SQLite those past the horizon: a whole fresh stage, or a night's new
+    // frames) while the work goes on. The progress total grows when that count arrives.
+    let pending_before_writes = io.count_pending_before_writes().await?;
+    let mut pending_unchanged_by_writes = {
+        let io = Arc::clone(&io);
+        tokio::spawn(async move { io.count_pending_unchanged_by_writes().await })
     };
-    tracing::debug!(stage = stage.name(), pending_to_horizon, horizon = io.horizon(), config_id, "stage starting");
-    let mut counter = progress.frames(stage.name(), pending_to_horizon);
+    tracing::debug!(stage = stage.name(), pending_before_writes, horizon = io.horizon(), config_id, "stage starting");
+    let mut counter = progress.frames(stage.name(), pending_before_writes);
 
     // Cancelled on shutdown, when the stage asks to stop, or when the writer fails.
     let stop = shutdown.child_token();
@@ -173,12 +177,12 @@ async fn run_stage(
             let mut others_seen = HashMap::new();
             loop {
                 let batch = tokio::select! {
-                    _ = others_polled.tick(), if io.is_postgres() => {
-                        follow_others(&io, &mut others_seen, &mut counter).await;
+                    _ = others_polled.tick(), if io.is_shared() => {
+                        follow_others(&*io, &mut others_seen, &mut counter).await;
                         continue;
                     }
-                    counted = &mut pending_past_horizon, if pending.is_none() => {
-                        let total = pending_to_horizon + counted.context("counting pending frames")??;
+                    counted = &mut pending_unchanged_by_writes, if pending.is_none() => {
+                        let total = pending_before_writes + counted.context("counting pending frames")??;
                         tracing::debug!(stage = selection.stage, pending = total, config_id, "stage pending frames counted");
                         counter.set_total(total);
                         pending = Some(total);
@@ -213,17 +217,17 @@ async fn run_stage(
                     }
                 }
             }
-            if io.is_postgres() {
+            if io.is_shared() {
                 // The closing line with what the others did up to now.
-                follow_others(&io, &mut others_seen, &mut counter).await;
+                follow_others(&*io, &mut others_seen, &mut counter).await;
             }
             tracing::debug!(stage = selection.stage, "writer busy {:.2}s", writing.as_secs_f64());
             let pending = match pending {
                 Some(pending) => pending,
                 None => {
                     // The work finished before the count did (a small run).
-                    let total =
-                        pending_to_horizon + pending_past_horizon.await.context("counting pending frames")??;
+                    let total = pending_before_writes
+                        + pending_unchanged_by_writes.await.context("counting pending frames")??;
                     counter.set_total(total);
                     total
                 }
@@ -249,7 +253,7 @@ async fn run_stage(
             // Claim first, then wait for a free worker: the claim query overlaps the work
             // in flight instead of idling a worker while it runs.
             let started = std::time::Instant::now();
-            let batch = io.pending_batch(cursor, batch_size).await?;
+            let batch = io.claim(cursor, batch_size).await?;
             claiming += started.elapsed();
             let Some(last) = batch.last() else { break };
             cursor = last.frame.frame_id;

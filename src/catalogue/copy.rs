@@ -6,7 +6,7 @@
 use futures_util::TryStreamExt;
 use sqlx::{Column, Row, TypeInfo};
 
-use super::{Backend, Catalogue, CatalogueError, stage_io::open_connection};
+use super::{Backend, Catalogue, CatalogueError, sqlite::open_connection};
 
 /// Tables other than the stages' in an order that satisfies their references, with the
 /// columns both schemas share. Not copied: the weather call ledger and PostgreSQL's leases and

@@ -1,6 +1,8 @@
 //! The catalogue: the SQLite file (or PostgreSQL database, `postgres`) that holds frames,
 //! stage results, failures and runs. All SQL lives under this module; the rest of drivemeta
-//! talks to [`Catalogue`] and [`StageIo`] and does not know which database it is.
+//! talks to [`Catalogue`] and, for a stage run, to a [`StageStore`] and does not know which
+//! database it is. Each backend's claims and writer are in its own module (`sqlite`,
+//! `postgres`); what they share is in `selection` and `outcomes`.
 //!
 //! Opening checks that the file is a drivemeta catalogue this version understands before
 //! touching it, then applies the embedded migrations (`migrations/`). Connections use WAL
@@ -78,12 +80,14 @@ mod ingest;
 mod integrity;
 mod lock;
 mod models;
-mod pg_stage_io;
+mod outcomes;
 mod postgres;
 mod reader;
 mod rollup;
 mod schema;
-mod stage_io;
+mod selection;
+mod sqlite;
+mod stage_store;
 mod status;
 mod weather_cache;
 
@@ -92,10 +96,12 @@ pub use copy::CopyCounts;
 pub use ingest::{IngestRow, IngestWriter, Rejection};
 pub use lock::{LockError, RunLock, lock_path};
 pub use models::{RegisteredModel, Registration};
+pub use outcomes::WrongWidth;
 pub use postgres::{WorkerRecord, is_postgres_url, redacted};
 pub use reader::{CatalogueReader, ReadError};
 pub use schema::labels_columns;
-pub use stage_io::{ClaimedFrame, PendingPosition, PendingScan, Selection, StageIo, StageIoError};
+pub use selection::Selection;
+pub use stage_store::{ClaimedFrame, PendingPosition, PendingScan, StageStore, StageStoreError};
 pub use status::{FailureReason, RunRecord, StageStatus, Status, WeatherCoverage};
 pub use weather_cache::{CachedHour, Claim, ClaimKeeper, FetchedDay, WeatherCache, WeatherCacheError};
 

@@ -548,7 +548,7 @@ impl Stage for WeatherStage {
         let loaded = self.providers().await.map_err(|e| e.to_string())?;
         let Some(open_meteo) = &loaded.open_meteo else { return Ok(()) };
         let scan = self.catalogue.pending_scan(pending.clone()).map_err(|e| e.to_string())?;
-        match open_meteo.prepare_selection(&scan).await {
+        match open_meteo.prepare_selection(&*scan).await {
             Ok(()) => Ok(()),
             Err(FetchError::Stop(reason)) => Err(reason),
             // Failed requests are recorded per grid-point day and fail their frames; this is

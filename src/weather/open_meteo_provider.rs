@@ -315,7 +315,7 @@ impl OpenMeteo {
     /// workers (and what `run --plan` printed). A request that fails marks its grid-point days
     /// failed for this run; `Err` only to stop the stage (a daily quota, a rate limit that
     /// outlasted its cap) or when the catalogue cannot be read.
-    pub async fn prepare_selection(&self, pending: &PendingScan) -> Result<(), FetchError> {
+    pub async fn prepare_selection(&self, pending: &dyn PendingScan) -> Result<(), FetchError> {
         let needed = needed_by_pending(self, pending).await.map_err(transient)?;
         let _one_at_a_time = self.fetching.lock().await;
         self.fetch_missing(&needed).await
@@ -735,7 +735,7 @@ fn unix_now() -> f64 {
 const SCAN_PAGE: usize = 65_536;
 
 /// The grid points and days every pending frame of a selection needs.
-async fn needed_by_pending(open_meteo: &OpenMeteo, pending: &PendingScan) -> Result<Needed, String> {
+async fn needed_by_pending(open_meteo: &OpenMeteo, pending: &dyn PendingScan) -> Result<Needed, String> {
     let (mut needed, mut cursor) = (Needed::new(), 0_i64);
     loop {
         let page = pending.positions(cursor, SCAN_PAGE).await.map_err(|e| e.to_string())?;

@@ -30,8 +30,10 @@ use std::time::Duration;
 use sqlx::postgres::PgPool;
 use sqlx::{PgConnection, Row};
 
-use super::now_text;
-use super::stage_io::{ClaimedFrame, Selection, StageIoError};
+use crate::catalogue::outcomes::{BatchWrites, UPSERT_FAILURE};
+use crate::catalogue::selection::Selection;
+use crate::catalogue::stage_store::{ClaimedFrame, PendingPosition, PendingScan, StageStore, StageStoreError};
+use crate::catalogue::{Dialect, now_text};
 use crate::frame::{Frame, FrameKind};
 use crate::stage::{FrameOutcome, SqlType, Value, Written};
 use crate::timescale::UtcNanos;
@@ -50,7 +52,7 @@ enum Claim {
 }
 
 #[derive(Clone)]
-pub struct PgStageIo {
+pub struct PgStageStore {
     inner: Arc<Inner>,
 }
 
@@ -71,6 +73,8 @@ struct Inner {
     selection_key: String,
     /// `::type` per stage column, for typed parameters (NULLs included).
     casts: Vec<&'static str>,
+    /// [`UPSERT_FAILURE`] in PostgreSQL's placeholders.
+    upsert_failure_sql: String,
     names: Mutex<HashMap<(bool, i64), Arc<str>>>,
     /// Leases claimed and not yet written (first id -> last id): this run's other leases
     /// are orphans (a claim whose reply a lost connection swallowed).
@@ -99,17 +103,17 @@ fn is_connection_loss(error: &sqlx::Error) -> bool {
     }
 }
 
-impl PgStageIo {
-    pub(super) async fn new(
+impl PgStageStore {
+    pub(in crate::catalogue) async fn new(
         pool: PgPool,
         path: PathBuf,
         selection: Selection,
         run_id: i64,
         lease: Duration,
-    ) -> Result<PgStageIo, StageIoError> {
-        let error = |source| StageIoError::Postgres { path: path.clone(), source };
+    ) -> Result<PgStageStore, StageStoreError> {
+        let error = |source| StageStoreError::Postgres { path: path.clone(), source };
         // The declared types (the catalogue made or checked the table from the declaration).
-        let casts = selection.table.columns.iter().map(|column| super::schema::pg_cast(column.ty)).collect();
+        let casts = selection.table.columns.iter().map(|column| crate::catalogue::schema::pg_cast(column.ty)).collect();
         // The first beat before the first claim: the run's lease time is what others judge by.
         beat(&pool, run_id, selection.stage, lease).await.map_err(error)?;
         let selection_key = format!(
@@ -120,7 +124,7 @@ impl PgStageIo {
         // Nobody else on this stage: a new sweep from the first frame (so that failures of
         // earlier runs behind the cursor are retried, as on SQLite).
         let mut transaction = pool.begin().await.map_err(error)?;
-        super::postgres::advisory_xact_lock(&mut transaction, &lock_key).await.map_err(error)?;
+        super::advisory_xact_lock(&mut transaction, &lock_key).await.map_err(error)?;
         sqlx::query(sqlx::AssertSqlSafe(format!(
             "DELETE FROM claim_cursors WHERE stage = $1 AND selection = $2
                AND NOT EXISTS (SELECT 1 FROM runs h WHERE h.run_id <> $3 AND h.stage = $1 AND {LIVE})"
@@ -133,7 +137,7 @@ impl PgStageIo {
         .map_err(error)?;
         transaction.commit().await.map_err(error)?;
         let heartbeat = tokio::spawn(heartbeat(pool.clone(), run_id, selection.stage, lease));
-        Ok(PgStageIo {
+        Ok(PgStageStore {
             inner: Arc::new(Inner {
                 scan_sql: scan_sql(&selection, false),
                 range_sql: scan_sql(&selection, true),
@@ -141,6 +145,7 @@ impl PgStageIo {
                 lock_key,
                 selection_key,
                 casts,
+                upsert_failure_sql: Dialect::Postgres.sql(UPSERT_FAILURE).0,
                 pool,
                 path,
                 selection,
@@ -154,13 +159,13 @@ impl PgStageIo {
         })
     }
 
-    fn error(&self, source: sqlx::Error) -> StageIoError {
-        StageIoError::Postgres { path: self.inner.path.clone(), source }
+    fn error(&self, source: sqlx::Error) -> StageStoreError {
+        StageStoreError::Postgres { path: self.inner.path.clone(), source }
     }
 
     /// Runs `attempt` until it succeeds, fails for another reason than a lost connection,
     /// or connections have been failing for [`RECONNECT_FOR`].
-    async fn retrying<T, F, Fut>(&self, what: &str, mut attempt: F) -> Result<T, StageIoError>
+    async fn retrying<T, F, Fut>(&self, what: &str, mut attempt: F) -> Result<T, StageStoreError>
     where
         F: FnMut() -> Fut,
         Fut: std::future::Future<Output = Result<T, sqlx::Error>>,
@@ -182,7 +187,7 @@ impl PgStageIo {
 
     /// The next batch for this worker (`after` is not needed: the cursor is shared); empty
     /// when every frame is done, or held by this worker.
-    pub(super) async fn pending_batch(&self, _after: i64, limit: usize) -> Result<Vec<ClaimedFrame>, StageIoError> {
+    async fn pending_batch(&self, limit: usize) -> Result<Vec<ClaimedFrame>, StageStoreError> {
         loop {
             match self.retrying("claiming frames", || self.claim(limit)).await? {
                 Claim::Frames(first, last, claimed) => {
@@ -210,7 +215,7 @@ impl PgStageIo {
         let inner = &self.inner;
         let stage = inner.selection.stage;
         let mut transaction = inner.pool.begin().await?;
-        super::postgres::advisory_xact_lock(&mut transaction, &inner.lock_key).await?;
+        super::advisory_xact_lock(&mut transaction, &inner.lock_key).await?;
         // A dead worker's leases: its frames still pending there are ours now.
         loop {
             let dead: Option<(i64, i64)> = sqlx::query_as(sqlx::AssertSqlSafe(format!(
@@ -386,7 +391,7 @@ impl PgStageIo {
 
     /// Each other running worker on this stage and the frames it has written or failed in
     /// its run (all its stages: a worker's count since it came to this stage is the growth).
-    pub(super) async fn others_on_stage(&self) -> Result<Vec<(i64, u64)>, StageIoError> {
+    async fn count_others(&self) -> Result<Vec<(i64, u64)>, StageStoreError> {
         let inner = &self.inner;
         let rows: Vec<(i64, i64)> = self
             .retrying("reading the other workers' progress", || {
@@ -403,7 +408,7 @@ impl PgStageIo {
     }
 
     /// Pending frames now, less those other workers hold.
-    pub(super) async fn count_pending(&self) -> Result<u64, StageIoError> {
+    async fn count_pending(&self) -> Result<u64, StageStoreError> {
         let inner = &self.inner;
         let selection = &inner.selection;
         let count: i64 = self
@@ -420,11 +425,7 @@ impl PgStageIo {
         Ok(count as u64)
     }
 
-    pub(super) async fn write_outcomes(
-        &self,
-        outcomes: Vec<FrameOutcome>,
-        clear_failures: bool,
-    ) -> Result<Written, StageIoError> {
+    async fn write_batch(&self, outcomes: Vec<FrameOutcome>, clear_failures: bool) -> Result<Written, StageStoreError> {
         let counts = self
             .retrying("writing results", || async {
                 let mut transaction = self.inner.pool.begin().await?;
@@ -483,35 +484,15 @@ impl PgStageIo {
         // have no foreign key to `frames` (its per-row lock was most of a write's cost): a
         // deletion of frames waits for the writers sharing this lock and removes their rows,
         // and a writer after it waits for it to end, then finds those frames gone.
-        super::postgres::share_stage_writes_lock(connection).await?;
+        super::share_stage_writes_lock(connection).await?;
         let ids: Vec<i64> = outcomes.iter().map(FrameOutcome::frame_id).collect();
         let existing = existing_frames(connection, &ids).await?;
-        let mut rows: Vec<(i64, &[Value])> = Vec::new();
-        let mut done_ids = Vec::new();
-        // (frame, reason, retryable, attempts it counts: 0 for a waiting frame)
-        let mut failed: Vec<(i64, &str, bool, i64)> = Vec::new();
         let in_flight = inner.in_flight.lock().expect("not poisoned").clone();
         let held_frame = |id: i64| {
             existing.contains(&id) && in_flight.range(..=id).next_back().is_some_and(|(first, _)| held.contains(first))
         };
-        for outcome in outcomes.iter().filter(|o| held_frame(o.frame_id())) {
-            match outcome {
-                FrameOutcome::Done { frame_id, values } => {
-                    if values.len() != table.columns.len() {
-                        return Err(sqlx::Error::Protocol(format!(
-                            "{} values for the {} columns of {}",
-                            values.len(),
-                            table.columns.len(),
-                            table.name
-                        )));
-                    }
-                    rows.push((*frame_id, values));
-                    done_ids.push(*frame_id);
-                }
-                FrameOutcome::Failed { frame_id, error, retryable } => failed.push((*frame_id, error, *retryable, 1)),
-                FrameOutcome::Waiting { frame_id, reason } => failed.push((*frame_id, reason, true, 0)),
-            }
-        }
+        let writes = BatchWrites::of(table, outcomes.iter().filter(|o| held_frame(o.frame_id())))?;
+        let rows = &writes.rows;
         // Frames without a row get a plain insert; those with one (of an outdated
         // configuration) an upsert. Should a row have appeared all the same, the batch's
         // inserts are undone to the savepoint and upserted.
@@ -537,49 +518,37 @@ impl PgStageIo {
         if !outdated.is_empty() {
             self.write_rows(connection, &outdated, config_id, true).await?;
         }
-        if clear_failures && !done_ids.is_empty() {
+        if clear_failures && !rows.is_empty() {
+            let done_ids: Vec<i64> = writes.done_ids().collect();
             sqlx::query("DELETE FROM failures WHERE stage = $1 AND frame_id = ANY($2)")
                 .bind(selection.stage)
                 .bind(&done_ids)
                 .execute(&mut *connection)
                 .await?;
         }
-        if !failed.is_empty() {
-            // As on SQLite: a frame this configuration cannot annotate loses its outdated row.
-            let failed_ids: Vec<i64> = failed.iter().map(|f| f.0).collect();
+        if !writes.failures.is_empty() {
+            // A frame this configuration cannot annotate loses its outdated row.
+            let failed_ids: Vec<i64> = writes.failed_ids().collect();
             sqlx::query(sqlx::AssertSqlSafe(format!("DELETE FROM {} WHERE frame_id = ANY($1)", table.name)))
                 .bind(&failed_ids)
                 .execute(&mut *connection)
                 .await?;
             let now = now_text();
-            for (frame_id, error, retryable, attempt) in &failed {
-                sqlx::query(
-                    "INSERT INTO failures (frame_id, stage, config_id, attempts, retryable, last_error,
-                                           first_failed_at, last_failed_at, last_run_id)
-                     VALUES ($1, $2, $3, $8, $4, $5, $6, $6, $7)
-                     ON CONFLICT (frame_id, stage) DO UPDATE SET
-                         attempts = CASE WHEN failures.config_id = excluded.config_id
-                                         THEN failures.attempts + excluded.attempts ELSE excluded.attempts END,
-                         config_id = excluded.config_id,
-                         retryable = excluded.retryable,
-                         last_error = excluded.last_error,
-                         last_failed_at = excluded.last_failed_at,
-                         last_run_id = excluded.last_run_id",
-                )
-                .bind(frame_id)
-                .bind(selection.stage)
-                .bind(config_id)
-                .bind(i64::from(*retryable))
-                .bind(*error)
-                .bind(&now)
-                .bind(inner.run_id)
-                .bind(*attempt)
-                .execute(&mut *connection)
-                .await?;
+            for failure in &writes.failures {
+                sqlx::query(sqlx::AssertSqlSafe(inner.upsert_failure_sql.clone()))
+                    .bind(failure.frame_id)
+                    .bind(selection.stage)
+                    .bind(config_id)
+                    .bind(i64::from(failure.retryable))
+                    .bind(failure.reason)
+                    .bind(&now)
+                    .bind(inner.run_id)
+                    .bind(failure.attempts)
+                    .execute(&mut *connection)
+                    .await?;
             }
         }
-        let waiting = failed.iter().filter(|f| f.3 == 0).count() as u64;
-        let (done, failed) = (done_ids.len() as u64, failed.len() as u64 - waiting);
+        let Written { done, failed, .. } = writes.written;
         sqlx::query(
             "UPDATE runs SET processed = processed + $1, failed = failed + $2, heartbeat_at = now() WHERE run_id = $3",
         )
@@ -588,7 +557,7 @@ impl PgStageIo {
         .bind(inner.run_id)
         .execute(&mut *connection)
         .await?;
-        Ok(Written { done, failed, waiting })
+        Ok(writes.written)
     }
 
     /// Inserts rows (`replace`: upserts them) with one statement of one array parameter per
@@ -692,7 +661,7 @@ impl PgStageIo {
     }
 
     /// Gives back this run's leases that no batch in flight holds; how many.
-    async fn release_orphans(&self) -> Result<usize, StageIoError> {
+    async fn release_orphans(&self) -> Result<usize, StageStoreError> {
         let inner = &self.inner;
         let mine: Vec<i64> = self
             .retrying("looking for orphaned leases", || {
@@ -730,7 +699,7 @@ impl PgStageIo {
     }
 
     /// Frees the leases this run still holds for the stage (batches abandoned by shutdown).
-    pub(super) async fn release(&self) -> Result<(), StageIoError> {
+    async fn give_back_leases(&self) -> Result<(), StageStoreError> {
         self.retrying("releasing leases", || async {
             sqlx::query("DELETE FROM leases WHERE stage = $1 AND run_id = $2")
                 .bind(self.inner.selection.stage)
@@ -745,6 +714,62 @@ impl PgStageIo {
 
 /// A lease is live (SQL, over the holder's run `h`): running, and its heartbeat fresh.
 const LIVE: &str = "(h.status = 'running' AND h.heartbeat_at >= now() - make_interval(secs => h.lease_s))";
+
+#[async_trait::async_trait]
+impl StageStore for PgStageStore {
+    /// The next batch for this worker (`after` is not needed: the cursor is shared); empty
+    /// when every frame is done, or held by this worker.
+    async fn claim(&self, _after: i64, limit: usize) -> Result<Vec<ClaimedFrame>, StageStoreError> {
+        self.pending_batch(limit).await
+    }
+
+    /// Every pending frame (other workers' writes change the count anyway).
+    async fn count_pending_before_writes(&self) -> Result<u64, StageStoreError> {
+        self.count_pending().await
+    }
+
+    fn is_shared(&self) -> bool {
+        true
+    }
+
+    async fn others_on_stage(&self) -> Result<Vec<(i64, u64)>, StageStoreError> {
+        self.count_others().await
+    }
+
+    /// Only the frames this run still holds leases on; `run_id` is the store's own, and the
+    /// rollup is kept by statement triggers, so the claimed frames are not needed.
+    async fn write_outcomes(
+        &self,
+        _run_id: i64,
+        outcomes: Vec<FrameOutcome>,
+        _frames: Vec<Arc<[Frame]>>,
+        clear_failures: bool,
+    ) -> Result<Written, StageStoreError> {
+        self.write_batch(outcomes, clear_failures).await
+    }
+
+    /// Gives back the leases of abandoned batches.
+    async fn release(&self) -> Result<(), StageStoreError> {
+        self.give_back_leases().await
+    }
+}
+
+/// A read-only walk over a stage's pending frames on PostgreSQL: no lease is taken, and the
+/// frames other workers hold are included.
+pub(in crate::catalogue) struct PgPendingScan {
+    pub pool: PgPool,
+    pub selection: Selection,
+    pub path: PathBuf,
+}
+
+#[async_trait::async_trait]
+impl PendingScan for PgPendingScan {
+    async fn positions(&self, after: i64, limit: usize) -> Result<Vec<PendingPosition>, StageStoreError> {
+        pending_positions(&self.pool, &self.selection, after, limit)
+            .await
+            .map_err(|source| StageStoreError::Postgres { path: self.path.clone(), source })
+    }
+}
 
 async fn beat(pool: &PgPool, run_id: i64, stage: &str, lease: Duration) -> Result<(), sqlx::Error> {
     sqlx::query("UPDATE runs SET heartbeat_at = now(), stage = $2, lease_s = $3 WHERE run_id = $1")
@@ -782,7 +807,7 @@ fn failure_excludes(run: &str) -> String {
 fn upstream_types(selection: &Selection) -> Result<Vec<SqlType>, sqlx::Error> {
     (selection.table.needs[..selection.upstream_count()].iter())
         .map(|need| {
-            super::schema::need_type(need).ok_or_else(|| {
+            crate::catalogue::schema::need_type(need).ok_or_else(|| {
                 sqlx::Error::Protocol(format!(
                     "stage {} needs {}.{}, which no stage declares",
                     selection.stage, need.table, need.column
@@ -867,12 +892,12 @@ fn scan_sql(selection: &Selection, in_range: bool) -> String {
 }
 
 /// Pending frames after `after`, leases aside, read-only (`run --plan`).
-pub(super) async fn pending_positions(
+async fn pending_positions(
     pool: &PgPool,
     selection: &Selection,
     after: i64,
     limit: usize,
-) -> Result<Vec<super::stage_io::PendingPosition>, sqlx::Error> {
+) -> Result<Vec<PendingPosition>, sqlx::Error> {
     // The range form without an upper bound: no lease is excluded; run id 0 is nobody's.
     let rows = sqlx::query(sqlx::AssertSqlSafe(scan_sql(selection, true)))
         .bind(selection.config_id)
@@ -887,7 +912,7 @@ pub(super) async fn pending_positions(
         .await?;
     Ok(rows
         .iter()
-        .map(|row| super::stage_io::PendingPosition {
+        .map(|row| PendingPosition {
             frame_id: row.get(0),
             lat: row.get(5),
             lon: row.get(6),

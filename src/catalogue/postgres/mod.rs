@@ -2,9 +2,11 @@
 //! host and heartbeat, stage configurations, ingest, and the workers `status` shows.
 //!
 //! Many `drivemeta run` processes on many hosts share one PostgreSQL catalogue; there is no
-//! run lock. Each run is a worker: it claims frames with leases (`pg_stage_io`) and keeps
+//! run lock. Each run is a worker: it claims frames with leases (`stage_store`) and keeps
 //! its heartbeat (and its leases) fresh while it works, so that a worker killed mid-batch
 //! is recognised (heartbeat older than its lease) and its frames picked up by the others.
+
+pub(super) mod stage_store;
 
 use std::path::PathBuf;
 use std::time::Duration;

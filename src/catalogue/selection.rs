@@ -1,0 +1,56 @@
+//! Which frames a stage run works on, and the SQL fragments of that choice that read the
+//! same in both dialects (the backends' claim queries are built from them).
+
+use crate::frame::FrameKind;
+use crate::stage::StageTable;
+
+/// Which frames a stage run works on.
+#[derive(Debug, Clone)]
+pub struct Selection {
+    pub stage: &'static str,
+    pub table: &'static StageTable,
+    /// The stage's current configuration; `None` when it never ran with it (status only).
+    pub config_id: Option<i64>,
+    pub kinds: &'static [FrameKind],
+    /// Claim frames' file paths (stages that read files).
+    pub with_path: bool,
+    /// Claim the earlier stages' columns the stage needs ([`StageTable::needs`]).
+    pub with_upstream: bool,
+    /// Restrict to these trips (keys); empty means all.
+    pub trip_keys: Vec<i64>,
+    pub retry_failed: bool,
+    pub max_attempts: u32,
+}
+
+impl Selection {
+    /// The joins of the needed upstream tables (`n0`, `n1`, ...; a join costs half what a
+    /// scalar subquery per frame does), if `with_upstream`.
+    pub(super) fn upstream_joins(&self, with_upstream: bool) -> String {
+        if !with_upstream {
+            return String::new();
+        }
+        let joins: Vec<String> = (self.table.needs.iter().enumerate())
+            .map(|(i, need)| format!("LEFT JOIN {table} n{i} ON n{i}.frame_id = f.frame_id", table = need.table))
+            .collect();
+        joins.join(" ")
+    }
+
+    /// The claimed upstream columns, after the frame's (`, n0.col, ...`; empty without).
+    pub(super) fn upstream_columns(&self) -> String {
+        if !self.with_upstream {
+            return String::new();
+        }
+        (self.table.needs.iter().enumerate()).map(|(i, need)| format!(", n{i}.{}", need.column)).collect()
+    }
+
+    /// How many upstream columns a claimed row carries.
+    pub(super) fn upstream_count(&self) -> usize {
+        if self.with_upstream { self.table.needs.len() } else { 0 }
+    }
+
+    /// The selected kinds as a list of SQL literals (`'image', 'lidar'`).
+    pub(super) fn kinds_sql(&self) -> String {
+        let kinds: Vec<String> = self.kinds.iter().map(|k| format!("'{}'", k.as_str())).collect();
+        kinds.join(", ")
+    }
+}

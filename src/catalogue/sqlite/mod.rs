@@ -1,0 +1,367 @@
+//! SQLite's side of a stage run ([`SqliteStageStore`]): claims after the run's cursor
+//! (`claims`) and the batch writer (`writer`), each on its own connection, in blocking threads.
+//!
+//! These two are the hot path (every frame crosses them twice), so they use rusqlite on the
+//! same SQLite library as sqlx: sqlx's SQLite driver copies every value and hands each row
+//! across threads, which cost 5 µs per claimed frame (more than computing the sun's
+//! position); rusqlite reads and writes a frame in under 1 µs. Both connections use the
+//! catalogue's pragmas; the writer's differ where it leaves work to others (foreign keys:
+//! see `writer::deleted_frames`; WAL checkpoints: the claimer).
+//!
+//! One run writes a SQLite catalogue at a time (the run lock), so the run's cursor is all a
+//! claim needs to never hand out a frame twice.
+
+mod claims;
+mod writer;
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicU64};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use rusqlite::{Connection, OpenFlags, params};
+
+use super::rollup::{self, StageMeasures};
+use super::selection::Selection;
+use super::stage_store::{ClaimedFrame, PendingPosition, PendingScan, StageStore, StageStoreError};
+use crate::frame::Frame;
+use crate::stage::{FrameOutcome, Written};
+
+pub(super) fn open_connection(path: &Path) -> rusqlite::Result<Connection> {
+    let connection =
+        Connection::open_with_flags(path, OpenFlags::SQLITE_OPEN_READ_WRITE | OpenFlags::SQLITE_OPEN_NO_MUTEX)?;
+    connection.busy_timeout(Duration::from_secs(60))?;
+    connection.pragma_update(None, "synchronous", "NORMAL")?;
+    connection.pragma_update(None, "foreign_keys", "ON")?;
+    connection.pragma_update(None, "cache_size", "-32000")?;
+    Ok(connection)
+}
+
+/// Claims and writes for one stage on SQLite; cheap to clone into tasks.
+#[derive(Clone)]
+pub struct SqliteStageStore {
+    inner: Arc<Inner>,
+}
+
+struct Inner {
+    selection: Selection,
+    claim_sql: String,
+    lean_claim_sql: String,
+    /// The claim's selection, reading only where and when (`run --plan`, a stage's
+    /// [`crate::stage::Stage::before_batches`]).
+    positions_sql: String,
+    lean_positions_sql: String,
+    /// See [`claims::horizon_sql`]; taken when the stage's claiming starts.
+    horizon: i64,
+    upsert_one_sql: String,
+    upsert_many_sql: String,
+    reader: Mutex<Connection>,
+    writer: Mutex<Connection>,
+    /// `PRAGMA data_version` of the writer when the stage began; see `writer::deleted_frames`.
+    writer_data_version: i64,
+    others_wrote: AtomicBool,
+    /// Rows the writer has committed, and how many of them the claimer had when it last
+    /// checkpointed the WAL.
+    committed_rows: AtomicU64,
+    checkpointed_rows: AtomicU64,
+    names: Mutex<claims::Names>,
+    /// The stage's measures, for the rollup's deltas.
+    measures: StageMeasures,
+    add_cells_sql: String,
+    mark_dependents_sql: Option<String>,
+    path: PathBuf,
+}
+
+impl Inner {
+    fn error(&self, source: rusqlite::Error) -> StageStoreError {
+        StageStoreError::Sqlite { path: self.path.clone(), source }
+    }
+}
+
+impl SqliteStageStore {
+    /// Opens the claim and write connections for one stage run on the catalogue at `path`.
+    pub(super) fn open(path: PathBuf, selection: Selection) -> Result<SqliteStageStore, StageStoreError> {
+        let open = || -> rusqlite::Result<_> {
+            let reader = open_connection(&path)?;
+            let writer = open_connection(&path)?;
+            // See `writer::deleted_frames` for why the writer does not enforce foreign keys
+            // itself.
+            writer.pragma_update(None, "foreign_keys", "OFF")?;
+            // The claimer checkpoints instead (see `Inner::pending_batch`): the writer is the
+            // one thread that every frame waits for.
+            writer.pragma_update(None, "wal_autocheckpoint", 0)?;
+            let writer_data_version: i64 = writer.query_row("PRAGMA data_version", [], |row| row.get(0))?;
+            // ?1 (the configuration) is not used by the horizon query.
+            let horizon: i64 = reader.query_row(
+                &claims::horizon_sql(&selection),
+                params![rusqlite::types::Null, selection.stage],
+                |row| row.get(0),
+            )?;
+            Ok((reader, writer, writer_data_version, horizon))
+        };
+        let (reader, writer, writer_data_version, horizon) =
+            open().map_err(|source| StageStoreError::Sqlite { path: path.clone(), source })?;
+        Ok(SqliteStageStore {
+            inner: Arc::new(Inner {
+                claim_sql: claims::claim_sql(&selection, false),
+                lean_claim_sql: claims::claim_sql(&selection, true),
+                positions_sql: claims::positions_sql(&selection, false),
+                lean_positions_sql: claims::positions_sql(&selection, true),
+                horizon,
+                upsert_one_sql: writer::upsert_sql(selection.table, 1),
+                upsert_many_sql: writer::upsert_sql(selection.table, writer::ROWS_PER_INSERT),
+                measures: StageMeasures::new(selection.table),
+                add_cells_sql: rollup::add_stage_sql(selection.table),
+                mark_dependents_sql: rollup::mark_dependents_sql(selection.table),
+                selection,
+                reader: Mutex::new(reader),
+                writer: Mutex::new(writer),
+                writer_data_version,
+                others_wrote: AtomicBool::new(false),
+                committed_rows: AtomicU64::new(0),
+                checkpointed_rows: AtomicU64::new(0),
+                names: Mutex::default(),
+                path,
+            }),
+        })
+    }
+
+    /// Runs `work` on the store in a blocking thread (rusqlite blocks), passing its panic on.
+    async fn blocking<T: Send + 'static>(&self, work: impl FnOnce(&Inner) -> T + Send + 'static) -> T {
+        let inner = Arc::clone(&self.inner);
+        let result = tokio::task::spawn_blocking(move || work(&inner)).await;
+        result.unwrap_or_else(|e| std::panic::resume_unwind(e.into_panic()))
+    }
+}
+
+#[async_trait::async_trait]
+impl StageStore for SqliteStageStore {
+    /// Up to `limit` pending frames with `frame_id > after`, in `frame_id` order.
+    async fn claim(&self, after: i64, limit: usize) -> Result<Vec<ClaimedFrame>, StageStoreError> {
+        self.blocking(move |inner| inner.pending_batch(after, limit)).await
+    }
+
+    /// Pending frames up to the horizon, counted now, before the run writes anything.
+    async fn count_pending_before_writes(&self) -> Result<u64, StageStoreError> {
+        let sql = claims::count_to_horizon_sql(&self.inner.selection);
+        self.blocking(move |inner| inner.count(&sql)).await
+    }
+
+    /// Pending frames past the horizon: every applicable frame there, which the run's own
+    /// writes cannot change, so this count may overlap the work (it is a scan of `frames`).
+    async fn count_pending_unchanged_by_writes(&self) -> Result<u64, StageStoreError> {
+        let sql = claims::count_past_horizon_sql(&self.inner.selection);
+        self.blocking(move |inner| inner.count(&sql)).await
+    }
+
+    fn horizon(&self) -> Option<i64> {
+        Some(self.inner.horizon)
+    }
+
+    async fn write_outcomes(
+        &self,
+        run_id: i64,
+        outcomes: Vec<FrameOutcome>,
+        frames: Vec<Arc<[Frame]>>,
+        clear_failures: bool,
+    ) -> Result<Written, StageStoreError> {
+        self.blocking(move |inner| inner.write_outcomes(run_id, &outcomes, &frames, clear_failures)).await
+    }
+}
+
+#[async_trait::async_trait]
+impl PendingScan for SqliteStageStore {
+    async fn positions(&self, after: i64, limit: usize) -> Result<Vec<PendingPosition>, StageStoreError> {
+        self.blocking(move |inner| inner.positions(after, limit)).await
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::catalogue::Catalogue;
+    use crate::frame::FrameKind;
+    use crate::stage::sun::SUN_TABLE;
+    use crate::stage::{FrameOutcome, Value, Written};
+    use rusqlite::params;
+
+    /// A fresh catalogue holding `frames` image frames (ids 1..=frames) of one trip, a run
+    /// and a sun configuration.
+    async fn catalogue(frames: i64) -> (tempfile::TempDir, Catalogue, i64, i64) {
+        let dir = tempfile::tempdir().unwrap();
+        let catalogue = Catalogue::open(&dir.path().join("c.sqlite")).await.unwrap();
+        let connection = Connection::open(catalogue.path()).unwrap();
+        connection
+            .execute_batch(
+                "INSERT INTO trips (trip_pk, trip_id, ingested_at) VALUES (1, 'trip-a', 'now');
+                 INSERT INTO sensors (sensor_pk, name) VALUES (1, 'cam');",
+            )
+            .unwrap();
+        let mut insert = connection
+            .prepare("INSERT INTO frames (frame_id, trip_pk, sensor_pk, time_ns, lat, lon, kind) VALUES (?, 1, 1, ?, 40.4, -80.0, 'image')")
+            .unwrap();
+        for id in 1..=frames {
+            insert.execute(params![id, id * 1_000_000_000]).unwrap();
+        }
+        let run_id = catalogue.begin_run("run", &serde_json::json!({})).await.unwrap();
+        let config_id = catalogue.stage_config_id("sun", 1, &serde_json::json!({})).await.unwrap();
+        (dir, catalogue, run_id, config_id)
+    }
+
+    fn selection(config_id: i64) -> Selection {
+        Selection {
+            stage: "sun",
+            table: &SUN_TABLE,
+            config_id: Some(config_id),
+            kinds: &[FrameKind::Image],
+            with_path: false,
+            with_upstream: false,
+            trip_keys: Vec::new(),
+            retry_failed: false,
+            max_attempts: 3,
+        }
+    }
+
+    fn done(frame_id: i64) -> FrameOutcome {
+        let values =
+            vec![Value::Real(frame_id as f64), Value::Real(1.0), Value::Real(2.0), Value::Null, Value::Integer(0)];
+        FrameOutcome::Done { frame_id, values }
+    }
+
+    fn failed(frame_id: i64, retryable: bool) -> FrameOutcome {
+        FrameOutcome::Failed { frame_id, error: "bad".into(), retryable }
+    }
+
+    async fn claim_all(io: &SqliteStageStore, limit: usize) -> Vec<i64> {
+        let (mut ids, mut cursor) = (Vec::new(), 0);
+        loop {
+            let batch = io.claim(cursor, limit).await.unwrap();
+            let Some(last) = batch.last() else { return ids };
+            cursor = last.frame.frame_id;
+            ids.extend(batch.iter().map(|c| c.frame.frame_id));
+        }
+    }
+
+    #[tokio::test]
+    async fn claims_before_and_past_the_horizon_agree_with_the_rows() {
+        let (_dir, catalogue, run_id, config_id) = catalogue(100).await;
+        let io = SqliteStageStore::open(catalogue.path().to_path_buf(), selection(config_id)).unwrap();
+        assert_eq!(io.inner.horizon, 0, "a fresh stage has no horizon");
+        // Done 1..=40 except 7; 7 failed for good, 8 failed retryably; 50 done with an old
+        // configuration (pending again); 60 failed for good under an old configuration.
+        let mut outcomes: Vec<FrameOutcome> = (1..=40).filter(|id| *id != 7 && *id != 8).map(done).collect();
+        outcomes.extend([failed(7, false), failed(8, true), done(50), failed(60, false)]);
+        io.write_outcomes(run_id, outcomes, Vec::new(), false).await.unwrap();
+        let old = catalogue.stage_config_id("sun", 1, &serde_json::json!({"old": true})).await.unwrap();
+        let connection = Connection::open(catalogue.path()).unwrap();
+        connection.execute("UPDATE sun SET config_id = ? WHERE frame_id = 50", [old]).unwrap();
+        connection.execute("UPDATE failures SET config_id = ? WHERE frame_id = 60", [old]).unwrap();
+        drop(io);
+
+        let expected: Vec<i64> = std::iter::once(8).chain(41..=100).collect();
+        let io = SqliteStageStore::open(catalogue.path().to_path_buf(), selection(config_id)).unwrap();
+        assert_eq!(io.horizon(), Some(60));
+        // 8 and 41..=60 up to the horizon; 61..=100 past it.
+        assert_eq!(io.count_pending_before_writes().await.unwrap(), 21);
+        assert_eq!(io.count_pending_unchanged_by_writes().await.unwrap(), 40);
+        // Batches that straddle the horizon and batches wholly past it.
+        for limit in [1, 7, 1000] {
+            assert_eq!(claim_all(&io, limit).await, expected, "batches of {limit}");
+        }
+        // The frame with a failure row says so (its failure is cleared on success).
+        let first = io.claim(0, 1).await.unwrap();
+        assert!(first[0].had_failure);
+        let past = io.claim(60, 1).await.unwrap();
+        assert_eq!((past[0].frame.frame_id, past[0].had_failure), (61, false));
+    }
+
+    #[tokio::test]
+    async fn multi_row_upserts_replace_outdated_rows_and_count() {
+        let (_dir, catalogue, run_id, config_id) = catalogue(100).await;
+        let io = SqliteStageStore::open(catalogue.path().to_path_buf(), selection(config_id)).unwrap();
+        // 70 rows: two full multi-row statements and a remainder of 6, one failure between.
+        let mut outcomes: Vec<FrameOutcome> = (1..=70).map(done).collect();
+        outcomes[40] = failed(41, true);
+        assert_eq!(
+            io.write_outcomes(run_id, outcomes, Vec::new(), false).await.unwrap(),
+            Written { done: 69, failed: 1, waiting: 0 }
+        );
+        // Rewritten: the same frames' rows are replaced, the failure cleared.
+        let outcomes: Vec<FrameOutcome> = (1..=70).map(done).collect();
+        assert_eq!(
+            io.write_outcomes(run_id, outcomes, Vec::new(), true).await.unwrap(),
+            Written { done: 70, failed: 0, waiting: 0 }
+        );
+        let connection = Connection::open(catalogue.path()).unwrap();
+        let (rows, sum): (i64, f64) = connection
+            .query_row("SELECT count(*), sum(altitude_deg) FROM sun", [], |r| Ok((r.get(0)?, r.get(1)?)))
+            .unwrap();
+        assert_eq!((rows, sum), (70, (1..=70).sum::<i64>() as f64));
+        let failures: i64 = connection.query_row("SELECT count(*) FROM failures", [], |r| r.get(0)).unwrap();
+        assert_eq!(failures, 0);
+        let processed: i64 =
+            connection.query_row("SELECT processed FROM runs WHERE run_id = ?", [run_id], |r| r.get(0)).unwrap();
+        assert_eq!(processed, 139);
+    }
+
+    #[tokio::test]
+    async fn waiting_frames_stay_pending_whatever_the_number_of_runs() {
+        let (_dir, catalogue, run_id, config_id) = catalogue(3).await;
+        let io = SqliteStageStore::open(catalogue.path().to_path_buf(), selection(config_id)).unwrap();
+        let waiting = |frame_id| FrameOutcome::Waiting { frame_id, reason: "no data yet".into() };
+        // More runs than max_attempts (3): a waiting frame is still pending, a failing one not.
+        for _ in 0..5 {
+            let written =
+                io.write_outcomes(run_id, vec![waiting(1), failed(2, true), done(3)], Vec::new(), true).await.unwrap();
+            assert_eq!(written, Written { done: 1, failed: 1, waiting: 1 });
+        }
+        drop(io);
+        let io = SqliteStageStore::open(catalogue.path().to_path_buf(), selection(config_id)).unwrap();
+        assert_eq!(claim_all(&io, 10).await, vec![1]);
+        let connection = Connection::open(catalogue.path()).unwrap();
+        let (attempts, retryable, error): (i64, bool, String) = connection
+            .query_row("SELECT attempts, retryable, last_error FROM failures WHERE frame_id = 1", [], |r| {
+                Ok((r.get(0)?, r.get(1)?, r.get(2)?))
+            })
+            .unwrap();
+        assert_eq!((attempts, retryable, error.as_str()), (0, true, "no data yet"));
+        let failed_counted: i64 =
+            connection.query_row("SELECT failed FROM runs WHERE run_id = ?", [run_id], |r| r.get(0)).unwrap();
+        assert_eq!(failed_counted, 5, "waiting is not failing");
+        // Once its data is there, it is done and its failure row goes.
+        io.write_outcomes(run_id, vec![done(1)], Vec::new(), true).await.unwrap();
+        let left: i64 =
+            connection.query_row("SELECT count(*) FROM failures WHERE frame_id = 1", [], |r| r.get(0)).unwrap();
+        assert_eq!(left, 0);
+    }
+
+    #[tokio::test]
+    async fn results_for_frames_deleted_after_their_claim_are_dropped() {
+        let (_dir, catalogue, run_id, config_id) = catalogue(10).await;
+        let io = SqliteStageStore::open(catalogue.path().to_path_buf(), selection(config_id)).unwrap();
+        let claimed = io.claim(0, 10).await.unwrap();
+        assert_eq!(claimed.len(), 10);
+        // Someone else's SQL deletes two claimed frames (cascading to nothing yet).
+        let connection = Connection::open(catalogue.path()).unwrap();
+        connection.execute("DELETE FROM frames WHERE frame_id IN (3, 9)", []).unwrap();
+        let outcomes: Vec<FrameOutcome> = claimed
+            .iter()
+            .map(|c| if c.frame.frame_id == 9 { failed(9, true) } else { done(c.frame.frame_id) })
+            .collect();
+        assert_eq!(
+            io.write_outcomes(run_id, outcomes, Vec::new(), false).await.unwrap(),
+            Written { done: 8, failed: 0, waiting: 0 }
+        );
+        let orphans: i64 = connection
+            .query_row(
+                "SELECT (SELECT count(*) FROM sun WHERE frame_id NOT IN (SELECT frame_id FROM frames))
+                      + (SELECT count(*) FROM failures WHERE frame_id NOT IN (SELECT frame_id FROM frames))",
+                [],
+                |r| r.get(0),
+            )
+            .unwrap();
+        assert_eq!(orphans, 0);
+        let rows: i64 = connection.query_row("SELECT count(*) FROM sun", [], |r| r.get(0)).unwrap();
+        assert_eq!(rows, 8);
+    }
+}

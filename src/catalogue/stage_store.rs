@@ -1,0 +1,137 @@
+//! The interface between the runner and a catalogue backend for one stage run: claims of
+//! pending frames and the batch writer ([`StageStore`]), and a read-only walk over pending
+//! frames ([`PendingScan`]). `sqlite` and `postgres` implement both; the runner and the
+//! stages see only these traits.
+//!
+//! Pending for a stage = applicable frames without a row of the current configuration in the
+//! stage's table, minus frames whose failure under the current configuration is permanent or
+//! out of attempts (unless retrying failures). Claims come in `frame_id` order and one run
+//! never gets a frame twice. Every write of a batch's outcomes is one transaction that keeps
+//! the invariant: a frame has a result row or a failure row for a stage, never both
+//! ([`super::outcomes`] is the part of it both backends share).
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use super::postgres::stage_store::{PgPendingScan, PgStageStore};
+use super::selection::Selection;
+use super::sqlite::SqliteStageStore;
+use super::{Backend, Catalogue};
+use crate::frame::Frame;
+use crate::stage::{FrameOutcome, Written};
+
+/// A frame handed to a stage, and whether it carries a failure row to clear on success.
+#[derive(Debug, Clone)]
+pub struct ClaimedFrame {
+    pub frame: Frame,
+    pub had_failure: bool,
+}
+
+/// Where and when a pending frame was taken (what `run --plan` needs).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PendingPosition {
+    pub frame_id: i64,
+    pub lat: Option<f64>,
+    pub lon: Option<f64>,
+    pub unix_seconds: f64,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum StageStoreError {
+    #[error("catalogue {path}: {source}")]
+    Sqlite { path: PathBuf, source: rusqlite::Error },
+    #[error("catalogue {path}: {source}")]
+    Postgres { path: PathBuf, source: sqlx::Error },
+}
+
+/// Claims and writes for one stage run. A backend's store is shared by the run's tasks
+/// (`Arc<dyn StageStore>`): the claimer, the workers' writer and the progress.
+#[async_trait::async_trait]
+pub trait StageStore: Send + Sync {
+    /// Up to `limit` pending frames in `frame_id` order. `after` is the run's cursor (the
+    /// last frame it was handed); a backend whose workers share a cursor may ignore it.
+    /// Empty when nothing is left for this run.
+    async fn claim(&self, after: i64, limit: usize) -> Result<Vec<ClaimedFrame>, StageStoreError>;
+
+    /// The pending frames whose number this run's own writes could change, counted before
+    /// the first write: the progress bar's first total.
+    async fn count_pending_before_writes(&self) -> Result<u64, StageStoreError>;
+
+    /// The pending frames no write of this run can change, counted while the work goes on
+    /// (it may be a long scan); 0 where the first count holds them all.
+    async fn count_pending_unchanged_by_writes(&self) -> Result<u64, StageStoreError> {
+        Ok(0)
+    }
+
+    /// For the log: the frame id past which claims read `frames` alone, where a backend has
+    /// one (SQLite's horizon).
+    fn horizon(&self) -> Option<i64> {
+        None
+    }
+
+    /// Whether other workers may work on the stage at the same time (then the run's
+    /// progress follows theirs through [`Self::others_on_stage`]).
+    fn is_shared(&self) -> bool {
+        false
+    }
+
+    /// The frames (written or failed) of each other worker on this stage now, by run id.
+    async fn others_on_stage(&self) -> Result<Vec<(i64, u64)>, StageStoreError> {
+        Ok(Vec::new())
+    }
+
+    /// Writes one batch of outcomes in one transaction: result rows upserted, failure rows
+    /// upserted (attempts counted per configuration, a failed frame's outdated row deleted),
+    /// the run's counts advanced. `frames`: the claimed frames the outcomes are for, in their
+    /// order (each row's cell in the rollup comes from its frame). `clear_failures`: some
+    /// frames of the batch had failure rows (deleted on success). A backend that shares the
+    /// stage writes only what this run still holds.
+    async fn write_outcomes(
+        &self,
+        run_id: i64,
+        outcomes: Vec<FrameOutcome>,
+        frames: Vec<Arc<[Frame]>>,
+        clear_failures: bool,
+    ) -> Result<Written, StageStoreError>;
+
+    /// Gives back what the run still holds (claims of batches it abandoned).
+    async fn release(&self) -> Result<(), StageStoreError> {
+        Ok(())
+    }
+}
+
+/// A read-only walk over a stage's pending frames (`run --plan`, the weather stage's
+/// planning): nothing is claimed, and frames other workers hold are included.
+#[async_trait::async_trait]
+pub trait PendingScan: Send + Sync {
+    /// Up to `limit` pending frames after `after`, in `frame_id` order.
+    async fn positions(&self, after: i64, limit: usize) -> Result<Vec<PendingPosition>, StageStoreError>;
+}
+
+impl Catalogue {
+    /// Opens the claims and the writer for one stage run by `run_id`. `lease`: how long a
+    /// claim on a shared catalogue holds its frames without a heartbeat.
+    pub async fn stage_store(
+        &self,
+        selection: Selection,
+        run_id: i64,
+        lease: Duration,
+    ) -> Result<Arc<dyn StageStore>, StageStoreError> {
+        let path = self.path().to_path_buf();
+        Ok(match &self.backend {
+            Backend::Sqlite(_) => Arc::new(SqliteStageStore::open(path, selection)?),
+            Backend::Postgres(pg) => {
+                Arc::new(PgStageStore::new(pg.pool.clone(), path, selection, run_id, lease).await?)
+            }
+        })
+    }
+
+    pub fn pending_scan(&self, selection: Selection) -> Result<Box<dyn PendingScan>, StageStoreError> {
+        let path = self.path().to_path_buf();
+        Ok(match &self.backend {
+            Backend::Sqlite(_) => Box::new(SqliteStageStore::open(path, selection)?),
+            Backend::Postgres(pg) => Box::new(PgPendingScan { pool: pg.pool.clone(), selection, path }),
+        })
+    }
+}
