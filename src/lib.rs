@@ -23,6 +23,7 @@
 //! | [`export`] | labels to Parquet / CSV, streamed and atomic |
 //! | [`report`] | the HTML report of SVG pictures |
 //! | [`config`] | the TOML configuration file |
+//! | [`json`] | JSON values with numbers as Rust prints them (recorded stage parameters, model cards) |
 //! | [`progress`] | progress bars or periodic log lines |
 
 pub mod catalogue;
@@ -31,6 +32,7 @@ pub mod config;
 pub mod export;
 pub mod frame;
 pub mod ingest;
+pub mod json;
 pub mod lidar;
 pub mod limits;
 pub mod model;

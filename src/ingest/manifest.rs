@@ -9,6 +9,8 @@ use std::fs::File;
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 
+use serde_json::value::RawValue;
+
 use crate::catalogue::IngestRow;
 use crate::frame::FrameKind;
 use crate::timescale::{TimeBase, UtcNanos};
@@ -325,20 +327,22 @@ fn restart_after_line(path: &Path, start: u64) -> std::io::Result<Option<(csv::R
     Ok(Some((reader, next)))
 }
 
-/// A JSON object's members in order, duplicates kept (serde_json's map keeps the last).
-struct Members(Vec<(String, serde_json::Value)>);
+/// A JSON object's members in order, duplicates kept (serde_json's map keeps the last), each
+/// value as its JSON text: a number's text is exactly as written (read as an `f64`, a Unix time
+/// with nanoseconds would lose its last digits).
+struct Members<'a>(Vec<(String, &'a RawValue)>);
 
-impl<'de> serde::Deserialize<'de> for Members {
+impl<'de> serde::Deserialize<'de> for Members<'de> {
     fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
         struct Visitor;
         impl<'de> serde::de::Visitor<'de> for Visitor {
-            type Value = Members;
+            type Value = Members<'de>;
             fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
                 f.write_str("a JSON object")
             }
-            fn visit_map<A: serde::de::MapAccess<'de>>(self, mut map: A) -> Result<Members, A::Error> {
+            fn visit_map<A: serde::de::MapAccess<'de>>(self, mut map: A) -> Result<Members<'de>, A::Error> {
                 let mut members = Vec::new();
-                while let Some(member) = map.next_entry::<String, serde_json::Value>()? {
+                while let Some(member) = map.next_entry::<String, &'de RawValue>()? {
                     members.push(member);
                 }
                 Ok(Members(members))
@@ -346,6 +350,22 @@ impl<'de> serde::Deserialize<'de> for Members {
         }
         deserializer.deserialize_map(Visitor)
     }
+}
+
+/// A member's value as a field's text: a string's contents, a number's text as written, or
+/// `None` for null.
+fn field_text(value: &RawValue) -> Result<Option<Cow<'_, str>>, &'static str> {
+    let text = value.get();
+    Ok(match text.as_bytes().first() {
+        Some(b'n') => None,
+        // Borrowed where the string has no escapes.
+        Some(b'"') => Some(match serde_json::from_str::<&str>(text) {
+            Ok(unescaped) => Cow::Borrowed(unescaped),
+            Err(_) => Cow::Owned(serde_json::from_str::<String>(text).map_err(|_| "is not a valid string")?),
+        }),
+        Some(b'-' | b'0'..=b'9') => Some(Cow::Borrowed(text)),
+        _ => return Err("must be a string or a number"),
+    })
 }
 
 /// One JSON Lines row; `unknown` hears each key outside the format.
@@ -360,13 +380,7 @@ fn json_row(text: &str, line: u64, rules: &RowRules, unknown: &mut dyn FnMut(&st
             unknown(key);
             continue;
         };
-        raw.fields[column] = match value {
-            serde_json::Value::Null => None,
-            serde_json::Value::String(s) => Some(Cow::Borrowed(s.as_str())),
-            // With serde_json's arbitrary_precision this is the number's exact text.
-            serde_json::Value::Number(n) => Some(Cow::Owned(n.to_string())),
-            _ => return Err((line, format!("'{key}' must be a string or a number"))),
-        };
+        raw.fields[column] = field_text(value).map_err(|reason| (line, format!("'{key}' {reason}")))?;
     }
     raw.validate(line, rules).map_err(|reason| (line, reason))
 }
@@ -440,6 +454,13 @@ mod tests {
         let bad = json_row(r#"{"trip_id":"t","sensor":"s","time":true,"lat":1,"lon":1}"#, 4, &rules(), &mut |_| {});
         assert_eq!(bad.unwrap_err(), (4, "'time' must be a string or a number".to_string()));
         assert!(json_row("[1,2]", 5, &rules(), &mut |_| {}).unwrap_err().1.starts_with("not a JSON object"));
+        // Escapes are read; null is absent; a nested value is refused with its key.
+        let text =
+            r#"{"trip_id":"t\u00e9\"1","sensor":"s","time":"2017-03-04T12:00:00Z","lat":40.1,"lon":-79.9,"kind":null}"#;
+        let row = json_row(text, 6, &rules(), &mut |_| {}).unwrap();
+        assert_eq!((row.trip_id.as_str(), row.kind), ("t\u{e9}\"1", FrameKind::Other));
+        let nested = json_row(r#"{"trip_id":"t","sensor":{"a":1},"time":1,"lat":1,"lon":1}"#, 7, &rules(), &mut |_| {});
+        assert_eq!(nested.unwrap_err(), (7, "'sensor' must be a string or a number".to_string()));
     }
 
     /// Each row's line and trip (or rejection), and the unknown JSON keys.

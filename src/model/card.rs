@@ -172,7 +172,7 @@ pub enum BoxFormat {
 }
 
 // Read through a flat struct, not `#[serde(tag = "kind")]`: internally tagged enums buffer
-// numbers in a way serde_json's `arbitrary_precision` (which this crate enables) cannot read.
+// numbers as `serde_json::Value`s, which would read a card's `f32`s through `f64`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(try_from = "RawOutput", into = "RawOutput")]
 pub enum OutputSpec {
@@ -492,7 +492,7 @@ impl Card {
 
     /// The card as canonical JSON: what the catalogue stores and stage provenance hashes.
     pub fn to_json(&self) -> serde_json::Value {
-        serde_json::to_value(&self.card).expect("a card serialises")
+        crate::json::to_value(&self.card)
     }
 }
 

@@ -492,7 +492,7 @@ impl Stage for ImageStage {
         });
         // Only when on, so that catalogues annotated before class maps existed stay up to date.
         if !self.config.class_maps.is_off() {
-            params["class_maps"] = serde_json::to_value(&self.config.class_maps).expect("class_maps serialise");
+            params["class_maps"] = crate::json::to_value(&self.config.class_maps);
         }
         params
     }

@@ -504,15 +504,15 @@ impl Stage for LidarStage {
                 "method": "camera",
                 "image_model": { "name": camera.image_model.name, "sha256": camera.image_model.sha256 },
                 "max_time_offset_ns": camera.max_offset_ns,
-                "depth_gate": camera.gate,
+                "depth_gate": crate::json::to_value(&camera.gate),
             });
         }
         let model = self.configured.as_ref().map(|m| {
             serde_json::json!({
                 "method": "range-model",
                 "sha256": m.sha256,
-                "card": serde_json::to_value(&m.card.card).expect("card serialises"),
-                "hidden_points": self.config.hidden_points,
+                "card": crate::json::to_value(&m.card.card),
+                "hidden_points": crate::json::to_value(&self.config.hidden_points),
             })
         });
         serde_json::json!({ "model": model })

@@ -198,6 +198,8 @@ fn camera_method_counts_kitti_points_in_the_ground_truth_boxes_exactly(db: Db) {
         "{}",
         text(&row[4])
     );
+    // The depth gate's and the card's numbers as catalogues recorded them.
+    crate::util::assert_parameters_keep_short_numbers(&catalogue);
 }
 
 /// The camera method with the real SSD detector on the three KITTI frames, against the
@@ -238,6 +240,7 @@ fn camera_method_with_the_real_detector_on_kitti() {
         matches!(pedestrian[0][0], Integer(n) if (300..500).contains(&n)),
         "the pedestrian 8 m ahead is found, without the street behind (376 points in its 3D box): {pedestrian:?}"
     );
+    crate::util::assert_parameters_keep_short_numbers(&catalogue);
 }
 
 on_both_catalogues!(camera_method_counts_kitti_points_in_the_ground_truth_boxes_exactly);

@@ -312,3 +312,25 @@ pub fn kill_after(mut command: Command, delay: Duration) -> bool {
     child.wait().unwrap();
     true
 }
+
+/// Fails where a recorded stage parameter (`stage_configs.params`) holds an `f32` widened to
+/// an `f64`'s digits (`0.30000001192092896` for a card's 0.3): parameters must print as
+/// catalogues recorded them (`src/json.rs`), or a rebuild would make every row outdated.
+pub fn assert_parameters_keep_short_numbers(catalogue: &TestCatalogue) {
+    let rows = catalogue.query("SELECT stage, params FROM stage_configs");
+    assert!(!rows.is_empty(), "no stage configuration recorded");
+    for row in rows {
+        let (Value::Text(stage), Value::Text(params)) = (&row[0], &row[1]) else { panic!("{row:?}") };
+        let numbers = params
+            .split(|c: char| !(c.is_ascii_digit() || matches!(c, '.' | '-' | '+' | 'e' | 'E')))
+            .filter(|token| token.contains('.'));
+        for token in numbers {
+            let Ok(number) = token.parse::<f64>() else { continue };
+            let narrow = number as f32;
+            assert!(
+                f64::from(narrow) != number || format!("{narrow:?}").len() >= token.len(),
+                "stage {stage}: {token} is the f32 {narrow:?} widened to f64: {params}"
+            );
+        }
+    }
+}

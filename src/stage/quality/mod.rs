@@ -147,7 +147,7 @@ impl Stage for QualityStage {
     }
 
     fn params(&self) -> serde_json::Value {
-        serde_json::json!({ "thresholds": self.thresholds })
+        serde_json::json!({ "thresholds": crate::json::to_value(&self.thresholds) })
     }
 
     fn kinds(&self) -> &'static [FrameKind] {
