@@ -32,16 +32,15 @@
 //! max_pixels = 100000000
 //! ```
 
-use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use serde::{Deserialize, Serialize};
 
 pub use crate::limits::InputLimits;
-use crate::solar::{Atmosphere, FieldOfView};
 pub use crate::stage::image::ImageConfig;
 pub use crate::stage::lidar::LidarConfig;
+pub use crate::stage::sun::{SensorOptics, SunConfig};
 pub use crate::stage::weather::WeatherConfig;
 
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -85,37 +84,6 @@ impl Default for RunSection {
             lease_s: 15.0,
             batch_attempts: 5,
             retry_backoff_s: 1.0,
-        }
-    }
-}
-
-/// A sensor's field of view and pitch, for `sun_in_fov` and `sun_camera_angle_deg`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct SensorOptics {
-    pub horizontal_deg: f64,
-    pub vertical_deg: f64,
-    #[serde(default)]
-    pub pitch_deg: f64,
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct SunConfig {
-    pub pressure_hpa: f64,
-    pub temperature_c: f64,
-    pub default_fov: FieldOfView,
-    pub sensors: BTreeMap<String, SensorOptics>,
-}
-
-impl Default for SunConfig {
-    fn default() -> Self {
-        let atmosphere = Atmosphere::default();
-        SunConfig {
-            pressure_hpa: atmosphere.pressure_hpa,
-            temperature_c: atmosphere.temperature_c,
-            default_fov: FieldOfView::PIT30M_FRONT,
-            sensors: BTreeMap::new(),
         }
     }
 }
@@ -169,24 +137,7 @@ impl Config {
         self.weather.validate()?;
         self.image.validate()?;
         self.lidar.validate()?;
-        let sun = &self.sun;
-        anyhow::ensure!(
-            sun.pressure_hpa.is_finite() && (0.0..5000.0).contains(&sun.pressure_hpa) && sun.pressure_hpa > 0.0,
-            "sun.pressure_hpa must be between 0 and 5000 hPa"
-        );
-        anyhow::ensure!(
-            sun.temperature_c.is_finite() && (-273.0..100.0).contains(&sun.temperature_c),
-            "sun.temperature_c must be between -273 and 100 C"
-        );
-        anyhow::ensure!(sun.default_fov.is_valid(), "sun.default_fov angles must be between 0 and 180 degrees");
-        for (name, optics) in &sun.sensors {
-            let fov = FieldOfView { horizontal_deg: optics.horizontal_deg, vertical_deg: optics.vertical_deg };
-            anyhow::ensure!(fov.is_valid(), "sun.sensors.{name}: angles must be between 0 and 180 degrees");
-            anyhow::ensure!(
-                optics.pitch_deg.is_finite() && optics.pitch_deg.abs() <= 90.0,
-                "sun.sensors.{name}.pitch_deg must be between -90 and 90"
-            );
-        }
+        self.sun.validate()?;
         Ok(())
     }
 }
@@ -198,7 +149,7 @@ mod tests {
     #[test]
     fn defaults_are_pit30m_and_standard_atmosphere() {
         let config = Config::default();
-        assert_eq!(config.sun.default_fov, FieldOfView::PIT30M_FRONT);
+        assert_eq!(config.sun.default_fov, crate::solar::FieldOfView::PIT30M_FRONT);
         assert_eq!(config.sun.pressure_hpa, 1013.25);
         assert_eq!(config.sun.temperature_c, 10.0);
         config.validate().unwrap();

@@ -1,7 +1,9 @@
 //! LiDAR/camera calibrations (`drivemeta calibration add|list|remove`) and what the LiDAR
-//! stage's camera method reads for a sweep: the calibrated cameras, the camera frame nearest
-//! in time for each, and that frame's image-stage result with its class map. The SQL reads
+//! stage's camera method reads for a batch of sweeps: the calibrated cameras, the camera
+//! frame nearest in time for each, and that frame's image-stage result with its class map. The SQL reads
 //! the same on SQLite and PostgreSQL (placeholders aside), so it is written once.
+
+use std::collections::HashMap;
 
 use sqlx::Row;
 
@@ -199,91 +201,77 @@ impl Catalogue {
         })
     }
 
-    /// For one sweep: each camera calibrated with its LiDAR sensor (the trip's own
-    /// calibration first, else the every-trip one), with the camera's frame nearest in time
-    /// within `max_offset_ns` (the earlier on a tie) and that frame's image result as
-    /// `model_sha256` gives it.
+    /// For each of a batch of sweeps, in their order: each camera calibrated with its LiDAR
+    /// sensor (the trip's own calibration first, else the every-trip one, by camera name),
+    /// with the camera's frame nearest in time within `max_offset_ns` (the earlier on a tie)
+    /// and that frame's image result as `model_sha256` gives it. A sweep that is not in the
+    /// catalogue has none. One query for the whole batch.
     pub async fn camera_views(
         &self,
-        lidar_frame_id: i64,
+        sweeps: &[i64],
         max_offset_ns: i64,
         model_sha256: &str,
-    ) -> anyhow::Result<Vec<CameraView>> {
+    ) -> anyhow::Result<Vec<Vec<CameraView>>> {
+        if sweeps.is_empty() {
+            return Ok(Vec::new());
+        }
+        // Frame ids are integers: written into the SQL, the list reads the same in both
+        // dialects (SQLite has no array parameter).
+        let ids: Vec<String> = sweeps.iter().map(i64::to_string).collect();
+        let sql = format!(
+            "SELECT v.lidar_frame_id, v.calibration_pk, v.camera_sensor, v.calibration,
+                    n.frame_id, n.time_ns - v.time_ns, i.model_sha256, i.blank, i.class_map
+             FROM (SELECT f.frame_id AS lidar_frame_id, f.time_ns, c.calibration_pk, c.camera_sensor,
+                          c.calibration,
+                          (SELECT n.frame_id FROM frames n
+                           WHERE n.trip_pk = f.trip_pk AND n.sensor_pk = cs.sensor_pk
+                             AND n.time_ns BETWEEN f.time_ns - ?1 AND f.time_ns + ?1
+                           ORDER BY abs(n.time_ns - f.time_ns), n.time_ns LIMIT 1) AS nearest
+                   FROM frames f
+                   JOIN trips t ON t.trip_pk = f.trip_pk
+                   JOIN sensors s ON s.sensor_pk = f.sensor_pk
+                   JOIN calibrations c ON c.lidar_sensor = s.name
+                       AND (c.trip_id = t.trip_id OR (c.trip_id = '' AND NOT EXISTS (
+                           SELECT 1 FROM calibrations own WHERE own.trip_id = t.trip_id
+                              AND own.lidar_sensor = c.lidar_sensor AND own.camera_sensor = c.camera_sensor)))
+                   LEFT JOIN sensors cs ON cs.name = c.camera_sensor
+                   WHERE f.frame_id IN ({ids})) v
+             LEFT JOIN frames n ON n.frame_id = v.nearest
+             LEFT JOIN image i ON i.frame_id = v.nearest
+             ORDER BY v.lidar_frame_id, v.camera_sensor",
+            ids = ids.join(", "),
+        );
         on_either_pool!(self, |pool, dialect| {
-            let mut connection = pool.acquire().await.map_err(|e| self.sql_error(e))?;
-            let cameras = sqlx::query(dialect.sql(
-                "SELECT c.calibration_pk, c.camera_sensor, c.calibration, f.trip_pk, f.time_ns, cs.sensor_pk
-                 FROM frames f
-                 JOIN trips t ON t.trip_pk = f.trip_pk
-                 JOIN sensors s ON s.sensor_pk = f.sensor_pk
-                 JOIN calibrations c ON c.lidar_sensor = s.name
-                     AND (c.trip_id = t.trip_id OR (c.trip_id = '' AND NOT EXISTS (
-                         SELECT 1 FROM calibrations own WHERE own.trip_id = t.trip_id
-                            AND own.lidar_sensor = c.lidar_sensor AND own.camera_sensor = c.camera_sensor)))
-                 LEFT JOIN sensors cs ON cs.name = c.camera_sensor
-                 WHERE f.frame_id = ?
-                 ORDER BY c.camera_sensor",
-            ))
-            .bind(lidar_frame_id)
-            .fetch_all(&mut *connection)
-            .await
-            .map_err(|e| self.sql_error(e))?;
-            let mut views = Vec::with_capacity(cameras.len());
-            for camera in &cameras {
-                let calibration_pk: i64 = camera.get(0);
-                let (trip_pk, time_ns): (i64, i64) = (camera.get(3), camera.get(4));
-                let camera_sensor_pk: Option<i64> = camera.get(5);
-                let nearest = match camera_sensor_pk {
-                    None => None, // no frame of that camera was ever ingested
-                    Some(sensor_pk) => sqlx::query(dialect.sql(
-                        "SELECT frame_id, time_ns - ?3 FROM frames
-                         WHERE trip_pk = ?1 AND sensor_pk = ?2 AND time_ns BETWEEN ?3 - ?4 AND ?3 + ?4
-                         ORDER BY abs(time_ns - ?3), time_ns LIMIT 1",
-                    ))
-                    .bind(trip_pk)
-                    .bind(sensor_pk)
-                    .bind(time_ns)
-                    .bind(max_offset_ns)
-                    .fetch_optional(&mut *connection)
-                    .await
-                    .map_err(|e| self.sql_error(e))?,
-                };
-                let frame = match nearest {
-                    None => None,
-                    Some(row) => {
-                        let frame_id: i64 = row.get(0);
-                        let image = sqlx::query(
-                            dialect.sql("SELECT model_sha256, blank, class_map FROM image WHERE frame_id = ?"),
-                        )
-                        .bind(frame_id)
-                        .fetch_optional(&mut *connection)
-                        .await
-                        .map_err(|e| self.sql_error(e))?;
-                        let image = match image {
+            let rows = sqlx::query(dialect.sql(&sql))
+                .bind(max_offset_ns)
+                .fetch_all(pool)
+                .await
+                .map_err(|e| self.sql_error(e))?;
+            let mut by_sweep: HashMap<i64, Vec<CameraView>> = HashMap::new();
+            for row in &rows {
+                let calibration_pk: i64 = row.try_get(1)?;
+                let frame = match row.try_get::<Option<i64>, _>(4)? {
+                    None => None, // no frame of that camera within the offset, or none ingested
+                    Some(frame_id) => {
+                        let image = match row.try_get::<Option<String>, _>(6)? {
                             None => ImageResult::Missing,
-                            Some(image) => {
-                                let sha256: String = image.get(0);
-                                let map: Option<Vec<u8>> = image.get(2);
-                                if sha256 != model_sha256 {
-                                    ImageResult::OtherModel { sha256 }
-                                } else if image.get::<i64, _>(1) != 0 {
-                                    ImageResult::Blank
-                                } else {
-                                    map.map_or(ImageResult::NoClassMap, ImageResult::ClassMap)
-                                }
-                            }
+                            Some(sha256) if sha256 != model_sha256 => ImageResult::OtherModel { sha256 },
+                            Some(_) if row.try_get::<i64, _>(7)? != 0 => ImageResult::Blank,
+                            Some(_) => row
+                                .try_get::<Option<Vec<u8>>, _>(8)?
+                                .map_or(ImageResult::NoClassMap, ImageResult::ClassMap),
                         };
-                        Some(CameraFrame { frame_id, offset_ns: row.get(1), image })
+                        Some(CameraFrame { frame_id, offset_ns: row.try_get(5)?, image })
                     }
                 };
-                views.push(CameraView {
-                    camera_sensor: camera.get(1),
+                by_sweep.entry(row.try_get(0)?).or_default().push(CameraView {
+                    camera_sensor: row.try_get(2)?,
                     calibration_pk,
-                    calibration: stored(camera.get(2), calibration_pk)?,
+                    calibration: stored(row.try_get(3)?, calibration_pk)?,
                     frame,
                 });
             }
-            Ok(views)
+            Ok(sweeps.iter().map(|sweep| by_sweep.remove(sweep).unwrap_or_default()).collect())
         })
     }
 }
@@ -342,17 +330,21 @@ mod tests {
     #[tokio::test]
     async fn trips_use_their_own_calibration_else_the_shared_one() {
         let (_dir, catalogue) = catalogue().await;
-        assert!(catalogue.camera_views(1, 50_000_000, "sha").await.unwrap().is_empty());
+        assert_eq!(catalogue.camera_views(&[1, 2], 50_000_000, "sha").await.unwrap(), [vec![], vec![]]);
         catalogue.add_calibration(None, "velo", "front", &calibration(0.0), "shared").await.unwrap();
         catalogue.add_calibration(Some("b"), "velo", "front", &calibration(5.0), "own").await.unwrap();
-        let a = catalogue.camera_views(1, 50_000_000, "sha").await.unwrap();
-        let b = catalogue.camera_views(2, 50_000_000, "sha").await.unwrap();
+        let a = catalogue.camera_views(&[1], 50_000_000, "sha").await.unwrap().remove(0);
+        let b = catalogue.camera_views(&[2], 50_000_000, "sha").await.unwrap().remove(0);
         assert_eq!((a.len(), b.len()), (1, 1));
         assert_eq!(a[0].calibration, calibration(0.0));
         assert_eq!(b[0].calibration, calibration(5.0));
+        // A batch: each sweep its own views, in the batch's order; a sweep not in the
+        // catalogue has none.
+        let batch = catalogue.camera_views(&[2, 99, 1], 50_000_000, "sha").await.unwrap();
+        assert_eq!(batch, [b.clone(), vec![], a.clone()]);
         // A camera no frame was ingested for is listed without a frame.
         catalogue.add_calibration(None, "velo", "rear", &calibration(0.0), "shared").await.unwrap();
-        let a = catalogue.camera_views(1, 50_000_000, "sha").await.unwrap();
+        let a = catalogue.camera_views(&[1], 50_000_000, "sha").await.unwrap().remove(0);
         assert_eq!(
             a.iter().map(|v| (v.camera_sensor.as_str(), v.frame.is_some())).collect::<Vec<_>>(),
             [("front", true), ("rear", false)]
@@ -365,17 +357,17 @@ mod tests {
         catalogue.add_calibration(None, "velo", "front", &calibration(0.0), "shared").await.unwrap();
         let nearest = |views: Vec<CameraView>| views[0].frame.clone();
         // 40 ms either side: a tie, the earlier frame wins; it has no image row yet.
-        let tie = nearest(catalogue.camera_views(1, 50_000_000, "sha").await.unwrap()).unwrap();
+        let tie = nearest(catalogue.camera_views(&[1], 50_000_000, "sha").await.unwrap().remove(0)).unwrap();
         assert_eq!((tie.frame_id, tie.offset_ns, tie.image), (11, -40_000_000, ImageResult::Missing));
         // Too strict an offset: no frame.
-        assert_eq!(nearest(catalogue.camera_views(1, 30_000_000, "sha").await.unwrap()), None);
+        assert_eq!(nearest(catalogue.camera_views(&[1], 30_000_000, "sha").await.unwrap().remove(0)), None);
         // Without frame 11, frame 12 is nearest: its class map, or another model's result.
         Connection::open(catalogue.path()).unwrap().execute("DELETE FROM frames WHERE frame_id = 11", []).unwrap();
-        let later = nearest(catalogue.camera_views(1, 50_000_000, "sha").await.unwrap()).unwrap();
+        let later = nearest(catalogue.camera_views(&[1], 50_000_000, "sha").await.unwrap().remove(0)).unwrap();
         assert_eq!((later.frame_id, later.image), (12, ImageResult::ClassMap(vec![1])));
-        let other = nearest(catalogue.camera_views(1, 50_000_000, "new").await.unwrap()).unwrap();
+        let other = nearest(catalogue.camera_views(&[1], 50_000_000, "new").await.unwrap().remove(0)).unwrap();
         assert_eq!(other.image, ImageResult::OtherModel { sha256: "sha".into() });
-        let blank = nearest(catalogue.camera_views(2, 50_000_000, "sha").await.unwrap()).unwrap();
+        let blank = nearest(catalogue.camera_views(&[2], 50_000_000, "sha").await.unwrap().remove(0)).unwrap();
         assert_eq!((blank.frame_id, blank.image), (21, ImageResult::Blank));
     }
 

@@ -48,6 +48,16 @@ impl Selection {
         if self.with_upstream { self.table.needs.len() } else { 0 }
     }
 
+    /// `AND <trip_key> IN (...)` where the run is restricted to some trips, else nothing.
+    /// `trip_key` is how the dialect's claims write `f.trip_pk` (SQLite's adds a planner hint).
+    pub(super) fn trips_sql(&self, trip_key: &str) -> String {
+        if self.trip_keys.is_empty() {
+            return String::new();
+        }
+        let keys: Vec<String> = self.trip_keys.iter().map(i64::to_string).collect();
+        format!("AND {trip_key} IN ({})", keys.join(", "))
+    }
+
     /// The selected kinds as a list of SQL literals (`'image', 'lidar'`).
     pub(super) fn kinds_sql(&self) -> String {
         let kinds: Vec<String> = self.kinds.iter().map(|k| format!("'{}'", k.as_str())).collect();

@@ -188,7 +188,40 @@ struct CameraMethod {
     dynamic_priors: Vec<Option<ObjectPrior>>,
     gate: DepthGate,
     max_offset_ns: i64,
-    catalogue: Catalogue,
+    views: Arc<dyn CameraViewSource>,
+}
+
+/// Where the camera method finds what it reads for a batch of sweeps: the catalogue
+/// ([`Catalogue::camera_views`], one read per batch). A trait, so that the stage holds no
+/// database handle.
+#[async_trait::async_trait]
+pub trait CameraViewSource: Send + Sync {
+    /// Each sweep's calibrated cameras with their nearest frames and image results, in the
+    /// sweeps' order.
+    async fn camera_views(
+        &self,
+        sweeps: &[i64],
+        max_offset_ns: i64,
+        model_sha256: &str,
+    ) -> anyhow::Result<Vec<Vec<CameraView>>>;
+
+    async fn has_calibrations(&self) -> anyhow::Result<bool>;
+}
+
+#[async_trait::async_trait]
+impl CameraViewSource for Catalogue {
+    async fn camera_views(
+        &self,
+        sweeps: &[i64],
+        max_offset_ns: i64,
+        model_sha256: &str,
+    ) -> anyhow::Result<Vec<Vec<CameraView>>> {
+        Catalogue::camera_views(self, sweeps, max_offset_ns, model_sha256).await
+    }
+
+    async fn has_calibrations(&self) -> anyhow::Result<bool> {
+        Ok(!self.calibrations().await?.is_empty())
+    }
 }
 
 pub struct LidarStage {
@@ -233,7 +266,7 @@ impl LidarStage {
                     dynamic_priors,
                     gate: config.depth_gate,
                     max_offset_ns: (config.max_time_offset_s * 1e9).round() as i64,
-                    catalogue: catalogue.clone(),
+                    views: Arc::new(catalogue.clone()),
                 }))
             }
         };
@@ -520,8 +553,7 @@ impl Stage for LidarStage {
 
     async fn prepare(&self) -> anyhow::Result<()> {
         if let Some(camera) = &self.camera {
-            let calibrations = camera.catalogue.calibrations().await?;
-            if calibrations.is_empty() {
+            if !camera.views.has_calibrations().await? {
                 tracing::warn!(
                     "the LiDAR camera method has no calibration in the catalogue: every sweep will wait; \
                      add them with `drivemeta calibration add`"
@@ -550,15 +582,11 @@ impl Stage for LidarStage {
 
     async fn process(&self, frames: Arc<[Frame]>) -> Result<Vec<FrameOutcome>, BatchError> {
         if let Some(camera) = &self.camera {
-            let mut views = Vec::with_capacity(frames.len());
-            for frame in frames.iter() {
-                let found = camera
-                    .catalogue
-                    .camera_views(frame.frame_id, camera.max_offset_ns, &camera.image_model.sha256)
-                    .await
-                    .map_err(|e| BatchError::Retry(format!("reading the camera frames of a sweep: {e:#}")))?;
-                views.push(found);
-            }
+            let sweeps: Vec<i64> = frames.iter().map(|frame| frame.frame_id).collect();
+            let views = (camera.views)
+                .camera_views(&sweeps, camera.max_offset_ns, &camera.image_model.sha256)
+                .await
+                .map_err(|e| BatchError::Retry(format!("reading the camera frames of the sweeps: {e:#}")))?;
             let (method, limits) = (Arc::clone(camera), self.limits);
             return tokio::task::spawn_blocking(move || {
                 frames

@@ -5,7 +5,8 @@
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
-use crate::config::{SensorOptics, SunConfig};
+use serde::{Deserialize, Serialize};
+
 use crate::frame::Frame;
 use crate::solar::{self, Atmosphere, FieldOfView, Orientation};
 use crate::stage::{BatchError, Column, FrameOutcome, Measure, Stage, StageTable, Value};
@@ -13,6 +14,62 @@ use crate::timescale::Ut1JulianDate;
 
 /// Version 1: NREL SPA (solar-positioning 0.7.2) with UT1 - UTC and delta T from IERS EOP C04.
 pub const SUN_STAGE_VERSION: u32 = 1;
+
+/// A sensor's field of view and pitch, for `sun_in_fov` and `sun_camera_angle_deg`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SensorOptics {
+    pub horizontal_deg: f64,
+    pub vertical_deg: f64,
+    #[serde(default)]
+    pub pitch_deg: f64,
+}
+
+/// The `[sun]` section of the configuration file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SunConfig {
+    pub pressure_hpa: f64,
+    pub temperature_c: f64,
+    pub default_fov: FieldOfView,
+    pub sensors: BTreeMap<String, SensorOptics>,
+}
+
+impl Default for SunConfig {
+    fn default() -> Self {
+        let atmosphere = Atmosphere::default();
+        SunConfig {
+            pressure_hpa: atmosphere.pressure_hpa,
+            temperature_c: atmosphere.temperature_c,
+            default_fov: FieldOfView::PIT30M_FRONT,
+            sensors: BTreeMap::new(),
+        }
+    }
+}
+
+impl SunConfig {
+    /// Refuses values the solar computation cannot use, naming the key.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        anyhow::ensure!(
+            self.pressure_hpa.is_finite() && (0.0..5000.0).contains(&self.pressure_hpa) && self.pressure_hpa > 0.0,
+            "self.pressure_hpa must be between 0 and 5000 hPa"
+        );
+        anyhow::ensure!(
+            self.temperature_c.is_finite() && (-273.0..100.0).contains(&self.temperature_c),
+            "self.temperature_c must be between -273 and 100 C"
+        );
+        anyhow::ensure!(self.default_fov.is_valid(), "sun.default_fov angles must be between 0 and 180 degrees");
+        for (name, optics) in &self.sensors {
+            let fov = FieldOfView { horizontal_deg: optics.horizontal_deg, vertical_deg: optics.vertical_deg };
+            anyhow::ensure!(fov.is_valid(), "sun.sensors.{name}: angles must be between 0 and 180 degrees");
+            anyhow::ensure!(
+                optics.pitch_deg.is_finite() && optics.pitch_deg.abs() <= 90.0,
+                "sun.sensors.{name}.pitch_deg must be between -90 and 90"
+            );
+        }
+        Ok(())
+    }
+}
 
 /// NREL SPA, topocentric, for the frame's time and place.
 pub(crate) static SUN_TABLE: StageTable = StageTable {

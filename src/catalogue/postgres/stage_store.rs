@@ -838,12 +838,7 @@ fn upstream_values(types: &[SqlType], row: &sqlx::postgres::PgRow) -> Result<Vec
 }
 
 fn trips_sql(selection: &Selection) -> String {
-    if selection.trip_keys.is_empty() {
-        String::new()
-    } else {
-        let keys: Vec<String> = selection.trip_keys.iter().map(i64::to_string).collect();
-        format!("AND f.trip_pk IN ({})", keys.join(", "))
-    }
+    selection.trips_sql("f.trip_pk")
 }
 
 /// The claim's scan. $1 config id, $2 stage, $3 max attempts, $4 retry all failures, $5 after,

@@ -49,12 +49,7 @@ fn lean_from_where(selection: &Selection, with_upstream: bool) -> String {
 
 fn trips_sql(selection: &Selection) -> String {
     // Unary `+` keeps SQLite from choosing the trip index and sorting every batch.
-    if selection.trip_keys.is_empty() {
-        String::new()
-    } else {
-        let keys: Vec<String> = selection.trip_keys.iter().map(i64::to_string).collect();
-        format!("AND +f.trip_pk IN ({})", keys.join(", "))
-    }
+    selection.trips_sql("+f.trip_pk")
 }
 
 /// The `FROM ... WHERE` shared by the claim and count queries before the horizon.
