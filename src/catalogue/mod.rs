@@ -84,6 +84,7 @@ mod outcomes;
 mod postgres;
 mod reader;
 mod rollup;
+mod runs;
 mod schema;
 mod selection;
 mod sqlite;
@@ -110,8 +111,8 @@ use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use std::time::Duration;
 
+use sqlx::SqlitePool as Pool;
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous};
-use sqlx::{Row, SqlitePool as Pool};
 
 /// Marks a SQLite file as a drivemeta catalogue (`PRAGMA application_id`, "DRMT").
 pub const APPLICATION_ID: i32 = 0x4452_4D54;
@@ -527,21 +528,7 @@ impl Catalogue {
 
     /// Records the start of a command; returns its run id.
     pub async fn begin_run(&self, command: &str, config: &serde_json::Value) -> Result<i64, CatalogueError> {
-        if let Backend::Postgres(pg) = &self.backend {
-            return pg.begin_run(command, config).await.map_err(|e| self.sql_error(e));
-        }
-        sqlx::query_scalar(
-            "INSERT INTO runs (command, status, started_at, drivemeta_version, pid, config)
-             VALUES (?, 'running', ?, ?, ?, ?) RETURNING run_id",
-        )
-        .bind(command)
-        .bind(now_text())
-        .bind(env!("CARGO_PKG_VERSION"))
-        .bind(i64::from(std::process::id()))
-        .bind(config.to_string())
-        .fetch_one(self.pool()?)
-        .await
-        .map_err(|e| self.sql_error(e))
+        self.runs().begin_run(command, config).await.map_err(|e| self.sql_error(e))
     }
 
     /// Recomputes the `label_cells` cells of the trips that writes left stale (see
@@ -589,18 +576,7 @@ impl Catalogue {
         status: &str,
         details: &serde_json::Value,
     ) -> Result<(), CatalogueError> {
-        if let Backend::Postgres(pg) = &self.backend {
-            return pg.finish_run(run_id, status, details).await.map_err(|e| self.sql_error(e));
-        }
-        sqlx::query("UPDATE runs SET status = ?, finished_at = ?, details = ? WHERE run_id = ?")
-            .bind(status)
-            .bind(now_text())
-            .bind(details.to_string())
-            .bind(run_id)
-            .execute(self.pool()?)
-            .await
-            .map_err(|e| self.sql_error(e))?;
-        Ok(())
+        self.runs().finish_run(run_id, status, details).await.map_err(|e| self.sql_error(e))
     }
 
     /// Records that a command ended with an error, and passes the error on.
@@ -616,17 +592,7 @@ impl Catalogue {
     /// holding the run lock, so that none of them can be alive. PostgreSQL: the runs whose
     /// heartbeat is older than `lease` (other workers may be alive).
     pub async fn mark_abandoned_runs(&self, except_run_id: i64, lease: Duration) -> Result<u64, CatalogueError> {
-        if let Backend::Postgres(pg) = &self.backend {
-            return pg.mark_abandoned_runs(except_run_id, lease).await.map_err(|e| self.sql_error(e));
-        }
-        let result = sqlx::query(
-            "UPDATE runs SET status = 'abandoned' WHERE status = 'running' AND command = 'run' AND run_id <> ?",
-        )
-        .bind(except_run_id)
-        .execute(self.pool()?)
-        .await
-        .map_err(|e| self.sql_error(e))?;
-        Ok(result.rows_affected())
+        self.runs().mark_abandoned_runs(except_run_id, lease).await.map_err(|e| self.sql_error(e))
     }
 
     /// Marks ingests recorded as running whose process is gone (killed, or out of disk) as
@@ -635,30 +601,15 @@ impl Catalogue {
     /// alive, or a pid reused since, keeps its row `running`, so a live ingest is never marked.
     /// A PostgreSQL ingest of another host is gone when it recorded no batch for 30 minutes.
     pub async fn mark_dead_ingests_abandoned(&self) -> Result<u64, CatalogueError> {
-        let pool = match &self.backend {
+        self.runs().mark_dead_ingests_abandoned(INGEST_SILENCE).await.map_err(|e| self.sql_error(e))
+    }
+
+    /// The backend's record of runs (see [`runs::Runs`]).
+    fn runs(&self) -> &dyn runs::Runs {
+        match &self.backend {
             Backend::Sqlite(pool) => pool,
-            Backend::Postgres(pg) => {
-                return pg.mark_dead_ingests_abandoned(INGEST_SILENCE).await.map_err(|e| self.sql_error(e));
-            }
-        };
-        let running: Vec<(i64, i64)> =
-            sqlx::query_as("SELECT run_id, pid FROM runs WHERE status = 'running' AND command = 'ingest'")
-                .fetch_all(pool)
-                .await
-                .map_err(|e| self.sql_error(e))?;
-        let mut marked = 0;
-        for (run_id, pid) in running {
-            if pid == i64::from(std::process::id()) || process_alive(pid) {
-                continue;
-            }
-            marked += sqlx::query("UPDATE runs SET status = 'abandoned' WHERE run_id = ? AND status = 'running'")
-                .bind(run_id)
-                .execute(pool)
-                .await
-                .map_err(|e| self.sql_error(e))?
-                .rows_affected();
+            Backend::Postgres(pg) => pg,
         }
-        Ok(marked)
     }
 
     /// The id of a stage configuration (version + parameters), registering it if new.
@@ -669,19 +620,19 @@ impl Catalogue {
         params: &serde_json::Value,
     ) -> Result<i64, CatalogueError> {
         let params = params.to_string();
-        if let Backend::Postgres(pg) = &self.backend {
-            return pg.stage_config_id(stage, version, &params).await.map_err(|e| self.sql_error(e));
-        }
-        sqlx::query(
-            "INSERT INTO stage_configs (stage, version, params, first_used_at) VALUES (?, ?, ?, ?)
-             ON CONFLICT (stage, version, params) DO NOTHING",
-        )
-        .bind(stage)
-        .bind(i64::from(version))
-        .bind(&params)
-        .bind(now_text())
-        .execute(self.pool()?)
-        .await
+        on_either_pool!(self, |pool, dialect| {
+            sqlx::query(dialect.sql(
+                "INSERT INTO stage_configs (stage, version, params, first_used_at) VALUES (?, ?, ?, ?)
+                 ON CONFLICT (stage, version, params) DO NOTHING",
+            ))
+            .bind(stage)
+            .bind(i64::from(version))
+            .bind(&params)
+            .bind(now_text())
+            .execute(pool)
+            .await
+            .map(drop)
+        })
         .map_err(|e| self.sql_error(e))?;
         self.find_stage_config(stage, version, &params).await.map(|id| id.expect("just inserted"))
     }
@@ -693,31 +644,30 @@ impl Catalogue {
         version: u32,
         params: &str,
     ) -> Result<Option<i64>, CatalogueError> {
-        if let Backend::Postgres(pg) = &self.backend {
-            return pg.find_stage_config(stage, version, params).await.map_err(|e| self.sql_error(e));
-        }
-        sqlx::query("SELECT config_id FROM stage_configs WHERE stage = ? AND version = ? AND params = ?")
+        on_either_pool!(self, |pool, dialect| {
+            sqlx::query_scalar(
+                dialect.sql("SELECT config_id FROM stage_configs WHERE stage = ? AND version = ? AND params = ?"),
+            )
             .bind(stage)
             .bind(i64::from(version))
             .bind(params)
-            .fetch_optional(self.pool()?)
+            .fetch_optional(pool)
             .await
-            .map(|row| row.map(|r| r.get::<i64, _>(0)))
-            .map_err(|e| self.sql_error(e))
+        })
+        .map_err(|e| self.sql_error(e))
     }
 
     /// The most recently registered configuration of a stage at `version` (what the last
     /// run used), for `status` when no configuration file is given.
     pub async fn latest_stage_config(&self, stage: &str, version: u32) -> Result<Option<i64>, CatalogueError> {
-        if let Backend::Postgres(pg) = &self.backend {
-            return pg.latest_stage_config(stage, version).await.map_err(|e| self.sql_error(e));
-        }
-        sqlx::query_scalar("SELECT max(config_id) FROM stage_configs WHERE stage = ? AND version = ?")
-            .bind(stage)
-            .bind(i64::from(version))
-            .fetch_one(self.pool()?)
-            .await
-            .map_err(|e| self.sql_error(e))
+        on_either_pool!(self, |pool, dialect| {
+            sqlx::query_scalar(dialect.sql("SELECT max(config_id) FROM stage_configs WHERE stage = ? AND version = ?"))
+                .bind(stage)
+                .bind(i64::from(version))
+                .fetch_one(pool)
+                .await
+        })
+        .map_err(|e| self.sql_error(e))
     }
 
     /// Resolves trip ids to their keys; unknown trips are an error naming them.
@@ -725,14 +675,13 @@ impl Catalogue {
         let mut keys = Vec::with_capacity(trip_ids.len());
         let mut unknown = Vec::new();
         for trip_id in trip_ids {
-            let key: Option<i64> = match &self.backend {
-                Backend::Sqlite(pool) => sqlx::query_scalar("SELECT trip_pk FROM trips WHERE trip_id = ?")
+            let key: Option<i64> = on_either_pool!(self, |pool, dialect| {
+                sqlx::query_scalar(dialect.sql("SELECT trip_pk FROM trips WHERE trip_id = ?"))
                     .bind(trip_id)
                     .fetch_optional(pool)
                     .await
-                    .map_err(|e| self.sql_error(e))?,
-                Backend::Postgres(pg) => pg.trip_key(trip_id).await.map_err(|e| self.sql_error(e))?,
-            };
+            })
+            .map_err(|e| self.sql_error(e))?;
             match key {
                 Some(key) => keys.push(key),
                 None => unknown.push(trip_id.as_str()),

@@ -15,6 +15,7 @@ use sqlx::postgres::{PgConnectOptions, PgPool, PgPoolOptions, PgSslMode};
 use sqlx::{ConnectOptions, PgConnection, Row};
 
 use super::ingest::{IngestRow, Rejection, bind_frame};
+use super::runs::Runs;
 use super::{Backend, Catalogue, CatalogueError, now_text};
 
 static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations_pg");
@@ -238,14 +239,11 @@ pub(super) async fn open(url: &str) -> Result<Catalogue, CatalogueError> {
     Ok(Catalogue { backend: Backend::Postgres(PgCatalogue { pool }), path })
 }
 
-impl PgCatalogue {
-    pub(super) async fn schema_version(&self) -> Result<i64, sqlx::Error> {
-        let applied: i64 =
-            sqlx::query_scalar("SELECT count(*) FROM _sqlx_migrations WHERE success").fetch_one(&self.pool).await?;
-        Ok(SQLITE_SCHEMA_VERSION + applied - 1)
-    }
-
-    pub(super) async fn begin_run(&self, command: &str, config: &serde_json::Value) -> Result<i64, sqlx::Error> {
+/// PostgreSQL's record of runs: each carries its host and a heartbeat, since workers on
+/// other hosts share the catalogue and no lock says which are alive.
+#[async_trait::async_trait]
+impl Runs for PgCatalogue {
+    async fn begin_run(&self, command: &str, config: &serde_json::Value) -> Result<i64, sqlx::Error> {
         sqlx::query_scalar(
             "INSERT INTO runs (command, status, started_at, drivemeta_version, pid, config, host, heartbeat_at)
              VALUES ($1, 'running', $2, $3, $4, $5, $6, now()) RETURNING run_id",
@@ -260,12 +258,7 @@ impl PgCatalogue {
         .await
     }
 
-    pub(super) async fn finish_run(
-        &self,
-        run_id: i64,
-        status: &str,
-        details: &serde_json::Value,
-    ) -> Result<(), sqlx::Error> {
+    async fn finish_run(&self, run_id: i64, status: &str, details: &serde_json::Value) -> Result<(), sqlx::Error> {
         sqlx::query(
             "UPDATE runs SET status = $1, finished_at = $2, details = $3, heartbeat_at = now() WHERE run_id = $4",
         )
@@ -280,7 +273,7 @@ impl PgCatalogue {
         Ok(())
     }
 
-    pub(super) async fn mark_abandoned_runs(&self, except_run_id: i64, lease: Duration) -> Result<u64, sqlx::Error> {
+    async fn mark_abandoned_runs(&self, except_run_id: i64, lease: Duration) -> Result<u64, sqlx::Error> {
         let result = sqlx::query(
             "UPDATE runs SET status = 'abandoned' WHERE status = 'running' AND command = 'run' AND run_id <> $1
                AND (heartbeat_at IS NULL OR heartbeat_at < now() - make_interval(secs => $2))",
@@ -294,7 +287,7 @@ impl PgCatalogue {
 
     /// Ingests recorded `running` whose process is gone: on this host, a pid no longer alive;
     /// on another, no batch recorded for `silence` (an ingest records one every few seconds).
-    pub(super) async fn mark_dead_ingests_abandoned(&self, silence: Duration) -> Result<u64, sqlx::Error> {
+    async fn mark_dead_ingests_abandoned(&self, silence: Duration) -> Result<u64, sqlx::Error> {
         let running: Vec<(i64, i64, Option<String>, Option<f64>)> = sqlx::query_as(
             "SELECT run_id, pid, host, extract(epoch FROM now() - heartbeat_at)::double precision
                FROM runs WHERE status = 'running' AND command = 'ingest'",
@@ -319,48 +312,13 @@ impl PgCatalogue {
         }
         Ok(marked)
     }
+}
 
-    pub(super) async fn stage_config_id(&self, stage: &str, version: u32, params: &str) -> Result<i64, sqlx::Error> {
-        sqlx::query(
-            "INSERT INTO stage_configs (stage, version, params, first_used_at) VALUES ($1, $2, $3, $4)
-             ON CONFLICT (stage, version, params) DO NOTHING",
-        )
-        .bind(stage)
-        .bind(i64::from(version))
-        .bind(params)
-        .bind(now_text())
-        .execute(&self.pool)
-        .await?;
-        Ok(self.find_stage_config(stage, version, params).await?.expect("just inserted"))
-    }
-
-    pub(super) async fn find_stage_config(
-        &self,
-        stage: &str,
-        version: u32,
-        params: &str,
-    ) -> Result<Option<i64>, sqlx::Error> {
-        sqlx::query_scalar("SELECT config_id FROM stage_configs WHERE stage = $1 AND version = $2 AND params = $3")
-            .bind(stage)
-            .bind(i64::from(version))
-            .bind(params)
-            .fetch_optional(&self.pool)
-            .await
-    }
-
-    pub(super) async fn latest_stage_config(&self, stage: &str, version: u32) -> Result<Option<i64>, sqlx::Error> {
-        sqlx::query_scalar("SELECT max(config_id) FROM stage_configs WHERE stage = $1 AND version = $2")
-            .bind(stage)
-            .bind(i64::from(version))
-            .fetch_one(&self.pool)
-            .await
-    }
-
-    pub(super) async fn trip_key(&self, trip_id: &str) -> Result<Option<i64>, sqlx::Error> {
-        sqlx::query_scalar("SELECT trip_pk FROM trips WHERE trip_id = $1")
-            .bind(trip_id)
-            .fetch_optional(&self.pool)
-            .await
+impl PgCatalogue {
+    pub(super) async fn schema_version(&self) -> Result<i64, sqlx::Error> {
+        let applied: i64 =
+            sqlx::query_scalar("SELECT count(*) FROM _sqlx_migrations WHERE success").fetch_one(&self.pool).await?;
+        Ok(SQLITE_SCHEMA_VERSION + applied - 1)
     }
 
     /// The runs still marked running, with their leases.

@@ -12,6 +12,7 @@
 //! claim needs to never hand out a frame twice.
 
 mod claims;
+mod runs;
 mod writer;
 
 use std::path::{Path, PathBuf};
