@@ -41,8 +41,7 @@ fn main() -> anyhow::Result<()> {
             _ => sweeps.push(PathBuf::from(arg)),
         }
     }
-    let card = CheckedLidarCard::from_file(&card.ok_or_else(|| anyhow::anyhow!("--card CARD"))?)
-        .map_err(anyhow::Error::msg)?;
+    let card = CheckedLidarCard::from_file(&card.ok_or_else(|| anyhow::anyhow!("--card CARD"))?)?;
     let model_path = model.ok_or_else(|| anyhow::anyhow!("--model MODEL"))?;
     anyhow::ensure!(!sweeps.is_empty(), "no sweeps given");
     let input = card.card.input.clone();
@@ -89,7 +88,7 @@ fn main() -> anyhow::Result<()> {
     // 4. the camera method's counting.
     let (mut camera, mut camera_ungated) = (Vec::new(), Vec::new());
     if let Some(calib) = &calib {
-        let calibration = read_kitti_object(calib, 2).map_err(anyhow::Error::msg)?;
+        let calibration = read_kitti_object(calib, 2)?;
         let mut map = ClassMap::new(1242, 375);
         let b = |x0, y0, x1, y1, class| PixelBox { x0, y0, x1, y1, score: 0.9, class };
         // Classes 0 truck, 1 car, 2 cyclist, 3 pedestrian.

@@ -41,6 +41,7 @@ pub mod projection;
 pub mod report;
 pub mod retry;
 pub mod runner;
+pub mod setting;
 pub mod solar;
 pub mod stage;
 pub mod timescale;

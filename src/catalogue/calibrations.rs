@@ -304,7 +304,7 @@ mod tests {
     async fn catalogue() -> (tempfile::TempDir, Catalogue) {
         let dir = tempfile::tempdir().unwrap();
         let catalogue = Catalogue::open(&dir.path().join("c.sqlite")).await.unwrap();
-        let connection = Connection::open(catalogue.path()).unwrap();
+        let connection = Connection::open(catalogue.sqlite_file().unwrap()).unwrap();
         connection
             .execute_batch(
                 "INSERT INTO trips (trip_pk, trip_id, ingested_at) VALUES (1, 'a', 'now'), (2, 'b', 'now');
@@ -362,7 +362,10 @@ mod tests {
         // Too strict an offset: no frame.
         assert_eq!(nearest(catalogue.camera_views(&[1], 30_000_000, "sha").await.unwrap().remove(0)), None);
         // Without frame 11, frame 12 is nearest: its class map, or another model's result.
-        Connection::open(catalogue.path()).unwrap().execute("DELETE FROM frames WHERE frame_id = 11", []).unwrap();
+        Connection::open(catalogue.sqlite_file().unwrap())
+            .unwrap()
+            .execute("DELETE FROM frames WHERE frame_id = 11", [])
+            .unwrap();
         let later = nearest(catalogue.camera_views(&[1], 50_000_000, "sha").await.unwrap().remove(0)).unwrap();
         assert_eq!((later.frame_id, later.image), (12, ImageResult::ClassMap(vec![1])));
         let other = nearest(catalogue.camera_views(&[1], 50_000_000, "new").await.unwrap().remove(0)).unwrap();
@@ -383,7 +386,7 @@ mod tests {
             catalogue.add_calibration(None, "velo", "front", &shared, "f").await.unwrap(),
             CalibrationChange::Unchanged
         );
-        let connection = Connection::open(catalogue.path()).unwrap();
+        let connection = Connection::open(catalogue.sqlite_file().unwrap()).unwrap();
         let insert_results = || {
             connection
                 .execute_batch(

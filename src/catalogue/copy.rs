@@ -121,7 +121,7 @@ impl Catalogue {
             anyhow::ensure!(
                 rows == 0,
                 "{} already holds {rows} {table} rows; copy into a new, empty catalogue",
-                destination.path().display()
+                destination.location()
             );
         }
         let mut counts = Vec::new();
@@ -176,8 +176,8 @@ impl Catalogue {
     ) -> anyhow::Result<()> {
         let sql = format!("SELECT {} FROM {table}", columns.join(", "));
         match &self.backend {
-            Backend::Sqlite(_) => {
-                let path = self.path().to_path_buf();
+            Backend::Sqlite { file, .. } => {
+                let path = file.clone();
                 tokio::task::spawn_blocking(move || -> anyhow::Result<()> {
                     let connection = open_connection(&path)?;
                     let mut statement = connection.prepare(&sql)?;
@@ -242,8 +242,8 @@ impl Catalogue {
 
     async fn begin_table_copy(&self) -> anyhow::Result<TableCopy> {
         Ok(match &self.backend {
-            Backend::Sqlite(_) => {
-                let path = self.path().to_path_buf();
+            Backend::Sqlite { file, .. } => {
+                let path = file.clone();
                 let connection = tokio::task::spawn_blocking(move || -> rusqlite::Result<_> {
                     let connection = open_connection(&path)?;
                     connection.execute_batch("BEGIN IMMEDIATE")?;

@@ -73,7 +73,7 @@ impl IngestWriter {
     pub async fn new(catalogue: &Catalogue, run_id: i64, strict: bool) -> Result<Self, CatalogueError> {
         let error = |e| catalogue.sql_error(e);
         let connection = match &catalogue.backend {
-            Backend::Sqlite(pool) => IngestConnection::Sqlite(pool.acquire().await.map_err(error)?),
+            Backend::Sqlite { pool, .. } => IngestConnection::Sqlite(pool.acquire().await.map_err(error)?),
             Backend::Postgres(pg) => IngestConnection::Postgres(pg.pool.acquire().await.map_err(error)?),
         };
         Ok(IngestWriter {

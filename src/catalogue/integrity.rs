@@ -30,18 +30,17 @@ pub(crate) fn quick_check_up_to() -> u64 {
         .map_or(QUICK_CHECK_MAX_BYTES, |mib| mib.saturating_mul(1024 * 1024))
 }
 
-/// What to do about a damaged catalogue, for an error whose SQLite code says damage; empty
-/// for any other error.
-pub(crate) fn damage_hint(error: &sqlx::Error, path: &Path) -> String {
-    if is_damage(error) {
-        format!(
+/// What to do about a damaged SQLite catalogue, for an error whose SQLite code says damage;
+/// empty for any other error, and on PostgreSQL (whose error codes are not SQLite's).
+pub(crate) fn damage_hint(error: &sqlx::Error, catalogue: &super::Location) -> String {
+    match catalogue.sqlite_file() {
+        Some(path) if is_damage(error) => format!(
             " (the catalogue file is damaged; this command's changes were not kept. Restore it from a backup, or \
              salvage what SQLite can still read: `sqlite3 {} .recover | sqlite3 NEW.sqlite`; `drivemeta catalogue \
              check` lists the damage)",
             path.display()
-        )
-    } else {
-        String::new()
+        ),
+        _ => String::new(),
     }
 }
 

@@ -20,7 +20,7 @@ macro_rules! on_either_pool {
     };
     ($catalogue:expr, |$pool:ident, $dialect:ident| $body:expr) => {
         match &$catalogue.backend {
-            Backend::Sqlite($pool) => {
+            Backend::Sqlite { pool: $pool, .. } => {
                 let $dialect = $crate::catalogue::Dialect::Sqlite;
                 $body
             }
@@ -78,6 +78,7 @@ mod calibrations;
 mod copy;
 mod ingest;
 mod integrity;
+mod location;
 mod lock;
 mod models;
 mod outcomes;
@@ -95,10 +96,11 @@ mod weather_cache;
 pub use calibrations::{CalibrationChange, CameraFrame, CameraView, ImageResult, StoredCalibration};
 pub use copy::CopyCounts;
 pub use ingest::{IngestRow, IngestWriter, Rejection};
+pub use location::{Location, PostgresUrl};
 pub use lock::{LockError, RunLock, lock_path};
 pub use models::{RegisteredModel, Registration};
 pub use outcomes::WrongWidth;
-pub use postgres::{WorkerRecord, is_postgres_url, redacted};
+pub use postgres::WorkerRecord;
 pub use reader::{CatalogueReader, ReadError};
 pub use schema::labels_columns;
 pub use selection::Selection;
@@ -130,13 +132,13 @@ pub enum CatalogueError {
     )]
     NotCatalogue { path: PathBuf, tables: String },
     #[error(
-        "{path}: schema {schema} holds tables that are not a drivemeta catalogue's ({tables}); drivemeta left them untouched. Use a new database (createdb) or another schema (add ?options=-csearch_path%3DNAME to the URL)"
+        "{catalogue}: schema {schema} holds tables that are not a drivemeta catalogue's ({tables}); drivemeta left them untouched. Use a new database (createdb) or another schema (add ?options=-csearch_path%3DNAME to the URL)"
     )]
-    NotPgCatalogue { path: PathBuf, schema: String, tables: String },
+    NotPgCatalogue { catalogue: Location, schema: String, tables: String },
     #[error(
-        "{path} was migrated by a newer drivemeta (schema version {found}; this drivemeta {version} knows up to {known}); nothing was changed. Upgrade drivemeta"
+        "{catalogue} was migrated by a newer drivemeta (schema version {found}; this drivemeta {version} knows up to {known}); nothing was changed. Upgrade drivemeta"
     )]
-    TooNew { path: PathBuf, found: i64, known: i64, version: &'static str },
+    TooNew { catalogue: Location, found: i64, known: i64, version: &'static str },
     #[error("cannot open the catalogue {path}: {source}")]
     Io { path: PathBuf, source: std::io::Error },
     #[error(
@@ -147,8 +149,8 @@ pub enum CatalogueError {
         "there is no catalogue at {path}; check --catalogue (or DRIVEMETA_CATALOGUE). A new catalogue is made by `drivemeta ingest`"
     )]
     Missing { path: PathBuf },
-    #[error("catalogue {path}: {source}{hint}", hint = integrity::damage_hint(source, path))]
-    Sql { path: PathBuf, source: sqlx::Error },
+    #[error("catalogue {catalogue}: {source}{hint}", hint = integrity::damage_hint(source, catalogue))]
+    Sql { catalogue: Location, source: sqlx::Error },
     #[error(
         "catalogue {path} is damaged ({problems}); nothing was written. Restore it from a backup, or salvage what SQLite can still read: `sqlite3 {path} .recover | sqlite3 NEW.sqlite`"
     )]
@@ -165,10 +167,10 @@ pub enum CatalogueError {
         "catalogue {path} is read-only here and at schema version {found}; this drivemeta needs {known}. Open it once where it can be written (any command migrates it), then read it here"
     )]
     ReadOnlyOutdated { path: PathBuf, found: i64, known: i64 },
-    #[error("catalogue {path}: {why}")]
-    Unreachable { path: PathBuf, why: String },
-    #[error("catalogue {path}: migration failed: {source}")]
-    Migrate { path: PathBuf, source: sqlx::migrate::MigrateError },
+    #[error("catalogue {catalogue}: {why}")]
+    Unreachable { catalogue: Location, why: String },
+    #[error("catalogue {catalogue}: migration failed: {source}")]
+    Migrate { catalogue: Location, source: sqlx::migrate::MigrateError },
     #[error("{what} works on SQLite catalogues only so far; {hint}")]
     SqliteOnly { what: &'static str, hint: &'static str },
 }
@@ -177,14 +179,14 @@ pub enum CatalogueError {
 #[derive(Debug, Clone)]
 pub struct Catalogue {
     backend: Backend,
-    /// The SQLite file, or the PostgreSQL URL (password removed).
-    path: PathBuf,
+    /// The SQLite file or PostgreSQL database it was opened from.
+    location: Location,
 }
 
 /// Which database holds the catalogue. Only this module knows.
 #[derive(Debug, Clone)]
 enum Backend {
-    Sqlite(Pool),
+    Sqlite { pool: Pool, file: PathBuf },
     Postgres(postgres::PgCatalogue),
 }
 
@@ -292,14 +294,14 @@ fn lost_a_migration_race(error: &sqlx::migrate::MigrateError) -> bool {
 }
 
 impl Catalogue {
-    /// Opens (creating if missing) and migrates the catalogue at `path`: a SQLite file, or a
-    /// `postgres://` URL.
-    pub async fn open(path: &Path) -> Result<Catalogue, CatalogueError> {
-        if let Some(url) = path.to_str().filter(|p| is_postgres_url(p)) {
-            return postgres::open(url).await;
-        }
+    /// Opens (creating if missing) and migrates the catalogue at `location`: a SQLite file, or
+    /// a PostgreSQL database.
+    pub async fn open(location: impl Into<Location>) -> Result<Catalogue, CatalogueError> {
+        let path = match location.into() {
+            Location::Postgres(url) => return postgres::open(&url).await,
+            Location::Sqlite(path) => path,
+        };
         configure_sqlite();
-        let path = path.to_path_buf();
         if let Some(folder) = path.parent().filter(|f| !f.as_os_str().is_empty())
             && !folder.is_dir()
         {
@@ -322,7 +324,7 @@ impl Catalogue {
         check_fit_for_writing(&path)?;
         check_is_our_catalogue(&path)?;
         let options = SqliteConnectOptions::from_str("sqlite:")
-            .map_err(|source| CatalogueError::Sql { path: path.clone(), source })?
+            .map_err(|source| CatalogueError::Sql { catalogue: Location::Sqlite(path.clone()), source })?
             .filename(&path)
             .create_if_missing(true)
             .journal_mode(SqliteJournalMode::Wal)
@@ -336,8 +338,9 @@ impl Catalogue {
             .max_connections(4)
             .connect_with(options)
             .await
-            .map_err(|source| CatalogueError::Sql { path: path.clone(), source })?;
-        let catalogue = Catalogue { backend: Backend::Sqlite(pool), path };
+            .map_err(|source| CatalogueError::Sql { catalogue: Location::Sqlite(path.clone()), source })?;
+        let location = Location::Sqlite(path.clone());
+        let catalogue = Catalogue { backend: Backend::Sqlite { pool, file: path }, location };
         catalogue.migrate().await?;
         Ok(catalogue)
     }
@@ -345,22 +348,25 @@ impl Catalogue {
     /// [`Catalogue::open`] for commands that need frames already there (`status`, `run`,
     /// `export`, `report`, listings): a SQLite path where no file is is refused, never
     /// created empty (a mistyped path would otherwise show 0 frames and leave files behind).
-    pub async fn open_existing(path: &Path) -> Result<Catalogue, CatalogueError> {
-        let is_url = path.to_str().is_some_and(is_postgres_url);
-        if !is_url && !path.exists() {
-            return Err(CatalogueError::Missing { path: path.to_path_buf() });
+    pub async fn open_existing(location: impl Into<Location>) -> Result<Catalogue, CatalogueError> {
+        let location = location.into();
+        if let Location::Sqlite(path) = &location
+            && !path.exists()
+        {
+            return Err(CatalogueError::Missing { path: path.clone() });
         }
-        Catalogue::open(path).await
+        Catalogue::open(location).await
     }
 
     /// [`Catalogue::open_existing`] for commands that only read (`status`, `export`, `report`,
     /// listings): where the SQLite file cannot be written (a read-only mount, no permission),
     /// it is opened read-only instead, without migrating (an outdated one is refused).
-    pub async fn open_for_reading(path: &Path) -> Result<Catalogue, CatalogueError> {
-        let is_url = path.to_str().is_some_and(is_postgres_url);
-        if is_url || !path.exists() || integrity::writable(path) {
-            return Catalogue::open_existing(path).await;
-        }
+    pub async fn open_for_reading(location: impl Into<Location>) -> Result<Catalogue, CatalogueError> {
+        let location = location.into();
+        let path = match &location {
+            Location::Sqlite(path) if path.exists() && !integrity::writable(path) => path,
+            _ => return Catalogue::open_existing(location).await,
+        };
         let catalogue = Catalogue::open_read_only(path).await?;
         let (found, known) = (catalogue.schema_version().await?, MIGRATOR.iter().map(|m| m.version).max().unwrap_or(0));
         if found < known {
@@ -372,11 +378,9 @@ impl Catalogue {
 
     /// For `catalogue check`: a SQLite catalogue opened read-only as it is (no migrations,
     /// which would read the pages being checked); a PostgreSQL one as always.
-    pub async fn open_for_checking(path: &Path) -> Result<Catalogue, CatalogueError> {
-        let is_url = path.to_str().is_some_and(is_postgres_url);
-        if is_url {
-            return Catalogue::open(path).await;
-        }
+    pub async fn open_for_checking(location: impl Into<Location>) -> Result<Catalogue, CatalogueError> {
+        let location = location.into();
+        let Location::Sqlite(path) = &location else { return Catalogue::open(location).await };
         if !path.exists() {
             return Err(CatalogueError::Missing { path: path.to_path_buf() });
         }
@@ -386,7 +390,7 @@ impl Catalogue {
     async fn open_read_only(path: &Path) -> Result<Catalogue, CatalogueError> {
         check_sqlite_header(path)?;
         check_is_our_catalogue(path)?;
-        let error = |source| CatalogueError::Sql { path: path.to_path_buf(), source };
+        let error = |source| CatalogueError::Sql { catalogue: Location::Sqlite(path.to_path_buf()), source };
         // No `-shm` can be made here: immutable, unless a WAL's commits must be read.
         let options = SqliteConnectOptions::from_str("sqlite:")
             .map_err(error)?
@@ -398,31 +402,34 @@ impl Catalogue {
             .pragma("cache_size", "-32000")
             .row_buffer_size(8192);
         let pool = SqlitePoolOptions::new().max_connections(2).connect_with(options).await.map_err(error)?;
-        Ok(Catalogue { backend: Backend::Sqlite(pool), path: path.to_path_buf() })
+        Ok(Catalogue {
+            backend: Backend::Sqlite { pool, file: path.to_path_buf() },
+            location: Location::Sqlite(path.to_path_buf()),
+        })
     }
 
     /// Whether the catalogue was opened read-only ([`Catalogue::open_for_reading`]).
     pub fn is_read_only(&self) -> bool {
-        self.path.to_str().is_none_or(|p| !is_postgres_url(p)) && !integrity::writable(&self.path)
+        self.sqlite_file().is_some_and(|file| !integrity::writable(file))
     }
 
     /// Before a command writes: a SQLite catalogue small enough to check quickly (up to
     /// 256 MiB, or `DRIVEMETA_CHECK_UP_TO_MIB`) must pass `PRAGMA quick_check`; a larger one is
     /// checked on demand (`drivemeta catalogue check`), since its check reads every page.
     pub async fn check_before_writing(&self) -> Result<(), CatalogueError> {
-        let Backend::Sqlite(pool) = &self.backend else { return Ok(()) };
-        let size = std::fs::metadata(&self.path).map(|m| m.len()).unwrap_or(0);
+        let Backend::Sqlite { pool, file } = &self.backend else { return Ok(()) };
+        let size = std::fs::metadata(file).map(|m| m.len()).unwrap_or(0);
         if size > integrity::quick_check_up_to() {
             tracing::debug!(
                 "{} is {} MiB: its integrity is checked by `drivemeta catalogue check`, not at every start",
-                self.path.display(),
+                file.display(),
                 size >> 20
             );
             return Ok(());
         }
         let problems = integrity::check(pool, true, 5).await.map_err(|e| self.sql_error(e))?;
         if problems != ["ok"] {
-            return Err(CatalogueError::Damaged { path: self.path.clone(), problems: problems.join("; ") });
+            return Err(CatalogueError::Damaged { path: file.clone(), problems: problems.join("; ") });
         }
         Ok(())
     }
@@ -434,9 +441,17 @@ impl Catalogue {
         integrity::check(pool, quick, limit).await.map_err(|e| self.sql_error(e))
     }
 
-    /// The SQLite file, or the PostgreSQL URL without its password.
-    pub fn path(&self) -> &Path {
-        &self.path
+    /// The SQLite file or PostgreSQL database it was opened from (`Display` hides a password).
+    pub fn location(&self) -> &Location {
+        &self.location
+    }
+
+    /// The SQLite file; `None` on PostgreSQL.
+    pub fn sqlite_file(&self) -> Option<&Path> {
+        match &self.backend {
+            Backend::Sqlite { file, .. } => Some(file),
+            Backend::Postgres(_) => None,
+        }
     }
 
     /// Whether the catalogue is a PostgreSQL database (many workers; no run lock).
@@ -447,7 +462,7 @@ impl Catalogue {
     /// The SQLite pool, or an error naming what is not available on PostgreSQL yet.
     pub(crate) fn sqlite_pool(&self, what: &'static str) -> Result<&SqlitePool, CatalogueError> {
         match &self.backend {
-            Backend::Sqlite(pool) => Ok(pool),
+            Backend::Sqlite { pool, .. } => Ok(pool),
             Backend::Postgres(_) => Err(CatalogueError::SqliteOnly {
                 what,
                 hint: "run it on a SQLite catalogue (`drivemeta catalogue copy` moves one between the two)",
@@ -460,7 +475,7 @@ impl Catalogue {
     }
 
     fn sql_error(&self, source: sqlx::Error) -> CatalogueError {
-        CatalogueError::Sql { path: self.path.clone(), source }
+        CatalogueError::Sql { catalogue: self.location.clone(), source }
     }
 
     async fn migrate(&self) -> Result<(), CatalogueError> {
@@ -487,11 +502,11 @@ impl Catalogue {
                     // Someone else's work shows as a known race error, or as migrations
                     // applied meanwhile; anything else is a real failure.
                     if !lost_a_migration_race(&error) && applied_migrations(pool).await == applied_before {
-                        return Err(CatalogueError::Migrate { path: self.path.clone(), source: error });
+                        return Err(CatalogueError::Migrate { catalogue: self.location.clone(), source: error });
                     }
-                    tracing::debug!("another process is migrating {}; trying again: {error}", self.path.display());
+                    tracing::debug!("another process is migrating {}; trying again: {error}", self.location);
                 }
-                Err(source) => return Err(CatalogueError::Migrate { path: self.path.clone(), source }),
+                Err(source) => return Err(CatalogueError::Migrate { catalogue: self.location.clone(), source }),
             }
         }
         // The stages' tables and the labels view, from their declarations.
@@ -502,7 +517,7 @@ impl Catalogue {
     /// How the stage tables differ from the stages' declarations (empty: they match).
     pub async fn schema_differences(&self) -> Result<Vec<String>, CatalogueError> {
         match &self.backend {
-            Backend::Sqlite(pool) => {
+            Backend::Sqlite { pool, .. } => {
                 let mut connection = pool.acquire().await.map_err(|e| self.sql_error(e))?;
                 schema::sqlite_differences(&mut connection).await
             }
@@ -518,10 +533,12 @@ impl Catalogue {
     /// catalogue's single migration holds schema version 8).
     pub async fn schema_version(&self) -> Result<i64, CatalogueError> {
         match &self.backend {
-            Backend::Sqlite(pool) => sqlx::query_scalar("SELECT coalesce(max(version), 0) FROM _sqlx_migrations")
-                .fetch_one(pool)
-                .await
-                .map_err(|e| self.sql_error(e)),
+            Backend::Sqlite { pool, .. } => {
+                sqlx::query_scalar("SELECT coalesce(max(version), 0) FROM _sqlx_migrations")
+                    .fetch_one(pool)
+                    .await
+                    .map_err(|e| self.sql_error(e))
+            }
             Backend::Postgres(pg) => pg.schema_version().await.map_err(|e| self.sql_error(e)),
         }
     }
@@ -607,7 +624,7 @@ impl Catalogue {
     /// The backend's record of runs (see [`runs::Runs`]).
     fn runs(&self) -> &dyn runs::Runs {
         match &self.backend {
-            Backend::Sqlite(pool) => pool,
+            Backend::Sqlite { pool, .. } => pool,
             Backend::Postgres(pg) => pg,
         }
     }
@@ -697,7 +714,7 @@ impl Catalogue {
 
     pub async fn close(&self) {
         match &self.backend {
-            Backend::Sqlite(pool) => pool.close().await,
+            Backend::Sqlite { pool, .. } => pool.close().await,
             Backend::Postgres(pg) => pg.pool.close().await,
         }
     }
@@ -711,7 +728,7 @@ fn check_is_our_catalogue(path: &Path) -> Result<(), CatalogueError> {
         return Ok(());
     }
     let sql_error = |e: rusqlite::Error| CatalogueError::Sql {
-        path: path.to_path_buf(),
+        catalogue: Location::Sqlite(path.to_path_buf()),
         source: sqlx::Error::Protocol(e.to_string()),
     };
     let connection = reader::open_sqlite_read_only(path).map_err(sql_error)?;
@@ -732,7 +749,7 @@ fn check_is_our_catalogue(path: &Path) -> Result<(), CatalogueError> {
         let known = MIGRATOR.iter().map(|m| m.version).max().unwrap_or(0);
         if let Some(found) = found.filter(|&found| found > known) {
             return Err(CatalogueError::TooNew {
-                path: path.to_path_buf(),
+                catalogue: Location::Sqlite(path.to_path_buf()),
                 found,
                 known,
                 version: env!("CARGO_PKG_VERSION"),

@@ -58,7 +58,7 @@ impl Catalogue {
         const UPSERT: &str = "ON CONFLICT (name) DO UPDATE SET path = excluded.path, sha256 = excluded.sha256,
                  card = excluded.card, added_at = excluded.added_at";
         let done = match &self.backend {
-            Backend::Sqlite(pool) => sqlx::query(sqlx::AssertSqlSafe(format!(
+            Backend::Sqlite { pool, .. } => sqlx::query(sqlx::AssertSqlSafe(format!(
                 "INSERT INTO models (name, path, sha256, card, added_at) VALUES (?, ?, ?, ?, ?) {UPSERT}"
             )))
             .bind(card.name())

@@ -7,24 +7,24 @@
 //! user's `--where` expression cannot change the catalogue. Blocking: call it off the async
 //! threads (`spawn_blocking`); PostgreSQL's rows are awaited on the caller's runtime.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use futures_util::TryStreamExt;
 use rusqlite::types::{Value, ValueRef};
 use sqlx::{Column, ConnectOptions, Executor, Row, TypeInfo};
 
-use super::is_postgres_url;
+use super::Location;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ReadError {
-    #[error("catalogue {path}: {source}")]
-    Sqlite { path: PathBuf, source: rusqlite::Error },
-    #[error("catalogue {path}: {source}")]
-    Postgres { path: PathBuf, source: sqlx::Error },
-    #[error("catalogue {path}: {why}")]
-    Unreachable { path: PathBuf, why: String },
-    #[error("catalogue {path}: column {column} has type {type_name}, which drivemeta does not read")]
-    UnknownType { path: PathBuf, column: String, type_name: String },
+    #[error("catalogue {catalogue}: {source}")]
+    Sqlite { catalogue: Location, source: rusqlite::Error },
+    #[error("catalogue {catalogue}: {source}")]
+    Postgres { catalogue: Location, source: sqlx::Error },
+    #[error("catalogue {catalogue}: {why}")]
+    Unreachable { catalogue: Location, why: String },
+    #[error("catalogue {catalogue}: column {column} has type {type_name}, which drivemeta does not read")]
+    UnknownType { catalogue: Location, column: String, type_name: String },
 }
 
 impl ReadError {
@@ -64,7 +64,7 @@ pub(crate) fn open_sqlite_read_only(path: &Path) -> rusqlite::Result<rusqlite::C
 
 pub struct CatalogueReader {
     connection: ReaderConnection,
-    path: PathBuf,
+    location: Location,
 }
 
 enum ReaderConnection {
@@ -73,14 +73,14 @@ enum ReaderConnection {
 }
 
 impl CatalogueReader {
-    /// Opens the catalogue at `path` (a SQLite file or a `postgres://` URL) for reading.
+    /// Opens the catalogue at `location` (a SQLite file or a PostgreSQL database) for reading.
     /// PostgreSQL needs a Tokio runtime: the current one.
-    pub fn open(path: &Path) -> Result<CatalogueReader, ReadError> {
-        let shown = PathBuf::from(super::postgres::redacted(&path.to_string_lossy()));
-        let connection = match path.to_str().filter(|p| is_postgres_url(p)) {
-            Some(url) => {
+    pub fn open(location: &Location) -> Result<CatalogueReader, ReadError> {
+        let connection = match location {
+            Location::Postgres(url) => {
+                let url = url.connect_to();
                 let runtime = tokio::runtime::Handle::current();
-                let error = |source| ReadError::Postgres { path: shown.clone(), source };
+                let error = |source| ReadError::Postgres { catalogue: location.clone(), source };
                 let options = url
                     .parse::<sqlx::postgres::PgConnectOptions>()
                     .map_err(error)?
@@ -88,14 +88,15 @@ impl CatalogueReader {
                     .options([("default_transaction_read_only", "on"), ("jit", "off")]);
                 let connection = runtime
                     .block_on(super::postgres::connect_once(url, &options))
-                    .map_err(|why| ReadError::Unreachable { path: shown.clone(), why })?;
+                    .map_err(|why| ReadError::Unreachable { catalogue: location.clone(), why })?;
                 ReaderConnection::Postgres { runtime, connection: Box::new(connection) }
             }
-            None => ReaderConnection::Sqlite(
-                open_sqlite_read_only(path).map_err(|source| ReadError::Sqlite { path: shown.clone(), source })?,
+            Location::Sqlite(path) => ReaderConnection::Sqlite(
+                open_sqlite_read_only(path)
+                    .map_err(|source| ReadError::Sqlite { catalogue: location.clone(), source })?,
             ),
         };
-        Ok(CatalogueReader { connection, path: shown })
+        Ok(CatalogueReader { connection, location: location.clone() })
     }
 
     pub fn is_postgres(&self) -> bool {
@@ -104,15 +105,15 @@ impl CatalogueReader {
 
     /// Compiles `sql` without running it: an error says why the database refuses it.
     pub fn check(&mut self, sql: &str) -> Result<(), ReadError> {
-        let path = self.path.clone();
+        let catalogue = self.location.clone();
         match &mut self.connection {
             ReaderConnection::Sqlite(connection) => {
-                connection.prepare(sql).map(drop).map_err(|source| ReadError::Sqlite { path, source })
+                connection.prepare(sql).map(drop).map_err(|source| ReadError::Sqlite { catalogue, source })
             }
             ReaderConnection::Postgres { runtime, connection } => runtime
                 .block_on(connection.prepare(sqlx::SqlSafeStr::into_sql_str(sqlx::AssertSqlSafe(sql.to_string()))))
                 .map(drop)
-                .map_err(|source| ReadError::Postgres { path, source }),
+                .map_err(|source| ReadError::Postgres { catalogue, source }),
         }
     }
 
@@ -135,10 +136,10 @@ impl CatalogueReader {
         sql: &str,
         mut each: impl FnMut(&[ValueRef<'_>]) -> Result<(), E>,
     ) -> Result<(), E> {
-        let path = self.path.clone();
+        let catalogue = self.location.clone();
         match &mut self.connection {
             ReaderConnection::Sqlite(connection) => {
-                let sqlite = |source| ReadError::Sqlite { path: path.clone(), source };
+                let sqlite = |source| ReadError::Sqlite { catalogue: catalogue.clone(), source };
                 let mut statement = connection.prepare(sql).map_err(sqlite)?;
                 let columns = statement.column_count();
                 let mut rows = statement.query([]).map_err(sqlite)?;
@@ -149,7 +150,7 @@ impl CatalogueReader {
                 Ok(())
             }
             ReaderConnection::Postgres { runtime, connection } => {
-                let postgres = |source| ReadError::Postgres { path: path.clone(), source };
+                let postgres = |source| ReadError::Postgres { catalogue: catalogue.clone(), source };
                 let mut rows = sqlx::query(sqlx::AssertSqlSafe(sql)).fetch(connection.as_mut());
                 let mut values: Vec<Value> = Vec::new();
                 while let Some(row) = runtime.block_on(rows.try_next()).map_err(postgres)? {
@@ -158,7 +159,7 @@ impl CatalogueReader {
                         values.push(postgres_value(&row, i, column.type_info().name()).map_err(|e| match e {
                             Some(source) => postgres(source),
                             None => ReadError::UnknownType {
-                                path: path.clone(),
+                                catalogue: catalogue.clone(),
                                 column: column.name().to_string(),
                                 type_name: column.type_info().name().to_string(),
                             },

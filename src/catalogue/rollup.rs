@@ -467,7 +467,7 @@ pub(super) fn refresh_sql(dialect: Dialect) -> [String; 2] {
 /// how many trips it refreshed. Safe to run at any time and from any number of processes.
 pub(super) async fn refresh(catalogue: &super::Catalogue) -> Result<u64, sqlx::Error> {
     match &catalogue.backend {
-        super::Backend::Sqlite(pool) => {
+        super::Backend::Sqlite { pool, .. } => {
             let [delete, insert] = refresh_sql(Dialect::Sqlite);
             let mut refreshed = 0;
             loop {

@@ -17,7 +17,7 @@ use std::time::Duration;
 use super::postgres::stage_store::{PgPendingScan, PgStageStore};
 use super::selection::Selection;
 use super::sqlite::SqliteStageStore;
-use super::{Backend, Catalogue};
+use super::{Backend, Catalogue, Location};
 use crate::frame::Frame;
 use crate::stage::{FrameOutcome, Written};
 
@@ -41,8 +41,8 @@ pub struct PendingPosition {
 pub enum StageStoreError {
     #[error("catalogue {path}: {source}")]
     Sqlite { path: PathBuf, source: rusqlite::Error },
-    #[error("catalogue {path}: {source}")]
-    Postgres { path: PathBuf, source: sqlx::Error },
+    #[error("catalogue {catalogue}: {source}")]
+    Postgres { catalogue: Location, source: sqlx::Error },
 }
 
 /// Claims and writes for one stage run. A backend's store is shared by the run's tasks
@@ -118,20 +118,20 @@ impl Catalogue {
         run_id: i64,
         lease: Duration,
     ) -> Result<Arc<dyn StageStore>, StageStoreError> {
-        let path = self.path().to_path_buf();
         Ok(match &self.backend {
-            Backend::Sqlite(_) => Arc::new(SqliteStageStore::open(path, selection)?),
+            Backend::Sqlite { file, .. } => Arc::new(SqliteStageStore::open(file.clone(), selection)?),
             Backend::Postgres(pg) => {
-                Arc::new(PgStageStore::new(pg.pool.clone(), path, selection, run_id, lease).await?)
+                Arc::new(PgStageStore::new(pg.pool.clone(), self.location.clone(), selection, run_id, lease).await?)
             }
         })
     }
 
     pub fn pending_scan(&self, selection: Selection) -> Result<Box<dyn PendingScan>, StageStoreError> {
-        let path = self.path().to_path_buf();
         Ok(match &self.backend {
-            Backend::Sqlite(_) => Box::new(SqliteStageStore::open(path, selection)?),
-            Backend::Postgres(pg) => Box::new(PgPendingScan { pool: pg.pool.clone(), selection, path }),
+            Backend::Sqlite { file, .. } => Box::new(SqliteStageStore::open(file.clone(), selection)?),
+            Backend::Postgres(pg) => {
+                Box::new(PgPendingScan { pool: pg.pool.clone(), selection, catalogue: self.location.clone() })
+            }
         })
     }
 }

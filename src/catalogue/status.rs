@@ -181,11 +181,11 @@ impl Catalogue {
             .collect()))
         .map_err(sql)?;
         let workers = match &self.backend {
-            Backend::Sqlite(_) => Vec::new(),
+            Backend::Sqlite { .. } => Vec::new(),
             Backend::Postgres(pg) => pg.workers().await.map_err(sql)?,
         };
         Ok(Status {
-            catalogue: self.path().display().to_string(),
+            catalogue: self.location().to_string(),
             schema_version: self.schema_version().await?,
             trips: trips as u64,
             frames: frames_by_kind.iter().map(|(_, n)| n).sum(),

@@ -117,7 +117,7 @@ const ROWS_PER_INSERT: usize = 32;
 
 impl WeatherCache {
     fn error(&self, error: impl std::fmt::Display) -> WeatherCacheError {
-        WeatherCacheError { path: self.catalogue.path().to_path_buf(), message: error.to_string() }
+        WeatherCacheError { path: self.catalogue.sqlite_file().unwrap().to_path_buf(), message: error.to_string() }
     }
 
     /// What the cache holds of `days` (Unix day numbers) for this provider and location:

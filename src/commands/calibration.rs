@@ -66,12 +66,11 @@ pub async fn execute(cli: &Cli, args: &CalibrationArgs) -> anyhow::Result<u8> {
     let code = match &args.command {
         CalibrationCommand::Add { kitti, kitti_raw, toml, lidar, camera, trip, camera_index } => {
             let specs = match (kitti, kitti_raw, toml) {
-                (_, _, Some(toml)) => read_calibration_toml(toml).map_err(anyhow::Error::msg)?,
+                (_, _, Some(toml)) => read_calibration_toml(toml)?,
                 (Some(file), ..) | (None, Some(file), _) => {
                     let raw = kitti.is_none();
                     let calibration =
-                        if raw { read_kitti_raw(file, *camera_index) } else { read_kitti_object(file, *camera_index) }
-                            .map_err(anyhow::Error::msg)?;
+                        if raw { read_kitti_raw(file, *camera_index) } else { read_kitti_object(file, *camera_index) }?;
                     let kind = if raw { "kitti-raw" } else { "kitti" };
                     let projection = if raw { format!("P_rect_{camera_index:02}") } else { format!("P{camera_index}") };
                     vec![CalibrationSpec {

@@ -2,10 +2,8 @@
 //! `drivemeta catalogue check`: whether a SQLite catalogue's pages and indexes are whole;
 //! `drivemeta catalogue cells`: recompute `label_cells`.
 
-use std::path::PathBuf;
-
 use super::{Cli, exit};
-use crate::catalogue::Catalogue;
+use crate::catalogue::{Catalogue, Location};
 
 #[derive(Debug, clap::Args)]
 pub struct CatalogueArgs {
@@ -20,9 +18,11 @@ pub enum CatalogueCommand {
     /// export or report from it. Keys and results are kept as they are.
     Copy {
         /// The catalogue to copy: a SQLite file or a postgres:// URL.
-        source: PathBuf,
+        #[arg(value_parser = super::location_parser())]
+        source: Location,
         /// The new catalogue: a SQLite file that does not exist yet, or an empty PostgreSQL database.
-        destination: PathBuf,
+        #[arg(value_parser = super::location_parser())]
+        destination: Location,
     },
     /// Check that every page and index of the (SQLite) catalogue is whole: SQLite's
     /// integrity_check, which reads the whole file (about 1.5 s per million frames when it is
@@ -62,30 +62,25 @@ pub async fn execute(cli: &Cli, args: &CatalogueArgs) -> anyhow::Result<u8> {
             let problems = catalogue.check(*quick, 100).await?;
             catalogue.close().await;
             if problems == ["ok"] {
-                println!(
-                    "{}: whole ({})",
-                    cli.catalogue.display(),
-                    if *quick { "quick_check" } else { "integrity_check" }
-                );
+                println!("{}: whole ({})", cli.catalogue, if *quick { "quick_check" } else { "integrity_check" });
                 return Ok(exit::OK);
             }
-            println!("{}: damaged; SQLite found:", cli.catalogue.display());
+            println!("{}: damaged; SQLite found:", cli.catalogue);
             for problem in &problems {
                 println!("  {problem}");
             }
             println!(
                 "Restore it from a backup, or salvage what SQLite can still read: sqlite3 {} .recover | sqlite3 NEW.sqlite",
-                cli.catalogue.display()
+                cli.catalogue
             );
             Ok(exit::ERROR)
         }
         CatalogueCommand::Copy { source, destination } => {
-            let is_url = |p: &PathBuf| p.to_str().is_some_and(crate::catalogue::is_postgres_url);
-            anyhow::ensure!(is_url(source) || source.exists(), "no catalogue at {}", source.display());
+            let exists = |location: &Location| location.sqlite_file().is_some_and(|file| file.exists());
+            anyhow::ensure!(source.is_postgres() || exists(source), "no catalogue at {source}");
             anyhow::ensure!(
-                is_url(destination) || !destination.exists(),
-                "{} exists; copy into a new file (or an empty PostgreSQL database)",
-                destination.display()
+                !exists(destination),
+                "{destination} exists; copy into a new file (or an empty PostgreSQL database)"
             );
             let from = Catalogue::open(source).await?;
             let to = Catalogue::open(destination).await?;
@@ -102,7 +97,7 @@ pub async fn execute(cli: &Cli, args: &CatalogueArgs) -> anyhow::Result<u8> {
             for (table, rows) in counts.iter().filter(|(_, n)| *n > 0) {
                 println!("{table}: {rows} rows");
             }
-            println!("copied {total} rows from {} to {}", from.path().display(), to.path().display());
+            println!("copied {total} rows from {} to {}", from.location(), to.location());
             from.close().await;
             to.close().await;
             Ok(exit::OK)

@@ -10,13 +10,13 @@ mod report;
 mod run;
 mod status;
 
-use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
 
 use clap::{Parser, Subcommand};
 use tokio_util::sync::CancellationToken;
 
+use crate::catalogue::Location;
 use crate::progress::{LogWriter, Progress, ProgressMode};
 
 /// Exit codes (README, docs/cli.md): 0 all done, 1 error, 2 done but some rows or frames rejected or
@@ -66,8 +66,14 @@ pub mod exit {
 pub struct Cli {
     /// The catalogue: a SQLite file, or a postgres://USER@HOST/DB URL that many workers share.
     /// `ingest` creates a missing one; the commands that read refuse it.
-    #[arg(long, global = true, env = "DRIVEMETA_CATALOGUE", default_value = "drivemeta.sqlite")]
-    pub catalogue: PathBuf,
+    #[arg(
+        long,
+        global = true,
+        env = "DRIVEMETA_CATALOGUE",
+        default_value = "drivemeta.sqlite",
+        value_parser = location_parser()
+    )]
+    pub catalogue: Location,
 
     /// How to show progress: bars on a terminal, periodic log lines otherwise (auto).
     #[arg(long, global = true, value_enum, default_value = "auto")]
@@ -247,6 +253,13 @@ fn init_logging(cli: &Cli) {
         .with_target(false)
         .with_ansi(false)
         .try_init();
+}
+
+/// Parses `--catalogue` and `catalogue copy`'s arguments: a path (any bytes, as a file name
+/// may be) or a `postgres://` URL.
+fn location_parser() -> impl clap::builder::TypedValueParser<Value = Location> {
+    use clap::builder::TypedValueParser;
+    clap::builder::PathBufValueParser::new().map(Location::from)
 }
 
 fn progress(cli: &Cli, log_interval_s: f64) -> Progress {

@@ -296,7 +296,7 @@ async fn check_file(file: &std::path::Path, card: Card, sha256: Option<String>) 
 
 /// Loads and checks a LiDAR model against its LiDAR card; prints what it found.
 async fn check_lidar_file(file: &std::path::Path, card: &std::path::Path) -> anyhow::Result<()> {
-    let card = crate::lidar::card::CheckedLidarCard::from_file(card).map_err(anyhow::Error::msg)?;
+    let card = crate::lidar::card::CheckedLidarCard::from_file(card)?;
     let path = file.to_path_buf();
     let model = tokio::task::spawn_blocking(move || {
         crate::lidar::model::LidarModel::open(&path, card, None, SessionOptions::default(), 1)
@@ -337,7 +337,7 @@ async fn add(cli: &Cli, file: &std::path::Path, card_path: &std::path::Path, rep
         Registration::Unchanged => "already registered, unchanged",
         Registration::Replaced => "registered (replacing the previous one)",
     };
-    println!("{verb}: model '{}' sha256 {} in {}", model.card.name(), model.sha256, cli.catalogue.display());
+    println!("{verb}: model '{}' sha256 {} in {}", model.card.name(), model.sha256, cli.catalogue);
     catalogue.close().await;
     Ok(exit::OK)
 }

@@ -89,7 +89,7 @@ pub async fn execute(cli: &Cli, args: &RunArgs) -> anyhow::Result<u8> {
         }
     }
     // One run per SQLite catalogue; on PostgreSQL any number share the work by leases.
-    let _lock = if catalogue.is_postgres() { None } else { Some(RunLock::acquire(&cli.catalogue, args.wait)?) };
+    let _lock = catalogue.sqlite_file().map(|file| RunLock::acquire(file, args.wait)).transpose()?;
     let trip_keys = catalogue.trip_keys(&args.trips).await?;
     let options = RunOptions {
         stages,

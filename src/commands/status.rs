@@ -29,7 +29,7 @@ pub async fn execute(cli: &Cli, args: &StatusArgs) -> anyhow::Result<u8> {
     }
     let mut status = catalogue.overview().await?;
     status.stages = stage_statuses(&catalogue, &config, args.config.is_some()).await?;
-    let active_run = if catalogue.is_postgres() { None } else { RunLock::holder(&cli.catalogue) };
+    let active_run = catalogue.sqlite_file().and_then(RunLock::holder);
 
     if args.json {
         let mut value = serde_json::to_value(&status)?;

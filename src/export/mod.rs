@@ -63,7 +63,7 @@ pub enum ExportError {
 
 #[derive(Debug, Clone)]
 pub struct ExportRequest {
-    pub catalogue: PathBuf,
+    pub catalogue: crate::catalogue::Location,
     pub out: PathBuf,
     pub format: Format,
     /// Empty: every column.

@@ -15,6 +15,10 @@ pub enum NpzError {
     Missing { path: String, key: String, present: Vec<String> },
     #[error("{path}: {source}")]
     Io { path: String, source: std::io::Error },
+    /// An array that expands past the limit given (`limits.max_decompressed_bytes` for a
+    /// sweep), refused while it is read.
+    #[error("{path}: cannot read {source}")]
+    OverLimit { path: String, source: crate::limits::CappedReadError },
 }
 
 /// One scalar type of numpy's `descr`.
@@ -334,8 +338,11 @@ pub fn read_npz_array_from(
         return Err(NpzError::Missing { path: name, key: key.to_string(), present: keys });
     }
     let mut entry = archive.by_name(&entry_name).map_err(|e| invalid(format!("cannot open '{entry_name}': {e}")))?;
-    let bytes = crate::limits::read_to_end_capped(&mut entry, max_bytes, &format!("'{entry_name}'"))
-        .map_err(|e| invalid(format!("cannot read {e}")))?;
+    let bytes =
+        crate::limits::read_to_end_capped(&mut entry, max_bytes, &format!("'{entry_name}'")).map_err(|e| match e {
+            crate::limits::CappedReadError::OverLimit { .. } => NpzError::OverLimit { path: name.clone(), source: e },
+            e => invalid(format!("cannot read {e}")),
+        })?;
     NpyArray::parse(&bytes, &format!("{name}:{key}"))
 }
 

@@ -6,6 +6,30 @@
 //! camera's `P` matrix (3 x 4, pixels). Boxes are in rectified camera coordinates: location
 //! is the bottom centre, `rotation_y` turns about the camera's y axis (down).
 
+/// Why a text or a set of matrices is not a camera calibration.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum CalibrationError {
+    /// The file has no line for a key the calibration needs.
+    #[error("no '{key}:' line")]
+    MissingEntry { key: String },
+    /// A key's line does not hold the expected count of finite numbers.
+    #[error("{message}")]
+    BadEntry { key: String, message: String },
+    /// Values that cannot be a camera calibration: not finite, rotations that are not
+    /// rotations, a projection that is not a rectified pinhole camera's.
+    #[error("{0}")]
+    NotACalibration(String),
+}
+
+/// A line of a KITTI `label_2` file that is not an object.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("label line {line}: {problem}")]
+pub struct LabelError {
+    /// 1-based.
+    pub line: usize,
+    pub problem: String,
+}
+
 /// A 3 x 4 matrix, rows first.
 pub type Matrix34 = [[f64; 4]; 3];
 
@@ -32,7 +56,7 @@ pub struct ImagePoint {
 impl KittiCalibration {
     /// Parses a KITTI object calibration file (`P0:`..`P3:`, `R0_rect:`, `Tr_velo_to_cam:`)
     /// for camera `camera` (2 = left colour).
-    pub fn parse_object(text: &str, camera: usize) -> Result<KittiCalibration, String> {
+    pub fn parse_object(text: &str, camera: usize) -> Result<KittiCalibration, CalibrationError> {
         let p = matrix34(&entry(text, &format!("P{camera}"), 12)?);
         let r0_rect = matrix33(&entry(text, "R0_rect", 9)?);
         let tr_velo_to_cam = matrix34(&entry(text, "Tr_velo_to_cam", 12)?);
@@ -41,7 +65,7 @@ impl KittiCalibration {
 
     /// Parses a KITTI raw recording's `calib_cam_to_cam.txt` (`P_rect_0N:`, `R_rect_00:`)
     /// and `calib_velo_to_cam.txt` (`R:`, `T:`) for camera `camera`.
-    pub fn parse_raw(cam_to_cam: &str, velo_to_cam: &str, camera: usize) -> Result<KittiCalibration, String> {
+    pub fn parse_raw(cam_to_cam: &str, velo_to_cam: &str, camera: usize) -> Result<KittiCalibration, CalibrationError> {
         let p = matrix34(&entry(cam_to_cam, &format!("P_rect_{camera:02}"), 12)?);
         let r0_rect = matrix33(&entry(cam_to_cam, "R_rect_00", 9)?);
         let r = entry(velo_to_cam, "R", 9)?;
@@ -57,7 +81,7 @@ impl KittiCalibration {
         projection: Matrix34,
         lidar_to_camera: Matrix34,
         rectification: Option<[[f64; 3]; 3]>,
-    ) -> Result<KittiCalibration, String> {
+    ) -> Result<KittiCalibration, CalibrationError> {
         let identity = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
         KittiCalibration { p: projection, r0_rect: rectification.unwrap_or(identity), tr_velo_to_cam: lidar_to_camera }
             .validated()
@@ -66,11 +90,12 @@ impl KittiCalibration {
     /// Refuses what cannot be a camera calibration: values that are not finite, rotations
     /// that are not rotations (a transposed or mistyped matrix), a projection whose third
     /// row does not measure depth along the optical axis.
-    fn validated(self) -> Result<KittiCalibration, String> {
+    fn validated(self) -> Result<KittiCalibration, CalibrationError> {
+        use CalibrationError::NotACalibration;
         let values =
             self.p.iter().flatten().chain(self.r0_rect.iter().flatten()).chain(self.tr_velo_to_cam.iter().flatten());
         if values.into_iter().any(|v| !v.is_finite()) {
-            return Err("a calibration value is not finite".into());
+            return Err(NotACalibration("a calibration value is not finite".into()));
         }
         let rotation_of =
             |m: &Matrix34| [[m[0][0], m[0][1], m[0][2]], [m[1][0], m[1][1], m[1][2]], [m[2][0], m[2][1], m[2][2]]];
@@ -86,15 +111,15 @@ impl KittiCalibration {
                 })
                 .fold(0.0, f64::max);
             if worst > 1e-3 || det3(&r) <= 0.0 {
-                return Err(format!(
+                return Err(NotACalibration(format!(
                     "{name} is not a rotation (rows must be orthonormal with determinant +1; off by {worst:.2e})"
-                ));
+                )));
             }
         }
         if self.p[2][0] != 0.0 || self.p[2][1] != 0.0 || self.p[2][2] <= 0.0 {
-            return Err(
-                "the projection's third row must be [0, 0, s, t] with s > 0 (a rectified pinhole camera)".into()
-            );
+            return Err(NotACalibration(
+                "the projection's third row must be [0, 0, s, t] with s > 0 (a rectified pinhole camera)".into(),
+            ));
         }
         Ok(self)
     }
@@ -170,20 +195,21 @@ fn solve3(m: &[[f64; 3]; 3], b: [f64; 3]) -> Option<[f64; 3]> {
 }
 
 /// The values after `key:` on the file's line for it; exactly `n` finite numbers.
-fn entry(text: &str, key: &str, n: usize) -> Result<Vec<f64>, String> {
+fn entry(text: &str, key: &str, n: usize) -> Result<Vec<f64>, CalibrationError> {
+    let bad = |message: String| CalibrationError::BadEntry { key: key.to_string(), message };
     let line = text
         .lines()
         .find_map(|l| l.trim().strip_prefix(key).and_then(|rest| rest.strip_prefix(':')))
-        .ok_or_else(|| format!("no '{key}:' line"))?;
+        .ok_or_else(|| CalibrationError::MissingEntry { key: key.to_string() })?;
     let values: Vec<f64> = line
         .split_whitespace()
-        .map(|v| v.parse::<f64>().map_err(|_| format!("'{key}': '{v}' is not a number")))
+        .map(|v| v.parse::<f64>().map_err(|_| bad(format!("'{key}': '{v}' is not a number"))))
         .collect::<Result<_, _>>()?;
     if values.len() != n {
-        return Err(format!("'{key}' has {} values, expected {n}", values.len()));
+        return Err(bad(format!("'{key}' has {} values, expected {n}", values.len())));
     }
     if values.iter().any(|v| !v.is_finite()) {
-        return Err(format!("'{key}' has a value that is not finite"));
+        return Err(bad(format!("'{key}' has a value that is not finite")));
     }
     Ok(values)
 }
@@ -221,19 +247,19 @@ pub const DYNAMIC_KITTI_TYPES: &[&str] = &["Car", "Van", "Truck", "Pedestrian", 
 
 impl Box3d {
     /// Parses a `label_2` file: one object per line (DontCare and Misc included).
-    pub fn parse_labels(text: &str) -> Result<Vec<Box3d>, String> {
+    pub fn parse_labels(text: &str) -> Result<Vec<Box3d>, LabelError> {
         text.lines()
             .enumerate()
             .filter(|(_, l)| !l.trim().is_empty())
             .map(|(i, line)| {
                 let fields: Vec<&str> = line.split_whitespace().collect();
                 if fields.len() < 15 {
-                    return Err(format!("label line {}: {} fields, expected 15", i + 1, fields.len()));
+                    return Err(LabelError { line: i + 1, problem: format!("{} fields, expected 15", fields.len()) });
                 }
                 let number = |k: usize| {
                     fields[k]
                         .parse::<f64>()
-                        .map_err(|_| format!("label line {}: '{}' is not a number", i + 1, fields[k]))
+                        .map_err(|_| LabelError { line: i + 1, problem: format!("'{}' is not a number", fields[k]) })
                 };
                 Ok(Box3d {
                     kind: fields[0].to_string(),
@@ -335,11 +361,21 @@ mod tests {
         let calibration = KittiCalibration::parse_object(text, 2).unwrap();
         assert_eq!(calibration.p[0], [700.0, 0.0, 600.0, 45.0]);
         assert_eq!(calibration.tr_velo_to_cam[2], [1.0, 0.0, 0.0, -0.27]);
-        assert!(KittiCalibration::parse_object(text, 3).unwrap_err().contains("no 'P3:' line"));
-        assert!(KittiCalibration::parse_object("P2: 1 2\n", 2).unwrap_err().contains("12"));
+        let missing = KittiCalibration::parse_object(text, 3).unwrap_err();
+        assert_eq!(missing, CalibrationError::MissingEntry { key: "P3".into() });
+        assert_eq!(missing.to_string(), "no 'P3:' line");
+        let short = KittiCalibration::parse_object("P2: 1 2\n", 2).unwrap_err();
+        assert_eq!(
+            short,
+            CalibrationError::BadEntry { key: "P2".into(), message: "'P2' has 2 values, expected 12".into() }
+        );
         // A translation typed into the rotation is refused.
         let bad = text.replace("Tr_velo_to_cam: 0 -1 0 0", "Tr_velo_to_cam: 0 -1 0.5 0");
-        assert!(KittiCalibration::parse_object(&bad, 2).unwrap_err().contains("not a rotation"));
+        let refused = KittiCalibration::parse_object(&bad, 2).unwrap_err();
+        assert!(
+            matches!(&refused, CalibrationError::NotACalibration(m) if m.contains("not a rotation")),
+            "{refused:?}"
+        );
     }
 
     #[test]
@@ -358,7 +394,8 @@ mod tests {
         };
         let raw = KittiCalibration::parse_raw(&cam, &velo, 2).unwrap();
         assert_eq!(raw, KittiCalibration::parse_object(&object, 2).unwrap());
-        assert!(KittiCalibration::parse_raw(&cam, &velo, 7).unwrap_err().contains("P_rect_07"));
+        let missing = KittiCalibration::parse_raw(&cam, &velo, 7).unwrap_err();
+        assert_eq!(missing, CalibrationError::MissingEntry { key: "P_rect_07".into() });
     }
 
     #[test]
@@ -368,8 +405,10 @@ mod tests {
         let calibration = KittiCalibration::from_matrices(p, tr, None).unwrap();
         assert_eq!(calibration.r0_rect, [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]);
         let mirrored = [[0.0, 1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0]];
-        assert!(KittiCalibration::from_matrices(p, mirrored, None).unwrap_err().contains("determinant"));
+        let refused = KittiCalibration::from_matrices(p, mirrored, None).unwrap_err();
+        assert!(matches!(&refused, CalibrationError::NotACalibration(m) if m.contains("determinant")), "{refused:?}");
         let flat = [[100.0, 0.0, 50.0, 0.0], [0.0, 100.0, 40.0, 0.0], [0.0, 0.0, 0.0, 1.0]];
-        assert!(KittiCalibration::from_matrices(flat, tr, None).unwrap_err().contains("third row"));
+        let refused = KittiCalibration::from_matrices(flat, tr, None).unwrap_err();
+        assert!(matches!(&refused, CalibrationError::NotACalibration(m) if m.contains("third row")), "{refused:?}");
     }
 }

@@ -42,6 +42,8 @@ use std::collections::HashMap;
 
 use serde::{Deserialize, Serialize};
 
+use crate::setting::InvalidSetting;
+
 /// The gate's settings (`[lidar.depth_gate]`).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -86,15 +88,16 @@ impl Default for DepthGate {
 }
 
 impl DepthGate {
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), InvalidSetting> {
+        let invalid = |name: &str, rule: &str| InvalidSetting::new(format!("lidar.depth_gate.{name}"), rule);
         // The ground grid holds up to (2 * 256 m / cell)^2 cells: 0.1 m keeps it under 30 M.
         if !(self.ground_cell_m.is_finite() && (0.1..=20.0).contains(&self.ground_cell_m)) {
-            return Err("lidar.depth_gate.ground_cell_m must be within 0.1..20 metres".into());
+            return Err(invalid("ground_cell_m", "must be within 0.1..20 metres"));
         }
         let positive = [("min_gap_m", self.min_gap_m), ("mask_link_mrad", self.mask_link_mrad)];
         for (name, value) in positive {
             if !(value.is_finite() && value > 0.0) {
-                return Err(format!("lidar.depth_gate.{name} must be a positive number"));
+                return Err(invalid(name, "must be a positive number"));
             }
         }
         let fractions = [
@@ -104,11 +107,11 @@ impl DepthGate {
         ];
         for (name, value) in fractions {
             if !(value.is_finite() && (0.0..=1.0).contains(&value)) {
-                return Err(format!("lidar.depth_gate.{name} must be within 0..1"));
+                return Err(invalid(name, "must be within 0..1"));
             }
         }
         if !(self.ground_clearance_m.is_finite() && (0.0..=2.0).contains(&self.ground_clearance_m)) {
-            return Err("lidar.depth_gate.ground_clearance_m must be within 0..2 metres".into());
+            return Err(invalid("ground_clearance_m", "must be within 0..2 metres"));
         }
         Ok(())
     }
@@ -582,12 +585,14 @@ mod tests {
 
     #[test]
     fn settings_are_checked() {
+        let key = |gate: DepthGate| gate.validate().unwrap_err().key;
         assert!(DepthGate::default().validate().is_ok());
-        assert!(DepthGate { min_gap_m: 0.0, ..DepthGate::default() }.validate().unwrap_err().contains("min_gap_m"));
+        let refused = DepthGate { min_gap_m: 0.0, ..DepthGate::default() }.validate().unwrap_err();
+        assert_eq!(refused.to_string(), "lidar.depth_gate.min_gap_m must be a positive number");
         let fine = DepthGate { ground_cell_m: 0.001, ..DepthGate::default() };
-        assert!(fine.validate().unwrap_err().contains("ground_cell_m"), "a grid too fine to hold");
-        assert!(DepthGate { dense_share: 1.5, ..DepthGate::default() }.validate().unwrap_err().contains("dense_share"));
+        assert_eq!(key(fine), "lidar.depth_gate.ground_cell_m", "a grid too fine to hold");
+        assert_eq!(key(DepthGate { dense_share: 1.5, ..DepthGate::default() }), "lidar.depth_gate.dense_share");
         let clearance = DepthGate { ground_clearance_m: f32::NAN, ..DepthGate::default() };
-        assert!(clearance.validate().unwrap_err().contains("ground_clearance_m"));
+        assert_eq!(key(clearance), "lidar.depth_gate.ground_clearance_m");
     }
 }

@@ -14,4 +14,4 @@ pub mod sweep;
 
 pub use calibration::{Box3d, KittiCalibration};
 pub use range_image::{RangeImage, RangeImageSpec};
-pub use sweep::{Sweep, SweepError, read_sweep};
+pub use sweep::{Sweep, SweepError, SweepFormatError, read_sweep};

@@ -142,15 +142,17 @@ impl Default for HiddenPoints {
 }
 
 impl HiddenPoints {
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), crate::setting::InvalidSetting> {
+        let invalid =
+            |name: &str, rule: &str| crate::setting::InvalidSetting::new(format!("lidar.hidden_points.{name}"), rule);
         if self.window.is_multiple_of(2) || !(1..=15).contains(&self.window) {
-            return Err("lidar.hidden_points.window must be odd, 1 to 15".into());
+            return Err(invalid("window", "must be odd, 1 to 15"));
         }
         if !(1..=64).contains(&self.k) {
-            return Err("lidar.hidden_points.k must be 1 to 64".into());
+            return Err(invalid("k", "must be 1 to 64"));
         }
         if !(self.cutoff_m.is_finite() && self.cutoff_m > 0.0) {
-            return Err("lidar.hidden_points.cutoff_m must be a positive number of metres".into());
+            return Err(invalid("cutoff_m", "must be a positive number of metres"));
         }
         Ok(())
     }
@@ -298,7 +300,10 @@ mod tests {
         // A window of 1 sees only its own pixel, whose winner is 10 m nearer: unresolved.
         let alone = HiddenPoints { window: 1, ..HiddenPoints::default() };
         assert_eq!(image.resolve_hidden(&points, &labels, &alone)[hidden], None);
-        assert!(HiddenPoints { window: 4, ..HiddenPoints::default() }.validate().is_err());
-        assert!(HiddenPoints { cutoff_m: 0.0, ..HiddenPoints::default() }.validate().is_err());
+        let refused = HiddenPoints { window: 4, ..HiddenPoints::default() }.validate().unwrap_err();
+        assert_eq!(refused.to_string(), "lidar.hidden_points.window must be odd, 1 to 15");
+        let refused = HiddenPoints { cutoff_m: 0.0, ..HiddenPoints::default() }.validate().unwrap_err();
+        assert_eq!(refused.key, "lidar.hidden_points.cutoff_m");
+        assert!(HiddenPoints::default().validate().is_ok());
     }
 }

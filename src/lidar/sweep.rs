@@ -31,10 +31,42 @@ pub enum SweepError {
     /// The file is missing or unreadable (retryable: it may appear).
     #[error("{path}: cannot read: {message}")]
     Unreadable { path: String, message: String },
-    /// The file is damaged or not a sweep (permanent).
+    /// Not a file to read: a directory, a device, or larger than `limits.max_file_bytes`
+    /// (permanent).
     #[error("{path}: {message}")]
-    Invalid { path: String, message: String },
+    Refused { path: String, message: String },
+    /// The file is damaged or not a sweep (permanent).
+    #[error("{path}: {source}")]
+    Invalid { path: String, source: SweepFormatError },
 }
+
+/// What is wrong with a sweep's bytes. Each kind carries the detail the message shows.
+#[derive(Debug, thiserror::Error, PartialEq, Eq)]
+pub enum SweepFormatError {
+    /// A file name whose extension is no LiDAR format drivemeta reads.
+    #[error("unknown LiDAR format (expected .bin, .pcd, .npz or .npz.lz4)")]
+    UnknownFormat,
+    /// A variant of a format drivemeta does not read (PCD `binary_compressed`).
+    #[error("{0}")]
+    Unsupported(String),
+    /// More points or bytes than `limits` allow: refused before allocating for them.
+    #[error("{0}")]
+    OverLimit(String),
+    /// The file ends before what its header or format promises.
+    #[error("{0}")]
+    CutShort(String),
+    /// A header, field or value that is not what the format says.
+    #[error("{0}")]
+    Malformed(String),
+    /// A sweep without points.
+    #[error("the sweep has no points")]
+    NoPoints,
+    /// A NaN or infinite coordinate or intensity.
+    #[error("{0}")]
+    NotFinite(String),
+}
+
+use SweepFormatError::{CutShort, Malformed};
 
 impl SweepError {
     pub fn retryable(&self) -> bool {
@@ -51,14 +83,14 @@ pub fn read_sweep(path: &Path, limits: &InputLimits) -> Result<Sweep, SweepError
         if e.retryable {
             SweepError::Unreadable { path: name.clone(), message }
         } else {
-            SweepError::Invalid { path: name.clone(), message }
+            SweepError::Refused { path: name.clone(), message }
         }
     })?;
-    parse_sweep(&name, &bytes, limits).map_err(|message| SweepError::Invalid { path: name, message })
+    parse_sweep(&name, &bytes, limits).map_err(|source| SweepError::Invalid { path: name, source })
 }
 
 /// A sweep from its bytes, checked whole; the format comes from `name`'s extension.
-pub fn parse_sweep(name: &str, bytes: &[u8], limits: &InputLimits) -> Result<Sweep, String> {
+pub fn parse_sweep(name: &str, bytes: &[u8], limits: &InputLimits) -> Result<Sweep, SweepFormatError> {
     let lower = name.to_ascii_lowercase();
     let parsed = if lower.ends_with(".bin") {
         parse_kitti_bin(bytes, limits)
@@ -69,27 +101,30 @@ pub fn parse_sweep(name: &str, bytes: &[u8], limits: &InputLimits) -> Result<Swe
     } else if lower.ends_with(".npz") {
         parse_pit30m_npz(bytes, limits)
     } else {
-        Err("unknown LiDAR format (expected .bin, .pcd, .npz or .npz.lz4)".to_string())
+        Err(SweepFormatError::UnknownFormat)
     };
     parsed.and_then(check)
 }
 
 /// The refusal of a sweep of `points` points past `limits.max_points`.
-fn within_points(points: u64, limits: &InputLimits) -> Result<(), String> {
+fn within_points(points: u64, limits: &InputLimits) -> Result<(), SweepFormatError> {
     if points > limits.max_points {
-        return Err(format!("{points} points is over the limit of {} (limits.max_points)", limits.max_points));
+        return Err(SweepFormatError::OverLimit(format!(
+            "{points} points is over the limit of {} (limits.max_points)",
+            limits.max_points
+        )));
     }
     Ok(())
 }
 
 /// KITTI velodyne: little-endian float32 quadruples, nothing else.
-pub fn parse_kitti_bin(bytes: &[u8], limits: &InputLimits) -> Result<Sweep, String> {
+pub fn parse_kitti_bin(bytes: &[u8], limits: &InputLimits) -> Result<Sweep, SweepFormatError> {
     within_points(bytes.len() as u64 / 16, limits)?;
     if !bytes.len().is_multiple_of(16) {
-        return Err(format!(
+        return Err(CutShort(format!(
             "{} bytes is not a whole number of points (16 bytes each: x, y, z, reflectance); the file is cut short",
             bytes.len()
-        ));
+        )));
     }
     let (points, intensity) = bytes
         .chunks_exact(16)
@@ -103,12 +138,16 @@ pub fn parse_kitti_bin(bytes: &[u8], limits: &InputLimits) -> Result<Sweep, Stri
 
 /// PCD v0.7: a text header (`FIELDS`, `SIZE`, `TYPE`, `COUNT`, `POINTS`, `DATA`), then the
 /// points in ascii or binary. `binary_compressed` is refused with a clear message.
-pub fn parse_pcd(bytes: &[u8], limits: &InputLimits) -> Result<Sweep, String> {
+pub fn parse_pcd(bytes: &[u8], limits: &InputLimits) -> Result<Sweep, SweepFormatError> {
     let mut header = PcdHeader::default();
     let mut at = 0;
     loop {
-        let end = bytes[at..].iter().position(|&b| b == b'\n').ok_or("PCD header ends before its DATA line")?;
-        let line = std::str::from_utf8(&bytes[at..at + end]).map_err(|_| "PCD header is not text")?.trim();
+        let end = bytes[at..]
+            .iter()
+            .position(|&b| b == b'\n')
+            .ok_or_else(|| CutShort("PCD header ends before its DATA line".into()))?;
+        let line =
+            std::str::from_utf8(&bytes[at..at + end]).map_err(|_| Malformed("PCD header is not text".into()))?.trim();
         at += end + 1;
         if line.is_empty() || line.starts_with('#') {
             continue;
@@ -129,7 +168,7 @@ pub fn parse_pcd(bytes: &[u8], limits: &InputLimits) -> Result<Sweep, String> {
                 header.data = values.first().map(|s| s.to_ascii_lowercase()).unwrap_or_default();
                 break;
             }
-            other => return Err(format!("unknown PCD header line '{other}'")),
+            other => return Err(Malformed(format!("unknown PCD header line '{other}'"))),
         }
     }
     let layout = header.layout()?;
@@ -138,11 +177,11 @@ pub fn parse_pcd(bytes: &[u8], limits: &InputLimits) -> Result<Sweep, String> {
     match header.data.as_str() {
         "ascii" => layout.read_ascii(body),
         "binary" => layout.read_binary(body),
-        "binary_compressed" => Err(
+        "binary_compressed" => Err(SweepFormatError::Unsupported(
             "PCD DATA binary_compressed is not supported; convert with pcl_convert_pcd_ascii_binary (mode 1, binary)"
                 .into(),
-        ),
-        other => Err(format!("unknown PCD DATA '{other}'")),
+        )),
+        other => Err(Malformed(format!("unknown PCD DATA '{other}'"))),
     }
 }
 
@@ -177,24 +216,25 @@ struct FieldAt {
 }
 
 impl PcdHeader {
-    fn layout(&self) -> Result<PcdLayout, String> {
+    fn layout(&self) -> Result<PcdLayout, SweepFormatError> {
         let n = self.fields.len();
         if n == 0 || self.sizes.len() != n || self.types.len() != n {
-            return Err("PCD header needs FIELDS, SIZE and TYPE with one entry per field".into());
+            return Err(Malformed("PCD header needs FIELDS, SIZE and TYPE with one entry per field".into()));
         }
         let counts = if self.counts.is_empty() { vec![1; n] } else { self.counts.clone() };
         if counts.len() != n {
-            return Err("PCD COUNT has a different number of entries than FIELDS".into());
+            return Err(Malformed("PCD COUNT has a different number of entries than FIELDS".into()));
         }
         if let Some(i) = (0..n).find(|&i| counts[i] == 0 || self.sizes[i] == 0 || self.sizes[i] > 8) {
-            return Err(format!(
+            return Err(Malformed(format!(
                 "PCD field '{}' has COUNT {} and SIZE {}: a field holds at least one value of 1 to 8 bytes",
                 self.fields[i], counts[i], self.sizes[i]
-            ));
+            )));
         }
+        let overflows = |what: &str| Malformed(format!("PCD {what} overflows"));
         let points = match self.points {
             Some(points) => points,
-            None => self.width.checked_mul(self.height.max(1)).ok_or("PCD WIDTH x HEIGHT overflows")?,
+            None => self.width.checked_mul(self.height.max(1)).ok_or_else(|| overflows("WIDTH x HEIGHT"))?,
         };
         let (mut offset, mut column) = (0, 0);
         let mut found: Vec<(String, FieldAt)> = Vec::new();
@@ -203,17 +243,17 @@ impl PcdHeader {
             offset = size
                 .checked_mul(count)
                 .and_then(|bytes| offset.checked_add(bytes))
-                .ok_or("PCD point size overflows")?;
-            column = column.checked_add(count).ok_or("PCD COUNT overflows")?;
+                .ok_or_else(|| overflows("point size"))?;
+            column = column.checked_add(count).ok_or_else(|| overflows("COUNT"))?;
         }
         let get = |name: &str| found.iter().find(|(n, _)| n == name).map(|(_, f)| *f);
         let axis = |name: &str| {
-            get(name).ok_or_else(|| format!("PCD has no '{name}' field (fields: {})", self.fields.join(" ")))
+            get(name).ok_or_else(|| Malformed(format!("PCD has no '{name}' field (fields: {})", self.fields.join(" "))))
         };
         let xyz = [axis("x")?, axis("y")?, axis("z")?];
         for field in &xyz {
             if !matches!((field.kind, field.size), ('F', 4) | ('F', 8)) {
-                return Err("PCD x, y and z must be float32 or float64 (TYPE F, SIZE 4 or 8)".into());
+                return Err(Malformed("PCD x, y and z must be float32 or float64 (TYPE F, SIZE 4 or 8)".into()));
             }
         }
         let intensity = get("intensity").or_else(|| get("reflectance")).or_else(|| get("remission"));
@@ -222,15 +262,15 @@ impl PcdHeader {
 }
 
 impl PcdLayout {
-    fn read_binary(&self, body: &[u8]) -> Result<Sweep, String> {
+    fn read_binary(&self, body: &[u8]) -> Result<Sweep, SweepFormatError> {
         let needed = self.points.saturating_mul(self.point_size);
         if body.len() < needed {
-            return Err(format!(
+            return Err(CutShort(format!(
                 "PCD says {} points of {} bytes ({needed} bytes) but {} bytes follow the header; the file is cut short",
                 self.points,
                 self.point_size,
                 body.len()
-            ));
+            )));
         }
         let read = |point: &[u8], field: FieldAt| -> f32 {
             read_number(&point[field.offset..field.offset + field.size], field.kind)
@@ -246,8 +286,8 @@ impl PcdLayout {
         Ok(Sweep { points, intensity })
     }
 
-    fn read_ascii(&self, body: &[u8]) -> Result<Sweep, String> {
-        let text = std::str::from_utf8(body).map_err(|_| "PCD ascii data is not text")?;
+    fn read_ascii(&self, body: &[u8]) -> Result<Sweep, SweepFormatError> {
+        let text = std::str::from_utf8(body).map_err(|_| Malformed("PCD ascii data is not text".into()))?;
         // A point takes at least two bytes a value ("0 "): the header's count never sizes the
         // buffers past what the data could hold.
         let capacity = self.points.min(body.len() / (2 * self.columns.max(1)) + 1);
@@ -257,22 +297,19 @@ impl PcdLayout {
         for (line_number, line) in lines.iter().enumerate() {
             let values: Vec<&str> = line.split_whitespace().collect();
             if values.len() != self.columns {
-                let cut = if line_number + 1 == lines.len() && values.len() < self.columns {
-                    " (the last line: the file is cut short)"
-                } else {
-                    ""
+                let message = |cut| {
+                    format!("PCD point {} has {} values, expected {}{cut}", line_number + 1, values.len(), self.columns)
                 };
-                return Err(format!(
-                    "PCD point {} has {} values, expected {}{cut}",
-                    line_number + 1,
-                    values.len(),
-                    self.columns
-                ));
+                return Err(if line_number + 1 == lines.len() && values.len() < self.columns {
+                    CutShort(message(" (the last line: the file is cut short)"))
+                } else {
+                    Malformed(message(""))
+                });
             }
-            let number = |field: FieldAt| -> Result<f32, String> {
-                values[field.column]
-                    .parse::<f32>()
-                    .map_err(|_| format!("PCD point {}: '{}' is not a number", line_number + 1, values[field.column]))
+            let number = |field: FieldAt| -> Result<f32, SweepFormatError> {
+                values[field.column].parse::<f32>().map_err(|_| {
+                    Malformed(format!("PCD point {}: '{}' is not a number", line_number + 1, values[field.column]))
+                })
             };
             points.push([number(self.xyz[0])?, number(self.xyz[1])?, number(self.xyz[2])?]);
             if let (Some(values), Some(field)) = (intensity.as_mut(), self.intensity) {
@@ -280,7 +317,11 @@ impl PcdLayout {
             }
         }
         if points.len() != self.points {
-            return Err(format!("PCD says {} points but holds {}; the file is cut short", self.points, points.len()));
+            return Err(CutShort(format!(
+                "PCD says {} points but holds {}; the file is cut short",
+                self.points,
+                points.len()
+            )));
         }
         Ok(Sweep { points, intensity })
     }
@@ -300,26 +341,26 @@ fn read_number(bytes: &[u8], kind: char) -> f32 {
     }
 }
 
-fn parse_all(values: &[&str], key: &str) -> Result<Vec<usize>, String> {
-    values.iter().map(|v| v.parse().map_err(|_| format!("PCD {key} '{v}' is not a whole number"))).collect()
+fn parse_all(values: &[&str], key: &str) -> Result<Vec<usize>, SweepFormatError> {
+    values.iter().map(|v| v.parse().map_err(|_| Malformed(format!("PCD {key} '{v}' is not a whole number")))).collect()
 }
 
-fn parse_one(values: &[&str], key: &str) -> Result<usize, String> {
+fn parse_one(values: &[&str], key: &str) -> Result<usize, SweepFormatError> {
     let all = parse_all(values, key)?;
-    all.first().copied().ok_or_else(|| format!("PCD {key} has no value"))
+    all.first().copied().ok_or_else(|| Malformed(format!("PCD {key} has no value")))
 }
 
-fn decompress_lz4(bytes: &[u8], limits: &InputLimits) -> Result<Vec<u8>, String> {
+fn decompress_lz4(bytes: &[u8], limits: &InputLimits) -> Result<Vec<u8>, SweepFormatError> {
     let decoder = lz4_flex::frame::FrameDecoder::new(bytes);
     read_to_end_capped(decoder, limits.max_decompressed_bytes, "the LZ4 frame").map_err(|e| match e {
-        CappedReadError::OverLimit { .. } => e.to_string(),
-        CappedReadError::Read { .. } => format!("not a complete LZ4 frame: {e}"),
+        CappedReadError::OverLimit { .. } => SweepFormatError::OverLimit(e.to_string()),
+        CappedReadError::Read { .. } => CutShort(format!("not a complete LZ4 frame: {e}")),
     })
 }
 
 /// A Pit30M sweep's npz: `points` (N x 3 float) and, when present, `intensity` (N).
-pub fn parse_pit30m_npz(bytes: &[u8], limits: &InputLimits) -> Result<Sweep, String> {
-    let array = |key: &str| -> Result<Option<NpyArray>, String> {
+pub fn parse_pit30m_npz(bytes: &[u8], limits: &InputLimits) -> Result<Sweep, SweepFormatError> {
+    let array = |key: &str| -> Result<Option<NpyArray>, SweepFormatError> {
         crate::ingest::npz::read_npz_array_from(
             std::io::Cursor::new(bytes),
             "sweep",
@@ -330,21 +371,22 @@ pub fn parse_pit30m_npz(bytes: &[u8], limits: &InputLimits) -> Result<Sweep, Str
         .or_else(|e| match e {
             // Sweeps without intensity are valid: the card says what to fill in.
             NpzError::Missing { .. } if key == "intensity" => Ok(None),
-            e => Err(e.to_string()),
+            NpzError::OverLimit { .. } => Err(SweepFormatError::OverLimit(e.to_string())),
+            e => Err(Malformed(e.to_string())),
         })
     };
     let points = array("points")?.expect("required");
     within_points(points.shape.first().copied().unwrap_or(0) as u64, limits)?;
-    let (flat, columns) = points.flat_f32()?;
+    let (flat, columns) = points.flat_f32().map_err(|e| Malformed(format!("'points': {e}")))?;
     if columns != 3 {
-        return Err(format!("'points' has shape {:?}, expected N x 3", points.shape));
+        return Err(Malformed(format!("'points' has shape {:?}, expected N x 3", points.shape)));
     }
     let points: Vec<[f32; 3]> = flat.chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect();
     let intensity = match array("intensity")? {
         Some(array) => {
-            let (values, _) = array.flat_f32()?;
+            let (values, _) = array.flat_f32().map_err(|e| Malformed(format!("'intensity': {e}")))?;
             if values.len() != points.len() {
-                return Err(format!("'intensity' has {} values for {} points", values.len(), points.len()));
+                return Err(Malformed(format!("'intensity' has {} values for {} points", values.len(), points.len())));
             }
             Some(values)
         }
@@ -354,21 +396,21 @@ pub fn parse_pit30m_npz(bytes: &[u8], limits: &InputLimits) -> Result<Sweep, Str
 }
 
 /// The whole-sweep checks: points present, every coordinate finite.
-fn check(sweep: Sweep) -> Result<Sweep, String> {
+fn check(sweep: Sweep) -> Result<Sweep, SweepFormatError> {
     if sweep.points.is_empty() {
-        return Err("the sweep has no points".into());
+        return Err(SweepFormatError::NoPoints);
     }
     if let Some(index) = sweep.points.iter().position(|p| p.iter().any(|c| !c.is_finite())) {
         let bad = sweep.points.iter().filter(|p| p.iter().any(|c| !c.is_finite())).count();
-        return Err(format!(
+        return Err(SweepFormatError::NotFinite(format!(
             "{bad} points have a NaN or infinite coordinate (the first is point {index}: {:?})",
             sweep.points[index]
-        ));
+        )));
     }
     if let Some(intensity) = &sweep.intensity
         && let Some(index) = intensity.iter().position(|v| !v.is_finite())
     {
-        return Err(format!("point {index} has a NaN or infinite intensity"));
+        return Err(SweepFormatError::NotFinite(format!("point {index} has a NaN or infinite intensity")));
     }
     Ok(sweep)
 }
@@ -397,25 +439,36 @@ mod tests {
         // 10^14 points of ascii: refused by the limit, not an allocation abort.
         let huge = pcd(&format!("{xyz}\nPOINTS 100000000000000"), "ascii", b"1 2 3\n");
         let refused = parse_pcd(&huge, &LIMITS).unwrap_err();
-        assert!(refused.contains("100000000000000 points is over the limit of 10000000"), "{refused}");
+        assert_eq!(
+            refused,
+            SweepFormatError::OverLimit(
+                "100000000000000 points is over the limit of 10000000 (limits.max_points)".into()
+            )
+        );
         // Within the limit but far more than the data holds: the buffers follow the data.
         let claims = pcd(&format!("{xyz}\nPOINTS 9000000"), "ascii", b"1 2 3\n");
-        assert!(parse_pcd(&claims, &LIMITS).unwrap_err().contains("says 9000000 points but holds 1"));
+        let refused = parse_pcd(&claims, &LIMITS).unwrap_err();
+        assert!(matches!(&refused, CutShort(m) if m.contains("says 9000000 points but holds 1")), "{refused:?}");
         // Binary 2^60 points: no overflow, no panic.
         let binary = pcd(&format!("{xyz}\nPOINTS 1152921504606846976"), "binary", &[0; 12]);
-        assert!(parse_pcd(&binary, &LIMITS).unwrap_err().contains("over the limit"));
+        assert!(matches!(parse_pcd(&binary, &LIMITS), Err(SweepFormatError::OverLimit(_))));
         let wide =
             pcd("FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1152921504606846976\nPOINTS 1", "binary", &[0; 12]);
-        assert!(parse_pcd(&wide, &LIMITS).is_err());
+        // 2^60 values of 4 bytes a point: a size that fits, and far more than the data.
+        assert!(matches!(parse_pcd(&wide, &LIMITS), Err(CutShort(m)) if m.contains("4611686018427387912 bytes")));
         // COUNT 0 (a chunk size of zero) and SIZE 0: refused with the field named.
         let zero = pcd("FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 0 0 0\nPOINTS 1", "binary", &[0; 12]);
         let refused = parse_pcd(&zero, &LIMITS).unwrap_err();
-        assert!(refused.contains("field 'x' has COUNT 0"), "{refused}");
+        assert!(matches!(&refused, Malformed(m) if m.contains("field 'x' has COUNT 0")), "{refused:?}");
         let zero = pcd("FIELDS x y z\nSIZE 0 4 4\nTYPE F F F\nPOINTS 1", "binary", &[0; 12]);
-        assert!(parse_pcd(&zero, &LIMITS).unwrap_err().contains("SIZE 0"));
+        assert!(matches!(parse_pcd(&zero, &LIMITS), Err(Malformed(m)) if m.contains("SIZE 0")));
         // KITTI: the file's size says the point count.
         let small = InputLimits { max_points: 1, ..LIMITS };
-        assert!(parse_kitti_bin(&[0; 32], &small).unwrap_err().contains("2 points is over the limit of 1"));
+        let refused = parse_kitti_bin(&[0; 32], &small).unwrap_err();
+        assert!(
+            matches!(&refused, SweepFormatError::OverLimit(m) if m.contains("2 points is over the limit of 1")),
+            "{refused:?}"
+        );
     }
 
     #[test]
@@ -427,7 +480,12 @@ mod tests {
         assert!(bomb.len() < 1 << 20);
         let small = InputLimits { max_decompressed_bytes: 1 << 20, ..LIMITS };
         let refused = decompress_lz4(&bomb, &small).unwrap_err();
-        assert!(refused.contains("expands past the limit of 1048576 bytes"), "{refused}");
+        assert!(
+            matches!(&refused, SweepFormatError::OverLimit(m) if m.contains("expands past the limit of 1048576 bytes")),
+            "{refused:?}"
+        );
+        // Cut short, it is a damaged frame, not a limit.
+        assert!(matches!(decompress_lz4(&bomb[..bomb.len() / 2], &LIMITS), Err(CutShort(_))));
         assert_eq!(decompress_lz4(&bomb, &LIMITS).unwrap().len(), 64 << 20);
     }
 
@@ -435,9 +493,11 @@ mod tests {
     fn paths_that_are_no_regular_file() {
         let dir = tempfile::tempdir().unwrap();
         let refused = read_sweep(dir.path(), &LIMITS).unwrap_err();
-        assert!(!refused.retryable() && refused.to_string().contains("is a directory"), "{refused}");
+        assert!(matches!(&refused, SweepError::Refused { message, .. } if message.contains("is a directory")));
+        assert!(!refused.retryable(), "{refused}");
         let zero = read_sweep(Path::new("/dev/zero"), &LIMITS).unwrap_err();
-        assert!(!zero.retryable() && zero.to_string().contains("not a regular file"), "{zero}");
+        assert!(matches!(&zero, SweepError::Refused { message, .. } if message.contains("not a regular file")));
+        assert!(!zero.retryable(), "{zero}");
         let missing = read_sweep(&dir.path().join("gone.bin"), &LIMITS).unwrap_err();
         assert!(missing.retryable(), "{missing}");
     }
@@ -457,7 +517,7 @@ mod tests {
     fn kitti_bin_cut_short_is_an_error() {
         let mut bytes = kitti_bytes(&[[1.0, 2.0, 3.0, 0.5]; 3]);
         bytes.truncate(40);
-        assert!(parse_kitti_bin(&bytes, &LIMITS).unwrap_err().contains("cut short"));
+        assert!(matches!(parse_kitti_bin(&bytes, &LIMITS), Err(CutShort(m)) if m.contains("cut short")));
     }
 
     const ASCII: &str = "# .PCD v0.7\nVERSION 0.7\nFIELDS x y z intensity\nSIZE 4 4 4 4\nTYPE F F F F\nCOUNT 1 1 1 1\nWIDTH 2\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 2\nDATA ascii\n1 2 3 10\n-1.5 0 2.25 20\n";
@@ -472,11 +532,11 @@ mod tests {
     #[test]
     fn pcd_ascii_cut_short_is_an_error() {
         let cut = &ASCII[..ASCII.len() - 15];
-        assert!(
-            parse_pcd(cut.as_bytes(), &LIMITS).unwrap_err().contains("cut short"),
-            "{:?}",
-            parse_pcd(cut.as_bytes(), &LIMITS)
-        );
+        let refused = parse_pcd(cut.as_bytes(), &LIMITS).unwrap_err();
+        assert!(matches!(&refused, CutShort(m) if m.contains("cut short")), "{refused:?}");
+        // A short line that is not the last: a malformed file, not a cut one.
+        let short = ASCII.replace("1 2 3 10", "1 2 3");
+        assert!(matches!(parse_pcd(short.as_bytes(), &LIMITS), Err(Malformed(_))));
     }
 
     fn binary_pcd(points: &[[f32; 3]], declared: usize) -> Vec<u8> {
@@ -493,15 +553,21 @@ mod tests {
         let sweep = parse_pcd(&binary_pcd(&[[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]], 2), &LIMITS).unwrap();
         assert_eq!(sweep.points, vec![[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]]);
         assert_eq!(sweep.intensity, None);
-        assert!(parse_pcd(&binary_pcd(&[[1.0, 2.0, 3.0]], 2), &LIMITS).unwrap_err().contains("cut short"));
+        assert!(matches!(parse_pcd(&binary_pcd(&[[1.0, 2.0, 3.0]], 2), &LIMITS), Err(CutShort(_))));
     }
 
     #[test]
     fn non_finite_and_empty_sweeps_are_refused() {
         let nan = Sweep { points: vec![[0.0, 0.0, 0.0], [f32::NAN, 1.0, 1.0]], intensity: None };
-        assert!(check(nan).unwrap_err().contains("1 points have a NaN or infinite coordinate (the first is point 1"));
+        let refused = check(nan).unwrap_err();
+        assert!(
+            matches!(&refused, SweepFormatError::NotFinite(m) if m.contains("1 points have a NaN or infinite coordinate (the first is point 1")),
+            "{refused:?}"
+        );
         let inf = Sweep { points: vec![[f32::INFINITY, 0.0, 0.0]], intensity: None };
-        assert!(check(inf).is_err());
-        assert_eq!(check(Sweep { points: vec![], intensity: None }).unwrap_err(), "the sweep has no points");
+        assert!(matches!(check(inf), Err(SweepFormatError::NotFinite(_))));
+        let empty = check(Sweep { points: vec![], intensity: None }).unwrap_err();
+        assert_eq!((empty.to_string(), empty), ("the sweep has no points".to_string(), SweepFormatError::NoPoints));
+        assert_eq!(parse_sweep("x.las", b"", &LIMITS), Err(SweepFormatError::UnknownFormat));
     }
 }

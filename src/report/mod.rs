@@ -46,7 +46,7 @@ const RAIN_ABOVE_MM_H: f64 = 0.1;
 
 #[derive(Debug, Clone)]
 pub struct ReportRequest {
-    pub catalogue: PathBuf,
+    pub catalogue: crate::catalogue::Location,
     /// The HTML file to write.
     pub out: PathBuf,
     /// Replace `out` if it exists.

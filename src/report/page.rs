@@ -562,7 +562,7 @@ pub fn render(request: &ReportRequest, findings: &Findings, thumbnails: &[Vec<Th
     page.trip_table(&mut body);
     let scope =
         if request.trips.is_empty() { "all trips".to_string() } else { format!("trips {}", request.trips.join(", ")) };
-    let catalogue = crate::catalogue::redacted(&request.catalogue.to_string_lossy());
+    let catalogue = request.catalogue.to_string();
     let stage_links: String = tables()
         .filter(|t| findings.labels.iter().any(|l| l.stage == t.name))
         .map(|t| format!(" <a href=\"#stage-{0}\">{0}</a>", t.name))

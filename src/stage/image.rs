@@ -223,7 +223,7 @@ pub(crate) async fn configured_model(
             anyhow::anyhow!(
                 "image.model = \"{name}\" is not registered in {} (`drivemeta model list` shows what is; \
                  `drivemeta model add FILE --card CARD` registers one)",
-                catalogue.path().display()
+                catalogue.location()
             )
         })?),
         _ => {

@@ -167,8 +167,8 @@ impl LidarConfig {
             self.max_time_offset_s.is_finite() && (0.0..=60.0).contains(&self.max_time_offset_s),
             "lidar.max_time_offset_s must be within 0..60 seconds"
         );
-        self.depth_gate.validate().map_err(anyhow::Error::msg)?;
-        self.hidden_points.validate().map_err(anyhow::Error::msg)?;
+        self.depth_gate.validate()?;
+        self.hidden_points.validate()?;
         Ok(())
     }
 }

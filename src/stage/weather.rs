@@ -242,7 +242,7 @@ impl WeatherConfig {
         }
         anyhow::ensure!(self.ozone_du > 0.0, "weather.ozone_du must be positive");
         if let Some(open_meteo) = &self.open_meteo {
-            open_meteo.validate().map_err(anyhow::Error::msg)?;
+            open_meteo.validate()?;
         }
         Ok(())
     }

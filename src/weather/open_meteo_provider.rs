@@ -31,7 +31,6 @@
 //! environment variable the config names, and never logged or stored.
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
-use std::path::PathBuf;
 use std::sync::{Arc, Mutex, RwLock};
 use std::time::Duration;
 
@@ -42,6 +41,7 @@ use super::open_meteo::{self, CallLimits, OpenMeteoError, RateLimit};
 use super::providers::{FieldValues, Unsettled, WeatherProvider, field_values};
 use crate::catalogue::{Catalogue, FetchedDay, PendingScan, WeatherCache};
 use crate::retry::jittered_backoff;
+use crate::setting::InvalidSetting;
 
 pub const NAME: &str = "open-meteo";
 const HOURLY: [&str; 5] = ["temperature_2m", "relative_humidity_2m", "precipitation", "cloud_cover", "wind_speed_10m"];
@@ -110,7 +110,8 @@ impl Default for OpenMeteoConfig {
 }
 
 impl OpenMeteoConfig {
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), InvalidSetting> {
+        let invalid = |name: &str, rule: String| InvalidSetting::new(format!("weather.open_meteo.{name}"), rule);
         let positive = [
             ("grid_deg", self.grid_deg),
             ("timeout_s", self.timeout_s),
@@ -119,7 +120,7 @@ impl OpenMeteoConfig {
         ];
         for (name, value) in positive {
             if !(value.is_finite() && value > 0.0) {
-                return Err(format!("weather.open_meteo.{name} must be a positive number, not {value}"));
+                return Err(invalid(name, format!("must be a positive number, not {value}")));
             }
         }
         let not_negative = [
@@ -131,11 +132,15 @@ impl OpenMeteoConfig {
         ];
         for (name, value) in not_negative {
             if !(value.is_finite() && value >= 0.0) {
-                return Err(format!("weather.open_meteo.{name} must be 0 or more, not {value}"));
+                return Err(invalid(name, format!("must be 0 or more, not {value}")));
             }
         }
-        if self.attempts == 0 || self.max_locations_per_request == 0 {
-            return Err("weather.open_meteo: attempts and max_locations_per_request must be at least 1".into());
+        for (name, value) in
+            [("attempts", self.attempts as usize), ("max_locations_per_request", self.max_locations_per_request)]
+        {
+            if value == 0 {
+                return Err(invalid(name, "must be at least 1".into()));
+            }
         }
         Ok(())
     }
@@ -203,7 +208,6 @@ pub struct OpenMeteo {
     /// one request (other processes are kept out by the cache's claims).
     fetching: tokio::sync::Mutex<()>,
     loaded: RwLock<HashMap<String, Series>>,
-    catalogue: PathBuf,
     /// When this provider (this run) started, Unix seconds: a day fetched since then needs
     /// no second request in this run, whatever it lacks.
     started_s: f64,
@@ -241,7 +245,6 @@ impl OpenMeteo {
             limits: CallLimits::new(config.calls_per_minute, config.calls_per_hour, config.calls_per_day),
             fetching: tokio::sync::Mutex::new(()),
             loaded: RwLock::new(HashMap::new()),
-            catalogue: catalogue.path().to_path_buf(),
             started_s: unix_now(),
             failed: RwLock::new(HashMap::new()),
             rate_limit_waited_s: Mutex::new(0.0),
@@ -618,11 +621,6 @@ impl OpenMeteo {
 
     fn claim_ttl(&self) -> Duration {
         Duration::from_secs_f64(self.config.claim_ttl_s.max(0.1))
-    }
-
-    /// The catalogue the cache lives in (for messages).
-    pub fn catalogue(&self) -> &std::path::Path {
-        &self.catalogue
     }
 }
 

@@ -8,13 +8,13 @@
 
 pub(super) mod stage_store;
 
-use std::path::PathBuf;
 use std::time::Duration;
 
 use sqlx::postgres::{PgConnectOptions, PgPool, PgPoolOptions, PgSslMode};
 use sqlx::{ConnectOptions, PgConnection, Row};
 
 use super::ingest::{IngestRow, Rejection, bind_frame};
+use super::location::{Location, PostgresUrl};
 use super::runs::Runs;
 use super::{Backend, Catalogue, CatalogueError, now_text};
 
@@ -24,25 +24,6 @@ static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations_pg");
 /// version); each later PostgreSQL migration matches the next SQLite one (`migrations_pg/0002`
 /// is SQLite's 0009), so both report the same schema version.
 const SQLITE_SCHEMA_VERSION: i64 = 8;
-
-/// Whether `--catalogue` names a PostgreSQL database rather than a SQLite file.
-pub fn is_postgres_url(text: &str) -> bool {
-    text.starts_with("postgres://") || text.starts_with("postgresql://")
-}
-
-/// The URL without its password, for messages and `status`.
-pub fn redacted(url: &str) -> String {
-    match (url.find("://"), url.rfind('@')) {
-        (Some(scheme), Some(at)) if at > scheme => {
-            let credentials = &url[scheme + 3..at];
-            match credentials.find(':') {
-                Some(colon) => format!("{}{}:***{}", &url[..scheme + 3], &credentials[..colon], &url[at..]),
-                None => url.to_string(),
-            }
-        }
-        _ => url.to_string(),
-    }
-}
 
 #[derive(Debug, Clone)]
 pub(super) struct PgCatalogue {
@@ -175,9 +156,10 @@ pub(super) async fn connect_once(url: &str, options: &PgConnectOptions) -> Resul
     }
 }
 
-pub(super) async fn open(url: &str) -> Result<Catalogue, CatalogueError> {
-    let path = PathBuf::from(redacted(url));
-    let sql_error = |source| CatalogueError::Sql { path: path.clone(), source };
+pub(super) async fn open(url: &PostgresUrl) -> Result<Catalogue, CatalogueError> {
+    let location = Location::Postgres(url.clone());
+    let url = url.connect_to();
+    let sql_error = |source| CatalogueError::Sql { catalogue: location.clone(), source };
     // Statements are not logged: a batch's upsert is tens of kilobytes of SQL.
     // JIT off: the claim's per-frame probes make the planner's cost estimate large enough to
     // JIT-compile it, which took 700 ms of a 20 ms claim. Custom plans: a generic plan of the
@@ -193,8 +175,9 @@ pub(super) async fn open(url: &str) -> Result<Catalogue, CatalogueError> {
         .options([("jit", "off"), ("plan_cache_mode", "force_custom_plan"), ("enable_seqscan", "off")]);
     // One connection first: where it fails, say where to and why. The pool's own error would
     // be "pool timed out while waiting for an open connection" after 30 s, with no cause.
-    let first =
-        connect_once(url, &options).await.map_err(|why| CatalogueError::Unreachable { path: path.clone(), why })?;
+    let first = connect_once(url, &options)
+        .await
+        .map_err(|why| CatalogueError::Unreachable { catalogue: location.clone(), why })?;
     let _ = sqlx::Connection::close(first).await;
     // A worker needs few connections: the claimer, the writer, a heartbeat and the counts.
     let pool = PgPoolOptions::new()
@@ -218,7 +201,7 @@ pub(super) async fn open(url: &str) -> Result<Catalogue, CatalogueError> {
     if !tables.is_empty() && !tables.iter().any(|t| t == "_sqlx_migrations") {
         let schema: String =
             sqlx::query_scalar("SELECT current_schema()::text").fetch_one(&pool).await.map_err(sql_error)?;
-        return Err(CatalogueError::NotPgCatalogue { path, schema, tables: tables.join(", ") });
+        return Err(CatalogueError::NotPgCatalogue { catalogue: location.clone(), schema, tables: tables.join(", ") });
     }
     if tables.iter().any(|t| t == "_sqlx_migrations") {
         let found: Option<i64> = sqlx::query_scalar("SELECT max(version) FROM _sqlx_migrations")
@@ -227,16 +210,21 @@ pub(super) async fn open(url: &str) -> Result<Catalogue, CatalogueError> {
             .map_err(sql_error)?;
         let known = MIGRATOR.iter().map(|m| m.version).max().unwrap_or(0);
         if let Some(found) = found.filter(|&found| found > known) {
-            return Err(CatalogueError::TooNew { path, found, known, version: env!("CARGO_PKG_VERSION") });
+            return Err(CatalogueError::TooNew {
+                catalogue: location.clone(),
+                found,
+                known,
+                version: env!("CARGO_PKG_VERSION"),
+            });
         }
     }
     // Workers starting together all migrate: sqlx takes an advisory lock, so one does it.
-    MIGRATOR.run(&pool).await.map_err(|source| CatalogueError::Migrate { path: path.clone(), source })?;
+    MIGRATOR.run(&pool).await.map_err(|source| CatalogueError::Migrate { catalogue: location.clone(), source })?;
     // The stages' tables and the labels view, from their declarations.
     let mut connection = pool.acquire().await.map_err(sql_error)?;
     super::schema::ensure_postgres(&mut connection).await.map_err(sql_error)?;
     drop(connection);
-    Ok(Catalogue { backend: Backend::Postgres(PgCatalogue { pool }), path })
+    Ok(Catalogue { backend: Backend::Postgres(PgCatalogue { pool }), location })
 }
 
 /// PostgreSQL's record of runs: each carries its host and a heartbeat, since workers on
@@ -527,12 +515,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn urls_are_recognised_and_passwords_kept_out_of_messages() {
-        assert!(is_postgres_url("postgres://u@h/db") && is_postgres_url("postgresql://h/db"));
-        assert!(!is_postgres_url("drivemeta.sqlite") && !is_postgres_url("/data/postgres.sqlite"));
-        assert_eq!(redacted("postgres://me:secret@db:5432/cat"), "postgres://me:***@db:5432/cat");
-        assert_eq!(redacted("postgres://me@db/cat"), "postgres://me@db/cat");
-        assert_eq!(redacted("postgresql://db/cat"), "postgresql://db/cat");
+    fn values_are_numbered_row_by_row() {
         assert_eq!(numbered(2, 2, 1), "($1, $2), ($3, $4)");
     }
 }

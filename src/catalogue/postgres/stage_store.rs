@@ -23,7 +23,6 @@
 //! connections (a server restart) are retried with backoff.
 
 use std::collections::{BTreeMap, HashMap, HashSet};
-use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -33,7 +32,7 @@ use sqlx::{PgConnection, Row};
 use crate::catalogue::outcomes::{BatchWrites, UPSERT_FAILURE};
 use crate::catalogue::selection::Selection;
 use crate::catalogue::stage_store::{ClaimedFrame, PendingPosition, PendingScan, StageStore, StageStoreError};
-use crate::catalogue::{Dialect, now_text};
+use crate::catalogue::{Dialect, Location, now_text};
 use crate::frame::{Frame, FrameKind};
 use crate::stage::{FrameOutcome, SqlType, Value, Written};
 use crate::timescale::UtcNanos;
@@ -58,7 +57,7 @@ pub struct PgStageStore {
 
 struct Inner {
     pool: PgPool,
-    path: PathBuf,
+    catalogue: Location,
     selection: Selection,
     run_id: i64,
     lease: Duration,
@@ -106,12 +105,12 @@ fn is_connection_loss(error: &sqlx::Error) -> bool {
 impl PgStageStore {
     pub(in crate::catalogue) async fn new(
         pool: PgPool,
-        path: PathBuf,
+        catalogue: Location,
         selection: Selection,
         run_id: i64,
         lease: Duration,
     ) -> Result<PgStageStore, StageStoreError> {
-        let error = |source| StageStoreError::Postgres { path: path.clone(), source };
+        let error = |source| StageStoreError::Postgres { catalogue: catalogue.clone(), source };
         // The declared types (the catalogue made or checked the table from the declaration).
         let casts = selection.table.columns.iter().map(|column| crate::catalogue::schema::pg_cast(column.ty)).collect();
         // The first beat before the first claim: the run's lease time is what others judge by.
@@ -147,7 +146,7 @@ impl PgStageStore {
                 casts,
                 upsert_failure_sql: Dialect::Postgres.sql(UPSERT_FAILURE).0,
                 pool,
-                path,
+                catalogue,
                 selection,
                 run_id,
                 lease,
@@ -160,7 +159,7 @@ impl PgStageStore {
     }
 
     fn error(&self, source: sqlx::Error) -> StageStoreError {
-        StageStoreError::Postgres { path: self.inner.path.clone(), source }
+        StageStoreError::Postgres { catalogue: self.inner.catalogue.clone(), source }
     }
 
     /// Runs `attempt` until it succeeds, fails for another reason than a lost connection,
@@ -759,7 +758,7 @@ impl StageStore for PgStageStore {
 pub(in crate::catalogue) struct PgPendingScan {
     pub pool: PgPool,
     pub selection: Selection,
-    pub path: PathBuf,
+    pub catalogue: Location,
 }
 
 #[async_trait::async_trait]
@@ -767,7 +766,7 @@ impl PendingScan for PgPendingScan {
     async fn positions(&self, after: i64, limit: usize) -> Result<Vec<PendingPosition>, StageStoreError> {
         pending_positions(&self.pool, &self.selection, after, limit)
             .await
-            .map_err(|source| StageStoreError::Postgres { path: self.path.clone(), source })
+            .map_err(|source| StageStoreError::Postgres { catalogue: self.catalogue.clone(), source })
     }
 }
 

@@ -191,7 +191,7 @@ mod tests {
     async fn catalogue(frames: i64) -> (tempfile::TempDir, Catalogue, i64, i64) {
         let dir = tempfile::tempdir().unwrap();
         let catalogue = Catalogue::open(&dir.path().join("c.sqlite")).await.unwrap();
-        let connection = Connection::open(catalogue.path()).unwrap();
+        let connection = Connection::open(catalogue.sqlite_file().unwrap()).unwrap();
         connection
             .execute_batch(
                 "INSERT INTO trips (trip_pk, trip_id, ingested_at) VALUES (1, 'trip-a', 'now');
@@ -246,7 +246,7 @@ mod tests {
     #[tokio::test]
     async fn claims_before_and_past_the_horizon_agree_with_the_rows() {
         let (_dir, catalogue, run_id, config_id) = catalogue(100).await;
-        let io = SqliteStageStore::open(catalogue.path().to_path_buf(), selection(config_id)).unwrap();
+        let io = SqliteStageStore::open(catalogue.sqlite_file().unwrap().to_path_buf(), selection(config_id)).unwrap();
         assert_eq!(io.inner.horizon, 0, "a fresh stage has no horizon");
         // Done 1..=40 except 7; 7 failed for good, 8 failed retryably; 50 done with an old
         // configuration (pending again); 60 failed for good under an old configuration.
@@ -254,13 +254,13 @@ mod tests {
         outcomes.extend([failed(7, false), failed(8, true), done(50), failed(60, false)]);
         io.write_outcomes(run_id, outcomes, Vec::new(), false).await.unwrap();
         let old = catalogue.stage_config_id("sun", 1, &serde_json::json!({"old": true})).await.unwrap();
-        let connection = Connection::open(catalogue.path()).unwrap();
+        let connection = Connection::open(catalogue.sqlite_file().unwrap()).unwrap();
         connection.execute("UPDATE sun SET config_id = ? WHERE frame_id = 50", [old]).unwrap();
         connection.execute("UPDATE failures SET config_id = ? WHERE frame_id = 60", [old]).unwrap();
         drop(io);
 
         let expected: Vec<i64> = std::iter::once(8).chain(41..=100).collect();
-        let io = SqliteStageStore::open(catalogue.path().to_path_buf(), selection(config_id)).unwrap();
+        let io = SqliteStageStore::open(catalogue.sqlite_file().unwrap().to_path_buf(), selection(config_id)).unwrap();
         assert_eq!(io.horizon(), Some(60));
         // 8 and 41..=60 up to the horizon; 61..=100 past it.
         assert_eq!(io.count_pending_before_writes().await.unwrap(), 21);
@@ -279,7 +279,7 @@ mod tests {
     #[tokio::test]
     async fn multi_row_upserts_replace_outdated_rows_and_count() {
         let (_dir, catalogue, run_id, config_id) = catalogue(100).await;
-        let io = SqliteStageStore::open(catalogue.path().to_path_buf(), selection(config_id)).unwrap();
+        let io = SqliteStageStore::open(catalogue.sqlite_file().unwrap().to_path_buf(), selection(config_id)).unwrap();
         // 70 rows: two full multi-row statements and a remainder of 6, one failure between.
         let mut outcomes: Vec<FrameOutcome> = (1..=70).map(done).collect();
         outcomes[40] = failed(41, true);
@@ -293,7 +293,7 @@ mod tests {
             io.write_outcomes(run_id, outcomes, Vec::new(), true).await.unwrap(),
             Written { done: 70, failed: 0, waiting: 0 }
         );
-        let connection = Connection::open(catalogue.path()).unwrap();
+        let connection = Connection::open(catalogue.sqlite_file().unwrap()).unwrap();
         let (rows, sum): (i64, f64) = connection
             .query_row("SELECT count(*), sum(altitude_deg) FROM sun", [], |r| Ok((r.get(0)?, r.get(1)?)))
             .unwrap();
@@ -308,7 +308,7 @@ mod tests {
     #[tokio::test]
     async fn waiting_frames_stay_pending_whatever_the_number_of_runs() {
         let (_dir, catalogue, run_id, config_id) = catalogue(3).await;
-        let io = SqliteStageStore::open(catalogue.path().to_path_buf(), selection(config_id)).unwrap();
+        let io = SqliteStageStore::open(catalogue.sqlite_file().unwrap().to_path_buf(), selection(config_id)).unwrap();
         let waiting = |frame_id| FrameOutcome::Waiting { frame_id, reason: "no data yet".into() };
         // More runs than max_attempts (3): a waiting frame is still pending, a failing one not.
         for _ in 0..5 {
@@ -317,9 +317,9 @@ mod tests {
             assert_eq!(written, Written { done: 1, failed: 1, waiting: 1 });
         }
         drop(io);
-        let io = SqliteStageStore::open(catalogue.path().to_path_buf(), selection(config_id)).unwrap();
+        let io = SqliteStageStore::open(catalogue.sqlite_file().unwrap().to_path_buf(), selection(config_id)).unwrap();
         assert_eq!(claim_all(&io, 10).await, vec![1]);
-        let connection = Connection::open(catalogue.path()).unwrap();
+        let connection = Connection::open(catalogue.sqlite_file().unwrap()).unwrap();
         let (attempts, retryable, error): (i64, bool, String) = connection
             .query_row("SELECT attempts, retryable, last_error FROM failures WHERE frame_id = 1", [], |r| {
                 Ok((r.get(0)?, r.get(1)?, r.get(2)?))
@@ -339,11 +339,11 @@ mod tests {
     #[tokio::test]
     async fn results_for_frames_deleted_after_their_claim_are_dropped() {
         let (_dir, catalogue, run_id, config_id) = catalogue(10).await;
-        let io = SqliteStageStore::open(catalogue.path().to_path_buf(), selection(config_id)).unwrap();
+        let io = SqliteStageStore::open(catalogue.sqlite_file().unwrap().to_path_buf(), selection(config_id)).unwrap();
         let claimed = io.claim(0, 10).await.unwrap();
         assert_eq!(claimed.len(), 10);
         // Someone else's SQL deletes two claimed frames (cascading to nothing yet).
-        let connection = Connection::open(catalogue.path()).unwrap();
+        let connection = Connection::open(catalogue.sqlite_file().unwrap()).unwrap();
         connection.execute("DELETE FROM frames WHERE frame_id IN (3, 9)", []).unwrap();
         let outcomes: Vec<FrameOutcome> = claimed
             .iter()
