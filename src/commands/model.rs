@@ -220,11 +220,11 @@ mod bench {
         }
         let n = frames.len() as f64;
         // Warm up, then time single-threaded inference with the result counting included.
-        model.infer(inputs[0].0.0, inputs[0].0.1, &inputs[0].1).map_err(anyhow::Error::msg)?;
+        model.infer(inputs[0].0.0, inputs[0].0.1, &inputs[0].1)?;
         let (started, started_cpu) = (Instant::now(), thread_cpu_s());
         for _ in 0..repeat {
             for ((width, height), tiles) in &inputs {
-                model.infer(*width, *height, tiles).map_err(anyhow::Error::msg)?;
+                model.infer(*width, *height, tiles)?;
             }
         }
         let inference_s = (thread_cpu_s() - started_cpu) / (n * repeat as f64);
@@ -234,12 +234,12 @@ mod bench {
         let bare = if bare {
             let options = SessionOptions { provider, intra_op_threads: cores };
             let mut session = runtime::open_session(file, options)?;
-            run_raw(&card, &mut session, &inputs[0].1[0].1).map_err(anyhow::Error::msg)?;
+            run_raw(&card, &mut session, &inputs[0].1[0].1)?;
             let started = Instant::now();
             for _ in 0..repeat {
                 for (_, tiles) in &inputs {
                     for (_, tensor) in tiles {
-                        run_raw(&card, &mut session, tensor).map_err(anyhow::Error::msg)?;
+                        run_raw(&card, &mut session, tensor)?;
                     }
                 }
             }

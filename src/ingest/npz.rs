@@ -5,6 +5,21 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
+/// An array read whole whose layout is not the one asked for (a field, a dtype, a shape).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum ArrayError {
+    #[error("expected a structured array with field '{0}', found a plain array")]
+    NotStructured(String),
+    #[error("no field '{name}' (fields: {})", fields.join(", "))]
+    NoField { name: String, fields: Vec<String> },
+    #[error("field '{name}' has dtype {descr}, expected {expected}")]
+    WrongDtype { name: String, descr: String, expected: &'static str },
+    #[error("expected a plain numeric array")]
+    NotNumeric,
+    #[error("expected a {expected} array, shape is {shape:?}")]
+    WrongShape { shape: Vec<usize>, expected: &'static str },
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum NpzError {
     #[error("{path}: {message}")]
@@ -226,27 +241,31 @@ impl NpyArray {
         self.fields.as_ref()?.iter().find(|f| f.name == name)
     }
 
-    fn require(&self, name: &str) -> Result<&Field, String> {
+    fn require(&self, name: &str) -> Result<&Field, ArrayError> {
         match &self.fields {
-            None => Err(format!("expected a structured array with field '{name}', found a plain array")),
-            Some(fields) => fields.iter().find(|f| f.name == name).ok_or_else(|| {
-                let names: Vec<&str> = fields.iter().map(|f| f.name.as_str()).collect();
-                format!("no field '{name}' (fields: {})", names.join(", "))
+            None => Err(ArrayError::NotStructured(name.to_string())),
+            Some(fields) => fields.iter().find(|f| f.name == name).ok_or_else(|| ArrayError::NoField {
+                name: name.to_string(),
+                fields: fields.iter().map(|f| f.name.clone()).collect(),
             }),
         }
     }
 
+    fn wrong_dtype(field: &Field, name: &str, expected: &'static str) -> ArrayError {
+        ArrayError::WrongDtype { name: name.to_string(), descr: field.descr.clone(), expected }
+    }
+
     /// A numeric field (its first element for sub-arrays) as f64 per record.
-    pub fn numbers(&self, name: &str) -> Result<Vec<f64>, String> {
+    pub fn numbers(&self, name: &str) -> Result<Vec<f64>, ArrayError> {
         let field = self.require(name)?;
         if !field.scalar.is_numeric() {
-            return Err(format!("field '{name}' has dtype {}, expected a number", field.descr));
+            return Err(Self::wrong_dtype(field, name, "a number"));
         }
         Ok(self.records().map(|record| field.scalar.read_f64(&record[field.offset..])).collect())
     }
 
     /// A text field (`U` or `S`) per record, trailing spaces and NULs removed.
-    pub fn strings(&self, name: &str) -> Result<Vec<String>, String> {
+    pub fn strings(&self, name: &str) -> Result<Vec<String>, ArrayError> {
         let field = self.require(name)?;
         let read = |bytes: &[u8]| -> String {
             match field.scalar {
@@ -270,17 +289,17 @@ impl NpyArray {
             Scalar::Unicode { .. } | Scalar::Bytes { .. } => {
                 Ok(self.records().map(|record| read(&record[field.offset..]).trim_end().to_string()).collect())
             }
-            _ => Err(format!("field '{name}' has dtype {}, expected text", field.descr)),
+            _ => Err(Self::wrong_dtype(field, name, "text")),
         }
     }
 
     /// A plain 2-D numeric array as rows of f64.
-    pub fn rows(&self) -> Result<Vec<Vec<f64>>, String> {
-        let scalar = self.scalar.filter(|s| s.is_numeric()).ok_or("expected a plain numeric array")?;
+    pub fn rows(&self) -> Result<Vec<Vec<f64>>, ArrayError> {
+        let scalar = self.scalar.filter(|s| s.is_numeric()).ok_or(ArrayError::NotNumeric)?;
         let columns = match self.shape.as_slice() {
             [_, columns] => *columns,
             [_] => 1,
-            shape => return Err(format!("expected a 2-D array, shape is {shape:?}")),
+            shape => return Err(ArrayError::WrongShape { shape: shape.to_vec(), expected: "2-D" }),
         };
         let size = scalar.size();
         Ok(self
@@ -291,12 +310,12 @@ impl NpyArray {
     }
 
     /// A plain numeric array (1-D or 2-D) as one flat `f32` vector and its column count.
-    pub fn flat_f32(&self) -> Result<(Vec<f32>, usize), String> {
-        let scalar = self.scalar.filter(|s| s.is_numeric()).ok_or("expected a plain numeric array")?;
+    pub fn flat_f32(&self) -> Result<(Vec<f32>, usize), ArrayError> {
+        let scalar = self.scalar.filter(|s| s.is_numeric()).ok_or(ArrayError::NotNumeric)?;
         let columns = match self.shape.as_slice() {
             [_, columns] => *columns,
             [_] => 1,
-            shape => return Err(format!("expected a 1-D or 2-D array, shape is {shape:?}")),
+            shape => return Err(ArrayError::WrongShape { shape: shape.to_vec(), expected: "1-D or 2-D" }),
         };
         let size = scalar.size();
         Ok((self.data.chunks_exact(size).map(|v| scalar.read_f64(v) as f32).collect(), columns))
@@ -496,8 +515,13 @@ mod tests {
         assert_eq!(array.numbers("t").unwrap(), [1.5, -2.0]);
         assert_eq!(array.numbers("ok").unwrap(), [1.0, 0.0]);
         assert_eq!(array.numbers("xyz").unwrap(), [1.0, 1.0]);
-        assert!(array.numbers("rel_path").unwrap_err().contains("expected a number"));
-        assert!(array.numbers("nope").unwrap_err().contains("no field 'nope' (fields: rel_path, t, ok, xyz)"));
+        let text = array.numbers("rel_path").unwrap_err();
+        assert!(matches!(&text, ArrayError::WrongDtype { expected: "a number", .. }), "{text:?}");
+        assert!(text.to_string().ends_with("expected a number"), "{text}");
+        assert!(matches!(array.strings("t"), Err(ArrayError::WrongDtype { expected: "text", .. })));
+        let missing = array.numbers("nope").unwrap_err();
+        assert_eq!(missing.to_string(), "no field 'nope' (fields: rel_path, t, ok, xyz)");
+        assert!(matches!(array.rows(), Err(ArrayError::NotNumeric)));
     }
 
     #[test]

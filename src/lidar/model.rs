@@ -10,7 +10,7 @@ use ort::value::{TensorElementType, TensorRef};
 use super::card::{CheckedLidarCard, LidarOutput};
 use super::range_image::RangeImage;
 use crate::model::runtime::{self, ModelError, SessionOptions, shape_text, tensor_info};
-use crate::model::{OutputItem, SessionPool, verified_sha256};
+use crate::model::{InferenceError, OutputItem, SessionPool, verified_sha256};
 use crate::vision::coverage::argmax_logits;
 
 pub struct LidarModel {
@@ -47,7 +47,9 @@ impl LidarModel {
         // A dry run catches what declared shapes leave open (class count, output grid).
         let probe = card.card.input.grid.project(&[], None, card.card.input.missing_intensity);
         let dry_run = |session: &mut Session| {
-            run(&card, session, &probe).and_then(|outputs| pixel_labels(&card, &outputs).map(|_| ()))
+            run(&card, session, &probe)
+                .map_err(|e| format!("inference failed: {e}"))
+                .and_then(|outputs| pixel_labels(&card, &outputs).map(|_| ()))
         };
         dry_run(&mut first).map_err(|problem| ModelError::Mismatch {
             model: label.clone(),
@@ -58,23 +60,20 @@ impl LidarModel {
     }
 
     /// The class of every pixel of a range image (blocking: call from a worker thread).
-    pub fn segment(&self, image: &RangeImage) -> Result<Vec<u32>, String> {
+    pub fn segment(&self, image: &RangeImage) -> Result<Vec<u32>, InferenceError> {
         let mut session = self.pool.take();
-        let outputs = run(&self.card, session.session(), image)?;
-        pixel_labels(&self.card, &outputs)
+        let outputs = run(&self.card, session.session(), image)
+            .map_err(|e| InferenceError::Call { message: e.to_string(), inputs: 1 })?;
+        pixel_labels(&self.card, &outputs).map_err(InferenceError::Outputs)
     }
 }
 
-fn run<'s>(
-    card: &CheckedLidarCard,
-    session: &'s mut Session,
-    image: &RangeImage,
-) -> Result<SessionOutputs<'s>, String> {
+fn run<'s>(card: &CheckedLidarCard, session: &'s mut Session, image: &RangeImage) -> ort::Result<SessionOutputs<'s>> {
     let input = &card.card.input;
     let data = image.normalised(&input.means, &input.stds);
     let shape = [1_usize, 5, input.grid.height, input.grid.width];
-    let value = TensorRef::from_array_view((shape, data.as_slice())).map_err(|e| e.to_string())?;
-    session.run(ort::inputs![input.name.as_str() => value]).map_err(|e| format!("inference failed: {e}"))
+    let value = TensorRef::from_array_view((shape, data.as_slice()))?;
+    session.run(ort::inputs![input.name.as_str() => value])
 }
 
 fn pixel_labels(card: &CheckedLidarCard, outputs: &SessionOutputs<'_>) -> Result<Vec<u32>, String> {

@@ -133,7 +133,7 @@ impl LoadedModel {
         let tile = preprocess::plan_tiles(probe.width, probe.height, input)[0];
         let single = preprocess::fill_input(&probe, &tile, input, &mut fir::Resizer::new());
         let dry_run = |session: &mut Session, tensor: &InputTensor| {
-            let outputs = run_raw(&card, session, tensor)?;
+            let outputs = run_raw(&card, session, tensor).map_err(|e| format!("inference failed: {e}"))?;
             (0..tensor.batch()).try_for_each(|i| {
                 let item = OutputItem::of(&outputs, i, tensor.batch());
                 interpret(&card, item, &tile, &mut Coverage::new(probe.width, probe.height))
@@ -169,13 +169,18 @@ impl LoadedModel {
 
     /// Runs prepared inputs of a frame of `width` x `height` on a pooled session, one call
     /// per input (blocking): what `drivemeta model bench` times.
-    pub fn infer(&self, width: u32, height: u32, inputs: &[(Tile, InputTensor)]) -> Result<ClassShares, String> {
+    pub fn infer(
+        &self,
+        width: u32,
+        height: u32,
+        inputs: &[(Tile, InputTensor)],
+    ) -> Result<ClassShares, InferenceError> {
         let mut session = self.pool.take();
         let mut frame = FrameInFlight::new((), Coverage::new(width, height), inputs.len());
         for (tile, tensor) in inputs {
             match run_raw(&self.card, session.session(), tensor) {
                 Ok(outputs) => frame.add(&self.card, OutputItem::only(&outputs), tile),
-                Err(error) => frame.fail(error),
+                Err(error) => frame.fail(InferenceError::Call { message: error.to_string(), inputs: 1 }),
             }
         }
         frame.finish().1.map(|(shares, _)| shares)
@@ -187,7 +192,7 @@ impl LoadedModel {
         frame: &RgbFrame,
         resizer: &mut fir::Resizer,
         keep_map: bool,
-    ) -> Result<Segmentation, String> {
+    ) -> Result<Segmentation, InferenceError> {
         let mut result = None;
         self.segment_frames([FrameJob { frame, keep_map, tag: () }], resizer, |_| {}, |(), r| result = Some(r));
         result.expect("every frame is done")
@@ -206,7 +211,7 @@ impl LoadedModel {
         jobs: impl IntoIterator<Item = FrameJob<F, T>>,
         resizer: &mut fir::Resizer,
         mut recycle: impl FnMut(F),
-        mut done: impl FnMut(T, Result<Segmentation, String>),
+        mut done: impl FnMut(T, Result<Segmentation, InferenceError>),
     ) -> Calls {
         let mut calls = Calls::default();
         let input = &self.card.card.input;
@@ -260,8 +265,7 @@ impl LoadedModel {
                         }
                     }
                     Err(error) => {
-                        let error =
-                            if count > 1 { format!("{error} (a call of {count} stacked inputs)") } else { error };
+                        let error = InferenceError::Call { message: error.to_string(), inputs: count };
                         for (number, _) in &call {
                             in_flight[number - first].fail(error.clone());
                         }
@@ -281,6 +285,22 @@ impl LoadedModel {
     }
 }
 
+/// Why a frame's inference gave no result: the frame fails with it, the run goes on.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum InferenceError {
+    /// The runtime's call failed (out of memory, a kernel's error); `inputs`: how many
+    /// model inputs were stacked in the call, each frame of which fails with it.
+    #[error("inference failed: {message}{}", stacked(*inputs))]
+    Call { message: String, inputs: usize },
+    /// The call's outputs are not what the card says (shapes, types, values).
+    #[error("{0}")]
+    Outputs(String),
+}
+
+fn stacked(inputs: usize) -> String {
+    if inputs > 1 { format!(" (a call of {inputs} stacked inputs)") } else { String::new() }
+}
+
 /// What [`LoadedModel::segment_frames`] ran: session calls, and model inputs in them.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct Calls {
@@ -296,7 +316,7 @@ struct FrameInFlight<T> {
     grid: Option<LogitGrid>,
     tiles_left: usize,
     /// The first thing that went wrong; later outputs of the frame are not read.
-    error: Option<String>,
+    error: Option<InferenceError>,
 }
 
 impl<T> FrameInFlight<T> {
@@ -316,17 +336,17 @@ impl<T> FrameInFlight<T> {
             interpret(card, item, tile, &mut self.coverage)
         };
         if let Err(error) = added {
-            self.error = Some(error);
+            self.error = Some(InferenceError::Outputs(error));
         }
     }
 
     /// One tile's call failed.
-    fn fail(&mut self, error: String) {
+    fn fail(&mut self, error: InferenceError) {
         self.tiles_left -= 1;
         self.error.get_or_insert(error);
     }
 
-    fn finish(self) -> (T, Result<Segmentation, String>) {
+    fn finish(self) -> (T, Result<Segmentation, InferenceError>) {
         let FrameInFlight { tag, mut coverage, grid, error, .. } = self;
         if let Some(error) = error {
             return (tag, Err(error));
@@ -346,19 +366,18 @@ fn one_per_call(problem: String) -> String {
 }
 
 /// One bare inference (what `drivemeta model bench` times without the counting).
-pub fn run_raw<'s>(card: &Card, session: &'s mut Session, tensor: &InputTensor) -> Result<SessionOutputs<'s>, String> {
+pub fn run_raw<'s>(card: &Card, session: &'s mut Session, tensor: &InputTensor) -> ort::Result<SessionOutputs<'s>> {
     let name = card.card.input.name.as_str();
     match tensor {
         InputTensor::Uint8 { shape, data } => {
-            let value = TensorRef::from_array_view((*shape, data.as_slice())).map_err(|e| e.to_string())?;
+            let value = TensorRef::from_array_view((*shape, data.as_slice()))?;
             session.run(ort::inputs![name => value])
         }
         InputTensor::Float32 { shape, data } => {
-            let value = TensorRef::from_array_view((*shape, data.as_slice())).map_err(|e| e.to_string())?;
+            let value = TensorRef::from_array_view((*shape, data.as_slice()))?;
             session.run(ort::inputs![name => value])
         }
     }
-    .map_err(|e| format!("inference failed: {e}"))
 }
 
 /// Sessions for worker threads, taken one at a time.
@@ -438,6 +457,15 @@ mod tests {
 
     fn fixture(name: &str) -> PathBuf {
         Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/models").join(name)
+    }
+
+    #[test]
+    fn a_failed_call_names_the_inputs_stacked_in_it() {
+        let one = InferenceError::Call { message: "out of memory".into(), inputs: 1 };
+        assert_eq!(one.to_string(), "inference failed: out of memory");
+        let three = InferenceError::Call { message: "out of memory".into(), inputs: 3 };
+        assert_eq!(three.to_string(), "inference failed: out of memory (a call of 3 stacked inputs)");
+        assert_eq!(InferenceError::Outputs("output 'x' is empty".into()).to_string(), "output 'x' is empty");
     }
 
     #[test]

@@ -25,7 +25,7 @@ use crate::frame::{Frame, FrameKind};
 use crate::limits::{InputLimits, read_regular_file};
 use crate::model::card::ResizePolicy;
 use crate::model::{
-    Card, ExecutionProvider, FrameJob, LoadedModel, MAX_INPUTS_PER_CALL, Segmentation, SessionOptions,
+    Card, ExecutionProvider, FrameJob, InferenceError, LoadedModel, MAX_INPUTS_PER_CALL, Segmentation, SessionOptions,
     default_sessions, file_sha256,
 };
 use crate::stage::{
@@ -294,7 +294,7 @@ fn annotate_batch(
         }
     });
     let recycle = |image: RgbFrame| PIXELS.with(|b| *b.borrow_mut() = image.into_pixels());
-    let done = |tag: SegmentTag, result: Result<Segmentation, String>| {
+    let done = |tag: SegmentTag, result: Result<Segmentation, InferenceError>| {
         let index = tag.index;
         outcomes.borrow_mut()[index] = Some(measured(&frames[index], model, tag, result));
     };
@@ -393,7 +393,12 @@ fn prepare(frame: &Frame, config: &ImageConfig, limits: &InputLimits, buffer: Ve
 }
 
 /// The row of a frame the model ran on, or why there is none.
-fn measured(frame: &Frame, model: &LoadedModel, tag: SegmentTag, result: Result<Segmentation, String>) -> FrameOutcome {
+fn measured(
+    frame: &Frame,
+    model: &LoadedModel,
+    tag: SegmentTag,
+    result: Result<Segmentation, InferenceError>,
+) -> FrameOutcome {
     let frame_id = frame.frame_id;
     match result {
         Ok((shares, map)) => {

@@ -50,20 +50,32 @@ pub struct ListedStation {
     pub end: u32,
 }
 
+/// Why `isd-history.csv` gave no station list.
+#[derive(Debug, thiserror::Error)]
+pub enum HistoryError {
+    /// Not CSV (a record the reader cannot read).
+    #[error("isd-history.csv: {0}")]
+    Csv(csv::Error),
+    /// A column the list needs is not in the header.
+    #[error("isd-history.csv: no {0} column")]
+    MissingColumn(&'static str),
+    #[error("isd-history.csv lists no station with a position")]
+    NoStations,
+}
+
 /// Parses `isd-history.csv` ("USAF","WBAN","STATION NAME","CTRY","STATE","ICAO","LAT","LON",
 /// "ELEV(M)","BEGIN","END"); stations without a position are skipped. A station listed at
 /// (0, 0) is kept: moored buoys report from there (PIRATA's 0N 0E), and a file's own reports
 /// give each station's position once it is read.
-pub fn parse_history(text: &str) -> Result<Vec<ListedStation>, String> {
+pub fn parse_history(text: &str) -> Result<Vec<ListedStation>, HistoryError> {
     let mut reader = csv::ReaderBuilder::new().flexible(true).from_reader(text.as_bytes());
-    let header: Vec<String> = reader.headers().map_err(|e| e.to_string())?.iter().map(str::to_string).collect();
-    let index =
-        |name: &str| header.iter().position(|h| h == name).ok_or_else(|| format!("isd-history.csv: no {name} column"));
+    let header: Vec<String> = reader.headers().map_err(HistoryError::Csv)?.iter().map(str::to_string).collect();
+    let index = |name: &'static str| header.iter().position(|h| h == name).ok_or(HistoryError::MissingColumn(name));
     let (usaf, wban, lat, lon, begin, end) =
         (index("USAF")?, index("WBAN")?, index("LAT")?, index("LON")?, index("BEGIN")?, index("END")?);
     let mut stations = Vec::new();
     for record in reader.records() {
-        let record = record.map_err(|e| format!("isd-history.csv: {e}"))?;
+        let record = record.map_err(HistoryError::Csv)?;
         let field = |i: usize| record.get(i).map(str::trim).unwrap_or("");
         let (Ok(lat), Ok(lon)) = (field(lat).parse::<f64>(), field(lon).parse::<f64>()) else { continue };
         if !(lat.is_finite() && lon.is_finite()) {
@@ -78,7 +90,7 @@ pub fn parse_history(text: &str) -> Result<Vec<ListedStation>, String> {
         });
     }
     if stations.is_empty() {
-        return Err("isd-history.csv lists no station with a position".into());
+        return Err(HistoryError::NoStations);
     }
     Ok(stations)
 }
@@ -210,7 +222,7 @@ impl IsdArchive {
             let _guard = self.fetching.lock().await;
             if !path.exists() {
                 let text = self
-                    .download(HISTORY_PATH, |text| parse_history(text).map(|_| ()))
+                    .download(HISTORY_PATH, |text| parse_history(text).map(|_| ()).map_err(|e| e.to_string()))
                     .await?
                     .ok_or_else(|| FetchError::Refused(format!("{}: not found (404)", self.url(HISTORY_PATH))))?;
                 store(&path, &text)?;
@@ -344,7 +356,9 @@ mod tests {
                 end: 20_250_831
             }]
         );
-        assert!(parse_history("a,b\n1,2\n").is_err());
+        assert!(matches!(parse_history("a,b\n1,2\n"), Err(HistoryError::MissingColumn("USAF"))));
+        let no_position = "\"USAF\",\"WBAN\",\"LAT\",\"LON\",\"BEGIN\",\"END\"\n\"1\",\"2\",\"\",\"\",\"3\",\"4\"\n";
+        assert!(matches!(parse_history(no_position), Err(HistoryError::NoStations)));
     }
 
     #[test]

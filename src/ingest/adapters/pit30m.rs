@@ -29,7 +29,7 @@ use super::{DatasetRows, SensorRows, heading_at};
 use crate::catalogue::IngestRow;
 use crate::frame::FrameKind;
 use crate::ingest::manifest::RowResult;
-use crate::ingest::npz::{NpyArray, read_npz_array};
+use crate::ingest::npz::{ArrayError, NpyArray, read_npz_array};
 use crate::projection::{UtmZone, utm_to_wgs84};
 use crate::timescale::gps_to_utc;
 
@@ -147,7 +147,7 @@ fn read_index(
     track: Option<&HeadingTrack>,
 ) -> Result<Vec<RowResult>, String> {
     let array = read_npz_array(index, "index").map_err(|e| e.to_string())?;
-    let wrong = |e: String| format!("{}: {e} (expected the Pit30M SDK's index_v02 dtype)", index.display());
+    let wrong = |e: ArrayError| format!("{}: {e} (expected the Pit30M SDK's index_v02 dtype)", index.display());
     let time_field = if kind == FrameKind::Lidar { "lidar_time" } else { "img_time" };
     let columns = Columns::read(&array, time_field).map_err(wrong)?;
     let mount = mount_yaw_deg(sensor);
@@ -171,7 +171,7 @@ struct Columns {
 }
 
 impl Columns {
-    fn read(array: &NpyArray, time_field: &'static str) -> Result<Columns, String> {
+    fn read(array: &NpyArray, time_field: &'static str) -> Result<Columns, ArrayError> {
         Ok(Columns {
             rel_path: array.strings("rel_path")?,
             time: array.numbers(time_field)?,

@@ -87,6 +87,16 @@ pub fn luma_of_rgb(rgb: &[u8], luma: &mut Vec<u8>) {
     luma.clear();
     luma.resize(rgb.len() / 3, 0);
     let luma = luma.as_mut_slice();
+    #[cfg(target_arch = "x86_64")]
+    let done = if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, checked on the line above.
+        unsafe { avx2::luma(rgb, luma) }
+    } else {
+        0
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let done = 0;
+    let (rgb, luma) = (&rgb[done * 3..], &mut luma[done..]);
     best_simd!(luma_body(rgb: &[u8], luma: &mut [u8]) -> ())
 }
 
@@ -104,7 +114,7 @@ pub fn measure(luma: &[u8], width: usize, height: usize, thresholds: &Thresholds
     assert_eq!(luma.len(), width * height, "luma buffer size");
     let pixels = (width * height).max(1) as f64;
     let (dark_below, bright_above) = (thresholds.dark_below, thresholds.bright_above);
-    let [sum, dark, bright] = best_simd!(exposure_sums(luma: &[u8], dark_below: u8, bright_above: u8) -> [u64; 3]);
+    let [sum, dark, bright] = exposure(luma, dark_below, bright_above);
     let (sharpness, motion_blur) = gradients(luma, width, height);
     let (glare_pixels, glare_blobs) = glare(luma, width, height, thresholds);
     Quality {
@@ -123,6 +133,22 @@ pub fn measure(luma: &[u8], width: usize, height: usize, thresholds: &Thresholds
 const BLOCK: usize = 2048;
 
 /// The luma's sum and the pixels below `dark_below` and above `bright_above`.
+fn exposure(luma: &[u8], dark_below: u8, bright_above: u8) -> [u64; 3] {
+    #[cfg(target_arch = "x86_64")]
+    let (done, head) = if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, checked on the line above.
+        unsafe { avx2::exposure_sums(luma, dark_below, bright_above) }
+    } else {
+        (0, [0; 3])
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let (done, head) = (0, [0; 3]);
+    let luma = &luma[done..];
+    let tail = best_simd!(exposure_sums(luma: &[u8], dark_below: u8, bright_above: u8) -> [u64; 3]);
+    std::array::from_fn(|i| head[i] + tail[i])
+}
+
+/// The portable loop of [`exposure`].
 #[inline(always)]
 fn exposure_sums(luma: &[u8], dark_below: u8, bright_above: u8) -> [u64; 3] {
     let (mut sum, mut dark, mut bright) = (0_u64, 0_u64, 0_u64);
@@ -147,7 +173,15 @@ fn gradients(luma: &[u8], width: usize, height: usize) -> (f64, Option<f64>) {
     if width < 3 || height < 3 {
         return (0.0, None);
     }
-    let sums = best_simd!(gradient_sums(luma: &[u8], width: usize, height: usize) -> GradientSums);
+    #[cfg(target_arch = "x86_64")]
+    let sums = if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, checked on the line above.
+        unsafe { avx2::gradient_sums(luma, width, height) }
+    } else {
+        best_simd!(gradient_sums(luma: &[u8], width: usize, height: usize) -> GradientSums)
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let sums = gradient_sums(luma, width, height);
     let GradientSums { lap_sum, lap_squares, energy } = sums;
     let n = ((width - 2) * (height - 2)) as f64;
     let mean = lap_sum as f64 / n;
@@ -162,17 +196,41 @@ fn gradients(luma: &[u8], width: usize, height: usize) -> (f64, Option<f64>) {
 
 /// The Laplacian's sum and sum of squares over interior pixels, and the squared neighbour
 /// differences along 0 (x), 90 (y), 45 and 135 degrees.
+#[derive(Debug, Default, PartialEq)]
 struct GradientSums {
     lap_sum: i64,
     lap_squares: u64,
     energy: [u64; 4],
 }
 
+/// [`GradientSums`] of one block of at most [`BLOCK`] columns of a row, in the narrow
+/// integers that fit it.
+#[derive(Default)]
+struct BlockSums {
+    lap: i32,
+    lap_squares: u32,
+    energy: [u32; 4],
+}
+
+impl GradientSums {
+    fn add(&mut self, block: &BlockSums) {
+        self.lap_sum += i64::from(block.lap);
+        self.lap_squares += u64::from(block.lap_squares);
+        for (total, &part) in self.energy.iter_mut().zip(&block.energy) {
+            *total += u64::from(part);
+        }
+    }
+}
+
+/// Calls `columns(above, row, below, start, end)` for each block of interior columns
+/// `start..end` (at most [`BLOCK`]) of each interior row.
 #[inline(always)]
-fn gradient_sums(luma: &[u8], width: usize, height: usize) -> GradientSums {
-    let (mut lap_sum, mut lap_squares) = (0_i64, 0_u64);
-    // Squared differences along 0 (x), 90 (y), 45 and 135 degrees.
-    let mut energy = [0_u64; 4];
+fn for_each_block(
+    luma: &[u8],
+    width: usize,
+    height: usize,
+    mut columns: impl FnMut(&[u8], &[u8], &[u8], usize, usize),
+) {
     for y in 1..height - 1 {
         let above = &luma[(y - 1) * width..y * width];
         let row = &luma[y * width..(y + 1) * width];
@@ -181,33 +239,198 @@ fn gradient_sums(luma: &[u8], width: usize, height: usize) -> GradientSums {
         let mut start = 1;
         while start < width - 1 {
             let end = (start + BLOCK).min(width - 1);
-            let (mut block_lap, mut block_lap2) = (0_i32, 0_u32);
-            let mut block_energy = [0_u32; 4];
-            let centre = row[start - 1..=end].windows(3);
-            let lower = below[start - 1..=end].windows(3);
-            for ((r, b), &a) in centre.zip(lower).zip(&above[start..end]) {
-                let c = i32::from(r[1]);
-                let lap = i32::from(a) + i32::from(b[1]) + i32::from(r[0]) + i32::from(r[2]) - 4 * c;
-                block_lap += lap;
-                block_lap2 += (lap * lap) as u32;
-                let dx = i32::from(r[2]) - c;
-                let dy = i32::from(b[1]) - c;
-                let d45 = i32::from(b[2]) - c;
-                let d135 = i32::from(b[0]) - c;
-                block_energy[0] += (dx * dx) as u32;
-                block_energy[1] += (dy * dy) as u32;
-                block_energy[2] += (d45 * d45) as u32;
-                block_energy[3] += (d135 * d135) as u32;
-            }
-            lap_sum += i64::from(block_lap);
-            lap_squares += u64::from(block_lap2);
-            for (total, block) in energy.iter_mut().zip(block_energy) {
-                *total += u64::from(block);
-            }
+            columns(above, row, below, start, end);
             start = end;
         }
     }
-    GradientSums { lap_sum, lap_squares, energy }
+}
+
+/// Adds columns `start..end` of a row (`above` and `below` its neighbours) to `block`.
+#[inline(always)]
+fn add_columns(above: &[u8], row: &[u8], below: &[u8], start: usize, end: usize, block: &mut BlockSums) {
+    let centre = row[start - 1..=end].windows(3);
+    let lower = below[start - 1..=end].windows(3);
+    for ((r, b), &a) in centre.zip(lower).zip(&above[start..end]) {
+        let c = i32::from(r[1]);
+        let lap = i32::from(a) + i32::from(b[1]) + i32::from(r[0]) + i32::from(r[2]) - 4 * c;
+        block.lap += lap;
+        block.lap_squares += (lap * lap) as u32;
+        let dx = i32::from(r[2]) - c;
+        let dy = i32::from(b[1]) - c;
+        let d45 = i32::from(b[2]) - c;
+        let d135 = i32::from(b[0]) - c;
+        block.energy[0] += (dx * dx) as u32;
+        block.energy[1] += (dy * dy) as u32;
+        block.energy[2] += (d45 * d45) as u32;
+        block.energy[3] += (d135 * d135) as u32;
+    }
+}
+
+#[inline(always)]
+fn gradient_sums(luma: &[u8], width: usize, height: usize) -> GradientSums {
+    let mut sums = GradientSums::default();
+    for_each_block(luma, width, height, |above, row, below, start, end| {
+        let mut block = BlockSums::default();
+        add_columns(above, row, below, start, end, &mut block);
+        sums.add(&block);
+    });
+    sums
+}
+
+/// Hand-written AVX2 for the loops that cost most: measuring a 1920 x 1200 frame took 4.8 ms
+/// with the compiler's vectorised loops and 3.1 ms with these (docs/performance.md). Each
+/// gives the same integers as the portable loop (the tests compare them on random frames),
+/// and leaves the columns or pixels past its last whole vector to it.
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use std::arch::x86_64::*;
+
+    use super::{BlockSums, GradientSums, add_columns, for_each_block};
+
+    /// The luma of the first pixels of `rgb`, 32 at a time, into `luma`; returns how many
+    /// it did. Each pixel's bytes become the pairs (R, G) and (G, B), weighted (77, 51) and
+    /// (99, 29) by `pmaddubsw`: together 77 R + 150 G + 29 B, and neither pair's sum passes
+    /// 128 x 255 < 2^15, where `pmaddubsw` would saturate.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2.
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn luma(rgb: &[u8], luma: &mut [u8]) -> usize {
+        let spread = _mm256_setr_epi8(
+            0, 1, 1, 2, 3, 4, 4, 5, 6, 7, 7, 8, 9, 10, 10, 11, 0, 1, 1, 2, 3, 4, 4, 5, 6, 7, 7, 8, 9, 10, 10, 11,
+        );
+        let weights = _mm256_setr_epi8(
+            77, 51, 99, 29, 77, 51, 99, 29, 77, 51, 99, 29, 77, 51, 99, 29, 77, 51, 99, 29, 77, 51, 99, 29, 77, 51, 99,
+            29, 77, 51, 99, 29,
+        );
+        let (ones, half) = (_mm256_set1_epi16(1), _mm256_set1_epi32(128));
+        // Pixels 0-7 then 4 lanes after: 8 pixels from two 16-byte loads of which 12 bytes
+        // are used, the last load reading 4 bytes past the 32 pixels.
+        let order = _mm256_setr_epi32(0, 4, 1, 5, 2, 6, 3, 7);
+        let mut done = 0;
+        while (done + 32) * 3 + 4 <= rgb.len() && done + 32 <= luma.len() {
+            // SAFETY: the loads read bytes done*3 .. done*3 + 100 of `rgb` and the store
+            // writes luma[done .. done + 32], both within bounds by the loop's condition.
+            unsafe {
+                let at = rgb.as_ptr().add(done * 3);
+                let eight = |k: usize| {
+                    let low = _mm_loadu_si128(at.add(k * 24).cast());
+                    let high = _mm_loadu_si128(at.add(k * 24 + 12).cast());
+                    let pixels = _mm256_inserti128_si256::<1>(_mm256_castsi128_si256(low), high);
+                    let pairs = _mm256_maddubs_epi16(_mm256_shuffle_epi8(pixels, spread), weights);
+                    _mm256_srli_epi32::<8>(_mm256_add_epi32(_mm256_madd_epi16(pairs, ones), half))
+                };
+                // Each holds pixels 8k..8k+3 in its low lane, 8k+4..8k+7 in its high lane;
+                // the packs keep lanes apart, so the dwords come out 0, 8, 16, 24 | 4, 12, ...
+                let words = (_mm256_packus_epi32(eight(0), eight(1)), _mm256_packus_epi32(eight(2), eight(3)));
+                let bytes = _mm256_packus_epi16(words.0, words.1);
+                _mm256_storeu_si256(luma.as_mut_ptr().add(done).cast(), _mm256_permutevar8x32_epi32(bytes, order));
+            }
+            done += 32;
+        }
+        done
+    }
+
+    /// [`super::exposure_sums`] of the first pixels of `luma`, 32 at a time: how many it
+    /// did, and their sums. `psadbw` adds 8 bytes at a time into 64-bit lanes; a pixel
+    /// past a threshold is a 0xFF byte of a comparison, counted in byte lanes that are
+    /// emptied (added up) every 255 rounds, before they could wrap.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2.
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn exposure_sums(luma: &[u8], dark_below: u8, bright_above: u8) -> (usize, [u64; 3]) {
+        let zero = _mm256_setzero_si256();
+        // y < dark_below is y == min(y, dark_below - 1); y > bright_above is
+        // y == max(y, bright_above + 1). A threshold no pixel can pass counts nothing.
+        let (count_dark, count_bright) = (dark_below > 0, bright_above < 255);
+        let dark_max = _mm256_set1_epi8(dark_below.saturating_sub(1) as i8);
+        let bright_min = _mm256_set1_epi8(bright_above.saturating_add(1) as i8);
+        let mut sum = zero;
+        let bytes_in_lanes = |counts: __m256i| {
+            let mut lanes = [0_u64; 4];
+            // SAFETY: `lanes` is 32 bytes.
+            unsafe { _mm256_storeu_si256(lanes.as_mut_ptr().cast(), _mm256_sad_epu8(counts, zero)) };
+            lanes.iter().sum::<u64>()
+        };
+        let (mut dark_total, mut bright_total) = (0_u64, 0_u64);
+        let mut done = 0;
+        while done + 32 <= luma.len() {
+            let (mut dark_bytes, mut bright_bytes) = (zero, zero);
+            let mut rounds = 0;
+            while rounds < 255 && done + 32 <= luma.len() {
+                // SAFETY: reads luma[done .. done + 32], within bounds by the condition.
+                let y = unsafe { _mm256_loadu_si256(luma.as_ptr().add(done).cast()) };
+                sum = _mm256_add_epi64(sum, _mm256_sad_epu8(y, zero));
+                let is_dark = _mm256_cmpeq_epi8(_mm256_min_epu8(y, dark_max), y);
+                let is_bright = _mm256_cmpeq_epi8(_mm256_max_epu8(y, bright_min), y);
+                dark_bytes = _mm256_sub_epi8(dark_bytes, is_dark);
+                bright_bytes = _mm256_sub_epi8(bright_bytes, is_bright);
+                rounds += 1;
+                done += 32;
+            }
+            dark_total += bytes_in_lanes(dark_bytes);
+            bright_total += bytes_in_lanes(bright_bytes);
+        }
+        let mut lanes = [0_u64; 4];
+        // SAFETY: `lanes` is 32 bytes.
+        unsafe { _mm256_storeu_si256(lanes.as_mut_ptr().cast(), sum) };
+        let dark_total = if count_dark { dark_total } else { 0 };
+        let bright_total = if count_bright { bright_total } else { 0 };
+        (done, [lanes.iter().sum(), dark_total, bright_total])
+    }
+
+    /// [`super::gradient_sums`], 16 columns at a time in 16-bit lanes: the Laplacian and
+    /// the differences fit (|lap| <= 1020), and `pmaddwd` squares and adds pairs of them
+    /// into 32-bit lanes that a block of [`super::BLOCK`] columns cannot overflow.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2.
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn gradient_sums(luma: &[u8], width: usize, height: usize) -> GradientSums {
+        let mut sums = GradientSums::default();
+        let ones = _mm256_set1_epi16(1);
+        for_each_block(luma, width, height, |above, row, below, start, end| {
+            let zero = _mm256_setzero_si256();
+            let (mut lap_sum, mut lap_squares, mut energy) = (zero, zero, [zero; 4]);
+            let mut x = start;
+            // Columns x..x+16 read x-1..=x+16 < width: the block ends at width - 1 at most.
+            while x + 16 <= end {
+                // SAFETY: every load reads 16 bytes from x - 1, x or x + 1 of a row of
+                // `width` bytes, and x + 17 <= end + 1 <= width.
+                let load = |line: &[u8], from: usize| unsafe {
+                    _mm256_cvtepu8_epi16(_mm_loadu_si128(line.as_ptr().add(from).cast()))
+                };
+                let (c, a) = (load(row, x), load(above, x));
+                let (left, right) = (load(row, x - 1), load(row, x + 1));
+                let (below_left, below_c, below_right) = (load(below, x - 1), load(below, x), load(below, x + 1));
+                let neighbours = _mm256_add_epi16(_mm256_add_epi16(a, below_c), _mm256_add_epi16(left, right));
+                let lap = _mm256_sub_epi16(neighbours, _mm256_slli_epi16::<2>(c));
+                lap_sum = _mm256_add_epi32(lap_sum, _mm256_madd_epi16(lap, ones));
+                lap_squares = _mm256_add_epi32(lap_squares, _mm256_madd_epi16(lap, lap));
+                for (total, neighbour) in energy.iter_mut().zip([right, below_c, below_right, below_left]) {
+                    let d = _mm256_sub_epi16(neighbour, c);
+                    *total = _mm256_add_epi32(*total, _mm256_madd_epi16(d, d));
+                }
+                x += 16;
+            }
+            let lanes = |v: __m256i| {
+                let mut out = [0_i32; 8];
+                // SAFETY: `out` is 32 bytes.
+                unsafe { _mm256_storeu_si256(out.as_mut_ptr().cast(), v) };
+                out
+            };
+            // The lanes' sums fit the block's narrow sums (what the portable loop adds).
+            let mut block = BlockSums {
+                lap: lanes(lap_sum).iter().sum(),
+                lap_squares: lanes(lap_squares).iter().map(|&v| v as u32).sum(),
+                energy: energy.map(|e| lanes(e).iter().map(|&v| v as u32).sum()),
+            };
+            add_columns(above, row, below, x, end, &mut block);
+            sums.add(&block);
+        });
+        sums
+    }
 }
 
 /// Saturated pixels in blobs of at least the glare size, and how many such blobs: runs of
@@ -478,6 +701,69 @@ mod tests {
         assert_eq!(q.luma_mean, sum as f64 / (w * h) as f64);
         assert_eq!(shares.underexposed_pct, 100.0 * dark as f64 / (w * h) as f64);
         assert_eq!(shares.overexposed_pct, 100.0 * bright as f64 / (w * h) as f64);
+    }
+
+    /// Seeded bytes over the whole range 0..=255.
+    fn bytes(n: usize, seed: u64) -> Vec<u8> {
+        let mut state = seed | 1;
+        (0..n)
+            .map(|_| {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                (state >> 24) as u8
+            })
+            .collect()
+    }
+
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn the_avx2_loops_give_the_portable_integers() {
+        if !std::arch::is_x86_feature_detected!("avx2") {
+            crate::test_skips::skip("this CPU has no AVX2");
+            return;
+        }
+        // Widths around the vector and block sizes, each with the tail the portable loop
+        // finishes; full-range noise, a checkerboard (the largest Laplacian) and extremes.
+        for (w, h) in [(3, 3), (17, 4), (18, 3), (33, 5), (2049, 3), (2050, 4), (2100, 7), (4500, 3)] {
+            let checker: Vec<u8> = (0..w * h).map(|i| if (i % w + i / w) % 2 == 0 { 255 } else { 0 }).collect();
+            for luma in [bytes(w * h, w as u64), checker, vec![255; w * h], vec![0; w * h]] {
+                // SAFETY: AVX2 is there, checked above.
+                let fast = unsafe { avx2::gradient_sums(&luma, w, h) };
+                assert_eq!(fast, gradient_sums(&luma, w, h), "{w} x {h}");
+            }
+        }
+        for pixels in [0, 1, 31, 32, 33, 34, 35, 36, 64, 1000, 1920 * 3 + 7] {
+            let rgb = bytes(pixels * 3, pixels as u64 + 7);
+            let mut fast = vec![0; pixels];
+            // SAFETY: AVX2 is there, checked above.
+            let done = unsafe { avx2::luma(&rgb, &mut fast) };
+            assert!(done <= pixels && pixels - done < 34, "{done} of {pixels}");
+            let mut portable = vec![0; pixels];
+            luma_body(&rgb, &mut portable);
+            assert_eq!(fast[..done], portable[..done], "{pixels} pixels");
+            let mut dispatched = Vec::new();
+            luma_of_rgb(&rgb, &mut dispatched);
+            assert_eq!(dispatched, portable, "{pixels} pixels");
+        }
+        for length in [0, 31, 32, 33, 255 * 32 - 1, 255 * 32, 255 * 32 + 45, 70_000] {
+            let luma = bytes(length, length as u64 + 3);
+            for (dark_below, bright_above) in [(16, 239), (0, 255), (1, 254), (255, 0), (128, 128)] {
+                let portable = exposure_sums(&luma, dark_below, bright_above);
+                assert_eq!(
+                    exposure(&luma, dark_below, bright_above),
+                    portable,
+                    "{length}, {dark_below}, {bright_above}"
+                );
+                // SAFETY: AVX2 is there, checked above.
+                let (done, _) = unsafe { avx2::exposure_sums(&luma, dark_below, bright_above) };
+                assert_eq!(done, length / 32 * 32);
+            }
+        }
+        // The brightest and darkest pixels, where a pair's product is largest.
+        let mut dispatched = Vec::new();
+        luma_of_rgb(&[255; 96 * 3], &mut dispatched);
+        assert_eq!(dispatched, [255; 96]);
     }
 
     /// A frame of 100 grey with saturated discs (centre x, centre y, radius).
