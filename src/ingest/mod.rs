@@ -199,7 +199,7 @@ fn open_dataset(
     let label = folder.display().to_string();
     let found = match adapters::read_folder(source, folder, &options.adapter) {
         Ok(found) => found,
-        Err(error) => return vec![(label, Err(error))],
+        Err(error) => return vec![(label, Err(error.to_string()))],
     };
     let mut sources: Vec<(String, OpenedSource)> = found.errors.into_iter().map(|e| (label.clone(), Err(e))).collect();
     for sensor in found.sensors {

@@ -383,7 +383,7 @@ impl Card {
     }
 
     /// Checks what can be checked without the model file.
-    pub fn validate(card: ModelCard) -> Result<Card, String> {
+    pub(crate) fn validate(card: ModelCard) -> Result<Card, String> {
         if card.name.trim().is_empty() {
             return Err("`name` is empty".into());
         }

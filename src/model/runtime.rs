@@ -84,7 +84,7 @@ fn runtime() -> Result<(&'static PathBuf, &'static Environment), ModelError> {
 }
 
 /// Finds `libonnxruntime`: `ORT_DYLIB_PATH`, the Python package, then system paths.
-pub fn locate_library() -> Result<PathBuf, String> {
+pub(crate) fn locate_library() -> Result<PathBuf, String> {
     if let Some(path) = std::env::var_os("ORT_DYLIB_PATH").filter(|p| !p.is_empty()) {
         let path = PathBuf::from(path);
         return if path.is_file() {
@@ -259,7 +259,7 @@ pub fn check_signature(session: &Session, card: &Card, model: &str) -> Result<()
 /// Whether the model takes several inputs stacked on the batch axis of one call: its input's
 /// first dimension must be dynamic, and its outputs must have a batch axis (instance masks
 /// have none: their first axis counts instances).
-pub fn check_batching(session: &Session, card: &Card) -> Result<(), String> {
+pub(crate) fn check_batching(session: &Session, card: &Card) -> Result<(), String> {
     if let OutputSpec::Masks { masks, .. } = &card.card.output {
         return Err(format!(
             "the instance-mask output '{masks}' has no batch axis, so the model reads one input per call"

@@ -185,7 +185,7 @@ impl ClassMap {
     }
 
     /// Reads [`Self::to_bytes`]'s form back, checking every size.
-    pub fn from_bytes(bytes: &[u8]) -> Result<ClassMap, String> {
+    pub(crate) fn from_bytes(bytes: &[u8]) -> Result<ClassMap, String> {
         let rest = bytes.strip_prefix(MAGIC.as_slice()).ok_or("not a drivemeta class map (bad magic)")?;
         let (header, mut rest) = take_sized(rest).ok_or("class map: header cut short")?;
         let mut map: ClassMap = serde_json::from_slice(header).map_err(|e| format!("class map header: {e}"))?;

@@ -210,7 +210,7 @@ pub fn rasterise_boxes(boxes: &[PixelBox]) -> BTreeMap<u32, u64> {
 
 /// Per-pixel argmax of NCHW logits `[1, C, h, w]`: a label map. NaN logits are an error
 /// (a broken model must not produce a measurement).
-pub fn argmax_logits(logits: &[f32], classes: usize, height: usize, width: usize) -> Result<Vec<u32>, String> {
+pub(crate) fn argmax_logits(logits: &[f32], classes: usize, height: usize, width: usize) -> Result<Vec<u32>, String> {
     let plane = height * width;
     if logits.len() != classes * plane {
         return Err(format!("logits hold {} values, expected {classes} x {height} x {width}", logits.len()));
@@ -237,7 +237,7 @@ pub fn argmax_logits(logits: &[f32], classes: usize, height: usize, width: usize
 
 /// A label map from instance masks `[K, h, w]`: each pixel takes the class of the
 /// highest-scoring instance whose mask exceeds `threshold` there.
-pub fn label_masks(
+pub(crate) fn label_masks(
     masks: &[f32],
     instances: &[(u32, f32)],
     height: usize,

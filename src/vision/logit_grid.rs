@@ -73,7 +73,13 @@ pub struct LogitGrid {
 impl LogitGrid {
     /// A grid over a `frame_w` x `frame_h` frame for a model whose `classes` logits come at
     /// one output pixel per `stride` input pixels; refused past `max_bytes` of sums.
-    pub fn new(frame_w: u32, frame_h: u32, stride: u32, classes: usize, max_bytes: u64) -> Result<LogitGrid, String> {
+    pub(crate) fn new(
+        frame_w: u32,
+        frame_h: u32,
+        stride: u32,
+        classes: usize,
+        max_bytes: u64,
+    ) -> Result<LogitGrid, String> {
         if stride == 0 || !ALIGN.is_multiple_of(stride) {
             return Err(format!("sliding windows need an output stride that divides {ALIGN} pixels, not {stride}"));
         }
@@ -99,7 +105,7 @@ impl LogitGrid {
 
     /// Adds one window's logits (`classes` x `out_h` x `out_w`, the model's output over the
     /// whole input): the output pixels over the window's content, at their cells.
-    pub fn add_window(&mut self, tile: &Tile, logits: &[f32], out_h: usize, out_w: usize) -> Result<(), String> {
+    pub(crate) fn add_window(&mut self, tile: &Tile, logits: &[f32], out_h: usize, out_w: usize) -> Result<(), String> {
         if logits.len() != self.classes * out_h * out_w {
             return Err(format!("logits hold {} values, expected {} x {out_h} x {out_w}", logits.len(), self.classes));
         }

@@ -118,7 +118,7 @@ pub struct IsdArchive {
 }
 
 impl IsdArchive {
-    pub fn new(config: &IsdArchiveConfig) -> Result<IsdArchive, String> {
+    pub(crate) fn new(config: &IsdArchiveConfig) -> Result<IsdArchive, String> {
         std::fs::create_dir_all(&config.cache).map_err(|e| format!("ISD cache {}: {e}", config.cache.display()))?;
         let client = reqwest::Client::builder()
             .timeout(Duration::from_secs_f64(config.timeout_s))

@@ -134,7 +134,7 @@ impl CallLimits {
     /// How many seconds to wait before a call of `weight` at `now`, given the calls made
     /// (`(unix seconds, weight)`, in time order, older ones ignored); `Err` when the daily
     /// budget cannot take it.
-    pub fn wait_before(&self, calls: &[(f64, f64)], weight: f64, now: f64) -> Result<f64, String> {
+    pub(crate) fn wait_before(&self, calls: &[(f64, f64)], weight: f64, now: f64) -> Result<f64, String> {
         let mut wait: f64 = 0.0;
         for (i, &(span, limit)) in self.windows.iter().enumerate() {
             let in_window: Vec<(f64, f64)> = calls.iter().copied().filter(|(t, _)| now - t < span).collect();

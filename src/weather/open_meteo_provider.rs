@@ -231,7 +231,7 @@ fn day_text(day: i64) -> String {
 }
 
 impl OpenMeteo {
-    pub fn new(config: &OpenMeteoConfig, catalogue: &Catalogue) -> Result<OpenMeteo, String> {
+    pub(crate) fn new(config: &OpenMeteoConfig, catalogue: &Catalogue) -> Result<OpenMeteo, String> {
         let client = reqwest::Client::builder()
             .timeout(Duration::from_secs_f64(config.timeout_s))
             .user_agent(concat!("drivemeta/", env!("CARGO_PKG_VERSION")))

@@ -142,7 +142,7 @@ pub struct DarkSkyCache {
 }
 
 impl DarkSkyCache {
-    pub fn load(path: &Path, max_distance_km: f64) -> Result<DarkSkyCache, String> {
+    pub(crate) fn load(path: &Path, max_distance_km: f64) -> Result<DarkSkyCache, String> {
         let responses: Vec<DarkSkyResponse> = if path.is_file() && path.extension().is_some_and(|e| e == "zip") {
             darksky::read_zip(path).map_err(|e| e.to_string())?
         } else {
@@ -220,7 +220,7 @@ pub struct IsdFiles {
 }
 
 impl IsdFiles {
-    pub fn load(path: &Path, max_distance_km: f64, max_age_minutes: f64) -> Result<IsdFiles, String> {
+    pub(crate) fn load(path: &Path, max_distance_km: f64, max_age_minutes: f64) -> Result<IsdFiles, String> {
         let mut by_station: BTreeMap<String, Vec<IsdReport>> = BTreeMap::new();
         for file in files(path, ".csv")? {
             let text = std::fs::read_to_string(&file).map_err(|e| format!("{}: {e}", file.display()))?;

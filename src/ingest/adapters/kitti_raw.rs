@@ -19,7 +19,7 @@ use std::path::Path;
 
 use chrono::{FixedOffset, NaiveDateTime, TimeZone};
 
-use super::{AdapterOptions, DatasetRows, SensorRows, heading_at, interpolate};
+use super::{AdapterOptions, DatasetRows, FolderError, SensorRows, heading_at, interpolate};
 use crate::catalogue::IngestRow;
 use crate::frame::FrameKind;
 use crate::ingest::manifest::RowResult;
@@ -33,7 +33,7 @@ pub fn heading_from_yaw(yaw_rad: f64) -> f64 {
 }
 
 /// Parses a KITTI timestamp line in the given zone.
-pub fn parse_timestamp(text: &str, offset: FixedOffset) -> Result<UtcNanos, String> {
+fn parse_timestamp(text: &str, offset: FixedOffset) -> Result<UtcNanos, String> {
     let naive = NaiveDateTime::parse_from_str(text.trim(), "%Y-%m-%d %H:%M:%S%.f")
         .map_err(|_| format!("unparsable timestamp '{}'", text.trim()))?;
     let local = offset.from_local_datetime(&naive).single().ok_or("ambiguous local time")?;
@@ -49,18 +49,19 @@ struct Oxts {
     heading: Vec<f64>,
 }
 
-fn read_timestamps(path: &Path, offset: FixedOffset) -> Result<Vec<Result<UtcNanos, String>>, String> {
-    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+fn read_timestamps(path: &Path, offset: FixedOffset) -> Result<Vec<Result<UtcNanos, String>>, FolderError> {
+    let text =
+        std::fs::read_to_string(path).map_err(|error| FolderError::Unreadable { path: path.to_path_buf(), error })?;
     Ok(text.lines().filter(|l| !l.trim().is_empty()).map(|l| parse_timestamp(l, offset)).collect())
 }
 
-fn read_oxts(drive: &Path, offset: FixedOffset, errors: &mut Vec<String>) -> Result<Oxts, String> {
+fn read_oxts(drive: &Path, offset: FixedOffset, errors: &mut Vec<String>) -> Result<Oxts, FolderError> {
     let stamps = drive.join("oxts").join("timestamps.txt");
     if !stamps.exists() {
-        return Err(format!(
-            "{}: not a KITTI raw drive (no oxts/timestamps.txt); point --from kitti-raw at a drive folder",
-            drive.display()
-        ));
+        return Err(FolderError::NotADataset {
+            path: drive.to_path_buf(),
+            what: "not a KITTI raw drive (no oxts/timestamps.txt); point --from kitti-raw at a drive folder".into(),
+        });
     }
     let mut oxts = Oxts { times: vec![], lat: vec![], lon: vec![], alt: vec![], heading: vec![] };
     for (i, time) in read_timestamps(&stamps, offset)?.into_iter().enumerate() {
@@ -93,15 +94,17 @@ fn read_oxts(drive: &Path, offset: FixedOffset, errors: &mut Vec<String>) -> Res
         }
     }
     if oxts.times.windows(2).any(|w| w[1] < w[0]) {
-        return Err(format!("{}: timestamps go backwards", stamps.display()));
+        return Err(FolderError::NotADataset { path: stamps, what: "timestamps go backwards".into() });
     }
     Ok(oxts)
 }
 
 /// Reads a KITTI raw drive folder.
-pub fn read_drive(drive: &Path, options: &AdapterOptions) -> Result<DatasetRows, String> {
-    let drive = &drive.canonicalize().map_err(|e| format!("{}: {e}", drive.display()))?;
-    let trip_id = drive.file_name().map(|n| n.to_string_lossy().into_owned()).ok_or("cannot name the drive")?;
+pub fn read_drive(drive: &Path, options: &AdapterOptions) -> Result<DatasetRows, FolderError> {
+    let drive = &drive.canonicalize().map_err(|error| FolderError::Unreadable { path: drive.to_path_buf(), error })?;
+    let trip_id = drive.file_name().map(|n| n.to_string_lossy().into_owned()).ok_or_else(|| {
+        FolderError::NotADataset { path: drive.to_path_buf(), what: "cannot name the drive from its folder".into() }
+    })?;
     let offset = options.kitti_utc_offset;
     let mut result = DatasetRows::default();
     let oxts = read_oxts(drive, offset, &mut result.errors)?;

@@ -6,7 +6,7 @@
 pub mod kitti_raw;
 pub mod pit30m;
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use crate::ingest::manifest::RowResult;
 
@@ -40,6 +40,21 @@ pub struct DatasetRows {
     pub errors: Vec<String>,
 }
 
+/// Why a dataset folder as a whole cannot be read; its sensors' own problems are
+/// [`DatasetRows::errors`].
+#[derive(Debug, thiserror::Error)]
+pub enum FolderError {
+    #[error("{}: not a folder", .0.display())]
+    NotAFolder(PathBuf),
+    #[error("manifests are files, not folders")]
+    ManifestSource,
+    #[error("{}: {error}", path.display())]
+    Unreadable { path: PathBuf, error: std::io::Error },
+    /// Not a recording of the dataset named: `what` says what is missing, and what to do.
+    #[error("{}: {what}", path.display())]
+    NotADataset { path: PathBuf, what: String },
+}
+
 /// Options the adapters share.
 #[derive(Debug, Clone)]
 pub struct AdapterOptions {
@@ -56,14 +71,14 @@ impl Default for AdapterOptions {
 
 /// Reads a dataset folder. `Err` means the folder as a whole is not usable (not a log of that
 /// dataset, unreadable); per-sensor problems are in [`DatasetRows::errors`].
-pub fn read_folder(source: Source, folder: &Path, options: &AdapterOptions) -> Result<DatasetRows, String> {
+pub fn read_folder(source: Source, folder: &Path, options: &AdapterOptions) -> Result<DatasetRows, FolderError> {
     if !folder.is_dir() {
-        return Err(format!("{}: not a folder", folder.display()));
+        return Err(FolderError::NotAFolder(folder.to_path_buf()));
     }
     match source {
         Source::Pit30m => pit30m::read_log(folder),
         Source::KittiRaw => kitti_raw::read_drive(folder, options),
-        Source::Manifest => Err("manifests are files, not folders".into()),
+        Source::Manifest => Err(FolderError::ManifestSource),
     }
 }
 
@@ -112,6 +127,28 @@ mod tests {
         assert_eq!(heading_at(&times, &[0.0, 10.0], 1.05, 0.1), Some(10.0));
         assert_eq!(heading_at(&times, &[0.0, 10.0], 1.5, 0.1), None);
         assert_eq!(heading_at(&[], &[], 0.0, 1.0), None);
+    }
+
+    #[test]
+    fn a_folder_that_is_no_recording_is_refused_by_kind() {
+        let dir = tempfile::tempdir().unwrap();
+        let options = AdapterOptions::default();
+        let file = dir.path().join("frames.csv");
+        std::fs::write(&file, "x").unwrap();
+        assert!(matches!(read_folder(Source::Pit30m, &file, &options), Err(FolderError::NotAFolder(p)) if p == file));
+        assert!(matches!(read_folder(Source::Manifest, dir.path(), &options), Err(FolderError::ManifestSource)));
+        for source in [Source::Pit30m, Source::KittiRaw] {
+            let refused = read_folder(source, dir.path(), &options).unwrap_err();
+            let FolderError::NotADataset { what, .. } = &refused else { panic!("{refused:?}") };
+            assert!(what.starts_with("not a ") && what.contains("; point --from"), "{refused}");
+        }
+        // A drive whose timestamps cannot be read: the file is named.
+        std::fs::create_dir_all(dir.path().join("oxts/timestamps.txt")).unwrap();
+        let refused = read_folder(Source::KittiRaw, dir.path(), &options).unwrap_err();
+        assert!(
+            matches!(&refused, FolderError::Unreadable { path, .. } if path.ends_with("oxts/timestamps.txt")),
+            "{refused:?}"
+        );
     }
 
     #[test]

@@ -25,7 +25,7 @@
 
 use std::path::{Path, PathBuf};
 
-use super::{DatasetRows, SensorRows, heading_at};
+use super::{DatasetRows, FolderError, SensorRows, heading_at};
 use crate::catalogue::IngestRow;
 use crate::frame::FrameKind;
 use crate::ingest::manifest::RowResult;
@@ -98,12 +98,11 @@ fn read_heading_track(log: &Path, errors: &mut Vec<String>) -> Option<HeadingTra
 }
 
 /// Reads a Pit30M log folder.
-pub fn read_log(log: &Path) -> Result<DatasetRows, String> {
-    let log = &log.canonicalize().map_err(|e| format!("{}: {e}", log.display()))?;
-    let trip_id = log
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .ok_or_else(|| format!("{}: cannot name the log from its folder", log.display()))?;
+pub fn read_log(log: &Path) -> Result<DatasetRows, FolderError> {
+    let log = &log.canonicalize().map_err(|error| FolderError::Unreadable { path: log.to_path_buf(), error })?;
+    let trip_id = log.file_name().map(|n| n.to_string_lossy().into_owned()).ok_or_else(|| {
+        FolderError::NotADataset { path: log.to_path_buf(), what: "cannot name the log from its folder".into() }
+    })?;
     let mut result = DatasetRows::default();
     let mut sensors: Vec<(PathBuf, &str, FrameKind)> = Vec::new();
     for camera in CAMERAS {
@@ -112,10 +111,12 @@ pub fn read_log(log: &Path) -> Result<DatasetRows, String> {
     sensors.push((log.join("lidars").join(LIDAR), LIDAR, FrameKind::Lidar));
     let present: Vec<&(PathBuf, &str, FrameKind)> = sensors.iter().filter(|(dir, _, _)| dir.is_dir()).collect();
     if present.is_empty() {
-        return Err(format!(
-            "{}: not a Pit30M log (no cameras/hdcam_*/ or lidars/{LIDAR}/ folder); point --from pit30m at a log's folder",
-            log.display()
-        ));
+        return Err(FolderError::NotADataset {
+            path: log.to_path_buf(),
+            what: format!(
+                "not a Pit30M log (no cameras/hdcam_*/ or lidars/{LIDAR}/ folder); point --from pit30m at a log's folder"
+            ),
+        });
     }
     let track = read_heading_track(log, &mut result.errors);
     for (dir, sensor, kind) in present {
