@@ -38,7 +38,7 @@ use serde::{Deserialize, Serialize};
 
 use super::attach::{Hourly, instantaneous, preceding_hour_accumulation};
 use super::open_meteo::{self, CallLimits, OpenMeteoError, RateLimit};
-use super::providers::{FieldValues, Unsettled, WeatherProvider, field_values};
+use super::providers::{FieldValues, NoWeather, Unsettled, WeatherProvider, field_values};
 use crate::catalogue::{Catalogue, FetchedDay, PendingScan, WeatherCache};
 use crate::retry::jittered_backoff;
 use crate::setting::InvalidSetting;
@@ -629,10 +629,10 @@ impl WeatherProvider for OpenMeteo {
         NAME
     }
 
-    fn weather_at(&self, lat: f64, lon: f64, unix_time: f64) -> Result<FieldValues, String> {
+    fn weather_at(&self, lat: f64, lon: f64, unix_time: f64) -> Result<FieldValues, NoWeather> {
         let (key, _, _) = self.grid_point(lat, lon);
         let loaded = self.loaded.read().expect("not poisoned");
-        let series = loaded.get(&key).ok_or_else(|| format!("grid point {key} not fetched"))?;
+        let series = loaded.get(&key).ok_or_else(|| NoWeather::NotFetched(format!("grid point {key} not fetched")))?;
         const PRECIPITATION: usize = 0;
         let values: FieldValues = std::array::from_fn(|f| {
             let hourly = Hourly { hours: &series.hours, values: &series.columns[f] };
@@ -645,11 +645,11 @@ impl WeatherProvider for OpenMeteo {
         if values.iter().all(Option::is_none) {
             let final_gaps =
                 frame_days(unix_time).iter().any(|d| series.days.get(d).is_some_and(|f| f.missing_hours > 0));
-            return Err(if final_gaps {
+            return Err(NoWeather::NoReport(if final_gaps {
                 format!("Open-Meteo's archive has no values at grid point {key} for this hour (final)")
             } else {
                 format!("Open-Meteo has no values at grid point {key} for this hour")
-            });
+            }));
         }
         Ok(values)
     }

@@ -52,12 +52,26 @@ pub enum Unsettled {
     Waiting(String),
 }
 
+/// Why a provider knows nothing at a place and time (the frame's fields stay NULL with it).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum NoWeather {
+    /// Its nearest place or station is farther than the configured distance, or it has none.
+    #[error("{0}")]
+    TooFar(String),
+    /// Its nearest place or station has no value near the time.
+    #[error("{0}")]
+    NoReport(String),
+    /// The data for the place was not fetched (its request failed or was not sent).
+    #[error("{0}")]
+    NotFetched(String),
+}
+
 /// A source of weather for places and times.
 pub trait WeatherProvider: Send + Sync {
     /// The name recorded per field (`darksky`, `isd`).
     fn name(&self) -> &'static str;
     /// What the provider knows at this place and time; `Err` says why it knows nothing.
-    fn weather_at(&self, lat: f64, lon: f64, unix_time: f64) -> Result<FieldValues, String>;
+    fn weather_at(&self, lat: f64, lon: f64, unix_time: f64) -> Result<FieldValues, NoWeather>;
     /// Whether it ever has a value for field `f` (an index of [`FIELDS`]): Open-Meteo has no
     /// visibility or UV index.
     fn supplies(&self, _field: usize) -> bool {
@@ -189,15 +203,19 @@ impl WeatherProvider for DarkSkyCache {
         "darksky"
     }
 
-    fn weather_at(&self, lat: f64, lon: f64, unix_time: f64) -> Result<FieldValues, String> {
-        let (place, km) = nearest(&self.places, (lat, lon), |p| (p.lat, p.lon)).ok_or("empty cache")?;
+    fn weather_at(&self, lat: f64, lon: f64, unix_time: f64) -> Result<FieldValues, NoWeather> {
+        let (place, km) = nearest(&self.places, (lat, lon), |p| (p.lat, p.lon))
+            .ok_or_else(|| NoWeather::TooFar("empty cache".into()))?;
         if km > self.max_distance_km {
-            return Err(format!("nearest Dark Sky location is {km:.1} km away (max {} km)", self.max_distance_km));
+            return Err(NoWeather::TooFar(format!(
+                "nearest Dark Sky location is {km:.1} km away (max {} km)",
+                self.max_distance_km
+            )));
         }
         let bracket = Bracket::find(&place.hours, unix_time);
         let values: FieldValues = std::array::from_fn(|f| bracket.and_then(|b| b.interpolate(&place.columns[f])));
         if values.iter().all(Option::is_none) {
-            return Err("no Dark Sky hours around this time".into());
+            return Err(NoWeather::NoReport("no Dark Sky hours around this time".into()));
         }
         Ok(values)
     }
@@ -288,19 +306,23 @@ impl WeatherProvider for IsdFiles {
         "isd"
     }
 
-    fn weather_at(&self, lat: f64, lon: f64, unix_time: f64) -> Result<FieldValues, String> {
+    fn weather_at(&self, lat: f64, lon: f64, unix_time: f64) -> Result<FieldValues, NoWeather> {
         let (station, km) = nearest(&self.stations, (lat, lon), |s| (s.lat, s.lon))
-            .ok_or("no ISD station with reports near the frame")?;
+            .ok_or_else(|| NoWeather::TooFar("no ISD station with reports near the frame".into()))?;
         if km > self.max_distance_km {
-            return Err(format!(
+            return Err(NoWeather::TooFar(format!(
                 "nearest ISD station {} is {km:.1} km away (max {} km)",
                 station.id, self.max_distance_km
-            ));
+            )));
         }
         let values: FieldValues =
             std::array::from_fn(|f| last_observation(&station.times, &station.columns[f], unix_time, self.max_age_s));
         if values.iter().all(Option::is_none) {
-            return Err(format!("no report of station {} within {} minutes before", station.id, self.max_age_s / 60.0));
+            return Err(NoWeather::NoReport(format!(
+                "no report of station {} within {} minutes before",
+                station.id,
+                self.max_age_s / 60.0
+            )));
         }
         Ok(values)
     }
@@ -315,5 +337,17 @@ mod tests {
         assert!(distance_km((40.0, -80.0), (40.0, -80.0)) < 1e-12);
         // One degree of latitude is about 111.2 km.
         assert!((distance_km((40.0, -80.0), (41.0, -80.0)) - 111.19).abs() < 0.05);
+    }
+
+    #[test]
+    fn why_a_provider_knows_nothing_is_told_by_kind() {
+        let place = Place::from_hours(40.44, -79.99, BTreeMap::new());
+        let cache = DarkSkyCache { places: vec![place], max_distance_km: 10.0 };
+        let far = cache.weather_at(41.44, -79.99, 0.0).unwrap_err();
+        assert_eq!(far, NoWeather::TooFar("nearest Dark Sky location is 111.2 km away (max 10 km)".into()));
+        let no_hours = cache.weather_at(40.44, -79.99, 0.0).unwrap_err();
+        assert_eq!(no_hours, NoWeather::NoReport("no Dark Sky hours around this time".into()));
+        let empty = DarkSkyCache { places: Vec::new(), max_distance_km: 10.0 };
+        assert!(matches!(empty.weather_at(40.44, -79.99, 0.0), Err(NoWeather::TooFar(_))));
     }
 }
