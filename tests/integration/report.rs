@@ -183,6 +183,10 @@ fn report_is_one_file_that_renders_in_a_browser(db: Db) {
     assert_clean_layout(&layout, charts, thumbnails);
     // A screenshot to look at (kept under target/ for people, checked here for content).
     let shot = Path::new(env!("CARGO_MANIFEST_DIR")).join("target").join("report-screenshot.png");
+    // Absent where the build's outputs go elsewhere (CARGO_TARGET_DIR); a screenshot of an
+    // earlier run must not pass for this one's.
+    std::fs::create_dir_all(shot.parent().unwrap()).unwrap();
+    let _ = std::fs::remove_file(&shot);
     let result = browser(
         &["--window-size=1280,2400", &format!("--screenshot={}", shot.display()), &format!("file://{}", out.display())],
         &catalogue.dir.path().join("profile-shot"),
