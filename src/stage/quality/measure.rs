@@ -70,6 +70,26 @@ macro_rules! best_simd {
     }};
 }
 
+/// `$avx2` (a call into [`avx2`]) where the CPU has AVX2, else `$otherwise`. On other
+/// architectures `$avx2` is not compiled.
+macro_rules! avx2_or {
+    ($avx2:expr, $otherwise:expr) => {{
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU has AVX2, checked on the line above.
+                unsafe { $avx2 }
+            } else {
+                $otherwise
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            $otherwise
+        }
+    }};
+}
+
 /// One frame's statistics.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Quality {
@@ -87,15 +107,7 @@ pub fn luma_of_rgb(rgb: &[u8], luma: &mut Vec<u8>) {
     luma.clear();
     luma.resize(rgb.len() / 3, 0);
     let luma = luma.as_mut_slice();
-    #[cfg(target_arch = "x86_64")]
-    let done = if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU has AVX2, checked on the line above.
-        unsafe { avx2::luma(rgb, luma) }
-    } else {
-        0
-    };
-    #[cfg(not(target_arch = "x86_64"))]
-    let done = 0;
+    let done = avx2_or!(avx2::luma(rgb, luma), 0);
     let (rgb, luma) = (&rgb[done * 3..], &mut luma[done..]);
     best_simd!(luma_body(rgb: &[u8], luma: &mut [u8]) -> ())
 }
@@ -134,15 +146,7 @@ const BLOCK: usize = 2048;
 
 /// The luma's sum and the pixels below `dark_below` and above `bright_above`.
 fn exposure(luma: &[u8], dark_below: u8, bright_above: u8) -> [u64; 3] {
-    #[cfg(target_arch = "x86_64")]
-    let (done, head) = if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU has AVX2, checked on the line above.
-        unsafe { avx2::exposure_sums(luma, dark_below, bright_above) }
-    } else {
-        (0, [0; 3])
-    };
-    #[cfg(not(target_arch = "x86_64"))]
-    let (done, head) = (0, [0; 3]);
+    let (done, head) = avx2_or!(avx2::exposure_sums(luma, dark_below, bright_above), (0, [0; 3]));
     let luma = &luma[done..];
     let tail = best_simd!(exposure_sums(luma: &[u8], dark_below: u8, bright_above: u8) -> [u64; 3]);
     std::array::from_fn(|i| head[i] + tail[i])
@@ -173,15 +177,10 @@ fn gradients(luma: &[u8], width: usize, height: usize) -> (f64, Option<f64>) {
     if width < 3 || height < 3 {
         return (0.0, None);
     }
-    #[cfg(target_arch = "x86_64")]
-    let sums = if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU has AVX2, checked on the line above.
-        unsafe { avx2::gradient_sums(luma, width, height) }
-    } else {
+    let sums = avx2_or!(
+        avx2::gradient_sums(luma, width, height),
         best_simd!(gradient_sums(luma: &[u8], width: usize, height: usize) -> GradientSums)
-    };
-    #[cfg(not(target_arch = "x86_64"))]
-    let sums = gradient_sums(luma, width, height);
+    );
     let GradientSums { lap_sum, lap_squares, energy } = sums;
     let n = ((width - 2) * (height - 2)) as f64;
     let mean = lap_sum as f64 / n;
@@ -331,6 +330,21 @@ mod avx2 {
         done
     }
 
+    /// An integer a vector's lanes can be read as: every bit pattern is one of its values.
+    trait Lane: Copy + Default {}
+    impl Lane for i32 {}
+    impl Lane for u64 {}
+
+    /// A vector's lanes as `N` values of `T` (`N` of them fill 32 bytes).
+    #[target_feature(enable = "avx2")]
+    fn lanes<T: Lane, const N: usize>(v: __m256i) -> [T; N] {
+        const { assert!(N * size_of::<T>() == 32) };
+        let mut out = [T::default(); N];
+        // SAFETY: `out` is 32 bytes, as checked at compile time.
+        unsafe { _mm256_storeu_si256(out.as_mut_ptr().cast(), v) };
+        out
+    }
+
     /// [`super::exposure_sums`] of the first pixels of `luma`, 32 at a time: how many it
     /// did, and their sums. `psadbw` adds 8 bytes at a time into 64-bit lanes; a pixel
     /// past a threshold is a 0xFF byte of a comparison, counted in byte lanes that are
@@ -347,12 +361,7 @@ mod avx2 {
         let dark_max = _mm256_set1_epi8(dark_below.saturating_sub(1) as i8);
         let bright_min = _mm256_set1_epi8(bright_above.saturating_add(1) as i8);
         let mut sum = zero;
-        let bytes_in_lanes = |counts: __m256i| {
-            let mut lanes = [0_u64; 4];
-            // SAFETY: `lanes` is 32 bytes.
-            unsafe { _mm256_storeu_si256(lanes.as_mut_ptr().cast(), _mm256_sad_epu8(counts, zero)) };
-            lanes.iter().sum::<u64>()
-        };
+        let bytes_in_lanes = |counts: __m256i| lanes::<u64, 4>(_mm256_sad_epu8(counts, zero)).iter().sum::<u64>();
         let (mut dark_total, mut bright_total) = (0_u64, 0_u64);
         let mut done = 0;
         while done + 32 <= luma.len() {
@@ -372,12 +381,9 @@ mod avx2 {
             dark_total += bytes_in_lanes(dark_bytes);
             bright_total += bytes_in_lanes(bright_bytes);
         }
-        let mut lanes = [0_u64; 4];
-        // SAFETY: `lanes` is 32 bytes.
-        unsafe { _mm256_storeu_si256(lanes.as_mut_ptr().cast(), sum) };
         let dark_total = if count_dark { dark_total } else { 0 };
         let bright_total = if count_bright { bright_total } else { 0 };
-        (done, [lanes.iter().sum(), dark_total, bright_total])
+        (done, [lanes::<u64, 4>(sum).iter().sum(), dark_total, bright_total])
     }
 
     /// [`super::gradient_sums`], 16 columns at a time in 16-bit lanes: the Laplacian and
@@ -414,12 +420,7 @@ mod avx2 {
                 }
                 x += 16;
             }
-            let lanes = |v: __m256i| {
-                let mut out = [0_i32; 8];
-                // SAFETY: `out` is 32 bytes.
-                unsafe { _mm256_storeu_si256(out.as_mut_ptr().cast(), v) };
-                out
-            };
+            let lanes = lanes::<i32, 8>;
             // The lanes' sums fit the block's narrow sums (what the portable loop adds).
             let mut block = BlockSums {
                 lap: lanes(lap_sum).iter().sum(),
