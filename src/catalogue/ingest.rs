@@ -11,7 +11,7 @@ use sqlx::pool::PoolConnection;
 use sqlx::{Postgres, Row, Sqlite, SqliteConnection};
 
 use super::rollup::{self, CellKey, FrameDeltas};
-use super::{Backend, Catalogue, CatalogueError, now_text, postgres};
+use super::{Backend, Catalogue, CatalogueError, Dialect, now_text, postgres};
 use crate::frame::FrameKind;
 use crate::timescale::UtcNanos;
 
@@ -261,20 +261,61 @@ impl IngestConnection {
     ) -> Result<(), sqlx::Error> {
         match self {
             IngestConnection::Sqlite(c) => {
-                record_rejections(c, run_id, rejections).await?;
-                let sql = if absolute {
-                    "UPDATE runs SET processed = ?, failed = ? WHERE run_id = ?"
-                } else {
-                    "UPDATE runs SET processed = processed + ?, failed = failed + ? WHERE run_id = ?"
-                };
-                sqlx::query(sql).bind(processed).bind(failed).bind(run_id).execute(&mut **c).await.map(drop)
+                record_progress::<Sqlite>(&mut **c, Dialect::Sqlite, run_id, rejections, processed, failed, absolute)
+                    .await
             }
             IngestConnection::Postgres(c) => {
-                postgres::record_rejections(c, run_id, rejections).await?;
-                postgres::add_run_counts(c, run_id, processed, failed, absolute).await
+                record_progress::<Postgres>(
+                    &mut **c,
+                    Dialect::Postgres,
+                    run_id,
+                    rejections,
+                    processed,
+                    failed,
+                    absolute,
+                )
+                .await
             }
         }
     }
+}
+
+/// Records rejections and the run's counts on either database: the same statements in
+/// `dialect`'s placeholders. On PostgreSQL the counts also renew the run's heartbeat, by
+/// which `status` tells a live worker from a dead one.
+async fn record_progress<DB: sqlx::Database>(
+    connection: &mut DB::Connection,
+    dialect: Dialect,
+    run_id: i64,
+    rejections: &[Rejection],
+    processed: i64,
+    failed: i64,
+    absolute: bool,
+) -> Result<(), sqlx::Error>
+where
+    for<'e> &'e mut DB::Connection: sqlx::Executor<'e, Database = DB>,
+    for<'q> DB::Arguments: sqlx::IntoArguments<DB>,
+    for<'q> i64: sqlx::Encode<'q, DB> + sqlx::Type<DB>,
+    for<'q> String: sqlx::Encode<'q, DB> + sqlx::Type<DB>,
+{
+    for chunk in rejections.chunks(ROWS_PER_STATEMENT) {
+        let sql =
+            format!("INSERT INTO rejected_rows (run_id, file, line, reason) VALUES {}", placeholders(chunk.len(), 4));
+        let mut query = sqlx::query(dialect.sql(&sql));
+        for rejection in chunk {
+            query = query
+                .bind(run_id)
+                .bind(rejection.file.clone())
+                .bind(rejection.line as i64)
+                .bind(rejection.reason.clone());
+        }
+        query.execute(&mut *connection).await?;
+    }
+    let heartbeat = if dialect == Dialect::Postgres { ", heartbeat_at = now()" } else { "" };
+    let counts = if absolute { "processed = ?, failed = ?" } else { "processed = processed + ?, failed = failed + ?" };
+    let sql = format!("UPDATE runs SET {counts}{heartbeat} WHERE run_id = ?");
+    sqlx::query(dialect.sql(&sql)).bind(processed).bind(failed).bind(run_id).execute(&mut *connection).await?;
+    Ok(())
 }
 
 async fn upsert_name(connection: &mut SqliteConnection, table: NameTable, name: &str) -> Result<i64, sqlx::Error> {
@@ -443,25 +484,4 @@ async fn find_conflicts(
             }
         })
         .collect())
-}
-
-async fn record_rejections(
-    connection: &mut SqliteConnection,
-    run_id: i64,
-    rejections: &[Rejection],
-) -> Result<(), sqlx::Error> {
-    for chunk in rejections.chunks(ROWS_PER_STATEMENT) {
-        let sql =
-            format!("INSERT INTO rejected_rows (run_id, file, line, reason) VALUES {}", placeholders(chunk.len(), 4));
-        let mut query = sqlx::query(sqlx::AssertSqlSafe(sql));
-        for rejection in chunk {
-            query = query
-                .bind(run_id)
-                .bind(rejection.file.clone())
-                .bind(rejection.line as i64)
-                .bind(rejection.reason.clone());
-        }
-        query.execute(&mut *connection).await?;
-    }
-    Ok(())
 }

@@ -57,10 +57,8 @@ impl Catalogue {
         };
         const UPSERT: &str = "ON CONFLICT (name) DO UPDATE SET path = excluded.path, sha256 = excluded.sha256,
                  card = excluded.card, added_at = excluded.added_at";
-        let done = match &self.backend {
-            Backend::Sqlite { pool, .. } => sqlx::query(sqlx::AssertSqlSafe(format!(
-                "INSERT INTO models (name, path, sha256, card, added_at) VALUES (?, ?, ?, ?, ?) {UPSERT}"
-            )))
+        let insert = format!("INSERT INTO models (name, path, sha256, card, added_at) VALUES (?, ?, ?, ?, ?) {UPSERT}");
+        let done = on_either_pool!(self, |pool, dialect| sqlx::query(dialect.sql(&insert))
             .bind(card.name())
             .bind(&path_text)
             .bind(sha256)
@@ -68,19 +66,7 @@ impl Catalogue {
             .bind(now_text())
             .execute(pool)
             .await
-            .map(drop),
-            Backend::Postgres(pg) => sqlx::query(sqlx::AssertSqlSafe(format!(
-                "INSERT INTO models (name, path, sha256, card, added_at) VALUES ($1, $2, $3, $4, $5) {UPSERT}"
-            )))
-            .bind(card.name())
-            .bind(&path_text)
-            .bind(sha256)
-            .bind(&card_json)
-            .bind(now_text())
-            .execute(&pg.pool)
-            .await
-            .map(drop),
-        };
+            .map(drop));
         done.map_err(|e| self.sql_error(e))?;
         Ok(registration)
     }

@@ -473,43 +473,6 @@ pub(super) async fn find_conflicts(
     Ok(conflicts)
 }
 
-pub(super) async fn record_rejections(
-    connection: &mut PgConnection,
-    run_id: i64,
-    rejections: &[Rejection],
-) -> Result<(), sqlx::Error> {
-    for chunk in rejections.chunks(ROWS_PER_STATEMENT) {
-        let sql =
-            format!("INSERT INTO rejected_rows (run_id, file, line, reason) VALUES {}", numbered(chunk.len(), 4, 1));
-        let mut query = sqlx::query(sqlx::AssertSqlSafe(sql));
-        for rejection in chunk {
-            query = query
-                .bind(run_id)
-                .bind(rejection.file.clone())
-                .bind(rejection.line as i64)
-                .bind(rejection.reason.clone());
-        }
-        query.execute(&mut *connection).await?;
-    }
-    Ok(())
-}
-
-pub(super) async fn add_run_counts(
-    connection: &mut PgConnection,
-    run_id: i64,
-    processed: i64,
-    failed: i64,
-    absolute: bool,
-) -> Result<(), sqlx::Error> {
-    let sql = if absolute {
-        "UPDATE runs SET processed = $1, failed = $2, heartbeat_at = now() WHERE run_id = $3"
-    } else {
-        "UPDATE runs SET processed = processed + $1, failed = failed + $2, heartbeat_at = now() WHERE run_id = $3"
-    };
-    sqlx::query(sql).bind(processed).bind(failed).bind(run_id).execute(&mut *connection).await?;
-    Ok(())
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
