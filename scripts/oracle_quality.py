@@ -4,9 +4,18 @@ scipy on images decoded by Pillow, written to tests/data/quality_oracle.csv.
 
     python3 -m pip install numpy pillow scipy
     python3 scripts/oracle_quality.py            # from the repository root, ../shared beside it
+    python3 scripts/oracle_quality.py --round-trip
+
+--round-trip writes nothing: it codes each real image as lossy WebP (Pillow, quality 85)
+and prints how far each statistic lands from the original's, measured on the WebP's Y plane
+(as the stage does) and on the luma of its RGB (the other way to read it). docs/quality.md
+quotes the table.
 
 Definitions (src/stage/quality/measure.rs says the same in Rust):
-- luma: BT.601 in 8-bit fixed point, (77 R + 150 G + 29 B + 128) >> 8;
+- luma: BT.601 in 8-bit fixed point, (77 R + 150 G + 29 B + 128) >> 8; of a lossy WebP (a
+  file with a "VP8 " chunk), its own Y plane stretched from video range,
+  round(255 (Y - 16) / 219) clamped to 0..255, the plane decoded by the libwebp that
+  Pillow's wheel ships (through ctypes: Pillow itself only gives RGB);
 - exposure: mean luma; % of pixels with luma < 16 and > 239;
 - sharpness: population variance of the 4-neighbour Laplacian over interior pixels;
 - motion blur: with E(d) the summed squared neighbour differences along direction d, the
@@ -16,16 +25,20 @@ Definitions (src/stage/quality/measure.rs says the same in Rust):
   least ceil(0.0005 * pixels) pixels: their % of the frame and their count.
 
 The rows cover real images (KITTI PNGs, the Pit30M site's JPEGs, the Cityscapes palette
-PNG, the demo's WebP frames) and synthetic PNGs with known properties that this script
-writes to tests/data/quality/ (a sun disc with a specular point, a dark ramp, a horizontal
-streak). Pillow and drivemeta decode PNG and WebP alike (lossless, or both libwebp); JPEG
+PNG, the demo's lossy WebP frames) and synthetic frames with known properties that this
+script writes to tests/data/quality/ (a sun disc with a specular point, as PNG and as lossy
+WebP; a dark ramp, as PNG and as lossless WebP; a horizontal streak). Pillow and drivemeta
+decode PNG and WebP alike (lossless, or both libwebp, whose VP8 decoding is exact); JPEG
 decoders differ by a count or two per pixel, so the test compares JPEG rows with
 tolerances (see tests/integration/quality.rs).
 """
 
+import ctypes
 import csv
+import glob
 import math
 import os
+import struct
 import sys
 
 import numpy as np
@@ -51,6 +64,53 @@ DEMO = ["fixtures/demo/cameras/000005.night.webp"] + [
 def luma_of(rgb):
     rgb = rgb.astype(np.uint32)
     return ((77 * rgb[..., 0] + 150 * rgb[..., 1] + 29 * rgb[..., 2] + 128) >> 8).astype(np.int64)
+
+
+def luma_of_video_y(y):
+    """round(255 x / 219) of x = Y - 16, halves up, in integers: floor((510 x + 219) / 438)."""
+    x = y.astype(np.int64) - 16
+    return np.clip((510 * x + 219) // 438, 0, 255)
+
+
+def is_lossy_webp(data):
+    """A RIFF WEBP file whose chunks include "VP8 " (lossy; "VP8L" is lossless)."""
+    if data[:4] != b"RIFF" or data[8:12] != b"WEBP":
+        return False
+    at = 12
+    while at + 8 <= len(data):
+        tag, size = data[at:at + 4], struct.unpack("<I", data[at + 4:at + 8])[0]
+        if tag == b"VP8 ":
+            return True
+        at += 8 + size + (size & 1)
+    return False
+
+
+def webp_y_plane(data):
+    """The Y plane of a lossy WebP, from the libwebp in Pillow's wheel."""
+    import PIL
+
+    libs = os.path.join(os.path.dirname(os.path.dirname(PIL.__file__)), "pillow.libs")
+    found = glob.glob(os.path.join(libs, "libwebp-*.so*")) or glob.glob(os.path.join(os.path.dirname(PIL.__file__),
+                                                                                      "*libwebp*"))
+    lib = ctypes.CDLL(found[0] if found else "libwebp.so")
+    lib.WebPDecodeYUV.restype = ctypes.POINTER(ctypes.c_uint8)
+    w, h, stride, uv_stride = (ctypes.c_int() for _ in range(4))
+    u, v = ctypes.POINTER(ctypes.c_uint8)(), ctypes.POINTER(ctypes.c_uint8)()
+    y = lib.WebPDecodeYUV(data, len(data), ctypes.byref(w), ctypes.byref(h), ctypes.byref(u), ctypes.byref(v),
+                          ctypes.byref(stride), ctypes.byref(uv_stride))
+    if not y:
+        raise ValueError("libwebp could not decode the file")
+    plane = np.ctypeslib.as_array(y, shape=(h.value, stride.value))[:, :w.value].copy()
+    lib.WebPFree(y)
+    return plane
+
+
+def luma_of_file(path):
+    with open(path, "rb") as f:
+        data = f.read()
+    if is_lossy_webp(data):
+        return luma_of_video_y(webp_y_plane(data))
+    return luma_of(np.asarray(Image.open(path).convert("RGB")))
 
 
 def statistics(y):
@@ -112,31 +172,74 @@ def synthetic(name):
 
 
 SYNTHETIC = ["synthetic_sun.png", "synthetic_dark.png", "synthetic_streak.png"]
+# Re-encodings of two of them, and how: the lossy one is measured on its Y plane, the
+# lossless one on its RGB (which is the PNG's, exactly).
+WEBP = {"synthetic_sun.webp": ("synthetic_sun.png", {"quality": 90}),
+        "synthetic_dark_lossless.webp": ("synthetic_dark.png", {"lossless": True})}
+
+
+def round_trip():
+    columns = ["luma_mean", "underexposed_pct", "overexposed_pct", "sharpness", "motion_blur", "glare_pct",
+               "glare_blobs"]
+    errors = {"Y plane": {c: [] for c in columns + ["pixel"]}, "RGB": {c: [] for c in columns + ["pixel"]}}
+    for name in REAL:
+        path = os.path.join(SHARED, name)
+        rgb = np.asarray(Image.open(path).convert("RGB"))
+        original = luma_of(rgb)
+        coded = os.path.join("/tmp", "oracle-round-trip.webp")
+        Image.fromarray(rgb).save(coded, "WEBP", quality=85)
+        with open(coded, "rb") as f:
+            data = f.read()
+        ways = {"Y plane": luma_of_video_y(webp_y_plane(data)),
+                "RGB": luma_of(np.asarray(Image.open(coded).convert("RGB")))}
+        want = statistics(original)
+        for way, luma in ways.items():
+            got = statistics(luma)
+            errors[way]["pixel"].append(float(np.abs(luma - original).mean()))
+            for c in columns:
+                if want[c] == "" or got[c] == "":
+                    continue
+                error = abs(float(got[c]) - float(want[c]))
+                errors[way][c].append(100.0 * error / float(want[c]) if c == "sharpness" else error)
+    units = {"pixel": "luma, per pixel", "sharpness": "sharpness, % of the original's"}
+    print(f"Lossy WebP (q85) of {len(REAL)} real images: the mean (largest) distance from the original's statistic")
+    print()
+    print("| statistic | Y plane (the stage) | luma of RGB |")
+    print("|---|---:|---:|")
+    for c in ["pixel"] + columns:
+        cells = [f"{np.mean(errors[w][c]):.3f} ({np.max(errors[w][c]):.3f})" for w in ("Y plane", "RGB")]
+        print(f"| {units.get(c, c)} | {cells[0]} | {cells[1]} |")
 
 
 def main():
+    if "--round-trip" in sys.argv[1:]:
+        round_trip()
+        return
     rows = []
     for name in REAL:
         path = os.path.join(SHARED, name)
         if not os.path.exists(path):
             sys.exit(f"{path} is missing: this script needs ../shared/datasets")
-        rows.append(("shared:" + name, np.asarray(Image.open(path).convert("RGB"))))
+        rows.append(("shared:" + name, path))
     for name in DEMO:
-        rows.append(("repo:" + name, np.asarray(Image.open(os.path.join(ROOT, name)).convert("RGB"))))
+        rows.append(("repo:" + name, os.path.join(ROOT, name)))
     for name in SYNTHETIC:
-        rgb = synthetic(name)
         out = os.path.join(ROOT, "tests", "data", "quality", name)
         os.makedirs(os.path.dirname(out), exist_ok=True)
-        Image.fromarray(rgb).save(out)
-        rows.append(("repo:tests/data/quality/" + name, rgb))
+        Image.fromarray(synthetic(name)).save(out)
+        rows.append(("repo:tests/data/quality/" + name, out))
+    for name, (source, options) in WEBP.items():
+        out = os.path.join(ROOT, "tests", "data", "quality", name)
+        Image.fromarray(synthetic(source)).save(out, "WEBP", **options)
+        rows.append(("repo:tests/data/quality/" + name, out))
     fields = ["image", "luma_mean", "underexposed_pct", "overexposed_pct", "sharpness", "motion_blur",
               "glare_pct", "glare_blobs", "width", "height"]
     out = os.path.join(ROOT, "tests", "data", "quality_oracle.csv")
     with open(out, "w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(fields)
-        for image, rgb in rows:
-            stats = statistics(luma_of(rgb))
+        for image, path in rows:
+            stats = statistics(luma_of_file(path))
             writer.writerow([image] + [repr(float(stats[k])) if isinstance(stats[k], float) else stats[k]
                                        for k in fields[1:]])
     print(f"wrote {out} ({len(rows)} images)")

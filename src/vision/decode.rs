@@ -1,6 +1,7 @@
 //! Camera files to 8-bit RGB: JPEG, PNG and WebP, told apart by their bytes (not the file
 //! name), strict about truncation, and the frame statistics the stage needs (brightness, for
-//! blank frames).
+//! blank frames). For a stage that needs only luma, [`decode_luma_source`] stops a lossy
+//! WebP at its Y plane.
 //!
 //! WebP goes through libwebp (bundled C source, built by `libwebp-sys`): about 4x faster than
 //! the pure-Rust decoder on Pit30M's 1920x1200 q85 frames, and WebP decoding is most of the
@@ -179,33 +180,127 @@ fn decode_with_image_crate(bytes: &[u8], format: Format, max_pixels: u64) -> Res
     Ok(RgbFrame { width, height, pixels: rgb.into_raw() })
 }
 
-fn decode_webp(bytes: &[u8], mut pixels: Vec<u8>, max_pixels: u64) -> Result<RgbFrame, DecodeError> {
+/// What a WebP file's headers say: its size, and whether it is lossy (VP8: YUV 4:2:0 inside)
+/// rather than lossless (VP8L: RGB inside). Refuses a file shorter than its RIFF header
+/// says (it lost its end) and one over `max_pixels`, before any pixel is decoded.
+fn webp_header(bytes: &[u8], max_pixels: u64) -> Result<(usize, usize, bool), DecodeError> {
     let format = Format::Webp;
-    // The RIFF header says how long the file is: a shorter file lost its end.
     let riff_len = u32::from_le_bytes(bytes[4..8].try_into().expect("4 bytes")) as usize + 8;
     if bytes.len() < riff_len {
         return Err(DecodeError::Truncated { format, detail: format!("{} of {riff_len} bytes", bytes.len()) });
     }
-    let (mut width, mut height) = (0, 0);
-    // SAFETY: libwebp reads at most `bytes.len()` bytes from the pointer and writes the two
-    // integers.
-    let ok = unsafe { libwebp_sys::WebPGetInfo(bytes.as_ptr(), bytes.len(), &mut width, &mut height) };
-    if ok == 0 || width <= 0 || height <= 0 {
+    // SAFETY: all-zero is a valid value of this plain C struct of integers.
+    let mut features: libwebp_sys::WebPBitstreamFeatures = unsafe { std::mem::zeroed() };
+    // SAFETY: libwebp reads at most `bytes.len()` bytes from the pointer and fills the struct
+    // it is given, of the ABI version it is told.
+    let status = unsafe {
+        libwebp_sys::WebPGetFeaturesInternal(
+            bytes.as_ptr(),
+            bytes.len(),
+            &mut features,
+            libwebp_sys::WEBP_DECODER_ABI_VERSION as i32,
+        )
+    };
+    let (width, height) = (features.width, features.height);
+    if status != libwebp_sys::VP8StatusCode::VP8_STATUS_OK || width <= 0 || height <= 0 {
         return Err(DecodeError::Corrupt { format, detail: "unreadable header".into() });
     }
     within_pixels(format, width as u64, height as u64, max_pixels)?;
-    let (w, h) = (width as usize, height as usize);
+    // 1: lossy; 2: lossless; 0: mixed (an animation), decoded as RGB, which refuses it.
+    Ok((width as usize, height as usize, features.format == 1))
+}
+
+fn decode_webp(bytes: &[u8], mut pixels: Vec<u8>, max_pixels: u64) -> Result<RgbFrame, DecodeError> {
+    let (w, h, _) = webp_header(bytes, max_pixels)?;
     // Same-sized frames reuse the buffer as it is: libwebp overwrites every byte.
     pixels.resize(w * h * 3, 0);
-    // SAFETY: the output buffer holds `height` rows of `3 * width` bytes, as the stride and
-    // size passed say; libwebp writes within them and returns NULL on any error.
+    // SAFETY: the output buffer holds `h` rows of `3 * w` bytes, as the stride and size
+    // passed say; libwebp writes within them and returns NULL on any error.
     let written = unsafe {
         libwebp_sys::WebPDecodeRGBInto(bytes.as_ptr(), bytes.len(), pixels.as_mut_ptr(), pixels.len(), (w * 3) as i32)
     };
     if written.is_null() {
-        return Err(DecodeError::Corrupt { format, detail: "libwebp could not decode the bitstream".into() });
+        return Err(DecodeError::Corrupt {
+            format: Format::Webp,
+            detail: "libwebp could not decode the bitstream".into(),
+        });
     }
-    Ok(RgbFrame { width: width as u32, height: height as u32, pixels })
+    Ok(RgbFrame { width: w as u32, height: h as u32, pixels })
+}
+
+/// A worker's buffers for [`decode_luma_source`], kept between frames (see [`decode_into`]
+/// for why).
+#[derive(Default)]
+pub struct LumaBuffers {
+    rgb: Vec<u8>,
+    y: Vec<u8>,
+    u: Vec<u8>,
+    v: Vec<u8>,
+}
+
+impl LumaBuffers {
+    pub const fn new() -> LumaBuffers {
+        LumaBuffers { rgb: Vec::new(), y: Vec::new(), u: Vec::new(), v: Vec::new() }
+    }
+}
+
+/// What a frame's luma is computed from, borrowed from the [`LumaBuffers`].
+#[derive(Debug)]
+pub enum LumaSource<'a> {
+    /// A lossy WebP's own Y plane: BT.601 luma as the codec stores it, in video range
+    /// (16 black, 235 white), `width` bytes a row. Decoding stops there: libwebp's
+    /// conversion to RGB, and back to luma, would only add rounding (and clipping where a
+    /// saturated colour leaves the RGB cube) to the number the file already holds.
+    VideoY { width: u32, height: u32, y: &'a mut [u8] },
+    /// RGB, 3 bytes a pixel: JPEG, PNG and lossless WebP (which codes RGB).
+    Rgb { width: u32, height: u32, pixels: &'a [u8] },
+}
+
+/// Decodes a camera file as far as its luma needs: a lossy WebP to its planes, anything
+/// else to RGB ([`decode_into`]'s checks and limits in both cases).
+pub fn decode_luma_source<'a>(
+    bytes: &[u8],
+    buffers: &'a mut LumaBuffers,
+    max_pixels: u64,
+) -> Result<LumaSource<'a>, DecodeError> {
+    if Format::sniff(bytes) == Some(Format::Webp) {
+        let (w, h, lossy) = webp_header(bytes, max_pixels)?;
+        if lossy {
+            let (chroma_w, chroma_h) = (w.div_ceil(2), h.div_ceil(2));
+            // libwebp overwrites every byte of the planes it is given.
+            buffers.y.resize(w * h, 0);
+            buffers.u.resize(chroma_w * chroma_h, 0);
+            buffers.v.resize(chroma_w * chroma_h, 0);
+            let LumaBuffers { y, u, v, .. } = buffers;
+            // SAFETY: each plane holds its rows of its stride (Y: `h` of `w`; U and V: `h / 2`
+            // of `w / 2`, rounded up), as the sizes and strides passed say; libwebp writes
+            // within them and returns NULL on any error.
+            let written = unsafe {
+                libwebp_sys::WebPDecodeYUVInto(
+                    bytes.as_ptr(),
+                    bytes.len(),
+                    y.as_mut_ptr(),
+                    y.len(),
+                    w as i32,
+                    u.as_mut_ptr(),
+                    u.len(),
+                    chroma_w as i32,
+                    v.as_mut_ptr(),
+                    v.len(),
+                    chroma_w as i32,
+                )
+            };
+            if written.is_null() {
+                let detail = "libwebp could not decode the bitstream".into();
+                return Err(DecodeError::Corrupt { format: Format::Webp, detail });
+            }
+            return Ok(LumaSource::VideoY { width: w as u32, height: h as u32, y });
+        }
+    }
+    let frame = decode_into(bytes, std::mem::take(&mut buffers.rgb), max_pixels)?;
+    let (width, height) = (frame.width, frame.height);
+    buffers.rgb = frame.into_pixels();
+    Ok(LumaSource::Rgb { width, height, pixels: &buffers.rgb })
 }
 
 #[cfg(test)]
@@ -297,6 +392,74 @@ mod tests {
         let len = webp.len();
         webp[len / 2..].fill(0x55);
         assert!(decode(&webp).is_err());
+    }
+
+    /// A lossy WebP of `frame` from libwebp's own encoder (the `image` crate writes only
+    /// lossless WebP).
+    fn encode_lossy_webp(frame: &RgbFrame, quality: f32) -> Vec<u8> {
+        let mut out = std::ptr::null_mut();
+        // SAFETY: the pixels are `height` rows of `3 * width` bytes, as passed; libwebp
+        // allocates the output, which is copied and then freed with its own allocator.
+        unsafe {
+            let (w, h) = (frame.width as i32, frame.height as i32);
+            let size = libwebp_sys::WebPEncodeRGB(frame.pixels.as_ptr(), w, h, w * 3, quality, &mut out);
+            assert!(size > 0 && !out.is_null(), "libwebp could not encode");
+            let bytes = std::slice::from_raw_parts(out, size).to_vec();
+            libwebp_sys::WebPFree(out.cast());
+            bytes
+        }
+    }
+
+    #[test]
+    fn a_lossy_webp_gives_its_y_plane_and_every_other_file_rgb() {
+        // An odd size: the chroma planes round up.
+        let frame = gradient(37, 21);
+        let lossy = encode_lossy_webp(&frame, 90.0);
+        let mut buffers = LumaBuffers::new();
+        let LumaSource::VideoY { width, height, y } = decode_luma_source(&lossy, &mut buffers, u64::MAX).unwrap()
+        else {
+            panic!("a lossy WebP decodes to its planes");
+        };
+        assert_eq!((width, height, y.len()), (37, 21, 37 * 21));
+        // The Y plane is the luma of what libwebp's RGB holds, in video range: 16 + 219 /
+        // 255 of BT.601's weights (to the codec's rounding and the gradient's chroma).
+        let rgb = decode(&lossy).unwrap();
+        for (&y, p) in y.iter().zip(rgb.pixels.chunks_exact(3)) {
+            let luma = 0.299 * f64::from(p[0]) + 0.587 * f64::from(p[1]) + 0.114 * f64::from(p[2]);
+            assert!((f64::from(y) - (16.0 + luma * 219.0 / 255.0)).abs() < 3.0, "Y {y}, RGB {p:?}");
+        }
+        // Lossless WebP (RGB inside), PNG and JPEG: the RGB that `decode` gives.
+        for format in [image::ImageFormat::WebP, image::ImageFormat::Png, image::ImageFormat::Jpeg] {
+            let bytes = encode(&frame, format);
+            let LumaSource::Rgb { width, height, pixels } = decode_luma_source(&bytes, &mut buffers, u64::MAX).unwrap()
+            else {
+                panic!("{format:?} decodes to RGB");
+            };
+            let decoded = decode(&bytes).unwrap();
+            assert_eq!(
+                (width, height, pixels),
+                (decoded.width, decoded.height, decoded.pixels.as_slice()),
+                "{format:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn a_lossy_webp_is_held_to_the_same_checks_on_its_way_to_planes() {
+        let lossy = encode_lossy_webp(&gradient(300, 200), 80.0);
+        let mut buffers = LumaBuffers::new();
+        assert_eq!(
+            decode_luma_source(&lossy, &mut buffers, 59_999).unwrap_err(),
+            DecodeError::TooLarge { format: Format::Webp, width: 300, height: 200, limit: 59_999 }
+        );
+        let cut = &lossy[..lossy.len() * 2 / 3];
+        let error = decode_luma_source(cut, &mut buffers, u64::MAX).unwrap_err();
+        assert!(matches!(error, DecodeError::Truncated { format: Format::Webp, .. }), "{error:?}");
+        // The bitstream overwritten past its headers.
+        let mut garbled = lossy.clone();
+        let len = garbled.len();
+        garbled[40..len].fill(0xff);
+        assert!(decode_luma_source(&garbled, &mut buffers, u64::MAX).is_err());
     }
 
     #[test]

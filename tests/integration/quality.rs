@@ -61,7 +61,7 @@ fn oracle_images() -> Vec<(OracleRow, PathBuf)> {
 }
 
 /// How close drivemeta must come to the oracle, per column: PNG and WebP frames decode to
-/// the same pixels in both, so to rounding; JPEG decoders differ by a count here and there
+/// the same pixels (a lossy WebP's Y plane, the others' RGB) in both, so to rounding; JPEG decoders differ by a count here and there
 /// (IDCT and chroma upsampling), which moved the Pit30M site's photos by a twentieth of
 /// these bounds (luma 0.004, exposure 0.01 pp, sharpness 0.05 %, motion blur 2e-5).
 /// The allowed difference is the larger of the absolute and the relative (times the
@@ -145,6 +145,13 @@ fn quality_stage_matches_the_oracle_on_real_and_synthetic_frames(db: Db) {
     assert_eq!(dark[1], Some(25.0), "a ramp 0..63 across: a quarter of the columns below 16");
     let streak = synthetic("synthetic_streak.png");
     assert!(streak[4].unwrap() > 0.8, "a horizontal streak: {streak:?}");
+    // Lossy WebP is measured on its Y plane: the sun is one blob still, the sky's luma
+    // within a count of the PNG's.
+    let lossy_sun = synthetic("synthetic_sun.webp");
+    assert_eq!(lossy_sun[6], Some(1.0), "the sun, through lossy coding: {lossy_sun:?}");
+    assert!((lossy_sun[0].unwrap() - sun[0].unwrap()).abs() < 1.0, "{lossy_sun:?} against {sun:?}");
+    // Lossless WebP codes RGB: the PNG's values, exactly.
+    assert_eq!(synthetic("synthetic_dark_lossless.webp"), dark);
 }
 
 /// The stage tables are what their declarations say, on a new catalogue of each database (the

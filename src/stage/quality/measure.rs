@@ -2,7 +2,9 @@
 //! glare. No I/O; every statistic has a closed form on simple images (the tests) and a numpy
 //! oracle on real ones (`scripts/oracle_quality.py`).
 //!
-//! - **Luma**: BT.601 weights in 8-bit fixed point, `(77 R + 150 G + 29 B + 128) >> 8`.
+//! - **Luma**: BT.601 weights in 8-bit fixed point, `(77 R + 150 G + 29 B + 128) >> 8`; of a
+//!   lossy WebP, its own Y plane stretched from video range, `round(255 (Y - 16) / 219)`
+//!   ([`luma_of_video_y`]: the same number without a round trip through RGB).
 //! - **Exposure**: the mean luma, and the shares of pixels below [`Thresholds::dark_below`]
 //!   (crushed shadows) and above [`Thresholds::bright_above`] (blown highlights).
 //! - **Sharpness**: the variance of the 4-neighbour Laplacian over interior pixels
@@ -118,6 +120,27 @@ fn luma_body(rgb: &[u8], luma: &mut [u8]) {
     // lanes vectorise twice as wide as u32 ones.
     for (y, p) in luma.iter_mut().zip(rgb.chunks_exact(3)) {
         *y = ((77 * u16::from(p[0]) + 150 * u16::from(p[1]) + 29 * u16::from(p[2]) + 128) >> 8) as u8;
+    }
+}
+
+/// Video-range BT.601 luma (16 black, 235 white: a lossy WebP's Y plane) to the full range
+/// the statistics are defined on, in place: `round(255 (Y - 16) / 219)`, clamped to 0..255.
+/// The same number [`luma_of_rgb`] gives of the RGB that libwebp would convert the planes
+/// to, less that conversion's rounding and clipping (within 1 for all but a few pixels in
+/// 10^5).
+pub fn luma_of_video_y(y: &mut [u8]) {
+    let done = avx2_or!(avx2::luma_of_video_y(y), 0);
+    let y = &mut y[done..];
+    best_simd!(video_y_body(y: &mut [u8]) -> ())
+}
+
+#[inline(always)]
+fn video_y_body(y: &mut [u8]) {
+    // 255 / 219 = 1 + 36 / 219, and 36 / 219 x 2^15 = 5386.5: with 5387, this rounding
+    // shift gives round(255 x / 219) for every x in -16..=239 (the tests check all 256).
+    for value in y {
+        let x = i32::from(*value) - 16;
+        *value = (x + ((x * 5387 + 16384) >> 15)).clamp(0, 255) as u8;
     }
 }
 
@@ -324,6 +347,36 @@ mod avx2 {
                 let words = (_mm256_packus_epi32(eight(0), eight(1)), _mm256_packus_epi32(eight(2), eight(3)));
                 let bytes = _mm256_packus_epi16(words.0, words.1);
                 _mm256_storeu_si256(luma.as_mut_ptr().add(done).cast(), _mm256_permutevar8x32_epi32(bytes, order));
+            }
+            done += 32;
+        }
+        done
+    }
+
+    /// [`super::luma_of_video_y`] of the first values of `y`, 32 at a time, in place;
+    /// returns how many it did. In 16-bit lanes: `pmulhrsw` is the portable loop's
+    /// `(x * 5387 + 16384) >> 15`, and `packuswb` its clamp to 0..255.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2.
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn luma_of_video_y(y: &mut [u8]) -> usize {
+        let (zero, black, stretch) = (_mm256_setzero_si256(), _mm256_set1_epi16(16), _mm256_set1_epi16(5387));
+        let full_range = |bytes: __m256i| {
+            let x = _mm256_sub_epi16(bytes, black);
+            _mm256_add_epi16(x, _mm256_mulhrs_epi16(x, stretch))
+        };
+        let mut done = 0;
+        while done + 32 <= y.len() {
+            // SAFETY: reads and writes y[done .. done + 32], within bounds by the condition.
+            unsafe {
+                let at = y.as_mut_ptr().add(done);
+                let bytes = _mm256_loadu_si256(at.cast());
+                // Unpacking and packing both work within 128-bit lanes, so the bytes come
+                // back in their order.
+                let low = full_range(_mm256_unpacklo_epi8(bytes, zero));
+                let high = full_range(_mm256_unpackhi_epi8(bytes, zero));
+                _mm256_storeu_si256(at.cast(), _mm256_packus_epi16(low, high));
             }
             done += 32;
         }
@@ -537,6 +590,22 @@ mod tests {
     }
 
     #[test]
+    fn video_range_luma_is_stretched_to_full_range_and_rounded_for_every_value() {
+        // round(255 x / 219) in integers, halves up: floor((510 x + 219) / 438).
+        let expected = |y: u8| ((510 * (i32::from(y) - 16) + 219).div_euclid(438)).clamp(0, 255) as u8;
+        // Every value, several times over (the vectorised body and its tail), at odd lengths.
+        for length in [1, 255, 256, 1000, 4099] {
+            let mut y: Vec<u8> = (0..length).map(|i| (i * 7 % 256) as u8).collect();
+            let want: Vec<u8> = y.iter().map(|&v| expected(v)).collect();
+            luma_of_video_y(&mut y);
+            assert_eq!(y, want, "{length} values");
+        }
+        let mut ends = [0, 15, 16, 17, 125, 235, 236, 255];
+        luma_of_video_y(&mut ends);
+        assert_eq!(ends, [0, 0, 0, 1, 127, 255, 255, 255]); // 109 x 255 / 219 = 126.92
+    }
+
+    #[test]
     fn a_flat_frame_is_exposed_evenly_and_has_no_detail() {
         let q = quality(&[128; 64 * 48], 64, 48);
         assert_eq!(
@@ -746,6 +815,16 @@ mod tests {
             let mut dispatched = Vec::new();
             luma_of_rgb(&rgb, &mut dispatched);
             assert_eq!(dispatched, portable, "{pixels} pixels");
+        }
+        for length in [0, 1, 31, 32, 33, 64, 1000, 1920 * 3 + 7] {
+            // Every value is there from 256 on.
+            let y: Vec<u8> = (0..length).map(|i| (i * 151 % 256) as u8).collect();
+            let (mut fast, mut portable) = (y.clone(), y);
+            // SAFETY: AVX2 is there, checked above.
+            let done = unsafe { avx2::luma_of_video_y(&mut fast) };
+            assert!(done <= length && length - done < 32, "{done} of {length}");
+            video_y_body(&mut portable);
+            assert_eq!(fast[..done], portable[..done], "{length} values");
         }
         for length in [0, 31, 32, 33, 255 * 32 - 1, 255 * 32, 255 * 32 + 45, 70_000] {
             let luma = bytes(length, length as u64 + 3);

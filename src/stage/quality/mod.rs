@@ -1,6 +1,7 @@
 //! The quality stage: what an analyst filtering for usable camera frames asks of each one
 //! (exposure, sharpness, motion blur, glare), measured on the decoded frame's luma
-//! ([`measure`]). No model: the frame is decoded and measured in one pass per statistic.
+//! ([`measure`]). No model: the frame is decoded as far as its luma (a lossy WebP to its Y
+//! plane, anything else to RGB) and measured in one pass per statistic.
 //!
 //! It is the first stage built on the declared tables: this module and its entry in
 //! [`crate::stage::STAGES`] are all it adds; the catalogue makes its table and its `labels`
@@ -16,12 +17,14 @@ use std::sync::Arc;
 use crate::frame::{Frame, FrameKind};
 use crate::limits::{InputLimits, read_regular_file};
 use crate::stage::{BatchError, Column, FrameOutcome, Stage, StageTable, Value, guarded};
-use crate::vision::decode;
-use measure::{DEFAULT_THRESHOLDS, Quality, Thresholds, luma_of_rgb};
+use crate::vision::decode::{self, LumaBuffers, LumaSource};
+use measure::{DEFAULT_THRESHOLDS, Quality, Thresholds, luma_of_rgb, luma_of_video_y};
 
 /// Version 1: BT.601 luma; exposure bands 16..239; Laplacian variance; 4-direction gradient
 /// anisotropy; 4-connected saturated blobs from 0.05 % of the frame.
-pub const QUALITY_STAGE_VERSION: u32 = 1;
+/// Version 2: a lossy WebP's luma is its own Y plane (stretched to full range), not the
+/// luma of libwebp's RGB: the same statistic, less that conversion's rounding.
+pub const QUALITY_STAGE_VERSION: u32 = 2;
 
 /// One row per camera frame.
 pub(crate) static QUALITY_TABLE: StageTable = StageTable {
@@ -91,7 +94,7 @@ impl QualityStage {
 
 thread_local! {
     /// A worker thread's decode and luma buffers, kept between frames.
-    static BUFFERS: RefCell<(Vec<u8>, Vec<u8>)> = const { RefCell::new((Vec::new(), Vec::new())) };
+    static BUFFERS: RefCell<(LumaBuffers, Vec<u8>)> = const { RefCell::new((LumaBuffers::new(), Vec::new())) };
 }
 
 /// One frame's row, or why there is none.
@@ -108,15 +111,20 @@ fn annotate(frame: &Frame, limits: &InputLimits, thresholds: &Thresholds) -> Fra
             Err(e) => return failed(e.message, e.retryable),
         };
         BUFFERS.with(|buffers| {
-            let (pixels, luma) = &mut *buffers.borrow_mut();
-            let image = match decode::decode_into(&bytes, std::mem::take(pixels), limits.max_pixels) {
-                Ok(image) => image,
-                Err(e) => return failed(format!("{path}: {e}"), false),
-            };
-            luma_of_rgb(&image.pixels, luma);
-            let (width, height) = (image.width, image.height);
+            let (decoded, luma) = &mut *buffers.borrow_mut();
+            let (width, height, luma): (u32, u32, &[u8]) =
+                match decode::decode_luma_source(&bytes, decoded, limits.max_pixels) {
+                    Ok(LumaSource::VideoY { width, height, y }) => {
+                        luma_of_video_y(y);
+                        (width, height, y)
+                    }
+                    Ok(LumaSource::Rgb { width, height, pixels }) => {
+                        luma_of_rgb(pixels, luma);
+                        (width, height, luma)
+                    }
+                    Err(e) => return failed(format!("{path}: {e}"), false),
+                };
             let quality = measure::measure(luma, width as usize, height as usize, thresholds);
-            *pixels = image.into_pixels();
             FrameOutcome::Done { frame_id, values: row(&quality, width, height) }
         })
     })
