@@ -125,9 +125,9 @@ fn luma_body(rgb: &[u8], luma: &mut [u8]) {
 
 /// Video-range BT.601 luma (16 black, 235 white: a lossy WebP's Y plane) to the full range
 /// the statistics are defined on, in place: `round(255 (Y - 16) / 219)`, clamped to 0..255.
-/// The same number [`luma_of_rgb`] gives of the RGB that libwebp would convert the planes
-/// to, less that conversion's rounding and clipping (within 1 for all but a few pixels in
-/// 10^5).
+/// The same number, within 1, that [`luma_of_rgb`] gives of the RGB libwebp would make of
+/// the planes, except where that RGB clips a saturated colour to the RGB cube (then the
+/// plane keeps the luma the encoder wrote).
 pub fn luma_of_video_y(y: &mut [u8]) {
     let done = avx2_or!(avx2::luma_of_video_y(y), 0);
     let y = &mut y[done..];

@@ -23,7 +23,7 @@ use measure::{DEFAULT_THRESHOLDS, Quality, Thresholds, luma_of_rgb, luma_of_vide
 /// Version 1: BT.601 luma; exposure bands 16..239; Laplacian variance; 4-direction gradient
 /// anisotropy; 4-connected saturated blobs from 0.05 % of the frame.
 /// Version 2: a lossy WebP's luma is its own Y plane (stretched to full range), not the
-/// luma of libwebp's RGB: the same statistic, less that conversion's rounding.
+/// luma of libwebp's RGB: the same statistic, less that conversion's rounding and clipping.
 pub const QUALITY_STAGE_VERSION: u32 = 2;
 
 /// One row per camera frame.
