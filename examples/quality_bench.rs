@@ -13,8 +13,8 @@
 use std::time::Instant;
 
 use drivemeta::limits::read_regular_file;
-use drivemeta::stage::quality::measure::{DEFAULT_THRESHOLDS, luma_of_rgb, luma_of_video_y, measure};
-use drivemeta::vision::decode::{LumaBuffers, LumaSource, decode_into, decode_luma_source};
+use drivemeta::stage::quality::measure::{DEFAULT_THRESHOLDS, luma_of_source, measure};
+use drivemeta::vision::decode::{LumaBuffers, decode_into, decode_luma_source};
 
 fn main() -> anyhow::Result<()> {
     let mut args = std::env::args().skip(1);
@@ -44,16 +44,7 @@ fn main() -> anyhow::Result<()> {
             let started = Instant::now();
             let source = decode_luma_source(&read(path)?, &mut buffers, u64::MAX)?;
             let decoded = Instant::now();
-            let (width, height, luma): (u32, u32, &[u8]) = match source {
-                LumaSource::VideoY { width, height, y } => {
-                    luma_of_video_y(y);
-                    (width, height, y)
-                }
-                LumaSource::Rgb { width, height, pixels } => {
-                    luma_of_rgb(pixels, &mut luma);
-                    (width, height, &luma)
-                }
-            };
+            let (width, height, luma) = luma_of_source(source, &mut luma);
             let quality = measure(luma, width as usize, height as usize, &DEFAULT_THRESHOLDS);
             measure_total += decoded.elapsed().as_secs_f64();
             luma_decode_total += (decoded - started).as_secs_f64();

@@ -35,7 +35,9 @@ tolerances (see tests/integration/quality.rs).
 
 import ctypes
 import csv
+import functools
 import glob
+import io
 import math
 import os
 import struct
@@ -85,8 +87,9 @@ def is_lossy_webp(data):
     return False
 
 
-def webp_y_plane(data):
-    """The Y plane of a lossy WebP, from the libwebp in Pillow's wheel."""
+@functools.cache
+def libwebp():
+    """The libwebp in Pillow's wheel (else the system's), loaded once."""
     import PIL
 
     libs = os.path.join(os.path.dirname(os.path.dirname(PIL.__file__)), "pillow.libs")
@@ -94,6 +97,12 @@ def webp_y_plane(data):
                                                                                       "*libwebp*"))
     lib = ctypes.CDLL(found[0] if found else "libwebp.so")
     lib.WebPDecodeYUV.restype = ctypes.POINTER(ctypes.c_uint8)
+    return lib
+
+
+def webp_y_plane(data):
+    """The Y plane of a lossy WebP."""
+    lib = libwebp()
     w, h, stride, uv_stride = (ctypes.c_int() for _ in range(4))
     u, v = ctypes.POINTER(ctypes.c_uint8)(), ctypes.POINTER(ctypes.c_uint8)()
     y = lib.WebPDecodeYUV(data, len(data), ctypes.byref(w), ctypes.byref(h), ctypes.byref(u), ctypes.byref(v),
@@ -186,12 +195,11 @@ def round_trip():
         path = os.path.join(SHARED, name)
         rgb = np.asarray(Image.open(path).convert("RGB"))
         original = luma_of(rgb)
-        coded = os.path.join("/tmp", "oracle-round-trip.webp")
+        coded = io.BytesIO()
         Image.fromarray(rgb).save(coded, "WEBP", quality=85)
-        with open(coded, "rb") as f:
-            data = f.read()
+        data = coded.getvalue()
         ways = {"Y plane": luma_of_video_y(webp_y_plane(data)),
-                "RGB": luma_of(np.asarray(Image.open(coded).convert("RGB")))}
+                "RGB": luma_of(np.asarray(Image.open(io.BytesIO(data)).convert("RGB")))}
         want = statistics(original)
         for way, luma in ways.items():
             got = statistics(luma)

@@ -210,8 +210,13 @@ fn webp_header(bytes: &[u8], max_pixels: u64) -> Result<(usize, usize, bool), De
     Ok((width as usize, height as usize, features.format == 1))
 }
 
-fn decode_webp(bytes: &[u8], mut pixels: Vec<u8>, max_pixels: u64) -> Result<RgbFrame, DecodeError> {
+fn decode_webp(bytes: &[u8], pixels: Vec<u8>, max_pixels: u64) -> Result<RgbFrame, DecodeError> {
     let (w, h, _) = webp_header(bytes, max_pixels)?;
+    decode_webp_rgb(bytes, (w, h), pixels)
+}
+
+/// A WebP of `w` x `h` (from [`webp_header`]) to RGB in `pixels`.
+fn decode_webp_rgb(bytes: &[u8], (w, h): (usize, usize), mut pixels: Vec<u8>) -> Result<RgbFrame, DecodeError> {
     // Same-sized frames reuse the buffer as it is: libwebp overwrites every byte.
     pixels.resize(w * h * 3, 0);
     // SAFETY: the output buffer holds `h` rows of `3 * w` bytes, as the stride and size
@@ -220,12 +225,51 @@ fn decode_webp(bytes: &[u8], mut pixels: Vec<u8>, max_pixels: u64) -> Result<Rgb
         libwebp_sys::WebPDecodeRGBInto(bytes.as_ptr(), bytes.len(), pixels.as_mut_ptr(), pixels.len(), (w * 3) as i32)
     };
     if written.is_null() {
-        return Err(DecodeError::Corrupt {
-            format: Format::Webp,
-            detail: "libwebp could not decode the bitstream".into(),
-        });
+        return Err(undecodable_webp());
     }
     Ok(RgbFrame { width: w as u32, height: h as u32, pixels })
+}
+
+/// libwebp's NULL: its headers were read, its bitstream is not VP8 or VP8L it can decode.
+fn undecodable_webp() -> DecodeError {
+    DecodeError::Corrupt { format: Format::Webp, detail: "libwebp could not decode the bitstream".into() }
+}
+
+/// A lossy WebP of `w` x `h` (from [`webp_header`]) to its planes in `buffers`; returns the
+/// Y plane.
+fn decode_webp_planes<'a>(
+    bytes: &[u8],
+    (w, h): (usize, usize),
+    buffers: &'a mut LumaBuffers,
+) -> Result<&'a mut [u8], DecodeError> {
+    let (chroma_w, chroma_h) = (w.div_ceil(2), h.div_ceil(2));
+    // libwebp overwrites every byte of the planes it is given.
+    buffers.y.resize(w * h, 0);
+    buffers.u.resize(chroma_w * chroma_h, 0);
+    buffers.v.resize(chroma_w * chroma_h, 0);
+    let LumaBuffers { y, u, v, .. } = buffers;
+    // SAFETY: each plane holds its rows of its stride (Y: `h` of `w`; U and V: `h / 2` of
+    // `w / 2`, rounded up), as the sizes and strides passed say; libwebp writes within them
+    // and returns NULL on any error.
+    let written = unsafe {
+        libwebp_sys::WebPDecodeYUVInto(
+            bytes.as_ptr(),
+            bytes.len(),
+            y.as_mut_ptr(),
+            y.len(),
+            w as i32,
+            u.as_mut_ptr(),
+            u.len(),
+            chroma_w as i32,
+            v.as_mut_ptr(),
+            v.len(),
+            chroma_w as i32,
+        )
+    };
+    if written.is_null() {
+        return Err(undecodable_webp());
+    }
+    Ok(y)
 }
 
 /// A worker's buffers for [`decode_luma_source`], kept between frames (see [`decode_into`]
@@ -263,41 +307,17 @@ pub fn decode_luma_source<'a>(
     buffers: &'a mut LumaBuffers,
     max_pixels: u64,
 ) -> Result<LumaSource<'a>, DecodeError> {
-    if Format::sniff(bytes) == Some(Format::Webp) {
-        let (w, h, lossy) = webp_header(bytes, max_pixels)?;
-        if lossy {
-            let (chroma_w, chroma_h) = (w.div_ceil(2), h.div_ceil(2));
-            // libwebp overwrites every byte of the planes it is given.
-            buffers.y.resize(w * h, 0);
-            buffers.u.resize(chroma_w * chroma_h, 0);
-            buffers.v.resize(chroma_w * chroma_h, 0);
-            let LumaBuffers { y, u, v, .. } = buffers;
-            // SAFETY: each plane holds its rows of its stride (Y: `h` of `w`; U and V: `h / 2`
-            // of `w / 2`, rounded up), as the sizes and strides passed say; libwebp writes
-            // within them and returns NULL on any error.
-            let written = unsafe {
-                libwebp_sys::WebPDecodeYUVInto(
-                    bytes.as_ptr(),
-                    bytes.len(),
-                    y.as_mut_ptr(),
-                    y.len(),
-                    w as i32,
-                    u.as_mut_ptr(),
-                    u.len(),
-                    chroma_w as i32,
-                    v.as_mut_ptr(),
-                    v.len(),
-                    chroma_w as i32,
-                )
-            };
-            if written.is_null() {
-                let detail = "libwebp could not decode the bitstream".into();
-                return Err(DecodeError::Corrupt { format: Format::Webp, detail });
-            }
-            return Ok(LumaSource::VideoY { width: w as u32, height: h as u32, y });
-        }
+    // A WebP's headers are read once, whichever way it goes.
+    let webp = if Format::sniff(bytes) == Some(Format::Webp) { Some(webp_header(bytes, max_pixels)?) } else { None };
+    if let Some((w, h, true)) = webp {
+        let y = decode_webp_planes(bytes, (w, h), buffers)?;
+        return Ok(LumaSource::VideoY { width: w as u32, height: h as u32, y });
     }
-    let frame = decode_into(bytes, std::mem::take(&mut buffers.rgb), max_pixels)?;
+    let spare = std::mem::take(&mut buffers.rgb);
+    let frame = match webp {
+        Some((w, h, _)) => decode_webp_rgb(bytes, (w, h), spare)?,
+        None => decode_into(bytes, spare, max_pixels)?,
+    };
     let (width, height) = (frame.width, frame.height);
     buffers.rgb = frame.into_pixels();
     Ok(LumaSource::Rgb { width, height, pixels: &buffers.rgb })

@@ -20,6 +20,8 @@
 //!   4-connected) of at least [`Thresholds::glare_min_share`] of the frame: the sun, its
 //!   reflections, headlights. Specular points below that size are not glare.
 
+use crate::vision::decode::LumaSource;
+
 /// What counts as under- and over-exposed and as glare. Part of the stage's parameters.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct Thresholds {
@@ -141,6 +143,21 @@ fn video_y_body(y: &mut [u8]) {
     for value in y {
         let x = i32::from(*value) - 16;
         *value = (x + ((x * 5387 + 16384) >> 15)).clamp(0, 255) as u8;
+    }
+}
+
+/// A decoded frame's size and luma: a lossy WebP's Y plane stretched in place, or the
+/// luma of its RGB written into `buffer`. What the stage measures, and what its bench times.
+pub fn luma_of_source<'a>(source: LumaSource<'a>, buffer: &'a mut Vec<u8>) -> (u32, u32, &'a [u8]) {
+    match source {
+        LumaSource::VideoY { width, height, y } => {
+            luma_of_video_y(y);
+            (width, height, y)
+        }
+        LumaSource::Rgb { width, height, pixels } => {
+            luma_of_rgb(pixels, buffer);
+            (width, height, buffer)
+        }
     }
 }
 

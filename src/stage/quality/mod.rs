@@ -17,8 +17,8 @@ use std::sync::Arc;
 use crate::frame::{Frame, FrameKind};
 use crate::limits::{InputLimits, read_regular_file};
 use crate::stage::{BatchError, Column, FrameOutcome, Stage, StageTable, Value, guarded};
-use crate::vision::decode::{self, LumaBuffers, LumaSource};
-use measure::{DEFAULT_THRESHOLDS, Quality, Thresholds, luma_of_rgb, luma_of_video_y};
+use crate::vision::decode::{self, LumaBuffers};
+use measure::{DEFAULT_THRESHOLDS, Quality, Thresholds, luma_of_source};
 
 /// Version 1: BT.601 luma; exposure bands 16..239; Laplacian variance; 4-direction gradient
 /// anisotropy; 4-connected saturated blobs from 0.05 % of the frame.
@@ -112,18 +112,11 @@ fn annotate(frame: &Frame, limits: &InputLimits, thresholds: &Thresholds) -> Fra
         };
         BUFFERS.with(|buffers| {
             let (decoded, luma) = &mut *buffers.borrow_mut();
-            let (width, height, luma): (u32, u32, &[u8]) =
-                match decode::decode_luma_source(&bytes, decoded, limits.max_pixels) {
-                    Ok(LumaSource::VideoY { width, height, y }) => {
-                        luma_of_video_y(y);
-                        (width, height, y)
-                    }
-                    Ok(LumaSource::Rgb { width, height, pixels }) => {
-                        luma_of_rgb(pixels, luma);
-                        (width, height, luma)
-                    }
-                    Err(e) => return failed(format!("{path}: {e}"), false),
-                };
+            let source = match decode::decode_luma_source(&bytes, decoded, limits.max_pixels) {
+                Ok(source) => source,
+                Err(e) => return failed(format!("{path}: {e}"), false),
+            };
+            let (width, height, luma) = luma_of_source(source, luma);
             let quality = measure::measure(luma, width as usize, height as usize, thresholds);
             FrameOutcome::Done { frame_id, values: row(&quality, width, height) }
         })
