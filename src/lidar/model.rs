@@ -48,7 +48,7 @@ impl LidarModel {
         let probe = card.card.input.grid.project(&[], None, card.card.input.missing_intensity);
         let dry_run = |session: &mut Session| {
             run(&card, session, &probe)
-                .map_err(|e| format!("inference failed: {e}"))
+                .map_err(|e| InferenceError::call(&e, 1).to_string())
                 .and_then(|outputs| pixel_labels(&card, &outputs).map(|_| ()))
         };
         dry_run(&mut first).map_err(|problem| ModelError::Mismatch {
@@ -62,8 +62,7 @@ impl LidarModel {
     /// The class of every pixel of a range image (blocking: call from a worker thread).
     pub fn segment(&self, image: &RangeImage) -> Result<Vec<u32>, InferenceError> {
         let mut session = self.pool.take();
-        let outputs = run(&self.card, session.session(), image)
-            .map_err(|e| InferenceError::Call { message: e.to_string(), inputs: 1 })?;
+        let outputs = run(&self.card, session.session(), image).map_err(|e| InferenceError::call(&e, 1))?;
         pixel_labels(&self.card, &outputs).map_err(InferenceError::Outputs)
     }
 }

@@ -180,7 +180,7 @@ impl LoadedModel {
         for (tile, tensor) in inputs {
             match run_raw(&self.card, session.session(), tensor) {
                 Ok(outputs) => frame.add(&self.card, OutputItem::only(&outputs), tile),
-                Err(error) => frame.fail(InferenceError::Call { message: error.to_string(), inputs: 1 }),
+                Err(error) => frame.fail(InferenceError::call(&error, 1)),
             }
         }
         frame.finish().1.map(|(shares, _)| shares)
@@ -265,7 +265,7 @@ impl LoadedModel {
                         }
                     }
                     Err(error) => {
-                        let error = InferenceError::Call { message: error.to_string(), inputs: count };
+                        let error = InferenceError::call(&error, count);
                         for (number, _) in &call {
                             in_flight[number - first].fail(error.clone());
                         }
@@ -295,6 +295,13 @@ pub enum InferenceError {
     /// The call's outputs are not what the card says (shapes, types, values).
     #[error("{0}")]
     Outputs(String),
+}
+
+impl InferenceError {
+    /// The runtime's failed call of `inputs` stacked model inputs.
+    pub fn call(error: &ort::Error, inputs: usize) -> InferenceError {
+        InferenceError::Call { message: error.to_string(), inputs }
+    }
 }
 
 fn stacked(inputs: usize) -> String {
