@@ -16,6 +16,21 @@ GROUP BY trip_id
 HAVING sum(sun_frames) > 0
 ORDER BY low_sun_share DESC, trip_id;
 
+-- name: time_of_day_share_per_trip
+-- Shares of each trip's frames by time of day (the sun stage's time_of_day: day with the
+-- sun's upper limb above the horizon, dawn and dusk in civil twilight, night below -6
+-- degrees), as BDD100K and ZOD tag their frames. From label_cells: milliseconds at any size.
+SELECT trip_id,
+       sum(sun_frames) AS frames,
+       round(1.0 * sum(sun_day_frames) / sum(sun_frames), 4) AS day_share,
+       round(1.0 * sum(sun_dawn_frames) / sum(sun_frames), 4) AS dawn_share,
+       round(1.0 * sum(sun_dusk_frames) / sum(sun_frames), 4) AS dusk_share,
+       round(1.0 * sum(sun_night_frames) / sum(sun_frames), 4) AS night_share
+FROM label_cells
+GROUP BY trip_id
+HAVING sum(sun_frames) > 0
+ORDER BY trip_id;
+
 -- name: sun_in_camera_view
 -- Camera frames with the sun inside the field of view, with its angle from the optical
 -- axis, in frame order (trip by trip as ingested; new frames come last, so a nightly job
@@ -53,6 +68,52 @@ LIMIT 10000;
 SELECT coalesce(sum(precipitation_sun_frames), 0) AS annotated,
        round(1.0 * sum(rainy_night_frames) / nullif(sum(precipitation_sun_frames), 0), 4) AS rainy_night_share
 FROM label_cells;
+
+-- name: snowy_night_frames
+-- Frames in falling snow at night (the weather stage's condition 'snow', the sun stage's
+-- time_of_day 'night': the sun more than 6 degrees below the horizon), with the snow on the
+-- ground, in frame order (new frames come last). A page of 10,000 rows: for the next,
+-- replace 0 with the last row's frame_id. It walks the weather rows in frame order: where
+-- snow is rare, a page reads many rows.
+SELECT l.trip_id, l.sensor, l.time_utc, l.snowfall_cm_h, l.snow_depth_cm,
+       round(l.sun_altitude_deg, 1) AS sun_altitude_deg, l.frame_id
+FROM weather AS snowy
+CROSS JOIN labels AS l ON l.frame_id = snowy.frame_id
+WHERE snowy.condition = 'snow' AND snowy.frame_id > 0
+  AND l.time_of_day = 'night'
+ORDER BY snowy.frame_id
+LIMIT 10000;
+
+-- name: wet_road_low_sun_frames
+-- Camera frames on a wet road with the sun up but low (below 10 degrees): the glare off wet
+-- asphalt that blinds cameras, in frame order. A page of 10,000 rows: for the next, replace
+-- 0 with the last row's frame_id.
+SELECT l.trip_id, l.sensor, l.time_utc, l.condition,
+       round(l.sun_altitude_deg, 1) AS sun_altitude_deg, l.sun_in_fov, l.frame_id
+FROM weather AS wet
+CROSS JOIN labels AS l ON l.frame_id = wet.frame_id
+WHERE wet.road_surface = 'wet' AND wet.frame_id > 0
+  AND l.kind = 'image' AND l.time_of_day = 'day' AND l.sun_altitude_deg < 10
+ORDER BY wet.frame_id
+LIMIT 10000;
+
+-- name: conditions_per_month
+-- Per month: how many frames have a condition class and a road surface, and the shares of
+-- snow, fog and of wet, snowy and icy roads among them. From label_cells: milliseconds at
+-- any size. Every class at once: SELECT condition, count(*) FROM labels GROUP BY condition
+-- (which reads every frame).
+SELECT strftime('%Y-%m', hour_start, 'unixepoch') AS month,
+       sum(condition_frames) AS classified,
+       round(1.0 * sum(snow_frames) / nullif(sum(condition_frames), 0), 4) AS snow_share,
+       round(1.0 * sum(fog_frames) / nullif(sum(condition_frames), 0), 4) AS fog_share,
+       sum(road_surface_frames) AS road_classified,
+       round(1.0 * sum(wet_road_frames) / nullif(sum(road_surface_frames), 0), 4) AS wet_road_share,
+       round(1.0 * sum(snowy_road_frames) / nullif(sum(road_surface_frames), 0), 4) AS snowy_road_share,
+       round(1.0 * sum(icy_road_frames) / nullif(sum(road_surface_frames), 0), 4) AS icy_road_share
+FROM label_cells
+GROUP BY month
+HAVING sum(condition_frames) + sum(road_surface_frames) > 0
+ORDER BY month;
 
 -- name: heavy_occlusion_by_hour
 -- Camera frames with more than 15 percent of the image on dynamic objects, by UTC hour of day.

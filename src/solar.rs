@@ -65,6 +65,99 @@ pub fn sun_position(
     })
 }
 
+/// The geometric altitude of the sun's centre at sunrise and sunset, as almanacs and
+/// skyfield's `dark_twilight_day` define them: the upper limb on a sea-level horizon, the
+/// centre 16' (semidiameter) plus 34' (standard refraction) below it.
+pub const HORIZON_DEG: f64 = -0.8333;
+/// The lower edges of civil, nautical and astronomical twilight (geometric altitude).
+pub const CIVIL_DEG: f64 = -6.0;
+pub const NAUTICAL_DEG: f64 = -12.0;
+pub const ASTRONOMICAL_DEG: f64 = -18.0;
+
+/// Whether any of the sun's disc stands above the horizon: its upper limb has risen
+/// ([`HORIZON_DEG`]). Below it the Earth hides the sun from every camera, whatever the
+/// camera's pitch.
+pub fn sun_is_up(altitude_deg: f64) -> bool {
+    altitude_deg >= HORIZON_DEG
+}
+
+/// Whether the sun's altitude is growing. Altitude follows the hour angle H as
+/// sin(alt) = sin(lat) sin(dec) + cos(lat) cos(dec) cos(H), so it grows exactly while
+/// sin(H) < 0, i.e. while the sun is east of the meridian (azimuth between 0 and 180). The
+/// declination's own drift (under 0.4 degrees a day) decides only within minutes of the
+/// lower culmination in polar summer or winter, where the sun neither rises nor sets.
+pub fn sun_is_rising(azimuth_deg: f64) -> bool {
+    azimuth_deg.rem_euclid(360.0) < 180.0
+}
+
+/// The part of the day by the sun, as BDD100K's and ZOD's time-of-day tags name it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TimeOfDay {
+    /// The upper limb above the horizon ([`HORIZON_DEG`] and up).
+    Day,
+    /// Civil twilight (down to [`CIVIL_DEG`]) with the sun rising.
+    Dawn,
+    /// Civil twilight with the sun setting.
+    Dusk,
+    /// Below [`CIVIL_DEG`].
+    Night,
+}
+
+impl TimeOfDay {
+    pub fn of(altitude_deg: f64, azimuth_deg: f64) -> TimeOfDay {
+        if sun_is_up(altitude_deg) {
+            TimeOfDay::Day
+        } else if altitude_deg >= CIVIL_DEG {
+            if sun_is_rising(azimuth_deg) { TimeOfDay::Dawn } else { TimeOfDay::Dusk }
+        } else {
+            TimeOfDay::Night
+        }
+    }
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            TimeOfDay::Day => "day",
+            TimeOfDay::Dawn => "dawn",
+            TimeOfDay::Dusk => "dusk",
+            TimeOfDay::Night => "night",
+        }
+    }
+}
+
+/// The phase of twilight: the sun below the horizon by at most 18 degrees.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Twilight {
+    /// From [`HORIZON_DEG`] down to [`CIVIL_DEG`].
+    Civil,
+    /// Down to [`NAUTICAL_DEG`].
+    Nautical,
+    /// Down to [`ASTRONOMICAL_DEG`].
+    Astronomical,
+}
+
+impl Twilight {
+    /// `None` by day and in full night (below -18 degrees).
+    pub fn of(altitude_deg: f64) -> Option<Twilight> {
+        if sun_is_up(altitude_deg) || altitude_deg < ASTRONOMICAL_DEG {
+            None
+        } else if altitude_deg >= CIVIL_DEG {
+            Some(Twilight::Civil)
+        } else if altitude_deg >= NAUTICAL_DEG {
+            Some(Twilight::Nautical)
+        } else {
+            Some(Twilight::Astronomical)
+        }
+    }
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Twilight::Civil => "civil",
+            Twilight::Nautical => "nautical",
+            Twilight::Astronomical => "astronomical",
+        }
+    }
+}
+
 /// Which way a sensor looks: heading clockwise from north, pitch up from the horizon.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Orientation {
@@ -201,6 +294,42 @@ mod tests {
         let y = d[2] / d[0];
         let expected = y.abs() <= (52.5_f64 / 2.0).to_radians().tan();
         assert_eq!(in_field_of_view(alt, az, east, fov), expected);
+    }
+
+    #[test]
+    fn the_horizon_and_twilight_edges() {
+        assert!(sun_is_up(HORIZON_DEG) && !sun_is_up(HORIZON_DEG - 1e-9));
+        assert_eq!(TimeOfDay::of(HORIZON_DEG, 100.0), TimeOfDay::Day);
+        assert_eq!(TimeOfDay::of(HORIZON_DEG - 1e-9, 100.0), TimeOfDay::Dawn);
+        assert_eq!(TimeOfDay::of(HORIZON_DEG - 1e-9, 260.0), TimeOfDay::Dusk);
+        assert_eq!(TimeOfDay::of(CIVIL_DEG, 260.0), TimeOfDay::Dusk);
+        assert_eq!(TimeOfDay::of(CIVIL_DEG - 1e-9, 260.0), TimeOfDay::Night);
+        assert_eq!(TimeOfDay::of(-50.0, 100.0), TimeOfDay::Night);
+        assert_eq!(Twilight::of(HORIZON_DEG), None);
+        assert_eq!(Twilight::of(-3.0), Some(Twilight::Civil));
+        assert_eq!(Twilight::of(CIVIL_DEG), Some(Twilight::Civil));
+        assert_eq!(Twilight::of(CIVIL_DEG - 1e-9), Some(Twilight::Nautical));
+        assert_eq!(Twilight::of(NAUTICAL_DEG), Some(Twilight::Nautical));
+        assert_eq!(Twilight::of(NAUTICAL_DEG - 1e-9), Some(Twilight::Astronomical));
+        assert_eq!(Twilight::of(ASTRONOMICAL_DEG), Some(Twilight::Astronomical));
+        assert_eq!(Twilight::of(ASTRONOMICAL_DEG - 1e-9), None);
+    }
+
+    #[test]
+    fn rising_means_east_of_the_meridian() {
+        // Altitude from hour angle at 40 N, declination 10 N: east (rising) while H < 0.
+        let (lat, dec) = (40f64.to_radians(), 10f64.to_radians());
+        let altitude = |h: f64| (lat.sin() * dec.sin() + lat.cos() * dec.cos() * h.to_radians().cos()).asin();
+        let azimuth = |h: f64| {
+            let h = h.to_radians();
+            let az = (-h.sin()).atan2(lat.cos() * dec.tan() - lat.sin() * h.cos()).to_degrees();
+            az.rem_euclid(360.0)
+        };
+        for h in [-170.0, -120.0, -60.0, -5.0, 5.0, 60.0, 120.0, 170.0] {
+            let growing = altitude(h + 0.01) > altitude(h);
+            assert_eq!(sun_is_rising(azimuth(h)), growing, "H = {h}");
+        }
+        assert!(sun_is_rising(0.0) && sun_is_rising(179.9) && !sun_is_rising(180.0) && !sun_is_rising(359.9));
     }
 
     #[test]

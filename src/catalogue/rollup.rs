@@ -84,6 +84,7 @@ fn test_sql(value: &str, test: Test) -> String {
         Test::NotNull => format!("{value} IS NOT NULL"),
         Test::Below(x) => format!("{value} < {}", number(x)),
         Test::Above(x) => format!("{value} > {}", number(x)),
+        Test::Is(class) => format!("{value} = '{class}'"),
     }
 }
 
@@ -362,20 +363,17 @@ impl CellDeltas {
     /// One inserted row: its values in column order, and the frame's needed upstream values
     /// in the order of [`StageTable::needs`].
     pub fn add_row(&mut self, measures: &StageMeasures, key: CellKey, values: &[Value], upstream: &[Value]) {
-        let real = |value: Option<&Value>| match value {
-            Some(Value::Real(x)) => Some(*x),
-            Some(Value::Integer(i)) => Some(*i as f64),
-            _ => None,
-        };
         let cell = self.cells.entry(key).or_insert_with(|| vec![0.0; 1 + measures.measures.len()]);
         cell[0] += 1.0;
         for (slot, (column, measure)) in cell[1..].iter_mut().zip(&measures.measures) {
-            let value = column.and_then(|i| real(values.get(i)));
-            let upstream_passes = measure.upstream.is_none_or(|(need, test)| test.passes(real(upstream.get(need))));
+            let value = column.and_then(|i| values.get(i));
+            let upstream_passes = measure.upstream.is_none_or(|(need, test)| test.passes(upstream.get(need)));
             if measure.test.passes(value) && upstream_passes {
-                *slot += match measure.aggregate {
-                    Aggregate::Count => 1.0,
-                    Aggregate::Sum => value.unwrap_or(0.0),
+                *slot += match (measure.aggregate, value) {
+                    (Aggregate::Count, _) => 1.0,
+                    (Aggregate::Sum, Some(Value::Real(x))) => *x,
+                    (Aggregate::Sum, Some(Value::Integer(i))) => *i as f64,
+                    (Aggregate::Sum, _) => 0.0,
                 };
             }
         }
@@ -574,8 +572,53 @@ mod tests {
                 if let Some((need, _)) = measure.upstream {
                     assert!(need < table.needs.len(), "{}: no need {need}", measure.name);
                 }
+                let column = &table.columns[table.column_index(measure.column).unwrap()];
+                for test in [Some(measure.test), measure.upstream.map(|(_, test)| test)].into_iter().flatten() {
+                    if let Test::Is(class) = test {
+                        // Written into SQL as a literal.
+                        assert!(
+                            !class.is_empty() && class.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_'),
+                            "{}: class {class:?}",
+                            measure.name
+                        );
+                    }
+                }
+                if let Test::Is(class) = measure.test {
+                    assert_eq!(column.ty, crate::stage::SqlType::Text, "{}: a class of a text column", measure.name);
+                    let check = column.check.unwrap_or_default();
+                    assert!(check.contains(&format!("'{class}'")), "{}: {class} is not one of {check}", measure.name);
+                    assert_eq!(measure.aggregate, Aggregate::Count, "{}: a text has no sum", measure.name);
+                }
             }
         }
+    }
+
+    #[test]
+    fn a_class_measure_counts_its_class_in_rust_and_in_sql() {
+        let table = crate::stage::tables().find(|t| t.name == "sun").unwrap();
+        let measures = StageMeasures::new(table);
+        let key = CellKey::of(7, 0, FrameKind::Image);
+        let time_of_day = table.column_index("time_of_day").unwrap();
+        let altitude = table.column_index("altitude_deg").unwrap();
+        let mut deltas = CellDeltas::default();
+        let db = rusqlite::Connection::open_in_memory().unwrap();
+        db.execute_batch("CREATE TABLE sun (altitude_deg REAL, time_of_day TEXT)").unwrap();
+        for (alt, class) in [(-3.0, "dusk"), (-2.0, "dusk"), (-1.0, "dawn"), (20.0, "day"), (-30.0, "night")] {
+            let mut values = vec![Value::Null; table.columns.len()];
+            values[altitude] = Value::Real(alt);
+            values[time_of_day] = Value::Text(class.into());
+            deltas.add_row(&measures, key, &values, &[]);
+            db.execute("INSERT INTO sun VALUES (?1, ?2)", rusqlite::params![alt, class]).unwrap();
+        }
+        let cell: Vec<f64> = deltas.cells().next().unwrap().1.to_vec();
+        for (i, measure) in table.measures.iter().enumerate() {
+            let sql: f64 = db
+                .query_row(&format!("SELECT 1.0 * {} FROM sun", measure_sql(table, measure)), [], |row| row.get(0))
+                .unwrap();
+            assert_eq!(cell[1 + i], sql, "{}", measure.name);
+        }
+        let column = |name: &str| cell[1 + table.measures.iter().position(|m| m.name == name).unwrap()];
+        assert_eq!((column("sun_dusk_frames"), column("sun_dawn_frames"), column("sun_day_frames")), (2.0, 1.0, 1.0));
     }
 
     #[test]

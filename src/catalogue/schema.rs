@@ -9,7 +9,7 @@
 use sqlx::{PgConnection, Row, SqliteConnection};
 
 use super::{Dialect, rollup};
-use crate::stage::{Column, LabelType, Need, SqlType, StageTable, tables};
+use crate::stage::{Column, Label, LabelType, Need, SqlType, StageTable, tables};
 
 /// The `labels` columns taken from `frames` (and its trip and sensor), before the stages'.
 const FRAME_LABELS: &[(&str, LabelType)] = &[
@@ -27,8 +27,17 @@ const FRAME_LABELS: &[(&str, LabelType)] = &[
 
 /// Every `labels` column and its export type, in view order.
 pub fn labels_columns() -> Vec<(&'static str, LabelType)> {
-    let stages = tables().flat_map(|table| table.labels().map(|(_, label)| (label.name, label.ty)));
+    let stages = stage_labels().into_iter().map(|(_, _, label)| (label.name, label.ty));
     FRAME_LABELS.iter().copied().chain(stages).collect()
+}
+
+/// The stages' labels in view order: by the generation that added them ([`Column::since`]),
+/// then by stage and column, so that the view only ever gains columns at its end.
+fn stage_labels() -> Vec<(&'static str, &'static Column, Label)> {
+    let mut labels: Vec<_> =
+        tables().flat_map(|table| table.labels().map(|(column, label)| (table.name, column, label))).collect();
+    labels.sort_by_key(|(_, _, label)| label.since);
+    labels
 }
 
 /// The cast of a column's values in PostgreSQL statements.
@@ -142,9 +151,10 @@ pub(super) fn labels_view_sql(dialect: Dialect) -> String {
     ];
     let mut joins =
         vec!["JOIN trips t ON t.trip_pk = f.trip_pk".to_string(), "JOIN sensors s ON s.sensor_pk = f.sensor_pk".into()];
+    columns
+        .extend(stage_labels().iter().map(|(name, column, label)| format!("{name}.{} AS {}", column.name, label.name)));
     for table in tables() {
         let name = table.name;
-        columns.extend(table.labels().map(|(column, label)| format!("{name}.{} AS {}", column.name, label.name)));
         if table.labels().next().is_some() {
             joins.push(format!("LEFT JOIN {name} ON {name}.frame_id = f.frame_id"));
         }

@@ -437,6 +437,7 @@ impl WeatherCache {
                             humidity_pct: row.try_get(7)?,
                             cloud_cover_pct: row.try_get(8)?,
                             wind_speed_m_s: row.try_get(9)?,
+                            ..HourlyWeather::default()
                         },
                     })
                 })

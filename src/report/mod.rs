@@ -416,7 +416,7 @@ mod tests {
     use crate::stage::Shown;
 
     fn label(ty: LabelType, domain: Option<(f64, f64)>) -> Label {
-        Label { name: "x", ty, shown: Shown { title: None, unit: None, domain } }
+        Label { name: "x", ty, shown: Shown { title: None, unit: None, domain }, since: 0 }
     }
 
     #[test]

@@ -1,6 +1,7 @@
 //! The sun stage: altitude, azimuth and refracted altitude of the sun for every frame with a
-//! position, and for frames with a heading the angle to the sensor's axis and whether the
-//! sun is in its field of view.
+//! position, the time of day and twilight phase they make, and for frames with a heading the
+//! angle to the sensor's axis and whether the sun is in its field of view (and above the
+//! horizon).
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -8,12 +9,15 @@ use std::sync::Arc;
 use serde::{Deserialize, Serialize};
 
 use crate::frame::Frame;
-use crate::solar::{self, Atmosphere, FieldOfView, Orientation};
+use crate::solar::{self, Atmosphere, FieldOfView, Orientation, TimeOfDay, Twilight};
 use crate::stage::{BatchError, Column, FrameOutcome, Measure, Stage, StageTable, Value};
 use crate::timescale::Ut1JulianDate;
 
 /// Version 1: NREL SPA (solar-positioning 0.7.2) with UT1 - UTC and delta T from IERS EOP C04.
-pub const SUN_STAGE_VERSION: u32 = 1;
+/// Version 2: `in_fov` only while the sun's upper limb is above the horizon (version 1 said
+/// "in view" for a sun below it whose centre projected into the image); `time_of_day` and
+/// `twilight`.
+pub const SUN_STAGE_VERSION: u32 = 2;
 
 /// A sensor's field of view and pitch, for `sun_in_fov` and `sun_camera_angle_deg`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -98,19 +102,34 @@ pub(crate) static SUN_TABLE: StageTable = StageTable {
             .label("sun_camera_angle_deg")
             .titled("Sun to camera axis", "degrees")
             .domain(0.0, 180.0),
-        // 0/1; NULL without heading.
+        // 0/1, 1 only with the upper limb above the horizon; NULL without heading.
         Column::integer("in_fov")
             .check("in_fov IN (0, 1)")
             .flag_label("sun_in_fov")
             .titled("Sun in the field of view", "share of frames"),
+        // day, dawn, dusk, night (solar::TimeOfDay); NULL on rows of version 1.
+        Column::text("time_of_day")
+            .check("time_of_day IN ('day', 'dawn', 'dusk', 'night')")
+            .label("time_of_day")
+            .since(1)
+            .titled("Time of day", "by the sun: day, dawn, dusk (civil twilight), night"),
+        // civil, nautical, astronomical; NULL by day and below -18 degrees.
+        Column::text("twilight")
+            .check("twilight IN ('civil', 'nautical', 'astronomical')")
+            .label("twilight")
+            .since(1)
+            .titled("Twilight", "phase, by the sun's altitude"),
     ],
     needs: &[],
     // Night: after civil dusk. Low sun: glare-prone.
     measures: &[
         Measure::count("sun_frames", "altitude_deg"),
         Measure::sum("sun_altitude_sum", "altitude_deg"),
-        Measure::count("sun_night_frames", "altitude_deg").below(-6.0),
+        Measure::count("sun_night_frames", "altitude_deg").below(solar::CIVIL_DEG),
         Measure::count("sun_low_frames", "altitude_deg").below(10.0),
+        Measure::count("sun_day_frames", "time_of_day").is("day"),
+        Measure::count("sun_dawn_frames", "time_of_day").is("dawn"),
+        Measure::count("sun_dusk_frames", "time_of_day").is("dusk"),
     ],
 };
 
@@ -120,6 +139,33 @@ struct SunParams {
     atmosphere: Atmosphere,
     default_optics: SensorOptics,
     sensors: BTreeMap<String, SensorOptics>,
+    category_texts: CategoryTexts,
+}
+
+/// The category columns' texts, made once: every row shares them (a clone is a reference
+/// count, not an allocation per frame).
+#[derive(Debug)]
+struct CategoryTexts {
+    time_of_day: [Value; 4],
+    twilight: [Value; 3],
+}
+
+impl CategoryTexts {
+    fn new() -> CategoryTexts {
+        let text = |s: &str| Value::Text(s.into());
+        CategoryTexts {
+            time_of_day: [TimeOfDay::Day, TimeOfDay::Dawn, TimeOfDay::Dusk, TimeOfDay::Night].map(|t| text(t.as_str())),
+            twilight: [Twilight::Civil, Twilight::Nautical, Twilight::Astronomical].map(|t| text(t.as_str())),
+        }
+    }
+
+    fn time_of_day(&self, time_of_day: TimeOfDay) -> Value {
+        self.time_of_day[time_of_day as usize].clone()
+    }
+
+    fn twilight(&self, twilight: Twilight) -> Value {
+        self.twilight[twilight as usize].clone()
+    }
 }
 
 pub struct SunStage {
@@ -138,6 +184,7 @@ impl SunStage {
                 atmosphere: Atmosphere { pressure_hpa: config.pressure_hpa, temperature_c: config.temperature_c },
                 default_optics,
                 sensors: config.sensors.clone(),
+                category_texts: CategoryTexts::new(),
             }),
         })
     }
@@ -165,13 +212,17 @@ fn annotate(frame: &Frame, params: &SunParams) -> FrameOutcome {
             let orientation = Orientation { heading_deg, pitch_deg: optics.pitch_deg };
             let fov = FieldOfView { horizontal_deg: optics.horizontal_deg, vertical_deg: optics.vertical_deg };
             let (altitude, azimuth) = (sun.altitude_refracted_deg, sun.azimuth_deg);
+            // The centre can project into a pitched-down image while the Earth hides the disc.
+            let visible = solar::sun_is_up(sun.altitude_deg);
             (
                 Some(solar::angle_from_axis_deg(altitude, azimuth, orientation)),
-                Some(solar::in_field_of_view(altitude, azimuth, orientation, fov)),
+                Some(visible && solar::in_field_of_view(altitude, azimuth, orientation, fov)),
             )
         }
         None => (None, None),
     };
+    let time_of_day = TimeOfDay::of(sun.altitude_deg, sun.azimuth_deg);
+    let twilight = Twilight::of(sun.altitude_deg);
     FrameOutcome::Done {
         frame_id: frame.frame_id,
         values: vec![
@@ -180,6 +231,8 @@ fn annotate(frame: &Frame, params: &SunParams) -> FrameOutcome {
             Value::Real(sun.altitude_refracted_deg),
             camera_angle.into(),
             in_fov.into(),
+            params.category_texts.time_of_day(time_of_day),
+            twilight.map_or(Value::Null, |phase| params.category_texts.twilight(phase)),
         ],
     }
 }
@@ -270,6 +323,50 @@ mod tests {
         let pitched = SunStage::new(&config).unwrap();
         let FrameOutcome::Done { values, .. } = annotate(&frame(Some(azimuth)), &pitched.params) else { panic!() };
         assert_eq!(values[4], Value::Integer(1));
+    }
+
+    #[test]
+    fn a_sun_below_the_horizon_is_never_in_view() {
+        // Pittsburgh before dawn on the summer solstice (sunrise 09:50 UTC), a camera facing
+        // the sun and pitched down so that the sun's centre projects into the image.
+        let mut frame = frame(None);
+        frame.time = UtcNanos::parse_rfc3339("2017-06-21T09:35:00Z").unwrap();
+        let FrameOutcome::Done { values, .. } = annotate(&frame, &stage().params) else { panic!() };
+        let (Value::Real(altitude), Value::Real(azimuth)) = (&values[0], &values[1]) else { panic!() };
+        assert!((-4.0..solar::HORIZON_DEG).contains(altitude), "{altitude}");
+        assert_eq!(values[5], Value::Text("dawn".into()));
+        assert_eq!(values[6], Value::Text("civil".into()));
+        let mut config = SunConfig::default();
+        config
+            .sensors
+            .insert("cam".into(), SensorOptics { horizontal_deg: 90.0, vertical_deg: 60.0, pitch_deg: -10.0 });
+        let pitched_down = SunStage::new(&config).unwrap();
+        frame.heading_deg = Some(*azimuth);
+        let FrameOutcome::Done { values, .. } = annotate(&frame, &pitched_down.params) else { panic!() };
+        let optics = config.sensors["cam"];
+        let orientation = Orientation { heading_deg: *azimuth, pitch_deg: optics.pitch_deg };
+        let fov = FieldOfView { horizontal_deg: optics.horizontal_deg, vertical_deg: optics.vertical_deg };
+        let Value::Real(refracted) = values[2] else { panic!() };
+        assert!(solar::in_field_of_view(refracted, *azimuth, orientation, fov), "the centre projects into the image");
+        assert_eq!(values[4], Value::Integer(0), "but the sun is below the horizon");
+        // Twenty minutes later the sun is up, and in view.
+        frame.time = UtcNanos::parse_rfc3339("2017-06-21T09:55:00Z").unwrap();
+        let FrameOutcome::Done { values, .. } = annotate(&frame, &pitched_down.params) else { panic!() };
+        assert_eq!(values[4], Value::Integer(1));
+        assert_eq!(values[5], Value::Text("day".into()));
+        assert_eq!(values[6], Value::Null);
+    }
+
+    #[test]
+    fn evening_twilight_is_dusk() {
+        let mut frame = frame(None);
+        // 35 minutes after sunset (00:53 UTC on 2017-06-22), then two and a half hours after.
+        frame.time = UtcNanos::parse_rfc3339("2017-06-22T01:15:00Z").unwrap();
+        let FrameOutcome::Done { values, .. } = annotate(&frame, &stage().params) else { panic!() };
+        assert_eq!((&values[5], &values[6]), (&Value::Text("dusk".into()), &Value::Text("civil".into())));
+        frame.time = UtcNanos::parse_rfc3339("2017-06-22T03:20:00Z").unwrap();
+        let FrameOutcome::Done { values, .. } = annotate(&frame, &stage().params) else { panic!() };
+        assert_eq!(values[5], Value::Text("night".into()));
     }
 
     #[test]

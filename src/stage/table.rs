@@ -9,6 +9,8 @@
 //! configuration the row was computed with) and `run_id` (the run that wrote it); a declaration
 //! lists only the columns after them.
 
+use super::Value;
+
 /// A column's SQL type, written as each dialect spells it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum SqlType {
@@ -39,6 +41,9 @@ pub struct Label {
     pub ty: LabelType,
     /// How `drivemeta report` shows it.
     pub shown: Shown,
+    /// The `labels` view's generation that added it ([`Column::since`]): 0 for the labels the
+    /// view had when it landed.
+    pub since: u32,
 }
 
 /// A label's title and unit in the report, and its axis where the values have a fixed
@@ -103,11 +108,11 @@ impl Column {
             SqlType::Real => LabelType::Real,
             SqlType::Text | SqlType::Json | SqlType::Blob => LabelType::Text,
         };
-        Column { label: Some(Label { name, ty, shown: Shown::NONE }), ..self }
+        Column { label: Some(Label { name, ty, shown: Shown::NONE, since: 0 }), ..self }
     }
     /// Shown in `labels` as `name`, a 0/1 column exported as a boolean.
     pub const fn flag_label(self, name: &'static str) -> Column {
-        Column { label: Some(Label { name, ty: LabelType::Boolean, shown: Shown::NONE }), ..self }
+        Column { label: Some(Label { name, ty: LabelType::Boolean, shown: Shown::NONE, since: 0 }), ..self }
     }
     /// The label's title and unit in the report (after [`Column::label`]).
     pub const fn titled(self, title: &'static str, unit: &'static str) -> Column {
@@ -117,6 +122,18 @@ impl Column {
                 Column { label: Some(Label { shown, ..label }), ..self }
             }
             None => panic!("titled() describes a label: call label() first"),
+        }
+    }
+    /// A label added to `labels` after the view landed (after [`Column::label`]): the view
+    /// lists labels by generation, then by stage, so that a new label comes after every
+    /// existing column. PostgreSQL's `CREATE OR REPLACE VIEW` can only append columns, and it
+    /// is what keeps the views analysts built on `labels`; a label put among the old ones
+    /// would make the catalogue drop `labels`, which the server refuses while such a view
+    /// depends on it. Generation 1: the conditions (sun and weather stage version 2).
+    pub const fn since(self, generation: u32) -> Column {
+        match self.label {
+            Some(label) => Column { label: Some(Label { since: generation, ..label }), ..self },
+            None => panic!("since() describes a label: call label() first"),
         }
     }
     /// The values' fixed domain, the report's axis (after [`Column::label`]).
@@ -150,16 +167,27 @@ pub enum Test {
     Below(f64),
     /// `value > x`.
     Above(f64),
+    /// `value = 'text'`: one class of a category column (`time_of_day = 'dusk'`). The text
+    /// is written into SQL as a literal: letters, digits and `_` only (checked by the
+    /// rollup's tests over every declared measure).
+    Is(&'static str),
 }
 
 impl Test {
-    /// Whether `value` passes (NULL never does).
-    pub fn passes(self, value: Option<f64>) -> bool {
+    /// Whether `value` passes (NULL never does; a number never is a text, nor a text a number).
+    pub fn passes(self, value: Option<&Value>) -> bool {
+        let number = match value {
+            Some(Value::Real(x)) => Some(*x),
+            Some(Value::Integer(i)) => Some(*i as f64),
+            _ => None,
+        };
         match (self, value) {
-            (_, None) => false,
+            (_, None | Some(Value::Null)) => false,
             (Test::NotNull, Some(_)) => true,
-            (Test::Below(x), Some(v)) => v < x,
-            (Test::Above(x), Some(v)) => v > x,
+            (Test::Below(x), _) => number.is_some_and(|v| v < x),
+            (Test::Above(x), _) => number.is_some_and(|v| v > x),
+            (Test::Is(text), Some(Value::Text(value))) => value.as_ref() == text,
+            (Test::Is(_), Some(_)) => false,
         }
     }
 }
@@ -205,6 +233,10 @@ impl Measure {
     pub const fn above(self, x: f64) -> Measure {
         Measure { test: Test::Above(x), ..self }
     }
+    /// Only the rows of one class of a category column.
+    pub const fn is(self, class: &'static str) -> Measure {
+        Measure { test: Test::Is(class), ..self }
+    }
     /// Only rows whose needed upstream value `need` passes `test`.
     pub const fn with_upstream(self, need: usize, test: Test) -> Measure {
         Measure { upstream: Some((need, test)), ..self }
@@ -243,6 +275,19 @@ mod tests {
     use super::*;
 
     #[test]
+    fn tests_pass_what_they_say() {
+        let text = Value::Text("dusk".into());
+        assert!(Test::Is("dusk").passes(Some(&text)));
+        assert!(!Test::Is("dawn").passes(Some(&text)));
+        assert!(!Test::Is("1").passes(Some(&Value::Integer(1))));
+        assert!(!Test::Below(1.0).passes(Some(&text)));
+        assert!(Test::Below(1.0).passes(Some(&Value::Integer(0))) && !Test::Below(1.0).passes(Some(&Value::Real(1.0))));
+        assert!(Test::Above(1.0).passes(Some(&Value::Real(1.5))) && !Test::Above(1.0).passes(Some(&Value::Real(1.0))));
+        assert!(Test::NotNull.passes(Some(&text)) && !Test::NotNull.passes(Some(&Value::Null)));
+        assert!(!Test::NotNull.passes(None));
+    }
+
+    #[test]
     fn builders_set_what_they_say() {
         const C: Column = Column::real("share")
             .required()
@@ -261,9 +306,11 @@ mod tests {
                     name: "x_share",
                     ty: LabelType::Real,
                     shown: Shown { title: Some("Share"), unit: Some("0 to 1"), domain: Some((0.0, 1.0)) },
+                    since: 0,
                 }),
             }
         );
+        assert_eq!(Column::text("t").label("t").since(1).label.unwrap().since, 1);
         assert_eq!(Column::real("r").label("r").label.unwrap().shown, Shown::NONE);
         assert_eq!(Column::integer("f").flag_label("g").label.unwrap().ty, LabelType::Boolean);
         assert_eq!(Column::json("j").label("j").label.unwrap().ty, LabelType::Text);

@@ -14,6 +14,12 @@
 //!
 //! Providers: `darksky` (Pit30M's cached responses) and `isd` (NOAA ISD files), offline, and
 //! `open-meteo` (the historical archive over HTTP, cached in the catalogue).
+//!
+//! The conditions (version 2): what falls (`precip_type`), the source's present-weather code
+//! and its WMO table, one `condition` class for filtering, snowfall, snow depth and the road's
+//! surface, each from the first provider in `precipitation_mm_h`'s order that has it
+//! (`condition_sources`: present weather, snowfall, snow depth, road), the classes by the pure
+//! rules of [`crate::weather::conditions`] over the merged values.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
@@ -27,13 +33,19 @@ use crate::frame::Frame;
 use crate::solar::{self, Atmosphere};
 use crate::stage::{BatchError, Column, FrameOutcome, Measure, Need, Stage, StageTable, Test, Value};
 use crate::timescale::Ut1JulianDate;
+use crate::weather::conditions::{
+    self, CodeTable, Condition, ConditionInputs, PrecipType, ROAD_LOOKBACK_H, RoadHour, RoadSurface,
+};
 use crate::weather::isd_archive::{IsdArchive, IsdArchiveConfig};
 use crate::weather::open_meteo_provider::{self, FetchError, OpenMeteo, OpenMeteoConfig};
-use crate::weather::providers::{DarkSkyCache, FIELDS, FieldValues, IsdFiles, Unsettled, WeatherProvider};
+use crate::weather::providers::{
+    Answer, DarkSkyCache, FIELDS, FieldValues, IsdFiles, ROAD_HOURS, Unsettled, WeatherProvider,
+};
 use crate::weather::uv;
 
-/// Version 1: Dark Sky cache and ISD files, per-field priority, computed UV.
-pub const WEATHER_STAGE_VERSION: u32 = 1;
+/// Version 1: Dark Sky cache and ISD files, per-field priority, computed UV. Version 2: the
+/// conditions (precipitation type, present weather, condition, snow, road surface).
+pub const WEATHER_STAGE_VERSION: u32 = 2;
 
 /// The seven Pit30M weather labels per frame, and where each came from.
 pub(crate) static WEATHER_TABLE: StageTable = StageTable {
@@ -54,6 +66,52 @@ pub(crate) static WEATHER_TABLE: StageTable = StageTable {
         Column::text("field_sources").required().check("length(field_sources) = 7"),
         // Why fields are NULL (provider coverage).
         Column::text("note"),
+        // What falls now (weather::conditions::precip_type); NULL: the sources cannot tell.
+        Column::text("precip_type")
+            .check("precip_type IN ('none', 'drizzle', 'rain', 'freezing_rain', 'sleet', 'snow', 'hail')")
+            .label("precip_type")
+            .since(1)
+            .titled("Precipitation type", "what falls now"),
+        // The source's present-weather code as given, and its WMO code table.
+        Column::integer("weather_code")
+            .check("weather_code BETWEEN 0 AND 99")
+            .label("weather_code")
+            .since(1)
+            .titled("Present weather code", "WMO code"),
+        Column::text("weather_code_table")
+            .check("weather_code_table IN ('wmo4677', 'wmo4680')")
+            .label("weather_code_table")
+            .since(1)
+            .titled("Present weather code table", "WMO table"),
+        // One class for filtering (weather::conditions::condition).
+        Column::text("condition")
+            .check(
+                "condition IN ('clear', 'partly_cloudy', 'overcast', 'fog', 'drizzle', 'rain', 'freezing_rain', \
+                 'sleet', 'snow', 'thunderstorm')",
+            )
+            .label("condition")
+            .since(1)
+            .titled("Condition", "one class"),
+        Column::real("snowfall_cm_h")
+            .check("snowfall_cm_h >= 0")
+            .label("snowfall_cm_h")
+            .since(1)
+            .titled("Snowfall", "cm per hour"),
+        Column::real("snow_depth_cm")
+            .check("snow_depth_cm >= 0")
+            .label("snow_depth_cm")
+            .since(1)
+            .titled("Snow depth", "cm"),
+        // weather::conditions::road_surface over the hours before the frame.
+        Column::text("road_surface")
+            .check("road_surface IN ('dry', 'wet', 'snow', 'ice')")
+            .label("road_surface")
+            .since(1)
+            .titled("Road surface", "dry, wet, snow, ice"),
+        // One letter per condition input, in this order: present weather (code or type),
+        // snowfall, snow depth, road surface; letters as in field_sources. NULL on rows of
+        // version 1.
+        Column::text("condition_sources").check("length(condition_sources) = 4"),
     ],
     // The computed UV index needs the sun's geometric altitude.
     needs: &[Need { table: "sun", column: "altitude_deg" }],
@@ -65,6 +123,15 @@ pub(crate) static WEATHER_TABLE: StageTable = StageTable {
         Measure::sum("temperature_sum", "temperature_c"),
         Measure::count("precipitation_sun_frames", "precipitation_mm_h").with_upstream(0, Test::NotNull),
         Measure::count("rainy_night_frames", "precipitation_mm_h").above(0.1).with_upstream(0, Test::Below(-6.0)),
+        // The conditions' shares: of the frames with a class.
+        Measure::count("condition_frames", "condition"),
+        Measure::count("snow_frames", "condition").is("snow"),
+        Measure::count("fog_frames", "condition").is("fog"),
+        Measure::count("snowy_night_frames", "condition").is("snow").with_upstream(0, Test::Below(-6.0)),
+        Measure::count("road_surface_frames", "road_surface"),
+        Measure::count("wet_road_frames", "road_surface").is("wet"),
+        Measure::count("snowy_road_frames", "road_surface").is("snow"),
+        Measure::count("icy_road_frames", "road_surface").is("ice"),
     ],
 };
 
@@ -355,6 +422,50 @@ struct SourceTexts {
     built: HashMap<FieldSources, (Value, Value)>,
     /// The last combination asked for: neighbouring frames nearly always repeat it.
     last: Option<(FieldSources, (Value, Value))>,
+    /// `condition_sources`, the same way.
+    conditions: HashMap<ConditionSources, Value>,
+    last_conditions: Option<(ConditionSources, Value)>,
+    categories: CategoryTexts,
+}
+
+/// The provider of each condition input (present weather, snowfall, snow depth, road).
+type ConditionSources = [Option<&'static str>; 4];
+
+/// The category columns' texts, made once: every row shares them (a clone is a reference
+/// count, not an allocation per frame).
+struct CategoryTexts {
+    precip_type: [Value; 7],
+    code_table: [Value; 2],
+    condition: [Value; 10],
+    road_surface: [Value; 4],
+}
+
+impl Default for CategoryTexts {
+    fn default() -> Self {
+        let text = |s: &str| Value::Text(s.into());
+        CategoryTexts {
+            precip_type: PrecipType::ALL.map(|t| text(t.as_str())),
+            code_table: CodeTable::ALL.map(|t| text(t.as_str())),
+            condition: Condition::ALL.map(|c| text(c.as_str())),
+            road_surface: RoadSurface::ALL.map(|r| text(r.as_str())),
+        }
+    }
+}
+
+impl CategoryTexts {
+    // The enums are listed in `ALL` in declaration order (tested), so `as usize` indexes it.
+    fn precip_type(&self, value: Option<PrecipType>) -> Value {
+        value.map_or(Value::Null, |v| self.precip_type[v as usize].clone())
+    }
+    fn code_table(&self, value: Option<CodeTable>) -> Value {
+        value.map_or(Value::Null, |v| self.code_table[v as usize].clone())
+    }
+    fn condition(&self, value: Option<Condition>) -> Value {
+        value.map_or(Value::Null, |v| self.condition[v as usize].clone())
+    }
+    fn road_surface(&self, value: Option<RoadSurface>) -> Value {
+        value.map_or(Value::Null, |v| self.road_surface[v as usize].clone())
+    }
 }
 
 /// The provider or method of each field, `None` where none had a value.
@@ -390,6 +501,79 @@ impl SourceTexts {
         self.last = Some((sources, texts.clone()));
         texts
     }
+
+    /// `condition_sources`' letters.
+    fn condition_letters(&mut self, sources: ConditionSources) -> Value {
+        if let Some((last, text)) = &self.last_conditions
+            && *last == sources
+        {
+            return text.clone();
+        }
+        let text = self
+            .conditions
+            .entry(sources)
+            .or_insert_with(|| {
+                let letters: String = sources.iter().map(|s| s.map_or('-', source_letter)).collect();
+                Value::Text(letters.into())
+            })
+            .clone();
+        self.last_conditions = Some((sources, text.clone()));
+        text
+    }
+}
+
+/// Asks each provider at most once per frame whether its answer there is final.
+struct Settling<'a> {
+    loaded: &'a Loaded,
+    at: (f64, f64, f64),
+    asked: Vec<(&'static str, Option<Unsettled>)>,
+}
+
+impl Settling<'_> {
+    fn state(&mut self, name: &'static str, provider: &dyn WeatherProvider) -> Option<Unsettled> {
+        if let Some((_, state)) = self.asked.iter().find(|(asked, _)| *asked == name) {
+            return state.clone();
+        }
+        let (lat, lon, time) = self.at;
+        let state = provider.unsettled_at(lat, lon, time);
+        self.asked.push((name, state.clone()));
+        state
+    }
+
+    /// The frame's outcome where a provider's answer is not final: it fails as the request
+    /// did, or waits; a failure anywhere in the frame outranks waiting.
+    fn outcome(&self, frame: &Frame, state: Unsettled) -> FrameOutcome {
+        let (lat, lon, time) = self.at;
+        match state {
+            Unsettled::Failed { reason, retryable } => {
+                FrameOutcome::Failed { frame_id: frame.frame_id, error: reason, retryable }
+            }
+            Unsettled::Waiting(reason) => {
+                if let Some(Unsettled::Failed { reason, retryable }) =
+                    self.loaded.providers.iter().find_map(|(_, p)| {
+                        p.unsettled_at(lat, lon, time).filter(|u| matches!(u, Unsettled::Failed { .. }))
+                    })
+                {
+                    return FrameOutcome::Failed { frame_id: frame.frame_id, error: reason, retryable };
+                }
+                FrameOutcome::Waiting { frame_id: frame.frame_id, reason }
+            }
+        }
+    }
+}
+
+/// A present-weather code and its table.
+type WeatherCode = (u8, CodeTable);
+
+/// The condition inputs picked from the providers' answers, each with its provider.
+#[derive(Default)]
+struct PickedConditions {
+    /// The code (with its table) and the source's own type, from one provider.
+    present: Option<(&'static str, Option<WeatherCode>, Option<PrecipType>)>,
+    snowfall_cm_h: Option<(&'static str, f64)>,
+    snow_depth_cm: Option<(&'static str, f64)>,
+    /// Every answering provider's road hours, in order.
+    roads: Vec<(&'static str, [RoadHour; ROAD_HOURS])>,
 }
 
 fn annotate(
@@ -408,21 +592,20 @@ fn annotate(
         };
     };
     let time = frame.time.unix_seconds();
-    let mut answers: Vec<(&'static str, FieldValues)> = Vec::with_capacity(loaded.providers.len());
+    let mut answers: Vec<(&'static str, Answer)> = Vec::with_capacity(loaded.providers.len());
     let mut notes = Vec::new();
     for (name, provider) in &loaded.providers {
         match provider.weather_at(lat, lon, time) {
-            Ok(values) => answers.push((name, values)),
+            Ok(answer) => answers.push((name, answer)),
             Err(reason) => notes.push(format!("{name}: {reason}")),
         }
     }
     let mut values: FieldValues = [None; 7];
     let mut sources: [Option<&'static str>; 7] = [None; 7];
-    // Asked once per provider and frame, only where it has no value.
-    let mut unsettled: Vec<(&'static str, Option<Unsettled>)> = Vec::new();
+    let mut settling = Settling { loaded, at: (lat, lon, time), asked: Vec::new() };
     for (f, order) in priorities.iter().enumerate() {
         for wanted in order {
-            let value = answers.iter().find(|(name, _)| name == wanted).and_then(|(_, v)| v[f]);
+            let value = answers.iter().find(|(name, _)| name == wanted).and_then(|(_, a)| a.values[f]);
             if let Some(value) = value {
                 values[f] = Some(value);
                 sources[f] = Some(wanted);
@@ -432,31 +615,14 @@ fn annotate(
             if !provider.supplies(f) {
                 continue;
             }
-            let state = match unsettled.iter().find(|(name, _)| name == wanted) {
-                Some((_, state)) => state.clone(),
-                None => {
-                    let state = provider.unsettled_at(lat, lon, time);
-                    unsettled.push((wanted, state.clone()));
-                    state
-                }
-            };
-            match state {
-                None => continue, // final: the next provider may have it
-                Some(Unsettled::Failed { reason, retryable }) => {
-                    return FrameOutcome::Failed { frame_id: frame.frame_id, error: reason, retryable };
-                }
-                Some(Unsettled::Waiting(reason)) => {
-                    // A failure elsewhere in the frame outranks waiting.
-                    if let Some(Unsettled::Failed { reason, retryable }) = loaded.providers.iter().find_map(|(_, p)| {
-                        p.unsettled_at(lat, lon, time).filter(|u| matches!(u, Unsettled::Failed { .. }))
-                    }) {
-                        return FrameOutcome::Failed { frame_id: frame.frame_id, error: reason, retryable };
-                    }
-                    return FrameOutcome::Waiting { frame_id: frame.frame_id, reason };
-                }
+            // Final: the next provider may have it.
+            if let Some(state) = settling.state(wanted, provider.as_ref()) {
+                return settling.outcome(frame, state);
             }
         }
     }
+    const PRECIPITATION: usize = 0;
+    const VISIBILITY: usize = 1;
     const UV: usize = 2;
     const CLOUD: usize = 5;
     if values[UV].is_none() && config.compute_uv {
@@ -472,19 +638,88 @@ fn annotate(
             sources[UV] = Some(if values[CLOUD].is_some() { COMPUTED_WITH_CLOUDS } else { COMPUTED_CLEAR_SKY });
         }
     }
+    // The conditions: each input from the first provider in precipitation's order that has
+    // it, with the same rule for answers that are not final as the fields'.
+    let mut picked = PickedConditions::default();
+    for &wanted in &priorities[PRECIPITATION] {
+        let Some((_, provider)) = loaded.providers.iter().find(|(name, _)| *name == wanted) else { continue };
+        if !provider.supplies_conditions() {
+            continue;
+        }
+        let Some((_, answer)) = answers.iter().find(|(name, _)| *name == wanted) else {
+            if let Some(state) = settling.state(wanted, provider.as_ref()) {
+                return settling.outcome(frame, state);
+            }
+            continue;
+        };
+        let given = &answer.conditions;
+        if picked.present.is_none() && (given.weather_code.is_some() || given.precip_type.is_some()) {
+            picked.present = Some((wanted, given.weather_code, given.precip_type));
+        }
+        if picked.snowfall_cm_h.is_none() {
+            picked.snowfall_cm_h = given.snowfall_cm_h.map(|v| (wanted, v));
+        }
+        if picked.snow_depth_cm.is_none() {
+            picked.snow_depth_cm = given.snow_depth_cm.map(|v| (wanted, v));
+        }
+        picked.roads.push((wanted, given.road));
+    }
+    let (weather_code, source_type) = picked.present.map_or((None, None), |(_, code, t)| (code, t));
+    let inputs = ConditionInputs {
+        present: weather_code.and_then(|(code, table)| table.decode(code)),
+        precip_type: source_type,
+        precipitation_mm_h: values[PRECIPITATION],
+        cloud_cover_pct: values[CLOUD],
+        visibility_km: values[VISIBILITY],
+    };
+    let precip_type = conditions::precip_type(&inputs);
+    let condition = conditions::condition(&inputs);
+    let snow_depth = picked.snow_depth_cm.map(|(_, v)| v);
+    // The first provider whose hours decide the road; snow lying from wherever it came.
+    let road = picked.roads.iter_mut().find_map(|(name, hours)| {
+        hours[0].snow_depth_cm = hours[0].snow_depth_cm.or(snow_depth);
+        conditions::road_surface(hours.as_slice()).map(|surface| (*name, surface))
+    });
     if values.iter().any(Option::is_none) {
         let missing: Vec<&str> = FIELDS.iter().zip(&values).filter(|(_, v)| v.is_none()).map(|(n, _)| *n).collect();
         notes.insert(0, format!("no value for {}", missing.join(", ")));
+    }
+    if let Some((code, table)) = weather_code
+        && inputs.present.is_none()
+    {
+        notes.push(format!("weather code {code:02} is not in {}", table.as_str()));
+    }
+    if precip_type.is_none() && (inputs.present.is_some() || values[PRECIPITATION].is_some()) {
+        notes.push("precipitation of a type no source gives: no precip_type or condition".into());
+    }
+    if road.is_none() && !picked.roads.is_empty() {
+        notes.push(format!("road_surface: the {ROAD_LOOKBACK_H} hours before the frame are too incomplete to decide"));
     }
     let covered = sources.iter().flatten().any(|s| !s.starts_with("computed"));
     if !covered {
         uncovered.fetch_add(1, Ordering::Relaxed);
     }
     let (summary, field_sources) = texts.get(sources);
-    let mut row: Vec<Value> = values.iter().map(|v| (*v).into()).collect();
+    let condition_sources = texts.condition_letters([
+        picked.present.map(|(name, _, _)| name),
+        picked.snowfall_cm_h.map(|(name, _)| name),
+        picked.snow_depth_cm.map(|(name, _)| name),
+        road.map(|(name, _)| name),
+    ]);
+    let categories = &texts.categories;
+    let mut row: Vec<Value> = Vec::with_capacity(WEATHER_TABLE.columns.len());
+    row.extend(values.iter().map(|v| Value::from(*v)));
     row.push(summary);
     row.push(field_sources);
     row.push(if notes.is_empty() { Value::Null } else { Value::Text(notes.join("; ").into()) });
+    row.push(categories.precip_type(precip_type));
+    row.push(weather_code.map_or(Value::Null, |(code, _)| Value::Integer(i64::from(code))));
+    row.push(categories.code_table(weather_code.map(|(_, table)| table)));
+    row.push(categories.condition(condition));
+    row.push(picked.snowfall_cm_h.map(|(_, v)| v).into());
+    row.push(snow_depth.into());
+    row.push(categories.road_surface(road.map(|(_, surface)| surface)));
+    row.push(condition_sources);
     FrameOutcome::Done { frame_id: frame.frame_id, values: row }
 }
 
@@ -536,6 +771,9 @@ impl Stage for WeatherStage {
             }),
             "compute_uv": config.compute_uv,
             "ozone_du": config.ozone_du,
+            // The road-surface rule's hours (weather::conditions).
+            "road_lookback_h": ROAD_LOOKBACK_H,
+            "road_wet_hours_after": conditions::WET_HOURS_AFTER,
         })
     }
 
@@ -595,6 +833,192 @@ impl Stage for WeatherStage {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::frame::FrameKind;
+    use crate::timescale::UtcNanos;
+    use crate::weather::providers::{Conditions, NoWeather};
+
+    /// A provider that answers every frame alike, or knows nothing and says whether that is
+    /// final.
+    struct Fixed {
+        name: &'static str,
+        answer: Option<Answer>,
+        unsettled: Option<Unsettled>,
+    }
+
+    impl WeatherProvider for Fixed {
+        fn name(&self) -> &'static str {
+            self.name
+        }
+        fn weather_at(&self, _lat: f64, _lon: f64, _time: f64) -> Result<Answer, NoWeather> {
+            self.answer.ok_or_else(|| NoWeather::NoReport("nothing here".into()))
+        }
+        fn unsettled_at(&self, _lat: f64, _lon: f64, _time: f64) -> Option<Unsettled> {
+            self.unsettled.clone()
+        }
+    }
+
+    fn frame() -> Frame {
+        Frame {
+            frame_id: 7,
+            trip_pk: 1,
+            trip_id: "trip".into(),
+            sensor: "cam".into(),
+            kind: FrameKind::Image,
+            time: UtcNanos::parse_rfc3339("2019-01-21T16:30:00Z").unwrap(),
+            lat: Some(40.44),
+            lon: Some(-79.99),
+            alt_m: Some(300.0),
+            heading_deg: None,
+            path: None,
+            upstream: vec![Value::Real(20.0)],
+        }
+    }
+
+    /// Hours 0..=6 before the frame, all at `temperature_c` with `mm_h` of `precip_type`.
+    fn road(mm_h: f64, precip_type: Option<PrecipType>, temperature_c: f64) -> [RoadHour; ROAD_HOURS] {
+        std::array::from_fn(|k| RoadHour {
+            hours_before: k as u32,
+            precipitation_mm_h: Some(mm_h),
+            precip_type,
+            temperature_c: Some(temperature_c),
+            snow_depth_cm: None,
+        })
+    }
+
+    /// Dark Sky-like: rain by its own type now, no code, no snow depth; dry in the hours
+    /// before at +1 C (synthetic: the road rule reads the hours, the condition the frame's).
+    fn darksky_rain() -> Fixed {
+        let rain = Some(PrecipType::Rain);
+        let dry = road(0.0, Some(PrecipType::None), 1.0);
+        let conditions = Conditions { precip_type: rain, road: dry, ..Conditions::default() };
+        let values = [Some(0.5), Some(10.0), Some(1.0), Some(3.0), Some(90.0), Some(100.0), Some(4.0)];
+        Fixed { name: "darksky", answer: Some(Answer { values, conditions }), unsettled: None }
+    }
+
+    /// ISD-like: a manual snow code (4677 71), 20 cm of snow lying, 1 cm/h falling, at -4 C.
+    fn isd_snow() -> Fixed {
+        let conditions = Conditions {
+            weather_code: Some((71, CodeTable::Wmo4677)),
+            snowfall_cm_h: Some(1.0),
+            snow_depth_cm: Some(20.0),
+            road: road(0.8, Some(PrecipType::Snow), -4.0),
+            ..Conditions::default()
+        };
+        let values = [Some(0.8), Some(2.0), None, Some(-4.0), Some(85.0), Some(100.0), Some(3.0)];
+        Fixed { name: "isd", answer: Some(Answer { values, conditions }), unsettled: None }
+    }
+
+    fn run(providers: Vec<Fixed>) -> FrameOutcome {
+        let order: Vec<&'static str> = providers.iter().map(|p| p.name).collect();
+        let config =
+            WeatherConfig { providers: order.iter().map(|n| n.to_string()).collect(), ..WeatherConfig::default() };
+        let loaded = Loaded {
+            providers: providers.into_iter().map(|p| (p.name, Arc::new(p) as Arc<dyn WeatherProvider>)).collect(),
+            open_meteo: None,
+            isd_archive: None,
+        };
+        let priorities = config.priorities();
+        annotate(&frame(), &config, &loaded, &priorities, &mut SourceTexts::default(), &AtomicU64::new(0))
+    }
+
+    /// The conditions' columns of a row, by name.
+    fn conditions_of(outcome: &FrameOutcome) -> Vec<(&'static str, Value)> {
+        let FrameOutcome::Done { values, .. } = outcome else { panic!("{outcome:?}") };
+        assert_eq!(values.len(), WEATHER_TABLE.columns.len());
+        let first = WEATHER_TABLE.column_index("precip_type").unwrap();
+        WEATHER_TABLE.column_names().zip(values).skip(first).map(|(name, value)| (name, value.clone())).collect()
+    }
+
+    fn text(s: &str) -> Value {
+        Value::Text(s.into())
+    }
+
+    #[test]
+    fn conditions_come_from_the_first_provider_in_precipitations_order() {
+        let conditions = conditions_of(&run(vec![darksky_rain(), isd_snow()]));
+        let expected = [
+            ("precip_type", text("rain")),
+            ("weather_code", Value::Null),
+            ("weather_code_table", Value::Null),
+            ("condition", text("rain")),
+            ("snowfall_cm_h", Value::Real(1.0)),
+            ("snow_depth_cm", Value::Real(20.0)),
+            // Dry hours at +1 C by Dark Sky, with 20 cm lying by ISD: snow.
+            ("road_surface", text("snow")),
+            ("condition_sources", text("diid")),
+        ];
+        assert_eq!(conditions, expected);
+        let conditions = conditions_of(&run(vec![isd_snow(), darksky_rain()]));
+        let expected = [
+            ("precip_type", text("snow")),
+            ("weather_code", Value::Integer(71)),
+            ("weather_code_table", text("wmo4677")),
+            ("condition", text("snow")),
+            ("snowfall_cm_h", Value::Real(1.0)),
+            ("snow_depth_cm", Value::Real(20.0)),
+            ("road_surface", text("snow")),
+            ("condition_sources", text("iiii")),
+        ];
+        assert_eq!(conditions, expected);
+    }
+
+    #[test]
+    fn a_provider_whose_answer_is_not_final_settles_the_conditions_too() {
+        // Dark Sky has every field, so the fields never ask ISD; the conditions lack a snow
+        // depth and do: its failed request fails the frame rather than store a row a later
+        // run would give otherwise.
+        let failed = Unsettled::Failed { reason: "isd download failed".into(), retryable: true };
+        let isd = Fixed { name: "isd", answer: None, unsettled: Some(failed) };
+        let outcome = run(vec![darksky_rain(), isd]);
+        assert!(
+            matches!(&outcome, FrameOutcome::Failed { error, retryable: true, .. } if error == "isd download failed")
+        );
+        let waiting = Fixed { name: "isd", answer: None, unsettled: Some(Unsettled::Waiting("not yet".into())) };
+        assert!(matches!(run(vec![darksky_rain(), waiting]), FrameOutcome::Waiting { .. }));
+        // Final: the row is written without it.
+        let isd = Fixed { name: "isd", answer: None, unsettled: None };
+        let conditions = conditions_of(&run(vec![darksky_rain(), isd]));
+        assert_eq!(conditions[5], ("snow_depth_cm", Value::Null));
+        assert_eq!(conditions[7], ("condition_sources", text("d--d")));
+    }
+
+    #[test]
+    fn classes_no_source_can_tell_are_null_with_the_reason() {
+        // Precipitation without any type or code: no precip_type, no condition; hours missing
+        // before the frame: no road surface.
+        let mut answer = darksky_rain().answer.unwrap();
+        answer.conditions = Conditions::default();
+        answer.conditions.road[0].precipitation_mm_h = Some(2.0);
+        let provider = Fixed { name: "darksky", answer: Some(answer), unsettled: None };
+        let outcome = run(vec![provider]);
+        let conditions = conditions_of(&outcome);
+        assert_eq!(conditions[0], ("precip_type", Value::Null));
+        assert_eq!(conditions[3], ("condition", Value::Null));
+        assert_eq!(conditions[6], ("road_surface", Value::Null));
+        assert_eq!(conditions[7], ("condition_sources", text("----")));
+        let FrameOutcome::Done { values, .. } = outcome else { unreachable!() };
+        let Value::Text(note) = &values[WEATHER_TABLE.column_index("note").unwrap()] else { panic!() };
+        assert!(note.contains("precipitation of a type no source gives"), "{note}");
+        assert!(note.contains("road_surface: the 6 hours before the frame are too incomplete"), "{note}");
+    }
+
+    #[test]
+    fn category_texts_are_indexed_by_declaration_order() {
+        let texts = CategoryTexts::default();
+        for t in PrecipType::ALL {
+            assert_eq!(texts.precip_type(Some(t)), text(t.as_str()));
+        }
+        for c in Condition::ALL {
+            assert_eq!(texts.condition(Some(c)), text(c.as_str()));
+        }
+        for r in RoadSurface::ALL {
+            assert_eq!(texts.road_surface(Some(r)), text(r.as_str()));
+        }
+        for t in CodeTable::ALL {
+            assert_eq!(texts.code_table(Some(t)), text(t.as_str()));
+        }
+        assert_eq!(texts.condition(None), Value::Null);
+    }
 
     #[test]
     fn table_columns_start_with_the_fields_in_order() {

@@ -67,7 +67,7 @@ pub fn preceding_hour_accumulation(series: Hourly<'_>, time: f64) -> Option<f64>
 
 /// The last observation at or before `time` (observation times need not be on the hour),
 /// if it is at most `max_age_s` old.
-pub fn last_observation(times: &[i64], values: &[Option<f64>], time: f64, max_age_s: f64) -> Option<f64> {
+pub fn last_observation<T: Copy>(times: &[i64], values: &[Option<T>], time: f64, max_age_s: f64) -> Option<T> {
     let i = times.partition_point(|&t| (t as f64) <= time);
     (0..i).rev().find_map(|j| {
         let age = time - times[j] as f64;
@@ -76,6 +76,20 @@ pub fn last_observation(times: &[i64], values: &[Option<f64>], time: f64, max_ag
         }
         values[j].map(Some)
     })?
+}
+
+/// The value of the last report at or before `time`, if that report is at most `max_age_s`
+/// old: unlike [`last_observation`], a newer report without the value does not fall back to
+/// an older one (a report's present weather describes that moment only).
+pub fn latest_report<T: Copy>(times: &[i64], values: &[Option<T>], time: f64, max_age_s: f64) -> Option<T> {
+    let i = times.partition_point(|&t| (t as f64) <= time);
+    let last = i.checked_sub(1)?;
+    // Reports stamped at the same second (a station's SYNOP and METAR): the first with a value.
+    let first_of_instant = times[..=last].partition_point(|&t| t < times[last]);
+    if time - times[last] as f64 > max_age_s {
+        return None;
+    }
+    values[first_of_instant..=last].iter().find_map(|v| *v)
 }
 
 #[cfg(test)]
@@ -130,5 +144,17 @@ mod tests {
         // The later report lacks visibility: the earlier one still holds while young enough.
         assert_eq!(at(120), Some(16.1));
         assert_eq!(at(51 + 91), None, "older than 90 minutes");
+    }
+
+    #[test]
+    fn the_latest_report_alone_says_what_happens_now() {
+        let times = [MIDNIGHT, MIDNIGHT + 1800, MIDNIGHT + 1800, MIDNIGHT + 3600];
+        let values = [Some(61), None, Some(51), None];
+        let at = |seconds: i64| latest_report(&times, &values, (MIDNIGHT + seconds) as f64, 5400.0);
+        assert_eq!(at(-1), None, "before the first report");
+        assert_eq!(at(60), Some(61));
+        assert_eq!(at(1800), Some(51), "two reports at one instant: the one with a value");
+        assert_eq!(at(3600), None, "the newest report has no code: nothing older holds");
+        assert_eq!(latest_report(&times, &values, (MIDNIGHT + 1800 + 5401) as f64, 5400.0), None::<i32>);
     }
 }

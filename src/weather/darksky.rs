@@ -1,14 +1,19 @@
 //! Dark Sky responses, as Pit30M caches them (`darksky_api_cache.zip`: one Time Machine JSON
 //! per small grid cell and day): `hourly.data[]` with `time, precipIntensity, visibility,
-//! uvIndex, temperature, humidity (0-1), cloudCover (0-1), windSpeed`, in the units that
-//! `flags.units` names (`si`, `us`, `ca`, `uk2`; SI when absent). Converted to SI, humidity
-//! and cloud cover to percent. Missing fields are `None`; a response of the wrong shape is an
-//! error naming what is wrong.
+//! uvIndex, temperature, humidity (0-1), cloudCover (0-1), windSpeed, precipType,
+//! precipAccumulation`, in the units that `flags.units` names (`si`, `us`, `ca`, `uk2`; SI when
+//! absent). Converted to SI, humidity and cloud cover to percent, the snowfall accumulation
+//! (inches in `us`, centimetres in the others) to cm. `precipType` is `rain`, `snow` or
+//! `sleet`, given only where something falls. `icon` is not read: Dark Sky derives it from
+//! these same fields (and from the precipitation probability, which says what may fall, not
+//! what does). Missing fields are `None`; a response of the wrong shape is an error naming
+//! what is wrong.
 
 use std::io::Read;
 use std::path::Path;
 
 use super::HourlyWeather;
+use super::conditions::darksky_precip_type;
 
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum DarkSkyError {
@@ -35,16 +40,29 @@ struct Units {
     wind_to_m_s: f64,
     visibility_to_km: f64,
     precipitation_to_mm: f64,
+    snow_to_cm: f64,
 }
 
 fn units(name: &str) -> Option<Units> {
     const MPH: f64 = 0.447_04;
     const MILE_KM: f64 = 1.609_344;
     Some(match name {
-        "si" => Units { fahrenheit: false, wind_to_m_s: 1.0, visibility_to_km: 1.0, precipitation_to_mm: 1.0 },
-        "ca" => Units { fahrenheit: false, wind_to_m_s: 1.0 / 3.6, visibility_to_km: 1.0, precipitation_to_mm: 1.0 },
-        "uk2" => Units { fahrenheit: false, wind_to_m_s: MPH, visibility_to_km: MILE_KM, precipitation_to_mm: 1.0 },
-        "us" => Units { fahrenheit: true, wind_to_m_s: MPH, visibility_to_km: MILE_KM, precipitation_to_mm: 25.4 },
+        "si" => Units {
+            fahrenheit: false,
+            wind_to_m_s: 1.0,
+            visibility_to_km: 1.0,
+            precipitation_to_mm: 1.0,
+            snow_to_cm: 1.0,
+        },
+        "ca" => Units { wind_to_m_s: 1.0 / 3.6, ..units("si")? },
+        "uk2" => Units { wind_to_m_s: MPH, visibility_to_km: MILE_KM, ..units("si")? },
+        "us" => Units {
+            fahrenheit: true,
+            wind_to_m_s: MPH,
+            visibility_to_km: MILE_KM,
+            precipitation_to_mm: 25.4,
+            snow_to_cm: 2.54,
+        },
         _ => return None,
     })
 }
@@ -78,6 +96,10 @@ pub fn parse(text: &str, origin: &str) -> Result<DarkSkyResponse, DarkSkyError> 
             humidity_pct: get("humidity").map(|h| h * 100.0),
             cloud_cover_pct: get("cloudCover").map(|c| c * 100.0),
             wind_speed_m_s: get("windSpeed").map(|w| w * units.wind_to_m_s),
+            weather_code: None,
+            precip_type: hour.get("precipType").and_then(serde_json::Value::as_str).and_then(darksky_precip_type),
+            snowfall_cm_h: get("precipAccumulation").filter(|v| *v >= 0.0).map(|v| v * units.snow_to_cm),
+            snow_depth_cm: None,
         });
     }
     Ok(DarkSkyResponse { latitude, longitude, hours })
@@ -138,6 +160,29 @@ mod tests {
             (first.humidity_pct.unwrap() - 58.0).abs() < 1e-9 && (first.cloud_cover_pct.unwrap() - 19.0).abs() < 1e-9
         );
         assert_eq!(first.hour, 1_464_912_000);
+    }
+
+    #[test]
+    fn precipitation_type_and_snowfall_in_the_responses_units() {
+        use crate::weather::conditions::PrecipType;
+        let hours = r#""hourly":{"data":[
+            {"time":1483228800,"precipIntensity":0.04,"precipType":"snow","precipAccumulation":0.5},
+            {"time":1483232400,"precipIntensity":0.01,"precipType":"sleet"},
+            {"time":1483236000,"precipIntensity":0.02,"precipType":"rain"},
+            {"time":1483239600,"precipIntensity":0},
+            {"time":1483243200,"precipIntensity":0.02,"precipType":"hail","precipAccumulation":-1}]}"#;
+        let us = parse(&format!(r#"{{"latitude":1,"longitude":2,"flags":{{"units":"us"}},{hours}}}"#), "t").unwrap();
+        let types: Vec<_> = us.hours.iter().map(|h| h.precip_type).collect();
+        let (snow, sleet, rain) = (Some(PrecipType::Snow), Some(PrecipType::Sleet), Some(PrecipType::Rain));
+        assert_eq!(types, [snow, sleet, rain, None, None], "a type Dark Sky does not document is not read");
+        // 0.5 inches of snow in the hour; a negative accumulation is no value.
+        let snowfall: Vec<_> = us.hours.iter().map(|h| h.snowfall_cm_h).collect();
+        assert_eq!(snowfall, [Some(1.27), None, None, None, None]);
+        for units in ["si", "ca", "uk2"] {
+            let text = format!(r#"{{"latitude":1,"longitude":2,"flags":{{"units":"{units}"}},{hours}}}"#);
+            assert_eq!(parse(&text, "t").unwrap().hours[0].snowfall_cm_h, Some(0.5), "{units}: centimetres");
+        }
+        assert!(us.hours.iter().all(|h| h.weather_code.is_none() && h.snow_depth_cm.is_none()));
     }
 
     #[test]

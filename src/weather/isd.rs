@@ -4,8 +4,10 @@
 //! Decoded: `TMP`/`DEW` (deg C x10, +9999 missing), `WND` (direction, quality, type, speed m/s
 //! x10, quality; 9999 missing), `VIS` (metres, 999999 missing; US stations cap at 16,093 m),
 //! `AA1`-`AA4` (precipitation: period hours, depth mm x10, condition, quality), `GF1` (total
-//! sky cover in oktas) and `GA1`-`GA6` (layer cover in oktas). A value whose quality code is
-//! suspect or erroneous (2, 3, 6, 7) is dropped. Relative humidity comes from temperature and
+//! sky cover in oktas), `GA1`-`GA6` (layer cover in oktas), `MW1`-`MW7` (manual present
+//! weather, WMO code table 4677), `AW1`-`AW4` (automated present weather, WMO 4680), `AJ1`
+//! (snow depth, cm) and `AL1`-`AL4` (snow accumulation: period hours, depth cm). A value whose
+//! quality code is suspect or erroneous (2, 3, 6, 7) is dropped. Relative humidity comes from temperature and
 //! dew point. Only observations are kept: synoptic (FM-12), routine METAR (FM-15) and special
 //! METAR (FM-16) reports, not daily or monthly summaries (SOD, SOM, ...).
 
@@ -13,6 +15,7 @@ use std::collections::HashMap;
 
 use crate::timescale::UtcNanos;
 
+use super::conditions::CodeTable;
 use super::relative_humidity_pct;
 
 /// Report types that are single observations.
@@ -36,6 +39,12 @@ pub struct IsdReport {
     pub precipitation_mm_h: Option<f64>,
     pub precipitation_period_h: Option<f64>,
     pub cloud_cover_pct: Option<f64>,
+    /// The most significant present-weather code of the report and its table: a manual
+    /// `MW` group's (WMO 4677) where there is one, else an automated `AW` group's (WMO 4680).
+    pub weather_code: Option<(u8, CodeTable)>,
+    pub snow_depth_cm: Option<f64>,
+    /// Average snowfall rate over the shortest `AL1`-`AL4` period reported (cm/h).
+    pub snowfall_cm_h: Option<f64>,
 }
 
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -84,6 +93,40 @@ pub fn precipitation(field: &str) -> Option<(f64, f64)> {
     let [period, depth, _condition, quality] = parts.as_slice() else { return None };
     let period: f64 = period.trim().parse().ok().filter(|p: &f64| *p > 0.0 && *p < 99.0)?;
     let depth = scaled(depth, quality, 9999, 10.0)?;
+    Some((period, depth))
+}
+
+/// `MW1` / `AW1`: "51,1" -> 51 (a present-weather code, 00-99, with its quality code).
+pub fn present_weather_code(field: &str) -> Option<u8> {
+    let (code, quality) = field.split_once(',')?;
+    let code = code.trim();
+    (code.len() == 2 && quality_ok(quality)).then(|| code.parse::<u8>().ok()).flatten()
+}
+
+/// The most significant of a report's present-weather codes: the highest. Both WMO tables
+/// are ordered so that a higher code reports weather that takes precedence (the Manual on
+/// Codes asks an observer for the highest applicable one).
+fn most_significant(codes: impl Iterator<Item = u8>) -> Option<u8> {
+    codes.max()
+}
+
+/// `AJ1` snow depth: "0015,1,1,000000,9,9" -> 15 cm (depth, condition, quality, then the
+/// water equivalent, unused; 9999 missing). A trace is a depth of 0000 (condition 2): 0 cm.
+pub fn snow_depth(field: &str) -> Option<f64> {
+    let parts: Vec<&str> = field.split(',').collect();
+    let [depth, _condition, quality, ..] = parts.as_slice() else { return None };
+    scaled(depth, quality, 9999, 1.0)
+}
+
+/// `AL1`-`AL4` snow accumulation: "06,003,9,1" -> (6 h, 3 cm). The period is 01-72 hours
+/// (99 missing; 00 says nothing of a rate), the depth 000-500 cm, scaling factor 1 (999
+/// missing). Not `AN1`: that is the day's or month's total (usually 24 or 744 hours, in
+/// tenths of cm), no rate for an hour.
+pub fn snow_accumulation(field: &str) -> Option<(f64, f64)> {
+    let parts: Vec<&str> = field.split(',').collect();
+    let [period, depth, _condition, quality] = parts.as_slice() else { return None };
+    let period: f64 = period.trim().parse().ok().filter(|p: &f64| (1.0..=72.0).contains(p))?;
+    let depth = scaled(depth, quality, 999, 1.0).filter(|d| (0.0..=500.0).contains(d))?;
     Some((period, depth))
 }
 
@@ -149,6 +192,19 @@ pub fn parse_csv(text: &str) -> Result<Vec<IsdReport>, IsdError> {
         let layers =
             ["GA1", "GA2", "GA3", "GA4", "GA5", "GA6"].iter().filter_map(|name| get(name).and_then(layer_cloud_cover));
         let cloud_cover_pct = get("GF1").and_then(total_cloud_cover).or_else(|| layers.reduce(f64::max));
+        // A manual observer's report outranks the automated sensor's where a station has both.
+        let manual = ["MW1", "MW2", "MW3", "MW4", "MW5", "MW6", "MW7"]
+            .iter()
+            .filter_map(|n| get(n).and_then(present_weather_code));
+        let automated = ["AW1", "AW2", "AW3", "AW4"].iter().filter_map(|n| get(n).and_then(present_weather_code));
+        let weather_code = most_significant(manual)
+            .map(|code| (code, CodeTable::Wmo4677))
+            .or_else(|| most_significant(automated).map(|code| (code, CodeTable::Wmo4680)));
+        // The shortest snow-accumulation period among AL1-AL4 is the best hourly rate.
+        let snowfall = ["AL1", "AL2", "AL3", "AL4"]
+            .iter()
+            .filter_map(|name| get(name).and_then(snow_accumulation))
+            .min_by(|a, b| a.0.total_cmp(&b.0));
         reports.push(IsdReport {
             station: get("STATION").unwrap_or_default().to_string(),
             time,
@@ -163,6 +219,9 @@ pub fn parse_csv(text: &str) -> Result<Vec<IsdReport>, IsdError> {
             precipitation_mm_h: precipitation.map(|(period, depth)| depth / period),
             precipitation_period_h: precipitation.map(|(period, _)| period),
             cloud_cover_pct,
+            weather_code,
+            snow_depth_cm: get("AJ1").and_then(snow_depth),
+            snowfall_cm_h: snowfall.map(|(period, depth)| depth / period),
         });
     }
     Ok(reports)
@@ -217,6 +276,38 @@ mod tests {
         assert_eq!(reports[3].visibility_km, Some(0.1));
         assert!((reports[3].precipitation_mm_h.unwrap() - 0.4 / 24.0).abs() < 1e-12);
         assert_eq!(reports[3].cloud_cover_pct, Some(100.0));
+        // MW1: 01, 03, 02, 51 (continuous slight drizzle: the fog-thin visibility is drizzle's), 02.
+        let codes: Vec<_> = reports.iter().map(|r| r.weather_code).collect();
+        let manual = |code| Some((code, CodeTable::Wmo4677));
+        assert_eq!(codes, [manual(1), manual(3), manual(2), manual(51), manual(2)]);
+        assert!(reports.iter().all(|r| r.snow_depth_cm.is_none() && r.snowfall_cm_h.is_none()));
+    }
+
+    #[test]
+    fn present_weather_and_snow_groups() {
+        assert_eq!(present_weather_code("71,1"), Some(71));
+        assert_eq!(present_weather_code("05,5"), Some(5));
+        assert_eq!(present_weather_code("71,3"), None, "erroneous");
+        assert_eq!(present_weather_code("7,1"), None, "two digits");
+        assert_eq!(present_weather_code("xx,1"), None);
+        assert_eq!(snow_depth("0015,1,1,000000,9,9"), Some(15.0));
+        assert_eq!(snow_depth("9999,9,9,999999,9,9"), None);
+        assert_eq!(snow_depth("0015,1,7,000000,9,9"), None, "suspect");
+        assert_eq!(snow_accumulation("06,003,9,1"), Some((6.0, 3.0)));
+        assert_eq!(snow_accumulation("99,999,9,9"), None);
+        assert_eq!(snow_accumulation("00,003,9,1"), None, "no period, no rate");
+        assert_eq!(snow_accumulation("06,003,9,3"), None, "erroneous");
+        assert_eq!(snow_accumulation("06,501,9,1"), None, "above the documented maximum");
+        // Several groups: the highest code; a manual one before any automated one.
+        let header = "\"STATION\",\"DATE\",\"REPORT_TYPE\",\"LATITUDE\",\"LONGITUDE\",\"MW1\",\"MW2\",\"AW1\",\"AW2\",\"AJ1\",\"AL1\",\"AL2\"\n";
+        let rows = [
+            "\"1\",\"2019-01-01T00:00:00\",\"FM-15\",\"40\",\"-80\",\"10,1\",\"71,1\",\"95,1\",,\"0020,1,1,000000,9,9\",\"06,006,9,1\",\"01,002,9,1\"\n",
+            "\"1\",\"2019-01-01T01:00:00\",\"FM-15\",\"40\",\"-80\",,,\"30,1\",\"72,1\",,,\n",
+        ];
+        let reports = parse_csv(&format!("{header}{}{}", rows[0], rows[1])).unwrap();
+        assert_eq!(reports[0].weather_code, Some((71, CodeTable::Wmo4677)));
+        assert_eq!((reports[0].snow_depth_cm, reports[0].snowfall_cm_h), (Some(20.0), Some(2.0)));
+        assert_eq!(reports[1].weather_code, Some((72, CodeTable::Wmo4680)));
     }
 
     #[test]

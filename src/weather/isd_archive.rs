@@ -19,7 +19,7 @@ use serde::{Deserialize, Serialize};
 
 use super::isd::{self, IsdReport};
 use super::open_meteo_provider::FetchError;
-use super::providers::{FieldValues, IsdFiles, NoWeather, WeatherProvider, distance_km};
+use super::providers::{Answer, IsdFiles, NoWeather, WeatherProvider, distance_km};
 use crate::retry::jittered_backoff;
 
 /// The station list, relative to the base URL.
@@ -331,7 +331,7 @@ impl WeatherProvider for IsdArchive {
         "isd"
     }
 
-    fn weather_at(&self, lat: f64, lon: f64, unix_time: f64) -> Result<FieldValues, NoWeather> {
+    fn weather_at(&self, lat: f64, lon: f64, unix_time: f64) -> Result<Answer, NoWeather> {
         self.loaded.read().expect("not poisoned").weather_at(lat, lon, unix_time)
     }
 }

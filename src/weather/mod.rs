@@ -4,6 +4,7 @@
 //! HTTP, the cache in the catalogue, `run --stages weather`) builds on these.
 
 pub mod attach;
+pub mod conditions;
 pub mod darksky;
 pub mod isd;
 pub mod isd_archive;
@@ -24,6 +25,14 @@ pub struct HourlyWeather {
     pub humidity_pct: Option<f64>,
     pub cloud_cover_pct: Option<f64>,
     pub wind_speed_m_s: Option<f64>,
+    /// The source's present-weather code for the hour and its code table.
+    pub weather_code: Option<(u8, conditions::CodeTable)>,
+    /// The source's own precipitation type where it gives one without a code (Dark Sky).
+    pub precip_type: Option<conditions::PrecipType>,
+    /// Snowfall over the hour, cm of snow.
+    pub snowfall_cm_h: Option<f64>,
+    /// Snow on the ground, cm.
+    pub snow_depth_cm: Option<f64>,
 }
 
 /// Relative humidity (percent) from air temperature and dew point (deg C), by the Magnus

@@ -275,6 +275,7 @@ fn location(object: &serde_json::Value) -> Result<LocationSeries, LocationError>
             wind_speed_m_s: wind[i],
             visibility_km: None,
             uv_index: None,
+            ..HourlyWeather::default()
         })
         .collect();
     Ok(LocationSeries { latitude, longitude, hours: series, shortwave_w_m2: shortwave })

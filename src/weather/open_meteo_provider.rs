@@ -38,7 +38,7 @@ use serde::{Deserialize, Serialize};
 
 use super::attach::{Hourly, instantaneous, preceding_hour_accumulation};
 use super::open_meteo::{self, CallLimits, OpenMeteoError, RateLimit};
-use super::providers::{FieldValues, NoWeather, Unsettled, WeatherProvider, field_values};
+use super::providers::{Answer, Conditions, FieldValues, NoWeather, Unsettled, WeatherProvider, field_values};
 use crate::catalogue::{Catalogue, FetchedDay, PendingScan, WeatherCache};
 use crate::retry::jittered_backoff;
 use crate::setting::InvalidSetting;
@@ -629,7 +629,7 @@ impl WeatherProvider for OpenMeteo {
         NAME
     }
 
-    fn weather_at(&self, lat: f64, lon: f64, unix_time: f64) -> Result<FieldValues, NoWeather> {
+    fn weather_at(&self, lat: f64, lon: f64, unix_time: f64) -> Result<Answer, NoWeather> {
         let (key, _, _) = self.grid_point(lat, lon);
         let loaded = self.loaded.read().expect("not poisoned");
         let series = loaded.get(&key).ok_or_else(|| NoWeather::NotFetched(format!("grid point {key} not fetched")))?;
@@ -651,12 +651,17 @@ impl WeatherProvider for OpenMeteo {
                 format!("Open-Meteo has no values at grid point {key} for this hour")
             }));
         }
-        Ok(values)
+        Ok(Answer { values, conditions: Conditions::default() })
     }
 
     fn supplies(&self, field: usize) -> bool {
         // precipitation_mm_h, temperature_c, humidity_pct, cloud_cover_pct, wind_speed_m_s
         matches!(field, 0 | 3..=6)
+    }
+
+    /// Not yet: the cache does not hold `weather_code`, `snowfall` and `snow_depth`.
+    fn supplies_conditions(&self) -> bool {
+        false
     }
 
     fn unsettled_at(&self, lat: f64, lon: f64, unix_time: f64) -> Option<Unsettled> {

@@ -12,7 +12,8 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use super::HourlyWeather;
-use super::attach::{Bracket, last_observation};
+use super::attach::{Bracket, last_observation, latest_report};
+use super::conditions::{CodeTable, PrecipType, ROAD_LOOKBACK_H, RoadHour};
 use super::darksky::{self, DarkSkyResponse};
 use super::isd::{self, IsdReport};
 
@@ -43,6 +44,62 @@ pub(crate) fn field_values(hour: &HourlyWeather) -> FieldValues {
     ]
 }
 
+/// The road-surface hours a provider gives a frame: index k is the hour k hours before the
+/// frame's (0: the frame's own), up to [`ROAD_LOOKBACK_H`].
+pub const ROAD_HOURS: usize = ROAD_LOOKBACK_H as usize + 1;
+
+/// What a provider says of the weather's kind at a place and time, besides [`FieldValues`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Conditions {
+    /// Its present-weather code and the code's table.
+    pub weather_code: Option<(u8, CodeTable)>,
+    /// Its own precipitation type where it gives one without a code (Dark Sky's `precipType`).
+    pub precip_type: Option<PrecipType>,
+    pub snowfall_cm_h: Option<f64>,
+    pub snow_depth_cm: Option<f64>,
+    /// The hours up to the frame's, for the road surface ([`ROAD_HOURS`]); an hour the
+    /// provider has nothing for has every value `None`.
+    pub road: [RoadHour; ROAD_HOURS],
+}
+
+impl Default for Conditions {
+    fn default() -> Self {
+        Conditions {
+            weather_code: None,
+            precip_type: None,
+            snowfall_cm_h: None,
+            snow_depth_cm: None,
+            road: std::array::from_fn(|k| RoadHour { hours_before: k as u32, ..RoadHour::default() }),
+        }
+    }
+}
+
+impl Conditions {
+    /// Whether it says anything of the frame's own time (the road hours aside).
+    pub fn is_empty(&self) -> bool {
+        self.weather_code.is_none()
+            && self.precip_type.is_none()
+            && self.snowfall_cm_h.is_none()
+            && self.snow_depth_cm.is_none()
+    }
+
+    /// The type of what falls by the code where there is one, else the source's own type.
+    /// `None` also where a code reports precipitation of unknown type.
+    pub fn falling(&self) -> Option<PrecipType> {
+        match self.weather_code {
+            Some(code) => code.1.decode(code.0).and_then(|present| present.precip),
+            None => self.precip_type,
+        }
+    }
+}
+
+/// Everything a provider knows at a place and time.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Answer {
+    pub values: FieldValues,
+    pub conditions: Conditions,
+}
+
 /// Why a provider has no final answer yet at a place and time.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Unsettled {
@@ -71,10 +128,15 @@ pub trait WeatherProvider: Send + Sync {
     /// The name recorded per field (`darksky`, `isd`).
     fn name(&self) -> &'static str;
     /// What the provider knows at this place and time; `Err` says why it knows nothing.
-    fn weather_at(&self, lat: f64, lon: f64, unix_time: f64) -> Result<FieldValues, NoWeather>;
+    fn weather_at(&self, lat: f64, lon: f64, unix_time: f64) -> Result<Answer, NoWeather>;
     /// Whether it ever has a value for field `f` (an index of [`FIELDS`]): Open-Meteo has no
     /// visibility or UV index.
     fn supplies(&self, _field: usize) -> bool {
+        true
+    }
+    /// Whether it ever gives [`Conditions`] (a present-weather code or type, snow, the road
+    /// hours).
+    fn supplies_conditions(&self) -> bool {
         true
     }
     /// Where it lacks a value at this place and time: whether that is not final (asked
@@ -136,13 +198,43 @@ struct Place {
     lon: f64,
     hours: Vec<i64>,
     columns: [Vec<Option<f64>>; 7],
+    precip_types: Vec<Option<PrecipType>>,
+    snowfall_cm_h: Vec<Option<f64>>,
 }
 
 impl Place {
     fn from_hours(lat: f64, lon: f64, by_hour: BTreeMap<i64, HourlyWeather>) -> Place {
         let hours: Vec<i64> = by_hour.keys().copied().collect();
         let columns = std::array::from_fn(|f| by_hour.values().map(|h| field_values(h)[f]).collect());
-        Place { lat, lon, hours, columns }
+        let precip_types = by_hour.values().map(|h| h.precip_type).collect();
+        let snowfall_cm_h = by_hour.values().map(|h| h.snowfall_cm_h).collect();
+        Place { lat, lon, hours, columns, precip_types, snowfall_cm_h }
+    }
+
+    /// The hour a category (Dark Sky's `precipType`) is read from at `time`: the nearest of
+    /// the two around it (a type is not interpolated).
+    fn nearest_hour(&self, time: f64) -> Option<usize> {
+        Some(match Bracket::find(&self.hours, time)? {
+            Bracket::At(i) => i,
+            Bracket::Between { before, weight } => before + usize::from(weight >= 0.5),
+        })
+    }
+
+    /// The road hours before `time`: Dark Sky's hourly points are instants at the start of
+    /// each hour, so hour k is the point k hours before the frame's hour's start.
+    fn road_hours(&self, time: f64) -> [RoadHour; ROAD_HOURS] {
+        const PRECIPITATION: usize = 0;
+        const TEMPERATURE: usize = 3;
+        let frame_hour = (time / 3600.0).floor() as i64 * 3600;
+        std::array::from_fn(|k| {
+            let mut hour = RoadHour { hours_before: k as u32, ..RoadHour::default() };
+            if let Ok(i) = self.hours.binary_search(&(frame_hour - k as i64 * 3600)) {
+                hour.precipitation_mm_h = self.columns[PRECIPITATION][i];
+                hour.temperature_c = self.columns[TEMPERATURE][i];
+                hour.precip_type = self.precip_types[i];
+            }
+            hour
+        })
     }
 }
 
@@ -203,7 +295,7 @@ impl WeatherProvider for DarkSkyCache {
         "darksky"
     }
 
-    fn weather_at(&self, lat: f64, lon: f64, unix_time: f64) -> Result<FieldValues, NoWeather> {
+    fn weather_at(&self, lat: f64, lon: f64, unix_time: f64) -> Result<Answer, NoWeather> {
         let (place, km) = nearest(&self.places, (lat, lon), |p| (p.lat, p.lon))
             .ok_or_else(|| NoWeather::TooFar("empty cache".into()))?;
         if km > self.max_distance_km {
@@ -217,7 +309,18 @@ impl WeatherProvider for DarkSkyCache {
         if values.iter().all(Option::is_none) {
             return Err(NoWeather::NoReport("no Dark Sky hours around this time".into()));
         }
-        Ok(values)
+        let nearest = place.nearest_hour(unix_time);
+        let conditions = Conditions {
+            // Dark Sky sets precipType only where precipIntensity > 0: an hour without it
+            // but with an intensity of 0 has nothing falling.
+            precip_type: nearest.and_then(|i| {
+                place.precip_types[i].or_else(|| (place.columns[0][i] == Some(0.0)).then_some(PrecipType::None))
+            }),
+            snowfall_cm_h: bracket.and_then(|b| b.interpolate(&place.snowfall_cm_h)),
+            road: place.road_hours(unix_time),
+            ..Conditions::default()
+        };
+        Ok(Answer { values, conditions })
     }
 }
 
@@ -228,7 +331,14 @@ struct Station {
     lon: f64,
     times: Vec<i64>,
     columns: [Vec<Option<f64>>; 7],
+    weather_codes: Vec<Option<(u8, CodeTable)>>,
+    snowfall_cm_h: Vec<Option<f64>>,
+    snow_depth_cm: Vec<Option<f64>>,
 }
+
+/// How long a station's snow depth holds: most stations report it once a day (the 06 or 12
+/// UTC synoptic report), and it changes slowly.
+const SNOW_DEPTH_HOLDS_S: f64 = 86_400.0;
 
 /// NOAA ISD reports, grouped by station.
 pub struct IsdFiles {
@@ -297,7 +407,43 @@ impl Station {
                 })
                 .collect()
         });
-        Some(Station { id, lat, lon, times: reports.iter().map(|r| r.time).collect(), columns })
+        Some(Station {
+            id,
+            lat,
+            lon,
+            times: reports.iter().map(|r| r.time).collect(),
+            columns,
+            weather_codes: reports.iter().map(|r| r.weather_code).collect(),
+            snowfall_cm_h: reports.iter().map(|r| r.snowfall_cm_h).collect(),
+            snow_depth_cm: reports.iter().map(|r| r.snow_depth_cm).collect(),
+        })
+    }
+
+    /// What the station says of the weather's kind at `time`. A present-weather code is the
+    /// latest report's only (an older report's "rain" does not hold through a newer report
+    /// without a group); snowfall holds like the other fields, snow depth for a day.
+    fn conditions_at(&self, time: f64, max_age_s: f64) -> Conditions {
+        const PRECIPITATION: usize = 0;
+        const TEMPERATURE: usize = 3;
+        let road = std::array::from_fn(|k| {
+            // Hour k: the reports of the hour that ends k hours before the frame.
+            let end = time - k as f64 * 3600.0;
+            let code = latest_report(&self.times, &self.weather_codes, end, 3600.0);
+            RoadHour {
+                hours_before: k as u32,
+                precipitation_mm_h: last_observation(&self.times, &self.columns[PRECIPITATION], end, 3600.0),
+                precip_type: code.and_then(|(code, table)| table.decode(code)?.precip),
+                temperature_c: last_observation(&self.times, &self.columns[TEMPERATURE], end, max_age_s),
+                snow_depth_cm: last_observation(&self.times, &self.snow_depth_cm, end, SNOW_DEPTH_HOLDS_S),
+            }
+        });
+        Conditions {
+            weather_code: latest_report(&self.times, &self.weather_codes, time, max_age_s),
+            precip_type: None,
+            snowfall_cm_h: last_observation(&self.times, &self.snowfall_cm_h, time, max_age_s),
+            snow_depth_cm: last_observation(&self.times, &self.snow_depth_cm, time, SNOW_DEPTH_HOLDS_S),
+            road,
+        }
     }
 }
 
@@ -306,7 +452,7 @@ impl WeatherProvider for IsdFiles {
         "isd"
     }
 
-    fn weather_at(&self, lat: f64, lon: f64, unix_time: f64) -> Result<FieldValues, NoWeather> {
+    fn weather_at(&self, lat: f64, lon: f64, unix_time: f64) -> Result<Answer, NoWeather> {
         let (station, km) = nearest(&self.stations, (lat, lon), |s| (s.lat, s.lon))
             .ok_or_else(|| NoWeather::TooFar("no ISD station with reports near the frame".into()))?;
         if km > self.max_distance_km {
@@ -317,14 +463,15 @@ impl WeatherProvider for IsdFiles {
         }
         let values: FieldValues =
             std::array::from_fn(|f| last_observation(&station.times, &station.columns[f], unix_time, self.max_age_s));
-        if values.iter().all(Option::is_none) {
+        let conditions = station.conditions_at(unix_time, self.max_age_s);
+        if values.iter().all(Option::is_none) && conditions.is_empty() {
             return Err(NoWeather::NoReport(format!(
                 "no report of station {} within {} minutes before",
                 station.id,
                 self.max_age_s / 60.0
             )));
         }
-        Ok(values)
+        Ok(Answer { values, conditions })
     }
 }
 
@@ -349,5 +496,157 @@ mod tests {
         assert_eq!(no_hours, NoWeather::NoReport("no Dark Sky hours around this time".into()));
         let empty = DarkSkyCache { places: Vec::new(), max_distance_km: 10.0 };
         assert!(matches!(empty.weather_at(40.44, -79.99, 0.0), Err(NoWeather::TooFar(_))));
+    }
+
+    use crate::weather::conditions::{self, Condition, ConditionInputs, RoadSurface};
+
+    const JAN_1_2019: i64 = 1_546_300_800;
+
+    /// One station's hourly METARs (FM-15 at :51 past each hour from 2019-01-01 00 UTC): per
+    /// hour `(TMP, AA1, MW1, AJ1)` as ISD writes them, "" for an absent group.
+    fn isd_station(hours: &[(&str, &str, &str, &str)]) -> IsdFiles {
+        let mut text = String::from(
+            "\"STATION\",\"DATE\",\"REPORT_TYPE\",\"LATITUDE\",\"LONGITUDE\",\"TMP\",\"AA1\",\"MW1\",\"AJ1\"\n",
+        );
+        for (h, (tmp, aa1, mw1, aj1)) in hours.iter().enumerate() {
+            let time = chrono::DateTime::from_timestamp(JAN_1_2019 + h as i64 * 3600 + 51 * 60, 0).unwrap();
+            let date = time.format("%Y-%m-%dT%H:%M:%S");
+            text.push_str(&format!(
+                "\"72520\",\"{date}\",\"FM-15\",\"40.35\",\"-79.92\",\"{tmp}\",\"{aa1}\",\"{mw1}\",\"{aj1}\"\n"
+            ));
+        }
+        let reports = isd::parse_csv(&text).unwrap();
+        assert_eq!(reports.len(), hours.len());
+        IsdFiles::from_reports(BTreeMap::from([("72520".to_string(), reports)]), 30.0, 90.0)
+    }
+
+    /// A frame at :55 past hour `h`.
+    fn at(h: usize) -> f64 {
+        (JAN_1_2019 + h as i64 * 3600 + 55 * 60) as f64
+    }
+
+    fn condition_of(answer: &Answer) -> Option<Condition> {
+        conditions::condition(&ConditionInputs {
+            present: answer.conditions.weather_code.and_then(|(code, table)| table.decode(code)),
+            precip_type: answer.conditions.precip_type,
+            precipitation_mm_h: answer.values[0],
+            cloud_cover_pct: answer.values[5],
+            visibility_km: answer.values[1],
+        })
+    }
+
+    #[test]
+    fn isd_snow_sleet_fog_and_thunderstorm_hours() {
+        let dry = "01,0000,9,1";
+        let station = isd_station(&[
+            ("-0050,1", "01,0010,9,1", "71,1", "0012,1,1,000000,9,9"),
+            ("-0010,1", "01,0008,9,1", "79,1", ""),
+            ("+0020,1", dry, "45,1", ""),
+            ("+0220,1", "01,0120,9,1", "95,1", ""),
+            ("+0200,1", dry, "", ""),
+        ]);
+        let answers: Vec<Answer> = (0..5).map(|h| station.weather_at(40.35, -79.92, at(h)).unwrap()).collect();
+        let codes: Vec<_> = answers.iter().map(|a| a.conditions.weather_code.map(|(code, _)| code)).collect();
+        assert_eq!(codes, [Some(71), Some(79), Some(45), Some(95), None]);
+        assert!(answers[..4].iter().all(|a| a.conditions.weather_code.unwrap().1 == CodeTable::Wmo4677));
+        let classes: Vec<_> = answers.iter().map(condition_of).collect();
+        // The last hour: no code, nothing measured, no cloud cover: no class.
+        let expected =
+            [Some(Condition::Snow), Some(Condition::Sleet), Some(Condition::Fog), Some(Condition::Thunderstorm), None];
+        assert_eq!(classes, expected);
+        // The snow depth holds for a day after its report (synoptic stations give it daily).
+        assert_eq!(answers[4].conditions.snow_depth_cm, Some(12.0));
+        let day_later = station.weather_at(40.35, -79.92, at(0) + 86_400.0 - 60.0);
+        assert!(day_later.is_err(), "no report within 90 minutes: the station knows nothing then");
+    }
+
+    /// The road at :55 past each hour of `station`'s series.
+    fn road_by_hour(station: &IsdFiles, hours: usize) -> Vec<Option<RoadSurface>> {
+        (0..hours)
+            .map(|h| conditions::road_surface(&station.weather_at(40.35, -79.92, at(h)).unwrap().conditions.road))
+            .collect()
+    }
+
+    #[test]
+    fn isd_road_after_rain_at_15_c_dries_in_three_hours() {
+        let rain = ("+0150,1", "01,0020,9,1", "61,1", "");
+        let dry = ("+0150,1", "01,0000,9,1", "", "");
+        let station = isd_station(&[rain, rain, dry, dry, dry, dry, dry, dry]);
+        use RoadSurface::{Dry, Wet};
+        // Rain in hours 0 and 1; wet up to three hours after the last (hour 4), then dry.
+        assert_eq!(road_by_hour(&station, 8), [Wet, Wet, Wet, Wet, Wet, Dry, Dry, Dry].map(Some));
+    }
+
+    #[test]
+    fn isd_road_under_snow_at_minus_5_c_for_days_and_after_freezing_rain() {
+        // Snow falls for three hours, then three days dry at -5 C, the depth reported daily
+        // at 12 UTC (as synoptic stations do).
+        let mut hours = vec![("-0050,1", "01,0010,9,1", "71,1", "0002,1,1,000000,9,9"); 3];
+        for h in 3..72 {
+            let depth = if h % 24 == 12 { "0015,1,1,000000,9,9" } else { "" };
+            hours.push(("-0050,1", "01,0000,9,1", "", depth));
+        }
+        let station = isd_station(&hours);
+        assert!(road_by_hour(&station, 72).iter().all(|r| *r == Some(RoadSurface::Snow)));
+        // Freezing rain for two hours at -1 C: ice then, and for three hours after.
+        let freezing = ("-0010,1", "01,0005,9,1", "66,1", "");
+        let dry = ("-0010,1", "01,0000,9,1", "", "");
+        let station = isd_station(&[freezing, freezing, dry, dry, dry, dry, dry]);
+        use RoadSurface::{Dry, Ice};
+        assert_eq!(road_by_hour(&station, 7), [Ice, Ice, Ice, Ice, Ice, Dry, Dry].map(Some));
+    }
+
+    /// A Dark Sky place with hourly points from 2019-01-01 00 UTC: (precipIntensity mm/h,
+    /// precipType, temperature).
+    fn darksky_place(hours: &[(f64, Option<PrecipType>, f64)]) -> DarkSkyCache {
+        let by_hour = hours
+            .iter()
+            .enumerate()
+            .map(|(h, &(mm_h, precip_type, temperature))| {
+                let hour = JAN_1_2019 + h as i64 * 3600;
+                let weather = HourlyWeather {
+                    hour,
+                    precipitation_mm_h: Some(mm_h),
+                    temperature_c: Some(temperature),
+                    cloud_cover_pct: Some(100.0),
+                    visibility_km: Some(if mm_h > 0.0 { 3.0 } else { 16.0 }),
+                    precip_type,
+                    ..HourlyWeather::default()
+                };
+                (hour, weather)
+            })
+            .collect();
+        DarkSkyCache { places: vec![Place::from_hours(40.44, -79.99, by_hour)], max_distance_km: 10.0 }
+    }
+
+    #[test]
+    fn darksky_types_by_the_nearest_hour_and_the_road_from_its_hours() {
+        let (snow, sleet, rain) = (Some(PrecipType::Snow), Some(PrecipType::Sleet), Some(PrecipType::Rain));
+        let cache = darksky_place(&[
+            (1.2, snow, -5.0),
+            (0.6, sleet, -1.0),
+            (2.0, rain, 15.0),
+            (0.0, None, 15.0),
+            (0.0, None, 15.0),
+            (0.0, None, 15.0),
+            (0.0, None, 15.0),
+            (0.0, None, 15.0),
+            (0.0, None, 15.0),
+        ]);
+        let answer = |seconds: f64| cache.weather_at(40.44, -79.99, JAN_1_2019 as f64 + seconds).unwrap();
+        // The type of the nearest hourly point: not interpolated.
+        assert_eq!(answer(1200.0).conditions.precip_type, snow);
+        assert_eq!(answer(2400.0).conditions.precip_type, sleet);
+        assert_eq!(condition_of(&answer(2400.0)), Some(Condition::Sleet));
+        assert_eq!(condition_of(&answer(7200.0)), Some(Condition::Rain));
+        // An hour with an intensity of 0 and no type: nothing falls.
+        assert_eq!(answer(3.0 * 3600.0).conditions.precip_type, Some(PrecipType::None));
+        assert_eq!(condition_of(&answer(3.0 * 3600.0)), Some(Condition::Overcast));
+        // The road: snow while snowing at -5 C; rain at 02 wets it until 05, then it dries.
+        let road = |h: i64| conditions::road_surface(&answer(h as f64 * 3600.0 + 1800.0).conditions.road);
+        use RoadSurface::{Dry, Snow, Wet};
+        let roads: Vec<_> = (0..8).map(road).collect();
+        // 01: sleet falling now at -1 C is snow on the road.
+        assert_eq!(roads, [Snow, Snow, Wet, Wet, Wet, Wet, Dry, Dry].map(Some));
     }
 }

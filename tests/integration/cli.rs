@@ -7,7 +7,9 @@ use rusqlite::types::Value;
 use crate::on_both_catalogues;
 use crate::util::{Db, TestCatalogue, assert_exit, fixture, stderr, stdout, synthetic_manifest};
 
-const LABELS_COLUMNS: [&str; 36] = [
+/// The view lists the labels added after it landed at its end (`Column::since`), so that
+/// PostgreSQL can replace it under the views analysts built on it.
+const LABELS_COLUMNS: [&str; 45] = [
     "frame_id",
     "trip_id",
     "sensor",
@@ -44,6 +46,15 @@ const LABELS_COLUMNS: [&str; 36] = [
     "motion_blur",
     "glare_pct",
     "glare_blobs",
+    "time_of_day",
+    "twilight",
+    "precip_type",
+    "weather_code",
+    "weather_code_table",
+    "condition",
+    "snowfall_cm_h",
+    "snow_depth_cm",
+    "road_surface",
 ];
 
 fn demo(catalogue: &TestCatalogue) {

@@ -41,7 +41,9 @@ fn parquet_has_proper_types_and_the_same_values(db: Db) {
     expect_type("sun_altitude_deg", DataType::Float64);
     expect_type("trip_id", DataType::Utf8);
     expect_type("lidar_points", DataType::Int64);
-    assert_eq!(schema.fields().len(), 36);
+    expect_type("weather_code", DataType::Int64);
+    expect_type("snow_depth_cm", DataType::Float64);
+    assert_eq!(schema.fields().len(), 45);
     let batches: Vec<_> = reader.build().unwrap().map(Result::unwrap).collect();
     let rows: usize = batches.iter().map(|b| b.num_rows()).sum();
     assert_eq!(rows, 70);

@@ -183,7 +183,11 @@ fn a_catalogue_from_before_a_stage_gains_its_table_and_labels(db: Db) {
     let manifest = fixture("demo/manifest.csv");
     assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap()]), 0);
     let columns = catalogue.columns("labels");
-    assert_eq!(&columns[columns.len() - 7..], QUALITY_LABELS);
+    let quality_labels = |columns: &[String]| {
+        let at = columns.iter().position(|c| c == QUALITY_LABELS[0]).expect("the quality labels");
+        columns[at..at + QUALITY_LABELS.len()].to_vec()
+    };
+    assert_eq!(quality_labels(&columns), QUALITY_LABELS);
     // Back to what the landed migrations left: no quality table, their view.
     let old_view = old_labels_view(db);
     catalogue.execute(&format!("DROP VIEW labels; DROP TABLE quality; {old_view}"));
@@ -195,8 +199,8 @@ fn a_catalogue_from_before_a_stage_gains_its_table_and_labels(db: Db) {
     let output = catalogue.run(&["run", "--stages", "sun,quality"]);
     assert_exit(&output, 0);
     let columns = catalogue.columns("labels");
-    assert_eq!(columns.len(), 36, "{columns:?}");
-    assert_eq!(&columns[columns.len() - 7..], QUALITY_LABELS);
+    assert_eq!(columns.len(), 45, "{columns:?}");
+    assert_eq!(quality_labels(&columns), QUALITY_LABELS);
     assert_eq!(catalogue.count("SELECT count(*) FROM labels WHERE luma_mean IS NOT NULL"), 30);
     assert_eq!(catalogue.count("SELECT count(*) FROM analyst_view WHERE sun_altitude_deg IS NOT NULL"), 60);
     // Opening again changes nothing (the view is the declarations' already).

@@ -35,12 +35,13 @@ fn every_recipe_runs_and_gives_the_known_answers(db: Db) {
     assert_exit(&catalogue.run(&["run"]), 0);
 
     let recipes = recipes(db);
-    assert_eq!(recipes.len(), 11, "{:?}", recipes.iter().map(|r| &r.0).collect::<Vec<_>>());
+    assert_eq!(recipes.len(), 15, "{:?}", recipes.iter().map(|r| &r.0).collect::<Vec<_>>());
     let run = |name: &str| -> Vec<Vec<Value>> {
         let (_, sql) = recipes.iter().find(|(n, _)| n == name).unwrap_or_else(|| panic!("no recipe {name}"));
         catalogue.query(sql)
     };
     let text = |s: &str| Value::Text(s.into());
+    let zero = || Value::Real(0.0);
 
     // Dawn and dusk trips: every frame at low sun; the noon trip: none.
     assert_eq!(
@@ -49,6 +50,17 @@ fn every_recipe_runs_and_gives_the_known_answers(db: Db) {
             vec![text("2017-02-14-dusk-aa90"), Value::Integer(10), Value::Real(1.0)],
             vec![text("2017-06-21-dawn-0f3a"), Value::Integer(30), Value::Real(1.0)],
             vec![text("2017-12-05-noon-7c21"), Value::Integer(30), Value::Real(0.0)],
+        ]
+    );
+    // The demo's frames are all by day (its dawn trip starts ten minutes after sunrise).
+    let all_day =
+        |trip: &str, frames| vec![text(trip), Value::Integer(frames), Value::Real(1.0), zero(), zero(), zero()];
+    assert_eq!(
+        run("time_of_day_share_per_trip"),
+        vec![
+            all_day("2017-02-14-dusk-aa90", 10),
+            all_day("2017-06-21-dawn-0f3a", 30),
+            all_day("2017-12-05-noon-7c21", 30)
         ]
     );
     // The dawn camera looks east-north-east into the rising sun, the dusk one west-south-west
@@ -242,4 +254,159 @@ fn frame_id(value: &Value) -> i64 {
     }
 }
 
-on_both_catalogues!(every_recipe_runs_and_gives_the_known_answers);
+/// Frames through a night and a day in Pittsburgh around the 2017 summer solstice (sunset
+/// 00:53 UTC, civil dusk until 01:27, civil dawn from 09:17, sunrise 09:50: skyfield), from a
+/// camera looking at the sun's azimuth and pitched down 10 degrees: before sunrise the sun's
+/// direction is inside its image, but the sun is below the horizon.
+fn time_of_day_and_the_sun_in_view_through_a_night(db: Db) {
+    let Some(catalogue) = TestCatalogue::on(db) else { return };
+    // (time, heading: the sun's azimuth then, within a degree, from skyfield)
+    let frames = [
+        ("2017-06-22T00:40:00Z", 300.0), // day, just before sunset
+        ("2017-06-22T01:10:00Z", 305.0), // dusk, civil
+        ("2017-06-22T01:20:00Z", 307.0), // dusk, civil
+        ("2017-06-22T01:45:00Z", 311.0), // night, nautical
+        ("2017-06-22T02:30:00Z", 320.0), // night, astronomical
+        ("2017-06-22T05:30:00Z", 2.0),   // night, below -18
+        ("2017-06-22T09:20:00Z", 53.0),  // dawn, civil
+        ("2017-06-22T09:40:00Z", 56.0),  // dawn, civil: the centre projects into the image
+        ("2017-06-22T09:55:00Z", 58.5),  // day: the sun is up and in view
+        ("2017-06-22T16:00:00Z", 180.0), // day, a 66-degree sun above the image
+    ];
+    let mut manifest = String::from("trip_id,sensor,time,lat,lon,alt_m,heading_deg\n");
+    for (time, heading) in frames {
+        manifest.push_str(&format!("night,cam,{time},40.4406,-79.9959,260.0,{heading}\n"));
+    }
+    let manifest = catalogue.write("night.csv", &manifest);
+    let config = catalogue
+        .write("drivemeta.toml", "[sun.sensors.cam]\nhorizontal_deg = 90.0\nvertical_deg = 60.0\npitch_deg = -10.0\n");
+    assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap()]), 0);
+    assert_exit(&catalogue.run(&["run", "--config", config.to_str().unwrap()]), 0);
+    let rows = catalogue.query(
+        "SELECT time_of_day, coalesce(twilight, '-'), sun_in_fov, round(sun_altitude_deg) FROM labels ORDER BY frame_id",
+    );
+    let texts: Vec<String> =
+        rows.iter().map(|row| format!("{:?} {:?} {:?} {:?}", row[0], row[1], row[2], row[3])).collect();
+    let expected = [
+        ("day", "-", 1),
+        ("dusk", "civil", 0),
+        ("dusk", "civil", 0),
+        ("night", "nautical", 0),
+        ("night", "astronomical", 0),
+        ("night", "-", 0),
+        ("dawn", "civil", 0),
+        ("dawn", "civil", 0),
+        ("day", "-", 1),
+        ("day", "-", 0),
+    ];
+    assert_eq!(rows.len(), expected.len(), "{texts:#?}");
+    for (row, (time_of_day, twilight, in_view)) in rows.iter().zip(expected) {
+        assert_eq!(row[0], Value::Text(time_of_day.into()), "{texts:#?}");
+        assert_eq!(row[1], Value::Text(twilight.into()), "{texts:#?}");
+        assert_eq!(row[2], Value::Integer(in_view), "{texts:#?}");
+    }
+    let recipes = recipes(db);
+    let (_, sql) = recipes.iter().find(|(n, _)| n == "time_of_day_share_per_trip").unwrap();
+    // 3 of 10 by day, 2 at dawn, 2 at dusk, 3 at night; from label_cells.
+    assert_eq!(
+        catalogue.query(sql),
+        vec![vec![
+            Value::Text("night".into()),
+            Value::Integer(10),
+            Value::Real(0.3),
+            Value::Real(0.2),
+            Value::Real(0.2),
+            Value::Real(0.3)
+        ]]
+    );
+}
+
+on_both_catalogues!(
+    every_recipe_runs_and_gives_the_known_answers,
+    time_of_day_and_the_sun_in_view_through_a_night,
+    snow_and_a_wet_road_through_a_winter_day
+);
+
+/// A winter day in Pittsburgh from one ISD station's hourly METARs (written here, in ISD's
+/// format): snow at -5 C in the night with 10 cm lying, a dry afternoon at +3 C after the
+/// snow depth went to 0, rain before sunset (22:26 UTC), then dry. The frames: in the
+/// snowy night, at noon, in the rain with the sun low, and an hour after the rain.
+fn snow_and_a_wet_road_through_a_winter_day(db: Db) {
+    let Some(catalogue) = TestCatalogue::on(db) else { return };
+    let mut isd = String::from(
+        "\"STATION\",\"DATE\",\"REPORT_TYPE\",\"LATITUDE\",\"LONGITUDE\",\"TMP\",\"AA1\",\"MW1\",\"AJ1\",\"AL1\"\n",
+    );
+    for h in 0..24 {
+        let (tmp, aa1, mw1, aj1, al1) = match h {
+            0 => ("-0050,1", "01,0010,9,1", "71,1", "0010,1,1,000000,9,9", "01,001,9,1"),
+            1..=4 => ("-0050,1", "01,0010,9,1", "71,1", "", "01,001,9,1"),
+            5..=11 => ("-0030,1", "01,0000,9,1", "", "", ""),
+            12 => ("+0030,1", "01,0000,9,1", "", "0000,1,1,000000,9,9", ""),
+            20 | 21 => ("+0030,1", "01,0020,9,1", "61,1", "", ""),
+            _ => ("+0030,1", "01,0000,9,1", "", "", ""),
+        };
+        isd.push_str(&format!(
+            "\"72520094823\",\"2019-01-20T{h:02}:51:00\",\"FM-15\",\"40.355\",\"-79.922\",\"{tmp}\",\"{aa1}\",\"{mw1}\",\"{aj1}\",\"{al1}\"\n"
+        ));
+    }
+    catalogue.write("72520094823.csv", &isd);
+    let mut manifest = String::from("trip_id,sensor,kind,time,lat,lon,alt_m,heading_deg\n");
+    for time in ["2019-01-20T03:55:00Z", "2019-01-20T17:55:00Z", "2019-01-20T21:55:00Z", "2019-01-20T23:30:00Z"] {
+        manifest.push_str(&format!("winter,cam,image,{time},40.4406,-79.9959,260.0,90.0\n"));
+    }
+    let manifest = catalogue.write("winter.csv", &manifest);
+    let config = catalogue.write(
+        "drivemeta.toml",
+        "[weather]\nproviders = [\"isd\"]\nisd = { path = \"72520094823.csv\", max_distance_km = 30, max_age_minutes = 90 }\n",
+    );
+    assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap()]), 0);
+    assert_exit(&catalogue.run(&["run", "--stages", "sun,weather", "--config", config.to_str().unwrap()]), 0);
+    let rows = catalogue.query(
+        "SELECT l.time_of_day, l.precip_type, l.weather_code, l.weather_code_table, l.condition, l.snowfall_cm_h,
+                l.snow_depth_cm, l.road_surface, w.condition_sources
+         FROM labels l JOIN weather w USING (frame_id) ORDER BY frame_id",
+    );
+    let text = |s: &str| Value::Text(s.into());
+    let (null, real) = (Value::Null, Value::Real);
+    let expected = [
+        // 03:55: the 03:51 report's snow (4677 71), 10 cm lying since 00:51.
+        vec![text("night"), text("snow"), Value::Integer(71), text("wmo4677"), text("snow"), real(1.0), real(10.0)],
+        // 17:55: dry at +3 C, the snow gone (0 cm at 12:51); no cloud cover reported: no class.
+        vec![text("day"), text("none"), null.clone(), null.clone(), null.clone(), null.clone(), real(0.0)],
+        // 21:55: the 21:51 report's rain.
+        vec![text("day"), text("rain"), Value::Integer(61), text("wmo4677"), text("rain"), null.clone(), real(0.0)],
+        vec![text("night"), text("none"), null.clone(), null.clone(), null.clone(), null.clone(), real(0.0)],
+    ];
+    let conditions: Vec<Vec<Value>> = rows.iter().map(|row| row[..7].to_vec()).collect();
+    assert_eq!(conditions, expected);
+    let roads: Vec<&Value> = rows.iter().map(|row| &row[7]).collect();
+    assert_eq!(roads, [&text("snow"), &text("dry"), &text("wet"), &text("wet")]);
+    let sources: Vec<&Value> = rows.iter().map(|row| &row[8]).collect();
+    // Present weather from ISD where a report has a code; the dry hours' "none" is the amount's.
+    assert_eq!(sources, [&text("iiii"), &text("--ii"), &text("i-ii"), &text("--ii")]);
+
+    let recipes = recipes(db);
+    let run = |name: &str| -> Vec<Vec<Value>> {
+        let (_, sql) = recipes.iter().find(|(n, _)| n == name).unwrap_or_else(|| panic!("no recipe {name}"));
+        catalogue.query(sql)
+    };
+    let frame_ids = |rows: Vec<Vec<Value>>| -> Vec<Value> { rows.into_iter().map(|row| row[6].clone()).collect() };
+    assert_eq!(frame_ids(run("snowy_night_frames")), [Value::Integer(1)]);
+    assert_eq!(frame_ids(run("wet_road_low_sun_frames")), [Value::Integer(3)]);
+    // One month: of the 2 frames with a class one is snow (the other rain); of 4 roads 2 wet, 1 snowy.
+    let months = run("conditions_per_month");
+    let zero = || real(0.0);
+    assert_eq!(
+        months,
+        vec![vec![
+            text("2019-01"),
+            Value::Integer(2),
+            real(0.5),
+            zero(),
+            Value::Integer(4),
+            real(0.5),
+            real(0.25),
+            zero()
+        ]]
+    );
+}

@@ -1,7 +1,8 @@
 //! The sun stage's geometry against skyfield (the tool Pit30M used), on the committed oracle
-//! table `tests/data/oracle/sun_skyfield.csv` (made by `scripts/oracle_sun_skyfield.py`).
+//! table `tests/data/oracle/sun_skyfield.csv` (made by `scripts/oracle_sun_skyfield.py`), and
+//! its time of day and twilight against skyfield's phases (`sun_twilight_skyfield.csv`).
 
-use drivemeta::solar::{Atmosphere, sun_position};
+use drivemeta::solar::{Atmosphere, TimeOfDay, Twilight, sun_is_up, sun_position};
 use drivemeta::timescale::{Ut1JulianDate, UtcNanos};
 
 struct Errors {
@@ -63,4 +64,50 @@ fn geometric_altitude_within_0_0003_deg_of_skyfield_in_pittsburgh_2017_2018() {
     assert!(errors.azimuth < 0.0003, "max azimuth error {}", errors.azimuth);
     // Different refraction models (SPA's vs skyfield's Bennett); close above the horizon.
     assert!(errors.refracted < 0.005, "max refracted error {}", errors.refracted);
+}
+
+/// skyfield's `dark_twilight_day` phase (0 dark .. 4 day) as drivemeta's time of day and
+/// twilight, with whether the sun is rising.
+fn expected_time_of_day(phase: u8, rising: bool) -> (TimeOfDay, Option<Twilight>) {
+    match phase {
+        4 => (TimeOfDay::Day, None),
+        3 if rising => (TimeOfDay::Dawn, Some(Twilight::Civil)),
+        3 => (TimeOfDay::Dusk, Some(Twilight::Civil)),
+        2 => (TimeOfDay::Night, Some(Twilight::Nautical)),
+        1 => (TimeOfDay::Night, Some(Twilight::Astronomical)),
+        0 => (TimeOfDay::Night, None),
+        other => panic!("skyfield phase {other}"),
+    }
+}
+
+/// Time of day and twilight against skyfield's phases around every sunrise, sunset and
+/// twilight edge of 64 days at eight latitudes (0 to 78 N, and 34 S), midsummer and midwinter
+/// included: the table `tests/data/oracle/sun_twilight_skyfield.csv`, made by
+/// `scripts/oracle_twilight_skyfield.py`, leaves out instants within 5 s of a change.
+#[test]
+fn time_of_day_and_twilight_equal_skyfields_phases_at_every_latitude() {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/oracle/sun_twilight_skyfield.csv");
+    let mut reader = csv::Reader::from_path(path).expect("oracle table");
+    let (mut rows, mut wrong) = (0, Vec::new());
+    let mut per_class = std::collections::BTreeMap::<&str, usize>::new();
+    for record in reader.records() {
+        let record = record.unwrap();
+        let number = |i: usize| record[i].parse::<f64>().unwrap();
+        let time = UtcNanos::parse_rfc3339(&record[1]).unwrap();
+        let sun = sun_position(Ut1JulianDate::from_utc(time), number(2), number(3), number(4), Atmosphere::default())
+            .unwrap();
+        let expected = expected_time_of_day(record[6].parse().unwrap(), &record[7] == "1");
+        let got = (TimeOfDay::of(sun.altitude_deg, sun.azimuth_deg), Twilight::of(sun.altitude_deg));
+        // The sun is in view (above the horizon) exactly by skyfield's day.
+        assert_eq!(sun_is_up(sun.altitude_deg), expected.0 == TimeOfDay::Day, "{record:?}");
+        if got != expected {
+            wrong.push(format!("{record:?}: got {got:?}, skyfield {expected:?}"));
+        }
+        *per_class.entry(got.0.as_str()).or_default() += 1;
+        rows += 1;
+    }
+    eprintln!("time of day against skyfield: {rows} rows ({per_class:?}), {} differ", wrong.len());
+    assert!(rows >= 3000, "oracle has {rows} rows");
+    assert!(per_class.values().all(|&n| n >= 300), "every class is well represented: {per_class:?}");
+    assert!(wrong.is_empty(), "{}", wrong.join("\n"));
 }

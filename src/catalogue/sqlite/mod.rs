@@ -224,8 +224,15 @@ mod tests {
     }
 
     fn done(frame_id: i64) -> FrameOutcome {
-        let values =
-            vec![Value::Real(frame_id as f64), Value::Real(1.0), Value::Real(2.0), Value::Null, Value::Integer(0)];
+        let values = vec![
+            Value::Real(frame_id as f64),
+            Value::Real(1.0),
+            Value::Real(2.0),
+            Value::Null,
+            Value::Integer(0),
+            Value::Text("day".into()),
+            Value::Null,
+        ];
         FrameOutcome::Done { frame_id, values }
     }
 
