@@ -21,6 +21,7 @@ use sqlx::Row;
 
 use super::{Backend, Catalogue, Dialect, now_text};
 use crate::weather::HourlyWeather;
+use crate::weather::conditions::CodeTable;
 use crate::weather::open_meteo::CallLimits;
 
 #[derive(Debug, thiserror::Error)]
@@ -53,6 +54,8 @@ pub struct FetchedDay {
     pub missing_hours: u32,
     /// When it was (last) fetched, Unix seconds.
     pub fetched_at_s: Option<f64>,
+    /// The set of variables it was fetched with ([`CACHE_VARIABLES`] now).
+    pub variables: u32,
 }
 
 impl FetchedDay {
@@ -64,10 +67,15 @@ impl FetchedDay {
             || self.fetched_at_s.is_some_and(|at| at - ((self.day + 1) * 86_400) as f64 >= recheck_s)
     }
 
-    /// Whether a run that started at `since_s` needs no request for it: complete, fetched
-    /// in this run already, or with final gaps.
+    /// Whether a run that started at `since_s` needs no request for it: fetched in this run
+    /// already, or with the variables asked for now and complete or with final gaps.
     pub fn settled(&self, since_s: f64, recheck_s: f64) -> bool {
-        self.gaps_final(recheck_s) || self.fetched_at_s.is_some_and(|at| at >= since_s)
+        (!self.outdated() && self.gaps_final(recheck_s)) || self.fetched_at_s.is_some_and(|at| at >= since_s)
+    }
+
+    /// Fetched with an older set of variables than drivemeta asks for now.
+    pub fn outdated(&self) -> bool {
+        self.variables < CACHE_VARIABLES
     }
 }
 
@@ -99,8 +107,9 @@ impl Drop for ClaimKeeper {
     }
 }
 
-/// `weather_hours`' columns after the key, in [`hour_values`]' order.
-const HOUR_COLUMNS: [&str; 9] = [
+/// `weather_hours`' columns after the key: the position, [`hour_values`]' seven, then the
+/// present weather and snow (migrations/0012).
+const HOUR_COLUMNS: [&str; 12] = [
     "latitude",
     "longitude",
     "precipitation_mm_h",
@@ -110,9 +119,17 @@ const HOUR_COLUMNS: [&str; 9] = [
     "humidity_pct",
     "cloud_cover_pct",
     "wind_speed_m_s",
+    "weather_code",
+    "snowfall_cm_h",
+    "snow_depth_cm",
 ];
 
-/// Rows per insert statement (at most 12 parameters each).
+/// The set of variables the cache's days are fetched with now (`weather_fetches.variables`):
+/// 1, the five fields; 2, with the present weather and snow. A day of an older set is fetched
+/// again.
+pub const CACHE_VARIABLES: u32 = 2;
+
+/// Rows per insert statement (at most 15 parameters each).
 const ROWS_PER_INSERT: usize = 32;
 
 impl WeatherCache {
@@ -129,9 +146,9 @@ impl WeatherCache {
         days: &[i64],
     ) -> Result<Vec<FetchedDay>, WeatherCacheError> {
         let (Some(&first), Some(&last)) = (days.iter().min(), days.iter().max()) else { return Ok(Vec::new()) };
-        let fetched: Vec<(i64, i64, Option<f64>)> =
+        let fetched: Vec<(i64, i64, Option<f64>, i64)> =
             on_either_pool!(self.catalogue, |pool, dialect| sqlx::query_as(dialect.sql(
-                "SELECT day, missing_hours, fetched_at_s FROM weather_fetches
+                "SELECT day, missing_hours, fetched_at_s, variables FROM weather_fetches
                  WHERE provider = ? AND location_key = ? AND day BETWEEN ? AND ? ORDER BY day"
             ))
             .bind(provider)
@@ -143,11 +160,12 @@ impl WeatherCache {
             .map_err(|e| self.error(e))?;
         Ok(fetched
             .into_iter()
-            .filter(|(day, _, _)| days.contains(day))
-            .map(|(day, missing_hours, fetched_at_s)| FetchedDay {
+            .filter(|(day, _, _, _)| days.contains(day))
+            .map(|(day, missing_hours, fetched_at_s, variables)| FetchedDay {
                 day,
                 missing_hours: missing_hours.clamp(0, 24) as u32,
                 fetched_at_s,
+                variables: variables.clamp(0, i64::from(u32::MAX)) as u32,
             })
             .collect())
     }
@@ -179,7 +197,7 @@ impl WeatherCache {
                      SELECT w.location_key, w.day FROM unnest($2::text[], $3::bigint[]) AS w(location_key, day)
                      WHERE NOT EXISTS (SELECT 1 FROM weather_fetches f
                                        WHERE f.provider = $1 AND f.location_key = w.location_key AND f.day = w.day
-                                         AND (f.missing_hours = 0 OR f.fetched_at_s >= $6))
+                                         AND ((f.missing_hours = 0 AND f.variables >= $7) OR f.fetched_at_s >= $6))
                  ), taken AS (
                      INSERT INTO weather_claims AS c (provider, location_key, day, holder, expires_at)
                      SELECT $1, location_key, day, $4, clock_timestamp() + make_interval(secs => $5) FROM wanted
@@ -199,6 +217,7 @@ impl WeatherCache {
             .bind(&self.holder)
             .bind(ttl.as_secs_f64())
             .bind(since_s)
+            .bind(i64::from(CACHE_VARIABLES))
             .fetch_all(&mut *transaction)
             .await?;
             transaction.commit().await?;
@@ -336,11 +355,13 @@ impl WeatherCache {
         };
         let insert_fetches = |rows: usize| {
             format!(
-                "INSERT INTO weather_fetches (provider, location_key, day, fetched_at, missing_hours, fetched_at_s)
+                "INSERT INTO weather_fetches (provider, location_key, day, fetched_at, missing_hours, fetched_at_s,
+                     variables)
                  VALUES {}
                  ON CONFLICT (provider, location_key, day) DO UPDATE SET fetched_at = excluded.fetched_at,
-                     missing_hours = excluded.missing_hours, fetched_at_s = excluded.fetched_at_s",
-                super::ingest::placeholders(rows, 6)
+                     missing_hours = excluded.missing_hours, fetched_at_s = excluded.fetched_at_s,
+                     variables = excluded.variables",
+                super::ingest::placeholders(rows, 7)
             )
         };
         let fetched_at = now_text();
@@ -366,6 +387,8 @@ impl WeatherCache {
                         for value in hour_values(hour) {
                             insert = insert.bind(value);
                         }
+                        let code = hour.weather_code.map(|(code, _)| i64::from(code));
+                        insert = insert.bind(code).bind(hour.snowfall_cm_h).bind(hour.snow_depth_cm);
                     }
                     insert.execute(&mut *transaction).await?;
                 }
@@ -379,7 +402,8 @@ impl WeatherCache {
                             .bind(*day)
                             .bind(&fetched_at)
                             .bind(i64::from(*missing))
-                            .bind(fetched_at_s);
+                            .bind(fetched_at_s)
+                            .bind(i64::from(CACHE_VARIABLES));
                     }
                     insert.execute(&mut *transaction).await?;
                 }
@@ -437,7 +461,15 @@ impl WeatherCache {
                             humidity_pct: row.try_get(7)?,
                             cloud_cover_pct: row.try_get(8)?,
                             wind_speed_m_s: row.try_get(9)?,
-                            ..HourlyWeather::default()
+                            // The cache holds Open-Meteo's codes: WMO 4677.
+                            weather_code: row
+                                .try_get::<Option<i64>, _>(10)?
+                                .and_then(|code| u8::try_from(code).ok())
+                                .filter(|code| *code <= 99)
+                                .map(|code| (code, CodeTable::Wmo4677)),
+                            precip_type: None,
+                            snowfall_cm_h: row.try_get(11)?,
+                            snow_depth_cm: row.try_get(12)?,
                         },
                     })
                 })
@@ -478,7 +510,12 @@ mod tests {
         let day = 20_000; // 2024-10-04; it ends at 20_001 x 86,400 s
         let end = (day + 1) as f64 * 86_400.0;
         let week = 7.0 * 86_400.0;
-        let fetched = |missing_hours, at: f64| FetchedDay { day, missing_hours, fetched_at_s: Some(at) };
+        let fetched = |missing_hours, at: f64| FetchedDay {
+            day,
+            missing_hours,
+            fetched_at_s: Some(at),
+            variables: CACHE_VARIABLES,
+        };
         // Complete: never again.
         assert!(fetched(0, end + 3600.0).settled(f64::INFINITY, week));
         // Gaps fetched two days after the day: provisional, asked again by a later run,
@@ -491,6 +528,13 @@ mod tests {
         let old = fetched(5, end + 8.0 * 86_400.0);
         assert!(old.gaps_final(week) && old.settled(f64::INFINITY, week));
         // Unknown fetch time (a row from before fetch times were kept): asked again.
-        assert!(!FetchedDay { day, missing_hours: 3, fetched_at_s: None }.settled(f64::INFINITY, week));
+        let unknown = FetchedDay { day, missing_hours: 3, fetched_at_s: None, variables: CACHE_VARIABLES };
+        assert!(!unknown.settled(f64::INFINITY, week));
+        // Fetched complete, but before drivemeta asked for the present weather and snow: asked
+        // again, once (a day fetched in this run is settled).
+        let before = FetchedDay { variables: 1, ..fetched(0, end + 3600.0) };
+        assert!(before.outdated() && !before.settled(f64::INFINITY, week));
+        assert!(before.settled(end, week));
+        assert!(!FetchedDay { variables: 1, ..old }.settled(f64::INFINITY, week));
     }
 }

@@ -236,6 +236,13 @@ async fn plan(
         needed.len(),
         requests.len()
     );
+    let outdated = open_meteo.outdated_days(&needed).await.map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    if outdated > 0 {
+        println!(
+            "  {outdated} of the grid-point days are cached from before drivemeta asked for weather_code, snowfall and \
+             snow_depth: these requests fetch them again, once"
+        );
+    }
     for request in requests.iter().take(20) {
         println!("  {}", request.describe());
     }

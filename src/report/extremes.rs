@@ -45,6 +45,9 @@ pub const EXTREMES: &[Extreme] = &[
         above: None,
     },
     Extreme { title: "Heaviest rain", label: "precipitation_mm_h", highest: true, when: None, above: Some(0.0) },
+    // What snow does to cameras: falling (flakes, streaks) and lying (white roads and edges).
+    Extreme { title: "Heaviest snowfall", label: "snowfall_cm_h", highest: true, when: None, above: Some(0.0) },
+    Extreme { title: "Most snow on the ground", label: "snow_depth_cm", highest: true, when: None, above: Some(0.0) },
     Extreme { title: "Most construction", label: "construction_pct", highest: true, when: None, above: Some(0.0) },
     Extreme { title: "Most glare", label: "glare_pct", highest: true, when: None, above: Some(0.0) },
     Extreme { title: "Least sharp", label: "sharpness", highest: false, when: None, above: None },

@@ -162,7 +162,7 @@ impl Page<'_> {
         let picture = if trips.is_empty() {
             svg::empty("Frames per trip", "no frames: ingest a manifest or a dataset folder")
         } else {
-            svg::named_bars("Frames per trip", "frames", &trips[..shown], "#009E73")
+            svg::named_bars("Frames per trip", "frames", &trips[..shown], "#009E73", false)
         };
         let caption = if shown < trips.len() {
             format!("the {shown} largest of {} trips; every trip is in the table below", trips.len())
@@ -396,7 +396,7 @@ impl Page<'_> {
             },
             Tally::Flags { yes, no } => {
                 let rows = vec![("true".to_string(), *yes), ("false".to_string(), *no)];
-                (svg::named_bars(&heading, "frames", &rows, "#0072B2"), caption)
+                (svg::named_bars(&heading, "frames", &rows, "#0072B2", true), caption)
             }
             Tally::Texts { counts, others } => {
                 let mut rows: Vec<(String, u64)> = ranked(counts).into_iter().map(|(v, n)| (v.clone(), n)).collect();
@@ -405,7 +405,7 @@ impl Page<'_> {
                 if rest > 0 {
                     rows.push(("(all other values)".into(), rest));
                 }
-                (svg::named_bars(&heading, "frames", &rows, "#0072B2"), caption)
+                (svg::named_bars(&heading, "frames", &rows, "#0072B2", true), caption)
             }
         }
     }

@@ -219,8 +219,20 @@ pub fn histogram(title: &str, x_label: &str, histogram: &Histogram, whole_bins: 
 
 /// Horizontal bars, one row per named value (largest first as given), names in full up to
 /// [`NAME_CHARS`], the value at each bar's end. The chart grows with the rows.
-pub fn named_bars(title: &str, value_label: &str, rows: &[(String, u64)], colour: &str) -> String {
+/// Horizontal bars, one per named count; with `shares`, each also shows its share of the
+/// counts' total (a category's share of the frames with a value).
+pub fn named_bars(title: &str, value_label: &str, rows: &[(String, u64)], colour: &str, shares: bool) -> String {
     const ROW: f64 = 18.0;
+    let total: u64 = rows.iter().map(|(_, v)| v).sum();
+    let shown_value = |value: u64| -> (String, String) {
+        let count = thousands(value as i64);
+        if shares && total > 0 {
+            let share = format!("{:.1} %", 100.0 * value as f64 / total as f64);
+            (format!("{count} frames, {share} of those with a value"), format!("{count} ({share})"))
+        } else {
+            (format!("{count} frames"), count)
+        }
+    };
     let names: Vec<String> = rows.iter().map(|(name, _)| fit(name, NAME_CHARS)).collect();
     let name_width = names.iter().map(|n| text_width(n, 10.0)).fold(40.0, f64::max);
     let width = (name_width + 380.0).max(WIDTH);
@@ -243,11 +255,12 @@ pub fn named_bars(title: &str, value_label: &str, rows: &[(String, u64)], colour
     for (i, ((name, value), shown)) in rows.iter().zip(&names).enumerate() {
         let y = plot.y + ROW * i as f64;
         let end = x_of(*value as f64);
+        let (tooltip, value_text) = shown_value(*value);
         let _ = write!(
             svg,
-            r##"<g><title>{}: {} frames</title><text class="name" x="{:.1}" y="{:.1}" text-anchor="end" font-size="10">{}</text><rect x="{:.1}" y="{:.1}" width="{:.2}" height="{:.1}" fill="{colour}"/><text class="value" x="{:.1}" y="{:.1}" font-size="9" fill="#444444">{}</text></g>"##,
+            r##"<g><title>{}: {}</title><text class="name" x="{:.1}" y="{:.1}" text-anchor="end" font-size="10">{}</text><rect x="{:.1}" y="{:.1}" width="{:.2}" height="{:.1}" fill="{colour}"/><text class="value" x="{:.1}" y="{:.1}" font-size="9" fill="#444444">{}</text></g>"##,
             escape(name),
-            thousands(*value as i64),
+            tooltip,
             plot.x - 6.0,
             y + ROW / 2.0 + 3.5,
             escape(shown),
@@ -257,7 +270,7 @@ pub fn named_bars(title: &str, value_label: &str, rows: &[(String, u64)], colour
             ROW - 6.0,
             end + 4.0,
             y + ROW / 2.0 + 3.0,
-            thousands(*value as i64)
+            value_text
         );
     }
     x_axis(&mut svg, plot, &ticks, x_of);
@@ -570,9 +583,14 @@ mod tests {
 
     #[test]
     fn charts_escape_names_and_carry_tooltips() {
-        let svg = named_bars("Frames per trip", "frames", &[("a<b>&\"c".into(), 3), ("d".into(), 1)], "#009E73");
-        assert!(svg.contains("a&lt;b&gt;&amp;&quot;c: 3 frames") && !svg.contains("a<b>"), "{svg}");
+        let rows = [("a<b>&\"c".into(), 3), ("d".into(), 1)];
+        let svg = named_bars("Frames per trip", "frames", &rows, "#009E73", false);
+        assert!(svg.contains("a&lt;b&gt;&amp;&quot;c: 3 frames<") && !svg.contains("a<b>"), "{svg}");
         assert_eq!(svg.matches("<title>").count(), 2);
+        // A category's bars: each with its share of the frames with a value.
+        let svg = named_bars("Condition", "frames", &rows, "#0072B2", true);
+        assert!(svg.contains(": 3 frames, 75.0 % of those with a value</title>"), "{svg}");
+        assert!(svg.contains(">3 (75.0 %)</text>") && svg.contains(">1 (25.0 %)</text>"), "{svg}");
         let h = Histogram { low: 0.0, width: 10.0, counts: vec![5, 0, 7], below: 0, above: 0 };
         let svg = histogram("T", "x", &h, false, false);
         assert!(svg.contains("<title>20 to 30: 7 frames</title>"), "{svg}");

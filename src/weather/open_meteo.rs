@@ -9,12 +9,14 @@
 //!
 //! Units: every variable's unit is read from the response's `hourly_units` and converted
 //! exactly to the unit its label documents (km/h, mph and knots to m/s, °F to °C, inches to
-//! mm); a variable without a stated unit, or in a unit drivemeta does not know, refuses the
+//! mm, snowfall in inches to cm, snow depth in metres or feet to cm); `weather_code` must be a
+//! whole WMO 4677 code (0-99); a variable without a stated unit, or in a unit drivemeta does not know, refuses the
 //! response ([`OpenMeteoError::Unusable`]), so a value in the wrong unit is never stored.
 //! Times must fall on whole UTC hours (a local-time response with a half-hour offset, such as
 //! +09:30, does not): the cache holds hours by their start.
 
 use super::HourlyWeather;
+use super::conditions::CodeTable;
 
 /// The hourly variables drivemeta asks for, and the label each fills.
 pub const VARIABLES: [&str; 6] =
@@ -60,6 +62,14 @@ fn conversion(variable: &str, unit: &str) -> Result<Conversion, String> {
             ],
         ),
         "shortwave_radiation" => ("W/m²", &[("W/m²", SAME), ("W/m2", SAME)]),
+        // WMO 4677 codes, whole numbers 0-99 (checked where they are read).
+        "weather_code" => ("wmo code", &[("wmo code", SAME)]),
+        // Snowfall over the preceding hour, stored in cm (`precipitation_unit=inch` makes it inches).
+        "snowfall" => ("cm", &[("cm", SAME), ("inch", Conversion { scale: 2.54, offset: 0.0 })]),
+        // Snow on the ground, asked in metres, stored in cm (`precipitation_unit=inch`: feet).
+        "snow_depth" => {
+            ("m", &[("m", Conversion { scale: 100.0, offset: 0.0 }), ("ft", Conversion { scale: 30.48, offset: 0.0 })])
+        }
         _ => return Ok(SAME),
     };
     known.iter().find(|(name, _)| *name == unit).map(|(_, c)| *c).ok_or_else(|| {
@@ -263,6 +273,22 @@ fn location(object: &serde_json::Value) -> Result<LocationSeries, LocationError>
         column("wind_speed_10m")?,
         column("shortwave_radiation")?,
     );
+    let (snowfall, snow_depth) = (column("snowfall")?, column("snow_depth")?);
+    let weather_codes = column("weather_code")?
+        .into_iter()
+        .map(|code| match code {
+            None => Ok(None),
+            Some(code) if code.fract() == 0.0 && (0.0..=99.0).contains(&code) => {
+                Ok(Some((code as u8, CodeTable::Wmo4677)))
+            }
+            Some(code) => {
+                Err(LocationError::Unusable(format!("hourly.weather_code holds {code}, not a WMO 4677 code")))
+            }
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    if let Some(negative) = snowfall.iter().chain(&snow_depth).flatten().find(|v| **v < 0.0) {
+        return Err(LocationError::Unusable(format!("a snowfall or snow depth of {negative}")));
+    }
     let series = hours
         .iter()
         .enumerate()
@@ -275,7 +301,10 @@ fn location(object: &serde_json::Value) -> Result<LocationSeries, LocationError>
             wind_speed_m_s: wind[i],
             visibility_km: None,
             uv_index: None,
-            ..HourlyWeather::default()
+            weather_code: weather_codes[i],
+            precip_type: None,
+            snowfall_cm_h: snowfall[i],
+            snow_depth_cm: snow_depth[i],
         })
         .collect();
     Ok(LocationSeries { latitude, longitude, hours: series, shortwave_w_m2: shortwave })
@@ -418,6 +447,32 @@ mod tests {
             parse(unstated).unwrap_err(),
             OpenMeteoError::Unusable("location 0: hourly_units states no unit for hourly.temperature_2m".into())
         );
+    }
+
+    #[test]
+    fn present_weather_and_snow_in_either_unit_system() {
+        let response = |snow_units: (&str, &str), codes: &str| {
+            format!(
+                r#"{{"latitude":40.5,"longitude":-80.0,
+                "hourly_units":{{"time":"unixtime","weather_code":"wmo code","snowfall":"{}","snow_depth":"{}"}},
+                "hourly":{{"time":[1548028800,1548032400,1548036000],"weather_code":{codes},
+                           "snowfall":[1.0,0.0,null],"snow_depth":[0.25,0.5,null]}}}}"#,
+                snow_units.0, snow_units.1
+            )
+        };
+        let metric = parse(&response(("cm", "m"), "[73,3,null]")).unwrap().remove(0).hours;
+        let codes: Vec<_> = metric.iter().map(|h| h.weather_code).collect();
+        assert_eq!(codes, [Some((73, CodeTable::Wmo4677)), Some((3, CodeTable::Wmo4677)), None]);
+        let snow: Vec<_> = metric.iter().map(|h| (h.snowfall_cm_h, h.snow_depth_cm)).collect();
+        assert_eq!(snow, [(Some(1.0), Some(25.0)), (Some(0.0), Some(50.0)), (None, None)]);
+        // precipitation_unit=inch: snowfall in inches, snow depth in feet.
+        let imperial = parse(&response(("inch", "ft"), "[73,3,null]")).unwrap().remove(0).hours;
+        assert_eq!((imperial[0].snowfall_cm_h, imperial[1].snow_depth_cm), (Some(2.54), Some(15.24)));
+        // A code that is not a whole 4677 code, or an unknown unit: the response is refused.
+        for codes in ["[73.5,3,null]", "[100,3,null]", "[-1,3,null]"] {
+            assert!(matches!(parse(&response(("cm", "m"), codes)), Err(OpenMeteoError::Unusable(_))), "{codes}");
+        }
+        assert!(matches!(parse(&response(("mm", "m"), "[73,3,null]")), Err(OpenMeteoError::Unusable(_))));
     }
 
     #[test]

@@ -37,6 +37,7 @@ use std::time::Duration;
 use serde::{Deserialize, Serialize};
 
 use super::attach::{Hourly, instantaneous, preceding_hour_accumulation};
+use super::conditions::{CodeTable, ROAD_LOOKBACK_H, RoadHour};
 use super::open_meteo::{self, CallLimits, OpenMeteoError, RateLimit};
 use super::providers::{Answer, Conditions, FieldValues, NoWeather, Unsettled, WeatherProvider, field_values};
 use crate::catalogue::{Catalogue, FetchedDay, PendingScan, WeatherCache};
@@ -44,7 +45,18 @@ use crate::retry::jittered_backoff;
 use crate::setting::InvalidSetting;
 
 pub const NAME: &str = "open-meteo";
-const HOURLY: [&str; 5] = ["temperature_2m", "relative_humidity_2m", "precipitation", "cloud_cover", "wind_speed_10m"];
+/// The hourly variables asked for: the five fields, then the present weather and snow
+/// (`weather_cache::CACHE_VARIABLES` names the set).
+const HOURLY: [&str; 8] = [
+    "temperature_2m",
+    "relative_humidity_2m",
+    "precipitation",
+    "cloud_cover",
+    "wind_speed_10m",
+    "weather_code",
+    "snowfall",
+    "snow_depth",
+];
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -192,6 +204,10 @@ impl PlannedRequest {
 struct Series {
     hours: Vec<i64>,
     columns: [Vec<Option<f64>>; 7],
+    /// The present weather (WMO 4677) and snow per hour.
+    codes: Vec<Option<(u8, CodeTable)>>,
+    snowfall_cm_h: Vec<Option<f64>>,
+    snow_depth_cm: Vec<Option<f64>>,
     /// The days loaded, with their fetch record.
     days: BTreeMap<i64, FetchedDay>,
 }
@@ -270,6 +286,18 @@ impl OpenMeteo {
     /// consecutive days, several grid points per request.
     pub async fn requests_for(&self, needed: &Needed) -> Result<Vec<PlannedRequest>, FetchError> {
         Ok(self.plan(&self.missing(needed).await?))
+    }
+
+    /// Of the grid-point days `needed` names, how many the cache holds from before drivemeta
+    /// asked for the present weather and snow: the requests fetch them again.
+    pub async fn outdated_days(&self, needed: &Needed) -> Result<usize, FetchError> {
+        let mut outdated = 0;
+        for (key, (_, _, days)) in needed {
+            let days: Vec<i64> = days.iter().copied().collect();
+            let fetched = self.cache.fetched_days(NAME, key, &days).await.map_err(transient)?;
+            outdated += fetched.iter().filter(|f| f.outdated()).count();
+        }
+        Ok(outdated)
     }
 
     /// The grid points and days of `needed` to request: not in the cache, or cached with
@@ -417,17 +445,28 @@ impl OpenMeteo {
             let hours = self.cache.hours(NAME, key, first * 86_400, (last + 1) * 86_400).await.map_err(transient)?;
             let mut loaded = self.loaded.write().expect("not poisoned");
             let series = loaded.entry(key.clone()).or_default();
-            let mut by_hour: BTreeMap<i64, FieldValues> = series
+            type Row = (FieldValues, Option<(u8, CodeTable)>, Option<f64>, Option<f64>);
+            let mut by_hour: BTreeMap<i64, Row> = series
                 .hours
                 .iter()
                 .enumerate()
-                .map(|(i, &hour)| (hour, std::array::from_fn(|f| series.columns[f][i])))
+                .map(|(i, &hour)| {
+                    let values = std::array::from_fn(|f| series.columns[f][i]);
+                    (hour, (values, series.codes[i], series.snowfall_cm_h[i], series.snow_depth_cm[i]))
+                })
                 .collect();
             for hour in &hours {
-                by_hour.insert(hour.weather.hour, field_values(&hour.weather));
+                let weather = &hour.weather;
+                by_hour.insert(
+                    weather.hour,
+                    (field_values(weather), weather.weather_code, weather.snowfall_cm_h, weather.snow_depth_cm),
+                );
             }
             series.hours = by_hour.keys().copied().collect();
-            series.columns = std::array::from_fn(|f| by_hour.values().map(|v| v[f]).collect());
+            series.columns = std::array::from_fn(|f| by_hour.values().map(|v| v.0[f]).collect());
+            series.codes = by_hour.values().map(|v| v.1).collect();
+            series.snowfall_cm_h = by_hour.values().map(|v| v.2).collect();
+            series.snow_depth_cm = by_hour.values().map(|v| v.3).collect();
             for day in fetched {
                 series.days.insert(day.day, day);
             }
@@ -651,17 +690,12 @@ impl WeatherProvider for OpenMeteo {
                 format!("Open-Meteo has no values at grid point {key} for this hour")
             }));
         }
-        Ok(Answer { values, conditions: Conditions::default() })
+        Ok(Answer { values, conditions: series.conditions_at(unix_time) })
     }
 
     fn supplies(&self, field: usize) -> bool {
         // precipitation_mm_h, temperature_c, humidity_pct, cloud_cover_pct, wind_speed_m_s
         matches!(field, 0 | 3..=6)
-    }
-
-    /// Not yet: the cache does not hold `weather_code`, `snowfall` and `snow_depth`.
-    fn supplies_conditions(&self) -> bool {
-        false
     }
 
     fn unsettled_at(&self, lat: f64, lon: f64, unix_time: f64) -> Option<Unsettled> {
@@ -718,9 +752,53 @@ fn add_needed(step: f64, needed: &mut Needed, points: &[(f64, f64, f64)]) {
     }
 }
 
-/// The UTC days whose hours a reading at `unix_time` may use (an hour either side).
+impl Series {
+    /// The hour whose accumulation holds `time` (stamped at its end), as
+    /// [`preceding_hour_accumulation`] reads it.
+    fn covering_hour(&self, time: f64) -> Option<usize> {
+        self.hours.binary_search(&((time / 3600.0).ceil() as i64 * 3600)).ok()
+    }
+
+    /// The present weather, snow and road hours at `time`. The code is Open-Meteo's for the
+    /// hour that holds the frame's precipitation (it derives the code from that hour's
+    /// precipitation, snowfall and clouds), so that class and amount agree; snowfall is that
+    /// hour's too; snow depth is interpolated, as the other instantaneous fields.
+    fn conditions_at(&self, time: f64) -> Conditions {
+        const PRECIPITATION: usize = 0;
+        const TEMPERATURE: usize = 3;
+        let hour = self.covering_hour(time);
+        let depth = |at: f64| instantaneous(Hourly { hours: &self.hours, values: &self.snow_depth_cm }, at);
+        // Road hour k: the hour that holds the instant k hours before the frame.
+        let road = std::array::from_fn(|k| {
+            let at = time - k as f64 * 3600.0;
+            let covering = self.covering_hour(at);
+            RoadHour {
+                hours_before: k as u32,
+                precipitation_mm_h: covering.and_then(|i| self.columns[PRECIPITATION][i]),
+                precip_type: covering
+                    .and_then(|i| self.codes[i])
+                    .and_then(|(code, table)| table.decode(code))
+                    .and_then(|present| present.precip),
+                temperature_c: instantaneous(Hourly { hours: &self.hours, values: &self.columns[TEMPERATURE] }, at),
+                snow_depth_cm: depth(at),
+            }
+        });
+        Conditions {
+            weather_code: hour.and_then(|i| self.codes[i]),
+            precip_type: None,
+            snowfall_cm_h: hour.and_then(|i| self.snowfall_cm_h[i]),
+            snow_depth_cm: depth(time),
+            road,
+        }
+    }
+}
+
+/// The UTC days whose hours a reading at `unix_time` may use: an hour after it (for
+/// interpolation and the hour that holds it), and the road surface's hours before it
+/// (`ROAD_LOOKBACK_H`, and the hour before that for the temperature's interpolation).
 fn frame_days(unix_time: f64) -> [i64; 2] {
-    [((unix_time - 3600.0) / 86_400.0).floor() as i64, ((unix_time + 3600.0) / 86_400.0).floor() as i64]
+    let before = f64::from(ROAD_LOOKBACK_H + 1) * 3600.0;
+    [((unix_time - before) / 86_400.0).floor() as i64, ((unix_time + 3600.0) / 86_400.0).floor() as i64]
 }
 
 /// Whether (lat, lon) lies within `tolerance` degrees of (want_lat, want_lon), in each
@@ -791,8 +869,63 @@ mod tests {
     }
 
     #[test]
-    fn a_reading_uses_the_days_an_hour_either_side() {
-        assert_eq!(frame_days(17_167.0 * 86_400.0 + 1800.0), [17_166, 17_167]);
-        assert_eq!(frame_days(17_167.0 * 86_400.0 + 43_200.0), [17_167, 17_167]);
+    fn a_reading_uses_the_days_of_the_hour_after_it_and_the_road_hours_before() {
+        let midnight = 17_167.0 * 86_400.0;
+        assert_eq!(frame_days(midnight + 1800.0), [17_166, 17_167]);
+        assert_eq!(frame_days(midnight + 43_200.0), [17_167, 17_167]);
+        // 06:59: its road hours reach back to 23:59 (with the temperature's hour before).
+        assert_eq!(frame_days(midnight + 6.0 * 3600.0 + 3540.0), [17_166, 17_167]);
+        assert_eq!(frame_days(midnight + 7.0 * 3600.0 + 60.0), [17_167, 17_167]);
+        assert_eq!(frame_days(midnight + 86_400.0 - 1800.0), [17_167, 17_168]);
+    }
+
+    /// Hours 00..=08 of 2019-01-21: snow (4677 73) at -4 C until 03:00, then dry at -2 C,
+    /// 12 cm of snow on the ground falling to 10.
+    fn winter_series() -> Series {
+        let start = 1_548_028_800_i64;
+        let hours: Vec<i64> = (0..9).map(|h| start + h * 3600).collect();
+        let snowing = |h: usize| (1..=3).contains(&h);
+        let columns = std::array::from_fn(|f| match f {
+            0 => (0..9).map(|h| Some(if snowing(h) { 0.8 } else { 0.0 })).collect(),
+            3 => (0..9).map(|h| Some(if h <= 3 { -4.0 } else { -2.0 })).collect(),
+            _ => vec![None; 9],
+        });
+        Series {
+            hours,
+            columns,
+            codes: (0..9).map(|h| Some((if snowing(h) { 73 } else { 3 }, CodeTable::Wmo4677))).collect(),
+            snowfall_cm_h: (0..9).map(|h| Some(if snowing(h) { 0.6 } else { 0.0 })).collect(),
+            snow_depth_cm: (0..9).map(|h| Some(12.0 - (h as f64 / 4.0))).collect(),
+            days: BTreeMap::new(),
+        }
+    }
+
+    #[test]
+    fn conditions_are_read_from_the_hour_that_holds_the_frame() {
+        use crate::weather::conditions::{PrecipType, RoadSurface, road_surface};
+        let series = winter_series();
+        let at = |hhmm: f64| series.conditions_at(1_548_028_800.0 + hhmm * 3600.0);
+        // 02:30 is in the hour stamped 03:00: snow, that hour's snowfall; depth interpolated.
+        let snowing = at(2.5);
+        assert_eq!(snowing.weather_code, Some((73, CodeTable::Wmo4677)));
+        assert_eq!(snowing.snowfall_cm_h, Some(0.6));
+        assert_eq!(snowing.snow_depth_cm, Some(12.0 - 2.5 / 4.0));
+        // 03:30 is in the hour stamped 04:00: dry, overcast (3).
+        assert_eq!(at(3.5).weather_code, Some((3, CodeTable::Wmo4677)));
+        assert_eq!(at(3.5).snowfall_cm_h, Some(0.0));
+        // The road hours: snow falling in the hour of 02:30, none in the hour of 03:30.
+        assert_eq!(snowing.road[0].precip_type, Some(PrecipType::Snow));
+        assert_eq!(snowing.road[0].precipitation_mm_h, Some(0.8));
+        assert_eq!(at(3.5).road[0].precip_type, Some(PrecipType::None));
+        assert_eq!(at(3.5).road[1].precip_type, Some(PrecipType::Snow));
+        // Snow lies at -2 C: a snowy road all along; the hours before the series: unknown.
+        for hhmm in [2.5, 3.5, 6.0, 7.9] {
+            assert_eq!(road_surface(&at(hhmm).road), Some(RoadSurface::Snow), "{hhmm}");
+        }
+        // 00:30 - 1 h is in the hour stamped 00:00 (the series' first); 00:30 - 2 h is not.
+        assert_eq!(at(0.5).road[1].precipitation_mm_h, Some(0.0));
+        assert_eq!(at(0.5).road[2].precipitation_mm_h, None, "before the first hour");
+        // Past the series: nothing.
+        assert_eq!(at(8.5).weather_code, None);
     }
 }

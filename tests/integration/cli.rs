@@ -561,7 +561,7 @@ fn a_schema_1_catalogue_is_migrated_on_open_and_keeps_its_data() {
     let output = catalogue.run(&["status", "--json"]);
     assert_exit(&output, 0);
     let json: serde_json::Value = serde_json::from_str(&stdout(&output)).unwrap();
-    assert_eq!(json["schema_version"], 11);
+    assert_eq!(json["schema_version"], 12);
     assert_eq!(json["frames"], 1);
     assert_exit(&catalogue.run(&["run"]), 0);
     let rows = catalogue.query("SELECT trip_id, sun_altitude_deg IS NOT NULL, image_occlusion_pct FROM labels");

@@ -35,7 +35,8 @@ enum Mode {
 /// Units as drivemeta asks for them.
 pub(crate) fn asked_units() -> serde_json::Value {
     serde_json::json!({"time": "unixtime", "temperature_2m": "°C", "relative_humidity_2m": "%",
-                       "precipitation": "mm", "cloud_cover": "%", "wind_speed_10m": "m/s"})
+                       "precipitation": "mm", "cloud_cover": "%", "wind_speed_10m": "m/s",
+                       "weather_code": "wmo code", "snowfall": "cm", "snow_depth": "m"})
 }
 
 /// The request's query parameters.

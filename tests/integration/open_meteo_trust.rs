@@ -45,6 +45,10 @@ fn body(
                     "precipitation": series(&|_| 0.0),
                     "cloud_cover": series(&|_| 50.0),
                     "wind_speed_10m": series(&|_| wind),
+                    // Overcast (WMO 4677 3), no snow falling, 5 cm on the ground (in metres).
+                    "weather_code": series(&|_| 3.0),
+                    "snowfall": series(&|_| 0.0),
+                    "snow_depth": series(&|_| 0.05),
                 }
             })
         })
@@ -289,8 +293,14 @@ async fn gaps_cached_before_this_release_are_counted_and_asked_for_again(db: Db)
     assert_exit(&catalogue.run(&["ingest", old_frame.to_str().unwrap()]), 0);
     catalogue.execute("ALTER TABLE weather_fetches DROP COLUMN missing_hours");
     catalogue.execute("ALTER TABLE weather_fetches DROP COLUMN fetched_at_s");
-    // Schema 10 (the coverage columns) and the one after it (an index) as not yet applied.
-    catalogue.execute("DELETE FROM _sqlx_migrations WHERE version >= (SELECT max(version) - 1 FROM _sqlx_migrations)");
+    catalogue.execute("ALTER TABLE weather_fetches DROP COLUMN variables");
+    for column in ["weather_code", "snowfall_cm_h", "snow_depth_cm"] {
+        catalogue.execute(&format!("ALTER TABLE weather_hours DROP COLUMN {column}"));
+    }
+    // The coverage columns (SQLite 10, PostgreSQL 3) and the migrations after them (an
+    // index, the conditions' columns) as not yet applied.
+    let coverage = if catalogue.is_postgres() { 3 } else { 10 };
+    catalogue.execute(&format!("DELETE FROM _sqlx_migrations WHERE version >= {coverage}"));
     let text =
         |t: i64| chrono::DateTime::from_timestamp(t, 0).unwrap().to_rfc3339_opts(chrono::SecondsFormat::Millis, true);
     for (day, fetched_at) in [(day, now - 3600), (old_day, (old_day + 10) * 86_400)] {
@@ -315,21 +325,61 @@ async fn gaps_cached_before_this_release_are_counted_and_asked_for_again(db: Db)
         }
     }
     // Opening migrates: both days are counted as lacking 2 hours; yesterday's is young, so
-    // asked for again; 2017's was old when fetched, so its gaps are final: one request.
+    // asked for again; 2017's was old when fetched, so its gaps would be final, but it was
+    // fetched without the present weather and snow (migration 12): asked for again too, in
+    // its own request (the days are years apart).
     let config = archive.config(&catalogue, "");
+    let plan = run_weather(&catalogue, &config, &["--plan"]).await;
+    assert!(stdout(&plan).contains("  2 of the grid-point days are cached from before"), "{}", stdout(&plan));
     let output = run_weather(&catalogue, &config, &[]).await;
     assert_exit(&output, 0);
-    assert_eq!(archive.requests(), 1, "{}", stdout(&output));
-    assert!(
-        stdout(&output).contains("weather: 31 frames annotated (1 without any provider's value"),
-        "{}",
-        stdout(&output)
+    assert_eq!(archive.requests(), 2, "{}", stdout(&output));
+    assert!(stdout(&output).contains("weather: 31 frames annotated, 0 failed"), "{}", stdout(&output));
+    // Every frame at 10:00-10:30, the 2017 one too (fetched again, whole).
+    assert_eq!(catalogue.count("SELECT count(*) FROM weather WHERE temperature_c BETWEEN 20.0 AND 21.0"), 31);
+    for day in [day, old_day] {
+        let fetched =
+            catalogue.query(&format!("SELECT missing_hours, variables FROM weather_fetches WHERE day = {day}"));
+        assert_eq!(fetched, [[Value::Integer(0), Value::Integer(2)]], "day {day}");
+    }
+}
+
+/// A cache of days fetched before drivemeta asked for the present weather and snow: the
+/// plan says how many days a run fetches again, the run fetches each once, and the rows get
+/// the conditions from the new variables.
+async fn days_cached_without_the_conditions_are_fetched_again_once(db: Db) {
+    let archive = replay(|request, _| good(request)).await;
+    let Some(catalogue) = catalogue_with_frames(db, MIDSUMMER_2017, 30) else { return };
+    let config = archive.config(&catalogue, "");
+    assert_exit(&run_weather(&catalogue, &config, &[]).await, 0);
+    assert_eq!(archive.requests(), 1);
+    // As the cache and the rows were before weather stage version 2 and migration 12.
+    catalogue.execute("UPDATE weather_fetches SET variables = 1");
+    catalogue.execute("UPDATE weather_hours SET weather_code = NULL, snowfall_cm_h = NULL, snow_depth_cm = NULL");
+    catalogue.execute("DELETE FROM weather");
+    let plan = run_weather(&catalogue, &config, &["--plan"]).await;
+    assert_exit(&plan, 0);
+    assert_eq!(planned_requests(&plan), 1, "{}", stdout(&plan));
+    assert!(stdout(&plan).contains("  1 of the grid-point days are cached from before"), "{}", stdout(&plan));
+    assert_eq!(archive.requests(), 1, "the plan sends nothing");
+    let output = run_weather(&catalogue, &config, &[]).await;
+    assert_exit(&output, 0);
+    assert_eq!(archive.requests(), 2, "{}", stdout(&output));
+    let rows = catalogue.query(
+        "SELECT DISTINCT weather_code, weather_code_table, condition, snowfall_cm_h, snow_depth_cm, condition_sources
+         FROM weather",
     );
-    assert_eq!(catalogue.count("SELECT count(*) FROM weather WHERE temperature_c BETWEEN 20.0 AND 21.0"), 30);
-    assert_eq!(catalogue.count(&format!("SELECT missing_hours FROM weather_fetches WHERE day = {day}")), 0);
-    assert_eq!(catalogue.count(&format!("SELECT missing_hours FROM weather_fetches WHERE day = {old_day}")), 2);
-    let note = catalogue.text("SELECT note FROM weather WHERE temperature_c IS NULL");
-    assert!(note.contains("(final)"), "{note}");
+    let text = |s: &str| Value::Text(s.into());
+    // Code 3 ("overcast" in Open-Meteo's words) says nothing falls; the clouds' class comes
+    // from the cloud cover (50 %), as for every source.
+    let expected =
+        [Value::Integer(3), text("wmo4677"), text("partly_cloudy"), Value::Real(0.0), Value::Real(5.0), text("oooo")];
+    assert_eq!(rows, [expected]);
+    // Once: the next plan has nothing to fetch again.
+    catalogue.execute("DELETE FROM weather");
+    let plan = run_weather(&catalogue, &config, &["--plan"]).await;
+    assert_eq!(planned_requests(&plan), 0, "{}", stdout(&plan));
+    assert!(!stdout(&plan).contains("cached from before"), "{}", stdout(&plan));
 }
 
 // ---- 3. another place --------------------------------------------------------------------
@@ -526,6 +576,7 @@ on_both_catalogues!(async:
     gaps_of_recent_days_are_asked_for_again_and_their_frames_wait,
     gaps_of_old_days_are_final_and_said_so,
     gaps_cached_before_this_release_are_counted_and_asked_for_again,
+    days_cached_without_the_conditions_are_fetched_again_once,
     a_response_for_another_place_is_refused,
     the_plan_is_what_the_run_sends_whatever_the_batches,
     retry_after_is_honoured_and_endless_429s_stop_the_stage,
