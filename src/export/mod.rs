@@ -13,7 +13,10 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use arrow_array::builder::{BooleanBuilder, Float64Builder, Int64Builder, StringBuilder, TimestampNanosecondBuilder};
+use arrow_array::builder::{
+    BooleanBuilder, Float64Builder, Int64Builder, StringBuilder, StringDictionaryBuilder, TimestampNanosecondBuilder,
+};
+use arrow_array::types::Int32Type;
 use arrow_array::{ArrayRef, RecordBatch};
 use arrow_schema::{DataType, Field, Schema, TimeUnit};
 use rusqlite::types::ValueRef;
@@ -251,6 +254,7 @@ enum Builder {
     Integer(Int64Builder),
     Real(Float64Builder),
     Text(StringBuilder),
+    Category(StringDictionaryBuilder<Int32Type>),
     Boolean(BooleanBuilder),
     Timestamp(TimestampNanosecondBuilder),
 }
@@ -267,6 +271,7 @@ fn arrow_type(kind: ColumnType) -> DataType {
         ColumnType::Integer => DataType::Int64,
         ColumnType::Real => DataType::Float64,
         ColumnType::Text => DataType::Utf8,
+        ColumnType::Category => DataType::Dictionary(Box::new(DataType::Int32), Box::new(DataType::Utf8)),
         ColumnType::Boolean => DataType::Boolean,
         ColumnType::Timestamp => DataType::Timestamp(TimeUnit::Nanosecond, Some("UTC".into())),
     }
@@ -277,6 +282,7 @@ fn new_builder(kind: ColumnType) -> Builder {
         ColumnType::Integer => Builder::Integer(Int64Builder::with_capacity(BATCH_ROWS)),
         ColumnType::Real => Builder::Real(Float64Builder::with_capacity(BATCH_ROWS)),
         ColumnType::Text => Builder::Text(StringBuilder::with_capacity(BATCH_ROWS, BATCH_ROWS * 16)),
+        ColumnType::Category => Builder::Category(StringDictionaryBuilder::new()),
         ColumnType::Boolean => Builder::Boolean(BooleanBuilder::with_capacity(BATCH_ROWS)),
         ColumnType::Timestamp => {
             Builder::Timestamp(TimestampNanosecondBuilder::with_capacity(BATCH_ROWS).with_timezone("UTC"))
@@ -338,6 +344,7 @@ impl Sink for ParquetSink {
                 Builder::Integer(b) => b.append_option(integer(value)?),
                 Builder::Real(b) => b.append_option(real(value)?),
                 Builder::Text(b) => b.append_option(text(value)?),
+                Builder::Category(b) => b.append_option(text(value)?),
                 Builder::Boolean(b) => b.append_option(integer(value)?.map(|v| v != 0)),
                 Builder::Timestamp(b) => b.append_option(integer(value)?),
             }
@@ -354,6 +361,7 @@ impl Sink for ParquetSink {
                     Builder::Integer(b) => Arc::new(b.finish()),
                     Builder::Real(b) => Arc::new(b.finish()),
                     Builder::Text(b) => Arc::new(b.finish()),
+                    Builder::Category(b) => Arc::new(b.finish()),
                     Builder::Boolean(b) => Arc::new(b.finish()),
                     Builder::Timestamp(b) => Arc::new(b.finish()),
                 }
@@ -454,7 +462,7 @@ impl Sink for CsvSink {
                         *cell = v.to_string();
                     }
                 }
-                ColumnType::Text => cell.push_str(text(value)?.unwrap_or("")),
+                ColumnType::Text | ColumnType::Category => cell.push_str(text(value)?.unwrap_or("")),
                 ColumnType::Boolean => {
                     if let Some(v) = integer(value)? {
                         cell.push_str(if v != 0 { "true" } else { "false" });

@@ -241,7 +241,7 @@ fn read(reader: &mut CatalogueReader, filter: &str) -> anyhow::Result<Findings> 
         .map(|(stage, label)| {
             let tally = match label.ty {
                 LabelType::Boolean => Tally::Flags { yes: 0, no: 0 },
-                LabelType::Text => Tally::Texts { counts: HashMap::new(), others: 0 },
+                LabelType::Text | LabelType::Category => Tally::Texts { counts: HashMap::new(), others: 0 },
                 _ => Tally::Numbers(Distribution::default()),
             };
             LabelTally { label, stage, tally }

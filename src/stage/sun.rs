@@ -111,12 +111,14 @@ pub(crate) static SUN_TABLE: StageTable = StageTable {
         Column::text("time_of_day")
             .check("time_of_day IN ('day', 'dawn', 'dusk', 'night')")
             .label("time_of_day")
+            .category()
             .since(1)
             .titled("Time of day", "by the sun: day, dawn, dusk (civil twilight), night"),
         // civil, nautical, astronomical; NULL by day and below -18 degrees.
         Column::text("twilight")
             .check("twilight IN ('civil', 'nautical', 'astronomical')")
             .label("twilight")
+            .category()
             .since(1)
             .titled("Twilight", "phase, by the sun's altitude"),
     ],

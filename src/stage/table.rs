@@ -28,6 +28,9 @@ pub enum LabelType {
     Integer,
     Real,
     Text,
+    /// Text of a fixed set of values (a `CHECK ... IN` list): exported as a Parquet
+    /// dictionary column, which DuckDB, Polars and pandas read as categories.
+    Category,
     /// A 0/1 integer column exported as a boolean.
     Boolean,
     /// The frame's time (`time_utc`, exported from its nanoseconds).
@@ -113,6 +116,16 @@ impl Column {
     /// Shown in `labels` as `name`, a 0/1 column exported as a boolean.
     pub const fn flag_label(self, name: &'static str) -> Column {
         Column { label: Some(Label { name, ty: LabelType::Boolean, shown: Shown::NONE, since: 0 }), ..self }
+    }
+    /// The label is a category (after [`Column::label`] on a text column with a `CHECK ...
+    /// IN` list): [`LabelType::Category`].
+    pub const fn category(self) -> Column {
+        match self.label {
+            Some(label) if matches!(self.ty, SqlType::Text) => {
+                Column { label: Some(Label { ty: LabelType::Category, ..label }), ..self }
+            }
+            _ => panic!("category() describes a text label: call label() on a text column first"),
+        }
     }
     /// The label's title and unit in the report (after [`Column::label`]).
     pub const fn titled(self, title: &'static str, unit: &'static str) -> Column {
@@ -314,6 +327,7 @@ mod tests {
         assert_eq!(Column::real("r").label("r").label.unwrap().shown, Shown::NONE);
         assert_eq!(Column::integer("f").flag_label("g").label.unwrap().ty, LabelType::Boolean);
         assert_eq!(Column::json("j").label("j").label.unwrap().ty, LabelType::Text);
+        assert_eq!(Column::text("c").label("c").category().label.unwrap().ty, LabelType::Category);
         assert!(!Column::text("t").required && Column::text("t").label.is_none());
     }
 }

@@ -70,6 +70,7 @@ pub(crate) static WEATHER_TABLE: StageTable = StageTable {
         Column::text("precip_type")
             .check("precip_type IN ('none', 'drizzle', 'rain', 'freezing_rain', 'sleet', 'snow', 'hail')")
             .label("precip_type")
+            .category()
             .since(1)
             .titled("Precipitation type", "what falls now"),
         // The source's present-weather code as given, and its WMO code table.
@@ -81,6 +82,7 @@ pub(crate) static WEATHER_TABLE: StageTable = StageTable {
         Column::text("weather_code_table")
             .check("weather_code_table IN ('wmo4677', 'wmo4680')")
             .label("weather_code_table")
+            .category()
             .since(1)
             .titled("Present weather code table", "WMO table"),
         // One class for filtering (weather::conditions::condition).
@@ -90,6 +92,7 @@ pub(crate) static WEATHER_TABLE: StageTable = StageTable {
                  'sleet', 'snow', 'thunderstorm')",
             )
             .label("condition")
+            .category()
             .since(1)
             .titled("Condition", "one class"),
         Column::real("snowfall_cm_h")
@@ -106,6 +109,7 @@ pub(crate) static WEATHER_TABLE: StageTable = StageTable {
         Column::text("road_surface")
             .check("road_surface IN ('dry', 'wet', 'snow', 'ice')")
             .label("road_surface")
+            .category()
             .since(1)
             .titled("Road surface", "dry, wet, snow, ice"),
         // One letter per condition input, in this order: present weather (code or type),

@@ -42,6 +42,12 @@ fn parquet_has_proper_types_and_the_same_values(db: Db) {
     expect_type("trip_id", DataType::Utf8);
     expect_type("lidar_points", DataType::Int64);
     expect_type("weather_code", DataType::Int64);
+    // Categories as dictionary strings: DuckDB reads them as VARCHAR, Polars and pandas as
+    // categories (checked below).
+    let category = DataType::Dictionary(Box::new(DataType::Int32), Box::new(DataType::Utf8));
+    for name in ["time_of_day", "twilight", "precip_type", "weather_code_table", "condition", "road_surface"] {
+        expect_type(name, category.clone());
+    }
     expect_type("snow_depth_cm", DataType::Float64);
     assert_eq!(schema.fields().len(), 45);
     let batches: Vec<_> = reader.build().unwrap().map(Result::unwrap).collect();
@@ -85,6 +91,26 @@ fn parquet_has_proper_types_and_the_same_values(db: Db) {
         }
         other if std::env::var_os("CI").is_some() => panic!("DuckDB check needs `pip install duckdb`: {other:?}"),
         _ => crate::skips::skip("the DuckDB read-back of the Parquet file: `pip install duckdb` to run it (CI does)"),
+    }
+    // Polars and pandas read the categories as categories, with their values.
+    let script = format!(
+        "import polars as pl, pandas as pd\n\
+         f = pl.read_parquet('{0}')\n\
+         p = pd.read_parquet('{0}')\n\
+         print(f.schema['time_of_day'], str(p['time_of_day'].dtype), sorted(f['time_of_day'].drop_nulls().unique().to_list()))",
+        out.display()
+    );
+    match std::process::Command::new("python3").args(["-c", &script]).output() {
+        Ok(result) if result.status.success() => {
+            let text = String::from_utf8_lossy(&result.stdout);
+            assert!(text.starts_with("Categorical") && text.contains(" category ['day'"), "{text}");
+        }
+        other if std::env::var_os("CI").is_some() => {
+            panic!("Polars check needs `pip install polars pandas`: {other:?}")
+        }
+        _ => crate::skips::skip(
+            "the Polars read-back of the categories: `pip install polars pandas` to run it (CI does)",
+        ),
     }
 }
 
