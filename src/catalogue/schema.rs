@@ -425,3 +425,75 @@ fn compare(table: &StageTable, found: &[(String, String, bool)], dialect: Dialec
     }
     differences
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// SQLite checks an `IN` list of three or more values through a temporary index built for
+    /// every row (see `Column::check`): no declared check may use one.
+    #[test]
+    fn no_declared_check_lists_three_values_with_in() {
+        for table in tables() {
+            for column in table.columns {
+                let Some(check) = column.check else { continue };
+                let upper = check.to_ascii_uppercase();
+                if let Some(at) = upper.find(" IN (") {
+                    let list = &check[at + 5..check[at..].find(')').map_or(check.len(), |end| at + end)];
+                    assert!(
+                        list.matches(',').count() < 2,
+                        "{}.{}: CHECK ({check}) lists three or more values with IN: write them as x = 'a' OR x = 'b' OR ...",
+                        table.name,
+                        column.name
+                    );
+                }
+            }
+        }
+    }
+
+    /// Each category column's CHECK admits exactly the values its label says, NULL too, in a
+    /// real SQLite table made from the declaration.
+    #[test]
+    fn category_checks_admit_their_values_and_nothing_else() {
+        let connection = rusqlite::Connection::open_in_memory().unwrap();
+        let categories: [(&str, &str, &[&str]); 5] = [
+            ("sun", "time_of_day", &["day", "dawn", "dusk", "night"]),
+            ("sun", "twilight", &["civil", "nautical", "astronomical"]),
+            ("weather", "precip_type", &["none", "drizzle", "rain", "freezing_rain", "sleet", "snow", "hail"]),
+            (
+                "weather",
+                "condition",
+                &[
+                    "clear",
+                    "partly_cloudy",
+                    "overcast",
+                    "fog",
+                    "drizzle",
+                    "rain",
+                    "freezing_rain",
+                    "sleet",
+                    "snow",
+                    "thunderstorm",
+                ],
+            ),
+            ("weather", "road_surface", &["dry", "wet", "snow", "ice"]),
+        ];
+        for (i, (table, name, values)) in categories.iter().enumerate() {
+            let column = tables()
+                .find(|t| t.name == *table)
+                .and_then(|t| t.columns.iter().find(|c| c.name == *name))
+                .unwrap_or_else(|| panic!("{table}.{name}"));
+            assert_eq!(column.label.map(|l| l.ty), Some(LabelType::Category), "{name}");
+            let sql = format!("CREATE TABLE t{i} ({})", column_sql(column, Dialect::Sqlite, false));
+            connection.execute(&sql, []).unwrap();
+            let insert = |value: Option<&str>| connection.execute(&format!("INSERT INTO t{i} VALUES (?1)"), [value]);
+            for value in *values {
+                insert(Some(value)).unwrap_or_else(|e| panic!("{name} = {value}: {e}"));
+            }
+            insert(None).unwrap();
+            for wrong in ["", "Day", "unknown", "snow "] {
+                assert!(insert(Some(wrong)).is_err(), "{name} admitted '{wrong}'");
+            }
+        }
+    }
+}

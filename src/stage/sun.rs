@@ -109,14 +109,14 @@ pub(crate) static SUN_TABLE: StageTable = StageTable {
             .titled("Sun in the field of view", "share of frames"),
         // day, dawn, dusk, night (solar::TimeOfDay); NULL on rows of version 1.
         Column::text("time_of_day")
-            .check("time_of_day IN ('day', 'dawn', 'dusk', 'night')")
+            .check("time_of_day = 'day' OR time_of_day = 'dawn' OR time_of_day = 'dusk' OR time_of_day = 'night'")
             .label("time_of_day")
             .category()
             .since(1)
             .titled("Time of day", "by the sun: day, dawn, dusk (civil twilight), night"),
         // civil, nautical, astronomical; NULL by day and below -18 degrees.
         Column::text("twilight")
-            .check("twilight IN ('civil', 'nautical', 'astronomical')")
+            .check("twilight = 'civil' OR twilight = 'nautical' OR twilight = 'astronomical'")
             .label("twilight")
             .category()
             .since(1)

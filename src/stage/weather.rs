@@ -34,13 +34,11 @@ use crate::solar::{self, Atmosphere};
 use crate::stage::{BatchError, Column, FrameOutcome, Measure, Need, Stage, StageTable, Test, Value};
 use crate::timescale::Ut1JulianDate;
 use crate::weather::conditions::{
-    self, CodeTable, Condition, ConditionInputs, PrecipType, ROAD_LOOKBACK_H, RoadHour, RoadSurface,
+    self, CodeTable, Condition, ConditionInputs, PrecipType, ROAD_LOOKBACK_H, RoadSurface,
 };
 use crate::weather::isd_archive::{IsdArchive, IsdArchiveConfig};
 use crate::weather::open_meteo_provider::{self, FetchError, OpenMeteo, OpenMeteoConfig};
-use crate::weather::providers::{
-    Answer, DarkSkyCache, FIELDS, FieldValues, IsdFiles, ROAD_HOURS, Unsettled, WeatherProvider,
-};
+use crate::weather::providers::{Answer, DarkSkyCache, FIELDS, FieldValues, IsdFiles, Unsettled, WeatherProvider};
 use crate::weather::uv;
 
 /// Version 1: Dark Sky cache and ISD files, per-field priority, computed UV. Version 2: the
@@ -68,7 +66,11 @@ pub(crate) static WEATHER_TABLE: StageTable = StageTable {
         Column::text("note"),
         // What falls now (weather::conditions::precip_type); NULL: the sources cannot tell.
         Column::text("precip_type")
-            .check("precip_type IN ('none', 'drizzle', 'rain', 'freezing_rain', 'sleet', 'snow', 'hail')")
+            .check(
+                "precip_type = 'none' OR precip_type = 'drizzle' OR precip_type = 'rain' \
+                 OR precip_type = 'freezing_rain' OR precip_type = 'sleet' OR precip_type = 'snow' \
+                 OR precip_type = 'hail'",
+            )
             .label("precip_type")
             .category()
             .since(1)
@@ -88,8 +90,9 @@ pub(crate) static WEATHER_TABLE: StageTable = StageTable {
         // One class for filtering (weather::conditions::condition).
         Column::text("condition")
             .check(
-                "condition IN ('clear', 'partly_cloudy', 'overcast', 'fog', 'drizzle', 'rain', 'freezing_rain', \
-                 'sleet', 'snow', 'thunderstorm')",
+                "condition = 'clear' OR condition = 'partly_cloudy' OR condition = 'overcast' OR condition = 'fog' \
+                 OR condition = 'drizzle' OR condition = 'rain' OR condition = 'freezing_rain' \
+                 OR condition = 'sleet' OR condition = 'snow' OR condition = 'thunderstorm'",
             )
             .label("condition")
             .category()
@@ -107,7 +110,7 @@ pub(crate) static WEATHER_TABLE: StageTable = StageTable {
             .titled("Snow depth", "cm"),
         // weather::conditions::road_surface over the hours before the frame.
         Column::text("road_surface")
-            .check("road_surface IN ('dry', 'wet', 'snow', 'ice')")
+            .check("road_surface = 'dry' OR road_surface = 'wet' OR road_surface = 'snow' OR road_surface = 'ice'")
             .label("road_surface")
             .category()
             .since(1)
@@ -576,9 +579,13 @@ struct PickedConditions {
     present: Option<(&'static str, Option<WeatherCode>, Option<PrecipType>)>,
     snowfall_cm_h: Option<(&'static str, f64)>,
     snow_depth_cm: Option<(&'static str, f64)>,
-    /// Every answering provider's road hours, in order.
-    roads: Vec<(&'static str, [RoadHour; ROAD_HOURS])>,
+    /// Whether any provider that answered gives conditions (the road's hours among them).
+    any: bool,
 }
+
+/// The providers' answers for one frame, kept between frames so that their room is
+/// allocated once per batch.
+type Answers = Vec<(&'static str, Answer)>;
 
 fn annotate(
     frame: &Frame,
@@ -586,6 +593,7 @@ fn annotate(
     loaded: &Loaded,
     priorities: &[Vec<&'static str>; 7],
     texts: &mut SourceTexts,
+    answers: &mut Answers,
     uncovered: &AtomicU64,
 ) -> FrameOutcome {
     let (Some(lat), Some(lon)) = (frame.lat, frame.lon) else {
@@ -596,7 +604,7 @@ fn annotate(
         };
     };
     let time = frame.time.unix_seconds();
-    let mut answers: Vec<(&'static str, Answer)> = Vec::with_capacity(loaded.providers.len());
+    answers.clear();
     let mut notes = Vec::new();
     for (name, provider) in &loaded.providers {
         match provider.weather_at(lat, lon, time) {
@@ -666,7 +674,7 @@ fn annotate(
         if picked.snow_depth_cm.is_none() {
             picked.snow_depth_cm = given.snow_depth_cm.map(|v| (wanted, v));
         }
-        picked.roads.push((wanted, given.road));
+        picked.any = true;
     }
     let (weather_code, source_type) = picked.present.map_or((None, None), |(_, code, t)| (code, t));
     let inputs = ConditionInputs {
@@ -679,11 +687,17 @@ fn annotate(
     let precip_type = conditions::precip_type(&inputs);
     let condition = conditions::condition(&inputs);
     let snow_depth = picked.snow_depth_cm.map(|(_, v)| v);
-    // The first provider whose hours decide the road; snow lying from wherever it came.
-    let road = picked.roads.iter_mut().find_map(|(name, hours)| {
-        hours[0].snow_depth_cm = hours[0].snow_depth_cm.or(snow_depth);
-        conditions::road_surface(hours.as_slice()).map(|surface| (*name, surface))
-    });
+    // The first provider (in the same order) whose hours decide the road; snow lying from
+    // wherever it came.
+    let road = priorities[PRECIPITATION]
+        .iter()
+        .filter_map(|wanted| answers.iter().find(|(name, _)| name == wanted))
+        .filter(|(name, _)| loaded.providers.iter().any(|(n, p)| n == name && p.supplies_conditions()))
+        .find_map(|(name, answer)| {
+            let mut hours = answer.conditions.road;
+            hours[0].snow_depth_cm = hours[0].snow_depth_cm.or(snow_depth);
+            conditions::road_surface(&hours).map(|surface| (*name, surface))
+        });
     if values.iter().any(Option::is_none) {
         let missing: Vec<&str> = FIELDS.iter().zip(&values).filter(|(_, v)| v.is_none()).map(|(n, _)| *n).collect();
         notes.insert(0, format!("no value for {}", missing.join(", ")));
@@ -696,7 +710,7 @@ fn annotate(
     if precip_type.is_none() && (inputs.present.is_some() || values[PRECIPITATION].is_some()) {
         notes.push("precipitation of a type no source gives: no precip_type or condition".into());
     }
-    if road.is_none() && !picked.roads.is_empty() {
+    if road.is_none() && picked.any {
         notes.push(format!("road_surface: the {ROAD_LOOKBACK_H} hours before the frame are too incomplete to decide"));
     }
     let covered = sources.iter().flatten().any(|s| !s.starts_with("computed"));
@@ -827,7 +841,11 @@ impl Stage for WeatherStage {
         tokio::task::spawn_blocking(move || {
             let priorities = config.priorities();
             let mut texts = SourceTexts::default();
-            frames.iter().map(|frame| annotate(frame, &config, &loaded, &priorities, &mut texts, &uncovered)).collect()
+            let mut answers = Answers::with_capacity(loaded.providers.len());
+            frames
+                .iter()
+                .map(|frame| annotate(frame, &config, &loaded, &priorities, &mut texts, &mut answers, &uncovered))
+                .collect()
         })
         .await
         .map_err(|e| BatchError::Fail(format!("weather worker panicked: {e}")))
@@ -839,7 +857,8 @@ mod tests {
     use super::*;
     use crate::frame::FrameKind;
     use crate::timescale::UtcNanos;
-    use crate::weather::providers::{Conditions, NoWeather};
+    use crate::weather::conditions::RoadHour;
+    use crate::weather::providers::{Conditions, NoWeather, ROAD_HOURS};
 
     /// A provider that answers every frame alike, or knows nothing and says whether that is
     /// final.
@@ -922,7 +941,8 @@ mod tests {
             isd_archive: None,
         };
         let priorities = config.priorities();
-        annotate(&frame(), &config, &loaded, &priorities, &mut SourceTexts::default(), &AtomicU64::new(0))
+        let mut answers = Answers::new();
+        annotate(&frame(), &config, &loaded, &priorities, &mut SourceTexts::default(), &mut answers, &AtomicU64::new(0))
     }
 
     /// The conditions' columns of a row, by name.

@@ -222,13 +222,22 @@ impl Place {
 
     /// The road hours before `time`: Dark Sky's hourly points are instants at the start of
     /// each hour, so hour k is the point k hours before the frame's hour's start.
+    /// The hours are searched once: the point at or before `time`, then the points before
+    /// it, which are those hours where the series has no gap.
     fn road_hours(&self, time: f64) -> [RoadHour; ROAD_HOURS] {
         const PRECIPITATION: usize = 0;
         const TEMPERATURE: usize = 3;
         let frame_hour = (time / 3600.0).floor() as i64 * 3600;
+        let at_or_before = self.hours.partition_point(|&h| (h as f64) <= time).checked_sub(1);
         std::array::from_fn(|k| {
             let mut hour = RoadHour { hours_before: k as u32, ..RoadHour::default() };
-            if let Ok(i) = self.hours.binary_search(&(frame_hour - k as i64 * 3600)) {
+            let wanted = frame_hour - k as i64 * 3600;
+            let index = at_or_before.and_then(|last| {
+                // The point of hour k is at most k + (hours between it and `last`) places back.
+                let first = last.saturating_sub(k + 1);
+                (first..=last).rev().find(|&i| self.hours[i] <= wanted).filter(|&i| self.hours[i] == wanted)
+            });
+            if let Some(i) = index {
                 hour.precipitation_mm_h = self.columns[PRECIPITATION][i];
                 hour.temperature_c = self.columns[TEMPERATURE][i];
                 hour.precip_type = self.precip_types[i];
