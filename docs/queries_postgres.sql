@@ -113,6 +113,18 @@ GROUP BY month
 HAVING sum(condition_frames) + sum(road_surface_frames) > 0
 ORDER BY month;
 
+-- name: crowded_crossing_frames
+-- Camera frames with five pedestrians or more (the image stage's count, from a detector or an
+-- instance-mask model whose card groups pedestrians: docs/image.md), with the cyclists and
+-- vehicles beside them, in frame order. A page of 10,000 rows: for the next, replace 0 with
+-- the last row's frame_id.
+SELECT l.trip_id, l.sensor, l.time_utc, l.pedestrians, l.cyclists, l.vehicles, l.frame_id
+FROM image AS crowded
+CROSS JOIN labels AS l
+WHERE l.frame_id = crowded.frame_id AND crowded.pedestrians >= 5 AND crowded.frame_id > 0
+ORDER BY crowded.frame_id
+LIMIT 10000;
+
 -- name: heavy_occlusion_by_hour
 -- Camera frames with more than 15 percent of the image on dynamic objects, by UTC hour of day.
 -- Needs the image stage.

@@ -81,7 +81,9 @@ mod tests {
     /// What catalogues recorded before this module existed (drivemeta at ed6d283, whose
     /// serde_json had `arbitrary_precision`, under which `serde_json::to_value` kept an
     /// `f32`'s shortest decimal). The texts must stay the same: a stage's rows are up to date
-    /// only while its recorded parameters are.
+    /// only while its recorded parameters are. (The SSD card's line changed with its content:
+    /// its object groups, added with the image stage's version 2, which outdates its rows
+    /// anyway.)
     #[test]
     fn cards_and_parameters_print_as_catalogues_recorded_them() {
         let recorded = include_str!("../tests/data/recorded_parameters.tsv");

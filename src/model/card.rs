@@ -348,6 +348,29 @@ pub struct Groups {
     pub dynamic: Vec<String>,
     #[serde(default)]
     pub construction: Vec<String>,
+    /// The classes counted as objects per frame ([`OBJECT_GROUPS`]), by a detector or an
+    /// instance-mask model; a group left out is not counted (NULL). Left out of the card's
+    /// JSON when empty, so that the cards catalogues recorded before print the same.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub vehicles: Vec<String>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub pedestrians: Vec<String>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub cyclists: Vec<String>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub traffic_lights: Vec<String>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub traffic_signs: Vec<String>,
+}
+
+/// The object groups a card may name, in the image stage's column order.
+pub const OBJECT_GROUPS: [&str; 5] = ["vehicles", "pedestrians", "cyclists", "traffic_lights", "traffic_signs"];
+
+impl Groups {
+    /// The object groups' members, in [`OBJECT_GROUPS`] order.
+    pub fn objects(&self) -> [&Vec<String>; 5] {
+        [&self.vehicles, &self.pedestrians, &self.cyclists, &self.traffic_lights, &self.traffic_signs]
+    }
 }
 
 /// A validated card, with the class table resolved for counting.
@@ -359,6 +382,8 @@ pub struct Card {
     /// Per class id: in the dynamic group, in the construction group.
     pub dynamic: Vec<bool>,
     pub construction: Vec<bool>,
+    /// Per class id, the object group it is counted in ([`OBJECT_GROUPS`]' index).
+    pub object_group: Vec<Option<usize>>,
 }
 
 impl Card {
@@ -465,7 +490,35 @@ impl Card {
                 names[id].as_deref().unwrap_or("?")
             ));
         }
-        Ok(Card { card, names, dynamic, construction })
+        let mut object_group = vec![None; names.len()];
+        for (g, members) in card.groups.objects().into_iter().enumerate() {
+            for (id, member) in group(OBJECT_GROUPS[g], members)?.into_iter().enumerate() {
+                if !member {
+                    continue;
+                }
+                if let Some(other) = object_group[id] {
+                    return Err(format!(
+                        "class '{}' is in both the {} and the {} group",
+                        names[id].as_deref().unwrap_or("?"),
+                        OBJECT_GROUPS[other],
+                        OBJECT_GROUPS[g]
+                    ));
+                }
+                object_group[id] = Some(g);
+            }
+        }
+        Ok(Card { card, names, dynamic, construction, object_group })
+    }
+
+    /// Whether the card names any class for object group `g` ([`OBJECT_GROUPS`]' index).
+    pub fn counts_group(&self, g: usize) -> bool {
+        self.object_group.contains(&Some(g))
+    }
+
+    /// Whether the model separates objects (boxes or instance masks), so that they can be
+    /// counted; a semantic model (logits, label maps) gives only their pixels.
+    pub fn separates_objects(&self) -> bool {
+        matches!(self.card.output, OutputSpec::Boxes { .. } | OutputSpec::Masks { .. })
     }
 
     pub fn name(&self) -> &str {
@@ -613,5 +666,24 @@ mod tests {
             let error = Card::parse(&text, true, "t").unwrap_err().to_string();
             assert!(error.contains(expected), "{expected}: {error}");
         }
+    }
+
+    #[test]
+    fn object_groups_name_card_classes_once() {
+        let base = r#"{"name":"d","input":{"name":"i","layout":"nhwc","dtype":"uint8","width":8,"height":8},
+            "output":{"kind":"boxes","boxes":"b","scores":"s","classes":"c","format":"xyxy_pixels","min_score":0.5},
+            "classes":["person","car","bicycle"],"groups":{"dynamic":["person","car"]GROUPS}}"#;
+        let card = |groups: &str| Card::parse(&base.replace("GROUPS", groups), true, "t");
+        let counted = card(r#","pedestrians":["person"],"vehicles":["car"],"cyclists":["bicycle"]"#).unwrap();
+        assert_eq!(counted.object_group, vec![Some(1), Some(0), Some(2)]);
+        assert!(counted.counts_group(0) && counted.counts_group(1) && !counted.counts_group(3));
+        assert!(counted.separates_objects());
+        // Only what the card names is counted; nothing named: no group counts.
+        let none = card("").unwrap();
+        assert!((0..5).all(|g| !none.counts_group(g)));
+        let error = card(r#","pedestrians":["pedestrian"]"#).unwrap_err().to_string();
+        assert!(error.contains("group 'pedestrians' names class 'pedestrian'"), "{error}");
+        let error = card(r#","pedestrians":["person"],"cyclists":["person"]"#).unwrap_err().to_string();
+        assert!(error.contains("class 'person' is in both the pedestrians and the cyclists group"), "{error}");
     }
 }

@@ -14,7 +14,7 @@ mod outputs;
 pub mod runtime;
 
 use std::borrow::Borrow;
-use std::collections::VecDeque;
+use std::collections::{BTreeMap, VecDeque};
 use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::sync::{Condvar, Mutex};
@@ -98,9 +98,15 @@ pub struct FrameJob<F, T> {
     pub tag: T,
 }
 
-/// What the model says of one frame: its pixel shares by class, and where each class is
-/// when the class map was asked for.
-pub type Segmentation = (ClassShares, Option<ClassMap>);
+/// What the model says of one frame: its pixel shares by class, where each class is when
+/// the class map was asked for, and its objects per class where the model separates them
+/// ([`crate::vision::coverage::Coverage::objects`]).
+#[derive(Debug, PartialEq)]
+pub struct Segmentation {
+    pub shares: ClassShares,
+    pub class_map: Option<ClassMap>,
+    pub objects: Option<BTreeMap<u32, u32>>,
+}
 
 impl LoadedModel {
     /// Opens `path`, checks it against `card` (declared inputs and outputs, then one run on
@@ -183,7 +189,7 @@ impl LoadedModel {
                 Err(error) => frame.fail(InferenceError::call(&error, 1)),
             }
         }
-        frame.finish().1.map(|(shares, _)| shares)
+        frame.finish().1.map(|segmentation| segmentation.shares)
     }
 
     /// The frame's pixel shares by class, and with `keep_map` where each class is (blocking).
@@ -363,7 +369,9 @@ impl<T> FrameInFlight<T> {
             let (labels, w, h, tile, extent) = grid.finish(width, height);
             coverage.add_label_map(&tile, &labels, w, h, extent);
         }
-        (tag, Ok(coverage.finish_with_map()))
+        let objects = coverage.objects().cloned();
+        let (shares, class_map) = coverage.finish_with_map();
+        (tag, Ok(Segmentation { shares, class_map, objects }))
     }
 }
 
@@ -497,7 +505,7 @@ mod tests {
             // Each frame is one colour: all of it the colour's class (red car, green
             // vegetation, yellow person, grey road, orange cone), in frame order.
             let classes: Vec<u32> =
-                expected.iter().map(|(_, r)| *r.as_ref().unwrap().0.0.keys().next().unwrap()).collect();
+                expected.iter().map(|(_, r)| *r.as_ref().unwrap().shares.0.keys().next().unwrap()).collect();
             assert_eq!(classes, [3, 1, 4, 0, 5], "{resize:?}");
             for per_call in [2, 3, 4] {
                 let stacked = LoadedModel::open(&path, card.clone(), None, options, 1, per_call).unwrap();

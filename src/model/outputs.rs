@@ -198,6 +198,12 @@ pub(crate) fn interpret(
             }
             let labels = coverage::label_masks(&kept_masks, &instances, h, w, *threshold)?;
             coverage.add_label_map(tile, &labels, w, h, input);
+            // An instance counts as an object where its mask covers any pixel.
+            let shown = instances
+                .iter()
+                .enumerate()
+                .filter(|(j, _)| kept_masks[j * h * w..(j + 1) * h * w].iter().any(|&p| p > *threshold));
+            coverage.add_instances(shown.map(|(_, (class, _))| *class).collect::<Vec<_>>());
         }
     }
     Ok(())

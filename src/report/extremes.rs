@@ -48,6 +48,7 @@ pub const EXTREMES: &[Extreme] = &[
     // What snow does to cameras: falling (flakes, streaks) and lying (white roads and edges).
     Extreme { title: "Heaviest snowfall", label: "snowfall_cm_h", highest: true, when: None, above: Some(0.0) },
     Extreme { title: "Most snow on the ground", label: "snow_depth_cm", highest: true, when: None, above: Some(0.0) },
+    Extreme { title: "Most pedestrians", label: "pedestrians", highest: true, when: None, above: Some(0.0) },
     Extreme { title: "Most construction", label: "construction_pct", highest: true, when: None, above: Some(0.0) },
     Extreme { title: "Most glare", label: "glare_pct", highest: true, when: None, above: Some(0.0) },
     Extreme { title: "Least sharp", label: "sharpness", highest: false, when: None, above: None },

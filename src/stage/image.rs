@@ -23,7 +23,7 @@ use serde::{Deserialize, Serialize};
 use crate::catalogue::{Catalogue, RegisteredModel};
 use crate::frame::{Frame, FrameKind};
 use crate::limits::{InputLimits, read_regular_file};
-use crate::model::card::ResizePolicy;
+use crate::model::card::{OBJECT_GROUPS, ResizePolicy};
 use crate::model::{
     Card, ExecutionProvider, FrameJob, InferenceError, LoadedModel, MAX_INPUTS_PER_CALL, Segmentation, SessionOptions,
     default_sessions, file_sha256,
@@ -31,10 +31,12 @@ use crate::model::{
 use crate::stage::{
     BatchError, Column, FrameOutcome, Measure, Stage, StageTable, Value, catch_frame_panic, frame_panicked,
 };
-use crate::vision::{ClassShares, RgbFrame, decode};
+use crate::vision::{RgbFrame, decode};
 
 /// Version 1: decode (libwebp / image), resize (bilinear, antialiased), model, pixel shares.
-pub const IMAGE_STAGE_VERSION: u32 = 1;
+/// Version 2: object counts per group (vehicles, pedestrians, cyclists, traffic lights and
+/// signs) from detectors and instance-mask models.
+pub const IMAGE_STAGE_VERSION: u32 = 2;
 
 /// Occlusion and construction shares per camera frame, and every class's share of the
 /// pixels, so that analysts can regroup classes in SQL without running the model again.
@@ -70,12 +72,38 @@ pub(crate) static IMAGE_TABLE: StageTable = StageTable {
         // Where each class is (src/vision/class_map.rs), kept for the sensors [image]
         // class_maps names: the LiDAR camera method looks points up in it.
         Column::blob("class_map"),
+        // Objects per group (the card's groups: OBJECT_GROUPS), counted from a detector's
+        // boxes or an instance-mask model's masks above the card's score; NULL for a
+        // semantic model, a group the card leaves out, or a tiled frame (objects_note says).
+        Column::integer("vehicles").check("vehicles >= 0").label("vehicles").since(1).titled("Vehicles", "objects"),
+        Column::integer("pedestrians")
+            .check("pedestrians >= 0")
+            .label("pedestrians")
+            .since(1)
+            .titled("Pedestrians", "objects"),
+        Column::integer("cyclists").check("cyclists >= 0").label("cyclists").since(1).titled("Cyclists", "objects"),
+        Column::integer("traffic_lights")
+            .check("traffic_lights >= 0")
+            .label("traffic_lights")
+            .since(1)
+            .titled("Traffic lights", "objects"),
+        Column::integer("traffic_signs")
+            .check("traffic_signs >= 0")
+            .label("traffic_signs")
+            .since(1)
+            .titled("Traffic signs", "objects"),
+        // Why object counts are NULL.
+        Column::text("objects_note"),
     ],
     needs: &[],
+    // Crowded: five pedestrians or more.
     measures: &[
         Measure::count("image_occlusion_frames", "occlusion_pct"),
         Measure::sum("image_occlusion_sum", "occlusion_pct"),
         Measure::count("image_heavy_occlusion_frames", "occlusion_pct").above(15.0),
+        Measure::count("pedestrian_frames", "pedestrians"),
+        Measure::sum("pedestrians_sum", "pedestrians"),
+        Measure::count("crowded_frames", "pedestrians").above(4.5),
     ],
 };
 
@@ -401,10 +429,10 @@ fn measured(
 ) -> FrameOutcome {
     let frame_id = frame.frame_id;
     match result {
-        Ok((shares, map)) => {
-            let mut values = row(model, tag.size, tag.mean, Some(&shares), None);
-            if let Some(map) = map {
-                *values.last_mut().expect("the class_map column") = Value::Blob(map.to_bytes().into());
+        Ok(segmentation) => {
+            let mut values = row(model, tag.size, tag.mean, Some(&segmentation), None);
+            if let Some(map) = segmentation.class_map {
+                values[CLASS_MAP] = Value::Blob(map.to_bytes().into());
             }
             FrameOutcome::Done { frame_id, values }
         }
@@ -416,15 +444,48 @@ fn measured(
     }
 }
 
-/// The table row: measured (`shares`) or blank (`note`).
+/// Where the class map goes in a row ([`IMAGE_TABLE`]'s `class_map`).
+const CLASS_MAP: usize = 11;
+
+/// The object counts of a frame, in [`OBJECT_GROUPS`] order, and why any is NULL.
+fn object_counts(card: &Card, segmentation: Option<&Segmentation>) -> ([Value; 5], Value) {
+    let Some(segmentation) = segmentation else {
+        return (std::array::from_fn(|_| Value::Null), Value::Text("blank frame".into()));
+    };
+    if !card.separates_objects() {
+        let note = format!("model {} is a semantic segmentation: it does not separate objects", card.name());
+        return (std::array::from_fn(|_| Value::Null), Value::Text(note.into()));
+    }
+    let Some(objects) = &segmentation.objects else {
+        let note = "the frame ran as several tiles: an object across two would count twice";
+        return (std::array::from_fn(|_| Value::Null), Value::Text(note.into()));
+    };
+    let mut counts = [0_i64; 5];
+    for (class, n) in objects {
+        if let Some(Some(g)) = card.object_group.get(*class as usize) {
+            counts[*g] += i64::from(*n);
+        }
+    }
+    let missing: Vec<&str> = (0..5).filter(|&g| !card.counts_group(g)).map(|g| OBJECT_GROUPS[g]).collect();
+    let values = std::array::from_fn(|g| if card.counts_group(g) { Value::Integer(counts[g]) } else { Value::Null });
+    let note = if missing.is_empty() {
+        Value::Null
+    } else {
+        Value::Text(format!("model {} counts no {}", card.name(), missing.join(", ")).into())
+    };
+    (values, note)
+}
+
+/// The table row: measured (`segmentation`) or blank (`note`).
 fn row(
     model: &LoadedModel,
     (width, height): (u32, u32),
     mean: f64,
-    shares: Option<&ClassShares>,
+    segmentation: Option<&Segmentation>,
     note: Option<String>,
 ) -> Vec<Value> {
     let card = &model.card;
+    let shares = segmentation.map(|s| &s.shares);
     let pct = |share: f64| Value::Real((share * 100.0).clamp(0.0, 100.0));
     let (occlusion, construction, construction_note, fractions) = match shares {
         Some(shares) => {
@@ -448,7 +509,8 @@ fn row(
         }
         None => (Value::Null, Value::Null, Value::Text("blank frame".into()), Value::Null),
     };
-    vec![
+    let (objects, objects_note) = object_counts(card, segmentation);
+    let mut row = vec![
         occlusion,
         construction,
         construction_note,
@@ -461,7 +523,10 @@ fn row(
         fractions,
         note.map_or(Value::Null, |note| Value::Text(note.into())),
         Value::Null, // class_map: set by the caller when kept
-    ]
+    ];
+    row.extend(objects);
+    row.push(objects_note);
+    row
 }
 
 #[async_trait::async_trait]
@@ -545,5 +610,15 @@ impl Stage for ImageStage {
         tokio::task::spawn_blocking(move || annotate_batch(&frames, &model, &config, &limits))
             .await
             .map_err(|e| BatchError::Fail(format!("the image worker failed: {e}")))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_class_map_index_is_the_tables() {
+        assert_eq!(IMAGE_TABLE.column_index("class_map"), Some(CLASS_MAP));
     }
 }

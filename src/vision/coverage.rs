@@ -36,6 +36,9 @@ pub struct Coverage {
     boxes: Vec<PixelBox>,
     /// The per-pixel classes, when asked for ([`Coverage::keeping_class_map`]).
     class_map: Option<ClassMap>,
+    /// Objects per class (boxes, instance masks), and how many tiles gave objects.
+    instances: BTreeMap<u32, u32>,
+    object_tiles: u32,
 }
 
 /// A detection box with its score and class, in pixels: of the model input as the model
@@ -58,6 +61,24 @@ impl Coverage {
             pixels: BTreeMap::new(),
             boxes: Vec::new(),
             class_map: None,
+            instances: BTreeMap::new(),
+            object_tiles: 0,
+        }
+    }
+
+    /// Objects per class: the boxes that keep an area on the frame, or the instance masks,
+    /// above the card's score. `None` where the model gives no objects (a semantic model),
+    /// or gave them for several tiles of the frame: an object across two tiles would be
+    /// counted twice, so several tiles are not counted at all.
+    pub fn objects(&self) -> Option<&BTreeMap<u32, u32>> {
+        (self.object_tiles == 1).then_some(&self.instances)
+    }
+
+    /// Adds a tile's instances (instance masks above the score, by class).
+    pub fn add_instances(&mut self, classes: impl IntoIterator<Item = u32>) {
+        self.object_tiles += 1;
+        for class in classes {
+            *self.instances.entry(class).or_default() += 1;
         }
     }
 
@@ -127,15 +148,21 @@ impl Coverage {
             |x: f64| (f64::from(s.x) + (x - f64::from(c.x)) * sx).clamp(f64::from(s.x), f64::from(s.x + s.width));
         let map_y =
             |y: f64| (f64::from(s.y) + (y - f64::from(c.y)) * sy).clamp(f64::from(s.y), f64::from(s.y + s.height));
+        self.object_tiles += 1;
         for b in boxes {
-            self.boxes.push(PixelBox {
+            let mapped = PixelBox {
                 x0: map_x(b.x0),
                 y0: map_y(b.y0),
                 x1: map_x(b.x1),
                 y1: map_y(b.y1),
                 score: b.score,
                 class: b.class,
-            });
+            };
+            // A box wholly in a letterbox's padding (or inverted) is no object on the frame.
+            if mapped.x1 > mapped.x0 && mapped.y1 > mapped.y0 {
+                *self.instances.entry(mapped.class).or_default() += 1;
+            }
+            self.boxes.push(mapped);
         }
     }
 
@@ -314,6 +341,23 @@ mod tests {
         let shares = coverage.finish();
         assert_eq!(shares.0, BTreeMap::from([(1, 6.0 / 12.0), (2, 4.0 / 12.0)]));
         assert!((shares.group_share(|c| c == 1 || c == 2) - 10.0 / 12.0).abs() < 1e-15);
+    }
+
+    #[test]
+    fn objects_are_the_boxes_on_the_frame_of_one_tile() {
+        let tile = Tile { source: full_rect(100, 50), content: full_rect(100, 50) };
+        let mut coverage = Coverage::new(100, 50);
+        assert_eq!(coverage.objects(), None, "no detections added: not a detector");
+        let b = |x0: f64, x1: f64, class: u32| PixelBox { x0, y0: 0.0, x1, y1: 10.0, score: 0.9, class };
+        // Two cars, one person; a box wholly outside the frame is no object.
+        coverage.add_boxes(&tile, [b(0.0, 10.0, 3), b(20.0, 30.0, 3), b(40.0, 45.0, 1), b(150.0, 160.0, 3)]);
+        assert_eq!(coverage.objects(), Some(&BTreeMap::from([(1, 1), (3, 2)])));
+        // A second tile: an object across both would count twice, so nothing is counted.
+        coverage.add_boxes(&tile, [b(0.0, 10.0, 3)]);
+        assert_eq!(coverage.objects(), None);
+        let mut masks = Coverage::new(100, 50);
+        masks.add_instances([1, 1, 2]);
+        assert_eq!(masks.objects(), Some(&BTreeMap::from([(1, 2), (2, 1)])));
     }
 
     #[test]

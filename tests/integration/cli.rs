@@ -9,7 +9,7 @@ use crate::util::{Db, TestCatalogue, assert_exit, fixture, stderr, stdout, synth
 
 /// The view lists the labels added after it landed at its end (`Column::since`), so that
 /// PostgreSQL can replace it under the views analysts built on it.
-const LABELS_COLUMNS: [&str; 45] = [
+const LABELS_COLUMNS: [&str; 50] = [
     "frame_id",
     "trip_id",
     "sensor",
@@ -55,6 +55,11 @@ const LABELS_COLUMNS: [&str; 45] = [
     "snowfall_cm_h",
     "snow_depth_cm",
     "road_surface",
+    "vehicles",
+    "pedestrians",
+    "cyclists",
+    "traffic_lights",
+    "traffic_signs",
 ];
 
 fn demo(catalogue: &TestCatalogue) {

@@ -908,3 +908,59 @@ fn model_bench_reports_what_the_cpu_feeds_and_what_a_session_infers() {
     // An unknown provider is a usage error.
     assert_exit(&bench("tpu"), 64);
 }
+
+/// Object counts on KITTI object frame 000001 with a model that "detects" exactly its label_2
+/// boxes (fixtures/models/kitti_000001_gt_boxes.onnx) and a card that groups KITTI's types:
+/// each group's count is label_2's number of objects of those types (read from the file,
+/// not written here); a group the card leaves out is NULL with the reason. A semantic model
+/// (the KITTI mask models' label maps) counts nothing: NULL, said so.
+#[test]
+fn object_counts_equal_kitti_label_2_with_a_ground_truth_detector() {
+    let Some(kitti) = shared("datasets/kitti/object/training") else { return };
+    if !runtime_available() {
+        return;
+    }
+    const GROUPS: [(&str, &[&str]); 3] = [
+        ("vehicles", &["Car", "Van", "Truck", "Tram"]),
+        ("pedestrians", &["Pedestrian", "Person_sitting"]),
+        ("cyclists", &["Cyclist"]),
+    ];
+    let labels = std::fs::read_to_string(kitti.join("label_2/000001.txt")).unwrap();
+    let truth = |types: &[&str]| {
+        labels.lines().filter(|line| types.contains(&line.split_whitespace().next().unwrap_or(""))).count() as i64
+    };
+    let expected: Vec<Value> = GROUPS.iter().map(|(_, types)| Value::Integer(truth(types))).collect();
+    assert_eq!(expected, [Value::Integer(2), Value::Integer(0), Value::Integer(1)], "label_2 of 000001 as read");
+
+    let catalogue = catalogue_with_images(&[kitti.join("image_2/000001.png")]);
+    // The fixture's card ends with its [groups]: the object groups go there.
+    let mut card = std::fs::read_to_string(fixture("models/kitti_000001_gt_boxes.toml")).unwrap();
+    for (group, types) in GROUPS {
+        let names: Vec<String> = types.iter().map(|t| format!("\"{t}\"")).collect();
+        card.push_str(&format!("{group} = [{}]\n", names.join(", ")));
+    }
+    let card = catalogue.write("kitti_counts.toml", &card);
+    let model = fixture("models/kitti_000001_gt_boxes.onnx");
+    let config = catalogue
+        .write("drivemeta.toml", &format!("[image]\nfile = \"{}\"\ncard = \"{}\"\n", model.display(), card.display()));
+    assert_exit(&run_image(&catalogue, &config), 0);
+    let rows = catalogue.query(
+        "SELECT vehicles, pedestrians, cyclists, traffic_lights, traffic_signs, objects_note FROM image ORDER BY frame_id",
+    );
+    assert_eq!(&rows[0][..3], expected.as_slice());
+    assert_eq!((&rows[0][3], &rows[0][4]), (&Value::Null, &Value::Null));
+    assert_eq!(rows[0][5], Value::Text("model kitti_000001_gt_boxes counts no traffic_lights, traffic_signs".into()));
+    let labelled = catalogue.query("SELECT vehicles, pedestrians, cyclists FROM labels");
+    assert_eq!(labelled[0], expected);
+
+    // A semantic model: no counts, and why.
+    let catalogue = catalogue_with_images(&[kitti.join("image_2/000001.png")]);
+    let (model, card) = (fixture("models/kitti_000001_masks.onnx"), fixture("models/kitti_masks.toml"));
+    let config = catalogue
+        .write("drivemeta.toml", &format!("[image]\nfile = \"{}\"\ncard = \"{}\"\n", model.display(), card.display()));
+    assert_exit(&run_image(&catalogue, &config), 0);
+    let rows = catalogue.query("SELECT vehicles, pedestrians, cyclists, objects_note FROM image");
+    assert_eq!(&rows[0][..3], [Value::Null, Value::Null, Value::Null]);
+    let Value::Text(note) = &rows[0][3] else { panic!("{rows:?}") };
+    assert!(note.contains("semantic segmentation: it does not separate objects"), "{note}");
+}

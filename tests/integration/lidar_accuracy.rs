@@ -232,7 +232,7 @@ fn lidar_accuracy_of_the_camera_method_on_kitti_against_3d_box_truth() {
             Some(model) => {
                 let bytes = std::fs::read(kitti.join(format!("image_2/{}.png", frame.name))).unwrap();
                 let image = drivemeta::vision::decode::decode(&bytes).unwrap();
-                let (_, map) = model.segment(&image, &mut fast_image_resize::Resizer::new(), true).unwrap();
+                let map = model.segment(&image, &mut fast_image_resize::Resizer::new(), true).unwrap().class_map;
                 let card = &model.card;
                 let prior = |class: u32| {
                     card.dynamic

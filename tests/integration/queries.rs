@@ -35,7 +35,7 @@ fn every_recipe_runs_and_gives_the_known_answers(db: Db) {
     assert_exit(&catalogue.run(&["run"]), 0);
 
     let recipes = recipes(db);
-    assert_eq!(recipes.len(), 15, "{:?}", recipes.iter().map(|r| &r.0).collect::<Vec<_>>());
+    assert_eq!(recipes.len(), 16, "{:?}", recipes.iter().map(|r| &r.0).collect::<Vec<_>>());
     let run = |name: &str| -> Vec<Vec<Value>> {
         let (_, sql) = recipes.iter().find(|(n, _)| n == name).unwrap_or_else(|| panic!("no recipe {name}"));
         catalogue.query(sql)
@@ -124,6 +124,15 @@ fn every_recipe_runs_and_gives_the_known_answers(db: Db) {
         ]
     );
     assert_eq!(catalogue.count("SELECT count(*) FROM labels WHERE image_model = 'segformer-b0-cityscapes'"), 3);
+    // Object counts as a detector's row has them: frame 3 crowded (5 exactly), frame 31 not.
+    assert!(run("crowded_crossing_frames").is_empty());
+    catalogue.execute(
+        "UPDATE image SET pedestrians = 5, cyclists = 1, vehicles = 2 WHERE frame_id = 3;
+         UPDATE image SET pedestrians = 4, cyclists = 0, vehicles = 7 WHERE frame_id = 31;",
+    );
+    let crowded = run("crowded_crossing_frames");
+    let counts: Vec<&[Value]> = crowded.iter().map(|row| &row[3..]).collect();
+    assert_eq!(counts, [[Value::Integer(5), Value::Integer(1), Value::Integer(2), Value::Integer(3)]]);
 
     // Several conditions at once, per month and per trip: three camera frames moved to night
     // (sun at -12 degrees) with weather rows. Frame 1 is at night, in rain (0.5 mm/h) and 18 %
