@@ -672,6 +672,24 @@ fn ssd_detector_on_kitti_agrees_with_the_ground_truth_boxes() {
     let truth = kitti_truth_pct(&kitti.join("label_2/000000.txt"), 1224, 370);
     assert!((person / truth - 1.0).abs() <= 0.2, "person {person:.3} % vs truth {truth:.3} %");
     assert_eq!(rows[0][4], Value::Text("9bf34d7351a5eee2ba1ea97dc7cf2b9e31487d2908d379075a43d78bd57222a0".into()));
+    // Its objects, by the card's groups: eprintln'd against label_2 for the record.
+    let counts = catalogue
+        .query("SELECT vehicles, pedestrians, cyclists, traffic_lights, traffic_signs FROM image ORDER BY frame_id");
+    eprintln!("frame   vehicles pedestrians cyclists lights signs (SSD) | label_2: vehicles pedestrians cyclists");
+    for (id, row) in ids.iter().zip(&counts) {
+        let labels = std::fs::read_to_string(kitti.join(format!("label_2/{id}.txt"))).unwrap();
+        let truth =
+            |types: &[&str]| labels.lines().filter(|l| types.contains(&l.split_whitespace().next().unwrap())).count();
+        eprintln!(
+            "{id}  {row:?} | {} {} {}",
+            truth(&["Car", "Van", "Truck", "Tram"]),
+            truth(&["Pedestrian", "Person_sitting"]),
+            truth(&["Cyclist"])
+        );
+        assert!(row.iter().all(|v| matches!(v, Value::Integer(n) if *n >= 0)), "{id}: {row:?}");
+    }
+    // 000000's one pedestrian (165 px tall) is counted, alone.
+    assert_eq!(counts[0][1], Value::Integer(1));
 
     // The detector has a dynamic batch axis: the three frames in one session call give the
     // same rows, to float rounding (a batched convolution may sum in another order).
