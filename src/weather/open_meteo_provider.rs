@@ -928,4 +928,40 @@ mod tests {
         // Past the series: nothing.
         assert_eq!(at(8.5).weather_code, None);
     }
+
+    #[test]
+    fn open_meteo_hours_of_fog_thunderstorm_freezing_rain_and_snow_get_their_class() {
+        use crate::weather::conditions::{Condition, ConditionInputs, condition};
+        // Hours stamped 01:00..=05:00 (each the hour before its stamp): fog (45), a
+        // thunderstorm (95), freezing rain (66), snow (73), then overcast (3).
+        let codes = [3, 45, 95, 66, 73, 3];
+        let start = 1_548_028_800_i64;
+        let series = Series {
+            hours: (0..6).map(|h| start + h * 3600).collect(),
+            columns: std::array::from_fn(|f| match f {
+                0 => vec![Some(0.0), Some(0.0), Some(4.0), Some(0.6), Some(0.8), Some(0.0)],
+                5 => vec![Some(100.0); 6],
+                _ => vec![None; 6],
+            }),
+            codes: codes.iter().map(|&c| Some((c, CodeTable::Wmo4677))).collect(),
+            snowfall_cm_h: vec![None; 6],
+            snow_depth_cm: vec![None; 6],
+            days: BTreeMap::new(),
+        };
+        let class_at = |h: i64| {
+            let time = (start + h * 3600 - 1800) as f64;
+            let conditions = series.conditions_at(time);
+            let values = Hourly { hours: &series.hours, values: &series.columns[0] };
+            condition(&ConditionInputs {
+                present: conditions.weather_code.and_then(|(code, table)| table.decode(code)),
+                precip_type: None,
+                precipitation_mm_h: preceding_hour_accumulation(values, time),
+                cloud_cover_pct: Some(100.0),
+                visibility_km: None,
+            })
+        };
+        let classes: Vec<Option<Condition>> = (1..=5).map(class_at).collect();
+        use Condition::*;
+        assert_eq!(classes, [Some(Fog), Some(Thunderstorm), Some(FreezingRain), Some(Snow), Some(Overcast)]);
+    }
 }
