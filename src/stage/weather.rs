@@ -422,16 +422,38 @@ fn source_letter(source: &str) -> char {
     }
 }
 
-/// Where each field came from, as text; few distinct combinations occur, so they are built
-/// once per batch and shared.
+/// Texts built once per distinct key and shared: few distinct combinations of sources occur.
+struct BuiltTexts<K, V> {
+    built: HashMap<K, V>,
+    /// The last key asked for: neighbouring frames nearly always repeat it.
+    last: Option<(K, V)>,
+}
+
+impl<K, V> Default for BuiltTexts<K, V> {
+    fn default() -> Self {
+        BuiltTexts { built: HashMap::new(), last: None }
+    }
+}
+
+impl<K: std::hash::Hash + Eq + Copy, V: Clone> BuiltTexts<K, V> {
+    fn get(&mut self, key: K, build: impl FnOnce(K) -> V) -> V {
+        if let Some((last, value)) = &self.last
+            && *last == key
+        {
+            return value.clone();
+        }
+        let value = self.built.entry(key).or_insert_with(|| build(key)).clone();
+        self.last = Some((key, value.clone()));
+        value
+    }
+}
+
+/// Where each field and condition came from, as text, built once per batch and shared.
 #[derive(Default)]
 struct SourceTexts {
-    built: HashMap<FieldSources, (Value, Value)>,
-    /// The last combination asked for: neighbouring frames nearly always repeat it.
-    last: Option<(FieldSources, (Value, Value))>,
-    /// `condition_sources`, the same way.
-    conditions: HashMap<ConditionSources, Value>,
-    last_conditions: Option<(ConditionSources, Value)>,
+    fields: BuiltTexts<FieldSources, (Value, Value)>,
+    /// `condition_sources`.
+    conditions: BuiltTexts<ConditionSources, Value>,
     categories: CategoryTexts,
 }
 
@@ -484,49 +506,29 @@ const COMPUTED_CLEAR_SKY: &str = "computed:madronich2007-clear-sky";
 impl SourceTexts {
     /// (`source` summary, `field_sources` letters) for per-field sources.
     fn get(&mut self, sources: FieldSources) -> (Value, Value) {
-        if let Some((last, texts)) = &self.last
-            && *last == sources
-        {
-            return texts.clone();
-        }
-        let texts = self
-            .built
-            .entry(sources)
-            .or_insert_with(|| {
-                let mut summary: Vec<&str> = Vec::new();
-                for source in sources.iter().flatten() {
-                    let short = if source.starts_with("computed") { "computed" } else { source };
-                    if !summary.contains(&short) {
-                        summary.push(short);
-                    }
+        self.fields.get(sources, |sources| {
+            let mut summary: Vec<&str> = Vec::new();
+            for source in sources.iter().flatten() {
+                let short = if source.starts_with("computed") { "computed" } else { source };
+                if !summary.contains(&short) {
+                    summary.push(short);
                 }
-                let letters: String = sources.iter().map(|s| s.map_or('-', source_letter)).collect();
-                let summary = if summary.is_empty() { Value::Null } else { Value::Text(summary.join("+").into()) };
-                (summary, Value::Text(letters.into()))
-            })
-            .clone();
-        self.last = Some((sources, texts.clone()));
-        texts
+            }
+            let summary = if summary.is_empty() { Value::Null } else { Value::Text(summary.join("+").into()) };
+            (summary, letters(&sources))
+        })
     }
 
     /// `condition_sources`' letters.
     fn condition_letters(&mut self, sources: ConditionSources) -> Value {
-        if let Some((last, text)) = &self.last_conditions
-            && *last == sources
-        {
-            return text.clone();
-        }
-        let text = self
-            .conditions
-            .entry(sources)
-            .or_insert_with(|| {
-                let letters: String = sources.iter().map(|s| s.map_or('-', source_letter)).collect();
-                Value::Text(letters.into())
-            })
-            .clone();
-        self.last_conditions = Some((sources, text.clone()));
-        text
+        self.conditions.get(sources, |sources| letters(&sources))
     }
+}
+
+/// One letter per source ([`source_letter`]), `-` for none.
+fn letters(sources: &[Option<&'static str>]) -> Value {
+    let letters: String = sources.iter().map(|s| s.map_or('-', source_letter)).collect();
+    Value::Text(letters.into())
 }
 
 /// Asks each provider at most once per frame whether its answer there is final.
@@ -579,8 +581,9 @@ struct PickedConditions {
     present: Option<(&'static str, Option<WeatherCode>, Option<PrecipType>)>,
     snowfall_cm_h: Option<(&'static str, f64)>,
     snow_depth_cm: Option<(&'static str, f64)>,
-    /// Whether any provider that answered gives conditions (the road's hours among them).
-    any: bool,
+    /// The answers (indices into the frame's answers) that give conditions, the road's hours
+    /// among them, in precipitation's order; at most one per provider.
+    with_conditions: [Option<usize>; PROVIDERS.len()],
 }
 
 /// The providers' answers for one frame, kept between frames so that their room is
@@ -658,13 +661,13 @@ fn annotate(
         if !provider.supplies_conditions() {
             continue;
         }
-        let Some((_, answer)) = answers.iter().find(|(name, _)| *name == wanted) else {
+        let Some(index) = answers.iter().position(|(name, _)| *name == wanted) else {
             if let Some(state) = settling.state(wanted, provider.as_ref()) {
                 return settling.outcome(frame, state);
             }
             continue;
         };
-        let given = &answer.conditions;
+        let given = &answers[index].1.conditions;
         if picked.present.is_none() && (given.weather_code.is_some() || given.precip_type.is_some()) {
             picked.present = Some((wanted, given.weather_code, given.precip_type));
         }
@@ -674,7 +677,9 @@ fn annotate(
         if picked.snow_depth_cm.is_none() {
             picked.snow_depth_cm = given.snow_depth_cm.map(|v| (wanted, v));
         }
-        picked.any = true;
+        if let Some(slot) = picked.with_conditions.iter_mut().find(|slot| slot.is_none()) {
+            *slot = Some(index);
+        }
     }
     let (weather_code, source_type) = picked.present.map_or((None, None), |(_, code, t)| (code, t));
     let inputs = ConditionInputs {
@@ -689,15 +694,12 @@ fn annotate(
     let snow_depth = picked.snow_depth_cm.map(|(_, v)| v);
     // The first provider (in the same order) whose hours decide the road; snow lying from
     // wherever it came.
-    let road = priorities[PRECIPITATION]
-        .iter()
-        .filter_map(|wanted| answers.iter().find(|(name, _)| name == wanted))
-        .filter(|(name, _)| loaded.providers.iter().any(|(n, p)| n == name && p.supplies_conditions()))
-        .find_map(|(name, answer)| {
-            let mut hours = answer.conditions.road;
-            hours[0].snow_depth_cm = hours[0].snow_depth_cm.or(snow_depth);
-            conditions::road_surface(&hours).map(|surface| (*name, surface))
-        });
+    let road = picked.with_conditions.iter().flatten().find_map(|&index| {
+        let (name, answer) = &answers[index];
+        let mut hours = answer.conditions.road;
+        hours[0].snow_depth_cm = hours[0].snow_depth_cm.or(snow_depth);
+        conditions::road_surface(&hours).map(|surface| (*name, surface))
+    });
     if values.iter().any(Option::is_none) {
         let missing: Vec<&str> = FIELDS.iter().zip(&values).filter(|(_, v)| v.is_none()).map(|(n, _)| *n).collect();
         notes.insert(0, format!("no value for {}", missing.join(", ")));
@@ -710,7 +712,7 @@ fn annotate(
     if precip_type.is_none() && (inputs.present.is_some() || values[PRECIPITATION].is_some()) {
         notes.push("precipitation of a type no source gives: no precip_type or condition".into());
     }
-    if road.is_none() && picked.any {
+    if road.is_none() && picked.with_conditions[0].is_some() {
         notes.push(format!("road_surface: the {ROAD_LOOKBACK_H} hours before the frame are too incomplete to decide"));
     }
     let covered = sources.iter().flatten().any(|s| !s.starts_with("computed"));

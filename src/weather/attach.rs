@@ -47,6 +47,21 @@ impl Bracket {
         Some(Bracket::Between { before: i - 1, weight: (time - h0) / (h1 - h0) })
     }
 
+    /// The hour at or before the time.
+    pub fn at_or_before(self) -> usize {
+        match self {
+            Bracket::At(i) | Bracket::Between { before: i, .. } => i,
+        }
+    }
+
+    /// The nearer of the hours around the time (for a category, which is not interpolated).
+    pub fn nearest(self) -> usize {
+        match self {
+            Bracket::At(i) => i,
+            Bracket::Between { before, weight } => before + usize::from(weight >= 0.5),
+        }
+    }
+
     pub fn interpolate(self, values: &[Option<f64>]) -> Option<f64> {
         match self {
             Bracket::At(i) => values[i],
@@ -60,9 +75,14 @@ impl Bracket {
 
 /// The accumulation over the hour that contains `time`: the value stamped at the end of it.
 pub fn preceding_hour_accumulation(series: Hourly<'_>, time: f64) -> Option<f64> {
+    series.values[covering_hour(series.hours, time)?]
+}
+
+/// The index of the hour stamp whose preceding hour contains `time` (its end, at or after
+/// `time`), where the series has it.
+pub fn covering_hour(hours: &[i64], time: f64) -> Option<usize> {
     let end = (time / 3600.0).ceil() as i64 * 3600;
-    let i = series.hours.binary_search(&end).ok()?;
-    series.values[i]
+    hours.binary_search(&end).ok()
 }
 
 /// The last observation at or before `time` (observation times need not be on the hour),

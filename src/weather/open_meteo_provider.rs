@@ -36,7 +36,7 @@ use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 
-use super::attach::{Hourly, instantaneous, preceding_hour_accumulation};
+use super::attach::{Hourly, covering_hour, instantaneous, preceding_hour_accumulation};
 use super::conditions::{CodeTable, ROAD_LOOKBACK_H, RoadHour};
 use super::open_meteo::{self, CallLimits, OpenMeteoError, RateLimit};
 use super::providers::{Answer, Conditions, FieldValues, NoWeather, Unsettled, WeatherProvider, field_values};
@@ -753,12 +753,6 @@ fn add_needed(step: f64, needed: &mut Needed, points: &[(f64, f64, f64)]) {
 }
 
 impl Series {
-    /// The hour whose accumulation holds `time` (stamped at its end), as
-    /// [`preceding_hour_accumulation`] reads it.
-    fn covering_hour(&self, time: f64) -> Option<usize> {
-        self.hours.binary_search(&((time / 3600.0).ceil() as i64 * 3600)).ok()
-    }
-
     /// The present weather, snow and road hours at `time`. The code is Open-Meteo's for the
     /// hour that holds the frame's precipitation (it derives the code from that hour's
     /// precipitation, snowfall and clouds), so that class and amount agree; snowfall is that
@@ -766,12 +760,12 @@ impl Series {
     fn conditions_at(&self, time: f64) -> Conditions {
         const PRECIPITATION: usize = 0;
         const TEMPERATURE: usize = 3;
-        let hour = self.covering_hour(time);
+        let hour = covering_hour(&self.hours, time);
         let depth = |at: f64| instantaneous(Hourly { hours: &self.hours, values: &self.snow_depth_cm }, at);
         // Road hour k: the hour that holds the instant k hours before the frame.
         let road = std::array::from_fn(|k| {
             let at = time - k as f64 * 3600.0;
-            let covering = self.covering_hour(at);
+            let covering = covering_hour(&self.hours, at);
             RoadHour {
                 hours_before: k as u32,
                 precipitation_mm_h: covering.and_then(|i| self.columns[PRECIPITATION][i]),

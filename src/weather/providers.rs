@@ -82,15 +82,6 @@ impl Conditions {
             && self.snowfall_cm_h.is_none()
             && self.snow_depth_cm.is_none()
     }
-
-    /// The type of what falls by the code where there is one, else the source's own type.
-    /// `None` also where a code reports precipitation of unknown type.
-    pub fn falling(&self) -> Option<PrecipType> {
-        match self.weather_code {
-            Some(code) => code.1.decode(code.0).and_then(|present| present.precip),
-            None => self.precip_type,
-        }
-    }
 }
 
 /// Everything a provider knows at a place and time.
@@ -211,32 +202,21 @@ impl Place {
         Place { lat, lon, hours, columns, precip_types, snowfall_cm_h }
     }
 
-    /// The hour a category (Dark Sky's `precipType`) is read from at `time`: the nearest of
-    /// the two around it (a type is not interpolated).
-    fn nearest_hour(&self, time: f64) -> Option<usize> {
-        Some(match Bracket::find(&self.hours, time)? {
-            Bracket::At(i) => i,
-            Bracket::Between { before, weight } => before + usize::from(weight >= 0.5),
-        })
-    }
-
     /// The road hours before `time`: Dark Sky's hourly points are instants at the start of
-    /// each hour, so hour k is the point k hours before the frame's hour's start.
-    /// The hours are searched once: the point at or before `time`, then the points before
-    /// it, which are those hours where the series has no gap.
-    fn road_hours(&self, time: f64) -> [RoadHour; ROAD_HOURS] {
+    /// each hour, so hour k is the point k hours before the frame's hour's start. `bracket`
+    /// is `time`'s in the hours; the points before it are searched from there, which are
+    /// those hours where the series has no gap.
+    fn road_hours(&self, time: f64, bracket: Bracket) -> [RoadHour; ROAD_HOURS] {
         const PRECIPITATION: usize = 0;
         const TEMPERATURE: usize = 3;
         let frame_hour = (time / 3600.0).floor() as i64 * 3600;
-        let at_or_before = self.hours.partition_point(|&h| (h as f64) <= time).checked_sub(1);
+        let last = bracket.at_or_before();
         std::array::from_fn(|k| {
             let mut hour = RoadHour { hours_before: k as u32, ..RoadHour::default() };
             let wanted = frame_hour - k as i64 * 3600;
-            let index = at_or_before.and_then(|last| {
-                // The point of hour k is at most k + (hours between it and `last`) places back.
-                let first = last.saturating_sub(k + 1);
-                (first..=last).rev().find(|&i| self.hours[i] <= wanted).filter(|&i| self.hours[i] == wanted)
-            });
+            // The point of hour k is at most k + (hours between it and `last`) places back.
+            let first = last.saturating_sub(k + 1);
+            let index = (first..=last).rev().find(|&i| self.hours[i] <= wanted).filter(|&i| self.hours[i] == wanted);
             if let Some(i) = index {
                 hour.precipitation_mm_h = self.columns[PRECIPITATION][i];
                 hour.temperature_c = self.columns[TEMPERATURE][i];
@@ -313,20 +293,20 @@ impl WeatherProvider for DarkSkyCache {
                 self.max_distance_km
             )));
         }
-        let bracket = Bracket::find(&place.hours, unix_time);
-        let values: FieldValues = std::array::from_fn(|f| bracket.and_then(|b| b.interpolate(&place.columns[f])));
+        let no_hours = || NoWeather::NoReport("no Dark Sky hours around this time".into());
+        let bracket = Bracket::find(&place.hours, unix_time).ok_or_else(no_hours)?;
+        let values: FieldValues = std::array::from_fn(|f| bracket.interpolate(&place.columns[f]));
         if values.iter().all(Option::is_none) {
-            return Err(NoWeather::NoReport("no Dark Sky hours around this time".into()));
+            return Err(no_hours());
         }
-        let nearest = place.nearest_hour(unix_time);
+        let nearest = bracket.nearest();
         let conditions = Conditions {
             // Dark Sky sets precipType only where precipIntensity > 0: an hour without it
             // but with an intensity of 0 has nothing falling.
-            precip_type: nearest.and_then(|i| {
-                place.precip_types[i].or_else(|| (place.columns[0][i] == Some(0.0)).then_some(PrecipType::None))
-            }),
-            snowfall_cm_h: bracket.and_then(|b| b.interpolate(&place.snowfall_cm_h)),
-            road: place.road_hours(unix_time),
+            precip_type: place.precip_types[nearest]
+                .or_else(|| (place.columns[0][nearest] == Some(0.0)).then_some(PrecipType::None)),
+            snowfall_cm_h: bracket.interpolate(&place.snowfall_cm_h),
+            road: place.road_hours(unix_time, bracket),
             ..Conditions::default()
         };
         Ok(Answer { values, conditions })
@@ -434,7 +414,7 @@ impl Station {
     fn conditions_at(&self, time: f64, max_age_s: f64) -> Conditions {
         const PRECIPITATION: usize = 0;
         const TEMPERATURE: usize = 3;
-        let road = std::array::from_fn(|k| {
+        let road: [RoadHour; ROAD_HOURS] = std::array::from_fn(|k| {
             // Hour k: the reports of the hour that ends k hours before the frame.
             let end = time - k as f64 * 3600.0;
             let code = latest_report(&self.times, &self.weather_codes, end, 3600.0);
@@ -450,7 +430,8 @@ impl Station {
             weather_code: latest_report(&self.times, &self.weather_codes, time, max_age_s),
             precip_type: None,
             snowfall_cm_h: last_observation(&self.times, &self.snowfall_cm_h, time, max_age_s),
-            snow_depth_cm: last_observation(&self.times, &self.snow_depth_cm, time, SNOW_DEPTH_HOLDS_S),
+            // The road's hour 0 is read at the frame's time too.
+            snow_depth_cm: road[0].snow_depth_cm,
             road,
         }
     }
