@@ -7,6 +7,7 @@
 //! batch_size = 4096       # frames per claimed batch
 //! max_attempts = 3        # retryable failures are retried by later runs this many times
 //! lease_s = 15            # PostgreSQL: a killed worker's frames go to others after this
+//! reconnect_s = 120       # PostgreSQL: how long lost connections are retried before giving up
 //! log_interval_s = 10     # progress line period when stderr is not a terminal
 //!
 //! [sun]
@@ -65,6 +66,9 @@ pub struct RunSection {
     /// PostgreSQL catalogues: how long claimed frames stay with a worker that stopped
     /// sending heartbeats (killed) before other workers take them over.
     pub lease_s: f64,
+    /// PostgreSQL catalogues: how long a worker retries lost connections (a restart, a
+    /// failover, a network partition) before it gives up with exit code 1.
+    pub reconnect_s: f64,
     /// Transient batch errors (a provider's 5xx): attempts within one run, and the first backoff.
     pub batch_attempts: u32,
     pub retry_backoff_s: f64,
@@ -82,6 +86,8 @@ impl Default for RunSection {
             // worker whose heartbeats stall longer has its batches done twice (idempotent
             // writes: the same rows), never lost.
             lease_s: 15.0,
+            // A managed server's failover takes 30-60 s.
+            reconnect_s: 120.0,
             batch_attempts: 5,
             retry_backoff_s: 1.0,
         }
@@ -122,6 +128,10 @@ impl Config {
         anyhow::ensure!(
             self.run.lease_s.is_finite() && self.run.lease_s >= 0.3,
             "run.lease_s must be at least 0.3 seconds"
+        );
+        anyhow::ensure!(
+            self.run.reconnect_s.is_finite() && self.run.reconnect_s >= 0.0,
+            "run.reconnect_s must be a number of seconds"
         );
         anyhow::ensure!(self.run.batch_attempts > 0, "run.batch_attempts must be at least 1");
         anyhow::ensure!(

@@ -100,7 +100,7 @@ pub use location::{Location, PostgresUrl};
 pub use lock::{LockError, RunLock, lock_path};
 pub use models::{RegisteredModel, Registration};
 pub use outcomes::WrongWidth;
-pub use postgres::WorkerRecord;
+pub use postgres::{SessionLimits, WorkerRecord};
 pub use reader::{CatalogueReader, ReadError};
 pub use schema::labels_columns;
 pub use selection::Selection;
@@ -164,9 +164,9 @@ pub enum CatalogueError {
     )]
     ReadOnly { path: PathBuf, command: String },
     #[error(
-        "catalogue {path} is read-only here and at schema version {found}; this drivemeta needs {known}. Open it once where it can be written (any command migrates it), then read it here"
+        "catalogue {catalogue} is at schema version {found}{declared}, and this drivemeta (version {version}) reads version {known}; the commands that only read do not upgrade a catalogue. Upgrade it once where it can be written, with `drivemeta --catalogue {catalogue} catalogue migrate` (ingest and run upgrade it too), then read it"
     )]
-    ReadOnlyOutdated { path: PathBuf, found: i64, known: i64 },
+    Outdated { catalogue: Location, found: i64, known: i64, declared: &'static str, version: &'static str },
     #[error("catalogue {catalogue}: {why}")]
     Unreachable { catalogue: Location, why: String },
     #[error("catalogue {catalogue}: migration failed: {source}")]
@@ -181,6 +181,19 @@ pub struct Catalogue {
     backend: Backend,
     /// The SQLite file or PostgreSQL database it was opened from.
     location: Location,
+    /// Opened to read only ([`Catalogue::open_for_reading`]): nothing may be written.
+    read_only: bool,
+}
+
+/// The refusal of a read-only command to read a catalogue older than this binary.
+fn outdated(catalogue: Location, found: i64, known: i64, columns_missing: bool) -> CatalogueError {
+    CatalogueError::Outdated {
+        catalogue,
+        found,
+        known,
+        declared: if columns_missing { " without every column this drivemeta's stages declare" } else { "" },
+        version: env!("CARGO_PKG_VERSION"),
+    }
 }
 
 /// Which database holds the catalogue. Only this module knows.
@@ -294,6 +307,16 @@ fn lost_a_migration_race(error: &sqlx::migrate::MigrateError) -> bool {
 }
 
 impl Catalogue {
+    /// The same catalogue with a worker's limits on its PostgreSQL transactions, statements
+    /// and reconnections (see [`SessionLimits`]); nothing changes on SQLite. Set before the
+    /// stages take their clones.
+    pub fn with_session_limits(mut self, limits: SessionLimits) -> Catalogue {
+        if let Backend::Postgres(pg) = &mut self.backend {
+            pg.limits = limits;
+        }
+        self
+    }
+
     /// Opens (creating if missing) and migrates the catalogue at `location`: a SQLite file, or
     /// a PostgreSQL database.
     pub async fn open(location: impl Into<Location>) -> Result<Catalogue, CatalogueError> {
@@ -340,7 +363,7 @@ impl Catalogue {
             .await
             .map_err(|source| CatalogueError::Sql { catalogue: Location::Sqlite(path.clone()), source })?;
         let location = Location::Sqlite(path.clone());
-        let catalogue = Catalogue { backend: Backend::Sqlite { pool, file: path }, location };
+        let catalogue = Catalogue { backend: Backend::Sqlite { pool, file: path }, location, read_only: false };
         catalogue.migrate().await?;
         Ok(catalogue)
     }
@@ -358,21 +381,36 @@ impl Catalogue {
         Catalogue::open(location).await
     }
 
-    /// [`Catalogue::open_existing`] for commands that only read (`status`, `export`, `report`,
-    /// listings): where the SQLite file cannot be written (a read-only mount, no permission),
-    /// it is opened read-only instead, without migrating (an outdated one is refused).
+    /// For the commands that only read (`status`, `export`, `report`, the listings): the
+    /// catalogue opened read-only, never migrated, so that they work on a read-only mount, a
+    /// full disk and with a PostgreSQL role that may only SELECT. One older than this binary
+    /// (migrations or stage columns it lacks) is refused with what to run; a missing SQLite
+    /// file too, never created.
     pub async fn open_for_reading(location: impl Into<Location>) -> Result<Catalogue, CatalogueError> {
         let location = location.into();
         let path = match &location {
-            Location::Sqlite(path) if path.exists() && !integrity::writable(path) => path,
-            _ => return Catalogue::open_existing(location).await,
+            Location::Postgres(url) => return postgres::open_for_reading(url).await,
+            Location::Sqlite(path) => path,
         };
+        if !path.exists() {
+            return Err(CatalogueError::Missing { path: path.clone() });
+        }
         let catalogue = Catalogue::open_read_only(path).await?;
         let (found, known) = (catalogue.schema_version().await?, MIGRATOR.iter().map(|m| m.version).max().unwrap_or(0));
-        if found < known {
-            return Err(CatalogueError::ReadOnlyOutdated { path: path.to_path_buf(), found, known });
+        if found > known {
+            let version = env!("CARGO_PKG_VERSION");
+            return Err(CatalogueError::TooNew { catalogue: location, found, known, version });
         }
-        tracing::info!("{} cannot be written here: opened read-only", path.display());
+        let Backend::Sqlite { pool, .. } = &catalogue.backend else { unreachable!("opened as SQLite") };
+        let mut connection = pool.acquire().await.map_err(|e| catalogue.sql_error(e))?;
+        let changes = schema::sqlite_changes(&mut connection).await.map_err(|e| catalogue.sql_error(e))?;
+        drop(connection);
+        if found < known || !changes.is_empty() {
+            return Err(outdated(location, found, known, !changes.is_empty()));
+        }
+        if !integrity::writable(path) {
+            tracing::debug!("{} cannot be written here: opened read-only", path.display());
+        }
         Ok(catalogue)
     }
 
@@ -391,26 +429,46 @@ impl Catalogue {
         check_sqlite_header(path)?;
         check_is_our_catalogue(path)?;
         let error = |source| CatalogueError::Sql { catalogue: Location::Sqlite(path.to_path_buf()), source };
+        let open = |immutable: bool| {
+            let options = SqliteConnectOptions::from_str("sqlite:").map(|options| {
+                options
+                    .filename(path)
+                    .read_only(true)
+                    .immutable(immutable)
+                    .busy_timeout(Duration::from_secs(60))
+                    .pragma("temp_store", "memory")
+                    .pragma("cache_size", "-32000")
+                    .row_buffer_size(8192)
+            });
+            async move {
+                let pool = SqlitePoolOptions::new().max_connections(2).connect_with(options?).await?;
+                // Reading the WAL's index may need its `-shm` made first: fail here, not later.
+                sqlx::query("SELECT count(*) FROM sqlite_master").execute(&pool).await?;
+                Ok::<_, sqlx::Error>(pool)
+            }
+        };
         // No `-shm` can be made here: immutable, unless a WAL's commits must be read.
-        let options = SqliteConnectOptions::from_str("sqlite:")
-            .map_err(error)?
-            .filename(path)
-            .read_only(true)
-            .immutable(!integrity::writable(path) && !integrity::wal_waiting(path))
-            .busy_timeout(Duration::from_secs(60))
-            .pragma("temp_store", "memory")
-            .pragma("cache_size", "-32000")
-            .row_buffer_size(8192);
-        let pool = SqlitePoolOptions::new().max_connections(2).connect_with(options).await.map_err(error)?;
+        let pool = match open(!integrity::writable(path) && !integrity::wal_waiting(path)).await {
+            Ok(pool) => pool,
+            // A full disk has no room for a new `-shm` either: where no WAL waits, nothing
+            // has the file open in WAL mode, and immutable reads it as it is.
+            Err(first) if !integrity::wal_waiting(path) => {
+                let pool = open(true).await.map_err(|_| error(first))?;
+                tracing::info!("{}: no room for SQLite's shared-memory file here; read as it is", path.display());
+                pool
+            }
+            Err(first) => return Err(error(first)),
+        };
         Ok(Catalogue {
             backend: Backend::Sqlite { pool, file: path.to_path_buf() },
             location: Location::Sqlite(path.to_path_buf()),
+            read_only: true,
         })
     }
 
     /// Whether the catalogue was opened read-only ([`Catalogue::open_for_reading`]).
     pub fn is_read_only(&self) -> bool {
-        self.sqlite_file().is_some_and(|file| !integrity::writable(file))
+        self.read_only
     }
 
     /// Before a command writes: a SQLite catalogue small enough to check quickly (up to
@@ -601,7 +659,10 @@ impl Catalogue {
         let details = serde_json::json!({ "error": format!("{error:#}") });
         match self.finish_run(run_id, "failed", &details).await {
             Ok(()) => error,
-            Err(recording) => error.context(format!("(and recording the failure failed: {recording})")),
+            // The run's own error first: it is what went wrong, and likely why recording failed.
+            Err(recording) => {
+                anyhow::anyhow!("{error:#} (and recording the failure in the catalogue failed too: {recording})")
+            }
         }
     }
 
@@ -618,7 +679,25 @@ impl Catalogue {
     /// alive, or a pid reused since, keeps its row `running`, so a live ingest is never marked.
     /// A PostgreSQL ingest of another host is gone when it recorded no batch for 30 minutes.
     pub async fn mark_dead_ingests_abandoned(&self) -> Result<u64, CatalogueError> {
-        self.runs().mark_dead_ingests_abandoned(INGEST_SILENCE).await.map_err(|e| self.sql_error(e))
+        let mut marked = 0;
+        for run_id in self.dead_ingests().await? {
+            marked += on_either_pool!(self, |pool, dialect| {
+                sqlx::query(dialect.sql("UPDATE runs SET status = 'abandoned' WHERE run_id = ? AND status = 'running'"))
+                    .bind(run_id)
+                    .execute(pool)
+                    .await
+                    .map(|done| done.rows_affected())
+            })
+            .map_err(|e| self.sql_error(e))?;
+        }
+        Ok(marked)
+    }
+
+    /// The ingests recorded as running whose process is gone (see
+    /// [`Catalogue::mark_dead_ingests_abandoned`]), found without writing: what `status`
+    /// shows as abandoned, since it only reads.
+    pub async fn dead_ingests(&self) -> Result<Vec<i64>, CatalogueError> {
+        self.runs().dead_ingests(INGEST_SILENCE).await.map_err(|e| self.sql_error(e))
     }
 
     /// The backend's record of runs (see [`runs::Runs`]).

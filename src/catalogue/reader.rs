@@ -46,7 +46,14 @@ pub(crate) fn open_sqlite_read_only(path: &Path) -> rusqlite::Result<rusqlite::C
     use rusqlite::OpenFlags;
     let flags = OpenFlags::SQLITE_OPEN_READ_ONLY | OpenFlags::SQLITE_OPEN_NO_MUTEX;
     if super::integrity::writable(path) || super::integrity::wal_waiting(path) {
-        return rusqlite::Connection::open_with_flags(path, flags);
+        let connection = rusqlite::Connection::open_with_flags(path, flags)?;
+        // Reading the WAL's index may need its `-shm` made first, which a full disk refuses:
+        // where no WAL waits, nothing has the file open in WAL mode, and immutable reads it.
+        match connection.query_row("SELECT count(*) FROM sqlite_master", [], |_| Ok(())) {
+            Ok(()) => return Ok(connection),
+            Err(error) if super::integrity::wal_waiting(path) => return Err(error),
+            Err(_) => drop(connection),
+        }
     }
     let absolute = std::path::absolute(path).unwrap_or_else(|_| path.to_path_buf());
     // A URI: the path's reserved characters escaped.

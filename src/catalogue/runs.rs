@@ -18,7 +18,7 @@ pub(super) trait Runs: Send + Sync {
     /// abandoned where they cannot be alive (see [`super::Catalogue::mark_abandoned_runs`]).
     async fn mark_abandoned_runs(&self, except_run_id: i64, lease: Duration) -> Result<u64, sqlx::Error>;
 
-    /// Marks ingests recorded as running whose process is gone as abandoned; `silence`: how
-    /// long an ingest of another host may record nothing before it counts as gone.
-    async fn mark_dead_ingests_abandoned(&self, silence: Duration) -> Result<u64, sqlx::Error>;
+    /// The ingests recorded as running whose process is gone (read only); `silence`: how long
+    /// an ingest of another host may record nothing before it counts as gone.
+    async fn dead_ingests(&self, silence: Duration) -> Result<Vec<i64>, sqlx::Error>;
 }

@@ -183,7 +183,7 @@ pub(super) async fn ensure_sqlite(connection: &mut SqliteConnection) -> Result<(
 }
 
 /// The statements that would bring a SQLite catalogue up to the declarations.
-async fn sqlite_changes(connection: &mut SqliteConnection) -> Result<Vec<String>, sqlx::Error> {
+pub(super) async fn sqlite_changes(connection: &mut SqliteConnection) -> Result<Vec<String>, sqlx::Error> {
     let mut changes = Vec::new();
     for table in tables() {
         let existing: Vec<String> = sqlx::query_scalar("SELECT name FROM pragma_table_info(?)")
@@ -238,6 +238,43 @@ async fn sqlite_changes(connection: &mut SqliteConnection) -> Result<Vec<String>
 /// together). The view's SQL is kept as its comment, to see whether it is the declarations'.
 /// `CREATE OR REPLACE VIEW` keeps views that analysts built on `labels` (it can only append
 /// columns); where a stage's labels changed otherwise, the view is dropped and made again.
+/// Whether a PostgreSQL catalogue is up to the declarations already (every stage column, the
+/// labels view and the rollup as this binary makes them), read without writing: what the
+/// commands that only read require, since they do not run [`ensure_postgres`].
+pub(super) async fn postgres_up_to_date(connection: &mut PgConnection) -> Result<bool, sqlx::Error> {
+    for table in tables() {
+        let existing: Vec<String> = sqlx::query_scalar(
+            "SELECT column_name::text FROM information_schema.columns
+             WHERE table_schema = current_schema() AND table_name = $1",
+        )
+        .bind(table.name)
+        .fetch_all(&mut *connection)
+        .await?;
+        if table.columns.iter().any(|c| !existing.iter().any(|e| e == c.name)) || existing.is_empty() {
+            return Ok(false);
+        }
+    }
+    let comment: Option<String> = sqlx::query("SELECT obj_description(to_regclass('labels'), 'pg_class')")
+        .fetch_one(&mut *connection)
+        .await?
+        .get(0);
+    if comment.as_deref() != Some(labels_view_sql(Dialect::Postgres).as_str()) {
+        return Ok(false);
+    }
+    let has_definition: bool = sqlx::query_scalar("SELECT to_regclass($1) IS NOT NULL")
+        .bind(rollup::DEFINITION)
+        .fetch_one(&mut *connection)
+        .await?;
+    if !has_definition {
+        return Ok(false);
+    }
+    let definition: Option<String> =
+        sqlx::query_scalar(sqlx::AssertSqlSafe(format!("SELECT definition FROM {}", rollup::DEFINITION)))
+            .fetch_optional(&mut *connection)
+            .await?;
+    Ok(definition == Some(rollup::definition(Dialect::Postgres)))
+}
+
 pub(super) async fn ensure_postgres(connection: &mut PgConnection) -> Result<(), sqlx::Error> {
     let mut transaction = sqlx::Connection::begin(&mut *connection).await?;
     super::postgres::advisory_xact_lock(&mut transaction, "drivemeta schema").await?;

@@ -120,9 +120,9 @@ impl Catalogue {
     ) -> Result<Arc<dyn StageStore>, StageStoreError> {
         Ok(match &self.backend {
             Backend::Sqlite { file, .. } => Arc::new(SqliteStageStore::open(file.clone(), selection)?),
-            Backend::Postgres(pg) => {
-                Arc::new(PgStageStore::new(pg.pool.clone(), self.location.clone(), selection, run_id, lease).await?)
-            }
+            Backend::Postgres(pg) => Arc::new(
+                PgStageStore::new(pg.pool.clone(), pg.limits, self.location.clone(), selection, run_id, lease).await?,
+            ),
         })
     }
 

@@ -79,9 +79,10 @@ impl Catalogue {
              FROM frames f
              LEFT JOIN {table} o ON o.frame_id = f.frame_id
              LEFT JOIN failures x ON x.frame_id = f.frame_id AND x.stage = ?2
-             WHERE f.kind IN ({kinds})",
+             WHERE f.kind IN ({kinds}) {trips}",
             table = selection.table.name,
             kinds = kinds.join(", "),
+            trips = selection.trips_sql("f.trip_pk"),
         );
         let sql = |e| self.sql_error(e);
         let (counts, top_failures) = on_either_pool!(self, |pool, dialect| {

@@ -14,7 +14,6 @@
 //! Both databases are reached through the catalogue's pool, with the SQL written once where
 //! the dialects agree (placeholders aside, see [`super::Dialect`]).
 
-use std::path::PathBuf;
 use std::time::Duration;
 
 use sqlx::Row;
@@ -25,10 +24,13 @@ use crate::weather::conditions::CodeTable;
 use crate::weather::open_meteo::CallLimits;
 
 #[derive(Debug, thiserror::Error)]
-#[error("weather cache in {path}: {message}")]
+#[error("weather cache in {catalogue}: {message}")]
 pub struct WeatherCacheError {
-    path: PathBuf,
+    /// Where the cache is: a SQLite file or a PostgreSQL catalogue (its URL without password).
+    catalogue: super::Location,
     message: String,
+    /// Whether the connection to the catalogue was lost (worth retrying), not a refused query.
+    pub connection_lost: bool,
 }
 
 /// The catalogue's weather cache. Share it with `Arc`.
@@ -132,14 +134,116 @@ pub const CACHE_VARIABLES: u32 = 2;
 /// Rows per insert statement (at most 15 parameters each).
 const ROWS_PER_INSERT: usize = 32;
 
+/// The cache's operations, each riding out a lost connection to the catalogue (a restart or
+/// an outage of PostgreSQL) for as long as the stages' writes do (`run.reconnect_s`): an
+/// Open-Meteo response fetched during an outage is stored once the server is back, not
+/// thrown away, and a worker cut off gives up instead of hanging. Each is the `_once`
+/// operation of the same name, whose documentation says what it does.
 impl WeatherCache {
-    fn error(&self, error: impl std::fmt::Display) -> WeatherCacheError {
-        WeatherCacheError { path: self.catalogue.sqlite_file().unwrap().to_path_buf(), message: error.to_string() }
+    pub async fn fetched_days(
+        &self,
+        provider: &str,
+        location: &str,
+        days: &[i64],
+    ) -> Result<Vec<FetchedDay>, WeatherCacheError> {
+        self.outlasting("reading the weather cache", || self.fetched_days_once(provider, location, days)).await
+    }
+
+    pub async fn claim(
+        &self,
+        provider: &str,
+        pairs: &[(String, i64)],
+        ttl: Duration,
+        since_s: f64,
+    ) -> Result<Claim, WeatherCacheError> {
+        self.outlasting("claiming weather days", || self.claim_once(provider, pairs, ttl, since_s)).await
+    }
+
+    pub async fn release_claims(&self, provider: &str) -> Result<(), WeatherCacheError> {
+        self.outlasting("releasing weather claims", || self.release_claims_once(provider)).await
+    }
+
+    pub async fn reserve_call(
+        &self,
+        provider: &str,
+        weight: f64,
+        limits: CallLimits,
+    ) -> Result<Result<Duration, String>, WeatherCacheError> {
+        self.outlasting("reserving a weather call", || self.reserve_call_once(provider, weight, limits)).await
+    }
+
+    pub async fn store(
+        &self,
+        provider: &str,
+        location: &str,
+        position: (f64, f64),
+        days: &[(i64, u32)],
+        hours: &[HourlyWeather],
+    ) -> Result<(), WeatherCacheError> {
+        self.outlasting("storing weather hours", || self.store_once(provider, location, position, days, hours)).await
+    }
+
+    pub async fn hours(
+        &self,
+        provider: &str,
+        location: &str,
+        from_hour: i64,
+        to_hour: i64,
+    ) -> Result<Vec<CachedHour>, WeatherCacheError> {
+        self.outlasting("reading weather hours", || self.hours_once(provider, location, from_hour, to_hour)).await
+    }
+
+    /// Runs `attempt` again while it fails because the connection was lost, or has no answer
+    /// within the statement limit, until the limits' reconnection time has passed.
+    async fn outlasting<T, F, Fut>(&self, what: &str, mut attempt: F) -> Result<T, WeatherCacheError>
+    where
+        F: FnMut() -> Fut,
+        Fut: std::future::Future<Output = Result<T, WeatherCacheError>>,
+    {
+        let limits = self.limits();
+        let started = std::time::Instant::now();
+        let mut delay = Duration::from_millis(200);
+        loop {
+            let result = tokio::time::timeout(limits.answer, attempt()).await.unwrap_or_else(|_| {
+                Err(WeatherCacheError {
+                    catalogue: self.catalogue.location.clone(),
+                    message: format!("no answer from the catalogue within {} s", limits.answer.as_secs()),
+                    connection_lost: true,
+                })
+            });
+            match result {
+                Err(e) if e.connection_lost && started.elapsed() < limits.reconnect_for => {
+                    tracing::warn!("{what}: {e}; retrying in {delay:?}");
+                    tokio::time::sleep(delay).await;
+                    delay = (delay * 2).min(Duration::from_secs(5));
+                }
+                other => return other,
+            }
+        }
+    }
+}
+
+impl WeatherCache {
+    /// The catalogue's limits on transactions and reconnections (PostgreSQL's; SQLite has one
+    /// local writer, which the defaults do not constrain).
+    fn limits(&self) -> super::SessionLimits {
+        match &self.catalogue.backend {
+            Backend::Postgres(pg) => pg.limits,
+            Backend::Sqlite { .. } => super::SessionLimits::default(),
+        }
+    }
+
+    fn error(&self, error: sqlx::Error) -> WeatherCacheError {
+        WeatherCacheError {
+            catalogue: self.catalogue.location.clone(),
+            connection_lost: super::postgres::is_connection_loss(&error),
+            message: error.to_string(),
+        }
     }
 
     /// What the cache holds of `days` (Unix day numbers) for this provider and location:
     /// the days fetched, in day order, with how many hours each lacks.
-    pub async fn fetched_days(
+    async fn fetched_days_once(
         &self,
         provider: &str,
         location: &str,
@@ -174,7 +278,7 @@ impl WeatherCache {
     /// worker claimed are counted in `held_elsewhere`: wait for its response. Pairs fetched
     /// meanwhile (complete, or at all since `since_s`, this run's start) are in neither.
     /// A claim lasts `ttl` unless renewed.
-    pub async fn claim(
+    async fn claim_once(
         &self,
         provider: &str,
         pairs: &[(String, i64)],
@@ -187,7 +291,7 @@ impl WeatherCache {
         };
         let (locations, days): (Vec<&str>, Vec<i64>) = pairs.iter().map(|(l, d)| (l.as_str(), *d)).unzip();
         let result: Result<Vec<(String, i64, bool)>, sqlx::Error> = async {
-            let mut transaction = pg.pool.begin().await?;
+            let mut transaction = super::postgres::begin_bounded(&pg.pool, &pg.limits).await?;
             // Claims and stores of a provider are serialised, so that this claim's statement
             // sees every fetch stored before it: a pair whose claim was just released with
             // its results is seen fetched, never claimed again.
@@ -262,7 +366,7 @@ impl WeatherCache {
     }
 
     /// Gives back this process's claims of `provider` (its fetch failed): others may take them.
-    pub async fn release_claims(&self, provider: &str) -> Result<(), WeatherCacheError> {
+    async fn release_claims_once(&self, provider: &str) -> Result<(), WeatherCacheError> {
         let Backend::Postgres(pg) = &self.catalogue.backend else { return Ok(()) };
         sqlx::query("DELETE FROM weather_claims WHERE provider = $1 AND holder = $2")
             .bind(provider)
@@ -276,7 +380,7 @@ impl WeatherCache {
     /// Records a call of `weight` if `limits` allow it now, counting every call in the
     /// catalogue. Returns how long to wait first (nothing recorded; ask again then), or
     /// `Err` with the reason when the daily budget is spent.
-    pub async fn reserve_call(
+    async fn reserve_call_once(
         &self,
         provider: &str,
         weight: f64,
@@ -290,6 +394,8 @@ impl WeatherCache {
                 let (mut transaction, now) = if dialect == Dialect::Postgres {
                     let mut transaction = pool.begin().await?;
                     sqlx::query(dialect.sql(ADVISORY_XACT_LOCK))
+                        .bind(format!("{}ms", self.limits().idle_in_transaction.as_millis()))
+                        .bind(format!("{}ms", self.limits().statement.as_millis()))
                         .bind(format!("drivemeta weather calls {provider}"))
                         .execute(&mut *transaction)
                         .await?;
@@ -334,7 +440,7 @@ impl WeatherCache {
     /// transaction (a response is kept whole or not at all); this process's claims of those
     /// days go with it. A value the cache has is not replaced by a null (a later response
     /// that lacks an hour does not erase it).
-    pub async fn store(
+    async fn store_once(
         &self,
         provider: &str,
         location: &str,
@@ -372,6 +478,8 @@ impl WeatherCache {
                     let mut transaction = pool.begin().await?;
                     // Serialised with the claims: see `claim`.
                     sqlx::query(dialect.sql(ADVISORY_XACT_LOCK))
+                        .bind(format!("{}ms", self.limits().idle_in_transaction.as_millis()))
+                        .bind(format!("{}ms", self.limits().statement.as_millis()))
                         .bind(claims_lock(provider))
                         .execute(&mut *transaction)
                         .await?;
@@ -426,7 +534,7 @@ impl WeatherCache {
     }
 
     /// The cached hours of a location in `[from_hour, to_hour]`, in time order.
-    pub async fn hours(
+    async fn hours_once(
         &self,
         provider: &str,
         location: &str,
@@ -494,7 +602,11 @@ fn hour_values(hour: &HourlyWeather) -> [Option<f64>; 7] {
 
 /// PostgreSQL: [`super::postgres::advisory_xact_lock`] as a plain statement, for code
 /// written once for both databases (which runs it on PostgreSQL only).
-const ADVISORY_XACT_LOCK: &str = "SELECT pg_advisory_xact_lock(hashtext(?))";
+/// The provider's advisory lock for the rest of the transaction, which the server ends if it
+/// is left idle longer than the first parameter, with statements bounded by the second (see
+/// [`super::SessionLimits`]): a worker stopped inside it cannot hold up the fleet's fetches.
+const ADVISORY_XACT_LOCK: &str = "SELECT set_config('idle_in_transaction_session_timeout', ?, true),
+                                         set_config('statement_timeout', ?, true), pg_advisory_xact_lock(hashtext(?))";
 
 /// The lock that serialises the claims and stores of `provider`.
 fn claims_lock(provider: &str) -> String {

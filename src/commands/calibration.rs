@@ -96,9 +96,9 @@ pub async fn execute(cli: &Cli, args: &CalibrationArgs) -> anyhow::Result<u8> {
                 let pair =
                     format!("{} -> {} ({})", spec.lidar_sensor, spec.camera_sensor, trip_text(spec.trip.as_deref()));
                 match change {
-                    CalibrationChange::Added => println!("added {pair}"),
-                    CalibrationChange::Unchanged => println!("unchanged {pair}"),
-                    CalibrationChange::Replaced { cleared } => println!(
+                    CalibrationChange::Added => say!("added {pair}"),
+                    CalibrationChange::Unchanged => say!("unchanged {pair}"),
+                    CalibrationChange::Replaced { cleared } => say!(
                         "replaced {pair}; {cleared} camera-method LiDAR result(s) that may have used the old one were cleared, \
                          `drivemeta run --stages lidar` redoes them"
                     ),
@@ -118,12 +118,12 @@ pub async fn execute(cli: &Cli, args: &CalibrationArgs) -> anyhow::Result<u8> {
                         })
                     })
                     .collect();
-                println!("{}", serde_json::to_string_pretty(&rows)?);
+                say!("{}", serde_json::to_string_pretty(&rows)?);
             } else if calibrations.is_empty() {
-                println!("no calibrations; add one with `drivemeta calibration add`");
+                say!("no calibrations; add one with `drivemeta calibration add`");
             } else {
                 for c in &calibrations {
-                    println!(
+                    say!(
                         "{} -> {}  {}  {}  (added {})",
                         c.lidar_sensor,
                         c.camera_sensor,
@@ -138,7 +138,7 @@ pub async fn execute(cli: &Cli, args: &CalibrationArgs) -> anyhow::Result<u8> {
         CalibrationCommand::Remove { lidar, camera, trip } => {
             match catalogue.remove_calibration(trip.as_deref(), lidar, camera).await? {
                 Some(cleared) => {
-                    println!(
+                    say!(
                         "removed {lidar} -> {camera} ({}); {cleared} camera-method LiDAR result(s) cleared",
                         trip_text(trip.as_deref())
                     );

@@ -1,6 +1,7 @@
 //! `drivemeta catalogue copy SRC DST`: move a catalogue between SQLite and PostgreSQL;
 //! `drivemeta catalogue check`: whether a SQLite catalogue's pages and indexes are whole;
-//! `drivemeta catalogue cells`: recompute `label_cells`.
+//! `drivemeta catalogue cells`: recompute `label_cells`;
+//! `drivemeta catalogue migrate`: upgrade a catalogue to this binary's schema.
 
 use super::{Cli, exit};
 use crate::catalogue::{Catalogue, Location};
@@ -33,6 +34,10 @@ pub enum CatalogueCommand {
         #[arg(long)]
         quick: bool,
     },
+    /// Upgrade the catalogue to this drivemeta's schema (its migrations and the stages'
+    /// declared columns). The commands that write (ingest, run) do it themselves; those that
+    /// only read (status, export, report, the listings) never do, and refuse an older catalogue.
+    Migrate,
     /// Recompute the label_cells rollup (counts and sums per trip, UTC hour and kind that the
     /// aggregate recipes read) for the trips whose frames changed: what every command that
     /// writes does before it ends, here for a catalogue whose last writer was killed. Queries
@@ -54,7 +59,14 @@ pub async fn execute(cli: &Cli, args: &CatalogueArgs) -> anyhow::Result<u8> {
             }
             let trips = catalogue.refresh_cells().await?;
             catalogue.close().await;
-            println!("label_cells: recomputed the cells of {trips} trips");
+            say!("label_cells: recomputed the cells of {trips} trips");
+            Ok(exit::OK)
+        }
+        CatalogueCommand::Migrate => {
+            let catalogue = Catalogue::open_existing(&cli.catalogue).await?;
+            let version = catalogue.schema_version().await?;
+            catalogue.close().await;
+            say!("{}: schema version {version}, up to date", cli.catalogue);
             Ok(exit::OK)
         }
         CatalogueCommand::Check { quick } => {
@@ -62,14 +74,14 @@ pub async fn execute(cli: &Cli, args: &CatalogueArgs) -> anyhow::Result<u8> {
             let problems = catalogue.check(*quick, 100).await?;
             catalogue.close().await;
             if problems == ["ok"] {
-                println!("{}: whole ({})", cli.catalogue, if *quick { "quick_check" } else { "integrity_check" });
+                say!("{}: whole ({})", cli.catalogue, if *quick { "quick_check" } else { "integrity_check" });
                 return Ok(exit::OK);
             }
-            println!("{}: damaged; SQLite found:", cli.catalogue);
+            say!("{}: damaged; SQLite found:", cli.catalogue);
             for problem in &problems {
-                println!("  {problem}");
+                say!("  {problem}");
             }
-            println!(
+            say!(
                 "Restore it from a backup, or salvage what SQLite can still read: sqlite3 {} .recover | sqlite3 NEW.sqlite",
                 cli.catalogue
             );
@@ -95,9 +107,9 @@ pub async fn execute(cli: &Cli, args: &CatalogueArgs) -> anyhow::Result<u8> {
                 .await?;
             let total: u64 = counts.iter().map(|(_, n)| n).sum();
             for (table, rows) in counts.iter().filter(|(_, n)| *n > 0) {
-                println!("{table}: {rows} rows");
+                say!("{table}: {rows} rows");
             }
-            println!("copied {total} rows from {} to {}", from.location(), to.location());
+            say!("copied {total} rows from {} to {}", from.location(), to.location());
             from.close().await;
             to.close().await;
             Ok(exit::OK)

@@ -99,13 +99,15 @@ pub async fn execute(cli: &Cli, args: &ExportArgs) -> anyhow::Result<u8> {
             Ok(exit::OK)
         }
         Ok((rows, files)) if args.partition_by.is_some() => {
-            println!("wrote {rows} rows in {files} files under {}", args.out.display());
+            say!("wrote {rows} rows in {files} files under {}", args.out.display());
             Ok(exit::OK)
         }
         Ok((rows, _)) => {
-            println!("wrote {rows} rows to {}", args.out.display());
+            say!("wrote {rows} rows to {}", args.out.display());
             Ok(exit::OK)
         }
+        // The reader took what it wanted and closed the pipe, as `head` does: quietly done.
+        Err(ExportError::ReaderGone) => Ok(exit::OK),
         Err(ExportError::Interrupted) => {
             eprintln!("drivemeta: {}", ExportError::Interrupted);
             Ok(exit::INTERRUPTED)

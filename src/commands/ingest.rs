@@ -63,7 +63,7 @@ pub async fn execute(cli: &Cli, args: &IngestArgs) -> anyhow::Result<u8> {
         "batch_size": args.batch_size, "utc_offset": args.utc_offset.to_string(),
     });
     if shutdown.is_cancelled() {
-        println!("interrupted before any row was read; nothing was written");
+        say!("interrupted before any row was read; nothing was written");
         return Ok(super::exit::INTERRUPTED);
     }
     let run_id = catalogue.begin_run("ingest", &config).await?;
@@ -75,8 +75,8 @@ pub async fn execute(cli: &Cli, args: &IngestArgs) -> anyhow::Result<u8> {
 
     for file in &summary.files {
         match &file.error {
-            Some(error) => println!("{}: not ingested: {error}", file.file),
-            None => println!(
+            Some(error) => say!("{}: not ingested: {error}", file.file),
+            None => say!(
                 "{}: {}: {}, {} already in the catalogue, {} rejected",
                 file.file,
                 counted(file.rows, "row", "rows"),
@@ -88,16 +88,16 @@ pub async fn execute(cli: &Cli, args: &IngestArgs) -> anyhow::Result<u8> {
     }
     let rejected = summary.rejected();
     if rejected > 0 {
-        println!("rejected rows (first {} of {rejected}):", summary.first_rejections.len());
+        say!("rejected rows (first {} of {rejected}):", summary.first_rejections.len());
         for rejection in &summary.first_rejections {
-            println!("  {}:{}: {}", rejection.file, rejection.line, rejection.reason);
+            say!("  {}:{}: {}", rejection.file, rejection.line, rejection.reason);
         }
-        println!(
+        say!(
             "all of them: SELECT file, line, reason FROM rejected_rows WHERE run_id = {run_id}; fix the rows and ingest the file again (rows already ingested are left as they are)"
         );
     }
     if args.strict && !summary.kept {
-        println!("--strict: nothing was ingested because rows were rejected or the ingest was interrupted");
+        say!("--strict: nothing was ingested because rows were rejected or the ingest was interrupted");
     }
 
     let outcome = if summary.interrupted {

@@ -1,11 +1,18 @@
 //! The command line: argument parsing, logging set-up, and one module per subcommand.
 //! `main.rs` only calls [`main`].
 
+/// `println!` that ends quietly on a closed pipe (see [`output`]).
+macro_rules! say {
+    () => { $crate::commands::output::line(format_args!("")) };
+    ($($arg:tt)*) => { $crate::commands::output::line(format_args!($($arg)*)) };
+}
+
 mod calibration;
 mod catalogue;
 mod export;
 mod ingest;
 mod model;
+mod output;
 mod report;
 mod run;
 mod status;
@@ -70,6 +77,8 @@ pub struct Cli {
         long,
         global = true,
         env = "DRIVEMETA_CATALOGUE",
+        // The URL may hold a password (from a Kubernetes secret): help never shows it.
+        hide_env_values = true,
         default_value = "drivemeta.sqlite",
         value_parser = location_parser()
     )]
@@ -217,6 +226,11 @@ pub fn main() -> ExitCode {
             exit::ERROR
         })
     });
+    // Output that could not be written is an error (a closed pipe is not: see `output`).
+    if let Some(why) = output::failure() {
+        eprintln!("drivemeta: error: writing to standard output: {why}");
+        return ExitCode::from(exit::ERROR);
+    }
     ExitCode::from(code)
 }
 

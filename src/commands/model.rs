@@ -108,9 +108,9 @@ pub async fn execute(cli: &Cli, args: &ModelArgs) -> anyhow::Result<u8> {
             let figures =
                 tokio::task::spawn_blocking(move || bench::run(&file, card, &frames, repeat, bare, provider)).await??;
             if *json {
-                println!("{}", serde_json::to_string_pretty(&figures)?);
+                say!("{}", serde_json::to_string_pretty(&figures)?);
             } else {
-                println!("{}", figures.summary());
+                say!("{}", figures.summary());
             }
             Ok(exit::OK)
         }
@@ -273,7 +273,7 @@ async fn check_file(file: &std::path::Path, card: Card, sha256: Option<String>) 
         LoadedModel::open(&path, card, sha256.as_deref(), SessionOptions::default(), 1, 1)
     })
     .await??;
-    println!(
+    say!(
         "ok: {} ({}) matches its card: {} input '{}' {}x{} {:?}/{:?}, {} classes, dynamic {:?}, construction {}",
         model.card.name(),
         model.path.display(),
@@ -305,7 +305,7 @@ async fn check_lidar_file(file: &std::path::Path, card: &std::path::Path) -> any
     let card = &model.card.card;
     let dynamic: Vec<&String> =
         card.classes.iter().zip(&model.card.dynamic).filter(|(_, d)| **d).map(|(c, _)| c).collect();
-    println!(
+    say!(
         "ok: {} ({}) matches its LiDAR card: input '{}' [1, 5, {}, {}] (field of view {} to {} degrees), {} classes, dynamic {:?}",
         model.card.name(),
         model.path.display(),
@@ -337,7 +337,7 @@ async fn add(cli: &Cli, file: &std::path::Path, card_path: &std::path::Path, rep
         Registration::Unchanged => "already registered, unchanged",
         Registration::Replaced => "registered (replacing the previous one)",
     };
-    println!("{verb}: model '{}' sha256 {} in {}", model.card.name(), model.sha256, cli.catalogue);
+    say!("{verb}: model '{}' sha256 {} in {}", model.card.name(), model.sha256, cli.catalogue);
     catalogue.close().await;
     Ok(exit::OK)
 }
@@ -355,13 +355,13 @@ async fn list(cli: &Cli, json: bool) -> anyhow::Result<u8> {
                 })
             })
             .collect();
-        println!("{}", serde_json::to_string_pretty(&rows)?);
+        say!("{}", serde_json::to_string_pretty(&rows)?);
     } else if models.is_empty() {
-        println!("no models registered (drivemeta model add FILE --card CARD)");
+        say!("no models registered (drivemeta model add FILE --card CARD)");
     } else {
-        println!("{:<28} {:<7} {:<14} {:<24} path", "name", "output", "sha256", "added");
+        say!("{:<28} {:<7} {:<14} {:<24} path", "name", "output", "sha256", "added");
         for m in &models {
-            println!(
+            say!(
                 "{:<28} {:<7} {:<14} {:<24} {}",
                 m.name,
                 m.card.card.output.kind(),
@@ -385,7 +385,7 @@ async fn check_registered(cli: &Cli, names: &[String]) -> anyhow::Result<u8> {
         models.retain(|m| names.contains(&m.name));
     }
     anyhow::ensure!(!models.is_empty(), "no models registered (drivemeta model add FILE --card CARD)");
-    println!(
+    say!(
         "ONNX Runtime: {}",
         runtime::library_path().map(|p| p.display().to_string()).unwrap_or_else(|e| e.to_string())
     );

@@ -47,7 +47,7 @@ pub async fn execute(cli: &Cli, args: &ReportArgs) -> anyhow::Result<u8> {
         limits: config.limits,
     };
     let summary = tokio::task::spawn_blocking(move || build(&request)).await??;
-    println!(
+    say!(
         "wrote {} ({} charts and {} thumbnails over {} frames)",
         summary.out.display(),
         summary.charts,

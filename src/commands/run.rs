@@ -7,7 +7,7 @@ use super::exit::Outcome;
 use super::{Cli, exit, progress, shutdown_on_signals};
 use anyhow::Context;
 
-use crate::catalogue::{Catalogue, RunLock, Selection};
+use crate::catalogue::{Catalogue, RunLock, Selection, SessionLimits};
 use crate::config::Config;
 use crate::runner::{RunOptions, run_stages};
 use crate::stage::{default_stage_names, registry};
@@ -70,7 +70,11 @@ pub async fn execute(cli: &Cli, args: &RunArgs) -> anyhow::Result<u8> {
     // From the start: a signal while models load (seconds) ends the command cleanly (130),
     // not with the default 143.
     let shutdown = shutdown_on_signals();
-    let catalogue = Catalogue::open_existing(&cli.catalogue).await?;
+    let limits = SessionLimits::for_lease(
+        Duration::from_secs_f64(config.run.lease_s),
+        Duration::from_secs_f64(config.run.reconnect_s),
+    );
+    let catalogue = Catalogue::open_existing(&cli.catalogue).await?.with_session_limits(limits);
     catalogue.check_before_writing().await?;
     let stages = registry(&stage_names, &config, &catalogue).await?;
     if args.plan {
@@ -83,7 +87,7 @@ pub async fn execute(cli: &Cli, args: &RunArgs) -> anyhow::Result<u8> {
                 prepared.with_context(|| format!("the {} stage cannot start", stage.name()))?;
             }
             () = shutdown.cancelled() => {
-                println!("interrupted while the {} stage was starting; no frame was touched", stage.name());
+                say!("interrupted while the {} stage was starting; no frame was touched", stage.name());
                 return Ok(exit::INTERRUPTED);
             }
         }
@@ -135,6 +139,7 @@ pub async fn execute(cli: &Cli, args: &RunArgs) -> anyhow::Result<u8> {
             left_now.insert(stage.name(), catalogue.stage_status(&selection).await?.pending);
         }
     }
+    let mut left_in_all = 0;
     for stage in &summary.stages {
         // On SQLite this run was alone: what it did not do is left. The catalogue's pending
         // count holds the frames this run failed or left waiting (they are tried again), which
@@ -143,6 +148,7 @@ pub async fn execute(cli: &Cli, args: &RunArgs) -> anyhow::Result<u8> {
             Some(pending) => pending.saturating_sub(stage.failed + stage.waiting),
             None => stage.pending_at_start.saturating_sub(stage.written + stage.failed + stage.waiting),
         };
+        left_in_all += left;
         let note = options
             .stages
             .iter()
@@ -151,7 +157,7 @@ pub async fn execute(cli: &Cli, args: &RunArgs) -> anyhow::Result<u8> {
             .map(|note| format!(" ({note})"))
             .unwrap_or_default();
         let waiting = if stage.waiting > 0 { format!(", {} waiting for data", stage.waiting) } else { String::new() };
-        println!(
+        say!(
             "{}: {} annotated{note}, {} failed{waiting}, {} left pending{}",
             stage.stage,
             if stage.written == 1 { "1 frame".to_string() } else { format!("{} frames", stage.written) },
@@ -161,20 +167,27 @@ pub async fn execute(cli: &Cli, args: &RunArgs) -> anyhow::Result<u8> {
         );
     }
     if summary.stages.iter().any(|s| s.waiting > 0) {
-        println!(
+        say!(
             "frames waiting for data: their source has not got it yet (Open-Meteo's latest days); \
              each later run tries them again (drivemeta status shows why)"
         );
     }
     if summary.failed() > 0 {
-        println!("failed frames and reasons: drivemeta status; retry them with drivemeta run --retry-failed");
+        say!("failed frames and reasons: drivemeta status; retry them with drivemeta run --retry-failed");
     }
     if summary.interrupted {
-        println!("interrupted: committed work is kept; run the same command again to finish");
+        say!("interrupted: committed work is kept; run the same command again to finish");
+    } else if left_in_all > 0 && !summary.stopped() {
+        // A job that ends 0 must have done its selection: frames still pending now were added
+        // meanwhile, or failed in another worker's run this night.
+        say!(
+            "{left_in_all} frame(s) of this selection are still pending (added during the run, or failed in another \
+             worker's run): run the same command again"
+        );
     }
     let outcome = if summary.interrupted {
         Outcome::Interrupted
-    } else if summary.failed() > 0 || summary.stopped() {
+    } else if summary.failed() > 0 || summary.stopped() || left_in_all > 0 {
         Outcome::CompletedWithFailures
     } else {
         Outcome::Completed
@@ -194,17 +207,17 @@ async fn plan(
     batch_size: usize,
 ) -> anyhow::Result<u8> {
     let Some(stage) = stages.iter().find(|s| s.name() == "weather") else {
-        println!("nothing to plan: only the weather stage sends requests (add it with --stages)");
+        say!("nothing to plan: only the weather stage sends requests (add it with --stages)");
         return Ok(exit::OK);
     };
     if !config.weather.is_configured() {
-        println!(
+        say!(
             "nothing to plan: the weather stage has no providers configured (add [weather] providers = [\"open-meteo\"] to the config; see docs/weather.md)"
         );
         return Ok(exit::OK);
     }
     if !config.weather.uses("open-meteo") {
-        println!("nothing to plan: the weather providers ({}) send no requests", config.weather.providers.join(", "));
+        say!("nothing to plan: the weather providers ({}) send no requests", config.weather.providers.join(", "));
         return Ok(exit::OK);
     }
     let open_meteo = OpenMeteo::new(&config.weather.open_meteo.clone().unwrap_or_default(), catalogue)
@@ -231,23 +244,23 @@ async fn plan(
     // Summed from +0.0 (an empty f64 sum is -0.0, printed "-0.0").
     let weight: f64 = requests.iter().fold(0.0, |sum, r| sum + r.weight);
     let days: usize = needed.values().map(|(_, _, d)| d.len()).sum();
-    println!(
+    say!(
         "{frames} pending weather frames over {} grid points and {days} grid-point days need {} Open-Meteo requests, call weight {weight:.1} (nothing sent)",
         needed.len(),
         requests.len()
     );
     let outdated = open_meteo.outdated_days(&needed).await.map_err(|e| anyhow::anyhow!("{e:?}"))?;
     if outdated > 0 {
-        println!(
+        say!(
             "  {outdated} of the grid-point days are cached from before drivemeta asked for weather_code, snowfall and \
              snow_depth: these requests fetch them again, once"
         );
     }
     for request in requests.iter().take(20) {
-        println!("  {}", request.describe());
+        say!("  {}", request.describe());
     }
     if requests.len() > 20 {
-        println!("  ... and {} more", requests.len() - 20);
+        say!("  ... and {} more", requests.len() - 20);
     }
     Ok(exit::OK)
 }

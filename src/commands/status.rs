@@ -23,23 +23,25 @@ pub struct StatusArgs {
 pub async fn execute(cli: &Cli, args: &StatusArgs) -> anyhow::Result<u8> {
     let config = Config::load_or_default(args.config.as_deref())?;
     let catalogue = Catalogue::open_for_reading(&cli.catalogue).await?;
-    // An ingest killed with -9 would show as running until the next ingest or run.
-    if !catalogue.is_read_only() {
-        catalogue.mark_dead_ingests_abandoned().await?;
-    }
     let mut status = catalogue.overview().await?;
+    // An ingest killed with -9 is recorded running until the next ingest or run marks it;
+    // status only reads, and shows it as what it is.
+    let dead = catalogue.dead_ingests().await?;
+    for run in status.recent_runs.iter_mut().filter(|run| dead.contains(&run.run_id)) {
+        run.status = "abandoned".to_string();
+    }
     status.stages = stage_statuses(&catalogue, &config, args.config.is_some()).await?;
     let active_run = catalogue.sqlite_file().and_then(RunLock::holder);
 
     if args.json {
         let mut value = serde_json::to_value(&status)?;
         value["active_run"] = serde_json::json!(active_run);
-        println!("{}", serde_json::to_string_pretty(&value)?);
+        say!("{}", serde_json::to_string_pretty(&value)?);
         return Ok(exit::OK);
     }
-    println!("catalogue {} (schema {})", status.catalogue, status.schema_version);
+    say!("catalogue {} (schema {})", status.catalogue, status.schema_version);
     let kinds: Vec<String> = status.frames_by_kind.iter().map(|(k, n)| format!("{n} {k}")).collect();
-    println!(
+    say!(
         "{} frames in {} trips{}",
         status.frames,
         status.trips,
@@ -48,9 +50,9 @@ pub async fn execute(cli: &Cli, args: &StatusArgs) -> anyhow::Result<u8> {
     if catalogue.is_postgres() {
         let alive = status.workers.iter().filter(|w| w.alive).count();
         if status.workers.is_empty() {
-            println!("no worker is running now");
+            say!("no worker is running now");
         } else {
-            println!(
+            say!(
                 "{alive} worker(s) running{}:",
                 match status.workers.len() - alive {
                     0 => String::new(),
@@ -66,7 +68,7 @@ pub async fn execute(cli: &Cli, args: &StatusArgs) -> anyhow::Result<u8> {
                         w.lease_s.map_or("the default".to_string(), |l| format!("{l} s"))
                     )
                 };
-                println!(
+                say!(
                     "  run #{:<5} {}:{} stage {}  processed {}, failed {}, holding {} batches, heartbeat {}{state}",
                     w.run_id,
                     w.host.as_deref().unwrap_or("?"),
@@ -81,36 +83,41 @@ pub async fn execute(cli: &Cli, args: &StatusArgs) -> anyhow::Result<u8> {
         }
     } else {
         match &active_run {
-            Some(holder) => println!("a run is working now: {holder}"),
-            None => println!("no run is working now"),
+            Some(holder) => say!("a run is working now: {holder}"),
+            None => say!("no run is working now"),
         }
     }
-    println!();
-    println!("{:<10} {:>12} {:>12} {:>12} {:>12} {:>12}", "stage", "frames", "done", "pending", "(outdated)", "failed");
+    say!();
+    say!("{:<10} {:>12} {:>12} {:>12} {:>12} {:>12}", "stage", "frames", "done", "pending", "(outdated)", "failed");
     for stage in &status.stages {
-        println!(
+        say!(
             "{:<10} {:>12} {:>12} {:>12} {:>12} {:>12}",
-            stage.stage, stage.applicable, stage.done, stage.pending, stage.outdated, stage.failed
+            stage.stage,
+            stage.applicable,
+            stage.done,
+            stage.pending,
+            stage.outdated,
+            stage.failed
         );
     }
     for stage in &status.stages {
         if let Some(coverage) = &stage.coverage {
-            println!("\n{}", coverage_text(&stage.stage, coverage));
+            say!("\n{}", coverage_text(&stage.stage, coverage));
         }
     }
     for stage in &status.stages {
         if stage.top_failures.is_empty() {
             continue;
         }
-        println!("\ncommonest {} failures:", stage.stage);
+        say!("\ncommonest {} failures:", stage.stage);
         for failure in &stage.top_failures {
-            println!("  {:>10} x {}", failure.frames, failure.reason);
+            say!("  {:>10} x {}", failure.frames, failure.reason);
         }
     }
     if !status.recent_runs.is_empty() {
-        println!("\nrecent runs:");
+        say!("\nrecent runs:");
         for run in &status.recent_runs {
-            println!(
+            say!(
                 "  #{:<5} {:<7} {:<24} started {} {} processed {}, failed {}",
                 run.run_id,
                 run.command,

@@ -62,6 +62,9 @@ pub enum ExportError {
     Write { path: PathBuf, message: String },
     #[error("{0}")]
     Partitioned(&'static str),
+    /// Standard output's reader went away before the last row (`--out - | head`).
+    #[error("standard output was closed by its reader")]
+    ReaderGone,
 }
 
 #[derive(Debug, Clone)]
@@ -146,10 +149,16 @@ pub fn export(
     let plan = plan(request, &mut reader)?;
     if is_stdout(&request.out) {
         let total = reader.integer(&plan.count_sql)?;
-        let stdout = Output::Stdout(std::io::stdout());
-        return write_rows(request.format, &mut reader, &plan, stdout, &request.out, cancel, |done| {
+        let closed = Arc::new(AtomicBool::new(false));
+        let stdout = Output::Stdout(std::io::stdout(), Arc::clone(&closed));
+        let written = write_rows(request.format, &mut reader, &plan, stdout, &request.out, cancel, |done| {
             progress(done, total as u64)
         });
+        // `export --out - | head`: the reader has what it wanted; not a failed export.
+        return match written {
+            Err(ExportError::Write { .. }) if closed.load(Ordering::Relaxed) => Err(ExportError::ReaderGone),
+            other => other,
+        };
     }
     if request.out.exists() && !request.force {
         return Err(ExportError::Exists(request.out.clone()));
@@ -210,21 +219,30 @@ fn write_rows(
 /// Where the rows go: a file (renamed into place at the end), or standard output (`--out -`).
 enum Output {
     File(File),
-    Stdout(std::io::Stdout),
+    /// Standard output, and whether its reader has gone (a broken pipe: `| head`).
+    Stdout(std::io::Stdout, Arc<AtomicBool>),
 }
 
 impl Write for Output {
     fn write(&mut self, bytes: &[u8]) -> std::io::Result<usize> {
         match self {
             Output::File(file) => file.write(bytes),
-            Output::Stdout(stdout) => stdout.write(bytes),
+            Output::Stdout(stdout, closed) => stdout.write(bytes).inspect_err(|e| {
+                if e.kind() == std::io::ErrorKind::BrokenPipe {
+                    closed.store(true, Ordering::Relaxed);
+                }
+            }),
         }
     }
 
     fn flush(&mut self) -> std::io::Result<()> {
         match self {
             Output::File(file) => file.flush(),
-            Output::Stdout(stdout) => stdout.flush(),
+            Output::Stdout(stdout, closed) => stdout.flush().inspect_err(|e| {
+                if e.kind() == std::io::ErrorKind::BrokenPipe {
+                    closed.store(true, Ordering::Relaxed);
+                }
+            }),
         }
     }
 }
@@ -234,7 +252,7 @@ impl Output {
     fn sync(&mut self) -> std::io::Result<()> {
         match self {
             Output::File(file) => file.sync_all(),
-            Output::Stdout(stdout) => stdout.flush(),
+            Output::Stdout(stdout, _) => stdout.flush(),
         }
     }
 }

@@ -111,7 +111,7 @@ impl Drop for ReadOnlyMount {
 }
 
 #[test]
-fn on_a_read_only_mount_status_and_export_read_and_writers_say_why_not() {
+fn on_a_read_only_mount_status_export_and_report_read_and_writers_say_why_not() {
     let (catalogue, more) = ingested();
     // Cleanly closed: no WAL waits, so the catalogue is opened immutable.
     catalogue.connection().query_row("PRAGMA wal_checkpoint(TRUNCATE)", [], |_| Ok(())).unwrap();
@@ -136,6 +136,8 @@ fn on_a_read_only_mount_status_and_export_read_and_writers_say_why_not() {
     let export = on_mount(&["export", "--format", "csv", "--out", csv.to_str().unwrap()]);
     assert_exit(&export, 0);
     assert_eq!(std::fs::read_to_string(&csv).unwrap().lines().count(), 20_001);
+    let report = out.path().join("report.html");
+    assert_exit(&on_mount(&["report", "--out", report.to_str().unwrap()]), 0);
     assert_exit(&on_mount(&["catalogue", "check", "--quick"]), 0);
     for args in [vec!["ingest", more.to_str().unwrap()], vec!["run", "--stages", "sun"]] {
         let output = on_mount(&args);
@@ -143,4 +145,76 @@ fn on_a_read_only_mount_status_and_export_read_and_writers_say_why_not() {
         assert!(stderr(&output).contains("cannot be written here"), "{args:?}: {}", stderr(&output));
     }
     drop(mount);
+}
+
+/// A small tmpfs, unmounted when dropped; `None` where this process may not mount.
+struct SmallDisk(std::path::PathBuf);
+
+impl SmallDisk {
+    fn mount(megabytes: u32) -> Option<SmallDisk> {
+        let target = tempfile::tempdir().unwrap().keep();
+        let size = format!("size={megabytes}m");
+        let mounted = Command::new("mount")
+            .args(["-t", "tmpfs", "-o", &size, "tmpfs"])
+            .arg(&target)
+            .output()
+            .is_ok_and(|o| o.status.success());
+        if !mounted {
+            crate::skips::skip("this process cannot mount a small tmpfs (it needs root with CAP_SYS_ADMIN)");
+            return None;
+        }
+        Some(SmallDisk(target))
+    }
+
+    /// Fills what room is left with one file.
+    fn fill(&self) {
+        use std::io::Write;
+        let mut file = std::fs::File::create(self.0.join("filler")).unwrap();
+        let block = vec![0_u8; 64 * 1024];
+        while file.write_all(&block).is_ok() {}
+        let _ = file.sync_all();
+    }
+}
+
+impl Drop for SmallDisk {
+    fn drop(&mut self) {
+        let _ = Command::new("umount").arg(&self.0).output();
+    }
+}
+
+/// On a full disk the commands that only read still read: status, export (to another disk)
+/// and the report open the catalogue read-only, migrate nothing, and where SQLite's
+/// shared-memory file cannot be made, read the file as it is. They used to fail with
+/// "database or disk is full" or "disk I/O error".
+#[test]
+fn on_a_full_disk_status_export_and_report_read() {
+    let Some(disk) = SmallDisk::mount(16) else { return };
+    let path = disk.0.join("catalogue.sqlite");
+    let drivemeta = |args: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_drivemeta"))
+            .arg("--catalogue")
+            .arg(&path)
+            .args(["--progress", "log"])
+            .args(args)
+            .env_remove("DRIVEMETA_CATALOGUE")
+            .env_remove("DRIVEMETA_CONFIG")
+            .output()
+            .unwrap()
+    };
+    let elsewhere = tempfile::tempdir().unwrap();
+    let manifest = elsewhere.path().join("m.csv");
+    std::fs::write(&manifest, synthetic_manifest(3_000, 3)).unwrap();
+    assert_exit(&drivemeta(&["ingest", manifest.to_str().unwrap()]), 0);
+    assert_exit(&drivemeta(&["run", "--stages", "sun"]), 0);
+    disk.fill();
+    let status = drivemeta(&["status"]);
+    assert_exit(&status, 0);
+    assert!(stdout(&status).contains("3000 frames in 3 trips"), "{}", stdout(&status));
+    let csv = elsewhere.path().join("labels.csv");
+    assert_exit(&drivemeta(&["export", "--format", "csv", "--out", csv.to_str().unwrap()]), 0);
+    assert_eq!(std::fs::read_to_string(&csv).unwrap().lines().count(), 3_001);
+    let report = elsewhere.path().join("report.html");
+    assert_exit(&drivemeta(&["report", "--out", report.to_str().unwrap()]), 0);
+    assert!(std::fs::metadata(&report).unwrap().len() > 10_000);
+    drop(disk);
 }

@@ -2,6 +2,8 @@
 //! tests in `on_both_catalogues!` run on SQLite and on PostgreSQL; the others are about
 //! SQLite files (refusing other files, the run lock, old schemas).
 
+use std::process::{Command, Stdio};
+
 use rusqlite::types::Value;
 
 use crate::on_both_catalogues;
@@ -533,7 +535,7 @@ fn two_runs_started_together_never_do_the_same_work(db: Db) {
 }
 
 #[test]
-fn a_schema_1_catalogue_is_migrated_on_open_and_keeps_its_data() {
+fn a_schema_1_catalogue_is_migrated_when_asked_and_keeps_its_data() {
     use sha2::Digest;
     let catalogue = TestCatalogue::new();
     // A catalogue as the first release left it: migration 1 applied, recorded as sqlx does.
@@ -563,10 +565,18 @@ fn a_schema_1_catalogue_is_migrated_on_open_and_keeps_its_data() {
             )
             .unwrap();
     }
+    // The commands that only read never migrate: they say how to.
+    let refused = catalogue.run(&["status", "--json"]);
+    assert_exit(&refused, 1);
+    let text = crate::util::stderr(&refused);
+    assert!(text.contains("is at schema version 1") && text.contains("catalogue migrate"), "{text}");
+    let migrated = catalogue.run(&["catalogue", "migrate"]);
+    assert_exit(&migrated, 0);
+    assert!(stdout(&migrated).contains("schema version 13, up to date"), "{}", stdout(&migrated));
     let output = catalogue.run(&["status", "--json"]);
     assert_exit(&output, 0);
     let json: serde_json::Value = serde_json::from_str(&stdout(&output)).unwrap();
-    assert_eq!(json["schema_version"], 12);
+    assert_eq!(json["schema_version"], 13);
     assert_eq!(json["frames"], 1);
     assert_exit(&catalogue.run(&["run"]), 0);
     let rows = catalogue.query("SELECT trip_id, sun_altitude_deg IS NOT NULL, image_occlusion_pct FROM labels");
@@ -574,6 +584,7 @@ fn a_schema_1_catalogue_is_migrated_on_open_and_keeps_its_data() {
 }
 
 on_both_catalogues!(
+    output_into_a_closed_pipe_ends_quietly,
     ingest_run_and_read_labels,
     reingest_adds_nothing_and_backfills_add_only_new_trips,
     bad_rows_are_rejected_with_line_and_reason,
@@ -586,12 +597,12 @@ on_both_catalogues!(
     failed_frames_are_recorded_reported_and_retried_on_request,
     ctrl_c_commits_what_is_in_flight_and_exits_130,
     two_runs_started_together_never_do_the_same_work,
-    status_marks_dead_ingests_abandoned,
+    status_shows_dead_ingests_abandoned_and_writers_mark_them,
 );
 
 /// Ingests recorded `running` whose process is gone are marked by `status`: on this host by
 /// their pid; on PostgreSQL, one of another host by 30 minutes without a batch recorded.
-fn status_marks_dead_ingests_abandoned(db: crate::util::Db) {
+fn status_shows_dead_ingests_abandoned_and_writers_mark_them(db: crate::util::Db) {
     let Some(catalogue) = TestCatalogue::on(db) else { return };
     let manifest = catalogue.write("m.csv", &crate::util::synthetic_manifest(10, 1));
     assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap()]), 0);
@@ -616,7 +627,27 @@ fn status_marks_dead_ingests_abandoned(db: crate::util::Db) {
             ));
         }
     }
-    assert_exit(&catalogue.run(&["status"]), 0);
+    let expected: &[&str] = if catalogue.is_postgres() {
+        &["abandoned", "abandoned", "running", "running"]
+    } else {
+        &["abandoned", "running"]
+    };
+    // status only reads: it shows the dead ones as abandoned and leaves the rows as they are.
+    let output = catalogue.run(&["status", "--json"]);
+    assert_exit(&output, 0);
+    let json: serde_json::Value = serde_json::from_str(&stdout(&output)).unwrap();
+    let mut shown: Vec<(i64, String)> = json["recent_runs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|run| run["drivemeta_version"] == "test")
+        .map(|run| (run["run_id"].as_i64().unwrap(), run["status"].as_str().unwrap().to_string()))
+        .collect();
+    shown.sort();
+    assert_eq!(shown.iter().map(|(_, s)| s.as_str()).collect::<Vec<_>>(), expected);
+    assert_eq!(catalogue.count("SELECT count(*) FROM runs WHERE status = 'abandoned'"), 0);
+    // The next command that writes marks them.
+    assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap()]), 0);
     let statuses: Vec<String> = catalogue
         .query("SELECT status FROM runs WHERE drivemeta_version = 'test' ORDER BY run_id")
         .into_iter()
@@ -625,11 +656,6 @@ fn status_marks_dead_ingests_abandoned(db: crate::util::Db) {
             other => panic!("{other:?}"),
         })
         .collect();
-    let expected: &[&str] = if catalogue.is_postgres() {
-        &["abandoned", "abandoned", "running", "running"]
-    } else {
-        &["abandoned", "running"]
-    };
     assert_eq!(statuses, expected);
 }
 
@@ -794,4 +820,39 @@ fn a_provider_section_without_a_providers_list_is_refused_up_front_once() {
     assert_eq!(error.matches("lists no providers").count(), 1, "{error}");
     assert!(error.contains("[weather.open_meteo] is set") && error.contains("providers = [\"open-meteo\"]"), "{error}");
     assert_eq!(catalogue.count("SELECT count(*) FROM sun"), 0, "nothing ran");
+}
+
+/// `--help` never shows the catalogue URL from DRIVEMETA_CATALOGUE, which may hold a password
+/// (from a Kubernetes secret, as docs/postgres.md suggests).
+#[test]
+fn help_does_not_show_the_catalogue_url_from_the_environment() {
+    for args in [vec!["--help"], vec!["run", "--help"], vec!["status", "--help"], vec!["export", "--help"]] {
+        let output = Command::new(env!("CARGO_BIN_EXE_drivemeta"))
+            .args(&args)
+            .env("DRIVEMETA_CATALOGUE", "postgres://etl:hunter2@db.internal/fleet")
+            .output()
+            .unwrap();
+        assert_exit(&output, 0);
+        let text = stdout(&output);
+        assert!(text.contains("DRIVEMETA_CATALOGUE"), "{args:?}: {text}");
+        assert!(!text.contains("hunter2") && !text.contains("db.internal"), "{args:?}: {text}");
+    }
+}
+
+/// A command whose standard output is closed early (`drivemeta status | head -1`, `| true`)
+/// ends quietly with its own exit code, on both catalogues; it used to panic (exit 101).
+fn output_into_a_closed_pipe_ends_quietly(db: Db) {
+    let Some(catalogue) = TestCatalogue::on(db) else { return };
+    let manifest = catalogue.write("m.csv", &synthetic_manifest(50, 2));
+    assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap()]), 0);
+    for args in [vec!["status"], vec!["export", "--format", "csv", "--out", "-"], vec!["run", "--stages", "sun"]] {
+        let mut command = catalogue.command(&args);
+        let mut child = command.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+        // The reader goes away before the first line.
+        drop(child.stdout.take());
+        let output = child.wait_with_output().unwrap();
+        assert_eq!(output.status.code(), Some(0), "{args:?}: {}", stderr(&output));
+        assert!(!stderr(&output).contains("panicked"), "{args:?}: {}", stderr(&output));
+    }
+    assert_eq!(catalogue.count("SELECT count(*) FROM sun"), 50, "the run did its work all the same");
 }

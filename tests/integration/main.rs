@@ -7,6 +7,7 @@ mod cells;
 mod cli;
 mod crash;
 mod export;
+mod fleet;
 mod fuzz;
 mod image;
 mod lidar;

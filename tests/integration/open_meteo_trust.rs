@@ -297,10 +297,10 @@ async fn gaps_cached_before_this_release_are_counted_and_asked_for_again(db: Db)
     for column in ["weather_code", "snowfall_cm_h", "snow_depth_cm"] {
         catalogue.execute(&format!("ALTER TABLE weather_hours DROP COLUMN {column}"));
     }
-    // The coverage columns (SQLite 10, PostgreSQL 3) and the migrations after them (an
-    // index, the conditions' columns) as not yet applied.
-    let coverage = if catalogue.is_postgres() { 3 } else { 10 };
-    catalogue.execute(&format!("DELETE FROM _sqlx_migrations WHERE version >= {coverage}"));
+    // The coverage columns (SQLite 10, PostgreSQL 3) and the migrations after them up to the
+    // conditions' columns (SQLite 12, PostgreSQL 5) as not yet applied; later ones stay.
+    let (coverage, conditions) = if catalogue.is_postgres() { (3, 5) } else { (10, 12) };
+    catalogue.execute(&format!("DELETE FROM _sqlx_migrations WHERE version BETWEEN {coverage} AND {conditions}"));
     let text =
         |t: i64| chrono::DateTime::from_timestamp(t, 0).unwrap().to_rfc3339_opts(chrono::SecondsFormat::Millis, true);
     for (day, fetched_at) in [(day, now - 3600), (old_day, (old_day + 10) * 86_400)] {
@@ -571,7 +571,28 @@ async fn local_times_off_the_utc_hour_are_refused(db: Db) {
     assert!(reason.contains("is not on a whole UTC hour (UTC offset 34200 s)"), "{reason}");
 }
 
+/// A refused statement in the weather cache (a table the role may not use, here one gone)
+/// fails the frames with its reason, on PostgreSQL as on SQLite: it used to panic there
+/// (exit 101), leaving the run `running` and its claims held. Once the table is back, the
+/// next run does them.
+async fn a_refused_weather_cache_statement_fails_the_frames_not_the_process(db: Db) {
+    let archive = replay(|request, _| good(request)).await;
+    let Some(catalogue) = catalogue_with_frames(db, MIDSUMMER_2017, 3) else { return };
+    let config = archive.config(&catalogue, "");
+    catalogue.execute("ALTER TABLE weather_fetches RENAME TO weather_fetches_away");
+    let output = run_weather(&catalogue, &config, &[]).await;
+    assert_exit(&output, 2);
+    assert!(!stderr(&output).contains("panicked"), "{}", stderr(&output));
+    let reason = catalogue.text("SELECT DISTINCT last_error FROM failures WHERE stage = 'weather'");
+    assert!(reason.contains("weather cache in ") && reason.contains("weather_fetches"), "{reason}");
+    assert_eq!(catalogue.count("SELECT count(*) FROM runs WHERE status = 'running'"), 0);
+    catalogue.execute("ALTER TABLE weather_fetches_away RENAME TO weather_fetches");
+    assert_exit(&run_weather(&catalogue, &config, &[]).await, 0);
+    assert_eq!(catalogue.count("SELECT count(*) FROM weather"), 3);
+}
+
 on_both_catalogues!(async:
+    a_refused_weather_cache_statement_fails_the_frames_not_the_process,
     values_in_another_unit_are_converted_or_refused,
     gaps_of_recent_days_are_asked_for_again_and_their_frames_wait,
     gaps_of_old_days_are_final_and_said_so,

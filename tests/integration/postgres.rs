@@ -20,8 +20,8 @@ use crate::util::{TestCatalogue, assert_exit, fixture, stdout, synthetic_manifes
 pub struct PgServer {
     _dir: tempfile::TempDir,
     data: PathBuf,
-    bin: PathBuf,
-    port: u16,
+    pub(crate) bin: PathBuf,
+    pub(crate) port: u16,
     as_postgres_user: bool,
     /// For the shared server: the process that stops it after the tests (never waited for:
     /// it outlives them).
@@ -243,13 +243,13 @@ impl Drop for PgServer {
 }
 
 /// Runs openssl in `folder`.
-fn openssl(folder: &std::path::Path, args: &[&str]) {
+pub(crate) fn openssl(folder: &std::path::Path, args: &[&str]) {
     let output = Command::new("openssl").current_dir(folder).args(args).output().expect("openssl is installed");
     assert!(output.status.success(), "openssl {args:?}: {}", String::from_utf8_lossy(&output.stderr));
 }
 
 /// A self-signed test CA in `folder` (`NAME.key`, `NAME.pem`); its certificate's path.
-fn make_test_ca(folder: &std::path::Path, name: &str) -> PathBuf {
+pub(crate) fn make_test_ca(folder: &std::path::Path, name: &str) -> PathBuf {
     let subject = format!("/CN=drivemeta test {name}");
     let (key, pem) = (format!("{name}.key"), format!("{name}.pem"));
     openssl(
@@ -276,7 +276,7 @@ fn make_test_ca(folder: &std::path::Path, name: &str) -> PathBuf {
 }
 
 /// `drivemeta` on a PostgreSQL catalogue, from a test catalogue's folder (for its files).
-fn on(url: &str, folder: &TestCatalogue, args: &[&str]) -> Command {
+pub(crate) fn on(url: &str, folder: &TestCatalogue, args: &[&str]) -> Command {
     let mut command = Command::new(env!("CARGO_BIN_EXE_drivemeta"));
     command
         .current_dir(folder.dir.path())
@@ -291,13 +291,18 @@ fn on(url: &str, folder: &TestCatalogue, args: &[&str]) -> Command {
 }
 
 /// Ingests a synthetic manifest of `frames` over `trips` into the catalogue at `url`.
-fn ingest_synthetic(url: &str, folder: &TestCatalogue, frames: usize, trips: usize) {
+pub(crate) fn ingest_synthetic(url: &str, folder: &TestCatalogue, frames: usize, trips: usize) {
     let manifest = folder.write("m.csv", &synthetic_manifest(frames, trips));
     assert_exit(&on(url, folder, &["ingest", manifest.to_str().unwrap()]).output().unwrap(), 0);
 }
 
 /// `count` workers running `args` at once, their output captured.
-fn spawn_workers(url: &str, folder: &TestCatalogue, args: &[&str], count: usize) -> Vec<std::process::Child> {
+pub(crate) fn spawn_workers(
+    url: &str,
+    folder: &TestCatalogue,
+    args: &[&str],
+    count: usize,
+) -> Vec<std::process::Child> {
     (0..count).map(|_| on(url, folder, args).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap()).collect()
 }
 
@@ -429,7 +434,7 @@ fn the_demo_on_postgresql_gives_the_same_labels_as_on_sqlite() {
 const WORKER_FRAMES: usize = 200_000;
 
 /// The sun rows by (trip, sensor, time), as exact text.
-fn sun_by_frame_sqlite(catalogue: &TestCatalogue) -> Vec<String> {
+pub(crate) fn sun_by_frame_sqlite(catalogue: &TestCatalogue) -> Vec<String> {
     let mut rows: Vec<String> = catalogue
         .query(
             "SELECT t.trip_id, s.name, f.time_ns, sun.altitude_deg, sun.azimuth_deg, sun.altitude_refracted_deg,
@@ -455,7 +460,7 @@ fn sun_by_frame_sqlite(catalogue: &TestCatalogue) -> Vec<String> {
     rows
 }
 
-fn sun_by_frame_postgres(server: &PgServer, database: &str) -> Vec<String> {
+pub(crate) fn sun_by_frame_postgres(server: &PgServer, database: &str) -> Vec<String> {
     let mut rows: Vec<String> = server
         .psql(
             database,
@@ -484,7 +489,7 @@ fn sun_by_frame_postgres(server: &PgServer, database: &str) -> Vec<String> {
 }
 
 /// Waits until `condition` holds, or panics after `limit`.
-fn wait_until(limit: Duration, what: &str, mut condition: impl FnMut() -> bool) {
+pub(crate) fn wait_until(limit: Duration, what: &str, mut condition: impl FnMut() -> bool) {
     let started = Instant::now();
     while !condition() {
         assert!(started.elapsed() < limit, "timed out waiting for {what}");
@@ -670,6 +675,19 @@ fn tls_with_sslmode_and_sslrootcert() {
     let status = on(&verified, &folder, &["status"]).output().unwrap();
     assert_exit(&status, 0);
     assert!(stdout(&status).contains("50 frames"), "{}", stdout(&status));
+    // Every sslmode that encrypts connects: verify-ca (the CA, not the host name) used to
+    // panic for want of a process-wide crypto provider. allow tries TLS after the server
+    // refuses the plain connection, as libpq does.
+    for mode in [
+        "prefer".to_string(),
+        "require".to_string(),
+        format!("verify-ca&sslrootcert={}", ca.display()),
+        format!("verify-full&sslrootcert={}", ca.display()),
+    ] {
+        let output = on(&with(&format!("sslmode={mode}")), &folder, &["status"]).output().unwrap();
+        assert_eq!(output.status.code(), Some(0), "sslmode={mode}: {}", crate::util::stderr(&output));
+        assert!(stdout(&output).contains("50 frames"), "sslmode={mode}: {}", stdout(&output));
+    }
     // The reader (export) connects the same way.
     let out = folder.dir.path().join("labels.csv");
     let export = on(&verified, &folder, &["export", "--out", out.to_str().unwrap()]).output().unwrap();
@@ -801,4 +819,42 @@ fn each_worker_shows_the_stage_progress_and_its_share() {
     for line in &shares {
         assert!(number(line, "INFO sun: ") <= frames as u64, "{line}");
     }
+}
+
+/// A role that may only SELECT reads the catalogue with status, export and report: the
+/// commands that only read open it read-only and migrate nothing (they used to fail with
+/// "permission denied for schema public"). An outdated catalogue is refused with what to run.
+#[test]
+fn a_role_that_may_only_select_reads_with_status_export_and_report() {
+    let Some(server) = PgServer::start() else { return };
+    let url = server.database("selectonly");
+    let folder = TestCatalogue::new();
+    ingest_synthetic(&url, &folder, 300, 3);
+    assert_exit(&on(&url, &folder, &["run", "--stages", "sun"]).output().unwrap(), 0);
+    server.psql(
+        "selectonly",
+        "CREATE ROLE analyst LOGIN; REVOKE CREATE ON SCHEMA public FROM PUBLIC;
+         GRANT USAGE ON SCHEMA public TO analyst; GRANT SELECT ON ALL TABLES IN SCHEMA public TO analyst",
+    );
+    let reader = url.replace("postgres@", "analyst@");
+    let status = on(&reader, &folder, &["status"]).output().unwrap();
+    assert_exit(&status, 0);
+    assert!(stdout(&status).contains("300 frames in 3 trips"), "{}", stdout(&status));
+    let csv = folder.dir.path().join("labels.csv");
+    assert_exit(
+        &on(&reader, &folder, &["export", "--format", "csv", "--out", csv.to_str().unwrap()]).output().unwrap(),
+        0,
+    );
+    assert_eq!(std::fs::read_to_string(&csv).unwrap().lines().count(), 301);
+    let report = folder.dir.path().join("report.html");
+    assert_exit(&on(&reader, &folder, &["report", "--out", report.to_str().unwrap()]).output().unwrap(), 0);
+    // Nothing written by the readers: no run recorded, the tables as the writer left them.
+    assert_eq!(server.count("selectonly", "SELECT count(*) FROM runs WHERE command NOT IN ('ingest', 'run')"), 0);
+    // A migration this catalogue lacks: the readers say to migrate, and do not try.
+    server
+        .psql("selectonly", "DELETE FROM _sqlx_migrations WHERE version = (SELECT max(version) FROM _sqlx_migrations)");
+    let refused = on(&reader, &folder, &["status"]).output().unwrap();
+    assert_exit(&refused, 1);
+    let text = crate::util::stderr(&refused);
+    assert!(text.contains("catalogue migrate") && !text.contains("permission denied"), "{text}");
 }

@@ -28,6 +28,129 @@ const SQLITE_SCHEMA_VERSION: i64 = 8;
 #[derive(Debug, Clone)]
 pub(super) struct PgCatalogue {
     pub(super) pool: PgPool,
+    /// How long this process's transactions, statements and reconnections may take.
+    pub(super) limits: SessionLimits,
+}
+
+/// How long a worker's statements and transactions may take on a shared catalogue, so that
+/// one stopped (SIGSTOP), stalled or cut-off worker costs the others at most about a lease
+/// and itself gives up instead of hanging.
+///
+/// Claims and the weather cache's bookkeeping serialise the fleet with transaction-scoped
+/// advisory locks: a worker stopped inside such a transaction used to hold the lock, and
+/// every other worker waited for it, for as long as it was stopped. Now, within those
+/// transactions, the server ends one left idle longer than `idle_in_transaction` (its locks
+/// freed; the worker's next statement fails as a lost connection, and it retries), gives up
+/// sending to a client that acknowledges nothing for as long (`tcp_user_timeout`: a host
+/// cut off mid-answer), and cancels any statement after `statement`; the client gives up on
+/// an answer after `answer` (a partitioned host's query never returns otherwise), just after
+/// the server's own cancel. Connections lost (a restart, an outage) are retried for
+/// `reconnect_for`, then the command fails.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SessionLimits {
+    pub idle_in_transaction: Duration,
+    pub statement: Duration,
+    pub answer: Duration,
+    pub reconnect_for: Duration,
+}
+
+impl SessionLimits {
+    /// The limits of a worker whose leases last `lease` (`run.lease_s`), retrying lost
+    /// connections for `reconnect_for` (`run.reconnect_s`): idle in a transaction at most a
+    /// lease (at least a second: a loaded host between two statements), a statement at most
+    /// two leases and at least 30 s (a claim waits for the advisory lock behind others, and
+    /// a look behind the cursor walks the frames done since), an answer 5 s more.
+    pub fn for_lease(lease: Duration, reconnect_for: Duration) -> SessionLimits {
+        let statement = (lease * 2).max(Duration::from_secs(30));
+        SessionLimits {
+            idle_in_transaction: lease.max(Duration::from_secs(1)),
+            statement,
+            answer: statement + Duration::from_secs(5),
+            reconnect_for,
+        }
+    }
+}
+
+impl Default for SessionLimits {
+    fn default() -> SessionLimits {
+        let run = crate::config::RunSection::default();
+        SessionLimits::for_lease(Duration::from_secs_f64(run.lease_s), Duration::from_secs_f64(run.reconnect_s))
+    }
+}
+
+/// Whether an error means the connection went away (worth retrying), not a bad query.
+pub(super) fn is_connection_loss(error: &sqlx::Error) -> bool {
+    match error {
+        sqlx::Error::Io(_) | sqlx::Error::PoolTimedOut | sqlx::Error::PoolClosed | sqlx::Error::Protocol(_) => true,
+        sqlx::Error::Database(e) => {
+            // Class 08: connection exceptions; 57P01-57P03: the server shutting down or
+            // starting; 25P03: the server ended a transaction left idle too long (this worker
+            // was stopped or cut off inside it); 57014: a statement over `statement_timeout`;
+            // 40P01 and 40001: a deadlock or serialisation failure, which the server resolved
+            // by rolling this transaction back (claims rewinding each other's cursors).
+            e.code().is_some_and(|code| {
+                code.starts_with("08")
+                    || matches!(&*code, "57P01" | "57P02" | "57P03" | "25P03" | "57014" | "40P01" | "40001")
+            })
+        }
+        _ => false,
+    }
+}
+
+/// Runs `attempt` until it succeeds, fails for another reason than a lost connection, or
+/// connections have been failing for `limits.reconnect_for`. Each attempt that has no answer
+/// within `limits.statement` counts as a lost connection (a partitioned host's socket never
+/// says so). `what` names the work for the log.
+pub(super) async fn retrying<T, F, Fut>(limits: &SessionLimits, what: &str, mut attempt: F) -> Result<T, sqlx::Error>
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = Result<T, sqlx::Error>>,
+{
+    let started = std::time::Instant::now();
+    let mut delay = Duration::from_millis(200);
+    loop {
+        let result = match tokio::time::timeout(limits.answer, attempt()).await {
+            Ok(result) => result,
+            Err(_) => Err(sqlx::Error::Io(std::io::Error::new(
+                std::io::ErrorKind::TimedOut,
+                format!("no answer from PostgreSQL within {} s", limits.answer.as_secs()),
+            ))),
+        };
+        match result {
+            Ok(value) => return Ok(value),
+            Err(e) if is_connection_loss(&e) && started.elapsed() < limits.reconnect_for => {
+                tracing::warn!("{what}: the connection to PostgreSQL was lost ({e}); retrying in {delay:?}");
+                tokio::time::sleep(delay).await;
+                delay = (delay * 2).min(Duration::from_secs(5));
+            }
+            Err(e) if is_connection_loss(&e) => {
+                tracing::error!(
+                    "{what}: no working connection to PostgreSQL for {} s (run.reconnect_s); giving up",
+                    limits.reconnect_for.as_secs()
+                );
+                return Err(e);
+            }
+            Err(e) => return Err(e),
+        }
+    }
+}
+
+/// Begins a transaction whose idle time and statements the server bounds by `limits` (see
+/// [`SessionLimits`]): for the transactions that hold locks other workers wait for.
+pub(super) async fn begin_bounded(
+    pool: &PgPool,
+    limits: &SessionLimits,
+) -> Result<sqlx::Transaction<'static, sqlx::Postgres>, sqlx::Error> {
+    let mut transaction = pool.begin().await?;
+    sqlx::query(
+        "SELECT set_config('idle_in_transaction_session_timeout', $1, true), set_config('statement_timeout', $2, true),
+                set_config('tcp_user_timeout', $1, true)",
+    )
+    .bind(format!("{}ms", limits.idle_in_transaction.as_millis()))
+    .bind(format!("{}ms", limits.statement.as_millis()))
+    .execute(&mut *transaction)
+    .await?;
+    Ok(transaction)
 }
 
 /// A worker as `status` shows it: a `run` that is running, where, and how far it got.
@@ -95,6 +218,17 @@ fn check_certificate_files(url: &str) -> Result<(), String> {
     Ok(())
 }
 
+/// Installs the process's rustls crypto provider, once. Two are linked in (ring through sqlx,
+/// aws-lc-rs through reqwest), so rustls cannot pick one by itself, and sqlx's verifier for
+/// `sslmode=verify-ca` asks for the process's: without this, that sslmode panicked.
+pub(super) fn install_crypto_provider() {
+    static INSTALLED: std::sync::Once = std::sync::Once::new();
+    INSTALLED.call_once(|| {
+        // Err: another part of the process installed one first, which serves as well.
+        let _ = rustls::crypto::aws_lc_rs::default_provider().install_default();
+    });
+}
+
 /// Why a first connection failed, in the words an operator acts on.
 fn connect_failure(error: &sqlx::Error, where_to: &str, options: &PgConnectOptions) -> String {
     let user = options.get_username();
@@ -143,6 +277,7 @@ fn connect_failure(error: &sqlx::Error, where_to: &str, options: &PgConnectOptio
 /// operator acts on: where to, and whether it was refused, timed out, failed TLS or rejected
 /// the credentials, within `CONNECT_TIMEOUT`.
 pub(super) async fn connect_once(url: &str, options: &PgConnectOptions) -> Result<PgConnection, String> {
+    install_crypto_provider();
     check_certificate_files(url)?;
     let where_to = format!("{}:{}", options.get_host(), options.get_port());
     let first = <PgConnection as sqlx::Connection>::connect_with(options);
@@ -156,7 +291,10 @@ pub(super) async fn connect_once(url: &str, options: &PgConnectOptions) -> Resul
     }
 }
 
-pub(super) async fn open(url: &PostgresUrl) -> Result<Catalogue, CatalogueError> {
+/// Connects the pool of a catalogue at `url` (`read_only`: every transaction read-only) and
+/// checks what the database holds: nothing, or a drivemeta catalogue not newer than this
+/// binary. Returns the pool and whether the catalogue's tables exist.
+async fn connect(url: &PostgresUrl, read_only: bool) -> Result<(PgPool, bool), CatalogueError> {
     let location = Location::Postgres(url.clone());
     let url = url.connect_to();
     let sql_error = |source| CatalogueError::Sql { catalogue: location.clone(), source };
@@ -172,7 +310,25 @@ pub(super) async fn open(url: &PostgresUrl) -> Result<Catalogue, CatalogueError>
         .parse::<PgConnectOptions>()
         .map_err(sql_error)?
         .disable_statement_logging()
-        .options([("jit", "off"), ("plan_cache_mode", "force_custom_plan"), ("enable_seqscan", "off")]);
+        .options([("jit", "off"), ("plan_cache_mode", "force_custom_plan"), ("enable_seqscan", "off")])
+        // The server notices a client host that vanished (no FIN, no RST) within a minute and
+        // ends its session, freeing what it held; on Unix sockets these do nothing.
+        .options([
+            ("tcp_keepalives_idle", "20"),
+            ("tcp_keepalives_interval", "5"),
+            ("tcp_keepalives_count", "4"),
+            ("tcp_user_timeout", "40000"),
+        ]);
+    // The commands that only read cannot write by mistake, whatever the role may do.
+    let options = if read_only { options.options([("default_transaction_read_only", "on")]) } else { options };
+    // pg_stat_activity and pg_locks name the worker (pid and host, as `status` does), unless
+    // the URL names the application itself.
+    let options = if options.get_application_name().is_none() {
+        let name: String = format!("drivemeta {}@{}", std::process::id(), host_name()).chars().take(63).collect();
+        options.application_name(&name)
+    } else {
+        options
+    };
     // One connection first: where it fails, say where to and why. The pool's own error would
     // be "pool timed out while waiting for an open connection" after 30 s, with no cause.
     let first = connect_once(url, &options)
@@ -203,7 +359,8 @@ pub(super) async fn open(url: &PostgresUrl) -> Result<Catalogue, CatalogueError>
             sqlx::query_scalar("SELECT current_schema()::text").fetch_one(&pool).await.map_err(sql_error)?;
         return Err(CatalogueError::NotPgCatalogue { catalogue: location.clone(), schema, tables: tables.join(", ") });
     }
-    if tables.iter().any(|t| t == "_sqlx_migrations") {
+    let exists = tables.iter().any(|t| t == "_sqlx_migrations");
+    if exists {
         let found: Option<i64> = sqlx::query_scalar("SELECT max(version) FROM _sqlx_migrations")
             .fetch_one(&pool)
             .await
@@ -218,13 +375,50 @@ pub(super) async fn open(url: &PostgresUrl) -> Result<Catalogue, CatalogueError>
             });
         }
     }
+    Ok((pool, exists))
+}
+
+pub(super) async fn open(url: &PostgresUrl) -> Result<Catalogue, CatalogueError> {
+    let location = Location::Postgres(url.clone());
+    let sql_error = |source| CatalogueError::Sql { catalogue: location.clone(), source };
+    let (pool, _) = connect(url, false).await?;
     // Workers starting together all migrate: sqlx takes an advisory lock, so one does it.
     MIGRATOR.run(&pool).await.map_err(|source| CatalogueError::Migrate { catalogue: location.clone(), source })?;
     // The stages' tables and the labels view, from their declarations.
     let mut connection = pool.acquire().await.map_err(sql_error)?;
     super::schema::ensure_postgres(&mut connection).await.map_err(sql_error)?;
     drop(connection);
-    Ok(Catalogue { backend: Backend::Postgres(PgCatalogue { pool }), location })
+    let pg = PgCatalogue { pool, limits: SessionLimits::default() };
+    Ok(Catalogue { backend: Backend::Postgres(pg), location, read_only: false })
+}
+
+/// The catalogue at `url` for the commands that only read: every transaction read-only,
+/// nothing migrated or made (a role that may only SELECT can do it); one older than this
+/// binary, or a database without a catalogue, is refused with what to run.
+pub(super) async fn open_for_reading(url: &PostgresUrl) -> Result<Catalogue, CatalogueError> {
+    let location = Location::Postgres(url.clone());
+    let sql_error = |source| CatalogueError::Sql { catalogue: location.clone(), source };
+    let (pool, exists) = connect(url, true).await?;
+    let pg = PgCatalogue { pool, limits: SessionLimits::default() };
+    let known = MIGRATOR.iter().map(|m| m.version).max().unwrap_or(0);
+    let applied: Vec<i64> = if exists {
+        sqlx::query_scalar("SELECT version FROM _sqlx_migrations WHERE success")
+            .fetch_all(&pg.pool)
+            .await
+            .map_err(sql_error)?
+    } else {
+        Vec::new()
+    };
+    let complete = MIGRATOR.iter().all(|m| applied.contains(&m.version));
+    let up_to_date = complete && {
+        let mut connection = pg.pool.acquire().await.map_err(sql_error)?;
+        super::schema::postgres_up_to_date(&mut connection).await.map_err(sql_error)?
+    };
+    if !up_to_date {
+        let found = if exists { pg.schema_version().await.map_err(sql_error)? } else { 0 };
+        return Err(super::outdated(location, found, SQLITE_SCHEMA_VERSION + known - 1, complete));
+    }
+    Ok(Catalogue { backend: Backend::Postgres(pg), location, read_only: true })
 }
 
 /// PostgreSQL's record of runs: each carries its host and a heartbeat, since workers on
@@ -232,39 +426,59 @@ pub(super) async fn open(url: &PostgresUrl) -> Result<Catalogue, CatalogueError>
 #[async_trait::async_trait]
 impl Runs for PgCatalogue {
     async fn begin_run(&self, command: &str, config: &serde_json::Value) -> Result<i64, sqlx::Error> {
-        sqlx::query_scalar(
-            "INSERT INTO runs (command, status, started_at, drivemeta_version, pid, config, host, heartbeat_at)
-             VALUES ($1, 'running', $2, $3, $4, $5, $6, now()) RETURNING run_id",
-        )
-        .bind(command)
-        .bind(now_text())
-        .bind(env!("CARGO_PKG_VERSION"))
-        .bind(i64::from(std::process::id()))
-        .bind(config.to_string())
-        .bind(host_name())
-        .fetch_one(&self.pool)
+        let started_at = now_text();
+        retrying(&self.limits, "recording the run", || {
+            sqlx::query_scalar(
+                "INSERT INTO runs (command, status, started_at, drivemeta_version, pid, config, host, heartbeat_at)
+                 VALUES ($1, 'running', $2, $3, $4, $5, $6, now()) RETURNING run_id",
+            )
+            .bind(command)
+            .bind(&started_at)
+            .bind(env!("CARGO_PKG_VERSION"))
+            .bind(i64::from(std::process::id()))
+            .bind(config.to_string())
+            .bind(host_name())
+            .fetch_one(&self.pool)
+        })
         .await
     }
 
     async fn finish_run(&self, run_id: i64, status: &str, details: &serde_json::Value) -> Result<(), sqlx::Error> {
-        sqlx::query(
-            "UPDATE runs SET status = $1, finished_at = $2, details = $3, heartbeat_at = now() WHERE run_id = $4",
-        )
-        .bind(status)
-        .bind(now_text())
-        .bind(details.to_string())
-        .bind(run_id)
-        .execute(&self.pool)
-        .await?;
-        // Whatever it still held is free at once (an interrupted run's batches in flight).
-        sqlx::query("DELETE FROM leases WHERE run_id = $1").bind(run_id).execute(&self.pool).await?;
-        Ok(())
+        let finished_at = now_text();
+        retrying(&self.limits, "recording the end of the run", || async {
+            let mut transaction = begin_bounded(&self.pool, &self.limits).await?;
+            sqlx::query(
+                "UPDATE runs SET status = $1, finished_at = $2, details = $3, heartbeat_at = now() WHERE run_id = $4",
+            )
+            .bind(status)
+            .bind(&finished_at)
+            .bind(details.to_string())
+            .bind(run_id)
+            .execute(&mut *transaction)
+            .await?;
+            // Whatever it still held is free at once (an interrupted run's batches in flight),
+            // and the cursors that passed it look back: the others must not end without them.
+            let given_back: Vec<(String, i64)> = sqlx::query_as(
+                "WITH gone AS (DELETE FROM leases WHERE run_id = $1 RETURNING stage, first_id)
+                 SELECT stage, min(first_id) FROM gone GROUP BY stage",
+            )
+            .bind(run_id)
+            .fetch_all(&mut *transaction)
+            .await?;
+            for (stage, first) in given_back {
+                stage_store::rewind_cursors(&mut transaction, &stage, first - 1).await?;
+            }
+            transaction.commit().await
+        })
+        .await
     }
 
     async fn mark_abandoned_runs(&self, except_run_id: i64, lease: Duration) -> Result<u64, sqlx::Error> {
         let result = sqlx::query(
+            // Each run by its own lease (its heartbeats record it): a worker started with a
+            // shorter `run.lease_s` must not take a live worker of a longer one for dead.
             "UPDATE runs SET status = 'abandoned' WHERE status = 'running' AND command = 'run' AND run_id <> $1
-               AND (heartbeat_at IS NULL OR heartbeat_at < now() - make_interval(secs => $2))",
+               AND (heartbeat_at IS NULL OR heartbeat_at < now() - make_interval(secs => coalesce(lease_s, $2)))",
         )
         .bind(except_run_id)
         .bind(lease.as_secs_f64())
@@ -275,7 +489,7 @@ impl Runs for PgCatalogue {
 
     /// Ingests recorded `running` whose process is gone: on this host, a pid no longer alive;
     /// on another, no batch recorded for `silence` (an ingest records one every few seconds).
-    async fn mark_dead_ingests_abandoned(&self, silence: Duration) -> Result<u64, sqlx::Error> {
+    async fn dead_ingests(&self, silence: Duration) -> Result<Vec<i64>, sqlx::Error> {
         let running: Vec<(i64, i64, Option<String>, Option<f64>)> = sqlx::query_as(
             "SELECT run_id, pid, host, extract(epoch FROM now() - heartbeat_at)::double precision
                FROM runs WHERE status = 'running' AND command = 'ingest'",
@@ -283,22 +497,17 @@ impl Runs for PgCatalogue {
         .fetch_all(&self.pool)
         .await?;
         let here = host_name();
-        let mut marked = 0;
-        for (run_id, pid, host, silent_s) in running {
-            let dead = if host.as_deref() == Some(here.as_str()) {
-                pid != i64::from(std::process::id()) && !super::process_alive(pid)
-            } else {
-                silent_s.is_none_or(|s| s > silence.as_secs_f64())
-            };
-            if dead {
-                marked += sqlx::query("UPDATE runs SET status = 'abandoned' WHERE run_id = $1 AND status = 'running'")
-                    .bind(run_id)
-                    .execute(&self.pool)
-                    .await?
-                    .rows_affected();
-            }
-        }
-        Ok(marked)
+        Ok(running
+            .into_iter()
+            .filter(|(_, pid, host, silent_s)| {
+                if host.as_deref() == Some(here.as_str()) {
+                    *pid != i64::from(std::process::id()) && !super::process_alive(*pid)
+                } else {
+                    silent_s.is_none_or(|s| s > silence.as_secs_f64())
+                }
+            })
+            .map(|(run_id, ..)| run_id)
+            .collect())
     }
 }
 

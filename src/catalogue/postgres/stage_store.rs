@@ -29,6 +29,7 @@ use std::time::Duration;
 use sqlx::postgres::PgPool;
 use sqlx::{PgConnection, Row};
 
+use super::SessionLimits;
 use crate::catalogue::outcomes::{BatchWrites, UPSERT_FAILURE};
 use crate::catalogue::selection::Selection;
 use crate::catalogue::stage_store::{ClaimedFrame, PendingPosition, PendingScan, StageStore, StageStoreError};
@@ -36,9 +37,6 @@ use crate::catalogue::{Dialect, Location, now_text};
 use crate::frame::{Frame, FrameKind};
 use crate::stage::{FrameOutcome, SqlType, Value, Written};
 use crate::timescale::UtcNanos;
-
-/// How long a lost connection is retried before the run gives up.
-const RECONNECT_FOR: Duration = Duration::from_secs(120);
 
 /// What a claim found.
 enum Claim {
@@ -61,6 +59,10 @@ struct Inner {
     selection: Selection,
     run_id: i64,
     lease: Duration,
+    limits: SessionLimits,
+    /// The selection's trips (None: every trip), recorded with each lease: a lease excludes
+    /// only the frames of its trips from other claims.
+    trips: Option<Vec<i64>>,
     /// Pending frames after `$5`, in key order, `$7` at most, outside every lease.
     scan_sql: String,
     /// Pending frames in `($5, $8]` (a dead worker's lease taken over).
@@ -68,7 +70,8 @@ struct Inner {
     count_sql: String,
     /// The advisory lock's key: one claimer at a time per stage and selection.
     lock_key: String,
-    /// Which claims share a cursor: the configuration, trips and retry policy.
+    /// Which claims share a cursor: the configuration, trips and retry policy; recorded with
+    /// each lease.
     selection_key: String,
     /// `::type` per stage column, for typed parameters (NULLs included).
     casts: Vec<&'static str>,
@@ -90,21 +93,10 @@ impl Drop for Inner {
     }
 }
 
-/// Whether an error means the connection went away (worth retrying), not a bad query.
-fn is_connection_loss(error: &sqlx::Error) -> bool {
-    match error {
-        sqlx::Error::Io(_) | sqlx::Error::PoolTimedOut | sqlx::Error::PoolClosed | sqlx::Error::Protocol(_) => true,
-        sqlx::Error::Database(e) => {
-            // Class 08: connection exceptions; 57P01-57P03: the server shutting down or starting.
-            e.code().is_some_and(|code| code.starts_with("08") || matches!(&*code, "57P01" | "57P02" | "57P03"))
-        }
-        _ => false,
-    }
-}
-
 impl PgStageStore {
     pub(in crate::catalogue) async fn new(
         pool: PgPool,
+        limits: SessionLimits,
         catalogue: Location,
         selection: Selection,
         run_id: i64,
@@ -114,7 +106,9 @@ impl PgStageStore {
         // The declared types (the catalogue made or checked the table from the declaration).
         let casts = selection.table.columns.iter().map(|column| crate::catalogue::schema::pg_cast(column.ty)).collect();
         // The first beat before the first claim: the run's lease time is what others judge by.
-        beat(&pool, run_id, selection.stage, lease).await.map_err(error)?;
+        super::retrying(&limits, "recording the worker's lease", || beat(&pool, run_id, selection.stage, lease))
+            .await
+            .map_err(error)?;
         let selection_key = format!(
             "config {:?} trips {:?} retry_failed {}",
             selection.config_id, selection.trip_keys, selection.retry_failed
@@ -122,20 +116,24 @@ impl PgStageStore {
         let lock_key = format!("drivemeta claims {} {selection_key}", selection.stage);
         // Nobody else on this stage: a new sweep from the first frame (so that failures of
         // earlier runs behind the cursor are retried, as on SQLite).
-        let mut transaction = pool.begin().await.map_err(error)?;
-        super::advisory_xact_lock(&mut transaction, &lock_key).await.map_err(error)?;
-        sqlx::query(sqlx::AssertSqlSafe(format!(
-            "DELETE FROM claim_cursors WHERE stage = $1 AND selection = $2
-               AND NOT EXISTS (SELECT 1 FROM runs h WHERE h.run_id <> $3 AND h.stage = $1 AND {LIVE})"
-        )))
-        .bind(selection.stage)
-        .bind(&selection_key)
-        .bind(run_id)
-        .execute(&mut *transaction)
+        super::retrying(&limits, "starting the stage's sweep", || async {
+            let mut transaction = super::begin_bounded(&pool, &limits).await?;
+            super::advisory_xact_lock(&mut transaction, &lock_key).await?;
+            sqlx::query(sqlx::AssertSqlSafe(format!(
+                "DELETE FROM claim_cursors WHERE stage = $1 AND selection = $2
+                   AND NOT EXISTS (SELECT 1 FROM runs h WHERE h.run_id <> $3 AND h.stage = $1 AND {LIVE})"
+            )))
+            .bind(selection.stage)
+            .bind(&selection_key)
+            .bind(run_id)
+            .execute(&mut *transaction)
+            .await?;
+            transaction.commit().await
+        })
         .await
         .map_err(error)?;
-        transaction.commit().await.map_err(error)?;
         let heartbeat = tokio::spawn(heartbeat(pool.clone(), run_id, selection.stage, lease));
+        let trips = (!selection.trip_keys.is_empty()).then(|| selection.trip_keys.clone());
         Ok(PgStageStore {
             inner: Arc::new(Inner {
                 scan_sql: scan_sql(&selection, false),
@@ -150,6 +148,8 @@ impl PgStageStore {
                 selection,
                 run_id,
                 lease,
+                limits,
+                trips,
                 names: Mutex::default(),
                 in_flight: Mutex::default(),
                 with_rows: Mutex::default(),
@@ -162,26 +162,15 @@ impl PgStageStore {
         StageStoreError::Postgres { catalogue: self.inner.catalogue.clone(), source }
     }
 
-    /// Runs `attempt` until it succeeds, fails for another reason than a lost connection,
-    /// or connections have been failing for [`RECONNECT_FOR`].
-    async fn retrying<T, F, Fut>(&self, what: &str, mut attempt: F) -> Result<T, StageStoreError>
+    /// Runs `attempt` until it succeeds, fails for another reason than a lost connection, or
+    /// connections have been failing for the limits' reconnection time; an attempt without an
+    /// answer within the statement limit counts as a lost connection.
+    async fn retrying<T, F, Fut>(&self, what: &str, attempt: F) -> Result<T, StageStoreError>
     where
         F: FnMut() -> Fut,
         Fut: std::future::Future<Output = Result<T, sqlx::Error>>,
     {
-        let started = std::time::Instant::now();
-        let mut delay = Duration::from_millis(200);
-        loop {
-            match attempt().await {
-                Ok(value) => return Ok(value),
-                Err(e) if is_connection_loss(&e) && started.elapsed() < RECONNECT_FOR => {
-                    tracing::warn!("{what}: the connection to PostgreSQL was lost ({e}); retrying in {delay:?}");
-                    tokio::time::sleep(delay).await;
-                    delay = (delay * 2).min(Duration::from_secs(5));
-                }
-                Err(e) => return Err(self.error(e)),
-            }
-        }
+        super::retrying(&self.inner.limits, what, attempt).await.map_err(|e| self.error(e))
     }
 
     /// The next batch for this worker (`after` is not needed: the cursor is shared); empty
@@ -209,29 +198,39 @@ impl PgStageStore {
 
     /// One claim, in one transaction under the stage's advisory lock: a dead worker's lease
     /// first, else the frames after the shared cursor, else (nothing left there) wait for the
-    /// others or sweep once from the start.
+    /// others, or look again from the cursor's `rescan_from` where frames behind it may be
+    /// pending; only then is the selection done.
     async fn claim(&self, limit: usize) -> Result<Claim, sqlx::Error> {
         let inner = &self.inner;
         let stage = inner.selection.stage;
-        let mut transaction = inner.pool.begin().await?;
+        let mut transaction = super::begin_bounded(&inner.pool, &inner.limits).await?;
         super::advisory_xact_lock(&mut transaction, &inner.lock_key).await?;
-        // A dead worker's leases: its frames still pending there are ours now.
+        // A dead worker's leases: of this selection, its frames still pending there are ours
+        // now; of another, the lease is given back (its frames may be another selection's,
+        // which this one cannot do) and every cursor that passed it looks back.
         loop {
-            let dead: Option<(i64, i64)> = sqlx::query_as(sqlx::AssertSqlSafe(format!(
-                "SELECT l.first_id, l.last_id FROM leases l LEFT JOIN runs h ON h.run_id = l.run_id
+            let dead: Option<(i64, i64, bool)> = sqlx::query_as(sqlx::AssertSqlSafe(format!(
+                "SELECT l.first_id, l.last_id, coalesce(l.selection = $2, false)
+                 FROM leases l LEFT JOIN runs h ON h.run_id = l.run_id
                  WHERE l.stage = $1 AND NOT coalesce({LIVE}, false) ORDER BY l.first_id LIMIT 1"
             )))
             .bind(stage)
+            .bind(&inner.selection_key)
             .fetch_optional(&mut *transaction)
             .await?;
-            let Some((first, last)) = dead else { break };
-            let frames = self.scan(&mut transaction, first - 1, last, i64::MAX, true).await?;
+            let Some((first, last, ours)) = dead else { break };
+            let frames =
+                if ours { self.scan(&mut transaction, first - 1, last, i64::MAX, true).await? } else { Vec::new() };
             if frames.is_empty() {
                 sqlx::query("DELETE FROM leases WHERE stage = $1 AND first_id = $2")
                     .bind(stage)
                     .bind(first)
                     .execute(&mut *transaction)
                     .await?;
+                if !ours {
+                    rewind_cursors(&mut transaction, stage, first - 1).await?;
+                    tracing::info!(stage, first, last, "gave back a stopped worker's lease of another selection");
+                }
                 continue;
             }
             sqlx::query("UPDATE leases SET run_id = $3 WHERE stage = $1 AND first_id = $2")
@@ -244,74 +243,126 @@ impl PgStageStore {
             tracing::info!(stage, first, last, frames = frames.len(), "took over a stopped worker's lease");
             return Ok(Claim::Frames(first, last, frames));
         }
-        let cursor: Option<(i64, bool)> =
-            sqlx::query_as("SELECT next_id, swept FROM claim_cursors WHERE stage = $1 AND selection = $2")
-                .bind(stage)
-                .bind(&inner.selection_key)
-                .fetch_optional(&mut *transaction)
-                .await?;
+        // Locked until the claim commits: a worker giving back its leases meanwhile (it takes
+        // no claim lock) rewinds the cursor after this claim's update, not under it.
+        let cursor: Option<(i64, Option<i64>)> = sqlx::query_as(
+            "SELECT next_id, rescan_from FROM claim_cursors WHERE stage = $1 AND selection = $2 FOR UPDATE",
+        )
+        .bind(stage)
+        .bind(&inner.selection_key)
+        .fetch_optional(&mut *transaction)
+        .await?;
         // A new sweep starts at the first frame, so nothing is behind it yet.
-        let (next_id, mut swept) = cursor.unwrap_or((0, true));
-        let mut frames = self.scan(&mut transaction, next_id, i64::MAX, limit as i64, false).await?;
+        let (mut from, mut rescan_from) = cursor.unwrap_or((0, None));
+        let mut frames = self.scan(&mut transaction, from, i64::MAX, limit as i64, false).await?;
         if frames.is_empty() {
             let others_live: bool = sqlx::query_scalar(sqlx::AssertSqlSafe(format!(
                 "SELECT EXISTS (SELECT 1 FROM leases l JOIN runs h ON h.run_id = l.run_id
-                                WHERE l.stage = $1 AND l.run_id <> $2 AND {LIVE})"
+                                WHERE l.stage = $1 AND l.run_id <> $2 AND {LIVE} AND {OVERLAPS_TRIPS})"
             )))
             .bind(stage)
             .bind(inner.run_id)
+            .bind(&inner.trips)
             .fetch_one(&mut *transaction)
             .await?;
             if others_live {
+                // Another selection's leases ahead were walked past: look back once they end.
+                let skipped = self.skipped_lease(&mut transaction, from, i64::MAX).await?;
+                let rescan = earliest(rescan_from, skipped.map(|first| (first - 1).max(from)));
+                if rescan != rescan_from {
+                    self.move_cursor(&mut transaction, from, rescan).await?;
+                }
                 transaction.commit().await?;
                 return Ok(Claim::Wait);
             }
-            if !swept {
-                // Leases given back behind the cursor: look from the first frame once.
-                frames = self.scan(&mut transaction, 0, i64::MAX, limit as i64, false).await?;
-                swept = true;
+            if let Some(behind) = rescan_from.take() {
+                // Frames behind the cursor may be pending (leases given back, or another
+                // selection's passed): look again from there.
+                tracing::debug!(stage, from = behind, "looking again behind the cursor");
+                from = behind;
+                frames = self.scan(&mut transaction, from, i64::MAX, limit as i64, false).await?;
             }
             if frames.is_empty() {
-                self.move_cursor(&mut transaction, next_id, true).await?;
+                self.move_cursor(&mut transaction, from, None).await?;
                 transaction.commit().await?;
                 return Ok(Claim::Done);
             }
         }
-        // Leases never nest: the batch stops before the next lease (a sweep from the first frame
-        // can find pending frames on both sides of another worker's), so that taking a range
-        // over never reaches into another.
+        // Leases this claim's frames could lie in never nest (the batch stops before the next
+        // one: a look from behind the cursor can find pending frames on both sides of
+        // another worker's), so that taking a range over never reaches into another, and a
+        // frame's lease is the last one starting at or before it. Leases of other trips do
+        // not matter: they hold none of this selection's frames.
         let first = frames[0].frame.frame_id;
-        let next_lease: Option<i64> =
-            sqlx::query_scalar("SELECT min(first_id) FROM leases WHERE stage = $1 AND first_id > $2")
-                .bind(stage)
-                .bind(first)
-                .fetch_one(&mut *transaction)
-                .await?;
+        let next_lease: Option<i64> = sqlx::query_scalar(sqlx::AssertSqlSafe(format!(
+            "SELECT min(first_id) FROM leases l WHERE l.stage = $1 AND l.first_id > $2 AND {OVERLAPS_TRIPS}"
+        )))
+        .bind(stage)
+        .bind(first)
+        .bind(&inner.trips)
+        .fetch_one(&mut *transaction)
+        .await?;
         if let Some(next) = next_lease {
             frames.retain(|c| c.frame.frame_id < next);
         }
         let last = frames[frames.len() - 1].frame.frame_id;
-        sqlx::query("INSERT INTO leases (stage, first_id, last_id, run_id) VALUES ($1, $2, $3, $4)")
-            .bind(stage)
-            .bind(first)
-            .bind(last)
-            .bind(inner.run_id)
-            .execute(&mut *transaction)
-            .await?;
-        self.move_cursor(&mut transaction, last, swept).await?;
+        // The frames walked past inside another selection's leases are left behind the
+        // cursor: once those leases end (written under another configuration, or given back)
+        // they may be pending for this selection.
+        let skipped = self.skipped_lease(&mut transaction, from, last).await?;
+        let rescan = earliest(rescan_from, skipped.map(|first| (first - 1).max(from)));
+        sqlx::query(
+            "INSERT INTO leases (stage, first_id, last_id, run_id, selection, trips) VALUES ($1, $2, $3, $4, $5, $6)",
+        )
+        .bind(stage)
+        .bind(first)
+        .bind(last)
+        .bind(inner.run_id)
+        .bind(&inner.selection_key)
+        .bind(&inner.trips)
+        .execute(&mut *transaction)
+        .await?;
+        self.move_cursor(&mut transaction, last, rescan).await?;
         transaction.commit().await?;
         Ok(Claim::Frames(first, last, frames))
     }
 
-    async fn move_cursor(&self, connection: &mut PgConnection, next_id: i64, swept: bool) -> Result<(), sqlx::Error> {
+    /// The first id of the earliest lease of another selection, of trips this one shares,
+    /// that reaches into `(after, until]`: frames of this selection may lie in it.
+    async fn skipped_lease(
+        &self,
+        connection: &mut PgConnection,
+        after: i64,
+        until: i64,
+    ) -> Result<Option<i64>, sqlx::Error> {
+        sqlx::query_scalar(sqlx::AssertSqlSafe(format!(
+            "SELECT min(first_id) FROM leases l
+             WHERE l.stage = $1 AND l.selection IS DISTINCT FROM $2 AND {OVERLAPS_TRIPS}
+               AND l.last_id > $4 AND l.first_id <= $5"
+        )))
+        .bind(self.inner.selection.stage)
+        .bind(&self.inner.selection_key)
+        .bind(&self.inner.trips)
+        .bind(after)
+        .bind(until)
+        .fetch_one(&mut *connection)
+        .await
+    }
+
+    async fn move_cursor(
+        &self,
+        connection: &mut PgConnection,
+        next_id: i64,
+        rescan_from: Option<i64>,
+    ) -> Result<(), sqlx::Error> {
         sqlx::query(
-            "INSERT INTO claim_cursors (stage, selection, next_id, swept) VALUES ($1, $2, $3, $4)
-             ON CONFLICT (stage, selection) DO UPDATE SET next_id = excluded.next_id, swept = excluded.swept",
+            "INSERT INTO claim_cursors (stage, selection, next_id, rescan_from) VALUES ($1, $2, $3, $4)
+             ON CONFLICT (stage, selection) DO UPDATE SET next_id = excluded.next_id, rescan_from = excluded.rescan_from",
         )
         .bind(self.inner.selection.stage)
         .bind(&self.inner.selection_key)
         .bind(next_id)
-        .bind(swept)
+        .bind(rescan_from)
         .execute(&mut *connection)
         .await
         .map(drop)
@@ -427,7 +478,9 @@ impl PgStageStore {
     async fn write_batch(&self, outcomes: Vec<FrameOutcome>, clear_failures: bool) -> Result<Written, StageStoreError> {
         let counts = self
             .retrying("writing results", || async {
-                let mut transaction = self.inner.pool.begin().await?;
+                // Bounded as the claims are: a writer stopped mid-write holds the rows of the
+                // leases it deletes, which a claim taking them over would wait for.
+                let mut transaction = super::begin_bounded(&self.inner.pool, &self.inner.limits).await?;
                 let counts = self.write_in(&mut transaction, &outcomes, clear_failures).await?;
                 transaction.commit().await?;
                 Ok(counts)
@@ -676,36 +729,37 @@ impl PgStageStore {
         };
         if !orphans.is_empty() {
             tracing::info!(stage = inner.selection.stage, leases = orphans.len(), "giving back leases of lost claims");
-            self.retrying("giving back orphaned leases", || {
-                sqlx::query("DELETE FROM leases WHERE stage = $1 AND run_id = $2 AND first_id = ANY($3)")
-                    .bind(inner.selection.stage)
-                    .bind(inner.run_id)
-                    .bind(&orphans)
-                    .execute(&inner.pool)
-            })
-            .await?;
-            // The frames they covered are behind the cursor: the next claim must sweep.
-            self.retrying("rewinding the cursor", || async {
-                sqlx::query("UPDATE claim_cursors SET swept = false WHERE stage = $1 AND selection = $2")
-                    .bind(inner.selection.stage)
-                    .bind(&inner.selection_key)
-                    .execute(&inner.pool)
-                    .await
-            })
-            .await?;
+            self.give_back(Some(&orphans)).await?;
         }
         Ok(orphans.len())
     }
 
     /// Frees the leases this run still holds for the stage (batches abandoned by shutdown).
     async fn give_back_leases(&self) -> Result<(), StageStoreError> {
-        self.retrying("releasing leases", || async {
-            sqlx::query("DELETE FROM leases WHERE stage = $1 AND run_id = $2")
-                .bind(self.inner.selection.stage)
-                .bind(self.inner.run_id)
-                .execute(&self.inner.pool)
-                .await
-                .map(drop)
+        self.give_back(None).await
+    }
+
+    /// Deletes this run's leases of the stage (those starting at `firsts`, or all), and makes
+    /// every cursor that passed them look back: their frames are pending again, and a worker
+    /// that ends now (SIGTERM) must not leave them behind the others' cursors.
+    async fn give_back(&self, firsts: Option<&[i64]>) -> Result<(), StageStoreError> {
+        let inner = &self.inner;
+        self.retrying("giving back leases", || async {
+            let mut transaction = super::begin_bounded(&inner.pool, &inner.limits).await?;
+            let given_back: Option<i64> = sqlx::query_scalar(
+                "WITH gone AS (DELETE FROM leases WHERE stage = $1 AND run_id = $2
+                                 AND ($3::bigint[] IS NULL OR first_id = ANY($3)) RETURNING first_id)
+                 SELECT min(first_id) FROM gone",
+            )
+            .bind(inner.selection.stage)
+            .bind(inner.run_id)
+            .bind(firsts)
+            .fetch_one(&mut *transaction)
+            .await?;
+            if let Some(first) = given_back {
+                rewind_cursors(&mut transaction, inner.selection.stage, first - 1).await?;
+            }
+            transaction.commit().await
         })
         .await
     }
@@ -713,6 +767,31 @@ impl PgStageStore {
 
 /// A lease is live (SQL, over the holder's run `h`): running, and its heartbeat fresh.
 const LIVE: &str = "(h.status = 'running' AND h.heartbeat_at >= now() - make_interval(secs => h.lease_s))";
+
+/// The lease `l` may hold frames of this selection, whose trips are `$3` (SQL; NULL, and a
+/// lease's NULL: every trip).
+const OVERLAPS_TRIPS: &str = "(l.trips IS NULL OR $3::bigint[] IS NULL OR l.trips && $3::bigint[])";
+
+/// The earlier of two optional frame ids.
+fn earliest(a: Option<i64>, b: Option<i64>) -> Option<i64> {
+    match (a, b) {
+        (Some(a), Some(b)) => Some(a.min(b)),
+        (a, b) => a.or(b),
+    }
+}
+
+/// Makes every cursor of `stage` that has passed `after` look again from there before its
+/// selection is done: the frames after it were in leases given back unwritten.
+pub(super) async fn rewind_cursors(connection: &mut PgConnection, stage: &str, after: i64) -> Result<(), sqlx::Error> {
+    sqlx::query(
+        "UPDATE claim_cursors SET rescan_from = least(coalesce(rescan_from, $2), $2) WHERE stage = $1 AND next_id > $2",
+    )
+    .bind(stage)
+    .bind(after)
+    .execute(&mut *connection)
+    .await
+    .map(drop)
+}
 
 #[async_trait::async_trait]
 impl StageStore for PgStageStore {
@@ -785,8 +864,15 @@ async fn heartbeat(pool: PgPool, run_id: i64, stage: &'static str, lease: Durati
     let period = (lease / 3).max(Duration::from_millis(100));
     loop {
         tokio::time::sleep(period).await;
-        if let Err(e) = beat(&pool, run_id, stage, lease).await {
-            tracing::warn!("heartbeat to PostgreSQL failed ({e}); retrying");
+        // A beat without an answer within a period is late anyway: the next one is due.
+        match tokio::time::timeout(period.max(Duration::from_secs(1)), beat(&pool, run_id, stage, lease)).await {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => tracing::warn!("heartbeat to PostgreSQL failed ({e}); retrying"),
+            Err(_) => tracing::warn!(
+                "heartbeat to PostgreSQL had no answer within {:?}; retrying (others take this worker's \
+                 batches once its heartbeat is older than its lease, {lease:?})",
+                period.max(Duration::from_secs(1)),
+            ),
         }
     }
 }
@@ -856,7 +942,8 @@ fn scan_sql(selection: &Selection, in_range: bool) -> String {
         (
             "",
             "AND NOT EXISTS (SELECT 1 FROM leases l WHERE l.stage = $2 AND l.first_id <= f.frame_id
-                             AND l.last_id >= f.frame_id OFFSET 0)"
+                             AND l.last_id >= f.frame_id AND (l.trips IS NULL OR f.trip_pk = ANY(l.trips))
+                             OFFSET 0)"
                 .to_string(),
         )
     };

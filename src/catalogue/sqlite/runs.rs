@@ -48,22 +48,15 @@ impl Runs for SqlitePool {
 
     /// A local file: every ingest ran on this host, so its pid says whether it is alive (a
     /// pid reused since keeps its row `running`: a live ingest is never marked).
-    async fn mark_dead_ingests_abandoned(&self, _silence: Duration) -> Result<u64, sqlx::Error> {
+    async fn dead_ingests(&self, _silence: Duration) -> Result<Vec<i64>, sqlx::Error> {
         let running: Vec<(i64, i64)> =
             sqlx::query_as("SELECT run_id, pid FROM runs WHERE status = 'running' AND command = 'ingest'")
                 .fetch_all(self)
                 .await?;
-        let mut marked = 0;
-        for (run_id, pid) in running {
-            if pid == i64::from(std::process::id()) || process_alive(pid) {
-                continue;
-            }
-            marked += sqlx::query("UPDATE runs SET status = 'abandoned' WHERE run_id = ? AND status = 'running'")
-                .bind(run_id)
-                .execute(self)
-                .await?
-                .rows_affected();
-        }
-        Ok(marked)
+        Ok(running
+            .into_iter()
+            .filter(|&(_, pid)| pid != i64::from(std::process::id()) && !process_alive(pid))
+            .map(|(run_id, _)| run_id)
+            .collect())
     }
 }
