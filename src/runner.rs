@@ -253,7 +253,7 @@ async fn run_stage(
             // Claim first, then wait for a free worker: the claim query overlaps the work
             // in flight instead of idling a worker while it runs.
             let started = std::time::Instant::now();
-            let batch = io.claim(cursor, batch_size).await?;
+            let batch = io.claim(cursor, batch_size).await.context("claiming frames")?;
             claiming += started.elapsed();
             let Some(last) = batch.last() else { break };
             cursor = last.frame.frame_id;

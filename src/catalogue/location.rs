@@ -23,9 +23,31 @@ pub enum Location {
 pub struct PostgresUrl(String);
 
 impl PostgresUrl {
-    /// The URL to connect with (password included): never for messages.
-    pub fn connect_to(&self) -> &str {
-        &self.0
+    /// The URL to connect with (password included): never for messages. A URL with a user
+    /// and no host (`postgres://me@/cat?host=/run/postgresql`, as libpq takes for a Unix
+    /// socket) comes with the user and password as parameters instead, which sqlx reads
+    /// (its URL parser refuses an empty host after a user).
+    pub fn connect_to(&self) -> std::borrow::Cow<'_, str> {
+        let Some(scheme_end) = self.0.find("://") else { return self.0.as_str().into() };
+        let rest = &self.0[scheme_end + 3..];
+        let authority_end = rest.find(['/', '?']).unwrap_or(rest.len());
+        let Some(at) = rest[..authority_end].rfind('@') else { return self.0.as_str().into() };
+        if at + 1 != authority_end {
+            return self.0.as_str().into();
+        }
+        let (user, password) = match rest[..at].split_once(':') {
+            Some((user, password)) => (user, Some(password)),
+            None => (&rest[..at], None),
+        };
+        let after = &rest[authority_end..];
+        let (path, query) = after.split_once('?').unwrap_or((after, ""));
+        let mut parameters: Vec<String> = query.split('&').filter(|p| !p.is_empty()).map(str::to_string).collect();
+        // Already percent-encoded in the user information: the same encoding in a query.
+        parameters.push(format!("user={user}"));
+        if let Some(password) = password {
+            parameters.push(format!("password={password}"));
+        }
+        format!("{}://{path}?{}", &self.0[..scheme_end], parameters.join("&")).into()
     }
 
     /// The URL without its password, for messages and `status`.
@@ -164,6 +186,13 @@ mod tests {
         let location = Location::from("postgres://me:secret@db:5432/cat");
         let Location::Postgres(url) = &location else { panic!("{location}") };
         assert_eq!(url.connect_to(), "postgres://me:secret@db:5432/cat");
+        // A user without a host (a Unix socket named by `host`): user and password as parameters.
+        let socket = match Location::from(PathBuf::from("postgres://me:s%40cret@/cat?host=/run/postgresql")) {
+            Location::Postgres(url) => url,
+            other => panic!("{other:?}"),
+        };
+        assert_eq!(socket.connect_to(), "postgres:///cat?host=/run/postgresql&user=me&password=s%40cret");
+        assert_eq!(socket.redacted(), "postgres://me:***@/cat?host=/run/postgresql");
         assert_eq!(location.to_string(), "postgres://me:***@db:5432/cat");
         for shown in [format!("{location:?}"), format!("{url:?}")] {
             assert!(!shown.contains("secret") && shown.contains("me:***@db:5432/cat"), "{shown}");

@@ -149,7 +149,7 @@ pub enum CatalogueError {
         "there is no catalogue at {path}; check --catalogue (or DRIVEMETA_CATALOGUE). A new catalogue is made by `drivemeta ingest`"
     )]
     Missing { path: PathBuf },
-    #[error("catalogue {catalogue}: {source}{hint}", hint = integrity::damage_hint(source, catalogue))]
+    #[error("catalogue {catalogue}: {}{hint}", sql_text(source), hint = integrity::damage_hint(source, catalogue))]
     Sql { catalogue: Location, source: sqlx::Error },
     #[error(
         "catalogue {path} is damaged ({problems}); nothing was written. Restore it from a backup, or salvage what SQLite can still read: `sqlite3 {path} .recover | sqlite3 NEW.sqlite`"
@@ -183,6 +183,41 @@ pub struct Catalogue {
     location: Location,
     /// Opened to read only ([`Catalogue::open_for_reading`]): nothing may be written.
     read_only: bool,
+}
+
+/// An error and its causes on one line, each cause only where the text so far does not say
+/// it already (many errors quote their source in their own message); SQL errors in the words
+/// of [`sql_text`].
+pub fn error_chain_text(error: &anyhow::Error) -> String {
+    let mut text = String::new();
+    for cause in error.chain() {
+        let part = cause.downcast_ref::<sqlx::Error>().map_or_else(|| cause.to_string(), sql_text);
+        if !text.contains(&part) {
+            if !text.is_empty() {
+                text.push_str(": ");
+            }
+            text.push_str(&part);
+        }
+    }
+    text
+}
+
+/// An SQL error as an operator reads it: the server's message, with PostgreSQL's detail,
+/// hint and SQLSTATE code. sqlx's own text adds "error returned from database:" and the line
+/// of PostgreSQL's C source that raised the error ("at line 3655"), which tells them nothing.
+pub fn sql_text(error: &sqlx::Error) -> String {
+    let sqlx::Error::Database(database) = error else { return error.to_string() };
+    let mut text = database.message().to_string();
+    if let Some(pg) = database.try_downcast_ref::<sqlx::postgres::PgDatabaseError>() {
+        if let Some(detail) = pg.detail() {
+            text.push_str(&format!(" ({detail})"));
+        }
+        if let Some(hint) = pg.hint() {
+            text.push_str(&format!("; hint: {hint}"));
+        }
+        text.push_str(&format!(" [SQLSTATE {}]", pg.code()));
+    }
+    text
 }
 
 /// The refusal of a read-only command to read a catalogue older than this binary.
@@ -660,9 +695,10 @@ impl Catalogue {
         match self.finish_run(run_id, "failed", &details).await {
             Ok(()) => error,
             // The run's own error first: it is what went wrong, and likely why recording failed.
-            Err(recording) => {
-                anyhow::anyhow!("{error:#} (and recording the failure in the catalogue failed too: {recording})")
-            }
+            Err(recording) => anyhow::anyhow!(
+                "{} (and recording the failure in the catalogue failed too: {recording})",
+                error_chain_text(&error)
+            ),
         }
     }
 

@@ -19,7 +19,7 @@ use super::Location;
 pub enum ReadError {
     #[error("catalogue {catalogue}: {source}")]
     Sqlite { catalogue: Location, source: rusqlite::Error },
-    #[error("catalogue {catalogue}: {source}")]
+    #[error("catalogue {catalogue}: {}", super::sql_text(source))]
     Postgres { catalogue: Location, source: sqlx::Error },
     #[error("catalogue {catalogue}: {why}")]
     Unreachable { catalogue: Location, why: String },
@@ -86,6 +86,7 @@ impl CatalogueReader {
         let connection = match location {
             Location::Postgres(url) => {
                 let url = url.connect_to();
+                let url = url.as_ref();
                 let runtime = tokio::runtime::Handle::current();
                 let error = |source| ReadError::Postgres { catalogue: location.clone(), source };
                 let options = url

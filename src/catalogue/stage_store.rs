@@ -41,7 +41,7 @@ pub struct PendingPosition {
 pub enum StageStoreError {
     #[error("catalogue {path}: {source}")]
     Sqlite { path: PathBuf, source: rusqlite::Error },
-    #[error("catalogue {catalogue}: {source}")]
+    #[error("catalogue {catalogue}: {}", super::sql_text(source))]
     Postgres { catalogue: Location, source: sqlx::Error },
 }
 
@@ -121,7 +121,8 @@ impl Catalogue {
         Ok(match &self.backend {
             Backend::Sqlite { file, .. } => Arc::new(SqliteStageStore::open(file.clone(), selection)?),
             Backend::Postgres(pg) => Arc::new(
-                PgStageStore::new(pg.pool.clone(), pg.limits, self.location.clone(), selection, run_id, lease).await?,
+                PgStageStore::new(pg.pool.clone(), pg.limits.clone(), self.location.clone(), selection, run_id, lease)
+                    .await?,
             ),
         })
     }

@@ -201,34 +201,36 @@ impl WeatherCache {
         Fut: std::future::Future<Output = Result<T, WeatherCacheError>>,
     {
         let limits = self.limits();
-        let started = std::time::Instant::now();
         let mut delay = Duration::from_millis(200);
         loop {
-            let result = tokio::time::timeout(limits.answer, attempt()).await.unwrap_or_else(|_| {
+            let deadline = limits.attempt_deadline();
+            let result = tokio::time::timeout(deadline, attempt()).await.unwrap_or_else(|_| {
                 Err(WeatherCacheError {
                     catalogue: self.catalogue.location.clone(),
-                    message: format!("no answer from the catalogue within {} s", limits.answer.as_secs()),
+                    message: format!("no answer from the catalogue within {} s", deadline.as_secs()),
                     connection_lost: true,
                 })
             });
             match result {
-                Err(e) if e.connection_lost && started.elapsed() < limits.reconnect_for => {
+                Ok(value) => {
+                    limits.connection_works();
+                    return Ok(value);
+                }
+                Err(e) if e.connection_lost && limits.connection_failed() => {
                     tracing::warn!("{what}: {e}; retrying in {delay:?}");
                     tokio::time::sleep(delay).await;
                     delay = (delay * 2).min(Duration::from_secs(5));
                 }
-                other => return other,
+                Err(e) => return Err(e),
             }
         }
     }
-}
 
-impl WeatherCache {
     /// The catalogue's limits on transactions and reconnections (PostgreSQL's; SQLite has one
     /// local writer, which the defaults do not constrain).
     fn limits(&self) -> super::SessionLimits {
         match &self.catalogue.backend {
-            Backend::Postgres(pg) => pg.limits,
+            Backend::Postgres(pg) => pg.limits.clone(),
             Backend::Sqlite { .. } => super::SessionLimits::default(),
         }
     }
@@ -237,7 +239,7 @@ impl WeatherCache {
         WeatherCacheError {
             catalogue: self.catalogue.location.clone(),
             connection_lost: super::postgres::is_connection_loss(&error),
-            message: error.to_string(),
+            message: super::sql_text(&error),
         }
     }
 

@@ -234,20 +234,9 @@ pub fn main() -> ExitCode {
     ExitCode::from(code)
 }
 
-/// The error and its causes, each cause only if the text so far does not already say it
-/// (many errors embed their source in their own message).
+/// The error and its causes (see [`crate::catalogue::error_chain_text`]).
 fn error_text(error: &anyhow::Error) -> String {
-    let mut text = String::new();
-    for cause in error.chain() {
-        let part = cause.to_string();
-        if !text.contains(&part) {
-            if !text.is_empty() {
-                text.push_str(": ");
-            }
-            text.push_str(&part);
-        }
-    }
-    text
+    crate::catalogue::error_chain_text(error)
 }
 
 fn init_logging(cli: &Cli) {

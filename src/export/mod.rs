@@ -62,6 +62,10 @@ pub enum ExportError {
     Write { path: PathBuf, message: String },
     #[error("{0}")]
     Partitioned(&'static str),
+    #[error(
+        "trip id {key} is {bytes} bytes, and a trip's folder name holds at most {max} (percent-encoded); nothing was written. Export it with --partition-by month (the trip id stays a column) or without --partition-by"
+    )]
+    PartitionKeyTooLong { key: String, bytes: usize, max: usize },
     /// Standard output's reader went away before the last row (`--out - | head`).
     #[error("standard output was closed by its reader")]
     ReaderGone,

@@ -48,6 +48,24 @@ pub fn encode_value(value: &str) -> String {
     out
 }
 
+/// The longest file or folder name most filesystems take (NAME_MAX).
+const NAME_MAX: usize = 255;
+
+/// The file name of a trip's part in a month's folder: `part-<encoded trip id>.parquet`, or
+/// where that is longer than a name may be, the id's start and a hash of the whole (the trip
+/// id is a column of the file itself, so the name only has to be unique).
+fn month_part_name(encoded: &str) -> String {
+    let name = format!("part-{encoded}.parquet");
+    if name.len() <= NAME_MAX {
+        return name;
+    }
+    use sha2::Digest;
+    let digest = sha2::Sha256::digest(encoded.as_bytes());
+    let hash: String = digest.iter().take(12).map(|b| format!("{b:02x}")).collect();
+    let start: String = encoded.chars().take(120).collect();
+    format!("part-{start}-{hash}.parquet")
+}
+
 /// The UTC year and month of a time in nanoseconds.
 fn year_month(time_ns: i64) -> (i32, u32) {
     use chrono::Datelike;
@@ -89,6 +107,18 @@ pub fn export_partitioned(
         Ok::<_, ExportError>(())
     })?;
 
+    if by == PartitionBy::Trip
+        && let Some(long) = trips.iter().find(|trip| "trip_id=".len() + encode_value(trip).len() > NAME_MAX)
+    {
+        // The folder's name is the trip id the readers give each row: it cannot be cut short
+        // or hashed without giving them another id. Refused before anything is written.
+        let start: String = long.chars().take(40).collect();
+        return Err(ExportError::PartitionKeyTooLong {
+            key: format!("{start}..."),
+            bytes: long.len(),
+            max: NAME_MAX - "trip_id=".len(),
+        });
+    }
     let temporary = temporary_path(&request.out);
     let _ = std::fs::remove_dir_all(&temporary);
     let written = write_partitions(&mut reader, &plan, by, &trips, &temporary, cancel, |done| progress(done, total));
@@ -176,7 +206,7 @@ fn write_partitions(
                         PartitionBy::Month => folder
                             .join(format!("year={}", key.0))
                             .join(format!("month={}", key.1))
-                            .join(format!("part-{encoded}.parquet")),
+                            .join(month_part_name(&encoded)),
                     };
                     slot.insert(open_file(path, &plan.columns)?)
                 }
@@ -215,6 +245,15 @@ mod tests {
         assert_eq!(encode_value("a b/c=d%"), "a%20b%2Fc%3Dd%25");
         assert_eq!(encode_value(".."), "..");
         assert_eq!(encode_value("é"), "%C3%A9");
+    }
+
+    #[test]
+    fn long_trip_ids_make_short_unique_file_names() {
+        let long = "x".repeat(300);
+        let (a, b) = (month_part_name(&long), month_part_name(&format!("{long}y")));
+        assert!(a.len() <= NAME_MAX && b.len() <= NAME_MAX, "{} {}", a.len(), b.len());
+        assert_ne!(a, b);
+        assert_eq!(month_part_name("trip-1"), "part-trip-1.parquet");
     }
 
     #[test]

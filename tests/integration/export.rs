@@ -312,6 +312,44 @@ fn dataframe_tools(script: &str) -> Option<serde_json::Value> {
     None
 }
 
+/// A trip id longer than a folder name may be (ingest takes it) is refused by `--partition-by
+/// trip` before anything is written (its folder name is the id the readers give each row:
+/// neither cut short nor hashed), and `--partition-by month`, where the id stays a column,
+/// names its file by the id's start and a hash.
+fn a_trip_id_too_long_for_a_folder_name_is_refused_before_writing(db: Db) {
+    let Some(catalogue) = TestCatalogue::on(db) else { return };
+    let long = "t".repeat(10_000);
+    let manifest = catalogue.write(
+        "long.csv",
+        &format!(
+            "trip_id,sensor,time,lat,lon\nshort,cam,1501545600,40.44,-79.99\n{long},cam,1501545601,40.44,-79.99\n\
+             {long},cam,1501545602,40.44,-79.99\n"
+        ),
+    );
+    assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap()]), 0);
+    assert_exit(&catalogue.run(&["run", "--stages", "sun"]), 0);
+    let by_trip = catalogue.dir.path().join("by-trip");
+    let refused = catalogue.run(&["export", "--out", by_trip.to_str().unwrap(), "--partition-by", "trip"]);
+    assert_exit(&refused, 1);
+    assert!(
+        stderr(&refused).contains("is 10000 bytes") && stderr(&refused).contains("--partition-by month"),
+        "{}",
+        stderr(&refused)
+    );
+    assert!(stderr(&refused).len() < 1_000, "the message quotes the id's start only");
+    // Nothing left behind: neither the folder nor its temporary.
+    let names: Vec<String> = std::fs::read_dir(catalogue.dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|name| name.contains("by-trip"))
+        .collect();
+    assert!(names.is_empty(), "{names:?}");
+    let by_month = catalogue.dir.path().join("by-month");
+    let output = catalogue.run(&["export", "--out", by_month.to_str().unwrap(), "--partition-by", "month"]);
+    assert_exit(&output, 0);
+    assert!(stdout(&output).contains("wrote 3 rows in 2 files"), "{}", stdout(&output));
+}
+
 /// `--partition-by trip` and `--partition-by month`: hive folders that DuckDB, Polars and
 /// pandas read as one typed dataset, pruned by the partition keys; a trip id that needs
 /// escaping in a folder name comes back whole.
@@ -434,6 +472,7 @@ print(json.dumps(out))
 }
 
 on_both_catalogues!(
+    a_trip_id_too_long_for_a_folder_name_is_refused_before_writing,
     partitioned_exports_read_back_in_duckdb_polars_and_pandas,
     dash_writes_to_standard_output,
     parquet_has_proper_types_and_the_same_values,

@@ -451,3 +451,30 @@ fn chaos_of_stops_terminations_and_partitions_ends_exact() {
     }
     assert_exact(&server, "chaos", &folder, frames, 6);
 }
+
+/// An outage longer than `run.reconnect_s` ends the worker with exit 1, and its message says
+/// first what failed (claiming or writing, and why), then that recording the failure failed
+/// too: it used to lead with "(and recording the failure failed: ...)".
+#[test]
+fn an_outage_longer_than_the_reconnection_time_says_what_failed_first() {
+    let Some(server) = PgServer::start() else { return };
+    let url = server.database("outage");
+    let folder = TestCatalogue::new();
+    ingest_synthetic(&url, &folder, 200_000, 4);
+    let config = folder.write("drivemeta.toml", "[run]\nlease_s = 2.0\nreconnect_s = 2.0\n");
+    let run = ["run", "--stages", "sun", "--batch-size", "500", "--workers", "1", "--config", config.to_str().unwrap()];
+    let worker = spawn_workers(&url, &folder, &run, 1).pop().unwrap();
+    wait_until(Duration::from_secs(120), "the first batches", || {
+        server.count("outage", "SELECT count(*) FROM sun") >= 2_000
+    });
+    server.stop();
+    let output = wait_within(worker, Duration::from_secs(120), "the worker");
+    server.start_again();
+    assert_eq!(output.status.code(), Some(1), "{}", output_text(&output));
+    let error = stderr(&output).lines().find(|l| l.starts_with("drivemeta: error:")).unwrap_or_default().to_string();
+    assert!(error.contains("stage results") || error.contains("claiming") || error.contains("PostgreSQL"), "{error}");
+    let recording = error.find("recording the failure").unwrap_or(usize::MAX);
+    let cause = error.find("catalogue postgres://").unwrap_or(usize::MAX);
+    assert!(cause < recording, "the cause first: {error}");
+    assert!(!error.contains(" at line "), "{error}");
+}

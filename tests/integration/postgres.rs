@@ -19,7 +19,7 @@ use crate::util::{TestCatalogue, assert_exit, fixture, stdout, synthetic_manifes
 /// A private PostgreSQL server, stopped when dropped.
 pub struct PgServer {
     _dir: tempfile::TempDir,
-    data: PathBuf,
+    pub(crate) data: PathBuf,
     pub(crate) bin: PathBuf,
     pub(crate) port: u16,
     as_postgres_user: bool,
@@ -203,6 +203,15 @@ impl PgServer {
         .unwrap();
         self.restart();
         ca
+    }
+
+    /// Stops the server (fast: every connection is cut), until [`PgServer::start_again`].
+    pub fn stop(&self) {
+        self.pg_ctl(&["stop", "-w", "-m", "fast"]);
+    }
+
+    pub fn start_again(&self) {
+        self.pg_ctl(&["start", "-w"]);
     }
 
     /// Restarts the server (every connection is cut).
@@ -694,7 +703,54 @@ fn tls_with_sslmode_and_sslrootcert() {
     assert_exit(&export, 0);
     assert_eq!(std::fs::read_to_string(&out).unwrap().lines().count(), 51);
 
+    // A client certificate of X.509 version 1 (`openssl x509 -req` without extensions),
+    // which rustls refuses: said as the client's, before connecting.
+    let pki = ca.parent().unwrap();
+    let client = |name: &str| pki.join(name).display().to_string();
+    openssl(
+        pki,
+        &[
+            "req",
+            "-new",
+            "-newkey",
+            "ec",
+            "-pkeyopt",
+            "ec_paramgen_curve:prime256v1",
+            "-nodes",
+            "-subj",
+            "/CN=postgres",
+            "-keyout",
+            "client.key",
+            "-out",
+            "client.csr",
+        ],
+    );
+    openssl(
+        pki,
+        &[
+            "x509",
+            "-req",
+            "-in",
+            "client.csr",
+            "-CA",
+            "ca.pem",
+            "-CAkey",
+            "ca.key",
+            "-CAcreateserial",
+            "-days",
+            "2",
+            "-out",
+            "client.crt",
+        ],
+    );
+    let v1_client = with(&format!(
+        "sslmode=verify-full&sslrootcert={}&sslcert={}&sslkey={}",
+        ca.display(),
+        client("client.crt"),
+        client("client.key")
+    ));
     let cases = [
+        (v1_client, "is an X.509 version 1 certificate"),
         (with(&format!("sslmode=verify-full&sslrootcert={}", other_ca.display())), "TLS handshake with 127.0.0.1:"),
         (with(&format!("sslmode=verify-full&sslrootcert={}", other_ca.display())), "sslrootcert"),
         (with("sslmode=disable"), "no encryption"),
@@ -857,4 +913,24 @@ fn a_role_that_may_only_select_reads_with_status_export_and_report() {
     assert_exit(&refused, 1);
     let text = crate::util::stderr(&refused);
     assert!(text.contains("catalogue migrate") && !text.contains("permission denied"), "{text}");
+}
+
+/// A Unix socket as libpq users name it: a user and no host, the socket's folder in `host`
+/// (sqlx's URL parser refused it as "empty host").
+#[test]
+fn a_unix_socket_url_with_a_user_and_no_host_connects() {
+    let Some(server) = PgServer::start() else { return };
+    let url = server.database("sockets");
+    let folder = TestCatalogue::new();
+    ingest_synthetic(&url, &folder, 20, 1);
+    let socket =
+        format!("postgres://postgres@/sockets?host={}&port={}", server.data.parent().unwrap().display(), server.port);
+    let status = on(&socket, &folder, &["status"]).output().unwrap();
+    assert_exit(&status, 0);
+    assert!(
+        stdout(&status).contains("20 frames in 1 trips") || stdout(&status).contains("20 frames in 1 trip"),
+        "{}",
+        stdout(&status)
+    );
+    assert!(stdout(&status).contains("postgres://postgres@/sockets?host="), "{}", stdout(&status));
 }

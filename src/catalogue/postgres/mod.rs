@@ -46,12 +46,16 @@ pub(super) struct PgCatalogue {
 /// an answer after `answer` (a partitioned host's query never returns otherwise), just after
 /// the server's own cancel. Connections lost (a restart, an outage) are retried for
 /// `reconnect_for`, then the command fails.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone)]
 pub struct SessionLimits {
     pub idle_in_transaction: Duration,
     pub statement: Duration,
     pub answer: Duration,
     pub reconnect_for: Duration,
+    /// Since when connections have been failing, for every operation of the process at
+    /// once: in an outage the first one to notice starts the clock, and the others give up
+    /// with it instead of each waiting out its own reconnection time.
+    failing_since: std::sync::Arc<std::sync::Mutex<Option<std::time::Instant>>>,
 }
 
 impl SessionLimits {
@@ -67,7 +71,33 @@ impl SessionLimits {
             statement,
             answer: statement + Duration::from_secs(5),
             reconnect_for,
+            failing_since: Default::default(),
         }
+    }
+
+    /// How long the next attempt may wait for an answer: `answer`, or in an outage what is
+    /// left of the reconnection time (at least a second), so that an attempt waiting for a
+    /// pool connection that cannot be made does not outlast it.
+    pub(crate) fn attempt_deadline(&self) -> Duration {
+        match *self.failing_since.lock().unwrap_or_else(|e| e.into_inner()) {
+            None => self.answer,
+            Some(since) => {
+                self.reconnect_for.saturating_sub(since.elapsed()).max(Duration::from_secs(1)).min(self.answer)
+            }
+        }
+    }
+
+    /// An attempt failed for a lost connection: whether to try again (the reconnection time,
+    /// counted from the first failure of the outage, is not over).
+    pub(crate) fn connection_failed(&self) -> bool {
+        let since =
+            *self.failing_since.lock().unwrap_or_else(|e| e.into_inner()).get_or_insert_with(std::time::Instant::now);
+        since.elapsed() < self.reconnect_for
+    }
+
+    /// An attempt succeeded: whatever outage there was is over.
+    pub(crate) fn connection_works(&self) {
+        *self.failing_since.lock().unwrap_or_else(|e| e.into_inner()) = None;
     }
 }
 
@@ -98,28 +128,34 @@ pub(super) fn is_connection_loss(error: &sqlx::Error) -> bool {
 }
 
 /// Runs `attempt` until it succeeds, fails for another reason than a lost connection, or
-/// connections have been failing for `limits.reconnect_for`. Each attempt that has no answer
-/// within `limits.statement` counts as a lost connection (a partitioned host's socket never
-/// says so). `what` names the work for the log.
+/// connections have been failing for `limits.reconnect_for` (the process's outage clock, see
+/// [`SessionLimits`]). Each attempt that has no answer within its deadline counts as a lost
+/// connection (a partitioned host's socket never says so). `what` names the work for the log.
 pub(super) async fn retrying<T, F, Fut>(limits: &SessionLimits, what: &str, mut attempt: F) -> Result<T, sqlx::Error>
 where
     F: FnMut() -> Fut,
     Fut: std::future::Future<Output = Result<T, sqlx::Error>>,
 {
-    let started = std::time::Instant::now();
     let mut delay = Duration::from_millis(200);
     loop {
-        let result = match tokio::time::timeout(limits.answer, attempt()).await {
+        let deadline = limits.attempt_deadline();
+        let result = match tokio::time::timeout(deadline, attempt()).await {
             Ok(result) => result,
             Err(_) => Err(sqlx::Error::Io(std::io::Error::new(
                 std::io::ErrorKind::TimedOut,
-                format!("no answer from PostgreSQL within {} s", limits.answer.as_secs()),
+                format!("no answer from PostgreSQL within {} s", deadline.as_secs()),
             ))),
         };
         match result {
-            Ok(value) => return Ok(value),
-            Err(e) if is_connection_loss(&e) && started.elapsed() < limits.reconnect_for => {
-                tracing::warn!("{what}: the connection to PostgreSQL was lost ({e}); retrying in {delay:?}");
+            Ok(value) => {
+                limits.connection_works();
+                return Ok(value);
+            }
+            Err(e) if is_connection_loss(&e) && limits.connection_failed() => {
+                tracing::warn!(
+                    "{what}: the connection to PostgreSQL was lost ({}); retrying in {delay:?}",
+                    super::sql_text(&e)
+                );
                 tokio::time::sleep(delay).await;
                 delay = (delay * 2).min(Duration::from_secs(5));
             }
@@ -214,6 +250,16 @@ fn check_certificate_files(url: &str) -> Result<(), String> {
         if let Err(error) = std::fs::metadata(&file) {
             return Err(format!("{name} {file} ({what}): {error}"));
         }
+        // rustls takes only X.509 version 3 certificates; a version 1 client certificate
+        // (what `openssl x509 -req` makes without extensions) failed the handshake with a
+        // message that read as the server's fault.
+        if name == "sslcert" && std::fs::read_to_string(&file).ok().as_deref().and_then(pem_is_x509_v1) == Some(true) {
+            return Err(format!(
+                "sslcert {file} ({what}) is an X.509 version 1 certificate, which drivemeta's TLS (rustls) does not \
+                 accept: issue it again as version 3 (openssl x509 -req ... -extfile with its extensions, e.g. \
+                 extendedKeyUsage=clientAuth)"
+            ));
+        }
     }
     Ok(())
 }
@@ -227,6 +273,28 @@ pub(super) fn install_crypto_provider() {
         // Err: another part of the process installed one first, which serves as well.
         let _ = rustls::crypto::aws_lc_rs::default_provider().install_default();
     });
+}
+
+/// Whether the first certificate of a PEM text is X.509 version 1: its `tbsCertificate`
+/// starts with the serial number instead of the explicit `[0]` version field. `None` where
+/// the text holds no certificate that parses this far.
+fn pem_is_x509_v1(pem: &str) -> Option<bool> {
+    use base64::Engine;
+    const BEGIN: &str = "-----BEGIN CERTIFICATE-----";
+    let start = pem.find(BEGIN)? + BEGIN.len();
+    let end = start + pem[start..].find("-----END CERTIFICATE-----")?;
+    let body: String = pem[start..end].split_whitespace().collect();
+    let der = base64::engine::general_purpose::STANDARD.decode(body).ok()?;
+    // A DER SEQUENCE's header: the tag, then a short or long length.
+    let sequence_header = |bytes: &[u8]| -> Option<usize> {
+        if *bytes.first()? != 0x30 {
+            return None;
+        }
+        let length = *bytes.get(1)?;
+        Some(if length < 0x80 { 2 } else { 2 + usize::from(length & 0x7f) })
+    };
+    let tbs = der.get(sequence_header(&der)?..)?;
+    Some(*tbs.get(sequence_header(tbs)?)? != 0xA0)
 }
 
 /// Why a first connection failed, in the words an operator acts on.
@@ -297,6 +365,7 @@ pub(super) async fn connect_once(url: &str, options: &PgConnectOptions) -> Resul
 async fn connect(url: &PostgresUrl, read_only: bool) -> Result<(PgPool, bool), CatalogueError> {
     let location = Location::Postgres(url.clone());
     let url = url.connect_to();
+    let url = url.as_ref();
     let sql_error = |source| CatalogueError::Sql { catalogue: location.clone(), source };
     // Statements are not logged: a batch's upsert is tens of kilobytes of SQL.
     // JIT off: the claim's per-frame probes make the planner's cost estimate large enough to
@@ -685,6 +754,23 @@ pub(super) async fn find_conflicts(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn x509_versions_are_told_apart() {
+        use base64::Engine;
+        let pem = |der: &[u8]| {
+            format!(
+                "-----BEGIN CERTIFICATE-----\n{}\n-----END CERTIFICATE-----\n",
+                base64::engine::general_purpose::STANDARD.encode(der)
+            )
+        };
+        // Certificate { tbsCertificate { [0] version, serial ... } } against one without [0].
+        let v3 = [0x30, 0x0a, 0x30, 0x08, 0xa0, 0x03, 0x02, 0x01, 0x02, 0x02, 0x01, 0x01];
+        let v1 = [0x30, 0x05, 0x30, 0x03, 0x02, 0x01, 0x01];
+        assert_eq!(pem_is_x509_v1(&pem(&v3)), Some(false));
+        assert_eq!(pem_is_x509_v1(&pem(&v1)), Some(true));
+        assert_eq!(pem_is_x509_v1("not a certificate"), None);
+    }
 
     #[test]
     fn values_are_numbered_row_by_row() {

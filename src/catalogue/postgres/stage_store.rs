@@ -148,7 +148,7 @@ impl PgStageStore {
                 selection,
                 run_id,
                 lease,
-                limits,
+                limits: limits.clone(),
                 trips,
                 names: Mutex::default(),
                 in_flight: Mutex::default(),
