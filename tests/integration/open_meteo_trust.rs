@@ -571,6 +571,41 @@ async fn local_times_off_the_utc_hour_are_refused(db: Db) {
     assert!(reason.contains("is not on a whole UTC hour (UTC offset 34200 s)"), "{reason}");
 }
 
+/// PostgreSQL down while an Open-Meteo response is on its way: the response is stored once
+/// the server is back (the cache rides the outage out), not thrown away and fetched again.
+#[tokio::test(flavor = "multi_thread")]
+async fn an_outage_while_open_meteo_answers_loses_no_response() {
+    let Some(server) = crate::postgres::PgServer::start() else { return };
+    let url = server.database("weather_outage");
+    let folder = TestCatalogue::new();
+    let mut manifest = String::from("trip_id,sensor,time,lat,lon\n");
+    for i in 0..3 {
+        manifest.push_str(&format!("pgh,cam,{},40.44,-79.99\n", MIDSUMMER_2017 + 60 * i));
+    }
+    let manifest = folder.write("frames.csv", &manifest);
+    assert_exit(&crate::postgres::on(&url, &folder, &["ingest", manifest.to_str().unwrap()]).output().unwrap(), 0);
+    let archive = replay(|request, _| good(request).set_delay(Duration::from_millis(1_500))).await;
+    let config = archive.config(&folder, "");
+    let mut command = crate::postgres::on(&url, &folder, &["run", "--stages", "weather", "--config", &config]);
+    let run = tokio::task::spawn_blocking(move || command.output().unwrap());
+    let started = Instant::now();
+    while archive.requests() == 0 {
+        assert!(started.elapsed() < Duration::from_secs(60), "no request sent");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    // Down past the response's arrival, and longer than a pool waits for a connection (30 s):
+    // the store tries again until the server is back.
+    tokio::task::block_in_place(|| {
+        server.stop();
+        std::thread::sleep(Duration::from_secs(33));
+        server.start_again();
+    });
+    let output = run.await.unwrap();
+    assert_exit(&output, 0);
+    assert_eq!(archive.requests(), 1, "the response was stored, not asked for again\n{}", stderr(&output));
+    assert_eq!(server.count("weather_outage", "SELECT count(*) FROM weather WHERE temperature_c IS NOT NULL"), 3);
+}
+
 /// A refused statement in the weather cache (a table the role may not use, here one gone)
 /// fails the frames with its reason, on PostgreSQL as on SQLite: it used to panic there
 /// (exit 101), leaving the run `running` and its claims held. Once the table is back, the

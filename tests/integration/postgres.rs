@@ -285,7 +285,7 @@ pub(crate) fn make_test_ca(folder: &std::path::Path, name: &str) -> PathBuf {
 }
 
 /// `drivemeta` on a PostgreSQL catalogue, from a test catalogue's folder (for its files).
-pub(crate) fn on(url: &str, folder: &TestCatalogue, args: &[&str]) -> Command {
+pub fn on(url: &str, folder: &TestCatalogue, args: &[&str]) -> Command {
     let mut command = Command::new(env!("CARGO_BIN_EXE_drivemeta"));
     command
         .current_dir(folder.dir.path())
