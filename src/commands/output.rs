@@ -27,9 +27,9 @@ pub fn line(args: std::fmt::Arguments<'_>) {
     }
 }
 
-/// Records a failed write to standard output (from here or from a command writing to it
-/// itself): a broken pipe ends the output quietly; any other error is reported at the end.
-pub fn note_failure(error: &std::io::Error) {
+/// Records a failed write to standard output: a broken pipe ends the output quietly; any
+/// other error is reported at the end.
+fn note_failure(error: &std::io::Error) {
     CLOSED.store(true, Ordering::Relaxed);
     if error.kind() != std::io::ErrorKind::BrokenPipe {
         FAILED.lock().unwrap_or_else(|e| e.into_inner()).get_or_insert_with(|| error.to_string());

@@ -6,7 +6,11 @@
 //! its heartbeat (and its leases) fresh while it works, so that a worker killed mid-batch
 //! is recognised (heartbeat older than its lease) and its frames picked up by the others.
 
+mod session;
 pub(super) mod stage_store;
+
+pub use session::SessionLimits;
+pub(super) use session::{begin_bounded, is_connection_loss, retrying};
 
 use std::time::Duration;
 
@@ -30,163 +34,6 @@ pub(super) struct PgCatalogue {
     pub(super) pool: PgPool,
     /// How long this process's transactions, statements and reconnections may take.
     pub(super) limits: SessionLimits,
-}
-
-/// How long a worker's statements and transactions may take on a shared catalogue, so that
-/// one stopped (SIGSTOP), stalled or cut-off worker costs the others at most about a lease
-/// and itself gives up instead of hanging.
-///
-/// Claims and the weather cache's bookkeeping serialise the fleet with transaction-scoped
-/// advisory locks: a worker stopped inside such a transaction used to hold the lock, and
-/// every other worker waited for it, for as long as it was stopped. Now, within those
-/// transactions, the server ends one left idle longer than `idle_in_transaction` (its locks
-/// freed; the worker's next statement fails as a lost connection, and it retries), gives up
-/// sending to a client that acknowledges nothing for as long (`tcp_user_timeout`: a host
-/// cut off mid-answer), and cancels any statement after `statement`; the client gives up on
-/// an answer after `answer` (a partitioned host's query never returns otherwise), just after
-/// the server's own cancel. Connections lost (a restart, an outage) are retried for
-/// `reconnect_for`, then the command fails.
-#[derive(Debug, Clone)]
-pub struct SessionLimits {
-    pub idle_in_transaction: Duration,
-    pub statement: Duration,
-    pub answer: Duration,
-    pub reconnect_for: Duration,
-    /// Since when connections have been failing, for every operation of the process at
-    /// once: in an outage the first one to notice starts the clock, and the others give up
-    /// with it instead of each waiting out its own reconnection time.
-    failing_since: std::sync::Arc<std::sync::Mutex<Option<std::time::Instant>>>,
-}
-
-impl SessionLimits {
-    /// The limits of a worker whose leases last `lease` (`run.lease_s`), retrying lost
-    /// connections for `reconnect_for` (`run.reconnect_s`): idle in a transaction at most a
-    /// lease (at least a second: a loaded host between two statements), a statement at most
-    /// two leases and at least 30 s (a claim waits for the advisory lock behind others, and
-    /// a look behind the cursor walks the frames done since), an answer 5 s more.
-    pub fn for_lease(lease: Duration, reconnect_for: Duration) -> SessionLimits {
-        let statement = (lease * 2).max(Duration::from_secs(30));
-        SessionLimits {
-            idle_in_transaction: lease.max(Duration::from_secs(1)),
-            statement,
-            answer: statement + Duration::from_secs(5),
-            reconnect_for,
-            failing_since: Default::default(),
-        }
-    }
-
-    /// How long the next attempt may wait for an answer: `answer`, or in an outage what is
-    /// left of the reconnection time (at least a second), so that an attempt waiting for a
-    /// pool connection that cannot be made does not outlast it.
-    pub(crate) fn attempt_deadline(&self) -> Duration {
-        match *self.failing_since.lock().unwrap_or_else(|e| e.into_inner()) {
-            None => self.answer,
-            Some(since) => {
-                self.reconnect_for.saturating_sub(since.elapsed()).max(Duration::from_secs(1)).min(self.answer)
-            }
-        }
-    }
-
-    /// An attempt failed for a lost connection: whether to try again (the reconnection time,
-    /// counted from the first failure of the outage, is not over).
-    pub(crate) fn connection_failed(&self) -> bool {
-        let since =
-            *self.failing_since.lock().unwrap_or_else(|e| e.into_inner()).get_or_insert_with(std::time::Instant::now);
-        since.elapsed() < self.reconnect_for
-    }
-
-    /// An attempt succeeded: whatever outage there was is over.
-    pub(crate) fn connection_works(&self) {
-        *self.failing_since.lock().unwrap_or_else(|e| e.into_inner()) = None;
-    }
-}
-
-impl Default for SessionLimits {
-    fn default() -> SessionLimits {
-        let run = crate::config::RunSection::default();
-        SessionLimits::for_lease(Duration::from_secs_f64(run.lease_s), Duration::from_secs_f64(run.reconnect_s))
-    }
-}
-
-/// Whether an error means the connection went away (worth retrying), not a bad query.
-pub(super) fn is_connection_loss(error: &sqlx::Error) -> bool {
-    match error {
-        sqlx::Error::Io(_) | sqlx::Error::PoolTimedOut | sqlx::Error::PoolClosed | sqlx::Error::Protocol(_) => true,
-        sqlx::Error::Database(e) => {
-            // Class 08: connection exceptions; 57P01-57P03: the server shutting down or
-            // starting; 25P03: the server ended a transaction left idle too long (this worker
-            // was stopped or cut off inside it); 57014: a statement over `statement_timeout`;
-            // 40P01 and 40001: a deadlock or serialisation failure, which the server resolved
-            // by rolling this transaction back (claims rewinding each other's cursors).
-            e.code().is_some_and(|code| {
-                code.starts_with("08")
-                    || matches!(&*code, "57P01" | "57P02" | "57P03" | "25P03" | "57014" | "40P01" | "40001")
-            })
-        }
-        _ => false,
-    }
-}
-
-/// Runs `attempt` until it succeeds, fails for another reason than a lost connection, or
-/// connections have been failing for `limits.reconnect_for` (the process's outage clock, see
-/// [`SessionLimits`]). Each attempt that has no answer within its deadline counts as a lost
-/// connection (a partitioned host's socket never says so). `what` names the work for the log.
-pub(super) async fn retrying<T, F, Fut>(limits: &SessionLimits, what: &str, mut attempt: F) -> Result<T, sqlx::Error>
-where
-    F: FnMut() -> Fut,
-    Fut: std::future::Future<Output = Result<T, sqlx::Error>>,
-{
-    let mut delay = Duration::from_millis(200);
-    loop {
-        let deadline = limits.attempt_deadline();
-        let result = match tokio::time::timeout(deadline, attempt()).await {
-            Ok(result) => result,
-            Err(_) => Err(sqlx::Error::Io(std::io::Error::new(
-                std::io::ErrorKind::TimedOut,
-                format!("no answer from PostgreSQL within {} s", deadline.as_secs()),
-            ))),
-        };
-        match result {
-            Ok(value) => {
-                limits.connection_works();
-                return Ok(value);
-            }
-            Err(e) if is_connection_loss(&e) && limits.connection_failed() => {
-                tracing::warn!(
-                    "{what}: the connection to PostgreSQL was lost ({}); retrying in {delay:?}",
-                    super::sql_text(&e)
-                );
-                tokio::time::sleep(delay).await;
-                delay = (delay * 2).min(Duration::from_secs(5));
-            }
-            Err(e) if is_connection_loss(&e) => {
-                tracing::error!(
-                    "{what}: no working connection to PostgreSQL for {} s (run.reconnect_s); giving up",
-                    limits.reconnect_for.as_secs()
-                );
-                return Err(e);
-            }
-            Err(e) => return Err(e),
-        }
-    }
-}
-
-/// Begins a transaction whose idle time and statements the server bounds by `limits` (see
-/// [`SessionLimits`]): for the transactions that hold locks other workers wait for.
-pub(super) async fn begin_bounded(
-    pool: &PgPool,
-    limits: &SessionLimits,
-) -> Result<sqlx::Transaction<'static, sqlx::Postgres>, sqlx::Error> {
-    let mut transaction = pool.begin().await?;
-    sqlx::query(
-        "SELECT set_config('idle_in_transaction_session_timeout', $1, true), set_config('statement_timeout', $2, true),
-                set_config('tcp_user_timeout', $1, true)",
-    )
-    .bind(format!("{}ms", limits.idle_in_transaction.as_millis()))
-    .bind(format!("{}ms", limits.statement.as_millis()))
-    .execute(&mut *transaction)
-    .await?;
-    Ok(transaction)
 }
 
 /// A worker as `status` shows it: a `run` that is running, where, and how far it got.

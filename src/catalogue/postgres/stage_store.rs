@@ -1,26 +1,33 @@
 //! A stage's claims and writes on PostgreSQL, shared by any number of workers.
 //!
 //! Workers lease *ranges* of frame ids, not frames: a claim takes the next pending frames
-//! after a cursor all workers share (`claim_cursors`), records one lease for the range from
-//! the first to the last of them (`leases`), and moves the cursor past it. Claims of one
-//! stage are serialised by a transaction-scoped advisory lock, so two claims never see the
-//! same frames; each claim's statements start after the previous claim committed, and a
-//! frame is pending only when it has no result, no excluding failure, and lies in no lease.
-//! A claim thus costs one walk of `frames` in key order with primary-key probes, and a
-//! write deletes one lease row per batch (a lease per frame, with row locks, cost 31 µs a
+//! after a cursor the workers of a selection share (`claim_cursors`), records one lease for
+//! the range from the first to the last of them (`leases`, with the selection and trips that
+//! took it), and moves the cursor past it. Claims of one stage and selection are serialised
+//! by a transaction-scoped advisory lock, so two claims never see the same frames; a frame is
+//! pending only when it has no result, no excluding failure, and lies in no lease of its
+//! trips. A claim thus costs one walk of `frames` in key order with primary-key probes, and
+//! a write deletes one lease row per batch (a lease per frame, with row locks, cost 31 µs a
 //! frame and made four workers slower than one).
 //!
 //! A lease is live while its run's heartbeat (sent every third of the run's lease time) is
 //! fresh. A worker that dies stops beating; the first claim after its lease time takes its
-//! ranges over and does their frames that are still pending. A write keeps only the batches
-//! whose lease the worker still holds (deleting it in the same transaction), so each frame's
-//! result is written once. At the end of the frames a worker waits while others hold live
-//! leases (a killed worker's are taken over once it is seen to be dead); leases given back
-//! behind the cursor (a claim whose reply was lost) make the next claim look once from the
-//! first frame. A run that starts while no other worker is on the stage starts a new sweep
-//! from the first frame. Frames that
-//! failed in a run are not claimed again by it (later runs retry them, as on SQLite). Lost
-//! connections (a server restart) are retried with backoff.
+//! ranges of the same selection over and does their frames that are still pending, and gives
+//! back those of other selections. A write keeps only the batches whose lease the worker
+//! still holds (deleting it in the same transaction), so each frame's result is written once.
+//!
+//! Nothing is left behind a cursor: leases given back unwritten (a shutdown's batches not
+//! begun, a claim whose reply was lost, a dead worker's of another selection) and another
+//! selection's leases walked past set the cursor's `rescan_from`, and a worker with nothing
+//! left after the cursor waits while others hold live leases of its trips, then looks again
+//! from there; only a look that finds nothing ends the selection. A run that starts while no
+//! other worker is on the stage starts a new sweep from the first frame. Frames that failed
+//! in a run are not claimed again by it (later runs retry them, as on SQLite).
+//!
+//! Every claim and write runs in a transaction whose idle time, statements and unacknowledged
+//! sends the server bounds ([`super::SessionLimits`]), so a worker stopped or cut off inside
+//! one frees its locks within about a lease; lost connections are retried with backoff for
+//! `run.reconnect_s`.
 
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::sync::{Arc, Mutex};
@@ -85,6 +92,9 @@ struct Inner {
     /// write needs an upsert, which costs half as much again as a plain insert.
     with_rows: Mutex<HashSet<i64>>,
     heartbeat: tokio::task::JoinHandle<()>,
+    /// Cancelled by the heartbeat once none has reached the server for the limits'
+    /// reconnection time: this worker is cut off, and abandons what it is waiting for.
+    cut_off: tokio_util::sync::CancellationToken,
 }
 
 impl Drop for Inner {
@@ -132,7 +142,9 @@ impl PgStageStore {
         })
         .await
         .map_err(error)?;
-        let heartbeat = tokio::spawn(heartbeat(pool.clone(), run_id, selection.stage, lease));
+        let cut_off = tokio_util::sync::CancellationToken::new();
+        let heartbeat =
+            tokio::spawn(heartbeat(pool.clone(), limits.clone(), cut_off.clone(), run_id, selection.stage, lease));
         let trips = (!selection.trip_keys.is_empty()).then(|| selection.trip_keys.clone());
         Ok(PgStageStore {
             inner: Arc::new(Inner {
@@ -154,6 +166,7 @@ impl PgStageStore {
                 in_flight: Mutex::default(),
                 with_rows: Mutex::default(),
                 heartbeat,
+                cut_off,
             }),
         })
     }
@@ -170,7 +183,17 @@ impl PgStageStore {
         F: FnMut() -> Fut,
         Fut: std::future::Future<Output = Result<T, sqlx::Error>>,
     {
-        super::retrying(&self.inner.limits, what, attempt).await.map_err(|e| self.error(e))
+        let limits = &self.inner.limits;
+        tokio::select! {
+            result = super::retrying(limits, what, attempt) => result.map_err(|e| self.error(e)),
+            () = self.inner.cut_off.cancelled() => Err(self.error(sqlx::Error::Io(std::io::Error::new(
+                std::io::ErrorKind::TimedOut,
+                format!(
+                    "{what}: no heartbeat of this worker reached PostgreSQL for {} s (run.reconnect_s): cut off, giving up",
+                    limits.reconnect_for.as_secs()
+                ),
+            )))),
+        }
     }
 
     /// The next batch for this worker (`after` is not needed: the cursor is shared); empty
@@ -859,20 +882,45 @@ async fn beat(pool: &PgPool, run_id: i64, stage: &str, lease: Duration) -> Resul
         .map(drop)
 }
 
-/// Keeps the run's heartbeat fresh until the stage's I/O is dropped.
-async fn heartbeat(pool: PgPool, run_id: i64, stage: &'static str, lease: Duration) {
+/// Keeps the run's heartbeat fresh until the stage's I/O is dropped. Each beat's outcome
+/// feeds the process's outage clock (see [`SessionLimits`]); where no beat has reached the
+/// server for the reconnection time, `cut_off` is cancelled: a partitioned worker's query in
+/// flight may never return, and this is how it learns to give up.
+async fn heartbeat(
+    pool: PgPool,
+    limits: SessionLimits,
+    cut_off: tokio_util::sync::CancellationToken,
+    run_id: i64,
+    stage: &'static str,
+    lease: Duration,
+) {
     let period = (lease / 3).max(Duration::from_millis(100));
+    let mut last_beat = std::time::Instant::now();
     loop {
         tokio::time::sleep(period).await;
         // A beat without an answer within a period is late anyway: the next one is due.
-        match tokio::time::timeout(period.max(Duration::from_secs(1)), beat(&pool, run_id, stage, lease)).await {
-            Ok(Ok(())) => {}
-            Ok(Err(e)) => tracing::warn!("heartbeat to PostgreSQL failed ({e}); retrying"),
+        let wait = period.max(Duration::from_secs(1));
+        match tokio::time::timeout(wait, beat(&pool, run_id, stage, lease)).await {
+            Ok(Ok(())) => {
+                last_beat = std::time::Instant::now();
+                limits.connection_works();
+                continue;
+            }
+            Ok(Err(e)) => {
+                tracing::warn!("heartbeat to PostgreSQL failed ({}); retrying", crate::catalogue::sql_text(&e))
+            }
             Err(_) => tracing::warn!(
-                "heartbeat to PostgreSQL had no answer within {:?}; retrying (others take this worker's \
-                 batches once its heartbeat is older than its lease, {lease:?})",
-                period.max(Duration::from_secs(1)),
+                "heartbeat to PostgreSQL had no answer within {wait:?}; retrying (others take this worker's batches \
+                 once its heartbeat is older than its lease, {lease:?})"
             ),
+        }
+        limits.connection_failed();
+        if last_beat.elapsed() >= limits.reconnect_for && !cut_off.is_cancelled() {
+            tracing::error!(
+                "no heartbeat of this worker reached PostgreSQL for {} s (run.reconnect_s): cut off, giving up",
+                limits.reconnect_for.as_secs()
+            );
+            cut_off.cancel();
         }
     }
 }
