@@ -309,10 +309,9 @@ fn a_worker_cut_off_gives_up_while_the_others_finish() {
         .spawn()
         .unwrap();
     let others = spawn_workers(&url, &folder, &run, 2);
-    let holds_lease =
-        format!("SELECT count(*) FROM leases l JOIN runs r USING (run_id) WHERE r.pid = {}", cut_off.id());
-    wait_until(Duration::from_secs(120), "the cut-off worker holding a lease", || {
-        server.count("cutoff", &holds_lease) > 0
+    // Cut off inside a claim, its query in flight: only its heartbeats can tell it the rest.
+    wait_until(Duration::from_secs(120), "the cut-off worker inside a claim", || {
+        claim_holder(&server, "cutoff") == Some(cut_off.id())
     });
     proxy.blackhole();
     let started = Instant::now();
