@@ -43,6 +43,15 @@ pub async fn execute(cli: &Cli, args: &IngestArgs) -> anyhow::Result<u8> {
     // From the start: a signal while the catalogue opens ends the command cleanly (130), not
     // with the default 143 and a run row left `running`.
     let shutdown = shutdown_on_signals();
+    // Nothing to read at all (a mistyped name): said before the catalogue is opened, so that a
+    // first command in an empty folder leaves no empty catalogue behind.
+    let missing: Vec<String> = args.files.iter().filter(|f| !f.exists()).map(|f| f.display().to_string()).collect();
+    if missing.len() == args.files.len() {
+        anyhow::bail!(
+            "no such file or folder: {}; nothing was ingested, and no catalogue was created or changed",
+            missing.join(", ")
+        );
+    }
     let catalogue = Catalogue::open(&cli.catalogue).await?;
     catalogue.check_before_writing().await?;
     let gone = catalogue.mark_dead_ingests_abandoned().await?;

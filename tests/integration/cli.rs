@@ -856,3 +856,32 @@ fn output_into_a_closed_pipe_ends_quietly(db: Db) {
     }
     assert_eq!(catalogue.count("SELECT count(*) FROM sun"), 50, "the run did its work all the same");
 }
+
+/// A first `ingest` of a file that is not there leaves nothing behind: no empty catalogue, no
+/// lock file; a file that is there beside a missing one is ingested, the missing one named.
+#[test]
+fn ingesting_only_missing_files_creates_no_catalogue() {
+    let folder = tempfile::tempdir().unwrap();
+    let output = Command::new(env!("CARGO_BIN_EXE_drivemeta"))
+        .current_dir(folder.path())
+        .args(["--progress", "log", "ingest", "nope.csv"])
+        .env_remove("DRIVEMETA_CATALOGUE")
+        .env_remove("DRIVEMETA_CONFIG")
+        .output()
+        .unwrap();
+    assert_exit(&output, 1);
+    assert!(stderr(&output).contains("no such file or folder: nope.csv"), "{}", stderr(&output));
+    let left: Vec<_> = std::fs::read_dir(folder.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+    assert!(left.is_empty(), "{left:?}");
+
+    std::fs::write(folder.path().join("m.csv"), synthetic_manifest(5, 1)).unwrap();
+    let output = Command::new(env!("CARGO_BIN_EXE_drivemeta"))
+        .current_dir(folder.path())
+        .args(["--progress", "log", "ingest", "nope.csv", "m.csv"])
+        .env_remove("DRIVEMETA_CATALOGUE")
+        .env_remove("DRIVEMETA_CONFIG")
+        .output()
+        .unwrap();
+    assert!(stdout(&output).contains("nope.csv: not ingested"), "{}", stdout(&output));
+    assert!(folder.path().join("drivemeta.sqlite").exists());
+}
