@@ -24,16 +24,51 @@ pub fn skip(reason: impl std::fmt::Display) {
     }
 }
 
+/// The skipped tests, each once with its reasons (a test may skip for several, or for one
+/// several times), in the order they first skipped.
+fn by_test(lines: &[String]) -> Vec<(String, Vec<String>)> {
+    let mut tests: Vec<(String, Vec<String>)> = Vec::new();
+    for line in lines {
+        let (test, reason) = line.split_once(": ").unwrap_or((line.as_str(), ""));
+        match tests.iter_mut().find(|(name, _)| name == test) {
+            Some((_, reasons)) if !reasons.iter().any(|r| r == reason) => reasons.push(reason.to_string()),
+            Some(_) => {}
+            None => tests.push((test.to_string(), vec![reason.to_string()])),
+        }
+    }
+    tests
+}
+
 extern "C" fn print_skipped() {
     use std::io::Write;
     let skipped = SKIPPED.lock().unwrap_or_else(|e| e.into_inner());
     if skipped.is_empty() {
         return;
     }
+    let tests = by_test(&skipped);
     let mut err = std::io::stderr().lock();
-    let _ = writeln!(err, "\n{} test(s) above did not really run (counted as passed), and why:", skipped.len());
-    for line in skipped.iter() {
-        let _ = writeln!(err, "  SKIPPED {line}");
+    let _ = writeln!(err, "\n{} test(s) above did not really run (counted as passed), and why:", tests.len());
+    for (test, reasons) in &tests {
+        let _ = writeln!(err, "  SKIPPED {test}: {}", reasons.join("; "));
     }
-    let _ = writeln!(err, "(CI installs what they need: see .ci/run and the README's \"Two commands\")\n");
+    let _ = writeln!(
+        err,
+        "(what they need: tests/requirements.txt from PyPI, tests/debian-packages.txt from Debian, which .ci/run \
+         installs; see the README's \"Two commands\")\n"
+    );
+}
+
+#[cfg(test)]
+mod tests {
+    use super::by_test;
+
+    #[test]
+    fn each_skipped_test_is_counted_once_with_its_reasons() {
+        let lines: Vec<String> =
+            ["a: no duckdb", "b: no chromium", "a: no polars", "a: no duckdb"].iter().map(|l| l.to_string()).collect();
+        let tests = by_test(&lines);
+        assert_eq!(tests.len(), 2);
+        assert_eq!(tests[0], ("a".to_string(), vec!["no duckdb".to_string(), "no polars".to_string()]));
+        assert_eq!(tests[1].0, "b");
+    }
 }

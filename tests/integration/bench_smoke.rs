@@ -11,8 +11,8 @@ fn python_ready() -> bool {
     let imports = "import numpy, pvlib, skyfield, skyfield_data";
     let ok = Command::new("python3").args(["-c", imports]).output().is_ok_and(|o| o.status.success());
     if !ok {
-        assert!(std::env::var_os("CI").is_none(), "CI needs: pip install numpy pvlib skyfield skyfield-data");
-        crate::skips::skip(format!("python3 cannot `{imports}` (pip install numpy pvlib skyfield skyfield-data)"));
+        assert!(std::env::var_os("CI").is_none(), "CI needs: pip install -r tests/requirements.txt");
+        crate::skips::skip(format!("python3 cannot `{imports}` (pip install -r tests/requirements.txt)"));
     }
     ok
 }

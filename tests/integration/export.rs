@@ -89,8 +89,12 @@ fn parquet_has_proper_types_and_the_same_values(db: Db) {
             assert!(text.contains("'TIMESTAMP WITH TIME ZONE'") || text.contains("'TIMESTAMPTZ_NS'"), "{text}");
             assert!(text.contains("'BOOLEAN', 70, 0, '2017-02-14 22:40:00+00'"), "{text}");
         }
-        other if std::env::var_os("CI").is_some() => panic!("DuckDB check needs `pip install duckdb`: {other:?}"),
-        _ => crate::skips::skip("the DuckDB read-back of the Parquet file: `pip install duckdb` to run it (CI does)"),
+        other if std::env::var_os("CI").is_some() => {
+            panic!("DuckDB check needs `pip install -r tests/requirements.txt`: {other:?}")
+        }
+        _ => crate::skips::skip(
+            "the DuckDB read-back of the Parquet file: `pip install -r tests/requirements.txt` to run it (CI does)",
+        ),
     }
     // Polars and pandas read the categories as categories, with their values.
     let script = format!(
@@ -106,10 +110,10 @@ fn parquet_has_proper_types_and_the_same_values(db: Db) {
             assert!(text.starts_with("Categorical") && text.contains(" category ['day'"), "{text}");
         }
         other if std::env::var_os("CI").is_some() => {
-            panic!("Polars check needs `pip install polars pandas`: {other:?}")
+            panic!("Polars check needs `pip install -r tests/requirements.txt`: {other:?}")
         }
         _ => crate::skips::skip(
-            "the Polars read-back of the categories: `pip install polars pandas` to run it (CI does)",
+            "the Polars read-back of the categories: `pip install -r tests/requirements.txt` to run it (CI does)",
         ),
     }
 }
@@ -136,8 +140,14 @@ fn pyarrow_sees_min_and_max_of_every_column(db: Db) {
     );
     let result = match std::process::Command::new("python3").args(["-c", &script]).output() {
         Ok(result) if result.status.success() => result,
-        other if std::env::var_os("CI").is_some() => panic!("the pyarrow check needs `pip install pyarrow`: {other:?}"),
-        _ => return crate::skips::skip("the pyarrow statistics check: `pip install pyarrow` to run it (CI does)"),
+        other if std::env::var_os("CI").is_some() => {
+            panic!("the pyarrow check needs `pip install -r tests/requirements.txt`: {other:?}")
+        }
+        _ => {
+            return crate::skips::skip(
+                "the pyarrow statistics check: `pip install -r tests/requirements.txt` to run it (CI does)",
+            );
+        }
     };
     let columns: serde_json::Value = serde_json::from_slice(&result.stdout).unwrap();
     let columns = columns.as_object().unwrap();
@@ -306,9 +316,9 @@ fn dataframe_tools(script: &str) -> Option<serde_json::Value> {
     };
     assert!(
         std::env::var_os("CI").is_none(),
-        "the DataFrame checks need `pip install duckdb polars pandas pyarrow`: {missing}"
+        "the DataFrame checks need `pip install -r tests/requirements.txt`: {missing}"
     );
-    crate::skips::skip("the DataFrame read-back: `pip install duckdb polars pandas pyarrow` to run it (CI does)");
+    crate::skips::skip("the DataFrame read-back: `pip install -r tests/requirements.txt` to run it (CI does)");
     None
 }
 

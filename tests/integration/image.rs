@@ -28,13 +28,13 @@ pub(crate) fn runtime_available() -> bool {
         assert!(error.contains("ONNX Runtime not available"), "model check failed for another reason:\n{error}");
         assert!(
             std::env::var_os("CI").is_none(),
-            "CI needs the ONNX Runtime (pip install onnxruntime==1.31.1):\n{error}"
+            "CI needs the ONNX Runtime (pip install -r tests/requirements.txt):\n{error}"
         );
         eprintln!("{error}");
         false
     });
     if !available {
-        crate::skips::skip("the ONNX Runtime is not installed (pip install onnxruntime==1.31.1)");
+        crate::skips::skip("the ONNX Runtime is not installed (pip install -r tests/requirements.txt)");
     }
     available
 }

@@ -53,9 +53,9 @@ impl PgServer {
         let Some(bin) = postgres_bin() else {
             assert!(
                 std::env::var_os("DRIVEMETA_REQUIRE_POSTGRES").is_none(),
-                "PostgreSQL's initdb and pg_ctl are not installed (apt-get install postgresql)"
+                "PostgreSQL's initdb and pg_ctl are not installed (apt-get install postgresql: tests/debian-packages.txt)"
             );
-            crate::skips::skip("PostgreSQL is not installed (apt-get install postgresql)");
+            crate::skips::skip("PostgreSQL is not installed (apt-get install postgresql: tests/debian-packages.txt)");
             return None;
         };
         let dir = tempfile::tempdir().unwrap();
@@ -249,6 +249,21 @@ impl Drop for PgServer {
     fn drop(&mut self) {
         let _ = self.tool("pg_ctl").arg("-D").arg(&self.data).args(["stop", "-m", "immediate"]).output();
     }
+}
+
+/// Whether the `openssl` command runs (the TLS test makes its certificates with it); where it
+/// does not, the test skips with a message, unless DRIVEMETA_REQUIRE_POSTGRES is set (`.ci/run`
+/// installs it).
+fn openssl_installed() -> bool {
+    if Command::new("openssl").arg("version").output().is_ok_and(|o| o.status.success()) {
+        return true;
+    }
+    assert!(
+        std::env::var_os("DRIVEMETA_REQUIRE_POSTGRES").is_none(),
+        "the TLS test needs the openssl command (tests/debian-packages.txt)"
+    );
+    crate::skips::skip("the openssl command is not installed (tests/debian-packages.txt)");
+    false
 }
 
 /// Runs openssl in `folder`.
@@ -667,6 +682,9 @@ fn connection_failures_say_where_and_why() {
 #[test]
 fn tls_with_sslmode_and_sslrootcert() {
     let Some(server) = PgServer::start() else { return };
+    if !openssl_installed() {
+        return;
+    }
     let ca = server.require_tls();
     let other_ca = make_test_ca(ca.parent().unwrap(), "other");
     let url = server.database("tls");

@@ -43,8 +43,10 @@ fn browser(args: &[&str], profile: &Path) -> std::process::Output {
 /// browser dumps after the load event; `None` (and a visible skip) without a browser.
 fn layout_in_browser(catalogue: &TestCatalogue, page: &Path) -> Option<Json> {
     let Some(_) = chromium() else {
-        assert!(std::env::var_os("CI").is_none(), "CI must install chromium (apt-get install chromium)");
-        crate::skips::skip("the report's browser check: install Debian's chromium to run it (CI does)");
+        assert!(std::env::var_os("CI").is_none(), "CI must install chromium (tests/debian-packages.txt)");
+        crate::skips::skip(
+            "the report's browser check: install Debian's chromium to run it (tests/debian-packages.txt; CI does)",
+        );
         return None;
     };
     let url = format!("file://{}", page.display());

@@ -70,7 +70,9 @@ impl TestCatalogue {
             Db::Sqlite => Some(TestCatalogue::new()),
             Db::Postgres => {
                 let Some(server) = shared_server() else {
-                    crate::skips::skip("PostgreSQL is not installed (apt-get install postgresql)");
+                    crate::skips::skip(
+                        "PostgreSQL is not installed (apt-get install postgresql: tests/debian-packages.txt)",
+                    );
                     return None;
                 };
                 static NEXT: AtomicUsize = AtomicUsize::new(0);
