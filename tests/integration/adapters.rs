@@ -110,9 +110,10 @@ fn broken_pit30m_logs_give_clear_errors() {
         }
     }
     let catalogue = TestCatalogue::new();
+    // A path that is not there at all is refused before the catalogue is made.
     let output = catalogue.run(&["ingest", "--from", "pit30m", "/no/such/log"]);
     assert_exit(&output, 1);
-    assert!(stdout(&output).contains("/no/such/log: not a folder"), "{}", stdout(&output));
+    assert!(stderr(&output).contains("no such file or folder: /no/such/log"), "{}", stderr(&output));
 }
 
 #[test]

@@ -128,16 +128,34 @@ fn output_text(output: &Output) -> String {
 
 /// Waits for `child`, killing it (and failing) after `limit`.
 fn wait_within(mut child: Child, limit: Duration, what: &str) -> Output {
+    // Read while it runs: a child whose pipe fills up would block on its log.
+    let drain = |pipe: Option<Box<dyn Read + Send>>| {
+        std::thread::spawn(move || {
+            let mut bytes = Vec::new();
+            if let Some(mut pipe) = pipe {
+                let _ = pipe.read_to_end(&mut bytes);
+            }
+            bytes
+        })
+    };
+    let stdout = drain(child.stdout.take().map(|p| Box::new(p) as Box<dyn Read + Send>));
+    let stderr = drain(child.stderr.take().map(|p| Box::new(p) as Box<dyn Read + Send>));
     let started = Instant::now();
-    while child.try_wait().unwrap().is_none() {
+    let mut timed_out = false;
+    let status = loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            break status;
+        }
         if started.elapsed() > limit {
+            timed_out = true;
             let _ = child.kill();
-            let output = child.wait_with_output().unwrap();
-            panic!("{what} did not end within {limit:?}\n{}", output_text(&output));
+            break child.wait().unwrap();
         }
         std::thread::sleep(Duration::from_millis(50));
-    }
-    child.wait_with_output().unwrap()
+    };
+    let output = Output { status, stdout: stdout.join().unwrap(), stderr: stderr.join().unwrap() };
+    assert!(!timed_out, "{what} did not end within {limit:?}\n{}", output_text(&output));
+    output
 }
 
 /// Every frame done once, nothing held, nothing failed, and the rows equal one SQLite run's.
@@ -310,6 +328,12 @@ fn a_worker_cut_off_gives_up_while_the_others_finish() {
         .unwrap();
     let others = spawn_workers(&url, &folder, &run, 2);
     // Cut off inside a claim, its query in flight: only its heartbeats can tell it the rest.
+    // Past its start first (opening takes advisory locks too: the migrations' and the schema's).
+    let holds_lease =
+        format!("SELECT count(*) FROM leases l JOIN runs r USING (run_id) WHERE r.pid = {}", cut_off.id());
+    wait_until(Duration::from_secs(120), "the cut-off worker's first claim", || {
+        server.count("cutoff", &holds_lease) > 0
+    });
     wait_until(Duration::from_secs(120), "the cut-off worker inside a claim", || {
         claim_holder(&server, "cutoff") == Some(cut_off.id())
     });
