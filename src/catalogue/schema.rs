@@ -234,58 +234,64 @@ pub(super) async fn sqlite_changes(connection: &mut SqliteConnection) -> Result<
     Ok(changes)
 }
 
-/// [`ensure_sqlite`] on PostgreSQL: in one transaction under an advisory lock (workers start
-/// together). The view's SQL is kept as its comment, to see whether it is the declarations'.
-/// `CREATE OR REPLACE VIEW` keeps views that analysts built on `labels` (it can only append
-/// columns); where a stage's labels changed otherwise, the view is dropped and made again.
-/// Whether a PostgreSQL catalogue is up to the declarations already (every stage column, the
-/// labels view and the rollup as this binary makes them), read without writing: what the
-/// commands that only read require, since they do not run [`ensure_postgres`].
-pub(super) async fn postgres_up_to_date(connection: &mut PgConnection) -> Result<bool, sqlx::Error> {
-    for table in tables() {
-        let existing: Vec<String> = sqlx::query_scalar(
-            "SELECT column_name::text FROM information_schema.columns
-             WHERE table_schema = current_schema() AND table_name = $1",
-        )
-        .bind(table.name)
-        .fetch_all(&mut *connection)
-        .await?;
-        if table.columns.iter().any(|c| !existing.iter().any(|e| e == c.name)) || existing.is_empty() {
-            return Ok(false);
-        }
-    }
-    let comment: Option<String> = sqlx::query("SELECT obj_description(to_regclass('labels'), 'pg_class')")
+/// A PostgreSQL table's columns (none: no such table).
+async fn pg_columns(connection: &mut PgConnection, table: &str) -> Result<Vec<String>, sqlx::Error> {
+    sqlx::query_scalar(
+        "SELECT column_name::text FROM information_schema.columns
+         WHERE table_schema = current_schema() AND table_name = $1",
+    )
+    .bind(table)
+    .fetch_all(&mut *connection)
+    .await
+}
+
+/// The labels view's comment: the SQL it was made from (see [`ensure_postgres`]).
+async fn pg_labels_comment(connection: &mut PgConnection) -> Result<Option<String>, sqlx::Error> {
+    Ok(sqlx::query("SELECT obj_description(to_regclass('labels'), 'pg_class')")
         .fetch_one(&mut *connection)
         .await?
-        .get(0);
-    if comment.as_deref() != Some(labels_view_sql(Dialect::Postgres).as_str()) {
-        return Ok(false);
-    }
+        .get(0))
+}
+
+/// The rollup's recorded definition, if its table exists and holds one.
+async fn pg_rollup_definition(connection: &mut PgConnection) -> Result<Option<String>, sqlx::Error> {
     let has_definition: bool = sqlx::query_scalar("SELECT to_regclass($1) IS NOT NULL")
         .bind(rollup::DEFINITION)
         .fetch_one(&mut *connection)
         .await?;
     if !has_definition {
-        return Ok(false);
+        return Ok(None);
     }
-    let definition: Option<String> =
-        sqlx::query_scalar(sqlx::AssertSqlSafe(format!("SELECT definition FROM {}", rollup::DEFINITION)))
-            .fetch_optional(&mut *connection)
-            .await?;
-    Ok(definition == Some(rollup::definition(Dialect::Postgres)))
+    sqlx::query_scalar(sqlx::AssertSqlSafe(format!("SELECT definition FROM {}", rollup::DEFINITION)))
+        .fetch_optional(&mut *connection)
+        .await
 }
 
+/// Whether a PostgreSQL catalogue is up to the declarations already (every stage column, the
+/// labels view and the rollup as this binary makes them), read without writing: what the
+/// commands that only read require, since they do not run [`ensure_postgres`].
+pub(super) async fn postgres_up_to_date(connection: &mut PgConnection) -> Result<bool, sqlx::Error> {
+    for table in tables() {
+        let existing = pg_columns(connection, table.name).await?;
+        if existing.is_empty() || table.columns.iter().any(|c| !existing.iter().any(|e| e == c.name)) {
+            return Ok(false);
+        }
+    }
+    if pg_labels_comment(connection).await?.as_deref() != Some(labels_view_sql(Dialect::Postgres).as_str()) {
+        return Ok(false);
+    }
+    Ok(pg_rollup_definition(connection).await? == Some(rollup::definition(Dialect::Postgres)))
+}
+
+/// [`ensure_sqlite`] on PostgreSQL: in one transaction under an advisory lock (workers start
+/// together). The view's SQL is kept as its comment, to see whether it is the declarations'.
+/// `CREATE OR REPLACE VIEW` keeps views that analysts built on `labels` (it can only append
+/// columns); where a stage's labels changed otherwise, the view is dropped and made again.
 pub(super) async fn ensure_postgres(connection: &mut PgConnection) -> Result<(), sqlx::Error> {
     let mut transaction = sqlx::Connection::begin(&mut *connection).await?;
     super::postgres::advisory_xact_lock(&mut transaction, "drivemeta schema").await?;
     for table in tables() {
-        let existing: Vec<String> = sqlx::query_scalar(
-            "SELECT column_name::text FROM information_schema.columns
-             WHERE table_schema = current_schema() AND table_name = $1",
-        )
-        .bind(table.name)
-        .fetch_all(&mut *transaction)
-        .await?;
+        let existing = pg_columns(&mut transaction, table.name).await?;
         let mut statements = Vec::new();
         if existing.is_empty() {
             statements.push(create_table_sql(table, Dialect::Postgres));
@@ -302,12 +308,8 @@ pub(super) async fn ensure_postgres(connection: &mut PgConnection) -> Result<(),
         }
     }
     forget_deleted_frames(&mut transaction).await?;
-    let comment: Option<String> = sqlx::query("SELECT obj_description(to_regclass('labels'), 'pg_class')")
-        .fetch_one(&mut *transaction)
-        .await?
-        .get(0);
     let wanted = labels_view_sql(Dialect::Postgres);
-    if comment.as_deref() != Some(wanted.as_str()) {
+    if pg_labels_comment(&mut transaction).await?.as_deref() != Some(wanted.as_str()) {
         sqlx::query("SAVEPOINT labels_view").execute(&mut *transaction).await?;
         let replace = wanted.replacen("CREATE VIEW", "CREATE OR REPLACE VIEW", 1);
         if sqlx::query(sqlx::AssertSqlSafe(replace)).execute(&mut *transaction).await.is_err() {
@@ -320,18 +322,7 @@ pub(super) async fn ensure_postgres(connection: &mut PgConnection) -> Result<(),
             .execute(&mut *transaction)
             .await?;
     }
-    let has_definition: bool = sqlx::query_scalar("SELECT to_regclass($1) IS NOT NULL")
-        .bind(rollup::DEFINITION)
-        .fetch_one(&mut *transaction)
-        .await?;
-    let definition: Option<String> = if has_definition {
-        sqlx::query_scalar(sqlx::AssertSqlSafe(format!("SELECT definition FROM {}", rollup::DEFINITION)))
-            .fetch_optional(&mut *transaction)
-            .await?
-    } else {
-        None
-    };
-    if definition != Some(rollup::definition(Dialect::Postgres)) {
+    if pg_rollup_definition(&mut transaction).await? != Some(rollup::definition(Dialect::Postgres)) {
         for statement in rollup::replace_sql(Dialect::Postgres, &[]) {
             sqlx::query(sqlx::AssertSqlSafe(statement)).execute(&mut *transaction).await?;
         }
