@@ -85,6 +85,19 @@ fn a_catalogue_with_two_names_is_refused() {
     assert_exit(&catalogue.run(&["run", "--stages", "sun"]), 0);
 }
 
+/// `drivemeta` on the catalogue file at `path` (a place other than a test catalogue's own).
+fn drivemeta_on(path: &std::path::Path, args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_drivemeta"))
+        .arg("--catalogue")
+        .arg(path)
+        .args(["--progress", "log"])
+        .args(args)
+        .env_remove("DRIVEMETA_CATALOGUE")
+        .env_remove("DRIVEMETA_CONFIG")
+        .output()
+        .unwrap()
+}
+
 /// A read-only bind mount of the catalogue's folder, unmounted when dropped; `None` where
 /// this process may not mount (not root, or no CAP_SYS_ADMIN).
 struct ReadOnlyMount(std::path::PathBuf);
@@ -117,17 +130,7 @@ fn on_a_read_only_mount_status_export_and_report_read_and_writers_say_why_not() 
     catalogue.connection().query_row("PRAGMA wal_checkpoint(TRUNCATE)", [], |_| Ok(())).unwrap();
     let Some(mount) = ReadOnlyMount::of(catalogue.dir.path()) else { return };
     let path = mount.0.join("catalogue.sqlite");
-    let on_mount = |args: &[&str]| {
-        Command::new(env!("CARGO_BIN_EXE_drivemeta"))
-            .arg("--catalogue")
-            .arg(&path)
-            .args(["--progress", "log"])
-            .args(args)
-            .env_remove("DRIVEMETA_CATALOGUE")
-            .env_remove("DRIVEMETA_CONFIG")
-            .output()
-            .unwrap()
-    };
+    let on_mount = |args: &[&str]| drivemeta_on(&path, args);
     let status = on_mount(&["status"]);
     assert_exit(&status, 0);
     assert!(stdout(&status).contains("20000 frames in 7 trips"), "{}", stdout(&status));
@@ -190,17 +193,7 @@ impl Drop for SmallDisk {
 fn on_a_full_disk_status_export_and_report_read() {
     let Some(disk) = SmallDisk::mount(16) else { return };
     let path = disk.0.join("catalogue.sqlite");
-    let drivemeta = |args: &[&str]| {
-        Command::new(env!("CARGO_BIN_EXE_drivemeta"))
-            .arg("--catalogue")
-            .arg(&path)
-            .args(["--progress", "log"])
-            .args(args)
-            .env_remove("DRIVEMETA_CATALOGUE")
-            .env_remove("DRIVEMETA_CONFIG")
-            .output()
-            .unwrap()
-    };
+    let drivemeta = |args: &[&str]| drivemeta_on(&path, args);
     let elsewhere = tempfile::tempdir().unwrap();
     let manifest = elsewhere.path().join("m.csv");
     std::fs::write(&manifest, synthetic_manifest(3_000, 3)).unwrap();

@@ -862,26 +862,24 @@ fn output_into_a_closed_pipe_ends_quietly(db: Db) {
 #[test]
 fn ingesting_only_missing_files_creates_no_catalogue() {
     let folder = tempfile::tempdir().unwrap();
-    let output = Command::new(env!("CARGO_BIN_EXE_drivemeta"))
-        .current_dir(folder.path())
-        .args(["--progress", "log", "ingest", "nope.csv"])
-        .env_remove("DRIVEMETA_CATALOGUE")
-        .env_remove("DRIVEMETA_CONFIG")
-        .output()
-        .unwrap();
+    let ingest = |files: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_drivemeta"))
+            .current_dir(folder.path())
+            .args(["--progress", "log", "ingest"])
+            .args(files)
+            .env_remove("DRIVEMETA_CATALOGUE")
+            .env_remove("DRIVEMETA_CONFIG")
+            .output()
+            .unwrap()
+    };
+    let output = ingest(&["nope.csv"]);
     assert_exit(&output, 1);
     assert!(stderr(&output).contains("no such file or folder: nope.csv"), "{}", stderr(&output));
     let left: Vec<_> = std::fs::read_dir(folder.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
     assert!(left.is_empty(), "{left:?}");
 
     std::fs::write(folder.path().join("m.csv"), synthetic_manifest(5, 1)).unwrap();
-    let output = Command::new(env!("CARGO_BIN_EXE_drivemeta"))
-        .current_dir(folder.path())
-        .args(["--progress", "log", "ingest", "nope.csv", "m.csv"])
-        .env_remove("DRIVEMETA_CATALOGUE")
-        .env_remove("DRIVEMETA_CONFIG")
-        .output()
-        .unwrap();
+    let output = ingest(&["nope.csv", "m.csv"]);
     assert!(stdout(&output).contains("nope.csv: not ingested"), "{}", stdout(&output));
     assert!(folder.path().join("drivemeta.sqlite").exists());
 }

@@ -143,45 +143,8 @@ impl PgServer {
         let pki = self._dir.path().join("pki");
         std::fs::create_dir_all(&pki).unwrap();
         let ca = make_test_ca(&pki, "ca");
-        openssl(
-            &pki,
-            &[
-                "req",
-                "-new",
-                "-newkey",
-                "ec",
-                "-pkeyopt",
-                "ec_paramgen_curve:prime256v1",
-                "-nodes",
-                "-subj",
-                "/CN=127.0.0.1",
-                "-keyout",
-                "server.key",
-                "-out",
-                "server.csr",
-            ],
-        );
         std::fs::write(pki.join("san.ext"), "subjectAltName=IP:127.0.0.1,DNS:localhost\n").unwrap();
-        openssl(
-            &pki,
-            &[
-                "x509",
-                "-req",
-                "-in",
-                "server.csr",
-                "-CA",
-                "ca.pem",
-                "-CAkey",
-                "ca.key",
-                "-CAcreateserial",
-                "-days",
-                "2",
-                "-extfile",
-                "san.ext",
-                "-out",
-                "server.crt",
-            ],
-        );
+        sign_with_test_ca(&pki, "server", "/CN=127.0.0.1", Some("san.ext"));
         for file in ["server.crt", "server.key"] {
             let to = self.data.join(file);
             std::fs::copy(pki.join(file), &to).unwrap();
@@ -270,6 +233,38 @@ fn openssl_installed() -> bool {
 pub(crate) fn openssl(folder: &std::path::Path, args: &[&str]) {
     let output = Command::new("openssl").current_dir(folder).args(args).output().expect("openssl is installed");
     assert!(output.status.success(), "openssl {args:?}: {}", String::from_utf8_lossy(&output.stderr));
+}
+
+/// A new key and certificate for `subject` in `folder` (`NAME.key`, `NAME.crt`), signed by the
+/// test CA there (`ca.pem`, `ca.key`); `extfile` names its extensions (without, openssl makes
+/// an X.509 version 1 certificate).
+fn sign_with_test_ca(folder: &std::path::Path, name: &str, subject: &str, extfile: Option<&str>) {
+    let (key, csr, crt) = (format!("{name}.key"), format!("{name}.csr"), format!("{name}.crt"));
+    openssl(
+        folder,
+        &[
+            "req",
+            "-new",
+            "-newkey",
+            "ec",
+            "-pkeyopt",
+            "ec_paramgen_curve:prime256v1",
+            "-nodes",
+            "-subj",
+            subject,
+            "-keyout",
+            &key,
+            "-out",
+            &csr,
+        ],
+    );
+    let mut sign =
+        vec!["x509", "-req", "-in", &csr, "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial", "-days", "2"];
+    if let Some(extfile) = extfile {
+        sign.extend(["-extfile", extfile]);
+    }
+    sign.extend(["-out", crt.as_str()]);
+    openssl(folder, &sign);
 }
 
 /// A self-signed test CA in `folder` (`NAME.key`, `NAME.pem`); its certificate's path.
@@ -725,42 +720,7 @@ fn tls_with_sslmode_and_sslrootcert() {
     // which rustls refuses: said as the client's, before connecting.
     let pki = ca.parent().unwrap();
     let client = |name: &str| pki.join(name).display().to_string();
-    openssl(
-        pki,
-        &[
-            "req",
-            "-new",
-            "-newkey",
-            "ec",
-            "-pkeyopt",
-            "ec_paramgen_curve:prime256v1",
-            "-nodes",
-            "-subj",
-            "/CN=postgres",
-            "-keyout",
-            "client.key",
-            "-out",
-            "client.csr",
-        ],
-    );
-    openssl(
-        pki,
-        &[
-            "x509",
-            "-req",
-            "-in",
-            "client.csr",
-            "-CA",
-            "ca.pem",
-            "-CAkey",
-            "ca.key",
-            "-CAcreateserial",
-            "-days",
-            "2",
-            "-out",
-            "client.crt",
-        ],
-    );
+    sign_with_test_ca(pki, "client", "/CN=postgres", None);
     let v1_client = with(&format!(
         "sslmode=verify-full&sslrootcert={}&sslcert={}&sslkey={}",
         ca.display(),
