@@ -107,7 +107,7 @@ pub use reader::{CatalogueReader, ReadError};
 pub use schema::labels_columns;
 pub use selection::Selection;
 pub use stage_store::{ClaimedFrame, PendingPosition, PendingScan, StageStore, StageStoreError};
-pub use status::{FailureReason, RunRecord, StageStatus, Status, WeatherCoverage};
+pub use status::{FailureReason, Readiness, RunRecord, StageStatus, Status, WeatherCoverage};
 pub use weather_cache::{CachedHour, Claim, ClaimKeeper, FetchedDay, WeatherCache, WeatherCacheError};
 
 use std::io::Read;

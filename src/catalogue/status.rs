@@ -10,24 +10,60 @@ pub struct FailureReason {
     pub frames: u64,
 }
 
+/// Whether a stage's frames without an up-to-date row are work for the next run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Readiness {
+    /// The next run does them: they count as `pending`.
+    Ready,
+    /// The configuration cannot set the stage up (no weather provider, no model): they count
+    /// as `idle`, and `setup` says what would set it up.
+    NotConfigured,
+    /// The stage needs nothing but runs only when named (the quality stage), and no run of
+    /// this version has: they count as `idle`, and `setup` says how to ask for it.
+    NotRequested,
+}
+
 /// One stage's progress over the frames it applies to.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct StageStatus {
     pub stage: String,
-    /// Frames of the kinds the stage annotates.
+    /// The kinds of frame the stage annotates (`image`, `lidar`, `other`).
+    pub kinds: Vec<String>,
+    /// Frames of those kinds.
     pub applicable: u64,
+    /// Frames of the other kinds: the stage never annotates them (LiDAR sweeps for the image
+    /// stage), so they are neither pending nor missing.
+    pub other_kinds: u64,
     /// Rows of the current version and configuration.
     pub done: u64,
     /// Work left for the next run: no row, an outdated row, or a failure that will be retried.
     pub pending: u64,
-    /// Of `pending`, rows from an older version or configuration.
+    /// Of `pending` (or `idle`), rows from an older version or configuration.
     pub outdated: u64,
     /// Failures the next run will not retry (permanent or out of attempts; see `--retry-failed`).
     pub failed: u64,
+    pub readiness: Readiness,
+    /// What would set the stage up or ask for it, unless it is ready.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub setup: Option<String>,
+    /// What would be `pending` if the stage were set up or asked for: no run does them now.
+    pub idle: u64,
     pub top_failures: Vec<FailureReason>,
     /// The weather stage: how many of its rows have values.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub coverage: Option<WeatherCoverage>,
+}
+
+impl StageStatus {
+    /// The stage is not configured or not asked for (`readiness`): its work left is idle,
+    /// not pending, and `setup` says what to do.
+    pub fn not_ready(&mut self, readiness: Readiness, setup: String) {
+        debug_assert!(readiness != Readiness::Ready);
+        self.readiness = readiness;
+        self.setup = Some(setup);
+        self.idle = std::mem::take(&mut self.pending);
+    }
 }
 
 /// Of a set of weather rows, how many have no provider's value (NULL but for a computed UV
@@ -110,11 +146,16 @@ impl Catalogue {
         let [applicable, done, outdated, failed] = counts;
         Ok(StageStatus {
             stage: selection.stage.to_string(),
+            kinds: selection.kinds.iter().map(|k| k.as_str().to_string()).collect(),
             applicable,
+            other_kinds: 0,
             done,
             pending: applicable - done - failed,
             outdated,
             failed,
+            readiness: Readiness::Ready,
+            setup: None,
+            idle: 0,
             top_failures,
             coverage: None,
         })
@@ -147,6 +188,15 @@ impl Catalogue {
         })
     }
 
+    /// How many frames of each kind, by kind's name.
+    pub async fn frames_by_kind(&self) -> Result<Vec<(String, u64)>, CatalogueError> {
+        on_either_pool!(self, |pool| sqlx::query("SELECT kind, count(*) FROM frames GROUP BY kind ORDER BY kind")
+            .fetch_all(pool)
+            .await
+            .map(|rows| rows.iter().map(|row| (row.get(0), row.get::<i64, _>(1) as u64)).collect()))
+        .map_err(|e| self.sql_error(e))
+    }
+
     /// Totals and recent runs (stage counts are added by the caller, which knows the stages),
     /// and on PostgreSQL the workers running now. The queries read the same in both dialects.
     pub async fn overview(&self) -> Result<Status, CatalogueError> {
@@ -154,12 +204,7 @@ impl Catalogue {
         let trips: i64 =
             on_either_pool!(self, |pool| sqlx::query_scalar("SELECT count(*) FROM trips").fetch_one(pool).await)
                 .map_err(sql)?;
-        let frames_by_kind: Vec<(String, u64)> =
-            on_either_pool!(self, |pool| sqlx::query("SELECT kind, count(*) FROM frames GROUP BY kind ORDER BY kind")
-                .fetch_all(pool)
-                .await
-                .map(|rows| rows.iter().map(|row| (row.get(0), row.get::<i64, _>(1) as u64)).collect()))
-            .map_err(sql)?;
+        let frames_by_kind = self.frames_by_kind().await?;
         let recent_runs = on_either_pool!(self, |pool| sqlx::query(
             "SELECT run_id, command, status, started_at, finished_at, drivemeta_version, pid, processed, failed
              FROM runs ORDER BY run_id DESC LIMIT 5",

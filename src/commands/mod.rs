@@ -11,6 +11,7 @@ mod calibration;
 mod catalogue;
 mod export;
 mod ingest;
+mod manual;
 mod model;
 mod output;
 mod report;
@@ -159,9 +160,12 @@ Exit codes: 0 done, 1 error, 2 done but frames failed, 64 usage error, 130 inter
         after_help = "Example:\n  drivemeta completions bash > ~/.local/share/bash-completion/completions/drivemeta"
     )]
     Completions { shell: clap_complete::Shell },
-    /// Print the manual page (roff) to standard output.
-    #[command(after_help = "Example:\n  drivemeta man > ~/.local/share/man/man1/drivemeta.1 && man drivemeta")]
-    Man,
+    /// Print a manual page (roff) to standard output, or write one per command into a folder.
+    #[command(after_help = "Examples:
+  drivemeta man --out-dir ~/.local/share/man/man1 && man drivemeta-run
+  drivemeta man > drivemeta.1                      drivemeta(1) only
+  drivemeta man model add | man -l -               one command's page")]
+    Man(manual::ManArgs),
 }
 
 /// Parses the command line, runs the command, returns the process exit code.
@@ -182,10 +186,14 @@ pub fn main() -> ExitCode {
             clap_complete::generate(*shell, &mut <Cli as clap::CommandFactory>::command(), "drivemeta", &mut script);
             Some(Ok(script))
         }
-        Command::Man => {
-            let mut page = Vec::new();
-            Some(clap_mangen::Man::new(<Cli as clap::CommandFactory>::command()).render(&mut page).map(|()| page))
-        }
+        Command::Man(args) => match manual::execute(args) {
+            Ok(Some(page)) => Some(Ok(page)),
+            Ok(None) => return ExitCode::from(exit::OK),
+            Err(error) => {
+                eprintln!("drivemeta: error: {}", error_text(&error));
+                return ExitCode::from(exit_code_of(&error));
+            }
+        },
         _ => None,
     };
     if let Some(page) = page {
@@ -219,7 +227,7 @@ pub fn main() -> ExitCode {
             Command::Model(args) => model::execute(&cli, args).await,
             Command::Calibration(args) => calibration::execute(&cli, args).await,
             Command::Catalogue(args) => catalogue::execute(&cli, args).await,
-            Command::Completions { .. } | Command::Man => Ok(exit::OK),
+            Command::Completions { .. } | Command::Man(_) => Ok(exit::OK),
         };
         result.unwrap_or_else(|error| {
             eprintln!("drivemeta: error: {}", error_text(&error));

@@ -35,7 +35,8 @@ pub async fn execute(cli: &Cli, args: &ReportArgs) -> anyhow::Result<u8> {
     let config = Config::load_or_default(args.config.as_deref())?;
     let catalogue = Catalogue::open_for_reading(&cli.catalogue).await?;
     catalogue.trip_keys(&args.trips).await?;
-    let stages = stage_statuses(&catalogue, &config, args.config.is_some()).await?;
+    let frames_by_kind = catalogue.frames_by_kind().await?;
+    let stages = stage_statuses(&catalogue, &config, args.config.is_some(), &frames_by_kind).await?;
     catalogue.close().await;
     let request = ReportRequest {
         catalogue: cli.catalogue.clone(),

@@ -10,8 +10,37 @@ use crate::catalogue::{Catalogue, RunLock, Selection, SessionLimits};
 use crate::config::Config;
 use crate::progress::counted;
 use crate::runner::{RunOptions, run_stages};
-use crate::stage::{default_stage_names, registry};
+use crate::stage::{registry, requested_stage_names, stage_names};
 use crate::weather::open_meteo_provider::{Needed, OpenMeteo};
+
+/// A `--stages` value: one stage's name, spaces around it ignored (an empty one is dropped).
+/// Its possible values are what shell completions offer after `--stages`.
+#[derive(Debug, Clone, Copy)]
+struct StageName;
+
+impl clap::builder::TypedValueParser for StageName {
+    type Value = String;
+
+    fn parse_ref(
+        &self,
+        command: &clap::Command,
+        _arg: Option<&clap::Arg>,
+        value: &std::ffi::OsStr,
+    ) -> Result<String, clap::Error> {
+        let name = value.to_string_lossy();
+        let name = name.trim();
+        let known = stage_names();
+        if name.is_empty() || known.contains(&name) {
+            return Ok(name.to_string());
+        }
+        let unknown = crate::stage::UnknownStage { name: name.to_string(), known: known.join(", ") };
+        Err(clap::Error::raw(clap::error::ErrorKind::InvalidValue, format!("{unknown}\n")).with_cmd(command))
+    }
+
+    fn possible_values(&self) -> Option<Box<dyn Iterator<Item = clap::builder::PossibleValue> + '_>> {
+        Some(Box::new(stage_names().into_iter().map(clap::builder::PossibleValue::new)))
+    }
+}
 
 #[derive(Debug, clap::Args)]
 pub struct RunArgs {
@@ -19,7 +48,7 @@ pub struct RunArgs {
     /// weather, image, lidar, quality. Default: the config file's `run.stages`, else every
     /// stage that is configured (sun always, weather once [weather] names its providers,
     /// image and lidar once they have a model; quality only when named).
-    #[arg(long, value_delimiter = ',')]
+    #[arg(long, value_delimiter = ',', value_parser = StageName, hide_possible_values = true)]
     pub stages: Vec<String>,
 
     /// Only frames of this trip (repeatable).
@@ -57,7 +86,7 @@ pub async fn execute(cli: &Cli, args: &RunArgs) -> anyhow::Result<u8> {
     let stage_names: Vec<String> = if !args.stages.is_empty() {
         args.stages.iter().map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect()
     } else {
-        config.run.stages.clone().unwrap_or_else(|| default_stage_names(&config))
+        requested_stage_names(&config)
     };
     // Unknown, or named but nothing to run it with: said once, before the catalogue is even
     // opened (exit 64).

@@ -3,9 +3,9 @@
 use std::path::PathBuf;
 
 use super::{Cli, exit};
-use crate::catalogue::{Catalogue, RunLock, StageStatus};
+use crate::catalogue::{Catalogue, Readiness, RunLock, StageStatus};
 use crate::config::Config;
-use crate::stage::{registry, stage_names};
+use crate::stage::{registry, requested_stage_names, stage_names};
 use crate::weather::providers::FIELDS;
 
 #[derive(Debug, clap::Args)]
@@ -30,7 +30,7 @@ pub async fn execute(cli: &Cli, args: &StatusArgs) -> anyhow::Result<u8> {
     for run in status.recent_runs.iter_mut().filter(|run| dead.contains(&run.run_id)) {
         run.status = "abandoned".to_string();
     }
-    status.stages = stage_statuses(&catalogue, &config, args.config.is_some()).await?;
+    status.stages = stage_statuses(&catalogue, &config, args.config.is_some(), &status.frames_by_kind).await?;
     let active_run = catalogue.sqlite_file().and_then(RunLock::holder);
 
     if args.json {
@@ -88,18 +88,7 @@ pub async fn execute(cli: &Cli, args: &StatusArgs) -> anyhow::Result<u8> {
         }
     }
     say!();
-    say!("{:<10} {:>12} {:>12} {:>12} {:>12} {:>12}", "stage", "frames", "done", "pending", "(outdated)", "failed");
-    for stage in &status.stages {
-        say!(
-            "{:<10} {:>12} {:>12} {:>12} {:>12} {:>12}",
-            stage.stage,
-            stage.applicable,
-            stage.done,
-            stage.pending,
-            stage.outdated,
-            stage.failed
-        );
-    }
+    say!("{}", stage_table(&status.stages));
     for stage in &status.stages {
         if let Some(coverage) = &stage.coverage {
             say!("\n{}", coverage_text(&stage.stage, coverage));
@@ -132,6 +121,38 @@ pub async fn execute(cli: &Cli, args: &StatusArgs) -> anyhow::Result<u8> {
     Ok(exit::OK)
 }
 
+/// The stages' counts, one line each, and what would set up the stages that are not ready.
+/// A stage that is not ready shows its idle frames where the pending ones go, marked.
+fn stage_table(stages: &[StageStatus]) -> String {
+    let mut lines = vec![format!(
+        "{:<10} {:>12} {:>12} {:>16} {:>12} {:>12} {:>12}",
+        "stage", "frames", "done", "pending", "(outdated)", "failed", "other kinds"
+    )];
+    let mut setups = Vec::new();
+    for stage in stages {
+        let pending = match (stage.readiness, &stage.setup) {
+            (Readiness::Ready, _) | (_, None) => stage.pending.to_string(),
+            (readiness, Some(setup)) => {
+                let state = match readiness {
+                    Readiness::NotConfigured => "not configured",
+                    _ => "not asked for",
+                };
+                setups.push(format!("{}: {state} ({} frames idle): {setup}", stage.stage, stage.idle));
+                state.to_string()
+            }
+        };
+        lines.push(format!(
+            "{:<10} {:>12} {:>12} {:>16} {:>12} {:>12} {:>12}",
+            stage.stage, stage.applicable, stage.done, pending, stage.outdated, stage.failed, stage.other_kinds
+        ));
+    }
+    if !setups.is_empty() {
+        lines.push(String::new());
+        lines.extend(setups);
+    }
+    lines.join("\n")
+}
+
 /// How many weather rows have no provider's value, and the NULLs per field.
 pub(super) fn coverage_text(stage: &str, coverage: &crate::catalogue::WeatherCoverage) -> String {
     let nulls: Vec<String> =
@@ -145,13 +166,19 @@ pub(super) fn coverage_text(stage: &str, coverage: &crate::catalogue::WeatherCov
 }
 
 /// Every stage's counts. With `explicit_config`, rows are judged against `config`; without,
-/// against the configuration of the latest run at this version.
+/// against the configuration of the latest run at this version. A stage that `config` cannot
+/// set up (and, without `explicit_config`, that no run has set up at this version) is not
+/// configured; one that needs nothing but that a plain `run` leaves out and no run has asked
+/// for is not requested: their frames are idle, not pending. `frames_by_kind`: the
+/// catalogue's ([`Catalogue::frames_by_kind`]), for the frames each stage does not apply to.
 pub(super) async fn stage_statuses(
     catalogue: &Catalogue,
     config: &Config,
     explicit_config: bool,
+    frames_by_kind: &[(String, u64)],
 ) -> anyhow::Result<Vec<StageStatus>> {
     let names: Vec<String> = stage_names().iter().map(|s| s.to_string()).collect();
+    let requested = requested_stage_names(config);
     let mut statuses = Vec::new();
     for stage in registry(&names, config, catalogue).await? {
         let config_id = if explicit_config {
@@ -161,6 +188,24 @@ pub(super) async fn stage_statuses(
         };
         let selection = stage.selection(config_id, Vec::new(), false, config.run.max_attempts);
         let mut status = catalogue.stage_status(&selection).await?;
+        status.other_kinds = frames_by_kind
+            .iter()
+            .filter(|(kind, _)| !stage.kinds().iter().any(|k| k.as_str() == kind))
+            .map(|(_, frames)| frames)
+            .sum();
+        let has_run = config_id.is_some() && !explicit_config;
+        if let Some(setup) = stage.not_configured().filter(|_| !has_run) {
+            status.not_ready(Readiness::NotConfigured, setup);
+        } else if config_id.is_none() && !requested.iter().any(|name| name == stage.name()) {
+            status.not_ready(
+                Readiness::NotRequested,
+                format!(
+                    "a plain `run` leaves it out: ask for it with `drivemeta run --stages {}` (or [run] stages in \
+                     the configuration file)",
+                    requested.iter().map(String::as_str).chain([stage.name()]).collect::<Vec<_>>().join(",")
+                ),
+            );
+        }
         if stage.name() == "weather" && status.done > 0 {
             status.coverage = Some(catalogue.weather_coverage(config_id, &FIELDS).await?);
         }

@@ -17,7 +17,7 @@ mod page;
 pub mod svg;
 pub mod ticks;
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
 use rusqlite::types::ValueRef;
@@ -188,6 +188,8 @@ impl TripStats {
 /// Everything the page shows, computed from the pass.
 struct Findings {
     frames: u64,
+    /// Frames by kind's name (`image`, `lidar`, `other`).
+    frames_by_kind: BTreeMap<String, u64>,
     /// Trips by frames, largest first.
     trips: Vec<(String, TripStats)>,
     hours: [u64; 24],
@@ -298,6 +300,7 @@ fn read(reader: &mut CatalogueReader, filter: &str) -> anyhow::Result<Findings> 
     let stride = total.div_ceil(MAP_POINTS).max(1);
     let mut findings = Findings {
         frames: 0,
+        frames_by_kind: BTreeMap::new(),
         trips: Vec::new(),
         hours: [0; 24],
         labels: Vec::new(),
@@ -325,6 +328,14 @@ fn read(reader: &mut CatalogueReader, filter: &str) -> anyhow::Result<Findings> 
         let kind = text(row[2])?;
         let unix = number(row[3]);
         findings.frames += 1;
+        if let Some(kind) = kind {
+            match findings.frames_by_kind.get_mut(kind) {
+                Some(frames) => *frames += 1,
+                None => {
+                    findings.frames_by_kind.insert(kind.to_string(), 1);
+                }
+            }
+        }
         let stats = &mut trips[trip].1;
         stats.frames += 1;
         match kind {

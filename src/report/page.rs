@@ -13,7 +13,7 @@ use super::extremes::{Candidate, EXTREMES, thumbnail};
 use super::svg::{self, Entry, PointGroup, Series, escape};
 use super::ticks::{format_value, thousands};
 use super::{Findings, LabelTally, ReportRequest, SHOWN_CATEGORIES, SHOWN_TRIPS, TRIP_COLUMNS, Tally, histogram_of};
-use crate::catalogue::CatalogueReader;
+use crate::catalogue::{CatalogueReader, Readiness, StageStatus};
 use crate::limits::InputLimits;
 use crate::stage::{LabelType, tables};
 
@@ -72,6 +72,41 @@ pub fn thumbnails(
         .collect())
 }
 
+/// A stage's state in words, for one that is not ready.
+fn readiness_text(readiness: Readiness) -> &'static str {
+    match readiness {
+        Readiness::Ready => "ready",
+        Readiness::NotConfigured => "not configured",
+        Readiness::NotRequested => "not asked for",
+    }
+}
+
+/// One stage's coverage in words: its counts, or why nothing runs it and what would, and
+/// the frames it does not apply to.
+fn coverage_text(s: &StageStatus) -> String {
+    let mut text = match &s.setup {
+        Some(setup) if s.readiness != Readiness::Ready => format!(
+            "{}: {} done, {} failed, {} {} ({setup})",
+            s.stage,
+            thousands(s.done as i64),
+            thousands(s.failed as i64),
+            thousands(s.idle as i64),
+            readiness_text(s.readiness),
+        ),
+        _ => format!(
+            "{}: {} done, {} pending, {} failed",
+            s.stage,
+            thousands(s.done as i64),
+            thousands(s.pending as i64),
+            thousands(s.failed as i64)
+        ),
+    };
+    if s.other_kinds > 0 {
+        text.push_str(&format!(", {} of other kinds ({} only)", thousands(s.other_kinds as i64), s.kinds.join(", ")));
+    }
+    text
+}
+
 fn utc(unix: f64) -> String {
     DateTime::<Utc>::from_timestamp(unix.floor() as i64, 0)
         .map(|t| t.format("%Y-%m-%d %H:%M:%S").to_string())
@@ -101,6 +136,11 @@ impl Page<'_> {
     }
 
     fn why_empty(&self, stage: &str) -> String {
+        let status = self.request.stages.iter().find(|s| s.stage == stage);
+        // Short: it is drawn inside the chart (the coverage caption says what would set it up).
+        if let Some(StageStatus { setup: Some(_), readiness, .. }) = status {
+            return format!("no values: the {stage} stage is {} (see the coverage)", readiness_text(*readiness));
+        }
         if self.request.known_stages.iter().any(|s| s == stage) {
             format!("no values yet: run `drivemeta run --stages {stage}`")
         } else {
@@ -135,26 +175,29 @@ impl Page<'_> {
         let coverage = if stages.is_empty() {
             svg::empty("Coverage per stage", "no stages")
         } else {
-            let rows: Vec<(String, Vec<u64>)> =
-                stages.iter().map(|s| (s.stage.clone(), vec![s.done, s.pending, s.failed])).collect();
+            let rows: Vec<(String, Vec<u64>)> = stages
+                .iter()
+                .map(|s| {
+                    let idle = |readiness| if s.readiness == readiness { s.idle } else { 0 };
+                    let parts = [s.done, s.pending, s.failed];
+                    let idle = [idle(Readiness::NotConfigured), idle(Readiness::NotRequested)];
+                    (s.stage.clone(), parts.into_iter().chain(idle).chain([s.other_kinds]).collect())
+                })
+                .collect();
             svg::stacked_bars(
                 "Coverage per stage",
                 &rows,
-                &[("done", "#009E73"), ("pending", "#E69F00"), ("failed", "#D55E00")],
+                &[
+                    ("done", "#009E73"),
+                    ("pending", "#E69F00"),
+                    ("failed", "#D55E00"),
+                    ("not configured", "#8C8C8C"),
+                    ("not asked for", "#B4B4B4"),
+                    ("of other kinds", "#E4E4E4"),
+                ],
             )
         };
-        let caption: Vec<String> = stages
-            .iter()
-            .map(|s| {
-                format!(
-                    "{}: {} done, {} pending, {} failed",
-                    s.stage,
-                    thousands(s.done as i64),
-                    thousands(s.pending as i64),
-                    thousands(s.failed as i64)
-                )
-            })
-            .collect();
+        let caption: Vec<String> = stages.iter().map(coverage_text).collect();
         self.figure(out, coverage, &caption.join("; "));
 
         let trips: Vec<(String, u64)> = findings.trips.iter().map(|(t, s)| (t.clone(), s.frames)).collect();
@@ -263,14 +306,13 @@ impl Page<'_> {
         let mut inexact: Option<f64> = None;
         for label in &self.findings.labels {
             let values = label.tally.values();
+            let stage = self.request.stages.iter().find(|s| s.stage == label.stage);
+            // Of the frames the stage annotates: a LiDAR sweep is not missing a camera label.
+            let frames = stage.map_or(frames, |s| {
+                s.kinds.iter().map(|kind| self.findings.frames_by_kind.get(kind).copied().unwrap_or(0)).sum()
+            });
             let missing = if frames == 0 { 0.0 } else { 100.0 * (frames - values.min(frames)) as f64 / frames as f64 };
-            let status = self
-                .request
-                .stages
-                .iter()
-                .find(|s| s.stage == label.stage)
-                .map(|s| format!("stage {}: {} done, {} pending, {} failed", s.stage, s.done, s.pending, s.failed))
-                .unwrap_or_default();
+            let status = stage.map(coverage_text).unwrap_or_default();
             let _ = write!(
                 out,
                 "<tr id=\"label-{name}\"><td><a href=\"#chart-{name}\">{name}</a></td><td>{stage}</td>{count}<td data-sort=\"{missing}\" title=\"{status}\">{shown}</td>",
@@ -340,7 +382,7 @@ impl Page<'_> {
             }
             out.push_str("</tr>\n");
         }
-        out.push_str("</tbody></table>\n<p class=\"note\">Missing: frames without a value (hover for the stage's coverage; a stage's own notes say why a value is NULL). Count, mean, std (population), min and max are exact. Quantiles are nearest-rank");
+        out.push_str("</tbody></table>\n<p class=\"note\">Missing: of the frames of the kinds the label's stage annotates, those without a value (hover for the stage's coverage; a stage's own notes say why a value is NULL). Count, mean, std (population), min and max are exact. Quantiles are nearest-rank");
         match inexact {
             Some(precision) => {
                 let _ = write!(

@@ -322,15 +322,27 @@ pub fn bars(title: &str, x_label: &str, categories: &[(String, u64)]) -> String 
 /// the row's total, each with its count as tooltip.
 pub fn stacked_bars(title: &str, rows: &[(String, Vec<u64>)], parts: &[(&str, &str)]) -> String {
     const ROW: f64 = 26.0;
+    const LEGEND_LINE: f64 = 16.0;
     let name_width = rows.iter().map(|(n, _)| text_width(&fit(n, NAME_CHARS), 11.0)).fold(30.0, f64::max);
-    let height = TOP + ROW * rows.len() as f64 + 56.0;
-    let mut svg = open(WIDTH, height, title);
     let plot = Plot {
         x: 12.0 + name_width + 8.0,
         y: TOP + 4.0,
         w: WIDTH - name_width - 20.0 - RIGHT,
         h: ROW * rows.len() as f64,
     };
+    // The legend's entries in lines that fit the width: (x, line) each.
+    let mut places = Vec::with_capacity(parts.len());
+    let (mut x, mut line) = (plot.x, 0);
+    for (name, _) in parts {
+        let width = 24.0 + text_width(name, 11.0);
+        if x > plot.x && x + width > WIDTH - RIGHT {
+            (x, line) = (plot.x, line + 1);
+        }
+        places.push((x, line));
+        x += width;
+    }
+    let height = TOP + ROW * rows.len() as f64 + 56.0 + LEGEND_LINE * line as f64;
+    let mut svg = open(WIDTH, height, title);
     for (r, (name, values)) in rows.iter().enumerate() {
         let total: u64 = values.iter().sum();
         let y = plot.y + ROW * r as f64;
@@ -365,9 +377,8 @@ pub fn stacked_bars(title: &str, rows: &[(String, Vec<u64>)], parts: &[(&str, &s
             x += width;
         }
     }
-    let legend_y = plot.bottom() + 20.0;
-    let mut x = plot.x;
-    for (name, colour) in parts {
+    for ((name, colour), (x, line)) in parts.iter().zip(places) {
+        let legend_y = plot.bottom() + 20.0 + LEGEND_LINE * line as f64;
         let _ = write!(
             svg,
             r#"<rect x="{x:.1}" y="{:.1}" width="10" height="10" fill="{colour}"/><text x="{:.1}" y="{:.1}">{}</text>"#,
@@ -376,7 +387,6 @@ pub fn stacked_bars(title: &str, rows: &[(String, Vec<u64>)], parts: &[(&str, &s
             legend_y,
             escape(name)
         );
-        x += 24.0 + text_width(name, 11.0);
     }
     svg.push_str("</svg>");
     svg

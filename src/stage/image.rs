@@ -261,6 +261,10 @@ pub(crate) async fn configured_model(
     })
 }
 
+/// What an image stage without a model needs.
+pub const NOT_CONFIGURED: &str = "it has no model: register one with `drivemeta model add FILE --card CARD` (and \
+     name it in the config's [image] model = \"NAME\" when several are registered), or set [image] file and card";
+
 pub struct ImageStage {
     config: ImageConfig,
     limits: InputLimits,
@@ -567,15 +571,13 @@ impl Stage for ImageStage {
         params
     }
 
+    fn not_configured(&self) -> Option<String> {
+        self.registered.is_none().then(|| NOT_CONFIGURED.to_string())
+    }
+
     async fn prepare(&self) -> anyhow::Result<()> {
         let Some(registered) = self.registered.clone() else {
-            return Err(crate::stage::NotConfigured {
-                stage: "image",
-                what: "it has no model: register one with `drivemeta model add FILE --card CARD` (and name it in \
-                       the config's [image] model = \"NAME\" when several are registered)"
-                    .into(),
-            }
-            .into());
+            return Err(crate::stage::NotConfigured { stage: "image", what: NOT_CONFIGURED.into() }.into());
         };
         let options =
             SessionOptions { provider: self.config.execution_provider, intra_op_threads: self.config.intra_op_threads };

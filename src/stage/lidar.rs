@@ -247,6 +247,11 @@ impl CameraViewSource for Catalogue {
     }
 }
 
+/// What a LiDAR stage with neither a model nor the camera method needs.
+pub const NOT_CONFIGURED: &str = "it has no model: set [lidar] file = \"MODEL.onnx\" and card = \"CARD.toml\" in \
+     the configuration file (cards/semantickitti_rangenet.toml describes a RangeNet++/SalsaNext export), or method = \
+     \"camera\" to label points through calibrated cameras";
+
 pub struct LidarStage {
     config: LidarConfig,
     limits: InputLimits,
@@ -590,6 +595,10 @@ impl Stage for LidarStage {
         serde_json::json!({ "model": model })
     }
 
+    fn not_configured(&self) -> Option<String> {
+        (self.camera.is_none() && self.configured.is_none()).then(|| NOT_CONFIGURED.to_string())
+    }
+
     async fn prepare(&self) -> anyhow::Result<()> {
         if let Some(camera) = &self.camera {
             if !camera.views.has_calibrations().await? {
@@ -601,14 +610,7 @@ impl Stage for LidarStage {
             return Ok(());
         }
         let Some(configured) = &self.configured else {
-            return Err(crate::stage::NotConfigured {
-                stage: "lidar",
-                what: "it has no model: set [lidar] file = \"MODEL.onnx\" and card = \"CARD.toml\" in the \
-                       configuration file (cards/semantickitti_rangenet.toml describes a RangeNet++/SalsaNext \
-                       export), or method = \"camera\" to label points through calibrated cameras"
-                    .into(),
-            }
-            .into());
+            return Err(crate::stage::NotConfigured { stage: "lidar", what: NOT_CONFIGURED.into() }.into());
         };
         let (file, card, expected) = (configured.file.clone(), configured.card.clone(), configured.sha256.clone());
         let options =

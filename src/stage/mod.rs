@@ -247,6 +247,13 @@ pub trait Stage: Send + Sync + 'static {
     fn batch_size(&self) -> Option<usize> {
         None
     }
+    /// What the stage lacks to run at all, as its configuration and the catalogue tell
+    /// (no weather provider, no model): the setting that would set it up. `None`: nothing
+    /// (the same thing [`Stage::prepare`] refuses with [`NotConfigured`]). `status` and the
+    /// report show its frames as not configured rather than pending.
+    fn not_configured(&self) -> Option<String> {
+        None
+    }
     /// Loads and checks what the stage needs (a model) before any frame is touched. A
     /// stage that can report status without it defers the work to here.
     async fn prepare(&self) -> anyhow::Result<()> {
@@ -273,6 +280,11 @@ pub trait Stage: Send + Sync + 'static {
 /// once configured (weather needs its providers, image and LiDAR a model).
 pub fn default_stage_names(config: &Config) -> Vec<String> {
     STAGES.iter().filter(|entry| (entry.runs_by_default)(config)).map(|entry| entry.table.name.to_string()).collect()
+}
+
+/// The stages a `run` without `--stages` runs: `[run] stages`, else [`default_stage_names`].
+pub fn requested_stage_names(config: &Config) -> Vec<String> {
+    config.run.stages.clone().unwrap_or_else(|| default_stage_names(config))
 }
 
 /// `--stages` (or `[run] stages`) names a stage that does not exist (a usage error: exit 64).

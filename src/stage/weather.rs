@@ -801,6 +801,10 @@ impl Stage for WeatherStage {
         })
     }
 
+    fn not_configured(&self) -> Option<String> {
+        (!self.config.is_configured()).then(|| NOT_CONFIGURED.to_string())
+    }
+
     /// Open-Meteo's requests for every pending frame, decided and sent before the first
     /// batch (the same whatever the batch size, and what `run --plan` prints).
     async fn before_batches(&self, pending: &Selection) -> Result<(), String> {

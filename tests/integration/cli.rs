@@ -646,8 +646,81 @@ fn a_bad_command_line_exits_64_everywhere(db: Db) {
     assert!(!std::path::Path::new(out).exists() && !std::path::Path::new(report).exists(), "no file written");
 }
 
+/// `status` tells apart what a run would do (pending) from what nothing would run: a stage
+/// its configuration cannot set up (not configured, with the key that would) and one a plain
+/// `run` leaves out (not asked for); frames of kinds a stage never annotates are neither.
+fn status_tells_not_configured_and_not_asked_for_from_pending(db: Db) {
+    let Some(catalogue) = TestCatalogue::on(db) else { return };
+    demo(&catalogue);
+    let images = catalogue.count("SELECT count(*) FROM frames WHERE kind = 'image'") as u64;
+    let sweeps = catalogue.count("SELECT count(*) FROM frames WHERE kind = 'lidar'") as u64;
+    assert!(images > 0 && sweeps > 0 && images + sweeps == 60);
+    let status = |args: &[&str]| -> Vec<serde_json::Value> {
+        let output = catalogue.run(&[&["status", "--json"], args].concat());
+        assert_exit(&output, 0);
+        let json: serde_json::Value = serde_json::from_str(&stdout(&output)).unwrap();
+        json["stages"].as_array().unwrap().clone()
+    };
+    let stage = |stages: &[serde_json::Value], name: &str| -> serde_json::Value {
+        stages.iter().find(|s| s["stage"] == name).unwrap().clone()
+    };
+    let stages = status(&[]);
+    let sun = stage(&stages, "sun");
+    assert_eq!((sun["readiness"].as_str(), sun["pending"].as_u64()), (Some("ready"), Some(60)), "{sun}");
+    assert!(sun.get("setup").is_none() && sun["other_kinds"] == 0, "{sun}");
+    for (name, readiness, says, applicable, other_kinds) in [
+        ("weather", "not_configured", "[weather] providers = [\"open-meteo\"]", 60, 0),
+        ("image", "not_configured", "drivemeta model add FILE --card CARD", images, sweeps),
+        ("lidar", "not_configured", "[lidar] file = \"MODEL.onnx\"", sweeps, images),
+        ("quality", "not_requested", "drivemeta run --stages sun,quality", images, sweeps),
+    ] {
+        let s = stage(&stages, name);
+        assert_eq!(s["readiness"], readiness, "{s}");
+        assert!(s["setup"].as_str().unwrap().contains(says), "{s}");
+        assert_eq!(
+            (s["applicable"].as_u64(), s["pending"].as_u64(), s["idle"].as_u64(), s["other_kinds"].as_u64()),
+            (Some(applicable), Some(0), Some(applicable), Some(other_kinds)),
+            "{s}"
+        );
+    }
+    let table = stdout(&catalogue.run(&["status"]));
+    assert!(table.contains("weather: not configured (60 frames idle): add [weather] providers"), "{table}");
+    assert!(table.contains(&format!("quality: not asked for ({images} frames idle)")), "{table}");
+    assert!(table.lines().any(|l| l.starts_with("image") && l.contains("not configured")), "{table}");
+
+    // The demo's configuration sets up every stage but quality, which its [run] stages leaves out.
+    let config = fixture("demo/drivemeta.toml");
+    let stages = status(&["--config", config.to_str().unwrap()]);
+    for (name, pending) in [("weather", 60), ("image", images), ("lidar", sweeps)] {
+        let s = stage(&stages, name);
+        assert_eq!(
+            (s["readiness"].as_str(), s["pending"].as_u64(), s["idle"].as_u64()),
+            (Some("ready"), Some(pending), Some(0)),
+            "{s}"
+        );
+    }
+    assert_eq!(stage(&stages, "quality")["readiness"], "not_requested");
+
+    // Once a run asked for it, the quality stage is judged by that run (no --config needed).
+    assert_exit(&catalogue.run(&["run", "--stages", "sun,quality"]), 0);
+    let stages = status(&[]);
+    let quality = stage(&stages, "quality");
+    assert_eq!(
+        (quality["readiness"].as_str(), quality["done"].as_u64(), quality["pending"].as_u64()),
+        (Some("ready"), Some(images), Some(0)),
+        "{quality}"
+    );
+    assert_eq!(stage(&stages, "weather")["readiness"], "not_configured");
+    // A stage a run has set up is judged by that run's configuration: not "not configured"
+    // because this status has no --config.
+    assert_exit(&catalogue.run(&["run", "--stages", "weather", "--config", config.to_str().unwrap()]), 0);
+    let weather = stage(&status(&[]), "weather");
+    assert_eq!((weather["readiness"].as_str(), weather["done"].as_u64()), (Some("ready"), Some(60)), "{weather}");
+}
+
 on_both_catalogues!(
     a_bad_command_line_exits_64_everywhere,
+    status_tells_not_configured_and_not_asked_for_from_pending,
     output_into_a_closed_pipe_ends_quietly,
     ingest_run_and_read_labels,
     reingest_adds_nothing_and_backfills_add_only_new_trips,
@@ -831,10 +904,36 @@ fn completions_man_page_and_help_with_examples() {
         assert_exit(&catalogue.run(&["completions", shell]), 0);
     }
     assert_exit(&catalogue.run(&["completions", "tcsh"]), 64);
+    // After --stages: the stage names.
+    let after_stages = &script[script.find("--stages)").expect("--stages completes")..];
+    assert!(
+        after_stages.lines().nth(1).unwrap().contains(r#"compgen -W "sun weather image lidar quality""#),
+        "{}",
+        &after_stages[..200]
+    );
     let man = catalogue.run(&["man"]);
     assert_exit(&man, 0);
     let page = crate::util::stdout(&man);
     assert!(page.contains(".TH drivemeta 1") && page.contains("postgres://"), "{}", &page[..page.len().min(400)]);
+    // One page per command, each naming only pages that are there.
+    let pages = catalogue.dir.path().join("man1");
+    let written = catalogue.run(&["man", "--out-dir", pages.to_str().unwrap()]);
+    assert_exit(&written, 0);
+    let mut names: Vec<String> =
+        std::fs::read_dir(&pages).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    names.sort();
+    for wanted in ["drivemeta.1", "drivemeta-run.1", "drivemeta-model-add.1", "drivemeta-catalogue-copy.1"] {
+        assert!(names.iter().any(|n| n == wanted), "{wanted} in {names:?}");
+    }
+    assert_eq!(crate::util::stdout(&written).lines().count(), names.len());
+    let run_page = std::fs::read_to_string(pages.join("drivemeta-run.1")).unwrap();
+    assert!(run_page.contains("\\-\\-stages") && run_page.contains("EXIT STATUS"), "{run_page}");
+    let one = catalogue.run(&["man", "run"]);
+    assert_exit(&one, 0);
+    assert_eq!(crate::util::stdout(&one), run_page);
+    let unknown = catalogue.run(&["man", "runn"]);
+    assert_exit(&unknown, 64);
+    assert!(stderr(&unknown).contains("no page for 'runn'; pages: ingest, run,"), "{}", stderr(&unknown));
     let help = crate::util::stdout(&catalogue.run(&["run", "--help"]));
     assert!(
         help.contains("sun, weather, image, lidar, quality")

@@ -136,7 +136,16 @@ fn report_is_one_file_that_renders_in_a_browser(db: Db) {
     assert!(html.contains("<title>2017-06-21-dawn-0f3a: 30 frames</title>"), "bar tooltips");
     // Labels of stages that did not run say which stage to run; the quality stage's labels
     // are there without the report naming them (they come from its declaration).
-    assert!(html.contains("no values yet: run `drivemeta run --stages weather`"));
+    assert!(html.contains("no values: the weather stage is not configured (see the coverage)"), "{html}");
+    // Coverage tells what nothing runs from a backlog, and frames of other kinds from both.
+    let images = catalogue.count("SELECT count(*) FROM frames WHERE kind = 'image'");
+    assert!(
+        html.contains("weather: 0 done, 0 failed, 60 not configured (add [weather] providers")
+            && html
+                .contains(&format!("quality: 0 done, 0 failed, {images} not asked for (a plain `run` leaves it out"))
+            && html.contains(&format!("{} of other kinds (image only)", 60 - images)),
+        "{html}"
+    );
     assert!(html.contains("id=\"label-glare_pct\"") && html.contains("id=\"stage-quality\""));
     // A per-trip table, every trip.
     assert_eq!(html.matches("<tr><td>2017-").count(), 2);
@@ -192,6 +201,21 @@ fn report_is_one_file_that_renders_in_a_browser(db: Db) {
     let folder = catalogue.run(&["report", "--out", catalogue.dir.path().to_str().unwrap()]);
     assert_exit(&folder, 1);
     assert!(stderr(&folder).contains("is a folder; the report is one HTML file now"), "{}", stderr(&folder));
+
+    // Missing is of the frames a label's stage annotates: once the quality stage ran on every
+    // camera frame, its labels miss nothing, though half the frames are LiDAR sweeps.
+    assert_exit(&catalogue.run(&["run", "--stages", "quality"]), 0);
+    let after = catalogue.dir.path().join("after.html");
+    assert_exit(&catalogue.run(&["report", "--out", after.to_str().unwrap()]), 0);
+    let after = std::fs::read_to_string(&after).unwrap();
+    let row = |label: &str| -> String {
+        let start = after.find(&format!("<tr id=\"label-{label}\">")).unwrap();
+        after[start..start + after[start..].find("</tr>").unwrap()].to_string()
+    };
+    for (label, missing) in [("glare_pct", "0"), ("temperature_c", "100")] {
+        let row = row(label);
+        assert!(row.contains(&format!("data-sort=\"{missing}\" title=")), "{label}: {row}");
+    }
 
     if catalogue.is_postgres() {
         return; // the same page: the browser check runs once, on SQLite
