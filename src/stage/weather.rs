@@ -34,11 +34,13 @@ use crate::solar::{self, Atmosphere};
 use crate::stage::{BatchError, Column, FrameOutcome, Measure, Need, Stage, StageTable, Test, Value};
 use crate::timescale::Ut1JulianDate;
 use crate::weather::conditions::{
-    self, CodeTable, Condition, ConditionInputs, PrecipType, ROAD_LOOKBACK_H, RoadSurface,
+    self, CodeTable, Condition, ConditionInputs, PrecipType, ROAD_LOOKBACK_H, RoadHour, RoadSurface,
 };
 use crate::weather::isd_archive::{IsdArchive, IsdArchiveConfig};
 use crate::weather::open_meteo_provider::{self, FetchError, OpenMeteo, OpenMeteoConfig};
-use crate::weather::providers::{Answer, DarkSkyCache, FIELDS, FieldValues, IsdFiles, Unsettled, WeatherProvider};
+use crate::weather::providers::{
+    Answer, DarkSkyCache, FIELDS, FieldValues, IsdFiles, ROAD_HOURS, Unsettled, WeatherProvider,
+};
 use crate::weather::uv;
 
 /// Version 1: Dark Sky cache and ISD files, per-field priority, computed UV. Version 2: the
@@ -439,10 +441,18 @@ impl<K, V> Default for BuiltTexts<K, V> {
     }
 }
 
-impl<K: std::hash::Hash + Eq + Copy, V: Clone> BuiltTexts<K, V> {
-    fn get(&mut self, key: K, build: impl FnOnce(K) -> V) -> V {
+impl<const N: usize, V: Clone> BuiltTexts<[Option<&'static str>; N], V> {
+    fn get(&mut self, key: [Option<&'static str>; N], build: impl FnOnce([Option<&'static str>; N]) -> V) -> V {
+        // The names are the providers' constants: the same names are the same pointers, so
+        // the repeat is recognised without comparing the texts (a name compared by content
+        // costs a `memcmp` per source per frame).
+        let identical = |a: &Option<&'static str>, b: &Option<&'static str>| match (a, b) {
+            (Some(a), Some(b)) => std::ptr::eq(*a, *b) || a == b,
+            (None, None) => true,
+            _ => false,
+        };
         if let Some((last, value)) = &self.last
-            && *last == key
+            && last.iter().zip(&key).all(|(a, b)| identical(a, b))
         {
             return value.clone();
         }
@@ -539,17 +549,24 @@ fn letters(sources: &[Option<&'static str>]) -> Value {
 struct Settling<'a> {
     loaded: &'a Loaded,
     at: (f64, f64, f64),
-    asked: Vec<(&'static str, Option<Unsettled>)>,
+    /// The answers so far, one slot per provider (no allocation per frame).
+    asked: [Option<(&'static str, Option<Unsettled>)>; PROVIDERS.len()],
 }
 
-impl Settling<'_> {
+impl<'a> Settling<'a> {
+    fn new(loaded: &'a Loaded, at: (f64, f64, f64)) -> Self {
+        Settling { loaded, at, asked: Default::default() }
+    }
+
     fn state(&mut self, name: &'static str, provider: &dyn WeatherProvider) -> Option<Unsettled> {
-        if let Some((_, state)) = self.asked.iter().find(|(asked, _)| *asked == name) {
+        if let Some((_, state)) = self.asked.iter().flatten().find(|(asked, _)| *asked == name) {
             return state.clone();
         }
         let (lat, lon, time) = self.at;
         let state = provider.unsettled_at(lat, lon, time);
-        self.asked.push((name, state.clone()));
+        if let Some(slot) = self.asked.iter_mut().find(|slot| slot.is_none()) {
+            *slot = Some((name, state.clone()));
+        }
         state
     }
 
@@ -590,19 +607,42 @@ struct PickedConditions {
     with_conditions: [Option<usize>; PROVIDERS.len()],
 }
 
-/// The providers' answers for one frame, kept between frames so that their room is
-/// allocated once per batch.
-type Answers = Vec<(&'static str, Answer)>;
+/// What [`annotate`] keeps between the frames of a batch: the texts, built once; the room
+/// for the providers' answers, allocated once; the last road decision, which neighbouring
+/// frames (the same place and hour) share.
+#[derive(Default)]
+struct Scratch {
+    texts: SourceTexts,
+    answers: Vec<(&'static str, Answer)>,
+    last_road: Option<([RoadHour; ROAD_HOURS], Option<RoadSurface>)>,
+}
+
+impl Scratch {
+    /// [`conditions::road_surface`] of `hours`, or the last frame's where its hours were these.
+    fn road_surface(
+        last: &mut Option<([RoadHour; ROAD_HOURS], Option<RoadSurface>)>,
+        hours: [RoadHour; ROAD_HOURS],
+    ) -> Option<RoadSurface> {
+        match last {
+            Some((seen, surface)) if *seen == hours => *surface,
+            _ => {
+                let surface = conditions::road_surface(&hours);
+                *last = Some((hours, surface));
+                surface
+            }
+        }
+    }
+}
 
 fn annotate(
     frame: &Frame,
     config: &WeatherConfig,
     loaded: &Loaded,
     priorities: &[Vec<&'static str>; 7],
-    texts: &mut SourceTexts,
-    answers: &mut Answers,
+    scratch: &mut Scratch,
     uncovered: &AtomicU64,
 ) -> FrameOutcome {
+    let Scratch { texts, answers, last_road } = scratch;
     let (Some(lat), Some(lon)) = (frame.lat, frame.lon) else {
         return FrameOutcome::Failed {
             frame_id: frame.frame_id,
@@ -621,7 +661,7 @@ fn annotate(
     }
     let mut values: FieldValues = [None; 7];
     let mut sources: [Option<&'static str>; 7] = [None; 7];
-    let mut settling = Settling { loaded, at: (lat, lon, time), asked: Vec::new() };
+    let mut settling = Settling::new(loaded, (lat, lon, time));
     for (f, order) in priorities.iter().enumerate() {
         for wanted in order {
             let value = answers.iter().find(|(name, _)| name == wanted).and_then(|(_, a)| a.values[f]);
@@ -702,7 +742,7 @@ fn annotate(
         let (name, answer) = &answers[index];
         let mut hours = answer.conditions.road;
         hours[0].snow_depth_cm = hours[0].snow_depth_cm.or(snow_depth);
-        conditions::road_surface(&hours).map(|surface| (*name, surface))
+        Scratch::road_surface(last_road, hours).map(|surface| (*name, surface))
     });
     if values.iter().any(Option::is_none) {
         let missing: Vec<&str> = FIELDS.iter().zip(&values).filter(|(_, v)| v.is_none()).map(|(n, _)| *n).collect();
@@ -850,11 +890,10 @@ impl Stage for WeatherStage {
         let uncovered = Arc::clone(&self.uncovered);
         tokio::task::spawn_blocking(move || {
             let priorities = config.priorities();
-            let mut texts = SourceTexts::default();
-            let mut answers = Answers::with_capacity(loaded.providers.len());
+            let mut scratch = Scratch::default();
             frames
                 .iter()
-                .map(|frame| annotate(frame, &config, &loaded, &priorities, &mut texts, &mut answers, &uncovered))
+                .map(|frame| annotate(frame, &config, &loaded, &priorities, &mut scratch, &uncovered))
                 .collect()
         })
         .await
@@ -951,8 +990,61 @@ mod tests {
             isd_archive: None,
         };
         let priorities = config.priorities();
-        let mut answers = Answers::new();
-        annotate(&frame(), &config, &loaded, &priorities, &mut SourceTexts::default(), &mut answers, &AtomicU64::new(0))
+        annotate(&frame(), &config, &loaded, &priorities, &mut Scratch::default(), &AtomicU64::new(0))
+    }
+
+    /// A provider whose hours before the frame change with the frame's time: rain until
+    /// 16:00 at +15 C, then dry, its road wet, then dry (by the road rule's own answer).
+    struct Drying;
+
+    impl WeatherProvider for Drying {
+        fn name(&self) -> &'static str {
+            "darksky"
+        }
+        fn weather_at(&self, _lat: f64, _lon: f64, time: f64) -> Result<Answer, NoWeather> {
+            let hour = (time / 3600.0).floor() as i64;
+            let rain_until = UtcNanos::parse_rfc3339("2019-01-21T16:00:00Z").unwrap().unix_seconds() as i64 / 3600;
+            let road = std::array::from_fn(|k| {
+                let raining = hour - k as i64 <= rain_until;
+                RoadHour {
+                    hours_before: k as u32,
+                    precipitation_mm_h: Some(if raining { 2.0 } else { 0.0 }),
+                    precip_type: Some(if raining { PrecipType::Rain } else { PrecipType::None }),
+                    temperature_c: Some(15.0),
+                    snow_depth_cm: None,
+                }
+            });
+            let values = [Some(0.0), Some(10.0), Some(1.0), Some(15.0), Some(80.0), Some(50.0), Some(2.0)];
+            Ok(Answer { values, conditions: Conditions { road, ..Conditions::default() } })
+        }
+    }
+
+    #[test]
+    fn each_frame_of_a_batch_gets_its_own_road_though_neighbours_share_the_decision() {
+        let config = WeatherConfig { providers: vec!["darksky".into()], ..WeatherConfig::default() };
+        let loaded = Loaded {
+            providers: vec![("darksky", Arc::new(Drying) as Arc<dyn WeatherProvider>)],
+            open_meteo: None,
+            isd_archive: None,
+        };
+        let priorities = config.priorities();
+        let road_column = WEATHER_TABLE.column_index("road_surface").unwrap();
+        // One batch, one scratch: frames every 20 minutes from 15:00 to 22:00, two per time.
+        let mut scratch = Scratch::default();
+        let mut roads = Vec::new();
+        for step in 0..42 {
+            let time = UtcNanos::parse_rfc3339("2019-01-21T15:00:00Z").unwrap().0 + (step / 2) * 1_200_000_000_000;
+            let frame = Frame { frame_id: step, time: UtcNanos(time), ..frame() };
+            let outcome = annotate(&frame, &config, &loaded, &priorities, &mut scratch, &AtomicU64::new(0));
+            let FrameOutcome::Done { values, .. } = outcome else { panic!("{outcome:?}") };
+            let alone = Drying.weather_at(0.0, 0.0, frame.time.unix_seconds()).unwrap().conditions.road;
+            let expected = conditions::road_surface(&alone).map_or(Value::Null, |r| text(r.as_str()));
+            assert_eq!(values[road_column], expected, "frame {step} at {}", frame.time.unix_seconds());
+            roads.push(values[road_column].clone());
+        }
+        // Wet while it rains and three hours after, then dry: both within the batch.
+        assert_eq!(roads.first(), Some(&text("wet")));
+        assert_eq!(roads.last(), Some(&text("dry")));
     }
 
     /// The conditions' columns of a row, by name.
