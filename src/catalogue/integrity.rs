@@ -7,6 +7,15 @@
 //!   `DRIVEMETA_CHECK_UP_TO_MIB` changes it); larger ones are checked on demand (`drivemeta
 //!   catalogue check`), since the check reads every page. Wherever SQLite reports damage later
 //!   (`SQLITE_CORRUPT`, `SQLITE_NOTADB`), the error says what to do next.
+//! - **Checked once per change from outside.** A command that found the file whole (checked,
+//!   or unchanged since) records, once it has closed the file, what the file is then: its
+//!   inode, size, modification and change times, and its WAL's ([`Seal`], in
+//!   `<catalogue>.checked`). The next writing command skips the check where the file is still
+//!   exactly that: only drivemeta's own transactions touched it since it was last found
+//!   whole. Anything else that writes it (a copy over it, a restore, another program, a
+//!   command killed mid-way, which records nothing) changes the change time at least, and
+//!   the check runs again. Damage that no write made (a failing disk) is what `drivemeta
+//!   catalogue check` is for.
 //! - **Hard links.** SQLite names its journal and WAL after the path it was given: a database
 //!   reached through two hard links has two WALs, and two writers corrupt it. Such a file is
 //!   refused.
@@ -21,6 +30,80 @@ use std::path::Path;
 /// Catalogues up to this size are checked before a writing command touches them, unless
 /// `DRIVEMETA_CHECK_UP_TO_MIB` says another size (0: never).
 pub const QUICK_CHECK_MAX_BYTES: u64 = 256 * 1024 * 1024;
+
+/// What a file is at one moment, as the kernel keeps it: any write, rename over it or copy
+/// onto it changes one of these (the change time cannot be set back by a program).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub(crate) struct FileState {
+    dev: u64,
+    ino: u64,
+    size: u64,
+    mtime_ns: i128,
+    ctime_ns: i128,
+}
+
+impl FileState {
+    fn of(path: &Path) -> Option<FileState> {
+        let meta = std::fs::metadata(path).ok()?;
+        let ns = |seconds: i64, nanos: i64| i128::from(seconds) * 1_000_000_000 + i128::from(nanos);
+        Some(FileState {
+            dev: meta.dev(),
+            ino: meta.ino(),
+            size: meta.len(),
+            mtime_ns: ns(meta.mtime(), meta.mtime_nsec()),
+            ctime_ns: ns(meta.ctime(), meta.ctime_nsec()),
+        })
+    }
+}
+
+/// A catalogue file and its write-ahead log as they were when last known whole.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub(crate) struct Seal {
+    main: FileState,
+    wal: Option<FileState>,
+}
+
+impl Seal {
+    /// The catalogue's files as they are now (`None`: it cannot be read).
+    pub(crate) fn now(catalogue: &Path) -> Option<Seal> {
+        // An empty log holds nothing (SQLite makes one, empty, when it opens the file).
+        let wal = FileState::of(&sibling(catalogue, "-wal")).filter(|wal| wal.size > 0);
+        Some(Seal { main: FileState::of(catalogue)?, wal })
+    }
+
+    /// The seal recorded beside the catalogue, if any and readable.
+    pub(crate) fn recorded(catalogue: &Path) -> Option<Seal> {
+        let text = std::fs::read_to_string(seal_path(catalogue)).ok()?;
+        serde_json::from_str(&text).ok()
+    }
+
+    /// Records this seal beside the catalogue (written whole under another name, then
+    /// renamed: a reader never sees half of one). A failure only means the next command checks.
+    pub(crate) fn record(&self, catalogue: &Path) {
+        let path = seal_path(catalogue);
+        // Named by process: two commands closing at once each rename a whole seal of their own.
+        let temporary = sibling(&path, &format!(".{}.tmp", std::process::id()));
+        let written = serde_json::to_string(self)
+            .map_err(std::io::Error::other)
+            .and_then(|text| std::fs::write(&temporary, text))
+            .and_then(|()| std::fs::rename(&temporary, &path));
+        if let Err(error) = written {
+            tracing::debug!("could not record that {} is whole ({error}); the next command checks it", path.display());
+            let _ = std::fs::remove_file(&temporary);
+        }
+    }
+}
+
+/// `<catalogue>.checked`, named after the catalogue's canonical path like its lock.
+pub(crate) fn seal_path(catalogue: &Path) -> std::path::PathBuf {
+    super::lock::sidecar_path(catalogue, ".checked")
+}
+
+fn sibling(path: &Path, suffix: &str) -> std::path::PathBuf {
+    let mut name = path.as_os_str().to_os_string();
+    name.push(suffix);
+    name.into()
+}
 
 /// The size up to which writing commands check a catalogue first.
 pub(crate) fn quick_check_up_to() -> u64 {

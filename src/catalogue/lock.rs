@@ -31,6 +31,12 @@ pub struct RunLock {
 }
 
 pub fn lock_path(catalogue: &Path) -> PathBuf {
+    sidecar_path(catalogue, ".lock")
+}
+
+/// A file of drivemeta's beside the catalogue (its lock, its integrity seal): the catalogue's
+/// canonical path with `suffix` appended.
+pub(crate) fn sidecar_path(catalogue: &Path, suffix: &str) -> PathBuf {
     // What the file is, not what it is called: a catalogue not created yet has its folder
     // resolved instead.
     let canonical = std::fs::canonicalize(catalogue).unwrap_or_else(|_| {
@@ -40,7 +46,7 @@ pub fn lock_path(catalogue: &Path) -> PathBuf {
         }
     });
     let mut name = canonical.into_os_string();
-    name.push(".lock");
+    name.push(suffix);
     PathBuf::from(name)
 }
 

@@ -113,6 +113,8 @@ pub use weather_cache::{CachedHour, Claim, ClaimKeeper, FetchedDay, WeatherCache
 use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use sqlx::SqlitePool as Pool;
@@ -204,7 +206,13 @@ fn outdated(catalogue: Location, found: i64, known: i64, columns_missing: bool) 
 /// Which database holds the catalogue. Only this module knows.
 #[derive(Debug, Clone)]
 enum Backend {
-    Sqlite { pool: Pool, file: PathBuf },
+    /// `found_whole`: this command found the file whole before writing (checked, or unchanged
+    /// since it last was), so closing it records its [`integrity::Seal`].
+    Sqlite {
+        pool: Pool,
+        file: PathBuf,
+        found_whole: Arc<AtomicBool>,
+    },
     Postgres(postgres::PgCatalogue),
 }
 
@@ -368,7 +376,8 @@ impl Catalogue {
             .await
             .map_err(|source| CatalogueError::Sql { catalogue: Location::Sqlite(path.clone()), source })?;
         let location = Location::Sqlite(path.clone());
-        let catalogue = Catalogue { backend: Backend::Sqlite { pool, file: path }, location, read_only: false };
+        let backend = Backend::Sqlite { pool, file: path, found_whole: Arc::default() };
+        let catalogue = Catalogue { backend, location, read_only: false };
         catalogue.migrate().await?;
         Ok(catalogue)
     }
@@ -465,7 +474,7 @@ impl Catalogue {
             Err(first) => return Err(error(first)),
         };
         Ok(Catalogue {
-            backend: Backend::Sqlite { pool, file: path.to_path_buf() },
+            backend: Backend::Sqlite { pool, file: path.to_path_buf(), found_whole: Arc::default() },
             location: Location::Sqlite(path.to_path_buf()),
             read_only: true,
         })
@@ -477,10 +486,11 @@ impl Catalogue {
     }
 
     /// Before a command writes: a SQLite catalogue small enough to check quickly (up to
-    /// 256 MiB, or `DRIVEMETA_CHECK_UP_TO_MIB`) must pass `PRAGMA quick_check`; a larger one is
-    /// checked on demand (`drivemeta catalogue check`), since its check reads every page.
+    /// 256 MiB, or `DRIVEMETA_CHECK_UP_TO_MIB`) must pass `PRAGMA quick_check`, unless it is
+    /// exactly as the last command that found it whole left it ([`integrity::Seal`]); a larger
+    /// one is checked on demand (`drivemeta catalogue check`), since its check reads every page.
     pub async fn check_before_writing(&self) -> Result<(), CatalogueError> {
-        let Backend::Sqlite { pool, file } = &self.backend else { return Ok(()) };
+        let Backend::Sqlite { pool, file, found_whole } = &self.backend else { return Ok(()) };
         let size = std::fs::metadata(file).map(|m| m.len()).unwrap_or(0);
         if size > integrity::quick_check_up_to() {
             tracing::debug!(
@@ -490,11 +500,28 @@ impl Catalogue {
             );
             return Ok(());
         }
+        if integrity::Seal::now(file).is_some_and(|now| integrity::Seal::recorded(file) == Some(now)) {
+            tracing::debug!("{} is as the last command that found it whole left it: not checked again", file.display());
+            found_whole.store(true, Ordering::Relaxed);
+            return Ok(());
+        }
+        tracing::debug!("{}: quick_check before writing (changed since it was last found whole)", file.display());
         let problems = integrity::check(pool, true, 5).await.map_err(|e| self.sql_error(e))?;
         if problems != ["ok"] {
             return Err(CatalogueError::Damaged { path: file.clone(), problems: problems.join("; ") });
         }
+        found_whole.store(true, Ordering::Relaxed);
         Ok(())
+    }
+
+    /// After `drivemeta catalogue check` found it whole: records so beside the file, as it is
+    /// now, so that the next writing command need not check it again.
+    pub fn record_found_whole(&self) {
+        if let Backend::Sqlite { file, .. } = &self.backend
+            && let Some(seal) = integrity::Seal::now(file)
+        {
+            seal.record(file);
+        }
     }
 
     /// SQLite's full check of every page and index (`quick`: without matching indexes to
@@ -795,9 +822,20 @@ impl Catalogue {
         Ok(keys)
     }
 
+    /// Closes the connections. A SQLite file this command found whole before writing gets its
+    /// seal (see [`Catalogue::check_before_writing`]): once closed, the write-ahead log is
+    /// folded in, and what the file is then is what the next command compares.
     pub async fn close(&self) {
         match &self.backend {
-            Backend::Sqlite { pool, .. } => pool.close().await,
+            Backend::Sqlite { pool, file, found_whole } => {
+                pool.close().await;
+                if found_whole.load(Ordering::Relaxed)
+                    && !self.read_only
+                    && let Some(seal) = integrity::Seal::now(file)
+                {
+                    seal.record(file);
+                }
+            }
             Backend::Postgres(pg) => pg.pool.close().await,
         }
     }

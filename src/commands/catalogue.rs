@@ -74,6 +74,8 @@ pub async fn execute(cli: &Cli, args: &CatalogueArgs) -> anyhow::Result<u8> {
             let problems = catalogue.check(*quick, 100).await?;
             catalogue.close().await;
             if problems == ["ok"] {
+                // The next writing command need not check it again while it stays so.
+                catalogue.record_found_whole();
                 say!("{}: whole ({})", cli.catalogue, if *quick { "quick_check" } else { "integrity_check" });
                 return Ok(exit::OK);
             }

@@ -211,3 +211,53 @@ fn on_a_full_disk_status_export_and_report_read() {
     assert!(std::fs::metadata(&report).unwrap().len() > 10_000);
     drop(disk);
 }
+
+/// A writing command checks the file unless it is exactly as the last command that found it
+/// whole left it: a run after a run does not check again; a write from outside drivemeta
+/// (here another SQLite connection) makes the next one check, and damage is still found.
+#[test]
+fn a_catalogue_is_checked_again_only_once_something_else_wrote_it() {
+    let (catalogue, more) = ingested();
+    let seal = {
+        let mut name = std::fs::canonicalize(&catalogue.path).unwrap().into_os_string();
+        name.push(".checked");
+        std::path::PathBuf::from(name)
+    };
+    assert!(seal.exists(), "the ingest found it whole and said so");
+    let checked = |output: &std::process::Output| {
+        let said = stderr(output);
+        match (said.contains("quick_check before writing"), said.contains("not checked again")) {
+            (true, false) => true,
+            (false, true) => false,
+            _ => panic!("{said}"),
+        }
+    };
+    let run = || {
+        let output = catalogue.run(&["-v", "run", "--stages", "sun"]);
+        assert_exit(&output, 0);
+        output
+    };
+    assert!(!checked(&run()), "as the ingest left it");
+    assert!(!checked(&run()), "as the run before left it");
+
+    // Another program writes: the next command checks, and records the file as it leaves it.
+    catalogue.connection().execute_batch("CREATE TABLE outside (x); DROP TABLE outside;").unwrap();
+    assert!(checked(&run()));
+    assert!(!checked(&run()));
+
+    // Damage with the modification time set back to what it was (as `cp -p` of an old copy
+    // over the file would leave it): the change time tells, and it is found before writing.
+    let sealed: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&seal).unwrap()).unwrap();
+    assert!(sealed["wal"].is_null(), "closed: the log folded in ({sealed})");
+    damage(&catalogue);
+    let mtime_ns = sealed["main"]["mtime_ns"].as_i64().unwrap();
+    let back = format!("@{}.{:09}", mtime_ns / 1_000_000_000, mtime_ns % 1_000_000_000);
+    let touched = Command::new("touch").args(["-m", "-d", &back]).arg(&catalogue.path).status().unwrap();
+    assert!(touched.success());
+    let now = std::fs::metadata(&catalogue.path).unwrap();
+    use std::os::unix::fs::MetadataExt;
+    assert_eq!(now.mtime() * 1_000_000_000 + now.mtime_nsec(), mtime_ns, "only the change time differs");
+    let output = catalogue.run(&["-v", "ingest", more.to_str().unwrap()]);
+    assert_exit(&output, 1);
+    assert!(checked(&output) && stderr(&output).contains("is damaged"), "{}", stderr(&output));
+}
