@@ -46,7 +46,7 @@ def measured(command, env=None):
 
 def remove_catalogue(path):
     """Removes a SQLite catalogue and its companion files, so that a run starts fresh."""
-    for suffix in ("", "-wal", "-shm", ".lock"):
+    for suffix in ("", "-wal", "-shm", ".lock", ".checked"):
         if os.path.exists(path + suffix):
             os.remove(path + suffix)
 

@@ -237,7 +237,7 @@ pub struct DarkSkyCache {
 }
 
 impl DarkSkyCache {
-    pub(crate) fn load(path: &Path, max_distance_km: f64) -> Result<DarkSkyCache, String> {
+    pub fn load(path: &Path, max_distance_km: f64) -> Result<DarkSkyCache, String> {
         let responses: Vec<DarkSkyResponse> = if path.is_file() && path.extension().is_some_and(|e| e == "zip") {
             darksky::read_zip(path).map_err(|e| e.to_string())?
         } else {

@@ -47,3 +47,38 @@ fn city_benchmark_unit_tests_and_a_small_run() {
         assert!(text.contains(expected), "{expected} not in:\n{text}");
     }
 }
+
+/// `bench/bounds.py` cannot rot either: on a small city it runs drivemeta's cheap steps and
+/// `examples/bounds.rs` (which `cargo test` builds) and prints every step over its bound.
+#[test]
+fn bounds_benchmark_runs_on_a_small_city() {
+    if !python_ready() {
+        return;
+    }
+    let root = env!("CARGO_MANIFEST_DIR");
+    let drivemeta = std::path::Path::new(env!("CARGO_BIN_EXE_drivemeta"));
+    let bounds = drivemeta.parent().unwrap().join("examples").join("bounds");
+    assert!(bounds.exists(), "{} is built by `cargo test`", bounds.display());
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().to_str().unwrap();
+    for (script, extra) in [
+        ("foundation.py", vec![]),
+        ("weather.py", vec!["--rounds", "1"]),
+        ("bounds.py", vec!["--rounds", "1", "--bounds", bounds.to_str().unwrap()]),
+    ] {
+        let output = Command::new("python3")
+            .arg(format!("{root}/bench/{script}"))
+            .args(["--frames", "3000", "--out", out, "--drivemeta", drivemeta.to_str().unwrap()])
+            .args(&extra)
+            .output()
+            .unwrap();
+        assert!(output.status.success(), "bench/{script}:\n{}", stderr(&output));
+    }
+    let table = std::fs::read_to_string(dir.path().join("bounds.md")).unwrap();
+    for step in ["| ingest |", "| sun |", "| weather |"] {
+        let line = table.lines().find(|l| l.starts_with(step)).unwrap_or_else(|| panic!("{step} in {table}"));
+        // drivemeta's time, the bound's, and the ratio, all numbers.
+        let cells: Vec<&str> = line.split('|').map(str::trim).collect();
+        assert!(cells[2].ends_with(" s") && cells[3].ends_with(" s") && cells[4].ends_with('x'), "{line}");
+    }
+}

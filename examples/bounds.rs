@@ -1,0 +1,328 @@
+//! How fast the cheap steps could be at best, over the frames of a catalogue
+//! (`bench/bounds.py` runs it beside drivemeta's own steps and prints each step over its bound):
+//!
+//! 1. **ingest**: the catalogue's `frames` rows, already in memory, written by a bare rusqlite
+//!    loop into a fresh file, 32 rows a statement and one transaction per 10,000 rows, with
+//!    the same table (its checks, unique key and foreign keys) and settings (WAL,
+//!    `synchronous = NORMAL`); and the same into a table without the checks, which says what
+//!    they cost;
+//! 2. **sun**: `solar::sun_position` (what the sun stage computes per frame) over the frames'
+//!    times and positions, on one thread and on `--threads`;
+//! 3. **weather**: the Dark Sky cache loaded and looked up (`weather_at`) at every frame, on one
+//!    thread and on `--threads`.
+//!
+//! 4. **the stages' rows**: the catalogue's `sun` and `weather` rows written by the same bare
+//!    loop into the same file after the frames (their foreign keys checked as drivemeta's are).
+//!
+//! Reading the frames, parsing the manifest and the cache's files are outside every bound.
+//! Prints one JSON object. Usage:
+//!     bounds --catalogue FILE [--darksky DIR] [--threads N] [--rounds R]
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use drivemeta::solar::{self, Atmosphere};
+use drivemeta::timescale::{Ut1JulianDate, UtcNanos};
+use drivemeta::weather::providers::{DarkSkyCache, WeatherProvider};
+use rusqlite::Connection;
+
+/// One `frames` row.
+struct FrameRow {
+    frame_id: i64,
+    trip_pk: i64,
+    sensor_pk: i64,
+    time_ns: i64,
+    lat: Option<f64>,
+    lon: Option<f64>,
+    alt_m: Option<f64>,
+    heading_deg: Option<f64>,
+    path: Option<String>,
+    kind: String,
+}
+
+/// The frames, and the statements that make their table and the tables its foreign keys
+/// name (trips, sensors) with their rows, as the catalogue has them.
+fn read_frames(catalogue: &Path) -> rusqlite::Result<(Vec<FrameRow>, String, Vec<String>)> {
+    let connection = Connection::open_with_flags(catalogue, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY)?;
+    let schema = |name: &str| -> rusqlite::Result<String> {
+        connection
+            .query_row("SELECT sql FROM sqlite_master WHERE type = 'table' AND name = ?", [name], |row| row.get(0))
+    };
+    let table = schema("frames")?;
+    let mut parents = vec![schema("trips")?, schema("sensors")?];
+    for (name, columns) in [("trips", "trip_pk, trip_id, ingested_at"), ("sensors", "sensor_pk, name")] {
+        let mut statement = connection.prepare(&format!("SELECT {columns} FROM {name}"))?;
+        let count = statement.column_count();
+        let mut rows = statement.query([])?;
+        while let Some(row) = rows.next()? {
+            let values: Vec<String> = (0..count)
+                .map(|i| match row.get_ref(i) {
+                    Ok(rusqlite::types::ValueRef::Integer(v)) => v.to_string(),
+                    Ok(rusqlite::types::ValueRef::Text(t)) => {
+                        format!("'{}'", String::from_utf8_lossy(t).replace('\'', "''"))
+                    }
+                    _ => "NULL".to_string(),
+                })
+                .collect();
+            parents.push(format!("INSERT INTO {name} ({columns}) VALUES ({})", values.join(", ")));
+        }
+    }
+    let mut statement = connection.prepare(
+        "SELECT frame_id, trip_pk, sensor_pk, time_ns, lat, lon, alt_m, heading_deg, path, kind
+         FROM frames ORDER BY frame_id",
+    )?;
+    let rows = statement
+        .query_map([], |row| {
+            Ok(FrameRow {
+                frame_id: row.get(0)?,
+                trip_pk: row.get(1)?,
+                sensor_pk: row.get(2)?,
+                time_ns: row.get(3)?,
+                lat: row.get(4)?,
+                lon: row.get(5)?,
+                alt_m: row.get(6)?,
+                heading_deg: row.get(7)?,
+                path: row.get(8)?,
+                kind: row.get(9)?,
+            })
+        })?
+        .collect::<rusqlite::Result<Vec<_>>>()?;
+    Ok((rows, table, parents))
+}
+
+/// Seconds to write `frames` into a fresh file under `create` (a `CREATE TABLE frames`),
+/// after `parents` (the trips and sensors its foreign keys check, as drivemeta does).
+fn write_frames(file: &Path, create: &str, parents: &[String], frames: &[FrameRow]) -> rusqlite::Result<f64> {
+    for suffix in ["", "-wal", "-shm"] {
+        let _ = std::fs::remove_file(format!("{}{suffix}", file.display()));
+    }
+    let mut connection = Connection::open(file)?;
+    connection.execute_batch(
+        "PRAGMA journal_mode = WAL; PRAGMA synchronous = NORMAL; PRAGMA cache_size = -32000; PRAGMA foreign_keys = ON;",
+    )?;
+    for statement in parents {
+        connection.execute_batch(statement)?;
+    }
+    connection.execute_batch(create)?;
+    // Many rows per statement, as drivemeta's own writers do: the bound is the best bare loop.
+    const ROWS: usize = 32;
+    let row = "(?, ?, ?, ?, ?, ?, ?, ?, ?, ?)";
+    let insert = |rows: usize| {
+        format!(
+            "INSERT INTO frames (frame_id, trip_pk, sensor_pk, time_ns, lat, lon, alt_m, heading_deg, path, kind) VALUES {}",
+            vec![row; rows].join(", ")
+        )
+    };
+    let (many, one) = (insert(ROWS), insert(1));
+    let started = Instant::now();
+    for batch in frames.chunks(10_000) {
+        let transaction = connection.transaction()?;
+        for rows in batch.chunks(ROWS) {
+            let mut statement = transaction.prepare_cached(if rows.len() == ROWS { &many } else { &one })?;
+            for part in rows.chunks(if rows.len() == ROWS { ROWS } else { 1 }) {
+                let mut values: Vec<&dyn rusqlite::ToSql> = Vec::with_capacity(10 * part.len());
+                for f in part {
+                    values.extend([
+                        &f.frame_id as &dyn rusqlite::ToSql,
+                        &f.trip_pk,
+                        &f.sensor_pk,
+                        &f.time_ns,
+                        &f.lat,
+                        &f.lon,
+                        &f.alt_m,
+                        &f.heading_deg,
+                        &f.path,
+                        &f.kind,
+                    ]);
+                }
+                statement.execute(values.as_slice())?;
+            }
+        }
+        transaction.commit()?;
+    }
+    drop(connection);
+    Ok(started.elapsed().as_secs_f64())
+}
+
+/// A table's `CREATE TABLE`, its column names and all its rows, as the catalogue has them.
+struct TableRows {
+    create: String,
+    columns: Vec<String>,
+    rows: Vec<Vec<rusqlite::types::Value>>,
+}
+
+fn read_table(catalogue: &Path, name: &str) -> rusqlite::Result<Option<TableRows>> {
+    let connection = Connection::open_with_flags(catalogue, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY)?;
+    let create: Option<String> = connection
+        .query_row("SELECT sql FROM sqlite_master WHERE type = 'table' AND name = ?", [name], |row| row.get(0))
+        .ok();
+    let Some(create) = create else { return Ok(None) };
+    let mut statement = connection.prepare(&format!("SELECT * FROM {name}"))?;
+    let columns: Vec<String> = statement.column_names().map(str::to_string).collect();
+    let count = columns.len();
+    let rows = statement
+        .query_map([], |row| (0..count).map(|i| row.get::<_, rusqlite::types::Value>(i)).collect())?
+        .collect::<rusqlite::Result<Vec<Vec<_>>>>()?;
+    Ok(Some(TableRows { create, columns, rows }))
+}
+
+/// Seconds to write `table`'s rows into `connection` (its table made first), `ROWS` a
+/// statement, 10,000 a transaction.
+fn write_rows(connection: &mut Connection, table: &str, rows: &TableRows, timed: bool) -> rusqlite::Result<f64> {
+    const ROWS: usize = 32;
+    connection.execute_batch(&rows.create)?;
+    let row = format!("({})", vec!["?"; rows.columns.len()].join(", "));
+    let insert = |n: usize| {
+        format!("INSERT INTO {table} ({}) VALUES {}", rows.columns.join(", "), vec![row.as_str(); n].join(", "))
+    };
+    let (many, one) = (insert(ROWS), insert(1));
+    let started = Instant::now();
+    for batch in rows.rows.chunks(10_000) {
+        let transaction = connection.transaction()?;
+        for group in batch.chunks(ROWS) {
+            let full = group.len() == ROWS;
+            let mut statement = transaction.prepare_cached(if full { &many } else { &one })?;
+            for part in group.chunks(if full { ROWS } else { 1 }) {
+                let values: Vec<&dyn rusqlite::ToSql> =
+                    part.iter().flatten().map(|v| v as &dyn rusqlite::ToSql).collect();
+                statement.execute(values.as_slice())?;
+            }
+        }
+        transaction.commit()?;
+    }
+    Ok(if timed { started.elapsed().as_secs_f64() } else { 0.0 })
+}
+
+/// `work` over `frames` split across `threads`; seconds, and the count it returned summed.
+fn on_threads(frames: &[FrameRow], threads: usize, work: impl Fn(&[FrameRow]) -> usize + Sync) -> (f64, usize) {
+    let started = Instant::now();
+    let chunk = frames.len().div_ceil(threads.max(1)).max(1);
+    let done = std::thread::scope(|scope| {
+        let work = &work;
+        let workers: Vec<_> = frames.chunks(chunk).map(|part| scope.spawn(move || work(part))).collect();
+        workers.into_iter().map(|w| w.join().expect("worker")).sum()
+    });
+    (started.elapsed().as_secs_f64(), done)
+}
+
+fn median(mut values: Vec<f64>) -> f64 {
+    values.sort_by(f64::total_cmp);
+    values[values.len() / 2]
+}
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let mut args = std::env::args().skip(1);
+    let (mut catalogue, mut darksky, mut threads, mut rounds) = (None, None, 2usize, 3usize);
+    while let Some(arg) = args.next() {
+        match arg.as_str() {
+            "--catalogue" => catalogue = args.next().map(PathBuf::from),
+            "--darksky" => darksky = args.next().map(PathBuf::from),
+            "--threads" => threads = args.next().ok_or("--threads N")?.parse()?,
+            "--rounds" => rounds = args.next().ok_or("--rounds R")?.parse()?,
+            other => return Err(format!("unknown argument {other}").into()),
+        }
+    }
+    let catalogue = catalogue.ok_or("--catalogue FILE is required")?;
+    let (frames, create, parents) = read_frames(&catalogue)?;
+    let scratch = std::env::temp_dir().join(format!("drivemeta-bounds-{}.sqlite", std::process::id()));
+
+    // Without the checks: the same columns and unique key, every CHECK clause removed.
+    let unchecked = {
+        let mut text = create.clone();
+        while let Some(start) = text.find(" CHECK (") {
+            let mut depth = 0;
+            let end = text[start..]
+                .char_indices()
+                .find_map(|(i, c)| {
+                    match c {
+                        '(' => depth += 1,
+                        ')' => {
+                            depth -= 1;
+                            if depth == 0 {
+                                return Some(start + i + 1);
+                            }
+                        }
+                        _ => {}
+                    }
+                    None
+                })
+                .ok_or("unbalanced CHECK")?;
+            text.replace_range(start..end, "");
+        }
+        text
+    };
+    let mut ingest = Vec::new();
+    let mut ingest_unchecked = Vec::new();
+    for _ in 0..rounds {
+        ingest.push(write_frames(&scratch, &create, &parents, &frames)?);
+        ingest_unchecked.push(write_frames(&scratch, &unchecked, &parents, &frames)?);
+    }
+    // The stages' rows, written bare after the frames (the last round's file): their foreign
+    // keys find the frames, runs and configurations as in the catalogue.
+    let mut stage_rows = serde_json::Map::new();
+    {
+        let mut connection = Connection::open(&scratch)?;
+        connection
+            .execute_batch("PRAGMA synchronous = NORMAL; PRAGMA cache_size = -32000; PRAGMA foreign_keys = ON;")?;
+        for parent in ["runs", "stage_configs"] {
+            if let Some(rows) = read_table(&catalogue, parent)? {
+                write_rows(&mut connection, parent, &rows, false)?;
+            }
+        }
+        for stage in ["sun", "weather"] {
+            if let Some(rows) = read_table(&catalogue, stage)?.filter(|t| !t.rows.is_empty()) {
+                let seconds = write_rows(&mut connection, stage, &rows, true)?;
+                stage_rows.insert(stage.into(), serde_json::json!({ "rows": rows.rows.len(), "write_s": seconds }));
+            }
+        }
+    }
+    for suffix in ["", "-wal", "-shm"] {
+        let _ = std::fs::remove_file(format!("{}{suffix}", scratch.display()));
+    }
+
+    let sun = |part: &[FrameRow]| -> usize {
+        part.iter()
+            .filter_map(|f| {
+                let time = Ut1JulianDate::from_utc(UtcNanos(f.time_ns));
+                solar::sun_position(time, f.lat?, f.lon?, f.alt_m.unwrap_or(0.0), Atmosphere::default()).ok()
+            })
+            .map(|position| usize::from(position.altitude_deg > -90.0))
+            .sum()
+    };
+    let sun_one: Vec<f64> = (0..rounds).map(|_| on_threads(&frames, 1, sun).0).collect();
+    let sun_all: Vec<f64> = (0..rounds).map(|_| on_threads(&frames, threads, sun).0).collect();
+
+    let mut weather = serde_json::Value::Null;
+    if let Some(dir) = &darksky {
+        let started = Instant::now();
+        let cache = DarkSkyCache::load(dir, 10.0)?;
+        let load_s = started.elapsed().as_secs_f64();
+        let lookup = |part: &[FrameRow]| -> usize {
+            part.iter()
+                .filter_map(|f| cache.weather_at(f.lat?, f.lon?, f.time_ns as f64 / 1e9).ok())
+                .map(|answer| usize::from(answer.values[0].is_some()))
+                .sum()
+        };
+        let one: Vec<f64> = (0..rounds).map(|_| on_threads(&frames, 1, lookup).0).collect();
+        let all: Vec<f64> = (0..rounds).map(|_| on_threads(&frames, threads, lookup).0).collect();
+        weather = serde_json::json!({
+            "load_s": load_s,
+            "lookup_one_thread_s": median(one),
+            "lookup_s": median(all),
+            "answered": on_threads(&frames, threads, lookup).1,
+        });
+    }
+    let report = serde_json::json!({
+        "frames": frames.len(),
+        "threads": threads,
+        "rounds": rounds,
+        "ingest_s": median(ingest),
+        "ingest_without_checks_s": median(ingest_unchecked),
+        "sun_one_thread_s": median(sun_one),
+        "sun_s": median(sun_all),
+        "weather": weather,
+        "stage_rows": stage_rows,
+    });
+    println!("{}", serde_json::to_string_pretty(&report)?);
+    Ok(())
+}
