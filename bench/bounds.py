@@ -80,6 +80,10 @@ def main():
         lines.append(f"| {step} | {wall:.2f} s | {bound:.2f} s | {wall / bound:.1f}x | {what} |")
     lines.append(f"| (ingest into the table without its checks) | | {bare['ingest_without_checks_s']:.2f} s | | the checks cost "
                  f"{bare['ingest_s'] - bare['ingest_without_checks_s']:.2f} s |")
+    for stage in ("sun", "weather"):
+        written = rows[stage]
+        lines.append(f"| ({stage} rows into the table without its checks) | | {written['write_without_checks_s']:.2f} s | | "
+                     f"the checks cost {written['write_s'] - written['write_without_checks_s']:.2f} s |")
     report = "\n".join(lines)
     print(report)
     with open(os.path.join(args.out, "bounds.md"), "w") as f:

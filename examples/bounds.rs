@@ -12,7 +12,8 @@
 //!    thread and on `--threads`.
 //!
 //! 4. **the stages' rows**: the catalogue's `sun` and `weather` rows written by the same bare
-//!    loop into the same file after the frames (their foreign keys checked as drivemeta's are).
+//!    loop into the same file after the frames (their foreign keys checked as drivemeta's
+//!    are), and again into a copy of each table without its checks.
 //!
 //! Reading the frames, parsing the manifest and the cache's files are outside every bound.
 //! Prints one JSON object. Usage:
@@ -193,6 +194,32 @@ fn write_rows(connection: &mut Connection, table: &str, rows: &TableRows, timed:
     Ok(if timed { started.elapsed().as_secs_f64() } else { 0.0 })
 }
 
+/// `create` (a `CREATE TABLE`) with every `CHECK (...)` clause removed.
+fn without_checks(create: &str) -> Result<String, String> {
+    let mut text = create.to_string();
+    while let Some(start) = text.find(" CHECK (") {
+        let mut depth = 0;
+        let end = text[start..]
+            .char_indices()
+            .find_map(|(i, c)| {
+                match c {
+                    '(' => depth += 1,
+                    ')' => {
+                        depth -= 1;
+                        if depth == 0 {
+                            return Some(start + i + 1);
+                        }
+                    }
+                    _ => {}
+                }
+                None
+            })
+            .ok_or("unbalanced CHECK")?;
+        text.replace_range(start..end, "");
+    }
+    Ok(text)
+}
+
 /// `work` over `frames` split across `threads`; seconds, and the count it returned summed.
 fn on_threads(frames: &[FrameRow], threads: usize, work: impl Fn(&[FrameRow]) -> usize + Sync) -> (f64, usize) {
     let started = Instant::now();
@@ -227,30 +254,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let scratch = std::env::temp_dir().join(format!("drivemeta-bounds-{}.sqlite", std::process::id()));
 
     // Without the checks: the same columns and unique key, every CHECK clause removed.
-    let unchecked = {
-        let mut text = create.clone();
-        while let Some(start) = text.find(" CHECK (") {
-            let mut depth = 0;
-            let end = text[start..]
-                .char_indices()
-                .find_map(|(i, c)| {
-                    match c {
-                        '(' => depth += 1,
-                        ')' => {
-                            depth -= 1;
-                            if depth == 0 {
-                                return Some(start + i + 1);
-                            }
-                        }
-                        _ => {}
-                    }
-                    None
-                })
-                .ok_or("unbalanced CHECK")?;
-            text.replace_range(start..end, "");
-        }
-        text
-    };
+    let unchecked = without_checks(&create)?;
     let mut ingest = Vec::new();
     let mut ingest_unchecked = Vec::new();
     for _ in 0..rounds {
@@ -270,9 +274,16 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             }
         }
         for stage in ["sun", "weather"] {
-            if let Some(rows) = read_table(&catalogue, stage)?.filter(|t| !t.rows.is_empty()) {
+            if let Some(mut rows) = read_table(&catalogue, stage)?.filter(|t| !t.rows.is_empty()) {
                 let seconds = write_rows(&mut connection, stage, &rows, true)?;
-                stage_rows.insert(stage.into(), serde_json::json!({ "rows": rows.rows.len(), "write_s": seconds }));
+                // Again into a table without its checks, under another name.
+                let unchecked = format!("{stage}_unchecked");
+                rows.create = without_checks(&rows.create)?.replacen(stage, &unchecked, 1);
+                let without = write_rows(&mut connection, &unchecked, &rows, true)?;
+                stage_rows.insert(
+                    stage.into(),
+                    serde_json::json!({ "rows": rows.rows.len(), "write_s": seconds, "write_without_checks_s": without }),
+                );
             }
         }
     }
