@@ -63,7 +63,7 @@ def main():
         "ingest": (bare["ingest_s"], "the frames' rows written by a bare rusqlite loop (32 a statement, 10,000 a "
                    "transaction) into the same table; parsing the manifest not counted"),
         "sun": (overlapped(bare["sun_one_thread_s"], rows["sun"]["write_s"]),
-                f"solar::sun_position at every frame ({bare['sun_one_thread_s']:.2f} s on one thread) and the sun "
+                f"the sun's position (solar::Ephemeris) at every frame ({bare['sun_one_thread_s']:.2f} s on one thread) and the sun "
                 f"rows written bare ({rows['sun']['write_s']:.2f} s), over {threads} cores"),
         "weather": (weather["load_s"] + overlapped(weather["lookup_one_thread_s"], rows["weather"]["write_s"]),
                     f"the cache loaded ({weather['load_s']:.2f} s), looked up at every frame "

@@ -6,8 +6,8 @@
 //!    the same table (its checks, unique key and foreign keys) and settings (WAL,
 //!    `synchronous = NORMAL`); and the same into a table without the checks, which says what
 //!    they cost;
-//! 2. **sun**: `solar::sun_position` (what the sun stage computes per frame) over the frames'
-//!    times and positions, on one thread and on `--threads`;
+//! 2. **sun**: the sun's position by `solar::Ephemeris` (what the sun stage computes per
+//!    frame) over the frames' times and positions, on one thread and on `--threads`;
 //! 3. **weather**: the Dark Sky cache loaded and looked up (`weather_at`) at every frame, on one
 //!    thread and on `--threads`.
 //!
@@ -22,7 +22,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use drivemeta::solar::{self, Atmosphere};
+use drivemeta::solar::{Atmosphere, Ephemeris};
 use drivemeta::timescale::{Ut1JulianDate, UtcNanos};
 use drivemeta::weather::providers::{DarkSkyCache, WeatherProvider};
 use rusqlite::Connection;
@@ -292,10 +292,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
 
     let sun = |part: &[FrameRow]| -> usize {
+        let mut ephemeris = Ephemeris::new();
         part.iter()
             .filter_map(|f| {
                 let time = Ut1JulianDate::from_utc(UtcNanos(f.time_ns));
-                solar::sun_position(time, f.lat?, f.lon?, f.alt_m.unwrap_or(0.0), Atmosphere::default()).ok()
+                ephemeris.sun_position(time, f.lat?, f.lon?, f.alt_m.unwrap_or(0.0), Atmosphere::default()).ok()
             })
             .map(|position| usize::from(position.altitude_deg > -90.0))
             .sum()

@@ -65,6 +65,160 @@ pub fn sun_position(
     })
 }
 
+/// SPA's time-dependent part at one instant (its steps 1-11, the costly ones: the heliocentric
+/// series and nutation): the sun's geocentric right ascension and declination, the Earth-Sun
+/// distance, and Greenwich apparent sidereal time.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Geocentric {
+    alpha_deg: f64,
+    delta_deg: f64,
+    r_au: f64,
+    nu_deg: f64,
+}
+
+impl Geocentric {
+    fn at(jd_ut1: f64, delta_t: f64) -> Result<Geocentric, SolarError> {
+        let error = |e: solar_positioning::Error| SolarError(e.to_string());
+        let julian = JulianDate::new(jd_ut1, delta_t).map_err(error)?;
+        let prepared = SolarPositions::new().for_time_from_julian(julian).map_err(error)?;
+        let alpha_deg = prepared.right_ascension();
+        // The crate keeps sidereal time to itself; at the north pole the observer's position
+        // has no parallax in right ascension, so its azimuth is the hour angle plus 180 deg,
+        // and the hour angle at longitude 0 is sidereal time minus right ascension.
+        let pole = prepared.at(Location { latitude: 90.0, longitude: 0.0 }, 0.0, None).map_err(error)?;
+        Ok(Geocentric {
+            alpha_deg,
+            delta_deg: prepared.declination(),
+            r_au: prepared.earth_radius_vector().ok_or_else(|| SolarError("SPA gave no Earth-Sun distance".into()))?,
+            nu_deg: (pole.azimuth() - 180.0 + alpha_deg).rem_euclid(360.0),
+        })
+    }
+
+    /// The values a fraction `t` (0..1) of the way from `self` to `next`, the angles along
+    /// their shorter way round.
+    fn towards(&self, next: &Geocentric, t: f64) -> Geocentric {
+        let angle = |a: f64, b: f64| {
+            let step = (b - a + 180.0).rem_euclid(360.0) - 180.0;
+            (a + t * step).rem_euclid(360.0)
+        };
+        Geocentric {
+            alpha_deg: angle(self.alpha_deg, next.alpha_deg),
+            delta_deg: self.delta_deg + t * (next.delta_deg - self.delta_deg),
+            r_au: self.r_au + t * (next.r_au - self.r_au),
+            nu_deg: angle(self.nu_deg, next.nu_deg),
+        }
+    }
+
+    /// SPA's topocentric part (steps 12-17), as `solar_positioning`'s `spa::solar_position`
+    /// computes it, for the geometric and the refracted position at once.
+    fn topocentric(
+        &self,
+        latitude_deg: f64,
+        longitude_deg: f64,
+        height_m: f64,
+        refraction: RefractionCorrection,
+    ) -> SunPosition {
+        const FLATTENING: f64 = 0.99664719;
+        const EARTH_RADIUS_M: f64 = 6378140.0;
+        let h_deg = (self.nu_deg + longitude_deg - self.alpha_deg).rem_euclid(360.0);
+        let h = h_deg.to_radians();
+        let sin_xi = (8.794 / (3600.0 * self.r_au)).to_radians().sin();
+        let phi = latitude_deg.to_radians();
+        let (sin_phi, cos_phi) = phi.sin_cos();
+        let (sin_delta, cos_delta) = self.delta_deg.to_radians().sin_cos();
+        let (sin_h, cos_h) = h.sin_cos();
+        let (sin_u, cos_u) = (FLATTENING * phi.tan()).atan().sin_cos();
+        let y = FLATTENING.mul_add(sin_u, (height_m / EARTH_RADIUS_M) * sin_phi);
+        let x = (height_m / EARTH_RADIUS_M).mul_add(cos_phi, cos_u);
+        let denominator = (x * sin_xi).mul_add(-cos_h, cos_delta);
+        let delta_alpha_deg = (-x * sin_xi * sin_h).atan2(denominator).to_degrees();
+        let delta_prime_deg =
+            (y.mul_add(-sin_xi, sin_delta) * delta_alpha_deg.to_radians().cos()).atan2(denominator).to_degrees();
+        let h_prime = (h_deg - delta_alpha_deg).to_radians();
+        let (sin_dp, cos_dp) = delta_prime_deg.to_radians().sin_cos();
+        let (sin_hp, cos_hp) = h_prime.sin_cos();
+        let cos_zenith = sin_phi.mul_add(sin_dp, cos_phi * cos_dp * cos_hp);
+        let zenith = cos_zenith.clamp(-1.0, 1.0).acos().to_degrees();
+        let azimuth = (180.0 + sin_hp.atan2((sin_dp / cos_dp).mul_add(-cos_phi, cos_hp * sin_phi)).to_degrees())
+            .rem_euclid(360.0);
+        let altitude = 90.0 - zenith;
+        let refracted = if altitude > REFRACTION_CUTOFF_DEG {
+            let phase = (altitude + 10.3 / (altitude + 5.11)).to_radians();
+            let correction = (refraction.pressure() / 1010.0) * (283.0 / (273.0 + refraction.temperature())) * 1.02
+                / (60.0 * phase.tan());
+            90.0 - (zenith - correction)
+        } else {
+            altitude
+        };
+        SunPosition { altitude_deg: altitude, azimuth_deg: azimuth, altitude_refracted_deg: refracted }
+    }
+}
+
+/// SPA applies refraction down to this geometric altitude (its own constant).
+const REFRACTION_CUTOFF_DEG: f64 = -0.83337;
+
+/// [`sun_position`] for many frames: SPA's time-dependent part (most of its cost) is computed
+/// at whole minutes of UT1 and interpolated between them; the part that depends on the place
+/// (hour angle, parallax, refraction) is SPA's own for each frame. Over a minute the
+/// interpolated values depart from SPA's by under 1e-9 deg (the sun's right ascension and
+/// declination curve by that little; sidereal time is linear), so positions agree with
+/// [`sun_position`] to 1e-6 deg, the precision of a Julian Date in a double (tested over
+/// every latitude, 1990-2035). Keeps the last few minutes: frames in time order reuse them.
+#[derive(Debug, Default)]
+pub struct Ephemeris {
+    /// (minute of UT1 since the Julian Date epoch, the delta T it was computed with, SPA's
+    /// time-dependent part then), most recent first.
+    minutes: Vec<(i64, f64, Geocentric)>,
+}
+
+impl Ephemeris {
+    const MINUTES_KEPT: usize = 4;
+    const MINUTE_DAYS: f64 = 1.0 / 1440.0;
+    /// A minute computed with a delta T this close serves (the sun moves 1e-8 deg in 1 ms of
+    /// terrestrial time); delta T drifts by about a second a year.
+    const DELTA_T_SAME_S: f64 = 1e-3;
+
+    pub fn new() -> Ephemeris {
+        Ephemeris::default()
+    }
+
+    fn minute(&mut self, minute: i64, delta_t: f64) -> Result<Geocentric, SolarError> {
+        let same = |(m, dt, _): &&(i64, f64, Geocentric)| *m == minute && (dt - delta_t).abs() < Self::DELTA_T_SAME_S;
+        if let Some(&(_, _, found)) = self.minutes.iter().find(same) {
+            return Ok(found);
+        }
+        let found = Geocentric::at(minute as f64 * Self::MINUTE_DAYS, delta_t)?;
+        self.minutes.insert(0, (minute, delta_t, found));
+        self.minutes.truncate(Self::MINUTES_KEPT);
+        Ok(found)
+    }
+
+    /// The sun's position, as [`sun_position`] gives it (errors included).
+    pub fn sun_position(
+        &mut self,
+        time: Ut1JulianDate,
+        latitude_deg: f64,
+        longitude_deg: f64,
+        height_m: f64,
+        atmosphere: Atmosphere,
+    ) -> Result<SunPosition, SolarError> {
+        let valid = (-90.0..=90.0).contains(&latitude_deg)
+            && (-180.0..=180.0).contains(&longitude_deg)
+            && height_m.is_finite()
+            && time.jd_ut1.is_finite();
+        let refraction = RefractionCorrection::new(atmosphere.pressure_hpa, atmosphere.temperature_c);
+        let (true, Ok(refraction)) = (valid, refraction) else {
+            // What is wrong, in SPA's words.
+            return sun_position(time, latitude_deg, longitude_deg, height_m, atmosphere);
+        };
+        let minutes = time.jd_ut1 / Self::MINUTE_DAYS;
+        let minute = minutes.floor();
+        let before = self.minute(minute as i64, time.delta_t)?;
+        let after = self.minute(minute as i64 + 1, time.delta_t)?;
+        Ok(before.towards(&after, minutes - minute).topocentric(latitude_deg, longitude_deg, height_m, refraction))
+    }
+}
+
 /// The geometric altitude of the sun's centre at sunrise and sunset, as almanacs and
 /// skyfield's `dark_twilight_day` define them: the upper limb on a sea-level horizon, the
 /// centre 16' (semidiameter) plus 34' (standard refraction) below it.
@@ -225,6 +379,71 @@ pub fn in_field_of_view(altitude_deg: f64, azimuth_deg: f64, orientation: Orient
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A deterministic stream of numbers in [0, 1).
+    fn uniform(state: &mut u64) -> f64 {
+        *state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        (*state >> 11) as f64 / (1u64 << 53) as f64
+    }
+
+    #[test]
+    fn the_ephemeris_gives_spas_position_everywhere_to_1e_6_degrees() {
+        let mut state = 7;
+        let mut ephemeris = Ephemeris::new();
+        let mut worst = [0.0f64; 3];
+        for i in 0..20_000 {
+            // 1990-2035; every 8th sample a few seconds after the previous (reusing its
+            // minutes, crossing their edges), the others anywhere.
+            let jd = if i % 8 == 0 { 2_447_892.5 + uniform(&mut state) * 16_436.0 } else { f64::NAN };
+            let time = if jd.is_nan() {
+                // Delta T as the minute's, to a microsecond; one in ten another.
+                let (minute, delta_t) = ephemeris.minutes.first().map_or((0, 69.0), |(m, dt, _)| (*m, *dt));
+                let delta_t = if i % 10 == 1 { delta_t + 0.5 } else { delta_t + 1e-6 * uniform(&mut state) };
+                Ut1JulianDate { jd_ut1: (minute as f64 + uniform(&mut state) * 3.0) / 1440.0, delta_t }
+            } else {
+                Ut1JulianDate { jd_ut1: jd, delta_t: 57.0 + uniform(&mut state) * 15.0 }
+            };
+            let latitude = -89.9 + uniform(&mut state) * 179.8;
+            let longitude = -180.0 + uniform(&mut state) * 360.0;
+            let height = -100.0 + uniform(&mut state) * 5100.0;
+            let atmosphere = if i % 3 == 0 {
+                Atmosphere {
+                    pressure_hpa: 600.0 + uniform(&mut state) * 450.0,
+                    temperature_c: -40.0 + uniform(&mut state) * 80.0,
+                }
+            } else {
+                Atmosphere::default()
+            };
+            let exact = sun_position(time, latitude, longitude, height, atmosphere).unwrap();
+            let fast = ephemeris.sun_position(time, latitude, longitude, height, atmosphere).unwrap();
+            let azimuth = (fast.azimuth_deg - exact.azimuth_deg + 180.0).rem_euclid(360.0) - 180.0;
+            // As an arc on the sky: near the zenith a tiny step is a large change of azimuth.
+            let azimuth = azimuth.abs() * exact.altitude_deg.to_radians().cos();
+            for (slot, error) in worst.iter_mut().zip([
+                (fast.altitude_deg - exact.altitude_deg).abs(),
+                azimuth,
+                (fast.altitude_refracted_deg - exact.altitude_refracted_deg).abs(),
+            ]) {
+                *slot = slot.max(error);
+            }
+        }
+        // A Julian Date in a double is good to 47 us (2e-7 deg of hour angle): SPA's own input
+        // is no finer than this.
+        assert!(worst.iter().all(|w| *w < 1e-6), "worst altitude, azimuth (arc), refracted altitude: {worst:?}");
+    }
+
+    #[test]
+    fn the_ephemeris_refuses_what_spa_refuses_in_its_words() {
+        let time = Ut1JulianDate { jd_ut1: 2_458_000.5, delta_t: 69.0 };
+        let mut ephemeris = Ephemeris::new();
+        for (lat, lon, height) in [(91.0, 0.0, 0.0), (0.0, 181.0, 0.0), (0.0, 0.0, f64::NAN)] {
+            let spa = sun_position(time, lat, lon, height, Atmosphere::default()).unwrap_err();
+            assert_eq!(ephemeris.sun_position(time, lat, lon, height, Atmosphere::default()).unwrap_err(), spa);
+        }
+        let thin = Atmosphere { pressure_hpa: -1.0, temperature_c: 10.0 };
+        let spa = sun_position(time, 10.0, 10.0, 0.0, thin).unwrap_err();
+        assert_eq!(ephemeris.sun_position(time, 10.0, 10.0, 0.0, thin).unwrap_err(), spa);
+    }
 
     /// NREL/TP-560-34302's published example: 2003-10-17 12:30:30 at UTC-7 (19:30:30 UT),
     /// delta T 67 s, delta UT1 0, 39.742476 N 105.1786 W, 1830.14 m, 820 mbar, 11 C.

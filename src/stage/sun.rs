@@ -9,7 +9,7 @@ use std::sync::Arc;
 use serde::{Deserialize, Serialize};
 
 use crate::frame::Frame;
-use crate::solar::{self, Atmosphere, FieldOfView, Orientation, TimeOfDay, Twilight};
+use crate::solar::{self, Atmosphere, Ephemeris, FieldOfView, Orientation, TimeOfDay, Twilight};
 use crate::stage::{BatchError, Column, FrameOutcome, Measure, Stage, StageTable, Value};
 use crate::timescale::Ut1JulianDate;
 
@@ -17,7 +17,9 @@ use crate::timescale::Ut1JulianDate;
 /// Version 2: `in_fov` only while the sun's upper limb is above the horizon (version 1 said
 /// "in view" for a sun below it whose centre projected into the image); `time_of_day` and
 /// `twilight`.
-pub const SUN_STAGE_VERSION: u32 = 2;
+/// Version 3: SPA's time-dependent part interpolated between whole minutes
+/// ([`solar::Ephemeris`]): positions within 1.4e-7 deg of version 2's, in a fifth of the time.
+pub const SUN_STAGE_VERSION: u32 = 3;
 
 /// A sensor's field of view and pitch, for `sun_in_fov` and `sun_camera_angle_deg`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -193,8 +195,9 @@ impl SunStage {
     }
 }
 
-/// The row for one frame, or why there is none.
-fn annotate(frame: &Frame, params: &SunParams) -> FrameOutcome {
+/// The row for one frame, or why there is none. `ephemeris`: the batch's, so that frames of
+/// the same minutes share SPA's time-dependent part.
+fn annotate(frame: &Frame, params: &SunParams, ephemeris: &mut Ephemeris) -> FrameOutcome {
     let (Some(lat), Some(lon)) = (frame.lat, frame.lon) else {
         return FrameOutcome::Failed {
             frame_id: frame.frame_id,
@@ -203,7 +206,7 @@ fn annotate(frame: &Frame, params: &SunParams) -> FrameOutcome {
         };
     };
     let time = Ut1JulianDate::from_utc(frame.time);
-    let sun = match solar::sun_position(time, lat, lon, frame.alt_m.unwrap_or(0.0), params.atmosphere) {
+    let sun = match ephemeris.sun_position(time, lat, lon, frame.alt_m.unwrap_or(0.0), params.atmosphere) {
         Ok(sun) => sun,
         Err(error) => {
             return FrameOutcome::Failed { frame_id: frame.frame_id, error: error.to_string(), retryable: false };
@@ -266,9 +269,12 @@ impl Stage for SunStage {
 
     async fn process(&self, frames: Arc<[Frame]>) -> Result<Vec<FrameOutcome>, BatchError> {
         let params = Arc::clone(&self.params);
-        tokio::task::spawn_blocking(move || frames.iter().map(|frame| annotate(frame, &params)).collect())
-            .await
-            .map_err(|e| BatchError::Fail(format!("sun worker panicked: {e}")))
+        tokio::task::spawn_blocking(move || {
+            let mut ephemeris = Ephemeris::new();
+            frames.iter().map(|frame| annotate(frame, &params, &mut ephemeris)).collect()
+        })
+        .await
+        .map_err(|e| BatchError::Fail(format!("sun worker panicked: {e}")))
     }
 }
 
@@ -301,7 +307,9 @@ mod tests {
 
     #[test]
     fn no_heading_means_null_camera_columns() {
-        let FrameOutcome::Done { values, .. } = annotate(&frame(None), &stage().params) else { panic!() };
+        let FrameOutcome::Done { values, .. } = annotate(&frame(None), &stage().params, &mut Ephemeris::new()) else {
+            panic!()
+        };
         assert_eq!(values[3], Value::Null);
         assert_eq!(values[4], Value::Null);
         let Value::Real(altitude) = values[0] else { panic!() };
@@ -311,9 +319,14 @@ mod tests {
 
     #[test]
     fn camera_facing_the_sun_sees_it() {
-        let FrameOutcome::Done { values, .. } = annotate(&frame(None), &stage().params) else { panic!() };
+        let FrameOutcome::Done { values, .. } = annotate(&frame(None), &stage().params, &mut Ephemeris::new()) else {
+            panic!()
+        };
         let Value::Real(azimuth) = values[1] else { panic!() };
-        let FrameOutcome::Done { values, .. } = annotate(&frame(Some(azimuth)), &stage().params) else { panic!() };
+        let FrameOutcome::Done { values, .. } = annotate(&frame(Some(azimuth)), &stage().params, &mut Ephemeris::new())
+        else {
+            panic!()
+        };
         // The sun is high (> 60 deg): outside a 52.5 deg-tall view, at its altitude off-axis.
         assert_eq!(values[4], Value::Integer(0));
         let (Value::Real(angle), Value::Real(altitude)) = (&values[3], &values[2]) else { panic!() };
@@ -324,7 +337,10 @@ mod tests {
             .sensors
             .insert("cam".into(), SensorOptics { horizontal_deg: 60.0, vertical_deg: 40.0, pitch_deg: *altitude });
         let pitched = SunStage::new(&config).unwrap();
-        let FrameOutcome::Done { values, .. } = annotate(&frame(Some(azimuth)), &pitched.params) else { panic!() };
+        let FrameOutcome::Done { values, .. } = annotate(&frame(Some(azimuth)), &pitched.params, &mut Ephemeris::new())
+        else {
+            panic!()
+        };
         assert_eq!(values[4], Value::Integer(1));
     }
 
@@ -334,7 +350,9 @@ mod tests {
         // the sun and pitched down so that the sun's centre projects into the image.
         let mut frame = frame(None);
         frame.time = UtcNanos::parse_rfc3339("2017-06-21T09:35:00Z").unwrap();
-        let FrameOutcome::Done { values, .. } = annotate(&frame, &stage().params) else { panic!() };
+        let FrameOutcome::Done { values, .. } = annotate(&frame, &stage().params, &mut Ephemeris::new()) else {
+            panic!()
+        };
         let (Value::Real(altitude), Value::Real(azimuth)) = (&values[0], &values[1]) else { panic!() };
         assert!((-4.0..solar::HORIZON_DEG).contains(altitude), "{altitude}");
         assert_eq!(values[5], Value::Text("dawn".into()));
@@ -345,7 +363,9 @@ mod tests {
             .insert("cam".into(), SensorOptics { horizontal_deg: 90.0, vertical_deg: 60.0, pitch_deg: -10.0 });
         let pitched_down = SunStage::new(&config).unwrap();
         frame.heading_deg = Some(*azimuth);
-        let FrameOutcome::Done { values, .. } = annotate(&frame, &pitched_down.params) else { panic!() };
+        let FrameOutcome::Done { values, .. } = annotate(&frame, &pitched_down.params, &mut Ephemeris::new()) else {
+            panic!()
+        };
         let optics = config.sensors["cam"];
         let orientation = Orientation { heading_deg: *azimuth, pitch_deg: optics.pitch_deg };
         let fov = FieldOfView { horizontal_deg: optics.horizontal_deg, vertical_deg: optics.vertical_deg };
@@ -354,7 +374,9 @@ mod tests {
         assert_eq!(values[4], Value::Integer(0), "but the sun is below the horizon");
         // Twenty minutes later the sun is up, and in view.
         frame.time = UtcNanos::parse_rfc3339("2017-06-21T09:55:00Z").unwrap();
-        let FrameOutcome::Done { values, .. } = annotate(&frame, &pitched_down.params) else { panic!() };
+        let FrameOutcome::Done { values, .. } = annotate(&frame, &pitched_down.params, &mut Ephemeris::new()) else {
+            panic!()
+        };
         assert_eq!(values[4], Value::Integer(1));
         assert_eq!(values[5], Value::Text("day".into()));
         assert_eq!(values[6], Value::Null);
@@ -365,10 +387,14 @@ mod tests {
         let mut frame = frame(None);
         // 35 minutes after sunset (00:53 UTC on 2017-06-22), then two and a half hours after.
         frame.time = UtcNanos::parse_rfc3339("2017-06-22T01:15:00Z").unwrap();
-        let FrameOutcome::Done { values, .. } = annotate(&frame, &stage().params) else { panic!() };
+        let FrameOutcome::Done { values, .. } = annotate(&frame, &stage().params, &mut Ephemeris::new()) else {
+            panic!()
+        };
         assert_eq!((&values[5], &values[6]), (&Value::Text("dusk".into()), &Value::Text("civil".into())));
         frame.time = UtcNanos::parse_rfc3339("2017-06-22T03:20:00Z").unwrap();
-        let FrameOutcome::Done { values, .. } = annotate(&frame, &stage().params) else { panic!() };
+        let FrameOutcome::Done { values, .. } = annotate(&frame, &stage().params, &mut Ephemeris::new()) else {
+            panic!()
+        };
         assert_eq!(values[5], Value::Text("night".into()));
     }
 
@@ -376,7 +402,7 @@ mod tests {
     fn missing_position_is_a_permanent_failure() {
         let mut frame = frame(None);
         frame.lat = None;
-        let outcome = annotate(&frame, &stage().params);
+        let outcome = annotate(&frame, &stage().params, &mut Ephemeris::new());
         assert!(matches!(outcome, FrameOutcome::Failed { retryable: false, .. }), "{outcome:?}");
     }
 

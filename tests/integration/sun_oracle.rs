@@ -2,7 +2,7 @@
 //! table `tests/data/oracle/sun_skyfield.csv` (made by `scripts/oracle_sun_skyfield.py`), and
 //! its time of day and twilight against skyfield's phases (`sun_twilight_skyfield.csv`).
 
-use drivemeta::solar::{Atmosphere, TimeOfDay, Twilight, sun_is_up, sun_position};
+use drivemeta::solar::{Atmosphere, Ephemeris, TimeOfDay, Twilight, sun_is_up, sun_position};
 use drivemeta::timescale::{Ut1JulianDate, UtcNanos};
 
 struct Errors {
@@ -16,6 +16,7 @@ fn compare(group: &str) -> Errors {
     let path = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/oracle/sun_skyfield.csv");
     let mut reader = csv::Reader::from_path(path).expect("oracle table");
     let mut errors = Errors { altitude: 0.0, azimuth: 0.0, refracted: 0.0, rows: 0 };
+    let mut ephemeris = Ephemeris::new();
     for record in reader.records() {
         let record = record.unwrap();
         if &record[0] != group {
@@ -23,15 +24,20 @@ fn compare(group: &str) -> Errors {
         }
         let number = |i: usize| record[i].parse::<f64>().unwrap();
         let time = UtcNanos::parse_rfc3339(&record[1]).unwrap();
-        let sun = sun_position(Ut1JulianDate::from_utc(time), number(2), number(3), number(4), Atmosphere::default())
-            .unwrap();
-        errors.altitude = errors.altitude.max((sun.altitude_deg - number(5)).abs());
-        // Azimuth is ill-defined near the zenith; weight its error by the horizontal component.
-        let azimuth_error = ((sun.azimuth_deg - number(6) + 540.0) % 360.0 - 180.0).abs();
-        errors.azimuth = errors.azimuth.max(azimuth_error * number(5).to_radians().cos());
-        // skyfield refracts down to -1 deg, SPA stops at -0.83337: compare above that band.
-        if number(5) > 0.0 {
-            errors.refracted = errors.refracted.max((sun.altitude_refracted_deg - number(7)).abs());
+        let time = Ut1JulianDate::from_utc(time);
+        let (lat, lon, height) = (number(2), number(3), number(4));
+        // SPA itself, and the sun stage's way (SPA's time-dependent part between minutes).
+        let exact = sun_position(time, lat, lon, height, Atmosphere::default()).unwrap();
+        let stage = ephemeris.sun_position(time, lat, lon, height, Atmosphere::default()).unwrap();
+        for sun in [exact, stage] {
+            errors.altitude = errors.altitude.max((sun.altitude_deg - number(5)).abs());
+            // Azimuth is ill-defined near the zenith; weight its error by the horizontal component.
+            let azimuth_error = ((sun.azimuth_deg - number(6) + 540.0) % 360.0 - 180.0).abs();
+            errors.azimuth = errors.azimuth.max(azimuth_error * number(5).to_radians().cos());
+            // skyfield refracts down to -1 deg, SPA stops at -0.83337: compare above that band.
+            if number(5) > 0.0 {
+                errors.refracted = errors.refracted.max((sun.altitude_refracted_deg - number(7)).abs());
+            }
         }
         errors.rows += 1;
     }
@@ -90,11 +96,14 @@ fn time_of_day_and_twilight_equal_skyfields_phases_at_every_latitude() {
     let mut reader = csv::Reader::from_path(path).expect("oracle table");
     let (mut rows, mut wrong) = (0, Vec::new());
     let mut per_class = std::collections::BTreeMap::<&str, usize>::new();
+    let mut ephemeris = Ephemeris::new();
     for record in reader.records() {
         let record = record.unwrap();
         let number = |i: usize| record[i].parse::<f64>().unwrap();
         let time = UtcNanos::parse_rfc3339(&record[1]).unwrap();
-        let sun = sun_position(Ut1JulianDate::from_utc(time), number(2), number(3), number(4), Atmosphere::default())
+        // The sun stage's way: SPA's time-dependent part between whole minutes.
+        let sun = ephemeris
+            .sun_position(Ut1JulianDate::from_utc(time), number(2), number(3), number(4), Atmosphere::default())
             .unwrap();
         let expected = expected_time_of_day(record[6].parse().unwrap(), &record[7] == "1");
         let got = (TimeOfDay::of(sun.altitude_deg, sun.azimuth_deg), Twilight::of(sun.altitude_deg));
