@@ -9,7 +9,7 @@
 
 use solar_positioning::{Location, RefractionCorrection, SolarPositions, time::JulianDate};
 
-use crate::timescale::Ut1JulianDate;
+use crate::timescale::{Ut1JulianDate, UtcNanos};
 
 /// Pressure and temperature for the refraction correction.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -166,29 +166,31 @@ const REFRACTION_CUTOFF_DEG: f64 = -0.83337;
 /// every latitude, 1990-2035). Keeps the last few minutes: frames in time order reuse them.
 #[derive(Debug, Default)]
 pub struct Ephemeris {
-    /// (minute of UT1 since the Julian Date epoch, the delta T it was computed with, SPA's
-    /// time-dependent part then), most recent first.
-    minutes: Vec<(i64, f64, Geocentric)>,
+    /// (minute of UT1 since the Julian Date epoch, SPA's time-dependent part then), most
+    /// recent first.
+    minutes: Vec<(i64, Geocentric)>,
 }
 
 impl Ephemeris {
     const MINUTES_KEPT: usize = 4;
     const MINUTE_DAYS: f64 = 1.0 / 1440.0;
-    /// A minute computed with a delta T this close serves (the sun moves 1e-8 deg in 1 ms of
-    /// terrestrial time); delta T drifts by about a second a year.
-    const DELTA_T_SAME_S: f64 = 1e-3;
 
     pub fn new() -> Ephemeris {
         Ephemeris::default()
     }
 
-    fn minute(&mut self, minute: i64, delta_t: f64) -> Result<Geocentric, SolarError> {
-        let same = |(m, dt, _): &&(i64, f64, Geocentric)| *m == minute && (dt - delta_t).abs() < Self::DELTA_T_SAME_S;
-        if let Some(&(_, _, found)) = self.minutes.iter().find(same) {
+    /// SPA's time-dependent part at a whole minute, with that minute's own delta T: a pure
+    /// function of the minute, so that a frame's position never depends on which frames
+    /// shared its batch (a fleet's workers split batches their own way).
+    fn minute(&mut self, minute: i64) -> Result<Geocentric, SolarError> {
+        if let Some(&(_, found)) = self.minutes.iter().find(|(m, _)| *m == minute) {
             return Ok(found);
         }
-        let found = Geocentric::at(minute as f64 * Self::MINUTE_DAYS, delta_t)?;
-        self.minutes.insert(0, (minute, delta_t, found));
+        let jd_ut1 = minute as f64 * Self::MINUTE_DAYS;
+        // Delta T for the minute taken as UTC (within 0.9 s of UT1: delta T moves by 3e-8 s).
+        let unix_ns = ((jd_ut1 - 2_440_587.5) * 86_400e9).round().clamp(i64::MIN as f64, i64::MAX as f64) as i64;
+        let found = Geocentric::at(jd_ut1, crate::timescale::tt_minus_ut1(UtcNanos(unix_ns)))?;
+        self.minutes.insert(0, (minute, found));
         self.minutes.truncate(Self::MINUTES_KEPT);
         Ok(found)
     }
@@ -213,8 +215,8 @@ impl Ephemeris {
         };
         let minutes = time.jd_ut1 / Self::MINUTE_DAYS;
         let minute = minutes.floor();
-        let before = self.minute(minute as i64, time.delta_t)?;
-        let after = self.minute(minute as i64 + 1, time.delta_t)?;
+        let before = self.minute(minute as i64)?;
+        let after = self.minute(minute as i64 + 1)?;
         Ok(before.towards(&after, minutes - minute).topocentric(latitude_deg, longitude_deg, height_m, refraction))
     }
 }
@@ -391,18 +393,17 @@ mod tests {
         let mut state = 7;
         let mut ephemeris = Ephemeris::new();
         let mut worst = [0.0f64; 3];
+        let mut last = 0;
         for i in 0..20_000 {
-            // 1990-2035; every 8th sample a few seconds after the previous (reusing its
-            // minutes, crossing their edges), the others anywhere.
-            let jd = if i % 8 == 0 { 2_447_892.5 + uniform(&mut state) * 16_436.0 } else { f64::NAN };
-            let time = if jd.is_nan() {
-                // Delta T as the minute's, to a microsecond; one in ten another.
-                let (minute, delta_t) = ephemeris.minutes.first().map_or((0, 69.0), |(m, dt, _)| (*m, *dt));
-                let delta_t = if i % 10 == 1 { delta_t + 0.5 } else { delta_t + 1e-6 * uniform(&mut state) };
-                Ut1JulianDate { jd_ut1: (minute as f64 + uniform(&mut state) * 3.0) / 1440.0, delta_t }
+            // 1990-2035 UTC; seven in eight samples up to three minutes after the one before
+            // (reusing its minutes, crossing their edges), the others anywhere.
+            let utc_ns = if i % 8 == 0 {
+                631_152_000_000_000_000 + (uniform(&mut state) * 1.42e18) as i64
             } else {
-                Ut1JulianDate { jd_ut1: jd, delta_t: 57.0 + uniform(&mut state) * 15.0 }
+                last + (uniform(&mut state) * 180e9) as i64
             };
+            last = utc_ns;
+            let time = Ut1JulianDate::from_utc(UtcNanos(utc_ns));
             let latitude = -89.9 + uniform(&mut state) * 179.8;
             let longitude = -180.0 + uniform(&mut state) * 360.0;
             let height = -100.0 + uniform(&mut state) * 5100.0;
@@ -430,6 +431,20 @@ mod tests {
         // A Julian Date in a double is good to 47 us (2e-7 deg of hour angle): SPA's own input
         // is no finer than this.
         assert!(worst.iter().all(|w| *w < 1e-6), "worst altitude, azimuth (arc), refracted altitude: {worst:?}");
+    }
+
+    #[test]
+    fn a_frames_position_is_the_same_whatever_frames_came_before_it() {
+        // Frames 50 ms apart over four minutes, through one ephemeris and each through its own:
+        // the same bits (a fleet's workers split batches as they like).
+        let mut shared = Ephemeris::new();
+        for k in 0..4_800i64 {
+            let time = Ut1JulianDate::from_utc(UtcNanos(1_498_039_200_000_000_000 + k * 50_000_000));
+            let (lat, lon) = (40.44 + k as f64 * 1e-6, -79.99);
+            let together = shared.sun_position(time, lat, lon, 260.0, Atmosphere::default()).unwrap();
+            let alone = Ephemeris::new().sun_position(time, lat, lon, 260.0, Atmosphere::default()).unwrap();
+            assert_eq!(together, alone, "frame {k}");
+        }
     }
 
     #[test]

@@ -565,6 +565,12 @@ impl Catalogue {
     }
 
     fn sql_error(&self, source: sqlx::Error) -> CatalogueError {
+        // A file SQLite finds damaged is not recorded whole at close, whatever it was at open.
+        if let Backend::Sqlite { found_whole, .. } = &self.backend
+            && !integrity::damage_hint(&source, &self.location).is_empty()
+        {
+            found_whole.store(false, Ordering::Relaxed);
+        }
         CatalogueError::Sql { catalogue: self.location.clone(), source }
     }
 
