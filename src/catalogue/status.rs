@@ -24,6 +24,17 @@ pub enum Readiness {
     NotRequested,
 }
 
+impl Readiness {
+    /// In words, as `status` and the report say it.
+    pub fn as_text(self) -> &'static str {
+        match self {
+            Readiness::Ready => "ready",
+            Readiness::NotConfigured => "not configured",
+            Readiness::NotRequested => "not asked for",
+        }
+    }
+}
+
 /// One stage's progress over the frames it applies to.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct StageStatus {

@@ -133,12 +133,8 @@ fn stage_table(stages: &[StageStatus]) -> String {
         let pending = match (stage.readiness, &stage.setup) {
             (Readiness::Ready, _) | (_, None) => stage.pending.to_string(),
             (readiness, Some(setup)) => {
-                let state = match readiness {
-                    Readiness::NotConfigured => "not configured",
-                    _ => "not asked for",
-                };
-                setups.push(format!("{}: {state} ({} frames idle): {setup}", stage.stage, stage.idle));
-                state.to_string()
+                setups.push(format!("{}: {} ({} frames idle): {setup}", stage.stage, readiness.as_text(), stage.idle));
+                readiness.as_text().to_string()
             }
         };
         lines.push(format!(

@@ -72,15 +72,6 @@ pub fn thumbnails(
         .collect())
 }
 
-/// A stage's state in words, for one that is not ready.
-fn readiness_text(readiness: Readiness) -> &'static str {
-    match readiness {
-        Readiness::Ready => "ready",
-        Readiness::NotConfigured => "not configured",
-        Readiness::NotRequested => "not asked for",
-    }
-}
-
 /// One stage's coverage in words: its counts, or why nothing runs it and what would, and
 /// the frames it does not apply to.
 fn coverage_text(s: &StageStatus) -> String {
@@ -91,7 +82,7 @@ fn coverage_text(s: &StageStatus) -> String {
             thousands(s.done as i64),
             thousands(s.failed as i64),
             thousands(s.idle as i64),
-            readiness_text(s.readiness),
+            s.readiness.as_text(),
         ),
         _ => format!(
             "{}: {} done, {} pending, {} failed",
@@ -139,7 +130,7 @@ impl Page<'_> {
         let status = self.request.stages.iter().find(|s| s.stage == stage);
         // Short: it is drawn inside the chart (the coverage caption says what would set it up).
         if let Some(StageStatus { setup: Some(_), readiness, .. }) = status {
-            return format!("no values: the {stage} stage is {} (see the coverage)", readiness_text(*readiness));
+            return format!("no values: the {stage} stage is {} (see the coverage)", readiness.as_text());
         }
         if self.request.known_stages.iter().any(|s| s == stage) {
             format!("no values yet: run `drivemeta run --stages {stage}`")
