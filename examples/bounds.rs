@@ -27,125 +27,48 @@ use drivemeta::timescale::{Ut1JulianDate, UtcNanos};
 use drivemeta::weather::providers::{DarkSkyCache, WeatherProvider};
 use rusqlite::Connection;
 
-/// One `frames` row.
+/// Where and when a frame is: what the sun and the weather are computed from.
 struct FrameRow {
-    frame_id: i64,
-    trip_pk: i64,
-    sensor_pk: i64,
     time_ns: i64,
     lat: Option<f64>,
     lon: Option<f64>,
     alt_m: Option<f64>,
-    heading_deg: Option<f64>,
-    path: Option<String>,
-    kind: String,
 }
 
-/// The frames, and the statements that make their table and the tables its foreign keys
-/// name (trips, sensors) with their rows, as the catalogue has them.
-fn read_frames(catalogue: &Path) -> rusqlite::Result<(Vec<FrameRow>, String, Vec<String>)> {
+fn read_frames(catalogue: &Path) -> rusqlite::Result<Vec<FrameRow>> {
     let connection = Connection::open_with_flags(catalogue, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY)?;
-    let schema = |name: &str| -> rusqlite::Result<String> {
-        connection
-            .query_row("SELECT sql FROM sqlite_master WHERE type = 'table' AND name = ?", [name], |row| row.get(0))
-    };
-    let table = schema("frames")?;
-    let mut parents = vec![schema("trips")?, schema("sensors")?];
-    for (name, columns) in [("trips", "trip_pk, trip_id, ingested_at"), ("sensors", "sensor_pk, name")] {
-        let mut statement = connection.prepare(&format!("SELECT {columns} FROM {name}"))?;
-        let count = statement.column_count();
-        let mut rows = statement.query([])?;
-        while let Some(row) = rows.next()? {
-            let values: Vec<String> = (0..count)
-                .map(|i| match row.get_ref(i) {
-                    Ok(rusqlite::types::ValueRef::Integer(v)) => v.to_string(),
-                    Ok(rusqlite::types::ValueRef::Text(t)) => {
-                        format!("'{}'", String::from_utf8_lossy(t).replace('\'', "''"))
-                    }
-                    _ => "NULL".to_string(),
-                })
-                .collect();
-            parents.push(format!("INSERT INTO {name} ({columns}) VALUES ({})", values.join(", ")));
-        }
-    }
-    let mut statement = connection.prepare(
-        "SELECT frame_id, trip_pk, sensor_pk, time_ns, lat, lon, alt_m, heading_deg, path, kind
-         FROM frames ORDER BY frame_id",
-    )?;
+    let mut statement = connection.prepare("SELECT time_ns, lat, lon, alt_m FROM frames ORDER BY frame_id")?;
     let rows = statement
         .query_map([], |row| {
-            Ok(FrameRow {
-                frame_id: row.get(0)?,
-                trip_pk: row.get(1)?,
-                sensor_pk: row.get(2)?,
-                time_ns: row.get(3)?,
-                lat: row.get(4)?,
-                lon: row.get(5)?,
-                alt_m: row.get(6)?,
-                heading_deg: row.get(7)?,
-                path: row.get(8)?,
-                kind: row.get(9)?,
-            })
+            Ok(FrameRow { time_ns: row.get(0)?, lat: row.get(1)?, lon: row.get(2)?, alt_m: row.get(3)? })
         })?
         .collect::<rusqlite::Result<Vec<_>>>()?;
-    Ok((rows, table, parents))
+    Ok(rows)
 }
 
-/// Seconds to write `frames` into a fresh file under `create` (a `CREATE TABLE frames`),
-/// after `parents` (the trips and sensors its foreign keys check, as drivemeta does).
-fn write_frames(file: &Path, create: &str, parents: &[String], frames: &[FrameRow]) -> rusqlite::Result<f64> {
+/// Removes a scratch database and its companion files.
+fn remove_database(file: &Path) {
     for suffix in ["", "-wal", "-shm"] {
         let _ = std::fs::remove_file(format!("{}{suffix}", file.display()));
     }
+}
+
+/// Seconds to write `frames` into a fresh file, after `parents` (the trips and sensors its
+/// foreign keys check, as drivemeta does), with drivemeta's settings.
+fn write_frames(file: &Path, frames: &TableRows, parents: &[(&str, TableRows)]) -> rusqlite::Result<f64> {
+    remove_database(file);
     let mut connection = Connection::open(file)?;
     connection.execute_batch(
         "PRAGMA journal_mode = WAL; PRAGMA synchronous = NORMAL; PRAGMA cache_size = -32000; PRAGMA foreign_keys = ON;",
     )?;
-    for statement in parents {
-        connection.execute_batch(statement)?;
+    for (name, rows) in parents {
+        write_rows(&mut connection, name, rows, false)?;
     }
-    connection.execute_batch(create)?;
-    // Many rows per statement, as drivemeta's own writers do: the bound is the best bare loop.
-    const ROWS: usize = 32;
-    let row = "(?, ?, ?, ?, ?, ?, ?, ?, ?, ?)";
-    let insert = |rows: usize| {
-        format!(
-            "INSERT INTO frames (frame_id, trip_pk, sensor_pk, time_ns, lat, lon, alt_m, heading_deg, path, kind) VALUES {}",
-            vec![row; rows].join(", ")
-        )
-    };
-    let (many, one) = (insert(ROWS), insert(1));
-    let started = Instant::now();
-    for batch in frames.chunks(10_000) {
-        let transaction = connection.transaction()?;
-        for rows in batch.chunks(ROWS) {
-            let mut statement = transaction.prepare_cached(if rows.len() == ROWS { &many } else { &one })?;
-            for part in rows.chunks(if rows.len() == ROWS { ROWS } else { 1 }) {
-                let mut values: Vec<&dyn rusqlite::ToSql> = Vec::with_capacity(10 * part.len());
-                for f in part {
-                    values.extend([
-                        &f.frame_id as &dyn rusqlite::ToSql,
-                        &f.trip_pk,
-                        &f.sensor_pk,
-                        &f.time_ns,
-                        &f.lat,
-                        &f.lon,
-                        &f.alt_m,
-                        &f.heading_deg,
-                        &f.path,
-                        &f.kind,
-                    ]);
-                }
-                statement.execute(values.as_slice())?;
-            }
-        }
-        transaction.commit()?;
-    }
-    drop(connection);
-    Ok(started.elapsed().as_secs_f64())
+    write_rows(&mut connection, "frames", frames, true)
 }
 
 /// A table's `CREATE TABLE`, its column names and all its rows, as the catalogue has them.
+#[derive(Clone)]
 struct TableRows {
     create: String,
     columns: Vec<String>,
@@ -250,17 +173,23 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }
     }
     let catalogue = catalogue.ok_or("--catalogue FILE is required")?;
-    let (frames, create, parents) = read_frames(&catalogue)?;
+    let frames = read_frames(&catalogue)?;
+    let table = |name: &str| -> Result<TableRows, Box<dyn std::error::Error>> {
+        Ok(read_table(&catalogue, name)?.ok_or_else(|| format!("{name}: no such table"))?)
+    };
+    let rows = table("frames")?;
+    let parents = [("trips", table("trips")?), ("sensors", table("sensors")?)];
     let scratch = std::env::temp_dir().join(format!("drivemeta-bounds-{}.sqlite", std::process::id()));
 
     // Without the checks: the same columns and unique key, every CHECK clause removed.
-    let unchecked = without_checks(&create)?;
+    let unchecked = TableRows { create: without_checks(&rows.create)?, ..rows.clone() };
     let mut ingest = Vec::new();
     let mut ingest_unchecked = Vec::new();
     for _ in 0..rounds {
-        ingest.push(write_frames(&scratch, &create, &parents, &frames)?);
-        ingest_unchecked.push(write_frames(&scratch, &unchecked, &parents, &frames)?);
+        ingest.push(write_frames(&scratch, &rows, &parents)?);
+        ingest_unchecked.push(write_frames(&scratch, &unchecked, &parents)?);
     }
+    drop((rows, unchecked));
     // The stages' rows, written bare after the frames (the last round's file): their foreign
     // keys find the frames, runs and configurations as in the catalogue.
     let mut stage_rows = serde_json::Map::new();
@@ -287,9 +216,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             }
         }
     }
-    for suffix in ["", "-wal", "-shm"] {
-        let _ = std::fs::remove_file(format!("{}{suffix}", scratch.display()));
-    }
+    remove_database(&scratch);
 
     let sun = |part: &[FrameRow]| -> usize {
         let mut ephemeris = Ephemeris::new();

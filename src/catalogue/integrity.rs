@@ -128,7 +128,7 @@ pub(crate) fn damage_hint(error: &sqlx::Error, catalogue: &super::Location) -> S
 }
 
 /// Whether SQLite's error says the file is damaged.
-fn is_damage(error: &sqlx::Error) -> bool {
+pub(crate) fn is_damage(error: &sqlx::Error) -> bool {
     let code = error.as_database_error().and_then(|e| e.code()).unwrap_or_default();
     // 11: SQLITE_CORRUPT, 26: SQLITE_NOTADB (extended codes keep the primary one's low byte).
     let primary = code.parse::<i64>().map(|c| c & 0xff).unwrap_or(0);
@@ -158,9 +158,7 @@ pub(crate) fn writable(path: &Path) -> bool {
 /// Whether a write-ahead log with content waits beside the catalogue (then it cannot be
 /// opened immutable: the log's commits would be missed).
 pub(crate) fn wal_waiting(path: &Path) -> bool {
-    let mut wal = path.as_os_str().to_os_string();
-    wal.push("-wal");
-    std::fs::metadata(wal).is_ok_and(|m| m.len() > 0)
+    std::fs::metadata(sibling(path, "-wal")).is_ok_and(|m| m.len() > 0)
 }
 
 /// The result lines of `PRAGMA quick_check` / `integrity_check`: `["ok"]` for a whole file.

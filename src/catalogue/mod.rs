@@ -567,7 +567,7 @@ impl Catalogue {
     fn sql_error(&self, source: sqlx::Error) -> CatalogueError {
         // A file SQLite finds damaged is not recorded whole at close, whatever it was at open.
         if let Backend::Sqlite { found_whole, .. } = &self.backend
-            && !integrity::damage_hint(&source, &self.location).is_empty()
+            && integrity::is_damage(&source)
         {
             found_whole.store(false, Ordering::Relaxed);
         }

@@ -27,14 +27,16 @@ impl clap::builder::TypedValueParser for StageName {
         _arg: Option<&clap::Arg>,
         value: &std::ffi::OsStr,
     ) -> Result<String, clap::Error> {
-        let name = value.to_string_lossy();
-        let name = name.trim();
-        let known = stage_names();
-        if name.is_empty() || known.contains(&name) {
-            return Ok(name.to_string());
+        let name = value.to_string_lossy().trim().to_string();
+        if name.is_empty() {
+            return Ok(name);
         }
-        let unknown = crate::stage::UnknownStage { name: name.to_string(), known: known.join(", ") };
-        Err(clap::Error::raw(clap::error::ErrorKind::InvalidValue, format!("{unknown}\n")).with_cmd(command))
+        match crate::stage::check_known(std::slice::from_ref(&name)) {
+            Ok(()) => Ok(name),
+            Err(unknown) => {
+                Err(clap::Error::raw(clap::error::ErrorKind::InvalidValue, format!("{unknown}\n")).with_cmd(command))
+            }
+        }
     }
 
     fn possible_values(&self) -> Option<Box<dyn Iterator<Item = clap::builder::PossibleValue> + '_>> {

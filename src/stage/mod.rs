@@ -316,7 +316,7 @@ pub fn check_requested(names: &[String], config: &Config) -> anyhow::Result<()> 
     Ok(())
 }
 
-fn check_known(names: &[String]) -> Result<(), UnknownStage> {
+pub(crate) fn check_known(names: &[String]) -> Result<(), UnknownStage> {
     let known = stage_names();
     match names.iter().find(|name| !known.contains(&name.as_str())) {
         Some(name) => Err(UnknownStage { name: name.clone(), known: known.join(", ") }),
