@@ -46,9 +46,9 @@ CAMERAS = [f"hdcam_12_{name}" for name in (
 LIDAR = "hdl64e_12_middle_front_roof"
 LIDAR_SHARE = 1 / 11
 SIZES = [1_000_000, 3_000_000, 10_000_000, 30_000_000]
-TARGET_PIPELINE_S = 600       # ingest + sun + weather at 30M frames
+TARGET_PIPELINE_S = 240       # ingest + sun + weather at 30M frames (issue #39)
 TARGET_RSS_MIB = 1000
-TARGET_QUERY_S = 10
+TARGET_QUERY_S = 2           # each recipe (a listing: its first page) at 30M frames
 
 
 def trips_for(frames):
@@ -136,7 +136,13 @@ REFERENCE = os.path.join(HERE, "recipes_over_labels.sql")
 PAGED = {
     "sun_in_camera_view": ("in_view.frame_id > 0", lambda row: f"in_view.frame_id > {row[5]}"),
     "rainy_night_frames": ("rainy.frame_id > 0", lambda row: f"rainy.frame_id > {row[5]}"),
+    "custom_occlusion_group": ("i.frame_id > 0", lambda row: f"i.frame_id > {row[0]}"),
+    "rainy_night_occluded_frames": ("rainy.frame_id > 0", lambda row: f"rainy.frame_id > {row[0]}"),
 }
+
+# The paged listings that read the image stage's rows. The city has none (no model runs on its
+# frames), so these are timed again after every camera frame gets a synthetic image row.
+IMAGE_LISTINGS = ["custom_occlusion_group", "rainy_night_occluded_frames"]
 
 
 def walk(db, name, sql):
@@ -207,6 +213,62 @@ def duckdb_queries(parquet):
     return times
 
 
+def fill_image_rows(catalogue):
+    """Gives every camera frame an image row as the image stage writes it (migration 0002's
+    shape), from a hash of its frame_id: occlusion 40 u^3 percent for u uniform in [0, 1)
+    (mean 10 %, 37 % of frames above 10 %), split 60/40 between cars and people; one frame in
+    a hundred blank. Returns the rows written and the seconds it took."""
+    db = sqlite3.connect(catalogue)
+    started = time.perf_counter()
+    db.executescript("""
+        INSERT INTO stage_configs (stage, version, params, first_used_at)
+        VALUES ('image', 0, '{"synthetic": "bench/city.py"}', 'now');
+        INSERT INTO runs (command, status, started_at, drivemeta_version, pid, config)
+        VALUES ('bench/city.py image rows', 'completed', 'now', 'bench', 0, '{}');
+        INSERT INTO image (frame_id, config_id, run_id, occlusion_pct, blank, model, model_sha256, class_fractions, note)
+        SELECT frame_id,
+               (SELECT max(config_id) FROM stage_configs WHERE stage = 'image'),
+               (SELECT max(run_id) FROM runs),
+               CASE WHEN blank THEN NULL ELSE 40 * u * u * u END,
+               blank, 'synthetic', 'bench',
+               CASE WHEN blank THEN NULL
+                    ELSE json_object('car', 0.24 * u * u * u, 'person', 0.16 * u * u * u, 'road', 0.5) END,
+               CASE WHEN blank THEN 'blank frame' END
+        FROM (SELECT frame_id, ((frame_id * 2654435761) % 4294967296) / 4294967296.0 AS u,
+                     (frame_id * 40503) % 100 = 0 AS blank
+              FROM frames WHERE kind = 'image');
+    """)
+    db.commit()
+    rows = db.execute("SELECT count(*) FROM image").fetchone()[0]
+    db.close()
+    return rows, time.perf_counter() - started
+
+
+def time_image_listings(catalogue, check):
+    """The image listings' first page once every camera frame has an image row; with `check`,
+    also every page, compared with the reference's single listing (over labels)."""
+    rows, seconds = fill_image_rows(catalogue)
+    db = sqlite3.connect(f"file:{catalogue}?mode=ro", uri=True)
+    result = {"image_rows": rows, "fill_s": seconds, "first_page": {}, "walks": {}}
+    recipes, reference = dict(queries()), dict(queries(REFERENCE))
+    for name in IMAGE_LISTINGS:
+        started = time.perf_counter()
+        page = db.execute(recipes[name]).fetchall()
+        result["first_page"][name] = {"seconds": time.perf_counter() - started, "rows": len(page)}
+        if check:
+            started = time.perf_counter()
+            rows = walk(db, name, recipes[name])
+            walked = time.perf_counter() - started
+            started = time.perf_counter()
+            expected = db.execute(reference[name]).fetchall()
+            result["walks"][name] = {"seconds": walked, "rows": len(rows),
+                                     "reference_s": time.perf_counter() - started}
+            if rows != expected:
+                sys.exit(f"{name}: its pages give {len(rows)} rows, the reference over labels {len(expected)}")
+    db.close()
+    return result
+
+
 def catalogue_bytes(catalogue):
     return sum(os.path.getsize(catalogue + suffix) for suffix in ("", "-wal") if os.path.exists(catalogue + suffix))
 
@@ -254,7 +316,7 @@ def plan_requests(drivemeta, catalogue, out):
     return summary[-1].strip() if summary else text.strip().splitlines()[-1]
 
 
-def bench_size(frames, args, out, keep_export=False):
+def bench_size(frames, args, out, keep_export=False, check_listings=False):
     """Every per-size step; returns a dict of measurements."""
     trips = trips_for(frames)
     manifest = os.path.join(out, f"city-{frames}.csv")
@@ -290,6 +352,7 @@ def bench_size(frames, args, out, keep_export=False):
     if keep_export:
         result["duckdb_queries"] = duckdb_queries(parquet)
     os.remove(parquet)
+    result["image_listings"] = time_image_listings(catalogue, check_listings)
     return result, catalogue
 
 
@@ -333,6 +396,24 @@ def results_markdown(meta, sizes, extras):
         for r in sizes:
             lines.append(f"| {r['frames']:,} | " + " | ".join(
                 f"{r['walks'][n]['rows']:,} rows, {r['walks'][n]['seconds']:.2f} s" for n in PAGED) + " |")
+    if sizes[0].get("image_listings"):
+        lines += ["", "The city has no image rows (no model runs on its frames), so the listings that read them "
+                  f"({', '.join(IMAGE_LISTINGS)}) were timed again after export with a synthetic image row for every "
+                  "camera frame (`fill_image_rows`: mean occlusion 10 %, 37 % of frames above 10 %): their first page; "
+                  "at the first size also every page, the same rows as the reference over `labels` (checked), and "
+                  "that reference's time:", "",
+                  "| frames | image rows | " + " | ".join(f"{n} first page" for n in IMAGE_LISTINGS) + " |",
+                  "|---:|---:|" + "---:|" * len(IMAGE_LISTINGS)]
+        for r in sizes:
+            listing = r["image_listings"]
+            lines.append(f"| {r['frames']:,} | {listing['image_rows']:,} | " + " | ".join(
+                f"{listing['first_page'][n]['rows']:,} rows, {listing['first_page'][n]['seconds']:.3f} s"
+                for n in IMAGE_LISTINGS) + " |")
+        walks = sizes[0]["image_listings"]["walks"]
+        for n in IMAGE_LISTINGS:
+            if n in walks:
+                lines.append(f"\nEvery page of {n} at {sizes[0]['frames']:,} frames: {walks[n]['rows']:,} rows, "
+                             f"{walks[n]['seconds']:.2f} s; the reference over `labels`: {walks[n]['reference_s']:.2f} s.")
     reference = list(sizes[0].get("reference_queries", {}))
     if reference:
         lines += ["", "The aggregate recipes read `label_cells`. The recipes as they were before it, all over "
@@ -361,12 +442,15 @@ def results_markdown(meta, sizes, extras):
     largest = sizes[-1]
     pipeline = largest["ingest"]["wall"] + largest["sun"]["wall"] + largest["weather"]["wall"]
     max_rss = max(r[s]["rss"] for r in sizes for s in ("ingest", "sun", "weather", "export"))
-    slowest = max(largest["queries"].items(), key=lambda kv: kv[1])
+    timed = dict(largest["queries"])
+    for name, page in largest.get("image_listings", {}).get("first_page", {}).items():
+        timed[f"{name} (image rows)"] = page["seconds"]
+    slowest = max(timed.items(), key=lambda kv: kv[1])
     scale_note = "" if largest["frames"] >= PIT30M_FRAMES else f" (this run's largest size is {largest['frames']:,} frames, not 30 million)"
     verdict = lambda ok: "met" if ok else "**missed**"  # noqa: E731
     lines += ["", f"## Targets at the largest size{scale_note}", "",
               "| target | measured | |", "|---|---:|---|",
-              f"| ingest + sun + weather under {TARGET_PIPELINE_S // 60} min | {pipeline:.0f} s | "
+              f"| ingest + sun + weather under {TARGET_PIPELINE_S} s | {pipeline:.0f} s | "
               f"{verdict(pipeline < TARGET_PIPELINE_S)}{'' if pipeline < TARGET_PIPELINE_S else f' by {pipeline - TARGET_PIPELINE_S:.0f} s'} |",
               f"| peak RSS under {TARGET_RSS_MIB} MB at every step | {max_rss:.0f} MiB | {verdict(max_rss * 1.048576 < TARGET_RSS_MIB)} |",
               f"| each query under {TARGET_QUERY_S} s | slowest: {slowest[0]} {slowest[1]:.1f} s | "
@@ -415,7 +499,8 @@ def main():
     extras = {"notes": args.note}
     for i, frames in enumerate(sizes):
         print(f"city: {frames:,} frames ...", flush=True)
-        result, catalogue = bench_size(frames, args, args.out, keep_export=i == len(sizes) - 1)
+        result, catalogue = bench_size(frames, args, args.out, keep_export=i == len(sizes) - 1,
+                                         check_listings=i == 0)
         results.append(result)
         if i == 0:
             started = time.perf_counter()

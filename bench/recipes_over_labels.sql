@@ -107,7 +107,7 @@ SELECT frame_id, trip_id, sensor, time_utc, precipitation_mm_h,
        round(image_occlusion_pct, 1) AS image_occlusion_pct
 FROM labels
 WHERE kind = 'image' AND sun_altitude_deg < -6 AND precipitation_mm_h > 0.1 AND image_occlusion_pct > 10
-ORDER BY time_utc, frame_id;
+ORDER BY frame_id;
 
 -- name: trip_summary
 -- One row per trip: frames by kind, first and last frame, duration, night and rain shares,

@@ -63,8 +63,8 @@ class Results(unittest.TestCase):
         sizes = [self.size(1_000_000, 12.0, 0.4), self.size(30_000_000, 700.0, 12.5)]
         text = city.results_markdown(meta, sizes, extras)
         self.assertIn("| 30,000,000 | 1,343 |", text)
-        self.assertIn("**missed** by 100 s", text)          # 700 s > 600 s
-        self.assertIn("low_sun_share_per_trip 12.5 s | **missed** by 2.5 s", text)
+        self.assertIn("**missed** by 460 s", text)          # 700 s > 240 s
+        self.assertIn("low_sun_share_per_trip 12.5 s | **missed** by 10.5 s", text)
         self.assertIn("| peak RSS under 1000 MB at every step | 90 MiB | met |", text)
         # The sun rows: 1,000,000 frames in 4 s, against the baselines' rates.
         self.assertIn("| drivemeta `run --stages sun` | 1,000,000 | 250,000 | 1 |", text)
@@ -73,8 +73,16 @@ class Results(unittest.TestCase):
         self.assertIn("**extrapolated**", text)
         self.assertIn("- a note", text)
         # Under the targets: met.
-        text = city.results_markdown(meta, [self.size(30_000_000, 300.0, 2.0)], extras)
+        text = city.results_markdown(meta, [self.size(30_000_000, 230.0, 1.5)], extras)
         self.assertNotIn("missed", text)
+        # A listing's first page over the synthetic image rows counts among the queries.
+        slow = self.size(30_000_000, 230.0, 1.5)
+        slow["image_listings"] = {"image_rows": 27, "fill_s": 1.0, "walks": {}, "first_page": {
+            "custom_occlusion_group": {"rows": 27, "seconds": 2.5},
+            "rainy_night_occluded_frames": {"rows": 3, "seconds": 0.1}}}
+        text = city.results_markdown(meta, [slow], extras)
+        self.assertIn("| 30,000,000 | 27 | 27 rows, 2.500 s | 3 rows, 0.100 s |", text)
+        self.assertIn("slowest: custom_occlusion_group (image rows) 2.5 s | **missed** by 0.5 s", text)
         self.assertIn("(this run's largest size", city.results_markdown(meta, [self.size(1_000, 1.0, 0.1)], extras))
 
     def test_queries_are_read_from_the_docs(self):

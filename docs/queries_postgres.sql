@@ -163,15 +163,18 @@ ORDER BY hour_utc;
 -- Recompute an occlusion share with your own class group from the per-class pixel fractions
 -- the image stage stores (no model run): here vehicles only, leaving people out. Change the
 -- IN list to any class names of your model's card. Blank frames have no fractions: left out.
+-- A page of 10,000 rows in frame order: for the next, replace 0 with the last row's
+-- frame_id. It walks the image rows, not every frame.
 SELECT l.frame_id, l.trip_id, l.time_utc,
        round(100 * coalesce((SELECT sum(c.value::float8) FROM jsonb_each_text(i.class_fractions::jsonb) c
                              WHERE c.key IN ('car', 'truck', 'bus', 'train', 'motorcycle', 'bicycle')), 0)::numeric, 3)
            AS vehicle_occlusion_pct,
        l.image_occlusion_pct
-FROM labels l
-JOIN image i ON i.frame_id = l.frame_id
-WHERE i.blank = 0
-ORDER BY l.frame_id;
+FROM image AS i
+CROSS JOIN labels AS l
+WHERE l.frame_id = i.frame_id AND i.blank = 0 AND i.frame_id > 0
+ORDER BY i.frame_id
+LIMIT 10000;
 
 -- name: sun_glare_frames
 -- Camera frames with glare (saturated blobs of at least 0.05 % of the frame: the quality
@@ -203,13 +206,21 @@ ORDER BY month;
 -- name: rainy_night_occluded_frames
 -- Several conditions at once: camera frames at night (sun below -6 degrees), in rain (above
 -- 0.1 mm/h) with more than 10 percent of the image on dynamic objects. Needs the sun, weather
--- and image stages.
-SELECT frame_id, trip_id, sensor, time_utc, precipitation_mm_h,
-       round(sun_altitude_deg::numeric, 1) AS sun_altitude_deg,
-       round(image_occlusion_pct::numeric, 1) AS image_occlusion_pct
-FROM labels
-WHERE kind = 'image' AND sun_altitude_deg < -6 AND precipitation_mm_h > 0.1 AND image_occlusion_pct > 10
-ORDER BY time_utc, frame_id;
+-- and image stages. A page of 10,000 rows in frame order: for the next, replace 0 with the
+-- last row's frame_id. It walks the rainy frames' index and tests the image and sun rows
+-- (their tables, not the view) before it builds a row of `labels`.
+SELECT l.frame_id, l.trip_id, l.sensor, l.time_utc, l.precipitation_mm_h,
+       round(l.sun_altitude_deg::numeric, 1) AS sun_altitude_deg,
+       round(l.image_occlusion_pct::numeric, 1) AS image_occlusion_pct
+FROM weather AS rainy
+JOIN image AS occluded ON occluded.frame_id = rainy.frame_id
+JOIN sun AS night ON night.frame_id = rainy.frame_id
+JOIN labels AS l ON l.frame_id = rainy.frame_id
+WHERE rainy.precipitation_mm_h > 0.1 AND rainy.frame_id > 0
+  AND occluded.occlusion_pct > 10 AND night.altitude_deg < -6
+  AND l.kind = 'image'
+ORDER BY rainy.frame_id
+LIMIT 10000;
 
 -- name: trip_summary
 -- One row per trip: frames by kind, first and last frame, duration, night and rain shares,

@@ -116,6 +116,10 @@ fn every_recipe_runs_and_gives_the_known_answers(db: Db) {
         ],
         "vehicles only: frame 1 loses its 8% of people"
     );
+    let custom_pages = walk(&catalogue, &recipes, "custom_occlusion_group", "i.frame_id > 0", |row| {
+        format!("i.frame_id > {}", frame_id(&row[0]))
+    });
+    assert_eq!(custom_pages, custom);
     assert_eq!(
         run("heavy_occlusion_by_hour"),
         vec![
@@ -194,8 +198,13 @@ fn every_recipe_runs_and_gives_the_known_answers(db: Db) {
         format!("rainy.frame_id > {}", frame_id(&row[5]))
     });
     assert_eq!(rainy_pages, rainy);
+    let occluded = run("rainy_night_occluded_frames");
+    let occluded_pages = walk(&catalogue, &recipes, "rainy_night_occluded_frames", "rainy.frame_id > 0", |row| {
+        format!("rainy.frame_id > {}", frame_id(&row[0]))
+    });
+    assert_eq!(occluded_pages, occluded);
     assert_eq!(
-        run("rainy_night_occluded_frames"),
+        occluded,
         vec![vec![
             Value::Integer(1),
             text("2017-06-21-dawn-0f3a"),
