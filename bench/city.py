@@ -321,7 +321,7 @@ def bench_size(frames, args, out, keep_export=False, check_listings=False):
     trips = trips_for(frames)
     manifest = os.path.join(out, f"city-{frames}.csv")
     catalogue = os.path.join(out, f"city-{frames}.sqlite")
-    for suffix in ("", "-wal", "-shm"):
+    for suffix in ("", "-wal", "-shm", ".checked", ".lock"):
         if os.path.exists(catalogue + suffix):
             os.remove(catalogue + suffix)
     started = time.perf_counter()
@@ -511,7 +511,7 @@ def main():
             extras["skyfield_fps"] = skyfield_sample(catalogue, extras["skyfield_frames"])
         if i == len(sizes) - 1:
             extras["plan"] = plan_requests(args.drivemeta, catalogue, args.out)
-        for suffix in ("", "-wal", "-shm"):
+        for suffix in ("", "-wal", "-shm", ".checked", ".lock"):
             if os.path.exists(catalogue + suffix) and i < len(sizes) - 1:
                 os.remove(catalogue + suffix)
         print(json.dumps(result), flush=True)

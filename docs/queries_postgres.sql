@@ -71,8 +71,8 @@ FROM label_cells;
 -- Frames in falling snow at night (the weather stage's condition 'snow', the sun stage's
 -- time_of_day 'night': the sun more than 6 degrees below the horizon), with the snow on the
 -- ground, in frame order (new frames come last). A page of 10,000 rows: for the next,
--- replace 0 with the last row's frame_id. It walks the weather rows in frame order: where
--- snow is rare, a page reads many rows.
+-- replace 0 with the last row's frame_id. It walks the snowy frames' index (migration
+-- 0014), not every weather row.
 SELECT l.trip_id, l.sensor, l.time_utc, l.snowfall_cm_h, l.snow_depth_cm,
        round(l.sun_altitude_deg::numeric, 1) AS sun_altitude_deg, l.frame_id
 FROM weather AS snowy

@@ -33,7 +33,7 @@
 //! max_pixels = 100000000
 //! ```
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use anyhow::Context;
 use serde::{Deserialize, Serialize};
@@ -90,15 +90,6 @@ impl Default for RunSection {
             reconnect_s: 120.0,
             batch_attempts: 5,
             retry_backoff_s: 1.0,
-        }
-    }
-}
-
-/// Makes relative paths relative to `base` (the configuration file's folder).
-pub(crate) fn resolve_relative<const N: usize>(base: &Path, paths: [&mut Option<PathBuf>; N]) {
-    for path in paths.into_iter().flatten() {
-        if path.is_relative() {
-            *path = base.join(&*path);
         }
     }
 }

@@ -20,11 +20,11 @@ use tokio::sync::{Semaphore, mpsc};
 use tokio::task::JoinSet;
 use tokio_util::sync::CancellationToken;
 
-use crate::catalogue::{Catalogue, ClaimedFrame, Selection, StageStore};
-use crate::frame::Frame;
+use crate::catalogue::{Catalogue, ClaimedFrame, StageStore};
+use crate::contract::{BatchError, Frame, FrameOutcome, Selection};
 use crate::progress::Progress;
 use crate::retry::jittered_backoff;
-use crate::stage::{BatchError, FrameOutcome, Stage};
+use crate::stage::Stage;
 
 /// How a run works through the stages.
 #[derive(Clone)]
@@ -403,7 +403,7 @@ fn complete(ids: &[i64], outcomes: Vec<FrameOutcome>) -> Vec<FrameOutcome> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::stage::Value;
+    use crate::contract::Value;
 
     #[test]
     fn complete_fills_gaps_and_drops_strangers() {

@@ -9,6 +9,7 @@ use sqlx::Row;
 
 use super::{Backend, Catalogue, now_text};
 use crate::lidar::calibration::KittiCalibration;
+use crate::lidar::camera_views::{CameraFrame, CameraView, CameraViewSource, ImageResult};
 
 /// A stored calibration.
 #[derive(Debug, Clone, PartialEq)]
@@ -34,39 +35,6 @@ pub enum CalibrationChange {
     Replaced {
         cleared: u64,
     },
-}
-
-/// A camera frame that can label a sweep, and the state of its image-stage result.
-#[derive(Debug, Clone, PartialEq)]
-pub struct CameraView {
-    pub camera_sensor: String,
-    pub calibration_pk: i64,
-    pub calibration: KittiCalibration,
-    /// The camera frame nearest in time, within the allowed offset; `None`: there is none.
-    pub frame: Option<CameraFrame>,
-}
-
-#[derive(Debug, Clone, PartialEq)]
-pub struct CameraFrame {
-    pub frame_id: i64,
-    /// Camera time minus sweep time.
-    pub offset_ns: i64,
-    pub image: ImageResult,
-}
-
-/// The image stage's result for a camera frame.
-#[derive(Debug, Clone, PartialEq)]
-pub enum ImageResult {
-    /// No image row yet.
-    Missing,
-    /// A row from another model than the one configured now.
-    OtherModel {
-        sha256: String,
-    },
-    Blank,
-    /// A row without a class map (`[image] class_maps` was off for this sensor).
-    NoClassMap,
-    ClassMap(Vec<u8>),
 }
 
 /// Deletes the camera-method LiDAR results of `lidar_sensor`'s sweeps in `trip` (every trip
@@ -282,6 +250,23 @@ fn stored(json: String, calibration_pk: i64) -> anyhow::Result<KittiCalibration>
             "stored calibration {calibration_pk} is unreadable ({e}); add it again with `drivemeta calibration add`"
         )
     })
+}
+
+/// The LiDAR stage's camera method reads its views through this, one read per batch.
+#[async_trait::async_trait]
+impl CameraViewSource for Catalogue {
+    async fn camera_views(
+        &self,
+        sweeps: &[i64],
+        max_offset_ns: i64,
+        model_sha256: &str,
+    ) -> anyhow::Result<Vec<Vec<CameraView>>> {
+        Catalogue::camera_views(self, sweeps, max_offset_ns, model_sha256).await
+    }
+
+    async fn has_calibrations(&self) -> anyhow::Result<bool> {
+        Ok(!self.calibrations().await?.is_empty())
+    }
 }
 
 #[cfg(test)]

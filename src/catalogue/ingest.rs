@@ -12,7 +12,7 @@ use sqlx::{Postgres, Row, Sqlite, SqliteConnection};
 
 use super::rollup::{self, CellKey, FrameDeltas};
 use super::{Backend, Catalogue, CatalogueError, Dialect, now_text, postgres};
-use crate::frame::FrameKind;
+use crate::contract::FrameKind;
 use crate::timescale::UtcNanos;
 
 /// A validated manifest row.

@@ -94,21 +94,20 @@ mod stage_store;
 mod status;
 mod weather_cache;
 
-pub use calibrations::{CalibrationChange, CameraFrame, CameraView, ImageResult, StoredCalibration};
+pub use calibrations::{CalibrationChange, StoredCalibration};
 pub use copy::CopyCounts;
 pub use error_text::{error_chain_text, sql_text};
 pub use ingest::{IngestRow, IngestWriter, Rejection};
 pub use location::{Location, PostgresUrl};
 pub use lock::{LockError, RunLock, lock_path};
-pub use models::{RegisteredModel, Registration};
+pub use models::Registration;
 pub use outcomes::WrongWidth;
 pub use postgres::{SessionLimits, WorkerRecord};
 pub use reader::{CatalogueReader, ReadError};
 pub use schema::labels_columns;
-pub use selection::Selection;
-pub use stage_store::{ClaimedFrame, PendingPosition, PendingScan, StageStore, StageStoreError};
+pub use stage_store::{ClaimedFrame, StageStore, StageStoreError};
 pub use status::{FailureReason, Readiness, RunRecord, StageStatus, Status, WeatherCoverage};
-pub use weather_cache::{CachedHour, Claim, ClaimKeeper, FetchedDay, WeatherCache, WeatherCacheError};
+pub use weather_cache::{ClaimKeeper, WeatherCache, WeatherCacheError};
 
 use std::io::Read;
 use std::path::{Path, PathBuf};

@@ -7,17 +7,7 @@ use std::path::PathBuf;
 use sqlx::Row;
 
 use super::{Backend, Catalogue, now_text};
-use crate::model::Card;
-
-/// A model as registered.
-#[derive(Debug, Clone, PartialEq)]
-pub struct RegisteredModel {
-    pub name: String,
-    pub path: PathBuf,
-    pub sha256: String,
-    pub card: Card,
-    pub added_at: String,
-}
+use crate::model::{Card, ModelRegistry, RegisteredModel};
 
 /// What registering did.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -95,4 +85,20 @@ fn registered(row: [String; 5]) -> anyhow::Result<RegisteredModel> {
         .and_then(Card::validate)
         .map_err(|e| anyhow::anyhow!("the stored card of model '{name}' is unreadable ({e}); register it again"))?;
     Ok(RegisteredModel { name, path: PathBuf::from(path), sha256, card, added_at })
+}
+
+/// The image and LiDAR stages look their models up through this.
+#[async_trait::async_trait]
+impl ModelRegistry for Catalogue {
+    async fn model(&self, name: &str) -> anyhow::Result<Option<RegisteredModel>> {
+        Catalogue::model(self, name).await
+    }
+
+    async fn models(&self) -> anyhow::Result<Vec<RegisteredModel>> {
+        Catalogue::models(self).await
+    }
+
+    fn location(&self) -> String {
+        Catalogue::location(self).to_string()
+    }
 }

@@ -4,7 +4,7 @@
 //! configuration, so that `labels` never shows a value the current configuration would not
 //! produce). The backends differ only in how they send these to their database.
 
-use crate::stage::{FrameOutcome, StageTable, Value, Written};
+use crate::contract::{FrameOutcome, StageTable, Value, Written};
 
 /// The failure row upsert, in SQLite's placeholders (through [`super::Dialect::sql`] on
 /// PostgreSQL). Attempts add up while the configuration stays the same and start again

@@ -21,8 +21,8 @@
 
 use std::collections::HashMap;
 
-use crate::frame::FrameKind;
-use crate::stage::{Aggregate, Measure, StageTable, Test, Value, tables};
+use crate::contract::{Aggregate, FrameKind, Measure, StageTable, Test, Value};
+use crate::stage::tables;
 
 use super::Dialect;
 use super::schema::{unix_seconds_sql, utc_text_sql};
@@ -584,7 +584,7 @@ mod tests {
                     }
                 }
                 if let Test::Is(class) = measure.test {
-                    assert_eq!(column.ty, crate::stage::SqlType::Text, "{}: a class of a text column", measure.name);
+                    assert_eq!(column.ty, crate::contract::SqlType::Text, "{}: a class of a text column", measure.name);
                     let check = column.check.unwrap_or_default();
                     assert!(check.contains(&format!("'{class}'")), "{}: {class} is not one of {check}", measure.name);
                     assert_eq!(measure.aggregate, Aggregate::Count, "{}: a text has no sum", measure.name);

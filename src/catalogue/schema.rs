@@ -1,4 +1,4 @@
-//! The schema parts made from the stages' declarations ([`crate::stage::STAGES`]): each
+//! The schema parts made from the stages' declarations ([`crate::stage::TABLES`]): each
 //! stage's table on a catalogue that lacks it (and columns its declaration added since),
 //! and the `labels` view, replaced when the declarations change. Both are brought up to date
 //! when a catalogue is opened for writing, after the migrations, in one transaction.
@@ -9,7 +9,8 @@
 use sqlx::{PgConnection, Row, SqliteConnection};
 
 use super::{Dialect, rollup};
-use crate::stage::{Column, Label, LabelType, Need, SqlType, StageTable, tables};
+use crate::contract::{Column, Label, LabelType, Need, SqlType, StageTable};
+use crate::stage::tables;
 
 /// The `labels` columns taken from `frames` (and its trip and sensor), before the stages'.
 const FRAME_LABELS: &[(&str, LabelType)] = &[
@@ -227,14 +228,24 @@ pub(super) async fn sqlite_changes(connection: &mut SqliteConnection) -> Result<
             .await?;
         if existing.is_empty() {
             changes.push(create_table_sql(table, Dialect::Sqlite));
-            continue;
         }
-        for column in table.columns.iter().filter(|c| !existing.iter().any(|e| e == c.name)) {
+        for column in table.columns.iter().filter(|c| !existing.is_empty() && !existing.iter().any(|e| e == c.name)) {
             changes.push(format!(
                 "ALTER TABLE {} ADD COLUMN {}",
                 table.name,
                 column_sql(column, Dialect::Sqlite, true)
             ));
+        }
+        // After the columns: a declared index may cover a column added just now.
+        for index in table.indexes {
+            let exists: bool =
+                sqlx::query_scalar("SELECT count(*) > 0 FROM sqlite_master WHERE type = 'index' AND name = ?")
+                    .bind(index.name)
+                    .fetch_one(&mut *connection)
+                    .await?;
+            if !exists {
+                changes.push(index.create_sql(table.name));
+            }
         }
     }
     let view: Option<String> =
@@ -280,6 +291,11 @@ async fn pg_columns(connection: &mut PgConnection, table: &str) -> Result<Vec<St
     .await
 }
 
+/// Whether the catalogue's schema has an index of this name.
+async fn pg_has_index(connection: &mut PgConnection, name: &str) -> Result<bool, sqlx::Error> {
+    sqlx::query_scalar("SELECT to_regclass($1) IS NOT NULL").bind(name).fetch_one(&mut *connection).await
+}
+
 /// The labels view's comment: the SQL it was made from (see [`ensure_postgres`]).
 async fn pg_labels_comment(connection: &mut PgConnection) -> Result<Option<String>, sqlx::Error> {
     Ok(sqlx::query("SELECT obj_description(to_regclass('labels'), 'pg_class')")
@@ -311,6 +327,11 @@ pub(super) async fn postgres_up_to_date(connection: &mut PgConnection) -> Result
         if existing.is_empty() || table.columns.iter().any(|c| !existing.iter().any(|e| e == c.name)) {
             return Ok(false);
         }
+        for index in table.indexes {
+            if !pg_has_index(connection, index.name).await? {
+                return Ok(false);
+            }
+        }
     }
     if pg_labels_comment(connection).await?.as_deref() != Some(labels_view_sql(Dialect::Postgres).as_str()) {
         return Ok(false);
@@ -337,6 +358,11 @@ pub(super) async fn ensure_postgres(connection: &mut PgConnection) -> Result<(),
                 table.name,
                 column_sql(column, Dialect::Postgres, true)
             ));
+        }
+        for index in table.indexes {
+            if !pg_has_index(&mut transaction, index.name).await? {
+                statements.push(index.create_sql(table.name));
+            }
         }
         for statement in statements {
             sqlx::query(sqlx::AssertSqlSafe(statement)).execute(&mut *transaction).await?;

@@ -1,26 +1,7 @@
-//! Which frames a stage run works on, and the SQL fragments of that choice that read the
-//! same in both dialects (the backends' claim queries are built from them).
+//! The SQL fragments of a [`Selection`] (which frames a stage run works on) that read the
+//! same in both dialects: the backends' claim queries are built from them.
 
-use crate::frame::FrameKind;
-use crate::stage::StageTable;
-
-/// Which frames a stage run works on.
-#[derive(Debug, Clone)]
-pub struct Selection {
-    pub stage: &'static str,
-    pub table: &'static StageTable,
-    /// The stage's current configuration; `None` when it never ran with it (status only).
-    pub config_id: Option<i64>,
-    pub kinds: &'static [FrameKind],
-    /// Claim frames' file paths (stages that read files).
-    pub with_path: bool,
-    /// Claim the earlier stages' columns the stage needs ([`StageTable::needs`]).
-    pub with_upstream: bool,
-    /// Restrict to these trips (keys); empty means all.
-    pub trip_keys: Vec<i64>,
-    pub retry_failed: bool,
-    pub max_attempts: u32,
-}
+use crate::contract::Selection;
 
 impl Selection {
     /// The joins of the needed upstream tables (`n0`, `n1`, ...; a join costs half what a

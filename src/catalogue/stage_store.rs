@@ -1,6 +1,6 @@
 //! The interface between the runner and a catalogue backend for one stage run: claims of
 //! pending frames and the batch writer ([`StageStore`]), and a read-only walk over pending
-//! frames ([`PendingScan`]). `sqlite` and `postgres` implement both; the runner and the
+//! frames ([`PendingScan`], declared in the contract). `sqlite` and `postgres` implement both; the runner and the
 //! stages see only these traits.
 //!
 //! Pending for a stage = applicable frames without a row of the current configuration in the
@@ -15,11 +15,9 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use super::postgres::stage_store::{PgPendingScan, PgStageStore};
-use super::selection::Selection;
 use super::sqlite::SqliteStageStore;
 use super::{Backend, Catalogue, Location};
-use crate::frame::Frame;
-use crate::stage::{FrameOutcome, Written};
+use crate::contract::{Frame, FrameOutcome, PendingFrames, PendingScan, Selection, StoreError, Written};
 
 /// A frame handed to a stage, and whether it carries a failure row to clear on success.
 #[derive(Debug, Clone)]
@@ -28,21 +26,22 @@ pub struct ClaimedFrame {
     pub had_failure: bool,
 }
 
-/// Where and when a pending frame was taken (what `run --plan` needs).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct PendingPosition {
-    pub frame_id: i64,
-    pub lat: Option<f64>,
-    pub lon: Option<f64>,
-    pub unix_seconds: f64,
-}
-
 #[derive(Debug, thiserror::Error)]
 pub enum StageStoreError {
     #[error("catalogue {path}: {source}")]
     Sqlite { path: PathBuf, source: rusqlite::Error },
     #[error("catalogue {catalogue}: {}", super::sql_text(source))]
     Postgres { catalogue: Location, source: sqlx::Error },
+}
+
+impl From<StageStoreError> for StoreError {
+    fn from(error: StageStoreError) -> StoreError {
+        let connection_lost = match &error {
+            StageStoreError::Sqlite { .. } => false,
+            StageStoreError::Postgres { source, .. } => super::postgres::is_connection_loss(source),
+        };
+        StoreError { message: error.to_string(), connection_lost }
+    }
 }
 
 /// Claims and writes for one stage run. A backend's store is shared by the run's tasks
@@ -101,14 +100,6 @@ pub trait StageStore: Send + Sync {
     }
 }
 
-/// A read-only walk over a stage's pending frames (`run --plan`, the weather stage's
-/// planning): nothing is claimed, and frames other workers hold are included.
-#[async_trait::async_trait]
-pub trait PendingScan: Send + Sync {
-    /// Up to `limit` pending frames after `after`, in `frame_id` order.
-    async fn positions(&self, after: i64, limit: usize) -> Result<Vec<PendingPosition>, StageStoreError>;
-}
-
 impl Catalogue {
     /// Opens the claims and the writer for one stage run by `run_id`. `lease`: how long a
     /// claim on a shared catalogue holds its frames without a heartbeat.
@@ -134,5 +125,12 @@ impl Catalogue {
                 Box::new(PgPendingScan { pool: pg.pool.clone(), selection, catalogue: self.location.clone() })
             }
         })
+    }
+}
+
+/// What the weather stage plans its requests from: the catalogue's pending frames.
+impl PendingFrames for Catalogue {
+    fn pending_scan(&self, selection: Selection) -> Result<Box<dyn PendingScan>, StoreError> {
+        Catalogue::pending_scan(self, selection).map_err(StoreError::from)
     }
 }

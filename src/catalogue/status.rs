@@ -2,7 +2,8 @@
 
 use sqlx::Row;
 
-use super::{Backend, Catalogue, CatalogueError, Selection, WorkerRecord};
+use super::{Backend, Catalogue, CatalogueError, WorkerRecord};
+use crate::contract::Selection;
 
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct FailureReason {

@@ -19,9 +19,11 @@ use std::time::Duration;
 use sqlx::Row;
 
 use super::{Backend, Catalogue, Dialect, now_text};
+use crate::contract::StoreError;
 use crate::weather::HourlyWeather;
 use crate::weather::conditions::CodeTable;
 use crate::weather::open_meteo::CallLimits;
+use crate::weather::store::{CACHE_VARIABLES, CachedHour, Claim, FetchedDay, WeatherStore};
 
 #[derive(Debug, thiserror::Error)]
 #[error("weather cache in {catalogue}: {message}")]
@@ -38,54 +40,6 @@ pub struct WeatherCache {
     catalogue: Catalogue,
     /// Who this process is in `weather_claims`: host, pid and start time.
     holder: String,
-}
-
-/// A cached hour with the position it was fetched for.
-#[derive(Debug, Clone, PartialEq)]
-pub struct CachedHour {
-    pub latitude: f64,
-    pub longitude: f64,
-    pub weather: HourlyWeather,
-}
-
-/// One fetched (location, UTC day) of the cache.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct FetchedDay {
-    pub day: i64,
-    /// Of the day's 24 hours, how many came back absent or with a null.
-    pub missing_hours: u32,
-    /// When it was (last) fetched, Unix seconds.
-    pub fetched_at_s: Option<f64>,
-    /// The set of variables it was fetched with ([`CACHE_VARIABLES`] now).
-    pub variables: u32,
-}
-
-impl FetchedDay {
-    /// Whether its missing hours are final: it was fetched when the day had ended at least
-    /// `recheck_s` before (the archive fills its latest days over about five days; what is
-    /// still missing after that stays missing).
-    pub fn gaps_final(&self, recheck_s: f64) -> bool {
-        self.missing_hours == 0
-            || self.fetched_at_s.is_some_and(|at| at - ((self.day + 1) * 86_400) as f64 >= recheck_s)
-    }
-
-    /// Whether a run that started at `since_s` needs no request for it: fetched in this run
-    /// already, or with the variables asked for now and complete or with final gaps.
-    pub fn settled(&self, since_s: f64, recheck_s: f64) -> bool {
-        (!self.outdated() && self.gaps_final(recheck_s)) || self.fetched_at_s.is_some_and(|at| at >= since_s)
-    }
-
-    /// Fetched with an older set of variables than drivemeta asks for now.
-    pub fn outdated(&self) -> bool {
-        self.variables < CACHE_VARIABLES
-    }
-}
-
-/// What a claim got: the pairs this worker is to fetch, and how many another one is fetching.
-#[derive(Debug, Clone, PartialEq, Default)]
-pub struct Claim {
-    pub mine: Vec<(String, i64)>,
-    pub held_elsewhere: usize,
 }
 
 impl Catalogue {
@@ -125,11 +79,6 @@ const HOUR_COLUMNS: [&str; 12] = [
     "snowfall_cm_h",
     "snow_depth_cm",
 ];
-
-/// The set of variables the cache's days are fetched with now (`weather_fetches.variables`):
-/// 1, the five fields; 2, with the present weather and snow. A day of an older set is fetched
-/// again.
-pub const CACHE_VARIABLES: u32 = 2;
 
 /// Rows per insert statement (at most 15 parameters each).
 const ROWS_PER_INSERT: usize = 32;
@@ -613,6 +562,70 @@ const ADVISORY_XACT_LOCK: &str = "SELECT set_config('idle_in_transaction_session
 /// The lock that serialises the claims and stores of `provider`.
 fn claims_lock(provider: &str) -> String {
     format!("drivemeta weather claims {provider}")
+}
+
+/// Open-Meteo's provider reads and fills the cache through this (the stage holds no
+/// catalogue): each call is the method of the same name above, its error told as the
+/// contract's [`StoreError`].
+#[async_trait::async_trait]
+impl WeatherStore for WeatherCache {
+    async fn fetched_days(&self, provider: &str, location: &str, days: &[i64]) -> Result<Vec<FetchedDay>, StoreError> {
+        Ok(WeatherCache::fetched_days(self, provider, location, days).await?)
+    }
+
+    async fn claim(
+        &self,
+        provider: &str,
+        pairs: &[(String, i64)],
+        ttl: Duration,
+        since_s: f64,
+    ) -> Result<Claim, StoreError> {
+        Ok(WeatherCache::claim(self, provider, pairs, ttl, since_s).await?)
+    }
+
+    async fn release_claims(&self, provider: &str) -> Result<(), StoreError> {
+        Ok(WeatherCache::release_claims(self, provider).await?)
+    }
+
+    async fn reserve_call(
+        &self,
+        provider: &str,
+        weight: f64,
+        limits: CallLimits,
+    ) -> Result<Result<Duration, String>, StoreError> {
+        Ok(WeatherCache::reserve_call(self, provider, weight, limits).await?)
+    }
+
+    async fn store(
+        &self,
+        provider: &str,
+        location: &str,
+        position: (f64, f64),
+        days: &[(i64, u32)],
+        hours: &[HourlyWeather],
+    ) -> Result<(), StoreError> {
+        Ok(WeatherCache::store(self, provider, location, position, days, hours).await?)
+    }
+
+    async fn hours(
+        &self,
+        provider: &str,
+        location: &str,
+        from_hour: i64,
+        to_hour: i64,
+    ) -> Result<Vec<CachedHour>, StoreError> {
+        Ok(WeatherCache::hours(self, provider, location, from_hour, to_hour).await?)
+    }
+
+    fn keep_claims(&self, ttl: Duration) -> Box<dyn Send> {
+        Box::new(WeatherCache::keep_claims(self, ttl))
+    }
+}
+
+impl From<WeatherCacheError> for StoreError {
+    fn from(error: WeatherCacheError) -> StoreError {
+        StoreError { connection_lost: error.connection_lost, message: error.to_string() }
+    }
 }
 
 #[cfg(test)]

@@ -1,16 +1,19 @@
 //! `drivemeta run`: annotate pending frames.
 
 use std::path::PathBuf;
+use std::sync::Arc;
 use std::time::Duration;
 
 use super::exit::Outcome;
 use super::{Cli, exit, progress, shutdown_on_signals};
 
-use crate::catalogue::{Catalogue, RunLock, Selection, SessionLimits};
+use crate::catalogue::{Catalogue, RunLock, SessionLimits};
 use crate::config::Config;
+use crate::contract::Selection;
+use crate::pipeline::{registry, requested_stage_names};
 use crate::progress::counted;
 use crate::runner::{RunOptions, run_stages};
-use crate::stage::{registry, requested_stage_names, stage_names};
+use crate::stage::stage_names;
 use crate::weather::open_meteo_provider::{Needed, OpenMeteo};
 
 /// A `--stages` value: one stage's name, spaces around it ignored (an empty one is dropped).
@@ -92,7 +95,7 @@ pub async fn execute(cli: &Cli, args: &RunArgs) -> anyhow::Result<u8> {
     };
     // Unknown, or named but nothing to run it with: said once, before the catalogue is even
     // opened (exit 64).
-    crate::stage::check_requested(&stage_names, &config)?;
+    crate::pipeline::check_requested(&stage_names, &config)?;
     let workers = args
         .workers
         .or(config.run.workers)
@@ -279,8 +282,9 @@ async fn plan(
         say!("nothing to plan: the weather providers ({}) send no requests", config.weather.providers.join(", "));
         return Ok(exit::OK);
     }
-    let open_meteo = OpenMeteo::new(&config.weather.open_meteo.clone().unwrap_or_default(), catalogue)
-        .map_err(|e| anyhow::anyhow!(e))?;
+    let open_meteo =
+        OpenMeteo::new(&config.weather.open_meteo.clone().unwrap_or_default(), Arc::new(catalogue.weather_cache()))
+            .map_err(|e| anyhow::anyhow!(e))?;
     let config_id = catalogue.find_stage_config(stage.name(), stage.version(), &stage.params().to_string()).await?;
     // The plan reads only positions: no paths, no sun.
     let selection = Selection {

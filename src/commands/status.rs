@@ -5,7 +5,8 @@ use std::path::PathBuf;
 use super::{Cli, exit};
 use crate::catalogue::{Catalogue, Readiness, RunLock, StageStatus};
 use crate::config::Config;
-use crate::stage::{registry, requested_stage_names, stage_names};
+use crate::pipeline::{registry, requested_stage_names};
+use crate::stage::stage_names;
 use crate::weather::providers::FIELDS;
 
 #[derive(Debug, clap::Args)]

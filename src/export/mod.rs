@@ -38,7 +38,7 @@ pub enum Format {
 
 /// A `labels` column's type in exports: declared by its stage (frames' columns by the
 /// catalogue).
-use crate::stage::LabelType as ColumnType;
+use crate::contract::LabelType as ColumnType;
 
 /// Rows per Arrow batch and per Parquet row group: what bounds memory.
 const BATCH_ROWS: usize = 65_536;

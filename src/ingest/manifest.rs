@@ -12,7 +12,7 @@ use std::path::{Path, PathBuf};
 use serde_json::value::RawValue;
 
 use crate::catalogue::IngestRow;
-use crate::frame::FrameKind;
+use crate::contract::FrameKind;
 use crate::timescale::{TimeBase, UtcNanos};
 
 pub const REQUIRED_COLUMNS: [&str; 5] = ["trip_id", "sensor", "time", "lat", "lon"];

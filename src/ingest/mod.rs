@@ -7,11 +7,9 @@
 //! |---|---|
 //! | [`manifest`] | reading and validating manifest rows (CSV, JSON Lines) |
 //! | [`adapters`] | dataset folders (Pit30M logs, KITTI raw drives) as rows |
-//! | [`npz`] | numpy .npy/.npz arrays (Pit30M's indexes; its LiDAR sweeps, read by [`crate::lidar`]) |
 
 pub mod adapters;
 pub mod manifest;
-pub mod npz;
 
 use std::path::{Path, PathBuf};
 

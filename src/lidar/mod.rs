@@ -1,11 +1,13 @@
 //! LiDAR sweeps: reading them ([`sweep`]), the range image a segmentation model sees
 //! ([`range_image`]), and the geometry that ties a sweep to cameras and labelled boxes
-//! ([`calibration`]). Pure computation and file parsing; the stage that runs them lives in
-//! `stage::lidar`.
+//! ([`calibration`]). Pure computation and file parsing, and what the camera method reads for
+//! a batch of sweeps as a trait the catalogue implements ([`camera_views`]); the stage that
+//! runs them lives in `stage::lidar`.
 
 pub mod calibration;
 pub mod calibration_file;
 pub mod camera;
+pub mod camera_views;
 pub mod card;
 pub mod depth_gate;
 pub mod model;

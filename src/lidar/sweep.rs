@@ -13,9 +13,9 @@
 
 use std::path::Path;
 
-use crate::ingest::npz::NpyArray;
-use crate::ingest::npz::NpzError;
 use crate::limits::{CappedReadError, InputLimits, read_regular_file, read_to_end_capped};
+use crate::npz::NpyArray;
+use crate::npz::NpzError;
 
 /// The points of one sweep, in the sensor's frame (metres).
 #[derive(Debug, Clone, PartialEq)]
@@ -361,19 +361,14 @@ fn decompress_lz4(bytes: &[u8], limits: &InputLimits) -> Result<Vec<u8>, SweepFo
 /// A Pit30M sweep's npz: `points` (N x 3 float) and, when present, `intensity` (N).
 pub fn parse_pit30m_npz(bytes: &[u8], limits: &InputLimits) -> Result<Sweep, SweepFormatError> {
     let array = |key: &str| -> Result<Option<NpyArray>, SweepFormatError> {
-        crate::ingest::npz::read_npz_array_from(
-            std::io::Cursor::new(bytes),
-            "sweep",
-            key,
-            limits.max_decompressed_bytes,
-        )
-        .map(Some)
-        .or_else(|e| match e {
-            // Sweeps without intensity are valid: the card says what to fill in.
-            NpzError::Missing { .. } if key == "intensity" => Ok(None),
-            NpzError::OverLimit { .. } => Err(SweepFormatError::OverLimit(e.to_string())),
-            e => Err(Malformed(e.to_string())),
-        })
+        crate::npz::read_npz_array_from(std::io::Cursor::new(bytes), "sweep", key, limits.max_decompressed_bytes)
+            .map(Some)
+            .or_else(|e| match e {
+                // Sweeps without intensity are valid: the card says what to fill in.
+                NpzError::Missing { .. } if key == "intensity" => Ok(None),
+                NpzError::OverLimit { .. } => Err(SweepFormatError::OverLimit(e.to_string())),
+                e => Err(Malformed(e.to_string())),
+            })
     };
     let points = array("points")?.expect("required");
     within_points(points.shape.first().copied().unwrap_or(0) as u64, limits)?;

@@ -11,6 +11,7 @@
 
 pub mod card;
 mod outputs;
+pub mod registry;
 pub mod runtime;
 
 use std::borrow::Borrow;
@@ -26,6 +27,7 @@ use sha2::{Digest, Sha256};
 
 pub use card::{Card, CardError, ModelCard};
 pub(crate) use outputs::OutputItem;
+pub use registry::{ModelRegistry, RegisteredModel};
 pub use runtime::{ExecutionProvider, ModelError, SessionOptions};
 
 use crate::model::card::ResizePolicy;

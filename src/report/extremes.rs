@@ -93,7 +93,7 @@ pub fn thumbnail(path: &Path, limits: &InputLimits) -> Result<String, String> {
     match std::panic::catch_unwind(|| make_thumbnail(path, limits)) {
         Ok(made) => made,
         Err(panic) => {
-            let message = crate::stage::panic_message(panic.as_ref());
+            let message = crate::contract::panic_message(panic.as_ref());
             Err(format!(
                 "{}: drivemeta failed on this file ({message}); please report it with the file",
                 path.display()

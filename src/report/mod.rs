@@ -23,8 +23,9 @@ use std::path::{Path, PathBuf};
 use rusqlite::types::ValueRef;
 
 use crate::catalogue::{CatalogueReader, StageStatus};
+use crate::contract::{Label, LabelType};
 use crate::limits::InputLimits;
-use crate::stage::{Label, LabelType, tables};
+use crate::stage::tables;
 use distribution::{Distribution, Histogram};
 use extremes::{Candidate, EXTREMES, Leaders};
 use ticks::{Ticks, nice_step};
@@ -465,7 +466,7 @@ fn histogram_of(label: &Label, d: &Distribution) -> Option<Histogram> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::stage::Shown;
+    use crate::contract::Shown;
 
     #[test]
     fn angles_average_as_directions() {

@@ -14,8 +14,9 @@ use super::svg::{self, Entry, PointGroup, Series, escape};
 use super::ticks::{format_value, thousands};
 use super::{Findings, LabelTally, ReportRequest, SHOWN_CATEGORIES, SHOWN_TRIPS, TRIP_COLUMNS, Tally, histogram_of};
 use crate::catalogue::{CatalogueReader, Readiness, StageStatus};
+use crate::contract::LabelType;
 use crate::limits::InputLimits;
-use crate::stage::{LabelType, tables};
+use crate::stage::tables;
 
 /// The quantiles of the summary table.
 const QUANTILES: [(f64, &str); 5] = [(0.05, "p5"), (0.25, "p25"), (0.5, "median"), (0.75, "p75"), (0.95, "p95")];

@@ -20,17 +20,17 @@ use anyhow::Context;
 use fast_image_resize as fir;
 use serde::{Deserialize, Serialize};
 
-use crate::catalogue::{Catalogue, RegisteredModel};
-use crate::frame::{Frame, FrameKind};
+use crate::contract::{
+    BatchError, Column, ColumnRef, Frame, FrameKind, FrameOutcome, Measure, StageTable, Value, catch_frame_panic,
+    frame_panicked,
+};
 use crate::limits::{InputLimits, read_regular_file};
 use crate::model::card::{OBJECT_GROUPS, ResizePolicy};
 use crate::model::{
-    Card, ExecutionProvider, FrameJob, InferenceError, LoadedModel, MAX_INPUTS_PER_CALL, Segmentation, SessionOptions,
-    default_sessions, file_sha256,
+    Card, ExecutionProvider, FrameJob, InferenceError, LoadedModel, MAX_INPUTS_PER_CALL, ModelRegistry,
+    RegisteredModel, Segmentation, SessionOptions, default_sessions, file_sha256,
 };
-use crate::stage::{
-    BatchError, Column, FrameOutcome, Measure, Stage, StageTable, Value, catch_frame_panic, frame_panicked,
-};
+use crate::stage::Stage;
 use crate::vision::{RgbFrame, decode};
 
 /// Version 1: decode (libwebp / image), resize (bilinear, antialiased), model, pixel shares.
@@ -105,6 +105,7 @@ pub(crate) static IMAGE_TABLE: StageTable = StageTable {
         Measure::sum("pedestrians_sum", "pedestrians"),
         Measure::count("crowded_frames", "pedestrians").above(4.5),
     ],
+    indexes: &[],
 };
 
 /// `[image]` in the configuration file.
@@ -198,7 +199,7 @@ impl ImageConfig {
 
     /// Relative model paths are relative to the configuration file's folder.
     pub fn resolve_paths(&mut self, base: &Path) {
-        crate::config::resolve_relative(base, [&mut self.file, &mut self.card]);
+        crate::setting::resolve_relative(base, [&mut self.file, &mut self.card]);
     }
 
     pub fn validate(&self) -> anyhow::Result<()> {
@@ -233,7 +234,7 @@ impl ImageConfig {
 /// registered one; `None` when there is none to choose. The file is not opened here.
 pub(crate) async fn configured_model(
     config: &ImageConfig,
-    catalogue: &Catalogue,
+    models: &dyn ModelRegistry,
 ) -> anyhow::Result<Option<RegisteredModel>> {
     Ok(match (&config.model, &config.file, &config.card) {
         (_, Some(file), Some(card)) => {
@@ -247,16 +248,16 @@ pub(crate) async fn configured_model(
                 added_at: String::new(),
             })
         }
-        (Some(name), ..) => Some(catalogue.model(name).await?.ok_or_else(|| {
+        (Some(name), ..) => Some(models.model(name).await?.ok_or_else(|| {
             anyhow::anyhow!(
                 "image.model = \"{name}\" is not registered in {} (`drivemeta model list` shows what is; \
                  `drivemeta model add FILE --card CARD` registers one)",
-                catalogue.location()
+                models.location()
             )
         })?),
         _ => {
-            let mut models = catalogue.models().await?;
-            if models.len() == 1 { models.pop() } else { None }
+            let mut registered = models.models().await?;
+            if registered.len() == 1 { registered.pop() } else { None }
         }
     })
 }
@@ -276,9 +277,13 @@ pub struct ImageStage {
 impl ImageStage {
     /// Looks up the model (`image.model`, else the only registered one). The model file is
     /// opened and checked by [`Stage::prepare`], before any frame is touched.
-    pub async fn new(config: &ImageConfig, limits: &InputLimits, catalogue: &Catalogue) -> anyhow::Result<ImageStage> {
+    pub async fn new(
+        config: &ImageConfig,
+        limits: &InputLimits,
+        models: &dyn ModelRegistry,
+    ) -> anyhow::Result<ImageStage> {
         config.validate()?;
-        let registered = configured_model(config, catalogue).await?;
+        let registered = configured_model(config, models).await?;
         Ok(ImageStage { config: config.clone(), limits: *limits, registered, loaded: OnceLock::new() })
     }
 
@@ -350,7 +355,7 @@ fn annotate_batch(
         .zip(frames)
         .map(|(outcome, frame)| {
             outcome.unwrap_or_else(|| {
-                let message = panic.as_deref().map_or_else(|| "no result".to_string(), crate::stage::panic_message);
+                let message = panic.as_deref().map_or_else(|| "no result".to_string(), crate::contract::panic_message);
                 frame_panicked(frame, &message)
             })
         })
@@ -434,11 +439,7 @@ fn measured(
     let frame_id = frame.frame_id;
     match result {
         Ok(segmentation) => {
-            let mut values = row(model, tag.size, tag.mean, Some(&segmentation), None);
-            if let Some(map) = segmentation.class_map {
-                values[CLASS_MAP] = Value::Blob(map.to_bytes().into());
-            }
-            FrameOutcome::Done { frame_id, values }
+            FrameOutcome::Done { frame_id, values: row(model, tag.size, tag.mean, Some(&segmentation), None) }
         }
         Err(e) => FrameOutcome::Failed {
             frame_id,
@@ -448,8 +449,28 @@ fn measured(
     }
 }
 
-/// Where the class map goes in a row ([`IMAGE_TABLE`]'s `class_map`).
-const CLASS_MAP: usize = 11;
+// The image table's columns, by name.
+const OCCLUSION: ColumnRef = IMAGE_TABLE.column("occlusion_pct");
+const CONSTRUCTION: ColumnRef = IMAGE_TABLE.column("construction_pct");
+const CONSTRUCTION_NOTE: ColumnRef = IMAGE_TABLE.column("construction_note");
+const BLANK: ColumnRef = IMAGE_TABLE.column("blank");
+const MEAN_VALUE: ColumnRef = IMAGE_TABLE.column("mean_value");
+const WIDTH: ColumnRef = IMAGE_TABLE.column("width");
+const HEIGHT: ColumnRef = IMAGE_TABLE.column("height");
+const MODEL: ColumnRef = IMAGE_TABLE.column("model");
+const MODEL_SHA256: ColumnRef = IMAGE_TABLE.column("model_sha256");
+const CLASS_FRACTIONS: ColumnRef = IMAGE_TABLE.column("class_fractions");
+const NOTE: ColumnRef = IMAGE_TABLE.column("note");
+const CLASS_MAP: ColumnRef = IMAGE_TABLE.column("class_map");
+/// The object counts, in [`OBJECT_GROUPS`] order.
+const OBJECT_COUNTS: [ColumnRef; 5] = [
+    IMAGE_TABLE.column("vehicles"),
+    IMAGE_TABLE.column("pedestrians"),
+    IMAGE_TABLE.column("cyclists"),
+    IMAGE_TABLE.column("traffic_lights"),
+    IMAGE_TABLE.column("traffic_signs"),
+];
+const OBJECTS_NOTE: ColumnRef = IMAGE_TABLE.column("objects_note");
 
 /// The object counts of a frame, in [`OBJECT_GROUPS`] order, and why any is NULL.
 fn object_counts(card: &Card, segmentation: Option<&Segmentation>) -> ([Value; 5], Value) {
@@ -514,23 +535,26 @@ fn row(
         None => (Value::Null, Value::Null, Value::Text("blank frame".into()), Value::Null),
     };
     let (objects, objects_note) = object_counts(card, segmentation);
-    let mut row = vec![
-        occlusion,
-        construction,
-        construction_note,
-        Value::Integer(i64::from(shares.is_none())),
-        Value::Real((mean * 1000.0).round() / 1000.0),
-        Value::Integer(i64::from(width)),
-        Value::Integer(i64::from(height)),
-        Value::Text(card.name().into()),
-        Value::Text(model.sha256.as_str().into()),
-        fractions,
-        note.map_or(Value::Null, |note| Value::Text(note.into())),
-        Value::Null, // class_map: set by the caller when kept
-    ];
-    row.extend(objects);
-    row.push(objects_note);
-    row
+    // Kept where the image stage keeps class maps (the LiDAR camera method reads them).
+    let class_map = segmentation.and_then(|s| s.class_map.as_ref());
+    let mut row = IMAGE_TABLE.row();
+    row.set(OCCLUSION, occlusion)
+        .set(CONSTRUCTION, construction)
+        .set(CONSTRUCTION_NOTE, construction_note)
+        .set(BLANK, Value::Integer(i64::from(shares.is_none())))
+        .set(MEAN_VALUE, Value::Real((mean * 1000.0).round() / 1000.0))
+        .set(WIDTH, Value::Integer(i64::from(width)))
+        .set(HEIGHT, Value::Integer(i64::from(height)))
+        .set(MODEL, Value::Text(card.name().into()))
+        .set(MODEL_SHA256, Value::Text(model.sha256.as_str().into()))
+        .set(CLASS_FRACTIONS, fractions)
+        .set(NOTE, note.map_or(Value::Null, |note| Value::Text(note.into())))
+        .set(CLASS_MAP, class_map.map_or(Value::Null, |map| Value::Blob(map.to_bytes().into())))
+        .set(OBJECTS_NOTE, objects_note);
+    for (column, count) in OBJECT_COUNTS.into_iter().zip(objects) {
+        row.set(column, count);
+    }
+    row.finish()
 }
 
 #[async_trait::async_trait]
@@ -623,7 +647,8 @@ mod tests {
     use super::*;
 
     #[test]
-    fn the_class_map_index_is_the_tables() {
-        assert_eq!(IMAGE_TABLE.column_index("class_map"), Some(CLASS_MAP));
+    fn the_object_counts_are_the_cards_groups_in_order() {
+        let columns: Vec<&str> = OBJECT_COUNTS.iter().map(|c| c.column().name).collect();
+        assert_eq!(columns, OBJECT_GROUPS);
     }
 }

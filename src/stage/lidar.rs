@@ -23,18 +23,20 @@ use std::sync::{Arc, OnceLock};
 use anyhow::Context;
 use serde::{Deserialize, Serialize};
 
-use crate::catalogue::{CameraView, Catalogue, ImageResult, RegisteredModel};
-use crate::frame::{Frame, FrameKind};
+use crate::contract::{
+    BatchError, Column, ColumnRef, Frame, FrameKind, FrameOutcome, Measure, StageTable, Value, guarded,
+};
 use crate::lidar::camera::{CameraLabeller, count_through_cameras};
+use crate::lidar::camera_views::{CameraView, CameraViewSource, ImageResult};
 use crate::lidar::card::CheckedLidarCard;
 use crate::lidar::depth_gate::{DepthGate, ObjectPrior, prior_for_class};
 use crate::lidar::model::LidarModel;
 use crate::lidar::range_image::HiddenPoints;
 use crate::lidar::read_sweep;
 use crate::limits::InputLimits;
-use crate::model::{ExecutionProvider, SessionOptions, default_sessions, file_sha256};
+use crate::model::{ExecutionProvider, ModelRegistry, RegisteredModel, SessionOptions, default_sessions, file_sha256};
+use crate::stage::Stage;
 use crate::stage::image::{ImageConfig, configured_model};
-use crate::stage::{BatchError, Column, FrameOutcome, Measure, Stage, StageTable, Value, guarded};
 use crate::vision::ClassMap;
 
 /// Version 1: range image (nearest point wins), model, every point its pixel's class; camera
@@ -108,6 +110,7 @@ pub(crate) static LIDAR_TABLE: StageTable = StageTable {
         Measure::count("lidar_occlusion_frames", "occlusion_pct"),
         Measure::sum("lidar_occlusion_sum", "occlusion_pct"),
     ],
+    indexes: &[],
 };
 
 /// How the stage labels points.
@@ -170,7 +173,7 @@ impl LidarConfig {
     }
 
     pub fn resolve_paths(&mut self, base: &Path) {
-        crate::config::resolve_relative(base, [&mut self.file, &mut self.card]);
+        crate::setting::resolve_relative(base, [&mut self.file, &mut self.card]);
     }
 
     pub fn validate(&self) -> anyhow::Result<()> {
@@ -214,39 +217,6 @@ struct CameraMethod {
     views: Arc<dyn CameraViewSource>,
 }
 
-/// Where the camera method finds what it reads for a batch of sweeps: the catalogue
-/// ([`Catalogue::camera_views`], one read per batch). A trait, so that the stage holds no
-/// database handle.
-#[async_trait::async_trait]
-pub trait CameraViewSource: Send + Sync {
-    /// Each sweep's calibrated cameras with their nearest frames and image results, in the
-    /// sweeps' order.
-    async fn camera_views(
-        &self,
-        sweeps: &[i64],
-        max_offset_ns: i64,
-        model_sha256: &str,
-    ) -> anyhow::Result<Vec<Vec<CameraView>>>;
-
-    async fn has_calibrations(&self) -> anyhow::Result<bool>;
-}
-
-#[async_trait::async_trait]
-impl CameraViewSource for Catalogue {
-    async fn camera_views(
-        &self,
-        sweeps: &[i64],
-        max_offset_ns: i64,
-        model_sha256: &str,
-    ) -> anyhow::Result<Vec<Vec<CameraView>>> {
-        Catalogue::camera_views(self, sweeps, max_offset_ns, model_sha256).await
-    }
-
-    async fn has_calibrations(&self) -> anyhow::Result<bool> {
-        Ok(!self.calibrations().await?.is_empty())
-    }
-}
-
 /// What a LiDAR stage with neither a model nor the camera method needs.
 pub const NOT_CONFIGURED: &str = "it has no model: set [lidar] file = \"MODEL.onnx\" and card = \"CARD.toml\" in \
      the configuration file (cards/semantickitti_rangenet.toml describes a RangeNet++/SalsaNext export), or method = \
@@ -265,7 +235,8 @@ impl LidarStage {
         config: &LidarConfig,
         image: &ImageConfig,
         limits: &InputLimits,
-        catalogue: &Catalogue,
+        models: &dyn ModelRegistry,
+        views: Arc<dyn CameraViewSource>,
     ) -> anyhow::Result<LidarStage> {
         config.validate()?;
         let configured = match (&config.file, &config.card) {
@@ -279,7 +250,7 @@ impl LidarStage {
         let camera = match config.method {
             LidarMethod::RangeModel => None,
             LidarMethod::Camera => {
-                let image_model = configured_model(image, catalogue).await?.ok_or_else(|| {
+                let image_model = configured_model(image, models).await?.ok_or_else(|| {
                     anyhow::anyhow!(
                         "the LiDAR camera method labels points with the image stage's model, and there is none: \
                          register one with `drivemeta model add FILE --card CARD` (or set [image] file and card)"
@@ -294,7 +265,7 @@ impl LidarStage {
                     dynamic_priors,
                     gate: config.depth_gate,
                     max_offset_ns: (config.max_time_offset_s * 1e9).round() as i64,
-                    views: Arc::new(catalogue.clone()),
+                    views,
                 }))
             }
         };
@@ -363,25 +334,38 @@ fn annotate(frame: &Frame, model: &LidarModel, hidden: &HiddenPoints, limits: &I
     };
     let intensity =
         if sweep.intensity.is_some() { "file".to_string() } else { format!("filled:{}", input.missing_intensity) };
-    FrameOutcome::Done {
-        frame_id,
-        values: vec![
-            Value::Text("range-model".into()),
-            occlusion,
-            Value::Integer(points as i64),
-            Value::Integer(dynamic as i64),
-            Value::Integer(sweep.points.len() as i64),
-            Value::Text(serde_json::to_string(&counts).expect("counts serialise").into()),
-            Value::Text(intensity.into()),
-            Value::Text(model.card.name().into()),
-            Value::Text(model.sha256.as_str().into()),
-            note,
-            Value::Null,
-            Value::Null,
-            Value::Null,
-        ],
-    }
+    let mut row = LIDAR_TABLE.row();
+    row.set(METHOD, Value::Text("range-model".into()))
+        .set(OCCLUSION, occlusion)
+        .set(POINTS, Value::Integer(points as i64))
+        .set(DYNAMIC_POINTS, Value::Integer(dynamic as i64))
+        .set(SWEEP_POINTS, Value::Integer(sweep.points.len() as i64))
+        .set(CLASS_COUNTS, Value::Text(serde_json::to_string(&counts).expect("counts serialise").into()))
+        .set(INTENSITY, Value::Text(intensity.into()))
+        .set(MODEL, Value::Text(model.card.name().into()))
+        .set(MODEL_SHA256, Value::Text(model.sha256.as_str().into()))
+        .set(NOTE, note)
+        // The camera method's columns.
+        .set(CAMERAS, Value::Null)
+        .set(GATED, Value::Null)
+        .set(AMBIGUOUS, Value::Null);
+    FrameOutcome::Done { frame_id, values: row.finish() }
 }
+
+// The LiDAR table's columns, by name.
+const METHOD: ColumnRef = LIDAR_TABLE.column("method");
+const OCCLUSION: ColumnRef = LIDAR_TABLE.column("occlusion_pct");
+const POINTS: ColumnRef = LIDAR_TABLE.column("points");
+const DYNAMIC_POINTS: ColumnRef = LIDAR_TABLE.column("dynamic_points");
+const SWEEP_POINTS: ColumnRef = LIDAR_TABLE.column("sweep_points");
+const CLASS_COUNTS: ColumnRef = LIDAR_TABLE.column("class_counts");
+const INTENSITY: ColumnRef = LIDAR_TABLE.column("intensity");
+const MODEL: ColumnRef = LIDAR_TABLE.column("model");
+const MODEL_SHA256: ColumnRef = LIDAR_TABLE.column("model_sha256");
+const NOTE: ColumnRef = LIDAR_TABLE.column("note");
+const CAMERAS: ColumnRef = LIDAR_TABLE.column("cameras");
+const GATED: ColumnRef = LIDAR_TABLE.column("gated_pct");
+const AMBIGUOUS: ColumnRef = LIDAR_TABLE.column("ambiguous_pct");
 
 /// One sweep's row by the camera method, from the views the catalogue gave (or why the
 /// sweep has none, or must wait).
@@ -533,24 +517,21 @@ fn annotate_by_camera(
     // Nothing counted (blank cameras, no point in view): no share to be sure of.
     let counted = !matches!(occlusion, Value::Null);
     let sure = |pct: f64| if counted { Value::Real(pct) } else { Value::Null };
-    FrameOutcome::Done {
-        frame_id,
-        values: vec![
-            Value::Text("camera".into()),
-            occlusion,
-            Value::Integer(count.in_view as i64),
-            Value::Integer(count.dynamic as i64),
-            Value::Integer(sweep.points.len() as i64),
-            Value::Text(serde_json::to_string(&counts).expect("counts serialise").into()),
-            Value::Text("unused".into()),
-            Value::Text(model.name.as_str().into()),
-            Value::Text(model.sha256.as_str().into()),
-            note,
-            Value::Text(serde_json::Value::Array(cameras).to_string().into()),
-            sure(gated_pct),
-            sure(ambiguous_pct),
-        ],
-    }
+    let mut row = LIDAR_TABLE.row();
+    row.set(METHOD, Value::Text("camera".into()))
+        .set(OCCLUSION, occlusion)
+        .set(POINTS, Value::Integer(count.in_view as i64))
+        .set(DYNAMIC_POINTS, Value::Integer(count.dynamic as i64))
+        .set(SWEEP_POINTS, Value::Integer(sweep.points.len() as i64))
+        .set(CLASS_COUNTS, Value::Text(serde_json::to_string(&counts).expect("counts serialise").into()))
+        .set(INTENSITY, Value::Text("unused".into()))
+        .set(MODEL, Value::Text(model.name.as_str().into()))
+        .set(MODEL_SHA256, Value::Text(model.sha256.as_str().into()))
+        .set(NOTE, note)
+        .set(CAMERAS, Value::Text(serde_json::Value::Array(cameras).to_string().into()))
+        .set(GATED, sure(gated_pct))
+        .set(AMBIGUOUS, sure(ambiguous_pct));
+    FrameOutcome::Done { frame_id, values: row.finish() }
 }
 
 #[async_trait::async_trait]

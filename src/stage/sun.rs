@@ -8,9 +8,9 @@ use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
-use crate::frame::Frame;
+use crate::contract::{BatchError, Column, ColumnRef, Frame, FrameOutcome, Measure, StageTable, Value};
 use crate::solar::{self, Atmosphere, Ephemeris, FieldOfView, Orientation, TimeOfDay, Twilight};
-use crate::stage::{BatchError, Column, FrameOutcome, Measure, Stage, StageTable, Value};
+use crate::stage::Stage;
 use crate::timescale::Ut1JulianDate;
 
 /// Version 1: NREL SPA (solar-positioning 0.7.2) with UT1 - UTC and delta T from IERS EOP C04.
@@ -136,6 +136,7 @@ pub(crate) static SUN_TABLE: StageTable = StageTable {
         Measure::count("sun_dawn_frames", "time_of_day").is("dawn"),
         Measure::count("sun_dusk_frames", "time_of_day").is("dusk"),
     ],
+    indexes: &[],
 };
 
 /// What the computation needs, shared by the workers.
@@ -229,19 +230,25 @@ fn annotate(frame: &Frame, params: &SunParams, ephemeris: &mut Ephemeris) -> Fra
     };
     let time_of_day = TimeOfDay::of(sun.altitude_deg, sun.azimuth_deg);
     let twilight = Twilight::of(sun.altitude_deg);
-    FrameOutcome::Done {
-        frame_id: frame.frame_id,
-        values: vec![
-            Value::Real(sun.altitude_deg),
-            Value::Real(sun.azimuth_deg),
-            Value::Real(sun.altitude_refracted_deg),
-            camera_angle.into(),
-            in_fov.into(),
-            params.category_texts.time_of_day(time_of_day),
-            twilight.map_or(Value::Null, |phase| params.category_texts.twilight(phase)),
-        ],
-    }
+    let mut row = SUN_TABLE.row();
+    row.set(ALTITUDE, Value::Real(sun.altitude_deg))
+        .set(AZIMUTH, Value::Real(sun.azimuth_deg))
+        .set(ALTITUDE_REFRACTED, Value::Real(sun.altitude_refracted_deg))
+        .set(CAMERA_ANGLE, camera_angle)
+        .set(IN_FOV, in_fov)
+        .set(TIME_OF_DAY, params.category_texts.time_of_day(time_of_day))
+        .set(TWILIGHT, twilight.map_or(Value::Null, |phase| params.category_texts.twilight(phase)));
+    FrameOutcome::Done { frame_id: frame.frame_id, values: row.finish() }
 }
+
+// The sun table's columns, by name.
+const ALTITUDE: ColumnRef = SUN_TABLE.column("altitude_deg");
+const AZIMUTH: ColumnRef = SUN_TABLE.column("azimuth_deg");
+const ALTITUDE_REFRACTED: ColumnRef = SUN_TABLE.column("altitude_refracted_deg");
+const CAMERA_ANGLE: ColumnRef = SUN_TABLE.column("camera_angle_deg");
+const IN_FOV: ColumnRef = SUN_TABLE.column("in_fov");
+const TIME_OF_DAY: ColumnRef = SUN_TABLE.column("time_of_day");
+const TWILIGHT: ColumnRef = SUN_TABLE.column("twilight");
 
 #[async_trait::async_trait]
 impl Stage for SunStage {
@@ -281,7 +288,7 @@ impl Stage for SunStage {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::frame::FrameKind;
+    use crate::contract::FrameKind;
     use crate::timescale::UtcNanos;
 
     fn frame(heading_deg: Option<f64>) -> Frame {

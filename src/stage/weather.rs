@@ -28,10 +28,12 @@ use std::sync::{Arc, OnceLock};
 
 use serde::{Deserialize, Serialize};
 
-use crate::catalogue::{Catalogue, Selection};
-use crate::frame::Frame;
+use crate::contract::{
+    BatchError, Column, ColumnRef, Frame, FrameOutcome, Index, Measure, Need, PendingFrames, Selection, StageTable,
+    Test, Value,
+};
 use crate::solar::{self, Atmosphere};
-use crate::stage::{BatchError, Column, FrameOutcome, Measure, Need, Stage, StageTable, Test, Value};
+use crate::stage::Stage;
 use crate::timescale::Ut1JulianDate;
 use crate::weather::conditions::{
     self, CodeTable, Condition, ConditionInputs, PrecipType, ROAD_LOOKBACK_H, RoadHour, RoadSurface,
@@ -41,6 +43,7 @@ use crate::weather::open_meteo_provider::{self, FetchError, OpenMeteo, OpenMeteo
 use crate::weather::providers::{
     Answer, DarkSkyCache, FIELDS, FieldValues, IsdFiles, ROAD_HOURS, Unsettled, WeatherProvider,
 };
+use crate::weather::store::WeatherStore;
 use crate::weather::uv;
 
 /// Version 1: Dark Sky cache and ISD files, per-field priority, computed UV. Version 2: the
@@ -141,6 +144,10 @@ pub(crate) static WEATHER_TABLE: StageTable = StageTable {
         Measure::count("wet_road_frames", "road_surface").is("wet"),
         Measure::count("snowy_road_frames", "road_surface").is("snow"),
         Measure::count("icy_road_frames", "road_surface").is("ice"),
+    ],
+    indexes: &[
+        // The snowy listings (docs/queries.sql: snowy_night_frames) page through these.
+        Index::partial("weather_snowy", "frame_id", "condition = 'snow'"),
     ],
 };
 
@@ -366,7 +373,10 @@ struct Loaded {
 
 pub struct WeatherStage {
     config: Arc<WeatherConfig>,
-    catalogue: Catalogue,
+    /// The catalogue's weather cache (Open-Meteo's hours, claims and call ledger).
+    cache: Arc<dyn WeatherStore>,
+    /// The catalogue's pending frames, which Open-Meteo's requests are planned from.
+    pending: Arc<dyn PendingFrames>,
     /// Providers load their files on the first batch (not for `status`).
     loaded: Arc<OnceLock<Result<Arc<Loaded>, String>>>,
     /// Rows written by this process with no provider's value (for the run summary).
@@ -374,11 +384,16 @@ pub struct WeatherStage {
 }
 
 impl WeatherStage {
-    pub fn new(config: &WeatherConfig, catalogue: &Catalogue) -> anyhow::Result<Self> {
+    pub fn new(
+        config: &WeatherConfig,
+        cache: Arc<dyn WeatherStore>,
+        pending: Arc<dyn PendingFrames>,
+    ) -> anyhow::Result<Self> {
         config.validate()?;
         Ok(WeatherStage {
             config: Arc::new(config.clone()),
-            catalogue: catalogue.clone(),
+            cache,
+            pending,
             loaded: Arc::new(OnceLock::new()),
             uncovered: Arc::default(),
         })
@@ -389,7 +404,7 @@ impl WeatherStage {
 pub const NOT_CONFIGURED: &str = "add [weather] providers = [\"open-meteo\"] to the configuration file (--config), or \
      \"darksky\" / \"isd\" with their paths (docs/weather.md)";
 
-fn load(config: &WeatherConfig, catalogue: &Catalogue) -> Result<Loaded, String> {
+fn load(config: &WeatherConfig, cache: Arc<dyn WeatherStore>) -> Result<Loaded, String> {
     if !config.is_configured() {
         return Err(format!("no weather providers configured: {NOT_CONFIGURED}"));
     }
@@ -409,7 +424,7 @@ fn load(config: &WeatherConfig, catalogue: &Catalogue) -> Result<Loaded, String>
     }
     let mut open_meteo = None;
     if config.uses("open-meteo") {
-        let provider = Arc::new(OpenMeteo::new(&config.open_meteo.clone().unwrap_or_default(), catalogue)?);
+        let provider = Arc::new(OpenMeteo::new(&config.open_meteo.clone().unwrap_or_default(), cache)?);
         providers.push((open_meteo_provider::NAME, Arc::clone(&provider) as Arc<dyn WeatherProvider>));
         open_meteo = Some(provider);
     }
@@ -771,21 +786,46 @@ fn annotate(
         road.map(|(name, _)| name),
     ]);
     let categories = &texts.categories;
-    let mut row: Vec<Value> = Vec::with_capacity(WEATHER_TABLE.columns.len());
-    row.extend(values.iter().map(|v| Value::from(*v)));
-    row.push(summary);
-    row.push(field_sources);
-    row.push(if notes.is_empty() { Value::Null } else { Value::Text(notes.join("; ").into()) });
-    row.push(categories.precip_type(precip_type));
-    row.push(weather_code.map_or(Value::Null, |(code, _)| Value::Integer(i64::from(code))));
-    row.push(categories.code_table(weather_code.map(|(_, table)| table)));
-    row.push(categories.condition(condition));
-    row.push(picked.snowfall_cm_h.map(|(_, v)| v).into());
-    row.push(snow_depth.into());
-    row.push(categories.road_surface(road.map(|(_, surface)| surface)));
-    row.push(condition_sources);
-    FrameOutcome::Done { frame_id: frame.frame_id, values: row }
+    let mut row = WEATHER_TABLE.row();
+    for (column, value) in FIELD_COLUMNS.into_iter().zip(values) {
+        row.set(column, value);
+    }
+    row.set(SOURCE, summary)
+        .set(FIELD_SOURCES, field_sources)
+        .set(NOTE, if notes.is_empty() { Value::Null } else { Value::Text(notes.join("; ").into()) })
+        .set(PRECIP_TYPE, categories.precip_type(precip_type))
+        .set(WEATHER_CODE, weather_code.map_or(Value::Null, |(code, _)| Value::Integer(i64::from(code))))
+        .set(WEATHER_CODE_TABLE, categories.code_table(weather_code.map(|(_, table)| table)))
+        .set(CONDITION, categories.condition(condition))
+        .set(SNOWFALL, picked.snowfall_cm_h.map(|(_, v)| v))
+        .set(SNOW_DEPTH, snow_depth)
+        .set(ROAD_SURFACE, categories.road_surface(road.map(|(_, surface)| surface)))
+        .set(CONDITION_SOURCES, condition_sources);
+    FrameOutcome::Done { frame_id: frame.frame_id, values: row.finish() }
 }
+
+// The weather table's columns, by name.
+/// The columns of the seven fields, in [`FIELDS`] order (named by it).
+const FIELD_COLUMNS: [ColumnRef; 7] = [
+    WEATHER_TABLE.column(FIELDS[0]),
+    WEATHER_TABLE.column(FIELDS[1]),
+    WEATHER_TABLE.column(FIELDS[2]),
+    WEATHER_TABLE.column(FIELDS[3]),
+    WEATHER_TABLE.column(FIELDS[4]),
+    WEATHER_TABLE.column(FIELDS[5]),
+    WEATHER_TABLE.column(FIELDS[6]),
+];
+const SOURCE: ColumnRef = WEATHER_TABLE.column("source");
+const FIELD_SOURCES: ColumnRef = WEATHER_TABLE.column("field_sources");
+const NOTE: ColumnRef = WEATHER_TABLE.column("note");
+const PRECIP_TYPE: ColumnRef = WEATHER_TABLE.column("precip_type");
+const WEATHER_CODE: ColumnRef = WEATHER_TABLE.column("weather_code");
+const WEATHER_CODE_TABLE: ColumnRef = WEATHER_TABLE.column("weather_code_table");
+const CONDITION: ColumnRef = WEATHER_TABLE.column("condition");
+const SNOWFALL: ColumnRef = WEATHER_TABLE.column("snowfall_cm_h");
+const SNOW_DEPTH: ColumnRef = WEATHER_TABLE.column("snow_depth_cm");
+const ROAD_SURFACE: ColumnRef = WEATHER_TABLE.column("road_surface");
+const CONDITION_SOURCES: ColumnRef = WEATHER_TABLE.column("condition_sources");
 
 impl WeatherStage {
     /// The providers, loaded on first use (off the async threads: files are read).
@@ -793,13 +833,11 @@ impl WeatherStage {
         let loaded = match self.loaded.get() {
             Some(loaded) => loaded.clone(),
             None => {
-                let (config, catalogue, cell) =
-                    (Arc::clone(&self.config), self.catalogue.clone(), Arc::clone(&self.loaded));
-                tokio::task::spawn_blocking(move || {
-                    cell.get_or_init(|| load(&config, &catalogue).map(Arc::new)).clone()
-                })
-                .await
-                .map_err(|e| BatchError::Fail(format!("weather worker panicked: {e}")))?
+                let (config, cache, cell) =
+                    (Arc::clone(&self.config), Arc::clone(&self.cache), Arc::clone(&self.loaded));
+                tokio::task::spawn_blocking(move || cell.get_or_init(|| load(&config, cache).map(Arc::new)).clone())
+                    .await
+                    .map_err(|e| BatchError::Fail(format!("weather worker panicked: {e}")))?
             }
         };
         loaded.map_err(|e| BatchError::Stop(format!("weather: {e}")))
@@ -853,7 +891,7 @@ impl Stage for WeatherStage {
         }
         let loaded = self.providers().await.map_err(|e| e.to_string())?;
         let Some(open_meteo) = &loaded.open_meteo else { return Ok(()) };
-        let scan = self.catalogue.pending_scan(pending.clone()).map_err(|e| e.to_string())?;
+        let scan = self.pending.pending_scan(pending.clone()).map_err(|e| e.to_string())?;
         match open_meteo.prepare_selection(&*scan).await {
             Ok(()) => Ok(()),
             Err(FetchError::Stop(reason)) => Err(reason),
@@ -904,7 +942,7 @@ impl Stage for WeatherStage {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::frame::FrameKind;
+    use crate::contract::FrameKind;
     use crate::timescale::UtcNanos;
     use crate::weather::conditions::RoadHour;
     use crate::weather::providers::{Conditions, NoWeather, ROAD_HOURS};

@@ -10,6 +10,7 @@
 pub mod class_map;
 pub mod coverage;
 pub mod decode;
+pub mod input;
 pub mod logit_grid;
 pub mod preprocess;
 

@@ -3,7 +3,7 @@
 
 use fast_image_resize as fir;
 
-use crate::model::card::{ChannelOrder, InputDtype, InputSpec, Layout, ResizePolicy};
+use super::input::{ChannelOrder, InputDtype, InputSpec, Layout, ResizePolicy};
 use crate::vision::RgbFrame;
 
 /// An axis-aligned rectangle of whole pixels.

@@ -1,7 +1,9 @@
 //! Weather: the pure parts of the weather stage (issue #3), each unit-tested on real-format
 //! samples: provider response parsers (Open-Meteo, NOAA ISD, Dark Sky), the clear-sky UV
-//! index, and how hourly values attach to a frame's time. The stage itself (providers over
-//! HTTP, the cache in the catalogue, `run --stages weather`) builds on these.
+//! index, and how hourly values attach to a frame's time; the providers over HTTP and files
+//! ([`providers`], [`open_meteo_provider`]), and the weather cache as they see it
+//! ([`store::WeatherStore`], which the catalogue implements: nothing here imports it). The
+//! stage (`run --stages weather`) builds on these.
 
 pub mod attach;
 pub mod conditions;
@@ -11,6 +13,7 @@ pub mod isd_archive;
 pub mod open_meteo;
 pub mod open_meteo_provider;
 pub mod providers;
+pub mod store;
 pub mod unanswered;
 pub mod uv;
 

@@ -40,14 +40,15 @@ use super::attach::{Hourly, covering_hour, instantaneous, preceding_hour_accumul
 use super::conditions::{CodeTable, ROAD_LOOKBACK_H, RoadHour};
 use super::open_meteo::{self, CallLimits, OpenMeteoError, RateLimit};
 use super::providers::{Answer, Conditions, FieldValues, NoWeather, Unsettled, WeatherProvider, field_values};
+use super::store::{FetchedDay, WeatherStore};
 use super::unanswered::unanswered;
-use crate::catalogue::{Catalogue, FetchedDay, PendingScan, WeatherCache};
+use crate::contract::PendingScan;
 use crate::retry::jittered_backoff;
 use crate::setting::InvalidSetting;
 
 pub const NAME: &str = "open-meteo";
 /// The hourly variables asked for: the five fields, then the present weather and snow
-/// (`weather_cache::CACHE_VARIABLES` names the set).
+/// ([`CACHE_VARIABLES`](super::store::CACHE_VARIABLES) names the set).
 const HOURLY: [&str; 8] = [
     "temperature_2m",
     "relative_humidity_2m",
@@ -219,7 +220,7 @@ type FetchFailure = (Arc<str>, bool);
 pub struct OpenMeteo {
     config: OpenMeteoConfig,
     client: reqwest::Client,
-    cache: Arc<WeatherCache>,
+    cache: Arc<dyn WeatherStore>,
     limits: CallLimits,
     /// One fetch at a time in this process, so that two batches needing the same hours make
     /// one request (other processes are kept out by the cache's claims).
@@ -251,17 +252,16 @@ fn day_text(day: i64) -> String {
 }
 
 impl OpenMeteo {
-    pub(crate) fn new(config: &OpenMeteoConfig, catalogue: &Catalogue) -> Result<OpenMeteo, String> {
+    pub(crate) fn new(config: &OpenMeteoConfig, cache: Arc<dyn WeatherStore>) -> Result<OpenMeteo, String> {
         let client = reqwest::Client::builder()
             .timeout(Duration::from_secs_f64(config.timeout_s))
             .user_agent(concat!("drivemeta/", env!("CARGO_PKG_VERSION")))
             .build()
             .map_err(|e| format!("cannot build the HTTP client: {e}"))?;
-        let cache = catalogue.weather_cache();
         Ok(OpenMeteo {
             config: config.clone(),
             client,
-            cache: Arc::new(cache),
+            cache,
             limits: CallLimits::new(config.calls_per_minute, config.calls_per_hour, config.calls_per_day),
             fetching: tokio::sync::Mutex::new(()),
             loaded: RwLock::new(HashMap::new()),

@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use drivemeta::ingest::npz::read_npz_array;
+use drivemeta::npz::read_npz_array;
 use rusqlite::types::Value;
 
 use crate::util::{TestCatalogue, assert_exit, fixture, stderr, stdout};

@@ -200,7 +200,7 @@ fn sweeps() {
         out
     };
     fuzz("npy", &[npy], *CASES, *BUDGET, |b| {
-        if let Ok(array) = drivemeta::ingest::npz::NpyArray::parse(b, "fuzz") {
+        if let Ok(array) = drivemeta::npz::NpyArray::parse(b, "fuzz") {
             let _ = array.flat_f32();
         }
     });

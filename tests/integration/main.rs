@@ -10,6 +10,7 @@ mod export;
 mod fleet;
 mod fuzz;
 mod image;
+mod layers;
 mod lidar;
 mod lidar_accuracy;
 mod lidar_camera;

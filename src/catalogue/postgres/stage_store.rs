@@ -38,11 +38,12 @@ use sqlx::{PgConnection, Row};
 
 use super::SessionLimits;
 use crate::catalogue::outcomes::{BatchWrites, UPSERT_FAILURE};
-use crate::catalogue::selection::Selection;
-use crate::catalogue::stage_store::{ClaimedFrame, PendingPosition, PendingScan, StageStore, StageStoreError};
+use crate::catalogue::stage_store::{ClaimedFrame, StageStore, StageStoreError};
 use crate::catalogue::{Dialect, Location, now_text};
-use crate::frame::{Frame, FrameKind};
-use crate::stage::{FrameOutcome, SqlType, Value, Written};
+use crate::contract::Selection;
+use crate::contract::{
+    Frame, FrameKind, FrameOutcome, PendingPosition, PendingScan, SqlType, StoreError, Value, Written,
+};
 use crate::timescale::UtcNanos;
 
 /// What a claim found.
@@ -865,10 +866,10 @@ pub(in crate::catalogue) struct PgPendingScan {
 
 #[async_trait::async_trait]
 impl PendingScan for PgPendingScan {
-    async fn positions(&self, after: i64, limit: usize) -> Result<Vec<PendingPosition>, StageStoreError> {
+    async fn positions(&self, after: i64, limit: usize) -> Result<Vec<PendingPosition>, StoreError> {
         pending_positions(&self.pool, &self.selection, after, limit)
             .await
-            .map_err(|source| StageStoreError::Postgres { catalogue: self.catalogue.clone(), source })
+            .map_err(|source| StageStoreError::Postgres { catalogue: self.catalogue.clone(), source }.into())
     }
 }
 

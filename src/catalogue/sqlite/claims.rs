@@ -12,10 +12,9 @@ use std::sync::atomic::Ordering;
 use rusqlite::Connection;
 
 use super::{Inner, open_connection};
-use crate::catalogue::selection::Selection;
-use crate::catalogue::stage_store::{ClaimedFrame, PendingPosition, StageStoreError};
-use crate::frame::{Frame, FrameKind};
-use crate::stage::Value;
+use crate::catalogue::stage_store::{ClaimedFrame, StageStoreError};
+use crate::contract::Selection;
+use crate::contract::{Frame, FrameKind, PendingPosition, Value};
 use crate::timescale::UtcNanos;
 
 /// Committed rows between WAL checkpoints: stage rows are about 100 bytes, so this is roughly

@@ -23,10 +23,8 @@ use std::time::Duration;
 use rusqlite::{Connection, OpenFlags, params};
 
 use super::rollup::{self, StageMeasures};
-use super::selection::Selection;
-use super::stage_store::{ClaimedFrame, PendingPosition, PendingScan, StageStore, StageStoreError};
-use crate::frame::Frame;
-use crate::stage::{FrameOutcome, Written};
+use super::stage_store::{ClaimedFrame, StageStore, StageStoreError};
+use crate::contract::{Frame, FrameOutcome, PendingPosition, PendingScan, Selection, StoreError, Written};
 
 pub(super) fn open_connection(path: &Path) -> rusqlite::Result<Connection> {
     let connection =
@@ -172,8 +170,8 @@ impl StageStore for SqliteStageStore {
 
 #[async_trait::async_trait]
 impl PendingScan for SqliteStageStore {
-    async fn positions(&self, after: i64, limit: usize) -> Result<Vec<PendingPosition>, StageStoreError> {
-        self.blocking(move |inner| inner.positions(after, limit)).await
+    async fn positions(&self, after: i64, limit: usize) -> Result<Vec<PendingPosition>, StoreError> {
+        Ok(self.blocking(move |inner| inner.positions(after, limit)).await?)
     }
 }
 
@@ -181,9 +179,9 @@ impl PendingScan for SqliteStageStore {
 mod tests {
     use super::*;
     use crate::catalogue::Catalogue;
-    use crate::frame::FrameKind;
+    use crate::contract::FrameKind;
+    use crate::contract::{FrameOutcome, Value, Written};
     use crate::stage::sun::SUN_TABLE;
-    use crate::stage::{FrameOutcome, Value, Written};
     use rusqlite::params;
 
     /// A fresh catalogue holding `frames` image frames (ids 1..=frames) of one trip, a run

@@ -12,8 +12,7 @@ use crate::catalogue::now_text;
 use crate::catalogue::outcomes::{BatchWrites, UPSERT_FAILURE};
 use crate::catalogue::rollup::{CellDeltas, CellKey, STALE};
 use crate::catalogue::stage_store::StageStoreError;
-use crate::frame::Frame;
-use crate::stage::{Aggregate, FrameOutcome, StageTable, Value, Written};
+use crate::contract::{Aggregate, Frame, FrameOutcome, StageTable, Value, Written};
 
 /// Rows per multi-row upsert. SQLite's per-statement work (step, reset, halt) is paid once
 /// per this many rows instead of once per row; 32 rows of the widest table stay far below

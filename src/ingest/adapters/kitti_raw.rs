@@ -21,7 +21,7 @@ use chrono::{FixedOffset, NaiveDateTime, TimeZone};
 
 use super::{AdapterOptions, DatasetRows, FolderError, SensorRows, heading_at, interpolate};
 use crate::catalogue::IngestRow;
-use crate::frame::FrameKind;
+use crate::contract::FrameKind;
 use crate::ingest::manifest::RowResult;
 use crate::timescale::UtcNanos;
 

@@ -27,9 +27,9 @@ use std::path::{Path, PathBuf};
 
 use super::{DatasetRows, FolderError, SensorRows, heading_at};
 use crate::catalogue::IngestRow;
-use crate::frame::FrameKind;
+use crate::contract::FrameKind;
 use crate::ingest::manifest::RowResult;
-use crate::ingest::npz::{ArrayError, NpyArray, read_npz_array};
+use crate::npz::{ArrayError, NpyArray, read_npz_array};
 use crate::projection::{UtmZone, utm_to_wgs84};
 use crate::timescale::gps_to_utc;
 

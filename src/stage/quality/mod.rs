@@ -3,9 +3,9 @@
 //! ([`measure`]). No model: the frame is decoded as far as its luma (a lossy WebP to its Y
 //! plane, anything else to RGB) and measured in one pass per statistic.
 //!
-//! It is the first stage built on the declared tables: this module and its entry in
-//! [`crate::stage::STAGES`] are all it adds; the catalogue makes its table and its `labels`
-//! columns from [`QUALITY_TABLE`]. Glare against the sun's position is a join in SQL
+//! It is the first stage built on the declared tables: this module, its table in
+//! [`crate::stage::TABLES`] and its builder in [`crate::pipeline::STAGES`] are all it adds;
+//! the catalogue makes its table and its `labels` columns from [`QUALITY_TABLE`]. Glare against the sun's position is a join in SQL
 //! (`glare_pct > 0 AND sun_in_fov`, docs/queries.sql: `sun_glare_frames`).
 
 pub mod measure;
@@ -14,9 +14,9 @@ use std::cell::RefCell;
 use std::path::Path;
 use std::sync::Arc;
 
-use crate::frame::{Frame, FrameKind};
+use crate::contract::{BatchError, Column, ColumnRef, Frame, FrameKind, FrameOutcome, StageTable, Value, guarded};
 use crate::limits::{InputLimits, read_regular_file};
-use crate::stage::{BatchError, Column, FrameOutcome, Stage, StageTable, Value, guarded};
+use crate::stage::Stage;
 use crate::vision::decode::{self, LumaBuffers};
 use measure::{DEFAULT_THRESHOLDS, Quality, Thresholds, luma_of_source};
 
@@ -79,6 +79,7 @@ pub(crate) static QUALITY_TABLE: StageTable = StageTable {
     ],
     needs: &[],
     measures: &[],
+    indexes: &[],
 };
 
 pub struct QualityStage {
@@ -124,18 +125,29 @@ fn annotate(frame: &Frame, limits: &InputLimits, thresholds: &Thresholds) -> Fra
 }
 
 fn row(q: &Quality, width: u32, height: u32) -> Vec<Value> {
-    vec![
-        Value::Real(q.luma_mean),
-        Value::Real(q.underexposed_pct),
-        Value::Real(q.overexposed_pct),
-        Value::Real(q.sharpness),
-        q.motion_blur.into(),
-        Value::Real(q.glare_pct),
-        Value::Integer(i64::from(q.glare_blobs)),
-        Value::Integer(i64::from(width)),
-        Value::Integer(i64::from(height)),
-    ]
+    let mut row = QUALITY_TABLE.row();
+    row.set(LUMA_MEAN, Value::Real(q.luma_mean))
+        .set(UNDEREXPOSED, Value::Real(q.underexposed_pct))
+        .set(OVEREXPOSED, Value::Real(q.overexposed_pct))
+        .set(SHARPNESS, Value::Real(q.sharpness))
+        .set(MOTION_BLUR, q.motion_blur)
+        .set(GLARE, Value::Real(q.glare_pct))
+        .set(GLARE_BLOBS, Value::Integer(i64::from(q.glare_blobs)))
+        .set(WIDTH, Value::Integer(i64::from(width)))
+        .set(HEIGHT, Value::Integer(i64::from(height)));
+    row.finish()
 }
+
+// The quality table's columns, by name.
+const LUMA_MEAN: ColumnRef = QUALITY_TABLE.column("luma_mean");
+const UNDEREXPOSED: ColumnRef = QUALITY_TABLE.column("underexposed_pct");
+const OVEREXPOSED: ColumnRef = QUALITY_TABLE.column("overexposed_pct");
+const SHARPNESS: ColumnRef = QUALITY_TABLE.column("sharpness");
+const MOTION_BLUR: ColumnRef = QUALITY_TABLE.column("motion_blur");
+const GLARE: ColumnRef = QUALITY_TABLE.column("glare_pct");
+const GLARE_BLOBS: ColumnRef = QUALITY_TABLE.column("glare_blobs");
+const WIDTH: ColumnRef = QUALITY_TABLE.column("width");
+const HEIGHT: ColumnRef = QUALITY_TABLE.column("height");
 
 #[async_trait::async_trait]
 impl Stage for QualityStage {

@@ -179,7 +179,7 @@ impl Column {
 
 /// A column of an earlier stage's table that a stage reads for each frame (the weather
 /// stage's computed UV index needs the sun's altitude): the claim joins it, and the frame
-/// carries its value in [`Frame::upstream`](crate::frame::Frame::upstream), in the order
+/// carries its value in [`Frame::upstream`](super::Frame::upstream), in the order
 /// of [`StageTable::needs`]. NULL where the earlier stage has no row for the frame.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Need {
@@ -280,6 +280,33 @@ pub struct StageTable {
     pub needs: &'static [Need],
     /// What the rollup keeps per cell for this stage, besides its row count.
     pub measures: &'static [Measure],
+    /// Indexes the recipes walk (made with the table, or added to a catalogue that lacks them).
+    pub indexes: &'static [Index],
+}
+
+/// An index of a stage table, declared with it: usually a partial index over the rows a
+/// listing recipe pages through, in frame order (the snowy frames), so that a page costs the
+/// rows it returns, not a scan of the table; only the rows it covers cost the writers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Index {
+    pub name: &'static str,
+    /// The indexed columns, as SQL (`frame_id`).
+    pub columns: &'static str,
+    /// The rows it covers, in SQL both dialects read (`condition = 'snow'`); `None`: all.
+    pub rows: Option<&'static str>,
+}
+
+impl Index {
+    /// An index of `columns` over the rows where `rows` holds.
+    pub const fn partial(name: &'static str, columns: &'static str, rows: &'static str) -> Index {
+        Index { name, columns, rows: Some(rows) }
+    }
+
+    /// Its `CREATE INDEX` on `table` (both dialects).
+    pub fn create_sql(&self, table: &str) -> String {
+        let rows = self.rows.map(|rows| format!(" WHERE {rows}")).unwrap_or_default();
+        format!("CREATE INDEX IF NOT EXISTS {} ON {table} ({}){rows}", self.name, self.columns)
+    }
 }
 
 impl StageTable {
@@ -296,6 +323,115 @@ impl StageTable {
     /// The labelled columns, in order.
     pub fn labels(&self) -> impl Iterator<Item = (&'static Column, Label)> + '_ {
         self.columns.iter().filter_map(|c| c.label.map(|label| (c, label)))
+    }
+
+    /// The column named `name`, found when drivemeta is compiled: write it in a `const`
+    /// (`const ALTITUDE: ColumnRef = SUN_TABLE.column("altitude_deg");`), and a name the
+    /// declaration lacks does not compile.
+    pub const fn column(&'static self, name: &str) -> ColumnRef {
+        let mut index = 0;
+        while index < self.columns.len() {
+            if same_text(self.columns[index].name, name) {
+                return ColumnRef { table: self, index };
+            }
+            index += 1;
+        }
+        panic!("the stage's table declares no column of that name");
+    }
+
+    /// An empty row of this table, to fill by column ([`RowBuilder::set`]).
+    pub fn row(&'static self) -> RowBuilder {
+        debug_assert!(self.columns.len() <= 128, "{}: a row builder tracks at most 128 columns", self.name);
+        RowBuilder { table: self, values: vec![Value::Null; self.columns.len()], set: 0 }
+    }
+}
+
+/// `a == b`, in a `const fn`.
+const fn same_text(a: &str, b: &str) -> bool {
+    let (a, b) = (a.as_bytes(), b.as_bytes());
+    if a.len() != b.len() {
+        return false;
+    }
+    let mut i = 0;
+    while i < a.len() {
+        if a[i] != b[i] {
+            return false;
+        }
+        i += 1;
+    }
+    true
+}
+
+/// A column of a declared table, by name ([`StageTable::column`]): what a stage sets a value
+/// of its row through, so that a value cannot land in a neighbour's column by its position.
+#[derive(Debug, Clone, Copy)]
+pub struct ColumnRef {
+    table: &'static StageTable,
+    index: usize,
+}
+
+impl ColumnRef {
+    /// The column's declaration.
+    pub fn column(&self) -> &'static Column {
+        &self.table.columns[self.index]
+    }
+}
+
+/// A stage row being filled column by column. In debug builds (the tests) it checks that
+/// each value suits its column's type (a text in a `REAL` column, a NULL in a `NOT NULL`
+/// one), that no column is set twice and that every column is set before [`Self::finish`]:
+/// a row built wrong fails its stage's tests instead of reaching the catalogue.
+#[derive(Debug, Clone)]
+pub struct RowBuilder {
+    table: &'static StageTable,
+    values: Vec<Value>,
+    /// Which columns are set, one bit each.
+    set: u128,
+}
+
+impl RowBuilder {
+    /// Sets `column` to `value`.
+    pub fn set(&mut self, column: ColumnRef, value: impl Into<Value>) -> &mut RowBuilder {
+        let value = value.into();
+        debug_assert!(std::ptr::eq(column.table, self.table), "{}: a column of {}", self.table.name, column.table.name);
+        debug_assert!(
+            suits(column.column(), &value),
+            "{}.{}: {value:?} does not suit it",
+            self.table.name,
+            column.column().name
+        );
+        debug_assert!(self.set & (1 << column.index) == 0, "{}.{} set twice", self.table.name, column.column().name);
+        self.set |= 1 << column.index;
+        self.values[column.index] = value;
+        self
+    }
+
+    /// The row's values, in the declaration's order (what [`super::FrameOutcome::Done`]
+    /// carries).
+    pub fn finish(self) -> Vec<Value> {
+        debug_assert!(
+            self.set.count_ones() as usize == self.values.len(),
+            "{}: columns never set: {}",
+            self.table.name,
+            (self.table.columns.iter().enumerate())
+                .filter(|(i, _)| self.set & (1 << i) == 0)
+                .map(|(_, c)| c.name)
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+        self.values
+    }
+}
+
+/// Whether `value` may be stored in `column`: its SQL type, or NULL where it may be.
+fn suits(column: &Column, value: &Value) -> bool {
+    match (column.ty, value) {
+        (_, Value::Null) => !column.required,
+        (SqlType::Integer, Value::Integer(_)) | (SqlType::Real, Value::Real(_)) | (SqlType::Blob, Value::Blob(_)) => {
+            true
+        }
+        (SqlType::Text | SqlType::Json, Value::Text(_)) => true,
+        _ => false,
     }
 }
 
@@ -314,6 +450,61 @@ mod tests {
         assert!(Test::Above(1.0).passes(Some(&Value::Real(1.5))) && !Test::Above(1.0).passes(Some(&Value::Real(1.0))));
         assert!(Test::NotNull.passes(Some(&text)) && !Test::NotNull.passes(Some(&Value::Null)));
         assert!(!Test::NotNull.passes(None));
+    }
+
+    static TABLE: StageTable = StageTable {
+        name: "t",
+        columns: &[Column::real("share").required(), Column::text("note"), Column::integer("count")],
+        needs: &[],
+        measures: &[],
+        indexes: &[],
+    };
+    const SHARE: ColumnRef = TABLE.column("share");
+    const NOTE: ColumnRef = TABLE.column("note");
+    const COUNT: ColumnRef = TABLE.column("count");
+
+    #[test]
+    fn a_row_is_built_by_column_name_in_the_declarations_order() {
+        let mut row = TABLE.row();
+        row.set(COUNT, Value::Integer(3)).set(NOTE, Value::Null).set(SHARE, Value::Real(0.5));
+        assert_eq!(row.finish(), vec![Value::Real(0.5), Value::Null, Value::Integer(3)]);
+        assert_eq!((SHARE.column().name, COUNT.column().name), ("share", "count"));
+    }
+
+    #[test]
+    #[should_panic(expected = "t.share: Text(\"0.5\") does not suit it")]
+    fn a_value_of_the_wrong_type_is_refused() {
+        TABLE.row().set(SHARE, Value::Text("0.5".into()));
+    }
+
+    #[test]
+    #[should_panic(expected = "t.share: Null does not suit it")]
+    fn a_null_in_a_required_column_is_refused() {
+        TABLE.row().set(SHARE, Value::Null);
+    }
+
+    #[test]
+    #[should_panic(expected = "t: columns never set: note, count")]
+    fn a_row_with_a_column_never_set_is_refused() {
+        let mut row = TABLE.row();
+        row.set(SHARE, Value::Real(1.0));
+        row.finish();
+    }
+
+    #[test]
+    #[should_panic(expected = "t.count set twice")]
+    fn a_column_set_twice_is_refused() {
+        TABLE.row().set(COUNT, Value::Integer(1)).set(COUNT, Value::Integer(2));
+    }
+
+    #[test]
+    fn an_index_is_created_once_over_the_rows_it_names() {
+        assert_eq!(
+            Index::partial("weather_snowy", "frame_id", "condition = 'snow'").create_sql("weather"),
+            "CREATE INDEX IF NOT EXISTS weather_snowy ON weather (frame_id) WHERE condition = 'snow'"
+        );
+        let all = Index { name: "i", columns: "a, b", rows: None };
+        assert_eq!(all.create_sql("t"), "CREATE INDEX IF NOT EXISTS i ON t (a, b)");
     }
 
     #[test]

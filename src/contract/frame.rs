@@ -4,7 +4,7 @@ use std::fmt;
 use std::str::FromStr;
 use std::sync::Arc;
 
-use crate::stage::Value;
+use super::Value;
 use crate::timescale::UtcNanos;
 
 /// What a frame's file holds. Stored as its lowercase name.
@@ -79,7 +79,7 @@ pub struct Frame {
     /// The frame's file; `None` when absent, or when the stage said it does not read files.
     pub path: Option<String>,
     /// The earlier stages' columns the stage declared it needs
-    /// ([`StageTable::needs`](crate::stage::StageTable::needs)), in that order; NULL where the
+    /// ([`StageTable::needs`](super::StageTable::needs)), in that order; NULL where the
     /// earlier stage has no row for the frame.
     pub upstream: Vec<Value>,
 }
