@@ -16,6 +16,11 @@ its batches, that is the claim overhead per batch. The SQLite figure is one proc
 fresh copy of the same frames.
 
     cargo build --release && python3 bench/postgres.py [--frames 500000] [--batch-size 4096]
+    python3 bench/postgres.py --frames 200000 --workers 1 --statements   # where the server's time goes
+
+`--statements` loads pg_stat_statements (which costs time of its own: use it to see where the
+time goes, not for the figures) and prints, after each run with work, the statements that
+took the server's time: execution time per frame, calls, rows.
 """
 import argparse
 import glob
@@ -42,7 +47,7 @@ def postgres_bin():
 
 
 class Server:
-    def __init__(self, folder):
+    def __init__(self, folder, statements=False):
         self.bin = postgres_bin()
         self.folder = folder
         self.data = os.path.join(folder, "data")
@@ -56,6 +61,8 @@ class Server:
             self.port = s.getsockname()[1]
         self.tool("initdb", "-A", "trust", "-U", "postgres", "--no-sync", "-D", self.data)
         options = f"-p {self.port} -k {folder} -c listen_addresses=127.0.0.1 -c max_connections=100"
+        if statements:
+            options += " -c shared_preload_libraries=pg_stat_statements -c pg_stat_statements.track=all"
         self.tool("pg_ctl", "-D", self.data, "-o", options, "-l", os.path.join(folder, "log"), "start", "-w")
 
     def tool(self, name, *args):
@@ -129,6 +136,7 @@ def main():
     parser.add_argument("--workers", default="1,2,4")
     parser.add_argument("--out", default=os.path.join(HERE, "out"))
     parser.add_argument("--drivemeta", default=os.path.join(ROOT, "target", "release", "drivemeta"))
+    parser.add_argument("--statements", action="store_true", help="print where the server's time went (pg_stat_statements)")
     args = parser.parse_args()
     os.makedirs(args.out, exist_ok=True)
     manifest = os.path.join(args.out, f"manifest-{args.frames}.csv")
@@ -147,7 +155,7 @@ def main():
     os.sync()
     sqlite_wall, _ = run_workers(args.drivemeta, sqlite, 1, args.batch_size)
 
-    server = Server(os.path.join(args.out, "postgres"))
+    server = Server(os.path.join(args.out, "postgres"), statements=args.statements)
     try:
         server.psql("postgres", "CREATE DATABASE bench")
         url = server.url("bench")
@@ -156,16 +164,29 @@ def main():
                        stdout=subprocess.DEVNULL)
         ingest = time.perf_counter() - started
         server.psql("bench", "ANALYZE")
+        if args.statements:
+            server.psql("bench", "CREATE EXTENSION pg_stat_statements")
         rows = [("SQLite, 1 process", 1, sqlite_wall, None, None, None)]
         for count in [int(c) for c in args.workers.split(",")]:
             server.psql("bench", "TRUNCATE sun; DELETE FROM leases")
             server.psql("bench", "VACUUM ANALYZE sun")
             time.sleep(1.0)
+            if args.statements:
+                server.psql("bench", "SELECT pg_stat_statements_reset()")
             cpu_before = server.cpu_seconds()
             wall, claims = run_workers(args.drivemeta, url, count, args.batch_size)
             # The workers' backends exit as their connections close; let the postmaster reap them.
             time.sleep(1.0)
             server_cpu = server.cpu_seconds() - cpu_before
+            if args.statements:
+                print(f"{count} worker(s): server CPU {server_cpu / args.frames * 1e6:.2f} µs a frame; by statement "
+                      "(execution µs a frame, calls, rows):")
+                top = server.psql("bench", f"""
+                    SELECT round((total_exec_time * 1000 / {args.frames})::numeric, 3) || ' | ' || calls || ' | ' ||
+                           rows || ' | ' || regexp_replace(left(query, 140), '\\s+', ' ', 'g')
+                    FROM pg_stat_statements WHERE dbid = (SELECT oid FROM pg_database WHERE datname = 'bench')
+                    ORDER BY total_exec_time DESC LIMIT 15""")
+                print(top)
             # The same workers again with nothing left: what a run costs the server whatever it
             # does (its counts over the catalogue at start and end), to tell apart from the
             # cost per frame.

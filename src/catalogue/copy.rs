@@ -7,6 +7,8 @@ use futures_util::TryStreamExt;
 use sqlx::{Column, Row, TypeInfo};
 
 use super::{Backend, Catalogue, CatalogueError, sqlite::open_connection};
+// A copied cell is drivemeta's own value, the one the stages write.
+use crate::contract::Value as Cell;
 
 /// Tables other than the stages' in an order that satisfies their references, with the
 /// columns both schemas share. Not copied: the weather call ledger and PostgreSQL's leases and
@@ -96,15 +98,6 @@ const IDENTITIES: &[(&str, &str)] = &[
 /// Rows per chunk read and written.
 const CHUNK: usize = 2000;
 
-#[derive(Debug, Clone, PartialEq)]
-enum Cell {
-    Null,
-    Integer(i64),
-    Real(f64),
-    Text(String),
-    Blob(Vec<u8>),
-}
-
 /// Rows copied per table.
 pub type CopyCounts = Vec<(&'static str, u64)>;
 
@@ -192,7 +185,7 @@ impl Catalogue {
                                     rusqlite::types::ValueRef::Integer(v) => Cell::Integer(v),
                                     rusqlite::types::ValueRef::Real(v) => Cell::Real(v),
                                     rusqlite::types::ValueRef::Text(v) => Cell::Text(String::from_utf8_lossy(v).into()),
-                                    rusqlite::types::ValueRef::Blob(v) => Cell::Blob(v.to_vec()),
+                                    rusqlite::types::ValueRef::Blob(v) => Cell::Blob(v.into()),
                                 })
                             })
                             .collect::<rusqlite::Result<Vec<Cell>>>()?;
@@ -220,8 +213,8 @@ impl Catalogue {
                             let cell = match column.type_info().name() {
                                 "INT8" | "INT4" | "INT2" => row.try_get::<Option<i64>, _>(i)?.map(Cell::Integer),
                                 "FLOAT8" | "FLOAT4" => row.try_get::<Option<f64>, _>(i)?.map(Cell::Real),
-                                "BYTEA" => row.try_get::<Option<Vec<u8>>, _>(i)?.map(Cell::Blob),
-                                _ => row.try_get::<Option<String>, _>(i)?.map(Cell::Text),
+                                "BYTEA" => row.try_get::<Option<Vec<u8>>, _>(i)?.map(|v| Cell::Blob(v.into())),
+                                _ => row.try_get::<Option<String>, _>(i)?.map(|v| Cell::Text(v.into())),
                             };
                             Ok(cell.unwrap_or(Cell::Null))
                         })
@@ -285,8 +278,8 @@ impl TableCopy {
                                 Cell::Null => rusqlite::types::Value::Null,
                                 Cell::Integer(v) => rusqlite::types::Value::Integer(*v),
                                 Cell::Real(v) => rusqlite::types::Value::Real(*v),
-                                Cell::Text(v) => rusqlite::types::Value::Text(v.clone()),
-                                Cell::Blob(v) => rusqlite::types::Value::Blob(v.clone()),
+                                Cell::Text(v) => rusqlite::types::Value::Text(v.to_string()),
+                                Cell::Blob(v) => rusqlite::types::Value::Blob(v.to_vec()),
                             });
                             statement.execute(rusqlite::params_from_iter(values))?;
                         }
@@ -336,9 +329,9 @@ impl TableCopy {
                                 ("double precision", Cell::Real(v)) => query.bind(Some(*v)),
                                 ("double precision", Cell::Integer(v)) => query.bind(Some(*v as f64)),
                                 ("bytea", Cell::Null) => query.bind(None::<Vec<u8>>),
-                                ("bytea", Cell::Blob(v)) => query.bind(Some(v.clone())),
+                                ("bytea", Cell::Blob(v)) => query.bind(Some(v.to_vec())),
                                 ("text", Cell::Null) => query.bind(None::<String>),
-                                ("text", Cell::Text(v)) => query.bind(Some(v.clone())),
+                                ("text", Cell::Text(v)) => query.bind(Some(v.to_string())),
                                 ("text", Cell::Integer(v)) => query.bind(Some(v.to_string())),
                                 ("text", Cell::Real(v)) => query.bind(Some(v.to_string())),
                                 (t, cell) => anyhow::bail!("{table}: a {cell:?} cannot go into a {t} column"),

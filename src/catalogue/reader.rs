@@ -1,6 +1,7 @@
 //! A read-only, streamed reader of a catalogue on either database, for `export` and `report`:
-//! rows arrive one at a time as SQLite value references, so their consumers are written once
-//! and memory stays flat however many rows a query returns.
+//! rows arrive one at a time as drivemeta's own value references ([`ValueRef`]) on both, so
+//! their consumers are written once, know no database's types, and memory stays flat however
+//! many rows a query returns.
 //!
 //! Nothing can be written through it: SQLite is opened read-only, and a PostgreSQL session
 //! runs every statement in a read-only transaction (`default_transaction_read_only`), so a
@@ -10,10 +11,10 @@
 use std::path::Path;
 
 use futures_util::TryStreamExt;
-use rusqlite::types::{Value, ValueRef};
 use sqlx::{Column, ConnectOptions, Executor, Row, TypeInfo};
 
 use super::Location;
+use crate::contract::{Value, ValueRef};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ReadError {
@@ -152,7 +153,10 @@ impl CatalogueReader {
                 let columns = statement.column_count();
                 let mut rows = statement.query([]).map_err(sqlite)?;
                 while let Some(row) = rows.next().map_err(sqlite)? {
-                    let cells = (0..columns).map(|i| row.get_ref(i)).collect::<Result<Vec<_>, _>>().map_err(sqlite)?;
+                    let cells = (0..columns)
+                        .map(|i| row.get_ref(i).map(from_sqlite))
+                        .collect::<Result<Vec<_>, _>>()
+                        .map_err(sqlite)?;
                     each(&cells)?;
                 }
                 Ok(())
@@ -182,8 +186,20 @@ impl CatalogueReader {
     }
 }
 
-/// A PostgreSQL cell as SQLite's value (booleans as 0/1); `Err(None)`: a type drivemeta
-/// does not read.
+/// A SQLite cell as drivemeta's value reference (the same five kinds).
+fn from_sqlite(value: rusqlite::types::ValueRef<'_>) -> ValueRef<'_> {
+    use rusqlite::types::ValueRef as Sqlite;
+    match value {
+        Sqlite::Null => ValueRef::Null,
+        Sqlite::Integer(v) => ValueRef::Integer(v),
+        Sqlite::Real(v) => ValueRef::Real(v),
+        Sqlite::Text(bytes) => ValueRef::Text(bytes),
+        Sqlite::Blob(bytes) => ValueRef::Blob(bytes),
+    }
+}
+
+/// A PostgreSQL cell as drivemeta's value (booleans as 0/1, as SQLite stores them);
+/// `Err(None)`: a type drivemeta does not read.
 fn postgres_value(row: &sqlx::postgres::PgRow, i: usize, type_name: &str) -> Result<Value, Option<sqlx::Error>> {
     let value = match type_name {
         "INT8" => row.try_get::<Option<i64>, _>(i).map_err(Some)?.map(Value::Integer),
@@ -192,8 +208,10 @@ fn postgres_value(row: &sqlx::postgres::PgRow, i: usize, type_name: &str) -> Res
         "BOOL" => row.try_get::<Option<bool>, _>(i).map_err(Some)?.map(|v| Value::Integer(v.into())),
         "FLOAT8" => row.try_get::<Option<f64>, _>(i).map_err(Some)?.map(Value::Real),
         "FLOAT4" => row.try_get::<Option<f32>, _>(i).map_err(Some)?.map(|v| Value::Real(v.into())),
-        "TEXT" | "VARCHAR" | "NAME" | "BPCHAR" => row.try_get::<Option<String>, _>(i).map_err(Some)?.map(Value::Text),
-        "BYTEA" => row.try_get::<Option<Vec<u8>>, _>(i)?.map(Value::Blob),
+        "TEXT" | "VARCHAR" | "NAME" | "BPCHAR" => {
+            row.try_get::<Option<String>, _>(i).map_err(Some)?.map(|v| Value::Text(v.into()))
+        }
+        "BYTEA" => row.try_get::<Option<Vec<u8>>, _>(i)?.map(|v| Value::Blob(v.into())),
         _ => return Err(None),
     };
     Ok(value.unwrap_or(Value::Null))

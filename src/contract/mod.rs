@@ -5,7 +5,7 @@
 //! | module | what |
 //! |---|---|
 //! | [`frame`] | a frame: one sensor reading with its time, place and file |
-//! | [`value`] | one SQL value of a stage row |
+//! | [`value`] | one SQL value of a stage row, and a value of a row read back |
 //! | [`table`] | a stage's declared table: columns, `labels` names, rollup measures, upstream needs |
 //! | [`outcome`] | what became of each frame of a batch, and how a batch goes wrong |
 //! | [`selection`] | which frames a stage run works on, and a read-only walk over its pending frames |
@@ -22,4 +22,4 @@ pub use selection::{PendingFrames, PendingPosition, PendingScan, Selection, Stor
 pub use table::{
     Aggregate, Column, ColumnRef, Index, Label, LabelType, Measure, Need, RowBuilder, Shown, SqlType, StageTable, Test,
 };
-pub use value::Value;
+pub use value::{Value, ValueRef};

@@ -19,7 +19,6 @@ use arrow_array::builder::{
 use arrow_array::types::Int32Type;
 use arrow_array::{ArrayRef, RecordBatch};
 use arrow_schema::{DataType, Field, Schema, TimeUnit};
-use rusqlite::types::ValueRef;
 
 mod column_order;
 mod partition;
@@ -38,7 +37,7 @@ pub enum Format {
 
 /// A `labels` column's type in exports: declared by its stage (frames' columns by the
 /// catalogue).
-use crate::contract::LabelType as ColumnType;
+use crate::contract::{LabelType as ColumnType, ValueRef};
 
 /// Rows per Arrow batch and per Parquet row group: what bounds memory.
 const BATCH_ROWS: usize = 65_536;
@@ -317,7 +316,7 @@ fn integer(value: ValueRef<'_>) -> Result<Option<i64>, String> {
     match value {
         ValueRef::Null => Ok(None),
         ValueRef::Integer(v) => Ok(Some(v)),
-        other => Err(format!("expected an integer, found {:?}", other.data_type())),
+        other => Err(format!("expected an integer, found {}", other.kind())),
     }
 }
 
@@ -326,7 +325,7 @@ fn real(value: ValueRef<'_>) -> Result<Option<f64>, String> {
         ValueRef::Null => Ok(None),
         ValueRef::Real(v) => Ok(Some(v)),
         ValueRef::Integer(v) => Ok(Some(v as f64)),
-        other => Err(format!("expected a number, found {:?}", other.data_type())),
+        other => Err(format!("expected a number, found {}", other.kind())),
     }
 }
 
@@ -334,7 +333,7 @@ fn text(value: ValueRef<'_>) -> Result<Option<&str>, String> {
     match value {
         ValueRef::Null => Ok(None),
         ValueRef::Text(bytes) => std::str::from_utf8(bytes).map(Some).map_err(|e| e.to_string()),
-        other => Err(format!("expected text, found {:?}", other.data_type())),
+        other => Err(format!("expected text, found {}", other.kind())),
     }
 }
 

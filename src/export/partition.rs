@@ -17,13 +17,12 @@ use std::fs::File;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use rusqlite::types::ValueRef;
-
 use super::{
     BATCH_ROWS, ColumnType, ExportError, ExportRequest, Format, Output, ParquetSink, Plan, Sink, is_stdout, plan,
     temporary_path,
 };
 use crate::catalogue::CatalogueReader;
+use crate::contract::ValueRef;
 
 /// What the folders split the rows by.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]

@@ -20,10 +20,8 @@ pub mod ticks;
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
-use rusqlite::types::ValueRef;
-
 use crate::catalogue::{CatalogueReader, StageStatus};
-use crate::contract::{Label, LabelType};
+use crate::contract::{Label, LabelType, ValueRef};
 use crate::limits::InputLimits;
 use crate::stage::tables;
 use distribution::{Distribution, Histogram};

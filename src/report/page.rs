@@ -14,7 +14,7 @@ use super::svg::{self, Entry, PointGroup, Series, escape};
 use super::ticks::{format_value, thousands};
 use super::{Findings, LabelTally, ReportRequest, SHOWN_CATEGORIES, SHOWN_TRIPS, TRIP_COLUMNS, Tally, histogram_of};
 use crate::catalogue::{CatalogueReader, Readiness, StageStatus};
-use crate::contract::LabelType;
+use crate::contract::{LabelType, ValueRef};
 use crate::limits::InputLimits;
 use crate::stage::tables;
 
@@ -42,7 +42,7 @@ pub fn thumbnails(
     if !ids.is_empty() {
         let sql = format!("SELECT frame_id, path FROM frames WHERE frame_id IN ({})", ids.join(", "));
         reader.for_each_row(&sql, |row| {
-            if let (rusqlite::types::ValueRef::Integer(id), rusqlite::types::ValueRef::Text(path)) = (row[0], row[1]) {
+            if let (ValueRef::Integer(id), ValueRef::Text(path)) = (row[0], row[1]) {
                 paths.insert(id, String::from_utf8_lossy(path).into_owned());
             }
             Ok::<_, anyhow::Error>(())
