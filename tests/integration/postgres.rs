@@ -14,7 +14,7 @@ use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use crate::util::{TestCatalogue, assert_exit, fixture, stdout, synthetic_manifest};
+use crate::util::{TestCatalogue, assert_exit, fixture, stderr, stdout, synthetic_manifest};
 
 /// A private PostgreSQL server, stopped when dropped.
 pub struct PgServer {
@@ -822,7 +822,9 @@ fn each_worker_shows_the_stage_progress_and_its_share() {
     let Some(server) = PgServer::start() else { return };
     let url = server.database("shares");
     let folder = TestCatalogue::new();
-    let frames = 40_000;
+    // Enough frames that the two overlap even when one starts late on a loaded machine (at
+    // 40,000 one worker sometimes did them all before the other's first claim).
+    let frames = 120_000;
     ingest_synthetic(&url, &folder, frames, 4);
     let run = ["run", "--stages", "sun", "--batch-size", "200", "--workers", "1"];
     let workers = spawn_workers(&url, &folder, &run, 2);
@@ -853,6 +855,55 @@ fn each_worker_shows_the_stage_progress_and_its_share() {
     for line in &shares {
         assert!(number(line, "INFO sun: ") <= frames as u64, "{line}");
     }
+}
+
+/// A live worker's lease holds its frames: another worker's claims walk past them (in a
+/// claim of every pending frame, as one statement), wait while the lease lives, and do them
+/// only once it has stopped (its heartbeat older than its lease) and the lease is given back.
+/// The order shows in the rows' transactions: the leased frames' rows come after all others.
+/// `trips`: the lease's trips (SQL), NULL for every trip.
+fn a_live_lease_is_walked_past_until_it_stops(database: &str, trips: &str) {
+    let Some(server) = PgServer::start() else { return };
+    let url = server.database(database);
+    let folder = TestCatalogue::new();
+    ingest_synthetic(&url, &folder, 200, 1);
+    // Another selection's worker, elsewhere, alive for 3 s more, holding frames 41 to 80.
+    let run_id = server.count(
+        database,
+        "INSERT INTO runs (command, status, started_at, drivemeta_version, pid, config, host, heartbeat_at, lease_s, stage)
+         VALUES ('run', 'running', 'now', 'test', 1, '{}', 'elsewhere', now(), 3, 'sun') RETURNING run_id",
+    );
+    server.psql(
+        database,
+        &format!(
+            "INSERT INTO leases (stage, first_id, last_id, run_id, selection, trips)
+             VALUES ('sun', 41, 80, {run_id}, 'another', {trips})"
+        ),
+    );
+    let started = Instant::now();
+    let run = on(&url, &folder, &["run", "--stages", "sun", "--batch-size", "1000", "-v"]).output().unwrap();
+    assert_exit(&run, 0);
+    assert!(started.elapsed() > Duration::from_secs(2), "it waited for the lease to end");
+    assert_eq!(server.count(database, "SELECT count(*) FROM sun"), 200);
+    let order = "SELECT (SELECT max(xmin::text::bigint) FROM sun WHERE frame_id NOT BETWEEN 41 AND 80)
+                      < (SELECT min(xmin::text::bigint) FROM sun WHERE frame_id BETWEEN 41 AND 80)";
+    assert_eq!(
+        server.psql(database, order),
+        ["t"],
+        "the leased frames were written after every other\n{}",
+        stderr(&run)
+    );
+    assert!(stderr(&run).contains("gave back a stopped worker's lease of another selection"), "{}", stderr(&run));
+}
+
+#[test]
+fn a_live_workers_lease_of_every_trip_is_walked_past_until_it_stops() {
+    a_live_lease_is_walked_past_until_it_stops("leased_all", "NULL");
+}
+
+#[test]
+fn a_live_workers_lease_of_its_trips_is_walked_past_until_it_stops() {
+    a_live_lease_is_walked_past_until_it_stops("leased_trips", "(SELECT array_agg(trip_pk) FROM trips)");
 }
 
 /// A role that may only SELECT reads the catalogue with status, export and report: the

@@ -990,22 +990,37 @@ fn scan_sql(selection: &Selection, in_range: bool) -> String {
     } else {
         (
             "",
-            "AND NOT EXISTS (SELECT 1 FROM leases l WHERE l.stage = $2 AND l.first_id <= f.frame_id
-                             AND l.last_id >= f.frame_id AND (l.trips IS NULL OR f.trip_pk = ANY(l.trips))
-                             OFFSET 0)"
+            // Another worker's lease holds the frame. The leases of every trip are read once
+            // per statement, as an array of ranges (a probe of `leases` per frame cost more
+            // than the rest of the claim); only where a lease of some trips exists is it
+            // looked for per frame.
+            "AND NOT coalesce(f.frame_id <@ ANY (coalesce((SELECT array_agg(int8range(l.first_id, l.last_id, '[]'))
+                                                           FROM leases l WHERE l.stage = $2 AND l.trips IS NULL),
+                                                          '{}')), false)
+             AND NOT ((SELECT EXISTS (SELECT 1 FROM leases l WHERE l.stage = $2 AND l.trips IS NOT NULL))
+                      AND EXISTS (SELECT 1 FROM leases l WHERE l.stage = $2 AND l.trips IS NOT NULL
+                                  AND l.first_id <= f.frame_id AND l.last_id >= f.frame_id
+                                  AND f.trip_pk = ANY(l.trips) OFFSET 0))"
                 .to_string(),
         )
     };
     // One probe of the stage's table and one of `failures` per frame, each kept a per-frame
     // lookup by LATERAL ... OFFSET 0 (a join the planner may turn into a scan of the whole
     // table): whether the frame has a row, of which configuration, and its failure if any.
+    // Past the highest frame a table holds (its horizon, read once per statement, in the
+    // statement's own snapshot) a frame has no row there: the probe is skipped (a one-time
+    // filter before it), so new frames, appended past every row, cost a walk of `frames`.
     format!(
         "SELECT f.frame_id, f.trip_pk, f.sensor_pk, f.kind, f.time_ns, f.lat, f.lon, f.alt_m, f.heading_deg,
                 {path}, x.stage IS NOT NULL, o.config_id IS NOT NULL {upstream}
          FROM frames f {upstream_joins}
-         LEFT JOIN LATERAL (SELECT o.config_id FROM {table} o WHERE o.frame_id = f.frame_id OFFSET 0) o ON true
+         LEFT JOIN LATERAL (SELECT o.config_id FROM {table} o
+                            WHERE o.frame_id = f.frame_id AND f.frame_id <= (SELECT max(frame_id) FROM {table})
+                            OFFSET 0) o ON true
          LEFT JOIN LATERAL (SELECT x.stage, x.last_run_id, x.config_id, x.retryable, x.attempts FROM failures x
-                            WHERE x.frame_id = f.frame_id AND x.stage = $2 OFFSET 0) x ON true
+                            WHERE x.frame_id = f.frame_id AND x.stage = $2
+                              AND f.frame_id <= (SELECT max(frame_id) FROM failures)
+                            OFFSET 0) x ON true
          WHERE f.frame_id > $5 {until} AND f.kind IN ({kinds}) {trips}
            AND NOT coalesce(o.config_id = $1, false)
            AND NOT coalesce({excluded}, false)
