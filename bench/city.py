@@ -142,7 +142,7 @@ PAGED = {
 
 # The paged listings that read the image stage's rows. The city has none (no model runs on its
 # frames), so these are timed again after every camera frame gets a synthetic image row.
-IMAGE_LISTINGS = ["custom_occlusion_group", "rainy_night_occluded_frames"]
+IMAGE_LISTINGS = ["custom_occlusion_group", "rainy_night_occluded_frames", "crowded_crossing_frames"]
 
 
 def walk(db, name, sql):
@@ -216,8 +216,9 @@ def duckdb_queries(parquet):
 def fill_image_rows(catalogue):
     """Gives every camera frame an image row as the image stage writes it (migration 0002's
     shape), from a hash of its frame_id: occlusion 40 u^3 percent for u uniform in [0, 1)
-    (mean 10 %, 37 % of frames above 10 %), split 60/40 between cars and people; one frame in
-    a hundred blank. Returns the rows written and the seconds it took."""
+    (mean 10 %, 37 % of frames above 10 %), split 60/40 between cars and people; 0 to 4
+    pedestrians, 5 to 8 in one frame in 500 (a crowded crossing); one frame in a hundred
+    blank. Returns the rows written and the seconds it took."""
     db = sqlite3.connect(catalogue)
     started = time.perf_counter()
     db.executescript("""
@@ -225,7 +226,8 @@ def fill_image_rows(catalogue):
         VALUES ('image', 0, '{"synthetic": "bench/city.py"}', 'now');
         INSERT INTO runs (command, status, started_at, drivemeta_version, pid, config)
         VALUES ('bench/city.py image rows', 'completed', 'now', 'bench', 0, '{}');
-        INSERT INTO image (frame_id, config_id, run_id, occlusion_pct, blank, model, model_sha256, class_fractions, note)
+        INSERT INTO image (frame_id, config_id, run_id, occlusion_pct, blank, model, model_sha256, class_fractions, note,
+                           pedestrians)
         SELECT frame_id,
                (SELECT max(config_id) FROM stage_configs WHERE stage = 'image'),
                (SELECT max(run_id) FROM runs),
@@ -233,7 +235,8 @@ def fill_image_rows(catalogue):
                blank, 'synthetic', 'bench',
                CASE WHEN blank THEN NULL
                     ELSE json_object('car', 0.24 * u * u * u, 'person', 0.16 * u * u * u, 'road', 0.5) END,
-               CASE WHEN blank THEN 'blank frame' END
+               CASE WHEN blank THEN 'blank frame' END,
+               CASE WHEN blank THEN NULL WHEN (frame_id * 7919) % 500 = 0 THEN 5 + frame_id % 4 ELSE (frame_id * 31) % 5 END
         FROM (SELECT frame_id, ((frame_id * 2654435761) % 4294967296) / 4294967296.0 AS u,
                      (frame_id * 40503) % 100 = 0 AS blank
               FROM frames WHERE kind = 'image');
@@ -255,7 +258,7 @@ def time_image_listings(catalogue, check):
         started = time.perf_counter()
         page = db.execute(recipes[name]).fetchall()
         result["first_page"][name] = {"seconds": time.perf_counter() - started, "rows": len(page)}
-        if check:
+        if check and name in reference:
             started = time.perf_counter()
             rows = walk(db, name, recipes[name])
             walked = time.perf_counter() - started
@@ -399,9 +402,10 @@ def results_markdown(meta, sizes, extras):
     if sizes[0].get("image_listings"):
         lines += ["", "The city has no image rows (no model runs on its frames), so the listings that read them "
                   f"({', '.join(IMAGE_LISTINGS)}) were timed again after export with a synthetic image row for every "
-                  "camera frame (`fill_image_rows`: mean occlusion 10 %, 37 % of frames above 10 %): their first page; "
-                  "at the first size also every page, the same rows as the reference over `labels` (checked), and "
-                  "that reference's time:", "",
+                  "camera frame (`fill_image_rows`: mean occlusion 10 %, 37 % of frames above 10 %, one in 500 with five "
+                  "pedestrians or more): their first page; "
+                  "at the first size also every page of those the reference has, the same rows as the reference "
+                  "over `labels` (checked), and that reference's time:", "",
                   "| frames | image rows | " + " | ".join(f"{n} first page" for n in IMAGE_LISTINGS) + " |",
                   "|---:|---:|" + "---:|" * len(IMAGE_LISTINGS)]
         for r in sizes:

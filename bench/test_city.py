@@ -79,9 +79,10 @@ class Results(unittest.TestCase):
         slow = self.size(30_000_000, 230.0, 1.5)
         slow["image_listings"] = {"image_rows": 27, "fill_s": 1.0, "walks": {}, "first_page": {
             "custom_occlusion_group": {"rows": 27, "seconds": 2.5},
-            "rainy_night_occluded_frames": {"rows": 3, "seconds": 0.1}}}
+            "rainy_night_occluded_frames": {"rows": 3, "seconds": 0.1},
+            "crowded_crossing_frames": {"rows": 2, "seconds": 0.2}}}
         text = city.results_markdown(meta, [slow], extras)
-        self.assertIn("| 30,000,000 | 27 | 27 rows, 2.500 s | 3 rows, 0.100 s |", text)
+        self.assertIn("| 30,000,000 | 27 | 27 rows, 2.500 s | 3 rows, 0.100 s | 2 rows, 0.200 s |", text)
         self.assertIn("slowest: custom_occlusion_group (image rows) 2.5 s | **missed** by 0.5 s", text)
         self.assertIn("(this run's largest size", city.results_markdown(meta, [self.size(1_000, 1.0, 0.1)], extras))
 

@@ -117,7 +117,8 @@ ORDER BY month;
 -- Camera frames with five pedestrians or more (the image stage's count, from a detector or an
 -- instance-mask model whose card groups pedestrians: docs/image.md), with the cyclists and
 -- vehicles beside them, in frame order. A page of 10,000 rows: for the next, replace 0 with
--- the last row's frame_id.
+-- the last row's frame_id. It walks the crowded frames' index (the image table's
+-- image_crowded), not every image row.
 SELECT l.trip_id, l.sensor, l.time_utc, l.pedestrians, l.cyclists, l.vehicles, l.frame_id
 FROM image AS crowded
 CROSS JOIN labels AS l
@@ -132,6 +133,7 @@ LIMIT 10000;
 -- about a point. lidar_gated_pct: of the points in dynamic boxes and masks, the percent the
 -- depth gate set aside. The camera method only (the range method leaves both NULL):
 -- docs/lidar.md. A page of 10,000 rows: for the next, replace 0 with the last row's frame_id.
+-- It walks the crowded sweeps' index (the LiDAR table's lidar_crowded), not every sweep.
 SELECT l.trip_id, l.sensor, l.time_utc, l.lidar_occlusion_pct, l.lidar_ambiguous_pct, l.lidar_gated_pct, l.frame_id
 FROM lidar AS crowded
 CROSS JOIN labels AS l

@@ -21,8 +21,8 @@ use fast_image_resize as fir;
 use serde::{Deserialize, Serialize};
 
 use crate::contract::{
-    BatchError, Column, ColumnRef, Frame, FrameKind, FrameOutcome, Measure, StageTable, Value, catch_frame_panic,
-    frame_panicked,
+    BatchError, Column, ColumnRef, Frame, FrameKind, FrameOutcome, Index, Measure, StageTable, Value,
+    catch_frame_panic, frame_panicked,
 };
 use crate::limits::{InputLimits, read_regular_file};
 use crate::model::card::{OBJECT_GROUPS, ResizePolicy};
@@ -105,7 +105,10 @@ pub(crate) static IMAGE_TABLE: StageTable = StageTable {
         Measure::sum("pedestrians_sum", "pedestrians"),
         Measure::count("crowded_frames", "pedestrians").above(4.5),
     ],
-    indexes: &[],
+    indexes: &[
+        // The crowded listings (docs/queries.sql: crowded_crossing_frames) page through these.
+        Index::partial("image_crowded", "frame_id", "pedestrians >= 5"),
+    ],
 };
 
 /// `[image]` in the configuration file.

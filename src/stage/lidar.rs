@@ -24,7 +24,7 @@ use anyhow::Context;
 use serde::{Deserialize, Serialize};
 
 use crate::contract::{
-    BatchError, Column, ColumnRef, Frame, FrameKind, FrameOutcome, Measure, StageTable, Value, guarded,
+    BatchError, Column, ColumnRef, Frame, FrameKind, FrameOutcome, Index, Measure, StageTable, Value, guarded,
 };
 use crate::lidar::camera::{CameraLabeller, count_through_cameras};
 use crate::lidar::camera_views::{CameraView, CameraViewSource, ImageResult};
@@ -110,7 +110,10 @@ pub(crate) static LIDAR_TABLE: StageTable = StageTable {
         Measure::count("lidar_occlusion_frames", "occlusion_pct"),
         Measure::sum("lidar_occlusion_sum", "occlusion_pct"),
     ],
-    indexes: &[],
+    indexes: &[
+        // The crowded listings (docs/queries.sql: crowded_lidar_frames) page through these.
+        Index::partial("lidar_crowded", "frame_id", "occlusion_pct >= 10"),
+    ],
 };
 
 /// How the stage labels points.

@@ -377,37 +377,56 @@ fn time_of_day_and_the_sun_in_view_through_a_night(db: Db) {
     );
 }
 
-/// The weather table's declared index of its snowy rows exists on a new catalogue, comes back
-/// when a catalogue lacks it (one made before the declaration), and is what the snowy
-/// listing walks on SQLite, not every weather row.
-fn the_snowy_listing_walks_its_declared_index(db: Db) {
+/// The listings that page through a stage table's rare rows and the index each table
+/// declares for them: (recipe, the table's alias in it, index).
+const LISTING_INDEXES: [(&str, &str, &str); 3] = [
+    ("snowy_night_frames", "snowy", "weather_snowy"),
+    ("crowded_crossing_frames", "crowded", "image_crowded"),
+    ("crowded_lidar_frames", "crowded", "lidar_crowded"),
+];
+
+/// Each declared index of a table's rare rows exists on a new catalogue, comes back when a
+/// catalogue lacks it (one made before the declaration), and is what its listing walks on
+/// SQLite, not every row of the table.
+fn the_listings_walk_their_declared_indexes(db: Db) {
     let Some(catalogue) = TestCatalogue::on(db) else { return };
     let manifest = fixture("demo/manifest.csv");
     assert_exit(&catalogue.run(&["ingest", manifest.to_str().unwrap()]), 0);
-    let indexes = if catalogue.is_postgres() {
-        "SELECT count(*) FROM pg_indexes WHERE tablename = 'weather' AND indexname = 'weather_snowy'
-           AND indexdef LIKE '%WHERE (condition = ''snow''::text)%'"
-    } else {
-        "SELECT count(*) FROM sqlite_master WHERE type = 'index' AND tbl_name = 'weather' AND name = 'weather_snowy'
-           AND sql LIKE '%WHERE condition = ''snow'''"
+    let count = |index: &str| {
+        catalogue.count(&if catalogue.is_postgres() {
+            format!("SELECT count(*) FROM pg_indexes WHERE indexname = '{index}' AND indexdef LIKE '%WHERE%'")
+        } else {
+            format!(
+                "SELECT count(*) FROM sqlite_master WHERE type = 'index' AND name = '{index}' AND sql LIKE '%WHERE%'"
+            )
+        })
     };
-    assert_eq!(catalogue.count(indexes), 1);
-    catalogue.execute("DROP INDEX weather_snowy");
-    assert_eq!(catalogue.count(indexes), 0);
+    for (_, _, index) in LISTING_INDEXES {
+        assert_eq!(count(index), 1, "{index}");
+        catalogue.execute(&format!("DROP INDEX {index}"));
+        assert_eq!(count(index), 0);
+    }
     assert_exit(&catalogue.run(&["run", "--stages", "sun"]), 0);
-    assert_eq!(catalogue.count(indexes), 1, "a writing command adds the declared index a catalogue lacks");
+    for (_, _, index) in LISTING_INDEXES {
+        assert_eq!(count(index), 1, "a writing command adds the declared index a catalogue lacks: {index}");
+    }
     if !catalogue.is_postgres() {
         let recipes = recipes(db);
-        let (_, sql) = recipes.iter().find(|(name, _)| name == "snowy_night_frames").unwrap();
-        let plan: Vec<String> = catalogue
-            .query(&format!("EXPLAIN QUERY PLAN {sql}"))
-            .into_iter()
-            .map(|row| match row.last() {
-                Some(Value::Text(step)) => step.clone(),
-                other => panic!("{other:?}"),
-            })
-            .collect();
-        assert!(plan[0].starts_with("SEARCH snowy USING") && plan[0].contains("INDEX weather_snowy"), "{plan:?}");
+        for (recipe, alias, index) in LISTING_INDEXES {
+            let (_, sql) = recipes.iter().find(|(name, _)| name == recipe).unwrap();
+            let plan: Vec<String> = catalogue
+                .query(&format!("EXPLAIN QUERY PLAN {sql}"))
+                .into_iter()
+                .map(|row| match row.last() {
+                    Some(Value::Text(step)) => step.clone(),
+                    other => panic!("{other:?}"),
+                })
+                .collect();
+            assert!(
+                plan[0].starts_with(&format!("SEARCH {alias} USING")) && plan[0].contains(&format!("INDEX {index}")),
+                "{recipe}: {plan:?}"
+            );
+        }
     }
 }
 
@@ -415,7 +434,7 @@ on_both_catalogues!(
     every_recipe_runs_and_gives_the_known_answers,
     time_of_day_and_the_sun_in_view_through_a_night,
     snow_and_a_wet_road_through_a_winter_day,
-    the_snowy_listing_walks_its_declared_index
+    the_listings_walk_their_declared_indexes
 );
 
 /// A winter day in Pittsburgh from one ISD station's hourly METARs (written here, in ISD's
