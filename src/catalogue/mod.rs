@@ -418,8 +418,11 @@ impl Catalogue {
         let mut connection = pool.acquire().await.map_err(|e| catalogue.sql_error(e))?;
         let changes = schema::sqlite_changes(&mut connection).await.map_err(|e| catalogue.sql_error(e))?;
         drop(connection);
-        if found < known || !changes.is_empty() {
-            return Err(outdated(location, found, known, !changes.is_empty()));
+        // A declared index it lacks only makes a listing slower: read it as it is (the next
+        // writing command adds the index).
+        let outdated_tables = changes.iter().any(|change| !schema::is_index(change));
+        if found < known || outdated_tables {
+            return Err(outdated(location, found, known, outdated_tables));
         }
         if !integrity::writable(path) {
             tracing::debug!("{} cannot be written here: opened read-only", path.display());

@@ -291,6 +291,12 @@ async fn pg_columns(connection: &mut PgConnection, table: &str) -> Result<Vec<St
     .await
 }
 
+/// Whether a change [`sqlite_changes`] lists makes a declared index (which reading does
+/// without), not a table, a column or a view.
+pub(super) fn is_index(change: &str) -> bool {
+    change.starts_with("CREATE INDEX")
+}
+
 /// Whether the catalogue's schema has an index of this name.
 async fn pg_has_index(connection: &mut PgConnection, name: &str) -> Result<bool, sqlx::Error> {
     sqlx::query_scalar("SELECT to_regclass($1) IS NOT NULL").bind(name).fetch_one(&mut *connection).await
@@ -320,17 +326,14 @@ async fn pg_rollup_definition(connection: &mut PgConnection) -> Result<Option<St
 
 /// Whether a PostgreSQL catalogue is up to the declarations already (every stage column, the
 /// labels view and the rollup as this binary makes them), read without writing: what the
-/// commands that only read require, since they do not run [`ensure_postgres`].
+/// commands that only read require, since they do not run [`ensure_postgres`]. A declared
+/// index it lacks does not count: it only makes a listing slower, and the next writing
+/// command adds it.
 pub(super) async fn postgres_up_to_date(connection: &mut PgConnection) -> Result<bool, sqlx::Error> {
     for table in tables() {
         let existing = pg_columns(connection, table.name).await?;
         if existing.is_empty() || table.columns.iter().any(|c| !existing.iter().any(|e| e == c.name)) {
             return Ok(false);
-        }
-        for index in table.indexes {
-            if !pg_has_index(connection, index.name).await? {
-                return Ok(false);
-            }
         }
     }
     if pg_labels_comment(connection).await?.as_deref() != Some(labels_view_sql(Dialect::Postgres).as_str()) {

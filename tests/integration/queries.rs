@@ -406,6 +406,13 @@ fn the_listings_walk_their_declared_indexes(db: Db) {
         catalogue.execute(&format!("DROP INDEX {index}"));
         assert_eq!(count(index), 0);
     }
+    // A command that only reads reads it as it is: a missing index makes listings slower,
+    // nothing wrong.
+    assert_exit(&catalogue.run(&["status"]), 0);
+    assert_exit(&catalogue.run(&["export", "--out", "l.csv"]), 0);
+    for (_, _, index) in LISTING_INDEXES {
+        assert_eq!(count(index), 0, "read-only commands add nothing");
+    }
     assert_exit(&catalogue.run(&["run", "--stages", "sun"]), 0);
     for (_, _, index) in LISTING_INDEXES {
         assert_eq!(count(index), 1, "a writing command adds the declared index a catalogue lacks: {index}");
