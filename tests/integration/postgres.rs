@@ -867,11 +867,12 @@ fn a_live_lease_is_walked_past_until_it_stops(database: &str, trips: &str) {
     let url = server.database(database);
     let folder = TestCatalogue::new();
     ingest_synthetic(&url, &folder, 200, 1);
-    // Another selection's worker, elsewhere, alive for 3 s more, holding frames 41 to 80.
+    // Another selection's worker, elsewhere, alive for 6 s more (time for this one to start
+    // on a loaded machine), holding frames 41 to 80.
     let run_id = server.count(
         database,
         "INSERT INTO runs (command, status, started_at, drivemeta_version, pid, config, host, heartbeat_at, lease_s, stage)
-         VALUES ('run', 'running', 'now', 'test', 1, '{}', 'elsewhere', now(), 3, 'sun') RETURNING run_id",
+         VALUES ('run', 'running', 'now', 'test', 1, '{}', 'elsewhere', now(), 6, 'sun') RETURNING run_id",
     );
     server.psql(
         database,
