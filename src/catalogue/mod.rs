@@ -107,7 +107,7 @@ pub use reader::{CatalogueReader, ReadError};
 pub use schema::labels_columns;
 pub use stage_store::{ClaimedFrame, StageStore, StageStoreError};
 pub use status::{FailureReason, Readiness, RunRecord, StageStatus, Status, WeatherCoverage};
-pub use weather_cache::{ClaimKeeper, WeatherCache, WeatherCacheError};
+pub use weather_cache::{WeatherCache, WeatherCacheError};
 
 use std::io::Read;
 use std::path::{Path, PathBuf};

@@ -51,7 +51,7 @@ impl Catalogue {
 }
 
 /// Renews this process's claims until dropped (the fetch ended, or its task was cancelled).
-pub struct ClaimKeeper {
+struct ClaimKeeper {
     task: Option<tokio::task::JoinHandle<()>>,
 }
 
@@ -83,65 +83,7 @@ const HOUR_COLUMNS: [&str; 12] = [
 /// Rows per insert statement (at most 15 parameters each).
 const ROWS_PER_INSERT: usize = 32;
 
-/// The cache's operations, each riding out a lost connection to the catalogue (a restart or
-/// an outage of PostgreSQL) for as long as the stages' writes do (`run.reconnect_s`): an
-/// Open-Meteo response fetched during an outage is stored once the server is back, not
-/// thrown away, and a worker cut off gives up instead of hanging. Each is the `_once`
-/// operation of the same name, whose documentation says what it does.
 impl WeatherCache {
-    pub async fn fetched_days(
-        &self,
-        provider: &str,
-        location: &str,
-        days: &[i64],
-    ) -> Result<Vec<FetchedDay>, WeatherCacheError> {
-        self.outlasting("reading the weather cache", || self.fetched_days_once(provider, location, days)).await
-    }
-
-    pub async fn claim(
-        &self,
-        provider: &str,
-        pairs: &[(String, i64)],
-        ttl: Duration,
-        since_s: f64,
-    ) -> Result<Claim, WeatherCacheError> {
-        self.outlasting("claiming weather days", || self.claim_once(provider, pairs, ttl, since_s)).await
-    }
-
-    pub async fn release_claims(&self, provider: &str) -> Result<(), WeatherCacheError> {
-        self.outlasting("releasing weather claims", || self.release_claims_once(provider)).await
-    }
-
-    pub async fn reserve_call(
-        &self,
-        provider: &str,
-        weight: f64,
-        limits: CallLimits,
-    ) -> Result<Result<Duration, String>, WeatherCacheError> {
-        self.outlasting("reserving a weather call", || self.reserve_call_once(provider, weight, limits)).await
-    }
-
-    pub async fn store(
-        &self,
-        provider: &str,
-        location: &str,
-        position: (f64, f64),
-        days: &[(i64, u32)],
-        hours: &[HourlyWeather],
-    ) -> Result<(), WeatherCacheError> {
-        self.outlasting("storing weather hours", || self.store_once(provider, location, position, days, hours)).await
-    }
-
-    pub async fn hours(
-        &self,
-        provider: &str,
-        location: &str,
-        from_hour: i64,
-        to_hour: i64,
-    ) -> Result<Vec<CachedHour>, WeatherCacheError> {
-        self.outlasting("reading weather hours", || self.hours_once(provider, location, from_hour, to_hour)).await
-    }
-
     /// Runs `attempt` again while it fails because the connection was lost, or has no answer
     /// within the statement limit, until the limits' reconnection time has passed.
     async fn outlasting<T, F, Fut>(&self, what: &str, mut attempt: F) -> Result<T, WeatherCacheError>
@@ -293,7 +235,7 @@ impl WeatherCache {
 
     /// Keeps this process's claims alive (for `ttl` from each renewal) until the returned
     /// keeper is dropped.
-    pub fn keep_claims(&self, ttl: Duration) -> ClaimKeeper {
+    fn claim_keeper(&self, ttl: Duration) -> ClaimKeeper {
         let Backend::Postgres(pg) = &self.catalogue.backend else { return ClaimKeeper { task: None } };
         let (pool, holder) = (pg.pool.clone(), self.holder.clone());
         let task = tokio::spawn(async move {
@@ -564,13 +506,17 @@ fn claims_lock(provider: &str) -> String {
     format!("drivemeta weather claims {provider}")
 }
 
-/// Open-Meteo's provider reads and fills the cache through this (the stage holds no
-/// catalogue): each call is the method of the same name above, its error told as the
-/// contract's [`StoreError`].
+/// The cache's operations, each riding out a lost connection to the catalogue (a restart or
+/// an outage of PostgreSQL) for as long as the stages' writes do (`run.reconnect_s`): an
+/// Open-Meteo response fetched during an outage is stored once the server is back, not
+/// thrown away, and a worker cut off gives up instead of hanging. Each is the `_once`
+/// operation of the same name, whose documentation says what it does, its error told as
+/// the contract's [`StoreError`]: Open-Meteo's provider reads and fills the cache through
+/// this trait (the stage holds no catalogue).
 #[async_trait::async_trait]
 impl WeatherStore for WeatherCache {
     async fn fetched_days(&self, provider: &str, location: &str, days: &[i64]) -> Result<Vec<FetchedDay>, StoreError> {
-        Ok(WeatherCache::fetched_days(self, provider, location, days).await?)
+        Ok(self.outlasting("reading the weather cache", || self.fetched_days_once(provider, location, days)).await?)
     }
 
     async fn claim(
@@ -580,11 +526,11 @@ impl WeatherStore for WeatherCache {
         ttl: Duration,
         since_s: f64,
     ) -> Result<Claim, StoreError> {
-        Ok(WeatherCache::claim(self, provider, pairs, ttl, since_s).await?)
+        Ok(self.outlasting("claiming weather days", || self.claim_once(provider, pairs, ttl, since_s)).await?)
     }
 
     async fn release_claims(&self, provider: &str) -> Result<(), StoreError> {
-        Ok(WeatherCache::release_claims(self, provider).await?)
+        Ok(self.outlasting("releasing weather claims", || self.release_claims_once(provider)).await?)
     }
 
     async fn reserve_call(
@@ -593,7 +539,7 @@ impl WeatherStore for WeatherCache {
         weight: f64,
         limits: CallLimits,
     ) -> Result<Result<Duration, String>, StoreError> {
-        Ok(WeatherCache::reserve_call(self, provider, weight, limits).await?)
+        Ok(self.outlasting("reserving a weather call", || self.reserve_call_once(provider, weight, limits)).await?)
     }
 
     async fn store(
@@ -604,7 +550,9 @@ impl WeatherStore for WeatherCache {
         days: &[(i64, u32)],
         hours: &[HourlyWeather],
     ) -> Result<(), StoreError> {
-        Ok(WeatherCache::store(self, provider, location, position, days, hours).await?)
+        Ok(self
+            .outlasting("storing weather hours", || self.store_once(provider, location, position, days, hours))
+            .await?)
     }
 
     async fn hours(
@@ -614,11 +562,11 @@ impl WeatherStore for WeatherCache {
         from_hour: i64,
         to_hour: i64,
     ) -> Result<Vec<CachedHour>, StoreError> {
-        Ok(WeatherCache::hours(self, provider, location, from_hour, to_hour).await?)
+        Ok(self.outlasting("reading weather hours", || self.hours_once(provider, location, from_hour, to_hour)).await?)
     }
 
     fn keep_claims(&self, ttl: Duration) -> Box<dyn Send> {
-        Box::new(WeatherCache::keep_claims(self, ttl))
+        Box::new(self.claim_keeper(ttl))
     }
 }
 
