@@ -420,7 +420,7 @@ impl Catalogue {
         drop(connection);
         // A declared index it lacks only makes a listing slower: read it as it is (the next
         // writing command adds the index).
-        let outdated_tables = changes.iter().any(|change| !schema::is_index(change));
+        let outdated_tables = !changes.needed.is_empty();
         if found < known || outdated_tables {
             return Err(outdated(location, found, known, outdated_tables));
         }

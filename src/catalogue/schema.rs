@@ -207,7 +207,7 @@ pub(super) async fn ensure_sqlite(connection: &mut SqliteConnection) -> Result<(
     }
     sqlx::query("BEGIN IMMEDIATE").execute(&mut *connection).await?;
     let result = async {
-        for statement in sqlite_changes(connection).await? {
+        for statement in sqlite_changes(connection).await?.into_statements() {
             sqlx::query(sqlx::AssertSqlSafe(statement)).execute(&mut *connection).await?;
         }
         Ok(())
@@ -218,25 +218,44 @@ pub(super) async fn ensure_sqlite(connection: &mut SqliteConnection) -> Result<(
     result
 }
 
-/// The statements that would bring a SQLite catalogue up to the declarations.
-pub(super) async fn sqlite_changes(connection: &mut SqliteConnection) -> Result<Vec<String>, sqlx::Error> {
-    let mut changes = Vec::new();
+/// The statements that would bring a SQLite catalogue up to the declarations: those a
+/// command that reads needs (tables, columns, the view, the rollup), and the declared
+/// indexes, which it reads without (a missing one makes a listing slower, not wrong).
+#[derive(Debug, Default)]
+pub(super) struct SqliteChanges {
+    pub(super) needed: Vec<String>,
+    pub(super) indexes: Vec<String>,
+}
+
+impl SqliteChanges {
+    fn is_empty(&self) -> bool {
+        self.needed.is_empty() && self.indexes.is_empty()
+    }
+
+    /// In the order they run: an index may cover a column added just before.
+    fn into_statements(self) -> impl Iterator<Item = String> {
+        self.needed.into_iter().chain(self.indexes)
+    }
+}
+
+/// What would bring a SQLite catalogue up to the declarations.
+pub(super) async fn sqlite_changes(connection: &mut SqliteConnection) -> Result<SqliteChanges, sqlx::Error> {
+    let mut changes = SqliteChanges::default();
     for table in tables() {
         let existing: Vec<String> = sqlx::query_scalar("SELECT name FROM pragma_table_info(?)")
             .bind(table.name)
             .fetch_all(&mut *connection)
             .await?;
         if existing.is_empty() {
-            changes.push(create_table_sql(table, Dialect::Sqlite));
+            changes.needed.push(create_table_sql(table, Dialect::Sqlite));
         }
         for column in table.columns.iter().filter(|c| !existing.is_empty() && !existing.iter().any(|e| e == c.name)) {
-            changes.push(format!(
+            changes.needed.push(format!(
                 "ALTER TABLE {} ADD COLUMN {}",
                 table.name,
                 column_sql(column, Dialect::Sqlite, true)
             ));
         }
-        // After the columns: a declared index may cover a column added just now.
         for index in table.indexes {
             let exists: bool =
                 sqlx::query_scalar("SELECT count(*) > 0 FROM sqlite_master WHERE type = 'index' AND name = ?")
@@ -244,7 +263,7 @@ pub(super) async fn sqlite_changes(connection: &mut SqliteConnection) -> Result<
                     .fetch_one(&mut *connection)
                     .await?;
             if !exists {
-                changes.push(index.create_sql(table.name));
+                changes.indexes.push(index.create_sql(table.name));
             }
         }
     }
@@ -254,8 +273,8 @@ pub(super) async fn sqlite_changes(connection: &mut SqliteConnection) -> Result<
             .await?;
     let wanted = labels_view_sql(Dialect::Sqlite);
     if view.as_deref() != Some(wanted.as_str()) {
-        changes.push("DROP VIEW IF EXISTS labels".into());
-        changes.push(wanted);
+        changes.needed.push("DROP VIEW IF EXISTS labels".into());
+        changes.needed.push(wanted);
     }
     let has_definition: bool =
         sqlx::query_scalar("SELECT count(*) > 0 FROM sqlite_master WHERE type = 'table' AND name = ?")
@@ -275,7 +294,7 @@ pub(super) async fn sqlite_changes(connection: &mut SqliteConnection) -> Result<
                 .bind(format!("{}\\_%", rollup::ROLLUP.replace('_', "\\_")))
                 .fetch_all(&mut *connection)
                 .await?;
-        changes.extend(rollup::replace_sql(Dialect::Sqlite, &triggers));
+        changes.needed.extend(rollup::replace_sql(Dialect::Sqlite, &triggers));
     }
     Ok(changes)
 }
@@ -289,12 +308,6 @@ async fn pg_columns(connection: &mut PgConnection, table: &str) -> Result<Vec<St
     .bind(table)
     .fetch_all(&mut *connection)
     .await
-}
-
-/// Whether a change [`sqlite_changes`] lists makes a declared index (which reading does
-/// without), not a table, a column or a view.
-pub(super) fn is_index(change: &str) -> bool {
-    change.starts_with("CREATE INDEX")
 }
 
 /// Whether the catalogue's schema has an index of this name.
