@@ -5,9 +5,8 @@
 
 use std::collections::HashMap;
 
-use sqlx::Row;
-
-use super::{Backend, Catalogue, now_text};
+use super::sql::{Row, params};
+use super::{Catalogue, now_text};
 use crate::lidar::calibration::KittiCalibration;
 use crate::lidar::camera_views::{CameraFrame, CameraView, CameraViewSource, ImageResult};
 
@@ -59,51 +58,42 @@ impl Catalogue {
     ) -> anyhow::Result<CalibrationChange> {
         let trip = trip.unwrap_or("");
         let json = serde_json::to_string(calibration).expect("a calibration serialises");
-        on_either_pool!(self, |pool, dialect| {
-            let mut transaction = pool.begin().await.map_err(|e| self.sql_error(e))?;
-            let existing: Option<String> = sqlx::query_scalar(dialect.sql(
+        let sql = |e| self.sql_error(e);
+        let mut transaction = self.sql().begin("drivemeta calibrations").await.map_err(sql)?;
+        let existing = transaction
+            .fetch_all(
                 "SELECT calibration FROM calibrations WHERE trip_id = ? AND lidar_sensor = ? AND camera_sensor = ?",
-            ))
-            .bind(trip)
-            .bind(lidar_sensor)
-            .bind(camera_sensor)
-            .fetch_optional(&mut *transaction)
+                &params![trip, lidar_sensor, camera_sensor],
+            )
             .await
-            .map_err(|e| self.sql_error(e))?;
-            let change = match existing {
-                Some(old) if serde_json::from_str::<KittiCalibration>(&old).ok().as_ref() == Some(calibration) => {
-                    return Ok(CalibrationChange::Unchanged);
-                }
-                Some(_) => {
-                    let cleared = sqlx::query(dialect.sql(CLEAR_CAMERA_RESULTS))
-                        .bind(lidar_sensor)
-                        .bind(trip)
-                        .execute(&mut *transaction)
-                        .await
-                        .map_err(|e| self.sql_error(e))?
-                        .rows_affected();
-                    CalibrationChange::Replaced { cleared }
-                }
-                None => CalibrationChange::Added,
-            };
-            sqlx::query(dialect.sql(
+            .map_err(sql)?
+            .first()
+            .map(|row| row.text(0))
+            .transpose()
+            .map_err(sql)?;
+        let change = match existing {
+            Some(old) if serde_json::from_str::<KittiCalibration>(&old).ok().as_ref() == Some(calibration) => {
+                return Ok(CalibrationChange::Unchanged);
+            }
+            Some(_) => {
+                let cleared =
+                    transaction.execute(CLEAR_CAMERA_RESULTS, &params![lidar_sensor, trip]).await.map_err(sql)?;
+                CalibrationChange::Replaced { cleared }
+            }
+            None => CalibrationChange::Added,
+        };
+        transaction
+            .execute(
                 "INSERT INTO calibrations (trip_id, lidar_sensor, camera_sensor, calibration, source, added_at)
                  VALUES (?, ?, ?, ?, ?, ?)
                  ON CONFLICT (trip_id, lidar_sensor, camera_sensor) DO UPDATE SET
                      calibration = excluded.calibration, source = excluded.source, added_at = excluded.added_at",
-            ))
-            .bind(trip)
-            .bind(lidar_sensor)
-            .bind(camera_sensor)
-            .bind(&json)
-            .bind(source)
-            .bind(now_text())
-            .execute(&mut *transaction)
+                &params![trip, lidar_sensor, camera_sensor, &json, source, &now_text()],
+            )
             .await
-            .map_err(|e| self.sql_error(e))?;
-            transaction.commit().await.map_err(|e| self.sql_error(e))?;
-            Ok(change)
-        })
+            .map_err(sql)?;
+        transaction.commit().await.map_err(sql)?;
+        Ok(change)
     }
 
     /// Removes a calibration and the camera-method results that may have used it; `None`
@@ -115,58 +105,49 @@ impl Catalogue {
         camera_sensor: &str,
     ) -> anyhow::Result<Option<u64>> {
         let trip = trip.unwrap_or("");
-        on_either_pool!(self, |pool, dialect| {
-            let mut transaction = pool.begin().await.map_err(|e| self.sql_error(e))?;
-            let removed = sqlx::query(
-                dialect.sql("DELETE FROM calibrations WHERE trip_id = ? AND lidar_sensor = ? AND camera_sensor = ?"),
+        let sql = |e| self.sql_error(e);
+        let mut transaction = self.sql().begin("drivemeta calibrations").await.map_err(sql)?;
+        let removed = transaction
+            .execute(
+                "DELETE FROM calibrations WHERE trip_id = ? AND lidar_sensor = ? AND camera_sensor = ?",
+                &params![trip, lidar_sensor, camera_sensor],
             )
-            .bind(trip)
-            .bind(lidar_sensor)
-            .bind(camera_sensor)
-            .execute(&mut *transaction)
             .await
-            .map_err(|e| self.sql_error(e))?
-            .rows_affected();
-            if removed == 0 {
-                return Ok(None);
-            }
-            let cleared = sqlx::query(dialect.sql(CLEAR_CAMERA_RESULTS))
-                .bind(lidar_sensor)
-                .bind(trip)
-                .execute(&mut *transaction)
-                .await
-                .map_err(|e| self.sql_error(e))?
-                .rows_affected();
-            transaction.commit().await.map_err(|e| self.sql_error(e))?;
-            Ok(Some(cleared))
-        })
+            .map_err(sql)?;
+        if removed == 0 {
+            return Ok(None);
+        }
+        let cleared = transaction.execute(CLEAR_CAMERA_RESULTS, &params![lidar_sensor, trip]).await.map_err(sql)?;
+        transaction.commit().await.map_err(sql)?;
+        Ok(Some(cleared))
     }
 
     /// Every calibration, by LiDAR, camera and trip.
     pub async fn calibrations(&self) -> anyhow::Result<Vec<StoredCalibration>> {
-        on_either_pool!(self, |pool| {
-            let rows = sqlx::query(
+        let rows = self
+            .sql()
+            .fetch_all(
                 "SELECT calibration_pk, trip_id, lidar_sensor, camera_sensor, calibration, source, added_at
                  FROM calibrations ORDER BY lidar_sensor, camera_sensor, trip_id",
+                &[],
             )
-            .fetch_all(pool)
             .await
             .map_err(|e| self.sql_error(e))?;
-            rows.iter()
-                .map(|row| {
-                    let trip: String = row.get(1);
-                    Ok(StoredCalibration {
-                        calibration_pk: row.get(0),
-                        trip_id: (!trip.is_empty()).then_some(trip),
-                        lidar_sensor: row.get(2),
-                        camera_sensor: row.get(3),
-                        calibration: stored(row.get(4), row.get(0))?,
-                        source: row.get(5),
-                        added_at: row.get(6),
-                    })
+        rows.iter()
+            .map(|row| {
+                let trip = row.text(1)?;
+                let calibration_pk = row.integer(0)?;
+                Ok(StoredCalibration {
+                    calibration_pk,
+                    trip_id: (!trip.is_empty()).then_some(trip),
+                    lidar_sensor: row.text(2)?,
+                    camera_sensor: row.text(3)?,
+                    calibration: stored(row.text(4)?, calibration_pk)?,
+                    source: row.text(5)?,
+                    added_at: row.text(6)?,
                 })
-                .collect()
-        })
+            })
+            .collect()
     }
 
     /// For each of a batch of sweeps, in their order: each camera calibrated with its LiDAR
@@ -209,39 +190,38 @@ impl Catalogue {
              ORDER BY v.lidar_frame_id, v.camera_sensor",
             ids = ids.join(", "),
         );
-        on_either_pool!(self, |pool, dialect| {
-            let rows = sqlx::query(dialect.sql(&sql))
-                .bind(max_offset_ns)
-                .fetch_all(pool)
-                .await
-                .map_err(|e| self.sql_error(e))?;
-            let mut by_sweep: HashMap<i64, Vec<CameraView>> = HashMap::new();
-            for row in &rows {
-                let calibration_pk: i64 = row.try_get(1)?;
-                let frame = match row.try_get::<Option<i64>, _>(4)? {
-                    None => None, // no frame of that camera within the offset, or none ingested
-                    Some(frame_id) => {
-                        let image = match row.try_get::<Option<String>, _>(6)? {
-                            None => ImageResult::Missing,
-                            Some(sha256) if sha256 != model_sha256 => ImageResult::OtherModel { sha256 },
-                            Some(_) if row.try_get::<i64, _>(7)? != 0 => ImageResult::Blank,
-                            Some(_) => row
-                                .try_get::<Option<Vec<u8>>, _>(8)?
-                                .map_or(ImageResult::NoClassMap, ImageResult::ClassMap),
-                        };
-                        Some(CameraFrame { frame_id, offset_ns: row.try_get(5)?, image })
-                    }
-                };
-                by_sweep.entry(row.try_get(0)?).or_default().push(CameraView {
-                    camera_sensor: row.try_get(2)?,
-                    calibration_pk,
-                    calibration: stored(row.try_get(3)?, calibration_pk)?,
-                    frame,
-                });
-            }
-            Ok(sweeps.iter().map(|sweep| by_sweep.remove(sweep).unwrap_or_default()).collect())
-        })
+        let rows = self.sql().fetch_all(&sql, &params![max_offset_ns]).await.map_err(|e| self.sql_error(e))?;
+        let mut by_sweep: HashMap<i64, Vec<CameraView>> = HashMap::new();
+        for row in &rows {
+            let (sweep, view) = camera_view(row, model_sha256)?;
+            by_sweep.entry(sweep).or_default().push(view);
+        }
+        Ok(sweeps.iter().map(|sweep| by_sweep.remove(sweep).unwrap_or_default()).collect())
     }
+}
+
+/// A row of [`Catalogue::camera_views`]: its sweep, and one calibrated camera's view of it.
+fn camera_view(row: &Row, model_sha256: &str) -> anyhow::Result<(i64, CameraView)> {
+    let calibration_pk = row.integer(1)?;
+    let frame = match row.optional_integer(4)? {
+        None => None, // no frame of that camera within the offset, or none ingested
+        Some(frame_id) => {
+            let image = match row.optional_text(6)? {
+                None => ImageResult::Missing,
+                Some(sha256) if sha256 != model_sha256 => ImageResult::OtherModel { sha256 },
+                Some(_) if row.boolean(7)? => ImageResult::Blank,
+                Some(_) => row.optional_blob(8)?.map_or(ImageResult::NoClassMap, ImageResult::ClassMap),
+            };
+            Some(CameraFrame { frame_id, offset_ns: row.integer(5)?, image })
+        }
+    };
+    let view = CameraView {
+        camera_sensor: row.text(2)?,
+        calibration_pk,
+        calibration: stored(row.text(3)?, calibration_pk)?,
+        frame,
+    };
+    Ok((row.integer(0)?, view))
 }
 
 fn stored(json: String, calibration_pk: i64) -> anyhow::Result<KittiCalibration> {

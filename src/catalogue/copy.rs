@@ -3,10 +3,7 @@
 //! holds, and results stay attached to their frames); rows stream in chunks, so memory stays
 //! bounded whatever the catalogue's size. Each table is copied in one transaction.
 
-use futures_util::TryStreamExt;
-use sqlx::{Column, Row, TypeInfo};
-
-use super::{Backend, Catalogue, CatalogueError, sqlite::open_connection};
+use super::{Catalogue, CatalogueError};
 // A copied cell is drivemeta's own value, the one the stages write.
 use crate::contract::Value as Cell;
 
@@ -84,19 +81,8 @@ fn tables_to_copy() -> Vec<(&'static str, Vec<&'static str>)> {
     TABLES.iter().map(|(table, columns)| (*table, columns.to_vec())).chain(stages).collect()
 }
 
-/// PostgreSQL identity columns whose sequences must continue after the copied keys.
-const IDENTITIES: &[(&str, &str)] = &[
-    ("trips", "trip_pk"),
-    ("sensors", "sensor_pk"),
-    ("frames", "frame_id"),
-    ("runs", "run_id"),
-    ("stage_configs", "config_id"),
-    ("models", "model_pk"),
-    ("calibrations", "calibration_pk"),
-];
-
 /// Rows per chunk read and written.
-const CHUNK: usize = 2000;
+pub(super) const CHUNK: usize = 2000;
 
 /// Rows copied per table.
 pub type CopyCounts = Vec<(&'static str, u64)>;
@@ -137,16 +123,7 @@ impl Catalogue {
             read?;
             counts.push((table, copied?));
         }
-        if let Backend::Postgres(pg) = &destination.backend {
-            for (table, column) in IDENTITIES {
-                sqlx::query(sqlx::AssertSqlSafe(format!(
-                    "SELECT setval(pg_get_serial_sequence('{table}', '{column}'), coalesce(max({column}), 0) + 1, false) FROM {table}"
-                )))
-                .execute(&pg.pool)
-                .await
-                .map_err(|e| destination.sql_error(e))?;
-            }
-        }
+        destination.backend.after_copy().await.map_err(|e| destination.sql_error(e))?;
         // The copy's inserts went past the writers that keep the rollup (on SQLite no
         // trigger sees an insert): every trip is recomputed.
         destination.mark_all_cells_stale().await?;
@@ -154,10 +131,9 @@ impl Catalogue {
         Ok(counts)
     }
 
-    async fn count_rows(&self, table: &str) -> Result<i64, CatalogueError> {
+    async fn count_rows(&self, table: &str) -> Result<u64, CatalogueError> {
         let sql = format!("SELECT count(*) FROM {table}");
-        on_either_pool!(self, |pool| sqlx::query_scalar(sqlx::AssertSqlSafe(sql)).fetch_one(pool).await)
-            .map_err(|e| self.sql_error(e))
+        self.sql().fetch_one(&sql, &[]).await.and_then(|row| row.count(0)).map_err(|e| self.sql_error(e))
     }
 
     /// Streams a table's rows in chunks to `sender`.
@@ -168,191 +144,19 @@ impl Catalogue {
         sender: tokio::sync::mpsc::Sender<Vec<Vec<Cell>>>,
     ) -> anyhow::Result<()> {
         let sql = format!("SELECT {} FROM {table}", columns.join(", "));
-        match &self.backend {
-            Backend::Sqlite { file, .. } => {
-                let path = file.clone();
-                tokio::task::spawn_blocking(move || -> anyhow::Result<()> {
-                    let connection = open_connection(&path)?;
-                    let mut statement = connection.prepare(&sql)?;
-                    let width = statement.column_count();
-                    let mut rows = statement.query([])?;
-                    let mut chunk = Vec::with_capacity(CHUNK);
-                    while let Some(row) = rows.next()? {
-                        let cells = (0..width)
-                            .map(|i| {
-                                Ok(match row.get_ref(i)? {
-                                    rusqlite::types::ValueRef::Null => Cell::Null,
-                                    rusqlite::types::ValueRef::Integer(v) => Cell::Integer(v),
-                                    rusqlite::types::ValueRef::Real(v) => Cell::Real(v),
-                                    rusqlite::types::ValueRef::Text(v) => Cell::Text(String::from_utf8_lossy(v).into()),
-                                    rusqlite::types::ValueRef::Blob(v) => Cell::Blob(v.into()),
-                                })
-                            })
-                            .collect::<rusqlite::Result<Vec<Cell>>>()?;
-                        chunk.push(cells);
-                        if chunk.len() == CHUNK && sender.blocking_send(std::mem::take(&mut chunk)).is_err() {
-                            return Ok(()); // the writer failed; its error is the one reported
-                        }
-                    }
-                    if !chunk.is_empty() {
-                        let _ = sender.blocking_send(chunk);
-                    }
-                    Ok(())
-                })
-                .await?
-            }
-            Backend::Postgres(pg) => {
-                let mut rows = sqlx::query(sqlx::AssertSqlSafe(sql)).fetch(&pg.pool);
-                let mut chunk = Vec::with_capacity(CHUNK);
-                while let Some(row) = rows.try_next().await.map_err(|e| self.sql_error(e))? {
-                    let cells = row
-                        .columns()
-                        .iter()
-                        .enumerate()
-                        .map(|(i, column)| {
-                            let cell = match column.type_info().name() {
-                                "INT8" | "INT4" | "INT2" => row.try_get::<Option<i64>, _>(i)?.map(Cell::Integer),
-                                "FLOAT8" | "FLOAT4" => row.try_get::<Option<f64>, _>(i)?.map(Cell::Real),
-                                "BYTEA" => row.try_get::<Option<Vec<u8>>, _>(i)?.map(|v| Cell::Blob(v.into())),
-                                _ => row.try_get::<Option<String>, _>(i)?.map(|v| Cell::Text(v.into())),
-                            };
-                            Ok(cell.unwrap_or(Cell::Null))
-                        })
-                        .collect::<Result<Vec<Cell>, sqlx::Error>>()
-                        .map_err(|e| self.sql_error(e))?;
-                    chunk.push(cells);
-                    if chunk.len() == CHUNK && sender.send(std::mem::take(&mut chunk)).await.is_err() {
-                        return Ok(());
-                    }
-                }
-                if !chunk.is_empty() {
-                    let _ = sender.send(chunk).await;
-                }
-                Ok(())
-            }
-        }
+        self.backend.read_table(sql, sender).await
     }
 
-    async fn begin_table_copy(&self) -> anyhow::Result<TableCopy> {
-        Ok(match &self.backend {
-            Backend::Sqlite { file, .. } => {
-                let path = file.clone();
-                let connection = tokio::task::spawn_blocking(move || -> rusqlite::Result<_> {
-                    let connection = open_connection(&path)?;
-                    connection.execute_batch("BEGIN IMMEDIATE")?;
-                    Ok(connection)
-                })
-                .await??;
-                TableCopy::Sqlite(Some(connection))
-            }
-            Backend::Postgres(pg) => {
-                TableCopy::Postgres(pg.pool.begin().await.map_err(|e| self.sql_error(e))?, Vec::new())
-            }
-        })
+    async fn begin_table_copy(&self) -> anyhow::Result<Box<dyn TableCopy>> {
+        self.backend.begin_table_copy().await
     }
 }
 
-/// One table's copy into the destination, in one transaction.
-enum TableCopy {
-    Sqlite(Option<rusqlite::Connection>),
-    /// The transaction, and the destination columns' types once looked up.
-    Postgres(sqlx::Transaction<'static, sqlx::Postgres>, Vec<String>),
-}
+/// One table's copy into the destination, in one transaction; each backend writes its own.
+#[async_trait::async_trait]
+pub(super) trait TableCopy: Send {
+    /// Inserts `rows` of `columns` into `table`.
+    async fn write(&mut self, table: &str, columns: &[&str], rows: &[Vec<Cell>]) -> anyhow::Result<()>;
 
-impl TableCopy {
-    async fn write(&mut self, table: &str, columns: &[&str], rows: &[Vec<Cell>]) -> anyhow::Result<()> {
-        match self {
-            TableCopy::Sqlite(slot) => {
-                let connection = slot.take().expect("a connection between chunks");
-                let sql = format!(
-                    "INSERT INTO {table} ({}) VALUES ({})",
-                    columns.join(", "),
-                    vec!["?"; columns.len()].join(", ")
-                );
-                let rows = rows.to_vec();
-                let (connection, result) = tokio::task::spawn_blocking(move || {
-                    let result = (|| -> rusqlite::Result<()> {
-                        let mut statement = connection.prepare_cached(&sql)?;
-                        for row in &rows {
-                            let values = row.iter().map(|cell| match cell {
-                                Cell::Null => rusqlite::types::Value::Null,
-                                Cell::Integer(v) => rusqlite::types::Value::Integer(*v),
-                                Cell::Real(v) => rusqlite::types::Value::Real(*v),
-                                Cell::Text(v) => rusqlite::types::Value::Text(v.to_string()),
-                                Cell::Blob(v) => rusqlite::types::Value::Blob(v.to_vec()),
-                            });
-                            statement.execute(rusqlite::params_from_iter(values))?;
-                        }
-                        Ok(())
-                    })();
-                    (connection, result)
-                })
-                .await?;
-                *slot = Some(connection);
-                Ok(result?)
-            }
-            TableCopy::Postgres(transaction, types) => {
-                if types.is_empty() {
-                    let found: Vec<(String, String)> = sqlx::query_as(
-                        "SELECT column_name::text, data_type::text FROM information_schema.columns
-                         WHERE table_schema = current_schema() AND table_name = $1",
-                    )
-                    .bind(table)
-                    .fetch_all(&mut **transaction)
-                    .await?;
-                    *types = columns
-                        .iter()
-                        .map(|c| found.iter().find(|(name, _)| name == c).map(|(_, t)| t.clone()).unwrap_or_default())
-                        .collect();
-                }
-                let per_statement = (60_000 / columns.len()).max(1);
-                for chunk in rows.chunks(per_statement) {
-                    let values: Vec<String> = (0..chunk.len())
-                        .map(|r| {
-                            let cells: Vec<String> = types
-                                .iter()
-                                .enumerate()
-                                .map(|(c, t)| format!("${}::{t}", r * columns.len() + c + 1))
-                                .collect();
-                            format!("({})", cells.join(", "))
-                        })
-                        .collect();
-                    let sql = format!("INSERT INTO {table} ({}) VALUES {}", columns.join(", "), values.join(", "));
-                    let mut query = sqlx::query(sqlx::AssertSqlSafe(sql));
-                    for row in chunk {
-                        for (cell, t) in row.iter().zip(types.iter()) {
-                            query = match (t.as_str(), cell) {
-                                ("bigint", Cell::Null) => query.bind(None::<i64>),
-                                ("bigint", Cell::Integer(v)) => query.bind(Some(*v)),
-                                ("bigint", Cell::Real(v)) if v.fract() == 0.0 => query.bind(Some(*v as i64)),
-                                ("double precision", Cell::Null) => query.bind(None::<f64>),
-                                ("double precision", Cell::Real(v)) => query.bind(Some(*v)),
-                                ("double precision", Cell::Integer(v)) => query.bind(Some(*v as f64)),
-                                ("bytea", Cell::Null) => query.bind(None::<Vec<u8>>),
-                                ("bytea", Cell::Blob(v)) => query.bind(Some(v.to_vec())),
-                                ("text", Cell::Null) => query.bind(None::<String>),
-                                ("text", Cell::Text(v)) => query.bind(Some(v.to_string())),
-                                ("text", Cell::Integer(v)) => query.bind(Some(v.to_string())),
-                                ("text", Cell::Real(v)) => query.bind(Some(v.to_string())),
-                                (t, cell) => anyhow::bail!("{table}: a {cell:?} cannot go into a {t} column"),
-                            };
-                        }
-                    }
-                    query.execute(&mut **transaction).await?;
-                }
-                Ok(())
-            }
-        }
-    }
-
-    async fn commit(self) -> anyhow::Result<()> {
-        match self {
-            TableCopy::Sqlite(slot) => {
-                let connection = slot.expect("a connection");
-                tokio::task::spawn_blocking(move || connection.execute_batch("COMMIT")).await??;
-            }
-            TableCopy::Postgres(transaction, _) => transaction.commit().await?,
-        }
-        Ok(())
-    }
+    async fn commit(self: Box<Self>) -> anyhow::Result<()>;
 }

@@ -7,11 +7,7 @@
 
 use std::collections::HashMap;
 
-use sqlx::pool::PoolConnection;
-use sqlx::{Postgres, Row, Sqlite, SqliteConnection};
-
-use super::rollup::{self, CellKey, FrameDeltas};
-use super::{Backend, Catalogue, CatalogueError, Dialect, now_text, postgres};
+use super::{Catalogue, CatalogueError, Dialect, now_text};
 use crate::contract::FrameKind;
 use crate::timescale::UtcNanos;
 
@@ -50,14 +46,14 @@ pub struct BatchCounts {
 /// In `--strict` mode at most this many rejections are kept in memory for the record.
 const STRICT_KEPT_REJECTIONS: usize = 10_000;
 /// Rows per multi-row INSERT (9 or 10 parameters each; SQLite allows 32,766).
-const ROWS_PER_STATEMENT: usize = 1000;
+pub(super) const ROWS_PER_STATEMENT: usize = 1000;
 
 /// Streams batches of rows into the catalogue over one connection. Without `strict`, each
 /// batch commits on its own (an interrupted ingest keeps what it did; running it again adds
 /// the rest). With `strict`, everything is one transaction, committed only if no row at all
 /// was rejected.
 pub struct IngestWriter {
-    connection: IngestConnection,
+    connection: Box<dyn IngestConnection>,
     catalogue: Catalogue,
     run_id: i64,
     strict: bool,
@@ -72,10 +68,7 @@ pub struct IngestWriter {
 impl IngestWriter {
     pub async fn new(catalogue: &Catalogue, run_id: i64, strict: bool) -> Result<Self, CatalogueError> {
         let error = |e| catalogue.sql_error(e);
-        let connection = match &catalogue.backend {
-            Backend::Sqlite { pool, .. } => IngestConnection::Sqlite(pool.acquire().await.map_err(error)?),
-            Backend::Postgres(pg) => IngestConnection::Postgres(pg.pool.acquire().await.map_err(error)?),
-        };
+        let connection = catalogue.backend.ingest_connection().await.map_err(error)?;
         Ok(IngestWriter {
             connection,
             catalogue: catalogue.clone(),
@@ -122,15 +115,9 @@ impl IngestWriter {
             self.in_transaction = true;
         }
         let keys = self.resolve_keys(rows).await?;
-        let inserted = match &mut self.connection {
-            IngestConnection::Sqlite(c) => insert_frames(c, rows, &keys).await?,
-            IngestConnection::Postgres(c) => postgres::insert_frames(c, rows, &keys).await?,
-        };
+        let inserted = self.connection.insert_frames(rows, &keys).await?;
         let conflicts = if inserted < rows.len() as u64 {
-            match &mut self.connection {
-                IngestConnection::Sqlite(c) => find_conflicts(c, file, rows, &keys).await?,
-                IngestConnection::Postgres(c) => postgres::find_conflicts(c, file, rows, &keys).await?,
-            }
+            self.connection.find_conflicts(file, rows, &keys).await?
         } else {
             Vec::new()
         };
@@ -209,46 +196,36 @@ impl IngestWriter {
     }
 }
 
-enum NameTable {
+pub(super) enum NameTable {
     Trips,
     Sensors,
 }
 
-/// The ingest's one connection, to whichever database holds the catalogue.
-enum IngestConnection {
-    Sqlite(PoolConnection<Sqlite>),
-    Postgres(PoolConnection<Postgres>),
-}
+/// The ingest's one connection, implemented by each backend: a transaction at a time, the
+/// names' keys, the frames' multi-row inserts, and the comparison of rows that were not
+/// inserted with the frames already there.
+#[async_trait::async_trait]
+pub(super) trait IngestConnection: Send {
+    async fn begin(&mut self) -> Result<(), sqlx::Error>;
 
-impl IngestConnection {
-    async fn execute(&mut self, sql: &'static str) -> Result<(), sqlx::Error> {
-        match self {
-            IngestConnection::Sqlite(c) => sqlx::query(sql).execute(&mut **c).await.map(drop),
-            IngestConnection::Postgres(c) => sqlx::query(sql).execute(&mut **c).await.map(drop),
-        }
-    }
+    async fn commit(&mut self) -> Result<(), sqlx::Error>;
 
-    async fn begin(&mut self) -> Result<(), sqlx::Error> {
-        match self {
-            IngestConnection::Sqlite(_) => self.execute("BEGIN IMMEDIATE").await,
-            IngestConnection::Postgres(_) => self.execute("BEGIN").await,
-        }
-    }
+    async fn rollback(&mut self) -> Result<(), sqlx::Error>;
 
-    async fn commit(&mut self) -> Result<(), sqlx::Error> {
-        self.execute("COMMIT").await
-    }
+    /// A trip's or sensor's key, made on first sight.
+    async fn upsert_name(&mut self, table: NameTable, name: &str) -> Result<i64, sqlx::Error>;
 
-    async fn rollback(&mut self) -> Result<(), sqlx::Error> {
-        self.execute("ROLLBACK").await
-    }
+    /// Inserts the rows whose frame (trip, sensor, time) is new, with their keys; returns
+    /// how many it inserted. The rollup's cells follow.
+    async fn insert_frames(&mut self, rows: &[IngestRow], keys: &[(i64, i64)]) -> Result<u64, sqlx::Error>;
 
-    async fn upsert_name(&mut self, table: NameTable, name: &str) -> Result<i64, sqlx::Error> {
-        match self {
-            IngestConnection::Sqlite(c) => upsert_name(c, table, name).await,
-            IngestConnection::Postgres(c) => postgres::upsert_name(c, matches!(table, NameTable::Trips), name).await,
-        }
-    }
+    /// Rows of the batch whose frame exists with other values.
+    async fn find_conflicts(
+        &mut self,
+        file: &str,
+        rows: &[IngestRow],
+        keys: &[(i64, i64)],
+    ) -> Result<Vec<Rejection>, sqlx::Error>;
 
     /// Records rejections and the run's counts (`absolute`: set them, else add to them).
     async fn record(
@@ -258,32 +235,13 @@ impl IngestConnection {
         processed: i64,
         failed: i64,
         absolute: bool,
-    ) -> Result<(), sqlx::Error> {
-        match self {
-            IngestConnection::Sqlite(c) => {
-                record_progress::<Sqlite>(&mut **c, Dialect::Sqlite, run_id, rejections, processed, failed, absolute)
-                    .await
-            }
-            IngestConnection::Postgres(c) => {
-                record_progress::<Postgres>(
-                    &mut **c,
-                    Dialect::Postgres,
-                    run_id,
-                    rejections,
-                    processed,
-                    failed,
-                    absolute,
-                )
-                .await
-            }
-        }
-    }
+    ) -> Result<(), sqlx::Error>;
 }
 
 /// Records rejections and the run's counts on either database: the same statements in
 /// `dialect`'s placeholders. On PostgreSQL the counts also renew the run's heartbeat, by
 /// which `status` tells a live worker from a dead one.
-async fn record_progress<DB: sqlx::Database>(
+pub(super) async fn record_progress<DB: sqlx::Database>(
     connection: &mut DB::Connection,
     dialect: Dialect,
     run_id: i64,
@@ -318,7 +276,21 @@ where
     Ok(())
 }
 
-async fn upsert_name(connection: &mut SqliteConnection, table: NameTable, name: &str) -> Result<i64, sqlx::Error> {
+/// A trip's or sensor's key by its name, made on first sight (the same statements in both
+/// dialects, `dialect`'s placeholders).
+pub(super) async fn upsert_name<DB: sqlx::Database>(
+    connection: &mut DB::Connection,
+    dialect: Dialect,
+    table: NameTable,
+    name: &str,
+) -> Result<i64, sqlx::Error>
+where
+    for<'e> &'e mut DB::Connection: sqlx::Executor<'e, Database = DB>,
+    DB::Arguments: sqlx::IntoArguments<DB>,
+    for<'q> &'q str: sqlx::Encode<'q, DB> + sqlx::Type<DB>,
+    for<'q> String: sqlx::Encode<'q, DB> + sqlx::Type<DB>,
+    (i64,): for<'r> sqlx::FromRow<'r, DB::Row>,
+{
     let (insert, select) = match table {
         NameTable::Trips => (
             "INSERT INTO trips (trip_id, ingested_at) VALUES (?, ?) ON CONFLICT (trip_id) DO NOTHING",
@@ -329,13 +301,13 @@ async fn upsert_name(connection: &mut SqliteConnection, table: NameTable, name: 
             "SELECT sensor_pk FROM sensors WHERE name = ?",
         ),
     };
-    let query = sqlx::query(insert).bind(name);
+    let query = sqlx::query(dialect.sql(insert)).bind(name);
     let query = match table {
         NameTable::Trips => query.bind(now_text()),
         NameTable::Sensors => query,
     };
     query.execute(&mut *connection).await?;
-    sqlx::query_scalar(select).bind(name).fetch_one(&mut *connection).await
+    sqlx::query_scalar(dialect.sql(select)).bind(name).fetch_one(&mut *connection).await
 }
 
 /// `(?, ?, ...), (?, ?, ...)` for `rows` rows of `columns` placeholders.
@@ -367,122 +339,4 @@ where
         .bind(row.heading_deg)
         .bind(row.path.clone())
         .bind(row.kind.as_str())
-}
-
-async fn insert_frames(
-    connection: &mut SqliteConnection,
-    rows: &[IngestRow],
-    keys: &[(i64, i64)],
-) -> Result<u64, sqlx::Error> {
-    let mut inserted = 0;
-    let mut cells = FrameDeltas::default();
-    let mut stale_trips = Vec::new();
-    for (chunk, chunk_keys) in rows.chunks(ROWS_PER_STATEMENT).zip(keys.chunks(ROWS_PER_STATEMENT)) {
-        let sql = format!(
-            "INSERT INTO frames (trip_pk, sensor_pk, time_ns, lat, lon, alt_m, heading_deg, path, kind) VALUES {}
-             ON CONFLICT (trip_pk, sensor_pk, time_ns) DO NOTHING",
-            placeholders(chunk.len(), 9)
-        );
-        let mut query = sqlx::query(sqlx::AssertSqlSafe(sql));
-        for (row, &key) in chunk.iter().zip(chunk_keys) {
-            query = bind_frame(query, row, key);
-        }
-        let chunk_inserted = query.execute(&mut *connection).await?.rows_affected();
-        inserted += chunk_inserted;
-        // A chunk inserted whole adds its frames to the rollup's cells; one whose frames
-        // partly existed (a re-ingest with new rows) has its trips recomputed instead; one
-        // that added nothing changes no cell.
-        if chunk_inserted == chunk.len() as u64 {
-            for (row, &(trip_pk, _)) in chunk.iter().zip(chunk_keys) {
-                cells.add_frame(CellKey::of(trip_pk, row.time.0, row.kind), row.time.0);
-            }
-        } else if chunk_inserted > 0 {
-            stale_trips.extend(chunk_keys.iter().map(|&(trip_pk, _)| trip_pk));
-        }
-    }
-    add_to_rollup(connection, &cells, stale_trips).await?;
-    Ok(inserted)
-}
-
-/// Writes a batch's [`FrameDeltas`] and lists its `stale_trips` (see [`insert_frames`]).
-async fn add_to_rollup(
-    connection: &mut SqliteConnection,
-    cells: &FrameDeltas,
-    mut stale_trips: Vec<i64>,
-) -> Result<(), sqlx::Error> {
-    stale_trips.sort_unstable();
-    stale_trips.dedup();
-    for trip_pk in stale_trips {
-        sqlx::query(sqlx::AssertSqlSafe(format!("INSERT OR IGNORE INTO {} (trip_pk) VALUES (?)", rollup::STALE)))
-            .bind(trip_pk)
-            .execute(&mut *connection)
-            .await?;
-    }
-    let sql = rollup::add_frames_sql();
-    for (key, &(frames, first_ns, last_ns)) in &cells.cells {
-        sqlx::query(sqlx::AssertSqlSafe(sql.clone()))
-            .bind(key.trip_pk)
-            .bind(key.hour_start)
-            .bind(key.kind.as_str())
-            .bind(frames)
-            .bind(first_ns)
-            .bind(last_ns)
-            .execute(&mut *connection)
-            .await?;
-    }
-    Ok(())
-}
-
-/// Rows of the batch whose frame exists with other values.
-async fn find_conflicts(
-    connection: &mut SqliteConnection,
-    file: &str,
-    rows: &[IngestRow],
-    keys: &[(i64, i64)],
-) -> Result<Vec<Rejection>, sqlx::Error> {
-    sqlx::query(
-        "CREATE TEMP TABLE IF NOT EXISTS ingest_staging (
-             line INTEGER NOT NULL, trip_pk INTEGER, sensor_pk INTEGER, time_ns INTEGER,
-             lat REAL, lon REAL, alt_m REAL, heading_deg REAL, path TEXT, kind TEXT)",
-    )
-    .execute(&mut *connection)
-    .await?;
-    sqlx::query("DELETE FROM ingest_staging").execute(&mut *connection).await?;
-    for (chunk, chunk_keys) in rows.chunks(ROWS_PER_STATEMENT).zip(keys.chunks(ROWS_PER_STATEMENT)) {
-        let sql = format!("INSERT INTO ingest_staging VALUES {}", placeholders(chunk.len(), 10));
-        let mut query = sqlx::query(sqlx::AssertSqlSafe(sql));
-        for (row, &key) in chunk.iter().zip(chunk_keys) {
-            query = bind_frame(query.bind(row.line as i64), row, key);
-        }
-        query.execute(&mut *connection).await?;
-    }
-    let differing = sqlx::query(
-        "SELECT s.line, f.frame_id,
-                f.lat IS s.lat, f.lon IS s.lon, f.alt_m IS s.alt_m, f.heading_deg IS s.heading_deg,
-                f.path IS s.path, f.kind IS s.kind
-         FROM ingest_staging s
-         JOIN frames f ON f.trip_pk = s.trip_pk AND f.sensor_pk = s.sensor_pk AND f.time_ns = s.time_ns
-         WHERE NOT (f.lat IS s.lat AND f.lon IS s.lon AND f.alt_m IS s.alt_m
-                    AND f.heading_deg IS s.heading_deg AND f.path IS s.path AND f.kind IS s.kind)
-         ORDER BY s.line",
-    )
-    .fetch_all(&mut *connection)
-    .await?;
-    const FIELDS: [&str; 6] = ["lat", "lon", "alt_m", "heading_deg", "path", "kind"];
-    Ok(differing
-        .iter()
-        .map(|row| {
-            let fields: Vec<&str> =
-                FIELDS.iter().enumerate().filter(|(i, _)| !row.get::<bool, _>(i + 2)).map(|(_, f)| *f).collect();
-            Rejection {
-                file: file.to_string(),
-                line: row.get::<i64, _>(0) as u64,
-                reason: format!(
-                    "duplicate of frame {} (same trip_id, sensor and time) with different {}",
-                    row.get::<i64, _>(1),
-                    fields.join(", ")
-                ),
-            }
-        })
-        .collect())
 }

@@ -10,29 +10,6 @@
 //! drop the last commits but never corrupts the file, and every write is an idempotent,
 //! transactional batch, so running again finishes the work.
 
-/// Runs the same sqlx code on whichever pool holds the catalogue (`$pool` is bound to it):
-/// for SQL that reads the same in both dialects (no dialect functions), so that such queries
-/// and their row mapping are written once. With `|pool, dialect|`, `dialect` is the
-/// [`Dialect`] whose `sql` turns SQLite's placeholders into PostgreSQL's.
-macro_rules! on_either_pool {
-    ($catalogue:expr, |$pool:ident| $body:expr) => {
-        on_either_pool!($catalogue, |$pool, _dialect| $body)
-    };
-    ($catalogue:expr, |$pool:ident, $dialect:ident| $body:expr) => {
-        match &$catalogue.backend {
-            Backend::Sqlite { pool: $pool, .. } => {
-                let $dialect = $crate::catalogue::Dialect::Sqlite;
-                $body
-            }
-            Backend::Postgres(pg) => {
-                let $pool = &pg.pool;
-                let $dialect = $crate::catalogue::Dialect::Postgres;
-                $body
-            }
-        }
-    };
-}
-
 /// The SQL dialect of the catalogue's database, for SQL written once in SQLite's.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(crate) enum Dialect {
@@ -74,6 +51,7 @@ impl Dialect {
     }
 }
 
+mod backend;
 mod calibrations;
 mod copy;
 mod error_text;
@@ -89,6 +67,7 @@ mod rollup;
 mod runs;
 mod schema;
 mod selection;
+mod sql;
 mod sqlite;
 mod stage_store;
 mod status;
@@ -109,20 +88,15 @@ pub use stage_store::{ClaimedFrame, StageStore, StageStoreError};
 pub use status::{FailureReason, Readiness, RunRecord, StageStatus, Status, WeatherCoverage};
 pub use weather_cache::{WeatherCache, WeatherCacheError};
 
-use std::io::Read;
 use std::path::{Path, PathBuf};
-use std::str::FromStr;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use sqlx::SqlitePool as Pool;
-use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous};
+use backend::Backend;
+use sql::{Sql, params};
 
 /// Marks a SQLite file as a drivemeta catalogue (`PRAGMA application_id`, "DRMT").
 pub const APPLICATION_ID: i32 = 0x4452_4D54;
-
-static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");
 
 #[derive(Debug, thiserror::Error)]
 pub enum CatalogueError {
@@ -184,9 +158,8 @@ pub enum CatalogueError {
 /// An open catalogue. Cheap to clone (the pool is shared).
 #[derive(Debug, Clone)]
 pub struct Catalogue {
-    backend: Backend,
-    /// The SQLite file or PostgreSQL database it was opened from.
-    location: Location,
+    /// The database that holds it (see [`backend`]).
+    backend: Arc<dyn Backend>,
     /// Opened to read only ([`Catalogue::open_for_reading`]): nothing may be written.
     read_only: bool,
 }
@@ -200,87 +173,6 @@ fn outdated(catalogue: Location, found: i64, known: i64, columns_missing: bool) 
         declared: if columns_missing { " without every column this drivemeta's stages declare" } else { "" },
         version: env!("CARGO_PKG_VERSION"),
     }
-}
-
-/// Which database holds the catalogue. Only this module knows.
-#[derive(Debug, Clone)]
-enum Backend {
-    /// `found_whole`: this command found the file whole before writing (checked, or unchanged
-    /// since it last was), so closing it records its [`integrity::Seal`].
-    Sqlite {
-        pool: Pool,
-        file: PathBuf,
-        found_whole: Arc<AtomicBool>,
-    },
-    Postgres(postgres::PgCatalogue),
-}
-
-/// Process-wide SQLite settings, applied once before SQLite's first use:
-/// - no memory-usage statistics, which SQLite otherwise keeps under one global mutex taken by
-///   every allocation (the claimer and the writer contended for it on every page);
-/// - its allocations served by mimalloc (the binary's allocator too): the claimer's page
-///   cache is emptied by every commit of the writer and refilled, and glibc's malloc
-///   returned that memory to the kernel and faulted it back in each time.
-fn configure_sqlite() {
-    static CONFIGURED: std::sync::Once = std::sync::Once::new();
-    CONFIGURED.call_once(|| {
-        use rusqlite::ffi;
-        // SQLite copies the methods before sqlite3_config returns.
-        let mimalloc = ffi::sqlite3_mem_methods {
-            xMalloc: Some(sqlite_memory::malloc),
-            xFree: Some(sqlite_memory::free),
-            xRealloc: Some(sqlite_memory::realloc),
-            xSize: Some(sqlite_memory::size),
-            xRoundup: Some(sqlite_memory::roundup),
-            xInit: Some(sqlite_memory::init),
-            xShutdown: Some(sqlite_memory::shutdown),
-            pAppData: std::ptr::null_mut(),
-        };
-        // SAFETY: sqlite3_config before any connection exists (Once, from the first open);
-        // MEMSTATUS takes an int, MALLOC a pointer to the methods. Were SQLite
-        // initialised already, both return SQLITE_MISUSE and change nothing.
-        let codes = unsafe {
-            [
-                ffi::sqlite3_config(ffi::SQLITE_CONFIG_MEMSTATUS, 0 as std::ffi::c_int),
-                ffi::sqlite3_config(ffi::SQLITE_CONFIG_MALLOC, &raw const mimalloc),
-            ]
-        };
-        if codes.iter().any(|&code| code != ffi::SQLITE_OK) {
-            tracing::debug!(?codes, "SQLite was initialised before its memory could be configured");
-        }
-    });
-}
-
-/// SQLite's `sqlite3_mem_methods` over mimalloc.
-mod sqlite_memory {
-    use std::ffi::{c_int, c_void};
-
-    use libmimalloc_sys as mi;
-
-    pub unsafe extern "C" fn malloc(size: c_int) -> *mut c_void {
-        // SAFETY: mimalloc's malloc accepts any size; SQLite never asks for a negative one.
-        unsafe { mi::mi_malloc(size.max(0) as usize) }
-    }
-    pub unsafe extern "C" fn free(pointer: *mut c_void) {
-        // SAFETY: SQLite frees only what `malloc`/`realloc` above returned.
-        unsafe { mi::mi_free(pointer) }
-    }
-    pub unsafe extern "C" fn realloc(pointer: *mut c_void, size: c_int) -> *mut c_void {
-        // SAFETY: as for `free`; SQLite's sizes are non-negative.
-        unsafe { mi::mi_realloc(pointer, size.max(0) as usize) }
-    }
-    pub unsafe extern "C" fn size(pointer: *mut c_void) -> c_int {
-        // SAFETY: as for `free`; SQLite's allocations stay below 2 GiB.
-        unsafe { mi::mi_usable_size(pointer) as c_int }
-    }
-    pub unsafe extern "C" fn roundup(size: c_int) -> c_int {
-        // SAFETY: a pure size computation.
-        unsafe { mi::mi_good_size(size.max(0) as usize) as c_int }
-    }
-    pub unsafe extern "C" fn init(_: *mut c_void) -> c_int {
-        rusqlite::ffi::SQLITE_OK
-    }
-    pub unsafe extern "C" fn shutdown(_: *mut c_void) {}
 }
 
 /// Now as RFC 3339 text (the bookkeeping columns' format).
@@ -303,82 +195,27 @@ fn process_alive(pid: i64) -> bool {
 /// A PostgreSQL ingest on another host that recorded no batch for this long is taken as dead.
 const INGEST_SILENCE: Duration = Duration::from_secs(30 * 60);
 
-/// How often a migration that lost a race with another process is tried (about 8 s in all).
-const MIGRATION_ATTEMPTS: u32 = 18;
-
-/// How many migrations the catalogue records as applied (0 before the first).
-async fn applied_migrations(pool: &SqlitePool) -> i64 {
-    sqlx::query_scalar("SELECT count(*) FROM _sqlx_migrations WHERE success").fetch_one(pool).await.unwrap_or(0)
-}
-
-/// Whether a migration failed because another process was applying the same one.
-fn lost_a_migration_race(error: &sqlx::migrate::MigrateError) -> bool {
-    let text = error.to_string();
-    // A table, index or column another process has just added; a lock it holds.
-    ["already exists", "duplicate column", "locked", "busy", "UNIQUE"].iter().any(|sign| text.contains(sign))
-}
-
 impl Catalogue {
+    /// A catalogue over `backend`, as a backend's opener makes it.
+    fn with_backend(backend: Arc<dyn Backend>, read_only: bool) -> Catalogue {
+        Catalogue { backend, read_only }
+    }
+
     /// The same catalogue with a worker's limits on its PostgreSQL transactions, statements
     /// and reconnections (see [`SessionLimits`]); nothing changes on SQLite. Set before the
     /// stages take their clones.
     pub fn with_session_limits(mut self, limits: SessionLimits) -> Catalogue {
-        if let Backend::Postgres(pg) = &mut self.backend {
-            pg.limits = limits;
-        }
+        self.backend = self.backend.with_session_limits(limits);
         self
     }
 
     /// Opens (creating if missing) and migrates the catalogue at `location`: a SQLite file, or
     /// a PostgreSQL database.
     pub async fn open(location: impl Into<Location>) -> Result<Catalogue, CatalogueError> {
-        let path = match location.into() {
-            Location::Postgres(url) => return postgres::open(&url).await,
-            Location::Sqlite(path) => path,
-        };
-        configure_sqlite();
-        if let Some(folder) = path.parent().filter(|f| !f.as_os_str().is_empty())
-            && !folder.is_dir()
-        {
-            return Err(CatalogueError::NoFolder { path: path.clone(), folder: folder.to_path_buf() });
+        match location.into() {
+            Location::Postgres(url) => postgres::open(&url).await,
+            Location::Sqlite(path) => sqlite::open::open(path).await,
         }
-        // Processes opening one catalogue take turns from the checks to the end of the
-        // migrations: one creating it is never seen half made, nor migrated twice at once.
-        // Best effort: where the lock file cannot be made or locked (a read-only folder, a
-        // filesystem without record locks), opening goes on, and migrations that lose a race
-        // try again (see `migrate`).
-        let _opening = {
-            let path = path.clone();
-            tokio::task::spawn_blocking(move || lock::OpeningLock::acquire(&path))
-                .await
-                .unwrap_or_else(|e| std::panic::resume_unwind(e.into_panic()))
-        }
-        .inspect_err(|e| tracing::debug!("opening {} without the opening lock: {e}", path.display()))
-        .ok();
-        check_sqlite_header(&path)?;
-        check_fit_for_writing(&path)?;
-        check_is_our_catalogue(&path)?;
-        let options = SqliteConnectOptions::from_str("sqlite:")
-            .map_err(|source| CatalogueError::Sql { catalogue: Location::Sqlite(path.clone()), source })?
-            .filename(&path)
-            .create_if_missing(true)
-            .journal_mode(SqliteJournalMode::Wal)
-            .synchronous(SqliteSynchronous::Normal)
-            .busy_timeout(Duration::from_secs(60))
-            .foreign_keys(true)
-            .pragma("temp_store", "memory")
-            .pragma("cache_size", "-32000")
-            .row_buffer_size(8192);
-        let pool = SqlitePoolOptions::new()
-            .max_connections(4)
-            .connect_with(options)
-            .await
-            .map_err(|source| CatalogueError::Sql { catalogue: Location::Sqlite(path.clone()), source })?;
-        let location = Location::Sqlite(path.clone());
-        let backend = Backend::Sqlite { pool, file: path, found_whole: Arc::default() };
-        let catalogue = Catalogue { backend, location, read_only: false };
-        catalogue.migrate().await?;
-        Ok(catalogue)
     }
 
     /// [`Catalogue::open`] for commands that need frames already there (`status`, `run`,
@@ -400,86 +237,19 @@ impl Catalogue {
     /// (migrations or stage columns it lacks) is refused with what to run; a missing SQLite
     /// file too, never created.
     pub async fn open_for_reading(location: impl Into<Location>) -> Result<Catalogue, CatalogueError> {
-        let location = location.into();
-        let path = match &location {
-            Location::Postgres(url) => return postgres::open_for_reading(url).await,
-            Location::Sqlite(path) => path,
-        };
-        if !path.exists() {
-            return Err(CatalogueError::Missing { path: path.clone() });
+        match location.into() {
+            Location::Postgres(url) => postgres::open_for_reading(&url).await,
+            Location::Sqlite(path) => sqlite::open::open_for_reading(&path).await,
         }
-        let catalogue = Catalogue::open_read_only(path).await?;
-        let (found, known) = (catalogue.schema_version().await?, MIGRATOR.iter().map(|m| m.version).max().unwrap_or(0));
-        if found > known {
-            let version = env!("CARGO_PKG_VERSION");
-            return Err(CatalogueError::TooNew { catalogue: location, found, known, version });
-        }
-        let Backend::Sqlite { pool, .. } = &catalogue.backend else { unreachable!("opened as SQLite") };
-        let mut connection = pool.acquire().await.map_err(|e| catalogue.sql_error(e))?;
-        let changes = schema::sqlite_changes(&mut connection).await.map_err(|e| catalogue.sql_error(e))?;
-        drop(connection);
-        // A declared index it lacks only makes a listing slower: read it as it is (the next
-        // writing command adds the index).
-        let outdated_tables = !changes.needed.is_empty();
-        if found < known || outdated_tables {
-            return Err(outdated(location, found, known, outdated_tables));
-        }
-        if !integrity::writable(path) {
-            tracing::debug!("{} cannot be written here: opened read-only", path.display());
-        }
-        Ok(catalogue)
     }
 
     /// For `catalogue check`: a SQLite catalogue opened read-only as it is (no migrations,
     /// which would read the pages being checked); a PostgreSQL one as always.
     pub async fn open_for_checking(location: impl Into<Location>) -> Result<Catalogue, CatalogueError> {
-        let location = location.into();
-        let Location::Sqlite(path) = &location else { return Catalogue::open(location).await };
-        if !path.exists() {
-            return Err(CatalogueError::Missing { path: path.to_path_buf() });
+        match location.into() {
+            Location::Sqlite(path) => sqlite::open::open_for_checking(&path).await,
+            location => Catalogue::open(location).await,
         }
-        Catalogue::open_read_only(path).await
-    }
-
-    async fn open_read_only(path: &Path) -> Result<Catalogue, CatalogueError> {
-        check_sqlite_header(path)?;
-        check_is_our_catalogue(path)?;
-        let error = |source| CatalogueError::Sql { catalogue: Location::Sqlite(path.to_path_buf()), source };
-        let open = |immutable: bool| {
-            let options = SqliteConnectOptions::from_str("sqlite:").map(|options| {
-                options
-                    .filename(path)
-                    .read_only(true)
-                    .immutable(immutable)
-                    .busy_timeout(Duration::from_secs(60))
-                    .pragma("temp_store", "memory")
-                    .pragma("cache_size", "-32000")
-                    .row_buffer_size(8192)
-            });
-            async move {
-                let pool = SqlitePoolOptions::new().max_connections(2).connect_with(options?).await?;
-                // Reading the WAL's index may need its `-shm` made first: fail here, not later.
-                sqlx::query("SELECT count(*) FROM sqlite_master").execute(&pool).await?;
-                Ok::<_, sqlx::Error>(pool)
-            }
-        };
-        // No `-shm` can be made here: immutable, unless a WAL's commits must be read.
-        let pool = match open(!integrity::writable(path) && !integrity::wal_waiting(path)).await {
-            Ok(pool) => pool,
-            // A full disk has no room for a new `-shm` either: where no WAL waits, nothing
-            // has the file open in WAL mode, and immutable reads it as it is.
-            Err(first) if !integrity::wal_waiting(path) => {
-                let pool = open(true).await.map_err(|_| error(first))?;
-                tracing::info!("{}: no room for SQLite's shared-memory file here; read as it is", path.display());
-                pool
-            }
-            Err(first) => return Err(error(first)),
-        };
-        Ok(Catalogue {
-            backend: Backend::Sqlite { pool, file: path.to_path_buf(), found_whole: Arc::default() },
-            location: Location::Sqlite(path.to_path_buf()),
-            read_only: true,
-        })
     }
 
     /// Whether the catalogue was opened read-only ([`Catalogue::open_for_reading`]).
@@ -492,153 +262,56 @@ impl Catalogue {
     /// exactly as the last command that found it whole left it ([`integrity::Seal`]); a larger
     /// one is checked on demand (`drivemeta catalogue check`), since its check reads every page.
     pub async fn check_before_writing(&self) -> Result<(), CatalogueError> {
-        let Backend::Sqlite { pool, file, found_whole } = &self.backend else { return Ok(()) };
-        let size = std::fs::metadata(file).map(|m| m.len()).unwrap_or(0);
-        if size > integrity::quick_check_up_to() {
-            tracing::debug!(
-                "{} is {} MiB: its integrity is checked by `drivemeta catalogue check`, not at every start",
-                file.display(),
-                size >> 20
-            );
-            return Ok(());
-        }
-        if integrity::Seal::now(file).is_some_and(|now| integrity::Seal::recorded(file) == Some(now)) {
-            tracing::debug!("{} is as the last command that found it whole left it: not checked again", file.display());
-            found_whole.store(true, Ordering::Relaxed);
-            return Ok(());
-        }
-        tracing::debug!("{}: quick_check before writing (changed since it was last found whole)", file.display());
-        let problems = integrity::check(pool, true, 5).await.map_err(|e| self.sql_error(e))?;
-        if problems != ["ok"] {
-            return Err(CatalogueError::Damaged { path: file.clone(), problems: problems.join("; ") });
-        }
-        found_whole.store(true, Ordering::Relaxed);
-        Ok(())
+        self.backend.check_before_writing().await
     }
 
     /// After `drivemeta catalogue check` found it whole: records so beside the file, as it is
     /// now, so that the next writing command need not check it again.
     pub fn record_found_whole(&self) {
-        if let Backend::Sqlite { file, .. } = &self.backend
-            && let Some(seal) = integrity::Seal::now(file)
-        {
-            seal.record(file);
-        }
+        self.backend.record_found_whole();
     }
 
     /// SQLite's full check of every page and index (`quick`: without matching indexes to
     /// tables): `["ok"]`, or the problems found (at most `limit`).
     pub async fn check(&self, quick: bool, limit: u32) -> Result<Vec<String>, CatalogueError> {
-        let pool = self.sqlite_pool("`catalogue check`")?;
-        integrity::check(pool, quick, limit).await.map_err(|e| self.sql_error(e))
+        self.backend.check(quick, limit).await
     }
 
     /// The SQLite file or PostgreSQL database it was opened from (`Display` hides a password).
     pub fn location(&self) -> &Location {
-        &self.location
+        self.backend.location()
     }
 
     /// The SQLite file; `None` on PostgreSQL.
     pub fn sqlite_file(&self) -> Option<&Path> {
-        match &self.backend {
-            Backend::Sqlite { file, .. } => Some(file),
-            Backend::Postgres(_) => None,
-        }
+        self.backend.sqlite_file()
     }
 
-    /// Whether the catalogue is a PostgreSQL database (many workers; no run lock).
-    pub fn is_postgres(&self) -> bool {
-        matches!(self.backend, Backend::Postgres(_))
+    /// Whether many workers share the catalogue at once (PostgreSQL: no run lock, leased
+    /// claims, workers in `status`).
+    pub fn is_shared(&self) -> bool {
+        self.backend.is_shared()
     }
 
-    /// The SQLite pool, or an error naming what is not available on PostgreSQL yet.
-    pub(crate) fn sqlite_pool(&self, what: &'static str) -> Result<&SqlitePool, CatalogueError> {
-        match &self.backend {
-            Backend::Sqlite { pool, .. } => Ok(pool),
-            Backend::Postgres(_) => Err(CatalogueError::SqliteOnly {
-                what,
-                hint: "run it on a SQLite catalogue (`drivemeta catalogue copy` moves one between the two)",
-            }),
-        }
-    }
-
-    pub(crate) fn pool(&self) -> Result<&SqlitePool, CatalogueError> {
-        self.sqlite_pool("this command")
+    /// The bookkeeping SQL written once for every backend runs here (see [`sql`]).
+    fn sql(&self) -> &dyn Sql {
+        self.backend.sql()
     }
 
     fn sql_error(&self, source: sqlx::Error) -> CatalogueError {
-        // A file SQLite finds damaged is not recorded whole at close, whatever it was at open.
-        if let Backend::Sqlite { found_whole, .. } = &self.backend
-            && integrity::is_damage(&source)
-        {
-            found_whole.store(false, Ordering::Relaxed);
-        }
-        CatalogueError::Sql { catalogue: self.location.clone(), source }
-    }
-
-    async fn migrate(&self) -> Result<(), CatalogueError> {
-        let pool = self.pool()?;
-        let application_id: i32 =
-            sqlx::query_scalar("PRAGMA application_id").fetch_one(pool).await.map_err(|e| self.sql_error(e))?;
-        if application_id == 0 {
-            sqlx::query(sqlx::AssertSqlSafe(format!("PRAGMA application_id = {APPLICATION_ID}")))
-                .execute(pool)
-                .await
-                .map_err(|e| self.sql_error(e))?;
-        }
-        // SQLite's migrator takes no lock across processes. The opening lock makes openers take
-        // turns; where it could not be had, one that lost the race (a table another just
-        // created, the database busy) tries again, and then finds the migrations applied.
-        let mut attempt = 0;
-        loop {
-            attempt += 1;
-            let applied_before = applied_migrations(pool).await;
-            match MIGRATOR.run(pool).await {
-                Ok(()) => break,
-                Err(error) if attempt < MIGRATION_ATTEMPTS => {
-                    tokio::time::sleep(Duration::from_millis(50 * attempt as u64)).await;
-                    // Someone else's work shows as a known race error, or as migrations
-                    // applied meanwhile; anything else is a real failure.
-                    if !lost_a_migration_race(&error) && applied_migrations(pool).await == applied_before {
-                        return Err(CatalogueError::Migrate { catalogue: self.location.clone(), source: error });
-                    }
-                    tracing::debug!("another process is migrating {}; trying again: {error}", self.location);
-                }
-                Err(source) => return Err(CatalogueError::Migrate { catalogue: self.location.clone(), source }),
-            }
-        }
-        // The stages' tables and the labels view, from their declarations.
-        let mut connection = pool.acquire().await.map_err(|e| self.sql_error(e))?;
-        schema::ensure_sqlite(&mut connection).await.map_err(|e| self.sql_error(e))
+        self.backend.saw_error(&source);
+        CatalogueError::Sql { catalogue: self.location().clone(), source }
     }
 
     /// How the stage tables differ from the stages' declarations (empty: they match).
     pub async fn schema_differences(&self) -> Result<Vec<String>, CatalogueError> {
-        match &self.backend {
-            Backend::Sqlite { pool, .. } => {
-                let mut connection = pool.acquire().await.map_err(|e| self.sql_error(e))?;
-                schema::sqlite_differences(&mut connection).await
-            }
-            Backend::Postgres(pg) => {
-                let mut connection = pg.pool.acquire().await.map_err(|e| self.sql_error(e))?;
-                schema::postgres_differences(&mut connection).await
-            }
-        }
-        .map_err(|e| self.sql_error(e))
+        self.backend.schema_differences().await.map_err(|e| self.sql_error(e))
     }
 
     /// The schema version: the SQLite migrations' number the catalogue is at (a PostgreSQL
     /// catalogue's single migration holds schema version 8).
     pub async fn schema_version(&self) -> Result<i64, CatalogueError> {
-        match &self.backend {
-            Backend::Sqlite { pool, .. } => {
-                sqlx::query_scalar("SELECT coalesce(max(version), 0) FROM _sqlx_migrations")
-                    .fetch_one(pool)
-                    .await
-                    .map_err(|e| self.sql_error(e))
-            }
-            Backend::Postgres(pg) => pg.schema_version().await.map_err(|e| self.sql_error(e)),
-        }
+        self.backend.schema_version().await.map_err(|e| self.sql_error(e))
     }
 
     /// Records the start of a command; returns its run id.
@@ -652,7 +325,7 @@ impl Catalogue {
     /// query time, so its answers never depend on it.
     pub async fn refresh_cells(&self) -> Result<u64, CatalogueError> {
         let started = std::time::Instant::now();
-        let trips = rollup::refresh(self).await.map_err(|e| self.sql_error(e))?;
+        let trips = self.backend.refresh_cells().await.map_err(|e| self.sql_error(e))?;
         if trips > 0 {
             tracing::info!(
                 trips,
@@ -666,11 +339,8 @@ impl Catalogue {
     /// Lists every trip as stale, for the next [`Catalogue::refresh_cells`]: after writes
     /// that no trigger sees (rows inserted by hand into a SQLite catalogue, a copy).
     pub async fn mark_all_cells_stale(&self) -> Result<(), CatalogueError> {
-        on_either_pool!(self, |pool, dialect| {
-            let stale = rollup::mark_all_stale_sql(dialect);
-            sqlx::query(sqlx::AssertSqlSafe(stale)).execute(pool).await.map(drop)
-        })
-        .map_err(|e| self.sql_error(e))
+        let stale = rollup::mark_all_stale_sql(self.sql().dialect());
+        self.sql().execute(&stale, &[]).await.map(drop).map_err(|e| self.sql_error(e))
     }
 
     /// [`Catalogue::refresh_cells`] where a failure should not fail the command (its writes
@@ -722,14 +392,14 @@ impl Catalogue {
     pub async fn mark_dead_ingests_abandoned(&self) -> Result<u64, CatalogueError> {
         let mut marked = 0;
         for run_id in self.dead_ingests().await? {
-            marked += on_either_pool!(self, |pool, dialect| {
-                sqlx::query(dialect.sql("UPDATE runs SET status = 'abandoned' WHERE run_id = ? AND status = 'running'"))
-                    .bind(run_id)
-                    .execute(pool)
-                    .await
-                    .map(|done| done.rows_affected())
-            })
-            .map_err(|e| self.sql_error(e))?;
+            marked += self
+                .sql()
+                .execute(
+                    "UPDATE runs SET status = 'abandoned' WHERE run_id = ? AND status = 'running'",
+                    &params![run_id],
+                )
+                .await
+                .map_err(|e| self.sql_error(e))?;
         }
         Ok(marked)
     }
@@ -743,10 +413,7 @@ impl Catalogue {
 
     /// The backend's record of runs (see [`runs::Runs`]).
     fn runs(&self) -> &dyn runs::Runs {
-        match &self.backend {
-            Backend::Sqlite { pool, .. } => pool,
-            Backend::Postgres(pg) => pg,
-        }
+        self.backend.runs()
     }
 
     /// The id of a stage configuration (version + parameters), registering it if new.
@@ -757,20 +424,14 @@ impl Catalogue {
         params: &serde_json::Value,
     ) -> Result<i64, CatalogueError> {
         let params = params.to_string();
-        on_either_pool!(self, |pool, dialect| {
-            sqlx::query(dialect.sql(
+        self.sql()
+            .execute(
                 "INSERT INTO stage_configs (stage, version, params, first_used_at) VALUES (?, ?, ?, ?)
                  ON CONFLICT (stage, version, params) DO NOTHING",
-            ))
-            .bind(stage)
-            .bind(i64::from(version))
-            .bind(&params)
-            .bind(now_text())
-            .execute(pool)
+                &params![stage, version, &params, &now_text()],
+            )
             .await
-            .map(drop)
-        })
-        .map_err(|e| self.sql_error(e))?;
+            .map_err(|e| self.sql_error(e))?;
         self.find_stage_config(stage, version, &params).await.map(|id| id.expect("just inserted"))
     }
 
@@ -781,30 +442,17 @@ impl Catalogue {
         version: u32,
         params: &str,
     ) -> Result<Option<i64>, CatalogueError> {
-        on_either_pool!(self, |pool, dialect| {
-            sqlx::query_scalar(
-                dialect.sql("SELECT config_id FROM stage_configs WHERE stage = ? AND version = ? AND params = ?"),
-            )
-            .bind(stage)
-            .bind(i64::from(version))
-            .bind(params)
-            .fetch_optional(pool)
-            .await
-        })
-        .map_err(|e| self.sql_error(e))
+        let sql = "SELECT config_id FROM stage_configs WHERE stage = ? AND version = ? AND params = ?";
+        let row = self.sql().fetch_optional(sql, &params![stage, version, params]).await;
+        row.and_then(|row| row.map(|row| row.integer(0)).transpose()).map_err(|e| self.sql_error(e))
     }
 
     /// The most recently registered configuration of a stage at `version` (what the last
     /// run used), for `status` when no configuration file is given.
     pub async fn latest_stage_config(&self, stage: &str, version: u32) -> Result<Option<i64>, CatalogueError> {
-        on_either_pool!(self, |pool, dialect| {
-            sqlx::query_scalar(dialect.sql("SELECT max(config_id) FROM stage_configs WHERE stage = ? AND version = ?"))
-                .bind(stage)
-                .bind(i64::from(version))
-                .fetch_one(pool)
-                .await
-        })
-        .map_err(|e| self.sql_error(e))
+        let sql = "SELECT max(config_id) FROM stage_configs WHERE stage = ? AND version = ?";
+        let row = self.sql().fetch_one(sql, &params![stage, version]).await;
+        row.and_then(|row| row.optional_integer(0)).map_err(|e| self.sql_error(e))
     }
 
     /// Resolves trip ids to their keys; unknown trips are an error naming them.
@@ -812,13 +460,8 @@ impl Catalogue {
         let mut keys = Vec::with_capacity(trip_ids.len());
         let mut unknown = Vec::new();
         for trip_id in trip_ids {
-            let key: Option<i64> = on_either_pool!(self, |pool, dialect| {
-                sqlx::query_scalar(dialect.sql("SELECT trip_pk FROM trips WHERE trip_id = ?"))
-                    .bind(trip_id)
-                    .fetch_optional(pool)
-                    .await
-            })
-            .map_err(|e| self.sql_error(e))?;
+            let row = self.sql().fetch_optional("SELECT trip_pk FROM trips WHERE trip_id = ?", &params![trip_id]).await;
+            let key = row.and_then(|row| row.map(|row| row.integer(0)).transpose()).map_err(|e| self.sql_error(e))?;
             match key {
                 Some(key) => keys.push(key),
                 None => unknown.push(trip_id.as_str()),
@@ -834,92 +477,8 @@ impl Catalogue {
     /// seal (see [`Catalogue::check_before_writing`]): once closed, the write-ahead log is
     /// folded in, and what the file is then is what the next command compares.
     pub async fn close(&self) {
-        match &self.backend {
-            Backend::Sqlite { pool, file, found_whole } => {
-                pool.close().await;
-                if found_whole.load(Ordering::Relaxed)
-                    && !self.read_only
-                    && let Some(seal) = integrity::Seal::now(file)
-                {
-                    seal.record(file);
-                }
-            }
-            Backend::Postgres(pg) => pg.pool.close().await,
-        }
+        self.backend.close(!self.read_only).await;
     }
-}
-
-/// Refuses an existing SQLite file that is not a drivemeta catalogue, or one migrated by a
-/// newer drivemeta. Reads through a read-only connection, so that a refused file is left
-/// byte-for-byte as it was (a read-write open would already switch it to WAL).
-fn check_is_our_catalogue(path: &Path) -> Result<(), CatalogueError> {
-    if std::fs::metadata(path).map_or(true, |meta| meta.len() == 0) {
-        return Ok(());
-    }
-    let sql_error = |e: rusqlite::Error| CatalogueError::Sql {
-        catalogue: Location::Sqlite(path.to_path_buf()),
-        source: sqlx::Error::Protocol(e.to_string()),
-    };
-    let connection = reader::open_sqlite_read_only(path).map_err(sql_error)?;
-    // Another process may be creating it this moment.
-    connection.busy_timeout(Duration::from_secs(10)).map_err(sql_error)?;
-    let application_id: i32 = connection.query_row("PRAGMA application_id", [], |row| row.get(0)).map_err(sql_error)?;
-    let tables: Vec<String> = connection
-        .prepare("SELECT name FROM sqlite_master WHERE type = 'table' ORDER BY name")
-        .and_then(|mut statement| statement.query_map([], |row| row.get(0))?.collect())
-        .map_err(sql_error)?;
-    if application_id != APPLICATION_ID && (application_id != 0 || !tables.is_empty()) {
-        return Err(CatalogueError::NotCatalogue { path: path.to_path_buf(), tables: tables.join(", ") });
-    }
-    if tables.iter().any(|t| t == "_sqlx_migrations") {
-        let found: Option<i64> = connection
-            .query_row("SELECT max(version) FROM _sqlx_migrations", [], |row| row.get(0))
-            .map_err(sql_error)?;
-        let known = MIGRATOR.iter().map(|m| m.version).max().unwrap_or(0);
-        if let Some(found) = found.filter(|&found| found > known) {
-            return Err(CatalogueError::TooNew {
-                catalogue: Location::Sqlite(path.to_path_buf()),
-                found,
-                known,
-                version: env!("CARGO_PKG_VERSION"),
-            });
-        }
-    }
-    Ok(())
-}
-
-/// Refuses, before anything is written, a catalogue with several names or one that cannot be
-/// written where it lies (see [`integrity`]).
-fn check_fit_for_writing(path: &Path) -> Result<(), CatalogueError> {
-    let links = integrity::links(path);
-    if links > 1 {
-        return Err(CatalogueError::HardLinked { path: path.to_path_buf(), links });
-    }
-    if !integrity::writable(path) {
-        return Err(CatalogueError::ReadOnly { path: path.to_path_buf(), command: "This command".into() });
-    }
-    Ok(())
-}
-
-/// Refuses a non-empty file that is not SQLite before SQLite can touch it.
-fn check_sqlite_header(path: &Path) -> Result<(), CatalogueError> {
-    let io_error = |source| CatalogueError::Io { path: path.to_path_buf(), source };
-    match std::fs::metadata(path) {
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
-        Err(e) => return Err(io_error(e)),
-        Ok(meta) if meta.is_dir() => {
-            return Err(io_error(std::io::Error::other("it is a directory; give a file path")));
-        }
-        Ok(meta) if meta.len() == 0 => return Ok(()),
-        Ok(_) => {}
-    }
-    let mut header = [0_u8; 16];
-    let mut file = std::fs::File::open(path).map_err(io_error)?;
-    let read = file.read(&mut header).map_err(io_error)?;
-    if read < 16 || &header != b"SQLite format 3\0" {
-        return Err(CatalogueError::NotSqlite { path: path.to_path_buf() });
-    }
-    Ok(())
 }
 
 #[cfg(test)]

@@ -4,9 +4,8 @@
 
 use std::path::PathBuf;
 
-use sqlx::Row;
-
-use super::{Backend, Catalogue, now_text};
+use super::sql::params;
+use super::{Catalogue, now_text};
 use crate::model::{Card, ModelRegistry, RegisteredModel};
 
 /// What registering did.
@@ -48,16 +47,10 @@ impl Catalogue {
         const UPSERT: &str = "ON CONFLICT (name) DO UPDATE SET path = excluded.path, sha256 = excluded.sha256,
                  card = excluded.card, added_at = excluded.added_at";
         let insert = format!("INSERT INTO models (name, path, sha256, card, added_at) VALUES (?, ?, ?, ?, ?) {UPSERT}");
-        let done = on_either_pool!(self, |pool, dialect| sqlx::query(dialect.sql(&insert))
-            .bind(card.name())
-            .bind(&path_text)
-            .bind(sha256)
-            .bind(&card_json)
-            .bind(now_text())
-            .execute(pool)
+        self.sql()
+            .execute(&insert, &params![card.name(), &path_text, sha256, &card_json, &now_text()])
             .await
-            .map(drop));
-        done.map_err(|e| self.sql_error(e))?;
+            .map_err(|e| self.sql_error(e))?;
         Ok(registration)
     }
 
@@ -69,11 +62,12 @@ impl Catalogue {
     /// Every registered model, by name.
     pub async fn models(&self) -> anyhow::Result<Vec<RegisteredModel>> {
         const SELECT: &str = "SELECT name, path, sha256, card, added_at FROM models ORDER BY name";
-        let rows: Vec<[String; 5]> = on_either_pool!(self, |pool| sqlx::query(SELECT)
-            .fetch_all(pool)
-            .await
-            .map(|rows| rows.iter().map(|r| std::array::from_fn(|i| r.get(i))).collect()))
-        .map_err(|e| self.sql_error(e))?;
+        let rows = self.sql().fetch_all(SELECT, &[]).await.map_err(|e| self.sql_error(e))?;
+        let rows = rows
+            .iter()
+            .map(|row| Ok([row.text(0)?, row.text(1)?, row.text(2)?, row.text(3)?, row.text(4)?]))
+            .collect::<Result<Vec<[String; 5]>, sqlx::Error>>()
+            .map_err(|e| self.sql_error(e))?;
         rows.into_iter().map(registered).collect()
     }
 }

@@ -34,7 +34,7 @@ pub(super) const VIEW: &str = "label_cells";
 pub(super) const DEFINITION: &str = "label_rollup_definition";
 const HOUR_NS: i64 = 3_600_000_000_000;
 /// Stale trips recomputed per transaction.
-const TRIPS_PER_REFRESH: usize = 64;
+pub(super) const TRIPS_PER_REFRESH: usize = 64;
 
 /// A cell: a trip's frames of one kind within one UTC hour.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -459,69 +459,6 @@ pub(super) fn refresh_sql(dialect: Dialect) -> [String; 2] {
         .collect();
     let insert = format!("INSERT INTO {ROLLUP} ({})\n{}", columns.join(", "), computed_cells_sql(trips));
     [delete, insert]
-}
-
-/// Recomputes the stale trips' cells, [`TRIPS_PER_REFRESH`] trips per transaction; returns
-/// how many trips it refreshed. Safe to run at any time and from any number of processes.
-pub(super) async fn refresh(catalogue: &super::Catalogue) -> Result<u64, sqlx::Error> {
-    match &catalogue.backend {
-        super::Backend::Sqlite { pool, .. } => {
-            let [delete, insert] = refresh_sql(Dialect::Sqlite);
-            let mut refreshed = 0;
-            loop {
-                // Immediate: the writers' deltas wait until the trips are recomputed.
-                let mut transaction = pool.begin_with("BEGIN IMMEDIATE").await?;
-                let trips: Vec<i64> = sqlx::query_scalar(sqlx::AssertSqlSafe(format!(
-                    "SELECT trip_pk FROM {STALE} ORDER BY trip_pk LIMIT {TRIPS_PER_REFRESH}"
-                )))
-                .fetch_all(&mut *transaction)
-                .await?;
-                if !trips.is_empty() {
-                    let list = serde_json::to_string(&trips).expect("integers serialise");
-                    let forget = format!("DELETE FROM {STALE} WHERE trip_pk IN (SELECT value FROM json_each(?1))");
-                    for sql in [&delete, &insert, &forget] {
-                        sqlx::query(sqlx::AssertSqlSafe(sql.clone())).bind(&list).execute(&mut *transaction).await?;
-                    }
-                }
-                transaction.commit().await?;
-                refreshed += trips.len() as u64;
-                if trips.len() < TRIPS_PER_REFRESH {
-                    return Ok(refreshed);
-                }
-            }
-        }
-        super::Backend::Postgres(pg) => {
-            let [delete, insert] = refresh_sql(Dialect::Postgres);
-            let mut refreshed = 0;
-            loop {
-                let mut transaction = pg.pool.begin().await?;
-                // One refresh at a time: a second one would compute from an older snapshot
-                // and could store it over the first's.
-                super::postgres::advisory_xact_lock(&mut transaction, "drivemeta rollup refresh").await?;
-                // Only entries committed before this statement go; a writer committing later
-                // keeps its trip stale, and the next refresh sees its rows.
-                let trips: Vec<i64> = sqlx::query_scalar(sqlx::AssertSqlSafe(format!(
-                    "WITH taken AS (
-                         DELETE FROM {STALE} WHERE trip_pk IN (
-                             SELECT DISTINCT trip_pk FROM {STALE} ORDER BY trip_pk LIMIT {TRIPS_PER_REFRESH})
-                         RETURNING trip_pk)
-                     SELECT DISTINCT trip_pk FROM taken ORDER BY trip_pk"
-                )))
-                .fetch_all(&mut *transaction)
-                .await?;
-                if !trips.is_empty() {
-                    for sql in [&delete, &insert] {
-                        sqlx::query(sqlx::AssertSqlSafe(sql.clone())).bind(&trips).execute(&mut *transaction).await?;
-                    }
-                }
-                transaction.commit().await?;
-                refreshed += trips.len() as u64;
-                if trips.len() < TRIPS_PER_REFRESH {
-                    return Ok(refreshed);
-                }
-            }
-        }
-    }
 }
 
 #[cfg(test)]

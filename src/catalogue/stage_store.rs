@@ -1,7 +1,8 @@
 //! The interface between the runner and a catalogue backend for one stage run: claims of
 //! pending frames and the batch writer ([`StageStore`]), and a read-only walk over pending
-//! frames ([`PendingScan`], declared in the contract). `sqlite` and `postgres` implement both; the runner and the
-//! stages see only these traits.
+//! frames ([`PendingScan`], declared in the contract). `sqlite` and `postgres` implement both,
+//! and each backend hands out its own ([`super::backend::Backend::stage_store`]); the runner
+//! and the stages see only these traits.
 //!
 //! Pending for a stage = applicable frames without a row of the current configuration in the
 //! stage's table, minus frames whose failure under the current configuration is permanent or
@@ -14,9 +15,7 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
-use super::postgres::stage_store::{PgPendingScan, PgStageStore};
-use super::sqlite::SqliteStageStore;
-use super::{Backend, Catalogue, Location};
+use super::{Catalogue, Location};
 use crate::contract::{Frame, FrameOutcome, PendingFrames, PendingScan, Selection, StoreError, Written};
 
 /// A frame handed to a stage, and whether it carries a failure row to clear on success.
@@ -109,22 +108,11 @@ impl Catalogue {
         run_id: i64,
         lease: Duration,
     ) -> Result<Arc<dyn StageStore>, StageStoreError> {
-        Ok(match &self.backend {
-            Backend::Sqlite { file, .. } => Arc::new(SqliteStageStore::open(file.clone(), selection)?),
-            Backend::Postgres(pg) => Arc::new(
-                PgStageStore::new(pg.pool.clone(), pg.limits.clone(), self.location.clone(), selection, run_id, lease)
-                    .await?,
-            ),
-        })
+        self.backend.stage_store(selection, run_id, lease).await
     }
 
     pub fn pending_scan(&self, selection: Selection) -> Result<Box<dyn PendingScan>, StageStoreError> {
-        Ok(match &self.backend {
-            Backend::Sqlite { file, .. } => Box::new(SqliteStageStore::open(file.clone(), selection)?),
-            Backend::Postgres(pg) => {
-                Box::new(PgPendingScan { pool: pg.pool.clone(), selection, catalogue: self.location.clone() })
-            }
-        })
+        self.backend.pending_scan(selection)
     }
 }
 

@@ -1,8 +1,7 @@
 //! What the catalogue holds and how far each stage has got: the numbers behind `status`.
 
-use sqlx::Row;
-
-use super::{Backend, Catalogue, CatalogueError, WorkerRecord};
+use super::sql::params;
+use super::{Catalogue, CatalogueError, WorkerRecord};
 use crate::contract::Selection;
 
 #[derive(Debug, Clone, serde::Serialize)]
@@ -133,29 +132,26 @@ impl Catalogue {
             trips = selection.trips_sql("f.trip_pk"),
         );
         let sql = |e| self.sql_error(e);
-        let (counts, top_failures) = on_either_pool!(self, |pool, dialect| {
-            let counts = sqlx::query(dialect.sql(&counts))
-                .bind(selection.config_id)
-                .bind(selection.stage)
-                .bind(i64::from(selection.max_attempts))
-                .fetch_one(pool)
-                .await
-                .map_err(sql)?;
-            let counts: [u64; 4] = std::array::from_fn(|i| counts.get::<i64, _>(i) as u64);
-            let top_failures: Vec<FailureReason> = sqlx::query(dialect.sql(
+        let counts = self
+            .sql()
+            .fetch_one(&counts, &params![selection.config_id, selection.stage, selection.max_attempts])
+            .await
+            .map_err(sql)?;
+        let counts = (0..4).map(|i| counts.count(i)).collect::<Result<Vec<u64>, _>>().map_err(sql)?;
+        let top_failures = self
+            .sql()
+            .fetch_all(
                 "SELECT last_error, count(*) FROM failures WHERE stage = ?
                  GROUP BY last_error ORDER BY count(*) DESC, last_error LIMIT 5",
-            ))
-            .bind(selection.stage)
-            .fetch_all(pool)
+                &params![selection.stage],
+            )
             .await
             .map_err(sql)?
             .iter()
-            .map(|row| FailureReason { reason: row.get(0), frames: row.get::<i64, _>(1) as u64 })
-            .collect();
-            (counts, top_failures)
-        });
-        let [applicable, done, outdated, failed] = counts;
+            .map(|row| Ok(FailureReason { reason: row.text(0)?, frames: row.count(1)? }))
+            .collect::<Result<Vec<_>, sqlx::Error>>()
+            .map_err(sql)?;
+        let &[applicable, done, outdated, failed] = counts.as_slice() else { unreachable!("four counts") };
         Ok(StageStatus {
             stage: selection.stage.to_string(),
             kinds: selection.kinds.iter().map(|k| k.as_str().to_string()).collect(),
@@ -188,11 +184,11 @@ impl Catalogue {
              FROM weather WHERE config_id IS NOT DISTINCT FROM ?",
             nulls.join(", ")
         );
-        let counts: Vec<u64> = on_either_pool!(self, |pool, dialect| {
-            let row =
-                sqlx::query(dialect.sql(&sql)).bind(config_id).fetch_one(pool).await.map_err(|e| self.sql_error(e))?;
-            (0..fields.len() + 2).map(|i| row.get::<i64, _>(i) as u64).collect()
-        });
+        let row = self.sql().fetch_one(&sql, &params![config_id]).await.map_err(|e| self.sql_error(e))?;
+        let counts = (0..fields.len() + 2)
+            .map(|i| row.count(i))
+            .collect::<Result<Vec<u64>, _>>()
+            .map_err(|e| self.sql_error(e))?;
         Ok(WeatherCoverage {
             rows: counts[0],
             without_provider_value: counts[1],
@@ -202,50 +198,54 @@ impl Catalogue {
 
     /// How many frames of each kind, by kind's name.
     pub async fn frames_by_kind(&self) -> Result<Vec<(String, u64)>, CatalogueError> {
-        on_either_pool!(self, |pool| sqlx::query("SELECT kind, count(*) FROM frames GROUP BY kind ORDER BY kind")
-            .fetch_all(pool)
+        let rows = self
+            .sql()
+            .fetch_all("SELECT kind, count(*) FROM frames GROUP BY kind ORDER BY kind", &[])
             .await
-            .map(|rows| rows.iter().map(|row| (row.get(0), row.get::<i64, _>(1) as u64)).collect()))
-        .map_err(|e| self.sql_error(e))
+            .map_err(|e| self.sql_error(e))?;
+        rows.iter()
+            .map(|row| Ok((row.text(0)?, row.count(1)?)))
+            .collect::<Result<_, _>>()
+            .map_err(|e| self.sql_error(e))
     }
 
     /// Totals and recent runs (stage counts are added by the caller, which knows the stages),
     /// and on PostgreSQL the workers running now. The queries read the same in both dialects.
     pub async fn overview(&self) -> Result<Status, CatalogueError> {
         let sql = |e| self.sql_error(e);
-        let trips: i64 =
-            on_either_pool!(self, |pool| sqlx::query_scalar("SELECT count(*) FROM trips").fetch_one(pool).await)
-                .map_err(sql)?;
+        let trips =
+            self.sql().fetch_one("SELECT count(*) FROM trips", &[]).await.and_then(|row| row.count(0)).map_err(sql)?;
         let frames_by_kind = self.frames_by_kind().await?;
-        let recent_runs = on_either_pool!(self, |pool| sqlx::query(
-            "SELECT run_id, command, status, started_at, finished_at, drivemeta_version, pid, processed, failed
-             FROM runs ORDER BY run_id DESC LIMIT 5",
-        )
-        .fetch_all(pool)
-        .await
-        .map(|rows| rows
+        let recent_runs = self
+            .sql()
+            .fetch_all(
+                "SELECT run_id, command, status, started_at, finished_at, drivemeta_version, pid, processed, failed
+                 FROM runs ORDER BY run_id DESC LIMIT 5",
+                &[],
+            )
+            .await
+            .map_err(sql)?
             .iter()
-            .map(|row| RunRecord {
-                run_id: row.get(0),
-                command: row.get(1),
-                status: row.get(2),
-                started_at: row.get(3),
-                finished_at: row.get(4),
-                drivemeta_version: row.get(5),
-                pid: row.get(6),
-                processed: row.get(7),
-                failed: row.get(8),
+            .map(|row| {
+                Ok(RunRecord {
+                    run_id: row.integer(0)?,
+                    command: row.text(1)?,
+                    status: row.text(2)?,
+                    started_at: row.text(3)?,
+                    finished_at: row.optional_text(4)?,
+                    drivemeta_version: row.text(5)?,
+                    pid: row.integer(6)?,
+                    processed: row.integer(7)?,
+                    failed: row.integer(8)?,
+                })
             })
-            .collect()))
-        .map_err(sql)?;
-        let workers = match &self.backend {
-            Backend::Sqlite { .. } => Vec::new(),
-            Backend::Postgres(pg) => pg.workers().await.map_err(sql)?,
-        };
+            .collect::<Result<Vec<_>, sqlx::Error>>()
+            .map_err(sql)?;
+        let workers = self.backend.workers().await.map_err(sql)?;
         Ok(Status {
             catalogue: self.location().to_string(),
             schema_version: self.schema_version().await?,
-            trips: trips as u64,
+            trips,
             frames: frames_by_kind.iter().map(|(_, n)| n).sum(),
             frames_by_kind,
             stages: Vec::new(),

@@ -16,9 +16,8 @@
 
 use std::time::Duration;
 
-use sqlx::Row;
-
-use super::{Backend, Catalogue, Dialect, now_text};
+use super::sql::{Param, Row, params};
+use super::{Catalogue, now_text};
 use crate::contract::StoreError;
 use crate::weather::HourlyWeather;
 use crate::weather::conditions::CodeTable;
@@ -97,7 +96,7 @@ impl WeatherCache {
             let deadline = limits.attempt_deadline();
             let result = tokio::time::timeout(deadline, attempt()).await.unwrap_or_else(|_| {
                 Err(WeatherCacheError {
-                    catalogue: self.catalogue.location.clone(),
+                    catalogue: self.catalogue.location().clone(),
                     message: format!("no answer from the catalogue within {} s", deadline.as_secs()),
                     connection_lost: true,
                 })
@@ -120,15 +119,12 @@ impl WeatherCache {
     /// The catalogue's limits on transactions and reconnections (PostgreSQL's; SQLite has one
     /// local writer, which the defaults do not constrain).
     fn limits(&self) -> super::SessionLimits {
-        match &self.catalogue.backend {
-            Backend::Postgres(pg) => pg.limits.clone(),
-            Backend::Sqlite { .. } => super::SessionLimits::default(),
-        }
+        self.catalogue.backend.session_limits()
     }
 
     fn error(&self, error: sqlx::Error) -> WeatherCacheError {
         WeatherCacheError {
-            catalogue: self.catalogue.location.clone(),
+            catalogue: self.catalogue.location().clone(),
             connection_lost: super::postgres::is_connection_loss(&error),
             message: super::sql_text(&error),
         }
@@ -143,17 +139,20 @@ impl WeatherCache {
         days: &[i64],
     ) -> Result<Vec<FetchedDay>, WeatherCacheError> {
         let (Some(&first), Some(&last)) = (days.iter().min(), days.iter().max()) else { return Ok(Vec::new()) };
-        let fetched: Vec<(i64, i64, Option<f64>, i64)> =
-            on_either_pool!(self.catalogue, |pool, dialect| sqlx::query_as(dialect.sql(
+        let rows = self
+            .catalogue
+            .sql()
+            .fetch_all(
                 "SELECT day, missing_hours, fetched_at_s, variables FROM weather_fetches
-                 WHERE provider = ? AND location_key = ? AND day BETWEEN ? AND ? ORDER BY day"
-            ))
-            .bind(provider)
-            .bind(location)
-            .bind(first)
-            .bind(last)
-            .fetch_all(pool)
-            .await)
+                 WHERE provider = ? AND location_key = ? AND day BETWEEN ? AND ? ORDER BY day",
+                &params![provider, location, first, last],
+            )
+            .await
+            .map_err(|e| self.error(e))?;
+        let fetched = rows
+            .iter()
+            .map(|row| Ok((row.integer(0)?, row.integer(1)?, row.optional_real(2)?, row.integer(3)?)))
+            .collect::<Result<Vec<_>, sqlx::Error>>()
             .map_err(|e| self.error(e))?;
         Ok(fetched
             .into_iter()
@@ -178,93 +177,28 @@ impl WeatherCache {
         ttl: Duration,
         since_s: f64,
     ) -> Result<Claim, WeatherCacheError> {
-        let Backend::Postgres(pg) = &self.catalogue.backend else {
-            // One run at a time (the run lock), whose fetches are one at a time.
-            return Ok(Claim { mine: pairs.to_vec(), held_elsewhere: 0 });
-        };
-        let (locations, days): (Vec<&str>, Vec<i64>) = pairs.iter().map(|(l, d)| (l.as_str(), *d)).unzip();
-        let result: Result<Vec<(String, i64, bool)>, sqlx::Error> = async {
-            let mut transaction = super::postgres::begin_bounded(&pg.pool, &pg.limits).await?;
-            // Claims and stores of a provider are serialised, so that this claim's statement
-            // sees every fetch stored before it: a pair whose claim was just released with
-            // its results is seen fetched, never claimed again.
-            super::postgres::advisory_xact_lock(&mut transaction, &claims_lock(provider)).await?;
-            let rows = sqlx::query(
-                "WITH wanted AS (
-                     SELECT w.location_key, w.day FROM unnest($2::text[], $3::bigint[]) AS w(location_key, day)
-                     WHERE NOT EXISTS (SELECT 1 FROM weather_fetches f
-                                       WHERE f.provider = $1 AND f.location_key = w.location_key AND f.day = w.day
-                                         AND ((f.missing_hours = 0 AND f.variables >= $7) OR f.fetched_at_s >= $6))
-                 ), taken AS (
-                     INSERT INTO weather_claims AS c (provider, location_key, day, holder, expires_at)
-                     SELECT $1, location_key, day, $4, clock_timestamp() + make_interval(secs => $5) FROM wanted
-                     ON CONFLICT (provider, location_key, day) DO UPDATE
-                         SET holder = excluded.holder, expires_at = excluded.expires_at
-                         WHERE c.expires_at < clock_timestamp() OR c.holder = excluded.holder
-                     RETURNING location_key, day
-                 )
-                 SELECT location_key, day, true FROM taken
-                 UNION ALL
-                 SELECT w.location_key, w.day, false FROM wanted w
-                 WHERE NOT EXISTS (SELECT 1 FROM taken t WHERE t.location_key = w.location_key AND t.day = w.day)",
-            )
-            .bind(provider)
-            .bind(&locations)
-            .bind(&days)
-            .bind(&self.holder)
-            .bind(ttl.as_secs_f64())
-            .bind(since_s)
-            .bind(i64::from(CACHE_VARIABLES))
-            .fetch_all(&mut *transaction)
-            .await?;
-            transaction.commit().await?;
-            rows.iter().map(|row| Ok((row.try_get(0)?, row.try_get(1)?, row.try_get(2)?))).collect()
-        }
-        .await;
-        let mut claim = Claim::default();
-        for (location, day, mine) in result.map_err(|e| self.error(e))? {
-            if mine {
-                claim.mine.push((location, day));
-            } else {
-                claim.held_elsewhere += 1;
-            }
-        }
-        claim.mine.sort();
-        Ok(claim)
+        self.catalogue
+            .backend
+            .claim_weather_days(provider, pairs, &self.holder, ttl, since_s)
+            .await
+            .map_err(|e| self.error(e))
     }
 
     /// Keeps this process's claims alive (for `ttl` from each renewal) until the returned
     /// keeper is dropped.
     fn claim_keeper(&self, ttl: Duration) -> ClaimKeeper {
-        let Backend::Postgres(pg) = &self.catalogue.backend else { return ClaimKeeper { task: None } };
-        let (pool, holder) = (pg.pool.clone(), self.holder.clone());
-        let task = tokio::spawn(async move {
-            loop {
-                tokio::time::sleep(ttl / 4).await;
-                let renewed = sqlx::query(
-                    "UPDATE weather_claims SET expires_at = clock_timestamp() + make_interval(secs => $2)
-                     WHERE holder = $1",
-                )
-                .bind(&holder)
-                .bind(ttl.as_secs_f64())
-                .execute(&pool)
-                .await;
-                if let Err(error) = renewed {
-                    // The next renewal may succeed; until the claim expires nobody takes it.
-                    tracing::warn!("renewing weather claims failed: {error}");
-                }
-            }
-        });
-        ClaimKeeper { task: Some(task) }
+        ClaimKeeper { task: self.catalogue.backend.keep_weather_claims(&self.holder, ttl) }
     }
 
     /// Gives back this process's claims of `provider` (its fetch failed): others may take them.
     async fn release_claims_once(&self, provider: &str) -> Result<(), WeatherCacheError> {
-        let Backend::Postgres(pg) = &self.catalogue.backend else { return Ok(()) };
-        sqlx::query("DELETE FROM weather_claims WHERE provider = $1 AND holder = $2")
-            .bind(provider)
-            .bind(&self.holder)
-            .execute(&pg.pool)
+        // Claims are kept where workers share the catalogue (see the module's doc).
+        if !self.catalogue.is_shared() {
+            return Ok(());
+        }
+        self.catalogue
+            .sql()
+            .execute("DELETE FROM weather_claims WHERE provider = ? AND holder = ?", &params![provider, &self.holder])
             .await
             .map_err(|e| self.error(e))?;
         Ok(())
@@ -279,53 +213,40 @@ impl WeatherCache {
         weight: f64,
         limits: CallLimits,
     ) -> Result<Result<Duration, String>, WeatherCacheError> {
-        let wait: Result<f64, String> = on_either_pool!(self.catalogue, |pool, dialect| {
-            let result: Result<_, sqlx::Error> = async {
-                // One reservation at a time: on SQLite the write lock from the start (a read
-                // turned write could fail on another connection's commit); on PostgreSQL
-                // the provider's advisory lock, and the server's clock, the same for all hosts.
-                let (mut transaction, now) = if dialect == Dialect::Postgres {
-                    let mut transaction = pool.begin().await?;
-                    sqlx::query(dialect.sql(ADVISORY_XACT_LOCK))
-                        .bind(format!("{}ms", self.limits().idle_in_transaction.as_millis()))
-                        .bind(format!("{}ms", self.limits().statement.as_millis()))
-                        .bind(format!("drivemeta weather calls {provider}"))
-                        .execute(&mut *transaction)
-                        .await?;
-                    let now: f64 = sqlx::query_scalar("SELECT extract(epoch FROM clock_timestamp())::float8")
-                        .fetch_one(&mut *transaction)
-                        .await?;
-                    (transaction, now)
-                } else {
-                    let transaction = pool.begin_with("BEGIN IMMEDIATE").await?;
-                    (transaction, chrono::Utc::now().timestamp_micros() as f64 / 1e6)
-                };
-                sqlx::query(dialect.sql("DELETE FROM weather_calls WHERE provider = ? AND at_s < ?"))
-                    .bind(provider)
-                    .bind(now - CallLimits::DAY_S)
-                    .execute(&mut *transaction)
-                    .await?;
-                let calls: Vec<(f64, f64)> = sqlx::query_as(
-                    dialect.sql("SELECT at_s, weight FROM weather_calls WHERE provider = ? ORDER BY at_s"),
+        let result: Result<Result<f64, String>, sqlx::Error> = async {
+            // One reservation at a time, by the clock every writer shares (the server's, on
+            // PostgreSQL, the same for all hosts).
+            let mut transaction = self.catalogue.sql().begin(&format!("drivemeta weather calls {provider}")).await?;
+            let now = transaction.clock_s().await?;
+            transaction
+                .execute(
+                    "DELETE FROM weather_calls WHERE provider = ? AND at_s < ?",
+                    &params![provider, now - CallLimits::DAY_S],
                 )
-                .bind(provider)
-                .fetch_all(&mut *transaction)
                 .await?;
-                let wait = limits.wait_before(&calls, weight, now);
-                if wait == Ok(0.0) {
-                    sqlx::query(dialect.sql("INSERT INTO weather_calls (provider, at_s, weight) VALUES (?, ?, ?)"))
-                        .bind(provider)
-                        .bind(now)
-                        .bind(weight)
-                        .execute(&mut *transaction)
-                        .await?;
-                }
-                transaction.commit().await?;
-                Ok(wait)
+            let calls = transaction
+                .fetch_all(
+                    "SELECT at_s, weight FROM weather_calls WHERE provider = ? ORDER BY at_s",
+                    &params![provider],
+                )
+                .await?
+                .iter()
+                .map(|row| Ok((row.real(0)?, row.real(1)?)))
+                .collect::<Result<Vec<(f64, f64)>, sqlx::Error>>()?;
+            let wait = limits.wait_before(&calls, weight, now);
+            if wait == Ok(0.0) {
+                transaction
+                    .execute(
+                        "INSERT INTO weather_calls (provider, at_s, weight) VALUES (?, ?, ?)",
+                        &params![provider, now, weight],
+                    )
+                    .await?;
             }
-            .await;
-            result.map_err(|e| self.error(e))?
-        });
+            transaction.commit().await?;
+            Ok(wait)
+        }
+        .await;
+        let wait = result.map_err(|e| self.error(e))?;
         Ok(wait.map(Duration::from_secs_f64))
     }
 
@@ -365,65 +286,49 @@ impl WeatherCache {
         };
         let fetched_at = now_text();
         let fetched_at_s = chrono::Utc::now().timestamp_micros() as f64 / 1e6;
-        on_either_pool!(self.catalogue, |pool, dialect| {
-            let result: Result<(), sqlx::Error> = async {
-                let mut transaction = if dialect == Dialect::Postgres {
-                    let mut transaction = pool.begin().await?;
-                    // Serialised with the claims: see `claim`.
-                    sqlx::query(dialect.sql(ADVISORY_XACT_LOCK))
-                        .bind(format!("{}ms", self.limits().idle_in_transaction.as_millis()))
-                        .bind(format!("{}ms", self.limits().statement.as_millis()))
-                        .bind(claims_lock(provider))
-                        .execute(&mut *transaction)
-                        .await?;
-                    transaction
-                } else {
-                    pool.begin_with("BEGIN IMMEDIATE").await?
-                };
-                for chunk in hours.chunks(ROWS_PER_INSERT) {
-                    let sql = insert_hours(chunk.len());
-                    let mut insert = sqlx::query(dialect.sql(&sql));
-                    for hour in chunk {
-                        insert = insert.bind(provider).bind(location).bind(hour.hour).bind(latitude).bind(longitude);
-                        for value in hour_values(hour) {
-                            insert = insert.bind(value);
-                        }
-                        let code = hour.weather_code.map(|(code, _)| i64::from(code));
-                        insert = insert.bind(code).bind(hour.snowfall_cm_h).bind(hour.snow_depth_cm);
-                    }
-                    insert.execute(&mut *transaction).await?;
+        let result: Result<(), sqlx::Error> = async {
+            // Serialised with the claims: see `claim`.
+            let mut transaction = self.catalogue.sql().begin(&claims_lock(provider)).await?;
+            for chunk in hours.chunks(ROWS_PER_INSERT) {
+                let mut values: Vec<Param<'_>> = Vec::with_capacity(chunk.len() * (3 + HOUR_COLUMNS.len()));
+                for hour in chunk {
+                    values.extend(params![provider, location, hour.hour, latitude, longitude]);
+                    values.extend(hour_values(hour).map(Param::from));
+                    let code = hour.weather_code.map(|(code, _)| i64::from(code));
+                    values.extend(params![code, hour.snowfall_cm_h, hour.snow_depth_cm]);
                 }
-                for chunk in days.chunks(ROWS_PER_INSERT) {
-                    let sql = insert_fetches(chunk.len());
-                    let mut insert = sqlx::query(dialect.sql(&sql));
-                    for (day, missing) in chunk {
-                        insert = insert
-                            .bind(provider)
-                            .bind(location)
-                            .bind(*day)
-                            .bind(&fetched_at)
-                            .bind(i64::from(*missing))
-                            .bind(fetched_at_s)
-                            .bind(i64::from(CACHE_VARIABLES));
-                    }
-                    insert.execute(&mut *transaction).await?;
-                }
-                if dialect == Dialect::Postgres && !days.is_empty() {
-                    let sql = format!(
-                        "DELETE FROM weather_claims WHERE provider = ? AND location_key = ? AND holder = ? AND day IN ({})",
-                        vec!["?"; days.len()].join(", ")
-                    );
-                    let mut delete = sqlx::query(dialect.sql(&sql)).bind(provider).bind(location).bind(&self.holder);
-                    for (day, _) in days {
-                        delete = delete.bind(*day);
-                    }
-                    delete.execute(&mut *transaction).await?;
-                }
-                transaction.commit().await
+                transaction.execute(&insert_hours(chunk.len()), &values).await?;
             }
-            .await;
-            result.map_err(|e| self.error(e))
-        })
+            for chunk in days.chunks(ROWS_PER_INSERT) {
+                let mut values: Vec<Param<'_>> = Vec::with_capacity(chunk.len() * 7);
+                for (day, missing) in chunk {
+                    values.extend(params![
+                        provider,
+                        location,
+                        *day,
+                        &fetched_at,
+                        *missing,
+                        fetched_at_s,
+                        CACHE_VARIABLES
+                    ]);
+                }
+                transaction.execute(&insert_fetches(chunk.len()), &values).await?;
+            }
+            // This process's claims of the stored days go with them (claims are kept where
+            // workers share the catalogue).
+            if self.catalogue.is_shared() && !days.is_empty() {
+                let sql = format!(
+                    "DELETE FROM weather_claims WHERE provider = ? AND location_key = ? AND holder = ? AND day IN ({})",
+                    vec!["?"; days.len()].join(", ")
+                );
+                let mut values: Vec<Param<'_>> = params![provider, location, &self.holder].to_vec();
+                values.extend(days.iter().map(|(day, _)| Param::from(*day)));
+                transaction.execute(&sql, &values).await?;
+            }
+            transaction.commit().await
+        }
+        .await;
+        result.map_err(|e| self.error(e))
     }
 
     /// The cached hours of a location in `[from_hour, to_hour]`, in time order.
@@ -439,45 +344,41 @@ impl WeatherCache {
              WHERE provider = ? AND location_key = ? AND hour BETWEEN ? AND ? ORDER BY hour",
             HOUR_COLUMNS.join(", ")
         );
-        on_either_pool!(self.catalogue, |pool, dialect| {
-            let rows = sqlx::query(dialect.sql(&sql))
-                .bind(provider)
-                .bind(location)
-                .bind(from_hour)
-                .bind(to_hour)
-                .fetch_all(pool)
-                .await
-                .map_err(|e| self.error(e))?;
-            rows.iter()
-                .map(|row| -> Result<CachedHour, sqlx::Error> {
-                    Ok(CachedHour {
-                        latitude: row.try_get(1)?,
-                        longitude: row.try_get(2)?,
-                        weather: HourlyWeather {
-                            hour: row.try_get(0)?,
-                            precipitation_mm_h: row.try_get(3)?,
-                            visibility_km: row.try_get(4)?,
-                            uv_index: row.try_get(5)?,
-                            temperature_c: row.try_get(6)?,
-                            humidity_pct: row.try_get(7)?,
-                            cloud_cover_pct: row.try_get(8)?,
-                            wind_speed_m_s: row.try_get(9)?,
-                            // The cache holds Open-Meteo's codes: WMO 4677.
-                            weather_code: row
-                                .try_get::<Option<i64>, _>(10)?
-                                .and_then(|code| u8::try_from(code).ok())
-                                .filter(|code| *code <= 99)
-                                .map(|code| (code, CodeTable::Wmo4677)),
-                            precip_type: None,
-                            snowfall_cm_h: row.try_get(11)?,
-                            snow_depth_cm: row.try_get(12)?,
-                        },
-                    })
-                })
-                .collect::<Result<_, _>>()
-                .map_err(|e| self.error(e))
-        })
+        let rows = self
+            .catalogue
+            .sql()
+            .fetch_all(&sql, &params![provider, location, from_hour, to_hour])
+            .await
+            .map_err(|e| self.error(e))?;
+        rows.iter().map(cached_hour).collect::<Result<_, _>>().map_err(|e| self.error(e))
     }
+}
+
+/// A row of [`WeatherCache::hours_once`]: the hour, then [`HOUR_COLUMNS`].
+fn cached_hour(row: &Row) -> Result<CachedHour, sqlx::Error> {
+    Ok(CachedHour {
+        latitude: row.real(1)?,
+        longitude: row.real(2)?,
+        weather: HourlyWeather {
+            hour: row.integer(0)?,
+            precipitation_mm_h: row.optional_real(3)?,
+            visibility_km: row.optional_real(4)?,
+            uv_index: row.optional_real(5)?,
+            temperature_c: row.optional_real(6)?,
+            humidity_pct: row.optional_real(7)?,
+            cloud_cover_pct: row.optional_real(8)?,
+            wind_speed_m_s: row.optional_real(9)?,
+            // The cache holds Open-Meteo's codes: WMO 4677.
+            weather_code: row
+                .optional_integer(10)?
+                .and_then(|code| u8::try_from(code).ok())
+                .filter(|code| *code <= 99)
+                .map(|code| (code, CodeTable::Wmo4677)),
+            precip_type: None,
+            snowfall_cm_h: row.optional_real(11)?,
+            snow_depth_cm: row.optional_real(12)?,
+        },
+    })
 }
 
 /// An hour's values after its position, in [`HOUR_COLUMNS`]' order.
@@ -493,16 +394,8 @@ fn hour_values(hour: &HourlyWeather) -> [Option<f64>; 7] {
     ]
 }
 
-/// PostgreSQL: [`super::postgres::advisory_xact_lock`] as a plain statement, for code
-/// written once for both databases (which runs it on PostgreSQL only).
-/// The provider's advisory lock for the rest of the transaction, which the server ends if it
-/// is left idle longer than the first parameter, with statements bounded by the second (see
-/// [`super::SessionLimits`]): a worker stopped inside it cannot hold up the fleet's fetches.
-const ADVISORY_XACT_LOCK: &str = "SELECT set_config('idle_in_transaction_session_timeout', ?, true),
-                                         set_config('statement_timeout', ?, true), pg_advisory_xact_lock(hashtext(?))";
-
 /// The lock that serialises the claims and stores of `provider`.
-fn claims_lock(provider: &str) -> String {
+pub(super) fn claims_lock(provider: &str) -> String {
     format!("drivemeta weather claims {provider}")
 }
 

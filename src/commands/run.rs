@@ -179,7 +179,7 @@ pub async fn execute(cli: &Cli, args: &RunArgs) -> anyhow::Result<u8> {
     // On PostgreSQL other workers share the stage: what is left is counted, not inferred
     // from this worker's share.
     let mut left_now = std::collections::HashMap::new();
-    if catalogue.is_postgres() {
+    if catalogue.is_shared() {
         for stage in &options.stages {
             let config_id =
                 catalogue.find_stage_config(stage.name(), stage.version(), &stage.params().to_string()).await?;

@@ -48,7 +48,7 @@ pub async fn execute(cli: &Cli, args: &StatusArgs) -> anyhow::Result<u8> {
         status.trips,
         if kinds.is_empty() { String::new() } else { format!(" ({})", kinds.join(", ")) }
     );
-    if catalogue.is_postgres() {
+    if catalogue.is_shared() {
         let alive = status.workers.iter().filter(|w| w.alive).count();
         if status.workers.is_empty() {
             say!("no worker is running now");

@@ -6,8 +6,14 @@
 //! its heartbeat (and its leases) fresh while it works, so that a worker killed mid-batch
 //! is recognised (heartbeat older than its lease) and its frames picked up by the others.
 
+mod backend;
+mod copy;
+mod ingest;
+pub(super) mod reader;
 mod session;
+mod sql;
 pub(super) mod stage_store;
+mod weather_claims;
 
 pub use session::SessionLimits;
 pub(super) use session::{begin_bounded, is_connection_loss, retrying};
@@ -17,10 +23,11 @@ use std::time::Duration;
 use sqlx::postgres::{PgConnectOptions, PgPool, PgPoolOptions, PgSslMode};
 use sqlx::{ConnectOptions, PgConnection, Row};
 
-use super::ingest::{IngestRow, Rejection, bind_frame};
+use std::sync::Arc;
+
 use super::location::{Location, PostgresUrl};
 use super::runs::Runs;
-use super::{Backend, Catalogue, CatalogueError, now_text};
+use super::{Catalogue, CatalogueError, now_text};
 
 static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations_pg");
 
@@ -29,9 +36,11 @@ static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations_pg");
 /// is SQLite's 0009), so both report the same schema version.
 const SQLITE_SCHEMA_VERSION: i64 = 8;
 
+/// A PostgreSQL catalogue (see [`backend`]).
 #[derive(Debug, Clone)]
-pub(super) struct PgCatalogue {
+pub(super) struct PgBackend {
     pub(super) pool: PgPool,
+    pub(super) location: Location,
     /// How long this process's transactions, statements and reconnections may take.
     pub(super) limits: SessionLimits,
 }
@@ -304,8 +313,8 @@ pub(super) async fn open(url: &PostgresUrl) -> Result<Catalogue, CatalogueError>
     let mut connection = pool.acquire().await.map_err(sql_error)?;
     super::schema::ensure_postgres(&mut connection).await.map_err(sql_error)?;
     drop(connection);
-    let pg = PgCatalogue { pool, limits: SessionLimits::default() };
-    Ok(Catalogue { backend: Backend::Postgres(pg), location, read_only: false })
+    let pg = PgBackend { pool, location, limits: SessionLimits::default() };
+    Ok(Catalogue::with_backend(Arc::new(pg), false))
 }
 
 /// The catalogue at `url` for the commands that only read: every transaction read-only,
@@ -315,7 +324,7 @@ pub(super) async fn open_for_reading(url: &PostgresUrl) -> Result<Catalogue, Cat
     let location = Location::Postgres(url.clone());
     let sql_error = |source| CatalogueError::Sql { catalogue: location.clone(), source };
     let (pool, exists) = connect(url, true).await?;
-    let pg = PgCatalogue { pool, limits: SessionLimits::default() };
+    let pg = PgBackend { pool, location: location.clone(), limits: SessionLimits::default() };
     let known = MIGRATOR.iter().map(|m| m.version).max().unwrap_or(0);
     let applied: Vec<i64> = if exists {
         sqlx::query_scalar("SELECT version FROM _sqlx_migrations WHERE success")
@@ -334,13 +343,13 @@ pub(super) async fn open_for_reading(url: &PostgresUrl) -> Result<Catalogue, Cat
         let found = if exists { pg.schema_version().await.map_err(sql_error)? } else { 0 };
         return Err(super::outdated(location, found, SQLITE_SCHEMA_VERSION + known - 1, complete));
     }
-    Ok(Catalogue { backend: Backend::Postgres(pg), location, read_only: true })
+    Ok(Catalogue::with_backend(Arc::new(pg), true))
 }
 
 /// PostgreSQL's record of runs: each carries its host and a heartbeat, since workers on
 /// other hosts share the catalogue and no lock says which are alive.
 #[async_trait::async_trait]
-impl Runs for PgCatalogue {
+impl Runs for PgBackend {
     async fn begin_run(&self, command: &str, config: &serde_json::Value) -> Result<i64, sqlx::Error> {
         let started_at = now_text();
         retrying(&self.limits, "recording the run", || {
@@ -427,7 +436,7 @@ impl Runs for PgCatalogue {
     }
 }
 
-impl PgCatalogue {
+impl PgBackend {
     pub(super) async fn schema_version(&self) -> Result<i64, sqlx::Error> {
         let applied: i64 =
             sqlx::query_scalar("SELECT count(*) FROM _sqlx_migrations WHERE success").fetch_one(&self.pool).await?;
@@ -500,104 +509,6 @@ pub(super) fn host_name() -> String {
         .unwrap_or_else(|| "unknown".into())
 }
 
-// ---- ingest ---------------------------------------------------------------------------
-
-/// Rows per multi-row INSERT (PostgreSQL allows 65,535 parameters).
-const ROWS_PER_STATEMENT: usize = 1000;
-
-/// `($1, $2, ...), (...)` for `rows` rows of `columns` parameters, numbered from `first`.
-fn numbered(rows: usize, columns: usize, first: usize) -> String {
-    (0..rows)
-        .map(|r| {
-            let row: Vec<String> = (0..columns).map(|c| format!("${}", first + r * columns + c)).collect();
-            format!("({})", row.join(", "))
-        })
-        .collect::<Vec<_>>()
-        .join(", ")
-}
-
-pub(super) async fn upsert_name(connection: &mut PgConnection, trips: bool, name: &str) -> Result<i64, sqlx::Error> {
-    if trips {
-        sqlx::query("INSERT INTO trips (trip_id, ingested_at) VALUES ($1, $2) ON CONFLICT (trip_id) DO NOTHING")
-            .bind(name)
-            .bind(now_text())
-            .execute(&mut *connection)
-            .await?;
-        sqlx::query_scalar("SELECT trip_pk FROM trips WHERE trip_id = $1").bind(name).fetch_one(&mut *connection).await
-    } else {
-        sqlx::query("INSERT INTO sensors (name) VALUES ($1) ON CONFLICT (name) DO NOTHING")
-            .bind(name)
-            .execute(&mut *connection)
-            .await?;
-        sqlx::query_scalar("SELECT sensor_pk FROM sensors WHERE name = $1").bind(name).fetch_one(&mut *connection).await
-    }
-}
-
-pub(super) async fn insert_frames(
-    connection: &mut PgConnection,
-    rows: &[IngestRow],
-    keys: &[(i64, i64)],
-) -> Result<u64, sqlx::Error> {
-    let mut inserted = 0;
-    for (chunk, chunk_keys) in rows.chunks(ROWS_PER_STATEMENT).zip(keys.chunks(ROWS_PER_STATEMENT)) {
-        let sql = format!(
-            "INSERT INTO frames (trip_pk, sensor_pk, time_ns, lat, lon, alt_m, heading_deg, path, kind) VALUES {}
-             ON CONFLICT (trip_pk, sensor_pk, time_ns) DO NOTHING",
-            numbered(chunk.len(), 9, 1)
-        );
-        let mut query = sqlx::query(sqlx::AssertSqlSafe(sql));
-        for (row, &key) in chunk.iter().zip(chunk_keys) {
-            query = bind_frame(query, row, key);
-        }
-        inserted += query.execute(&mut *connection).await?.rows_affected();
-    }
-    Ok(inserted)
-}
-
-/// Rows of the batch whose frame exists with other values.
-pub(super) async fn find_conflicts(
-    connection: &mut PgConnection,
-    file: &str,
-    rows: &[IngestRow],
-    keys: &[(i64, i64)],
-) -> Result<Vec<Rejection>, sqlx::Error> {
-    const FIELDS: [&str; 6] = ["lat", "lon", "alt_m", "heading_deg", "path", "kind"];
-    let mut conflicts = Vec::new();
-    for (chunk, chunk_keys) in rows.chunks(ROWS_PER_STATEMENT).zip(keys.chunks(ROWS_PER_STATEMENT)) {
-        let sql = format!(
-            "SELECT s.line, f.frame_id,
-                    f.lat IS NOT DISTINCT FROM s.lat, f.lon IS NOT DISTINCT FROM s.lon,
-                    f.alt_m IS NOT DISTINCT FROM s.alt_m, f.heading_deg IS NOT DISTINCT FROM s.heading_deg,
-                    f.path IS NOT DISTINCT FROM s.path, f.kind IS NOT DISTINCT FROM s.kind
-             FROM (VALUES {}) AS s (line, trip_pk, sensor_pk, time_ns, lat, lon, alt_m, heading_deg, path, kind)
-             JOIN frames f ON f.trip_pk = s.trip_pk AND f.sensor_pk = s.sensor_pk AND f.time_ns = s.time_ns
-             WHERE NOT (f.lat IS NOT DISTINCT FROM s.lat AND f.lon IS NOT DISTINCT FROM s.lon
-                        AND f.alt_m IS NOT DISTINCT FROM s.alt_m AND f.heading_deg IS NOT DISTINCT FROM s.heading_deg
-                        AND f.path IS NOT DISTINCT FROM s.path AND f.kind IS NOT DISTINCT FROM s.kind)
-             ORDER BY s.line",
-            numbered(chunk.len(), 10, 1)
-        );
-        let mut query = sqlx::query(sqlx::AssertSqlSafe(sql));
-        for (row, &key) in chunk.iter().zip(chunk_keys) {
-            query = bind_frame(query.bind(row.line as i64), row, key);
-        }
-        for row in query.fetch_all(&mut *connection).await? {
-            let fields: Vec<&str> =
-                FIELDS.iter().enumerate().filter(|(i, _)| !row.get::<bool, _>(i + 2)).map(|(_, f)| *f).collect();
-            conflicts.push(Rejection {
-                file: file.to_string(),
-                line: row.get::<i64, _>(0) as u64,
-                reason: format!(
-                    "duplicate of frame {} (same trip_id, sensor and time) with different {}",
-                    row.get::<i64, _>(1),
-                    fields.join(", ")
-                ),
-            });
-        }
-    }
-    Ok(conflicts)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -617,10 +528,5 @@ mod tests {
         assert_eq!(pem_is_x509_v1(&pem(&v3)), Some(false));
         assert_eq!(pem_is_x509_v1(&pem(&v1)), Some(true));
         assert_eq!(pem_is_x509_v1("not a certificate"), None);
-    }
-
-    #[test]
-    fn values_are_numbered_row_by_row() {
-        assert_eq!(numbered(2, 2, 1), "($1, $2), ($3, $4)");
     }
 }

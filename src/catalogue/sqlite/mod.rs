@@ -11,9 +11,17 @@
 //! One run writes a SQLite catalogue at a time (the run lock), so the run's cursor is all a
 //! claim needs to never hand out a frame twice.
 
+mod backend;
 mod claims;
+mod copy;
+mod ingest;
+pub(super) mod open;
+pub(super) mod reader;
 mod runs;
+mod sql;
 mod writer;
+
+pub(super) use backend::SqliteBackend;
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64};
