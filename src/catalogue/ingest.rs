@@ -7,7 +7,8 @@
 
 use std::collections::HashMap;
 
-use super::{Catalogue, CatalogueError, Dialect, now_text};
+use super::dialect::Dialect;
+use super::{Catalogue, CatalogueError, now_text};
 use crate::contract::FrameKind;
 use crate::timescale::UtcNanos;
 
@@ -132,7 +133,14 @@ impl IngestWriter {
             let room = STRICT_KEPT_REJECTIONS.saturating_sub(self.kept_rejections.len());
             self.kept_rejections.extend(rejections.into_iter().take(room));
         } else {
-            self.connection.record(self.run_id, &rejections, inserted as i64, batch_rejected, false).await?;
+            let progress = Progress {
+                run_id: self.run_id,
+                rejections: &rejections,
+                processed: inserted as i64,
+                failed: batch_rejected,
+                absolute: false,
+            };
+            self.connection.record(progress).await?;
             self.connection.commit().await?;
             self.in_transaction = false;
         }
@@ -161,7 +169,14 @@ impl IngestWriter {
                 self.connection.begin().await?;
                 let processed = if keep { self.inserted } else { 0 };
                 let kept = std::mem::take(&mut self.kept_rejections);
-                self.connection.record(self.run_id, &kept, processed as i64, self.rejected as i64, true).await?;
+                let progress = Progress {
+                    run_id: self.run_id,
+                    rejections: &kept,
+                    processed: processed as i64,
+                    failed: self.rejected as i64,
+                    absolute: true,
+                };
+                self.connection.record(progress).await?;
                 self.connection.commit().await?;
             }
             Ok::<bool, sqlx::Error>(keep)
@@ -227,28 +242,28 @@ pub(super) trait IngestConnection: Send {
         keys: &[(i64, i64)],
     ) -> Result<Vec<Rejection>, sqlx::Error>;
 
-    /// Records rejections and the run's counts (`absolute`: set them, else add to them).
-    async fn record(
-        &mut self,
-        run_id: i64,
-        rejections: &[Rejection],
-        processed: i64,
-        failed: i64,
-        absolute: bool,
-    ) -> Result<(), sqlx::Error>;
+    /// Records rejections and the run's counts.
+    async fn record(&mut self, progress: Progress<'_>) -> Result<(), sqlx::Error>;
+}
+
+/// What a batch (or a strict ingest's end) records of its run.
+pub(super) struct Progress<'a> {
+    pub(super) run_id: i64,
+    pub(super) rejections: &'a [Rejection],
+    pub(super) processed: i64,
+    pub(super) failed: i64,
+    /// Set the run's counts to these, else add them.
+    pub(super) absolute: bool,
 }
 
 /// Records rejections and the run's counts on either database: the same statements in
-/// `dialect`'s placeholders. On PostgreSQL the counts also renew the run's heartbeat, by
-/// which `status` tells a live worker from a dead one.
+/// `dialect`'s placeholders. `heartbeat`: the counts also renew the run's heartbeat (on a
+/// shared catalogue, by which `status` tells a live worker from a dead one).
 pub(super) async fn record_progress<DB: sqlx::Database>(
     connection: &mut DB::Connection,
-    dialect: Dialect,
-    run_id: i64,
-    rejections: &[Rejection],
-    processed: i64,
-    failed: i64,
-    absolute: bool,
+    dialect: &dyn Dialect,
+    Progress { run_id, rejections, processed, failed, absolute }: Progress<'_>,
+    heartbeat: bool,
 ) -> Result<(), sqlx::Error>
 where
     for<'e> &'e mut DB::Connection: sqlx::Executor<'e, Database = DB>,
@@ -269,7 +284,7 @@ where
         }
         query.execute(&mut *connection).await?;
     }
-    let heartbeat = if dialect == Dialect::Postgres { ", heartbeat_at = now()" } else { "" };
+    let heartbeat = if heartbeat { ", heartbeat_at = now()" } else { "" };
     let counts = if absolute { "processed = ?, failed = ?" } else { "processed = processed + ?, failed = failed + ?" };
     let sql = format!("UPDATE runs SET {counts}{heartbeat} WHERE run_id = ?");
     sqlx::query(dialect.sql(&sql)).bind(processed).bind(failed).bind(run_id).execute(&mut *connection).await?;
@@ -280,7 +295,7 @@ where
 /// dialects, `dialect`'s placeholders).
 pub(super) async fn upsert_name<DB: sqlx::Database>(
     connection: &mut DB::Connection,
-    dialect: Dialect,
+    dialect: &dyn Dialect,
     table: NameTable,
     name: &str,
 ) -> Result<i64, sqlx::Error>

@@ -10,50 +10,10 @@
 //! drop the last commits but never corrupts the file, and every write is an idempotent,
 //! transactional batch, so running again finishes the work.
 
-/// The SQL dialect of the catalogue's database, for SQL written once in SQLite's.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(crate) enum Dialect {
-    Sqlite,
-    Postgres,
-}
-
-impl Dialect {
-    /// `sql` with SQLite's placeholders (`?` in order, or `?N`) as this dialect's: unchanged
-    /// for SQLite, `$N` for PostgreSQL. Quoted text is left alone.
-    pub(crate) fn sql(self, sql: &str) -> sqlx::AssertSqlSafe<String> {
-        if self == Dialect::Sqlite {
-            return sqlx::AssertSqlSafe(sql.to_string());
-        }
-        let mut out = String::with_capacity(sql.len() + 8);
-        let (mut next, mut quoted) = (1, false);
-        let mut chars = sql.chars().peekable();
-        while let Some(c) = chars.next() {
-            match c {
-                '\'' => {
-                    quoted = !quoted;
-                    out.push(c);
-                }
-                '?' if !quoted => {
-                    out.push('$');
-                    if chars.peek().is_some_and(char::is_ascii_digit) {
-                        while let Some(digit) = chars.next_if(char::is_ascii_digit) {
-                            out.push(digit);
-                        }
-                    } else {
-                        out.push_str(&next.to_string());
-                        next += 1;
-                    }
-                }
-                _ => out.push(c),
-            }
-        }
-        sqlx::AssertSqlSafe(out)
-    }
-}
-
 mod backend;
 mod calibrations;
 mod copy;
+mod dialect;
 mod error_text;
 mod ingest;
 mod integrity;
@@ -478,18 +438,5 @@ impl Catalogue {
     /// folded in, and what the file is then is what the next command compares.
     pub async fn close(&self) {
         self.backend.close(!self.read_only).await;
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::Dialect;
-
-    #[test]
-    fn placeholders_in_either_dialect() {
-        let sql = "SELECT '?' FROM t WHERE a = ? AND b = ? AND c IN (?)";
-        assert_eq!(Dialect::Sqlite.sql(sql).0, sql);
-        assert_eq!(Dialect::Postgres.sql(sql).0, "SELECT '?' FROM t WHERE a = $1 AND b = $2 AND c IN ($3)");
-        assert_eq!(Dialect::Postgres.sql("x BETWEEN ?3 - ?4 AND ?3 + ?12").0, "x BETWEEN $3 - $4 AND $3 + $12");
     }
 }

@@ -21,11 +21,10 @@
 
 use std::collections::HashMap;
 
-use crate::contract::{Aggregate, FrameKind, Measure, StageTable, Test, Value};
+use crate::contract::{Aggregate, FrameKind, Measure, SqlType, StageTable, Test, Value};
 use crate::stage::tables;
 
-use super::Dialect;
-use super::schema::{unix_seconds_sql, utc_text_sql};
+use super::dialect::Dialect;
 
 pub(super) const ROLLUP: &str = "label_rollup";
 pub(super) const STALE: &str = "label_rollup_stale";
@@ -138,11 +137,9 @@ fn computed_cells_sql(trips: &str) -> String {
 }
 
 /// `CREATE TABLE label_rollup`.
-fn create_rollup_sql(dialect: Dialect) -> String {
-    let (integer, real, tail) = match dialect {
-        Dialect::Sqlite => ("INTEGER", "REAL", " WITHOUT ROWID"),
-        Dialect::Postgres => ("BIGINT", "DOUBLE PRECISION", ""),
-    };
+fn create_rollup_sql(dialect: &dyn Dialect) -> String {
+    let (integer, real) = (dialect.type_name(SqlType::Integer), dialect.type_name(SqlType::Real));
+    let tail = dialect.rollup_table_options();
     let mut columns = vec![
         format!("trip_pk {integer} NOT NULL"),
         format!("hour_start {integer} NOT NULL"),
@@ -159,22 +156,16 @@ fn create_rollup_sql(dialect: Dialect) -> String {
     format!("CREATE TABLE {ROLLUP} (\n    {}\n){tail}", columns.join(",\n    "))
 }
 
-/// `CREATE TABLE label_rollup_stale`: on SQLite a set of trips; on PostgreSQL a log that
-/// writers only append to (no row to lock), read and emptied by [`refresh`].
-fn create_stale_sql(dialect: Dialect) -> Vec<String> {
-    match dialect {
-        Dialect::Sqlite => vec![format!("CREATE TABLE {STALE} (trip_pk INTEGER PRIMARY KEY)")],
-        Dialect::Postgres => vec![
-            format!("CREATE TABLE {STALE} (entry BIGSERIAL PRIMARY KEY, trip_pk BIGINT NOT NULL)"),
-            format!("CREATE INDEX {STALE}_by_trip ON {STALE} (trip_pk)"),
-        ],
-    }
+/// `CREATE TABLE label_rollup_stale` (on SQLite a set of trips; on PostgreSQL a log that
+/// writers only append to, read and emptied by the refresh).
+fn create_stale_sql(dialect: &dyn Dialect) -> Vec<String> {
+    dialect.create_stale_list(STALE)
 }
 
 /// `CREATE VIEW label_cells`: the stored cells of up-to-date trips and the computed cells of
 /// stale ones, with the trip by name, the first and last frame's time as `labels` writes
 /// them, and every stored column.
-fn create_view_sql(dialect: Dialect) -> String {
+fn create_view_sql(dialect: &dyn Dialect) -> String {
     let stored: Vec<String> = ["trip_pk", "hour_start", "kind", "frames", "first_ns", "last_ns"]
         .into_iter()
         .map(String::from)
@@ -185,10 +176,10 @@ fn create_view_sql(dialect: Dialect) -> String {
         "c.kind".into(),
         "c.hour_start".into(),
         "c.frames".into(),
-        format!("{} AS first_time_utc", utc_text_sql(dialect, "c.first_ns")),
-        format!("{} AS last_time_utc", utc_text_sql(dialect, "c.last_ns")),
-        format!("{} AS first_unix_time", unix_seconds_sql(dialect, "c.first_ns")),
-        format!("{} AS last_unix_time", unix_seconds_sql(dialect, "c.last_ns")),
+        format!("{} AS first_time_utc", dialect.utc_text("c.first_ns")),
+        format!("{} AS last_time_utc", dialect.utc_text("c.last_ns")),
+        format!("{} AS first_unix_time", dialect.unix_seconds("c.first_ns")),
+        format!("{} AS last_unix_time", dialect.unix_seconds("c.last_ns")),
     ]
     .into_iter()
     .chain(value_columns().into_iter().map(|(name, _)| format!("c.{name}")))
@@ -202,90 +193,16 @@ fn create_view_sql(dialect: Dialect) -> String {
 }
 
 /// The triggers that list trips as stale (see the module doc).
-fn create_triggers_sql(dialect: Dialect) -> Vec<String> {
-    let mut statements = Vec::new();
-    match dialect {
-        Dialect::Sqlite => {
-            // Upsert clauses, not OR IGNORE: an outer statement's conflict policy overrides a
-            // trigger's OR clause (the stage writer's upsert would make it ABORT).
-            let mark = |trip: &str| format!("INSERT INTO {STALE} (trip_pk) VALUES ({trip}) ON CONFLICT DO NOTHING;");
-            let mark_frame = |frame: &str| {
-                format!(
-                    "INSERT INTO {STALE} (trip_pk) SELECT trip_pk FROM frames WHERE frame_id = {frame} ON CONFLICT DO NOTHING;"
-                )
-            };
-            statements.push(format!(
-                "CREATE TRIGGER {ROLLUP}_frames_delete AFTER DELETE ON frames BEGIN {} END",
-                mark("OLD.trip_pk")
-            ));
-            statements.push(format!(
-                "CREATE TRIGGER {ROLLUP}_frames_update AFTER UPDATE OF trip_pk, time_ns, kind ON frames BEGIN {} {} END",
-                mark("OLD.trip_pk"),
-                mark("NEW.trip_pk")
-            ));
-            for table in rolled_up() {
-                let name = table.name;
-                statements.push(format!(
-                    "CREATE TRIGGER {ROLLUP}_{name}_delete AFTER DELETE ON {name} BEGIN {} END",
-                    mark_frame("OLD.frame_id")
-                ));
-                statements.push(format!(
-                    "CREATE TRIGGER {ROLLUP}_{name}_update AFTER UPDATE ON {name} BEGIN {} {} END",
-                    mark_frame("OLD.frame_id"),
-                    mark_frame("NEW.frame_id")
-                ));
-            }
-        }
-        Dialect::Postgres => {
-            let function = |name: &str, declare: &str, body: &str| {
-                format!(
-                    "CREATE OR REPLACE FUNCTION drivemeta_{ROLLUP}_{name}() RETURNS trigger LANGUAGE plpgsql AS $$\n{declare}BEGIN\n    {body}\n    RETURN NULL;\nEND\n$$"
-                )
-            };
-            statements.push(function(
-                "frames",
-                "",
-                &format!("INSERT INTO {STALE} (trip_pk) SELECT DISTINCT trip_pk FROM changed;"),
-            ));
-            // A stage's batch is mostly one run of frame ids (a worker's lease): reading that
-            // range of `frames` in index order costs less than a probe per written row. A
-            // scattered batch (retried failures) probes; the range would read too much.
-            statements.push(function(
-                "rows",
-                "DECLARE low BIGINT; high BIGINT; written BIGINT;\n",
-                &format!(
-                    "SELECT min(frame_id), max(frame_id), count(*) INTO low, high, written FROM changed;
-    IF written = 0 THEN
-        RETURN NULL;
-    ELSIF high - low < 2 * written THEN
-        INSERT INTO {STALE} (trip_pk) SELECT DISTINCT trip_pk FROM frames WHERE frame_id BETWEEN low AND high;
-    ELSE
-        INSERT INTO {STALE} (trip_pk) SELECT DISTINCT f.trip_pk FROM changed c JOIN frames f ON f.frame_id = c.frame_id;
-    END IF;"
-                ),
-            ));
-            let names = std::iter::once("frames").chain(rolled_up().map(|t| t.name));
-            for name in names {
-                let function = if name == "frames" { "frames" } else { "rows" };
-                for (event, transition) in [("INSERT", "NEW"), ("UPDATE", "NEW"), ("UPDATE", "OLD"), ("DELETE", "OLD")]
-                {
-                    let trigger = format!("{ROLLUP}_{name}_{}_{}", event.to_lowercase(), transition.to_lowercase());
-                    statements.push(format!(
-                        "CREATE TRIGGER {trigger} AFTER {event} ON {name} REFERENCING {transition} TABLE AS changed
-                         FOR EACH STATEMENT EXECUTE FUNCTION drivemeta_{ROLLUP}_{function}()"
-                    ));
-                }
-            }
-        }
-    }
-    statements
+fn create_triggers_sql(dialect: &dyn Dialect) -> Vec<String> {
+    let stage_tables: Vec<&str> = rolled_up().map(|table| table.name).collect();
+    dialect.rollup_triggers(&stage_tables)
 }
 
 /// Everything the rollup consists of, in creation order: what a catalogue has when its
 /// rollup is the declarations' (compared as text on opening, see
 /// [`super::schema`]). Creating it lists every trip as stale, so that the first
 /// [`refresh`] computes all cells.
-pub(super) fn create_sql(dialect: Dialect) -> Vec<String> {
+pub(super) fn create_sql(dialect: &dyn Dialect) -> Vec<String> {
     let mut statements = vec![create_rollup_sql(dialect)];
     statements.extend(create_stale_sql(dialect));
     statements.push(create_view_sql(dialect));
@@ -296,13 +213,10 @@ pub(super) fn create_sql(dialect: Dialect) -> Vec<String> {
 /// The statements that replace a catalogue's rollup by the declarations' (`triggers`: the
 /// names of the SQLite triggers it has now): what [`create_sql`] makes, every trip listed as
 /// stale, the definition recorded. Dropping loses nothing: the rollup is derived data.
-pub(super) fn replace_sql(dialect: Dialect, triggers: &[String]) -> Vec<String> {
+pub(super) fn replace_sql(dialect: &dyn Dialect, triggers: &[String]) -> Vec<String> {
     let mut statements = vec![format!("DROP VIEW IF EXISTS {VIEW}")];
     statements.extend(triggers.iter().map(|name| format!("DROP TRIGGER IF EXISTS {name}")));
-    if dialect == Dialect::Postgres {
-        statements.push(format!("DROP FUNCTION IF EXISTS drivemeta_{ROLLUP}_frames() CASCADE"));
-        statements.push(format!("DROP FUNCTION IF EXISTS drivemeta_{ROLLUP}_rows() CASCADE"));
-    }
+    statements.extend(dialect.drop_rollup_functions());
     for table in [DEFINITION, STALE, ROLLUP] {
         statements.push(format!("DROP TABLE IF EXISTS {table}"));
     }
@@ -315,16 +229,13 @@ pub(super) fn replace_sql(dialect: Dialect, triggers: &[String]) -> Vec<String> 
 }
 
 /// The rollup's definition as recorded in [`DEFINITION`].
-pub(super) fn definition(dialect: Dialect) -> String {
+pub(super) fn definition(dialect: &dyn Dialect) -> String {
     create_sql(dialect).join(";\n")
 }
 
 /// Lists every trip as stale: after a change no trigger sees (a copy into the catalogue).
-pub(super) fn mark_all_stale_sql(dialect: Dialect) -> String {
-    match dialect {
-        Dialect::Sqlite => format!("INSERT OR IGNORE INTO {STALE} (trip_pk) SELECT trip_pk FROM trips"),
-        Dialect::Postgres => format!("INSERT INTO {STALE} (trip_pk) SELECT trip_pk FROM trips"),
-    }
+pub(super) fn mark_all_stale_sql(dialect: &dyn Dialect) -> String {
+    dialect.mark_all_stale(STALE)
 }
 
 /// A stage's measures with their columns found once (the writer applies them to every row).
@@ -443,21 +354,15 @@ pub(super) fn add_frames_sql() -> String {
 /// The refresh's statements for one group of stale trips (parameter 1: the trips, a JSON
 /// array on SQLite, an array on PostgreSQL): the stored cells of those trips replaced by
 /// computed ones.
-pub(super) fn refresh_sql(dialect: Dialect) -> [String; 2] {
-    let trips = match dialect {
-        Dialect::Sqlite => "f.trip_pk IN (SELECT value FROM json_each(?1))",
-        Dialect::Postgres => "f.trip_pk = ANY($1)",
-    };
-    let delete = match dialect {
-        Dialect::Sqlite => format!("DELETE FROM {ROLLUP} WHERE trip_pk IN (SELECT value FROM json_each(?1))"),
-        Dialect::Postgres => format!("DELETE FROM {ROLLUP} WHERE trip_pk = ANY($1)"),
-    };
+pub(super) fn refresh_sql(dialect: &dyn Dialect) -> [String; 2] {
+    let trips = dialect.in_trip_list("f.trip_pk");
+    let delete = format!("DELETE FROM {ROLLUP} WHERE {}", dialect.in_trip_list("trip_pk"));
     let columns: Vec<String> = ["trip_pk", "hour_start", "kind", "frames", "first_ns", "last_ns"]
         .into_iter()
         .map(String::from)
         .chain(value_columns().into_iter().map(|(name, _)| name))
         .collect();
-    let insert = format!("INSERT INTO {ROLLUP} ({})\n{}", columns.join(", "), computed_cells_sql(trips));
+    let insert = format!("INSERT INTO {ROLLUP} ({})\n{}", columns.join(", "), computed_cells_sql(&trips));
     [delete, insert]
 }
 

@@ -8,7 +8,10 @@
 
 use sqlx::{PgConnection, Row, SqliteConnection};
 
-use super::{Dialect, rollup};
+use super::dialect::Dialect;
+use super::postgres::dialect::POSTGRES;
+use super::rollup;
+use super::sqlite::dialect::SQLITE;
 use crate::contract::{Column, Label, LabelType, Need, SqlType, StageTable};
 use crate::stage::tables;
 
@@ -90,33 +93,16 @@ pub(super) fn need_type(need: &Need) -> Option<SqlType> {
     table.columns.iter().find(|column| column.name == need.column).map(|column| column.ty)
 }
 
-fn type_name(ty: SqlType, dialect: Dialect) -> &'static str {
-    match (dialect, ty) {
-        (Dialect::Sqlite, SqlType::Integer) => "INTEGER",
-        (Dialect::Sqlite, SqlType::Real) => "REAL",
-        (Dialect::Sqlite, SqlType::Text | SqlType::Json) => "TEXT",
-        (Dialect::Sqlite, SqlType::Blob) => "BLOB",
-        (Dialect::Postgres, SqlType::Integer) => "BIGINT",
-        (Dialect::Postgres, SqlType::Real) => "DOUBLE PRECISION",
-        (Dialect::Postgres, SqlType::Text | SqlType::Json) => "TEXT",
-        (Dialect::Postgres, SqlType::Blob) => "BYTEA",
-    }
-}
-
 /// A column's definition in `CREATE TABLE` or `ALTER TABLE ... ADD COLUMN`. `adding`: to a
 /// table that may hold rows already, where a required column cannot be (its old rows have
 /// no value): it is added nullable.
-fn column_sql(column: &Column, dialect: Dialect, adding: bool) -> String {
-    let mut sql = format!("{} {}", column.name, type_name(column.ty, dialect));
+fn column_sql(column: &Column, dialect: &dyn Dialect, adding: bool) -> String {
+    let mut sql = format!("{} {}", column.name, dialect.type_name(column.ty));
     if column.required && !adding {
         sql.push_str(" NOT NULL");
     }
     if column.ty == SqlType::Json {
-        let name = column.name;
-        match dialect {
-            Dialect::Sqlite => sql.push_str(&format!(" CHECK ({name} IS NULL OR json_valid({name}))")),
-            Dialect::Postgres => sql.push_str(&format!(" CHECK ({name} IS NULL OR {name}::jsonb IS NOT NULL)")),
-        }
+        sql.push_str(&dialect.json_check(column.name));
     }
     if let Some(check) = column.check {
         sql.push_str(&format!(" CHECK ({check})"));
@@ -125,52 +111,20 @@ fn column_sql(column: &Column, dialect: Dialect, adding: bool) -> String {
 }
 
 /// `CREATE TABLE` for a stage's table.
-pub(super) fn create_table_sql(table: &StageTable, dialect: Dialect) -> String {
-    let keys = match dialect {
-        Dialect::Sqlite => [
-            "frame_id INTEGER PRIMARY KEY REFERENCES frames (frame_id) ON DELETE CASCADE",
-            "config_id INTEGER NOT NULL REFERENCES stage_configs (config_id)",
-            "run_id INTEGER NOT NULL REFERENCES runs (run_id)",
-        ],
-        // No foreign keys: a row follows its frame by the trigger of `forget_deleted_frames_sql`.
-        Dialect::Postgres => ["frame_id BIGINT PRIMARY KEY", "config_id BIGINT NOT NULL", "run_id BIGINT NOT NULL"],
-    };
+pub(super) fn create_table_sql(table: &StageTable, dialect: &dyn Dialect) -> String {
+    let keys = dialect.stage_table_keys();
     let columns = keys.map(String::from).into_iter().chain(table.columns.iter().map(|c| column_sql(c, dialect, false)));
     format!("CREATE TABLE {} (\n    {}\n)", table.name, columns.collect::<Vec<_>>().join(",\n    "))
-}
-
-/// An instant in UTC nanoseconds (the SQL expression `ns`, evaluated more than once) as
-/// RFC 3339 text with nanoseconds, as both dialects write it.
-pub(super) fn utc_text_sql(dialect: Dialect, ns: &str) -> String {
-    match dialect {
-        Dialect::Sqlite => format!(
-            "strftime('%Y-%m-%dT%H:%M:%S', {ns} / 1000000000 - ({ns} % 1000000000 < 0), 'unixepoch')
-        || printf('.%09dZ', ({ns} % 1000000000 + 1000000000) % 1000000000)"
-        ),
-        Dialect::Postgres => format!(
-            "to_char(to_timestamp((({ns} - (({ns} % 1000000000 + 1000000000) % 1000000000)) / 1000000000)::double precision)
-                AT TIME ZONE 'UTC', 'YYYY-MM-DD\"T\"HH24:MI:SS')
-        || '.' || lpad((({ns} % 1000000000 + 1000000000) % 1000000000)::text, 9, '0') || 'Z'"
-        ),
-    }
-}
-
-/// UTC nanoseconds as Unix seconds (the same IEEE division in both dialects).
-pub(super) fn unix_seconds_sql(dialect: Dialect, ns: &str) -> String {
-    match dialect {
-        Dialect::Sqlite => format!("{ns} / 1e9"),
-        Dialect::Postgres => format!("{ns}::double precision / 1e9::double precision"),
-    }
 }
 
 /// `CREATE VIEW labels`: one row per frame, its trip and sensor by name, its time as RFC 3339
 /// text with nanoseconds and as Unix seconds (the same IEEE division in both dialects), and
 /// every stage's labelled columns (NULL where the stage has no row for the frame).
-pub(super) fn labels_view_sql(dialect: Dialect) -> String {
+pub(super) fn labels_view_sql(dialect: &dyn Dialect) -> String {
     let time_utc = format!(
         "{} AS time_utc,\n    {} AS unix_time",
-        utc_text_sql(dialect, "f.time_ns"),
-        unix_seconds_sql(dialect, "f.time_ns")
+        dialect.utc_text("f.time_ns"),
+        dialect.unix_seconds("f.time_ns")
     );
     let mut columns = vec![
         "f.frame_id".to_string(),
@@ -247,14 +201,10 @@ pub(super) async fn sqlite_changes(connection: &mut SqliteConnection) -> Result<
             .fetch_all(&mut *connection)
             .await?;
         if existing.is_empty() {
-            changes.needed.push(create_table_sql(table, Dialect::Sqlite));
+            changes.needed.push(create_table_sql(table, &SQLITE));
         }
         for column in table.columns.iter().filter(|c| !existing.is_empty() && !existing.iter().any(|e| e == c.name)) {
-            changes.needed.push(format!(
-                "ALTER TABLE {} ADD COLUMN {}",
-                table.name,
-                column_sql(column, Dialect::Sqlite, true)
-            ));
+            changes.needed.push(format!("ALTER TABLE {} ADD COLUMN {}", table.name, column_sql(column, &SQLITE, true)));
         }
         for index in table.indexes {
             let exists: bool =
@@ -271,7 +221,7 @@ pub(super) async fn sqlite_changes(connection: &mut SqliteConnection) -> Result<
         sqlx::query_scalar("SELECT sql FROM sqlite_master WHERE type = 'view' AND name = 'labels'")
             .fetch_optional(&mut *connection)
             .await?;
-    let wanted = labels_view_sql(Dialect::Sqlite);
+    let wanted = labels_view_sql(&SQLITE);
     if view.as_deref() != Some(wanted.as_str()) {
         changes.needed.push("DROP VIEW IF EXISTS labels".into());
         changes.needed.push(wanted);
@@ -288,13 +238,13 @@ pub(super) async fn sqlite_changes(connection: &mut SqliteConnection) -> Result<
     } else {
         None
     };
-    if definition != Some(rollup::definition(Dialect::Sqlite)) {
+    if definition != Some(rollup::definition(&SQLITE)) {
         let triggers: Vec<String> =
             sqlx::query_scalar("SELECT name FROM sqlite_master WHERE type = 'trigger' AND name LIKE ? ESCAPE '\\'")
                 .bind(format!("{}\\_%", rollup::ROLLUP.replace('_', "\\_")))
                 .fetch_all(&mut *connection)
                 .await?;
-        changes.needed.extend(rollup::replace_sql(Dialect::Sqlite, &triggers));
+        changes.needed.extend(rollup::replace_sql(&SQLITE, &triggers));
     }
     Ok(changes)
 }
@@ -349,10 +299,10 @@ pub(super) async fn postgres_up_to_date(connection: &mut PgConnection) -> Result
             return Ok(false);
         }
     }
-    if pg_labels_comment(connection).await?.as_deref() != Some(labels_view_sql(Dialect::Postgres).as_str()) {
+    if pg_labels_comment(connection).await?.as_deref() != Some(labels_view_sql(&POSTGRES).as_str()) {
         return Ok(false);
     }
-    Ok(pg_rollup_definition(connection).await? == Some(rollup::definition(Dialect::Postgres)))
+    Ok(pg_rollup_definition(connection).await? == Some(rollup::definition(&POSTGRES)))
 }
 
 /// [`ensure_sqlite`] on PostgreSQL: in one transaction under an advisory lock (workers start
@@ -366,14 +316,10 @@ pub(super) async fn ensure_postgres(connection: &mut PgConnection) -> Result<(),
         let existing = pg_columns(&mut transaction, table.name).await?;
         let mut statements = Vec::new();
         if existing.is_empty() {
-            statements.push(create_table_sql(table, Dialect::Postgres));
+            statements.push(create_table_sql(table, &POSTGRES));
         }
         for column in table.columns.iter().filter(|c| !existing.is_empty() && !existing.iter().any(|e| e == c.name)) {
-            statements.push(format!(
-                "ALTER TABLE {} ADD COLUMN {}",
-                table.name,
-                column_sql(column, Dialect::Postgres, true)
-            ));
+            statements.push(format!("ALTER TABLE {} ADD COLUMN {}", table.name, column_sql(column, &POSTGRES, true)));
         }
         for index in table.indexes {
             if !pg_has_index(&mut transaction, index.name).await? {
@@ -385,7 +331,7 @@ pub(super) async fn ensure_postgres(connection: &mut PgConnection) -> Result<(),
         }
     }
     forget_deleted_frames(&mut transaction).await?;
-    let wanted = labels_view_sql(Dialect::Postgres);
+    let wanted = labels_view_sql(&POSTGRES);
     if pg_labels_comment(&mut transaction).await?.as_deref() != Some(wanted.as_str()) {
         sqlx::query("SAVEPOINT labels_view").execute(&mut *transaction).await?;
         let replace = wanted.replacen("CREATE VIEW", "CREATE OR REPLACE VIEW", 1);
@@ -399,8 +345,8 @@ pub(super) async fn ensure_postgres(connection: &mut PgConnection) -> Result<(),
             .execute(&mut *transaction)
             .await?;
     }
-    if pg_rollup_definition(&mut transaction).await? != Some(rollup::definition(Dialect::Postgres)) {
-        for statement in rollup::replace_sql(Dialect::Postgres, &[]) {
+    if pg_rollup_definition(&mut transaction).await? != Some(rollup::definition(&POSTGRES)) {
+        for statement in rollup::replace_sql(&POSTGRES, &[]) {
             sqlx::query(sqlx::AssertSqlSafe(statement)).execute(&mut *transaction).await?;
         }
     }
@@ -476,7 +422,7 @@ pub(super) async fn sqlite_differences(connection: &mut SqliteConnection) -> Res
                 .bind(table.name)
                 .fetch_all(&mut *connection)
                 .await?;
-        differences.extend(compare(table, &found, Dialect::Sqlite));
+        differences.extend(compare(table, &found, &SQLITE));
     }
     Ok(differences)
 }
@@ -492,12 +438,12 @@ pub(super) async fn postgres_differences(connection: &mut PgConnection) -> Resul
         .bind(table.name)
         .fetch_all(&mut *connection)
         .await?;
-        differences.extend(compare(table, &found, Dialect::Postgres));
+        differences.extend(compare(table, &found, &POSTGRES));
     }
     Ok(differences)
 }
 
-fn compare(table: &StageTable, found: &[(String, String, bool)], dialect: Dialect) -> Vec<String> {
+fn compare(table: &StageTable, found: &[(String, String, bool)], dialect: &dyn Dialect) -> Vec<String> {
     let keys = [
         ("frame_id", SqlType::Integer, false),
         ("config_id", SqlType::Integer, true),
@@ -510,7 +456,7 @@ fn compare(table: &StageTable, found: &[(String, String, bool)], dialect: Dialec
         match found.iter().find(|(found, ..)| found == name) {
             None => differences.push(format!("{}.{name}: declared, not in the table", table.name)),
             Some((_, found_type, found_required)) => {
-                if found_type != type_name(*ty, dialect) {
+                if found_type != dialect.type_name(*ty) {
                     differences.push(format!("{}.{name}: declared {ty:?}, the table has {found_type}", table.name));
                 }
                 // The primary key's nullability is the database's business.
@@ -589,7 +535,7 @@ mod tests {
                 .and_then(|t| t.columns.iter().find(|c| c.name == *name))
                 .unwrap_or_else(|| panic!("{table}.{name}"));
             assert_eq!(column.label.map(|l| l.ty), Some(LabelType::Category), "{name}");
-            let sql = format!("CREATE TABLE t{i} ({})", column_sql(column, Dialect::Sqlite, false));
+            let sql = format!("CREATE TABLE t{i} ({})", column_sql(column, &SQLITE, false));
             connection.execute(&sql, []).unwrap();
             let insert = |value: Option<&str>| connection.execute(&format!("INSERT INTO t{i} VALUES (?1)"), [value]);
             for value in *values {

@@ -10,7 +10,7 @@
 
 use crate::contract::Value;
 
-use super::Dialect;
+use super::dialect::Dialect;
 
 /// One parameter of a statement, typed even when it is NULL: PostgreSQL plans a parameter by
 /// the type it is sent with, so a NULL must say what it stands for.
@@ -176,7 +176,7 @@ impl Row {
 #[async_trait::async_trait]
 pub(crate) trait Sql: Send + Sync {
     /// The dialect, for the few fragments written per dialect ([`Dialect`]'s functions).
-    fn dialect(&self) -> Dialect;
+    fn dialect(&self) -> &'static dyn Dialect;
 
     /// Runs a statement; returns the rows it changed.
     async fn execute(&self, sql: &str, params: &[Param<'_>]) -> Result<u64, sqlx::Error>;

@@ -5,6 +5,7 @@
 use std::sync::Arc;
 use std::time::Duration;
 
+use super::dialect::POSTGRES;
 use super::stage_store::{PgPendingScan, PgStageStore};
 use super::{PgBackend, SessionLimits, WorkerRecord};
 use crate::catalogue::backend::Backend;
@@ -14,7 +15,7 @@ use crate::catalogue::rollup::{self, STALE, TRIPS_PER_REFRESH};
 use crate::catalogue::runs::Runs;
 use crate::catalogue::sql::Sql;
 use crate::catalogue::stage_store::{StageStore, StageStoreError};
-use crate::catalogue::{CatalogueError, Dialect, Location, schema};
+use crate::catalogue::{CatalogueError, Location, schema};
 use crate::contract::{PendingScan, Selection, Value};
 use crate::weather::store::Claim;
 
@@ -58,7 +59,7 @@ impl Backend for PgBackend {
     }
 
     async fn refresh_cells(&self) -> Result<u64, sqlx::Error> {
-        let [delete, insert] = rollup::refresh_sql(Dialect::Postgres);
+        let [delete, insert] = rollup::refresh_sql(&POSTGRES);
         let mut refreshed = 0;
         loop {
             let mut transaction = self.pool.begin().await?;

@@ -5,9 +5,9 @@
 use sqlx::pool::PoolConnection;
 use sqlx::{PgConnection, Postgres, Row};
 
-use crate::catalogue::Dialect;
+use super::dialect::POSTGRES;
 use crate::catalogue::ingest::{
-    IngestConnection, IngestRow, NameTable, Rejection, bind_frame, record_progress, upsert_name,
+    IngestConnection, IngestRow, NameTable, Progress, Rejection, bind_frame, record_progress, upsert_name,
 };
 
 pub(super) struct PgIngest(pub(super) PoolConnection<Postgres>);
@@ -27,7 +27,7 @@ impl IngestConnection for PgIngest {
     }
 
     async fn upsert_name(&mut self, table: NameTable, name: &str) -> Result<i64, sqlx::Error> {
-        upsert_name::<Postgres>(&mut self.0, Dialect::Postgres, table, name).await
+        upsert_name::<Postgres>(&mut self.0, &POSTGRES, table, name).await
     }
 
     async fn insert_frames(&mut self, rows: &[IngestRow], keys: &[(i64, i64)]) -> Result<u64, sqlx::Error> {
@@ -43,16 +43,8 @@ impl IngestConnection for PgIngest {
         find_conflicts(&mut self.0, file, rows, keys).await
     }
 
-    async fn record(
-        &mut self,
-        run_id: i64,
-        rejections: &[Rejection],
-        processed: i64,
-        failed: i64,
-        absolute: bool,
-    ) -> Result<(), sqlx::Error> {
-        record_progress::<Postgres>(&mut self.0, Dialect::Postgres, run_id, rejections, processed, failed, absolute)
-            .await
+    async fn record(&mut self, progress: Progress<'_>) -> Result<(), sqlx::Error> {
+        record_progress::<Postgres>(&mut self.0, &POSTGRES, progress, true).await
     }
 }
 

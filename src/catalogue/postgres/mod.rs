@@ -8,6 +8,7 @@
 
 mod backend;
 mod copy;
+pub(super) mod dialect;
 mod ingest;
 pub(super) mod reader;
 mod session;

@@ -5,7 +5,8 @@
 use sqlx::{Column as _, Row as _, TypeInfo as _};
 
 use super::PgBackend;
-use crate::catalogue::Dialect;
+use super::dialect::POSTGRES;
+use crate::catalogue::dialect::Dialect;
 use crate::catalogue::sql::{Param, Row, Sql, Transaction, bind_params};
 use crate::contract::Value;
 
@@ -55,17 +56,17 @@ const BOUNDED_AND_LOCKED: &str = "SELECT set_config('idle_in_transaction_session
 
 #[async_trait::async_trait]
 impl Sql for PgBackend {
-    fn dialect(&self) -> Dialect {
-        Dialect::Postgres
+    fn dialect(&self) -> &'static dyn Dialect {
+        &POSTGRES
     }
 
     async fn execute(&self, sql: &str, params: &[Param<'_>]) -> Result<u64, sqlx::Error> {
-        let query = bind_params(sqlx::query(Dialect::Postgres.sql(sql)), params);
+        let query = bind_params(sqlx::query(POSTGRES.sql(sql)), params);
         Ok(query.execute(&self.pool).await?.rows_affected())
     }
 
     async fn fetch_all(&self, sql: &str, params: &[Param<'_>]) -> Result<Vec<Row>, sqlx::Error> {
-        let query = bind_params(sqlx::query(Dialect::Postgres.sql(sql)), params);
+        let query = bind_params(sqlx::query(POSTGRES.sql(sql)), params);
         query.fetch_all(&self.pool).await?.iter().map(row_values).collect()
     }
 
@@ -86,12 +87,12 @@ struct PgTransaction(sqlx::Transaction<'static, sqlx::Postgres>);
 #[async_trait::async_trait]
 impl Transaction for PgTransaction {
     async fn execute(&mut self, sql: &str, params: &[Param<'_>]) -> Result<u64, sqlx::Error> {
-        let query = bind_params(sqlx::query(Dialect::Postgres.sql(sql)), params);
+        let query = bind_params(sqlx::query(POSTGRES.sql(sql)), params);
         Ok(query.execute(&mut *self.0).await?.rows_affected())
     }
 
     async fn fetch_all(&mut self, sql: &str, params: &[Param<'_>]) -> Result<Vec<Row>, sqlx::Error> {
-        let query = bind_params(sqlx::query(Dialect::Postgres.sql(sql)), params);
+        let query = bind_params(sqlx::query(POSTGRES.sql(sql)), params);
         query.fetch_all(&mut *self.0).await?.iter().map(row_values).collect()
     }
 

@@ -37,9 +37,11 @@ use sqlx::postgres::PgPool;
 use sqlx::{PgConnection, Row};
 
 use super::SessionLimits;
+use super::dialect::POSTGRES;
+use crate::catalogue::dialect::Dialect;
 use crate::catalogue::outcomes::{BatchWrites, UPSERT_FAILURE};
 use crate::catalogue::stage_store::{ClaimedFrame, StageStore, StageStoreError};
-use crate::catalogue::{Dialect, Location, now_text};
+use crate::catalogue::{Location, now_text};
 use crate::contract::Selection;
 use crate::contract::{
     Frame, FrameKind, FrameOutcome, PendingPosition, PendingScan, SqlType, StoreError, Value, Written,
@@ -155,7 +157,7 @@ impl PgStageStore {
                 lock_key,
                 selection_key,
                 casts,
-                upsert_failure_sql: Dialect::Postgres.sql(UPSERT_FAILURE).0,
+                upsert_failure_sql: POSTGRES.sql(UPSERT_FAILURE).0,
                 pool,
                 catalogue,
                 selection,

@@ -10,6 +10,7 @@ use std::time::Duration;
 use sqlx::SqlitePool;
 
 use super::SqliteStageStore;
+use super::dialect::SQLITE;
 use crate::catalogue::backend::Backend;
 use crate::catalogue::copy::TableCopy;
 use crate::catalogue::ingest::IngestConnection;
@@ -18,7 +19,7 @@ use crate::catalogue::rollup::{self, STALE, TRIPS_PER_REFRESH};
 use crate::catalogue::runs::Runs;
 use crate::catalogue::sql::Sql;
 use crate::catalogue::stage_store::{StageStore, StageStoreError};
-use crate::catalogue::{CatalogueError, Dialect, Location, integrity, schema};
+use crate::catalogue::{CatalogueError, Location, integrity, schema};
 use crate::contract::{PendingScan, Selection, Value};
 
 /// A SQLite catalogue. `found_whole`: this command found the file whole before writing
@@ -138,7 +139,7 @@ impl Backend for SqliteBackend {
     }
 
     async fn refresh_cells(&self) -> Result<u64, sqlx::Error> {
-        let [delete, insert] = rollup::refresh_sql(Dialect::Sqlite);
+        let [delete, insert] = rollup::refresh_sql(&SQLITE);
         let mut refreshed = 0;
         loop {
             // Immediate: the writers' deltas wait until the trips are recomputed.

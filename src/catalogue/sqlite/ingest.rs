@@ -5,10 +5,10 @@
 use sqlx::pool::PoolConnection;
 use sqlx::{Row, Sqlite, SqliteConnection};
 
-use crate::catalogue::Dialect;
+use super::dialect::SQLITE;
 use crate::catalogue::ingest::{
-    IngestConnection, IngestRow, NameTable, ROWS_PER_STATEMENT, Rejection, bind_frame, placeholders, record_progress,
-    upsert_name,
+    IngestConnection, IngestRow, NameTable, Progress, ROWS_PER_STATEMENT, Rejection, bind_frame, placeholders,
+    record_progress, upsert_name,
 };
 use crate::catalogue::rollup::{self, CellKey, FrameDeltas};
 
@@ -29,7 +29,7 @@ impl IngestConnection for SqliteIngest {
     }
 
     async fn upsert_name(&mut self, table: NameTable, name: &str) -> Result<i64, sqlx::Error> {
-        upsert_name::<Sqlite>(&mut self.0, Dialect::Sqlite, table, name).await
+        upsert_name::<Sqlite>(&mut self.0, &SQLITE, table, name).await
     }
 
     async fn insert_frames(&mut self, rows: &[IngestRow], keys: &[(i64, i64)]) -> Result<u64, sqlx::Error> {
@@ -45,15 +45,8 @@ impl IngestConnection for SqliteIngest {
         find_conflicts(&mut self.0, file, rows, keys).await
     }
 
-    async fn record(
-        &mut self,
-        run_id: i64,
-        rejections: &[Rejection],
-        processed: i64,
-        failed: i64,
-        absolute: bool,
-    ) -> Result<(), sqlx::Error> {
-        record_progress::<Sqlite>(&mut self.0, Dialect::Sqlite, run_id, rejections, processed, failed, absolute).await
+    async fn record(&mut self, progress: Progress<'_>) -> Result<(), sqlx::Error> {
+        record_progress::<Sqlite>(&mut self.0, &SQLITE, progress, false).await
     }
 }
 

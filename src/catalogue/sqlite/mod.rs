@@ -14,6 +14,7 @@
 mod backend;
 mod claims;
 mod copy;
+pub(super) mod dialect;
 mod ingest;
 pub(super) mod open;
 pub(super) mod reader;

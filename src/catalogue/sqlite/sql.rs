@@ -4,7 +4,8 @@
 
 use sqlx::{Row as _, SqlitePool, TypeInfo, ValueRef as _};
 
-use crate::catalogue::Dialect;
+use super::dialect::SQLITE;
+use crate::catalogue::dialect::Dialect;
 use crate::catalogue::sql::{Param, Row, Sql, Transaction, bind_params};
 use crate::contract::Value;
 
@@ -29,8 +30,8 @@ fn row_values(row: &sqlx::sqlite::SqliteRow) -> Result<Row, sqlx::Error> {
 
 #[async_trait::async_trait]
 impl Sql for SqlitePool {
-    fn dialect(&self) -> Dialect {
-        Dialect::Sqlite
+    fn dialect(&self) -> &'static dyn Dialect {
+        &SQLITE
     }
 
     async fn execute(&self, sql: &str, params: &[Param<'_>]) -> Result<u64, sqlx::Error> {
