@@ -4,6 +4,7 @@
 //! rollup are written once over this trait; `sqlite::dialect` and `postgres::dialect`
 //! implement it, and a new backend implements it for its own SQL.
 
+use super::schema::ViewReplacement;
 use crate::contract::SqlType;
 
 /// A SQL dialect (see the module's doc). SQL written once is written in SQLite's
@@ -51,6 +52,33 @@ pub(crate) trait Dialect: Send + Sync + std::fmt::Debug {
     /// The condition that `column` is one of the refresh's trips, its parameter 1 (a JSON
     /// array on SQLite, an array on PostgreSQL).
     fn in_trip_list(&self, column: &str) -> String;
+
+    // ---- what the schema reads of a catalogue, and how it replaces the labels view ----------
+
+    /// A table's column names (parameter 1: the table); none where there is no such table.
+    fn table_columns_sql(&self) -> &'static str;
+
+    /// A table's columns (parameter 1) in order: name, type in upper case, whether NOT NULL.
+    fn column_details_sql(&self) -> &'static str;
+
+    /// Whether an index named by parameter 1 exists.
+    fn has_index_sql(&self) -> &'static str;
+
+    /// Whether a table named by parameter 1 exists.
+    fn has_table_sql(&self) -> &'static str;
+
+    /// The labels view as it was made: its SQL, or where the database does not keep a view's
+    /// text as written, what was recorded beside it (see [`Dialect::replace_labels_view`]).
+    fn recorded_labels_view_sql(&self) -> &'static str;
+
+    /// The rollup's triggers by name (parameter 1: a LIKE pattern with `\` as its escape),
+    /// where they must be dropped one by one; `None` where dropping their functions does it.
+    fn rollup_triggers_sql(&self) -> Option<&'static str> {
+        None
+    }
+
+    /// How the labels view is replaced by `wanted` (its `CREATE VIEW`).
+    fn replace_labels_view(&self, wanted: &str) -> ViewReplacement;
 }
 
 /// `sql` with SQLite's placeholders as `$N`, quoted text left alone: the numbered

@@ -16,9 +16,7 @@ mod copy;
 mod dialect;
 mod error_text;
 mod ingest;
-mod integrity;
 mod location;
-mod lock;
 mod models;
 mod outcomes;
 mod postgres;
@@ -38,12 +36,12 @@ pub use copy::CopyCounts;
 pub use error_text::{error_chain_text, sql_text};
 pub use ingest::{IngestRow, IngestWriter, Rejection};
 pub use location::{Location, PostgresUrl};
-pub use lock::{LockError, RunLock, lock_path};
 pub use models::Registration;
 pub use outcomes::WrongWidth;
 pub use postgres::{SessionLimits, WorkerRecord};
 pub use reader::{CatalogueReader, ReadError};
 pub use schema::labels_columns;
+pub use sqlite::lock::{LockError, RunLock, lock_path};
 pub use stage_store::{ClaimedFrame, StageStore, StageStoreError};
 pub use status::{FailureReason, Readiness, RunRecord, StageStatus, Status, WeatherCoverage};
 pub use weather_cache::{WeatherCache, WeatherCacheError};
@@ -89,7 +87,7 @@ pub enum CatalogueError {
         "there is no catalogue at {path}; check --catalogue (or DRIVEMETA_CATALOGUE). A new catalogue is made by `drivemeta ingest`"
     )]
     Missing { path: PathBuf },
-    #[error("catalogue {catalogue}: {}{hint}", sql_text(source), hint = integrity::damage_hint(source, catalogue))]
+    #[error("catalogue {catalogue}: {}{hint}", sql_text(source), hint = sqlite::integrity::damage_hint(source, catalogue))]
     Sql { catalogue: Location, source: sqlx::Error },
     #[error(
         "catalogue {path} is damaged ({problems}); nothing was written. Restore it from a backup, or salvage what SQLite can still read: `sqlite3 {path} .recover | sqlite3 NEW.sqlite`"
@@ -219,7 +217,7 @@ impl Catalogue {
 
     /// Before a command writes: a SQLite catalogue small enough to check quickly (up to
     /// 256 MiB, or `DRIVEMETA_CHECK_UP_TO_MIB`) must pass `PRAGMA quick_check`, unless it is
-    /// exactly as the last command that found it whole left it ([`integrity::Seal`]); a larger
+    /// exactly as the last command that found it whole left it ([`sqlite::integrity::Seal`]); a larger
     /// one is checked on demand (`drivemeta catalogue check`), since its check reads every page.
     pub async fn check_before_writing(&self) -> Result<(), CatalogueError> {
         self.backend.check_before_writing().await

@@ -110,12 +110,6 @@ impl<'a> BatchWrites<'a> {
     }
 }
 
-impl From<WrongWidth> for rusqlite::Error {
-    fn from(error: WrongWidth) -> Self {
-        rusqlite::Error::ToSqlConversionFailure(Box::new(error))
-    }
-}
-
 impl From<WrongWidth> for sqlx::Error {
     /// An encoding error, which the PostgreSQL writer does not retry (unlike a protocol
     /// error, which may be a lost connection).

@@ -6,11 +6,10 @@
 //! The tables of the first four stages were made by landed migrations, which stay as they
 //! are; their declarations describe the same columns (tested on both databases).
 
-use sqlx::{PgConnection, Row, SqliteConnection};
-
 use super::dialect::Dialect;
-use super::postgres::dialect::POSTGRES;
 use super::rollup;
+use super::sql::{Fetch, Sql, params};
+#[cfg(test)]
 use super::sqlite::dialect::SQLITE;
 use crate::contract::{Column, Label, LabelType, Need, SqlType, StageTable};
 use crate::stage::tables;
@@ -152,293 +151,171 @@ pub(super) fn labels_view_sql(dialect: &dyn Dialect) -> String {
     format!("CREATE VIEW labels AS\nSELECT\n    {}\nFROM frames f\n{}", columns.join(",\n    "), joins.join("\n"))
 }
 
-/// Brings a SQLite catalogue's stage tables and `labels` view up to the declarations. Looks
-/// first without writing; only a catalogue that needs a change is locked (`BEGIN IMMEDIATE`)
-/// and looked at again, so that processes opening it together change it once.
-pub(super) async fn ensure_sqlite(connection: &mut SqliteConnection) -> Result<(), sqlx::Error> {
-    if sqlite_changes(connection).await?.is_empty() {
+/// What a catalogue holds of the declared schema, read without writing ([`look`]).
+#[derive(Debug, Default)]
+struct Found {
+    /// Each declared table's columns, in [`tables`]' order (none: no such table).
+    columns: Vec<Vec<String>>,
+    /// The declared indexes it lacks, by name.
+    missing_indexes: Vec<&'static str>,
+    /// The labels view as it was made (see [`Dialect::recorded_labels_view_sql`]).
+    labels_view: Option<String>,
+    /// The rollup's definition as recorded (see [`rollup::definition`]).
+    rollup_definition: Option<String>,
+    /// The rollup's triggers by name, where the dialect drops them one by one.
+    rollup_triggers: Vec<String>,
+}
+
+/// Reads what a catalogue holds of the declarations, through its pool or in a transaction.
+async fn look(db: &mut dyn Fetch, dialect: &dyn Dialect) -> Result<Found, sqlx::Error> {
+    let mut found = Found::default();
+    for table in tables() {
+        let columns = db.fetch(dialect.table_columns_sql(), &params![table.name]).await?;
+        found.columns.push(columns.iter().map(|row| row.text(0)).collect::<Result<_, _>>()?);
+        for index in table.indexes {
+            let exists = db.fetch(dialect.has_index_sql(), &params![index.name]).await?;
+            if !exists.first().map(|row| row.boolean(0)).transpose()?.unwrap_or(false) {
+                found.missing_indexes.push(index.name);
+            }
+        }
+    }
+    let view = db.fetch(dialect.recorded_labels_view_sql(), &[]).await?;
+    found.labels_view = view.first().map(|row| row.optional_text(0)).transpose()?.flatten();
+    let has_definition = db.fetch(dialect.has_table_sql(), &params![rollup::DEFINITION]).await?;
+    if has_definition.first().map(|row| row.boolean(0)).transpose()?.unwrap_or(false) {
+        let definition = db.fetch(&format!("SELECT definition FROM {}", rollup::DEFINITION), &[]).await?;
+        found.rollup_definition = definition.first().map(|row| row.text(0)).transpose()?;
+    }
+    if let Some(sql) = dialect.rollup_triggers_sql() {
+        let pattern = format!("{}\\_%", rollup::ROLLUP.replace('_', "\\_"));
+        let triggers = db.fetch(sql, &params![&pattern]).await?;
+        found.rollup_triggers = triggers.iter().map(|row| row.text(0)).collect::<Result<_, _>>()?;
+    }
+    Ok(found)
+}
+
+/// The statements that would bring a catalogue up to the declarations, by what they are for:
+/// a command that reads needs the tables, the view and the rollup, and reads without the
+/// declared indexes (a missing one makes a listing slower, not wrong).
+#[derive(Debug, Default, PartialEq)]
+pub(super) struct Changes {
+    /// Tables and columns the declarations add.
+    tables: Vec<String>,
+    /// The declared indexes it lacks.
+    indexes: Vec<String>,
+    /// The labels view as the declarations make it, where the catalogue's differs.
+    view: Option<String>,
+    /// The statements that replace the rollup, where its definition differs.
+    rollup: Vec<String>,
+}
+
+impl Changes {
+    fn is_empty(&self) -> bool {
+        *self == Changes::default()
+    }
+
+    /// Whether a command that only reads can read the catalogue as it is.
+    pub(super) fn readable(&self) -> bool {
+        self.tables.is_empty() && self.view.is_none() && self.rollup.is_empty()
+    }
+}
+
+/// What would bring a catalogue that holds `found` up to the declarations.
+fn changes(found: &Found, dialect: &dyn Dialect) -> Changes {
+    let mut changes = Changes::default();
+    for (table, existing) in tables().zip(&found.columns) {
+        if existing.is_empty() {
+            changes.tables.push(create_table_sql(table, dialect));
+            continue;
+        }
+        for column in table.columns.iter().filter(|c| !existing.iter().any(|e| e == c.name)) {
+            changes.tables.push(format!("ALTER TABLE {} ADD COLUMN {}", table.name, column_sql(column, dialect, true)));
+        }
+    }
+    for table in tables() {
+        for index in table.indexes.iter().filter(|index| found.missing_indexes.contains(&index.name)) {
+            changes.indexes.push(index.create_sql(table.name));
+        }
+    }
+    let wanted = labels_view_sql(dialect);
+    if found.labels_view.as_deref() != Some(wanted.as_str()) {
+        changes.view = Some(wanted);
+    }
+    if found.rollup_definition != Some(rollup::definition(dialect)) {
+        changes.rollup = rollup::replace_sql(dialect, &found.rollup_triggers);
+    }
+    changes
+}
+
+/// What would bring the catalogue up to the declarations, looked at without writing: what
+/// the commands that only read check before they read.
+pub(super) async fn changes_needed(sql: &dyn Sql) -> Result<Changes, sqlx::Error> {
+    let mut pool = sql;
+    Ok(changes(&look(&mut pool, sql.dialect()).await?, sql.dialect()))
+}
+
+/// Brings a catalogue's stage tables, declared indexes, `labels` view and rollup up to the
+/// declarations, after the migrations. Looks first without writing; only a catalogue that
+/// needs a change is locked (SQLite's write lock, PostgreSQL's advisory lock: workers start
+/// together) and looked at again, so that processes opening it together change it once, in
+/// one transaction.
+pub(super) async fn ensure(sql: &dyn Sql) -> Result<(), sqlx::Error> {
+    let dialect = sql.dialect();
+    if changes_needed(sql).await?.is_empty() {
         return Ok(());
     }
-    sqlx::query("BEGIN IMMEDIATE").execute(&mut *connection).await?;
-    let result = async {
-        for statement in sqlite_changes(connection).await?.into_statements() {
-            sqlx::query(sqlx::AssertSqlSafe(statement)).execute(&mut *connection).await?;
-        }
-        Ok(())
+    let mut transaction = sql.begin("drivemeta schema").await?;
+    let Changes { tables, indexes, view, rollup } = changes(&look(&mut transaction, dialect).await?, dialect);
+    // In this order: an index may cover a column added just before.
+    for statement in tables.iter().chain(&indexes) {
+        transaction.execute(statement, &[]).await?;
     }
-    .await;
-    let end = if result.is_ok() { "COMMIT" } else { "ROLLBACK" };
-    sqlx::query(end).execute(&mut *connection).await?;
-    result
-}
-
-/// The statements that would bring a SQLite catalogue up to the declarations: those a
-/// command that reads needs (tables, columns, the view, the rollup), and the declared
-/// indexes, which it reads without (a missing one makes a listing slower, not wrong).
-#[derive(Debug, Default)]
-pub(super) struct SqliteChanges {
-    pub(super) needed: Vec<String>,
-    pub(super) indexes: Vec<String>,
-}
-
-impl SqliteChanges {
-    fn is_empty(&self) -> bool {
-        self.needed.is_empty() && self.indexes.is_empty()
-    }
-
-    /// In the order they run: an index may cover a column added just before.
-    fn into_statements(self) -> impl Iterator<Item = String> {
-        self.needed.into_iter().chain(self.indexes)
-    }
-}
-
-/// What would bring a SQLite catalogue up to the declarations.
-pub(super) async fn sqlite_changes(connection: &mut SqliteConnection) -> Result<SqliteChanges, sqlx::Error> {
-    let mut changes = SqliteChanges::default();
-    for table in tables() {
-        let existing: Vec<String> = sqlx::query_scalar("SELECT name FROM pragma_table_info(?)")
-            .bind(table.name)
-            .fetch_all(&mut *connection)
-            .await?;
-        if existing.is_empty() {
-            changes.needed.push(create_table_sql(table, &SQLITE));
-        }
-        for column in table.columns.iter().filter(|c| !existing.is_empty() && !existing.iter().any(|e| e == c.name)) {
-            changes.needed.push(format!("ALTER TABLE {} ADD COLUMN {}", table.name, column_sql(column, &SQLITE, true)));
-        }
-        for index in table.indexes {
-            let exists: bool =
-                sqlx::query_scalar("SELECT count(*) > 0 FROM sqlite_master WHERE type = 'index' AND name = ?")
-                    .bind(index.name)
-                    .fetch_one(&mut *connection)
-                    .await?;
-            if !exists {
-                changes.indexes.push(index.create_sql(table.name));
+    if let Some(wanted) = view {
+        let replacement = dialect.replace_labels_view(&wanted);
+        let replaced = match &replacement.first_try {
+            Some(attempt) => {
+                transaction.execute("SAVEPOINT labels_view", &[]).await?;
+                let replaced = transaction.execute(attempt, &[]).await.is_ok();
+                if !replaced {
+                    transaction.execute("ROLLBACK TO SAVEPOINT labels_view", &[]).await?;
+                }
+                replaced
             }
+            None => false,
+        };
+        let otherwise = if replaced { &[][..] } else { &replacement.otherwise[..] };
+        for statement in otherwise.iter().chain(&replacement.record) {
+            transaction.execute(statement, &[]).await?;
         }
     }
-    let view: Option<String> =
-        sqlx::query_scalar("SELECT sql FROM sqlite_master WHERE type = 'view' AND name = 'labels'")
-            .fetch_optional(&mut *connection)
-            .await?;
-    let wanted = labels_view_sql(&SQLITE);
-    if view.as_deref() != Some(wanted.as_str()) {
-        changes.needed.push("DROP VIEW IF EXISTS labels".into());
-        changes.needed.push(wanted);
-    }
-    let has_definition: bool =
-        sqlx::query_scalar("SELECT count(*) > 0 FROM sqlite_master WHERE type = 'table' AND name = ?")
-            .bind(rollup::DEFINITION)
-            .fetch_one(&mut *connection)
-            .await?;
-    let definition: Option<String> = if has_definition {
-        sqlx::query_scalar(sqlx::AssertSqlSafe(format!("SELECT definition FROM {}", rollup::DEFINITION)))
-            .fetch_optional(&mut *connection)
-            .await?
-    } else {
-        None
-    };
-    if definition != Some(rollup::definition(&SQLITE)) {
-        let triggers: Vec<String> =
-            sqlx::query_scalar("SELECT name FROM sqlite_master WHERE type = 'trigger' AND name LIKE ? ESCAPE '\\'")
-                .bind(format!("{}\\_%", rollup::ROLLUP.replace('_', "\\_")))
-                .fetch_all(&mut *connection)
-                .await?;
-        changes.needed.extend(rollup::replace_sql(&SQLITE, &triggers));
-    }
-    Ok(changes)
-}
-
-/// A PostgreSQL table's columns (none: no such table).
-async fn pg_columns(connection: &mut PgConnection, table: &str) -> Result<Vec<String>, sqlx::Error> {
-    sqlx::query_scalar(
-        "SELECT column_name::text FROM information_schema.columns
-         WHERE table_schema = current_schema() AND table_name = $1",
-    )
-    .bind(table)
-    .fetch_all(&mut *connection)
-    .await
-}
-
-/// Whether the catalogue's schema has an index of this name.
-async fn pg_has_index(connection: &mut PgConnection, name: &str) -> Result<bool, sqlx::Error> {
-    sqlx::query_scalar("SELECT to_regclass($1) IS NOT NULL").bind(name).fetch_one(&mut *connection).await
-}
-
-/// The labels view's comment: the SQL it was made from (see [`ensure_postgres`]).
-async fn pg_labels_comment(connection: &mut PgConnection) -> Result<Option<String>, sqlx::Error> {
-    Ok(sqlx::query("SELECT obj_description(to_regclass('labels'), 'pg_class')")
-        .fetch_one(&mut *connection)
-        .await?
-        .get(0))
-}
-
-/// The rollup's recorded definition, if its table exists and holds one.
-async fn pg_rollup_definition(connection: &mut PgConnection) -> Result<Option<String>, sqlx::Error> {
-    let has_definition: bool = sqlx::query_scalar("SELECT to_regclass($1) IS NOT NULL")
-        .bind(rollup::DEFINITION)
-        .fetch_one(&mut *connection)
-        .await?;
-    if !has_definition {
-        return Ok(None);
-    }
-    sqlx::query_scalar(sqlx::AssertSqlSafe(format!("SELECT definition FROM {}", rollup::DEFINITION)))
-        .fetch_optional(&mut *connection)
-        .await
-}
-
-/// Whether a PostgreSQL catalogue is up to the declarations already (every stage column, the
-/// labels view and the rollup as this binary makes them), read without writing: what the
-/// commands that only read require, since they do not run [`ensure_postgres`]. A declared
-/// index it lacks does not count: it only makes a listing slower, and the next writing
-/// command adds it.
-pub(super) async fn postgres_up_to_date(connection: &mut PgConnection) -> Result<bool, sqlx::Error> {
-    for table in tables() {
-        let existing = pg_columns(connection, table.name).await?;
-        if existing.is_empty() || table.columns.iter().any(|c| !existing.iter().any(|e| e == c.name)) {
-            return Ok(false);
-        }
-    }
-    if pg_labels_comment(connection).await?.as_deref() != Some(labels_view_sql(&POSTGRES).as_str()) {
-        return Ok(false);
-    }
-    Ok(pg_rollup_definition(connection).await? == Some(rollup::definition(&POSTGRES)))
-}
-
-/// [`ensure_sqlite`] on PostgreSQL: in one transaction under an advisory lock (workers start
-/// together). The view's SQL is kept as its comment, to see whether it is the declarations'.
-/// `CREATE OR REPLACE VIEW` keeps views that analysts built on `labels` (it can only append
-/// columns); where a stage's labels changed otherwise, the view is dropped and made again.
-pub(super) async fn ensure_postgres(connection: &mut PgConnection) -> Result<(), sqlx::Error> {
-    let mut transaction = sqlx::Connection::begin(&mut *connection).await?;
-    super::postgres::advisory_xact_lock(&mut transaction, "drivemeta schema").await?;
-    for table in tables() {
-        let existing = pg_columns(&mut transaction, table.name).await?;
-        let mut statements = Vec::new();
-        if existing.is_empty() {
-            statements.push(create_table_sql(table, &POSTGRES));
-        }
-        for column in table.columns.iter().filter(|c| !existing.is_empty() && !existing.iter().any(|e| e == c.name)) {
-            statements.push(format!("ALTER TABLE {} ADD COLUMN {}", table.name, column_sql(column, &POSTGRES, true)));
-        }
-        for index in table.indexes {
-            if !pg_has_index(&mut transaction, index.name).await? {
-                statements.push(index.create_sql(table.name));
-            }
-        }
-        for statement in statements {
-            sqlx::query(sqlx::AssertSqlSafe(statement)).execute(&mut *transaction).await?;
-        }
-    }
-    forget_deleted_frames(&mut transaction).await?;
-    let wanted = labels_view_sql(&POSTGRES);
-    if pg_labels_comment(&mut transaction).await?.as_deref() != Some(wanted.as_str()) {
-        sqlx::query("SAVEPOINT labels_view").execute(&mut *transaction).await?;
-        let replace = wanted.replacen("CREATE VIEW", "CREATE OR REPLACE VIEW", 1);
-        if sqlx::query(sqlx::AssertSqlSafe(replace)).execute(&mut *transaction).await.is_err() {
-            sqlx::query("ROLLBACK TO SAVEPOINT labels_view").execute(&mut *transaction).await?;
-            sqlx::query("DROP VIEW IF EXISTS labels").execute(&mut *transaction).await?;
-            sqlx::query(sqlx::AssertSqlSafe(wanted.clone())).execute(&mut *transaction).await?;
-        }
-        let quoted = wanted.replace('\'', "''");
-        sqlx::query(sqlx::AssertSqlSafe(format!("COMMENT ON VIEW labels IS '{quoted}'")))
-            .execute(&mut *transaction)
-            .await?;
-    }
-    if pg_rollup_definition(&mut transaction).await? != Some(rollup::definition(&POSTGRES)) {
-        for statement in rollup::replace_sql(&POSTGRES, &[]) {
-            sqlx::query(sqlx::AssertSqlSafe(statement)).execute(&mut *transaction).await?;
-        }
+    for statement in &rollup {
+        transaction.execute(statement, &[]).await?;
     }
     transaction.commit().await
 }
 
-/// The trigger function that removes deleted frames' rows from every stage table (PostgreSQL).
-///
-/// On PostgreSQL the stage tables have no foreign key to `frames`: the key's check locks the
-/// frame's row for every row written (`FOR KEY SHARE`), which dirtied the frames' pages and
-/// cost 12 of the 33 µs of server CPU a sun-stage frame took. Instead, a deletion of frames
-/// takes `STAGE_WRITES_LOCK` alone, waiting for the writers that share it, and then deletes
-/// the stage rows of the frames it removed (those of writers that had just committed
-/// included); writers after it wait for it to end, and then no longer find those frames.
-pub(super) fn forget_deleted_frames_sql() -> String {
-    let deletes: String = tables()
-        .map(|t| format!("    DELETE FROM {0} WHERE frame_id IN (SELECT frame_id FROM deleted_frames);\n", t.name))
-        .collect();
-    format!(
-        "\nBEGIN\n    PERFORM pg_advisory_xact_lock(hashtext('{lock}'));\n{deletes}    RETURN NULL;\nEND\n",
-        lock = super::postgres::STAGE_WRITES_LOCK
-    )
-}
-
-/// Makes the stage tables follow deletions of frames on PostgreSQL: drops their foreign keys
-/// to `frames` (those of migrations_pg/0001 and of tables made before this), and (re)creates
-/// `forget_deleted_frames_sql`'s function and its statement trigger where they differ.
-async fn forget_deleted_frames(connection: &mut PgConnection) -> Result<(), sqlx::Error> {
-    for table in tables() {
-        let keys: Vec<String> = sqlx::query_scalar(
-            "SELECT conname::text FROM pg_constraint
-             WHERE contype = 'f' AND conrelid = to_regclass($1) AND confrelid = 'frames'::regclass",
-        )
-        .bind(table.name)
-        .fetch_all(&mut *connection)
-        .await?;
-        for key in keys {
-            let drop = format!("ALTER TABLE {} DROP CONSTRAINT \"{}\"", table.name, key.replace('"', "\"\""));
-            sqlx::query(sqlx::AssertSqlSafe(drop)).execute(&mut *connection).await?;
-        }
-    }
-    let body = forget_deleted_frames_sql();
-    let installed: Option<String> = sqlx::query_scalar(
-        "SELECT p.prosrc FROM pg_proc p JOIN pg_trigger t ON t.tgfoid = p.oid
-         WHERE t.tgrelid = 'frames'::regclass AND t.tgname = 'forget_deleted_frames'",
-    )
-    .fetch_optional(&mut *connection)
-    .await?;
-    if installed.as_deref() != Some(body.as_str()) {
-        let quoted = body.replace('\'', "''");
-        for statement in [
-            format!(
-                "CREATE OR REPLACE FUNCTION drivemeta_forget_deleted_frames() RETURNS trigger LANGUAGE plpgsql AS '{quoted}'"
-            ),
-            "DROP TRIGGER IF EXISTS forget_deleted_frames ON frames".to_string(),
-            "CREATE TRIGGER forget_deleted_frames AFTER DELETE ON frames REFERENCING OLD TABLE AS deleted_frames
-             FOR EACH STATEMENT EXECUTE FUNCTION drivemeta_forget_deleted_frames()"
-                .to_string(),
-        ] {
-            sqlx::query(sqlx::AssertSqlSafe(statement)).execute(&mut *connection).await?;
-        }
-    }
-    Ok(())
+/// How the labels view is replaced by the declarations' in a dialect.
+pub(super) struct ViewReplacement {
+    /// Tried first, keeping what depends on the view (analysts' views on `labels`); where it
+    /// fails (a label changed otherwise than by appending), [`Self::otherwise`] runs.
+    pub(super) first_try: Option<String>,
+    pub(super) otherwise: Vec<String>,
+    /// Then, to record what the view was made from where the database does not keep it.
+    pub(super) record: Vec<String>,
 }
 
 /// How each stage table differs from its declaration (columns missing, extra, of another
 /// type or nullability), empty when it matches: what tests check on both databases.
-pub(super) async fn sqlite_differences(connection: &mut SqliteConnection) -> Result<Vec<String>, sqlx::Error> {
+pub(super) async fn differences(sql: &dyn Sql) -> Result<Vec<String>, sqlx::Error> {
     let mut differences = Vec::new();
     for table in tables() {
-        let found: Vec<(String, String, bool)> =
-            sqlx::query_as("SELECT name, upper(type), \"notnull\" FROM pragma_table_info(?) ORDER BY cid")
-                .bind(table.name)
-                .fetch_all(&mut *connection)
-                .await?;
-        differences.extend(compare(table, &found, &SQLITE));
-    }
-    Ok(differences)
-}
-
-/// [`sqlite_differences`] on PostgreSQL.
-pub(super) async fn postgres_differences(connection: &mut PgConnection) -> Result<Vec<String>, sqlx::Error> {
-    let mut differences = Vec::new();
-    for table in tables() {
-        let found: Vec<(String, String, bool)> = sqlx::query_as(
-            "SELECT column_name::text, upper(data_type::text), is_nullable = 'NO' FROM information_schema.columns
-             WHERE table_schema = current_schema() AND table_name = $1 ORDER BY ordinal_position",
-        )
-        .bind(table.name)
-        .fetch_all(&mut *connection)
-        .await?;
-        differences.extend(compare(table, &found, &POSTGRES));
+        let found = sql
+            .fetch_all(sql.dialect().column_details_sql(), &params![table.name])
+            .await?
+            .iter()
+            .map(|row| Ok((row.text(0)?, row.text(1)?, row.boolean(2)?)))
+            .collect::<Result<Vec<_>, sqlx::Error>>()?;
+        differences.extend(compare(table, &found, sql.dialect()));
     }
     Ok(differences)
 }
@@ -480,6 +357,70 @@ fn compare(table: &StageTable, found: &[(String, String, bool)], dialect: &dyn D
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::catalogue::postgres::dialect::POSTGRES;
+
+    /// What a catalogue up to the declarations holds, in `dialect`.
+    fn up_to_date(dialect: &dyn Dialect) -> Found {
+        let keys = ["frame_id", "config_id", "run_id"];
+        Found {
+            columns: tables().map(|t| keys.into_iter().chain(t.column_names()).map(String::from).collect()).collect(),
+            missing_indexes: Vec::new(),
+            labels_view: Some(labels_view_sql(dialect)),
+            rollup_definition: Some(rollup::definition(dialect)),
+            rollup_triggers: vec!["label_rollup_frames_delete".into()],
+        }
+    }
+
+    #[test]
+    fn a_catalogue_up_to_the_declarations_needs_no_change_in_either_dialect() {
+        for dialect in [&SQLITE as &dyn Dialect, &POSTGRES] {
+            let changes = changes(&up_to_date(dialect), dialect);
+            assert!(changes.is_empty() && changes.readable(), "{dialect:?}: {changes:?}");
+        }
+    }
+
+    #[test]
+    fn each_thing_a_catalogue_lacks_is_made_and_told_apart_by_whether_reading_needs_it() {
+        for dialect in [&SQLITE as &dyn Dialect, &POSTGRES] {
+            let first = tables().next().unwrap();
+            // A table lacking its last column gets it, nullable; a missing table is made whole.
+            let mut found = up_to_date(dialect);
+            let dropped = found.columns[0].pop().unwrap();
+            found.columns[2].clear();
+            let column = first.columns.iter().find(|c| c.name == dropped).unwrap();
+            let made = changes(&found, dialect);
+            assert_eq!(
+                made.tables,
+                [
+                    format!("ALTER TABLE {} ADD COLUMN {}", first.name, column_sql(column, dialect, true)),
+                    create_table_sql(tables().nth(2).unwrap(), dialect)
+                ],
+                "{dialect:?}"
+            );
+            assert!(!made.readable() && made.view.is_none() && made.rollup.is_empty() && made.indexes.is_empty());
+            // A declared index it lacks is made, and reading does without it.
+            let (table, index) =
+                tables().find_map(|t| t.indexes.first().map(|index| (t, index))).expect("a stage declares an index");
+            let mut found = up_to_date(dialect);
+            found.missing_indexes.push(index.name);
+            let made = changes(&found, dialect);
+            assert_eq!(made.indexes, [index.create_sql(table.name)]);
+            assert!(made.readable() && !made.is_empty());
+            // Another view: the declarations' replaces it, and reading needs it.
+            let mut found = up_to_date(dialect);
+            found.labels_view = Some("CREATE VIEW labels AS SELECT 1".into());
+            let made = changes(&found, dialect);
+            assert_eq!(made.view, Some(labels_view_sql(dialect)));
+            assert!(made.rollup.is_empty() && !made.readable());
+            // Another rollup: it is rebuilt, its triggers dropped by the names found.
+            let mut found = up_to_date(dialect);
+            found.rollup_definition = None;
+            let made = changes(&found, dialect);
+            assert_eq!(made.rollup, rollup::replace_sql(dialect, &found.rollup_triggers));
+            assert!(made.rollup.iter().any(|s| s == "DROP TRIGGER IF EXISTS label_rollup_frames_delete"));
+            assert!(made.view.is_none() && !made.readable());
+        }
+    }
 
     /// SQLite checks an `IN` list of three or more values through a temporary index built for
     /// every row (see `Column::check`): no declared check may use one.

@@ -200,6 +200,26 @@ pub(crate) trait Sql: Send + Sync {
     }
 }
 
+/// A pool or a transaction, for reads that run in either (the schema's look at a catalogue).
+#[async_trait::async_trait]
+pub(crate) trait Fetch: Send {
+    async fn fetch(&mut self, sql: &str, params: &[Param<'_>]) -> Result<Vec<Row>, sqlx::Error>;
+}
+
+#[async_trait::async_trait]
+impl Fetch for &dyn Sql {
+    async fn fetch(&mut self, sql: &str, params: &[Param<'_>]) -> Result<Vec<Row>, sqlx::Error> {
+        self.fetch_all(sql, params).await
+    }
+}
+
+#[async_trait::async_trait]
+impl Fetch for Box<dyn Transaction> {
+    async fn fetch(&mut self, sql: &str, params: &[Param<'_>]) -> Result<Vec<Row>, sqlx::Error> {
+        self.fetch_all(sql, params).await
+    }
+}
+
 /// A transaction of [`Sql::begin`]; dropped without [`Transaction::commit`], it rolls back.
 #[async_trait::async_trait]
 pub(crate) trait Transaction: Send {

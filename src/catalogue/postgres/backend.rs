@@ -50,8 +50,7 @@ impl Backend for PgBackend {
     }
 
     async fn schema_differences(&self) -> Result<Vec<String>, sqlx::Error> {
-        let mut connection = self.pool.acquire().await?;
-        schema::postgres_differences(&mut connection).await
+        schema::differences(self).await
     }
 
     async fn close(&self, _wrote: bool) {

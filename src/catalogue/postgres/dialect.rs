@@ -4,6 +4,7 @@
 
 use crate::catalogue::dialect::{Dialect, numbered_placeholders};
 use crate::catalogue::rollup::{ROLLUP, STALE};
+use crate::catalogue::schema::ViewReplacement;
 use crate::contract::SqlType;
 
 #[derive(Debug)]
@@ -109,5 +110,41 @@ impl Dialect for PostgresDialect {
 
     fn in_trip_list(&self, column: &str) -> String {
         format!("{column} = ANY($1)")
+    }
+
+    fn table_columns_sql(&self) -> &'static str {
+        "SELECT column_name::text FROM information_schema.columns
+         WHERE table_schema = current_schema() AND table_name = ?"
+    }
+
+    fn column_details_sql(&self) -> &'static str {
+        "SELECT column_name::text, upper(data_type::text), is_nullable = 'NO' FROM information_schema.columns
+         WHERE table_schema = current_schema() AND table_name = ? ORDER BY ordinal_position"
+    }
+
+    fn has_index_sql(&self) -> &'static str {
+        "SELECT to_regclass(?) IS NOT NULL"
+    }
+
+    fn has_table_sql(&self) -> &'static str {
+        "SELECT to_regclass(?) IS NOT NULL"
+    }
+
+    /// PostgreSQL keeps a view's query as it parsed it, not as written: the SQL it was made
+    /// from is its comment.
+    fn recorded_labels_view_sql(&self) -> &'static str {
+        "SELECT obj_description(to_regclass('labels'), 'pg_class')"
+    }
+
+    /// `CREATE OR REPLACE VIEW` keeps the views that analysts built on `labels` (it can only
+    /// append columns); where a stage's labels changed otherwise, the view is dropped and made
+    /// again. Its SQL is recorded as its comment.
+    fn replace_labels_view(&self, wanted: &str) -> ViewReplacement {
+        let quoted = wanted.replace('\'', "''");
+        ViewReplacement {
+            first_try: Some(wanted.replacen("CREATE VIEW", "CREATE OR REPLACE VIEW", 1)),
+            otherwise: vec!["DROP VIEW IF EXISTS labels".into(), wanted.to_string()],
+            record: vec![format!("COMMENT ON VIEW labels IS '{quoted}'")],
+        }
     }
 }

@@ -9,6 +9,7 @@
 mod backend;
 mod copy;
 pub(super) mod dialect;
+pub(super) mod follow_deletions;
 mod ingest;
 pub(super) mod reader;
 mod session;
@@ -310,11 +311,10 @@ pub(super) async fn open(url: &PostgresUrl) -> Result<Catalogue, CatalogueError>
     let (pool, _) = connect(url, false).await?;
     // Workers starting together all migrate: sqlx takes an advisory lock, so one does it.
     MIGRATOR.run(&pool).await.map_err(|source| CatalogueError::Migrate { catalogue: location.clone(), source })?;
-    // The stages' tables and the labels view, from their declarations.
-    let mut connection = pool.acquire().await.map_err(sql_error)?;
-    super::schema::ensure_postgres(&mut connection).await.map_err(sql_error)?;
-    drop(connection);
-    let pg = PgBackend { pool, location, limits: SessionLimits::default() };
+    let pg = PgBackend { pool, location: location.clone(), limits: SessionLimits::default() };
+    // The stages' tables, the labels view and the rollup, from their declarations.
+    super::schema::ensure(&pg).await.map_err(sql_error)?;
+    follow_deletions::ensure(&pg.pool).await.map_err(sql_error)?;
     Ok(Catalogue::with_backend(Arc::new(pg), false))
 }
 
@@ -336,10 +336,7 @@ pub(super) async fn open_for_reading(url: &PostgresUrl) -> Result<Catalogue, Cat
         Vec::new()
     };
     let complete = MIGRATOR.iter().all(|m| applied.contains(&m.version));
-    let up_to_date = complete && {
-        let mut connection = pg.pool.acquire().await.map_err(sql_error)?;
-        super::schema::postgres_up_to_date(&mut connection).await.map_err(sql_error)?
-    };
+    let up_to_date = complete && super::schema::changes_needed(&pg).await.map_err(sql_error)?.readable();
     if !up_to_date {
         let found = if exists { pg.schema_version().await.map_err(sql_error)? } else { 0 };
         return Err(super::outdated(location, found, SQLITE_SCHEMA_VERSION + known - 1, complete));

@@ -11,6 +11,7 @@ use sqlx::SqlitePool;
 
 use super::SqliteStageStore;
 use super::dialect::SQLITE;
+use super::integrity;
 use crate::catalogue::backend::Backend;
 use crate::catalogue::copy::TableCopy;
 use crate::catalogue::ingest::IngestConnection;
@@ -19,7 +20,7 @@ use crate::catalogue::rollup::{self, STALE, TRIPS_PER_REFRESH};
 use crate::catalogue::runs::Runs;
 use crate::catalogue::sql::Sql;
 use crate::catalogue::stage_store::{StageStore, StageStoreError};
-use crate::catalogue::{CatalogueError, Location, integrity, schema};
+use crate::catalogue::{CatalogueError, Location, schema};
 use crate::contract::{PendingScan, Selection, Value};
 
 /// A SQLite catalogue. `found_whole`: this command found the file whole before writing
@@ -76,8 +77,7 @@ impl Backend for SqliteBackend {
     }
 
     async fn schema_differences(&self) -> Result<Vec<String>, sqlx::Error> {
-        let mut connection = self.pool.acquire().await?;
-        schema::sqlite_differences(&mut connection).await
+        schema::differences(&self.pool).await
     }
 
     /// A file small enough to check quickly (up to 256 MiB, or `DRIVEMETA_CHECK_UP_TO_MIB`)

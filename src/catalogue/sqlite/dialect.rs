@@ -3,6 +3,7 @@
 
 use crate::catalogue::dialect::Dialect;
 use crate::catalogue::rollup::{ROLLUP, STALE};
+use crate::catalogue::schema::ViewReplacement;
 use crate::contract::SqlType;
 
 #[derive(Debug)]
@@ -93,5 +94,39 @@ impl Dialect for SqliteDialect {
 
     fn in_trip_list(&self, column: &str) -> String {
         format!("{column} IN (SELECT value FROM json_each(?1))")
+    }
+
+    fn table_columns_sql(&self) -> &'static str {
+        "SELECT name FROM pragma_table_info(?)"
+    }
+
+    fn column_details_sql(&self) -> &'static str {
+        "SELECT name, upper(type), \"notnull\" FROM pragma_table_info(?) ORDER BY cid"
+    }
+
+    fn has_index_sql(&self) -> &'static str {
+        "SELECT count(*) > 0 FROM sqlite_master WHERE type = 'index' AND name = ?"
+    }
+
+    fn has_table_sql(&self) -> &'static str {
+        "SELECT count(*) > 0 FROM sqlite_master WHERE type = 'table' AND name = ?"
+    }
+
+    /// SQLite keeps a view's SQL as written.
+    fn recorded_labels_view_sql(&self) -> &'static str {
+        "SELECT sql FROM sqlite_master WHERE type = 'view' AND name = 'labels'"
+    }
+
+    fn rollup_triggers_sql(&self) -> Option<&'static str> {
+        Some("SELECT name FROM sqlite_master WHERE type = 'trigger' AND name LIKE ? ESCAPE '\\'")
+    }
+
+    /// SQLite has no `CREATE OR REPLACE VIEW`; nothing else depends on a view there.
+    fn replace_labels_view(&self, wanted: &str) -> ViewReplacement {
+        ViewReplacement {
+            first_try: None,
+            otherwise: vec!["DROP VIEW IF EXISTS labels".into(), wanted.to_string()],
+            record: Vec::new(),
+        }
     }
 }

@@ -16,6 +16,8 @@ mod claims;
 mod copy;
 pub(super) mod dialect;
 mod ingest;
+pub(super) mod integrity;
+pub(super) mod lock;
 pub(super) mod open;
 pub(super) mod reader;
 mod runs;

@@ -13,8 +13,8 @@ use sqlx::SqlitePool;
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
 
 use super::SqliteBackend;
-use super::reader;
-use crate::catalogue::{APPLICATION_ID, Catalogue, CatalogueError, Location, integrity, lock, outdated, schema};
+use super::{integrity, lock, reader};
+use crate::catalogue::{APPLICATION_ID, Catalogue, CatalogueError, Location, outdated, schema};
 
 static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");
 
@@ -84,12 +84,9 @@ pub(in crate::catalogue) async fn open_for_reading(path: &Path) -> Result<Catalo
         let version = env!("CARGO_PKG_VERSION");
         return Err(CatalogueError::TooNew { catalogue: location, found, known, version });
     }
-    let mut connection = backend.pool.acquire().await.map_err(error)?;
-    let changes = schema::sqlite_changes(&mut connection).await.map_err(error)?;
-    drop(connection);
     // A declared index it lacks only makes a listing slower: read it as it is (the next
     // writing command adds the index).
-    let outdated_tables = !changes.needed.is_empty();
+    let outdated_tables = !schema::changes_needed(&backend.pool).await.map_err(error)?.readable();
     if found < known || outdated_tables {
         return Err(outdated(location, found, known, outdated_tables));
     }
@@ -177,9 +174,8 @@ async fn migrate(backend: &SqliteBackend) -> Result<(), CatalogueError> {
             Err(source) => return Err(CatalogueError::Migrate { catalogue: location.clone(), source }),
         }
     }
-    // The stages' tables and the labels view, from their declarations.
-    let mut connection = pool.acquire().await.map_err(error)?;
-    schema::ensure_sqlite(&mut connection).await.map_err(error)
+    // The stages' tables, the labels view and the rollup, from their declarations.
+    schema::ensure(pool).await.map_err(error)
 }
 
 /// How often a migration that lost a race with another process is tried (about 8 s in all).

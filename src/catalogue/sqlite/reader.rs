@@ -12,13 +12,13 @@ use crate::contract::ValueRef;
 pub(in crate::catalogue) fn open_sqlite_read_only(path: &Path) -> rusqlite::Result<rusqlite::Connection> {
     use rusqlite::OpenFlags;
     let flags = OpenFlags::SQLITE_OPEN_READ_ONLY | OpenFlags::SQLITE_OPEN_NO_MUTEX;
-    if crate::catalogue::integrity::writable(path) || crate::catalogue::integrity::wal_waiting(path) {
+    if super::integrity::writable(path) || super::integrity::wal_waiting(path) {
         let connection = rusqlite::Connection::open_with_flags(path, flags)?;
         // Reading the WAL's index may need its `-shm` made first, which a full disk refuses:
         // where no WAL waits, nothing has the file open in WAL mode, and immutable reads it.
         match connection.query_row("SELECT count(*) FROM sqlite_master", [], |_| Ok(())) {
             Ok(()) => return Ok(connection),
-            Err(error) if crate::catalogue::integrity::wal_waiting(path) => return Err(error),
+            Err(error) if super::integrity::wal_waiting(path) => return Err(error),
             Err(_) => drop(connection),
         }
     }

@@ -9,10 +9,17 @@ use rusqlite::{TransactionBehavior, params};
 
 use super::Inner;
 use crate::catalogue::now_text;
-use crate::catalogue::outcomes::{BatchWrites, UPSERT_FAILURE};
+use crate::catalogue::outcomes::{BatchWrites, UPSERT_FAILURE, WrongWidth};
 use crate::catalogue::rollup::{CellDeltas, CellKey, STALE};
 use crate::catalogue::stage_store::StageStoreError;
 use crate::contract::{Aggregate, Frame, FrameOutcome, StageTable, Value, Written};
+
+/// A row of the wrong width, as rusqlite's error for a value it could not bind.
+impl From<WrongWidth> for rusqlite::Error {
+    fn from(error: WrongWidth) -> Self {
+        rusqlite::Error::ToSqlConversionFailure(Box::new(error))
+    }
+}
 
 /// Rows per multi-row upsert. SQLite's per-statement work (step, reset, halt) is paid once
 /// per this many rows instead of once per row; 32 rows of the widest table stay far below

@@ -115,7 +115,7 @@ pub(crate) fn quick_check_up_to() -> u64 {
 
 /// What to do about a damaged SQLite catalogue, for an error whose SQLite code says damage;
 /// empty for any other error, and on PostgreSQL (whose error codes are not SQLite's).
-pub(crate) fn damage_hint(error: &sqlx::Error, catalogue: &super::Location) -> String {
+pub(crate) fn damage_hint(error: &sqlx::Error, catalogue: &crate::catalogue::Location) -> String {
     match catalogue.sqlite_file() {
         Some(path) if is_damage(error) => format!(
             " (the catalogue file is damaged; this command's changes were not kept. Restore it from a backup, or \
