@@ -7,7 +7,7 @@
 //! A third backend (DuckDB, ClickHouse) is one new module that implements this trait and the
 //! ones it hands out ([`Sql`], [`Runs`], [`StageStore`], [`PendingScan`], [`IngestConnection`],
 //! [`TableCopy`], and the reader's [`super::reader::ReadConnection`]), plus its arm in the
-//! openers (`Catalogue::open*`, `CatalogueReader::open`) and in [`super::Dialect`] for its DDL.
+//! openers (`Catalogue::open*`, `CatalogueReader::open`) and [`super::dialect::Dialect`] for its DDL.
 
 use std::path::Path;
 use std::sync::Arc;
@@ -15,10 +15,11 @@ use std::time::Duration;
 
 use super::copy::TableCopy;
 use super::ingest::IngestConnection;
-use super::postgres::{SessionLimits, WorkerRecord};
 use super::runs::Runs;
+use super::session::SessionLimits;
 use super::sql::Sql;
 use super::stage_store::{StageStore, StageStoreError};
+use super::status::WorkerRecord;
 use super::{CatalogueError, Location};
 use crate::contract::{PendingScan, Selection, Value};
 use crate::weather::store::Claim;

@@ -6,7 +6,7 @@
 
 use crate::contract::{FrameOutcome, StageTable, Value, Written};
 
-/// The failure row upsert, in SQLite's placeholders (through [`super::Dialect::sql`] on
+/// The failure row upsert, in SQLite's placeholders (through [`super::dialect::Dialect::sql`] on
 /// PostgreSQL). Attempts add up while the configuration stays the same and start again
 /// when it changes. Parameters: ?1 frame, ?2 stage, ?3 configuration, ?4 retryable, ?5 the
 /// reason, ?6 now, ?7 run, ?8 the attempts it counts.

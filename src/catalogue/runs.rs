@@ -2,7 +2,7 @@
 //! host and a heartbeat (many workers on many hosts share the catalogue), SQLite's are alone
 //! under the run lock. Each backend implements [`Runs`] in its module; [`super::Catalogue`]
 //! calls it through one accessor. Runs' SQL that reads the same in both dialects (stage
-//! configurations, counts) is written once with `on_either_pool!` instead.
+//! configurations, counts) is written once over [`super::sql::Sql`] instead.
 
 use std::time::Duration;
 
@@ -21,4 +21,14 @@ pub(super) trait Runs: Send + Sync {
     /// The ingests recorded as running whose process is gone (read only); `silence`: how long
     /// an ingest of another host may record nothing before it counts as gone.
     async fn dead_ingests(&self, silence: Duration) -> Result<Vec<i64>, sqlx::Error>;
+}
+
+/// This machine's name (for `status`), from the kernel.
+pub(super) fn host_name() -> String {
+    std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .map(|name| name.trim().to_string())
+        .ok()
+        .filter(|name| !name.is_empty())
+        .or_else(|| std::env::var("HOSTNAME").ok())
+        .unwrap_or_else(|| "unknown".into())
 }

@@ -37,7 +37,7 @@ impl From<StageStoreError> for StoreError {
     fn from(error: StageStoreError) -> StoreError {
         let connection_lost = match &error {
             StageStoreError::Sqlite { .. } => false,
-            StageStoreError::Postgres { source, .. } => super::postgres::is_connection_loss(source),
+            StageStoreError::Postgres { source, .. } => super::session::is_connection_loss(source),
         };
         StoreError { message: error.to_string(), connection_lost }
     }

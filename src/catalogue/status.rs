@@ -1,7 +1,7 @@
 //! What the catalogue holds and how far each stage has got: the numbers behind `status`.
 
 use super::sql::params;
-use super::{Catalogue, CatalogueError, WorkerRecord};
+use super::{Catalogue, CatalogueError};
 use crate::contract::Selection;
 
 #[derive(Debug, Clone, serde::Serialize)]
@@ -97,6 +97,28 @@ pub struct RunRecord {
     pub pid: i64,
     pub processed: i64,
     pub failed: i64,
+}
+
+/// A worker as `status` shows it: a `run` that is running, where, and how far it got.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct WorkerRecord {
+    pub run_id: i64,
+    pub host: Option<String>,
+    pub pid: i64,
+    pub stage: Option<String>,
+    pub started_at: String,
+    /// Seconds since its last heartbeat.
+    pub heartbeat_age_s: Option<f64>,
+    pub processed: i64,
+    pub failed: i64,
+    /// Batches (leases) it holds now.
+    pub leased: i64,
+    /// Its lease (`run.lease_s` of its configuration, recorded by its heartbeats): a live
+    /// worker beats every third of it.
+    pub lease_s: Option<f64>,
+    /// Whether its heartbeat is within its lease: otherwise it is gone (killed, or cut off),
+    /// and the others take its batches when its leases run out.
+    pub alive: bool,
 }
 
 #[derive(Debug, Clone, serde::Serialize)]

@@ -12,7 +12,7 @@
 //! the ledger still holds the limits across the runs of a day.
 //!
 //! Both databases are reached through the catalogue's pool, with the SQL written once where
-//! the dialects agree (placeholders aside, see [`super::Dialect`]).
+//! the dialects agree (placeholders aside, see [`super::sql`]).
 
 use std::time::Duration;
 
@@ -44,7 +44,7 @@ pub struct WeatherCache {
 impl Catalogue {
     pub fn weather_cache(&self) -> WeatherCache {
         let started = chrono::Utc::now().timestamp_micros();
-        let holder = format!("{}/{}/{started}", super::postgres::host_name(), std::process::id());
+        let holder = format!("{}/{}/{started}", super::runs::host_name(), std::process::id());
         WeatherCache { catalogue: self.clone(), holder }
     }
 }
@@ -125,7 +125,7 @@ impl WeatherCache {
     fn error(&self, error: sqlx::Error) -> WeatherCacheError {
         WeatherCacheError {
             catalogue: self.catalogue.location().clone(),
-            connection_lost: super::postgres::is_connection_loss(&error),
+            connection_lost: super::session::is_connection_loss(&error),
             message: super::sql_text(&error),
         }
     }

@@ -5,16 +5,18 @@
 use std::sync::Arc;
 use std::time::Duration;
 
+use super::PgBackend;
 use super::dialect::POSTGRES;
 use super::stage_store::{PgPendingScan, PgStageStore};
-use super::{PgBackend, SessionLimits, WorkerRecord};
 use crate::catalogue::backend::Backend;
 use crate::catalogue::copy::TableCopy;
 use crate::catalogue::ingest::IngestConnection;
 use crate::catalogue::rollup::{self, STALE, TRIPS_PER_REFRESH};
 use crate::catalogue::runs::Runs;
+use crate::catalogue::session::SessionLimits;
 use crate::catalogue::sql::Sql;
 use crate::catalogue::stage_store::{StageStore, StageStoreError};
+use crate::catalogue::status::WorkerRecord;
 use crate::catalogue::{CatalogueError, Location, schema};
 use crate::contract::{PendingScan, Selection, Value};
 use crate::weather::store::Claim;

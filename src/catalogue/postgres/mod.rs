@@ -17,8 +17,7 @@ mod sql;
 pub(super) mod stage_store;
 mod weather_claims;
 
-pub use session::SessionLimits;
-pub(super) use session::{begin_bounded, is_connection_loss, retrying};
+pub(super) use session::{begin_bounded, retrying};
 
 use std::time::Duration;
 
@@ -28,7 +27,9 @@ use sqlx::{ConnectOptions, PgConnection, Row};
 use std::sync::Arc;
 
 use super::location::{Location, PostgresUrl};
-use super::runs::Runs;
+use super::runs::{Runs, host_name};
+use super::session::SessionLimits;
+use super::status::WorkerRecord;
 use super::{Catalogue, CatalogueError, now_text};
 
 static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations_pg");
@@ -45,28 +46,6 @@ pub(super) struct PgBackend {
     pub(super) location: Location,
     /// How long this process's transactions, statements and reconnections may take.
     pub(super) limits: SessionLimits,
-}
-
-/// A worker as `status` shows it: a `run` that is running, where, and how far it got.
-#[derive(Debug, Clone, serde::Serialize)]
-pub struct WorkerRecord {
-    pub run_id: i64,
-    pub host: Option<String>,
-    pub pid: i64,
-    pub stage: Option<String>,
-    pub started_at: String,
-    /// Seconds since its last heartbeat.
-    pub heartbeat_age_s: Option<f64>,
-    pub processed: i64,
-    pub failed: i64,
-    /// Batches (leases) it holds now.
-    pub leased: i64,
-    /// Its lease (`run.lease_s` of its configuration, recorded by its heartbeats): a live
-    /// worker beats every third of it.
-    pub lease_s: Option<f64>,
-    /// Whether its heartbeat is within its lease: otherwise it is gone (killed, or cut off),
-    /// and the others take its batches when its leases run out.
-    pub alive: bool,
 }
 
 /// How long the first connection to the server may take.
@@ -495,16 +474,6 @@ pub(super) async fn share_stage_writes_lock(connection: &mut PgConnection) -> Re
         .execute(connection)
         .await
         .map(drop)
-}
-
-/// This machine's name (for `status`), from the kernel.
-pub(super) fn host_name() -> String {
-    std::fs::read_to_string("/proc/sys/kernel/hostname")
-        .map(|name| name.trim().to_string())
-        .ok()
-        .filter(|name| !name.is_empty())
-        .or_else(|| std::env::var("HOSTNAME").ok())
-        .unwrap_or_else(|| "unknown".into())
 }
 
 #[cfg(test)]

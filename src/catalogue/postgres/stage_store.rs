@@ -25,7 +25,7 @@
 //! in a run are not claimed again by it (later runs retry them, as on SQLite).
 //!
 //! Every claim and write runs in a transaction whose idle time, statements and unacknowledged
-//! sends the server bounds ([`super::SessionLimits`]), so a worker stopped or cut off inside
+//! sends the server bounds ([`crate::catalogue::SessionLimits`]), so a worker stopped or cut off inside
 //! one frees its locks within about a lease; lost connections are retried with backoff for
 //! `run.reconnect_s`.
 
@@ -36,10 +36,10 @@ use std::time::Duration;
 use sqlx::postgres::PgPool;
 use sqlx::{PgConnection, Row};
 
-use super::SessionLimits;
 use super::dialect::POSTGRES;
 use crate::catalogue::dialect::Dialect;
 use crate::catalogue::outcomes::{BatchWrites, UPSERT_FAILURE};
+use crate::catalogue::session::SessionLimits;
 use crate::catalogue::stage_store::{ClaimedFrame, StageStore, StageStoreError};
 use crate::catalogue::{Location, now_text};
 use crate::contract::Selection;
