@@ -80,7 +80,7 @@ pub(super) trait Backend: Send + Sync + std::fmt::Debug {
     async fn check(&self, _quick: bool, _limit: u32) -> Result<Vec<String>, CatalogueError> {
         Err(CatalogueError::SqliteOnly {
             what: "`catalogue check`",
-            hint: "run it on a SQLite catalogue (a server checks its own storage: see amcheck for PostgreSQL)",
+            hint: "run it on a SQLite catalogue (`drivemeta catalogue copy` moves one between the two)",
         })
     }
 

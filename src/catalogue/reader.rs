@@ -13,8 +13,10 @@ use crate::contract::ValueRef;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ReadError {
+    /// A SQLite file's error: `message` is the database's own words (for a query it refused,
+    /// without the statement), `source` the SQLite library's error, which only `sqlite` knows.
     #[error("catalogue {catalogue}: {source}")]
-    Sqlite { catalogue: Location, source: rusqlite::Error },
+    Sqlite { catalogue: Location, message: String, source: Box<dyn std::error::Error + Send + Sync> },
     #[error("catalogue {catalogue}: {}", super::sql_text(source))]
     Postgres { catalogue: Location, source: sqlx::Error },
     #[error("catalogue {catalogue}: {why}")]
@@ -27,8 +29,7 @@ impl ReadError {
     /// The database's own message (for a query it refused).
     pub fn database_message(&self) -> String {
         match self {
-            ReadError::Sqlite { source: rusqlite::Error::SqlInputError { msg, .. }, .. } => msg.clone(),
-            ReadError::Sqlite { source, .. } => source.to_string(),
+            ReadError::Sqlite { message, .. } => message.clone(),
             ReadError::Postgres { source: sqlx::Error::Database(error), .. } => error.message().to_string(),
             ReadError::Postgres { source, .. } => source.to_string(),
             other => other.to_string(),

@@ -264,7 +264,7 @@ pub(super) async fn ensure(sql: &dyn Sql) -> Result<(), sqlx::Error> {
     if changes_needed(sql).await?.is_empty() {
         return Ok(());
     }
-    let mut transaction = sql.begin("drivemeta schema").await?;
+    let mut transaction = sql.begin_unbounded("drivemeta schema").await?;
     let Changes { tables, indexes, view, rollup } = changes(&look(&mut transaction, dialect).await?, dialect);
     // In this order: an index may cover a column added just before.
     for statement in tables.iter().chain(&indexes) {

@@ -189,6 +189,11 @@ pub(crate) trait Sql: Send + Sync {
     /// held until the transaction ends; SQLite takes its one write lock at the start instead.
     async fn begin(&self, lock: &str) -> Result<Box<dyn Transaction>, sqlx::Error>;
 
+    /// [`Sql::begin`] for changing the schema: the same lock, but no limit on how long a
+    /// statement may take or wait (an index made over a large table, an `ALTER TABLE` that
+    /// waits for the workers' statements to end).
+    async fn begin_unbounded(&self, lock: &str) -> Result<Box<dyn Transaction>, sqlx::Error>;
+
     /// The first row of a query, if any.
     async fn fetch_optional(&self, sql: &str, params: &[Param<'_>]) -> Result<Option<Row>, sqlx::Error> {
         Ok(self.fetch_all(sql, params).await?.into_iter().next())

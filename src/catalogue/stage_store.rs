@@ -27,8 +27,9 @@ pub struct ClaimedFrame {
 
 #[derive(Debug, thiserror::Error)]
 pub enum StageStoreError {
+    /// A SQLite file's error (its source is the SQLite library's, which only `sqlite` knows).
     #[error("catalogue {path}: {source}")]
-    Sqlite { path: PathBuf, source: rusqlite::Error },
+    Sqlite { path: PathBuf, source: Box<dyn std::error::Error + Send + Sync> },
     #[error("catalogue {catalogue}: {}", super::sql_text(source))]
     Postgres { catalogue: Location, source: sqlx::Error },
 }

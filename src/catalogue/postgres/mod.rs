@@ -293,6 +293,9 @@ pub(super) async fn open(url: &PostgresUrl) -> Result<Catalogue, CatalogueError>
     let pg = PgBackend { pool, location: location.clone(), limits: SessionLimits::default() };
     // The stages' tables, the labels view and the rollup, from their declarations.
     super::schema::ensure(&pg).await.map_err(sql_error)?;
+    // In a transaction of its own after the schema's: it is looked at again by every open,
+    // so a process killed between the two leaves at most a new, empty stage table outside the
+    // trigger's list, until the next open.
     follow_deletions::ensure(&pg.pool).await.map_err(sql_error)?;
     Ok(Catalogue::with_backend(Arc::new(pg), false))
 }

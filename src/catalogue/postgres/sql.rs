@@ -50,6 +50,13 @@ fn row_values(row: &sqlx::postgres::PgRow) -> Result<Row, sqlx::Error> {
         .map(Row)
 }
 
+/// `sql` as PostgreSQL runs it: SQLite's placeholders as `$N` where it has parameters; as
+/// written where it has none (DDL, a function's body, a recorded definition), which no
+/// rewriting could then touch by mistake.
+fn statement(sql: &str, params: &[Param<'_>]) -> sqlx::AssertSqlSafe<String> {
+    if params.is_empty() { sqlx::AssertSqlSafe(sql.to_string()) } else { POSTGRES.sql(sql) }
+}
+
 /// Bounds the transaction by the session's limits and takes the lock, in one round trip.
 const BOUNDED_AND_LOCKED: &str = "SELECT set_config('idle_in_transaction_session_timeout', $1, true),
                                          set_config('statement_timeout', $2, true), pg_advisory_xact_lock(hashtext($3))";
@@ -61,13 +68,19 @@ impl Sql for PgBackend {
     }
 
     async fn execute(&self, sql: &str, params: &[Param<'_>]) -> Result<u64, sqlx::Error> {
-        let query = bind_params(sqlx::query(POSTGRES.sql(sql)), params);
+        let query = bind_params(sqlx::query(statement(sql, params)), params);
         Ok(query.execute(&self.pool).await?.rows_affected())
     }
 
     async fn fetch_all(&self, sql: &str, params: &[Param<'_>]) -> Result<Vec<Row>, sqlx::Error> {
-        let query = bind_params(sqlx::query(POSTGRES.sql(sql)), params);
+        let query = bind_params(sqlx::query(statement(sql, params)), params);
         query.fetch_all(&self.pool).await?.iter().map(row_values).collect()
+    }
+
+    async fn begin_unbounded(&self, lock: &str) -> Result<Box<dyn Transaction>, sqlx::Error> {
+        let mut transaction = self.pool.begin().await?;
+        super::advisory_xact_lock(&mut transaction, lock).await?;
+        Ok(Box::new(PgTransaction(transaction)))
     }
 
     async fn begin(&self, lock: &str) -> Result<Box<dyn Transaction>, sqlx::Error> {
@@ -87,12 +100,12 @@ struct PgTransaction(sqlx::Transaction<'static, sqlx::Postgres>);
 #[async_trait::async_trait]
 impl Transaction for PgTransaction {
     async fn execute(&mut self, sql: &str, params: &[Param<'_>]) -> Result<u64, sqlx::Error> {
-        let query = bind_params(sqlx::query(POSTGRES.sql(sql)), params);
+        let query = bind_params(sqlx::query(statement(sql, params)), params);
         Ok(query.execute(&mut *self.0).await?.rows_affected())
     }
 
     async fn fetch_all(&mut self, sql: &str, params: &[Param<'_>]) -> Result<Vec<Row>, sqlx::Error> {
-        let query = bind_params(sqlx::query(POSTGRES.sql(sql)), params);
+        let query = bind_params(sqlx::query(statement(sql, params)), params);
         query.fetch_all(&mut *self.0).await?.iter().map(row_values).collect()
     }
 

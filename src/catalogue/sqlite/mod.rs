@@ -84,7 +84,7 @@ struct Inner {
 
 impl Inner {
     fn error(&self, source: rusqlite::Error) -> StageStoreError {
-        StageStoreError::Sqlite { path: self.path.clone(), source }
+        StageStoreError::Sqlite { path: self.path.clone(), source: source.into() }
     }
 }
 
@@ -110,7 +110,7 @@ impl SqliteStageStore {
             Ok((reader, writer, writer_data_version, horizon))
         };
         let (reader, writer, writer_data_version, horizon) =
-            open().map_err(|source| StageStoreError::Sqlite { path: path.clone(), source })?;
+            open().map_err(|source| StageStoreError::Sqlite { path: path.clone(), source: source.into() })?;
         Ok(SqliteStageStore {
             inner: Arc::new(Inner {
                 claim_sql: claims::claim_sql(&selection, false),

@@ -38,8 +38,7 @@ pub(in crate::catalogue) fn open_sqlite_read_only(path: &Path) -> rusqlite::Resu
 
 /// Opens the file at `path` for the reader.
 pub(in crate::catalogue) fn open(path: &Path, location: &Location) -> Result<Box<dyn ReadConnection>, ReadError> {
-    let connection =
-        open_sqlite_read_only(path).map_err(|source| ReadError::Sqlite { catalogue: location.clone(), source })?;
+    let connection = open_sqlite_read_only(path).map_err(|source| read_error(location.clone(), source))?;
     Ok(Box::new(SqliteReader { connection, location: location.clone() }))
 }
 
@@ -55,13 +54,13 @@ impl ReadConnection for SqliteReader {
 
     fn check(&mut self, sql: &str) -> Result<(), ReadError> {
         let catalogue = self.location.clone();
-        self.connection.prepare(sql).map(drop).map_err(|source| ReadError::Sqlite { catalogue, source })
+        self.connection.prepare(sql).map(drop).map_err(|source| read_error(catalogue, source))
     }
 
     fn for_each_row(&mut self, sql: &str, each: &mut dyn FnMut(&[ValueRef<'_>]) -> bool) -> Result<(), ReadError> {
         let catalogue = self.location.clone();
         let connection = &mut self.connection;
-        let sqlite = |source| ReadError::Sqlite { catalogue: catalogue.clone(), source };
+        let sqlite = |source| read_error(catalogue.clone(), source);
         let mut statement = connection.prepare(sql).map_err(sqlite)?;
         let columns = statement.column_count();
         let mut rows = statement.query([]).map_err(sqlite)?;
@@ -74,6 +73,16 @@ impl ReadConnection for SqliteReader {
         }
         Ok(())
     }
+}
+
+/// The reader's error for SQLite's: the database's own message kept apart (a refused query's,
+/// without the statement).
+fn read_error(catalogue: Location, source: rusqlite::Error) -> ReadError {
+    let message = match &source {
+        rusqlite::Error::SqlInputError { msg, .. } => msg.clone(),
+        other => other.to_string(),
+    };
+    ReadError::Sqlite { catalogue, message, source: source.into() }
 }
 
 /// A SQLite cell as drivemeta's value reference (the same five kinds).

@@ -47,6 +47,11 @@ impl Sql for SqlitePool {
     async fn begin(&self, _lock: &str) -> Result<Box<dyn Transaction>, sqlx::Error> {
         Ok(Box::new(SqliteTransaction(self.begin_with("BEGIN IMMEDIATE").await?)))
     }
+
+    /// SQLite bounds nothing: the same as [`Sql::begin`].
+    async fn begin_unbounded(&self, lock: &str) -> Result<Box<dyn Transaction>, sqlx::Error> {
+        Sql::begin(self, lock).await
+    }
 }
 
 struct SqliteTransaction(sqlx::Transaction<'static, sqlx::Sqlite>);
