@@ -2,7 +2,7 @@
 //! live with what they configure (a stage's section in its module, the LiDAR depth gate in
 //! `lidar::depth_gate`); this is the error they share, so that a caller can tell which key
 //! is wrong without reading the message; and how a section's paths are read
-//! ([`resolve_relative`]).
+//! (`resolve_relative`).
 
 use std::path::{Path, PathBuf};
 

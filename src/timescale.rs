@@ -5,7 +5,7 @@
 //! that, like POSIX time, do not count leap seconds. GPS time (Pit30M's clock) counts them, so
 //! converting needs the leap-second table below. Solar geometry needs two more scales:
 //! TT (uniform, for the ephemeris) and UT1 (the Earth's rotation angle); `TT - UT1` comes from
-//! the IERS EOP C04 series in [`delta_t_table`].
+//! the IERS EOP C04 series in `delta_t_table`.
 
 mod delta_t_table;
 

@@ -1,8 +1,10 @@
-//! The catalogue: the SQLite file (or PostgreSQL database, `postgres`) that holds frames,
-//! stage results, failures and runs. All SQL lives under this module; the rest of drivemeta
-//! talks to [`Catalogue`] and, for a stage run, to a [`StageStore`] and does not know which
-//! database it is. Each backend's claims and writer are in its own module (`sqlite`,
-//! `postgres`); what they share is in `selection` and `outcomes`.
+//! The catalogue: the SQLite file (or PostgreSQL database) that holds frames, stage results,
+//! failures and runs. All SQL lives under this module; the rest of drivemeta talks to
+//! [`Catalogue`] and, for a stage run, to a [`StageStore`] and does not know which database
+//! it is. Each database is a backend (`sqlite`, `postgres`) that implements one interface,
+//! `backend::Backend`, whole; what reads the same in both is written once over it (`sql` for
+//! statements, `dialect` for DDL): this module's stage configurations and runs, `status`,
+//! `models`, `calibrations`, `weather_cache`, `schema`, `rollup`, `selection`, `outcomes`.
 //!
 //! Opening checks that the file is a drivemeta catalogue this version understands before
 //! touching it, then applies the embedded migrations (`migrations/`). Connections use WAL
@@ -218,7 +220,7 @@ impl Catalogue {
 
     /// Before a command writes: a SQLite catalogue small enough to check quickly (up to
     /// 256 MiB, or `DRIVEMETA_CHECK_UP_TO_MIB`) must pass `PRAGMA quick_check`, unless it is
-    /// exactly as the last command that found it whole left it ([`sqlite::integrity::Seal`]); a larger
+    /// exactly as the last command that found it whole left it (its seal, `sqlite::integrity::Seal`); a larger
     /// one is checked on demand (`drivemeta catalogue check`), since its check reads every page.
     pub async fn check_before_writing(&self) -> Result<(), CatalogueError> {
         self.backend.check_before_writing().await
@@ -279,7 +281,7 @@ impl Catalogue {
     }
 
     /// Recomputes the `label_cells` cells of the trips that writes left stale (see
-    /// [`rollup`]); returns how many trips it recomputed. Commands that write call it before
+    /// `rollup`); returns how many trips it recomputed. Commands that write call it before
     /// they end; until then (or after a kill) `label_cells` computes those trips' cells at
     /// query time, so its answers never depend on it.
     pub async fn refresh_cells(&self) -> Result<u64, CatalogueError> {

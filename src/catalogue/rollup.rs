@@ -16,7 +16,7 @@
 //! 1 µs a row, 15-30 % of a stage's write path): `catalogue cells --all` recomputes them.
 //! On PostgreSQL, statement triggers list every written trip as stale (workers write in
 //! parallel, and a stored cell that adds up concurrent deltas would need a lock per cell).
-//! [`refresh`] recomputes the stale trips' cells at the end of each writing command: its
+//! The refresh ([`super::backend::Backend::refresh_cells`]) recomputes the stale trips' cells at the end of each writing command: its
 //! cost follows the frames that changed, never the catalogue's size.
 
 use std::collections::HashMap;
@@ -201,7 +201,7 @@ fn create_triggers_sql(dialect: &dyn Dialect) -> Vec<String> {
 /// Everything the rollup consists of, in creation order: what a catalogue has when its
 /// rollup is the declarations' (compared as text on opening, see
 /// [`super::schema`]). Creating it lists every trip as stale, so that the first
-/// [`refresh`] computes all cells.
+/// refresh ([`super::backend::Backend::refresh_cells`]) computes all cells.
 pub(super) fn create_sql(dialect: &dyn Dialect) -> Vec<String> {
     let mut statements = vec![create_rollup_sql(dialect)];
     statements.extend(create_stale_sql(dialect));

@@ -35,6 +35,8 @@ pub struct ExportArgs {
     /// Write a hive-partitioned folder of Parquet files instead of one file: `trip`
     /// (trip_id=<id>/) or `month` (year=<yyyy>/month=<m>/), read as one dataset by DuckDB,
     /// Polars, pyarrow and pandas, which then open only the partitions a filter names.
+    // The text is `--help`'s, where `<id>` is a placeholder, not HTML.
+    #[allow(rustdoc::invalid_html_tags)]
     #[arg(long, value_enum, value_name = "KEY")]
     pub partition_by: Option<PartitionBy>,
 }

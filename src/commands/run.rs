@@ -51,7 +51,7 @@ impl clap::builder::TypedValueParser for StageName {
 pub struct RunArgs {
     /// Stages to run, comma-separated, in any order (they run in pipeline order): sun,
     /// weather, image, lidar, quality. Default: the config file's `run.stages`, else every
-    /// stage that is configured (sun always, weather once [weather] names its providers,
+    /// stage that is configured (sun always, weather once `[weather]` names its providers,
     /// image and lidar once they have a model; quality only when named).
     #[arg(long, value_delimiter = ',', value_parser = StageName, hide_possible_values = true)]
     pub stages: Vec<String>,

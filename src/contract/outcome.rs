@@ -8,7 +8,7 @@ use super::Value;
 /// What became of one frame.
 #[derive(Debug, Clone, PartialEq)]
 pub enum FrameOutcome {
-    /// The row, values in the order of [`StageTable::columns`].
+    /// The row, values in the order of its [`super::StageTable`]'s `columns`.
     Done { frame_id: i64, values: Vec<Value> },
     /// The frame could not be annotated; `retryable` says whether trying again can help
     /// (a timeout can; a corrupt file cannot).

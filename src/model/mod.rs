@@ -1,4 +1,4 @@
-//! Models are data: an ONNX file plus a [card](card) saying how to feed it and read it.
+//! Models are data: an ONNX file plus a [card] saying how to feed it and read it.
 //!
 //! [`LoadedModel`] is a checked model ready for frames: its card, its file's sha256 (recorded
 //! with every result), and a pool of ONNX Runtime sessions, one per worker thread, so that
@@ -6,7 +6,7 @@
 //! take `&mut Session`). [`LoadedModel::segment_frames`] turns decoded frames into per-class
 //! pixel shares, stacking up to `inputs_per_call` model inputs (frames, or a frame's
 //! windows) on the batch axis of one session call; reading each input's part of the outputs
-//! is [`outputs`], and everything after the model's raw outputs is the pure code in
+//! is `outputs`, and everything after the model's raw outputs is the pure code in
 //! [`vision`](crate::vision).
 
 pub mod card;

@@ -88,7 +88,7 @@ impl Leaders {
 }
 
 /// A thumbnail as a `data:` URL, or why there is none. A decoder that panics on a hostile
-/// file costs that thumbnail, not the report (as [`crate::stage::guarded`] does for a frame).
+/// file costs that thumbnail, not the report (as [`crate::contract::guarded`] does for a frame).
 pub fn thumbnail(path: &Path, limits: &InputLimits) -> Result<String, String> {
     match std::panic::catch_unwind(|| make_thumbnail(path, limits)) {
         Ok(made) => made,

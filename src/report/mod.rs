@@ -7,7 +7,7 @@
 //!
 //! Labels come from the stages' declarations ([`crate::stage::tables`]): a new stage's
 //! labels appear without touching the report. One streaming pass over `labels` fills
-//! everything in bounded memory (a [`Distribution`](distribution::Distribution) per label,
+//! everything in bounded memory (a [`distribution::Distribution`] per label,
 //! a bounded map sample, a few extreme frames per kind), so the cost grows linearly and
 //! memory stays flat with the catalogue.
 
@@ -105,7 +105,7 @@ struct LabelTally {
     label: Label,
     stage: &'static str,
     tally: Tally,
-    /// For angles ([`crate::stage::Shown::circular`]): their directions summed.
+    /// For angles ([`crate::contract::Shown::circular`]): their directions summed.
     circular: Option<Circular>,
 }
 

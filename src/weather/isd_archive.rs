@@ -1,6 +1,6 @@
 //! NOAA ISD global-hourly over HTTP: the station list (`isd-history.csv`) and one CSV per
 //! station and year (`/data/global-hourly/access/YEAR/STATION.csv`), downloaded on demand
-//! into a cache folder and then read like [`IsdFiles`](super::providers::IsdFiles).
+//! into a cache folder and then read like [`super::providers::IsdFiles`].
 //!
 //! For each batch the stage calls [`IsdArchive::prepare`] with the frames' places and times:
 //! for each, the stations active then within `max_distance_km` are tried nearest first until

@@ -1,5 +1,9 @@
 //! The catalogue in PostgreSQL: opening and migrating it (`migrations_pg/`), runs with their
-//! host and heartbeat, stage configurations, ingest, and the workers `status` shows.
+//! host and heartbeat, and the workers `status` shows; its [`super::backend::Backend`]
+//! (`backend`), its SQL and DDL (`sql`, `dialect`, `follow_deletions`), sessions bounded by
+//! the worker's limits (`session`), ingest, copy and the reader's session (`ingest`, `copy`,
+//! `reader`), leased stage claims (`stage_store`) and the weather cache's claims
+//! (`weather_claims`).
 //!
 //! Many `drivemeta run` processes on many hosts share one PostgreSQL catalogue; there is no
 //! run lock. Each run is a worker: it claims frames with leases (`stage_store`) and keeps

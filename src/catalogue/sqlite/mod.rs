@@ -1,5 +1,9 @@
-//! SQLite's side of a stage run ([`SqliteStageStore`]): claims after the run's cursor
-//! (`claims`) and the batch writer (`writer`), each on its own connection, in blocking threads.
+//! The catalogue in a SQLite file: its [`super::backend::Backend`] (`backend`), opening and
+//! migrating it (`open`), its integrity checks and run lock (`integrity`, `lock`), its SQL
+//! and DDL (`sql`, `dialect`), ingest, copy and the reader's connection (`ingest`, `copy`,
+//! `reader`), the record of runs (`runs`); and here, its side of a stage run
+//! ([`SqliteStageStore`]): claims after the run's cursor (`claims`) and the batch writer
+//! (`writer`), each on its own connection, in blocking threads.
 //!
 //! These two are the hot path (every frame crosses them twice), so they use rusqlite on the
 //! same SQLite library as sqlx: sqlx's SQLite driver copies every value and hands each row

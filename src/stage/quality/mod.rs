@@ -5,7 +5,7 @@
 //!
 //! It is the first stage built on the declared tables: this module, its table in
 //! [`crate::stage::TABLES`] and its builder in [`crate::pipeline::STAGES`] are all it adds;
-//! the catalogue makes its table and its `labels` columns from [`QUALITY_TABLE`]. Glare against the sun's position is a join in SQL
+//! the catalogue makes its table and its `labels` columns from `QUALITY_TABLE`. Glare against the sun's position is a join in SQL
 //! (`glare_pct > 0 AND sun_in_fov`, docs/queries.sql: `sun_glare_frames`).
 
 pub mod measure;
