@@ -4,10 +4,13 @@
 //! configurations, models, calibrations, the weather cache, the rollup's upkeep) is written
 //! once, over [`Sql`] where the statements read the same in both dialects.
 //!
-//! A third backend (DuckDB, ClickHouse) is one new module that implements this trait and the
-//! ones it hands out ([`Sql`], [`Runs`], [`StageStore`], [`PendingScan`], [`IngestConnection`],
-//! [`TableCopy`], and the reader's [`super::reader::ReadConnection`]), plus its arm in the
-//! openers (`Catalogue::open*`, `CatalogueReader::open`) and [`super::dialect::Dialect`] for its DDL.
+//! A catalogue is opened through the other half, [`Opener`], which exists before any
+//! catalogue does: [`opener`] is the one place that knows which backends there are.
+//!
+//! A third backend (DuckDB, ClickHouse) is one new module that implements these two traits
+//! and the ones they hand out ([`Sql`], [`Runs`], [`StageStore`], [`PendingScan`],
+//! [`IngestConnection`], [`TableCopy`], the reader's [`ReadConnection`], and
+//! [`super::dialect::Dialect`] for its DDL), plus its arm in [`Location`] and in [`opener`].
 
 use std::path::Path;
 use std::sync::Arc;
@@ -15,14 +18,50 @@ use std::time::Duration;
 
 use super::copy::TableCopy;
 use super::ingest::IngestConnection;
+use super::reader::{ReadConnection, ReadError};
 use super::runs::Runs;
 use super::session::SessionLimits;
 use super::sql::Sql;
 use super::stage_store::{StageStore, StageStoreError};
 use super::status::WorkerRecord;
-use super::{CatalogueError, Location};
+use super::{Catalogue, CatalogueError, Location};
 use crate::contract::{PendingScan, Selection, Value};
 use crate::weather::store::Claim;
+
+/// How the catalogues of one backend are opened, for the place a [`Location`] names.
+#[async_trait::async_trait]
+pub(super) trait Opener: Send + Sync {
+    /// Opens (creating if missing) and migrates the catalogue, for the commands that write.
+    async fn open(&self) -> Result<Catalogue, CatalogueError>;
+
+    /// Refuses a catalogue that is not there yet, where opening would make it (a SQLite file):
+    /// for the commands that need frames already there.
+    fn refuse_missing(&self) -> Result<(), CatalogueError> {
+        Ok(())
+    }
+
+    /// For the commands that only read: opened read-only, never migrated; one older than this
+    /// binary is refused with what to run.
+    async fn open_for_reading(&self) -> Result<Catalogue, CatalogueError>;
+
+    /// For `catalogue check`: opened so that the check reads it as it is (as
+    /// [`Opener::open`] where opening changes nothing it checks).
+    async fn open_for_checking(&self) -> Result<Catalogue, CatalogueError> {
+        self.open().await
+    }
+
+    /// The read-only connection of export and the report (blocking; a backend that awaits its
+    /// rows does so on the current Tokio runtime).
+    fn open_reader(&self) -> Result<Box<dyn ReadConnection>, ReadError>;
+}
+
+/// The opener of the backend that `location` names.
+pub(super) fn opener(location: &Location) -> Box<dyn Opener> {
+    match location {
+        Location::Sqlite(path) => Box::new(super::sqlite::open::SqliteOpener(path.clone())),
+        Location::Postgres(url) => Box::new(super::postgres::PgOpener(url.clone())),
+    }
+}
 
 /// A catalogue's database: what a backend implements whole (see the module's doc).
 #[async_trait::async_trait]

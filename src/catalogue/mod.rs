@@ -173,23 +173,16 @@ impl Catalogue {
     /// Opens (creating if missing) and migrates the catalogue at `location`: a SQLite file, or
     /// a PostgreSQL database.
     pub async fn open(location: impl Into<Location>) -> Result<Catalogue, CatalogueError> {
-        match location.into() {
-            Location::Postgres(url) => postgres::open(&url).await,
-            Location::Sqlite(path) => sqlite::open::open(path).await,
-        }
+        backend::opener(&location.into()).open().await
     }
 
     /// [`Catalogue::open`] for commands that need frames already there (`status`, `run`,
     /// `export`, `report`, listings): a SQLite path where no file is is refused, never
     /// created empty (a mistyped path would otherwise show 0 frames and leave files behind).
     pub async fn open_existing(location: impl Into<Location>) -> Result<Catalogue, CatalogueError> {
-        let location = location.into();
-        if let Location::Sqlite(path) = &location
-            && !path.exists()
-        {
-            return Err(CatalogueError::Missing { path: path.clone() });
-        }
-        Catalogue::open(location).await
+        let opener = backend::opener(&location.into());
+        opener.refuse_missing()?;
+        opener.open().await
     }
 
     /// For the commands that only read (`status`, `export`, `report`, the listings): the
@@ -198,19 +191,13 @@ impl Catalogue {
     /// (migrations or stage columns it lacks) is refused with what to run; a missing SQLite
     /// file too, never created.
     pub async fn open_for_reading(location: impl Into<Location>) -> Result<Catalogue, CatalogueError> {
-        match location.into() {
-            Location::Postgres(url) => postgres::open_for_reading(&url).await,
-            Location::Sqlite(path) => sqlite::open::open_for_reading(&path).await,
-        }
+        backend::opener(&location.into()).open_for_reading().await
     }
 
     /// For `catalogue check`: a SQLite catalogue opened read-only as it is (no migrations,
     /// which would read the pages being checked); a PostgreSQL one as always.
     pub async fn open_for_checking(location: impl Into<Location>) -> Result<Catalogue, CatalogueError> {
-        match location.into() {
-            Location::Sqlite(path) => sqlite::open::open_for_checking(&path).await,
-            location => Catalogue::open(location).await,
-        }
+        backend::opener(&location.into()).open_for_checking().await
     }
 
     /// Whether the catalogue was opened read-only ([`Catalogue::open_for_reading`]).

@@ -57,11 +57,7 @@ impl CatalogueReader {
     /// Opens the catalogue at `location` (a SQLite file or a PostgreSQL database) for reading.
     /// PostgreSQL needs a Tokio runtime: the current one.
     pub fn open(location: &Location) -> Result<CatalogueReader, ReadError> {
-        let connection = match location {
-            Location::Postgres(url) => super::postgres::reader::open(url, location)?,
-            Location::Sqlite(path) => super::sqlite::reader::open(path, location)?,
-        };
-        Ok(CatalogueReader { connection })
+        Ok(CatalogueReader { connection: super::backend::opener(location).open_reader()? })
     }
 
     pub fn is_postgres(&self) -> bool {

@@ -30,7 +30,9 @@ use sqlx::{ConnectOptions, PgConnection, Row};
 
 use std::sync::Arc;
 
+use super::backend::Opener;
 use super::location::{Location, PostgresUrl};
+use super::reader::{ReadConnection, ReadError};
 use super::runs::{Runs, host_name};
 use super::session::SessionLimits;
 use super::status::WorkerRecord;
@@ -288,7 +290,25 @@ async fn connect(url: &PostgresUrl, read_only: bool) -> Result<(PgPool, bool), C
     Ok((pool, exists))
 }
 
-pub(super) async fn open(url: &PostgresUrl) -> Result<Catalogue, CatalogueError> {
+/// Opens the PostgreSQL catalogues (see [`Opener`]): the database at its URL.
+pub(super) struct PgOpener(pub(super) PostgresUrl);
+
+#[async_trait::async_trait]
+impl Opener for PgOpener {
+    async fn open(&self) -> Result<Catalogue, CatalogueError> {
+        open(&self.0).await
+    }
+
+    async fn open_for_reading(&self) -> Result<Catalogue, CatalogueError> {
+        open_for_reading(&self.0).await
+    }
+
+    fn open_reader(&self) -> Result<Box<dyn ReadConnection>, ReadError> {
+        reader::open(&self.0, &Location::Postgres(self.0.clone()))
+    }
+}
+
+async fn open(url: &PostgresUrl) -> Result<Catalogue, CatalogueError> {
     let location = Location::Postgres(url.clone());
     let sql_error = |source| CatalogueError::Sql { catalogue: location.clone(), source };
     let (pool, _) = connect(url, false).await?;
@@ -307,7 +327,7 @@ pub(super) async fn open(url: &PostgresUrl) -> Result<Catalogue, CatalogueError>
 /// The catalogue at `url` for the commands that only read: every transaction read-only,
 /// nothing migrated or made (a role that may only SELECT can do it); one older than this
 /// binary, or a database without a catalogue, is refused with what to run.
-pub(super) async fn open_for_reading(url: &PostgresUrl) -> Result<Catalogue, CatalogueError> {
+async fn open_for_reading(url: &PostgresUrl) -> Result<Catalogue, CatalogueError> {
     let location = Location::Postgres(url.clone());
     let sql_error = |source| CatalogueError::Sql { catalogue: location.clone(), source };
     let (pool, exists) = connect(url, true).await?;

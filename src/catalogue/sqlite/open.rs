@@ -14,6 +14,8 @@ use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, S
 
 use super::SqliteBackend;
 use super::{integrity, lock, reader};
+use crate::catalogue::backend::Opener;
+use crate::catalogue::reader::{ReadConnection, ReadError};
 use crate::catalogue::{APPLICATION_ID, Catalogue, CatalogueError, Location, outdated, schema};
 
 static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");
@@ -23,8 +25,36 @@ fn known_version() -> i64 {
     MIGRATOR.iter().map(|m| m.version).max().unwrap_or(0)
 }
 
+/// Opens the SQLite catalogues (see [`Opener`]): the file at its path.
+pub(in crate::catalogue) struct SqliteOpener(pub(in crate::catalogue) PathBuf);
+
+#[async_trait::async_trait]
+impl Opener for SqliteOpener {
+    async fn open(&self) -> Result<Catalogue, CatalogueError> {
+        open(self.0.clone()).await
+    }
+
+    /// A path where no file is is refused, never created empty (a mistyped path would
+    /// otherwise show 0 frames and leave files behind).
+    fn refuse_missing(&self) -> Result<(), CatalogueError> {
+        if self.0.exists() { Ok(()) } else { Err(CatalogueError::Missing { path: self.0.clone() }) }
+    }
+
+    async fn open_for_reading(&self) -> Result<Catalogue, CatalogueError> {
+        open_for_reading(&self.0).await
+    }
+
+    async fn open_for_checking(&self) -> Result<Catalogue, CatalogueError> {
+        open_for_checking(&self.0).await
+    }
+
+    fn open_reader(&self) -> Result<Box<dyn ReadConnection>, ReadError> {
+        reader::open(&self.0, &Location::Sqlite(self.0.clone()))
+    }
+}
+
 /// Opens (creating if missing) and migrates the catalogue file at `path`.
-pub(in crate::catalogue) async fn open(path: PathBuf) -> Result<Catalogue, CatalogueError> {
+async fn open(path: PathBuf) -> Result<Catalogue, CatalogueError> {
     configure_sqlite();
     if let Some(folder) = path.parent().filter(|f| !f.as_os_str().is_empty())
         && !folder.is_dir()
@@ -71,7 +101,7 @@ pub(in crate::catalogue) async fn open(path: PathBuf) -> Result<Catalogue, Catal
 /// For the commands that only read: the file opened read-only, never migrated; one older than
 /// this binary (migrations or stage columns it lacks) is refused with what to run, a missing
 /// one too, never created.
-pub(in crate::catalogue) async fn open_for_reading(path: &Path) -> Result<Catalogue, CatalogueError> {
+async fn open_for_reading(path: &Path) -> Result<Catalogue, CatalogueError> {
     let location = Location::Sqlite(path.to_path_buf());
     if !path.exists() {
         return Err(CatalogueError::Missing { path: path.to_path_buf() });
@@ -98,7 +128,7 @@ pub(in crate::catalogue) async fn open_for_reading(path: &Path) -> Result<Catalo
 
 /// For `catalogue check`: the file opened read-only as it is (no migrations, which would read
 /// the pages being checked).
-pub(in crate::catalogue) async fn open_for_checking(path: &Path) -> Result<Catalogue, CatalogueError> {
+async fn open_for_checking(path: &Path) -> Result<Catalogue, CatalogueError> {
     if !path.exists() {
         return Err(CatalogueError::Missing { path: path.to_path_buf() });
     }
