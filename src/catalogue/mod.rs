@@ -19,6 +19,7 @@ mod dialect;
 mod error_text;
 mod ingest;
 mod location;
+mod migrations;
 mod models;
 mod outcomes;
 mod postgres;

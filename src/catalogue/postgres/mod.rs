@@ -28,17 +28,30 @@ use std::time::Duration;
 use sqlx::postgres::{PgConnectOptions, PgPool, PgPoolOptions, PgSslMode};
 use sqlx::{ConnectOptions, PgConnection, Row};
 
-use std::sync::Arc;
+use std::sync::{Arc, LazyLock};
+
+use sqlx::migrate::Migrator;
 
 use super::backend::Opener;
 use super::location::{Location, PostgresUrl};
+use super::migrations::{self, File, embedded};
 use super::reader::{ReadConnection, ReadError};
 use super::runs::{Runs, host_name};
 use super::session::SessionLimits;
 use super::status::WorkerRecord;
 use super::{Catalogue, CatalogueError, now_text};
 
-static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations_pg");
+/// The PostgreSQL catalogue's migrations (`migrations_pg/`).
+pub(super) const MIGRATIONS: &[File] = embedded!("migrations_pg":
+    "0001_catalogue.sql",
+    "0002_weather_sharing.sql",
+    "0003_weather_coverage.sql",
+    "0004_rainy_frames_index.sql",
+    "0005_weather_cache_conditions.sql",
+    "0006_scoped_leases.sql",
+);
+
+static MIGRATOR: LazyLock<Migrator> = LazyLock::new(|| migrations::migrator(MIGRATIONS));
 
 /// The SQLite schema version `migrations_pg/0001` matches (it is the SQLite catalogue at this
 /// version); each later PostgreSQL migration matches the next SQLite one (`migrations_pg/0002`

@@ -6,19 +6,38 @@
 use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
-use std::sync::Arc;
+use std::sync::{Arc, LazyLock};
 use std::time::Duration;
 
 use sqlx::SqlitePool;
+use sqlx::migrate::Migrator;
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
 
 use super::SqliteBackend;
 use super::{integrity, lock, reader};
 use crate::catalogue::backend::Opener;
+use crate::catalogue::migrations::{self, File, embedded};
 use crate::catalogue::reader::{ReadConnection, ReadError};
 use crate::catalogue::{APPLICATION_ID, Catalogue, CatalogueError, Location, outdated, schema};
 
-static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");
+/// The SQLite catalogue's migrations (`migrations/`).
+pub(in crate::catalogue) const MIGRATIONS: &[File] = embedded!("migrations":
+    "0001_catalogue.sql",
+    "0002_image_table.sql",
+    "0003_weather_table.sql",
+    "0004_weather_cache.sql",
+    "0005_image_models.sql",
+    "0006_query_indexes.sql",
+    "0007_lidar.sql",
+    "0008_lidar_camera.sql",
+    "0009_weather_calls.sql",
+    "0010_weather_coverage.sql",
+    "0011_rainy_frames_index.sql",
+    "0012_weather_cache_conditions.sql",
+    "0013_scoped_leases.sql",
+);
+
+static MIGRATOR: LazyLock<Migrator> = LazyLock::new(|| migrations::migrator(MIGRATIONS));
 
 /// The newest migration this binary knows.
 fn known_version() -> i64 {
