@@ -264,7 +264,7 @@ pub(super) async fn ensure(sql: &dyn Sql) -> Result<(), sqlx::Error> {
     if changes_needed(sql).await?.is_empty() {
         return Ok(());
     }
-    let mut transaction = sql.begin_unbounded("drivemeta schema").await?;
+    let mut transaction = sql.begin_unbounded(SCHEMA_LOCK).await?;
     let Changes { tables, indexes, view, rollup } = changes(&look(&mut transaction, dialect).await?, dialect);
     // In this order: an index may cover a column added just before.
     for statement in tables.iter().chain(&indexes) {
@@ -293,6 +293,9 @@ pub(super) async fn ensure(sql: &dyn Sql) -> Result<(), sqlx::Error> {
     }
     transaction.commit().await
 }
+
+/// What the processes that change a catalogue's schema take turns by.
+pub(super) const SCHEMA_LOCK: &str = "drivemeta schema";
 
 /// How the labels view is replaced by the declarations' in a dialect.
 pub(super) struct ViewReplacement {

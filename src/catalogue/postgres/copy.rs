@@ -4,7 +4,9 @@
 //! copied keys.
 
 use futures_util::TryStreamExt;
-use sqlx::{Column, PgPool, Row, TypeInfo};
+use sqlx::PgPool;
+
+use super::sql::row_values;
 
 use crate::catalogue::copy::{CHUNK, TableCopy};
 use crate::catalogue::{CatalogueError, Location};
@@ -32,22 +34,8 @@ pub(super) async fn read_table(
     let mut rows = sqlx::query(sqlx::AssertSqlSafe(sql)).fetch(pool);
     let mut chunk = Vec::with_capacity(CHUNK);
     while let Some(row) = rows.try_next().await.map_err(error)? {
-        let cells = row
-            .columns()
-            .iter()
-            .enumerate()
-            .map(|(i, column)| {
-                let cell = match column.type_info().name() {
-                    "INT8" | "INT4" | "INT2" => row.try_get::<Option<i64>, _>(i)?.map(Cell::Integer),
-                    "FLOAT8" | "FLOAT4" => row.try_get::<Option<f64>, _>(i)?.map(Cell::Real),
-                    "BYTEA" => row.try_get::<Option<Vec<u8>>, _>(i)?.map(|v| Cell::Blob(v.into())),
-                    _ => row.try_get::<Option<String>, _>(i)?.map(|v| Cell::Text(v.into())),
-                };
-                Ok(cell.unwrap_or(Cell::Null))
-            })
-            .collect::<Result<Vec<Cell>, sqlx::Error>>()
-            .map_err(error)?;
-        chunk.push(cells);
+        // A cell as the reader and the SQL port read it.
+        chunk.push(row_values(&row).map_err(error)?.0);
         if chunk.len() == CHUNK && sender.send(std::mem::take(&mut chunk)).await.is_err() {
             return Ok(());
         }

@@ -11,7 +11,7 @@ use crate::stage::tables;
 /// start together).
 pub(super) async fn ensure(pool: &PgPool) -> Result<(), sqlx::Error> {
     let mut transaction = pool.begin().await?;
-    super::advisory_xact_lock(&mut transaction, "drivemeta schema").await?;
+    super::advisory_xact_lock(&mut transaction, crate::catalogue::schema::SCHEMA_LOCK).await?;
     forget_deleted_frames(&mut transaction).await?;
     transaction.commit().await
 }

@@ -33,7 +33,8 @@ pub(in crate::catalogue) fn postgres_value(
     Ok(value.unwrap_or(Value::Null))
 }
 
-fn row_values(row: &sqlx::postgres::PgRow) -> Result<Row, sqlx::Error> {
+/// A row as drivemeta's values, each cell by its column's type (see [`postgres_value`]).
+pub(super) fn row_values(row: &sqlx::postgres::PgRow) -> Result<Row, sqlx::Error> {
     row.columns()
         .iter()
         .enumerate()

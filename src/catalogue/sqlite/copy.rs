@@ -68,15 +68,9 @@ impl TableCopy for SqliteTableCopy {
         let (connection, result) = tokio::task::spawn_blocking(move || {
             let result = (|| -> rusqlite::Result<()> {
                 let mut statement = connection.prepare_cached(&sql)?;
+                // A cell binds as the stage writer binds it (`ToSql for Value`).
                 for row in &rows {
-                    let values = row.iter().map(|cell| match cell {
-                        Cell::Null => rusqlite::types::Value::Null,
-                        Cell::Integer(v) => rusqlite::types::Value::Integer(*v),
-                        Cell::Real(v) => rusqlite::types::Value::Real(*v),
-                        Cell::Text(v) => rusqlite::types::Value::Text(v.to_string()),
-                        Cell::Blob(v) => rusqlite::types::Value::Blob(v.to_vec()),
-                    });
-                    statement.execute(rusqlite::params_from_iter(values))?;
+                    statement.execute(rusqlite::params_from_iter(row))?;
                 }
                 Ok(())
             })();
