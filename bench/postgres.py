@@ -129,6 +129,15 @@ def run_workers(drivemeta, catalogue, count, batch_size):
     return wall, claims
 
 
+def top_statements(server, frames):
+    """The statements that took the server's time since pg_stat_statements was last reset."""
+    return server.psql("bench", f"""
+        SELECT round((total_exec_time * 1000 / {frames})::numeric, 3) || ' | ' || calls || ' | ' ||
+               rows || ' | ' || regexp_replace(left(query, 140), '\\s+', ' ', 'g')
+        FROM pg_stat_statements WHERE dbid = (SELECT oid FROM pg_database WHERE datname = 'bench')
+        ORDER BY total_exec_time DESC LIMIT 15""")
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=500_000)
@@ -181,12 +190,8 @@ def main():
             if args.statements:
                 print(f"{count} worker(s): server CPU {server_cpu / args.frames * 1e6:.2f} µs a frame; by statement "
                       "(execution µs a frame, calls, rows):")
-                top = server.psql("bench", f"""
-                    SELECT round((total_exec_time * 1000 / {args.frames})::numeric, 3) || ' | ' || calls || ' | ' ||
-                           rows || ' | ' || regexp_replace(left(query, 140), '\\s+', ' ', 'g')
-                    FROM pg_stat_statements WHERE dbid = (SELECT oid FROM pg_database WHERE datname = 'bench')
-                    ORDER BY total_exec_time DESC LIMIT 15""")
-                print(top)
+                print(top_statements(server, args.frames))
+                server.psql("bench", "SELECT pg_stat_statements_reset()")
             # The same workers again with nothing left: what a run costs the server whatever it
             # does (its counts over the catalogue at start and end), to tell apart from the
             # cost per frame.
@@ -194,6 +199,10 @@ def main():
             run_workers(args.drivemeta, url, count, args.batch_size)
             time.sleep(1.0)
             fixed_cpu = server.cpu_seconds() - cpu_before
+            if args.statements:
+                print(f"{count} worker(s) with nothing left: server CPU {fixed_cpu / args.frames * 1e6:.2f} µs a "
+                      "catalogue frame; by statement (execution µs a catalogue frame, calls, rows):")
+                print(top_statements(server, args.frames))
             done = int(server.psql("bench", "SELECT count(*) FROM sun"))
             if done != args.frames:
                 sys.exit(f"{count} workers wrote {done} sun rows, expected {args.frames}")

@@ -49,6 +49,9 @@ pub(crate) trait Dialect: Send + Sync + std::fmt::Debug {
     /// Lists every trip as stale, once each where the list is a set.
     fn mark_all_stale(&self, stale: &str) -> String;
 
+    /// How a statement adds trips to the stale list: ignoring those listed where it is a set.
+    fn insert_into_stale(&self) -> &'static str;
+
     /// The condition that `column` is one of the refresh's trips, its parameter 1 (a JSON
     /// array on SQLite, an array on PostgreSQL).
     fn in_trip_list(&self, column: &str) -> String;

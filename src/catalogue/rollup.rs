@@ -14,14 +14,22 @@
 //! deleted or moved, by drivemeta or by hand) fires a trigger that lists the trip as stale;
 //! rows inserted by hand are the one change no trigger sees (one on every insert costs about
 //! 1 µs a row, 15-30 % of a stage's write path): `catalogue cells --all` recomputes them.
-//! On PostgreSQL, statement triggers list every written trip as stale (workers write in
-//! parallel, and a stored cell that adds up concurrent deltas would need a lock per cell).
+//! On PostgreSQL, where workers write in parallel, statement triggers list every written
+//! trip as stale, except for the stage writer's plain inserts of a stage whose measures read
+//! no other stage's values ([`deltas_hold_when_shared`]): those add their deltas as on
+//! SQLite, and set [`DELTAS_SETTING`] for the insert so that the trigger leaves them out
+//! (an insert by hand, or by `catalogue copy`, is still seen). Concurrent deltas add up
+//! under the cell's row lock; a writer shares its trips' [`TRIP_LOCK`] and the refresh takes
+//! it alone, so a refresh never computes a trip while a delta to it is in flight. The
+//! weather stage's measures read the sun's altitude as it was at the claim, which another
+//! worker may have written since: its trips are listed as stale.
 //! The refresh ([`super::backend::Backend::refresh_cells`]) recomputes the stale trips' cells at the end of each writing command: its
 //! cost follows the frames that changed, never the catalogue's size.
 
 use std::collections::HashMap;
+use std::sync::Arc;
 
-use crate::contract::{Aggregate, FrameKind, Measure, SqlType, StageTable, Test, Value};
+use crate::contract::{Aggregate, Frame, FrameKind, Measure, SqlType, StageTable, Test, Value};
 use crate::stage::tables;
 
 use super::dialect::Dialect;
@@ -34,6 +42,12 @@ pub(super) const DEFINITION: &str = "label_rollup_definition";
 const HOUR_NS: i64 = 3_600_000_000_000;
 /// Stale trips recomputed per transaction.
 pub(super) const TRIPS_PER_REFRESH: usize = 64;
+/// PostgreSQL: the transaction-local setting under which a stage table's insert trigger
+/// leaves the trips unlisted, because the writer adds the rows' deltas itself.
+pub(super) const DELTAS_SETTING: &str = "drivemeta.rollup_deltas";
+/// PostgreSQL: the advisory lock (one per trip) that delta writers share and the refresh
+/// takes alone.
+pub(super) const TRIP_LOCK: &str = "drivemeta rollup trip";
 
 /// A cell: a trip's frames of one kind within one UTC hour.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -271,6 +285,38 @@ impl CellDeltas {
         self.cells.iter().map(|(key, values)| (key, values.as_slice()))
     }
 
+    /// The cells in key order: the order concurrent writers lock them in (PostgreSQL), so
+    /// that two never wait for each other's.
+    pub fn cells_in_order(&self) -> Vec<(&CellKey, &[f64])> {
+        let mut cells: Vec<_> = self.cells().collect();
+        cells.sort_by_key(|(key, _)| (key.trip_pk, key.hour_start, key.kind.as_str()));
+        cells
+    }
+
+    /// The trips of the cells, in order.
+    pub fn trips(&self) -> Vec<i64> {
+        let trips: std::collections::BTreeSet<i64> = self.cells.keys().map(|key| key.trip_pk).collect();
+        trips.into_iter().collect()
+    }
+
+    /// The deltas of inserted `rows` (frame id, values in column order), each in the cell of
+    /// its frame among the claimed `frames` and with that frame's upstream values; `None`
+    /// when a row's frame is not among them.
+    pub fn of_rows<'a>(
+        measures: &StageMeasures,
+        rows: impl IntoIterator<Item = (i64, &'a [Value])>,
+        frames: &[Arc<[Frame]>],
+    ) -> Option<CellDeltas> {
+        let claimed: HashMap<i64, &Frame> =
+            frames.iter().flat_map(|batch| batch.iter()).map(|frame| (frame.frame_id, frame)).collect();
+        let mut deltas = CellDeltas::default();
+        for (frame_id, values) in rows {
+            let frame = claimed.get(&frame_id)?;
+            deltas.add_row(measures, CellKey::of(frame.trip_pk, frame.time.0, frame.kind), values, &frame.upstream);
+        }
+        Some(deltas)
+    }
+
     /// One inserted row: its values in column order, and the frame's needed upstream values
     /// in the order of [`StageTable::needs`].
     pub fn add_row(&mut self, measures: &StageMeasures, key: CellKey, values: &[Value], upstream: &[Value]) {
@@ -306,8 +352,15 @@ impl FrameDeltas {
     }
 }
 
-/// The upsert that adds a stage's [`CellDeltas`] to a cell (SQLite; parameters: the key,
-/// then the row count and the measures).
+/// Whether a stage's rows can be rolled up by deltas while other workers write (PostgreSQL):
+/// it has measures, and none reads another stage's value, which another worker may write
+/// between this one's claim and its write.
+pub(super) fn deltas_hold_when_shared(table: &StageTable) -> bool {
+    !table.measures.is_empty() && table.measures.iter().all(|m| m.upstream.is_none())
+}
+
+/// The upsert that adds a stage's [`CellDeltas`] to a cell (in SQLite's placeholders;
+/// parameters: the key, then the row count and the measures).
 pub(super) fn add_stage_sql(table: &StageTable) -> String {
     let columns = stage_columns(table);
     let names: Vec<&str> = columns.iter().map(|(name, _)| name.as_str()).collect();
@@ -324,7 +377,7 @@ pub(super) fn add_stage_sql(table: &StageTable) -> String {
 /// Whether a cell of another stage's rows that read `table`'s values (through `needs`)
 /// exists: then rows of `table` inserted there change that stage's measures, which its
 /// deltas could not know, and the trip is listed as stale. `None` when no stage reads it.
-pub(super) fn mark_dependents_sql(table: &StageTable) -> Option<String> {
+pub(super) fn mark_dependents_sql(dialect: &dyn Dialect, table: &StageTable) -> Option<String> {
     let dependents: Vec<String> = rolled_up()
         .filter(|other| {
             other.measures.iter().any(|m| m.upstream.is_some_and(|(need, _)| other.needs[need].table == table.name))
@@ -333,8 +386,9 @@ pub(super) fn mark_dependents_sql(table: &StageTable) -> Option<String> {
         .collect();
     (!dependents.is_empty()).then(|| {
         format!(
-            "INSERT OR IGNORE INTO {STALE} (trip_pk) SELECT trip_pk FROM {ROLLUP}
+            "{} {STALE} (trip_pk) SELECT trip_pk FROM {ROLLUP}
              WHERE trip_pk = ? AND hour_start = ? AND kind = ? AND ({})",
+            dialect.insert_into_stale(),
             dependents.join(" OR ")
         )
     })

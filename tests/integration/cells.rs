@@ -157,3 +157,112 @@ fn killed_runs_leave_exact_cells(db: Db) {
 }
 
 on_both_catalogues!(every_write_keeps_the_cells_exact, stages_in_either_order, killed_runs_leave_exact_cells);
+
+/// How many entries PostgreSQL's stale list (a log) has ever been given.
+fn stale_entries_ever(catalogue: &TestCatalogue) -> i64 {
+    catalogue.count("SELECT CASE WHEN is_called THEN last_value ELSE 0 END FROM label_rollup_stale_entry_seq")
+}
+
+/// PostgreSQL: the sun stage adds its rows to the cells itself (nothing listed as stale,
+/// nothing for the refresh to recompute); the weather stage, whose measures read the sun's
+/// altitude another worker may write meanwhile, lists its trips; a sun row inserted by hand
+/// is still seen at once.
+#[test]
+fn postgres_sun_rows_are_added_to_the_cells_by_their_writer() {
+    let Some(catalogue) = demo(Db::Postgres) else { return };
+    let before = stale_entries_ever(&catalogue);
+    run_ok(&catalogue, &["--stages", "sun"]);
+    assert_stored_cells_exact(&catalogue, "sun");
+    assert_eq!(stale_entries_ever(&catalogue), before, "the sun stage's writes listed trips as stale");
+
+    run_ok(&catalogue, &["--stages", "weather"]);
+    assert_stored_cells_exact(&catalogue, "weather");
+    assert!(stale_entries_ever(&catalogue) > before, "the weather stage's writes listed no trip");
+
+    catalogue.execute("CREATE TABLE kept AS SELECT * FROM sun WHERE frame_id % 5 = 0");
+    catalogue.execute("DELETE FROM sun WHERE frame_id % 5 = 0");
+    assert_exit(&catalogue.run(&["catalogue", "cells"]), 0);
+    assert_stored_cells_exact(&catalogue, "sun rows deleted by hand");
+    catalogue.execute("INSERT INTO sun SELECT * FROM kept");
+    assert!(assert_cells_exact(&catalogue, "sun rows inserted by hand") > 0, "an insert by hand was not seen");
+}
+
+/// A transaction of the test's own on a PostgreSQL catalogue, holding what `sql` took until
+/// it is released.
+struct HeldTransaction {
+    release: std::sync::mpsc::Sender<()>,
+    thread: std::thread::JoinHandle<()>,
+}
+
+impl HeldTransaction {
+    fn start(catalogue: &TestCatalogue, sql: &str) -> HeldTransaction {
+        use sqlx::Connection;
+        let (url, sql) = (catalogue.path.to_str().unwrap().to_string(), sql.to_string());
+        let (held, is_held) = std::sync::mpsc::channel();
+        let (release, released) = std::sync::mpsc::channel::<()>();
+        let thread = std::thread::spawn(move || {
+            let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+            runtime.block_on(async {
+                let mut connection = sqlx::PgConnection::connect(&url).await.expect("connect");
+                let mut transaction = connection.begin().await.expect("begin");
+                sqlx::raw_sql(sqlx::AssertSqlSafe(sql)).execute(&mut *transaction).await.expect("held SQL");
+                held.send(()).unwrap();
+                let _ = released.recv();
+                transaction.commit().await.expect("commit");
+            });
+        });
+        is_held.recv().expect("the transaction holds its locks");
+        HeldTransaction { release, thread }
+    }
+
+    fn release(self) {
+        self.release.send(()).unwrap();
+        self.thread.join().unwrap();
+    }
+}
+
+/// Starts `args` while `held` holds the rollup's trip locks, waits until the command waits
+/// for an advisory lock (failing if it finishes first), then releases them; the command must
+/// then finish well.
+fn waits_for_the_trip_lock(catalogue: &TestCatalogue, held: HeldTransaction, args: &[&str], what: &str) {
+    let mut child = (catalogue.command(args).stdout(std::process::Stdio::piped()))
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("drivemeta starts");
+    let started = std::time::Instant::now();
+    loop {
+        let waiting = catalogue.count("SELECT count(*) FROM pg_locks WHERE locktype = 'advisory' AND NOT granted");
+        if waiting > 0 {
+            break;
+        }
+        if let Some(status) = child.try_wait().unwrap() {
+            held.release();
+            panic!("{what}: finished ({status}) without waiting for the trips' lock");
+        }
+        assert!(started.elapsed() < Duration::from_secs(60), "{what}: neither waited nor finished");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    held.release();
+    let output = child.wait_with_output().unwrap();
+    assert_exit(&output, 0);
+}
+
+/// PostgreSQL: the refresh never computes a trip while a writer's deltas to it are in
+/// flight. Held here by a transaction standing in for each: a refresh waits for a writer
+/// sharing the trips' lock, and a writer for a refresh holding it alone.
+#[test]
+fn postgres_refreshes_and_delta_writers_take_turns_on_a_trip() {
+    let Some(catalogue) = demo(Db::Postgres) else { return };
+    let lock = |take: &str| {
+        format!("SELECT count({take}(hashtext('drivemeta rollup trip'), (trip_pk % 2147483647)::integer)) FROM trips")
+    };
+    let writer = HeldTransaction::start(&catalogue, &lock("pg_advisory_xact_lock_shared"));
+    waits_for_the_trip_lock(&catalogue, writer, &["catalogue", "cells", "--all"], "a refresh");
+    assert_stored_cells_exact(&catalogue, "the refresh after the writer");
+
+    let refresh = HeldTransaction::start(&catalogue, &lock("pg_advisory_xact_lock"));
+    let config = fixture("demo/drivemeta.toml");
+    let run = ["run", "--config", config.to_str().unwrap(), "--stages", "sun"];
+    waits_for_the_trip_lock(&catalogue, refresh, &run, "a sun writer");
+    assert_stored_cells_exact(&catalogue, "the sun writer after the refresh");
+}

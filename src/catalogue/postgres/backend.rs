@@ -79,6 +79,9 @@ impl Backend for PgBackend {
             .fetch_all(&mut *transaction)
             .await?;
             if !trips.is_empty() {
+                // Alone on these trips: writers adding deltas to them have committed, and
+                // those after wait, then add theirs to the cells computed here.
+                super::lock_rollup_trips(&mut transaction, &trips, false).await?;
                 for sql in [&delete, &insert] {
                     sqlx::query(sqlx::AssertSqlSafe(sql.clone())).bind(&trips).execute(&mut *transaction).await?;
                 }

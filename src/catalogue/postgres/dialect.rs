@@ -3,7 +3,7 @@
 //! append-only log of stale trips, and statement triggers over transition tables.
 
 use crate::catalogue::dialect::{Dialect, numbered_placeholders};
-use crate::catalogue::rollup::{ROLLUP, STALE};
+use crate::catalogue::rollup::{DELTAS_SETTING, ROLLUP, STALE};
 use crate::catalogue::schema::ViewReplacement;
 use crate::contract::SqlType;
 
@@ -68,12 +68,16 @@ impl Dialect for PostgresDialect {
         )];
         // A stage's batch is mostly one run of frame ids (a worker's lease): reading that
         // range of `frames` in index order costs less than a probe per written row. A
-        // scattered batch (retried failures) probes; the range would read too much.
+        // scattered batch (retried failures) probes; the range would read too much. An
+        // insert whose writer adds its deltas itself (`DELTAS_SETTING`) is left out.
         statements.push(function(
             "rows",
             "DECLARE low BIGINT; high BIGINT; written BIGINT;\n",
             &format!(
-                "SELECT min(frame_id), max(frame_id), count(*) INTO low, high, written FROM changed;
+                "IF TG_OP = 'INSERT' AND current_setting('{DELTAS_SETTING}', true) = 'on' THEN
+        RETURN NULL;
+    END IF;
+    SELECT min(frame_id), max(frame_id), count(*) INTO low, high, written FROM changed;
     IF written = 0 THEN
         RETURN NULL;
     ELSIF high - low < 2 * written THEN
@@ -106,6 +110,11 @@ impl Dialect for PostgresDialect {
     /// The log may list a trip more than once.
     fn mark_all_stale(&self, stale: &str) -> String {
         format!("INSERT INTO {stale} (trip_pk) SELECT trip_pk FROM trips")
+    }
+
+    /// The log may list a trip more than once.
+    fn insert_into_stale(&self) -> &'static str {
+        "INSERT INTO"
     }
 
     fn in_trip_list(&self, column: &str) -> String {

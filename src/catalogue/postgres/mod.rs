@@ -516,6 +516,28 @@ pub(super) async fn share_stage_writes_lock(connection: &mut PgConnection) -> Re
         .map(drop)
 }
 
+/// Takes the rollup's lock on each of `trips` ([`crate::catalogue::rollup::TRIP_LOCK`]:
+/// `shared` by a writer adding deltas, alone by the refresh) until the transaction ends, in
+/// trip order, so that two takers never wait for each other.
+pub(super) async fn lock_rollup_trips(
+    connection: &mut PgConnection,
+    trips: &[i64],
+    shared: bool,
+) -> Result<(), sqlx::Error> {
+    let take = if shared { "pg_advisory_xact_lock_shared" } else { "pg_advisory_xact_lock" };
+    // The subquery keeps the order: the outer call is made row by row as it is read.
+    let sql = format!(
+        "SELECT count({take}(hashtext($1), (t % 2147483647)::integer))
+         FROM (SELECT t FROM unnest($2::bigint[]) t ORDER BY t OFFSET 0) ordered"
+    );
+    sqlx::query(sqlx::AssertSqlSafe(sql))
+        .bind(crate::catalogue::rollup::TRIP_LOCK)
+        .bind(trips)
+        .execute(connection)
+        .await
+        .map(drop)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -39,12 +39,14 @@ use sqlx::{PgConnection, Row};
 use super::dialect::POSTGRES;
 use crate::catalogue::dialect::Dialect;
 use crate::catalogue::outcomes::{BatchWrites, UPSERT_FAILURE};
+use crate::catalogue::rollup::{self, CellDeltas, StageMeasures};
 use crate::catalogue::session::SessionLimits;
 use crate::catalogue::stage_store::{ClaimedFrame, StageStore, StageStoreError};
 use crate::catalogue::{Location, now_text};
 use crate::contract::Selection;
 use crate::contract::{
-    Frame, FrameKind, FrameOutcome, PendingPosition, PendingScan, SqlType, StoreError, Value, Written,
+    Aggregate, Frame, FrameKind, FrameOutcome, PendingPosition, PendingScan, SqlType, StageTable, StoreError, Value,
+    Written,
 };
 use crate::timescale::UtcNanos;
 
@@ -94,10 +96,67 @@ struct Inner {
     /// Frames claimed that have a row (of another configuration) to replace: only their
     /// write needs an upsert, which costs half as much again as a plain insert.
     with_rows: Mutex<HashSet<i64>>,
+    /// How the stage's plain inserts add themselves to the rollup, where their deltas hold
+    /// while others write ([`rollup::deltas_hold_when_shared`]); otherwise the insert
+    /// trigger lists their trips as stale.
+    deltas: Option<RollupDeltas>,
     heartbeat: tokio::task::JoinHandle<()>,
     /// Cancelled by the heartbeat once none has reached the server for the limits'
     /// reconnection time: this worker is cut off, and abandons what it is waiting for.
     cut_off: tokio_util::sync::CancellationToken,
+}
+
+/// A stage's rollup deltas on PostgreSQL (see [`rollup`]).
+struct RollupDeltas {
+    measures: StageMeasures,
+    /// [`rollup::add_stage_sql`] in PostgreSQL's placeholders.
+    add_cells_sql: String,
+    /// [`rollup::mark_dependents_sql`], likewise.
+    mark_dependents_sql: Option<String>,
+}
+
+impl RollupDeltas {
+    fn of(table: &'static StageTable) -> Option<RollupDeltas> {
+        rollup::deltas_hold_when_shared(table).then(|| RollupDeltas {
+            measures: StageMeasures::new(table),
+            add_cells_sql: POSTGRES.sql(&rollup::add_stage_sql(table)).0,
+            mark_dependents_sql: rollup::mark_dependents_sql(&POSTGRES, table).map(|sql| POSTGRES.sql(&sql).0),
+        })
+    }
+
+    /// Adds `cells` to the rollup in key order (each upsert holds its cell's row until the
+    /// transaction ends), and lists as stale the trips where another stage's measures read
+    /// these rows' values.
+    async fn add(
+        &self,
+        connection: &mut PgConnection,
+        table: &StageTable,
+        cells: &CellDeltas,
+    ) -> Result<(), sqlx::Error> {
+        for (key, values) in cells.cells_in_order() {
+            let mut add = sqlx::query(sqlx::AssertSqlSafe(self.add_cells_sql.as_str()))
+                .bind(key.trip_pk)
+                .bind(key.hour_start)
+                .bind(key.kind.as_str())
+                .bind(values[0] as i64);
+            for (measure, value) in table.measures.iter().zip(&values[1..]) {
+                add = match measure.aggregate {
+                    Aggregate::Count => add.bind(*value as i64),
+                    Aggregate::Sum => add.bind(*value),
+                };
+            }
+            add.execute(&mut *connection).await?;
+            if let Some(sql) = &self.mark_dependents_sql {
+                sqlx::query(sqlx::AssertSqlSafe(sql.as_str()))
+                    .bind(key.trip_pk)
+                    .bind(key.hour_start)
+                    .bind(key.kind.as_str())
+                    .execute(&mut *connection)
+                    .await?;
+            }
+        }
+        Ok(())
+    }
 }
 
 impl Drop for Inner {
@@ -149,6 +208,7 @@ impl PgStageStore {
         let heartbeat =
             tokio::spawn(heartbeat(pool.clone(), limits.clone(), cut_off.clone(), run_id, selection.stage, lease));
         let trips = (!selection.trip_keys.is_empty()).then(|| selection.trip_keys.clone());
+        let deltas = RollupDeltas::of(selection.table);
         Ok(PgStageStore {
             inner: Arc::new(Inner {
                 scan_sql: scan_sql(&selection, false),
@@ -168,6 +228,7 @@ impl PgStageStore {
                 names: Mutex::default(),
                 in_flight: Mutex::default(),
                 with_rows: Mutex::default(),
+                deltas,
                 heartbeat,
                 cut_off,
             }),
@@ -501,13 +562,18 @@ impl PgStageStore {
         Ok(count as u64)
     }
 
-    async fn write_batch(&self, outcomes: Vec<FrameOutcome>, clear_failures: bool) -> Result<Written, StageStoreError> {
+    async fn write_batch(
+        &self,
+        outcomes: Vec<FrameOutcome>,
+        frames: Vec<Arc<[Frame]>>,
+        clear_failures: bool,
+    ) -> Result<Written, StageStoreError> {
         let counts = self
             .retrying("writing results", || async {
                 // Bounded as the claims are: a writer stopped mid-write holds the rows of the
                 // leases it deletes, which a claim taking them over would wait for.
                 let mut transaction = super::begin_bounded(&self.inner.pool, &self.inner.limits).await?;
-                let counts = self.write_in(&mut transaction, &outcomes, clear_failures).await?;
+                let counts = self.write_in(&mut transaction, &outcomes, &frames, clear_failures).await?;
                 transaction.commit().await?;
                 Ok(counts)
             })
@@ -532,6 +598,7 @@ impl PgStageStore {
         &self,
         connection: &mut PgConnection,
         outcomes: &[FrameOutcome],
+        frames: &[Arc<[Frame]>],
         clear_failures: bool,
     ) -> Result<Written, sqlx::Error> {
         let inner = &self.inner;
@@ -572,29 +639,16 @@ impl PgStageStore {
         let writes = BatchWrites::of(table, outcomes.iter().filter(|o| held_frame(o.frame_id())))?;
         let rows = &writes.rows;
         // Frames without a row get a plain insert; those with one (of an outdated
-        // configuration) an upsert. Should a row have appeared all the same, the batch's
-        // inserts are undone to the savepoint and upserted.
+        // configuration) an upsert, whose trigger lists their trips as stale.
         let (outdated, fresh): (Vec<_>, Vec<_>) = {
             let with_rows = inner.with_rows.lock().expect("not poisoned");
             rows.iter().partition(|(id, _)| with_rows.contains(id))
         };
-        if !fresh.is_empty() {
-            sqlx::query("SAVEPOINT fresh_rows").execute(&mut *connection).await?;
-            match self.write_rows(connection, &fresh, config_id, false).await {
-                Ok(()) => {}
-                Err(sqlx::Error::Database(e)) if e.code().as_deref() == Some("23505") => {
-                    tracing::warn!(
-                        stage = selection.stage,
-                        "a frame claimed without a row had one: upserting its batch"
-                    );
-                    sqlx::query("ROLLBACK TO SAVEPOINT fresh_rows").execute(&mut *connection).await?;
-                    self.write_rows(connection, &fresh, config_id, true).await?;
-                }
-                Err(e) => return Err(e),
-            }
-        }
         if !outdated.is_empty() {
             self.write_rows(connection, &outdated, config_id, true).await?;
+        }
+        if !fresh.is_empty() {
+            self.write_fresh(connection, &fresh, frames, config_id).await?;
         }
         if clear_failures && !rows.is_empty() {
             let done_ids: Vec<i64> = writes.done_ids().collect();
@@ -636,6 +690,50 @@ impl PgStageStore {
         .execute(&mut *connection)
         .await?;
         Ok(writes.written)
+    }
+
+    /// Inserts the rows of frames claimed without one. Where the stage's deltas hold, it adds
+    /// them to the rollup's cells itself, sharing their trips' [`rollup::TRIP_LOCK`] with the
+    /// other writers (a refresh takes it alone), and the insert trigger leaves their trips
+    /// unlisted ([`rollup::DELTAS_SETTING`]). Should a row have appeared all the same, the
+    /// inserts are undone to the savepoint (the setting with them) and upserted, and the
+    /// trigger lists their trips.
+    async fn write_fresh(
+        &self,
+        connection: &mut PgConnection,
+        fresh: &[&(i64, &[Value])],
+        frames: &[Arc<[Frame]>],
+        config_id: i64,
+    ) -> Result<(), sqlx::Error> {
+        let deltas = self.inner.deltas.as_ref().and_then(|deltas| {
+            let rows = fresh.iter().map(|(frame_id, values)| (*frame_id, *values));
+            Some((deltas, CellDeltas::of_rows(&deltas.measures, rows, frames)?))
+        });
+        if let Some((_, cells)) = &deltas {
+            super::lock_rollup_trips(connection, &cells.trips(), true).await?;
+        }
+        sqlx::query("SAVEPOINT fresh_rows").execute(&mut *connection).await?;
+        if deltas.is_some() {
+            set_rollup_deltas(connection, true).await?;
+        }
+        match self.write_rows(connection, fresh, config_id, false).await {
+            Ok(()) => {
+                if let Some((deltas, cells)) = deltas {
+                    set_rollup_deltas(connection, false).await?;
+                    deltas.add(connection, self.inner.selection.table, &cells).await?;
+                }
+                Ok(())
+            }
+            Err(sqlx::Error::Database(e)) if e.code().as_deref() == Some("23505") => {
+                tracing::warn!(
+                    stage = self.inner.selection.stage,
+                    "a frame claimed without a row had one: upserting its batch"
+                );
+                sqlx::query("ROLLBACK TO SAVEPOINT fresh_rows").execute(&mut *connection).await?;
+                self.write_rows(connection, fresh, config_id, true).await
+            }
+            Err(e) => Err(e),
+        }
     }
 
     /// Inserts rows (`replace`: upserts them) with one statement of one array parameter per
@@ -799,6 +897,17 @@ const LIVE: &str = "(h.status = 'running' AND h.heartbeat_at >= now() - make_int
 const OVERLAPS_TRIPS: &str = "(l.trips IS NULL OR $3::bigint[] IS NULL OR l.trips && $3::bigint[])";
 
 /// The earlier of two optional frame ids.
+/// Sets [`rollup::DELTAS_SETTING`] until the transaction ends (or the savepoint it was set
+/// after is rolled back to).
+async fn set_rollup_deltas(connection: &mut PgConnection, on: bool) -> Result<(), sqlx::Error> {
+    sqlx::query("SELECT set_config($1, $2, true)")
+        .bind(rollup::DELTAS_SETTING)
+        .bind(if on { "on" } else { "off" })
+        .execute(connection)
+        .await
+        .map(drop)
+}
+
 fn earliest(a: Option<i64>, b: Option<i64>) -> Option<i64> {
     match (a, b) {
         (Some(a), Some(b)) => Some(a.min(b)),
@@ -840,16 +949,16 @@ impl StageStore for PgStageStore {
         self.count_others().await
     }
 
-    /// Only the frames this run still holds leases on; `run_id` is the store's own, and the
-    /// rollup is kept by statement triggers, so the claimed frames are not needed.
+    /// Only the frames this run still holds leases on; `run_id` is the store's own. The
+    /// claimed frames give the rows' cells, for the rollup's deltas.
     async fn write_outcomes(
         &self,
         _run_id: i64,
         outcomes: Vec<FrameOutcome>,
-        _frames: Vec<Arc<[Frame]>>,
+        frames: Vec<Arc<[Frame]>>,
         clear_failures: bool,
     ) -> Result<Written, StageStoreError> {
-        self.write_batch(outcomes, clear_failures).await
+        self.write_batch(outcomes, frames, clear_failures).await
     }
 
     /// Gives back the leases of abandoned batches.

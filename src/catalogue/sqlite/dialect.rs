@@ -92,6 +92,10 @@ impl Dialect for SqliteDialect {
         format!("INSERT OR IGNORE INTO {stale} (trip_pk) SELECT trip_pk FROM trips")
     }
 
+    fn insert_into_stale(&self) -> &'static str {
+        "INSERT OR IGNORE INTO"
+    }
+
     fn in_trip_list(&self, column: &str) -> String {
         format!("{column} IN (SELECT value FROM json_each(?1))")
     }

@@ -126,7 +126,7 @@ impl SqliteStageStore {
                 upsert_many_sql: writer::upsert_sql(selection.table, writer::ROWS_PER_INSERT),
                 measures: StageMeasures::new(selection.table),
                 add_cells_sql: rollup::add_stage_sql(selection.table),
-                mark_dependents_sql: rollup::mark_dependents_sql(selection.table),
+                mark_dependents_sql: rollup::mark_dependents_sql(&dialect::SQLITE, selection.table),
                 selection,
                 reader: Mutex::new(reader),
                 writer: Mutex::new(writer),
