@@ -8,6 +8,13 @@ selection for its requests, finds none, and attaches from the cache).
 
     cargo build --release && python3 bench/foundation.py && python3 bench/weather.py
     python3 bench/weather.py --source open-meteo
+    python3 bench/weather.py --as-left-by-a-command   # as a nightly job finds its catalogue
+
+Each round copies the catalogue fresh, so drivemeta checks it at open (`quick_check`, once
+per change of the file). A nightly job's catalogue is as the night before's last command
+left it: `--as-left-by-a-command` runs `run --stages sun` (nothing to do; untimed) on each
+copy first, so a build that records the catalogue found whole skips the check, as it would
+there. A build without that record checks either way.
 """
 import argparse
 import json
@@ -33,6 +40,8 @@ def main():
     parser.add_argument("--drivemeta", default=os.path.join(ROOT, "target", "release", "drivemeta"))
     parser.add_argument("--rounds", type=int, default=3, help="runs on fresh copies; the median is reported")
     parser.add_argument("--source", choices=["darksky", "open-meteo"], default="darksky")
+    parser.add_argument("--as-left-by-a-command", action="store_true",
+                        help="run a command with nothing to do on each copy first (untimed)")
     args = parser.parse_args()
     source = os.path.join(args.out, f"catalogue-{args.frames}.sqlite")
     if not os.path.exists(source):
@@ -65,6 +74,8 @@ def main():
             if os.path.exists(catalogue + suffix):
                 os.remove(catalogue + suffix)
         shutil.copy(source, catalogue)
+        if args.as_left_by_a_command:
+            subprocess.run(base + ["run", "--stages", "sun"], check=True, stdout=subprocess.DEVNULL)
         os.sync()  # the copy's write-back would otherwise overlap the run
         rounds.append(measured(base + ["run", "--stages", "weather", "--config", config]))
     rounds.sort()

@@ -20,7 +20,11 @@
 //! SQLite, and set [`DELTAS_SETTING`] for the insert so that the trigger leaves them out
 //! (an insert by hand, or by `catalogue copy`, is still seen). Concurrent deltas add up
 //! under the cell's row lock; a writer shares its trips' [`TRIP_LOCK`] and the refresh takes
-//! it alone, so a refresh never computes a trip while a delta to it is in flight. The
+//! it alone, so a refresh never computes a trip while a delta to it is in flight. A writer
+//! adds a row to the cell its frame lies in when it writes, read under the stage writers'
+//! lock, which an `UPDATE` of `frames` (by hand) takes alone, as a deletion does: an edit
+//! that moves a frame to another trip or hour waits for the writers of that moment, and a
+//! writer after it finds the frame moved and lets the trigger list its trips. The
 //! weather stage's measures read the sun's altitude as it was at the claim, which another
 //! worker may have written since: its trips are listed as stale.
 //! The refresh ([`super::backend::Backend::refresh_cells`]) recomputes the stale trips' cells at the end of each writing command: its
@@ -301,18 +305,24 @@ impl CellDeltas {
 
     /// The deltas of inserted `rows` (frame id, values in column order), each in the cell of
     /// its frame among the claimed `frames` and with that frame's upstream values; `None`
-    /// when a row's frame is not among them.
+    /// when a row's frame is not among them, or its cell is not `still_there` (frame id,
+    /// cell) where the frame lies now.
     pub fn of_rows<'a>(
         measures: &StageMeasures,
         rows: impl IntoIterator<Item = (i64, &'a [Value])>,
         frames: &[Arc<[Frame]>],
+        still_there: impl Fn(i64, &CellKey) -> bool,
     ) -> Option<CellDeltas> {
         let claimed: HashMap<i64, &Frame> =
             frames.iter().flat_map(|batch| batch.iter()).map(|frame| (frame.frame_id, frame)).collect();
         let mut deltas = CellDeltas::default();
         for (frame_id, values) in rows {
             let frame = claimed.get(&frame_id)?;
-            deltas.add_row(measures, CellKey::of(frame.trip_pk, frame.time.0, frame.kind), values, &frame.upstream);
+            let key = CellKey::of(frame.trip_pk, frame.time.0, frame.kind);
+            if !still_there(frame_id, &key) {
+                return None;
+            }
+            deltas.add_row(measures, key, values, &frame.upstream);
         }
         Some(deltas)
     }
@@ -541,5 +551,38 @@ mod tests {
         assert_eq!(column("temperature_sum"), -2.5);
         assert_eq!(column("precipitation_sun_frames"), 1.0, "the second frame has no sun");
         assert_eq!(column("rainy_night_frames"), 1.0);
+    }
+
+    #[test]
+    fn rows_go_to_their_claimed_frames_cells_only_where_the_frames_still_lie() {
+        let table = crate::stage::tables().find(|t| t.name == "sun").unwrap();
+        let measures = StageMeasures::new(table);
+        let frame = |frame_id: i64, trip_pk: i64, time_ns: i64| Frame {
+            frame_id,
+            trip_pk,
+            trip_id: "t".into(),
+            sensor: "s".into(),
+            kind: FrameKind::Image,
+            time: crate::timescale::UtcNanos(time_ns),
+            lat: None,
+            lon: None,
+            alt_m: None,
+            heading_deg: None,
+            path: None,
+            upstream: Vec::new(),
+        };
+        let frames: Vec<Arc<[Frame]>> =
+            vec![vec![frame(1, 7, 0), frame(2, 7, HOUR_NS)].into(), vec![frame(3, 8, 0)].into()];
+        let values = vec![Value::Null; table.columns.len()];
+        let rows = |ids: &[i64]| ids.iter().map(|&id| (id, values.as_slice())).collect::<Vec<_>>();
+        let deltas = CellDeltas::of_rows(&measures, rows(&[1, 2, 3]), &frames, |_, _| true).unwrap();
+        let cells: Vec<(i64, i64, f64)> =
+            deltas.cells_in_order().into_iter().map(|(key, values)| (key.trip_pk, key.hour_start, values[0])).collect();
+        assert_eq!(cells, [(7, 0, 1.0), (7, 3600, 1.0), (8, 0, 1.0)]);
+        assert_eq!(deltas.trips(), [7, 8]);
+        assert!(CellDeltas::of_rows(&measures, rows(&[1, 4]), &frames, |_, _| true).is_none(), "frame 4 unclaimed");
+        let moved = |frame_id: i64, key: &CellKey| frame_id != 2 || key.trip_pk == 9;
+        assert!(CellDeltas::of_rows(&measures, rows(&[1, 2]), &frames, moved).is_none(), "frame 2 lies elsewhere now");
+        assert!(CellDeltas::of_rows(&measures, rows(&[1, 3]), &frames, moved).is_some());
     }
 }

@@ -221,9 +221,9 @@ impl HeldTransaction {
     }
 }
 
-/// Starts `args` while `held` holds the rollup's trip locks, waits until the command waits
-/// for an advisory lock (failing if it finishes first), then releases them; the command must
-/// then finish well.
+/// Starts `args` while `held` holds a lock the command needs (the rollup's trip locks, or
+/// the stage writers' lock), waits until the command waits for an advisory lock (failing if
+/// it finishes first), then releases it; the command must then finish well.
 fn waits_for_the_trip_lock(catalogue: &TestCatalogue, held: HeldTransaction, args: &[&str], what: &str) {
     let mut child = (catalogue.command(args).stdout(std::process::Stdio::piped()))
         .stderr(std::process::Stdio::piped())
@@ -265,4 +265,20 @@ fn postgres_refreshes_and_delta_writers_take_turns_on_a_trip() {
     let run = ["run", "--config", config.to_str().unwrap(), "--stages", "sun"];
     waits_for_the_trip_lock(&catalogue, refresh, &run, "a sun writer");
     assert_stored_cells_exact(&catalogue, "the sun writer after the refresh");
+}
+
+/// PostgreSQL: an edit by hand that moves frames to another trip and hour waits for the sun
+/// writers adding deltas, and they for it; the cells are exact after either.
+#[test]
+fn postgres_frames_edited_by_hand_while_the_sun_writes_keep_exact_cells() {
+    let Some(catalogue) = demo(Db::Postgres) else { return };
+    let edit = HeldTransaction::start(
+        &catalogue,
+        "UPDATE frames SET trip_pk = (SELECT max(trip_pk) FROM trips), time_ns = time_ns + 7200000000000
+         WHERE frame_id % 3 = 0",
+    );
+    let config = fixture("demo/drivemeta.toml");
+    let run = ["run", "--config", config.to_str().unwrap(), "--stages", "sun"];
+    waits_for_the_trip_lock(&catalogue, edit, &run, "a sun writer after an edit of frames");
+    assert_stored_cells_exact(&catalogue, "sun after frames were moved");
 }

@@ -61,10 +61,18 @@ impl Dialect for PostgresDialect {
                 "CREATE OR REPLACE FUNCTION drivemeta_{ROLLUP}_{name}() RETURNS trigger LANGUAGE plpgsql AS $$\n{declare}BEGIN\n    {body}\n    RETURN NULL;\nEND\n$$"
             )
         };
+        // An update waits for the stage writers adding deltas (they share this lock) and
+        // those after wait for it: a writer adds a row to the cell its frame lies in then.
         let mut statements = vec![function(
             "frames",
             "",
-            &format!("INSERT INTO {STALE} (trip_pk) SELECT DISTINCT trip_pk FROM changed;"),
+            &format!(
+                "IF TG_OP = 'UPDATE' THEN
+        PERFORM pg_advisory_xact_lock(hashtext('{}'));
+    END IF;
+    INSERT INTO {STALE} (trip_pk) SELECT DISTINCT trip_pk FROM changed;",
+                super::STAGE_WRITES_LOCK
+            ),
         )];
         // A stage's batch is mostly one run of frame ids (a worker's lease): reading that
         // range of `frames` in index order costs less than a probe per written row. A

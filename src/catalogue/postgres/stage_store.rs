@@ -39,7 +39,7 @@ use sqlx::{PgConnection, Row};
 use super::dialect::POSTGRES;
 use crate::catalogue::dialect::Dialect;
 use crate::catalogue::outcomes::{BatchWrites, UPSERT_FAILURE};
-use crate::catalogue::rollup::{self, CellDeltas, StageMeasures};
+use crate::catalogue::rollup::{self, CellDeltas, CellKey, StageMeasures};
 use crate::catalogue::session::SessionLimits;
 use crate::catalogue::stage_store::{ClaimedFrame, StageStore, StageStoreError};
 use crate::catalogue::{Location, now_text};
@@ -631,7 +631,14 @@ impl PgStageStore {
         // and a writer after it waits for it to end, then finds those frames gone.
         super::share_stage_writes_lock(connection).await?;
         let ids: Vec<i64> = outcomes.iter().map(FrameOutcome::frame_id).collect();
-        let existing = existing_frames(connection, &ids).await?;
+        // A stage adding its own deltas reads the frames' cells as they are now (an edit of
+        // `frames` waits for this lock, see `rollup`), to add each row where its frame lies.
+        let (existing, cells) = if inner.deltas.is_some() {
+            let cells = frame_cells(connection, &ids).await?;
+            (cells.keys().copied().collect(), Some(cells))
+        } else {
+            (existing_frames(connection, &ids).await?, None)
+        };
         let in_flight = inner.in_flight.lock().expect("not poisoned").clone();
         let held_frame = |id: i64| {
             existing.contains(&id) && in_flight.range(..=id).next_back().is_some_and(|(first, _)| held.contains(first))
@@ -648,7 +655,7 @@ impl PgStageStore {
             self.write_rows(connection, &outdated, config_id, true).await?;
         }
         if !fresh.is_empty() {
-            self.write_fresh(connection, &fresh, frames, config_id).await?;
+            self.write_fresh(connection, &fresh, frames, cells.as_ref(), config_id).await?;
         }
         if clear_failures && !rows.is_empty() {
             let done_ids: Vec<i64> = writes.done_ids().collect();
@@ -695,19 +702,23 @@ impl PgStageStore {
     /// Inserts the rows of frames claimed without one. Where the stage's deltas hold, it adds
     /// them to the rollup's cells itself, sharing their trips' [`rollup::TRIP_LOCK`] with the
     /// other writers (a refresh takes it alone), and the insert trigger leaves their trips
-    /// unlisted ([`rollup::DELTAS_SETTING`]). Should a row have appeared all the same, the
-    /// inserts are undone to the savepoint (the setting with them) and upserted, and the
-    /// trigger lists their trips.
+    /// unlisted ([`rollup::DELTAS_SETTING`]); where a frame lies in another cell than it was
+    /// claimed in (`cells`: where they lie now; an edit by hand), the trigger lists them.
+    /// Should a row have appeared all the same, the inserts are undone to the savepoint (the
+    /// setting with them) and upserted, and the trigger lists their trips.
     async fn write_fresh(
         &self,
         connection: &mut PgConnection,
         fresh: &[&(i64, &[Value])],
         frames: &[Arc<[Frame]>],
+        cells: Option<&HashMap<i64, CellKey>>,
         config_id: i64,
     ) -> Result<(), sqlx::Error> {
-        let deltas = self.inner.deltas.as_ref().and_then(|deltas| {
+        let deltas = self.inner.deltas.as_ref().zip(cells).and_then(|(deltas, now)| {
             let rows = fresh.iter().map(|(frame_id, values)| (*frame_id, *values));
-            Some((deltas, CellDeltas::of_rows(&deltas.measures, rows, frames)?))
+            let claimed =
+                CellDeltas::of_rows(&deltas.measures, rows, frames, |frame_id, key| now.get(&frame_id) == Some(key))?;
+            Some((deltas, claimed))
         });
         if let Some((_, cells)) = &deltas {
             super::lock_rollup_trips(connection, &cells.trips(), true).await?;
@@ -1192,6 +1203,32 @@ fn count_sql(selection: &Selection) -> String {
 
 /// Which of `ids` are in `frames`. A batch's frames lie in a range of ids: where that range is
 /// dense (the usual batch), one range scan of the key reads them, instead of a probe per id.
+/// The rollup cells the batch's frames lie in, of those that still exist (read as
+/// [`existing_frames`] reads them).
+async fn frame_cells(connection: &mut PgConnection, ids: &[i64]) -> Result<HashMap<i64, CellKey>, sqlx::Error> {
+    let (Some(&low), Some(&high)) = (ids.iter().min(), ids.iter().max()) else { return Ok(HashMap::new()) };
+    let wanted: HashSet<i64> = ids.iter().copied().collect();
+    let rows: Vec<(i64, i64, i64, String)> = if high.abs_diff(low) < 4 * ids.len() as u64 {
+        sqlx::query_as("SELECT frame_id, trip_pk, time_ns, kind FROM frames WHERE frame_id BETWEEN $1 AND $2")
+            .bind(low)
+            .bind(high)
+            .fetch_all(&mut *connection)
+            .await?
+    } else {
+        sqlx::query_as("SELECT frame_id, trip_pk, time_ns, kind FROM frames WHERE frame_id = ANY($1)")
+            .bind(ids)
+            .fetch_all(&mut *connection)
+            .await?
+    };
+    rows.into_iter()
+        .filter(|(frame_id, ..)| wanted.contains(frame_id))
+        .map(|(frame_id, trip_pk, time_ns, kind)| {
+            let kind = kind.parse::<FrameKind>().map_err(|e| sqlx::Error::Decode(e.into()))?;
+            Ok((frame_id, CellKey::of(trip_pk, time_ns, kind)))
+        })
+        .collect()
+}
+
 async fn existing_frames(connection: &mut PgConnection, ids: &[i64]) -> Result<HashSet<i64>, sqlx::Error> {
     let (Some(&low), Some(&high)) = (ids.iter().min(), ids.iter().max()) else { return Ok(HashSet::new()) };
     let wanted: HashSet<i64> = ids.iter().copied().collect();
