@@ -631,17 +631,12 @@ impl PgStageStore {
         // and a writer after it waits for it to end, then finds those frames gone.
         super::share_stage_writes_lock(connection).await?;
         let ids: Vec<i64> = outcomes.iter().map(FrameOutcome::frame_id).collect();
-        // A stage adding its own deltas reads the frames' cells as they are now (an edit of
-        // `frames` waits for this lock, see `rollup`), to add each row where its frame lies.
-        let (existing, cells) = if inner.deltas.is_some() {
-            let cells = frame_cells(connection, &ids).await?;
-            (cells.keys().copied().collect(), Some(cells))
-        } else {
-            (existing_frames(connection, &ids).await?, None)
-        };
+        // Where they lie, as they are now (an edit of `frames` waits for this lock, see
+        // `rollup`): a stage adding its own deltas adds each row where its frame lies.
+        let cells = frame_cells(connection, &ids).await?;
         let in_flight = inner.in_flight.lock().expect("not poisoned").clone();
         let held_frame = |id: i64| {
-            existing.contains(&id) && in_flight.range(..=id).next_back().is_some_and(|(first, _)| held.contains(first))
+            cells.contains_key(&id) && in_flight.range(..=id).next_back().is_some_and(|(first, _)| held.contains(first))
         };
         let writes = BatchWrites::of(table, outcomes.iter().filter(|o| held_frame(o.frame_id())))?;
         let rows = &writes.rows;
@@ -655,7 +650,7 @@ impl PgStageStore {
             self.write_rows(connection, &outdated, config_id, true).await?;
         }
         if !fresh.is_empty() {
-            self.write_fresh(connection, &fresh, frames, cells.as_ref(), config_id).await?;
+            self.write_fresh(connection, &fresh, frames, &cells, config_id).await?;
         }
         if clear_failures && !rows.is_empty() {
             let done_ids: Vec<i64> = writes.done_ids().collect();
@@ -711,17 +706,17 @@ impl PgStageStore {
         connection: &mut PgConnection,
         fresh: &[&(i64, &[Value])],
         frames: &[Arc<[Frame]>],
-        cells: Option<&HashMap<i64, CellKey>>,
+        cells: &HashMap<i64, CellKey>,
         config_id: i64,
     ) -> Result<(), sqlx::Error> {
-        let deltas = self.inner.deltas.as_ref().zip(cells).and_then(|(deltas, now)| {
+        let deltas = self.inner.deltas.as_ref().and_then(|deltas| {
             let rows = fresh.iter().map(|(frame_id, values)| (*frame_id, *values));
-            let claimed =
-                CellDeltas::of_rows(&deltas.measures, rows, frames, |frame_id, key| now.get(&frame_id) == Some(key))?;
-            Some((deltas, claimed))
+            let added =
+                CellDeltas::of_rows(&deltas.measures, rows, frames, |frame_id, key| cells.get(&frame_id) == Some(key))?;
+            Some((deltas, added))
         });
-        if let Some((_, cells)) = &deltas {
-            super::lock_rollup_trips(connection, &cells.trips(), true).await?;
+        if let Some((_, added)) = &deltas {
+            super::lock_rollup_trips(connection, &added.trips(), true).await?;
         }
         sqlx::query("SAVEPOINT fresh_rows").execute(&mut *connection).await?;
         if deltas.is_some() {
@@ -729,9 +724,9 @@ impl PgStageStore {
         }
         match self.write_rows(connection, fresh, config_id, false).await {
             Ok(()) => {
-                if let Some((deltas, cells)) = deltas {
+                if let Some((deltas, added)) = deltas {
                     set_rollup_deltas(connection, false).await?;
-                    deltas.add(connection, self.inner.selection.table, &cells).await?;
+                    deltas.add(connection, self.inner.selection.table, &added).await?;
                 }
                 Ok(())
             }
@@ -1203,8 +1198,9 @@ fn count_sql(selection: &Selection) -> String {
 
 /// Which of `ids` are in `frames`. A batch's frames lie in a range of ids: where that range is
 /// dense (the usual batch), one range scan of the key reads them, instead of a probe per id.
-/// The rollup cells the batch's frames lie in, of those that still exist (read as
-/// [`existing_frames`] reads them).
+/// The batch's frames that still exist, with the rollup cell each lies in: one range scan of
+/// `frames` for a batch of one run of ids (a lease), a lookup per id for a scattered one
+/// (retried failures), whose range would read too much.
 async fn frame_cells(connection: &mut PgConnection, ids: &[i64]) -> Result<HashMap<i64, CellKey>, sqlx::Error> {
     let (Some(&low), Some(&high)) = (ids.iter().min(), ids.iter().max()) else { return Ok(HashMap::new()) };
     let wanted: HashSet<i64> = ids.iter().copied().collect();
@@ -1227,22 +1223,4 @@ async fn frame_cells(connection: &mut PgConnection, ids: &[i64]) -> Result<HashM
             Ok((frame_id, CellKey::of(trip_pk, time_ns, kind)))
         })
         .collect()
-}
-
-async fn existing_frames(connection: &mut PgConnection, ids: &[i64]) -> Result<HashSet<i64>, sqlx::Error> {
-    let (Some(&low), Some(&high)) = (ids.iter().min(), ids.iter().max()) else { return Ok(HashSet::new()) };
-    let wanted: HashSet<i64> = ids.iter().copied().collect();
-    let found: Vec<i64> = if high.abs_diff(low) < 4 * ids.len() as u64 {
-        sqlx::query_scalar("SELECT frame_id FROM frames WHERE frame_id BETWEEN $1 AND $2")
-            .bind(low)
-            .bind(high)
-            .fetch_all(&mut *connection)
-            .await?
-    } else {
-        sqlx::query_scalar("SELECT frame_id FROM frames WHERE frame_id = ANY($1)")
-            .bind(ids)
-            .fetch_all(&mut *connection)
-            .await?
-    };
-    Ok(found.into_iter().filter(|id| wanted.contains(id)).collect())
 }
