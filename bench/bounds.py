@@ -84,6 +84,11 @@ def main():
         written = rows[stage]
         lines.append(f"| ({stage} rows into the table without its checks) | | {written['write_without_checks_s']:.2f} s | | "
                      f"the checks cost {written['write_s'] - written['write_without_checks_s']:.2f} s |")
+        if "categories" in written:
+            text, coded = written["alone_as_text_s"], written["alone_categories_as_integers_s"]
+            lines.append(f"| ({stage} rows, each way into a file of their own: as they are / with "
+                         f"{', '.join(written['categories'])} as their values' indexes, checked as ranges) | | "
+                         f"{text:.2f} / {coded:.2f} s | | the categories as integers: {text - coded:.2f} s less |")
     report = "\n".join(lines)
     print(report)
     with open(os.path.join(args.out, "bounds.md"), "w") as f:

@@ -12,8 +12,12 @@
 //!    thread and on `--threads`.
 //!
 //! 4. **the stages' rows**: the catalogue's `sun` and `weather` rows written by the same bare
-//!    loop into the same file after the frames (their foreign keys checked as drivemeta's
-//!    are), and again into a copy of each table without its checks.
+//!    loop into the same file after the frames (their foreign keys not enforced, as drivemeta's
+//!    stage writer does not enforce them), again into a copy of each table without its
+//!    checks, and once more with each
+//!    text column of a fixed set of values (a category, checked as `x = 'a' OR ...`) stored
+//!    as the value's index instead (`INTEGER CHECK (x BETWEEN 0 AND n - 1)`): what storing
+//!    the categories as small integers would save.
 //!
 //! Reading the frames, parsing the manifest and the cache's files are outside every bound.
 //! Prints one JSON object. Usage:
@@ -121,26 +125,93 @@ fn write_rows(connection: &mut Connection, table: &str, rows: &TableRows, timed:
 fn without_checks(create: &str) -> Result<String, String> {
     let mut text = create.to_string();
     while let Some(start) = text.find(" CHECK (") {
-        let mut depth = 0;
-        let end = text[start..]
-            .char_indices()
-            .find_map(|(i, c)| {
-                match c {
-                    '(' => depth += 1,
-                    ')' => {
-                        depth -= 1;
-                        if depth == 0 {
-                            return Some(start + i + 1);
-                        }
-                    }
-                    _ => {}
-                }
-                None
-            })
-            .ok_or("unbalanced CHECK")?;
+        let group = start + " CHECK ".len();
+        let end = group + balanced(&text[group..]).ok_or("unbalanced CHECK")?;
         text.replace_range(start..end, "");
     }
     Ok(text)
+}
+
+/// The text columns of `create` checked against a fixed set of values (`x = 'a' OR x = 'b'`
+/// or `x IN ('a', 'b')`), each with its values in the order written.
+fn categories_of(create: &str) -> Vec<(String, Vec<String>)> {
+    let mut found = Vec::new();
+    let mut rest = create;
+    while let Some(at) = rest.find(" TEXT CHECK (") {
+        let column = rest[..at].split_whitespace().last().unwrap_or_default().trim_start_matches([',', '(']);
+        let check_start = at + " TEXT CHECK ".len();
+        let check_len = balanced(&rest[check_start..]).unwrap_or(rest.len() - check_start);
+        let check = &rest[check_start..check_start + check_len];
+        if !check.contains("length(") && check.contains('\'') {
+            let values = check.split('\'').skip(1).step_by(2).map(str::to_string).collect();
+            found.push((column.to_string(), values));
+        }
+        rest = &rest[check_start + check_len..];
+    }
+    found
+}
+
+/// The length of the parenthesised group `text` starts with.
+fn balanced(text: &str) -> Option<usize> {
+    let mut depth = 0;
+    for (i, c) in text.char_indices() {
+        match c {
+            '(' => depth += 1,
+            ')' => {
+                depth -= 1;
+                if depth == 0 {
+                    return Some(i + 1);
+                }
+            }
+            _ => {}
+        }
+    }
+    None
+}
+
+/// Seconds to write `rows` as table `name` into a fresh `file` of their own, with
+/// drivemeta's settings, their foreign keys not checked (the parents are not there).
+fn write_alone(file: &Path, name: &str, rows: &TableRows) -> rusqlite::Result<f64> {
+    remove_database(file);
+    let mut connection = Connection::open(file)?;
+    connection.execute_batch(
+        "PRAGMA journal_mode = WAL; PRAGMA synchronous = NORMAL; PRAGMA cache_size = -32000; PRAGMA foreign_keys = OFF;",
+    )?;
+    write_rows(&mut connection, name, rows, true)
+}
+
+/// `table` with each of `categories` stored as its value's index, as table `name`.
+fn categories_as_integers(
+    table: &TableRows,
+    categories: &[(String, Vec<String>)],
+    name: &str,
+) -> Result<TableRows, String> {
+    let mut create = table.create.clone();
+    let mut indexes = Vec::new();
+    for (column, values) in categories {
+        let start = create.find(&format!("{column} TEXT CHECK (")).ok_or("category column not found")?;
+        let check = start + column.len() + " TEXT CHECK ".len();
+        let end = check + balanced(&create[check..]).ok_or("unbalanced CHECK")?;
+        create.replace_range(
+            start..end,
+            &format!("{column} INTEGER CHECK ({column} BETWEEN 0 AND {})", values.len() - 1),
+        );
+        let index = table.columns.iter().position(|c| c == column).ok_or("category column not selected")?;
+        indexes.push((index, values));
+    }
+    let first_name = create.find("TABLE ").ok_or("not a CREATE TABLE")? + "TABLE ".len();
+    let old_name_end = first_name + create[first_name..].find([' ', '(']).ok_or("no table name")?;
+    create.replace_range(first_name..old_name_end, name);
+    let mut rows = table.rows.clone();
+    for row in &mut rows {
+        for (index, values) in &indexes {
+            if let rusqlite::types::Value::Text(text) = &row[*index] {
+                let code = values.iter().position(|v| v == text).ok_or_else(|| format!("{text}: not a category"))?;
+                row[*index] = rusqlite::types::Value::Integer(code as i64);
+            }
+        }
+    }
+    Ok(TableRows { create, columns: table.columns.clone(), rows })
 }
 
 /// `work` over `frames` split across `threads`; seconds, and the count it returned summed.
@@ -190,13 +261,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         ingest_unchecked.push(write_frames(&scratch, &unchecked, &parents)?);
     }
     drop((rows, unchecked));
-    // The stages' rows, written bare after the frames (the last round's file): their foreign
-    // keys find the frames, runs and configurations as in the catalogue.
+    // The stages' rows, written bare after the frames (the last round's file), with the
+    // foreign keys not enforced, as drivemeta's stage writer does not (it looks for deleted
+    // frames once a batch, and only after another connection committed: see
+    // `catalogue::sqlite::writer::deleted_frames`).
     let mut stage_rows = serde_json::Map::new();
     {
         let mut connection = Connection::open(&scratch)?;
         connection
-            .execute_batch("PRAGMA synchronous = NORMAL; PRAGMA cache_size = -32000; PRAGMA foreign_keys = ON;")?;
+            .execute_batch("PRAGMA synchronous = NORMAL; PRAGMA cache_size = -32000; PRAGMA foreign_keys = OFF;")?;
         for parent in ["runs", "stage_configs"] {
             if let Some(rows) = read_table(&catalogue, parent)? {
                 write_rows(&mut connection, parent, &rows, false)?;
@@ -209,10 +282,27 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 let unchecked = format!("{stage}_unchecked");
                 rows.create = without_checks(&rows.create)?.replacen(stage, &unchecked, 1);
                 let without = write_rows(&mut connection, &unchecked, &rows, true)?;
-                stage_rows.insert(
-                    stage.into(),
-                    serde_json::json!({ "rows": rows.rows.len(), "write_s": seconds, "write_without_checks_s": without }),
-                );
+                let mut report = serde_json::json!({ "rows": rows.rows.len(), "write_s": seconds, "write_without_checks_s": without });
+                let table = read_table(&catalogue, stage)?.expect("read above");
+                let categories = categories_of(&table.create);
+                if !categories.is_empty() {
+                    // The rows as they are and with their categories as integers, each into a
+                    // fresh file of its own (no foreign keys checked), alternated.
+                    let coded = categories_as_integers(&table, &categories, stage)?;
+                    let alone =
+                        std::env::temp_dir().join(format!("drivemeta-bounds-{}-alone.sqlite", std::process::id()));
+                    let (mut as_text, mut as_integers) = (Vec::new(), Vec::new());
+                    for _ in 0..rounds {
+                        as_text.push(write_alone(&alone, stage, &table)?);
+                        as_integers.push(write_alone(&alone, stage, &coded)?);
+                    }
+                    remove_database(&alone);
+                    report["categories"] =
+                        categories.iter().map(|(column, _)| column.as_str()).collect::<Vec<_>>().into();
+                    report["alone_as_text_s"] = median(as_text).into();
+                    report["alone_categories_as_integers_s"] = median(as_integers).into();
+                }
+                stage_rows.insert(stage.into(), report);
             }
         }
     }
