@@ -63,7 +63,7 @@ fn bounds_benchmark_runs_on_a_small_city() {
     let out = dir.path().to_str().unwrap();
     for (script, extra) in [
         ("foundation.py", vec![]),
-        ("weather.py", vec!["--rounds", "1"]),
+        ("weather.py", vec!["--rounds", "1", "--as-left-by-a-command"]),
         ("bounds.py", vec!["--rounds", "1", "--bounds", bounds.to_str().unwrap()]),
     ] {
         let output = Command::new("python3")
@@ -81,4 +81,7 @@ fn bounds_benchmark_runs_on_a_small_city() {
         let cells: Vec<&str> = line.split('|').map(str::trim).collect();
         assert!(cells[2].ends_with(" s") && cells[3].ends_with(" s") && cells[4].ends_with('x'), "{line}");
     }
+    // The weather rows' categories as integers, measured beside the rows as they are.
+    let coded = table.lines().find(|l| l.starts_with("| (weather rows, each way")).unwrap_or_else(|| panic!("{table}"));
+    assert!(coded.contains("condition, road_surface") && coded.ends_with(" s less |"), "{coded}");
 }
