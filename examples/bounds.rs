@@ -13,11 +13,11 @@
 //!
 //! 4. **the stages' rows**: the catalogue's `sun` and `weather` rows written by the same bare
 //!    loop into the same file after the frames (their foreign keys not enforced, as drivemeta's
-//!    stage writer does not enforce them), again into a copy of each table without its
-//!    checks, and once more with each
-//!    text column of a fixed set of values (a category, checked as `x = 'a' OR ...`) stored
-//!    as the value's index instead (`INTEGER CHECK (x BETWEEN 0 AND n - 1)`): what storing
-//!    the categories as small integers would save.
+//!    stage writer does not enforce them), and again into a copy of each table without its
+//!    checks. Then, each into a fresh file of its own, alternated: the rows as they are, and
+//!    with each text column of a fixed set of values (a category, checked as `x = 'a' OR
+//!    ...`) stored as the value's index (`INTEGER CHECK (x BETWEEN 0 AND n - 1)`): what
+//!    storing the categories as small integers would save.
 //!
 //! Reading the frames, parsing the manifest and the cache's files are outside every bound.
 //! Prints one JSON object. Usage:
