@@ -267,6 +267,68 @@ fn postgres_refreshes_and_delta_writers_take_turns_on_a_trip() {
     assert_stored_cells_exact(&catalogue, "the sun writer after the refresh");
 }
 
+/// PostgreSQL: a refresh stopped (SIGSTOP) while it holds its trips' lock alone holds up the
+/// sun writers of those trips for about a lease, not for as long as it is stopped: its
+/// transaction is bounded like the writers' own.
+#[test]
+fn postgres_a_refresh_stopped_inside_its_transaction_frees_the_trips_within_a_lease() {
+    let Some(catalogue) = demo(Db::Postgres) else { return };
+    let darksky = fixture("demo/weather/darksky");
+    let config = catalogue.write(
+        "short-lease.toml",
+        &format!(
+            "[run]\nlease_s = 1.0\n[weather]\nproviders = [\"darksky\"]\ndarksky = {{ path = {:?}, max_distance_km = 10 }}\n",
+            darksky.to_str().unwrap()
+        ),
+    );
+    let config = config.to_str().unwrap();
+    // The weather stage's writes list its trips, which its run's refresh then takes alone;
+    // held here until the refresh waits for them, and stopped there.
+    let writer = HeldTransaction::start(
+        &catalogue,
+        "SELECT count(pg_advisory_xact_lock_shared(hashtext('drivemeta rollup trip'), (trip_pk % 2147483647)::integer)) FROM trips",
+    );
+    let mut weather = (catalogue.command(&["run", "--config", config, "--stages", "weather"]))
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("drivemeta starts");
+    let started = std::time::Instant::now();
+    while catalogue.count("SELECT count(*) FROM pg_locks WHERE locktype = 'advisory' AND NOT granted") == 0 {
+        assert!(weather.try_wait().unwrap().is_none(), "the weather run's refresh did not wait for the trips");
+        assert!(started.elapsed() < Duration::from_secs(60), "the weather run's refresh never waited");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    unsafe { libc::kill(weather.id() as i32, libc::SIGSTOP) };
+    writer.release();
+    // The stopped refresh now holds the trips' lock alone, idle in its transaction; the
+    // server ends that transaction after a lease (1 s), and the sun's writers go on.
+    let mut sun = (catalogue.command(&["run", "--config", config, "--stages", "sun"]))
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("drivemeta starts");
+    let started = std::time::Instant::now();
+    let finished = loop {
+        if let Some(status) = sun.try_wait().unwrap() {
+            break Some(status);
+        }
+        if started.elapsed() > Duration::from_secs(30) {
+            break None;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    // A stopped process's connections close when it dies, whatever its transaction.
+    unsafe { libc::kill(weather.id() as i32, libc::SIGKILL) };
+    let _ = weather.wait();
+    let Some(status) = finished else {
+        let _ = sun.kill();
+        panic!("the sun run waited 30 s for a stopped refresh's trips");
+    };
+    assert!(status.success(), "the sun run failed: {status}");
+    assert_cells_exact(&catalogue, "after a stopped refresh");
+}
+
 /// PostgreSQL: an edit by hand that moves frames to another trip and hour waits for the sun
 /// writers adding deltas, and they for it; the cells are exact after either.
 #[test]

@@ -63,7 +63,9 @@ impl Backend for PgBackend {
         let [delete, insert] = rollup::refresh_sql(&POSTGRES);
         let mut refreshed = 0;
         loop {
-            let mut transaction = self.pool.begin().await?;
+            // Bounded: it holds its trips' lock alone, which delta writers wait for, so a
+            // refresh stopped inside it must free them within about a lease.
+            let mut transaction = super::begin_bounded(&self.pool, &self.limits).await?;
             // One refresh at a time: a second one would compute from an older snapshot and
             // could store it over the first's.
             super::advisory_xact_lock(&mut transaction, "drivemeta rollup refresh").await?;
