@@ -267,6 +267,14 @@ fn postgres_refreshes_and_delta_writers_take_turns_on_a_trip() {
     assert_stored_cells_exact(&catalogue, "the sun writer after the refresh");
 }
 
+/// Starts a `drivemeta` command in the background, its output discarded.
+fn start_quietly(catalogue: &TestCatalogue, args: &[&str]) -> std::process::Child {
+    (catalogue.command(args).stdout(std::process::Stdio::null()))
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("drivemeta starts")
+}
+
 /// PostgreSQL: a refresh stopped (SIGSTOP) while it holds its trips' lock alone holds up the
 /// sun writers of those trips for about a lease, not for as long as it is stopped: its
 /// transaction is bounded like the writers' own.
@@ -288,11 +296,7 @@ fn postgres_a_refresh_stopped_inside_its_transaction_frees_the_trips_within_a_le
         &catalogue,
         "SELECT count(pg_advisory_xact_lock_shared(hashtext('drivemeta rollup trip'), (trip_pk % 2147483647)::integer)) FROM trips",
     );
-    let mut weather = (catalogue.command(&["run", "--config", config, "--stages", "weather"]))
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .expect("drivemeta starts");
+    let mut weather = start_quietly(&catalogue, &["run", "--config", config, "--stages", "weather"]);
     let started = std::time::Instant::now();
     while catalogue.count("SELECT count(*) FROM pg_locks WHERE locktype = 'advisory' AND NOT granted") == 0 {
         assert!(weather.try_wait().unwrap().is_none(), "the weather run's refresh did not wait for the trips");
@@ -303,11 +307,7 @@ fn postgres_a_refresh_stopped_inside_its_transaction_frees_the_trips_within_a_le
     writer.release();
     // The stopped refresh now holds the trips' lock alone, idle in its transaction; the
     // server ends that transaction after a lease (1 s), and the sun's writers go on.
-    let mut sun = (catalogue.command(&["run", "--config", config, "--stages", "sun"]))
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .expect("drivemeta starts");
+    let mut sun = start_quietly(&catalogue, &["run", "--config", config, "--stages", "sun"]);
     let started = std::time::Instant::now();
     let finished = loop {
         if let Some(status) = sun.try_wait().unwrap() {
