@@ -902,7 +902,6 @@ const LIVE: &str = "(h.status = 'running' AND h.heartbeat_at >= now() - make_int
 /// lease's NULL: every trip).
 const OVERLAPS_TRIPS: &str = "(l.trips IS NULL OR $3::bigint[] IS NULL OR l.trips && $3::bigint[])";
 
-/// The earlier of two optional frame ids.
 /// Sets [`rollup::DELTAS_SETTING`] until the transaction ends (or the savepoint it was set
 /// after is rolled back to).
 async fn set_rollup_deltas(connection: &mut PgConnection, on: bool) -> Result<(), sqlx::Error> {
@@ -914,6 +913,7 @@ async fn set_rollup_deltas(connection: &mut PgConnection, on: bool) -> Result<()
         .map(drop)
 }
 
+/// The earlier of two optional frame ids.
 fn earliest(a: Option<i64>, b: Option<i64>) -> Option<i64> {
     match (a, b) {
         (Some(a), Some(b)) => Some(a.min(b)),
@@ -1196,11 +1196,9 @@ fn count_sql(selection: &Selection) -> String {
     )
 }
 
-/// Which of `ids` are in `frames`. A batch's frames lie in a range of ids: where that range is
-/// dense (the usual batch), one range scan of the key reads them, instead of a probe per id.
-/// The batch's frames that still exist, with the rollup cell each lies in: one range scan of
-/// `frames` for a batch of one run of ids (a lease), a lookup per id for a scattered one
-/// (retried failures), whose range would read too much.
+/// Which of the batch's frames `ids` still exist, with the rollup cell each lies in. A batch's
+/// frames lie in a range of ids: where that range is dense (the usual batch, a lease), one
+/// range scan of the key reads them, instead of a probe per id (retried failures).
 async fn frame_cells(connection: &mut PgConnection, ids: &[i64]) -> Result<HashMap<i64, CellKey>, sqlx::Error> {
     let (Some(&low), Some(&high)) = (ids.iter().min(), ids.iter().max()) else { return Ok(HashMap::new()) };
     let wanted: HashSet<i64> = ids.iter().copied().collect();
