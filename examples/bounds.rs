@@ -280,20 +280,22 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 let seconds = write_rows(&mut connection, stage, &rows, true)?;
                 // Again into a table without its checks, under another name.
                 let unchecked = format!("{stage}_unchecked");
-                rows.create = without_checks(&rows.create)?.replacen(stage, &unchecked, 1);
+                let without_its_checks = without_checks(&rows.create)?.replacen(stage, &unchecked, 1);
+                let checked = std::mem::replace(&mut rows.create, without_its_checks);
                 let without = write_rows(&mut connection, &unchecked, &rows, true)?;
+                // The table as the catalogue has it, for the categories' comparison.
+                rows.create = checked;
                 let mut report = serde_json::json!({ "rows": rows.rows.len(), "write_s": seconds, "write_without_checks_s": without });
-                let table = read_table(&catalogue, stage)?.expect("read above");
-                let categories = categories_of(&table.create);
+                let categories = categories_of(&rows.create);
                 if !categories.is_empty() {
                     // The rows as they are and with their categories as integers, each into a
                     // fresh file of its own (no foreign keys checked), alternated.
-                    let coded = categories_as_integers(&table, &categories, stage)?;
+                    let coded = categories_as_integers(&rows, &categories, stage)?;
                     let alone =
                         std::env::temp_dir().join(format!("drivemeta-bounds-{}-alone.sqlite", std::process::id()));
                     let (mut as_text, mut as_integers) = (Vec::new(), Vec::new());
                     for _ in 0..rounds {
-                        as_text.push(write_alone(&alone, stage, &table)?);
+                        as_text.push(write_alone(&alone, stage, &rows)?);
                         as_integers.push(write_alone(&alone, stage, &coded)?);
                     }
                     remove_database(&alone);

@@ -221,6 +221,26 @@ impl HeldTransaction {
     }
 }
 
+/// Waits until `child` waits for an advisory lock (as `pg_locks` shows); `Err` with its exit
+/// status where it finished first. Fails after a minute of neither.
+fn until_waiting_for_a_lock(
+    catalogue: &TestCatalogue,
+    child: &mut std::process::Child,
+    what: &str,
+) -> Result<(), std::process::ExitStatus> {
+    let started = std::time::Instant::now();
+    loop {
+        if catalogue.count("SELECT count(*) FROM pg_locks WHERE locktype = 'advisory' AND NOT granted") > 0 {
+            return Ok(());
+        }
+        if let Some(status) = child.try_wait().unwrap() {
+            return Err(status);
+        }
+        assert!(started.elapsed() < Duration::from_secs(60), "{what}: neither waited nor finished");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
 /// Starts `args` while `held` holds a lock the command needs (the rollup's trip locks, or
 /// the stage writers' lock), waits until the command waits for an advisory lock (failing if
 /// it finishes first), then releases it; the command must then finish well.
@@ -229,18 +249,9 @@ fn waits_for_the_trip_lock(catalogue: &TestCatalogue, held: HeldTransaction, arg
         .stderr(std::process::Stdio::piped())
         .spawn()
         .expect("drivemeta starts");
-    let started = std::time::Instant::now();
-    loop {
-        let waiting = catalogue.count("SELECT count(*) FROM pg_locks WHERE locktype = 'advisory' AND NOT granted");
-        if waiting > 0 {
-            break;
-        }
-        if let Some(status) = child.try_wait().unwrap() {
-            held.release();
-            panic!("{what}: finished ({status}) without waiting for the trips' lock");
-        }
-        assert!(started.elapsed() < Duration::from_secs(60), "{what}: neither waited nor finished");
-        std::thread::sleep(Duration::from_millis(20));
+    if let Err(status) = until_waiting_for_a_lock(catalogue, &mut child, what) {
+        held.release();
+        panic!("{what}: finished ({status}) without waiting for the trips' lock");
     }
     held.release();
     let output = child.wait_with_output().unwrap();
@@ -297,11 +308,9 @@ fn postgres_a_refresh_stopped_inside_its_transaction_frees_the_trips_within_a_le
         "SELECT count(pg_advisory_xact_lock_shared(hashtext('drivemeta rollup trip'), (trip_pk % 2147483647)::integer)) FROM trips",
     );
     let mut weather = start_quietly(&catalogue, &["run", "--config", config, "--stages", "weather"]);
-    let started = std::time::Instant::now();
-    while catalogue.count("SELECT count(*) FROM pg_locks WHERE locktype = 'advisory' AND NOT granted") == 0 {
-        assert!(weather.try_wait().unwrap().is_none(), "the weather run's refresh did not wait for the trips");
-        assert!(started.elapsed() < Duration::from_secs(60), "the weather run's refresh never waited");
-        std::thread::sleep(Duration::from_millis(20));
+    let what = "the weather run's refresh";
+    if let Err(status) = until_waiting_for_a_lock(&catalogue, &mut weather, what) {
+        panic!("{what}: finished ({status}) without waiting for the trips");
     }
     unsafe { libc::kill(weather.id() as i32, libc::SIGSTOP) };
     writer.release();
