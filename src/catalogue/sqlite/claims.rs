@@ -36,14 +36,24 @@ pub(super) fn horizon_sql(selection: &Selection) -> String {
     )
 }
 
-/// The `FROM ... WHERE` for frames past the horizon (see [`horizon_sql`]).
+/// The `FROM ... WHERE` for frames past the horizon (?5; see [`horizon_sql`]).
 fn lean_from_where(selection: &Selection, with_upstream: bool) -> String {
     format!(
-        "FROM frames f {upstream} WHERE f.kind IN ({kinds}) {trips}",
+        "FROM frames f {upstream} WHERE f.frame_id > ?5 {kinds} {trips}",
         upstream = selection.upstream_joins(with_upstream),
-        kinds = selection.kinds_sql(),
+        kinds = kinds_sql(selection),
         trips = trips_sql(selection),
     )
+}
+
+/// `AND f.kind IN (...)`, or nothing for a stage of every kind: the frames table's check
+/// admits no other, and without the test SQLite counts the frames past the horizon by their
+/// keys alone (half the time of reading each frame's kind) and claims compare nothing.
+fn kinds_sql(selection: &Selection) -> String {
+    if FrameKind::ALL.iter().all(|kind| selection.kinds.contains(kind)) {
+        return String::new();
+    }
+    format!("AND f.kind IN ({})", selection.kinds_sql())
 }
 
 fn trips_sql(selection: &Selection) -> String {
@@ -59,11 +69,11 @@ fn sql_from_where(selection: &Selection, with_upstream: bool) -> String {
         "FROM frames f
          LEFT JOIN {table} o ON o.frame_id = f.frame_id
          LEFT JOIN failures x ON x.frame_id = f.frame_id AND x.stage = ?2 {upstream}
-         WHERE f.kind IN ({kinds}) {trips}
-           AND (o.frame_id IS NULL OR o.config_id IS NOT ?1)
-           AND (x.frame_id IS NULL OR x.config_id IS NOT ?1 OR ?4 OR (x.retryable AND x.attempts < ?3))",
+         WHERE (o.frame_id IS NULL OR o.config_id IS NOT ?1)
+           AND (x.frame_id IS NULL OR x.config_id IS NOT ?1 OR ?4 OR (x.retryable AND x.attempts < ?3))
+           {kinds} {trips}",
         table = selection.table.name,
-        kinds = selection.kinds_sql(),
+        kinds = kinds_sql(selection),
         trips = trips_sql(selection),
         upstream = selection.upstream_joins(with_upstream),
     )
@@ -76,12 +86,15 @@ pub(super) fn claim_sql(selection: &Selection, lean: bool) -> String {
     let (had_failure, from_where) = if lean {
         ("0", lean_from_where(selection, selection.with_upstream))
     } else {
-        ("x.frame_id IS NOT NULL", sql_from_where(selection, selection.with_upstream))
+        (
+            "x.frame_id IS NOT NULL",
+            format!("{} AND f.frame_id > ?5", sql_from_where(selection, selection.with_upstream)),
+        )
     };
     format!(
         "SELECT f.frame_id, f.trip_pk, f.sensor_pk, f.kind, f.time_ns, f.lat, f.lon, f.alt_m,
                 f.heading_deg, {path}, {had_failure} {upstream}
-         {from_where} AND f.frame_id > ?5
+         {from_where}
          ORDER BY f.frame_id LIMIT ?6",
         path = if selection.with_path { "f.path" } else { "NULL" },
         upstream = selection.upstream_columns(),
@@ -96,8 +109,12 @@ fn claim_params<'a>(selection: &'a Selection, after: &'a i64, limit: &'a i64) ->
 
 /// [`claim_sql`]'s selection, reading only the frame's id, position and time.
 pub(super) fn positions_sql(selection: &Selection, lean: bool) -> String {
-    let from_where = if lean { lean_from_where(selection, false) } else { sql_from_where(selection, false) };
-    format!("SELECT f.frame_id, f.lat, f.lon, f.time_ns {from_where} AND f.frame_id > ?5 ORDER BY f.frame_id LIMIT ?6")
+    let from_where = if lean {
+        lean_from_where(selection, false)
+    } else {
+        format!("{} AND f.frame_id > ?5", sql_from_where(selection, false))
+    };
+    format!("SELECT f.frame_id, f.lat, f.lon, f.time_ns {from_where} ORDER BY f.frame_id LIMIT ?6")
 }
 
 /// Pending frames up to the horizon (?5).
@@ -107,7 +124,7 @@ pub(super) fn count_to_horizon_sql(selection: &Selection) -> String {
 
 /// Pending frames past the horizon (?5): every applicable frame there.
 pub(super) fn count_past_horizon_sql(selection: &Selection) -> String {
-    format!("SELECT count(*) {} AND f.frame_id > ?5", lean_from_where(selection, false))
+    format!("SELECT count(*) {}", lean_from_where(selection, false))
 }
 
 /// A claimed SQLite value as a stage value.

@@ -3,7 +3,7 @@
 //! and DDL (`sql`, `dialect`), ingest, copy and the reader's connection (`ingest`, `copy`,
 //! `reader`), the record of runs (`runs`); and here, its side of a stage run
 //! ([`SqliteStageStore`]): claims after the run's cursor (`claims`) and the batch writer
-//! (`writer`), each on its own connection, in blocking threads.
+//! (`writer`), each on its own connection and its own thread ([`ConnectionThread`]).
 //!
 //! These two are the hot path (every frame crosses them twice), so they use rusqlite on the
 //! same SQLite library as sqlx: sqlx's SQLite driver copies every value and hands each row
@@ -55,6 +55,10 @@ pub(super) fn open_connection(path: &Path) -> rusqlite::Result<Connection> {
 #[derive(Clone)]
 pub struct SqliteStageStore {
     inner: Arc<Inner>,
+    /// Claims and the pending scan's positions (the reader connection).
+    claimer: Arc<ConnectionThread<Inner>>,
+    /// Batches' writes (the writer connection).
+    writer: Arc<ConnectionThread<Inner>>,
 }
 
 struct Inner {
@@ -115,32 +119,37 @@ impl SqliteStageStore {
         };
         let (reader, writer, writer_data_version, horizon) =
             open().map_err(|source| StageStoreError::Sqlite { path: path.clone(), source: source.into() })?;
-        Ok(SqliteStageStore {
-            inner: Arc::new(Inner {
-                claim_sql: claims::claim_sql(&selection, false),
-                lean_claim_sql: claims::claim_sql(&selection, true),
-                positions_sql: claims::positions_sql(&selection, false),
-                lean_positions_sql: claims::positions_sql(&selection, true),
-                horizon,
-                upsert_one_sql: writer::upsert_sql(selection.table, 1),
-                upsert_many_sql: writer::upsert_sql(selection.table, writer::ROWS_PER_INSERT),
-                measures: StageMeasures::new(selection.table),
-                add_cells_sql: rollup::add_stage_sql(selection.table),
-                mark_dependents_sql: rollup::mark_dependents_sql(&dialect::SQLITE, selection.table),
-                selection,
-                reader: Mutex::new(reader),
-                writer: Mutex::new(writer),
-                writer_data_version,
-                others_wrote: AtomicBool::new(false),
-                committed_rows: AtomicU64::new(0),
-                checkpointed_rows: AtomicU64::new(0),
-                names: Mutex::default(),
-                path,
-            }),
-        })
+        let inner = Arc::new(Inner {
+            claim_sql: claims::claim_sql(&selection, false),
+            lean_claim_sql: claims::claim_sql(&selection, true),
+            positions_sql: claims::positions_sql(&selection, false),
+            lean_positions_sql: claims::positions_sql(&selection, true),
+            horizon,
+            upsert_one_sql: writer::upsert_sql(selection.table, 1),
+            upsert_many_sql: writer::upsert_sql(selection.table, writer::ROWS_PER_INSERT),
+            measures: StageMeasures::new(selection.table),
+            add_cells_sql: rollup::add_stage_sql(selection.table),
+            mark_dependents_sql: rollup::mark_dependents_sql(&dialect::SQLITE, selection.table),
+            selection,
+            reader: Mutex::new(reader),
+            writer: Mutex::new(writer),
+            writer_data_version,
+            others_wrote: AtomicBool::new(false),
+            committed_rows: AtomicU64::new(0),
+            checkpointed_rows: AtomicU64::new(0),
+            names: Mutex::default(),
+            path,
+        });
+        let thread = |role: &str| {
+            ConnectionThread::start(role, Arc::clone(&inner))
+                .map(Arc::new)
+                .map_err(|e| StageStoreError::Sqlite { path: inner.path.clone(), source: Box::new(e) })
+        };
+        Ok(SqliteStageStore { claimer: thread("sqlite-claims")?, writer: thread("sqlite-writes")?, inner })
     }
 
-    /// Runs `work` on the store in a blocking thread (rusqlite blocks), passing its panic on.
+    /// Runs `work` on the store in a blocking thread of tokio's pool (rusqlite blocks),
+    /// passing its panic on: for the counts, which open connections of their own.
     async fn blocking<T: Send + 'static>(&self, work: impl FnOnce(&Inner) -> T + Send + 'static) -> T {
         let inner = Arc::clone(&self.inner);
         let result = tokio::task::spawn_blocking(move || work(&inner)).await;
@@ -148,11 +157,70 @@ impl SqliteStageStore {
     }
 }
 
+/// Work on one connection of a [`SqliteStageStore`], run on a thread of its own in the order
+/// asked.
+///
+/// On tokio's blocking pool each call went to whichever pooled thread woke first, so a
+/// connection's work hopped between half a dozen threads, and a batch's rows (allocated where
+/// the stage computed them) were freed wherever its write happened to run: each thread's heap
+/// kept reaching for fresh pages. With one thread per connection a run of the sun stage uses
+/// less CPU (see docs/performance.md, "One thread per connection").
+struct ConnectionThread<S> {
+    jobs: Option<std::sync::mpsc::Sender<Job<S>>>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+type Job<S> = Box<dyn FnOnce(&S) + Send>;
+
+impl<S: Send + Sync + 'static> ConnectionThread<S> {
+    /// A thread named `name` that runs each job on `state` (the store's connections).
+    fn start(name: &str, state: Arc<S>) -> std::io::Result<ConnectionThread<S>> {
+        let (jobs, queue) = std::sync::mpsc::channel::<Job<S>>();
+        let thread = std::thread::Builder::new().name(name.to_string()).spawn(move || {
+            // Ends when the store's last handle is dropped (see `Drop`).
+            for job in queue {
+                job(&state);
+            }
+        })?;
+        Ok(ConnectionThread { jobs: Some(jobs), thread: Some(thread) })
+    }
+
+    /// Runs `work` on the thread and waits for it without blocking the async runtime; a panic
+    /// in `work` is passed on to the caller, and the thread goes on with the next job. As with
+    /// `spawn_blocking`, `work` runs to its end even if the caller stops waiting.
+    async fn run<T: Send + 'static>(&self, work: impl FnOnce(&S) -> T + Send + 'static) -> T {
+        let (reply, answer) = tokio::sync::oneshot::channel();
+        let job: Job<S> = Box::new(move |state| {
+            let _ = reply.send(std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| work(state))));
+        });
+        let jobs = self.jobs.as_ref().expect("present until dropped");
+        jobs.send(job).expect("the thread runs until its sender is dropped");
+        match answer.await.expect("the thread answers every job it takes") {
+            Ok(value) => value,
+            Err(panic) => std::panic::resume_unwind(panic),
+        }
+    }
+}
+
+impl<S> Drop for ConnectionThread<S> {
+    /// Waits for the thread to finish its last job and let go of its handle on the store, so
+    /// that the store's connections are closed when the stage is (the command then seals or
+    /// checks a file no connection still holds).
+    fn drop(&mut self) {
+        drop(self.jobs.take());
+        if let Some(thread) = self.thread.take()
+            && thread.join().is_err()
+        {
+            tracing::debug!("a SQLite connection thread ended in a panic");
+        }
+    }
+}
+
 #[async_trait::async_trait]
 impl StageStore for SqliteStageStore {
     /// Up to `limit` pending frames with `frame_id > after`, in `frame_id` order.
     async fn claim(&self, after: i64, limit: usize) -> Result<Vec<ClaimedFrame>, StageStoreError> {
-        self.blocking(move |inner| inner.pending_batch(after, limit)).await
+        self.claimer.run(move |inner| inner.pending_batch(after, limit)).await
     }
 
     /// Pending frames up to the horizon, counted now, before the run writes anything.
@@ -179,14 +247,14 @@ impl StageStore for SqliteStageStore {
         frames: Vec<Arc<[Frame]>>,
         clear_failures: bool,
     ) -> Result<Written, StageStoreError> {
-        self.blocking(move |inner| inner.write_outcomes(run_id, &outcomes, &frames, clear_failures)).await
+        self.writer.run(move |inner| inner.write_outcomes(run_id, &outcomes, &frames, clear_failures)).await
     }
 }
 
 #[async_trait::async_trait]
 impl PendingScan for SqliteStageStore {
     async fn positions(&self, after: i64, limit: usize) -> Result<Vec<PendingPosition>, StoreError> {
-        Ok(self.blocking(move |inner| inner.positions(after, limit)).await?)
+        Ok(self.claimer.run(move |inner| inner.positions(after, limit)).await?)
     }
 }
 
@@ -294,6 +362,89 @@ mod tests {
         assert!(first[0].had_failure);
         let past = io.claim(60, 1).await.unwrap();
         assert_eq!((past[0].frame.frame_id, past[0].had_failure), (61, false));
+    }
+
+    #[tokio::test]
+    async fn a_stage_of_some_kinds_claims_and_counts_only_those_and_one_of_every_kind_all() {
+        let (_dir, catalogue, run_id, config_id) = catalogue(100).await;
+        let connection = Connection::open(catalogue.sqlite_file().unwrap()).unwrap();
+        // Every third frame a LiDAR sweep, every fifth of the rest another kind.
+        connection.execute("UPDATE frames SET kind = 'lidar' WHERE frame_id % 3 = 0", []).unwrap();
+        connection
+            .execute("UPDATE frames SET kind = 'other' WHERE frame_id % 3 <> 0 AND frame_id % 5 = 0", [])
+            .unwrap();
+        let path = catalogue.sqlite_file().unwrap().to_path_buf();
+        // Rows up to 30 make a horizon, so both the joined and the lean claims are walked.
+        let io = SqliteStageStore::open(path.clone(), selection(config_id)).unwrap();
+        io.write_outcomes(run_id, (1..=30).map(done).collect(), Vec::new(), false).await.unwrap();
+        // 1..=20 written under an older configuration: pending again, before the horizon.
+        let old = catalogue.stage_config_id("sun", 1, &serde_json::json!({"old": true})).await.unwrap();
+        connection.execute("UPDATE sun SET config_id = ? WHERE frame_id <= 20", [old]).unwrap();
+        drop(io);
+        let of_kinds = |kinds: &[&str]| -> Vec<i64> {
+            let kinds: Vec<String> = kinds.iter().map(|k| format!("'{k}'")).collect();
+            let sql = format!("SELECT frame_id FROM frames WHERE kind IN ({}) ORDER BY frame_id", kinds.join(", "));
+            let mut statement = connection.prepare(&sql).unwrap();
+            statement.query_map([], |row| row.get(0)).unwrap().map(Result::unwrap).collect()
+        };
+        let pending = |ids: Vec<i64>| -> Vec<i64> { ids.into_iter().filter(|id| !(21..=30).contains(id)).collect() };
+        for (kinds, names) in [
+            (&[FrameKind::Image][..], &["image"][..]),
+            (&[FrameKind::Image, FrameKind::Lidar][..], &["image", "lidar"][..]),
+            (FrameKind::ALL, &["image", "lidar", "other"][..]),
+        ] {
+            let selection = Selection { kinds, ..selection(config_id) };
+            let io = SqliteStageStore::open(path.clone(), selection).unwrap();
+            assert_eq!(io.horizon(), Some(30));
+            let expected = pending(of_kinds(names));
+            for limit in [1, 7, 1000] {
+                assert_eq!(claim_all(&io, limit).await, expected, "{names:?}, batches of {limit}");
+            }
+            let counted =
+                io.count_pending_before_writes().await.unwrap() + io.count_pending_unchanged_by_writes().await.unwrap();
+            assert_eq!(counted, expected.len() as u64, "{names:?}");
+            let positions = io.positions(0, 1000).await.unwrap();
+            assert_eq!(positions.iter().map(|p| p.frame_id).collect::<Vec<_>>(), expected, "{names:?}");
+        }
+    }
+
+    #[tokio::test]
+    async fn a_connection_thread_passes_panics_on_and_is_joined_when_dropped() {
+        use std::sync::atomic::Ordering;
+        /// Says when the thread has let go of it.
+        struct State(Arc<AtomicBool>);
+        impl Drop for State {
+            fn drop(&mut self) {
+                self.0.store(true, Ordering::SeqCst);
+            }
+        }
+        let dropped = Arc::new(AtomicBool::new(false));
+        let thread = Arc::new(ConnectionThread::start("test", Arc::new(State(Arc::clone(&dropped)))).unwrap());
+        let on = |thread: &Arc<ConnectionThread<State>>| Arc::clone(thread);
+
+        // A job's panic reaches its caller, and the thread goes on with the next job.
+        let t = on(&thread);
+        let panicked = tokio::spawn(async move { t.run(|_| panic!("a job's panic")).await }).await;
+        assert!(panicked.unwrap_err().is_panic());
+        assert_eq!(thread.run(|_| 7).await, 7);
+
+        // A job runs to its end though its caller stops waiting, and dropping the last handle
+        // waits for it: the state is let go of when the drop returns.
+        let (started, has_started) = std::sync::mpsc::channel();
+        let t = on(&thread);
+        let slow = tokio::spawn(async move {
+            t.run(move |_| {
+                started.send(()).unwrap();
+                std::thread::sleep(Duration::from_millis(300));
+            })
+            .await
+        });
+        tokio::task::spawn_blocking(move || has_started.recv().unwrap()).await.unwrap();
+        slow.abort();
+        assert!(slow.await.unwrap_err().is_cancelled());
+        assert!(!dropped.load(Ordering::SeqCst), "the job is still running");
+        drop(thread);
+        assert!(dropped.load(Ordering::SeqCst), "the thread still held the state after the drop");
     }
 
     #[tokio::test]
