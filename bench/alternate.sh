@@ -9,7 +9,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 old=$1 new=$2 rounds=${3:-4}
-out=${OUT:-bench/out}
+# Absolute: the weather benchmark writes the cache's path into its configuration.
+out=$(realpath -m "${OUT:-bench/out}")
 pair() {
     if [ $(($1 % 2)) -eq 1 ]; then echo "old new"; else echo "new old"; fi
 }

@@ -27,6 +27,16 @@ def median(values):
     return values[len(values) // 2]
 
 
+def median_of_rounds(rounds):
+    """The bare loops' figures, each the median over the rounds (their JSON, one per round)."""
+    first = rounds[0]
+    if isinstance(first, dict):
+        return {key: median_of_rounds([r[key] for r in rounds]) for key in first}
+    if isinstance(first, (int, float)) and not isinstance(first, bool):
+        return median(rounds)
+    return first
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=1_000_000)
@@ -43,41 +53,58 @@ def main():
             sys.exit(f"{needed} missing: {by} first")
     catalogue = os.path.join(args.out, f"bounds-{args.frames}.sqlite")
     steps = {"ingest": [], "sun": [], "weather": []}
+    threads = os.cpu_count() or 2
+    # Each round runs drivemeta's steps and then the bare loops right after them, so that a
+    # step and its bound meet the same load (a shared machine's speed drifts by half within
+    # minutes); each step's ratio is the median of the rounds' own ratios.
+    rounds = []
     for _ in range(args.rounds):
         remove_catalogue(catalogue)
         base = [args.drivemeta, "--catalogue", catalogue, "--progress", "none", "--quiet"]
         steps["ingest"].append(measured(base + ["ingest", manifest])[0])
         steps["sun"].append(measured(base + ["run", "--stages", "sun"])[0])
         steps["weather"].append(measured(base + ["run", "--stages", "weather", "--config", config])[0])
-    threads = os.cpu_count() or 2
-    bare = json.loads(subprocess.run(
-        [args.bounds, "--catalogue", catalogue, "--darksky", cache, "--threads", str(threads),
-         "--rounds", str(args.rounds)], check=True, capture_output=True, text=True).stdout)
+        rounds.append(json.loads(subprocess.run(
+            [args.bounds, "--catalogue", catalogue, "--darksky", cache, "--threads", str(threads),
+             "--rounds", "1"], check=True, capture_output=True, text=True).stdout))
+    bare = median_of_rounds(rounds)
+
     # A stage computes on every core while one writer writes its rows: at best the work is
     # spread over the cores, and never less than the writing alone.
     def overlapped(compute_one_thread, write):
         return max(write, (compute_one_thread + write) / threads)
+
+    def bound_of(step, bare):
+        rows, weather = bare["stage_rows"], bare["weather"]
+        if step == "ingest":
+            return bare["ingest_s"]
+        if step == "sun":
+            return overlapped(bare["sun_one_thread_s"], rows["sun"]["write_s"])
+        return weather["load_s"] + overlapped(weather["lookup_one_thread_s"], rows["weather"]["write_s"])
+    ratios = {step: median([times[i] / bound_of(step, rounds[i]) for i in range(args.rounds)])
+              for step, times in steps.items()}
     rows = bare["stage_rows"]
     weather = bare["weather"]
     bounds = {
-        "ingest": (bare["ingest_s"], "the frames' rows written by a bare rusqlite loop (32 a statement, 10,000 a "
+        "ingest": (bound_of("ingest", bare), "the frames' rows written by a bare rusqlite loop (32 a statement, 10,000 a "
                    "transaction) into the same table; parsing the manifest not counted"),
-        "sun": (overlapped(bare["sun_one_thread_s"], rows["sun"]["write_s"]),
+        "sun": (bound_of("sun", bare),
                 f"the sun's position (solar::Ephemeris) at every frame ({bare['sun_one_thread_s']:.2f} s on one thread) and the sun "
                 f"rows written bare ({rows['sun']['write_s']:.2f} s), over {threads} cores"),
-        "weather": (weather["load_s"] + overlapped(weather["lookup_one_thread_s"], rows["weather"]["write_s"]),
+        "weather": (bound_of("weather", bare),
                     f"the cache loaded ({weather['load_s']:.2f} s), looked up at every frame "
                     f"({weather['lookup_one_thread_s']:.2f} s on one thread) and the weather rows written bare "
                     f"({rows['weather']['write_s']:.2f} s), over {threads} cores"),
     }
     lines = [
-        f"| step ({args.frames:,} frames, median of {args.rounds}) | drivemeta | bound | over the bound | the bound |",
+        f"| step ({args.frames:,} frames, median of {args.rounds}) | drivemeta | bound | over the bound "
+        f"(median of the rounds' ratios; each round's) | the bound |",
         "|---|---:|---:|---:|---|",
     ]
     for step, times in steps.items():
-        wall = median(times)
         bound, what = bounds[step]
-        lines.append(f"| {step} | {wall:.2f} s | {bound:.2f} s | {wall / bound:.1f}x | {what} |")
+        each = ", ".join(f"{times[i] / bound_of(step, rounds[i]):.2f}" for i in range(args.rounds))
+        lines.append(f"| {step} | {median(times):.2f} s | {bound:.2f} s | {ratios[step]:.2f}x ({each}) | {what} |")
     lines.append(f"| (ingest into the table without its checks) | | {bare['ingest_without_checks_s']:.2f} s | | the checks cost "
                  f"{bare['ingest_s'] - bare['ingest_without_checks_s']:.2f} s |")
     for stage in ("sun", "weather"):

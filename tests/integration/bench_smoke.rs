@@ -77,9 +77,13 @@ fn bounds_benchmark_runs_on_a_small_city() {
     let table = std::fs::read_to_string(dir.path().join("bounds.md")).unwrap();
     for step in ["| ingest |", "| sun |", "| weather |"] {
         let line = table.lines().find(|l| l.starts_with(step)).unwrap_or_else(|| panic!("{step} in {table}"));
-        // drivemeta's time, the bound's, and the ratio, all numbers.
+        // drivemeta's time, the bound's, and the ratio (the median of the rounds' own, then
+        // each round's: one here), all numbers.
         let cells: Vec<&str> = line.split('|').map(str::trim).collect();
-        assert!(cells[2].ends_with(" s") && cells[3].ends_with(" s") && cells[4].ends_with('x'), "{line}");
+        assert!(cells[2].ends_with(" s") && cells[3].ends_with(" s"), "{line}");
+        let (median, each) =
+            cells[4].strip_suffix(')').and_then(|c| c.split_once("x (")).unwrap_or_else(|| panic!("{line}"));
+        assert!(median.parse::<f64>().is_ok() && each.parse::<f64>().is_ok(), "{line}");
     }
     // The weather rows' categories as integers, measured beside the rows as they are.
     let coded = table.lines().find(|l| l.starts_with("| (weather rows, each way")).unwrap_or_else(|| panic!("{table}"));

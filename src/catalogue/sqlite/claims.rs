@@ -17,9 +17,12 @@ use crate::contract::Selection;
 use crate::contract::{Frame, FrameKind, PendingPosition, Value};
 use crate::timescale::UtcNanos;
 
-/// Committed rows between WAL checkpoints: stage rows are about 100 bytes, so this is roughly
-/// SQLite's default of 1,000 pages.
-const ROWS_PER_CHECKPOINT: u64 = 32_768;
+/// Committed rows between WAL checkpoints: about 4,000 pages of 100-byte stage rows (16 MB of
+/// WAL), four times SQLite's default of 1,000 pages. A checkpoint copies the last version of
+/// each page once, and every commit rewrites the table's last, unfilled leaf: the longer
+/// interval copies those pages a quarter as often (the sun stage: 9 % less CPU, 5 % less wall
+/// time than at 1,000 pages; docs/performance.md, "One thread per connection").
+const ROWS_PER_CHECKPOINT: u64 = 131_072;
 
 /// The highest `frame_id` that has a row or a failure row of the stage (any configuration),
 /// 0 when none does. Parameter: ?2 stage name.
