@@ -4,7 +4,9 @@ cache) over the foundation benchmark's city, and what a bare loop over the same 
 (`examples/bounds.rs`: the same rows written by a bare rusqlite loop, 10,000 a transaction;
 the bare solar computation; the bare cache lookup; each stage's rows written bare), each
 step's time over its bound printed. drivemeta's steps run on one catalogue in turn (the ingest
-makes it, so the others find it whole and skip the check at open, as a nightly job does).
+makes it, so the others find it whole and skip the check at open, as a nightly job does), and
+the bare loops right after them in the same round; a step's ratio is the median of the
+rounds' own ratios.
 
     cargo build --release --example bounds
     python3 bench/foundation.py && python3 bench/weather.py --rounds 1 && python3 bench/bounds.py
@@ -81,8 +83,8 @@ def main():
         if step == "sun":
             return overlapped(bare["sun_one_thread_s"], rows["sun"]["write_s"])
         return weather["load_s"] + overlapped(weather["lookup_one_thread_s"], rows["weather"]["write_s"])
-    ratios = {step: median([times[i] / bound_of(step, rounds[i]) for i in range(args.rounds)])
-              for step, times in steps.items()}
+    each_round = {step: [times[i] / bound_of(step, rounds[i]) for i in range(args.rounds)]
+                  for step, times in steps.items()}
     rows = bare["stage_rows"]
     weather = bare["weather"]
     bounds = {
@@ -103,8 +105,8 @@ def main():
     ]
     for step, times in steps.items():
         bound, what = bounds[step]
-        each = ", ".join(f"{times[i] / bound_of(step, rounds[i]):.2f}" for i in range(args.rounds))
-        lines.append(f"| {step} | {median(times):.2f} s | {bound:.2f} s | {ratios[step]:.2f}x ({each}) | {what} |")
+        each = ", ".join(f"{ratio:.2f}" for ratio in each_round[step])
+        lines.append(f"| {step} | {median(times):.2f} s | {bound:.2f} s | {median(each_round[step]):.2f}x ({each}) | {what} |")
     lines.append(f"| (ingest into the table without its checks) | | {bare['ingest_without_checks_s']:.2f} s | | the checks cost "
                  f"{bare['ingest_s'] - bare['ingest_without_checks_s']:.2f} s |")
     for stage in ("sun", "weather"):

@@ -753,7 +753,13 @@ fn sigkilled_image_runs_resume_to_the_uninterrupted_result() {
     let config = crashed.write("drivemeta.toml", config_text);
     let mut rng = fastrand::Rng::with_seed(4);
     let mut killed_mid_run = 0;
-    for _ in 0..5 {
+    // At least five trials, and more (up to twelve) until three kills have landed mid-run: the
+    // reference run's time sets the sleeps, and under the load of other tests it may have
+    // been slow enough that a later run finishes before its kill.
+    for trial in 0..12 {
+        if trial >= 5 && killed_mid_run >= 3 {
+            break;
+        }
         let before = crashed.count("SELECT count(*) FROM image");
         let mut child = crashed
             .command(&["run", "--stages", "image", "--config", path(&config)])

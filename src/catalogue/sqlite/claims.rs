@@ -21,7 +21,7 @@ use crate::timescale::UtcNanos;
 /// WAL), four times SQLite's default of 1,000 pages. A checkpoint copies the last version of
 /// each page once, and every commit rewrites the table's last, unfilled leaf: the longer
 /// interval copies those pages a quarter as often (the sun stage: 9 % less CPU, 5 % less wall
-/// time than at 1,000 pages; docs/performance.md, "One thread per connection").
+/// time than every 32,768 rows; docs/performance.md, "One thread per connection").
 const ROWS_PER_CHECKPOINT: u64 = 131_072;
 
 /// The highest `frame_id` that has a row or a failure row of the stage (any configuration),
