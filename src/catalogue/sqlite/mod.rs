@@ -420,10 +420,9 @@ mod tests {
         }
         let dropped = Arc::new(AtomicBool::new(false));
         let thread = Arc::new(ConnectionThread::start("test", Arc::new(State(Arc::clone(&dropped)))).unwrap());
-        let on = |thread: &Arc<ConnectionThread<State>>| Arc::clone(thread);
 
         // A job's panic reaches its caller, and the thread goes on with the next job.
-        let t = on(&thread);
+        let t = Arc::clone(&thread);
         let panicked = tokio::spawn(async move { t.run(|_| panic!("a job's panic")).await }).await;
         assert!(panicked.unwrap_err().is_panic());
         assert_eq!(thread.run(|_| 7).await, 7);
@@ -431,11 +430,12 @@ mod tests {
         // A job runs to its end though its caller stops waiting, and dropping the last handle
         // waits for it: the state is let go of when the drop returns.
         let (started, has_started) = std::sync::mpsc::channel();
-        let t = on(&thread);
+        let t = Arc::clone(&thread);
         let slow = tokio::spawn(async move {
             t.run(move |_| {
                 started.send(()).unwrap();
-                std::thread::sleep(Duration::from_millis(300));
+                // Long enough that the checks below run while it sleeps, even on a loaded machine.
+                std::thread::sleep(Duration::from_secs(1));
             })
             .await
         });
