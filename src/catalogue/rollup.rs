@@ -277,7 +277,12 @@ impl StageMeasures {
 /// one upsert per cell (SQLite): the row count, then each measure.
 #[derive(Debug, Default)]
 pub(crate) struct CellDeltas {
-    cells: HashMap<CellKey, Vec<f64>>,
+    /// The cells in the order rows first reached them, and where each is.
+    cells: Vec<(CellKey, Vec<f64>)>,
+    index: HashMap<CellKey, usize>,
+    /// The cell of the last row: a batch's rows come in frame order, so nearly every row is
+    /// in the cell of the row before (a lookup saved per row).
+    last: Option<usize>,
 }
 
 impl CellDeltas {
@@ -287,6 +292,19 @@ impl CellDeltas {
 
     pub fn cells(&self) -> impl Iterator<Item = (&CellKey, &[f64])> {
         self.cells.iter().map(|(key, values)| (key, values.as_slice()))
+    }
+
+    /// The measures' slots of `key`'s cell (zeros when new: the row count, then each measure).
+    fn cell(&mut self, key: CellKey, width: usize) -> &mut [f64] {
+        let at = match self.last {
+            Some(last) if self.cells[last].0 == key => last,
+            _ => *self.index.entry(key).or_insert_with(|| {
+                self.cells.push((key, vec![0.0; width]));
+                self.cells.len() - 1
+            }),
+        };
+        self.last = Some(at);
+        &mut self.cells[at].1
     }
 
     /// The cells in key order: the order concurrent writers lock them in (PostgreSQL), so
@@ -299,7 +317,7 @@ impl CellDeltas {
 
     /// The trips of the cells, in order.
     pub fn trips(&self) -> Vec<i64> {
-        let trips: std::collections::BTreeSet<i64> = self.cells.keys().map(|key| key.trip_pk).collect();
+        let trips: std::collections::BTreeSet<i64> = self.cells.iter().map(|(key, _)| key.trip_pk).collect();
         trips.into_iter().collect()
     }
 
@@ -330,12 +348,14 @@ impl CellDeltas {
     /// One inserted row: its values in column order, and the frame's needed upstream values
     /// in the order of [`StageTable::needs`].
     pub fn add_row(&mut self, measures: &StageMeasures, key: CellKey, values: &[Value], upstream: &[Value]) {
-        let cell = self.cells.entry(key).or_insert_with(|| vec![0.0; 1 + measures.measures.len()]);
+        let cell = self.cell(key, 1 + measures.measures.len());
         cell[0] += 1.0;
         for (slot, (column, measure)) in cell[1..].iter_mut().zip(&measures.measures) {
             let value = column.and_then(|i| values.get(i));
-            let upstream_passes = measure.upstream.is_none_or(|(need, test)| test.passes(upstream.get(need)));
-            if measure.test.passes(value) && upstream_passes {
+            // The upstream test only where the row's own passes: most rows fail one of them,
+            // and this runs for every measure of every row written.
+            if measure.test.passes(value) && measure.upstream.is_none_or(|(need, test)| test.passes(upstream.get(need)))
+            {
                 *slot += match (measure.aggregate, value) {
                     (Aggregate::Count, _) => 1.0,
                     (Aggregate::Sum, Some(Value::Real(x))) => *x,

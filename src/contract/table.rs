@@ -204,6 +204,8 @@ pub enum Test {
 
 impl Test {
     /// Whether `value` passes (NULL never does; a number never is a text, nor a text a number).
+    /// Inlined: the writer tests every measure of every row it writes.
+    #[inline]
     pub fn passes(self, value: Option<&Value>) -> bool {
         let number = match value {
             Some(Value::Real(x)) => Some(*x),

@@ -68,7 +68,8 @@ impl TableCopy for SqliteTableCopy {
         let (connection, result) = tokio::task::spawn_blocking(move || {
             let result = (|| -> rusqlite::Result<()> {
                 let mut statement = connection.prepare_cached(&sql)?;
-                // A cell binds as the stage writer binds it (`ToSql for Value`).
+                // A cell binds by `ToSql for Value` (writer.rs): each variant as the stage
+                // writer's `BoundUpsert` binds it.
                 for row in &rows {
                     statement.execute(rusqlite::params_from_iter(row))?;
                 }

@@ -3,7 +3,8 @@
 //! and DDL (`sql`, `dialect`), ingest, copy and the reader's connection (`ingest`, `copy`,
 //! `reader`), the record of runs (`runs`); and here, its side of a stage run
 //! ([`SqliteStageStore`]): claims after the run's cursor (`claims`) and the batch writer
-//! (`writer`), each on its own connection and its own thread ([`ConnectionThread`]).
+//! (`writer`, its rows bound through SQLite's C API by `bound_upsert`), each on its own
+//! connection and its own thread ([`ConnectionThread`]).
 //!
 //! These two are the hot path (every frame crosses them twice), so they use rusqlite on the
 //! same SQLite library as sqlx: sqlx's SQLite driver copies every value and hands each row
@@ -16,6 +17,7 @@
 //! claim needs to never hand out a frame twice.
 
 mod backend;
+mod bound_upsert;
 mod claims;
 mod copy;
 pub(super) mod dialect;

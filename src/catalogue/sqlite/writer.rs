@@ -8,6 +8,7 @@ use rusqlite::types::ToSqlOutput;
 use rusqlite::{TransactionBehavior, params};
 
 use super::Inner;
+use super::bound_upsert::BoundUpsert;
 use crate::catalogue::now_text;
 use crate::catalogue::outcomes::{BatchWrites, UPSERT_FAILURE, WrongWidth};
 use crate::catalogue::rollup::{CellDeltas, CellKey, STALE};
@@ -93,15 +94,26 @@ impl Inner {
             );
         }
         let writes = BatchWrites::of(selection.table, outcomes.iter().filter(|o| !gone.contains(&o.frame_id())))?;
+        // Prepared per batch (a batch is thousands of rows), dropped before the rows are.
+        let (mut many, mut one) = (None, None);
         for rows in writes.rows.chunks(ROWS_PER_INSERT) {
             if rows.len() == ROWS_PER_INSERT {
-                self.upsert(transaction, &self.upsert_many_sql, rows, config_id, run_id)?;
+                let upsert = match &mut many {
+                    Some(upsert) => upsert,
+                    None => many.insert(BoundUpsert::prepare(transaction, &self.upsert_many_sql)?),
+                };
+                upsert.execute(rows, config_id, run_id)?;
             } else {
+                let upsert = match &mut one {
+                    Some(upsert) => upsert,
+                    None => one.insert(BoundUpsert::prepare(transaction, &self.upsert_one_sql)?),
+                };
                 for row in rows.chunks(1) {
-                    self.upsert(transaction, &self.upsert_one_sql, row, config_id, run_id)?;
+                    upsert.execute(row, config_id, run_id)?;
                 }
             }
         }
+        drop((many, one));
         if clear_failures {
             let mut clear = transaction.prepare_cached("DELETE FROM failures WHERE frame_id = ? AND stage = ?")?;
             for frame_id in writes.done_ids() {
@@ -206,31 +218,6 @@ impl Inner {
             self.others_wrote.store(version != self.writer_data_version, Ordering::Relaxed);
         }
         Ok(self.others_wrote.load(Ordering::Relaxed))
-    }
-
-    /// Upserts `rows` with one statement written for exactly that many rows.
-    fn upsert(
-        &self,
-        transaction: &rusqlite::Transaction<'_>,
-        sql: &str,
-        rows: &[(i64, &[Value])],
-        config_id: i64,
-        run_id: i64,
-    ) -> rusqlite::Result<()> {
-        let mut statement = transaction.prepare_cached(sql)?;
-        let mut index = 1;
-        for (frame_id, values) in rows {
-            statement.raw_bind_parameter(index, frame_id)?;
-            statement.raw_bind_parameter(index + 1, config_id)?;
-            statement.raw_bind_parameter(index + 2, run_id)?;
-            index += 3;
-            for value in *values {
-                statement.raw_bind_parameter(index, value)?;
-                index += 1;
-            }
-        }
-        statement.raw_execute()?;
-        Ok(())
     }
 }
 

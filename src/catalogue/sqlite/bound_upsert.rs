@@ -1,0 +1,201 @@
+//! The stage rows' upsert, bound through SQLite's C API: every value of a batch's rows is
+//! bound where it lies, text and blobs without a copy.
+//!
+//! rusqlite binds text as `SQLITE_TRANSIENT`, so SQLite copies every text into memory of
+//! its own first, and its statement cache clears all of a statement's parameters whenever
+//! one goes back. For a stage writing tens of values a row, those copies, clears and the
+//! conversions around them were a tenth of the weather stage's instructions (cachegrind,
+//! `bench/instructions.sh`). Here a statement is prepared once per written batch, each
+//! execution binds every parameter (NULLs too, so none keeps an earlier row's value), and
+//! text is bound `SQLITE_STATIC`: the rows outlive the statement, which is finalized when
+//! this value is dropped, before the rows are.
+
+use std::ffi::{CStr, c_int};
+use std::marker::PhantomData;
+use std::ptr::NonNull;
+
+use rusqlite::ffi;
+
+use crate::contract::Value;
+
+/// A prepared multi-row upsert of a stage's rows on one connection; see the module's doc.
+pub(super) struct BoundUpsert<'rows> {
+    statement: NonNull<ffi::sqlite3_stmt>,
+    database: *mut ffi::sqlite3,
+    parameters: usize,
+    /// The values bound by pointer must outlive the statement.
+    rows: PhantomData<&'rows [Value]>,
+}
+
+impl<'rows> BoundUpsert<'rows> {
+    /// Prepares `sql` (one of [`super::writer::upsert_sql`]'s) on `connection`, whose
+    /// lifetime the caller keeps beyond this value's (the writer holds its connection's lock
+    /// throughout).
+    pub fn prepare(connection: &rusqlite::Connection, sql: &str) -> rusqlite::Result<BoundUpsert<'rows>> {
+        // SAFETY: the handle is the open connection's, used on this thread while the caller
+        // holds it; nothing here closes it.
+        let database = unsafe { connection.handle() };
+        let mut statement = std::ptr::null_mut();
+        let length = c_int::try_from(sql.len()).map_err(|_| rusqlite::Error::InvalidQuery)?;
+        // SAFETY: `sql` is valid for `length` bytes; SQLite writes the statement pointer.
+        let code = unsafe {
+            ffi::sqlite3_prepare_v2(database, sql.as_ptr().cast(), length, &mut statement, std::ptr::null_mut())
+        };
+        if code != ffi::SQLITE_OK {
+            return Err(error(database, code));
+        }
+        let statement = NonNull::new(statement).ok_or(rusqlite::Error::InvalidQuery)?;
+        // SAFETY: a prepared statement.
+        let parameters = unsafe { ffi::sqlite3_bind_parameter_count(statement.as_ptr()) } as usize;
+        Ok(BoundUpsert { statement, database, parameters, rows: PhantomData })
+    }
+
+    /// Binds `rows` (each the frame id, then the row's values) with the run's `config_id`
+    /// and `run_id`, and runs the statement once. The rows must fill its parameters exactly.
+    pub fn execute(&mut self, rows: &[(i64, &'rows [Value])], config_id: i64, run_id: i64) -> rusqlite::Result<()> {
+        let bound: usize = rows.iter().map(|(_, values)| 3 + values.len()).sum();
+        if bound != self.parameters {
+            return Err(rusqlite::Error::InvalidParameterCount(bound, self.parameters));
+        }
+        let statement = self.statement.as_ptr();
+        let mut index: c_int = 1;
+        for (frame_id, values) in rows {
+            for id in [*frame_id, config_id, run_id] {
+                // SAFETY: `index` is within the statement's parameters (counted above).
+                self.check(unsafe { ffi::sqlite3_bind_int64(statement, index, id) })?;
+                index += 1;
+            }
+            for value in *values {
+                // SAFETY: as above; text and blobs stay alive and unchanged for 'rows,
+                // beyond the statement (see the module's doc).
+                let code = unsafe {
+                    match value {
+                        Value::Null => ffi::sqlite3_bind_null(statement, index),
+                        Value::Integer(v) => ffi::sqlite3_bind_int64(statement, index, *v),
+                        Value::Real(v) => ffi::sqlite3_bind_double(statement, index, *v),
+                        Value::Text(text) => ffi::sqlite3_bind_text64(
+                            statement,
+                            index,
+                            text.as_ptr().cast(),
+                            text.len() as u64,
+                            ffi::SQLITE_STATIC(),
+                            ffi::SQLITE_UTF8 as u8,
+                        ),
+                        Value::Blob(bytes) => ffi::sqlite3_bind_blob64(
+                            statement,
+                            index,
+                            bytes.as_ptr().cast(),
+                            bytes.len() as u64,
+                            ffi::SQLITE_STATIC(),
+                        ),
+                    }
+                };
+                self.check(code)?;
+                index += 1;
+            }
+        }
+        // SAFETY: a prepared statement with every parameter bound.
+        let stepped = unsafe { ffi::sqlite3_step(statement) };
+        // SAFETY: as above; the reset's code repeats the step's error, read first.
+        let result = if stepped == ffi::SQLITE_DONE { Ok(()) } else { Err(error(self.database, stepped)) };
+        unsafe { ffi::sqlite3_reset(statement) };
+        result
+    }
+
+    fn check(&self, code: c_int) -> rusqlite::Result<()> {
+        if code == ffi::SQLITE_OK { Ok(()) } else { Err(error(self.database, code)) }
+    }
+}
+
+impl Drop for BoundUpsert<'_> {
+    fn drop(&mut self) {
+        // SAFETY: finalized once, here; the bound pointers are not read again.
+        unsafe { ffi::sqlite3_finalize(self.statement.as_ptr()) };
+    }
+}
+
+/// rusqlite's error for `code`, with the connection's message.
+fn error(database: *mut ffi::sqlite3, code: c_int) -> rusqlite::Error {
+    // SAFETY: the connection is open; SQLite's message is a NUL-terminated string that
+    // stays valid until the next call on it, and is copied at once.
+    let message = unsafe {
+        let text = ffi::sqlite3_errmsg(database);
+        (!text.is_null()).then(|| CStr::from_ptr(text).to_string_lossy().into_owned())
+    };
+    rusqlite::Error::SqliteFailure(ffi::Error::new(code), message)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn table() -> rusqlite::Connection {
+        let connection = rusqlite::Connection::open_in_memory().unwrap();
+        connection
+            .execute_batch(
+                "CREATE TABLE t (frame_id INTEGER PRIMARY KEY, config_id INTEGER NOT NULL, run_id INTEGER NOT NULL,
+                                 r REAL, i INTEGER, s TEXT CHECK (s <> 'refused'), b BLOB)",
+            )
+            .unwrap();
+        connection
+    }
+
+    const UPSERT: &str = "INSERT INTO t (frame_id, config_id, run_id, r, i, s, b) VALUES (?, ?, ?, ?, ?, ?, ?), (?, ?, ?, ?, ?, ?, ?)
+                          ON CONFLICT (frame_id) DO UPDATE SET run_id = excluded.run_id, r = excluded.r, i = excluded.i, s = excluded.s, b = excluded.b";
+
+    type Row = (i64, i64, i64, Option<f64>, Option<i64>, Option<String>, Option<Vec<u8>>);
+
+    fn rows(connection: &rusqlite::Connection) -> Vec<Row> {
+        let mut statement = connection.prepare("SELECT * FROM t ORDER BY frame_id").unwrap();
+        statement
+            .query_map([], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?, r.get(4)?, r.get(5)?, r.get(6)?)))
+            .unwrap()
+            .collect::<rusqlite::Result<_>>()
+            .unwrap()
+    }
+
+    #[test]
+    fn every_value_is_stored_as_bound_and_a_null_replaces_the_last_execution_s_value() {
+        let connection = table();
+        let full = [
+            Value::Real(1.5),
+            Value::Integer(-7),
+            Value::Text("Überführung ☂".into()),
+            Value::Blob(vec![0u8, 255, 1].into()),
+        ];
+        let nulls = [Value::Null, Value::Null, Value::Null, Value::Null];
+        let mut upsert = BoundUpsert::prepare(&connection, UPSERT).unwrap();
+        upsert.execute(&[(1, &full), (2, &full)], 3, 4).unwrap();
+        // The same statement again, the second row all NULL where the last execution bound
+        // values: each parameter is bound anew, none keeps its last value.
+        upsert.execute(&[(3, &full), (2, &nulls)], 3, 5).unwrap();
+        drop(upsert);
+        let stored = (Some(1.5), Some(-7), Some("Überführung ☂".to_string()), Some(vec![0u8, 255, 1]));
+        let with = |id, run| (id, 3, run, stored.0, stored.1, stored.2.clone(), stored.3.clone());
+        assert_eq!(rows(&connection), vec![with(1, 4), (2, 3, 5, None, None, None, None), with(3, 5)]);
+    }
+
+    #[test]
+    fn a_refused_row_and_a_wrong_count_of_values_are_errors_and_the_statement_goes_on() {
+        let connection = table();
+        // The values bound by pointer outlive the statement (the compiler holds it to that).
+        let refused = [Value::Null, Value::Null, Value::Text("refused".into()), Value::Null];
+        let fine = [Value::Null, Value::Integer(1), Value::Null, Value::Null];
+        let mut upsert = BoundUpsert::prepare(&connection, UPSERT).unwrap();
+        match upsert.execute(&[(1, &fine), (2, &refused)], 1, 1) {
+            Err(rusqlite::Error::SqliteFailure(error, Some(message))) => {
+                assert_eq!(error.code, rusqlite::ErrorCode::ConstraintViolation);
+                assert!(message.contains("CHECK constraint failed"), "{message}");
+            }
+            other => panic!("{other:?}"),
+        }
+        assert!(matches!(
+            upsert.execute(&[(1, &fine), (2, &fine[..3])], 1, 1),
+            Err(rusqlite::Error::InvalidParameterCount(13, 14))
+        ));
+        // Reset after the failure: the statement runs again.
+        upsert.execute(&[(1, &fine), (2, &fine)], 1, 1).unwrap();
+        drop(upsert);
+        assert_eq!(rows(&connection).len(), 2);
+    }
+}
