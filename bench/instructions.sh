@@ -8,14 +8,19 @@
 # well, with bench/steps_alternate.sh. Under cachegrind a step runs some 50x slower.
 #
 #   python3 bench/foundation.py --frames 200000 && python3 bench/weather.py --rounds 1
-#   bench/instructions.sh bench/out/manifest-200000.csv /tmp/drivemeta-old target/release/drivemeta
+#   bench/instructions.sh [--out bench/out] bench/out/manifest-200000.csv /tmp/drivemeta-old target/release/drivemeta
 set -euo pipefail
 cd "$(dirname "$0")/.."
+out=bench/out
+if [ "${1:-}" = --out ]; then
+    out=$2
+    shift 2
+fi
 command -v valgrind >/dev/null || { echo "valgrind is needed (Debian: apt-get install valgrind)" >&2; exit 1; }
 manifest=$(realpath "$1")
 shift
-config=$(realpath bench/out/weather-bench.toml)
-catalogue=$(realpath -m bench/out/instructions.sqlite)
+config=$(realpath "$out"/weather-bench.toml)
+catalogue=$(realpath -m "$out"/instructions.sqlite)
 counts=$(mktemp -d)
 trap 'rm -rf "$counts"' EXIT
 remove() { rm -f "$catalogue" "$catalogue"-wal "$catalogue"-shm "$catalogue".lock "$catalogue".checked; }

@@ -17,6 +17,16 @@ fn python_ready() -> bool {
     ok
 }
 
+/// Whether valgrind runs (`bench/instructions.sh` counts with it); CI installs it.
+fn valgrind_installed() -> bool {
+    if Command::new("valgrind").arg("--version").output().is_ok_and(|o| o.status.success()) {
+        return true;
+    }
+    assert!(std::env::var_os("CI").is_none(), "CI needs valgrind (tests/debian-packages.txt)");
+    crate::skips::skip("valgrind is not installed (tests/debian-packages.txt): bench/instructions.sh not run");
+    false
+}
+
 #[test]
 fn city_benchmark_unit_tests_and_a_small_run() {
     if !python_ready() || !crate::image::runtime_available() {
@@ -88,4 +98,36 @@ fn bounds_benchmark_runs_on_a_small_city() {
     // The weather rows' categories as integers, measured beside the rows as they are.
     let coded = table.lines().find(|l| l.starts_with("| (weather rows, each way")).unwrap_or_else(|| panic!("{table}"));
     assert!(coded.contains("condition, road_surface") && coded.ends_with(" s less |"), "{coded}");
+
+    // `bench/instructions.sh` on the same city: each step's instructions, in millions and per
+    // frame (valgrind: tests/debian-packages.txt).
+    if !valgrind_installed() {
+        return;
+    }
+    let manifest = dir.path().join("manifest-3000.csv");
+    let output = Command::new(format!("{root}/bench/instructions.sh"))
+        .args(["--out", out])
+        .arg(&manifest)
+        .arg(drivemeta)
+        .output()
+        .unwrap();
+    assert!(output.status.success(), "bench/instructions.sh:\n{}", stderr(&output));
+    let text = String::from_utf8_lossy(&output.stdout);
+    let line = text.lines().find(|l| l.starts_with(drivemeta.to_str().unwrap())).unwrap_or_else(|| panic!("{text}"));
+    let counts: Vec<(u64, u64)> = ["ingest", "sun", "weather"]
+        .iter()
+        .map(|step| {
+            let after = line.split_once(&format!(" {step} ")).unwrap_or_else(|| panic!("{step}: {line}")).1;
+            let (millions, per_frame) = after.split_once(" (").unwrap_or_else(|| panic!("{line}"));
+            let per_frame = per_frame.split_once(')').unwrap_or_else(|| panic!("{line}")).0;
+            (
+                millions.parse().unwrap_or_else(|_| panic!("{line}")),
+                per_frame.parse().unwrap_or_else(|_| panic!("{line}")),
+            )
+        })
+        .collect();
+    for (millions, per_frame) in counts {
+        // Start-up alone is tens of millions; the per-frame figure is the count over 3,000.
+        assert!(millions > 10 && per_frame == millions * 1_000_000 / 3000, "{line}");
+    }
 }
