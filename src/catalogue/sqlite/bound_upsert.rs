@@ -4,11 +4,13 @@
 //! rusqlite binds text as `SQLITE_TRANSIENT`, so SQLite copies every text into memory of
 //! its own first, and its statement cache clears all of a statement's parameters whenever
 //! one goes back. For a stage writing tens of values a row, those copies, clears and the
-//! conversions around them were a tenth of the weather stage's instructions (cachegrind,
-//! `bench/instructions.sh`). Here a statement is prepared once per written batch, each
-//! execution binds every parameter (NULLs too, so none keeps an earlier row's value), and
-//! text is bound `SQLITE_STATIC`: the rows outlive the statement, which is finalized when
-//! this value is dropped, before the rows are.
+//! conversions around them were most of the 12 % of the weather stage's instructions that
+//! binding here saved together with the rollup's change of the same commit
+//! (`bench/instructions.sh`; docs/performance.md, *Rows bound where they lie*). Here a
+//! statement is prepared once per written batch, each execution binds every parameter (NULLs
+//! too, so none keeps an earlier row's value), and text is bound `SQLITE_STATIC`: the rows
+//! and the connection outlive the statement (its lifetime says so), which is finalized when
+//! this value is dropped.
 
 use std::ffi::{CStr, c_int};
 use std::marker::PhantomData;
@@ -19,21 +21,20 @@ use rusqlite::ffi;
 use crate::contract::Value;
 
 /// A prepared multi-row upsert of a stage's rows on one connection; see the module's doc.
-pub(super) struct BoundUpsert<'rows> {
+/// It borrows the connection and the rows it binds for `'a`.
+pub(super) struct BoundUpsert<'a> {
     statement: NonNull<ffi::sqlite3_stmt>,
     database: *mut ffi::sqlite3,
     parameters: usize,
-    /// The values bound by pointer must outlive the statement.
-    rows: PhantomData<&'rows [Value]>,
+    /// The connection must outlive its statement, and the values bound by pointer too.
+    borrows: PhantomData<(&'a rusqlite::Connection, &'a [Value])>,
 }
 
-impl<'rows> BoundUpsert<'rows> {
-    /// Prepares `sql` (one of [`super::writer::upsert_sql`]'s) on `connection`, whose
-    /// lifetime the caller keeps beyond this value's (the writer holds its connection's lock
-    /// throughout).
-    pub fn prepare(connection: &rusqlite::Connection, sql: &str) -> rusqlite::Result<BoundUpsert<'rows>> {
-        // SAFETY: the handle is the open connection's, used on this thread while the caller
-        // holds it; nothing here closes it.
+impl<'a> BoundUpsert<'a> {
+    /// Prepares `sql` (one of [`super::writer::upsert_sql`]'s) on `connection`.
+    pub fn prepare(connection: &'a rusqlite::Connection, sql: &str) -> rusqlite::Result<BoundUpsert<'a>> {
+        // SAFETY: the handle is the open connection's, borrowed for 'a; nothing here closes
+        // it, and the statement is finalized within 'a.
         let database = unsafe { connection.handle() };
         let mut statement = std::ptr::null_mut();
         let length = c_int::try_from(sql.len()).map_err(|_| rusqlite::Error::InvalidQuery)?;
@@ -47,12 +48,12 @@ impl<'rows> BoundUpsert<'rows> {
         let statement = NonNull::new(statement).ok_or(rusqlite::Error::InvalidQuery)?;
         // SAFETY: a prepared statement.
         let parameters = unsafe { ffi::sqlite3_bind_parameter_count(statement.as_ptr()) } as usize;
-        Ok(BoundUpsert { statement, database, parameters, rows: PhantomData })
+        Ok(BoundUpsert { statement, database, parameters, borrows: PhantomData })
     }
 
     /// Binds `rows` (each the frame id, then the row's values) with the run's `config_id`
     /// and `run_id`, and runs the statement once. The rows must fill its parameters exactly.
-    pub fn execute(&mut self, rows: &[(i64, &'rows [Value])], config_id: i64, run_id: i64) -> rusqlite::Result<()> {
+    pub fn execute(&mut self, rows: &[(i64, &'a [Value])], config_id: i64, run_id: i64) -> rusqlite::Result<()> {
         let bound: usize = rows.iter().map(|(_, values)| 3 + values.len()).sum();
         if bound != self.parameters {
             return Err(rusqlite::Error::InvalidParameterCount(bound, self.parameters));
@@ -66,8 +67,8 @@ impl<'rows> BoundUpsert<'rows> {
                 index += 1;
             }
             for value in *values {
-                // SAFETY: as above; text and blobs stay alive and unchanged for 'rows,
-                // beyond the statement (see the module's doc).
+                // SAFETY: as above; text and blobs stay alive and unchanged for 'a, beyond
+                // the statement (see the module's doc).
                 let code = unsafe {
                     match value {
                         Value::Null => ffi::sqlite3_bind_null(statement, index),
@@ -96,8 +97,9 @@ impl<'rows> BoundUpsert<'rows> {
         }
         // SAFETY: a prepared statement with every parameter bound.
         let stepped = unsafe { ffi::sqlite3_step(statement) };
-        // SAFETY: as above; the reset's code repeats the step's error, read first.
+        // The step's error and message are read before the reset, which repeats the code.
         let result = if stepped == ffi::SQLITE_DONE { Ok(()) } else { Err(error(self.database, stepped)) };
+        // SAFETY: as above; a reset statement keeps its bindings, all rebound next time.
         unsafe { ffi::sqlite3_reset(statement) };
         result
     }

@@ -94,7 +94,7 @@ impl Inner {
             );
         }
         let writes = BatchWrites::of(selection.table, outcomes.iter().filter(|o| !gone.contains(&o.frame_id())))?;
-        // Prepared per batch (a batch is thousands of rows), dropped before the rows are.
+        // Prepared once a batch (thousands of rows), finalized once its rows are in.
         let (mut many, mut one) = (None, None);
         for rows in writes.rows.chunks(ROWS_PER_INSERT) {
             if rows.len() == ROWS_PER_INSERT {
