@@ -83,6 +83,12 @@ impl RunSummary {
     }
 }
 
+/// Batches computed at once: the run's `workers`, capped by what the stage wants
+/// ([`Stage::batches_at_once`]); at least one.
+fn batches_at_once(stage_wants: Option<usize>, workers: usize) -> usize {
+    stage_wants.map_or(workers, |most| most.min(workers)).max(1)
+}
+
 /// The writer merges batches waiting for it into one transaction up to about this many rows.
 const MAX_ROWS_PER_COMMIT: usize = 16_384;
 
@@ -245,7 +251,7 @@ async fn run_stage(
     };
 
     let batch_size = stage.batch_size().map_or(options.batch_size, |preferred| preferred.clamp(1, options.batch_size));
-    let semaphore = Arc::new(Semaphore::new(options.workers.max(1)));
+    let semaphore = Arc::new(Semaphore::new(batches_at_once(stage.batches_at_once(), options.workers)));
     let mut tasks = JoinSet::new();
     let mut cursor = 0_i64;
     let mut claiming = Duration::ZERO;
@@ -414,6 +420,15 @@ mod tests {
         assert_eq!(outcomes[0], done(1));
         assert!(matches!(outcomes[1], FrameOutcome::Failed { frame_id: 2, retryable: true, .. }));
         assert_eq!(outcomes[2], done(3));
+    }
+
+    #[test]
+    fn a_stage_caps_the_batches_at_once_and_never_below_one() {
+        assert_eq!(batches_at_once(None, 4), 4);
+        assert_eq!(batches_at_once(Some(1), 4), 1);
+        assert_eq!(batches_at_once(Some(8), 2), 2);
+        assert_eq!(batches_at_once(Some(0), 2), 1);
+        assert_eq!(batches_at_once(None, 0), 1);
     }
 
     #[test]

@@ -84,6 +84,14 @@ pub trait Stage: Send + Sync + 'static {
     fn batch_size(&self) -> Option<usize> {
         None
     }
+    /// Batches this stage computes at once, at most (the run's `workers` caps it too). A
+    /// stage whose computation is light beside its claims and writes, which have a thread
+    /// each, wants one: on a 2-core machine a second batch computing at once only takes a
+    /// core from the writer, which bounds the run (the weather stage over the Dark Sky
+    /// cache: 17 % faster with one, docs/performance.md). `None`: as many as `workers`.
+    fn batches_at_once(&self) -> Option<usize> {
+        None
+    }
     /// What the stage lacks to run at all, as its configuration and the catalogue tell
     /// (no weather provider, no model): the setting that would set it up. `None`: nothing
     /// (the same thing [`Stage::prepare`] refuses with [`NotConfigured`]). `status` and the

@@ -260,6 +260,16 @@ impl WeatherConfig {
         !self.providers.is_empty()
     }
 
+    /// Whether a provider the stage uses asks a server as frames need it: Open-Meteo, or
+    /// ISD with a `base_url`.
+    pub fn asks_servers(&self) -> bool {
+        self.providers.iter().chain(self.fields.values().flatten()).any(|name| match name.as_str() {
+            open_meteo_provider::NAME => true,
+            "isd" => self.isd.as_ref().is_some_and(|isd| isd.base_url.is_some()),
+            _ => false,
+        })
+    }
+
     /// Relative data paths are relative to the configuration file's folder.
     pub fn resolve_paths(&mut self, base: &Path) {
         if let Some(darksky) = &mut self.darksky {
@@ -858,6 +868,14 @@ impl Stage for WeatherStage {
         false
     }
 
+    /// One batch at a time where every provider answers from memory: a frame's lookup takes
+    /// about a microsecond, far less than its claim and write on their own threads. Where a
+    /// provider asks a server (Open-Meteo, ISD over HTTP), batches wait on it, and as many
+    /// as the run's workers overlap their requests.
+    fn batches_at_once(&self) -> Option<usize> {
+        (!self.config.asks_servers()).then_some(1)
+    }
+
     fn params(&self) -> serde_json::Value {
         let config = &self.config;
         serde_json::json!({
@@ -1208,5 +1226,33 @@ mod tests {
         let priorities = config.priorities();
         assert_eq!(priorities[0], vec!["darksky", "isd"]);
         assert_eq!(priorities[1], vec!["isd"]);
+    }
+
+    #[test]
+    fn only_open_meteo_and_isd_over_http_ask_servers() {
+        let with = |providers: &[&str], fields: &[&str], isd_url: Option<&str>| WeatherConfig {
+            providers: providers.iter().map(|p| p.to_string()).collect(),
+            fields: [("visibility_km".to_string(), fields.iter().map(|p| p.to_string()).collect())]
+                .into_iter()
+                .filter(|(_, order): &(String, Vec<String>)| !order.is_empty())
+                .collect(),
+            isd: Some(IsdConfig {
+                path: isd_url.is_none().then(|| PathBuf::from("isd")),
+                base_url: isd_url.map(str::to_string),
+                cache: None,
+                max_distance_km: default_isd_km(),
+                max_age_minutes: default_isd_age(),
+                timeout_s: default_isd_timeout(),
+                attempts: default_isd_attempts(),
+                backoff_s: default_isd_backoff(),
+            }),
+            ..WeatherConfig::default()
+        };
+        assert!(!with(&["darksky"], &[], None).asks_servers());
+        assert!(!with(&["darksky", "isd"], &[], None).asks_servers());
+        assert!(with(&["darksky", "isd"], &[], Some("https://www.ncei.noaa.gov")).asks_servers());
+        assert!(with(&["darksky", "open-meteo"], &[], None).asks_servers());
+        // A provider named for one field only counts too.
+        assert!(with(&["darksky"], &["open-meteo", "darksky"], None).asks_servers());
     }
 }
