@@ -83,10 +83,10 @@ impl RunSummary {
     }
 }
 
-/// Batches computed at once: the run's `workers`, capped by what the stage wants
-/// ([`Stage::batches_at_once`]); at least one.
-fn batches_at_once(stage_wants: Option<usize>, workers: usize) -> usize {
-    stage_wants.map_or(workers, |most| most.min(workers)).max(1)
+/// A run's setting (its batch size, its batches at once) capped by what the stage wants
+/// ([`Stage::batch_size`], [`Stage::batches_at_once`]); at least one.
+fn capped_by_stage(stage_wants: Option<usize>, run: usize) -> usize {
+    stage_wants.map_or(run, |most| most.min(run)).max(1)
 }
 
 /// The writer merges batches waiting for it into one transaction up to about this many rows.
@@ -250,8 +250,8 @@ async fn run_stage(
         })
     };
 
-    let batch_size = stage.batch_size().map_or(options.batch_size, |preferred| preferred.clamp(1, options.batch_size));
-    let semaphore = Arc::new(Semaphore::new(batches_at_once(stage.batches_at_once(), options.workers)));
+    let batch_size = capped_by_stage(stage.batch_size(), options.batch_size);
+    let semaphore = Arc::new(Semaphore::new(capped_by_stage(stage.batches_at_once(), options.workers)));
     let mut tasks = JoinSet::new();
     let mut cursor = 0_i64;
     let mut claiming = Duration::ZERO;
@@ -423,12 +423,12 @@ mod tests {
     }
 
     #[test]
-    fn a_stage_caps_the_batches_at_once_and_never_below_one() {
-        assert_eq!(batches_at_once(None, 4), 4);
-        assert_eq!(batches_at_once(Some(1), 4), 1);
-        assert_eq!(batches_at_once(Some(8), 2), 2);
-        assert_eq!(batches_at_once(Some(0), 2), 1);
-        assert_eq!(batches_at_once(None, 0), 1);
+    fn a_stage_caps_the_run_s_setting_and_never_below_one() {
+        assert_eq!(capped_by_stage(None, 4), 4);
+        assert_eq!(capped_by_stage(Some(1), 4), 1);
+        assert_eq!(capped_by_stage(Some(8), 2), 2);
+        assert_eq!(capped_by_stage(Some(0), 2), 1);
+        assert_eq!(capped_by_stage(None, 0), 1);
     }
 
     #[test]

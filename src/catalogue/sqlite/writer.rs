@@ -94,26 +94,21 @@ impl Inner {
             );
         }
         let writes = BatchWrites::of(selection.table, outcomes.iter().filter(|o| !gone.contains(&o.frame_id())))?;
-        // Prepared once a batch (thousands of rows), finalized once its rows are in.
-        let (mut many, mut one) = (None, None);
-        for rows in writes.rows.chunks(ROWS_PER_INSERT) {
-            if rows.len() == ROWS_PER_INSERT {
-                let upsert = match &mut many {
-                    Some(upsert) => upsert,
-                    None => many.insert(BoundUpsert::prepare(transaction, &self.upsert_many_sql)?),
-                };
-                upsert.execute(rows, config_id, run_id)?;
-            } else {
-                let upsert = match &mut one {
-                    Some(upsert) => upsert,
-                    None => one.insert(BoundUpsert::prepare(transaction, &self.upsert_one_sql)?),
-                };
-                for row in rows.chunks(1) {
-                    upsert.execute(row, config_id, run_id)?;
-                }
+        // Whole groups of ROWS_PER_INSERT rows by the many-row statement, the rest one by one;
+        // each statement prepared once a batch (thousands of rows) and finalized after it.
+        let whole = writes.rows.len() / ROWS_PER_INSERT * ROWS_PER_INSERT;
+        for (rows, sql, per_statement) in [
+            (&writes.rows[..whole], &self.upsert_many_sql, ROWS_PER_INSERT),
+            (&writes.rows[whole..], &self.upsert_one_sql, 1),
+        ] {
+            if rows.is_empty() {
+                continue;
+            }
+            let mut upsert = BoundUpsert::prepare(transaction, sql)?;
+            for group in rows.chunks(per_statement) {
+                upsert.execute(group, config_id, run_id)?;
             }
         }
-        drop((many, one));
         if clear_failures {
             let mut clear = transaction.prepare_cached("DELETE FROM failures WHERE frame_id = ? AND stage = ?")?;
             for frame_id in writes.done_ids() {
