@@ -67,8 +67,81 @@ fn units(name: &str) -> Option<Units> {
     })
 }
 
+/// One hour of a response as Dark Sky writes it, before the conversion to SI.
+#[derive(serde::Deserialize)]
+#[serde(rename_all = "camelCase")]
+struct RawHour {
+    time: i64,
+    precip_intensity: Option<f64>,
+    visibility: Option<f64>,
+    uv_index: Option<f64>,
+    temperature: Option<f64>,
+    humidity: Option<f64>,
+    cloud_cover: Option<f64>,
+    wind_speed: Option<f64>,
+    precip_type: Option<String>,
+    precip_accumulation: Option<f64>,
+}
+
+/// A response in the shape Dark Sky writes, read straight into these fields: 0.42x the
+/// instructions of building a `serde_json::Value` tree first, for the thousands of files a
+/// cache holds (docs/performance.md, *Dark Sky responses read directly*). Anything else in it (a field of
+/// another type, a duplicate key, a missing one) fails this strict reading, and [`parse`]
+/// reads the text again as a tree, which decides what such a response means or names what
+/// is wrong with it.
+#[derive(serde::Deserialize)]
+struct RawResponse {
+    latitude: f64,
+    longitude: f64,
+    flags: Option<RawFlags>,
+    hourly: RawHourly,
+}
+
+#[derive(serde::Deserialize)]
+struct RawFlags {
+    units: Option<String>,
+}
+
+#[derive(serde::Deserialize)]
+struct RawHourly {
+    data: Vec<RawHour>,
+}
+
+impl RawHour {
+    /// The hour in SI; values that are not finite are none.
+    fn converted(&self, units: Units) -> HourlyWeather {
+        let finite = |v: Option<f64>| v.filter(|v| v.is_finite());
+        HourlyWeather {
+            hour: self.time - self.time.rem_euclid(3600),
+            precipitation_mm_h: finite(self.precip_intensity).map(|v| v * units.precipitation_to_mm),
+            visibility_km: finite(self.visibility).map(|v| v * units.visibility_to_km),
+            uv_index: finite(self.uv_index),
+            temperature_c: finite(self.temperature).map(|t| if units.fahrenheit { (t - 32.0) * 5.0 / 9.0 } else { t }),
+            humidity_pct: finite(self.humidity).map(|h| h * 100.0),
+            cloud_cover_pct: finite(self.cloud_cover).map(|c| c * 100.0),
+            wind_speed_m_s: finite(self.wind_speed).map(|w| w * units.wind_to_m_s),
+            weather_code: None,
+            precip_type: self.precip_type.as_deref().and_then(darksky_precip_type),
+            snowfall_cm_h: finite(self.precip_accumulation).filter(|v| *v >= 0.0).map(|v| v * units.snow_to_cm),
+            snow_depth_cm: None,
+        }
+    }
+}
+
 /// Parses one response.
 pub fn parse(text: &str, origin: &str) -> Result<DarkSkyResponse, DarkSkyError> {
+    if let Ok(raw) = serde_json::from_str::<RawResponse>(text)
+        && let Some(units) = units(raw.flags.as_ref().and_then(|f| f.units.as_deref()).unwrap_or("si"))
+    {
+        let hours = raw.hourly.data.iter().map(|hour| hour.converted(units)).collect();
+        return Ok(DarkSkyResponse { latitude: raw.latitude, longitude: raw.longitude, hours });
+    }
+    parse_tree(text, origin)
+}
+
+/// Parses one response through a `serde_json::Value` tree: any shape, and the error names
+/// what is wrong.
+fn parse_tree(text: &str, origin: &str) -> Result<DarkSkyResponse, DarkSkyError> {
     let shape = |message: String| DarkSkyError::Shape { origin: origin.to_string(), message };
     let value: serde_json::Value = serde_json::from_str(text).map_err(|e| shape(format!("invalid JSON: {e}")))?;
     let number = |v: &serde_json::Value, key: &str| v.get(key).and_then(serde_json::Value::as_f64);
@@ -86,21 +159,20 @@ pub fn parse(text: &str, origin: &str) -> Result<DarkSkyResponse, DarkSkyError> 
             .get("time")
             .and_then(serde_json::Value::as_i64)
             .ok_or_else(|| shape(format!("hourly.data[{i}] has no integer time")))?;
-        let get = |key: &str| number(hour, key).filter(|v| v.is_finite());
-        hours.push(HourlyWeather {
-            hour: time - time.rem_euclid(3600),
-            precipitation_mm_h: get("precipIntensity").map(|v| v * units.precipitation_to_mm),
-            visibility_km: get("visibility").map(|v| v * units.visibility_to_km),
+        let get = |key: &str| number(hour, key);
+        let raw = RawHour {
+            time,
+            precip_intensity: get("precipIntensity"),
+            visibility: get("visibility"),
             uv_index: get("uvIndex"),
-            temperature_c: get("temperature").map(|t| if units.fahrenheit { (t - 32.0) * 5.0 / 9.0 } else { t }),
-            humidity_pct: get("humidity").map(|h| h * 100.0),
-            cloud_cover_pct: get("cloudCover").map(|c| c * 100.0),
-            wind_speed_m_s: get("windSpeed").map(|w| w * units.wind_to_m_s),
-            weather_code: None,
-            precip_type: hour.get("precipType").and_then(serde_json::Value::as_str).and_then(darksky_precip_type),
-            snowfall_cm_h: get("precipAccumulation").filter(|v| *v >= 0.0).map(|v| v * units.snow_to_cm),
-            snow_depth_cm: None,
-        });
+            temperature: get("temperature"),
+            humidity: get("humidity"),
+            cloud_cover: get("cloudCover"),
+            wind_speed: get("windSpeed"),
+            precip_type: hour.get("precipType").and_then(serde_json::Value::as_str).map(str::to_string),
+            precip_accumulation: get("precipAccumulation"),
+        };
+        hours.push(raw.converted(units));
     }
     Ok(DarkSkyResponse { latitude, longitude, hours })
 }
@@ -183,6 +255,37 @@ mod tests {
             assert_eq!(parse(&text, "t").unwrap().hours[0].snowfall_cm_h, Some(0.5), "{units}: centimetres");
         }
         assert!(us.hours.iter().all(|h| h.weather_code.is_none() && h.snow_depth_cm.is_none()));
+    }
+
+    #[test]
+    fn the_direct_reading_agrees_with_the_tree() {
+        // Each response read straight into its fields (the path the cache's files take) gives
+        // what the tree gives; the odd shapes fall to the tree and give its answer, not an error.
+        let mut texts = vec![
+            r#"{"latitude":40.44,"longitude":-79.99,"flags":{"units":"si"},"hourly":{"data":[
+                {"time":1483228800,"temperature":-2.5,"humidity":0.81,"cloudCover":0.5,"windSpeed":3.2,
+                 "visibility":16.09,"precipIntensity":0.1,"uvIndex":0,"precipType":"snow","precipAccumulation":0.2},
+                {"time":1483232401,"temperature":null,"summary":"Clear","ozone":301.2}]}}"#
+                .to_string(),
+            r#"{"latitude":1,"longitude":2,"flags":{"units":"us","sources":["a"]},"hourly":{"data":[{"time":-7}]}}"#
+                .into(),
+            r#"{"latitude":1,"longitude":2,"hourly":{"summary":"x","data":[]}}"#.into(),
+            r#"{"latitude":1,"longitude":2,"flags":null,"hourly":{"data":[{"time":0,"precipType":null}]}}"#.into(),
+            r#"{"latitude":1,"longitude":2,"flags":{"units":null},"hourly":{"data":[{"time":0}]}}"#.into(),
+            // Shapes the direct reading refuses, which the tree reads.
+            r#"{"latitude":1,"longitude":2,"hourly":{"data":[{"time":0,"visibility":"10"}]}}"#.into(),
+            r#"{"latitude":1,"longitude":2,"hourly":{"data":[{"time":0,"precipType":7}]}}"#.into(),
+            r#"{"latitude":1,"longitude":2,"flags":{"units":5},"hourly":{"data":[{"time":0,"windSpeed":3}]}}"#.into(),
+            r#"{"latitude":1,"latitude":3,"longitude":2,"hourly":{"data":[{"time":0,"humidity":0.5}]}}"#.into(),
+        ];
+        texts.extend(super::super::shared_sample("darksky/darksky_forecast_sf_2016-06-02.json"));
+        for text in &texts {
+            let direct = serde_json::from_str::<RawResponse>(text).is_ok();
+            assert_eq!(parse(text, "t").unwrap(), parse_tree(text, "t").unwrap(), "direct reading {direct}: {text}");
+        }
+        let read_directly = texts.iter().filter(|t| serde_json::from_str::<RawResponse>(t).is_ok()).count();
+        assert_eq!(read_directly, texts.len() - 4, "the plain responses are read directly");
+        assert_eq!(parse(&texts[8], "t").unwrap().latitude, 3.0, "a repeated key: the last, as the tree reads it");
     }
 
     #[test]
