@@ -41,7 +41,7 @@ use crate::weather::conditions::{
 use crate::weather::isd_archive::{IsdArchive, IsdArchiveConfig};
 use crate::weather::open_meteo_provider::{self, FetchError, OpenMeteo, OpenMeteoConfig};
 use crate::weather::providers::{
-    Answer, DarkSkyCache, FIELDS, FieldValues, IsdFiles, ROAD_HOURS, Unsettled, WeatherProvider,
+    Answer, DarkSkyCache, FIELDS, FieldValues, IsdFiles, NoWeather, ROAD_HOURS, Unsettled, WeatherProvider,
 };
 use crate::weather::store::WeatherStore;
 use crate::weather::uv;
@@ -633,13 +633,26 @@ struct PickedConditions {
 }
 
 /// What [`annotate`] keeps between the frames of a batch: the texts, built once; the room
-/// for the providers' answers, allocated once; the last road decision, which neighbouring
-/// frames (the same place and hour) share.
+/// for the providers' answers, their refusals and the frame's note, allocated once; the last
+/// road decision, which neighbouring frames (the same place and hour) share.
 #[derive(Default)]
 struct Scratch {
     texts: SourceTexts,
     answers: Vec<(&'static str, Answer)>,
+    refusals: Vec<(&'static str, NoWeather)>,
+    note: String,
     last_road: Option<([RoadHour; ROAD_HOURS], Option<RoadSurface>)>,
+}
+
+/// Appends one note to a frame's `notes`, `; ` between them: written in place, where a
+/// vector of formatted notes joined cost a few allocations a frame (a quarter of the
+/// frames of a city bigger than its weather cache have notes).
+fn add_note(notes: &mut String, note: std::fmt::Arguments<'_>) {
+    use std::fmt::Write;
+    if !notes.is_empty() {
+        notes.push_str("; ");
+    }
+    notes.write_fmt(note).expect("a String takes any text");
 }
 
 impl Scratch {
@@ -667,7 +680,7 @@ fn annotate(
     scratch: &mut Scratch,
     uncovered: &AtomicU64,
 ) -> FrameOutcome {
-    let Scratch { texts, answers, last_road } = scratch;
+    let Scratch { texts, answers, refusals, note, last_road } = scratch;
     let (Some(lat), Some(lon)) = (frame.lat, frame.lon) else {
         return FrameOutcome::Failed {
             frame_id: frame.frame_id,
@@ -677,11 +690,11 @@ fn annotate(
     };
     let time = frame.time.unix_seconds();
     answers.clear();
-    let mut notes = Vec::new();
+    refusals.clear();
     for (name, provider) in &loaded.providers {
         match provider.weather_at(lat, lon, time) {
             Ok(answer) => answers.push((name, answer)),
-            Err(reason) => notes.push(format!("{name}: {reason}")),
+            Err(reason) => refusals.push((name, reason)),
         }
     }
     let mut values: FieldValues = [None; 7];
@@ -769,20 +782,33 @@ fn annotate(
         hours[0].snow_depth_cm = hours[0].snow_depth_cm.or(snow_depth);
         Scratch::road_surface(last_road, hours).map(|surface| (*name, surface))
     });
-    if values.iter().any(Option::is_none) {
-        let missing: Vec<&str> = FIELDS.iter().zip(&values).filter(|(_, v)| v.is_none()).map(|(n, _)| *n).collect();
-        notes.insert(0, format!("no value for {}", missing.join(", ")));
+    // The note: the fields without a value, why each provider without an answer had none,
+    // then what the conditions could not decide.
+    note.clear();
+    let mut missing = FIELDS.iter().zip(&values).filter(|(_, v)| v.is_none()).map(|(name, _)| *name);
+    if let Some(first) = missing.next() {
+        add_note(note, format_args!("no value for {first}"));
+        missing.for_each(|name| {
+            note.push_str(", ");
+            note.push_str(name);
+        });
+    }
+    for (name, reason) in refusals.iter() {
+        add_note(note, format_args!("{name}: {reason}"));
     }
     if let Some((code, table)) = weather_code
         && inputs.present.is_none()
     {
-        notes.push(format!("weather code {code:02} is not in {}", table.as_str()));
+        add_note(note, format_args!("weather code {code:02} is not in {}", table.as_str()));
     }
     if precip_type.is_none() && (inputs.present.is_some() || values[PRECIPITATION].is_some()) {
-        notes.push("precipitation of a type no source gives: no precip_type or condition".into());
+        add_note(note, format_args!("precipitation of a type no source gives: no precip_type or condition"));
     }
     if road.is_none() && picked.with_conditions[0].is_some() {
-        notes.push(format!("road_surface: the {ROAD_LOOKBACK_H} hours before the frame are too incomplete to decide"));
+        add_note(
+            note,
+            format_args!("road_surface: the {ROAD_LOOKBACK_H} hours before the frame are too incomplete to decide"),
+        );
     }
     let covered = sources.iter().flatten().any(|s| !s.starts_with("computed"));
     if !covered {
@@ -802,7 +828,7 @@ fn annotate(
     }
     row.set(SOURCE, summary)
         .set(FIELD_SOURCES, field_sources)
-        .set(NOTE, if notes.is_empty() { Value::Null } else { Value::Text(notes.join("; ").into()) })
+        .set(NOTE, if note.is_empty() { Value::Null } else { Value::Text(note.as_str().into()) })
         .set(PRECIP_TYPE, categories.precip_type(precip_type))
         .set(WEATHER_CODE, weather_code.map_or(Value::Null, |(code, _)| Value::Integer(i64::from(code))))
         .set(WEATHER_CODE_TABLE, categories.code_table(weather_code.map(|(_, table)| table)))
@@ -1037,6 +1063,11 @@ mod tests {
     }
 
     fn run(providers: Vec<Fixed>) -> FrameOutcome {
+        run_with(providers, &mut Scratch::default())
+    }
+
+    /// [`run`], with what a batch's frames before this one left in `scratch`.
+    fn run_with(providers: Vec<Fixed>, scratch: &mut Scratch) -> FrameOutcome {
         let order: Vec<&'static str> = providers.iter().map(|p| p.name).collect();
         let config =
             WeatherConfig { providers: order.iter().map(|n| n.to_string()).collect(), ..WeatherConfig::default() };
@@ -1046,7 +1077,7 @@ mod tests {
             isd_archive: None,
         };
         let priorities = config.priorities();
-        annotate(&frame(), &config, &loaded, &priorities, &mut Scratch::default(), &AtomicU64::new(0))
+        annotate(&frame(), &config, &loaded, &priorities, scratch, &AtomicU64::new(0))
     }
 
     /// A provider whose hours before the frame change with the frame's time: rain until
@@ -1182,6 +1213,32 @@ mod tests {
         let Value::Text(note) = &values[WEATHER_TABLE.column_index("note").unwrap()] else { panic!() };
         assert!(note.contains("precipitation of a type no source gives"), "{note}");
         assert!(note.contains("road_surface: the 6 hours before the frame are too incomplete"), "{note}");
+    }
+
+    #[test]
+    fn the_note_names_the_missing_fields_then_each_refusal_then_what_is_undecided() {
+        let note_of = |outcome: &FrameOutcome| {
+            let FrameOutcome::Done { values, .. } = outcome else { panic!("{outcome:?}") };
+            values[WEATHER_TABLE.column_index("note").unwrap()].clone()
+        };
+        let mut answer = darksky_rain().answer.unwrap();
+        answer.values[1] = None;
+        answer.values[6] = None;
+        answer.conditions = Conditions::default();
+        answer.conditions.road[0].precipitation_mm_h = Some(2.0);
+        let darksky = Fixed { name: "darksky", answer: Some(answer), unsettled: None };
+        let isd = Fixed { name: "isd", answer: None, unsettled: None };
+        let mut scratch = Scratch::default();
+        assert_eq!(
+            note_of(&run_with(vec![darksky, isd], &mut scratch)),
+            text(
+                "no value for visibility_km, wind_speed_m_s; isd: nothing here; precipitation of a type no source \
+                 gives: no precip_type or condition; road_surface: the 6 hours before the frame are too \
+                 incomplete to decide"
+            )
+        );
+        // The next frame of the batch, with nothing to say: no note, none of the last frame's.
+        assert_eq!(note_of(&run_with(vec![darksky_rain()], &mut scratch)), Value::Null);
     }
 
     #[test]
