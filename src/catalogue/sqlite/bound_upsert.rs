@@ -7,8 +7,9 @@
 //! conversions around them were most of the 12 % of the weather stage's instructions that
 //! binding here saved together with the rollup's change of the same commit
 //! (`bench/instructions.sh`; docs/performance.md, *Rows bound where they lie*). Here a
-//! statement is prepared once per written batch, each execution binds every parameter (NULLs
-//! too, so none keeps an earlier row's value), and text is bound `SQLITE_STATIC`: the rows
+//! statement is prepared once per written batch, each execution binds every parameter but
+//! a NULL that is bound there already (so none keeps an earlier row's value), and text is
+//! bound `SQLITE_STATIC`: the rows
 //! and the connection outlive the statement (its lifetime says so), which is finalized when
 //! this value is dropped.
 
@@ -26,6 +27,10 @@ pub(super) struct BoundUpsert<'a> {
     statement: NonNull<ffi::sqlite3_stmt>,
     database: *mut ffi::sqlite3,
     parameters: usize,
+    /// Which parameters are bound to NULL now: bindings last across executions, so a NULL
+    /// where the last execution had one (most of a row's optional values) is not bound
+    /// again. A prepared statement's parameters start as NULL.
+    null_now: Vec<bool>,
     /// The connection must outlive its statement, and the values bound by pointer too.
     borrows: PhantomData<(&'a rusqlite::Connection, &'a [Value])>,
 }
@@ -48,7 +53,7 @@ impl<'a> BoundUpsert<'a> {
         let statement = NonNull::new(statement).ok_or(rusqlite::Error::InvalidQuery)?;
         // SAFETY: a prepared statement.
         let parameters = unsafe { ffi::sqlite3_bind_parameter_count(statement.as_ptr()) } as usize;
-        Ok(BoundUpsert { statement, database, parameters, borrows: PhantomData })
+        Ok(BoundUpsert { statement, database, parameters, null_now: vec![true; parameters], borrows: PhantomData })
     }
 
     /// Binds `rows` (each the frame id, then the row's values) with the run's `config_id`
@@ -67,6 +72,14 @@ impl<'a> BoundUpsert<'a> {
                 index += 1;
             }
             for value in *values {
+                // Parameter `index` is the vector's `index - 1`.
+                let null_now = &mut self.null_now[index as usize - 1];
+                if matches!(value, Value::Null) && *null_now {
+                    index += 1;
+                    continue;
+                }
+                // Whatever it holds after a failed bind, a NULL is bound there next time.
+                *null_now = false;
                 // SAFETY: as above; text and blobs stay alive and unchanged for 'a, beyond
                 // the statement (see the module's doc).
                 let code = unsafe {
@@ -92,6 +105,7 @@ impl<'a> BoundUpsert<'a> {
                     }
                 };
                 self.check(code)?;
+                self.null_now[index as usize - 1] = matches!(value, Value::Null);
                 index += 1;
             }
         }
