@@ -645,8 +645,8 @@ struct Scratch {
 }
 
 /// Appends one note to a frame's `notes`, `; ` between them: written in place, where a
-/// vector of formatted notes joined cost a few allocations a frame (a quarter of the
-/// frames of a city bigger than its weather cache have notes).
+/// vector of formatted notes joined cost a few allocations a frame (a quarter to two fifths
+/// of the benchmark city's frames have notes: its trips leave the weather cache's grid).
 fn add_note(notes: &mut String, note: std::fmt::Arguments<'_>) {
     use std::fmt::Write;
     if !notes.is_empty() {

@@ -85,10 +85,10 @@ struct RawHour {
 
 /// A response in the shape Dark Sky writes, read straight into these fields: 0.42x the
 /// instructions of building a `serde_json::Value` tree first, for the thousands of files a
-/// cache holds (docs/performance.md, *Dark Sky responses read directly*). Anything else in it (a field of
-/// another type, a duplicate key, a missing one) fails this strict reading, and [`parse`]
-/// reads the text again as a tree, which decides what such a response means or names what
-/// is wrong with it.
+/// cache holds (docs/performance.md, *Dark Sky responses read directly*). Anything else in
+/// it (a field of another type, a repeated key, a missing one) fails this strict reading,
+/// and [`parse`] reads the text again as a tree, which decides what such a response means
+/// or names what is wrong with it.
 #[derive(serde::Deserialize)]
 struct RawResponse {
     latitude: f64,

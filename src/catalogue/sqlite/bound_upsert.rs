@@ -9,9 +9,8 @@
 //! (`bench/instructions.sh`; docs/performance.md, *Rows bound where they lie*). Here a
 //! statement is prepared once per written batch, each execution binds every parameter but
 //! a NULL that is bound there already (so none keeps an earlier row's value), and text is
-//! bound `SQLITE_STATIC`: the rows
-//! and the connection outlive the statement (its lifetime says so), which is finalized when
-//! this value is dropped.
+//! bound `SQLITE_STATIC`: the rows and the connection outlive the statement (its lifetime
+//! says so), which is finalized when this value is dropped.
 
 use std::ffi::{CStr, c_int};
 use std::marker::PhantomData;
