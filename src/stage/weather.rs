@@ -263,11 +263,8 @@ impl WeatherConfig {
     /// Whether a provider the stage uses asks a server as frames need it: Open-Meteo, or
     /// ISD with a `base_url`.
     pub fn asks_servers(&self) -> bool {
-        self.providers.iter().chain(self.fields.values().flatten()).any(|name| match name.as_str() {
-            open_meteo_provider::NAME => true,
-            "isd" => self.isd.as_ref().is_some_and(|isd| isd.base_url.is_some()),
-            _ => false,
-        })
+        self.uses(open_meteo_provider::NAME)
+            || (self.uses("isd") && self.isd.as_ref().is_some_and(|isd| isd.base_url.is_some()))
     }
 
     /// Relative data paths are relative to the configuration file's folder.

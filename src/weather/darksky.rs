@@ -279,11 +279,12 @@ mod tests {
             r#"{"latitude":1,"latitude":3,"longitude":2,"hourly":{"data":[{"time":0,"humidity":0.5}]}}"#.into(),
         ];
         texts.extend(super::super::shared_sample("darksky/darksky_forecast_sf_2016-06-02.json"));
+        let mut read_directly = 0;
         for text in &texts {
             let direct = serde_json::from_str::<RawResponse>(text).is_ok();
+            read_directly += usize::from(direct);
             assert_eq!(parse(text, "t").unwrap(), parse_tree(text, "t").unwrap(), "direct reading {direct}: {text}");
         }
-        let read_directly = texts.iter().filter(|t| serde_json::from_str::<RawResponse>(t).is_ok()).count();
         assert_eq!(read_directly, texts.len() - 4, "the plain responses are read directly");
         assert_eq!(parse(&texts[8], "t").unwrap().latitude, 3.0, "a repeated key: the last, as the tree reads it");
     }

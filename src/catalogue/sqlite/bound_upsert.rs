@@ -72,13 +72,14 @@ impl<'a> BoundUpsert<'a> {
             }
             for value in *values {
                 // Parameter `index` is the vector's `index - 1`.
-                let null_now = &mut self.null_now[index as usize - 1];
-                if matches!(value, Value::Null) && *null_now {
+                let slot = index as usize - 1;
+                let null = matches!(value, Value::Null);
+                if null && self.null_now[slot] {
                     index += 1;
                     continue;
                 }
                 // Whatever it holds after a failed bind, a NULL is bound there next time.
-                *null_now = false;
+                self.null_now[slot] = false;
                 // SAFETY: as above; text and blobs stay alive and unchanged for 'a, beyond
                 // the statement (see the module's doc).
                 let code = unsafe {
@@ -104,7 +105,7 @@ impl<'a> BoundUpsert<'a> {
                     }
                 };
                 self.check(code)?;
-                self.null_now[index as usize - 1] = matches!(value, Value::Null);
+                self.null_now[slot] = null;
                 index += 1;
             }
         }
