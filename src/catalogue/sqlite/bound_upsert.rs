@@ -7,10 +7,15 @@
 //! conversions around them were most of the 12 % of the weather stage's instructions that
 //! binding here saved together with the rollup's change of the same commit
 //! (`bench/instructions.sh`; docs/performance.md, *Rows bound where they lie*). Here a
-//! statement is prepared once per written batch, each execution binds every parameter but
-//! a NULL that is bound there already (so none keeps an earlier row's value), and text is
-//! bound `SQLITE_STATIC`: the rows and the connection outlive the statement (its lifetime
-//! says so), which is finalized when this value is dropped.
+//! statement is prepared once per written batch, each execution binds every parameter
+//! whose value differs from the one bound there already (so none keeps an earlier row's
+//! value), and text is bound `SQLITE_STATIC`: the rows and the connection outlive the
+//! statement (its lifetime says so), which is finalized when this value is dropped.
+//!
+//! Bindings last across executions, and most of a row's parameters repeat the one bound
+//! there by the execution before: the run's configuration and run ids, the NULLs, the
+//! texts a batch shares between its rows (one allocation, so the same pointer), and
+//! whatever did not change within the hour. Those are not bound again.
 
 use std::ffi::{CStr, c_int};
 use std::marker::PhantomData;
@@ -26,10 +31,9 @@ pub(super) struct BoundUpsert<'a> {
     statement: NonNull<ffi::sqlite3_stmt>,
     database: *mut ffi::sqlite3,
     parameters: usize,
-    /// Which parameters are bound to NULL now: bindings last across executions, so a NULL
-    /// where the last execution had one (most of a row's optional values) is not bound
-    /// again. A prepared statement's parameters start as NULL.
-    null_now: Vec<bool>,
+    /// What each parameter is bound to now, `None` where that is not known (after a failed
+    /// bind). A prepared statement's parameters start as NULL.
+    bound_now: Vec<Option<Bound>>,
     /// The connection must outlive its statement, and the values bound by pointer too.
     borrows: PhantomData<(&'a rusqlite::Connection, &'a [Value])>,
 }
@@ -52,7 +56,13 @@ impl<'a> BoundUpsert<'a> {
         let statement = NonNull::new(statement).ok_or(rusqlite::Error::InvalidQuery)?;
         // SAFETY: a prepared statement.
         let parameters = unsafe { ffi::sqlite3_bind_parameter_count(statement.as_ptr()) } as usize;
-        Ok(BoundUpsert { statement, database, parameters, null_now: vec![true; parameters], borrows: PhantomData })
+        Ok(BoundUpsert {
+            statement,
+            database,
+            parameters,
+            bound_now: vec![Some(Bound::Null); parameters],
+            borrows: PhantomData,
+        })
     }
 
     /// Binds `rows` (each the frame id, then the row's values) with the run's `config_id`
@@ -66,46 +76,14 @@ impl<'a> BoundUpsert<'a> {
         let mut index: c_int = 1;
         for (frame_id, values) in rows {
             for id in [*frame_id, config_id, run_id] {
-                // SAFETY: `index` is within the statement's parameters (counted above).
-                self.check(unsafe { ffi::sqlite3_bind_int64(statement, index, id) })?;
+                // SAFETY: `index` is one of the statement's parameters.
+                self.bind_unless_bound(index, Bound::Integer(id), || unsafe {
+                    ffi::sqlite3_bind_int64(statement, index, id)
+                })?;
                 index += 1;
             }
             for value in *values {
-                // Parameter `index` is the vector's `index - 1`.
-                let slot = index as usize - 1;
-                let null = matches!(value, Value::Null);
-                if null && self.null_now[slot] {
-                    index += 1;
-                    continue;
-                }
-                // Whatever it holds after a failed bind, a NULL is bound there next time.
-                self.null_now[slot] = false;
-                // SAFETY: as above; text and blobs stay alive and unchanged for 'a, beyond
-                // the statement (see the module's doc).
-                let code = unsafe {
-                    match value {
-                        Value::Null => ffi::sqlite3_bind_null(statement, index),
-                        Value::Integer(v) => ffi::sqlite3_bind_int64(statement, index, *v),
-                        Value::Real(v) => ffi::sqlite3_bind_double(statement, index, *v),
-                        Value::Text(text) => ffi::sqlite3_bind_text64(
-                            statement,
-                            index,
-                            text.as_ptr().cast(),
-                            text.len() as u64,
-                            ffi::SQLITE_STATIC(),
-                            ffi::SQLITE_UTF8 as u8,
-                        ),
-                        Value::Blob(bytes) => ffi::sqlite3_bind_blob64(
-                            statement,
-                            index,
-                            bytes.as_ptr().cast(),
-                            bytes.len() as u64,
-                            ffi::SQLITE_STATIC(),
-                        ),
-                    }
-                };
-                self.check(code)?;
-                self.null_now[slot] = null;
+                self.bind(statement, index, value)?;
                 index += 1;
             }
         }
@@ -118,8 +96,73 @@ impl<'a> BoundUpsert<'a> {
         result
     }
 
-    fn check(&self, code: c_int) -> rusqlite::Result<()> {
-        if code == ffi::SQLITE_OK { Ok(()) } else { Err(error(self.database, code)) }
+    /// Binds `value` to parameter `index` unless it is bound there already.
+    fn bind(&mut self, statement: *mut ffi::sqlite3_stmt, index: c_int, value: &'a Value) -> rusqlite::Result<()> {
+        // SAFETY: `index` is one of the statement's parameters; text and blobs stay alive
+        // and unchanged for 'a, beyond the statement (see the module's doc).
+        self.bind_unless_bound(index, Bound::of(value), || unsafe {
+            match value {
+                Value::Null => ffi::sqlite3_bind_null(statement, index),
+                Value::Integer(v) => ffi::sqlite3_bind_int64(statement, index, *v),
+                Value::Real(v) => ffi::sqlite3_bind_double(statement, index, *v),
+                Value::Text(text) => ffi::sqlite3_bind_text64(
+                    statement,
+                    index,
+                    text.as_ptr().cast(),
+                    text.len() as u64,
+                    ffi::SQLITE_STATIC(),
+                    ffi::SQLITE_UTF8 as u8,
+                ),
+                Value::Blob(bytes) => ffi::sqlite3_bind_blob64(
+                    statement,
+                    index,
+                    bytes.as_ptr().cast(),
+                    bytes.len() as u64,
+                    ffi::SQLITE_STATIC(),
+                ),
+            }
+        })
+    }
+
+    /// Runs `bind` (parameter `index`'s binding to `bound`) unless that is bound already.
+    fn bind_unless_bound(&mut self, index: c_int, bound: Bound, bind: impl FnOnce() -> c_int) -> rusqlite::Result<()> {
+        // Parameter `index` is the vector's `index - 1` (counted by the caller).
+        let slot = index as usize - 1;
+        if self.bound_now[slot] == Some(bound) {
+            return Ok(());
+        }
+        // Whatever it holds after a failed bind is bound anew next time.
+        self.bound_now[slot] = None;
+        let code = bind();
+        if code != ffi::SQLITE_OK {
+            return Err(error(self.database, code));
+        }
+        self.bound_now[slot] = Some(bound);
+        Ok(())
+    }
+}
+
+/// What a parameter is bound to, compared without reading the text or bytes: the same
+/// pointer and length is the same memory, which the borrow keeps alive and unchanged for
+/// as long as the statement lives. A real by its bits, so that `0.0` and `-0.0` differ.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Bound {
+    Null,
+    Integer(i64),
+    Real(u64),
+    Text(*const u8, usize),
+    Blob(*const u8, usize),
+}
+
+impl Bound {
+    fn of(value: &Value) -> Bound {
+        match value {
+            Value::Null => Bound::Null,
+            Value::Integer(v) => Bound::Integer(*v),
+            Value::Real(v) => Bound::Real(v.to_bits()),
+            Value::Text(text) => Bound::Text(text.as_ptr(), text.len()),
+            Value::Blob(bytes) => Bound::Blob(bytes.as_ptr(), bytes.len()),
+        }
     }
 }
 
@@ -189,6 +232,52 @@ mod tests {
         let stored = (Some(1.5), Some(-7), Some("Überführung ☂".to_string()), Some(vec![0u8, 255, 1]));
         let with = |id, run| (id, 3, run, stored.0, stored.1, stored.2.clone(), stored.3.clone());
         assert_eq!(rows(&connection), vec![with(1, 4), (2, 3, 5, None, None, None, None), with(3, 5)]);
+    }
+
+    #[test]
+    fn a_value_like_the_one_bound_before_but_elsewhere_in_memory_or_of_other_bits_is_bound_anew() {
+        let connection = table();
+        let (first, second) = (String::from("wet"), String::from("dry"));
+        let one =
+            [Value::Real(0.0), Value::Integer(1), Value::Text(first.as_str().into()), Value::Blob(vec![1u8].into())];
+        // Texts and bytes of the same lengths in other allocations, other numbers.
+        let other =
+            [Value::Real(-0.5), Value::Integer(2), Value::Text(second.as_str().into()), Value::Blob(vec![2u8].into())];
+        let mut upsert = BoundUpsert::prepare(&connection, UPSERT).unwrap();
+        upsert.execute(&[(1, &one), (2, &one)], 3, 4).unwrap();
+        // Row 3 repeats every value row 1 bound at its parameters (not bound again), row 4
+        // changes each of row 2's, config and run ids stay.
+        upsert.execute(&[(3, &one), (4, &other)], 3, 4).unwrap();
+        drop(upsert);
+        let stored = rows(&connection);
+        let one_stored = (Some(0.0), Some(1), Some("wet".to_string()), Some(vec![1u8]));
+        let other_stored = (Some(-0.5), Some(2), Some("dry".to_string()), Some(vec![2u8]));
+        let row =
+            |id, (r, i, s, b): (Option<f64>, Option<i64>, Option<String>, Option<Vec<u8>>)| (id, 3, 4, r, i, s, b);
+        assert_eq!(
+            stored,
+            vec![row(1, one_stored.clone()), row(2, one_stored.clone()), row(3, one_stored), row(4, other_stored)]
+        );
+    }
+
+    #[test]
+    fn after_a_failed_bind_the_value_bound_before_it_is_bound_again() {
+        let connection = table();
+        // Texts over 30 bytes (SQLite's least limit) are refused at their binding
+        // (SQLITE_TOOBIG).
+        // SAFETY: the open connection's handle, used while it is open.
+        unsafe { ffi::sqlite3_limit(connection.handle(), ffi::SQLITE_LIMIT_LENGTH, 30) };
+        let short = [Value::Null, Value::Null, Value::Text("wet".into()), Value::Null];
+        let long = [Value::Null, Value::Null, Value::Text("wet at first, then snow from noon on".into()), Value::Null];
+        let mut upsert = BoundUpsert::prepare(&connection, UPSERT).unwrap();
+        upsert.execute(&[(1, &short), (2, &short)], 1, 1).unwrap();
+        assert!(upsert.execute(&[(3, &long), (4, &short)], 1, 1).is_err());
+        // The failed binding left the parameter unbound: `short` is bound there anew.
+        upsert.execute(&[(5, &short), (6, &short)], 1, 1).unwrap();
+        drop(upsert);
+        let texts: Vec<(i64, Option<String>)> = rows(&connection).into_iter().map(|r| (r.0, r.5)).collect();
+        let wet = Some("wet".to_string());
+        assert_eq!(texts, vec![(1, wet.clone()), (2, wet.clone()), (5, wet.clone()), (6, wet)]);
     }
 
     #[test]
