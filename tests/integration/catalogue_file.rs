@@ -32,9 +32,34 @@ fn damage(catalogue: &TestCatalogue) {
     let page_size: i64 = connection.query_row("PRAGMA page_size", [], |row| row.get(0)).unwrap();
     drop(connection);
     let mut bytes = std::fs::read(&catalogue.path).unwrap();
-    let at = ((root - 1) * page_size + 100) as usize;
-    bytes[at..at + 2000].fill(0xff);
+    // The cells lie at the page's end, whatever its size: all of it after the first 100 bytes.
+    let (at, end) = (((root - 1) * page_size + 100) as usize, (root * page_size) as usize);
+    bytes[at..end].fill(0xff);
     std::fs::write(&catalogue.path, bytes).unwrap();
+}
+
+fn page_size(catalogue: &TestCatalogue) -> i64 {
+    catalogue.connection().query_row("PRAGMA page_size", [], |row| row.get(0)).unwrap()
+}
+
+/// A new catalogue has 16 KiB pages; one of SQLite's default 4 KiB (every catalogue made
+/// before them) keeps its pages and takes new frames and stage rows as before.
+#[test]
+fn a_new_catalogue_has_16_kib_pages_and_an_older_one_keeps_its_own() {
+    let (catalogue, more) = ingested();
+    assert_eq!(page_size(&catalogue), 16_384);
+    // The catalogue rebuilt with 4 KiB pages, as docs/catalogue.md converts the other way.
+    catalogue
+        .connection()
+        .execute_batch("PRAGMA journal_mode = DELETE; PRAGMA page_size = 4096; VACUUM; PRAGMA journal_mode = WAL;")
+        .unwrap();
+    assert_eq!(page_size(&catalogue), 4096);
+    assert_exit(&catalogue.run(&["ingest", more.to_str().unwrap()]), 0);
+    assert_exit(&catalogue.run(&["run", "--stages", "sun"]), 0);
+    assert_eq!(page_size(&catalogue), 4096);
+    let connection = catalogue.connection();
+    let count = |sql: &str| -> i64 { connection.query_row(sql, [], |row| row.get(0)).unwrap() };
+    assert_eq!((count("SELECT count(*) FROM frames"), count("SELECT count(*) FROM sun")), (22_000, 22_000));
 }
 
 #[test]

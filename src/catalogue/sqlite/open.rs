@@ -20,6 +20,14 @@ use crate::catalogue::migrations::{self, File, embedded};
 use crate::catalogue::reader::{ReadConnection, ReadError};
 use crate::catalogue::{APPLICATION_ID, Catalogue, CatalogueError, Location, outdated, schema};
 
+/// The page size of a catalogue this binary creates, four times SQLite's default. A stage
+/// writes its rows in long appends and a claim reads `frames` in order: with 16 KiB pages the
+/// same rows take a quarter of the page writes, reads and checkpoint copies (each a system
+/// call), and fewer B-tree pages to split (docs/performance.md, *16 KiB pages*). A catalogue
+/// made with other pages keeps them: in WAL mode SQLite changes the page size only by a
+/// `VACUUM` out of WAL (docs/catalogue.md, *Page size*).
+const NEW_CATALOGUE_PAGE_SIZE: u32 = 16_384;
+
 /// The SQLite catalogue's migrations (`migrations/`).
 pub(in crate::catalogue) const MIGRATIONS: &[File] = embedded!("migrations":
     "0001_catalogue.sql",
@@ -100,6 +108,8 @@ async fn open(path: PathBuf) -> Result<Catalogue, CatalogueError> {
         .map_err(|source| CatalogueError::Sql { catalogue: Location::Sqlite(path.clone()), source })?
         .filename(&path)
         .create_if_missing(true)
+        // Before WAL: it applies to a new file only, and is a no-op on any other.
+        .page_size(NEW_CATALOGUE_PAGE_SIZE)
         .journal_mode(SqliteJournalMode::Wal)
         .synchronous(SqliteSynchronous::Normal)
         .busy_timeout(Duration::from_secs(60))
