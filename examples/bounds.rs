@@ -57,14 +57,28 @@ fn remove_database(file: &Path) {
     }
 }
 
+/// drivemeta's settings for a fresh file, with the page size of the catalogue measured (16 KiB
+/// for a catalogue made by a build since 2026-12-25, 4 KiB before): the bound writes the
+/// same pages.
+fn settings(page_size: i64, foreign_keys: bool) -> String {
+    let foreign_keys = if foreign_keys { "ON" } else { "OFF" };
+    format!(
+        "PRAGMA page_size = {page_size}; PRAGMA journal_mode = WAL; PRAGMA synchronous = NORMAL;
+         PRAGMA cache_size = -32000; PRAGMA foreign_keys = {foreign_keys};"
+    )
+}
+
 /// Seconds to write `frames` into a fresh file, after `parents` (the trips and sensors its
 /// foreign keys check, as drivemeta does), with drivemeta's settings.
-fn write_frames(file: &Path, frames: &TableRows, parents: &[(&str, TableRows)]) -> rusqlite::Result<f64> {
+fn write_frames(
+    file: &Path,
+    page_size: i64,
+    frames: &TableRows,
+    parents: &[(&str, TableRows)],
+) -> rusqlite::Result<f64> {
     remove_database(file);
     let mut connection = Connection::open(file)?;
-    connection.execute_batch(
-        "PRAGMA journal_mode = WAL; PRAGMA synchronous = NORMAL; PRAGMA cache_size = -32000; PRAGMA foreign_keys = ON;",
-    )?;
+    connection.execute_batch(&settings(page_size, true))?;
     for (name, rows) in parents {
         write_rows(&mut connection, name, rows, false)?;
     }
@@ -171,12 +185,10 @@ fn balanced(text: &str) -> Option<usize> {
 
 /// Seconds to write `rows` as table `name` into a fresh `file` of their own, with
 /// drivemeta's settings, their foreign keys not checked (the parents are not there).
-fn write_alone(file: &Path, name: &str, rows: &TableRows) -> rusqlite::Result<f64> {
+fn write_alone(file: &Path, page_size: i64, name: &str, rows: &TableRows) -> rusqlite::Result<f64> {
     remove_database(file);
     let mut connection = Connection::open(file)?;
-    connection.execute_batch(
-        "PRAGMA journal_mode = WAL; PRAGMA synchronous = NORMAL; PRAGMA cache_size = -32000; PRAGMA foreign_keys = OFF;",
-    )?;
+    connection.execute_batch(&settings(page_size, false))?;
     write_rows(&mut connection, name, rows, true)
 }
 
@@ -245,6 +257,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
     let catalogue = catalogue.ok_or("--catalogue FILE is required")?;
     let frames = read_frames(&catalogue)?;
+    let page_size: i64 = Connection::open_with_flags(&catalogue, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY)?
+        .query_row("PRAGMA page_size", [], |row| row.get(0))?;
     let table = |name: &str| -> Result<TableRows, Box<dyn std::error::Error>> {
         Ok(read_table(&catalogue, name)?.ok_or_else(|| format!("{name}: no such table"))?)
     };
@@ -257,8 +271,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut ingest = Vec::new();
     let mut ingest_unchecked = Vec::new();
     for _ in 0..rounds {
-        ingest.push(write_frames(&scratch, &rows, &parents)?);
-        ingest_unchecked.push(write_frames(&scratch, &unchecked, &parents)?);
+        ingest.push(write_frames(&scratch, page_size, &rows, &parents)?);
+        ingest_unchecked.push(write_frames(&scratch, page_size, &unchecked, &parents)?);
     }
     drop((rows, unchecked));
     // The stages' rows, written bare after the frames (the last round's file), with the
@@ -295,8 +309,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                         std::env::temp_dir().join(format!("drivemeta-bounds-{}-alone.sqlite", std::process::id()));
                     let (mut as_text, mut as_integers) = (Vec::new(), Vec::new());
                     for _ in 0..rounds {
-                        as_text.push(write_alone(&alone, stage, &rows)?);
-                        as_integers.push(write_alone(&alone, stage, &coded)?);
+                        as_text.push(write_alone(&alone, page_size, stage, &rows)?);
+                        as_integers.push(write_alone(&alone, page_size, stage, &coded)?);
                     }
                     remove_database(&alone);
                     report["categories"] =
