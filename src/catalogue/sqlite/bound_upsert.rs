@@ -83,7 +83,7 @@ impl<'a> BoundUpsert<'a> {
                 index += 1;
             }
             for value in *values {
-                self.bind(statement, index, value)?;
+                self.bind(index, value)?;
                 index += 1;
             }
         }
@@ -97,7 +97,8 @@ impl<'a> BoundUpsert<'a> {
     }
 
     /// Binds `value` to parameter `index` unless it is bound there already.
-    fn bind(&mut self, statement: *mut ffi::sqlite3_stmt, index: c_int, value: &'a Value) -> rusqlite::Result<()> {
+    fn bind(&mut self, index: c_int, value: &'a Value) -> rusqlite::Result<()> {
+        let statement = self.statement.as_ptr();
         // SAFETY: `index` is one of the statement's parameters; text and blobs stay alive
         // and unchanged for 'a, beyond the statement (see the module's doc).
         self.bind_unless_bound(index, Bound::of(value), || unsafe {
@@ -237,12 +238,9 @@ mod tests {
     #[test]
     fn a_value_like_the_one_bound_before_but_elsewhere_in_memory_or_of_other_bits_is_bound_anew() {
         let connection = table();
-        let (first, second) = (String::from("wet"), String::from("dry"));
-        let one =
-            [Value::Real(0.0), Value::Integer(1), Value::Text(first.as_str().into()), Value::Blob(vec![1u8].into())];
+        let one = [Value::Real(0.0), Value::Integer(1), Value::Text("wet".into()), Value::Blob(vec![1u8].into())];
         // Texts and bytes of the same lengths in other allocations, other numbers.
-        let other =
-            [Value::Real(-0.5), Value::Integer(2), Value::Text(second.as_str().into()), Value::Blob(vec![2u8].into())];
+        let other = [Value::Real(-0.5), Value::Integer(2), Value::Text("dry".into()), Value::Blob(vec![2u8].into())];
         let mut upsert = BoundUpsert::prepare(&connection, UPSERT).unwrap();
         upsert.execute(&[(1, &one), (2, &one)], 3, 4).unwrap();
         // Row 3 repeats every value row 1 bound at its parameters (not bound again), row 4
