@@ -10,15 +10,18 @@
 #
 #   python3 bench/foundation.py && python3 bench/weather.py --rounds 1
 #   bench/stage_alone.sh weather 10 /tmp/drivemeta-old /tmp/drivemeta-new [MORE BUILDS...]
+#
+# OUT (default bench/out) and FRAMES (default 1000000): where those benchmarks wrote their city.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 stage=$1 rounds=$2
 shift 2
 builds=("$@")
 case "$stage" in sun | weather) ;; *) echo "the stage: sun or weather" >&2; exit 1 ;; esac
-manifest=$(realpath bench/out/manifest-1000000.csv)
-config=$(realpath bench/out/weather-bench.toml)
-work=$(realpath -m bench/out/stage-alone)
+out=$(realpath -m "${OUT:-bench/out}")
+manifest=$(realpath "$out/manifest-${FRAMES:-1000000}.csv")
+config=$(realpath "$out/weather-bench.toml")
+work=$out/stage-alone
 mkdir -p "$work"
 remove() { rm -f "$1" "$1"-wal "$1"-shm "$1".lock "$1".checked; }
 for i in "${!builds[@]}"; do

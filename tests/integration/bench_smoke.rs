@@ -99,6 +99,25 @@ fn bounds_benchmark_runs_on_a_small_city() {
     let coded = table.lines().find(|l| l.starts_with("| (weather rows, each way")).unwrap_or_else(|| panic!("{table}"));
     assert!(coded.contains("condition, road_surface") && coded.ends_with(" s less |"), "{coded}");
 
+    // `bench/stage_alone.sh` on the same city, a build against itself: each run's times, then
+    // the medians and the per-round ratio.
+    for stage in ["sun", "weather"] {
+        let output = Command::new(format!("{root}/bench/stage_alone.sh"))
+            .args([stage, "2"])
+            .args([drivemeta, drivemeta])
+            .env("OUT", out)
+            .env("FRAMES", "3000")
+            .output()
+            .unwrap();
+        assert!(output.status.success(), "bench/stage_alone.sh {stage}:\n{}", stderr(&output));
+        let text = String::from_utf8_lossy(&output.stdout);
+        assert_eq!(text.lines().filter(|l| l.starts_with("round ")).count(), 4, "{text}");
+        let summary: Vec<&str> = text.lines().filter(|l| l.contains(": median wall ")).collect();
+        assert_eq!(summary.len(), 2, "{text}");
+        let ratio = summary[1].rsplit_once("median ").and_then(|(_, r)| r.split_once(' ')).map(|(r, _)| r);
+        assert!(ratio.is_some_and(|r| r.parse::<f64>().is_ok()), "{text}");
+    }
+
     // `bench/instructions.sh` on the same city: each step's instructions, in millions and per
     // frame (valgrind: tests/debian-packages.txt).
     if !valgrind_installed() {
