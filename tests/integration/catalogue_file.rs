@@ -29,8 +29,8 @@ fn damage(catalogue: &TestCatalogue) {
             |row| row.get(0),
         )
         .unwrap();
-    let page_size: i64 = connection.query_row("PRAGMA page_size", [], |row| row.get(0)).unwrap();
     drop(connection);
+    let page_size = page_size(catalogue);
     let mut bytes = std::fs::read(&catalogue.path).unwrap();
     // The cells lie at the page's end, whatever its size: all of it after the first 100 bytes.
     let (at, end) = (((root - 1) * page_size + 100) as usize, (root * page_size) as usize);
