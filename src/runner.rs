@@ -21,7 +21,7 @@ use tokio::task::JoinSet;
 use tokio_util::sync::CancellationToken;
 
 use crate::catalogue::{Catalogue, ClaimedFrame, StageStore};
-use crate::contract::{BatchError, Frame, FrameOutcome, Selection};
+use crate::contract::{BatchError, Frame, FrameOutcome, RowChecks, Selection};
 use crate::progress::Progress;
 use crate::retry::jittered_backoff;
 use crate::stage::Stage;
@@ -250,6 +250,9 @@ async fn run_stage(
         })
     };
 
+    // The table's conditions, evaluated on each batch's thread before its rows reach the
+    // writer (which, on SQLite, leaves its own checks off where these are all of them).
+    let checks = Arc::new(RowChecks::of(stage.table()));
     let batch_size = capped_by_stage(stage.batch_size(), options.batch_size);
     let semaphore = Arc::new(Semaphore::new(capped_by_stage(stage.batches_at_once(), options.workers)));
     let mut tasks = JoinSet::new();
@@ -280,10 +283,11 @@ async fn run_stage(
             let task_stop = stop.clone();
             let stop_reason = Arc::clone(&stop_reason);
             let options = options.clone();
+            let checks = Arc::clone(&checks);
             tasks.spawn(async move {
                 let _permit = permit;
                 let stop = task_stop;
-                match process_batch(stage.as_ref(), batch, &options, &stop).await {
+                match process_batch(stage.as_ref(), batch, &checks, &options, &stop).await {
                     Ok(Some(result)) => {
                         // The writer only goes away on error, which has cancelled `stop`.
                         let _ = results.send(result).await;
@@ -336,11 +340,13 @@ async fn run_stage(
     })
 }
 
-/// Runs the stage on one batch, retrying transient errors. `Ok(None)`: abandoned because of
-/// shutdown (frames stay pending). `Err(reason)`: the stage asked to stop.
+/// Runs the stage on one batch, retrying transient errors, and holds its rows to `checks`.
+/// `Ok(None)`: abandoned because of shutdown (frames stay pending). `Err(reason)`: the stage
+/// asked to stop.
 async fn process_batch(
     stage: &dyn Stage,
     batch: Vec<ClaimedFrame>,
+    checks: &RowChecks,
     options: &RunOptions,
     stop: &CancellationToken,
 ) -> Result<Option<BatchResult>, String> {
@@ -354,7 +360,7 @@ async fn process_batch(
     let mut attempt = 1;
     let outcomes = loop {
         match stage.process(Arc::clone(&frames)).await {
-            Ok(outcomes) => break complete(&ids, outcomes),
+            Ok(outcomes) => break checked(complete(&ids, outcomes), checks),
             Err(BatchError::Stop(reason)) => return Err(reason),
             Err(BatchError::Fail(reason)) => break all_failed(&reason, false),
             Err(BatchError::Retry(reason)) if attempt >= options.batch_attempts => {
@@ -372,6 +378,28 @@ async fn process_batch(
         }
     };
     Ok(Some(BatchResult { outcomes, frames: vec![frames], clear_failures }))
+}
+
+/// `outcomes` with each row that breaks its table's conditions (or types) turned into its
+/// frame's failure, which says so: a stage's bug, so trying again cannot help. The other
+/// frames of the batch keep their rows (in the database the broken check failed the whole
+/// batch's transaction, and with it the run).
+fn checked(mut outcomes: Vec<FrameOutcome>, checks: &RowChecks) -> Vec<FrameOutcome> {
+    for outcome in &mut outcomes {
+        if let FrameOutcome::Done { frame_id, values } = outcome
+            && let Some(why) = checks.violation(values)
+        {
+            tracing::warn!(frame_id = *frame_id, "{why}");
+            *outcome = FrameOutcome::Failed {
+                frame_id: *frame_id,
+                error: format!(
+                    "{why}: the stage made a value its table does not admit (a drivemeta bug: please report it)"
+                ),
+                retryable: false,
+            };
+        }
+    }
+    outcomes
 }
 
 /// Exponential backoff with full jitter, capped at a minute.
@@ -420,6 +448,95 @@ mod tests {
         assert_eq!(outcomes[0], done(1));
         assert!(matches!(outcomes[1], FrameOutcome::Failed { frame_id: 2, retryable: true, .. }));
         assert_eq!(outcomes[2], done(3));
+    }
+
+    /// A sun stage whose row for frame 2 names a time of day its table does not admit.
+    struct OneBadRow;
+
+    #[async_trait::async_trait]
+    impl Stage for OneBadRow {
+        fn table(&self) -> &'static crate::contract::StageTable {
+            &crate::stage::sun::SUN_TABLE
+        }
+        fn version(&self) -> u32 {
+            1
+        }
+        fn params(&self) -> serde_json::Value {
+            serde_json::json!({})
+        }
+        fn reads_files(&self) -> bool {
+            false
+        }
+        async fn process(&self, frames: Arc<[Frame]>) -> Result<Vec<FrameOutcome>, BatchError> {
+            Ok(frames
+                .iter()
+                .map(|frame| {
+                    let time_of_day = if frame.frame_id == 2 { "noon" } else { "day" };
+                    let values = vec![
+                        Value::Real(10.0),
+                        Value::Real(180.0),
+                        Value::Real(10.1),
+                        Value::Null,
+                        Value::Null,
+                        Value::Text(time_of_day.into()),
+                        Value::Null,
+                    ];
+                    FrameOutcome::Done { frame_id: frame.frame_id, values }
+                })
+                .collect())
+        }
+    }
+
+    /// The row that breaks a condition fails its frame, with the column, the value and the
+    /// condition; the batch's other rows are written and the run goes on. On SQLite the
+    /// writer leaves the sun table's checks to the runner, so without the runner's the row
+    /// would be stored.
+    #[tokio::test]
+    async fn a_row_its_table_does_not_admit_fails_its_frame_alone() {
+        let dir = tempfile::tempdir().unwrap();
+        let catalogue = Catalogue::open(&dir.path().join("c.sqlite")).await.unwrap();
+        let file = catalogue.sqlite_file().unwrap().to_path_buf();
+        let connection = rusqlite::Connection::open(&file).unwrap();
+        connection
+            .execute_batch(
+                "INSERT INTO trips (trip_pk, trip_id, ingested_at) VALUES (1, 'trip-a', 'now');
+                 INSERT INTO sensors (sensor_pk, name) VALUES (1, 'cam');
+                 INSERT INTO frames (frame_id, trip_pk, sensor_pk, time_ns, lat, lon, kind)
+                 VALUES (1, 1, 1, 1, 40.4, -80.0, 'image'), (2, 1, 1, 2, 40.4, -80.0, 'image'),
+                        (3, 1, 1, 3, 40.4, -80.0, 'image');",
+            )
+            .unwrap();
+        let options = RunOptions {
+            stages: vec![Arc::new(OneBadRow)],
+            trip_keys: Vec::new(),
+            workers: 1,
+            batch_size: 10,
+            max_attempts: 3,
+            retry_failed: false,
+            batch_attempts: 1,
+            backoff: Duration::from_millis(1),
+            lease: Duration::from_secs(60),
+        };
+        let run_id = catalogue.begin_run("run", &serde_json::json!({})).await.unwrap();
+        let progress = Progress::new(crate::progress::ProgressMode::None, Duration::from_secs(60));
+        let summary = run_stages(&catalogue, run_id, &options, &progress, &CancellationToken::new()).await.unwrap();
+        let stage = &summary.stages[0];
+        assert_eq!((stage.written, stage.failed, stage.retryable), (2, 1, 0), "{stage:?}");
+        let written: Vec<(i64, String)> = connection
+            .prepare("SELECT frame_id, time_of_day FROM sun ORDER BY frame_id")
+            .unwrap()
+            .query_map([], |row| Ok((row.get(0)?, row.get(1)?)))
+            .unwrap()
+            .collect::<Result<_, _>>()
+            .unwrap();
+        assert_eq!(written, [(1, "day".to_string()), (3, "day".to_string())]);
+        let (frame, error): (i64, String) = connection
+            .query_row("SELECT frame_id, last_error FROM failures WHERE stage = 'sun'", [], |row| {
+                Ok((row.get(0)?, row.get(1)?))
+            })
+            .unwrap();
+        assert_eq!(frame, 2);
+        assert!(error.starts_with("sun.time_of_day = 'noon': breaks CHECK (time_of_day = 'day' OR"), "{error}");
     }
 
     #[test]

@@ -11,13 +11,15 @@
 //! across threads, which cost 5 µs per claimed frame (more than computing the sun's
 //! position); rusqlite reads and writes a frame in under 1 µs. Both connections use the
 //! catalogue's pragmas; the writer's differ where it leaves work to others (foreign keys:
-//! see `writer::deleted_frames`; WAL checkpoints: the claimer).
+//! see `writer::deleted_frames`; WAL checkpoints: the claimer; `CHECK` constraints: the
+//! runner, where `checks` finds it evaluates all the table's).
 //!
 //! One run writes a SQLite catalogue at a time (the run lock), so the run's cursor is all a
 //! claim needs to never hand out a frame twice.
 
 mod backend;
 mod bound_upsert;
+mod checks;
 mod claims;
 mod copy;
 pub(super) mod dialect;
@@ -37,11 +39,11 @@ use std::sync::atomic::{AtomicBool, AtomicU64};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use rusqlite::{Connection, OpenFlags, params};
+use rusqlite::{Connection, OpenFlags, OptionalExtension, params};
 
 use super::rollup::{self, StageMeasures};
 use super::stage_store::{ClaimedFrame, StageStore, StageStoreError};
-use crate::contract::{Frame, FrameOutcome, PendingPosition, PendingScan, Selection, StoreError, Written};
+use crate::contract::{Frame, FrameOutcome, PendingPosition, PendingScan, RowChecks, Selection, StoreError, Written};
 
 pub(super) fn open_connection(path: &Path) -> rusqlite::Result<Connection> {
     let connection =
@@ -110,6 +112,28 @@ impl SqliteStageStore {
             // The claimer checkpoints instead (see `Inner::pending_batch`): the writer is the
             // one thread that every frame waits for.
             writer.pragma_update(None, "wal_autocheckpoint", 0)?;
+            // For the same reason, SQLite's per-row CHECKs are left to the runner where it
+            // evaluates every one the table holds (see `checks`). The pragma is the
+            // connection's: its other writes lose no check that could fail (the failures'
+            // `retryable` is bound from a bool; the runs' counters, the rollup's cells and
+            // the stale trips have none).
+            let create: Option<String> = writer
+                .query_row(
+                    "SELECT sql FROM sqlite_master WHERE type = 'table' AND name = ?",
+                    [selection.table.name],
+                    |row| row.get(0),
+                )
+                .optional()?;
+            let unchecked =
+                create.is_some_and(|create| checks::all_evaluated(&create, &RowChecks::of(selection.table)));
+            if unchecked {
+                writer.pragma_update(None, "ignore_check_constraints", "ON")?;
+            }
+            tracing::debug!(
+                stage = selection.stage,
+                "rows checked {}",
+                if unchecked { "by the runner alone" } else { "by the runner and SQLite" }
+            );
             let writer_data_version: i64 = writer.query_row("PRAGMA data_version", [], |row| row.get(0))?;
             // ?1 (the configuration) is not used by the horizon query.
             let horizon: i64 = reader.query_row(
