@@ -3,7 +3,7 @@
 //!
 //! A batch is computed on the runtime's threads and its rows are written by one writer
 //! thread, which bounds the cheap stages' runs: SQLite evaluating every row's checks there
-//! cost the weather stage 7 % of its instructions (docs/performance.md, "Checks where the
+//! cost the weather stage 6 % of its instructions (docs/performance.md, "Checks where the
 //! rows are made"). The runner evaluates them on the batch's thread instead, and a row that
 //! breaks one becomes its frame's failure, with the column, the value and the condition
 //! (in the database the broken check failed the batch's transaction, and with it the run).
@@ -17,7 +17,8 @@
 //! column's type: a NULL passes (a check fails only where it is false), a NaN is bound as
 //! NULL and passes too, text compares byte for byte, and `length` counts the characters
 //! before any NUL. A value of another type than its column's (a text in a `REAL` column)
-//! fails: a stage's bug, which SQLite would have stored converted or as it came.
+//! fails where a condition reads it: a stage's bug, which SQLite would have stored
+//! converted or as it came.
 
 use super::{Column, SqlType, StageTable, Value};
 
@@ -87,7 +88,15 @@ impl Condition {
             Condition::Compare(Operand::Value, op, literal) => compare(value, literal).is_some_and(|o| op.holds(o)),
             Condition::Compare(Operand::Length, op, literal) => match value {
                 Operable::Text(text) => {
-                    let length = text.split('\0').next().unwrap_or("").chars().count() as i64;
+                    // The characters before the first NUL: its bytes but UTF-8's continuation
+                    // bytes (a `str` is valid UTF-8), in a plain loop.
+                    let mut length = 0_i64;
+                    for &byte in text.as_bytes() {
+                        if byte == 0 {
+                            break;
+                        }
+                        length += i64::from(byte & 0xC0 != 0x80);
+                    }
                     compare(Operable::Integer(length), literal).is_some_and(|o| op.holds(o))
                 }
                 _ => false,
@@ -96,9 +105,13 @@ impl Condition {
                 compare(value, low).is_some_and(|o| Op::Ge.holds(o))
                     && compare(value, high).is_some_and(|o| Op::Le.holds(o))
             }
-            Condition::In(list) => {
-                list.iter().any(|literal| compare(value, literal) == Some(std::cmp::Ordering::Equal))
-            }
+            // A text's words compared as bytes, which tells most apart by their lengths.
+            Condition::In(list) => match value {
+                Operable::Text(text) => list
+                    .iter()
+                    .any(|literal| matches!(literal, Literal::Text(word) if word.as_bytes() == text.as_bytes())),
+                _ => list.iter().any(|literal| compare(value, literal) == Some(std::cmp::Ordering::Equal)),
+            },
             Condition::And(a, b) => a.holds(value) && b.holds(value),
             Condition::Or(a, b) => a.holds(value) || b.holds(value),
         }
@@ -132,6 +145,32 @@ fn compare(value: Operable<'_>, literal: &Literal) -> Option<std::cmp::Ordering>
         (Operable::Real(v), Literal::Number(x, _)) => v.partial_cmp(x),
         (Operable::Text(v), Literal::Text(t)) => Some(v.as_bytes().cmp(t.as_bytes())),
         _ => None,
+    }
+}
+
+/// `condition` with each `OR` of equalities (`x = 'a' OR x = 'b'`, the declarations' way to
+/// list a category's words) read as the one `IN` list it means for a non-NULL value.
+fn flattened(condition: Condition) -> Condition {
+    fn listed(condition: &Condition) -> Option<Vec<Literal>> {
+        match condition {
+            Condition::Compare(Operand::Value, Op::Eq, literal) => Some(vec![literal.clone()]),
+            Condition::In(list) => Some(list.clone()),
+            _ => None,
+        }
+    }
+    match condition {
+        Condition::Or(a, b) => {
+            let (a, b) = (flattened(*a), flattened(*b));
+            match (listed(&a), listed(&b)) {
+                (Some(mut list), Some(more)) => {
+                    list.extend(more);
+                    Condition::In(list)
+                }
+                _ => Condition::Or(Box::new(a), Box::new(b)),
+            }
+        }
+        Condition::And(a, b) => Condition::And(Box::new(flattened(*a)), Box::new(flattened(*b))),
+        other => other,
     }
 }
 
@@ -307,7 +346,7 @@ impl Parser<'_> {
 fn parse(column: &Column, check: &str) -> Option<Condition> {
     let mut parser = Parser { tokens: tokens(check)?, at: 0, column: column.name };
     let condition = parser.or()?;
-    (parser.at == parser.tokens.len() && condition.suits(column.ty)).then_some(condition)
+    (parser.at == parser.tokens.len() && condition.suits(column.ty)).then(|| flattened(condition))
 }
 
 /// `text` with each run of white space as one space: how two spellings of one condition
@@ -361,55 +400,40 @@ impl RowChecks {
         &self.unread
     }
 
-    /// Why `values` (a row in the declaration's order) may not be stored: the first value of
-    /// another type than its column's, or the first condition it breaks. `None`: it may.
+    /// Why `values` (a row in the declaration's order) may not be stored: the first value a
+    /// condition reads that is of another type than its column's, or the first condition it
+    /// breaks. `None`: it may. (The other columns' types are [`super::RowBuilder`]'s to
+    /// check, in the stages' tests: a type is the code's, not the data's.)
     pub fn violation(&self, values: &[Value]) -> Option<String> {
         let columns = self.table.columns;
         if values.len() != columns.len() {
             return Some(format!("{} values for the {} columns of {}", values.len(), columns.len(), self.table.name));
         }
-        for (column, value) in columns.iter().zip(values) {
-            if !suits(column.ty, value) {
-                return Some(format!(
-                    "{}.{}: {value:?} is not of its type {:?}",
-                    self.table.name, column.name, column.ty
-                ));
-            }
-        }
         for check in &self.checks {
-            let operable = match &values[check.index] {
-                Value::Null => continue,
-                Value::Real(v) if v.is_nan() => continue,
-                Value::Integer(v) => Operable::Integer(*v),
-                Value::Real(v) => Operable::Real(*v),
-                Value::Text(text) => Operable::Text(text),
-                Value::Blob(_) => return Some(format!("{}.{}: a blob", self.table.name, columns[check.index].name)),
+            let column = &columns[check.index];
+            let value = &values[check.index];
+            let operable = match (value, column.ty) {
+                (Value::Null, _) => continue,
+                (Value::Real(v), SqlType::Real) if v.is_nan() => continue,
+                (Value::Integer(v), SqlType::Integer) => Operable::Integer(*v),
+                (Value::Real(v), SqlType::Real) => Operable::Real(*v),
+                (Value::Text(text), SqlType::Text | SqlType::Json) => Operable::Text(text),
+                (value, ty) => {
+                    return Some(format!("{}.{}: {value:?} is not of its type {ty:?}", self.table.name, column.name));
+                }
             };
             if !check.condition.holds(operable) {
                 return Some(format!(
                     "{}.{} = {}: breaks CHECK ({})",
                     self.table.name,
-                    columns[check.index].name,
-                    shown(&values[check.index]),
+                    column.name,
+                    shown(value),
                     check.text
                 ));
             }
         }
         None
     }
-}
-
-/// Whether a non-NULL `value` is of type `ty` (as the stages bind them: integers in integer
-/// columns, text in text and JSON columns).
-fn suits(ty: SqlType, value: &Value) -> bool {
-    matches!(
-        (ty, value),
-        (_, Value::Null)
-            | (SqlType::Integer, Value::Integer(_))
-            | (SqlType::Real, Value::Real(_))
-            | (SqlType::Text | SqlType::Json, Value::Text(_))
-            | (SqlType::Blob, Value::Blob(_))
-    )
 }
 
 /// A value as a failure names it: SQL's spelling.
@@ -465,6 +489,31 @@ mod tests {
         assert!(holds(Integer, "(x = 1 OR x = 2) AND x <> 2", Value::Integer(1)));
         assert!(!holds(Integer, "(x = 1 OR x = 2) AND x <> 2", Value::Integer(2)));
         assert!(holds(Real, "x BETWEEN -0.5 AND 0.5", Value::Real(-0.5)));
+    }
+
+    #[test]
+    fn a_chain_of_equalities_is_read_as_its_list() {
+        let text = |word: &str| Literal::Text(word.into());
+        assert_eq!(
+            parse(&column(SqlType::Text), "x = 'a' OR (x = 'b' OR x IN ('c')) OR x = 'd'"),
+            Some(Condition::In(vec![text("a"), text("b"), text("c"), text("d")]))
+        );
+        // Only equalities: an AND, or another comparison, keeps its place.
+        let number = |n: i64| Literal::Number(n as f64, Some(n));
+        assert_eq!(
+            parse(&column(SqlType::Integer), "(x = 1 OR x = 2) AND x <> 2"),
+            Some(Condition::And(
+                Box::new(Condition::In(vec![number(1), number(2)])),
+                Box::new(Condition::Compare(Operand::Value, Op::Ne, number(2)))
+            ))
+        );
+        assert_eq!(
+            parse(&column(SqlType::Integer), "x = 1 OR x > 5"),
+            Some(Condition::Or(
+                Box::new(Condition::Compare(Operand::Value, Op::Eq, number(1))),
+                Box::new(Condition::Compare(Operand::Value, Op::Gt, number(5)))
+            ))
+        );
     }
 
     #[test]
