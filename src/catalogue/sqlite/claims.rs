@@ -210,11 +210,12 @@ impl Inner {
                 .as_str()?
                 .parse::<FrameKind>()
                 .map_err(|e| rusqlite::Error::FromSqlConversionFailure(3, rusqlite::types::Type::Text, e.into()))?;
+            let trip_pk = row.get(1)?;
             claimed.push(ClaimedFrame {
                 frame: Frame {
                     frame_id: row.get(0)?,
-                    trip_pk: row.get(1)?,
-                    trip_id: names.trip(connection, row.get(1)?)?,
+                    trip_pk,
+                    trip_id: names.trip(connection, trip_pk)?,
                     sensor: names.sensor(connection, row.get(2)?)?,
                     kind,
                     time: UtcNanos(row.get(4)?),
