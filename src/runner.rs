@@ -493,19 +493,8 @@ mod tests {
     /// would be stored.
     #[tokio::test]
     async fn a_row_its_table_does_not_admit_fails_its_frame_alone() {
-        let dir = tempfile::tempdir().unwrap();
-        let catalogue = Catalogue::open(&dir.path().join("c.sqlite")).await.unwrap();
-        let file = catalogue.sqlite_file().unwrap().to_path_buf();
-        let connection = rusqlite::Connection::open(&file).unwrap();
-        connection
-            .execute_batch(
-                "INSERT INTO trips (trip_pk, trip_id, ingested_at) VALUES (1, 'trip-a', 'now');
-                 INSERT INTO sensors (sensor_pk, name) VALUES (1, 'cam');
-                 INSERT INTO frames (frame_id, trip_pk, sensor_pk, time_ns, lat, lon, kind)
-                 VALUES (1, 1, 1, 1, 40.4, -80.0, 'image'), (2, 1, 1, 2, 40.4, -80.0, 'image'),
-                        (3, 1, 1, 3, 40.4, -80.0, 'image');",
-            )
-            .unwrap();
+        let (_dir, catalogue, run_id, _) = crate::catalogue::test_catalogue_of_image_frames(3).await;
+        let connection = rusqlite::Connection::open(catalogue.sqlite_file().unwrap()).unwrap();
         let options = RunOptions {
             stages: vec![Arc::new(OneBadRow)],
             trip_keys: Vec::new(),
@@ -517,7 +506,6 @@ mod tests {
             backoff: Duration::from_millis(1),
             lease: Duration::from_secs(60),
         };
-        let run_id = catalogue.begin_run("run", &serde_json::json!({})).await.unwrap();
         let progress = Progress::new(crate::progress::ProgressMode::None, Duration::from_secs(60));
         let summary = run_stages(&catalogue, run_id, &options, &progress, &CancellationToken::new()).await.unwrap();
         let stage = &summary.stages[0];

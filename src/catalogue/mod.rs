@@ -46,6 +46,9 @@ pub use reader::{CatalogueReader, ReadError};
 pub use schema::labels_columns;
 pub use session::SessionLimits;
 pub use sqlite::lock::{LockError, RunLock, lock_path};
+/// A fresh SQLite catalogue of image frames, for the tests of the layers above.
+#[cfg(test)]
+pub(crate) use sqlite::tests::catalogue as test_catalogue_of_image_frames;
 pub use stage_store::{ClaimedFrame, StageStore, StageStoreError};
 pub use status::{FailureReason, Readiness, RunRecord, StageStatus, Status, WeatherCoverage, WorkerRecord};
 pub use weather_cache::{WeatherCache, WeatherCacheError};

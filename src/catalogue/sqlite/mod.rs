@@ -285,7 +285,7 @@ impl PendingScan for SqliteStageStore {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::catalogue::Catalogue;
     use crate::contract::FrameKind;
@@ -294,8 +294,8 @@ mod tests {
     use rusqlite::params;
 
     /// A fresh catalogue holding `frames` image frames (ids 1..=frames) of one trip, a run
-    /// and a sun configuration.
-    async fn catalogue(frames: i64) -> (tempfile::TempDir, Catalogue, i64, i64) {
+    /// and a sun configuration (also the runner's tests').
+    pub(crate) async fn catalogue(frames: i64) -> (tempfile::TempDir, Catalogue, i64, i64) {
         let dir = tempfile::tempdir().unwrap();
         let catalogue = Catalogue::open(&dir.path().join("c.sqlite")).await.unwrap();
         let connection = Connection::open(catalogue.sqlite_file().unwrap()).unwrap();
