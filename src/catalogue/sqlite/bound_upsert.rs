@@ -17,19 +17,20 @@
 //! texts a batch shares between its rows (one allocation, so the same pointer), and
 //! whatever did not change within the hour. Those are not bound again.
 
-use std::ffi::{CStr, c_int};
+use std::ffi::c_int;
 use std::marker::PhantomData;
-use std::ptr::NonNull;
 
 use rusqlite::ffi;
+
+use super::raw_query::RawStatement;
 
 use crate::contract::Value;
 
 /// A prepared multi-row upsert of a stage's rows on one connection; see the module's doc.
 /// It borrows the connection and the rows it binds for `'a`.
 pub(super) struct BoundUpsert<'a> {
-    statement: NonNull<ffi::sqlite3_stmt>,
-    database: *mut ffi::sqlite3,
+    /// Finalized when this value is dropped.
+    statement: RawStatement,
     parameters: usize,
     /// What each parameter is bound to now, `None` where that is not known (after a failed
     /// bind). A prepared statement's parameters start as NULL.
@@ -41,28 +42,12 @@ pub(super) struct BoundUpsert<'a> {
 impl<'a> BoundUpsert<'a> {
     /// Prepares `sql` (one of [`super::writer::upsert_sql`]'s) on `connection`.
     pub fn prepare(connection: &'a rusqlite::Connection, sql: &str) -> rusqlite::Result<BoundUpsert<'a>> {
-        // SAFETY: the handle is the open connection's, borrowed for 'a; nothing here closes
-        // it, and the statement is finalized within 'a.
-        let database = unsafe { connection.handle() };
-        let mut statement = std::ptr::null_mut();
-        let length = c_int::try_from(sql.len()).map_err(|_| rusqlite::Error::InvalidQuery)?;
-        // SAFETY: `sql` is valid for `length` bytes; SQLite writes the statement pointer.
-        let code = unsafe {
-            ffi::sqlite3_prepare_v2(database, sql.as_ptr().cast(), length, &mut statement, std::ptr::null_mut())
-        };
-        if code != ffi::SQLITE_OK {
-            return Err(error(database, code));
-        }
-        let statement = NonNull::new(statement).ok_or(rusqlite::Error::InvalidQuery)?;
+        // SAFETY: the connection is borrowed for 'a, and the statement is finalized (dropped
+        // with this value) within 'a.
+        let statement = unsafe { RawStatement::prepare(connection, sql)? };
         // SAFETY: a prepared statement.
         let parameters = unsafe { ffi::sqlite3_bind_parameter_count(statement.as_ptr()) } as usize;
-        Ok(BoundUpsert {
-            statement,
-            database,
-            parameters,
-            bound_now: vec![Some(Bound::Null); parameters],
-            borrows: PhantomData,
-        })
+        Ok(BoundUpsert { statement, parameters, bound_now: vec![Some(Bound::Null); parameters], borrows: PhantomData })
     }
 
     /// Binds `rows` (each the frame id, then the row's values) with the run's `config_id`
@@ -90,7 +75,7 @@ impl<'a> BoundUpsert<'a> {
         // SAFETY: a prepared statement with every parameter bound.
         let stepped = unsafe { ffi::sqlite3_step(statement) };
         // The step's error and message are read before the reset, which repeats the code.
-        let result = if stepped == ffi::SQLITE_DONE { Ok(()) } else { Err(error(self.database, stepped)) };
+        let result = if stepped == ffi::SQLITE_DONE { Ok(()) } else { Err(self.statement.error(stepped)) };
         // SAFETY: as above; a reset statement keeps its bindings, all rebound next time.
         unsafe { ffi::sqlite3_reset(statement) };
         result
@@ -136,7 +121,7 @@ impl<'a> BoundUpsert<'a> {
         self.bound_now[slot] = None;
         let code = bind();
         if code != ffi::SQLITE_OK {
-            return Err(error(self.database, code));
+            return Err(self.statement.error(code));
         }
         self.bound_now[slot] = Some(bound);
         Ok(())
@@ -165,24 +150,6 @@ impl Bound {
             Value::Blob(bytes) => Bound::Blob(bytes.as_ptr(), bytes.len()),
         }
     }
-}
-
-impl Drop for BoundUpsert<'_> {
-    fn drop(&mut self) {
-        // SAFETY: finalized once, here; the bound pointers are not read again.
-        unsafe { ffi::sqlite3_finalize(self.statement.as_ptr()) };
-    }
-}
-
-/// rusqlite's error for `code`, with the connection's message.
-fn error(database: *mut ffi::sqlite3, code: c_int) -> rusqlite::Error {
-    // SAFETY: the connection is open; SQLite's message is a NUL-terminated string that
-    // stays valid until the next call on it, and is copied at once.
-    let message = unsafe {
-        let text = ffi::sqlite3_errmsg(database);
-        (!text.is_null()).then(|| CStr::from_ptr(text).to_string_lossy().into_owned())
-    };
-    rusqlite::Error::SqliteFailure(ffi::Error::new(code), message)
 }
 
 #[cfg(test)]

@@ -2,9 +2,10 @@
 //! migrating it (`open`), its integrity checks and run lock (`integrity`, `lock`), its SQL
 //! and DDL (`sql`, `dialect`), ingest, copy and the reader's connection (`ingest`, `copy`,
 //! `reader`), the record of runs (`runs`); and here, its side of a stage run
-//! ([`SqliteStageStore`]): claims after the run's cursor (`claims`) and the batch writer
-//! (`writer`, its rows bound through SQLite's C API by `bound_upsert`), each on its own
-//! connection and its own thread ([`ConnectionThread`]).
+//! ([`SqliteStageStore`]): claims after the run's cursor (`claims`, their rows read through
+//! SQLite's C API by `raw_query`) and the batch writer (`writer`, its rows bound through the
+//! same by `bound_upsert`), each on its own connection and its own thread
+//! ([`ConnectionThread`]).
 //!
 //! These two are the hot path (every frame crosses them twice), so they use rusqlite on the
 //! same SQLite library as sqlx: sqlx's SQLite driver copies every value and hands each row
@@ -27,6 +28,7 @@ mod ingest;
 pub(super) mod integrity;
 pub(super) mod lock;
 pub(super) mod open;
+mod raw_query;
 pub(super) mod reader;
 mod runs;
 mod sql;
@@ -77,7 +79,7 @@ struct Inner {
     horizon: i64,
     upsert_one_sql: String,
     upsert_many_sql: String,
-    reader: Mutex<Connection>,
+    reader: Mutex<claims::Reader>,
     writer: Mutex<Connection>,
     /// `PRAGMA data_version` of the writer when the stage began; see `writer::deleted_frames`.
     writer_data_version: i64,
@@ -157,7 +159,7 @@ impl SqliteStageStore {
             add_cells_sql: rollup::add_stage_sql(selection.table),
             mark_dependents_sql: rollup::mark_dependents_sql(&dialect::SQLITE, selection.table),
             selection,
-            reader: Mutex::new(reader),
+            reader: Mutex::new(claims::Reader::new(reader)),
             writer: Mutex::new(writer),
             writer_data_version,
             others_wrote: AtomicBool::new(false),
@@ -561,5 +563,104 @@ pub(crate) mod tests {
         assert_eq!(orphans, 0);
         let rows: i64 = connection.query_row("SELECT count(*) FROM sun", [], |r| r.get(0)).unwrap();
         assert_eq!(rows, 8);
+    }
+
+    #[tokio::test]
+    async fn a_claimed_frame_holds_each_column_as_stored_and_a_column_of_another_type_fails_the_claim() {
+        use crate::stage::weather::WEATHER_TABLE;
+        use crate::timescale::UtcNanos;
+        let (_dir, catalogue, run_id, sun_config) = catalogue(3).await;
+        let connection = Connection::open(catalogue.sqlite_file().unwrap()).unwrap();
+        connection
+            .execute_batch(
+                "INSERT INTO trips (trip_pk, trip_id, ingested_at) VALUES (2, 'trip-b', 'now');
+                 INSERT INTO sensors (sensor_pk, name) VALUES (2, 'lidar-top');
+                 UPDATE frames SET trip_pk = 2, sensor_pk = 2, kind = 'lidar', lat = NULL, lon = NULL
+                  WHERE frame_id = 2;
+                 UPDATE frames SET alt_m = 251.5, heading_deg = 359.5, path = 'trip-a/cam/1.jpg', lat = 40.25,
+                                   lon = -79.75, time_ns = 1500000000123456789
+                  WHERE frame_id = 1;",
+            )
+            .unwrap();
+        // The sun's altitude is frame 1's upstream value; frame 2 has no sun row.
+        let sun =
+            SqliteStageStore::open(catalogue.sqlite_file().unwrap().to_path_buf(), selection(sun_config)).unwrap();
+        let mut sun_row = done(1);
+        if let FrameOutcome::Done { values, .. } = &mut sun_row {
+            values[0] = Value::Real(-12.5);
+        }
+        sun.write_outcomes(run_id, vec![sun_row, failed(3, true)], Vec::new(), false).await.unwrap();
+        drop(sun);
+        let weather_config = catalogue.stage_config_id("weather", 1, &serde_json::json!({})).await.unwrap();
+        connection
+            .execute(
+                "INSERT INTO failures (frame_id, stage, config_id, attempts, retryable, last_error, first_failed_at,
+                                       last_failed_at, last_run_id)
+                 VALUES (1, 'weather', ?, 1, 1, 'timed out', 'now', 'now', ?)",
+                params![weather_config, run_id],
+            )
+            .unwrap();
+        let weather = Selection {
+            stage: "weather",
+            table: &WEATHER_TABLE,
+            config_id: Some(weather_config),
+            kinds: FrameKind::ALL,
+            with_path: true,
+            with_upstream: true,
+            trip_keys: Vec::new(),
+            retry_failed: false,
+            max_attempts: 3,
+        };
+        let io = SqliteStageStore::open(catalogue.sqlite_file().unwrap().to_path_buf(), weather.clone()).unwrap();
+        let claimed = io.claim(0, 2).await.unwrap();
+        let expected = [
+            ClaimedFrame {
+                frame: Frame {
+                    frame_id: 1,
+                    trip_pk: 1,
+                    trip_id: "trip-a".into(),
+                    sensor: "cam".into(),
+                    kind: FrameKind::Image,
+                    time: UtcNanos(1_500_000_000_123_456_789),
+                    lat: Some(40.25),
+                    lon: Some(-79.75),
+                    alt_m: Some(251.5),
+                    heading_deg: Some(359.5),
+                    path: Some("trip-a/cam/1.jpg".into()),
+                    upstream: vec![Value::Real(-12.5)],
+                },
+                had_failure: true,
+            },
+            ClaimedFrame {
+                frame: Frame {
+                    frame_id: 2,
+                    trip_pk: 2,
+                    trip_id: "trip-b".into(),
+                    sensor: "lidar-top".into(),
+                    kind: FrameKind::Lidar,
+                    time: UtcNanos(2_000_000_000),
+                    lat: None,
+                    lon: None,
+                    alt_m: None,
+                    heading_deg: None,
+                    path: None,
+                    upstream: vec![Value::Null],
+                },
+                had_failure: false,
+            },
+        ];
+        assert_eq!(claimed.len(), 2);
+        for (claimed, expected) in claimed.iter().zip(&expected) {
+            assert_eq!((&claimed.frame, claimed.had_failure), (&expected.frame, expected.had_failure));
+        }
+        // A hand-edited frame whose latitude is text: the claim fails and says which column,
+        // as rusqlite's reads did, instead of handing the stage a made-up position.
+        connection
+            .execute_batch("PRAGMA ignore_check_constraints = ON; UPDATE frames SET lat = 'north' WHERE frame_id = 3;")
+            .unwrap();
+        let error = io.claim(2, 10).await.unwrap_err().to_string();
+        assert!(error.contains("column 5") && error.contains("Text"), "{error}");
+        // The statement is usable again after the failed claim.
+        assert_eq!(io.claim(0, 1).await.unwrap()[0].frame.frame_id, 1);
     }
 }
