@@ -80,7 +80,7 @@ struct Inner {
     upsert_one_sql: String,
     upsert_many_sql: String,
     reader: Mutex<claims::Reader>,
-    writer: Mutex<Connection>,
+    writer: Mutex<writer::Writer>,
     /// `PRAGMA data_version` of the writer when the stage began; see `writer::deleted_frames`.
     writer_data_version: i64,
     others_wrote: AtomicBool,
@@ -160,7 +160,7 @@ impl SqliteStageStore {
             mark_dependents_sql: rollup::mark_dependents_sql(&dialect::SQLITE, selection.table),
             selection,
             reader: Mutex::new(claims::Reader::new(reader)),
-            writer: Mutex::new(writer),
+            writer: Mutex::new(writer::Writer::new(writer)),
             writer_data_version,
             others_wrote: AtomicBool::new(false),
             committed_rows: AtomicU64::new(0),

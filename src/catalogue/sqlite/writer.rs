@@ -5,7 +5,7 @@ use std::sync::Arc;
 use std::sync::atomic::Ordering;
 
 use rusqlite::types::ToSqlOutput;
-use rusqlite::{TransactionBehavior, params};
+use rusqlite::{Connection, TransactionBehavior, params};
 
 use super::Inner;
 use super::bound_upsert::BoundUpsert;
@@ -23,9 +23,15 @@ impl From<WrongWidth> for rusqlite::Error {
 }
 
 /// Rows per multi-row upsert. SQLite's per-statement work (step, reset, halt) is paid once
-/// per this many rows instead of once per row; 32 rows of the widest table stay far below
-/// the bound-parameter limit.
-pub(super) const ROWS_PER_INSERT: usize = 32;
+/// per this many rows instead of once per row, and so is its statement journal: inside the
+/// batch's transaction each multi-row insert opens a statement savepoint (it may abort part
+/// way, on a frame id that is not an integer), and copies every page it then changes first
+/// (the table's last leaf, 16 KiB) into the journal. At 32 rows a statement that copying was
+/// 4 % of the weather stage's instructions; 128 rows cut the sun and weather steps'
+/// instructions by 2.5-3 % (docs/performance.md, *Claims read where SQLite holds them*),
+/// 512 added 1-2 % (the statement's preparation, then once a batch). The widest table
+/// stays below SQLite's limit of bound parameters (a test says so).
+pub(super) const ROWS_PER_INSERT: usize = 128;
 
 /// An upsert of `rows` rows into the stage's table.
 pub(super) fn upsert_sql(table: &StageTable, rows: usize) -> String {
@@ -57,6 +63,27 @@ impl rusqlite::ToSql for Value {
     }
 }
 
+/// The writer's connection and its upserts (of many rows and of one), each prepared for its
+/// first batch and kept for the stage run: a statement of 128 rows takes longer to prepare
+/// than its batch's rows take to write. The statements come first, so that they are dropped
+/// (finalized) before the connection closes.
+pub(super) struct Writer {
+    upserts: Upserts,
+    pub connection: Connection,
+}
+
+#[derive(Default)]
+struct Upserts {
+    many: Option<BoundUpsert>,
+    one: Option<BoundUpsert>,
+}
+
+impl Writer {
+    pub fn new(connection: Connection) -> Writer {
+        Writer { upserts: Upserts::default(), connection }
+    }
+}
+
 impl Inner {
     pub(super) fn write_outcomes(
         &self,
@@ -65,11 +92,13 @@ impl Inner {
         frames: &[Arc<[Frame]>],
         clear_failures: bool,
     ) -> Result<Written, StageStoreError> {
-        let mut connection = self.writer.lock().expect("not poisoned");
+        let mut writer = self.writer.lock().expect("not poisoned");
+        let Writer { upserts, connection } = &mut *writer;
         let transaction =
             connection.transaction_with_behavior(TransactionBehavior::Immediate).map_err(|e| self.error(e))?;
-        let counts =
-            self.write_in(&transaction, run_id, outcomes, frames, clear_failures).map_err(|e| self.error(e))?;
+        let counts = self
+            .write_in(&transaction, upserts, run_id, outcomes, frames, clear_failures)
+            .map_err(|e| self.error(e))?;
         transaction.commit().map_err(|e| self.error(e))?;
         self.committed_rows.fetch_add(outcomes.len() as u64, Ordering::Relaxed);
         Ok(counts)
@@ -78,6 +107,7 @@ impl Inner {
     fn write_in(
         &self,
         transaction: &rusqlite::Transaction<'_>,
+        upserts: &mut Upserts,
         run_id: i64,
         outcomes: &[FrameOutcome],
         frames: &[Arc<[Frame]>],
@@ -94,19 +124,25 @@ impl Inner {
             );
         }
         let writes = BatchWrites::of(selection.table, outcomes.iter().filter(|o| !gone.contains(&o.frame_id())))?;
-        // Whole groups of ROWS_PER_INSERT rows by the many-row statement, the rest one by one;
-        // each statement prepared once a batch (thousands of rows) and finalized after it.
+        // Whole groups of ROWS_PER_INSERT rows by the many-row statement, the rest one by one.
         let whole = writes.rows.len() / ROWS_PER_INSERT * ROWS_PER_INSERT;
-        for (rows, sql, per_statement) in [
-            (&writes.rows[..whole], &self.upsert_many_sql, ROWS_PER_INSERT),
-            (&writes.rows[whole..], &self.upsert_one_sql, 1),
+        let Upserts { many, one } = upserts;
+        for (rows, (upsert, sql), per_statement) in [
+            (&writes.rows[..whole], (many, &self.upsert_many_sql), ROWS_PER_INSERT),
+            (&writes.rows[whole..], (one, &self.upsert_one_sql), 1),
         ] {
             if rows.is_empty() {
                 continue;
             }
-            let mut upsert = BoundUpsert::prepare(transaction, sql)?;
+            let upsert = match upsert {
+                Some(upsert) => upsert,
+                // SAFETY: kept in `Writer` beside its connection, declared before it, so it
+                // is finalized first.
+                None => upsert.insert(unsafe { BoundUpsert::prepare(transaction, sql)? }),
+            };
+            let mut batch = upsert.batch();
             for group in rows.chunks(per_statement) {
-                upsert.execute(group, config_id, run_id)?;
+                batch.execute(group, config_id, run_id)?;
             }
         }
         if clear_failures {
@@ -239,4 +275,21 @@ fn deleted_frames(transaction: &rusqlite::Transaction<'_>, outcomes: &[FrameOutc
         "SELECT j.value FROM json_each(?1) j WHERE NOT EXISTS (SELECT 1 FROM frames f WHERE f.frame_id = j.value)",
     )?;
     statement.query_map([ids], |row| row.get(0))?.collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[tokio::test]
+    async fn the_many_row_upsert_of_every_stage_table_prepares_within_sqlite_s_limit_of_parameters() {
+        let (_dir, catalogue, _, _) = super::super::tests::catalogue(0).await;
+        let connection = Connection::open(catalogue.sqlite_file().unwrap()).unwrap();
+        for table in crate::stage::tables() {
+            let sql = upsert_sql(table, ROWS_PER_INSERT);
+            // SQLite refuses a statement of more parameters than its limit ("too many SQL
+            // variables").
+            connection.prepare(&sql).unwrap_or_else(|e| panic!("{}: {e}", table.name));
+        }
+    }
 }
