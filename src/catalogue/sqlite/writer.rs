@@ -64,9 +64,10 @@ impl rusqlite::ToSql for Value {
 }
 
 /// The writer's connection and its upserts (of many rows and of one), each prepared for its
-/// first batch and kept for the stage run: a statement of 128 rows takes longer to prepare
-/// than its batch's rows take to write. The statements come first, so that they are dropped
-/// (finalized) before the connection closes.
+/// first batch and kept for the stage run: a statement's preparation grows with its rows,
+/// and prepared once a batch, 512 rows a statement cost more than they saved. The
+/// statements come first, so that they are dropped (finalized) before the connection
+/// closes.
 pub(super) struct Writer {
     upserts: Upserts,
     pub connection: Connection,
