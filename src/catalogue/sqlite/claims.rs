@@ -114,8 +114,15 @@ pub(super) fn claim_sql(selection: &Selection, lean: bool) -> String {
 
 /// The parameters of [`claim_sql`] and [`positions_sql`]: ?1 to ?4 as in
 /// [`sql_from_where`], ?5 the cursor, ?6 the batch size.
-fn claim_params<'a>(selection: &'a Selection, after: &'a i64, limit: &'a i64) -> [&'a dyn rusqlite::ToSql; 6] {
-    [&selection.config_id, &selection.stage, &selection.max_attempts, &selection.retry_failed, after, limit]
+fn claim_params(selection: &Selection, after: i64, limit: usize) -> [Parameter<'_>; 6] {
+    [
+        selection.config_id.map_or(Parameter::Null, Parameter::Integer),
+        Parameter::Text(selection.stage),
+        Parameter::Integer(i64::from(selection.max_attempts)),
+        Parameter::Integer(i64::from(selection.retry_failed)),
+        Parameter::Integer(after),
+        Parameter::Integer(limit as i64),
+    ]
 }
 
 /// [`claim_sql`]'s selection, reading only the frame's id, position and time.
@@ -161,14 +168,15 @@ impl Inner {
         let sql = if after >= self.horizon { &self.lean_positions_sql } else { &self.positions_sql };
         let read = || -> rusqlite::Result<Vec<PendingPosition>> {
             let mut statement = connection.prepare_cached(sql)?;
-            let rows = statement.query_map(claim_params(selection, &after, &(limit as i64)), |row| {
-                Ok(PendingPosition {
-                    frame_id: row.get(0)?,
-                    lat: row.get(1)?,
-                    lon: row.get(2)?,
-                    unix_seconds: UtcNanos(row.get(3)?).unix_seconds(),
-                })
-            })?;
+            let rows =
+                statement.query_map(rusqlite::params_from_iter(claim_params(selection, after, limit)), |row| {
+                    Ok(PendingPosition {
+                        frame_id: row.get(0)?,
+                        lat: row.get(1)?,
+                        lon: row.get(2)?,
+                        unix_seconds: UtcNanos(row.get(3)?).unix_seconds(),
+                    })
+                })?;
             rows.collect()
         };
         read().map_err(|e| self.error(e))
@@ -205,15 +213,7 @@ impl Inner {
             // before it, so it is finalized first.
             None => slot.insert(unsafe { RawStatement::prepare(connection, sql)? }),
         };
-        // Parameters as in `claim_params`.
-        let mut rows = statement.query(&[
-            selection.config_id.map_or(Parameter::Null, Parameter::Integer),
-            Parameter::Text(selection.stage),
-            Parameter::Integer(i64::from(selection.max_attempts)),
-            Parameter::Integer(i64::from(selection.retry_failed)),
-            Parameter::Integer(after),
-            Parameter::Integer(limit as i64),
-        ])?;
+        let mut rows = statement.query(&claim_params(selection, after, limit))?;
         let mut names = self.names.lock().expect("not poisoned");
         let mut claimed = Vec::with_capacity(limit);
         let upstream = selection.upstream_count() as c_int;

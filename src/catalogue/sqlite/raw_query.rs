@@ -29,11 +29,22 @@ pub(super) struct RawStatement {
 // connection is; SQLite's handles are not tied to the thread that made them.
 unsafe impl Send for RawStatement {}
 
-/// A parameter's value.
+/// A parameter's value (also bound through rusqlite, by statements that share a query's
+/// parameters).
 pub(super) enum Parameter<'a> {
     Null,
     Integer(i64),
     Text(&'a str),
+}
+
+impl rusqlite::ToSql for Parameter<'_> {
+    fn to_sql(&self) -> rusqlite::Result<rusqlite::types::ToSqlOutput<'_>> {
+        Ok(match self {
+            Parameter::Null => rusqlite::types::Null.into(),
+            Parameter::Integer(v) => (*v).into(),
+            Parameter::Text(text) => (*text).into(),
+        })
+    }
 }
 
 impl RawStatement {
