@@ -30,7 +30,7 @@ use crate::timescale::UtcNanos;
 /// each page once, and every commit rewrites the table's last, unfilled leaf: the longer
 /// interval copies those pages a quarter as often (the sun stage: 9 % less CPU, 5 % less wall
 /// time than every 32,768 rows; docs/performance.md, "One thread per connection").
-const ROWS_PER_CHECKPOINT: u64 = 131_072;
+pub(super) const ROWS_PER_CHECKPOINT: u64 = 131_072;
 
 /// The highest `frame_id` that has a row or a failure row of the stage (any configuration),
 /// 0 when none does. Parameter: ?2 stage name.
@@ -154,9 +154,10 @@ impl Inner {
         // thread; passive, so it never waits for the writer. About as often as SQLite's own
         // automatic checkpoint (every 1,000 pages): each one syncs the file.
         let committed = self.committed_rows.load(Ordering::Relaxed);
-        if committed - self.checkpointed_rows.load(Ordering::Relaxed) >= ROWS_PER_CHECKPOINT {
+        if committed - self.checkpointed_rows.load(Ordering::Relaxed) >= self.rows_per_checkpoint {
             connection.query_row("PRAGMA wal_checkpoint(PASSIVE)", [], |_| Ok(())).map_err(|e| self.error(e))?;
             self.checkpointed_rows.store(committed, Ordering::Relaxed);
+            self.claimer_checkpointed.store(true, Ordering::Relaxed);
         }
         Ok(claimed)
     }

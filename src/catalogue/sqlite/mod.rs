@@ -12,8 +12,9 @@
 //! across threads, which cost 5 µs per claimed frame (more than computing the sun's
 //! position); rusqlite reads and writes a frame in under 1 µs. Both connections use the
 //! catalogue's pragmas; the writer's differ where it leaves work to others (foreign keys:
-//! see `writer::deleted_frames`; WAL checkpoints: the claimer; `CHECK` constraints: the
-//! runner, where `checks` finds it evaluates all the table's).
+//! see `writer::deleted_frames`; WAL checkpoints: the claimer, and the writer only to start
+//! the WAL again, `wal_restart`; `CHECK` constraints: the runner, where `checks` finds it
+//! evaluates all the table's).
 //!
 //! One run writes a SQLite catalogue at a time (the run lock), so the run's cursor is all a
 //! claim needs to never hand out a frame twice.
@@ -32,6 +33,7 @@ mod raw_query;
 pub(super) mod reader;
 mod runs;
 mod sql;
+mod wal_restart;
 mod writer;
 
 pub(super) use backend::SqliteBackend;
@@ -85,9 +87,12 @@ struct Inner {
     writer_data_version: i64,
     others_wrote: AtomicBool,
     /// Rows the writer has committed, and how many of them the claimer had when it last
-    /// checkpointed the WAL.
+    /// checkpointed the WAL; the committed rows between its checkpoints.
     committed_rows: AtomicU64,
     checkpointed_rows: AtomicU64,
+    rows_per_checkpoint: u64,
+    /// Whether the claimer has checkpointed since the writer last looked (`wal_restart`).
+    claimer_checkpointed: AtomicBool,
     names: Mutex<claims::Names>,
     /// The stage's measures, for the rollup's deltas.
     measures: StageMeasures,
@@ -105,6 +110,16 @@ impl Inner {
 impl SqliteStageStore {
     /// Opens the claim and write connections for one stage run on the catalogue at `path`.
     pub(super) fn open(path: PathBuf, selection: Selection) -> Result<SqliteStageStore, StageStoreError> {
+        SqliteStageStore::open_checkpointing(path, selection, claims::ROWS_PER_CHECKPOINT)
+    }
+
+    /// [`SqliteStageStore::open`], the claimer checkpointing every `rows_per_checkpoint`
+    /// committed rows.
+    fn open_checkpointing(
+        path: PathBuf,
+        selection: Selection,
+        rows_per_checkpoint: u64,
+    ) -> Result<SqliteStageStore, StageStoreError> {
         let open = || -> rusqlite::Result<_> {
             let reader = open_connection(&path)?;
             let writer = open_connection(&path)?;
@@ -112,7 +127,8 @@ impl SqliteStageStore {
             // itself.
             writer.pragma_update(None, "foreign_keys", "OFF")?;
             // The claimer checkpoints instead (see `Inner::pending_batch`): the writer is the
-            // one thread that every frame waits for.
+            // one thread that every frame waits for. It copies only what it committed since
+            // the claimer's last checkpoint, so that the WAL starts again (`wal_restart`).
             writer.pragma_update(None, "wal_autocheckpoint", 0)?;
             // For the same reason, SQLite's per-row CHECKs are left to the runner where it
             // evaluates every one the table holds (see `checks`). The pragma is the
@@ -165,6 +181,8 @@ impl SqliteStageStore {
             others_wrote: AtomicBool::new(false),
             committed_rows: AtomicU64::new(0),
             checkpointed_rows: AtomicU64::new(0),
+            rows_per_checkpoint,
+            claimer_checkpointed: AtomicBool::new(false),
             names: Mutex::default(),
             path,
         });
@@ -533,6 +551,65 @@ pub(crate) mod tests {
         let left: i64 =
             connection.query_row("SELECT count(*) FROM failures WHERE frame_id = 1", [], |r| r.get(0)).unwrap();
         assert_eq!(left, 0);
+    }
+
+    #[tokio::test]
+    async fn the_wal_starts_again_after_each_checkpoint_instead_of_growing_with_the_run() {
+        let (_dir, catalogue, run_id, config_id) = catalogue(0).await;
+        let path = catalogue.sqlite_file().unwrap().to_path_buf();
+        let mut connection = Connection::open(&path).unwrap();
+        let insert = connection.transaction().unwrap();
+        for id in 1..=40_000_i64 {
+            insert
+                .execute(
+                    "INSERT INTO frames (frame_id, trip_pk, sensor_pk, time_ns, lat, lon, kind) VALUES (?, 1, 1, ?, 40.4, -80.0, 'image')",
+                    params![id, id * 1_000_000_000],
+                )
+                .unwrap();
+        }
+        insert.commit().unwrap();
+        // The frames copied into the database and the WAL emptied, as after an ingest.
+        connection.query_row("PRAGMA wal_checkpoint(TRUNCATE)", [], |_| Ok(())).unwrap();
+        drop(connection);
+        // A checkpoint every 2,000 rows: the run's 40,000 rows in 160 batches of 250, claimed
+        // two at a time. In a run the claimer checkpoints while the writer's transaction is
+        // open, which then commits pages the checkpoint has not copied before the writer's
+        // next transaction begins; here another connection's transaction, open while each
+        // pair is claimed and committed after, does the same.
+        let io = SqliteStageStore::open_checkpointing(path.clone(), selection(config_id), 2_000).unwrap();
+        let mut other = Connection::open(&path).unwrap();
+        let wal = path.with_extension("sqlite-wal");
+        let (mut cursor, mut sizes) = (0, Vec::new());
+        for pair in 0.. {
+            let open = other.transaction_with_behavior(rusqlite::TransactionBehavior::Immediate).unwrap();
+            open.execute("INSERT INTO sensors (name) VALUES (?)", [format!("sensor-{pair}")]).unwrap();
+            let mut batches = Vec::new();
+            for _ in 0..2 {
+                let batch = io.claim(cursor, 250).await.unwrap();
+                if let Some(last) = batch.last() {
+                    cursor = last.frame.frame_id;
+                    batches.push(batch);
+                }
+            }
+            open.commit().unwrap();
+            if batches.is_empty() {
+                break;
+            }
+            for batch in batches {
+                let outcomes = batch.iter().map(|claimed| done(claimed.frame.frame_id)).collect();
+                io.write_outcomes(run_id, outcomes, Vec::new(), false).await.unwrap();
+                sizes.push(std::fs::metadata(&wal).unwrap().len());
+            }
+        }
+        assert_eq!(sizes.len(), 160);
+        // Grown for the first checkpoints' rows, then written again from its beginning: the
+        // file is no longer after the last batch than after the first fifth of them.
+        let early = *sizes[..32].iter().max().unwrap();
+        let last = *sizes.last().unwrap();
+        assert!(last <= early, "the WAL grew from {early} to {last} bytes");
+        let rows: i64 =
+            Connection::open(&path).unwrap().query_row("SELECT count(*) FROM sun", [], |row| row.get(0)).unwrap();
+        assert_eq!(rows, 40_000);
     }
 
     #[tokio::test]

@@ -9,6 +9,7 @@ use rusqlite::{Connection, TransactionBehavior, params};
 
 use super::Inner;
 use super::bound_upsert::BoundUpsert;
+use super::wal_restart::WalRestart;
 use crate::catalogue::now_text;
 use crate::catalogue::outcomes::{BatchWrites, UPSERT_FAILURE, WrongWidth};
 use crate::catalogue::rollup::{CellDeltas, CellKey, STALE};
@@ -67,9 +68,10 @@ impl rusqlite::ToSql for Value {
 /// first batch and kept for the stage run: a statement's preparation grows with its rows,
 /// and prepared once a batch, 512 rows a statement cost more than they saved. The
 /// statements come first, so that they are dropped (finalized) before the connection
-/// closes.
+/// closes. And where it is in starting the WAL again.
 pub(super) struct Writer {
     upserts: Upserts,
+    wal_restart: WalRestart,
     pub connection: Connection,
 }
 
@@ -81,7 +83,7 @@ struct Upserts {
 
 impl Writer {
     pub fn new(connection: Connection) -> Writer {
-        Writer { upserts: Upserts::default(), connection }
+        Writer { upserts: Upserts::default(), wal_restart: WalRestart::default(), connection }
     }
 }
 
@@ -94,7 +96,7 @@ impl Inner {
         clear_failures: bool,
     ) -> Result<Written, StageStoreError> {
         let mut writer = self.writer.lock().expect("not poisoned");
-        let Writer { upserts, connection } = &mut *writer;
+        let Writer { upserts, wal_restart, connection } = &mut *writer;
         let transaction =
             connection.transaction_with_behavior(TransactionBehavior::Immediate).map_err(|e| self.error(e))?;
         let counts = self
@@ -102,6 +104,13 @@ impl Inner {
             .map_err(|e| self.error(e))?;
         transaction.commit().map_err(|e| self.error(e))?;
         self.committed_rows.fetch_add(outcomes.len() as u64, Ordering::Relaxed);
+        let claimer_checkpointed = self.claimer_checkpointed.swap(false, Ordering::Relaxed);
+        let checkpoint = || connection.query_row("PRAGMA wal_checkpoint(PASSIVE)", [], |row| row.get::<_, i64>(1));
+        // The batch is committed whatever becomes of the checkpoint: its failure is the WAL's
+        // growing, and a disk that fails it fails the next batch's transaction too.
+        if let Err(e) = wal_restart.after_commit(claimer_checkpointed, checkpoint) {
+            tracing::warn!(stage = self.selection.stage, "the writer's WAL checkpoint failed: {e}");
+        }
         Ok(counts)
     }
 
