@@ -613,6 +613,44 @@ pub(crate) mod tests {
     }
 
     #[tokio::test]
+    async fn a_reader_in_the_wal_makes_the_writer_try_again_until_the_wal_is_copied_whole() {
+        let (_dir, catalogue, run_id, config_id) = catalogue(1_000).await;
+        let path = catalogue.sqlite_file().unwrap().to_path_buf();
+        Connection::open(&path).unwrap().query_row("PRAGMA wal_checkpoint(TRUNCATE)", [], |_| Ok(())).unwrap();
+        // Batches of 30 rows, the claimer checkpointing every 100: at the fifth claim (120
+        // rows committed) and then not before the ninth.
+        let io = SqliteStageStore::open_checkpointing(path.clone(), selection(config_id), 100).unwrap();
+        async fn write_next(io: &SqliteStageStore, run_id: i64, cursor: &mut i64) {
+            let claimed = io.claim(*cursor, 30).await.unwrap();
+            *cursor = claimed.last().unwrap().frame.frame_id;
+            let outcomes = claimed.iter().map(|claimed| done(claimed.frame.frame_id)).collect();
+            io.write_outcomes(run_id, outcomes, Vec::new(), false).await.unwrap();
+        }
+        let mut cursor = 0;
+        for _ in 0..4 {
+            write_next(&io, run_id, &mut cursor).await;
+        }
+        // An analyst's transaction begins while those batches are in the WAL only: it reads
+        // them from there, up to the fourth.
+        let mut analyst = Connection::open(&path).unwrap();
+        let reading = analyst.transaction().unwrap();
+        let _: i64 = reading.query_row("SELECT count(*) FROM sun", [], |row| row.get(0)).unwrap();
+        // The fifth claim checkpoints up to the analyst's snapshot; the writer's checkpoint
+        // after the fifth batch cannot copy that batch past it.
+        write_next(&io, run_id, &mut cursor).await;
+        reading.commit().unwrap();
+        // The analyst gone, the writer's try after the sixth batch copies the WAL whole, and
+        // the seventh batch's transaction starts it from its beginning: written over its
+        // first frames, the file does not grow.
+        write_next(&io, run_id, &mut cursor).await;
+        let wal = path.with_extension("sqlite-wal");
+        let before = std::fs::metadata(&wal).unwrap().len();
+        write_next(&io, run_id, &mut cursor).await;
+        let after = std::fs::metadata(&wal).unwrap().len();
+        assert_eq!(after, before, "the WAL grew from {before} to {after} bytes: not started again");
+    }
+
+    #[tokio::test]
     async fn results_for_frames_deleted_after_their_claim_are_dropped() {
         let (_dir, catalogue, run_id, config_id) = catalogue(10).await;
         let io = SqliteStageStore::open(catalogue.sqlite_file().unwrap().to_path_buf(), selection(config_id)).unwrap();

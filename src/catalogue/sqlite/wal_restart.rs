@@ -12,10 +12,13 @@
 //!
 //! So after each of the claimer's checkpoints, the writer, right after its next commit,
 //! copies what it committed since (a passive checkpoint of its own: a batch's pages, and two
-//! syncs), and its next transaction finds the WAL copied whole. Whether SQLite then
-//! restarted it shows in the next checkpoint's length of the WAL: shorter than before, it
-//! did; otherwise a reader was in the WAL at that moment and the writer tries again after
-//! its next commit, a bounded number of times.
+//! syncs), and its next transaction finds the WAL copied whole and starts it again. Where
+//! the checkpoint could not copy every frame (a reader was in the WAL since before the
+//! writer's commit: the claimer mid-claim, an analyst's query), the writer tries again after
+//! its next commit, a bounded number of times. A reader that begins once the WAL is copied
+//! whole reads the database alone and does not hold the restart back; one that began
+//! between the commit and the checkpoint's end and still reads at the next commit does, and
+//! the WAL then grows until the claimer's next checkpoint, as it always did before.
 
 /// Tries after one of the claimer's checkpoints before the writer leaves the WAL to the
 /// next: each is a checkpoint of one batch's pages.
@@ -24,39 +27,46 @@ const TRIES: u32 = 8;
 /// The writer's side of the restart, kept with its connection.
 #[derive(Debug, Default)]
 pub(super) struct WalRestart {
-    /// The WAL's length after the writer's last try, and how many tries it has made.
-    trying: Option<(i64, u32)>,
+    /// How many tries the writer has made since the claimer's last checkpoint, while it is
+    /// trying.
+    trying: Option<u32>,
+}
+
+/// What a passive checkpoint reports (`PRAGMA wal_checkpoint`'s last two columns).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) struct Checkpointed {
+    /// The WAL's length in frames.
+    pub log: i64,
+    /// Of them, how many are in the database now.
+    pub copied: i64,
 }
 
 impl WalRestart {
     /// After each of the writer's commits: `claimer_checkpointed` says whether the claimer
     /// has checkpointed since the last call; `checkpoint` runs a passive checkpoint on the
-    /// writer's connection and returns the WAL's length in frames. Returns whether it ran
-    /// one.
+    /// writer's connection. Returns whether it ran one.
     pub fn after_commit<E>(
         &mut self,
         claimer_checkpointed: bool,
-        checkpoint: impl FnOnce() -> Result<i64, E>,
+        checkpoint: impl FnOnce() -> Result<Checkpointed, E>,
     ) -> Result<bool, E> {
         let tries = match self.trying {
             None if !claimer_checkpointed => return Ok(false),
             None => 0,
-            Some((_, tries)) => tries,
+            Some(tries) => tries,
         };
-        let log = checkpoint()?;
-        self.trying = match self.trying {
-            // Shorter than at the last try, which every commit since made longer: the
-            // transaction after that try started the WAL again.
-            Some((log_before, _)) if log <= log_before => {
-                tracing::trace!(tries, log_before, log, "the WAL started again");
-                None
-            }
-            _ if log == 0 => None,
-            _ if tries + 1 >= TRIES => {
-                tracing::debug!(log, "the WAL not started again after {TRIES} tries: readers in it");
-                None
-            }
-            _ => Some((log, tries + 1)),
+        let Checkpointed { log, copied } = checkpoint()?;
+        self.trying = if copied >= log {
+            // Until 2026-12-25 the writer checkpointed once more to see the restart in a
+            // shorter WAL: a checkpoint of one batch and two syncs for each restart, on the
+            // thread that every frame waits for.
+            tracing::trace!(tries, log, "the WAL copied whole: the next transaction starts it again");
+            None
+        } else if tries + 1 >= TRIES {
+            tracing::debug!(log, copied, "the WAL not copied whole after {TRIES} tries: readers in it");
+            None
+        } else {
+            Some(tries + 1)
         };
         Ok(true)
     }
@@ -66,31 +76,32 @@ impl WalRestart {
 mod tests {
     use super::*;
 
-    fn after(restart: &mut WalRestart, claimer: bool, log: i64) -> bool {
-        restart.after_commit::<()>(claimer, || Ok(log)).unwrap()
+    fn after(restart: &mut WalRestart, claimer: bool, log: i64, copied: i64) -> bool {
+        restart.after_commit::<()>(claimer, || Ok(Checkpointed { log, copied })).unwrap()
     }
 
     #[test]
-    fn the_writer_checkpoints_after_the_claimer_did_until_the_wal_is_shorter() {
+    fn the_writer_checkpoints_after_the_claimer_did_until_the_wal_is_copied_whole() {
         let mut restart = WalRestart::default();
-        assert!(!after(&mut restart, false, 900), "nothing asked");
-        assert!(after(&mut restart, true, 1_000), "the claimer checkpointed");
-        // A reader was in the WAL: it went on growing, so the writer tries again.
-        assert!(after(&mut restart, false, 1_010));
-        // Restarted: 12 frames of one transaction.
-        assert!(after(&mut restart, false, 12));
-        assert!(!after(&mut restart, false, 30), "done until the claimer's next checkpoint");
-        assert!(after(&mut restart, true, 1_200));
+        assert!(!after(&mut restart, false, 900, 0), "nothing asked");
+        assert!(after(&mut restart, true, 1_000, 990), "the claimer checkpointed");
+        // A reader was in the WAL: the frames after its snapshot stayed, so the writer tries
+        // again after its next commit, and copies it whole.
+        assert!(after(&mut restart, false, 1_010, 1_010));
+        assert!(!after(&mut restart, false, 12, 0), "done until the claimer's next checkpoint");
+        assert!(!after(&mut restart, false, 30, 0));
+        assert!(after(&mut restart, true, 1_200, 1_200));
+        assert!(!after(&mut restart, false, 10, 0), "copied whole at the first try");
     }
 
     #[test]
     fn the_writer_gives_up_after_its_tries_and_an_empty_wal_needs_none() {
         let mut restart = WalRestart::default();
-        let runs: Vec<bool> = (0..12).map(|k| after(&mut restart, k == 0, 1_000 + k)).collect();
+        let runs: Vec<bool> = (0..12).map(|k| after(&mut restart, k == 0, 1_000 + k, 500)).collect();
         assert_eq!(runs.iter().filter(|ran| **ran).count(), TRIES as usize);
-        assert!(!after(&mut restart, false, 2_000));
-        assert!(after(&mut restart, true, 0));
-        assert!(!after(&mut restart, false, 0), "an empty WAL starts from its beginning anyway");
+        assert!(!after(&mut restart, false, 2_000, 500));
+        assert!(after(&mut restart, true, 0, 0));
+        assert!(!after(&mut restart, false, 0, 0), "an empty WAL starts from its beginning anyway");
     }
 
     #[test]
