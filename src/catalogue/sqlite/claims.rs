@@ -19,6 +19,7 @@ use rusqlite::Connection;
 use rusqlite::types::Type;
 
 use super::raw_query::{Parameter, RawStatement};
+use super::wal_restart::passive_checkpoint;
 use super::{Inner, open_connection};
 use crate::catalogue::stage_store::{ClaimedFrame, StageStoreError};
 use crate::contract::Selection;
@@ -155,7 +156,7 @@ impl Inner {
         // automatic checkpoint (every 1,000 pages): each one syncs the file.
         let committed = self.committed_rows.load(Ordering::Relaxed);
         if committed - self.checkpointed_rows.load(Ordering::Relaxed) >= self.rows_per_checkpoint {
-            connection.query_row("PRAGMA wal_checkpoint(PASSIVE)", [], |_| Ok(())).map_err(|e| self.error(e))?;
+            passive_checkpoint(connection).map_err(|e| self.error(e))?;
             self.checkpointed_rows.store(committed, Ordering::Relaxed);
             self.claimer_checkpointed.store(true, Ordering::Relaxed);
         }

@@ -41,6 +41,14 @@ pub(super) struct Checkpointed {
     pub copied: i64,
 }
 
+/// A passive checkpoint on `connection`: copies what it can of the WAL into the database
+/// without waiting for any reader or writer. The claimer's and the writer's both.
+pub(super) fn passive_checkpoint(connection: &rusqlite::Connection) -> rusqlite::Result<Checkpointed> {
+    connection.query_row("PRAGMA wal_checkpoint(PASSIVE)", [], |row| {
+        Ok(Checkpointed { log: row.get(1)?, copied: row.get(2)? })
+    })
+}
+
 impl WalRestart {
     /// After each of the writer's commits: `claimer_checkpointed` says whether the claimer
     /// has checkpointed since the last call; `checkpoint` runs a passive checkpoint on the
@@ -57,9 +65,9 @@ impl WalRestart {
         };
         let Checkpointed { log, copied } = checkpoint()?;
         self.trying = if copied >= log {
-            // Until 2026-12-25 the writer checkpointed once more to see the restart in a
-            // shorter WAL: a checkpoint of one batch and two syncs for each restart, on the
-            // thread that every frame waits for.
+            // Not checked by a further checkpoint: a reader that begins now reads the
+            // database alone and cannot hold the restart back, and each checkpoint is two
+            // syncs on the thread that every frame waits for.
             tracing::trace!(tries, log, "the WAL copied whole: the next transaction starts it again");
             None
         } else if tries + 1 >= TRIES {

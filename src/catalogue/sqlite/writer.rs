@@ -9,7 +9,7 @@ use rusqlite::{Connection, TransactionBehavior, params};
 
 use super::Inner;
 use super::bound_upsert::BoundUpsert;
-use super::wal_restart::{Checkpointed, WalRestart};
+use super::wal_restart::{WalRestart, passive_checkpoint};
 use crate::catalogue::now_text;
 use crate::catalogue::outcomes::{BatchWrites, UPSERT_FAILURE, WrongWidth};
 use crate::catalogue::rollup::{CellDeltas, CellKey, STALE};
@@ -105,11 +105,7 @@ impl Inner {
         transaction.commit().map_err(|e| self.error(e))?;
         self.committed_rows.fetch_add(outcomes.len() as u64, Ordering::Relaxed);
         let claimer_checkpointed = self.claimer_checkpointed.swap(false, Ordering::Relaxed);
-        let checkpoint = || {
-            connection.query_row("PRAGMA wal_checkpoint(PASSIVE)", [], |row| {
-                Ok(Checkpointed { log: row.get(1)?, copied: row.get(2)? })
-            })
-        };
+        let checkpoint = || passive_checkpoint(connection);
         // The batch is committed whatever becomes of the checkpoint: its failure is the WAL's
         // growing, and a disk that fails it fails the next batch's transaction too.
         if let Err(e) = wal_restart.after_commit(claimer_checkpointed, checkpoint) {
